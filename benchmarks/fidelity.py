@@ -590,7 +590,7 @@ def render(res: dict) -> str:
         f"at start {', '.join(f'{x:.2f}' for x in m['load_average_at_start'])}; total "
         f"{res['total_wall_s']:.0f} s. Control at {cfg['control_hz']} Hz for every setting "
         f"(control_every = hz / {cfg['control_hz']}); reference {ref_s['physics_hz']} Hz / "
-        f"{ref_s['solver_iterations']} iterations, control every {ref_s['control_every']} steps.",
+        f"{ref_s['solver_iterations']} iterations, control every {ref_s['physics_hz'] // ref_s['control_hz']} steps.",
         f"Code: commit {res['code']['commit']}"
         + (
             f", with uncommitted changes to {', '.join(res['code']['modified_since_commit'])}"

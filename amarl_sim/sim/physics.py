@@ -17,6 +17,10 @@ import pybullet as p
 from amarl_sim.fleet import RobotType
 from amarl_sim.world import World
 
+#: Bump when the plant's physics model changes (bodies, shapes, contacts, solver), so that
+#: results derived from rollouts of the old model (cached calibrations) are not reused.
+MODEL_VERSION = 2
+
 
 @dataclass(frozen=True)
 class PhysicsSettings:
@@ -28,11 +32,14 @@ class PhysicsSettings:
         physics_hz: physics steps per simulated second.
         solver_iterations: constraint-solver iterations per step.
         control_hz: control steps per simulated second; must divide ``physics_hz``.
+        cone_friction: Bullet's friction cone (True) or its two-direction friction pyramid
+            (False, 10 % faster; the fidelity check measures both).
     """
 
     physics_hz: int = 60
     solver_iterations: int = 10
     control_hz: int = 20
+    cone_friction: bool = False
 
     def __post_init__(self) -> None:
         if self.control_hz < 1 or self.physics_hz % self.control_hz:
@@ -93,6 +100,7 @@ class PlantSim:
             fixedTimeStep=self.settings.dt_s,
             numSolverIterations=self.settings.solver_iterations,
             deterministicOverlappingPairs=1,
+            enableConeFriction=int(self.settings.cone_friction),
             physicsClientId=c,
         )
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
@@ -142,10 +150,11 @@ class PlantSim:
                 body, j, rollingFriction=rtype.rolling_friction_m,
                 jointDamping=rtype.wheel_joint_damping_nms, physicsClientId=c,
             )  # fmt: skip
-        for name, j in names.items():
-            if name.startswith("caster"):
-                # Ball casters roll freely in every direction: model them frictionless.
-                p.changeDynamics(body, j, lateralFriction=0.0, physicsClientId=c)
+        # Ball casters roll freely in every direction: model them frictionless. They are
+        # shapes of the chassis link (a rigid base with the wheels as its only links steps
+        # 35 % faster than casters on fixed joints), so the chassis is frictionless too: it
+        # touches nothing but walls and other robots, and slides along them.
+        p.changeDynamics(body, -1, lateralFriction=0.0, physicsClientId=c)
         self.robots[robot_id] = RobotBody(body, wheels, rtype)
         self.set_wheels(robot_id, 0.0, 0.0)
 
