@@ -133,6 +133,24 @@ def reverse_command(
     return -speed, 2.0 * speed * math.sin(alpha) / dl
 
 
+def goto_command(
+    x: float, y: float, yaw: float, tx: float, ty: float, speed: float,
+    settings: ControllerSettings,
+) -> tuple[float, float]:  # fmt: skip
+    """(forward speed, yaw rate) that drives straight to (tx, ty): forwards, or backwards when
+    the point is behind (stepping aside in a doorway must not turn the robot round)."""
+    alpha = _wrap(math.atan2(ty - y, tx - x) - yaw)
+    sign = 1.0
+    if abs(alpha) > 0.5 * math.pi + 0.3:
+        alpha, sign = _wrap(alpha + math.pi), -1.0
+    if abs(alpha) > settings.turn_in_place_rad:
+        return 0.0, math.copysign(2.0 * speed / settings.lookahead_m, alpha)
+    d = max(1e-6, math.hypot(tx - x, ty - y))
+    v = speed * max(math.cos(alpha), 0.0) * min(1.0, d / settings.slow_radius_m)
+    v = max(v, settings.min_speed_fraction * speed)
+    return sign * v, 2.0 * v * math.sin(alpha) / d
+
+
 def wheel_speeds(
     v: float, omega: float, wheel_radius: float, separation: float, max_wheel_speed: float
 ) -> tuple[float, float]:

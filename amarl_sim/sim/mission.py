@@ -30,8 +30,21 @@ from amarl_sim.geometry import Point
 from amarl_sim.models.battery import Battery, drive_power_w, electrical_power_w
 from amarl_sim.models.radiation import DoseMeter
 from amarl_sim.planning.options import OptionPaths
-from amarl_sim.sim.controller import ControllerSettings, PurePursuit, reverse_command, wheel_speeds
+from amarl_sim.sim.controller import (
+    ControllerSettings,
+    PurePursuit,
+    goto_command,
+    reverse_command,
+    wheel_speeds,
+)
 from amarl_sim.sim.physics import PhysicsSettings, PlantSim
+from amarl_sim.sim.traffic import (
+    detour_path,
+    dist_to_polyline,
+    find_refuge,
+    path_ahead,
+    rejoin_path,
+)
 from amarl_sim.world import DEPOT, World
 
 
@@ -44,19 +57,22 @@ class Phase(StrEnum):
 
 @dataclass(frozen=True)
 class TrafficSettings:
-    """Robot-robot coordination.
+    """Robot-robot coordination (the rules are in the module docstring).
 
     Args:
-        yield_radius_m: a robot waits for a priority robot this close in front of it.
-        back_off_radius_m: a waiting robot backs off from a priority robot this close.
+        horizon_m: how far beyond the two footprints a robot looks along its path for robots
+            in its way.
+        gap_m: the gap kept between two footprints when robots pass or wait.
+        hold_max_s: a robot that stepped aside gives up waiting after this long.
         dock_radius_m: robot-robot collisions are off within this distance of the depot.
         slot_spacing_m: spacing of the robots' start slots at the depot.
         stall_s: a robot that makes no progress for this long while driving is stalled.
-        recover_s: a stalled robot backs off for this long before driving on.
+        recover_s: a stalled robot backs off for this long, then drives back onto its path.
     """
 
-    yield_radius_m: float = 1.3
-    back_off_radius_m: float = 1.0
+    horizon_m: float = 1.0
+    gap_m: float = 0.12
+    hold_max_s: float = 30.0
     dock_radius_m: float = 1.6
     slot_spacing_m: float = 0.9
     stall_s: float = 4.0
@@ -126,7 +142,11 @@ class _Robot:
     stall_t: float = 0.0
     stalls: int = 0
     recover_until: float = -1.0
-    backing: bool = False
+    rejoin: bool = False  # drive back onto the path once the stall recovery is over
+    mode: str = "go"  # "go" (follow the path), "yield" (to the refuge), "hold" (wait there)
+    yield_to: str | None = None
+    refuge: Point | None = None
+    hold_since: float = 0.0
     failure: str = ""
     options: list[OptionRecord] = field(default_factory=list)
 
@@ -172,6 +192,7 @@ class MissionSim:
         self._in_contact: set[tuple[str, str]] = set()
         self._docked_pairs: set[tuple[str, str]] = set()
         self._right_of_way: dict[tuple[str, str], str] = {}
+        self._poses: dict[str, tuple[float, float, float]] = {}
         self.dt_ctrl = self.physics.dt_s * self.physics.control_every
         self.robots: dict[str, _Robot] = {}
         self._place_fleet()
@@ -243,6 +264,7 @@ class MissionSim:
         r.opt_start_dose = r.dose.dose_gy
         r.opt_start_dist = r.distance_m
         r.stall_ref, r.stall_t = r.last_xy, self.time_s
+        r.mode, r.yield_to, r.refuge, r.rejoin = "go", None, None, False
         if target == r.location:
             # Staying put: an inspection at a patrol point, a short wait at the depot.
             self._arrive(r)
@@ -282,6 +304,7 @@ class MissionSim:
             del self._right_of_way[pair]
         r.options.append(rec)
         r.ctrl = None
+        r.mode, r.yield_to, r.refuge, r.rejoin = "go", None, None, False
         self.sim.set_wheels(r.rid, 0.0, 0.0)
         if success:
             r.location = r.target or r.location
@@ -319,6 +342,7 @@ class MissionSim:
         dt = self.dt_ctrl
         mission = self.world.mission
         poses = {rid: self.sim.pose(rid) for rid in self.robots}
+        self._poses = poses
         for rid, r in self.robots.items():
             if r.phase == Phase.FAILED:
                 continue
@@ -363,6 +387,15 @@ class MissionSim:
     def _drive(self, r: _Robot, poses: dict[str, tuple[float, float, float]]) -> None:
         rtype = self.fleet.types[r.index]
         x, y, yaw = poses[r.rid]
+        if r.mode != "go" and not self._still_yielding(r, poses):
+            self._back_on_path(r, (x, y))
+        if r.mode != "go":
+            v, omega = self._yield_command(r, x, y, yaw, rtype.max_speed_mps)
+            self._set_twist(r, v, omega)
+            return
+        recovering = self.time_s < r.recover_until
+        if r.rejoin and not recovering:
+            self._back_on_path(r, (x, y))
         v, omega, arrived = r.ctrl.command(x, y, yaw, rtype.max_speed_mps)
         if arrived:
             self.sim.set_wheels(r.rid, 0.0, 0.0)
@@ -370,77 +403,199 @@ class MissionSim:
             r.phase = Phase.INSPECT
             r.inspect_left_s = self._dwell_s(r.target) if r.target != DEPOT else 0.0
             return
-        yielding, back_off = self._traffic(r, poses, v)
-        r.backing = back_off
-        recovering = self.time_s < r.recover_until
-        if back_off:
-            # Make room by backing along the way it came: that space is known to be free.
+        action = "go" if recovering else self._traffic(r, poses)
+        if action == "yield":
+            v, omega = self._yield_command(r, x, y, yaw, rtype.max_speed_mps)
+        elif action == "back":
+            # No room to step aside: make room by backing along the way it came.
             v, omega = reverse_command(r.ctrl, x, y, yaw, 0.4 * rtype.max_speed_mps)
         elif recovering:
             v, omega = -0.3 * rtype.max_speed_mps, 0.0
-        elif yielding:
+        elif action == "wait":
             v, omega = 0.0, 0.0
+        elif action == "replanned":
+            v, omega, _ = r.ctrl.command(x, y, yaw, rtype.max_speed_mps)
+        self._set_twist(r, v, omega)
+        # Stall: trying to move but making no progress (caught on a jamb, pushed by a robot).
+        # Recover by backing off briefly, then drive back onto the path in a free line.
+        if math.dist(r.last_xy, r.stall_ref) > 0.1 or action in ("wait", "yield") or recovering:
+            r.stall_ref, r.stall_t = r.last_xy, self.time_s
+        elif self.time_s - r.stall_t > self.traffic.stall_s:
+            r.stalls += 1
+            r.recover_until = self.time_s + self.traffic.recover_s
+            r.rejoin = True
+            r.stall_ref, r.stall_t = r.last_xy, self.time_s
+
+    def _set_twist(self, r: _Robot, v: float, omega: float) -> None:
+        rtype = self.fleet.types[r.index]
         r.v_cmd = v
         wl, wr = wheel_speeds(
             v, omega, rtype.wheel_radius_m, rtype.wheel_separation_m, rtype.max_wheel_speed_radps
         )
         self.sim.set_wheels(r.rid, wl, wr)
-        # Stall: trying to move but making no progress (caught on a jamb, pushed by a robot).
-        # Recover by backing off briefly, then pursue the path again.
-        if math.dist(r.last_xy, r.stall_ref) > 0.1 or yielding or recovering:
-            r.stall_ref, r.stall_t = r.last_xy, self.time_s
-        elif self.time_s - r.stall_t > self.traffic.stall_s:
-            r.stalls += 1
-            r.recover_until = self.time_s + self.traffic.recover_s
-            r.stall_ref, r.stall_t = r.last_xy, self.time_s
 
-    def _traffic(
-        self, r: _Robot, poses: dict[str, tuple[float, float, float]], v: float
-    ) -> tuple[bool, bool]:
-        """(wait, back off) for robot ``r`` given the others' poses."""
-        x, y, yaw = poses[r.rid]
-        in_dock = self._in_dock(x, y)
-        yielding = back_off = False
+    def _radius(self, r: _Robot) -> float:
+        return self.fleet.types[r.index].footprint_radius_m
+
+    def _traffic(self, r: _Robot, poses: dict[str, tuple[float, float, float]]) -> str:
+        """What robot ``r`` does about the others: "go", "wait", "yield" (it has just been
+        given a refuge), "back" (it must yield but has no refuge) or "replanned" (it now
+        follows a detour round a standing robot)."""
+        x, y, _ = poses[r.rid]
+        pos = (x, y)
+        if self._in_dock(x, y):
+            # Leave the dock one at a time, in index order (collisions are off in here).
+            for o in self.robots.values():
+                if o.index < r.index and o.phase == Phase.TRAVEL and o.mode == "go":
+                    ox, oy, _ = poses[o.rid]
+                    if self._in_dock(ox, oy) and math.hypot(ox - x, oy - y) < 2.5:
+                        return "wait"
+            return "go"
+        rr = self._radius(r)
+        reach = rr + self.traffic.horizon_m
+        ahead = path_ahead(r.ctrl.path, r.ctrl.seg, pos, reach)
+        blocker: tuple[float, _Robot, float] | None = None
         for o in self.robots.values():
             if o.rid == r.rid:
                 continue
-            ox, oy, oyaw = poses[o.rid]
-            d = math.hypot(ox - x, oy - y)
-            if d > self.traffic.yield_radius_m:
-                if d > self.traffic.yield_radius_m + 0.3:
-                    self._right_of_way.pop((min(r.rid, o.rid), max(r.rid, o.rid)), None)
-                continue
-            priority = o.index < r.index or o.phase != Phase.TRAVEL
-            arriving = self._near_point(o, ox, oy, r.target)  # o is at (or just off) our target
-            leaving = self._near_point(r, x, y, o.target)  # we are at the point o heads to
-            if arriving != leaving:
-                # Arriving gives way to leaving (a swap falls back to the index order).
-                priority = arriving
-            # Right of way, once given between two travelling robots, holds until they part:
-            # without it the rules above can flip as the robots move, and both dance.
-            if o.phase == Phase.TRAVEL and r.phase == Phase.TRAVEL:
-                pair = (min(r.rid, o.rid), max(r.rid, o.rid))
-                holder = self._right_of_way.setdefault(pair, o.rid if priority else r.rid)
-                priority = holder == o.rid
-            if in_dock:
-                # Leave the dock one at a time, in priority order.
-                if o.index < r.index and o.phase == Phase.TRAVEL:
-                    yielding = True
-                continue
+            ox, oy, _ = poses[o.rid]
             if self._in_dock(ox, oy):
                 continue
-            ahead = math.cos(math.atan2(oy - y, ox - x) - yaw) > 0.35
-            if not ahead:
-                continue  # robots behind are theirs to mind
-            same_way = o.phase == Phase.TRAVEL and math.cos(oyaw - yaw) > 0.3
-            if same_way or priority:
-                # Follow a robot going our way; wait for a priority robot in front.
-                yielding = True
-                o_towards = math.cos(math.atan2(y - oy, x - ox) - oyaw) > 0.5
-                close = d < self.traffic.back_off_radius_m or (r.backing and d < 1.6)
-                if priority and not same_way and o.phase == Phase.TRAVEL and o_towards and close:
-                    back_off = True  # it keeps coming head-on: make room for it
-        return yielding, back_off
+            need = rr + self._radius(o) + self.traffic.gap_m
+            d = math.hypot(ox - x, oy - y)
+            if d > reach + need + 1.0:
+                self._right_of_way.pop((min(r.rid, o.rid), max(r.rid, o.rid)), None)
+            if d > reach + need or dist_to_polyline((ox, oy), ahead) >= need:
+                continue
+            if blocker is None or d < blocker[0]:
+                blocker = (d, o, need)
+        if blocker is None:
+            return "go"
+        _, o, need = blocker
+        opos = poses[o.rid][:2]
+        if o.phase == Phase.TRAVEL and o.mode == "go":
+            o_ahead = path_ahead(
+                o.ctrl.path, o.ctrl.seg, opos, self._radius(o) + self.traffic.horizon_m
+            )
+            if dist_to_polyline(pos, o_ahead) >= need:
+                return "wait"  # it drives on, out of the way: follow it
+            # Head-on (or crossing): one of the two steps aside.
+            if self._holder(r, o, poses) == r.rid:
+                return "wait"
+            return "yield" if self._start_yield(r, o, poses) else "back"
+        if o.mode == "yield" and o.yield_to == r.rid:
+            return "wait"  # it is making room for us
+        if r.target != DEPOT and math.dist(opos, self.world.locations[r.target].at) < need:
+            return "wait"  # it stands where we are going: wait for it to leave
+        if o.phase != Phase.TRAVEL or o.mode == "hold":
+            detour = detour_path(
+                pos, r.ctrl.path, r.ctrl.seg, rr, opos, need, self.world.clearance_map()
+            )
+            if detour is not None:
+                r.ctrl = PurePursuit(detour, self.ctrl_settings)
+                return "replanned"
+            if o.mode == "hold" and o.yield_to == r.rid:
+                # Its refuge turned out to be in our way after all: it looks for another.
+                self._start_yield(o, r, poses)
+        return "wait"
+
+    def _holder(self, a: _Robot, b: _Robot, poses: dict[str, tuple[float, float, float]]) -> str:
+        """The robot with right of way in a head-on meeting of ``a`` and ``b``.
+
+        Leaving a point goes before arriving at it; otherwise the lower index goes first;
+        but if the robot that should step aside has no room to and the other has, they swap.
+        Once given, right of way holds until the two part.
+        """
+        pair = (min(a.rid, b.rid), max(a.rid, b.rid))
+        if pair in self._right_of_way:
+            return self._right_of_way[pair]
+        ax, ay, _ = poses[a.rid]
+        bx, by, _ = poses[b.rid]
+        if self._near_point(a, ax, ay, b.target):
+            holder, other = a, b
+        elif self._near_point(b, bx, by, a.target):
+            holder, other = b, a
+        else:
+            holder, other = (a, b) if a.index < b.index else (b, a)
+        if (
+            self._refuge_for(other, holder, poses) is None
+            and self._refuge_for(holder, other, poses) is not None
+        ):
+            holder = other
+        self._right_of_way[pair] = holder.rid
+        return holder.rid
+
+    def _refuge_for(
+        self, r: _Robot, holder: _Robot, poses: dict[str, tuple[float, float, float]],
+        avoid: Point | None = None,
+    ) -> Point | None:  # fmt: skip
+        """Where ``r`` can wait out of the way of ``holder``'s next few metres."""
+        pos = poses[r.rid][:2]
+        hpos = poses[holder.rid][:2]
+        rr = self._radius(r)
+        keep_off = path_ahead(holder.ctrl.path, holder.ctrl.seg, hpos, 6.0)
+        others = [
+            (poses[o.rid][:2], rr + self._radius(o) + self.traffic.gap_m)
+            for o in self.robots.values()
+            if o.rid != r.rid and not self._in_dock(*poses[o.rid][:2])
+        ]
+        return find_refuge(
+            pos, rr, keep_off, rr + self._radius(holder) + self.traffic.gap_m, others,
+            self.world.clearance_map(), avoid,
+        )  # fmt: skip
+
+    def _start_yield(
+        self, r: _Robot, holder: _Robot, poses: dict[str, tuple[float, float, float]],
+        avoid: Point | None = None,
+    ) -> bool:  # fmt: skip
+        refuge = self._refuge_for(r, holder, poses, avoid)
+        if refuge is None:
+            return False
+        r.mode, r.yield_to, r.refuge, r.hold_since = "yield", holder.rid, refuge, self.time_s
+        r.stall_ref, r.stall_t = r.last_xy, self.time_s
+        return True
+
+    def _still_yielding(self, r: _Robot, poses: dict[str, tuple[float, float, float]]) -> bool:
+        """Whether ``r`` must stay out of the way: the robot it yields to is still coming."""
+        h = self.robots[r.yield_to]
+        if h.phase != Phase.TRAVEL or h.mode != "go" or h.ctrl is None:
+            return False
+        if self.time_s - r.hold_since > self.traffic.hold_max_s:
+            return False
+        pos, hpos = poses[r.rid][:2], poses[h.rid][:2]
+        need = self._radius(r) + self._radius(h) + self.traffic.gap_m
+        if math.dist(pos, hpos) < need + 0.3:
+            return True
+        return dist_to_polyline(pos, path_ahead(h.ctrl.path, h.ctrl.seg, hpos, 6.0)) < need
+
+    def _yield_command(
+        self, r: _Robot, x: float, y: float, yaw: float, max_speed: float
+    ) -> tuple[float, float]:
+        """Drive to the refuge (forwards or backwards, whichever faces it), then hold."""
+        if r.mode == "hold":
+            return 0.0, 0.0
+        tx, ty = r.refuge
+        d = math.hypot(tx - x, ty - y)
+        stuck = self.time_s - r.stall_t > self.traffic.stall_s
+        if math.dist(r.last_xy, r.stall_ref) > 0.1:
+            r.stall_ref, r.stall_t = r.last_xy, self.time_s
+        if stuck and self._start_yield(r, self.robots[r.yield_to], self._poses, avoid=r.refuge):
+            tx, ty = r.refuge  # the refuge could not be reached: try another
+            d = math.hypot(tx - x, ty - y)
+        elif d < 0.12 or stuck:
+            r.mode = "hold"
+            return 0.0, 0.0
+        return goto_command(x, y, yaw, tx, ty, 0.5 * max_speed, self.ctrl_settings)
+
+    def _back_on_path(self, r: _Robot, pos: Point) -> None:
+        """Leave yielding and steer back onto the path in a wall-free straight line."""
+        r.mode, r.yield_to, r.refuge, r.rejoin = "go", None, None, False
+        path = rejoin_path(
+            pos, r.ctrl.path, max(0, r.ctrl.seg - 1), self._radius(r), self.world.clearance_map()
+        )
+        if path is not None:
+            r.ctrl = PurePursuit(path, self.ctrl_settings)
+        r.stall_ref, r.stall_t = pos, self.time_s
 
     def _near_point(self, r: _Robot, x: float, y: float, point: str | None) -> bool:
         """Whether robot ``r`` (at x, y) is at or within 2 m of ``point``, a patrol point."""
