@@ -48,6 +48,14 @@ def test_wider_robot_keeps_more_clearance(plant_b) -> None:
 def test_every_bundled_world_plans(world: str) -> None:
     from amarl_sim.plant import load_plant
 
-    plant = load_plant(world, "runner")
+    plant = load_plant(world, "runner,scutum")
     n = len(plant.world.locations)
-    assert len(plant.option_paths["runner"].paths) == n * (n - 1)
+    cmap = plant.world.clearance_map()
+    for name, paths in plant.option_paths.items():
+        assert len(paths.paths) == n * (n - 1)
+        # Every segment of every path keeps the planning clearance: OMPL's simplifier alone
+        # once returned a Map A path that jumped a wall.
+        for (a, b), path in paths.paths.items():
+            for u, v in zip(path, path[1:], strict=False):
+                ok = segment_is_free(u, v, cmap, paths.clearance_m - 0.01, step_m=0.005)
+                assert ok, f"{world}/{name}: {a}->{b} segment {u}->{v} is not free"

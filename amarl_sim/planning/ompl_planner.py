@@ -108,6 +108,7 @@ def plan(
         if not ss.haveExactSolutionPath():
             continue
         path = ss.getSolutionPath()
+        pulled: list[Point] | None = None
         if segment_free is not None:
             # Cheap string pulling first, so OMPL's simplifier starts from a few vertices.
             raw = [(float(st[0]), float(st[1])) for st in path.getStates()]
@@ -117,8 +118,21 @@ def plan(
                 st = space.allocState()
                 st[0], st[1] = x, y
                 path.append(st)
-        og.PathSimplifier(ss.getSpaceInformation()).simplifyMax(path)
+        # OMPL's shortcutting steps, which check every motion they make. Not simplifyMax:
+        # its B-spline smoothing "may slightly touch on an invalid region" (OMPL's words),
+        # and on Map A it once returned a path that jumped a wall.
+        simplifier = og.PathSimplifier(ss.getSpaceInformation())
+        for _ in range(4):
+            simplifier.reduceVertices(path)
+            simplifier.partialShortcutPath(path)
+        simplifier.collapseCloseVertices(path)
         pts = [(float(st[0]), float(st[1])) for st in path.getStates()]
+        if segment_free is not None:
+            pts = shortcut(pts, segment_free, passes=1)
+            if not all(segment_free(pts[i], pts[i + 1]) for i in range(len(pts) - 1)):
+                pts = pulled  # never expected; the string-pulled path is valid by construction
+        elif not path.check():
+            continue
         length = sum(math.dist(pts[i], pts[i + 1]) for i in range(len(pts) - 1))
         if length < best_len:
             best, best_len = pts, length
@@ -126,7 +140,42 @@ def plan(
         raise PlanningError(
             f"no path from {start} to {goal} in {attempts} x {max_iterations} iterations"
         )
-    return best
+    # The attempts pick the way round (which doors); pulling the winner taut finishes it.
+    return taut(best, segment_free) if segment_free is not None else best
+
+
+def taut(
+    path: list[Point], segment_free: Callable[[Point, Point], bool], step_m: float = 0.2,
+    rounds: int = 2,
+) -> list[Point]:  # fmt: skip
+    """The shortest polyline through points sampled along ``path`` (every ``step_m``) whose
+    segments are free: dynamic programming over the samples, repeated on its own result so
+    that the vertices slide towards the corners of the taut path. Greedy string pulling can
+    leave a vertex where the input turned; this cannot. Never longer than the input path."""
+    out = list(path)
+    for _ in range(rounds):
+        dense: list[Point] = [out[0]]
+        for a, b in zip(out, out[1:], strict=False):
+            n = max(1, int(math.ceil(math.dist(a, b) / step_m)))
+            dense.extend(
+                (a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n)
+                for k in range(1, n + 1)
+            )
+        cost = [0.0] + [math.inf] * (len(dense) - 1)
+        prev = [0] * len(dense)
+        for j in range(1, len(dense)):
+            # The consecutive sample is always reachable (it lies on the input path).
+            cost[j] = cost[j - 1] + math.dist(dense[j - 1], dense[j])
+            prev[j] = j - 1
+            for i in range(j - 1):
+                c = cost[i] + math.dist(dense[i], dense[j])
+                if c < cost[j] - 1e-9 and segment_free(dense[i], dense[j]):
+                    cost[j], prev[j] = c, i
+        chain = [len(dense) - 1]
+        while chain[-1] != 0:
+            chain.append(prev[chain[-1]])
+        out = [dense[k] for k in reversed(chain)]
+    return out
 
 
 def shortcut(

@@ -22,7 +22,7 @@ from amarl_sim.geometry import Point, path_length
 from amarl_sim.world import World, check_locations_clear, check_reachable
 
 #: Bump when the planning method changes, so that stale caches are not reused.
-PLANNING_VERSION = 6
+PLANNING_VERSION = 7
 
 
 @dataclass(frozen=True)
