@@ -6,7 +6,7 @@ uniformly, never the same point twice in a row, then home to the depot) and runs
 doors and at the points. Mission ``k`` draws its routes from ``numpy.random.default_rng(k)``
 and runs the physics with seed ``k``: the same arguments give the same missions.
 
-    python benchmarks/traffic.py                      # Map C, 2 runners, 40 missions; Map B, 3 robots, 20
+    python benchmarks/traffic.py                      # C (2 runners), A (runner, scutum), B (3 robots): 40 each
     python benchmarks/traffic.py --cases C:runner,runner:10 --workers 2 --out /tmp/t
 
 Reported per case: missions that succeeded, failed options by reason, robot-robot contacts
@@ -35,7 +35,7 @@ from amarl_sim.plant import load_plant  # noqa: E402
 from amarl_sim.sim.mission import run_routes  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
-DEFAULT_CASES = "C:runner,runner:40;B:runner,runner,scutum:20"
+DEFAULT_CASES = "C:runner,runner:40;A:runner,scutum:40;B:runner,runner,scutum:40"
 
 
 def random_routes(points: list[str], robots: list[str], legs: int, seed: int) -> dict:
@@ -54,9 +54,7 @@ def random_routes(points: list[str], robots: list[str], legs: int, seed: int) ->
 def run_mission(world: str, fleet: str, legs: int, seed: int) -> dict:
     """One random mission; a summary of its report."""
     plant = load_plant(world, fleet)
-    routes = random_routes(
-        list(plant.world.patrol_points), list(plant.fleet.robot_ids), legs, seed
-    )
+    routes = random_routes(list(plant.world.patrol_points), list(plant.fleet.robot_ids), legs, seed)
     t0 = time.perf_counter()
     rep = run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed)
     failures = [

@@ -175,7 +175,16 @@ def taut(
         while chain[-1] != 0:
             chain.append(prev[chain[-1]])
         out = [dense[k] for k in reversed(chain)]
-    return out
+    # Ties keep collinear samples as vertices: drop every vertex that a free segment skips.
+    kept = [out[0]]
+    i = 0
+    while i < len(out) - 1:
+        j = len(out) - 1
+        while j > i + 1 and not segment_free(out[i], out[j]):
+            j -= 1
+        kept.append(out[j])
+        i = j
+    return kept
 
 
 def shortcut(

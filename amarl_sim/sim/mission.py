@@ -273,7 +273,11 @@ class MissionSim:
             r.ctrl = None
             return
         planned = self.option_paths[r.rtype_name].path(r.location, target)
-        path = [r.last_xy, *planned[1:]]
+        # The robot is near, not at, the path's start (a depot slot, where the last option
+        # left it): join the path at its farthest point a straight, wall-free line reaches.
+        path = rejoin_path(
+            r.last_xy, planned, 0, self._radius(r), self.world.clearance_map(), search_m=2.0
+        ) or [r.last_xy, *planned[1:]]
         if target == DEPOT:
             path.append(r.slot)
         r.ctrl = PurePursuit(path, self.ctrl_settings)
