@@ -9,10 +9,31 @@ it takes no dose and its battery neither drains nor charges. Everywhere else (dr
 or into the dock included) idle, drive and inspection draw come from its battery and the dose
 rate of the sources applies.
 
-Traffic: a robot yields to a robot in front of it within ``yield_radius_m`` that has priority
-(lower index, or not travelling); a yielding robot that a priority robot keeps approaching backs
-off. Inside the depot's docking zone robot-robot collisions are off (the depot stands for
-parallel charging bays), so that starts and returns do not jam. Contacts and stalls are counted.
+Traffic (``TrafficSettings``; the geometry is in :mod:`amarl_sim.sim.traffic`):
+
+- A travelling robot looks along its own path, ``horizon_m`` beyond its footprint, for robots
+  whose footprints (plus ``gap_m``) overlap that stretch. None: it drives on.
+- The robot in the way drives on and this robot is not in its way: follow it (wait).
+- Both in each other's way (head-on, or crossing): one has right of way. Leaving a patrol
+  point goes before arriving at it, else the lower index goes first; but if the robot that
+  should step aside has nowhere to go and the other has, they swap. Right of way holds until
+  the two part. The other robot steps aside to a *refuge*: the nearest spot, in a straight
+  wall-free line, off the next 6 m of the first robot's path and clear of every robot. It
+  drives there (backwards if the spot is behind it), waits until the first robot has passed,
+  then rejoins its own path in a straight, wall-free line. No refuge: it backs along its
+  path. A refuge it cannot reach is swapped for another.
+- A robot standing in the way (inspecting, waiting at a refuge, failed) is passed by a detour:
+  one waypoint beside it, on the side with room, then back onto the path. Where there is no
+  room, wait; a waiting robot whose refuge turned out to be in the way looks for another.
+- A robot standing at this robot's target is waited for.
+- Stall: a robot that tries to drive but makes no progress for ``stall_s`` backs off for
+  ``recover_s`` and then rejoins its path in a straight, wall-free line.
+- Inside the depot's docking zone robot-robot collisions are off (the depot stands for
+  parallel charging bays) and robots leave it one at a time, in index order.
+
+Contacts (two footprints closer than 0.8 of their radii together) and stalls are counted;
+an option that does not finish within the world's option time limit fails with its reason.
+``benchmarks/traffic.py`` runs random free-roaming missions to measure all this.
 """
 
 from __future__ import annotations

@@ -32,14 +32,11 @@ class PhysicsSettings:
         physics_hz: physics steps per simulated second.
         solver_iterations: constraint-solver iterations per step.
         control_hz: control steps per simulated second; must divide ``physics_hz``.
-        cone_friction: Bullet's friction cone (True) or its two-direction friction pyramid
-            (False, 10 % faster; the fidelity check measures both).
     """
 
     physics_hz: int = 60
     solver_iterations: int = 10
     control_hz: int = 20
-    cone_friction: bool = False
 
     def __post_init__(self) -> None:
         if self.control_hz < 1 or self.physics_hz % self.control_hz:
@@ -100,7 +97,10 @@ class PlantSim:
             fixedTimeStep=self.settings.dt_s,
             numSolverIterations=self.settings.solver_iterations,
             deterministicOverlappingPairs=1,
-            enableConeFriction=int(self.settings.cone_friction),
+            # Bullet's friction cone, its default, stays: the cheaper two-direction pyramid
+            # (enableConeFriction=0, 10 % faster) makes a Runner driving straight on sphere
+            # wheels veer off by 110 degrees in 8 s.
+            enableConeFriction=1,
             physicsClientId=c,
         )
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
