@@ -50,7 +50,11 @@ def make(name, title, rgba, lx, ly, lz, body_mass, wheel_r, wheel_w, wheel_m, se
     cm = 0.1  # mass of one caster ball (kg)
     ci = 2 * cm * caster_r**2 / 5
     xc = round(lx / 2 - caster_r - 0.02, 4)
-    zc = round(-wheel_r + caster_r, 4)
+    # The balls clear the floor by 3 mm: the robot stands on its wheels and tips onto one
+    # caster. Balls exactly at floor level make a four-point stance whose load split is
+    # arbitrary (on a rigid chassis Bullet once put 92 % of a Runner's weight on the casters,
+    # and the unloaded wheels slipped sideways).
+    zc = round(-wheel_r + caster_r + 0.003, 4)
     base_mass = body_mass + 2 * cm
     com_z = (body_mass * cz + 2 * cm * zc) / base_mass
     # Box and two balls about their common centre of mass (parallel axes); the casters sit at

@@ -13,11 +13,13 @@ Traffic (``TrafficSettings``; the geometry is in :mod:`amarl_sim.sim.traffic`):
 
 - A travelling robot looks along its own path, ``horizon_m`` beyond its footprint, for robots
   whose footprints (plus ``gap_m``) overlap that stretch. None: it drives on.
-- The robot in the way drives on and this robot is not in its way: follow it (wait).
+- The robot in the way drives on and this robot is not in its way: follow it (wait). If it
+  does not drive on either for ``deadlock_s`` (a waiting cycle), treat it as head-on.
 - Both in each other's way (head-on, or crossing): one has right of way. Leaving a patrol
   point goes before arriving at it, else the lower index goes first; but if the robot that
   should step aside has nowhere to go and the other has, they swap. Right of way holds until
-  the two part. The other robot steps aside to a *refuge*: the nearest spot, in a straight
+  the two part (or until the robot holding it has waited ``2 * deadlock_s`` in vain: then it
+  steps aside itself). The other robot steps aside to a *refuge*: the nearest spot, in a straight
   wall-free line, off the next 6 m of the first robot's path and clear of every robot. It
   drives there (backwards if the spot is behind it), waits until the first robot has passed,
   then rejoins its own path in a straight, wall-free line. No refuge: it backs along its
@@ -85,6 +87,8 @@ class TrafficSettings:
             in its way.
         gap_m: the gap kept between two footprints when robots pass or wait.
         hold_max_s: a robot that stepped aside gives up waiting after this long.
+        deadlock_s: a robot that has waited this long behind a robot that waits too treats
+            the two as meeting head-on (this breaks waiting cycles of three or more).
         dock_radius_m: robot-robot collisions are off within this distance of the depot.
         slot_spacing_m: spacing of the robots' start slots at the depot.
         stall_s: a robot that makes no progress for this long while driving is stalled.
@@ -94,6 +98,7 @@ class TrafficSettings:
     horizon_m: float = 1.0
     gap_m: float = 0.12
     hold_max_s: float = 30.0
+    deadlock_s: float = 6.0
     dock_radius_m: float = 1.6
     slot_spacing_m: float = 0.9
     stall_s: float = 4.0
@@ -168,6 +173,7 @@ class _Robot:
     yield_to: str | None = None
     refuge: Point | None = None
     hold_since: float = 0.0
+    wait_since: float | None = None  # since when the robot has been waiting for another
     failure: str = ""
     options: list[OptionRecord] = field(default_factory=list)
 
@@ -286,6 +292,7 @@ class MissionSim:
         r.opt_start_dist = r.distance_m
         r.stall_ref, r.stall_t = r.last_xy, self.time_s
         r.mode, r.yield_to, r.refuge, r.rejoin = "go", None, None, False
+        r.wait_since = None
         if target == r.location:
             # Staying put: an inspection at a patrol point, a short wait at the depot.
             self._arrive(r)
@@ -369,6 +376,8 @@ class MissionSim:
         poses = {rid: self.sim.pose(rid) for rid in self.robots}
         self._poses = poses
         for rid, r in self.robots.items():
+            if r.phase != Phase.TRAVEL:
+                self.sim.hold(rid)  # idle, inspecting or failed: stand still
             if r.phase == Phase.FAILED:
                 continue
             x, y, yaw = poses[rid]
@@ -429,6 +438,10 @@ class MissionSim:
             r.inspect_left_s = self._dwell_s(r.target) if r.target != DEPOT else 0.0
             return
         action = "go" if recovering else self._traffic(r, poses)
+        if action not in ("wait", "back"):
+            r.wait_since = None
+        elif r.wait_since is None:
+            r.wait_since = self.time_s
         if action == "yield":
             v, omega = self._yield_command(r, x, y, yaw, rtype.max_speed_mps)
         elif action == "back":
@@ -454,6 +467,9 @@ class MissionSim:
     def _set_twist(self, r: _Robot, v: float, omega: float) -> None:
         rtype = self.fleet.types[r.index]
         r.v_cmd = v
+        if v == 0.0 and omega == 0.0:
+            self.sim.hold(r.rid)
+            return
         wl, wr = wheel_speeds(
             v, omega, rtype.wheel_radius_m, rtype.wheel_separation_m, rtype.max_wheel_speed_radps
         )
@@ -502,12 +518,28 @@ class MissionSim:
             o_ahead = path_ahead(
                 o.ctrl.path, o.ctrl.seg, opos, self._radius(o) + self.traffic.horizon_m
             )
-            if dist_to_polyline(pos, o_ahead) >= need:
+            waiting_long = (
+                r.wait_since is not None and self.time_s - r.wait_since > self.traffic.deadlock_s
+            )
+            if dist_to_polyline(pos, o_ahead) >= need and not (o.v_cmd == 0.0 and waiting_long):
                 return "wait"  # it drives on, out of the way: follow it
             # Head-on (or crossing): one of the two steps aside.
             if self._holder(r, o, poses) == r.rid:
+                stuck = waiting_long and self.time_s - r.wait_since > 2 * self.traffic.deadlock_s
+                if not stuck:
+                    return "wait"
+                if not self._start_yield(r, o, poses):
+                    return "back"  # no refuge either: make room along the way it came
+                # Right of way that has not moved the other robot for this long is given up.
+                self._right_of_way[(min(r.rid, o.rid), max(r.rid, o.rid))] = o.rid
+                return "yield"
+            if self._start_yield(r, o, poses):
+                return "yield"
+            if self._start_yield(o, r, poses):
+                # No room here, but the other robot has room: it steps aside instead.
+                self._right_of_way[(min(r.rid, o.rid), max(r.rid, o.rid))] = r.rid
                 return "wait"
-            return "yield" if self._start_yield(r, o, poses) else "back"
+            return "back"
         if o.mode == "yield" and o.yield_to == r.rid:
             return "wait"  # it is making room for us
         if r.target != DEPOT and math.dist(opos, self.world.locations[r.target].at) < need:
@@ -637,10 +669,14 @@ class MissionSim:
         ids = list(self.robots)
         for i, a in enumerate(ids):
             for b in ids[i + 1 :]:
-                docked = self._in_dock(*self.robots[a].last_xy) or self._in_dock(
-                    *self.robots[b].last_xy
-                )
+                ra, rb = self.robots[a], self.robots[b]
+                docked = self._in_dock(*ra.last_xy) or self._in_dock(*rb.last_xy)
                 pair = (a, b)
+                if not docked and pair in self._docked_pairs:
+                    # Collisions come back only once the two are apart: switched on while
+                    # they overlap, the solver would fling them apart.
+                    apart = self._radius(ra) + self._radius(rb) + 0.05
+                    docked = math.dist(ra.last_xy, rb.last_xy) < apart
                 if docked != (pair in self._docked_pairs):
                     ba, bb = self.sim.robots[a].body, self.sim.robots[b].body
                     for la in range(-1, p.getNumJoints(ba, physicsClientId=self.sim.client)):

@@ -77,6 +77,7 @@ class RobotBody:
     body: int
     wheels: tuple[int, int]
     rtype: RobotType
+    brake: tuple[float, float] | None = None  # wheel angles held while braked
 
 
 class PlantSim:
@@ -157,13 +158,39 @@ class PlantSim:
         p.changeDynamics(body, -1, lateralFriction=0.0, physicsClientId=c)
         self.robots[robot_id] = RobotBody(body, wheels, rtype)
         self.set_wheels(robot_id, 0.0, 0.0)
+        self.hold(robot_id)
 
     def set_wheels(self, robot_id: str, left_radps: float, right_radps: float) -> None:
+        """Drive the wheels at these speeds (velocity motors, torque-limited); releases the
+        brake."""
         rb = self.robots[robot_id]
+        rb.brake = None
         f = rb.rtype.max_wheel_torque_nm
         p.setJointMotorControlArray(
             rb.body, rb.wheels, p.VELOCITY_CONTROL, targetVelocities=(left_radps, right_radps),
             forces=(f, f), physicsClientId=self.client,
+        )  # fmt: skip
+
+    def hold(self, robot_id: str, stopped_radps: float = 0.3) -> None:
+        """Stand still: wheel speed 0 until the wheels have (nearly) stopped, then brake them
+        at their angles (position motors). A velocity motor at 0 lets a standing robot creep
+        by about a centimetre a second: it rests on its wheels and leans on one caster, and
+        the motor holds the lean's torque only as a soft constraint."""
+        rb = self.robots[robot_id]
+        if rb.brake is not None:
+            return
+        left, right = p.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
+        f = rb.rtype.max_wheel_torque_nm
+        if max(abs(left[1]), abs(right[1])) > stopped_radps:
+            p.setJointMotorControlArray(
+                rb.body, rb.wheels, p.VELOCITY_CONTROL, targetVelocities=(0.0, 0.0),
+                forces=(f, f), physicsClientId=self.client,
+            )  # fmt: skip
+            return
+        rb.brake = (left[0], right[0])
+        p.setJointMotorControlArray(
+            rb.body, rb.wheels, p.POSITION_CONTROL, targetPositions=rb.brake,
+            targetVelocities=(0.0, 0.0), forces=(f, f), physicsClientId=self.client,
         )  # fmt: skip
 
     def pose(self, robot_id: str) -> tuple[float, float, float]:

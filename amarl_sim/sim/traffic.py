@@ -138,7 +138,7 @@ def rejoin_path(
     """``pos``, then the farthest point of the path ahead (within ``search_m`` of the
     segment ``seg``) that a straight, wall-free line reaches, then the rest of the path.
     None if no such point."""
-    wall_m = radius_m * 0.9
+    wall_m = radius_m + 0.1  # pure pursuit cuts the corner of the joining line a little
     samples: list[tuple[Point, int]] = []  # (point, index of the next vertex)
     walked = 0.0
     for i in range(max(0, seg), len(path) - 1):

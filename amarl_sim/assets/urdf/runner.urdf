@@ -8,18 +8,18 @@
        chassis box and casters together. -->
   <link name="base_link">
     <inertial>
-      <origin xyz="0 0 0.08725"/>
+      <origin xyz="0 0 0.08731"/>
       <mass value="10.2"/>
-      <inertia ixx="0.13904" iyy="0.24586" izz="0.32301" ixy="0" ixz="0" iyz="0"/>
+      <inertia ixx="0.13888" iyy="0.24569" izz="0.32301" ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual><origin xyz="0 0 0.09"/><geometry><box size="0.5 0.36 0.18"/></geometry><material name="body"/></visual>
     <collision><origin xyz="0 0 0.09"/><geometry><box size="0.5 0.36 0.18"/></geometry></collision>
     <!-- caster_front -->
-    <visual><origin xyz="0.18 0 -0.05"/><geometry><sphere radius="0.05"/></geometry><material name="tyre"/></visual>
-    <collision><origin xyz="0.18 0 -0.05"/><geometry><sphere radius="0.05"/></geometry></collision>
+    <visual><origin xyz="0.18 0 -0.047"/><geometry><sphere radius="0.05"/></geometry><material name="tyre"/></visual>
+    <collision><origin xyz="0.18 0 -0.047"/><geometry><sphere radius="0.05"/></geometry></collision>
     <!-- caster_rear -->
-    <visual><origin xyz="-0.18 0 -0.05"/><geometry><sphere radius="0.05"/></geometry><material name="tyre"/></visual>
-    <collision><origin xyz="-0.18 0 -0.05"/><geometry><sphere radius="0.05"/></geometry></collision>
+    <visual><origin xyz="-0.18 0 -0.047"/><geometry><sphere radius="0.05"/></geometry><material name="tyre"/></visual>
+    <collision><origin xyz="-0.18 0 -0.047"/><geometry><sphere radius="0.05"/></geometry></collision>
   </link>
   <link name="left_wheel">
     <inertial><mass value="0.6"/><inertia ixx="0.001625" iyy="0.001625" izz="0.003" ixy="0" ixz="0" iyz="0"/></inertial>

@@ -8,18 +8,18 @@
        chassis box and casters together. -->
   <link name="base_link">
     <inertial>
-      <origin xyz="0 0 0.10891"/>
+      <origin xyz="0 0 0.10893"/>
       <mass value="30.2"/>
-      <inertia ixx="0.52665" iyy="0.91906" izz="1.19265" ixy="0" ixz="0" iyz="0"/>
+      <inertia ixx="0.52646" iyy="0.91886" izz="1.19265" ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual><origin xyz="0 0 0.11"/><geometry><box size="0.56 0.4 0.22"/></geometry><material name="body"/></visual>
     <collision><origin xyz="0 0 0.11"/><geometry><box size="0.56 0.4 0.22"/></geometry></collision>
     <!-- caster_front -->
-    <visual><origin xyz="0.205 0 -0.055"/><geometry><sphere radius="0.055"/></geometry><material name="tyre"/></visual>
-    <collision><origin xyz="0.205 0 -0.055"/><geometry><sphere radius="0.055"/></geometry></collision>
+    <visual><origin xyz="0.205 0 -0.052"/><geometry><sphere radius="0.055"/></geometry><material name="tyre"/></visual>
+    <collision><origin xyz="0.205 0 -0.052"/><geometry><sphere radius="0.055"/></geometry></collision>
     <!-- caster_rear -->
-    <visual><origin xyz="-0.205 0 -0.055"/><geometry><sphere radius="0.055"/></geometry><material name="tyre"/></visual>
-    <collision><origin xyz="-0.205 0 -0.055"/><geometry><sphere radius="0.055"/></geometry></collision>
+    <visual><origin xyz="-0.205 0 -0.052"/><geometry><sphere radius="0.055"/></geometry><material name="tyre"/></visual>
+    <collision><origin xyz="-0.205 0 -0.052"/><geometry><sphere radius="0.055"/></geometry></collision>
   </link>
   <link name="left_wheel">
     <inertial><mass value="0.8"/><inertia ixx="0.00266" iyy="0.00266" izz="0.00484" ixy="0" ixz="0" iyz="0"/></inertial>
