@@ -26,8 +26,10 @@ def dose_rate_gy_per_s(
     """
     total = 0.0
     for s in sources:
-        d2 = (x - s.at[0]) ** 2 + (y - s.at[1]) ** 2
-        total += s.strength_gy_per_h_at_1m / max(d2, s.radius_m * s.radius_m)
+        dx, dy = x - s.at[0], y - s.at[1]
+        d2 = dx * dx + dy * dy
+        r2 = s.radius_m * s.radius_m
+        total += s.strength_gy_per_h_at_1m / (d2 if d2 > r2 else r2)
     return shielding * total / SECONDS_PER_HOUR
 
 

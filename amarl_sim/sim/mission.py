@@ -220,6 +220,7 @@ class MissionSim:
         self._docked_pairs: set[tuple[str, str]] = set()
         self._right_of_way: dict[tuple[str, str], str] = {}
         self._poses: dict[str, tuple[float, float, float]] = {}
+        self._docked_now: dict[str, bool] = {}  # whether each robot is in the dock, this tick
         self.dt_ctrl = self.physics.dt_s * self.physics.control_every
         self.robots: dict[str, _Robot] = {}
         self._place_fleet()
@@ -269,6 +270,7 @@ class MissionSim:
                 rid, i, rtype.name, Battery(rtype.capacity_j), meter, slots[i], location=start,
                 last_xy=(x, y), yaw=yaw, stall_ref=(x, y),
             )  # fmt: skip
+        self._docked_now = {rid: self._in_dock(*r.last_xy) for rid, r in self.robots.items()}
         self._update_docking()
 
     # -- options ------------------------------------------------------------------------------
@@ -375,6 +377,7 @@ class MissionSim:
         mission = self.world.mission
         poses = {rid: self.sim.pose(rid) for rid in self.robots}
         self._poses = poses
+        self._docked_now = {rid: self._in_dock(x, y) for rid, (x, y, _) in poses.items()}
         for rid, r in self.robots.items():
             if r.phase != Phase.TRAVEL:
                 self.sim.hold(rid)  # idle, inspecting or failed: stand still
@@ -389,8 +392,11 @@ class MissionSim:
             else:
                 r.dose.advance(x, y, dt)
             rtype = self.fleet.types[r.index]
-            wl, wr, tl, tr = self.sim.wheel_power_terms(rid)
-            drive = drive_power_w((tl, tr), (wl, wr), rtype.motor_efficiency)
+            if self.sim.braked(rid):
+                drive = 0.0  # wheels held still: no mechanical work
+            else:
+                wl, wr, tl, tr = self.sim.wheel_power_terms(rid)
+                drive = drive_power_w((tl, tr), (wl, wr), rtype.motor_efficiency)
             power = electrical_power_w(
                 drive, rtype.idle_power_w, rtype.inspection_power_w,
                 inspecting=r.phase == Phase.INSPECT and r.target != DEPOT,
@@ -484,31 +490,36 @@ class MissionSim:
         follows a detour round a standing robot)."""
         x, y, _ = poses[r.rid]
         pos = (x, y)
-        if self._in_dock(x, y):
+        docked = self._docked_now
+        if docked[r.rid]:
             # Leave the dock one at a time, in index order (collisions are off in here).
             for o in self.robots.values():
                 if o.index < r.index and o.phase == Phase.TRAVEL and o.mode == "go":
                     ox, oy, _ = poses[o.rid]
-                    if self._in_dock(ox, oy) and math.hypot(ox - x, oy - y) < 2.5:
+                    if docked[o.rid] and math.hypot(ox - x, oy - y) < 2.5:
                         return "wait"
             return "go"
         rr = self._radius(r)
         reach = rr + self.traffic.horizon_m
-        ahead = path_ahead(r.ctrl.path, r.ctrl.seg, pos, reach)
-        blocker: tuple[float, _Robot, float] | None = None
+        near = []
         for o in self.robots.values():
-            if o.rid == r.rid:
+            if o.rid == r.rid or docked[o.rid]:
                 continue
             ox, oy, _ = poses[o.rid]
-            if self._in_dock(ox, oy):
-                continue
             need = rr + self._radius(o) + self.traffic.gap_m
             d = math.hypot(ox - x, oy - y)
             if d > reach + need + 1.0:
                 self._right_of_way.pop((min(r.rid, o.rid), max(r.rid, o.rid)), None)
-            if d > reach + need or dist_to_polyline((ox, oy), ahead) >= need:
-                continue
-            if blocker is None or d < blocker[0]:
+            elif d <= reach + need:
+                near.append((d, o, need))
+        if not near:
+            return "go"
+        ahead = path_ahead(r.ctrl.path, r.ctrl.seg, pos, reach)
+        blocker: tuple[float, _Robot, float] | None = None
+        for d, o, need in near:
+            if dist_to_polyline(poses[o.rid][:2], ahead) < need and (
+                blocker is None or d < blocker[0]
+            ):
                 blocker = (d, o, need)
         if blocker is None:
             return "go"
@@ -594,7 +605,7 @@ class MissionSim:
         others = [
             (poses[o.rid][:2], rr + self._radius(o) + self.traffic.gap_m)
             for o in self.robots.values()
-            if o.rid != r.rid and not self._in_dock(*poses[o.rid][:2])
+            if o.rid != r.rid and not self._docked_now[o.rid]
         ]
         return find_refuge(
             pos, rr, keep_off, rr + self._radius(holder) + self.traffic.gap_m, others,
@@ -670,7 +681,7 @@ class MissionSim:
         for i, a in enumerate(ids):
             for b in ids[i + 1 :]:
                 ra, rb = self.robots[a], self.robots[b]
-                docked = self._in_dock(*ra.last_xy) or self._in_dock(*rb.last_xy)
+                docked = self._docked_now[a] or self._docked_now[b]
                 pair = (a, b)
                 if not docked and pair in self._docked_pairs:
                     # Collisions come back only once the two are apart: switched on while

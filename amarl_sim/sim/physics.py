@@ -70,6 +70,10 @@ _BOX = (
 )
 
 
+#: Physics steps a newly placed robot gets to settle on the floor before it may brake and sleep.
+_SETTLE_STEPS = 30
+
+
 @dataclass
 class RobotBody:
     """Handles of one robot in the client."""
@@ -78,6 +82,7 @@ class RobotBody:
     wheels: tuple[int, int]
     rtype: RobotType
     brake: tuple[float, float] | None = None  # wheel angles held while braked
+    placed_step: int = 0  # the step count when it was put on the floor
 
 
 class PlantSim:
@@ -156,15 +161,22 @@ class PlantSim:
         # 35 % faster than casters on fixed joints), so the chassis is frictionless too: it
         # touches nothing but walls and other robots, and slides along them.
         p.changeDynamics(body, -1, lateralFriction=0.0, physicsClientId=c)
-        self.robots[robot_id] = RobotBody(body, wheels, rtype)
+        self.robots[robot_id] = RobotBody(body, wheels, rtype, placed_step=self.steps)
         self.set_wheels(robot_id, 0.0, 0.0)
-        self.hold(robot_id)
 
     def set_wheels(self, robot_id: str, left_radps: float, right_radps: float) -> None:
         """Drive the wheels at these speeds (velocity motors, torque-limited); releases the
         brake."""
         rb = self.robots[robot_id]
-        rb.brake = None
+        if rb.brake is not None:
+            rb.brake = None
+            p.changeDynamics(
+                rb.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=self.client
+            )
+            p.changeDynamics(
+                rb.body, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING,
+                physicsClientId=self.client,
+            )  # fmt: skip
         f = rb.rtype.max_wheel_torque_nm
         p.setJointMotorControlArray(
             rb.body, rb.wheels, p.VELOCITY_CONTROL, targetVelocities=(left_radps, right_radps),
@@ -173,15 +185,21 @@ class PlantSim:
 
     def hold(self, robot_id: str, stopped_radps: float = 0.3) -> None:
         """Stand still: wheel speed 0 until the wheels have (nearly) stopped, then brake them
-        at their angles (position motors). A velocity motor at 0 lets a standing robot creep
-        by about a centimetre a second: it rests on its wheels and leans on one caster, and
-        the motor holds the lean's torque only as a soft constraint."""
+        at their angles (position motors) and let the body sleep.
+
+        A velocity motor at 0 lets a standing robot creep by about a centimetre a second: it
+        rests on its wheels and leans on one caster, and the motor holds the lean's torque
+        only as a soft constraint. A sleeping body is left out of the solver until something
+        touches it (a robot driving into it wakes it) or :meth:`set_wheels` drives it again:
+        with two of three robots standing, a step costs half as much.
+        """
         rb = self.robots[robot_id]
         if rb.brake is not None:
             return
         left, right = p.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
         f = rb.rtype.max_wheel_torque_nm
-        if max(abs(left[1]), abs(right[1])) > stopped_radps:
+        settling = self.steps - rb.placed_step < _SETTLE_STEPS  # just dropped onto the floor
+        if settling or max(abs(left[1]), abs(right[1])) > stopped_radps:
             p.setJointMotorControlArray(
                 rb.body, rb.wheels, p.VELOCITY_CONTROL, targetVelocities=(0.0, 0.0),
                 forces=(f, f), physicsClientId=self.client,
@@ -192,6 +210,12 @@ class PlantSim:
             rb.body, rb.wheels, p.POSITION_CONTROL, targetPositions=rb.brake,
             targetVelocities=(0.0, 0.0), forces=(f, f), physicsClientId=self.client,
         )  # fmt: skip
+        for state in (p.ACTIVATION_STATE_ENABLE_SLEEPING, p.ACTIVATION_STATE_SLEEP):
+            p.changeDynamics(rb.body, -1, activationState=state, physicsClientId=self.client)
+
+    def braked(self, robot_id: str) -> bool:
+        """Whether the robot stands braked (see :meth:`hold`)."""
+        return self.robots[robot_id].brake is not None
 
     def pose(self, robot_id: str) -> tuple[float, float, float]:
         """(x, y, yaw) of the robot's base."""
