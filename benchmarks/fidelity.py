@@ -168,14 +168,15 @@ class _PowerLog:
         wl, wr, tl, tr = self.sim.wheel_power_terms(rid)
         return drive_power_w((tl, tr), (wl, wr), self.eff[rid])
 
-    def step(self) -> None:
-        self._step()
-        t0 = time.process_time()
-        for rid in self.rids:
-            wl, wr, tl, tr = self.sim.wheel_power_terms(rid)
-            self.power[rid].append(drive_power_w((tl, tr), (wl, wr), self.eff[rid]))
-            self.torque[rid].append(0.5 * (abs(tl) + abs(tr)))
-        self.read_s += time.process_time() - t0
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            self._step()
+            t0 = time.process_time()
+            for rid in self.rids:
+                wl, wr, tl, tr = self.sim.wheel_power_terms(rid)
+                self.power[rid].append(drive_power_w((tl, tr), (wl, wr), self.eff[rid]))
+                self.torque[rid].append(0.5 * (abs(tl) + abs(tr)))
+            self.read_s += time.process_time() - t0
 
 
 def run_case(plant: Plant, case: Case, settings: PhysicsSettings) -> dict:

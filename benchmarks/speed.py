@@ -152,15 +152,15 @@ def timed_physics_steps() -> Iterator[list[float]]:
 
     Patches the class for the duration only (the benchmark must see ``run_routes`` unchanged).
     CPU time, not wall time, so that other jobs on the core do not land in one part of a run
-    and not the other; the two clock reads add about 1 us to a step of about 100 us.
+    and not the other; the two clock reads add about 1 us to a control period of three steps of about 70 us each.
     """
     total = [0.0]
     original = PlantSim.step
     clock = time.process_time
 
-    def step(self: PlantSim) -> None:
+    def step(self: PlantSim, n: int = 1) -> None:
         t0 = clock()
-        original(self)
+        original(self, n)
         total[0] += clock() - t0
 
     PlantSim.step = step  # type: ignore[method-assign]

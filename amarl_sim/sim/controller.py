@@ -56,28 +56,30 @@ class PurePursuit:
 
     def lookahead_point(self, x: float, y: float) -> Point:
         """The point ``lookahead_m`` ahead along the path from the robot's projection."""
+        # Conditionals, not min()/max(): this runs for every robot at every control step.
         self._project(x, y)
         path = self.path
+        last = len(path) - 1
         ax, ay = path[self.seg]
-        bx, by = path[min(self.seg + 1, len(path) - 1)]
+        bx, by = path[self.seg + 1 if self.seg < last else last]
         # Projection of the robot on the current segment, as a distance from its start.
         sx, sy = bx - ax, by - ay
         seg_len = math.hypot(sx, sy)
-        t = (
-            0.0
-            if seg_len < 1e-9
-            else max(0.0, min(seg_len, ((x - ax) * sx + (y - ay) * sy) / seg_len))
-        )
+        if seg_len < 1e-9:
+            px, py = ax, ay
+        else:
+            t = ((x - ax) * sx + (y - ay) * sy) / seg_len
+            t = 0.0 if t < 0.0 else (seg_len if t > seg_len else t)
+            px, py = ax + sx * t / seg_len, ay + sy * t / seg_len
         remaining = self.s.lookahead_m
         i = self.seg
-        px, py = (ax + sx * t / seg_len, ay + sy * t / seg_len) if seg_len > 1e-9 else (ax, ay)
         while True:
-            nx, ny = path[min(i + 1, len(path) - 1)]
+            nx, ny = path[i + 1 if i < last else last]
             d = math.hypot(nx - px, ny - py)
-            if d >= remaining or i + 1 >= len(path) - 1:
+            if d >= remaining or i + 1 >= last:
                 if d < 1e-9:
                     return (nx, ny)
-                f = min(1.0, remaining / d)
+                f = remaining / d if remaining < d else 1.0
                 return (px + (nx - px) * f, py + (ny - py) * f)
             remaining -= d
             px, py = nx, ny
@@ -87,19 +89,25 @@ class PurePursuit:
         self, x: float, y: float, yaw: float, max_speed: float
     ) -> tuple[float, float, bool]:
         """(forward speed m/s, yaw rate rad/s, arrived) for the robot's pose."""
+        s = self.s
         gx, gy = self.path[-1]
         dist_goal = math.hypot(gx - x, gy - y)
-        if dist_goal < self.s.arrive_radius_m and self.seg >= len(self.path) - 2:
+        on_last = self.seg >= len(self.path) - 2
+        if dist_goal < s.arrive_radius_m and on_last:
             return 0.0, 0.0, True
         lx, ly = self.lookahead_point(x, y)
         alpha = _wrap(math.atan2(ly - y, lx - x) - yaw)
-        dl = max(1e-6, math.hypot(lx - x, ly - y))
-        if abs(alpha) > self.s.turn_in_place_rad:
-            return 0.0, math.copysign(2.0 * max_speed / self.s.lookahead_m, alpha), False
-        v = max_speed * max(math.cos(alpha), 0.0)
-        if self.seg >= len(self.path) - 2 and dist_goal < self.s.slow_radius_m:
-            v *= max(self.s.min_speed_fraction, dist_goal / self.s.slow_radius_m)
-        v = max(v, self.s.min_speed_fraction * max_speed)
+        dl = math.hypot(lx - x, ly - y)
+        dl = dl if dl > 1e-6 else 1e-6
+        if abs(alpha) > s.turn_in_place_rad:
+            return 0.0, math.copysign(2.0 * max_speed / s.lookahead_m, alpha), False
+        c = math.cos(alpha)
+        v = max_speed * c if c > 0.0 else 0.0
+        if on_last and dist_goal < s.slow_radius_m:
+            ramp = dist_goal / s.slow_radius_m
+            v *= ramp if ramp > s.min_speed_fraction else s.min_speed_fraction
+        floor = s.min_speed_fraction * max_speed
+        v = v if v > floor else floor
         omega = 2.0 * v * math.sin(alpha) / dl
         return v, omega, False
 

@@ -221,6 +221,7 @@ class MissionSim:
         self._right_of_way: dict[tuple[str, str], str] = {}
         self._poses: dict[str, tuple[float, float, float]] = {}
         self._docked_now: dict[str, bool] = {}  # whether each robot is in the dock, this tick
+        self._pairs: list[tuple[str, str, float]] = []
         self.dt_ctrl = self.physics.dt_s * self.physics.control_every
         self.robots: dict[str, _Robot] = {}
         self._place_fleet()
@@ -271,6 +272,13 @@ class MissionSim:
                 last_xy=(x, y), yaw=yaw, stall_ref=(x, y),
             )  # fmt: skip
         self._docked_now = {rid: self._in_dock(*r.last_xy) for rid, r in self.robots.items()}
+        # Robot pairs, with the centre distance under which they count as touching.
+        ids, types = list(self.robots), self.fleet.types
+        self._pairs = [
+            (ids[i], ids[j], 0.8 * (types[i].footprint_radius_m + types[j].footprint_radius_m))
+            for i in range(len(ids))
+            for j in range(i + 1, len(ids))
+        ]
         self._update_docking()
 
     # -- options ------------------------------------------------------------------------------
@@ -366,8 +374,7 @@ class MissionSim:
             if self.time_s >= limit:
                 return ended
             ended = self._control_tick()
-            for _ in range(every):
-                self.sim.step()
+            self.sim.step(every)
             self.time_s += self.dt_ctrl
         return ended
 
@@ -677,44 +684,38 @@ class MissionSim:
         return math.hypot(x - dx, y - dy) < self.traffic.dock_radius_m
 
     def _update_docking(self) -> None:
-        ids = list(self.robots)
-        for i, a in enumerate(ids):
-            for b in ids[i + 1 :]:
-                ra, rb = self.robots[a], self.robots[b]
-                docked = self._docked_now[a] or self._docked_now[b]
-                pair = (a, b)
-                if not docked and pair in self._docked_pairs:
-                    # Collisions come back only once the two are apart: switched on while
-                    # they overlap, the solver would fling them apart.
-                    apart = self._radius(ra) + self._radius(rb) + 0.05
-                    docked = math.dist(ra.last_xy, rb.last_xy) < apart
-                if docked != (pair in self._docked_pairs):
-                    ba, bb = self.sim.robots[a].body, self.sim.robots[b].body
-                    for la in range(-1, p.getNumJoints(ba, physicsClientId=self.sim.client)):
-                        for lb in range(-1, p.getNumJoints(bb, physicsClientId=self.sim.client)):
-                            p.setCollisionFilterPair(
-                                ba, bb, la, lb, int(not docked), physicsClientId=self.sim.client
-                            )
-                    if docked:
-                        self._docked_pairs.add(pair)
-                    else:
-                        self._docked_pairs.discard(pair)
+        for a, b, _ in self._pairs:
+            ra, rb = self.robots[a], self.robots[b]
+            docked = self._docked_now[a] or self._docked_now[b]
+            pair = (a, b)
+            if not docked and pair in self._docked_pairs:
+                # Collisions come back only once the two are apart: switched on while they
+                # overlap, the solver would fling them apart.
+                apart = self._radius(ra) + self._radius(rb) + 0.05
+                docked = math.dist(ra.last_xy, rb.last_xy) < apart
+            if docked != (pair in self._docked_pairs):
+                ba, bb = self.sim.robots[a].body, self.sim.robots[b].body
+                for la in range(-1, p.getNumJoints(ba, physicsClientId=self.sim.client)):
+                    for lb in range(-1, p.getNumJoints(bb, physicsClientId=self.sim.client)):
+                        p.setCollisionFilterPair(
+                            ba, bb, la, lb, int(not docked), physicsClientId=self.sim.client
+                        )
+                if docked:
+                    self._docked_pairs.add(pair)
+                else:
+                    self._docked_pairs.discard(pair)
 
     def _count_contacts(self, poses: dict[str, tuple[float, float, float]]) -> None:
-        ids = list(self.robots)
-        for i, a in enumerate(ids):
-            for b in ids[i + 1 :]:
-                if (a, b) in self._docked_pairs:
-                    continue
-                ra = self.fleet.types[i].footprint_radius_m
-                rb = self.fleet.types[ids.index(b)].footprint_radius_m
-                d = math.dist(poses[a][:2], poses[b][:2])
-                touching = d < 0.8 * (ra + rb)
-                if touching and (a, b) not in self._in_contact:
-                    self.contacts += 1
-                    self._in_contact.add((a, b))
-                elif not touching:
-                    self._in_contact.discard((a, b))
+        for a, b, touch_m in self._pairs:
+            if (a, b) in self._docked_pairs:
+                continue
+            (xa, ya, _), (xb, yb, _) = poses[a], poses[b]
+            touching = (xa - xb) ** 2 + (ya - yb) ** 2 < touch_m * touch_m
+            if touching and (a, b) not in self._in_contact:
+                self.contacts += 1
+                self._in_contact.add((a, b))
+            elif not touching:
+                self._in_contact.discard((a, b))
 
     def close(self) -> None:
         self.sim.close()

@@ -247,9 +247,12 @@ class PlantSim:
         )
         return min((pt[8] for pt in pts), default=max_distance_m)
 
-    def step(self) -> None:
-        p.stepSimulation(physicsClientId=self.client)
-        self.steps += 1
+    def step(self, n: int = 1) -> None:
+        """Advance the physics by ``n`` steps."""
+        step, client = p.stepSimulation, self.client
+        for _ in range(n):
+            step(physicsClientId=client)
+        self.steps += n
 
     def close(self) -> None:
         if self.client is not None and p.isConnected(self.client):
