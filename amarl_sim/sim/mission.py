@@ -516,7 +516,7 @@ class MissionSim:
             need = rr + self._radius(o) + self.traffic.gap_m
             d = math.hypot(ox - x, oy - y)
             if d > reach + need + 1.0:
-                self._right_of_way.pop((min(r.rid, o.rid), max(r.rid, o.rid)), None)
+                self._right_of_way.pop(_pair(r.rid, o.rid), None)
             elif d <= reach + need:
                 near.append((d, o, need))
         if not near:
@@ -549,13 +549,13 @@ class MissionSim:
                 if not self._start_yield(r, o, poses):
                     return "back"  # no refuge either: make room along the way it came
                 # Right of way that has not moved the other robot for this long is given up.
-                self._right_of_way[(min(r.rid, o.rid), max(r.rid, o.rid))] = o.rid
+                self._right_of_way[_pair(r.rid, o.rid)] = o.rid
                 return "yield"
             if self._start_yield(r, o, poses):
                 return "yield"
             if self._start_yield(o, r, poses):
                 # No room here, but the other robot has room: it steps aside instead.
-                self._right_of_way[(min(r.rid, o.rid), max(r.rid, o.rid))] = r.rid
+                self._right_of_way[_pair(r.rid, o.rid)] = r.rid
                 return "wait"
             return "back"
         if o.mode == "yield" and o.yield_to == r.rid:
@@ -581,7 +581,7 @@ class MissionSim:
         but if the robot that should step aside has no room to and the other has, they swap.
         Once given, right of way holds until the two part.
         """
-        pair = (min(a.rid, b.rid), max(a.rid, b.rid))
+        pair = _pair(a.rid, b.rid)
         if pair in self._right_of_way:
             return self._right_of_way[pair]
         ax, ay, _ = poses[a.rid]
@@ -745,6 +745,11 @@ class MissionSim:
                 for o in r.options
             ],
         }
+
+
+def _pair(a: str, b: str) -> tuple[str, str]:
+    """The key of a robot pair, whichever robot asks."""
+    return (a, b) if a < b else (b, a)
 
 
 def run_routes(
