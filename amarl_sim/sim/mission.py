@@ -25,7 +25,7 @@ Traffic (``TrafficSettings``; the geometry is in :mod:`amarl_sim.sim.traffic`):
   then rejoins its own path in a straight, wall-free line. No refuge: it backs along its
   path. A refuge it cannot reach is swapped for another.
 - A robot standing in the way (inspecting, waiting at a refuge, failed) is passed by a detour:
-  one waypoint beside it, on the side with room, then back onto the path. Where there is no
+  two waypoints beside it, on the side with room, then back onto the path. Where there is no
   room, wait; a waiting robot whose refuge turned out to be in the way looks for another.
 - A robot standing at this robot's target is waited for.
 - Stall: a robot that tries to drive but makes no progress for ``stall_s`` backs off for

@@ -155,14 +155,29 @@ def rejoin_path(
     return None
 
 
+def _beyond(path: Sequence[Point], seg: int, start: Point, dist_m: float) -> list[Point]:
+    """The rest of ``path`` from ``dist_m`` past ``start`` (a point on segment ``seg``)."""
+    left = dist_m
+    px, py = start
+    for i in range(seg + 1, len(path)):
+        v = path[i]
+        d = math.hypot(v[0] - px, v[1] - py)
+        if d > left:
+            f = left / d
+            return [(px + (v[0] - px) * f, py + (v[1] - py) * f), *path[i:]]
+        left -= d
+        px, py = v
+    return [path[-1]]
+
+
 def detour_path(
     pos: Point, path: Sequence[Point], seg: int, radius_m: float, obstacle: Point,
     obstacle_m: float, cmap: ClearanceMap,
 ) -> list[Point] | None:  # fmt: skip
     """A way round a standing robot at ``obstacle`` that keeps ``obstacle_m`` from it.
 
-    One waypoint beside the obstacle, on the side with more room, then back onto the path
-    beyond it; None if neither side is free of walls.
+    Two waypoints beside the obstacle, on the side it leaves more room, then back onto the
+    path beyond it; None if neither side is free of walls.
     """
     # Where the path passes the obstacle, and the path's direction there.
     best_i, best_d = seg, math.inf
@@ -178,22 +193,22 @@ def detour_path(
     nx, ny = -uy, ux
     side = (obstacle[0] - a[0]) * nx + (obstacle[1] - a[1]) * ny
     wall_m = radius_m + 0.02
+    along = (obstacle[0] - a[0]) * ux + (obstacle[1] - a[1]) * uy  # obstacle's place on a-b
+    along = 0.0 if along < 0.0 else (length if along > length else along)
     for sign in (-1.0, 1.0) if side >= 0 else (1.0, -1.0):
-        wp = (obstacle[0] + sign * nx * obstacle_m, obstacle[1] + sign * ny * obstacle_m)
-        if cmap.clearance(*wp) < wall_m:
+        # Two waypoints beside the obstacle, before and after it, then back onto the path
+        # well beyond it: the way back never cuts the corner close to the obstacle.
+        ox, oy = obstacle[0] + sign * nx * obstacle_m, obstacle[1] + sign * ny * obstacle_m
+        beside = [(ox - ux * 0.3, oy - uy * 0.3), (ox + ux * 0.5, oy + uy * 0.5)]
+        if any(cmap.clearance(*w) < wall_m for w in beside):
             continue
-        # Back onto the path a little beyond the obstacle.
-        t = ((obstacle[0] - a[0]) * ux + (obstacle[1] - a[1]) * uy) + obstacle_m + 0.4
-        rest = list(path[best_i + 1 :])
-        if t < length:
-            exit_pt = (a[0] + ux * t, a[1] + uy * t)
-            rest = [exit_pt, *rest]
+        rest = _beyond(path, best_i, (a[0] + ux * along, a[1] + uy * along), 2 * obstacle_m + 0.5)
+        legs = [(pos, beside[0]), (beside[0], beside[1]), (beside[1], rest[0])]
         keep = [(obstacle, obstacle_m * 0.9)]
         if (
-            segment_is_free_from(pos, wp, cmap, wall_m)
-            and segment_is_free(wp, rest[0], cmap, wall_m, step_m=0.05)
-            and _segment_keeps_off(pos, wp, keep)
-            and _segment_keeps_off(wp, rest[0], keep)
+            segment_is_free_from(pos, beside[0], cmap, wall_m)
+            and all(segment_is_free(u, v, cmap, wall_m, step_m=0.05) for u, v in legs[1:])
+            and all(_segment_keeps_off(u, v, keep) for u, v in legs)
         ):
-            return [pos, wp, *rest]
+            return [pos, *beside, *rest]
     return None

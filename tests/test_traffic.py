@@ -1,0 +1,99 @@
+"""The geometry of the traffic rules, and standing robots that neither creep nor cost."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from amarl_sim.geometry import segment_is_free
+from amarl_sim.sim.traffic import (
+    detour_path,
+    dist_to_polyline,
+    find_refuge,
+    path_ahead,
+    rejoin_path,
+)
+
+
+@pytest.fixture(scope="module")
+def corridor():
+    """Map C's clearance map and a path along its corridor (y = 6, x from 2 to 18)."""
+    from amarl_sim import assets
+    from amarl_sim.world import load_world
+
+    world = load_world(assets.world_path("C"), check_reachability=False)
+    return world.clearance_map(), [(2.0, 6.0), (10.0, 6.0), (18.0, 6.0)]
+
+
+def test_path_ahead_is_the_next_stretch() -> None:
+    path = [(0.0, 0.0), (1.0, 0.0), (1.0, 5.0)]
+    ahead = path_ahead(path, 0, (0.5, 0.0), 2.0)
+    assert ahead[0] == (0.5, 0.0) and ahead[1] == (1.0, 0.0)
+    assert ahead[-1] == pytest.approx((1.0, 1.5))
+    assert path_ahead(path, 1, (1.0, 4.0), 10.0)[-1] == (1.0, 5.0)  # stops at the end
+
+
+def test_refuge_is_off_the_other_robots_path_and_reachable(corridor) -> None:
+    cmap, path = corridor
+    me, other = (8.0, 6.0), (6.5, 6.0)  # head-on in the corridor, the other coming east
+    keep_off = path_ahead(path, 0, other, 6.0)
+    # 0.7 m off the centre line fits in Map C's 2.3 m corridor (0.8 m, two Runners, does not).
+    refuge = find_refuge(me, 0.34, keep_off, 0.7, [(other, 0.8)], cmap)
+    assert refuge is not None
+    assert dist_to_polyline(refuge, keep_off) >= 0.7
+    assert cmap.clearance(*refuge) >= 0.34
+    assert segment_is_free(me, refuge, cmap, 0.34)
+    # The corridor is 2.3 m wide and its doors are far: no reachable spot is 1.5 m off it.
+    assert find_refuge(me, 0.34, keep_off, 1.5, [(other, 0.8)], cmap) is None
+
+
+def test_rejoin_leads_back_onto_the_path_in_a_free_line(corridor) -> None:
+    cmap, path = corridor
+    off = (9.0, 6.7)  # stepped aside towards the north wall
+    joined = rejoin_path(off, path, 0, 0.34, cmap)
+    assert joined is not None and joined[0] == off and joined[-1] == path[-1]
+    assert segment_is_free(joined[0], joined[1], cmap, 0.34)
+    assert joined[1][0] > off[0]  # joins ahead, not behind
+
+
+def test_detour_passes_a_standing_robot_at_a_distance(corridor) -> None:
+    cmap, path = corridor
+    standing = (10.0, 5.75)  # a little south of the centre line: room to pass north of it
+    detour = detour_path((7.0, 6.0), path, 0, 0.34, standing, 0.75, cmap)
+    assert detour is not None and detour[-1] == path[-1]
+    legs = list(zip(detour, detour[1:], strict=False))
+    for a, b in legs:
+        assert segment_is_free(a, b, cmap, 0.34)
+    closest = min(dist_to_polyline(standing, [a, b]) for a, b in legs)
+    assert closest >= 0.75 * 0.9
+    assert all(y > 5.75 for _, y in detour[1:3])  # on the side with room
+
+
+def test_a_braked_robot_stands_still_and_sleeps() -> None:
+    import pybullet as p
+
+    from amarl_sim import assets
+    from amarl_sim.fleet import load_robot_types
+    from amarl_sim.sim.physics import PlantSim
+    from amarl_sim.world import load_world
+
+    world = load_world(assets.world_path("C"), check_reachability=False)
+    rtype = load_robot_types(assets.fleet_file_path())["scutum"]
+    with PlantSim(world) as sim:
+        sim.add_robot("r", rtype, 10.0, 6.0, 0.0)
+        for _ in range(60):  # settle, then brake
+            sim.hold("r")
+            sim.step()
+        assert sim.braked("r")
+        x0, y0, _ = sim.pose("r")
+        sim.step(1200)  # 20 s
+        x1, y1, _ = sim.pose("r")
+        assert math.hypot(x1 - x0, y1 - y0) < 0.003
+        # Driving again releases the brake and wakes the body.
+        w = rtype.max_wheel_speed_radps
+        sim.set_wheels("r", w, w)
+        sim.step(120)
+        assert not sim.braked("r")
+        pos, _ = p.getBasePositionAndOrientation(sim.robots["r"].body, physicsClientId=sim.client)
+        assert pos[0] - x1 > 0.3
