@@ -154,13 +154,7 @@ def taut(
     leave a vertex where the input turned; this cannot. Never longer than the input path."""
     out = list(path)
     for _ in range(rounds):
-        dense: list[Point] = [out[0]]
-        for a, b in zip(out, out[1:], strict=False):
-            n = max(1, int(math.ceil(math.dist(a, b) / step_m)))
-            dense.extend(
-                (a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n)
-                for k in range(1, n + 1)
-            )
+        dense = _densify(out, step_m)
         cost = [0.0] + [math.inf] * (len(dense) - 1)
         prev = [0] * len(dense)
         for j in range(1, len(dense)):
@@ -176,15 +170,7 @@ def taut(
             chain.append(prev[chain[-1]])
         out = [dense[k] for k in reversed(chain)]
     # Ties keep collinear samples as vertices: drop every vertex that a free segment skips.
-    kept = [out[0]]
-    i = 0
-    while i < len(out) - 1:
-        j = len(out) - 1
-        while j > i + 1 and not segment_free(out[i], out[j]):
-            j -= 1
-        kept.append(out[j])
-        i = j
-    return kept
+    return _pull(out, segment_free)
 
 
 def shortcut(
@@ -196,20 +182,30 @@ def shortcut(
     corners of the taut path. Never longer than the input path."""
     out = list(path)
     for _ in range(passes):
-        dense: list[Point] = [out[0]]
-        for a, b in zip(out, out[1:], strict=False):
-            n = max(1, int(math.ceil(math.dist(a, b) / step_m)))
-            dense.extend(
-                (a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n)
-                for k in range(1, n + 1)
-            )
-        pulled = [dense[0]]
-        i = 0
-        while i < len(dense) - 1:
-            j = len(dense) - 1
-            while j > i + 1 and not segment_free(dense[i], dense[j]):
-                j -= 1
-            pulled.append(dense[j])
-            i = j
-        out = pulled
+        dense = _densify(out, step_m)
+        out = _pull(dense, segment_free)
     return out
+
+
+def _densify(path: list[Point], step_m: float) -> list[Point]:
+    """``path`` with extra vertices at most ``step_m`` apart."""
+    dense: list[Point] = [path[0]]
+    for a, b in zip(path, path[1:], strict=False):
+        n = max(1, int(math.ceil(math.dist(a, b) / step_m)))
+        dense.extend(
+            (a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(1, n + 1)
+        )
+    return dense
+
+
+def _pull(points: list[Point], segment_free: Callable[[Point, Point], bool]) -> list[Point]:
+    """From each kept point, jump to the furthest later point in a free straight line."""
+    pulled = [points[0]]
+    i = 0
+    while i < len(points) - 1:
+        j = len(points) - 1
+        while j > i + 1 and not segment_free(points[i], points[j]):
+            j -= 1
+        pulled.append(points[j])
+        i = j
+    return pulled
