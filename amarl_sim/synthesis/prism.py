@@ -163,6 +163,24 @@ def _sum_expr(values: Sequence[float]) -> str:
     return "+".join(terms) if terms else "0"
 
 
+def _budget_header(
+    table: AbstractionTable, title: str, points: list[str], counters, budget_units: int,
+    options,
+) -> list[str]:  # fmt: skip
+    """The header, the number of patrol points and each budgeted robot's battery budget."""
+    res_text = prism_number(options.battery_resolution_pct)
+    lines = _header(table, title)
+    lines.append(
+        f"const int K = {len(points)}; // patrol points, decided in the order " + ", ".join(points)
+    )
+    for rid in counters:
+        lines.append(
+            f"const int BUDGET_{rid} = {budget_units}; // battery {rid} may use: "
+            f"100 - {prism_number(table.min_battery_pct)} %, in units of {res_text} %"
+        )
+    return lines
+
+
 def _header(table: AbstractionTable, title: str) -> list[str]:
     return [
         f'// amarl_sim abstract MDP, encoding "{title}"',
@@ -427,16 +445,8 @@ def write_sortie_model(table: AbstractionTable, options: EncodingOptions) -> Pri
                 if not options.enforce_battery or units <= budget_units:
                     serve_units[(rid, p)] = units
     counters = _counters(table, serve_units, budget_units) if options.enforce_battery else {}
-    lines = _header(table, Encoding.SORTIE)
-    lines.append(
-        f"const int K = {len(points)}; // patrol points, decided in the order " + ", ".join(points)
-    )
+    lines = _budget_header(table, Encoding.SORTIE, points, counters, budget_units, options)
     res_text = prism_number(options.battery_resolution_pct)
-    for rid in counters:
-        lines.append(
-            f"const int BUDGET_{rid} = {budget_units}; // battery {rid} may use: "
-            f"100 - {prism_number(table.min_battery_pct)} %, in units of {res_text} %"
-        )
     success_consts = []
     success_names: set[str] = set()
     for rid, p in serve_units:
@@ -739,16 +749,8 @@ def write_route_model(table: AbstractionTable, options: EncodingOptions) -> Pris
         seen_type[t] = rid
     types_active = list(dict.fromkeys(t for _, t in active))
 
-    lines = _header(table, Encoding.ALLOCATION)
-    lines.append(
-        f"const int K = {n_points}; // patrol points, decided in the order " + ", ".join(points)
-    )
+    lines = _budget_header(table, Encoding.ALLOCATION, points, counters, budget_units, options)
     res_text = prism_number(options.battery_resolution_pct)
-    for rid in counters:
-        lines.append(
-            f"const int BUDGET_{rid} = {budget_units}; // battery {rid} may use: "
-            f"100 - {prism_number(table.min_battery_pct)} %, in units of {res_text} %"
-        )
     lines += [
         "",
         "// Robot r serves its points on one route, in the order above, V rounds cyclically:",
