@@ -219,7 +219,6 @@ class MissionSim:
         self._in_contact: set[tuple[str, str]] = set()
         self._docked_pairs: set[tuple[str, str]] = set()
         self._right_of_way: dict[tuple[str, str], str] = {}
-        self._poses: dict[str, tuple[float, float, float]] = {}
         self._docked_now: dict[str, bool] = {}  # whether each robot is in the dock, this tick
         self._pairs: list[tuple[str, str, float]] = []
         self.dt_ctrl = self.physics.dt_s * self.physics.control_every
@@ -383,7 +382,6 @@ class MissionSim:
         dt = self.dt_ctrl
         mission = self.world.mission
         poses = {rid: self.sim.pose(rid) for rid in self.robots}
-        self._poses = poses
         self._docked_now = {rid: self._in_dock(x, y) for rid, (x, y, _) in poses.items()}
         for rid, r in self.robots.items():
             if r.phase != Phase.TRAVEL:
@@ -437,7 +435,7 @@ class MissionSim:
         if r.mode != "go" and not self._still_yielding(r, poses):
             self._back_on_path(r, (x, y))
         if r.mode != "go":
-            v, omega = self._yield_command(r, x, y, yaw, rtype.max_speed_mps)
+            v, omega = self._yield_command(r, poses, rtype.max_speed_mps)
             self._set_twist(r, v, omega)
             return
         recovering = self.time_s < r.recover_until
@@ -456,7 +454,7 @@ class MissionSim:
         elif r.wait_since is None:
             r.wait_since = self.time_s
         if action == "yield":
-            v, omega = self._yield_command(r, x, y, yaw, rtype.max_speed_mps)
+            v, omega = self._yield_command(r, poses, rtype.max_speed_mps)
         elif action == "back":
             # No room to step aside: make room by backing along the way it came.
             v, omega = reverse_command(r.ctrl, x, y, yaw, 0.4 * rtype.max_speed_mps)
@@ -644,9 +642,10 @@ class MissionSim:
         return dist_to_polyline(pos, path_ahead(h.ctrl.path, h.ctrl.seg, hpos, 6.0)) < need
 
     def _yield_command(
-        self, r: _Robot, x: float, y: float, yaw: float, max_speed: float
+        self, r: _Robot, poses: dict[str, tuple[float, float, float]], max_speed: float
     ) -> tuple[float, float]:
         """Drive to the refuge (forwards or backwards, whichever faces it), then hold."""
+        x, y, yaw = poses[r.rid]
         if r.mode == "hold":
             return 0.0, 0.0
         tx, ty = r.refuge
@@ -654,7 +653,7 @@ class MissionSim:
         stuck = self.time_s - r.stall_t > self.traffic.stall_s
         if math.dist(r.last_xy, r.stall_ref) > 0.1:
             r.stall_ref, r.stall_t = r.last_xy, self.time_s
-        if stuck and self._start_yield(r, self.robots[r.yield_to], self._poses, avoid=r.refuge):
+        if stuck and self._start_yield(r, self.robots[r.yield_to], poses, avoid=r.refuge):
             tx, ty = r.refuge  # the refuge could not be reached: try another
             d = math.hypot(tx - x, ty - y)
         elif d < 0.12 or stuck:
