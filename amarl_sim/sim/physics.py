@@ -19,14 +19,23 @@ from amarl_sim.world import World
 
 #: Bump when the plant's physics model changes (bodies, shapes, contacts, solver), so that
 #: results derived from rollouts of the old model (cached calibrations) are not reused.
-MODEL_VERSION = 2
+MODEL_VERSION = 3
+
+#: Bullet's contact breaking threshold (m): contact points are made, kept and solved while the
+#: shapes are at most this far apart. Bullet's default, 0.02 m, keeps up to four stale points
+#: under a rolling wheel (the sphere curves away from where it touched a step before) and solves
+#: them all; at 0.002 m a wheel has one or two, and a rollout steps 1.5 times faster with energy
+#: and risk within 0.5 % and 1 % (docs/physics.md). pybullet keeps this value in one variable for
+#: the whole process, not per client: every :class:`PlantSim` sets the same constant, so
+#: simulators side by side in one process agree on it.
+CONTACT_BREAKING_M = 0.002
 
 
 @dataclass(frozen=True)
 class PhysicsSettings:
-    """Physics rate and solver. The default trades fidelity (energy within 2.5 %, risk within
-    5 % of a 960 Hz reference, ``benchmarks/fidelity.py``) for the speed learning needs;
-    ``PhysicsSettings(240, 10)`` is within 0.6 % at a third of the speed (docs/physics.md).
+    """Physics rate and solver. The default is the cheapest setting within 2 % of a 960 Hz
+    reference in energy and risk (worst 0.2 % and 0.7 %, ``benchmarks/fidelity.py``);
+    ``PhysicsSettings(240, 10)`` is within 1.1 % at a fifth of the speed (docs/physics.md).
 
     Args:
         physics_hz: physics steps per simulated second.
@@ -107,6 +116,7 @@ class PlantSim:
             # (enableConeFriction=0, 10 % faster) makes a Runner driving straight on sphere
             # wheels veer off by 110 degrees in 8 s.
             enableConeFriction=1,
+            contactBreakingThreshold=CONTACT_BREAKING_M,
             physicsClientId=c,
         )
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
