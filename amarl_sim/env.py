@@ -9,10 +9,15 @@ it then runs the physics until the next option ends.
 Observation per robot (``observation``): the visit count of every patrol point (0..V, the
 paper's four states for V = 3), the robot's location (0 = depot, k = ``pk``) and its battery
 level in four bands (< 25 %, < 50 %, < 75 %, >= 75 %), which a robot needs to learn to go home in
-time. ``action_mask`` is 1 for the allowed targets: under AMARL the robot's allocated points and
-the depot, under RL every point and the depot; the robot's own location is masked (staying put
-is no visit) except at the depot, and so is a point another robot is heading to or inspecting
-(it has reserved it). A mask is never empty: the depot is always allowed.
+time. ``action_mask`` is 1 for the allowed targets: under AMARL the depot and the points of
+the robot's allocation where it still has visits to make (its share of the verified allocation:
+a point drops out of the mask once the robot has made its visits there, or the team all V), under
+RL every point, any number of times, and the depot; the robot's own location is masked (staying
+put is no visit) except at the depot, and so is a point another robot is heading to or
+inspecting (it has reserved it). A mask is never empty: the depot is always allowed. So an AMARL
+robot can only make the visits its allocation verified, in any order and with any number of
+returns to the depot between them; ``amarl_sim.synthesis.envelope`` bounds the risk and energy
+of every such route, and the allocation records that bound.
 
 Reward (the same for RL and AMARL; only the mask differs), per option of a robot:
 ``+visit_reward`` when it inspects a point that still needs visits, ``- energy_cost x energy %``,
@@ -29,6 +34,7 @@ the option's ``cost`` (risk), its energy and the battery level, Safety-Gymnasium
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -82,7 +88,8 @@ class PatrolEnv(ParallelEnv):
 
     Args:
         plant: world, fleet and option paths.
-        allocation: AMARL's allowed points per robot id; ``None`` for RL (every point).
+        allocation: AMARL's share of the visits per robot id: point -> visits, or a list of
+            points (each with all V visits); ``None`` for RL (every point, any number of times).
         reward: reward terms.
         battery_required_pct: the battery minimum this episode must meet (``None``: the map's).
     """
@@ -92,7 +99,7 @@ class PatrolEnv(ParallelEnv):
     def __init__(
         self,
         plant: Plant,
-        allocation: dict[str, list[str]] | None = None,
+        allocation: Mapping[str, Sequence[str] | Mapping[str, int]] | None = None,
         reward: RewardConfig | None = None,
         battery_required_pct: float | None = None,
     ) -> None:
@@ -109,16 +116,28 @@ class PatrolEnv(ParallelEnv):
             if battery_required_pct is None
             else battery_required_pct
         )
-        self.allocation = None
+        self.allocation: dict[str, dict[str, int]] | None = None
         if allocation is not None:
             unknown = set(allocation) - set(self.possible_agents)
             if unknown:
                 raise ValueError(f"allocation names robots not in the fleet: {sorted(unknown)}")
-            for rid, pts in allocation.items():
-                bad = set(pts) - set(self.points)
+            self.allocation = {}
+            for rid in self.possible_agents:
+                share = allocation.get(rid, [])
+                quotas = (
+                    {p: int(n) for p, n in share.items()}
+                    if isinstance(share, dict)
+                    else dict.fromkeys(share, self.visits_needed)
+                )
+                bad = set(quotas) - set(self.points)
                 if bad:
                     raise ValueError(f"allocation of {rid} names unknown points {sorted(bad)}")
-            self.allocation = {rid: set(allocation.get(rid, [])) for rid in self.possible_agents}
+                if any(n < 1 or n > self.visits_needed for n in quotas.values()):
+                    raise ValueError(
+                        f"allocation of {rid}: visits per point must be 1..{self.visits_needed}, "
+                        f"got {quotas}"
+                    )
+                self.allocation[rid] = quotas
         self.ms: MissionSim | None = None
         self._seed = 0
         self._offered: dict[str, np.ndarray] = {}  # the masks last observed, checked in step
@@ -141,7 +160,14 @@ class PatrolEnv(ParallelEnv):
     # -- state ------------------------------------------------------------------------------
 
     def _mask(self, rid: str) -> np.ndarray:
-        allowed = set(self.points) if self.allocation is None else self.allocation[rid]
+        if self.allocation is None:
+            allowed = set(self.points)
+        else:  # the robot's share of the visits that it has still to make
+            made = self.robot_visits[rid]
+            allowed = {
+                p for p, n in self.allocation[rid].items()
+                if made[p] < n and self.visits[p] < self.visits_needed
+            }  # fmt: skip
         here = self.ms.robots[rid].location
         # A point another robot is heading to or inspecting is reserved by it.
         reserved = {r.target for o, r in self.ms.robots.items() if o != rid and r.target}
@@ -182,6 +208,7 @@ class PatrolEnv(ParallelEnv):
         self.ms = MissionSim(self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed)
         self.agents = list(self.possible_agents)
         self.visits = {p: 0 for p in self.points}
+        self.robot_visits = {a: {p: 0 for p in self.points} for a in self.agents}
         self.needs_action = set(self.agents)
         self.outcome: str | None = None
         self.failure = ""
@@ -221,6 +248,7 @@ class PatrolEnv(ParallelEnv):
                 r[rec.robot] += cfg.visit_reward
             if rec.success and rec.target != DEPOT:
                 self.visits[rec.target] += 1
+                self.robot_visits[rec.robot][rec.target] += 1
             r[rec.robot] -= cfg.energy_cost * rec.energy_pct + cfg.risk_cost * rec.risk
             if not rec.success:
                 self.failure = f"{rec.robot}: {rec.reason}"

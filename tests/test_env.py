@@ -7,6 +7,7 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 from amarl_sim.env import BatterySchedule, PatrolEnv
+from amarl_sim.world import DEPOT
 
 
 @pytest.mark.parametrize("allocation", [None, {"robot_0": ["p1", "p4"], "robot_1": ["p2", "p3"]}])
@@ -53,6 +54,29 @@ def test_amarl_mask_is_the_allocation(plant_c) -> None:
     rl = PatrolEnv(plant_c)
     obs, _ = rl.reset(seed=0)
     assert obs["robot_0"]["action_mask"].all()  # at the depot everything is allowed
+
+
+def test_amarl_mask_drops_a_point_once_the_robot_made_its_visits(plant_c) -> None:
+    # robot_0 may make one visit of p1: after it, p1 leaves its mask, even back at the depot
+    # (under RL, or with all V visits still to make, p1 would be offered again).
+    env = PatrolEnv(plant_c, allocation={"robot_0": {"p1": 1}, "robot_1": ["p2", "p3"]})
+    obs, infos = env.reset(seed=0)
+    t = env.targets
+    actions = {"robot_0": t.index("p1"), "robot_1": t.index("p2")}
+    for _ in range(20):
+        obs, _, term, trunc, infos = env.step(actions)
+        assert not any(term.values()) and not any(trunc.values())
+        ready = [a for a in infos if infos[a]["needs_action"]]
+        if "robot_0" in ready and env.ms.robots["robot_0"].location == DEPOT:
+            break
+        actions = {}
+        for a in ready:  # robot_0 goes home; robot_1 to any point its mask offers
+            offered = np.flatnonzero(obs[a]["action_mask"])
+            actions[a] = 0 if a == "robot_0" else int(offered[-1])
+    else:
+        pytest.fail("robot_0 never came back to the depot")
+    assert env.robot_visits["robot_0"]["p1"] == 1
+    assert {t[i] for i in np.flatnonzero(obs["robot_0"]["action_mask"])} == {DEPOT}
 
 
 def test_decisions_are_asynchronous_and_costs_reported(plant_c) -> None:

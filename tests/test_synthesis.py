@@ -38,6 +38,7 @@ from amarl_sim.synthesis import (
     write_outputs,
 )
 from amarl_sim.synthesis.bounds import exact_decimal, route_of
+from amarl_sim.synthesis.envelope import envelope
 from amarl_sim.synthesis.prism import end_reward, mission_properties, write_properties
 
 GOLDEN = Path(__file__).parent / "golden"
@@ -374,7 +375,33 @@ def test_golden_route_allocation_lists_the_verified_route():
     assert any("listed route" in n for n in alloc.notes)
     assert "route depot -> p1 -> p2 -> p1 -> p2 -> p1 -> p2 -> depot" in result.props_text
     assert result.exact["selected.energy"] == "93/2"
+    # The mask lets the scutum make its six visits in any order with returns to the depot:
+    # at worst every visit is a sortie (the triangle inequality holds for risk), 0.003 + 0.03.
+    assert scutum.mask_risk == approx(0.033) and scutum.mask_risk >= scutum.completed_risk
+    assert alloc.mask_team_risk == approx(0.033) and alloc.mask_within_bound
+    assert any("every route the AMARL mask allows" in n for n in alloc.notes)
     assert Allocation.from_json(alloc.to_json()) == alloc
+
+
+def test_mask_envelope_is_the_worst_masked_route():
+    table = golden_table()
+    # One visit each of p1 and p2 for the runner. Routes and risk (hand sums):
+    #   D-p1-p2-D 0.001 + 0.008 + 0.02 + 0.01 = 0.039, D-p2-p1-D the same;
+    #   D-p1-D-p2-D 0.001 + 0.001 + 0.01 + 0.02 + 0.01 = 0.042, D-p2-D-p1-D the same.
+    # Energy: 2+1+4+1+3 = 11 direct, 2+1+2 + 3+1+3 = 12 through the depot.
+    env = envelope(table, "robot_0", {"p1": 1, "p2": 1})
+    assert env.risk == approx(0.042) and env.energy_pct == approx(12.0)
+    assert env.risk_route in ((DEPOT, "p1", DEPOT, "p2", DEPOT), (DEPOT, "p2", DEPOT, "p1", DEPOT))
+    # Two visits of one point: staying put is no visit, so the robot goes home between them.
+    env = envelope(table, "robot_0", {"p1": 2})
+    assert env.risk == approx(0.004) and env.energy_pct == approx(10.0)
+    assert env.risk_route == (DEPOT, "p1", DEPOT, "p1", DEPOT)
+    assert envelope(table, "robot_0", {}).risk == 0.0
+    # A mask that allows a leg the table lacks has no envelope.
+    costs = copy.deepcopy(COSTS)
+    del costs["runner"]["legs"][("p1", "p2")]
+    with pytest.raises(MissingLegError, match="p1->p2"):
+        envelope(make_table(costs), "robot_0", {"p1": 1, "p2": 1})
 
 
 def test_route_battery_counter_excludes_overspending_route():

@@ -247,6 +247,27 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
         )
     lines += ["", "Figures: `risk.png` (team risk per episode, the red zone is above the bound), "
               "`battery.png` (battery left per episode and the battery categories).", ""]  # fmt: skip
+    lines += _allocation_lines(Path(out) / "synthesis" / "allocation.json")
     (Path(out) / "summary.md").write_text("\n".join(lines))
     (Path(out) / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
     return rows, [risk_png, battery_png]
+
+
+def _allocation_lines(path: Path) -> list[str]:
+    """The AMARL allocation in a few lines: each robot's share, verified and worst-case risk."""
+    if not path.exists():
+        return []
+    data = json.loads(path.read_text())
+    lines = ["## The allocation AMARL is masked to", "",
+             "| robot | points (visits) | verified risk | most risk any masked route may take |",
+             "|---|---|---|---|"]  # fmt: skip
+    for r in data["robots"]:
+        share = ", ".join(f"{p} ({r['visits'][p]})" for p in r["points"]) or "-"
+        worst = "-" if r.get("mask_risk") is None else f"{r['mask_risk']:.4f}"
+        lines.append(f"| {r['robot_id']} | {share} | {r['completed_risk']:.4f} | {worst} |")
+    team_worst = data.get("mask_team_risk")
+    worst = "unknown" if team_worst is None else f"{team_worst:.4f}"
+    lines += ["", f"Team: verified risk {data['completed_team_risk']:.4f}; the most any route the "
+              f"mask allows may take (its visits in any order, with returns to the depot) "
+              f"{worst}; bound {data['max_risk']:g}.", ""]  # fmt: skip
+    return lines

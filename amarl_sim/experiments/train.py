@@ -113,7 +113,8 @@ class TrainResult:
     risk_violations: int
 
 
-def _load_allocation(cfg: TrainConfig, plant, out: Path) -> dict[str, list[str]]:
+def _load_allocation(cfg: TrainConfig, plant, out: Path) -> dict[str, dict[str, int]]:
+    """AMARL's share of the visits per robot (point -> visits), checked against the plant."""
     if cfg.allocation_file:
         path = Path(cfg.allocation_file)
         try:
@@ -133,7 +134,11 @@ def _load_allocation(cfg: TrainConfig, plant, out: Path) -> dict[str, list[str]]
                 f"the allocation was made for another {key.split('_')[0]} ({prov[key]} != {mine})",
                 "synthesise an allocation for this world and fleet (amarl synth)",
             )  # fmt: skip
-    robots = {r["robot_id"]: list(r["points"]) for r in data["robots"]}
+    robots = {
+        r["robot_id"]: {p: int(r.get("visits", {}).get(p, plant.world.mission.visits_per_point))
+                        for p in r["points"]}
+        for r in data["robots"]
+    }  # fmt: skip
     if set(robots) != set(plant.fleet.robot_ids):
         raise ConfigError(str(path), "robots", f"robots {sorted(robots)} differ from the fleet's "
                           f"{list(plant.fleet.robot_ids)}", "synthesise for this fleet")  # fmt: skip

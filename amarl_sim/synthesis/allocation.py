@@ -90,6 +90,11 @@ class RobotAllocation:
         completed_energy_pct: energy if no leg fails: the most any run of the policy spends.
         completed_risk: risk if no leg fails.
         battery_left_pct: battery at the end of a completed mission, ``100 - completed_energy_pct``.
+        mask_risk: the most expected risk of any route the AMARL mask allows it (these visits
+            in any order, with returns to the depot between them; ``synthesis.envelope``);
+            ``None`` when the table lacks a leg between its points.
+        mask_risk_route: a route that reaches ``mask_risk``.
+        mask_energy_pct: the most expected energy of any route the mask allows.
     """
 
     robot_id: str
@@ -102,6 +107,9 @@ class RobotAllocation:
     completed_energy_pct: float
     completed_risk: float
     battery_left_pct: float
+    mask_risk: float | None = None
+    mask_risk_route: tuple[str, ...] = ()
+    mask_energy_pct: float | None = None
 
 
 @dataclass(frozen=True)
@@ -162,6 +170,8 @@ class Allocation:
             the depot (the sortie bound's assumption), reported whatever the encoding.
         provenance: where it comes from.
         notes: warnings and explanations, one line each.
+        mask_team_risk: the sum of the robots' ``mask_risk``: the most expected team risk of any
+            way the masked team may make its visits (``None`` if a robot's is unknown).
     """
 
     robots: tuple[RobotAllocation, ...]
@@ -178,6 +188,7 @@ class Allocation:
     triangle_violations: tuple[str, ...]
     provenance: Provenance
     notes: tuple[str, ...] = field(default=())
+    mask_team_risk: float | None = None
 
     @property
     def bound_guaranteed(self) -> bool:
@@ -187,6 +198,12 @@ class Allocation:
         allocation encoding verifies the listed route only, the paper encoding its own moves.
         """
         return self.provenance.encoding == "sortie" and not self.triangle_violations
+
+    @property
+    def mask_within_bound(self) -> bool:
+        """Whether every route the AMARL mask allows keeps the team's expected risk within the
+        map's bound (the envelope, whatever the encoding)."""
+        return self.mask_team_risk is not None and self.mask_team_risk <= self.max_risk
 
     def robot(self, robot_id: str) -> RobotAllocation:
         for r in self.robots:
@@ -204,6 +221,7 @@ class Allocation:
         data = asdict(self)
         data["schema"] = SCHEMA
         data["bound_guaranteed"] = self.bound_guaranteed
+        data["mask_within_bound"] = self.mask_within_bound
         for r in data["robots"]:
             r["visits"] = dict(r["visits"])
         return data
@@ -216,12 +234,16 @@ class Allocation:
         if data.get("schema") != SCHEMA:
             raise ValueError(f"allocation: expected schema {SCHEMA!r}, got {data.get('schema')!r}")
         robots = tuple(
-            RobotAllocation(**{**r, "points": tuple(r["points"]), "route": tuple(r["route"])})
+            RobotAllocation(**{
+                **r, "points": tuple(r["points"]), "route": tuple(r["route"]),
+                "mask_risk_route": tuple(r.get("mask_risk_route", ())),
+            })  # fmt: skip
             for r in data["robots"]
         )
         prov = dict(data["provenance"])
         prov["properties"] = tuple(prov["properties"])
-        skip = {"robots", "provenance", "schema", "bound_guaranteed", "feasible"}
+        skip = {"robots", "provenance", "schema", "bound_guaranteed", "mask_within_bound",
+                "feasible"}  # fmt: skip
         rest = {k: v for k, v in data.items() if k not in skip}
         rest["triangle_violations"] = tuple(rest["triangle_violations"])
         rest["notes"] = tuple(rest.get("notes", ()))

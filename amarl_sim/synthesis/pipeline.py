@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Any
 
-from amarl_sim.abstraction.table import AbstractionTable
+from amarl_sim.abstraction.table import AbstractionTable, MissingLegError
 from amarl_sim.synthesis.allocation import (
     Allocation,
     Infeasibility,
@@ -23,6 +23,7 @@ from amarl_sim.synthesis.allocation import (
     robot_shares,
 )
 from amarl_sim.synthesis.bounds import TriangleViolation, triangle_violations
+from amarl_sim.synthesis.envelope import envelope
 from amarl_sim.synthesis.pareto import FrontPoint, supported_front
 from amarl_sim.synthesis.prism import (
     TEAM_ENERGY,
@@ -152,8 +153,14 @@ def _allocation(
     ev = point.evaluation
     shares = robot_shares(table, model.commands, ev.path, model.encoding)
     robots = []
+    missing = []
     for rid, rtype in table.robots:
         points, visits, route = shares[rid]
+        try:
+            env = envelope(table, rid, visits)
+        except MissingLegError as exc:
+            env = None
+            missing.append(str(exc))
         robots.append(
             RobotAllocation(
                 robot_id=rid,
@@ -166,15 +173,32 @@ def _allocation(
                 completed_energy_pct=ev.completed_energy_pct[rid],
                 completed_risk=ev.completed_risk[rid],
                 battery_left_pct=100.0 - ev.completed_energy_pct[rid],
+                mask_risk=env.risk if env else None,
+                mask_risk_route=env.risk_route if env else (),
+                mask_energy_pct=env.energy_pct if env else None,
             )
         )
+    mask_team_risk = None if missing else sum(r.mask_risk for r in robots)
     notes = []
     if model.encoding == Encoding.ALLOCATION:
         notes.append(
             "the verified values are those of each robot's listed route (its points in table "
-            "order, V rounds cyclically); a learner masked to these points may visit them in "
-            "another order, whose cost these values do not bound (the sortie encoding gives "
-            "that any-order bound when the triangle inequality holds)"
+            "order, V rounds cyclically); a learner masked to its share of the visits may make "
+            "them in another order and return to the depot between them: mask_risk bounds "
+            "every such route (synthesis.envelope)"
+        )
+    if mask_team_risk is None:
+        notes.append("WARNING: no mask envelope: " + "; ".join(missing))
+    elif mask_team_risk > table.max_risk:
+        notes.append(
+            f"WARNING: the AMARL mask allows routes with expected team risk up to "
+            f"{mask_team_risk:.4g}, above the bound {table.max_risk:g}: the verified route keeps "
+            "the bound, a learner exploring other orders may not"
+        )
+    else:
+        notes.append(
+            f"every route the AMARL mask allows has expected team risk at most "
+            f"{mask_team_risk:.4g}, within the bound {table.max_risk:g}"
         )
     if triangle:
         notes.append(
@@ -200,6 +224,7 @@ def _allocation(
         triangle_violations=tuple(v.describe() for v in triangle),
         provenance=provenance,
         notes=tuple(notes),
+        mask_team_risk=mask_team_risk,
     )
 
 
