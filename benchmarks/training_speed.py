@@ -6,7 +6,10 @@ per episode and per 100 episodes, the simulated time per episode, and the real-t
 The runs measure themselves while they run side by side, so the figures are those of
 ``--workers`` processes sharing the machine.
 
-    python benchmarks/training_speed.py runs/map_c [--workers 2]
+    python benchmarks/training_speed.py runs/map_c [--workers 2] [--total-wall-s 1234]
+
+``--total-wall-s``: the wall time of the whole ``amarl reproduce`` command (``/usr/bin/time``),
+quoted against the 15-minute target.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ def main() -> None:
         "--workers", type=int, default=2, help="workers the runs shared the machine with"
     )
     ap.add_argument("--out", default="benchmarks/results/training_speed.md")
+    ap.add_argument("--total-wall-s", type=float, help="wall time of the reproduce command")
     args = ap.parse_args()
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for csv_path in sorted(Path(args.folder, "runs").glob("*/episodes.csv")):
@@ -49,6 +53,16 @@ def main() -> None:
         lines.append(
             f"| {learner} | {method} | {len(eps)} | {wall:.2f} | {200 * wall:.0f} | {sim:.0f} "
             f"| {sim / wall:.0f}x |"
+        )
+    runs = len(list(Path(args.folder, "runs").glob("*/episodes.csv")))
+    episodes = sum(len(eps) for eps in groups.values())
+    lines += ["", f"{runs} runs, {episodes} episodes in all."]
+    if args.total_wall_s:
+        m = args.total_wall_s / 60
+        verdict = "met" if m <= 15 else "NOT met"
+        lines.append(
+            f"The whole `amarl reproduce` command took {m:.1f} minutes of wall time "
+            f"({args.workers} workers; target <= 15 minutes: {verdict})."
         )
     Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
