@@ -97,3 +97,23 @@ def test_a_braked_robot_stands_still_and_sleeps() -> None:
         assert not sim.braked("r")
         pos, _ = p.getBasePositionAndOrientation(sim.robots["r"].body, physicsClientId=sim.client)
         assert pos[0] - x1 > 0.3
+
+
+def test_three_robots_meeting_at_a_junction_untangle(plant_b) -> None:
+    # Three robots reach a Map B junction from three sides at about 76 s, each with another on
+    # its path: a waiting cycle that pairwise yields (a short step back each) let re-form
+    # until every option ran out of time. The knot's lowest-index robot now holds it and the
+    # robot in its way steps aside, so all three finish.
+    from amarl_sim.sim.mission import run_routes
+
+    routes = {
+        "robot_0": ["p6", "p7", "p2", "p8", "p6", "p7", "depot"],
+        "robot_1": ["p7", "p1", "p3", "p1", "p7", "p3", "depot"],
+        "robot_2": ["p3", "p8", "p2", "p8", "p3", "p5", "depot"],
+    }
+    report = run_routes(
+        plant_b.world, plant_b.fleet, plant_b.option_paths, routes, seed=28
+    )
+    for rid, r in report["robots"].items():
+        assert r["success"], (rid, r["failure"])
+        assert [o["target"] for o in r["options"]] == routes[rid]

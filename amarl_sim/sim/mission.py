@@ -24,6 +24,9 @@ Traffic (``TrafficSettings``; the geometry is in :mod:`amarl_sim.sim.traffic`):
   drives there (backwards if the spot is behind it), waits until the first robot has passed,
   then rejoins its own path in a straight, wall-free line. No refuge: it backs along its
   path. A refuge it cannot reach is swapped for another.
+- Three or more robots each waiting for the next (a junction reached from three sides), all
+  for ``deadlock_s``: the lowest-index robot of the cycle holds the knot, and the robot in its
+  way steps aside for it as above; pairwise rules alone let such a knot re-form.
 - A robot standing in the way (inspecting, waiting at a refuge, failed) is passed by a detour:
   two waypoints beside it, on the side with room, then back onto the path. Where there is no
   room, wait; a waiting robot whose refuge turned out to be in the way looks for another.
@@ -88,7 +91,8 @@ class TrafficSettings:
         gap_m: the gap kept between two footprints when robots pass or wait.
         hold_max_s: a robot that stepped aside gives up waiting after this long.
         deadlock_s: a robot that has waited this long behind a robot that waits too treats
-            the two as meeting head-on (this breaks waiting cycles of three or more).
+            the two as meeting head-on; a cycle of three or more robots that have all waited
+            this long is untied by its lowest-index robot.
         dock_radius_m: robot-robot collisions are off within this distance of the depot.
         slot_spacing_m: spacing of the robots' start slots at the depot.
         stall_s: a robot that makes no progress for this long while driving is stalled.
@@ -219,6 +223,7 @@ class MissionSim:
         self._in_contact: set[tuple[str, str]] = set()
         self._docked_pairs: set[tuple[str, str]] = set()
         self._right_of_way: dict[tuple[str, str], str] = {}
+        self._blocked_by: dict[str, str] = {}  # robot -> the robot on its path it waits for
         self._docked_now: dict[str, bool] = {}  # whether each robot is in the dock, this tick
         self._pairs: list[tuple[str, str, float]] = []
         self.dt_ctrl = self.physics.dt_s * self.physics.control_every
@@ -343,6 +348,7 @@ class MissionSim:
         r.arrive_t = None
         for pair in [k for k in self._right_of_way if r.rid in k]:
             del self._right_of_way[pair]
+        self._blocked_by.pop(r.rid, None)
         r.options.append(rec)
         r.ctrl = None
         r.mode, r.yield_to, r.refuge, r.rejoin = "go", None, None, False
@@ -496,6 +502,7 @@ class MissionSim:
         x, y, _ = poses[r.rid]
         pos = (x, y)
         docked = self._docked_now
+        self._blocked_by.pop(r.rid, None)
         if docked[r.rid]:
             # Leave the dock one at a time, in index order (collisions are off in here).
             for o in self.robots.values():
@@ -530,6 +537,10 @@ class MissionSim:
             return "go"
         _, o, need = blocker
         opos = poses[o.rid][:2]
+        self._blocked_by[r.rid] = o.rid
+        if self._holds_knot(r) and o.mode == "go" and self._start_yield(o, r, poses):
+            self._right_of_way[_pair(r.rid, o.rid)] = r.rid
+            return "wait"  # the robot in its way steps aside first
         if o.phase == Phase.TRAVEL and o.mode == "go":
             o_ahead = path_ahead(
                 o.ctrl.path, o.ctrl.seg, opos, self._radius(o) + self.traffic.horizon_m
@@ -571,6 +582,28 @@ class MissionSim:
                 # Its refuge turned out to be in our way after all: it looks for another.
                 self._start_yield(o, r, poses)
         return "wait"
+
+    def _holds_knot(self, r: _Robot) -> bool:
+        """Whether ``r`` has right of way in a waiting cycle of three or more robots.
+
+        Head-on pairs are resolved pair by pair (:meth:`_holder`); three robots meeting at a
+        junction from three sides each wait for the next, and pairwise yields (a step back
+        each) let the knot re-form. When every robot of such a cycle has stood for
+        ``deadlock_s``, its lowest-index member holds the knot: the robot in its way steps
+        aside for it, and the others follow in turn.
+        """
+        if r.wait_since is None or self.time_s - r.wait_since <= self.traffic.deadlock_s:
+            return False
+        cycle = [r]
+        nxt = self._blocked_by.get(r.rid)
+        while nxt is not None and nxt != r.rid and len(cycle) <= len(self.robots):
+            o = self.robots[nxt]
+            waited = o.wait_since is not None and self.time_s - o.wait_since > self.traffic.deadlock_s
+            if o.phase != Phase.TRAVEL or o.mode != "go" or not waited or o in cycle:
+                return False
+            cycle.append(o)
+            nxt = self._blocked_by.get(nxt)
+        return nxt == r.rid and len(cycle) >= 3 and r.index == min(c.index for c in cycle)
 
     def _holder(self, a: _Robot, b: _Robot, poses: dict[str, tuple[float, float, float]]) -> str:
         """The robot with right of way in a head-on meeting of ``a`` and ``b``.
