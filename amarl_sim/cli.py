@@ -164,6 +164,12 @@ def _print_allocation(result) -> None:
           f"(bound {a.max_risk:g}, margin {a.risk_margin:.4f}); battery minimum "
           f"{a.min_battery_pct:g} % (least margin {a.battery_margin_pct:.2f}); rule {a.rule}; "
           f"{result.states} states")  # fmt: skip
+    if a.mask_team_risk is None:
+        print("AMARL mask: no envelope (the table lacks a leg between a robot's points)")
+    else:
+        verdict = "within" if a.mask_within_bound else "ABOVE"
+        print(f"AMARL mask: the worst route it allows (any order, returns to the depot) has team "
+              f"risk {a.mask_team_risk:.4f}, {verdict} the bound {a.max_risk:g}")  # fmt: skip
     for note in a.triangle_violations[:3]:
         print(f"warning: {note}")
 

@@ -93,3 +93,13 @@ def test_rollout_video_frames_are_readable_and_change_nothing(tmp_path: Path, pl
 def test_bad_arguments_are_named(args: list[str], words: str, plant_c) -> None:
     r = amarl(*args)
     assert r.returncode == 2 and words in r.stderr, r.stderr
+
+
+def test_synth_prints_the_allocation_and_the_mask_envelope(tmp_path: Path, capsys, plant_c) -> None:
+    assert main(["synth", "C", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "robot_0" in out and "robot_1" in out and "bound 0.1" in out
+    assert "AMARL mask: the worst route it allows" in out and "within the bound 0.1" in out
+    alloc = json.loads((tmp_path / "allocation.json").read_text())
+    assert alloc["mask_within_bound"] and alloc["mask_team_risk"] <= 0.1
+    assert all(r["mask_risk"] >= r["completed_risk"] for r in alloc["robots"])
