@@ -231,8 +231,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from amarl_sim.experiments.reproduce import ReproduceConfig, run
 
     learners = tuple(args.learners.split(",")) if args.learners else ()
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     res = run(ReproduceConfig(world=args.world, seeds=args.seeds, episodes=args.episodes,
-                              workers=args.workers, out=args.out or "", learners=learners))  # fmt: skip
+                              workers=args.workers, out=args.out or "", learners=learners,
+                              methods=methods))  # fmt: skip
     print((res.out / "summary.md").read_text())
     print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns: {res.out}/runs/")
     return 0
@@ -296,7 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("train", help="learn in the physics, as RL or AMARL")
     plant_args(s)
     s.add_argument("--learner", default="wolf_phc", help="iql, team_q or wolf_phc")
-    s.add_argument("--method", default="amarl", help="rl or amarl")
+    s.add_argument("--method", default="amarl", help="rl, amarl or amarl-shield")
     s.add_argument("--episodes", type=int, default=200)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", default=None, help="run folder (default runs/<world>__<method>__...)")
@@ -313,6 +315,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--episodes", type=int, default=200)
     s.add_argument("--workers", type=int, default=2)
     s.add_argument("--learners", default=None, help="comma-separated (default: the paper's)")
+    s.add_argument(
+        "--methods", default="rl,amarl", help="comma-separated: rl, amarl, amarl-shield"
+    )
     s.add_argument("--out", default=None, help="output folder (default runs/map_<world>)")
     s.set_defaults(func=cmd_reproduce)
 

@@ -17,7 +17,9 @@ put is no visit) except at the depot, and so is a point another robot is heading
 inspecting (it has reserved it). A mask is never empty: the depot is always allowed. So an AMARL
 robot can only make the visits its allocation verified, in any order and with any number of
 returns to the depot between them; ``amarl_sim.synthesis.envelope`` bounds the risk and energy
-of every such route, and the allocation records that bound.
+of every such route, and the allocation records that bound. With a ``shield`` (the ``amarl-shield`` method) the AMARL
+mask is narrowed further at every decision to the options after which the robot can still
+finish its visits within its share of the risk bound (``amarl_sim.synthesis.shield``).
 
 Reward (the same for RL and AMARL; only the mask differs), per option of a robot:
 ``+visit_reward`` when it inspects a point that still needs visits, ``- energy_cost x energy %``,
@@ -44,6 +46,7 @@ from pettingzoo import ParallelEnv
 
 from amarl_sim.plant import Plant
 from amarl_sim.sim.mission import MissionSim, OptionRecord, Phase
+from amarl_sim.synthesis.shield import Shield
 from amarl_sim.world import DEPOT
 
 
@@ -92,6 +95,8 @@ class PatrolEnv(ParallelEnv):
             points (each with all V visits); ``None`` for RL (every point, any number of times).
         reward: reward terms.
         battery_required_pct: the battery minimum this episode must meet (``None``: the map's).
+        shield: AMARL's runtime shield (:mod:`amarl_sim.synthesis.shield`): narrows the mask to
+            the options after which the robot can still finish within its risk budget.
     """
 
     metadata = {"name": "amarl_patrol_v0", "render_modes": []}
@@ -102,6 +107,7 @@ class PatrolEnv(ParallelEnv):
         allocation: Mapping[str, Sequence[str] | Mapping[str, int]] | None = None,
         reward: RewardConfig | None = None,
         battery_required_pct: float | None = None,
+        shield: Shield | None = None,
     ) -> None:
         self.plant = plant
         self.world = plant.world
@@ -138,6 +144,9 @@ class PatrolEnv(ParallelEnv):
                         f"got {quotas}"
                     )
                 self.allocation[rid] = quotas
+        if shield is not None and self.allocation is None:
+            raise ValueError("a shield needs an allocation (it narrows the AMARL mask)")
+        self.shield = shield
         self.ms: MissionSim | None = None
         self._seed = 0
         self._offered: dict[str, np.ndarray] = {}  # the masks last observed, checked in step
@@ -175,6 +184,15 @@ class PatrolEnv(ParallelEnv):
         for i, t in enumerate(self.targets):
             if t == DEPOT or (t in allowed and t != here and t not in reserved):
                 mask[i] = 1
+        if self.shield is not None:
+            made = self.robot_visits[rid]
+            left = {
+                p: (n - made[p]) if self.visits[p] < self.visits_needed else 0
+                for p, n in self.allocation[rid].items()
+            }
+            offered = [t for i, t in enumerate(self.targets) if mask[i]]
+            ok = self.shield.allowed(rid, here, left, self.ms.robots[rid].dose.risk, offered)
+            mask = np.array([int(t in ok) for t in self.targets], dtype=np.int8)
         return mask
 
     def _battery_band(self, rid: str) -> int:

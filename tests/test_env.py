@@ -119,3 +119,27 @@ def test_battery_schedule_is_lenient_then_strict() -> None:
     assert s.required_pct(30, 0, 200) == 0.0
     assert s.required_pct(30, 50, 200) == pytest.approx(15.0)
     assert s.required_pct(30, 100, 200) == 30.0 and s.required_pct(30, 199, 200) == 30.0
+
+
+def test_shield_narrows_the_amarl_mask_and_never_empties_it(plant_c, tmp_path) -> None:
+    from amarl_sim.experiments.synth import synthesise_plant
+    from amarl_sim.synthesis.shield import Shield
+
+    result = synthesise_plant(plant_c, tmp_path)
+    quotas = {r.robot_id: dict(r.visits) for r in result.allocation.robots}
+    masks = {}
+    for name, budget in (("free", 1.0), ("tight", 0.0)):
+        shield = Shield(result.table, quotas, dict.fromkeys(quotas, budget))
+        env = PatrolEnv(plant_c, allocation=quotas, shield=shield)
+        obs, _ = env.reset(seed=0)
+        masks[name] = {a: obs[a]["action_mask"].copy() for a in env.agents}
+    plain = PatrolEnv(plant_c, allocation=quotas)
+    obs, _ = plain.reset(seed=0)
+    for a in plain.agents:
+        # A budget nothing can break leaves the mask alone; none at all leaves the least-risk
+        # ways to finish: waiting in the dock (no dose) and the best first visit.
+        assert (masks["free"][a] == obs[a]["action_mask"]).all()
+        tight = masks["tight"][a]
+        assert tight.sum() == 2 and tight[0] == 1 and (tight <= obs[a]["action_mask"]).all()
+    with pytest.raises(ValueError, match="needs an allocation"):
+        PatrolEnv(plant_c, shield=shield)

@@ -39,6 +39,7 @@ from amarl_sim.synthesis import (
 )
 from amarl_sim.synthesis.bounds import exact_decimal, route_of
 from amarl_sim.synthesis.envelope import envelope
+from amarl_sim.synthesis.shield import Shield, split_budgets
 from amarl_sim.synthesis.prism import end_reward, mission_properties, write_properties
 
 GOLDEN = Path(__file__).parent / "golden"
@@ -402,6 +403,26 @@ def test_mask_envelope_is_the_worst_masked_route():
     del costs["runner"]["legs"][("p1", "p2")]
     with pytest.raises(MissingLegError, match="p1->p2"):
         envelope(make_table(costs), "robot_0", {"p1": 1, "p2": 1})
+
+
+def test_shield_keeps_a_robot_able_to_finish_within_its_budget():
+    table = golden_table()
+    shield = Shield(table, {"robot_0": {"p1": 1, "p2": 1}}, {"robot_0": 0.040})
+    # From the depot, risk 0 so far. Cheapest finishes (hand sums, golden runner costs):
+    #   to p1 (0.001, inspect 0), then p2 and home 0.008 + 0.02 + 0.01: 0.039 <= 0.040;
+    #   to p2 (0.01 + 0.02), then p1 and home 0.008 + 0 + 0.001: 0.039. Both are offered.
+    both = {"p1": 1, "p2": 1}
+    assert shield.allowed("robot_0", DEPOT, both, 0.0, [DEPOT, "p1", "p2"]) == {
+        DEPOT, "p1", "p2"}  # waiting in the dock changes nothing: 0.039 too
+    # At p1 after its visit (risk 0.001): on to p2 finishes at 0.039; home first costs
+    # 0.001 + 0.001 + 0.04 = 0.042 > 0.040: the shield takes the depot away.
+    left = {"p1": 0, "p2": 1}
+    assert shield.finish_risk("robot_0", "p1", left) == approx(0.038)
+    assert shield.allowed("robot_0", "p1", left, 0.001, [DEPOT, "p2"]) == {"p2"}
+    # Over budget whatever it does (the physics took more dose): the least-risk way remains.
+    assert shield.allowed("robot_0", "p1", left, 0.01, [DEPOT, "p2"]) == {"p2"}
+    assert split_budgets({"a": 0.03, "b": 0.01}, 0.2) == {"a": approx(0.15), "b": approx(0.05)}
+    assert split_budgets({"a": 0.0, "b": 0.0}, 0.2) == {"a": 0.1, "b": 0.1}
 
 
 def test_route_battery_counter_excludes_overspending_route():

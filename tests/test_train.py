@@ -106,3 +106,14 @@ def test_unknown_world_and_robot_type(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="unknown robot type"):
         train.run(TrainConfig(world="C", fleet="runner,tank", episodes=1, out=str(tmp_path / "t"),
                               progress=False))  # fmt: skip
+
+
+def test_shielded_amarl_run_records_its_budgets(tmp_path: Path, plant_c) -> None:
+    cfg = TrainConfig(world="C", learner="iql", method="amarl-shield", episodes=2, seed=1,
+                      out=str(tmp_path / "run"), progress=False)  # fmt: skip
+    out = Path(train.run(cfg).out)
+    assert len(_rows(out / "episodes.csv")) == 2 * 2
+    shield = json.loads((out / "shield.json").read_text())
+    assert sum(shield["budgets"].values()) == pytest.approx(0.1)  # Map C's bound, shared
+    for rid, least in shield["least_risk_from_depot"].items():
+        assert 0.0 < least <= shield["budgets"][rid]

@@ -40,7 +40,7 @@ class ReproduceConfig:
         out: output folder.
         learners: learners to run (default: the paper's for this map).
         fleet: robot types (default: the paper's for this map).
-        methods: ``rl`` and ``amarl``.
+        methods: any of ``rl``, ``amarl`` and ``amarl-shield``.
         progress: show progress.
     """
 
@@ -64,6 +64,12 @@ class ReproduceConfig:
             if name not in LEARNERS:
                 raise ConfigError("reproduce", "learners", f"unknown learner {name!r}",
                                   f"use one of: {', '.join(LEARNERS)}")  # fmt: skip
+        if not self.methods:
+            raise ConfigError("reproduce", "methods", "no method given", "use rl, amarl or both")
+        for name in self.methods:
+            if name not in tuple(Method):
+                raise ConfigError("reproduce", "methods", f"unknown method {name!r}",
+                                  f"use one of: {', '.join(Method)}")  # fmt: skip
 
 
 @dataclass
@@ -98,7 +104,7 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
     out = Path(cfg.out or Path("runs") / f"map_{key.lower()}")
     out.mkdir(parents=True, exist_ok=True)
     allocation_file = None
-    if Method.AMARL in cfg.methods:
+    if any(Method(m).constrained for m in cfg.methods):
         allocation_file = out / "synthesis" / "allocation.json"
         if not allocation_file.exists():
             synthesise_plant(load_plant(cfg.world, fleet), out / "synthesis")
@@ -109,7 +115,7 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
                 t = TrainConfig(
                     world=cfg.world, fleet=fleet, learner=learner, method=method,
                     episodes=cfg.episodes, seed=seed, progress=False,
-                    allocation_file=str(allocation_file) if method == Method.AMARL else None,
+                    allocation_file=str(allocation_file) if Method(method).constrained else None,
                     **cfg.train_overrides,
                 )  # fmt: skip
                 jobs.append(replace(t, out=str(out / "runs" / t.run_name)))

@@ -17,15 +17,22 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.env import BatterySchedule, PatrolEnv, RewardConfig
 from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.learners import LEARNERS, make_learner
+from amarl_sim.synthesis.shield import Shield, split_budgets
 
 
 class Method(StrEnum):
     RL = "rl"  # unconstrained: every option allowed
     AMARL = "amarl"  # each robot masked to its verified allocation
+    AMARL_SHIELD = "amarl-shield"  # and shielded: always able to finish within its risk budget
+
+    @property
+    def constrained(self) -> bool:
+        return self is not Method.RL
 
 
 @dataclass(frozen=True)
@@ -36,7 +43,7 @@ class TrainConfig:
         world: bundled world name or world file.
         fleet: robot types, e.g. ``runner,runner``.
         learner: a key of ``LEARNERS``.
-        method: ``rl`` or ``amarl``.
+        method: ``rl``, ``amarl`` or ``amarl-shield`` (AMARL with the runtime shield).
         episodes: episodes to train.
         seed: seeds the physics of every episode and the learner.
         out: run folder.
@@ -70,7 +77,8 @@ class TrainConfig:
                               f"use one of: {', '.join(LEARNERS)}")  # fmt: skip
         if self.method not in tuple(Method):
             raise ConfigError(
-                "train", "method", f"unknown method {self.method!r}", "use rl or amarl"
+                "train", "method", f"unknown method {self.method!r}",
+                "use rl, amarl or amarl-shield"
             )
         if self.episodes < 1:
             raise ConfigError("train", "episodes", f"must be >= 1, got {self.episodes}")
@@ -146,6 +154,24 @@ def _load_allocation(cfg: TrainConfig, plant, out: Path) -> dict[str, dict[str, 
     return robots
 
 
+def _load_shield(cfg: TrainConfig, plant, out: Path, quotas: dict[str, dict[str, int]]) -> Shield:
+    """The runtime shield: the abstraction table the allocation was verified on (next to the
+    allocation file) and the bound split over the robots by their verified risk."""
+    folder = Path(cfg.allocation_file).parent if cfg.allocation_file else out / "synthesis"
+    path = folder / "abstraction.json"
+    try:
+        table = AbstractionTable.from_json(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(str(path), "(file)", f"the shield needs the abstraction table: {exc}",
+                          "keep abstraction.json next to allocation.json (amarl synth writes "
+                          "both)") from None  # fmt: skip
+    alloc = json.loads((out / "allocation.json").read_text())
+    verified = {r["robot_id"]: float(r["completed_risk"]) for r in alloc["robots"]}
+    shield = Shield(table, quotas, split_budgets(verified, plant.world.mission.max_risk))
+    (out / "shield.json").write_text(json.dumps(shield.describe(), indent=2) + "\n")
+    return shield
+
+
 def _resume_point(out: Path) -> tuple[int, dict | None]:
     ckpt = out / "checkpoint.json"
     if not ckpt.exists():
@@ -181,8 +207,10 @@ def run(cfg: TrainConfig) -> TrainResult:
     cfg_file.write_text(json.dumps(cfg_record, indent=2) + "\n")
 
     plant = load_plant(cfg.world, cfg.fleet, cfg.fleet_file)
-    allocation = _load_allocation(cfg, plant, out) if cfg.method == Method.AMARL else None
-    env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward)
+    method = Method(cfg.method)
+    allocation = _load_allocation(cfg, plant, out) if method.constrained else None
+    shield = _load_shield(cfg, plant, out, allocation) if method == Method.AMARL_SHIELD else None
+    env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield)
     agents = list(plant.fleet.robot_ids)
     learner_cfg = {**mission_learner_defaults(cfg.learner, cfg.episodes), **cfg.learner_config}
     learner = make_learner(cfg.learner, agents, len(env.targets), learner_cfg, seed=cfg.seed)

@@ -15,8 +15,7 @@ Pure: no engine imports.
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable
@@ -41,33 +40,74 @@ class Envelope:
     energy_route: tuple[str, ...]
 
 
-def _worst(
-    table: AbstractionTable, robot_id: str, visits: Mapping[str, int], quantity: str
-) -> tuple[float, tuple[str, ...]]:
-    points = tuple(sorted(p for p, n in visits.items() if n > 0))
+class RouteCosts:
+    """Extreme costs of finishing a robot's visits: a dynamic programme over (location, visits
+    left), every order and every return to the depot, memoised across queries.
 
-    def leg(a: str, b: str) -> float:
-        return getattr(table.leg(robot_id, a, b), quantity)
+    Args:
+        table: the abstraction table.
+        robot_id: the robot.
+        points: the points it may visit.
+        quantity: ``risk`` or ``energy_pct``.
+        pick: ``max`` (the worst route) or ``min`` (the cheapest).
+    """
 
-    def dwell(p: str) -> float:
-        return getattr(table.dwell_cost(robot_id, p), quantity)
+    def __init__(
+        self,
+        table: AbstractionTable,
+        robot_id: str,
+        points: Iterable[str],
+        quantity: str,
+        pick: Callable[[list[tuple[float, tuple[str, ...]]]], tuple[float, tuple[str, ...]]],
+    ) -> None:
+        self.points = tuple(sorted(points))
+        self._leg = {
+            (a, b): getattr(table.leg(robot_id, a, b), quantity)
+            for a in (DEPOT, *self.points)
+            for b in (DEPOT, *self.points)
+            if a != b
+        }
+        self._dwell = {p: getattr(table.dwell_cost(robot_id, p), quantity) for p in self.points}
+        self._pick = pick
+        self._memo: dict[tuple[str, tuple[int, ...]], tuple[float, tuple[str, ...]]] = {}
 
-    @functools.cache
-    def best(loc: str, left: tuple[int, ...]) -> tuple[float, tuple[str, ...]]:
+    def left_key(self, visits_left: Mapping[str, int]) -> tuple[int, ...]:
+        return tuple(max(0, int(visits_left.get(p, 0))) for p in self.points)
+
+    def best(self, loc: str, left: tuple[int, ...]) -> tuple[float, tuple[str, ...]]:
+        """The picked cost from ``loc`` with ``left`` visits (in ``points`` order) to make, and
+        a route that reaches it (after ``loc``, ending in the depot)."""
+        key = (loc, left)
+        if key in self._memo:
+            return self._memo[key]
         if not any(left):
-            return (leg(loc, DEPOT), (DEPOT,)) if loc != DEPOT else (0.0, ())
-        options = []
-        for i, p in enumerate(points):
-            if left[i] and p != loc:  # staying put is no visit (the mask forbids it)
-                rest = left[:i] + (left[i] - 1,) + left[i + 1 :]
-                cost, route = best(p, rest)
-                options.append((leg(loc, p) + dwell(p) + cost, (p, *route)))
-        if loc != DEPOT:  # back to the dock, then on
-            cost, route = best(DEPOT, left)
-            options.append((leg(loc, DEPOT) + cost, (DEPOT, *route)))
-        return max(options)
+            out = (self._leg[(loc, DEPOT)], (DEPOT,)) if loc != DEPOT else (0.0, ())
+        else:
+            options = []
+            for i, p in enumerate(self.points):
+                if left[i] and p != loc:  # staying put is no visit (the mask forbids it)
+                    rest = left[:i] + (left[i] - 1,) + left[i + 1 :]
+                    cost, route = self.best(p, rest)
+                    options.append((self._leg[(loc, p)] + self._dwell[p] + cost, (p, *route)))
+            if loc != DEPOT:  # back to the dock, then on
+                cost, route = self.best(DEPOT, left)
+                options.append((self._leg[(loc, DEPOT)] + cost, (DEPOT, *route)))
+            out = self._pick(options)
+        self._memo[key] = out
+        return out
 
-    total, route = best(DEPOT, tuple(visits[p] for p in points))
+    def leg(self, origin: str, target: str) -> float:
+        """The leg's cost plus the inspection at ``target`` (none at the depot or staying)."""
+        if origin == target:
+            return 0.0
+        return self._leg[(origin, target)] + self._dwell.get(target, 0.0)
+
+
+def _extreme(
+    table: AbstractionTable, robot_id: str, visits: Mapping[str, int], quantity: str, pick
+) -> tuple[float, tuple[str, ...]]:
+    costs = RouteCosts(table, robot_id, [p for p, n in visits.items() if n > 0], quantity, pick)
+    total, route = costs.best(DEPOT, costs.left_key(visits))
     return total, (DEPOT, *route)
 
 
@@ -82,6 +122,6 @@ def envelope(table: AbstractionTable, robot_id: str, visits: Mapping[str, int]) 
     Raises:
         MissingLegError: the table lacks a leg the mask allows (between two of its points).
     """
-    risk, risk_route = _worst(table, robot_id, visits, "risk")
-    energy, energy_route = _worst(table, robot_id, visits, "energy_pct")
+    risk, risk_route = _extreme(table, robot_id, visits, "risk", max)
+    energy, energy_route = _extreme(table, robot_id, visits, "energy_pct", max)
     return Envelope(robot_id, risk, risk_route, energy, energy_route)

@@ -1,0 +1,97 @@
+"""A runtime shield for AMARL: keep every robot able to finish within its share of the bound.
+
+The AMARL mask (:mod:`amarl_sim.env`) lets a robot make its allocated visits in any order, with
+returns to the depot between them. Where the worst of those routes breaks the map's risk bound
+(:mod:`amarl_sim.synthesis.envelope`; Map A's does), the mask alone guarantees nothing for an
+exploring learner. The shield narrows the mask at every decision: an option is offered only if,
+after it, the robot can still make its remaining visits and get home with its measured risk so
+far plus the table's expected risk of the option and of the cheapest way to finish within its
+budget. Checked again at every decision with the dose the physics measured, so traffic and
+noise are accounted for as they happen.
+
+Budgets split the map's bound in proportion to the robots' verified risks, so the budgets sum to
+the bound and each robot's verified route fits its own. Where no option fits any more (the
+physics took more dose than the table says), the options with the least risk to finish are
+offered: the mask is never empty.
+
+Pure: no engine imports.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+from amarl_sim.abstraction.table import DEPOT, AbstractionTable
+from amarl_sim.synthesis.envelope import RouteCosts
+
+#: Table values are expected values with small calibration noise; a step this small over the
+#: budget is not a reason to mask an option.
+_SLACK = 1e-9
+
+
+def split_budgets(verified_risk: Mapping[str, float], bound: float) -> dict[str, float]:
+    """The bound shared in proportion to the robots' verified risks (equal shares if all 0)."""
+    total = sum(verified_risk.values())
+    if total <= 0.0:
+        return {rid: bound / len(verified_risk) for rid in verified_risk}
+    return {rid: bound * r / total for rid, r in verified_risk.items()}
+
+
+@dataclass
+class Shield:
+    """Per robot: its budget and the cheapest-finish programme over its allocated points.
+
+    Args:
+        table: the abstraction table the allocation was verified on.
+        quotas: robot -> point -> the visits it is allocated.
+        budgets: robot -> its share of the risk bound.
+    """
+
+    table: AbstractionTable
+    quotas: Mapping[str, Mapping[str, int]]
+    budgets: Mapping[str, float]
+    _costs: dict[str, RouteCosts] = field(default_factory=dict, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for rid, quota in self.quotas.items():
+            self._costs[rid] = RouteCosts(self.table, rid, quota, "risk", min)
+
+    def finish_risk(self, rid: str, location: str, visits_left: Mapping[str, int]) -> float:
+        """The least expected risk to make ``visits_left`` from ``location`` and get home."""
+        costs = self._costs[rid]
+        return costs.best(location, costs.left_key(visits_left))[0]
+
+    def allowed(
+        self,
+        rid: str,
+        location: str,
+        visits_left: Mapping[str, int],
+        risk_so_far: float,
+        candidates: Iterable[str],
+    ) -> set[str]:
+        """The candidate targets after which ``rid`` can still finish within its budget (the
+        least-risk ones when none can)."""
+        costs = self._costs[rid]
+        ends: dict[str, float] = {}
+        for t in candidates:
+            left = dict(visits_left)
+            if t != DEPOT and t != location:
+                left[t] = left.get(t, 0) - 1
+            ends[t] = risk_so_far + costs.leg(location, t) + self.finish_risk(rid, t, left)
+        if not ends:
+            return set()
+        ok = {t for t, v in ends.items() if v <= self.budgets[rid] + _SLACK}
+        if ok:
+            return ok
+        least = min(ends.values())
+        return {t for t, v in ends.items() if v <= least + _SLACK}
+
+    def describe(self) -> dict[str, object]:
+        """The budgets and each robot's least risk to finish from the depot, for the records."""
+        return {
+            "budgets": dict(self.budgets),
+            "least_risk_from_depot": {
+                rid: self.finish_risk(rid, DEPOT, quota) for rid, quota in self.quotas.items()
+            },
+        }
