@@ -121,7 +121,7 @@ def plot_battery(ax_line, ax_bar, curves: dict[str, list[list[float]]],
     ax_line.set_xlabel("episode")
     ax_line.set_ylabel("battery left (%)")
     ax_line.set_title(title)
-    ax_line.legend(fontsize=8, loc="lower right")
+    ax_line.legend(fontsize=8, loc="upper right")  # the curves seldom reach the top
     labels = list(shares)
     left = np.zeros(len(labels))
     for cat, colour in CATEGORY_COLOURS.items():
@@ -130,7 +130,9 @@ def plot_battery(ax_line, ax_bar, curves: dict[str, list[list[float]]],
         left += vals
     ax_bar.set_xlim(0, 1)
     ax_bar.set_xlabel("share of robot-episodes")
-    ax_bar.legend(fontsize=7, loc="lower right", ncol=2)
+    # Below the bars, not on them: inside, it hid the RL bar's Failed share.
+    ax_bar.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.42), ncol=4,
+                  frameon=False)  # fmt: skip
 
 
 def category_shares(episodes: list[dict[str, Any]]) -> dict[str, float]:
@@ -189,7 +191,7 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
     fig.savefig(risk_png, dpi=120)
     plt.close(fig)
 
-    fig, axes = plt.subplots(2, len(learners), figsize=(5.2 * len(learners), 6), squeeze=False,
+    fig, axes = plt.subplots(2, len(learners), figsize=(5.2 * len(learners), 6.6), squeeze=False,
                              gridspec_kw={"height_ratios": [3, 1.2]})  # fmt: skip
     for col, learner in enumerate(learners):
         curves, shares = {}, {}
