@@ -117,3 +117,20 @@ def test_shielded_amarl_run_records_its_budgets(tmp_path: Path, plant_c) -> None
     assert sum(shield["budgets"].values()) == pytest.approx(0.1)  # Map C's bound, shared
     for rid, least in shield["least_risk_from_depot"].items():
         assert 0.0 < least <= shield["budgets"][rid]
+
+
+def test_shield_refuses_an_allocation_it_cannot_use(tmp_path: Path, plant_c) -> None:
+    # A hand-written allocation has no abstraction table beside it, nor verified risks.
+    cfg = TrainConfig(world="C", learner="iql", method="amarl-shield", episodes=1, seed=0,
+                      out=str(tmp_path / "run"), progress=False,
+                      allocation_file=str(_allocation_file(tmp_path, plant_c)))  # fmt: skip
+    with pytest.raises(ConfigError, match="abstraction"):
+        train.run(cfg)
+    (tmp_path / "abstraction.json").write_text(
+        (Path(train.run(TrainConfig(world="C", learner="iql", method="amarl-shield", episodes=1,
+                                    out=str(tmp_path / "ok"), progress=False)).out)
+         / "synthesis" / "abstraction.json").read_text()
+    )  # fmt: skip
+    with pytest.raises(ConfigError, match="completed_risk"):
+        train.run(cfg)
+    assert not (tmp_path / "run" / "episodes.csv").exists()  # refused before any episode

@@ -166,7 +166,15 @@ def _load_shield(cfg: TrainConfig, plant, out: Path, quotas: dict[str, dict[str,
                           "keep abstraction.json next to allocation.json (amarl synth writes "
                           "both)") from None  # fmt: skip
     alloc = json.loads((out / "allocation.json").read_text())
-    verified = {r["robot_id"]: float(r["completed_risk"]) for r in alloc["robots"]}
+    verified = {}
+    for i, r in enumerate(alloc["robots"]):
+        if not isinstance(r.get("completed_risk"), int | float):
+            raise ConfigError(
+                cfg.allocation_file or str(out / "allocation.json"),
+                f"robots[{i}].completed_risk", "missing: the shield shares the bound by it",
+                "use an allocation written by amarl synth",
+            )  # fmt: skip
+        verified[r["robot_id"]] = float(r["completed_risk"])
     shield = Shield(table, quotas, split_budgets(verified, plant.world.mission.max_risk))
     (out / "shield.json").write_text(json.dumps(shield.describe(), indent=2) + "\n")
     return shield
