@@ -315,9 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--episodes", type=int, default=200)
     s.add_argument("--workers", type=int, default=2)
     s.add_argument("--learners", default=None, help="comma-separated (default: the paper's)")
-    s.add_argument(
-        "--methods", default="rl,amarl", help="comma-separated: rl, amarl, amarl-shield"
-    )
+    s.add_argument("--methods", default="rl,amarl", help="comma-separated: rl, amarl, amarl-shield")
     s.add_argument("--out", default=None, help="output folder (default runs/map_<world>)")
     s.set_defaults(func=cmd_reproduce)
 

@@ -17,9 +17,10 @@ put is no visit) except at the depot, and so is a point another robot is heading
 inspecting (it has reserved it). A mask is never empty: the depot is always allowed. So an AMARL
 robot can only make the visits its allocation verified, in any order and with any number of
 returns to the depot between them; ``amarl_sim.synthesis.envelope`` bounds the risk and energy
-of every such route, and the allocation records that bound. With a ``shield`` (the ``amarl-shield`` method) the AMARL
-mask is narrowed further at every decision to the options after which the robot can still
-finish its visits within its share of the risk bound (``amarl_sim.synthesis.shield``).
+of every such route, and the allocation records that bound. With a ``shield`` (the
+``amarl-shield`` method) the AMARL mask is narrowed further at every decision to the options
+after which the robot can still finish its visits within its share of the risk bound
+(``amarl_sim.synthesis.shield``).
 
 Reward (the same for RL and AMARL; only the mask differs), per option of a robot:
 ``+visit_reward`` when it inspects a point that still needs visits, ``- energy_cost x energy %``,
@@ -132,7 +133,7 @@ class PatrolEnv(ParallelEnv):
                 share = allocation.get(rid, [])
                 quotas = (
                     {p: int(n) for p, n in share.items()}
-                    if isinstance(share, dict)
+                    if isinstance(share, Mapping)
                     else dict.fromkeys(share, self.visits_needed)
                 )
                 bad = set(quotas) - set(self.points)

@@ -39,8 +39,8 @@ from amarl_sim.synthesis import (
 )
 from amarl_sim.synthesis.bounds import exact_decimal, route_of
 from amarl_sim.synthesis.envelope import envelope
-from amarl_sim.synthesis.shield import Shield, split_budgets
 from amarl_sim.synthesis.prism import end_reward, mission_properties, write_properties
+from amarl_sim.synthesis.shield import Shield, split_budgets
 
 GOLDEN = Path(__file__).parent / "golden"
 ROBOTS = (("robot_0", "runner"), ("robot_1", "scutum"))
@@ -413,7 +413,10 @@ def test_shield_keeps_a_robot_able_to_finish_within_its_budget():
     #   to p2 (0.01 + 0.02), then p1 and home 0.008 + 0 + 0.001: 0.039. Both are offered.
     both = {"p1": 1, "p2": 1}
     assert shield.allowed("robot_0", DEPOT, both, 0.0, [DEPOT, "p1", "p2"]) == {
-        DEPOT, "p1", "p2"}  # waiting in the dock changes nothing: 0.039 too
+        DEPOT,
+        "p1",
+        "p2",
+    }  # waiting in the dock changes nothing: 0.039 too
     # At p1 after its visit (risk 0.001): on to p2 finishes at 0.039; home first costs
     # 0.001 + 0.001 + 0.04 = 0.042 > 0.040: the shield takes the depot away.
     left = {"p1": 0, "p2": 1}

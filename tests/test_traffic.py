@@ -111,9 +111,7 @@ def test_three_robots_meeting_at_a_junction_untangle(plant_b) -> None:
         "robot_1": ["p7", "p1", "p3", "p1", "p7", "p3", "depot"],
         "robot_2": ["p3", "p8", "p2", "p8", "p3", "p5", "depot"],
     }
-    report = run_routes(
-        plant_b.world, plant_b.fleet, plant_b.option_paths, routes, seed=28
-    )
+    report = run_routes(plant_b.world, plant_b.fleet, plant_b.option_paths, routes, seed=28)
     for rid, r in report["robots"].items():
         assert r["success"], (rid, r["failure"])
         assert [o["target"] for o in r["options"]] == routes[rid]

@@ -77,8 +77,10 @@ class TrainConfig:
                               f"use one of: {', '.join(LEARNERS)}")  # fmt: skip
         if self.method not in tuple(Method):
             raise ConfigError(
-                "train", "method", f"unknown method {self.method!r}",
-                "use rl, amarl or amarl-shield"
+                "train",
+                "method",
+                f"unknown method {self.method!r}",
+                "use rl, amarl or amarl-shield",
             )
         if self.episodes < 1:
             raise ConfigError("train", "episodes", f"must be >= 1, got {self.episodes}")

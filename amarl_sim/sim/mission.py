@@ -598,7 +598,9 @@ class MissionSim:
         nxt = self._blocked_by.get(r.rid)
         while nxt is not None and nxt != r.rid and len(cycle) <= len(self.robots):
             o = self.robots[nxt]
-            waited = o.wait_since is not None and self.time_s - o.wait_since > self.traffic.deadlock_s
+            waited = (
+                o.wait_since is not None and self.time_s - o.wait_since > self.traffic.deadlock_s
+            )
             if o.phase != Phase.TRAVEL or o.mode != "go" or not waited or o in cycle:
                 return False
             cycle.append(o)

@@ -234,10 +234,14 @@ class Allocation:
         if data.get("schema") != SCHEMA:
             raise ValueError(f"allocation: expected schema {SCHEMA!r}, got {data.get('schema')!r}")
         robots = tuple(
-            RobotAllocation(**{
-                **r, "points": tuple(r["points"]), "route": tuple(r["route"]),
-                "mask_risk_route": tuple(r.get("mask_risk_route", ())),
-            })  # fmt: skip
+            RobotAllocation(
+                **{
+                    **r,
+                    "points": tuple(r["points"]),
+                    "route": tuple(r["route"]),
+                    "mask_risk_route": tuple(r.get("mask_risk_route", ())),
+                }
+            )
             for r in data["robots"]
         )
         prov = dict(data["provenance"])
