@@ -192,7 +192,10 @@ class PatrolEnv(ParallelEnv):
                 for p, n in self.allocation[rid].items()
             }
             offered = [t for i, t in enumerate(self.targets) if mask[i]]
-            ok = self.shield.allowed(rid, here, left, self.ms.robots[rid].dose.risk, offered)
+            r = self.ms.robots[rid]
+            ok = self.shield.allowed(
+                rid, here, left, r.dose.risk, offered, energy_so_far=r.battery.used_pct
+            )
             mask = np.array([int(t in ok) for t in self.targets], dtype=np.int8)
         return mask
 

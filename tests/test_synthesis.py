@@ -424,6 +424,18 @@ def test_shield_keeps_a_robot_able_to_finish_within_its_budget():
     assert shield.allowed("robot_0", "p1", left, 0.001, [DEPOT, "p2"]) == {"p2"}
     # Over budget whatever it does (the physics took more dose): the least-risk way remains.
     assert shield.allowed("robot_0", "p1", left, 0.01, [DEPOT, "p2"]) == {"p2"}
+    # The battery: energy budget 11 %. From the depot both first visits finish at 11 (p1: 2 + 1,
+    # then p2 and home 4 + 1 + 3; p2: 3 + 1, then p1 and home 4 + 1 + 2). At p1 with 3 % used,
+    # home first costs 3 + 2 + (3 + 1 + 3) = 12 > 11: only p2. Risk comes first: with 5 % used
+    # neither keeps the battery (p2: 13, home: 14), so the risk check alone decides (0.040:
+    # p2 only, as above).
+    both_budgets = Shield(table, {"robot_0": both}, {"robot_0": 1.0}, {"robot_0": 11.0})
+    assert both_budgets.allowed("robot_0", DEPOT, both, 0.0, ["p1", "p2"]) == {"p1", "p2"}
+    assert both_budgets.allowed("robot_0", "p1", left, 0.0, [DEPOT, "p2"], 3.0) == {"p2"}
+    assert both_budgets.allowed("robot_0", "p1", left, 0.0, [DEPOT, "p2"], 2.0) == {DEPOT, "p2"}
+    assert both_budgets.describe()["least_energy_pct_from_depot"] == {"robot_0": approx(11.0)}
+    tight = Shield(table, {"robot_0": both}, {"robot_0": 0.040}, {"robot_0": 11.0})
+    assert tight.allowed("robot_0", "p1", left, 0.001, [DEPOT, "p2"], 5.0) == {"p2"}
     assert split_budgets({"a": 0.03, "b": 0.01}, 0.2) == {"a": approx(0.15), "b": approx(0.05)}
     assert split_budgets({"a": 0.0, "b": 0.0}, 0.2) == {"a": 0.1, "b": 0.1}
 

@@ -117,6 +117,7 @@ def test_shielded_amarl_run_records_its_budgets(tmp_path: Path, plant_c) -> None
     assert sum(shield["budgets"].values()) == pytest.approx(0.1)  # Map C's bound, shared
     for rid, least in shield["least_risk_from_depot"].items():
         assert 0.0 < least <= shield["budgets"][rid]
+    assert shield["energy_budgets_pct"] == {"robot_0": 70.0, "robot_1": 70.0}  # minimum 30 %
 
 
 def test_shield_refuses_an_allocation_it_cannot_use(tmp_path: Path, plant_c) -> None:

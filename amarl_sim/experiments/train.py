@@ -158,7 +158,8 @@ def _load_allocation(cfg: TrainConfig, plant, out: Path) -> dict[str, dict[str, 
 
 def _load_shield(cfg: TrainConfig, plant, out: Path, quotas: dict[str, dict[str, int]]) -> Shield:
     """The runtime shield: the abstraction table the allocation was verified on (next to the
-    allocation file) and the bound split over the robots by their verified risk."""
+    allocation file), the risk bound split over the robots by their verified risk, and each
+    robot's battery down to the map's minimum."""
     folder = Path(cfg.allocation_file).parent if cfg.allocation_file else out / "synthesis"
     path = folder / "abstraction.json"
     try:
@@ -177,7 +178,9 @@ def _load_shield(cfg: TrainConfig, plant, out: Path, quotas: dict[str, dict[str,
                 "use an allocation written by amarl synth",
             )  # fmt: skip
         verified[r["robot_id"]] = float(r["completed_risk"])
-    shield = Shield(table, quotas, split_budgets(verified, plant.world.mission.max_risk))
+    mission = plant.world.mission
+    energy = dict.fromkeys(quotas, 100.0 - mission.min_battery_pct)  # each robot its own battery
+    shield = Shield(table, quotas, split_budgets(verified, mission.max_risk), energy)
     (out / "shield.json").write_text(json.dumps(shield.describe(), indent=2) + "\n")
     return shield
 

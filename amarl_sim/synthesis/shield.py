@@ -14,6 +14,11 @@ the bound and each robot's verified route fits its own. Where no option fits any
 physics took more dose than the table says), the options with the least risk to finish are
 offered: the mask is never empty.
 
+The battery is guarded the same way, per robot (each has its own battery): an option is kept
+only if the energy used so far, the option's and the cheapest finish's stay within what the
+robot may use and still end at the map's battery minimum. Risk comes first: if no option keeps
+both, the battery check is dropped for that decision.
+
 Pure: no engine imports.
 """
 
@@ -40,22 +45,28 @@ def split_budgets(verified_risk: Mapping[str, float], bound: float) -> dict[str,
 
 @dataclass
 class Shield:
-    """Per robot: its budget and the cheapest-finish programme over its allocated points.
+    """Per robot: its budgets and the cheapest-finish programmes over its allocated points.
 
     Args:
         table: the abstraction table the allocation was verified on.
         quotas: robot -> point -> the visits it is allocated.
         budgets: robot -> its share of the risk bound.
+        energy_budgets: robot -> the energy (% of its battery) it may use and still end above
+            the map's battery minimum; ``None``: risk only.
     """
 
     table: AbstractionTable
     quotas: Mapping[str, Mapping[str, int]]
     budgets: Mapping[str, float]
+    energy_budgets: Mapping[str, float] | None = None
     _costs: dict[str, RouteCosts] = field(default_factory=dict, init=False, repr=False)
+    _energy: dict[str, RouteCosts] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
         for rid, quota in self.quotas.items():
             self._costs[rid] = RouteCosts(self.table, rid, quota, "risk", min)
+            if self.energy_budgets is not None:
+                self._energy[rid] = RouteCosts(self.table, rid, quota, "energy_pct", min)
 
     def finish_risk(self, rid: str, location: str, visits_left: Mapping[str, int]) -> float:
         """The least expected risk to make ``visits_left`` from ``location`` and get home."""
@@ -69,29 +80,54 @@ class Shield:
         visits_left: Mapping[str, int],
         risk_so_far: float,
         candidates: Iterable[str],
+        energy_so_far: float = 0.0,
     ) -> set[str]:
-        """The candidate targets after which ``rid`` can still finish within its budget (the
-        least-risk ones when none can)."""
-        costs = self._costs[rid]
-        ends: dict[str, float] = {}
-        for t in candidates:
-            left = dict(visits_left)
-            if t != DEPOT and t != location:
-                left[t] = left.get(t, 0) - 1
-            ends[t] = risk_so_far + costs.leg(location, t) + self.finish_risk(rid, t, left)
-        if not ends:
+        """The candidate targets after which ``rid`` can still finish within its budgets.
+
+        Risk comes first: when no candidate keeps both budgets, those that keep the risk budget;
+        when none keeps that, the least-risk ones. Each budget is checked against its own
+        cheapest finish, so a candidate may pass both checks by two different routes.
+        """
+        candidates = list(candidates)
+        risk = _ends(self._costs[rid], location, visits_left, risk_so_far, candidates)
+        if not risk:
             return set()
-        ok = {t for t, v in ends.items() if v <= self.budgets[rid] + _SLACK}
-        if ok:
+        ok = {t for t, v in risk.items() if v <= self.budgets[rid] + _SLACK}
+        if not ok:
+            least = min(risk.values())
+            return {t for t, v in risk.items() if v <= least + _SLACK}
+        if self.energy_budgets is None:
             return ok
-        least = min(ends.values())
-        return {t for t, v in ends.items() if v <= least + _SLACK}
+        energy = _ends(self._energy[rid], location, visits_left, energy_so_far, candidates)
+        both = {t for t in ok if energy[t] <= self.energy_budgets[rid] + _SLACK}
+        return both or ok
 
     def describe(self) -> dict[str, object]:
-        """The budgets and each robot's least risk to finish from the depot, for the records."""
-        return {
+        """The budgets and each robot's least risk (and energy) to finish from the depot."""
+        out: dict[str, object] = {
             "budgets": dict(self.budgets),
             "least_risk_from_depot": {
                 rid: self.finish_risk(rid, DEPOT, quota) for rid, quota in self.quotas.items()
             },
         }
+        if self.energy_budgets is not None:
+            out["energy_budgets_pct"] = dict(self.energy_budgets)
+            out["least_energy_pct_from_depot"] = {
+                rid: c.best(DEPOT, c.left_key(self.quotas[rid]))[0]
+                for rid, c in self._energy.items()
+            }
+        return out
+
+
+def _ends(
+    costs: RouteCosts, location: str, visits_left: Mapping[str, int], so_far: float,
+    candidates: Iterable[str],
+) -> dict[str, float]:  # fmt: skip
+    """Per candidate target: the cost so far, plus the option, plus the cheapest finish."""
+    ends = {}
+    for t in candidates:
+        left = dict(visits_left)
+        if t != DEPOT and t != location:
+            left[t] = left.get(t, 0) - 1
+        ends[t] = so_far + costs.leg(location, t) + costs.best(t, costs.left_key(left))[0]
+    return ends
