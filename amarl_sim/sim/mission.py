@@ -545,14 +545,12 @@ class MissionSim:
             o_ahead = path_ahead(
                 o.ctrl.path, o.ctrl.seg, opos, self._radius(o) + self.traffic.horizon_m
             )
-            waiting_long = (
-                r.wait_since is not None and self.time_s - r.wait_since > self.traffic.deadlock_s
-            )
+            waiting_long = self._waited(r, self.traffic.deadlock_s)
             if dist_to_polyline(pos, o_ahead) >= need and not (o.v_cmd == 0.0 and waiting_long):
                 return "wait"  # it drives on, out of the way: follow it
             # Head-on (or crossing): one of the two steps aside.
             if self._holder(r, o, poses) == r.rid:
-                stuck = waiting_long and self.time_s - r.wait_since > 2 * self.traffic.deadlock_s
+                stuck = self._waited(r, 2 * self.traffic.deadlock_s)
                 if not stuck:
                     return "wait"
                 if not self._start_yield(r, o, poses):
@@ -583,6 +581,10 @@ class MissionSim:
                 self._start_yield(o, r, poses)
         return "wait"
 
+    def _waited(self, r: _Robot, seconds: float) -> bool:
+        """Whether ``r`` has been waiting for another robot for more than ``seconds``."""
+        return r.wait_since is not None and self.time_s - r.wait_since > seconds
+
     def _holds_knot(self, r: _Robot) -> bool:
         """Whether ``r`` has right of way in a waiting cycle of three or more robots.
 
@@ -592,16 +594,15 @@ class MissionSim:
         ``deadlock_s``, its lowest-index member holds the knot: the robot in its way steps
         aside for it, and the others follow in turn.
         """
-        if r.wait_since is None or self.time_s - r.wait_since <= self.traffic.deadlock_s:
+        if not self._waited(r, self.traffic.deadlock_s):
             return False
         cycle = [r]
         nxt = self._blocked_by.get(r.rid)
-        while nxt is not None and nxt != r.rid and len(cycle) <= len(self.robots):
+        while nxt is not None and nxt != r.rid:
             o = self.robots[nxt]
-            waited = (
-                o.wait_since is not None and self.time_s - o.wait_since > self.traffic.deadlock_s
-            )
-            if o.phase != Phase.TRAVEL or o.mode != "go" or not waited or o in cycle:
+            if o in cycle or o.phase != Phase.TRAVEL or o.mode != "go":
+                return False
+            if not self._waited(o, self.traffic.deadlock_s):
                 return False
             cycle.append(o)
             nxt = self._blocked_by.get(nxt)
