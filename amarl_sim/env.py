@@ -170,34 +170,29 @@ class PatrolEnv(ParallelEnv):
     # -- state ------------------------------------------------------------------------------
 
     def _mask(self, rid: str) -> np.ndarray:
+        left: dict[str, int] = {}
         if self.allocation is None:
             allowed = set(self.points)
         else:  # the robot's share of the visits that it has still to make
-            made = self.robot_visits[rid]
-            allowed = {
-                p for p, n in self.allocation[rid].items()
-                if made[p] < n and self.visits[p] < self.visits_needed
-            }  # fmt: skip
-        here = self.ms.robots[rid].location
-        # A point another robot is heading to or inspecting is reserved by it.
-        reserved = {r.target for o, r in self.ms.robots.items() if o != rid and r.target}
-        mask = np.zeros(len(self.targets), dtype=np.int8)
-        for i, t in enumerate(self.targets):
-            if t == DEPOT or (t in allowed and t != here and t not in reserved):
-                mask[i] = 1
-        if self.shield is not None:
             made = self.robot_visits[rid]
             left = {
                 p: (n - made[p]) if self.visits[p] < self.visits_needed else 0
                 for p, n in self.allocation[rid].items()
             }
-            offered = [t for i, t in enumerate(self.targets) if mask[i]]
-            r = self.ms.robots[rid]
-            ok = self.shield.allowed(
+            allowed = {p for p, k in left.items() if k > 0}
+        r = self.ms.robots[rid]
+        here = r.location
+        # A point another robot is heading to or inspecting is reserved by it.
+        reserved = {o.target for other, o in self.ms.robots.items() if other != rid and o.target}
+        offered = [
+            t for t in self.targets
+            if t == DEPOT or (t in allowed and t != here and t not in reserved)
+        ]  # fmt: skip
+        if self.shield is not None:
+            offered = self.shield.allowed(
                 rid, here, left, r.dose.risk, offered, energy_so_far=r.battery.used_pct
             )
-            mask = np.array([int(t in ok) for t in self.targets], dtype=np.int8)
-        return mask
+        return np.array([int(t in offered) for t in self.targets], dtype=np.int8)
 
     def _battery_band(self, rid: str) -> int:
         left = self.ms.robots[rid].battery.left_pct

@@ -123,8 +123,11 @@ class TrainResult:
     risk_violations: int
 
 
-def _load_allocation(cfg: TrainConfig, plant, out: Path) -> dict[str, dict[str, int]]:
-    """AMARL's share of the visits per robot (point -> visits), checked against the plant."""
+def _load_allocation(
+    cfg: TrainConfig, plant, out: Path
+) -> tuple[dict[str, dict[str, int]], dict[str, Any]]:
+    """AMARL's share of the visits per robot (point -> visits), checked against the plant, and
+    the allocation as read (copied into the run folder)."""
     if cfg.allocation_file:
         path = Path(cfg.allocation_file)
         try:
@@ -153,10 +156,12 @@ def _load_allocation(cfg: TrainConfig, plant, out: Path) -> dict[str, dict[str, 
         raise ConfigError(str(path), "robots", f"robots {sorted(robots)} differ from the fleet's "
                           f"{list(plant.fleet.robot_ids)}", "synthesise for this fleet")  # fmt: skip
     (out / "allocation.json").write_text(json.dumps(data, indent=2) + "\n")
-    return robots
+    return robots, data
 
 
-def _load_shield(cfg: TrainConfig, plant, out: Path, quotas: dict[str, dict[str, int]]) -> Shield:
+def _load_shield(
+    cfg: TrainConfig, plant, out: Path, quotas: dict[str, dict[str, int]], alloc: dict[str, Any]
+) -> Shield:
     """The runtime shield: the abstraction table the allocation was verified on (next to the
     allocation file), the risk bound split over the robots by their verified risk, and each
     robot's battery down to the map's minimum."""
@@ -168,7 +173,6 @@ def _load_shield(cfg: TrainConfig, plant, out: Path, quotas: dict[str, dict[str,
         raise ConfigError(str(path), "(file)", f"the shield needs the abstraction table: {exc}",
                           "keep abstraction.json next to allocation.json (amarl synth writes "
                           "both)") from None  # fmt: skip
-    alloc = json.loads((out / "allocation.json").read_text())
     verified = {}
     for i, r in enumerate(alloc["robots"]):
         if not isinstance(r.get("completed_risk"), int | float):
@@ -221,8 +225,11 @@ def run(cfg: TrainConfig) -> TrainResult:
 
     plant = load_plant(cfg.world, cfg.fleet, cfg.fleet_file)
     method = Method(cfg.method)
-    allocation = _load_allocation(cfg, plant, out) if method.constrained else None
-    shield = _load_shield(cfg, plant, out, allocation) if method == Method.AMARL_SHIELD else None
+    allocation = shield = None
+    if method.constrained:
+        allocation, alloc_data = _load_allocation(cfg, plant, out)
+        if method == Method.AMARL_SHIELD:
+            shield = _load_shield(cfg, plant, out, allocation, alloc_data)
     env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield)
     agents = list(plant.fleet.robot_ids)
     learner_cfg = {**mission_learner_defaults(cfg.learner, cfg.episodes), **cfg.learner_config}
