@@ -99,6 +99,34 @@ def test_a_braked_robot_stands_still_and_sleeps() -> None:
         assert pos[0] - x1 > 0.3
 
 
+def test_a_robot_braked_from_driving_sleeps_at_once() -> None:
+    # Braked while still rolling slowly, a robot used to wake at the next step (Bullet wakes a
+    # sleeping body whose velocities are above its threshold) and stay in the solver for 2 s.
+    # A sleeping body is not integrated: its pose stays exactly what it was.
+    import pybullet as p
+
+    from amarl_sim import assets
+    from amarl_sim.fleet import load_robot_types
+    from amarl_sim.sim.physics import PlantSim
+    from amarl_sim.world import load_world
+
+    world = load_world(assets.world_path("C"), check_reachability=False)
+    rtype = load_robot_types(assets.fleet_file_path())["runner"]
+    with PlantSim(world) as sim:
+        sim.add_robot("r", rtype, 6.0, 6.0, 0.0)
+        w = rtype.max_wheel_speed_radps
+        for _ in range(60):
+            sim.set_wheels("r", w, w)
+            sim.step()
+        while not sim.braked("r"):
+            sim.hold("r")
+            sim.step()
+        body, c = sim.robots["r"].body, sim.client
+        before = p.getBasePositionAndOrientation(body, physicsClientId=c)
+        sim.step(180)
+        assert p.getBasePositionAndOrientation(body, physicsClientId=c) == before
+
+
 def test_three_robots_meeting_at_a_junction_untangle(plant_b) -> None:
     # Three robots reach a Map B junction from three sides at about 76 s, each with another on
     # its path: a waiting cycle that pairwise yields (a short step back each) let re-form

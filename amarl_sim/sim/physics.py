@@ -19,7 +19,7 @@ from amarl_sim.world import World
 
 #: Bump when the plant's physics model changes (bodies, shapes, contacts, solver), so that
 #: results derived from rollouts of the old model (cached calibrations) are not reused.
-MODEL_VERSION = 3
+MODEL_VERSION = 4
 
 #: Bullet's contact breaking threshold (m): contact points are made, kept and solved while the
 #: shapes are at most this far apart. Bullet's default, 0.02 m, keeps up to four stale points
@@ -199,7 +199,10 @@ class PlantSim:
 
         A velocity motor at 0 lets a standing robot creep by about a centimetre a second: it
         rests on its wheels and leans on one caster, and the motor holds the lean's torque
-        only as a soft constraint. A sleeping body is left out of the solver until something
+        only as a soft constraint. The brake also sets the robot's remaining speed to zero (its wheels
+        turn slower than ``stopped_radps`` by then: 3 cm/s on a Runner's wheels at most), so
+        that it sleeps at once: Bullet wakes a body that sleeps with velocities above its
+        threshold. A sleeping body is left out of the solver until something
         touches it (a robot driving into it wakes it) or :meth:`set_wheels` drives it again:
         with two of three robots standing, a step costs half as much.
         """
@@ -216,12 +219,18 @@ class PlantSim:
             )  # fmt: skip
             return
         rb.brake = (left[0], right[0])
+        c = self.client
         p.setJointMotorControlArray(
             rb.body, rb.wheels, p.POSITION_CONTROL, targetPositions=rb.brake,
-            targetVelocities=(0.0, 0.0), forces=(f, f), physicsClientId=self.client,
+            targetVelocities=(0.0, 0.0), forces=(f, f), physicsClientId=c,
         )  # fmt: skip
+        # The brake stops the robot. Left with its last cm/s, Bullet would wake the body at
+        # the next step and keep it in the solver until it had been still for 2 s.
+        p.resetBaseVelocity(rb.body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=c)
+        for joint, angle in zip(rb.wheels, rb.brake, strict=True):
+            p.resetJointState(rb.body, joint, angle, 0.0, physicsClientId=c)
         for state in (p.ACTIVATION_STATE_ENABLE_SLEEPING, p.ACTIVATION_STATE_SLEEP):
-            p.changeDynamics(rb.body, -1, activationState=state, physicsClientId=self.client)
+            p.changeDynamics(rb.body, -1, activationState=state, physicsClientId=c)
 
     def braked(self, robot_id: str) -> bool:
         """Whether the robot stands braked (see :meth:`hold`)."""
