@@ -47,6 +47,7 @@ from pettingzoo import ParallelEnv
 
 from amarl_sim.plant import Plant
 from amarl_sim.sim.mission import MissionSim, OptionRecord, Phase
+from amarl_sim.sim.physics import PlantSim
 from amarl_sim.synthesis.shield import Shield
 from amarl_sim.world import DEPOT
 
@@ -149,6 +150,7 @@ class PatrolEnv(ParallelEnv):
             raise ValueError("a shield needs an allocation (it narrows the AMARL mask)")
         self.shield = shield
         self.ms: MissionSim | None = None
+        self._sim: PlantSim | None = None
         self._seed = 0
         self._offered: dict[str, np.ndarray] = {}  # the masks last observed, checked in step
 
@@ -220,9 +222,11 @@ class PatrolEnv(ParallelEnv):
             self._seed = int(seed)
         if options and "battery_required_pct" in options:
             self.battery_required_pct = float(options["battery_required_pct"])
-        if self.ms is not None:
-            self.ms.close()
-        self.ms = MissionSim(self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed)
+        if self._sim is None:
+            self._sim = PlantSim(self.world)  # one client for every episode, reset each time
+        self.ms = MissionSim(
+            self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed, sim=self._sim
+        )
         self.agents = list(self.possible_agents)
         self.visits = {p: 0 for p in self.points}
         self.robot_visits = {a: {p: 0 for p in self.points} for a in self.agents}
@@ -333,6 +337,7 @@ class PatrolEnv(ParallelEnv):
         }
 
     def close(self) -> None:
-        if self.ms is not None:
-            self.ms.close()
-            self.ms = None
+        self.ms = None
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None

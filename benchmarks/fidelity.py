@@ -23,7 +23,7 @@ The three-robot Map B patrol that ``benchmarks/speed.py`` times also runs at eve
 
 Open loop, so that only the physics differs: steady straight driving of each robot type at
 every setting (wheel speed reached, wheel torque, the floor's normal load on the wheels); and
-the same at 60 Hz / 10 iterations and the reference with the bundled sphere wheel collision
+the same at the default setting (60 Hz / 12 iterations) and the reference with the bundled sphere wheel collision
 shapes against cylinders (a temporary copy of the URDF), followed by ``C/runner`` with cylinder
 wheels.
 
@@ -112,7 +112,7 @@ class FidelityConfig:
     """
 
     rates_hz: tuple[int, ...] = (60, 120, 240)
-    iterations: tuple[int, ...] = (4, 10, 50)
+    iterations: tuple[int, ...] = (4, 10, 12, 50)
     reference: PhysicsSettings = field(
         default_factory=lambda: PhysicsSettings(960, 100, CONTROL_HZ)
     )
@@ -411,10 +411,10 @@ def run_steady_grid(cfg: FidelityConfig, plant: Plant) -> dict:
 
 
 def run_cylinder_check(cfg: FidelityConfig, plants: dict[str, Plant]) -> dict:
-    """Sphere against cylinder wheel collision shapes at 60 Hz / 10 it. and the reference."""
+    """Sphere against cylinder wheel collision shapes at the default setting and the reference."""
     plant = plants["C/runner"]
     sphere = plant.fleet.types[0]
-    coarse = PhysicsSettings(60, 10, 3)
+    coarse = PhysicsSettings()
     out: dict = {"steady": {}, "rollout": {}}
     with tempfile.TemporaryDirectory(prefix="amarl_fidelity_") as tmp:
         cyl = cylinder_wheel_type(sphere, tmp)
@@ -813,7 +813,7 @@ def render(res: dict) -> str:
             "wheel torque over the last 4 of 6 s (steady rolling: rolling resistance and joint "
             "damping).",
             "",
-            "| wheels | reference torque N m | 60 Hz / 10 it. torque N m | error | "
+            f"| wheels | reference torque N m | {label(PhysicsSettings())} torque N m | error | "
             "speed ref / 60 Hz m/s |",
             "|---|---|---|---|---|",
         ]
@@ -827,7 +827,7 @@ def render(res: dict) -> str:
         e = ro["coarse"]["vs_ref"]
         lines += [
             "",
-            f"`{ro['case']}` with cylinder wheels, 60 Hz / 10 it. against the reference with "
+            f"`{ro['case']}` with cylinder wheels, {label(PhysicsSettings())} against the reference with "
             f"cylinder wheels: energy {_pct(e['energy_rel'])}, drive energy "
             f"{_pct(e['drive_energy_rel'])}, mean wheel torque {_pct(e['wheel_torque_rel'])}, risk "
             f"{_pct(e['risk_rel'])}; success {ro['coarse']['success']} (reference "
@@ -841,7 +841,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")
     parser.add_argument("--rates", default="60,120,240", help="physics rates of the grid, Hz")
-    parser.add_argument("--iterations", default="4,10,50", help="solver iterations of the grid")
+    parser.add_argument("--iterations", default="4,10,12,50", help="solver iterations of the grid")
     parser.add_argument("--no-cylinder", action="store_true", help="skip the wheel-shape check")
     parser.add_argument("--no-team", action="store_true", help="skip the three-robot rollouts")
     parser.add_argument("--out", default=str(RESULTS / "fidelity"), help="output stem")

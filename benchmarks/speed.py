@@ -80,8 +80,8 @@ class SpeedConfig:
     routes: dict[str, list[str]] = field(default_factory=lambda: dict(DEFAULT_ROUTES))
     repetitions: int = 5
     cpu: int | None = 0
-    physics_hz: int = 60
-    solver_iterations: int = 10
+    physics_hz: int = PhysicsSettings.physics_hz
+    solver_iterations: int = PhysicsSettings.solver_iterations
     control_every: int = 3
     profile: bool = True
     profile_top: int = 15
@@ -369,9 +369,9 @@ def _met(ok: bool) -> str:
 def command(cfg: dict) -> str:
     """The command line that reproduces a run with this configuration."""
     args = [f"--reps {cfg['repetitions']}"]
-    if cfg["physics_hz"] != 60:
+    if cfg["physics_hz"] != PhysicsSettings.physics_hz:
         args.append(f"--hz {cfg['physics_hz']}")
-    if cfg["solver_iterations"] != 10:
+    if cfg["solver_iterations"] != PhysicsSettings.solver_iterations:
         args.append(f"--iterations {cfg['solver_iterations']}")
     if not cfg["profile"]:
         args.append("--no-profile")
@@ -483,8 +483,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=5, help="repetitions (medians reported)")
     parser.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")
-    parser.add_argument("--hz", type=int, default=60, help="physics rate (control stays 20 Hz)")
-    parser.add_argument("--iterations", type=int, default=10, help="solver iterations")
+    parser.add_argument(
+        "--hz", type=int, default=PhysicsSettings.physics_hz,
+        help="physics rate (control stays 20 Hz)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--iterations", type=int, default=PhysicsSettings.solver_iterations,
+        help="solver iterations",
+    )  # fmt: skip
     parser.add_argument("--no-profile", action="store_true", help="skip the cProfile run")
     parser.add_argument("--out", default=str(RESULTS / "speed"), help="output stem")
     args = parser.parse_args()

@@ -47,6 +47,27 @@ def test_same_seed_same_report(plant_c) -> None:
     assert a == b
 
 
+def test_a_reset_plant_steps_as_a_new_one(plant_c, plant_b) -> None:
+    # Training reuses one client for all of a run's episodes (PlantSim.reset); a resumed run
+    # starts from a new client: both must give the same records.
+    import pybullet as p
+
+    from amarl_sim.sim.physics import PlantSim
+
+    _, routes = ROUTES["C"]
+    args = (plant_c.world, plant_c.fleet, plant_c.option_paths)
+    new = run_routes(*args, routes, seed=3)
+    with PlantSim(plant_c.world) as sim:
+        other = {"robot_0": ["p2", "depot"], "robot_1": ["p3", "p4", "depot"]}
+        run_routes(*args, other, seed=1, sim=sim)
+        reused = run_routes(*args, routes, seed=3, sim=sim)
+        assert p.isConnected(sim.client)  # its owner closes it
+    new.pop("wall_time_s"), reused.pop("wall_time_s")
+    assert reused == new
+    with PlantSim(plant_b.world) as sim, pytest.raises(ValueError, match="another world"):
+        MissionSim(*args, sim=sim)
+
+
 def test_scutum_takes_less_risk_on_the_same_trip(plant_b) -> None:
     def trip(rid: str) -> dict:
         rep = run_routes(plant_b.world, plant_b.fleet, plant_b.option_paths, {rid: ["p4", "depot"]})

@@ -119,7 +119,9 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
                     **cfg.train_overrides,
                 )  # fmt: skip
                 jobs.append(replace(t, out=str(out / "runs" / t.run_name)))
-    todo = [j for j in jobs if not _finished(j)]
+    # Longest first, so that no worker is left with a long run at the end: unconstrained runs
+    # explore the whole map and take longer per episode (benchmarks/results/training_speed.md).
+    todo = sorted((j for j in jobs if not _finished(j)), key=lambda j: Method(j.method).constrained)
     bar = None
     if cfg.progress:
         from tqdm import tqdm

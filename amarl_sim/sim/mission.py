@@ -194,6 +194,9 @@ class MissionSim:
         controller: pure-pursuit settings.
         traffic: coordination settings.
         noise: physics variation; zero by default.
+        start_locations: where robots start (robot id -> location); the depot by default.
+        sim: a plant of ``world`` with these physics settings to reuse instead of a new one:
+            it is reset first, and stays open on :meth:`close` (its owner closes it).
     """
 
     def __init__(
@@ -207,6 +210,7 @@ class MissionSim:
         traffic: TrafficSettings | None = None,
         noise: NoiseSettings | None = None,
         start_locations: dict[str, str] | None = None,
+        sim: PlantSim | None = None,
     ) -> None:
         self.world = world
         self._start_locations = start_locations or {}
@@ -217,7 +221,13 @@ class MissionSim:
         self.traffic = traffic or TrafficSettings()
         self.noise = noise or NoiseSettings()
         self.rng = np.random.default_rng(seed)
-        self.sim = PlantSim(world, self.physics)
+        if sim is None:
+            self.sim, self._owns_sim = PlantSim(world, self.physics), True
+        elif sim.world is not world or sim.settings != self.physics:
+            raise ValueError("sim: a plant of another world or with other physics settings")
+        else:
+            sim.reset()
+            self.sim, self._owns_sim = sim, False
         self.time_s = 0.0
         self.contacts = 0
         self._in_contact: set[tuple[str, str]] = set()
@@ -753,7 +763,8 @@ class MissionSim:
                 self._in_contact.discard((a, b))
 
     def close(self) -> None:
-        self.sim.close()
+        if self._owns_sim:
+            self.sim.close()
 
     # -- reports ------------------------------------------------------------------------------
 

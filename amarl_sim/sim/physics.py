@@ -19,7 +19,7 @@ from amarl_sim.world import World
 
 #: Bump when the plant's physics model changes (bodies, shapes, contacts, solver), so that
 #: results derived from rollouts of the old model (cached calibrations) are not reused.
-MODEL_VERSION = 4
+MODEL_VERSION = 5
 
 #: Bullet's contact breaking threshold (m): contact points are made, kept and solved while the
 #: shapes are at most this far apart. Bullet's default, 0.02 m, keeps up to four stale points
@@ -34,8 +34,8 @@ CONTACT_BREAKING_M = 0.002
 @dataclass(frozen=True)
 class PhysicsSettings:
     """Physics rate and solver. The default is the cheapest setting within 2 % of a 960 Hz
-    reference in energy and risk (worst 0.2 % and 0.7 %, ``benchmarks/fidelity.py``);
-    ``PhysicsSettings(240, 10)`` is within 1.1 % at a fifth of the speed (docs/physics.md).
+    reference in energy and risk (``benchmarks/fidelity.py``; the figures are in
+    docs/physics.md, with ``PhysicsSettings(240, 10)``, closer still at five times the cost).
 
     Args:
         physics_hz: physics steps per simulated second.
@@ -44,7 +44,7 @@ class PhysicsSettings:
     """
 
     physics_hz: int = 60
-    solver_iterations: int = 10
+    solver_iterations: int = 12
     control_hz: int = 20
 
     def __post_init__(self) -> None:
@@ -106,6 +106,18 @@ class PlantSim:
         self.world = world
         self.settings = settings or PhysicsSettings()
         self.client = p.connect(p.DIRECT)
+        self._build()
+
+    def reset(self) -> None:
+        """Empty the client and build the plant again, as a new :class:`PlantSim` would.
+
+        A new DIRECT client costs about 10 ms; emptying this one (``resetSimulation``) 1 ms. The
+        rebuilt plant steps exactly as a new one does (``tests/test_rollout.py``).
+        """
+        p.resetSimulation(physicsClientId=self.client)
+        self._build()
+
+    def _build(self) -> None:
         c = self.client
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setPhysicsEngineParameter(
