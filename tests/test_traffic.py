@@ -143,3 +143,22 @@ def test_three_robots_meeting_at_a_junction_untangle(plant_b) -> None:
     for rid, r in report["robots"].items():
         assert r["success"], (rid, r["failure"])
         assert [o["target"] for o in r["options"]] == routes[rid]
+
+
+def test_a_wedged_robot_that_steps_aside_in_vain_takes_the_right_of_way() -> None:
+    # Map A, seed 21: the Scutum steps aside for the Runner near a door, backs against the jamb
+    # and cannot reach its refuge; it used to swap refuges for ever (each swap restarted its
+    # wait) while the Runner waited for it, until the option ran out of time. After
+    # hold_max_s of stepping aside it now takes the right of way and the Runner steps aside.
+    from amarl_sim.plant import load_plant
+    from amarl_sim.sim.mission import run_routes
+
+    plant = load_plant("A", "runner,scutum")
+    routes = {
+        "robot_0": ["p2", "p5", "p2", "p5", "p3", "p5", "depot"],
+        "robot_1": ["p3", "p1", "p3", "p5", "p4", "p6", "depot"],
+    }
+    report = run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=21)
+    for rid, r in report["robots"].items():
+        assert r["success"], (rid, r["failure"])
+        assert [o["target"] for o in r["options"]] == routes[rid]

@@ -23,7 +23,9 @@ Traffic (``TrafficSettings``; the geometry is in :mod:`amarl_sim.sim.traffic`):
   wall-free line, off the next 6 m of the first robot's path and clear of every robot. It
   drives there (backwards if the spot is behind it), waits until the first robot has passed,
   then rejoins its own path in a straight, wall-free line. No refuge: it backs along its
-  path. A refuge it cannot reach is swapped for another.
+  path. A refuge it cannot reach is swapped for another. A robot that has stepped aside for
+  ``hold_max_s`` (refuges swapped or not) gives up and takes the right of way: the first
+  robot did not come past in all that time (it may be waiting for it), so it steps aside.
 - Three or more robots each waiting for the next (a junction reached from three sides), all
   for ``deadlock_s``: the lowest-index robot of the cycle holds the knot, and the robot in its
   way steps aside for it as above; pairwise rules alone let such a knot re-form.
@@ -449,6 +451,10 @@ class MissionSim:
         rtype = self.fleet.types[r.index]
         x, y, yaw = poses[r.rid]
         if r.mode != "go" and not self._still_yielding(r, poses):
+            if self.time_s - r.hold_since > self.traffic.hold_max_s:
+                # Stepped aside in vain (a wedged robot can swap refuges for ever while the
+                # other waits for it): the right of way is now this robot's.
+                self._right_of_way[_pair(r.rid, r.yield_to)] = r.rid
             self._back_on_path(r, (x, y))
         if r.mode != "go":
             v, omega = self._yield_command(r, poses, rtype.max_speed_mps)
@@ -670,7 +676,9 @@ class MissionSim:
         refuge = self._refuge_for(r, holder, poses, avoid)
         if refuge is None:
             return False
-        r.mode, r.yield_to, r.refuge, r.hold_since = "yield", holder.rid, refuge, self.time_s
+        if r.mode == "go" or r.yield_to != holder.rid:
+            r.hold_since = self.time_s  # a new refuge for the same robot keeps the clock
+        r.mode, r.yield_to, r.refuge = "yield", holder.rid, refuge
         r.stall_ref, r.stall_t = r.last_xy, self.time_s
         return True
 
