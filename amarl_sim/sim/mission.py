@@ -676,8 +676,9 @@ class MissionSim:
         refuge = self._refuge_for(r, holder, poses, avoid)
         if refuge is None:
             return False
+        # Stepping aside for the same robot again (another refuge) keeps the clock running.
         if r.mode == "go" or r.yield_to != holder.rid:
-            r.hold_since = self.time_s  # a new refuge for the same robot keeps the clock
+            r.hold_since = self.time_s
         r.mode, r.yield_to, r.refuge = "yield", holder.rid, refuge
         r.stall_ref, r.stall_t = r.last_xy, self.time_s
         return True

@@ -211,12 +211,12 @@ class PlantSim:
 
         A velocity motor at 0 lets a standing robot creep by about a centimetre a second: it
         rests on its wheels and leans on one caster, and the motor holds the lean's torque
-        only as a soft constraint. The brake also sets the robot's remaining speed to zero (its wheels
-        turn slower than ``stopped_radps`` by then: 3 cm/s on a Runner's wheels at most), so
-        that it sleeps at once: Bullet wakes a body that sleeps with velocities above its
-        threshold. A sleeping body is left out of the solver until something
-        touches it (a robot driving into it wakes it) or :meth:`set_wheels` drives it again:
-        with two of three robots standing, a step costs half as much.
+        only as a soft constraint. The brake also sets the robot's remaining speed to zero
+        (its wheels turn slower than ``stopped_radps`` by then: 3 cm/s on a Runner's wheels at
+        most), so that it sleeps at once: Bullet wakes a body that sleeps with velocities
+        above its threshold. A sleeping body is left out of the solver until something touches
+        it (a robot driving into it wakes it) or :meth:`set_wheels` drives it again: with two
+        of three robots standing, a step costs half as much.
         """
         rb = self.robots[robot_id]
         if rb.brake is not None:
