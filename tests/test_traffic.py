@@ -132,17 +132,12 @@ def test_three_robots_meeting_at_a_junction_untangle(plant_b) -> None:
     # its path: a waiting cycle that pairwise yields (a short step back each) let re-form
     # until every option ran out of time. The knot's lowest-index robot now holds it and the
     # robot in its way steps aside, so all three finish.
-    from amarl_sim.sim.mission import run_routes
-
     routes = {
         "robot_0": ["p6", "p7", "p2", "p8", "p6", "p7", "depot"],
         "robot_1": ["p7", "p1", "p3", "p1", "p7", "p3", "depot"],
         "robot_2": ["p3", "p8", "p2", "p8", "p3", "p5", "depot"],
     }
-    report = run_routes(plant_b.world, plant_b.fleet, plant_b.option_paths, routes, seed=28)
-    for rid, r in report["robots"].items():
-        assert r["success"], (rid, r["failure"])
-        assert [o["target"] for o in r["options"]] == routes[rid]
+    _assert_every_robot_finishes(plant_b, routes, seed=28)
 
 
 def test_a_wedged_robot_that_steps_aside_in_vain_takes_the_right_of_way() -> None:
@@ -151,14 +146,18 @@ def test_a_wedged_robot_that_steps_aside_in_vain_takes_the_right_of_way() -> Non
     # wait) while the Runner waited for it, until the option ran out of time. After
     # hold_max_s of stepping aside it now takes the right of way and the Runner steps aside.
     from amarl_sim.plant import load_plant
-    from amarl_sim.sim.mission import run_routes
 
-    plant = load_plant("A", "runner,scutum")
     routes = {
         "robot_0": ["p2", "p5", "p2", "p5", "p3", "p5", "depot"],
         "robot_1": ["p3", "p1", "p3", "p5", "p4", "p6", "depot"],
     }
-    report = run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=21)
+    _assert_every_robot_finishes(load_plant("A", "runner,scutum"), routes, seed=21)
+
+
+def _assert_every_robot_finishes(plant, routes: dict[str, list[str]], seed: int) -> None:
+    from amarl_sim.sim.mission import run_routes
+
+    report = run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed)
     for rid, r in report["robots"].items():
         assert r["success"], (rid, r["failure"])
         assert [o["target"] for o in r["options"]] == routes[rid]
