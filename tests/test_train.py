@@ -135,3 +135,30 @@ def test_shield_refuses_an_allocation_it_cannot_use(tmp_path: Path, plant_c) -> 
     with pytest.raises(ConfigError, match="completed_risk"):
         train.run(cfg)
     assert not (tmp_path / "run" / "episodes.csv").exists()  # refused before any episode
+
+
+def test_a_method_keeps_its_colour_whichever_methods_a_figure_shows() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from amarl_sim.experiments.report import plot_battery, plot_risk
+
+    runs = [[0.05, 0.06], [0.07, 0.05]]
+    colours = []
+    for methods in (("RL", "AMARL"), ("AMARL", "AMARL-SHIELD")):
+        fig, (ax_risk, ax_line, ax_bar) = plt.subplots(3)
+        curves = {m: runs for m in methods}
+        plot_risk(ax_risk, curves, 0.1, "t")
+        plot_battery(ax_line, ax_bar, curves, {m: {"Efficient": 1.0} for m in methods}, 30, "t")
+        colours.append(
+            {
+                kind: {ln.get_label(): ln.get_color() for ln in ax.get_lines()}
+                for kind, ax in (("risk", ax_risk), ("battery", ax_line))
+            }
+        )
+        plt.close(fig)
+    for kind in ("risk", "battery"):
+        assert colours[0][kind]["AMARL"] == colours[1][kind]["AMARL"]
+        assert colours[1][kind]["AMARL"] != colours[1][kind]["AMARL-SHIELD"]

@@ -24,6 +24,8 @@ CATEGORY_COLOURS = {
     BatteryCategory.EFFICIENT.value: "#27ae60",
     BatteryCategory.HIGHLY_EFFICIENT.value: "#1f618d",
 }
+#: One colour per method (the curve labels), whichever methods a figure shows.
+METHOD_COLOURS = {"RL": "tab:blue", "AMARL": "tab:orange", "AMARL-SHIELD": "tab:green"}
 
 
 def read_episodes(csv_path: Path) -> list[dict[str, Any]]:
@@ -88,7 +90,7 @@ def plot_risk(ax, curves: dict[str, list[list[float]]], max_risk: float, title: 
     for label, series in curves.items():
         mean, lo, hi = mean_band(series)
         x = np.arange(1, len(mean) + 1)
-        (line,) = ax.plot(x, mean, label=label, lw=1.5)
+        (line,) = ax.plot(x, mean, label=label, lw=1.5, color=METHOD_COLOURS.get(label))
         # Risk cannot be negative: the normal band is clipped at 0.
         ax.fill_between(x, np.maximum(lo, 0.0), hi, color=line.get_color(), alpha=0.2, lw=0)
         top = max(top, float(np.nanmax(hi)) * 1.05)
@@ -107,7 +109,7 @@ def plot_battery(ax_line, ax_bar, curves: dict[str, list[list[float]]],
     for label, series in curves.items():
         mean, lo, hi = mean_band(series)
         x = np.arange(1, len(mean) + 1)
-        (line,) = ax_line.plot(x, mean, label=label, lw=1.5)
+        (line,) = ax_line.plot(x, mean, label=label, lw=1.5, color=METHOD_COLOURS.get(label))
         ax_line.fill_between(
             x,
             np.clip(lo, 0.0, 100.0),
