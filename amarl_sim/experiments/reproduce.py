@@ -65,7 +65,8 @@ class ReproduceConfig:
                 raise ConfigError("reproduce", "learners", f"unknown learner {name!r}",
                                   f"use one of: {', '.join(LEARNERS)}")  # fmt: skip
         if not self.methods:
-            raise ConfigError("reproduce", "methods", "no method given", "use rl, amarl or both")
+            raise ConfigError("reproduce", "methods", "no method given",
+                              f"use one or more of: {', '.join(Method)}")  # fmt: skip
         for name in self.methods:
             if name not in tuple(Method):
                 raise ConfigError("reproduce", "methods", f"unknown method {name!r}",

@@ -76,12 +76,8 @@ class TrainConfig:
             raise ConfigError("train", "learner", f"unknown learner {self.learner!r}",
                               f"use one of: {', '.join(LEARNERS)}")  # fmt: skip
         if self.method not in tuple(Method):
-            raise ConfigError(
-                "train",
-                "method",
-                f"unknown method {self.method!r}",
-                "use rl, amarl or amarl-shield",
-            )
+            raise ConfigError("train", "method", f"unknown method {self.method!r}",
+                              f"use one of: {', '.join(Method)}")  # fmt: skip
         if self.episodes < 1:
             raise ConfigError("train", "episodes", f"must be >= 1, got {self.episodes}")
 
