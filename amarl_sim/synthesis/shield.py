@@ -70,8 +70,7 @@ class Shield:
 
     def finish_risk(self, rid: str, location: str, visits_left: Mapping[str, int]) -> float:
         """The least expected risk to make ``visits_left`` from ``location`` and get home."""
-        costs = self._costs[rid]
-        return costs.best(location, costs.left_key(visits_left))[0]
+        return _finish(self._costs[rid], location, visits_left)
 
     def allowed(
         self,
@@ -113,8 +112,7 @@ class Shield:
         if self.energy_budgets is not None:
             out["energy_budgets_pct"] = dict(self.energy_budgets)
             out["least_energy_pct_from_depot"] = {
-                rid: c.best(DEPOT, c.left_key(self.quotas[rid]))[0]
-                for rid, c in self._energy.items()
+                rid: _finish(c, DEPOT, self.quotas[rid]) for rid, c in self._energy.items()
             }
         return out
 
@@ -129,5 +127,10 @@ def _ends(
         left = dict(visits_left)
         if t != DEPOT and t != location:
             left[t] = left.get(t, 0) - 1
-        ends[t] = so_far + costs.leg(location, t) + costs.best(t, costs.left_key(left))[0]
+        ends[t] = so_far + costs.leg(location, t) + _finish(costs, t, left)
     return ends
+
+
+def _finish(costs: RouteCosts, location: str, visits_left: Mapping[str, int]) -> float:
+    """The picked (cheapest) cost of making ``visits_left`` from ``location`` and getting home."""
+    return costs.best(location, costs.left_key(visits_left))[0]
