@@ -1,8 +1,10 @@
 """Which physics settings are good enough: option rollouts on a grid against a fine reference.
 
-For each physics rate (60, 120, 240 Hz) and solver iteration count (4, 10, 50), with the control
-rate fixed at 20 Hz (``control_every = hz / 20``), the same option rollouts run through
-``MissionSim`` as against a reference at 960 Hz / 100 iterations (control every 48 steps):
+For each physics rate (30, 60, 120 Hz), solver iteration count (1, 4, 12) and constraint solver
+(Bullet's MLCP solver with a direct Dantzig solve, and its default sequential-impulse solver),
+with the control rate fixed at 15 Hz (``control_every = hz / 15``), the same option rollouts
+run through ``MissionSim`` as against a reference at 960 Hz / 100 iterations of the
+sequential-impulse solver (control every 64 steps):
 
 - ``C/runner``: Map C, one runner, depot -> p1 -> p2 -> depot (inspecting at p1 and p2);
 - ``B/scutum``: Map B, one scutum, depot -> p4 -> depot (into the reactor hall and back);
@@ -23,12 +25,12 @@ The three-robot Map B patrol that ``benchmarks/speed.py`` times also runs at eve
 
 Open loop, so that only the physics differs: steady straight driving of each robot type at
 every setting (wheel speed reached, wheel torque, the floor's normal load on the wheels); and
-the same at the default setting (60 Hz / 12 iterations) and the reference with the bundled sphere wheel collision
+the same at the default setting and the reference with the bundled sphere wheel collision
 shapes against cylinders (a temporary copy of the URDF), followed by ``C/runner`` with cylinder
 wheels.
 
     python benchmarks/fidelity.py            # everything, about 3 minutes on one core
-    python benchmarks/fidelity.py --rates 60,120 --iterations 20,30 --no-team --out /tmp/f
+    python benchmarks/fidelity.py --rates 30,60 --iterations 4,8 --solvers dantzig --no-team --out /tmp/f
 
 Results go to ``benchmarks/results/fidelity.md`` (and ``.json``), with a recommendation: the
 setting with the least CPU time that meets every tolerance below.
@@ -64,7 +66,7 @@ from amarl_sim.world import DEPOT  # noqa: E402
 from benchmarks.speed import DEFAULT_ROUTES, code_state, pin_to_cpu  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
-CONTROL_HZ = 20
+CONTROL_HZ = 15
 
 #: Tolerances a setting must meet against the reference to be recommended.
 ENERGY_TOL = 0.02  # relative error of the energy used as MissionSim reports it (the battery)
@@ -104,6 +106,7 @@ class FidelityConfig:
     Args:
         rates_hz: physics rates of the grid.
         iterations: solver iteration counts of the grid.
+        solvers: constraint solvers of the grid (``PhysicsSettings.solver``).
         reference: the reference setting.
         cases: the option rollouts.
         cpu: core to pin the process to; ``None`` leaves the affinity alone.
@@ -111,10 +114,11 @@ class FidelityConfig:
         team_check: also run the three-robot patrol of ``benchmarks/speed.py`` at every setting.
     """
 
-    rates_hz: tuple[int, ...] = (60, 120, 240)
-    iterations: tuple[int, ...] = (4, 10, 12, 50)
+    rates_hz: tuple[int, ...] = (30, 60, 120)
+    iterations: tuple[int, ...] = (1, 4, 12)
+    solvers: tuple[str, ...] = ("dantzig", "si")
     reference: PhysicsSettings = field(
-        default_factory=lambda: PhysicsSettings(960, 100, CONTROL_HZ)
+        default_factory=lambda: PhysicsSettings(960, 100, CONTROL_HZ, "si")
     )
     cases: tuple[Case, ...] = CASES
     cpu: int | None = 0
@@ -126,12 +130,16 @@ class FidelityConfig:
             if hz % CONTROL_HZ:
                 raise ValueError(f"rates_hz: {hz} is not a multiple of the {CONTROL_HZ} Hz control")
         return [
-            PhysicsSettings(hz, it, CONTROL_HZ) for hz in self.rates_hz for it in self.iterations
+            PhysicsSettings(hz, it, CONTROL_HZ, solver)
+            for solver in self.solvers
+            for hz in self.rates_hz
+            for it in self.iterations
         ]
 
 
 def label(s: PhysicsSettings) -> str:
-    return f"{s.physics_hz} Hz / {s.solver_iterations} it."
+    solver = {"dantzig": "Dantzig", "si": "SI"}[s.solver]
+    return f"{s.physics_hz} Hz / {s.solver_iterations} it. / {solver}"
 
 
 # -- geometry -----------------------------------------------------------------------------------
@@ -354,8 +362,8 @@ def steady_torque(plant: Plant, rtype: RobotType, settings: PhysicsSettings) -> 
 
     Returns means over the last 4 s: wheel torque (N m), wheel speed (rad/s, and as a fraction
     of the commanded one), ground speed (m/s), the floor's normal force on each wheel (N), and
-    the torque the rolling model predicts from it (rolling arm x normal load + joint damping x
-    wheel speed).
+    the torque the rolling model predicts (rolling arm x half the robot's weight, the load
+    ``PlantSim`` gives each wheel, + joint damping x wheel speed).
     """
     fleet = Fleet((rtype,), plant.fleet.source_file)
     ms = MissionSim(plant.world, fleet, plant.option_paths, physics=settings)
@@ -382,7 +390,7 @@ def steady_torque(plant: Plant, rtype: RobotType, settings: PhysicsSettings) -> 
         return {
             "wheel_normal_load_n": load_n,
             "wheel_share_of_weight": 2.0 * load_n / (rtype.mass_kg * 9.81),
-            "model_torque_nm": rtype.rolling_friction_m * load_n
+            "model_torque_nm": body.rolling_nm
             + rtype.wheel_joint_damping_nms * statistics.fmean(speed),
             "setting": label(settings),
             "mean_torque_nm": statistics.fmean(torque),
@@ -520,6 +528,7 @@ def run(cfg: FidelityConfig) -> dict:
                 "setting": label(s),
                 "physics_hz": s.physics_hz,
                 "solver_iterations": s.solver_iterations,
+                "solver": s.solver,
                 "control_every": s.control_every,
                 "cpu_s": sum(r["cpu_s"] for r in per_case),
                 "max_abs_energy_rel": max(abs(r["vs_ref"]["energy_rel"]) for r in per_case),
@@ -541,6 +550,7 @@ def run(cfg: FidelityConfig) -> dict:
         "config": {
             "rates_hz": cfg.rates_hz,
             "iterations": cfg.iterations,
+            "solvers": cfg.solvers,
             "control_hz": CONTROL_HZ,
             "reference": asdict(cfg.reference),
             "cases": [asdict(c) for c in cfg.cases],
@@ -591,7 +601,7 @@ def render(res: dict) -> str:
         f"at start {', '.join(f'{x:.2f}' for x in m['load_average_at_start'])}; total "
         f"{res['total_wall_s']:.0f} s. Control at {cfg['control_hz']} Hz for every setting "
         f"(control_every = hz / {cfg['control_hz']}); reference {ref_s['physics_hz']} Hz / "
-        f"{ref_s['solver_iterations']} iterations, control every {ref_s['physics_hz'] // ref_s['control_hz']} steps.",
+        f"{ref_s['solver_iterations']} iterations ({ref_s['solver']} solver), control every {ref_s['physics_hz'] // ref_s['control_hz']} steps.",
         f"Code: commit {res['code']['commit']}"
         + (
             f", with uncommitted changes to {', '.join(res['code']['modified_since_commit'])}"
@@ -779,9 +789,10 @@ def render(res: dict) -> str:
         "## Steady rolling, open loop",
         "",
         "One robot, both wheels commanded to 80% of top speed, straight along the corridor east "
-        "of the depot for 6 s; means over the last 4 s. Model torque: rolling arm x the wheel's "
-        "measured normal load + joint damping x wheel speed (the casters carry the rest of the "
-        "weight and roll freely).",
+        "of the depot for 6 s; means over the last 4 s. Model torque: what `PlantSim` applies, "
+        "rolling arm x half the robot's weight + joint damping x wheel speed; the wheels' "
+        "share of the weight is the floor's measured normal force on them (the casters roll "
+        "freely and carry the rest).",
     ]
     for name, sr in res["steady_rolling"].items():
         ref = sr["reference"]
@@ -814,7 +825,7 @@ def render(res: dict) -> str:
             "damping).",
             "",
             f"| wheels | reference torque N m | {label(PhysicsSettings())} torque N m | error | "
-            "speed ref / 60 Hz m/s |",
+            "speed ref / default m/s |",
             "|---|---|---|---|---|",
         ]
         for shape, d in ws["steady"].items():
@@ -840,8 +851,9 @@ def render(res: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")
-    parser.add_argument("--rates", default="60,120,240", help="physics rates of the grid, Hz")
-    parser.add_argument("--iterations", default="4,10,12,50", help="solver iterations of the grid")
+    parser.add_argument("--rates", default="30,60,120", help="physics rates of the grid, Hz")
+    parser.add_argument("--iterations", default="1,4,12", help="solver iterations of the grid")
+    parser.add_argument("--solvers", default="dantzig,si", help="constraint solvers of the grid")
     parser.add_argument("--no-cylinder", action="store_true", help="skip the wheel-shape check")
     parser.add_argument("--no-team", action="store_true", help="skip the three-robot rollouts")
     parser.add_argument("--out", default=str(RESULTS / "fidelity"), help="output stem")
@@ -849,6 +861,7 @@ def main() -> None:
     cfg = FidelityConfig(
         rates_hz=tuple(int(x) for x in args.rates.split(",")),
         iterations=tuple(int(x) for x in args.iterations.split(",")),
+        solvers=tuple(args.solvers.split(",")),
         cpu=None if args.cpu < 0 else args.cpu,
         cylinder_check=not args.no_cylinder,
         team_check=not args.no_team,

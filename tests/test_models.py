@@ -83,13 +83,13 @@ def _straight_drive_energy(rtype_name: str, seconds: float = 8.0):
 @pytest.mark.parametrize("name", ["runner", "scutum"])
 def test_straight_drive_power_matches_the_resistances(name: str) -> None:
     # At constant speed the motors only overcome the drivetrain damping (2 d w^2) and the
-    # wheels' rolling resistance (arm x normal load x w). The wheels carry part of the weight
-    # (casters carry the rest), so the power lies between damping alone and damping plus the
-    # full weight on the wheels; a model error (e.g. torque noise) would leave that band.
+    # wheels' rolling resistance (arm x half the weight x w each: the free-rolling casters
+    # carry next to nothing). The motors' torque must say so: a solver that has not
+    # converged them, or rolling resistance missing from the dynamics, would not.
     rtype, power, distance, w = _straight_drive_energy(name)
     damping = 2 * rtype.wheel_joint_damping_nms * w**2
     full = damping + rtype.rolling_friction_m * rtype.mass_kg * 9.81 * w
-    assert damping < power < full
+    assert power == pytest.approx(full, rel=0.02)
     assert distance == pytest.approx(
         rtype.max_speed_mps * 6.0, rel=0.08
     )  # wheel slip on the caster-loaded chassis
@@ -101,3 +101,25 @@ def test_scutum_draws_more_per_metre_than_runner() -> None:
     per_m_runner = (pr / r.motor_efficiency + r.idle_power_w) * 6.0 / dr
     per_m_scutum = (ps / s.motor_efficiency + s.idle_power_w) * 6.0 / ds
     assert per_m_scutum > 1.3 * per_m_runner
+
+
+def test_physics_settings_name_the_solver_choices() -> None:
+    from amarl_sim.sim.physics import PhysicsSettings
+
+    with pytest.raises(ValueError, match=r"\['dantzig', 'si'\]"):
+        PhysicsSettings(solver="pgs")
+    with pytest.raises(ValueError, match="control_hz must divide"):
+        PhysicsSettings(physics_hz=30, control_hz=20)
+
+
+def test_choosing_the_solver_prints_nothing(capfd) -> None:
+    # Bullet announces a solver change on the C stdout; a run's output must stay its own.
+    from amarl_sim import assets
+    from amarl_sim.sim.physics import PlantSim
+    from amarl_sim.world import load_world
+
+    world = load_world(assets.world_path("C"), check_reachability=False)
+    with PlantSim(world) as sim:
+        sim.reset()
+    out, _ = capfd.readouterr()
+    assert "Solver" not in out and "solver" not in out

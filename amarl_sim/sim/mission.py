@@ -275,12 +275,7 @@ class MissionSim:
             self.sim.add_robot(rid, rtype, x, y, yaw)
             if self.noise.friction_spread > 0:
                 k = max(0.2, 1.0 + self.rng.normal(0.0, self.noise.friction_spread))
-                body = self.sim.robots[rid]
-                for j in body.wheels:
-                    p.changeDynamics(
-                        body.body, j, lateralFriction=k, rollingFriction=rtype.rolling_friction_m * k,
-                        physicsClientId=self.sim.client,
-                    )  # fmt: skip
+                self.sim.scale_wheel_friction(rid, k)
             meter = DoseMeter(self.world.sources, rtype.shielding_factor, rtype.damage_dose_gy)
             meter.start(x, y)
             self.robots[rid] = _Robot(

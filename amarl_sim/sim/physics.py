@@ -7,9 +7,12 @@ live side by side in one process and one per process in a pool.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import sys
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import pybullet as p
@@ -19,7 +22,7 @@ from amarl_sim.world import World
 
 #: Bump when the plant's physics model changes (bodies, shapes, contacts, solver), so that
 #: results derived from rollouts of the old model (cached calibrations) are not reused.
-MODEL_VERSION = 5
+MODEL_VERSION = 6
 
 #: Bullet's contact breaking threshold (m): contact points are made, kept and solved while the
 #: shapes are at most this far apart. Bullet's default, 0.02 m, keeps up to four stale points
@@ -30,24 +33,38 @@ MODEL_VERSION = 5
 #: simulators side by side in one process agree on it.
 CONTACT_BREAKING_M = 0.002
 
+GRAVITY = 9.81
+
+
+#: Bullet's constraint solvers by the names :class:`PhysicsSettings` takes.
+SOLVERS = {"dantzig": p.CONSTRAINT_SOLVER_LCP_DANTZIG, "si": p.CONSTRAINT_SOLVER_LCP_SI}
+
 
 @dataclass(frozen=True)
 class PhysicsSettings:
     """Physics rate and solver. The default is the cheapest setting within 2 % of a 960 Hz
     reference in energy and risk (``benchmarks/fidelity.py``; the figures are in
-    docs/physics.md, with ``PhysicsSettings(240, 10)``, closer still at five times the cost).
+    docs/physics.md).
 
     Args:
         physics_hz: physics steps per simulated second.
-        solver_iterations: constraint-solver iterations per step.
+        solver_iterations: constraint-solver iterations per step (the sequential-impulse
+            solver's; Bullet's MLCP solver also runs them, to warm-start and where the direct
+            solve fails).
         control_hz: control steps per simulated second; must divide ``physics_hz``.
+        solver: ``"dantzig"``, Bullet's MLCP solver with a direct (Dantzig) LCP solve of each
+            step's contacts and motors, or ``"si"``, Bullet's default sequential-impulse
+            (projected Gauss-Seidel) solver, which needs a finer step to converge the motors.
     """
 
-    physics_hz: int = 60
+    physics_hz: int = 30
     solver_iterations: int = 12
-    control_hz: int = 20
+    control_hz: int = 15
+    solver: str = "dantzig"
 
     def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {sorted(SOLVERS)}, got {self.solver!r}")
         if self.control_hz < 1 or self.physics_hz % self.control_hz:
             raise ValueError(
                 f"control_hz must divide physics_hz ({self.physics_hz}), got {self.control_hz}"
@@ -79,6 +96,10 @@ _BOX = (
 )
 
 
+#: Wheel speed (rad/s) up to which rolling resistance grows linearly to its full value: Coulomb
+#: friction without the chatter of a sign function at rest (0.1 rad/s is 1 cm/s on the floor).
+_ROLLING_SMOOTH_RADPS = 0.1
+
 #: Physics steps a newly placed robot gets to settle on the floor before it may brake and sleep.
 _SETTLE_STEPS = 30
 
@@ -90,8 +111,23 @@ class RobotBody:
     body: int
     wheels: tuple[int, int]
     rtype: RobotType
+    rolling_nm: float  # rolling-resistance torque of each wheel while it turns
     brake: tuple[float, float] | None = None  # wheel angles held while braked
     placed_step: int = 0  # the step count when it was put on the floor
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence what Bullet prints to the C stdout (it announces every solver change)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 class PlantSim:
@@ -119,7 +155,7 @@ class PlantSim:
 
     def _build(self) -> None:
         c = self.client
-        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setGravity(0, 0, -GRAVITY, physicsClientId=c)
         p.setPhysicsEngineParameter(
             fixedTimeStep=self.settings.dt_s,
             numSolverIterations=self.settings.solver_iterations,
@@ -131,6 +167,10 @@ class PlantSim:
             contactBreakingThreshold=CONTACT_BREAKING_M,
             physicsClientId=c,
         )
+        with _quiet_stdout():
+            p.setPhysicsEngineParameter(
+                constraintSolverType=SOLVERS[self.settings.solver], physicsClientId=c
+            )
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
         self.floor = p.createMultiBody(0, plane, physicsClientId=c)
         p.changeDynamics(self.floor, -1, lateralFriction=1.0, physicsClientId=c)
@@ -174,16 +214,19 @@ class PlantSim:
                 linearDamping=0.0, angularDamping=0.0, physicsClientId=c,
             )  # fmt: skip
         for j in wheels:
-            p.changeDynamics(
-                body, j, rollingFriction=rtype.rolling_friction_m,
-                jointDamping=rtype.wheel_joint_damping_nms, physicsClientId=c,
-            )  # fmt: skip
+            p.changeDynamics(body, j, jointDamping=rtype.wheel_joint_damping_nms, physicsClientId=c)
         # Ball casters roll freely in every direction: model them frictionless. They are
         # shapes of the chassis link (a rigid base with the wheels as its only links steps
         # 35 % faster than casters on fixed joints), so the chassis is frictionless too: it
         # touches nothing but walls and other robots, and slides along them.
         p.changeDynamics(body, -1, lateralFriction=0.0, physicsClientId=c)
-        self.robots[robot_id] = RobotBody(body, wheels, rtype, placed_step=self.steps)
+        # Rolling resistance: each wheel carries half the weight (the casters, behind and
+        # ahead of the axle, take next to none) and resists turning by arm x load. It is a
+        # torque on the wheel joint, applied every step (see :meth:`step`), not Bullet's rolling
+        # friction: that adds two constraint rows per wheel contact which the solver converges
+        # slowly, and which Bullet's direct (MLCP) solver does not solve at all.
+        rolling = rtype.rolling_friction_m * rtype.mass_kg * GRAVITY / 2.0
+        self.robots[robot_id] = RobotBody(body, wheels, rtype, rolling, placed_step=self.steps)
         self.set_wheels(robot_id, 0.0, 0.0)
 
     def set_wheels(self, robot_id: str, left_radps: float, right_radps: float) -> None:
@@ -278,11 +321,37 @@ class PlantSim:
         )
         return min((pt[8] for pt in pts), default=max_distance_m)
 
+    def scale_wheel_friction(self, robot_id: str, k: float) -> None:
+        """Scale the robot's wheel grip and rolling resistance by ``k`` (a worn or dusty
+        tyre: the physics noise of a calibration)."""
+        rb = self.robots[robot_id]
+        for j in rb.wheels:
+            p.changeDynamics(rb.body, j, lateralFriction=k, physicsClientId=self.client)
+        rb.rolling_nm = rb.rtype.rolling_friction_m * rb.rtype.mass_kg * GRAVITY / 2.0 * k
+
     def step(self, n: int = 1) -> None:
-        """Advance the physics by ``n`` steps."""
-        step, client = p.stepSimulation, self.client
+        """Advance the physics by ``n`` steps.
+
+        Before each step, every wheel that is not braked gets its rolling resistance: a torque
+        of arm x load against its turning (Coulomb friction, smoothed over the first
+        ``_ROLLING_SMOOTH_RADPS`` so that a wheel at rest feels none). The wheel motors work
+        against it, so it is in their torque and the drive energy.
+        """
+        client, getjs, setjm, torque = (
+            self.client,
+            p.getJointStates,
+            p.setJointMotorControlArray,
+            p.TORQUE_CONTROL,
+        )
+        rolling = [rb for rb in self.robots.values() if rb.brake is None]
         for _ in range(n):
-            step(physicsClientId=client)
+            for rb in rolling:
+                left, right = getjs(rb.body, rb.wheels, physicsClientId=client)
+                k = rb.rolling_nm / _ROLLING_SMOOTH_RADPS
+                tl = -max(-rb.rolling_nm, min(rb.rolling_nm, k * left[1]))
+                tr = -max(-rb.rolling_nm, min(rb.rolling_nm, k * right[1]))
+                setjm(rb.body, rb.wheels, torque, forces=(tl, tr), physicsClientId=client)
+            p.stepSimulation(physicsClientId=client)
         self.steps += n
 
     def close(self) -> None:
