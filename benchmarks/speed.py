@@ -70,6 +70,7 @@ class SpeedConfig:
         cpu: core to pin the process to; ``None`` leaves the affinity alone.
         physics_hz: physics steps per simulated second.
         solver_iterations: constraint-solver iterations per step.
+        solver: constraint solver (``PhysicsSettings.solver``).
         control_every: physics steps per control step.
         profile: also profile one rollout with cProfile.
         profile_top: functions listed in the profile, by tottime.
@@ -82,7 +83,8 @@ class SpeedConfig:
     cpu: int | None = 0
     physics_hz: int = PhysicsSettings.physics_hz
     solver_iterations: int = PhysicsSettings.solver_iterations
-    control_every: int = 3
+    solver: str = PhysicsSettings.solver
+    control_every: int = PhysicsSettings.physics_hz // PhysicsSettings.control_hz
     profile: bool = True
     profile_top: int = 15
 
@@ -93,8 +95,9 @@ class SpeedConfig:
     @property
     def physics(self) -> PhysicsSettings:
         return PhysicsSettings(
-            self.physics_hz, self.solver_iterations, self.physics_hz // self.control_every
-        )
+            self.physics_hz, self.solver_iterations, self.physics_hz // self.control_every,
+            self.solver,
+        )  # fmt: skip
 
 
 def pin_to_cpu(cpu: int | None) -> str:
@@ -373,6 +376,8 @@ def command(cfg: dict) -> str:
         args.append(f"--hz {cfg['physics_hz']}")
     if cfg["solver_iterations"] != PhysicsSettings.solver_iterations:
         args.append(f"--iterations {cfg['solver_iterations']}")
+    if cfg.get("solver", "si") != PhysicsSettings.solver:
+        args.append(f"--solver {cfg.get('solver', 'si')}")
     if not cfg["profile"]:
         args.append("--no-profile")
     return "python benchmarks/speed.py " + " ".join(args)
@@ -388,7 +393,7 @@ def render(res: dict) -> str:
         "",
         f"`{command(cfg)}` — Map {cfg['world']}, fleet "
         f"`{cfg['fleet']}`, physics {cfg['physics_hz']} Hz / {cfg['solver_iterations']} solver "
-        f"iterations, control every {cfg['control_every']} steps "
+        f"iterations ({cfg.get('solver', 'si')} solver), control every {cfg['control_every']} steps "
         f"({cfg['physics_hz'] / cfg['control_every']:g} Hz). Python {m['python']}, "
         f"{m['processor']}, {m['cores']} cores, {m['affinity']}; load average (1, 5, 15 min) "
         f"{', '.join(f'{x:.2f}' for x in m['load_average_at_start'])} at the start and "
@@ -485,21 +490,26 @@ def main() -> None:
     parser.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")
     parser.add_argument(
         "--hz", type=int, default=PhysicsSettings.physics_hz,
-        help="physics rate (control stays 20 Hz)",
+        help=f"physics rate (control stays {PhysicsSettings.control_hz} Hz)",
     )  # fmt: skip
     parser.add_argument(
         "--iterations", type=int, default=PhysicsSettings.solver_iterations,
         help="solver iterations",
     )  # fmt: skip
+    parser.add_argument(
+        "--solver", default=PhysicsSettings.solver, help="constraint solver: dantzig or si"
+    )
     parser.add_argument("--no-profile", action="store_true", help="skip the cProfile run")
     parser.add_argument("--out", default=str(RESULTS / "speed"), help="output stem")
     args = parser.parse_args()
-    if args.hz % 20:
-        parser.error(f"--hz {args.hz}: must be a multiple of the 20 Hz control rate")
+    control_hz = PhysicsSettings.control_hz
+    if args.hz % control_hz:
+        parser.error(f"--hz {args.hz}: must be a multiple of the {control_hz} Hz control rate")
     cfg = SpeedConfig(
         physics_hz=args.hz,
         solver_iterations=args.iterations,
-        control_every=args.hz // 20,
+        solver=args.solver,
+        control_every=args.hz // control_hz,
         repetitions=args.reps,
         cpu=None if args.cpu < 0 else args.cpu,
         profile=not args.no_profile,

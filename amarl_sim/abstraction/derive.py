@@ -63,8 +63,8 @@ class CalibrationSettings:
 def cruise_drive_power_w(rtype: RobotType) -> float:
     """Model of the drive's electrical draw at top speed on flat floor (W).
 
-    Rolling resistance (arm x weight x wheel speed, all weight on the wheels: an upper bound)
-    plus the drivetrain damping of both wheels, over the motor efficiency.
+    Rolling resistance (arm x weight x wheel speed: the plant puts half the weight on each
+    wheel) plus the drivetrain damping of both wheels, over the motor efficiency.
     """
     omega = rtype.max_wheel_speed_radps
     mech = rtype.rolling_friction_m * rtype.mass_kg * GRAVITY * omega

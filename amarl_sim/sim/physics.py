@@ -114,6 +114,8 @@ class RobotBody:
     rolling_nm: float  # rolling-resistance torque of each wheel while it turns
     brake: tuple[float, float] | None = None  # wheel angles held while braked
     placed_step: int = 0  # the step count when it was put on the floor
+    wheel_states: tuple = ()  # the wheels' getJointStates at step ``read_step``
+    read_step: int = -1
 
 
 @contextlib.contextmanager
@@ -264,7 +266,7 @@ class PlantSim:
         rb = self.robots[robot_id]
         if rb.brake is not None:
             return
-        left, right = p.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
+        left, right = self._wheel_states(rb)
         f = rb.rtype.max_wheel_torque_nm
         settling = self.steps - rb.placed_step < _SETTLE_STEPS  # just dropped onto the floor
         if settling or max(abs(left[1]), abs(right[1])) > stopped_radps:
@@ -284,6 +286,7 @@ class PlantSim:
         p.resetBaseVelocity(rb.body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=c)
         for joint, angle in zip(rb.wheels, rb.brake, strict=True):
             p.resetJointState(rb.body, joint, angle, 0.0, physicsClientId=c)
+        rb.read_step = -1  # the states read above are gone
         for state in (p.ACTIVATION_STATE_ENABLE_SLEEPING, p.ACTIVATION_STATE_SLEEP):
             p.changeDynamics(rb.body, -1, activationState=state, physicsClientId=c)
 
@@ -302,9 +305,15 @@ class PlantSim:
 
     def wheel_power_terms(self, robot_id: str) -> tuple[float, float, float, float]:
         """(left speed, right speed, left torque, right torque) in rad/s and N m."""
-        rb = self.robots[robot_id]
-        left, right = p.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
+        left, right = self._wheel_states(self.robots[robot_id])
         return left[1], right[1], left[3], right[3]
+
+    def _wheel_states(self, rb: RobotBody) -> tuple:
+        """The wheels' joint states now, read from Bullet once per step."""
+        if rb.read_step != self.steps:
+            rb.wheel_states = p.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
+            rb.read_step = self.steps
+        return rb.wheel_states
 
     def tilt_rad(self, robot_id: str) -> float:
         """Angle between the robot's up axis and the vertical (a tipped robot is stuck)."""
@@ -332,25 +341,25 @@ class PlantSim:
     def step(self, n: int = 1) -> None:
         """Advance the physics by ``n`` steps.
 
-        Before each step, every wheel that is not braked gets its rolling resistance: a torque
-        of arm x load against its turning (Coulomb friction, smoothed over the first
-        ``_ROLLING_SMOOTH_RADPS`` so that a wheel at rest feels none). The wheel motors work
-        against it, so it is in their torque and the drive energy.
+        Every wheel that is not braked gets its rolling resistance: a torque of arm x load
+        against its turning (Coulomb friction, smoothed over the first
+        ``_ROLLING_SMOOTH_RADPS`` so that a wheel at rest feels none). It is set from the wheel
+        speeds at the start of the call and held for its ``n`` steps, as the wheel command is
+        for a control period (a control step is one call). The wheel motors work against it,
+        so it is in their torque and the drive energy.
         """
-        client, getjs, setjm, torque = (
-            self.client,
-            p.getJointStates,
-            p.setJointMotorControlArray,
-            p.TORQUE_CONTROL,
-        )
-        rolling = [rb for rb in self.robots.values() if rb.brake is None]
+        client, setjm, torque = self.client, p.setJointMotorControlArray, p.TORQUE_CONTROL
+        resist = []
+        for rb in self.robots.values():
+            if rb.brake is None:
+                left, right = self._wheel_states(rb)
+                cap, k = rb.rolling_nm, rb.rolling_nm / _ROLLING_SMOOTH_RADPS
+                tl = -max(-cap, min(cap, k * left[1]))
+                tr = -max(-cap, min(cap, k * right[1]))
+                resist.append((rb.body, rb.wheels, (tl, tr)))
         for _ in range(n):
-            for rb in rolling:
-                left, right = getjs(rb.body, rb.wheels, physicsClientId=client)
-                k = rb.rolling_nm / _ROLLING_SMOOTH_RADPS
-                tl = -max(-rb.rolling_nm, min(rb.rolling_nm, k * left[1]))
-                tr = -max(-rb.rolling_nm, min(rb.rolling_nm, k * right[1]))
-                setjm(rb.body, rb.wheels, torque, forces=(tl, tr), physicsClientId=client)
+            for body, wheels, forces in resist:
+                setjm(body, wheels, torque, forces=forces, physicsClientId=client)
             p.stepSimulation(physicsClientId=client)
         self.steps += n
 
