@@ -123,3 +123,30 @@ def test_choosing_the_solver_prints_nothing(capfd) -> None:
         sim.reset()
     out, _ = capfd.readouterr()
     assert "Solver" not in out and "solver" not in out
+
+
+def test_a_control_period_steps_the_same_in_one_call_or_several() -> None:
+    # Rolling resistance is set at the start of each control period and held for it: a
+    # benchmark that steps one physics step at a time must see the physics training sees.
+    from amarl_sim import assets
+    from amarl_sim.fleet import load_robot_types
+    from amarl_sim.sim.physics import PlantSim
+    from amarl_sim.world import load_world
+
+    world = load_world(assets.world_path("B"), check_reachability=False)
+    rtype = load_robot_types(assets.fleet_file_path())["scutum"]
+    poses = []
+    for split in (False, True):
+        with PlantSim(world) as sim:
+            sim.add_robot("r", rtype, 2.0, 11.0, 0.0)
+            every = sim.settings.control_every
+            assert every > 1
+            for k in range(60):
+                sim.set_wheels("r", 4.0, 3.0 + (k % 7) * 0.3)
+                if split:
+                    for _ in range(every):
+                        sim.step(1)
+                else:
+                    sim.step(every)
+            poses.append((sim.pose("r"), sim.wheel_power_terms("r")))
+    assert poses[0] == poses[1]

@@ -179,6 +179,7 @@ class PlantSim:
         self.walls = self._load_walls()
         self.robots: dict[str, RobotBody] = {}
         self.steps = 0
+        self._resist: list = []  # this control period's rolling-resistance torques
 
     def _load_walls(self) -> int:
         h = self.world.wall_height_m
@@ -344,24 +345,32 @@ class PlantSim:
         Every wheel that is not braked gets its rolling resistance: a torque of arm x load
         against its turning (Coulomb friction, smoothed over the first
         ``_ROLLING_SMOOTH_RADPS`` so that a wheel at rest feels none). It is set from the wheel
-        speeds at the start of the call and held for its ``n`` steps, as the wheel command is
-        for a control period (a control step is one call). The wheel motors work against it,
-        so it is in their torque and the drive energy.
+        speeds at the start of each control period (every ``control_every`` steps) and held
+        for the period, as the wheel command is, so the physics is the same however the
+        period's steps are split into calls. The wheel motors work against it, so it is in
+        their torque and the drive energy.
         """
         client, setjm, torque = self.client, p.setJointMotorControlArray, p.TORQUE_CONTROL
-        resist = []
+        every = self.settings.control_every
+        for _ in range(n):
+            if self.steps % every == 0:
+                self._resist = self._rolling_torques()
+            for body, wheels, forces in self._resist:
+                setjm(body, wheels, torque, forces=forces, physicsClientId=client)
+            p.stepSimulation(physicsClientId=client)
+            self.steps += 1
+
+    def _rolling_torques(self) -> list[tuple[int, tuple[int, int], tuple[float, float]]]:
+        """(body, wheels, torques) of every robot that is not braked, from its wheel speeds."""
+        out = []
         for rb in self.robots.values():
             if rb.brake is None:
                 left, right = self._wheel_states(rb)
                 cap, k = rb.rolling_nm, rb.rolling_nm / _ROLLING_SMOOTH_RADPS
                 tl = -max(-cap, min(cap, k * left[1]))
                 tr = -max(-cap, min(cap, k * right[1]))
-                resist.append((rb.body, rb.wheels, (tl, tr)))
-        for _ in range(n):
-            for body, wheels, forces in resist:
-                setjm(body, wheels, torque, forces=forces, physicsClientId=client)
-            p.stepSimulation(physicsClientId=client)
-        self.steps += n
+                out.append((rb.body, rb.wheels, (tl, tr)))
+        return out
 
     def close(self) -> None:
         if self.client is not None and p.isConnected(self.client):
