@@ -2,9 +2,9 @@
 
 For each physics rate (30, 60, 120 Hz), solver iteration count (1, 4, 12) and constraint solver
 (Bullet's MLCP solver with a direct Dantzig solve, and its default sequential-impulse solver),
-with the control rate fixed at 15 Hz (``control_every = hz / 15``), the same option rollouts
-run through ``MissionSim`` as against a reference at 960 Hz / 100 iterations of the
-sequential-impulse solver (control every 64 steps):
+with the control rate fixed at the default's (10 Hz: ``control_every = hz / 10``), the same
+option rollouts run through ``MissionSim`` as against a reference at 960 Hz / 100 iterations
+of the sequential-impulse solver (control every 96 steps):
 
 - ``C/runner``: Map C, one runner, depot -> p1 -> p2 -> depot (inspecting at p1 and p2);
 - ``B/scutum``: Map B, one scutum, depot -> p4 -> depot (into the reactor hall and back);
@@ -66,7 +66,7 @@ from amarl_sim.world import DEPOT  # noqa: E402
 from benchmarks.speed import DEFAULT_ROUTES, code_state, pin_to_cpu  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
-CONTROL_HZ = 15
+CONTROL_HZ = PhysicsSettings.control_hz
 
 #: Tolerances a setting must meet against the reference to be recommended.
 ENERGY_TOL = 0.02  # relative error of the energy used as MissionSim reports it (the battery)

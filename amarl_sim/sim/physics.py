@@ -59,7 +59,7 @@ class PhysicsSettings:
 
     physics_hz: int = 30
     solver_iterations: int = 12
-    control_hz: int = 15
+    control_hz: int = 10
     solver: str = "dantzig"
 
     def __post_init__(self) -> None:
