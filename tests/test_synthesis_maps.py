@@ -101,3 +101,18 @@ def test_map_b_sends_the_scutum_to_the_hottest_points(synthesised):
         f"allocation {[(r.robot_id, r.points) for r in alloc.robots]}; {figures(table, result)}"
     )
     assert alloc.completed_team_risk <= table.max_risk
+
+
+def test_calibration_cache_is_keyed_by_the_physics_defaults(monkeypatch) -> None:
+    # Calibration rollouts run at the default physics settings; a changed default (rate,
+    # solver, control rate) must not reuse tables calibrated under the old one.
+    from amarl_sim.abstraction import derive
+    from amarl_sim.abstraction.derive import CalibrationSettings
+    from amarl_sim.plant import load_plant
+    from amarl_sim.sim import physics
+
+    plant, cal = load_plant("C", "runner,runner"), CalibrationSettings(rollouts=1)
+    before = derive._cache_key(plant, cal)
+    settings = physics.PhysicsSettings
+    monkeypatch.setattr(physics, "PhysicsSettings", lambda: settings(control_hz=15))
+    assert derive._cache_key(plant, cal) != before

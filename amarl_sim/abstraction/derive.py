@@ -149,13 +149,15 @@ def _stats(values: list[float]) -> tuple[float, float]:
 
 
 def _cache_key(plant: Plant, settings: CalibrationSettings) -> str:
-    from amarl_sim.sim.physics import MODEL_VERSION  # pybullet only when it is needed
+    # pybullet only when it is needed
+    from amarl_sim.sim.physics import MODEL_VERSION, PhysicsSettings
 
     data = {
         "world": plant.world.hash, "fleet": plant.fleet.hash,
         "paths": {k: v.key for k, v in plant.option_paths.items()},
         "settings": asdict(settings), "version": DERIVATION_VERSION,
-        "physics_model": MODEL_VERSION,
+        # the rollouts run at the default physics settings: a new default is a new table
+        "physics_model": MODEL_VERSION, "physics": asdict(PhysicsSettings()),
     }  # fmt: skip
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
