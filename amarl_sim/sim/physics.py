@@ -120,9 +120,17 @@ class RobotBody:
 
 @contextlib.contextmanager
 def _quiet_stdout() -> Iterator[None]:
-    """Silence what Bullet prints to the C stdout (it announces every solver change)."""
+    """Silence what Bullet prints to the C stdout (it announces every solver change).
+
+    File descriptor 1 is the whole process's: for the few microseconds of the call, output of
+    other threads is dropped too. Where there is no descriptor 1 to save, nothing is silenced.
+    """
     sys.stdout.flush()
-    saved = os.dup(1)
+    try:
+        saved = os.dup(1)
+    except OSError:
+        yield
+        return
     try:
         with open(os.devnull, "wb") as null:
             os.dup2(null.fileno(), 1)
