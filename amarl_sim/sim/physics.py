@@ -118,6 +118,11 @@ class RobotBody:
     read_step: int = -1
 
 
+def _rolling_nm(rtype: RobotType) -> float:
+    """A wheel's rolling-resistance torque (N m): the arm x half the robot's weight."""
+    return rtype.rolling_friction_m * rtype.mass_kg * GRAVITY / 2.0
+
+
 @contextlib.contextmanager
 def _quiet_stdout() -> Iterator[None]:
     """Silence what Bullet prints to the C stdout (it announces every solver change).
@@ -236,8 +241,9 @@ class PlantSim:
         # torque on the wheel joint, applied every step (see :meth:`step`), not Bullet's rolling
         # friction: that adds two constraint rows per wheel contact which the solver converges
         # slowly, and which Bullet's direct (MLCP) solver does not solve at all.
-        rolling = rtype.rolling_friction_m * rtype.mass_kg * GRAVITY / 2.0
-        self.robots[robot_id] = RobotBody(body, wheels, rtype, rolling, placed_step=self.steps)
+        self.robots[robot_id] = RobotBody(
+            body, wheels, rtype, _rolling_nm(rtype), placed_step=self.steps
+        )
         self.set_wheels(robot_id, 0.0, 0.0)
 
     def set_wheels(self, robot_id: str, left_radps: float, right_radps: float) -> None:
@@ -345,7 +351,7 @@ class PlantSim:
         rb = self.robots[robot_id]
         for j in rb.wheels:
             p.changeDynamics(rb.body, j, lateralFriction=k, physicsClientId=self.client)
-        rb.rolling_nm = rb.rtype.rolling_friction_m * rb.rtype.mass_kg * GRAVITY / 2.0 * k
+        rb.rolling_nm = _rolling_nm(rb.rtype) * k
 
     def step(self, n: int = 1) -> None:
         """Advance the physics by ``n`` steps.
