@@ -20,6 +20,8 @@ import yaml
 
 from amarl_sim.errors import ConfigError
 
+GRAVITY = 9.81  # m/s^2
+
 
 @dataclass(frozen=True)
 class RobotType:
@@ -69,6 +71,12 @@ class RobotType:
     @property
     def capacity_j(self) -> float:
         return self.battery_capacity_wh * 3600.0
+
+    @property
+    def wheel_rolling_torque_nm(self) -> float:
+        """Rolling resistance of one wheel while it turns: the arm x its load, half the weight
+        (the free-rolling casters carry next to none)."""
+        return self.rolling_friction_m * self.mass_kg * GRAVITY / 2.0
 
 
 #: (field, lower bound, lower bound open?, upper bound)

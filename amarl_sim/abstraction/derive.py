@@ -33,7 +33,6 @@ from amarl_sim.world import DEPOT
 
 #: Bump when the derivation changes, so that stale caches are not reused.
 DERIVATION_VERSION = 1
-GRAVITY = 9.81
 
 
 @dataclass(frozen=True)
@@ -63,11 +62,11 @@ class CalibrationSettings:
 def cruise_drive_power_w(rtype: RobotType) -> float:
     """Model of the drive's electrical draw at top speed on flat floor (W).
 
-    Rolling resistance (arm x weight x wheel speed: the plant puts half the weight on each
-    wheel) plus the drivetrain damping of both wheels, over the motor efficiency.
+    Rolling resistance of both wheels (the plant's: arm x half the weight each) plus their
+    drivetrain damping, times wheel speed, over the motor efficiency.
     """
     omega = rtype.max_wheel_speed_radps
-    mech = rtype.rolling_friction_m * rtype.mass_kg * GRAVITY * omega
+    mech = 2.0 * rtype.wheel_rolling_torque_nm * omega
     mech += 2.0 * rtype.wheel_joint_damping_nms * omega * omega
     return mech / rtype.motor_efficiency
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import pybullet as p
 
-from amarl_sim.fleet import RobotType
+from amarl_sim.fleet import GRAVITY, RobotType
 from amarl_sim.world import World
 
 #: Bump when the plant's physics model changes (bodies, shapes, contacts, solver), so that
@@ -32,9 +32,6 @@ MODEL_VERSION = 6
 #: the whole process, not per client: every :class:`PlantSim` sets the same constant, so
 #: simulators side by side in one process agree on it.
 CONTACT_BREAKING_M = 0.002
-
-GRAVITY = 9.81
-
 
 #: Bullet's constraint solvers by the names :class:`PhysicsSettings` takes.
 SOLVERS = {"dantzig": p.CONSTRAINT_SOLVER_LCP_DANTZIG, "si": p.CONSTRAINT_SOLVER_LCP_SI}
@@ -116,11 +113,6 @@ class RobotBody:
     placed_step: int = 0  # the step count when it was put on the floor
     wheel_states: tuple = ()  # the wheels' getJointStates at step ``read_step``
     read_step: int = -1
-
-
-def _rolling_nm(rtype: RobotType) -> float:
-    """A wheel's rolling-resistance torque (N m): the arm x half the robot's weight."""
-    return rtype.rolling_friction_m * rtype.mass_kg * GRAVITY / 2.0
 
 
 @contextlib.contextmanager
@@ -236,13 +228,11 @@ class PlantSim:
         # 35 % faster than casters on fixed joints), so the chassis is frictionless too: it
         # touches nothing but walls and other robots, and slides along them.
         p.changeDynamics(body, -1, lateralFriction=0.0, physicsClientId=c)
-        # Rolling resistance: each wheel carries half the weight (the casters, behind and
-        # ahead of the axle, take next to none) and resists turning by arm x load. It is a
-        # torque on the wheel joint, applied every step (see :meth:`step`), not Bullet's rolling
-        # friction: that adds two constraint rows per wheel contact which the solver converges
-        # slowly, and which Bullet's direct (MLCP) solver does not solve at all.
+        # Rolling resistance is a torque on the wheel joints (see :meth:`step`), not Bullet's
+        # rolling friction: that adds two constraint rows per wheel contact which the solver
+        # converges slowly, and which Bullet's direct (MLCP) solver does not solve at all.
         self.robots[robot_id] = RobotBody(
-            body, wheels, rtype, _rolling_nm(rtype), placed_step=self.steps
+            body, wheels, rtype, rtype.wheel_rolling_torque_nm, placed_step=self.steps
         )
         self.set_wheels(robot_id, 0.0, 0.0)
 
@@ -351,7 +341,7 @@ class PlantSim:
         rb = self.robots[robot_id]
         for j in rb.wheels:
             p.changeDynamics(rb.body, j, lateralFriction=k, physicsClientId=self.client)
-        rb.rolling_nm = _rolling_nm(rb.rtype) * k
+        rb.rolling_nm = rb.rtype.wheel_rolling_torque_nm * k
 
     def step(self, n: int = 1) -> None:
         """Advance the physics by ``n`` steps.
