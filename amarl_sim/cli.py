@@ -68,9 +68,11 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 def rollout(
     world: str, fleet: str, routes: dict[str, list[str]] | list[str], seed: int = 0,
-    video: str | None = None, fleet_file: str | None = None,
+    video: str | None = None, fleet_file: str | None = None, noise: bool = True,
 ) -> dict:  # fmt: skip
-    """Run routes in the physics and return the rollout report (see ``amarl rollout``)."""
+    """Run routes in the physics and return the rollout report (see ``amarl rollout``).
+
+    ``noise``: the plant's disturbances on (the default) or off (the deterministic plant)."""
     from amarl_sim.plant import load_plant
     from amarl_sim.sim.mission import run_routes
 
@@ -78,7 +80,8 @@ def rollout(
     if isinstance(routes, list):
         routes = _parse_routes(routes, plant.fleet.robot_ids, tuple(plant.world.locations))
     if not video:
-        return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed)
+        return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed,
+                          noise=noise)  # fmt: skip
     from amarl_sim.render.video import VideoRecorder, quiet_stdout
 
     def factory(client: int):
@@ -86,13 +89,14 @@ def rollout(
 
     with quiet_stdout():  # the EGL plugin writes to the C-level stdout while it renders
         return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed,
-                          recorder_factory=factory)  # fmt: skip
+                          recorder_factory=factory, noise=noise)  # fmt: skip
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:
     report = rollout(
-        args.world, args.fleet, args.route or [], args.seed, args.video, args.fleet_file
-    )
+        args.world, args.fleet, args.route or [], args.seed, args.video, args.fleet_file,
+        noise=args.noise == "on",
+    )  # fmt: skip
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
     else:
@@ -170,21 +174,32 @@ def _print_allocation(result) -> None:
         verdict = "within" if a.mask_within_bound else "ABOVE"
         print(f"AMARL mask: the worst route it allows (any order, returns to the depot) has team "
               f"risk {a.mask_team_risk:.4f}, {verdict} the bound {a.max_risk:g}")  # fmt: skip
+    if a.mask_team_risk is not None and a.requires_shield:
+        print("AMARL mask: it does not keep every limit by itself; use --method amarl-shield")
     for note in a.triangle_violations[:3]:
         print(f"warning: {note}")
+    if a.claim.get("sentence"):
+        print(f"\nclaim: {a.claim['sentence']}")
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from amarl_sim.abstraction.derive import CalibrationSettings
+    from amarl_sim.abstraction.derive import SoloCalibrationSettings, TeamCalibrationSettings
     from amarl_sim.experiments.synth import synthesise_plant, validate_allocation
     from amarl_sim.plant import load_plant
 
+    if not 0.5 <= args.confidence < 1.0:
+        raise ConfigError("--confidence", str(args.confidence), "must be in [0.5, 1)",
+                          "e.g. --confidence 0.95")  # fmt: skip
     plant = load_plant(args.world, args.fleet, args.fleet_file)
     out = Path(args.out or f"runs/synth_{plant.world.name.lower()}")
+    noise = args.noise == "on"
+    if args.calibration == "solo":
+        calibration = SoloCalibrationSettings(rollouts=args.calibration_rollouts, noise=noise)
+    else:
+        calibration = TeamCalibrationSettings(confidence=args.confidence, noise=noise)
     result = synthesise_plant(
-        plant, out, select=args.select, encoding=args.encoding,
-        calibration=CalibrationSettings(rollouts=args.calibration_rollouts),
-        progress=not args.json,
+        plant, out, select=args.select, encoding=args.encoding, calibration=calibration,
+        progress=not args.json, workers=args.workers,
     )  # fmt: skip
     validation = None
     if result.allocation is not None and args.validate:
@@ -219,7 +234,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = TrainConfig(world=args.world, fleet=args.fleet, learner=args.learner, method=args.method,
                       episodes=args.episodes, seed=args.seed, out=args.out or "",
-                      allocation_file=args.allocation, fleet_file=args.fleet_file)  # fmt: skip
+                      allocation_file=args.allocation, fleet_file=args.fleet_file,
+                      noise=args.noise == "on")  # fmt: skip
     res = run(cfg)
     print(f"{res.episodes} episodes; first success at episode {res.first_success}; success rate "
           f"over the last 50 {res.success_rate_last_50:.2f}; risk violations {res.risk_violations}"
@@ -234,7 +250,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     res = run(ReproduceConfig(world=args.world, seeds=args.seeds, episodes=args.episodes,
                               workers=args.workers, out=args.out or "", learners=learners,
-                              methods=methods))  # fmt: skip
+                              methods=methods, noise=args.noise == "on"))  # fmt: skip
     print((res.out / "summary.md").read_text())
     print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns: {res.out}/runs/")
     return 0
@@ -255,6 +271,13 @@ def build_parser() -> argparse.ArgumentParser:
         )
         s.add_argument("--fleet-file", default=None, help="fleet file defining the robot types")
 
+    def noise_arg(s: argparse.ArgumentParser) -> None:
+        s.add_argument(
+            "--noise", default="on", choices=["on", "off"],
+            help="the plant's disturbances (docs/physics.md, 'Noise'); off: the deterministic "
+            "plant, the same whatever the seed",
+        )  # fmt: skip
+
     s = sub.add_parser("show", help="draw a top-down picture of a world")
     plant_args(s)
     s.add_argument("--out", default="map.png", help="PNG file to write")
@@ -269,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="targets of one robot, e.g. robot_0=p1,p2,depot (repeat per robot)",
     )
     s.add_argument("--seed", type=int, default=0)
+    noise_arg(s)
     s.add_argument("--json", action="store_true", help="print the report as JSON")
     s.add_argument("--video", default=None, help="write an overview video (.mp4)")
     s.set_defaults(func=cmd_rollout)
@@ -276,7 +300,24 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("synth", help="derive the abstract MDP, synthesise a verified allocation")
     plant_args(s)
     s.add_argument("--out", default=None, help="output folder (default runs/synth_<world>)")
-    s.add_argument("--select", default="min-risk", choices=["min-risk", "min-energy", "balanced"])
+    s.add_argument(
+        "--select", default="min-risk",
+        choices=["min-risk", "paper-min-risk", "min-energy", "balanced"],
+        help="min-risk: the least-risk allocation whose AMARL mask keeps the limits (else the "
+        "paper's rule, marked as needing the shield); paper-min-risk: the paper's rule",
+    )  # fmt: skip
+    s.add_argument(
+        "--confidence", type=float, default=0.95,
+        help="confidence of the table's bounds and of the claim (team calibration)",
+    )  # fmt: skip
+    s.add_argument(
+        "--calibration", default="team", choices=["team", "solo"],
+        help="team: the fleet in the noisy plant, bounds with confidence; solo: one robot "
+        "alone, means (a reference)",
+    )  # fmt: skip
+    s.add_argument("--workers", type=int, default=None,
+                   help="processes for the team calibration (default: every core)")  # fmt: skip
+    noise_arg(s)
     s.add_argument("--encoding", default="allocation", choices=["allocation", "sortie", "paper"])
     s.add_argument(
         "--validate",
@@ -290,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=3,
         metavar="N",
-        help="physics rollouts per option to calibrate the abstraction",
+        help="physics rollouts per option of the solo calibration",
     )
     s.add_argument("--json", action="store_true", help="print the result as JSON")
     s.set_defaults(func=cmd_synth)
@@ -305,6 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--allocation", default=None, help="allocation.json for AMARL (else synthesised)"
     )
+    noise_arg(s)
     s.set_defaults(func=cmd_train)
 
     s = sub.add_parser(
@@ -317,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--learners", default=None, help="comma-separated (default: the paper's)")
     s.add_argument("--methods", default="rl,amarl", help="comma-separated: rl, amarl, amarl-shield")
     s.add_argument("--out", default=None, help="output folder (default runs/map_<world>)")
+    noise_arg(s)
     s.set_defaults(func=cmd_reproduce)
 
     s = sub.add_parser("demo", help="the main job: Map C's picture, a rollout, a quick experiment")

@@ -19,8 +19,10 @@ robot can only make the visits its allocation verified, in any order and with an
 returns to the depot between them; ``amarl_sim.synthesis.envelope`` bounds the risk and energy
 of every such route, and the allocation records that bound. With a ``shield`` (the
 ``amarl-shield`` method) the AMARL mask is narrowed further at every decision to the options
-after which the robot can still finish its visits within its share of the risk bound
-(``amarl_sim.synthesis.shield``).
+after which the robot can still finish its visits and get home within its share of the risk
+bound and its battery budget (``amarl_sim.synthesis.shield``). A robot in the dock that can no
+longer afford any of its visits is retired (it acts no more); when every robot that still has
+visits to make is retired, the episode ends safe but incomplete: outcome ``stopped``.
 
 Reward (the same for RL and AMARL; only the mask differs), per option of a robot:
 ``+visit_reward`` when it inspects a point that still needs visits, ``- energy_cost x energy %``,
@@ -28,7 +30,7 @@ Reward (the same for RL and AMARL; only the mask differs), per option of a robot
 or ``- failure_penalty`` on failure. When every point has its V visits the robots drive home by
 themselves (the return is part of the mission and of its costs).
 
-Failure: a robot's battery empty, a robot damaged (risk 1.0), an option that cannot finish in its
+Outcomes: ``success``, ``failure`` or (shield only) ``stopped``. Failure: a robot's battery empty, a robot damaged (risk 1.0), an option that cannot finish in its
 time budget, the mission time limit, or a robot ending below the battery level the episode
 requires (lenient early, strict later: see :class:`BatterySchedule`). ``infos[robot]`` carries
 the option's ``cost`` (risk), its energy and the battery level, Safety-Gymnasium style.
@@ -98,7 +100,9 @@ class PatrolEnv(ParallelEnv):
         reward: reward terms.
         battery_required_pct: the battery minimum this episode must meet (``None``: the map's).
         shield: AMARL's runtime shield (:mod:`amarl_sim.synthesis.shield`): narrows the mask to
-            the options after which the robot can still finish within its risk budget.
+            the options after which the robot can still finish within its budgets.
+        noise: run the noisy plant (the default; :mod:`amarl_sim.models.noise`) or, with
+            ``False``, the deterministic one.
     """
 
     metadata = {"name": "amarl_patrol_v0", "render_modes": []}
@@ -110,8 +114,10 @@ class PatrolEnv(ParallelEnv):
         reward: RewardConfig | None = None,
         battery_required_pct: float | None = None,
         shield: Shield | None = None,
+        noise: bool = True,
     ) -> None:
         self.plant = plant
+        self.noise = bool(noise)
         self.world = plant.world
         self.reward_cfg = reward or RewardConfig()
         self.possible_agents = list(plant.fleet.robot_ids)
@@ -191,9 +197,14 @@ class PatrolEnv(ParallelEnv):
             if t == DEPOT or (t in allowed and t != here and t not in reserved)
         ]  # fmt: skip
         if self.shield is not None:
-            offered = self.shield.allowed(
-                rid, here, left, r.dose.risk, offered, energy_so_far=r.battery.used_pct
-            )
+            bounds = self.bound_spent[rid]
+            spent = {
+                "risk": max(r.dose.risk, bounds["risk"]),
+                "energy_pct": max(r.battery.used_pct, bounds["energy_pct"]),
+            }
+            decision = self.shield.decide(rid, here, left, spent, offered)
+            self._decisions[rid] = decision
+            offered = [t for t in offered if t in decision.allowed]
         return np.array([int(t in offered) for t in self.targets], dtype=np.int8)
 
     def _battery_band(self, rid: str) -> int:
@@ -225,14 +236,20 @@ class PatrolEnv(ParallelEnv):
         if self._sim is None:
             self._sim = PlantSim(self.world)  # one client for every episode, reset each time
         self.ms = MissionSim(
-            self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed, sim=self._sim
-        )
+            self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed,
+            noise=self.noise, sim=self._sim,
+        )  # fmt: skip
         self.agents = list(self.possible_agents)
         self.visits = {p: 0 for p in self.points}
         self.robot_visits = {a: {p: 0 for p in self.points} for a in self.agents}
         self.needs_action = set(self.agents)
         self.outcome: str | None = None
         self.failure = ""
+        # Shield bookkeeping: the bounds of the options each robot has made, its decisions.
+        self.bound_spent = {a: {"risk": 0.0, "energy_pct": 0.0} for a in self.agents}
+        self._decisions: dict[str, Any] = {}
+        self.retired: set[str] = set()
+        self.forced_home = 0
         infos = {a: self._info(a, None) for a in self.agents}
         return {a: self._obs(a) for a in self.agents}, infos
 
@@ -270,6 +287,10 @@ class PatrolEnv(ParallelEnv):
             if rec.success and rec.target != DEPOT:
                 self.visits[rec.target] += 1
                 self.robot_visits[rec.robot][rec.target] += 1
+            if self.shield is not None and rec.success:
+                spent = self.bound_spent[rec.robot]
+                for q, v in self.shield.option_bound(rec.robot, rec.origin, rec.target).items():
+                    spent[q] += v
             r[rec.robot] -= cfg.energy_cost * rec.energy_pct + cfg.risk_cost * rec.risk
             if not rec.success:
                 self.failure = f"{rec.robot}: {rec.reason}"
@@ -291,8 +312,11 @@ class PatrolEnv(ParallelEnv):
                 self.failure = f"{', '.join(lows)}: battery below {self.battery_required_pct:.0f} %"
         else:
             self.needs_action = {rec.robot for rec in ended if rec.success}
+            if self.shield is not None and self._stop_if_stuck(records, rewards):
+                terminated = True
         if terminated or truncated:
-            self.outcome = "failure" if self.failure else "success"
+            if self.outcome is None:
+                self.outcome = "failure" if self.failure else "success"
             bonus = cfg.completion_bonus if self.outcome == "success" else -cfg.failure_penalty
             for a in rewards:
                 rewards[a] += bonus
@@ -303,6 +327,36 @@ class PatrolEnv(ParallelEnv):
         if terminated or truncated:
             self.agents = []
         return obs, rewards, terms, truncs, infos
+
+    def _stop_if_stuck(self, records: dict[str, OptionRecord], rewards: dict[str, float]) -> bool:
+        """Retire the robots the shield finds stuck; end the episode (``stopped``) when every
+        robot with visits left is retired. Returns whether it ended."""
+        for rid in sorted(self.needs_action):
+            self._mask(rid)  # the shield's decision for this robot now
+            decision = self._decisions.get(rid)
+            if decision is not None and decision.forced:
+                self.forced_home += 1
+            if decision is not None and decision.stuck:
+                self.retired.add(rid)
+                self.needs_action.discard(rid)
+        owners_left = {
+            rid
+            for rid, quota in self.allocation.items()
+            for p, n in quota.items()
+            if self.robot_visits[rid][p] < n and self.visits[p] < self.visits_needed
+        }
+        if not owners_left or not owners_left <= self.retired:
+            return False
+        self._return_home(records, rewards)
+        if self.failure:  # something failed on the way home
+            self.outcome = "failure"
+        else:
+            self.outcome = "stopped"
+            self.failure = (
+                f"{', '.join(sorted(owners_left))}: stopped by the shield (the visits left no "
+                "longer fit the budgets; the team went home)"
+            )
+        return True
 
     def _return_home(self, records: dict[str, OptionRecord], rewards: dict[str, float]) -> None:
         """Drive every robot back to the depot; its costs are charged to its last reward."""
@@ -334,6 +388,7 @@ class PatrolEnv(ParallelEnv):
             "team_risk": sum(r.dose.risk for r in ms.robots.values()),
             "robots": {rid: ms.robot_report(rid) for rid in ms.robots},
             "visits": dict(self.visits),
+            "shield": {"retired": sorted(self.retired), "forced_home": self.forced_home},
         }
 
     def close(self) -> None:

@@ -12,13 +12,14 @@ import hashlib
 import json
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 from amarl_sim.errors import ConfigError
+from amarl_sim.models.noise import RobotNoise, parse_noise
 
 GRAVITY = 9.81  # m/s^2
 
@@ -45,6 +46,8 @@ class RobotType:
         inspection_power_w: extra draw while inspecting at a patrol point.
         shielding_factor: fraction of the ambient dose rate that reaches the electronics.
         damage_dose_gy: accumulated dose at which the robot counts as damaged (risk 1.0).
+        noise: the type's disturbances (:mod:`amarl_sim.models.noise`); the defaults when the
+            fleet file gives none.
     """
 
     name: str
@@ -63,6 +66,7 @@ class RobotType:
     inspection_power_w: float
     shielding_factor: float
     damage_dose_gy: float
+    noise: RobotNoise = field(default_factory=RobotNoise)
 
     @property
     def max_wheel_speed_radps(self) -> float:
@@ -97,6 +101,7 @@ _RANGES: dict[str, tuple[float, bool, float]] = {
     "damage_dose_gy": (0.0, True, 1e6),
 }
 _TYPE_FIELDS = {f.name for f in fields(RobotType)} - {"name"}
+_OPTIONAL_FIELDS = {"noise"}
 
 
 @dataclass(frozen=True)
@@ -161,7 +166,7 @@ def _parse_type(name: str, spec: Any, path: Path) -> RobotType:
             "unknown field",
             f"use one of: {', '.join(sorted(_TYPE_FIELDS))}",
         )
-    missing = sorted(_TYPE_FIELDS - set(spec))
+    missing = sorted(_TYPE_FIELDS - _OPTIONAL_FIELDS - set(spec))
     if missing:
         raise ConfigError(src, f"{base}.{missing[0]}", "missing required field")
     values: dict[str, Any] = {"name": name}
@@ -189,6 +194,7 @@ def _parse_type(name: str, spec: Any, path: Path) -> RobotType:
             "give a path relative to the fleet file or the name of a bundled URDF",
         )  # fmt: skip
     values["urdf"] = str(urdf)
+    values["noise"] = parse_noise(RobotNoise, spec.get("noise"), src, f"{base}.noise")
     robot = RobotType(**values)
     _check_urdf(robot, src, base)
     return robot

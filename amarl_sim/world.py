@@ -29,6 +29,7 @@ from amarl_sim.geometry import (
     point_in_polygon,
     reachable_mask,
 )
+from amarl_sim.models.noise import WorldNoise, parse_noise
 
 DEPOT = "depot"
 #: Clearance (m) used to validate a world on its own, before a fleet is known.
@@ -131,6 +132,7 @@ class World:
     sources: tuple[Source, ...]
     mission: Mission
     data: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+    noise: WorldNoise = field(default_factory=WorldNoise)
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
@@ -211,7 +213,7 @@ def _wall_pieces(wall: Wall, thickness: float, extend: float) -> list[Box]:
 
 _TOP_FIELDS = {
     "name", "description", "outline", "wall_thickness_m", "wall_height_m", "door_width_m",
-    "walls", "rooms", "depot", "patrol_points", "sources", "mission",
+    "walls", "rooms", "depot", "patrol_points", "sources", "mission", "noise",
 }  # fmt: skip
 _MISSION_FIELDS = set(Mission.__dataclass_fields__)
 
@@ -388,12 +390,13 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
             m.get("mission_time_limit_s", 1800.0), "mission.mission_time_limit_s", 1.0
         ),
     )
+    noise = parse_noise(WorldNoise, d.get("noise"), source, "noise")
     data = json.loads(json.dumps(d, default=str))
     world = World(
         name=name, description=str(d.get("description", "")), source_file=source,
         outline=outline, wall_thickness_m=thickness, wall_height_m=height, walls=tuple(walls),
         rooms=rooms, depot=depot, patrol_points=points, sources=tuple(sources),
-        mission=mission, data=data,
+        mission=mission, data=data, noise=noise,
     )  # fmt: skip
     check_locations_clear(world, NOMINAL_CLEARANCE_M)
     if check_reachability:

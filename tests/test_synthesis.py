@@ -398,44 +398,46 @@ def test_mask_envelope_is_the_worst_masked_route():
     assert env.risk == approx(0.004) and env.energy_pct == approx(10.0)
     assert env.risk_route == (DEPOT, "p1", DEPOT, "p1", DEPOT)
     assert envelope(table, "robot_0", {}).risk == 0.0
-    # A mask that allows a leg the table lacks has no envelope.
+    # A leg the table lacks is a move the robot cannot make: the envelope goes round it. With
+    # p1->p2 made very hot (risk 0.5) the worst route takes it: 0.001 + 0.5 + 0.02 + 0.01.
     costs = copy.deepcopy(COSTS)
+    costs["runner"]["legs"][("p1", "p2")] = (4, 0.5, 1)
+    assert envelope(make_table(costs), "robot_0", {"p1": 1, "p2": 1}).risk == approx(0.531)
     del costs["runner"]["legs"][("p1", "p2")]
-    with pytest.raises(MissingLegError, match="p1->p2"):
-        envelope(make_table(costs), "robot_0", {"p1": 1, "p2": 1})
+    env = envelope(make_table(costs), "robot_0", {"p1": 1, "p2": 1})
+    assert env.risk == approx(0.042)
+    assert ("p1", "p2") not in set(zip(env.risk_route, env.risk_route[1:]))
 
 
-def test_shield_keeps_a_robot_able_to_finish_within_its_budget():
+def test_shield_admits_only_what_fits_both_budgets_and_keeps_the_way_home():
     table = golden_table()
-    shield = Shield(table, {"robot_0": {"p1": 1, "p2": 1}}, {"robot_0": 0.040})
-    # From the depot, risk 0 so far. Cheapest finishes (hand sums, golden runner costs):
-    #   to p1 (0.001, inspect 0), then p2 and home 0.008 + 0.02 + 0.01: 0.039 <= 0.040;
-    #   to p2 (0.01 + 0.02), then p1 and home 0.008 + 0 + 0.001: 0.039. Both are offered.
     both = {"p1": 1, "p2": 1}
-    assert shield.allowed("robot_0", DEPOT, both, 0.0, [DEPOT, "p1", "p2"]) == {
-        DEPOT,
-        "p1",
-        "p2",
-    }  # waiting in the dock changes nothing: 0.039 too
-    # At p1 after its visit (risk 0.001): on to p2 finishes at 0.039; home first costs
-    # 0.001 + 0.001 + 0.04 = 0.042 > 0.040: the shield takes the depot away.
+    shield = Shield(table, {"robot_0": both}, {"robot_0": 0.040}, {"robot_0": 11.0})
+    zero = {"risk": 0.0, "energy_pct": 0.0}
+    # From the depot (hand sums, golden runner costs): p1 costs 0.001 (inspection 0), then the
+    # cheapest finish p1->p2, inspect, home 0.008 + 0.02 + 0.01 = 0.038: 0.039 <= 0.040; energy
+    # 2 + 1, then 4 + 1 + 3: 11 <= 11. p2: 0.03, then p2->p1 and home 0.008 + 0.001 = 0.009,
+    # but the way home from p2 is 0.01, the larger: 0.040 <= 0.040; energy 4 + max(7, 3) = 11.
+    d = shield.decide("robot_0", DEPOT, both, zero, [DEPOT, "p1", "p2"])
+    assert d.allowed == {DEPOT, "p1", "p2"} and not d.stuck and not d.forced
+    assert shield.option_bound("robot_0", DEPOT, "p1") == {"risk": 0.001, "energy_pct": 3.0}
+    assert shield.option_bound("robot_0", DEPOT, DEPOT) == {"risk": 0.0, "energy_pct": 0.0}
+    # At p1 after its visit (0.001, 3 %): p2 finishes at 0.039 and 11 %; home is offered too.
     left = {"p1": 0, "p2": 1}
-    assert shield.finish_risk("robot_0", "p1", left) == approx(0.038)
-    assert shield.allowed("robot_0", "p1", left, 0.001, [DEPOT, "p2"]) == {"p2"}
-    # Over budget whatever it does (the physics took more dose): the least-risk way remains.
-    assert shield.allowed("robot_0", "p1", left, 0.01, [DEPOT, "p2"]) == {"p2"}
-    # The battery: energy budget 11 %. From the depot both first visits finish at 11 (p1: 2 + 1,
-    # then p2 and home 4 + 1 + 3; p2: 3 + 1, then p1 and home 4 + 1 + 2). At p1 with 3 % used,
-    # home first costs 3 + 2 + (3 + 1 + 3) = 12 > 11: only p2. Risk comes first: with 5 % used
-    # neither keeps the battery (p2: 13, home: 14), so the risk check alone decides (0.040:
-    # p2 only, as above).
-    both_budgets = Shield(table, {"robot_0": both}, {"robot_0": 1.0}, {"robot_0": 11.0})
-    assert both_budgets.allowed("robot_0", DEPOT, both, 0.0, ["p1", "p2"]) == {"p1", "p2"}
-    assert both_budgets.allowed("robot_0", "p1", left, 0.0, [DEPOT, "p2"], 3.0) == {"p2"}
-    assert both_budgets.allowed("robot_0", "p1", left, 0.0, [DEPOT, "p2"], 2.0) == {DEPOT, "p2"}
-    assert both_budgets.describe()["least_energy_pct_from_depot"] == {"robot_0": approx(11.0)}
-    tight = Shield(table, {"robot_0": both}, {"robot_0": 0.040}, {"robot_0": 11.0})
-    assert tight.allowed("robot_0", "p1", left, 0.001, [DEPOT, "p2"], 5.0) == {"p2"}
+    at_p1 = {"risk": 0.001, "energy_pct": 3.0}
+    assert shield.finish("robot_0", "p1", left, "risk") == approx(0.038)
+    assert shield.decide("robot_0", "p1", left, at_p1, [DEPOT, "p2"]).allowed == {DEPOT, "p2"}
+    # The battery guard is never dropped: with 5 % used, p2 would end at 5 + 5 + 3 = 13 > 11.
+    d = shield.decide("robot_0", "p1", left, {"risk": 0.001, "energy_pct": 5.0}, [DEPOT, "p2"])
+    assert d.allowed == {DEPOT} and not d.forced and "p2 (battery)" in d.reason
+    # Over the risk budget already (the plant took more): home alone, and the shield says so.
+    d = shield.decide("robot_0", "p1", left, {"risk": 0.05, "energy_pct": 3.0}, [DEPOT, "p2"])
+    assert d.allowed == {DEPOT} and d.forced and "p2 (risk)" in d.reason
+    # Home first, then p2 would cost 0.002 + 0.03 + 0.01 = 0.042 > 0.040: in the dock with a
+    # visit left and nothing admissible, the robot cannot finish its share.
+    d = shield.decide("robot_0", DEPOT, left, {"risk": 0.002, "energy_pct": 5.0}, [DEPOT, "p2"])
+    assert d.allowed == {DEPOT} and d.stuck
+    assert shield.describe()["least_energy_pct_from_depot"] == {"robot_0": approx(11.0)}
     assert split_budgets({"a": 0.03, "b": 0.01}, 0.2) == {"a": approx(0.15), "b": approx(0.05)}
     assert split_budgets({"a": 0.0, "b": 0.0}, 0.2) == {"a": 0.1, "b": 0.1}
 
@@ -464,10 +466,12 @@ def test_route_battery_counter_excludes_overspending_route():
 def test_route_battery_counter_unit_is_conservative():
     # Budget 47 %: SS's route needs 46.5 % exactly, but its charges rounded up to 1 % units
     # need 8 + 23 + 17 = 48 > 47; in 0.5 % units 15 + 45 + 33 = 93 <= 94, and it fits.
-    coarse = synthesise(golden_table(min_battery_pct=53)).require_allocation()
+    # (The paper's rule, on the front: this is about the counters, not the envelope.)
+    rule = "paper-min-risk"
+    coarse = synthesise(golden_table(min_battery_pct=53), select=rule).require_allocation()
     assert coarse.robot("robot_1").points == ("p2",)
     fine = synthesise(
-        golden_table(min_battery_pct=53), battery_resolution_pct=0.5
+        golden_table(min_battery_pct=53), battery_resolution_pct=0.5, select=rule
     ).require_allocation()
     assert fine.robot("robot_1").points == ("p1", "p2")
     assert fine.robot("robot_1").battery_left_pct == approx(53.5)
@@ -966,7 +970,10 @@ def test_triangle_table_paper_and_route_optima_agree_exactly():
     assert [(p.team_energy_pct, p.team_risk) for p in paper.front] == [
         approx((p.team_energy_pct, p.team_risk)) for p in route.front
     ]
-    scutum = route.require_allocation().robot("robot_1")  # min-risk
+    # the paper's min-risk (the envelope-aware rule may pick another: the scutum's mask alone
+    # would allow sorties beyond its battery)
+    scutum = synthesise(table, "allocation", select="paper-min-risk").require_allocation()
+    scutum = scutum.robot("robot_1")
     assert scutum.route == (DEPOT, *("p1", "p2", "p3") * 3, DEPOT)
     assert paper.require_allocation().robot("robot_1").completed_energy_pct == approx(46.5)
     assert scutum.completed_energy_pct == approx(46.5)  # 1.5 * 31

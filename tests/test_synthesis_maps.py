@@ -7,7 +7,7 @@ The claims the maps are built to show (the allocation encoding, min-risk selecti
 (c) on Map B the min-risk allocation gives the hottest points, p4 and p5 (reactor hall and pump
     room), to the shielded scutum robot_2.
 
-Calibration runs the physics once per option (``rollouts=1``) and is cached under
+The solo calibration (one robot alone, the means) runs the physics once per option (``rollouts=1``) and is cached under
 ``$AMARL_CACHE_DIR`` (a fresh folder per test session, see conftest): Map B takes about a minute.
 A failing claim prints the numbers (least risk, energy-optimal risk, bound, per-point risks per
 type) so that the map, not the test, can be adjusted.
@@ -25,12 +25,12 @@ MAPS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum"}
 
 @pytest.fixture(scope="module")
 def synthesised() -> dict[str, tuple[AbstractionTable, SynthesisResult]]:
-    from amarl_sim.abstraction.derive import CalibrationSettings, derive_abstraction
+    from amarl_sim.abstraction.derive import SoloCalibrationSettings, derive_abstraction
     from amarl_sim.plant import load_plant
 
     out = {}
     for world, fleet in MAPS.items():
-        table, _ = derive_abstraction(load_plant(world, fleet), CalibrationSettings(rollouts=1))
+        table, _ = derive_abstraction(load_plant(world, fleet), SoloCalibrationSettings(rollouts=1))
         out[world] = (table, synthesise(table, "allocation", select="min-risk"))
     return out
 
@@ -107,11 +107,11 @@ def test_calibration_cache_is_keyed_by_the_physics_defaults(monkeypatch) -> None
     # Calibration rollouts run at the default physics settings; a changed default (rate,
     # solver, control rate) must not reuse tables calibrated under the old one.
     from amarl_sim.abstraction import derive
-    from amarl_sim.abstraction.derive import CalibrationSettings
+    from amarl_sim.abstraction.derive import SoloCalibrationSettings
     from amarl_sim.plant import load_plant
     from amarl_sim.sim import physics
 
-    plant, cal = load_plant("C", "runner,runner"), CalibrationSettings(rollouts=1)
+    plant, cal = load_plant("C", "runner,runner"), SoloCalibrationSettings(rollouts=1)
     before = derive._cache_key(plant, cal)
     settings = physics.PhysicsSettings
     monkeypatch.setattr(physics, "PhysicsSettings", lambda: settings(control_hz=15))

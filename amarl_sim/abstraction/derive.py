@@ -1,16 +1,20 @@
-"""Derive the abstraction table of a plant: model predictions calibrated by physics rollouts.
+"""Derive the abstraction table of a plant: option costs measured in the physics, with bounds.
 
-For every robot type and option (a leg between the depot and the patrol points, both ways)
-and every inspection, two estimates are made and both are kept:
+Two calibrations, chosen by the settings' type:
 
-* the **model**: the planned path driven at top speed, the battery model with the analytic
-  cruise draw (rolling resistance and drivetrain damping), the dose model integrated along the
-  path and during the dwell;
-* the **physics**: ``rollouts`` executions of the option in PyBullet, each with initial pose
-  jitter and wheel friction spread, a single robot in the plant.
+* **team** (``TeamCalibrationSettings``, the default): missions of the whole fleet in the
+  noisy plant (:mod:`amarl_sim.abstraction.team`). The table handed to synthesis is
+  conservative: every energy, risk and duration is an upper confidence bound on its quantile
+  (``confidence`` for both), each with its mean, spread and sample count beside it; held-out
+  missions check it (``report["holdout"]``).
+* **solo** (``SoloCalibrationSettings``): the option driven ``rollouts`` times by one robot
+  alone; the table holds the means. A reference (and the quick table of the test suite), not a
+  basis for guarantees: it leaves out what the robots cost each other.
 
-The table handed to synthesis uses the physics means (and their spread); the model figures
-show how well the two agree. Results are cached by a hash of world, fleet and settings.
+Both keep the **model** beside the physics: the planned path driven at top speed, the battery
+model with the analytic cruise draw (rolling resistance and drivetrain damping), the dose model
+integrated along the path and during the dwell, so that the report shows how well the two
+agree. Results are cached by a hash of world, fleet, paths, settings, noise and physics.
 """
 
 from __future__ import annotations
@@ -18,45 +22,58 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import statistics
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from amarl_sim.abstraction.table import AbstractionTable, DwellCost, OptionCost
+from amarl_sim.abstraction.team import (
+    TeamCalibrationSettings,
+    build_table,
+    calibrate_team,
+    dwell_key,
+    entry_statistics,
+    holdout_check,
+    leg_key,
+)
 from amarl_sim.fleet import Fleet, RobotType
 from amarl_sim.geometry import path_length
+from amarl_sim.models.noise import noise_record
 from amarl_sim.models.radiation import dose_rate_gy_per_s
 from amarl_sim.planning.options import cache_dir
 from amarl_sim.plant import Plant
 from amarl_sim.world import DEPOT
 
 #: Bump when the derivation changes, so that stale caches are not reused.
-DERIVATION_VERSION = 1
+DERIVATION_VERSION = 2
 
 
 @dataclass(frozen=True)
-class CalibrationSettings:
-    """How options are calibrated in the physics.
+class SoloCalibrationSettings:
+    """The single-robot calibration (a reference): each option driven alone.
 
     Args:
         rollouts: physics executions per option.
-        pose_jitter_m: standard deviation of the start position.
-        yaw_jitter_rad: standard deviation of the start heading at the depot (elsewhere the
-            heading is uniform: the robot arrived from anywhere).
-        friction_spread: relative standard deviation of the wheel friction.
-        seed: seeds the jitter of the first rollout; later rollouts count up from it.
+        seed: seeds the plant of the first rollout; later rollouts count up from it.
+        noise: drive in the noisy plant.
     """
 
     rollouts: int = 3
-    pose_jitter_m: float = 0.05
-    yaw_jitter_rad: float = 0.1
-    friction_spread: float = 0.1
     seed: int = 0
+    noise: bool = True
 
     def __post_init__(self) -> None:
         if self.rollouts < 1:
             raise ValueError(f"rollouts must be >= 1, got {self.rollouts}")
+
+
+CalibrationSettings = TeamCalibrationSettings | SoloCalibrationSettings
+"""Either calibration's settings."""
+
+__all__ = ["CalibrationSettings", "SoloCalibrationSettings", "TeamCalibrationSettings",
+           "derive_abstraction", "model_figures"]  # fmt: skip
 
 
 def cruise_drive_power_w(rtype: RobotType) -> float:
@@ -112,15 +129,14 @@ def model_dwell(plant: Plant, rtype: RobotType, point: str) -> dict[str, float]:
 
 
 def _physics_option(
-    plant: Plant, rtype: RobotType, origin: str, target: str, settings: CalibrationSettings,
+    plant: Plant, rtype: RobotType, origin: str, target: str, settings: SoloCalibrationSettings,
     seed: int,
 ) -> dict[str, Any]:  # fmt: skip
-    from amarl_sim.sim.mission import MissionSim, NoiseSettings
+    from amarl_sim.sim.mission import MissionSim
 
-    noise = NoiseSettings(settings.pose_jitter_m, settings.yaw_jitter_rad, settings.friction_spread)
     fleet = Fleet((rtype,), plant.fleet.source_file)
     ms = MissionSim(
-        plant.world, fleet, plant.option_paths, seed=seed, noise=noise,
+        plant.world, fleet, plant.option_paths, seed=seed, noise=settings.noise,
         start_locations={"robot_0": origin},
     )  # fmt: skip
     try:
@@ -154,43 +170,126 @@ def _cache_key(plant: Plant, settings: CalibrationSettings) -> str:
     data = {
         "world": plant.world.hash, "fleet": plant.fleet.hash,
         "paths": {k: v.key for k, v in plant.option_paths.items()},
-        "settings": asdict(settings), "version": DERIVATION_VERSION,
+        "method": _method(settings), "settings": asdict(settings),
+        "version": DERIVATION_VERSION,
+        # the plant's noise as resolved (defaults included), not only as the files spell it
+        "noise": noise_record(plant.world.noise, {t.name: t.noise for t in plant.fleet.types}),
         # the rollouts run at the default physics settings: a new default is a new table
         "physics_model": MODEL_VERSION, "physics": asdict(PhysicsSettings()),
     }  # fmt: skip
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _method(settings: CalibrationSettings) -> str:
+    return "team" if isinstance(settings, TeamCalibrationSettings) else "solo"
+
+
+def model_figures(plant: Plant) -> dict[str, dict[str, float]]:
+    """The path model's prediction of every leg and inspection, by entry key."""
+    names = list(plant.world.locations)
+    out: dict[str, dict[str, float]] = {}
+    for rtype in {t.name: t for t in plant.fleet.types}.values():
+        for a in names:
+            for b in names:
+                if a != b:
+                    out[leg_key(rtype.name, a, b)] = model_leg(plant, rtype, a, b)
+        for p in plant.world.point_names:
+            out[dwell_key(rtype.name, p)] = model_dwell(plant, rtype, p)
+    return out
+
+
 def derive_abstraction(
-    plant: Plant, settings: CalibrationSettings | None = None, progress: bool = False
-) -> tuple[AbstractionTable, dict[str, Any]]:
-    """The abstraction table of a plant and its calibration report (model vs physics).
+    plant: Plant, settings: CalibrationSettings | None = None, progress: bool = False,
+    workers: int | None = None,
+) -> tuple[AbstractionTable, dict[str, Any]]:  # fmt: skip
+    """The abstraction table of a plant and its calibration report.
 
     Args:
         plant: world, fleet and option paths.
-        settings: calibration settings.
+        settings: ``TeamCalibrationSettings`` (default) or ``SoloCalibrationSettings``.
         progress: show a progress bar while calibrating.
+        workers: processes for the team calibration (default: every core).
 
     Returns:
-        ``(table, report)``: the table uses the physics means; the report lists, per type and
-        option, the model figures, the physics mean and standard deviation, and the rollouts.
+        ``(table, report)``. Team: the conservative table (bounds, means beside them) and a
+        report with every entry's statistics, the held-out check and the provenance. Solo: the
+        table of means and, per type and option, the model figures and the physics mean and
+        spread.
     """
-    settings = settings or CalibrationSettings()
+    settings = settings or TeamCalibrationSettings()
     key = _cache_key(plant, settings)
     cache_file = cache_dir() / "abstraction" / f"{plant.world.name}_{key}.json"
     if cache_file.exists():
-        report = json.loads(cache_file.read_text())
+        raw = json.loads(cache_file.read_text())
     else:
-        report = _calibrate(plant, settings, progress)
-        report["key"] = key
+        if isinstance(settings, TeamCalibrationSettings):
+            workers = workers or os.cpu_count() or 1
+            raw = calibrate_team(plant, settings, model_figures(plant), workers, progress)
+        else:
+            raw = _calibrate(plant, settings, progress)
+        raw["key"] = key
         cache_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(report, indent=1))
+        tmp = cache_file.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(raw))
         tmp.replace(cache_file)
-    return _table_from_report(plant, report), report
+    if isinstance(settings, SoloCalibrationSettings):
+        return _table_from_report(plant, raw), raw
+    return _team_table(plant, settings, raw)
 
 
-def _calibrate(plant: Plant, settings: CalibrationSettings, progress: bool) -> dict[str, Any]:
+def _team_table(
+    plant: Plant, settings: TeamCalibrationSettings, samples: dict[str, Any]
+) -> tuple[AbstractionTable, dict[str, Any]]:
+    c = settings.confidence
+    stats = entry_statistics(samples, c)
+    provenance = {
+        "method": "team",
+        "fleet": plant.fleet.spec,
+        "noise": "on" if settings.noise else "off",
+        "noise_parameters": noise_record(
+            plant.world.noise, {t.name: t.noise for t in plant.fleet.types}
+        ),
+        "seed": settings.seed,
+        "confidence": c,
+        "quantile": c,
+        "bound": "distribution-free upper confidence bound on each cost's quantile (an order "
+        "statistic); a normal tolerance bound where an entry has fewer samples",
+        "min_samples": samples["min_samples"],
+        "coverage_missions": samples["missions"]["coverage"],
+        "holdout_missions": samples["missions"]["holdout"],
+        "rounds": samples["rounds"],
+        "simulated_s": round(samples["sim_time_s"], 1),
+        "cache_key": samples.get("key", ""),
+    }
+    table, notes = build_table(plant, stats, c, provenance)
+    check = holdout_check(table, samples, c)
+    methods = [
+        rec[q]["method"]
+        for kind in ("legs", "dwell")
+        for rec in stats[kind].values()
+        for q in ("energy_pct", "risk")
+    ]
+    short = samples.get("short", {})
+    if short:
+        notes.append(
+            f"{len(short)} entries have fewer than {samples['min_samples']} samples after "
+            f"{samples['rounds']} rounds: their bounds assume a normal cost"
+        )
+    report = {
+        "method": "team",
+        "settings": asdict(settings),
+        "provenance": provenance,
+        "statistics": stats,
+        "holdout": check,
+        "bound_methods": {m: methods.count(m) for m in sorted(set(methods))},
+        "notes": notes,
+        "model": model_figures(plant),
+        "wall_s": samples.get("wall_s"),
+    }
+    return table, report
+
+
+def _calibrate(plant: Plant, settings: SoloCalibrationSettings, progress: bool) -> dict[str, Any]:
     world = plant.world
     names = list(world.locations)
     types = {t.name: t for t in plant.fleet.types}
@@ -239,7 +338,8 @@ def _calibrate(plant: Plant, settings: CalibrationSettings, progress: bool) -> d
             "physics": {"energy_pct": e, "energy_pct_std": e_sd, "risk": rk, "risk_std": rk_sd,
                         "duration_s": d},
         }  # fmt: skip
-    return {"world": world.name, "settings": asdict(settings), "legs": legs, "dwell": dwell}
+    return {"method": "solo", "world": world.name, "settings": asdict(settings), "legs": legs,
+            "dwell": dwell}  # fmt: skip
 
 
 def _table_from_report(plant: Plant, report: dict[str, Any]) -> AbstractionTable:
@@ -272,14 +372,24 @@ def _table_from_report(plant: Plant, report: dict[str, Any]) -> AbstractionTable
 
 
 def agreement_summary(report: dict[str, Any]) -> dict[str, float]:
-    """Median relative differences (physics vs model) of energy, risk and duration over legs."""
+    """Median relative differences (physics mean vs model) of energy, risk and duration over
+    legs."""
+    if report.get("method") == "team":
+        pairs = [
+            (rec[f]["mean"], report["model"][key][f], f)
+            for key, rec in report["statistics"]["legs"].items()
+            for f in ("energy_pct", "risk", "duration_s")
+            if rec[f]["n"]
+        ]
+    else:
+        pairs = [
+            (e["physics"][f], e["model"][f], f)
+            for e in report["legs"].values()
+            for f in ("energy_pct", "risk", "duration_s")
+        ]
     out = {}
     for field in ("energy_pct", "risk", "duration_s"):
-        diffs = [
-            (e["physics"][field] - e["model"][field]) / e["model"][field]
-            for e in report["legs"].values()
-            if e["model"][field] > 1e-12
-        ]
+        diffs = [(ph - mo) / mo for ph, mo, f in pairs if f == field and mo > 1e-12]
         out[f"{field}_median_rel_diff"] = statistics.median(diffs) if diffs else 0.0
     return out
 

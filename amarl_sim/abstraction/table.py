@@ -19,7 +19,7 @@ import json
 import math
 import re
 from collections.abc import Iterator, Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from types import MappingProxyType
 from typing import Any
 
@@ -75,6 +75,23 @@ def _check_probability(field: str, value: float) -> None:
         )
 
 
+def _check_stats(where: str, cost: Any) -> None:
+    """Sample count and means, where given: a count >= 0, means no larger than the values."""
+    if not isinstance(cost.n, int) or isinstance(cost.n, bool) or cost.n < 0:
+        raise ConfigError(_SOURCE, f"{where}.n", f"must be an integer >= 0, got {cost.n!r}")
+    for name in ("energy_pct", "risk", "duration_s"):
+        mean = getattr(cost, f"{name}_mean")
+        if mean is None:
+            continue
+        _check_cost(f"{where}.{name}_mean", mean)
+        if mean > getattr(cost, name) + 1e-12 * max(1.0, mean):
+            raise ConfigError(
+                _SOURCE, f"{where}.{name}_mean",
+                f"{mean!r} is above the bound {getattr(cost, name)!r} the table uses",
+                "a bound lies at or above the mean it bounds",
+            )  # fmt: skip
+
+
 def _check_name(field: str, value: Any) -> None:
     if not isinstance(value, str) or not _IDENTIFIER.match(value):
         raise ConfigError(
@@ -99,6 +116,11 @@ class OptionCost:
         success_prob: probability that the leg completes; otherwise the mission aborts.
         energy_pct_std: spread (standard deviation) of the energy over calibration rollouts.
         risk_std: spread of the risk over calibration rollouts.
+        n: calibration samples behind the figures (0: given by hand).
+        energy_pct_mean: the samples' mean energy, where ``energy_pct`` is a bound above it
+            (``AbstractionTable.basis``); None: ``energy_pct`` is the mean itself.
+        risk_mean: likewise for the risk.
+        duration_s_mean: likewise for the duration.
     """
 
     robot_type: str
@@ -110,6 +132,10 @@ class OptionCost:
     success_prob: float
     energy_pct_std: float = 0.0
     risk_std: float = 0.0
+    n: int = 0
+    energy_pct_mean: float | None = None
+    risk_mean: float | None = None
+    duration_s_mean: float | None = None
 
     def __post_init__(self) -> None:
         where = f"legs[{self.robot_type},{self.origin}->{self.target}]"
@@ -120,6 +146,7 @@ class OptionCost:
             raise ConfigError(_SOURCE, where, "a leg from the depot to the depot is not a move")
         for name in ("energy_pct", "risk", "duration_s", "energy_pct_std", "risk_std"):
             _check_cost(f"{where}.{name}", getattr(self, name))
+        _check_stats(where, self)
         _check_probability(f"{where}.success_prob", self.success_prob)
 
     @property
@@ -139,6 +166,10 @@ class DwellCost:
         duration_s: inspection time in seconds.
         energy_pct_std: spread of the energy over calibration rollouts.
         risk_std: spread of the risk over calibration rollouts.
+        n: calibration samples behind the figures (0: given by hand).
+        energy_pct_mean: the samples' mean energy, where ``energy_pct`` is a bound above it.
+        risk_mean: likewise for the risk.
+        duration_s_mean: likewise for the duration.
     """
 
     robot_type: str
@@ -148,6 +179,10 @@ class DwellCost:
     duration_s: float
     energy_pct_std: float = 0.0
     risk_std: float = 0.0
+    n: int = 0
+    energy_pct_mean: float | None = None
+    risk_mean: float | None = None
+    duration_s_mean: float | None = None
 
     def __post_init__(self) -> None:
         where = f"dwell[{self.robot_type},{self.point}]"
@@ -155,6 +190,7 @@ class DwellCost:
         _check_name(f"{where}.point", self.point)
         for name in ("energy_pct", "risk", "duration_s", "energy_pct_std", "risk_std"):
             _check_cost(f"{where}.{name}", getattr(self, name))
+        _check_stats(where, self)
 
     @property
     def key(self) -> DwellKey:
@@ -192,6 +228,11 @@ class AbstractionTable:
         dwell: ``(robot_type, point) -> DwellCost``.
         world_hash: content hash of the world the table was computed from.
         fleet_hash: content hash of the fleet.
+        basis: what the costs are: ``"mean"`` (expected values) or an upper bound, e.g.
+            ``"q0.95 ucb @0.95"`` (each cost an upper confidence bound on its 95 % quantile at
+            confidence 0.95; each entry keeps its mean beside it).
+        provenance: how the table was made (calibration method, fleet, noise, seeds, samples,
+            confidence), as plain data.
     """
 
     world: str
@@ -204,6 +245,8 @@ class AbstractionTable:
     dwell: Mapping[DwellKey, DwellCost]
     world_hash: str = ""
     fleet_hash: str = ""
+    basis: str = "mean"
+    provenance: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         # Accept lists (JSON) and plain dicts; store tuples and read-only mappings.
@@ -226,6 +269,7 @@ class AbstractionTable:
                 tuple(sorted(self.dwell.items())),
                 self.world_hash,
                 self.fleet_hash,
+                self.basis,
             )
         )
 
@@ -399,6 +443,8 @@ class AbstractionTable:
             "visits": self.visits,
             "max_risk": self.max_risk,
             "min_battery_pct": self.min_battery_pct,
+            "basis": self.basis,
+            "provenance": dict(self.provenance),
             "legs": [asdict(self.legs[k]) for k in sorted(self.legs)],
             "dwell": [asdict(self.dwell[k]) for k in sorted(self.dwell)],
         }
@@ -427,6 +473,8 @@ class AbstractionTable:
             dwell={c.key: c for c in dwell},
             world_hash=data.get("world_hash", ""),
             fleet_hash=data.get("fleet_hash", ""),
+            basis=data.get("basis", "mean"),
+            provenance=data.get("provenance", {}),
         )
 
     @classmethod

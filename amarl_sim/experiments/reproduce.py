@@ -41,6 +41,8 @@ class ReproduceConfig:
         learners: learners to run (default: the paper's for this map).
         fleet: robot types (default: the paper's for this map).
         methods: any of ``rl``, ``amarl`` and ``amarl-shield``.
+        noise: the noisy plant (the default) or the deterministic one, for calibration and
+            training alike.
         progress: show progress.
     """
 
@@ -52,6 +54,7 @@ class ReproduceConfig:
     learners: tuple[str, ...] = ()
     fleet: str = ""
     methods: tuple[str, ...] = ("rl", "amarl")
+    noise: bool = True
     progress: bool = True
     train_overrides: dict = field(default_factory=dict)
 
@@ -108,14 +111,18 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
     if any(Method(m).constrained for m in cfg.methods):
         allocation_file = out / "synthesis" / "allocation.json"
         if not allocation_file.exists():
-            synthesise_plant(load_plant(cfg.world, fleet), out / "synthesis")
+            from amarl_sim.abstraction.team import TeamCalibrationSettings
+
+            synthesise_plant(load_plant(cfg.world, fleet), out / "synthesis",
+                             calibration=TeamCalibrationSettings(noise=cfg.noise),
+                             progress=cfg.progress)  # fmt: skip
     jobs = []
     for learner in learners:
         for method in cfg.methods:
             for seed in range(cfg.seeds):
                 t = TrainConfig(
                     world=cfg.world, fleet=fleet, learner=learner, method=method,
-                    episodes=cfg.episodes, seed=seed, progress=False,
+                    episodes=cfg.episodes, seed=seed, progress=False, noise=cfg.noise,
                     allocation_file=str(allocation_file) if Method(method).constrained else None,
                     **cfg.train_overrides,
                 )  # fmt: skip

@@ -9,40 +9,124 @@ from amarl_sim.abstraction.derive import CalibrationSettings, agreement_summary,
 
 
 def synthesise_plant(plant, out: str | Path, select: str = "min-risk", encoding: str = "allocation",
-                     calibration: CalibrationSettings | None = None, progress: bool = False):  # fmt: skip
-    """Derive the table, synthesise, write the outputs into ``out``; returns the result."""
+                     calibration: CalibrationSettings | None = None, progress: bool = False,
+                     workers: int | None = None):  # fmt: skip
+    """Derive the table, synthesise, write the outputs into ``out``; returns the result.
+
+    The allocation carries its claim (:func:`claim_of`): what is guaranteed, at which
+    confidence, under which assumptions.
+    """
+    import dataclasses
+
     from amarl_sim.synthesis import synthesise, write_outputs
 
-    table, report = derive_abstraction(plant, calibration, progress=progress)
+    table, report = derive_abstraction(plant, calibration, progress=progress, workers=workers)
     result = synthesise(table, encoding=encoding, select=select)
+    if result.allocation is not None:
+        allocation = dataclasses.replace(
+            result.allocation, claim=claim_of(result.allocation, report)
+        )
+        result = dataclasses.replace(result, allocation=allocation)
     out = Path(out)
     write_outputs(result, out)
-    # abstraction.json: the option table and, beside it, how the model agrees with the physics.
+    # abstraction.json: the option table and, beside it, its statistics, the held-out check and
+    # how the path model agrees with the physics.
     abstraction = json.loads((out / "abstraction.json").read_text())
     abstraction["calibration"] = {"agreement": agreement_summary(report), **report}
     (out / "abstraction.json").write_text(json.dumps(abstraction, indent=1) + "\n")
     return result
 
 
+def claim_of(allocation, report: dict) -> dict:
+    """What the allocation guarantees in the plant, in one sentence and its parts.
+
+    Team calibration: Storm verified the allocation on the table's bounds (each option cost's
+    quantile bound); the mask envelope says whether AMARL alone keeps every limit or only with
+    the shield; the held-out missions give the chance that an episode's options together cost
+    more than their bounds (Clopper-Pearson), which is the chance the statement fails.
+    """
+    bound, minimum = allocation.max_risk, allocation.min_battery_pct
+    if report.get("method") != "team":
+        return {
+            "sentence": "No confidence statement: the table holds single-robot means "
+            "(solo calibration); the verified values are expectations of one robot alone in "
+            "the plant.",
+            "confidence": None,
+            "holds_for": [],
+        }
+    prov, h = report["provenance"], report["holdout"]
+    c = prov["confidence"]
+    eps = h["missions_over_ucb"]
+    methods = ["amarl-shield"] if allocation.requires_shield else ["amarl", "amarl-shield"]
+    who = (
+        "AMARL with the shield"
+        if allocation.requires_shield
+        else "AMARL (with or without the shield)"
+    )
+    sentence = (
+        f"With {c:.0%} confidence, each episode of {who} keeps the team's risk at or under "
+        f"{bound:g} and every robot's battery at or above {minimum:g} % with probability at "
+        f"least {1 - eps:.1%}, as long as the plant's disturbances and traffic are those of "
+        f"the team calibration ({prov['coverage_missions']} + {prov['holdout_missions']} "
+        "missions)."
+    )
+    worst_env = allocation.mask_team_risk
+    reasons = [
+        f"Storm verified the allocation's routes on the table's bounds: team risk "
+        f"{allocation.completed_team_risk:.4g} <= {bound:g}, least battery left "
+        f"{min(r.battery_left_pct for r in allocation.robots if r.points):.3g} % >= {minimum:g} %.",
+        (
+            f"Every route the AMARL mask allows fits too (team risk at most {worst_env:.4g}, "
+            "every robot's battery within its budget)."
+            if not allocation.requires_shield
+            else "The AMARL mask allows routes beyond a limit (team risk up to "
+            + (f"{worst_env:.4g}" if worst_env is not None else "unknown")
+            + "); the shield admits only options after which the robot's bounds still fit its "
+            "budgets, so it keeps every limit where the mask alone does not."
+        ),
+        f"Each cost in the table is an upper bound on its {prov['quantile']:.0%} quantile at "
+        f"{c:.0%} confidence ({prov['bound']}; at least {prov['min_samples']} samples per "
+        "entry, the fleet in the plant at once).",
+        f"In {h['missions']} held-out missions of an exploring AMARL team, some robot's options "
+        f"cost more than their bounds together in {h['missions_over']} "
+        f"(Clopper-Pearson {c:.0%} upper bound {eps:.2%}).",
+    ]
+    return {
+        "sentence": sentence,
+        "confidence": c,
+        "per_episode_probability_at_least": 1 - eps,
+        "holds_for": methods,
+        "why": reasons,
+        "assumptions": [
+            "Option costs in use are drawn as in the team calibration: the same plant, noise "
+            "models and seed-independent statistics (stationary, no change to the plant).",
+            "The team meets traffic like that of the calibration missions; the mission-level "
+            "event was checked on exploring-team routes, not on every policy.",
+            "A leg that fails (stall, time limit) is outside the claim; its rate is the "
+            "table's success probability.",
+        ],
+        "delta_split": (
+            f"delta = {1 - c:.2g} is spent on the Clopper-Pearson bound of the held-out "
+            f"missions; each table entry is separately a {c:.0%}-confidence bound on its "
+            f"{prov['quantile']:.0%} quantile (their coverage is reported, not compounded)."
+        ),
+    }
+
+
 def validate_allocation(plant, allocation, runs: int, out: str | Path | None = None) -> dict:
-    """Run the allocation's routes ``runs`` times in the physics (with calibration noise) and
-    compare measured team risk and per-robot battery with the verified predictions."""
-    import statistics
+    """Run the allocation's routes ``runs`` times in the noisy plant, all robots at once, and
+    compare measured team risk and per-robot battery with the verified values."""
+    from amarl_sim.abstraction.confidence import t_interval
+    from amarl_sim.sim.mission import run_routes
 
-    from amarl_sim.abstraction.derive import CalibrationSettings
-    from amarl_sim.sim.mission import NoiseSettings, run_routes
-
-    cal = CalibrationSettings()
-    noise = NoiseSettings(cal.pose_jitter_m, cal.yaw_jitter_rad, cal.friction_spread)
     routes = {r.robot_id: [t for t in r.route[1:]] for r in allocation.robots if r.points}
     reports = [run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=1_000 + k,
-                          noise=noise) for k in range(runs)]  # fmt: skip
+                          noise=True) for k in range(runs)]  # fmt: skip
 
     def interval(values: list[float], predicted: float) -> dict:
-        mean = statistics.fmean(values)
-        half = 1.96 * statistics.stdev(values) / len(values) ** 0.5 if len(values) > 1 else 0.0
-        return {"mean": mean, "ci95": [mean - half, mean + half], "predicted": predicted,
-                "values": values}  # fmt: skip
+        mean, lo, hi = t_interval(values, 0.95)  # Student-t over the runs
+        return {"mean": mean, "ci95": [lo, hi], "predicted": predicted, "n": len(values),
+                "max": max(values), "values": values}  # fmt: skip
 
     result = {
         "runs": runs,

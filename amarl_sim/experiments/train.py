@@ -54,6 +54,7 @@ class TrainConfig:
         reward: reward terms.
         battery: the lenient-then-strict battery schedule.
         fleet_file: fleet file defining the robot types.
+        noise: train in the noisy plant (the default) or, with ``False``, the deterministic one.
         progress: show a progress bar.
     """
 
@@ -69,6 +70,7 @@ class TrainConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     battery: BatterySchedule = field(default_factory=BatterySchedule)
     fleet_file: str | None = None
+    noise: bool = True
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -101,7 +103,7 @@ def mission_learner_defaults(learner: str, episodes: int) -> dict[str, Any]:
 
 
 CSV_FIELDS = [
-    "episode", "robot", "robot_type", "success", "mission_success", "failure", "risk",
+    "episode", "robot", "robot_type", "success", "mission_success", "outcome", "failure", "risk",
     "team_risk", "battery_left_pct", "energy_used_pct", "distance_m", "options", "sim_time_s",
     "wall_time_s", "risk_violation", "battery_violation", "battery_required_pct",
     "battery_category",
@@ -131,9 +133,12 @@ def _load_allocation(
         except (OSError, json.JSONDecodeError) as exc:
             raise ConfigError(str(path), "(file)", f"cannot read the allocation: {exc}") from None
     else:
+        from amarl_sim.abstraction.team import TeamCalibrationSettings
         from amarl_sim.experiments.synth import synthesise_plant
 
-        data = synthesise_plant(plant, out / "synthesis").allocation.to_dict()
+        calibration = TeamCalibrationSettings(noise=cfg.noise)
+        data = synthesise_plant(plant, out / "synthesis", calibration=calibration,
+                                progress=cfg.progress).allocation.to_dict()  # fmt: skip
         path = out / "synthesis" / "allocation.json"
     prov = data.get("provenance", {})
     for key, mine in (("world_hash", plant.world.hash), ("fleet_hash", plant.fleet.hash)):
@@ -226,7 +231,8 @@ def run(cfg: TrainConfig) -> TrainResult:
         allocation, alloc_data = _load_allocation(cfg, plant, out)
         if method == Method.AMARL_SHIELD:
             shield = _load_shield(cfg, plant, out, allocation, alloc_data)
-    env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield)
+    env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield,
+                    noise=cfg.noise)  # fmt: skip
     agents = list(plant.fleet.robot_ids)
     learner_cfg = {**mission_learner_defaults(cfg.learner, cfg.episodes), **cfg.learner_config}
     learner = make_learner(cfg.learner, agents, len(env.targets), learner_cfg, seed=cfg.seed)
@@ -260,7 +266,7 @@ def run(cfg: TrainConfig) -> TrainResult:
                 writer.writerow({
                     "episode": ep, "robot": rid, "robot_type": r["type"],
                     "success": int(ok and r["success"]), "mission_success": int(ok),
-                    "failure": report["failure"], "risk": round(r["risk"], 8),
+                    "outcome": report["outcome"], "failure": report["failure"], "risk": round(r["risk"], 8),
                     "team_risk": round(report["team_risk"], 8),
                     "battery_left_pct": round(r["battery_left_pct"], 6),
                     "energy_used_pct": round(r["energy_used_pct"], 6),

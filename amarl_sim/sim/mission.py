@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
@@ -56,6 +56,16 @@ import pybullet as p
 from amarl_sim.fleet import Fleet
 from amarl_sim.geometry import Point
 from amarl_sim.models.battery import Battery, drive_power_w, electrical_power_w
+from amarl_sim.models.noise import (
+    TRUNCATE_SIGMA,
+    Localisation,
+    NormalBuffer,
+    RobotNoise,
+    WorldNoise,
+    draw_mission,
+    factor,
+    stream,
+)
 from amarl_sim.models.radiation import DoseMeter
 from amarl_sim.planning.options import OptionPaths
 from amarl_sim.sim.controller import (
@@ -109,22 +119,6 @@ class TrafficSettings:
     slot_spacing_m: float = 0.9
     stall_s: float = 4.0
     recover_s: float = 1.5
-
-
-@dataclass(frozen=True)
-class NoiseSettings:
-    """Run-to-run variation of the physics (used to calibrate the abstraction).
-
-    Args:
-        pose_jitter_m: standard deviation of the initial position.
-        yaw_jitter_rad: standard deviation of the initial heading.
-        friction_spread: relative standard deviation of the wheels' friction and rolling
-            resistance.
-    """
-
-    pose_jitter_m: float = 0.0
-    yaw_jitter_rad: float = 0.0
-    friction_spread: float = 0.0
 
 
 @dataclass
@@ -182,6 +176,10 @@ class _Robot:
     wait_since: float | None = None  # since when the robot has been waiting for another
     failure: str = ""
     options: list[OptionRecord] = field(default_factory=list)
+    wheel_noise: float = 0.0  # relative spread of the wheel speeds about their command
+    wheel_z: NormalBuffer | None = None
+    localisation: Localisation | None = None  # the controller's pose error
+    inspection_rng: np.random.Generator | None = None
 
 
 class MissionSim:
@@ -191,14 +189,19 @@ class MissionSim:
         world: the validated world.
         fleet: the robots, in priority order.
         option_paths: planned paths per robot type name.
-        seed: seeds the physics noise (and nothing else is random).
+        seed: seeds the plant's disturbances (and nothing else is random).
         physics: physics settings.
         controller: pure-pursuit settings.
         traffic: coordination settings.
-        noise: physics variation; zero by default.
+        noise: whether the plant is disturbed as the world and fleet files say
+            (:mod:`amarl_sim.models.noise`); ``False``: the deterministic plant, the same
+            whatever the seed.
         start_locations: where robots start (robot id -> location); the depot by default.
         sim: a plant of ``world`` with these physics settings to reuse instead of a new one:
             it is reset first, and stays open on :meth:`close` (its owner closes it).
+        stop_at_limits: an empty battery or the damage dose ends a robot's mission (the plant
+            as it is). ``False`` for calibration only: neither changes how a robot drives, so
+            its options cost the same, and the calibration can drive a robot further.
     """
 
     def __init__(
@@ -210,10 +213,12 @@ class MissionSim:
         physics: PhysicsSettings | None = None,
         controller: ControllerSettings | None = None,
         traffic: TrafficSettings | None = None,
-        noise: NoiseSettings | None = None,
+        noise: bool = True,
         start_locations: dict[str, str] | None = None,
         sim: PlantSim | None = None,
+        stop_at_limits: bool = True,
     ) -> None:
+        self.stop_at_limits = stop_at_limits
         self.world = world
         self._start_locations = start_locations or {}
         self.fleet = fleet
@@ -221,8 +226,27 @@ class MissionSim:
         self.physics = physics or PhysicsSettings()
         self.ctrl_settings = controller or ControllerSettings()
         self.traffic = traffic or TrafficSettings()
-        self.noise = noise or NoiseSettings()
-        self.rng = np.random.default_rng(seed)
+        self.noise = bool(noise)
+        self.seed = int(seed)
+        robot_noise = tuple(
+            (rid, t.noise if self.noise else RobotNoise.none())
+            for rid, t in zip(fleet.robot_ids, fleet.types, strict=True)
+        )
+        world_noise = world.noise if self.noise else WorldNoise.none()
+        self._world_noise = world_noise
+        self._robot_noise = dict(robot_noise)
+        #: The per-mission factors this seed drew (all 1 without noise).
+        self.draw = draw_mission(
+            seed, world_noise, tuple(s.name for s in world.sources), robot_noise
+        )
+        self.sources = tuple(
+            replace(
+                s,
+                strength_gy_per_h_at_1m=s.strength_gy_per_h_at_1m
+                * self.draw.source_factors[s.name],
+            )
+            for s in world.sources
+        )
         if sim is None:
             self.sim, self._owns_sim = PlantSim(world, self.physics), True
         elif sim.world is not world or sim.settings != self.physics:
@@ -264,23 +288,29 @@ class MissionSim:
 
     def _place_fleet(self) -> None:
         slots = self._depot_slots()
+        dt = self.dt_ctrl
         for i, (rid, rtype) in enumerate(zip(self.fleet.robot_ids, self.fleet.types, strict=True)):
+            noise = self._robot_noise[rid]
             start = self._start_locations.get(rid, DEPOT)
             x0, y0 = slots[i] if start == DEPOT else self.world.locations[start].at
-            x = x0 + self.rng.normal(0.0, self.noise.pose_jitter_m)
-            y = y0 + self.rng.normal(0.0, self.noise.pose_jitter_m)
-            yaw = self.rng.normal(0.0, self.noise.yaw_jitter_rad)
-            if start != DEPOT and self.noise.yaw_jitter_rad > 0:
-                yaw = self.rng.uniform(-math.pi, math.pi)  # arrived from an unknown direction
+            rng = stream(self.seed, "start_pose", i)
+            x = x0 + noise.start_pose_jitter_m * float(rng.standard_normal())
+            y = y0 + noise.start_pose_jitter_m * float(rng.standard_normal())
+            yaw = noise.start_yaw_jitter_rad * float(rng.standard_normal())
+            if start != DEPOT and noise.start_yaw_jitter_rad > 0:
+                yaw = float(rng.uniform(-math.pi, math.pi))  # arrived from an unknown direction
             self.sim.add_robot(rid, rtype, x, y, yaw)
-            if self.noise.friction_spread > 0:
-                k = max(0.2, 1.0 + self.rng.normal(0.0, self.noise.friction_spread))
-                self.sim.scale_wheel_friction(rid, k)
-            meter = DoseMeter(self.world.sources, rtype.shielding_factor, rtype.damage_dose_gy)
+            self.sim.scale_rolling_resistance(rid, self.draw.rolling_factors[rid])
+            meter = DoseMeter(self.sources, rtype.shielding_factor, rtype.damage_dose_gy)
             meter.start(x, y)
+            capacity = rtype.capacity_j * self.draw.capacity_factors[rid]
             self.robots[rid] = _Robot(
-                rid, i, rtype.name, Battery(rtype.capacity_j), meter, slots[i], location=start,
+                rid, i, rtype.name, Battery(capacity), meter, slots[i], location=start,
                 last_xy=(x, y), yaw=yaw, stall_ref=(x, y),
+                wheel_noise=noise.wheel_speed_noise,
+                wheel_z=NormalBuffer(stream(self.seed, "wheel_speed", i)),
+                localisation=Localisation(noise, dt, stream(self.seed, "localisation", i)),
+                inspection_rng=stream(self.seed, "inspection", i),
             )  # fmt: skip
         self._docked_now = {rid: self._in_dock(*r.last_xy) for rid, r in self.robots.items()}
         # Robot pairs, with the centre distance under which they count as touching.
@@ -318,7 +348,7 @@ class MissionSim:
             # Staying put: an inspection at a patrol point, a short wait at the depot.
             self._arrive(r)
             r.phase = Phase.INSPECT
-            r.inspect_left_s = self._dwell_s(target)
+            r.inspect_left_s = self._dwell_s(r, target)
             r.ctrl = None
             return
         planned = self.option_paths[r.rtype_name].path(r.location, target)
@@ -335,8 +365,12 @@ class MissionSim:
     def _arrive(self, r: _Robot) -> None:
         r.arrive_t, r.arrive_j, r.arrive_dose = self.time_s, r.battery.drawn_j, r.dose.dose_gy
 
-    def _dwell_s(self, target: str) -> float:
-        return self.world.mission.inspection_s if target != DEPOT else 1.0
+    def _dwell_s(self, r: _Robot, target: str) -> float:
+        """An inspection's duration (its noise drawn), or a short wait at the depot."""
+        if target == DEPOT:
+            return 1.0
+        spread = self._world_noise.inspection_time_spread
+        return self.world.mission.inspection_s * factor(r.inspection_rng, spread)
 
     def _finish(self, r: _Robot, success: bool, reason: str) -> OptionRecord:
         if r.arrive_t is None:  # never arrived: the whole option was travel
@@ -396,6 +430,12 @@ class MissionSim:
         mission = self.world.mission
         poses = {rid: self.sim.pose(rid) for rid in self.robots}
         self._docked_now = {rid: self._in_dock(x, y) for rid, (x, y, _) in poses.items()}
+        # What the controllers see: each robot's localised pose (dose and energy follow the
+        # true motion).
+        seen = {
+            rid: (r.localisation.seen(*poses[rid]) if r.localisation.active else poses[rid])
+            for rid, r in self.robots.items()
+        }
         for rid, r in self.robots.items():
             if r.phase != Phase.TRAVEL:
                 self.sim.hold(rid)  # idle, inspecting or failed: stand still
@@ -423,9 +463,9 @@ class MissionSim:
                 r.battery.draw(power, dt)  # a robot waiting in the dock runs on the dock's power
             if r.phase == Phase.IDLE:
                 continue
-            if r.battery.empty:
+            if r.battery.empty and self.stop_at_limits:
                 ended.append(self._finish(r, False, "battery empty"))
-            elif r.dose.damaged:
+            elif r.dose.damaged and self.stop_at_limits:
                 ended.append(self._finish(r, False, "damaged by radiation"))
             elif self.time_s - r.opt_start_t > mission.option_time_limit_s:
                 why = "stalled" if r.stalls else "option time limit"
@@ -435,7 +475,7 @@ class MissionSim:
                 if r.inspect_left_s <= 1e-9:
                     ended.append(self._finish(r, True, "done"))
             else:
-                self._drive(r, poses)
+                self._drive(r, seen)
                 if r.phase == Phase.INSPECT and r.inspect_left_s <= 0.0:
                     ended.append(self._finish(r, True, "done"))
         self._update_docking()
@@ -463,7 +503,7 @@ class MissionSim:
             self.sim.set_wheels(r.rid, 0.0, 0.0)
             self._arrive(r)
             r.phase = Phase.INSPECT
-            r.inspect_left_s = self._dwell_s(r.target) if r.target != DEPOT else 0.0
+            r.inspect_left_s = self._dwell_s(r, r.target) if r.target != DEPOT else 0.0
             return
         action = "go" if recovering else self._traffic(r, poses)
         if action not in ("wait", "back"):
@@ -501,6 +541,10 @@ class MissionSim:
         wl, wr = wheel_speeds(
             v, omega, rtype.wheel_radius_m, rtype.wheel_separation_m, rtype.max_wheel_speed_radps
         )
+        if r.wheel_noise > 0.0:  # the motors' velocity loops track their commands imperfectly
+            z = r.wheel_z
+            wl *= 1.0 + r.wheel_noise * max(-TRUNCATE_SIGMA, min(TRUNCATE_SIGMA, z.next()))
+            wr *= 1.0 + r.wheel_noise * max(-TRUNCATE_SIGMA, min(TRUNCATE_SIGMA, z.next()))
         self.sim.set_wheels(r.rid, wl, wr)
 
     def _radius(self, r: _Robot) -> float:
@@ -852,6 +896,8 @@ def run_routes(
             "solver_iterations": ms.physics.solver_iterations,
             "control_hz": round(1.0 / ms.dt_ctrl, 6),
             "physics_steps": ms.sim.steps,
+            "noise": "on" if ms.noise else "off",
+            "noise_draw": ms.draw.to_dict(),
             "sim_time_s": round(ms.time_s, 6),
             "robot_contacts": ms.contacts,
             "success": all(

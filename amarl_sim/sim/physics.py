@@ -335,12 +335,10 @@ class PlantSim:
         )
         return min((pt[8] for pt in pts), default=max_distance_m)
 
-    def scale_wheel_friction(self, robot_id: str, k: float) -> None:
-        """Scale the robot's wheel grip and rolling resistance by ``k`` (a worn or dusty
-        tyre: the physics noise of a calibration)."""
+    def scale_rolling_resistance(self, robot_id: str, k: float) -> None:
+        """Scale the robot's rolling resistance by ``k`` for this mission (floor dust, tyre
+        wear and pressure: :mod:`amarl_sim.models.noise`)."""
         rb = self.robots[robot_id]
-        for j in rb.wheels:
-            p.changeDynamics(rb.body, j, lateralFriction=k, physicsClientId=self.client)
         rb.rolling_nm = rb.rtype.wheel_rolling_torque_nm * k
 
     def step(self, n: int = 1) -> None:

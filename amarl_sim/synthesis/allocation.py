@@ -95,6 +95,7 @@ class RobotAllocation:
             ``None`` when the table lacks a leg between its points.
         mask_risk_route: a route that reaches ``mask_risk``.
         mask_energy_pct: the most expected energy of any route the mask allows.
+        mask_energy_route: a route that reaches it.
     """
 
     robot_id: str
@@ -110,6 +111,7 @@ class RobotAllocation:
     mask_risk: float | None = None
     mask_risk_route: tuple[str, ...] = ()
     mask_energy_pct: float | None = None
+    mask_energy_route: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -172,6 +174,12 @@ class Allocation:
         notes: warnings and explanations, one line each.
         mask_team_risk: the sum of the robots' ``mask_risk``: the most expected team risk of any
             way the masked team may make its visits (``None`` if a robot's is unknown).
+        requires_shield: the mask alone lets some route break a limit (its envelope does not
+            fit): only AMARL with the runtime shield keeps the limits.
+        selection: how the allocation was chosen (rule, allocations searched, fallback).
+        table_basis: the table's ``basis`` (``"mean"`` or the bounds it holds).
+        claim: what is guaranteed, at which confidence, under which assumptions
+            (``experiments.claim``); empty until the calibration's figures are added.
     """
 
     robots: tuple[RobotAllocation, ...]
@@ -189,6 +197,10 @@ class Allocation:
     provenance: Provenance
     notes: tuple[str, ...] = field(default=())
     mask_team_risk: float | None = None
+    requires_shield: bool = True
+    selection: Mapping[str, Any] = field(default_factory=dict)
+    table_basis: str = "mean"
+    claim: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def bound_guaranteed(self) -> bool:
@@ -240,6 +252,7 @@ class Allocation:
                     "points": tuple(r["points"]),
                     "route": tuple(r["route"]),
                     "mask_risk_route": tuple(r.get("mask_risk_route", ())),
+                    "mask_energy_route": tuple(r.get("mask_energy_route", ())),
                 }
             )
             for r in data["robots"]

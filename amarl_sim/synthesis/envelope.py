@@ -6,15 +6,18 @@ in the dock costs nothing: it is shielded and the dock powers the robot). The ve
 one of these routes; a learner that explores may take any other. :func:`envelope` is the
 maximum, over all of them, of the robot's expected risk and, separately, of its expected energy,
 from the abstraction table's leg and inspection costs: a dynamic programme over (location,
-visits left), exact for the table. When the team's risk envelope is within the map's bound, every
-route the mask allows keeps the bound in expectation: the guarantee holds whatever the learner
-does, not only on the verified route.
+visits left), exact for the table. A leg the table lacks is a move the robot cannot make (it goes
+through the depot instead). On a conservative table (every cost an upper bound,
+``AbstractionTable.basis``) the envelope is the most any allowed route can cost in those bounds:
+when the team's risk envelope is within the map's bound and every robot's energy envelope within
+its battery, the statement holds whatever the learner does, not only on the verified route.
 
 Pure: no engine imports.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
@@ -61,11 +64,16 @@ class RouteCosts:
         pick: Callable[[list[tuple[float, tuple[str, ...]]]], tuple[float, tuple[str, ...]]],
     ) -> None:
         self.points = tuple(sorted(points))
+        rtype = table.robot_type(robot_id)
+        for p in self.points:  # the depot legs must be there: a point is served with both
+            table.leg(robot_id, DEPOT, p)
+            table.leg(robot_id, p, DEPOT)
+        # A missing leg between two points is a move the type cannot make: it is left out.
         self._leg = {
-            (a, b): getattr(table.leg(robot_id, a, b), quantity)
+            (a, b): getattr(table.legs[(rtype, a, b)], quantity)
             for a in (DEPOT, *self.points)
             for b in (DEPOT, *self.points)
-            if a != b
+            if a != b and (rtype, a, b) in table.legs
         }
         self._dwell = {p: getattr(table.dwell_cost(robot_id, p), quantity) for p in self.points}
         self._pick = pick
@@ -85,7 +93,8 @@ class RouteCosts:
         else:
             options = []
             for i, p in enumerate(self.points):
-                if left[i] and p != loc:  # staying put is no visit (the mask forbids it)
+                # Staying put is no visit (the mask forbids it); a missing leg is no move.
+                if left[i] and p != loc and (loc, p) in self._leg:
                     rest = left[:i] + (left[i] - 1,) + left[i + 1 :]
                     cost, route = self.best(p, rest)
                     options.append((self._leg[(loc, p)] + self._dwell[p] + cost, (p, *route)))
@@ -97,10 +106,14 @@ class RouteCosts:
         return out
 
     def leg(self, origin: str, target: str) -> float:
-        """The leg's cost plus the inspection at ``target`` (none at the depot or staying)."""
+        """The leg's cost plus the inspection at ``target`` (none at the depot or staying);
+        infinite for a move the table lacks."""
         if origin == target:
             return 0.0
-        return self._leg[(origin, target)] + self._dwell.get(target, 0.0)
+        cost = self._leg.get((origin, target))
+        if cost is None:
+            return math.inf
+        return cost + self._dwell.get(target, 0.0)
 
 
 def _extreme(

@@ -60,6 +60,18 @@ def _csv(result: SynthesisResult, path: Path) -> None:
             row += [f"{ev.energy_pct[r]:.10g}" for r in robots]
             row += [f"{ev.risk[r]:.10g}" for r in robots]
             out.writerow(row)
+        sel = result.selected
+        if sel is not None and all(p.index != sel.index for p in result.front):
+            # Chosen off the front (envelope-aware selection), verified in its own model.
+            ev = sel.evaluation
+            row = ["selected_allocation", sel.index, sel.reward_model, f"{sel.weight_energy:.10g}",
+                   f"{sel.weight_risk:.10g}", f"{ev.team_energy_pct:.10g}",
+                   f"{ev.team_risk:.10g}", f"{ev.p_done:.10g}", int(sel.risk_ok),
+                   int(sel.battery_ok), int(sel.safe), 1]  # fmt: skip
+            row += [f"{ev.completed_energy_pct[r]:.10g}" for r in robots]
+            row += [f"{ev.energy_pct[r]:.10g}" for r in robots]
+            row += [f"{ev.risk[r]:.10g}" for r in robots]
+            out.writerow(row)
         # Vertices of Storm's multi-objective Pareto front (randomised policies, no scheduler).
         for i, (e, r) in enumerate(result.checks.get("pareto", []) or []):
             out.writerow(

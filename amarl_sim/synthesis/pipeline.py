@@ -23,6 +23,7 @@ from amarl_sim.synthesis.allocation import (
     robot_shares,
 )
 from amarl_sim.synthesis.bounds import TriangleViolation, triangle_violations
+from amarl_sim.synthesis.candidates import fitting_allocations
 from amarl_sim.synthesis.envelope import envelope
 from amarl_sim.synthesis.pareto import FrontPoint, supported_front
 from amarl_sim.synthesis.prism import (
@@ -38,7 +39,7 @@ from amarl_sim.synthesis.prism import (
     write_model,
     write_properties,
 )
-from amarl_sim.synthesis.select import SELECTION_RULES
+from amarl_sim.synthesis.select import SELECTION_RULES, SelectionRule
 from amarl_sim.synthesis.select import select as select_point
 
 # Limits are checked with this much slack for floating-point noise in the verified values.
@@ -149,6 +150,7 @@ def _allocation(
     rule: str,
     provenance: Provenance,
     triangle: tuple[TriangleViolation, ...],
+    selection: Mapping[str, Any] | None = None,
 ) -> Allocation:
     ev = point.evaluation
     shares = robot_shares(table, model.commands, ev.path, model.encoding)
@@ -176,9 +178,16 @@ def _allocation(
                 mask_risk=env.risk if env else None,
                 mask_risk_route=env.risk_route if env else (),
                 mask_energy_pct=env.energy_pct if env else None,
+                mask_energy_route=env.energy_route if env else (),
             )
         )
     mask_team_risk = None if missing else sum(r.mask_risk for r in robots)
+    budget = table.battery_budget_pct
+    mask_battery_ok = not missing and all(
+        r.mask_energy_pct <= budget + _LIMIT_TOL for r in robots if r.points
+    )
+    fits = mask_team_risk is not None and mask_team_risk <= table.max_risk + _LIMIT_TOL
+    fits = fits and mask_battery_ok
     notes = []
     if model.encoding == Encoding.ALLOCATION:
         notes.append(
@@ -197,8 +206,31 @@ def _allocation(
         )
     else:
         notes.append(
-            f"every route the AMARL mask allows has expected team risk at most "
+            f"every route the AMARL mask allows has team risk at most "
             f"{mask_team_risk:.4g}, within the bound {table.max_risk:g}"
+        )
+    if not missing and not mask_battery_ok:
+        low = [r.robot_id for r in robots if r.points and r.mask_energy_pct > budget + _LIMIT_TOL]
+        notes.append(
+            f"WARNING: the AMARL mask allows routes that leave {', '.join(low)} below the "
+            f"battery minimum {table.min_battery_pct:g} % (most energy "
+            + ", ".join(
+                f"{r.robot_id} {r.mask_energy_pct:.4g} %" for r in robots if r.robot_id in low
+            )
+            + f", budget {budget:g} %)"
+        )
+    selection = dict(selection or {"rule": rule})
+    if selection.get("fallback"):
+        notes.append(
+            "WARNING: no allocation's AMARL mask fits the limits "
+            f"({selection.get('searched', 'the')} search {'over every allocation' if selection.get('exhaustive') else 'stopped early'}): "
+            "selected by the paper's rule (least verified team risk on Storm's front); "
+            "the guarantee holds for AMARL with the shield only"
+        )
+    if not fits:
+        notes.append(
+            "the AMARL mask alone does not keep every limit: run it with the runtime shield "
+            "(method amarl-shield)"
         )
     if triangle:
         notes.append(
@@ -225,7 +257,58 @@ def _allocation(
         provenance=provenance,
         notes=tuple(notes),
         mask_team_risk=mask_team_risk,
+        requires_shield=not fits,
+        selection=selection,
+        table_basis=table.basis,
     )
+
+
+def _fitting_choice(
+    storm: Any, table: AbstractionTable, options: EncodingOptions, front: list[FrontPoint],
+    model: PrismModel, built: Any, selection: dict[str, Any], max_verified: int = 16,
+) -> tuple[FrontPoint, PrismModel, Any] | None:  # fmt: skip
+    """The least-risk allocation whose mask envelope fits the limits, verified by Storm.
+
+    Candidates come best first from :func:`fitting_allocations`. One that is a policy of the
+    front is taken from it; any other is verified in a model that holds its policies alone
+    (``EncodingOptions.assignment``). Either way the Python route values must agree with
+    Storm's. None (and ``selection["fallback"]``) when none fits or verifies.
+    """
+    search = fitting_allocations(table)
+    selection.update(searched=search.nodes, exhaustive=search.exhaustive,
+                     fitting=len(search.candidates))  # fmt: skip
+    on_front = {}
+    for p in front:
+        shares = robot_shares(table, model.commands, p.evaluation.path, model.encoding)
+        on_front[frozenset((pt, rid) for rid, (pts, _, _) in shares.items() for pt in pts)] = p
+    for i, cand in enumerate(search.candidates[:max_verified]):
+        point = on_front.get(frozenset(cand.assignment.items()))
+        restricted, built_r = model, built
+        if point is None:
+            restricted = write_model(
+                table, Encoding.ALLOCATION,
+                dataclasses.replace(options, assignment=cand.assignment),
+            )  # fmt: skip
+            built_r = storm.build(restricted)
+            if float(storm.check(built_r, 'Pmax=? [F "done"]')) <= 0.0:
+                continue  # its route does not fit the battery counters (charges rounded up)
+            point = _front_point(storm, built_r, table, len(front) + i, 0.0, 1.0)
+        ev = point.evaluation
+        for rid in table.robot_ids:
+            for storm_value, mine in (
+                (ev.completed_risk[rid], cand.route_risk.get(rid, 0.0)),
+                (ev.completed_energy_pct[rid], cand.route_energy_pct.get(rid, 0.0)),
+            ):
+                if abs(storm_value - mine) > 1e-6 * max(1.0, abs(mine)):
+                    raise storm.RecheckError(
+                        f"allocation {cand.assignment}: Storm gives {storm_value!r} for "
+                        f"{rid}, the route's sum is {mine!r}"
+                    )
+        selection.update(fallback=False, verified=i + 1, on_front=restricted is model,
+                         envelope_team_risk=cand.envelope_team_risk)  # fmt: skip
+        return point, restricted, built_r
+    selection["fallback"] = True
+    return None
 
 
 def _relaxed_best(
@@ -309,6 +392,8 @@ def synthesise(
     reasons: list[str] = []
     front: list[FrontPoint] = []
     selected: FrontPoint | None = None
+    model_used, built_used = model, built  # the model the selected policy is a policy of
+    selection: dict[str, Any] = {"rule": select_rule}
     allocation: Allocation | None = None
     infeasibility: Infeasibility | None = None
     exact_values: dict[str, str] | None = None
@@ -354,7 +439,20 @@ def synthesise(
             )
     else:
         try:
-            selected = select_point(front, select_rule)
+            if select_rule == SelectionRule.MIN_RISK and model.encoding == Encoding.ALLOCATION:
+                t1 = time.perf_counter()
+                chosen = _fitting_choice(storm, table, options, front, model, built, selection)
+                timings["envelope_search"] = time.perf_counter() - t1
+                if chosen is not None:
+                    selected, model_used, built_used = chosen
+            if selected is None:
+                # The paper's rule on Storm's front (and the fallback of envelope-aware min-risk).
+                rule = (
+                    SelectionRule.PAPER_MIN_RISK
+                    if select_rule == SelectionRule.MIN_RISK
+                    else select_rule
+                )
+                selected = select_point(front, rule)
         except InfeasibleError as err:
             info = err.infeasibility
             reasons = list(info.reasons)
@@ -397,7 +495,8 @@ def synthesise(
             _agree(name, value, checks[name])
             exact_values[name] = str(value)
         if selected is not None:
-            values = storm.exact_policy_values(exact_built, built, selected.scheduler)
+            exact_used = exact_built if model_used is model else storm.build(model_used, exact=True)
+            values = storm.exact_policy_values(exact_used, built_used, selected.scheduler)
             ev = selected.evaluation
             reported = {
                 TEAM_ENERGY: ev.team_energy_pct,
@@ -422,16 +521,18 @@ def synthesise(
             encoding=model.encoding,
             stormpy_version=storm.STORMPY_VERSION,
             properties=tuple(s.formula for s in specs) + (end_reward(selected.reward_model),),
-            states=built.nr_states,
-            transitions=built.nr_transitions,
-            choices=built.nr_choices,
+            states=built_used.nr_states,
+            transitions=built_used.nr_transitions,
+            choices=built_used.nr_choices,
             reward_model=selected.reward_model,
             weight_energy=selected.weight_energy,
             weight_risk=selected.weight_risk,
             rechecked=True,
             exact=exact_values,
         )
-        allocation = _allocation(table, model, selected, str(select_rule), provenance, triangle)
+        allocation = _allocation(
+            table, model_used, selected, str(select_rule), provenance, triangle, selection
+        )
         notes += _policy_notes(allocation, selected)
     else:
         notes.append("INFEASIBLE: " + (infeasibility.describe() if infeasibility else ""))

@@ -72,10 +72,15 @@ class EncodingOptions:
             one per point served plus the closing step; sortie: one per point served).
         enforce_battery: put the battery guards into the allocation and sortie encodings. Off
             only to ask what the mission would cost without them (the infeasibility report).
+        assignment: point -> the robot that must serve it (allocation encoding only): the
+            model then holds that allocation's policies alone, so that Storm verifies an
+            allocation chosen outside its front (``synthesis.candidates``). Robots of one type
+            must take their first points in fleet order (the symmetry guard stays).
     """
 
     battery_resolution_pct: float = 1.0
     enforce_battery: bool = True
+    assignment: Mapping[str, str] | None = None
 
     def __post_init__(self) -> None:
         if not (self.battery_resolution_pct > 0):
@@ -738,7 +743,8 @@ def write_route_model(table: AbstractionTable, options: EncodingOptions) -> Pris
             per_point, dearest_close = charges.most(t)
             if served[t] and sum(per_point.values()) + dearest_close > budget_units:
                 counters.append(rid)
-    can_block = bool(counters) or not charges.universal()
+    # An assignment can strand a point (its robot's guards refuse it): such states must block.
+    can_block = bool(counters) or not charges.universal() or options.assignment is not None
 
     active = [(rid, t) for rid, t in table.robots if served[t]]
     predecessor: dict[str, str] = {}  # robots of one type start in fleet order (symmetry)
@@ -863,6 +869,8 @@ def write_route_model(table: AbstractionTable, options: EncodingOptions) -> Pris
         for rid, t in active:
             if not table.serves(t, p):
                 continue
+            if options.assignment is not None and options.assignment.get(p) != rid:
+                continue  # the allocation under verification gives p to another robot
             counted = rid in counters
             used = f"used_{rid}"
             start = f"first_{rid}=0" + (

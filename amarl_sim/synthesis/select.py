@@ -4,8 +4,13 @@ Only *safe* points count (team risk within the bound and every robot's battery a
 minimum, both for the run in which no leg fails, see ``FrontPoint.safe``). The rules compare
 expected values, the axes of the front:
 
-``min-risk`` (default; the paper's choice for Map B)
-    least expected team risk; ties go to less team energy.
+``min-risk`` (default)
+    least team risk among the allocations whose AMARL mask envelope fits the limits
+    (``synthesis.candidates``, verified by Storm in ``pipeline``); where none fits, the
+    ``paper-min-risk`` point, marked as needing the runtime shield. Over the front alone (this
+    module) it is ``paper-min-risk``.
+``paper-min-risk`` (the paper's choice for Map B)
+    least expected team risk on the front; ties go to less team energy.
 ``min-energy``
     least expected team energy; ties go to less team risk.
 ``balanced``
@@ -28,6 +33,7 @@ class SelectionRule(StrEnum):
     """Names of the selection rules."""
 
     MIN_RISK = "min-risk"
+    PAPER_MIN_RISK = "paper-min-risk"
     MIN_ENERGY = "min-energy"
     BALANCED = "balanced"
 
@@ -57,6 +63,7 @@ def _balanced(points: Sequence[FrontPoint]) -> FrontPoint:
 
 SELECTION_RULES: dict[str, Callable[[Sequence[FrontPoint]], FrontPoint]] = {
     SelectionRule.MIN_RISK.value: _min_risk,
+    SelectionRule.PAPER_MIN_RISK.value: _min_risk,
     SelectionRule.MIN_ENERGY.value: _min_energy,
     SelectionRule.BALANCED.value: _balanced,
 }

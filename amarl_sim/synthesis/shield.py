@@ -1,38 +1,48 @@
-"""A runtime shield for AMARL: keep every robot able to finish within its share of the bound.
+"""A hard runtime shield for AMARL: no option that could break a budget, always a way home.
 
 The AMARL mask (:mod:`amarl_sim.env`) lets a robot make its allocated visits in any order, with
-returns to the depot between them. Where the worst of those routes breaks the map's risk bound
-(:mod:`amarl_sim.synthesis.envelope`; Map A's does), the mask alone guarantees nothing for an
-exploring learner. The shield narrows the mask at every decision: an option is offered only if,
-after it, the robot can still make its remaining visits and get home with its measured risk so
-far plus the table's expected risk of the option and of the cheapest way to finish within its
-budget. Checked again at every decision with the dose the physics measured, so traffic and
-noise are accounted for as they happen.
+returns to the dock between them; where the worst of those routes breaks a limit
+(:mod:`amarl_sim.synthesis.envelope`), the mask alone guarantees nothing for an exploring
+learner. The shield narrows the mask at every decision, per robot, on the conservative table the
+allocation was verified on (every cost an upper bound, ``AbstractionTable.basis``):
 
-Budgets split the map's bound in proportion to the robots' verified risks, so the budgets sum to
-the bound and each robot's verified route fits its own. Where no option fits any more (the
-physics took more dose than the table says), the options with the least risk to finish are
-offered: the mask is never empty.
+* **What it has spent** is the larger of what the physics measured (dose, energy drawn) and the
+  sum of the table's bounds of the options it has made. The second keeps the route the shield
+  lets through a route whose bound-sum fits (the event the mission-level claim rests on,
+  ``abstraction.team.holdout_check``); the first reacts at once when the plant costs more than
+  the bounds.
+* **A patrol point** ``t`` is admissible when, for risk and for energy, what it has spent plus
+  the option's bound plus the larger of the cheapest way to finish its visits from ``t`` and the
+  way home from ``t`` stays within its budget. So going home stays admissible after every
+  admitted option whose cost keeps to its bound: the budgets reserve the way home.
+* **The depot** (go home, or wait in the dock) is always offered: it is admissible when what it
+  has spent plus the way home fits; when even that does not fit (the plant took more than its
+  bounds), it is still offered, alone, and the decision says so (``Decision.forced``).
+* A robot in the dock with visits left and no admissible point **cannot finish its share**
+  (``Decision.stuck``): the environment retires it and, when no robot can make the visits left,
+  ends the episode safe but incomplete (outcome ``stopped``).
 
-The battery is guarded the same way, per robot (each has its own battery): an option is kept
-only if the energy used so far, the option's and the cheapest finish's stay within what the
-robot may use and still end at the map's battery minimum. Risk comes first: if no option keeps
-both, the battery check is dropped for that decision.
+Neither guard is ever dropped for the other: an option is admissible only if both fit. Budgets:
+the map's bound split over the robots in proportion to their verified risks (so the budgets sum
+to the bound and each robot's verified route fits its own), and each robot's own battery down to
+the map's minimum.
 
 Pure: no engine imports.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable
 from amarl_sim.synthesis.envelope import RouteCosts
 
-#: Table values are expected values with small calibration noise; a step this small over the
-#: budget is not a reason to mask an option.
+#: Floating-point slack on the budgets (sums of table values in another order).
 _SLACK = 1e-9
+
+QUANTITIES = ("risk", "energy_pct")
 
 
 def split_budgets(verified_risk: Mapping[str, float], bound: float) -> dict[str, float]:
@@ -43,94 +53,125 @@ def split_budgets(verified_risk: Mapping[str, float], bound: float) -> dict[str,
     return {rid: bound * r / total for rid, r in verified_risk.items()}
 
 
+@dataclass(frozen=True)
+class Decision:
+    """What the shield allows one robot at one decision.
+
+    Args:
+        allowed: the admissible targets (the depot always among them).
+        stuck: the robot is in the dock with visits left and no point is admissible.
+        forced: not even the way home fits the budgets (the plant took more than the bounds);
+            the depot is offered alone.
+        reason: why points were refused, for the records.
+    """
+
+    allowed: frozenset[str]
+    stuck: bool = False
+    forced: bool = False
+    reason: str = ""
+
+
 @dataclass
 class Shield:
     """Per robot: its budgets and the cheapest-finish programmes over its allocated points.
 
     Args:
-        table: the abstraction table the allocation was verified on.
+        table: the (conservative) abstraction table the allocation was verified on.
         quotas: robot -> point -> the visits it is allocated.
         budgets: robot -> its share of the risk bound.
-        energy_budgets: robot -> the energy (% of its battery) it may use and still end above
-            the map's battery minimum; ``None``: risk only.
+        energy_budgets: robot -> the energy (% of its battery) it may use and still end at the
+            map's battery minimum.
     """
 
     table: AbstractionTable
     quotas: Mapping[str, Mapping[str, int]]
     budgets: Mapping[str, float]
-    energy_budgets: Mapping[str, float] | None = None
-    _costs: dict[str, RouteCosts] = field(default_factory=dict, init=False, repr=False)
-    _energy: dict[str, RouteCosts] = field(default_factory=dict, init=False, repr=False)
+    energy_budgets: Mapping[str, float]
+    _costs: dict[tuple[str, str], RouteCosts] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
         for rid, quota in self.quotas.items():
-            self._costs[rid] = RouteCosts(self.table, rid, quota, "risk", min)
-            if self.energy_budgets is not None:
-                self._energy[rid] = RouteCosts(self.table, rid, quota, "energy_pct", min)
+            for quantity in QUANTITIES:
+                self._costs[(rid, quantity)] = RouteCosts(self.table, rid, quota, quantity, min)
 
-    def finish_risk(self, rid: str, location: str, visits_left: Mapping[str, int]) -> float:
-        """The least expected risk to make ``visits_left`` from ``location`` and get home."""
-        return _finish(self._costs[rid], location, visits_left)
+    def budget(self, rid: str, quantity: str) -> float:
+        return self.budgets[rid] if quantity == "risk" else self.energy_budgets[rid]
 
-    def allowed(
-        self,
-        rid: str,
-        location: str,
-        visits_left: Mapping[str, int],
-        risk_so_far: float,
-        candidates: Iterable[str],
-        energy_so_far: float = 0.0,
-    ) -> set[str]:
-        """The candidate targets after which ``rid`` can still finish within its budgets.
+    def option_bound(self, rid: str, origin: str, target: str) -> dict[str, float]:
+        """The table's bound of one option (leg and, at a point, the inspection), per
+        quantity; infinite for a move the table lacks, 0 for a wait in the dock."""
+        if origin == target:
+            return dict.fromkeys(QUANTITIES, 0.0)
+        return {q: self._leg(rid, origin, target, q) for q in QUANTITIES}
 
-        Risk comes first: when no candidate keeps both budgets, those that keep the risk budget;
-        when none keeps that, the least-risk ones. Each budget is checked against its own
-        cheapest finish, so a candidate may pass both checks by two different routes.
+    def _leg(self, rid: str, origin: str, target: str, quantity: str) -> float:
+        costs = self._costs[(rid, quantity)]
+        if origin in (DEPOT, *costs.points) and target in (DEPOT, *costs.points):
+            return costs.leg(origin, target)
+        return math.inf  # a move outside the robot's share
+
+    def finish(
+        self, rid: str, location: str, visits_left: Mapping[str, int], quantity: str
+    ) -> float:
+        """The least bound-sum to make ``visits_left`` from ``location`` and get home."""
+        costs = self._costs[(rid, quantity)]
+        return costs.best(location, costs.left_key(visits_left))[0]
+
+    def decide(
+        self, rid: str, location: str, visits_left: Mapping[str, int],
+        spent: Mapping[str, float], candidates: Iterable[str],
+    ) -> Decision:  # fmt: skip
+        """The admissible targets among ``candidates`` (see the module docstring).
+
+        Args:
+            rid: the robot.
+            location: where it is (the depot or a point).
+            visits_left: its visits still to make, point -> count.
+            spent: per quantity (``risk``, ``energy_pct``), what it has spent so far: the
+                larger of the measured value and the bounds of the options it has made.
+            candidates: the targets the mask offers (the depot among them).
         """
-        candidates = list(candidates)
-        risk = _ends(self._costs[rid], location, visits_left, risk_so_far, candidates)
-        if not risk:
-            return set()
-        ok = {t for t, v in risk.items() if v <= self.budgets[rid] + _SLACK}
-        if not ok:
-            least = min(risk.values())
-            return {t for t, v in risk.items() if v <= least + _SLACK}
-        if self.energy_budgets is None:
-            return ok
-        energy = _ends(self._energy[rid], location, visits_left, energy_so_far, candidates)
-        both = {t for t in ok if energy[t] <= self.energy_budgets[rid] + _SLACK}
-        return both or ok
+        allowed: set[str] = set()
+        refused: list[str] = []
+        for t in candidates:
+            if t == DEPOT:
+                continue
+            left = dict(visits_left)
+            left[t] = left.get(t, 0) - 1
+            over = [
+                q for q in QUANTITIES
+                if spent[q] + self._leg(rid, location, t, q)
+                + max(self.finish(rid, t, left, q), self._leg(rid, t, DEPOT, q))
+                > self.budget(rid, q) + _SLACK
+            ]  # fmt: skip
+            if over:
+                refused.append(
+                    f"{t} ({' and '.join('risk' if q == 'risk' else 'battery' for q in over)})"
+                )
+            else:
+                allowed.add(t)
+        home_fits = location == DEPOT or all(
+            spent[q] + self._leg(rid, location, DEPOT, q) <= self.budget(rid, q) + _SLACK
+            for q in QUANTITIES
+        )
+        allowed.add(DEPOT)  # the way home is never refused
+        stuck = (
+            location == DEPOT and any(n > 0 for n in visits_left.values()) and allowed == {DEPOT}
+        )
+        reason = ("over budget: " + ", ".join(refused)) if refused else ""
+        return Decision(frozenset(allowed), stuck=stuck, forced=not home_fits, reason=reason)
 
     def describe(self) -> dict[str, object]:
-        """The budgets and each robot's least risk (and energy) to finish from the depot."""
-        out: dict[str, object] = {
+        """The budgets and each robot's least bound-sum to finish from the depot."""
+        return {
             "budgets": dict(self.budgets),
+            "energy_budgets_pct": dict(self.energy_budgets),
             "least_risk_from_depot": {
-                rid: self.finish_risk(rid, DEPOT, quota) for rid, quota in self.quotas.items()
+                rid: self.finish(rid, DEPOT, quota, "risk") for rid, quota in self.quotas.items()
             },
+            "least_energy_pct_from_depot": {
+                rid: self.finish(rid, DEPOT, quota, "energy_pct")
+                for rid, quota in self.quotas.items()
+            },
+            "table_basis": self.table.basis,
         }
-        if self.energy_budgets is not None:
-            out["energy_budgets_pct"] = dict(self.energy_budgets)
-            out["least_energy_pct_from_depot"] = {
-                rid: _finish(c, DEPOT, self.quotas[rid]) for rid, c in self._energy.items()
-            }
-        return out
-
-
-def _ends(
-    costs: RouteCosts, location: str, visits_left: Mapping[str, int], so_far: float,
-    candidates: Iterable[str],
-) -> dict[str, float]:  # fmt: skip
-    """Per candidate target: the cost so far, plus the option, plus the cheapest finish."""
-    ends = {}
-    for t in candidates:
-        left = dict(visits_left)
-        if t != DEPOT and t != location:
-            left[t] = left.get(t, 0) - 1
-        ends[t] = so_far + costs.leg(location, t) + _finish(costs, t, left)
-    return ends
-
-
-def _finish(costs: RouteCosts, location: str, visits_left: Mapping[str, int]) -> float:
-    """The picked (cheapest) cost of making ``visits_left`` from ``location`` and getting home."""
-    return costs.best(location, costs.left_key(visits_left))[0]

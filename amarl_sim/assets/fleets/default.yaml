@@ -18,6 +18,15 @@ robot_types:
     inspection_power_w: 30.0
     shielding_factor: 1.0
     damage_dose_gy: 10.0
+    noise:                     # disturbances per mission and per control step (docs/physics.md, "Noise")
+      rolling_resistance_spread: 0.1     # floor dust, tyre wear and pressure
+      battery_capacity_spread: 0.02      # state of health, temperature, charge at undocking
+      wheel_speed_noise: 0.02            # the velocity loop tracks its command within 2 %
+      localisation_noise_m: 0.03         # the pose the controller sees: 3 cm, 1 degree,
+      localisation_noise_rad: 0.02
+      localisation_time_constant_s: 2.0  # drifting slowly, not jumping
+      start_pose_jitter_m: 0.05          # docking precision
+      start_yaw_jitter_rad: 0.05
   scutum:
     urdf: scutum.urdf
     mass_kg: 31.8              # lead-lined chassis 30 kg + 2 wheels 0.8 kg + 2 casters 0.1 kg
@@ -34,3 +43,12 @@ robot_types:
     inspection_power_w: 30.0
     shielding_factor: 0.1      # the shield lets a tenth of the dose rate through
     damage_dose_gy: 10.0
+    noise:                     # disturbances per mission and per control step (docs/physics.md, "Noise")
+      rolling_resistance_spread: 0.1     # floor dust, tyre wear and pressure
+      battery_capacity_spread: 0.02      # state of health, temperature, charge at undocking
+      wheel_speed_noise: 0.02            # the velocity loop tracks its command within 2 %
+      localisation_noise_m: 0.03         # the pose the controller sees: 3 cm, 1 degree,
+      localisation_noise_rad: 0.02
+      localisation_time_constant_s: 2.0  # drifting slowly, not jumping
+      start_pose_jitter_m: 0.05          # docking precision
+      start_yaw_jitter_rad: 0.05

@@ -38,3 +38,8 @@ mission:
   inspection_s: 4
   option_time_limit_s: 150
   mission_time_limit_s: 2400
+# The plant's disturbances (docs/physics.md, "Noise"): each source's output varies from mission
+# to mission (5 %), each inspection takes a little more or less time (10 %).
+noise:
+  source_strength_spread: 0.05
+  inspection_time_spread: 0.1

@@ -1,0 +1,668 @@
+"""Team calibration: option costs measured with the whole fleet in the noisy plant.
+
+What an option costs depends on more than its planned path: on the plant's disturbances
+(:mod:`amarl_sim.models.noise`) and on the other robots (waiting at a door, stepping aside,
+driving round a robot that inspects). So the abstraction is measured the way the team meets
+it: missions of the whole fleet at once, in the noisy plant, each option's measured travel
+cost attributed to its leg ``(type, origin, target)`` and its inspection to
+``(type, point)``. Two kinds of mission, each seeded from the settings' seed, its kind and its
+index (never from the order in which worker processes finish them):
+
+* **Coverage missions** fit the table. Whenever a robot's option ends it picks its next
+  target among those it can still afford (below), the one whose leg is furthest short of
+  ``min_samples`` (ties at random), honouring the plant's reservation rule (no two robots head
+  for the same point). They run in rounds; each round's batches are told what the rounds before
+  still lacked, and rounds stop when every leg and inspection has ``min_samples``.
+* **Held-out missions** check it. They look like an exploring AMARL team: the points are dealt
+  out at random, one robot each; each robot makes its points' V visits in a random order and
+  goes back to the dock after a visit with probability ``return_prob``. Their options are
+  never used to fit the table; :func:`holdout_check` compares them with it.
+
+In coverage missions an empty battery or the damage dose does not stop a robot
+(``MissionSim(stop_at_limits=False)``): neither changes how it drives, so its options cost
+what they would cost a fresh robot, and one mission samples many options. Held-out robots are
+stopped by them as in use, and keep within caps (``energy_cap_pct``, ``risk_cap``) predicted
+from the path model with a margin: a held-out robot skips the visits it could not afford.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from amarl_sim.abstraction.confidence import (
+    clopper_pearson_lower,
+    clopper_pearson_upper,
+    min_samples,
+    quantile_ucb,
+)
+from amarl_sim.abstraction.table import AbstractionTable, DwellCost, OptionCost
+from amarl_sim.world import DEPOT
+
+#: Option failures that belong to the leg (it could not be driven), as opposed to the
+#: mission's state (an empty battery, a damaged robot), which budgets model instead.
+LEG_FAILURES = ("stalled", "option time limit")
+
+#: Ids of the calibration's own random streams (mission seeds, target choices).
+_KIND = {"coverage": 11, "holdout": 12}
+
+
+@dataclass(frozen=True)
+class TeamCalibrationSettings:
+    """How the team calibration samples the plant.
+
+    Args:
+        confidence: the level of the table's bounds: each cost's bound is an upper confidence
+            bound, at this confidence, on its quantile at this level (0.95: the 95 % quantile
+            at 95 % confidence).
+        min_samples: samples each leg and inspection needs; 0: the fewest that make the
+            distribution-free bound possible at ``confidence`` (59 at 0.95).
+        holdout_missions: held-out missions run to check the table.
+        return_prob: chance that a held-out robot goes back to the dock after a visit.
+        batch_missions: missions per job (one job is one worker process's unit).
+        round_batches: jobs per coverage round.
+        max_rounds: coverage rounds at most.
+        max_options: options per robot in one coverage mission at most.
+        energy_cap_pct: a held-out robot takes a visit only if its predicted energy (used so
+            far, the visit, the way home; model x ``model_margin``) stays below this.
+        risk_cap: likewise for its risk (1.0 = damaged).
+        model_margin: factor on the model's predictions in the caps.
+        seed: seeds every mission.
+        noise: calibrate in the noisy plant (the plant the team meets); ``False``: the
+            deterministic plant.
+    """
+
+    confidence: float = 0.95
+    min_samples: int = 0
+    holdout_missions: int = 100
+    return_prob: float = 0.25
+    batch_missions: int = 2
+    round_batches: int = 8
+    max_rounds: int = 30
+    max_options: int = 40
+    energy_cap_pct: float = 90.0
+    risk_cap: float = 0.8
+    model_margin: float = 1.3
+    seed: int = 0
+    noise: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.5 <= self.confidence < 1.0:
+            raise ValueError(f"confidence must be in [0.5, 1), got {self.confidence!r}")
+        if self.min_samples < 0 or self.holdout_missions < 0:
+            raise ValueError("min_samples and holdout_missions must be >= 0")
+        if self.batch_missions < 1 or self.round_batches < 1 or self.max_rounds < 1:
+            raise ValueError("batch_missions, round_batches and max_rounds must be >= 1")
+
+    @property
+    def samples_needed(self) -> int:
+        return self.min_samples or min_samples(self.confidence, self.confidence)
+
+
+@dataclass(frozen=True)
+class _Job:
+    kind: str  # "coverage" or "holdout"
+    batch: int
+    missions: int
+    need: Mapping[str, int] = field(default_factory=dict)  # entry key -> samples still short
+
+
+def leg_key(rtype: str, origin: str, target: str) -> str:
+    return f"{rtype}:{origin}>{target}"
+
+
+def dwell_key(rtype: str, point: str) -> str:
+    return f"{rtype}:{point}"
+
+
+def mission_seed(seed: int, kind: str, batch: int, index: int) -> int:
+    """The plant seed of one calibration mission."""
+    state = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, _KIND[kind], batch, index])
+    return int(state.generate_state(1)[0])
+
+
+# ------------------------------------------------------------------------------ the missions
+
+
+class _Predictor:
+    """The path model's costs (energy %, risk) of legs and inspections, for the caps."""
+
+    def __init__(self, model: Mapping[str, Mapping[str, float]], margin: float) -> None:
+        self.model = model
+        self.margin = margin
+
+    def visit(self, rtype: str, origin: str, target: str) -> tuple[float, float]:
+        """Predicted energy and risk of going to ``target`` (and inspecting there)."""
+        leg = self.model[leg_key(rtype, origin, target)]
+        e, r = leg["energy_pct"], leg["risk"]
+        if target != DEPOT:
+            d = self.model[dwell_key(rtype, target)]
+            e, r = e + d["energy_pct"], r + d["risk"]
+        return e, r
+
+    def fits(self, rtype: str, here: str, target: str, used: float, risk: float,
+             caps: tuple[float, float]) -> bool:  # fmt: skip
+        """Whether a robot that has used ``used`` % and taken ``risk`` can go to ``target``
+        and home within the caps."""
+        e, r = self.visit(rtype, here, target)
+        if target != DEPOT:
+            home_e, home_r = self.visit(rtype, target, DEPOT)
+            e, r = e + home_e, r + home_r
+        return used + self.margin * e <= caps[0] and risk + self.margin * r <= caps[1]
+
+
+def entries(types: Iterable[str], names: Sequence[str]) -> tuple[set[str], set[str]]:
+    """Every leg (between the depot and the points, both ways) and inspection of each type."""
+    legs = {leg_key(t, a, b) for t in types for a in names for b in names if a != b}
+    dwell = {dwell_key(t, p) for t in types for p in names if p != DEPOT}
+    return legs, dwell
+
+
+class _Recorder:
+    """Per entry: the samples of one batch."""
+
+    def __init__(self) -> None:
+        self.legs: dict[str, dict[str, list]] = {}
+        self.dwell: dict[str, dict[str, list]] = {}
+
+    def add(self, rtype: str, rec: Any) -> None:
+        key = leg_key(rtype, rec.origin, rec.target)
+        entry = self.legs.setdefault(key, {"e": [], "r": [], "d": [], "fail": [], "cut": []})
+        if not rec.success:
+            (entry["fail"] if rec.reason in LEG_FAILURES else entry["cut"]).append(rec.reason)
+            return
+        entry["e"].append(rec.travel_energy_pct)
+        entry["r"].append(rec.travel_risk)
+        entry["d"].append(rec.travel_s)
+        if rec.target != DEPOT and rec.origin != rec.target:
+            d = self.dwell.setdefault(dwell_key(rtype, rec.target), {"e": [], "r": [], "d": []})
+            d["e"].append(rec.energy_pct - rec.travel_energy_pct)
+            d["r"].append(rec.risk - rec.travel_risk)
+            d["d"].append(rec.duration_s - rec.travel_s)
+
+    def result(self) -> dict[str, Any]:
+        return {"legs": self.legs, "dwell": self.dwell}
+
+
+def run_job(plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, Any],
+            job: _Job) -> dict[str, Any]:  # fmt: skip
+    """Run one job's missions (in a worker process or inline); returns its samples."""
+    from amarl_sim.sim.mission import MissionSim
+    from amarl_sim.sim.physics import PlantSim
+
+    t0 = time.perf_counter()
+    pred = _Predictor(model, settings.model_margin)
+    recorder = _Recorder()
+    holdout: list[dict[str, Any]] = []
+    sim_time = 0.0
+    sim = PlantSim(plant.world)
+    try:
+        for m in range(job.missions):
+            seed = mission_seed(settings.seed, job.kind, job.batch, m)
+            ms = MissionSim(
+                plant.world, plant.fleet, plant.option_paths, seed=seed, noise=settings.noise,
+                sim=sim, stop_at_limits=job.kind == "holdout",
+            )  # fmt: skip
+            rng = np.random.default_rng([seed, 99])  # the mission's choices
+            if job.kind == "coverage":
+                _coverage_mission(ms, plant, settings, rng, dict(job.need), recorder)
+            else:
+                holdout.append(_holdout_mission(ms, plant, settings, pred, rng, seed))
+            sim_time += ms.time_s
+    finally:
+        sim.close()
+    out = recorder.result()
+    out.update(holdout=holdout, sim_time_s=sim_time, wall_s=time.perf_counter() - t0,
+               missions=job.missions, kind=job.kind)  # fmt: skip
+    return out
+
+
+def _caps(settings: TeamCalibrationSettings) -> tuple[float, float]:
+    return (settings.energy_cap_pct, settings.risk_cap)
+
+
+def _coverage_mission(ms, plant, settings, rng, need, recorder) -> None:
+    """Drive the fleet, each robot towards the entries still short of samples."""
+    from amarl_sim.sim.mission import Phase
+
+    types = {rid: t.name for rid, t in zip(plant.fleet.robot_ids, plant.fleet.types, strict=True)}
+    targets = list(plant.world.locations)
+    taken = dict.fromkeys(types, 0)
+    done: set[str] = set()
+
+    def short(key: str) -> int:
+        return max(0, need.get(key, 0))
+
+    def choose(rid: str) -> str | None:
+        r, t = ms.robots[rid], types[rid]
+        here = r.location
+        # Every robot drives on while any entry of any type is short (the others' traffic is
+        # part of what is measured); all go home when none is.
+        if taken[rid] >= settings.max_options or not any(v > 0 for v in need.values()):
+            return DEPOT if here != DEPOT else None
+        reserved = {o.target for o in ms.robots.values() if o.rid != rid and o.target}
+        cands = [x for x in targets if x != here and (x == DEPOT or x not in reserved)]
+        if here == DEPOT:
+            cands = [x for x in cands if x != DEPOT]
+        if not cands:
+            return DEPOT if here != DEPOT else None
+
+        def score(x: str) -> tuple[int, int]:
+            # The leg's own shortfall plus the largest one a leg out of x still has (so that
+            # robots head for where the missing legs start); inspections only break ties.
+            onward = max((short(leg_key(t, x, y)) for y in targets if y != x), default=0)
+            return short(leg_key(t, here, x)) + onward, short(dwell_key(t, x))
+
+        scores = {x: score(x) for x in cands}
+        most = max(scores.values())
+        best = [x for x in cands if scores[x] == most]
+        return best[int(rng.integers(len(best)))]
+
+    def dispatch(rid: str) -> None:
+        target = choose(rid)
+        if target is None:
+            done.add(rid)
+            return
+        k = leg_key(types[rid], ms.robots[rid].location, target)
+        need[k] = need.get(k, 0) - 1
+        if target != DEPOT:
+            dk = dwell_key(types[rid], target)
+            need[dk] = need.get(dk, 0) - 1
+        taken[rid] += 1
+        ms.start_option(rid, target)
+
+    for rid in types:
+        dispatch(rid)
+    while True:
+        ended = ms.run_until_decision()
+        if not ended:
+            return
+        for rec in ended:
+            recorder.add(types[rec.robot], rec)
+        for rid, r in ms.robots.items():
+            if r.phase == Phase.IDLE and rid not in done:
+                dispatch(rid)
+
+
+def _holdout_mission(ms, plant, settings, pred, rng, seed: int) -> dict[str, Any]:
+    """An exploring AMARL team: points dealt out, visits in a random order, returns at random."""
+    from amarl_sim.sim.mission import Phase
+
+    ids = list(plant.fleet.robot_ids)
+    types = {rid: t.name for rid, t in zip(ids, plant.fleet.types, strict=True)}
+    owner = {p: ids[int(rng.integers(len(ids)))] for p in plant.world.point_names}
+    todo = {rid: [p for p in plant.world.point_names if owner[p] == rid] for rid in ids}
+    queue = {rid: [] for rid in ids}
+    for rid in ids:
+        visits = [p for p in todo[rid] for _ in range(plant.world.mission.visits_per_point)]
+        rng.shuffle(visits)
+        queue[rid] = visits
+    caps = _caps(settings)
+    stopped: set[str] = set()
+
+    def choose(rid: str) -> str | None:
+        r, t = ms.robots[rid], types[rid]
+        here = r.location
+        if rid in stopped or not queue[rid]:
+            return DEPOT if here != DEPOT else None
+        if here != DEPOT and rng.random() < settings.return_prob:
+            return DEPOT
+        order = [p for p in queue[rid] if p != here]
+        if not order:
+            return DEPOT
+        nxt = order[0]
+        if not pred.fits(t, here, nxt, r.battery.used_pct, r.dose.risk, caps):
+            stopped.add(rid)  # the rest would not fit the caps: home
+            return DEPOT if here != DEPOT else None
+        queue[rid].remove(nxt)
+        return nxt
+
+    for rid in ids:
+        if (target := choose(rid)) is not None:
+            ms.start_option(rid, target)
+    while True:
+        ended = ms.run_until_decision()
+        if not ended:
+            break
+        for rid, r in ms.robots.items():
+            if r.phase == Phase.IDLE and (target := choose(rid)) is not None:
+                ms.start_option(rid, target)
+    robots = {}
+    for rid, r in ms.robots.items():
+        robots[rid] = {
+            "type": types[rid],
+            "ok": r.phase != Phase.FAILED,
+            "energy_pct": r.battery.used_pct,
+            "risk": r.dose.risk,
+            "options": [
+                [
+                    o.origin,
+                    o.target,
+                    int(o.success),
+                    o.travel_energy_pct,
+                    o.travel_risk,
+                    o.energy_pct - o.travel_energy_pct,
+                    o.risk - o.travel_risk,
+                ]
+                for o in r.options
+            ],  # fmt: skip
+        }
+    return {"seed": seed, "robots": robots}
+
+
+# ---------------------------------------------------------------------------------- running
+
+
+def _merge(into: dict[str, Any], part: Mapping[str, Any]) -> None:
+    for kind in ("legs", "dwell"):
+        for key, entry in part[kind].items():
+            mine = into[kind].setdefault(key, {k: [] for k in entry})
+            for k, values in entry.items():
+                mine[k].extend(values)
+    into["holdout"].extend(part["holdout"])
+    into["sim_time_s"] += part["sim_time_s"]
+    into["missions"][part["kind"]] += part["missions"]
+
+
+def _short(samples: Mapping[str, Any], legs: set[str], dwell: set[str], n: int) -> dict[str, int]:
+    need = {}
+    for key in legs:
+        have = len(samples["legs"].get(key, {}).get("e", []))
+        if have < n:
+            need[key] = n - have
+    for key in dwell:
+        have = len(samples["dwell"].get(key, {}).get("e", []))
+        if have < n:
+            need[key] = n - have
+    return need
+
+
+def calibrate_team(
+    plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, Mapping[str, float]],
+    workers: int = 1, progress: bool = False,
+) -> dict[str, Any]:  # fmt: skip
+    """Run the coverage and held-out missions (on ``workers`` processes); returns the samples.
+
+    Args:
+        plant: world, fleet and option paths.
+        settings: the calibration's settings.
+        model: the path model's predictions per leg and inspection key (``energy_pct``,
+            ``risk``), for the caps.
+        workers: worker processes (1: run here).
+        progress: show a progress bar of missions.
+    """
+    t0 = time.perf_counter()
+    names = list(plant.world.locations)
+    types = sorted({t.name for t in plant.fleet.types})
+    legs, dwell = entries(types, names)
+    n = settings.samples_needed
+    samples: dict[str, Any] = {"legs": {}, "dwell": {}, "holdout": [], "sim_time_s": 0.0,
+                               "missions": {"coverage": 0, "holdout": 0}}  # fmt: skip
+    per_batch = settings.batch_missions
+    holdout_jobs = [
+        _Job("holdout", b, min(per_batch, settings.holdout_missions - b * per_batch))
+        for b in range(math.ceil(settings.holdout_missions / per_batch))
+    ]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc=f"team calibration {plant.world.name}", unit="mission",
+                   total=settings.holdout_missions + settings.round_batches * per_batch)  # fmt: skip
+    pool = ProcessPoolExecutor(workers, mp_context=_spawn()) if workers > 1 else None
+
+    def run(jobs: list[_Job]) -> list[dict[str, Any]]:
+        if pool is None:
+            results = []
+            for job in jobs:
+                results.append(run_job(plant, settings, model, job))
+                if bar is not None:
+                    bar.update(job.missions)
+            return results
+        futures = [pool.submit(run_job, plant, settings, model, job) for job in jobs]
+        results = []
+        for fut in futures:  # in submission order: the same samples whatever finishes first
+            results.append(fut.result())
+            if bar is not None:
+                bar.update(results[-1]["missions"])
+        return results
+
+    try:
+        rounds = next_batch = 0
+        need = _short(samples, legs, dwell, n)
+        pending_holdout = holdout_jobs
+        while need and rounds < settings.max_rounds:
+            # Fewer jobs when little is missing (each job drives until its copy of the
+            # shortfall is met); job indices count on, so each mission keeps its own seed.
+            jobs_now = min(settings.round_batches, max(2, math.ceil(sum(need.values()) / 300)))
+            jobs = [_Job("coverage", next_batch + b, per_batch, need) for b in range(jobs_now)]
+            next_batch += jobs_now
+            # The held-out missions do not depend on the table: run them with the first round.
+            results = run(jobs + pending_holdout)
+            pending_holdout = []
+            for res in results:
+                _merge(samples, res)
+            rounds += 1
+            need = _short(samples, legs, dwell, n)
+            if bar is not None and need:
+                bar.total += min(settings.round_batches, max(2, math.ceil(sum(need.values()) / 300))) * per_batch
+                bar.set_postfix(short=len(need), samples_short=sum(need.values()))
+        for res in run(pending_holdout):
+            _merge(samples, res)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+        if bar is not None:
+            bar.close()
+    samples.update(
+        rounds=rounds,
+        short=dict(sorted(need.items())),
+        min_samples=n,
+        wall_s=time.perf_counter() - t0,
+    )
+    return samples
+
+
+def _spawn():
+    import multiprocessing as mp
+
+    return mp.get_context("spawn")
+
+
+# ------------------------------------------------------------------------- table and check
+
+
+def entry_statistics(samples: Mapping[str, Any], confidence: float) -> dict[str, Any]:
+    """Per leg and inspection: n, mean, std and the upper bound of energy, risk and duration,
+    and the legs' success counts."""
+    out: dict[str, Any] = {"legs": {}, "dwell": {}}
+    for kind in ("legs", "dwell"):
+        for key, entry in sorted(samples[kind].items()):
+            rec: dict[str, Any] = {}
+            for q, name in (("e", "energy_pct"), ("r", "risk"), ("d", "duration_s")):
+                rec[name] = asdict(quantile_ucb(entry[q], confidence, confidence))
+            if kind == "legs":
+                fails, ok = len(entry["fail"]), len(entry["e"])
+                total = fails + ok
+                rec["success"] = {
+                    "n": total, "failures": fails, "cut_short": len(entry["cut"]),
+                    "p": ok / total if total else 0.0,
+                    "lcb": clopper_pearson_lower(ok, total, confidence),
+                    "reasons": sorted(set(entry["fail"])),
+                }  # fmt: skip
+            out[kind][key] = rec
+    return out
+
+
+def build_table(
+    plant: Any, statistics: Mapping[str, Any], confidence: float, provenance: Mapping[str, Any]
+) -> tuple[AbstractionTable, list[str]]:
+    """The conservative table: every cost its upper bound, every entry its mean beside it.
+
+    Returns the table and notes on what was left out (legs never completed, points a type
+    cannot serve, entries with too few samples for any bound).
+    """
+    notes: list[str] = []
+    legs: dict[tuple[str, str, str], OptionCost] = {}
+    for key, rec in statistics["legs"].items():
+        rtype, pair = key.split(":")
+        a, b = pair.split(">")
+        e, r, d = rec["energy_pct"], rec["risk"], rec["duration_s"]
+        if rec["success"]["p"] <= 0.0 or e["ucb"] is None:
+            notes.append(f"leg {key} left out: {rec['success']['n']} tries, "
+                         f"{e['n']} completed")  # fmt: skip
+            continue
+        legs[(rtype, a, b)] = OptionCost(
+            rtype, a, b, e["ucb"], r["ucb"], d["ucb"], rec["success"]["p"],
+            energy_pct_std=e["std"], risk_std=r["std"], n=e["n"], energy_pct_mean=e["mean"],
+            risk_mean=r["mean"], duration_s_mean=d["mean"],
+        )  # fmt: skip
+    dwell: dict[tuple[str, str], DwellCost] = {}
+    for key, rec in statistics["dwell"].items():
+        rtype, point = key.split(":")
+        e, r, d = rec["energy_pct"], rec["risk"], rec["duration_s"]
+        if e["ucb"] is None:
+            notes.append(f"inspection {key} left out: {e['n']} samples")
+            continue
+        dwell[(rtype, point)] = DwellCost(
+            rtype, point, e["ucb"], r["ucb"], d["ucb"], energy_pct_std=e["std"],
+            risk_std=r["std"], n=e["n"], energy_pct_mean=e["mean"], risk_mean=r["mean"],
+            duration_s_mean=d["mean"],
+        )  # fmt: skip
+    # A type serves a point with both depot legs and the inspection, or not at all.
+    for rtype in sorted({t.name for t in plant.fleet.types}):
+        for p in plant.world.point_names:
+            parts = [(rtype, DEPOT, p) in legs, (rtype, p) in dwell, (rtype, p, DEPOT) in legs]
+            if any(parts) and not all(parts):
+                legs.pop((rtype, DEPOT, p), None)
+                legs.pop((rtype, p, DEPOT), None)
+                dwell.pop((rtype, p), None)
+                notes.append(f"{rtype} does not serve {p}: a depot leg or its inspection is "
+                             "missing from the calibration")  # fmt: skip
+            if not any(parts):
+                notes.append(f"{rtype} does not serve {p}: never completed in the calibration")
+        served = {p for (t, p) in dwell if t == rtype}
+        for t, a, b in list(legs):
+            if t == rtype and DEPOT not in (a, b) and not (a in served and b in served):
+                del legs[(t, a, b)]
+    m = plant.world.mission
+    table = AbstractionTable(
+        world=plant.world.name, points=plant.world.point_names,
+        robots=tuple(zip(plant.fleet.robot_ids, (t.name for t in plant.fleet.types), strict=True)),
+        visits=m.visits_per_point, max_risk=m.max_risk, min_battery_pct=m.min_battery_pct,
+        legs=legs, dwell=dwell, world_hash=plant.world.hash, fleet_hash=plant.fleet.hash,
+        basis=bound_basis(confidence), provenance=provenance,
+    )  # fmt: skip
+    return table, notes
+
+
+def bound_basis(confidence: float) -> str:
+    """The table's ``basis`` for bounds at ``confidence``."""
+    return f"q{confidence:g} ucb @{confidence:g}"
+
+
+def option_bound(table: AbstractionTable, rtype: str, origin: str, target: str,
+                 quantity: str) -> float | None:  # fmt: skip
+    """An option's bound (its leg plus, at a point, the inspection); None if the table lacks it."""
+    leg = table.legs.get((rtype, origin, target))
+    if leg is None:
+        return None
+    value = getattr(leg, quantity)
+    if target != DEPOT and origin != target:
+        d = table.dwell.get((rtype, target))
+        if d is None:
+            return None
+        value += getattr(d, quantity)
+    return value
+
+
+def holdout_check(table: AbstractionTable, samples: Mapping[str, Any],
+                  confidence: float) -> dict[str, Any]:  # fmt: skip
+    """Compare the held-out missions with the table.
+
+    Per robot-mission: did its options together cost more energy, or more risk, than the sum
+    of their bounds (the event the mission-level claim rests on)? Per mission: did any robot's?
+    Per option entry: is the measured value at or under the entry's bound (the calibration
+    share)? Robot-missions with an option the table lacks, or with a failed option, are
+    counted apart.
+    """
+    robot_missions = over_e = over_r = excluded = 0
+    missions = missions_over = 0
+    ratio_e: list[float] = []
+    ratio_r: list[float] = []
+    entries = {"travel_energy": [0, 0], "travel_risk": [0, 0],
+               "inspection_energy": [0, 0], "inspection_risk": [0, 0]}  # fmt: skip
+    for mission in samples["holdout"]:
+        counted, over = False, False
+        for rec in mission["robots"].values():
+            rtype = rec["type"]
+            if not rec["options"]:
+                continue
+            if not rec["ok"]:
+                excluded += 1
+                continue
+            bound_e = bound_r = 0.0
+            measured_e = measured_r = 0.0
+            missing = False
+            for origin, target, _ok, te, tr, de, dr in rec["options"]:
+                if origin == target:
+                    continue
+                be = option_bound(table, rtype, origin, target, "energy_pct")
+                br = option_bound(table, rtype, origin, target, "risk")
+                if be is None or br is None:
+                    missing = True
+                    break
+                bound_e, bound_r = bound_e + be, bound_r + br
+                measured_e, measured_r = measured_e + te + de, measured_r + tr + dr
+                leg = table.legs[(rtype, origin, target)]
+                _tally(entries["travel_energy"], te, leg.energy_pct)
+                _tally(entries["travel_risk"], tr, leg.risk)
+                if target != DEPOT:
+                    d = table.dwell[(rtype, target)]
+                    _tally(entries["inspection_energy"], de, d.energy_pct)
+                    _tally(entries["inspection_risk"], dr, d.risk)
+            if missing:
+                excluded += 1
+                continue
+            robot_missions += 1
+            counted = True
+            e_over, r_over = measured_e > bound_e, measured_r > bound_r
+            over_e += e_over
+            over_r += r_over
+            over = over or e_over or r_over
+            if bound_e > 0:
+                ratio_e.append(measured_e / bound_e)
+            if bound_r > 0:
+                ratio_r.append(measured_r / bound_r)
+        if counted:
+            missions += 1
+            missions_over += over
+    return {
+        "missions": missions,
+        "missions_over": missions_over,
+        "missions_over_ucb": clopper_pearson_upper(missions_over, missions, confidence),
+        "robot_missions": robot_missions,
+        "robot_missions_energy_over": over_e,
+        "robot_missions_risk_over": over_r,
+        "robot_missions_excluded": excluded,
+        "energy_ratio_max": max(ratio_e, default=0.0),
+        "risk_ratio_max": max(ratio_r, default=0.0),
+        "energy_ratio_median": float(np.median(ratio_e)) if ratio_e else 0.0,
+        "risk_ratio_median": float(np.median(ratio_r)) if ratio_r else 0.0,
+        "option_entries_within_bound": {
+            k: {"within": v[0], "n": v[1], "share": v[0] / v[1] if v[1] else None}
+            for k, v in entries.items()
+        },
+        "confidence": confidence,
+    }
+
+
+def _tally(counter: list[int], measured: float, bound: float) -> None:
+    counter[0] += measured <= bound + 1e-12
+    counter[1] += 1
