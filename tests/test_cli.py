@@ -25,6 +25,17 @@ def test_worlds_json(capsys) -> None:
     assert [r["patrol_points"] for r in rows] == [4, 6, 8]
 
 
+def test_no_pybullet_banner_on_stdout_or_stderr() -> None:
+    r = amarl("worlds", "--json")
+    assert r.returncode == 0, r.stderr
+    assert [w["name"] for w in json.loads(r.stdout)] == ["C", "A", "B"]  # JSON and nothing else
+    # Importing the simulator loads pybullet, whose module init prints a build-time banner.
+    r = subprocess.run([sys.executable, "-c", "import amarl_sim.sim.physics; print('ok')"],
+                       capture_output=True, text=True, check=False)  # fmt: skip
+    assert r.returncode == 0 and r.stdout == "ok\n", r.stdout + r.stderr
+    assert "build time" not in r.stderr, r.stderr
+
+
 def test_show_writes_the_picture(tmp_path: Path, plant_c) -> None:
     out = tmp_path / "map_c.png"
     assert main(["show", "C", "--out", str(out)]) == 0
