@@ -79,14 +79,14 @@ def rollout(
         routes = _parse_routes(routes, plant.fleet.robot_ids, tuple(plant.world.locations))
     if not video:
         return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed)
-    from amarl_sim.render.video import VideoRecorder, quiet_stdout
+    from amarl_sim.render.video import VideoRecorder
 
     def factory(client: int):
         return VideoRecorder(client, plant.world, video)
 
-    with quiet_stdout():  # the EGL plugin writes to the C-level stdout while it renders
-        return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed,
-                          recorder_factory=factory)  # fmt: skip
+    # The recorder keeps the EGL plugin's chatter off the C-level stdout itself.
+    return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed,
+                      recorder_factory=factory)  # fmt: skip
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:
@@ -270,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print the report as JSON")
-    s.add_argument("--video", default=None, help="write an overview video (.mp4)")
+    s.add_argument("--video", default=None, help="write an H.264 video with a HUD (.mp4)")
     s.set_defaults(func=cmd_rollout)
 
     s = sub.add_parser("synth", help="derive the abstract MDP, synthesise a verified allocation")

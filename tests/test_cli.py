@@ -81,14 +81,19 @@ def test_rollout_video_frames_are_readable_and_change_nothing(tmp_path: Path, pl
     assert a.pop("video_renderer") in ("egl", "tiny")
     a.pop("wall_time_s"), b.pop("wall_time_s")
     assert a == b  # recording does not change the physics
+    meta = json.loads(video.with_name("c.mp4.json").read_text())
+    assert meta["codec"] == "h264" and meta["view"] == "overview" and meta["hud"]
+    assert meta["sim_time_s"] == [0.0, pytest.approx(a["sim_time_s"])]  # start to end
     cap = cv2.VideoCapture(str(video))
+    assert int(cap.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little") in (b"avc1", b"h264")
     frames = 0
     while True:
         ok, frame = cap.read()
         if not ok:
             break
         frames += 1
-        assert frame.shape == (480, 640, 3)
+        assert frame.shape == (meta["height"], 640, 3) and meta["height"] > 480  # HUD below
+    assert frames == meta["frames"]
     assert frames >= 0.8 * a["sim_time_s"] / 0.5  # one frame per 0.5 s of simulated time
 
 

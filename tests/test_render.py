@@ -1,17 +1,20 @@
-"""Rendering: the top-down PNG and the off-screen overview video (both renderers)."""
+"""Rendering: the top-down PNG and the off-screen mission video (both renderers, H.264, HUD)."""
 
 from __future__ import annotations
 
 import json
+import subprocess
 
 import cv2
+import imageio_ffmpeg
 import numpy as np
 import pybullet as p
 import pytest
 
 from amarl_sim.assets import world_path
 from amarl_sim.planning.options import OptionPaths
-from amarl_sim.render import Renderer, VideoRecorder, draw_world
+from amarl_sim.render import HudState, Renderer, RobotState, VideoRecorder, draw_world
+from amarl_sim.render.hud import ROBOT_BGR, draw_hud, hud_height, mission_state
 from amarl_sim.world import load_world
 
 WALL_RGBA = (0.3, 0.3, 0.35, 1.0)
@@ -97,7 +100,7 @@ def test_video_frames_round_trip_and_show_the_plant(world_c, tmp_path, use_egl):
         _scene(world_c, client)  # built before the recorder, like the simulator's walls
         out = tmp_path / "c.mp4"
         with VideoRecorder(client, world_c, out, fps=10, width=320, height=240,
-                           use_egl=use_egl) as rec:  # fmt: skip
+                           use_egl=use_egl, hud=False) as rec:  # fmt: skip
             assert rec.renderer in (Renderer.EGL, Renderer.TINY)
             if not use_egl:
                 assert rec.renderer == "tiny"
@@ -118,6 +121,7 @@ def test_video_frames_round_trip_and_show_the_plant(world_c, tmp_path, use_egl):
             ok, img = cap.read()
         cap.release()
         assert sizes == [(240, 320, 3)] * 10
+        assert "Video: h264" in _video_stream(out)
 
         # The walls show: the tops of the long walls are darker than any open floor.
         lum = rgb.astype(float).mean(axis=2)
@@ -203,3 +207,167 @@ def test_recorder_rejects_bad_arguments(world_c, tmp_path):
         VideoRecorder(0, world_c, tmp_path / "x.mp4", fps=0)
     with pytest.raises(ValueError, match="not a connected"):
         VideoRecorder(987, world_c, tmp_path / "x.mp4")
+
+
+# -- H.264, HUD, top-down view ---------------------------------------------------------------
+
+
+def _video_stream(path) -> str:
+    """The video stream's line of ``ffmpeg -i`` (codec, pixel format, size), read from the file."""
+    r = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path)],
+                       capture_output=True, text=True, check=False)  # fmt: skip
+    return next(line for line in r.stderr.splitlines() if "Video:" in line)
+
+
+def _state(world, risks, battery=(90.0, 80.0), xy=((4.0, 6.0), (12.0, 6.0)), t=12.5) -> HudState:
+    robots = tuple(
+        RobotState(f"robot_{k}", "runner", battery[k], risks[k], "travel", "p1", "depot", xy[k])
+        for k in range(len(risks))
+    )
+    return HudState(t, robots, world.mission.max_risk, world.mission.min_battery_pct, world.name)
+
+
+def _red(img: np.ndarray) -> np.ndarray:
+    b, g, r = (img[..., k].astype(int) for k in range(3))
+    return (r > 170) & (g < 110) & (b < 110)
+
+
+def _green(img: np.ndarray) -> np.ndarray:
+    b, g, r = (img[..., k].astype(int) for k in range(3))
+    return (g > 150) & (r < 130) & (b < 130)
+
+
+def _bar(world, risks, battery=(90.0, 80.0)) -> tuple[np.ndarray, dict]:
+    strip = np.zeros((hud_height(len(risks)), 640, 3), np.uint8)
+    rects = draw_hud(strip, _state(world, risks, battery))
+    return strip, rects
+
+
+def _crop(img: np.ndarray, rect) -> np.ndarray:
+    x0, y0, x1, y1 = rect
+    return img[y0:y1, x0:x1]
+
+
+def test_the_team_risk_bar_turns_red_over_the_bound_and_fills_in_proportion(world_c):
+    assert world_c.mission.max_risk == 0.1  # the bar spans 1.5 x the bound: 0.15
+    strip, rects = _bar(world_c, (0.03, 0.04))  # team risk 0.07: under the bound
+    under = _crop(strip, rects["team_risk_bar"])
+    assert not _red(under).any()
+    assert _green(under).any(axis=0).mean() == pytest.approx(0.07 / 0.15, abs=0.02)
+    strip, rects = _bar(world_c, (0.06, 0.07))  # 0.13: over it
+    over = _crop(strip, rects["team_risk_bar"])
+    assert not _green(over).any()
+    assert _red(over).any(axis=0).mean() == pytest.approx(0.13 / 0.15, abs=0.02)
+
+
+def test_each_robot_has_a_battery_bar_that_turns_red_below_the_minimum(world_c):
+    assert world_c.mission.min_battery_pct == 30
+    strip, rects = _bar(world_c, (0.01, 0.01), battery=(64.0, 21.0))
+    ok = _crop(strip, rects["battery_bar:robot_0"])
+    low = _crop(strip, rects["battery_bar:robot_1"])
+    assert not _red(ok).any() and _green(ok).any(axis=0).mean() == pytest.approx(0.64, abs=0.02)
+    assert not _green(low).any() and _red(low).any(axis=0).mean() == pytest.approx(0.21, abs=0.03)
+    assert rects["battery_bar:robot_1"][1] > rects["battery_bar:robot_0"][1]  # one row each
+
+
+def test_the_video_is_h264_with_the_hud_in_it_and_says_so(world_c, tmp_path):
+    client = p.connect(p.DIRECT)
+    try:
+        _scene(world_c, client)
+        out = tmp_path / "hud.mp4"
+        states = [_state(world_c, risks, t=t) for t, risks in ((0.0, (0.0, 0.0)),
+                  (0.5, (0.03, 0.04)), (1.0, (0.06, 0.07)))]  # fmt: skip
+        with VideoRecorder(client, world_c, out, fps=4, width=320, height=240) as rec:
+            for s in states:
+                frame = rec.capture(s)
+        h = 240 + hud_height(2)
+        assert frame.shape == (h, 640, 3)  # padded to the HUD's width
+        stream = _video_stream(out)
+        assert "Video: h264" in stream and "yuv420p" in stream and f"640x{h}" in stream
+        meta = json.loads(rec.metadata_path.read_text())
+        assert meta["codec"] == "h264" and meta["pix_fmt"] == "yuv420p"
+        assert (meta["width"], meta["height"], meta["frames"]) == (640, h, 3)
+        assert meta["renderer"] == str(rec.renderer) and meta["view"] == "overview"
+        assert meta["sim_time_s"] == [0.0, 1.0] and meta["hud"] is True
+        assert meta["camera"]["overview"]["eye_m"] == list(rec.eye)
+        cap = cv2.VideoCapture(str(out))
+        decoded = []
+        ok, img = cap.read()
+        while ok:
+            decoded.append(img)
+            ok, img = cap.read()
+        cap.release()
+        assert len(decoded) == 3
+        bar = rec.hud_rects["team_risk_bar"]
+        # Through the encoder: the bar of the frame over the bound is red, the one under it not.
+        assert _red(_crop(decoded[2], bar)).any(axis=0).mean() > 0.8
+        assert not _red(_crop(decoded[1], bar)).any(axis=0).mean() > 0.05
+    finally:
+        p.disconnect(client)
+
+
+@pytest.mark.parametrize("use_egl", [True, False], ids=["default", "tiny"])
+def test_topdown_shows_the_dose_map_under_the_plant_and_each_robots_trail(world_c, tmp_path,
+                                                                          use_egl):  # fmt: skip
+    client = p.connect(p.DIRECT)
+    try:
+        _scene(world_c, client)
+        rec = VideoRecorder(client, world_c, tmp_path / "td.mp4", width=320, height=240,
+                            view="topdown", use_egl=use_egl)  # fmt: skip
+        rgb = rec.render_topdown()
+        bgr = rgb[..., ::-1].astype(int)
+
+        def at(x: float, y: float, z: float = 0.0) -> np.ndarray:
+            u, v = rec.project(x, y, z, "topdown")
+            return bgr[int(v), int(u)]
+
+        src = world_c.sources[0]
+        hot = at(src.at[0] + src.radius_m + 0.6, src.at[1])
+        cool = at(3.0, 10.0)  # a room corner far from both sources
+        b, g, r = hot
+        assert r - b > 100 and g < cool[1] - 60  # YlOrRd: hot is red, cool is pale yellow
+        wall = next(w for w in world_c.wall_boxes() if w.length_m > 5)
+        b, g, r = at(wall.cx, wall.cy, world_c.wall_height_m)
+        assert max(b, g, r) - min(b, g, r) < 25  # the walls stand grey on the map
+        # The robot drives east along the corridor: its trail is drawn in its colour.
+        for x in (4.0, 6.0, 8.0):
+            frame = rec.capture(_state(world_c, (0.0, 0.0), xy=((x, 6.0), (12.0, 6.0))))
+        pad = (frame.shape[1] - 320) // 2
+        u, v = rec.project(5.0, 6.0, 0.0, "topdown")
+        near = frame[int(v) - 2 : int(v) + 3, pad + int(u) - 2 : pad + int(u) + 3].astype(int)
+        assert np.abs(near - np.array(ROBOT_BGR[0])).sum(axis=-1).min() < 60
+        assert rec.hud_rects["legend"][1] > 240  # the dose-rate scale is in the HUD
+        rec.close()
+        assert json.loads(rec.metadata_path.read_text())["camera"]["topdown"]["fov_deg"] > 0
+    finally:
+        p.disconnect(client)
+
+
+def test_run_routes_hands_the_running_mission_to_the_recorder(plant_c):
+    from amarl_sim.sim.mission import run_routes
+
+    class Probe:
+        renderer = "probe"
+
+        def __init__(self) -> None:
+            self.states: list[HudState] = []
+
+        def capture(self, mission) -> None:
+            self.states.append(mission_state(mission))
+
+        def close(self) -> None:
+            pass
+
+    probe = Probe()
+    report = run_routes(plant_c.world, plant_c.fleet, plant_c.option_paths,
+                        {"robot_0": ["p1", "depot"]}, recorder_factory=lambda c: probe)  # fmt: skip
+    s = probe.states
+    assert report["video_renderer"] == "probe"
+    assert s[0].time_s == 0.0 and [r.battery_pct for r in s[0].robots] == [100.0, 100.0]
+    assert s[0].robots[0].doing == "-> p1" and s[0].robots[1].doing == "at depot"
+    assert all(b.time_s > a.time_s for a, b in zip(s, s[1:], strict=False))
+    assert any(st.robots[0].doing == "inspecting p1" for st in s)
+    last = s[-1].robots[0]
+    assert last.battery_pct == pytest.approx(report["robots"]["robot_0"]["battery_left_pct"])
+    assert s[-1].team_risk == pytest.approx(report["team_risk"])
+    assert s[-1].max_risk == plant_c.world.mission.max_risk

@@ -1,10 +1,12 @@
-"""Off-screen overview video of a PyBullet plant.
+"""Off-screen video of a PyBullet plant: an overview camera, a top-down camera over the dose
+map with the robots' trails, and a heads-up display of the mission, in H.264.
 
 The recorder renders with pybullet's eglRenderer plugin where it loads (Mesa's software EGL on
 a CPU machine, the GPU's EGL where there is one) and with TinyRenderer otherwise; ``renderer``
 says which, and the sidecar ``<video>.json`` records it. It adds visual-only marker bodies
 (mass 0, no collision shape) for the patrol points, the depot and the sources, so the physics is
-the same with and without a recorder.
+the same with and without a recorder. Frames go to the ffmpeg that ``imageio-ffmpeg`` bundles,
+which encodes H.264 (yuv420p, ``+faststart``): the codec and layout that browsers play.
 
 The eglRenderer plugin draws only the bodies created after it loads. Bodies that already exist
 when the recorder starts (a simulator's walls and robots) are therefore mirrored by visual-only
@@ -14,22 +16,36 @@ per client at a time.
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
 import json
 import math
-import os
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 import cv2
+import imageio_ffmpeg
 import numpy as np
-import pybullet as p
+from matplotlib import colormaps
+from matplotlib import colors as mcolors
+from matplotlib.path import Path as MplPath
 
 from amarl_sim.geometry import Point, point_in_polygon
+from amarl_sim.models.radiation import SECONDS_PER_HOUR, dose_rate_field
+from amarl_sim.quiet import quiet_c_output
+from amarl_sim.render.hud import (
+    HUD_BG,
+    HUD_MIN_WIDTH,
+    ROBOT_BGR,
+    HudState,
+    draw_hud,
+    hud_height,
+    mission_state,
+)
+from amarl_sim.render.topdown import HEAT_CMAP, HEAT_DECADES, dose_rate_units
+from amarl_sim.sim import pybullet as p  # imported there once, without its banner
 from amarl_sim.world import World
 
 PATROL_RGBA = (0.9, 0.05, 0.05, 1.0)
@@ -50,6 +66,33 @@ LIGHT_DIRECTION = (0.1, -0.6, 1.0)
 #: the origin, which cuts bright and dark bands (and stripes) across a plant larger than about
 #: 10 m. With the light 1 km away the bands fade to a soft gradient and the stripes go.
 EGL_LIGHT_DISTANCE_M = 1000.0
+#: Top-down camera: so high above the plant that its view is nearly orthographic (a 1 m wall's
+#: top and foot differ by 0.5 % in scale); pybullet's TinyRenderer draws nothing through a
+#: true orthographic projection matrix.
+TOPDOWN_HEIGHT_M = 200.0
+#: Margin around the plant in the top-down panel, as a fraction of its size.
+TOPDOWN_MARGIN = 0.04
+TOPDOWN_BG_BGR = (238, 238, 238)
+#: Opacity of the dose-rate colours over the floor colour in the top-down panel.
+HEAT_ALPHA = 0.85
+#: The video's codec and encoder settings: H.264 in yuv420p (what browsers decode) with the
+#: index at the front of the file (``+faststart``), so that a browser starts playing at once;
+#: CRF 20 keeps the HUD's small text sharp.
+CODEC = "h264"
+PIX_FMT = "yuv420p"
+FFMPEG_OUTPUT = ["-preset", "veryfast", "-crf", "20", "-movflags", "+faststart"]
+
+
+class View(StrEnum):
+    """Which camera panels a video shows, side by side."""
+
+    OVERVIEW = "overview"  # looking north and down at 62 degrees
+    TOPDOWN = "topdown"  # straight down, over the dose map, with the robots' trails
+    BOTH = "both"  # overview left, top-down right
+
+    @property
+    def panels(self) -> tuple[str, ...]:
+        return ("overview", "topdown") if self is View.BOTH else (self.value,)
 
 
 class Renderer(StrEnum):
@@ -70,17 +113,25 @@ class _Mirror:
 
 
 class VideoRecorder:
-    """Records an overview video of the plant in ``client_id``.
+    """Records a video of the plant in ``client_id``, with a heads-up display of the mission.
+
+    Call :meth:`capture` once per frame, with the running mission (a ``MissionSim``) or a
+    :class:`~amarl_sim.render.hud.HudState`, and :meth:`close` at the end (or use the recorder
+    as a context manager). The frame is the camera panels of ``view`` side by side, each
+    ``width`` x ``height``, above the HUD strip; a video narrower than the HUD is padded to
+    :data:`~amarl_sim.render.hud.HUD_MIN_WIDTH`. The video file starts with the first frame.
 
     Args:
         client_id: the PyBullet client (DIRECT mode) that holds the plant.
-        world: the plant, for the markers and the camera framing.
-        out_path: the video file (mp4v codec); ``<out_path>.json`` gets the metadata.
+        world: the plant, for the markers, the cameras and the dose map.
+        out_path: the video file (H.264; ``.mp4``); ``<out_path>.json`` gets the metadata.
         fps: frames per second of the video file.
-        width: frame width in pixels.
-        height: frame height in pixels.
+        width: width of each camera panel in pixels.
+        height: height of each camera panel in pixels.
         use_egl: try the eglRenderer plugin first; ``False`` forces TinyRenderer.
-        labels: write the patrol-point and depot names on the frames.
+        labels: write the patrol-point, depot and robot names on the panels.
+        view: ``overview``, ``topdown`` or ``both`` (see :class:`View`).
+        hud: draw the HUD strip under the panels.
     """
 
     def __init__(
@@ -94,11 +145,15 @@ class VideoRecorder:
         *,
         use_egl: bool = True,
         labels: bool = True,
+        view: str = View.OVERVIEW,
+        hud: bool = True,
     ) -> None:
         if fps <= 0:
             raise ValueError(f"fps must be > 0, got {fps}")
         if width < 16 or height < 16:
             raise ValueError(f"width and height must be >= 16 pixels, got {width}x{height}")
+        if view not in tuple(View):
+            raise ValueError(f"view must be one of {', '.join(View)}, got {view!r}")
         if not p.isConnected(client_id):
             raise ValueError(f"client_id {client_id} is not a connected pybullet client")
         self.client = client_id
@@ -109,11 +164,20 @@ class VideoRecorder:
         self.width = width
         self.height = height
         self.labels = labels
+        self.view = View(view)
+        self.hud = hud
         self.frames = 0
+        self.frame_size: tuple[int, int] | None = None  # (width, height) once the file starts
+        self.hud_rects: dict[str, tuple[int, int, int, int]] = {}
+        self._hud_rows: int | None = None
+        self._times: list[float] = []
+        self._trails: dict[str, list[tuple[int, int]]] = {}
         self._plugin = -1
         self._mirrors: list[_Mirror] = []
         self.markers: list[int] = []
-        self._writer: cv2.VideoWriter | None = None
+        self._floor_bodies: list[int] = []
+        self._writer: Any = None
+        self._open = True
 
         self._check_client_can_render()
         # Read the existing bodies' visuals first: once the plugin is loaded, getVisualShapeData
@@ -129,13 +193,11 @@ class VideoRecorder:
                 self._hide_planes(body, shapes)
         self._add_markers()
         self.view_matrix, self.projection_matrix = self._overview_camera()
+        if "topdown" in self.view.panels:
+            self.topdown_view_matrix, self.topdown_projection_matrix = self._topdown_camera()
+            heat_bgr, self.legend = self._dose_map()
+            self._heat_floor = np.ascontiguousarray(heat_bgr[..., ::-1])  # RGB, as rendered
         self.out_path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = cv2.VideoWriter(
-            str(self.out_path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height)
-        )
-        if not self._writer.isOpened():
-            self.close()
-            raise OSError(f"{self.out_path}: cv2.VideoWriter cannot open it (mp4v codec)")
 
     # -- setup --------------------------------------------------------------------------------
 
@@ -161,7 +223,7 @@ class VideoRecorder:
             p.removeBody(probe, physicsClientId=c)
 
     def _load_egl(self) -> Renderer:
-        with quiet_stdout():  # the plugin prints its EGL set-up to the C-level stdout
+        with quiet_c_output(1, 2):  # the plugin prints its EGL set-up to the C-level output
             return self._load_egl_plugin()
 
     def _load_egl_plugin(self) -> Renderer:
@@ -249,6 +311,7 @@ class VideoRecorder:
             )  # fmt: skip
             # Top 2 mm above z = 0: over a simulator's floor, under everything else.
             self.markers.append(self._visual_body(slab, [(rx0 + rx1) / 2, (ry0 + ry1) / 2, -0.008]))
+            self._floor_bodies.append(self.markers[-1])
 
         flat_z = 0.002 + FLAT_HALF_M
         top = w.wall_height_m + MARKER_ABOVE_WALLS_M
@@ -326,18 +389,94 @@ class VideoRecorder:
         )
         return list(view), list(proj)
 
+    def _topdown_camera(self) -> tuple[list[float], list[float]]:
+        """A camera straight down from high above, framing the plant with a small margin."""
+        x0, y0, x1, y1 = self.world.bounds
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        half_w = (x1 - x0) / 2 * (1 + 2 * TOPDOWN_MARGIN)
+        half_h = (y1 - y0) / 2 * (1 + 2 * TOPDOWN_MARGIN)
+        half_h = max(half_h, half_w * self.height / self.width)  # fit the wider of the two
+        top = self.world.wall_height_m + MARKER_ABOVE_WALLS_M
+        eye_z = TOPDOWN_HEIGHT_M + top
+        self.topdown_eye = (cx, cy, eye_z)
+        self.topdown_fov_deg = math.degrees(2 * math.atan(half_h / (eye_z - top)))
+        view = p.computeViewMatrix(self.topdown_eye, (cx, cy, 0.0), (0.0, 1.0, 0.0),
+                                   physicsClientId=self.client)  # fmt: skip
+        proj = p.computeProjectionMatrixFOV(
+            self.topdown_fov_deg, self.width / self.height, eye_z - top - 1.0, eye_z + 1.0,
+            physicsClientId=self.client,
+        )  # fmt: skip
+        return list(view), list(proj)
+
+    def _dose_map(self) -> tuple[np.ndarray, np.ndarray]:
+        """The top-down panel's floor colours (BGR): the unshielded dose rate on the log scale
+        of ``amarl show``; and the colour scale's legend for the HUD."""
+        w = self.world
+        floor = np.empty((self.height, self.width, 3), np.uint8)
+        floor[:] = [round(255 * c) for c in FLOOR_RGBA[2::-1]]
+        legend = np.empty((26, 250, 3), np.uint8)
+        legend[:] = HUD_BG
+        if not w.sources:
+            _put_text(legend, "no sources", (4, 17), (150, 150, 150), halo=False)
+            return floor, legend
+        xs, ys = self._floor_points_topdown()
+        rate = dose_rate_field(xs, ys, w.sources, shielding=1.0) * SECONDS_PER_HOUR
+        inside = MplPath(w.outline).contains_points(np.column_stack([xs.ravel(), ys.ravel()]))
+        vmax = float(rate.ravel()[inside].max()) if inside.any() else float(rate.max())
+        vmin = max(float(rate.min()), vmax * 10.0**-HEAT_DECADES)
+        norm = mcolors.LogNorm(vmin=vmin, vmax=vmax, clip=True)
+        cmap = colormaps[HEAT_CMAP]
+        heat = cmap(norm(rate))[..., 2::-1] * 255.0  # RGBA floats -> BGR
+        floor[:] = np.rint(HEAT_ALPHA * heat + (1 - HEAT_ALPHA) * floor).astype(np.uint8)
+        # The legend: the scale from vmin to vmax, left to right, with its end values.
+        unit, factor = dose_rate_units(vmax)
+        ramp = cmap(np.linspace(0.0, 1.0, 120))[:, 2::-1] * 255.0
+        legend[4:12, 8:128] = np.rint(ramp).astype(np.uint8)[None, :, :]
+        _put_text(legend, _number(vmin * factor), (8, 24), (200, 200, 200), 0.35, halo=False)
+        hi = _number(vmax * factor)
+        hi_w = cv2.getTextSize(hi, cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1)[0][0]
+        _put_text(legend, hi, (128 - hi_w, 24), (200, 200, 200), 0.35, halo=False)
+        _put_text(legend, f"dose rate {unit}", (134, 12), (200, 200, 200), 0.35, halo=False)
+        _put_text(legend, "(log scale)", (134, 24), (150, 150, 150), 0.35, halo=False)
+        return floor, legend
+
+    def _floor_points_topdown(self) -> tuple[np.ndarray, np.ndarray]:
+        """World (x, y) in m where each top-down pixel's centre meets the floor (z = 0)."""
+        view = np.asarray(self.topdown_view_matrix).reshape(4, 4).T
+        proj = np.asarray(self.topdown_projection_matrix).reshape(4, 4).T
+        inv = np.linalg.inv(proj @ view)
+        u = (np.arange(self.width) + 0.5) / self.width * 2 - 1
+        v = 1 - (np.arange(self.height) + 0.5) / self.height * 2
+        uu, vv = np.meshgrid(u, v)
+        ends = []
+        for depth in (-1.0, 1.0):  # the pixel's ray, from the near to the far plane
+            clip = np.stack([uu, vv, np.full_like(uu, depth), np.ones_like(uu)], axis=-1)
+            world = clip @ inv.T
+            ends.append(world[..., :3] / world[..., 3:4])
+        near, far = ends
+        t = near[..., 2] / (near[..., 2] - far[..., 2])
+        return near[..., 0] + t * (far[..., 0] - near[..., 0]), near[..., 1] + t * (
+            far[..., 1] - near[..., 1]
+        )
+
     # -- use ----------------------------------------------------------------------------------
 
-    def project(self, x: float, y: float, z: float = 0.0) -> tuple[float, float]:
-        """Pixel (column, row) where the overview camera sees the world point (x, y, z) in m."""
-        view = np.asarray(self.view_matrix).reshape(4, 4).T  # pybullet matrices are column-major
-        proj = np.asarray(self.projection_matrix).reshape(4, 4).T
+    def project(
+        self, x: float, y: float, z: float = 0.0, panel: str = "overview"
+    ) -> tuple[float, float]:
+        """Pixel (column, row) of ``panel`` (``overview`` or ``topdown``) where its camera sees
+        the world point (x, y, z) in m, in that panel's own pixels."""
+        if panel == "topdown":
+            view_m, proj_m = self.topdown_view_matrix, self.topdown_projection_matrix
+        else:
+            view_m, proj_m = self.view_matrix, self.projection_matrix
+        view = np.asarray(view_m).reshape(4, 4).T  # pybullet matrices are column-major
+        proj = np.asarray(proj_m).reshape(4, 4).T
         clip = proj @ view @ np.array([x, y, z, 1.0])
         ndc = clip[:3] / clip[3]
         return (ndc[0] + 1) / 2 * self.width, (1 - ndc[1]) / 2 * self.height
 
-    def render(self) -> np.ndarray:
-        """One frame as an RGB uint8 array of shape (height, width, 3)."""
+    def _camera_image(self, view: list[float], proj: list[float], segmentation: bool) -> tuple:
         c = self.client
         for m in self._mirrors:
             if not m.static:
@@ -351,46 +490,183 @@ class VideoRecorder:
             # TinyRenderer's shadows halve its frame rate and add little from above.
             kwargs = {"renderer": p.ER_TINY_RENDERER, "shadow": 0,
                       "lightDirection": list(LIGHT_DIRECTION)}  # fmt: skip
-        img = p.getCameraImage(
-            self.width, self.height, self.view_matrix, self.projection_matrix,
-            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=c, **kwargs,
-        )  # fmt: skip
+        flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
+        with quiet_c_output(1):  # eglRenderer reports its GL vendor on stdout
+            img = p.getCameraImage(self.width, self.height, view, proj, flags=flags,
+                                   physicsClientId=c, **kwargs)  # fmt: skip
         rgba = np.asarray(img[2], dtype=np.uint8).reshape(self.height, self.width, 4)
-        return np.ascontiguousarray(rgba[:, :, :3])
+        seg = np.asarray(img[4]).reshape(self.height, self.width) if segmentation else None
+        return np.ascontiguousarray(rgba[:, :, :3]), seg
 
-    def capture(self, caption: str | None = None) -> np.ndarray:
+    def render(self) -> np.ndarray:
+        """The overview camera's view, as an RGB uint8 array of shape (height, width, 3)."""
+        return self._camera_image(self.view_matrix, self.projection_matrix, False)[0]
+
+    def render_topdown(self) -> np.ndarray:
+        """The top-down camera's view with the dose map on the floor, as RGB uint8 (height,
+        width, 3): the floor's pixels (by the segmentation mask) take the dose-rate colours,
+        so walls, markers and robots stand on the map."""
+        if "topdown" not in self.view.panels:
+            raise RuntimeError(f"{self.out_path}: this recorder's view is {self.view.value}")
+        rgb, seg = self._camera_image(self.topdown_view_matrix, self.topdown_projection_matrix,
+                                      True)  # fmt: skip
+        # copyto with a mask: several times faster than boolean indexing on a whole frame.
+        np.copyto(rgb, self._heat_floor, where=np.isin(seg, self._floor_bodies)[..., None])
+        empty = seg < 0  # nothing drawn there (TinyRenderer: or a plane it hides)
+        if self._hidden_planes:
+            empty |= np.isin(seg, [b for b, *_ in self._hidden_planes])
+        np.copyto(rgb, np.array(TOPDOWN_BG_BGR[::-1], np.uint8), where=empty[..., None])
+        return rgb
+
+    def capture(self, mission: Any = None, caption: str | None = None) -> np.ndarray:
         """Render one frame, write it to the video and return it (BGR, as written).
 
         Args:
-            caption: text written in the top-left corner (for example the simulated time).
+            mission: the running mission (a ``MissionSim``) or a :class:`HudState`: the HUD's
+                figures, the robot labels and the trails come from it. ``None``: the HUD shows
+                the caption alone, and no robot is labelled.
+            caption: text for the HUD's header (without a HUD: the top-left corner).
         """
-        if self._writer is None:
+        if not self._open:
             raise RuntimeError(f"{self.out_path}: the recorder is closed")
-        frame = cv2.cvtColor(self.render(), cv2.COLOR_RGB2BGR)
-        if self.labels:
-            self._draw_labels(frame)
-        if caption:
-            _put_text(frame, caption, (8, 20), (20, 20, 20), scale=0.55)
-        self._writer.write(frame)
-        self.frames += 1
+        state = mission if isinstance(mission, HudState) or mission is None else None
+        if state is None and mission is not None:
+            state = mission_state(mission)
+        if state is not None:
+            self._times.append(state.time_s)
+        panels = []
+        for name in self.view.panels:
+            if name == "overview":
+                panel = cv2.cvtColor(self.render(), cv2.COLOR_RGB2BGR)
+                if self.labels:
+                    self._draw_labels(panel)
+            else:
+                panel = cv2.cvtColor(self.render_topdown(), cv2.COLOR_RGB2BGR)
+                if state is not None:
+                    self._draw_trails(panel, state)
+                if self.labels:
+                    self._draw_labels(panel, "topdown")
+            if state is not None and self.labels:
+                self._draw_robot_labels(panel, state, name)
+            panels.append(panel)
+        frame = self._compose(panels, state, caption)
+        self._write(frame)
         return frame
 
-    def _draw_labels(self, frame: np.ndarray) -> None:
+    def _compose(self, panels: list[np.ndarray], state: HudState | None, caption: str | None):
+        scene = np.hstack(panels)
+        if not self.hud:
+            if caption:
+                _put_text(scene, caption, (8, 20), (20, 20, 20), scale=0.55)
+            return _pad(
+                scene, scene.shape[1] + scene.shape[1] % 2, scene.shape[0] + scene.shape[0] % 2
+            )
+        rows = len(state.robots) if state is not None else 0
+        if self._hud_rows is None:
+            self._hud_rows = rows
+        elif rows != self._hud_rows:
+            raise ValueError(f"{self.out_path}: the HUD was laid out for {self._hud_rows} "
+                             f"robots, this frame has {rows}")  # fmt: skip
+        width = max(scene.shape[1], HUD_MIN_WIDTH)
+        width += width % 2
+        legend = self.legend if "topdown" in self.view.panels else None
+        extra = 1 if legend is not None and width < 1000 else 0  # no room in the header
+        strip = np.empty((hud_height(self._hud_rows, extra), width, 3), np.uint8)
+        rects = draw_hud(strip, state, caption, legend)
+        top = _pad(scene, width, scene.shape[0] + scene.shape[0] % 2)
+        self.hud_rects = {k: (x0, y0 + top.shape[0], x1, y1 + top.shape[0])
+                          for k, (x0, y0, x1, y1) in rects.items()}  # fmt: skip
+        return np.vstack([top, strip])
+
+    def _write(self, frame: np.ndarray) -> None:
+        h, w = frame.shape[:2]
+        if self._writer is None:
+            self.frame_size = (w, h)
+            self._writer = imageio_ffmpeg.write_frames(
+                str(self.out_path), (w, h), pix_fmt_in="bgr24", pix_fmt_out=PIX_FMT,
+                fps=float(self.fps), codec="libx264", quality=None, macro_block_size=2,
+                ffmpeg_log_level="error", output_params=FFMPEG_OUTPUT,
+            )  # fmt: skip
+            try:
+                self._writer.send(None)  # starts ffmpeg
+            except (OSError, RuntimeError) as exc:
+                self._writer = None
+                raise OSError(f"{self.out_path}: cannot start the H.264 encoder: {exc}") from exc
+        elif (w, h) != self.frame_size:
+            raise ValueError(f"{self.out_path}: frame size {w}x{h} differs from the video's "
+                             f"{self.frame_size[0]}x{self.frame_size[1]}")  # fmt: skip
+        try:
+            self._writer.send(np.ascontiguousarray(frame).tobytes())
+        except (OSError, RuntimeError) as exc:
+            raise OSError(f"{self.out_path}: the H.264 encoder stopped: {exc}") from exc
+        self.frames += 1
+
+    def _draw_labels(self, frame: np.ndarray, panel: str = "overview") -> None:
         top = self.world.wall_height_m + MARKER_ABOVE_WALLS_M
         for name, loc in self.world.patrol_points.items():
-            u, v = self.project(*loc.at, top)
+            u, v = self.project(*loc.at, top, panel)
             _put_text(frame, name, (int(u) + 9, int(v) - 4), (0, 0, 150))
-        u, v = self.project(*self.world.depot.at, 0.0)
-        # Left of the disc: robots leave the depot in every direction, labels stay readable.
+        u, v = self.project(*self.world.depot.at, 0.0, panel)
+        # Left of the disc: robots leave the depot in every direction, labels stay readable;
+        # right of it where the depot is at the frame's left edge.
         (text_w, _), _ = cv2.getTextSize("depot", cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
-        _put_text(frame, "depot", (int(u) - 16 - text_w, int(v) + 5), (140, 50, 20))
+        x = int(u) - 16 - text_w if int(u) - 16 - text_w >= 2 else int(u) + 16
+        _put_text(frame, "depot", (x, int(v) + 5), (140, 50, 20))
+
+    def _draw_robot_labels(self, frame: np.ndarray, state: HudState, panel: str) -> None:
+        """Each robot's name beside it in its HUD colour on a dark tag (tags of robots side by
+        side, as in the depot, are stacked, not overlapped); a ring round it from above."""
+        placed: list[tuple[int, int, int, int]] = []
+        h, w = frame.shape[:2]
+        for k, r in enumerate(state.robots):
+            colour = ROBOT_BGR[k % len(ROBOT_BGR)]
+            u, v = self.project(*r.xy, 0.3, panel)
+            if panel == "topdown":
+                cv2.circle(frame, (int(u), int(v)), 9, (255, 255, 255), 4, cv2.LINE_AA)
+                cv2.circle(frame, (int(u), int(v)), 9, colour, 2, cv2.LINE_AA)
+            label = r.robot_id.removeprefix("robot_") if panel == "topdown" else r.robot_id
+            (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+            x0 = min(max(0, int(u) + 8), w - tw - 6)
+            y0 = min(max(0, int(v) + 4), h - th - 6)
+            while any(x0 < b[2] and b[0] < x0 + tw + 6 and y0 < b[3] and b[1] < y0 + th + 6
+                      for b in placed):  # fmt: skip
+                y0 += th + 6
+            box = (x0, y0, x0 + tw + 6, y0 + th + 6)
+            placed.append(box)
+            cv2.rectangle(frame, box[:2], (box[2] - 1, box[3] - 1), HUD_BG, -1)
+            cv2.putText(frame, label, (x0 + 3, y0 + th + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                        _light(colour), 1, cv2.LINE_AA)  # fmt: skip
+
+    def _draw_trails(self, frame: np.ndarray, state: HudState) -> None:
+        for k, r in enumerate(state.robots):
+            u, v = self.project(*r.xy, 0.0, "topdown")
+            trail = self._trails.setdefault(r.robot_id, [])
+            pixel = (int(round(u * 8)), int(round(v * 8)))  # 3 fractional bits: smooth lines
+            if not trail or trail[-1] != pixel:
+                trail.append(pixel)
+            if len(trail) > 1:
+                pts = np.asarray(trail, np.int32).reshape(-1, 1, 2)
+                colour = ROBOT_BGR[k % len(ROBOT_BGR)]
+                cv2.polylines(frame, [pts], False, colour, 2, cv2.LINE_AA, shift=3)
 
     def metadata(self) -> dict:
         """What the sidecar JSON records about the video."""
+        w, h = self.frame_size or (0, 0)
+        cameras: dict[str, dict] = {
+            "overview": {"eye_m": self.eye, "target_m": self.target, "fov_deg": CAMERA_FOV_DEG,
+                         "elevation_deg": CAMERA_ELEVATION_DEG},
+        }  # fmt: skip
+        if "topdown" in self.view.panels:
+            cameras["topdown"] = {"eye_m": self.topdown_eye, "fov_deg": self.topdown_fov_deg}
         return {
             "video": self.out_path.name, "world": self.world.name, "renderer": str(self.renderer),
-            "fps": self.fps, "width": self.width, "height": self.height, "frames": self.frames,
-            "camera_eye_m": self.eye, "camera_target_m": self.target,
+            "codec": CODEC, "pix_fmt": PIX_FMT, "encoder": "libx264 (imageio-ffmpeg)",
+            "fps": self.fps, "width": w, "height": h, "frames": self.frames,
+            "duration_s": round(self.frames / self.fps, 3), "view": self.view.value,
+            "panels": list(self.view.panels), "panel_width": self.width,
+            "panel_height": self.height, "hud": self.hud,
+            "sim_time_s": [self._times[0], self._times[-1]] if self._times else None,
+            "camera": cameras, "camera_eye_m": self.eye, "camera_target_m": self.target,
         }  # fmt: skip
 
     def close(self) -> None:
@@ -398,11 +674,14 @@ class VideoRecorder:
 
         Safe to call twice, and after the client has been disconnected. After an EGL recorder
         closes, its client cannot render again (see :meth:`_check_client_can_render`): keep one
-        recorder open across the episodes of a client.
+        recorder open across the episodes of a client. With no frame captured, no video file
+        is written (the sidecar says ``frames: 0``).
         """
-        if self._writer is not None:
-            self._writer.release()
-            self._writer = None
+        if self._open:
+            self._open = False
+            if self._writer is not None:
+                self._writer.close()  # waits for ffmpeg to finish the file
+                self._writer = None
             self.metadata_path.write_text(json.dumps(self.metadata(), indent=2) + "\n")
         if p.isConnected(self.client):
             for body in self.markers + [m.ghost for m in self._mirrors]:
@@ -411,9 +690,10 @@ class VideoRecorder:
                 p.changeVisualShape(body, link, shapeIndex=k, rgbaColor=rgba,
                                     physicsClientId=self.client)  # fmt: skip
             if self._plugin >= 0:
-                with quiet_stdout():
+                with quiet_c_output(1, 2):
                     p.unloadPlugin(self._plugin, physicsClientId=self.client)
         self.markers, self._mirrors, self._hidden_planes, self._plugin = [], [], [], -1
+        self._floor_bodies = []
 
     def __enter__(self) -> VideoRecorder:
         return self
@@ -422,10 +702,38 @@ class VideoRecorder:
         self.close()
 
 
-def _put_text(frame: np.ndarray, text: str, org: tuple[int, int], colour, scale: float = 0.5):
-    cv2.putText(frame, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 3,
-                cv2.LINE_AA)  # fmt: skip
+def _put_text(frame: np.ndarray, text: str, org: tuple[int, int], colour, scale: float = 0.5,
+              halo: bool = True) -> None:  # fmt: skip
+    if halo:  # a white outline keeps labels readable over any floor
+        cv2.putText(frame, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 3,
+                    cv2.LINE_AA)  # fmt: skip
     cv2.putText(frame, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+
+
+def _number(value: float) -> str:
+    """A dose rate for the legend: two significant digits, no exponent below a million."""
+    return f"{value:,.0f}" if value >= 100 else f"{value:.2g}"
+
+
+def _light(bgr: tuple[int, int, int]) -> tuple[int, int, int]:
+    """A colour lifted towards white until it reads on the HUD's dark background."""
+    lum = 0.114 * bgr[0] + 0.587 * bgr[1] + 0.299 * bgr[2]
+    if lum >= 120:
+        return bgr
+    k = (120 - lum) / (255 - lum)
+    return tuple(int(round(c + k * (255 - c))) for c in bgr)
+
+
+def _pad(img: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``img`` centred on a HUD-coloured canvas of ``width`` x ``height`` (at least its size)."""
+    h, w = img.shape[:2]
+    if (w, h) == (width, height):
+        return img
+    out = np.empty((height, width, 3), np.uint8)
+    out[:] = HUD_BG
+    x0 = (width - w) // 2
+    out[:h, x0 : x0 + w] = img
+    return out
 
 
 def _floor_rects(outline: Sequence[Point]) -> list[tuple[float, float, float, float]]:
@@ -448,18 +756,3 @@ def _floor_rects(outline: Sequence[Point]) -> list[tuple[float, float, float, fl
                 out.append((xs[start], ys[j], xs[i], ys[j + 1]))
                 start = None
     return out
-
-
-@contextlib.contextmanager
-def quiet_stdout():
-    """Silence C-level writes to stdout (fd 1), so that ``--json`` output stays clean."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)

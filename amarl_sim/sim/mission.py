@@ -820,8 +820,9 @@ def run_routes(
         option_paths: planned paths per robot type.
         routes: targets per robot, e.g. ``{"robot_0": ["p1", "p2", "depot"]}``.
         seed: physics noise seed.
-        recorder_factory: optional callable ``(client_id) -> recorder`` with ``capture()`` and
-            ``close()`` (a video).
+        recorder_factory: optional callable ``(client_id) -> recorder`` with
+            ``capture(mission)`` and ``close()`` (a video); ``capture`` gets this
+            ``MissionSim`` at every frame, from the start, to read the robots' state off it.
         frame_every_s: simulated seconds between video frames.
     """
     wall0 = time.perf_counter()
@@ -836,6 +837,8 @@ def run_routes(
                     ms.start_option(rid, queues[rid].pop(0))
 
         dispatch()
+        if recorder is not None:
+            recorder.capture(ms)  # the start: every robot at the depot
         while True:
             if recorder is not None:
                 ended = _run_with_frames(ms, recorder, frame_every_s)
@@ -875,9 +878,11 @@ def _run_with_frames(ms: MissionSim, recorder, frame_every_s: float) -> list[Opt
     # Advance one frame interval at a time (stopping early when an option ends).
     end = ms.time_s
     while True:
+        if not any(r.phase in (Phase.TRAVEL, Phase.INSPECT) for r in ms.robots.values()):
+            return []  # nothing moves: no frame (the last one already shows this instant)
         end += max(ms.dt_ctrl, frame_every_s)
         ended = ms.run_until_decision(max_time_s=min(end, ms.world.mission.mission_time_limit_s))
-        recorder.capture()
+        recorder.capture(ms)
         if ended or ms.time_s >= ms.world.mission.mission_time_limit_s:
             return ended
         if not any(r.phase in (Phase.TRAVEL, Phase.INSPECT) for r in ms.robots.values()):
