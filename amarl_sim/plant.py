@@ -20,8 +20,9 @@ class Plant:
 
 
 def load_plant(
-    world: str, fleet: str, fleet_file: str | None = None, planner: PlannerSettings | None = None
-) -> Plant:
+    world: str, fleet: str, fleet_file: str | None = None, planner: PlannerSettings | None = None,
+    progress: bool = True,
+) -> Plant:  # fmt: skip
     """Load and validate a world (bundled name or file) and a fleet, and plan their options.
 
     Args:
@@ -29,6 +30,9 @@ def load_plant(
         fleet: robot types in order, e.g. ``runner,runner,scutum``.
         fleet_file: the fleet file defining the types (default: the bundled one).
         planner: planning settings.
+        progress: a progress bar on stderr while paths are planned; planned paths are cached
+            (see ``planning.options.cache_dir``), so it shows only on a cold start (Map B's
+            two types: about a minute on 2 cores).
     """
     w = load_world(assets.world_path(world))
     types_file = assets.fleet_file_path(fleet_file)
@@ -36,5 +40,7 @@ def load_plant(
     paths = {}
     for rtype in f.types:
         if rtype.name not in paths:
-            paths[rtype.name] = plan_options(w, rtype.footprint_radius_m, planner, who=rtype.name)
+            paths[rtype.name] = plan_options(
+                w, rtype.footprint_radius_m, planner, who=rtype.name, progress=progress
+            )
     return Plant(w, f, paths)

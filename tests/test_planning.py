@@ -27,15 +27,20 @@ def test_paths_are_collision_free_and_near_shortest(plant_c) -> None:
         assert path_length(path) >= 0.99 * path_length(ref), (a, b)
 
 
-def test_paths_are_cached_and_reproducible(plant_c, tmp_path, monkeypatch) -> None:
+def test_paths_are_cached_and_reproducible(plant_c, tmp_path, monkeypatch, capsys) -> None:
     world = plant_c.world
-    cached = plan_options(world, plant_c.fleet.types[0].footprint_radius_m)
+    radius = plant_c.fleet.types[0].footprint_radius_m
+    cached = plan_options(world, radius, who="runner", progress=True)
     assert cached.paths == plant_c.option_paths["runner"].paths
+    assert capsys.readouterr().err == ""  # a cache hit: nothing to report
     # A fresh cache plans again, in a fresh process seeded from the inputs: same paths.
     monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path))
-    fresh = plan_options(world, plant_c.fleet.types[0].footprint_radius_m)
+    fresh = plan_options(world, radius, who="runner", progress=True)
     assert fresh.paths == cached.paths
     assert list((tmp_path / "paths").glob("C_*.json"))
+    # Cold planning shows its progress, pair by pair, as the planning process reports it.
+    err = capsys.readouterr().err
+    assert "planning C paths (runner)" in err and "10/10" in err and "5/10" in err
 
 
 def test_wider_robot_keeps_more_clearance(plant_b) -> None:

@@ -162,3 +162,13 @@ def test_a_method_keeps_its_colour_whichever_methods_a_figure_shows() -> None:
     for kind in ("risk", "battery"):
         assert colours[0][kind]["AMARL"] == colours[1][kind]["AMARL"]
         assert colours[1][kind]["AMARL"] != colours[1][kind]["AMARL-SHIELD"]
+
+
+def test_amarl_without_an_allocation_reports_its_synthesis_on_stderr(tmp_path: Path, plant_c,
+                                                                      capsys) -> None:  # fmt: skip
+    res = train.run(TrainConfig(world="C", method="amarl", learner="iql", episodes=1,
+                                out=str(tmp_path / "run"), progress=True))  # fmt: skip
+    err = capsys.readouterr().err
+    assert "synthesising map C's allocation with Storm" in err
+    assert "synthesised map C: a safe allocation" in err
+    assert (Path(res.out) / "synthesis" / "allocation.json").exists()

@@ -104,11 +104,14 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
     fleet = cfg.fleet or PAPER_FLEETS.get(key, "runner,runner")
     out = Path(cfg.out or Path("runs") / f"map_{key.lower()}")
     out.mkdir(parents=True, exist_ok=True)
+    # Plan here, once, before the workers start: each would otherwise plan a cold cache itself.
+    plant = load_plant(cfg.world, fleet, progress=cfg.progress)
     allocation_file = None
     if any(Method(m).constrained for m in cfg.methods):
         allocation_file = out / "synthesis" / "allocation.json"
         if not allocation_file.exists():
-            synthesise_plant(load_plant(cfg.world, fleet), out / "synthesis")
+            result = synthesise_plant(plant, out / "synthesis", progress=cfg.progress)
+            result.require_allocation()  # InfeasibleError: no safe policy for the AMARL runs
     jobs = []
     for learner in learners:
         for method in cfg.methods:
@@ -146,5 +149,5 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
         bar.close()
     from amarl_sim.experiments.report import write_grid_report
 
-    summary, figures = write_grid_report(out, jobs, load_plant(cfg.world, fleet).world)
+    summary, figures = write_grid_report(out, jobs, plant.world)
     return ReproduceResult(out, summary, figures)

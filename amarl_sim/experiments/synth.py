@@ -3,18 +3,37 @@
 from __future__ import annotations
 
 import json
+import sys
+import time
 from pathlib import Path
 
 from amarl_sim.abstraction.derive import CalibrationSettings, agreement_summary, derive_abstraction
 
 
-def synthesise_plant(plant, out: str | Path, select: str = "min-risk", encoding: str = "allocation",
-                     calibration: CalibrationSettings | None = None, progress: bool = False):  # fmt: skip
-    """Derive the table, synthesise, write the outputs into ``out``; returns the result."""
+def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
+                     encoding: str = "allocation", calibration: CalibrationSettings | None = None,
+                     progress: bool = False):  # fmt: skip
+    """Derive the table, synthesise, write the outputs into ``out`` (``None``: nowhere);
+    returns the result.
+
+    With ``progress``, a bar while the abstraction is calibrated in the physics (a cache hit
+    skips it) and a line on stderr before and after Storm's synthesis.
+    """
     from amarl_sim.synthesis import synthesise, write_outputs
 
     table, report = derive_abstraction(plant, calibration, progress=progress)
+    name = plant.world.name
+    if progress:
+        print(f"synthesising map {name}'s allocation with Storm ({encoding}, {select}) ...",
+              file=sys.stderr, flush=True)  # fmt: skip
+    t0 = time.perf_counter()
     result = synthesise(table, encoding=encoding, select=select)
+    if progress:
+        verdict = "a safe allocation" if result.feasible else "no safe policy"
+        print(f"synthesised map {name}: {verdict}, {result.states} states, "
+              f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)  # fmt: skip
+    if out is None:
+        return result
     out = Path(out)
     write_outputs(result, out)
     # abstraction.json: the option table and, beside it, how the model agrees with the physics.

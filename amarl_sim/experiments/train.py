@@ -133,7 +133,8 @@ def _load_allocation(
     else:
         from amarl_sim.experiments.synth import synthesise_plant
 
-        data = synthesise_plant(plant, out / "synthesis").allocation.to_dict()
+        result = synthesise_plant(plant, out / "synthesis", progress=cfg.progress)
+        data = result.require_allocation().to_dict()  # InfeasibleError: no safe policy
         path = out / "synthesis" / "allocation.json"
     prov = data.get("provenance", {})
     for key, mine in (("world_hash", plant.world.hash), ("fleet_hash", plant.fleet.hash)):
@@ -219,7 +220,7 @@ def run(cfg: TrainConfig) -> TrainResult:
                           "use another --out or delete the folder")  # fmt: skip
     cfg_file.write_text(json.dumps(cfg_record, indent=2) + "\n")
 
-    plant = load_plant(cfg.world, cfg.fleet, cfg.fleet_file)
+    plant = load_plant(cfg.world, cfg.fleet, cfg.fleet_file, progress=cfg.progress)
     method = Method(cfg.method)
     allocation = shield = None
     if method.constrained:

@@ -13,6 +13,7 @@ import math
 import os
 import subprocess
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,9 +75,14 @@ def _key(world: World, clearance_m: float, settings: PlannerSettings) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
+#: The line the planning process writes to its stderr after each planned pair.
+PROGRESS_LINE = "amarl-planned"
+
+
 def _plan_all(
-    world_data: dict, source: str, clearance_m: float, settings: PlannerSettings, seed: int
-):
+    world_data: dict, source: str, clearance_m: float, settings: PlannerSettings, seed: int,
+    progress: bool = False,
+):  # fmt: skip
     """Runs in a fresh process: seed OMPL, plan every unordered pair of locations."""
     from amarl_sim.planning import ompl_planner
     from amarl_sim.world import parse_world
@@ -118,33 +124,60 @@ def _plan_all(
                 segment_free=segment_free,
             )  # fmt: skip
             out[f"{a}>{b}"] = pts
+            if progress:
+                print(PROGRESS_LINE, file=sys.stderr, flush=True)
     return out
 
 
 def _plan_in_fresh_process(
-    world: World, clearance_m: float, settings: PlannerSettings, seed: int
+    world: World, clearance_m: float, settings: PlannerSettings, seed: int, bar=None
 ) -> dict:
     # A separate interpreter (not multiprocessing's spawn, which re-imports the caller's main
     # script): OMPL's RNG is seeded once per process, and its exit-time noise stays out of ours.
     job = {
         "world": dict(world.data), "source": world.source_file, "clearance_m": clearance_m,
-        "settings": settings.__dict__, "seed": seed,
+        "settings": settings.__dict__, "seed": seed, "progress": bar is not None,
     }  # fmt: skip
-    proc = subprocess.run(
-        [sys.executable, "-m", "amarl_sim.planning.options"],
-        input=json.dumps(job), capture_output=True, text=True, check=False,
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "amarl_sim.planning.options"], stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
+    errors: list[str] = []
+
+    def read_stderr() -> None:
+        # A thread of its own: stderr and stdout are both pipes, and a full one blocks the child.
+        for line in proc.stderr:
+            if line.strip() == PROGRESS_LINE:
+                if bar is not None:
+                    bar.update(1)
+            elif not line.startswith("nanobind"):
+                errors.append(line.rstrip("\n"))
+
+    reader = threading.Thread(target=read_stderr, daemon=True)
+    reader.start()
+    proc.stdin.write(json.dumps(job))
+    proc.stdin.close()
+    out = proc.stdout.read()
+    proc.wait()
+    reader.join()
     if proc.returncode != 0:
-        lines = [ln for ln in proc.stderr.splitlines() if not ln.startswith("nanobind")]
-        raise RuntimeError(f"planning {world.name} failed:\n" + "\n".join(lines[-20:]))
-    return json.loads(proc.stdout)
+        raise RuntimeError(f"planning {world.name} failed:\n" + "\n".join(errors[-20:]))
+    return json.loads(out)
 
 
 def plan_options(
     world: World, footprint_radius_m: float, settings: PlannerSettings | None = None,
-    who: str = "",
+    who: str = "", progress: bool = False,
 ) -> OptionPaths:  # fmt: skip
-    """Option paths for a robot of the given footprint, from the cache or freshly planned."""
+    """Option paths for a robot of the given footprint, from the cache or freshly planned.
+
+    Args:
+        world: the world.
+        footprint_radius_m: the robot's footprint radius (m).
+        settings: planner settings.
+        who: the robot type, for messages.
+        progress: show a progress bar on stderr while planning (a cache hit shows nothing).
+    """
     settings = settings or PlannerSettings()
     clearance = footprint_radius_m + settings.margin_m
     check_locations_clear(world, clearance, who)
@@ -155,7 +188,18 @@ def plan_options(
     else:
         check_reachable(world, clearance, who)
         seed = int(key[:8], 16) % (2**31 - 1) + 1
-        raw = _plan_in_fresh_process(world, clearance, settings, seed)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            n = len(world.locations)
+            what = f"planning {world.name} paths ({who or 'robot'})"
+            bar = tqdm(total=n * (n - 1) // 2, desc=what, unit="path")
+        try:
+            raw = _plan_in_fresh_process(world, clearance, settings, seed, bar)
+        finally:
+            if bar is not None:
+                bar.close()
         cache_file.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache_file.with_suffix(".tmp")
         tmp.write_text(json.dumps(raw))
@@ -182,7 +226,7 @@ if __name__ == "__main__":
     _job = json.loads(sys.stdin.read())
     _out = _plan_all(
         _job["world"], _job["source"], _job["clearance_m"],
-        PlannerSettings(**_job["settings"]), _job["seed"],
+        PlannerSettings(**_job["settings"]), _job["seed"], bool(_job.get("progress")),
     )  # fmt: skip
     sys.stdout.write(json.dumps(_out))
     sys.stdout.flush()
