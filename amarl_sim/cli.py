@@ -15,28 +15,6 @@ DEFAULT_DEMO_ROUTES = {
 }
 
 
-def _parse_routes(items: list[str], robot_ids: tuple[str, ...], targets: tuple[str, ...]) -> dict:
-    routes: dict[str, list[str]] = {}
-    for item in items:
-        rid, sep, rest = item.partition("=")
-        if not sep or not rest:
-            raise ConfigError(
-                "--route", item, "expected ROBOT=T1,T2,...", "e.g. robot_0=p1,p2,depot"
-            )
-        if rid not in robot_ids:
-            raise ConfigError(
-                "--route", item, f"unknown robot {rid!r}", f"use {', '.join(robot_ids)}"
-            )
-        stops = [s.strip() for s in rest.split(",")]
-        for s in stops:
-            if s not in targets:
-                raise ConfigError(
-                    "--route", item, f"unknown target {s!r}", f"use {', '.join(targets)}"
-                )
-        routes[rid] = stops
-    return routes
-
-
 def cmd_worlds(args: argparse.Namespace) -> int:
     from amarl_sim import assets
     from amarl_sim.world import load_world, world_summary
@@ -66,33 +44,11 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
-def rollout(
-    world: str, fleet: str, routes: dict[str, list[str]] | list[str], seed: int = 0,
-    video: str | None = None, fleet_file: str | None = None,
-) -> dict:  # fmt: skip
-    """Run routes in the physics and return the rollout report (see ``amarl rollout``)."""
-    from amarl_sim.plant import load_plant
-    from amarl_sim.sim.mission import run_routes
-
-    plant = load_plant(world, fleet, fleet_file)
-    if isinstance(routes, list):
-        routes = _parse_routes(routes, plant.fleet.robot_ids, tuple(plant.world.locations))
-    if not video:
-        return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed)
-    from amarl_sim.render.video import VideoRecorder
-
-    def factory(client: int):
-        return VideoRecorder(client, plant.world, video)
-
-    # The recorder keeps the EGL plugin's chatter off the C-level stdout itself.
-    return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed,
-                      recorder_factory=factory)  # fmt: skip
-
-
 def cmd_rollout(args: argparse.Namespace) -> int:
-    report = rollout(
-        args.world, args.fleet, args.route or [], args.seed, args.video, args.fleet_file
-    )
+    from amarl_sim.experiments.rollout import rollout
+
+    report = rollout(args.world, args.fleet, args.route or [], args.seed, args.video,
+                     args.fleet_file, view=args.view)  # fmt: skip
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
     else:
@@ -124,6 +80,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     and a quick variant of ``reproduce C`` (every learner, RL and AMARL, few episodes)."""
     from amarl_sim.experiments.reproduce import ReproduceConfig
     from amarl_sim.experiments.reproduce import run as reproduce
+    from amarl_sim.experiments.rollout import rollout
     from amarl_sim.plant import load_plant
     from amarl_sim.render.topdown import draw_world
 
@@ -132,7 +89,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     plant = load_plant("C", "runner,runner")
     picture = draw_world(plant.world, out / "map_c.png", option_paths=plant.option_paths)
     routes = [f"{rid}={','.join(stops)}" for rid, stops in DEFAULT_DEMO_ROUTES.items()]
-    report = rollout("C", "runner,runner", routes, seed=0, video=str(out / "rollout_c.mp4"))
+    report = rollout("C", "runner,runner", routes, seed=0, video=str(out / "rollout_c.mp4"),
+                     view=args.view)  # fmt: skip
     (out / "rollout_c.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     _print_rollout(report)
     print(f"\npicture: {picture}\nvideo:   {out / 'rollout_c.mp4'} ({report.get('video_renderer')})"
@@ -255,6 +213,11 @@ def build_parser() -> argparse.ArgumentParser:
         )
         s.add_argument("--fleet-file", default=None, help="fleet file defining the robot types")
 
+    def view_arg(s: argparse.ArgumentParser) -> None:
+        s.add_argument("--view", default="overview", choices=["overview", "topdown", "both"],
+                       help="the video's cameras: overview, top-down over the dose map with "
+                       "the robots' trails, or both side by side")  # fmt: skip
+
     s = sub.add_parser("show", help="draw a top-down picture of a world")
     plant_args(s)
     s.add_argument("--out", default="map.png", help="PNG file to write")
@@ -271,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print the report as JSON")
     s.add_argument("--video", default=None, help="write an H.264 video with a HUD (.mp4)")
+    view_arg(s)
     s.set_defaults(func=cmd_rollout)
 
     s = sub.add_parser("synth", help="derive the abstract MDP, synthesise a verified allocation")
@@ -329,6 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="episodes per run of the quick experiment (0: skip it)",
     )
     s.add_argument("--workers", type=int, default=2)
+    view_arg(s)
     s.set_defaults(func=cmd_demo)
     return ap
 

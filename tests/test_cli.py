@@ -119,3 +119,18 @@ def test_synth_prints_the_allocation_and_the_mask_envelope(tmp_path: Path, capsy
     alloc = json.loads((tmp_path / "allocation.json").read_text())
     assert alloc["mask_within_bound"] and alloc["mask_team_risk"] <= 0.1
     assert all(r["mask_risk"] >= r["completed_risk"] for r in alloc["robots"])
+
+
+def test_rollout_is_a_library_function(plant_c) -> None:
+    from amarl_sim.errors import ConfigError
+    from amarl_sim.experiments.rollout import rollout
+
+    as_dict = rollout("C", "runner,runner", {"robot_0": ["p1", "depot"]}, seed=3)
+    as_cli = rollout("C", "runner,runner", ["robot_0=p1,depot"], seed=3)
+    as_dict.pop("wall_time_s"), as_cli.pop("wall_time_s")
+    assert as_dict == as_cli and as_dict["seed"] == 3
+    assert [o["target"] for o in as_dict["robots"]["robot_0"]["options"]] == ["p1", "depot"]
+    with pytest.raises(ConfigError, match="unknown target 'p9'"):
+        rollout("C", "runner,runner", {"robot_0": ["p9"]})
+    with pytest.raises(ConfigError, match="unknown view 'side'"):
+        rollout("C", "runner,runner", {"robot_0": ["p1"]}, video="x.mp4", view="side")
