@@ -5,9 +5,19 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import traceback
 from pathlib import Path
 
 from amarl_sim.errors import ConfigError
+from amarl_sim.synthesis.allocation import InfeasibleError
+
+#: Exit codes of ``amarl`` (the README lists them).
+EXIT_OK = 0
+EXIT_FAILED = 1  # a rollout or demo mission that did not succeed
+EXIT_BAD_INPUT = 2  # a bad world, fleet, route or argument (argparse uses 2 as well)
+EXIT_NO_SAFE_POLICY = 3  # no policy meets the map's limits (synth, or AMARL's synthesis)
+EXIT_ERROR = 4  # anything else: an unexpected error, printed with its traceback
+EXIT_INTERRUPTED = 130  # Ctrl-C (train and reproduce resume where they stopped)
 
 DEFAULT_DEMO_ROUTES = {
     "robot_0": ["p1", "p4", "p1", "p4", "p1", "p4", "depot"],
@@ -57,7 +67,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         print(
             f"video: {args.video} (rendered with {report.get('video_renderer')})", file=sys.stderr
         )
-    return 0 if report["success"] else 1
+    return EXIT_OK if report["success"] else EXIT_FAILED
 
 
 def _print_rollout(report: dict) -> None:
@@ -102,7 +112,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                         workers=args.workers, out=str(out / "map_c")))  # fmt: skip
         print((res.out / "summary.md").read_text())
         print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns:    {res.out}/runs/")
-    return 0 if report["success"] else 1
+    return EXIT_OK if report["success"] else EXIT_FAILED
 
 
 def _print_allocation(result) -> None:
@@ -158,7 +168,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
         if validation:
             _print_validation(validation)
         print(f"\noutputs in {out}/")
-    return 0 if result.feasible else 3
+    return EXIT_OK if result.feasible else EXIT_NO_SAFE_POLICY
 
 
 def _print_validation(v: dict) -> None:
@@ -198,8 +208,35 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default after its help, except where there is none to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.nargs == 0:  # no default, or an on/off flag
+            return action.help
+        return super()._get_help_string(action)
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose ``--help`` shows every option's default (subcommands too:
+    ``add_subparsers`` makes its parsers of the parent's class)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def add_argument(self, *args, **kwargs) -> argparse.Action:
+        if args and args[0].startswith("-") and not kwargs.get("help"):
+            # argparse prints no line for an option without help, and so hides its default.
+            kwargs["help"] = "(default: %(default)s)"
+        return super().add_argument(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="amarl", description=__doc__)
+    from amarl_sim import __version__
+
+    ap = _Parser(prog="amarl", description=__doc__)
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("worlds", help="list the bundled worlds")
@@ -304,7 +341,17 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as exc:
         print(f"amarl: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except InfeasibleError as exc:
+        print(f"amarl: {exc}", file=sys.stderr)
+        return EXIT_NO_SAFE_POLICY
+    except KeyboardInterrupt:
+        print("amarl: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception:
+        # Not 1, which says that a mission failed: scripts can tell a crash from a failure.
+        traceback.print_exc()
+        return EXIT_ERROR
 
 
 if __name__ == "__main__":

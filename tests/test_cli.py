@@ -121,6 +121,45 @@ def test_synth_prints_the_allocation_and_the_mask_envelope(tmp_path: Path, capsy
     assert all(r["mask_risk"] >= r["completed_risk"] for r in alloc["robots"])
 
 
+def test_version_and_defaults_in_help(capsys) -> None:
+    from amarl_sim import __version__
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and capsys.readouterr().out.strip() == f"amarl {__version__}"
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    for shown in ("--episodes EPISODES (default: 200)", "--seed SEED (default: 0)",
+                  "(default: wolf_phc)", "(default: runner,runner)"):  # fmt: skip
+        assert shown in text
+    with pytest.raises(SystemExit):
+        main(["rollout", "--help"])
+    assert "(default: overview)" in " ".join(capsys.readouterr().out.split())
+
+
+def test_exit_codes_say_what_went_wrong(monkeypatch, capsys) -> None:
+    from amarl_sim.experiments import train
+    from amarl_sim.synthesis.allocation import Infeasibility, InfeasibleError
+
+    def no_safe_policy(cfg):
+        raise InfeasibleError(Infeasibility(("team risk above the bound",), best_risk=0.31))
+
+    monkeypatch.setattr(train, "run", no_safe_policy)
+    assert main(["train", "C"]) == 3
+    assert "no safe policy: team risk above the bound" in capsys.readouterr().err
+
+    def crash(cfg):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(train, "run", crash)
+    assert main(["train", "C"]) == 4  # not 1, which means a failed mission
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "ZeroDivisionError: a bug" in err
+    assert main(["train", "C", "--learner", "sarsa"]) == 2
+    assert "unknown learner 'sarsa'" in capsys.readouterr().err
+
+
 def test_rollout_is_a_library_function(plant_c) -> None:
     from amarl_sim.errors import ConfigError
     from amarl_sim.experiments.rollout import rollout
