@@ -1,0 +1,89 @@
+"""The top-level Python API's two verbs that wrap a pipeline stage: ``synthesise`` and ``train``.
+
+``from amarl_sim import load_plant, PatrolEnv, rollout, synthesise, train`` is the whole API of
+the README's "Use from Python"; the stages' own modules stay available for finer control
+(``amarl_sim.synthesis.synthesise`` on an abstraction table, ``amarl_sim.experiments.train.run``
+on a ``TrainConfig``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from amarl_sim.experiments.train import TrainConfig, TrainResult
+    from amarl_sim.plant import Plant
+    from amarl_sim.synthesis.pipeline import SynthesisResult
+
+
+def synthesise(
+    plant: Plant,
+    out: str | Path | None = None,
+    *,
+    select: str = "min-risk",
+    encoding: str = "allocation",
+    calibration_rollouts: int = 3,
+    progress: bool = True,
+) -> SynthesisResult:
+    """Stages two and three on a plant: derive its abstraction (model predictions calibrated
+    by physics rollouts, cached), let Storm synthesise, select a safe policy and read off the
+    per-robot allocation. What ``amarl synth`` does.
+
+    Args:
+        plant: from :func:`amarl_sim.load_plant`.
+        out: a folder for the run files (PRISM model and properties, ``abstraction.json``,
+            ``allocation.json``, the front); ``None`` writes nothing.
+        select: ``min-risk``, ``min-energy`` or ``balanced``.
+        encoding: ``allocation``, ``sortie`` or ``paper`` (small maps only).
+        calibration_rollouts: physics rollouts per option.
+        progress: a progress bar for the calibration and a line before and after Storm, on
+            stderr.
+
+    Returns:
+        The result: ``result.allocation`` (``None`` when no policy meets the map's limits:
+        then ``result.infeasibility`` says why, with the best achievable values;
+        ``result.require_allocation()`` raises ``InfeasibleError`` instead).
+    """
+    from amarl_sim.abstraction.derive import CalibrationSettings
+    from amarl_sim.experiments.synth import synthesise_plant
+
+    return synthesise_plant(
+        plant, out, select=select, encoding=encoding,
+        calibration=CalibrationSettings(rollouts=calibration_rollouts), progress=progress,
+    )  # fmt: skip
+
+
+def train(config: TrainConfig | None = None, /, **fields: Any) -> TrainResult:
+    """Stage four: one resumable training run in the physics, as RL or AMARL.
+
+    ``train(world="C", learner="iql", method="amarl", episodes=20, out="runs/c")`` or
+    ``train(TrainConfig(...))``; fields given with a config replace the config's. AMARL without
+    ``allocation_file`` synthesises one first (into ``<out>/synthesis``).
+
+    Args:
+        config: the run's settings.
+        **fields: fields of :class:`~amarl_sim.experiments.train.TrainConfig` (``world``,
+            ``fleet``, ``learner``, ``method``, ``episodes``, ``seed``, ``out``, ...).
+
+    Returns:
+        The run folder and its headline figures (``success_rate_last_50``,
+        ``first_success``, ``risk_violations``).
+
+    Raises:
+        ConfigError: an unknown field or a bad value (it names the field).
+        InfeasibleError: AMARL, and no policy meets the map's limits.
+    """
+    from dataclasses import fields as dataclass_fields
+
+    from amarl_sim.errors import ConfigError
+    from amarl_sim.experiments.train import TrainConfig, run
+
+    known = {f.name for f in dataclass_fields(TrainConfig)}
+    for name in fields:
+        if name not in known:
+            raise ConfigError("train", name, "unknown field",
+                              f"use one of: {', '.join(sorted(known))}")  # fmt: skip
+    cfg = replace(config, **fields) if config is not None else TrainConfig(**fields)
+    return run(cfg)
