@@ -212,7 +212,7 @@ def draw_hud(strip: np.ndarray, state: HudState | None, caption: str | None = No
             )  # fmt: skip
             text(strip, f"{r.battery_pct:5.1f} %", (310, base))
             text(strip, f"risk {r.risk:.4f}", (376, base), DIM)
-            text(strip, r.doing, (480, base), RED if r.phase == "failed" else TEXT)
+            text(strip, r.doing, (454, base), RED if r.phase == "failed" else TEXT)
         row_y += ROW_H * len(state.robots)
     if legend is not None:
         lh, lw = legend.shape[:2]
