@@ -5,36 +5,24 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import traceback
 from pathlib import Path
 
 from amarl_sim.errors import ConfigError
+from amarl_sim.synthesis.allocation import InfeasibleError
+
+#: Exit codes of ``amarl`` (the README lists them).
+EXIT_OK = 0
+EXIT_FAILED = 1  # a rollout or demo mission that did not succeed
+EXIT_BAD_INPUT = 2  # a bad world, fleet, route or argument (argparse uses 2 as well)
+EXIT_NO_SAFE_POLICY = 3  # no policy meets the map's limits (synth, or AMARL's synthesis)
+EXIT_ERROR = 4  # anything else: an unexpected error, printed with its traceback
+EXIT_INTERRUPTED = 130  # Ctrl-C (train and reproduce resume where they stopped)
 
 DEFAULT_DEMO_ROUTES = {
     "robot_0": ["p1", "p4", "p1", "p4", "p1", "p4", "depot"],
     "robot_1": ["p2", "p3", "p2", "p3", "p2", "p3", "depot"],
 }
-
-
-def _parse_routes(items: list[str], robot_ids: tuple[str, ...], targets: tuple[str, ...]) -> dict:
-    routes: dict[str, list[str]] = {}
-    for item in items:
-        rid, sep, rest = item.partition("=")
-        if not sep or not rest:
-            raise ConfigError(
-                "--route", item, "expected ROBOT=T1,T2,...", "e.g. robot_0=p1,p2,depot"
-            )
-        if rid not in robot_ids:
-            raise ConfigError(
-                "--route", item, f"unknown robot {rid!r}", f"use {', '.join(robot_ids)}"
-            )
-        stops = [s.strip() for s in rest.split(",")]
-        for s in stops:
-            if s not in targets:
-                raise ConfigError(
-                    "--route", item, f"unknown target {s!r}", f"use {', '.join(targets)}"
-                )
-        routes[rid] = stops
-    return routes
 
 
 def cmd_worlds(args: argparse.Namespace) -> int:
@@ -66,37 +54,11 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
-def rollout(
-    world: str, fleet: str, routes: dict[str, list[str]] | list[str], seed: int = 0,
-    video: str | None = None, fleet_file: str | None = None, noise: bool = True,
-) -> dict:  # fmt: skip
-    """Run routes in the physics and return the rollout report (see ``amarl rollout``).
-
-    ``noise``: the plant's disturbances on (the default) or off (the deterministic plant)."""
-    from amarl_sim.plant import load_plant
-    from amarl_sim.sim.mission import run_routes
-
-    plant = load_plant(world, fleet, fleet_file)
-    if isinstance(routes, list):
-        routes = _parse_routes(routes, plant.fleet.robot_ids, tuple(plant.world.locations))
-    if not video:
-        return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed,
-                          noise=noise)  # fmt: skip
-    from amarl_sim.render.video import VideoRecorder, quiet_stdout
-
-    def factory(client: int):
-        return VideoRecorder(client, plant.world, video)
-
-    with quiet_stdout():  # the EGL plugin writes to the C-level stdout while it renders
-        return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed,
-                          recorder_factory=factory, noise=noise)  # fmt: skip
-
-
 def cmd_rollout(args: argparse.Namespace) -> int:
-    report = rollout(
-        args.world, args.fleet, args.route or [], args.seed, args.video, args.fleet_file,
-        noise=args.noise == "on",
-    )  # fmt: skip
+    from amarl_sim.experiments.rollout import rollout
+
+    report = rollout(args.world, args.fleet, args.route or [], args.seed, args.video,
+                     args.fleet_file, view=args.view, noise=args.noise == "on")  # fmt: skip
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
     else:
@@ -105,7 +67,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         print(
             f"video: {args.video} (rendered with {report.get('video_renderer')})", file=sys.stderr
         )
-    return 0 if report["success"] else 1
+    return EXIT_OK if report["success"] else EXIT_FAILED
 
 
 def _print_rollout(report: dict) -> None:
@@ -128,6 +90,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     and a quick variant of ``reproduce C`` (every learner, RL and AMARL, few episodes)."""
     from amarl_sim.experiments.reproduce import ReproduceConfig
     from amarl_sim.experiments.reproduce import run as reproduce
+    from amarl_sim.experiments.rollout import rollout
     from amarl_sim.plant import load_plant
     from amarl_sim.render.topdown import draw_world
 
@@ -136,7 +99,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     plant = load_plant("C", "runner,runner")
     picture = draw_world(plant.world, out / "map_c.png", option_paths=plant.option_paths)
     routes = [f"{rid}={','.join(stops)}" for rid, stops in DEFAULT_DEMO_ROUTES.items()]
-    report = rollout("C", "runner,runner", routes, seed=0, video=str(out / "rollout_c.mp4"))
+    report = rollout("C", "runner,runner", routes, seed=0, video=str(out / "rollout_c.mp4"),
+                     view=args.view)  # fmt: skip
     (out / "rollout_c.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     _print_rollout(report)
     print(f"\npicture: {picture}\nvideo:   {out / 'rollout_c.mp4'} ({report.get('video_renderer')})"
@@ -148,7 +112,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                         workers=args.workers, out=str(out / "map_c")))  # fmt: skip
         print((res.out / "summary.md").read_text())
         print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns:    {res.out}/runs/")
-    return 0 if report["success"] else 1
+    return EXIT_OK if report["success"] else EXIT_FAILED
 
 
 def _print_allocation(result) -> None:
@@ -215,7 +179,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
         if validation:
             _print_validation(validation)
         print(f"\noutputs in {out}/")
-    return 0 if result.feasible else 3
+    return EXIT_OK if result.feasible else EXIT_NO_SAFE_POLICY
 
 
 def _print_validation(v: dict) -> None:
@@ -256,8 +220,35 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default after its help, except where there is none to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.nargs == 0:  # no default, or an on/off flag
+            return action.help
+        return super()._get_help_string(action)
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose ``--help`` shows every option's default (subcommands too:
+    ``add_subparsers`` makes its parsers of the parent's class)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def add_argument(self, *args, **kwargs) -> argparse.Action:
+        if args and args[0].startswith("-") and not kwargs.get("help"):
+            # argparse prints no line for an option without help, and so hides its default.
+            kwargs["help"] = "(default: %(default)s)"
+        return super().add_argument(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="amarl", description=__doc__)
+    from amarl_sim import __version__
+
+    ap = _Parser(prog="amarl", description=__doc__)
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("worlds", help="list the bundled worlds")
@@ -278,6 +269,11 @@ def build_parser() -> argparse.ArgumentParser:
             "plant, the same whatever the seed",
         )  # fmt: skip
 
+    def view_arg(s: argparse.ArgumentParser) -> None:
+        s.add_argument("--view", default="overview", choices=["overview", "topdown", "both"],
+                       help="the video's cameras: overview, top-down over the dose map with "
+                       "the robots' trails, or both side by side")  # fmt: skip
+
     s = sub.add_parser("show", help="draw a top-down picture of a world")
     plant_args(s)
     s.add_argument("--out", default="map.png", help="PNG file to write")
@@ -294,7 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     noise_arg(s)
     s.add_argument("--json", action="store_true", help="print the report as JSON")
-    s.add_argument("--video", default=None, help="write an overview video (.mp4)")
+    s.add_argument("--video", default=None, help="write an H.264 video with a HUD (.mp4)")
+    view_arg(s)
     s.set_defaults(func=cmd_rollout)
 
     s = sub.add_parser("synth", help="derive the abstract MDP, synthesise a verified allocation")
@@ -372,6 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="episodes per run of the quick experiment (0: skip it)",
     )
     s.add_argument("--workers", type=int, default=2)
+    view_arg(s)
     s.set_defaults(func=cmd_demo)
     return ap
 
@@ -382,7 +380,17 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as exc:
         print(f"amarl: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except InfeasibleError as exc:
+        print(f"amarl: {exc}", file=sys.stderr)
+        return EXIT_NO_SAFE_POLICY
+    except KeyboardInterrupt:
+        print("amarl: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception:
+        # Not 1, which says that a mission failed: scripts can tell a crash from a failure.
+        traceback.print_exc()
+        return EXIT_ERROR
 
 
 if __name__ == "__main__":

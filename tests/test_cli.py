@@ -25,6 +25,17 @@ def test_worlds_json(capsys) -> None:
     assert [r["patrol_points"] for r in rows] == [4, 6, 8]
 
 
+def test_no_pybullet_banner_on_stdout_or_stderr() -> None:
+    r = amarl("worlds", "--json")
+    assert r.returncode == 0, r.stderr
+    assert [w["name"] for w in json.loads(r.stdout)] == ["C", "A", "B"]  # JSON and nothing else
+    # Importing the simulator loads pybullet, whose module init prints a build-time banner.
+    r = subprocess.run([sys.executable, "-c", "import amarl_sim.sim.physics; print('ok')"],
+                       capture_output=True, text=True, check=False)  # fmt: skip
+    assert r.returncode == 0 and r.stdout == "ok\n", r.stdout + r.stderr
+    assert "build time" not in r.stderr, r.stderr
+
+
 def test_show_writes_the_picture(tmp_path: Path, plant_c) -> None:
     out = tmp_path / "map_c.png"
     assert main(["show", "C", "--out", str(out)]) == 0
@@ -70,14 +81,19 @@ def test_rollout_video_frames_are_readable_and_change_nothing(tmp_path: Path, pl
     assert a.pop("video_renderer") in ("egl", "tiny")
     a.pop("wall_time_s"), b.pop("wall_time_s")
     assert a == b  # recording does not change the physics
+    meta = json.loads(video.with_name("c.mp4.json").read_text())
+    assert meta["codec"] == "h264" and meta["view"] == "overview" and meta["hud"]
+    assert meta["sim_time_s"] == [0.0, pytest.approx(a["sim_time_s"])]  # start to end
     cap = cv2.VideoCapture(str(video))
+    assert int(cap.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little") in (b"avc1", b"h264")
     frames = 0
     while True:
         ok, frame = cap.read()
         if not ok:
             break
         frames += 1
-        assert frame.shape == (480, 640, 3)
+        assert frame.shape == (meta["height"], 640, 3) and meta["height"] > 480  # HUD below
+    assert frames == meta["frames"]
     assert frames >= 0.8 * a["sim_time_s"] / 0.5  # one frame per 0.5 s of simulated time
 
 
@@ -103,3 +119,57 @@ def test_synth_prints_the_allocation_and_the_mask_envelope(tmp_path: Path, capsy
     alloc = json.loads((tmp_path / "allocation.json").read_text())
     assert alloc["mask_within_bound"] and alloc["mask_team_risk"] <= 0.1
     assert all(r["mask_risk"] >= r["completed_risk"] for r in alloc["robots"])
+
+
+def test_version_and_defaults_in_help(capsys) -> None:
+    from amarl_sim import __version__
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and capsys.readouterr().out.strip() == f"amarl {__version__}"
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    for shown in ("--episodes EPISODES (default: 200)", "--seed SEED (default: 0)",
+                  "(default: wolf_phc)", "(default: runner,runner)"):  # fmt: skip
+        assert shown in text
+    with pytest.raises(SystemExit):
+        main(["rollout", "--help"])
+    assert "(default: overview)" in " ".join(capsys.readouterr().out.split())
+
+
+def test_exit_codes_say_what_went_wrong(monkeypatch, capsys) -> None:
+    from amarl_sim.experiments import train
+    from amarl_sim.synthesis.allocation import Infeasibility, InfeasibleError
+
+    def no_safe_policy(cfg):
+        raise InfeasibleError(Infeasibility(("team risk above the bound",), best_risk=0.31))
+
+    monkeypatch.setattr(train, "run", no_safe_policy)
+    assert main(["train", "C"]) == 3
+    assert "no safe policy: team risk above the bound" in capsys.readouterr().err
+
+    def crash(cfg):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(train, "run", crash)
+    assert main(["train", "C"]) == 4  # not 1, which means a failed mission
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "ZeroDivisionError: a bug" in err
+    assert main(["train", "C", "--learner", "sarsa"]) == 2
+    assert "unknown learner 'sarsa'" in capsys.readouterr().err
+
+
+def test_rollout_is_a_library_function(plant_c) -> None:
+    from amarl_sim.errors import ConfigError
+    from amarl_sim.experiments.rollout import rollout
+
+    as_dict = rollout("C", "runner,runner", {"robot_0": ["p1", "depot"]}, seed=3)
+    as_cli = rollout("C", "runner,runner", ["robot_0=p1,depot"], seed=3)
+    as_dict.pop("wall_time_s"), as_cli.pop("wall_time_s")
+    assert as_dict == as_cli and as_dict["seed"] == 3
+    assert [o["target"] for o in as_dict["robots"]["robot_0"]["options"]] == ["p1", "depot"]
+    with pytest.raises(ConfigError, match="unknown target 'p9'"):
+        rollout("C", "runner,runner", {"robot_0": ["p9"]})
+    with pytest.raises(ConfigError, match="unknown view 'side'"):
+        rollout("C", "runner,runner", {"robot_0": ["p1"]}, video="x.mp4", view="side")
