@@ -13,6 +13,9 @@ class ConfigError(ValueError):
         fix: what would make it valid.
     """
 
+    #: Exit status of the ``amarl`` command when this error stops it.
+    exit_code = 2
+
     def __init__(self, source: str, field: str, problem: str, fix: str = "") -> None:
         self.source = source
         self.field = field
@@ -22,3 +25,17 @@ class ConfigError(ValueError):
         if fix:
             message += f" (fix: {fix})"
         super().__init__(message)
+
+    def __reduce__(self):
+        # Runs execute in worker processes: the error must cross a pickle with its fields.
+        return (type(self), (self.source, self.field, self.problem, self.fix))
+
+
+class NoSafePolicyError(ConfigError):
+    """The world's limits admit no allocation: synthesis found no safe policy.
+
+    The ``amarl`` command exits with status 3 on it, as ``amarl synth`` does.
+    """
+
+    exit_code = 3
+
