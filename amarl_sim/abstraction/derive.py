@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from amarl_sim.abstraction.table import AbstractionTable, DwellCost, OptionCost
+from amarl_sim.cachefile import write_text_atomic
 from amarl_sim.fleet import Fleet, RobotType
 from amarl_sim.geometry import path_length
 from amarl_sim.models.radiation import dose_rate_gy_per_s
@@ -183,10 +184,7 @@ def derive_abstraction(
     else:
         report = _calibrate(plant, settings, progress)
         report["key"] = key
-        cache_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(report, indent=1))
-        tmp.replace(cache_file)
+        write_text_atomic(cache_file, json.dumps(report, indent=1))
     return _table_from_report(plant, report), report
 
 

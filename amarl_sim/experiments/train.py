@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from amarl_sim.abstraction.table import AbstractionTable
+from amarl_sim.cachefile import write_text_atomic
 from amarl_sim.env import BatterySchedule, PatrolEnv, RewardConfig
 from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.metrics import battery_category
@@ -295,9 +296,8 @@ def run(cfg: TrainConfig) -> TrainResult:
 
 
 def _checkpoint(out: Path, episodes_done: int, learner) -> None:
-    tmp = out / "checkpoint.json.tmp"
-    tmp.write_text(json.dumps({"episodes_done": episodes_done, "learner": learner.state_dict()}))
-    tmp.replace(out / "checkpoint.json")
+    state = {"episodes_done": episodes_done, "learner": learner.state_dict()}
+    write_text_atomic(out / "checkpoint.json", json.dumps(state))
 
 
 def run_episode(env: PatrolEnv, learner, episode: int, seed: int,

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from amarl_sim.cachefile import write_text_atomic
 from amarl_sim.geometry import Point, path_length
 from amarl_sim.world import World, check_locations_clear, check_reachable
 
@@ -156,10 +157,7 @@ def plan_options(
         check_reachable(world, clearance, who)
         seed = int(key[:8], 16) % (2**31 - 1) + 1
         raw = _plan_in_fresh_process(world, clearance, settings, seed)
-        cache_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(raw))
-        tmp.replace(cache_file)
+        write_text_atomic(cache_file, json.dumps(raw))
     paths: dict[tuple[str, str], tuple[Point, ...]] = {}
     for pair, pts in raw.items():
         a, b = pair.split(">")

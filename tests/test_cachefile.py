@@ -1,0 +1,54 @@
+"""Cache writes: atomic for readers, and safe when two processes write one entry at once."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from amarl_sim.cachefile import write_text_atomic
+
+WRITER = """
+import sys
+from amarl_sim.cachefile import write_text_atomic
+path, mark, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+text = mark * 200_000
+for _ in range(n):
+    write_text_atomic(path, text)
+"""
+
+
+def test_two_writers_at_once_never_fail_nor_leave_a_torn_file(tmp_path: Path) -> None:
+    target = tmp_path / "cache" / "entry.json"
+    writers = [
+        subprocess.Popen([sys.executable, "-c", WRITER, str(target), mark, "150"],
+                         stderr=subprocess.PIPE, text=True)  # fmt: skip
+        for mark in ("a", "b")
+    ]
+    seen = set()
+    while any(w.poll() is None for w in writers):
+        try:
+            text = target.read_text()
+        except FileNotFoundError:
+            continue  # not written yet
+        seen.add((text[0], len(text), len(set(text))))
+        time.sleep(0.001)
+    for w in writers:
+        assert w.wait() == 0, w.stderr.read()
+    # Every read saw one writer's whole text, never a mix or a part.
+    assert seen and seen <= {("a", 200_000, 1), ("b", 200_000, 1)}, seen
+    assert target.read_text() in ("a" * 200_000, "b" * 200_000)
+    assert os.listdir(target.parent) == ["entry.json"]  # no temporary file left behind
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path: Path) -> None:
+    target = tmp_path / "entry.json"
+    write_text_atomic(target, "old")
+    with pytest.raises(UnicodeEncodeError):
+        write_text_atomic(target, "\ud800")  # a lone surrogate cannot be encoded as UTF-8
+    assert target.read_text() == "old"
+    assert os.listdir(tmp_path) == ["entry.json"]
