@@ -38,4 +38,3 @@ class NoSafePolicyError(ConfigError):
     """
 
     exit_code = 3
-

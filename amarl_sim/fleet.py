@@ -11,14 +11,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from amarl_sim.errors import ConfigError
+from amarl_sim.yamlfile import read_yaml
 
 GRAVITY = 9.81  # m/s^2
 
@@ -97,6 +97,8 @@ _RANGES: dict[str, tuple[float, bool, float]] = {
     "damage_dose_gy": (0.0, True, 1e6),
 }
 _TYPE_FIELDS = {f.name for f in fields(RobotType)} - {"name"}
+#: A robot type's name: it appears in ``--fleet runner,scutum`` lists and in table keys.
+_TYPE_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_-]{0,31}")
 
 
 @dataclass(frozen=True)
@@ -132,20 +134,35 @@ def load_robot_types(path: str | Path) -> dict[str, RobotType]:
     """
     path = Path(path)
     src = str(path)
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(src, "(file)", "no such fleet file") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(src, "(file)", f"not valid YAML: {exc}") from None
+    raw = read_yaml(path, "fleet")
     if not isinstance(raw, dict) or set(raw) != {"robot_types"}:
-        raise ConfigError(src, "(top level)", "expected exactly one field, robot_types")
+        got = "an empty file" if raw is None else (
+            f"fields {', '.join(sorted(map(str, raw)))}" if isinstance(raw, dict) else "no mapping"
+        )  # fmt: skip
+        raise ConfigError(src, "(top level)", f"expected exactly one field, robot_types; got {got}",
+                          "see docs/worlds.md, Fleet file")  # fmt: skip
+    specs = raw["robot_types"]
+    if specs is not None and not isinstance(specs, dict):
+        raise ConfigError(src, "robot_types", "expected a mapping from type names to parameters",
+                          "e.g. robot_types: {runner: {urdf: runner.urdf, ...}}")  # fmt: skip
     types = {}
-    for name, spec in (raw["robot_types"] or {}).items():
-        types[str(name)] = _parse_type(str(name), spec, path)
+    for name, spec in (specs or {}).items():
+        if not isinstance(name, str) or not _TYPE_NAME.fullmatch(name):
+            raise ConfigError(
+                src, f"robot_types.{name}", "not a usable robot type name",
+                "use up to 32 letters, digits, _ and -, starting with a letter",
+            )  # fmt: skip
+        types[name] = _parse_type(name, spec, path)
     if not types:
         raise ConfigError(src, "robot_types", "no robot types defined")
     return types
+
+
+def _finite(v: int | float) -> bool:
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an integer too large for a float
+        return False
 
 
 def _parse_type(name: str, spec: Any, path: Path) -> RobotType:
@@ -153,7 +170,7 @@ def _parse_type(name: str, spec: Any, path: Path) -> RobotType:
     base = f"robot_types.{name}"
     if not isinstance(spec, dict):
         raise ConfigError(src, base, "expected a mapping of parameters")
-    unknown = sorted(set(spec) - _TYPE_FIELDS)
+    unknown = sorted(str(k) for k in set(spec) - _TYPE_FIELDS)
     if unknown:
         raise ConfigError(
             src,
@@ -167,15 +184,19 @@ def _parse_type(name: str, spec: Any, path: Path) -> RobotType:
     values: dict[str, Any] = {"name": name}
     for fname, (lo, lo_open, hi) in _RANGES.items():
         v = spec[fname]
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise ConfigError(src, f"{base}.{fname}", f"expected a number, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, int | float) or not _finite(v):
+            raise ConfigError(src, f"{base}.{fname}", f"expected a finite number, got {v!r}"[:120])
         if v < lo or (lo_open and v == lo) or v > hi:
             op = ">" if lo_open else ">="
             raise ConfigError(
                 src, f"{base}.{fname}", f"{v} is out of range", f"use {op} {lo} and <= {hi}"
             )
         values[fname] = float(v)
-    urdf = Path(str(spec["urdf"]))
+    if not isinstance(spec["urdf"], str) or not spec["urdf"].strip():
+        raise ConfigError(
+            src, f"{base}.urdf", f"expected the URDF's file name, got {spec['urdf']!r}"
+        )
+    urdf = Path(spec["urdf"])
     if not urdf.is_absolute():
         urdf = path.parent / urdf
         if not urdf.exists():
@@ -183,7 +204,7 @@ def _parse_type(name: str, spec: Any, path: Path) -> RobotType:
 
             bundled = assets.urdf_path(urdf.name, must_exist=False)
             urdf = bundled if bundled.exists() else urdf
-    if not urdf.exists():
+    if not urdf.is_file():
         raise ConfigError(
             src, f"{base}.urdf", f"URDF {spec['urdf']!r} not found (looked for {urdf})",
             "give a path relative to the fleet file or the name of a bundled URDF",
@@ -219,8 +240,10 @@ def urdf_facts(urdf_path: str | Path) -> dict[str, float]:
 def _check_urdf(robot: RobotType, src: str, base: str) -> None:
     try:
         facts = urdf_facts(robot.urdf)
-    except (ET.ParseError, ValueError, AttributeError, KeyError) as exc:
+    except (ET.ParseError, ValueError, AttributeError, KeyError, TypeError, IndexError) as exc:
         raise ConfigError(src, f"{base}.urdf", f"unusable URDF: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(src, f"{base}.urdf", f"cannot read the URDF: {exc.strerror}") from None
     for key, value in facts.items():
         declared = getattr(robot, key)
         if abs(value - declared) > 0.01 * max(abs(value), 1e-9):

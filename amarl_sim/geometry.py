@@ -16,6 +16,13 @@ import numpy as np
 
 Point = tuple[float, float]
 
+#: Memory one cell of a clearance map takes at its peak, in bytes: the float64 grid (8), its
+#: rows as Python floats for O(1) lookups (32), and the masks a flood fill or the planner
+#: derives from it (about 12). ``tests/test_inputs.py`` measures it.
+CLEARANCE_BYTES_PER_CELL = 56
+#: Cells computed at once while a clearance map is built: temporaries stay small and in cache.
+_BLOCK_CELLS = 1 << 16
+
 
 @dataclass(frozen=True)
 class Box:
@@ -58,6 +65,27 @@ def distance_to_boxes(xs: np.ndarray, ys: np.ndarray, boxes: Sequence[Box]) -> n
     return best
 
 
+def distance_to_polygon_edges(x: float, y: float, polygon: Sequence[Point]) -> float:
+    """Distance (m) from (x, y) to the nearest edge of a closed polygon."""
+    best = math.inf
+    n = len(polygon)
+    for i in range(n):
+        (x1, y1), (x2, y2) = polygon[i], polygon[(i + 1) % n]
+        dx, dy = x2 - x1, y2 - y1
+        seg = dx * dx + dy * dy
+        t = 0.0 if seg == 0 else max(0.0, min(1.0, ((x - x1) * dx + (y - y1) * dy) / seg))
+        best = min(best, math.hypot(x - (x1 + t * dx), y - (y1 + t * dy)))
+    return best
+
+
+def grid_shape(bounds: tuple[float, float, float, float], resolution_m: float) -> tuple[int, int]:
+    """Cells ``(nx, ny)`` of a grid of spacing ``resolution_m`` over ``bounds`` (m)."""
+    xmin, ymin, xmax, ymax = bounds
+    nx = int(math.ceil((xmax - xmin) / resolution_m)) + 1
+    ny = int(math.ceil((ymax - ymin) / resolution_m)) + 1
+    return nx, ny
+
+
 def point_in_polygon(x: float, y: float, polygon: Sequence[Point]) -> bool:
     """Even-odd rule point-in-polygon test."""
     inside = False
@@ -86,13 +114,16 @@ class ClearanceMap:
     ) -> None:
         self.bounds = bounds
         self.resolution_m = resolution_m
-        xmin, ymin, xmax, ymax = bounds
-        self.nx = int(math.ceil((xmax - xmin) / resolution_m)) + 1
-        self.ny = int(math.ceil((ymax - ymin) / resolution_m)) + 1
+        xmin, ymin = bounds[0], bounds[1]
+        self.nx, self.ny = grid_shape(bounds, resolution_m)
         gx = xmin + resolution_m * np.arange(self.nx)
         gy = ymin + resolution_m * np.arange(self.ny)
-        xx, yy = np.meshgrid(gx, gy, indexing="ij")
-        self.grid = distance_to_boxes(xx, yy, boxes)
+        self.grid = np.empty((self.nx, self.ny))
+        # Row blocks: the same values as one whole-grid pass, without its large temporaries.
+        step = max(1, _BLOCK_CELLS // self.ny)
+        for i0 in range(0, self.nx, step):
+            xx, yy = np.meshgrid(gx[i0 : i0 + step], gy, indexing="ij")
+            self.grid[i0 : i0 + step] = distance_to_boxes(xx, yy, boxes)
         # Nearest-cell lookup is off by at most half a cell diagonal: subtract it to stay safe.
         self._slack = resolution_m * math.sqrt(2) / 2
         self._rows = (self.grid - self._slack).tolist()

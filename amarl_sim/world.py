@@ -8,9 +8,12 @@ Pure module: no pybullet, ompl or stormpy.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
+import os
+import re
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
@@ -18,23 +21,36 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from amarl_sim.errors import ConfigError
 from amarl_sim.geometry import (
+    CLEARANCE_BYTES_PER_CELL,
     Box,
     ClearanceMap,
     Point,
     distance_to_boxes,
+    distance_to_polygon_edges,
+    grid_shape,
     point_in_polygon,
     reachable_mask,
 )
+from amarl_sim.yamlfile import read_yaml
 
 DEPOT = "depot"
 #: Clearance (m) used to validate a world on its own, before a fleet is known.
 NOMINAL_CLEARANCE_M = 0.3
 #: Grid spacing (m) of the clearance map used by validation and planning.
 CLEARANCE_RESOLUTION_M = 0.02
+#: Default memory limit of one clearance map, in MiB (``$AMARL_MAX_GRID_MB`` overrides it):
+#: about 38 million cells, a plant of some 120 m x 120 m at 2 cm.
+DEFAULT_MAX_GRID_MB = 2048
+#: Most wall pieces (outline edges and interior walls between their doors) a world may have;
+#: the clearance map measures every cell against every piece.
+MAX_WALL_PIECES = 1000
+#: Longest simulated mission a world may ask for, in seconds (one day).
+MAX_MISSION_TIME_S = 86_400.0
+#: Most visits per patrol point (the paper's V is 3; the encodings' counters grow with V).
+MAX_VISITS_PER_POINT = 20
 
 
 @dataclass(frozen=True)
@@ -131,6 +147,8 @@ class World:
     sources: tuple[Source, ...]
     mission: Mission
     data: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+    #: Things in the file that load but may not be meant (docs/worlds.md, "Warnings").
+    warnings: tuple[str, ...] = field(repr=False, compare=False, default=())
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
@@ -178,7 +196,42 @@ class World:
 
 @lru_cache(maxsize=16)
 def _clearance_map(world: World) -> ClearanceMap:
+    check_grid_size(world.bounds, world.source_file)
     return ClearanceMap(world.wall_boxes(), world.bounds, CLEARANCE_RESOLUTION_M)
+
+
+def max_grid_bytes() -> int:
+    """The memory limit of one clearance map: ``$AMARL_MAX_GRID_MB`` MiB, else the default."""
+    text = os.environ.get("AMARL_MAX_GRID_MB", "")
+    try:
+        mb = float(text) if text else DEFAULT_MAX_GRID_MB
+    except ValueError:
+        raise ConfigError(
+            "$AMARL_MAX_GRID_MB", "AMARL_MAX_GRID_MB", f"expected a number of MiB, got {text!r}"
+        ) from None
+    return int(mb * 2**20)
+
+
+def check_grid_size(bounds: tuple[float, float, float, float], source: str) -> None:
+    """Raise before allocation if the clearance map of a plant this size exceeds the limit."""
+    nx, ny = grid_shape(bounds, CLEARANCE_RESOLUTION_M)
+    need = nx * ny * CLEARANCE_BYTES_PER_CELL
+    limit = max_grid_bytes()
+    if need > limit:
+        w, h = bounds[2] - bounds[0], bounds[3] - bounds[1]
+        side = math.sqrt(limit / CLEARANCE_BYTES_PER_CELL) * CLEARANCE_RESOLUTION_M
+        raise ConfigError(
+            source, "outline",
+            f"the plant is {w:g} m x {h:g} m: its clearance grid at {CLEARANCE_RESOLUTION_M} m "
+            f"would have {nx:,} x {ny:,} cells and take about {_mib(need)}, over the limit of "
+            f"{_mib(limit)}",
+            f"make the plant smaller (the limit allows about {side:.0f} m x {side:.0f} m) or "
+            "raise the limit with $AMARL_MAX_GRID_MB on a machine with the memory",
+        )  # fmt: skip
+
+
+def _mib(n: float) -> str:
+    return f"{n / 2**30:,.1f} GiB" if n >= 2**30 else f"{n / 2**20:,.0f} MiB"
 
 
 def _wall_pieces(wall: Wall, thickness: float, extend: float) -> list[Box]:
@@ -223,13 +276,15 @@ class _Reader:
         self.source = source
 
     def fail(self, fieldpath: str, problem: str, fix: str = "") -> ConfigError:
-        return ConfigError(self.source, fieldpath, problem, fix)
+        return ConfigError(self.source, fieldpath or "(top level)", problem, fix)
 
     def mapping(self, value: Any, path: str, allowed: set[str] | None = None) -> dict:
+        if value is None and not path:
+            raise self.fail(path, "the file is empty", "see docs/worlds.md for the format")
         if not isinstance(value, dict):
-            raise self.fail(path, f"expected a mapping, got {type(value).__name__}")
+            raise self.fail(path, f"expected a mapping of fields, got {describe_value(value)}")
         if allowed is not None:
-            unknown = sorted(set(value) - allowed)
+            unknown = sorted(str(k) for k in value if k not in allowed)
             if unknown:
                 raise self.fail(
                     f"{path}.{unknown[0]}" if path else unknown[0],
@@ -238,26 +293,83 @@ class _Reader:
                 )
         return value
 
+    def sequence(self, value: Any, path: str, what: str) -> list:
+        """A list (``None``, a missing optional list, is empty)."""
+        if value is None:
+            return []
+        if not isinstance(value, list):
+            raise self.fail(path, f"expected a list of {what}, got {describe_value(value)}")
+        return value
+
+    def names(self, value: Any, path: str, what: str) -> dict:
+        """A mapping from names (text) to specs (``None`` is empty)."""
+        if value is None:
+            return {}
+        d = self.mapping(value, path)
+        for key in d:
+            if not isinstance(key, str) or not key.strip():
+                raise self.fail(path, f"{what} names must be text, got {describe_value(key)}")
+        return d
+
+    def text(self, value: Any, path: str) -> str:
+        if not isinstance(value, str):
+            raise self.fail(path, f"expected text, got {describe_value(value)}")
+        return value
+
     def number(
         self, value: Any, path: str, lo: float | None = None, hi: float | None = None,
         lo_open: bool = False,
     ) -> float:  # fmt: skip
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(path, f"expected a number, got {value!r}")
-        v = float(value)
+            raise self.fail(path, f"expected a number, got {describe_value(value)}")
+        try:
+            v = float(value)
+        except OverflowError:
+            v = math.inf  # an integer too large for a float
         if not math.isfinite(v):
-            raise self.fail(path, f"must be finite, got {value!r}")
+            raise self.fail(path, f"must be a finite number, got {describe_value(value)}")
         if lo is not None and (v < lo or (lo_open and v == lo)):
-            bound = f"> {lo}" if lo_open else f">= {lo}"
-            raise self.fail(path, f"{v} is out of range", f"use a value {bound}")
+            bound = f"> {lo:g}" if lo_open else f">= {lo:g}"
+            raise self.fail(path, f"{v:g} is out of range", f"use a value {bound}")
         if hi is not None and v > hi:
-            raise self.fail(path, f"{v} is out of range", f"use a value <= {hi}")
+            raise self.fail(path, f"{v:g} is out of range", f"use a value <= {hi:g}")
         return v
+
+    def integer(self, value: Any, path: str, lo: int, hi: int) -> int:
+        v = self.number(value, path, lo, hi)
+        if v != int(v):
+            raise self.fail(path, f"expected a whole number, got {v:g}")
+        return int(v)
 
     def point(self, value: Any, path: str) -> Point:
         if not isinstance(value, list | tuple) or len(value) != 2:
-            raise self.fail(path, f"expected [x, y] in metres, got {value!r}")
+            raise self.fail(path, f"expected [x, y] in metres, got {describe_value(value)}")
         return (self.number(value[0], path + "[0]"), self.number(value[1], path + "[1]"))
+
+
+def describe_value(value: Any) -> str:
+    """A value as a message shows it: what it is, in plain words, and a short form of it."""
+    if value is None:
+        return "nothing (an empty value)"
+    if isinstance(value, bool):
+        return f"{str(value).lower()} (a yes/no value)"
+    if isinstance(value, str):
+        short = value if len(value) <= 40 else value[:37] + "..."
+        return f"the text {short!r}"
+    if isinstance(value, dict):
+        return f"a mapping of {len(value)} field(s)"
+    if isinstance(value, list):
+        return f"a list of {len(value)} item(s)"
+    if isinstance(value, int | float):
+        try:
+            return f"{float(value):g}"
+        except OverflowError:
+            return "a number too large"
+    return f"the value {str(value)[:40]!r}"
+
+
+#: A world's name: it names cache files and pictures, so no path separators.
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9 _.+-]{0,63}")
 
 
 def load_world(path: str | Path, check_reachability: bool = True) -> World:
@@ -271,14 +383,16 @@ def load_world(path: str | Path, check_reachability: bool = True) -> World:
     Raises:
         ConfigError: naming the file, the field or point, and what would fix it.
     """
-    path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(str(path), "(file)", "no such world file") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(str(path), "(file)", f"not valid YAML: {exc}") from None
+    raw = read_yaml(path, "world")
     return parse_world(raw, str(path), check_reachability=check_reachability)
+
+
+def _inside_outline(p: Point, outline: tuple[Point, ...], tol_m: float) -> bool:
+    """Inside the outline, or within ``tol_m`` of its boundary."""
+    return (
+        point_in_polygon(p[0], p[1], outline)
+        or distance_to_polygon_edges(p[0], p[1], outline) <= tol_m
+    )
 
 
 def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World:
@@ -288,25 +402,46 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
     for req in ("name", "outline", "depot", "patrol_points", "mission"):
         if req not in d:
             raise r.fail(req, "missing required field", "see docs/worlds.md for the format")
-    name = str(d["name"])
+    name = r.text(d["name"], "name")
+    if not _NAME.fullmatch(name):
+        raise r.fail(
+            "name", f"{name[:40]!r} is not a usable name",
+            "use up to 64 letters, digits, spaces and _ . + -, starting with a letter or digit",
+        )  # fmt: skip
+    description = d.get("description", "")
+    description = "" if description is None else r.text(description, "description")
     thickness = r.number(d.get("wall_thickness_m", 0.2), "wall_thickness_m", 0.01, 2.0)
     height = r.number(d.get("wall_height_m", 1.0), "wall_height_m", 0.1, 10.0)
     door_width = r.number(d.get("door_width_m", 1.4), "door_width_m", 0.3, 10.0)
 
-    if not isinstance(d["outline"], list) or len(d["outline"]) < 3:
+    corners = r.sequence(d["outline"], "outline", "[x, y] corners")
+    if len(corners) < 3:
         raise r.fail("outline", "expected a list of at least 3 [x, y] corners")
-    outline = tuple(r.point(p, f"outline[{i}]") for i, p in enumerate(d["outline"]))
+    if len(corners) > MAX_WALL_PIECES:
+        raise r.fail("outline", f"{len(corners)} corners, over the limit of {MAX_WALL_PIECES}")
+    outline = tuple(r.point(p, f"outline[{i}]") for i, p in enumerate(corners))
+    xs, ys = [p[0] for p in outline], [p[1] for p in outline]
+    if max(xs) - min(xs) < 1.0 or max(ys) - min(ys) < 1.0 or _polygon_area(outline) < 1.0:
+        raise r.fail("outline", "the outline encloses less than 1 m x 1 m of floor",
+                     "give the plant's corners in metres, in order round its boundary")  # fmt: skip
+    # Before any grid is built: the clearance map of a huge plant would not fit in memory.
+    check_grid_size((min(xs), min(ys), max(xs), max(ys)), source)
+    pieces = len(outline)
 
     walls = []
-    for i, w in enumerate(d.get("walls") or []):
+    for i, w in enumerate(r.sequence(d.get("walls"), "walls", "walls")):
         wp = f"walls[{i}]"
         w = r.mapping(w, wp, {"from", "to", "doors"})
         a, b = r.point(w.get("from"), wp + ".from"), r.point(w.get("to"), wp + ".to")
+        for end, at in (("from", a), ("to", b)):
+            if not _inside_outline(at, outline, thickness):
+                raise r.fail(f"{wp}.{end}", f"{at} lies outside the outline",
+                             "interior walls run inside the plant; move the end inside")  # fmt: skip
         length = math.dist(a, b)
         if length < 1e-6:
             raise r.fail(wp, "wall has zero length", "give distinct from and to points")
         doors = []
-        for j, dd in enumerate(w.get("doors") or []):
+        for j, dd in enumerate(r.sequence(w.get("doors"), wp + ".doors", "doors")):
             dp = f"{wp}.doors[{j}]"
             if isinstance(dd, dict):
                 dd = r.mapping(dd, dp, {"at_m", "width_m"})
@@ -317,23 +452,32 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
             if at + width / 2 > length + 1e-9 or at - width / 2 < -1e-9:
                 raise r.fail(
                     dp,
-                    f"door at {at} m (width {width} m) does not fit in a {length:.2f} m wall",
-                    f"use at_m between {width / 2} and {length - width / 2:.2f}",
-                )
+                    f"door at {at:g} m (width {width:g} m) does not fit in a {length:.2f} m wall",
+                    f"use at_m between {width / 2:g} and {length - width / 2:.2f}"
+                    if length >= width else "use a narrower door or a longer wall",
+                )  # fmt: skip
             doors.append(Door(at, width))
+        pieces += len(doors) + 1
+        if pieces > MAX_WALL_PIECES:
+            raise r.fail(wp, f"the walls make more than {MAX_WALL_PIECES} wall pieces",
+                         "use fewer walls or doors")  # fmt: skip
         walls.append(Wall(a, b, tuple(doors)))
 
     rooms = {}
-    for rname, room in (d.get("rooms") or {}).items():
+    for rname, room in r.names(d.get("rooms"), "rooms", "room").items():
         rp = f"rooms.{rname}"
         room = r.mapping(room, rp, {"rect"})
         rect = room.get("rect")
         if not isinstance(rect, list) or len(rect) != 4:
-            raise r.fail(rp + ".rect", f"expected [x0, y0, x1, y1], got {rect!r}")
+            raise r.fail(rp + ".rect", f"expected [x0, y0, x1, y1], got {describe_value(rect)}")
         x0, y0, x1, y1 = (r.number(v, f"{rp}.rect[{k}]") for k, v in enumerate(rect))
         if x1 <= x0 or y1 <= y0:
             raise r.fail(rp + ".rect", "needs x1 > x0 and y1 > y0")
-        rooms[str(rname)] = Room(str(rname), (x0, y0, x1, y1))
+        for corner in ((x0, y0), (x1, y0), (x1, y1), (x0, y1)):
+            if not _inside_outline(corner, outline, thickness / 2):
+                raise r.fail(rp + ".rect", f"corner {corner} lies outside the outline",
+                             "a room is part of the plant: keep it inside the outline")  # fmt: skip
+        rooms[rname] = Room(rname, (x0, y0, x1, y1))
 
     def location(lname: str, spec: Any, lpath: str) -> Location:
         spec = r.mapping(spec, lpath, {"at", "room"})
@@ -341,13 +485,15 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
         if not point_in_polygon(at[0], at[1], outline):
             raise r.fail(lpath + ".at", f"{at} lies outside the outline", "move it inside")
         room = spec.get("room")
-        if room is not None and str(room) not in rooms:
-            raise r.fail(lpath + ".room", f"unknown room {room!r}", "declare it under rooms")
-        if room is None:
+        if room is not None:
+            room = r.text(room, lpath + ".room")
+            if room not in rooms:
+                raise r.fail(lpath + ".room", f"unknown room {room!r}", "declare it under rooms")
+            if not rooms[room].contains(at):
+                raise r.fail(lpath + ".at", f"{at} is not inside room {room!r}")
+        else:
             room = next((rm.name for rm in rooms.values() if rm.contains(at)), "")
-        elif not rooms[str(room)].contains(at):
-            raise r.fail(lpath + ".at", f"{at} is not inside room {room!r}")
-        return Location(lname, at, str(room))
+        return Location(lname, at, room)
 
     depot = location(DEPOT, d["depot"], "depot")
     pts_raw = r.mapping(d["patrol_points"], "patrol_points")
@@ -355,50 +501,99 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
         raise r.fail("patrol_points", "no patrol points", "add p1, p2, ...")
     expected = [f"p{k}" for k in range(1, len(pts_raw) + 1)]
     if list(map(str, pts_raw)) != expected:
+        shown = ", ".join(str(k) for k in list(pts_raw)[:12])
         raise r.fail(
             "patrol_points",
-            f"names must be p1..p{len(pts_raw)} in order, got {list(pts_raw)}",
+            f"names must be p1..p{len(pts_raw)} in order, got {shown}",
             "rename them p1, p2, ... in the order they appear",
         )
     points = {n: location(n, spec, f"patrol_points.{n}") for n, spec in pts_raw.items()}
 
     sources = []
-    for i, s in enumerate(d.get("sources") or []):
+    source_paths: dict[str, str] = {}
+    for i, s in enumerate(r.sequence(d.get("sources"), "sources", "sources")):
         sp = f"sources[{i}]"
         s = r.mapping(s, sp, {"name", "at", "strength_gy_per_h_at_1m", "radius_m"})
+        sname = r.text(s["name"], sp + ".name") if "name" in s else f"s{i + 1}"
+        if sname in source_paths:
+            raise r.fail(sp + ".name", f"{sname!r} is also the name of {source_paths[sname]}",
+                         "give each source its own name")  # fmt: skip
+        source_paths[sname] = sp
         at = r.point(s.get("at"), sp + ".at")
+        if not point_in_polygon(at[0], at[1], outline):
+            raise r.fail(sp + ".at", f"{sname} at {at} lies outside the outline",
+                         "move it inside the plant: the dose model covers the plant only")  # fmt: skip
         strength = r.number(
-            s.get("strength_gy_per_h_at_1m"), sp + ".strength_gy_per_h_at_1m", 0.0, lo_open=True
-        )
-        radius = r.number(s.get("radius_m", 0.5), sp + ".radius_m", 0.05, lo_open=False)
-        sources.append(Source(str(s.get("name", f"s{i + 1}")), at, strength, radius))
+            s.get("strength_gy_per_h_at_1m"), sp + ".strength_gy_per_h_at_1m", 0.0, 1e9,
+            lo_open=True,
+        )  # fmt: skip
+        radius = r.number(s.get("radius_m", 0.5), sp + ".radius_m", 0.05, 100.0)
+        sources.append(Source(sname, at, strength, radius))
 
     m = r.mapping(d["mission"], "mission", _MISSION_FIELDS)
     mission = Mission(
-        visits_per_point=int(r.number(m.get("visits_per_point", 3), "mission.visits_per_point", 1)),
+        visits_per_point=r.integer(
+            m.get("visits_per_point", 3), "mission.visits_per_point", 1, MAX_VISITS_PER_POINT
+        ),
         max_risk=r.number(m.get("max_risk", 0.1), "mission.max_risk", 0.0, 1.0, lo_open=True),
         min_battery_pct=r.number(
             m.get("min_battery_pct", 30.0), "mission.min_battery_pct", 0.0, 99.0
         ),
-        inspection_s=r.number(m.get("inspection_s", 4.0), "mission.inspection_s", 0.0),
+        inspection_s=r.number(
+            m.get("inspection_s", 4.0), "mission.inspection_s", 0.0, MAX_MISSION_TIME_S
+        ),
         option_time_limit_s=r.number(
-            m.get("option_time_limit_s", 120.0), "mission.option_time_limit_s", 1.0
+            m.get("option_time_limit_s", 120.0), "mission.option_time_limit_s", 1.0,
+            MAX_MISSION_TIME_S,
         ),
         mission_time_limit_s=r.number(
-            m.get("mission_time_limit_s", 1800.0), "mission.mission_time_limit_s", 1.0
+            m.get("mission_time_limit_s", 1800.0), "mission.mission_time_limit_s", 1.0,
+            MAX_MISSION_TIME_S,
         ),
-    )
+    )  # fmt: skip
+    if mission.inspection_s >= mission.option_time_limit_s:
+        raise r.fail(
+            "mission.inspection_s",
+            f"an inspection of {mission.inspection_s:g} s does not fit in an option of "
+            f"{mission.option_time_limit_s:g} s (option_time_limit_s): every inspection would fail",
+            "make inspection_s shorter than option_time_limit_s",
+        )
     data = json.loads(json.dumps(d, default=str))
-    world = World(
-        name=name, description=str(d.get("description", "")), source_file=source,
+    boxes_world = World(
+        name=name, description=description, source_file=source,
         outline=outline, wall_thickness_m=thickness, wall_height_m=height, walls=tuple(walls),
         rooms=rooms, depot=depot, patrol_points=points, sources=tuple(sources),
         mission=mission, data=data,
     )  # fmt: skip
+    world = dataclasses.replace(boxes_world, warnings=_geometry_warnings(boxes_world))
     check_locations_clear(world, NOMINAL_CLEARANCE_M)
     if check_reachability:
         check_reachable(world, NOMINAL_CLEARANCE_M)
     return world
+
+
+def _polygon_area(polygon: tuple[Point, ...]) -> float:
+    """Area (m²) of a simple polygon, by the shoelace formula."""
+    n = len(polygon)
+    twice = sum(
+        polygon[i][0] * polygon[(i + 1) % n][1] - polygon[(i + 1) % n][0] * polygon[i][1]
+        for i in range(n)
+    )
+    return abs(twice) / 2
+
+
+def _geometry_warnings(world: World) -> tuple[str, ...]:
+    """What loads but may not be meant: sources inside walls (docs/worlds.md, "Warnings")."""
+    out = []
+    boxes = world.wall_boxes()
+    for i, s in enumerate(world.sources):
+        if float(distance_to_boxes(np.array(s.at[0]), np.array(s.at[1]), boxes)) == 0.0:
+            out.append(
+                f"{world.source_file}: sources[{i}].at: {s.name} at {s.at} lies inside a wall; "
+                "walls do not attenuate radiation, so it irradiates both sides of the wall as "
+                "if the wall were not there"
+            )
+    return tuple(out)
 
 
 def _location_path(name: str) -> str:

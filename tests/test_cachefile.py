@@ -25,8 +25,11 @@ for _ in range(n):
 def test_two_writers_at_once_never_fail_nor_leave_a_torn_file(tmp_path: Path) -> None:
     target = tmp_path / "cache" / "entry.json"
     writers = [
-        subprocess.Popen([sys.executable, "-c", WRITER, str(target), mark, "150"],
-                         stderr=subprocess.PIPE, text=True)  # fmt: skip
+        subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(target), mark, "150"],
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
         for mark in ("a", "b")
     ]
     seen = set()

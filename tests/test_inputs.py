@@ -3,8 +3,18 @@
 from __future__ import annotations
 
 import pickle
+import time
+import tracemalloc
+from pathlib import Path
 
+import pytest
+import yaml
+
+from amarl_sim import assets
 from amarl_sim.errors import ConfigError, NoSafePolicyError
+from amarl_sim.fleet import load_robot_types
+from amarl_sim.geometry import CLEARANCE_BYTES_PER_CELL
+from amarl_sim.world import load_world
 
 
 def test_config_errors_cross_a_pickle_with_their_fields() -> None:
@@ -17,3 +27,175 @@ def test_config_errors_cross_a_pickle_with_their_fields() -> None:
         )  # fmt: skip
         assert back.exit_code == err.exit_code
     assert NoSafePolicyError.exit_code == 3 and ConfigError.exit_code == 2
+
+
+# --------------------------------------------------------------------------- world files
+
+
+def _world_c() -> dict:
+    return yaml.safe_load(assets.world_path("C").read_text())
+
+
+def _load(tmp_path: Path, data: dict | str, name: str = "w.yaml", **kw):
+    f = tmp_path / name
+    f.write_text(data if isinstance(data, str) else yaml.safe_dump(data, sort_keys=False))
+    return load_world(f, **kw)
+
+
+def _error(tmp_path: Path, data: dict | str, **kw) -> ConfigError:
+    with pytest.raises(ConfigError) as info:
+        _load(tmp_path, data, **kw)
+    assert str(tmp_path / "w.yaml") in str(info.value)
+    return info.value
+
+
+def test_two_patrol_points_with_one_name(tmp_path: Path) -> None:
+    text = assets.world_path("C").read_text()
+    text = text.replace("  p4: {at: [6, 2], room: south_west}",
+                        "  p3: {at: [6, 2], room: south_west}")  # fmt: skip
+    err = _error(tmp_path, text)
+    assert err.field == "patrol_points.p3" and "defined twice (lines 27 and 28)" in err.problem
+
+
+def test_two_rooms_with_one_name(tmp_path: Path) -> None:
+    text = assets.world_path("C").read_text().replace("  south_west: {", "  north_west: {")
+    err = _error(tmp_path, text)
+    assert err.field == "rooms.north_west" and "defined twice" in err.problem
+
+
+def test_two_sources_with_one_name(tmp_path: Path) -> None:
+    d = _world_c()
+    d["sources"][1]["name"] = "valve_north"
+    err = _error(tmp_path, d)
+    assert err.field == "sources[1].name" and "also the name of sources[0]" in err.problem
+
+
+def test_two_robot_types_with_one_name(tmp_path: Path) -> None:
+    text = assets.fleet_file_path().read_text().replace("  scutum:", "  runner:")
+    f = tmp_path / "fleet.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_robot_types(f)
+    assert info.value.field == "robot_types.runner" and "defined twice" in info.value.problem
+
+
+def test_room_outside_the_outline(tmp_path: Path) -> None:
+    d = _world_c()
+    d["rooms"]["annex"] = {"rect": [20, 0, 25, 4]}
+    err = _error(tmp_path, d)
+    assert err.field == "rooms.annex.rect" and "outside the outline" in err.problem
+
+
+def test_source_outside_the_plant(tmp_path: Path) -> None:
+    d = _world_c()
+    d["sources"][0]["at"] = [10, 15]
+    err = _error(tmp_path, d)
+    assert err.field == "sources[0].at" and "outside the outline" in err.problem
+
+
+def test_source_inside_a_wall_is_a_warning_that_says_why(tmp_path: Path) -> None:
+    d = _world_c()
+    d["sources"][0]["at"] = [6, 9]  # open floor of the north-west room
+    world = _load(tmp_path, d)
+    assert [w.split(": ")[1] for w in world.warnings] == ["sources[1].at"]  # valve_south only
+    assert "inside a wall" in world.warnings[0] and "do not attenuate" in world.warnings[0]
+
+
+def test_wall_outside_the_outline(tmp_path: Path) -> None:
+    d = _world_c()
+    d["walls"][0]["to"] = [30, 7.25]
+    err = _error(tmp_path, d)
+    assert err.field == "walls[0].to" and "outside the outline" in err.problem
+
+
+def test_empty_world_file(tmp_path: Path) -> None:
+    err = _error(tmp_path, "")
+    assert err.field == "(top level)" and err.problem == "the file is empty"
+    assert "NoneType" not in str(err)
+
+
+@pytest.mark.parametrize(
+    "mutate,field,words",
+    [
+        (lambda d: d["mission"].update(visits_per_point=2.5), "mission.visits_per_point",
+         "whole number"),
+        (lambda d: d["mission"].update(inspection_s=200), "mission.inspection_s",
+         "does not fit in an option"),
+        (lambda d: d.update(name="../../etc"), "name", "not a usable name"),
+        (lambda d: d.update(walls=5), "walls", "expected a list of walls, got 5"),
+        (lambda d: d.update(rooms=[1, 2]), "rooms", "expected a mapping of fields, got a list"),
+        (lambda d: d["mission"].update(max_risk=float("nan")), "mission.max_risk", "finite"),
+        (lambda d: d["mission"].update(max_risk=10**400), "mission.max_risk", "finite"),
+    ],
+)  # fmt: skip
+def test_retyped_and_out_of_range_fields(tmp_path: Path, mutate, field: str, words: str) -> None:
+    d = _world_c()
+    mutate(d)
+    err = _error(tmp_path, d)
+    assert err.field == field and words in str(err), err
+
+
+def test_a_folder_or_binary_file_as_world(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_world(tmp_path)
+    f = tmp_path / "w.yaml"
+    f.write_bytes(b"name: C\n\xff\xfe")
+    with pytest.raises(ConfigError, match="not UTF-8 text"):
+        load_world(f)
+
+
+# --------------------------------------------------------------------------- resource limits
+
+
+def _square(side_m: float) -> dict:
+    return {
+        "name": "big", "outline": [[0, 0], [side_m, 0], [side_m, side_m], [0, side_m]],
+        "depot": {"at": [5, 5]}, "patrol_points": {"p1": {"at": [8, 8]}},
+        "mission": {"max_risk": 0.1},
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("side_m", [1000.0, 200.0])
+def test_a_large_plant_is_refused_before_its_grid_is_allocated(tmp_path: Path, side_m) -> None:
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    try:
+        err = _error(tmp_path, _square(side_m))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert time.perf_counter() - t0 < 1.0 and peak < 50 * 2**20
+    cells = f"{int(side_m / 0.02) + 1:,}"
+    assert err.field == "outline"
+    assert f"{side_m:g} m x {side_m:g} m" in err.problem and "at 0.02 m" in err.problem
+    assert f"{cells} x {cells} cells" in err.problem and "GiB" in err.problem
+    assert "AMARL_MAX_GRID_MB" in err.fix
+
+
+def test_the_grid_limit_can_be_set_and_the_estimate_holds(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("AMARL_MAX_GRID_MB", "1")
+    err = _error(tmp_path, _world_c())
+    assert "1,001 x 601 cells" in err.problem and "over the limit of 1 MiB" in err.problem
+    monkeypatch.delenv("AMARL_MAX_GRID_MB")
+    # The estimate per cell is at least what building the map and a flood fill take.
+    tracemalloc.start()
+    try:
+        world = _load(tmp_path, _world_c(), check_reachability=True)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    cmap = world.clearance_map()
+    assert peak <= cmap.nx * cmap.ny * CLEARANCE_BYTES_PER_CELL, peak / (cmap.nx * cmap.ny)
+
+
+def test_the_heat_map_is_no_finer_than_the_picture(tmp_path: Path, monkeypatch) -> None:
+    from amarl_sim.render import topdown
+
+    shapes = []
+    real = topdown.dose_rate_field
+    monkeypatch.setattr(topdown, "dose_rate_field", lambda xx, *a, **k: shapes.append(xx.shape)
+                        or real(xx, *a, **k))  # fmt: skip
+    world = load_world(assets.world_path("C"))
+    # 1 mm would be 20,000 x 12,000 cells (about 2 GB of arrays).
+    topdown.draw_world(world, tmp_path / "c.png", heat_resolution_m=0.001)
+    assert shapes == [(960, 1600)]
