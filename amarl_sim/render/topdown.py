@@ -37,6 +37,8 @@ ROOM_FONT_PT = 9.0
 #: Decades of dose rate shown below the hottest value before the colour scale saturates.
 HEAT_DECADES = 4.0
 
+#: Most heat-map cells along the plant's longer side: about the PNG's width in pixels.
+MAX_HEAT_CELLS_PER_SIDE = 1600
 _HALO = [patheffects.withStroke(linewidth=2.5, foreground="white", alpha=0.85)]
 
 
@@ -58,7 +60,8 @@ def draw_world(
         trajectories: executed trajectories by robot id: (x, y) points in metres (further
             columns, such as a yaw, are ignored).
         dpi: resolution of the PNG; the figure is about 11 inches wide.
-        heat_resolution_m: grid spacing of the dose-rate heat map.
+        heat_resolution_m: grid spacing of the dose-rate heat map; coarser on plants wider
+            than ``MAX_HEAT_CELLS_PER_SIDE`` cells at this spacing.
 
     Returns:
         The path of the written PNG.
@@ -120,6 +123,8 @@ def _draw_heat_map(fig: Figure, ax, world: World, resolution_m: float) -> None:
     if not world.sources:
         return
     x0, y0, x1, y1 = world.bounds
+    # No finer than the picture's pixels: a large plant would need gigabytes at 5 cm.
+    resolution_m = max(resolution_m, max(x1 - x0, y1 - y0) / MAX_HEAT_CELLS_PER_SIDE)
     nx = max(2, int(math.ceil((x1 - x0) / resolution_m)))
     ny = max(2, int(math.ceil((y1 - y0) / resolution_m)))
     xs = x0 + (np.arange(nx) + 0.5) * (x1 - x0) / nx
