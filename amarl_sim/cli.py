@@ -27,6 +27,9 @@ def _parse_routes(items: list[str], robot_ids: tuple[str, ...], targets: tuple[s
             raise ConfigError(
                 "--route", item, f"unknown robot {rid!r}", f"use {', '.join(robot_ids)}"
             )
+        if rid in routes:
+            raise ConfigError("--route", item, f"a second route for {rid}",
+                              "give each robot one --route")  # fmt: skip
         stops = [s.strip() for s in rest.split(",")]
         for s in stops:
             if s not in targets:
@@ -334,13 +337,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from amarl_sim.preflight import check_args
+
     args = build_parser().parse_args(argv)
     try:
+        for warning in check_args(args):
+            print(f"amarl: warning: {warning}", file=sys.stderr)
         return args.func(args)
     except ConfigError as exc:
         print(f"amarl: error: {exc}", file=sys.stderr)
-        return 2
-
+        return exc.exit_code
 
 if __name__ == "__main__":
     sys.exit(main())

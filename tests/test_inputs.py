@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
+import subprocess
+import sys
 import time
 import tracemalloc
 from pathlib import Path
@@ -199,3 +202,93 @@ def test_the_heat_map_is_no_finer_than_the_picture(tmp_path: Path, monkeypatch) 
     # 1 mm would be 20,000 x 12,000 cells (about 2 GB of arrays).
     topdown.draw_world(world, tmp_path / "c.png", heat_resolution_m=0.001)
     assert shapes == [(960, 1600)]
+
+
+# --------------------------------------------------------------------------- the command line
+
+
+def amarl(*args: str, cwd: Path | None = None) -> tuple[subprocess.CompletedProcess, float]:
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "amarl_sim.cli", *args], capture_output=True,
+                       text=True, check=False, cwd=cwd)  # fmt: skip
+    return r, time.perf_counter() - t0
+
+
+HOT_TINY_WORLD = """\
+name: tiny_hot
+outline: [[0, 0], [8, 0], [8, 4], [0, 4]]
+depot: {at: [1.5, 2]}
+patrol_points:
+  p1: {at: [6.5, 2]}
+sources:
+  - {name: leak, at: [6.5, 3.2], strength_gy_per_h_at_1m: 150, radius_m: 0.5}
+mission: {visits_per_point: 1, max_risk: 0.0001, min_battery_pct: 30}
+"""
+
+
+def test_amarl_on_a_world_no_allocation_fits_exits_like_synth(tmp_path: Path) -> None:
+    world = tmp_path / "tiny.yaml"
+    world.write_text(HOT_TINY_WORLD)
+    synth, _ = amarl("synth", str(world), "--fleet", "runner", "--out", str(tmp_path / "s"))
+    assert synth.returncode == 3 and "no safe policy" in synth.stdout
+    for method in ("amarl", "amarl-shield"):
+        r, _ = amarl("train", str(world), "--fleet", "runner", "--method", method,
+                     "--episodes", "2", "--out", str(tmp_path / method))  # fmt: skip
+        assert r.returncode == 3, r.stderr
+        assert "Traceback" not in r.stderr
+        line = r.stderr.strip().splitlines()[-1]
+        assert line.startswith(f"amarl: error: {world}: mission.max_risk: no safe policy: ")
+        assert "the least expected team risk 0.0268" in line  # what synth said
+        assert "raise mission.max_risk to at least 0.0269" in line
+        assert not (tmp_path / method / "episodes.csv").exists()
+
+
+@pytest.mark.parametrize("command", [["train", "C"], ["synth", "C"], ["reproduce", "C"]])
+def test_out_naming_an_existing_file_is_refused_at_once(tmp_path: Path, command) -> None:
+    target = tmp_path / "taken"
+    target.write_text("not a folder")
+    r, seconds = amarl(*command, "--out", str(target))
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert f"--out: {target}: is an existing file, not a folder" in r.stderr
+    assert seconds < 2.0  # before any planning or calibration
+
+
+def test_a_rerun_with_other_settings_names_them(tmp_path: Path, plant_c) -> None:
+    from amarl_sim.experiments import train
+
+    cfg = train.TrainConfig(world="C", learner="iql", method="rl", episodes=1, seed=3,
+                            out=str(tmp_path / "run"), progress=False)  # fmt: skip
+    train.run(cfg)
+    other = dataclasses.replace(cfg, episodes=2, learner="wolf_phc")
+    with pytest.raises(ConfigError) as info:
+        train.run(other)
+    err = info.value
+    assert err.field == "episodes"
+    assert "episodes (1 there, 2 now)" in err.problem
+    assert "learner ('iql' there, 'wolf_phc' now)" in err.problem
+
+
+#: Malformed world files no other test loads; each must stop `amarl show` with a named error.
+MALFORMED = {
+    "empty": ("", "(top level): the file is empty"),
+    "a list": ("- 1\n- 2\n", "(top level): expected a mapping of fields, got a list"),
+    "tabs": ("name: C\n\toutline: []\n", "line 2, column 1: not valid YAML"),
+    "outline text": (assets.world_path("C").read_text().replace(
+        "outline: [[0, 0], [20, 0], [20, 12], [0, 12]]", "outline: square"
+    ), "outline: expected a list of [x, y] corners, got the text 'square'"),
+    "1 km plant": (yaml.safe_dump(_square(1000.0)), "outline: the plant is 1000 m x 1000 m"),
+    "alias bomb": ("a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
+        f"{c}: &{c} [{', '.join([f'*{p}'] * 10)}]\n" for p, c in zip("abcde", "bcdef", strict=True)
+    ), "expands to more than 100,000 values"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", sorted(MALFORMED))
+def test_malformed_world_files_on_the_command_line(tmp_path: Path, case: str) -> None:
+    text, words = MALFORMED[case]
+    f = tmp_path / "w.yaml"
+    f.write_text(text)
+    r, seconds = amarl("show", str(f), "--out", str(tmp_path / "w.png"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith(f"amarl: error: {f}: ") and words in r.stderr, r.stderr
+    assert seconds < 2.0

@@ -8,15 +8,16 @@ allocation is synthesised once, before the runs start, and shared. The figures a
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from amarl_sim.errors import ConfigError
+from amarl_sim.experiments.checks import check_allocation_file, read_checkpoint, require_feasible
 from amarl_sim.experiments.train import Method, TrainConfig
 from amarl_sim.learners import LEARNERS
+from amarl_sim.outpaths import check_output_dir
 
 #: Learners of each map's experiment in the paper (Section 6).
 PAPER_LEARNERS = {
@@ -58,6 +59,8 @@ class ReproduceConfig:
     def __post_init__(self) -> None:
         if self.seeds < 1:
             raise ConfigError("reproduce", "seeds", f"must be >= 1, got {self.seeds}")
+        if self.episodes < 1:
+            raise ConfigError("reproduce", "episodes", f"must be >= 1, got {self.episodes}")
         if self.workers < 1:
             raise ConfigError("reproduce", "workers", f"must be >= 1, got {self.workers}")
         for name in self.learners:
@@ -88,27 +91,35 @@ def _run_one(cfg: TrainConfig) -> str:
 
 
 def _finished(cfg: TrainConfig) -> bool:
-    ckpt = Path(cfg.out) / "checkpoint.json"
-    if not ckpt.exists() or not (Path(cfg.out) / "learner_state.json").exists():
+    if not (Path(cfg.out) / "learner_state.json").exists():
         return False
-    return json.loads(ckpt.read_text())["episodes_done"] >= cfg.episodes
+    return read_checkpoint(Path(cfg.out))[0] >= cfg.episodes
 
 
 def run(cfg: ReproduceConfig) -> ReproduceResult:
     """Run (or resume) the grid and write its figures and summary."""
+    from amarl_sim import assets
     from amarl_sim.experiments.synth import synthesise_plant
+    from amarl_sim.fleet import load_robot_types, make_fleet
     from amarl_sim.plant import load_plant
+    from amarl_sim.world import load_world
 
     key = Path(cfg.world).stem.upper()
     learners = cfg.learners or PAPER_LEARNERS.get(key, tuple(LEARNERS))
     fleet = cfg.fleet or PAPER_FLEETS.get(key, "runner,runner")
     out = Path(cfg.out or Path("runs") / f"map_{key.lower()}")
+    check_output_dir(out)
+    # World and fleet before any planning; the allocation before any worker starts.
+    world = load_world(assets.world_path(cfg.world), check_reachability=False)
+    fleet_types = make_fleet(fleet, load_robot_types(assets.fleet_file_path()), "reproduce")
     out.mkdir(parents=True, exist_ok=True)
     allocation_file = None
     if any(Method(m).constrained for m in cfg.methods):
         allocation_file = out / "synthesis" / "allocation.json"
         if not allocation_file.exists():
-            synthesise_plant(load_plant(cfg.world, fleet), out / "synthesis")
+            plant = load_plant(cfg.world, fleet)
+            require_feasible(synthesise_plant(plant, out / "synthesis"), plant.world)
+        check_allocation_file(allocation_file, world, fleet_types)
     jobs = []
     for learner in learners:
         for method in cfg.methods:

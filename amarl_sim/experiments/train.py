@@ -21,8 +21,15 @@ from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.cachefile import write_text_atomic
 from amarl_sim.env import BatterySchedule, PatrolEnv, RewardConfig
 from amarl_sim.errors import ConfigError
+from amarl_sim.experiments.checks import (
+    check_allocation_file,
+    check_same_settings,
+    read_checkpoint,
+    require_feasible,
+)
 from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.learners import LEARNERS, make_learner
+from amarl_sim.outpaths import check_output_dir
 from amarl_sim.synthesis.shield import Shield, split_budgets
 
 
@@ -81,6 +88,8 @@ class TrainConfig:
                               f"use one of: {', '.join(Method)}")  # fmt: skip
         if self.episodes < 1:
             raise ConfigError("train", "episodes", f"must be >= 1, got {self.episodes}")
+        if self.seed < 0:
+            raise ConfigError("train", "seed", f"must be >= 0, got {self.seed}")
 
     @property
     def run_name(self) -> str:
@@ -127,14 +136,13 @@ def _load_allocation(
     the allocation as read (copied into the run folder)."""
     if cfg.allocation_file:
         path = Path(cfg.allocation_file)
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ConfigError(str(path), "(file)", f"cannot read the allocation: {exc}") from None
+        data = check_allocation_file(path, plant.world, plant.fleet)
     else:
         from amarl_sim.experiments.synth import synthesise_plant
 
-        data = synthesise_plant(plant, out / "synthesis").allocation.to_dict()
+        result = synthesise_plant(plant, out / "synthesis")
+        require_feasible(result, plant.world)  # before any learning: exits 3, as synth does
+        data = result.allocation.to_dict()
         path = out / "synthesis" / "allocation.json"
     prov = data.get("provenance", {})
     for key, mine in (("world_hash", plant.world.hash), ("fleet_hash", plant.fleet.hash)):
@@ -187,11 +195,7 @@ def _load_shield(
 
 
 def _resume_point(out: Path) -> tuple[int, dict | None]:
-    ckpt = out / "checkpoint.json"
-    if not ckpt.exists():
-        return 0, None
-    state = json.loads(ckpt.read_text())
-    return int(state["episodes_done"]), state
+    return read_checkpoint(out)
 
 
 def _truncate_csv(path: Path, episodes_done: int) -> None:
@@ -199,7 +203,11 @@ def _truncate_csv(path: Path, episodes_done: int) -> None:
     if not path.exists():
         return
     with path.open(newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["episode"]) < episodes_done]
+        try:
+            rows = [r for r in csv.DictReader(f) if int(r["episode"]) < episodes_done]
+        except (KeyError, TypeError, ValueError, csv.Error):
+            raise ConfigError(str(path), "episode", "not the records this program writes",
+                              "delete the run folder to start afresh") from None  # fmt: skip
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, CSV_FIELDS)
         w.writeheader()
@@ -211,13 +219,12 @@ def run(cfg: TrainConfig) -> TrainResult:
     from amarl_sim.plant import load_plant
 
     out = Path(cfg.out or Path("runs") / cfg.run_name)
-    out.mkdir(parents=True, exist_ok=True)
+    _check_inputs(cfg, out)
     cfg_record = asdict(cfg)
     cfg_record.pop("progress")
     cfg_file = out / "config.json"
-    if cfg_file.exists() and json.loads(cfg_file.read_text()) != json.loads(json.dumps(cfg_record)):
-        raise ConfigError(str(cfg_file), "(config)", "this folder holds a run with other settings",
-                          "use another --out or delete the folder")  # fmt: skip
+    check_same_settings(cfg_file, cfg_record)
+    out.mkdir(parents=True, exist_ok=True)
     cfg_file.write_text(json.dumps(cfg_record, indent=2) + "\n")
 
     plant = load_plant(cfg.world, cfg.fleet, cfg.fleet_file)
@@ -293,6 +300,26 @@ def run(cfg: TrainConfig) -> TrainResult:
     plot_run(csv_path, out, plant.world)
     return TrainResult(out, cfg.episodes, summary["success_rate_last_50"], summary["first_success"],
                        summary["risk_violations"])  # fmt: skip
+
+
+def _check_inputs(cfg: TrainConfig, out: Path) -> None:
+    """What the run reads, checked before any planning: folder, world, fleet, allocation."""
+    from amarl_sim import assets
+    from amarl_sim.fleet import load_robot_types, make_fleet
+    from amarl_sim.world import load_world
+
+    check_output_dir(out)
+    world = load_world(assets.world_path(cfg.world), check_reachability=False)
+    types_file = assets.fleet_file_path(cfg.fleet_file)
+    fleet = make_fleet(cfg.fleet, load_robot_types(types_file), str(types_file))
+    if not Method(cfg.method).constrained or not cfg.allocation_file:
+        return
+    check_allocation_file(cfg.allocation_file, world, fleet)
+    table = Path(cfg.allocation_file).parent / "abstraction.json"
+    if Method(cfg.method) == Method.AMARL_SHIELD and not table.is_file():
+        raise ConfigError(str(table), "(file)", "the shield needs the abstraction table",
+                          "keep abstraction.json next to allocation.json (amarl synth writes "
+                          "both)")  # fmt: skip
 
 
 def _checkpoint(out: Path, episodes_done: int, learner) -> None:

@@ -1,0 +1,172 @@
+"""Checks a run makes before its planning, calibration or workers start.
+
+The output folder, a folder that already holds a run (same settings, or which differ), the
+run's own files when it resumes, an allocation file given by ``--allocation``, and, when
+AMARL synthesises its own allocation, that synthesis found one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from amarl_sim.errors import ConfigError, NoSafePolicyError
+from amarl_sim.fleet import Fleet
+from amarl_sim.world import World
+
+_DELETE = "delete the run folder to start afresh"
+
+
+def read_json_file(path: Path, what: str, fix: str = _DELETE) -> Any:
+    """The JSON content of a file the run wrote or was given, or a ConfigError naming it."""
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(str(path), "(file)", f"no such {what}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(str(path), "(file)", f"cannot read the {what}: {exc}", fix) from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(str(path), f"line {exc.lineno}", f"the {what} is not valid JSON: "
+                          f"{exc.msg}", fix) from None  # fmt: skip
+
+
+def setting_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """The settings that differ between two run configs, as ``field (old there, new now)``."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for key in sorted(set(old) | set(new), key=str):
+            sub = f"{prefix}.{key}" if prefix else str(key)
+            if key not in old:
+                out.append(f"{sub} (not there, {new[key]!r} now)")
+            elif key not in new:
+                out.append(f"{sub} ({old[key]!r} there, not now)")
+            else:
+                out.extend(setting_differences(old[key], new[key], sub))
+        return out
+    return [] if old == new else [f"{prefix} ({old!r} there, {new!r} now)"]
+
+
+def check_same_settings(cfg_file: Path, record: dict[str, Any]) -> None:
+    """Raise if ``cfg_file`` (a run folder's config.json) holds other settings than ``record``."""
+    if not cfg_file.exists():
+        return
+    old = read_json_file(cfg_file, "run config")
+    diffs = setting_differences(old, json.loads(json.dumps(record)))
+    if diffs:
+        shown = "; ".join(diffs[:6]) + ("; ..." if len(diffs) > 6 else "")
+        raise ConfigError(
+            str(cfg_file), diffs[0].split(" (")[0],
+            f"this folder holds a run with other settings: {shown}",
+            "rerun with the folder's settings to resume it, use another --out, or delete the "
+            "folder",
+        )  # fmt: skip
+
+
+def read_checkpoint(out: Path) -> tuple[int, dict | None]:
+    """Episodes done and the learner state of a run folder (``0, None`` without a checkpoint)."""
+    ckpt = out / "checkpoint.json"
+    if not ckpt.exists():
+        return 0, None
+    state = read_json_file(ckpt, "checkpoint")
+    done = state.get("episodes_done") if isinstance(state, dict) else None
+    if isinstance(done, bool) or not isinstance(done, int) or done < 0 or "learner" not in state:
+        raise ConfigError(str(ckpt), "episodes_done", "not a checkpoint this program wrote",
+                          _DELETE)  # fmt: skip
+    return done, state
+
+
+def check_allocation_file(path: str | Path, world: World, fleet: Fleet) -> dict[str, Any]:
+    """Read an allocation file (``amarl synth`` writes them) and check it fits world and fleet.
+
+    Raises:
+        ConfigError: naming the file and the field that does not fit.
+    """
+    path = Path(path)
+    src = str(path)
+    fix = "use an allocation.json written by amarl synth for this world and fleet"
+    data = read_json_file(path, "allocation", fix)
+    if not isinstance(data, dict):
+        raise ConfigError(src, "(top level)", "expected an allocation object", fix)
+    if data.get("feasible") is False:
+        reasons = data.get("reasons") or ["infeasible"]
+        raise NoSafePolicyError(
+            src, "feasible",
+            f"synthesis found no safe policy for this world: {'; '.join(map(str, reasons))}",
+            "change the world's limits or the fleet and synthesise again (amarl synth)",
+        )  # fmt: skip
+    prov = data.get("provenance", {})
+    if not isinstance(prov, dict):
+        raise ConfigError(src, "provenance", "expected an object", fix)
+    for key, mine in (("world_hash", world.hash), ("fleet_hash", fleet.hash)):
+        if prov.get(key) and prov[key] != mine:
+            raise ConfigError(
+                src, f"provenance.{key}",
+                f"the allocation was made for another {key.split('_')[0]} ({prov[key]} != {mine})",
+                "synthesise an allocation for this world and fleet (amarl synth)",
+            )  # fmt: skip
+    robots = data.get("robots")
+    if not isinstance(robots, list):
+        raise ConfigError(src, "robots", "expected a list of robots", fix)
+    seen = []
+    for i, r in enumerate(robots):
+        rp = f"robots[{i}]"
+        if not isinstance(r, dict) or not isinstance(r.get("robot_id"), str):
+            raise ConfigError(src, rp, "expected an object with a robot_id", fix)
+        if r["robot_id"] in seen:
+            raise ConfigError(src, rp + ".robot_id", f"{r['robot_id']} is listed twice", fix)
+        seen.append(r["robot_id"])
+        points = r.get("points")
+        if not isinstance(points, list) or any(p not in world.patrol_points for p in points):
+            raise ConfigError(src, rp + ".points", f"expected patrol points of {world.name} "
+                              f"({', '.join(world.patrol_points)}), got {points!r}"[:200],
+                              fix)  # fmt: skip
+        visits = r.get("visits", {})
+        if not isinstance(visits, dict) or any(
+            isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in visits.values()
+        ):
+            raise ConfigError(src, rp + ".visits", "expected point -> visits (whole numbers "
+                              ">= 1)", fix)  # fmt: skip
+    if sorted(seen) != sorted(fleet.robot_ids):
+        raise ConfigError(src, "robots", f"robots {sorted(seen)} differ from the fleet's "
+                          f"{list(fleet.robot_ids)}", "synthesise for this fleet")  # fmt: skip
+    return data
+
+
+def _round_up(x: float, digits: int = 3) -> float:
+    """``x`` rounded up to ``digits`` significant digits (a bound the fix may quote)."""
+    if x <= 0:
+        return x
+    scale = 10 ** (digits - 1 - math.floor(math.log10(x)))
+    return math.ceil(x * scale) / scale
+
+
+def require_feasible(result: Any, world: World) -> None:
+    """Raise :class:`NoSafePolicyError` when synthesis found no allocation within the limits.
+
+    The message is synthesis's own (the limits it cannot meet, the least achievable risk and
+    battery); the fix says which field of the world to change and to what.
+    """
+    if result.allocation is not None:
+        return
+    inf = result.infeasibility
+    said = inf.describe() if inf is not None else "infeasible"
+    m = world.mission
+    fixes = []
+    field = "mission.max_risk"
+    if inf is not None and inf.best_risk is not None and inf.best_risk > m.max_risk:
+        fixes.append(f"raise mission.max_risk to at least {_round_up(inf.best_risk):g}")
+    low = inf.best_min_battery_left_pct if inf is not None else None
+    if low is not None and low < m.min_battery_pct:
+        if not fixes:
+            field = "mission.min_battery_pct"
+        fixes.append(
+            f"lower mission.min_battery_pct to at most {math.floor(max(low, 0.0) * 10) / 10:g}"
+        )
+    if inf is not None and any("serves" in r for r in inf.reasons):
+        field = "fleet"
+        fixes.append("add a robot type that can serve every point")
+    fixes.append("or change the fleet (amarl synth shows what each allocation costs)")
+    raise NoSafePolicyError(world.source_file, field, f"no safe policy: {said}",
+                            ", ".join(fixes))  # fmt: skip
