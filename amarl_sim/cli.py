@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 from pathlib import Path
 
@@ -337,16 +339,30 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from amarl_sim import interrupts
     from amarl_sim.preflight import check_args
 
-    args = build_parser().parse_args(argv)
     try:
-        for warning in check_args(args):
-            print(f"amarl: warning: {warning}", file=sys.stderr)
-        return args.func(args)
+        with interrupts.sigterm_raises():
+            args = build_parser().parse_args(argv)
+            for warning in check_args(args):
+                print(f"amarl: warning: {warning}", file=sys.stderr)
+            code = args.func(args)
+            sys.stdout.flush()  # a closed pipe shows here, not at exit
+            return code
     except ConfigError as exc:
         print(f"amarl: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except (KeyboardInterrupt, interrupts.Terminated) as exc:
+        interrupts.close_progress_bars()
+        print(f"amarl: {interrupts.INTERRUPTED}", file=sys.stderr)
+        is_term = isinstance(exc, interrupts.Terminated)
+        return interrupts.EXIT_SIGTERM if is_term else interrupts.EXIT_SIGINT
+    except BrokenPipeError:
+        # The reader went away (`amarl worlds --json | head`): stop quietly, as a killed writer.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
+
 
 if __name__ == "__main__":
     sys.exit(main())

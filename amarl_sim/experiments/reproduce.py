@@ -13,6 +13,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from amarl_sim import interrupts
 from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.checks import check_allocation_file, read_checkpoint, require_feasible
 from amarl_sim.experiments.train import Method, TrainConfig
@@ -147,12 +148,19 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
             if bar is not None:
                 bar.update(1)
     else:
-        with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(_run_one, j) for j in todo]
-            for fut in as_completed(futures):
-                fut.result()
-                if bar is not None:
-                    bar.update(1)
+        with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"),
+                                 initializer=interrupts.quiet_worker) as pool:  # fmt: skip
+            try:
+                futures = [pool.submit(_run_one, j) for j in todo]
+                for fut in as_completed(futures):
+                    fut.result()
+                    if bar is not None:
+                        bar.update(1)
+            except BaseException:
+                # Interrupted, or a run failed: stop the others now (they resume on a rerun)
+                # rather than wait for every queued run to finish.
+                interrupts.stop_workers()
+                raise
     if bar is not None:
         bar.close()
     from amarl_sim.experiments.report import write_grid_report

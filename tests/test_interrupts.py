@@ -1,0 +1,121 @@
+"""Ctrl-C and SIGTERM, sent for real to ``amarl`` in a subprocess: one line, exit 130 or 143,
+records flushed, and the same command resumes. A closed pipe ends a command quietly."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from amarl_sim.interrupts import INTERRUPTED
+
+LAST_LINE = f"amarl: {INTERRUPTED}"
+
+
+def _start(args: list[str], err: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "amarl_sim.cli", *args],
+                            stdout=subprocess.DEVNULL, stderr=err.open("w"))  # fmt: skip
+
+
+def _wait_for(ready, proc: subprocess.Popen, timeout_s: float = 120.0) -> None:
+    t0 = time.monotonic()
+    while not ready():
+        assert proc.poll() is None, "the command ended before it could be interrupted"
+        assert time.monotonic() - t0 < timeout_s, "the command never got going"
+        time.sleep(0.05)
+
+
+def _interrupt(proc: subprocess.Popen, sig: int, err: Path) -> str:
+    proc.send_signal(sig)
+    proc.wait(timeout=60)
+    text = err.read_text()
+    assert "Traceback" not in text, text
+    assert text.replace("\r", "\n").strip().splitlines()[-1] == LAST_LINE, text[-500:]
+    return text
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open(newline="") as f:
+        return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in csv.DictReader(f)]
+
+
+def _episodes_done(out: Path) -> int:
+    return json.loads((out / "checkpoint.json").read_text())["episodes_done"]
+
+
+TRAIN = ["train", "C", "--method", "rl", "--learner", "iql", "--episodes", "6", "--seed", "5"]
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupted_training_resumes_to_the_same_records(tmp_path: Path, plant_c, sig, code):
+    out, err = tmp_path / "run", tmp_path / "err.txt"
+    proc = _start([*TRAIN, "--out", str(out)], err)
+    _wait_for(lambda: (out / "checkpoint.json").exists(), proc)
+    _interrupt(proc, sig, err)
+    assert proc.returncode == code
+    done = _episodes_done(out)
+    assert 1 <= done < 6
+    # Records flushed up to the checkpoint (a partial episode is cut when the run resumes).
+    assert len(_rows(out / "episodes.csv")) >= 2 * done
+    again = subprocess.run([sys.executable, "-m", "amarl_sim.cli", *TRAIN, "--out", str(out)],
+                           capture_output=True, text=True, check=False)  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    if sig == signal.SIGINT:  # the records of a run that was never interrupted
+        whole = tmp_path / "whole"
+        subprocess.run([sys.executable, "-m", "amarl_sim.cli", *TRAIN, "--out", str(whole)],
+                       capture_output=True, check=True)  # fmt: skip
+        assert _rows(out / "episodes.csv") == _rows(whole / "episodes.csv")
+    else:
+        assert [int(r["episode"]) for r in _rows(out / "episodes.csv")] == [
+            e for e in range(6) for _ in range(2)
+        ]
+
+
+def test_interrupted_reproduce_stops_its_workers(tmp_path: Path, plant_c) -> None:
+    out, err = tmp_path / "grid", tmp_path / "err.txt"
+    args = ["reproduce", "C", "--methods", "rl", "--learners", "iql", "--seeds", "2",
+            "--episodes", "200", "--workers", "2", "--out", str(out)]  # fmt: skip
+    proc = _start(args, err)
+    _wait_for(lambda: any(out.glob("runs/*/checkpoint.json")), proc)
+    _interrupt(proc, signal.SIGINT, err)
+    assert proc.returncode == 130
+    # No worker goes on writing once the command has ended.
+    ckpts = sorted(out.glob("runs/*/checkpoint.json"))
+    before = [(p, p.stat().st_mtime_ns) for p in ckpts]
+    time.sleep(1.5)
+    assert [(p, p.stat().st_mtime_ns) for p in ckpts] == before
+    assert all(0 < _episodes_done(p.parent) < 200 for p in ckpts)
+
+
+def test_interrupted_synth_during_calibration(tmp_path: Path, plant_c) -> None:
+    err = tmp_path / "err.txt"
+    # Two rollouts per option: a calibration no other test has cached, so it takes a while.
+    proc = _start(["synth", "C", "--calibration-rollouts", "2", "--out", str(tmp_path / "s")],
+                  err)  # fmt: skip
+    _wait_for(lambda: "calibrating" in err.read_text(), proc)
+    _interrupt(proc, signal.SIGINT, err)
+    assert proc.returncode == 130
+
+
+def test_terminated_rollout(tmp_path: Path, plant_c) -> None:
+    err, video = tmp_path / "err.txt", tmp_path / "r.mp4"
+    stops = ",".join(["p1", "p4"] * 8 + ["depot"])
+    proc = _start(["rollout", "C", "--route", f"robot_0={stops}", "--video", str(video)], err)
+    _wait_for(video.exists, proc)  # the recorder opens its file when the physics starts
+    _interrupt(proc, signal.SIGTERM, err)
+    assert proc.returncode == 143
+
+
+def test_a_closed_pipe_ends_quietly() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "amarl_sim.cli", "worlds", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    proc.stdout.close()  # the reader is gone before the first line: `| head -0`
+    _, stderr = proc.communicate(timeout=60)
+    assert stderr.decode() == ""
+    assert proc.returncode == 128 + signal.SIGPIPE
