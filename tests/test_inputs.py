@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import pickle
 import subprocess
 import sys
@@ -292,3 +293,52 @@ def test_malformed_world_files_on_the_command_line(tmp_path: Path, case: str) ->
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert r.stderr.startswith(f"amarl: error: {f}: ") and words in r.stderr, r.stderr
     assert seconds < 2.0
+
+
+def _c_world_and_fleet():
+    from amarl_sim.fleet import make_fleet
+
+    world = load_world(assets.world_path("C"), check_reachability=False)
+    return world, make_fleet("runner,runner", load_robot_types(assets.fleet_file_path()), "t")
+
+
+@pytest.mark.parametrize(
+    "robots,field",
+    [
+        ([{"robot_id": "robot_0", "points": ["p1"], "visits": {"p1": 7}},
+          {"robot_id": "robot_1", "points": ["p2"]}], "robots[0].visits"),
+        ([{"robot_id": "robot_0", "points": ["p9"]}], "robots[0].points"),
+        ([{"robot_id": "robot_0", "points": []}, {"robot_id": "robot_0", "points": []}],
+         "robots[1].robot_id"),
+        ("all", "robots"),
+    ],
+)  # fmt: skip
+def test_allocation_files_that_do_not_fit(tmp_path: Path, robots, field: str) -> None:
+    from amarl_sim.experiments.checks import check_allocation_file
+
+    f = tmp_path / "allocation.json"
+    f.write_text(json.dumps({"robots": robots}))
+    with pytest.raises(ConfigError) as info:
+        check_allocation_file(f, *_c_world_and_fleet())
+    assert info.value.field == field and str(f) in str(info.value)
+
+
+def test_an_infeasible_allocation_file_exits_like_synth(tmp_path: Path) -> None:
+    from amarl_sim.experiments.checks import check_allocation_file
+
+    f = tmp_path / "allocation.json"
+    f.write_text(json.dumps({"feasible": False, "reasons": ["the least risk 0.3 exceeds 0.1"]}))
+    with pytest.raises(NoSafePolicyError, match="no safe policy for this world: the least risk"):
+        check_allocation_file(f, *_c_world_and_fleet())
+
+
+def test_a_planner_that_finds_no_path_names_the_places(plant_c) -> None:
+    from amarl_sim.planning.options import PlannerSettings, plan_options
+
+    # One iteration of one attempt cannot get through Map C's doors.
+    settings = PlannerSettings(max_iterations=1, attempts=1)
+    with pytest.raises(ConfigError) as info:
+        plan_options(plant_c.world, 0.34, settings, who="runner")
+    err = info.value
+    assert err.field == "patrol_points" and err.problem.startswith("from depot to p")
+    assert "no path from" in err.problem

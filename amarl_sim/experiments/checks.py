@@ -123,11 +123,14 @@ def check_allocation_file(path: str | Path, world: World, fleet: Fleet) -> dict[
                               f"({', '.join(world.patrol_points)}), got {points!r}"[:200],
                               fix)  # fmt: skip
         visits = r.get("visits", {})
+        v_max = world.mission.visits_per_point
         if not isinstance(visits, dict) or any(
-            isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in visits.values()
-        ):
-            raise ConfigError(src, rp + ".visits", "expected point -> visits (whole numbers "
-                              ">= 1)", fix)  # fmt: skip
+            p not in world.patrol_points or isinstance(v, bool) or not isinstance(v, int)
+            or not 1 <= v <= v_max
+            for p, v in visits.items()
+        ):  # fmt: skip
+            raise ConfigError(src, rp + ".visits", f"expected point -> visits, whole numbers "
+                              f"1..{v_max} (the world's visits_per_point)", fix)  # fmt: skip
     if sorted(seen) != sorted(fleet.robot_ids):
         raise ConfigError(src, "robots", f"robots {sorted(seen)} differ from the fleet's "
                           f"{list(fleet.robot_ids)}", "synthesise for this fleet")  # fmt: skip

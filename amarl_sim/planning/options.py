@@ -19,11 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from amarl_sim.cachefile import write_text_atomic
+from amarl_sim.errors import ConfigError
 from amarl_sim.geometry import Point, path_length
 from amarl_sim.world import World, check_locations_clear, check_reachable
 
 #: Bump when the planning method changes, so that stale caches are not reused.
 PLANNING_VERSION = 7
+#: How the planning process reports a pair of places it found no path between.
+PLANNING_FAILED = "no path found"
 
 
 @dataclass(frozen=True)
@@ -112,12 +115,16 @@ def _plan_all(
     out = {}
     for i, a in enumerate(names):
         for b in names[i + 1 :]:
-            pts = ompl_planner.plan(
-                world.locations[a].at, world.locations[b].at, is_valid, world.bounds,
-                planner=settings.planner, resolution_m=settings.resolution_m,
-                max_iterations=settings.max_iterations, attempts=settings.attempts,
-                segment_free=segment_free,
-            )  # fmt: skip
+            try:
+                pts = ompl_planner.plan(
+                    world.locations[a].at, world.locations[b].at, is_valid, world.bounds,
+                    planner=settings.planner, resolution_m=settings.resolution_m,
+                    max_iterations=settings.max_iterations, attempts=settings.attempts,
+                    segment_free=segment_free,
+                )  # fmt: skip
+            except ompl_planner.PlanningError as exc:
+                sys.stderr.write(f"{PLANNING_FAILED}: from {a} to {b}: {exc}\n")
+                sys.exit(1)
             out[f"{a}>{b}"] = pts
     return out
 
@@ -137,6 +144,10 @@ def _plan_in_fresh_process(
     )  # fmt: skip
     if proc.returncode != 0:
         lines = [ln for ln in proc.stderr.splitlines() if not ln.startswith("nanobind")]
+        failed = [ln for ln in lines if ln.startswith(PLANNING_FAILED)]
+        if failed:  # the world's fault, not the program's: name the two places
+            raise ConfigError(world.source_file, "patrol_points", failed[-1].split(": ", 1)[1],
+                              "widen the doors or passages between them")  # fmt: skip
         raise RuntimeError(f"planning {world.name} failed:\n" + "\n".join(lines[-20:]))
     return json.loads(proc.stdout)
 

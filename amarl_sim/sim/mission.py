@@ -53,6 +53,7 @@ from enum import StrEnum
 import numpy as np
 import pybullet as p
 
+from amarl_sim.errors import ConfigError
 from amarl_sim.fleet import Fleet
 from amarl_sim.geometry import Point
 from amarl_sim.models.battery import Battery, drive_power_w, electrical_power_w
@@ -257,10 +258,8 @@ class MissionSim:
             ]  # fmt: skip
             if all(cmap.clearance(*s) >= need for s in slots):
                 return slots
-        raise ValueError(
-            f"{self.world.source_file}: depot.at: no room for {n} robots side by side at the "
-            "depot; move the depot into open floor"
-        )
+        raise ConfigError(self.world.source_file, "depot.at", f"no room for {n} robots side by "
+                          "side at the depot", "move the depot into open floor")  # fmt: skip
 
     def _place_fleet(self) -> None:
         slots = self._depot_slots()
