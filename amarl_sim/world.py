@@ -42,7 +42,7 @@ NOMINAL_CLEARANCE_M = 0.3
 #: Grid spacing (m) of the clearance map used by validation and planning.
 CLEARANCE_RESOLUTION_M = 0.02
 #: Default memory limit of one clearance map, in MiB (``$AMARL_MAX_GRID_MB`` overrides it):
-#: about 38 million cells, a plant of some 120 m x 120 m at 2 cm.
+#: about 38 million cells, a plant of some 124 m x 124 m at 2 cm.
 DEFAULT_MAX_GRID_MB = 2048
 #: Most wall pieces (outline edges and interior walls between their doors) a world may have;
 #: the clearance map measures every cell against every piece.
