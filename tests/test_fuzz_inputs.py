@@ -89,7 +89,10 @@ def _mutate(data: st.DataObject, doc: Any) -> tuple[Any, str | None]:
         parent[new] = parent.pop(key)
     elif kind == "number" and isinstance(value, int | float) and not isinstance(value, bool):
         factor = data.draw(st.sampled_from([-1, 0, 1e-9, 1e3, 1e9, 1e300, math.nan, math.inf]))
-        parent[key] = value * factor if not math.isnan(factor) else factor
+        try:
+            parent[key] = value * factor if not math.isnan(factor) else factor
+        except OverflowError:  # an integer already retyped to 10**400, times 1e300
+            parent[key] = math.inf
     elif kind == "duplicate":
         maps = [p for p in paths if isinstance(_parent(doc, p), dict)]
         if isinstance(parent, list) and isinstance(value, dict) and "name" in value:
