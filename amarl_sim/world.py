@@ -197,7 +197,17 @@ class World:
 @lru_cache(maxsize=16)
 def _clearance_map(world: World) -> ClearanceMap:
     check_grid_size(world.bounds, world.source_file)
-    return ClearanceMap(world.wall_boxes(), world.bounds, CLEARANCE_RESOLUTION_M)
+    try:
+        return ClearanceMap(world.wall_boxes(), world.bounds, CLEARANCE_RESOLUTION_M)
+    except MemoryError:
+        # Within the limit, but this process may hold less (a ulimit, a busy machine).
+        nx, ny = grid_shape(world.bounds, CLEARANCE_RESOLUTION_M)
+        raise ConfigError(
+            world.source_file, "outline",
+            f"out of memory building its clearance grid: {nx:,} x {ny:,} cells at "
+            f"{CLEARANCE_RESOLUTION_M} m need about {_mib(nx * ny * CLEARANCE_BYTES_PER_CELL)}",
+            "free memory, or set $AMARL_MAX_GRID_MB to what this machine can give",
+        ) from None  # fmt: skip
 
 
 def max_grid_bytes() -> int:

@@ -342,3 +342,15 @@ def test_a_planner_that_finds_no_path_names_the_places(plant_c) -> None:
     err = info.value
     assert err.field == "patrol_points" and err.problem.startswith("from depot to p")
     assert "no path from" in err.problem
+
+
+def test_running_out_of_memory_under_the_limit_is_named(tmp_path: Path, monkeypatch) -> None:
+    from amarl_sim import world as world_module
+
+    def no_memory(*args, **kwargs):
+        raise MemoryError  # what numpy raises under a ulimit below the grid's size
+
+    monkeypatch.setattr(world_module, "ClearanceMap", no_memory)
+    err = _error(tmp_path, _world_c(), check_reachability=True)
+    assert err.field == "outline" and "out of memory building its clearance grid" in err.problem
+    assert "1,001 x 601 cells" in err.problem and "$AMARL_MAX_GRID_MB" in err.fix
