@@ -53,8 +53,12 @@ class Box:
 
 
 def distance_to_boxes(xs: np.ndarray, ys: np.ndarray, boxes: Sequence[Box]) -> np.ndarray:
-    """Euclidean distance from each point to the nearest box surface (0 inside a box)."""
-    best = np.full(np.shape(xs), np.inf)
+    """Euclidean distance from each point to the nearest box surface (0 inside a box).
+
+    ``xs`` and ``ys`` broadcast: a column of x and a row of y give the whole grid, with the
+    per-axis terms computed once per row or column.
+    """
+    best = np.full(np.broadcast_shapes(np.shape(xs), np.shape(ys)), np.inf)
     for b in boxes:
         c, s = math.cos(b.yaw_rad), math.sin(b.yaw_rad)
         dx, dy = xs - b.cx, ys - b.cy
@@ -122,8 +126,7 @@ class ClearanceMap:
         # Row blocks: the same values as one whole-grid pass, without its large temporaries.
         step = max(1, _BLOCK_CELLS // self.ny)
         for i0 in range(0, self.nx, step):
-            xx, yy = np.meshgrid(gx[i0 : i0 + step], gy, indexing="ij")
-            self.grid[i0 : i0 + step] = distance_to_boxes(xx, yy, boxes)
+            self.grid[i0 : i0 + step] = distance_to_boxes(gx[i0 : i0 + step, None], gy, boxes)
         # Nearest-cell lookup is off by at most half a cell diagonal: subtract it to stay safe.
         self._slack = resolution_m * math.sqrt(2) / 2
         self._rows = (self.grid - self._slack).tolist()
