@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 import traceback
 from pathlib import Path
@@ -17,7 +19,7 @@ EXIT_FAILED = 1  # a rollout or demo mission that did not succeed
 EXIT_BAD_INPUT = 2  # a bad world, fleet, route or argument (argparse uses 2 as well)
 EXIT_NO_SAFE_POLICY = 3  # no policy meets the map's limits (synth, or AMARL's synthesis)
 EXIT_ERROR = 4  # anything else: an unexpected error, printed with its traceback
-EXIT_INTERRUPTED = 130  # Ctrl-C (train and reproduce resume where they stopped)
+# Interrupts (amarl_sim.interrupts): 130 Ctrl-C, 143 SIGTERM, 141 a closed pipe.
 
 DEFAULT_DEMO_ROUTES = {
     "robot_0": ["p1", "p4", "p1", "p4", "p1", "p4", "depot"],
@@ -375,18 +377,32 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    from amarl_sim import interrupts
+    from amarl_sim.preflight import check_args
+
     try:
-        return args.func(args)
+        with interrupts.sigterm_raises():
+            args = build_parser().parse_args(argv)
+            for warning in check_args(args):
+                print(f"amarl: warning: {warning}", file=sys.stderr)
+            code = args.func(args)
+            sys.stdout.flush()  # a closed pipe shows here, not at exit
+            return code
     except ConfigError as exc:
         print(f"amarl: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return exc.exit_code
     except InfeasibleError as exc:
         print(f"amarl: {exc}", file=sys.stderr)
         return EXIT_NO_SAFE_POLICY
-    except KeyboardInterrupt:
-        print("amarl: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except (KeyboardInterrupt, interrupts.Terminated) as exc:
+        interrupts.close_progress_bars()
+        print(f"amarl: {interrupts.INTERRUPTED}", file=sys.stderr)
+        is_term = isinstance(exc, interrupts.Terminated)
+        return interrupts.EXIT_SIGTERM if is_term else interrupts.EXIT_SIGINT
+    except BrokenPipeError:
+        # The reader went away (`amarl worlds --json | head`): stop quietly, as a killed writer.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except Exception:
         # Not 1, which says that a mission failed: scripts can tell a crash from a failure.
         traceback.print_exc()

@@ -406,7 +406,7 @@ def test_mask_envelope_is_the_worst_masked_route():
     del costs["runner"]["legs"][("p1", "p2")]
     env = envelope(make_table(costs), "robot_0", {"p1": 1, "p2": 1})
     assert env.risk == approx(0.042)
-    assert ("p1", "p2") not in set(zip(env.risk_route, env.risk_route[1:]))
+    assert ("p1", "p2") not in set(zip(env.risk_route, env.risk_route[1:], strict=False))
 
 
 def test_shield_admits_only_what_fits_both_budgets_and_keeps_the_way_home():

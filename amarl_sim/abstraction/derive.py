@@ -38,6 +38,7 @@ from amarl_sim.abstraction.team import (
     holdout_check,
     leg_key,
 )
+from amarl_sim.cachefile import write_text_atomic
 from amarl_sim.fleet import Fleet, RobotType
 from amarl_sim.geometry import path_length
 from amarl_sim.models.noise import noise_record
@@ -228,10 +229,7 @@ def derive_abstraction(
         else:
             raw = _calibrate(plant, settings, progress)
         raw["key"] = key
-        cache_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache_file.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(raw))
-        tmp.replace(cache_file)
+        write_text_atomic(cache_file, json.dumps(raw))
     if isinstance(settings, SoloCalibrationSettings):
         return _table_from_report(plant, raw), raw
     return _team_table(plant, settings, raw)

@@ -27,6 +27,9 @@ def parse_routes(
             raise ConfigError(
                 "--route", item, f"unknown robot {rid!r}", f"use {', '.join(robot_ids)}"
             )
+        if rid in routes:
+            raise ConfigError("--route", item, f"a second route for {rid}",
+                              "give each robot one --route")  # fmt: skip
         stops = [s.strip() for s in rest.split(",")]
         for s in stops:
             if s not in targets:

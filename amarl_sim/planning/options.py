@@ -19,11 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
+from amarl_sim.cachefile import write_text_atomic
+from amarl_sim.errors import ConfigError
 from amarl_sim.geometry import Point, path_length
 from amarl_sim.world import World, check_locations_clear, check_reachable
 
 #: Bump when the planning method changes, so that stale caches are not reused.
 PLANNING_VERSION = 7
+#: How the planning process reports a pair of places it found no path between.
+PLANNING_FAILED = "no path found"
 
 
 @dataclass(frozen=True)
@@ -117,12 +121,16 @@ def _plan_all(
     out = {}
     for i, a in enumerate(names):
         for b in names[i + 1 :]:
-            pts = ompl_planner.plan(
-                world.locations[a].at, world.locations[b].at, is_valid, world.bounds,
-                planner=settings.planner, resolution_m=settings.resolution_m,
-                max_iterations=settings.max_iterations, attempts=settings.attempts,
-                segment_free=segment_free,
-            )  # fmt: skip
+            try:
+                pts = ompl_planner.plan(
+                    world.locations[a].at, world.locations[b].at, is_valid, world.bounds,
+                    planner=settings.planner, resolution_m=settings.resolution_m,
+                    max_iterations=settings.max_iterations, attempts=settings.attempts,
+                    segment_free=segment_free,
+                )  # fmt: skip
+            except ompl_planner.PlanningError as exc:
+                sys.stderr.write(f"{PLANNING_FAILED}: from {a} to {b}: {exc}\n")
+                sys.exit(1)
             out[f"{a}>{b}"] = pts
             if progress:
                 print(PROGRESS_LINE, file=sys.stderr, flush=True)
@@ -161,6 +169,10 @@ def _plan_in_fresh_process(
     proc.wait()
     reader.join()
     if proc.returncode != 0:
+        failed = [ln for ln in errors if ln.startswith(PLANNING_FAILED)]
+        if failed:  # the world's fault, not the program's: name the two places
+            raise ConfigError(world.source_file, "patrol_points", failed[-1].split(": ", 1)[1],
+                              "widen the doors or passages between them")  # fmt: skip
         raise RuntimeError(f"planning {world.name} failed:\n" + "\n".join(errors[-20:]))
     return json.loads(out)
 
@@ -200,10 +212,7 @@ def plan_options(
         finally:
             if bar is not None:
                 bar.close()
-        cache_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(raw))
-        tmp.replace(cache_file)
+        write_text_atomic(cache_file, json.dumps(raw))
     paths: dict[tuple[str, str], tuple[Point, ...]] = {}
     for pair, pts in raw.items():
         a, b = pair.split(">")
