@@ -127,19 +127,26 @@ def test_shield_narrows_the_amarl_mask_and_never_empties_it(plant_c, tmp_path) -
 
     result = synthesise_plant(plant_c, tmp_path)
     quotas = {r.robot_id: dict(r.visits) for r in result.allocation.robots}
-    masks = {}
-    for name, budget in (("free", 1.0), ("tight", 0.0)):
-        shield = Shield(result.table, quotas, dict.fromkeys(quotas, budget))
-        env = PatrolEnv(plant_c, allocation=quotas, shield=shield)
+    masks, envs = {}, {}
+    for name, budget in (("free", 1e6), ("none", 0.0)):
+        shield = Shield(result.table, quotas, dict.fromkeys(quotas, budget),
+                        dict.fromkeys(quotas, budget))  # fmt: skip
+        envs[name] = env = PatrolEnv(plant_c, allocation=quotas, shield=shield)
         obs, _ = env.reset(seed=0)
         masks[name] = {a: obs[a]["action_mask"].copy() for a in env.agents}
     plain = PatrolEnv(plant_c, allocation=quotas)
     obs, _ = plain.reset(seed=0)
     for a in plain.agents:
-        # A budget nothing can break leaves the mask alone; none at all leaves the least-risk
-        # ways to finish: waiting in the dock (no dose) and the best first visit.
+        # A budget nothing can break leaves the mask alone; none at all leaves the dock only.
         assert (masks["free"][a] == obs[a]["action_mask"]).all()
-        tight = masks["tight"][a]
-        assert tight.sum() == 2 and tight[0] == 1 and (tight <= obs[a]["action_mask"]).all()
+        assert masks["none"][a].tolist() == [1] + [0] * len(plant_c.world.point_names)
+    # With nothing affordable the robots wait in the dock once, are retired, and the episode
+    # ends safe but incomplete.
+    env = envs["none"]
+    _, _, terms, _, _ = env.step(dict.fromkeys(env.agents, 0))
+    assert all(terms.values()) and env.outcome == "stopped"
+    assert "stopped by the shield" in env.failure
+    report = env.episode_report()
+    assert report["shield"]["retired"] == sorted(quotas) and report["team_risk"] == 0.0
     with pytest.raises(ValueError, match="needs an allocation"):
         PatrolEnv(plant_c, shield=shield)

@@ -100,7 +100,7 @@ def quantile_ucb(samples: Sequence[float], q: float, confidence: float) -> Bound
     values = sorted(float(v) for v in samples)
     mean = statistics.fmean(values)
     std = statistics.stdev(values) if n > 1 else 0.0
-    if values[-1] - values[0] <= 1e-12 * max(1.0, abs(values[-1])):
+    if n > 1 and values[-1] - values[0] <= 1e-12 * max(1.0, abs(values[-1])):
         return Bound(n, mean, 0.0, values[-1], NO_SPREAD)
     k = order_statistic_index(n, q, confidence)
     if k is not None:

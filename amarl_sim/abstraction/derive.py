@@ -37,6 +37,7 @@ from amarl_sim.abstraction.team import (
     entry_statistics,
     holdout_check,
     leg_key,
+    mission_factor,
 )
 from amarl_sim.cachefile import write_text_atomic
 from amarl_sim.fleet import Fleet, RobotType
@@ -250,8 +251,11 @@ def _team_table(
         "seed": settings.seed,
         "confidence": c,
         "quantile": c,
-        "bound": "distribution-free upper confidence bound on each cost's quantile (an order "
-        "statistic); a normal tolerance bound where an entry has fewer samples",
+        "bound": "per mission: each mean times a factor rho, the order-statistic upper "
+        "confidence bound on the quantile of held-out missions' cost over the sum of their "
+        "options' means (a robot's energy, per type; the team's risk); per option: each cost's "
+        "quantile bound (an order statistic; a normal tolerance bound where an entry has "
+        "fewer samples)",
         "min_samples": samples["min_samples"],
         "coverage_missions": samples["missions"]["coverage"],
         "holdout_missions": samples["missions"]["holdout"],
@@ -259,7 +263,16 @@ def _team_table(
         "simulated_s": round(samples["sim_time_s"], 1),
         "cache_key": samples.get("key", ""),
     }
-    table, notes = build_table(plant, stats, c, provenance)
+    factors = mission_factor(samples, stats, c)
+    provenance["mission_factors"] = {
+        "energy": {t: f["rho"] for t, f in factors["energy"].items()},
+        "risk": factors["risk"]["rho"],
+        "samples": {
+            **{f"energy_{t}": f["bound"]["n"] for t, f in factors["energy"].items()},
+            "risk": factors["risk"]["bound"]["n"],
+        },
+    }
+    table, notes = build_table(plant, stats, factors, c, provenance)
     check = holdout_check(table, samples, c)
     methods = [
         rec[q]["method"]
@@ -279,6 +292,7 @@ def _team_table(
         "provenance": provenance,
         "statistics": stats,
         "holdout": check,
+        "mission_factors": factors,
         "bound_methods": {m: methods.count(m) for m in sorted(set(methods))},
         "notes": notes,
         "model": model_figures(plant),

@@ -80,7 +80,13 @@ def _check_stats(where: str, cost: Any) -> None:
     if not isinstance(cost.n, int) or isinstance(cost.n, bool) or cost.n < 0:
         raise ConfigError(_SOURCE, f"{where}.n", f"must be an integer >= 0, got {cost.n!r}")
     for name in ("energy_pct", "risk", "duration_s"):
+        ucb = getattr(cost, f"{name}_ucb", None)
         mean = getattr(cost, f"{name}_mean")
+        if ucb is not None:
+            _check_cost(f"{where}.{name}_ucb", ucb)
+            if mean is not None and ucb < mean - 1e-12 * max(1.0, mean):
+                raise ConfigError(_SOURCE, f"{where}.{name}_ucb",
+                                  f"{ucb!r} is below the mean {mean!r}")  # fmt: skip
         if mean is None:
             continue
         _check_cost(f"{where}.{name}_mean", mean)
@@ -121,6 +127,9 @@ class OptionCost:
             (``AbstractionTable.basis``); None: ``energy_pct`` is the mean itself.
         risk_mean: likewise for the risk.
         duration_s_mean: likewise for the duration.
+        energy_pct_ucb: an upper confidence bound on one execution's energy (a quantile),
+            where the calibration gives one: what a single option may cost.
+        risk_ucb: likewise for the risk.
     """
 
     robot_type: str
@@ -136,6 +145,8 @@ class OptionCost:
     energy_pct_mean: float | None = None
     risk_mean: float | None = None
     duration_s_mean: float | None = None
+    energy_pct_ucb: float | None = None
+    risk_ucb: float | None = None
 
     def __post_init__(self) -> None:
         where = f"legs[{self.robot_type},{self.origin}->{self.target}]"
@@ -170,6 +181,8 @@ class DwellCost:
         energy_pct_mean: the samples' mean energy, where ``energy_pct`` is a bound above it.
         risk_mean: likewise for the risk.
         duration_s_mean: likewise for the duration.
+        energy_pct_ucb: an upper confidence bound on one inspection's energy (a quantile).
+        risk_ucb: likewise for the risk.
     """
 
     robot_type: str
@@ -183,6 +196,8 @@ class DwellCost:
     energy_pct_mean: float | None = None
     risk_mean: float | None = None
     duration_s_mean: float | None = None
+    energy_pct_ucb: float | None = None
+    risk_ucb: float | None = None
 
     def __post_init__(self) -> None:
         where = f"dwell[{self.robot_type},{self.point}]"

@@ -13,10 +13,27 @@ index (never from the order in which worker processes finish them):
   ``min_samples`` (ties at random), honouring the plant's reservation rule (no two robots head
   for the same point). They run in rounds; each round's batches are told what the rounds before
   still lacked, and rounds stop when every leg and inspection has ``min_samples``.
-* **Held-out missions** check it. They look like an exploring AMARL team: the points are dealt
+* **Held-out missions** scale it. They look like an exploring AMARL team: the points are dealt
   out at random, one robot each; each robot makes its points' V visits in a random order and
   goes back to the dock after a visit with probability ``return_prob``. Their options are
-  never used to fit the table; :func:`holdout_check` compares them with it.
+  never used for the means.
+
+Two bounds come out of it (:func:`build_table`):
+
+* **Per option** (``energy_pct_ucb``, ``risk_ucb``): each entry's upper confidence bound on its
+  ``confidence``-quantile (an order statistic of its coverage samples, distribution-free). What
+  one option may cost: the runtime monitor's yardstick, and the calibration plot's.
+* **Per mission** (the table's ``energy_pct`` and ``risk``, what Storm verifies and the shield
+  budgets): each entry's mean times one factor ``rho``. For each held-out mission, ``R`` is the
+  larger of (the most any robot's measured energy exceeds the sum of its options' means, as a
+  ratio) and (the team's measured risk over the sum of its options' means); ``rho`` is the
+  order-statistic upper confidence bound on the ``confidence``-quantile of ``R``
+  (:func:`mission_factor`). So a mission like the held-out ones stays within ``rho`` times its
+  options' means, for every robot's energy and the team's risk at once, with probability at
+  least ``confidence``, at confidence ``confidence`` (the scenario approach: the held-out
+  missions are the scenarios). Summing per-option bounds instead would bound the same event,
+  but a route of twenty options would then be charged twenty 95 % quantiles: about 25 % more
+  energy than it ever costs on Map B (``docs/assurance.md``).
 
 In coverage missions an empty battery or the damage dose does not stop a robot
 (``MissionSim(stop_at_limits=False)``): neither changes how it drives, so its options cost
@@ -111,6 +128,7 @@ class _Job:
     batch: int
     missions: int
     need: Mapping[str, int] = field(default_factory=dict)  # entry key -> samples still short
+    failing: frozenset[str] = frozenset()  # legs tried enough that never completed
 
 
 def leg_key(rtype: str, origin: str, target: str) -> str:
@@ -211,7 +229,8 @@ def run_job(plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, A
             )  # fmt: skip
             rng = np.random.default_rng([seed, 99])  # the mission's choices
             if job.kind == "coverage":
-                _coverage_mission(ms, plant, settings, rng, dict(job.need), recorder)
+                _coverage_mission(ms, plant, settings, rng, dict(job.need), job.failing,
+                                  recorder)  # fmt: skip
             else:
                 holdout.append(_holdout_mission(ms, plant, settings, pred, rng, seed))
             sim_time += ms.time_s
@@ -227,7 +246,7 @@ def _caps(settings: TeamCalibrationSettings) -> tuple[float, float]:
     return (settings.energy_cap_pct, settings.risk_cap)
 
 
-def _coverage_mission(ms, plant, settings, rng, need, recorder) -> None:
+def _coverage_mission(ms, plant, settings, rng, need, failing, recorder) -> None:
     """Drive the fleet, each robot towards the entries still short of samples."""
     from amarl_sim.sim.mission import Phase
 
@@ -250,6 +269,8 @@ def _coverage_mission(ms, plant, settings, rng, need, recorder) -> None:
         cands = [x for x in targets if x != here and (x == DEPOT or x not in reserved)]
         if here == DEPOT:
             cands = [x for x in cands if x != DEPOT]
+        # A leg tried enough that never completed is no way to anywhere.
+        cands = [x for x in cands if leg_key(t, here, x) not in failing] or cands
         if not cands:
             return DEPOT if here != DEPOT else None
 
@@ -370,13 +391,41 @@ def _merge(into: dict[str, Any], part: Mapping[str, Any]) -> None:
     into["missions"][part["kind"]] += part["missions"]
 
 
+def _failing(samples: Mapping[str, Any], n: int) -> frozenset[str]:
+    """Legs with at least ``n`` tries and not one completed."""
+    return frozenset(
+        key for key, entry in samples["legs"].items()
+        if not entry["e"] and len(entry["fail"]) >= n
+    )  # fmt: skip
+
+
 def _short(samples: Mapping[str, Any], legs: set[str], dwell: set[str], n: int) -> dict[str, int]:
+    """Entries still short of ``n`` tries (completed options, and failures of the leg itself:
+    a leg that always fails is known after ``n`` tries too). Legs out of a point no leg into
+    it has reached after ``n`` tries each are not asked for: that point cannot be reached."""
+
+    def tries(key: str) -> tuple[int, int]:
+        entry = samples["legs"].get(key, {})
+        ok = len(entry.get("e", []))
+        return ok, ok + len(entry.get("fail", []))
+
+    unreachable = set()
+    for key in dwell:
+        rtype, point = key.split(":")
+        into = [tries(k) for k in legs if k.startswith(f"{rtype}:") and k.endswith(f">{point}")]
+        if into and all(ok == 0 and total >= n for ok, total in into):
+            unreachable.add((rtype, point))
     need = {}
     for key in legs:
-        have = len(samples["legs"].get(key, {}).get("e", []))
+        rtype, pair = key.split(":")
+        if (rtype, pair.split(">")[0]) in unreachable:
+            continue
+        have = tries(key)[1]
         if have < n:
             need[key] = n - have
     for key in dwell:
+        if tuple(key.split(":")) in unreachable:
+            continue
         have = len(samples["dwell"].get(key, {}).get("e", []))
         if have < n:
             need[key] = n - have
@@ -441,7 +490,10 @@ def calibrate_team(
             # Fewer jobs when little is missing (each job drives until its copy of the
             # shortfall is met); job indices count on, so each mission keeps its own seed.
             jobs_now = min(settings.round_batches, max(2, math.ceil(sum(need.values()) / 300)))
-            jobs = [_Job("coverage", next_batch + b, per_batch, need) for b in range(jobs_now)]
+            failing = _failing(samples, n)
+            jobs = [
+                _Job("coverage", next_batch + b, per_batch, need, failing) for b in range(jobs_now)
+            ]
             next_batch += jobs_now
             # The held-out missions do not depend on the table: run them with the first round.
             results = run(jobs + pending_holdout)
@@ -500,40 +552,134 @@ def entry_statistics(samples: Mapping[str, Any], confidence: float) -> dict[str,
     return out
 
 
+def mission_factor(
+    samples: Mapping[str, Any], statistics: Mapping[str, Any], confidence: float
+) -> dict[str, Any]:
+    """The mission factors from the held-out missions (see the module docstring): per robot
+    type, ``rho`` of a robot's energy (its measured energy over the sum of its options'
+    means, one ratio per robot-mission), and ``rho`` of the team's risk (one per mission).
+
+    A robot-mission counts when the robot completed its options and the table has every
+    entry it used; a robot without options adds nothing; a mission's risk counts when all of
+    its robots count.
+    """
+
+    def mean(kind: str, key: str, quantity: str) -> float | None:
+        rec = statistics[kind].get(key)
+        return None if rec is None or rec[quantity]["n"] == 0 else rec[quantity]["mean"]
+
+    energy: dict[str, list[float]] = {}
+    risk: list[float] = []
+    excluded = 0
+    for mission in samples["holdout"]:
+        team_measured, team_mean, whole = 0.0, 0.0, True
+        for rec in mission["robots"].values():
+            if not rec["options"]:
+                continue
+            sums = _robot_sums(rec, mean) if rec["ok"] else None
+            if sums is None:
+                whole = False
+                excluded += 1
+                continue
+            measured_e, measured_r, mean_e, mean_r = sums
+            if mean_e > 0:
+                energy.setdefault(rec["type"], []).append(measured_e / mean_e)
+            team_measured, team_mean = team_measured + measured_r, team_mean + mean_r
+        if whole and team_mean > 0:
+            risk.append(team_measured / team_mean)
+
+    def factor(ratios: list[float], what: str) -> dict[str, Any]:
+        bound = quantile_ucb(ratios, confidence, confidence)
+        if bound.ucb is None:
+            raise ValueError(
+                f"{len(ratios)} usable held-out {what}: too few for a mission factor "
+                "(raise holdout_missions)"
+            )
+        # never below the means themselves
+        return {"rho": max(1.0, bound.ucb), "bound": asdict(bound), **_summary(ratios)}
+
+    return {
+        "energy": {t: factor(v, f"robot-missions of the {t}") for t, v in sorted(energy.items())},
+        "risk": factor(risk, "missions"),
+        "robot_missions_excluded": excluded,
+    }
+
+
+def _robot_sums(rec: Mapping[str, Any], mean) -> tuple[float, float, float, float] | None:
+    """(measured energy, measured risk, sum of means of energy, of risk) of one robot-mission;
+    None if the table lacks an entry it used."""
+    measured_e = measured_r = mean_e = mean_r = 0.0
+    for origin, target, _ok, te, tr, de, dr in rec["options"]:
+        if origin == target:
+            continue
+        parts = [mean("legs", leg_key(rec["type"], origin, target), q) for q in QUANTITY_KEYS]
+        if target != DEPOT:
+            for i, q in enumerate(QUANTITY_KEYS):
+                d = mean("dwell", dwell_key(rec["type"], target), q)
+                parts[i] = None if d is None or parts[i] is None else parts[i] + d
+        if None in parts:
+            return None
+        mean_e, mean_r = mean_e + parts[0], mean_r + parts[1]
+        measured_e, measured_r = measured_e + te + de, measured_r + tr + dr
+    return measured_e, measured_r, mean_e, mean_r
+
+
+QUANTITY_KEYS = ("energy_pct", "risk")
+
+
+def _summary(values: Sequence[float]) -> dict[str, float]:
+    if not values:
+        return {"n": 0}
+    v = np.sort(np.asarray(values, dtype=float))
+    return {"n": len(v), "median": float(np.median(v)), "q95": float(np.quantile(v, 0.95)),
+            "max": float(v[-1])}  # fmt: skip
+
+
 def build_table(
-    plant: Any, statistics: Mapping[str, Any], confidence: float, provenance: Mapping[str, Any]
-) -> tuple[AbstractionTable, list[str]]:
-    """The conservative table: every cost its upper bound, every entry its mean beside it.
+    plant: Any, statistics: Mapping[str, Any], factors: Mapping[str, Any], confidence: float,
+    provenance: Mapping[str, Any],
+) -> tuple[AbstractionTable, list[str]]:  # fmt: skip
+    """The conservative table: per mission, every energy its mean times its type's energy
+    ``rho`` and every risk its mean times the risk ``rho`` (:func:`mission_factor`; durations
+    their per-option bound); per option, each entry's quantile bound beside it.
 
     Returns the table and notes on what was left out (legs never completed, points a type
     cannot serve, entries with too few samples for any bound).
     """
     notes: list[str] = []
+    rho_r = factors["risk"]["rho"]
+    rho_e = {t: f["rho"] for t, f in factors["energy"].items()}
     legs: dict[tuple[str, str, str], OptionCost] = {}
     for key, rec in statistics["legs"].items():
         rtype, pair = key.split(":")
         a, b = pair.split(">")
         e, r, d = rec["energy_pct"], rec["risk"], rec["duration_s"]
-        if rec["success"]["p"] <= 0.0 or e["ucb"] is None:
+        if rec["success"]["p"] <= 0.0 or e["ucb"] is None or r["ucb"] is None:
             notes.append(f"leg {key} left out: {rec['success']['n']} tries, "
                          f"{e['n']} completed")  # fmt: skip
             continue
+        if rtype not in rho_e:
+            notes.append(f"leg {key} left out: no held-out mission measured a {rtype}")
+            continue
         legs[(rtype, a, b)] = OptionCost(
-            rtype, a, b, e["ucb"], r["ucb"], d["ucb"], rec["success"]["p"],
+            rtype, a, b, rho_e[rtype] * e["mean"], rho_r * r["mean"], d["ucb"],
+            rec["success"]["p"],
             energy_pct_std=e["std"], risk_std=r["std"], n=e["n"], energy_pct_mean=e["mean"],
-            risk_mean=r["mean"], duration_s_mean=d["mean"],
+            risk_mean=r["mean"], duration_s_mean=d["mean"], energy_pct_ucb=e["ucb"],
+            risk_ucb=r["ucb"],
         )  # fmt: skip
     dwell: dict[tuple[str, str], DwellCost] = {}
     for key, rec in statistics["dwell"].items():
         rtype, point = key.split(":")
         e, r, d = rec["energy_pct"], rec["risk"], rec["duration_s"]
-        if e["ucb"] is None:
+        if e["ucb"] is None or r["ucb"] is None or rtype not in rho_e:
             notes.append(f"inspection {key} left out: {e['n']} samples")
             continue
         dwell[(rtype, point)] = DwellCost(
-            rtype, point, e["ucb"], r["ucb"], d["ucb"], energy_pct_std=e["std"],
+            rtype, point, rho_e[rtype] * e["mean"], rho_r * r["mean"], d["ucb"],
+            energy_pct_std=e["std"],
             risk_std=r["std"], n=e["n"], energy_pct_mean=e["mean"], risk_mean=r["mean"],
-            duration_s_mean=d["mean"],
+            duration_s_mean=d["mean"], energy_pct_ucb=e["ucb"], risk_ucb=r["ucb"],
         )  # fmt: skip
     # A type serves a point with both depot legs and the inspection, or not at all.
     for rtype in sorted({t.name for t in plant.fleet.types}):
@@ -557,14 +703,16 @@ def build_table(
         robots=tuple(zip(plant.fleet.robot_ids, (t.name for t in plant.fleet.types), strict=True)),
         visits=m.visits_per_point, max_risk=m.max_risk, min_battery_pct=m.min_battery_pct,
         legs=legs, dwell=dwell, world_hash=plant.world.hash, fleet_hash=plant.fleet.hash,
-        basis=bound_basis(confidence), provenance=provenance,
+        basis=bound_basis(confidence, factors), provenance=provenance,
     )  # fmt: skip
     return table, notes
 
 
-def bound_basis(confidence: float) -> str:
-    """The table's ``basis`` for bounds at ``confidence``."""
-    return f"q{confidence:g} ucb @{confidence:g}"
+def bound_basis(confidence: float, factors: Mapping[str, Any]) -> str:
+    """The table's ``basis``: means times the mission factors at ``confidence``."""
+    energy = ", ".join(f"{t} {f['rho']:.4f}" for t, f in factors["energy"].items())
+    return (f"mean x mission factor (energy: {energy}; risk {factors['risk']['rho']:.4f}; "
+            f"q{confidence:g} ucb @{confidence:g})")  # fmt: skip
 
 
 def option_bound(table: AbstractionTable, rtype: str, origin: str, target: str,
@@ -587,8 +735,9 @@ def holdout_check(table: AbstractionTable, samples: Mapping[str, Any],
     """Compare the held-out missions with the table.
 
     Per robot-mission: did its options together cost more energy, or more risk, than the sum
-    of their bounds (the event the mission-level claim rests on)? Per mission: did any robot's?
-    Per option entry: is the measured value at or under the entry's bound (the calibration
+    of their table values (the mission bound)? Per mission: did any robot's? These missions
+    also set the mission factor, so the counts describe the fit, not a test. Per option
+    entry: is the measured value at or under the entry's per-option bound (the calibration
     share)? Robot-missions with an option the table lacks, or with a failed option, are
     counted apart.
     """
@@ -621,12 +770,12 @@ def holdout_check(table: AbstractionTable, samples: Mapping[str, Any],
                 bound_e, bound_r = bound_e + be, bound_r + br
                 measured_e, measured_r = measured_e + te + de, measured_r + tr + dr
                 leg = table.legs[(rtype, origin, target)]
-                _tally(entries["travel_energy"], te, leg.energy_pct)
-                _tally(entries["travel_risk"], tr, leg.risk)
+                _tally(entries["travel_energy"], te, per_option(leg, "energy_pct"))
+                _tally(entries["travel_risk"], tr, per_option(leg, "risk"))
                 if target != DEPOT:
                     d = table.dwell[(rtype, target)]
-                    _tally(entries["inspection_energy"], de, d.energy_pct)
-                    _tally(entries["inspection_risk"], dr, d.risk)
+                    _tally(entries["inspection_energy"], de, per_option(d, "energy_pct"))
+                    _tally(entries["inspection_risk"], dr, per_option(d, "risk"))
             if missing:
                 excluded += 1
                 continue
@@ -661,6 +810,12 @@ def holdout_check(table: AbstractionTable, samples: Mapping[str, Any],
         },
         "confidence": confidence,
     }
+
+
+def per_option(cost: Any, quantity: str) -> float:
+    """An entry's per-option bound (``<quantity>_ucb``), or its value where it has none."""
+    ucb = getattr(cost, f"{quantity}_ucb", None)
+    return getattr(cost, quantity) if ucb is None else ucb
 
 
 def _tally(counter: list[int], measured: float, bound: float) -> None:

@@ -12,12 +12,16 @@ from amarl_sim.abstraction.derive import CalibrationSettings, agreement_summary,
 
 def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
                      encoding: str = "allocation", calibration: CalibrationSettings | None = None,
-                     progress: bool = False, workers: int | None = None):  # fmt: skip
+                     progress: bool = False, workers: int | None = None,
+                     battery_resolution_pct: float = 0.1):  # fmt: skip
     """Derive the table, synthesise, write the outputs into ``out`` (``None``: nowhere);
     returns the result.
 
     The allocation carries its claim (:func:`claim_of`): what is guaranteed, at which
-    confidence, under which assumptions. With ``progress``, a bar while the abstraction is
+    confidence, under which assumptions. Battery counters count in units of
+    ``battery_resolution_pct`` (each charge rounded up: 0.1 % units lose at most a tenth of a
+    point per charge; the table's bounds already hold the margin). With ``progress``, a bar
+    while the abstraction is
     calibrated in the physics (a cache hit skips it) and a line on stderr before and after
     Storm's synthesis.
     """
@@ -31,7 +35,8 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
         print(f"synthesising map {name}'s allocation with Storm ({encoding}, {select}) ...",
               file=sys.stderr, flush=True)  # fmt: skip
     t0 = time.perf_counter()
-    result = synthesise(table, encoding=encoding, select=select)
+    result = synthesise(table, encoding=encoding, select=select,
+                        battery_resolution_pct=battery_resolution_pct)  # fmt: skip
     if progress:
         verdict = "a safe allocation" if result.feasible else "no safe policy"
         print(f"synthesised map {name}: {verdict}, {result.states} states, "

@@ -203,7 +203,15 @@ def _resume_point(out: Path) -> tuple[int, dict | None]:
     return read_checkpoint(out)
 
 
-def _truncate_csv(path: Path, episodes_done: int) -> None:
+#: One row per executed option (``options.csv``): what each option cost, for the comparison
+#: with the abstraction table (benchmarks/assurance.py) and the runtime monitor.
+OPTION_FIELDS = [
+    "episode", "robot", "robot_type", "origin", "target", "success", "reason", "energy_pct",
+    "risk", "duration_s", "travel_energy_pct", "travel_risk", "travel_s",
+]  # fmt: skip
+
+
+def _truncate_csv(path: Path, episodes_done: int, fields: list[str] = CSV_FIELDS) -> None:
     """Keep the rows of finished episodes only (a kill may have left a partial episode)."""
     if not path.exists():
         return
@@ -214,7 +222,7 @@ def _truncate_csv(path: Path, episodes_done: int) -> None:
             raise ConfigError(str(path), "episode", "not the records this program writes",
                               "delete the run folder to start afresh") from None  # fmt: skip
     with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, CSV_FIELDS)
+        w = csv.DictWriter(f, fields)
         w.writeheader()
         w.writerows(rows)
 
@@ -252,16 +260,22 @@ def run(cfg: TrainConfig) -> TrainResult:
     csv_path = out / "episodes.csv"
     _truncate_csv(csv_path, start)
     new_file = not csv_path.exists()
+    options_path = out / "options.csv"
+    _truncate_csv(options_path, start, OPTION_FIELDS)
+    new_options = not options_path.exists()
     bar = None
     if cfg.progress:
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.episodes, initial=start, desc=cfg.run_name, unit="ep")
     mission = plant.world.mission
-    with csv_path.open("a", newline="") as f:
+    with csv_path.open("a", newline="") as f, options_path.open("a", newline="") as fo:
         writer = csv.DictWriter(f, CSV_FIELDS)
         if new_file:
             writer.writeheader()
+        option_writer = csv.DictWriter(fo, OPTION_FIELDS, extrasaction="ignore")
+        if new_options:
+            option_writer.writeheader()
         recent: list[bool] = []  # successes since this call started, for the progress bar
         for ep in range(start, cfg.episodes):
             t0 = time.perf_counter()
@@ -287,8 +301,12 @@ def run(cfg: TrainConfig) -> TrainResult:
                         r["battery_left_pct"], mission.min_battery_pct, ok
                     ).value,
                 })  # fmt: skip
-            f.flush()
-            os.fsync(f.fileno())
+                for o in r["options"]:
+                    option_writer.writerow({"episode": ep, "robot": rid, "robot_type": r["type"],
+                                            **o, "success": int(o["success"])})  # fmt: skip
+            for handle in (f, fo):
+                handle.flush()
+                os.fsync(handle.fileno())
             _checkpoint(out, ep + 1, learner)
             recent.append(ok)
             if bar is not None:

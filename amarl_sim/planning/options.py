@@ -206,7 +206,8 @@ def plan_options(
 
             n = len(world.locations)
             what = f"planning {world.name} paths ({who or 'robot'})"
-            bar = tqdm(total=n * (n - 1) // 2, desc=what, unit="path")
+            # every pair shown (a pair takes seconds; the default refresh interval could skip some)
+            bar = tqdm(total=n * (n - 1) // 2, desc=what, unit="path", mininterval=0)
         try:
             raw = _plan_in_fresh_process(world, clearance, settings, seed, bar)
         finally:

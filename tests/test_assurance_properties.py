@@ -1,0 +1,207 @@
+"""Properties of the envelope, the envelope-aware selection and the hard shield, on random
+small tables, against brute force (hypothesis)."""
+
+from __future__ import annotations
+
+import itertools
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from amarl_sim.abstraction.table import DEPOT, AbstractionTable, DwellCost, OptionCost
+from amarl_sim.synthesis.bounds import route_charges
+from amarl_sim.synthesis.candidates import fitting_allocations
+from amarl_sim.synthesis.envelope import envelope
+from amarl_sim.synthesis.shield import QUANTITIES, Shield
+
+TYPES = ("runner", "scutum")
+
+
+@st.composite
+def tables(draw, max_points: int = 3, max_visits: int = 2, robots=None):
+    """A random mission: 1-3 points, V 1-2, costs in [0, 10] % and [0, 0.05] risk, some
+    point-to-point legs missing."""
+    n = draw(st.integers(1, max_points))
+    points = tuple(f"p{i + 1}" for i in range(n))
+    visits = draw(st.integers(1, max_visits))
+    robots = robots or draw(
+        st.sampled_from(
+            [(("robot_0", "runner"),), (("robot_0", "runner"), ("robot_1", "scutum")),
+             (("robot_0", "runner"), ("robot_1", "runner"))]
+        )
+    )  # fmt: skip
+    energy = st.floats(0.0, 10.0, allow_nan=False)
+    risk = st.floats(0.0, 0.05, allow_nan=False)
+    legs, dwell = {}, {}
+    for rtype in {t for _, t in robots}:
+        for a, b in itertools.permutations((DEPOT, *points), 2):
+            if DEPOT not in (a, b) and draw(st.booleans()) and draw(st.booleans()):
+                continue  # a missing move (a quarter of them)
+            legs[(rtype, a, b)] = OptionCost(rtype, a, b, draw(energy), draw(risk), 10.0, 1.0)
+        for p in points:
+            dwell[(rtype, p)] = DwellCost(rtype, p, draw(energy), draw(risk), 4.0)
+    bound = draw(st.floats(0.01, 0.4))
+    minimum = draw(st.floats(0.0, 90.0))
+    return AbstractionTable("rand", points, robots, visits, bound, minimum, legs, dwell)
+
+
+def _cost(table, rtype, a, b, quantity):
+    leg = table.legs.get((rtype, a, b))
+    if leg is None:
+        return None
+    value = getattr(leg, quantity)
+    if b != DEPOT:
+        value += getattr(table.dwell[(rtype, b)], quantity)
+    return value
+
+
+def masked_routes(table, rtype, visits):
+    """Every route the AMARL mask allows: the visits in any order, returns to the depot between
+    any two, no staying put, only moves the table has; depot to depot."""
+    out = []
+
+    def walk(loc, left, route, costs):
+        if not any(left.values()):
+            c = [_cost(table, rtype, loc, DEPOT, q) for q in QUANTITIES] if loc != DEPOT else [0, 0]
+            if None not in c:
+                out.append(
+                    (
+                        route + ((DEPOT,) if loc != DEPOT else ()),
+                        [x + y for x, y in zip(costs, c, strict=True)],
+                    )
+                )
+            return
+        for p, k in left.items():
+            if k and p != loc:
+                c = [_cost(table, rtype, loc, p, q) for q in QUANTITIES]
+                if None not in c:
+                    walk(
+                        p,
+                        {**left, p: k - 1},
+                        route + (p,),
+                        [x + y for x, y in zip(costs, c, strict=True)],
+                    )
+        if loc != DEPOT:
+            c = [_cost(table, rtype, loc, DEPOT, q) for q in QUANTITIES]
+            walk(DEPOT, left, route + (DEPOT,), [x + y for x, y in zip(costs, c, strict=True)])
+
+    walk(DEPOT, dict(visits), (DEPOT,), [0.0, 0.0])
+    return out
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tables(robots=(("robot_0", "runner"),)), st.data())
+def test_envelope_is_the_worst_masked_route(table, data):
+    visits = {p: data.draw(st.integers(0, table.visits)) for p in table.points}
+    routes = masked_routes(table, "runner", visits)
+    env = envelope(table, "robot_0", visits)
+    assert routes, "a route home through the depot always exists"
+    worst_risk = max(c[0] for _, c in routes)
+    worst_energy = max(c[1] for _, c in routes)
+    assert abs(env.risk - worst_risk) <= 1e-12 + 1e-9 * worst_risk
+    assert abs(env.energy_pct - worst_energy) <= 1e-12 + 1e-9 * worst_energy
+    assert env.risk_route in {r for r, _ in routes}
+
+
+def _fits(table, rtype, points):
+    if not points:
+        return 0.0, 0.0
+    routes = masked_routes(table, rtype, dict.fromkeys(points, table.visits))
+    return max(c[0] for _, c in routes), max(c[1] for _, c in routes)
+
+
+def _canonical(table, assignment):
+    """An assignment up to renaming robots of one type (the search's symmetry)."""
+    by_robot = {}
+    for p, rid in assignment.items():
+        by_robot.setdefault(rid, []).append(p)
+    types = dict(table.robots)
+    return frozenset((types[rid], frozenset(pts)) for rid, pts in by_robot.items())
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tables())
+def test_fitting_allocations_are_exactly_those_whose_masks_fit(table):
+    robots = list(table.robots)
+    budget = table.battery_budget_pct
+    brute = set()
+    for owners in itertools.product(range(len(robots)), repeat=len(table.points)):
+        assignment = {p: robots[i][0] for p, i in zip(table.points, owners, strict=True)}
+        sets = {rid: [p for p, o in assignment.items() if o == rid] for rid, _ in robots}
+        if any(route_charges(table, t, sets[rid]) is None for rid, t in robots):
+            continue  # its verified route (table order) needs a move the table lacks
+        envs = {rid: _fits(table, t, sets[rid]) for rid, t in robots}
+        if sum(e[0] for e in envs.values()) <= table.max_risk + 1e-9 and all(
+            e[1] <= budget + 1e-9 for e in envs.values()
+        ):
+            brute.add(_canonical(table, assignment))
+    search = fitting_allocations(table)
+    assert search.exhaustive
+    found = {_canonical(table, c.assignment) for c in search.candidates}
+    assert found == brute
+    ranks = [(c.team_risk, c.team_energy_pct) for c in search.candidates]
+    assert ranks == sorted(ranks)
+
+
+def _fits_with_reserve(table, route, budgets) -> bool:
+    spent = [0.0, 0.0]
+    for a, b in zip(route, route[1:], strict=False):
+        spent = [
+            x + _cost(table, "runner", a, b, q) for x, q in zip(spent, QUANTITIES, strict=True)
+        ]
+        home = (
+            [0.0, 0.0] if b == DEPOT else [_cost(table, "runner", b, DEPOT, q) for q in QUANTITIES]
+        )
+        if any(x + h > budgets[q] + 1e-12 for x, h, q in zip(spent, home, QUANTITIES, strict=True)):
+            return False
+    return True
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tables(robots=(("robot_0", "runner"),)), st.data())
+def test_the_shield_is_sound(table, data):
+    quota = {p: data.draw(st.integers(1, table.visits)) for p in table.points}
+    probe = Shield(table, {"robot_0": quota}, {"robot_0": 1e9}, {"robot_0": 1e9})
+    least = {q: probe.finish("robot_0", DEPOT, quota, q) for q in QUANTITIES}
+    slack = data.draw(st.floats(0.0, 0.5))
+    budgets = {
+        q: least[q] * (1 + slack) + data.draw(st.floats(0.0, 1.0)) * 1e-3 for q in QUANTITIES
+    }
+    shield = Shield(table, {"robot_0": quota}, {"robot_0": budgets["risk"]},
+                    {"robot_0": budgets["energy_pct"]})  # fmt: skip
+    seen = 0
+
+    def explore(loc, left, spent, depth):
+        nonlocal seen
+        seen += 1
+        assert depth < 40
+        for q in QUANTITIES:  # every state a shielded route reaches keeps its budgets
+            assert spent[q] <= budgets[q] + 1e-9
+        decision = shield.decide("robot_0", loc, left, spent, [DEPOT, *table.points])
+        assert DEPOT in decision.allowed and not decision.forced  # home always fits
+        if loc == DEPOT and not any(left.values()):
+            return
+        if decision.stuck:
+            return  # retired in the dock: its spending stops here, within budget
+        for t in decision.allowed:
+            if t == loc or (t != DEPOT and left.get(t, 0) == 0):
+                continue
+            bound = shield.option_bound("robot_0", loc, t)
+            # The plant costs at most the bounds (the claim's event): here exactly the bounds.
+            nxt = {q: spent[q] + bound[q] for q in QUANTITIES}
+            new_left = dict(left)
+            if t != DEPOT:
+                new_left[t] -= 1
+            explore(t, new_left, nxt, depth + 1)
+
+    # At the start the robot can begin its share whenever some masked route fits its budgets
+    # with the way home reserved at every point it reaches.
+    start = shield.decide("robot_0", DEPOT, quota, dict.fromkeys(QUANTITIES, 0.0),
+                          [DEPOT, *table.points])  # fmt: skip
+    if any(
+        _fits_with_reserve(table, route, budgets)
+        for route, _ in masked_routes(table, "runner", quota)
+    ):
+        assert not start.stuck
+    explore(DEPOT, dict(quota), dict.fromkeys(QUANTITIES, 0.0), 0)
+    assert seen > 1 or start.stuck

@@ -1,0 +1,114 @@
+"""The team calibration on a tiny world: its statistics, its determinism, its failures."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+import yaml
+
+from amarl_sim.abstraction.confidence import quantile_ucb
+from amarl_sim.abstraction.derive import TeamCalibrationSettings, derive_abstraction
+from amarl_sim.abstraction.team import holdout_check, leg_key, mission_seed
+
+TINY = {
+    "name": "tiny",
+    "description": "two rooms, two points, one source by the door",
+    "outline": [[0, 0], [12, 0], [12, 6], [0, 6]],
+    "wall_thickness_m": 0.2,
+    "walls": [{"from": [6, 0], "to": [6, 6], "doors": [3.0]}],
+    "depot": {"at": [1.5, 3.0]},
+    "patrol_points": {"p1": {"at": [4.0, 4.5]}, "p2": {"at": [11.2, 0.8]}},
+    "sources": [{"name": "s1", "at": [6.6, 1.0], "strength_gy_per_h_at_1m": 50, "radius_m": 0.5}],
+    "mission": {
+        "visits_per_point": 2, "max_risk": 0.1, "min_battery_pct": 20, "inspection_s": 2,
+        "option_time_limit_s": 60, "mission_time_limit_s": 900,
+    },
+}  # fmt: skip
+QUICK = TeamCalibrationSettings(
+    min_samples=6, holdout_missions=4, batch_missions=2, round_batches=2, max_options=12
+)
+
+
+def _plant(tmp_path: Path, **mission):
+    from amarl_sim.plant import load_plant
+
+    data = json.loads(json.dumps(TINY))
+    data["mission"].update(mission)
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return load_plant(str(path), "runner,runner", progress=False)
+
+
+@pytest.fixture
+def fresh_cache(tmp_path, monkeypatch):
+    def use(name: str) -> None:
+        monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path / name))
+
+    return use
+
+
+def test_statistics_bounds_and_provenance(tmp_path, fresh_cache) -> None:
+    fresh_cache("one")
+    plant = _plant(tmp_path)
+    table, report = derive_abstraction(plant, QUICK, workers=1)
+    cache = next((tmp_path / "one" / "abstraction").glob("tiny_*.json"))
+    samples = json.loads(cache.read_text())
+    assert samples["short"] == {} and samples["missions"]["holdout"] == 4
+    assert len(table.legs) == 6 and len(table.dwell) == 2  # every move of the runner
+    for (rtype, a, b), leg in table.legs.items():
+        raw = samples["legs"][leg_key(rtype, a, b)]
+        assert leg.n == len(raw["e"]) >= 6
+        # The table's value is the bound recomputed from the samples, its mean beside it.
+        assert leg.energy_pct == quantile_ucb(raw["e"], 0.95, 0.95).ucb
+        assert leg.risk == quantile_ucb(raw["r"], 0.95, 0.95).ucb
+        assert leg.energy_pct >= leg.energy_pct_mean and leg.risk >= leg.risk_mean
+        assert leg.success_prob == 1.0
+    assert table.basis == "q0.95 ucb @0.95"
+    prov = table.provenance
+    assert prov["method"] == "team" and prov["fleet"] == "runner,runner"
+    assert prov["noise"] == "on" and prov["min_samples"] == 6 and prov["confidence"] == 0.95
+    assert report["holdout"]["missions"] == 4
+    assert report["holdout"] == holdout_check(table, samples, 0.95)
+    # Every held-out option is checked against its entry (the calibration shares).
+    shares = report["holdout"]["option_entries_within_bound"]
+    assert shares["travel_energy"]["n"] > 0 and 0 <= shares["travel_energy"]["share"] <= 1
+    # The mission seeds depend on kind, batch and index only.
+    assert mission_seed(0, "coverage", 1, 0) != mission_seed(0, "holdout", 1, 0)
+
+
+def test_the_samples_do_not_depend_on_the_worker_count(tmp_path, fresh_cache) -> None:
+    plant = _plant(tmp_path)
+    tables = []
+    for name, workers in (("w1", 1), ("w2", 2)):
+        fresh_cache(name)
+        tables.append(derive_abstraction(plant, QUICK, workers=workers)[0])
+    assert tables[0].to_json() == tables[1].to_json()
+
+
+def test_a_leg_that_always_fails_is_left_out(tmp_path, fresh_cache) -> None:
+    # p2 is a 10 m drive from the dock and an 8 m one from p1, and a 2 s inspection: in a
+    # 10.5 s option budget it never completes (p1, 3.3 m away, does).
+    fresh_cache("fail")
+    plant = _plant(tmp_path, option_time_limit_s=10.5)
+    table, report = derive_abstraction(plant, QUICK, workers=1)
+    stats = report["statistics"]["legs"][leg_key("runner", "depot", "p2")]["success"]
+    assert stats["failures"] >= 6 and stats["p"] == 0.0
+    assert "option time limit" in stats["reasons"]
+    assert not table.serves("runner", "p2") and table.serves("runner", "p1")
+    assert any("does not serve p2" in n for n in report["notes"])
+    assert report["provenance"]["rounds"] <= 6  # it stopped asking for p2 once it knew
+
+
+def test_noise_off_calibrates_the_deterministic_plant(tmp_path, fresh_cache) -> None:
+    fresh_cache("off")
+    plant = _plant(tmp_path)
+    settings = TeamCalibrationSettings(
+        min_samples=3, holdout_missions=2, batch_missions=1, round_batches=2, max_options=8,
+        noise=False,
+    )  # fmt: skip
+    table, _ = derive_abstraction(plant, settings, workers=1)
+    assert table.provenance["noise"] == "off"
+    assert os.environ["AMARL_CACHE_DIR"].endswith("off")
