@@ -1,8 +1,9 @@
 """How long the team calibration takes, cold and cached, and what it measured.
 
-For each map, in a fresh cache folder: plan the option paths (timed apart), then derive the
-abstraction (the team calibration on ``--workers`` processes), then run ``amarl synth``'s
-library call again on the cached table. Reports wall time, simulated time, missions, rounds,
+For each map: plan the option paths (timed apart, cached), then derive the abstraction cold
+(the team calibration on ``--workers`` processes; the cache must not hold it yet), then run
+``amarl synth``'s library call again on the cached table. ``--cache DIR`` keeps the cache
+(default: a temporary folder, removed at the end). Reports wall time, simulated time, missions, rounds,
 the mission factors, the held-out shares and the synthesis result.
 
     python benchmarks/calibration.py [--maps C,A,B] [--workers 2]
@@ -95,11 +96,15 @@ def main() -> None:
     ap.add_argument("--maps", default="C,A,B")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=str(RESULTS / "calibration"))
+    ap.add_argument("--cache", default=None, help="cache folder to fill and keep")
     args = ap.parse_args()
     maps = []
     with tempfile.TemporaryDirectory(prefix="amarl_cal_") as tmp:
+        cache = Path(args.cache or Path(tmp) / "cache")
+        os.environ["AMARL_CACHE_DIR"] = str(cache)
         for name in args.maps.split(","):
-            os.environ["AMARL_CACHE_DIR"] = str(Path(tmp) / f"cache_{name}")
+            if list((cache / "abstraction").glob(f"{name}_*.json")):
+                sys.exit(f"{cache} already holds a calibration of map {name}: not a cold start")
             maps.append(measure(name, args.workers, Path(tmp) / "synth"))
             print(json.dumps(maps[-1], indent=1), flush=True)
     res = {"command": "python benchmarks/calibration.py " + " ".join(sys.argv[1:]),

@@ -74,6 +74,7 @@ class SpeedConfig:
         control_every: physics steps per control step.
         profile: also profile one rollout with cProfile.
         profile_top: functions listed in the profile, by tottime.
+        noise: the plant's disturbances on (the default, the plant as it is) or off.
     """
 
     world: str = "B"
@@ -87,6 +88,7 @@ class SpeedConfig:
     control_every: int = PhysicsSettings.physics_hz // PhysicsSettings.control_hz
     profile: bool = True
     profile_top: int = 15
+    noise: bool = True
 
     def __post_init__(self) -> None:
         if self.repetitions < 1:
@@ -177,15 +179,17 @@ def time_rollout(plant: Plant, cfg: SpeedConfig) -> tuple[float, float, dict]:
     """Wall and CPU seconds of one ``run_routes`` (set-up included) and its report."""
     t0, c0 = time.perf_counter(), time.process_time()
     report = run_routes(
-        plant.world, plant.fleet, plant.option_paths, cfg.routes, physics=cfg.physics
-    )
+        plant.world, plant.fleet, plant.option_paths, cfg.routes, physics=cfg.physics,
+        noise=cfg.noise,
+    )  # fmt: skip
     return time.perf_counter() - t0, time.process_time() - c0, report
 
 
 def time_setup(plant: Plant, cfg: SpeedConfig) -> float:
     """Wall seconds to build (and close) the MissionSim of a rollout: client, walls, robots."""
     t0 = time.perf_counter()
-    ms = MissionSim(plant.world, plant.fleet, plant.option_paths, physics=cfg.physics)
+    ms = MissionSim(plant.world, plant.fleet, plant.option_paths, physics=cfg.physics,
+                    noise=cfg.noise)  # fmt: skip
     ms.close()
     return time.perf_counter() - t0
 
@@ -214,7 +218,8 @@ def profile_rollout(plant: Plant, cfg: SpeedConfig) -> tuple[str, list[dict]]:
     """cProfile of one rollout: the pstats text and the top rows by tottime."""
     prof = cProfile.Profile()
     prof.enable()
-    run_routes(plant.world, plant.fleet, plant.option_paths, cfg.routes, physics=cfg.physics)
+    run_routes(plant.world, plant.fleet, plant.option_paths, cfg.routes, physics=cfg.physics,
+               noise=cfg.noise)  # fmt: skip
     prof.disable()
     buf = io.StringIO()
     stats = pstats.Stats(prof, stream=buf).strip_dirs().sort_stats("tottime")
@@ -380,6 +385,8 @@ def command(cfg: dict) -> str:
         args.append(f"--solver {cfg.get('solver', 'si')}")
     if not cfg["profile"]:
         args.append("--no-profile")
+    if not cfg.get("noise", True):
+        args.append("--noise off")
     return "python benchmarks/speed.py " + " ".join(args)
 
 
@@ -394,7 +401,8 @@ def render(res: dict) -> str:
         f"`{command(cfg)}` — Map {cfg['world']}, fleet "
         f"`{cfg['fleet']}`, physics {cfg['physics_hz']} Hz / {cfg['solver_iterations']} solver "
         f"iterations ({cfg.get('solver', 'si')} solver), control every {cfg['control_every']} steps "
-        f"({cfg['physics_hz'] / cfg['control_every']:g} Hz). Python {m['python']}, "
+        f"({cfg['physics_hz'] / cfg['control_every']:g} Hz), noise "
+        f"{'on' if cfg.get('noise', True) else 'off'}. Python {m['python']}, "
         f"{m['processor']}, {m['cores']} cores, {m['affinity']}; load average (1, 5, 15 min) "
         f"{', '.join(f'{x:.2f}' for x in m['load_average_at_start'])} at the start and "
         f"{', '.join(f'{x:.2f}' for x in m['load_average_at_end'])} at the end (the machine is "
@@ -500,6 +508,8 @@ def main() -> None:
         "--solver", default=PhysicsSettings.solver, help="constraint solver: dantzig or si"
     )
     parser.add_argument("--no-profile", action="store_true", help="skip the cProfile run")
+    parser.add_argument("--noise", default="on", choices=["on", "off"],
+                        help="the plant's disturbances (off: the deterministic plant)")  # fmt: skip
     parser.add_argument("--out", default=str(RESULTS / "speed"), help="output stem")
     args = parser.parse_args()
     control_hz = PhysicsSettings.control_hz
@@ -513,6 +523,7 @@ def main() -> None:
         repetitions=args.reps,
         cpu=None if args.cpu < 0 else args.cpu,
         profile=not args.no_profile,
+        noise=args.noise == "on",
     )
     res = run(cfg)
     stem = Path(args.out)

@@ -178,7 +178,9 @@ def test_the_shield_is_sound(table, data):
         for q in QUANTITIES:  # every state a shielded route reaches keeps its budgets
             assert spent[q] <= budgets[q] + 1e-9
         decision = shield.decide("robot_0", loc, left, spent, [DEPOT, *table.points])
-        assert DEPOT in decision.allowed and not decision.forced  # home always fits
+        assert not decision.forced  # the way home always fits
+        # Some option always: home, or (home withheld as giving up) an admissible point.
+        assert DEPOT in decision.allowed or decision.allowed - {DEPOT}
         if loc == DEPOT and not any(left.values()):
             return
         if decision.stuck:

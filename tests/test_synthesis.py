@@ -422,11 +422,14 @@ def test_shield_admits_only_what_fits_both_budgets_and_keeps_the_way_home():
     assert d.allowed == {DEPOT, "p1", "p2"} and not d.stuck and not d.forced
     assert shield.option_bound("robot_0", DEPOT, "p1") == {"risk": 0.001, "energy_pct": 3.0}
     assert shield.option_bound("robot_0", DEPOT, DEPOT) == {"risk": 0.0, "energy_pct": 0.0}
-    # At p1 after its visit (0.001, 3 %): p2 finishes at 0.039 and 11 %; home is offered too.
+    # At p1 after its visit (0.001, 3 %): p2 finishes at 0.039 and 11 %. Home first would be
+    # giving up (then p2 costs 0.002 + 0.03 + 0.01 = 0.042 > 0.040): it is withheld while p2 fits.
     left = {"p1": 0, "p2": 1}
     at_p1 = {"risk": 0.001, "energy_pct": 3.0}
     assert shield.finish("robot_0", "p1", left, "risk") == approx(0.038)
-    assert shield.decide("robot_0", "p1", left, at_p1, [DEPOT, "p2"]).allowed == {DEPOT, "p2"}
+    assert shield.decide("robot_0", "p1", left, at_p1, [DEPOT, "p2"]).allowed == {"p2"}
+    roomy = Shield(table, {"robot_0": both}, {"robot_0": 0.05}, {"robot_0": 20.0})
+    assert roomy.decide("robot_0", "p1", left, at_p1, [DEPOT, "p2"]).allowed == {DEPOT, "p2"}
     # The battery guard is never dropped: with 5 % used, p2 would end at 5 + 5 + 3 = 13 > 11.
     d = shield.decide("robot_0", "p1", left, {"risk": 0.001, "energy_pct": 5.0}, [DEPOT, "p2"])
     assert d.allowed == {DEPOT} and not d.forced and "p2 (battery)" in d.reason

@@ -61,10 +61,10 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
 def claim_of(allocation, report: dict) -> dict:
     """What the allocation guarantees in the plant, in one sentence and its parts.
 
-    Team calibration: Storm verified the allocation on the table's bounds (each option cost's
-    quantile bound); the mask envelope says whether AMARL alone keeps every limit or only with
-    the shield; the held-out missions give the chance that an episode's options together cost
-    more than their bounds (Clopper-Pearson), which is the chance the statement fails.
+    Team calibration: Storm verified the allocation on the table (team-calibrated means times
+    the mission factors, whose held-out missions give each statement's probability and
+    confidence); the mask envelope says whether AMARL alone keeps every limit or only with the
+    shield.
     """
     bound, minimum = allocation.max_risk, allocation.min_battery_pct
     if report.get("method") != "team":
@@ -75,25 +75,23 @@ def claim_of(allocation, report: dict) -> dict:
             "confidence": None,
             "holds_for": [],
         }
-    prov, h = report["provenance"], report["holdout"]
+    prov, factors = report["provenance"], report["mission_factors"]
     c = prov["confidence"]
-    eps = h["missions_over_ucb"]
     methods = ["amarl-shield"] if allocation.requires_shield else ["amarl", "amarl-shield"]
-    who = (
-        "AMARL with the shield"
-        if allocation.requires_shield
-        else "AMARL (with or without the shield)"
-    )
+    who = "AMARL with the shield" if allocation.requires_shield else "AMARL (with or without the shield)"
     sentence = (
         f"With {c:.0%} confidence, each episode of {who} keeps the team's risk at or under "
-        f"{bound:g} and every robot's battery at or above {minimum:g} % with probability at "
-        f"least {1 - eps:.1%}, as long as the plant's disturbances and traffic are those of "
-        f"the team calibration ({prov['coverage_missions']} + {prov['holdout_missions']} "
-        "missions)."
+        f"{bound:g} with probability at least {c:.0%}, and each robot ends it at or above "
+        f"{minimum:g} % battery with probability at least {c:.0%}, as long as the plant's "
+        "disturbances and traffic are those of the team calibration "
+        f"({prov['coverage_missions']} + {prov['holdout_missions']} missions)."
     )
     worst_env = allocation.mask_team_risk
+    energy = ", ".join(f"{t} x{f['rho']:.3f} (from {f['bound']['n']} robot-missions)"
+                       for t, f in factors["energy"].items())  # fmt: skip
+    risk = factors["risk"]
     reasons = [
-        f"Storm verified the allocation's routes on the table's bounds: team risk "
+        f"Storm verified the allocation's routes on the table: team risk "
         f"{allocation.completed_team_risk:.4g} <= {bound:g}, least battery left "
         f"{min(r.battery_left_pct for r in allocation.robots if r.points):.3g} % >= {minimum:g} %.",
         (
@@ -102,20 +100,21 @@ def claim_of(allocation, report: dict) -> dict:
             if not allocation.requires_shield
             else "The AMARL mask allows routes beyond a limit (team risk up to "
             + (f"{worst_env:.4g}" if worst_env is not None else "unknown")
-            + "); the shield admits only options after which the robot's bounds still fit its "
-            "budgets, so it keeps every limit where the mask alone does not."
+            + ", or a battery below the minimum); the shield admits only options after which "
+            "the robot's table values still fit its budgets, so it keeps every limit where the "
+            "mask alone does not."
         ),
-        f"Each cost in the table is an upper bound on its {prov['quantile']:.0%} quantile at "
-        f"{c:.0%} confidence ({prov['bound']}; at least {prov['min_samples']} samples per "
-        "entry, the fleet in the plant at once).",
-        f"In {h['missions']} held-out missions of an exploring AMARL team, some robot's options "
-        f"cost more than their bounds together in {h['missions_over']} "
-        f"(Clopper-Pearson {c:.0%} upper bound {eps:.2%}).",
+        f"The table's energy and risk are the team-calibrated means (at least "
+        f"{prov['min_samples']} samples per leg and inspection, the fleet in the plant at once) "
+        f"times mission factors: energy {energy}; risk x{risk['rho']:.3f} (from "
+        f"{risk['bound']['n']} missions). Each factor is a distribution-free {c:.0%}-confidence "
+        f"upper bound on the {c:.0%} quantile of held-out missions' measured cost over the sum "
+        "of their options' means (an order statistic; the scenario approach).",
     ]
     return {
         "sentence": sentence,
         "confidence": c,
-        "per_episode_probability_at_least": 1 - eps,
+        "per_episode_probability_at_least": c,
         "holds_for": methods,
         "why": reasons,
         "assumptions": [
@@ -127,9 +126,10 @@ def claim_of(allocation, report: dict) -> dict:
             "table's success probability.",
         ],
         "delta_split": (
-            f"delta = {1 - c:.2g} is spent on the Clopper-Pearson bound of the held-out "
-            f"missions; each table entry is separately a {c:.0%}-confidence bound on its "
-            f"{prov['quantile']:.0%} quantile (their coverage is reported, not compounded)."
+            f"delta = {1 - c:.2g} for each statement: the risk statement rests on one factor "
+            "(the team's risk), each robot's battery statement on its type's energy factor, "
+            f"each an order-statistic bound at confidence {c:g}; the per-option bounds beside "
+            "the table's values (the monitor's) are separate statements about one option."
         ),
     }
 

@@ -15,9 +15,12 @@ allocation was verified on (every cost an upper bound, ``AbstractionTable.basis`
   the option's bound plus the larger of the cheapest way to finish its visits from ``t`` and the
   way home from ``t`` stays within its budget. So going home stays admissible after every
   admitted option whose cost keeps to its bound: the budgets reserve the way home.
-* **The depot** (go home, or wait in the dock) is always offered: it is admissible when what it
-  has spent plus the way home fits; when even that does not fit (the plant took more than its
-  bounds), it is still offered, alone, and the decision says so (``Decision.forced``).
+* **The depot** (go home, or wait in the dock) is admissible when what it has spent plus the
+  way home fits; when even that does not fit (the plant took more than its bounds), it is still
+  offered, alone, and the decision says so (``Decision.forced``). Going home from a point is
+  withheld only while it would mean giving up: some point is admissible and the visits left
+  would no longer fit from the dock. It is offered again as soon as nothing else fits, so the
+  way home is always there when it is needed (liveness, not safety: it always fits).
 * A robot in the dock with visits left and no admissible point **cannot finish its share**
   (``Decision.stuck``): the environment retires it and, when no robot can make the visits left,
   ends the episode safe but incomplete (outcome ``stopped``).
@@ -58,7 +61,8 @@ class Decision:
     """What the shield allows one robot at one decision.
 
     Args:
-        allowed: the admissible targets (the depot always among them).
+        allowed: the admissible targets (the depot among them unless going home would mean
+            giving up while a point is admissible).
         stuck: the robot is in the dock with visits left and no point is admissible.
         forced: not even the way home fits the budgets (the plant took more than the bounds);
             the depot is offered alone.
@@ -123,6 +127,9 @@ class Shield:
     ) -> Decision:  # fmt: skip
         """The admissible targets among ``candidates`` (see the module docstring).
 
+        The depot is among them unless going home would mean giving up (see the module
+        docstring).
+
         Args:
             rid: the robot.
             location: where it is (the depot or a point).
@@ -150,11 +157,22 @@ class Shield:
                 )
             else:
                 allowed.add(t)
+        home = {q: self._leg(rid, location, DEPOT, q) for q in QUANTITIES}
         home_fits = location == DEPOT or all(
-            spent[q] + self._leg(rid, location, DEPOT, q) <= self.budget(rid, q) + _SLACK
-            for q in QUANTITIES
+            spent[q] + home[q] <= self.budget(rid, q) + _SLACK for q in QUANTITIES
         )
-        allowed.add(DEPOT)  # the way home is never refused
+        gives_up = (
+            location != DEPOT
+            and allowed
+            and any(n > 0 for n in visits_left.values())
+            and any(
+                spent[q] + home[q] + self.finish(rid, DEPOT, visits_left, q)
+                > self.budget(rid, q) + _SLACK
+                for q in QUANTITIES
+            )
+        )
+        if not gives_up:
+            allowed.add(DEPOT)  # the way home, whenever it is not giving up
         stuck = (
             location == DEPOT and any(n > 0 for n in visits_left.values()) and allowed == {DEPOT}
         )

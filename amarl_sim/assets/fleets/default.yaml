@@ -1,6 +1,8 @@
 # The bundled robot types. Units are in the field names; docs/worlds.md explains each field.
 # Battery capacities are sized for one patrol mission (a few minutes of driving), so that the
-# mission is battery-limited as in the paper.
+# mission is battery-limited as in the paper, with a reserve for what varies from mission to
+# mission (docs/assurance.md, "The packs": 4 and 5 Wh, sized on single-robot means, left Map B
+# no allocation with more than 0.3 points of margin once that variation was bounded).
 robot_types:
   runner:
     urdf: runner.urdf
@@ -12,7 +14,7 @@ robot_types:
     max_wheel_torque_nm: 4.0
     rolling_friction_m: 0.01
     wheel_joint_damping_nms: 0.01
-    battery_capacity_wh: 4.0
+    battery_capacity_wh: 4.5
     motor_efficiency: 0.8
     idle_power_w: 20.0
     inspection_power_w: 30.0
@@ -37,7 +39,7 @@ robot_types:
     max_wheel_torque_nm: 8.0
     rolling_friction_m: 0.01
     wheel_joint_damping_nms: 0.01
-    battery_capacity_wh: 5.0   # heavier: a larger pack, but more % per metre than a Runner
+    battery_capacity_wh: 6.0   # heavier: a larger pack, but more % per metre than a Runner
     motor_efficiency: 0.8
     idle_power_w: 20.0
     inspection_power_w: 30.0
