@@ -153,9 +153,6 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from amarl_sim.experiments.synth import synthesise_plant, validate_allocation
     from amarl_sim.plant import load_plant
 
-    if not 0.5 <= args.confidence < 1.0:
-        raise ConfigError("--confidence", str(args.confidence), "must be in [0.5, 1)",
-                          "e.g. --confidence 0.95")  # fmt: skip
     plant = load_plant(args.world, args.fleet, args.fleet_file)
     out = Path(args.out or f"runs/synth_{plant.world.name.lower()}")
     noise = args.noise == "on"
@@ -244,6 +241,43 @@ class _Parser(argparse.ArgumentParser):
             # argparse prints no line for an option without help, and so hides its default.
             kwargs["help"] = "(default: %(default)s)"
         return super().add_argument(*args, **kwargs)
+
+
+def cmd_paper(args: argparse.Namespace) -> int:
+    from amarl_sim.experiments.paper import PaperConfig, run
+
+    maps = tuple(m.strip().upper() for m in args.maps.split(",") if m.strip())
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    learners = tuple(m.strip() for m in args.learners.split(",") if m.strip()) if args.learners else ()
+    out = run(PaperConfig(maps=maps, seeds=args.seeds, episodes=args.episodes,
+                          workers=args.workers, out=args.out, methods=methods,
+                          learners=learners, quick=args.quick))  # fmt: skip
+    print((out / "report.md").read_text())
+    print(f"report: {out / 'report.md'} and {out / 'report.html'}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from amarl_sim.experiments.paper import check, publish, write_report
+
+    source = Path(args.folder)
+    if args.check:
+        page = Path(args.check).with_suffix(".md")
+        diffs = check(Path(args.check), page)
+        if diffs:
+            print(f"amarl: {page} differs from what the records in {args.check} give "
+                  f"({len(diffs)} lines):", file=sys.stderr)  # fmt: skip
+            for d in diffs[:20]:
+                print(f"  {d}", file=sys.stderr)
+            return 1
+        print(f"{page}: every number agrees with the records in {args.check}")
+        return 0
+    if args.publish:
+        page = publish(source, Path(args.publish))
+        print(f"wrote {page} and the records, allocations and figures under {args.publish}/")
+        return 0
+    print(f"wrote {write_report(source)}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -360,6 +394,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="output folder (default runs/map_<world>)")
     noise_arg(s)
     s.set_defaults(func=cmd_reproduce)
+
+    s = sub.add_parser("paper", help="the paper's three experiments and the shield, one report")
+    s.add_argument("--maps", default="C,A,B", help="comma-separated maps")
+    s.add_argument("--seeds", type=int, default=5)
+    s.add_argument("--episodes", type=int, default=200)
+    s.add_argument("--workers", type=int, default=2)
+    s.add_argument("--methods", default="rl,amarl,amarl-shield", help="comma-separated methods")
+    s.add_argument("--learners", default=None, help="comma-separated (default: each map's paper learners)")
+    s.add_argument("--quick", action="store_true",
+                   help="a few minutes: 1 seed x 3 episodes, one learner per map")
+    s.add_argument("--out", default="runs/paper", help="output folder")
+    s.set_defaults(func=cmd_paper)
+
+    s = sub.add_parser("report", help="the report of a paper folder, published or checked")
+    s.add_argument("folder", help="an amarl paper folder (map_<x>/ inside)")
+    s.add_argument("--check", default=None, metavar="DIR",
+                   help="recompute DIR.md (e.g. docs/results.md) from the records in DIR and "
+                   "fail on a difference")
+    s.add_argument("--publish", default=None, metavar="DIR",
+                   help="copy the records, allocations and figures into DIR and write DIR.md")
+    s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("demo", help="the main job: Map C's picture, a rollout, a quick experiment")
     s.add_argument("--out", default="runs/demo", help="output folder")

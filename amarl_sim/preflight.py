@@ -8,6 +8,7 @@ runs check their own folders and allocation files (``experiments.checks``) as ea
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from amarl_sim import assets
 from amarl_sim.errors import ConfigError
@@ -50,6 +51,9 @@ def check_args(args: argparse.Namespace) -> list[str]:
         if args.video:
             check_output_file(args.video, "--video", (".mp4",))
     elif cmd == "synth":
+        if not 0.5 <= args.confidence < 1.0:
+            raise ConfigError("--confidence", str(args.confidence), "must be in [0.5, 1)",
+                              "e.g. --confidence 0.95")  # fmt: skip
         _at_least("--validate", args.validate, 0)
         _at_least("--calibration-rollouts", args.calibration_rollouts, 1)
         check_output_dir(args.out or f"runs/synth_{world.name.lower()}")
@@ -63,6 +67,18 @@ def check_args(args: argparse.Namespace) -> list[str]:
         _at_least("--episodes", args.episodes, 1)
         if args.out:
             check_output_dir(args.out)
+    elif cmd == "paper":
+        from amarl_sim.experiments.paper import PaperConfig
+
+        check_output_dir(args.out)
+        PaperConfig(maps=tuple(m.strip().upper() for m in args.maps.split(",") if m.strip()),
+                    seeds=args.seeds, episodes=args.episodes, workers=args.workers,
+                    methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()))  # fmt: skip
+    elif cmd == "report":
+        folder = Path(args.check or args.folder)
+        if not folder.is_dir():
+            raise ConfigError(str(folder), "(folder)", "no such folder",
+                              "give an amarl paper output folder, or docs/results with --check")  # fmt: skip
     elif cmd == "demo":
         from amarl_sim.experiments.reproduce import ReproduceConfig
 

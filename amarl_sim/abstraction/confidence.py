@@ -20,7 +20,13 @@ import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from scipy import stats
+
+def _stats():
+    """scipy.stats, imported on first use (it takes most of a second: CLI errors come first)."""
+    from scipy import stats
+
+    return stats
+
 
 #: How an upper bound was obtained.
 ORDER_STATISTIC = "order statistic"
@@ -49,6 +55,7 @@ def order_statistic_index(n: int, q: float, confidence: float) -> int | None:
     if n < 1:
         return None
     # P(X_(k) >= x_q) = P(Binomial(n, q) <= k - 1): the first k where it reaches the confidence.
+    stats = _stats()
     k = int(stats.binom.ppf(confidence, n, q)) + 1
     while k > 1 and stats.binom.cdf(k - 2, n, q) >= confidence:
         k -= 1  # ppf rounds; make k the smallest that works
@@ -62,6 +69,7 @@ def normal_tolerance_factor(n: int, q: float, confidence: float) -> float:
     ``confidence`` (one-sided tolerance factor, noncentral t)."""
     if n < 2:
         raise ValueError(f"a normal tolerance bound needs at least 2 samples, got {n}")
+    stats = _stats()
     z = stats.norm.ppf(q)
     return float(stats.nct.ppf(confidence, df=n - 1, nc=z * math.sqrt(n)) / math.sqrt(n))
 
@@ -115,6 +123,7 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
     """Two-sided exact confidence interval of a rate with ``k`` events in ``n`` trials."""
     if n <= 0:
         return (0.0, 1.0)
+    stats = _stats()
     alpha = 1.0 - confidence
     lo = 0.0 if k == 0 else float(stats.beta.ppf(alpha / 2, k, n - k + 1))
     hi = 1.0 if k == n else float(stats.beta.ppf(1 - alpha / 2, k + 1, n - k))
@@ -127,14 +136,14 @@ def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
         return 1.0
     if k >= n:
         return 1.0
-    return float(stats.beta.ppf(confidence, k + 1, n - k))
+    return float(_stats().beta.ppf(confidence, k + 1, n - k))
 
 
 def clopper_pearson_lower(k: int, n: int, confidence: float = 0.95) -> float:
     """One-sided exact lower confidence bound of a rate with ``k`` events in ``n`` trials."""
     if n <= 0 or k <= 0:
         return 0.0
-    return float(stats.beta.ppf(1.0 - confidence, k, n - k + 1))
+    return float(_stats().beta.ppf(1.0 - confidence, k, n - k + 1))
 
 
 def t_interval(values: Sequence[float], confidence: float = 0.95) -> tuple[float, float, float]:
@@ -145,5 +154,5 @@ def t_interval(values: Sequence[float], confidence: float = 0.95) -> tuple[float
     mean = statistics.fmean(values)
     if n == 1:
         return (mean, mean, mean)
-    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1)) * statistics.stdev(values) / math.sqrt(n)
+    half = float(_stats().t.ppf(0.5 + confidence / 2, n - 1)) * statistics.stdev(values) / math.sqrt(n)
     return (mean, mean - half, mean + half)

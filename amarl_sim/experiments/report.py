@@ -74,13 +74,17 @@ def _plt():
 
 
 def mean_band(series: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean and 95% confidence band (t-free normal approximation) across seeds, per episode."""
+    """Mean and 95 % confidence band across seeds, per episode: Student-t with n - 1 degrees of
+    freedom for n seeds (with 5 seeds the half-width is 2.78 standard errors, not 1.96)."""
+    from scipy import stats
+
     n = min(len(s) for s in series)
     arr = np.array([list(s)[:n] for s in series], dtype=float)
     mean = arr.mean(axis=0)
     if arr.shape[0] < 2:
         return mean, mean, mean
-    half = 1.96 * arr.std(axis=0, ddof=1) / math.sqrt(arr.shape[0])
+    factor = float(stats.t.ppf(0.975, arr.shape[0] - 1))
+    half = factor * arr.std(axis=0, ddof=1) / math.sqrt(arr.shape[0])
     return mean, mean - half, mean + half
 
 

@@ -1,0 +1,547 @@
+"""``amarl paper`` and ``amarl report``: the paper's three experiments in one grid, one report
+built from the records alone, and a check that the published numbers are what the records say.
+
+The grid (the paper's Section 6, plus the shield): Map C with Independent-Q, Team-Q and
+WoLF-PHC; Map A with Independent-Q and WoLF-PHC; Map B with Independent-Q, two Runners and a
+Scutum; each as RL, AMARL and AMARL with the shield; 5 seeds x 200 episodes. Each map is an
+``amarl reproduce`` folder ``<out>/map_<x>`` (every run resumable and idempotent).
+
+**Records.** :func:`bundle` gathers a map's runs into one deterministic gzip CSV,
+``episodes.csv.gz`` (one row per run, episode and robot), beside the allocation the AMARL runs
+were masked to. Everything the report says is computed from those two files
+(:func:`map_figures`), so the same code reads a fresh grid (``runs/paper``) and the published
+records (``docs/results``), and ``--check`` recomputes the published page and fails on the
+first difference.
+
+**Statistics.** Means across seeds come with Student-t 95 % intervals (n = the seeds); rates
+over episodes with Clopper-Pearson 95 % intervals (n = the episodes).
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import gzip
+import html
+import io
+import json
+import math
+import re
+import statistics
+from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from amarl_sim.abstraction.confidence import clopper_pearson, t_interval
+from amarl_sim.errors import ConfigError
+
+#: The paper's grid: per map, its learners and fleet (Section 6).
+PAPER_GRID = {
+    "C": (("iql", "team_q", "wolf_phc"), "runner,runner"),
+    "A": (("iql", "wolf_phc"), "runner,runner"),
+    "B": (("iql",), "runner,runner,scutum"),
+}
+METHODS = ("rl", "amarl", "amarl-shield")
+TITLES = {"iql": "Independent-Q", "team_q": "Team-Q", "wolf_phc": "WoLF-PHC"}
+METHOD_TITLES = {"rl": "RL", "amarl": "AMARL", "amarl-shield": "AMARL + shield"}
+#: The paper's names of Map B's robots in its Figure 8 tables.
+ROBOT_TITLES_B = {"robot_0": "Runner One", "robot_1": "Runner Two", "robot_2": "Scutum One"}
+RECORD_FIELDS = [
+    "learner", "method", "seed", "episode", "robot", "robot_type", "mission_success", "outcome",
+    "team_risk", "risk", "battery_left_pct", "battery_category",
+]  # fmt: skip
+TAIL = 50
+TABLE_EPISODES = (50, 100, 150, 200)
+
+
+@dataclass(frozen=True)
+class PaperConfig:
+    """The whole-paper grid.
+
+    Args:
+        maps: which maps (``C``, ``A``, ``B``).
+        seeds: seeds 0 .. seeds-1 per learner and method.
+        episodes: episodes per run.
+        workers: parallel processes.
+        out: output folder (``<out>/map_<x>`` per map, ``report.md`` and ``report.html``).
+        methods: any of ``rl``, ``amarl``, ``amarl-shield``.
+        learners: learners to run on every map (default: each map's paper learners).
+        quick: a few minutes: 1 seed x 3 episodes, one learner per map (the report is the
+            same, its numbers say nothing).
+        progress: show progress.
+    """
+
+    maps: tuple[str, ...] = ("C", "A", "B")
+    seeds: int = 5
+    episodes: int = 200
+    workers: int = 2
+    out: str = "runs/paper"
+    methods: tuple[str, ...] = METHODS
+    learners: tuple[str, ...] = ()
+    quick: bool = False
+    progress: bool = True
+    train_overrides: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in self.maps:
+            if name not in PAPER_GRID:
+                raise ConfigError("paper", "maps", f"unknown map {name!r}",
+                                  f"use some of: {', '.join(PAPER_GRID)}")  # fmt: skip
+        for method in self.methods:
+            if method not in METHODS:
+                raise ConfigError("paper", "methods", f"unknown method {method!r}",
+                                  f"use some of: {', '.join(METHODS)}")  # fmt: skip
+        if self.seeds < 1 or self.episodes < 1 or self.workers < 1:
+            raise ConfigError("paper", "seeds/episodes/workers", "must be >= 1")
+
+
+def run(cfg: PaperConfig) -> Path:
+    """Run (or resume) the grid of every map, bundle its records and write the report."""
+    from amarl_sim.experiments.reproduce import ReproduceConfig
+    from amarl_sim.experiments.reproduce import run as reproduce
+
+    out = Path(cfg.out)
+    for name in cfg.maps:
+        learners, fleet = PAPER_GRID[name]
+        learners = cfg.learners or learners
+        seeds, episodes = cfg.seeds, cfg.episodes
+        if cfg.quick:
+            learners, seeds, episodes = learners[:1], 1, min(3, cfg.episodes)
+        reproduce(ReproduceConfig(
+            world=name, seeds=seeds, episodes=episodes, workers=cfg.workers,
+            out=str(out / f"map_{name.lower()}"), learners=tuple(learners), fleet=fleet,
+            methods=tuple(cfg.methods), progress=cfg.progress,
+            train_overrides=dict(cfg.train_overrides),
+        ))  # fmt: skip
+        bundle(out / f"map_{name.lower()}")
+    write_report(out)
+    return out
+
+
+# --------------------------------------------------------------------------------- records
+
+
+def bundle(map_folder: Path) -> Path:
+    """Gather a reproduce folder's runs into ``episodes.csv.gz`` (deterministic bytes)."""
+    rows = []
+    for csv_path in sorted(Path(map_folder, "runs").glob("*/episodes.csv")):
+        _, method, learner, seed = csv_path.parent.name.split("__")
+        with csv_path.open(newline="") as f:
+            for r in csv.DictReader(f):
+                rows.append({
+                    "learner": learner, "method": method, "seed": seed.removeprefix("seed"),
+                    **{k: r.get(k, "") for k in RECORD_FIELDS[3:]},
+                })  # fmt: skip
+    text = io.StringIO()
+    writer = csv.DictWriter(text, RECORD_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    path = Path(map_folder) / "episodes.csv.gz"
+    path.write_bytes(gzip.compress(text.getvalue().encode(), mtime=0))
+    return path
+
+
+def read_bundle(path: Path) -> list[dict[str, str]]:
+    with gzip.open(path, "rt", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@dataclass
+class _Run:
+    """One run's episodes, from the bundle: per episode, the team's figures and each robot's."""
+
+    episodes: dict[int, dict[str, Any]] = field(default_factory=dict)
+
+    def add(self, r: Mapping[str, str]) -> None:
+        e = self.episodes.setdefault(int(r["episode"]), {
+            "success": r["mission_success"] == "1", "outcome": r["outcome"],
+            "team_risk": float(r["team_risk"]), "battery": {}, "category": {}, "risk": {},
+        })  # fmt: skip
+        e["battery"][r["robot"]] = float(r["battery_left_pct"])
+        e["category"][r["robot"]] = r["battery_category"]
+        e["risk"][r["robot"]] = float(r["risk"])
+
+    def ordered(self) -> list[dict[str, Any]]:
+        return [self.episodes[k] for k in sorted(self.episodes)]
+
+
+def _runs(rows: Iterable[Mapping[str, str]]) -> dict[tuple[str, str], dict[int, _Run]]:
+    out: dict[tuple[str, str], dict[int, _Run]] = defaultdict(dict)
+    for r in rows:
+        out[(r["learner"], r["method"])].setdefault(int(r["seed"]), _Run()).add(r)
+    return out
+
+
+# ------------------------------------------------------------------------------- figures
+
+
+def _t(values: Sequence[float]) -> dict[str, float]:
+    mean, lo, hi = t_interval(list(values), 0.95)
+    return {"mean": mean, "lo": lo, "hi": hi, "n": len(values)}
+
+
+def _cp(k: int, n: int) -> dict[str, float]:
+    lo, hi = clopper_pearson(k, n, 0.95)
+    return {"k": k, "n": n, "rate": k / n if n else math.nan, "lo": lo, "hi": hi}
+
+
+def map_figures(map_folder: Path) -> dict[str, Any]:
+    """Every number the report gives for one map, from its bundle and allocation alone."""
+    folder = Path(map_folder)
+    alloc = json.loads((folder / "allocation.json").read_text()) if (
+        folder / "allocation.json").exists() else json.loads(
+        (folder / "synthesis" / "allocation.json").read_text())  # fmt: skip
+    bound, minimum = alloc["max_risk"], alloc["min_battery_pct"]
+    groups = _runs(read_bundle(folder / "episodes.csv.gz"))
+    rows = {}
+    for (learner, method), seeds in sorted(groups.items()):
+        runs = [seeds[s].ordered() for s in sorted(seeds)]
+        n_eps = [len(r) for r in runs]
+        last = [r[-TAIL:] for r in runs]
+        firsts = [next((i + 1 for i, e in enumerate(r) if e["success"]), None) for r in runs]
+        eps = [e for r in runs for e in r]
+        robot_eps = [(rid, b) for e in eps for rid, b in e["battery"].items()]
+        rows[(learner, method)] = {
+            "seeds": len(runs), "episodes": sum(n_eps),
+            "first_success": _t([f for f in firsts if f is not None]),
+            "never_successful": sum(f is None for f in firsts),
+            "risk_over": _cp(sum(e["team_risk"] > bound for e in eps), len(eps)),
+            "risk_over_last": _cp(sum(e["team_risk"] > bound for r in last for e in r),
+                                  sum(len(r) for r in last)),  # fmt: skip
+            "highest_team_risk": max(e["team_risk"] for e in eps),
+            "battery_under": _cp(sum(b < minimum for _, b in robot_eps), len(robot_eps)),
+            "success_last": _t([statistics.fmean(e["success"] for e in r) for r in last]),
+            "team_risk_last": _t([statistics.fmean(e["team_risk"] for e in r) for r in last]),
+            "battery_last": _t([statistics.fmean(statistics.fmean(e["battery"].values()) for e in r)
+                                for r in last]),  # fmt: skip
+            "outcomes": dict(sorted(_count(e["outcome"] for e in eps).items())),
+            "shares": _shares(e for e in eps),
+            "curves": {
+                "risk": [[e["team_risk"] for e in r] for r in runs],
+                "battery": [[statistics.fmean(e["battery"].values()) for e in r] for r in runs],
+            },
+            "tables": {n: _table_at(runs, n) for n in TABLE_EPISODES if min(n_eps) >= n},
+        }
+    return {"allocation": alloc, "bound": bound, "minimum": minimum, "rows": rows}
+
+
+def _count(items: Iterable[str]) -> dict[str, int]:
+    out: dict[str, int] = defaultdict(int)
+    for i in items:
+        out[i] += 1
+    return out
+
+
+def _shares(episodes: Iterable[Mapping[str, Any]]) -> dict[str, float]:
+    counts, total = defaultdict(int), 0
+    for e in episodes:
+        for cat in e["category"].values():
+            counts[cat] += 1
+            total += 1
+    return {k: v / total for k, v in sorted(counts.items())} if total else {}
+
+
+def _table_at(runs: list[list[dict[str, Any]]], n: int) -> dict[str, Any]:
+    """The paper's Map B table at episode ``n``: the team risk of episode n (mean over seeds),
+    and per robot the battery categories of the 50 episodes up to n."""
+    block = [e for r in runs for e in r[max(0, n - TAIL):n]]
+    robots = sorted({rid for e in block for rid in e["category"]})
+    return {
+        "team_risk": _t([r[n - 1]["team_risk"] for r in runs]),
+        "categories": {rid: _shares({"category": {rid: e["category"][rid]}} for e in block)
+                       for rid in robots},  # fmt: skip
+    }
+
+
+# -------------------------------------------------------------------------------- claims
+
+
+def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The paper's claims for one map, each with a verdict computed from the figures."""
+    rows = fig["rows"]
+    learners = sorted({lr for lr, _ in rows}, key=lambda x: list(TITLES).index(x) if x in TITLES else 9)
+    out = []
+
+    def has(lr: str, m: str) -> bool:
+        return (lr, m) in rows
+
+    # 1. AMARL meets the risk bound in every episode while RL often does not.
+    amarl_over = sum(rows[(lr, "amarl")]["risk_over"]["k"] for lr in learners if has(lr, "amarl"))
+    shield_over = sum(rows[(lr, "amarl-shield")]["risk_over"]["k"] for lr in learners
+                      if has(lr, "amarl-shield"))  # fmt: skip
+    rl_rates = [rows[(lr, "rl")]["risk_over"]["rate"] for lr in learners if has(lr, "rl")]
+    rl_often = bool(rl_rates) and min(rl_rates) >= 0.1
+    if amarl_over == 0 and rl_often:
+        verdict = "holds"
+    elif shield_over == 0 and any(has(lr, "amarl-shield") for lr in learners) and rl_often:
+        verdict = "holds only with the shield"
+    else:
+        verdict = "does not hold"
+    out.append({"claim": "AMARL meets the risk bound in every episode, RL often does not",
+                "verdict": verdict, "amarl_over": amarl_over, "shield_over": shield_over,
+                "rl_rates": rl_rates})  # fmt: skip
+    # 2. AMARL finds a successful policy sooner.
+    pairs = [(rows[(lr, "amarl")]["first_success"]["mean"], rows[(lr, "rl")]["first_success"]["mean"])
+             for lr in learners if has(lr, "amarl") and has(lr, "rl")]  # fmt: skip
+    sooner = bool(pairs) and all(a <= r for a, r in pairs if not (math.isnan(a) or math.isnan(r)))
+    strictly = any(a < r for a, r in pairs)
+    out.append({"claim": "AMARL finds a successful policy sooner",
+                "verdict": "holds" if sooner and strictly else "does not hold", "pairs": pairs})  # fmt: skip
+    # 3. Battery is conserved as well or better.
+    pairs = [(rows[(lr, "amarl")]["battery_last"]["mean"], rows[(lr, "rl")]["battery_last"]["mean"])
+             for lr in learners if has(lr, "amarl") and has(lr, "rl")]  # fmt: skip
+    better = bool(pairs) and all(a >= r for a, r in pairs)
+    out.append({"claim": "battery is conserved as well or better",
+                "verdict": "holds" if better else "does not hold", "pairs": pairs})  # fmt: skip
+    return out
+
+
+# -------------------------------------------------------------------------------- report
+
+
+def _fmt_t(t: Mapping[str, float], digits: int = 2) -> str:
+    if not t["n"] or math.isnan(t["mean"]):
+        return "-"
+    if t["n"] < 2:
+        return f"{t['mean']:.{digits}f}"
+    return f"{t['mean']:.{digits}f} [{t['lo']:.{digits}f}, {t['hi']:.{digits}f}]"
+
+
+def _fmt_cp(c: Mapping[str, float]) -> str:
+    return f"{c['k']} / {c['n']} ({100 * c['rate']:.1f} %, CP [{100 * c['lo']:.1f}, {100 * c['hi']:.1f}] %)"
+
+
+def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -> list[str]:
+    """The markdown of one map: allocation, figures, summary table, claims, tables."""
+    alloc, rows = fig["allocation"], fig["rows"]
+    lines = [f"## Map {name}", ""]
+    claim = alloc.get("claim", {}).get("sentence")
+    lines += [f"Risk bound {fig['bound']:g}, battery minimum {fig['minimum']:g} %.", ""]
+    lines += ["The allocation AMARL was masked to (`allocation.json`):", "",
+              "| robot | type | points | verified battery left % | verified risk | "
+              "most risk of a masked route | most energy % of a masked route |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in alloc["robots"]:
+        lines.append(
+            f"| {r['robot_id']} | {r['robot_type']} | {', '.join(r['points']) or '-'} | "
+            f"{r['battery_left_pct']:.1f} | {r['completed_risk']:.4f} | "
+            f"{'-' if r.get('mask_risk') is None else format(r['mask_risk'], '.4f')} | "
+            f"{'-' if r.get('mask_energy_pct') is None else format(r['mask_energy_pct'], '.1f')} |"
+        )
+    shield = "the mask alone does not keep every limit (the shield is required)" if alloc.get(
+        "requires_shield") else "the mask alone keeps every limit"  # fmt: skip
+    lines += ["", f"Team: verified risk {alloc['completed_team_risk']:.4f}; {shield}. "
+              f"Claim: {claim or '-'}", ""]  # fmt: skip
+    for key, path in figures.items():
+        lines += [f"![{key}]({path})", ""]
+    lines += ["Means across seeds with Student-t 95 % intervals (n = seeds); rates over "
+              "episodes with Clopper-Pearson 95 % intervals.", "",
+              "| learner | method | seeds x episodes | episodes to first success | "
+              "team risk over the bound, all episodes | highest team risk | success, last 50 | "
+              "team risk, last 50 | battery left %, last 50 | outcomes |",
+              "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for (learner, method), r in rows.items():
+        outcomes = ", ".join(f"{k} {v}" for k, v in r["outcomes"].items())
+        never = f" ({r['never_successful']} never)" if r["never_successful"] else ""
+        lines.append(
+            f"| {TITLES.get(learner, learner)} | {METHOD_TITLES.get(method, method)} | "
+            f"{r['seeds']} x {r['episodes'] // max(1, r['seeds'])} | {_fmt_t(r['first_success'], 1)}{never} | "
+            f"{_fmt_cp(r['risk_over'])} | {r['highest_team_risk']:.4f} | "
+            f"{_fmt_t(r['success_last'])} | {_fmt_t(r['team_risk_last'], 4)} | "
+            f"{_fmt_t(r['battery_last'], 1)} | {outcomes} |"
+        )
+    lines += ["", "The paper's claims:", ""]
+    for c in claims(fig):
+        detail = ""
+        if "amarl_over" in c:
+            rl = ", ".join(f"{100 * x:.1f} %" for x in c["rl_rates"])
+            detail = (f"AMARL episodes over the bound: {c['amarl_over']}; with the shield: "
+                      f"{c['shield_over']}; RL's share over it: {rl or '-'}")  # fmt: skip
+        else:
+            detail = "; ".join(f"AMARL {a:.1f} against RL {r:.1f}" for a, r in c["pairs"]) or "-"
+        lines.append(f"- **{c['claim']}**: {c['verdict']} ({detail}).")
+    tables = [(k, r["tables"]) for k, r in rows.items() if r["tables"]]
+    if name == "B" and tables:
+        lines += ["", "The paper's Map B tables: the team risk of episode N (mean across seeds, "
+                  "t interval) and, per robot, the battery categories of episodes N-49..N "
+                  "(share of robot-episodes):", ""]  # fmt: skip
+        for (learner, method), t in tables:
+            lines += [f"{TITLES.get(learner, learner)}, {METHOD_TITLES.get(method, method)}:", "",
+                      "| episode | team risk | " + " | ".join(
+                          f"{ROBOT_TITLES_B.get(rid, rid)}: Failed / Acceptable / Efficient / Highly Efficient"
+                          for rid in sorted(next(iter(t.values()))["categories"])) + " |",
+                      "|---|---|" + "---|" * len(next(iter(t.values()))["categories"])]  # fmt: skip
+            for n, row in t.items():
+                cells = [
+                    " / ".join(f"{100 * row['categories'][rid].get(cat, 0.0):.0f}"
+                               for cat in ("Failed", "Acceptable", "Efficient", "Highly Efficient"))
+                    for rid in sorted(row["categories"])
+                ]  # fmt: skip
+                lines.append(f"| {n} | {_fmt_t(row['team_risk'], 4)} | " + " | ".join(cells) + " |")
+            lines.append("")
+    return lines + [""]
+
+
+def plot_map(name: str, fig: Mapping[str, Any], out: Path) -> dict[str, str]:
+    """``risk.png`` and ``battery.png`` of one map (mean and t band across seeds)."""
+    from amarl_sim.experiments.report import _plt, plot_battery, plot_risk
+
+    plt = _plt()
+    rows = fig["rows"]
+    learners = list(dict.fromkeys(lr for lr, _ in rows))
+    out.mkdir(parents=True, exist_ok=True)
+    f, axes = plt.subplots(1, len(learners), figsize=(5.2 * len(learners), 4), squeeze=False)
+    for ax, learner in zip(axes[0], learners, strict=True):
+        curves = {m.upper(): rows[(learner, m)]["curves"]["risk"] for m in METHODS
+                  if (learner, m) in rows}  # fmt: skip
+        plot_risk(ax, curves, fig["bound"], f"{TITLES.get(learner, learner)}, map {name}")
+    f.tight_layout()
+    f.savefig(out / "risk.png", dpi=110)
+    plt.close(f)
+    f, axes = plt.subplots(2, len(learners), figsize=(5.2 * len(learners), 6.6), squeeze=False,
+                           gridspec_kw={"height_ratios": [3, 1.2]})  # fmt: skip
+    for col, learner in enumerate(learners):
+        curves = {m.upper(): rows[(learner, m)]["curves"]["battery"] for m in METHODS
+                  if (learner, m) in rows}  # fmt: skip
+        shares = {m.upper(): rows[(learner, m)]["shares"] for m in METHODS if (learner, m) in rows}
+        plot_battery(axes[0][col], axes[1][col], curves, shares, fig["minimum"],
+                     f"{TITLES.get(learner, learner)}, map {name}")  # fmt: skip
+    f.tight_layout()
+    f.savefig(out / "battery.png", dpi=110)
+    plt.close(f)
+    return {"risk": "risk.png", "battery": "battery.png"}
+
+
+def render(source: Path, figure_prefix: str = "", with_figures: bool = True) -> str:
+    """The whole report (markdown) of a folder holding ``map_<x>/`` bundles (a paper run) or
+    ``<x>/`` ones (published records)."""
+    lines = [
+        "# Results: the paper's experiments on the noisy plant",
+        "",
+        "Generated by `amarl report` from the per-episode records beside it (`episodes.csv.gz`) "
+        "and the allocations the AMARL runs were masked to (`allocation.json`); "
+        "`amarl report <folder> --check` recomputes every number below from those files and "
+        "fails on a difference. What the guarantee is and how it is measured: "
+        "[assurance.md](assurance.md).",
+        "",
+    ]
+    for name, folder in _map_folders(source):
+        fig = map_figures(folder)
+        figures = {}
+        if with_figures:
+            figures = {k: f"{figure_prefix}{folder.name}/{v}" for k, v in
+                       {"risk": "risk.png", "battery": "battery.png"}.items()}  # fmt: skip
+        lines += map_section(name, fig, figures)
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
+def _map_folders(source: Path) -> list[tuple[str, Path]]:
+    found = []
+    for name in PAPER_GRID:
+        folder = source / f"map_{name.lower()}"
+        if (folder / "episodes.csv.gz").exists() or (folder / "runs").is_dir():
+            found.append((name, folder))
+    if not found:
+        raise ConfigError(str(source), "(folder)", "holds no map_<x> folder with records",
+                          "give an amarl paper output folder or docs/results")  # fmt: skip
+    return found
+
+
+def write_report(source: Path, out: Path | None = None) -> Path:
+    """``report.md`` and a self-contained ``report.html`` (figures embedded) of a paper folder;
+    bundles the records first where a map holds only runs."""
+    source = Path(source)
+    out = Path(out or source)
+    for name, folder in _map_folders(source):
+        if (folder / "runs").is_dir():
+            bundle(folder)
+        plot_map(name, map_figures(folder), folder)
+    text = render(source)
+    (out / "report.md").write_text(text)
+    (out / "report.html").write_text(to_html(text, source))
+    return out / "report.md"
+
+
+def publish(source: Path, docs: Path) -> Path:
+    """Copy the records, allocations and figures of a paper folder into ``docs`` (e.g.
+    ``docs/results``) and write the page beside it (``docs/results.md``)."""
+    source, docs = Path(source), Path(docs)
+    for name, folder in _map_folders(source):
+        if (folder / "runs").is_dir():
+            bundle(folder)
+        dest = docs / folder.name
+        dest.mkdir(parents=True, exist_ok=True)
+        (dest / "episodes.csv.gz").write_bytes((folder / "episodes.csv.gz").read_bytes())
+        alloc = folder / "synthesis" / "allocation.json"
+        alloc = alloc if alloc.exists() else folder / "allocation.json"
+        (dest / "allocation.json").write_text(alloc.read_text())
+        plot_map(name, map_figures(dest), dest)
+    page = docs.with_suffix(".md")
+    page.write_text(render(docs, figure_prefix=f"{docs.name}/"))
+    return page
+
+
+def check(source: Path, page: Path) -> list[str]:
+    """The lines where ``page`` differs from the page recomputed from ``source``'s records."""
+    expected = render(Path(source), figure_prefix=f"{Path(source).name}/").splitlines()
+    actual = Path(page).read_text().splitlines()
+    diffs = []
+    for i in range(max(len(expected), len(actual))):
+        a = actual[i] if i < len(actual) else "<missing>"
+        e = expected[i] if i < len(expected) else "<missing>"
+        if a != e:
+            diffs.append(f"line {i + 1}: published {a!r}\n          recomputed {e!r}")
+    return diffs
+
+
+# ---------------------------------------------------------------------------------- html
+
+
+def to_html(markdown: str, base: Path) -> str:
+    """A minimal markdown-to-HTML of the report: headings, paragraphs, lists, tables, images
+    (embedded as data URIs, so the file stands alone)."""
+    out = ["<!doctype html><html><head><meta charset='utf-8'><title>amarl_sim results</title>",
+           "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-"
+           "collapse:collapse;font-size:13px}td,th{border:1px solid #bbb;padding:3px 6px}"
+           "img{max-width:100%}</style></head><body>"]  # fmt: skip
+    lines = markdown.splitlines()
+    i = 0
+    while i < len(lines):
+        line = lines[i]
+        if line.startswith("|"):
+            rows = []
+            while i < len(lines) and lines[i].startswith("|"):
+                if not re.fullmatch(r"\|(-+\|)+", lines[i]):
+                    rows.append([c.strip() for c in lines[i].strip("|").split("|")])
+                i += 1
+            out.append("<table>")
+            for k, row in enumerate(rows):
+                tag = "th" if k == 0 else "td"
+                out.append("<tr>" + "".join(f"<{tag}>{_inline(c)}</{tag}>" for c in row) + "</tr>")
+            out.append("</table>")
+            continue
+        m = re.fullmatch(r"!\[(.*)\]\((.*)\)", line)
+        if m:
+            path = base / m.group(2)
+            if path.exists():
+                data = base64.b64encode(path.read_bytes()).decode()
+                out.append(f"<p><img alt='{html.escape(m.group(1))}' src='data:image/png;base64,{data}'></p>")
+        elif line.startswith("#"):
+            level = len(line) - len(line.lstrip("#"))
+            out.append(f"<h{level}>{_inline(line.lstrip('#').strip())}</h{level}>")
+        elif line.startswith("- "):
+            out.append(f"<ul><li>{_inline(line[2:])}</li></ul>")
+        elif line.strip():
+            out.append(f"<p>{_inline(line)}</p>")
+        i += 1
+    out.append("</body></html>")
+    return "\n".join(out) + "\n"
+
+
+def _inline(text: str) -> str:
+    text = html.escape(text)
+    text = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", text)
+    text = re.sub(r"`(.+?)`", r"<code>\1</code>", text)
+    return re.sub(r"\[(.+?)\]\((.+?)\)", r"<a href='\2'>\1</a>", text)

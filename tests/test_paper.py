@@ -1,0 +1,109 @@
+"""The whole-paper report: built from the records alone, published, and checked."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from amarl_sim.experiments import paper
+from amarl_sim.experiments.train import CSV_FIELDS
+
+ALLOCATION = {
+    "max_risk": 0.1, "min_battery_pct": 30.0, "completed_team_risk": 0.05,
+    "requires_shield": False, "claim": {"sentence": "With 95% confidence, ..."},
+    "robots": [
+        {"robot_id": "robot_0", "robot_type": "runner", "points": ["p1"], "battery_left_pct": 60.0,
+         "completed_risk": 0.02, "mask_risk": 0.03, "mask_energy_pct": 50.0},
+        {"robot_id": "robot_1", "robot_type": "runner", "points": ["p2"], "battery_left_pct": 62.0,
+         "completed_risk": 0.03, "mask_risk": 0.04, "mask_energy_pct": 45.0},
+    ],
+}  # fmt: skip
+
+
+def _write_run(folder: Path, method: str, learner: str, seed: int, episodes: int) -> None:
+    """A run's episodes.csv: RL over the bound every other episode and successful from
+    episode 3; AMARL at 0.05 and successful from episode 1 (seed 1: from episode 2)."""
+    run = folder / "runs" / f"C__{method}__{learner}__seed{seed}"
+    run.mkdir(parents=True)
+    with (run / "episodes.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, CSV_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        for ep in range(episodes):
+            rl = method == "rl"
+            ok = ep >= (2 if rl else seed)
+            risk = (0.15 if ep % 2 == 0 else 0.08) if rl else 0.05
+            for rid in ("robot_0", "robot_1"):
+                battery = (40.0 if rl else 60.0) + seed
+                w.writerow({
+                    "episode": ep, "robot": rid, "robot_type": "runner", "success": int(ok),
+                    "mission_success": int(ok), "outcome": "success" if ok else "failure",
+                    "failure": "", "risk": risk / 2, "team_risk": risk,
+                    "battery_left_pct": battery, "battery_category": "Efficient" if ok else "Failed",
+                })  # fmt: skip
+
+
+@pytest.fixture
+def paper_folder(tmp_path: Path) -> Path:
+    folder = tmp_path / "paper" / "map_c"
+    for method in ("rl", "amarl"):
+        for seed in (0, 1):
+            _write_run(folder, method, "iql", seed, 60)
+    (folder / "synthesis").mkdir()
+    (folder / "synthesis" / "allocation.json").write_text(json.dumps(ALLOCATION))
+    return tmp_path / "paper"
+
+
+def test_figures_and_claims_come_from_the_records(paper_folder: Path) -> None:
+    first = paper.bundle(paper_folder / "map_c").read_bytes()
+    assert paper.bundle(paper_folder / "map_c").read_bytes() == first  # deterministic bytes
+    fig = paper.map_figures(paper_folder / "map_c")
+    rl, amarl = fig["rows"][("iql", "rl")], fig["rows"][("iql", "amarl")]
+    assert rl["risk_over"]["k"] == 60 and rl["risk_over"]["n"] == 120  # every other episode
+    assert amarl["risk_over"]["k"] == 0 and amarl["highest_team_risk"] == 0.05
+    assert rl["first_success"]["mean"] == 3.0 and amarl["first_success"]["mean"] == 1.5
+    # A mean over two seeds (61 and 60 % for AMARL): the t interval's half-width is 12.71 x SE.
+    assert amarl["battery_last"]["mean"] == pytest.approx(60.5)
+    assert amarl["battery_last"]["hi"] - 60.5 == pytest.approx(12.706 * 0.5, rel=1e-3)
+    verdicts = {c["claim"]: c["verdict"] for c in paper.claims(fig)}
+    assert verdicts == {
+        "AMARL meets the risk bound in every episode, RL often does not": "holds",
+        "AMARL finds a successful policy sooner": "holds",
+        "battery is conserved as well or better": "holds",
+    }
+
+
+def test_publish_then_check(paper_folder: Path, tmp_path: Path) -> None:
+    docs = tmp_path / "docs" / "results"
+    page = paper.publish(paper_folder, docs)
+    assert page == tmp_path / "docs" / "results.md"
+    assert (docs / "map_c" / "episodes.csv.gz").exists() and (docs / "map_c" / "risk.png").exists()
+    text = page.read_text()
+    assert "![risk](results/map_c/risk.png)" in text and "| Independent-Q | RL |" in text
+    assert paper.check(docs, page) == []
+    page.write_text(text.replace("60 / 120", "59 / 120"))
+    diffs = paper.check(docs, page)
+    assert len(diffs) == 1 and "59 / 120" in diffs[0]
+    # The CLI: exit 1 and the differing line; exit 0 once the page is what the records say.
+    cmd = [sys.executable, "-m", "amarl_sim.cli", "report", str(docs), "--check", str(docs)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 1 and "59 / 120" in r.stderr
+    page.write_text(text)
+    assert subprocess.run(cmd, capture_output=True, text=True).returncode == 0
+
+
+def test_report_html_stands_alone(paper_folder: Path) -> None:
+    md = paper.write_report(paper_folder)
+    html = (paper_folder / "report.html").read_text()
+    assert md.exists() and "data:image/png;base64," in html and "<table>" in html
+
+
+def test_the_published_results_agree_with_their_records() -> None:
+    docs = Path(__file__).resolve().parents[1] / "docs" / "results"
+    if not (docs / "map_c" / "episodes.csv.gz").exists():
+        pytest.fail("docs/results holds no published records (amarl report ... --publish)")
+    assert paper.check(docs, docs.with_suffix(".md")) == []
