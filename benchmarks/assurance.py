@@ -308,8 +308,9 @@ def render(results: dict) -> str:
             )
         lines += ["", "Measured (last 50 episodes, mean over seeds, 95 % t interval) against "
                   "verified (the allocation's route on the table's means | on its bounds):", "",
-                  "| method | robot | battery left % | verified | risk | verified |",
-                  "|---|---|---|---|---|---|"]  # fmt: skip
+                  "| method | robot | battery left % | verified, means | verified, table | risk | "
+                  "verified, means | verified, table |",
+                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for method, m in res["methods"].items():
             for rid, v in m["robots_last"].items():
                 bl, rk = v["battery_left_pct"], v["risk"]
@@ -333,7 +334,8 @@ def render(results: dict) -> str:
             cells += [f"{_pct(pm[k]['share'])} of {pm[k]['n']}" if pm[k]["share"] is not None else "-"
                       for k in ("energy", "risk")]  # fmt: skip
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
-        lines += [""] + [f"![{p}](assurance/{Path(p).name})" for p in res.get("figures", [])] + [""]
+        lines += [""] + [f"![{Path(p).stem}](assurance/{Path(p).name})"
+                         for p in res.get("figures", [])] + [""]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -97,6 +97,19 @@ def test_rollout_video_frames_are_readable_and_change_nothing(tmp_path: Path, pl
     assert frames >= 0.8 * a["sim_time_s"] / 0.5  # one frame per 0.5 s of simulated time
 
 
+def test_noise_off_gives_the_same_rollout_whatever_the_seed(plant_c) -> None:
+    docs = {}
+    for noise, seed in (("on", "0"), ("on", "7"), ("off", "0"), ("off", "7")):
+        r = amarl("rollout", "C", *ROUTES, "--seed", seed, "--noise", noise, "--json")
+        assert r.returncode == 0, r.stderr
+        doc = json.loads(r.stdout)
+        for key in ("wall_time_s", "seed"):
+            doc.pop(key)
+        docs[(noise, seed)] = doc
+    assert docs[("off", "0")] == docs[("off", "7")] and docs[("off", "0")]["noise"] == "off"
+    assert docs[("on", "0")] != docs[("on", "7")]  # the noisy plant: each seed its own mission
+
+
 @pytest.mark.parametrize(
     "args,words",
     [

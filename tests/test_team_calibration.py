@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -12,6 +13,7 @@ import yaml
 from amarl_sim.abstraction.confidence import quantile_ucb
 from amarl_sim.abstraction.derive import TeamCalibrationSettings, derive_abstraction
 from amarl_sim.abstraction.team import holdout_check, leg_key, mission_seed
+from amarl_sim.errors import ConfigError
 
 TINY = {
     "name": "tiny",
@@ -56,17 +58,22 @@ def test_statistics_bounds_and_provenance(tmp_path, fresh_cache) -> None:
     table, report = derive_abstraction(plant, QUICK, workers=1)
     cache = next((tmp_path / "one" / "abstraction").glob("tiny_*.json"))
     samples = json.loads(cache.read_text())
+    factors = report["mission_factors"]
+    rho_e, rho_r = factors["energy"]["runner"]["rho"], factors["risk"]["rho"]
+    assert rho_e >= 1.0 and rho_r >= 1.0
     assert samples["short"] == {} and samples["missions"]["holdout"] == 4
     assert len(table.legs) == 6 and len(table.dwell) == 2  # every move of the runner
     for (rtype, a, b), leg in table.legs.items():
         raw = samples["legs"][leg_key(rtype, a, b)]
         assert leg.n == len(raw["e"]) >= 6
-        # The table's value is the bound recomputed from the samples, its mean beside it.
-        assert leg.energy_pct == quantile_ucb(raw["e"], 0.95, 0.95).ucb
-        assert leg.risk == quantile_ucb(raw["r"], 0.95, 0.95).ucb
-        assert leg.energy_pct >= leg.energy_pct_mean and leg.risk >= leg.risk_mean
+        # Per option: the bound recomputed from the samples; per mission: the mean times the
+        # type's energy factor and the team's risk factor (from the held-out missions).
+        assert leg.energy_pct_ucb == quantile_ucb(raw["e"], 0.95, 0.95).ucb
+        assert leg.risk_ucb == quantile_ucb(raw["r"], 0.95, 0.95).ucb
+        assert leg.energy_pct == pytest.approx(rho_e * leg.energy_pct_mean, rel=1e-12)
+        assert leg.risk == pytest.approx(rho_r * leg.risk_mean, rel=1e-12)
         assert leg.success_prob == 1.0
-    assert table.basis == "q0.95 ucb @0.95"
+    assert table.basis.startswith("mean x mission factor (energy: runner ")
     prov = table.provenance
     assert prov["method"] == "team" and prov["fleet"] == "runner,runner"
     assert prov["noise"] == "on" and prov["min_samples"] == 6 and prov["confidence"] == 0.95
@@ -100,13 +107,26 @@ def test_a_leg_that_always_fails_is_left_out(tmp_path, fresh_cache) -> None:
     assert not table.serves("runner", "p2") and table.serves("runner", "p1")
     assert any("does not serve p2" in n for n in report["notes"])
     assert report["provenance"]["rounds"] <= 6  # it stopped asking for p2 once it knew
+    # The held-out missions, after the coverage, deal p2 to nobody: no robot can serve it.
+    cache = next(Path(os.environ["AMARL_CACHE_DIR"], "abstraction").glob("tiny_*.json"))
+    held_out = json.loads(cache.read_text())["holdout"]
+    assert len(held_out) == 4 and not any(
+        o[1] == "p2" for m in held_out for r in m["robots"].values() for o in r["options"]
+    )
+
+
+def test_too_few_held_out_missions_is_a_named_error(tmp_path, fresh_cache) -> None:
+    fresh_cache("few")
+    with pytest.raises(ConfigError, match="holdout_missions"):
+        derive_abstraction(_plant(tmp_path), dataclasses.replace(QUICK, holdout_missions=1),
+                           workers=1)  # fmt: skip
 
 
 def test_noise_off_calibrates_the_deterministic_plant(tmp_path, fresh_cache) -> None:
     fresh_cache("off")
     plant = _plant(tmp_path)
     settings = TeamCalibrationSettings(
-        min_samples=3, holdout_missions=2, batch_missions=1, round_batches=2, max_options=8,
+        min_samples=3, holdout_missions=4, batch_missions=2, round_batches=2, max_options=8,
         noise=False,
     )  # fmt: skip
     table, _ = derive_abstraction(plant, settings, workers=1)

@@ -120,6 +120,25 @@ def test_shielded_amarl_run_records_its_budgets(tmp_path: Path, plant_c) -> None
     assert shield["energy_budgets_pct"] == {"robot_0": 70.0, "robot_1": 70.0}  # minimum 30 %
 
 
+def test_noisy_shielded_episodes_on_map_c_stay_under_the_bound(tmp_path: Path, plant_c) -> None:
+    # The noisy plant, an exploring learner (the first episodes), the team-calibrated table:
+    # every episode within the bound, every robot's options recorded with what they cost.
+    cfg = TrainConfig(world="C", learner="wolf_phc", method="amarl-shield", episodes=6, seed=3,
+                      out=str(tmp_path / "run"), progress=False)  # fmt: skip
+    out = Path(train.run(cfg).out)
+    rows = _rows(out / "episodes.csv")
+    assert len({r["episode"] for r in rows}) == 6
+    assert all(float(r["team_risk"]) <= 0.1 for r in rows)
+    assert {r["outcome"] for r in rows} <= {"success", "failure", "stopped"}
+    options = _rows(out / "options.csv")
+    assert options and {o["robot"] for o in options} == {"robot_0", "robot_1"}
+    for o in options:
+        assert float(o["travel_energy_pct"]) <= float(o["energy_pct"]) + 1e-9
+    alloc = json.loads((out / "allocation.json").read_text())
+    assert alloc["claim"]["confidence"] == 0.95 and "amarl-shield" in alloc["claim"]["holds_for"]
+    assert alloc["table_basis"].startswith("mean x mission factor")
+
+
 def test_shield_refuses_an_allocation_it_cannot_use(tmp_path: Path, plant_c) -> None:
     # A hand-written allocation has no abstraction table beside it, nor verified risks.
     cfg = TrainConfig(world="C", learner="iql", method="amarl-shield", episodes=1, seed=0,

@@ -60,6 +60,7 @@ from amarl_sim.abstraction.confidence import (
     quantile_ucb,
 )
 from amarl_sim.abstraction.table import AbstractionTable, DwellCost, OptionCost
+from amarl_sim.errors import ConfigError
 from amarl_sim.world import DEPOT
 
 #: Option failures that belong to the leg (it could not be driven), as opposed to the
@@ -129,6 +130,7 @@ class _Job:
     missions: int
     need: Mapping[str, int] = field(default_factory=dict)  # entry key -> samples still short
     failing: frozenset[str] = frozenset()  # legs tried enough that never completed
+    served: Mapping[str, tuple[str, ...]] = field(default_factory=dict)  # point -> robot ids
 
 
 def leg_key(rtype: str, origin: str, target: str) -> str:
@@ -232,7 +234,7 @@ def run_job(plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, A
                 _coverage_mission(ms, plant, settings, rng, dict(job.need), job.failing,
                                   recorder)  # fmt: skip
             else:
-                holdout.append(_holdout_mission(ms, plant, settings, pred, rng, seed))
+                holdout.append(_holdout_mission(ms, plant, settings, pred, rng, seed, job.served))
             sim_time += ms.time_s
     finally:
         sim.close()
@@ -311,14 +313,20 @@ def _coverage_mission(ms, plant, settings, rng, need, failing, recorder) -> None
                 dispatch(rid)
 
 
-def _holdout_mission(ms, plant, settings, pred, rng, seed: int) -> dict[str, Any]:
-    """An exploring AMARL team: points dealt out, visits in a random order, returns at random."""
+def _holdout_mission(ms, plant, settings, pred, rng, seed: int,
+                     served: Mapping[str, Sequence[str]]) -> dict[str, Any]:  # fmt: skip
+    """An exploring AMARL team: each point dealt to a robot whose type the coverage missions
+    showed can serve it, visits in a random order, returns at random."""
     from amarl_sim.sim.mission import Phase
 
     ids = list(plant.fleet.robot_ids)
     types = {rid: t.name for rid, t in zip(ids, plant.fleet.types, strict=True)}
-    owner = {p: ids[int(rng.integers(len(ids)))] for p in plant.world.point_names}
-    todo = {rid: [p for p in plant.world.point_names if owner[p] == rid] for rid in ids}
+    owner = {}
+    for p in plant.world.point_names:
+        cands = list(served.get(p, ids))
+        if cands:
+            owner[p] = cands[int(rng.integers(len(cands)))]
+    todo = {rid: [p for p in plant.world.point_names if owner.get(p) == rid] for rid in ids}
     queue = {rid: [] for rid in ids}
     for rid in ids:
         visits = [p for p in todo[rid] for _ in range(plant.world.mission.visits_per_point)]
@@ -391,6 +399,22 @@ def _merge(into: dict[str, Any], part: Mapping[str, Any]) -> None:
     into["missions"][part["kind"]] += part["missions"]
 
 
+def _served(samples: Mapping[str, Any], plant: Any) -> dict[str, tuple[str, ...]]:
+    """Point -> the robots whose type completed its inspection and both depot legs."""
+
+    def done(kind: str, key: str) -> bool:
+        return len(samples[kind].get(key, {}).get("e", [])) >= 2
+
+    out = {}
+    for p in plant.world.point_names:
+        out[p] = tuple(
+            rid for rid, t in zip(plant.fleet.robot_ids, plant.fleet.types, strict=True)
+            if done("dwell", dwell_key(t.name, p)) and done("legs", leg_key(t.name, DEPOT, p))
+            and done("legs", leg_key(t.name, p, DEPOT))
+        )  # fmt: skip
+    return out
+
+
 def _failing(samples: Mapping[str, Any], n: int) -> frozenset[str]:
     """Legs with at least ``n`` tries and not one completed."""
     return frozenset(
@@ -454,10 +478,6 @@ def calibrate_team(
     samples: dict[str, Any] = {"legs": {}, "dwell": {}, "holdout": [], "sim_time_s": 0.0,
                                "missions": {"coverage": 0, "holdout": 0}}  # fmt: skip
     per_batch = settings.batch_missions
-    holdout_jobs = [
-        _Job("holdout", b, min(per_batch, settings.holdout_missions - b * per_batch))
-        for b in range(math.ceil(settings.holdout_missions / per_batch))
-    ]
     bar = None
     if progress:
         from tqdm import tqdm
@@ -485,7 +505,6 @@ def calibrate_team(
     try:
         rounds = next_batch = 0
         need = _short(samples, legs, dwell, n)
-        pending_holdout = holdout_jobs
         while need and rounds < settings.max_rounds:
             # Fewer jobs when little is missing (each job drives until its copy of the
             # shortfall is met); job indices count on, so each mission keeps its own seed.
@@ -495,17 +514,21 @@ def calibrate_team(
                 _Job("coverage", next_batch + b, per_batch, need, failing) for b in range(jobs_now)
             ]
             next_batch += jobs_now
-            # The held-out missions do not depend on the table: run them with the first round.
-            results = run(jobs + pending_holdout)
-            pending_holdout = []
-            for res in results:
+            for res in run(jobs):
                 _merge(samples, res)
             rounds += 1
             need = _short(samples, legs, dwell, n)
             if bar is not None and need:
                 bar.total += min(settings.round_batches, max(2, math.ceil(sum(need.values()) / 300))) * per_batch
                 bar.set_postfix(short=len(need), samples_short=sum(need.values()))
-        for res in run(pending_holdout):
+        # Held out, after the coverage: each point dealt only to robots that can serve it.
+        served = _served(samples, plant)
+        holdout_jobs = [
+            _Job("holdout", b, min(per_batch, settings.holdout_missions - b * per_batch),
+                 served=served)
+            for b in range(math.ceil(settings.holdout_missions / per_batch))
+        ]  # fmt: skip
+        for res in run(holdout_jobs):
             _merge(samples, res)
     finally:
         if pool is not None:
@@ -591,10 +614,12 @@ def mission_factor(
     def factor(ratios: list[float], what: str) -> dict[str, Any]:
         bound = quantile_ucb(ratios, confidence, confidence)
         if bound.ucb is None:
-            raise ValueError(
-                f"{len(ratios)} usable held-out {what}: too few for a mission factor "
-                "(raise holdout_missions)"
-            )
+            raise ConfigError(
+                "team calibration", "holdout_missions",
+                f"{len(ratios)} usable held-out {what}: too few for a mission factor",
+                "raise holdout_missions (a held-out robot-mission counts when none of its "
+                "options failed)",
+            )  # fmt: skip
         # never below the means themselves
         return {"rho": max(1.0, bound.ucb), "bound": asdict(bound), **_summary(ratios)}
 
