@@ -349,7 +349,8 @@ def main() -> None:
     ap.add_argument("--no-run", action="store_true", help="only read the runs that are there")
     ap.add_argument("--out", default=str(RESULTS / "assurance"))
     args = ap.parse_args()
-    from amarl_sim.experiments.reproduce import PAPER_LEARNERS, ReproduceConfig
+    from amarl_sim.experiments.paper import PAPER_LEARNERS
+    from amarl_sim.experiments.reproduce import ReproduceConfig
     from amarl_sim.experiments.reproduce import run as reproduce
 
     t0 = time.perf_counter()

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from amarl_sim.experiments.metrics import BatteryCategory, episodes_to_first_success
+from amarl_sim.experiments.paper import LEARNER_TITLES
 
 CATEGORY_COLOURS = {
     BatteryCategory.FAILED.value: "#c0392b",
@@ -171,7 +172,6 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
     """``risk.png``, ``battery.png`` and ``summary.md`` of a grid of runs (mean and 95% band
     across seeds, per learner, RL beside AMARL)."""
     plt = _plt()
-    from amarl_sim.experiments.reproduce import LEARNER_TITLES
 
     groups: dict[tuple[str, str], list[Path]] = defaultdict(list)
     for j in jobs:

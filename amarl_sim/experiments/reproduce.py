@@ -16,18 +16,10 @@ from pathlib import Path
 from amarl_sim import interrupts
 from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.checks import check_allocation_file, read_checkpoint, require_feasible
+from amarl_sim.experiments.paper import PAPER_FLEETS, PAPER_LEARNERS
 from amarl_sim.experiments.train import Method, TrainConfig
 from amarl_sim.learners import LEARNERS
 from amarl_sim.outpaths import check_output_dir
-
-#: Learners of each map's experiment in the paper (Section 6).
-PAPER_LEARNERS = {
-    "C": ("iql", "team_q", "wolf_phc"),
-    "A": ("iql", "wolf_phc"),
-    "B": ("iql",),
-}
-PAPER_FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum"}
-LEARNER_TITLES = {"iql": "Independent-Q", "team_q": "Team-Q", "wolf_phc": "WoLF-PHC"}
 
 
 @dataclass(frozen=True)
