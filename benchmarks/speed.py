@@ -123,9 +123,9 @@ SIM_SOURCES = (
     "amarl_sim/planning/options.py",
     "amarl_sim/planning/ompl_planner.py",
     "amarl_sim/models/battery.py",
-    "amarl_sim/assets/fleets/default.yaml",
-    "amarl_sim/assets/urdf/runner.urdf",
-    "amarl_sim/assets/urdf/scutum.urdf",
+    "worlds/fleets/default.yaml",
+    "assets/urdf/runner.urdf",
+    "assets/urdf/scutum.urdf",
 )
 
 
@@ -139,7 +139,9 @@ def code_state() -> dict:
             return ""
         return proc.stdout
 
-    changed = git("status", "--porcelain", "--untracked-files=no", "--", "amarl_sim")
+    changed = git(
+        "status", "--porcelain", "--untracked-files=no", "--", "amarl_sim", "worlds", "assets"
+    )
     return {
         "commit": git("rev-parse", "--short", "HEAD").strip(),
         "modified_since_commit": sorted(line[3:] for line in changed.splitlines() if line),

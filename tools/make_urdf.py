@@ -1,4 +1,5 @@
-"""Writes the bundled differential-drive URDFs (run once; the outputs are committed)."""
+"""Writes the bundled differential-drive URDFs into ``assets/urdf/`` (run once; the outputs are
+committed). ``python tools/make_urdf.py [OUT_DIR]``."""
 
 from __future__ import annotations
 
@@ -99,7 +100,8 @@ def make(name, title, rgba, lx, ly, lz, body_mass, wheel_r, wheel_w, wheel_m, se
 
 
 if __name__ == "__main__":
-    out = Path(sys.argv[1] if len(sys.argv) > 1 else "amarl_sim/assets/urdf")
+    top = Path(__file__).resolve().parents[1]  # the repository, wherever this is run from
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else top / "assets" / "urdf"
     out.mkdir(parents=True, exist_ok=True)
     (out / "runner.urdf").write_text(
         make(
