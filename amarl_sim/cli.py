@@ -210,16 +210,22 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from amarl_sim.experiments.reproduce import ReproduceConfig, run
+    from amarl_sim.experiments.reproduce import run
+    from amarl_sim.preflight import reproduce_config
 
-    learners = tuple(args.learners.split(",")) if args.learners else ()
-    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
-    res = run(ReproduceConfig(world=args.world, seeds=args.seeds, episodes=args.episodes,
-                              workers=args.workers, out=args.out or "", learners=learners,
-                              methods=methods, noise=args.noise == "on"))  # fmt: skip
+    res = run(reproduce_config(args))
     print((res.out / "summary.md").read_text())
     print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns: {res.out}/runs/")
     return 0
+
+
+class _Given(argparse.Action):
+    """Stores an option's value and notes that it was given: ``reproduce --config`` yields to
+    the flags given, and only to those."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        setattr(namespace, self.dest, values)
+        namespace.given = {*getattr(namespace, "given", ()), self.dest}
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -264,11 +270,11 @@ def build_parser() -> argparse.ArgumentParser:
         )
         s.add_argument("--fleet-file", default=None, help="fleet file defining the robot types")
 
-    def noise_arg(s: argparse.ArgumentParser) -> None:
+    def noise_arg(s: argparse.ArgumentParser, **extra) -> None:
         s.add_argument(
             "--noise", default="on", choices=["on", "off"],
             help="the plant's disturbances (docs/physics.md, 'Noise'); off: the deterministic "
-            "plant, the same whatever the seed",
+            "plant, the same whatever the seed", **extra,
         )  # fmt: skip
 
     def view_arg(s: argparse.ArgumentParser) -> None:
@@ -351,14 +357,20 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser(
         "reproduce", help="the paper's experiment on one map: every learner, RL and AMARL"
     )
-    s.add_argument("world", help="C, A or B")
-    s.add_argument("--seeds", type=int, default=5)
-    s.add_argument("--episodes", type=int, default=200)
-    s.add_argument("--workers", type=int, default=2)
-    s.add_argument("--learners", default=None, help="comma-separated (default: the paper's)")
-    s.add_argument("--methods", default="rl,amarl", help="comma-separated: rl, amarl, amarl-shield")
-    s.add_argument("--out", default=None, help="output folder (default runs/map_<world>)")
-    noise_arg(s)
+    s.add_argument("world", nargs="?", default=None, help="C, A or B (default: --config's)")
+    s.add_argument("--config", default=None,
+                   help="the grid's settings, a YAML file (experiments/map_c.yaml); the flags "
+                   "given here replace its fields")  # fmt: skip
+    s.add_argument("--seeds", type=int, default=5, action=_Given)
+    s.add_argument("--episodes", type=int, default=200, action=_Given)
+    s.add_argument("--workers", type=int, default=2, action=_Given)
+    s.add_argument("--learners", default=None, action=_Given,
+                   help="comma-separated (default: the paper's)")  # fmt: skip
+    s.add_argument("--methods", default="rl,amarl", action=_Given,
+                   help="comma-separated: rl, amarl, amarl-shield")  # fmt: skip
+    s.add_argument("--out", default=None, action=_Given,
+                   help="output folder (default runs/map_<world>)")  # fmt: skip
+    noise_arg(s, action=_Given)
     s.set_defaults(func=cmd_reproduce)
 
     s = sub.add_parser("demo", help="the main job: Map C's picture, a rollout, a quick experiment")

@@ -8,12 +8,16 @@ runs check their own folders and allocation files (``experiments.checks``) as ea
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from amarl_sim import assets
 from amarl_sim.errors import ConfigError
 from amarl_sim.fleet import Fleet, load_robot_types, make_fleet
 from amarl_sim.outpaths import check_output_dir, check_output_file
 from amarl_sim.world import World, load_world
+
+if TYPE_CHECKING:
+    from amarl_sim.experiments.reproduce import ReproduceConfig
 
 #: Picture formats ``amarl show --out`` can write.
 PICTURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
@@ -38,6 +42,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
     """
     cmd = args.command
     world = None
+    world_arg = getattr(args, "world", None)
     if cmd in ("show", "rollout", "synth", "train"):
         world, fleet = _plant(args)
     if cmd == "show":
@@ -59,10 +64,15 @@ def check_args(args: argparse.Namespace) -> list[str]:
         if args.out:
             check_output_dir(args.out)
     elif cmd == "reproduce":
-        world = load_world(assets.world_path(args.world), check_reachability=False)
-        _at_least("--episodes", args.episodes, 1)
-        if args.out:
-            check_output_dir(args.out)
+        cfg = reproduce_config(args)
+        world_arg = cfg.world
+        world = load_world(assets.world_path(cfg.world), check_reachability=False)
+        if cfg.fleet:
+            types_file = assets.fleet_file_path()
+            make_fleet(cfg.fleet, load_robot_types(types_file), str(types_file))
+        if cfg.out:
+            given = not args.config or "out" in getattr(args, "given", ())
+            check_output_dir(cfg.out, "--out" if given else f"{args.config}: out")
     elif cmd == "demo":
         from amarl_sim.experiments.reproduce import ReproduceConfig
 
@@ -70,6 +80,38 @@ def check_args(args: argparse.Namespace) -> list[str]:
         if args.episodes > 0:
             ReproduceConfig(world="C", seeds=args.seeds, episodes=args.episodes,
                             workers=args.workers)  # fmt: skip
-    bundled = getattr(args, "world", "").upper() in assets.WORLDS
+    bundled = (world_arg or "").upper() in assets.WORLDS
     # The bundled worlds' warnings are by design and documented (docs/worlds.md, Warnings).
     return [] if world is None or bundled else list(world.warnings)
+
+
+def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
+    """The grid ``amarl reproduce`` runs: the ``--config`` file's settings with the flags given
+    on the command line (and the world named there) in place of the file's fields; without
+    ``--config``, the flags and their defaults.
+
+    Raises:
+        ConfigError: a bad settings file or flag, or no world named anywhere.
+    """
+    from amarl_sim.experiments.reproduce import ReproduceConfig, read_config
+
+    fields = read_config(args.config) if args.config else {}
+    given = getattr(args, "given", ())
+    flags = {
+        "seeds": args.seeds,
+        "episodes": args.episodes,
+        "workers": args.workers,
+        "learners": tuple(n.strip() for n in (args.learners or "").split(",") if n.strip()),
+        "methods": tuple(m.strip() for m in args.methods.split(",") if m.strip()),
+        "out": args.out or "",
+        "noise": args.noise == "on",
+    }
+    fields |= {k: v for k, v in flags.items() if not args.config or k in given}
+    if args.world is not None:
+        fields["world"] = args.world
+    if "world" not in fields:
+        raise ConfigError(
+            args.config or "amarl reproduce", "world", "no world given",
+            "name one (C, A, B or a world file), or a world: in the --config file",
+        )  # fmt: skip
+    return ReproduceConfig(**fields)

@@ -3,7 +3,8 @@
 Every (learner, method, seed) is an independent, resumable run (``train.run``) in its own
 folder under ``<out>/runs``; finished runs are skipped, killed ones resume. The AMARL
 allocation is synthesised once, before the runs start, and shared. The figures and
-``summary.md`` are written from the runs' ``episodes.csv`` files.
+``summary.md`` are written from the runs' ``episodes.csv`` files. A grid's settings can be a
+YAML file (``load_config``; ``experiments/map_c.yaml``, ``amarl reproduce --config``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from amarl_sim import interrupts
 from amarl_sim.errors import ConfigError
@@ -20,6 +22,10 @@ from amarl_sim.experiments.paper import PAPER_FLEETS, PAPER_LEARNERS
 from amarl_sim.experiments.train import Method, TrainConfig
 from amarl_sim.learners import LEARNERS
 from amarl_sim.outpaths import check_output_dir
+from amarl_sim.yamlfile import read_yaml
+
+if TYPE_CHECKING:
+    from amarl_sim.abstraction.derive import CalibrationSettings
 
 
 @dataclass(frozen=True)
@@ -38,6 +44,10 @@ class ReproduceConfig:
         noise: the noisy plant (the default) or the deterministic one, for calibration and
             training alike.
         progress: show progress.
+        calibration: how AMARL's abstraction table is calibrated; ``None``: the team
+            calibration in the plant ``noise`` says (the conservative table). A smoke run may
+            take ``SoloCalibrationSettings(rollouts=1)``: the means of one solo drive per
+            option, minutes cheaper, and no statement about the plant.
     """
 
     world: str = "C"
@@ -51,6 +61,7 @@ class ReproduceConfig:
     noise: bool = True
     progress: bool = True
     train_overrides: dict = field(default_factory=dict)
+    calibration: CalibrationSettings | None = None
 
     def __post_init__(self) -> None:
         if self.seeds < 1:
@@ -70,6 +81,75 @@ class ReproduceConfig:
             if name not in tuple(Method):
                 raise ConfigError("reproduce", "methods", f"unknown method {name!r}",
                                   f"use one of: {', '.join(Method)}")  # fmt: skip
+
+
+#: Settings a grid's YAML file may hold (``ReproduceConfig``'s fields of the same names).
+CONFIG_FIELDS = ("world", "fleet", "learners", "methods", "seeds", "episodes", "workers", "out",
+                 "noise")  # fmt: skip
+
+
+def _names(value: Any, src: str, key: str) -> tuple[str, ...]:
+    """A list of names, or one comma-separated text (``runner,runner``)."""
+    items = value.split(",") if isinstance(value, str) else value
+    if not isinstance(items, list | tuple) or not all(isinstance(v, str) for v in items):
+        raise ConfigError(src, key, f"expected a list of names, got {value!r}"[:120],
+                          "write e.g. [iql, wolf_phc] or iql,wolf_phc")  # fmt: skip
+    names = tuple(v.strip() for v in items if v.strip())
+    if not names:
+        raise ConfigError(src, key, "no name given", "name one or more, or leave the field out")
+    return names
+
+
+def read_config(path: str | Path) -> dict[str, Any]:
+    """The settings of a grid's YAML file, checked, as ``ReproduceConfig`` keyword fields.
+
+    Fields (all optional): ``world`` (a bundled name or a world file), ``fleet`` (robot types,
+    a list or ``runner,runner``), ``learners`` and ``methods`` (lists, or comma-separated),
+    ``seeds``, ``episodes``, ``workers`` (whole numbers), ``out`` (a folder; relative paths,
+    like the command line's, from the current folder) and ``noise`` (true or false).
+
+    Raises:
+        ConfigError: naming the file and the field: an unknown field, a value of the wrong
+            kind, or one ``ReproduceConfig`` refuses.
+    """
+    src = str(path)
+    raw = read_yaml(path, "experiment settings")
+    if not isinstance(raw, dict):
+        got = "an empty file" if raw is None else f"a {type(raw).__name__}"
+        raise ConfigError(src, "(top level)", f"expected a mapping of settings, got {got}",
+                          f"write fields among: {', '.join(CONFIG_FIELDS)}")  # fmt: skip
+    fields: dict[str, Any] = {}
+    for key, value in raw.items():
+        if key not in CONFIG_FIELDS:
+            raise ConfigError(src, str(key), "unknown setting",
+                              f"use one of: {', '.join(CONFIG_FIELDS)}")  # fmt: skip
+        if key in ("world", "out"):
+            if not isinstance(value, str) or not value.strip():
+                raise ConfigError(src, key, f"expected a name or path, got {value!r}"[:120])
+            fields[key] = value
+        elif key == "fleet":
+            fields[key] = ",".join(_names(value, src, key))
+        elif key in ("learners", "methods"):
+            fields[key] = _names(value, src, key)
+        elif key in ("seeds", "episodes", "workers"):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(src, key, f"expected a whole number, got {value!r}"[:120])
+            fields[key] = value
+        else:  # noise: YAML reads on/off as booleans too
+            if not (isinstance(value, bool) or value in ("on", "off")):
+                raise ConfigError(src, key, f"expected true or false, got {value!r}"[:120])
+            fields[key] = value is True or value == "on"
+    try:
+        ReproduceConfig(**fields)  # its own checks, named with the file
+    except ConfigError as exc:
+        raise ConfigError(src, exc.field, exc.problem, exc.fix) from None
+    return fields
+
+
+def load_config(path: str | Path, **overrides: Any) -> ReproduceConfig:
+    """The grid a YAML settings file describes (``read_config``); keyword fields replace the
+    file's (``load_config("experiments/map_c.yaml", seeds=1)``)."""
+    return ReproduceConfig(**(read_config(path) | overrides))
 
 
 @dataclass
@@ -117,8 +197,9 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
         if not allocation_file.exists():
             from amarl_sim.abstraction.team import TeamCalibrationSettings
 
+            calibration = cfg.calibration or TeamCalibrationSettings(noise=cfg.noise)
             result = synthesise_plant(plant, out / "synthesis", progress=cfg.progress,
-                                      calibration=TeamCalibrationSettings(noise=cfg.noise))  # fmt: skip
+                                      calibration=calibration)  # fmt: skip
             require_feasible(result, plant.world)  # before any worker starts
         check_allocation_file(allocation_file, world, fleet_types)
     jobs = []
