@@ -1,0 +1,127 @@
+"""The experiment scripts in ``experiments/`` and their settings files.
+
+Each script runs with ``--quick`` (one seed, two episodes, AMARL's table from one solo drive
+per option: the solo calibration of ``test_synthesis_maps``, shared through the session cache);
+the settings files are read by ``amarl reproduce --config``, whose given flags replace fields.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from amarl_sim import cli
+from amarl_sim.errors import ConfigError
+from amarl_sim.experiments.reproduce import CONFIG_FIELDS, load_config, read_config
+from amarl_sim.preflight import reproduce_config
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+#: Script -> (world, fleet, the paper's learners).
+SCRIPTS = {
+    "map_c": ("C", "runner,runner", ("iql", "team_q", "wolf_phc")),
+    "map_a": ("A", "runner,runner", ("iql", "wolf_phc")),
+    "map_b": ("B", "runner,runner,scutum", ("iql",)),
+}
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(f"experiments_{name}", EXPERIMENTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _args(*argv: str):
+    return cli.build_parser().parse_args(["reproduce", *argv])
+
+
+@pytest.mark.parametrize("name", list(SCRIPTS))
+def test_settings_files_hold_the_papers_grids(name):
+    world, fleet, learners = SCRIPTS[name]
+    cfg = load_config(EXPERIMENTS / f"{name}.yaml")
+    assert (cfg.world, cfg.fleet, cfg.learners) == (world, fleet, learners)
+    assert cfg.methods == ("rl", "amarl", "amarl-shield")
+    assert cfg.episodes == 200 and cfg.seeds >= 3 and cfg.out == f"runs/{name}"
+    # The same grid from the command line.
+    assert reproduce_config(_args("--config", str(EXPERIMENTS / f"{name}.yaml"))) == cfg
+
+
+@pytest.mark.parametrize("name", list(SCRIPTS))
+def test_script_runs_quick(name, tmp_path, capsys):
+    world, fleet, _ = SCRIPTS[name]
+    out = tmp_path / name
+    assert _script(name).main(["--quick", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith(f"# Map {world}: RL against AMARL")
+    runs = sorted(p.name for p in (out / "runs").iterdir())
+    assert runs == sorted(f"{world}__{m}__iql__seed0" for m in ("rl", "amarl", "amarl-shield"))
+    for run in runs:
+        config = json.loads((out / "runs" / run / "config.json").read_text())
+        assert (config["world"], config["fleet"], config["episodes"]) == (world, fleet, 2)
+        with (out / "runs" / run / "episodes.csv").open(newline="") as f:
+            assert {int(r["episode"]) for r in csv.DictReader(f)} == {0, 1}
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["method"] for r in summary] == ["rl", "amarl", "amarl-shield"]
+    assert (out / "risk.png").stat().st_size > 0 and (out / "battery.png").stat().st_size > 0
+    assert (out / "synthesis" / "allocation.json").exists()
+
+
+def test_given_flags_replace_the_files_fields_and_only_those(tmp_path):
+    settings = str(EXPERIMENTS / "map_b.yaml")
+    cfg = reproduce_config(_args("--config", settings, "--seeds", "5", "--methods", "rl"))
+    # --seeds 5 is the flag's default, given: it replaces the file's 3.
+    assert (cfg.seeds, cfg.methods) == (5, ("rl",))
+    assert (cfg.world, cfg.fleet, cfg.learners, cfg.episodes) == (
+        "B", "runner,runner,scutum", ("iql",), 200,
+    )  # fmt: skip
+    assert reproduce_config(_args("A", "--config", settings)).world == "A"
+    off = reproduce_config(_args("--config", settings, "--noise", "off", "--out", "x"))
+    assert (off.noise, off.out) == (False, "x")
+    # Without --config the flags and their defaults, as before.
+    plain = reproduce_config(_args("C"))
+    assert (plain.seeds, plain.methods, plain.learners, plain.out) == (5, ("rl", "amarl"), (), "")
+
+
+@pytest.mark.parametrize(
+    "text, field, words",
+    [
+        ("world: C\nepisode: 3\n", "episode", "unknown setting"),
+        ("world: C\nseeds: two\n", "seeds", "expected a whole number"),
+        ("world: C\nseeds: true\n", "seeds", "expected a whole number"),
+        ("world: C\nseeds: 0\n", "seeds", "must be >= 1"),
+        ("world: C\nmethods: [rl, ppo]\n", "methods", "unknown method 'ppo'"),
+        ("world: C\nlearners: []\n", "learners", "no name given"),
+        ("world: C\nnoise: 1\n", "noise", "expected true or false"),
+        ("- C\n", "(top level)", "expected a mapping of settings"),
+        ("world: C\nworld: A\n", "world", "twice"),
+    ],
+)
+def test_bad_settings_are_named_errors(tmp_path, text, field, words):
+    f = tmp_path / "grid.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        read_config(f)
+    assert (info.value.source, info.value.field) == (str(f), field)
+    assert words in str(info.value)
+
+
+def test_reproduce_config_errors_stop_the_command_before_any_work(tmp_path, capsys):
+    f = tmp_path / "grid.yaml"
+    f.write_text("world: C\nepisodes: 2\nworker: 1\n")
+    assert cli.main(["reproduce", "--config", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert f"amarl: error: {f}: worker: unknown setting" in err
+    for name in CONFIG_FIELDS:
+        assert name in err  # the fix lists what is allowed
+    f.write_text("episodes: 2\n")
+    assert cli.main(["reproduce", "--config", str(f)]) == 2
+    assert f"{f}: world: no world given" in capsys.readouterr().err
+    assert cli.main(["reproduce"]) == 2
+    assert "amarl reproduce: world: no world given" in capsys.readouterr().err
+    f.write_text("world: C\nout: " + str(f) + "\n")  # out names the settings file itself
+    assert cli.main(["reproduce", "--config", str(f)]) == 2
+    assert f"{f}: out: {f}: is an existing file, not a folder" in capsys.readouterr().err
