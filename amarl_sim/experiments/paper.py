@@ -37,14 +37,25 @@ from typing import Any
 from amarl_sim.abstraction.confidence import clopper_pearson, t_interval
 from amarl_sim.errors import ConfigError
 
-#: The paper's grid: per map, its learners and fleet (Section 6).
-PAPER_GRID = {
-    "C": (("iql", "team_q", "wolf_phc"), "runner,runner"),
-    "A": (("iql", "wolf_phc"), "runner,runner"),
-    "B": (("iql",), "runner,runner,scutum"),
+#: Learners of each map's experiment in the paper (Section 6).
+PAPER_LEARNERS: dict[str, tuple[str, ...]] = {
+    "C": ("iql", "team_q", "wolf_phc"),
+    "A": ("iql", "wolf_phc"),
+    "B": ("iql",),
 }
+#: Robot types of each map's experiment: two Runners, and on Map B a Scutum beside them.
+PAPER_FLEETS: dict[str, str] = {
+    "C": "runner,runner",
+    "A": "runner,runner",
+    "B": "runner,runner,scutum",
+}
+#: The paper's grid: per map, its learners and fleet. Plain data at module level (the
+#: functions import reproduce and report when called), so both can import it.
+PAPER_GRID = {m: (PAPER_LEARNERS[m], PAPER_FLEETS[m]) for m in PAPER_LEARNERS}
 METHODS = ("rl", "amarl", "amarl-shield")
-TITLES = {"iql": "Independent-Q", "team_q": "Team-Q", "wolf_phc": "WoLF-PHC"}
+#: The learners' names as the paper writes them.
+LEARNER_TITLES: dict[str, str] = {"iql": "Independent-Q", "team_q": "Team-Q", "wolf_phc": "WoLF-PHC"}
+TITLES = LEARNER_TITLES
 METHOD_TITLES = {"rl": "RL", "amarl": "AMARL", "amarl-shield": "AMARL + shield"}
 #: The paper's names of Map B's robots in its Figure 8 tables.
 ROBOT_TITLES_B = {"robot_0": "Runner One", "robot_1": "Runner Two", "robot_2": "Scutum One"}
