@@ -66,6 +66,9 @@ def test_figures_and_claims_come_from_the_records(paper_folder: Path) -> None:
     assert rl["risk_over"]["k"] == 60 and rl["risk_over"]["n"] == 120  # every other episode
     assert amarl["risk_over"]["k"] == 0 and amarl["highest_team_risk"] == 0.05
     assert rl["first_success"]["mean"] == 3.0 and amarl["first_success"]["mean"] == 1.5
+    # Meeting every requirement: RL's first success (episode 3) is over the bound, episode 4 not.
+    assert rl["first_compliant"]["mean"] == 4.0 and amarl["first_compliant"]["mean"] == 1.5
+    assert rl["compliant_last"]["mean"] == 0.5 and amarl["compliant_last"]["mean"] == 1.0
     # A mean over two seeds (61 and 60 % for AMARL): the t interval's half-width is 12.71 x SE.
     assert amarl["battery_last"]["mean"] == pytest.approx(60.5)
     assert amarl["battery_last"]["hi"] - 60.5 == pytest.approx(12.706 * 0.5, rel=1e-3)
@@ -74,6 +77,7 @@ def test_figures_and_claims_come_from_the_records(paper_folder: Path) -> None:
         "AMARL meets the risk bound in every episode, RL often does not": "holds",
         "AMARL finds a successful policy sooner": "holds",
         "battery is conserved as well or better": "holds",
+        "AMARL meets every functional and safety requirement": "holds",
     }
 
 

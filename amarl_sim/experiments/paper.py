@@ -64,6 +64,9 @@ RECORD_FIELDS = [
     "team_risk", "risk", "battery_left_pct", "battery_category",
 ]  # fmt: skip
 TAIL = 50
+#: The share of the last TAIL episodes that must meet every requirement for the paper's "met
+#: all functional and safety requirements" to hold: the claim's per-episode probability.
+COMPLIANT_SHARE = 0.95
 TABLE_EPISODES = (50, 100, 150, 200)
 
 
@@ -212,12 +215,20 @@ def map_figures(map_folder: Path) -> dict[str, Any]:
         n_eps = [len(r) for r in runs]
         last = [r[-TAIL:] for r in runs]
         firsts = [next((i + 1 for i, e in enumerate(r) if e["success"]), None) for r in runs]
+        # The paper's "successful policy": every requirement met (the mission, the risk
+        # bound, every robot's battery minimum), not only the mission.
+        compliant = [next((i + 1 for i, e in enumerate(r) if _meets(e, bound, minimum)), None)
+                     for r in runs]  # fmt: skip
         eps = [e for r in runs for e in r]
         robot_eps = [(rid, b) for e in eps for rid, b in e["battery"].items()]
         rows[(learner, method)] = {
             "seeds": len(runs), "episodes": sum(n_eps),
             "first_success": _t([f for f in firsts if f is not None]),
             "never_successful": sum(f is None for f in firsts),
+            "first_compliant": _t([f for f in compliant if f is not None]),
+            "never_compliant": sum(f is None for f in compliant),
+            "compliant_last": _t([statistics.fmean(_meets(e, bound, minimum) for e in r)
+                                  for r in last]),  # fmt: skip
             "risk_over": _cp(sum(e["team_risk"] > bound for e in eps), len(eps)),
             "risk_over_last": _cp(sum(e["team_risk"] > bound for r in last for e in r),
                                   sum(len(r) for r in last)),  # fmt: skip
@@ -236,6 +247,13 @@ def map_figures(map_folder: Path) -> dict[str, Any]:
             "tables": {n: _table_at(runs, n) for n in TABLE_EPISODES if min(n_eps) >= n},
         }
     return {"allocation": alloc, "bound": bound, "minimum": minimum, "rows": rows}
+
+
+def _meets(e: Mapping[str, Any], bound: float, minimum: float) -> bool:
+    """An episode that meets every requirement: mission done, team risk within the bound,
+    every robot at or above the battery minimum."""
+    return bool(e["success"]) and e["team_risk"] <= bound and all(
+        b >= minimum for b in e["battery"].values())  # fmt: skip
 
 
 def _count(items: Iterable[str]) -> dict[str, int]:
@@ -293,31 +311,63 @@ def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
     out.append({"claim": "AMARL meets the risk bound in every episode, RL often does not",
                 "verdict": verdict, "amarl_over": amarl_over, "shield_over": shield_over,
                 "rl_rates": rl_rates})  # fmt: skip
-    # 2. AMARL finds a successful policy sooner.
-    pairs = [(rows[(lr, "amarl")]["first_success"]["mean"], rows[(lr, "rl")]["first_success"]["mean"])
+    # 2. AMARL finds a successful policy sooner: the first episode that meets every
+    # requirement, a seed that never meets them counting as later than any that does.
+    def first(r: Mapping[str, Any]) -> tuple[int, float]:
+        return (r["never_compliant"], r["first_compliant"]["mean"])
+
+    pairs = [(first(rows[(lr, "amarl")]), first(rows[(lr, "rl")]))
              for lr in learners if has(lr, "amarl") and has(lr, "rl")]  # fmt: skip
-    sooner = bool(pairs) and all(a <= r for a, r in pairs if not (math.isnan(a) or math.isnan(r)))
-    strictly = any(a < r for a, r in pairs)
-    out.append({"claim": "AMARL finds a successful policy sooner",
-                "verdict": "holds" if sooner and strictly else "does not hold", "pairs": pairs})  # fmt: skip
+
+    def later(a: tuple[int, float], b: tuple[int, float]) -> bool:
+        if a[0] != b[0]:
+            return a[0] > b[0]
+        return not math.isnan(a[1]) and not math.isnan(b[1]) and a[1] > b[1]
+
+    sooner = bool(pairs) and not any(later(a, r) for a, r in pairs)
+    strictly = any(later(r, a) for a, r in pairs)
+    verdict = ("holds" if sooner and strictly else
+               "no difference (both from the same episode)" if sooner else "does not hold")  # fmt: skip
+    out.append({"claim": "AMARL finds a successful policy sooner", "verdict": verdict,
+                "learners": [lr for lr in learners if has(lr, "amarl") and has(lr, "rl")],
+                "pairs": [(a[1], r[1]) for a, r in pairs],
+                "never": [(a[0], r[0]) for a, r in pairs]})  # fmt: skip
     # 3. Battery is conserved as well or better.
     pairs = [(rows[(lr, "amarl")]["battery_last"]["mean"], rows[(lr, "rl")]["battery_last"]["mean"])
              for lr in learners if has(lr, "amarl") and has(lr, "rl")]  # fmt: skip
     better = bool(pairs) and all(a >= r for a, r in pairs)
     out.append({"claim": "battery is conserved as well or better",
-                "verdict": "holds" if better else "does not hold", "pairs": pairs})  # fmt: skip
+                "verdict": "holds" if better else "does not hold", "pairs": pairs,
+                "learners": [lr for lr in learners if has(lr, "amarl") and has(lr, "rl")]})  # fmt: skip
+    # 4. AMARL meets every functional and safety requirement (the paper on Map B): in at
+    # least 95 % of the last 50 episodes (the claim's per-episode probability; mean over
+    # seeds), for every learner.
+    def meets(m: str) -> bool:
+        runs = [rows[(lr, m)] for lr in learners if has(lr, m)]
+        return bool(runs) and all(r["compliant_last"]["mean"] >= COMPLIANT_SHARE for r in runs)
+
+    shares = {m: [rows[(lr, m)]["compliant_last"]["mean"] for lr in learners if has(lr, m)]
+              for m in METHODS}  # fmt: skip
+    verdict = ("holds" if meets("amarl") else "holds only with the shield"
+               if meets("amarl-shield") else "does not hold")  # fmt: skip
+    out.append({"claim": "AMARL meets every functional and safety requirement",
+                "verdict": verdict, "shares": shares, "learners": learners})  # fmt: skip
     return out
 
 
 # -------------------------------------------------------------------------------- report
 
 
-def _fmt_t(t: Mapping[str, float], digits: int = 2) -> str:
+def _fmt_t(t: Mapping[str, float], digits: int = 2, lo: float = -math.inf,
+           hi: float = math.inf) -> str:
+    """A mean and its t interval, the interval clipped to the quantity's range [lo, hi] (a
+    rate's mean lies in [0, 1] whatever the t interval around it says)."""
     if not t["n"] or math.isnan(t["mean"]):
         return "-"
     if t["n"] < 2:
         return f"{t['mean']:.{digits}f}"
-    return f"{t['mean']:.{digits}f} [{t['lo']:.{digits}f}, {t['hi']:.{digits}f}]"
+    return (f"{t['mean']:.{digits}f} [{max(lo, t['lo']):.{digits}f}, "
+            f"{min(hi, t['hi']):.{digits}f}]")  # fmt: skip
 
 
 def _fmt_cp(c: Mapping[str, float]) -> str:
@@ -349,19 +399,27 @@ def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -
         lines += [f"![{key}]({path})", ""]
     lines += ["Means across seeds with Student-t 95 % intervals (n = seeds); rates over "
               "episodes with Clopper-Pearson 95 % intervals.", "",
+              "An episode *meets every requirement* when the mission is done, the team's risk "
+              "is within the bound and every robot ends at or above the battery minimum.", "",
               "| learner | method | seeds x episodes | episodes to first success | "
+              "episodes to first meeting every requirement | "
               "team risk over the bound, all episodes | highest team risk | success, last 50 | "
+              "every requirement met, last 50 | "
               "team risk, last 50 | battery left %, last 50 | outcomes |",
-              "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for (learner, method), r in rows.items():
         outcomes = ", ".join(f"{k} {v}" for k, v in r["outcomes"].items())
         never = f" ({r['never_successful']} never)" if r["never_successful"] else ""
+        never_ok = f" ({r['never_compliant']} never)" if r["never_compliant"] else ""
+        n_eps = r["episodes"] // max(1, r["seeds"])
         lines.append(
             f"| {TITLES.get(learner, learner)} | {METHOD_TITLES.get(method, method)} | "
-            f"{r['seeds']} x {r['episodes'] // max(1, r['seeds'])} | {_fmt_t(r['first_success'], 1)}{never} | "
+            f"{r['seeds']} x {n_eps} | {_fmt_t(r['first_success'], 1, 1, n_eps)}{never} | "
+            f"{_fmt_t(r['first_compliant'], 1, 1, n_eps)}{never_ok} | "
             f"{_fmt_cp(r['risk_over'])} | {r['highest_team_risk']:.4f} | "
-            f"{_fmt_t(r['success_last'])} | {_fmt_t(r['team_risk_last'], 4)} | "
-            f"{_fmt_t(r['battery_last'], 1)} | {outcomes} |"
+            f"{_fmt_t(r['success_last'], 2, 0, 1)} | {_fmt_t(r['compliant_last'], 2, 0, 1)} | "
+            f"{_fmt_t(r['team_risk_last'], 4, 0)} | {_fmt_t(r['battery_last'], 1, 0, 100)} | "
+            f"{outcomes} |"
         )
     lines += ["", "The paper's claims:", ""]
     for c in claims(fig):
@@ -370,8 +428,21 @@ def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -
             rl = ", ".join(f"{100 * x:.1f} %" for x in c["rl_rates"])
             detail = (f"AMARL episodes over the bound: {c['amarl_over']}; with the shield: "
                       f"{c['shield_over']}; RL's share over it: {rl or '-'}")  # fmt: skip
+        elif "shares" in c:
+            detail = (f"share of the last {TAIL} episodes meeting every requirement, mean over "
+                      f"seeds, at least {100 * COMPLIANT_SHARE:.0f} % needed: ") + ("; ".join(
+                f"{METHOD_TITLES[m]} " + ", ".join(f"{100 * x:.0f} %" for x in v)
+                for m, v in c["shares"].items() if v) or "-")  # fmt: skip
+        elif "never" in c:
+            detail = "first episode meeting every requirement, mean over seeds: " + ("; ".join(
+                f"{TITLES.get(lr, lr)} AMARL {a:.1f}" + (f" ({na} seeds never)" if na else "")
+                + f" against RL {r:.1f}" + (f" ({nr} seeds never)" if nr else "")
+                for lr, (a, r), (na, nr) in zip(c["learners"], c["pairs"], c["never"], strict=True))
+                or "-")  # fmt: skip
         else:
-            detail = "; ".join(f"AMARL {a:.1f} against RL {r:.1f}" for a, r in c["pairs"]) or "-"
+            detail = "battery left %, last 50 episodes: " + ("; ".join(
+                f"{TITLES.get(lr, lr)} AMARL {a:.1f} against RL {r:.1f}"
+                for lr, (a, r) in zip(c["learners"], c["pairs"], strict=True)) or "-")  # fmt: skip
         lines.append(f"- **{c['claim']}**: {c['verdict']} ({detail}).")
     tables = [(k, r["tables"]) for k, r in rows.items() if r["tables"]]
     if name == "B" and tables:
@@ -390,7 +461,7 @@ def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -
                                for cat in ("Failed", "Acceptable", "Efficient", "Highly Efficient"))
                     for rid in sorted(row["categories"])
                 ]  # fmt: skip
-                lines.append(f"| {n} | {_fmt_t(row['team_risk'], 4)} | " + " | ".join(cells) + " |")
+                lines.append(f"| {n} | {_fmt_t(row['team_risk'], 4, 0)} | " + " | ".join(cells) + " |")
             lines.append("")
     return lines + [""]
 
