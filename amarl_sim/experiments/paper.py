@@ -434,9 +434,13 @@ def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -
                 f"{METHOD_TITLES[m]} " + ", ".join(f"{100 * x:.0f} %" for x in v)
                 for m, v in c["shares"].items() if v) or "-")  # fmt: skip
         elif "never" in c:
+            def when(x: float, never: int) -> str:
+                if math.isnan(x):
+                    return "never"
+                return f"{x:.1f}" + (f" ({never} seeds never)" if never else "")
+
             detail = "first episode meeting every requirement, mean over seeds: " + ("; ".join(
-                f"{TITLES.get(lr, lr)} AMARL {a:.1f}" + (f" ({na} seeds never)" if na else "")
-                + f" against RL {r:.1f}" + (f" ({nr} seeds never)" if nr else "")
+                f"{TITLES.get(lr, lr)} AMARL {when(a, na)} against RL {when(r, nr)}"
                 for lr, (a, r), (na, nr) in zip(c["learners"], c["pairs"], c["never"], strict=True))
                 or "-")  # fmt: skip
         else:
