@@ -53,6 +53,8 @@ PAPER_FLEETS: dict[str, str] = {
 #: functions import reproduce and report when called), so both can import it.
 PAPER_GRID = {m: (PAPER_LEARNERS[m], PAPER_FLEETS[m]) for m in PAPER_LEARNERS}
 METHODS = ("rl", "amarl", "amarl-shield")
+#: The paper's figures each map's results stand for.
+PAPER_FIGURES = {"C": "Figures 4 and 5", "A": "Figures 6 and 7", "B": "Figure 8 and its tables"}
 #: The learners' names as the paper writes them.
 LEARNER_TITLES: dict[str, str] = {"iql": "Independent-Q", "team_q": "Team-Q", "wolf_phc": "WoLF-PHC"}
 TITLES = LEARNER_TITLES
@@ -377,7 +379,8 @@ def _fmt_cp(c: Mapping[str, float]) -> str:
 def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -> list[str]:
     """The markdown of one map: allocation, figures, summary table, claims, tables."""
     alloc, rows = fig["allocation"], fig["rows"]
-    lines = [f"## Map {name}", ""]
+    lines = [f"## Map {name}" + (f" (the paper's {PAPER_FIGURES[name]})" if name in PAPER_FIGURES
+                                  else ""), ""]  # fmt: skip
     claim = alloc.get("claim", {}).get("sentence")
     lines += [f"Risk bound {fig['bound']:g}, battery minimum {fig['minimum']:g} %.", ""]
     lines += ["The allocation AMARL was masked to (`allocation.json`):", "",
@@ -511,6 +514,20 @@ def render(source: Path, figure_prefix: str = "", with_figures: bool = True) -> 
         "`amarl report <folder> --check` recomputes every number below from those files and "
         "fails on a difference. What the guarantee is and how it is measured: "
         "[assurance.md](assurance.md).",
+        "",
+        "The grid is the paper's Section 6 with the shield beside it: Map C with Independent-Q, "
+        "Team-Q and WoLF-PHC, Map A with Independent-Q and WoLF-PHC, Map B with Independent-Q "
+        "(two Runners, and a Scutum on Map B); each as RL (every option allowed), AMARL (each "
+        "robot masked to its share of the verified allocation) and AMARL with the runtime "
+        "shield; seeds 0-4, 200 episodes each, learning included (every episode counts, "
+        "exploration too), in the noisy plant, AMARL's table from the team calibration. To "
+        "make it again and check it:",
+        "",
+        "```",
+        "amarl paper --seeds 5 --workers 2 --out runs/paper",
+        "amarl report runs/paper --publish docs/results      # this page and its records",
+        "amarl report docs/results --check docs/results      # every number recomputed",
+        "```",
         "",
     ]
     for name, folder in _map_folders(source):
