@@ -1,4 +1,9 @@
-"""Exceptions raised for bad user input. Each message names the file, field or point at fault."""
+"""Exceptions raised for bad user input. Each message names the file, field or point at fault.
+
+Runs execute in worker processes (a local pool or Ray): every exception of this project
+pickles with its fields, so that it arrives in the command as the error it was
+(``tests/test_backends.py`` round-trips each one).
+"""
 
 from __future__ import annotations
 
@@ -38,3 +43,62 @@ class NoSafePolicyError(ConfigError):
     """
 
     exit_code = 3
+
+
+class FolderInUseError(ConfigError):
+    """Another sweep (``amarl reproduce`` or ``amarl paper``) is writing into the same folder.
+
+    Args:
+        folder: the sweep's output folder.
+        owner: who holds it (pid, host, command, since when), as the holder recorded it.
+    """
+
+    def __init__(self, folder: str, owner: str) -> None:
+        self.folder = folder
+        self.owner = owner
+        super().__init__(folder, "(lock)", f"another sweep is writing into this folder: {owner}",
+                         "wait for it to end (it resumes where it stopped when rerun), or use "
+                         "another --out")  # fmt: skip
+
+    def __reduce__(self):
+        return (type(self), (self.folder, self.owner))
+
+
+class BackendError(RuntimeError):
+    """The backend of a sweep could not start or keep its workers: a local Ray that did not
+    start, a worker process that died more often than a run is retried.
+
+    Args:
+        problem: what happened.
+        fix: what to do about it.
+    """
+
+    #: Exit status of the ``amarl`` command when this error stops it.
+    exit_code = 4
+
+    def __init__(self, problem: str, fix: str) -> None:
+        self.problem = problem
+        self.fix = fix
+        super().__init__(f"{problem} (fix: {fix})")
+
+    def __reduce__(self):
+        return (type(self), (self.problem, self.fix))
+
+
+class WorkerLostError(BackendError):
+    """A worker process died (killed, out of memory, its node lost) more often than the
+    backend retries a run; the runs resume from their checkpoints when the command is rerun.
+
+    Args:
+        what: which run or task was lost.
+        detail: what the backend said about it.
+    """
+
+    def __init__(self, what: str, detail: str) -> None:
+        self.what = what
+        self.detail = detail
+        super().__init__(f"{what}: a worker process died: {detail}",
+                         "rerun the same command to resume; the worker's log says why it died")  # fmt: skip
+
+    def __reduce__(self):
+        return (type(self), (self.what, self.detail))

@@ -55,6 +55,10 @@ class MissingLegError(KeyError):
     def __str__(self) -> str:
         return self.message
 
+    def __reduce__(self):
+        # KeyError's default pickle passes the message alone and would lose the key.
+        return (type(self), (self.message, self.key))
+
 
 def _check_cost(field: str, value: float) -> None:
     if not isinstance(value, int | float) or isinstance(value, bool):

@@ -61,6 +61,11 @@ class InfeasibleError(RuntimeError):
         self.infeasibility = infeasibility
         self.result = result
 
+    def __reduce__(self):
+        # Across a process boundary the reasons and best values travel; the synthesis result
+        # (Storm's model and scheduler) stays behind.
+        return (type(self), (self.infeasibility,))
+
     @property
     def best_risk(self) -> float | None:
         return self.infeasibility.best_risk
