@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -48,11 +49,16 @@ def setting_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
     return [] if old == new else [f"{prefix} ({old!r} there, {new!r} now)"]
 
 
-def check_same_settings(cfg_file: Path, record: dict[str, Any]) -> None:
-    """Raise if ``cfg_file`` (a run folder's config.json) holds other settings than ``record``."""
+def check_same_settings(
+    cfg_file: Path, record: dict[str, Any], upgrade: Callable[[Any], Any] | None = None
+) -> None:
+    """Raise if ``cfg_file`` (a run folder's config.json) holds other settings than ``record``;
+    ``upgrade`` turns a record an older version wrote into today's form first."""
     if not cfg_file.exists():
         return
     old = read_json_file(cfg_file, "run config")
+    if upgrade is not None and isinstance(old, dict):
+        old = upgrade(old)
     diffs = setting_differences(old, json.loads(json.dumps(record)))
     if diffs:
         shown = "; ".join(diffs[:6]) + ("; ..." if len(diffs) > 6 else "")

@@ -9,6 +9,7 @@ and ends with the same records as a run that was never killed.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import time
@@ -25,6 +26,7 @@ from amarl_sim.experiments.checks import (
     check_allocation_file,
     check_same_settings,
     read_checkpoint,
+    read_json_file,
     require_feasible,
 )
 from amarl_sim.experiments.metrics import battery_category
@@ -233,12 +235,9 @@ def run(cfg: TrainConfig) -> TrainResult:
 
     out = Path(cfg.out or Path("runs") / cfg.run_name)
     _check_inputs(cfg, out)
-    cfg_record = asdict(cfg)
-    cfg_record.pop("progress")
-    cfg_file = out / "config.json"
-    check_same_settings(cfg_file, cfg_record)
+    cfg_record = check_resumable(cfg, out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg_file.write_text(json.dumps(cfg_record, indent=2) + "\n")
+    (out / "config.json").write_text(json.dumps(cfg_record, indent=2) + "\n")
 
     plant = load_plant(cfg.world, cfg.fleet, cfg.fleet_file, progress=cfg.progress)
     method = Method(cfg.method)
@@ -308,6 +307,7 @@ def run(cfg: TrainConfig) -> TrainResult:
                 handle.flush()
                 os.fsync(handle.fileno())
             _checkpoint(out, ep + 1, learner)
+            _exit_if_asked(ep + 1)
             recent.append(ok)
             if bar is not None:
                 bar.update(1)
@@ -344,6 +344,84 @@ def _check_inputs(cfg: TrainConfig, out: Path) -> None:
         raise ConfigError(str(table), "(file)", "the shield needs the abstraction table",
                           "keep abstraction.json next to allocation.json (amarl synth writes "
                           "both)")  # fmt: skip
+
+
+def settings_record(cfg: TrainConfig) -> dict[str, Any]:
+    """What ``config.json`` records of a run: its settings, and no path of its own, so that
+    the folder can be moved (or resumed on another node) and still resume.
+
+    The folder is where the file is (``out`` is not recorded). A given allocation is recorded
+    as the copy the run keeps (``allocation.json``, beside ``config.json``) with the digest
+    of its content: the same allocation at another path resumes, another allocation is
+    refused.
+    """
+    record = asdict(cfg)
+    for key in ("progress", "out"):
+        record.pop(key)
+    if cfg.allocation_file:
+        data = read_json_file(Path(cfg.allocation_file), "allocation")
+        record["allocation_file"] = "allocation.json"
+        record["allocation_sha256"] = allocation_digest(data)
+    return record
+
+
+def allocation_digest(data: Any) -> str:
+    """SHA-256 of an allocation's content (key order and layout do not count)."""
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _upgrade_record(old: dict[str, Any], out: Path, new: dict[str, Any]) -> dict[str, Any]:
+    """A ``config.json`` written before runs were movable, in today's terms: it held ``out``
+    and the allocation's path; the allocation is now compared by the copy the run kept."""
+    old = dict(old)
+    if "out" not in old:
+        return old
+    old.pop("out")
+    if old.get("allocation_file") not in (None, "allocation.json"):
+        old["allocation_file"] = "allocation.json"
+        copy = out / "allocation.json"
+        # No copy: the run stopped before it was masked to any allocation.
+        old["allocation_sha256"] = (allocation_digest(read_json_file(copy, "allocation"))
+                                    if copy.exists() else new.get("allocation_sha256"))  # fmt: skip
+    return old
+
+
+def check_resumable(cfg: TrainConfig, out: Path | None = None) -> dict[str, Any]:
+    """Check that ``out`` holds nothing but this run (same settings, a checkpoint this program
+    wrote); returns the record for ``config.json``. Cheap: sweeps call it for every run before
+    any worker starts.
+
+    Raises:
+        ConfigError: naming the file that differs or cannot be read.
+    """
+    out = Path(out or cfg.out or Path("runs") / cfg.run_name)
+    record = settings_record(cfg)
+    check_same_settings(out / "config.json", record,
+                        upgrade=lambda old: _upgrade_record(old, out, record))  # fmt: skip
+    read_checkpoint(out)
+    return record
+
+
+#: Test-only: a run's process exits hard (``os._exit``) after this many episodes, once: the
+#: first run to get there creates the marker file (``AMARL_TEST_EXIT_MARKER``) and dies; no
+#: run dies again while it exists. Tests kill a worker mid-run with it (tests/test_backends.py).
+TEST_EXIT_AFTER_EPISODE = "AMARL_TEST_EXIT_AFTER_EPISODE"
+TEST_EXIT_MARKER = "AMARL_TEST_EXIT_MARKER"
+#: The exit status of that exit (EX_TEMPFAIL).
+TEST_EXIT_STATUS = 75
+
+
+def _exit_if_asked(episodes_done: int) -> None:
+    at = os.environ.get(TEST_EXIT_AFTER_EPISODE)
+    marker = os.environ.get(TEST_EXIT_MARKER)
+    if not at or not marker or episodes_done != int(at):
+        return
+    try:
+        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return
+    os._exit(TEST_EXIT_STATUS)
 
 
 def _checkpoint(out: Path, episodes_done: int, learner) -> None:
