@@ -10,7 +10,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.errors import BackendError, ConfigError
 from amarl_sim.synthesis.allocation import InfeasibleError
 
 #: Exit codes of ``amarl`` (the README lists them).
@@ -213,7 +213,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     res = run(ReproduceConfig(world=args.world, seeds=args.seeds, episodes=args.episodes,
                               workers=args.workers, out=args.out or "", learners=learners,
-                              methods=methods, noise=args.noise == "on"))  # fmt: skip
+                              methods=methods, noise=args.noise == "on", backend=args.backend,
+                              address=args.address))  # fmt: skip
     print((res.out / "summary.md").read_text())
     print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns: {res.out}/runs/")
     return 0
@@ -251,7 +252,8 @@ def cmd_paper(args: argparse.Namespace) -> int:
     learners = tuple(m.strip() for m in args.learners.split(",") if m.strip()) if args.learners else ()
     out = run(PaperConfig(maps=maps, seeds=args.seeds, episodes=args.episodes,
                           workers=args.workers, out=args.out, methods=methods,
-                          learners=learners, quick=args.quick))  # fmt: skip
+                          learners=learners, quick=args.quick, backend=args.backend,
+                          address=args.address))  # fmt: skip
     print((out / "report.md").read_text())
     print(f"report: {out / 'report.md'} and {out / 'report.html'}")
     return 0
@@ -304,6 +306,17 @@ def build_parser() -> argparse.ArgumentParser:
             help="the plant's disturbances (docs/physics.md, 'Noise'); off: the deterministic "
             "plant, the same whatever the seed",
         )  # fmt: skip
+
+    def backend_args(s: argparse.ArgumentParser) -> None:
+        s.add_argument("--workers", type=int, default=2,
+                       help="local processes (--backend local), or the CPUs of the local Ray "
+                       "started without --address")  # fmt: skip
+        s.add_argument("--backend", default="local", choices=["local", "ray"],
+                       help="where the runs execute: a local process pool, or Ray "
+                       "(pip install '.[ray]'; docs/cluster.md)")  # fmt: skip
+        s.add_argument("--address", default=None,
+                       help="Ray cluster: auto (this node's), host:port of the head, or "
+                       "ray://host:port; default: a local Ray for this sweep")  # fmt: skip
 
     def view_arg(s: argparse.ArgumentParser) -> None:
         s.add_argument("--view", default="overview", choices=["overview", "topdown", "both"],
@@ -388,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("world", help="C, A or B")
     s.add_argument("--seeds", type=int, default=5)
     s.add_argument("--episodes", type=int, default=200)
-    s.add_argument("--workers", type=int, default=2)
+    backend_args(s)
     s.add_argument("--learners", default=None, help="comma-separated (default: the paper's)")
     s.add_argument("--methods", default="rl,amarl", help="comma-separated: rl, amarl, amarl-shield")
     s.add_argument("--out", default=None, help="output folder (default runs/map_<world>)")
@@ -399,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--maps", default="C,A,B", help="comma-separated maps")
     s.add_argument("--seeds", type=int, default=5)
     s.add_argument("--episodes", type=int, default=200)
-    s.add_argument("--workers", type=int, default=2)
+    backend_args(s)
     s.add_argument("--methods", default="rl,amarl,amarl-shield", help="comma-separated methods")
     s.add_argument("--learners", default=None, help="comma-separated (default: each map's paper learners)")
     s.add_argument("--quick", action="store_true",
@@ -449,6 +462,10 @@ def main(argv: list[str] | None = None) -> int:
     except InfeasibleError as exc:
         print(f"amarl: {exc}", file=sys.stderr)
         return EXIT_NO_SAFE_POLICY
+    except BackendError as exc:
+        # Not a bug of ours (a kill, the memory, a lost node): named, without a traceback.
+        print(f"amarl: error: {exc}", file=sys.stderr)
+        return exc.exit_code
     except (KeyboardInterrupt, interrupts.Terminated) as exc:
         interrupts.close_progress_bars()
         print(f"amarl: {interrupts.INTERRUPTED}", file=sys.stderr)

@@ -63,17 +63,24 @@ def check_args(args: argparse.Namespace) -> list[str]:
         if args.out:
             check_output_dir(args.out)
     elif cmd == "reproduce":
+        from amarl_sim.experiments.backends import check_backend
+
         world = load_world(assets.world_path(args.world), check_reachability=False)
         _at_least("--episodes", args.episodes, 1)
+        _at_least("--workers", args.workers, 1)
+        check_backend(args.backend, args.address)
         if args.out:
             check_output_dir(args.out)
     elif cmd == "paper":
+        from amarl_sim.experiments.backends import check_backend
         from amarl_sim.experiments.paper import PaperConfig
 
         check_output_dir(args.out)
+        check_backend(args.backend, args.address)
         PaperConfig(maps=tuple(m.strip().upper() for m in args.maps.split(",") if m.strip()),
                     seeds=args.seeds, episodes=args.episodes, workers=args.workers,
-                    methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()))  # fmt: skip
+                    methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
+                    backend=args.backend, address=args.address)  # fmt: skip
     elif cmd == "report":
         folder = Path(args.check or args.folder)
         if not folder.is_dir():

@@ -71,6 +71,9 @@ class PaperConfig:
         quick: a few minutes: 1 seed x 3 episodes, one learner per map (the report is the
             same, its numbers say nothing).
         progress: show progress.
+        backend: ``local`` (a process pool) or ``ray`` (experiments.backends).
+        address: the Ray cluster (``auto``, ``host:port``, ``ray://host:port``); none: a
+            local Ray with ``workers`` CPUs.
     """
 
     maps: tuple[str, ...] = ("C", "A", "B")
@@ -82,9 +85,14 @@ class PaperConfig:
     learners: tuple[str, ...] = ()
     quick: bool = False
     progress: bool = True
+    backend: str = "local"
+    address: str | None = None
     train_overrides: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        from amarl_sim.experiments.backends import check_backend
+
+        check_backend(self.backend, self.address, "paper: backend")
         for name in self.maps:
             if name not in PAPER_GRID:
                 raise ConfigError("paper", "maps", f"unknown map {name!r}",
@@ -98,25 +106,40 @@ class PaperConfig:
 
 
 def run(cfg: PaperConfig) -> Path:
-    """Run (or resume) the grid of every map, bundle its records and write the report."""
-    from amarl_sim.experiments.reproduce import ReproduceConfig
-    from amarl_sim.experiments.reproduce import run as reproduce
+    """Run (or resume) the grid of every map, bundle its records and write the report.
+
+    Every map is planned and synthesised first (in this process), then all their runs go to
+    the backend at once, under one progress bar and ``<out>/grid.log``; ``<out>`` and each map
+    folder are locked meanwhile.
+    """
+    from amarl_sim.experiments import reproduce
+    from amarl_sim.experiments.sweep import folder_locks
 
     out = Path(cfg.out)
+    configs = []
     for name in cfg.maps:
         learners, fleet = PAPER_GRID[name]
         learners = cfg.learners or learners
         seeds, episodes = cfg.seeds, cfg.episodes
         if cfg.quick:
             learners, seeds, episodes = learners[:1], 1, min(3, cfg.episodes)
-        reproduce(ReproduceConfig(
+        configs.append(reproduce.ReproduceConfig(
             world=name, seeds=seeds, episodes=episodes, workers=cfg.workers,
             out=str(out / f"map_{name.lower()}"), learners=tuple(learners), fleet=fleet,
-            methods=tuple(cfg.methods), progress=cfg.progress,
-            train_overrides=dict(cfg.train_overrides),
+            methods=tuple(cfg.methods), progress=cfg.progress, backend=cfg.backend,
+            address=cfg.address, train_overrides=dict(cfg.train_overrides),
         ))  # fmt: skip
-        bundle(out / f"map_{name.lower()}")
-    write_report(out)
+    for c in configs:
+        reproduce.check_grid(c)
+    with folder_locks([out, *(reproduce.grid_folder(c) for c in configs)]):
+        grids = [reproduce.prepare(c) for c in configs]
+        reproduce.run_grids(grids, backend=cfg.backend, workers=cfg.workers,
+                            address=cfg.address, progress=cfg.progress, log_folder=out,
+                            desc=f"paper, maps {', '.join(cfg.maps)}")  # fmt: skip
+        for grid in grids:
+            reproduce.finish(grid)
+            bundle(grid.out)
+        write_report(out)
     return out
 
 

@@ -2,19 +2,22 @@
 
 Every (learner, method, seed) is an independent, resumable run (``train.run``) in its own
 folder under ``<out>/runs``; finished runs are skipped, killed ones resume. The AMARL
-allocation is synthesised once, before the runs start, and shared. The figures and
-``summary.md`` are written from the runs' ``episodes.csv`` files.
+allocation is synthesised once, before the runs start, and shared. The runs execute on a
+backend (a local process pool, or Ray: ``experiments.backends``) with the same records either
+way; one progress bar and ``<out>/grid.log`` follow them, and ``<out>/.lock`` keeps a second
+sweep out of the folder (``experiments.sweep``). The figures and ``summary.md`` are written
+from the runs' ``episodes.csv`` files.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
-from amarl_sim import interrupts
 from amarl_sim.errors import ConfigError
+from amarl_sim.experiments.backends import DEFAULT_RETRIES, Backend, check_backend, run_tasks
 from amarl_sim.experiments.checks import check_allocation_file, read_checkpoint, require_feasible
 from amarl_sim.experiments.train import Method, TrainConfig
 from amarl_sim.learners import LEARNERS
@@ -46,6 +49,11 @@ class ReproduceConfig:
         noise: the noisy plant (the default) or the deterministic one, for calibration and
             training alike.
         progress: show progress.
+        backend: ``local`` (a process pool) or ``ray``.
+        address: the Ray cluster (``auto``, ``host:port``, ``ray://host:port``); none: a
+            local Ray with ``workers`` CPUs.
+        retries: reruns of a run whose worker process died (it resumes from its checkpoint).
+        train_overrides: further TrainConfig fields of every run.
     """
 
     world: str = "C"
@@ -58,9 +66,15 @@ class ReproduceConfig:
     methods: tuple[str, ...] = ("rl", "amarl")
     noise: bool = True
     progress: bool = True
+    backend: str = Backend.LOCAL
+    address: str | None = None
+    retries: int = DEFAULT_RETRIES
     train_overrides: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        check_backend(self.backend, self.address, "reproduce: backend")
+        if self.retries < 0:
+            raise ConfigError("reproduce", "retries", f"must be >= 0, got {self.retries}")
         if self.seeds < 1:
             raise ConfigError("reproduce", "seeds", f"must be >= 1, got {self.seeds}")
         if self.episodes < 1:
@@ -87,6 +101,16 @@ class ReproduceResult:
     figures: list[Path]
 
 
+@dataclass
+class Grid:
+    """One map's grid, ready to run: its folder, world and runs (allocation synthesised)."""
+
+    key: str
+    out: Path
+    world: Any
+    jobs: list[TrainConfig]
+
+
 def _run_one(cfg: TrainConfig) -> str:
     from amarl_sim.experiments.train import run
 
@@ -100,10 +124,31 @@ def _finished(cfg: TrainConfig) -> bool:
     return read_checkpoint(Path(cfg.out))[0] >= cfg.episodes
 
 
-def run(cfg: ReproduceConfig) -> ReproduceResult:
-    """Run (or resume) the grid and write its figures and summary."""
+def grid_folder(cfg: ReproduceConfig) -> Path:
+    """Where the grid of ``cfg`` lands (``runs/map_<world>`` unless ``out`` says)."""
+    return Path(cfg.out or Path("runs") / f"map_{Path(cfg.world).stem.lower()}")
+
+
+def check_grid(cfg: ReproduceConfig) -> None:
+    """What the grid reads, checked before its folder is made or locked: world and fleet (the
+    learners and methods were checked by the config itself)."""
+    from amarl_sim import assets
+    from amarl_sim.fleet import load_robot_types, make_fleet
+    from amarl_sim.world import load_world
+
+    check_output_dir(grid_folder(cfg))
+    key = Path(cfg.world).stem.upper()
+    load_world(assets.world_path(cfg.world), check_reachability=False)
+    make_fleet(cfg.fleet or PAPER_FLEETS.get(key, "runner,runner"),
+               load_robot_types(assets.fleet_file_path()), "reproduce")  # fmt: skip
+
+
+def prepare(cfg: ReproduceConfig) -> Grid:
+    """Plan the paths, synthesise the allocation, and list the grid's runs, each checked
+    against its folder; no worker has started yet."""
     from amarl_sim import assets
     from amarl_sim.experiments.synth import synthesise_plant
+    from amarl_sim.experiments.train import check_resumable
     from amarl_sim.fleet import load_robot_types, make_fleet
     from amarl_sim.plant import load_plant
     from amarl_sim.world import load_world
@@ -111,7 +156,7 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
     key = Path(cfg.world).stem.upper()
     learners = cfg.learners or PAPER_LEARNERS.get(key, tuple(LEARNERS))
     fleet = cfg.fleet or PAPER_FLEETS.get(key, "runner,runner")
-    out = Path(cfg.out or Path("runs") / f"map_{key.lower()}")
+    out = grid_folder(cfg)
     check_output_dir(out)
     # World and fleet before any planning; the allocation before any worker starts.
     world = load_world(assets.world_path(cfg.world), check_reachability=False)
@@ -139,39 +184,73 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
                     allocation_file=str(allocation_file) if Method(method).constrained else None,
                     **cfg.train_overrides,
                 )  # fmt: skip
-                jobs.append(replace(t, out=str(out / "runs" / t.run_name)))
+                # Absolute paths: a Ray worker may start in another folder (or on another node
+                # that mounts the same storage); config.json records neither path.
+                job = replace(t, out=str((out / "runs" / t.run_name).absolute()),
+                              allocation_file=t.allocation_file and str(Path(
+                                  t.allocation_file).absolute()))  # fmt: skip
+                check_resumable(job)  # a folder of other settings stops the grid here
+                jobs.append(job)
+    return Grid(key, out, plant.world, jobs)
+
+
+def run_grids(grids: list[Grid], *, backend: str = Backend.LOCAL, workers: int = 2,
+              address: str | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
+              log_folder: Path | None = None, desc: str = "") -> None:  # fmt: skip
+    """Run every unfinished run of the grids on one backend, with one progress bar and one
+    ``grid.log`` (in ``log_folder``, default the first grid's folder).
+
+    Args:
+        grids: prepared grids.
+        backend: ``local`` or ``ray`` (amarl_sim.experiments.backends).
+        workers: local processes, or the CPUs of a local Ray.
+        address: a Ray cluster (``auto``, ``host:port``, ``ray://host:port``).
+        retries: reruns of a run whose worker process died.
+        progress: draw the bar.
+        log_folder: where ``grid.log`` goes.
+        desc: the bar's label.
+    """
+    from amarl_sim.experiments.sweep import LOG_NAME, GridProgress
+
+    jobs = [j for g in grids for j in g.jobs]
     # Longest first, so that no worker is left with a long run at the end: unconstrained runs
     # explore the whole map and take longer per episode (benchmarks/results/training_speed.md).
     todo = sorted((j for j in jobs if not _finished(j)), key=lambda j: Method(j.method).constrained)
-    bar = None
-    if cfg.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=len(jobs), initial=len(jobs) - len(todo), desc=f"map {key} runs", unit="run"
-        )
-    if cfg.workers == 1:
-        for j in todo:
-            _run_one(j)
-            if bar is not None:
-                bar.update(1)
-    else:
-        with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"),
-                                 initializer=interrupts.quiet_worker) as pool:  # fmt: skip
-            try:
-                futures = [pool.submit(_run_one, j) for j in todo]
-                for fut in as_completed(futures):
-                    fut.result()
-                    if bar is not None:
-                        bar.update(1)
-            except BaseException:
-                # Interrupted, or a run failed: stop the others now (they resume on a rerun)
-                # rather than wait for every queued run to finish.
-                interrupts.stop_workers()
-                raise
-    if bar is not None:
+    folder = Path(log_folder or grids[0].out)
+    label = desc or f"map {', '.join(g.key for g in grids)}"
+    bar = GridProgress([(j.run_name, Path(j.out), j.episodes) for j in jobs], folder / LOG_NAME,
+                       progress, label)  # fmt: skip
+    try:
+        bar.write(f"sweep: {len(jobs)} runs, {len(todo)} to run, backend {backend}"
+                  f"{f' at {address}' if address else ''}, workers {workers}, pid {os.getpid()}")  # fmt: skip
+        names = [j.run_name for j in todo]
+        run_tasks(_run_one, todo, backend=backend, workers=workers, address=address,
+                  retries=retries, names=names, on_done=lambda i: bar.run_done(names[i]),
+                  on_tick=bar.poll, on_note=bar.write)  # fmt: skip
+        bar.write("sweep: every run finished")
+    except BaseException as exc:
+        bar.write(f"sweep: stopped: {type(exc).__name__}: {exc}".rstrip(": "))
+        raise
+    finally:
         bar.close()
+
+
+def finish(grid: Grid) -> ReproduceResult:
+    """The grid's figures and ``summary.md``, from its runs' records."""
     from amarl_sim.experiments.report import write_grid_report
 
-    summary, figures = write_grid_report(out, jobs, plant.world)
-    return ReproduceResult(out, summary, figures)
+    summary, figures = write_grid_report(grid.out, grid.jobs, grid.world)
+    return ReproduceResult(grid.out, summary, figures)
+
+
+def run(cfg: ReproduceConfig) -> ReproduceResult:
+    """Run (or resume) the grid and write its figures and summary. A second sweep into the
+    same folder while this one runs is refused (FolderInUseError)."""
+    from amarl_sim.experiments.sweep import folder_lock
+
+    check_grid(cfg)
+    with folder_lock(grid_folder(cfg)):
+        grid = prepare(cfg)
+        run_grids([grid], backend=cfg.backend, workers=cfg.workers, address=cfg.address,
+                  retries=cfg.retries, progress=cfg.progress, desc=f"map {grid.key}")  # fmt: skip
+        return finish(grid)
