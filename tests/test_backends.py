@@ -21,9 +21,13 @@ from pathlib import Path
 import pytest
 
 import amarl_sim
+from amarl_sim.abstraction.derive import SoloCalibrationSettings
 from amarl_sim.errors import ConfigError
 
-GRID = dict(world="C", learners=("iql",), seeds=1, episodes=3, methods=("rl", "amarl"))
+#: The tiny grid: Map C, one learner, RL and AMARL, 3 episodes; AMARL's table from the cheapest
+#: calibration (one solo drive per option, cached for the session by the first grid).
+GRID = dict(world="C", learners=("iql",), seeds=1, episodes=3, methods=("rl", "amarl"),
+            calibration=SoloCalibrationSettings(rollouts=1))  # fmt: skip
 
 
 def _samples() -> list[BaseException]:
@@ -164,18 +168,25 @@ def test_a_killed_worker_is_retried_and_the_records_are_the_same(
 
 
 @pytest.mark.parametrize("backend", ["local", "ray"])
-def test_a_worker_error_stops_the_command_named(backend: str, tmp_path: Path, plant_c) -> None:
+def test_a_worker_error_stops_the_command_named(backend: str, request, tmp_path: Path, capsys,
+                                                plant_c) -> None:  # fmt: skip
+    from amarl_sim import cli
+
+    if backend == "ray":
+        # The module's Ray, which the command uses: a second Ray on a busy 2-core machine can
+        # miss Ray's 30 s start-up limit.
+        request.getfixturevalue("local_ray")
     out = tmp_path / "grid"
     bad = out / "runs" / "C__rl__iql__seed0" / "episodes.csv"
     bad.parent.mkdir(parents=True)
     bad.write_text("not,a,record\n1,2,3\n")  # read by the run, in its worker
-    cmd = [sys.executable, "-m", "amarl_sim.cli", "reproduce", "C", "--learners", "iql",
-           "--methods", "rl", "--seeds", "2", "--episodes", "1", "--workers", "2",
-           "--backend", backend, "--out", str(out)]  # fmt: skip
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    assert r.returncode == 2, r.stderr[-2000:]
-    assert "Traceback" not in r.stderr
-    last = r.stderr.strip().splitlines()[-1]
+    argv = ["reproduce", "C", "--learners", "iql", "--methods", "rl", "--seeds", "2",
+            "--episodes", "1", "--workers", "2", "--backend", backend, "--out", str(out)]  # fmt: skip
+    code = cli.main(argv)
+    err = capsys.readouterr().err
+    assert code == 2, err[-2000:]
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
     assert last == f"amarl: error: {bad}: episode: not the records this program writes (fix: " \
                    "delete the run folder to start afresh)", last  # fmt: skip
 
