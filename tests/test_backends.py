@@ -225,9 +225,11 @@ def test_a_second_sweep_into_the_same_folder_is_refused(tmp_path: Path, plant_c)
         assert last.startswith(f"amarl: error: {out}: (lock): another sweep is writing into "
                                f"this folder: pid {first.pid} on "), last  # fmt: skip
     finally:
-        first.send_signal(signal.SIGINT)
-        first.wait(timeout=60)
-    assert first.returncode == 130
+        # SIGTERM, which the command handles whatever it inherited (a shell's background job
+        # starts with SIGINT ignored).
+        first.send_signal(signal.SIGTERM)
+        first.wait(timeout=180)  # a second on idle cores; minutes on a machine busy with others
+    assert first.returncode == 143
     assert not (out / ".lock.owner.json").exists()
 
 
