@@ -78,12 +78,15 @@ def check_args(args: argparse.Namespace) -> list[str]:
             given = not args.config or "out" in getattr(args, "given", ())
             check_output_dir(cfg.out, "--out" if given else f"{args.config}: out")
     elif cmd == "paper":
+        from amarl_sim.experiments.backends import check_backend
         from amarl_sim.experiments.paper import PaperConfig
 
         check_output_dir(args.out)
+        check_backend(args.backend, args.address)
         PaperConfig(maps=tuple(m.strip().upper() for m in args.maps.split(",") if m.strip()),
                     seeds=args.seeds, episodes=args.episodes, workers=args.workers,
-                    methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()))  # fmt: skip
+                    methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
+                    backend=args.backend, address=args.address)  # fmt: skip
     elif cmd == "report":
         folder = Path(args.check or args.folder)
         if not folder.is_dir():
@@ -121,6 +124,9 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
         "methods": tuple(m.strip() for m in args.methods.split(",") if m.strip()),
         "out": args.out or "",
         "noise": args.noise == "on",
+        # Where the runs execute, never a setting of the grid's file: the records are the same.
+        "backend": args.backend,
+        "address": args.address,
     }
     fields |= {k: v for k, v in flags.items() if not args.config or k in given}
     if args.world is not None:
