@@ -2,19 +2,26 @@
 
 Each action is an option: the robot's next target (0 = the depot, k = patrol point ``pk``),
 executed in the physics by :class:`~amarl_sim.sim.mission.MissionSim`. Options end at different
-times, so decisions are asynchronous: ``step`` takes the actions of the robots whose option has
-ended (``infos[robot]["needs_action"]``) and ignores the others', whose options keep running;
-it then runs the physics until the next option ends.
+times, so decisions are asynchronous: ``step`` starts the options of the robots whose option has
+ended (``infos[robot]["needs_action"]`` is 1) and runs the physics until the next option ends.
+Every other robot (busy with its option, retired by the shield, or at the episode's end) has
+one action allowed, the **no-op** (action ``K + 1``, :attr:`PatrolEnv.noop_action`): it goes on
+with what it is doing, so that a library that acts for every agent at every step records what
+the robot did.
 
 Observation per robot (``observation``): the visit count of every patrol point (0..V, the
-paper's four states for V = 3), the robot's location (0 = depot, k = ``pk``) and its battery
+paper's four states for V = 3), the robot's location (0 = depot, k = ``pk``), its battery
 level in four bands (< 25 %, < 50 %, < 75 %, >= 75 %), which a robot needs to learn to go home in
-time. ``action_mask`` is 1 for the allowed targets: under AMARL the depot and the points of
-the robot's allocation where it still has visits to make (its share of the verified allocation:
-a point drops out of the mask once the robot has made its visits there, or the team all V), under
-RL every point, any number of times, and the depot; the robot's own location is masked (staying
-put is no visit) except at the depot, and so is a point another robot is heading to or
-inspecting (it has reserved it). A mask is never empty: the depot is always allowed. So an AMARL
+time, and its type (the index of its type among the fleet's types in order of first
+appearance, :attr:`PatrolEnv.robot_types`), so that a policy shared by the robots can tell a
+Scutum from a Runner. ``action_mask`` has K + 2 entries, the targets and then the no-op. For a
+deciding robot it is 1 for the allowed targets and 0 for the no-op: under AMARL the depot and
+the points of the robot's allocation where it still has visits to make (its share of the
+verified allocation: a point drops out of the mask once the robot has made its visits there, or
+the team all V), under RL every point, any number of times, and the depot; the robot's own
+location is masked (staying put is no visit) except at the depot, and so is a point another
+robot is heading to or inspecting (it has reserved it). A deciding robot's mask always allows
+some target: the depot, unless the shield withholds it while a point is offered. So an AMARL
 robot can only make the visits its allocation verified, in any order and with any number of
 returns to the depot between them; ``amarl_sim.synthesis.envelope`` bounds the risk and energy
 of every such route, and the allocation records that bound. With a ``shield`` (the
@@ -24,31 +31,59 @@ bound and its battery budget (``amarl_sim.synthesis.shield``). A robot in the do
 longer afford any of its visits is retired (it acts no more); when every robot that still has
 visits to make is retired, the episode ends safe but incomplete: outcome ``stopped``.
 
+Invalid actions (``invalid_action``). ``"raise"`` (the default): every deciding robot must be
+given an action its mask allows, and any other robot the no-op or nothing; anything else raises
+``ValueError`` before the physics moves. ``"noop"``: a missing, masked or out-of-range action
+(or one that is no integer) is replaced by the no-op and costs ``invalid_action_penalty`` in
+that robot's reward of the step (``infos[robot]["invalid_action"]`` is 1, and the episode report
+counts them). A deciding robot given the no-op starts no option: it stays where it is, holding
+still (outside the dock its battery and dose go on counting, and the wait's energy and risk are
+charged as an option's would be), and decides again at the next step; when no option runs at
+all, the physics runs :data:`NOOP_WAIT_S` for the wait, so that the mission time limit still
+ends an episode in which no robot ever acts.
+
 Reward (the same for RL and AMARL; only the mask differs), per option of a robot:
 ``+visit_reward`` when it inspects a point that still needs visits, ``- energy_cost x energy %``,
 ``- risk_cost x risk``; when the mission ends, every robot gets ``+completion_bonus`` on success
 or ``- failure_penalty`` on failure. When every point has its V visits the robots drive home by
 themselves (the return is part of the mission and of its costs).
 
-Outcomes: ``success``, ``failure`` or (shield only) ``stopped``. Failure: a robot's battery empty, a robot damaged (risk 1.0), an option that cannot finish in its
-time budget, the mission time limit, or a robot ending below the battery level the episode
-requires (lenient early, strict later: see :class:`BatterySchedule`). ``infos[robot]`` carries
-the option's ``cost`` (risk), its energy and the battery level, Safety-Gymnasium style.
+Outcomes: ``success``, ``failure`` or (shield only) ``stopped``. Failure: a robot's battery
+empty, a robot damaged (risk 1.0), an option that cannot finish in its time budget, the mission
+time limit, or a robot ending below the battery level the episode requires (lenient early,
+strict later: see :class:`BatterySchedule`).
+
+``infos[robot]`` holds numbers only (what array-based libraries can stack), Safety-Gymnasium
+style: ``needs_action`` (0 or 1), the ended option's ``cost`` (its risk), ``energy_pct`` and
+``duration_s`` (s), the robot's ``battery_pct`` and cumulative ``risk``, and ``invalid_action``
+(0 or 1). The option records themselves are in :attr:`PatrolEnv.last_options` (those that ended
+at the last step) and in :meth:`PatrolEnv.episode_report` (all of them).
+
+``state()`` (:attr:`PatrolEnv.state_space`): the visit counts, and every robot's location and
+battery band. ``render()`` with ``render_mode="rgb_array"``: the overview camera of the plant
+with the mission's HUD, as RGB, drawn by :class:`~amarl_sim.render.video.VideoRecorder`
+(eglRenderer where it loads, TinyRenderer otherwise); ``video=`` records every episode into one
+H.264 file with a frame every ``frame_every_s`` of simulated time. With either, each episode
+runs in a new PyBullet client (the renderer plugin loads once per client) instead of the
+emptied one; both step alike.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
+from gymnasium import logger, spaces
 from pettingzoo import ParallelEnv
 
 from amarl_sim.plant import Plant
-from amarl_sim.sim.mission import MissionSim, OptionRecord, Phase
+from amarl_sim.sim.mission import MissionSim, OptionRecord, Phase, run_with_frames
 from amarl_sim.sim.physics import PlantSim
 from amarl_sim.synthesis.shield import Shield
 from amarl_sim.world import DEPOT
@@ -89,6 +124,82 @@ class BatterySchedule:
 
 BATTERY_BANDS = (25.0, 50.0, 75.0)
 
+#: Simulated seconds that deciding robots given the no-op wait when no option runs at all.
+NOOP_WAIT_S = 1.0
+
+#: Version of the observation's layout, recorded in checkpoints and policies (1: visits,
+#: location, battery band; 2: and the robot's type). A learner's states are observations, so a
+#: learner of one layout cannot go on in another.
+OBSERVATION_VERSION = 2
+
+
+def observation_names(points: Sequence[str], version: int = OBSERVATION_VERSION) -> tuple[str, ...]:
+    """The entries of a robot's ``observation`` in ``version``'s layout, in order."""
+    if version not in (1, 2):
+        raise ValueError(f"unknown observation version {version!r}; known: 1, 2")
+    names = (*(f"visits_{p}" for p in points), "location", "battery_band")
+    return (*names, "robot_type") if version >= 2 else names
+
+
+class InvalidAction(StrEnum):
+    """What ``step`` does with an action the mask does not allow (see the module docstring)."""
+
+    RAISE = "raise"  # a ValueError, before the physics moves
+    NOOP = "noop"  # the no-op instead, at a penalty in the reward
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """How ``render()`` and ``video=`` draw the plant.
+
+    Args:
+        view: the camera panels: ``overview``, ``topdown`` or ``both``.
+        width_px: width of each camera panel (pixels).
+        height_px: height of each camera panel (pixels).
+        frame_every_s: simulated seconds between the video's frames.
+        fps: frames per second of the video file.
+        use_egl: try the eglRenderer plugin first (else TinyRenderer).
+    """
+
+    view: str = "overview"
+    width_px: int = 640
+    height_px: int = 480
+    frame_every_s: float = 0.5
+    fps: int = 20
+    use_egl: bool = True
+
+    def __post_init__(self) -> None:
+        if self.view not in ("overview", "topdown", "both"):
+            raise ValueError(
+                f"RenderConfig.view must be overview, topdown or both, got {self.view!r}"
+            )
+        if not (math.isfinite(self.frame_every_s) and self.frame_every_s > 0):
+            raise ValueError(
+                f"RenderConfig.frame_every_s must be > 0 s, got {self.frame_every_s!r}"
+            )
+
+
+def _action_index(action: Any) -> int | None:
+    """``action`` as an int, or ``None`` where it is none, or not one integer (a float, a bool,
+    an array of several)."""
+    if action is None:
+        return None
+    value = np.asarray(action)
+    if value.size != 1 or value.dtype.kind not in "iu":
+        return None
+    return int(value.reshape(()))
+
+
+@dataclass
+class _CaptionedFrames:
+    """A recorder for ``run_with_frames`` whose frames carry the episode's caption."""
+
+    recorder: Any
+    caption: str
+
+    def capture(self, mission: MissionSim) -> None:
+        self.recorder.capture(mission, self.caption)
+
 
 class PatrolEnv(ParallelEnv):
     """Options-level patrol mission in the physics.
@@ -103,9 +214,15 @@ class PatrolEnv(ParallelEnv):
             the options after which the robot can still finish within its budgets.
         noise: run the noisy plant (the default; :mod:`amarl_sim.models.noise`) or, with
             ``False``, the deterministic one.
+        invalid_action: ``raise`` or ``noop`` (see the module docstring).
+        invalid_action_penalty: reward a robot loses for an invalid action under ``noop``.
+        render_mode: ``None`` or ``"rgb_array"`` (:meth:`render`).
+        video: record every episode of this env into this H.264 file (``.mp4``), with the HUD;
+            the file and its sidecar ``<video>.json`` are finished by :meth:`close`.
+        render_config: cameras, frame size and frame interval of ``render()`` and ``video``.
     """
 
-    metadata = {"name": "amarl_patrol_v0", "render_modes": []}
+    metadata = {"name": "amarl_patrol_v1", "render_modes": ["rgb_array"]}
 
     def __init__(
         self,
@@ -115,7 +232,28 @@ class PatrolEnv(ParallelEnv):
         battery_required_pct: float | None = None,
         shield: Shield | None = None,
         noise: bool = True,
+        *,
+        invalid_action: str = InvalidAction.RAISE,
+        invalid_action_penalty: float = 1.0,
+        render_mode: str | None = None,
+        video: str | Path | None = None,
+        render_config: RenderConfig | None = None,
     ) -> None:
+        if invalid_action not in tuple(InvalidAction):
+            raise ValueError(
+                f"invalid_action must be one of {', '.join(InvalidAction)}, got {invalid_action!r}"
+            )
+        if not (math.isfinite(invalid_action_penalty) and invalid_action_penalty >= 0):
+            raise ValueError(
+                f"invalid_action_penalty must be a finite number >= 0, got {invalid_action_penalty!r}"
+            )
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.invalid_action = InvalidAction(invalid_action)
+        self.invalid_action_penalty = float(invalid_action_penalty)
+        self.render_mode = render_mode
+        self.video = Path(video) if video is not None else None
+        self.render_config = render_config or RenderConfig()
         self.plant = plant
         self.noise = bool(noise)
         self.world = plant.world
@@ -125,6 +263,22 @@ class PatrolEnv(ParallelEnv):
         self.targets = list(self.world.locations)  # depot, p1..pK
         self.points = list(self.world.point_names)
         self.visits_needed = self.world.mission.visits_per_point
+        #: The action that starts no option: the only one allowed to a robot not deciding.
+        self.noop_action = len(self.targets)
+        #: Robot types in the order of the observation's ``robot_type`` entry.
+        self.robot_types = tuple(dict.fromkeys(t.name for t in plant.fleet.types))
+        self._type_index = {
+            rid: self.robot_types.index(t.name)
+            for rid, t in zip(plant.fleet.robot_ids, plant.fleet.types, strict=True)
+        }
+        #: The entries of ``observation``, in order (:func:`observation_names`).
+        self.observation_names = observation_names(self.points)
+        k, bands = len(self.points), len(BATTERY_BANDS) + 1
+        self.state_space = spaces.MultiDiscrete(
+            [self.visits_needed + 1] * k + [k + 1, bands] * len(self.possible_agents), seed=0
+        )
+        self._noop_mask = np.zeros(self.noop_action + 1, dtype=np.int8)
+        self._noop_mask[self.noop_action] = 1
         self.battery_required_pct = (
             self.world.mission.min_battery_pct
             if battery_required_pct is None
@@ -157,27 +311,33 @@ class PatrolEnv(ParallelEnv):
         self.shield = shield
         self.ms: MissionSim | None = None
         self._sim: PlantSim | None = None
+        self._recorder: Any = None  # a VideoRecorder while rendering or recording
+        self._episodes_begun = 0
         self._seed = 0
         self._offered: dict[str, np.ndarray] = {}  # the masks last observed, checked in step
+        #: The options that ended at the last step, by robot (every option of the episode is
+        #: in :meth:`episode_report`).
+        self.last_options: dict[str, OptionRecord] = {}
 
     # -- spaces -----------------------------------------------------------------------------
 
     @functools.cache  # noqa: B019 - one env, a handful of agents
     def observation_space(self, agent: str) -> spaces.Space:
         k = len(self.points)
-        nvec = [self.visits_needed + 1] * k + [k + 1, len(BATTERY_BANDS) + 1]
+        nvec = [self.visits_needed + 1] * k + [k + 1, len(BATTERY_BANDS) + 1, len(self.robot_types)]
         return spaces.Dict({
             "observation": spaces.MultiDiscrete(nvec, seed=0),
-            "action_mask": spaces.Box(0, 1, (k + 1,), dtype=np.int8, seed=0),
+            "action_mask": spaces.Box(0, 1, (self.noop_action + 1,), dtype=np.int8, seed=0),
         })  # fmt: skip
 
     @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
-        return spaces.Discrete(len(self.targets), seed=0)
+        return spaces.Discrete(self.noop_action + 1, seed=0)
 
     # -- state ------------------------------------------------------------------------------
 
     def _mask(self, rid: str) -> np.ndarray:
+        """The targets a deciding ``rid`` may choose (1 = allowed), depot first."""
         left: dict[str, int] = {}
         if self.allocation is None:
             allowed = set(self.points)
@@ -214,10 +374,14 @@ class PatrolEnv(ParallelEnv):
     def _obs(self, rid: str) -> dict[str, np.ndarray]:
         loc = self.targets.index(self.ms.robots[rid].location)
         vec = [min(self.visits[p], self.visits_needed) for p in self.points]
-        vec += [loc, self._battery_band(rid)]
-        mask = self._mask(rid)
+        vec += [loc, self._battery_band(rid), self._type_index[rid]]
+        if rid in self.needs_action:
+            mask = np.zeros(self.noop_action + 1, dtype=np.int8)
+            mask[: self.noop_action] = self._mask(rid)
+        else:  # busy, retired or done: the no-op alone
+            mask = self._noop_mask.copy()
         self._offered[rid] = mask
-        return {"observation": np.array(vec, dtype=np.int64), "action_mask": mask}
+        return {"observation": np.array(vec, dtype=np.int64), "action_mask": mask.copy()}
 
     def state(self) -> np.ndarray:
         """The team's state: visit counts, every robot's location and battery band."""
@@ -233,12 +397,7 @@ class PatrolEnv(ParallelEnv):
             self._seed = int(seed)
         if options and "battery_required_pct" in options:
             self.battery_required_pct = float(options["battery_required_pct"])
-        if self._sim is None:
-            self._sim = PlantSim(self.world)  # one client for every episode, reset each time
-        self.ms = MissionSim(
-            self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed,
-            noise=self.noise, sim=self._sim,
-        )  # fmt: skip
+        self._new_mission()
         self.agents = list(self.possible_agents)
         self.visits = {p: 0 for p in self.points}
         self.robot_visits = {a: {p: 0 for p in self.points} for a in self.agents}
@@ -250,34 +409,131 @@ class PatrolEnv(ParallelEnv):
         self._decisions: dict[str, Any] = {}
         self.retired: set[str] = set()
         self.forced_home = 0
+        self.invalid_actions = dict.fromkeys(self.agents, 0)
+        self.last_options = {}
         infos = {a: self._info(a, None) for a in self.agents}
-        return {a: self._obs(a) for a in self.agents}, infos
+        obs = {a: self._obs(a) for a in self.agents}
+        self._video_frame()  # the start: every robot in the dock
+        return obs, infos
 
-    def _info(self, rid: str, rec: OptionRecord | None) -> dict[str, Any]:
+    def _new_mission(self) -> None:
+        """This episode's mission: the plant emptied, or with a renderer a new client."""
+        if self.render_mode is None and self.video is None:
+            if self._sim is None:
+                self._sim = PlantSim(self.world)  # one client for every episode, reset each time
+            self.ms = MissionSim(
+                self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed,
+                noise=self.noise, sim=self._sim,
+            )  # fmt: skip
+            return
+        from amarl_sim.render.video import VideoRecorder
+
+        old, self._sim = self._sim, PlantSim(self.world)
+        self.ms = MissionSim(
+            self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed,
+            noise=self.noise, sim=self._sim,
+        )  # fmt: skip
+        client, rc = self._sim.client, self.render_config
+        if self._recorder is not None:
+            self._recorder = self._recorder.hand_over(client)
+        else:
+            self._recorder = VideoRecorder(
+                client, self.world, self.video, fps=rc.fps, width=rc.width_px,
+                height=rc.height_px, use_egl=rc.use_egl, view=rc.view,
+            )  # fmt: skip
+        if old is not None:
+            old.close()
+        self._episodes_begun += 1
+
+    def _caption(self) -> str:
+        return f"episode {self._episodes_begun - 1}"
+
+    def _video_frame(self) -> None:
+        if self.video is not None and self._recorder is not None:
+            self._recorder.capture(self.ms, self._caption())
+
+    def _advance(self) -> list[OptionRecord]:
+        """Run the physics until an option ends (with the video's frames on the way)."""
+        if self.video is None:
+            return self.ms.run_until_decision()
+        frames = _CaptionedFrames(self._recorder, self._caption())
+        return run_with_frames(self.ms, frames, self.render_config.frame_every_s)
+
+    def _info(
+        self, rid: str, rec: OptionRecord | None, wait: tuple[float, float, float] | None = None,
+        invalid: bool = False,
+    ) -> dict[str, float | int]:  # fmt: skip
         r = self.ms.robots[rid]
+        if rec is not None:
+            cost, energy, duration = rec.risk, rec.energy_pct, rec.duration_s
+        else:
+            cost, energy, duration = wait or (0.0, 0.0, 0.0)
         return {
-            "needs_action": rid in self.needs_action,
-            "cost": rec.risk if rec else 0.0,
-            "energy_pct": rec.energy_pct if rec else 0.0,
-            "duration_s": rec.duration_s if rec else 0.0,
-            "battery_pct": r.battery.left_pct,
-            "risk": r.dose.risk,
-            "option": rec,
+            "needs_action": int(rid in self.needs_action),
+            "cost": float(cost),
+            "energy_pct": float(energy),
+            "duration_s": float(duration),
+            "battery_pct": float(r.battery.left_pct),
+            "risk": float(r.dose.risk),
+            "invalid_action": int(invalid),
         }
 
-    def step(self, actions: dict[str, int]):
+    def _read_actions(
+        self, actions: Mapping[str, Any]
+    ) -> tuple[dict[str, int], list[str], list[str]]:
+        """The options to start (robot -> target index), the deciding robots that wait (given
+        the no-op in their stead), and the robots whose action was invalid. Under ``raise``
+        an invalid action raises here, before anything moves."""
+        starts: dict[str, int] = {}
+        waiting: list[str] = []
+        invalid: list[str] = []
+        for rid in sorted(self.agents):
+            deciding = rid in self.needs_action
+            given = actions.get(rid)
+            a = _action_index(given)
+            offered = self._offered[rid]
+            if a is not None and 0 <= a < len(offered) and offered[a]:
+                if deciding:
+                    starts[rid] = a
+                continue
+            if given is None and not deciding:
+                continue  # a robot with nothing to decide need not be given the no-op
+            if self.invalid_action == InvalidAction.RAISE:
+                if given is None:
+                    raise ValueError(f"{rid} needs an action (infos[{rid!r}]['needs_action'])")
+                raise ValueError(
+                    f"action {given if a is None else a!r} of {rid} is masked out or out of "
+                    "range: its mask "
+                    f"allows {np.flatnonzero(offered).tolist()} (no-op = {self.noop_action})"
+                )
+            invalid.append(rid)
+            if deciding:
+                waiting.append(rid)
+        return starts, waiting, invalid
+
+    def step(self, actions: Mapping[str, Any]):
+        if self.ms is None or not self.agents:
+            raise RuntimeError("no episode is running: call reset() first")
         ms = self.ms
-        for rid in sorted(self.needs_action):
-            if rid not in actions:
-                raise ValueError(f"{rid} needs an action (infos[{rid!r}]['needs_action'])")
-            a = int(actions[rid])
-            if not 0 <= a < len(self.targets) or not self._offered[rid][a]:
-                raise ValueError(f"action {a} of {rid} is masked out or out of range")
-            ms.start_option(rid, self.targets[a])
+        starts, waiting, invalid = self._read_actions(actions)
+        t0 = ms.time_s
+        before = {rid: (ms.robots[rid].dose.risk, ms.robots[rid].battery.used_pct)
+                  for rid in waiting}  # fmt: skip
+        for rid in sorted(starts):
+            ms.start_option(rid, self.targets[starts[rid]])
         self.needs_action = set()
         rewards = {a: 0.0 for a in self.agents}
         records: dict[str, OptionRecord] = {}
-        ended = ms.run_until_decision()
+        if waiting and not any(
+            r.phase in (Phase.TRAVEL, Phase.INSPECT) for r in ms.robots.values()
+        ):
+            ms.idle_for(NOOP_WAIT_S)  # nothing runs: the wait itself takes time
+            self._video_frame()
+            ended: list[OptionRecord] = []
+            time_up = ms.time_s >= self.world.mission.mission_time_limit_s - 1e-9
+        else:
+            ended = self._advance()
+            time_up = not ended  # the physics stops without an ended option at the time limit
         cfg = self.reward_cfg
         for rec in ended:
             records[rec.robot] = rec
@@ -294,10 +550,19 @@ class PatrolEnv(ParallelEnv):
             r[rec.robot] -= cfg.energy_cost * rec.energy_pct + cfg.risk_cost * rec.risk
             if not rec.success:
                 self.failure = f"{rec.robot}: {rec.reason}"
+        waits: dict[str, tuple[float, float, float]] = {}
+        for rid in waiting:  # a wait costs what an option of its energy and risk would
+            risk0, used0 = before[rid]
+            r = ms.robots[rid]
+            waits[rid] = (r.dose.risk - risk0, r.battery.used_pct - used0, ms.time_s - t0)
+            rewards[rid] -= cfg.energy_cost * waits[rid][1] + cfg.risk_cost * waits[rid][0]
+        for rid in invalid:
+            rewards[rid] -= self.invalid_action_penalty
+            self.invalid_actions[rid] += 1
         terminated = truncated = False
         if self.failure:
             terminated = True
-        elif not ended:
+        elif time_up:
             truncated = True  # the mission time limit
             self.failure = "mission time limit"
         elif all(v >= self.visits_needed for v in self.visits.values()):
@@ -311,17 +576,19 @@ class PatrolEnv(ParallelEnv):
             if not self.failure and lows:
                 self.failure = f"{', '.join(lows)}: battery below {self.battery_required_pct:.0f} %"
         else:
-            self.needs_action = {rec.robot for rec in ended if rec.success}
+            self.needs_action = {rec.robot for rec in ended if rec.success} | set(waiting)
             if self.shield is not None and self._stop_if_stuck(records, rewards):
                 terminated = True
         if terminated or truncated:
+            self.needs_action = set()  # nobody decides any more: every mask is the no-op's
             if self.outcome is None:
                 self.outcome = "failure" if self.failure else "success"
             bonus = cfg.completion_bonus if self.outcome == "success" else -cfg.failure_penalty
             for a in rewards:
                 rewards[a] += bonus
+        self.last_options = records
         obs = {a: self._obs(a) for a in self.agents}
-        infos = {a: self._info(a, records.get(a)) for a in self.agents}
+        infos = {a: self._info(a, records.get(a), waits.get(a), a in invalid) for a in self.agents}
         terms = {a: terminated for a in self.agents}
         truncs = {a: truncated for a in self.agents}
         if terminated or truncated:
@@ -368,7 +635,7 @@ class PatrolEnv(ParallelEnv):
                     ms.start_option(rid, DEPOT)
             if all(r.phase == Phase.IDLE and r.location == DEPOT for r in ms.robots.values()):
                 return
-            ended = ms.run_until_decision()
+            ended = self._advance()
             if not ended:
                 self.failure = "mission time limit"
                 return
@@ -379,7 +646,7 @@ class PatrolEnv(ParallelEnv):
                     return
 
     def episode_report(self) -> dict[str, Any]:
-        """Per robot figures of the finished (or running) mission."""
+        """Per robot figures of the finished (or running) mission, with every option record."""
         ms = self.ms
         return {
             "outcome": self.outcome,
@@ -389,9 +656,30 @@ class PatrolEnv(ParallelEnv):
             "robots": {rid: ms.robot_report(rid) for rid in ms.robots},
             "visits": dict(self.visits),
             "shield": {"retired": sorted(self.retired), "forced_home": self.forced_home},
+            "invalid_actions": dict(self.invalid_actions),
         }
 
+    def render(self) -> np.ndarray | None:
+        """The plant now: the overview camera (or ``render_config.view``'s panels) above the
+        mission's HUD, RGB uint8 of shape (height, width, 3); ``None`` without a render mode."""
+        if self.render_mode is None:
+            logger.warn("PatrolEnv.render() draws nothing without render_mode='rgb_array'")
+            return None
+        if self.ms is None or self._recorder is None:
+            raise RuntimeError("call reset() before render()")
+        return np.ascontiguousarray(self._recorder.frame(self.ms, self._caption())[..., ::-1])
+
+    @property
+    def renderer(self) -> str | None:
+        """``egl`` or ``tiny``: what draws ``render()`` and the video; ``None`` before the
+        first ``reset`` or without a render mode or video."""
+        return str(self._recorder.renderer) if self._recorder is not None else None
+
     def close(self) -> None:
+        """Finish the video (if any) and free the PyBullet client."""
+        if self._recorder is not None:
+            self._recorder.close()
+            self._recorder = None
         self.ms = None
         if self._sim is not None:
             self._sim.close()

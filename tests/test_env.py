@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
-from pettingzoo.test import parallel_api_test
+from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from amarl_sim.env import BatterySchedule, PatrolEnv
+from amarl_sim.env import NOOP_WAIT_S, BatterySchedule, PatrolEnv, RenderConfig
 from amarl_sim.world import DEPOT
 
 
@@ -53,7 +55,8 @@ def test_amarl_mask_is_the_allocation(plant_c) -> None:
     assert allowed == {"robot_0": {"depot", "p1", "p4"}, "robot_1": {"depot", "p2", "p3"}}
     rl = PatrolEnv(plant_c)
     obs, _ = rl.reset(seed=0)
-    assert obs["robot_0"]["action_mask"].all()  # at the depot everything is allowed
+    mask = obs["robot_0"]["action_mask"]
+    assert mask[: rl.noop_action].all() and mask[rl.noop_action] == 0  # every target, no no-op
 
 
 def test_amarl_mask_drops_a_point_once_the_robot_made_its_visits(plant_c) -> None:
@@ -139,7 +142,7 @@ def test_shield_narrows_the_amarl_mask_and_never_empties_it(plant_c, tmp_path) -
     for a in plain.agents:
         # A budget nothing can break leaves the mask alone; none at all leaves the dock only.
         assert (masks["free"][a] == obs[a]["action_mask"]).all()
-        assert masks["none"][a].tolist() == [1] + [0] * len(plant_c.world.point_names)
+        assert masks["none"][a].tolist() == [1] + [0] * len(plant_c.world.point_names) + [0]
     # With nothing affordable the robots wait in the dock once, are retired, and the episode
     # ends safe but incomplete.
     env = envs["none"]
@@ -150,3 +153,125 @@ def test_shield_narrows_the_amarl_mask_and_never_empties_it(plant_c, tmp_path) -
     assert report["shield"]["retired"] == sorted(quotas) and report["team_risk"] == 0.0
     with pytest.raises(ValueError, match="needs an allocation"):
         PatrolEnv(plant_c, shield=shield)
+
+
+# -- what external libraries rely on -----------------------------------------------------------
+
+
+def test_parallel_seed_test_with_noop_invalid_actions(plant_c) -> None:
+    # The seed test samples unmasked actions for every agent: "noop" turns the invalid ones
+    # into the no-op at a penalty (under "raise" they would raise).
+    parallel_seed_test(lambda: PatrolEnv(plant_c, invalid_action="noop"), num_cycles=40)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float | np.ndarray | np.number) and not isinstance(v, bool)
+
+
+@pytest.mark.parametrize("allocation", [None, {"robot_0": ["p1", "p4"], "robot_1": ["p2", "p3"]}])
+def test_what_array_libraries_rely_on(plant_c, allocation) -> None:
+    # A library acts for every agent at every step, sampling from the mask: numeric infos,
+    # observations and states inside their spaces, the mask's layout, the no-op for busy robots.
+    env = PatrolEnv(plant_c, allocation=allocation)
+    noop, k = env.noop_action, len(plant_c.world.point_names)
+    assert noop == k + 1 and env.action_space("robot_0").n == k + 2
+    assert env.observation_names[-1] == "robot_type" and env.robot_types == ("runner",)
+    obs, infos = env.reset(seed=3)
+    sampled = {a: env.action_space(a) for a in env.agents}
+    for space in sampled.values():
+        space.seed(7)
+    steps = busy_seen = 0
+    while env.agents:
+        assert env.state_space.contains(env.state())
+        for a in env.agents:
+            assert env.observation_space(a).contains(obs[a]), (a, obs[a])
+            assert all(_is_number(v) for v in infos[a].values()), infos[a]
+            mask = obs[a]["action_mask"]
+            assert mask.shape == (k + 2,) and mask.dtype == np.int8
+            if infos[a]["needs_action"]:
+                assert mask[noop] == 0 and mask[:noop].any()
+            else:  # busy with an option: the no-op alone
+                assert mask.tolist() == [0] * (k + 1) + [1]
+                busy_seen += 1
+        targets_before = {a: env.ms.robots[a].target for a in env.agents}
+        actions = {a: int(sampled[a].sample(obs[a]["action_mask"])) for a in env.agents}
+        busy = [a for a in env.agents if not infos[a]["needs_action"]]
+        assert all(actions[a] == noop for a in busy)
+        obs, rewards, terms, truncs, infos = env.step(actions)
+        steps += 1
+        for a in busy if env.agents else []:  # the no-op let it go on with its option
+            rec = env.last_options.get(a)
+            assert (rec.target if rec else env.ms.robots[a].target) == targets_before[a]
+        assert set(env.last_options) <= set(rewards)
+        assert all(rec.robot == a for a, rec in env.last_options.items())
+    assert steps > 5 and busy_seen > 0
+    assert env.episode_report()["invalid_actions"] == {"robot_0": 0, "robot_1": 0}
+
+
+def test_invalid_actions_raise_or_become_the_noop(plant_c) -> None:
+    env = PatrolEnv(plant_c)
+    noop = env.noop_action
+    obs, infos = env.reset(seed=0)
+    with pytest.raises(ValueError, match="masked out"):
+        env.step({"robot_0": noop, "robot_1": 1})  # a deciding robot may not pass
+    with pytest.raises(ValueError, match="masked out or out of range"):
+        env.step({"robot_0": 99, "robot_1": 1})
+    assert env.ms.time_s == 0.0 and env.ms.robots["robot_1"].target is None  # nothing moved
+    obs, rew, *_, infos = env.step({"robot_0": 1, "robot_1": 2})
+    busy = next(a for a in env.agents if not infos[a]["needs_action"])
+    with pytest.raises(ValueError, match="masked out"):  # a busy robot gets the no-op or nothing
+        env.step({busy: 3, **{a: 0 for a in env.agents if a != busy}})
+
+    env = PatrolEnv(plant_c, invalid_action="noop", invalid_action_penalty=2.5)
+    obs, infos = env.reset(seed=0)
+    # Both robots decline to decide: no option runs, so the wait itself takes NOOP_WAIT_S, in
+    # the dock (no dose, the dock's power): the step costs the penalty alone.
+    obs, rew, terms, truncs, infos = env.step({"robot_0": noop, "robot_1": 7.0})
+    assert env.ms.time_s == pytest.approx(NOOP_WAIT_S, abs=env.ms.dt_ctrl)
+    assert rew == {"robot_0": -2.5, "robot_1": -2.5}
+    assert all(infos[a]["invalid_action"] == 1 and infos[a]["needs_action"] == 1 for a in infos)
+    assert not any(terms.values()) and not any(truncs.values()) and env.last_options == {}
+    # One robot goes, the other declines again and waits while the first drives and inspects.
+    obs, rew, terms, truncs, infos = env.step({"robot_0": 1})
+    assert infos["robot_1"]["invalid_action"] == 1 and infos["robot_1"]["needs_action"] == 1
+    assert infos["robot_1"]["duration_s"] > 1.0 and rew["robot_1"] == pytest.approx(-2.5)
+    assert infos["robot_0"]["invalid_action"] == 0 and "robot_0" in env.last_options
+    assert env.episode_report()["invalid_actions"] == {"robot_0": 1, "robot_1": 2}
+    with pytest.raises(ValueError, match="invalid_action"):
+        PatrolEnv(plant_c, invalid_action="ignore")
+
+
+def _scripted_episode(env: PatrolEnv, seed: int) -> dict:
+    """Each robot takes its lowest allowed point not just taken by the other, else the depot."""
+    obs, infos = env.reset(seed=seed)
+    while env.agents:
+        acts: dict[str, int] = {}
+        for a in env.agents:
+            if infos[a]["needs_action"]:
+                offered = [int(i) for i in np.flatnonzero(obs[a]["action_mask"])]
+                acts[a] = next((i for i in offered if i and i not in acts.values()), offered[0])
+        obs, _, _, _, infos = env.step(acts)
+    return env.episode_report()
+
+
+def test_render_and_video_show_the_plant_and_change_no_physics(plant_c, tmp_path) -> None:
+    alloc = {"robot_0": ["p1", "p4"], "robot_1": ["p2", "p3"]}
+    plain = PatrolEnv(plant_c, allocation=alloc)
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert plain.render() is None  # no render mode: nothing drawn (gymnasium's convention)
+    video = tmp_path / "episodes.mp4"
+    shown = PatrolEnv(plant_c, allocation=alloc, render_mode="rgb_array", video=video,
+                      render_config=RenderConfig(width_px=160, height_px=120,
+                                                 frame_every_s=20.0))  # fmt: skip
+    for seed in (0, 1):  # two episodes: the second in a new client, the same video
+        expected = _scripted_episode(plain, seed)
+        assert _scripted_episode(shown, seed) == expected
+        frame = shown.render()
+        assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+        assert frame.shape[0] > 120 and frame.std() > 10  # the panel above the HUD, not blank
+    shown.close()
+    plain.close()
+    meta = json.loads((tmp_path / "episodes.mp4.json").read_text())
+    sim_s = expected["sim_time_s"]
+    assert meta["codec"] == "h264" and meta["renderer"] in ("egl", "tiny")
+    assert meta["frames"] >= 2 * (1 + sim_s // 20) - 2 and video.stat().st_size > 1000

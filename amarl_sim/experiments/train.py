@@ -17,9 +17,11 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.cachefile import write_text_atomic
-from amarl_sim.env import BatterySchedule, PatrolEnv, RewardConfig
+from amarl_sim.env import OBSERVATION_VERSION, BatterySchedule, PatrolEnv, RewardConfig
 from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.checks import (
     check_allocation_file,
@@ -256,6 +258,7 @@ def run(cfg: TrainConfig) -> TrainResult:
 
     start, state = _resume_point(out)
     if state is not None:
+        _check_observation_version(out, state, start < cfg.episodes)
         learner.load_state_dict(state["learner"])
     csv_path = out / "episodes.csv"
     _truncate_csv(csv_path, start)
@@ -346,9 +349,29 @@ def _check_inputs(cfg: TrainConfig, out: Path) -> None:
                           "both)")  # fmt: skip
 
 
+def _check_observation_version(out: Path, state: dict, will_learn: bool) -> None:
+    """A learner's states are observations: one of another layout (a checkpoint from before
+    the robot type joined the observation is version 1) cannot go on learning here."""
+    version = state.get("observation_version", 1)
+    if will_learn and version != OBSERVATION_VERSION:
+        raise ConfigError(
+            str(out / "checkpoint.json"), "observation_version",
+            f"the learner was trained on observation layout {version}, this program's is "
+            f"{OBSERVATION_VERSION}: its table would not match the states",
+            "delete the folder to start afresh (amarl play --export still reads the run)",
+        )  # fmt: skip
+
+
 def _checkpoint(out: Path, episodes_done: int, learner) -> None:
-    state = {"episodes_done": episodes_done, "learner": learner.state_dict()}
+    state = {"episodes_done": episodes_done, "observation_version": OBSERVATION_VERSION,
+             "learner": learner.state_dict()}  # fmt: skip
     write_text_atomic(out / "checkpoint.json", json.dumps(state))
+
+
+def option_mask(env: PatrolEnv, agent_obs: dict) -> np.ndarray:
+    """The targets part of a robot's action mask, as the learners take it (their actions are
+    the targets; the env's no-op is for robots that do not decide)."""
+    return agent_obs["action_mask"][: env.noop_action].astype(bool)
 
 
 def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
@@ -359,9 +382,12 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
     joint = tuple(int(v) for v in env.state())
     pending: dict[str, tuple] = {}  # agent -> (state, action, mask, joint state, reward so far)
     actions = {}
+    # At the end every mask is the no-op's alone; a terminal transition bootstraps from
+    # nothing, and the learners only check that its mask allows some target.
+    any_target = np.ones(env.noop_action, dtype=bool)
     for a in sorted(env.agents):
         s = tuple(int(v) for v in obs[a]["observation"])
-        mask = obs[a]["action_mask"].astype(bool)
+        mask = option_mask(env, obs[a])
         act = (
             learner.act(a, s, mask, joint_state=joint)
             if explore
@@ -383,7 +409,7 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
         for a in ready:
             s, act, mask, j0, acc, dur = pending[a]
             s2 = tuple(int(v) for v in obs[a]["observation"])
-            mask2 = obs[a]["action_mask"].astype(bool)
+            mask2 = any_target if done else option_mask(env, obs[a])
             learner.observe(a, s, act, acc, s2, mask2, bool(terms[a]), max(dur, 1e-6), mask=mask,
                             joint_state=j0, next_joint_state=joint)  # fmt: skip
         if done:
@@ -391,7 +417,7 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
         actions = {}
         for a in ready:
             s2 = tuple(int(v) for v in obs[a]["observation"])
-            mask2 = obs[a]["action_mask"].astype(bool)
+            mask2 = option_mask(env, obs[a])
             act = (learner.act(a, s2, mask2, joint_state=joint) if explore
                    else learner.greedy(a, s2, mask2, joint))  # fmt: skip
             actions[a] = act

@@ -125,6 +125,8 @@ class VideoRecorder:
         client_id: the PyBullet client (DIRECT mode) that holds the plant.
         world: the plant, for the markers, the cameras and the dose map.
         out_path: the video file (H.264; ``.mp4``); ``<out_path>.json`` gets the metadata.
+            ``None``: no file; :meth:`frame` renders frames for the caller (an env's
+            ``render()``).
         fps: frames per second of the video file.
         width: width of each camera panel in pixels.
         height: height of each camera panel in pixels.
@@ -138,7 +140,7 @@ class VideoRecorder:
         self,
         client_id: int,
         world: World,
-        out_path: str | Path,
+        out_path: str | Path | None,
         fps: int = 20,
         width: int = 640,
         height: int = 480,
@@ -158,8 +160,11 @@ class VideoRecorder:
             raise ValueError(f"client_id {client_id} is not a connected pybullet client")
         self.client = client_id
         self.world = world
-        self.out_path = Path(out_path)
-        self.metadata_path = self.out_path.with_name(self.out_path.name + ".json")
+        self.out_path = Path(out_path) if out_path is not None else None
+        self.metadata_path = (
+            self.out_path.with_name(self.out_path.name + ".json") if self.out_path else None
+        )
+        self.use_egl = use_egl
         self.fps = fps
         self.width = width
         self.height = height
@@ -197,7 +202,8 @@ class VideoRecorder:
             self.topdown_view_matrix, self.topdown_projection_matrix = self._topdown_camera()
             heat_bgr, self.legend = self._dose_map()
             self._heat_floor = np.ascontiguousarray(heat_bgr[..., ::-1])  # RGB, as rendered
-        self.out_path.parent.mkdir(parents=True, exist_ok=True)
+        if self.out_path is not None:
+            self.out_path.parent.mkdir(parents=True, exist_ok=True)
 
     # -- setup --------------------------------------------------------------------------------
 
@@ -527,6 +533,14 @@ class VideoRecorder:
                 the caption alone, and no robot is labelled.
             caption: text for the HUD's header (without a HUD: the top-left corner).
         """
+        if self.out_path is None:
+            raise RuntimeError("this recorder has no video file (out_path=None): use frame()")
+        frame = self.frame(mission, caption)
+        self._write(frame)
+        return frame
+
+    def frame(self, mission: Any = None, caption: str | None = None) -> np.ndarray:
+        """Render one frame as :meth:`capture` does (BGR, HUD included) without writing it."""
         if not self._open:
             raise RuntimeError(f"{self.out_path}: the recorder is closed")
         state = mission if isinstance(mission, HudState) or mission is None else None
@@ -549,9 +563,7 @@ class VideoRecorder:
             if state is not None and self.labels:
                 self._draw_robot_labels(panel, state, name)
             panels.append(panel)
-        frame = self._compose(panels, state, caption)
-        self._write(frame)
-        return frame
+        return self._compose(panels, state, caption)
 
     def _compose(self, panels: list[np.ndarray], state: HudState | None, caption: str | None):
         scene = np.hstack(panels)
@@ -682,7 +694,8 @@ class VideoRecorder:
             if self._writer is not None:
                 self._writer.close()  # waits for ffmpeg to finish the file
                 self._writer = None
-            self.metadata_path.write_text(json.dumps(self.metadata(), indent=2) + "\n")
+            if self.metadata_path is not None:
+                self.metadata_path.write_text(json.dumps(self.metadata(), indent=2) + "\n")
         if p.isConnected(self.client):
             for body in self.markers + [m.ghost for m in self._mirrors]:
                 p.removeBody(body, physicsClientId=self.client)
@@ -694,6 +707,29 @@ class VideoRecorder:
                     p.unloadPlugin(self._plugin, physicsClientId=self.client)
         self.markers, self._mirrors, self._hidden_planes, self._plugin = [], [], [], -1
         self._floor_bodies = []
+
+    def hand_over(self, client_id: int) -> VideoRecorder:
+        """Close this recorder and return one on ``client_id`` that goes on writing the same
+        video: one file and one sidecar for several episodes, each in its own client (the
+        eglRenderer plugin loads once per client, see :meth:`_check_client_can_render`).
+
+        The new recorder has this one's settings; the HUD keeps the first frame's layout.
+        """
+        carried = (self._writer, self.frame_size, self.frames, self._times, self._hud_rows)
+        self._writer, self._open = None, False  # the file goes on: no finish, no sidecar here
+        self.close()
+        try:
+            successor = VideoRecorder(
+                client_id, self.world, self.out_path, self.fps, self.width, self.height,
+                use_egl=self.use_egl, labels=self.labels, view=self.view, hud=self.hud,
+            )  # fmt: skip
+        except BaseException:
+            if carried[0] is not None:
+                carried[0].close()  # finish what was written; no successor to go on
+            raise
+        (successor._writer, successor.frame_size, successor.frames, successor._times,
+         successor._hud_rows) = carried  # fmt: skip
+        return successor
 
     def __enter__(self) -> VideoRecorder:
         return self

@@ -423,6 +423,18 @@ class MissionSim:
             self.time_s += self.dt_ctrl
         return ended
 
+    def idle_for(self, seconds: float) -> None:
+        """Step the physics ``seconds`` of simulated time (at most to the mission time limit)
+        while no option runs: the robots hold still where they are, and their batteries and
+        dose meters go on counting (outside the dock)."""
+        if any(r.phase in (Phase.TRAVEL, Phase.INSPECT) for r in self.robots.values()):
+            raise RuntimeError("idle_for: an option is running (use run_until_decision)")
+        end = min(self.time_s + seconds, self.world.mission.mission_time_limit_s)
+        while self.time_s < end - 1e-9:
+            self._control_tick()
+            self.sim.step(self.physics.control_every)
+            self.time_s += self.dt_ctrl
+
     def _control_tick(self) -> list[OptionRecord]:
         ended = []
         dt = self.dt_ctrl
@@ -884,7 +896,7 @@ def run_routes(
             recorder.capture(ms)  # the start: every robot at the depot
         while True:
             if recorder is not None:
-                ended = _run_with_frames(ms, recorder, frame_every_s)
+                ended = run_with_frames(ms, recorder, frame_every_s)
             else:
                 ended = ms.run_until_decision()
             if not ended:
@@ -919,8 +931,9 @@ def run_routes(
     return report
 
 
-def _run_with_frames(ms: MissionSim, recorder, frame_every_s: float) -> list[OptionRecord]:
-    # Advance one frame interval at a time (stopping early when an option ends).
+def run_with_frames(ms: MissionSim, recorder, frame_every_s: float) -> list[OptionRecord]:
+    """``ms.run_until_decision()`` with a video frame (``recorder.capture(ms)``) every
+    ``frame_every_s`` of simulated time on the way (and when an option ends)."""
     end = ms.time_s
     while True:
         if not any(r.phase in (Phase.TRAVEL, Phase.INSPECT) for r in ms.robots.values()):
