@@ -15,7 +15,7 @@ from amarl_sim.synthesis.allocation import InfeasibleError
 
 #: Exit codes of ``amarl`` (the README lists them).
 EXIT_OK = 0
-EXIT_FAILED = 1  # a rollout or demo mission that did not succeed
+EXIT_FAILED = 1  # a rollout, demo or played mission that did not succeed
 EXIT_BAD_INPUT = 2  # a bad world, fleet, route or argument (argparse uses 2 as well)
 EXIT_NO_SAFE_POLICY = 3  # no policy meets the map's limits (synth, or AMARL's synthesis)
 EXIT_ERROR = 4  # anything else: an unexpected error, printed with its traceback
@@ -222,6 +222,30 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from amarl_sim.experiments import policy
+
+    out = policy.export(args.run_dir, args.out or Path(args.run_dir) / "policy.json")
+    print(f"wrote {out} (the greedy policy of {args.run_dir})")
+    return EXIT_OK
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from amarl_sim.env import RenderConfig
+    from amarl_sim.experiments.play import PlayConfig, format_report, run
+
+    report = run(PlayConfig(policy=args.policy, episodes=args.episodes, seed=args.seed,
+                            video=args.video, render=RenderConfig(view=args.view),
+                            world=args.world, fleet=args.fleet,
+                            noise=args.noise == "on", progress=not args.json))  # fmt: skip
+    if args.json:
+        print(json.dumps(report, indent=2, sort_keys=True))
+    else:
+        print(format_report(report))
+    ok = all(ep["outcome"] == "success" for ep in report["episodes"])
+    return EXIT_OK if ok else EXIT_FAILED
+
+
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Shows each option's default after its help, except where there is none to show."""
 
@@ -347,6 +371,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     noise_arg(s)
     s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("play", help="run a trained policy greedily in the physics, with a video")
+    s.add_argument("policy", help="policy file (policy.json, or one amarl export wrote)")
+    s.add_argument("--episodes", type=int, default=5)
+    s.add_argument("--seed", type=int, default=0,
+                   help="episode e runs with physics seed SEED x 100003 + e")  # fmt: skip
+    noise_arg(s)
+    s.add_argument("--video", default=None, help="write every episode into an H.264 video (.mp4)")
+    view_arg(s)
+    s.add_argument("--json", action="store_true", help="print the report as JSON")
+    s.add_argument("--world", default=None, help="another world (its hash must match the policy's)")
+    s.add_argument("--fleet", default=None, help="another fleet (its hash must match the policy's)")
+    s.set_defaults(func=cmd_play)
+
+    s = sub.add_parser("export", help="write a finished training run's greedy policy (policy.json)")
+    s.add_argument(
+        "run_dir", help="the run folder amarl train wrote (also one from before policy.json)"
+    )
+    s.add_argument("--out", default=None, help="policy file to write (default RUN_DIR/policy.json)")
+    s.set_defaults(func=cmd_export)
 
     s = sub.add_parser(
         "reproduce", help="the paper's experiment on one map: every learner, RL and AMARL"

@@ -70,6 +70,6 @@ def check_args(args: argparse.Namespace) -> list[str]:
         if args.episodes > 0:
             ReproduceConfig(world="C", seeds=args.seeds, episodes=args.episodes,
                             workers=args.workers)  # fmt: skip
-    bundled = getattr(args, "world", "").upper() in assets.WORLDS
+    bundled = (getattr(args, "world", "") or "").upper() in assets.WORLDS
     # The bundled worlds' warnings are by design and documented (docs/worlds.md, Warnings).
     return [] if world is None or bundled else list(world.warnings)

@@ -118,6 +118,14 @@ def test_shielded_amarl_run_records_its_budgets(tmp_path: Path, plant_c) -> None
     for rid, least in shield["least_risk_from_depot"].items():
         assert 0.0 < least <= shield["budgets"][rid]
     assert shield["energy_budgets_pct"] == {"robot_0": 70.0, "robot_1": 70.0}  # minimum 30 %
+    # Its policy carries the table the shield decides on, and plays with the same budgets.
+    from amarl_sim.experiments import play
+
+    data = json.loads((out / "policy.json").read_text())
+    assert data["method"] == "amarl-shield" and data["shield"]["abstraction"]["legs"]
+    report = play.run(play.PlayConfig(policy=str(out / "policy.json"), episodes=1,
+                                      progress=False))  # fmt: skip
+    assert report["method"] == "amarl-shield" and "retired" in report["episodes"][0]["shield"]
 
 
 def test_shield_refuses_an_allocation_it_cannot_use(tmp_path: Path, plant_c) -> None:

@@ -33,6 +33,7 @@ from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.learners import LEARNERS, make_learner
 from amarl_sim.outpaths import check_output_dir
 from amarl_sim.synthesis.shield import Shield, split_budgets
+from amarl_sim.world import Mission
 
 
 class Method(StrEnum):
@@ -185,20 +186,36 @@ def _load_shield(
         raise ConfigError(str(path), "(file)", f"the shield needs the abstraction table: {exc}",
                           "keep abstraction.json next to allocation.json (amarl synth writes "
                           "both)") from None  # fmt: skip
+    shield = shield_for(table, quotas, alloc, plant.world.mission,
+                        cfg.allocation_file or str(out / "allocation.json"))  # fmt: skip
+    (out / "shield.json").write_text(json.dumps(shield.describe(), indent=2) + "\n")
+    return shield
+
+
+def shield_for(
+    table: AbstractionTable, quotas: dict[str, dict[str, int]], alloc: dict[str, Any],
+    mission: Mission, source: str,
+) -> Shield:  # fmt: skip
+    """The runtime shield of an allocation: the risk bound split over the robots by their
+    verified risk, and each robot's battery down to the map's minimum.
+
+    Args:
+        table: the abstraction table the allocation was verified on.
+        quotas: each robot's share of the visits (point -> visits).
+        alloc: the allocation as ``amarl synth`` wrote it (its robots' ``completed_risk``).
+        mission: the world's mission (its risk bound and battery minimum).
+        source: where ``alloc`` came from, for the error message.
+    """
     verified = {}
     for i, r in enumerate(alloc["robots"]):
         if not isinstance(r.get("completed_risk"), int | float):
             raise ConfigError(
-                cfg.allocation_file or str(out / "allocation.json"),
-                f"robots[{i}].completed_risk", "missing: the shield shares the bound by it",
+                source, f"robots[{i}].completed_risk", "missing: the shield shares the bound by it",
                 "use an allocation written by amarl synth",
             )  # fmt: skip
         verified[r["robot_id"]] = float(r["completed_risk"])
-    mission = plant.world.mission
     energy = dict.fromkeys(quotas, 100.0 - mission.min_battery_pct)  # each robot its own battery
-    shield = Shield(table, quotas, split_budgets(verified, mission.max_risk), energy)
-    (out / "shield.json").write_text(json.dumps(shield.describe(), indent=2) + "\n")
-    return shield
+    return Shield(table, quotas, split_budgets(verified, mission.max_risk), energy)
 
 
 def _resume_point(out: Path) -> tuple[int, dict | None]:
@@ -321,6 +338,9 @@ def run(cfg: TrainConfig) -> TrainResult:
         bar.close()
     env.close()
     (out / "learner_state.json").write_text(json.dumps(learner.state_dict()) + "\n")
+    from amarl_sim.experiments.policy import export
+
+    export(out, out / "policy.json")  # the final greedy policy, for amarl play
     from amarl_sim.experiments.report import plot_run, summarise_run
 
     summary = summarise_run(csv_path, mission.max_risk)
@@ -358,7 +378,7 @@ def _check_observation_version(out: Path, state: dict, will_learn: bool) -> None
             str(out / "checkpoint.json"), "observation_version",
             f"the learner was trained on observation layout {version}, this program's is "
             f"{OBSERVATION_VERSION}: its table would not match the states",
-            "delete the folder to start afresh (amarl play --export still reads the run)",
+            "delete the folder to start afresh (amarl export still reads the run)",
         )  # fmt: skip
 
 

@@ -353,6 +353,12 @@ class Learner(ABC):
     ) -> int:
         """The best allowed option for evaluation: no exploration, no random draw."""
 
+    def deciding(self, agent: str, mask: np.ndarray) -> None:
+        """``agent``'s option has ended and it decides now among ``mask``'s options, with no
+        transition to learn from (a policy played greedily). Joint learners forget its running
+        option, as :meth:`observe` would; a factored learner has nothing to do."""
+        self._check_agent(agent)
+
     @abstractmethod
     def observe(
         self,

@@ -180,6 +180,14 @@ class TeamQ(Learner):
         self._record_decision(agent, key, action)
         return action
 
+    def deciding(self, agent: str, mask: np.ndarray) -> None:
+        """``agent`` decides now among ``mask``: its slot is maximised over that mask until it
+        chooses (as after :meth:`observe`), and no value changes."""
+        self._check_agent(agent)
+        i = self._index[agent]
+        self._running[i] = None
+        self._mask_hint[i] = as_mask(mask, self.n_actions)
+
     def observe(
         self,
         agent: str,
