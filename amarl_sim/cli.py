@@ -153,9 +153,6 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from amarl_sim.experiments.synth import synthesise_plant, validate_allocation
     from amarl_sim.plant import load_plant
 
-    if not 0.5 <= args.confidence < 1.0:
-        raise ConfigError("--confidence", str(args.confidence), "must be in [0.5, 1)",
-                          "e.g. --confidence 0.95")  # fmt: skip
     plant = load_plant(args.world, args.fleet, args.fleet_file)
     out = Path(args.out or f"runs/synth_{plant.world.name.lower()}")
     noise = args.noise == "on"
@@ -210,13 +207,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from amarl_sim.experiments.reproduce import ReproduceConfig, run
+    from amarl_sim.experiments.reproduce import run
+    from amarl_sim.preflight import reproduce_config
 
-    learners = tuple(args.learners.split(",")) if args.learners else ()
-    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
-    res = run(ReproduceConfig(world=args.world, seeds=args.seeds, episodes=args.episodes,
-                              workers=args.workers, out=args.out or "", learners=learners,
-                              methods=methods, noise=args.noise == "on"))  # fmt: skip
+    res = run(reproduce_config(args))
     print((res.out / "summary.md").read_text())
     print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns: {res.out}/runs/")
     return 0
@@ -246,6 +240,15 @@ def cmd_play(args: argparse.Namespace) -> int:
     return EXIT_OK if ok else EXIT_FAILED
 
 
+class _Given(argparse.Action):
+    """Stores an option's value and notes that it was given: ``reproduce --config`` yields to
+    the flags given, and only to those."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        setattr(namespace, self.dest, values)
+        namespace.given = {*getattr(namespace, "given", ()), self.dest}
+
+
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Shows each option's default after its help, except where there is none to show."""
 
@@ -270,6 +273,43 @@ class _Parser(argparse.ArgumentParser):
         return super().add_argument(*args, **kwargs)
 
 
+def cmd_paper(args: argparse.Namespace) -> int:
+    from amarl_sim.experiments.paper import PaperConfig, run
+
+    maps = tuple(m.strip().upper() for m in args.maps.split(",") if m.strip())
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    learners = tuple(m.strip() for m in args.learners.split(",") if m.strip()) if args.learners else ()
+    out = run(PaperConfig(maps=maps, seeds=args.seeds, episodes=args.episodes,
+                          workers=args.workers, out=args.out, methods=methods,
+                          learners=learners, quick=args.quick))  # fmt: skip
+    print((out / "report.md").read_text())
+    print(f"report: {out / 'report.md'} and {out / 'report.html'}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from amarl_sim.experiments.paper import check, publish, write_report
+
+    source = Path(args.folder)
+    if args.check:
+        page = Path(args.check).with_suffix(".md")
+        diffs = check(Path(args.check), page)
+        if diffs:
+            print(f"amarl: {page} differs from what the records in {args.check} give "
+                  f"({len(diffs)} lines):", file=sys.stderr)  # fmt: skip
+            for d in diffs[:20]:
+                print(f"  {d}", file=sys.stderr)
+            return 1
+        print(f"{page}: every number agrees with the records in {args.check}")
+        return 0
+    if args.publish:
+        page = publish(source, Path(args.publish))
+        print(f"wrote {page} and the records, allocations and figures under {args.publish}/")
+        return 0
+    print(f"wrote {write_report(source)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from amarl_sim import __version__
 
@@ -288,11 +328,11 @@ def build_parser() -> argparse.ArgumentParser:
         )
         s.add_argument("--fleet-file", default=None, help="fleet file defining the robot types")
 
-    def noise_arg(s: argparse.ArgumentParser) -> None:
+    def noise_arg(s: argparse.ArgumentParser, **extra) -> None:
         s.add_argument(
             "--noise", default="on", choices=["on", "off"],
             help="the plant's disturbances (docs/physics.md, 'Noise'); off: the deterministic "
-            "plant, the same whatever the seed",
+            "plant, the same whatever the seed", **extra,
         )  # fmt: skip
 
     def view_arg(s: argparse.ArgumentParser) -> None:
@@ -395,15 +435,42 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser(
         "reproduce", help="the paper's experiment on one map: every learner, RL and AMARL"
     )
-    s.add_argument("world", help="C, A or B")
+    s.add_argument("world", nargs="?", default=None, help="C, A or B (default: --config's)")
+    s.add_argument("--config", default=None,
+                   help="the grid's settings, a YAML file (experiments/map_c.yaml); the flags "
+                   "given here replace its fields")  # fmt: skip
+    s.add_argument("--seeds", type=int, default=5, action=_Given)
+    s.add_argument("--episodes", type=int, default=200, action=_Given)
+    s.add_argument("--workers", type=int, default=2, action=_Given)
+    s.add_argument("--learners", default=None, action=_Given,
+                   help="comma-separated (default: the paper's)")  # fmt: skip
+    s.add_argument("--methods", default="rl,amarl", action=_Given,
+                   help="comma-separated: rl, amarl, amarl-shield")  # fmt: skip
+    s.add_argument("--out", default=None, action=_Given,
+                   help="output folder (default runs/map_<world>)")  # fmt: skip
+    noise_arg(s, action=_Given)
+    s.set_defaults(func=cmd_reproduce)
+
+    s = sub.add_parser("paper", help="the paper's three experiments and the shield, one report")
+    s.add_argument("--maps", default="C,A,B", help="comma-separated maps")
     s.add_argument("--seeds", type=int, default=5)
     s.add_argument("--episodes", type=int, default=200)
     s.add_argument("--workers", type=int, default=2)
-    s.add_argument("--learners", default=None, help="comma-separated (default: the paper's)")
-    s.add_argument("--methods", default="rl,amarl", help="comma-separated: rl, amarl, amarl-shield")
-    s.add_argument("--out", default=None, help="output folder (default runs/map_<world>)")
-    noise_arg(s)
-    s.set_defaults(func=cmd_reproduce)
+    s.add_argument("--methods", default="rl,amarl,amarl-shield", help="comma-separated methods")
+    s.add_argument("--learners", default=None, help="comma-separated (default: each map's paper learners)")
+    s.add_argument("--quick", action="store_true",
+                   help="a few minutes: 1 seed x 3 episodes, one learner per map")
+    s.add_argument("--out", default="runs/paper", help="output folder")
+    s.set_defaults(func=cmd_paper)
+
+    s = sub.add_parser("report", help="the report of a paper folder, published or checked")
+    s.add_argument("folder", help="an amarl paper folder (map_<x>/ inside)")
+    s.add_argument("--check", default=None, metavar="DIR",
+                   help="recompute DIR.md (e.g. docs/results.md) from the records in DIR and "
+                   "fail on a difference")
+    s.add_argument("--publish", default=None, metavar="DIR",
+                   help="copy the records, allocations and figures into DIR and write DIR.md")
+    s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("demo", help="the main job: Map C's picture, a rollout, a quick experiment")
     s.add_argument("--out", default="runs/demo", help="output folder")

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from amarl_sim.experiments.metrics import BatteryCategory, episodes_to_first_success
+from amarl_sim.experiments.paper import LEARNER_TITLES
 
 CATEGORY_COLOURS = {
     BatteryCategory.FAILED.value: "#c0392b",
@@ -74,13 +75,17 @@ def _plt():
 
 
 def mean_band(series: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean and 95% confidence band (t-free normal approximation) across seeds, per episode."""
+    """Mean and 95 % confidence band across seeds, per episode: Student-t with n - 1 degrees of
+    freedom for n seeds (with 5 seeds the half-width is 2.78 standard errors, not 1.96)."""
+    from scipy import stats
+
     n = min(len(s) for s in series)
     arr = np.array([list(s)[:n] for s in series], dtype=float)
     mean = arr.mean(axis=0)
     if arr.shape[0] < 2:
         return mean, mean, mean
-    half = 1.96 * arr.std(axis=0, ddof=1) / math.sqrt(arr.shape[0])
+    factor = float(stats.t.ppf(0.975, arr.shape[0] - 1))
+    half = factor * arr.std(axis=0, ddof=1) / math.sqrt(arr.shape[0])
     return mean, mean - half, mean + half
 
 
@@ -171,7 +176,6 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
     """``risk.png``, ``battery.png`` and ``summary.md`` of a grid of runs (mean and 95% band
     across seeds, per learner, RL beside AMARL)."""
     plt = _plt()
-    from amarl_sim.experiments.reproduce import LEARNER_TITLES
 
     groups: dict[tuple[str, str], list[Path]] = defaultdict(list)
     for j in jobs:
