@@ -126,9 +126,14 @@ def write_results(res: dict, stem: Path) -> None:
         f"{res['decisions']} decisions (a target each), {res['noop_actions_of_busy_robots']} "
         "no-ops of busy robots, no action outside a mask (the env raises on one).",
         f"- {res['episodes_ended']} episodes ended (outcomes: "
-        f"{', '.join(res['outcomes']) or 'none'}); the wrapper was reset after each.",
+        f"{', '.join(res['outcomes']) or 'none'}); the wrapper is reset after each.",
         f"- Groups: `{res['specs']['group_map']}`; per-robot infos as tensors: "
         f"{', '.join(res['specs']['info_keys'])}.",
+        "",
+        "Installed into a virtual environment of its own (`python3.11 -m venv /tmp/venv_marl && "
+        "/tmp/venv_marl/bin/pip install -e '.[marl]'`): torch's CPU build (a 190 MB wheel, "
+        "0.75 GB installed) instead of the registry's default build, which pulls several GB of "
+        "CUDA libraries; the whole environment is about 2 GB.",
         "",
         "## The specs TorchRL built from the env's spaces",
         "",
