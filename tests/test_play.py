@@ -163,6 +163,7 @@ def test_export_and_play_a_run_of_the_code_before_policy_files(tmp_path, capsys)
     assert data["observation"]["version"] == 1 and "robot_type" not in data["observation"]["names"]
     assert data["learner"]["state"] == json.loads((run / "learner_state.json").read_text())
     assert main(["export", str(run)]) == 0  # by default into the run folder
+    assert str(run / "policy.json") in capsys.readouterr().out
     assert json.loads((run / "policy.json").read_text()) == data
     code = main(["play", str(out), "--episodes", "1", "--json"])
     report = json.loads(capsys.readouterr().out)
