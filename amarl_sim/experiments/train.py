@@ -18,9 +18,11 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.cachefile import write_text_atomic
-from amarl_sim.env import BatterySchedule, PatrolEnv, RewardConfig
+from amarl_sim.env import OBSERVATION_VERSION, BatterySchedule, PatrolEnv, RewardConfig
 from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.checks import (
     check_allocation_file,
@@ -33,6 +35,7 @@ from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.learners import LEARNERS, make_learner
 from amarl_sim.outpaths import check_output_dir
 from amarl_sim.synthesis.shield import Shield, split_budgets
+from amarl_sim.world import Mission
 
 
 class Method(StrEnum):
@@ -185,20 +188,36 @@ def _load_shield(
         raise ConfigError(str(path), "(file)", f"the shield needs the abstraction table: {exc}",
                           "keep abstraction.json next to allocation.json (amarl synth writes "
                           "both)") from None  # fmt: skip
+    shield = shield_for(table, quotas, alloc, plant.world.mission,
+                        cfg.allocation_file or str(out / "allocation.json"))  # fmt: skip
+    (out / "shield.json").write_text(json.dumps(shield.describe(), indent=2) + "\n")
+    return shield
+
+
+def shield_for(
+    table: AbstractionTable, quotas: dict[str, dict[str, int]], alloc: dict[str, Any],
+    mission: Mission, source: str,
+) -> Shield:  # fmt: skip
+    """The runtime shield of an allocation: the risk bound split over the robots by their
+    verified risk, and each robot's battery down to the map's minimum.
+
+    Args:
+        table: the abstraction table the allocation was verified on.
+        quotas: each robot's share of the visits (point -> visits).
+        alloc: the allocation as ``amarl synth`` wrote it (its robots' ``completed_risk``).
+        mission: the world's mission (its risk bound and battery minimum).
+        source: where ``alloc`` came from, for the error message.
+    """
     verified = {}
     for i, r in enumerate(alloc["robots"]):
         if not isinstance(r.get("completed_risk"), int | float):
             raise ConfigError(
-                cfg.allocation_file or str(out / "allocation.json"),
-                f"robots[{i}].completed_risk", "missing: the shield shares the bound by it",
+                source, f"robots[{i}].completed_risk", "missing: the shield shares the bound by it",
                 "use an allocation written by amarl synth",
             )  # fmt: skip
         verified[r["robot_id"]] = float(r["completed_risk"])
-    mission = plant.world.mission
     energy = dict.fromkeys(quotas, 100.0 - mission.min_battery_pct)  # each robot its own battery
-    shield = Shield(table, quotas, split_budgets(verified, mission.max_risk), energy)
-    (out / "shield.json").write_text(json.dumps(shield.describe(), indent=2) + "\n")
-    return shield
+    return Shield(table, quotas, split_budgets(verified, mission.max_risk), energy)
 
 
 def _resume_point(out: Path) -> tuple[int, dict | None]:
@@ -255,6 +274,7 @@ def run(cfg: TrainConfig) -> TrainResult:
 
     start, state = _resume_point(out)
     if state is not None:
+        _check_observation_version(out, state, start < cfg.episodes)
         learner.load_state_dict(state["learner"])
     csv_path = out / "episodes.csv"
     _truncate_csv(csv_path, start)
@@ -318,6 +338,9 @@ def run(cfg: TrainConfig) -> TrainResult:
         bar.close()
     env.close()
     (out / "learner_state.json").write_text(json.dumps(learner.state_dict()) + "\n")
+    from amarl_sim.experiments.policy import export
+
+    export(out, out / "policy.json")  # the final greedy policy, for amarl play
     from amarl_sim.experiments.report import plot_run, summarise_run
 
     summary = summarise_run(csv_path, mission.max_risk)
@@ -423,10 +446,29 @@ def _exit_if_asked(episodes_done: int) -> None:
         return
     os._exit(TEST_EXIT_STATUS)
 
+def _check_observation_version(out: Path, state: dict, will_learn: bool) -> None:
+    """A learner's states are observations: one of another layout (a checkpoint from before
+    the robot type joined the observation is version 1) cannot go on learning here."""
+    version = state.get("observation_version", 1)
+    if will_learn and version != OBSERVATION_VERSION:
+        raise ConfigError(
+            str(out / "checkpoint.json"), "observation_version",
+            f"the learner was trained on observation layout {version}, this program's is "
+            f"{OBSERVATION_VERSION}: its table would not match the states",
+            "delete the folder to start afresh (amarl export still reads the run)",
+        )  # fmt: skip
+
 
 def _checkpoint(out: Path, episodes_done: int, learner) -> None:
-    state = {"episodes_done": episodes_done, "learner": learner.state_dict()}
+    state = {"episodes_done": episodes_done, "observation_version": OBSERVATION_VERSION,
+             "learner": learner.state_dict()}  # fmt: skip
     write_text_atomic(out / "checkpoint.json", json.dumps(state))
+
+
+def option_mask(env: PatrolEnv, agent_obs: dict) -> np.ndarray:
+    """The targets part of a robot's action mask, as the learners take it (their actions are
+    the targets; the env's no-op is for robots that do not decide)."""
+    return agent_obs["action_mask"][: env.noop_action].astype(bool)
 
 
 def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
@@ -437,9 +479,12 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
     joint = tuple(int(v) for v in env.state())
     pending: dict[str, tuple] = {}  # agent -> (state, action, mask, joint state, reward so far)
     actions = {}
+    # At the end every mask is the no-op's alone; a terminal transition bootstraps from
+    # nothing, and the learners only check that its mask allows some target.
+    any_target = np.ones(env.noop_action, dtype=bool)
     for a in sorted(env.agents):
         s = tuple(int(v) for v in obs[a]["observation"])
-        mask = obs[a]["action_mask"].astype(bool)
+        mask = option_mask(env, obs[a])
         act = (
             learner.act(a, s, mask, joint_state=joint)
             if explore
@@ -461,7 +506,7 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
         for a in ready:
             s, act, mask, j0, acc, dur = pending[a]
             s2 = tuple(int(v) for v in obs[a]["observation"])
-            mask2 = obs[a]["action_mask"].astype(bool)
+            mask2 = any_target if done else option_mask(env, obs[a])
             learner.observe(a, s, act, acc, s2, mask2, bool(terms[a]), max(dur, 1e-6), mask=mask,
                             joint_state=j0, next_joint_state=joint)  # fmt: skip
         if done:
@@ -469,7 +514,7 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
         actions = {}
         for a in ready:
             s2 = tuple(int(v) for v in obs[a]["observation"])
-            mask2 = obs[a]["action_mask"].astype(bool)
+            mask2 = option_mask(env, obs[a])
             act = (learner.act(a, s2, mask2, joint_state=joint) if explore
                    else learner.greedy(a, s2, mask2, joint))  # fmt: skip
             actions[a] = act
