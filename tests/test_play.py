@@ -174,3 +174,19 @@ def test_export_and_play_a_run_of_the_code_before_policy_files(tmp_path, capsys)
     # Not a finished run folder: named, exit 2.
     assert main(["export", str(tmp_path)]) == 2
     assert "config.json" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["map_c_amarl_iql.json", "map_c_rl_iql.json"])
+def test_the_shipped_map_c_policies_play_as_their_readme_says(name, capsys) -> None:
+    """policies/ ships the grid's policies: they load in this program (world and fleet hashes,
+    format version) and play; Map C's AMARL policy succeeds within the bound, its RL one
+    breaks the bound (policies/README.md)."""
+    path = Path(__file__).resolve().parents[1] / "policies" / name
+    assert main(["play", str(path), "--episodes", "2", "--seed", "0", "--json"]) in (0, 1)
+    report = json.loads(capsys.readouterr().out)
+    risks = [e["team_risk"] for e in report["episodes"]]
+    assert [e["outcome"] for e in report["episodes"]] == ["success", "success"]
+    if "_amarl_" in name:
+        assert max(risks) <= 0.1
+    else:
+        assert min(risks) > 0.1
