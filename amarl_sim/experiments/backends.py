@@ -163,14 +163,27 @@ def _init_ray(ray: Any, workers: int, address: str | None) -> None:
                               "start one (ray start --head), give the head's address, or leave "
                               "out --address for a local Ray") from None  # fmt: skip
         return
-    try:
-        # "local": a new Ray of our own, never a cluster some other process started here.
-        ray.init(address="local", num_cpus=workers, include_dashboard=False, **quiet)
-    except Exception as exc:  # Ray raises a bare Exception when its raylet does not come up
-        # Not retried here: the processes of a failed start live on until this one ends.
-        raise BackendError(f"a local Ray did not start: {exc}",
-                           "Ray gives its processes 30 s to come up, which a machine busy with "
-                           "other work can miss: retry, or use --backend local") from None  # fmt: skip
+    failures = []
+    for _ in range(LOCAL_RAY_STARTS):
+        try:
+            # "local": a new Ray of our own, never a cluster some other process started here.
+            ray.init(address="local", num_cpus=workers, include_dashboard=False, **quiet)
+            return
+        except Exception as exc:  # Ray raises a bare Exception when its raylet does not come up
+            failures.append(str(exc))
+            # Ray's start-up limits are fixed (30 s for the raylet, 15 s for its agents): a
+            # busy machine misses them now and then. Shut down what did start, and try again.
+            try:
+                ray.shutdown()
+            except Exception:  # noqa: S110 - nothing of that start is left to stop
+                pass
+    raise BackendError(f"a local Ray did not start in {LOCAL_RAY_STARTS} tries: {failures[-1]}",
+                       "Ray gives its processes 30 s to come up, which a machine busy with "
+                       "other work can miss: retry, or use --backend local")  # fmt: skip
+
+
+#: Tries at starting a local Ray before the backend gives up.
+LOCAL_RAY_STARTS = 3
 
 
 def _run_ray(fn, items, names, workers, address, retries, done, tick, note, tick_s) -> None:
