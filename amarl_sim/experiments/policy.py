@@ -156,7 +156,7 @@ def build(run_dir: str | Path) -> dict[str, Any]:
         prov = allocation.get("provenance", {}) if isinstance(allocation, dict) else {}
         hashes.update({k: prov[k] for k in hashes if isinstance(prov.get(k), str)})
     if method == "amarl-shield":
-        tables = [run / "synthesis" / "abstraction.json"]
+        tables = [run / "abstraction.json", run / "synthesis" / "abstraction.json"]
         if cfg.get("allocation_file"):
             tables[:0] = [Path(a).parent / "abstraction.json"
                           for a in recorded_paths(run, cfg, str(cfg["allocation_file"]))]  # fmt: skip
@@ -188,11 +188,11 @@ def build(run_dir: str | Path) -> dict[str, Any]:
 
 
 def recorded_paths(run: Path, cfg: dict[str, Any], recorded: str) -> list[Path]:
-    """Where a path a run config recorded may be now: as recorded (absolute, or relative to
-    this folder), and relative to the folder training ran in, found from the run's ``out``
+    """Where a path a run config recorded may be now: as recorded (absolute; or relative: to
+    the run folder, as the run's own copies are recorded, then to this folder), and relative to the folder training ran in, found from the run's ``out``
     (``runs/map_b/runs/B__amarl__iql__seed0`` recorded, the folder found at
     ``/data/grid/runs/map_b/runs/B__amarl__iql__seed0``: training ran in ``/data/grid``)."""
-    found = [Path(recorded)]
+    found = [Path(recorded)] if Path(recorded).is_absolute() else [run / recorded, Path(recorded)]
     out = Path(str(cfg.get("out") or ""))
     if not Path(recorded).is_absolute() and out.parts and not out.is_absolute():
         here = run.resolve()

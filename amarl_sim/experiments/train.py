@@ -188,6 +188,10 @@ def _load_shield(
         raise ConfigError(str(path), "(file)", f"the shield needs the abstraction table: {exc}",
                           "keep abstraction.json next to allocation.json (amarl synth writes "
                           "both)") from None  # fmt: skip
+    if cfg.allocation_file:
+        # The run keeps its copy beside its allocation's (allocation.json): the folder holds
+        # what its policy needs when it is moved or exported.
+        write_text_atomic(out / "abstraction.json", path.read_text())
     shield = shield_for(table, quotas, alloc, plant.world.mission,
                         cfg.allocation_file or str(out / "allocation.json"))  # fmt: skip
     (out / "shield.json").write_text(json.dumps(shield.describe(), indent=2) + "\n")
