@@ -95,9 +95,9 @@ def test_interrupted_reproduce_stops_its_workers(tmp_path: Path, plant_c) -> Non
 
 def test_interrupted_synth_during_calibration(tmp_path: Path, plant_c) -> None:
     err = tmp_path / "err.txt"
-    # The solo calibration, two rollouts per option: one no other test has cached, so it takes
-    # a while.
-    proc = _start(["synth", "C", "--calibration", "solo", "--calibration-rollouts", "2",
+    # The solo calibration, eight rollouts per option: one no other test has cached, and long
+    # enough (about 10 s on a quiet machine; 2 rollouts ended before the signal) to be caught.
+    proc = _start(["synth", "C", "--calibration", "solo", "--calibration-rollouts", "8",
                    "--out", str(tmp_path / "s")], err)  # fmt: skip
     _wait_for(lambda: "calibrating" in err.read_text(), proc)
     _interrupt(proc, signal.SIGINT, err)
