@@ -198,12 +198,30 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(world=args.world, fleet=args.fleet, learner=args.learner, method=args.method,
                       episodes=args.episodes, seed=args.seed, out=args.out or "",
                       allocation_file=args.allocation, fleet_file=args.fleet_file,
-                      noise=args.noise == "on")  # fmt: skip
+                      noise=args.noise == "on", monitor=args.monitor,
+                      scenario=args.scenario)  # fmt: skip
     res = run(cfg)
     print(f"{res.episodes} episodes; first success at episode {res.first_success}; success rate "
           f"over the last 50 {res.success_rate_last_50:.2f}; risk violations {res.risk_violations}"
           f"\nrun folder: {res.out}/ (episodes.csv, risk.png, battery.png)")  # fmt: skip
     return 0
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from amarl_sim.runtime.scenarios import scenarios_table
+
+    print(scenarios_table(), end="")
+    return 0
+
+
+def runtime_args(s: argparse.ArgumentParser) -> None:
+    """``--monitor`` and ``--scenario`` (train, reproduce)."""
+    s.add_argument("--monitor", action="store_true",
+                   help="the runtime monitor: alarms when the plant leaves its abstraction, "
+                   "re-synthesis between episodes (AMARL)")  # fmt: skip
+    s.add_argument("--scenario", default=None,
+                   help="a plant change mid-run, <name>:<parameters>@<episode> "
+                   "(amarl scenarios lists them)")  # fmt: skip
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
@@ -386,6 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--allocation", default=None, help="allocation.json for AMARL (else synthesised)"
     )
     noise_arg(s)
+    runtime_args(s)
     s.set_defaults(func=cmd_train)
 
     s = sub.add_parser(
@@ -405,7 +424,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, action=_Given,
                    help="output folder (default runs/map_<world>)")  # fmt: skip
     noise_arg(s, action=_Given)
+    runtime_args(s)
     s.set_defaults(func=cmd_reproduce)
+
+    s = sub.add_parser("scenarios", help="the plant changes --scenario injects, and what each changes")
+    s.set_defaults(func=cmd_scenarios)
 
     s = sub.add_parser("paper", help="the paper's three experiments and the shield, one report")
     s.add_argument("--maps", default="C,A,B", help="comma-separated maps")

@@ -159,6 +159,11 @@ class PatrolEnv(ParallelEnv):
         self._sim: PlantSim | None = None
         self._seed = 0
         self._offered: dict[str, np.ndarray] = {}  # the masks last observed, checked in step
+        #: Changes to the plant applied to each episode's mission once it is set up (runtime
+        #: scenarios: ``amarl_sim.runtime.scenarios``), and robots parked in the dock (they take
+        #: no actions: a lost robot once its points were dealt to the others).
+        self.plant_changes: list[Any] = []
+        self.parked: set[str] = set()
 
     # -- spaces -----------------------------------------------------------------------------
 
@@ -196,7 +201,7 @@ class PatrolEnv(ParallelEnv):
             t for t in self.targets
             if t == DEPOT or (t in allowed and t != here and t not in reserved)
         ]  # fmt: skip
-        if self.shield is not None:
+        if self.shield is not None and rid not in self.parked:
             bounds = self.bound_spent[rid]
             spent = {
                 "risk": max(r.dose.risk, bounds["risk"]),
@@ -239,10 +244,12 @@ class PatrolEnv(ParallelEnv):
             self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed,
             noise=self.noise, sim=self._sim,
         )  # fmt: skip
+        for change in self.plant_changes:
+            change(self.ms)
         self.agents = list(self.possible_agents)
         self.visits = {p: 0 for p in self.points}
         self.robot_visits = {a: {p: 0 for p in self.points} for a in self.agents}
-        self.needs_action = set(self.agents)
+        self.needs_action = set(self.agents) - self.parked
         self.outcome: str | None = None
         self.failure = ""
         # Shield bookkeeping: the bounds of the options each robot has made, its decisions.

@@ -125,6 +125,9 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
     fields |= {k: v for k, v in flags.items() if not args.config or k in given}
     if args.world is not None:
         fields["world"] = args.world
+    runtime = {k: v for k in ("monitor", "scenario") if (v := getattr(args, k, None))}
+    if runtime:  # the runtime monitor and the plant change go to every run
+        fields["train_overrides"] = {**fields.get("train_overrides", {}), **runtime}
     if "world" not in fields:
         raise ConfigError(
             args.config or "amarl reproduce", "world", "no world given",

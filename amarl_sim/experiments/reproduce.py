@@ -188,6 +188,10 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
     # World and fleet before any planning; the allocation before any worker starts.
     world = load_world(assets.world_path(cfg.world), check_reachability=False)
     fleet_types = make_fleet(fleet, load_robot_types(assets.fleet_file_path()), "reproduce")
+    if cfg.train_overrides.get("scenario"):
+        from amarl_sim.runtime.scenarios import parse_scenario
+
+        parse_scenario(cfg.train_overrides["scenario"], world, fleet_types, cfg.episodes)
     out.mkdir(parents=True, exist_ok=True)
     # Plan here, once, before the workers start: each would otherwise plan a cold cache itself.
     plant = load_plant(cfg.world, fleet, progress=cfg.progress)

@@ -64,6 +64,10 @@ class TrainConfig:
         fleet_file: fleet file defining the robot types.
         noise: train in the noisy plant (the default) or, with ``False``, the deterministic one.
         progress: show a progress bar.
+        monitor: the runtime monitor (AMARL only): alarms when the plant leaves its
+            abstraction, and re-synthesis between episodes (``amarl_sim.runtime``).
+        scenario: a plant change injected mid-run, ``<name>:<parameters>@<episode>``
+            (``amarl scenarios`` lists them).
     """
 
     world: str = "C"
@@ -80,6 +84,8 @@ class TrainConfig:
     fleet_file: str | None = None
     noise: bool = True
     progress: bool = True
+    monitor: bool = False
+    scenario: str | None = None
 
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
@@ -92,6 +98,10 @@ class TrainConfig:
             raise ConfigError("train", "episodes", f"must be >= 1, got {self.episodes}")
         if self.seed < 0:
             raise ConfigError("train", "seed", f"must be >= 0, got {self.seed}")
+        if self.monitor and not Method(self.method).constrained:
+            raise ConfigError("train", "monitor", "the monitor compares the plant with the "
+                              "allocation's abstraction, which RL has none of",
+                              "use --method amarl or amarl-shield")  # fmt: skip
 
     @property
     def run_name(self) -> str:
@@ -257,6 +267,7 @@ def run(cfg: TrainConfig) -> TrainResult:
     start, state = _resume_point(out)
     if state is not None:
         learner.load_state_dict(state["learner"])
+    runtime = _runtime(cfg, plant, env, out, start, alloc_data if method.constrained else None)
     csv_path = out / "episodes.csv"
     _truncate_csv(csv_path, start)
     new_file = not csv_path.exists()
@@ -278,6 +289,8 @@ def run(cfg: TrainConfig) -> TrainResult:
             option_writer.writeheader()
         recent: list[bool] = []  # successes since this call started, for the progress bar
         for ep in range(start, cfg.episodes):
+            if runtime is not None:
+                runtime.before_episode(ep)
             t0 = time.perf_counter()
             required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
             report = run_episode(env, learner, ep, seed=cfg.seed * 100_003 + ep,
@@ -314,9 +327,14 @@ def run(cfg: TrainConfig) -> TrainResult:
                 low = min(r["battery_left_pct"] for r in report["robots"].values())
                 bar.set_postfix(success=f"{sum(recent[-20:]) / len(recent[-20:]):.2f}",
                                 risk=f"{report['team_risk']:.3f}", battery=f"{low:.0f}%")  # fmt: skip
+            if runtime is not None and not runtime.after_episode(ep, report):
+                break  # no safe allocation left: the team stays home, the run stops
     if bar is not None:
         bar.close()
     env.close()
+    if runtime is not None:
+        done = _episodes_done(out)
+        (out / "runtime.json").write_text(json.dumps(runtime.summary(done), indent=2) + "\n")
     (out / "learner_state.json").write_text(json.dumps(learner.state_dict()) + "\n")
     from amarl_sim.experiments.report import plot_run, summarise_run
 
@@ -336,14 +354,40 @@ def _check_inputs(cfg: TrainConfig, out: Path) -> None:
     world = load_world(assets.world_path(cfg.world), check_reachability=False)
     types_file = assets.fleet_file_path(cfg.fleet_file)
     fleet = make_fleet(cfg.fleet, load_robot_types(types_file), str(types_file))
+    if cfg.scenario:
+        from amarl_sim.runtime.scenarios import parse_scenario
+
+        parse_scenario(cfg.scenario, world, fleet, cfg.episodes)
     if not Method(cfg.method).constrained or not cfg.allocation_file:
         return
     check_allocation_file(cfg.allocation_file, world, fleet)
+    if cfg.monitor and not (Path(cfg.allocation_file).parent / "abstraction.json").is_file():
+        raise ConfigError(str(Path(cfg.allocation_file).parent / "abstraction.json"), "(file)",
+                          "the monitor needs the abstraction table",
+                          "keep abstraction.json next to allocation.json")  # fmt: skip
     table = Path(cfg.allocation_file).parent / "abstraction.json"
     if Method(cfg.method) == Method.AMARL_SHIELD and not table.is_file():
         raise ConfigError(str(table), "(file)", "the shield needs the abstraction table",
                           "keep abstraction.json next to allocation.json (amarl synth writes "
                           "both)")  # fmt: skip
+
+
+def _runtime(cfg: TrainConfig, plant, env: PatrolEnv, out: Path, start: int, alloc):
+    """The scenario and the monitor of a run (``amarl_sim.runtime``), or None."""
+    if not cfg.monitor and not cfg.scenario:
+        return None
+    from amarl_sim.runtime.assurance import from_run
+
+    if cfg.monitor and start > 0:
+        raise ConfigError(str(out), "checkpoint.json", "a run with --monitor cannot resume yet "
+                          "(the monitor's statistics and adapted allocation are not saved)",
+                          "delete the run folder to start afresh")  # fmt: skip
+    folder = Path(cfg.allocation_file).parent if cfg.allocation_file else out / "synthesis"
+    return from_run(cfg.scenario, cfg.monitor, env, plant, out, folder, alloc, cfg.episodes)
+
+
+def _episodes_done(out: Path) -> int:
+    return read_checkpoint(out)[0]
 
 
 def _checkpoint(out: Path, episodes_done: int, learner) -> None:

@@ -265,6 +265,8 @@ class MissionSim:
         self._pairs: list[tuple[str, str, float]] = []
         self.dt_ctrl = self.physics.dt_s * self.physics.control_every
         self.robots: dict[str, _Robot] = {}
+        #: Robots whose drive has failed (a runtime scenario): their wheels stay held.
+        self.broken: set[str] = set()
         self._place_fleet()
 
     # -- set-up -----------------------------------------------------------------------------
@@ -534,7 +536,7 @@ class MissionSim:
     def _set_twist(self, r: _Robot, v: float, omega: float) -> None:
         rtype = self.fleet.types[r.index]
         r.v_cmd = v
-        if v == 0.0 and omega == 0.0:
+        if (v == 0.0 and omega == 0.0) or r.rid in self.broken:
             self.sim.hold(r.rid)
             return
         wl, wr = wheel_speeds(

@@ -1,0 +1,152 @@
+"""Adaptation on an alarm: the flagged entries re-derived from what was observed, Storm again.
+
+Each alarm of :mod:`amarl_sim.runtime.monitor` changes the abstraction table where the evidence
+since its change point says the plant has moved, and nowhere else:
+
+* **risk**: each flagged leg or inspection of the robot's type is scaled by the largest
+  measured / mean ratio observed on it since the change point (its value, mean, bound and spread
+  alike; conservative: the worst of a few samples, not their mean). A source is the same for
+  every robot of a type, so the type's entry changes.
+* **energy**: a battery's energy percentages scale with its pack, so the robot gets a type of
+  its own (``runner_robot_0``: a copy of its type's entries) whose every entry is scaled by the
+  median measured / mean ratio of its options since the change point (at least 1).
+* **success**: a robot whose options keep failing is taken out of the table; its points go to
+  the others at the re-synthesis (or none is safe, and the run stops).
+
+:func:`resynthesise` then runs Storm's synthesis on the new table (``synthesis.synthesise``); the
+result replaces the mask and the shield's budgets between episodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+from typing import Any
+
+from amarl_sim.abstraction.table import AbstractionTable
+from amarl_sim.runtime.monitor import Alarm, entry_name
+
+#: The outcome of a run that no safe allocation is left for: the team went home.
+NO_SAFE_ALLOCATION = "no-safe-allocation"
+
+_SCALED = {
+    "risk": ("risk", "risk_mean", "risk_ucb", "risk_std"),
+    "energy_pct": ("energy_pct", "energy_pct_mean", "energy_pct_ucb", "energy_pct_std"),
+}
+
+
+def _scale(entry: Any, quantity: str, ratio: float) -> Any:
+    changes = {}
+    for name in _SCALED[quantity]:
+        value = getattr(entry, name)
+        if value is not None:
+            changes[name] = value * ratio
+    return replace(entry, **changes)
+
+
+@dataclass(frozen=True)
+class TableChange:
+    """What one adaptation changed: the new table, the entries it changed and why."""
+
+    table: AbstractionTable
+    changed: tuple[str, ...]
+    removed_robots: tuple[str, ...]
+    reason: str
+
+
+def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm]) -> TableChange:
+    """The table with every alarm's evidence applied (see the module docstring).
+
+    Alarms of one episode are measured against the same table, so an entry flagged by several
+    (two robots of a type, or one robot twice) is scaled once, by the largest ratio.
+    """
+    types = dict(table.robots)
+    removed: list[str] = []
+    reasons: list[str] = []
+    risk_ratio: dict[tuple[str, ...], float] = {}
+    energy_ratio: dict[str, float] = {}
+    for alarm in alarms:
+        rid = alarm.robot
+        if rid not in types:
+            continue
+        if alarm.quantity == "success":
+            if rid not in removed:
+                removed.append(rid)
+                reasons.append(f"{rid}: options failing ({', '.join(alarm.flagged)}): taken out")
+        elif alarm.quantity == "risk":
+            for entries in (table.legs, table.dwell):
+                for key in entries:
+                    ratios = alarm.evidence.get(entry_name(key))
+                    if key[0] == types[rid] and entry_name(key) in alarm.flagged and ratios:
+                        risk_ratio[key] = max(risk_ratio.get(key, 1.0), *ratios)
+            reasons.append(f"{rid}: risk above the table on {', '.join(alarm.flagged) or 'its legs'}")
+        else:
+            ratios = [r for rows in alarm.evidence.values() for r in rows]
+            if ratios:
+                energy_ratio[rid] = max(energy_ratio.get(rid, 1.0), statistics.median(ratios))
+                reasons.append(f"{rid}: energy {energy_ratio[rid]:.3g} x the table's (its pack)")
+    legs, dwell = dict(table.legs), dict(table.dwell)
+    changed = []
+    for key, ratio in sorted(risk_ratio.items()):
+        entries = legs if len(key) == 3 else dwell
+        entries[key] = _scale(entries[key], "risk", ratio)
+        changed.append(f"{entry_name(key)} risk x{ratio:.3g}")
+    robots = [(r, t) for r, t in table.robots if r not in removed]
+    for rid, ratio in sorted(energy_ratio.items()):
+        if rid in removed:
+            continue
+        rtype = types[rid]
+        own = rtype if rtype.endswith(f"_{rid}") else f"{rtype}_{rid}"
+        for entries in (legs, dwell):
+            for key, entry in list(entries.items()):
+                if key[0] == rtype:
+                    entries[(own, *key[1:])] = _scale(replace(entry, robot_type=own),
+                                                      "energy_pct", ratio)  # fmt: skip
+        robots = [(r, own if r == rid else t) for r, t in robots]
+        changed.append(f"{own}: every entry's energy x{ratio:.3g}")
+    if not robots:
+        raise _NoRobots(removed)
+    used = {t for _, t in robots}
+    legs = {k: v for k, v in legs.items() if k[0] in used}
+    dwell = {k: v for k, v in dwell.items() if k[0] in used}
+    new = dataclasses.replace(table, robots=tuple(robots), legs=legs, dwell=dwell,
+                              provenance={**table.provenance, "adapted": True})  # fmt: skip
+    return TableChange(new, tuple(changed), tuple(removed), "; ".join(reasons))
+
+
+class _NoRobots(ValueError):
+    def __init__(self, removed: list[str]) -> None:
+        super().__init__(f"every robot was taken out ({', '.join(removed)})")
+
+
+@dataclass(frozen=True)
+class Resynthesis:
+    """A re-synthesis: its table, its result (``allocation`` None when none is safe), time."""
+
+    change: TableChange | None
+    allocation: Any
+    seconds: float
+    note: str = ""
+
+    @property
+    def feasible(self) -> bool:
+        return self.allocation is not None
+
+
+def resynthesise(table: AbstractionTable, alarms: list[Alarm]) -> Resynthesis:
+    """Adapt the table to the alarms and synthesise on it (battery counters in 0.1 % units,
+    as the plant synthesis)."""
+    from amarl_sim.synthesis import synthesise
+
+    t0 = time.perf_counter()
+    try:
+        change = adapt_table(table, alarms)
+    except _NoRobots as exc:
+        return Resynthesis(None, None, time.perf_counter() - t0, str(exc))
+    result = synthesise(change.table, battery_resolution_pct=0.1)
+    note = "" if result.feasible else "; ".join(getattr(result.infeasibility, "reasons", ()) or ())
+    alloc = result.allocation if result.feasible else None
+    return Resynthesis(change, alloc, time.perf_counter() - t0, note)

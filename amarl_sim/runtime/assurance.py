@@ -1,0 +1,217 @@
+"""Runtime assurance of one training run: the plant change, the monitor, the re-synthesis.
+
+:class:`RuntimeAssurance` sits beside the training loop (``experiments/train.py``):
+:meth:`~RuntimeAssurance.before_episode` puts the scenario's change into the plant from its
+episode on; :meth:`~RuntimeAssurance.after_episode` hands the episode's options to the monitor
+and, on an alarm, adapts the table, re-synthesises and swaps the environment's mask and shield
+before the next episode (learners keep their values: only the mask they act in changes). Every
+re-synthesis is a line of ``allocations.jsonl``; ``runtime.json`` is the run's summary (alarms,
+legs flagged, options from the change to the alarm, the monitor's overhead, the outcome).
+When no safe allocation is left, the team (at home between episodes) stays there and the run
+stops with outcome :data:`~amarl_sim.runtime.adapt.NO_SAFE_ALLOCATION`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from amarl_sim.abstraction.table import AbstractionTable
+from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, resynthesise
+from amarl_sim.runtime.monitor import Monitor, MonitorConfig
+from amarl_sim.runtime.scenarios import Scenario
+
+COMPLETED = "completed"
+
+
+def _allowed(alloc: dict[str, Any]) -> dict[str, dict[str, float]]:
+    return {
+        r["robot_id"]: {"risk": r["mask_risk"], "energy_pct": r["mask_energy_pct"]}
+        for r in alloc["robots"]
+        if r.get("mask_risk") is not None and r.get("mask_energy_pct") is not None
+    }
+
+
+def _brief(alloc: dict[str, Any] | None) -> dict[str, Any] | None:
+    if alloc is None:
+        return None
+    return {
+        "robots": {r["robot_id"]: {"points": list(r["points"]), "visits": dict(r["visits"]),
+                                   "completed_risk": r["completed_risk"],
+                                   "battery_left_pct": r["battery_left_pct"]}
+                   for r in alloc["robots"]},
+        "completed_team_risk": alloc.get("completed_team_risk"),
+        "requires_shield": alloc.get("requires_shield"),
+    }  # fmt: skip
+
+
+class RuntimeAssurance:
+    """The scenario, the monitor and the adaptation of one run.
+
+    Args:
+        env: the run's ``PatrolEnv`` (its ``plant_changes``, ``allocation``, ``shield`` and
+            ``parked`` are changed between episodes).
+        out: the run folder.
+        scenario: the plant change, or ``None``.
+        monitor: whether the monitor (and adaptation) is on.
+        table: the abstraction table the allocation was verified on (monitor only).
+        allocation: the allocation as read (``allocation.json``'s data; monitor only).
+        make_shield: builds the shield for an allocation and table (``None``: no shield).
+        config: the monitor's test settings.
+    """
+
+    def __init__(self, env: Any, out: Path, scenario: Scenario | None, monitor: bool,
+                 table: AbstractionTable | None = None, allocation: dict[str, Any] | None = None,
+                 make_shield: Any = None, config: MonitorConfig | None = None) -> None:  # fmt: skip
+        self.env = env
+        self.out = out
+        self.scenario = scenario
+        self.table = table
+        self.allocation = allocation
+        self.make_shield = make_shield
+        self.monitor = (
+            Monitor(table, _allowed(allocation), config, out / "monitor.csv") if monitor else None
+        )
+        self.outcome = COMPLETED
+        self.change_option: int | None = None
+        self.resyntheses: list[dict[str, Any]] = []
+        self.alarms: list[dict[str, Any]] = []
+        self.monitor_s = 0.0
+        self.episodes_s = 0.0
+        self._applied = False
+        self._t0 = 0.0
+
+    def before_episode(self, episode: int) -> None:
+        """Put the scenario's change into the plant from its episode on."""
+        if self.scenario is not None and not self._applied and self.scenario.active(episode):
+            self.env.plant_changes.append(self.scenario.apply)
+            self._applied = True
+            if self.monitor is not None:
+                self.change_option = self.monitor.option
+        if self.monitor is not None and self.allocation is not None:
+            self.monitor.new_episode(_allowed(self.allocation))
+        self._t0 = time.perf_counter()
+
+    def after_episode(self, episode: int, report: dict[str, Any]) -> bool:
+        """Monitor the episode's options; on an alarm re-synthesise and swap the mask and the
+        shield. Returns ``False`` when the run must stop (no safe allocation left)."""
+        self.episodes_s += time.perf_counter() - self._t0
+        if self.monitor is None:
+            return True
+        t0 = time.perf_counter()
+        alarms = self.monitor.observe_episode(episode, report)
+        self.monitor_s += time.perf_counter() - t0
+        if not alarms:
+            return True
+        for a in alarms:
+            entry = a.describe()
+            if self.change_option is not None and a.option > self.change_option:
+                entry["options_since_change"] = a.option - self.change_option
+            self.alarms.append(entry)
+        return self._resynthesise(episode, alarms)
+
+    def _resynthesise(self, episode: int, alarms: list) -> bool:
+        res = resynthesise(self.table, alarms)
+        record = {
+            "episode": episode, "next_episode": episode + 1,
+            "reason": res.change.reason if res.change else res.note,
+            "alarms": [a.describe() for a in alarms],
+            "legs_changed": list(res.change.changed) if res.change else [],
+            "robots_removed": list(res.change.removed_robots) if res.change else [],
+            "old_allocation": _brief(self.allocation),
+            "new_allocation": None, "verified": None, "seconds": round(res.seconds, 4),
+            "outcome": "re-synthesised" if res.feasible else NO_SAFE_ALLOCATION,
+            "infeasible": None if res.feasible else res.note,
+        }  # fmt: skip
+        if res.feasible:
+            new = res.allocation.to_dict()
+            lost = set(self.env.possible_agents) - {r["robot_id"] for r in new["robots"]}
+            quotas = {r["robot_id"]: {p: int(n) for p, n in r["visits"].items()}
+                      for r in new["robots"]}  # fmt: skip
+            self.env.allocation = {**quotas, **{rid: {} for rid in lost}}
+            self.env.parked = set(lost)
+            if self.make_shield is not None:
+                self.env.shield = self.make_shield(res.change.table, quotas, new)
+            record["new_allocation"] = _brief(new)
+            record["verified"] = {
+                "completed_team_risk": new.get("completed_team_risk"),
+                "max_risk": new.get("max_risk"), "min_battery_pct": new.get("min_battery_pct"),
+                "least_battery_left_pct": min(
+                    (r["battery_left_pct"] for r in new["robots"] if r["points"]), default=None),
+                "mask_team_risk": new.get("mask_team_risk"),
+            }  # fmt: skip
+            self.table, self.allocation = res.change.table, new
+            self.monitor.rebase(self.table, _allowed(new))
+            (self.out / f"abstraction_adapted_{len(self.resyntheses) + 1}.json").write_text(
+                self.table.to_json(indent=1) + "\n"
+            )
+        else:
+            self.outcome = NO_SAFE_ALLOCATION
+        self.resyntheses.append(record)
+        with (self.out / "allocations.jsonl").open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        return res.feasible
+
+    def summary(self, episodes_run: int) -> dict[str, Any]:
+        """``runtime.json``: what the run's monitor saw and did."""
+        first = next((a for a in self.alarms if "options_since_change" in a), None)
+        before = [a for a in self.alarms if "options_since_change" not in a]
+        data = {
+            "scenario": self.scenario.describe() if self.scenario else None,
+            "monitor": self.monitor is not None,
+            "outcome": self.outcome,
+            "episodes_run": episodes_run,
+        }
+        if self.monitor is not None:
+            data.update({
+                "options_monitored": self.monitor.option,
+                "change_at_option": self.change_option,
+                "alarms": self.alarms,
+                "false_alarms": len(before),
+                "options_change_to_alarm": first["options_since_change"] if first else None,
+                "legs_flagged": sorted({f for a in self.alarms for f in a["flagged"]}),
+                "over_route": self.monitor.over_route,
+                "resyntheses": len(self.resyntheses),
+                "resynthesis_s": [r["seconds"] for r in self.resyntheses],
+                "monitor_s": round(self.monitor_s, 4),
+                "episodes_s": round(self.episodes_s, 4),
+                "monitor_overhead": round(self.monitor_s / self.episodes_s, 5)
+                if self.episodes_s > 0 else None,
+            })  # fmt: skip
+            self.monitor.close()
+        return data
+
+
+def shield_for(mission: Any):
+    """A shield builder for re-synthesised allocations: the bound split by verified risk, each
+    robot's battery down to the map's minimum (as ``amarl train``'s first shield)."""
+    from amarl_sim.synthesis.shield import Shield, split_budgets
+
+    def make(table: AbstractionTable, quotas: dict[str, dict[str, int]], alloc: dict) -> Shield:
+        verified = {r["robot_id"]: float(r["completed_risk"]) for r in alloc["robots"]}
+        energy = dict.fromkeys(quotas, 100.0 - mission.min_battery_pct)
+        return Shield(table, quotas, split_budgets(verified, mission.max_risk), energy)
+
+    return make
+
+
+def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Path,
+             folder: Path, allocation: dict[str, Any] | None, episodes: int) -> RuntimeAssurance:  # fmt: skip
+    """The runtime assurance of a training run: its scenario parsed against the plant, and
+    with ``monitor`` the table beside the allocation (``folder/abstraction.json``)."""
+    from amarl_sim.errors import ConfigError
+    from amarl_sim.runtime.scenarios import parse_scenario
+
+    parsed = parse_scenario(scenario, plant.world, plant.fleet, episodes) if scenario else None
+    table = None
+    if monitor:
+        path = folder / "abstraction.json"
+        try:
+            table = AbstractionTable.from_json(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(str(path), "(file)", f"the monitor needs the abstraction table: "
+                              f"{exc}", "keep abstraction.json next to allocation.json") from None  # fmt: skip
+    make = shield_for(plant.world.mission) if env.shield is not None else None
+    return RuntimeAssurance(env, out, parsed, monitor, table, allocation, make)

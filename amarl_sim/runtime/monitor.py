@@ -1,0 +1,308 @@
+"""A runtime monitor: notices when the plant leaves the abstraction it was verified on.
+
+At every option's end it compares what the physics measured with the abstraction table's
+statistics for that leg (and inspection) and robot type: energy, risk and duration as
+standardised residuals ``z = (measured - mean) / sd`` (``sd`` the table's spread, floored, see
+:class:`MonitorConfig`), success against the leg's success probability.
+
+**The test: one-sided CUSUM, per robot and quantity** (Page 1954). Energy and risk:
+``S <- max(0, S + min(z, z_clip) - k)``, alarm when ``S > h``. Success: the Bernoulli CUSUM of
+the log-likelihood ratio of a failure rate ``p1`` against the leg's ``p0 = 1 - success_prob``.
+Why CUSUM and not an SPRT: the change comes at an unknown option of a long run, and CUSUM is
+the SPRT restarted at every option (its statistic is the largest log-likelihood ratio over all
+change points), so it has the least worst-case delay for a given false-alarm rate (Lorden).
+Why per robot and not per leg: a source or a worn pack changes many legs a little each, and a
+leg is met only a few times per episode; pooling a robot's legs lets three options detect a
+change. The legs to adapt are found after the alarm: those of the robot whose residuals since
+the change point (the last option at which ``S`` was 0, CUSUM's estimate of it) lie above
+``flag_z``.
+
+**The false-alarm rate.** With residuals N(0, 1), ``k = 0.5`` and ``h = 10`` the in-control
+average run length (Siegmund's approximation) is about 1.2e5 options per stream, a false alarm
+in about one of 30 runs of 1,000 options per robot; the clip at ``z_clip = 4`` means that one
+outlier alone (a robot held up in traffic) can never raise an alarm: it needs three large
+residuals close together. Duration is recorded but does not alarm (traffic makes its tail
+heavy, and no scenario but a blocked door changes it). The measured rate on unchanged noisy
+runs is in docs/runtime_assurance.md. The success test with ``p1 = 0.5``, ``h = 8``: one failure
+raises ``S`` by ``log(p1 / p0)`` (6.2 at ``p0 = 1e-3``), every success lowers it by about 0.69,
+so two failures of one robot within a few options raise the alarm, one does not.
+
+Alongside, each robot's running totals in an episode are compared with what its verified mask
+allows (``mask_risk``, ``mask_energy_pct``): a total beyond it is recorded (``over-route``) but is
+the shield's business, not an alarm.
+
+Pure: no engine imports; it reads option records (``options.csv``'s fields).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from amarl_sim.abstraction.table import DEPOT, AbstractionTable
+
+MONITOR_FIELDS = [
+    "episode", "option", "robot", "robot_type", "leg", "quantity", "measured", "table_mean",
+    "table_ucb", "z", "statistic", "threshold", "verdict",
+]  # fmt: skip
+
+#: The quantities that raise alarms (duration is recorded only).
+ALARMING = ("energy_pct", "risk", "success")
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """The sequential test's settings (see the module docstring).
+
+    Args:
+        k: CUSUM reference value, in standard deviations (half the least shift to detect).
+        h: CUSUM threshold for energy and risk.
+        z_clip: largest residual one option contributes.
+        rel_sd_floor: least spread, as a fraction of the mean (a leg whose samples hardly vary).
+        abs_sd_floor: least spread per quantity, in its unit (% energy, risk, s).
+        p1: the failure rate the success test looks for.
+        h_success: its threshold.
+        min_failure_p: least failure probability assumed for a leg (p0).
+        flag_z: least mean residual since the change point for a leg to be adapted.
+    """
+
+    k: float = 1.5
+    h: float = 10.0
+    z_clip: float = 5.0
+    rel_sd_floor: float = 0.05
+    abs_sd_floor: Mapping[str, float] = field(
+        default_factory=lambda: {"energy_pct": 0.01, "risk": 1e-5, "duration_s": 0.1}
+    )
+    p1: float = 0.5
+    h_success: float = 8.0
+    min_failure_p: float = 1e-3
+    flag_z: float = 2.0
+
+
+@dataclass
+class Alarm:
+    """A raised alarm: which robot and quantity, when, and the evidence since the change point.
+
+    Args:
+        episode: episode of the option that raised it.
+        option: the run's option counter at that option.
+        robot: the robot whose stream alarmed.
+        quantity: ``energy_pct``, ``risk`` or ``success``.
+        since_option: the estimated change point (first option after ``S`` was last 0).
+        evidence: entry key -> measured / mean ratios since the change point (energy, risk),
+            or the failures since it (success).
+    """
+
+    episode: int
+    option: int
+    robot: str
+    quantity: str
+    since_option: int
+    evidence: dict[str, list[float]]
+    flagged: list[str] = field(default_factory=list)
+
+    def describe(self) -> dict[str, Any]:
+        return {"episode": self.episode, "option": self.option, "robot": self.robot,
+                "quantity": self.quantity, "since_option": self.since_option,
+                "flagged": list(self.flagged)}  # fmt: skip
+
+
+@dataclass
+class _Stream:
+    statistic: float = 0.0
+    since: int = 0  # option after which the statistic was last 0
+    # entry -> [(option, z, ratio)] since the change point
+    samples: dict[str, list[tuple[int, float, float]]] = field(default_factory=dict)
+
+
+def entry_name(key: tuple[str, ...]) -> str:
+    """``runner:depot->p1`` for a leg, ``runner:@p1`` for an inspection."""
+    return f"{key[0]}:{key[1]}->{key[2]}" if len(key) == 3 else f"{key[0]}:@{key[1]}"
+
+
+class Monitor:
+    """Per robot and quantity CUSUM over the options of a run (see the module docstring).
+
+    Args:
+        table: the abstraction table in use (replaced by :meth:`rebase` after re-synthesis).
+        allowed: robot -> {"risk": .., "energy_pct": ..}, what its verified mask allows per
+            episode (``None``: not checked).
+        config: the test's settings.
+        out: ``monitor.csv`` to append to (``None``: keep nothing).
+    """
+
+    def __init__(self, table: AbstractionTable, allowed: Mapping[str, Mapping[str, float]] | None,
+                 config: MonitorConfig | None = None, out: Path | None = None) -> None:  # fmt: skip
+        self.table = table
+        self.allowed = dict(allowed or {})
+        self.cfg = config or MonitorConfig()
+        self.streams: dict[tuple[str, str], _Stream] = {}
+        self.option = 0
+        self.alarms: list[Alarm] = []
+        self.over_route = 0
+        self._file = self._writer = None
+        if out is not None:
+            new = not out.exists()
+            self._file = out.open("a", newline="")
+            self._writer = csv.DictWriter(self._file, MONITOR_FIELDS)
+            if new:
+                self._writer.writeheader()
+
+    # -- residuals ---------------------------------------------------------------------------
+
+    def _sd(self, quantity: str, mean: float, std: float) -> float:
+        return max(std, self.cfg.rel_sd_floor * abs(mean), self.cfg.abs_sd_floor[quantity])
+
+    def _entries(self, rtype: str, o: Mapping[str, Any]) -> list[tuple[tuple[str, ...], str, float, Any]]:
+        """(entry key, quantity, measured, table entry) for one successful option."""
+        origin, target = o["origin"], o["target"]
+        out = []
+        travel = {"energy_pct": float(o["travel_energy_pct"]), "risk": float(o["travel_risk"]),
+                  "duration_s": float(o["travel_s"])}  # fmt: skip
+        leg = self.table.legs.get((rtype, origin, target)) if origin != target else None
+        if leg is not None:
+            out += [(leg.key, q, v, leg) for q, v in travel.items()]
+        dwell = self.table.dwell.get((rtype, target)) if target != DEPOT else None
+        if dwell is not None:
+            rest = {"energy_pct": float(o["energy_pct"]) - travel["energy_pct"],
+                    "risk": float(o["risk"]) - travel["risk"],
+                    "duration_s": float(o["duration_s"]) - travel["duration_s"]}  # fmt: skip
+            out += [(dwell.key, q, v, dwell) for q, v in rest.items()]
+        return out
+
+    def _stream(self, robot: str, quantity: str) -> _Stream:
+        key = (robot, quantity)
+        if key not in self.streams:
+            self.streams[key] = _Stream(since=self.option)
+        return self.streams[key]
+
+    # -- the test ----------------------------------------------------------------------------
+
+    def observe_episode(self, episode: int, report: Mapping[str, Any]) -> list[Alarm]:
+        """Every option of one finished episode, in the order they ended; returns the alarms
+        raised (at most one per robot and quantity)."""
+        options = sorted(
+            ((float(o["start_time_s"]) + float(o["duration_s"]), rid, o)
+             for rid, r in report["robots"].items() for o in r["options"]),
+            key=lambda t: (t[0], t[1]),
+        )  # fmt: skip
+        raised: list[Alarm] = []
+        totals = {rid: {"risk": 0.0, "energy_pct": 0.0} for rid in report["robots"]}
+        for _, rid, o in options:
+            o = o if isinstance(o, Mapping) else vars(o)
+            self.option += 1
+            rtype = report["robots"][rid]["type"]
+            if rid not in self.table.robot_ids:
+                continue  # a robot taken out of the table (lost): nothing to compare
+            rtype = self.table.robot_type(rid)
+            raised += self._observe_success(episode, rid, rtype, o)
+            if o["success"]:
+                raised += self._observe_costs(episode, rid, rtype, o)
+            for q in totals[rid]:
+                totals[rid][q] += float(o[q])
+                cap = self.allowed.get(rid, {}).get(q)
+                if cap is not None and totals[rid][q] > cap:
+                    self.over_route += 1
+                    self._row(episode, rid, rtype, "(episode total)", q, totals[rid][q], cap,
+                              None, None, None, None, "over-route")  # fmt: skip
+                    self.allowed[rid] = {**self.allowed[rid], q: math.inf}  # once per episode
+        self.alarms += raised
+        if self._file is not None:
+            self._file.flush()
+        return raised
+
+    def _observe_success(self, episode: int, rid: str, rtype: str, o: Mapping[str, Any]) -> list[Alarm]:
+        cfg = self.cfg
+        leg = self.table.legs.get((rtype, o["origin"], o["target"]))
+        p0 = max(cfg.min_failure_p, 1.0 - (leg.success_prob if leg is not None else 1.0))
+        ok = bool(int(o["success"]))
+        llr = math.log((1 - cfg.p1) / (1 - p0)) if ok else math.log(cfg.p1 / p0)
+        s = self._stream(rid, "success")
+        s.statistic = max(0.0, s.statistic + llr)
+        if s.statistic == 0.0:
+            s.since, s.samples = self.option, {}
+        elif not ok:
+            s.samples.setdefault(f"{o['origin']}->{o['target']}", []).append((self.option, 0.0, 0.0))
+        verdict = "alarm" if s.statistic > cfg.h_success else ("failed" if not ok else "ok")
+        self._row(episode, rid, rtype, f"{o['origin']}->{o['target']}", "success", int(ok),
+                  1 - p0, None, None, s.statistic, cfg.h_success, verdict)  # fmt: skip
+        if verdict != "alarm":
+            return []
+        return [self._raise(episode, rid, "success", s)]
+
+    def _observe_costs(self, episode: int, rid: str, rtype: str, o: Mapping[str, Any]) -> list[Alarm]:
+        cfg = self.cfg
+        raised = []
+        for key, q, measured, entry in self._entries(rtype, o):
+            mean = getattr(entry, f"{q}_mean")
+            mean = getattr(entry, q) if mean is None else mean
+            std = {"energy_pct": entry.energy_pct_std, "risk": entry.risk_std}.get(q, 0.0)
+            z = (measured - mean) / self._sd(q, mean, std)
+            ucb = getattr(entry, f"{q}_ucb", None)
+            name = entry_name(key)
+            if q not in ALARMING:
+                self._row(episode, rid, rtype, name, q, measured, mean, ucb, z, None, None,
+                          "recorded")  # fmt: skip
+                continue
+            s = self._stream(rid, q)
+            s.statistic = max(0.0, s.statistic + min(z, cfg.z_clip) - cfg.k)
+            if s.statistic == 0.0:
+                s.since, s.samples = self.option, {}
+            else:
+                ratio = measured / mean if mean > 0 else math.inf
+                s.samples.setdefault(name, []).append((self.option, z, ratio))
+            alarm = s.statistic > cfg.h
+            verdict = "alarm" if alarm else ("above-ucb" if ucb is not None and measured > ucb
+                                             else "ok")  # fmt: skip
+            self._row(episode, rid, rtype, name, q, measured, mean, ucb, z, s.statistic, cfg.h,
+                      verdict)  # fmt: skip
+            if alarm:
+                raised.append(self._raise(episode, rid, q, s))
+        return raised
+
+    def _raise(self, episode: int, rid: str, quantity: str, s: _Stream) -> Alarm:
+        evidence = {name: [r for _, _, r in rows] for name, rows in s.samples.items()}
+        if quantity == "success":
+            flagged = sorted(evidence)
+        else:
+            flagged = sorted(name for name, rows in s.samples.items()
+                             if sum(z for _, z, _ in rows) / len(rows) > self.cfg.flag_z)  # fmt: skip
+        alarm = Alarm(episode, self.option, rid, quantity, s.since + 1, evidence, flagged)
+        s.statistic, s.since, s.samples = 0.0, self.option, {}
+        return alarm
+
+    def rebase(self, table: AbstractionTable,
+               allowed: Mapping[str, Mapping[str, float]] | None = None) -> None:  # fmt: skip
+        """Compare with a new table from now on (after a re-synthesis); every stream restarts."""
+        self.table = table
+        self.allowed = dict(allowed or {})
+        for s in self.streams.values():
+            s.statistic, s.since, s.samples = 0.0, self.option, {}
+
+    def new_episode(self, allowed: Mapping[str, Mapping[str, float]] | None) -> None:
+        """Reset the per-episode totals' caps (an over-route is recorded once per episode)."""
+        self.allowed = dict(allowed or {})
+
+    def _row(self, episode, rid, rtype, leg, quantity, measured, mean, ucb, z, stat, h,
+             verdict) -> None:  # fmt: skip
+        if self._writer is None:
+            return
+
+        def fmt(v: float | None) -> Any:
+            return "" if v is None else round(float(v), 8)
+
+        self._writer.writerow({
+            "episode": episode, "option": self.option, "robot": rid, "robot_type": rtype,
+            "leg": leg, "quantity": quantity, "measured": fmt(measured), "table_mean": fmt(mean),
+            "table_ucb": fmt(ucb), "z": fmt(z), "statistic": fmt(stat), "threshold": fmt(h),
+            "verdict": verdict,
+        })  # fmt: skip
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None

@@ -1,0 +1,254 @@
+"""Plant changes injected mid-run: a registry of scenarios, parsed and checked before anything runs.
+
+A scenario is written ``<name>:<parameters>@<episode>`` (``source-x2:valve_north@60``): from
+that episode on, the plant the team acts in is no longer the calibrated one. Each entry of
+:data:`SCENARIOS` says what it changes; :func:`parse_scenario` checks the text against the
+world and the fleet (unknown names, sources, robots or episodes are ``ConfigError`` s that name
+the field), and :meth:`Scenario.apply` changes one episode's live mission (its sources, a
+robot's battery, a robot's drive) right after the episode is set up.
+
+Pure of engines: the mission it changes is handed in.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from enum import StrEnum
+from typing import Any
+
+from amarl_sim.errors import ConfigError
+from amarl_sim.world import Source
+
+_FIELD = "--scenario"
+
+#: Near-field radius of a leak, m (as the bundled worlds' valves).
+LEAK_RADIUS_M = 0.5
+
+
+class ScenarioKind(StrEnum):
+    SOURCE_X2 = "source-x2"
+    LEAK = "leak"
+    BATTERY = "battery"
+    ROBOT_LOST = "robot-lost"
+    DOOR_BLOCKED = "door-blocked"
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """One entry of the registry: its syntax, its parameters and what it changes in the plant."""
+
+    kind: ScenarioKind
+    syntax: str
+    parameters: str
+    changes: str
+    available: bool = True
+
+
+SCENARIOS: dict[str, ScenarioSpec] = {
+    s.kind.value: s
+    for s in (
+        ScenarioSpec(
+            ScenarioKind.SOURCE_X2, "source-x2:<source>@<episode>",
+            "source: a source of the world file (e.g. valve_north)",
+            "the source's strength doubles (a valve that leaks more than the world file says): "
+            "every dose rate it causes is twice the calibrated one",
+        ),
+        ScenarioSpec(
+            ScenarioKind.LEAK, "leak:<x>,<y>,<strength>@<episode>",
+            "x, y: position in m inside the outline; strength: Gy/h at 1 m (> 0)",
+            f"a new point source (near-field radius {LEAK_RADIUS_M} m) appears where no world "
+            "file put one",
+        ),
+        ScenarioSpec(
+            ScenarioKind.BATTERY, "battery:<robot>=<pct>@<episode>",
+            "robot: a robot id (robot_0 ...); pct: its pack's usable capacity, % of nominal "
+            "(0 < pct <= 100)",
+            "the robot's battery holds pct % of what it held (a worn or cold pack): every "
+            "option costs it 100/pct times the percentage it used to",
+        ),
+        ScenarioSpec(
+            ScenarioKind.ROBOT_LOST, "robot-lost:<robot>@<episode>",
+            "robot: a robot id",
+            "the robot's drive fails: it stays where it is (in the dock) and every option it "
+            "starts stalls until the option's time limit",
+        ),
+        ScenarioSpec(
+            ScenarioKind.DOOR_BLOCKED, "door-blocked:<x>,<y>@<episode>",
+            "x, y: a point in a doorway, m",
+            "the door is shut (needs re-planning with OMPL around it): not available yet",
+            available=False,
+        ),
+    )
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A parsed, checked plant change (see the registry for each kind's meaning).
+
+    Args:
+        kind: the registry entry.
+        episode: the first episode it applies to (0-based).
+        text: the scenario as written.
+        source: ``source-x2``: the source that doubles.
+        at: ``leak``: where the new source sits, m.
+        strength_gy_per_h_at_1m: ``leak``: its strength.
+        robot: ``battery`` and ``robot-lost``: the robot.
+        battery_pct: ``battery``: the usable capacity left, % of nominal.
+    """
+
+    kind: ScenarioKind
+    episode: int
+    text: str
+    source: str | None = None
+    at: tuple[float, float] | None = None
+    strength_gy_per_h_at_1m: float | None = None
+    robot: str | None = None
+    battery_pct: float | None = None
+
+    def active(self, episode: int) -> bool:
+        return episode >= self.episode
+
+    def describe(self) -> dict[str, Any]:
+        return {"scenario": self.text, "kind": self.kind.value, "episode": self.episode,
+                "changes": SCENARIOS[self.kind.value].changes}  # fmt: skip
+
+    def apply(self, ms: Any) -> None:
+        """Change one episode's live mission (``amarl_sim.sim.mission.MissionSim``), right after
+        it was set up: its sources (and every dose meter's), a battery, a drive."""
+        _APPLY[self.kind](self, ms)
+
+
+def _set_sources(ms: Any, sources: tuple[Source, ...]) -> None:
+    ms.sources = sources
+    for r in ms.robots.values():
+        r.dose.sources = sources
+        r.dose.start(*r.last_xy)
+
+
+def _apply_source_x2(s: Scenario, ms: Any) -> None:
+    _set_sources(ms, tuple(
+        replace(src, strength_gy_per_h_at_1m=2.0 * src.strength_gy_per_h_at_1m)
+        if src.name == s.source else src
+        for src in ms.sources
+    ))  # fmt: skip
+
+
+def _apply_leak(s: Scenario, ms: Any) -> None:
+    leak = Source("leak", s.at, s.strength_gy_per_h_at_1m, LEAK_RADIUS_M)
+    _set_sources(ms, (*ms.sources, leak))
+
+
+def _apply_battery(s: Scenario, ms: Any) -> None:
+    ms.robots[s.robot].battery.capacity_j *= s.battery_pct / 100.0
+
+
+def _apply_robot_lost(s: Scenario, ms: Any) -> None:
+    ms.broken.add(s.robot)
+
+
+_APPLY: dict[ScenarioKind, Callable[[Scenario, Any], None]] = {
+    ScenarioKind.SOURCE_X2: _apply_source_x2,
+    ScenarioKind.LEAK: _apply_leak,
+    ScenarioKind.BATTERY: _apply_battery,
+    ScenarioKind.ROBOT_LOST: _apply_robot_lost,
+}
+
+
+def _number(text: str, what: str, scenario: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise ConfigError(_FIELD, what, f"{text!r} in {scenario!r} is not a finite number",
+                          "write a plain number, e.g. 4.5")  # fmt: skip
+    return value
+
+
+def _robot(name: str, fleet: Any, scenario: str) -> str:
+    if name not in fleet.robot_ids:
+        raise ConfigError(_FIELD, "robot", f"unknown robot {name!r} in {scenario!r}",
+                          f"use one of: {', '.join(fleet.robot_ids)}")  # fmt: skip
+    return name
+
+
+def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = None) -> Scenario:
+    """Parse ``<name>:<parameters>@<episode>`` and check it against the plant.
+
+    Args:
+        text: the scenario as written on the command line.
+        world: the world it changes (sources, outline).
+        fleet: the fleet (robot ids).
+        episodes: the run's episodes; the change must come before the last.
+
+    Raises:
+        ConfigError: the name, a parameter or the episode is unknown or out of range (the
+            message names it and what would fix it).
+    """
+    names = ", ".join(n for n, s in SCENARIOS.items() if s.available)
+    head, sep, when = text.strip().rpartition("@")
+    name, colon, params = head.partition(":")
+    if not sep or not colon:
+        raise ConfigError(_FIELD, "syntax", f"{text!r} is not <name>:<parameters>@<episode>",
+                          "e.g. source-x2:valve_north@60 (amarl scenarios lists them)")  # fmt: skip
+    spec = SCENARIOS.get(name)
+    if spec is None:
+        raise ConfigError(_FIELD, "name", f"unknown scenario {name!r}", f"use one of: {names}")
+    if not spec.available:
+        raise ConfigError(_FIELD, "name", f"{name} is not available yet ({spec.changes})",
+                          f"use one of: {names}")  # fmt: skip
+    try:
+        episode = int(when)
+    except ValueError:
+        raise ConfigError(_FIELD, "episode", f"{when!r} in {text!r} is not an episode number",
+                          "end the scenario with @<episode>, e.g. @60") from None  # fmt: skip
+    last = None if episodes is None else episodes - 1
+    if episode < 0 or (last is not None and episode > last):
+        span = "0 or more" if last is None else f"0 to {last} (the run has {episodes} episodes)"
+        raise ConfigError(_FIELD, "episode", f"episode {episode} in {text!r} is out of range",
+                          f"use {span}")  # fmt: skip
+    kind = spec.kind
+    if kind is ScenarioKind.SOURCE_X2:
+        known = [s.name for s in world.sources]
+        if params not in known:
+            raise ConfigError(_FIELD, "source", f"map {world.name} has no source {params!r}",
+                              f"use one of: {', '.join(known) or '(none)'}")  # fmt: skip
+        return Scenario(kind, episode, text, source=params)
+    if kind is ScenarioKind.LEAK:
+        parts = params.split(",")
+        if len(parts) != 3:
+            raise ConfigError(_FIELD, "leak", f"{params!r} is not <x>,<y>,<strength>",
+                              "e.g. leak:10,6,50@40")  # fmt: skip
+        x, y, strength = (_number(p, f"leak.{w}", text) for p, w in zip(parts, "xys", strict=True))
+        xs, ys = [p[0] for p in world.outline], [p[1] for p in world.outline]
+        if not (min(xs) < x < max(xs) and min(ys) < y < max(ys)):
+            raise ConfigError(_FIELD, "leak.at", f"({x}, {y}) is outside map {world.name}",
+                              f"use x in ({min(xs)}, {max(xs)}), y in ({min(ys)}, {max(ys)})")  # fmt: skip
+        if strength <= 0:
+            raise ConfigError(_FIELD, "leak.strength", f"must be > 0 Gy/h at 1 m, got {strength}",
+                              "e.g. 50 (the bundled sources are 100 to 500)")  # fmt: skip
+        return Scenario(kind, episode, text, at=(x, y), strength_gy_per_h_at_1m=strength)
+    if kind is ScenarioKind.BATTERY:
+        robot, eq, pct = params.partition("=")
+        if not eq:
+            raise ConfigError(_FIELD, "battery", f"{params!r} is not <robot>=<pct>",
+                              "e.g. battery:robot_0=80@50")  # fmt: skip
+        value = _number(pct, "battery.pct", text)
+        if not 0 < value <= 100:
+            raise ConfigError(_FIELD, "battery.pct", f"must be in (0, 100], got {value}",
+                              "the pack's usable capacity in % of nominal")  # fmt: skip
+        return Scenario(kind, episode, text, robot=_robot(robot, fleet, text), battery_pct=value)
+    return Scenario(kind, episode, text, robot=_robot(params, fleet, text))
+
+
+def scenarios_table() -> str:
+    """The registry as the ``amarl scenarios`` command prints it."""
+    lines = []
+    for spec in SCENARIOS.values():
+        tag = "" if spec.available else "  (not available yet)"
+        lines += [f"{spec.syntax}{tag}", f"    parameters: {spec.parameters}",
+                  f"    changes:    {spec.changes}", ""]  # fmt: skip
+    return "\n".join(lines).rstrip() + "\n"

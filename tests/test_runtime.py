@@ -1,0 +1,299 @@
+"""Runtime assurance: scenarios, the monitor's sequential test, adaptation and re-synthesis.
+
+Pure tests on hand-made tables and synthetic options first; then short noisy Map C runs.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from amarl_sim.abstraction import DEPOT
+from amarl_sim.errors import ConfigError
+from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, adapt_table, resynthesise
+from amarl_sim.runtime.monitor import MONITOR_FIELDS, Alarm, Monitor
+from amarl_sim.runtime.scenarios import SCENARIOS, ScenarioKind, parse_scenario, scenarios_table
+from amarl_sim.world import Source, load_world
+from test_synthesis import COSTS, make_table
+
+ROBOTS = (("robot_0", "runner"), ("robot_1", "scutum"))
+
+
+@pytest.fixture(scope="module")
+def world_c():
+    from amarl_sim import assets
+
+    return load_world(assets.world_path("C"), check_reachability=False)
+
+
+FLEET_C = SimpleNamespace(robot_ids=("robot_0", "robot_1"))
+
+
+# -- scenarios ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("source-x2:valve_west@5", "source"),
+        ("robot-lost:robot_7@5", "robot"),
+        ("battery:robot_9=80@5", "robot"),
+        ("battery:robot_0@5", "battery"),
+        ("battery:robot_0=0@5", "battery.pct"),
+        ("battery:robot_0=abc@5", "battery.pct"),
+        ("leak:1,2@5", "leak"),
+        ("leak:100,2,5@5", "leak.at"),
+        ("leak:5,5,-1@5", "leak.strength"),
+        ("source-x2:valve_north@50", "episode"),
+        ("source-x2:valve_north@-1", "episode"),
+        ("source-x2:valve_north@soon", "episode"),
+        ("source-x2:valve_north", "syntax"),
+        ("flood:valve_north@5", "name"),
+        ("door-blocked:3,4.75@5", "name"),
+    ],
+)
+def test_scenario_errors_name_the_field(world_c, text: str, field: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_scenario(text, world_c, FLEET_C, episodes=20)
+    assert exc.value.field == field and exc.value.source == "--scenario"
+    assert exc.value.fix  # every error says what would fix it
+
+
+def test_scenarios_parse_and_change_the_live_mission(world_c) -> None:
+    src = world_c.sources
+    meters = {rid: SimpleNamespace(sources=src, start=lambda x, y: None) for rid in FLEET_C.robot_ids}
+    robots = {rid: SimpleNamespace(dose=meters[rid], last_xy=(0.0, 0.0),
+                                   battery=SimpleNamespace(capacity_j=100.0))
+              for rid in FLEET_C.robot_ids}  # fmt: skip
+    ms = SimpleNamespace(sources=src, robots=robots, broken=set())
+    s = parse_scenario("source-x2:valve_north@5", world_c, FLEET_C, episodes=20)
+    assert (s.kind, s.episode, s.source) == (ScenarioKind.SOURCE_X2, 5, "valve_north")
+    assert not s.active(4) and s.active(5) and s.active(19)
+    s.apply(ms)
+    strength = {x.name: x.strength_gy_per_h_at_1m for x in ms.sources}
+    assert strength == {"valve_north": 300.0, "valve_south": 150.0}
+    assert all(r.dose.sources is ms.sources for r in robots.values())
+    parse_scenario("leak:10,6,50@0", world_c, FLEET_C, 20).apply(ms)
+    assert ms.sources[-1] == Source("leak", (10.0, 6.0), 50.0, 0.5)
+    parse_scenario("battery:robot_1=80@3", world_c, FLEET_C, 20).apply(ms)
+    assert robots["robot_1"].battery.capacity_j == pytest.approx(80.0)
+    assert robots["robot_0"].battery.capacity_j == 100.0
+    parse_scenario("robot-lost:robot_0@3", world_c, FLEET_C, 20).apply(ms)
+    assert ms.broken == {"robot_0"}
+    table = scenarios_table()
+    for spec in SCENARIOS.values():
+        assert spec.syntax in table and spec.changes in table
+
+
+# -- the monitor on synthetic options -------------------------------------------------------
+
+
+def _table(**changes):
+    """The golden table with spreads of 10 % and 59 samples per entry."""
+    t = make_table(COSTS, robots=ROBOTS, max_risk=0.2)
+    legs = {k: dataclasses.replace(v, energy_pct_std=0.1 * v.energy_pct, risk_std=0.1 * v.risk,
+                                   n=59, success_prob=1.0)
+            for k, v in t.legs.items()}  # fmt: skip
+    dwell = {k: dataclasses.replace(v, energy_pct_std=0.1 * v.energy_pct, risk_std=0.1 * v.risk,
+                                    n=59)
+             for k, v in t.dwell.items()}  # fmt: skip
+    return dataclasses.replace(t, legs=legs, dwell=dwell, **changes)
+
+
+ROUTE = [(DEPOT, "p1"), ("p1", "p2"), ("p2", "p1"), ("p1", "p2"), ("p2", "p1"), ("p1", "p2"),
+         ("p2", DEPOT)]  # fmt: skip
+
+
+def _episode(table, rng, risk_factor: float = 1.0, fail: set[int] = frozenset()) -> dict:
+    """One episode of synthetic options: each robot drives ROUTE, costs noisy about the
+    table's values (a mission factor shared by its options, as in the plant)."""
+    robots = {}
+    for rid, rtype in table.robots:
+        t, options = 0.0, []
+        mission = 1.0 + 0.05 * float(np.clip(rng.standard_normal(), -3, 3))
+        for i, (o, d) in enumerate(ROUTE):
+            leg = table.legs[(rtype, o, d)]
+            dw = table.dwell.get((rtype, d))
+            e = leg.energy_pct * mission * (1 + 0.08 * rng.standard_normal())
+            r = leg.risk * risk_factor * mission * (1 + 0.08 * rng.standard_normal())
+            de = dw.energy_pct * (1 + 0.08 * rng.standard_normal()) if dw else 0.0
+            dr = dw.risk * risk_factor * (1 + 0.08 * rng.standard_normal()) if dw else 0.0
+            options.append({"origin": o, "target": d, "success": i not in fail, "reason": "done",
+                            "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
+                            "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
+                            "travel_s": 10.0})  # fmt: skip
+            t += 14.0
+            if i in fail:
+                break
+        robots[rid] = {"type": rtype, "options": options}
+    return {"robots": robots}
+
+
+def test_unchanged_noisy_options_raise_no_alarm() -> None:
+    table = _table()
+    for seed in range(5):  # a fixed seed set, 100 episodes x 2 robots x 7 options each
+        rng = np.random.default_rng(seed)
+        mon = Monitor(table, None)
+        for ep in range(100):
+            assert mon.observe_episode(ep, _episode(table, rng)) == [], (seed, ep)
+
+
+def test_a_doubled_risk_alarms_within_a_few_options_and_flags_the_legs(tmp_path: Path) -> None:
+    table = _table()
+    rng = np.random.default_rng(0)
+    mon = Monitor(table, None, out=tmp_path / "monitor.csv")
+    for ep in range(10):
+        assert not mon.observe_episode(ep, _episode(table, rng))
+    change = mon.option
+    alarms = mon.observe_episode(10, _episode(table, rng, risk_factor=2.0))
+    mon.close()
+    assert {a.quantity for a in alarms} == {"risk"}
+    first = min(a.option for a in alarms)
+    assert first - change <= 10  # the 14 options of the episode, both robots interleaved
+    flagged = {f for a in alarms for f in a.flagged}
+    assert "runner:@p2" in flagged or "scutum:@p2" in flagged
+    with (tmp_path / "monitor.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert set(rows[0]) == set(MONITOR_FIELDS)
+    assert sum(r["verdict"] == "alarm" for r in rows) == len(alarms)
+    assert all(r["threshold"] for r in rows if r["verdict"] == "alarm")
+
+
+def test_two_failures_of_one_robot_alarm_one_does_not() -> None:
+    table = _table()
+    rng = np.random.default_rng(1)
+    mon = Monitor(table, None)
+    assert mon.observe_episode(0, _episode(table, rng, fail={2})) == []  # one stall: noise
+    for ep in range(1, 6):
+        assert mon.observe_episode(ep, _episode(table, rng)) == []
+    alarms = mon.observe_episode(6, _episode(table, rng, fail={0}))
+    assert alarms == []  # the first failure long decayed
+    alarms = mon.observe_episode(7, _episode(table, rng, fail={0}))
+    assert [(a.robot, a.quantity) for a in alarms] == [("robot_0", "success"),
+                                                       ("robot_1", "success")]  # fmt: skip
+
+
+# -- adaptation and re-synthesis -----------------------------------------------------------
+
+SCUTUM = ["scutum:depot->p1", "scutum:p1->depot", "scutum:@p1", "scutum:p1->p2", "scutum:p2->p1",
+          "scutum:depot->p2", "scutum:p2->depot", "scutum:@p2"]  # fmt: skip
+
+
+def test_a_risk_alarm_re_derives_the_flagged_legs_and_changes_the_allocation() -> None:
+    from amarl_sim.synthesis import synthesise
+
+    table = _table()
+    before = synthesise(table, battery_resolution_pct=0.1).allocation
+    assert {r.robot_id: r.points for r in before.robots} == {"robot_0": (), "robot_1": ("p1", "p2")}
+    alarm = Alarm(3, 40, "robot_1", "risk", 30, {n: [4.0, 5.0] for n in SCUTUM}, SCUTUM)
+    change = adapt_table(table, [alarm, alarm])  # two alarms on one entry: scaled once
+    leg = change.table.legs[("scutum", DEPOT, "p2")]
+    assert leg.risk == pytest.approx(5.0 * table.legs[("scutum", DEPOT, "p2")].risk)
+    assert leg.risk_std == pytest.approx(5.0 * table.legs[("scutum", DEPOT, "p2")].risk_std)
+    assert change.table.legs[("runner", DEPOT, "p2")] == table.legs[("runner", DEPOT, "p2")]
+    res = resynthesise(table, [alarm])
+    assert res.feasible and res.seconds > 0
+    assert {r.robot_id: r.points for r in res.allocation.robots} == {"robot_0": ("p1", "p2"),
+                                                                     "robot_1": ()}  # fmt: skip
+    assert res.allocation.completed_team_risk <= table.max_risk
+
+
+def test_an_energy_alarm_gives_the_robot_a_type_of_its_own() -> None:
+    table = _table(robots=(("robot_0", "runner"), ("robot_1", "scutum"), ("robot_2", "runner")))
+    alarm = Alarm(3, 40, "robot_0", "energy_pct", 30, {"runner:depot->p1": [1.5, 1.7, 1.6]},
+                  ["runner:depot->p1"])  # fmt: skip
+    new = adapt_table(table, [alarm]).table
+    assert dict(new.robots) == {"robot_0": "runner_robot_0", "robot_1": "scutum",
+                                "robot_2": "runner"}  # fmt: skip
+    for key, leg in table.legs.items():
+        if key[0] == "runner":
+            own = new.legs[("runner_robot_0", *key[1:])]
+            assert own.energy_pct == pytest.approx(1.6 * leg.energy_pct)
+            assert new.legs[key] == leg  # robot_2 keeps the type's figures
+
+
+def test_a_lost_robots_points_go_to_the_others_or_the_run_stops() -> None:
+    table = _table()
+    lost = Alarm(3, 40, "robot_1", "success", 30, {"depot->p1": [0.0, 0.0]}, ["depot->p1"])
+    res = resynthesise(table, [lost])
+    assert res.feasible and res.change.removed_robots == ("robot_1",)
+    robots = {r.robot_id: set(r.points) for r in res.allocation.robots}
+    assert robots == {"robot_0": {"p1", "p2"}}  # every point of the lost robot re-allocated
+    res = resynthesise(_table(max_risk=0.05), [lost])  # the runner alone breaks the bound
+    assert not res.feasible and "exceeds the bound" in res.note
+    only = resynthesise(_table(robots=(("robot_1", "scutum"),)), [lost])
+    assert not only.feasible and "every robot was taken out" in only.note
+    assert NO_SAFE_ALLOCATION == "no-safe-allocation"
+
+
+# -- short noisy runs on Map C --------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def synth_c(tmp_path_factory, plant_c) -> Path:
+    """Map C's team-calibrated table and allocation, once for the module."""
+    from amarl_sim.experiments.synth import synthesise_plant
+
+    out = tmp_path_factory.mktemp("synth_c")
+    synthesise_plant(plant_c, out, battery_resolution_pct=0.1)
+    return out / "allocation.json"
+
+
+def _train(tmp_path: Path, synth_c: Path, name: str, **kw):
+    from amarl_sim.experiments import train
+
+    cfg = train.TrainConfig(world="C", learner="iql", method="amarl-shield", progress=False,
+                            allocation_file=str(synth_c), out=str(tmp_path / name), monitor=True,
+                            **kw)  # fmt: skip
+    train.run(cfg)
+    out = tmp_path / name
+    return out, json.loads((out / "runtime.json").read_text())
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_an_unchanged_noisy_map_c_run_raises_no_alarm(tmp_path: Path, synth_c: Path, seed) -> None:
+    out, summary = _train(tmp_path, synth_c, "calm", episodes=25, seed=seed)
+    assert summary["alarms"] == [] and summary["outcome"] == "completed"
+    assert summary["options_monitored"] > 25 * 2 * 6
+    assert summary["monitor_overhead"] < 0.05
+    assert not (out / "allocations.jsonl").exists()
+
+
+def test_a_doubled_source_on_map_c_alarms_and_re_synthesises(tmp_path: Path, synth_c: Path) -> None:
+    out, summary = _train(tmp_path, synth_c, "x2", episodes=6, seed=0,
+                          scenario="source-x2:valve_north@3")  # fmt: skip
+    assert summary["false_alarms"] == 0
+    assert summary["options_change_to_alarm"] is not None
+    assert summary["options_change_to_alarm"] <= 10
+    lines = [json.loads(x) for x in (out / "allocations.jsonl").read_text().splitlines()]
+    first = lines[0]
+    assert first["episode"] == 3 and first["legs_changed"] and first["seconds"] > 0
+    assert first["outcome"] in ("re-synthesised", NO_SAFE_ALLOCATION)
+    if first["outcome"] == "re-synthesised":
+        assert first["verified"]["completed_team_risk"] <= 0.1
+        assert first["verified"]["completed_team_risk"] > first["old_allocation"]["completed_team_risk"]
+    rows = list(csv.DictReader((out / "monitor.csv").open()))
+    assert any(r["verdict"] == "alarm" and int(r["episode"]) == 3 for r in rows)
+
+
+def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(tmp_path: Path, synth_c: Path) -> None:
+    out, summary = _train(tmp_path, synth_c, "lost", episodes=8, seed=0,
+                          scenario="robot-lost:robot_1@2")  # fmt: skip
+    alarm = next(a for a in summary["alarms"] if a["quantity"] == "success")
+    assert alarm["robot"] == "robot_1"
+    line = json.loads((out / "allocations.jsonl").read_text().splitlines()[0])
+    assert line["robots_removed"] == ["robot_1"]
+    if line["outcome"] == NO_SAFE_ALLOCATION:  # one runner cannot patrol Map C alone
+        assert summary["outcome"] == NO_SAFE_ALLOCATION and summary["episodes_run"] < 8
+        assert line["infeasible"]
+    else:
+        points = set(line["old_allocation"]["robots"]["robot_1"]["points"])
+        assert points <= set(line["new_allocation"]["robots"]["robot_0"]["points"])
+    assert not math.isnan(summary["monitor_overhead"])
