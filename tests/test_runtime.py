@@ -14,6 +14,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from test_synthesis import COSTS, make_table
 
 from amarl_sim.abstraction import DEPOT
 from amarl_sim.errors import ConfigError
@@ -21,7 +22,6 @@ from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, adapt_table, resynthesis
 from amarl_sim.runtime.monitor import MONITOR_FIELDS, Alarm, Monitor
 from amarl_sim.runtime.scenarios import SCENARIOS, ScenarioKind, parse_scenario, scenarios_table
 from amarl_sim.world import Source, load_world
-from test_synthesis import COSTS, make_table
 
 ROBOTS = (("robot_0", "runner"), ("robot_1", "scutum"))
 
@@ -68,7 +68,9 @@ def test_scenario_errors_name_the_field(world_c, text: str, field: str) -> None:
 
 def test_scenarios_parse_and_change_the_live_mission(world_c) -> None:
     src = world_c.sources
-    meters = {rid: SimpleNamespace(sources=src, start=lambda x, y: None) for rid in FLEET_C.robot_ids}
+    meters = {
+        rid: SimpleNamespace(sources=src, start=lambda x, y: None) for rid in FLEET_C.robot_ids
+    }
     robots = {rid: SimpleNamespace(dose=meters[rid], last_xy=(0.0, 0.0),
                                    battery=SimpleNamespace(capacity_j=100.0))
               for rid in FLEET_C.robot_ids}  # fmt: skip
@@ -278,12 +280,17 @@ def test_a_doubled_source_on_map_c_alarms_and_re_synthesises(tmp_path: Path, syn
     assert first["outcome"] in ("re-synthesised", NO_SAFE_ALLOCATION)
     if first["outcome"] == "re-synthesised":
         assert first["verified"]["completed_team_risk"] <= 0.1
-        assert first["verified"]["completed_team_risk"] > first["old_allocation"]["completed_team_risk"]
+        assert (
+            first["verified"]["completed_team_risk"]
+            > first["old_allocation"]["completed_team_risk"]
+        )
     rows = list(csv.DictReader((out / "monitor.csv").open()))
     assert any(r["verdict"] == "alarm" and int(r["episode"]) == 3 for r in rows)
 
 
-def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(tmp_path: Path, synth_c: Path) -> None:
+def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(
+    tmp_path: Path, synth_c: Path
+) -> None:
     out, summary = _train(tmp_path, synth_c, "lost", episodes=8, seed=0,
                           scenario="robot-lost:robot_1@2")  # fmt: skip
     alarm = next(a for a in summary["alarms"] if a["quantity"] == "success")

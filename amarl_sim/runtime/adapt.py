@@ -82,7 +82,9 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm]) -> TableChange
                     ratios = alarm.evidence.get(entry_name(key))
                     if key[0] == types[rid] and entry_name(key) in alarm.flagged and ratios:
                         risk_ratio[key] = max(risk_ratio.get(key, 1.0), *ratios)
-            reasons.append(f"{rid}: risk above the table on {', '.join(alarm.flagged) or 'its legs'}")
+            reasons.append(
+                f"{rid}: risk above the table on {', '.join(alarm.flagged) or 'its legs'}"
+            )
         else:
             ratios = [r for rows in alarm.evidence.values() for r in rows]
             if ratios:

@@ -157,7 +157,9 @@ class Monitor:
     def _sd(self, quantity: str, mean: float, std: float) -> float:
         return max(std, self.cfg.rel_sd_floor * abs(mean), self.cfg.abs_sd_floor[quantity])
 
-    def _entries(self, rtype: str, o: Mapping[str, Any]) -> list[tuple[tuple[str, ...], str, float, Any]]:
+    def _entries(
+        self, rtype: str, o: Mapping[str, Any]
+    ) -> list[tuple[tuple[str, ...], str, float, Any]]:
         """(entry key, quantity, measured, table entry) for one successful option."""
         origin, target = o["origin"], o["target"]
         out = []
@@ -215,7 +217,9 @@ class Monitor:
             self._file.flush()
         return raised
 
-    def _observe_success(self, episode: int, rid: str, rtype: str, o: Mapping[str, Any]) -> list[Alarm]:
+    def _observe_success(
+        self, episode: int, rid: str, rtype: str, o: Mapping[str, Any]
+    ) -> list[Alarm]:
         cfg = self.cfg
         leg = self.table.legs.get((rtype, o["origin"], o["target"]))
         p0 = max(cfg.min_failure_p, 1.0 - (leg.success_prob if leg is not None else 1.0))
@@ -226,7 +230,9 @@ class Monitor:
         if s.statistic == 0.0:
             s.since, s.samples = self.option, {}
         elif not ok:
-            s.samples.setdefault(f"{o['origin']}->{o['target']}", []).append((self.option, 0.0, 0.0))
+            s.samples.setdefault(f"{o['origin']}->{o['target']}", []).append(
+                (self.option, 0.0, 0.0)
+            )
         verdict = "alarm" if s.statistic > cfg.h_success else ("failed" if not ok else "ok")
         self._row(episode, rid, rtype, f"{o['origin']}->{o['target']}", "success", int(ok),
                   1 - p0, None, None, s.statistic, cfg.h_success, verdict)  # fmt: skip
@@ -234,7 +240,9 @@ class Monitor:
             return []
         return [self._raise(episode, rid, "success", s)]
 
-    def _observe_costs(self, episode: int, rid: str, rtype: str, o: Mapping[str, Any]) -> list[Alarm]:
+    def _observe_costs(
+        self, episode: int, rid: str, rtype: str, o: Mapping[str, Any]
+    ) -> list[Alarm]:
         cfg = self.cfg
         raised = []
         for key, q, measured, entry in self._entries(rtype, o):

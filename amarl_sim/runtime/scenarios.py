@@ -50,32 +50,37 @@ SCENARIOS: dict[str, ScenarioSpec] = {
     s.kind.value: s
     for s in (
         ScenarioSpec(
-            ScenarioKind.SOURCE_X2, "source-x2:<source>@<episode>",
+            ScenarioKind.SOURCE_X2,
+            "source-x2:<source>@<episode>",
             "source: a source of the world file (e.g. valve_north)",
             "the source's strength doubles (a valve that leaks more than the world file says): "
             "every dose rate it causes is twice the calibrated one",
         ),
         ScenarioSpec(
-            ScenarioKind.LEAK, "leak:<x>,<y>,<strength>@<episode>",
+            ScenarioKind.LEAK,
+            "leak:<x>,<y>,<strength>@<episode>",
             "x, y: position in m inside the outline; strength: Gy/h at 1 m (> 0)",
             f"a new point source (near-field radius {LEAK_RADIUS_M} m) appears where no world "
             "file put one",
         ),
         ScenarioSpec(
-            ScenarioKind.BATTERY, "battery:<robot>=<pct>@<episode>",
+            ScenarioKind.BATTERY,
+            "battery:<robot>=<pct>@<episode>",
             "robot: a robot id (robot_0 ...); pct: its pack's usable capacity, % of nominal "
             "(0 < pct <= 100)",
             "the robot's battery holds pct % of what it held (a worn or cold pack): every "
             "option costs it 100/pct times the percentage it used to",
         ),
         ScenarioSpec(
-            ScenarioKind.ROBOT_LOST, "robot-lost:<robot>@<episode>",
+            ScenarioKind.ROBOT_LOST,
+            "robot-lost:<robot>@<episode>",
             "robot: a robot id",
             "the robot's drive fails: it stays where it is (in the dock) and every option it "
             "starts stalls until the option's time limit",
         ),
         ScenarioSpec(
-            ScenarioKind.DOOR_BLOCKED, "door-blocked:<x>,<y>@<episode>",
+            ScenarioKind.DOOR_BLOCKED,
+            "door-blocked:<x>,<y>@<episode>",
             "x, y: a point in a doorway, m",
             "the door is shut (needs re-planning with OMPL around it): not available yet",
             available=False,
