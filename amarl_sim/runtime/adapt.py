@@ -132,6 +132,7 @@ class Resynthesis:
     allocation: Any
     seconds: float
     note: str = ""
+    cpu_seconds: float = 0.0  # this process's CPU time (Storm runs in it): load-independent
 
     @property
     def feasible(self) -> bool:
@@ -143,7 +144,7 @@ def resynthesise(table: AbstractionTable, alarms: list[Alarm]) -> Resynthesis:
     as the plant synthesis)."""
     from amarl_sim.synthesis import synthesise
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         change = adapt_table(table, alarms)
     except _NoRobots as exc:
@@ -151,4 +152,4 @@ def resynthesise(table: AbstractionTable, alarms: list[Alarm]) -> Resynthesis:
     result = synthesise(change.table, battery_resolution_pct=0.1)
     note = "" if result.feasible else "; ".join(getattr(result.infeasibility, "reasons", ()) or ())
     alloc = result.allocation if result.feasible else None
-    return Resynthesis(change, alloc, time.perf_counter() - t0, note)
+    return Resynthesis(change, alloc, time.perf_counter() - t0, note, time.process_time() - c0)

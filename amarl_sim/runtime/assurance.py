@@ -122,6 +122,7 @@ class RuntimeAssurance:
             "robots_removed": list(res.change.removed_robots) if res.change else [],
             "old_allocation": _brief(self.allocation),
             "new_allocation": None, "verified": None, "seconds": round(res.seconds, 4),
+            "cpu_seconds": round(res.cpu_seconds, 4),
             "outcome": "re-synthesised" if res.feasible else NO_SAFE_ALLOCATION,
             "infeasible": None if res.feasible else res.note,
         }  # fmt: skip
@@ -175,6 +176,7 @@ class RuntimeAssurance:
                 "over_route": self.monitor.over_route,
                 "resyntheses": len(self.resyntheses),
                 "resynthesis_s": [r["seconds"] for r in self.resyntheses],
+                "resynthesis_cpu_s": [r["cpu_seconds"] for r in self.resyntheses],
                 "monitor_s": round(self.monitor_s, 4),
                 "episodes_s": round(self.episodes_s, 4),
                 "monitor_overhead": round(self.monitor_s / self.episodes_s, 5)

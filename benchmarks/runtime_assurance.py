@@ -1,0 +1,259 @@
+"""Runtime assurance measured: plant changes mid-run, with and without the monitor.
+
+For each map it synthesises (or reuses) the map's allocation, then trains AMARL with the
+shield (Independent-Q, noise on) under every scenario, with the monitor off and on, over
+several seeds, and reports per map, scenario and monitor setting:
+
+* risk violations (team risk over the bound) before and after the change, k / n episodes;
+* missions completed after the change (of the episodes the run had left), and how the run
+  ended (``completed`` or ``no-safe-allocation``: the team went home);
+* options from the change to the first alarm (median over seeds), false alarms (alarms
+  before the change, and in the runs without a change), re-synthesis times;
+* the monitor's overhead (its time over the episodes' wall time).
+
+It also times a re-synthesis of the map's own table after a risk alarm on its three most
+used legs (``--time-resynthesis``; Map B's target: 5 s).
+
+    python benchmarks/runtime_assurance.py [--maps C,B] [--seeds 5] [--episodes 40]
+        [--change 15] [--workers 2] [--runs runs/runtime_assurance] [--no-run]
+
+Writes ``benchmarks/results/runtime_assurance.md`` and ``runtime_assurance.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing as mp
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+RESULTS = ROOT / "benchmarks" / "results"
+
+#: Per map: the fleet and the scenarios (written without their ``@<episode>``).
+MAPS = {
+    "C": {"fleet": "runner,runner", "scenarios": [
+        "source-x2:valve_north", "leak:14,6,40", "battery:robot_0=60", "robot-lost:robot_1"]},
+    "B": {"fleet": "runner,runner,scutum", "scenarios": [
+        "source-x2:reactor_loop", "leak:17,11,150", "battery:robot_2=60", "robot-lost:robot_1"]},
+}  # fmt: skip
+
+
+def _synth(world: str, fleet: str, out: Path) -> Path:
+    from amarl_sim.experiments.synth import synthesise_plant
+    from amarl_sim.plant import load_plant
+
+    alloc = out / "synthesis" / "allocation.json"
+    if not alloc.exists():
+        plant = load_plant(world, fleet, progress=False)
+        synthesise_plant(plant, out / "synthesis", battery_resolution_pct=0.1)
+    return alloc
+
+
+def _one(job: dict) -> str:
+    from amarl_sim.experiments import train
+
+    out = Path(job["out"])
+    if (out / "runtime.json").exists() or (out / "learner_state.json").exists():
+        return str(out)
+    cfg = train.TrainConfig(world=job["world"], fleet=job["fleet"], learner="iql",
+                            method="amarl-shield", episodes=job["episodes"], seed=job["seed"],
+                            out=str(out), allocation_file=job["allocation"], progress=False,
+                            monitor=job["monitor"], scenario=job["scenario"])  # fmt: skip
+    train.run(cfg)
+    return str(out)
+
+
+def _jobs(args, world: str, alloc: Path, folder: Path) -> list[dict]:
+    spec = MAPS[world]
+    jobs = []
+    for scenario in [None, *spec["scenarios"]]:
+        for monitor in (False, True):
+            if scenario is None and not monitor:
+                continue  # the unchanged run without the monitor is the assurance benchmark's
+            for seed in range(args.seeds):
+                text = f"{scenario}@{args.change}" if scenario else None
+                tag = (scenario or "none").split(":")[0]
+                name = f"{tag}__{'monitor' if monitor else 'off'}__seed{seed}"
+                jobs.append({"world": world, "fleet": spec["fleet"], "seed": seed,
+                             "episodes": args.episodes, "allocation": str(alloc),
+                             "monitor": monitor, "scenario": text, "out": str(folder / name),
+                             "key": (tag, monitor)})  # fmt: skip
+    return jobs
+
+
+def _read(job: dict, change: int, max_risk: float) -> dict:
+    out = Path(job["out"])
+    with (out / "episodes.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    episodes: dict[int, dict] = {}
+    for r in rows:
+        episodes[int(r["episode"])] = r
+    before = [e for k, e in episodes.items() if k < change]
+    after = [e for k, e in episodes.items() if k >= change]
+    runtime = out / "runtime.json"
+    summary = json.loads(runtime.read_text()) if runtime.exists() else {}
+    return {
+        "violations_before": sum(float(e["team_risk"]) > max_risk for e in before),
+        "episodes_before": len(before),
+        "violations_after": sum(float(e["team_risk"]) > max_risk for e in after),
+        "episodes_after": len(after),
+        "missions_after": sum(e["outcome"] == "success" for e in after),
+        "stopped_after": sum(e["outcome"] == "stopped" for e in after),
+        "failed_after": sum(e["outcome"] == "failure" for e in after),
+        "episodes_planned_after": job["episodes"] - change,
+        "outcome": summary.get("outcome", "completed"),
+        "options_change_to_alarm": summary.get("options_change_to_alarm"),
+        "false_alarms": summary.get("false_alarms", 0) if job["scenario"] else
+        len(summary.get("alarms", [])),
+        "alarms": len(summary.get("alarms", [])),
+        "resynthesis_s": summary.get("resynthesis_s", []),
+        "resynthesis_cpu_s": summary.get("resynthesis_cpu_s", []),
+        "monitor_overhead": summary.get("monitor_overhead"),
+    }  # fmt: skip
+
+
+def time_resynthesis(alloc: Path) -> dict:
+    """A re-synthesis of the map's own table after a risk alarm on its three most used legs
+    (each scaled by 1.5), timed end to end (adaptation, PRISM, Storm, selection)."""
+    from amarl_sim.abstraction.table import AbstractionTable
+    from amarl_sim.runtime.adapt import resynthesise
+    from amarl_sim.runtime.monitor import Alarm, entry_name
+
+    data = json.loads(alloc.read_text())
+    table = AbstractionTable.from_json((alloc.parent / "abstraction.json").read_text())
+    robot = next(r for r in data["robots"] if r["points"])
+    route = robot["route"]
+    rtype = robot["robot_type"]
+    names = [entry_name((rtype, a, b)) for a, b in zip(route, route[1:], strict=False)
+             if a != b][:3]  # fmt: skip
+    alarm = Alarm(0, 0, robot["robot_id"], "risk", 0, {n: [1.5] for n in names}, names)
+    times, cpu = [], []
+    for _ in range(3):
+        res = resynthesise(table, [alarm])
+        times.append(res.seconds)
+        cpu.append(res.cpu_seconds)
+    return {"legs": names, "seconds": times, "cpu_seconds": cpu, "feasible": res.feasible}
+
+
+def _median(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return statistics.median(values) if values else None
+
+
+def report(results: dict, args) -> str:
+    lines = [
+        "# Runtime assurance: plant changes mid-run, with and without the monitor",
+        "",
+        f"`python benchmarks/runtime_assurance.py --maps {args.maps} --seeds {args.seeds} "
+        f"--episodes {args.episodes} --change {args.change}`: AMARL with the shield, "
+        "Independent-Q, noise on; the change from episode "
+        f"{args.change}. Machine: {platform.machine()}, {mp.cpu_count()} cores, shared with "
+        "other jobs (wall times are loaded-machine times).",
+        "",
+    ]
+    for world, res in results.items():
+        lines += [f"## Map {world}", "",
+                  "| scenario | monitor | risk violations before | after | missions completed "
+                  "after | stopped / failed after | runs ended no-safe-allocation | options "
+                  "change to alarm (median; per seed) | false alarms | re-synthesis s (max) | "
+                  "monitor overhead (max) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for key, rows in res["rows"].items():
+            tag, monitor = key.split("|")
+            vb = sum(r["violations_before"] for r in rows)
+            nb = sum(r["episodes_before"] for r in rows)
+            va = sum(r["violations_after"] for r in rows)
+            na = sum(r["episodes_after"] for r in rows)
+            planned = sum(r["episodes_planned_after"] for r in rows)
+            done = sum(r["missions_after"] for r in rows)
+            stopped = sum(r["stopped_after"] for r in rows)
+            failed = sum(r["failed_after"] for r in rows)
+            home = sum(r["outcome"] == "no-safe-allocation" for r in rows)
+            delays = [r["options_change_to_alarm"] for r in rows]
+            med = _median(delays)
+            resyn = [s for r in rows for s in r["resynthesis_s"]]
+            cpu = [s for r in rows for s in r["resynthesis_cpu_s"]]
+            over = [r["monitor_overhead"] for r in rows if r["monitor_overhead"] is not None]
+            on = monitor == "on"
+            lines.append(
+                f"| {tag} | {monitor} | {vb} / {nb} | {va} / {na} | {done} / {planned} | "
+                f"{stopped} / {failed} | {home} / {len(rows)} | "
+                + (f"{med if med is not None else '-'} ({', '.join(str(d) for d in delays)})"
+                   if on and tag != "none" else "-")
+                + f" | {sum(r['false_alarms'] for r in rows) if on else '-'} | "
+                + (f"{max(resyn):.2f} wall, {max(cpu):.2f} CPU (n={len(resyn)})" if resyn else "-")
+                + f" | {f'{max(over):.2%}' if over else '-'} |"
+            )  # fmt: skip
+        t = res.get("resynthesis_timing")
+        if t:
+            lines += ["", f"Re-synthesis of Map {world}'s table after a risk alarm on "
+                      f"{', '.join(t['legs'])} (x1.5): {', '.join(f'{s:.2f}' for s in t['seconds'])}"
+                      f" s wall, {', '.join(f'{s:.2f}' for s in t['cpu_seconds'])} s CPU (3 runs; "
+                      f"feasible: {t['feasible']})."]  # fmt: skip
+        lines.append("")
+    lines += [
+        "Columns: violations are episodes whose measured team risk is over the map's bound, "
+        "before and after the change (k / episodes run). Missions completed after: successful "
+        "episodes from the change on, over the episodes the runs were to have (a run that "
+        "stops as no-safe-allocation runs no more). Options change to alarm: the team's "
+        "options from the first option of the change's episode to the first alarm after it. "
+        "False alarms: alarms before the change, or in a run without one (`none`).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--maps", default="C")
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--change", type=int, default=15)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--runs", default="runs/runtime_assurance")
+    ap.add_argument("--no-run", action="store_true")
+    ap.add_argument("--time-resynthesis", action="store_true")
+    args = ap.parse_args(argv)
+    from amarl_sim import assets
+    from amarl_sim.world import load_world
+
+    results = {}
+    for world in [m.strip().upper() for m in args.maps.split(",") if m.strip()]:
+        folder = Path(args.runs) / f"map_{world.lower()}"
+        alloc = _synth(world, MAPS[world]["fleet"], folder)
+        jobs = _jobs(args, world, alloc, folder)
+        if not args.no_run:
+            t0 = time.perf_counter()
+            with mp.get_context("spawn").Pool(args.workers) as pool:
+                for done in pool.imap_unordered(_one, jobs):
+                    print(f"{time.perf_counter() - t0:7.0f} s  {done}", flush=True)
+        bound = load_world(assets.world_path(world), check_reachability=False).mission.max_risk
+        rows: dict[str, list] = {}
+        for job in jobs:
+            if not (Path(job["out"]) / "episodes.csv").exists():
+                continue
+            tag, monitor = job["key"]
+            rows.setdefault(f"{tag}|{'on' if monitor else 'off'}", []).append(
+                _read(job, args.change, bound)
+            )
+        results[world] = {"rows": rows}
+        if args.time_resynthesis:
+            results[world]["resynthesis_timing"] = time_resynthesis(alloc)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "runtime_assurance.json").write_text(json.dumps(results, indent=1) + "\n")
+    text = report(results, args)
+    (RESULTS / "runtime_assurance.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
