@@ -14,18 +14,22 @@ change points), so it has the least worst-case delay for a given false-alarm rat
 Why per robot and not per leg: a source or a worn pack changes many legs a little each, and a
 leg is met only a few times per episode; pooling a robot's legs lets three options detect a
 change. The legs to adapt are found after the alarm: those of the robot whose residuals since
-the change point (the last option at which ``S`` was 0, CUSUM's estimate of it) lie above
+the change point (the last option at which ``S`` was 0, CUSUM's estimate of it) average above
 ``flag_z``.
 
-**The false-alarm rate.** With residuals N(0, 1), ``k = 0.5`` and ``h = 10`` the in-control
-average run length (Siegmund's approximation) is about 1.2e5 options per stream, a false alarm
-in about one of 30 runs of 1,000 options per robot; the clip at ``z_clip = 4`` means that one
-outlier alone (a robot held up in traffic) can never raise an alarm: it needs three large
-residuals close together. Duration is recorded but does not alarm (traffic makes its tail
-heavy, and no scenario but a blocked door changes it). The measured rate on unchanged noisy
-runs is in docs/runtime_assurance.md. The success test with ``p1 = 0.5``, ``h = 8``: one failure
-raises ``S`` by ``log(p1 / p0)`` (6.2 at ``p0 = 1e-3``), every success lowers it by about 0.69,
-so two failures of one robot within a few options raise the alarm, one does not.
+**The false-alarm rate.** ``k = 1.5`` rather than the textbook 0.5 because the options of one
+mission share its draws (source strengths, rolling resistance, pack), so their residuals are
+correlated: an unchanged Map C run had robot-episodes whose mean residual reached 1.1, a drift
+that ``k = 0.5`` accumulates into an alarm. With independent N(0, 1) residuals, ``k = 1.5`` and
+``h = 10`` the in-control average run length (Siegmund's approximation) is about 1e13 options
+per stream. The clip at ``z_clip = 5`` means that one outlier alone (a robot held up in traffic)
+can never raise an alarm: it takes three large residuals close together, which a real change of
+a few standard deviations gives in three options. Duration is recorded but does not alarm
+(traffic makes its tail heavy, and no available scenario changes it). The measured rate on
+unchanged noisy runs is in docs/runtime_assurance.md. The success test with ``p1 = 0.5``,
+``h = 8``: one failure raises ``S`` by ``log(p1 / p0)`` (6.2 at ``p0 = 1e-3``), every success
+lowers it by about 0.69, so two failures of one robot within a few options raise the alarm, one
+does not.
 
 Alongside, each robot's running totals in an episode are compared with what its verified mask
 allows (``mask_risk``, ``mask_energy_pct``): a total beyond it is recorded (``over-route``) but is
