@@ -128,6 +128,9 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
     runtime = {k: v for k in ("monitor", "scenario") if (v := getattr(args, k, None))}
     if runtime:  # the runtime monitor and the plant change go to every run
         fields["train_overrides"] = {**fields.get("train_overrides", {}), **runtime}
+        if runtime.get("monitor") and "rl" in fields.get("methods", ("rl",)):
+            raise ConfigError("--monitor", "methods", "RL has no allocation to monitor",
+                              "use --methods amarl,amarl-shield")  # fmt: skip
     if "world" not in fields:
         raise ConfigError(
             args.config or "amarl reproduce", "world", "no world given",

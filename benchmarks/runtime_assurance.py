@@ -74,7 +74,10 @@ def _one(job: dict) -> str:
 def _jobs(args, world: str, alloc: Path, folder: Path) -> list[dict]:
     spec = MAPS[world]
     jobs = []
+    wanted = set(args.scenarios.split(",")) if args.scenarios else None
     for scenario in [None, *spec["scenarios"]]:
+        if wanted is not None and (scenario or "none").split(":")[0] not in wanted:
+            continue
         for monitor in (False, True):
             if scenario is None and not monitor:
                 continue  # the unchanged run without the monitor is the assurance benchmark's
@@ -220,6 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--runs", default="runs/runtime_assurance")
     ap.add_argument("--no-run", action="store_true")
+    ap.add_argument("--scenarios", default="",
+                    help="comma-separated kinds to run (none, source-x2, leak, battery, "
+                    "robot-lost); default all")  # fmt: skip
+    ap.add_argument("--results", default=str(RESULTS), help="folder for the .md and .json")
     ap.add_argument("--time-resynthesis", action="store_true")
     args = ap.parse_args(argv)
     from amarl_sim import assets
@@ -247,10 +254,11 @@ def main(argv: list[str] | None = None) -> int:
         results[world] = {"rows": rows}
         if args.time_resynthesis:
             results[world]["resynthesis_timing"] = time_resynthesis(alloc)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "runtime_assurance.json").write_text(json.dumps(results, indent=1) + "\n")
+    results_dir = Path(args.results)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    (results_dir / "runtime_assurance.json").write_text(json.dumps(results, indent=1) + "\n")
     text = report(results, args)
-    (RESULTS / "runtime_assurance.md").write_text(text)
+    (results_dir / "runtime_assurance.md").write_text(text)
     print(text)
     return 0
 

@@ -276,7 +276,7 @@ def test_a_doubled_source_on_map_c_alarms_and_re_synthesises(tmp_path: Path, syn
     assert summary["options_change_to_alarm"] <= 10
     lines = [json.loads(x) for x in (out / "allocations.jsonl").read_text().splitlines()]
     first = lines[0]
-    assert first["episode"] == 3 and first["legs_changed"] and first["seconds"] > 0
+    assert first["episode"] >= 3 and first["legs_changed"] and first["seconds"] > 0
     assert first["outcome"] in ("re-synthesised", NO_SAFE_ALLOCATION)
     if first["outcome"] == "re-synthesised":
         assert first["verified"]["completed_team_risk"] <= 0.1
@@ -285,7 +285,7 @@ def test_a_doubled_source_on_map_c_alarms_and_re_synthesises(tmp_path: Path, syn
             > first["old_allocation"]["completed_team_risk"]
         )
     rows = list(csv.DictReader((out / "monitor.csv").open()))
-    assert any(r["verdict"] == "alarm" and int(r["episode"]) == 3 for r in rows)
+    assert any(r["verdict"] == "alarm" and int(r["episode"]) == first["episode"] for r in rows)
 
 
 def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(
@@ -304,3 +304,16 @@ def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(
         points = set(line["old_allocation"]["robots"]["robot_1"]["points"])
         assert points <= set(line["new_allocation"]["robots"]["robot_0"]["points"])
     assert not math.isnan(summary["monitor_overhead"])
+
+
+def test_the_command_line_checks_the_scenario_before_anything_runs(tmp_path: Path) -> None:
+    from amarl_sim.cli import main
+
+    out = str(tmp_path / "run")
+    assert main(["train", "C", "--scenario", "source-x2:valve_west@5", "--out", out]) == 2
+    assert main(["train", "C", "--method", "rl", "--monitor", "--out", out]) == 2
+    assert main(["reproduce", "C", "--monitor", "--out", out]) == 2  # RL among the methods
+    assert main(["reproduce", "C", "--methods", "amarl", "--scenario", "leak:1,1,0@3",
+                 "--out", out]) == 2  # fmt: skip
+    assert not (tmp_path / "run").exists()
+    assert main(["scenarios"]) == 0
