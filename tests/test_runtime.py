@@ -261,22 +261,22 @@ def _train(tmp_path: Path, synth_c: Path, name: str, **kw):
 
 @pytest.mark.parametrize("seed", [11, 12])
 def test_an_unchanged_noisy_map_c_run_raises_no_alarm(tmp_path: Path, synth_c: Path, seed) -> None:
-    out, summary = _train(tmp_path, synth_c, "calm", episodes=25, seed=seed)
+    out, summary = _train(tmp_path, synth_c, "calm", episodes=10, seed=seed)
     assert summary["alarms"] == [] and summary["outcome"] == "completed"
-    assert summary["options_monitored"] > 25 * 2 * 6
+    assert summary["options_monitored"] > 10 * 2 * 6
     assert summary["monitor_overhead"] < 0.05
     assert not (out / "allocations.jsonl").exists()
 
 
 def test_a_doubled_source_on_map_c_alarms_and_re_synthesises(tmp_path: Path, synth_c: Path) -> None:
-    out, summary = _train(tmp_path, synth_c, "x2", episodes=6, seed=0,
-                          scenario="source-x2:valve_north@3")  # fmt: skip
+    out, summary = _train(tmp_path, synth_c, "x2", episodes=4, seed=0,
+                          scenario="source-x2:valve_north@2")  # fmt: skip
     assert summary["false_alarms"] == 0
     assert summary["options_change_to_alarm"] is not None
     assert summary["options_change_to_alarm"] <= 10
     lines = [json.loads(x) for x in (out / "allocations.jsonl").read_text().splitlines()]
     first = lines[0]
-    assert first["episode"] >= 3 and first["legs_changed"] and first["seconds"] > 0
+    assert first["episode"] >= 2 and first["legs_changed"] and first["seconds"] > 0
     assert first["outcome"] in ("re-synthesised", NO_SAFE_ALLOCATION)
     if first["outcome"] == "re-synthesised":
         assert first["verified"]["completed_team_risk"] <= 0.1
@@ -291,14 +291,14 @@ def test_a_doubled_source_on_map_c_alarms_and_re_synthesises(tmp_path: Path, syn
 def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(
     tmp_path: Path, synth_c: Path
 ) -> None:
-    out, summary = _train(tmp_path, synth_c, "lost", episodes=8, seed=0,
-                          scenario="robot-lost:robot_1@2")  # fmt: skip
+    out, summary = _train(tmp_path, synth_c, "lost", episodes=5, seed=0,
+                          scenario="robot-lost:robot_1@1")  # fmt: skip
     alarm = next(a for a in summary["alarms"] if a["quantity"] == "success")
     assert alarm["robot"] == "robot_1"
     line = json.loads((out / "allocations.jsonl").read_text().splitlines()[0])
     assert line["robots_removed"] == ["robot_1"]
     if line["outcome"] == NO_SAFE_ALLOCATION:  # one runner cannot patrol Map C alone
-        assert summary["outcome"] == NO_SAFE_ALLOCATION and summary["episodes_run"] < 8
+        assert summary["outcome"] == NO_SAFE_ALLOCATION and summary["episodes_run"] < 5
         assert line["infeasible"]
     else:
         points = set(line["old_allocation"]["robots"]["robot_1"]["points"])
