@@ -245,8 +245,9 @@ def main(argv: list[str] | None = None) -> int:
         bound = load_world(assets.world_path(world), check_reachability=False).mission.max_risk
         rows: dict[str, list] = {}
         for job in jobs:
-            if not (Path(job["out"]) / "episodes.csv").exists():
-                continue
+            done = Path(job["out"])
+            if not ((done / "runtime.json").exists() or (done / "learner_state.json").exists()):
+                continue  # not run, or not finished
             tag, monitor = job["key"]
             rows.setdefault(f"{tag}|{'on' if monitor else 'off'}", []).append(
                 _read(job, args.change, bound)
