@@ -38,9 +38,10 @@ def _brief(alloc: dict[str, Any] | None) -> dict[str, Any] | None:
     if alloc is None:
         return None
     return {
-        "robots": {r["robot_id"]: {"points": list(r["points"]), "visits": dict(r["visits"]),
-                                   "completed_risk": r["completed_risk"],
-                                   "battery_left_pct": r["battery_left_pct"]}
+        "robots": {r["robot_id"]: {"points": list(r["points"]),
+                                   "visits": dict(r.get("visits", {})),
+                                   "completed_risk": r.get("completed_risk"),
+                                   "battery_left_pct": r.get("battery_left_pct")}
                    for r in alloc["robots"]},
         "completed_team_risk": alloc.get("completed_team_risk"),
         "requires_shield": alloc.get("requires_shield"),
