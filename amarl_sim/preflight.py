@@ -74,6 +74,15 @@ def check_args(args: argparse.Namespace) -> list[str]:
         if cfg.fleet:
             types_file = assets.fleet_file_path()
             make_fleet(cfg.fleet, load_robot_types(types_file), str(types_file))
+        if cfg.train_overrides.get("scenario"):
+            # Before the sweep takes its folder (the lock): a bad scenario leaves nothing.
+            from amarl_sim.experiments.paper import PAPER_FLEETS
+            from amarl_sim.runtime.scenarios import parse_scenario
+
+            spec = cfg.fleet or PAPER_FLEETS.get(Path(cfg.world).stem.upper(), "runner,runner")
+            types_file = assets.fleet_file_path()
+            fleet = make_fleet(spec, load_robot_types(types_file), str(types_file))
+            parse_scenario(cfg.train_overrides["scenario"], world, fleet, cfg.episodes)
         if cfg.out:
             given = not args.config or "out" in getattr(args, "given", ())
             check_output_dir(cfg.out, "--out" if given else f"{args.config}: out")
@@ -131,6 +140,12 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
     fields |= {k: v for k, v in flags.items() if not args.config or k in given}
     if args.world is not None:
         fields["world"] = args.world
+    runtime = {k: v for k in ("monitor", "scenario") if (v := getattr(args, k, None))}
+    if runtime:  # the runtime monitor and the plant change go to every run
+        fields["train_overrides"] = {**fields.get("train_overrides", {}), **runtime}
+        if runtime.get("monitor") and "rl" in fields.get("methods", ("rl",)):
+            raise ConfigError("--monitor", "methods", "RL has no allocation to monitor",
+                              "use --methods amarl,amarl-shield")  # fmt: skip
     if "world" not in fields:
         raise ConfigError(
             args.config or "amarl reproduce", "world", "no world given",
