@@ -41,6 +41,7 @@ def _samples() -> list[BaseException]:
     )
     from amarl_sim.interrupts import Terminated
     from amarl_sim.planning.ompl_planner import PlanningError
+    from amarl_sim.runtime.adapt import _NoRobots
     from amarl_sim.synthesis.allocation import Infeasibility, InfeasibleError
     from amarl_sim.synthesis.storm import RecheckError
 
@@ -62,6 +63,7 @@ def _samples() -> list[BaseException]:
         PlanningError("no path from (1, 1) to (3, 4)"),
         RecheckError("Storm and the re-check disagree"),
         Terminated(),
+        _NoRobots(["robot_0", "robot_1"]),
     ]
 
 

@@ -120,8 +120,14 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm]) -> TableChange
 
 
 class _NoRobots(ValueError):
+    """Every robot of the table was taken out: nothing is left to synthesise for."""
+
     def __init__(self, removed: list[str]) -> None:
         super().__init__(f"every robot was taken out ({', '.join(removed)})")
+        self.removed = list(removed)
+
+    def __reduce__(self):  # pickles with its field, as every project exception does
+        return (type(self), (self.removed,))
 
 
 @dataclass(frozen=True)
