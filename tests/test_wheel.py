@@ -68,13 +68,14 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     python = venv / "bin" / "python"
     site = Path(_run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                      tmp_path, env).stdout.strip())  # fmt: skip
-    # The dependencies from this interpreter's site-packages, after the venv's own (where the
-    # wheel goes): a copy of amarl_sim installed there is shadowed, and the check below says so.
-    deps = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
-    (site / "_amarl_test_deps.pth").write_text("\n".join(sorted(deps)) + "\n")
     installed = _run([sys.executable, "-m", "pip", "--python", str(python), "install",
                       "--no-deps", "--no-index", "-q", str(wheel)], tmp_path, env)  # fmt: skip
     assert installed.returncode == 0, installed.stderr[-3000:]
+    # Then the dependencies from this interpreter's site-packages, after the venv's own (where
+    # the wheel went): a copy of amarl_sim installed there is shadowed, and the check below
+    # says so. Not before the install: pip would see that copy and skip the wheel.
+    deps = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
+    (site / "_amarl_test_deps.pth").write_text("\n".join(sorted(deps)) + "\n")
 
     elsewhere = tmp_path / "elsewhere"  # no checkout here or above it
     elsewhere.mkdir()
