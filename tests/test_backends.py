@@ -62,8 +62,8 @@ def _samples() -> list[BaseException]:
         MissingLegError("no leg runner p1 -> p9", ("runner", "p1", "p9")),
         PlanningError("no path from (1, 1) to (3, 4)"),
         RecheckError("Storm and the re-check disagree"),
-        Terminated(),
         _NoRobots(["robot_0", "robot_1"]),
+        Terminated(),  # last: the tests of errors inside runs leave it out
     ]
 
 
