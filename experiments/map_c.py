@@ -12,12 +12,10 @@ grid. ``amarl reproduce --config experiments/map_c.yaml`` runs the same grid.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 from pathlib import Path
 
 from amarl_sim.abstraction.derive import SoloCalibrationSettings
-from amarl_sim.experiments.reproduce import load_config, run
+from amarl_sim.experiments.reproduce import script_main
 
 SETTINGS = Path(__file__).with_suffix(".yaml")
 #: What --quick changes: 1 seed x 2 episodes of Independent-Q in one process, and AMARL's table
@@ -27,19 +25,8 @@ QUICK = {"seeds": 1, "episodes": 2, "learners": ("iql",), "workers": 1,
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="a smoke run, not a result")
-    ap.add_argument("--out", help="output folder (default: the settings' out; --quick: + _quick)")
-    args = ap.parse_args(argv)
-    cfg = load_config(SETTINGS)
-    if args.quick:
-        cfg = dataclasses.replace(cfg, **QUICK, out=cfg.out + "_quick")
-    if args.out:
-        cfg = dataclasses.replace(cfg, out=args.out)
-    result = run(cfg)
-    print((result.out / "summary.md").read_text())
-    print("figures:", ", ".join(str(f) for f in result.figures))
-    return 0
+    """The grid of ``SETTINGS`` (``--quick``: with ``QUICK``; ``--out``: elsewhere)."""
+    return script_main(SETTINGS, QUICK, argv)
 
 
 if __name__ == "__main__":

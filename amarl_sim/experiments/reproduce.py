@@ -165,6 +165,27 @@ def load_config(path: str | Path, **overrides: Any) -> ReproduceConfig:
     return ReproduceConfig(**(read_config(path) | overrides))
 
 
+def script_main(settings: str | Path, quick: dict[str, Any], argv: list[str] | None = None) -> int:
+    """The command line of an ``experiments/map_<x>.py`` script: the grid of its settings file,
+    or with ``--quick`` that grid with ``quick``'s fields in place (into ``<out>_quick``);
+    ``--out`` moves it. Prints the summary and where the figures are."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=f"the grid of {Path(settings).name}")
+    ap.add_argument("--quick", action="store_true", help="a smoke run, not a result")
+    ap.add_argument("--out", help="output folder (default: the settings' out; --quick: + _quick)")
+    args = ap.parse_args(argv)
+    cfg = load_config(settings)
+    if args.quick:
+        cfg = replace(cfg, **quick, out=cfg.out + "_quick")
+    if args.out:
+        cfg = replace(cfg, out=args.out)
+    result = run(cfg)
+    print((result.out / "summary.md").read_text())
+    print("figures:", ", ".join(str(f) for f in result.figures))
+    return 0
+
+
 @dataclass
 class ReproduceResult:
     out: Path
