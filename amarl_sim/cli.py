@@ -138,7 +138,7 @@ def _print_allocation(result) -> None:
         print("AMARL mask: no envelope (the table lacks a leg between a robot's points)")
     else:
         verdict = "within" if a.mask_within_bound else "ABOVE"
-        print(f"AMARL mask: the worst route it allows (any order, returns to the depot) has team "
+        print(f"AMARL mask: the worst route it allows (any order, home when none is open) has team "
               f"risk {a.mask_team_risk:.4f}, {verdict} the bound {a.max_risk:g}")  # fmt: skip
     if a.mask_team_risk is not None and a.requires_shield:
         print("AMARL mask: it does not keep every limit by itself; use --method amarl-shield")

@@ -20,16 +20,19 @@ the points of the robot's allocation where it still has visits to make (its shar
 verified allocation: a point drops out of the mask once the robot has made its visits there, or
 the team all V), under RL every point, any number of times, and the depot; the robot's own
 location is masked (staying put is no visit) except at the depot, and so is a point another
-robot is heading to or inspecting (it has reserved it). A deciding robot's mask always allows
-some target: the depot, unless the shield withholds it while a point is offered. So an AMARL
-robot can only make the visits its allocation verified, in any order and with any number of
-returns to the depot between them; ``amarl_sim.synthesis.envelope`` bounds the risk and energy
-of every such route, and the allocation records that bound. With a ``shield`` (the
-``amarl-shield`` method) the AMARL mask is narrowed further at every decision to the options
-after which the robot can still finish its visits and get home within its share of the risk
-bound and its battery budget (``amarl_sim.synthesis.shield``). A robot in the dock that can no
-longer afford any of its visits is retired (it acts no more); when every robot that still has
-visits to make is retired, the episode ends safe but incomplete: outcome ``stopped``.
+robot is heading to or inspecting (it has reserved it). Under AMARL the depot (going home, or
+waiting in the dock) is offered only when no point is: a robot with an open point of its share
+makes it, in the order it learns, and goes home when its share is done (the dock does not
+charge a battery, so a return on the way only adds cost and time). A deciding robot's mask
+always allows some target. So an AMARL robot can only make the visits its allocation verified,
+in any order; ``amarl_sim.synthesis.envelope`` bounds the risk and energy of every such route,
+and the allocation records that bound. With a ``shield`` (the ``amarl-shield`` method) the AMARL
+mask is narrowed further at every decision to the options after which the robot can still
+finish its visits and get home within its share of the risk bound and its battery budget
+(``amarl_sim.synthesis.shield``); when it admits no point, the way home is offered. A robot in
+the dock that can no longer afford any of its visits is retired (it acts no more); when every
+robot that still has visits to make is retired, the episode ends safe but incomplete: outcome
+``stopped``.
 
 Invalid actions (``invalid_action``). ``"raise"`` (the default): every deciding robot must be
 given an action its mask allows, and any other robot the no-op or nothing; anything else raises
@@ -370,6 +373,9 @@ class PatrolEnv(ParallelEnv):
             decision = self.shield.decide(rid, here, left, spent, offered)
             self._decisions[rid] = decision
             offered = [t for t in offered if t in decision.allowed]
+        if self.allocation is not None and any(t != DEPOT for t in offered):
+            # AMARL: home (or a wait in the dock) only when no point of the share is open.
+            offered = [t for t in offered if t != DEPOT]
         return np.array([int(t in offered) for t in self.targets], dtype=np.int8)
 
     def _battery_band(self, rid: str) -> int:

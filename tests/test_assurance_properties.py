@@ -55,9 +55,11 @@ def _cost(table, rtype, a, b, quantity):
     return value
 
 
-def masked_routes(table, rtype, visits):
-    """Every route the AMARL mask allows: the visits in any order, returns to the depot between
-    any two, no staying put, only moves the table has; depot to depot."""
+def masked_routes(table, rtype, visits, shared=frozenset()):
+    """Every route the AMARL mask allows: the visits in any order, no staying put, only moves
+    the table has, depot to depot; back to the depot before the visits are done only where no
+    point of the share is open (every one left is here, lacks the leg or is ``shared``: another
+    robot may have reserved it)."""
     out = []
 
     def walk(loc, left, route, costs):
@@ -71,17 +73,19 @@ def masked_routes(table, rtype, visits):
                     )
                 )
             return
+        open_here = False
         for p, k in left.items():
             if k and p != loc:
                 c = [_cost(table, rtype, loc, p, q) for q in QUANTITIES]
                 if None not in c:
+                    open_here = open_here or p not in shared
                     walk(
                         p,
                         {**left, p: k - 1},
                         route + (p,),
                         [x + y for x, y in zip(costs, c, strict=True)],
                     )
-        if loc != DEPOT:
+        if loc != DEPOT and not open_here:
             c = [_cost(table, rtype, loc, DEPOT, q) for q in QUANTITIES]
             walk(DEPOT, left, route + (DEPOT,), [x + y for x, y in zip(costs, c, strict=True)])
 
@@ -93,8 +97,9 @@ def masked_routes(table, rtype, visits):
 @given(tables(robots=(("robot_0", "runner"),)), st.data())
 def test_envelope_is_the_worst_masked_route(table, data):
     visits = {p: data.draw(st.integers(0, table.visits)) for p in table.points}
-    routes = masked_routes(table, "runner", visits)
-    env = envelope(table, "robot_0", visits)
+    shared = frozenset(p for p in table.points if data.draw(st.booleans()))
+    routes = masked_routes(table, "runner", visits, shared)
+    env = envelope(table, "robot_0", visits, shared=shared)
     assert routes, "a route home through the depot always exists"
     worst_risk = max(c[0] for _, c in routes)
     worst_energy = max(c[1] for _, c in routes)

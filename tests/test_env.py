@@ -52,7 +52,14 @@ def test_amarl_mask_is_the_allocation(plant_c) -> None:
     obs, infos = env.reset(seed=0)
     targets = env.targets
     allowed = {a: {targets[i] for i in np.flatnonzero(obs[a]["action_mask"])} for a in env.agents}
-    assert allowed == {"robot_0": {"depot", "p1", "p4"}, "robot_1": {"depot", "p2", "p3"}}
+    # The dock is not offered while a point of the robot's share is open.
+    assert allowed == {"robot_0": {"p1", "p4"}, "robot_1": {"p2", "p3"}}
+    t = env.targets
+    obs, _, _, _, infos = env.step({"robot_0": t.index("p1"), "robot_1": t.index("p2")})
+    (a,) = [a for a in infos if infos[a]["needs_action"]]
+    here = env.ms.robots[a].location
+    share = {"robot_0": {"p1", "p4"}, "robot_1": {"p2", "p3"}}[a]
+    assert {t[i] for i in np.flatnonzero(obs[a]["action_mask"])} == share - {here}
     rl = PatrolEnv(plant_c)
     obs, _ = rl.reset(seed=0)
     mask = obs["robot_0"]["action_mask"]

@@ -376,10 +376,10 @@ def test_golden_route_allocation_lists_the_verified_route():
     assert any("listed route" in n for n in alloc.notes)
     assert "route depot -> p1 -> p2 -> p1 -> p2 -> p1 -> p2 -> depot" in result.props_text
     assert result.exact["selected.energy"] == "93/2"
-    # The mask lets the scutum make its six visits in any order with returns to the depot:
-    # at worst every visit is a sortie (the triangle inequality holds for risk), 0.003 + 0.03.
-    assert scutum.mask_risk == approx(0.033) and scutum.mask_risk >= scutum.completed_risk
-    assert alloc.mask_team_risk == approx(0.033) and alloc.mask_within_bound
+    # The mask lets the scutum make its six visits in any order, home only when none is open:
+    # with two points and no staying put, every such route alternates, as the listed one does.
+    assert scutum.mask_risk == approx(0.028) and scutum.mask_risk >= scutum.completed_risk
+    assert alloc.mask_team_risk == approx(0.028) and alloc.mask_within_bound
     assert any("every route the AMARL mask allows" in n for n in alloc.notes)
     assert Allocation.from_json(alloc.to_json()) == alloc
 
@@ -390,9 +390,14 @@ def test_mask_envelope_is_the_worst_masked_route():
     #   D-p1-p2-D 0.001 + 0.008 + 0.02 + 0.01 = 0.039, D-p2-p1-D the same;
     #   D-p1-D-p2-D 0.001 + 0.001 + 0.01 + 0.02 + 0.01 = 0.042, D-p2-D-p1-D the same.
     # Energy: 2+1+4+1+3 = 11 direct, 2+1+2 + 3+1+3 = 12 through the depot.
+    # The mask sends a robot home early only when no point of its share is open: direct only.
     env = envelope(table, "robot_0", {"p1": 1, "p2": 1})
+    assert env.risk == approx(0.039) and env.energy_pct == approx(11.0)
+    assert env.risk_route in ((DEPOT, "p1", "p2", DEPOT), (DEPOT, "p2", "p1", DEPOT))
+    # When p2 is shared, another robot may have reserved it: from p1 the robot may go home.
+    env = envelope(table, "robot_0", {"p1": 1, "p2": 1}, shared={"p2"})
     assert env.risk == approx(0.042) and env.energy_pct == approx(12.0)
-    assert env.risk_route in ((DEPOT, "p1", DEPOT, "p2", DEPOT), (DEPOT, "p2", DEPOT, "p1", DEPOT))
+    assert env.risk_route == (DEPOT, "p1", DEPOT, "p2", DEPOT)
     # Two visits of one point: staying put is no visit, so the robot goes home between them.
     env = envelope(table, "robot_0", {"p1": 2})
     assert env.risk == approx(0.004) and env.energy_pct == approx(10.0)

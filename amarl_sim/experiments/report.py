@@ -276,6 +276,6 @@ def _allocation_lines(path: Path) -> list[str]:
     team_worst = data.get("mask_team_risk")
     worst = "unknown" if team_worst is None else f"{team_worst:.4f}"
     lines += ["", f"Team: verified risk {data['completed_team_risk']:.4f}; the most any route the "
-              f"mask allows may take (its visits in any order, with returns to the depot) "
+              f"mask allows may take (its visits in any order, home early only when none is open) "
               f"{worst}; bound {data['max_risk']:g}.", ""]  # fmt: skip
     return lines

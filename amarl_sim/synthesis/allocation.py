@@ -96,7 +96,7 @@ class RobotAllocation:
         completed_risk: risk if no leg fails.
         battery_left_pct: battery at the end of a completed mission, ``100 - completed_energy_pct``.
         mask_risk: the most expected risk of any route the AMARL mask allows it (these visits
-            in any order, with returns to the depot between them; ``synthesis.envelope``);
+            in any order, home early only when none is open; ``synthesis.envelope``);
             ``None`` when the table lacks a leg between its points.
         mask_risk_route: a route that reaches ``mask_risk``.
         mask_energy_pct: the most expected energy of any route the mask allows.

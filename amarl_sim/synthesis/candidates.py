@@ -2,7 +2,7 @@
 
 Storm's front holds the allocations that are optimal for some weighting of energy and risk,
 judged on their verified routes. Under AMARL a learner may make its share of the visits in any
-order, with returns to the dock between them, so what an allocation really allows is its
+order (going home early only when no point of its share is open), so what an allocation allows is its
 *envelope* (:mod:`amarl_sim.synthesis.envelope`): the worst route of every robot's mask. An
 allocation **fits** when, on the table, the robots' risk envelopes sum to at most the map's
 bound and every robot's energy envelope is at most its battery budget; then no route the mask

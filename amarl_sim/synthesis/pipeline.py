@@ -158,8 +158,11 @@ def _allocation(
     missing = []
     for rid, rtype in table.robots:
         points, visits, route = shares[rid]
+        shared = {
+            p for other, (_, v, _) in shares.items() if other != rid for p, n in v.items() if n > 0
+        }
         try:
-            env = envelope(table, rid, visits)
+            env = envelope(table, rid, visits, shared=shared)
         except MissingLegError as exc:
             env = None
             missing.append(str(exc))
@@ -193,8 +196,8 @@ def _allocation(
         notes.append(
             "the verified values are those of each robot's listed route (its points in table "
             "order, V rounds cyclically); a learner masked to its share of the visits may make "
-            "them in another order and return to the depot between them: mask_risk bounds "
-            "every such route (synthesis.envelope)"
+            "them in another order (going home early only when no point of its share is open): "
+            "mask_risk bounds every such route (synthesis.envelope)"
         )
     if mask_team_risk is None:
         notes.append("WARNING: no mask envelope: " + "; ".join(missing))

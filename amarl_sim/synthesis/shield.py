@@ -1,7 +1,7 @@
 """A hard runtime shield for AMARL: no option that could break a budget, always a way home.
 
-The AMARL mask (:mod:`amarl_sim.env`) lets a robot make its allocated visits in any order, with
-returns to the dock between them; where the worst of those routes breaks a limit
+The AMARL mask (:mod:`amarl_sim.env`) lets a robot make its allocated visits in any order (going
+home early only when no point of its share is open); where the worst of those routes breaks a limit
 (:mod:`amarl_sim.synthesis.envelope`), the mask alone guarantees nothing for an exploring
 learner. The shield narrows the mask at every decision, per robot, on the conservative table the
 allocation was verified on (every cost an upper bound, ``AbstractionTable.basis``):
@@ -95,8 +95,13 @@ class Shield:
 
     def __post_init__(self) -> None:
         for rid, quota in self.quotas.items():
+            shared = {
+                p for other, q in self.quotas.items() if other != rid for p, n in q.items() if n
+            }
             for quantity in QUANTITIES:
-                self._costs[(rid, quantity)] = RouteCosts(self.table, rid, quota, quantity, min)
+                self._costs[(rid, quantity)] = RouteCosts(
+                    self.table, rid, quota, quantity, min, shared=shared
+                )
 
     def budget(self, rid: str, quantity: str) -> float:
         return self.budgets[rid] if quantity == "risk" else self.energy_budgets[rid]
