@@ -80,7 +80,11 @@ class TeamCalibrationSettings:
             bound, at this confidence, on its quantile at this level (0.95: the 95 % quantile
             at 95 % confidence).
         min_samples: samples each leg and inspection needs; 0: the fewest that make the
-            distribution-free bound possible at ``confidence`` (59 at 0.95).
+            distribution-free per-option bound possible at ``confidence`` (59 at 0.95). The
+            default, 30, fits the means (what the table is made of, times the mission factors
+            from held-out missions, which hold whatever the means' accuracy) in under half the
+            time; an entry with fewer samples than the distribution-free bound needs gets the
+            normal tolerance bound as its per-option bound, and its statistics say so (``method``).
         holdout_missions: held-out missions run to check the table.
         return_prob: chance that a held-out robot goes back to the dock after a visit.
         batch_missions: missions per job (one job is one worker process's unit).
@@ -97,7 +101,7 @@ class TeamCalibrationSettings:
     """
 
     confidence: float = 0.95
-    min_samples: int = 0
+    min_samples: int = 30
     holdout_missions: int = 100
     return_prob: float = 0.25
     batch_missions: int = 2
