@@ -113,9 +113,11 @@ ROUTE = [(DEPOT, "p1"), ("p1", "p2"), ("p2", "p1"), ("p1", "p2"), ("p2", "p1"), 
          ("p2", DEPOT)]  # fmt: skip
 
 
-def _episode(table, rng, risk_factor: float = 1.0, fail: set[int] = frozenset()) -> dict:
+def _episode(table, rng, risk_factor: float = 1.0, fail: set[int] = frozenset(),
+             why: str = "stalled") -> dict:  # fmt: skip
     """One episode of synthetic options: each robot drives ROUTE, costs noisy about the
-    table's values (a mission factor shared by its options, as in the plant)."""
+    table's values (a mission factor shared by its options, as in the plant); the options in
+    ``fail`` fail for the reason ``why``."""
     robots = {}
     for rid, rtype in table.robots:
         t, options = 0.0, []
@@ -127,7 +129,8 @@ def _episode(table, rng, risk_factor: float = 1.0, fail: set[int] = frozenset())
             r = leg.risk * risk_factor * mission * (1 + 0.08 * rng.standard_normal())
             de = dw.energy_pct * (1 + 0.08 * rng.standard_normal()) if dw else 0.0
             dr = dw.risk * risk_factor * (1 + 0.08 * rng.standard_normal()) if dw else 0.0
-            options.append({"origin": o, "target": d, "success": i not in fail, "reason": "done",
+            options.append({"origin": o, "target": d, "success": i not in fail,
+                            "reason": why if i in fail else "done",
                             "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
                             "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
                             "travel_s": 10.0})  # fmt: skip
@@ -180,6 +183,17 @@ def test_two_failures_of_one_robot_alarm_one_does_not() -> None:
     alarms = mon.observe_episode(7, _episode(table, rng, fail={0}))
     assert [(a.robot, a.quantity) for a in alarms] == [("robot_0", "success"),
                                                        ("robot_1", "success")]  # fmt: skip
+
+
+def test_options_cut_short_by_an_empty_battery_are_no_evidence_about_the_leg() -> None:
+    table = _table()
+    rng = np.random.default_rng(1)
+    mon = Monitor(table, None)
+    for ep in range(6):  # what two stalls alarm on, an empty battery every episode does not
+        assert mon.observe_episode(ep, _episode(table, rng, fail={0}, why="battery empty")) == []
+    assert mon.observe_episode(6, _episode(table, rng, fail={0}, why="stalled")) == []
+    alarms = mon.observe_episode(7, _episode(table, rng, fail={0}, why="option time limit"))
+    assert {a.quantity for a in alarms} == {"success"}
 
 
 # -- adaptation and re-synthesis -----------------------------------------------------------

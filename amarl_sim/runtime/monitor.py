@@ -3,7 +3,10 @@
 At every option's end it compares what the physics measured with the abstraction table's
 statistics for that leg (and inspection) and robot type: energy, risk and duration as
 standardised residuals ``z = (measured - mean) / sd`` (``sd`` the table's spread, floored, see
-:class:`MonitorConfig`), success against the leg's success probability.
+:class:`MonitorConfig`), success against the leg's success probability (a leg fails when
+the robot stalls or runs out of the option's time; an option cut short by an empty battery or
+the damage dose says nothing about the leg and is recorded as ``cut short``, as the calibration
+leaves it out of the success probabilities).
 
 **The test: one-sided CUSUM, per robot and quantity** (Page 1954). Energy and risk:
 ``S <- max(0, S + min(z, z_clip) - k)``, alarm when ``S > h``. Success: the Bernoulli CUSUM of
@@ -48,6 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable
+from amarl_sim.abstraction.team import LEG_FAILURES
 
 MONITOR_FIELDS = [
     "episode", "option", "robot", "robot_type", "leg", "quantity", "measured", "table_mean",
@@ -228,6 +232,13 @@ class Monitor:
         leg = self.table.legs.get((rtype, o["origin"], o["target"]))
         p0 = max(cfg.min_failure_p, 1.0 - (leg.success_prob if leg is not None else 1.0))
         ok = bool(int(o["success"]))
+        if not ok and o.get("reason") not in LEG_FAILURES:
+            # Cut short by the mission's state (an empty battery, the damage dose): no evidence
+            # about the leg, as in the calibration, whose success probabilities leave it out.
+            self._row(episode, rid, rtype, f"{o['origin']}->{o['target']}", "success", 0,
+                      1 - p0, None, None, self._stream(rid, "success").statistic,
+                      cfg.h_success, "cut short")  # fmt: skip
+            return []
         llr = math.log((1 - cfg.p1) / (1 - p0)) if ok else math.log(cfg.p1 / p0)
         s = self._stream(rid, "success")
         s.statistic = max(0.0, s.statistic + llr)

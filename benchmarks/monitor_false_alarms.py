@@ -1,0 +1,160 @@
+"""The runtime monitor's false alarms, on the unchanged runs of the paper's grid.
+
+A false alarm is an alarm in a run whose plant never changed. The grid's AMARL and AMARL-shield
+runs (``amarl reproduce`` or ``amarl paper`` folders: 200 episodes each, noise on, learning
+included) are such runs, and the monitor is a pure function of their option records
+(``amarl_sim.runtime.monitor``): this replays it over every run's ``options.csv``, with the table
+and the allocation the run was masked to, exactly as ``--monitor`` would have met them, and
+counts the runs with an alarm, with a 95 % Clopper-Pearson upper bound on the rate per run.
+
+Within a robot the options are replayed in the order it made them (its CUSUM streams only see
+its own options); across robots, by their end times reconstructed from the durations, which
+only affects the team's option counter in ``monitor.csv``.
+
+    python benchmarks/monitor_false_alarms.py runs/map_c runs/map_a runs/map_b
+
+Writes ``benchmarks/results/monitor_false_alarms.md`` and ``.json``. Target (issue "Runtime
+assurance"): false alarms in at most 1 of 20 unchanged runs of 200 episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def _table_of(run: Path) -> Path:
+    """The abstraction table beside the allocation the run was masked to."""
+    own = run / "abstraction.json"
+    if own.is_file():
+        return own
+    cfg = json.loads((run / "config.json").read_text())
+    alloc = Path(cfg["allocation_file"])
+    candidates = [alloc.parent, run.parent.parent / "synthesis"]
+    if not alloc.is_absolute():
+        candidates.insert(0, run / alloc.parent)
+    for folder in candidates:
+        if (folder / "abstraction.json").is_file():
+            return folder / "abstraction.json"
+    raise FileNotFoundError(f"{run}: no abstraction.json beside its allocation")
+
+
+def episode_reports(options_csv: Path) -> dict[int, dict]:
+    """Per episode, the monitor's view of it: robots, their type and their options in order,
+    each with a start time from the robot's earlier options' durations."""
+    episodes: dict[int, dict] = {}
+    clock: dict[tuple[int, str], float] = defaultdict(float)
+    with options_csv.open(newline="") as f:
+        for row in csv.DictReader(f):
+            ep, rid = int(row["episode"]), row["robot"]
+            rep = episodes.setdefault(ep, {"robots": {}})
+            robot = rep["robots"].setdefault(rid, {"type": row["robot_type"], "options": []})
+            option = dict(row)
+            option["success"] = int(row["success"])
+            option["start_time_s"] = clock[(ep, rid)]
+            clock[(ep, rid)] += float(row["duration_s"])
+            robot["options"].append(option)
+    return episodes
+
+
+def replay(run: Path) -> dict:
+    """The monitor over one finished run's options: its alarms and options seen."""
+    from amarl_sim.abstraction.table import AbstractionTable
+    from amarl_sim.runtime.assurance import _allowed
+    from amarl_sim.runtime.monitor import Monitor
+
+    table = AbstractionTable.from_json(_table_of(run).read_text())
+    alloc = json.loads((run / "allocation.json").read_text())
+    allowed = _allowed(alloc)
+    monitor = Monitor(table, allowed)
+    episodes = episode_reports(run / "options.csv")
+    for ep in sorted(episodes):
+        monitor.new_episode(allowed)
+        monitor.observe_episode(ep, episodes[ep])
+    return {
+        "run": run.name,
+        "episodes": len(episodes),
+        "options": monitor.option,
+        "alarms": [a.describe() for a in monitor.alarms],
+        "over_route": monitor.over_route,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folders", nargs="+", help="reproduce folders (runs/map_c ...)")
+    ap.add_argument("--results", default=str(RESULTS), help="folder for the .md and .json")
+    args = ap.parse_args(argv)
+    from amarl_sim.abstraction.confidence import clopper_pearson_upper
+    from benchmarks.speed import code_state
+
+    rows = []
+    for folder in args.folders:
+        runs = sorted(p.parent for p in Path(folder).glob("runs/*/options.csv"))
+        for run in runs:
+            cfg = json.loads((run / "config.json").read_text())
+            if cfg.get("method") not in ("amarl", "amarl-shield"):
+                continue  # RL has no table to compare with
+            if not (run / "learner_state.json").is_file():
+                continue  # not finished
+            rec = replay(run)
+            rec.update(world=cfg["world"], method=cfg["method"], learner=cfg["learner"])
+            rows.append(rec)
+            print(f"{run}: {len(rec['alarms'])} alarms in {rec['options']} options", flush=True)
+    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for r in rows:
+        groups[(r["world"], r["method"])].append(r)
+    total_runs = len(rows)
+    alarmed = sum(bool(r["alarms"]) for r in rows)
+    lines = [
+        "# The runtime monitor on unchanged runs: false alarms",
+        "",
+        f"`python benchmarks/monitor_false_alarms.py {' '.join(args.folders)}` (commit "
+        f"{code_state()['commit']}): "
+        "the monitor (`amarl_sim.runtime.monitor`, default settings: CUSUM k = 1.5, h = 10) "
+        "replayed over the option records of every AMARL and AMARL-shield run of the grid, "
+        "whose plant never changed, with the table and allocation each run was masked to.",
+        "",
+        "| map | method | runs | episodes per run | options | runs with an alarm | 95 % upper "
+        "bound, per run | alarms (episode, robot, quantity) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (world, method), rs in sorted(groups.items()):
+        k = sum(bool(r["alarms"]) for r in rs)
+        eps = sorted({r["episodes"] for r in rs})
+        listed = "; ".join(
+            f"{r['run']}: " + ", ".join(f"{a['episode']} {a['robot']} {a['quantity']}"
+                                        for a in r["alarms"])
+            for r in rs if r["alarms"]
+        ) or "-"  # fmt: skip
+        lines.append(
+            f"| {world} | {method} | {len(rs)} | {', '.join(map(str, eps))} | "
+            f"{sum(r['options'] for r in rs):,} | {k} / {len(rs)} | "
+            f"{clopper_pearson_upper(k, len(rs)):.1%} | {listed} |"
+        )
+    lines += [
+        "",
+        f"In all: {alarmed} of {total_runs} unchanged runs raised an alarm (95 % upper bound "
+        f"{clopper_pearson_upper(alarmed, total_runs):.1%} per run; target: at most 1 in 20).",
+        "",
+    ]
+    out = Path(args.results)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "monitor_false_alarms.json").write_text(json.dumps(rows, indent=1) + "\n")
+    text = "\n".join(lines)
+    (out / "monitor_false_alarms.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
