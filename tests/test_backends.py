@@ -7,6 +7,7 @@ Ray runs here as a local Ray (one per module, two CPUs); ``docs/cluster.md`` run
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import pickle
@@ -282,6 +283,14 @@ def test_a_moved_run_folder_resumes(tmp_path: Path, plant_c, monkeypatch) -> Non
     legacy.update(out=str(folder), allocation_file=str(alloc))
     (folder / "config.json").write_text(json.dumps(legacy))
     train.check_resumable(cfg(folder))
+    # One written before runtime assurance (no monitor, no scenario: both off) as well, but not
+    # for a run that asks for the monitor.
+    for key in ("monitor", "scenario"):
+        legacy.pop(key)
+    (folder / "config.json").write_text(json.dumps(legacy))
+    train.check_resumable(cfg(folder))
+    with pytest.raises(ConfigError, match="monitor"):
+        train.check_resumable(dataclasses.replace(cfg(folder), monitor=True))
     data = json.loads(alloc.read_text())
     data["robots"][0]["points"] = ["p1"]
     data["robots"][1]["points"] = ["p2", "p3", "p4"]

@@ -424,10 +424,15 @@ def allocation_digest(data: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+#: Settings that ``config.json`` gained later, with the value a run made before them had.
+_ADDED_SETTINGS = {"monitor": False, "scenario": None}
+
+
 def _upgrade_record(old: dict[str, Any], out: Path, new: dict[str, Any]) -> dict[str, Any]:
-    """A ``config.json`` written before runs were movable, in today's terms: it held ``out``
-    and the allocation's path; the allocation is now compared by the copy the run kept."""
-    old = dict(old)
+    """A ``config.json`` of an earlier version, in today's terms: before runtime assurance it
+    had no ``monitor`` or ``scenario`` (both off); before runs were movable it held ``out`` and
+    the allocation's path, and the allocation is now compared by the copy the run kept."""
+    old = {**{k: v for k, v in _ADDED_SETTINGS.items() if k not in old}, **old}
     if "out" not in old:
         return old
     old.pop("out")
