@@ -18,9 +18,19 @@ from amarl_sim.interrupts import INTERRUPTED
 LAST_LINE = f"amarl: {INTERRUPTED}"
 
 
+def _as_from_a_shell() -> None:
+    """The child's signals as a shell gives them: none blocked, SIGINT and SIGTERM at their
+    defaults. A child inherits its parent's blocked and ignored signals, and a library loaded
+    by an earlier test in this process (a thread pool, Ray's driver) may leave some blocked."""
+    signal.pthread_sigmask(signal.SIG_SETMASK, [])
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+
+
 def _start(args: list[str], err: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "amarl_sim.cli", *args],
-                            stdout=subprocess.DEVNULL, stderr=err.open("w"))  # fmt: skip
+                            stdout=subprocess.DEVNULL, stderr=err.open("w"),
+                            preexec_fn=_as_from_a_shell)  # fmt: skip
 
 
 def _wait_for(ready, proc: subprocess.Popen, timeout_s: float = 120.0) -> None:
