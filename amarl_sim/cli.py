@@ -545,6 +545,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"amarl: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except (KeyboardInterrupt, interrupts.Terminated) as exc:
+        # Under `python -m`, CPython kills itself with SIGINT at exit, whatever we return, when
+        # the KeyboardInterrupt last passed through code run from a string (a dataclass being
+        # made, a namedtuple): runpy's caller saw it "unhandled". Evaluating a string resets
+        # that flag, so the shell sees 130, as it does from the `amarl` script.
+        exec("None")
         interrupts.close_progress_bars()
         print(f"amarl: {interrupts.INTERRUPTED}", file=sys.stderr)
         is_term = isinstance(exc, interrupts.Terminated)

@@ -123,6 +123,24 @@ def test_terminated_rollout(tmp_path: Path, plant_c) -> None:
     assert proc.returncode == 143
 
 
+def test_ctrl_c_through_code_run_from_a_string_exits_130(tmp_path: Path) -> None:
+    # CPython marks a KeyboardInterrupt "unhandled" when it leaves code run from a string (as
+    # a dataclass or namedtuple being made is), and `python -m` then ends by SIGINT (-2) after
+    # the command returned 130: a signal landing there made the calibration's test flaky.
+    (tmp_path / "ctrl_c_probe.py").write_text(
+        "import sys\n"
+        "from amarl_sim import cli\n"
+        "def _interrupted(args):\n"
+        "    exec('raise KeyboardInterrupt')\n"
+        "cli.cmd_worlds = _interrupted\n"
+        "sys.exit(cli.main(['worlds']))\n"
+    )
+    proc = subprocess.run([sys.executable, "-m", "ctrl_c_probe"], cwd=tmp_path,
+                          capture_output=True, text=True, check=False)  # fmt: skip
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip().splitlines()[-1] == LAST_LINE
+
+
 def test_a_closed_pipe_ends_quietly() -> None:
     proc = subprocess.Popen([sys.executable, "-m", "amarl_sim.cli", "worlds", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
