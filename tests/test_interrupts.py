@@ -141,6 +141,15 @@ def test_ctrl_c_through_code_run_from_a_string_exits_130(tmp_path: Path) -> None
     assert proc.stderr.strip().splitlines()[-1] == LAST_LINE
 
 
+def test_numpy_random_loads_before_the_work_starts() -> None:
+    # Loaded lazily at the first draw, numpy.random's compiled modules swallowed a Ctrl-C that
+    # landed during their import (about 1 in 10 signals sent 20-40 ms into a calibration).
+    code = "import sys, amarl_sim.sim.mission; print('numpy.random' in sys.modules)"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True)  # fmt: skip
+    assert proc.stdout.strip() == "True"
+
+
 def test_a_closed_pipe_ends_quietly() -> None:
     proc = subprocess.Popen([sys.executable, "-m", "amarl_sim.cli", "worlds", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip

@@ -45,6 +45,11 @@ from typing import Any
 
 import numpy as np
 
+# numpy 2 loads numpy.random at the first ``np.random`` that runs; its compiled modules then
+# register types with collections.abc and drop any exception raised meanwhile, a Ctrl-C
+# included. Loaded with this module, that happens before a command starts its work.
+import numpy.random  # noqa: F401
+
 from amarl_sim.errors import ConfigError
 
 #: Factors are cut at this many standard deviations.
