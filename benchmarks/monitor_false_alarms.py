@@ -8,8 +8,9 @@ and the allocation the run was masked to, exactly as ``--monitor`` would have me
 counts the runs with an alarm, with a 95 % Clopper-Pearson upper bound on the rate per run.
 
 Within a robot the options are replayed in the order it made them (its CUSUM streams only see
-its own options); across robots, by their end times reconstructed from the durations, which
-only affects the team's option counter in ``monitor.csv``.
+its own options); across robots, by their end times (``start_time_s`` + ``duration_s``; in
+records of an earlier version, reconstructed from the durations), which only affects the
+team's option counter in ``monitor.csv``.
 
     python benchmarks/monitor_false_alarms.py runs/map_c runs/map_a runs/map_b
 
@@ -20,7 +21,6 @@ assurance"): false alarms in at most 1 of 20 unchanged runs of 200 episodes.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from collections import defaultdict
@@ -48,29 +48,11 @@ def _table_of(run: Path) -> Path:
     raise FileNotFoundError(f"{run}: no abstraction.json beside its allocation")
 
 
-def episode_reports(options_csv: Path) -> dict[int, dict]:
-    """Per episode, the monitor's view of it: robots, their type and their options in order,
-    each with a start time from the robot's earlier options' durations."""
-    episodes: dict[int, dict] = {}
-    clock: dict[tuple[int, str], float] = defaultdict(float)
-    with options_csv.open(newline="") as f:
-        for row in csv.DictReader(f):
-            ep, rid = int(row["episode"]), row["robot"]
-            rep = episodes.setdefault(ep, {"robots": {}})
-            robot = rep["robots"].setdefault(rid, {"type": row["robot_type"], "options": []})
-            option = dict(row)
-            option["success"] = int(row["success"])
-            option["start_time_s"] = clock[(ep, rid)]
-            clock[(ep, rid)] += float(row["duration_s"])
-            robot["options"].append(option)
-    return episodes
-
-
 def replay(run: Path) -> dict:
     """The monitor over one finished run's options: its alarms and options seen."""
     from amarl_sim.abstraction.table import AbstractionTable
     from amarl_sim.runtime.assurance import _allowed
-    from amarl_sim.runtime.monitor import Monitor
+    from amarl_sim.runtime.monitor import Monitor, episode_reports
 
     table = AbstractionTable.from_json(_table_of(run).read_text())
     alloc = json.loads((run / "allocation.json").read_text())

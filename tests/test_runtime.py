@@ -331,3 +331,50 @@ def test_the_command_line_checks_the_scenario_before_anything_runs(tmp_path: Pat
                  "--out", out]) == 2  # fmt: skip
     assert not (tmp_path / "run").exists()
     assert main(["scenarios"]) == 0
+
+
+def _same(path: Path, drop: tuple[str, ...] = ("wall_time_s",)) -> list:
+    """A record file's content without its timings: CSV rows or JSON lines."""
+    if path.suffix == ".csv":
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(path.open())]
+    return [{k: v for k, v in json.loads(x).items() if k not in drop}
+            for x in path.read_text().splitlines()]  # fmt: skip
+
+
+def test_a_monitored_run_killed_mid_way_resumes_to_the_same_records(
+    tmp_path: Path, synth_c: Path
+) -> None:
+    # Killed after episode 2 was written but before the monitor saw it: the resumed process
+    # replays the monitor and the re-synthesis over the records, then trains on as one would.
+    import os
+    import subprocess
+    import sys
+
+    from amarl_sim.experiments.train import (
+        TEST_EXIT_AFTER_EPISODE,
+        TEST_EXIT_MARKER,
+        TEST_EXIT_STATUS,
+    )
+
+    kw = {"episodes": 4, "seed": 0, "scenario": "source-x2:valve_north@1"}
+    whole, summary = _train(tmp_path, synth_c, "whole", **kw)
+    lines = _same(whole / "allocations.jsonl")
+    assert lines and lines[0]["episode"] < 3  # the replay has an adaptation to reach
+    out = tmp_path / "resumed"
+    args = [sys.executable, "-m", "amarl_sim.cli", "train", "C", "--learner", "iql", "--method",
+            "amarl-shield", "--monitor", "--scenario", kw["scenario"], "--episodes", "4",
+            "--seed", "0", "--allocation", str(synth_c), "--out", str(out)]  # fmt: skip
+    env = {**os.environ, TEST_EXIT_AFTER_EPISODE: "3", TEST_EXIT_MARKER: str(tmp_path / "m")}
+    first = subprocess.run(args, env=env, capture_output=True, text=True, check=False)
+    assert first.returncode == TEST_EXIT_STATUS, first.stderr
+    again = subprocess.run(args, env=env, capture_output=True, text=True, check=False)
+    assert again.returncode == 0, again.stderr
+    for name in ("episodes.csv", "options.csv", "monitor.csv"):
+        assert _same(out / name) == _same(whole / name), name
+    timings = ("seconds", "cpu_seconds")
+    assert _same(out / "allocations.jsonl", timings) == _same(whole / "allocations.jsonl", timings)
+    resumed = json.loads((out / "runtime.json").read_text())
+    for key in ("alarms", "options_monitored", "options_change_to_alarm", "resyntheses",
+                "outcome", "legs_flagged"):  # fmt: skip
+        assert resumed[key] == summary[key], key
+    assert resumed["overhead_episodes"] == 1 and summary["overhead_episodes"] == 4

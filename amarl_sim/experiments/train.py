@@ -242,7 +242,7 @@ def _resume_point(out: Path) -> tuple[int, dict | None]:
 #: with the abstraction table (benchmarks/assurance.py) and the runtime monitor.
 OPTION_FIELDS = [
     "episode", "robot", "robot_type", "origin", "target", "success", "reason", "energy_pct",
-    "risk", "duration_s", "travel_energy_pct", "travel_risk", "travel_s",
+    "risk", "duration_s", "travel_energy_pct", "travel_risk", "travel_s", "start_time_s",
 ]  # fmt: skip
 
 
@@ -312,6 +312,8 @@ def run(cfg: TrainConfig) -> TrainResult:
             option_writer.writeheader()
         recent: list[bool] = []  # successes since this call started, for the progress bar
         for ep in range(start, cfg.episodes):
+            if runtime is not None and runtime.stopped:
+                break  # resumed after the run had stopped: no safe allocation left
             if runtime is not None:
                 runtime.before_episode(ep)
             t0 = time.perf_counter()
@@ -501,12 +503,9 @@ def _runtime(cfg: TrainConfig, plant, env: PatrolEnv, out: Path, start: int, all
         return None
     from amarl_sim.runtime.assurance import from_run
 
-    if cfg.monitor and start > 0:
-        raise ConfigError(str(out), "checkpoint.json", "a run with --monitor cannot resume yet "
-                          "(the monitor's statistics and adapted allocation are not saved)",
-                          "delete the run folder to start afresh")  # fmt: skip
     folder = Path(cfg.allocation_file).parent if cfg.allocation_file else out / "synthesis"
-    return from_run(cfg.scenario, cfg.monitor, env, plant, out, folder, alloc, cfg.episodes)
+    return from_run(cfg.scenario, cfg.monitor, env, plant, out, folder, alloc, cfg.episodes,
+                    start)  # fmt: skip
 
 
 def _episodes_done(out: Path) -> int:

@@ -9,6 +9,13 @@ re-synthesis is a line of ``allocations.jsonl``; ``runtime.json`` is the run's s
 legs flagged, options from the change to the alarm, the monitor's overhead, the outcome).
 When no safe allocation is left, the team (at home between episodes) stays there and the run
 stops with outcome :data:`~amarl_sim.runtime.adapt.NO_SAFE_ALLOCATION`.
+
+A resumed run saves nothing of its own for this: the monitor is a pure function of the run's
+option records and the table, and Storm's synthesis is deterministic, so
+:meth:`~RuntimeAssurance.replay` drives the monitor and the adaptation again over the finished
+episodes' ``options.csv`` rows and arrives at the statistics, the alarms, the adapted table and
+the allocation the killed process had (``monitor.csv`` and ``allocations.jsonl`` are written
+again on the way, the re-synthesis times being the replay's).
 """
 
 from __future__ import annotations
@@ -83,6 +90,28 @@ class RuntimeAssurance:
         self.episodes_s = 0.0
         self._applied = False
         self._t0 = 0.0
+        self._timed = True
+        self.timed_episodes = 0
+
+    @property
+    def stopped(self) -> bool:
+        """No safe allocation was left: the run must not go on."""
+        return self.outcome == NO_SAFE_ALLOCATION
+
+    def replay(self, reports: dict[int, dict[str, Any]], episodes_done: int) -> bool:
+        """Bring a resumed run's monitor and allocation to where they were after
+        ``episodes_done`` episodes, from those episodes' option records
+        (``monitor.episode_reports``). Returns ``False`` when the run had stopped (no safe
+        allocation left). Not timed: the overhead is measured on episodes run."""
+        self._timed = False
+        try:
+            for ep in range(episodes_done):
+                self.before_episode(ep)
+                if not self.after_episode(ep, reports.get(ep, {"robots": {}})):
+                    return False
+            return True
+        finally:
+            self._timed = True
 
     def before_episode(self, episode: int) -> None:
         """Put the scenario's change into the plant from its episode on."""
@@ -98,12 +127,15 @@ class RuntimeAssurance:
     def after_episode(self, episode: int, report: dict[str, Any]) -> bool:
         """Monitor the episode's options; on an alarm re-synthesise and swap the mask and the
         shield. Returns ``False`` when the run must stop (no safe allocation left)."""
-        self.episodes_s += time.perf_counter() - self._t0
+        if self._timed:
+            self.episodes_s += time.perf_counter() - self._t0
+            self.timed_episodes += 1
         if self.monitor is None:
             return True
         t0 = time.perf_counter()
         alarms = self.monitor.observe_episode(episode, report)
-        self.monitor_s += time.perf_counter() - t0
+        if self._timed:
+            self.monitor_s += time.perf_counter() - t0
         if not alarms:
             return True
         for a in alarms:
@@ -182,6 +214,7 @@ class RuntimeAssurance:
                 "episodes_s": round(self.episodes_s, 4),
                 "monitor_overhead": round(self.monitor_s / self.episodes_s, 5)
                 if self.episodes_s > 0 else None,
+                "overhead_episodes": self.timed_episodes,  # run by this process, not replayed
             })  # fmt: skip
             self.monitor.close()
         return data
@@ -200,11 +233,18 @@ def shield_for(mission: Any):
     return make
 
 
+#: What a monitored run writes besides its records; a resumed run writes them again.
+RUNTIME_FILES = ("monitor.csv", "allocations.jsonl", "abstraction_adapted_*.json")
+
+
 def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Path,
-             folder: Path, allocation: dict[str, Any] | None, episodes: int) -> RuntimeAssurance:  # fmt: skip
+             folder: Path, allocation: dict[str, Any] | None, episodes: int,
+             episodes_done: int = 0) -> RuntimeAssurance:  # fmt: skip
     """The runtime assurance of a training run: its scenario parsed against the plant, and
-    with ``monitor`` the table beside the allocation (``folder/abstraction.json``)."""
+    with ``monitor`` the table beside the allocation (``folder/abstraction.json``). A run
+    resumed after ``episodes_done`` episodes is replayed to where it was (check ``stopped``)."""
     from amarl_sim.errors import ConfigError
+    from amarl_sim.runtime.monitor import episode_reports
     from amarl_sim.runtime.scenarios import parse_scenario
 
     parsed = parse_scenario(scenario, plant.world, plant.fleet, episodes) if scenario else None
@@ -217,4 +257,13 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
             raise ConfigError(str(path), "(file)", f"the monitor needs the abstraction table: "
                               f"{exc}", "keep abstraction.json next to allocation.json") from None  # fmt: skip
     make = shield_for(plant.world.mission) if env.shield is not None else None
-    return RuntimeAssurance(env, out, parsed, monitor, table, allocation, make)
+    if monitor:
+        for pattern in RUNTIME_FILES:
+            for path in out.glob(pattern):
+                path.unlink()
+    runtime = RuntimeAssurance(env, out, parsed, monitor, table, allocation, make)
+    if episodes_done and monitor:
+        options = out / "options.csv"
+        reports = episode_reports(options, episodes_done) if options.is_file() else {}
+        runtime.replay(reports, episodes_done)
+    return runtime

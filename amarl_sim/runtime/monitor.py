@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections import defaultdict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -329,3 +330,31 @@ class Monitor:
         if self._file is not None:
             self._file.close()
             self._file = None
+
+
+def episode_reports(options_csv: Path, before: int | None = None) -> dict[int, dict[str, Any]]:
+    """Per episode, what the monitor sees of it, read back from a run's ``options.csv``: the
+    robots, their type and their options in order (episodes before ``before`` only).
+
+    The rows hold the numbers the live reports held (written at full precision), so the
+    monitor replayed over them reaches the statistics and alarms it reached live. Records of
+    an earlier version lack ``start_time_s``; a robot's options then start where its previous
+    one ended, which orders the team's options by end time as closely as the durations allow
+    (a robot's own options, and so every alarm, keep their order either way).
+    """
+    episodes: dict[int, dict[str, Any]] = {}
+    clock: dict[tuple[int, str], float] = defaultdict(float)
+    with options_csv.open(newline="") as f:
+        for row in csv.DictReader(f):
+            ep, rid = int(row["episode"]), row["robot"]
+            if before is not None and ep >= before:
+                continue
+            rep = episodes.setdefault(ep, {"robots": {}})
+            robot = rep["robots"].setdefault(rid, {"type": row["robot_type"], "options": []})
+            option = dict(row)
+            option["success"] = int(row["success"])
+            if not row.get("start_time_s"):
+                option["start_time_s"] = clock[(ep, rid)]
+            clock[(ep, rid)] = float(option["start_time_s"]) + float(row["duration_s"])
+            robot["options"].append(option)
+    return episodes
