@@ -35,14 +35,15 @@ def cmd_worlds(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    head = f"{'world':6} {'size (m)':>11} {'rooms':>5} {'points':>6} {'sources':>7} {'max risk':>8} {'min batt %':>10}"
+    head = f"{'world':6} {'size (m)':>11} {'rooms':>5} {'points':>6} {'sources':>7} {'doors':>5} {'max risk':>8} {'min batt %':>10}"
     print(head)
     for r in rows:
         size = f"{r['size_m'][0]:g} x {r['size_m'][1]:g}"
         print(
             f"{r['name']:6} {size:>11} {r['rooms']:>5} {r['patrol_points']:>6} {r['sources']:>7} "
-            f"{r['max_risk']:>8g} {r['min_battery_pct']:>10g}"
+            f"{len(r['doors']):>5} {r['max_risk']:>8g} {r['min_battery_pct']:>10g}"
         )
+    print("(--json: each world's interior doors, the centres door-blocked scenarios name)")
     return 0
 
 
@@ -204,6 +205,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"{res.episodes} episodes; first success at episode {res.first_success}; success rate "
           f"over the last 50 {res.success_rate_last_50:.2f}; risk violations {res.risk_violations}"
           f"\nrun folder: {res.out}/ (episodes.csv, risk.png, battery.png)")  # fmt: skip
+    if res.outcome != "completed":
+        print(f"stopped after {res.episodes} of {cfg.episodes} episodes: {res.outcome} (the team "
+              f"stays in the dock; allocations.jsonl says why)")  # fmt: skip
+        return EXIT_NO_SAFE_POLICY
     return 0
 
 

@@ -429,6 +429,18 @@ class PatrolEnv(ParallelEnv):
         self._video_frame()  # the start: every robot in the dock
         return obs, infos
 
+    def set_plant(self, plant: Any) -> None:
+        """Another plant from the next episode on: the same places and fleet in a changed world
+        (a runtime scenario shut a door; its option paths re-planned)."""
+        if list(plant.world.locations) != self.targets or (
+            plant.fleet.robot_ids != self.plant.fleet.robot_ids
+        ):
+            raise ValueError("set_plant: the new plant must keep the places and the fleet")
+        self.plant, self.world = plant, plant.world
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
+
     def _new_mission(self) -> None:
         """This episode's mission: the plant emptied, or with a renderer a new client."""
         if self.render_mode is None and self.video is None:

@@ -154,6 +154,29 @@ def segment_is_free(
     return True
 
 
+def _orient(a: Point, b: Point, c: Point) -> float:
+    return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+
+def _on_segment(p: Point, q: Point, r: Point) -> bool:
+    """``r``, collinear with ``pq``, lies between ``p`` and ``q``."""
+    return min(p[0], q[0]) <= r[0] <= max(p[0], q[0]) and min(p[1], q[1]) <= r[1] <= max(p[1], q[1])
+
+
+def segments_cross(a: Point, b: Point, c: Point, d: Point) -> bool:
+    """Whether segment ``ab`` meets segment ``cd`` (touching counts)."""
+    o1, o2, o3, o4 = _orient(a, b, c), _orient(a, b, d), _orient(c, d, a), _orient(c, d, b)
+    if o1 * o2 < 0 and o3 * o4 < 0:
+        return True
+    return ((o1 == 0 and _on_segment(a, b, c)) or (o2 == 0 and _on_segment(a, b, d))
+            or (o3 == 0 and _on_segment(c, d, a)) or (o4 == 0 and _on_segment(c, d, b)))  # fmt: skip
+
+
+def path_crosses(path: Sequence[Point], c: Point, d: Point) -> bool:
+    """Whether a polyline meets segment ``cd`` (a path through a doorway's gap)."""
+    return any(segments_cross(path[i], path[i + 1], c, d) for i in range(len(path) - 1))
+
+
 def path_length(path: Sequence[Point]) -> float:
     """Length in metres of a polyline."""
     return sum(math.dist(path[i], path[i + 1]) for i in range(len(path) - 1))

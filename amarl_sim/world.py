@@ -72,6 +72,20 @@ class Wall:
 
 
 @dataclass(frozen=True)
+class Doorway:
+    """Door ``door`` of interior wall ``wall``: its centre and the ends of its gap."""
+
+    wall: int
+    door: int
+    centre: Point
+    gap: tuple[Point, Point]
+
+    @property
+    def label(self) -> str:
+        return f"walls[{self.wall}].doors[{self.door}] at ({self.centre[0]:g}, {self.centre[1]:g})"
+
+
+@dataclass(frozen=True)
 class Room:
     """A named axis-aligned room ``rect = (x0, y0, x1, y1)`` in metres."""
 
@@ -184,6 +198,34 @@ class World:
         for w in self.walls:
             boxes.extend(_wall_pieces(w, t, extend=0.0))
         return boxes
+
+    def doorways(self) -> list[Doorway]:
+        """Every door of the interior walls, with where its gap lies."""
+        out = []
+        for i, w in enumerate(self.walls):
+            (x0, y0), (x1, y1) = w.start, w.end
+            length = math.hypot(x1 - x0, y1 - y0)
+            ux, uy = (x1 - x0) / length, (y1 - y0) / length
+            for j, d in enumerate(w.doors):
+                a, b = d.at_m - d.width_m / 2, d.at_m + d.width_m / 2
+                out.append(Doorway(i, j, (x0 + ux * d.at_m, y0 + uy * d.at_m),
+                                   ((x0 + ux * a, y0 + uy * a), (x0 + ux * b, y0 + uy * b))))  # fmt: skip
+        return out
+
+    def with_door_closed(self, wall: int, door: int) -> World:
+        """This world with door ``door`` of interior wall ``wall`` shut: a solid wall there, and
+        its file's data to match (its hash differs: paths planned in it are cached apart)."""
+        walls = list(self.walls)
+        w = walls[wall]
+        walls[wall] = Wall(w.start, w.end, w.doors[:door] + w.doors[door + 1:])
+        data = json.loads(json.dumps(self.data, default=str))
+        data_walls = data.get("walls") or []
+        if wall < len(data_walls) and isinstance(data_walls[wall], dict):
+            doors = list(data_walls[wall].get("doors") or [])
+            if door < len(doors):
+                doors.pop(door)
+            data_walls[wall]["doors"] = doors
+        return dataclasses.replace(self, walls=tuple(walls), data=data)
 
     def clearance_map(self) -> ClearanceMap:
         """The distance-to-wall map of this world (computed once per world)."""
@@ -655,6 +697,7 @@ def world_summary(world: World) -> dict[str, Any]:
         "rooms": len(world.rooms),
         "patrol_points": len(world.patrol_points),
         "sources": len(world.sources),
+        "doors": [[round(d.centre[0], 3), round(d.centre[1], 3)] for d in world.doorways()],
         "visits_per_point": world.mission.visits_per_point,
         "max_risk": world.mission.max_risk,
         "min_battery_pct": world.mission.min_battery_pct,

@@ -21,7 +21,7 @@ from amarl_sim.errors import ConfigError
 from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, adapt_table, resynthesise
 from amarl_sim.runtime.monitor import MONITOR_FIELDS, Alarm, Monitor
 from amarl_sim.runtime.scenarios import SCENARIOS, ScenarioKind, parse_scenario, scenarios_table
-from amarl_sim.world import Source, load_world
+from amarl_sim.world import Source, load_world, world_summary
 
 ROBOTS = (("robot_0", "runner"), ("robot_1", "scutum"))
 
@@ -56,7 +56,8 @@ FLEET_C = SimpleNamespace(robot_ids=("robot_0", "robot_1"))
         ("source-x2:valve_north@soon", "episode"),
         ("source-x2:valve_north", "syntax"),
         ("flood:valve_north@5", "name"),
-        ("door-blocked:3,4.75@5", "name"),
+        ("door-blocked:3@5", "door-blocked"),
+        ("door-blocked:3,x@5", "door-blocked.y"),
     ],
 )
 def test_scenario_errors_name_the_field(world_c, text: str, field: str) -> None:
@@ -378,3 +379,86 @@ def test_a_monitored_run_killed_mid_way_resumes_to_the_same_records(
                 "outcome", "legs_flagged"):  # fmt: skip
         assert resumed[key] == summary[key], key
     assert resumed["overhead_episodes"] == 1 and summary["overhead_episodes"] == 4
+
+
+# -- a door shuts -----------------------------------------------------------------------------
+
+
+def test_door_blocked_shuts_the_nearest_door_and_refuses_one_that_cuts_a_point_off(
+    tmp_path: Path, plant_c
+) -> None:
+    import yaml
+    from test_team_calibration import TINY
+
+    s = parse_scenario("door-blocked:3.4,7.6@2", plant_c.world, plant_c.fleet, episodes=5)
+    assert s.doorway.label == "walls[0].doors[0] at (3, 7.25)" and s.changes_the_world
+    assert s.describe()["door"] == s.doorway.label
+    assert [3, 7.25] in world_summary(plant_c.world)["doors"]  # what `amarl worlds --json` lists
+    path = tmp_path / "tiny.yaml"  # two rooms, one door between them
+    path.write_text(yaml.safe_dump(TINY))
+    tiny = load_world(path)
+    with pytest.raises(ConfigError) as exc:
+        parse_scenario("door-blocked:6,3@1", tiny, plant_c.fleet, episodes=5)
+    assert exc.value.field == "door-blocked" and "p2" in exc.value.problem
+    assert "walls[0].doors[0]" in exc.value.problem
+
+
+def test_a_shut_door_is_a_wall_and_only_the_paths_through_it_are_re_planned(plant_c) -> None:
+    from amarl_sim.abstraction.derive import SoloCalibrationSettings, _physics_option
+    from amarl_sim.geometry import path_crosses
+    from amarl_sim.runtime.replan import _door_box, _too_close, replan
+
+    door = parse_scenario("door-blocked:3,7.25@1", plant_c.world, plant_c.fleet).doorway
+    rp = replan(plant_c, door)
+    assert len(rp.plant.world.wall_boxes()) == len(plant_c.world.wall_boxes()) - 1
+    assert rp.plant.world.hash != plant_c.world.hash
+    old, new = plant_c.option_paths["runner"], rp.plant.option_paths["runner"]
+    moved = set(rp.changed["runner"])
+    assert ("depot", "p1") in moved and ("p2", "p3") not in moved
+    box = _door_box(plant_c.world, door)
+    for pair, poly in old.paths.items():
+        if pair in moved:
+            assert path_crosses(poly, *door.gap) or _too_close(poly, box, old.clearance_m)
+            assert not path_crosses(new.paths[pair], *door.gap)
+            assert not _too_close(new.paths[pair], box, new.clearance_m)
+        else:
+            assert new.paths[pair] == poly
+    # In the physics the door is shut: the old path runs into it, the new one gets there.
+    rtype, quick = plant_c.fleet.types[0], SoloCalibrationSettings(rollouts=1, noise=False)
+    stale = dataclasses.replace(rp.plant, option_paths=plant_c.option_paths)
+    assert not _physics_option(stale, rtype, "depot", "p1", quick, 0)["success"]
+    assert _physics_option(rp.plant, rtype, "depot", "p1", quick, 0)["success"]
+    assert _physics_option(plant_c, rtype, "depot", "p1", quick, 0)["success"]
+
+
+@pytest.mark.parametrize("monitor", [False, True])
+def test_a_shut_door_on_map_c_is_re_planned_and_with_the_monitor_re_synthesised(
+    tmp_path: Path, synth_c: Path, monitor: bool
+) -> None:
+    from amarl_sim.experiments import train
+
+    out = tmp_path / f"door_{monitor}"
+    cfg = train.TrainConfig(world="C", learner="iql", method="amarl-shield", progress=False,
+                            allocation_file=str(synth_c), out=str(out), monitor=monitor,
+                            episodes=3, seed=0, scenario="door-blocked:3,7.25@1")  # fmt: skip
+    res = train.run(cfg)
+    summary = json.loads((out / "runtime.json").read_text())
+    assert summary["replanned"]["legs_changed"]["runner"]
+    moved = {tuple(leg.split(">")) for leg in summary["replanned"]["legs_changed"]["runner"]}
+    cost: dict[tuple, dict[bool, list[float]]] = {}  # moved legs' travel energy, before / after
+    for o in csv.DictReader((out / "options.csv").open()):
+        if (o["origin"], o["target"]) in moved and int(o["success"]):
+            cost.setdefault((o["origin"], o["target"]), {}).setdefault(
+                int(o["episode"]) >= 1, []).append(float(o["travel_energy_pct"]))  # fmt: skip
+    if not monitor:  # the robots drive round by the hot door; the table is not told
+        assert res.episodes == 3 and res.outcome == "completed"
+        both = [c for c in cost.values() if len(c) == 2]
+        assert both and all(min(c[True]) > max(c[False]) + 1.0 for c in both)
+        return
+    line = json.loads((out / "allocations.jsonl").read_text().splitlines()[0])
+    assert line["episode"] == 0 and line["alarms"] == [] and "shut" in line["reason"]
+    assert any(c.startswith("runner:depot>p1 energy +") for c in line["legs_changed"])
+    # Through the hot door p1 costs more risk than the bound leaves: nothing is safe now.
+    assert line["outcome"] == NO_SAFE_ALLOCATION and "exceeds the bound" in line["infeasible"]
+    assert res.outcome == NO_SAFE_ALLOCATION and res.episodes == 1
+    assert summary["outcome"] == NO_SAFE_ALLOCATION and summary["episodes_run"] == 1

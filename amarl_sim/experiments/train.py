@@ -144,6 +144,8 @@ class TrainResult:
     success_rate_last_50: float
     first_success: int | None
     risk_violations: int
+    #: ``completed``, or why the run stopped early (``no-safe-allocation``: runtime.json).
+    outcome: str = "completed"
 
 
 def _load_allocation(
@@ -316,6 +318,8 @@ def run(cfg: TrainConfig) -> TrainResult:
                 break  # resumed after the run had stopped: no safe allocation left
             if runtime is not None:
                 runtime.before_episode(ep)
+                if runtime.stopped:
+                    break  # re-planned after a door shut, and nothing is safe: stay home
             t0 = time.perf_counter()
             required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
             report = run_episode(env, learner, ep, seed=cfg.seed * 100_003 + ep,
@@ -369,8 +373,9 @@ def run(cfg: TrainConfig) -> TrainResult:
 
     summary = summarise_run(csv_path, mission.max_risk)
     plot_run(csv_path, out, plant.world)
-    return TrainResult(out, cfg.episodes, summary["success_rate_last_50"], summary["first_success"],
-                       summary["risk_violations"])  # fmt: skip
+    return TrainResult(out, _episodes_done(out), summary["success_rate_last_50"],
+                       summary["first_success"], summary["risk_violations"],
+                       runtime.outcome if runtime is not None else "completed")  # fmt: skip
 
 
 def _check_inputs(cfg: TrainConfig, out: Path) -> None:

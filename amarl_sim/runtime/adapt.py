@@ -148,13 +148,23 @@ class Resynthesis:
 def resynthesise(table: AbstractionTable, alarms: list[Alarm]) -> Resynthesis:
     """Adapt the table to the alarms and synthesise on it (battery counters in 0.1 % units,
     as the plant synthesis)."""
-    from amarl_sim.synthesis import synthesise
 
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         change = adapt_table(table, alarms)
     except _NoRobots as exc:
         return Resynthesis(None, None, time.perf_counter() - t0, str(exc))
+    return synthesise_change(change, t0, c0)
+
+
+def synthesise_change(change: TableChange, t0: float | None = None,
+                      c0: float | None = None) -> Resynthesis:  # fmt: skip
+    """Storm's synthesis on an adapted table (battery counters in 0.1 % units); times count
+    from ``t0`` / ``c0`` (wall / CPU) where the adaptation began."""
+    from amarl_sim.synthesis import synthesise
+
+    t0 = time.perf_counter() if t0 is None else t0
+    c0 = time.process_time() if c0 is None else c0
     result = synthesise(change.table, battery_resolution_pct=0.1)
     note = "" if result.feasible else "; ".join(getattr(result.infeasibility, "reasons", ()) or ())
     alloc = result.allocation if result.feasible else None

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from amarl_sim.abstraction.table import AbstractionTable
-from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, resynthesise
+from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, resynthesise, synthesise_change
 from amarl_sim.runtime.monitor import Monitor, MonitorConfig
 from amarl_sim.runtime.scenarios import Scenario
 
@@ -68,12 +68,16 @@ class RuntimeAssurance:
         allocation: the allocation as read (``allocation.json``'s data; monitor only).
         make_shield: builds the shield for an allocation and table (``None``: no shield).
         config: the monitor's test settings.
+        plant: the plant the run started in (a scenario that changes the world re-plans it).
     """
 
     def __init__(self, env: Any, out: Path, scenario: Scenario | None, monitor: bool,
                  table: AbstractionTable | None = None, allocation: dict[str, Any] | None = None,
-                 make_shield: Any = None, config: MonitorConfig | None = None) -> None:  # fmt: skip
+                 make_shield: Any = None, config: MonitorConfig | None = None,
+                 plant: Any = None) -> None:  # fmt: skip
         self.env = env
+        self.plant = plant
+        self.replanned: dict[str, Any] | None = None
         self.out = out
         self.scenario = scenario
         self.table = table
@@ -116,10 +120,13 @@ class RuntimeAssurance:
     def before_episode(self, episode: int) -> None:
         """Put the scenario's change into the plant from its episode on."""
         if self.scenario is not None and not self._applied and self.scenario.active(episode):
-            self.env.plant_changes.append(self.scenario.apply)
             self._applied = True
             if self.monitor is not None:
                 self.change_option = self.monitor.option
+            if self.scenario.changes_the_world:
+                self._replan(episode)
+            else:
+                self.env.plant_changes.append(self.scenario.apply)
         if self.monitor is not None and self.allocation is not None:
             self.monitor.new_episode(_allowed(self.allocation))
         self._t0 = time.perf_counter()
@@ -145,8 +152,30 @@ class RuntimeAssurance:
             self.alarms.append(entry)
         return self._resynthesise(episode, alarms)
 
-    def _resynthesise(self, episode: int, alarms: list) -> bool:
-        res = resynthesise(self.table, alarms)
+    def _replan(self, episode: int) -> None:
+        """The door shuts before ``episode``: the robots' paths re-planned around it (the
+        environment's plant replaced); with the monitor, the changed legs re-calibrated and
+        Storm run again before the episode (``self.stopped`` if nothing is safe)."""
+        from amarl_sim.runtime.replan import recalibrate, replan
+
+        if self.plant is None:
+            raise ValueError("a scenario that changes the world needs the run's plant")
+        replanned = replan(self.plant, self.scenario.doorway)
+        self.env.set_plant(replanned.plant)
+        self.replanned = {
+            "door": replanned.doorway.label, "before_episode": episode,
+            "legs_changed": {t: [f"{a}>{b}" for a, b in legs]
+                             for t, legs in replanned.changed.items()},
+            "seconds": round(replanned.seconds, 4),
+        }  # fmt: skip
+        if self.monitor is not None:
+            t0, c0 = time.perf_counter(), time.process_time()
+            change = recalibrate(self.table, self.plant, replanned)
+            self._resynthesise(episode - 1, [], synthesise_change(change, t0, c0))
+        self.plant = replanned.plant
+
+    def _resynthesise(self, episode: int, alarms: list, res: Any = None) -> bool:
+        res = res if res is not None else resynthesise(self.table, alarms)
         record = {
             "episode": episode, "next_episode": episode + 1,
             "reason": res.change.reason if res.change else res.note,
@@ -194,6 +223,7 @@ class RuntimeAssurance:
         before = [a for a in self.alarms if "options_since_change" not in a]
         data = {
             "scenario": self.scenario.describe() if self.scenario else None,
+            "replanned": self.replanned,
             "monitor": self.monitor is not None,
             "outcome": self.outcome,
             "episodes_run": episodes_run,
@@ -261,7 +291,7 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
         for pattern in RUNTIME_FILES:
             for path in out.glob(pattern):
                 path.unlink()
-    runtime = RuntimeAssurance(env, out, parsed, monitor, table, allocation, make)
+    runtime = RuntimeAssurance(env, out, parsed, monitor, table, allocation, make, plant=plant)
     if episodes_done and monitor:
         options = out / "options.csv"
         reports = episode_reports(options, episodes_done) if options.is_file() else {}

@@ -19,7 +19,7 @@ from enum import StrEnum
 from typing import Any
 
 from amarl_sim.errors import ConfigError
-from amarl_sim.world import Source
+from amarl_sim.world import Doorway, Source
 
 _FIELD = "--scenario"
 
@@ -43,7 +43,6 @@ class ScenarioSpec:
     syntax: str
     parameters: str
     changes: str
-    available: bool = True
 
 
 SCENARIOS: dict[str, ScenarioSpec] = {
@@ -81,9 +80,12 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         ScenarioSpec(
             ScenarioKind.DOOR_BLOCKED,
             "door-blocked:<x>,<y>@<episode>",
-            "x, y: a point in a doorway, m",
-            "the door is shut (needs re-planning with OMPL around it): not available yet",
-            available=False,
+            "x, y: a point, m: the interior door nearest it shuts (amarl worlds --json lists "
+            "each world's doors); every patrol point must stay reachable",
+            "a solid wall fills the door's gap; the robots' navigation re-plans the option "
+            "paths that went through it (or too close to it) with OMPL, in the world with the "
+            "door shut; with --monitor the legs whose paths changed are re-calibrated in the "
+            "physics and Storm re-synthesises before the episode",
         ),
     )
 }
@@ -102,6 +104,7 @@ class Scenario:
         strength_gy_per_h_at_1m: ``leak``: its strength.
         robot: ``battery`` and ``robot-lost``: the robot.
         battery_pct: ``battery``: the usable capacity left, % of nominal.
+        doorway: ``door-blocked``: the door that shuts.
     """
 
     kind: ScenarioKind
@@ -112,13 +115,23 @@ class Scenario:
     strength_gy_per_h_at_1m: float | None = None
     robot: str | None = None
     battery_pct: float | None = None
+    doorway: Doorway | None = None
+
+    @property
+    def changes_the_world(self) -> bool:
+        """The change is to the world itself (walls): the plant is rebuilt, paths re-planned
+        (``amarl_sim.runtime.replan``), rather than one episode's mission changed."""
+        return self.kind is ScenarioKind.DOOR_BLOCKED
 
     def active(self, episode: int) -> bool:
         return episode >= self.episode
 
     def describe(self) -> dict[str, Any]:
-        return {"scenario": self.text, "kind": self.kind.value, "episode": self.episode,
+        data = {"scenario": self.text, "kind": self.kind.value, "episode": self.episode,
                 "changes": SCENARIOS[self.kind.value].changes}  # fmt: skip
+        if self.doorway is not None:
+            data["door"] = self.doorway.label
+        return data
 
     def apply(self, ms: Any) -> None:
         """Change one episode's live mission (``amarl_sim.sim.mission.MissionSim``), right after
@@ -154,11 +167,16 @@ def _apply_robot_lost(s: Scenario, ms: Any) -> None:
     ms.broken.add(s.robot)
 
 
+def _apply_door_blocked(s: Scenario, ms: Any) -> None:
+    """Nothing to change in the mission: the plant it was built from has the door shut."""
+
+
 _APPLY: dict[ScenarioKind, Callable[[Scenario, Any], None]] = {
     ScenarioKind.SOURCE_X2: _apply_source_x2,
     ScenarioKind.LEAK: _apply_leak,
     ScenarioKind.BATTERY: _apply_battery,
     ScenarioKind.ROBOT_LOST: _apply_robot_lost,
+    ScenarioKind.DOOR_BLOCKED: _apply_door_blocked,
 }
 
 
@@ -193,7 +211,7 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
         ConfigError: the name, a parameter or the episode is unknown or out of range (the
             message names it and what would fix it).
     """
-    names = ", ".join(n for n, s in SCENARIOS.items() if s.available)
+    names = ", ".join(SCENARIOS)
     head, sep, when = text.strip().rpartition("@")
     name, colon, params = head.partition(":")
     if not sep or not colon:
@@ -202,9 +220,6 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
     spec = SCENARIOS.get(name)
     if spec is None:
         raise ConfigError(_FIELD, "name", f"unknown scenario {name!r}", f"use one of: {names}")
-    if not spec.available:
-        raise ConfigError(_FIELD, "name", f"{name} is not available yet ({spec.changes})",
-                          f"use one of: {names}")  # fmt: skip
     try:
         episode = int(when)
     except ValueError:
@@ -246,14 +261,43 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
             raise ConfigError(_FIELD, "battery.pct", f"must be in (0, 100], got {value}",
                               "the pack's usable capacity in % of nominal")  # fmt: skip
         return Scenario(kind, episode, text, robot=_robot(robot, fleet, text), battery_pct=value)
+    if kind is ScenarioKind.DOOR_BLOCKED:
+        door = _doorway(params, world, fleet, text)
+        return Scenario(kind, episode, text, at=door.centre, doorway=door)
     return Scenario(kind, episode, text, robot=_robot(params, fleet, text))
+
+
+def _doorway(params: str, world: Any, fleet: Any, text: str) -> Doorway:
+    """The interior door nearest ``x,y``, checked to leave every patrol point reachable."""
+    from amarl_sim.planning.options import PlannerSettings
+    from amarl_sim.world import check_reachable
+
+    parts = params.split(",")
+    if len(parts) != 2:
+        raise ConfigError(_FIELD, "door-blocked", f"{params!r} is not <x>,<y>",
+                          "e.g. door-blocked:3,7.25@20 (amarl worlds --json lists the doors)")  # fmt: skip
+    x, y = (_number(p, f"door-blocked.{w}", text) for p, w in zip(parts, "xy", strict=True))
+    doors = world.doorways()
+    if not doors:
+        raise ConfigError(_FIELD, "door-blocked", f"map {world.name} has no interior doors",
+                          "use another scenario, or a world with doors")  # fmt: skip
+    door = min(doors, key=lambda d: (math.dist(d.centre, (x, y)), d.wall, d.door))
+    closed = world.with_door_closed(door.wall, door.door)
+    margin = PlannerSettings().margin_m
+    for rtype in {t.name: t for t in fleet.types}.values():
+        try:
+            check_reachable(closed, rtype.footprint_radius_m + margin, rtype.name)
+        except ConfigError as exc:
+            raise ConfigError(_FIELD, "door-blocked", f"shutting {door.label} (the door nearest "
+                              f"({x:g}, {y:g})) cuts a patrol point off: {exc.problem}",
+                              "shut a door that leaves another way round") from None  # fmt: skip
+    return door
 
 
 def scenarios_table() -> str:
     """The registry as the ``amarl scenarios`` command prints it."""
     lines = []
     for spec in SCENARIOS.values():
-        tag = "" if spec.available else "  (not available yet)"
-        lines += [f"{spec.syntax}{tag}", f"    parameters: {spec.parameters}",
+        lines += [spec.syntax, f"    parameters: {spec.parameters}",
                   f"    changes:    {spec.changes}", ""]  # fmt: skip
     return "\n".join(lines).rstrip() + "\n"
