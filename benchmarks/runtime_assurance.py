@@ -37,12 +37,16 @@ sys.path.insert(0, str(ROOT))
 
 RESULTS = ROOT / "benchmarks" / "results"
 
-#: Per map: the fleet and the scenarios (written without their ``@<episode>``).
+#: Per map: the fleet and the scenarios (written without their ``@<episode>``). The doors:
+#: on C the corridor door of p1's room (p1 is then reached through the hot internal door), on
+#: B the corridor door of p2's room (likewise, through the hot door from p1's room).
 MAPS = {
     "C": {"fleet": "runner,runner", "scenarios": [
-        "source-x2:valve_north", "leak:14,6,40", "battery:robot_0=60", "robot-lost:robot_1"]},
+        "source-x2:valve_north", "leak:14,6,40", "battery:robot_0=60", "robot-lost:robot_1",
+        "door-blocked:3,7.25"]},
     "B": {"fleet": "runner,runner,scutum", "scenarios": [
-        "source-x2:reactor_loop", "leak:17,11,150", "battery:robot_2=60", "robot-lost:robot_1"]},
+        "source-x2:reactor_loop", "leak:17,11,150", "battery:robot_2=60", "robot-lost:robot_1",
+        "door-blocked:12.75,12.25"]},
 }  # fmt: skip
 
 
@@ -120,6 +124,7 @@ def _read(job: dict, change: int, max_risk: float) -> dict:
         "resynthesis_s": summary.get("resynthesis_s", []),
         "resynthesis_cpu_s": summary.get("resynthesis_cpu_s", []),
         "monitor_overhead": summary.get("monitor_overhead"),
+        "replanned": summary.get("replanned") is not None,
     }  # fmt: skip
 
 
@@ -189,7 +194,8 @@ def report(results: dict, args) -> str:
             lines.append(
                 f"| {tag} | {monitor} | {vb} / {nb} | {va} / {na} | {done} / {planned} | "
                 f"{stopped} / {failed} | {home} / {len(rows)} | "
-                + (f"{med if med is not None else '-'} ({', '.join(str(d) for d in delays)})"
+                + ("re-planned at the change" if on and all(r.get("replanned") for r in rows)
+                   else f"{med if med is not None else '-'} ({', '.join(str(d) for d in delays)})"
                    if on and tag != "none" else "-")
                 + f" | {sum(r['false_alarms'] for r in rows) if on else '-'} | "
                 + (f"{max(resyn):.2f} wall, {max(cpu):.2f} CPU (n={len(resyn)})" if resyn else "-")
@@ -207,7 +213,9 @@ def report(results: dict, args) -> str:
         "before and after the change (k / episodes run). Missions completed after: successful "
         "episodes from the change on, over the episodes the runs were to have (a run that "
         "stops as no-safe-allocation runs no more). Options change to alarm: the team's "
-        "options from the first option of the change's episode to the first alarm after it. "
+        "options from the first option of the change's episode to the first alarm after it "
+        "(a shut door needs none: the re-planning is the system's own, and with the monitor on "
+        "the changed legs are re-calibrated and Storm re-run before the change's episode). "
         "False alarms: alarms before the change, or in a run without one (`none`).",
         "",
     ]
