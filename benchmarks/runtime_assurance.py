@@ -125,7 +125,20 @@ def _read(job: dict, change: int, max_risk: float) -> dict:
         "resynthesis_cpu_s": summary.get("resynthesis_cpu_s", []),
         "monitor_overhead": summary.get("monitor_overhead"),
         "replanned": summary.get("replanned") is not None,
+        "replanning": _replanning(out) if summary.get("replanned") else None,
     }  # fmt: skip
+
+
+def _replanning(out: Path) -> dict:
+    """A re-planned run's first re-synthesis: the legs shifted and what Storm found."""
+    path = out / "allocations.jsonl"
+    if not path.exists():
+        return {"legs_changed": json.loads((out / "runtime.json").read_text())["replanned"][
+            "legs_changed"]}  # the monitor was off: re-planned, the table not told
+    line = json.loads(path.read_text().splitlines()[0])
+    return {"reason": line["reason"], "legs_changed": line["legs_changed"],
+            "outcome": line["outcome"], "infeasible": line["infeasible"],
+            "verified": line["verified"]}  # fmt: skip
 
 
 def time_resynthesis(alloc: Path) -> dict:
@@ -201,6 +214,16 @@ def report(results: dict, args) -> str:
                 + (f"{max(resyn):.2f} wall, {max(cpu):.2f} CPU (n={len(resyn)})" if resyn else "-")
                 + f" | {f'{max(over):.2%}' if over else '-'} |"
             )  # fmt: skip
+        for key, rows in res["rows"].items():
+            seen = [r["replanning"] for r in rows if r.get("replanning") and "reason" in r["replanning"]]
+            if seen:
+                first = seen[0]
+                verdict = (first["infeasible"] if first["outcome"] == "no-safe-allocation"
+                           else f"re-synthesised: verified {first['verified']}")  # fmt: skip
+                lines += ["", f"{key.split('|')[0]}, monitor on (seed 0; the {len(seen)} runs "
+                          f"re-planned alike: {len({json.dumps(x) for x in seen})} distinct): "
+                          f"{first['reason']}; {'; '.join(first['legs_changed'])}. Storm: "
+                          f"{verdict}."]  # fmt: skip
         t = res.get("resynthesis_timing")
         if t:
             lines += ["", f"Re-synthesis of Map {world}'s table after a risk alarm on "
