@@ -164,6 +164,63 @@ def time_resynthesis(alloc: Path) -> dict:
     return {"legs": names, "seconds": times, "cpu_seconds": cpu, "feasible": res.feasible}
 
 
+def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) -> Path:
+    """Team risk per episode for every scenario, each seed a line (monitor off grey, on blue),
+    the change dashed and each monitor run's re-syntheses dotted (black: no safe allocation)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from amarl_sim.experiments.report import runtime_marks
+
+    tags = list(dict.fromkeys(j["key"][0] for j in jobs))
+    fig, axes = plt.subplots(len(tags), 1, figsize=(8, 2.1 * len(tags)), sharex=True,
+                             squeeze=False)  # fmt: skip
+    for ax, tag in zip(axes[:, 0], tags, strict=True):
+        top = bound * 1.3
+        for job in (j for j in jobs if j["key"][0] == tag):
+            out = Path(job["out"])
+            if not (out / "episodes.csv").exists():
+                continue
+            risk: dict[int, float] = {}
+            with (out / "episodes.csv").open(newline="") as f:
+                for r in csv.DictReader(f):
+                    risk[int(r["episode"])] = float(r["team_risk"])
+            eps = sorted(risk)
+            colour = "tab:blue" if job["monitor"] else "0.55"
+            ax.plot([e + 1 for e in eps], [risk[e] for e in eps], color=colour, lw=0.9,
+                    alpha=0.8)  # fmt: skip
+            top = max(top, max(risk.values(), default=0.0) * 1.05)
+            if job["monitor"]:
+                for episode, outcome in runtime_marks(out)["resyntheses"]:
+                    ax.axvline(episode + 0.5, color="tab:purple" if outcome == "re-synthesised"
+                               else "black", ls=":", lw=1.2)  # fmt: skip
+        if tag != "none":
+            ax.axvline(change + 0.5, color="black", ls="--", lw=1)
+        ax.axhline(bound, color="red", lw=1)
+        ax.axhspan(bound, top, color="red", alpha=0.1, lw=0)
+        ax.set_ylim(0, top)
+        ax.set_ylabel("team risk")
+        ax.set_title(tag if tag == "none" else next(j["scenario"] for j in jobs
+                                                    if j["key"][0] == tag), fontsize=9)  # fmt: skip
+    axes[-1, 0].set_xlabel("episode")
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color="0.55", label="monitor off"),
+               Line2D([], [], color="tab:blue", label="monitor on"),
+               Line2D([], [], color="black", ls="--", label="plant change"),
+               Line2D([], [], color="tab:purple", ls=":", label="re-synthesis"),
+               Line2D([], [], color="black", ls=":", label="no safe allocation: stop"),
+               Line2D([], [], color="red", label=f"bound {bound:g}")]  # fmt: skip
+    axes[0, 0].legend(handles=handles, fontsize=7, loc="upper left", ncol=3)
+    fig.suptitle(f"Map {world}: team risk per episode, each seed a line", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _median(values: list) -> float | None:
     values = [v for v in values if v is not None]
     return statistics.median(values) if values else None
@@ -224,6 +281,8 @@ def report(results: dict, args) -> str:
                           f"re-planned alike: {len({json.dumps(x) for x in seen})} distinct): "
                           f"{first['reason']}; {'; '.join(first['legs_changed'])}. Storm: "
                           f"{verdict}."]  # fmt: skip
+        if res.get("figure"):
+            lines += ["", f"![Map {world}: team risk per episode]({res['figure']})"]
         t = res.get("resynthesis_timing")
         if t:
             lines += ["", f"Re-synthesis of Map {world}'s table after a risk alarm on "
@@ -283,11 +342,14 @@ def main(argv: list[str] | None = None) -> int:
             rows.setdefault(f"{tag}|{'on' if monitor else 'off'}", []).append(
                 _read(job, args.change, bound)
             )
-        results[world] = {"rows": rows}
+        results_dir = Path(args.results)
+        results_dir.mkdir(parents=True, exist_ok=True)
+        png = figure(world, jobs, bound, args.change,
+                     results_dir / f"runtime_assurance_{world.lower()}.png")  # fmt: skip
+        results[world] = {"rows": rows, "figure": png.name}
         if args.time_resynthesis:
             results[world]["resynthesis_timing"] = time_resynthesis(alloc)
     results_dir = Path(args.results)
-    results_dir.mkdir(parents=True, exist_ok=True)
     (results_dir / "runtime_assurance.json").write_text(json.dumps(results, indent=1) + "\n")
     text = report(results, args)
     (results_dir / "runtime_assurance.md").write_text(text)

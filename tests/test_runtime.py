@@ -462,3 +462,9 @@ def test_a_shut_door_on_map_c_is_re_planned_and_with_the_monitor_re_synthesised(
     assert line["outcome"] == NO_SAFE_ALLOCATION and "exceeds the bound" in line["infeasible"]
     assert res.outcome == NO_SAFE_ALLOCATION and res.episodes == 1
     assert summary["outcome"] == NO_SAFE_ALLOCATION and summary["episodes_run"] == 1
+    # The run's figures mark the change and the re-synthesis that stopped it.
+    from amarl_sim.experiments.report import runtime_marks
+
+    assert runtime_marks(out) == {"change": 1, "scenario": "door-blocked:3,7.25@1",
+                                  "resyntheses": [(1, NO_SAFE_ALLOCATION)]}  # fmt: skip
+    assert (out / "risk.png").stat().st_size > 0

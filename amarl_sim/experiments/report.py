@@ -152,14 +152,50 @@ def category_shares(episodes: list[dict[str, Any]]) -> dict[str, float]:
     return {k: v / max(1, total) for k, v in counts.items()}
 
 
+def runtime_marks(out: Path) -> dict[str, Any]:
+    """What a run's runtime assurance did, for its figures: the scenario's first episode and
+    every re-synthesis (the episode it takes effect from, its outcome)."""
+    out = Path(out)
+    marks: dict[str, Any] = {"change": None, "scenario": None, "resyntheses": []}
+    runtime = out / "runtime.json"
+    if runtime.is_file():
+        scenario = json.loads(runtime.read_text()).get("scenario")
+        if scenario:
+            marks["change"], marks["scenario"] = int(scenario["episode"]), scenario["scenario"]
+    lines = out / "allocations.jsonl"
+    if lines.is_file():
+        for text in lines.read_text().splitlines():
+            rec = json.loads(text)
+            marks["resyntheses"].append((int(rec["next_episode"]), rec["outcome"]))
+    return marks
+
+
+def draw_runtime_marks(ax, marks: dict[str, Any], legend: bool = True) -> None:
+    """The plant change (dashed) and each re-synthesis (dotted) on an episode axis, where the
+    episode ``e`` is drawn at ``x = e + 1``: a mark sits before the first episode it affects."""
+    if marks["change"] is not None:
+        ax.axvline(marks["change"] + 0.5, color="black", ls="--", lw=1,
+                   label=f"plant change: {marks['scenario']}")  # fmt: skip
+    for i, (episode, outcome) in enumerate(marks["resyntheses"]):
+        safe = outcome == "re-synthesised"
+        ax.axvline(episode + 0.5, color="tab:purple" if safe else "black", ls=":", lw=1.5,
+                   label=(("re-synthesis" if safe else "no safe allocation: run stopped")
+                          if i == 0 or not safe else None))  # fmt: skip
+    if legend and (marks["change"] is not None or marks["resyntheses"]):
+        ax.legend(fontsize=8, loc="upper right")
+
+
 def plot_run(csv_path: Path, out: Path, world) -> None:
-    """``risk.png`` and ``battery.png`` of one run."""
+    """``risk.png`` and ``battery.png`` of one run, with its plant change and re-syntheses
+    marked (``runtime.json``, ``allocations.jsonl``) where it had them."""
     plt = _plt()
     eps = read_episodes(csv_path)
     label = Path(out).name
+    marks = runtime_marks(out)
     fig, ax = plt.subplots(figsize=(8, 4))
     plot_risk(ax, {label: [[e["team_risk"] for e in eps]]}, world.mission.max_risk,
               f"Cumulative team risk per episode, map {world.name}")  # fmt: skip
+    draw_runtime_marks(ax, marks)
     fig.tight_layout()
     fig.savefig(Path(out) / "risk.png", dpi=120)
     plt.close(fig)
@@ -167,6 +203,7 @@ def plot_run(csv_path: Path, out: Path, world) -> None:
     plot_battery(a1, a2, {label: [[statistics.fmean(e["battery"].values()) for e in eps]]},
                  {label: category_shares(eps)}, world.mission.min_battery_pct,
                  f"Battery conservation per episode, map {world.name}")  # fmt: skip
+    draw_runtime_marks(a1, marks)
     fig.tight_layout()
     fig.savefig(Path(out) / "battery.png", dpi=120)
     plt.close(fig)
