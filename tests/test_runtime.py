@@ -468,3 +468,45 @@ def test_a_shut_door_on_map_c_is_re_planned_and_with_the_monitor_re_synthesised(
     assert runtime_marks(out) == {"change": 1, "scenario": "door-blocked:3,7.25@1",
                                   "resyntheses": [(1, NO_SAFE_ALLOCATION)]}  # fmt: skip
     assert (out / "risk.png").stat().st_size > 0
+
+
+# -- locating extra dose ----------------------------------------------------------------------
+
+
+def test_a_leak_is_located_from_the_legs_met_and_raises_the_legs_not_met(
+    plant_c, synth_c: Path
+) -> None:
+    from amarl_sim.abstraction.table import AbstractionTable
+    from amarl_sim.runtime.locate import DoseModel
+    from amarl_sim.runtime.monitor import entry_name
+
+    model = DoseModel(plant_c)
+    x, y, s = 14.0, 6.0, 40.0  # the runtime benchmark's leak, in the corridor east of the dock
+
+    def extra(key):
+        return s * float(model.unit(key, np.array([x]), np.array([y]))[0])
+
+    met = [("runner", "p2", "p3"), ("runner", "p3", "p2"), ("runner", "p2"), ("runner", "p3"),
+           ("runner", DEPOT, "p2")]  # fmt: skip
+    rng = np.random.default_rng(0)
+    noisy = {k: extra(k) * (1 + 0.05 * rng.standard_normal()) for k in met}
+    located = model.locate(noisy)
+    assert located is not None and math.dist((located.x, located.y), (x, y)) < 1.0
+    assert located.strength_gy_per_h_at_1m == pytest.approx(s, rel=0.2) and located.r2 > 0.9
+    # A leg none of the evidence drove: its extra risk is the worst the evidence allows.
+    unmet = ("runner", DEPOT, "p3")
+    assert model.extra_risk(located, [unmet])[unmet] >= 0.9 * extra(unmet)
+    assert model.locate({k: 0.0 for k in met}) is None  # nothing extra: nothing located
+    # Through the adaptation: a risk alarm with those excesses on Map C's own table.
+    table = AbstractionTable.from_json((synth_c.parent / "abstraction.json").read_text())
+
+    def mean(k):
+        e = table.legs.get(k) or table.dwell[k]
+        return e.risk_mean if e.risk_mean is not None else e.risk
+
+    ev = {entry_name(k): [1.0 + noisy[k] / mean(k)] for k in met}
+    alarm = Alarm(3, 40, "robot_1", "risk", 30, ev, sorted(ev))
+    change = adapt_table(table, [alarm], model)
+    assert "located" in change.reason
+    assert change.table.legs[unmet].risk >= table.legs[unmet].risk + 0.9 * extra(unmet)
+    assert adapt_table(table, [alarm]).table.legs[unmet] == table.legs[unmet]  # ratios alone

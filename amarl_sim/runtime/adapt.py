@@ -6,7 +6,11 @@ since its change point says the plant has moved, and nowhere else:
 * **risk**: each flagged leg or inspection of the robot's type is scaled by the largest
   measured / mean ratio observed on it since the change point (its value, mean, bound and spread
   alike; conservative: the worst of a few samples, not their mean). A source is the same for
-  every robot of a type, so the type's entry changes.
+  every robot of a type, so the type's entry changes. Then, with the plant's dose model
+  (``runtime.locate``), a point source is fitted to the extra risk of every entry met since the
+  change point, and every leg and inspection of every type, met or not, gets at least the risk
+  that source adds (the worst over the positions the evidence cannot tell apart): a stronger
+  valve or a new leak raises the dose of paths the robots have not driven since.
 * **energy**: a battery's energy percentages scale with its pack, so the robot gets a type of
   its own (``runner_robot_0``: a copy of its type's entries) whose every entry is scaled by the
   median measured / mean ratio of its options since the change point (at least 1).
@@ -20,6 +24,7 @@ result replaces the mask and the shield's budgets between episodes.
 from __future__ import annotations
 
 import dataclasses
+import math
 import statistics
 import time
 from collections.abc import Iterable
@@ -57,12 +62,61 @@ class TableChange:
     reason: str
 
 
-def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm]) -> TableChange:
+def _excess(table: AbstractionTable, alarms: list[Alarm]) -> dict[tuple[str, ...], float]:
+    """Per entry met since a risk alarm's change point: its mean extra risk over the table's."""
+    names = {entry_name(k): (k, e) for entries in (table.legs, table.dwell)
+             for k, e in entries.items()}  # fmt: skip
+    out: dict[tuple[str, ...], list[float]] = {}
+    for alarm in alarms:
+        if alarm.quantity != "risk":
+            continue
+        for name, ratios in alarm.evidence.items():
+            if name in names and ratios and all(math.isfinite(r) for r in ratios):
+                key, entry = names[name]
+                mean = entry.risk_mean if entry.risk_mean is not None else entry.risk
+                out.setdefault(key, []).extend((r - 1.0) * mean for r in ratios)
+    return {k: statistics.fmean(v) for k, v in out.items()}
+
+
+def _located(table: AbstractionTable, alarms: list[Alarm], locator: Any, legs: dict,
+             dwell: dict, changed: list[str]) -> str:  # fmt: skip
+    """Shift every entry's risk by what the fitted source adds (``runtime.locate``)."""
+    located = locator.locate(_excess(table, alarms))
+    if located is None:
+        return ""
+    keys = [*legs, *dwell]
+    extra = locator.extra_risk(located, keys)
+    shifted, top = 0, 0.0
+    for key, add in extra.items():
+        if add <= 1e-9:
+            continue
+        entries = legs if len(key) == 3 else dwell
+        old, entry = (table.legs if len(key) == 3 else table.dwell)[key], entries[key]
+        changes = {}
+        for name in ("risk", "risk_mean", "risk_ucb"):
+            before, now = getattr(old, name), getattr(entry, name)
+            if before is not None:
+                changes[name] = max(now, before + add)
+        entries[key] = replace(entry, **changes)
+        shifted, top = shifted + 1, max(top, add)
+    d = located.describe()
+    changed.append(f"{shifted} entries' risk shifted by up to {top:.3g} (a point source fitted at "
+                   f"({d['at'][0]:g}, {d['at'][1]:g}), {d['strength_gy_per_h_at_1m']:g} Gy/h at "
+                   f"1 m, r2 {d['r2']:.2f}; the worst of {d['candidates_within_noise']} "
+                   f"positions within the noise)")  # fmt: skip
+    return f"extra dose located near ({d['at'][0]:g}, {d['at'][1]:g})"
+
+
+def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any = None
+                ) -> TableChange:  # fmt: skip
     """The table with every alarm's evidence applied (see the module docstring).
 
     Alarms of one episode are measured against the same table, so an entry flagged by several
-    (two robots of a type, or one robot twice) is scaled once, by the largest ratio.
+    (two robots of a type, or one robot twice) is scaled once, by the largest ratio. With a
+    ``locator`` (``runtime.locate.DoseModel``), risk alarms also shift every entry by what a
+    point source fitted to their evidence adds, where one explains it.
     """
+    alarms = list(alarms)
     types = dict(table.robots)
     removed: list[str] = []
     reasons: list[str] = []
@@ -96,6 +150,10 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm]) -> TableChange
         entries = legs if len(key) == 3 else dwell
         entries[key] = _scale(entries[key], "risk", ratio)
         changed.append(f"{entry_name(key)} risk x{ratio:.3g}")
+    if locator is not None and risk_ratio:
+        where = _located(table, alarms, locator, legs, dwell, changed)
+        if where:
+            reasons.append(where)
     robots = [(r, t) for r, t in table.robots if r not in removed]
     for rid, ratio in sorted(energy_ratio.items()):
         if rid in removed:
@@ -145,13 +203,13 @@ class Resynthesis:
         return self.allocation is not None
 
 
-def resynthesise(table: AbstractionTable, alarms: list[Alarm]) -> Resynthesis:
-    """Adapt the table to the alarms and synthesise on it (battery counters in 0.1 % units,
-    as the plant synthesis)."""
+def resynthesise(table: AbstractionTable, alarms: list[Alarm], locator: Any = None) -> Resynthesis:
+    """Adapt the table to the alarms (``locator``: see :func:`adapt_table`) and synthesise on
+    it (battery counters in 0.1 % units, as the plant synthesis)."""
 
     t0, c0 = time.perf_counter(), time.process_time()
     try:
-        change = adapt_table(table, alarms)
+        change = adapt_table(table, alarms, locator)
     except _NoRobots as exc:
         return Resynthesis(None, None, time.perf_counter() - t0, str(exc))
     return synthesise_change(change, t0, c0)

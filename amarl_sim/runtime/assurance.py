@@ -174,8 +174,20 @@ class RuntimeAssurance:
             self._resynthesise(episode - 1, [], synthesise_change(change, t0, c0))
         self.plant = replanned.plant
 
+    def _locator(self) -> Any:
+        """The plant's dose model for locating extra dose (``runtime.locate``), or None."""
+        if self.plant is None:
+            return None
+        from amarl_sim.runtime.locate import DoseModel
+
+        fleet = self.plant.fleet
+        base = dict(zip(fleet.robot_ids, (t.name for t in fleet.types), strict=True))
+        return DoseModel(self.plant, {t: base[rid] for rid, t in self.table.robots if rid in base})
+
     def _resynthesise(self, episode: int, alarms: list, res: Any = None) -> bool:
-        res = res if res is not None else resynthesise(self.table, alarms)
+        if res is None:
+            risk = any(a.quantity == "risk" for a in alarms)
+            res = resynthesise(self.table, alarms, self._locator() if risk else None)
         record = {
             "episode": episode, "next_episode": episode + 1,
             "reason": res.change.reason if res.change else res.note,
