@@ -12,7 +12,10 @@ several seeds, and reports per map, scenario and monitor setting:
 * the monitor's overhead (its time over the episodes' wall time).
 
 It also times a re-synthesis of the map's own table after a risk alarm on its three most
-used legs (``--time-resynthesis``; Map B's target: 5 s).
+used legs (``--time-resynthesis``; Map B's target: 5 s), lists each monitored run's first
+re-synthesis (where the extra dose was located, what Storm verified) and each shut door's
+re-planned legs, and draws ``runtime_assurance_<map>.png``: team risk per episode for every
+scenario, seed by seed, the change and the re-syntheses marked.
 
     python benchmarks/runtime_assurance.py [--maps C,B] [--seeds 5] [--episodes 40]
         [--change 15] [--workers 2] [--runs runs/runtime_assurance] [--no-run]
@@ -126,7 +129,21 @@ def _read(job: dict, change: int, max_risk: float) -> dict:
         "monitor_overhead": summary.get("monitor_overhead"),
         "replanned": summary.get("replanned") is not None,
         "replanning": _replanning(out) if summary.get("replanned") else None,
+        "first_resynthesis": _first_resynthesis(out),
+        "seed": job["seed"],
     }  # fmt: skip
+
+
+def _first_resynthesis(out: Path) -> dict | None:
+    """A monitored run's first re-synthesis: when, why, where the extra dose was put."""
+    path = out / "allocations.jsonl"
+    if not path.exists():
+        return None
+    line = json.loads(path.read_text().splitlines()[0])
+    located = [c for c in line["legs_changed"] if "point source fitted" in c]
+    return {"episode": line["episode"], "reason": line["reason"], "outcome": line["outcome"],
+            "located": located[0] if located else None,
+            "verified_team_risk": (line["verified"] or {}).get("completed_team_risk")}  # fmt: skip
 
 
 def _replanning(out: Path) -> dict:
@@ -281,6 +298,17 @@ def report(results: dict, args) -> str:
                           f"re-planned alike: {len({json.dumps(x) for x in seen})} distinct): "
                           f"{first['reason']}; {'; '.join(first['legs_changed'])}. Storm: "
                           f"{verdict}."]  # fmt: skip
+        for key, rows in res["rows"].items():
+            firsts = [(r["seed"], r["first_resynthesis"]) for r in rows
+                      if r.get("first_resynthesis")]  # fmt: skip
+            if not firsts or key.startswith("door-blocked"):
+                continue
+            lines += ["", f"{key.split('|')[0]}, monitor on, first re-synthesis per seed:"]
+            for seed, f in firsts:
+                verdict = (f"verified team risk {f['verified_team_risk']:.4f}"
+                           if f["verified_team_risk"] is not None else f["outcome"])  # fmt: skip
+                lines.append(f"- seed {seed}, after episode {f['episode']}: {verdict}"
+                             + (f"; {f['located']}" if f["located"] else ""))  # fmt: skip
         if res.get("figure"):
             lines += ["", f"![Map {world}: team risk per episode]({res['figure']})"]
         t = res.get("resynthesis_timing")
