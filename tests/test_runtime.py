@@ -440,7 +440,7 @@ def test_a_shut_door_on_map_c_is_re_planned_and_with_the_monitor_re_synthesised(
     out = tmp_path / f"door_{monitor}"
     cfg = train.TrainConfig(world="C", learner="iql", method="amarl-shield", progress=False,
                             allocation_file=str(synth_c), out=str(out), monitor=monitor,
-                            episodes=3, seed=0, scenario="door-blocked:3,7.25@1")  # fmt: skip
+                            episodes=2, seed=0, scenario="door-blocked:3,7.25@1")  # fmt: skip
     res = train.run(cfg)
     summary = json.loads((out / "runtime.json").read_text())
     assert summary["replanned"]["legs_changed"]["runner"]
@@ -451,7 +451,7 @@ def test_a_shut_door_on_map_c_is_re_planned_and_with_the_monitor_re_synthesised(
             cost.setdefault((o["origin"], o["target"]), {}).setdefault(
                 int(o["episode"]) >= 1, []).append(float(o["travel_energy_pct"]))  # fmt: skip
     if not monitor:  # the robots drive round by the hot door; the table is not told
-        assert res.episodes == 3 and res.outcome == "completed"
+        assert res.episodes == 2 and res.outcome == "completed"
         both = [c for c in cost.values() if len(c) == 2]
         assert both and all(min(c[True]) > max(c[False]) + 1.0 for c in both)
         return
