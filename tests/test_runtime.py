@@ -172,16 +172,23 @@ def test_a_doubled_risk_alarms_within_a_few_options_and_flags_the_legs(tmp_path:
     assert all(r["threshold"] for r in rows if r["verdict"] == "alarm")
 
 
-def test_two_failures_of_one_robot_alarm_one_does_not() -> None:
+def test_a_leg_that_never_failed_alarms_at_its_first_failure_one_that_stalls_at_the_second() -> None:
     table = _table()
     rng = np.random.default_rng(1)
-    mon = Monitor(table, None)
-    assert mon.observe_episode(0, _episode(table, rng, fail={2})) == []  # one stall: noise
+    for ep in range(3):
+        assert Monitor(table, None).observe_episode(ep, _episode(table, rng)) == []
+    alarms = Monitor(table, None).observe_episode(0, _episode(table, rng, fail={2}))
+    assert [(a.robot, a.quantity) for a in alarms] == [("robot_0", "success"),
+                                                       ("robot_1", "success")]  # fmt: skip
+    # Legs the calibration saw stall in 1 of 60 drives: one failure is noise, two are not.
+    stalls = dataclasses.replace(table, legs={k: dataclasses.replace(v, success_prob=59 / 60)
+                                              for k, v in table.legs.items()})  # fmt: skip
+    mon = Monitor(stalls, None)
+    assert mon.observe_episode(0, _episode(stalls, rng, fail={2})) == []
     for ep in range(1, 6):
-        assert mon.observe_episode(ep, _episode(table, rng)) == []
-    alarms = mon.observe_episode(6, _episode(table, rng, fail={0}))
-    assert alarms == []  # the first failure long decayed
-    alarms = mon.observe_episode(7, _episode(table, rng, fail={0}))
+        assert mon.observe_episode(ep, _episode(stalls, rng)) == []
+    assert mon.observe_episode(6, _episode(stalls, rng, fail={0})) == []  # the first decayed
+    alarms = mon.observe_episode(7, _episode(stalls, rng, fail={0}))
     assert [(a.robot, a.quantity) for a in alarms] == [("robot_0", "success"),
                                                        ("robot_1", "success")]  # fmt: skip
 

@@ -30,9 +30,13 @@ can never raise an alarm: it takes three large residuals close together, which a
 a few standard deviations gives in three options. Duration is recorded but does not alarm
 (traffic makes its tail heavy, and no available scenario changes it). The measured rate on
 unchanged noisy runs is in docs/runtime_assurance.md. The success test with ``p1 = 0.5``,
-``h = 8``: one failure raises ``S`` by ``log(p1 / p0)`` (6.2 at ``p0 = 1e-3``), every success
-lowers it by about 0.69, so two failures of one robot within a few options raise the alarm, one
-does not.
+``h = 6``: one failure raises ``S`` by ``log(p1 / p0)``, every success lowers it by about 0.69.
+On a leg the calibration never saw fail (``p0`` at its floor ``1e-3``: 6.2) one failure raises
+the alarm; on a leg that failed in some of its calibration samples (a stall in traffic; ``p0``
+1/60 or more: at most 3.4) it takes two or three close together. One failure suffices there
+because leg failures are that rare in the learners' plant: none in 500,172 options of the
+paper's unchanged grid (Maps C, A, B, AMARL and AMARL-shield), so the single-failure alarm adds
+no false alarm there, and a robot whose drive fails is noticed at its first option.
 
 Alongside, each robot's running totals in an episode are compared with what its verified mask
 allows (``mask_risk``, ``mask_energy_pct``): a total beyond it is recorded (``over-route``) but is
@@ -87,7 +91,7 @@ class MonitorConfig:
         default_factory=lambda: {"energy_pct": 0.01, "risk": 1e-5, "duration_s": 0.1}
     )
     p1: float = 0.5
-    h_success: float = 8.0
+    h_success: float = 6.0
     min_failure_p: float = 1e-3
     flag_z: float = 2.0
 
