@@ -197,10 +197,9 @@ def test_options_cut_short_by_an_empty_battery_are_no_evidence_about_the_leg() -
     table = _table()
     rng = np.random.default_rng(1)
     mon = Monitor(table, None)
-    for ep in range(6):  # what two stalls alarm on, an empty battery every episode does not
+    for ep in range(6):  # what one stall alarms on, an empty battery every episode does not
         assert mon.observe_episode(ep, _episode(table, rng, fail={0}, why="battery empty")) == []
-    assert mon.observe_episode(6, _episode(table, rng, fail={0}, why="stalled")) == []
-    alarms = mon.observe_episode(7, _episode(table, rng, fail={0}, why="option time limit"))
+    alarms = mon.observe_episode(6, _episode(table, rng, fail={0}, why="option time limit"))
     assert {a.quantity for a in alarms} == {"success"}
 
 
