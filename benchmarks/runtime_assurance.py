@@ -155,10 +155,11 @@ def _replanning(out: Path) -> dict:
     line = json.loads(path.read_text().splitlines()[0])
     return {"reason": line["reason"], "legs_changed": line["legs_changed"],
             "outcome": line["outcome"], "infeasible": line["infeasible"],
-            "verified": line["verified"]}  # fmt: skip
+            "verified": line["verified"], "seconds": line["seconds"],
+            "recalibration_s": line.get("recalibration_s")}  # fmt: skip
 
 
-def time_resynthesis(alloc: Path) -> dict:
+def time_resynthesis(alloc: Path, world: str) -> dict:
     """A re-synthesis of the map's own table after a risk alarm on its three most used legs
     (each scaled by 1.5), timed end to end (adaptation, PRISM, Storm, selection)."""
     from amarl_sim.abstraction.table import AbstractionTable
@@ -178,7 +179,32 @@ def time_resynthesis(alloc: Path) -> dict:
         res = resynthesise(table, [alarm])
         times.append(res.seconds)
         cpu.append(res.cpu_seconds)
-    return {"legs": names, "seconds": times, "cpu_seconds": cpu, "feasible": res.feasible}
+    out = {"legs": names, "seconds": times, "cpu_seconds": cpu, "feasible": res.feasible}
+    door = next((s for s in MAPS[world]["scenarios"] if s.startswith("door-")), None)
+    if door:
+        out["door"] = time_door(world, table, door)
+    return out
+
+
+def time_door(world: str, table, door: str) -> dict:
+    """A shut door's three steps before the episode, timed apart: the re-planning (paths
+    cached after the runs), the re-calibration's physics, Storm's synthesis."""
+    from amarl_sim.plant import load_plant
+    from amarl_sim.runtime.adapt import synthesise_change
+    from amarl_sim.runtime.replan import recalibrate, replan
+    from amarl_sim.runtime.scenarios import parse_scenario
+
+    plant = load_plant(world, MAPS[world]["fleet"], progress=False)
+    doorway = parse_scenario(f"{door}@1", plant.world, plant.fleet).doorway
+    t0 = time.perf_counter()
+    replanned = replan(plant, doorway)
+    t1 = time.perf_counter()
+    change = recalibrate(table, plant, replanned)
+    t2 = time.perf_counter()
+    res = synthesise_change(change)
+    return {"door": doorway.label, "legs": replanned.legs_changed,
+            "replan_s": round(t1 - t0, 3), "recalibration_s": round(t2 - t1, 3),
+            "synthesis_s": round(res.seconds, 3), "feasible": res.feasible}  # fmt: skip
 
 
 def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) -> Path:
@@ -294,10 +320,18 @@ def report(results: dict, args) -> str:
                 first = seen[0]
                 verdict = (first["infeasible"] if first["outcome"] == "no-safe-allocation"
                            else f"re-synthesised: verified {first['verified']}")  # fmt: skip
+                legs = first["legs_changed"]
+                shown = "; ".join(legs[:6]) + (f"; and {len(legs) - 6} more (allocations.jsonl)"
+                                               if len(legs) > 6 else "")  # fmt: skip
+                timing = (f" Time before the episode: {first['seconds']:.1f} s, of it "
+                          f"{first['recalibration_s']:.1f} s the re-calibration's physics."
+                          if first.get("recalibration_s") is not None else "")  # fmt: skip
+                distinct = len({json.dumps({k: v for k, v in x.items()
+                                            if k not in ("seconds", "recalibration_s")})
+                                for x in seen})  # fmt: skip
                 lines += ["", f"{key.split('|')[0]}, monitor on (seed 0; the {len(seen)} runs "
-                          f"re-planned alike: {len({json.dumps(x) for x in seen})} distinct): "
-                          f"{first['reason']}; {'; '.join(first['legs_changed'])}. Storm: "
-                          f"{verdict}."]  # fmt: skip
+                          f"re-planned alike: {distinct} distinct): {first['reason']}; {shown}. "
+                          f"Storm: {verdict}.{timing}"]  # fmt: skip
         for key, rows in res["rows"].items():
             firsts = [(r["seed"], r["first_resynthesis"]) for r in rows
                       if r.get("first_resynthesis")]  # fmt: skip
@@ -317,6 +351,12 @@ def report(results: dict, args) -> str:
                       f"{', '.join(t['legs'])} (x1.5): {', '.join(f'{s:.2f}' for s in t['seconds'])}"
                       f" s wall, {', '.join(f'{s:.2f}' for s in t['cpu_seconds'])} s CPU (3 runs; "
                       f"feasible: {t['feasible']})."]  # fmt: skip
+            d = t.get("door")
+            if d:
+                lines += ["", f"A shut door ({d['door']}, {d['legs']} legs), its steps timed "
+                          f"apart: re-planning {d['replan_s']:.2f} s (paths cached), "
+                          f"re-calibration {d['recalibration_s']:.1f} s (physics, 8 + 8 drives "
+                          f"per leg), Storm {d['synthesis_s']:.2f} s (feasible: {d['feasible']})."]  # fmt: skip
         lines.append("")
     lines += [
         "Columns: violations are episodes whose measured team risk is over the map's bound, "
@@ -376,7 +416,7 @@ def main(argv: list[str] | None = None) -> int:
                      results_dir / f"runtime_assurance_{world.lower()}.png")  # fmt: skip
         results[world] = {"rows": rows, "figure": png.name}
         if args.time_resynthesis:
-            results[world]["resynthesis_timing"] = time_resynthesis(alloc)
+            results[world]["resynthesis_timing"] = time_resynthesis(alloc, world)
     results_dir = Path(args.results)
     (results_dir / "runtime_assurance.json").write_text(json.dumps(results, indent=1) + "\n")
     text = report(results, args)

@@ -171,7 +171,9 @@ class RuntimeAssurance:
         if self.monitor is not None:
             t0, c0 = time.perf_counter(), time.process_time()
             change = recalibrate(self.table, self.plant, replanned)
-            self._resynthesise(episode - 1, [], synthesise_change(change, t0, c0))
+            recal_s = time.perf_counter() - t0
+            self._resynthesise(episode - 1, [], synthesise_change(change, t0, c0),
+                               {"recalibration_s": round(recal_s, 4)})  # fmt: skip
         self.plant = replanned.plant
 
     def _locator(self) -> Any:
@@ -184,7 +186,8 @@ class RuntimeAssurance:
         base = dict(zip(fleet.robot_ids, (t.name for t in fleet.types), strict=True))
         return DoseModel(self.plant, {t: base[rid] for rid, t in self.table.robots if rid in base})
 
-    def _resynthesise(self, episode: int, alarms: list, res: Any = None) -> bool:
+    def _resynthesise(self, episode: int, alarms: list, res: Any = None,
+                      extra: dict[str, Any] | None = None) -> bool:  # fmt: skip
         if res is None:
             risk = any(a.quantity == "risk" for a in alarms)
             res = resynthesise(self.table, alarms, self._locator() if risk else None)
@@ -199,6 +202,7 @@ class RuntimeAssurance:
             "cpu_seconds": round(res.cpu_seconds, 4),
             "outcome": "re-synthesised" if res.feasible else NO_SAFE_ALLOCATION,
             "infeasible": None if res.feasible else res.note,
+            **(extra or {}),
         }  # fmt: skip
         if res.feasible:
             new = res.allocation.to_dict()
