@@ -114,6 +114,7 @@ def _read(job: dict, change: int, max_risk: float) -> dict:
         "violations_before": sum(float(e["team_risk"]) > max_risk for e in before),
         "episodes_before": len(before),
         "violations_after": sum(float(e["team_risk"]) > max_risk for e in after),
+        "team_risk_after": [float(e["team_risk"]) for e in after],
         "episodes_after": len(after),
         "missions_after": sum(e["outcome"] == "success" for e in after),
         "stopped_after": sum(e["outcome"] == "stopped" for e in after),
@@ -283,10 +284,10 @@ def report(results: dict, args) -> str:
     for world, res in results.items():
         lines += [f"## Map {world}", "",
                   "| scenario | monitor | risk violations before | after | missions completed "
-                  "after | stopped / failed after | runs ended no-safe-allocation | options "
-                  "change to alarm (median; per seed) | false alarms | re-synthesis s (max) | "
-                  "monitor overhead (max) |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "after | stopped / failed after | team risk after (mean; max) | runs ended "
+                  "no-safe-allocation | options change to alarm (median; per seed) | false "
+                  "alarms | re-synthesis s (max) | monitor overhead (max) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for key, rows in res["rows"].items():
             tag, monitor = key.split("|")
             vb = sum(r["violations_before"] for r in rows)
@@ -304,9 +305,11 @@ def report(results: dict, args) -> str:
             cpu = [s for r in rows for s in r["resynthesis_cpu_s"]]
             over = [r["monitor_overhead"] for r in rows if r["monitor_overhead"] is not None]
             on = monitor == "on"
+            risks = [x for r in rows for x in r.get("team_risk_after", [])]
+            risk_after = f"{statistics.fmean(risks):.3f}; {max(risks):.3f}" if risks else "-"
             lines.append(
                 f"| {tag} | {monitor} | {vb} / {nb} | {va} / {na} | {done} / {planned} | "
-                f"{stopped} / {failed} | {home} / {len(rows)} | "
+                f"{stopped} / {failed} | {risk_after} | {home} / {len(rows)} | "
                 + ("re-planned at the change" if on and all(r.get("replanned") for r in rows)
                    else f"{med if med is not None else '-'} ({', '.join(str(d) for d in delays)})"
                    if on and tag != "none" else "-")
