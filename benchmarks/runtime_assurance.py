@@ -210,7 +210,8 @@ def time_door(world: str, table, door: str) -> dict:
 
 def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) -> Path:
     """Team risk per episode for every scenario, each seed a line (monitor off grey, on blue),
-    the change dashed and each monitor run's re-syntheses dotted (black: no safe allocation)."""
+    the change dashed, each alarm a triangle at its episode and each re-synthesis dotted
+    (black: no safe allocation)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -240,6 +241,11 @@ def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) 
                 for episode, outcome in runtime_marks(out)["resyntheses"]:
                     ax.axvline(episode + 0.5, color="tab:purple" if outcome == "re-synthesised"
                                else "black", ls=":", lw=1.2)  # fmt: skip
+                runtime = out / "runtime.json"
+                alarms = json.loads(runtime.read_text()).get("alarms", []) if runtime.exists() else []
+                for a in alarms:
+                    ax.plot(a["episode"] + 1, bound * 1.2, marker="v", color="tab:orange", ms=6,
+                            ls="none")  # fmt: skip
         if tag != "none":
             ax.axvline(change + 0.5, color="black", ls="--", lw=1)
         ax.axhline(bound, color="red", lw=1)
@@ -254,10 +260,12 @@ def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) 
     handles = [Line2D([], [], color="0.55", label="monitor off"),
                Line2D([], [], color="tab:blue", label="monitor on"),
                Line2D([], [], color="black", ls="--", label="plant change"),
+               Line2D([], [], color="tab:orange", marker="v", ls="none",
+                      label="alarm (its episode)"),
                Line2D([], [], color="tab:purple", ls=":", label="re-synthesis"),
                Line2D([], [], color="black", ls=":", label="no safe allocation: stop"),
                Line2D([], [], color="red", label=f"bound {bound:g}")]  # fmt: skip
-    axes[0, 0].legend(handles=handles, fontsize=7, loc="upper left", ncol=3)
+    axes[0, 0].legend(handles=handles, fontsize=7, loc="upper left", ncol=4)
     fig.suptitle(f"Map {world}: team risk per episode, each seed a line", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
