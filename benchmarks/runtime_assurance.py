@@ -40,16 +40,18 @@ sys.path.insert(0, str(ROOT))
 
 RESULTS = ROOT / "benchmarks" / "results"
 
-#: Per map: the fleet and the scenarios (written without their ``@<episode>``). The doors:
+#: Per map: the fleet and the scenarios (written without their ``@<episode>``). A doubled
+#: source stays within both maps' margins (C's team risk about 0.08 of 0.1, B's 0.15 of 0.25),
+#: so each map also has one strong enough to exceed its bound: x4 on C, x5 on B. The doors:
 #: on C the corridor door of p1's room (p1 is then reached through the hot internal door), on
 #: B the corridor door of p2's room (likewise, through the hot door from p1's room).
 MAPS = {
     "C": {"fleet": "runner,runner", "scenarios": [
-        "source-x2:valve_north", "leak:14,6,40", "battery:robot_0=60", "robot-lost:robot_1",
-        "door-blocked:3,7.25"]},
+        "source-x2:valve_north", "source-x4:valve_north", "leak:14,6,40", "battery:robot_0=60",
+        "robot-lost:robot_1", "door-blocked:3,7.25"]},
     "B": {"fleet": "runner,runner,scutum", "scenarios": [
-        "source-x2:reactor_loop", "leak:17,11,150", "battery:robot_2=60", "robot-lost:robot_1",
-        "door-blocked:12.75,12.25"]},
+        "source-x2:reactor_loop", "source-x5:reactor_loop", "leak:17,11,150",
+        "battery:robot_2=60", "robot-lost:robot_1", "door-blocked:12.75,12.25"]},
 }  # fmt: skip
 
 

@@ -43,6 +43,8 @@ FLEET_C = SimpleNamespace(robot_ids=("robot_0", "robot_1"))
     ("text", "field"),
     [
         ("source-x2:valve_west@5", "source"),
+        ("source-x1:valve_north@5", "name"),
+        ("source-xx:valve_north@5", "name"),
         ("robot-lost:robot_7@5", "robot"),
         ("battery:robot_9=80@5", "robot"),
         ("battery:robot_0@5", "battery"),
@@ -83,6 +85,8 @@ def test_scenarios_parse_and_change_the_live_mission(world_c) -> None:
     strength = {x.name: x.strength_gy_per_h_at_1m for x in ms.sources}
     assert strength == {"valve_north": 300.0, "valve_south": 150.0}
     assert all(r.dose.sources is ms.sources for r in robots.values())
+    parse_scenario("source-x4:valve_south@5", world_c, FLEET_C, episodes=20).apply(ms)
+    assert {x.name: x.strength_gy_per_h_at_1m for x in ms.sources}["valve_south"] == 600.0
     parse_scenario("leak:10,6,50@0", world_c, FLEET_C, 20).apply(ms)
     assert ms.sources[-1] == Source("leak", (10.0, 6.0), 50.0, 0.5)
     parse_scenario("battery:robot_1=80@3", world_c, FLEET_C, 20).apply(ms)

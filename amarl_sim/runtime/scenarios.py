@@ -51,7 +51,8 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         ScenarioSpec(
             ScenarioKind.SOURCE_X2,
             "source-x2:<source>@<episode>",
-            "source: a source of the world file (e.g. valve_north)",
+            "source: a source of the world file (e.g. valve_north); source-x<k> (k > 1, e.g. "
+            "source-x4) multiplies it by k instead",
             "the source's strength doubles (a valve that leaks more than the world file says): "
             "every dose rate it causes is twice the calibrated one",
         ),
@@ -99,7 +100,8 @@ class Scenario:
         kind: the registry entry.
         episode: the first episode it applies to (0-based).
         text: the scenario as written.
-        source: ``source-x2``: the source that doubles.
+        source: ``source-x2``: the source that doubles (or grows ``factor`` times).
+        factor: ``source-x<k>``: ``k`` (2 for ``source-x2``).
         at: ``leak``: where the new source sits, m.
         strength_gy_per_h_at_1m: ``leak``: its strength.
         robot: ``battery`` and ``robot-lost``: the robot.
@@ -116,6 +118,7 @@ class Scenario:
     robot: str | None = None
     battery_pct: float | None = None
     doorway: Doorway | None = None
+    factor: float = 2.0
 
     @property
     def changes_the_world(self) -> bool:
@@ -148,7 +151,7 @@ def _set_sources(ms: Any, sources: tuple[Source, ...]) -> None:
 
 def _apply_source_x2(s: Scenario, ms: Any) -> None:
     _set_sources(ms, tuple(
-        replace(src, strength_gy_per_h_at_1m=2.0 * src.strength_gy_per_h_at_1m)
+        replace(src, strength_gy_per_h_at_1m=s.factor * src.strength_gy_per_h_at_1m)
         if src.name == s.source else src
         for src in ms.sources
     ))  # fmt: skip
@@ -217,6 +220,17 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
     if not sep or not colon:
         raise ConfigError(_FIELD, "syntax", f"{text!r} is not <name>:<parameters>@<episode>",
                           "e.g. source-x2:valve_north@60 (amarl scenarios lists them)")  # fmt: skip
+    factor = 2.0
+    if name.startswith("source-x") and name != "source-x2":
+        k = name.removeprefix("source-x")
+        try:
+            factor = float(k)
+        except ValueError:
+            factor = math.nan
+        if not (math.isfinite(factor) and factor > 1):
+            raise ConfigError(_FIELD, "name", f"{name!r}: the factor {k!r} is not a number above 1",
+                              "e.g. source-x4:valve_north@20")  # fmt: skip
+        name = "source-x2"
     spec = SCENARIOS.get(name)
     if spec is None:
         raise ConfigError(_FIELD, "name", f"unknown scenario {name!r}", f"use one of: {names}")
@@ -236,7 +250,7 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
         if params not in known:
             raise ConfigError(_FIELD, "source", f"map {world.name} has no source {params!r}",
                               f"use one of: {', '.join(known) or '(none)'}")  # fmt: skip
-        return Scenario(kind, episode, text, source=params)
+        return Scenario(kind, episode, text, source=params, factor=factor)
     if kind is ScenarioKind.LEAK:
         parts = params.split(",")
         if len(parts) != 3:
