@@ -399,6 +399,9 @@ def main(argv: list[str] | None = None) -> int:
                     "robot-lost); default all")  # fmt: skip
     ap.add_argument("--results", default=str(RESULTS), help="folder for the .md and .json")
     ap.add_argument("--time-resynthesis", action="store_true")
+    ap.add_argument("--timing-from", default=None,
+                    help="a runtime_assurance.json whose re-synthesis timings to keep (measured "
+                    "on a quiet machine) instead of timing again")  # fmt: skip
     args = ap.parse_args(argv)
     from amarl_sim import assets
     from amarl_sim.world import load_world
@@ -430,6 +433,10 @@ def main(argv: list[str] | None = None) -> int:
         results[world] = {"rows": rows, "figure": png.name}
         if args.time_resynthesis:
             results[world]["resynthesis_timing"] = time_resynthesis(alloc, world)
+        elif args.timing_from:
+            kept = json.loads(Path(args.timing_from).read_text()).get(world, {})
+            if "resynthesis_timing" in kept:
+                results[world]["resynthesis_timing"] = kept["resynthesis_timing"]
     results_dir = Path(args.results)
     (results_dir / "runtime_assurance.json").write_text(json.dumps(results, indent=1) + "\n")
     text = report(results, args)
