@@ -51,6 +51,7 @@ def _table_of(run: Path) -> Path:
 def replay(run: Path) -> dict:
     """The monitor over one finished run's options: its alarms and options seen."""
     from amarl_sim.abstraction.table import AbstractionTable
+    from amarl_sim.abstraction.team import LEG_FAILURES
     from amarl_sim.runtime.assurance import _allowed
     from amarl_sim.runtime.monitor import Monitor, episode_reports
 
@@ -68,6 +69,10 @@ def replay(run: Path) -> dict:
         "options": monitor.option,
         "alarms": [a.describe() for a in monitor.alarms],
         "over_route": monitor.over_route,
+        # Options failed by the leg itself (what the success test counts): stalls, time limits.
+        "leg_failures": sum(not o["success"] and o["reason"] in LEG_FAILURES
+                            for rep in episodes.values() for r in rep["robots"].values()
+                            for o in r["options"]),  # fmt: skip
     }
 
 
@@ -106,9 +111,9 @@ def main(argv: list[str] | None = None) -> int:
         "replayed over the option records of every AMARL and AMARL-shield run of the grid, "
         "whose plant never changed, with the table and allocation each run was masked to.",
         "",
-        "| map | method | runs | episodes per run | options | runs with an alarm | 95 % upper "
-        "bound, per run | alarms (episode, robot, quantity) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| map | method | runs | episodes per run | options | leg failures | runs with an alarm | "
+        "95 % upper bound, per run | alarms (episode, robot, quantity) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for (world, method), rs in sorted(groups.items()):
         k = sum(bool(r["alarms"]) for r in rs)
@@ -120,13 +125,16 @@ def main(argv: list[str] | None = None) -> int:
         ) or "-"  # fmt: skip
         lines.append(
             f"| {world} | {method} | {len(rs)} | {', '.join(map(str, eps))} | "
-            f"{sum(r['options'] for r in rs):,} | {k} / {len(rs)} | "
+            f"{sum(r['options'] for r in rs):,} | {sum(r['leg_failures'] for r in rs)} | "
+            f"{k} / {len(rs)} | "
             f"{clopper_pearson_upper(k, len(rs)):.1%} | {listed} |"
         )
     lines += [
         "",
         f"In all: {alarmed} of {total_runs} unchanged runs raised an alarm (95 % upper bound "
-        f"{clopper_pearson_upper(alarmed, total_runs):.1%} per run; target: at most 1 in 20).",
+        f"{clopper_pearson_upper(alarmed, total_runs):.1%} per run; target: at most 1 in 20). "
+        f"Leg failures (stalled, option time limit) in all their options: "
+        f"{sum(r['leg_failures'] for r in rows)} of {sum(r['options'] for r in rows):,}.",
         "",
     ]
     out = Path(args.results)
