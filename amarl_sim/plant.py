@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from amarl_sim import assets
 from amarl_sim.fleet import Fleet, load_robot_types, make_fleet
-from amarl_sim.planning.options import OptionPaths, PlannerSettings, plan_options
+from amarl_sim.planning.options import OptionPaths, PlannerSettings, plan_options_for
 from amarl_sim.world import World, load_world
 
 
@@ -32,15 +32,10 @@ def load_plant(
         planner: planning settings.
         progress: a progress bar on stderr while paths are planned; planned paths are cached
             (see ``planning.options.cache_dir``), so it shows only on a cold start (Map B's
-            two types: about a minute on 2 cores).
+            two types, planned at the same time: about half a minute on 2 cores).
     """
     w = load_world(assets.world_path(world))
     types_file = assets.fleet_file_path(fleet_file)
     f = make_fleet(fleet, load_robot_types(types_file), str(types_file))
-    paths = {}
-    for rtype in f.types:
-        if rtype.name not in paths:
-            paths[rtype.name] = plan_options(
-                w, rtype.footprint_radius_m, planner, who=rtype.name, progress=progress
-            )
-    return Plant(w, f, paths)
+    radii = {t.name: t.footprint_radius_m for t in f.types}
+    return Plant(w, f, plan_options_for(w, radii, planner, progress=progress))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from amarl_sim.geometry import path_length, segment_is_free, visibility_shortest_path
-from amarl_sim.planning.options import plan_options
+from amarl_sim.planning.options import plan_options, plan_options_for
 
 
 def test_paths_are_collision_free_and_near_shortest(plant_c) -> None:
@@ -33,14 +33,20 @@ def test_paths_are_cached_and_reproducible(plant_c, tmp_path, monkeypatch, capsy
     cached = plan_options(world, radius, who="runner", progress=True)
     assert cached.paths == plant_c.option_paths["runner"].paths
     assert capsys.readouterr().err == ""  # a cache hit: nothing to report
-    # A fresh cache plans again, in a fresh process seeded from the inputs: same paths.
+    # A fresh cache plans again, in a fresh process seeded from the inputs: same paths, also
+    # when other footprints are planned at the same time (each in its own process; two types
+    # of one footprint share one).
     monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path))
-    fresh = plan_options(world, radius, who="runner", progress=True)
-    assert fresh.paths == cached.paths
-    assert list((tmp_path / "paths").glob("C_*.json"))
-    # Cold planning shows its progress, pair by pair, as the planning process reports it.
+    fresh = plan_options_for(world, {"runner": radius, "twin": radius, "wide": radius + 0.05},
+                             progress=True)  # fmt: skip
+    assert fresh["runner"].paths == cached.paths == fresh["twin"].paths
+    assert fresh["wide"].clearance_m == pytest.approx(cached.clearance_m + 0.05)
+    assert fresh["wide"].paths != cached.paths
+    assert len(list((tmp_path / "paths").glob("C_*.json"))) == 2
+    # Cold planning shows its progress, pair by pair, as the planning processes report it.
     err = capsys.readouterr().err
     assert "planning C paths (runner)" in err and "10/10" in err and "5/10" in err
+    assert "planning C paths (wide)" in err and "(twin)" not in err
 
 
 def test_wider_robot_keeps_more_clearance(plant_b) -> None:

@@ -137,44 +137,60 @@ def _plan_all(
     return out
 
 
-def _plan_in_fresh_process(
-    world: World, clearance_m: float, settings: PlannerSettings, seed: int, bar=None
-) -> dict:
-    # A separate interpreter (not multiprocessing's spawn, which re-imports the caller's main
-    # script): OMPL's RNG is seeded once per process, and its exit-time noise stays out of ours.
-    job = {
-        "world": dict(world.data), "source": world.source_file, "clearance_m": clearance_m,
-        "settings": settings.__dict__, "seed": seed, "progress": bar is not None,
-    }  # fmt: skip
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "amarl_sim.planning.options"], stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    errors: list[str] = []
+class _PlanningJob:
+    """One footprint's planning process, started: its stderr read by a thread of its own."""
 
-    def read_stderr() -> None:
+    def __init__(self, world: World, clearance_m: float, settings: PlannerSettings, seed: int,
+                 bar=None) -> None:  # fmt: skip
+        # A separate interpreter (not multiprocessing's spawn, which re-imports the caller's
+        # main script): OMPL's RNG is seeded once per process, and its exit-time noise stays
+        # out of ours.
+        job = {
+            "world": dict(world.data), "source": world.source_file, "clearance_m": clearance_m,
+            "settings": settings.__dict__, "seed": seed, "progress": bar is not None,
+        }  # fmt: skip
+        self.world = world
+        self.bar = bar
+        self.errors: list[str] = []
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "amarl_sim.planning.options"], stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
         # A thread of its own: stderr and stdout are both pipes, and a full one blocks the child.
-        for line in proc.stderr:
-            if line.strip() == PROGRESS_LINE:
-                if bar is not None:
-                    bar.update(1)
-            elif not line.startswith("nanobind"):
-                errors.append(line.rstrip("\n"))
+        self.reader = threading.Thread(target=self._read_stderr, daemon=True)
+        self.reader.start()
+        self.proc.stdin.write(json.dumps(job))
+        self.proc.stdin.close()
 
-    reader = threading.Thread(target=read_stderr, daemon=True)
-    reader.start()
-    proc.stdin.write(json.dumps(job))
-    proc.stdin.close()
-    out = proc.stdout.read()
-    proc.wait()
-    reader.join()
-    if proc.returncode != 0:
-        failed = [ln for ln in errors if ln.startswith(PLANNING_FAILED)]
-        if failed:  # the world's fault, not the program's: name the two places
-            raise ConfigError(world.source_file, "patrol_points", failed[-1].split(": ", 1)[1],
-                              "widen the doors or passages between them")  # fmt: skip
-        raise RuntimeError(f"planning {world.name} failed:\n" + "\n".join(errors[-20:]))
-    return json.loads(out)
+    def _read_stderr(self) -> None:
+        for line in self.proc.stderr:
+            if line.strip() == PROGRESS_LINE:
+                if self.bar is not None:
+                    self.bar.update(1)
+            elif not line.startswith("nanobind"):
+                self.errors.append(line.rstrip("\n"))
+
+    def result(self) -> dict:
+        """Wait for the process; its paths, or the named error of a world that cannot be
+        planned."""
+        out = self.proc.stdout.read()
+        self.proc.wait()
+        self.reader.join()
+        if self.proc.returncode != 0:
+            failed = [ln for ln in self.errors if ln.startswith(PLANNING_FAILED)]
+            if failed:  # the world's fault, not the program's: name the two places
+                raise ConfigError(self.world.source_file, "patrol_points",
+                                  failed[-1].split(": ", 1)[1],
+                                  "widen the doors or passages between them")  # fmt: skip
+            raise RuntimeError(f"planning {self.world.name} failed:\n"
+                               + "\n".join(self.errors[-20:]))  # fmt: skip
+        return json.loads(out)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait()
+        self.proc.stdout.close()
 
 
 def plan_options(
@@ -190,37 +206,67 @@ def plan_options(
         who: the robot type, for messages.
         progress: show a progress bar on stderr while planning (a cache hit shows nothing).
     """
-    settings = settings or PlannerSettings()
-    clearance = footprint_radius_m + settings.margin_m
-    check_locations_clear(world, clearance, who)
-    key = _key(world, clearance, settings)
-    cache_file = cache_dir() / "paths" / f"{world.name}_{key}.json"
-    if cache_file.exists():
-        raw = json.loads(cache_file.read_text())
-    else:
-        check_reachable(world, clearance, who)
-        seed = int(key[:8], 16) % (2**31 - 1) + 1
-        bar = None
-        if progress:
-            from tqdm import tqdm
+    return plan_options_for(world, {who: footprint_radius_m}, settings, progress)[who]
 
-            n = len(world.locations)
-            what = f"planning {world.name} paths ({who or 'robot'})"
-            # every pair shown (a pair takes seconds; the default refresh interval could skip some)
-            bar = tqdm(total=n * (n - 1) // 2, desc=what, unit="path", mininterval=0)
-        try:
-            raw = _plan_in_fresh_process(world, clearance, settings, seed, bar)
-        finally:
-            if bar is not None:
-                bar.close()
-        write_text_atomic(cache_file, json.dumps(raw))
-    paths: dict[tuple[str, str], tuple[Point, ...]] = {}
-    for pair, pts in raw.items():
-        a, b = pair.split(">")
-        poly = tuple((float(x), float(y)) for x, y in pts)
-        paths[(a, b)] = poly
-        paths[(b, a)] = poly[::-1]
-    return OptionPaths(clearance, paths, key)
+
+def plan_options_for(
+    world: World, radii: dict[str, float], settings: PlannerSettings | None = None,
+    progress: bool = False,
+) -> dict[str, OptionPaths]:  # fmt: skip
+    """:func:`plan_options` for several robot types at once (``radii``: type -> footprint
+    radius in m): the footprints missing from the cache are planned each in its own process,
+    all at the same time, so a cold start of a fleet of two types takes the time of one on two
+    cores. Each type's paths are those :func:`plan_options` plans for it alone."""
+    settings = settings or PlannerSettings()
+    keys: dict[str, str] = {}
+    raw: dict[str, dict] = {}  # by cache key: two types of one footprint share their paths
+    cold: dict[str, tuple[str, float, Path]] = {}
+    for who, radius in radii.items():
+        clearance = radius + settings.margin_m
+        check_locations_clear(world, clearance, who)
+        key = keys[who] = _key(world, clearance, settings)
+        cache_file = cache_dir() / "paths" / f"{world.name}_{key}.json"
+        if key in raw or key in cold:
+            continue
+        if cache_file.exists():
+            raw[key] = json.loads(cache_file.read_text())
+        else:
+            check_reachable(world, clearance, who)
+            cold[key] = (who, clearance, cache_file)
+    jobs: dict[str, _PlanningJob] = {}
+    bars = []
+    try:
+        for position, (key, (who, clearance, _)) in enumerate(cold.items()):
+            seed = int(key[:8], 16) % (2**31 - 1) + 1
+            bar = None
+            if progress:
+                from tqdm import tqdm
+
+                n = len(world.locations)
+                what = f"planning {world.name} paths ({who or 'robot'})"
+                # every pair shown (a pair takes seconds; the default refresh could skip some)
+                bar = tqdm(total=n * (n - 1) // 2, desc=what, unit="path", mininterval=0,
+                           position=position)  # fmt: skip
+                bars.append(bar)
+            jobs[key] = _PlanningJob(world, clearance, settings, seed, bar)
+        for key, job in jobs.items():
+            raw[key] = job.result()
+            write_text_atomic(cold[key][2], json.dumps(raw[key]))
+    finally:
+        for job in jobs.values():  # an error or an interrupt: no planner outlives the call
+            job.kill()
+        for bar in bars:
+            bar.close()
+    out = {}
+    for who, radius in radii.items():
+        paths: dict[tuple[str, str], tuple[Point, ...]] = {}
+        for pair, pts in raw[keys[who]].items():
+            a, b = pair.split(">")
+            poly = tuple((float(x), float(y)) for x, y in pts)
+            paths[(a, b)] = poly
+            paths[(b, a)] = poly[::-1]
+        out[who] = OptionPaths(radius + settings.margin_m, paths, keys[who])
+    return out
 
 
 def straight_line_ratio(paths: OptionPaths, world: World) -> float:

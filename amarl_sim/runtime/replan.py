@@ -29,7 +29,7 @@ import numpy as np
 
 from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.geometry import Box, distance_to_boxes, path_crosses
-from amarl_sim.planning.options import OptionPaths, PlannerSettings, plan_options
+from amarl_sim.planning.options import OptionPaths, PlannerSettings, plan_options_for
 from amarl_sim.plant import Plant
 from amarl_sim.runtime.adapt import TableChange
 from amarl_sim.world import Doorway
@@ -81,8 +81,10 @@ def replan(plant: Plant, doorway: Doorway, settings: PlannerSettings | None = No
     radius = {t.name: t.footprint_radius_m for t in plant.fleet.types}
     paths: dict[str, OptionPaths] = {}
     changed: dict[str, tuple[tuple[str, str], ...]] = {}
+    planned = plan_options_for(closed, {t: radius[t] for t in plant.option_paths}, settings,
+                               progress=progress)  # fmt: skip
     for tname, old in plant.option_paths.items():
-        fresh = plan_options(closed, radius[tname], settings, who=tname, progress=progress)
+        fresh = planned[tname]
         merged, moved = {}, []
         for pair, poly in old.paths.items():
             if path_crosses(poly, *doorway.gap) or _too_close(poly, box, old.clearance_m):
