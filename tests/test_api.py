@@ -49,14 +49,19 @@ def test_train_names_an_unknown_field() -> None:
         train(world="C", episode=3)
 
 
-def test_the_readme_example_runs(tmp_path: Path, monkeypatch, plant_c) -> None:
+def test_the_readme_example_runs(tmp_path: Path) -> None:
+    # As a user runs it: saved as a script and run by Python (worker processes import it).
     code = _readme_python()
     for budget, tiny in TINY_BUDGETS.items():
         assert budget in code, f"README's example no longer says {budget}: update this test"
         code = code.replace(budget, tiny)
-    monkeypatch.chdir(tmp_path)  # its runs/ folder lands here
-    exec(compile(code, str(README), "exec"), {"__name__": "readme"})
-    out = tmp_path / "runs" / "python"
+    script = tmp_path / "example.py"
+    script.write_text(code)
+    r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
+                       text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "team risk" in r.stdout
+    out = tmp_path / "runs" / "python"  # its runs/ folder lands beside it
     assert (out / "rollout_c.mp4").stat().st_size > 10_000
     assert (out / "synth" / "allocation.json").exists()
     assert len((out / "train_c" / "episodes.csv").read_text().splitlines()) == 1 + 2 * 2
