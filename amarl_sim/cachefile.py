@@ -5,14 +5,23 @@ temporary file with a unique name in the same folder, is flushed to disk, and is
 the target (``os.replace`` is atomic on POSIX). Two processes writing the same cache entry at
 once each rename their own complete file; the last rename wins, and both hold the same
 content when the entry is keyed by its inputs.
+
+A cache entry that takes minutes to compute (a world's planned paths, a map's calibration) is
+computed under ``<entry>.lock`` (``filelock``, an OS lock the system releases when its process
+ends, however it ends): a second process that wants the same entry meanwhile, a test worker or
+another command, waits and reads it instead of computing it again.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
+import sys
 import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
@@ -32,3 +41,38 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+@contextlib.contextmanager
+def entry_lock(path: str | Path, what: str = "") -> Iterator[None]:
+    """Hold ``<path>.lock`` for the block; when another process holds it, say so on stderr
+    (``what``: the entry in words) and wait for it."""
+    from filelock import FileLock, Timeout
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(path) + ".lock")
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        print(f"waiting for another process to finish {what or path.name} ...", file=sys.stderr,
+              flush=True)  # fmt: skip
+        lock.acquire()
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def cached_json(path: str | Path, compute: Callable[[], Any], what: str = "") -> Any:
+    """The JSON cache entry at ``path``; when absent, ``compute()``'s result, written there.
+    One process computes an entry at a time (:func:`entry_lock`); the others read it."""
+    path = Path(path)
+    if path.exists():
+        return json.loads(path.read_text())
+    with entry_lock(path, what):
+        if path.exists():  # computed while this process waited
+            return json.loads(path.read_text())
+        data = compute()
+        write_text_atomic(path, json.dumps(data))
+        return data

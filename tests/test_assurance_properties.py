@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import itertools
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable, DwellCost, OptionCost
@@ -124,8 +124,22 @@ def _canonical(table, assignment):
     return frozenset((types[rid], frozenset(pts)) for rid, pts in by_robot.items())
 
 
+def _shrinking_table() -> AbstractionTable:
+    """One Runner, p1 and p2 with two visits each: with p1 alone the mask sends it home between
+    its visits (0.156 risk, over the 0.125 bound); with p2 too it may alternate, and every
+    route's risk is at most 0.047. A second point shrinks the envelope: a search that prunes
+    on the envelope of a partial share misses this allocation."""
+    risk = {(DEPOT, "p1"): 0.03125, ("p1", DEPOT): 0.046875}
+    legs = {("runner", a, b): OptionCost("runner", a, b, 0.0, risk.get((a, b), 0.0), 10.0, 1.0)
+            for a, b in itertools.permutations((DEPOT, "p1", "p2"), 2)}  # fmt: skip
+    dwell = {("runner", p): DwellCost("runner", p, 0.0, 0.0, 4.0) for p in ("p1", "p2")}
+    return AbstractionTable("shrink", ("p1", "p2"), (("robot_0", "runner"),), 2, 0.125, 0.0,
+                            legs, dwell)  # fmt: skip
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(tables())
+@example(_shrinking_table())
 def test_fitting_allocations_are_exactly_those_whose_masks_fit(table):
     robots = list(table.robots)
     budget = table.battery_budget_pct
@@ -144,6 +158,12 @@ def test_fitting_allocations_are_exactly_those_whose_masks_fit(table):
     assert search.exhaustive
     found = {_canonical(table, c.assignment) for c in search.candidates}
     assert found == brute
+    types = dict(table.robots)
+    for c in search.candidates:  # each with its envelopes' exact values
+        for rid, pts in c.points.items():
+            risk, energy = _fits(table, types[rid], list(pts))
+            assert abs(c.envelope_risk[rid] - risk) <= 1e-12 + 1e-9 * risk
+            assert abs(c.envelope_energy_pct[rid] - energy) <= 1e-12 + 1e-9 * energy
     ranks = [(c.team_risk, c.team_energy_pct) for c in search.candidates]
     assert ranks == sorted(ranks)
 

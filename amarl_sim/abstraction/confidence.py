@@ -15,6 +15,7 @@ Pure statistics (scipy), no engines. The abstraction's bounds come from here:
 
 from __future__ import annotations
 
+import functools
 import math
 import statistics
 from collections.abc import Sequence
@@ -47,6 +48,7 @@ def _check_level(name: str, value: float) -> None:
         raise ValueError(f"{name} must be in (0, 1), got {value!r}")
 
 
+@functools.lru_cache(maxsize=4096)  # a table asks it hundreds of times for a few n
 def order_statistic_index(n: int, q: float, confidence: float) -> int | None:
     """The 1-based rank ``k`` of the smallest order statistic of ``n`` samples that bounds the
     ``q``-quantile from above with at least ``confidence``; None if ``n`` is too small."""
@@ -64,6 +66,7 @@ def order_statistic_index(n: int, q: float, confidence: float) -> int | None:
     return k if k <= n else None
 
 
+@functools.lru_cache(maxsize=4096)
 def normal_tolerance_factor(n: int, q: float, confidence: float) -> float:
     """``k`` such that ``mean + k std`` of ``n`` normal samples bounds the ``q``-quantile with
     ``confidence`` (one-sided tolerance factor, noncentral t)."""

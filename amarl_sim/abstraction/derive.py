@@ -39,7 +39,7 @@ from amarl_sim.abstraction.team import (
     leg_key,
     mission_factor,
 )
-from amarl_sim.cachefile import write_text_atomic
+from amarl_sim.cachefile import cached_json
 from amarl_sim.fleet import Fleet, RobotType
 from amarl_sim.geometry import path_length
 from amarl_sim.models.noise import noise_record
@@ -221,16 +221,17 @@ def derive_abstraction(
     settings = settings or TeamCalibrationSettings()
     key = _cache_key(plant, settings)
     cache_file = cache_dir() / "abstraction" / f"{plant.world.name}_{key}.json"
-    if cache_file.exists():
-        raw = json.loads(cache_file.read_text())
-    else:
+
+    def calibrate() -> dict[str, Any]:
         if isinstance(settings, TeamCalibrationSettings):
-            workers = workers or os.cpu_count() or 1
-            raw = calibrate_team(plant, settings, model_figures(plant), workers, progress)
+            raw = calibrate_team(plant, settings, model_figures(plant),
+                                 workers or os.cpu_count() or 1, progress)  # fmt: skip
         else:
             raw = _calibrate(plant, settings, progress)
         raw["key"] = key
-        write_text_atomic(cache_file, json.dumps(raw))
+        return raw
+
+    raw = cached_json(cache_file, calibrate, f"map {plant.world.name}'s calibration")
     if isinstance(settings, SoloCalibrationSettings):
         return _table_from_report(plant, raw), raw
     return _team_table(plant, settings, raw)

@@ -7,6 +7,7 @@ cached on disk keyed by that hash. Reversed paths serve the opposite direction.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from amarl_sim.cachefile import write_text_atomic
+from amarl_sim.cachefile import entry_lock, write_text_atomic
 from amarl_sim.errors import ConfigError
 from amarl_sim.geometry import Point, path_length
 from amarl_sim.world import World, check_locations_clear, check_reachable
@@ -233,6 +234,28 @@ def plan_options_for(
         else:
             check_reachable(world, clearance, who)
             cold[key] = (who, clearance, cache_file)
+    with contextlib.ExitStack() as locks:
+        for key in sorted(cold):  # one process plans a footprint at a time; the others wait
+            locks.enter_context(entry_lock(cold[key][2], f"planning {world.name} paths"))
+            if cold[key][2].exists():  # planned while this process waited
+                raw[key] = json.loads(cold.pop(key)[2].read_text())
+        _plan_cold(world, settings, cold, raw, progress)
+    out = {}
+    for who, radius in radii.items():
+        paths: dict[tuple[str, str], tuple[Point, ...]] = {}
+        for pair, pts in raw[keys[who]].items():
+            a, b = pair.split(">")
+            poly = tuple((float(x), float(y)) for x, y in pts)
+            paths[(a, b)] = poly
+            paths[(b, a)] = poly[::-1]
+        out[who] = OptionPaths(radius + settings.margin_m, paths, keys[who])
+    return out
+
+
+def _plan_cold(world: World, settings: PlannerSettings, cold: dict[str, tuple[str, float, Path]],
+               raw: dict[str, dict], progress: bool) -> None:  # fmt: skip
+    """Plan each footprint of ``cold`` (cache key -> type, clearance, cache file) in its own
+    process, all at once; write each to its cache file and into ``raw``."""
     jobs: dict[str, _PlanningJob] = {}
     bars = []
     try:
@@ -257,16 +280,6 @@ def plan_options_for(
             job.kill()
         for bar in bars:
             bar.close()
-    out = {}
-    for who, radius in radii.items():
-        paths: dict[tuple[str, str], tuple[Point, ...]] = {}
-        for pair, pts in raw[keys[who]].items():
-            a, b = pair.split(">")
-            poly = tuple((float(x), float(y)) for x, y in pts)
-            paths[(a, b)] = poly
-            paths[(b, a)] = poly[::-1]
-        out[who] = OptionPaths(radius + settings.margin_m, paths, keys[who])
-    return out
 
 
 def straight_line_ratio(paths: OptionPaths, world: World) -> float:

@@ -10,21 +10,26 @@ allows breaks a limit, whatever the learner chooses.
 
 ``fitting_allocations`` enumerates the allocations point by point (each point to one robot
 whose type serves it, all its visits; robots of one type take their first point in fleet
-order, as the PRISM encoding's symmetry guard has it) and prunes a branch as soon as a robot's
-envelope or the team's breaks a limit (an envelope only grows with more points: costs are not
-negative). Every fitting allocation is returned with its verified route's values (the
-allocation encoding's route, ``bounds.route_of``), ranked for ``min-risk`` (least team risk,
-then least team energy). The search stops after ``max_nodes`` nodes and says so.
+order, as the PRISM encoding's symmetry guard has it) and checks every complete allocation's
+envelopes exactly. An envelope does **not** only grow with more points: a robot with one point
+must go home between its visits (nothing else of its share is open), one with two may
+alternate between them, and that can cost less. So a branch is pruned on a lower bound that
+does only grow: every visit of a point enters it by some leg and inspects it, so a robot's
+envelope is at least the sum, over its points, of V times the point's inspection and its
+cheapest incoming leg (costs are not negative). Every fitting allocation is returned with its
+verified route's values (the allocation encoding's route, ``bounds.route_of``), ranked for
+``min-risk`` (least team risk, then least team energy). The search stops after ``max_nodes``
+nodes and says so.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from amarl_sim.abstraction.table import AbstractionTable, MissingLegError
+from amarl_sim.abstraction.table import DEPOT, AbstractionTable
 from amarl_sim.synthesis.bounds import route_charges
-from amarl_sim.synthesis.envelope import RouteCosts
 
 # Limits are checked with this much slack for floating-point noise.
 _TOL = 1e-9
@@ -82,31 +87,105 @@ class Search:
 
 
 class _Envelopes:
-    """Envelope of a robot type over a set of points, memoised."""
+    """Envelope of a robot type over a set of points, memoised: the value of
+    :class:`~amarl_sim.synthesis.envelope.RouteCosts` (worst route, nothing shared) without
+    its routes, which the search does not need and which cost most of the time."""
 
     def __init__(self, table: AbstractionTable) -> None:
         self.table = table
-        self.by_type = {t: rid for rid, t in reversed(table.robots)}  # a robot of each type
-        self._memo: dict[tuple[str, frozenset[str]], tuple[float, float] | None] = {}
+        self._memo: dict[tuple[str, frozenset[str], str], float | None] = {}
 
-    def __call__(self, rtype: str, points: frozenset[str]) -> tuple[float, float] | None:
-        """(most risk, most energy) of the routes over ``points``; None if a leg is missing."""
-        key = (rtype, points)
+    def worst(self, rtype: str, points: frozenset[str], quantity: str,
+              limit: float = math.inf) -> float | None:  # fmt: skip
+        """The most ``quantity`` (``risk`` or ``energy_pct``) of a route the mask allows over
+        ``points``; None if a depot leg is missing. Where one route the mask allows, the
+        greedy one (the dearest move at every step), already costs more than ``limit``, that
+        route's cost (a lower bound, over the limit) is returned without the full search."""
+        key = (rtype, points, quantity)
         if key not in self._memo:
             if not points:
-                self._memo[key] = (0.0, 0.0)
+                self._memo[key] = 0.0
             else:
-                visits = dict.fromkeys(points, self.table.visits)
-                rid = self.by_type[rtype]
-                try:
-                    values = []
-                    for quantity in ("risk", "energy_pct"):
-                        costs = RouteCosts(self.table, rid, points, quantity, max)
-                        values.append(costs.best("depot", costs.left_key(visits))[0])
-                    self._memo[key] = (values[0], values[1])
-                except MissingLegError:
-                    self._memo[key] = None
+                greedy = self._greedy(rtype, points, quantity)
+                if greedy is not None and greedy > limit:
+                    return greedy
+                self._memo[key] = self._worst(rtype, points, quantity)
         return self._memo[key]
+
+    def _greedy(self, rtype: str, points: frozenset[str], quantity: str) -> float | None:
+        t = self.table
+        legs = t.legs
+        left = dict.fromkeys(points, t.visits)
+        loc, total = DEPOT, 0.0
+        while any(left.values()):
+            moves = [(getattr(legs[(rtype, loc, p)], quantity)
+                      + getattr(t.dwell[(rtype, p)], quantity), p)
+                     for p, k in left.items() if k and p != loc and (rtype, loc, p) in legs]  # fmt: skip
+            if moves:
+                cost, loc = max(moves)
+                left[loc] -= 1
+                total += cost
+            elif loc != DEPOT and (rtype, loc, DEPOT) in legs:
+                total += getattr(legs[(rtype, loc, DEPOT)], quantity)  # nothing open: home
+                loc = DEPOT
+            else:
+                return None  # a depot leg is missing
+        if loc != DEPOT:
+            if (rtype, loc, DEPOT) not in legs:
+                return None
+            total += getattr(legs[(rtype, loc, DEPOT)], quantity)
+        return total
+
+    def _worst(self, rtype: str, points: frozenset[str], quantity: str) -> float | None:
+        t = self.table
+        pts = tuple(sorted(points))
+        places = (DEPOT, *pts)
+        if any((rtype, DEPOT, p) not in t.legs or (rtype, p, DEPOT) not in t.legs for p in pts):
+            return None
+        leg = {(a, b): getattr(t.legs[(rtype, a, b)], quantity)
+               for a in places for b in places if a != b and (rtype, a, b) in t.legs}  # fmt: skip
+        dwell = [getattr(t.dwell[(rtype, p)], quantity) for p in pts]
+        memo: dict[tuple[str, tuple[int, ...]], float] = {}
+
+        def best(loc: str, left: tuple[int, ...]) -> float:
+            key = (loc, left)
+            if key in memo:
+                return memo[key]
+            if not any(left):
+                out = leg[(loc, DEPOT)] if loc != DEPOT else 0.0
+            else:
+                out = -math.inf
+                open_here = False  # a point of its own is open: the mask withholds the dock
+                for i, p in enumerate(pts):
+                    if left[i] and p != loc and (loc, p) in leg:
+                        open_here = True
+                        rest = left[:i] + (left[i] - 1,) + left[i + 1 :]
+                        out = max(out, leg[(loc, p)] + dwell[i] + best(p, rest))
+                if loc != DEPOT and not open_here:
+                    out = max(out, leg[(loc, DEPOT)] + best(DEPOT, left))
+            memo[key] = out
+            return out
+
+        return best(DEPOT, (t.visits,) * len(pts))
+
+
+def _visit_floors(table: AbstractionTable) -> dict[tuple[str, str], tuple[float, float] | None]:
+    """(risk, energy) that ``table.visits`` visits of each point cost a robot type at least:
+    each enters by its cheapest leg and inspects; None where no leg leads to the point."""
+    out: dict[tuple[str, str], tuple[float, float] | None] = {}
+    v = table.visits
+    for rtype in {t for _, t in table.robots}:
+        for p in table.points:
+            if not table.serves(rtype, p):
+                continue
+            ins = [c for (t, _, b), c in table.legs.items() if t == rtype and b == p]
+            if not ins:
+                out[(rtype, p)] = None
+                continue
+            dwell = table.dwell[(rtype, p)]
+            out[(rtype, p)] = (v * (dwell.risk + min(c.risk for c in ins)),
+                               v * (dwell.energy_pct + min(c.energy_pct for c in ins)))  # fmt: skip
+    return out
 
 
 def fitting_allocations(table: AbstractionTable, max_nodes: int = 500_000) -> Search:
@@ -115,14 +194,28 @@ def fitting_allocations(table: AbstractionTable, max_nodes: int = 500_000) -> Se
     budget = table.battery_budget_pct
     bound = table.max_risk
     env = _Envelopes(table)
+    floors = _visit_floors(table)
     found: list[Candidate] = []
     nodes = 0
     stopped = False
     sets: dict[str, frozenset[str]] = {rid: frozenset() for rid, _ in robots}
-    risk_of: dict[str, float] = {rid: 0.0 for rid, _ in robots}
-    energy_of: dict[str, float] = {rid: 0.0 for rid, _ in robots}
+    floor_risk: dict[str, float] = {rid: 0.0 for rid, _ in robots}
+    floor_energy: dict[str, float] = {rid: 0.0 for rid, _ in robots}
 
     def leaf() -> None:
+        risk_of, energy_of = {}, {}
+        for rid, rtype in robots:  # energy first: the cheaper check to fail
+            energy = env.worst(rtype, sets[rid], "energy_pct", budget + _TOL)
+            if energy is None or energy > budget + _TOL:
+                return  # over its budget, or a depot leg it needs is missing
+            energy_of[rid] = energy
+        for rid, rtype in robots:
+            risk = env.worst(rtype, sets[rid], "risk", bound + _TOL - sum(risk_of.values()))
+            if risk is None:
+                return
+            risk_of[rid] = risk
+            if sum(risk_of.values()) > bound + _TOL:
+                return
         route_e, route_r = {}, {}
         for rid, rtype in robots:
             mine = [p for p in table.points if p in sets[rid]]
@@ -132,7 +225,7 @@ def fitting_allocations(table: AbstractionTable, max_nodes: int = 500_000) -> Se
             route_e[rid] = sum(c.energy_pct for c in charges)
             route_r[rid] = sum(c.risk for c in charges)
         points = {rid: tuple(p for p in table.points if p in sets[rid]) for rid, _ in robots}
-        found.append(Candidate(points, route_e, route_r, dict(energy_of), dict(risk_of)))
+        found.append(Candidate(points, route_e, route_r, energy_of, risk_of))
 
     def visit(k: int) -> None:
         nonlocal nodes, stopped
@@ -155,19 +248,18 @@ def fitting_allocations(table: AbstractionTable, max_nodes: int = 500_000) -> Se
                 if rtype in started:
                     continue
                 started.add(rtype)
-            new = sets[rid] | {p}
-            values = env(rtype, new)
-            if values is None:
-                continue
-            risk, energy = values
+            floor = floors[(rtype, p)]
+            if floor is None:
+                continue  # no leg leads there
+            risk, energy = floor_risk[rid] + floor[0], floor_energy[rid] + floor[1]
             if energy > budget + _TOL:
                 continue
-            if sum(risk_of.values()) - risk_of[rid] + risk > bound + _TOL:
+            if sum(floor_risk.values()) - floor_risk[rid] + risk > bound + _TOL:
                 continue
-            old = (sets[rid], risk_of[rid], energy_of[rid])
-            sets[rid], risk_of[rid], energy_of[rid] = new, risk, energy
+            old = (sets[rid], floor_risk[rid], floor_energy[rid])
+            sets[rid], floor_risk[rid], floor_energy[rid] = sets[rid] | {p}, risk, energy
             visit(k + 1)
-            sets[rid], risk_of[rid], energy_of[rid] = old
+            sets[rid], floor_risk[rid], floor_energy[rid] = old
 
     visit(0)
     ranked = sorted(found, key=lambda c: (c.team_risk, c.team_energy_pct))
