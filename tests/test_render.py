@@ -156,6 +156,36 @@ def test_recorder_reports_its_renderer(world_c, tmp_path):
         p.disconnect(client)
 
 
+def test_the_egl_shadow_map_is_off_unless_asked_and_the_sidecar_says_which(world_c, tmp_path):
+    from amarl_sim.render.egl_shadows import shadow_switch
+
+    images, states = {}, {}
+    for shadows in (False, True):
+        client = p.connect(p.DIRECT)
+        try:
+            _scene(world_c, client)
+            rec = VideoRecorder(client, world_c, tmp_path / f"s{shadows}.mp4", width=160,
+                                height=120, shadows=shadows)  # fmt: skip
+            if rec.renderer != Renderer.EGL:
+                assert rec.shadow_map is False  # TinyRenderer draws here without shadows
+                rec.close()
+                pytest.skip("the eglRenderer plugin does not load on this machine")
+            # The pinned pybullet's plugin has the flag where this package looks for it.
+            assert rec._shadow_switch is not None
+            images[shadows] = rec.render().astype(int)
+            states[shadows] = rec._shadow_switch.on
+            rec.capture(None)
+            rec.close()
+            assert json.loads(rec.metadata_path.read_text())["shadow_map"] is shadows
+        finally:
+            p.disconnect(client)
+    assert states == {False: False, True: True}  # set before each image, per recorder
+    assert np.abs(images[True] - images[False]).mean() > 0.5  # the shadow pass shows
+    junk = tmp_path / "junk.so"
+    junk.write_bytes(b"not an ELF file")
+    assert shadow_switch(str(junk)) is None  # anything unexpected: the renderer as it is
+
+
 def test_a_client_whose_plugin_was_unloaded_is_refused_not_crashed(world_c, tmp_path):
     client = p.connect(p.DIRECT)
     try:

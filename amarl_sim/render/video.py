@@ -19,6 +19,8 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import queue
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
@@ -35,6 +37,7 @@ from matplotlib.path import Path as MplPath
 from amarl_sim.geometry import Point, point_in_polygon
 from amarl_sim.models.radiation import SECONDS_PER_HOUR, dose_rate_field
 from amarl_sim.quiet import quiet_c_output
+from amarl_sim.render.egl_shadows import ShadowSwitch, shadow_switch
 from amarl_sim.render.hud import (
     HUD_BG,
     HUD_MIN_WIDTH,
@@ -81,6 +84,8 @@ HEAT_ALPHA = 0.85
 CODEC = "h264"
 PIX_FMT = "yuv420p"
 FFMPEG_OUTPUT = ["-preset", "veryfast", "-crf", "20", "-movflags", "+faststart"]
+#: Frames rendered ahead of the encoder at most (each a few MB at most).
+ENCODER_QUEUE = 4
 
 
 class View(StrEnum):
@@ -134,6 +139,9 @@ class VideoRecorder:
         labels: write the patrol-point, depot and robot names on the panels.
         view: ``overview``, ``topdown`` or ``both`` (see :class:`View`).
         hud: draw the HUD strip under the panels.
+        shadows: let eglRenderer draw its shadow map (a 4096 x 4096 pass before every image:
+            little on a GPU, most of a frame on a CPU's software rasteriser, see
+            :mod:`amarl_sim.render.egl_shadows`). Off by default, as TinyRenderer draws here.
     """
 
     def __init__(
@@ -149,6 +157,7 @@ class VideoRecorder:
         labels: bool = True,
         view: str = View.OVERVIEW,
         hud: bool = True,
+        shadows: bool = False,
     ) -> None:
         if fps <= 0:
             raise ValueError(f"fps must be > 0, got {fps}")
@@ -171,6 +180,8 @@ class VideoRecorder:
         self.labels = labels
         self.view = View(view)
         self.hud = hud
+        self.shadows = shadows
+        self._shadow_switch: ShadowSwitch | None = None
         self.frames = 0
         self.frame_size: tuple[int, int] | None = None  # (width, height) once the file starts
         self.hud_rects: dict[str, tuple[int, int, int, int]] = {}
@@ -181,6 +192,7 @@ class VideoRecorder:
         self._mirrors: list[_Mirror] = []
         self.markers: list[int] = []
         self._floor_bodies: list[int] = []
+        self._seg_kinds: np.ndarray | None = None  # by segmentation id + 1, see _topdown
         self._writer: Any = None
         self._open = True
 
@@ -202,6 +214,9 @@ class VideoRecorder:
             self.topdown_view_matrix, self.topdown_projection_matrix = self._topdown_camera()
             heat_bgr, self.legend = self._dose_map()
             self._heat_floor = np.ascontiguousarray(heat_bgr[..., ::-1])  # RGB, as rendered
+            self._heat_floor_bgr = np.ascontiguousarray(heat_bgr)
+            self._topdown_bg_bgr = np.empty_like(heat_bgr)
+            self._topdown_bg_bgr[:] = TOPDOWN_BG_BGR
         if self.out_path is not None:
             self.out_path.parent.mkdir(parents=True, exist_ok=True)
 
@@ -243,6 +258,7 @@ class VideoRecorder:
         if plugin < 0:
             return Renderer.TINY
         self._plugin = plugin
+        self._shadow_switch = shadow_switch(spec.origin)
         return Renderer.EGL
 
     def _visual_body(self, shape: int, pos, orn=(0.0, 0.0, 0.0, 1.0)) -> int:
@@ -492,6 +508,8 @@ class VideoRecorder:
             # Once loaded, the plugin draws every image whatever the renderer flag; no shadow=.
             scale = EGL_LIGHT_DISTANCE_M / math.hypot(*LIGHT_DIRECTION)
             kwargs = {"lightDirection": [scale * v for v in LIGHT_DIRECTION]}
+            if self._shadow_switch is not None:  # one flag for the process: set it every time
+                self._shadow_switch.set(self.shadows)
         else:
             # TinyRenderer's shadows halve its frame rate and add little from above.
             kwargs = {"renderer": p.ER_TINY_RENDERER, "shadow": 0,
@@ -502,11 +520,12 @@ class VideoRecorder:
                                    physicsClientId=c, **kwargs)  # fmt: skip
         rgba = np.asarray(img[2], dtype=np.uint8).reshape(self.height, self.width, 4)
         seg = np.asarray(img[4]).reshape(self.height, self.width) if segmentation else None
-        return np.ascontiguousarray(rgba[:, :, :3]), seg
+        return rgba, seg
 
     def render(self) -> np.ndarray:
         """The overview camera's view, as an RGB uint8 array of shape (height, width, 3)."""
-        return self._camera_image(self.view_matrix, self.projection_matrix, False)[0]
+        rgba = self._camera_image(self.view_matrix, self.projection_matrix, False)[0]
+        return np.ascontiguousarray(rgba[:, :, :3])
 
     def render_topdown(self) -> np.ndarray:
         """The top-down camera's view with the dose map on the floor, as RGB uint8 (height,
@@ -514,15 +533,27 @@ class VideoRecorder:
         so walls, markers and robots stand on the map."""
         if "topdown" not in self.view.panels:
             raise RuntimeError(f"{self.out_path}: this recorder's view is {self.view.value}")
-        rgb, seg = self._camera_image(self.topdown_view_matrix, self.topdown_projection_matrix,
-                                      True)  # fmt: skip
-        # copyto with a mask: several times faster than boolean indexing on a whole frame.
-        np.copyto(rgb, self._heat_floor, where=np.isin(seg, self._floor_bodies)[..., None])
-        empty = seg < 0  # nothing drawn there (TinyRenderer: or a plane it hides)
-        if self._hidden_planes:
-            empty |= np.isin(seg, [b for b, *_ in self._hidden_planes])
-        np.copyto(rgb, np.array(TOPDOWN_BG_BGR[::-1], np.uint8), where=empty[..., None])
-        return rgb
+        return self._topdown(bgr=False)
+
+    def _topdown(self, bgr: bool) -> np.ndarray:
+        rgba, seg = self._camera_image(self.topdown_view_matrix, self.topdown_projection_matrix,
+                                       True)  # fmt: skip
+        img = cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR if bgr else cv2.COLOR_RGBA2RGB)
+        if self._seg_kinds is None:
+            # What each body's pixels take: 0 their own, 1 the dose map (the floor), 2 the
+            # background (nothing drawn, -1: index 0; TinyRenderer: or a plane it hides).
+            # Ids above the table (later bodies) clip to its last entry, 0.
+            ids = self._floor_bodies + [b for b, *_ in self._hidden_planes]
+            kinds = np.zeros(max(ids, default=0) + 3, np.uint8)
+            kinds[0] = 2
+            kinds[np.asarray(self._floor_bodies, int) + 1] = 1
+            kinds[np.asarray([b for b, *_ in self._hidden_planes], int) + 1] = 2
+            self._seg_kinds = kinds
+        kind = np.take(self._seg_kinds, seg + 1, mode="clip")
+        heat = self._heat_floor_bgr if bgr else self._heat_floor
+        bg = self._topdown_bg_bgr if bgr else self._topdown_bg_bgr[..., ::-1]
+        img = cv2.copyTo(heat, (kind == 1).view(np.uint8), img)  # masked copies, in place
+        return cv2.copyTo(np.ascontiguousarray(bg), (kind == 2).view(np.uint8), img)
 
     def capture(self, mission: Any = None, caption: str | None = None) -> np.ndarray:
         """Render one frame, write it to the video and return it (BGR, as written).
@@ -537,7 +568,7 @@ class VideoRecorder:
             raise RuntimeError("this recorder has no video file (out_path=None): use frame()")
         frame = self.frame(mission, caption)
         self._write(frame)
-        return frame
+        return frame  # read-only: the encoder may not have taken it yet
 
     def frame(self, mission: Any = None, caption: str | None = None) -> np.ndarray:
         """Render one frame as :meth:`capture` does (BGR, HUD included) without writing it."""
@@ -550,12 +581,13 @@ class VideoRecorder:
             self._times.append(state.time_s)
         panels = []
         for name in self.view.panels:
-            if name == "overview":
-                panel = cv2.cvtColor(self.render(), cv2.COLOR_RGB2BGR)
+            if name == "overview":  # RGBA straight to BGR: one copy of the image, not two
+                rgba = self._camera_image(self.view_matrix, self.projection_matrix, False)[0]
+                panel = cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR)
                 if self.labels:
                     self._draw_labels(panel)
             else:
-                panel = cv2.cvtColor(self.render_topdown(), cv2.COLOR_RGB2BGR)
+                panel = self._topdown(bgr=True)
                 if state is not None:
                     self._draw_trails(panel, state)
                 if self.labels:
@@ -591,26 +623,26 @@ class VideoRecorder:
         return np.vstack([top, strip])
 
     def _write(self, frame: np.ndarray) -> None:
+        """Hand the frame to the encoder (its feed writes it into ffmpeg's pipe)."""
         h, w = frame.shape[:2]
         if self._writer is None:
             self.frame_size = (w, h)
-            self._writer = imageio_ffmpeg.write_frames(
+            frames = imageio_ffmpeg.write_frames(
                 str(self.out_path), (w, h), pix_fmt_in="bgr24", pix_fmt_out=PIX_FMT,
                 fps=float(self.fps), codec="libx264", quality=None, macro_block_size=2,
                 ffmpeg_log_level="error", output_params=FFMPEG_OUTPUT,
             )  # fmt: skip
             try:
-                self._writer.send(None)  # starts ffmpeg
+                frames.send(None)  # starts ffmpeg
             except (OSError, RuntimeError) as exc:
-                self._writer = None
                 raise OSError(f"{self.out_path}: cannot start the H.264 encoder: {exc}") from exc
+            self._writer = _EncoderFeed(frames, self.out_path)
         elif (w, h) != self.frame_size:
             raise ValueError(f"{self.out_path}: frame size {w}x{h} differs from the video's "
                              f"{self.frame_size[0]}x{self.frame_size[1]}")  # fmt: skip
-        try:
-            self._writer.send(np.ascontiguousarray(frame).tobytes())
-        except (OSError, RuntimeError) as exc:
-            raise OSError(f"{self.out_path}: the H.264 encoder stopped: {exc}") from exc
+        frame = np.ascontiguousarray(frame)
+        frame.flags.writeable = False  # the encoder's thread reads it after capture returns
+        self._writer.send(frame)
         self.frames += 1
 
     def _draw_labels(self, frame: np.ndarray, panel: str = "overview") -> None:
@@ -661,6 +693,14 @@ class VideoRecorder:
                 colour = ROBOT_BGR[k % len(ROBOT_BGR)]
                 cv2.polylines(frame, [pts], False, colour, 2, cv2.LINE_AA, shift=3)
 
+    @property
+    def shadow_map(self) -> bool:
+        """Whether the images have shadows: eglRenderer's shadow map, on unless the switch was
+        found and ``shadows`` is off; TinyRenderer draws here without."""
+        if self.renderer != Renderer.EGL:
+            return False
+        return self.shadows or self._shadow_switch is None
+
     def metadata(self) -> dict:
         """What the sidecar JSON records about the video."""
         w, h = self.frame_size or (0, 0)
@@ -676,7 +716,7 @@ class VideoRecorder:
             "fps": self.fps, "width": w, "height": h, "frames": self.frames,
             "duration_s": round(self.frames / self.fps, 3), "view": self.view.value,
             "panels": list(self.view.panels), "panel_width": self.width,
-            "panel_height": self.height, "hud": self.hud,
+            "panel_height": self.height, "hud": self.hud, "shadow_map": self.shadow_map,
             "sim_time_s": [self._times[0], self._times[-1]] if self._times else None,
             "camera": cameras, "camera_eye_m": self.eye, "camera_target_m": self.target,
         }  # fmt: skip
@@ -722,6 +762,7 @@ class VideoRecorder:
             successor = VideoRecorder(
                 client_id, self.world, self.out_path, self.fps, self.width, self.height,
                 use_egl=self.use_egl, labels=self.labels, view=self.view, hud=self.hud,
+                shadows=self.shadows,
             )  # fmt: skip
         except BaseException:
             if carried[0] is not None:
@@ -736,6 +777,47 @@ class VideoRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class _EncoderFeed:
+    """The H.264 encoder's input, written by a thread of its own.
+
+    Writing a frame into ffmpeg's pipe waits while ffmpeg encodes the ones before; the thread
+    does that waiting while the next frame renders (at most :data:`ENCODER_QUEUE` frames
+    ahead). Frames keep their order; an encoder that stopped is reported, as an ``OSError``
+    naming the video, by the next :meth:`send` or by :meth:`close`.
+    """
+
+    def __init__(self, frames: Any, out_path: Path) -> None:
+        self._frames = frames  # imageio-ffmpeg's generator, started
+        self._out_path = out_path
+        self._queue: queue.Queue = queue.Queue(maxsize=ENCODER_QUEUE)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._feed, name="h264-feed", daemon=True)
+        self._thread.start()
+
+    def _feed(self) -> None:
+        while (frame := self._queue.get()) is not None:
+            if self._error is None:
+                try:
+                    self._frames.send(frame)  # a C-contiguous array: written without a copy
+                except BaseException as exc:  # reported to the caller
+                    self._error = exc
+
+    def _check(self) -> None:
+        if self._error is not None:
+            raise OSError(f"{self._out_path}: the H.264 encoder stopped: {self._error}")
+
+    def send(self, frame: np.ndarray) -> None:
+        self._check()
+        self._queue.put(frame)
+
+    def close(self) -> None:
+        """Write what is queued, finish the file (waits for ffmpeg)."""
+        self._queue.put(None)
+        self._thread.join()
+        self._frames.close()
+        self._check()
 
 
 def _put_text(frame: np.ndarray, text: str, org: tuple[int, int], colour, scale: float = 0.5,
