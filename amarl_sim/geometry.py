@@ -127,8 +127,24 @@ class ClearanceMap:
         step = max(1, _BLOCK_CELLS // self.ny)
         for i0 in range(0, self.nx, step):
             self.grid[i0 : i0 + step] = distance_to_boxes(gx[i0 : i0 + step, None], gy, boxes)
+        self._finish()
+
+    @classmethod
+    def from_grid(cls, grid: np.ndarray, bounds: tuple[float, float, float, float],
+                  resolution_m: float) -> ClearanceMap:  # fmt: skip
+        """A map from a grid this class computed before (its ``grid``, e.g. read from a cache)."""
+        cmap = cls.__new__(cls)
+        cmap.bounds, cmap.resolution_m = bounds, resolution_m
+        cmap.nx, cmap.ny = grid_shape(bounds, resolution_m)
+        if grid.shape != (cmap.nx, cmap.ny):
+            raise ValueError(f"grid of shape {grid.shape}, the bounds need {(cmap.nx, cmap.ny)}")
+        cmap.grid = grid
+        cmap._finish()
+        return cmap
+
+    def _finish(self) -> None:
         # Nearest-cell lookup is off by at most half a cell diagonal: subtract it to stay safe.
-        self._slack = resolution_m * math.sqrt(2) / 2
+        self._slack = self.resolution_m * math.sqrt(2) / 2
         self._rows = (self.grid - self._slack).tolist()
 
     def clearance(self, x: float, y: float) -> float:

@@ -8,8 +8,10 @@ Pure module: no pybullet, ompl or stormpy.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
+import io
 import json
 import math
 import os
@@ -22,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from amarl_sim.cachefile import cache_dir, write_bytes_atomic
 from amarl_sim.errors import ConfigError
 from amarl_sim.geometry import (
     CLEARANCE_BYTES_PER_CELL,
@@ -238,11 +241,24 @@ class World:
         return None
 
 
+#: Bump when the clearance map's computation changes, so that stale cached grids are not read.
+CLEARANCE_VERSION = 1
+
+
 @lru_cache(maxsize=16)
 def _clearance_map(world: World) -> ClearanceMap:
     check_grid_size(world.bounds, world.source_file)
+    boxes = world.wall_boxes()
+    # Cached on disk by the geometry alone (about a second for Map B; every command needs it).
+    key = hashlib.sha256(json.dumps(
+        {"boxes": [dataclasses.astuple(b) for b in boxes], "bounds": list(world.bounds),
+         "resolution_m": CLEARANCE_RESOLUTION_M, "version": CLEARANCE_VERSION}
+    ).encode()).hexdigest()[:16]  # fmt: skip
+    cache_file = cache_dir() / "clearance" / f"{world.name}_{key}.npy"
+    with contextlib.suppress(OSError, ValueError):
+        return ClearanceMap.from_grid(np.load(cache_file), world.bounds, CLEARANCE_RESOLUTION_M)
     try:
-        return ClearanceMap(world.wall_boxes(), world.bounds, CLEARANCE_RESOLUTION_M)
+        cmap = ClearanceMap(boxes, world.bounds, CLEARANCE_RESOLUTION_M)
     except MemoryError:
         # Within the limit, but this process may hold less (a ulimit, a busy machine).
         nx, ny = grid_shape(world.bounds, CLEARANCE_RESOLUTION_M)
@@ -252,6 +268,15 @@ def _clearance_map(world: World) -> ClearanceMap:
             f"{CLEARANCE_RESOLUTION_M} m need about {_mib(nx * ny * CLEARANCE_BYTES_PER_CELL)}",
             "free memory, or set $AMARL_MAX_GRID_MB to what this machine can give",
         ) from None  # fmt: skip
+    with contextlib.suppress(OSError):  # a read-only cache only costs the second again
+        write_bytes_atomic(cache_file, _npy_bytes(cmap.grid))
+    return cmap
+
+
+def _npy_bytes(grid: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, grid, allow_pickle=False)
+    return buf.getvalue()
 
 
 def max_grid_bytes() -> int:

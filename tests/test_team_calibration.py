@@ -56,7 +56,8 @@ def test_statistics_bounds_and_provenance(tmp_path, fresh_cache) -> None:
     fresh_cache("one")
     plant = _plant(tmp_path)
     table, report = derive_abstraction(plant, QUICK, workers=1)
-    cache = next((tmp_path / "one" / "abstraction").glob("tiny_*.json"))
+    cache = next(f for f in (tmp_path / "one" / "abstraction").glob("tiny_*.json")
+                 if ".table_" not in f.name)  # fmt: skip
     samples = json.loads(cache.read_text())
     factors = report["mission_factors"]
     rho_e, rho_r = factors["energy"]["runner"]["rho"], factors["risk"]["rho"]
@@ -86,6 +87,25 @@ def test_statistics_bounds_and_provenance(tmp_path, fresh_cache) -> None:
     assert mission_seed(0, "coverage", 1, 0) != mission_seed(0, "holdout", 1, 0)
 
 
+def test_the_derived_table_is_cached_beside_the_samples(tmp_path, fresh_cache,
+                                                        monkeypatch) -> None:  # fmt: skip
+    from amarl_sim.abstraction import derive
+
+    fresh_cache("one")
+    plant = _plant(tmp_path)
+    table, report = derive_abstraction(plant, QUICK, workers=1)
+    (derived,) = (tmp_path / "one" / "abstraction").glob("tiny_*.table_*.json")
+    assert derive_abstraction(plant, QUICK, workers=1) == (table, report)
+    data = json.loads(derived.read_text())
+    data["report"]["notes"].append("read from the cache")
+    derived.write_text(json.dumps(data))
+    assert "read from the cache" in derive_abstraction(plant, QUICK, workers=1)[1]["notes"]
+    # Other code deriving it: that table is derived again, not read.
+    monkeypatch.setattr(derive, "_code_hash", lambda: "changed")
+    assert derive_abstraction(plant, QUICK, workers=1) == (table, report)
+    assert len(list((tmp_path / "one" / "abstraction").glob("tiny_*.table_*.json"))) == 2
+
+
 def test_the_samples_do_not_depend_on_the_worker_count(tmp_path, fresh_cache) -> None:
     plant = _plant(tmp_path)
     tables = []
@@ -108,7 +128,8 @@ def test_a_leg_that_always_fails_is_left_out(tmp_path, fresh_cache) -> None:
     assert any("does not serve p2" in n for n in report["notes"])
     assert report["provenance"]["rounds"] <= 6  # it stopped asking for p2 once it knew
     # The held-out missions, after the coverage, deal p2 to nobody: no robot can serve it.
-    cache = next(Path(os.environ["AMARL_CACHE_DIR"], "abstraction").glob("tiny_*.json"))
+    cache = next(f for f in Path(os.environ["AMARL_CACHE_DIR"], "abstraction").glob("tiny_*.json")
+                 if ".table_" not in f.name)  # fmt: skip
     held_out = json.loads(cache.read_text())["holdout"]
     assert len(held_out) == 4 and not any(
         o[1] == "p2" for m in held_out for r in m["robots"].values() for o in r["options"]

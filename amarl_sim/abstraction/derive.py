@@ -19,6 +19,7 @@ agree. Results are cached by a hash of world, fleet, paths, settings, noise and 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -234,7 +235,33 @@ def derive_abstraction(
     raw = cached_json(cache_file, calibrate, f"map {plant.world.name}'s calibration")
     if isinstance(settings, SoloCalibrationSettings):
         return _table_from_report(plant, raw), raw
-    return _team_table(plant, settings, raw)
+
+    def derive() -> dict[str, Any]:
+        table, report = _team_table(plant, settings, raw)
+        # Through JSON, as a cached one comes back: the same objects either way.
+        return json.loads(json.dumps({"table": table.to_dict(), "report": report}))
+
+    # The table and report, a pure function of the samples, the settings and this code, are
+    # cached beside the samples (their statistics import scipy.stats: a second of every synth).
+    derived_file = cache_file.with_name(f"{cache_file.stem}.table_{_code_hash()}.json")
+    data = cached_json(derived_file, derive, f"map {plant.world.name}'s table")
+    return AbstractionTable.from_dict(data["table"]), data["report"]
+
+
+#: The sources the derived table depends on, besides the samples and the settings.
+_DERIVATION_SOURCES = ("abstraction/confidence.py", "abstraction/derive.py",
+                       "abstraction/table.py", "abstraction/team.py", "models/noise.py",
+                       "models/radiation.py")  # fmt: skip
+
+
+@functools.cache
+def _code_hash() -> str:
+    """A hash of :data:`_DERIVATION_SOURCES`: changed code never reads a stale table."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for rel in _DERIVATION_SOURCES:
+        h.update((root / rel).read_bytes())
+    return h.hexdigest()[:12]
 
 
 def _team_table(

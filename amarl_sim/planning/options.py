@@ -11,7 +11,6 @@ import contextlib
 import hashlib
 import json
 import math
-import os
 import subprocess
 import sys
 import threading
@@ -20,10 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from amarl_sim.cachefile import entry_lock, write_text_atomic
+from amarl_sim.cachefile import cache_dir, entry_lock, write_text_atomic
 from amarl_sim.errors import ConfigError
 from amarl_sim.geometry import Point, path_length
 from amarl_sim.world import World, check_locations_clear, check_reachable
+
+__all__ = ["OptionPaths", "PlannerSettings", "cache_dir", "plan_options", "plan_options_for"]
 
 #: Bump when the planning method changes, so that stale caches are not reused.
 PLANNING_VERSION = 7
@@ -50,11 +51,6 @@ class PlannerSettings:
     max_iterations: int = 20000
     attempts: int = 6
     margin_m: float = 0.2
-
-
-def cache_dir() -> Path:
-    """Where planned paths are cached: ``$AMARL_CACHE_DIR`` or ``~/.cache/amarl_sim``."""
-    return Path(os.environ.get("AMARL_CACHE_DIR", Path.home() / ".cache" / "amarl_sim"))
 
 
 @dataclass(frozen=True)

@@ -81,13 +81,14 @@ def _csv(result: SynthesisResult, path: Path) -> None:
 
 
 def _plot(result: SynthesisResult, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A bare Figure on the Agg canvas: no pyplot (its import is most of a second of `synth`).
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     table = result.table
-    fig, ax = plt.subplots(figsize=(6.4, 4.6), dpi=120)
+    fig = Figure(figsize=(6.4, 4.6), dpi=120)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     front = list(result.front)
     if front:
         xs = [p.team_energy_pct for p in front]
@@ -152,7 +153,6 @@ def _plot(result: SynthesisResult, path: Path) -> None:
     ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
 
 
 def write_outputs(result: SynthesisResult, out_dir: str | Path) -> dict[str, Path]:

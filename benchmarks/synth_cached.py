@@ -1,0 +1,104 @@
+"""How long ``amarl synth`` takes as a user runs it, with its option paths and table cached.
+
+For each map, ``amarl synth <map> --fleet <its fleet> --out <tmp>`` runs as a whole process
+(interpreter start, imports, planning and calibration read from the cache, Storm, selection,
+outputs and the figure): once to warm the cache (cold on a fresh cache: minutes, not counted),
+then ``--reps`` counted runs; medians and every sample reported. ``--cache DIR`` uses that
+cache (default: ``$AMARL_CACHE_DIR`` or ``~/.cache/amarl_sim``, as the CLI does).
+
+    python benchmarks/synth_cached.py                 # Maps C, A, B, 5 runs each
+    python benchmarks/synth_cached.py --maps B --reps 9
+
+Results go to ``benchmarks/results/synth_cached.md`` (and ``.json``). The target (issue "The
+guarantee reaches the physics"): ``amarl synth B`` cached <= 5 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from speed import _cpu_model, code_state  # noqa: E402
+
+FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum"}
+TARGET_S = {"B": 5.0}
+
+
+def time_synth(world: str, out: Path, env: dict[str, str]) -> float:
+    cmd = [sys.executable, "-m", "amarl_sim.cli", "synth", world, "--fleet", FLEETS[world],
+           "--out", str(out)]  # fmt: skip
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        sys.exit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    return wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--maps", default="C,A,B", help="maps to time")
+    ap.add_argument("--reps", type=int, default=5, help="counted runs per map")
+    ap.add_argument("--cache", default=None, help="the cache folder (default: the CLI's)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "synth_cached"),
+                    help="output files STEM.md and STEM.json")  # fmt: skip
+    args = ap.parse_args()
+    env = dict(os.environ)
+    if args.cache:
+        env["AMARL_CACHE_DIR"] = args.cache
+    load_before = os.getloadavg()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="amarl_synth_") as tmp:
+        for world in args.maps.split(","):
+            warm = time_synth(world, Path(tmp) / world, env)
+            samples = [time_synth(world, Path(tmp) / world, env) for _ in range(args.reps)]
+            rows.append({"map": world, "fleet": FLEETS[world], "warm_up_s": round(warm, 2),
+                         "median_s": statistics.median(samples),
+                         "samples_s": [round(s, 3) for s in samples],
+                         "target_s": TARGET_S.get(world)})  # fmt: skip
+            print(f"{world}: median {rows[-1]['median_s']:.2f} s of {samples}", file=sys.stderr)
+    res = {"command": "python benchmarks/synth_cached.py " + " ".join(sys.argv[1:]),
+           "machine": {"python": platform.python_version(), "cpu": _cpu_model(),
+                       "cores": os.cpu_count(), "load_before": load_before,
+                       "load_after": os.getloadavg()},
+           "code": code_state(), "rows": rows}  # fmt: skip
+    m = res["machine"]
+    lines = [
+        "# `amarl synth`, cached, as a whole process",
+        "",
+        f"`{res['command'].strip()}` — commit {res['code']['commit']}. Python {m['python']}, "
+        f"{m['cpu']}, {m['cores']} cores; load average (1, 5, 15 min) "
+        f"{', '.join(f'{x:.2f}' for x in m['load_before'])} at the start and "
+        f"{', '.join(f'{x:.2f}' for x in m['load_after'])} at the end. Each run is "
+        "`amarl synth <map> --fleet <fleet> --out <tmp>` in a new interpreter, after one "
+        "warm-up run; the option paths, the team calibration and its table come from the cache.",
+        "",
+        "| map | fleet | median s | samples s | target |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        target = ""
+        if r["target_s"] is not None:
+            ok = r["median_s"] <= r["target_s"]
+            target = f"<= {r['target_s']:g} s ({'met' if ok else 'NOT met'})"
+        lines.append(f"| {r['map']} | `{r['fleet']}` | **{r['median_s']:.2f}** | "
+                     f"{', '.join(f'{s:.2f}' for s in r['samples_s'])} | {target} |")  # fmt: skip
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
