@@ -255,8 +255,12 @@ def _clearance_map(world: World) -> ClearanceMap:
          "resolution_m": CLEARANCE_RESOLUTION_M, "version": CLEARANCE_VERSION}
     ).encode()).hexdigest()[:16]  # fmt: skip
     cache_file = cache_dir() / "clearance" / f"{world.name}_{key}.npy"
-    with contextlib.suppress(OSError, ValueError):
-        return ClearanceMap.from_grid(np.load(cache_file), world.bounds, CLEARANCE_RESOLUTION_M)
+    grid = None
+    with contextlib.suppress(OSError, ValueError):  # absent, unreadable or not a grid
+        grid = np.load(cache_file, allow_pickle=False)
+    if grid is not None:
+        with contextlib.suppress(ValueError):  # a grid of another shape: computed again
+            return ClearanceMap.from_grid(grid, world.bounds, CLEARANCE_RESOLUTION_M)
     try:
         cmap = ClearanceMap(boxes, world.bounds, CLEARANCE_RESOLUTION_M)
     except MemoryError:

@@ -353,6 +353,7 @@ def test_running_out_of_memory_under_the_limit_is_named(tmp_path: Path, monkeypa
         raise MemoryError  # what numpy raises under a ulimit below the grid's size
 
     monkeypatch.setattr(world_module, "ClearanceMap", no_memory)
+    monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path / "cache"))  # a grid to build, not read
     err = _error(tmp_path, _world_c(), check_reachability=True)
     assert err.field == "outline" and "out of memory building its clearance grid" in err.problem
     assert "1,001 x 601 cells" in err.problem and "$AMARL_MAX_GRID_MB" in err.fix

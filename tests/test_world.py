@@ -138,3 +138,31 @@ def test_bad_fleet_value_and_unknown_type(tmp_path: Path) -> None:
     types = load_robot_types(assets.fleet_file_path())
     with pytest.raises(ConfigError, match="unknown robot type 'tank'"):
         make_fleet("runner,tank", types, "cli")
+
+
+def test_the_clearance_map_is_cached_on_disk_and_read_back_the_same(tmp_path, monkeypatch):
+    import numpy as np
+
+    from amarl_sim import world as world_module
+    from amarl_sim.geometry import ClearanceMap
+
+    monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path))
+    w = load_world(assets.world_path("C"), check_reachability=False)
+    fresh = world_module._clearance_map.__wrapped__(w)  # computed, and written to the cache
+    (cached_file,) = (tmp_path / "clearance").glob("C_*.npy")
+    built = ClearanceMap(w.wall_boxes(), w.bounds, world_module.CLEARANCE_RESOLUTION_M)
+    assert np.array_equal(fresh.grid, built.grid)
+
+    def never(*args, **kwargs):
+        raise AssertionError("computed again")
+
+    monkeypatch.setattr(
+        world_module, "ClearanceMap", type("Cached", (ClearanceMap,), {"__init__": never})
+    )
+    again = world_module._clearance_map.__wrapped__(w)  # read back: not computed
+    assert np.array_equal(again.grid, fresh.grid) and again.clearance(10.0, 6.6) == fresh.clearance(
+        10.0, 6.6
+    )
+    cached_file.write_bytes(b"torn")  # an unreadable entry is computed again
+    monkeypatch.setattr(world_module, "ClearanceMap", ClearanceMap)
+    assert np.array_equal(world_module._clearance_map.__wrapped__(w).grid, fresh.grid)
