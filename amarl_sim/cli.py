@@ -176,10 +176,24 @@ def cmd_synth(args: argparse.Namespace) -> int:
         print(json.dumps(doc, indent=2, sort_keys=True, default=str))
     else:
         _print_allocation(result)
+        hint = fleet_hint(args.world, plant.fleet.spec)
+        if not result.feasible and hint:
+            print(hint)
         if validation:
             _print_validation(validation)
         print(f"\noutputs in {out}/")
     return EXIT_OK if result.feasible else EXIT_NO_SAFE_POLICY
+
+
+def fleet_hint(world: str, fleet: str) -> str | None:
+    """For a bundled map run with another fleet than its experiment's in the paper: which one
+    that is (``--fleet`` defaults to two Runners, and Map B's experiment adds a Scutum)."""
+    from amarl_sim.experiments.paper import PAPER_FLEETS
+
+    paper = PAPER_FLEETS.get(world)  # a bundled map's name; a world file has no such fleet
+    if paper is None or paper == fleet:
+        return None
+    return f"map {world}'s experiment in the paper has the fleet {paper}: --fleet {paper}"
 
 
 def _print_validation(v: dict) -> None:

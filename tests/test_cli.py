@@ -186,3 +186,16 @@ def test_rollout_is_a_library_function(plant_c) -> None:
         rollout("C", "runner,runner", {"robot_0": ["p9"]})
     with pytest.raises(ConfigError, match="unknown view 'side'"):
         rollout("C", "runner,runner", {"robot_0": ["p1"]}, video="x.mp4", view="side")
+
+
+def test_a_bundled_map_without_its_papers_fleet_is_told_which_that_is() -> None:
+    from amarl_sim.cli import fleet_hint
+
+    # `--fleet` defaults to two Runners: Map B's experiment adds a Scutum.
+    assert fleet_hint("B", "runner,runner") == (
+        "map B's experiment in the paper has the fleet runner,runner,scutum: "
+        "--fleet runner,runner,scutum"
+    )
+    assert fleet_hint("B", "runner,runner,scutum") is None
+    assert fleet_hint("C", "runner,runner") is None
+    assert fleet_hint("worlds/map_b.yaml", "runner,runner") is None  # a file: no paper fleet
