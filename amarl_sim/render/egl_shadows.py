@@ -40,7 +40,10 @@ _STT_FUNC = 2
 class ShadowSwitch:
     """The plugin's shadow-map flag, at its address in this process."""
 
-    def __init__(self, address: int) -> None:
+    def __init__(self, library: ctypes.CDLL, address: int) -> None:
+        # The handle holds the library mapped (ctypes never closes it), so the address stays
+        # valid after pybullet unloads the plugin from a client and loads it into another.
+        self._library = library
         self._flag = ctypes.c_uint8.from_address(address)
 
     @property
@@ -100,11 +103,12 @@ def shadow_switch(plugin_path: str) -> ShadowSwitch | None:
         return None
     try:
         # The library the pybullet client loaded: dlopen hands back the same copy.
-        init = getattr(ctypes.CDLL(str(Path(plugin_path))), EXPORTED.decode())
+        library = ctypes.CDLL(str(Path(plugin_path)))
+        init = getattr(library, EXPORTED.decode())
     except (OSError, AttributeError):
         return None
     base = ctypes.cast(init, ctypes.c_void_p).value - exported[0]
-    switch = ShadowSwitch(base + value)
+    switch = ShadowSwitch(library, base + value)
     if switch._flag.value not in (0, 1):
         return None  # not the flag this module knows
     return switch
