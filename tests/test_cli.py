@@ -199,3 +199,23 @@ def test_a_bundled_map_without_its_papers_fleet_is_told_which_that_is() -> None:
     assert fleet_hint("B", "runner,runner,scutum") is None
     assert fleet_hint("C", "runner,runner") is None
     assert fleet_hint("worlds/map_b.yaml", "runner,runner") is None  # a file: no paper fleet
+
+
+def test_demo_runs_end_to_end_and_says_where_everything_is(tmp_path: Path, plant_c) -> None:
+    # README's main job, as a user runs it (here with a one-seed, two-episode experiment).
+    out = tmp_path / "demo"
+    r = subprocess.run(
+        [sys.executable, "-m", "amarl_sim.cli", "demo", "--out", str(out), "--seeds", "1",
+         "--episodes", "2", "--workers", "1"],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    for name in ("map_c.png", "rollout_c.mp4", "rollout_c.json", "map_c/risk.png",
+                 "map_c/battery.png"):  # fmt: skip
+        assert (out / name).stat().st_size > 0, name
+        assert str(out / name) in r.stdout, name  # it says where each one is
+    assert "Independent-Q" in (out / "map_c" / "summary.md").read_text()
+    sidecar = json.loads((out / "rollout_c.mp4.json").read_text())
+    assert sidecar["codec"] == "h264" and sidecar["frames"] > 10
+    assert sidecar["shadow_map"] is False  # EGL without its shadow map, or TinyRenderer
+    assert len(list((out / "map_c" / "runs").iterdir())) == 6  # 3 learners x RL, AMARL x 1 seed
