@@ -478,6 +478,17 @@ def test_a_shut_door_on_map_c_is_re_planned_and_with_the_monitor_re_synthesised(
     assert runtime_marks(out) == {"change": 1, "scenario": "door-blocked:3,7.25@1",
                                   "resyntheses": [(1, NO_SAFE_ALLOCATION)]}  # fmt: skip
     assert (out / "risk.png").stat().st_size > 0
+    # The same door again (another run, or this one resumed): the shifts come from the cache.
+    from amarl_sim.runtime import replan
+
+    def no_driving(*args, **kwargs):
+        raise AssertionError("the changed legs were driven again")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(replan, "_measure_shifts", no_driving)
+        train.run(dataclasses.replace(cfg, out=str(tmp_path / "door_again")))
+    again = json.loads((tmp_path / "door_again" / "allocations.jsonl").read_text().splitlines()[0])
+    assert again["legs_changed"] == line["legs_changed"]
 
 
 # -- locating extra dose ----------------------------------------------------------------------

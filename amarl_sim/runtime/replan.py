@@ -19,15 +19,18 @@ that fails on the new path in some rollouts gets that success rate.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import statistics
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from amarl_sim.abstraction.table import AbstractionTable
+from amarl_sim.cachefile import cache_dir, cached_json
 from amarl_sim.geometry import Box, distance_to_boxes, path_crosses
 from amarl_sim.planning.options import OptionPaths, PlannerSettings, plan_options_for
 from amarl_sim.plant import Plant
@@ -117,7 +120,43 @@ def _drive(plant: Plant, tname: str, a: str, b: str, rollouts: int) -> list[dict
 def leg_shifts(old: Plant, new: Replanned, rollouts: int = RECALIBRATION_ROLLOUTS
                ) -> dict[tuple[str, str, str], dict[str, float]]:  # fmt: skip
     """Per (type, origin, target) changed: the paired mean differences of the travel costs
-    (new path minus old), their one-sided 95 % t bounds, and the new path's success rate."""
+    (new path minus old), their one-sided 95 % t bounds, and the new path's success rate.
+
+    The drives are seeded, so the shifts are a function of the two plants, the legs and this
+    code: they are cached (a resumed run, or the same door in another seed's run, reads them:
+    Map B's take over a minute to drive)."""
+    from amarl_sim.sim.physics import MODEL_VERSION, PhysicsSettings
+
+    inputs = {
+        "old_world": old.world.hash, "new_world": new.plant.world.hash, "fleet": old.fleet.hash,
+        "old_paths": {t: v.key for t, v in old.option_paths.items()},
+        "new_paths": {t: v.key for t, v in new.plant.option_paths.items()},
+        "changed": {t: [list(leg) for leg in legs] for t, legs in sorted(new.changed.items())},
+        "rollouts": rollouts, "seed": RECALIBRATION_SEED, "physics_model": MODEL_VERSION,
+        "physics": asdict(PhysicsSettings()), "code": _code_hash(),
+    }  # fmt: skip
+    key = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
+    path = cache_dir() / "recalibration" / f"{old.world.name}_{key}.json"
+
+    def drive() -> dict[str, dict[str, float]]:
+        shifts = _measure_shifts(old, new, rollouts)
+        return json.loads(json.dumps({"|".join(k): v for k, v in shifts.items()}))
+
+    data = cached_json(path, drive, f"re-calibrating the legs {new.doorway.label} changed")
+    return {tuple(k.split("|")): v for k, v in data.items()}
+
+
+def _code_hash() -> str:
+    """This module's and the calibration drive's source: changed code drives the legs again."""
+    from amarl_sim.abstraction import derive
+
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    h.update(Path(derive.__file__).read_bytes())
+    return h.hexdigest()[:12]
+
+
+def _measure_shifts(old: Plant, new: Replanned, rollouts: int
+                    ) -> dict[tuple[str, str, str], dict[str, float]]:  # fmt: skip
     out = {}
     for tname, legs in new.changed.items():
         for a, b in legs:
