@@ -556,7 +556,8 @@ class VideoRecorder:
         return cv2.copyTo(np.ascontiguousarray(bg), (kind == 2).view(np.uint8), img)
 
     def capture(self, mission: Any = None, caption: str | None = None) -> np.ndarray:
-        """Render one frame, write it to the video and return it (BGR, as written).
+        """Render one frame, write it to the video and return it (BGR, as written; read-only:
+        the encoder's feed may still hold it).
 
         Args:
             mission: the running mission (a ``MissionSim``) or a :class:`HudState`: the HUD's
