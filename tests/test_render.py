@@ -166,10 +166,11 @@ def test_the_egl_shadow_map_is_off_unless_asked_and_the_sidecar_says_which(world
             _scene(world_c, client)
             rec = VideoRecorder(client, world_c, tmp_path / f"s{shadows}.mp4", width=160,
                                 height=120, shadows=shadows)  # fmt: skip
-            if rec.renderer != Renderer.EGL:
-                assert rec.shadow_map is False  # TinyRenderer draws here without shadows
+            if rec.renderer != Renderer.EGL:  # no EGL here: TinyRenderer, never with shadows
+                rec.capture(None)
                 rec.close()
-                pytest.skip("the eglRenderer plugin does not load on this machine")
+                assert json.loads(rec.metadata_path.read_text())["shadow_map"] is False
+                continue
             # The pinned pybullet's plugin has the flag where this package looks for it.
             assert rec._shadow_switch is not None
             images[shadows] = rec.render().astype(int)
@@ -179,11 +180,27 @@ def test_the_egl_shadow_map_is_off_unless_asked_and_the_sidecar_says_which(world
             assert json.loads(rec.metadata_path.read_text())["shadow_map"] is shadows
         finally:
             p.disconnect(client)
-    assert states == {False: False, True: True}  # set before each image, per recorder
-    assert np.abs(images[True] - images[False]).mean() > 0.5  # the shadow pass shows
+    if images:  # EGL loaded
+        assert states == {False: False, True: True}  # set before each image, per recorder
+        assert np.abs(images[True] - images[False]).mean() > 0.5  # the shadow pass shows
     junk = tmp_path / "junk.so"
     junk.write_bytes(b"not an ELF file")
     assert shadow_switch(str(junk)) is None  # anything unexpected: the renderer as it is
+
+
+def test_the_pinned_plugin_file_holds_the_shadow_flag_where_it_is_looked_for():
+    # The plugin ships in pybullet's wheel, whether or not EGL loads on this machine.
+    import importlib.util
+    import mmap
+
+    from amarl_sim.render import egl_shadows
+
+    path = importlib.util.find_spec("eglRenderer").origin
+    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+        found = egl_shadows._symbols(m, (egl_shadows.SHADOW_FLAG, egl_shadows.EXPORTED))
+    value, size, kind, flags = found[egl_shadows.SHADOW_FLAG]
+    assert size == 1 and kind == egl_shadows._STT_OBJECT and flags & egl_shadows._SHF_WRITE
+    assert found[egl_shadows.EXPORTED][2] == egl_shadows._STT_FUNC
 
 
 def test_a_client_whose_plugin_was_unloaded_is_refused_not_crashed(world_c, tmp_path):
