@@ -32,7 +32,7 @@ def load_plant(
         planner: planning settings.
         progress: a progress bar on stderr while paths are planned; planned paths are cached
             (see ``planning.options.cache_dir``), so it shows only on a cold start (Map B's
-            two types, planned at the same time: about half a minute on 2 cores).
+            two types, planned at the same time: about a minute on 2 cores).
     """
     w = load_world(assets.world_path(world))
     types_file = assets.fleet_file_path(fleet_file)

@@ -5,8 +5,8 @@ plugin's copy of ``GLInstancingRenderer`` keeps it under a C++ global, ``bool us
 true``; the plugin's ``setShadow`` stores a flag that nothing reads, and neither
 ``getCameraImage(shadow=0)`` nor ``configureDebugVisualizer(COV_ENABLE_SHADOWS, 0)`` reaches it.
 On a GPU the map costs little. On Mesa's software rasteriser (llvmpipe) it is a fixed cost
-that dominates a 640x480 frame: a 32x24 image takes as long as a 160x120 one
-(``benchmarks/render_speed.py`` measures both settings). Its fixed box around the origin also
+that dominates a 640x480 frame: ``benchmarks/render_speed.py`` measured the bare overview image
+at 24.6 frames/s with it and 45.7 without, in the same run. Its fixed box around the origin also
 bands the floor of a plant larger than about 10 m.
 
 The global is a plain variable of the plugin's shared library, local to it (not exported), so
