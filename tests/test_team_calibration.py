@@ -153,3 +153,20 @@ def test_noise_off_calibrates_the_deterministic_plant(tmp_path, fresh_cache) -> 
     table, _ = derive_abstraction(plant, settings, workers=1)
     assert table.provenance["noise"] == "off"
     assert os.environ["AMARL_CACHE_DIR"].endswith("off")
+
+
+def test_coverage_samples_are_one_per_robot_entry_and_mission(tmp_path, fresh_cache) -> None:
+    # Two samples of one leg from one robot's mission share the mission's draws (rolling
+    # resistance, battery capacity, source strengths): the bounds assume independent samples.
+    fresh_cache("once")
+    plant = _plant(tmp_path)
+    derive_abstraction(plant, QUICK, workers=1)
+    cache = next(f for f in Path(os.environ["AMARL_CACHE_DIR"], "abstraction").glob("tiny_*.json")
+                 if ".table_" not in f.name)  # fmt: skip
+    raw = json.loads(cache.read_text())
+    most = raw["missions"]["coverage"] * 2  # two robots of the type
+    for entry in raw["legs"].values():
+        assert len(entry["e"]) + len(entry["fail"]) + len(entry["cut"]) <= most
+    for entry in raw["dwell"].values():
+        assert len(entry["e"]) <= most
+    assert min(len(entry["e"]) for entry in raw["legs"].values()) >= QUICK.min_samples

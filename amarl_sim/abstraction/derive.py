@@ -50,7 +50,7 @@ from amarl_sim.plant import Plant
 from amarl_sim.world import DEPOT
 
 #: Bump when the derivation changes, so that stale caches are not reused.
-DERIVATION_VERSION = 2
+DERIVATION_VERSION = 3  # 3: coverage samples one per robot, entry and mission
 
 
 @dataclass(frozen=True)

@@ -9,10 +9,16 @@ cost attributed to its leg ``(type, origin, target)`` and its inspection to
 index (never from the order in which worker processes finish them):
 
 * **Coverage missions** fit the table. Whenever a robot's option ends it picks its next
-  target among those it can still afford (below), the one whose leg is furthest short of
-  ``min_samples`` (ties at random), honouring the plant's reservation rule (no two robots head
-  for the same point). They run in rounds; each round's batches are told what the rounds before
-  still lacked, and rounds stop when every leg and inspection has ``min_samples``.
+  target, the one whose leg is furthest short of ``min_samples`` (ties at random), honouring
+  the plant's reservation rule (no two robots head for the same point). A robot drives each
+  leg at most once in a mission, and only its first inspection of a point is a sample: what
+  varies per mission (a robot's rolling resistance and battery capacity, the sources'
+  strengths) is then drawn afresh for every sample of an entry, so an entry's samples are
+  independent and its bounds mean what they say. (Several samples of one leg from one robot's
+  mission share its draw: ten missions of forty options each gave Map C's legs a standard
+  deviation a fifth below that of the learners' episodes, and bounds that 6 % of their options
+  broke.) They run in rounds; each round's batches are told what the rounds before still
+  lacked, and rounds stop when every leg and inspection has ``min_samples``.
 * **Held-out missions** scale it. They look like an exploring AMARL team: the points are dealt
   out at random, one robot each; each robot makes its points' V visits in a random order and
   goes back to the dock after a visit with probability ``return_prob``. Their options are
@@ -189,14 +195,30 @@ def entries(types: Iterable[str], names: Sequence[str]) -> tuple[set[str], set[s
 
 
 class _Recorder:
-    """Per entry: the samples of one batch."""
+    """Per entry: the samples of one batch, at most one per robot and mission (a robot's
+    second drive of a leg, or second inspection of a point, in one mission shares the first's
+    per-mission draws: it is counted in ``repeats`` and not kept)."""
 
     def __init__(self) -> None:
         self.legs: dict[str, dict[str, list]] = {}
         self.dwell: dict[str, dict[str, list]] = {}
+        self.repeats = 0
+        self._seen: set[tuple[str, str]] = set()  # (robot, entry key) of this mission
+
+    def new_mission(self) -> None:
+        self._seen = set()
+
+    def _fresh(self, robot: str, key: str) -> bool:
+        if (robot, key) in self._seen:
+            return False
+        self._seen.add((robot, key))
+        return True
 
     def add(self, rtype: str, rec: Any) -> None:
         key = leg_key(rtype, rec.origin, rec.target)
+        if not self._fresh(rec.robot, key):
+            self.repeats += 1
+            return
         entry = self.legs.setdefault(key, {"e": [], "r": [], "d": [], "fail": [], "cut": []})
         if not rec.success:
             (entry["fail"] if rec.reason in LEG_FAILURES else entry["cut"]).append(rec.reason)
@@ -205,13 +227,17 @@ class _Recorder:
         entry["r"].append(rec.travel_risk)
         entry["d"].append(rec.travel_s)
         if rec.target != DEPOT and rec.origin != rec.target:
-            d = self.dwell.setdefault(dwell_key(rtype, rec.target), {"e": [], "r": [], "d": []})
+            dk = dwell_key(rtype, rec.target)
+            if not self._fresh(rec.robot, dk):
+                self.repeats += 1
+                return
+            d = self.dwell.setdefault(dk, {"e": [], "r": [], "d": []})
             d["e"].append(rec.energy_pct - rec.travel_energy_pct)
             d["r"].append(rec.risk - rec.travel_risk)
             d["d"].append(rec.duration_s - rec.travel_s)
 
     def result(self) -> dict[str, Any]:
-        return {"legs": self.legs, "dwell": self.dwell}
+        return {"legs": self.legs, "dwell": self.dwell, "repeats": self.repeats}
 
 
 def run_job(plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, Any],
@@ -235,6 +261,7 @@ def run_job(plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, A
             )  # fmt: skip
             rng = np.random.default_rng([seed, 99])  # the mission's choices
             if job.kind == "coverage":
+                recorder.new_mission()
                 _coverage_mission(ms, plant, settings, rng, dict(job.need), job.failing,
                                   recorder)  # fmt: skip
             else:
@@ -260,6 +287,7 @@ def _coverage_mission(ms, plant, settings, rng, need, failing, recorder) -> None
     targets = list(plant.world.locations)
     taken = dict.fromkeys(types, 0)
     done: set[str] = set()
+    driven: dict[str, set[str]] = {rid: set() for rid in types}  # legs each robot has driven
 
     def short(key: str) -> int:
         return max(0, need.get(key, 0))
@@ -275,8 +303,13 @@ def _coverage_mission(ms, plant, settings, rng, need, failing, recorder) -> None
         cands = [x for x in targets if x != here and (x == DEPOT or x not in reserved)]
         if here == DEPOT:
             cands = [x for x in cands if x != DEPOT]
-        # A leg tried enough that never completed is no way to anywhere.
-        cands = [x for x in cands if leg_key(t, here, x) not in failing] or cands
+        # Each leg once per robot and mission (its samples must not share a mission's draws),
+        # and a leg tried enough that never completed is no way to anywhere; with none left,
+        # home (a repeat, not kept).
+        cands = [
+            x for x in cands
+            if leg_key(t, here, x) not in driven[rid] and leg_key(t, here, x) not in failing
+        ]  # fmt: skip
         if not cands:
             return DEPOT if here != DEPOT else None
 
@@ -297,10 +330,12 @@ def _coverage_mission(ms, plant, settings, rng, need, failing, recorder) -> None
             done.add(rid)
             return
         k = leg_key(types[rid], ms.robots[rid].location, target)
-        need[k] = need.get(k, 0) - 1
-        if target != DEPOT:
-            dk = dwell_key(types[rid], target)
-            need[dk] = need.get(dk, 0) - 1
+        if k not in driven[rid]:
+            driven[rid].add(k)
+            need[k] = need.get(k, 0) - 1
+            if target != DEPOT and not any(d.endswith(f">{target}") for d in driven[rid] - {k}):
+                dk = dwell_key(types[rid], target)
+                need[dk] = need.get(dk, 0) - 1
         taken[rid] += 1
         ms.start_option(rid, target)
 
@@ -399,6 +434,7 @@ def _merge(into: dict[str, Any], part: Mapping[str, Any]) -> None:
             for k, values in entry.items():
                 mine[k].extend(values)
     into["holdout"].extend(part["holdout"])
+    into["repeats"] = into.get("repeats", 0) + part.get("repeats", 0)
     into["sim_time_s"] += part["sim_time_s"]
     into["missions"][part["kind"]] += part["missions"]
 
@@ -480,7 +516,7 @@ def calibrate_team(
     legs, dwell = entries(types, names)
     n = settings.samples_needed
     samples: dict[str, Any] = {"legs": {}, "dwell": {}, "holdout": [], "sim_time_s": 0.0,
-                               "missions": {"coverage": 0, "holdout": 0}}  # fmt: skip
+                               "missions": {"coverage": 0, "holdout": 0}, "repeats": 0}  # fmt: skip
     per_batch = settings.batch_missions
     bar = None
     if progress:
@@ -506,13 +542,22 @@ def calibrate_team(
                 bar.update(results[-1]["missions"])
         return results
 
+    robots_of = {t: sum(1 for x in plant.fleet.types if x.name == t) for t in types}
+
+    def jobs_for(need: Mapping[str, int]) -> int:
+        # Fewer jobs when little is missing (each job drives until its copy of the shortfall
+        # is met), but enough missions for the entry furthest short: a robot adds at most one
+        # sample to an entry per mission.
+        missions = max(math.ceil(v / robots_of[k.split(":")[0]]) for k, v in need.items())
+        want = max(2, math.ceil(sum(need.values()) / 300), math.ceil(missions / per_batch))
+        return min(settings.round_batches, want)
+
     try:
         rounds = next_batch = 0
         need = _short(samples, legs, dwell, n)
         while need and rounds < settings.max_rounds:
-            # Fewer jobs when little is missing (each job drives until its copy of the
-            # shortfall is met); job indices count on, so each mission keeps its own seed.
-            jobs_now = min(settings.round_batches, max(2, math.ceil(sum(need.values()) / 300)))
+            # Job indices count on, so each mission keeps its own seed.
+            jobs_now = jobs_for(need)
             failing = _failing(samples, n)
             jobs = [
                 _Job("coverage", next_batch + b, per_batch, need, failing) for b in range(jobs_now)
@@ -523,7 +568,7 @@ def calibrate_team(
             rounds += 1
             need = _short(samples, legs, dwell, n)
             if bar is not None and need:
-                bar.total += min(settings.round_batches, max(2, math.ceil(sum(need.values()) / 300))) * per_batch
+                bar.total += jobs_for(need) * per_batch
                 bar.set_postfix(short=len(need), samples_short=sum(need.values()))
         # Held out, after the coverage: each point dealt only to robots that can serve it.
         served = _served(samples, plant)
