@@ -32,6 +32,21 @@ RESULTS = ROOT / "benchmarks" / "results"
 FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum"}
 
 
+def machine_steps_per_s(plant, reps: int = 3) -> float:
+    """The machine's speed now: bare ``stepSimulation`` steps per second of the map with its
+    fleet turning on the spot (benchmarks/speed.py's "raw stepping", median of ``reps``). A
+    shared machine's speed drifts by tens of per cent over a day; the calibration's time
+    scales with it."""
+    import statistics
+
+    from benchmarks.speed import SpeedConfig, time_raw_stepping
+
+    cfg = SpeedConfig(world=plant.world.name, fleet=",".join(t.name for t in plant.fleet.types))
+    steps = 10_000
+    walls = [time_raw_stepping(plant, cfg, steps)[0] for _ in range(reps)]
+    return steps / statistics.median(walls)
+
+
 def measure(name: str, workers: int, out: Path) -> dict:
     from amarl_sim.abstraction.derive import TeamCalibrationSettings, derive_abstraction
     from amarl_sim.experiments.synth import synthesise_plant
@@ -41,6 +56,7 @@ def measure(name: str, workers: int, out: Path) -> dict:
     plant = load_plant(name, FLEETS[name], progress=False)
     plan_s = time.perf_counter() - t0
     load = os.getloadavg()[0]
+    speed = machine_steps_per_s(plant)
     t0 = time.perf_counter()
     table, report = derive_abstraction(plant, TeamCalibrationSettings(), workers=workers)
     cold_s = time.perf_counter() - t0
@@ -51,6 +67,7 @@ def measure(name: str, workers: int, out: Path) -> dict:
     alloc = result.allocation
     return {
         "map": name, "fleet": FLEETS[name], "planning_s": plan_s, "load_at_start": load,
+        "machine_steps_per_s": speed,
         "calibration_cold_s": cold_s, "synth_cached_s": cached_s,
         "coverage_missions": prov["coverage_missions"], "holdout_missions": prov["holdout_missions"],
         "rounds": prov["rounds"], "simulated_s": prov["simulated_s"],
@@ -69,17 +86,21 @@ def render(res: dict) -> str:
         "# Team calibration: time and figures",
         "",
         f"`{res['command']}`, commit {res['code']['commit']}, {res['cpu']}, "
-        f"{res['workers']} worker processes; a fresh cache per map (paths planned first, apart).",
+        f"{res['workers']} worker processes; a fresh cache per map (paths planned first, apart). "
+        "*machine* is the machine's speed just before each calibration: bare `stepSimulation` "
+        "steps per second of the map with its fleet turning (for Map B, speed.md's raw stepping); the "
+        "calibration's time scales with it.",
         "",
         "| map | fleet | planning s | calibration, cold | simulated | missions (coverage + held out) "
-        "| rounds | entries | `synth`, cached | load at start |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| rounds | entries | `synth`, cached | load at start | machine: raw steps/s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m in res["maps"]:
         lines.append(
             f"| {m['map']} | {m['fleet']} | {m['planning_s']:.0f} | {m['calibration_cold_s'] / 60:.1f} min "
             f"| {m['simulated_s'] / 3600:.1f} h | {m['coverage_missions']} + {m['holdout_missions']} "
-            f"| {m['rounds']} | {m['entries']} | {m['synth_cached_s']:.1f} s | {m['load_at_start']:.2f} |"
+            f"| {m['rounds']} | {m['entries']} | {m['synth_cached_s']:.1f} s | {m['load_at_start']:.2f} "
+            f"| {m.get('machine_steps_per_s', float('nan')):,.0f} |"
         )
     lines += ["", "| map | mission factors | held-out options within their per-option bound | claim |",
               "|---|---|---|---|"]  # fmt: skip
