@@ -34,7 +34,7 @@ unchanged noisy runs is in docs/runtime_assurance.md. The success test with ``p1
 On a leg the calibration never saw fail (``p0`` at its floor ``1e-3``: 6.2) one failure raises
 the alarm; on a leg that failed in some of its calibration samples (a stall in traffic; ``p0``
 1/60 or more: at most 3.4) it takes two or three close together. One failure suffices there
-because leg failures are that rare in the learners' plant: none in 500,172 options of the
+because leg failures are that rare in the learners' plant: none in 497,903 options of the
 paper's unchanged grid (Maps C, A, B, AMARL and AMARL-shield), so the single-failure alarm adds
 no false alarm there, and a robot whose drive fails is noticed at its first option.
 
