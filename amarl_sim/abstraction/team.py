@@ -53,7 +53,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -525,6 +525,18 @@ def calibrate_team(
         bar = tqdm(desc=f"team calibration {plant.world.name}", unit="mission",
                    total=settings.holdout_missions + settings.round_batches * per_batch)  # fmt: skip
     pool = ProcessPoolExecutor(workers, mp_context=_spawn()) if workers > 1 else None
+    # Held-out jobs waiting to run, and their results by batch. They fill the workers that a
+    # coverage round leaves idle while its last jobs finish (each round waits for all of its
+    # jobs); they are merged after the coverage, in batch order, whatever ran when.
+    holdout_todo: list[_Job] = []
+    holdout_running: dict[Any, int] = {}
+    holdout_done: dict[int, dict[str, Any]] = {}
+
+    def collect(fut: Any) -> None:
+        batch = holdout_running.pop(fut)
+        holdout_done[batch] = fut.result()
+        if bar is not None:
+            bar.update(holdout_done[batch]["missions"])
 
     def run(jobs: list[_Job]) -> list[dict[str, Any]]:
         if pool is None:
@@ -535,12 +547,22 @@ def calibrate_team(
                     bar.update(job.missions)
             return results
         futures = [pool.submit(run_job, plant, settings, model, job) for job in jobs]
-        results = []
-        for fut in futures:  # in submission order: the same samples whatever finishes first
-            results.append(fut.result())
-            if bar is not None:
-                bar.update(results[-1]["missions"])
-        return results
+        left = set(futures)
+        while left:
+            busy = len(left) + len(holdout_running)
+            while holdout_todo and busy < workers:  # a worker would idle: a held-out job
+                job = holdout_todo.pop(0)
+                holdout_running[pool.submit(run_job, plant, settings, model, job)] = job.batch
+                busy += 1
+            done, _ = wait(left | set(holdout_running), return_when=FIRST_COMPLETED)
+            for fut in done:
+                if fut in holdout_running:
+                    collect(fut)
+                else:
+                    left.discard(fut)
+                    if bar is not None:
+                        bar.update(fut.result()["missions"])
+        return [fut.result() for fut in futures]  # in submission order: the same samples
 
     robots_of = {t: sum(1 for x in plant.fleet.types if x.name == t) for t in types}
 
@@ -551,6 +573,16 @@ def calibrate_team(
         missions = max(math.ceil(v / robots_of[k.split(":")[0]]) for k, v in need.items())
         want = max(2, math.ceil(sum(need.values()) / 300), math.ceil(missions / per_batch))
         return min(settings.round_batches, want)
+
+    def holdout_jobs() -> list[_Job]:
+        # Each point dealt only to robots whose type served it in the first coverage round
+        # (completed its inspection and both depot legs twice).
+        served = _served(samples, plant)
+        return [
+            _Job("holdout", b, min(per_batch, settings.holdout_missions - b * per_batch),
+                 served=served)
+            for b in range(math.ceil(settings.holdout_missions / per_batch))
+        ]  # fmt: skip
 
     try:
         rounds = next_batch = 0
@@ -565,20 +597,26 @@ def calibrate_team(
             next_batch += jobs_now
             for res in run(jobs):
                 _merge(samples, res)
+            if rounds == 0:
+                holdout_todo = holdout_jobs()
             rounds += 1
             need = _short(samples, legs, dwell, n)
             if bar is not None and need:
                 bar.total += jobs_for(need) * per_batch
                 bar.set_postfix(short=len(need), samples_short=sum(need.values()))
-        # Held out, after the coverage: each point dealt only to robots that can serve it.
-        served = _served(samples, plant)
-        holdout_jobs = [
-            _Job("holdout", b, min(per_batch, settings.holdout_missions - b * per_batch),
-                 served=served)
-            for b in range(math.ceil(settings.holdout_missions / per_batch))
-        ]  # fmt: skip
-        for res in run(holdout_jobs):
-            _merge(samples, res)
+        if rounds == 0:  # nothing was short: no coverage round
+            holdout_todo = holdout_jobs()
+        # The held-out jobs not yet run, then all of them merged in batch order.
+        batches = {job.batch for job in holdout_todo} | set(holdout_running.values())
+        batches |= set(holdout_done)
+        rest, holdout_todo = holdout_todo, []
+        for job, res in zip(rest, run(rest), strict=True):
+            holdout_done[job.batch] = res
+        if pool is not None:
+            for fut in list(holdout_running):
+                collect(fut)
+        for batch in sorted(batches):
+            _merge(samples, holdout_done[batch])
     finally:
         if pool is not None:
             pool.shutdown()
