@@ -22,7 +22,9 @@ index (never from the order in which worker processes finish them):
 * **Held-out missions** scale it. They look like an exploring AMARL team: the points are dealt
   out at random, one robot each; each robot makes its points' V visits in a random order and
   goes back to the dock after a visit with probability ``return_prob``. Their options are
-  never used for the means.
+  never used for the means. Each point is dealt among the robots whose type served it in the
+  coverage; once every robot serves every point (which more samples cannot change) the
+  held-out jobs run in the gaps the remaining coverage rounds leave.
 
 Two bounds come out of it (:func:`build_table`):
 
@@ -574,10 +576,7 @@ def calibrate_team(
         want = max(2, math.ceil(sum(need.values()) / 300), math.ceil(missions / per_batch))
         return min(settings.round_batches, want)
 
-    def holdout_jobs() -> list[_Job]:
-        # Each point dealt only to robots whose type served it in the first coverage round
-        # (completed its inspection and both depot legs twice).
-        served = _served(samples, plant)
+    def holdout_jobs(served: Mapping[str, tuple[str, ...]]) -> list[_Job]:
         return [
             _Job("holdout", b, min(per_batch, settings.holdout_missions - b * per_batch),
                  served=served)
@@ -586,6 +585,7 @@ def calibrate_team(
 
     try:
         rounds = next_batch = 0
+        started = False
         need = _short(samples, legs, dwell, n)
         while need and rounds < settings.max_rounds:
             # Job indices count on, so each mission keeps its own seed.
@@ -597,15 +597,21 @@ def calibrate_team(
             next_batch += jobs_now
             for res in run(jobs):
                 _merge(samples, res)
-            if rounds == 0:
-                holdout_todo = holdout_jobs()
+            if not started:
+                # Each point is dealt only to robots whose type served it (completed its
+                # inspection and both depot legs twice). That only grows with samples, so once
+                # every robot serves every point it is what the coverage's end would give: the
+                # held-out jobs can start, in the gaps of the rounds still to come.
+                served = _served(samples, plant)
+                if all(len(ids) == len(plant.fleet.robot_ids) for ids in served.values()):
+                    holdout_todo, started = holdout_jobs(served), True
             rounds += 1
             need = _short(samples, legs, dwell, n)
             if bar is not None and need:
                 bar.total += jobs_for(need) * per_batch
                 bar.set_postfix(short=len(need), samples_short=sum(need.values()))
-        if rounds == 0:  # nothing was short: no coverage round
-            holdout_todo = holdout_jobs()
+        if not started:  # some point is not served by every robot: as the coverage left it
+            holdout_todo = holdout_jobs(_served(samples, plant))
         # The held-out jobs not yet run, then all of them merged in batch order.
         batches = {job.batch for job in holdout_todo} | set(holdout_running.values())
         batches |= set(holdout_done)
