@@ -21,8 +21,11 @@ assurance"): false alarms in at most 1 of 20 unchanged runs of 200 episodes.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import statistics
 import sys
+import tempfile
 from collections import defaultdict
 from pathlib import Path
 
@@ -58,12 +61,24 @@ def replay(run: Path) -> dict:
     table = AbstractionTable.from_json(_table_of(run).read_text())
     alloc = json.loads((run / "allocation.json").read_text())
     allowed = _allowed(alloc)
-    monitor = Monitor(table, allowed)
-    episodes = episode_reports(run / "options.csv")
-    for ep in sorted(episodes):
-        monitor.new_episode(allowed)
-        monitor.observe_episode(ep, episodes[ep])
+    with tempfile.TemporaryDirectory(prefix="amarl_monitor_") as tmp:
+        trace = Path(tmp) / "monitor.csv"
+        monitor = Monitor(table, allowed, out=trace)
+        episodes = episode_reports(run / "options.csv")
+        for ep in sorted(episodes):
+            monitor.new_episode(allowed)
+            monitor.observe_episode(ep, episodes[ep])
+        monitor.close()
+        residuals: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+        with trace.open(newline="") as f:
+            for row in csv.DictReader(f):
+                if row["quantity"] in ("energy_pct", "risk") and row["z"] not in ("", None):
+                    key = f"{row['robot']} ({row['robot_type']}) {row['quantity']}"
+                    residuals[key][row["episode"]].append(float(row["z"]))
     return {
+        # Per robot and quantity, the residuals of each episode (their correlation in one
+        # episode is what the CUSUM's independence assumption leaves out).
+        "residuals": {k: list(v.values()) for k, v in residuals.items()},
         "run": run.name,
         "episodes": len(episodes),
         "options": monitor.option,
@@ -74,6 +89,41 @@ def replay(run: Path) -> dict:
                             for rep in episodes.values() for r in rep["robots"].values()
                             for o in r["options"]),  # fmt: skip
     }
+
+
+def residual_table(rows: list[dict]) -> list[str]:
+    """Per map, robot and quantity: how much of the residuals' spread one episode shares.
+
+    With independent residuals the mean of an episode's m residuals has variance var(z) / m;
+    the measured variance of episode means beside it says how far they move together (the
+    shared share rho solves var(mean) = var(z) (rho + (1 - rho) / m))."""
+    pooled: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
+    for r in rows:
+        for key, episodes in r["residuals"].items():
+            pooled[(r["world"], key)] += [e for e in episodes if len(e) >= 2]
+    lines = [
+        "Residuals of unchanged runs, per robot and quantity (all runs of the map pooled): "
+        "their variance, the mean number per episode, the variance of an episode's mean "
+        "residual, what independence would give it, the shared share and the largest episode "
+        "mean. A CUSUM with k = 1.5 and h = 10 alarms within one episode of m residuals whose "
+        "mean is above 1.5 + 10 / m.",
+        "",
+        "| map | robot, quantity | var z | per episode | var of episode mean | if independent "
+        "| shared share | largest episode mean |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (world, key), episodes in sorted(pooled.items()):
+        zs = [z for e in episodes for z in e]
+        if len(episodes) < 2 or len(zs) < 3:
+            continue
+        m = statistics.fmean(len(e) for e in episodes)
+        vz = statistics.pvariance(zs)
+        means = [statistics.fmean(e) for e in episodes]
+        vm = statistics.pvariance(means)
+        rho = (vm - vz / m) / (vz - vz / m) if vz > 0 and m > 1 else 0.0
+        lines.append(f"| {world} | {key} | {vz:.2f} | {m:.1f} | {vm:.2f} | {vz / m:.2f} | "
+                     f"{rho:.2f} | {max(means):.2f} |")  # fmt: skip
+    return lines + [""]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -137,6 +187,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{sum(r['leg_failures'] for r in rows)} of {sum(r['options'] for r in rows):,}.",
         "",
     ]
+    lines += residual_table(rows)
+    for r in rows:
+        del r["residuals"]  # summarised above; the traces are the runs' own records
     out = Path(args.results)
     out.mkdir(parents=True, exist_ok=True)
     (out / "monitor_false_alarms.json").write_text(json.dumps(rows, indent=1) + "\n")
