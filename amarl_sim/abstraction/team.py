@@ -290,6 +290,7 @@ def _coverage_mission(ms, plant, settings, rng, need, failing, recorder) -> None
     taken = dict.fromkeys(types, 0)
     done: set[str] = set()
     driven: dict[str, set[str]] = {rid: set() for rid in types}  # legs each robot has driven
+    reached: dict[str, set[str]] = {rid: set() for rid in types}  # points it has driven to
 
     def short(key: str) -> int:
         return max(0, need.get(key, 0))
@@ -335,7 +336,8 @@ def _coverage_mission(ms, plant, settings, rng, need, failing, recorder) -> None
         if k not in driven[rid]:
             driven[rid].add(k)
             need[k] = need.get(k, 0) - 1
-            if target != DEPOT and not any(d.endswith(f">{target}") for d in driven[rid] - {k}):
+            if target != DEPOT and target not in reached[rid]:
+                reached[rid].add(target)
                 dk = dwell_key(types[rid], target)
                 need[dk] = need.get(dk, 0) - 1
         taken[rid] += 1
@@ -613,15 +615,12 @@ def calibrate_team(
         if not started:  # some point is not served by every robot: as the coverage left it
             holdout_todo = holdout_jobs(_served(samples, plant))
         # The held-out jobs not yet run, then all of them merged in batch order.
-        batches = {job.batch for job in holdout_todo} | set(holdout_running.values())
-        batches |= set(holdout_done)
         rest, holdout_todo = holdout_todo, []
         for job, res in zip(rest, run(rest), strict=True):
             holdout_done[job.batch] = res
-        if pool is not None:
-            for fut in list(holdout_running):
-                collect(fut)
-        for batch in sorted(batches):
+        for fut in list(holdout_running):
+            collect(fut)
+        for batch in sorted(holdout_done):
             _merge(samples, holdout_done[batch])
     finally:
         if pool is not None:
