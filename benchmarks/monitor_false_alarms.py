@@ -5,12 +5,22 @@ runs (``amarl reproduce`` or ``amarl paper`` folders: 200 episodes each, noise o
 included) are such runs, and the monitor is a pure function of their option records
 (``amarl_sim.runtime.monitor``): this replays it over every run's ``options.csv``, with the table
 and the allocation the run was masked to, exactly as ``--monitor`` would have met them, and
-counts the runs with an alarm, with a 95 % Clopper-Pearson upper bound on the rate per run.
+counts the runs with an alarm, with a 95 % Clopper-Pearson upper bound on the rate per run,
+and the largest statistic any of them reached against the threshold. The RL runs of the same
+folders are replayed too, against the map's synthesised table, as a harsher check the target
+does not count: their routes are not masked (robots meet in doorways, drive every leg) and
+``--monitor`` never runs on them.
 
-Within a robot the options are replayed in the order it made them (its CUSUM streams only see
-its own options); across robots, by their end times (``start_time_s`` + ``duration_s``; in
-records of an earlier version, reconstructed from the durations), which only affects the
-team's option counter in ``monitor.csv``.
+Within a robot the options are replayed in the order it made them (its streams only see its
+own options); across robots, by their end times (``start_time_s`` + ``duration_s``; in records
+of an earlier version, reconstructed from the durations), which only affects the team's option
+counter in ``monitor.csv``.
+
+The monitor's model of unchanged residuals has one parameter from data, the share ``rho`` of
+their variance one episode's options share (``MonitorConfig.shared``). Both sides of it are
+measured here, per map, robot and quantity: in the learners' unchanged runs and in the team
+calibration's held-out missions (read from the calibration cache, under the key the run's
+table names; ``amarl synth <map>`` puts them there).
 
     python benchmarks/monitor_false_alarms.py runs/map_c runs/map_a runs/map_b
 
@@ -22,8 +32,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
-import statistics
 import sys
 import tempfile
 from collections import defaultdict
@@ -51,16 +61,18 @@ def _table_of(run: Path) -> Path:
     raise FileNotFoundError(f"{run}: no abstraction.json beside its allocation")
 
 
-def replay(run: Path) -> dict:
-    """The monitor over one finished run's options: its alarms and options seen."""
+def replay(run: Path, table_file: Path | None = None) -> dict:
+    """The monitor over one finished run's options: its alarms, options seen, the largest
+    energy and risk statistic reached, and per robot and quantity each episode's residuals."""
     from amarl_sim.abstraction.table import AbstractionTable
     from amarl_sim.abstraction.team import LEG_FAILURES
     from amarl_sim.runtime.assurance import _allowed
     from amarl_sim.runtime.monitor import Monitor, episode_reports
 
-    table = AbstractionTable.from_json(_table_of(run).read_text())
-    alloc = json.loads((run / "allocation.json").read_text())
-    allowed = _allowed(alloc)
+    table = AbstractionTable.from_json((table_file or _table_of(run)).read_text())
+    allowed = None
+    if (run / "allocation.json").is_file() and table_file is None:
+        allowed = _allowed(json.loads((run / "allocation.json").read_text()))
     with tempfile.TemporaryDirectory(prefix="amarl_monitor_") as tmp:
         trace = Path(tmp) / "monitor.csv"
         monitor = Monitor(table, allowed, out=trace)
@@ -70,19 +82,23 @@ def replay(run: Path) -> dict:
             monitor.observe_episode(ep, episodes[ep])
         monitor.close()
         residuals: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+        largest = 0.0
         with trace.open(newline="") as f:
             for row in csv.DictReader(f):
                 if row["quantity"] in ("energy_pct", "risk") and row["z"] not in ("", None):
                     key = f"{row['robot']} ({row['robot_type']}) {row['quantity']}"
                     residuals[key][row["episode"]].append(float(row["z"]))
+                    if row["statistic"] not in ("", None):
+                        largest = max(largest, float(row["statistic"]))
     return {
-        # Per robot and quantity, the residuals of each episode (their correlation in one
-        # episode is what the CUSUM's independence assumption leaves out).
+        # Per robot and quantity, the residuals of each episode (how far they move together in
+        # one episode is the monitor's shared share).
         "residuals": {k: list(v.values()) for k, v in residuals.items()},
         "run": run.name,
         "episodes": len(episodes),
         "options": monitor.option,
         "alarms": [a.describe() for a in monitor.alarms],
+        "largest_statistic": largest,
         "over_route": monitor.over_route,
         # Options failed by the leg itself (what the success test counts): stalls, time limits.
         "leg_failures": sum(not o["success"] and o["reason"] in LEG_FAILURES
@@ -91,38 +107,61 @@ def replay(run: Path) -> dict:
     }
 
 
-def residual_table(rows: list[dict]) -> list[str]:
-    """Per map, robot and quantity: how much of the residuals' spread one episode shares.
+def holdout_shares(folder: Path) -> dict[str, dict[str, float]] | None:
+    """Per robot and quantity, the shared share of the residuals in the team calibration's
+    held-out missions behind the folder's table (``None`` when they are not in the cache)."""
+    from amarl_sim.abstraction.table import AbstractionTable
+    from amarl_sim.cachefile import cache_dir
+    from amarl_sim.runtime.monitor import episode_residuals, holdout_reports, shared_share
 
-    With independent residuals the mean of an episode's m residuals has variance var(z) / m;
-    the measured variance of episode means beside it says how far they move together (the
-    shared share rho solves var(mean) = var(z) (rho + (1 - rho) / m))."""
+    table_file = folder / "synthesis" / "abstraction.json"
+    if not table_file.is_file():
+        return None
+    data = json.loads(table_file.read_text())
+    key = data.get("provenance", {}).get("cache_key")
+    samples = cache_dir() / "abstraction" / f"{data['world']}_{key}.json"
+    if not key or not samples.is_file():
+        return None
+    table = AbstractionTable.from_json(table_file.read_text())
+    holdout = json.loads(samples.read_text())["holdout"]
+    types = dict(table.robots)
+    return {f"{rid} ({types[rid]}) {q}": shared_share(eps)
+            for (rid, q), eps in episode_residuals(table, holdout_reports(holdout)).items()}
+
+
+def residual_table(rows: list[dict], held_out: dict[str, dict | None]) -> list[str]:
+    """Per map, robot and quantity: how much of the residuals' spread one episode shares, in
+    the learners' unchanged runs and in the calibration's held-out missions."""
+    from amarl_sim.runtime.monitor import MonitorConfig, shared_share
+
+    cfg = MonitorConfig()
     pooled: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
     for r in rows:
         for key, episodes in r["residuals"].items():
-            pooled[(r["world"], key)] += [e for e in episodes if len(e) >= 2]
+            pooled[(r["world"], key)] += episodes
     lines = [
         "Residuals of unchanged runs, per robot and quantity (all runs of the map pooled): "
-        "their variance, the mean number per episode, the variance of an episode's mean "
-        "residual, what independence would give it, the shared share and the largest episode "
-        "mean. A CUSUM with k = 1.5 and h = 10 alarms within one episode of m residuals whose "
-        "mean is above 1.5 + 10 / m.",
+        "their variance, the mean number per episode, the shared share (one-way analysis of "
+        "variance: the part of the variance that an episode's options share, "
+        "`amarl_sim.runtime.monitor.shared_share`) and the largest episode mean; beside them "
+        "the same from the team calibration's held-out missions (n of them). The monitor "
+        f"assumes a shared share of {cfg.shared}; with delta = {cfg.shift} and h = {cfg.h:g} an "
+        f"episode whose residuals average below {cfg.shift / 2 + cfg.h * cfg.shared / cfg.shift:.2f} "
+        "never raises an alarm, however many it has.",
         "",
-        "| map | robot, quantity | var z | per episode | var of episode mean | if independent "
-        "| shared share | largest episode mean |",
-        "|---|---|---|---|---|---|---|---|",
+        "| map | robot, quantity | var z | per episode | shared share | largest episode mean "
+        "| held-out: n | shared share | largest mean |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for (world, key), episodes in sorted(pooled.items()):
-        zs = [z for e in episodes for z in e]
-        if len(episodes) < 2 or len(zs) < 3:
+        st = shared_share(episodes)
+        if st["n"] < 3:
             continue
-        m = statistics.fmean(len(e) for e in episodes)
-        vz = statistics.pvariance(zs)
-        means = [statistics.fmean(e) for e in episodes]
-        vm = statistics.pvariance(means)
-        rho = (vm - vz / m) / (vz - vz / m) if vz > 0 and m > 1 else 0.0
-        lines.append(f"| {world} | {key} | {vz:.2f} | {m:.1f} | {vm:.2f} | {vz / m:.2f} | "
-                     f"{rho:.2f} | {max(means):.2f} |")  # fmt: skip
+        ho = (held_out.get(world) or {}).get(key)
+        ho_cells = (f"{ho['n']} | {ho['shared']:.2f} | {ho['largest_mean']:.2f}"
+                    if ho and ho["n"] >= 3 else "- | - | -")  # fmt: skip
+        lines.append(f"| {world} | {key} | {st['var']:.2f} | {st['per_episode']:.1f} | "
+                     f"{st['shared']:.2f} | {st['largest_mean']:.2f} | {ho_cells} |")  # fmt: skip
     return lines + [""]
 
 
@@ -132,20 +171,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--results", default=str(RESULTS), help="folder for the .md and .json")
     args = ap.parse_args(argv)
     from amarl_sim.abstraction.confidence import clopper_pearson_upper
+    from amarl_sim.runtime.monitor import MonitorConfig
     from benchmarks.speed import code_state
 
-    rows = []
-    for folder in args.folders:
-        runs = sorted(p.parent for p in Path(folder).glob("runs/*/options.csv"))
+    mcfg = MonitorConfig()
+    rows, harsher, held_out = [], [], {}
+    for folder in map(Path, args.folders):
+        runs = sorted(p.parent for p in folder.glob("runs/*/options.csv"))
         for run in runs:
             cfg = json.loads((run / "config.json").read_text())
-            if cfg.get("method") not in ("amarl", "amarl-shield"):
-                continue  # RL has no table to compare with
             if not (run / "learner_state.json").is_file():
                 continue  # not finished
-            rec = replay(run)
+            held_out.setdefault(cfg["world"], holdout_shares(folder))
+            if cfg.get("method") in ("amarl", "amarl-shield"):
+                rec = replay(run)
+                rows.append(rec)
+            elif (folder / "synthesis" / "abstraction.json").is_file():
+                rec = replay(run, folder / "synthesis" / "abstraction.json")
+                del rec["residuals"]
+                harsher.append(rec)
+            else:
+                continue
             rec.update(world=cfg["world"], method=cfg["method"], learner=cfg["learner"])
-            rows.append(rec)
             print(f"{run}: {len(rec['alarms'])} alarms in {rec['options']} options", flush=True)
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for r in rows:
@@ -157,13 +204,15 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"`python benchmarks/monitor_false_alarms.py {' '.join(args.folders)}` (commit "
         f"{code_state()['commit']}): "
-        "the monitor (`amarl_sim.runtime.monitor`, default settings: CUSUM k = 1.5, h = 10) "
+        "the monitor (`amarl_sim.runtime.monitor`, default settings: the shift looked for "
+        f"delta = {mcfg.shift}, shared share rho = {mcfg.shared}, threshold h = {mcfg.h:g}, "
+        f"clip {mcfg.z_clip:g}) "
         "replayed over the option records of every AMARL and AMARL-shield run of the grid, "
         "whose plant never changed, with the table and allocation each run was masked to.",
         "",
         "| map | method | runs | episodes per run | options | leg failures | runs with an alarm | "
-        "95 % upper bound, per run | alarms (episode, robot, quantity) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "95 % upper bound, per run | largest statistic (h) | alarms (episode, robot, quantity) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (world, method), rs in sorted(groups.items()):
         k = sum(bool(r["alarms"]) for r in rs)
@@ -177,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
             f"| {world} | {method} | {len(rs)} | {', '.join(map(str, eps))} | "
             f"{sum(r['options'] for r in rs):,} | {sum(r['leg_failures'] for r in rs)} | "
             f"{k} / {len(rs)} | "
-            f"{clopper_pearson_upper(k, len(rs)):.1%} | {listed} |"
+            f"{clopper_pearson_upper(k, len(rs)):.1%} | "
+            f"{max(r['largest_statistic'] for r in rs):.1f} ({mcfg.h:g}) | {listed} |"
         )
     lines += [
         "",
@@ -187,12 +237,29 @@ def main(argv: list[str] | None = None) -> int:
         f"{sum(r['leg_failures'] for r in rows)} of {sum(r['options'] for r in rows):,}.",
         "",
     ]
-    lines += residual_table(rows)
+    if harsher:
+        k = sum(bool(r["alarms"]) for r in harsher)
+        listed = "; ".join(
+            f"{r['run']}: " + ", ".join(f"{a['episode']} {a['robot']} {a['quantity']}"
+                                        for a in r["alarms"])
+            for r in harsher if r["alarms"]
+        ) or "none"  # fmt: skip
+        lines += [
+            f"The harsher check, not counted in the target: the grid's {len(harsher)} RL runs "
+            f"(unmasked routes) replayed against their map's table: {k} of {len(harsher)} "
+            f"raised an alarm (95 % upper bound {clopper_pearson_upper(k, len(harsher)):.1%}); "
+            f"largest statistic {max(r['largest_statistic'] for r in harsher):.1f}; alarms: "
+            f"{listed}.",
+            "",
+        ]
+    lines += residual_table(rows, held_out)
     for r in rows:
         del r["residuals"]  # summarised above; the traces are the runs' own records
     out = Path(args.results)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "monitor_false_alarms.json").write_text(json.dumps(rows, indent=1) + "\n")
+    (out / "monitor_false_alarms.json").write_text(
+        json.dumps({"settings": dataclasses.asdict(mcfg), "runs": rows, "rl_runs": harsher,
+                    "held_out_shares": held_out}, indent=1) + "\n")  # fmt: skip
     text = "\n".join(lines)
     (out / "monitor_false_alarms.md").write_text(text)
     print(text)

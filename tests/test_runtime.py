@@ -19,7 +19,7 @@ from test_synthesis import COSTS, make_table
 from amarl_sim.abstraction import DEPOT
 from amarl_sim.errors import ConfigError
 from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, adapt_table, resynthesise
-from amarl_sim.runtime.monitor import MONITOR_FIELDS, Alarm, Monitor
+from amarl_sim.runtime.monitor import MONITOR_FIELDS, Alarm, Monitor, MonitorConfig
 from amarl_sim.runtime.scenarios import SCENARIOS, ScenarioKind, parse_scenario, scenarios_table
 from amarl_sim.world import Source, load_world, world_summary
 
@@ -119,21 +119,23 @@ ROUTE = [(DEPOT, "p1"), ("p1", "p2"), ("p2", "p1"), ("p1", "p2"), ("p2", "p1"), 
 
 
 def _episode(table, rng, risk_factor: float = 1.0, fail: set[int] = frozenset(),
-             why: str = "stalled") -> dict:  # fmt: skip
+             why: str = "stalled", shared: float | None = None) -> dict:  # fmt: skip
     """One episode of synthetic options: each robot drives ROUTE, costs noisy about the
     table's values (a mission factor shared by its options, as in the plant); the options in
-    ``fail`` fail for the reason ``why``."""
+    ``fail`` fail for the reason ``why``. ``shared``: the mission factor of every leg's and
+    inspection's costs, fixed (a given mission draw) rather than drawn for the legs alone."""
     robots = {}
     for rid, rtype in table.robots:
         t, options = 0.0, []
         mission = 1.0 + 0.05 * float(np.clip(rng.standard_normal(), -3, 3))
+        mission, at_points = (mission, 1.0) if shared is None else (shared, shared)
         for i, (o, d) in enumerate(ROUTE):
             leg = table.legs[(rtype, o, d)]
             dw = table.dwell.get((rtype, d))
             e = leg.energy_pct * mission * (1 + 0.08 * rng.standard_normal())
             r = leg.risk * risk_factor * mission * (1 + 0.08 * rng.standard_normal())
-            de = dw.energy_pct * (1 + 0.08 * rng.standard_normal()) if dw else 0.0
-            dr = dw.risk * risk_factor * (1 + 0.08 * rng.standard_normal()) if dw else 0.0
+            de = dw.energy_pct * at_points * (1 + 0.08 * rng.standard_normal()) if dw else 0.0
+            dr = dw.risk * risk_factor * at_points * (1 + 0.08 * rng.standard_normal()) if dw else 0.0
             options.append({"origin": o, "target": d, "success": i not in fail,
                             "reason": why if i in fail else "done",
                             "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
@@ -153,6 +155,62 @@ def test_unchanged_noisy_options_raise_no_alarm() -> None:
         mon = Monitor(table, None)
         for ep in range(100):
             assert mon.observe_episode(ep, _episode(table, rng)) == [], (seed, ep)
+
+
+def test_a_strong_mission_is_one_draw_not_a_change_but_a_lasting_shift_is() -> None:
+    """An episode whose every cost is 25 % over the table's mean (2.5 of its 10 % spreads: a
+    strong source in one mission) is one draw of what all its options share: 13 energy
+    residuals averaging 2.7 are no alarm (a CUSUM of independent residuals, k = 1.5 and
+    h = 10, adds 13 x 1.2 and raises one). The same shift kept for a second episode, a second
+    draw as strong, is a changed plant: the evidence carried from the first raises the alarm
+    (risk, whose small entries' spreads are floored, moves less)."""
+    table = _table()
+    rng = np.random.default_rng(3)
+    mon = Monitor(table, None)
+    for ep in range(5):
+        assert mon.observe_episode(ep, _episode(table, rng)) == []
+    assert mon.observe_episode(5, _episode(table, rng, shared=1.25)) == []
+    strongest = max(s.statistic for (_, q), s in mon.streams.items() if q != "success")
+    assert 0 < strongest < mon.cfg.h
+    for ep in range(6, 12):  # unchanged again: the strong mission's evidence wears off
+        assert mon.observe_episode(ep, _episode(table, rng)) == []
+    start = mon.option + 1
+    assert mon.observe_episode(12, _episode(table, rng, shared=1.25)) == []
+    alarms = mon.observe_episode(13, _episode(table, rng, shared=1.25))
+    assert {(a.robot, a.quantity) for a in alarms} == {("robot_0", "energy_pct"),
+                                                       ("robot_1", "energy_pct")}  # fmt: skip
+    # The change point: each robot's first option of episode 12 (the two robots' come first).
+    assert {a.since_option for a in alarms} == {start, start + 1}
+    with pytest.raises(ValueError, match="shared"):
+        MonitorConfig(shared=1.0)
+
+
+def test_the_shared_share_is_measured_from_residuals_and_held_out_missions() -> None:
+    from amarl_sim.runtime.monitor import episode_residuals, holdout_reports, shared_share
+
+    rng = np.random.default_rng(0)
+    eps = [rng.normal(rng.normal(0, 0.3**0.5), 0.7**0.5, size=13) for _ in range(3000)]
+    st = shared_share(eps)
+    assert st["n"] == 3000 and st["per_episode"] == 13
+    assert st["shared"] == pytest.approx(0.3, abs=0.03)
+    assert shared_share([rng.normal(size=13) for _ in range(3000)])["shared"] < 0.03
+    # A held-out mission's record (team.py): origin, target, ok, travel energy and risk, the
+    # inspection's energy and risk. Costs 20 % over the means, their spreads 10 %: z = 2 on each
+    # part (the golden inspection has no risk: its residual is 0).
+    table = _table()
+    leg, dw = table.legs[("runner", DEPOT, "p1")], table.dwell[("runner", "p1")]
+    back = table.legs[("runner", "p1", DEPOT)]
+    mission = {"seed": 1, "robots": {
+        "robot_0": {"type": "runner", "ok": True, "energy_pct": 0.0, "risk": 0.0, "options": [
+            [DEPOT, "p1", 1, 1.2 * leg.energy_pct, 1.2 * leg.risk, 1.2 * dw.energy_pct,
+             1.2 * dw.risk],
+            ["p1", DEPOT, 1, 1.2 * back.energy_pct, 1.2 * back.risk, 0.0, 0.0]]},
+        "robot_1": {"type": "scutum", "ok": False, "energy_pct": 0.0, "risk": 0.0,
+                    "options": []}}}  # fmt: skip
+    res = episode_residuals(table, holdout_reports([mission]))
+    assert set(res) == {("robot_0", "energy_pct"), ("robot_0", "risk")}  # a failed robot: none
+    assert res[("robot_0", "energy_pct")] == [pytest.approx([2.0, 2.0, 2.0])]
+    assert res[("robot_0", "risk")] == [pytest.approx([2.0, 0.0, 2.0])]
 
 
 def test_a_doubled_risk_alarms_within_a_few_options_and_flags_the_legs(tmp_path: Path) -> None:

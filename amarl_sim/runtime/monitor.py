@@ -8,29 +8,55 @@ the robot stalls or runs out of the option's time; an option cut short by an emp
 the damage dose says nothing about the leg and is recorded as ``cut short``, as the calibration
 leaves it out of the success probabilities).
 
-**The test: one-sided CUSUM, per robot and quantity** (Page 1954). Energy and risk:
-``S <- max(0, S + min(z, z_clip) - k)``, alarm when ``S > h``. Success: the Bernoulli CUSUM of
-the log-likelihood ratio of a failure rate ``p1`` against the leg's ``p0 = 1 - success_prob``.
-Why CUSUM and not an SPRT: the change comes at an unknown option of a long run, and CUSUM is
-the SPRT restarted at every option (its statistic is the largest log-likelihood ratio over all
-change points), so it has the least worst-case delay for a given false-alarm rate (Lorden).
-Why per robot and not per leg: a source or a worn pack changes many legs a little each, and a
-leg is met only a few times per episode; pooling a robot's legs lets three options detect a
-change. The legs to adapt are found after the alarm: those of the robot whose residuals since
-the change point (the last option at which ``S`` was 0, CUSUM's estimate of it) average above
-``flag_z``.
+**The test: a CUSUM of likelihood ratios per robot and quantity, with the episode's shared
+draw in its model.** The options of one episode share the mission's draws (each source's
+strength, the robot's rolling resistance and pack: :mod:`amarl_sim.models.noise`), so a robot's
+residuals in one episode move together: ``z_i = u + e_i``, ``u`` the episode's shared part
+(variance ``rho``), ``e_i`` the option's own (variance ``1 - rho``), ``u`` drawn afresh each
+episode. A test that takes them as independent adds the shared part up over an episode's
+options: a strong mission (a Map B Scutum episode whose risk residuals averaged 2.3) then
+passes any threshold tuned for independent noise, and with correlated residuals nothing but the
+shared share says how far an episode's mean may wander. So the statistic is the log-likelihood
+ratio of a shift ``delta`` (:attr:`MonitorConfig.shift`) in the mean of the residuals from the
+episode's first option on, under that equicorrelated normal model: after ``n`` options of an
+episode whose clipped residuals sum to ``T``,
 
-**The false-alarm rate.** ``k = 1.5`` rather than the textbook 0.5 because the options of one
-mission share its draws (source strengths, rolling resistance, pack), so their residuals are
-correlated: an unchanged Map C run had robot-episodes whose mean residual reached 1.1, a drift
-that ``k = 0.5`` accumulates into an alarm. With independent N(0, 1) residuals, ``k = 1.5`` and
-``h = 10`` the in-control average run length (Siegmund's approximation) is about 1e13 options
-per stream. The clip at ``z_clip = 5`` means that one outlier alone (a robot held up in traffic)
-can never raise an alarm: it takes three large residuals close together, which a real change of
-a few standard deviations gives in three options. Duration is recorded but does not alarm
-(traffic makes its tail heavy, and no available scenario changes it). The measured rate on
-unchanged noisy runs is in docs/runtime_assurance.md. The success test with ``p1 = 0.5``,
-``h = 6``: one failure raises ``S`` by ``log(p1 / p0)``, every success lowers it by about 0.69.
+    L_n = delta (T - n delta / 2) / (1 - rho + n rho)
+
+(the generalised least-squares form of ``sum z_i`` against the episode's covariance). With
+``rho = 0`` it is the textbook CUSUM increment ``delta (z - delta / 2)``; with ``rho > 0`` an
+episode's evidence levels off at ``delta (mean - delta / 2) / rho``, however many options it
+has, because its options measure one draw ``u`` more than they measure a changed plant. Across
+episodes (independent draws) the evidence adds up as in Page's CUSUM: the statistic is
+``S_{e-1} + L_n`` with ``S_e = max(0, S_{e-1} + L_end)``, and an alarm when it is over ``h``.
+So a plant that changed between episodes (every scenario here does: the change holds from an
+episode on) is found within that episode when it is large, and over several when it is small.
+Why CUSUM: the change comes at an unknown episode of a long run, and the CUSUM is the SPRT
+restarted at every change point (Lorden: the least worst-case delay for a given false-alarm
+rate). Why per robot and not per leg: a source or a worn pack changes many legs a little each,
+and a leg is met only a few times per episode; pooling a robot's legs lets two or three options
+detect a change. The legs to adapt are found after the alarm: those of the robot whose
+residuals since the change point (the first option of the episode after which ``S`` was last
+0, CUSUM's estimate of it) average above ``flag_z``.
+
+**The settings.** ``rho = 0.3``: above every shared share measured, in the calibration's
+held-out missions (0.08 to 0.20 of the residuals' variance, per map, robot and quantity) and in
+the learners' unchanged runs (0.15 to 0.28; benchmarks/monitor_false_alarms.py reports both).
+``delta = 3`` standard deviations, the least shift to find within an episode (the scenarios
+here move the changed robot's residuals by 3 to 30). ``z_clip = 5`` and ``h = 14``: one
+option, however large its residual (a robot held up in traffic beside a source), adds at most
+``delta z_clip - delta^2 / 2 = 10.5`` and never raises an alarm; two at the start of an episode
+raise it when they average above 4.5 (``L_2 = 3 (T - 3) / 1.3``), three above 4.0, four above
+3.7, and however many, an episode whose residuals average below 2.9 never does. Under the model
+each look is safe by 5.3 standard deviations of ``T`` or more (``L_n > h`` means ``T`` above
+``(h D + delta^2 n / 2) / delta``, against its spread ``sqrt(n D)``, ``D = 1 - rho + n rho``):
+about 6e-8 each, so at most 2e-6 per episode of 25 options (a union bound). Residuals are
+neither normal nor exactly equicorrelated, so the rate that matters is the one measured on
+unchanged noisy runs (docs/runtime_assurance.md).
+Duration is recorded but does not alarm (traffic makes its tail heavy, and no available
+scenario changes it). The success test, a Bernoulli CUSUM of the log-likelihood ratio of a
+failure rate ``p1`` against the leg's ``p0 = 1 - success_prob`` with ``p1 = 0.5``, ``h = 6``:
+one failure raises ``S`` by ``log(p1 / p0)``, every success lowers it by about 0.69.
 On a leg the calibration never saw fail (``p0`` at its floor ``1e-3``: 6.2) one failure raises
 the alarm; on a leg that failed in some of its calibration samples (a stall in traffic; ``p0``
 1/60 or more: at most 3.4) it takes two or three close together. One failure suffices there
@@ -50,7 +76,7 @@ from __future__ import annotations
 import csv
 import math
 from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -72,8 +98,11 @@ class MonitorConfig:
     """The sequential test's settings (see the module docstring).
 
     Args:
-        k: CUSUM reference value, in standard deviations (half the least shift to detect).
-        h: CUSUM threshold for energy and risk.
+        shift: the shift of the residuals' mean the energy and risk test looks for
+            (``delta``), in standard deviations.
+        shared: the share of a residual's variance that one episode's options share
+            (``rho``, the mission's draws).
+        h: threshold of the energy and risk statistic.
         z_clip: largest residual one option contributes.
         rel_sd_floor: least spread, as a fraction of the mean (a leg whose samples hardly vary).
         abs_sd_floor: least spread per quantity, in its unit (% energy, risk, s).
@@ -83,8 +112,9 @@ class MonitorConfig:
         flag_z: least mean residual since the change point for a leg to be adapted.
     """
 
-    k: float = 1.5
-    h: float = 10.0
+    shift: float = 3.0
+    shared: float = 0.3
+    h: float = 14.0
     z_clip: float = 5.0
     rel_sd_floor: float = 0.05
     abs_sd_floor: Mapping[str, float] = field(
@@ -94,6 +124,12 @@ class MonitorConfig:
     h_success: float = 6.0
     min_failure_p: float = 1e-3
     flag_z: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.shift <= 0 or self.h <= 0 or self.z_clip <= 0:
+            raise ValueError("MonitorConfig: shift, h and z_clip must be > 0")
+        if not 0.0 <= self.shared < 1.0:
+            raise ValueError(f"MonitorConfig: shared must be in [0, 1), not {self.shared}")
 
 
 @dataclass
@@ -130,6 +166,26 @@ class _Stream:
     since: int = 0  # option after which the statistic was last 0
     # entry -> [(option, z, ratio)] since the change point
     samples: dict[str, list[tuple[int, float, float]]] = field(default_factory=dict)
+    # Energy and risk: the evidence carried from earlier episodes, and this episode's options
+    # and sum of clipped residuals so far (since the episode began or the last alarm).
+    carry: float = 0.0
+    n: int = 0
+    total: float = 0.0
+    episode: int | None = None
+
+    def restart(self, option: int) -> None:
+        """No evidence of a change up to ``option`` (the change point is after it)."""
+        self.statistic = self.carry = self.total = 0.0
+        self.n, self.since, self.samples = 0, option, {}
+
+    def begin_episode(self, episode: int, option: int) -> None:
+        """A new episode's first option is ``option + 1``: its shared draw is a new one, so the
+        evidence so far is carried as it stands (or dropped, if it is none)."""
+        self.episode = episode
+        carry = max(0.0, self.statistic)
+        if carry == 0.0:
+            self.restart(option)
+        self.carry, self.n, self.total = carry, 0, 0.0
 
 
 def entry_name(key: tuple[str, ...]) -> str:
@@ -187,6 +243,20 @@ class Monitor:
                     "risk": float(o["risk"]) - travel["risk"],
                     "duration_s": float(o["duration_s"]) - travel["duration_s"]}  # fmt: skip
             out += [(dwell.key, q, v, dwell) for q, v in rest.items()]
+        return out
+
+    def residuals(
+        self, rtype: str, o: Mapping[str, Any]
+    ) -> list[tuple[tuple[str, ...], str, float, float, float | None, float]]:
+        """(entry key, quantity, measured, table mean, per-option bound, z) of each part of one
+        successful option (its leg, its inspection) and quantity."""
+        out = []
+        for key, q, measured, entry in self._entries(rtype, o):
+            mean = getattr(entry, f"{q}_mean")
+            mean = getattr(entry, q) if mean is None else mean
+            std = {"energy_pct": entry.energy_pct_std, "risk": entry.risk_std}.get(q, 0.0)
+            z = (measured - mean) / self._sd(q, mean, std)
+            out.append((key, q, measured, mean, getattr(entry, f"{q}_ucb", None), z))
         return out
 
     def _stream(self, robot: str, quantity: str) -> _Stream:
@@ -265,24 +335,21 @@ class Monitor:
     ) -> list[Alarm]:
         cfg = self.cfg
         raised = []
-        for key, q, measured, entry in self._entries(rtype, o):
-            mean = getattr(entry, f"{q}_mean")
-            mean = getattr(entry, q) if mean is None else mean
-            std = {"energy_pct": entry.energy_pct_std, "risk": entry.risk_std}.get(q, 0.0)
-            z = (measured - mean) / self._sd(q, mean, std)
-            ucb = getattr(entry, f"{q}_ucb", None)
+        for key, q, measured, mean, ucb, z in self.residuals(rtype, o):
             name = entry_name(key)
             if q not in ALARMING:
                 self._row(episode, rid, rtype, name, q, measured, mean, ucb, z, None, None,
                           "recorded")  # fmt: skip
                 continue
             s = self._stream(rid, q)
-            s.statistic = max(0.0, s.statistic + min(z, cfg.z_clip) - cfg.k)
-            if s.statistic == 0.0:
-                s.since, s.samples = self.option, {}
-            else:
-                ratio = measured / mean if mean > 0 else math.inf
-                s.samples.setdefault(name, []).append((self.option, z, ratio))
+            if s.episode != episode:
+                s.begin_episode(episode, self.option - 1)
+            s.n += 1
+            s.total += min(z, cfg.z_clip)
+            d, rho = cfg.shift, cfg.shared
+            s.statistic = s.carry + d * (s.total - s.n * d / 2) / (1 - rho + s.n * rho)
+            ratio = measured / mean if mean > 0 else math.inf
+            s.samples.setdefault(name, []).append((self.option, z, ratio))
             alarm = s.statistic > cfg.h
             verdict = "alarm" if alarm else ("above-ucb" if ucb is not None and measured > ucb
                                              else "ok")  # fmt: skip
@@ -300,7 +367,7 @@ class Monitor:
             flagged = sorted(name for name, rows in s.samples.items()
                              if sum(z for _, z, _ in rows) / len(rows) > self.cfg.flag_z)  # fmt: skip
         alarm = Alarm(episode, self.option, rid, quantity, s.since + 1, evidence, flagged)
-        s.statistic, s.since, s.samples = 0.0, self.option, {}
+        s.restart(self.option)  # the episode's remaining options start afresh
         return alarm
 
     def rebase(self, table: AbstractionTable,
@@ -309,7 +376,8 @@ class Monitor:
         self.table = table
         self.allowed = dict(allowed or {})
         for s in self.streams.values():
-            s.statistic, s.since, s.samples = 0.0, self.option, {}
+            s.restart(self.option)
+            s.episode = None
 
     def new_episode(self, allowed: Mapping[str, Mapping[str, float]] | None) -> None:
         """Reset the per-episode totals' caps (an over-route is recorded once per episode)."""
@@ -362,3 +430,73 @@ def episode_reports(options_csv: Path, before: int | None = None) -> dict[int, d
             clock[(ep, rid)] = float(option["start_time_s"]) + float(row["duration_s"])
             robot["options"].append(option)
     return episodes
+
+
+def holdout_reports(holdout: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The team calibration's held-out missions (``abstraction/team.py``'s records) as the
+    episode reports :meth:`Monitor.observe_episode` and :func:`episode_residuals` read: the
+    options of each robot that completed its mission (durations are not kept there: 0)."""
+    out = []
+    for mission in holdout:
+        robots = {}
+        for rid, rec in mission["robots"].items():
+            if not rec["ok"]:
+                continue
+            t, options = 0.0, []
+            for origin, target, ok, te, tr, de, dr in rec["options"]:
+                options.append({"origin": origin, "target": target, "success": int(ok),
+                                "reason": "done" if ok else "stalled", "start_time_s": t,
+                                "duration_s": 1.0, "travel_s": 0.0, "travel_energy_pct": te,
+                                "travel_risk": tr, "energy_pct": te + de, "risk": tr + dr})  # fmt: skip
+                t += 1.0
+            robots[rid] = {"type": rec["type"], "options": options}
+        out.append({"robots": robots})
+    return out
+
+
+def episode_residuals(
+    table: AbstractionTable, reports: Iterable[Mapping[str, Any]]
+) -> dict[tuple[str, str], list[list[float]]]:
+    """(robot, quantity) -> per episode, its energy or risk residuals ``z`` against ``table``
+    (what the monitor's statistic is made of, before the clip)."""
+    mon = Monitor(table, None)
+    out: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
+    for rep in reports:
+        mine: dict[tuple[str, str], list[float]] = defaultdict(list)
+        for rid, r in rep["robots"].items():
+            if rid not in table.robot_ids:
+                continue
+            rtype = table.robot_type(rid)
+            for o in r["options"]:
+                if not int(o["success"]) or o["origin"] == o["target"]:
+                    continue
+                for _, q, _, _, _, z in mon.residuals(rtype, o):
+                    if q in ("energy_pct", "risk"):
+                        mine[(rid, q)].append(z)
+        for k, zs in mine.items():
+            out[k].append(zs)
+    return dict(out)
+
+
+def shared_share(episodes: Sequence[Sequence[float]]) -> dict[str, float]:
+    """How much of the residuals' variance one episode's options share (the monitor's
+    ``rho``), by one-way analysis of variance: the within-episode variance ``w`` (pooled), the
+    between-episode variance of their means less ``w / m`` (``m`` the mean number per episode)
+    as the shared part ``tau2``, and ``tau2 / (tau2 + w)``. Episodes with fewer than two
+    residuals are left out. Returns n (episodes), per_episode, var, tau2, shared, largest_mean
+    (``shared`` is ``nan`` below three episodes)."""
+    eps = [list(e) for e in episodes if len(e) >= 2]
+    if len(eps) < 3:
+        return {"n": len(eps), "shared": math.nan}
+    means = [sum(e) / len(e) for e in eps]
+    total = sum(len(e) for e in eps)
+    w = sum((z - mu) ** 2 for e, mu in zip(eps, means, strict=True) for z in e) / (total - len(eps))
+    m = total / len(eps)
+    grand = sum(means) / len(means)
+    between = sum((mu - grand) ** 2 for mu in means) / (len(means) - 1)
+    tau2 = max(0.0, between - w / m)
+    allz = [z for e in eps for z in e]
+    zbar = sum(allz) / len(allz)
+    return {"n": len(eps), "per_episode": m, "var": sum((z - zbar) ** 2 for z in allz) / len(allz),
+            "tau2": tau2, "shared": tau2 / (tau2 + w) if tau2 + w > 0 else 0.0,
+            "largest_mean": max(means)}  # fmt: skip
