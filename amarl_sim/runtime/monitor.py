@@ -44,10 +44,11 @@ held-out missions (0.08 to 0.20 of the residuals' variance, per map, robot and q
 the learners' unchanged runs (0.15 to 0.28; benchmarks/monitor_false_alarms.py reports both).
 ``delta = 3`` standard deviations, the least shift to find within an episode (the scenarios
 here move the changed robot's residuals by 3 to 30). ``z_clip = 5`` and ``h = 14``: one
-option, however large its residual (a robot held up in traffic beside a source), adds at most
+residual, however large (a robot held up in traffic beside a source on one leg), adds at most
 ``delta z_clip - delta^2 / 2 = 10.5`` and never raises an alarm; two at the start of an episode
 raise it when they average above 4.5 (``L_2 = 3 (T - 3) / 1.3``), three above 4.0, four above
-3.7, and however many, an episode whose residuals average below 2.9 never does. Under the model
+3.7, and however many, an episode whose residuals average below 2.9 never does. (An option at a
+patrol point gives two residuals per quantity, its leg's and its inspection's.) Under the model
 each look is safe by 5.3 standard deviations of ``T`` or more (``L_n > h`` means ``T`` above
 ``(h D + delta^2 n / 2) / delta``, against its spread ``sqrt(n D)``, ``D = 1 - rho + n rho``):
 about 6e-8 each, so at most 2e-6 per episode of 25 options (a union bound). Residuals are
