@@ -213,6 +213,31 @@ def test_the_shared_share_is_measured_from_residuals_and_held_out_missions() -> 
     assert res[("robot_0", "risk")] == [pytest.approx([2.0, 0.0, 2.0])]
 
 
+def test_the_test_s_shared_share_is_checked_against_the_held_out_missions(tmp_path: Path,
+                                                                         capsys) -> None:  # fmt: skip
+    from amarl_sim.runtime.assurance import RuntimeAssurance
+    from amarl_sim.runtime.monitor import assumption_check
+
+    low = {"robot_0": {"energy_pct": {"n": 90, "shared": 0.12}, "risk": {"n": 90, "shared": 0.2}},
+           "robot_1": {"risk": {"n": 2, "shared": None}}}  # fmt: skip
+    ok = assumption_check(low)
+    assert ok["holds"] is True and ok["held_out_largest"] == 0.2 and ok["robot"] == "robot_0"
+    high = {**low, "robot_1": {"risk": {"n": 95, "shared": 0.41}}}
+    bad = assumption_check(high)
+    assert bad["holds"] is False and (bad["robot"], bad["quantity"]) == ("robot_1", "risk")
+    assert "false alarms" in bad["note"]
+    assert assumption_check(high, MonitorConfig(shared=0.45))["holds"] is True
+    assert assumption_check(None)["holds"] is None
+    # A monitored run says so at its start, and records it in runtime.json.
+    env = SimpleNamespace(plant_changes=[], shield=None)
+    runtime = RuntimeAssurance(env, tmp_path, None, True, _table(), {"robots": []},
+                               residual_shares=high)  # fmt: skip
+    assert "monitor: held-out missions: at most 0.41" in capsys.readouterr().err
+    assert runtime.summary(0)["monitor_assumption"]["holds"] is False
+    RuntimeAssurance(env, tmp_path, None, True, _table(), {"robots": []}, residual_shares=low)
+    assert capsys.readouterr().err == ""
+
+
 def test_a_doubled_risk_alarms_within_a_few_options_and_flags_the_legs(tmp_path: Path) -> None:
     table = _table()
     rng = np.random.default_rng(0)

@@ -83,6 +83,14 @@ def test_statistics_bounds_and_provenance(tmp_path, fresh_cache) -> None:
     # Every held-out option is checked against its entry (the calibration shares).
     shares = report["holdout"]["option_entries_within_bound"]
     assert shares["travel_energy"]["n"] > 0 and 0 <= shares["travel_energy"]["share"] <= 1
+    # What the runtime monitor's test assumes of the residuals, measured on the held-out
+    # missions: per robot and quantity, the share one mission's options share.
+    assert set(report["residual_shares"]) == {"robot_0", "robot_1"}
+    for per_robot in report["residual_shares"].values():
+        assert set(per_robot) == {"energy_pct", "risk"}
+        for st in per_robot.values():
+            assert 0 < st["n"] <= 4
+            assert st["shared"] is None or 0.0 <= st["shared"] < 1.0
     # The mission seeds depend on kind, batch and index only.
     assert mission_seed(0, "coverage", 1, 0) != mission_seed(0, "holdout", 1, 0)
 

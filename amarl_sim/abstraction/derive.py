@@ -251,7 +251,7 @@ def derive_abstraction(
 #: The sources the derived table depends on, besides the samples and the settings.
 _DERIVATION_SOURCES = ("abstraction/confidence.py", "abstraction/derive.py",
                        "abstraction/table.py", "abstraction/team.py", "models/noise.py",
-                       "models/radiation.py")  # fmt: skip
+                       "models/radiation.py", "runtime/monitor.py")  # fmt: skip
 
 
 @functools.cache
@@ -325,8 +325,25 @@ def _team_table(
         "notes": notes,
         "model": model_figures(plant),
         "wall_s": samples.get("wall_s"),
+        "residual_shares": residual_shares(table, samples),
     }
     return table, report
+
+
+def residual_shares(table: AbstractionTable, samples: dict[str, Any]) -> dict[str, Any]:
+    """Per robot and quantity, how much of the held-out missions' residual variance one
+    mission's options share, the residuals being the runtime monitor's (``runtime.monitor``;
+    its test assumes at most ``MonitorConfig.shared`` and checks this record at a run's
+    start: ``runtime.monitor.assumption_check``)."""
+    from amarl_sim.runtime.monitor import episode_residuals, holdout_reports, shared_share
+
+    out: dict[str, Any] = {}
+    residuals = episode_residuals(table, holdout_reports(samples["holdout"]))
+    for (rid, q), eps in sorted(residuals.items()):
+        st = shared_share(eps)
+        out.setdefault(rid, {})[q] = {k: round(v, 4) if isinstance(v, float) else v
+                                      for k, v in st.items()}  # fmt: skip
+    return out
 
 
 def _calibrate(plant: Plant, settings: SoloCalibrationSettings, progress: bool) -> dict[str, Any]:

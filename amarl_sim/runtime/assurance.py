@@ -21,13 +21,14 @@ again on the way, the re-synthesis times being the replay's).
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, resynthesise, synthesise_change
-from amarl_sim.runtime.monitor import Monitor, MonitorConfig
+from amarl_sim.runtime.monitor import Monitor, MonitorConfig, assumption_check
 from amarl_sim.runtime.scenarios import Scenario
 
 COMPLETED = "completed"
@@ -69,12 +70,16 @@ class RuntimeAssurance:
         make_shield: builds the shield for an allocation and table (``None``: no shield).
         config: the monitor's test settings.
         plant: the plant the run started in (a scenario that changes the world re-plans it).
+        residual_shares: the table's calibration report's held-out residual shares, checked
+            against the test's model (``monitor.assumption_check``; a warning on stderr where
+            they are above it).
     """
 
     def __init__(self, env: Any, out: Path, scenario: Scenario | None, monitor: bool,
                  table: AbstractionTable | None = None, allocation: dict[str, Any] | None = None,
                  make_shield: Any = None, config: MonitorConfig | None = None,
-                 plant: Any = None) -> None:  # fmt: skip
+                 plant: Any = None,
+                 residual_shares: dict[str, Any] | None = None) -> None:  # fmt: skip
         self.env = env
         self.plant = plant
         self.replanned: dict[str, Any] | None = None
@@ -86,6 +91,9 @@ class RuntimeAssurance:
         self.monitor = (
             Monitor(table, _allowed(allocation), config, out / "monitor.csv") if monitor else None
         )
+        self.assumption = assumption_check(residual_shares, config) if monitor else None
+        if self.assumption is not None and self.assumption["holds"] is False:
+            print(f"amarl: warning: monitor: {self.assumption['note']}", file=sys.stderr)
         self.outcome = COMPLETED
         self.change_option: int | None = None
         self.resyntheses: list[dict[str, Any]] = []
@@ -247,6 +255,7 @@ class RuntimeAssurance:
         if self.monitor is not None:
             data.update({
                 "options_monitored": self.monitor.option,
+                "monitor_assumption": self.assumption,
                 "change_at_option": self.change_option,
                 "alarms": self.alarms,
                 "false_alarms": len(before),
@@ -294,11 +303,13 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
     from amarl_sim.runtime.scenarios import parse_scenario
 
     parsed = parse_scenario(scenario, plant.world, plant.fleet, episodes) if scenario else None
-    table = None
+    table, shares = None, None
     if monitor:
         path = folder / "abstraction.json"
         try:
-            table = AbstractionTable.from_json(path.read_text())
+            text = path.read_text()
+            table = AbstractionTable.from_json(text)
+            shares = json.loads(text).get("calibration", {}).get("residual_shares")
         except (OSError, ValueError) as exc:
             raise ConfigError(str(path), "(file)", f"the monitor needs the abstraction table: "
                               f"{exc}", "keep abstraction.json next to allocation.json") from None  # fmt: skip
@@ -307,7 +318,8 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
         for pattern in RUNTIME_FILES:
             for path in out.glob(pattern):
                 path.unlink()
-    runtime = RuntimeAssurance(env, out, parsed, monitor, table, allocation, make, plant=plant)
+    runtime = RuntimeAssurance(env, out, parsed, monitor, table, allocation, make, plant=plant,
+                               residual_shares=shares)
     if episodes_done and monitor:
         options = out / "options.csv"
         reports = episode_reports(options, episodes_done) if options.is_file() else {}

@@ -445,10 +445,12 @@ def holdout_reports(holdout: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]
                 continue
             t, options = 0.0, []
             for origin, target, ok, te, tr, de, dr in rec["options"]:
-                options.append({"origin": origin, "target": target, "success": int(ok),
-                                "reason": "done" if ok else "stalled", "start_time_s": t,
-                                "duration_s": 1.0, "travel_s": 0.0, "travel_energy_pct": te,
-                                "travel_risk": tr, "energy_pct": te + de, "risk": tr + dr})  # fmt: skip
+                options.append({
+                    "origin": origin, "target": target, "success": int(ok),
+                    "reason": "done" if ok else "stalled", "start_time_s": t, "duration_s": 1.0,
+                    "travel_s": 0.0, "travel_energy_pct": te, "travel_risk": tr,
+                    "energy_pct": te + de, "risk": tr + dr,
+                })  # fmt: skip
                 t += 1.0
             robots[rid] = {"type": rec["type"], "options": options}
         out.append({"robots": robots})
@@ -485,10 +487,10 @@ def shared_share(episodes: Sequence[Sequence[float]]) -> dict[str, float]:
     between-episode variance of their means less ``w / m`` (``m`` the mean number per episode)
     as the shared part ``tau2``, and ``tau2 / (tau2 + w)``. Episodes with fewer than two
     residuals are left out. Returns n (episodes), per_episode, var, tau2, shared, largest_mean
-    (``shared`` is ``nan`` below three episodes)."""
+    (only n, and ``shared`` ``None``, below three episodes)."""
     eps = [list(e) for e in episodes if len(e) >= 2]
     if len(eps) < 3:
-        return {"n": len(eps), "shared": math.nan}
+        return {"n": len(eps), "shared": None}
     means = [sum(e) / len(e) for e in eps]
     total = sum(len(e) for e in eps)
     w = sum((z - mu) ** 2 for e, mu in zip(eps, means, strict=True) for z in e) / (total - len(eps))
@@ -501,3 +503,27 @@ def shared_share(episodes: Sequence[Sequence[float]]) -> dict[str, float]:
     return {"n": len(eps), "per_episode": m, "var": sum((z - zbar) ** 2 for z in allz) / len(allz),
             "tau2": tau2, "shared": tau2 / (tau2 + w) if tau2 + w > 0 else 0.0,
             "largest_mean": max(means)}  # fmt: skip
+
+
+def assumption_check(shares: Mapping[str, Mapping[str, Mapping[str, Any]]] | None,
+                     config: MonitorConfig | None = None) -> dict[str, Any]:  # fmt: skip
+    """Whether the team calibration's held-out missions agree with the test's model: every
+    robot's and quantity's shared share (the calibration report's ``residual_shares``, made by
+    :func:`shared_share`) at most :attr:`MonitorConfig.shared`. Above it, one mission's draws
+    move a robot's residuals more than the test allows for, and strong missions raise false
+    alarms. ``holds`` is ``None`` where the report has no shares (a solo calibration, or one
+    made before they were recorded)."""
+    cfg = config or MonitorConfig()
+    measured = [(v["shared"], rid, q, v["n"]) for rid, qs in (shares or {}).items()
+                for q, v in qs.items() if v.get("shared") is not None]  # fmt: skip
+    if not measured:
+        return {"assumed": cfg.shared, "held_out_largest": None, "holds": None,
+                "note": "the calibration report has no held-out residual shares"}
+    share, rid, q, n = max(measured)
+    holds = share <= cfg.shared
+    note = (f"held-out missions: at most {share:.2f} of a residual's variance shared within a "
+            f"mission ({rid} {q}, {n} missions), the test assumes {cfg.shared}")  # fmt: skip
+    if not holds:
+        note += ": strong missions may raise false alarms (docs/runtime_assurance.md)"
+    return {"assumed": cfg.shared, "held_out_largest": round(share, 4), "robot": rid,
+            "quantity": q, "missions": n, "holds": holds, "note": note}  # fmt: skip
