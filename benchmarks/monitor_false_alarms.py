@@ -110,9 +110,9 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
 def holdout_shares(folder: Path) -> dict[str, dict[str, float]] | None:
     """Per robot and quantity, the shared share of the residuals in the team calibration's
     held-out missions behind the folder's table (``None`` when they are not in the cache)."""
+    from amarl_sim.abstraction.derive import residual_shares
     from amarl_sim.abstraction.table import AbstractionTable
     from amarl_sim.cachefile import cache_dir
-    from amarl_sim.runtime.monitor import episode_residuals, holdout_reports, shared_share
 
     table_file = folder / "synthesis" / "abstraction.json"
     if not table_file.is_file():
@@ -123,10 +123,9 @@ def holdout_shares(folder: Path) -> dict[str, dict[str, float]] | None:
     if not key or not samples.is_file():
         return None
     table = AbstractionTable.from_json(table_file.read_text())
-    holdout = json.loads(samples.read_text())["holdout"]
     types = dict(table.robots)
-    return {f"{rid} ({types[rid]}) {q}": shared_share(eps)
-            for (rid, q), eps in episode_residuals(table, holdout_reports(holdout)).items()}
+    shares = residual_shares(table, json.loads(samples.read_text()))
+    return {f"{rid} ({types[rid]}) {q}": st for rid, qs in shares.items() for q, st in qs.items()}
 
 
 def residual_table(rows: list[dict], held_out: dict[str, dict | None]) -> list[str]:

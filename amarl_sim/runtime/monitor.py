@@ -40,7 +40,7 @@ residuals since the change point (the first option of the episode after which ``
 0, CUSUM's estimate of it) average above ``flag_z``.
 
 **The settings.** ``rho = 0.3``: above every shared share measured, in the calibration's
-held-out missions (0.08 to 0.20 of the residuals' variance, per map, robot and quantity) and in
+held-out missions (0.03 to 0.20 of the residuals' variance, per map, robot and quantity) and in
 the learners' unchanged runs (0.15 to 0.28; benchmarks/monitor_false_alarms.py reports both).
 ``delta = 3`` standard deviations, the least shift to find within an episode (the scenarios
 here move the changed robot's residuals by 3 to 30). ``z_clip = 5`` and ``h = 14``: one
@@ -104,7 +104,7 @@ class MonitorConfig:
         shared: the share of a residual's variance that one episode's options share
             (``rho``, the mission's draws).
         h: threshold of the energy and risk statistic.
-        z_clip: largest residual one option contributes.
+        z_clip: largest residual one leg or inspection contributes.
         rel_sd_floor: least spread, as a fraction of the mean (a leg whose samples hardly vary).
         abs_sd_floor: least spread per quantity, in its unit (% energy, risk, s).
         p1: the failure rate the success test looks for.
@@ -436,7 +436,8 @@ def episode_reports(options_csv: Path, before: int | None = None) -> dict[int, d
 def holdout_reports(holdout: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """The team calibration's held-out missions (``abstraction/team.py``'s records) as the
     episode reports :meth:`Monitor.observe_episode` and :func:`episode_residuals` read: the
-    options of each robot that completed its mission (durations are not kept there: 0)."""
+    options of each robot that completed its mission (durations are not kept there: each
+    option is given 1 s, which only orders them)."""
     out = []
     for mission in holdout:
         robots = {}
