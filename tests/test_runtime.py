@@ -614,3 +614,21 @@ def test_a_leak_is_located_from_the_legs_met_and_raises_the_legs_not_met(
     assert "located" in change.reason
     assert change.table.legs[unmet].risk >= table.legs[unmet].risk + 0.9 * extra(unmet)
     assert adapt_table(table, [alarm]).table.legs[unmet] == table.legs[unmet]  # ratios alone
+
+
+def test_a_leak_between_two_legs_is_located_off_the_grid(plant_c) -> None:
+    """Two legs pass the leak on different sides: no position of the 0.5 m grid fits both
+    (the grid's best is a source five times as strong 4 m away); the continuous fit finds it."""
+    from amarl_sim.runtime.locate import GRID_M, DoseModel
+
+    model = DoseModel(plant_c)
+    x, y, s = 14.0, 6.0, 40.0  # on a grid line between candidates, beside both legs
+    legs = [("runner", DEPOT, "p3"), ("runner", "p2", DEPOT), ("runner", "p2", "p3"),
+            ("runner", "p3", "p2"), ("runner", "p2"), ("runner", "p3")]  # fmt: skip
+    rng = np.random.default_rng(1)
+    excess = {k: s * float(model.unit(k, np.array([x]), np.array([y]))[0])
+              * (1 + 0.03 * rng.standard_normal()) for k in legs}  # fmt: skip
+    located = model.locate(excess)
+    assert math.dist((located.x, located.y), (x, y)) < GRID_M / 2
+    assert located.strength_gy_per_h_at_1m == pytest.approx(s, rel=0.15)
+    assert located.r2 > 0.99

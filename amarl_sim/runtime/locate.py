@@ -10,8 +10,18 @@ shielding; the model the dose meters integrate): the extra risk of entry ``i`` i
 ``s * g_i(x, y)``, ``g_i`` the risk of a unit source at ``(x, y)`` along the entry's path (at
 the type's top speed, as the path model) or at its point (for the inspection time).
 
-:meth:`DoseModel.locate` fits ``(x, y, s)`` by least squares over a grid of candidate positions
-inside the outline (``s >= 0`` in closed form at each), and :meth:`DoseModel.extra_risk` gives
+:meth:`DoseModel.locate` fits ``(x, y, s)`` by least squares (``s >= 0`` in closed form at
+each position): first over candidate positions, a grid inside the outline and points along the
+paths of the entries with the most extra dose, then continuously (Nelder-Mead on ``(x, y)``)
+from the best of them. A path that passes close to a source gets most of its dose where it is
+closest, so the fit's basin there is narrower than the grid's spacing: a position a third of a
+metre off predicts such a leg a third too low or too high, and where two legs pass a source on
+different sides no grid position fits both. On Map C's leak at (14, 6) the nearest 0.5 m grid
+positions predicted the two legs through it at 0.66 and 0.95, or 1.06 and 0.62, times their
+measured extra dose, and the grid's best was 4 m west, a source 4.7 times too strong (3 of the
+runtime benchmark's 5 runs); with the path candidates and the continuous fit the same evidence
+puts it within 0.65 m of the leak in all 5 (Map B's leak, whose grid fit was ambiguous in 2 of
+5 runs: within 1 m in all 5). :meth:`DoseModel.extra_risk` gives
 each entry's extra risk as **the largest over every candidate whose fit is within the noise of
 the best** (its residual at most ``1 + tolerance`` times the best one's, plus a floor): a few
 options seldom pin a source down, and where the evidence cannot tell two places apart the
@@ -35,6 +45,11 @@ from amarl_sim.models.radiation import SECONDS_PER_HOUR
 SOURCE_RADIUS_M = 0.5
 #: Spacing of the candidate positions, m.
 GRID_M = 0.5
+#: The continuous fit starts from this many of the best candidate positions.
+REFINE_STARTS = 12
+#: Candidates are also taken along the paths of this many entries, those with the most
+#: extra dose, every ``GRID_M``.
+PATH_STARTS = 3
 #: Sample spacing along a path, m.
 STEP_M = 0.1
 
@@ -120,18 +135,69 @@ class DoseModel:
         total = float(e @ e)
         if total <= 0 or e.max() <= 0:
             return None
-        g = np.stack([self.unit(k, self.cx, self.cy) for k in keys], axis=1)  # candidates x keys
-        gg = (g * g).sum(axis=1)
-        s = np.maximum(0.0, (g @ e) / np.maximum(gg, 1e-300))
-        resid = ((e[None, :] - s[:, None] * g) ** 2).sum(axis=1)
+        # Candidates: the grid, and the points along the paths of the entries with the most
+        # extra dose (a source near a path is where its dose peaks, in a basin narrower than
+        # the grid's spacing).
+        px, py = self._along(sorted(keys, key=lambda k: -excess[k])[:PATH_STARTS])
+        cx, cy = np.concatenate([self.cx, px]), np.concatenate([self.cy, py])
+        resid, s = self._fit(keys, e, cx, cy)
+        cx, cy, resid, s = [*cx], [*cy], [*resid], [*s]
+        for i in np.argsort(resid)[:REFINE_STARTS]:
+            x, y, r, strength = self._refine(keys, e, total, float(cx[i]), float(cy[i]))
+            cx.append(x)
+            cy.append(y)
+            resid.append(r)
+            s.append(strength)
+        cx, cy, resid, s = (np.array(v) for v in (cx, cy, resid, s))
         best = int(np.argmin(resid))
         r2 = 1.0 - float(resid[best]) / total
         if r2 < min_r2 or s[best] <= 0:
             return None
         near = np.flatnonzero(resid <= resid[best] * (1.0 + tolerance) + floor * len(keys))
-        return Located(float(self.cx[best]), float(self.cy[best]), float(s[best]), r2,
-                       len(self.cx), tuple((float(self.cx[i]), float(self.cy[i]), float(s[i]))
-                                           for i in near))  # fmt: skip
+        return Located(float(cx[best]), float(cy[best]), float(s[best]), r2, len(cx),
+                       tuple((float(cx[i]), float(cy[i]), float(s[i])) for i in near))
+
+    def _fit(self, keys: list, e: np.ndarray, cx: np.ndarray,
+             cy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """(residual, strength) of the best-fitting source at each candidate position."""
+        g = np.stack([self.unit(k, cx, cy) for k in keys], axis=1)  # candidates x keys
+        gg = (g * g).sum(axis=1)
+        s = np.maximum(0.0, (g @ e) / np.maximum(gg, 1e-300))
+        return ((e[None, :] - s[:, None] * g) ** 2).sum(axis=1), s
+
+    def _along(self, keys: list) -> tuple[np.ndarray, np.ndarray]:
+        """Points every ``GRID_M`` along the entries' paths (an inspection: its point), inside
+        the outline."""
+        xs, ys = [], []
+        for key in keys:
+            px, py, _ = self._samples[self._base(key)]
+            every = max(1, round(GRID_M / STEP_M))
+            for x, y in zip(px[::every], py[::every], strict=True):
+                if point_in_polygon(float(x), float(y), self.world.outline):
+                    xs.append(float(x))
+                    ys.append(float(y))
+        return np.array(xs), np.array(ys)
+
+    def _refine(self, keys: list, e: np.ndarray, total: float, x0: float,
+                y0: float) -> tuple[float, float, float, float]:  # fmt: skip
+        """The continuous fit from a grid position: (x, y, residual, strength)."""
+        from scipy.optimize import minimize
+
+        def objective(p: np.ndarray) -> float:
+            if not point_in_polygon(float(p[0]), float(p[1]), self.world.outline):
+                return 1e9
+            return float(self._fit(keys, e, p[:1], p[1:])[0][0]) / total
+
+        step = GRID_M / 2
+        simplex = [[x0, y0], [x0 + step, y0], [x0, y0 + step]]
+        res = minimize(objective, np.array([x0, y0]), method="Nelder-Mead",
+                       options={"xatol": 0.01, "fatol": 1e-9, "maxiter": 300,
+                                "initial_simplex": simplex})  # fmt: skip
+        x, y = float(res.x[0]), float(res.x[1])
+        if not point_in_polygon(x, y, self.world.outline):
+            x, y = x0, y0
+        r, s = self._fit(keys, e, np.array([x]), np.array([y]))
+        return x, y, float(r[0]), float(s[0])
 
     def extra_risk(self, located: Located, keys: list[tuple[str, ...]]) -> dict[tuple, float]:
         """Each entry's extra risk: the largest any candidate within the noise would cause."""
