@@ -67,33 +67,30 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
     from amarl_sim.abstraction.table import AbstractionTable
     from amarl_sim.abstraction.team import LEG_FAILURES
     from amarl_sim.runtime.assurance import _allowed
-    from amarl_sim.runtime.monitor import Monitor, episode_reports
+    from amarl_sim.runtime.monitor import Monitor, episode_reports, episode_residuals
 
     table = AbstractionTable.from_json((table_file or _table_of(run)).read_text())
     allowed = None
     if (run / "allocation.json").is_file() and table_file is None:
         allowed = _allowed(json.loads((run / "allocation.json").read_text()))
     with tempfile.TemporaryDirectory(prefix="amarl_monitor_") as tmp:
-        trace = Path(tmp) / "monitor.csv"
+        trace = Path(tmp) / "monitor.csv"  # its statistics: the largest one reached
         monitor = Monitor(table, allowed, out=trace)
         episodes = episode_reports(run / "options.csv")
         for ep in sorted(episodes):
             monitor.new_episode(allowed)
             monitor.observe_episode(ep, episodes[ep])
         monitor.close()
-        residuals: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-        largest = 0.0
         with trace.open(newline="") as f:
-            for row in csv.DictReader(f):
-                if row["quantity"] in ("energy_pct", "risk") and row["z"] not in ("", None):
-                    key = f"{row['robot']} ({row['robot_type']}) {row['quantity']}"
-                    residuals[key][row["episode"]].append(float(row["z"]))
-                    if row["statistic"] not in ("", None):
-                        largest = max(largest, float(row["statistic"]))
+            largest = max([0.0, *(float(r["statistic"]) for r in csv.DictReader(f)
+                                  if r["quantity"] in ("energy_pct", "risk") and r["statistic"])])
+    types = dict(table.robots)
+    residuals = {f"{rid} ({types[rid]}) {q}": eps for (rid, q), eps in
+                 episode_residuals(table, (episodes[ep] for ep in sorted(episodes))).items()}  # fmt: skip
     return {
         # Per robot and quantity, the residuals of each episode (how far they move together in
         # one episode is the monitor's shared share).
-        "residuals": {k: list(v.values()) for k, v in residuals.items()},
+        "residuals": residuals,
         "run": run.name,
         "episodes": len(episodes),
         "options": monitor.option,

@@ -307,9 +307,9 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
     if monitor:
         path = folder / "abstraction.json"
         try:
-            text = path.read_text()
-            table = AbstractionTable.from_json(text)
-            shares = json.loads(text).get("calibration", {}).get("residual_shares")
+            data = json.loads(path.read_text())
+            table = AbstractionTable.from_dict(data)
+            shares = data.get("calibration", {}).get("residual_shares")
         except (OSError, ValueError) as exc:
             raise ConfigError(str(path), "(file)", f"the monitor needs the abstraction table: "
                               f"{exc}", "keep abstraction.json next to allocation.json") from None  # fmt: skip
