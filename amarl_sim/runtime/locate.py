@@ -16,12 +16,13 @@ paths of the entries with the most extra dose, then continuously (Nelder-Mead on
 from the best of them. A path that passes close to a source gets most of its dose where it is
 closest, so the fit's basin there is narrower than the grid's spacing: a position a third of a
 metre off predicts such a leg a third too low or too high, and where two legs pass a source on
-different sides no grid position fits both. On Map C's leak at (14, 6) the nearest 0.5 m grid
-positions predicted the two legs through it at 0.66 and 0.95, or 1.06 and 0.62, times their
-measured extra dose, and the grid's best was 4 m west, a source 4.7 times too strong (3 of the
-runtime benchmark's 5 runs); with the path candidates and the continuous fit the same evidence
-puts it within 0.65 m of the leak in all 5 (Map B's leak, whose grid fit was ambiguous in 2 of
-5 runs: within 1 m in all 5). :meth:`DoseModel.extra_risk` gives
+different sides no grid position fits both. On Map C's leak at (14, 6) the grid's best was 4 m
+west, a source 4.7 times too strong, in 3 of the runtime benchmark's 5 runs (in one of them
+the nearest 0.5 m grid positions predicted the two legs through the leak at 0.66 and 0.95, or
+1.06 and 0.62, times their measured extra dose); with the path candidates and the continuous
+fit the same alarms put it within 0.65 m of the leak in all 5, and Map B's, whose grid fit was
+ambiguous in 2 of 5 runs, within 1 m in all 5 (docs/runtime_assurance.md;
+``test_a_leak_between_two_legs_is_located_off_the_grid``). :meth:`DoseModel.extra_risk` gives
 each entry's extra risk as **the largest over every candidate whose fit is within the noise of
 the best** (its residual at most ``1 + tolerance`` times the best one's, plus a floor): a few
 options seldom pin a source down, and where the evidence cannot tell two places apart the
