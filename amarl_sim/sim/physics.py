@@ -267,6 +267,15 @@ class PlantSim:
         above its threshold. A sleeping body is left out of the solver until something touches
         it (a robot driving into it wakes it) or :meth:`set_wheels` drives it again: with two
         of three robots standing, a step costs half as much.
+
+        Not every brake sleeps: Bullet still solves the body in the step after the brake, and
+        a robot that had pitched onto a caster comes out of it moving above Bullet's sleep
+        threshold and is woken; it then slides on its locked wheels (by up to 3 cm) and costs
+        a step what a driving robot does, until it drives again. On the patrols of
+        ``benchmarks/brake_sleep.py``: 12 of Map C's 33 brakes (Runners), 7 of Map B's 21
+        brakes of the Scutum (none of its Runners' 62). The fix (a higher sleep threshold while
+        braked) changes the plant, so it waits for the next rerun of the published grid
+        (docs/physics.md, "Standing robots brake and sleep").
         """
         rb = self.robots[robot_id]
         if rb.brake is not None:
