@@ -6,10 +6,14 @@ if given, the ``/usr/bin/time -v`` output of the command itself, and writes
 ``benchmarks/results/paper_speed.md`` (and ``.json``): per map and method the runs, episodes,
 worker-minutes spent in episodes and the median seconds per episode; the sweep's wall time and
 how well it kept the workers busy; the preparation before it (path planning, the team
-calibrations, the synthesis); and the whole command against the 30-minute target.
+calibrations, the synthesis); and the whole command against the 30-minute target. With
+``--against docs/results`` it also says whether the run made the published records again: each
+map's runs bundled as ``amarl report --publish`` bundles them (``experiments.paper.bundle``,
+deterministic bytes) and compared with the published ``episodes.csv.gz``.
 
     /usr/bin/time -v amarl paper --seeds 5 --workers 2 --out runs/paper 2> time.log
-    python benchmarks/paper_speed.py runs/paper --time-log time.log --commit $(git rev-parse --short HEAD)
+    python benchmarks/paper_speed.py runs/paper --time-log time.log --against docs/results \
+        --commit $(git rev-parse --short HEAD)
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from collections import defaultdict
 from datetime import datetime
 from pathlib import Path
 
+from amarl_sim.experiments.paper import bundle, read_bundle
 from amarl_sim.experiments.report import read_episodes
 
 #: The issue's target for the whole paper at 5 seeds on the 2-core machine.
@@ -72,12 +77,32 @@ def time_log(path: Path) -> dict[str, float]:
     return out
 
 
+def same_records(folder: Path, published: Path) -> dict[str, dict[str, object]]:
+    """Per map folder of ``published``: whether this run's bundled records are the same bytes
+    (and if not, how many records differ)."""
+    out: dict[str, dict[str, object]] = {}
+    for pub in sorted(published.glob("map_*/episodes.csv.gz")):
+        mine = folder / pub.parent.name
+        if not (mine / "runs").is_dir():
+            out[pub.parent.name] = {"same": False, "note": "not in this run"}
+            continue
+        ours = bundle(mine)  # the bytes --publish would write
+        if ours.read_bytes() == pub.read_bytes():
+            out[pub.parent.name] = {"same": True, "records": len(read_bundle(pub))}
+        else:
+            a, b = read_bundle(ours), read_bundle(pub)
+            differ = sum(x != y for x, y in zip(a, b, strict=False)) + abs(len(a) - len(b))
+            out[pub.parent.name] = {"same": False, "records": len(b), "differ": differ}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folder", help="an amarl paper output folder (map_c/, map_a/, map_b/)")
     ap.add_argument("--workers", type=int, default=2, help="the command's --workers")
     ap.add_argument("--time-log", type=Path, help="/usr/bin/time -v output of the command")
     ap.add_argument("--commit", default="", help="the commit the command ran at")
+    ap.add_argument("--against", type=Path, help="published results to compare the records with")
     ap.add_argument("--out", default="benchmarks/results/paper_speed")
     args = ap.parse_args()
     folder = Path(args.folder)
@@ -165,6 +190,16 @@ def main() -> None:
                 if total_min > TARGET_MINUTES else ")."
             ),
         ]
+    if args.against:
+        same = same_records(folder, args.against)
+        summary["against"] = {"published": str(args.against), "maps": same}
+        lines += ["", f"Against the published records in `{args.against}`:", ""]
+        for name, r in same.items():
+            if r["same"]:
+                lines.append(f"- {name}: the same bytes ({r['records']:,} records)")
+            else:
+                lines.append(f"- {name}: DIFFERENT ({r.get('differ', '?')} of "
+                             f"{r.get('records', '?')} records; {r.get('note', '')})")
     Path(args.out + ".md").write_text("\n".join(lines) + "\n")
     Path(args.out + ".json").write_text(json.dumps(summary, indent=2) + "\n")
     print("\n".join(lines))
