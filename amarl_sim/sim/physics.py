@@ -270,8 +270,9 @@ class PlantSim:
 
         Not every brake sleeps: Bullet still solves the body in the step after the brake, and
         a robot that had pitched onto a caster comes out of it moving above Bullet's sleep
-        threshold and is woken; it then slides on its locked wheels (by up to 3 cm) and costs
-        a step what a driving robot does, until it drives again. On the patrols of
+        threshold and is woken; it then slides on its locked wheels (by up to 3 cm) and costs a
+        step nearly what a driving robot does (on Map C, 49 against 59 us: brake_sleep.md),
+        until it drives again. On the patrols of
         ``benchmarks/brake_sleep.py``: 12 of Map C's 33 brakes (Runners), 7 of Map B's 21
         brakes of the Scutum (none of its Runners' 62). The fix (a higher sleep threshold while
         braked) changes the plant, so it waits for the next rerun of the published grid
