@@ -304,7 +304,8 @@ class _Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
     def add_argument(self, *args, **kwargs) -> argparse.Action:
-        if args and args[0].startswith("-") and not kwargs.get("help"):
+        suppressed = kwargs.get("default") is argparse.SUPPRESS or kwargs.get("action") in ("version", "help")
+        if args and args[0].startswith("-") and not kwargs.get("help") and not suppressed:
             # argparse prints no line for an option without help, and so hides its default.
             kwargs["help"] = "(default: %(default)s)"
         return super().add_argument(*args, **kwargs)
@@ -352,7 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
     from amarl_sim import __version__
 
     ap = _Parser(prog="amarl", description=__doc__)
-    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}",
+                    help="print the version and exit")
     sub = ap.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("worlds", help="list the bundled worlds")

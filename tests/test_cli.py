@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -10,7 +11,7 @@ from pathlib import Path
 import cv2
 import pytest
 
-from amarl_sim.cli import main
+from amarl_sim.cli import build_parser, main
 
 
 def amarl(*args: str) -> subprocess.CompletedProcess:
@@ -149,6 +150,17 @@ def test_version_and_defaults_in_help(capsys) -> None:
     with pytest.raises(SystemExit):
         main(["rollout", "--help"])
     assert "(default: overview)" in " ".join(capsys.readouterr().out.split())
+
+
+def test_every_help_page_prints() -> None:
+    """`amarl --help` and each subcommand's --help exit 0 (a help string argparse cannot
+    expand fails only when the page is printed)."""
+    parser = build_parser()
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    for argv in (["--help"], *([name, "--help"] for name in commands)):
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        assert exit_.value.code == 0, argv
 
 
 def test_exit_codes_say_what_went_wrong(monkeypatch, capsys) -> None:
