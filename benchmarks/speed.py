@@ -216,6 +216,39 @@ def time_raw_stepping(
         ms.close()
 
 
+def time_bindings(plant: Plant, cfg: SpeedConfig, steps: int) -> tuple[float, float]:
+    """Wall and CPU seconds of ``steps`` physics steps with the pybullet calls a control loop
+    makes and nothing else: at each control tick, per robot, its pose, its wheel states and a
+    wheel command; at each physics step, per robot, its rolling-resistance torques. What a
+    control loop of no cost (compiled, say) would still pay through pybullet's Python API."""
+    ms = MissionSim(plant.world, plant.fleet, plant.option_paths, physics=cfg.physics)
+    try:
+        sim = ms.sim
+        client, every = sim.client, cfg.control_every
+        bodies = []
+        for rid, rtype in zip(plant.fleet.robot_ids, plant.fleet.types, strict=True):
+            w, f, t = rtype.max_wheel_speed_radps, rtype.max_wheel_torque_nm, rtype.wheel_rolling_torque_nm
+            rb = sim.robots[rid]
+            bodies.append((rb.body, rb.wheels, (w, -w), (f, f), (-t, t)))
+        step, setjm, pose, joints = (p.stepSimulation, p.setJointMotorControlArray,
+                                     p.getBasePositionAndOrientation, p.getJointStates)
+        vel, torque = p.VELOCITY_CONTROL, p.TORQUE_CONTROL
+        t0, c0 = time.perf_counter(), time.process_time()
+        for k in range(steps):
+            if k % every == 0:
+                for body, wheels, speeds, forces, _ in bodies:
+                    pose(body, physicsClientId=client)
+                    joints(body, wheels, physicsClientId=client)
+                    setjm(body, wheels, vel, targetVelocities=speeds, forces=forces,
+                          physicsClientId=client)
+            for body, wheels, _, _, resist in bodies:
+                setjm(body, wheels, torque, forces=resist, physicsClientId=client)
+            step(physicsClientId=client)
+        return time.perf_counter() - t0, time.process_time() - c0
+    finally:
+        ms.close()
+
+
 def profile_rollout(plant: Plant, cfg: SpeedConfig) -> tuple[str, list[dict]]:
     """cProfile of one rollout: the pstats text and the top rows by tottime."""
     prof = cProfile.Profile()
@@ -255,11 +288,12 @@ def run(cfg: SpeedConfig) -> dict:
     steps = report["physics_steps"]
     sim_s = report["sim_time_s"]
     raw_s, raw_idle_s, roll_s, setup_s, in_step_s = [], [], [], [], []
-    raw_cpu_s, roll_cpu_s = [], []
+    raw_cpu_s, roll_cpu_s, bind_s = [], [], []
     for _ in range(cfg.repetitions):
         wall, cpu = time_raw_stepping(plant, cfg, steps)
         raw_s.append(wall)
         raw_cpu_s.append(cpu)
+        bind_s.append(time_bindings(plant, cfg, steps)[0])
         raw_idle_s.append(time_raw_stepping(plant, cfg, steps, turning=False)[0])
         wall, cpu, _ = time_rollout(plant, cfg)
         roll_s.append(wall)
@@ -277,6 +311,7 @@ def run(cfg: SpeedConfig) -> dict:
     med = statistics.median
     raw, roll, setup, in_step = med(raw_s), med(roll_s), med(setup_s), med(in_step_s)
     raw_idle, raw_cpu, roll_cpu = med(raw_idle_s), med(raw_cpu_s), med(roll_cpu_s)
+    bind = med(bind_s)
     load_end = list(os.getloadavg())
     loop = roll - setup
     ticks = steps // cfg.control_every
@@ -318,6 +353,7 @@ def run(cfg: SpeedConfig) -> dict:
         "samples_s": {
             "raw_stepping": raw_s,
             "raw_stepping_idle": raw_idle_s,
+            "bindings": bind_s,
             "rollout": roll_s,
             "setup": setup_s,
             "rollout_in_physics_step": in_step_s,
@@ -328,6 +364,7 @@ def run(cfg: SpeedConfig) -> dict:
         "median_s": {
             "raw_stepping": raw,
             "raw_stepping_idle": raw_idle,
+            "bindings": bind,
             "rollout": roll,
             "setup": setup,
             "rollout_loop": loop,
@@ -352,6 +389,7 @@ def run(cfg: SpeedConfig) -> dict:
         "rollout_steps_per_s": steps / roll,
         "overhead_ratio": roll / raw,
         "overhead_ratio_loop": loop / raw,
+        "bindings_ratio": bind / raw,
         "physics_step_in_rollout_vs_raw": in_step / raw_cpu,
         "python_per_control_tick_us": 1e6 * (med(python_s) - setup) / ticks,
         "targets": {
@@ -441,6 +479,9 @@ def render(res: dict) -> str:
         f"<= {TARGET_OVERHEAD_RATIO} "
         f"({_met(res['overhead_ratio_cpu'] <= TARGET_OVERHEAD_RATIO)}) |",
         f"| overhead ratio, loop only | {res['overhead_ratio_loop']:.2f} | |",
+        f"| the floor through pybullet's Python API: raw stepping plus only the calls a control "
+        f"loop makes (per robot: pose, wheel states and wheel command each tick, rolling torques "
+        f"each step), no logic / raw stepping | {res['bindings_ratio']:.2f} | |",
         f"| CPU time in `stepSimulation` inside the rollout / raw stepping CPU time | "
         f"{res['physics_step_in_rollout_vs_raw']:.2f} | |",
         f"| rollout CPU time / its own physics-step CPU time, same run (the Python share) | "
@@ -456,6 +497,7 @@ def render(res: dict) -> str:
     names = {
         "raw_stepping": "raw stepping, turning",
         "raw_stepping_idle": "raw stepping, standing",
+        "bindings": "raw stepping plus a control loop's pybullet calls, no logic",
         "rollout": "rollout (run_routes)",
         "setup": "set-up (MissionSim built and closed)",
         "rollout_in_physics_step": "rollout, CPU time inside PlantSim.step",
