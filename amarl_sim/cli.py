@@ -332,14 +332,14 @@ def cmd_report(args: argparse.Namespace) -> int:
     source = Path(args.folder)
     if args.check:
         page = Path(args.check).with_suffix(".md")
-        diffs = check(Path(args.check), page)
+        diffs = check(source, page)
         if diffs:
-            print(f"amarl: {page} differs from what the records in {args.check} give "
+            print(f"amarl: {page} differs from what the records in {source} give "
                   f"({len(diffs)} lines):", file=sys.stderr)  # fmt: skip
             for d in diffs[:20]:
                 print(f"  {d}", file=sys.stderr)
             return 1
-        print(f"{page}: every number agrees with the records in {args.check}")
+        print(f"{page}: every number agrees with the records in {source}")
         return 0
     if args.publish:
         page = publish(source, Path(args.publish))
@@ -520,12 +520,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_paper)
 
     s = sub.add_parser("report", help="the report of a paper folder, published or checked")
-    s.add_argument("folder", help="an amarl paper folder (map_<x>/ inside)")
-    s.add_argument("--check", default=None, metavar="DIR",
-                   help="recompute DIR.md (e.g. docs/results.md) from the records in DIR and "
-                   "fail on a difference")
-    s.add_argument("--publish", default=None, metavar="DIR",
-                   help="copy the records, allocations and figures into DIR and write DIR.md")
+    s.add_argument("folder", help="an amarl paper folder (map_<x>/ inside), or published "
+                   "records (docs/results)")
+    what = s.add_mutually_exclusive_group()
+    what.add_argument("--check", default=None, metavar="DIR",
+                      help="recompute DIR.md (e.g. docs/results.md) from the records in the "
+                      "folder and fail on a difference: `report docs/results --check "
+                      "docs/results` checks the published page, `report runs/paper --check "
+                      "docs/results` whether a run of yours gives it again")
+    what.add_argument("--publish", default=None, metavar="DIR",
+                      help="copy the records, allocations and figures into DIR and write DIR.md")
     s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("demo", help="the main job: Map C's picture, a rollout, a quick experiment")

@@ -111,3 +111,54 @@ def test_the_published_results_agree_with_their_records() -> None:
     if not (docs / "map_c" / "episodes.csv.gz").exists():
         pytest.fail("docs/results holds no published records (amarl report ... --publish)")
     assert paper.check(docs, docs.with_suffix(".md")) == []
+
+
+def test_a_grid_without_amarl_has_a_report(tmp_path: Path) -> None:
+    """RL alone: no synthesis ran, so no allocation; the limits are the world's mission, the
+    claims that compare RL with AMARL are not tested, and the grid described is the folder's."""
+    folder = tmp_path / "paper" / "map_c"
+    _write_run(folder, "rl", "iql", 0, 4)
+    md = paper.write_report(tmp_path / "paper").read_text()
+    assert "No AMARL run in this folder" in md and "Risk bound 0.1, battery minimum 30 %" in md
+    assert "smaller grid than the paper's" in md and "Independent-Q as RL (seed 0, 4 episodes" in md
+    assert "seeds 0-4, 200 episodes each, learning included" not in md
+    verdicts = [c["verdict"] for c in paper.claims(paper.map_figures(folder))]
+    assert verdicts == [paper.NOT_TESTED] * 4
+    assert (tmp_path / "paper" / "map_c" / "risk.png").exists()
+
+
+def test_shield_runs_alone_do_not_make_amarl_hold(paper_folder: Path) -> None:
+    """AMARL's claim is not carried by shield runs: RL and AMARL + shield only."""
+    import shutil
+
+    for seed in (0, 1):
+        run = paper_folder / "map_c" / "runs" / f"C__amarl__iql__seed{seed}"
+        shutil.move(run, run.with_name(f"C__amarl-shield__iql__seed{seed}"))
+    paper.bundle(paper_folder / "map_c")
+    verdicts = {c["claim"]: c["verdict"] for c in paper.claims(paper.map_figures(paper_folder / "map_c"))}
+    assert verdicts["AMARL meets the risk bound in every episode, RL often does not"] == (
+        "holds only with the shield")
+    assert verdicts["AMARL finds a successful policy sooner"] == paper.NOT_TESTED
+
+
+def test_report_errors_and_check_of_a_run(paper_folder: Path, tmp_path: Path) -> None:
+    from amarl_sim.errors import ConfigError
+
+    docs = tmp_path / "docs" / "results"
+    paper.publish(paper_folder, docs)
+    # A run of one's own checked against the published page: the page it gives again.
+    assert paper.check(paper_folder, docs.with_suffix(".md")) == []
+    with pytest.raises(ConfigError, match="no such page"):
+        paper.check(docs, tmp_path / "elsewhere.md")
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(ConfigError, match="existing file"):
+        paper.publish(paper_folder, tmp_path / "afile")
+    # The CLI reads the folder it is given: records that differ from the page fail the check.
+    other = tmp_path / "other" / "map_c"
+    _write_run(other, "rl", "iql", 0, 60)
+    cmd = [sys.executable, "-m", "amarl_sim.cli", "report", str(other.parent), "--check", str(docs)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 1 and "differs from what the records in" in r.stderr
+    both = [*cmd[:5], str(docs), "--check", str(docs), "--publish", str(tmp_path / "p")]
+    r = subprocess.run(both, capture_output=True, text=True)
+    assert r.returncode == 2 and "not allowed with" in r.stderr and not (tmp_path / "p").exists()

@@ -70,6 +70,10 @@ TAIL = 50
 #: all functional and safety requirements" to hold: the claim's per-episode probability.
 COMPLIANT_SHARE = 0.95
 TABLE_EPISODES = (50, 100, 150, 200)
+#: A claim's verdict where the folder holds none of the runs it compares.
+NOT_TESTED = "not tested: the runs it needs are not in this folder"
+#: The paper's seeds and episodes per run (the grid ``amarl paper`` runs by default).
+PAPER_SEEDS, PAPER_EPISODES = tuple(range(5)), 200
 
 
 @dataclass(frozen=True)
@@ -229,10 +233,12 @@ def _cp(k: int, n: int) -> dict[str, float]:
 def map_figures(map_folder: Path) -> dict[str, Any]:
     """Every number the report gives for one map, from its bundle and allocation alone."""
     folder = Path(map_folder)
-    alloc = json.loads((folder / "allocation.json").read_text()) if (
-        folder / "allocation.json").exists() else json.loads(
-        (folder / "synthesis" / "allocation.json").read_text())  # fmt: skip
-    bound, minimum = alloc["max_risk"], alloc["min_battery_pct"]
+    alloc = _allocation(folder)
+    if alloc is not None:
+        bound, minimum = alloc["max_risk"], alloc["min_battery_pct"]
+    else:  # RL alone: no synthesis ran, the limits are the world's mission
+        mission = _mission(folder)
+        bound, minimum = mission.max_risk, mission.min_battery_pct
     groups = _runs(read_bundle(folder / "episodes.csv.gz"))
     rows = {}
     for (learner, method), seeds in sorted(groups.items()):
@@ -247,7 +253,8 @@ def map_figures(map_folder: Path) -> dict[str, Any]:
         eps = [e for r in runs for e in r]
         robot_eps = [(rid, b) for e in eps for rid, b in e["battery"].items()]
         rows[(learner, method)] = {
-            "seeds": len(runs), "episodes": sum(n_eps),
+            "seeds": len(runs), "episodes": sum(n_eps), "seed_ids": sorted(seeds),
+            "episodes_per_run": sorted(set(n_eps)),
             "first_success": _t([f for f in firsts if f is not None]),
             "never_successful": sum(f is None for f in firsts),
             "first_compliant": _t([f for f in compliant if f is not None]),
@@ -272,6 +279,36 @@ def map_figures(map_folder: Path) -> dict[str, Any]:
             "tables": {n: _table_at(runs, n) for n in TABLE_EPISODES if min(n_eps) >= n},
         }
     return {"allocation": alloc, "bound": bound, "minimum": minimum, "rows": rows}
+
+
+def _allocation(folder: Path) -> dict[str, Any] | None:
+    """The allocation a map's AMARL runs were masked to: ``allocation.json`` beside the
+    records (published) or the grid's ``synthesis/allocation.json``; None where no AMARL ran."""
+    for path in (folder / "allocation.json", folder / "synthesis" / "allocation.json"):
+        if path.exists():
+            return json.loads(path.read_text())
+    return None
+
+
+def _allocation_text(folder: Path) -> str:
+    """The allocation file's text, as written (published byte for byte)."""
+    for path in (folder / "allocation.json", folder / "synthesis" / "allocation.json"):
+        if path.exists():
+            return path.read_text()
+    raise FileNotFoundError(folder / "allocation.json")
+
+
+def _mission(folder: Path):
+    """The bundled world's mission limits of a map folder (``map_c`` or ``c``)."""
+    from amarl_sim.assets import world_path
+    from amarl_sim.world import load_world
+
+    name = folder.name.removeprefix("map_").upper()
+    if name not in PAPER_GRID:
+        raise ConfigError(str(folder), "(folder)", "holds records of an unknown map and no "
+                          "allocation.json to take the risk bound and battery minimum from",
+                          f"name it map_<x> with x one of {', '.join(PAPER_GRID).lower()}")  # fmt: skip
+    return load_world(world_path(name), check_reachability=False).mission
 
 
 def _meets(e: Mapping[str, Any], bound: float, minimum: float) -> bool:
@@ -327,14 +364,19 @@ def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
                       if has(lr, "amarl-shield"))  # fmt: skip
     rl_rates = [rows[(lr, "rl")]["risk_over"]["rate"] for lr in learners if has(lr, "rl")]
     rl_often = bool(rl_rates) and min(rl_rates) >= 0.1
-    if amarl_over == 0 and rl_often:
+    with_amarl = any(has(lr, "amarl") for lr in learners)
+    with_shield = any(has(lr, "amarl-shield") for lr in learners)
+    if not rl_rates or not (with_amarl or with_shield):
+        verdict = NOT_TESTED
+    elif with_amarl and amarl_over == 0 and rl_often:
         verdict = "holds"
-    elif shield_over == 0 and any(has(lr, "amarl-shield") for lr in learners) and rl_often:
+    elif with_shield and shield_over == 0 and rl_often:
         verdict = "holds only with the shield"
     else:
         verdict = "does not hold"
     out.append({"claim": "AMARL meets the risk bound in every episode, RL often does not",
-                "verdict": verdict, "amarl_over": amarl_over, "shield_over": shield_over,
+                "verdict": verdict, "amarl_over": amarl_over if with_amarl else None,
+                "shield_over": shield_over if with_shield else None,
                 "rl_rates": rl_rates})  # fmt: skip
     # 2. AMARL finds a successful policy sooner: the first episode that meets every
     # requirement, a seed that never meets them counting as later than any that does.
@@ -351,7 +393,7 @@ def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
 
     sooner = bool(pairs) and not any(later(a, r) for a, r in pairs)
     strictly = any(later(r, a) for a, r in pairs)
-    verdict = ("holds" if sooner and strictly else
+    verdict = (NOT_TESTED if not pairs else "holds" if sooner and strictly else
                "no difference (both from the same episode)" if sooner else "does not hold")  # fmt: skip
     out.append({"claim": "AMARL finds a successful policy sooner", "verdict": verdict,
                 "learners": [lr for lr in learners if has(lr, "amarl") and has(lr, "rl")],
@@ -362,7 +404,8 @@ def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
              for lr in learners if has(lr, "amarl") and has(lr, "rl")]  # fmt: skip
     better = bool(pairs) and all(a >= r for a, r in pairs)
     out.append({"claim": "battery is conserved as well or better",
-                "verdict": "holds" if better else "does not hold", "pairs": pairs,
+                "verdict": NOT_TESTED if not pairs else "holds" if better else "does not hold",
+                "pairs": pairs,
                 "learners": [lr for lr in learners if has(lr, "amarl") and has(lr, "rl")]})  # fmt: skip
     # 4. AMARL meets every functional and safety requirement (the paper on Map B): in at
     # least 95 % of the last 50 episodes (the claim's per-episode probability; mean over
@@ -374,7 +417,8 @@ def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
     shares = {m: [rows[(lr, m)]["compliant_last"]["mean"] for lr in learners if has(lr, m)]
               for m in METHODS}  # fmt: skip
     verdict = ("holds" if meets("amarl") else "holds only with the shield"
-               if meets("amarl-shield") else "does not hold")  # fmt: skip
+               if meets("amarl-shield") else NOT_TESTED if not (shares["amarl"] or shares[
+                   "amarl-shield"]) else "does not hold")  # fmt: skip
     out.append({"claim": "AMARL meets every functional and safety requirement",
                 "verdict": verdict, "shares": shares, "learners": learners})  # fmt: skip
     return out
@@ -401,12 +445,22 @@ def _fmt_cp(c: Mapping[str, float]) -> str:
 
 def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -> list[str]:
     """The markdown of one map: allocation, figures, summary table, claims, tables."""
-    alloc, rows = fig["allocation"], fig["rows"]
+    alloc = fig["allocation"]
     lines = [f"## Map {name}" + (f" (the paper's {PAPER_FIGURES[name]})" if name in PAPER_FIGURES
                                   else ""), ""]  # fmt: skip
-    claim = alloc.get("claim", {}).get("sentence")
     lines += [f"Risk bound {fig['bound']:g}, battery minimum {fig['minimum']:g} %.", ""]
-    lines += ["The allocation AMARL was masked to (`allocation.json`):", "",
+    if alloc is None:
+        lines += ["No AMARL run in this folder, so no allocation: the bound and the minimum are "
+                  "the world's mission.", ""]  # fmt: skip
+    else:
+        lines += _allocation_lines(alloc)
+    lines += _results_lines(name, fig, figures)
+    return lines + [""]
+
+
+def _allocation_lines(alloc: Mapping[str, Any]) -> list[str]:
+    claim = alloc.get("claim", {}).get("sentence")
+    lines = ["The allocation AMARL was masked to (`allocation.json`):", "",
               "| robot | type | points | verified battery left % | verified risk | "
               "most risk of a masked route | most energy % of a masked route |",
               "|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -419,8 +473,12 @@ def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -
         )
     shield = "the mask alone does not keep every limit (the shield is required)" if alloc.get(
         "requires_shield") else "the mask alone keeps every limit"  # fmt: skip
-    lines += ["", f"Team: verified risk {alloc['completed_team_risk']:.4f}; {shield}. "
-              f"Claim: {claim or '-'}", ""]  # fmt: skip
+    return lines + ["", f"Team: verified risk {alloc['completed_team_risk']:.4f}; {shield}. "
+                    f"Claim: {claim or '-'}", ""]  # fmt: skip
+
+
+def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -> list[str]:
+    rows, lines = fig["rows"], []
     for key, path in figures.items():
         lines += [f"![{key}]({path})", ""]
     lines += ["Means across seeds with Student-t 95 % intervals (n = seeds); rates over "
@@ -452,8 +510,11 @@ def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -
         detail = ""
         if "amarl_over" in c:
             rl = ", ".join(f"{100 * x:.1f} %" for x in c["rl_rates"])
-            detail = (f"AMARL episodes over the bound: {c['amarl_over']}; with the shield: "
-                      f"{c['shield_over']}; RL's share over it: {rl or '-'}")  # fmt: skip
+            def over(k: int | None) -> str:
+                return "-" if k is None else str(k)
+
+            detail = (f"AMARL episodes over the bound: {over(c['amarl_over'])}; with the "
+                      f"shield: {over(c['shield_over'])}; RL's share over it: {rl or '-'}")  # fmt: skip
         elif "shares" in c:
             detail = (f"share of the last {TAIL} episodes meeting every requirement, mean over "
                       f"seeds, at least {100 * COMPLIANT_SHARE:.0f} % needed: ") + ("; ".join(
@@ -493,7 +554,7 @@ def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -
                 ]  # fmt: skip
                 lines.append(f"| {n} | {_fmt_t(row['team_risk'], 4, 0)} | " + " | ".join(cells) + " |")
             lines.append("")
-    return lines + [""]
+    return lines
 
 
 def plot_map(name: str, fig: Mapping[str, Any], out: Path) -> dict[str, str]:
@@ -529,22 +590,19 @@ def plot_map(name: str, fig: Mapping[str, Any], out: Path) -> dict[str, str]:
 def render(source: Path, figure_prefix: str = "", with_figures: bool = True) -> str:
     """The whole report (markdown) of a folder holding ``map_<x>/`` bundles (a paper run) or
     ``<x>/`` ones (published records)."""
+    maps = _map_folders(source)
+    figs = {name: map_figures(folder) for name, folder in maps}
     lines = [
         "# Results: the paper's experiments on the noisy plant",
         "",
         "Generated by `amarl report` from the per-episode records beside it (`episodes.csv.gz`) "
         "and the allocations the AMARL runs were masked to (`allocation.json`); "
-        "`amarl report <folder> --check` recomputes every number below from those files and "
-        "fails on a difference. What the guarantee is and how it is measured: "
+        "`amarl report <folder> --check <folder>` (the folder of these records, e.g. "
+        "`docs/results`) recomputes every number below from those files and fails on a "
+        "difference. What the guarantee is and how it is measured: "
         "[assurance.md](assurance.md).",
         "",
-        "The grid is the paper's Section 6 with the shield beside it: Map C with Independent-Q, "
-        "Team-Q and WoLF-PHC, Map A with Independent-Q and WoLF-PHC, Map B with Independent-Q "
-        "(two Runners, and a Scutum on Map B); each as RL (every option allowed), AMARL (each "
-        "robot masked to its share of the verified allocation) and AMARL with the runtime "
-        "shield; seeds 0-4, 200 episodes each, learning included (every episode counts, "
-        "exploration too), in the noisy plant, AMARL's table from the team calibration. To "
-        "make it again and check it:",
+        _grid_sentence(figs),
         "",
         "```",
         "amarl paper --seeds 5 --workers 2 --out runs/paper",
@@ -553,14 +611,59 @@ def render(source: Path, figure_prefix: str = "", with_figures: bool = True) -> 
         "```",
         "",
     ]
-    for name, folder in _map_folders(source):
-        fig = map_figures(folder)
+    for name, folder in maps:
+        fig = figs[name]
         figures = {}
         if with_figures:
             figures = {k: f"{figure_prefix}{folder.name}/{v}" for k, v in
                        {"risk": "risk.png", "battery": "battery.png"}.items()}  # fmt: skip
         lines += map_section(name, fig, figures)
     return "\n".join(lines).rstrip("\n") + "\n"
+
+
+def _grid_sentence(figs: Mapping[str, Mapping[str, Any]]) -> str:
+    """What grid the records hold: the paper's (in its words), or what this folder has."""
+    grid = {name: {lr: sorted((m for (lr2, m) in fig["rows"] if lr2 == lr), key=METHODS.index)
+                   for lr, _ in fig["rows"]} for name, fig in figs.items()}  # fmt: skip
+    runs = [r for fig in figs.values() for r in fig["rows"].values()]
+    paper = (
+        list(grid) == list(PAPER_GRID)
+        and all(list(grid[m]) == list(PAPER_LEARNERS[m]) for m in grid)
+        and all(ms == list(METHODS) for m in grid for ms in grid[m].values())
+        and all(tuple(r["seed_ids"]) == PAPER_SEEDS and r["episodes_per_run"] == [PAPER_EPISODES]
+                for r in runs)
+    )  # fmt: skip
+    if paper:
+        return (
+            "The grid is the paper's Section 6 with the shield beside it: Map C with "
+            "Independent-Q, Team-Q and WoLF-PHC, Map A with Independent-Q and WoLF-PHC, Map B "
+            "with Independent-Q (two Runners, and a Scutum on Map B); each as RL (every option "
+            "allowed), AMARL (each robot masked to its share of the verified allocation) and "
+            "AMARL with the runtime shield; seeds 0-4, 200 episodes each, learning included "
+            "(every episode counts, exploration too), in the noisy plant, AMARL's table from the "
+            "team calibration. To make it again and check it:"
+        )
+
+    def seeds(ids: Sequence[int]) -> str:
+        return (f"seed {ids[0]}" if len(ids) == 1 else f"seeds {ids[0]}-{ids[-1]}"
+                if list(ids) == list(range(ids[0], ids[-1] + 1)) else
+                "seeds " + ", ".join(map(str, ids)))  # fmt: skip
+
+    parts = []
+    for name, learners in grid.items():
+        rows = figs[name]["rows"]
+        ids = sorted({i for r in rows.values() for i in r["seed_ids"]})
+        eps = sorted({n for r in rows.values() for n in r["episodes_per_run"]})
+        who = "; ".join(f"{TITLES.get(lr, lr)} as " + ", ".join(METHOD_TITLES.get(m, m) for m in ms)
+                        for lr, ms in learners.items())  # fmt: skip
+        parts.append(f"Map {name}: {who} ({seeds(ids)}, "
+                     f"{' or '.join(map(str, eps))} episodes each)")  # fmt: skip
+    return (
+        "This folder holds a smaller grid than the paper's (Section 6: Maps C, A and B, each of "
+        "their learners as RL, AMARL and AMARL with the shield, seeds 0-4, 200 episodes each), "
+        "so the figures and verdicts below are of these runs only: " + "; ".join(parts) + ". "
+        "The paper's grid, made and checked:"
+    )
 
 
 def _map_folders(source: Path) -> list[tuple[str, Path]]:
@@ -594,15 +697,20 @@ def publish(source: Path, docs: Path) -> Path:
     """Copy the records, allocations and figures of a paper folder into ``docs`` (e.g.
     ``docs/results``) and write the page beside it (``docs/results.md``)."""
     source, docs = Path(source), Path(docs)
-    for name, folder in _map_folders(source):
+    if docs.exists() and not docs.is_dir():
+        raise ConfigError(str(docs), "--publish", "is an existing file, not a folder",
+                          "give a folder for the records (its page is written beside it, "
+                          "<folder>.md)")  # fmt: skip
+    folders = _map_folders(source)
+    for name, folder in folders:
         if (folder / "runs").is_dir():
             bundle(folder)
         dest = docs / folder.name
         dest.mkdir(parents=True, exist_ok=True)
         (dest / "episodes.csv.gz").write_bytes((folder / "episodes.csv.gz").read_bytes())
-        alloc = folder / "synthesis" / "allocation.json"
-        alloc = alloc if alloc.exists() else folder / "allocation.json"
-        (dest / "allocation.json").write_text(alloc.read_text())
+        alloc = _allocation(folder)
+        if alloc is not None:
+            (dest / "allocation.json").write_text(_allocation_text(folder))
         plot_map(name, map_figures(dest), dest)
     page = docs.with_suffix(".md")
     page.write_text(render(docs, figure_prefix=f"{docs.name}/"))
@@ -611,8 +719,16 @@ def publish(source: Path, docs: Path) -> Path:
 
 def check(source: Path, page: Path) -> list[str]:
     """The lines where ``page`` differs from the page recomputed from ``source``'s records."""
-    expected = render(Path(source), figure_prefix=f"{Path(source).name}/").splitlines()
-    actual = Path(page).read_text().splitlines()
+    page = Path(page)
+    if not page.is_file():
+        raise ConfigError(str(page), "--check", "no such page to check",
+                          f"publish one first (amarl report <paper folder> --publish "
+                          f"{page.with_suffix('')}), or give the folder whose .md page it is")  # fmt: skip
+    for _, folder in _map_folders(Path(source)):
+        if (folder / "runs").is_dir():
+            bundle(folder)  # a grid's runs, gathered as --publish gathers them
+    expected = render(Path(source), figure_prefix=f"{page.with_suffix('').name}/").splitlines()
+    actual = page.read_text().splitlines()
     diffs = []
     for i in range(max(len(expected), len(actual))):
         a = actual[i] if i < len(actual) else "<missing>"
