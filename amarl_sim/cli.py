@@ -216,9 +216,11 @@ def cmd_train(args: argparse.Namespace) -> int:
                       noise=args.noise == "on", monitor=args.monitor,
                       scenario=args.scenario)  # fmt: skip
     res = run(cfg)
+    tail = min(50, res.episodes)
     print(f"{res.episodes} episodes; first success at episode {res.first_success}; success rate "
-          f"over the last 50 {res.success_rate_last_50:.2f}; risk violations {res.risk_violations}"
-          f"\nrun folder: {res.out}/ (episodes.csv, risk.png, battery.png)")  # fmt: skip
+          f"over the last {tail} {res.success_rate_last_50:.2f}; risk violations "
+          f"{res.risk_violations}\nrun folder: {res.out}/ (episodes.csv, options.csv, policy.json, "
+          "risk.png, battery.png)")  # fmt: skip
     if res.outcome != "completed":
         print(f"stopped after {res.episodes} of {cfg.episodes} episodes: {res.outcome} (the team "
               f"stays in the dock; allocations.jsonl says why)")  # fmt: skip
@@ -345,7 +347,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         page = publish(source, Path(args.publish))
         print(f"wrote {page} and the records, allocations and figures under {args.publish}/")
         return 0
-    print(f"wrote {write_report(source)}")
+    page = write_report(source)
+    print(f"wrote {page} and {page.with_suffix('.html')} (figures embedded)")
     return 0
 
 
@@ -487,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser(
         "reproduce", help="the paper's experiment on one map: every learner, RL and AMARL"
     )
-    s.add_argument("world", nargs="?", default=None, help="C, A or B (default: --config's)")
+    s.add_argument("world", nargs="?", default=None, help="a bundled world (C, A, B) or a world file (default: --config's)")
     s.add_argument("--config", default=None,
                    help="the grid's settings, a YAML file (experiments/map_c.yaml); the flags "
                    "given here replace its fields")  # fmt: skip

@@ -174,7 +174,7 @@ def test_a_method_keeps_its_colour_whichever_methods_a_figure_shows() -> None:
 
     runs = [[0.05, 0.06], [0.07, 0.05]]
     colours = []
-    for methods in (("RL", "AMARL"), ("AMARL", "AMARL-SHIELD")):
+    for methods in (("RL", "AMARL"), ("AMARL", "AMARL + shield")):
         fig, (ax_risk, ax_line, ax_bar) = plt.subplots(3)
         curves = {m: runs for m in methods}
         plot_risk(ax_risk, curves, 0.1, "t")
@@ -188,7 +188,7 @@ def test_a_method_keeps_its_colour_whichever_methods_a_figure_shows() -> None:
         plt.close(fig)
     for kind in ("risk", "battery"):
         assert colours[0][kind]["AMARL"] == colours[1][kind]["AMARL"]
-        assert colours[1][kind]["AMARL"] != colours[1][kind]["AMARL-SHIELD"]
+        assert colours[1][kind]["AMARL"] != colours[1][kind]["AMARL + shield"]
 
 
 def test_amarl_without_an_allocation_reports_its_synthesis_on_stderr(tmp_path: Path, plant_c,

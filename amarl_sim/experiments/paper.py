@@ -121,8 +121,11 @@ class PaperConfig:
             if method not in METHODS:
                 raise ConfigError("paper", "methods", f"unknown method {method!r}",
                                   f"use some of: {', '.join(METHODS)}")  # fmt: skip
-        if self.seeds < 1 or self.episodes < 1 or self.workers < 1:
-            raise ConfigError("paper", "seeds/episodes/workers", "must be >= 1")
+        for name, value in (("seeds", self.seeds), ("episodes", self.episodes),
+                            ("workers", self.workers)):  # fmt: skip
+            if value < 1:
+                raise ConfigError("paper", f"--{name}", f"must be >= 1, got {value}",
+                                  f"give --{name} 1 or more")  # fmt: skip
 
 
 def run(cfg: PaperConfig) -> Path:
@@ -567,7 +570,7 @@ def plot_map(name: str, fig: Mapping[str, Any], out: Path) -> dict[str, str]:
     out.mkdir(parents=True, exist_ok=True)
     f, axes = plt.subplots(1, len(learners), figsize=(5.2 * len(learners), 4), squeeze=False)
     for ax, learner in zip(axes[0], learners, strict=True):
-        curves = {m.upper(): rows[(learner, m)]["curves"]["risk"] for m in METHODS
+        curves = {METHOD_TITLES[m]: rows[(learner, m)]["curves"]["risk"] for m in METHODS
                   if (learner, m) in rows}  # fmt: skip
         plot_risk(ax, curves, fig["bound"], f"{TITLES.get(learner, learner)}, map {name}")
     f.tight_layout()
@@ -576,9 +579,9 @@ def plot_map(name: str, fig: Mapping[str, Any], out: Path) -> dict[str, str]:
     f, axes = plt.subplots(2, len(learners), figsize=(5.2 * len(learners), 6.6), squeeze=False,
                            gridspec_kw={"height_ratios": [3, 1.2]})  # fmt: skip
     for col, learner in enumerate(learners):
-        curves = {m.upper(): rows[(learner, m)]["curves"]["battery"] for m in METHODS
+        curves = {METHOD_TITLES[m]: rows[(learner, m)]["curves"]["battery"] for m in METHODS
                   if (learner, m) in rows}  # fmt: skip
-        shares = {m.upper(): rows[(learner, m)]["shares"] for m in METHODS if (learner, m) in rows}
+        shares = {METHOD_TITLES[m]: rows[(learner, m)]["shares"] for m in METHODS if (learner, m) in rows}
         plot_battery(axes[0][col], axes[1][col], curves, shares, fig["minimum"],
                      f"{TITLES.get(learner, learner)}, map {name}")  # fmt: skip
     f.tight_layout()

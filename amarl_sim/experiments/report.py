@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from amarl_sim.experiments.metrics import BatteryCategory, episodes_to_first_success
-from amarl_sim.experiments.paper import LEARNER_TITLES
+from amarl_sim.experiments.paper import LEARNER_TITLES, METHOD_TITLES
 
 CATEGORY_COLOURS = {
     BatteryCategory.FAILED.value: "#c0392b",
@@ -26,7 +26,8 @@ CATEGORY_COLOURS = {
     BatteryCategory.HIGHLY_EFFICIENT.value: "#1f618d",
 }
 #: One colour per method (the curve labels), whichever methods a figure shows.
-METHOD_COLOURS = {"RL": "tab:blue", "AMARL": "tab:orange", "AMARL-SHIELD": "tab:green"}
+#: Each method's colour, by its title (``METHOD_TITLES``), the same in every figure.
+METHOD_COLOURS = {"RL": "tab:blue", "AMARL": "tab:orange", "AMARL + shield": "tab:green"}
 
 
 def read_episodes(csv_path: Path) -> list[dict[str, Any]]:
@@ -89,6 +90,13 @@ def mean_band(series: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray
     return mean, mean - half, mean + half
 
 
+def _episode_ticks():
+    """Whole episodes on the x axis (a 5-episode run got ticks at 1.5, 2.5, ...)."""
+    from matplotlib.ticker import MaxNLocator
+
+    return MaxNLocator(integer=True)
+
+
 def plot_risk(ax, curves: dict[str, list[list[float]]], max_risk: float, title: str) -> None:
     """Team risk per episode, mean and band across seeds, with the bound's red zone."""
     top = max_risk * 1.5
@@ -102,6 +110,7 @@ def plot_risk(ax, curves: dict[str, list[list[float]]], max_risk: float, title: 
     ax.axhspan(max_risk, top, color="red", alpha=0.12, lw=0, label=f"above the bound {max_risk:g}")
     ax.axhline(max_risk, color="red", lw=1)
     ax.set_ylim(0, top)
+    ax.xaxis.set_major_locator(_episode_ticks())
     ax.set_xlabel("episode")
     ax.set_ylabel("team risk (fraction of damage dose)")
     ax.set_title(title)
@@ -125,6 +134,7 @@ def plot_battery(ax_line, ax_bar, curves: dict[str, list[list[float]]],
         )
     ax_line.axhline(min_battery, color="red", lw=1, label=f"minimum {min_battery:g} %")
     ax_line.set_ylim(0, 100)
+    ax_line.xaxis.set_major_locator(_episode_ticks())
     ax_line.set_xlabel("episode")
     ax_line.set_ylabel("battery left (%)")
     ax_line.set_title(title)
@@ -224,7 +234,7 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
 
     fig, axes = plt.subplots(1, len(learners), figsize=(5.2 * len(learners), 4), squeeze=False)
     for ax, learner in zip(axes[0], learners, strict=True):
-        curves = {method.upper(): [[e["team_risk"] for e in run] for run in data[(learner, method)]]
+        curves = {METHOD_TITLES.get(method, method): [[e["team_risk"] for e in run] for run in data[(learner, method)]]
                   for method in methods if data.get((learner, method))}  # fmt: skip
         plot_risk(
             ax, curves, m.max_risk, f"{LEARNER_TITLES.get(learner, learner)}, map {world.name}"
@@ -242,10 +252,10 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
             runs = data.get((learner, method))
             if not runs:
                 continue
-            curves[method.upper()] = [
+            curves[METHOD_TITLES.get(method, method)] = [
                 [statistics.fmean(e["battery"].values()) for e in r] for r in runs
             ]
-            shares[method.upper()] = category_shares([e for r in runs for e in r])
+            shares[METHOD_TITLES.get(method, method)] = category_shares([e for r in runs for e in r])
         plot_battery(axes[0][col], axes[1][col], curves, shares, m.min_battery_pct,
                      f"{LEARNER_TITLES.get(learner, learner)}, map {world.name}")  # fmt: skip
     fig.tight_layout()
@@ -285,7 +295,7 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
     for r in rows:
         first = "-" if r["first_success_mean"] is None else f"{r['first_success_mean']:.1f}"
         lines.append(
-            f"| {LEARNER_TITLES.get(r['learner'], r['learner'])} | {r['method'].upper()} | {r['seeds']} "
+            f"| {LEARNER_TITLES.get(r['learner'], r['learner'])} | {METHOD_TITLES.get(r['method'], r['method'])} | {r['seeds']} "
             f"| {first} | {r['never_succeeded']} | {r['risk_violations_mean']:.1f} "
             f"| {r['risk_violations_last_50_mean']:.1f} | {r['success_rate_last_50']:.2f} "
             f"| {r['mean_risk_last_50']:.3f} | {r['mean_battery_last_50']:.1f} |"
