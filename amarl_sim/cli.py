@@ -221,6 +221,14 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"over the last {tail} {res.success_rate_last_50:.2f}; risk violations "
           f"{res.risk_violations}\nrun folder: {res.out}/ (episodes.csv, options.csv, policy.json, "
           "risk.png, battery.png)")  # fmt: skip
+    runtime = Path(res.out) / "runtime.json"
+    if cfg.monitor and runtime.exists():
+        rt = json.loads(runtime.read_text())
+        alarms = rt.get("alarms", [])
+        print(f"monitor: {len(alarms)} alarm(s) ({rt.get('false_alarms', 0)} before any plant "
+              f"change), {rt.get('resyntheses', 0)} re-synthesis(es); legs flagged: "
+              f"{', '.join(rt.get('legs_flagged', [])) or 'none'} (runtime.json, "
+              "allocations.jsonl)")  # fmt: skip
     if res.outcome != "completed":
         print(f"stopped after {res.episodes} of {cfg.episodes} episodes: {res.outcome} (the team "
               f"stays in the dock; allocations.jsonl says why)")  # fmt: skip

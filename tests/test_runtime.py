@@ -463,6 +463,9 @@ def test_a_monitored_run_killed_mid_way_resumes_to_the_same_records(
     assert first.returncode == TEST_EXIT_STATUS, first.stderr
     again = subprocess.run(args, env=env, capture_output=True, text=True, check=False)
     assert again.returncode == 0, again.stderr
+    # What the monitor did is said, not only written down.
+    assert f"{len(summary['alarms'])} alarm(s)" in again.stdout
+    assert f"{summary['resyntheses']} re-synthesis(es)" in again.stdout
     for name in ("episodes.csv", "options.csv", "monitor.csv"):
         assert _same(out / name) == _same(whole / name), name
     timings = ("seconds", "cpu_seconds")
