@@ -80,6 +80,19 @@ def test_draw_world_writes_a_readable_detailed_png(world_c, tmp_path):
     assert dark.mean() > 0.01  # walls and sources
 
 
+def test_source_labels_keep_clear_of_patrol_points():
+    """On Map B, reactor_loop's label went down-left of the source, over p4 and its name."""
+    from amarl_sim.render.topdown import _label_offset, _source_label_offset
+
+    world = load_world(world_path("B"), check_reachability=False)
+    source = next(s for s in world.sources if s.name == "reactor_loop")
+    assert _label_offset(source.at, world)[:2] == (-8.0, -6.0)  # towards the centre: over p4
+    assert _source_label_offset(source.at, world)[:2] == (-8.0, 6.0)  # above it instead
+    for s in world.sources:  # and no label leaves the plant
+        dx, _, _, _ = _source_label_offset(s.at, world)
+        assert dx < 0 if s.at[0] > 0.8 * world.bounds[2] else True
+
+
 def test_draw_world_without_sources_or_paths(world_c, tmp_path):
     from dataclasses import replace
 

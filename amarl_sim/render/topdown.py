@@ -231,11 +231,40 @@ def _label_offset(p: Point, world: World) -> tuple[float, float, str, str]:
     return dx, dy, ha, va
 
 
+def _source_label_offset(p: Point, world: World) -> tuple[float, float, str, str]:
+    """Like :func:`_label_offset`, but on the side where the label box covers least of the
+    patrol points and their names and stays inside the plant (a source beside a patrol point
+    hid its name on Map B)."""
+    x0, y0, x1, y1 = world.bounds
+    w, h = 0.16 * (x1 - x0), 0.08 * (y1 - y0)  # the two-line label, roughly, in metres
+    gap = 0.01 * (x1 - x0)  # the label's offset from the source
+    names = [(q.at[0] - 0.3, q.at[1] - 0.3, q.at[0] + 0.06 * (x1 - x0), q.at[1] + 0.05 * (y1 - y0))
+             for q in world.patrol_points.values()]  # a point and its name, up-right of it
+
+    def overlap(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+        return max(0.0, min(a[2], b[2]) - max(a[0], b[0])) * max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+
+    def cost(dx: float, dy: float) -> float:
+        bx0 = p[0] + gap if dx > 0 else p[0] - gap - w
+        by0 = p[1] + gap if dy > 0 else p[1] - gap - h
+        box = (bx0, by0, bx0 + w, by0 + h)
+        outside = w * h - overlap(box, (x0, y0, x1, y1))
+        return sum(overlap(box, n) for n in names) + outside
+
+    first = _label_offset(p, world)
+    sides = [first] + [
+        (dx, dy, "left" if dx > 0 else "right", "bottom" if dy > 0 else "top")
+        for dx, dy in ((8.0, 6.0), (-8.0, 6.0), (8.0, -6.0), (-8.0, -6.0))
+        if (dx, dy) != first[:2]
+    ]
+    return min(sides, key=lambda side: cost(side[0], side[1]))  # the first of equals
+
+
 def _draw_locations(ax, world: World) -> list:
     for s in world.sources:
         ax.add_patch(Circle(s.at, s.radius_m, facecolor="black", edgecolor="white",
                             linewidth=1.0, zorder=8))  # fmt: skip
-        dx, dy, ha, va = _label_offset(s.at, world)
+        dx, dy, ha, va = _source_label_offset(s.at, world)
         ax.annotate(
             f"{s.name}\n{s.strength_gy_per_h_at_1m:g} Gy/h at 1 m", s.at, xytext=(dx, dy),
             textcoords="offset points", ha=ha, va=va, fontsize=8, zorder=9,

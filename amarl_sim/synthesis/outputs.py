@@ -102,7 +102,7 @@ def _plot(result: SynthesisResult, path: Path) -> None:
                 [p.team_risk for p in safe],
                 c="tab:green",
                 s=30,
-                zorder=3,
+                zorder=5,  # over the star of the selected one, which is one of them
                 label="safe policies",
             )
         if unsafe:
