@@ -185,12 +185,15 @@ def _parse_type(name: str, spec: Any, path: Path) -> RobotType:
         )
     missing = sorted(_TYPE_FIELDS - _OPTIONAL_FIELDS - set(spec))
     if missing:
-        raise ConfigError(src, f"{base}.{missing[0]}", "missing required field")
+        raise ConfigError(src, f"{base}.{missing[0]}", "missing required field",
+                          f"add {missing[0]}: <value> (the bundled fleets/default.yaml has every "
+                          "field)")  # fmt: skip
     values: dict[str, Any] = {"name": name}
     for fname, (lo, lo_open, hi) in _RANGES.items():
         v = spec[fname]
         if isinstance(v, bool) or not isinstance(v, int | float) or not _finite(v):
-            raise ConfigError(src, f"{base}.{fname}", f"expected a finite number, got {v!r}"[:120])
+            raise ConfigError(src, f"{base}.{fname}", f"expected a finite number, got {v!r}"[:120],
+                              f"give a number, {'>' if lo_open else '>='} {lo} and <= {hi}")
         if v < lo or (lo_open and v == lo) or v > hi:
             op = ">" if lo_open else ">="
             raise ConfigError(

@@ -32,7 +32,7 @@ def _plant(args: argparse.Namespace) -> tuple[World, Fleet]:
 
 def _at_least(option: str, value: int, lo: int) -> None:
     if value < lo:
-        raise ConfigError(option, str(value), f"must be >= {lo}")
+        raise ConfigError(option, str(value), f"must be >= {lo}", f"give {option} {lo} or more")
 
 
 def check_args(args: argparse.Namespace) -> list[str]:
@@ -97,10 +97,12 @@ def check_args(args: argparse.Namespace) -> list[str]:
                     methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
                     backend=args.backend, address=args.address)  # fmt: skip
     elif cmd == "report":
-        folder = Path(args.check or args.folder)
+        folder = Path(args.folder)
         if not folder.is_dir():
-            raise ConfigError(str(folder), "(folder)", "no such folder",
-                              "give an amarl paper output folder, or docs/results with --check")  # fmt: skip
+            raise ConfigError(str(folder), "(folder)",
+                              "is a file, not a folder" if folder.exists() else "no such folder",
+                              "give an amarl paper output folder, or published records such as "
+                              "docs/results")  # fmt: skip
     elif cmd == "demo":
         from amarl_sim.experiments.reproduce import ReproduceConfig
 

@@ -41,9 +41,11 @@ def read_yaml(path: str | Path, kind: str) -> Any:
     try:
         st = path.stat()
     except (FileNotFoundError, NotADirectoryError, ValueError):
-        raise ConfigError(src, "(file)", f"no such {kind} file") from None
+        raise ConfigError(src, "(file)", f"no such {kind} file",
+                          f"check the path (a relative one is read from {Path.cwd()})") from None
     except OSError as exc:
-        raise ConfigError(src, "(file)", f"cannot read it: {exc.strerror or exc}") from None
+        raise ConfigError(src, "(file)", f"cannot read it: {exc.strerror or exc}",
+                          "check the file's permissions") from None
     if not stat.S_ISREG(st.st_mode):
         raise ConfigError(src, "(file)", "not a regular file", f"give the path of a {kind} file")
     if st.st_size > MAX_FILE_BYTES:
@@ -54,12 +56,18 @@ def read_yaml(path: str | Path, kind: str) -> Any:
     try:
         text = path.read_bytes().decode("utf-8")
     except OSError as exc:
-        raise ConfigError(src, "(file)", f"cannot read it: {exc.strerror or exc}") from None
+        raise ConfigError(src, "(file)", f"cannot read it: {exc.strerror or exc}",
+                          "check the file's permissions") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(
             src, "(file)", f"not UTF-8 text (byte {exc.start})", "save it as UTF-8 text"
         ) from None
     return parse_yaml(text, src)
+
+
+#: What usually fixes a YAML syntax error.
+_YAML_FIX = ("correct the YAML there: indent with spaces (not tabs), put ': ' after each key, "
+             "quote text that holds ': ' or ' #'")
 
 
 def parse_yaml(text: str, source: str) -> Any:
@@ -78,12 +86,13 @@ def parse_yaml(text: str, source: str) -> Any:
         mark = exc.problem_mark or exc.context_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(file)"
         problem = exc.problem or exc.context or "cannot be parsed"
-        raise ConfigError(source, where, f"not valid YAML: {problem}") from None
+        raise ConfigError(source, where, f"not valid YAML: {problem}", _YAML_FIX) from None
     except yaml.reader.ReaderError as exc:
         problem = f"character #x{exc.character:04x} at position {exc.position}: {exc.reason}"
-        raise ConfigError(source, "(file)", f"not valid YAML: {problem}") from None
+        raise ConfigError(source, "(file)", f"not valid YAML: {problem}",
+                          "remove the character or save the file as plain UTF-8 text") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(source, "(file)", f"not valid YAML: {exc}") from None
+        raise ConfigError(source, "(file)", f"not valid YAML: {exc}", _YAML_FIX) from None
     except RecursionError:
         raise ConfigError(source, "(file)", "nested too deeply to be a valid file") from None
     finally:

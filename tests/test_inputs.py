@@ -357,3 +357,25 @@ def test_running_out_of_memory_under_the_limit_is_named(tmp_path: Path, monkeypa
     err = _error(tmp_path, _world_c(), check_reachability=True)
     assert err.field == "outline" and "out of memory building its clearance grid" in err.problem
     assert "1,001 x 601 cells" in err.problem and "$AMARL_MAX_GRID_MB" in err.fix
+
+
+def test_file_errors_say_what_would_fix_them(tmp_path: Path) -> None:
+    """A missing file, broken YAML and a fleet type without a required field each come with
+    what to do, not only what is wrong."""
+    from amarl_sim.yamlfile import read_yaml
+
+    with pytest.raises(ConfigError) as missing:
+        read_yaml(tmp_path / "nope.yaml", "world")
+    assert "check the path" in str(missing.value)
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("name: C\n\toutline: []\n")
+    with pytest.raises(ConfigError) as syntax:
+        read_yaml(broken, "world")
+    assert "indent with spaces" in str(syntax.value)
+    fleet = yaml.safe_load(assets.fleet_file_path(None).read_text())
+    del fleet["robot_types"]["runner"]["battery_capacity_wh"]
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(fleet))
+    with pytest.raises(ConfigError) as field:
+        load_robot_types(path)
+    assert "add battery_capacity_wh: <value>" in str(field.value)

@@ -49,9 +49,11 @@ class PlayConfig:
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
-            raise ConfigError("play", "episodes", f"must be >= 1, got {self.episodes}")
+            raise ConfigError("play", "--episodes", f"must be >= 1, got {self.episodes}",
+                              "give --episodes 1 or more")  # fmt: skip
         if self.seed < 0:
-            raise ConfigError("play", "seed", f"must be >= 0, got {self.seed}")
+            raise ConfigError("play", "--seed", f"must be >= 0, got {self.seed}",
+                              "give --seed 0 or more")  # fmt: skip
 
 
 def run(cfg: PlayConfig) -> dict[str, Any]:
