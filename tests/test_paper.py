@@ -162,3 +162,15 @@ def test_report_errors_and_check_of_a_run(paper_folder: Path, tmp_path: Path) ->
     both = [*cmd[:5], str(docs), "--check", str(docs), "--publish", str(tmp_path / "p")]
     r = subprocess.run(both, capture_output=True, text=True)
     assert r.returncode == 2 and "not allowed with" in r.stderr and not (tmp_path / "p").exists()
+
+
+def test_a_grid_summary_says_which_runs_left_its_allocation(tmp_path: Path) -> None:
+    from amarl_sim.experiments.report import _resynthesis_lines
+
+    assert _resynthesis_lines(tmp_path) == []
+    run = tmp_path / "runs" / "B__amarl__iql__seed0"
+    run.mkdir(parents=True)
+    (run / "allocations.jsonl").write_text('{"episode": 60}\n{"episode": 61}\n')
+    (tmp_path / "runs" / "B__amarl__iql__seed1").mkdir()
+    (line,) = [x for x in _resynthesis_lines(tmp_path) if x]
+    assert "1 run(s)" in line and "B__amarl__iql__seed0 (2)" in line and "seed1" not in line

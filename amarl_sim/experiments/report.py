@@ -303,9 +303,25 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
     lines += ["", "Figures: `risk.png` (team risk per episode, the red zone is above the bound), "
               "`battery.png` (battery left per episode and the battery categories).", ""]  # fmt: skip
     lines += _allocation_lines(Path(out) / "synthesis" / "allocation.json")
+    lines += _resynthesis_lines(Path(out))
     (Path(out) / "summary.md").write_text("\n".join(lines))
     (Path(out) / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
     return rows, [risk_png, battery_png]
+
+
+def _resynthesis_lines(out: Path) -> list[str]:
+    """Which runs left the grid's allocation: those whose monitor re-synthesised mid-run."""
+    changed = []
+    for log in sorted(out.glob("runs/*/allocations.jsonl")):
+        entries = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        if entries:
+            changed.append((log.parent.name, len(entries)))
+    if not changed:
+        return []
+    runs = "; ".join(f"{name} ({n})" for name, n in changed)
+    return [f"The allocation above is the one the runs started from. The monitor re-synthesised "
+            f"mid-run in {len(changed)} run(s) (entries in allocations.jsonl): {runs}; each run's "
+            "`allocations.jsonl` holds its allocations and why.", ""]  # fmt: skip
 
 
 def _allocation_lines(path: Path) -> list[str]:
