@@ -61,6 +61,8 @@ def check_args(args: argparse.Namespace) -> list[str]:
                               "e.g. --confidence 0.95")  # fmt: skip
         _at_least("--validate", args.validate, 0)
         _at_least("--calibration-rollouts", args.calibration_rollouts, 1)
+        if args.workers is not None:
+            _at_least("--workers", args.workers, 1)  # left out: every core
         check_output_dir(args.out or f"runs/synth_{world.name.lower()}")
     elif cmd == "train":
         _at_least("--seed", args.seed, 0)
@@ -107,6 +109,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
         from amarl_sim.experiments.reproduce import ReproduceConfig
 
         check_output_dir(args.out)
+        _at_least("--episodes", args.episodes, 0)  # 0: no quick experiment
         if args.episodes > 0:
             ReproduceConfig(world="C", seeds=args.seeds, episodes=args.episodes,
                             workers=args.workers)  # fmt: skip

@@ -231,3 +231,11 @@ def test_demo_runs_end_to_end_and_says_where_everything_is(tmp_path: Path, plant
     assert sidecar["codec"] == "h264" and sidecar["frames"] > 10
     assert sidecar["shadow_map"] is False  # EGL without its shadow map, or TinyRenderer
     assert len(list((out / "map_c" / "runs").iterdir())) == 6  # 3 learners x RL, AMARL x 1 seed
+
+
+def test_worker_and_episode_counts_below_their_range_are_refused(tmp_path, capsys) -> None:
+    assert main(["synth", "C", "--workers", "0", "--out", str(tmp_path / "s")]) == 2
+    assert "--workers: 0: must be >= 1" in capsys.readouterr().err
+    assert main(["demo", "--episodes", "-1", "--out", str(tmp_path / "d")]) == 2
+    assert "--episodes: -1: must be >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists() and not (tmp_path / "d").exists()
