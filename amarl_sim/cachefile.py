@@ -15,6 +15,7 @@ another command, waits and reads it instead of computing it again.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import sys
@@ -22,6 +23,11 @@ import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
+
+from amarl_sim.errors import ConfigError
+
+#: Where the cache lives when ``$AMARL_CACHE_DIR`` is unset (or empty).
+DEFAULT_CACHE_DIR = Path.home() / ".cache" / "amarl_sim"
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
@@ -50,7 +56,40 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
 
 def cache_dir() -> Path:
     """Where computed entries are cached: ``$AMARL_CACHE_DIR`` or ``~/.cache/amarl_sim``."""
-    return Path(os.environ.get("AMARL_CACHE_DIR", Path.home() / ".cache" / "amarl_sim"))
+    # Empty is unset: Path("") is the current folder, which would fill with cache entries.
+    return Path(os.environ.get("AMARL_CACHE_DIR") or DEFAULT_CACHE_DIR)
+
+
+def unusable_folder(folder: Path, exc: OSError) -> ConfigError:
+    """The error for a folder that could not be made or written in (``exc``), saying what is
+    in the way; one in the cache is named as ``$AMARL_CACHE_DIR``."""
+    cache = cache_dir()
+    in_cache = folder == cache or cache in folder.parents
+    source = "$AMARL_CACHE_DIR" if in_cache else str(folder)
+    elsewhere = (f"point $AMARL_CACHE_DIR at another folder (one that does not exist yet is "
+                 f"made), or unset it for {DEFAULT_CACHE_DIR}")  # fmt: skip
+    # The nearest of the folder and its parents that exists: if a file, it blocks the folder.
+    there = next((p for p in (folder, *folder.parents) if _exists(p)), None)
+    if there is not None and not there.is_dir():
+        if not in_cache:
+            fix = "remove it, or write somewhere else"
+        elif cache in there.parents:  # a file where the cache keeps one of its folders
+            fix = "remove it; the cache makes its folders again"
+        else:
+            fix = elsewhere
+        return ConfigError(source, str(there), "a file, not a folder", fix)
+    # A file that exists but cannot be opened (a lock of another user's), else the folder
+    # that the new folder or file could not be made in.
+    blocked = exc.filename if exc.filename and _exists(Path(exc.filename)) else there or folder
+    fix = "make it writable for this user" + (f", or {elsewhere}" if in_cache else "")
+    return ConfigError(source, str(blocked), f"cannot write there: {exc.strerror or exc}", fix)
+
+
+def _exists(path: Path) -> bool:
+    try:
+        return path.exists()
+    except OSError:  # a parent this user may not search: as good as absent to it
+        return False
 
 
 @contextlib.contextmanager
@@ -60,14 +99,20 @@ def entry_lock(path: str | Path, what: str = "") -> Iterator[None]:
     from filelock import FileLock, Timeout
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     lock = FileLock(str(path) + ".lock")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         lock.acquire(timeout=0)
     except Timeout:
         print(f"waiting for another process to finish {what or path.name} ...", file=sys.stderr,
               flush=True)  # fmt: skip
         lock.acquire()
+    except (FileExistsError, NotADirectoryError, PermissionError) as exc:
+        raise unusable_folder(path.parent, exc) from None
+    except OSError as exc:
+        if exc.errno != errno.EROFS:
+            raise
+        raise unusable_folder(path.parent, exc) from None
     try:
         yield
     finally:

@@ -285,14 +285,19 @@ def _npy_bytes(grid: np.ndarray) -> bytes:
 
 def max_grid_bytes() -> int:
     """The memory limit of one clearance map: ``$AMARL_MAX_GRID_MB`` MiB, else the default."""
-    text = os.environ.get("AMARL_MAX_GRID_MB", "")
+    text = os.environ.get("AMARL_MAX_GRID_MB", "").strip()
+    if not text:
+        return DEFAULT_MAX_GRID_MB * 2**20
+    fix = f"set it to a positive number of MiB (e.g. {DEFAULT_MAX_GRID_MB}), or unset it"
     try:
-        mb = float(text) if text else DEFAULT_MAX_GRID_MB
+        mb = float(text)
     except ValueError:
-        raise ConfigError(
-            "$AMARL_MAX_GRID_MB", "AMARL_MAX_GRID_MB", f"expected a number of MiB, got {text!r}"
-        ) from None
-    return int(mb * 2**20)
+        raise ConfigError("$AMARL_MAX_GRID_MB", repr(text), "not a number of MiB", fix) from None
+    # nan and inf parse as floats; zero or less would refuse every plant.
+    if not math.isfinite(mb) or mb <= 0:
+        raise ConfigError("$AMARL_MAX_GRID_MB", repr(text), "the limit must be a positive, finite "
+                          "number of MiB", fix)  # fmt: skip
+    return max(1, int(mb * 2**20))
 
 
 def check_grid_size(bounds: tuple[float, float, float, float], source: str) -> None:

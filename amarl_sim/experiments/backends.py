@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
+import socket
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -61,6 +62,12 @@ def check_backend(backend: str, address: str | None, source: str = "--backend") 
 
         if importlib.util.find_spec("ray") is None:
             raise ConfigError(source, "ray", "Ray is not installed", RAY_FIX)
+        # Ray Client speaks gRPC, which the plain ray package (our extra) leaves out.
+        if address and address.startswith("ray://") and importlib.util.find_spec("grpc") is None:
+            raise ConfigError("--address", address,
+                              "Ray Client is not installed (a ray:// address needs ray[client])",
+                              "pip install 'ray[client]', or run the command on a node of the "
+                              "cluster with --address auto")  # fmt: skip
     return Backend(backend)
 
 
@@ -153,15 +160,85 @@ def _call(fn: Callable[[Any], Any], item: Any, env: dict[str, str]) -> None:
     fn(item)
 
 
+#: Seconds a TCP connect to a Ray head may take before its address is taken for dead.
+RAY_CONNECT_TIMEOUT_S = 3.0
+#: The port of Ray Client when a ``ray://`` address names none.
+RAY_CLIENT_PORT = 10001
+NO_CLUSTER_FIX = ("start one (ray start --head), give the head's address, or leave out "
+                  "--address for a local Ray")  # fmt: skip
+
+
+def _ray_endpoint(address: str) -> tuple[str, int] | None:
+    """The host and port ``ray.init(address=...)`` would connect to; None where Ray cannot
+    tell (its lookup moved in another version): ``ray.init`` then finds out itself.
+
+    ``auto`` is looked up as Ray does: ``$RAY_ADDRESS``, a GCS running on this node, else the
+    address the last ``ray start`` here recorded under /tmp/ray.
+
+    Raises:
+        ConfigError: ``auto`` and no cluster on this node, or an address Ray cannot parse.
+    """
+    default_port = None
+    if address.startswith("ray://"):
+        target, default_port = address.removeprefix("ray://").split("/")[0], RAY_CLIENT_PORT
+    else:
+        try:
+            from ray._private.services import canonicalize_bootstrap_address
+        except ImportError:
+            return None
+        try:
+            # A local host becomes this node's IP, the one Ray connects to.
+            target = canonicalize_bootstrap_address(address)
+        except ConnectionError as exc:  # auto, and no cluster found
+            raise ConfigError("--address", address, f"no Ray cluster there: {exc}",
+                              NO_CLUSTER_FIX) from None  # fmt: skip
+        except ValueError as exc:
+            raise ConfigError("--address", address, f"not a Ray address: {exc}",
+                              "use auto, host:port of the head, or ray://host:port") from None  # fmt: skip
+        if target is None:
+            return None
+        if target.startswith("ray://"):  # $RAY_ADDRESS may name a Ray Client
+            return _ray_endpoint(target)
+    host, sep, port = target.rpartition(":")
+    if sep and port.isdigit():
+        return host.strip("[]"), int(port)
+    return (target.strip("[]"), default_port) if default_port else None
+
+
+def _check_ray_address(address: str) -> None:
+    """Raise at once when nothing listens at a Ray address: ``ray.init`` would retry for
+    many minutes (Ray 2.61: 20 tries of some 35 s each) before it gives up.
+
+    Raises:
+        ConfigError: naming the address.
+    """
+    endpoint = _ray_endpoint(address)
+    if endpoint is None:
+        return
+    host, port = endpoint
+    try:
+        socket.create_connection((host, port), timeout=RAY_CONNECT_TIMEOUT_S).close()
+    except OSError as exc:  # refused, timed out, unreachable, a host name that does not resolve
+        raise ConfigError("--address", address,
+                          f"no Ray cluster there: nothing answers at {host}:{port} within "
+                          f"{RAY_CONNECT_TIMEOUT_S:g} s ({exc.strerror or exc})",
+                          NO_CLUSTER_FIX) from None  # fmt: skip
+
+
 def _init_ray(ray: Any, workers: int, address: str | None) -> None:
     quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
     if address:
+        _check_ray_address(address)
         try:
             ray.init(address=address, **quiet)
         except ConnectionError as exc:
             raise ConfigError("--address", address, f"no Ray cluster there: {exc}",
-                              "start one (ray start --head), give the head's address, or leave "
-                              "out --address for a local Ray") from None  # fmt: skip
+                              NO_CLUSTER_FIX) from None  # fmt: skip
+        except RuntimeError as exc:  # Ray's "Failed to connect to GCS" after its retries
+            raise ConfigError("--address", address,
+                              f"could not join the Ray cluster there: {str(exc).strip()}",
+                              f"check that its head is up (ray status there) and runs Ray "
+                              f"{ray.__version__}, as this machine does") from None  # fmt: skip
         return
     failures = []
     for _ in range(LOCAL_RAY_STARTS):
@@ -202,9 +279,10 @@ def _run_ray(fn, items, names, workers, address, retries, done, tick, note, tick
         # runs on a node as it has cores. Application errors are not retried: they would fail
         # again; only a dead worker is.
         remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(_call)
-        # Absolute: a worker need not start in this process's folder.
+        # Absolute: a worker need not start in this process's folder. An empty one is unset
+        # (made absolute it would be this process's folder).
         env = {k: os.path.abspath(os.environ[k]) if k in _PATHS else os.environ[k]
-               for k in FORWARDED_ENV if k in os.environ}  # fmt: skip
+               for k in FORWARDED_ENV if os.environ.get(k)}  # fmt: skip
         refs = {remote.remote(fn, item, env): i for i, item in enumerate(items)}
         pending = list(refs)
         try:
