@@ -30,6 +30,14 @@ def _plant(args: argparse.Namespace) -> tuple[World, Fleet]:
     return world, make_fleet(args.fleet, load_robot_types(types_file), str(types_file))
 
 
+def _check_cluster(backend: str, address: str | None) -> None:
+    """A Ray address that nothing answers at fails here, before planning and calibration."""
+    if backend == "ray" and address:
+        from amarl_sim.experiments.backends import check_ray_address
+
+        check_ray_address(address)
+
+
 def _at_least(option: str, value: int, lo: int) -> None:
     if value < lo:
         raise ConfigError(option, str(value), f"must be >= {lo}", f"give {option} {lo} or more")
@@ -88,6 +96,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
         if cfg.out:
             given = not args.config or "out" in getattr(args, "given", ())
             check_output_dir(cfg.out, "--out" if given else f"{args.config}: out")
+        _check_cluster(cfg.backend, cfg.address)
     elif cmd == "paper":
         from amarl_sim.experiments.backends import check_backend
         from amarl_sim.experiments.paper import PaperConfig
@@ -98,6 +107,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
                     seeds=args.seeds, episodes=args.episodes, workers=args.workers,
                     methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
                     backend=args.backend, address=args.address)  # fmt: skip
+        _check_cluster(args.backend, args.address)
     elif cmd == "report":
         folder = Path(args.folder)
         if not folder.is_dir():

@@ -58,15 +58,16 @@ def test_an_address_where_no_ray_runs_fails_at_once(scheme: str, tmp_path: Path,
                            "answers at "), last  # fmt: skip
     assert f":{port} within 3 s (Connection refused)" in last and last.endswith(NO_CLUSTER_FIX)
     assert took < 10, f"{took:.1f} s"
+    assert not (tmp_path / "grid").exists()  # refused before the grid took its folder
 
 
 def test_a_ray_client_address_where_none_runs_fails_at_once() -> None:
-    from amarl_sim.experiments.backends import _check_ray_address
+    from amarl_sim.experiments.backends import check_ray_address
 
     port = _free_port()
     t0 = time.monotonic()
     with pytest.raises(ConfigError) as err:
-        _check_ray_address(f"ray://127.0.0.1:{port}")
+        check_ray_address(f"ray://127.0.0.1:{port}")
     assert time.monotonic() - t0 < 10
     assert str(err.value) == (f"--address: ray://127.0.0.1:{port}: no Ray cluster there: nothing "
                               f"answers at 127.0.0.1:{port} within 3 s (Connection refused) "
@@ -90,7 +91,7 @@ def test_a_ray_client_address_without_ray_client_installed_is_named(monkeypatch)
 def test_auto_without_a_cluster_on_this_node_is_named(monkeypatch) -> None:
     import ray._private.services as services
 
-    from amarl_sim.experiments.backends import _check_ray_address
+    from amarl_sim.experiments.backends import check_ray_address
 
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     # As on a node where no GCS runs and no `ray start` recorded an address.
@@ -98,18 +99,18 @@ def test_auto_without_a_cluster_on_this_node_is_named(monkeypatch) -> None:
     monkeypatch.setattr(services, "find_bootstrap_address", lambda temp_dir: None)
     with pytest.raises(ConfigError, match=r"^--address: auto: no Ray cluster there: Could not "
                                           "find any running Ray instance"):  # fmt: skip
-        _check_ray_address("auto")
+        check_ray_address("auto")
 
 
 def test_an_address_where_something_listens_is_let_through() -> None:
-    from amarl_sim.experiments.backends import _check_ray_address, _ray_endpoint
+    from amarl_sim.experiments.backends import _ray_endpoint, check_ray_address
 
     with socket.socket() as head:
         head.bind(("", 0))  # every interface: Ray connects to this node's IP, not 127.0.0.1
         head.listen()
         port = head.getsockname()[1]
-        _check_ray_address(f"127.0.0.1:{port}")
-        _check_ray_address(f"ray://127.0.0.1:{port}")
+        check_ray_address(f"127.0.0.1:{port}")
+        check_ray_address(f"ray://127.0.0.1:{port}")
     assert _ray_endpoint("ray://head.example") == ("head.example", 10001)
     assert _ray_endpoint("ray://head.example:10002") == ("head.example", 10002)
 

@@ -205,7 +205,7 @@ def _ray_endpoint(address: str) -> tuple[str, int] | None:
     return (target.strip("[]"), default_port) if default_port else None
 
 
-def _check_ray_address(address: str) -> None:
+def check_ray_address(address: str) -> None:
     """Raise at once when nothing listens at a Ray address: ``ray.init`` would retry for
     many minutes (Ray 2.61: 20 tries of some 35 s each) before it gives up.
 
@@ -228,7 +228,7 @@ def _check_ray_address(address: str) -> None:
 def _init_ray(ray: Any, workers: int, address: str | None) -> None:
     quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
     if address:
-        _check_ray_address(address)
+        check_ray_address(address)
         try:
             ray.init(address=address, **quiet)
         except ConnectionError as exc:
