@@ -46,22 +46,26 @@ class NoSafePolicyError(ConfigError):
 
 
 class FolderInUseError(ConfigError):
-    """Another sweep (``amarl reproduce`` or ``amarl paper``) is writing into the same folder.
+    """Another sweep (``amarl reproduce`` or ``amarl paper``), or another training run, is
+    writing into the same folder.
 
     Args:
-        folder: the sweep's output folder.
+        folder: the output folder.
         owner: who holds it (pid, host, command, since when), as the holder recorded it.
+        holder: what holds it, for the message (``sweep``, ``training run``).
     """
 
-    def __init__(self, folder: str, owner: str) -> None:
+    def __init__(self, folder: str, owner: str, holder: str = "sweep") -> None:
         self.folder = folder
         self.owner = owner
-        super().__init__(folder, "(lock)", f"another sweep is writing into this folder: {owner}",
+        self.holder = holder
+        super().__init__(folder, "(lock)",
+                         f"another {holder} is writing into this folder: {owner}",
                          "wait for it to end (it resumes where it stopped when rerun), or use "
                          "another --out")  # fmt: skip
 
     def __reduce__(self):
-        return (type(self), (self.folder, self.owner))
+        return (type(self), (self.folder, self.owner, self.holder))
 
 
 class BackendError(RuntimeError):

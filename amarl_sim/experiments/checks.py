@@ -1,7 +1,8 @@
 """Checks a run makes before its planning, calibration or workers start.
 
-The output folder, a folder that already holds a run (same settings, or which differ), the
-run's own files when it resumes, an allocation file given by ``--allocation``, and, when
+The output folder, a folder that already holds a run (same settings, or which differ) or
+another kind of output (a training run, a reproduce grid, a paper folder: :func:`folder_kinds`),
+the run's own files when it resumes, an allocation file given by ``--allocation``, and, when
 AMARL synthesises its own allocation, that synthesis found one.
 """
 
@@ -10,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -49,11 +51,78 @@ def setting_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
     return [] if old == new else [f"{prefix} ({old!r} there, {new!r} now)"]
 
 
+class FolderKind(StrEnum):
+    """What an output folder holds, as the messages name it."""
+
+    TRAINING_RUN = "a training run"  # amarl train: config.json, checkpoint.json, episodes.csv
+    REPRODUCE_GRID = "a reproduce grid"  # amarl reproduce: runs/, synthesis/, summary.md
+    PAPER = "a paper folder"  # amarl paper: map_<x>/ grids, report.md
+
+
+#: The entries that tell a folder's kind, besides a paper's ``map_<x>/`` folders. A training
+#: run writes ``config.json`` before anything else; a grid may hold ``synthesis/`` alone (it
+#: synthesises before its runs start), which an AMARL training run has as well.
+_RUN_MARKS = ("config.json", "checkpoint.json", "episodes.csv")
+_GRID_MARKS = ("runs", "summary.md", "grid.log")
+_PAPER_MARKS = ("report.md", "report.html")
+
+
+def folder_kinds(folder: Path) -> dict[FolderKind, list[str]]:
+    """The kinds of output ``folder`` holds (none when it is empty or absent), each with the
+    entries that tell it. They are told by the files each command writes, not by a record of
+    their own, so that folders written before this check are told too."""
+    try:
+        names = {p.name: p.is_dir() for p in Path(folder).iterdir()}
+    except OSError:
+        return {}
+    kinds: dict[FolderKind, list[str]] = {}
+    run = [n for n in _RUN_MARKS if n in names]
+    if run:
+        kinds[FolderKind.TRAINING_RUN] = run
+    maps = sorted(n + "/" for n, is_dir in names.items() if is_dir and n.startswith("map_"))
+    # A paper's top folder has its map grids, its lock and grid.log (report.md at the end);
+    # a demo folder has a map grid too, with neither beside it.
+    paper = [n for n in _PAPER_MARKS if n in names]
+    if paper or (maps and (".lock" in names or "grid.log" in names)):
+        kinds[FolderKind.PAPER] = paper + maps
+        return kinds
+    grid = [n + "/" * names[n] for n in _GRID_MARKS if n in names]
+    if not grid and not run and names.get("synthesis"):
+        grid = ["synthesis/"]
+    if grid:
+        kinds[FolderKind.REPRODUCE_GRID] = grid
+    return kinds
+
+
+def check_folder_kind(folder: Path, kind: FolderKind, option: str = "--out") -> None:
+    """Raise if ``folder`` holds another kind of output than ``kind``, which the command would
+    write over (figures, summaries, records).
+
+    Raises:
+        ConfigError: naming the folder, what it holds and the entries that tell it.
+    """
+    others = {k: v for k, v in folder_kinds(folder).items() if k != kind}
+    if not others:
+        return
+    found, marks = next(iter(others.items()))
+    raise ConfigError(
+        str(folder), "(folder)",
+        f"this folder holds {found} ({', '.join(marks)}), not {kind}: writing {kind} into "
+        "it would overwrite its files",
+        f"use another {option}: a new folder, or one that holds {kind} of these settings",
+    )  # fmt: skip
+
+
 def check_same_settings(
-    cfg_file: Path, record: dict[str, Any], upgrade: Callable[[Any], Any] | None = None
+    cfg_file: Path,
+    record: dict[str, Any],
+    upgrade: Callable[[Any], Any] | None = None,
+    kind: FolderKind = FolderKind.TRAINING_RUN,
 ) -> None:
-    """Raise if ``cfg_file`` (a run folder's config.json) holds other settings than ``record``;
-    ``upgrade`` turns a record an older version wrote into today's form first."""
+    """Raise if the folder of ``cfg_file`` (a run folder's config.json) holds another kind of
+    output than ``kind``, or other settings than ``record``; ``upgrade`` turns a record an
+    older version wrote into today's form first."""
+    check_folder_kind(cfg_file.parent, kind)
     if not cfg_file.exists():
         return
     old = read_json_file(cfg_file, "run config")

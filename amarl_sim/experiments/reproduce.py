@@ -19,7 +19,13 @@ from typing import TYPE_CHECKING, Any
 
 from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.backends import DEFAULT_RETRIES, Backend, check_backend, run_tasks
-from amarl_sim.experiments.checks import check_allocation_file, read_checkpoint, require_feasible
+from amarl_sim.experiments.checks import (
+    FolderKind,
+    check_allocation_file,
+    check_folder_kind,
+    read_checkpoint,
+    require_feasible,
+)
 from amarl_sim.experiments.paper import PAPER_FLEETS, PAPER_LEARNERS
 from amarl_sim.experiments.train import Method, TrainConfig
 from amarl_sim.learners import LEARNERS
@@ -222,17 +228,55 @@ def grid_folder(cfg: ReproduceConfig) -> Path:
 
 
 def check_grid(cfg: ReproduceConfig) -> None:
-    """What the grid reads, checked before its folder is made or locked: world and fleet (the
-    learners and methods were checked by the config itself)."""
+    """What the grid reads and writes, checked before its folder is made or locked, and before
+    anything is planned or written: the folder (a reproduce grid's or a new one), world and
+    fleet (the learners and methods were checked by the config itself), and the runs already
+    in the folder (the settings of each the same as now). A command that writes other outputs
+    before it runs a grid (``amarl demo``) is to call it first.
+
+    Raises:
+        ConfigError: naming the folder, file or field at fault.
+    """
     from amarl_sim import assets
+    from amarl_sim.experiments.train import check_resumable
     from amarl_sim.fleet import load_robot_types, make_fleet
     from amarl_sim.world import load_world
 
-    check_output_dir(grid_folder(cfg))
+    out = grid_folder(cfg)
+    check_output_dir(out)
+    check_folder_kind(out, FolderKind.REPRODUCE_GRID)
     key = Path(cfg.world).stem.upper()
     load_world(assets.world_path(cfg.world), check_reachability=False)
     make_fleet(cfg.fleet or PAPER_FLEETS.get(key, "runner,runner"),
                load_robot_types(assets.fleet_file_path()), "reproduce")  # fmt: skip
+    allocation_file = out / "synthesis" / "allocation.json"
+    pending = not allocation_file.exists()  # synthesised later: its digest is checked then
+    for job in _jobs(cfg, out, allocation_file):
+        check_resumable(job, allocation_pending=pending)
+
+
+def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainConfig]:
+    """The grid's runs, each in its folder under ``<out>/runs``, the constrained ones masked
+    to ``allocation_file``."""
+    key = Path(cfg.world).stem.upper()
+    learners = cfg.learners or PAPER_LEARNERS.get(key, tuple(LEARNERS))
+    fleet = cfg.fleet or PAPER_FLEETS.get(key, "runner,runner")
+    jobs = []
+    for learner in learners:
+        for method in cfg.methods:
+            for seed in range(cfg.seeds):
+                t = TrainConfig(
+                    world=cfg.world, fleet=fleet, learner=learner, method=method,
+                    episodes=cfg.episodes, seed=seed, progress=False, noise=cfg.noise,
+                    allocation_file=str(allocation_file) if Method(method).constrained else None,
+                    **cfg.train_overrides,
+                )  # fmt: skip
+                # Absolute paths: a Ray worker may start in another folder (or on another node
+                # that mounts the same storage); config.json records neither path.
+                jobs.append(replace(t, out=str((out / "runs" / t.run_name).absolute()),
+                                    allocation_file=t.allocation_file and str(Path(
+                                        t.allocation_file).absolute())))  # fmt: skip
+    return jobs
 
 
 def prepare(cfg: ReproduceConfig) -> Grid:
@@ -246,10 +290,10 @@ def prepare(cfg: ReproduceConfig) -> Grid:
     from amarl_sim.world import load_world
 
     key = Path(cfg.world).stem.upper()
-    learners = cfg.learners or PAPER_LEARNERS.get(key, tuple(LEARNERS))
     fleet = cfg.fleet or PAPER_FLEETS.get(key, "runner,runner")
     out = grid_folder(cfg)
     check_output_dir(out)
+    check_folder_kind(out, FolderKind.REPRODUCE_GRID)
     # World and fleet before any planning; the allocation before any worker starts.
     world = load_world(assets.world_path(cfg.world), check_reachability=False)
     fleet_types = make_fleet(fleet, load_robot_types(assets.fleet_file_path()), "reproduce")
@@ -260,9 +304,8 @@ def prepare(cfg: ReproduceConfig) -> Grid:
     out.mkdir(parents=True, exist_ok=True)
     # Plan here, once, before the workers start: each would otherwise plan a cold cache itself.
     plant = load_plant(cfg.world, fleet, progress=cfg.progress)
-    allocation_file = None
+    allocation_file = out / "synthesis" / "allocation.json"
     if any(Method(m).constrained for m in cfg.methods):
-        allocation_file = out / "synthesis" / "allocation.json"
         if not allocation_file.exists():
             from amarl_sim.abstraction.team import TeamCalibrationSettings
 
@@ -271,23 +314,9 @@ def prepare(cfg: ReproduceConfig) -> Grid:
                                       calibration=calibration)  # fmt: skip
             require_feasible(result, plant.world)  # before any worker starts
         check_allocation_file(allocation_file, world, fleet_types)
-    jobs = []
-    for learner in learners:
-        for method in cfg.methods:
-            for seed in range(cfg.seeds):
-                t = TrainConfig(
-                    world=cfg.world, fleet=fleet, learner=learner, method=method,
-                    episodes=cfg.episodes, seed=seed, progress=False, noise=cfg.noise,
-                    allocation_file=str(allocation_file) if Method(method).constrained else None,
-                    **cfg.train_overrides,
-                )  # fmt: skip
-                # Absolute paths: a Ray worker may start in another folder (or on another node
-                # that mounts the same storage); config.json records neither path.
-                job = replace(t, out=str((out / "runs" / t.run_name).absolute()),
-                              allocation_file=t.allocation_file and str(Path(
-                                  t.allocation_file).absolute()))  # fmt: skip
-                check_resumable(job)  # a folder of other settings stops the grid here
-                jobs.append(job)
+    jobs = _jobs(cfg, out, allocation_file)
+    for job in jobs:
+        check_resumable(job)  # a folder of other settings stops the grid here
     return Grid(key, out, plant.world, jobs)
 
 

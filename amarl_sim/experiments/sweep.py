@@ -4,7 +4,8 @@ folder, one progress bar for the whole grid, and ``grid.log``.
 **Lock.** ``<out>/.lock`` is held (``filelock``, an OS lock, released when the process ends
 however it ends) while a sweep writes into ``<out>``; a second sweep into the same folder is
 refused with :class:`~amarl_sim.errors.FolderInUseError`, which names the holder from
-``<out>/.lock.owner.json`` (pid, host, command, start time).
+``<out>/.lock.owner.json`` (what it is, pid, host, command, start time). A training run holds
+``<run>/.lock`` the same way, so that a second ``amarl train`` into its folder is refused too.
 
 **Progress.** The bar counts episodes over every run of the grid (so that its rate is
 episodes per second and its ETA is the grid's), with the runs done beside it. The runs' own
@@ -35,8 +36,17 @@ LOG_NAME = "grid.log"
 
 
 @contextmanager
-def folder_lock(folder: Path) -> Iterator[None]:
+def folder_lock(folder: Path, holder: str = "sweep") -> Iterator[None]:
     """Hold ``<folder>/.lock`` for the block; raise at once if another process holds it.
+
+    A sweep locks its own folder and each of its training runs the run's folder below it
+    (``train.run``): the locks are on different files, so that the two never wait on each
+    other.
+
+    Args:
+        folder: the folder to lock (made if absent).
+        holder: what takes it (``sweep``, ``training run``), recorded for the message that
+            refuses the next.
 
     Raises:
         FolderInUseError: naming the folder and the process that holds it.
@@ -49,9 +59,9 @@ def folder_lock(folder: Path) -> Iterator[None]:
     try:
         lock.acquire()
     except Timeout:
-        raise FolderInUseError(str(folder), _owner(folder)) from None
+        raise FolderInUseError(str(folder), _owner(folder), _holder(folder, holder)) from None
     try:
-        owner = {"pid": os.getpid(), "host": socket.gethostname(),
+        owner = {"pid": os.getpid(), "host": socket.gethostname(), "holder": holder,
                  "command": " ".join(sys.argv), "since": time.strftime("%Y-%m-%d %H:%M:%S")}  # fmt: skip
         (folder / OWNER_NAME).write_text(json.dumps(owner) + "\n")
         yield
@@ -67,6 +77,16 @@ def folder_locks(folders: Sequence[Path]) -> Iterator[None]:
         for f in folders:
             stack.enter_context(folder_lock(f))
         yield
+
+
+def _holder(folder: Path, default: str) -> str:
+    """What holds the lock, as the holder recorded it (``default`` for a holder that has not
+    recorded itself yet, or one from before holders were recorded)."""
+    try:
+        holder = json.loads((folder / OWNER_NAME).read_text())["holder"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return default
+    return holder if isinstance(holder, str) and holder else default
 
 
 def _owner(folder: Path) -> str:

@@ -13,7 +13,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
@@ -265,14 +265,28 @@ def _truncate_csv(path: Path, episodes_done: int, fields: list[str] = CSV_FIELDS
 
 
 def run(cfg: TrainConfig) -> TrainResult:
-    """Train one run (see the module docstring); resumes a killed run in the same folder."""
-    from amarl_sim.plant import load_plant
+    """Train one run (see the module docstring); resumes a killed run in the same folder.
+
+    The run holds ``<out>/.lock`` while it writes (``sweep.folder_lock``): a second process
+    training into the same folder is refused at once (FolderInUseError) and writes nothing.
+    A sweep's lock is on its own folder, above the runs', so its workers take theirs freely.
+    """
+    from amarl_sim.experiments.sweep import folder_lock
 
     out = Path(cfg.out or Path("runs") / cfg.run_name)
     _check_inputs(cfg, out)
+    check_resumable(cfg, out)  # before the lock: a folder this run cannot use gets no lock file
+    with folder_lock(out, holder="training run"):
+        return _train(cfg, out)
+
+
+def _train(cfg: TrainConfig, out: Path) -> TrainResult:
+    """``run`` in its locked folder."""
+    from amarl_sim.plant import load_plant
+
+    # Again under the lock: another process may have written the folder since the check.
     cfg_record = check_resumable(cfg, out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(cfg_record, indent=2) + "\n")
+    write_text_atomic(out / "config.json", json.dumps(cfg_record, indent=2) + "\n")
 
     plant = load_plant(cfg.world, cfg.fleet, cfg.fleet_file, progress=cfg.progress)
     method = Method(cfg.method)
@@ -452,18 +466,39 @@ def _upgrade_record(old: dict[str, Any], out: Path, new: dict[str, Any]) -> dict
     return old
 
 
-def check_resumable(cfg: TrainConfig, out: Path | None = None) -> dict[str, Any]:
-    """Check that ``out`` holds nothing but this run (same settings, a checkpoint this program
-    wrote); returns the record for ``config.json``. Cheap: sweeps call it for every run before
-    any worker starts.
+def check_resumable(
+    cfg: TrainConfig, out: Path | None = None, allocation_pending: bool = False
+) -> dict[str, Any]:
+    """Check that ``out`` holds nothing but this run (a training run's folder, same settings,
+    a checkpoint this program wrote); returns the record for ``config.json``. Cheap: sweeps
+    call it for every run before any worker starts.
+
+    Args:
+        cfg: the run.
+        out: its folder (default: ``cfg.out``, or ``runs/<run name>``).
+        allocation_pending: ``cfg.allocation_file`` is yet to be synthesised (a sweep checks
+            its runs before it synthesises): every setting is compared but the allocation's
+            digest, and the record returned is for the check only, not for ``config.json``.
 
     Raises:
-        ConfigError: naming the file that differs or cannot be read.
+        ConfigError: naming the folder or file that differs or cannot be read.
     """
     out = Path(out or cfg.out or Path("runs") / cfg.run_name)
-    record = settings_record(cfg)
-    check_same_settings(out / "config.json", record,
-                        upgrade=lambda old: _upgrade_record(old, out, record))  # fmt: skip
+    if allocation_pending and cfg.allocation_file:
+        record = settings_record(replace(cfg, allocation_file=None))
+        record["allocation_file"] = "allocation.json"
+
+        def upgrade(old: dict[str, Any]) -> dict[str, Any]:
+            old = _upgrade_record(old, out, record)
+            old.pop("allocation_sha256", None)
+            return old
+    else:
+        record = settings_record(cfg)
+
+        def upgrade(old: dict[str, Any]) -> dict[str, Any]:
+            return _upgrade_record(old, out, record)
+
+    check_same_settings(out / "config.json", record, upgrade=upgrade)
     read_checkpoint(out)
     return record
 
