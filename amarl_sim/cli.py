@@ -91,13 +91,18 @@ def _print_rollout(report: dict) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     """The main job on its built-in default: Map C's picture, a rollout with video and JSON,
     and a quick variant of ``reproduce C`` (every learner, RL and AMARL, few episodes)."""
-    from amarl_sim.experiments.reproduce import ReproduceConfig
+    from amarl_sim.experiments.reproduce import ReproduceConfig, check_grid
     from amarl_sim.experiments.reproduce import run as reproduce
     from amarl_sim.experiments.rollout import rollout
     from amarl_sim.plant import load_plant
     from amarl_sim.render.topdown import draw_world
 
     out = Path(args.out)
+    grid = None
+    if args.episodes > 0:
+        grid = ReproduceConfig(world="C", seeds=args.seeds, episodes=args.episodes,
+                               workers=args.workers, out=str(out / "map_c"))  # fmt: skip
+        check_grid(grid)  # before the picture and the rollout overwrite those of another run
     out.mkdir(parents=True, exist_ok=True)
     plant = load_plant("C", "runner,runner")
     picture = draw_world(plant.world, out / "map_c.png", option_paths=plant.option_paths)
@@ -111,8 +116,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.episodes > 0:
         print(f"quick experiment: map C, every learner as RL and AMARL, {args.seeds} seeds x "
               f"{args.episodes} episodes (the paper's is 5 x 200: amarl reproduce C)")  # fmt: skip
-        res = reproduce(ReproduceConfig(world="C", seeds=args.seeds, episodes=args.episodes,
-                                        workers=args.workers, out=str(out / "map_c")))  # fmt: skip
+        res = reproduce(grid)
         print((res.out / "summary.md").read_text())
         print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns:    {res.out}/runs/")
     return EXIT_OK if report["success"] else EXIT_FAILED

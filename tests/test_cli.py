@@ -231,6 +231,16 @@ def test_demo_runs_end_to_end_and_says_where_everything_is(tmp_path: Path, plant
     assert sidecar["codec"] == "h264" and sidecar["frames"] > 10
     assert sidecar["shadow_map"] is False  # EGL without its shadow map, or TinyRenderer
     assert len(list((out / "map_c" / "runs").iterdir())) == 6  # 3 learners x RL, AMARL x 1 seed
+    # Again with other settings: refused before the picture and the rollout are made again.
+    made = {name: (out / name).stat().st_mtime_ns for name in ("map_c.png", "rollout_c.mp4",
+                                                                "rollout_c.json")}  # fmt: skip
+    again = subprocess.run(
+        [sys.executable, "-m", "amarl_sim.cli", "demo", "--out", str(out), "--seeds", "1",
+         "--episodes", "1", "--workers", "1"],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert again.returncode == 2 and "episodes (2 there, 1 now)" in again.stderr, again.stderr
+    assert {name: (out / name).stat().st_mtime_ns for name in made} == made
 
 
 def test_worker_and_episode_counts_below_their_range_are_refused(tmp_path, capsys) -> None:

@@ -215,3 +215,17 @@ def test_check_grid_compares_runs_whose_allocation_is_yet_to_be_synthesised(tmp_
     reproduce.check_grid(cfg)  # the same settings; the allocation is compared once it exists
     with pytest.raises(ConfigError, match=r"episodes \(2 there, 4 now\)"):
         reproduce.check_grid(replace(cfg, episodes=4))
+
+
+def test_paper_refuses_a_training_runs_folder(tmp_path: Path) -> None:
+    from amarl_sim.errors import ConfigError
+    from amarl_sim.experiments import paper
+
+    run = tmp_path / "run"
+    run.mkdir()
+    for name in ("config.json", "checkpoint.json", "episodes.csv"):
+        (run / name).write_text("{}" if name.endswith(".json") else "")
+    with pytest.raises(ConfigError, match="holds a training run"):
+        paper.run(paper.PaperConfig(maps=("C",), seeds=1, episodes=1, workers=1, out=str(run),
+                                    methods=("rl",), progress=False))  # fmt: skip
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.json", "config.json", "episodes.csv"]

@@ -136,6 +136,7 @@ def run(cfg: PaperConfig) -> Path:
     folder are locked meanwhile.
     """
     from amarl_sim.experiments import reproduce
+    from amarl_sim.experiments.checks import FolderKind, check_folder_kind
     from amarl_sim.experiments.sweep import folder_locks
 
     out = Path(cfg.out)
@@ -152,6 +153,7 @@ def run(cfg: PaperConfig) -> Path:
             methods=tuple(cfg.methods), progress=cfg.progress, backend=cfg.backend,
             address=cfg.address, train_overrides=dict(cfg.train_overrides),
         ))  # fmt: skip
+    check_folder_kind(out, FolderKind.PAPER)  # not a training run's or a grid's folder
     for c in configs:
         reproduce.check_grid(c)
     with folder_locks([out, *(reproduce.grid_folder(c) for c in configs)]):
