@@ -390,6 +390,9 @@ def run(cfg: SpeedConfig) -> dict:
         "overhead_ratio": roll / raw,
         "overhead_ratio_loop": loop / raw,
         "bindings_ratio": bind / raw,
+        # Paired per repetition (the bindings run right after its raw run): the machine's speed
+        # drifts between repetitions, less within one.
+        "bindings_ratio_pairs": [b / r for b, r in zip(bind_s, raw_s, strict=True)],
         "physics_step_in_rollout_vs_raw": in_step / raw_cpu,
         "python_per_control_tick_us": 1e6 * (med(python_s) - setup) / ticks,
         "targets": {
@@ -481,7 +484,8 @@ def render(res: dict) -> str:
         f"| overhead ratio, loop only | {res['overhead_ratio_loop']:.2f} | |",
         f"| the floor through pybullet's Python API: raw stepping plus only the calls a control "
         f"loop makes (per robot: pose, wheel states and wheel command each tick, rolling torques "
-        f"each step), no logic / raw stepping | {res['bindings_ratio']:.2f} | |",
+        f"each step), no logic / raw stepping | {res['bindings_ratio']:.2f} (pair by pair: "
+        f"{min(res['bindings_ratio_pairs']):.2f}-{max(res['bindings_ratio_pairs']):.2f}) | |",
         f"| CPU time in `stepSimulation` inside the rollout / raw stepping CPU time | "
         f"{res['physics_step_in_rollout_vs_raw']:.2f} | |",
         f"| rollout CPU time / its own physics-step CPU time, same run (the Python share) | "
