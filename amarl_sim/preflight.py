@@ -75,15 +75,27 @@ def check_args(args: argparse.Namespace) -> list[str]:
     elif cmd == "train":
         _at_least("--seed", args.seed, 0)
         _at_least("--episodes", args.episodes, 1)
+        if args.method == "rl" and args.allocation:
+            raise ConfigError("--allocation", args.allocation, "RL learns without an allocation, "
+                              "so the file would be ignored", "leave out --allocation, or train "
+                              "with --method amarl or amarl-shield")  # fmt: skip
         if args.out:
             check_output_dir(args.out)
     elif cmd == "reproduce":
         cfg = reproduce_config(args)
         world_arg = cfg.world
-        world = load_world(assets.world_path(cfg.world), check_reachability=False)
+        try:
+            world = load_world(assets.world_path(cfg.world), check_reachability=False)
+        except ConfigError as exc:
+            if args.config and args.world is None and exc.source == cfg.world:
+                # The world named in the settings file: name the file too.
+                raise ConfigError(args.config, "world", f"{cfg.world!r}: {exc.problem}",
+                                  exc.fix) from None  # fmt: skip
+            raise
         if cfg.fleet:
             types_file = assets.fleet_file_path()
-            make_fleet(cfg.fleet, load_robot_types(types_file), str(types_file))
+            # A settings file's fleet: the file that names it is the one to fix.
+            make_fleet(cfg.fleet, load_robot_types(types_file), args.config or str(types_file))
         if cfg.train_overrides.get("scenario"):
             # Before the sweep takes its folder (the lock): a bad scenario leaves nothing.
             from amarl_sim.experiments.paper import PAPER_FLEETS

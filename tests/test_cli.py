@@ -249,3 +249,21 @@ def test_worker_and_episode_counts_below_their_range_are_refused(tmp_path, capsy
     assert main(["demo", "--episodes", "-1", "--out", str(tmp_path / "d")]) == 2
     assert "--episodes: -1: must be >= 0" in capsys.readouterr().err
     assert not (tmp_path / "s").exists() and not (tmp_path / "d").exists()
+
+
+def test_an_allocation_for_rl_is_refused_not_ignored(tmp_path, capsys) -> None:
+    alloc = tmp_path / "allocation.json"
+    alloc.write_text("{}")
+    assert main(["train", "C", "--method", "rl", "--allocation", str(alloc),
+                 "--out", str(tmp_path / "run")]) == 2  # fmt: skip
+    assert "RL learns without an allocation" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_settings_files_world_and_fleet_errors_name_the_file(tmp_path, capsys) -> None:
+    for text, words in (("world: Z\n", "world: 'Z': neither a bundled world"),
+                        ("world: C\nfleet: [runner, tank]\n", "fleet: unknown robot type 'tank'")):  # fmt: skip
+        cfg = tmp_path / "grid.yaml"
+        cfg.write_text(text)
+        assert main(["reproduce", "--config", str(cfg), "--out", str(tmp_path / "g")]) == 2
+        assert f"amarl: error: {cfg}: {words}" in capsys.readouterr().err

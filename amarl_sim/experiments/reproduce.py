@@ -84,11 +84,14 @@ class ReproduceConfig:
         if self.retries < 0:
             raise ConfigError("reproduce", "retries", f"must be >= 0, got {self.retries}")
         if self.seeds < 1:
-            raise ConfigError("reproduce", "seeds", f"must be >= 1, got {self.seeds}")
+            raise ConfigError("reproduce", "seeds", f"must be >= 1, got {self.seeds}",
+                              "give --seeds (or seeds: in a settings file) 1 or more")  # fmt: skip
         if self.episodes < 1:
-            raise ConfigError("reproduce", "episodes", f"must be >= 1, got {self.episodes}")
+            raise ConfigError("reproduce", "episodes", f"must be >= 1, got {self.episodes}",
+                              "give --episodes (or episodes: in a settings file) 1 or more")  # fmt: skip
         if self.workers < 1:
-            raise ConfigError("reproduce", "workers", f"must be >= 1, got {self.workers}")
+            raise ConfigError("reproduce", "workers", f"must be >= 1, got {self.workers}",
+                              "give --workers (or workers: in a settings file) 1 or more")  # fmt: skip
         for name in self.learners:
             if name not in LEARNERS:
                 raise ConfigError("reproduce", "learners", f"unknown learner {name!r}",
