@@ -209,8 +209,14 @@ def format_report(report: dict[str, Any]) -> str:
             line += f"; {ep['failure']}"
         lines.append(line)
     s = report["summary"]
-    lines.append(f"{s['episodes']} episodes: {s['successes']} successes, {s['risk_violations']} "
-                 f"above the risk bound, {s['battery_violations']} below the battery minimum")  # fmt: skip
+    lines.append(f"{_n(s['episodes'], 'episode')}: {_n(s['successes'], 'success', 'successes')}, "
+                 f"{s['risk_violations']} above the risk bound, {s['battery_violations']} below "
+                 "the battery minimum")  # fmt: skip
     if report["video"]:
         lines.append(f"video: {report['video']} ({report['video_renderer']})")
     return "\n".join(lines)
+
+
+def _n(count: int, one: str, many: str | None = None) -> str:
+    """``1 episode``, ``2 episodes``."""
+    return f"{count} {one if count == 1 else many or one + 's'}"
