@@ -84,6 +84,7 @@ def _print_rollout(report: dict) -> None:
         print(
             f"{rid:8} {r['type']:7} {'yes' if r['success'] else 'NO':3} {r['energy_used_pct']:8.2f} "
             f"{r['battery_left_pct']:7.2f} {r['risk']:8.4f} {r['distance_m']:7.2f} {r['sim_time_s']:7.1f}"
+            + (f"  {r['failure']}" if r.get("failure") else "")  # why it failed
         )
     print(f"team risk {report['team_risk']:.4f}   robot contacts {report['robot_contacts']}")
 
