@@ -195,16 +195,26 @@ def draw_runtime_marks(ax, marks: dict[str, Any], legend: bool = True) -> None:
         ax.legend(fontsize=8, loc="upper right")
 
 
+def _run_label(out: Path) -> str:
+    """A run's legend label: its method and learner (``config.json``), else its folder name.
+    The method's title keeps its colour the same as in the grid's figures."""
+    try:
+        cfg = json.loads((out / "config.json").read_text())
+        return METHOD_TITLES[cfg["method"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return out.name
+
+
 def plot_run(csv_path: Path, out: Path, world) -> None:
     """``risk.png`` and ``battery.png`` of one run, with its plant change and re-syntheses
     marked (``runtime.json``, ``allocations.jsonl``) where it had them."""
     plt = _plt()
     eps = read_episodes(csv_path)
-    label = Path(out).name
+    label = _run_label(Path(out))
     marks = runtime_marks(out)
     fig, ax = plt.subplots(figsize=(8, 4))
     plot_risk(ax, {label: [[e["team_risk"] for e in eps]]}, world.mission.max_risk,
-              f"Cumulative team risk per episode, map {world.name}")  # fmt: skip
+              f"Team risk per episode (the robots' doses summed), map {world.name}")  # fmt: skip
     draw_runtime_marks(ax, marks)
     fig.tight_layout()
     fig.savefig(Path(out) / "risk.png", dpi=120)
