@@ -168,6 +168,23 @@ def test_fitting_allocations_are_exactly_those_whose_masks_fit(table):
     assert ranks == sorted(ranks)
 
 
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tables())
+@example(_shrinking_table())
+def test_the_bounded_envelope_of_large_shares_stays_sound(table):
+    """With the exact search off (every share bounded, as shares too large for it are), every
+    allocation found fits on the exact envelopes too, and each bound is at least the worst
+    masked route: selection can only become more cautious."""
+    exact = {_canonical(table, c.assignment) for c in fitting_allocations(table).candidates}
+    bounded = fitting_allocations(table, max_exact_states=0)
+    assert {_canonical(table, c.assignment) for c in bounded.candidates} <= exact
+    types = dict(table.robots)
+    for c in bounded.candidates:
+        for rid, pts in c.points.items():
+            risk, energy = _fits(table, types[rid], list(pts))
+            assert c.envelope_risk[rid] >= risk - 1e-12 and c.envelope_energy_pct[rid] >= energy - 1e-12
+
+
 def _fits_with_reserve(table, route, budgets) -> bool:
     spent = [0.0, 0.0]
     for a, b in zip(route, route[1:], strict=False):

@@ -20,6 +20,15 @@ cheapest incoming leg (costs are not negative). Every fitting allocation is retu
 verified route's values (the allocation encoding's route, ``bounds.route_of``), ranked for
 ``min-risk`` (least team risk, then least team energy). The search stops after ``max_nodes``
 nodes and says so.
+
+The exact envelope is a search over the robot's visits left and where it stands, (V + 1)^k
+(k + 1) states for k points: 590,000 at k = 8 and V = 3, seconds of Python for each share.
+Above :data:`MAX_EXACT_STATES` a share's envelope is bounded instead, from above: every visit
+enters its point by its dearest leg, inspects it, and may then have to go home (its leg to the
+depot), which no route the mask allows can exceed. A share that fits on that bound fits; one
+that does not is treated as not fitting, so selection stays sound and at worst asks for the
+shield where the exact envelope would have fitted. On the bundled maps every share the search
+meets is below the limit, so their envelopes are exact.
 """
 
 from __future__ import annotations
@@ -33,6 +42,9 @@ from amarl_sim.synthesis.bounds import route_charges
 
 # Limits are checked with this much slack for floating-point noise.
 _TOL = 1e-9
+
+#: The most states of a share's exact envelope search (module docstring); above it, the bound.
+MAX_EXACT_STATES = 200_000
 
 
 @dataclass(frozen=True)
@@ -91,8 +103,9 @@ class _Envelopes:
     :class:`~amarl_sim.synthesis.envelope.RouteCosts` (worst route, nothing shared) without
     its routes, which the search does not need and which cost most of the time."""
 
-    def __init__(self, table: AbstractionTable) -> None:
+    def __init__(self, table: AbstractionTable, max_exact_states: int = MAX_EXACT_STATES) -> None:
         self.table = table
+        self.max_exact_states = max_exact_states
         self._memo: dict[tuple[str, frozenset[str], str], float | None] = {}
 
     def worst(self, rtype: str, points: frozenset[str], quantity: str,
@@ -109,8 +122,26 @@ class _Envelopes:
                 greedy = self._greedy(rtype, points, quantity)
                 if greedy is not None and greedy > limit:
                     return greedy
-                self._memo[key] = self._worst(rtype, points, quantity)
+                states = (self.table.visits + 1) ** len(points) * (len(points) + 1)
+                exact = states <= self.max_exact_states
+                self._memo[key] = (self._worst if exact else self._bound)(rtype, points, quantity)
         return self._memo[key]
+
+    def _bound(self, rtype: str, points: frozenset[str], quantity: str) -> float | None:
+        """At least the worst route over ``points`` (module docstring): V times, per point, its
+        dearest incoming leg from the depot or another of the points, its inspection and its
+        leg home. None if a depot leg is missing."""
+        t = self.table
+        places = (DEPOT, *points)
+        total = 0.0
+        for p in points:
+            if (rtype, DEPOT, p) not in t.legs or (rtype, p, DEPOT) not in t.legs:
+                return None
+            dearest_in = max(getattr(t.legs[(rtype, a, p)], quantity) for a in places
+                             if a != p and (rtype, a, p) in t.legs)  # fmt: skip
+            total += t.visits * (dearest_in + getattr(t.dwell[(rtype, p)], quantity)
+                                 + getattr(t.legs[(rtype, p, DEPOT)], quantity))  # fmt: skip
+        return total
 
     def _greedy(self, rtype: str, points: frozenset[str], quantity: str) -> float | None:
         t = self.table
@@ -188,12 +219,13 @@ def _visit_floors(table: AbstractionTable) -> dict[tuple[str, str], tuple[float,
     return out
 
 
-def fitting_allocations(table: AbstractionTable, max_nodes: int = 500_000) -> Search:
+def fitting_allocations(table: AbstractionTable, max_nodes: int = 500_000,
+                        max_exact_states: int = MAX_EXACT_STATES) -> Search:  # fmt: skip
     """Every allocation of ``table`` whose mask envelope fits its limits (see module doc)."""
     robots = list(table.robots)
     budget = table.battery_budget_pct
     bound = table.max_risk
-    env = _Envelopes(table)
+    env = _Envelopes(table, max_exact_states)
     floors = _visit_floors(table)
     found: list[Candidate] = []
     nodes = 0
