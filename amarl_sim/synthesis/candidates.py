@@ -22,7 +22,8 @@ verified route's values (the allocation encoding's route, ``bounds.route_of``), 
 nodes and says so.
 
 The exact envelope is a search over the robot's visits left and where it stands, (V + 1)^k
-(k + 1) states for k points: 590,000 at k = 8 and V = 3, seconds of Python for each share.
+(k + 1) states for k points: 28,672 at k = 6 and V = 3, 590,000 at k = 8, seconds of Python
+for each share, and a search meets many shares.
 Above :data:`MAX_EXACT_STATES` a share's envelope is bounded instead, from above: every visit
 enters its point by its dearest leg, inspects it, and may then have to go home (its leg to the
 depot), which no route the mask allows can exceed. A share that fits on that bound fits; one
@@ -44,7 +45,7 @@ from amarl_sim.synthesis.bounds import route_charges
 _TOL = 1e-9
 
 #: The most states of a share's exact envelope search (module docstring); above it, the bound.
-MAX_EXACT_STATES = 200_000
+MAX_EXACT_STATES = 20_000
 
 
 @dataclass(frozen=True)
