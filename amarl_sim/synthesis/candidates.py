@@ -22,8 +22,9 @@ verified route's values (the allocation encoding's route, ``bounds.route_of``), 
 nodes and says so.
 
 The exact envelope is a search over the robot's visits left and where it stands, (V + 1)^k
-(k + 1) states for k points: 28,672 at k = 6 and V = 3, 590,000 at k = 8, seconds of Python
-for each share, and a search meets many shares.
+(k + 1) states for k points: 6,144 at k = 5 and V = 3 (about 25 ms of Python), 590,000 at
+k = 8, and a search meets hundreds of shares (a 2 x 10 random mission took 26 s exact to five
+points, 2.3 s exact to four).
 Above :data:`MAX_EXACT_STATES` a share's envelope is bounded instead, from above: every visit
 enters its point by its dearest leg, inspects it, and may then have to go home (its leg to the
 depot), which no route the mask allows can exceed. A share that fits on that bound fits; one
@@ -45,7 +46,7 @@ from amarl_sim.synthesis.bounds import route_charges
 _TOL = 1e-9
 
 #: The most states of a share's exact envelope search (module docstring); above it, the bound.
-MAX_EXACT_STATES = 20_000
+MAX_EXACT_STATES = 2_000
 
 
 @dataclass(frozen=True)
