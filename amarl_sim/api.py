@@ -76,7 +76,8 @@ def train(config: TrainConfig | None = None, /, **fields: Any) -> TrainResult:
 
     Raises:
         ConfigError: an unknown field or a bad value (it names the field).
-        InfeasibleError: AMARL, and no policy meets the map's limits.
+        NoSafePolicyError: AMARL, and no policy meets the map's limits (a ConfigError of its
+            own, ``amarl_sim.errors``; ``amarl train`` exits with 3 on it).
     """
     from dataclasses import fields as dataclass_fields
 

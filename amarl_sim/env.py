@@ -317,6 +317,7 @@ class PatrolEnv(ParallelEnv):
         self._recorder: Any = None  # a VideoRecorder while rendering or recording
         self._episodes_begun = 0
         self._seed = 0
+        self._reset_before = False  # an unseeded reset after the first moves on a seed
         self._offered: dict[str, np.ndarray] = {}  # the masks last observed, checked in step
         #: The options that ended at the last step, by robot (every option of the episode is
         #: in :meth:`episode_report`).
@@ -396,6 +397,7 @@ class PatrolEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         """The team's state: visit counts, every robot's location and battery band."""
+        self._require_mission("state()")
         vec = [min(self.visits[p], self.visits_needed) for p in self.points]
         for rid in self.possible_agents:
             vec += [self.targets.index(self.ms.robots[rid].location), self._battery_band(rid)]
@@ -404,8 +406,18 @@ class PatrolEnv(ParallelEnv):
     # -- episode ----------------------------------------------------------------------------
 
     def reset(self, seed: int | None = None, options: dict | None = None):
+        """A new mission. ``seed`` seeds the plant's disturbances; without one, the first reset
+        takes seed 0 and each later one the seed after the last (so that a loop of plain
+        ``reset()`` calls meets new disturbances, as Gymnasium's convention has it, and stays
+        reproducible). ``options``: ``battery_required_pct``, the battery minimum the episode is
+        rewarded against (it holds for later resets too)."""
+        from amarl_sim.sim.mission import check_seed
+
         if seed is not None:
-            self._seed = int(seed)
+            self._seed = check_seed(seed)
+        elif self._reset_before:
+            self._seed = check_seed(self._seed + 1)
+        self._reset_before = True
         if options and "battery_required_pct" in options:
             self.battery_required_pct = float(options["battery_required_pct"])
         self._new_mission()
@@ -671,7 +683,9 @@ class PatrolEnv(ParallelEnv):
                     return
 
     def episode_report(self) -> dict[str, Any]:
-        """Per robot figures of the finished (or running) mission, with every option record."""
+        """Per robot figures of the finished (or running) mission, with every option record
+        (read it before :meth:`close`, which frees the mission)."""
+        self._require_mission("episode_report()")
         ms = self.ms
         return {
             "outcome": self.outcome,
@@ -699,6 +713,11 @@ class PatrolEnv(ParallelEnv):
         """``egl`` or ``tiny``: what draws ``render()`` and the video; ``None`` before the
         first ``reset`` or without a render mode or video."""
         return str(self._recorder.renderer) if self._recorder is not None else None
+
+    def _require_mission(self, what: str) -> None:
+        if self.ms is None:
+            raise RuntimeError(f"no mission to read: call reset() before {what} (and read it "
+                               "before close())")  # fmt: skip
 
     def close(self) -> None:
         """Finish the video (if any) and free the PyBullet client."""

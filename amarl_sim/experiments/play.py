@@ -54,6 +54,12 @@ class PlayConfig:
         if self.seed < 0:
             raise ConfigError("play", "--seed", f"must be >= 0, got {self.seed}",
                               "give --seed 0 or more")  # fmt: skip
+        from amarl_sim.sim.mission import MAX_SEED
+
+        if self.seed * 100_003 + self.episodes - 1 > MAX_SEED:
+            raise ConfigError("play", "--seed", f"{self.seed} is too large: its episodes' physics "
+                              f"seeds (seed x 100003 + episode) would pass {MAX_SEED}",
+                              f"use a seed up to {(MAX_SEED - self.episodes + 1) // 100_003}")  # fmt: skip
 
 
 def run(cfg: PlayConfig) -> dict[str, Any]:

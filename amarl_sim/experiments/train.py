@@ -103,6 +103,12 @@ class TrainConfig:
             raise ConfigError("train", "episodes", f"must be >= 1, got {self.episodes}")
         if self.seed < 0:
             raise ConfigError("train", "seed", f"must be >= 0, got {self.seed}")
+        from amarl_sim.sim.mission import MAX_SEED
+
+        if self.seed * 100_003 + self.episodes - 1 > MAX_SEED:  # episode e: seed x 100003 + e
+            raise ConfigError("train", "seed", f"{self.seed} is too large: its episodes' physics "
+                              f"seeds (seed x 100003 + episode) would pass {MAX_SEED}",
+                              f"use a seed up to {(MAX_SEED - self.episodes + 1) // 100_003}")  # fmt: skip
         if self.monitor and not Method(self.method).constrained:
             raise ConfigError("train", "monitor", "the monitor compares the plant with the "
                               "allocation's abstraction, which RL has none of",

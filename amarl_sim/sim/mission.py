@@ -183,6 +183,21 @@ class _Robot:
     inspection_rng: np.random.Generator | None = None
 
 
+#: Physics seeds are 32-bit: the noise streams (``models.noise.stream``) take the seed as one
+#: 32-bit word, so a larger or negative one would wrap onto another seed's disturbances.
+MAX_SEED = 2**32 - 1
+
+
+def check_seed(seed: object, what: str = "seed") -> int:
+    """``seed`` as an int in [0, MAX_SEED]; a ValueError for anything else (a float, a string,
+    a negative number, or one that would wrap onto another seed's streams)."""
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        raise ValueError(f"{what} must be an int in [0, {MAX_SEED}], got {seed!r}")
+    if not 0 <= int(seed) <= MAX_SEED:
+        raise ValueError(f"{what} must be in [0, {MAX_SEED}], got {seed}")
+    return int(seed)
+
+
 class MissionSim:
     """Executes options for a fleet in one world.
 
@@ -228,7 +243,7 @@ class MissionSim:
         self.ctrl_settings = controller or ControllerSettings()
         self.traffic = traffic or TrafficSettings()
         self.noise = bool(noise)
-        self.seed = int(seed)
+        self.seed = check_seed(seed)
         robot_noise = tuple(
             (rid, t.noise if self.noise else RobotNoise.none())
             for rid, t in zip(fleet.robot_ids, fleet.types, strict=True)

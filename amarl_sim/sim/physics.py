@@ -389,6 +389,15 @@ class PlantSim:
             p.disconnect(self.client)
         self.client = None
 
+    def __reduce__(self):
+        # A PyBullet client lives in one process: a copy would share (and could disconnect) it,
+        # and in another process its id means nothing.
+        raise TypeError(
+            "a PlantSim holds a PyBullet client, which cannot be pickled, copied or sent to "
+            "another process: build the simulator where it runs, from the picklable Plant "
+            "(amarl_sim.plant.load_plant) or its world and fleet"
+        )
+
     def __enter__(self) -> PlantSim:
         return self
 
