@@ -190,3 +190,30 @@ def test_the_shipped_map_c_policies_play_as_their_readme_says(name, capsys) -> N
         assert max(risks) <= 0.1
     else:
         assert min(risks) > 0.1
+
+
+def test_a_run_on_relative_world_and_fleet_files_exports_and_plays_from_elsewhere(
+    tmp_path, monkeypatch, plant_c
+) -> None:
+    """Training named `my_plant.yaml` and `fleet/my_fleet.yaml` relative to where it ran; the
+    export and play find them from any folder."""
+    from amarl_sim import assets
+    from amarl_sim.experiments import policy
+    from amarl_sim.experiments.play import PlayConfig
+    from amarl_sim.experiments.play import run as play
+    from amarl_sim.experiments.train import TrainConfig
+    from amarl_sim.experiments.train import run as train
+
+    work = tmp_path / "work"
+    (work / "fleet").mkdir(parents=True)
+    (work / "my_plant.yaml").write_text(assets.world_path("C").read_text())
+    (work / "fleet" / "my_fleet.yaml").write_text(assets.fleet_file_path().read_text())
+    monkeypatch.chdir(work)
+    train(TrainConfig(world="my_plant.yaml", fleet_file="fleet/my_fleet.yaml", learner="iql",
+                      method="rl", episodes=1, out="runs/t_custom", progress=False))  # fmt: skip
+    monkeypatch.chdir(tmp_path)
+    out = policy.export(work / "runs" / "t_custom", tmp_path / "pol.json")
+    pol = policy.read(out)
+    assert pol.world == "my_plant.yaml" and pol.data["world"]["file"] == str(work / "my_plant.yaml")
+    report = play(PlayConfig(policy=str(out), episodes=1, progress=False))
+    assert len(report["episodes"]) == 1

@@ -80,9 +80,10 @@ def run(cfg: PlayConfig) -> dict[str, Any]:
     pol = policy_file.read(cfg.policy)
     if cfg.video:
         check_output_file(cfg.video, "--video", (".mp4",))
-    world_spec, fleet_spec = cfg.world or pol.world, cfg.fleet or pol.fleet
+    world_spec = cfg.world or policy_file.located(pol, pol.world, "world")
+    fleet_spec = cfg.fleet or pol.fleet
     world = load_world(assets.world_path(world_spec), check_reachability=False)
-    types_file = assets.fleet_file_path(pol.fleet_file)
+    types_file = assets.fleet_file_path(policy_file.located(pol, pol.fleet_file, "fleet"))
     fleet = make_fleet(fleet_spec, load_robot_types(types_file), str(types_file))
     policy_file.check_plant(pol, world, fleet)  # before any planning
     learner = pol.learner()
@@ -98,7 +99,8 @@ def run(cfg: PlayConfig) -> dict[str, Any]:
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(pol.path, "allocation", f"a damaged policy file: {exc}",
                           policy_file.REEXPORT) from None  # fmt: skip
-    plant = load_plant(world_spec, fleet_spec, pol.fleet_file, progress=cfg.progress)
+    plant = load_plant(world_spec, fleet_spec, policy_file.located(pol, pol.fleet_file, "fleet"),
+                       progress=cfg.progress)  # fmt: skip
     env = PatrolEnv(plant, allocation=quotas, reward=reward, shield=shield, noise=cfg.noise,
                     video=cfg.video, render_config=cfg.render)  # fmt: skip
     key = policy_file.observation_key(pol, env.observation_names)

@@ -146,8 +146,11 @@ def build(run_dir: str | Path) -> dict[str, Any]:
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(str(run / "config.json"), "(top level)", f"not a run config: {exc}",
                           "give the folder amarl train wrote") from None  # fmt: skip
-    world = load_world(assets.world_path(world_source), check_reachability=False)
-    types_file = assets.fleet_file_path(fleet_file)
+    # A world or fleet file given by a relative path was relative to where training ran.
+    world_file = None if world_source.upper() in assets.WORLDS else _found(run, cfg, world_source)
+    world = load_world(assets.world_path(str(world_file or world_source)), check_reachability=False)
+    fleet_found = _found(run, cfg, fleet_file) if fleet_file else None
+    types_file = assets.fleet_file_path(str(fleet_found or fleet_file) if fleet_file else None)
     fleet = make_fleet(fleet_spec, load_robot_types(types_file), str(types_file))
     allocation = abstraction = None
     hashes = {"world_hash": world.hash, "fleet_hash": fleet.hash}
@@ -172,9 +175,11 @@ def build(run_dir: str | Path) -> dict[str, Any]:
         "world": {"name": world.name, "source": world_source, "hash": hashes["world_hash"],
                   "visits_per_point": world.mission.visits_per_point,
                   "max_risk": world.mission.max_risk,
-                  "min_battery_pct": world.mission.min_battery_pct},
+                  "min_battery_pct": world.mission.min_battery_pct,
+                  **({"file": str(world_file)} if world_file else {})},
         "fleet": {"spec": fleet.spec, "fleet_file": fleet_file, "hash": hashes["fleet_hash"],
-                  "robots": list(fleet.robot_ids)},
+                  "robots": list(fleet.robot_ids),
+                  **({"file": str(fleet_found)} if fleet_found else {})},
         "method": method,
         "learner": {"name": learner_name, "config": learner_cfg, "state": state},
         "observation": {"version": version,
@@ -185,6 +190,30 @@ def build(run_dir: str | Path) -> dict[str, Any]:
         "training": {"run": run.name, "episodes": checkpoint.get("episodes_done"),
                      "seed": cfg.get("seed"), "noise": cfg.get("noise", True), "config": cfg},
     }  # fmt: skip
+
+
+def _found(run: Path, cfg: dict[str, Any], recorded: str) -> Path | None:
+    """The first of :func:`recorded_paths` that is a file, else the recorded relative path
+    from the run folder's parents upwards (training ran in one of them, as a rule: ``--out``
+    below it); absolute. None if none is."""
+    tries = recorded_paths(run, cfg, recorded)
+    if not Path(recorded).is_absolute():
+        tries += [parent / recorded for parent in run.resolve().parents]
+    return next((p.resolve() for p in tries if p.is_file()), None)
+
+
+def located(policy: Policy, recorded: str | None, key: str) -> str | None:
+    """A world or fleet file a policy names, where it is now: as training named it (bundled, or
+    found from here), else where the export found it (``<key>.file``), else beside the policy
+    file. ``key``: ``world`` or ``fleet``."""
+    from amarl_sim import assets
+
+    if recorded is None or recorded.upper() in assets.WORLDS or Path(recorded).is_file():
+        return recorded
+    for candidate in (policy.data.get(key, {}).get("file"), Path(policy.path).parent / recorded):
+        if candidate and Path(candidate).is_file():
+            return str(candidate)
+    return recorded  # not found: loading it names the path as training gave it
 
 
 def recorded_paths(run: Path, cfg: dict[str, Any], recorded: str) -> list[Path]:
