@@ -292,6 +292,10 @@ class PatrolEnv(ParallelEnv):
             unknown = set(allocation) - set(self.possible_agents)
             if unknown:
                 raise ValueError(f"allocation names robots not in the fleet: {sorted(unknown)}")
+            strings = sorted(rid for rid, share in allocation.items() if isinstance(share, str))
+            if strings:
+                raise ValueError(f"allocation of {strings[0]}: a share is a list of points (or "
+                                 "point -> visits), not a string")  # fmt: skip
             self.allocation = {}
             for rid in self.possible_agents:
                 share = allocation.get(rid, [])
@@ -309,6 +313,11 @@ class PatrolEnv(ParallelEnv):
                         f"got {quotas}"
                     )
                 self.allocation[rid] = quotas
+            given = {p: sum(q.get(p, 0) for q in self.allocation.values()) for p in self.points}
+            short = {p: n for p, n in given.items() if n != self.visits_needed}
+            if short:  # the mission cannot be done as allocated (a runtime change may want it)
+                logger.warn(f"PatrolEnv: the allocation gives {short} visits of points that need "
+                            f"{self.visits_needed} each: the mission cannot be completed")  # fmt: skip
         if shield is not None and self.allocation is None:
             raise ValueError("a shield needs an allocation (it narrows the AMARL mask)")
         self.shield = shield

@@ -58,3 +58,17 @@ def test_an_unseeded_reset_moves_on_a_seed(plant_c) -> None:
             env.state()
     finally:
         env.close()
+
+
+def test_an_allocation_that_cannot_complete_the_mission_is_said(plant_c, monkeypatch) -> None:
+    from gymnasium import logger
+
+    said = []
+    monkeypatch.setattr(logger, "warn", lambda msg, *a, **k: said.append(msg))
+    PatrolEnv(plant_c, allocation={"robot_0": ["p1"]}).close()
+    assert said and "cannot be completed" in said[0]
+    said.clear()
+    PatrolEnv(plant_c, allocation={"robot_0": list(plant_c.world.point_names)}).close()
+    assert not said
+    with pytest.raises(ValueError, match="not a string"):
+        PatrolEnv(plant_c, allocation={"robot_0": "p1"})
