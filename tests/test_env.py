@@ -69,7 +69,8 @@ def test_amarl_mask_is_the_allocation(plant_c) -> None:
 def test_amarl_mask_drops_a_point_once_the_robot_made_its_visits(plant_c) -> None:
     # robot_0 may make one visit of p1: after it, p1 leaves its mask, even back at the depot
     # (under RL, or with all V visits still to make, p1 would be offered again).
-    env = PatrolEnv(plant_c, allocation={"robot_0": {"p1": 1}, "robot_1": ["p2", "p3"]})
+    with pytest.warns(UserWarning, match="cannot be completed"):  # a partial share, on purpose
+        env = PatrolEnv(plant_c, allocation={"robot_0": {"p1": 1}, "robot_1": ["p2", "p3"]})
     obs, infos = env.reset(seed=0)
     t = env.targets
     actions = {"robot_0": t.index("p1"), "robot_1": t.index("p2")}
