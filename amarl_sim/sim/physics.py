@@ -265,8 +265,9 @@ class PlantSim:
         (its wheels turn slower than ``stopped_radps`` by then: 3 cm/s on a Runner's wheels at
         most), so that it sleeps at once: Bullet wakes a body that sleeps with velocities
         above its threshold. A sleeping body is left out of the solver until something touches
-        it (a robot driving into it wakes it) or :meth:`set_wheels` drives it again: with two
-        of three robots standing, a step costs half as much.
+        it (a robot driving into it wakes it) or :meth:`set_wheels` drives it again: on Map B a
+        step with one robot driving and two asleep costs 48 us, against 79 us with all three
+        driving (brake_sleep.md).
 
         Not every brake sleeps: Bullet still solves the body in the step after the brake, and
         a robot that had pitched onto a caster comes out of it moving above Bullet's sleep
