@@ -122,6 +122,7 @@ def test_a_grid_without_amarl_has_a_report(tmp_path: Path) -> None:
     assert "No AMARL run in this folder" in md and "Risk bound 0.1, battery minimum 30 %" in md
     assert "smaller grid than the paper's" in md and "Independent-Q as RL (seed 0, 4 episodes" in md
     assert "seeds 0-4, 200 episodes each, learning included" not in md
+    assert "success, last 4 |" in md and "last 50" not in md  # the tail these runs have
     verdicts = [c["verdict"] for c in paper.claims(paper.map_figures(folder))]
     assert verdicts == [paper.NOT_TESTED] * 4
     assert (tmp_path / "paper" / "map_c" / "risk.png").exists()

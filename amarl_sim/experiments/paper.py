@@ -484,6 +484,8 @@ def _allocation_lines(alloc: Mapping[str, Any]) -> list[str]:
 
 def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -> list[str]:
     rows, lines = fig["rows"], []
+    # The tail the "last 50" figures are over: fewer where the runs are shorter.
+    tail = min([TAIL, *(n for r in rows.values() for n in r["episodes_per_run"])])
     for key, path in figures.items():
         lines += [f"![{key}]({path})", ""]
     lines += ["Means across seeds with Student-t 95 % intervals (n = seeds); rates over "
@@ -492,9 +494,9 @@ def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]
               "is within the bound and every robot ends at or above the battery minimum.", "",
               "| learner | method | seeds x episodes | episodes to first success | "
               "episodes to first meeting every requirement | "
-              "team risk over the bound, all episodes | highest team risk | success, last 50 | "
-              "every requirement met, last 50 | "
-              "team risk, last 50 | battery left %, last 50 | outcomes |",
+              f"team risk over the bound, all episodes | highest team risk | success, last {tail} | "
+              f"every requirement met, last {tail} | "
+              f"team risk, last {tail} | battery left %, last {tail} | outcomes |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for (learner, method), r in rows.items():
         outcomes = ", ".join(f"{k} {v}" for k, v in r["outcomes"].items())
@@ -521,7 +523,7 @@ def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]
             detail = (f"AMARL episodes over the bound: {over(c['amarl_over'])}; with the "
                       f"shield: {over(c['shield_over'])}; RL's share over it: {rl or '-'}")  # fmt: skip
         elif "shares" in c:
-            detail = (f"share of the last {TAIL} episodes meeting every requirement, mean over "
+            detail = (f"share of the last {tail} episodes meeting every requirement, mean over "
                       f"seeds, at least {100 * COMPLIANT_SHARE:.0f} % needed: ") + ("; ".join(
                 f"{METHOD_TITLES[m]} " + ", ".join(f"{100 * x:.0f} %" for x in v)
                 for m, v in c["shares"].items() if v) or "-")  # fmt: skip
@@ -536,7 +538,7 @@ def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]
                 for lr, (a, r), (na, nr) in zip(c["learners"], c["pairs"], c["never"], strict=True))
                 or "-")  # fmt: skip
         else:
-            detail = "battery left %, last 50 episodes: " + ("; ".join(
+            detail = f"battery left %, last {tail} episodes: " + ("; ".join(
                 f"{TITLES.get(lr, lr)} AMARL {a:.1f} against RL {r:.1f}"
                 for lr, (a, r) in zip(c["learners"], c["pairs"], strict=True)) or "-")  # fmt: skip
         lines.append(f"- **{c['claim']}**: {c['verdict']} ({detail}).")
