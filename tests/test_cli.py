@@ -226,7 +226,8 @@ def test_demo_runs_end_to_end_and_says_where_everything_is(tmp_path: Path, plant
                  "map_c/battery.png"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
         assert str(out / name) in r.stdout, name  # it says where each one is
-    assert "Independent-Q" in (out / "map_c" / "summary.md").read_text()
+    summary = (out / "map_c" / "summary.md").read_text()
+    assert "Independent-Q" in summary and "success rate (last 2)" in summary  # 2-episode runs
     sidecar = json.loads((out / "rollout_c.mp4.json").read_text())
     assert sidecar["codec"] == "h264" and sidecar["frames"] > 10
     assert sidecar["shadow_map"] is False  # EGL without its shadow map, or TinyRenderer

@@ -291,6 +291,8 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
                 "mean_risk_last_50": statistics.fmean(s["mean_risk_last_50"] for s in sums),
                 "mean_battery_last_50": statistics.fmean(s["mean_battery_last_50"] for s in sums),
             })  # fmt: skip
+    # The tail the "last 50" figures are over: fewer where the runs are shorter.
+    tail = min([50, *(len(r) for runs in data.values() for r in runs)])
     lines = [
         f"# Map {world.name}: RL against AMARL",
         "",
@@ -298,8 +300,8 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
         "episodes to first success count from 1 over the seeds that succeeded.",
         "",
         "| learner | method | seeds | episodes to first success | seeds never successful | "
-        "risk violations (all episodes) | risk violations (last 50) | success rate (last 50) | "
-        "team risk (last 50) | battery left % (last 50) |",
+        f"risk violations (all episodes) | risk violations (last {tail}) | success rate (last "
+        f"{tail}) | team risk (last {tail}) | battery left % (last {tail}) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
