@@ -238,7 +238,8 @@ def _cp(k: int, n: int) -> dict[str, float]:
 def map_figures(map_folder: Path) -> dict[str, Any]:
     """Every number the report gives for one map, from its bundle and allocation alone."""
     folder = Path(map_folder)
-    alloc = _allocation(folder)
+    path = _allocation_file(folder)
+    alloc = json.loads(path.read_text()) if path is not None else None
     if alloc is not None:
         bound, minimum = alloc["max_risk"], alloc["min_battery_pct"]
     else:  # RL alone: no synthesis ran, the limits are the world's mission
@@ -286,21 +287,11 @@ def map_figures(map_folder: Path) -> dict[str, Any]:
     return {"allocation": alloc, "bound": bound, "minimum": minimum, "rows": rows}
 
 
-def _allocation(folder: Path) -> dict[str, Any] | None:
+def _allocation_file(folder: Path) -> Path | None:
     """The allocation a map's AMARL runs were masked to: ``allocation.json`` beside the
     records (published) or the grid's ``synthesis/allocation.json``; None where no AMARL ran."""
-    for path in (folder / "allocation.json", folder / "synthesis" / "allocation.json"):
-        if path.exists():
-            return json.loads(path.read_text())
-    return None
-
-
-def _allocation_text(folder: Path) -> str:
-    """The allocation file's text, as written (published byte for byte)."""
-    for path in (folder / "allocation.json", folder / "synthesis" / "allocation.json"):
-        if path.exists():
-            return path.read_text()
-    raise FileNotFoundError(folder / "allocation.json")
+    return next((p for p in (folder / "allocation.json", folder / "synthesis" / "allocation.json")
+                 if p.exists()), None)  # fmt: skip
 
 
 def _mission(folder: Path):
@@ -715,9 +706,9 @@ def publish(source: Path, docs: Path) -> Path:
         dest = docs / folder.name
         dest.mkdir(parents=True, exist_ok=True)
         (dest / "episodes.csv.gz").write_bytes((folder / "episodes.csv.gz").read_bytes())
-        alloc = _allocation(folder)
+        alloc = _allocation_file(folder)
         if alloc is not None:
-            (dest / "allocation.json").write_text(_allocation_text(folder))
+            (dest / "allocation.json").write_text(alloc.read_text())  # byte for byte
         plot_map(name, map_figures(dest), dest)
     page = docs.with_suffix(".md")
     page.write_text(render(docs, figure_prefix=f"{docs.name}/"))

@@ -19,6 +19,7 @@ from amarl_sim.env import PatrolEnv, RenderConfig, RewardConfig
 from amarl_sim.errors import ConfigError
 from amarl_sim.experiments import policy as policy_file
 from amarl_sim.experiments.train import option_mask, shield_for
+from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
 
 
 @dataclass(frozen=True)
@@ -54,12 +55,7 @@ class PlayConfig:
         if self.seed < 0:
             raise ConfigError("play", "--seed", f"must be >= 0, got {self.seed}",
                               "give --seed 0 or more")  # fmt: skip
-        from amarl_sim.sim.mission import MAX_SEED
-
-        if self.seed * 100_003 + self.episodes - 1 > MAX_SEED:
-            raise ConfigError("play", "--seed", f"{self.seed} is too large: its episodes' physics "
-                              f"seeds (seed x 100003 + episode) would pass {MAX_SEED}",
-                              f"use a seed up to {(MAX_SEED - self.episodes + 1) // 100_003}")  # fmt: skip
+        check_run_seed(self.seed, self.episodes, "play", "--seed")
 
 
 def run(cfg: PlayConfig) -> dict[str, Any]:
@@ -108,7 +104,7 @@ def run(cfg: PlayConfig) -> dict[str, Any]:
     episodes = []
     try:
         for e in range(cfg.episodes):
-            seed = cfg.seed * 100_003 + e
+            seed = cfg.seed * RUN_SEED_STRIDE + e
             rep = play_episode(env, learner, key, seed)
             episodes.append(_episode_summary(e, seed, rep, mission))
         renderer = env.renderer

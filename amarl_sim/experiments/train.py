@@ -34,6 +34,7 @@ from amarl_sim.experiments.checks import (
 from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.learners import LEARNERS, make_learner
 from amarl_sim.outpaths import check_output_dir
+from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
 from amarl_sim.synthesis.shield import Shield, split_budgets
 from amarl_sim.world import Mission
 
@@ -103,12 +104,7 @@ class TrainConfig:
             raise ConfigError("train", "episodes", f"must be >= 1, got {self.episodes}")
         if self.seed < 0:
             raise ConfigError("train", "seed", f"must be >= 0, got {self.seed}")
-        from amarl_sim.sim.mission import MAX_SEED
-
-        if self.seed * 100_003 + self.episodes - 1 > MAX_SEED:  # episode e: seed x 100003 + e
-            raise ConfigError("train", "seed", f"{self.seed} is too large: its episodes' physics "
-                              f"seeds (seed x 100003 + episode) would pass {MAX_SEED}",
-                              f"use a seed up to {(MAX_SEED - self.episodes + 1) // 100_003}")  # fmt: skip
+        check_run_seed(self.seed, self.episodes, "train", "seed")
         if self.monitor and not Method(self.method).constrained:
             raise ConfigError("train", "monitor", "the monitor compares the plant with the "
                               "allocation's abstraction, which RL has none of",
@@ -342,7 +338,7 @@ def _train(cfg: TrainConfig, out: Path) -> TrainResult:
                     break  # re-planned after a door shut, and nothing is safe: stay home
             t0 = time.perf_counter()
             required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
-            report = run_episode(env, learner, ep, seed=cfg.seed * 100_003 + ep,
+            report = run_episode(env, learner, ep, seed=cfg.seed * RUN_SEED_STRIDE + ep,
                                  battery_required_pct=required)  # fmt: skip
             wall = time.perf_counter() - t0
             ok = report["outcome"] == "success"

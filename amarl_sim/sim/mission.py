@@ -186,6 +186,8 @@ class _Robot:
 #: Physics seeds are 32-bit: the noise streams (``models.noise.stream``) take the seed as one
 #: 32-bit word, so a larger or negative one would wrap onto another seed's disturbances.
 MAX_SEED = 2**32 - 1
+#: Episode ``e`` of a training or play run with seed ``s`` has physics seed ``s x 100003 + e``.
+RUN_SEED_STRIDE = 100_003
 
 
 def check_seed(seed: object, what: str = "seed") -> int:
@@ -196,6 +198,15 @@ def check_seed(seed: object, what: str = "seed") -> int:
     if not 0 <= int(seed) <= MAX_SEED:
         raise ValueError(f"{what} must be in [0, {MAX_SEED}], got {seed}")
     return int(seed)
+
+
+def check_run_seed(seed: int, episodes: int, source: str, option: str) -> None:
+    """A run's seed, whose episode ``e`` has physics seed ``seed x 100003 + e``: a ConfigError
+    (naming ``source`` and ``option``) where the last episode's would pass :data:`MAX_SEED`."""
+    if seed * RUN_SEED_STRIDE + episodes - 1 > MAX_SEED:
+        raise ConfigError(source, option, f"{seed} is too large: its episodes' physics seeds "
+                          f"(seed x {RUN_SEED_STRIDE} + episode) would pass {MAX_SEED}",
+                          f"use a seed up to {(MAX_SEED - episodes + 1) // RUN_SEED_STRIDE}")  # fmt: skip
 
 
 class MissionSim:
