@@ -10,6 +10,10 @@ skipped.
     python benchmarks/synthesis_scaling.py            # robots 2..6, points 4..12, cap 60 s
     python benchmarks/synthesis_scaling.py --quick    # robots 2..3, points 4..6, cap 20 s
     python benchmarks/synthesis_scaling.py --encodings allocation
+    python benchmarks/synthesis_scaling.py --selection-only   # the selection's sections alone
+
+Two sections follow the grid: the envelope-aware selection's search on one table at several
+exactness limits, and its branch and bound against the full listing of fitting allocations.
 
 Results go to ``benchmarks/results/synthesis_scaling.md`` (``--json``: also ``.json``).
 """
@@ -132,11 +136,55 @@ def run_one(n_robots: int, n_points: int, encoding: str, resolution: float, mult
         "check_s": result.timings["check"],
         "front_s": result.timings["front"],
         "multi_s": result.timings["multi"],
+        "select_s": result.timings.get("envelope_search"),
+        "selection": dict(result.allocation.selection) if result.allocation else None,
         "front_points": len(result.front),
         "feasible": result.feasible,
         "total_s": wall,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
+
+
+def selection_limits(n_robots: int = 3, n_points: int = 10,
+                     limits: tuple[int, ...] = (2_000, 10_000, 30_000)) -> list[dict]:
+    """The envelope-aware search of one random table at several exactness limits
+    (``candidates.MAX_EXACT_STATES``): its time, and the best allocation it finds."""
+    from amarl_sim.synthesis.candidates import fitting_allocations
+
+    table = random_table(n_robots, n_points)
+    out = []
+    for limit in limits:
+        start = time.perf_counter()
+        search = fitting_allocations(table, max_exact_states=limit, keep=16)
+        wall = time.perf_counter() - start
+        best = search.candidates[0] if search.candidates else None
+        out.append({"robots": n_robots, "points": n_points, "max_exact_states": limit,
+                    "wall_s": wall, "nodes": search.nodes, "exhaustive": search.exhaustive,
+                    "fitting": search.fitting,
+                    "best_team_risk": best.team_risk if best else None})  # fmt: skip
+    return out
+
+
+def selection_bound(configs: tuple[tuple[int, int], ...] = ((4, 12), (6, 10))) -> list[dict]:
+    """The envelope-aware search with branch and bound for the best 16 (what selection runs)
+    against the full listing of every fitting allocation (what it ran before), under the same
+    500,000-node cap: time, nodes, whether it finished, and the best allocation found."""
+    from amarl_sim.synthesis.candidates import fitting_allocations
+
+    out = []
+    for n_robots, n_points in configs:
+        table = random_table(n_robots, n_points)
+        for keep in (16, None):
+            start = time.perf_counter()
+            search = fitting_allocations(table, keep=keep)
+            wall = time.perf_counter() - start
+            best = search.candidates[0] if search.candidates else None
+            out.append({"robots": n_robots, "points": n_points,
+                        "search": "best 16" if keep else "every fitting one", "wall_s": wall,
+                        "nodes": search.nodes, "exhaustive": search.exhaustive,
+                        "fitting": search.fitting,
+                        "best_team_risk": best.team_risk if best else None})  # fmt: skip
+    return out
 
 
 def run_capped(
@@ -183,7 +231,41 @@ def main() -> None:
         default="allocation,sortie,paper",
         help="comma-separated encodings to run (allocation, sortie, paper)",
     )
+    parser.add_argument("--selection-only", action="store_true",
+                        help="rerun the selection's sections only, keeping the grid's rows of "
+                        "the results JSON (needs --json's file)")  # fmt: skip
     args = parser.parse_args()
+    stem = Path(args.out)
+    if args.selection_only:
+        saved = json.loads(stem.with_suffix(".json").read_text())
+        rows, meta = saved["rows"], saved["meta"]
+    else:
+        rows, meta = run_grid(args), None
+    limits = [] if args.quick else selection_limits()
+    bound = [] if args.quick else selection_bound()
+    for row in limits + bound:
+        print(json.dumps(row), flush=True)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    meta = meta or {
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cap_s": args.cap or (20.0 if args.quick else 60.0),
+        "mem_gb": args.mem_gb,
+        "resolution_pct": args.resolution,
+        "multi": args.multi,
+        "quick": args.quick,
+        "cpus": os.cpu_count(),
+    }
+    if args.json or args.selection_only:
+        stem.with_suffix(".json").write_text(json.dumps(
+            {"meta": meta, "rows": rows, "selection_limits": limits, "selection_bound": bound},
+            indent=2))  # fmt: skip
+    stem.with_suffix(".md").write_text(render(rows, meta, limits, bound))
+    print(f"wrote {stem.with_suffix('.md')}")
+
+
+def run_grid(args: argparse.Namespace) -> list[dict]:
+    """Every configuration of the grid, each in its own capped process."""
     robots = range(2, 4) if args.quick else range(2, 7)
     points = (4, 6) if args.quick else (4, 6, 8, 10, 12)
     cap = args.cap or (20.0 if args.quick else 60.0)
@@ -208,25 +290,10 @@ def main() -> None:
                 print(json.dumps(row), flush=True)
                 if out["status"] != "ok":
                     blocked.add((r, k))
-    stem = Path(args.out)
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    meta = {
-        "python": platform.python_version(),
-        "machine": platform.machine(),
-        "cap_s": cap,
-        "mem_gb": args.mem_gb,
-        "resolution_pct": args.resolution,
-        "multi": args.multi,
-        "quick": args.quick,
-        "cpus": os.cpu_count(),
-    }
-    if args.json:
-        stem.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-    stem.with_suffix(".md").write_text(render(rows, meta))
-    print(f"wrote {stem.with_suffix('.md')}")
+    return rows
 
 
-def render(rows: list[dict], meta: dict) -> str:
+def render(rows: list[dict], meta: dict, limits: list[dict] = (), bound: list[dict] = ()) -> str:
     lines = [
         "# Synthesis scaling",
         "",
@@ -236,11 +303,14 @@ def render(rows: list[dict], meta: dict) -> str:
         f"queries {'on' if meta['multi'] else 'off'}; Python {meta['python']}, {meta['machine']}, "
         f"{meta.get('cpus', '?')} CPUs.",
         "Times in seconds: build = parse + build, check = C1-C3 (+ feasibility), front = "
-        "weighted-sum front search incl. re-checks; peak = max RSS of the run's process.",
+        "weighted-sum front search incl. re-checks; select = the envelope-aware selection "
+        "(`min-risk`: the branch-and-bound search over allocations and the Storm runs that "
+        "verify its best; allocation encoding only), with the nodes it searched; peak = max "
+        "RSS of the run's process.",
         "",
         "| encoding | robots | points | states | transitions | counters | build | check | front "
-        "(points) | multi | total | peak MB | status |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "(points) | multi | select (nodes) | total | peak MB | status |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         if row.get("status") == "ok":
@@ -248,15 +318,62 @@ def render(rows: list[dict], meta: dict) -> str:
                 f"| {row['encoding']} | {row['robots']} | {row['points']} | {row['states']:,} | "
                 f"{row['transitions']:,} | {row['counters']} | {row['build_s']:.2f} | "
                 f"{row['check_s']:.2f} | {row['front_s']:.2f} ({row['front_points']}) | "
-                f"{row['multi_s']:.2f} | {row['total_s']:.2f} | {row['peak_rss_mb']:.0f} | "
+                f"{row['multi_s']:.2f} | {_select(row)} | {row['total_s']:.2f} | "
+                f"{row['peak_rss_mb']:.0f} | "
                 f"{'feasible' if row['feasible'] else 'infeasible'} |"
             )
         else:
             lines.append(
-                f"| {row['encoding']} | {row['robots']} | {row['points']} | | | | | | | | | "
+                f"| {row['encoding']} | {row['robots']} | {row['points']} | | | | | | | | | | "
                 f"| {row['status']} |"
             )
+    if limits:
+        lines += [
+            "",
+            "## The selection's exactness limit",
+            "",
+            f"The envelope-aware search alone (`fitting_allocations(table, keep=16)`) on the "
+            f"{limits[0]['robots']} x {limits[0]['points']} table above, at several limits on a "
+            "share's exact envelope programme (`candidates.MAX_EXACT_STATES`, the default "
+            "10,000; a share over it gets the sound upper bound). Exact to more points, more "
+            "allocations fit and the best can be better; the search costs more.",
+            "",
+            "| exact up to (states) | wall s | nodes | exhaustive | fitting met | best team risk |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in limits:
+            best = "none" if r["best_team_risk"] is None else f"{r['best_team_risk']:.4f}"
+            lines.append(
+                f"| {r['max_exact_states']:,} | {r['wall_s']:.2f} | {r['nodes']:,} | "
+                f"{'yes' if r['exhaustive'] else 'no'} | {r['fitting']:,} | {best} |"
+            )
+    if bound:
+        lines += [
+            "",
+            "## Branch and bound against the full listing",
+            "",
+            "The envelope-aware search as selection runs it (`keep=16`: branch and bound for the "
+            "best 16 on the verified team risk) and as it ran before (`keep=None`: every "
+            "fitting allocation listed), both capped at 500,000 nodes, on the tables above.",
+            "",
+            "| robots × points | search | wall s | nodes | finished | fitting met | best team risk |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in bound:
+            best = "none" if r["best_team_risk"] is None else f"{r['best_team_risk']:.4f}"
+            lines.append(
+                f"| {r['robots']} × {r['points']} | {r['search']} | {r['wall_s']:.2f} | "
+                f"{r['nodes']:,} | {'yes' if r['exhaustive'] else 'no: the cap'} | "
+                f"{r['fitting']:,} | {best} |"
+            )
     return "\n".join(lines) + "\n"
+
+
+def _select(row: dict) -> str:
+    sel = row.get("selection") or {}
+    if row.get("select_s") is None or "searched" not in sel:
+        return ""
+    return f"{row['select_s']:.2f} ({sel['searched']:,}{'' if sel.get('exhaustive') else ', stopped'})"
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ small tables, against brute force (hypothesis)."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 from hypothesis import HealthCheck, example, given, settings
@@ -11,7 +12,7 @@ from hypothesis import strategies as st
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable, DwellCost, OptionCost
 from amarl_sim.synthesis.bounds import route_charges
 from amarl_sim.synthesis.candidates import fitting_allocations
-from amarl_sim.synthesis.envelope import envelope
+from amarl_sim.synthesis.envelope import RouteCosts, envelope
 from amarl_sim.synthesis.shield import QUANTITIES, Shield
 
 TYPES = ("runner", "scutum")
@@ -249,3 +250,88 @@ def test_the_shield_is_sound(table, data):
         assert not start.stuck
     explore(DEPOT, dict(quota), dict.fromkeys(QUANTITIES, 0.0), 0)
     assert seen > 1 or start.stuck
+
+
+def _recursive_best(table, rtype, points, quantity, pick, shared):
+    """The route programme as a plain memoised recursion over the reachable states (how it was
+    written before it was solved in numpy): the reference for values and routes."""
+    pts = tuple(sorted(points))
+    places = (DEPOT, *pts)
+    leg = {(a, b): getattr(table.legs[(rtype, a, b)], quantity)
+           for a in places for b in places if a != b and (rtype, a, b) in table.legs}  # fmt: skip
+    dwell = {p: getattr(table.dwell[(rtype, p)], quantity) for p in pts}
+    memo = {}
+
+    def best(loc, left):
+        if (loc, left) in memo:
+            return memo[(loc, left)]
+        if not any(left):
+            out = (leg[(loc, DEPOT)], (DEPOT,)) if loc != DEPOT else (0.0, ())
+        else:
+            options, stay_out = [], False
+            for i, p in enumerate(pts):
+                if left[i] and p != loc and (loc, p) in leg:
+                    stay_out = stay_out or p not in shared
+                    cost, route = best(p, left[:i] + (left[i] - 1,) + left[i + 1 :])
+                    options.append((leg[(loc, p)] + dwell[p] + cost, (p, *route)))
+            if loc != DEPOT and not stay_out:
+                cost, route = best(DEPOT, left)
+                options.append((leg[(loc, DEPOT)] + cost, (DEPOT, *route)))
+            out = pick(options)
+        memo[(loc, left)] = out
+        return out
+
+    return best
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tables(max_points=4, max_visits=3, robots=(("robot_0", "runner"),)), st.data())
+def test_the_numpy_route_programme_is_the_recursion_bit_for_bit(table, data):
+    """Every state's value (exactly, not within a tolerance) and route, for max and min, with
+    shared points: the published envelopes cannot move by a rounding."""
+    quota = {p: data.draw(st.integers(0, table.visits)) for p in table.points}
+    shared = frozenset(p for p in table.points if data.draw(st.booleans()))
+    if data.draw(st.booleans()):  # ties: make every leg cost the same
+        table = dataclasses.replace(
+            table, legs={key: OptionCost(*key, 1.0, 0.01, 10.0, 1.0) for key in table.legs}
+        )
+    for quantity, pick in itertools.product(QUANTITIES, (max, min)):
+        costs = RouteCosts(table, "robot_0", quota, quantity, pick, shared=shared)
+        reference = _recursive_best(table, "runner", quota, quantity, pick, shared)
+        assert costs.exact
+        for left in itertools.product(*(range(quota[p] + 1) for p in costs.points)):
+            for loc in (DEPOT, *costs.points):
+                assert costs.best(loc, left) == reference(loc, left)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tables(max_points=4, max_visits=3, robots=(("robot_0", "runner"),)), st.data())
+def test_route_bounds_of_large_shares_bracket_the_exact_values(table, data):
+    """Above the exact programme's size the worst route is bounded from above and the cheapest
+    from below, from every state."""
+    quota = {p: data.draw(st.integers(0, table.visits)) for p in table.points}
+    shared = frozenset(p for p in table.points if data.draw(st.booleans()))
+    for quantity, pick in itertools.product(QUANTITIES, (max, min)):
+        exact = RouteCosts(table, "robot_0", quota, quantity, pick, shared=shared)
+        bounded = RouteCosts(table, "robot_0", quota, quantity, pick, shared=shared, max_states=0)
+        assert not bounded.exact
+        for left in itertools.product(*(range(quota[p] + 1) for p in exact.points)):
+            for loc in (DEPOT, *exact.points):
+                value, route = bounded.best(loc, left)
+                assert route == ()
+                if pick is max:
+                    assert value >= exact.best(loc, left)[0] - 1e-12
+                else:
+                    assert value <= exact.best(loc, left)[0] + 1e-12
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tables(max_points=6, max_visits=3), st.integers(1, 3))
+def test_branch_and_bound_keeps_the_best_allocations_of_the_full_search(table, keep):
+    """The best ``keep`` of the full search, in its order, whatever the bound prunes."""
+    table = dataclasses.replace(table, max_risk=1.0, min_battery_pct=0.0)  # many fit
+    full = fitting_allocations(table)
+    best = fitting_allocations(table, keep=keep)
+    assert best.exhaustive and best.candidates == full.candidates[:keep]
+    assert len(full.candidates) == full.fitting >= best.fitting >= len(best.candidates)
+    assert best.nodes <= full.nodes

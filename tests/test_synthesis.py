@@ -414,6 +414,19 @@ def test_mask_envelope_is_the_worst_masked_route():
     assert ("p1", "p2") not in set(zip(env.risk_route, env.risk_route[1:], strict=False))
 
 
+def test_a_share_too_large_for_the_exact_envelope_gets_a_bound_and_says_so(monkeypatch):
+    from amarl_sim.synthesis import envelope as envelope_module
+
+    exact = synthesise(golden_table(), "sortie", select="min-risk").require_allocation()
+    assert not any("upper bound" in n for n in exact.notes)
+    monkeypatch.setattr(envelope_module, "MAX_ROUTE_STATES", 0)
+    bounded = synthesise(golden_table(), "sortie", select="min-risk").require_allocation()
+    assert any("is an upper bound" in n for n in bounded.notes)
+    for mine, theirs in zip(bounded.robots, exact.robots, strict=True):
+        if mine.points:
+            assert mine.mask_risk >= theirs.mask_risk and mine.mask_risk_route == ()
+
+
 def test_shield_admits_only_what_fits_both_budgets_and_keeps_the_way_home():
     table = golden_table()
     both = {"p1": 1, "p2": 1}

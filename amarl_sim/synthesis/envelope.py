@@ -24,6 +24,9 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable
 
@@ -38,6 +41,9 @@ class Envelope:
         risk_route: a route that reaches it, depot to depot.
         energy_pct: the largest expected energy (% of the battery) of a route the mask allows.
         energy_route: a route that reaches it.
+        exact: whether both are the worst routes' values; False for a share too large for the
+            exact programme (:data:`MAX_ROUTE_STATES`): then ``risk`` and ``energy_pct`` are
+            upper bounds and the routes are empty.
     """
 
     robot_id: str
@@ -45,95 +51,192 @@ class Envelope:
     risk_route: tuple[str, ...]
     energy_pct: float
     energy_route: tuple[str, ...]
+    exact: bool = True
+
+
+#: The most (location, visits left) states a :class:`RouteCosts` solves exactly: (k + 1) times
+#: the product of (visits + 1) over its k points, 1,114,112 at k = 8 and V = 3 (nine points at
+#: V = 3 are 2,621,440: over it). Above it the costs are bounded instead (:attr:`RouteCosts.exact`).
+MAX_ROUTE_STATES = 2_000_000
 
 
 class RouteCosts:
     """Extreme costs of finishing a robot's visits: a dynamic programme over (location, visits
-    left), every order and every return to the depot the mask allows, memoised across queries.
+    left), every order and every return to the depot the mask allows.
+
+    The programme is solved for every state at once, in numpy, layer by layer of the visits left
+    (a state's value needs only states with one visit fewer, and the depot's of its own layer):
+    about a second for 2 million states, against minutes for the same recursion in Python. Its
+    arithmetic is the recursion's, in the same order, and ties between two routes of equal cost
+    go as a comparison of ``(cost, route)`` tuples would (to the greater, or for ``min`` the
+    lesser, name of the next place), so values and routes are those of the recursion, bit for bit.
+
+    Where the states are more than ``max_states`` the costs are bounded instead
+    (:attr:`exact` is False; routes are empty): from above for ``max``, every visit entering its
+    point by its dearest leg, inspecting and going home (no route the mask allows costs more); from
+    below for ``min``, every visit by its cheapest leg plus the cheapest way home.
 
     Args:
         table: the abstraction table.
         robot_id: the robot.
-        points: the points it may visit.
+        visits: the most visits it may make at each point (its share).
         quantity: ``risk`` or ``energy_pct``.
         pick: ``max`` (the worst route) or ``min`` (the cheapest).
-        shared: those of ``points`` that another robot also has visits at: one may be reserved
+        shared: those of ``visits`` that another robot also has visits at: one may be reserved
             when the robot decides, so it does not keep the robot from going home.
+        max_states: the most states solved exactly (default :data:`MAX_ROUTE_STATES`).
+
+    Raises:
+        MissingLegError: the table lacks a depot leg of one of the points.
     """
 
     def __init__(
         self,
         table: AbstractionTable,
         robot_id: str,
-        points: Iterable[str],
+        visits: Mapping[str, int],
         quantity: str,
-        pick: Callable[[list[tuple[float, tuple[str, ...]]]], tuple[float, tuple[str, ...]]],
+        pick: Callable[..., Any],
         shared: Iterable[str] = (),
+        max_states: int | None = None,
     ) -> None:
-        self.points = tuple(sorted(points))
-        self._shared = frozenset(shared)
+        if pick not in (max, min):
+            raise ValueError(f"pick must be max or min, got {pick!r}")
+        self.points = tuple(sorted(visits))
+        self._quota = np.array([max(0, int(visits[p])) for p in self.points], dtype=np.int64)
+        self._maximise = pick is max
+        shared = frozenset(shared)
         rtype = table.robot_type(robot_id)
         for p in self.points:  # the depot legs must be there: a point is served with both
             table.leg(robot_id, DEPOT, p)
             table.leg(robot_id, p, DEPOT)
-        # A missing leg between two points is a move the type cannot make: it is left out.
-        self._leg = {
-            (a, b): getattr(table.legs[(rtype, a, b)], quantity)
-            for a in (DEPOT, *self.points)
-            for b in (DEPOT, *self.points)
-            if a != b and (rtype, a, b) in table.legs
-        }
-        self._dwell = {p: getattr(table.dwell_cost(robot_id, p), quantity) for p in self.points}
-        self._pick = pick
-        self._memo: dict[tuple[str, tuple[int, ...]], tuple[float, tuple[str, ...]]] = {}
+        places = (DEPOT, *self.points)
+        # A missing leg between two points is a move the type cannot make: NaN, left out.
+        self._legs = np.array([[
+            getattr(table.legs[(rtype, a, b)], quantity)
+            if a != b and (rtype, a, b) in table.legs else np.nan
+            for b in places] for a in places])  # fmt: skip
+        self._dwell = np.array([getattr(table.dwell_cost(robot_id, p), quantity)
+                                for p in self.points])  # fmt: skip
+        self._stay_out = np.array([p not in shared for p in self.points], dtype=bool)
+        k = len(self.points)
+        self.states = (k + 1) * int(np.prod(self._quota + 1))
+        self.exact = self.states <= (MAX_ROUTE_STATES if max_states is None else max_states)
+        self._stride = np.cumprod(np.r_[1, self._quota[:-1] + 1]).astype(np.int64)
+        self._value: np.ndarray | None = None
+        self._choice: np.ndarray | None = None
 
     def left_key(self, visits_left: Mapping[str, int]) -> tuple[int, ...]:
         return tuple(max(0, int(visits_left.get(p, 0))) for p in self.points)
 
     def best(self, loc: str, left: tuple[int, ...]) -> tuple[float, tuple[str, ...]]:
         """The picked cost from ``loc`` with ``left`` visits (in ``points`` order) to make, and
-        a route that reaches it (after ``loc``, ending in the depot)."""
-        key = (loc, left)
-        if key in self._memo:
-            return self._memo[key]
-        if not any(left):
-            out = (self._leg[(loc, DEPOT)], (DEPOT,)) if loc != DEPOT else (0.0, ())
-        else:
-            options = []
-            must_stay_out = False  # some point of its own is open: the mask withholds the dock
-            for i, p in enumerate(self.points):
-                # Staying put is no visit (the mask forbids it); a missing leg is no move.
-                if left[i] and p != loc and (loc, p) in self._leg:
-                    must_stay_out = must_stay_out or p not in self._shared
-                    rest = left[:i] + (left[i] - 1,) + left[i + 1 :]
-                    cost, route = self.best(p, rest)
-                    options.append((self._leg[(loc, p)] + self._dwell[p] + cost, (p, *route)))
-            if loc != DEPOT and not must_stay_out:  # back to the dock, then on
-                cost, route = self.best(DEPOT, left)
-                options.append((self._leg[(loc, DEPOT)] + cost, (DEPOT, *route)))
-            out = self._pick(options)
-        self._memo[key] = out
-        return out
+        a route that reaches it (after ``loc``, ending in the depot; empty where not
+        :attr:`exact`)."""
+        if any(n > q for n, q in zip(left, self._quota, strict=True)):
+            raise ValueError(f"visits left {left} exceed the share {tuple(self._quota)}")
+        where = 0 if loc == DEPOT else 1 + self.points.index(loc)
+        if not self.exact:
+            return self._bound(where, np.array(left, dtype=np.int64)), ()
+        if self._value is None:
+            self._solve()
+        code = int(np.dot(left, self._stride)) if left else 0
+        total = float(self._value[where, code])
+        route: list[str] = []
+        while code or where:
+            nxt = int(self._choice[where, code])
+            if nxt < 0:  # nothing left: home
+                route.append(DEPOT)
+                break
+            if nxt == len(self.points):  # back to the dock, visits still left
+                route.append(DEPOT)
+                where = 0
+                continue
+            route.append(self.points[nxt])
+            where, code = 1 + nxt, code - int(self._stride[nxt])
+        return total, tuple(route)
 
     def leg(self, origin: str, target: str) -> float:
         """The leg's cost plus the inspection at ``target`` (none at the depot or staying);
         infinite for a move the table lacks."""
         if origin == target:
             return 0.0
-        cost = self._leg.get((origin, target))
-        if cost is None:
+        places = (DEPOT, *self.points)
+        cost = self._legs[places.index(origin), places.index(target)]
+        if np.isnan(cost):
             return math.inf
-        return cost + self._dwell.get(target, 0.0)
+        return float(cost) + (float(self._dwell[places.index(target) - 1]) if target != DEPOT else 0.0)
+
+    def _bound(self, where: int, left: np.ndarray) -> float:
+        legs = self._legs
+        into = legs[:, 1:]  # (place, point): every leg into each point
+        home = legs[1:, 0]
+        from_here = float(legs[where, 0]) if where else 0.0  # the way home from ``loc``
+        if self._maximise:  # every visit by its dearest way in, and perhaps home after it
+            return from_here + float(np.dot(left, np.nanmax(into, axis=0) + self._dwell + home))
+        if not left.any():
+            return from_here
+        # Every visit by its cheapest way in; the route ends with a leg home from a point it
+        # visits.
+        return float(np.dot(left, np.nanmin(into, axis=0) + self._dwell) + home[left > 0].min())
+
+    def _solve(self) -> None:
+        k, quota, stride = len(self.points), self._quota, self._stride
+        n = int(np.prod(quota + 1))
+        codes = np.arange(n, dtype=np.int64)
+        digits = (codes[:, None] // stride[None, :]) % (quota + 1)[None, :]
+        layer = digits.sum(axis=1)
+        order = np.argsort(layer, kind="stable")
+        edges = np.searchsorted(layer[order], np.arange(int(layer.max(initial=0)) + 2))
+        step = self._legs[:, 1:] + self._dwell[None, :]  # leg into each point, then its inspection
+        can = ~np.isnan(step)
+        home = self._legs[1:, 0]
+        worse = -math.inf if self._maximise else math.inf
+        # Ties go as Python's max / min over (cost, route) would: to the greater / lesser name of
+        # the next place. Points are sorted by name; the depot sits among them at ``dock``.
+        dock = sum(p < DEPOT for p in self.points)
+        value = np.full((k + 1, n), worse)
+        choice = np.full((k + 1, n), -1, dtype=np.int16)
+        value[0, 0] = 0.0
+        value[1:, 0] = home
+        for s in range(1, len(edges) - 1):
+            c = order[edges[s] : edges[s + 1]]
+            best = np.full((k + 1, c.size), worse)
+            pick = np.full((k + 1, c.size), -1, dtype=np.int16)
+            out = np.zeros((k + 1, c.size), dtype=bool)  # a point of its own is open: no dock
+            for i in range(k):
+                valid = can[:, i, None] & (digits[c, i] > 0)[None, :]
+                if not valid.any():
+                    continue
+                v = step[:, i, None] + value[1 + i, c - stride[i]][None, :]
+                # Points in name order: a later one wins a tie under max, loses it under min.
+                better = valid & ((v >= best) if self._maximise else (v < best))
+                best = np.where(better, v, best)
+                pick = np.where(better, i, pick)
+                if self._stay_out[i]:
+                    out |= valid
+            value[0, c], choice[0, c] = best[0], pick[0]
+            via = home[:, None] + best[0][None, :]  # from a point: home, then on from the dock
+            rows = best[1:]
+            tie_to_dock = (pick[1:] < dock) if self._maximise else (pick[1:] >= dock)
+            if self._maximise:
+                better = (via > rows) | ((via == rows) & tie_to_dock)
+            else:
+                better = (via < rows) | ((via == rows) & tie_to_dock)
+            better &= ~out[1:]
+            value[1:, c] = np.where(better, via, rows)
+            choice[1:, c] = np.where(better, k, pick[1:])
+        self._value, self._choice = value, choice
 
 
 def _extreme(
     table: AbstractionTable, robot_id: str, visits: Mapping[str, int], quantity: str, pick,
     shared: Iterable[str],
-) -> tuple[float, tuple[str, ...]]:  # fmt: skip
-    points = [p for p, n in visits.items() if n > 0]
-    costs = RouteCosts(table, robot_id, points, quantity, pick, shared=shared)
-    total, route = costs.best(DEPOT, costs.left_key(visits))
-    return total, (DEPOT, *route)
+) -> tuple[float, tuple[str, ...], bool]:  # fmt: skip
+    share = {p: n for p, n in visits.items() if n > 0}
+    costs = RouteCosts(table, robot_id, share, quantity, pick, shared=shared)
+    total, route = costs.best(DEPOT, costs.left_key(share))
+    return total, ((DEPOT, *route) if costs.exact else ()), costs.exact
 
 
 def envelope(
@@ -151,6 +254,6 @@ def envelope(
         MissingLegError: the table lacks a leg the mask allows (between two of its points).
     """
     shared = frozenset(shared)
-    risk, risk_route = _extreme(table, robot_id, visits, "risk", max, shared)
-    energy, energy_route = _extreme(table, robot_id, visits, "energy_pct", max, shared)
-    return Envelope(robot_id, risk, risk_route, energy, energy_route)
+    risk, risk_route, exact = _extreme(table, robot_id, visits, "risk", max, shared)
+    energy, energy_route, _ = _extreme(table, robot_id, visits, "energy_pct", max, shared)
+    return Envelope(robot_id, risk, risk_route, energy, energy_route, exact)

@@ -156,6 +156,7 @@ def _allocation(
     shares = robot_shares(table, model.commands, ev.path, model.encoding)
     robots = []
     missing = []
+    bounded = []  # robots whose share is too large for the exact envelope programme
     for rid, rtype in table.robots:
         points, visits, route = shares[rid]
         shared = {
@@ -166,6 +167,8 @@ def _allocation(
         except MissingLegError as exc:
             env = None
             missing.append(str(exc))
+        if env is not None and not env.exact:
+            bounded.append(rid)
         robots.append(
             RobotAllocation(
                 robot_id=rid,
@@ -198,6 +201,12 @@ def _allocation(
             "order, V rounds cyclically); a learner masked to its share of the visits may make "
             "them in another order (going home early only when no point of its share is open): "
             "mask_risk bounds every such route (synthesis.envelope)"
+        )
+    if bounded:
+        notes.append(
+            f"the mask envelope of {', '.join(bounded)} is an upper bound, not the worst route "
+            "itself: its share has more states than the exact programme solves "
+            "(synthesis.envelope.MAX_ROUTE_STATES)"
         )
     if mask_team_risk is None:
         notes.append("WARNING: no mask envelope: " + "; ".join(missing))
@@ -277,14 +286,14 @@ def _fitting_choice(
     (``EncodingOptions.assignment``). Either way the Python route values must agree with
     Storm's. None (and ``selection["fallback"]``) when none fits or verifies.
     """
-    search = fitting_allocations(table)
+    search = fitting_allocations(table, keep=max_verified)
     selection.update(searched=search.nodes, exhaustive=search.exhaustive,
-                     fitting=len(search.candidates))  # fmt: skip
+                     fitting=search.fitting)  # fmt: skip
     on_front = {}
     for p in front:
         shares = robot_shares(table, model.commands, p.evaluation.path, model.encoding)
         on_front[frozenset((pt, rid) for rid, (pts, _, _) in shares.items() for pt in pts)] = p
-    for i, cand in enumerate(search.candidates[:max_verified]):
+    for i, cand in enumerate(search.candidates):
         point = on_front.get(frozenset(cand.assignment.items()))
         restricted, built_r = model, built
         if point is None:

@@ -25,6 +25,11 @@ allocation was verified on (every cost an upper bound, ``AbstractionTable.basis`
   (``Decision.stuck``): the environment retires it and, when no robot can make the visits left,
   ends the episode safe but incomplete (outcome ``stopped``).
 
+The cheapest way to finish is exact up to ``envelope.MAX_ROUTE_STATES`` states of a robot's
+share and a lower bound beyond: the way home stays reserved either way, so the shield stays
+sound, and only its foresight (refusing a point from which the visits left cannot be finished)
+is weaker.
+
 Neither guard is ever dropped for the other: an option is admissible only if both fit. Budgets:
 the map's bound split over the robots in proportion to their verified risks (so the budgets sum
 to the bound and each robot's verified route fits its own), and each robot's own battery down to
