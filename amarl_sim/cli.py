@@ -512,6 +512,10 @@ def build_parser() -> argparse.ArgumentParser:
     backend_args(s, action=_Given)
     s.add_argument("--learners", default=None, action=_Given,
                    help="comma-separated (default: the paper's)")  # fmt: skip
+    s.add_argument("--fleet", default=None, action=_Given,
+                   help="robot types, e.g. runner,runner,scutum (default: the paper's)")  # fmt: skip
+    s.add_argument("--fleet-file", default=None, action=_Given,
+                   help="fleet file defining the robot types (default: the bundled one)")  # fmt: skip
     s.add_argument("--methods", default="rl,amarl", action=_Given,
                    help="comma-separated: rl, amarl, amarl-shield")  # fmt: skip
     s.add_argument("--out", default=None, action=_Given,

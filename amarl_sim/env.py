@@ -299,6 +299,12 @@ class PatrolEnv(ParallelEnv):
             self.allocation = {}
             for rid in self.possible_agents:
                 share = allocation.get(rid, [])
+                if isinstance(share, Mapping):
+                    counts = [n for n in share.values()
+                              if isinstance(n, bool) or not isinstance(n, int | np.integer)]  # fmt: skip
+                    if counts:
+                        raise ValueError(f"allocation of {rid}: visits are whole numbers, got "
+                                         f"{counts[0]!r}")  # fmt: skip
                 quotas = (
                     {p: int(n) for p, n in share.items()}
                     if isinstance(share, Mapping)
@@ -314,10 +320,15 @@ class PatrolEnv(ParallelEnv):
                     )
                 self.allocation[rid] = quotas
             given = {p: sum(q.get(p, 0) for q in self.allocation.values()) for p in self.points}
-            short = {p: n for p, n in given.items() if n != self.visits_needed}
+            short = {p: n for p, n in given.items() if n < self.visits_needed}
             if short:  # the mission cannot be done as allocated (a runtime change may want it)
                 logger.warn(f"PatrolEnv: the allocation gives {short} visits of points that need "
                             f"{self.visits_needed} each: the mission cannot be completed")  # fmt: skip
+            extra = {p: n for p, n in given.items() if n > self.visits_needed}
+            if extra:  # robots share a point: whoever comes first makes its visits
+                logger.warn(f"PatrolEnv: the allocation gives {extra} visits of points that need "
+                            f"{self.visits_needed} each: more than needed (robots share them; "
+                            "a point closes when the team has made its visits)")  # fmt: skip
         if shield is not None and self.allocation is None:
             raise ValueError("a shield needs an allocation (it narrows the AMARL mask)")
         self.shield = shield

@@ -159,6 +159,8 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
         "learners": tuple(n.strip() for n in (args.learners or "").split(",") if n.strip()),
         "methods": tuple(m.strip() for m in args.methods.split(",") if m.strip()),
         "out": args.out or "",
+        "fleet": args.fleet or "",
+        "fleet_file": args.fleet_file,
         "noise": args.noise == "on",
         # Where the runs execute, never a setting of the grid's file: the records are the same.
         "backend": args.backend,

@@ -619,14 +619,21 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
         sources.append(Source(sname, at, strength, radius))
 
     m = r.mapping(d["mission"], "mission", _MISSION_FIELDS)
+    # The two limits are what is guaranteed: a default would be a guarantee nobody wrote.
+    for key, what, example in (
+        ("max_risk", "the bound on the team's total risk that synthesis verifies and the shield "
+         "keeps", "max_risk: 0.1"),
+        ("min_battery_pct", "the battery every robot must still hold at the end", "min_battery_pct: 30"),
+    ):  # fmt: skip
+        if key not in m:
+            raise r.fail(f"mission.{key}", f"missing: {what}",
+                         f"add {example} under mission: (the bundled maps' value)")  # fmt: skip
     mission = Mission(
         visits_per_point=r.integer(
             m.get("visits_per_point", 3), "mission.visits_per_point", 1, MAX_VISITS_PER_POINT
         ),
-        max_risk=r.number(m.get("max_risk", 0.1), "mission.max_risk", 0.0, 1.0, lo_open=True),
-        min_battery_pct=r.number(
-            m.get("min_battery_pct", 30.0), "mission.min_battery_pct", 0.0, 99.0
-        ),
+        max_risk=r.number(m["max_risk"], "mission.max_risk", 0.0, 1.0, lo_open=True),
+        min_battery_pct=r.number(m["min_battery_pct"], "mission.min_battery_pct", 0.0, 99.0),
         inspection_s=r.number(
             m.get("inspection_s", 4.0), "mission.inspection_s", 0.0, MAX_MISSION_TIME_S
         ),
@@ -695,7 +702,8 @@ def check_locations_clear(world: World, clearance_m: float, who: str = "") -> No
     for loc in world.locations.values():
         dist = float(distance_to_boxes(np.array(loc.at[0]), np.array(loc.at[1]), boxes))
         if dist < clearance_m:
-            where = "inside a wall" if dist == 0 else f"{dist:.2f} m from a wall"
+            shown = f"{dist:.2f}" if f"{dist:.2f}" != f"{clearance_m:.2f}" else f"{dist:.4f}"
+            where = "inside a wall" if dist == 0 else f"{shown} m from a wall"
             robot = f" for {who}" if who else ""
             raise ConfigError(
                 world.source_file, _location_path(loc.name),
@@ -714,6 +722,17 @@ def check_reachable(world: World, clearance_m: float, who: str = "") -> None:
         j = int(round((loc.at[1] - ymin) / cmap.resolution_m))
         if not reach[i, j]:
             robot = f" {who}" if who else " a robot"
+            local = float(cmap.grid[i, j] - cmap._slack)  # the grid's (conservative) clearance
+            if local < clearance_m:  # the point itself, not the way to it
+                exact = float(distance_to_boxes(np.array(loc.at[0]), np.array(loc.at[1]),
+                                                world.wall_boxes()))  # fmt: skip
+                raise ConfigError(
+                    world.source_file, _location_path(loc.name),
+                    f"{loc.name} at {loc.at} is {exact:.3f} m from a wall: on the limit of the "
+                    f"{clearance_m:.2f} m{robot} needs, within the planner's grid "
+                    f"({cmap.resolution_m * 100:g} cm), so no path can end there",
+                    f"move it at least {cmap.resolution_m * 100:g} cm further into open floor",
+                )  # fmt: skip
             raise ConfigError(
                 world.source_file, _location_path(loc.name),
                 f"no path from the depot reaches {loc.name} for{robot} "

@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 
 import pytest
+import yaml
 
 from amarl_sim import cli
 from amarl_sim.errors import ConfigError
@@ -125,3 +126,27 @@ def test_reproduce_config_errors_stop_the_command_before_any_work(tmp_path, caps
     f.write_text("world: C\nout: " + str(f) + "\n")  # out names the settings file itself
     assert cli.main(["reproduce", "--config", str(f)]) == 2
     assert f"{f}: out: {f}: is an existing file, not a folder" in capsys.readouterr().err
+
+
+def test_a_grid_of_a_robot_type_of_ones_own(tmp_path, capsys):
+    # A fleet file with a type of one's own: the grid's settings file or the command line
+    # names it, and every run of the grid is of that fleet.
+    from amarl_sim import assets
+    from amarl_sim.experiments.reproduce import _jobs
+
+    data = yaml.safe_load(assets.fleet_file_path().read_text())
+    data["robot_types"]["sprinter"] = {**data["robot_types"]["runner"], "max_speed_mps": 0.5}
+    fleet = tmp_path / "fleet.yaml"
+    fleet.write_text(yaml.safe_dump(data))
+    grid = tmp_path / "grid.yaml"
+    grid.write_text(f"world: C\nfleet: [runner, sprinter]\nfleet_file: {fleet}\n")
+    cfg = load_config(grid)
+    assert (cfg.fleet, cfg.fleet_file) == ("runner,sprinter", str(fleet))
+    assert reproduce_config(_args("C", "--fleet", "runner,sprinter", "--fleet-file", str(fleet),
+                                  "--methods", "rl")).fleet_file == str(fleet)  # fmt: skip
+    jobs = _jobs(cfg, tmp_path / "out", tmp_path / "out" / "synthesis" / "allocation.json")
+    assert {(j.fleet, j.fleet_file) for j in jobs} == {("runner,sprinter", str(fleet))}
+    # Without the file the type is unknown, and the message says where the types come from.
+    assert cli.main(["reproduce", "C", "--fleet", "runner,sprinter", "--out",
+                     str(tmp_path / "g")]) == 2  # fmt: skip
+    assert "unknown robot type 'sprinter'" in capsys.readouterr().err

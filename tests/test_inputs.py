@@ -156,7 +156,7 @@ def _square(side_m: float) -> dict:
     return {
         "name": "big", "outline": [[0, 0], [side_m, 0], [side_m, side_m], [0, side_m]],
         "depot": {"at": [5, 5]}, "patrol_points": {"p1": {"at": [8, 8]}},
-        "mission": {"max_risk": 0.1},
+        "mission": {"max_risk": 0.1, "min_battery_pct": 30},
     }  # fmt: skip
 
 

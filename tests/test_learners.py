@@ -438,3 +438,13 @@ def test_linear_epsilon_schedule() -> None:
     learner = Iql(["a"], 2, IqlConfig(epsilon_start=0.5, epsilon_end=0.0, epsilon_decay_episodes=4))
     learner.begin_episode(2)
     assert learner.epsilon == pytest.approx(0.25)
+
+
+def test_a_numpy_action_count_as_gymnasium_gives_it() -> None:
+    # ``env.action_space(agent).n`` is a numpy integer; the state stays plain JSON.
+    learner = Iql(["a"], np.int64(6))
+    assert learner.n_actions == 6 and type(learner.n_actions) is int
+    json.dumps(learner.state_dict())
+    for bad in (True, 0, 2.0, np.float64(3)):
+        with pytest.raises(ValueError, match="n_actions"):
+            Iql(["a"], bad)

@@ -72,3 +72,10 @@ def test_an_allocation_that_cannot_complete_the_mission_is_said(plant_c, monkeyp
     assert not said
     with pytest.raises(ValueError, match="not a string"):
         PatrolEnv(plant_c, allocation={"robot_0": "p1"})
+    # Two robots sharing a point: more visits than it needs, which can be completed.
+    points = list(plant_c.world.point_names)
+    PatrolEnv(plant_c, allocation={"robot_0": points, "robot_1": points[:1]}).close()
+    assert len(said) == 1 and "more than needed" in said[0] and "cannot" not in said[0]
+    for count in ("3", 2.7, True):
+        with pytest.raises(ValueError, match="visits are whole numbers"):
+            PatrolEnv(plant_c, allocation={"robot_0": {points[0]: count}})

@@ -185,6 +185,23 @@ def test_folder_kinds_are_told_by_the_files(tmp_path: Path, grid: Path) -> None:
     assert folder_kinds(tmp_path / "d") == {}
 
 
+def test_synth_and_train_keep_off_a_synthesis_of_another_fleet(tmp_path: Path, plant_c,
+                                                               capsys) -> None:  # fmt: skip
+    # A run given its allocation with --allocation would read the other fleet's (and guard its
+    # robots with that table): synth refuses to write over it, and train to write into it.
+    out = tmp_path / "synth"
+    assert main(["synth", "C", "--json", "--out", str(out)]) == 0
+    assert set(folder_kinds(out)) == {FolderKind.SYNTHESIS}
+    before = snapshot(out)
+    capsys.readouterr()
+    assert main(["synth", "C", "--fleet", "runner,scutum", "--json", "--out", str(out)]) == 2
+    assert "holds a synthesis for another fleet" in capsys.readouterr().err
+    assert main([*TRAIN, "--out", str(out)]) == 2
+    assert "this folder holds a synthesis (model.prism" in capsys.readouterr().err
+    assert snapshot(out) == before
+    assert main(["synth", "C", "--json", "--out", str(out)]) == 0  # the same one again: fine
+
+
 # ------------------------------------------------------------ the grid's checks, up front
 
 

@@ -164,6 +164,38 @@ def test_shield_refuses_an_allocation_it_cannot_use(tmp_path: Path, plant_c) -> 
     assert not (tmp_path / "run" / "episodes.csv").exists()  # refused before any episode
 
 
+def test_shield_and_monitor_refuse_a_table_of_another_synthesis(tmp_path: Path, plant_c) -> None:
+    # The table beside an allocation sets the shield's budgets and the monitor's expectations:
+    # one of another world, fleet or calibration is refused before any episode, naming it.
+    from amarl_sim.experiments.checks import check_allocation_table
+
+    synth = Path(train.run(TrainConfig(world="C", learner="iql", method="amarl", episodes=1,
+                                       out=str(tmp_path / "ok"), progress=False)).out) / "synthesis"  # fmt: skip
+    alloc = json.loads((synth / "allocation.json").read_text())
+    table = json.loads((synth / "abstraction.json").read_text())
+    assert check_allocation_table(synth / "abstraction.json", alloc, "a.json").world == "C"
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "allocation.json").write_text(json.dumps(alloc))
+    for field, changed, message in (
+        ("world_hash", {"world_hash": "0123456789abcdef"}, "another world"),
+        ("fleet_hash", {"fleet_hash": "0123456789abcdef"}, "another fleet"),
+        ("robots", {"robots": [["robot_0", "runner"], ["robot_1", "scutum"]]}, "not the allocation's"),
+        ("basis", {"basis": "mean"}, "verified on"),
+    ):  # fmt: skip
+        (mine / "abstraction.json").write_text(json.dumps({**table, **changed}))
+        with pytest.raises(ConfigError, match=message) as caught:
+            check_allocation_table(mine / "abstraction.json", alloc, mine / "allocation.json")
+        assert caught.value.field == field and caught.value.source.endswith("abstraction.json")
+    for method, monitor in (("amarl-shield", False), ("amarl", True)):
+        cfg = TrainConfig(world="C", learner="iql", method=method, episodes=1, progress=False,
+                          monitor=monitor, out=str(tmp_path / f"run_{method}"),
+                          allocation_file=str(mine / "allocation.json"))  # fmt: skip
+        with pytest.raises(ConfigError, match="verified on"):
+            train.run(cfg)
+        assert not (tmp_path / f"run_{method}" / "episodes.csv").exists()
+
+
 def test_a_method_keeps_its_colour_whichever_methods_a_figure_shows() -> None:
     import matplotlib
 
@@ -199,3 +231,9 @@ def test_amarl_without_an_allocation_reports_its_synthesis_on_stderr(tmp_path: P
     assert "synthesising map C's allocation with Storm" in err
     assert "synthesised map C: a safe allocation" in err
     assert (Path(res.out) / "synthesis" / "allocation.json").exists()
+
+
+def test_a_fleet_given_as_a_list_is_the_fleet_given_as_text() -> None:
+    assert TrainConfig(fleet=["runner", "scutum"]) == TrainConfig(fleet="runner,scutum")
+    with pytest.raises(ConfigError, match="expected robot types"):
+        TrainConfig(fleet=2)

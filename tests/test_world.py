@@ -73,6 +73,18 @@ def test_unreachable_point(tmp_path: Path, world_c_data: dict) -> None:
     _expect(tmp_path, d, "patrol_points.p2", "no path from the depot reaches p2")
 
 
+def test_a_point_on_the_clearance_limit_is_told_apart_from_an_unreachable_one(
+    tmp_path: Path, world_c_data: dict
+) -> None:
+    # Exactly the clearance from the corridor's north wall: the point passes the distance
+    # check, the planner's grid has no cell with room for a robot there. The fix is to move it,
+    # not to open a door.
+    assert world_c_data["wall_thickness_m"] == 0.2  # the wall's face at y = 7.35
+    world_c_data["patrol_points"]["p2"] = {"at": [14.0, 7.65]}
+    err = _expect(tmp_path, world_c_data, "patrol_points.p2.at", "on the limit")
+    assert "further into open floor" in err.fix and "door" not in err.fix
+
+
 def test_negative_strength(tmp_path: Path, world_c_data: dict) -> None:
     world_c_data["sources"][0]["strength_gy_per_h_at_1m"] = -5
     _expect(tmp_path, world_c_data, "sources[0].strength_gy_per_h_at_1m", "out of range")
@@ -84,6 +96,15 @@ def test_negative_strength(tmp_path: Path, world_c_data: dict) -> None:
 def test_limit_out_of_range(tmp_path: Path, world_c_data: dict, field: str, value: float) -> None:
     world_c_data["mission"][field] = value
     _expect(tmp_path, world_c_data, f"mission.{field}", "out of range")
+
+
+@pytest.mark.parametrize("field", ["max_risk", "min_battery_pct"])
+def test_the_limits_that_are_guaranteed_must_be_written(tmp_path: Path, world_c_data: dict,
+                                                        field: str) -> None:  # fmt: skip
+    # A default would be a bound that synthesis verifies and the shield keeps, unwritten.
+    del world_c_data["mission"][field]
+    err = _expect(tmp_path, world_c_data, f"mission.{field}", "missing")
+    assert f"add {field}: " in err.fix
 
 
 def test_point_names_must_be_p1_to_pk(tmp_path: Path, world_c_data: dict) -> None:

@@ -57,6 +57,7 @@ class FolderKind(StrEnum):
     TRAINING_RUN = "a training run"  # amarl train: config.json, checkpoint.json, episodes.csv
     REPRODUCE_GRID = "a reproduce grid"  # amarl reproduce: runs/, synthesis/, summary.md
     PAPER = "a paper folder"  # amarl paper: map_<x>/ grids, report.md
+    SYNTHESIS = "a synthesis"  # amarl synth: model.prism, pareto.csv, allocation.json
 
 
 #: The entries that tell a folder's kind, besides a paper's ``map_<x>/`` folders. A training
@@ -65,6 +66,9 @@ class FolderKind(StrEnum):
 _RUN_MARKS = ("config.json", "checkpoint.json", "episodes.csv")
 _GRID_MARKS = ("runs", "summary.md", "grid.log")
 _PAPER_MARKS = ("report.md", "report.html")
+#: ``amarl synth``'s own files: a training run keeps copies of its allocation.json and
+#: abstraction.json, but its model is in its ``synthesis/`` folder.
+_SYNTH_MARKS = ("model.prism", "model.props", "pareto.csv")
 
 
 def folder_kinds(folder: Path) -> dict[FolderKind, list[str]]:
@@ -86,6 +90,9 @@ def folder_kinds(folder: Path) -> dict[FolderKind, list[str]]:
     if paper or (maps and (".lock" in names or "grid.log" in names)):
         kinds[FolderKind.PAPER] = paper + maps
         return kinds
+    synth = [n for n in _SYNTH_MARKS if n in names]
+    if synth:
+        kinds[FolderKind.SYNTHESIS] = synth
     grid = [n + "/" * names[n] for n in _GRID_MARKS if n in names]
     if not grid and not run and names.get("synthesis"):
         grid = ["synthesis/"]
@@ -111,6 +118,30 @@ def check_folder_kind(folder: Path, kind: FolderKind, option: str = "--out") -> 
         "it would overwrite its files",
         f"use another {option}: a new folder, or one that holds {kind} of these settings",
     )  # fmt: skip
+
+
+def check_synthesis_folder(folder: Path, world: World, fleet: Fleet) -> None:
+    """Raise if ``folder`` holds another kind of output than a synthesis, or a synthesis of
+    another world or fleet, which ``amarl synth`` would write over (a run given its
+    allocation.json with ``--allocation`` would then read another mission's)."""
+    check_folder_kind(folder, FolderKind.SYNTHESIS)
+    path = Path(folder) / "allocation.json"
+    if not path.is_file():
+        return
+    try:
+        prov = json.loads(path.read_text()).get("provenance", {})
+    except (OSError, ValueError, AttributeError):
+        prov = {}
+    if not isinstance(prov, dict):
+        return
+    for key, mine in (("world_hash", world.hash), ("fleet_hash", fleet.hash)):
+        if prov.get(key) and prov[key] != mine:
+            raise ConfigError(
+                str(path), f"provenance.{key}",
+                f"this folder holds a synthesis for another {key.split('_')[0]} "
+                f"({prov[key]} != {mine}): writing this one would overwrite it",
+                f"use another --out, or delete {path} to write over it",
+            )  # fmt: skip
 
 
 def check_same_settings(
@@ -210,6 +241,55 @@ def check_allocation_file(path: str | Path, world: World, fleet: Fleet) -> dict[
         raise ConfigError(src, "robots", f"robots {sorted(seen)} differ from the fleet's "
                           f"{list(fleet.robot_ids)}", "synthesise for this fleet")  # fmt: skip
     return data
+
+
+def check_allocation_table(path: str | Path, allocation: dict[str, Any],
+                           allocation_src: str | Path, what: str = "the shield") -> Any:  # fmt: skip
+    """The abstraction table beside an allocation (``amarl synth`` writes both), read and checked
+    to be the one the allocation was verified on: the same world, fleet, robots and basis. The
+    shield's budgets and the monitor's expectations come from it, so a table of another
+    synthesis would guard the robots with another plant's costs.
+
+    Raises:
+        ConfigError: naming the table, the field that does not match, and the allocation.
+    """
+    from amarl_sim.abstraction.table import AbstractionTable
+
+    path = Path(path)
+    fix = (f"keep the abstraction.json that amarl synth wrote with {Path(allocation_src).name} "
+           "beside it, or synthesise again (amarl synth)")  # fmt: skip
+    data = read_json_file(path, "abstraction table", fix)
+    try:
+        table = AbstractionTable.from_dict(data)
+    except (KeyError, TypeError, ValueError) as exc:
+        detail = f"{exc.field}: {exc.problem}" if isinstance(exc, ConfigError) else repr(exc)
+        raise ConfigError(str(path), "(file)", f"{what} needs the abstraction table, and this is "
+                          f"not one: {detail}", fix) from None  # fmt: skip
+    prov = allocation.get("provenance", {}) if isinstance(allocation.get("provenance"), dict) else {}
+    mine = {"world_hash": table.world_hash, "fleet_hash": table.fleet_hash}
+    for key, value in mine.items():
+        if prov.get(key) and value and prov[key] != value:
+            raise ConfigError(
+                str(path), key,
+                f"the table is for another {key.split('_')[0]} ({value}) than the allocation "
+                f"{allocation_src} ({prov[key]})", fix,
+            )  # fmt: skip
+    robots = [(r.get("robot_id"), r.get("robot_type")) for r in allocation.get("robots", [])
+              if isinstance(r, dict)]  # fmt: skip
+    if robots and all(t is not None for _, t in robots) and tuple(robots) != table.robots:
+        raise ConfigError(
+            str(path), "robots",
+            f"the table's robots {[list(r) for r in table.robots]} are not the allocation's "
+            f"{[list(r) for r in robots]} ({allocation_src})", fix,
+        )  # fmt: skip
+    basis = allocation.get("table_basis")
+    if isinstance(basis, str) and basis != table.basis:
+        raise ConfigError(
+            str(path), "basis",
+            f"the table's costs are {table.basis!r}, the allocation {allocation_src} was verified "
+            f"on {basis!r}", fix,
+        )  # fmt: skip
+    return table
 
 
 def _round_up(x: float, digits: int = 3) -> float:

@@ -671,8 +671,11 @@ def _map_folders(source: Path) -> list[tuple[str, Path]]:
         if (folder / "episodes.csv.gz").exists() or (folder / "runs").is_dir():
             found.append((name, folder))
     if not found:
-        raise ConfigError(str(source), "(folder)", "holds no map_<x> folder with records",
-                          "give an amarl paper output folder or docs/results")  # fmt: skip
+        maps = ", ".join(f"map_{n.lower()}" for n in PAPER_GRID)
+        raise ConfigError(str(source), "(folder)", f"holds no folder of the paper's maps with "
+                          f"records ({maps}); the report is of the paper's grid",
+                          "give an amarl paper output folder or docs/results; a grid of "
+                          "another world has its own summary.md")  # fmt: skip
     return found
 
 

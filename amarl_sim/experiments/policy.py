@@ -24,7 +24,7 @@ from typing import Any
 from amarl_sim.cachefile import write_text_atomic
 from amarl_sim.env import OBSERVATION_VERSION, observation_names
 from amarl_sim.errors import ConfigError
-from amarl_sim.experiments.checks import read_json_file
+from amarl_sim.experiments.checks import check_allocation_table, read_json_file
 from amarl_sim.fleet import Fleet
 from amarl_sim.learners import LEARNERS, Learner, make_learner
 from amarl_sim.world import World
@@ -167,6 +167,8 @@ def build(run_dir: str | Path) -> dict[str, Any]:
         if found is None:
             raise ConfigError(str(tables[-1]), "(file)", "the shield's abstraction table is "
                               "missing", "keep abstraction.json next to allocation.json")  # fmt: skip
+        check_allocation_table(found, allocation if isinstance(allocation, dict) else {},
+                               run / "allocation.json")  # fmt: skip
         abstraction = read_json_file(found, "abstraction table")
     version = checkpoint.get("observation_version", 1) if isinstance(checkpoint, dict) else 1
     return {

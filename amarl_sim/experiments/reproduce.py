@@ -48,6 +48,7 @@ class ReproduceConfig:
         out: output folder.
         learners: learners to run (default: the paper's for this map).
         fleet: robot types (default: the paper's for this map).
+        fleet_file: the fleet file defining the robot types (default: the bundled one).
         methods: any of ``rl``, ``amarl`` and ``amarl-shield``.
         noise: the noisy plant (the default) or the deterministic one, for calibration and
             training alike.
@@ -70,6 +71,7 @@ class ReproduceConfig:
     out: str = ""
     learners: tuple[str, ...] = ()
     fleet: str = ""
+    fleet_file: str | None = None
     methods: tuple[str, ...] = ("rl", "amarl")
     noise: bool = True
     progress: bool = True
@@ -106,8 +108,8 @@ class ReproduceConfig:
 
 
 #: Settings a grid's YAML file may hold (``ReproduceConfig``'s fields of the same names).
-CONFIG_FIELDS = ("world", "fleet", "learners", "methods", "seeds", "episodes", "workers", "out",
-                 "noise")  # fmt: skip
+CONFIG_FIELDS = ("world", "fleet", "fleet_file", "learners", "methods", "seeds", "episodes",
+                 "workers", "out", "noise")  # fmt: skip
 
 
 def _names(value: Any, src: str, key: str) -> tuple[str, ...]:
@@ -126,7 +128,7 @@ def read_config(path: str | Path) -> dict[str, Any]:
     """The settings of a grid's YAML file, checked, as ``ReproduceConfig`` keyword fields.
 
     Fields (all optional): ``world`` (a bundled name or a world file), ``fleet`` (robot types,
-    a list or ``runner,runner``), ``learners`` and ``methods`` (lists, or comma-separated),
+    a list or ``runner,runner``), ``fleet_file`` (the file defining them), ``learners`` and ``methods`` (lists, or comma-separated),
     ``seeds``, ``episodes``, ``workers`` (whole numbers), ``out`` (a folder; relative paths,
     like the command line's, from the current folder) and ``noise`` (true or false).
 
@@ -145,7 +147,7 @@ def read_config(path: str | Path) -> dict[str, Any]:
         if key not in CONFIG_FIELDS:
             raise ConfigError(src, str(key), "unknown setting",
                               f"use one of: {', '.join(CONFIG_FIELDS)}")  # fmt: skip
-        if key in ("world", "out"):
+        if key in ("world", "out", "fleet_file"):
             if not isinstance(value, str) or not value.strip():
                 raise ConfigError(src, key, f"expected a name or path, got {value!r}"[:120])
             fields[key] = value
@@ -250,8 +252,9 @@ def check_grid(cfg: ReproduceConfig) -> None:
     check_folder_kind(out, FolderKind.REPRODUCE_GRID)
     key = Path(cfg.world).stem.upper()
     load_world(assets.world_path(cfg.world), check_reachability=False)
+    types_file = assets.fleet_file_path(cfg.fleet_file)
     make_fleet(cfg.fleet or PAPER_FLEETS.get(key, "runner,runner"),
-               load_robot_types(assets.fleet_file_path()), "reproduce")  # fmt: skip
+               load_robot_types(types_file), str(types_file))  # fmt: skip
     allocation_file = out / "synthesis" / "allocation.json"
     pending = not allocation_file.exists()  # synthesised later: its digest is checked then
     for job in _jobs(cfg, out, allocation_file):
@@ -269,7 +272,8 @@ def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainC
         for method in cfg.methods:
             for seed in range(cfg.seeds):
                 t = TrainConfig(
-                    world=cfg.world, fleet=fleet, learner=learner, method=method,
+                    world=cfg.world, fleet=fleet, fleet_file=cfg.fleet_file, learner=learner,
+                    method=method,
                     episodes=cfg.episodes, seed=seed, progress=False, noise=cfg.noise,
                     allocation_file=str(allocation_file) if Method(method).constrained else None,
                     **cfg.train_overrides,
@@ -299,14 +303,15 @@ def prepare(cfg: ReproduceConfig) -> Grid:
     check_folder_kind(out, FolderKind.REPRODUCE_GRID)
     # World and fleet before any planning; the allocation before any worker starts.
     world = load_world(assets.world_path(cfg.world), check_reachability=False)
-    fleet_types = make_fleet(fleet, load_robot_types(assets.fleet_file_path()), "reproduce")
+    types_file = assets.fleet_file_path(cfg.fleet_file)
+    fleet_types = make_fleet(fleet, load_robot_types(types_file), str(types_file))
     if cfg.train_overrides.get("scenario"):
         from amarl_sim.runtime.scenarios import parse_scenario
 
         parse_scenario(cfg.train_overrides["scenario"], world, fleet_types, cfg.episodes)
     out.mkdir(parents=True, exist_ok=True)
     # Plan here, once, before the workers start: each would otherwise plan a cold cache itself.
-    plant = load_plant(cfg.world, fleet, progress=cfg.progress)
+    plant = load_plant(cfg.world, fleet, cfg.fleet_file, progress=cfg.progress)
     allocation_file = out / "synthesis" / "allocation.json"
     if any(Method(m).constrained for m in cfg.methods):
         if not allocation_file.exists():

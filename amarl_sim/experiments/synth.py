@@ -27,8 +27,11 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
     """
     import dataclasses
 
+    from amarl_sim.experiments.checks import check_synthesis_folder
     from amarl_sim.synthesis import synthesise, write_outputs
 
+    if out is not None:  # before the calibration: what the folder holds is not written over
+        check_synthesis_folder(Path(out), plant.world, plant.fleet)
     table, report = derive_abstraction(plant, calibration, progress=progress, workers=workers)
     name = plant.world.name
     if progress:

@@ -26,6 +26,7 @@ from amarl_sim.env import OBSERVATION_VERSION, BatterySchedule, PatrolEnv, Rewar
 from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.checks import (
     check_allocation_file,
+    check_allocation_table,
     check_same_settings,
     read_checkpoint,
     read_json_file,
@@ -55,7 +56,7 @@ class TrainConfig:
 
     Args:
         world: bundled world name or world file.
-        fleet: robot types, e.g. ``runner,runner``.
+        fleet: robot types, e.g. ``runner,runner`` (or a list of their names).
         learner: a key of ``LEARNERS``.
         method: ``rl``, ``amarl`` or ``amarl-shield`` (AMARL with the runtime shield).
         episodes: episodes to train.
@@ -94,6 +95,11 @@ class TrainConfig:
     scenario: str | None = None
 
     def __post_init__(self) -> None:
+        if isinstance(self.fleet, list | tuple) and all(isinstance(t, str) for t in self.fleet):
+            object.__setattr__(self, "fleet", ",".join(self.fleet))  # ["runner", "runner"]
+        if not isinstance(self.fleet, str):
+            raise ConfigError("train", "fleet", f"expected robot types, got {self.fleet!r}",
+                              'give them as "runner,runner" or ["runner", "runner"]')  # fmt: skip
         if self.learner not in LEARNERS:
             raise ConfigError("train", "learner", f"unknown learner {self.learner!r}",
                               f"use one of: {', '.join(LEARNERS)}")  # fmt: skip
@@ -196,12 +202,7 @@ def _load_shield(
     robot's battery down to the map's minimum."""
     folder = Path(cfg.allocation_file).parent if cfg.allocation_file else out / "synthesis"
     path = folder / "abstraction.json"
-    try:
-        table = AbstractionTable.from_json(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(str(path), "(file)", f"the shield needs the abstraction table: {exc}",
-                          "keep abstraction.json next to allocation.json (amarl synth writes "
-                          "both)") from None  # fmt: skip
+    table = check_allocation_table(path, alloc, cfg.allocation_file or folder / "allocation.json")
     if cfg.allocation_file:
         # The run keeps its copy beside its allocation's (allocation.json): the folder holds
         # what its policy needs when it is moved or exported.
@@ -410,16 +411,12 @@ def _check_inputs(cfg: TrainConfig, out: Path) -> None:
         parse_scenario(cfg.scenario, world, fleet, cfg.episodes)
     if not Method(cfg.method).constrained or not cfg.allocation_file:
         return
-    check_allocation_file(cfg.allocation_file, world, fleet)
-    if cfg.monitor and not (Path(cfg.allocation_file).parent / "abstraction.json").is_file():
-        raise ConfigError(str(Path(cfg.allocation_file).parent / "abstraction.json"), "(file)",
-                          "the monitor needs the abstraction table",
-                          "keep abstraction.json next to allocation.json")  # fmt: skip
+    allocation = check_allocation_file(cfg.allocation_file, world, fleet)
     table = Path(cfg.allocation_file).parent / "abstraction.json"
-    if Method(cfg.method) == Method.AMARL_SHIELD and not table.is_file():
-        raise ConfigError(str(table), "(file)", "the shield needs the abstraction table",
-                          "keep abstraction.json next to allocation.json (amarl synth writes "
-                          "both)")  # fmt: skip
+    for needed, what in ((cfg.monitor, "the monitor"),
+                         (Method(cfg.method) == Method.AMARL_SHIELD, "the shield")):  # fmt: skip
+        if needed:
+            check_allocation_table(table, allocation, cfg.allocation_file, what)
 
 
 def settings_record(cfg: TrainConfig) -> dict[str, Any]:

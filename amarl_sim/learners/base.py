@@ -317,12 +317,13 @@ class Learner(ABC):
             raise ValueError(f"agents must be strings, got {agents!r}")
         if len(set(agents)) != len(agents):
             raise ValueError(f"agents must be unique, got {agents!r}")
-        if isinstance(n_actions, bool) or not isinstance(n_actions, int) or n_actions < 1:
+        # Integers of numpy too: gymnasium's ``Discrete(n).n`` is a numpy integer.
+        if isinstance(n_actions, bool) or not isinstance(n_actions, int | np.integer) or n_actions < 1:
             raise ValueError(f"n_actions must be an integer >= 1, got {n_actions!r}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
             raise ValueError(f"seed must be an integer, got {seed!r}")
         self.agents: tuple[str, ...] = agents
-        self.n_actions = n_actions
+        self.n_actions = int(n_actions)
         self.seed = int(seed)
         self.rng = np.random.default_rng(self.seed)
         self.episode = 0

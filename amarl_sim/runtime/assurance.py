@@ -298,7 +298,7 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
     """The runtime assurance of a training run: its scenario parsed against the plant, and
     with ``monitor`` the table beside the allocation (``folder/abstraction.json``). A run
     resumed after ``episodes_done`` episodes is replayed to where it was (check ``stopped``)."""
-    from amarl_sim.errors import ConfigError
+    from amarl_sim.experiments.checks import check_allocation_table
     from amarl_sim.runtime.monitor import episode_reports
     from amarl_sim.runtime.scenarios import parse_scenario
 
@@ -306,13 +306,9 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
     table, shares = None, None
     if monitor:
         path = folder / "abstraction.json"
-        try:
-            data = json.loads(path.read_text())
-            table = AbstractionTable.from_dict(data)
-            shares = data.get("calibration", {}).get("residual_shares")
-        except (OSError, ValueError) as exc:
-            raise ConfigError(str(path), "(file)", f"the monitor needs the abstraction table: "
-                              f"{exc}", "keep abstraction.json next to allocation.json") from None  # fmt: skip
+        table = check_allocation_table(path, allocation or {}, folder / "allocation.json",
+                                       "the monitor")  # fmt: skip
+        shares = json.loads(path.read_text()).get("calibration", {}).get("residual_shares")
     make = shield_for(plant.world.mission) if env.shield is not None else None
     if monitor:
         for pattern in RUNTIME_FILES:
