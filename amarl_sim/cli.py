@@ -77,12 +77,13 @@ def _print_rollout(report: dict) -> None:
     print(f"world {report['world']}  fleet {report['fleet']}  seed {report['seed']}  "
           f"sim {report['sim_time_s']:.1f} s  wall {report['wall_time_s']:.2f} s  "
           f"steps {report['physics_steps']}")  # fmt: skip
+    w = max(7, *(len(r["type"]) for r in report["robots"].values()))  # a type of one's own
     print(
-        f"{'robot':8} {'type':7} {'ok':3} {'energy %':>8} {'left %':>7} {'risk':>8} {'dist m':>7} {'time s':>7}"
+        f"{'robot':8} {'type':{w}} {'ok':3} {'energy %':>8} {'left %':>7} {'risk':>8} {'dist m':>7} {'time s':>7}"
     )
     for rid, r in report["robots"].items():
         print(
-            f"{rid:8} {r['type']:7} {'yes' if r['success'] else 'NO':3} {r['energy_used_pct']:8.2f} "
+            f"{rid:8} {r['type']:{w}} {'yes' if r['success'] else 'NO':3} {r['energy_used_pct']:8.2f} "
             f"{r['battery_left_pct']:7.2f} {r['risk']:8.4f} {r['distance_m']:7.2f} {r['sim_time_s']:7.1f}"
             + (f"  {r['failure']}" if r.get("failure") else "")  # why it failed
         )
@@ -129,12 +130,13 @@ def _print_allocation(result) -> None:
         inf = result.infeasibility
         print(f"no safe policy: {inf.describe() if inf else 'infeasible'}")
         return
+    w = max(7, *(len(r.robot_type) for r in a.robots))  # a type of one's own
     print(
-        f"{'robot':8} {'type':7} {'points (visits)':28} {'energy %':>8} {'left %':>7} {'risk':>8}"
+        f"{'robot':8} {'type':{w}} {'points (visits)':28} {'energy %':>8} {'left %':>7} {'risk':>8}"
     )
     for r in a.robots:
         pts = " ".join(f"{p}({r.visits[p]})" for p in r.points) or "-"
-        print(f"{r.robot_id:8} {r.robot_type:7} {pts:28} {r.completed_energy_pct:8.2f} "
+        print(f"{r.robot_id:8} {r.robot_type:{w}} {pts:28} {r.completed_energy_pct:8.2f} "
               f"{r.battery_left_pct:7.2f} {r.completed_risk:8.4f}")  # fmt: skip
     print(f"team: energy {a.completed_team_energy_pct:.2f} %, risk {a.completed_team_risk:.4f} "
           f"(bound {a.max_risk:g}, margin {a.risk_margin:.4f}); battery minimum "

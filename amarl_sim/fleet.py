@@ -246,6 +246,53 @@ def urdf_facts(urdf_path: str | Path) -> dict[str, float]:
     return out
 
 
+def urdf_reach_m(urdf_path: str | Path) -> float:
+    """How far the URDF's collision shapes reach from the base's vertical axis, in the plane:
+    over every link (placed by its joints' origins) every box (its half-diagonal over its two
+    largest sides, whatever its rotation), sphere and cylinder (the larger of its radius and
+    half its length). What a footprint circle must hold."""
+    root = ET.parse(urdf_path).getroot()
+    offset = {}  # link -> (x, y) of its frame in the base's
+
+    def xy(element) -> tuple[float, float]:
+        origin = element.find("origin") if element is not None else None
+        if origin is None or origin.get("xyz") is None:
+            return 0.0, 0.0
+        x, y, *_ = (float(v) for v in origin.get("xyz").split())
+        return x, y
+
+    joints = [(j.find("parent").get("link"), j.find("child").get("link"), xy(j))
+              for j in root.iter("joint")]  # fmt: skip
+    children = {child for _, child, _ in joints}
+    for link in root.iter("link"):
+        if link.get("name") not in children:
+            offset[link.get("name")] = (0.0, 0.0)  # the base
+    for _ in joints:  # chains are short: settle them by repetition
+        for parent, child, (dx, dy) in joints:
+            if parent in offset:
+                offset[child] = (offset[parent][0] + dx, offset[parent][1] + dy)
+    reach = 0.0
+    for link in root.iter("link"):
+        bx, by = offset.get(link.get("name"), (0.0, 0.0))
+        for col in link.findall("collision"):
+            cx, cy = xy(col)
+            geom = col.find("geometry")
+            if geom is None or len(geom) == 0:
+                continue
+            shape = geom[0]
+            if shape.tag == "box":
+                a, b = sorted(float(v) for v in shape.get("size").split())[1:]
+                extent = math.hypot(a / 2, b / 2)
+            elif shape.tag == "sphere":
+                extent = float(shape.get("radius"))
+            elif shape.tag == "cylinder":
+                extent = max(float(shape.get("radius")), float(shape.get("length")) / 2)
+            else:
+                continue  # a mesh: not measured here
+            reach = max(reach, math.hypot(bx + cx, by + cy) + extent)
+    return reach
+
+
 def _check_urdf(robot: RobotType, src: str, base: str) -> None:
     try:
         facts = urdf_facts(robot.urdf)
@@ -261,6 +308,15 @@ def _check_urdf(robot: RobotType, src: str, base: str) -> None:
                 f"{declared} disagrees with the URDF ({value:.4g} in {Path(robot.urdf).name})",
                 "make the fleet file and the URDF agree",
             )  # fmt: skip
+    reach = urdf_reach_m(robot.urdf)
+    if robot.footprint_radius_m < reach - 1e-3:
+        raise ConfigError(
+            src, f"{base}.footprint_radius_m",
+            f"{robot.footprint_radius_m:g} m is less than the {reach:.3f} m the collision shapes "
+            f"of {Path(robot.urdf).name} reach from its centre: paths planned with it would "
+            "bring the robot into the walls",
+            f"use at least {math.ceil(reach * 100) / 100:g}",
+        )  # fmt: skip
 
 
 def make_fleet(spec: str | list[str], types: dict[str, RobotType], source: str) -> Fleet:

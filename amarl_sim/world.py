@@ -409,7 +409,9 @@ class _Reader:
         lo_open: bool = False,
     ) -> float:  # fmt: skip
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(path, f"expected a number, got {describe_value(value)}")
+            fix = ("write it without quotes" if isinstance(value, str) and _numeric(value)
+                   else "write a number (units are in the field's name)")  # fmt: skip
+            raise self.fail(path, f"expected a number, got {describe_value(value)}", fix)
         try:
             v = float(value)
         except OverflowError:
@@ -426,13 +428,22 @@ class _Reader:
     def integer(self, value: Any, path: str, lo: int, hi: int) -> int:
         v = self.number(value, path, lo, hi)
         if v != int(v):
-            raise self.fail(path, f"expected a whole number, got {v:g}")
+            raise self.fail(path, f"expected a whole number, got {v:g}", f"use {round(v)}")
         return int(v)
 
     def point(self, value: Any, path: str) -> Point:
         if not isinstance(value, list | tuple) or len(value) != 2:
-            raise self.fail(path, f"expected [x, y] in metres, got {describe_value(value)}")
+            raise self.fail(path, f"expected [x, y] in metres, got {describe_value(value)}",
+                            "write two numbers, e.g. [4.0, 2.5]")  # fmt: skip
         return (self.number(value[0], path + "[0]"), self.number(value[1], path + "[1]"))
+
+
+def _numeric(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def describe_value(value: Any) -> str:
@@ -487,9 +498,17 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
     """Validate a parsed world mapping (see :func:`load_world`)."""
     r = _Reader(source)
     d = r.mapping(raw, "", _TOP_FIELDS)
-    for req in ("name", "outline", "depot", "patrol_points", "mission"):
+    examples = {
+        "name": "name: my_plant",
+        "outline": "outline: [[0, 0], [20, 0], [20, 12], [0, 12]] (metres, corners in order)",
+        "depot": "depot: {at: [10, 6]}",
+        "patrol_points": "patrol_points: {p1: {at: [6, 10]}}",
+        "mission": "mission: {max_risk: 0.1, min_battery_pct: 30}",
+    }
+    for req, example in examples.items():
         if req not in d:
-            raise r.fail(req, "missing required field", "see docs/worlds.md for the format")
+            raise r.fail(req, "missing required field",
+                         f"add {example}; the bundled map_c.yaml has every field")  # fmt: skip
     name = r.text(d["name"], "name")
     if not _NAME.fullmatch(name):
         raise r.fail(
@@ -560,7 +579,8 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
             raise r.fail(rp + ".rect", f"expected [x0, y0, x1, y1], got {describe_value(rect)}")
         x0, y0, x1, y1 = (r.number(v, f"{rp}.rect[{k}]") for k, v in enumerate(rect))
         if x1 <= x0 or y1 <= y0:
-            raise r.fail(rp + ".rect", "needs x1 > x0 and y1 > y0")
+            raise r.fail(rp + ".rect", f"needs x1 > x0 and y1 > y0, got {rect}",
+                         "give the corners as [x_min, y_min, x_max, y_max]")  # fmt: skip
         for corner in ((x0, y0), (x1, y0), (x1, y1), (x0, y1)):
             if not _inside_outline(corner, outline, thickness / 2):
                 raise r.fail(rp + ".rect", f"corner {corner} lies outside the outline",
@@ -578,7 +598,10 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
             if room not in rooms:
                 raise r.fail(lpath + ".room", f"unknown room {room!r}", "declare it under rooms")
             if not rooms[room].contains(at):
-                raise r.fail(lpath + ".at", f"{at} is not inside room {room!r}")
+                inside = next((rm.name for rm in rooms.values() if rm.contains(at)), None)
+                fix = f"move it into {room!r}" + (f", or name room {inside!r}" if inside else
+                                                  ", or leave room out")  # fmt: skip
+                raise r.fail(lpath + ".at", f"{at} is not inside room {room!r}", fix)
         else:
             room = next((rm.name for rm in rooms.values() if rm.contains(at)), "")
         return Location(lname, at, room)
@@ -704,10 +727,10 @@ def check_locations_clear(world: World, clearance_m: float, who: str = "") -> No
         if dist < clearance_m:
             shown = f"{dist:.2f}" if f"{dist:.2f}" != f"{clearance_m:.2f}" else f"{dist:.4f}"
             where = "inside a wall" if dist == 0 else f"{shown} m from a wall"
-            robot = f" for {who}" if who else ""
+            robot = f"a {who} robot" if who else "a robot"
             raise ConfigError(
                 world.source_file, _location_path(loc.name),
-                f"{loc.name} at {loc.at} is {where}; a robot{robot} needs {clearance_m:.2f} m",
+                f"{loc.name} at {loc.at} is {where}; {robot} needs {clearance_m:.2f} m",
                 "move it into open floor",
             )  # fmt: skip
 
@@ -721,7 +744,7 @@ def check_reachable(world: World, clearance_m: float, who: str = "") -> None:
         i = int(round((loc.at[0] - xmin) / cmap.resolution_m))
         j = int(round((loc.at[1] - ymin) / cmap.resolution_m))
         if not reach[i, j]:
-            robot = f" {who}" if who else " a robot"
+            robot = f" a {who} robot" if who else " a robot"
             local = float(cmap.grid[i, j] - cmap._slack)  # the grid's (conservative) clearance
             if local < clearance_m:  # the point itself, not the way to it
                 exact = float(distance_to_boxes(np.array(loc.at[0]), np.array(loc.at[1]),

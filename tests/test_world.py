@@ -152,6 +152,17 @@ def test_urdf_disagreeing_with_fleet(tmp_path: Path) -> None:
         load_robot_types(f)
 
 
+def test_a_footprint_smaller_than_the_robot_is_refused(tmp_path: Path) -> None:
+    # The Runner's wheel spheres reach 0.32 m from its centre: a 0.1 m footprint would plan
+    # paths that bring it into the walls.
+    f = _fleet_file(tmp_path, lambda t: t["runner"].update(footprint_radius_m=0.1))
+    with pytest.raises(ConfigError) as info:
+        load_robot_types(f)
+    assert info.value.field == "robot_types.runner.footprint_radius_m"
+    assert "0.320 m the collision shapes of runner.urdf reach" in info.value.problem
+    assert info.value.fix == "use at least 0.32"
+
+
 def test_bad_fleet_value_and_unknown_type(tmp_path: Path) -> None:
     f = _fleet_file(tmp_path, lambda t: t["scutum"].update(shielding_factor=0))
     with pytest.raises(ConfigError, match="robot_types.scutum.shielding_factor"):
@@ -187,3 +198,30 @@ def test_the_clearance_map_is_cached_on_disk_and_read_back_the_same(tmp_path, mo
     cached_file.write_bytes(b"torn")  # an unreadable entry is computed again
     monkeypatch.setattr(world_module, "ClearanceMap", ClearanceMap)
     assert np.array_equal(world_module._clearance_map.__wrapped__(w).grid, fresh.grid)
+
+
+@pytest.mark.parametrize(
+    "change,field,fix",
+    [
+        (lambda d: d.pop("depot"), "depot", "add depot: {at:"),
+        (lambda d: d["rooms"]["corridor"].update(rect=[20, 4.75, 0, 7.25]), "rooms.corridor.rect",
+         "[x_min, y_min, x_max, y_max]"),
+        (lambda d: d["patrol_points"]["p1"].update(at=[1, 2, 3]), "patrol_points.p1.at",
+         "two numbers"),
+        (lambda d: d["sources"][0].update(strength_gy_per_h_at_1m="40"),
+         "sources[0].strength_gy_per_h_at_1m", "without quotes"),
+        (lambda d: d["mission"].update(visits_per_point=2.5), "mission.visits_per_point", "use 2"),
+    ],
+)  # fmt: skip
+def test_every_input_error_says_what_would_fix_it(tmp_path: Path, world_c_data: dict, change,
+                                                   field: str, fix: str) -> None:  # fmt: skip
+    change(world_c_data)
+    err = _expect(tmp_path, world_c_data, field, "")
+    assert fix in err.fix, err
+
+
+def test_a_point_outside_its_named_room_is_told_which_room_it_is_in(tmp_path: Path,
+                                                                   world_c_data: dict) -> None:  # fmt: skip
+    world_c_data["patrol_points"]["p1"]["room"] = "corridor"
+    err = _expect(tmp_path, world_c_data, "patrol_points.p1.at", "is not inside room 'corridor'")
+    assert err.fix.startswith("move it into 'corridor', or name room '")

@@ -27,7 +27,8 @@ def read_json_file(path: Path, what: str, fix: str = _DELETE) -> Any:
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(str(path), "(file)", f"no such {what}") from None
+        raise ConfigError(str(path), "(file)", f"no such {what}",
+                          "check the path (relative paths are from the current folder)") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(str(path), "(file)", f"cannot read the {what}: {exc}", fix) from None
     except json.JSONDecodeError as exc:
