@@ -102,17 +102,59 @@ def test_auto_without_a_cluster_on_this_node_is_named(monkeypatch) -> None:
         check_ray_address("auto")
 
 
-def test_an_address_where_something_listens_is_let_through() -> None:
+def _listener(answer: bytes | None):
+    """A port that accepts connections and answers each with ``answer`` (None: stays silent)."""
+    import threading
+
+    head = socket.socket()
+    head.bind(("", 0))  # every interface: Ray connects to this node's IP, not 127.0.0.1
+    head.listen()
+
+    def serve() -> None:
+        while True:
+            try:
+                conn, _ = head.accept()
+            except OSError:
+                return
+            conn.recv(64)
+            if answer is not None:
+                conn.sendall(answer)
+            time.sleep(5 if answer is None else 0.1)
+            conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return head
+
+
+#: What a gRPC server answers an HTTP/2 preface with: a SETTINGS frame (type 4).
+SETTINGS = bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+
+
+def test_an_address_where_a_grpc_server_listens_is_let_through() -> None:
     from amarl_sim.experiments.backends import _ray_endpoint, check_ray_address
 
-    with socket.socket() as head:
-        head.bind(("", 0))  # every interface: Ray connects to this node's IP, not 127.0.0.1
-        head.listen()
+    with _listener(SETTINGS) as head:
         port = head.getsockname()[1]
         check_ray_address(f"127.0.0.1:{port}")
         check_ray_address(f"ray://127.0.0.1:{port}")
     assert _ray_endpoint("ray://head.example") == ("head.example", 10001)
     assert _ray_endpoint("ray://head.example:10002") == ("head.example", 10002)
+
+
+@pytest.mark.parametrize("answer,why", [(None, "no answer within 3 s"),
+                                        (b"HTTP/1.1 400 Bad Request\r\n\r\n", "it answered")])  # fmt: skip
+def test_an_address_where_something_else_listens_fails_at_once(answer, why) -> None:
+    # A web server, or a port that accepts and stays silent: ray.init would wait for minutes.
+    from amarl_sim.experiments.backends import check_ray_address
+
+    with _listener(answer) as head:
+        port = head.getsockname()[1]
+        t0 = time.monotonic()
+        with pytest.raises(ConfigError) as err:
+            check_ray_address(f"127.0.0.1:{port}")
+    assert time.monotonic() - t0 < 10
+    assert "something listens at " in err.value.problem and why in err.value.problem
+    assert "does not speak gRPC" in err.value.problem and "6379" in err.value.fix
 
 
 # --- $AMARL_MAX_GRID_MB ------------------------------------------------------------------------

@@ -217,12 +217,42 @@ def check_ray_address(address: str) -> None:
         return
     host, port = endpoint
     try:
-        socket.create_connection((host, port), timeout=RAY_CONNECT_TIMEOUT_S).close()
+        conn = socket.create_connection((host, port), timeout=RAY_CONNECT_TIMEOUT_S)
     except OSError as exc:  # refused, timed out, unreachable, a host name that does not resolve
         raise ConfigError("--address", address,
                           f"no Ray cluster there: nothing answers at {host}:{port} within "
                           f"{RAY_CONNECT_TIMEOUT_S:g} s ({exc.strerror or exc})",
                           NO_CLUSTER_FIX) from None  # fmt: skip
+    with conn:
+        if os.environ.get("RAY_USE_TLS", "0").lower() in ("0", "false", ""):
+            _check_grpc(conn, address, host, port)
+
+
+#: What an HTTP/2 client sends first (RFC 9113, 3.4): the preface and an empty SETTINGS frame.
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+
+
+def _check_grpc(conn: socket.socket, address: str, host: str, port: int) -> None:
+    """Raise unless what listens at ``conn`` answers as a gRPC server does: Ray's GCS and Ray
+    Client are gRPC (HTTP/2) servers, which answer a client's preface with a SETTINGS frame
+    (type 4) at once. Anything else there (a web server, another program, a port that accepts
+    and stays silent) would keep ``ray.init`` waiting for minutes."""
+    try:
+        conn.sendall(_H2_PREFACE)
+        frame = conn.recv(9)
+    except OSError as exc:
+        frame, why = b"", exc.strerror or str(exc)
+    else:
+        why = f"it answered {frame[:9]!r}" if frame else "it closed the connection"
+    if len(frame) >= 4 and frame[3] == 4:
+        return
+    if not frame and not why.startswith("it closed"):
+        why = f"no answer within {RAY_CONNECT_TIMEOUT_S:g} s ({why})"
+    raise ConfigError("--address", address,
+                      f"no Ray cluster there: something listens at {host}:{port}, but it does "
+                      f"not speak gRPC as Ray's head does: {why}",
+                      "check the port: `ray start --head` prints the cluster's address "
+                      "(HOST:6379 by default; Ray Client HOST:10001)")  # fmt: skip
 
 
 def _init_ray(ray: Any, workers: int, address: str | None) -> None:
