@@ -145,45 +145,38 @@ def run_one(n_robots: int, n_points: int, encoding: str, resolution: float, mult
     }
 
 
+def _search(table, label: dict, **options) -> dict:
+    """One envelope-aware search (``fitting_allocations``) timed: what it found and how far."""
+    from amarl_sim.synthesis.candidates import fitting_allocations
+
+    start = time.perf_counter()
+    search = fitting_allocations(table, **options)
+    wall = time.perf_counter() - start
+    best = search.candidates[0] if search.candidates else None
+    return {**label, "wall_s": wall, "nodes": search.nodes, "exhaustive": search.exhaustive,
+            "fitting": search.fitting, "best_team_risk": best.team_risk if best else None}  # fmt: skip
+
+
 def selection_limits(n_robots: int = 3, n_points: int = 10,
                      limits: tuple[int, ...] = (2_000, 10_000, 30_000)) -> list[dict]:
     """The envelope-aware search of one random table at several exactness limits
     (``candidates.MAX_EXACT_STATES``): its time, and the best allocation it finds."""
-    from amarl_sim.synthesis.candidates import fitting_allocations
-
     table = random_table(n_robots, n_points)
-    out = []
-    for limit in limits:
-        start = time.perf_counter()
-        search = fitting_allocations(table, max_exact_states=limit, keep=16)
-        wall = time.perf_counter() - start
-        best = search.candidates[0] if search.candidates else None
-        out.append({"robots": n_robots, "points": n_points, "max_exact_states": limit,
-                    "wall_s": wall, "nodes": search.nodes, "exhaustive": search.exhaustive,
-                    "fitting": search.fitting,
-                    "best_team_risk": best.team_risk if best else None})  # fmt: skip
-    return out
+    return [_search(table, {"robots": n_robots, "points": n_points, "max_exact_states": limit},
+                    max_exact_states=limit, keep=16) for limit in limits]  # fmt: skip
 
 
 def selection_bound(configs: tuple[tuple[int, int], ...] = ((4, 12), (6, 10))) -> list[dict]:
     """The envelope-aware search with branch and bound for the best 16 (what selection runs)
     against the full listing of every fitting allocation (what it ran before), under the same
     500,000-node cap: time, nodes, whether it finished, and the best allocation found."""
-    from amarl_sim.synthesis.candidates import fitting_allocations
-
     out = []
     for n_robots, n_points in configs:
         table = random_table(n_robots, n_points)
         for keep in (16, None):
-            start = time.perf_counter()
-            search = fitting_allocations(table, keep=keep)
-            wall = time.perf_counter() - start
-            best = search.candidates[0] if search.candidates else None
-            out.append({"robots": n_robots, "points": n_points,
-                        "search": "best 16" if keep else "every fitting one", "wall_s": wall,
-                        "nodes": search.nodes, "exhaustive": search.exhaustive,
-                        "fitting": search.fitting,
-                        "best_team_risk": best.team_risk if best else None})  # fmt: skip
+            label = {"robots": n_robots, "points": n_points,
+                     "search": "best 16" if keep else "every fitting one"}  # fmt: skip
+            out.append(_search(table, label, keep=keep))
     return out
 
 
@@ -327,45 +320,33 @@ def render(rows: list[dict], meta: dict, limits: list[dict] = (), bound: list[di
                 f"| {row['encoding']} | {row['robots']} | {row['points']} | | | | | | | | | | "
                 f"| {row['status']} |"
             )
-    if limits:
-        lines += [
-            "",
-            "## The selection's exactness limit",
-            "",
-            f"The envelope-aware search alone (`fitting_allocations(table, keep=16)`) on the "
-            f"{limits[0]['robots']} x {limits[0]['points']} table above, at several limits on a "
-            "share's exact envelope programme (`candidates.MAX_EXACT_STATES`, the default "
-            "10,000; a share over it gets the sound upper bound). Exact to more points, more "
-            "allocations fit and the best can be better; the search costs more.",
-            "",
-            "| exact up to (states) | wall s | nodes | exhaustive | fitting met | best team risk |",
-            "|---|---|---|---|---|---|",
-        ]
-        for r in limits:
+    sections = (
+        (limits, "The selection's exactness limit",
+         "The envelope-aware search alone (`fitting_allocations(table, keep=16)`) on the "
+         f"{limits[0]['robots'] if limits else ''} x {limits[0]['points'] if limits else ''} "
+         "table above, at several limits on a share's exact envelope programme "
+         "(`candidates.MAX_EXACT_STATES`, the default 10,000; a share over it gets the sound "
+         "upper bound). Exact to more points, more allocations fit and the best can be better; "
+         "the search costs more.",
+         "exact up to (states)", lambda r: f"{r['max_exact_states']:,}"),
+        (bound, "Branch and bound against the full listing",
+         "The envelope-aware search as selection runs it (`keep=16`: branch and bound for the "
+         "best 16 on the verified team risk) and as it ran before (`keep=None`: every fitting "
+         "allocation listed), both capped at 500,000 nodes, on the tables above.",
+         "robots × points | search", lambda r: f"{r['robots']} × {r['points']} | {r['search']}"),
+    )
+    for found, title, text, key, first in sections:
+        if not found:
+            continue
+        cols = key.count("|") + 6
+        lines += ["", f"## {title}", "", text, "",
+                  f"| {key} | wall s | nodes | finished | fitting met | best team risk |",
+                  "|" + "---|" * cols]  # fmt: skip
+        for r in found:
             best = "none" if r["best_team_risk"] is None else f"{r['best_team_risk']:.4f}"
-            lines.append(
-                f"| {r['max_exact_states']:,} | {r['wall_s']:.2f} | {r['nodes']:,} | "
-                f"{'yes' if r['exhaustive'] else 'no'} | {r['fitting']:,} | {best} |"
-            )
-    if bound:
-        lines += [
-            "",
-            "## Branch and bound against the full listing",
-            "",
-            "The envelope-aware search as selection runs it (`keep=16`: branch and bound for the "
-            "best 16 on the verified team risk) and as it ran before (`keep=None`: every "
-            "fitting allocation listed), both capped at 500,000 nodes, on the tables above.",
-            "",
-            "| robots × points | search | wall s | nodes | finished | fitting met | best team risk |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for r in bound:
-            best = "none" if r["best_team_risk"] is None else f"{r['best_team_risk']:.4f}"
-            lines.append(
-                f"| {r['robots']} × {r['points']} | {r['search']} | {r['wall_s']:.2f} | "
-                f"{r['nodes']:,} | {'yes' if r['exhaustive'] else 'no: the cap'} | "
-                f"{r['fitting']:,} | {best} |"
-            )
+            lines.append(f"| {first(r)} | {r['wall_s']:.2f} | {r['nodes']:,} | "
+                         f"{'yes' if r['exhaustive'] else 'no: the cap'} | {r['fitting']:,} | "
+                         f"{best} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
