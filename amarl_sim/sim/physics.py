@@ -66,8 +66,10 @@ class PhysicsSettings:
             raise ValueError(
                 f"control_hz must divide physics_hz ({self.physics_hz}), got {self.control_hz}"
             )
-        if self.physics_hz < 30 or self.physics_hz > 2000:
-            raise ValueError(f"physics_hz must be in [30, 2000], got {self.physics_hz}")
+        # 10 Hz (one step per control tick) is the least that runs; below 30 Hz the fidelity
+        # tolerances fail (benchmarks/results/fidelity_low_rates.md).
+        if self.physics_hz < 10 or self.physics_hz > 2000:
+            raise ValueError(f"physics_hz must be in [10, 2000], got {self.physics_hz}")
         if self.solver_iterations < 1:
             raise ValueError(f"solver_iterations must be >= 1, got {self.solver_iterations}")
 
