@@ -223,6 +223,28 @@ def test_a_method_keeps_its_colour_whichever_methods_a_figure_shows() -> None:
         assert colours[1][kind]["AMARL"] != colours[1][kind]["AMARL + shield"]
 
 
+def test_too_few_seeds_for_a_band_are_drawn_one_curve_each() -> None:
+    # With 2 seeds a 95 % t band is 12.7 standard errors wide and fills the plot: the seeds'
+    # own curves are drawn instead, and the plot says so; from 3 seeds on, the band.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
+
+    from amarl_sim.experiments.report import plot_risk
+
+    for seeds, bands, lines in ((2, 0, 3), (3, 1, 1)):
+        fig, ax = plt.subplots()
+        plot_risk(ax, {"AMARL": [[0.04 + 0.001 * s, 0.05] for s in range(seeds)]}, 0.1, "t")
+        fills = [c for c in ax.collections if isinstance(c, PolyCollection)]
+        curves = [ln for ln in ax.get_lines() if list(ln.get_xdata()) == [1, 2]]  # not the bound
+        notes = [t.get_text() for t in ax.texts]
+        assert (len(fills), len(curves)) == (bands, lines)
+        assert bool(notes) == (seeds < 3) and all("n = 2 seeds" in t for t in notes)
+        plt.close(fig)
+
+
 def test_amarl_without_an_allocation_reports_its_synthesis_on_stderr(tmp_path: Path, plant_c,
                                                                       capsys) -> None:  # fmt: skip
     res = train.run(TrainConfig(world="C", method="amarl", learner="iql", episodes=1,

@@ -97,16 +97,45 @@ def _episode_ticks():
     return MaxNLocator(integer=True)
 
 
+#: Fewer seeds than this are drawn one curve each instead of a band: with 2 seeds the t band
+#: is 12.7 standard errors wide (t with 1 degree of freedom) and fills the plot.
+MIN_SEEDS_FOR_BAND = 3
+
+
+def _spread(ax, series: list[list[float]], colour: str, lo: float, hi: float) -> float:
+    """The spread across seeds behind a mean curve: the 95 % t band (``mean_band``), clipped to
+    the quantity's range [lo, hi], or with fewer than :data:`MIN_SEEDS_FOR_BAND` seeds each
+    seed's own curve. Returns the highest value drawn."""
+    mean, low, high = mean_band(series)
+    x = np.arange(1, len(mean) + 1)
+    if len(series) >= MIN_SEEDS_FOR_BAND:
+        ax.fill_between(x, np.clip(low, lo, hi), np.clip(high, lo, hi), color=colour, alpha=0.2,
+                        lw=0)  # fmt: skip
+        return float(np.nanmax(np.clip(high, lo, hi)))
+    runs = np.array([list(s)[: len(mean)] for s in series], dtype=float)
+    for run in runs:
+        ax.plot(x, run, color=colour, lw=0.6, alpha=0.45)
+    return float(np.nanmax(runs))
+
+
+def _few_seeds_note(ax, curves: dict[str, list[list[float]]]) -> None:
+    few = sorted({len(s) for s in curves.values() if len(s) < MIN_SEEDS_FOR_BAND})
+    if few:
+        n = " or ".join(map(str, few))
+        seeds = "seeds" if max(few) > 1 else "seed"
+        ax.text(0.01, 0.01, f"n = {n} {seeds}: each seed drawn thin (too few for a 95 % band)",
+                transform=ax.transAxes, fontsize=7, va="bottom")  # fmt: skip
+
+
 def plot_risk(ax, curves: dict[str, list[list[float]]], max_risk: float, title: str) -> None:
     """Team risk per episode, mean and band across seeds, with the bound's red zone."""
     top = max_risk * 1.5
     for label, series in curves.items():
-        mean, lo, hi = mean_band(series)
+        mean, _, _ = mean_band(series)
         x = np.arange(1, len(mean) + 1)
         (line,) = ax.plot(x, mean, label=label, lw=1.5, color=METHOD_COLOURS.get(label))
         # Risk cannot be negative: the normal band is clipped at 0.
-        ax.fill_between(x, np.maximum(lo, 0.0), hi, color=line.get_color(), alpha=0.2, lw=0)
-        top = max(top, float(np.nanmax(hi)) * 1.05)
+        top = max(top, _spread(ax, series, line.get_color(), 0.0, math.inf) * 1.05)
     ax.axhspan(max_risk, top, color="red", alpha=0.12, lw=0, label=f"above the bound {max_risk:g}")
     ax.axhline(max_risk, color="red", lw=1)
     ax.set_ylim(0, top)
@@ -115,23 +144,18 @@ def plot_risk(ax, curves: dict[str, list[list[float]]], max_risk: float, title: 
     ax.set_ylabel("team risk (fraction of damage dose)")
     ax.set_title(title)
     ax.legend(fontsize=8, loc="upper right")
+    _few_seeds_note(ax, curves)
 
 
 def plot_battery(ax_line, ax_bar, curves: dict[str, list[list[float]]],
                  shares: dict[str, dict[str, float]], min_battery: float, title: str) -> None:  # fmt: skip
     """Battery left per episode (mean over robots and seeds) and the category shares."""
     for label, series in curves.items():
-        mean, lo, hi = mean_band(series)
+        mean, _, _ = mean_band(series)
         x = np.arange(1, len(mean) + 1)
         (line,) = ax_line.plot(x, mean, label=label, lw=1.5, color=METHOD_COLOURS.get(label))
-        ax_line.fill_between(
-            x,
-            np.clip(lo, 0.0, 100.0),
-            np.clip(hi, 0.0, 100.0),
-            color=line.get_color(),
-            alpha=0.2,
-            lw=0,
-        )
+        _spread(ax_line, series, line.get_color(), 0.0, 100.0)
+    _few_seeds_note(ax_line, curves)
     ax_line.axhline(min_battery, color="red", lw=1, label=f"minimum {min_battery:g} %")
     ax_line.set_ylim(0, 100)
     ax_line.xaxis.set_major_locator(_episode_ticks())
