@@ -12,8 +12,9 @@ skipped.
     python benchmarks/synthesis_scaling.py --encodings allocation
     python benchmarks/synthesis_scaling.py --selection-only   # the selection's sections alone
 
-Two sections follow the grid: the envelope-aware selection's search on one table at several
-exactness limits, and its branch and bound against the full listing of fitting allocations.
+Three sections follow the grid: the envelope-aware selection's search on one table at several
+exactness limits, its branch and bound against the full listing of fitting allocations, and
+the envelope's route programme alone at 8 and 10 points.
 
 Results go to ``benchmarks/results/synthesis_scaling.md`` (``--json``: also ``.json``).
 """
@@ -180,6 +181,33 @@ def selection_bound(configs: tuple[tuple[int, int], ...] = ((4, 12), (6, 10))) -
     return out
 
 
+def route_programme(points: tuple[int, ...] = (8, 10), visits: int = 3) -> list[dict]:
+    """The envelope's route programme (``envelope.RouteCosts``) for one robot holding every
+    point of a 2-robot random table: states, wall time, peak memory of numpy's arrays
+    (tracemalloc), the worst route's risk, and the sound bound beyond the exact limit."""
+    import tracemalloc
+
+    from amarl_sim.synthesis.envelope import RouteCosts
+
+    out = []
+    for k in points:
+        table = random_table(2, k)
+        rid = table.robots[0][0]
+        share = dict.fromkeys(table.points, visits)
+        tracemalloc.start()
+        start = time.perf_counter()
+        costs = RouteCosts(table, rid, share, "risk", max, max_states=10**9)
+        exact = costs.best("depot", (visits,) * k)[0]
+        wall = time.perf_counter() - start
+        peak = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+        bound = RouteCosts(table, rid, share, "risk", max, max_states=0).best(
+            "depot", (visits,) * k)[0]  # fmt: skip
+        out.append({"points": k, "visits": visits, "states": costs.states, "wall_s": wall,
+                    "peak_mb": peak, "worst_risk": exact, "bound_risk": bound})  # fmt: skip
+    return out
+
+
 def run_capped(
     n_robots: int,
     n_points: int,
@@ -225,8 +253,8 @@ def main() -> None:
         help="comma-separated encodings to run (allocation, sortie, paper)",
     )
     parser.add_argument("--selection-only", action="store_true",
-                        help="rerun the selection's sections only, keeping the grid's rows of "
-                        "the results JSON (needs --json's file)")  # fmt: skip
+                        help="rerun the sections after the grid only (selection, route "
+                        "programme), keeping the grid's rows of the results JSON")  # fmt: skip
     args = parser.parse_args()
     stem = Path(args.out)
     if args.selection_only:
@@ -236,7 +264,8 @@ def main() -> None:
         rows, meta = run_grid(args), None
     limits = [] if args.quick else selection_limits()
     bound = [] if args.quick else selection_bound()
-    for row in limits + bound:
+    programme = [] if args.quick else route_programme()
+    for row in limits + bound + programme:
         print(json.dumps(row), flush=True)
     stem.parent.mkdir(parents=True, exist_ok=True)
     meta = meta or {
@@ -251,9 +280,10 @@ def main() -> None:
     }
     if args.json or args.selection_only:
         stem.with_suffix(".json").write_text(json.dumps(
-            {"meta": meta, "rows": rows, "selection_limits": limits, "selection_bound": bound},
+            {"meta": meta, "rows": rows, "selection_limits": limits, "selection_bound": bound,
+             "route_programme": programme},
             indent=2))  # fmt: skip
-    stem.with_suffix(".md").write_text(render(rows, meta, limits, bound))
+    stem.with_suffix(".md").write_text(render(rows, meta, limits, bound, programme))
     print(f"wrote {stem.with_suffix('.md')}")
 
 
@@ -286,7 +316,8 @@ def run_grid(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-def render(rows: list[dict], meta: dict, limits: list[dict] = (), bound: list[dict] = ()) -> str:
+def render(rows: list[dict], meta: dict, limits: list[dict] = (), bound: list[dict] = (),
+           programme: list[dict] = ()) -> str:  # fmt: skip
     lines = [
         "# Synthesis scaling",
         "",
@@ -347,6 +378,17 @@ def render(rows: list[dict], meta: dict, limits: list[dict] = (), bound: list[di
             lines.append(f"| {first(r)} | {r['wall_s']:.2f} | {r['nodes']:,} | "
                          f"{'yes' if r['exhaustive'] else 'no: the cap'} | {r['fitting']:,} | "
                          f"{best} |")  # fmt: skip
+    if programme:
+        lines += ["", "## The route programme", "",
+                  "The envelope's programme (`envelope.RouteCosts`, solved in numpy for every "
+                  "state) for one robot holding every point of a 2-robot random table, V = 3: "
+                  "wall time and the peak of its arrays (tracemalloc), the worst route's risk, "
+                  "and the sound upper bound a share gets beyond `envelope.MAX_ROUTE_STATES`.",
+                  "", "| points | states | wall s | peak MB | worst risk | bound |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
+        for r in programme:
+            lines.append(f"| {r['points']} | {r['states']:,} | {r['wall_s']:.2f} | "
+                         f"{r['peak_mb']:.0f} | {r['worst_risk']:.4f} | {r['bound_risk']:.4f} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -55,9 +55,12 @@ class Envelope:
 
 
 #: The most (location, visits left) states a :class:`RouteCosts` solves exactly: (k + 1) times
-#: the product of (visits + 1) over its k points, 1,114,112 at k = 8 and V = 3 (nine points at
-#: V = 3 are 2,621,440: over it). Above it the costs are bounded instead (:attr:`RouteCosts.exact`).
-MAX_ROUTE_STATES = 2_000_000
+#: the product of (visits + 1) over its k points. Ten points at V = 3 are 11,534,336 states,
+#: solved in 1.2 s with 199 MB of arrays on the project's 2-core machine (589,824 at eight
+#: points: 0.08 s); eleven are 50 million, over it. Above it the costs are bounded instead
+#: (:attr:`RouteCosts.exact`), and the bound can be far off: 0.616 against the exact 0.257 for
+#: the ten-point share (benchmarks/results/synthesis_scaling.md, "The route programme").
+MAX_ROUTE_STATES = 12_000_000
 
 
 class RouteCosts:
@@ -66,7 +69,8 @@ class RouteCosts:
 
     The programme is solved for every state at once, in numpy, layer by layer of the visits left
     (a state's value needs only states with one visit fewer, and the depot's of its own layer):
-    about a second for 2 million states, against minutes for the same recursion in Python. Its
+    1.2 s for 11.5 million states, where the same recursion in Python took tens of seconds for
+    a few million. Its
     arithmetic is the recursion's, in the same order, and ties between two routes of equal cost
     go as a comparison of ``(cost, route)`` tuples would (to the greater, or for ``min`` the
     lesser, name of the next place), so values and routes are those of the recursion, bit for bit.
@@ -184,7 +188,7 @@ class RouteCosts:
         k, quota, stride = len(self.points), self._quota, self._stride
         n = int(np.prod(quota + 1))
         codes = np.arange(n, dtype=np.int64)
-        digits = (codes[:, None] // stride[None, :]) % (quota + 1)[None, :]
+        digits = ((codes[:, None] // stride[None, :]) % (quota + 1)[None, :]).astype(np.int8)
         layer = digits.sum(axis=1)
         order = np.argsort(layer, kind="stable")
         edges = np.searchsorted(layer[order], np.arange(int(layer.max(initial=0)) + 2))
