@@ -5,11 +5,19 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 
+import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from amarl_sim.abstraction.table import DEPOT, AbstractionTable, DwellCost, OptionCost
+from amarl_sim.abstraction.table import (
+    DEPOT,
+    AbstractionTable,
+    DwellCost,
+    MissingLegError,
+    OptionCost,
+)
 from amarl_sim.synthesis.bounds import route_charges
 from amarl_sim.synthesis.candidates import fitting_allocations
 from amarl_sim.synthesis.envelope import RouteCosts, envelope
@@ -94,11 +102,21 @@ def masked_routes(table, rtype, visits, shared=frozenset()):
     return out
 
 
+def _lacks_a_move(table, rtype, points) -> bool:
+    """Whether the table lacks a leg between two of ``points``: the mask offers every such move
+    (it does not read the table), so no envelope bounds the share."""
+    return any((rtype, a, b) not in table.legs for a in points for b in points if a != b)
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(tables(robots=(("robot_0", "runner"),)), st.data())
 def test_envelope_is_the_worst_masked_route(table, data):
     visits = {p: data.draw(st.integers(0, table.visits)) for p in table.points}
     shared = frozenset(p for p in table.points if data.draw(st.booleans()))
+    if _lacks_a_move(table, "runner", [p for p, n in visits.items() if n]):
+        with pytest.raises(MissingLegError):
+            envelope(table, "robot_0", visits, shared=shared)
+        return
     routes = masked_routes(table, "runner", visits, shared)
     env = envelope(table, "robot_0", visits, shared=shared)
     assert routes, "a route home through the depot always exists"
@@ -112,6 +130,8 @@ def test_envelope_is_the_worst_masked_route(table, data):
 def _fits(table, rtype, points):
     if not points:
         return 0.0, 0.0
+    if _lacks_a_move(table, rtype, points):
+        return math.inf, math.inf  # no envelope: never fits
     routes = masked_routes(table, rtype, dict.fromkeys(points, table.visits))
     return max(c[0] for _, c in routes), max(c[1] for _, c in routes)
 

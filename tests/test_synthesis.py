@@ -403,15 +403,16 @@ def test_mask_envelope_is_the_worst_masked_route():
     assert env.risk == approx(0.004) and env.energy_pct == approx(10.0)
     assert env.risk_route == (DEPOT, "p1", DEPOT, "p1", DEPOT)
     assert envelope(table, "robot_0", {}).risk == 0.0
-    # A leg the table lacks is a move the robot cannot make: the envelope goes round it. With
-    # p1->p2 made very hot (risk 0.5) the worst route takes it: 0.001 + 0.5 + 0.02 + 0.01.
+    # With p1->p2 made very hot (risk 0.5) the worst route takes it: 0.001 + 0.5 + 0.02 + 0.01.
     costs = copy.deepcopy(COSTS)
     costs["runner"]["legs"][("p1", "p2")] = (4, 0.5, 1)
     assert envelope(make_table(costs), "robot_0", {"p1": 1, "p2": 1}).risk == approx(0.531)
+    # A leg the table lacks is still a move the mask offers (it does not read the table): no
+    # cost bounds it, so there is no envelope, and a share holding both ends does not fit.
     del costs["runner"]["legs"][("p1", "p2")]
-    env = envelope(make_table(costs), "robot_0", {"p1": 1, "p2": 1})
-    assert env.risk == approx(0.042)
-    assert ("p1", "p2") not in set(zip(env.risk_route, env.risk_route[1:], strict=False))
+    with pytest.raises(MissingLegError, match="p1->p2"):
+        envelope(make_table(costs), "robot_0", {"p1": 1, "p2": 1})
+    assert envelope(make_table(costs), "robot_0", {"p1": 2}).risk == approx(0.004)
 
 
 def test_a_share_too_large_for_the_exact_envelope_gets_a_bound_and_says_so(monkeypatch):

@@ -131,7 +131,8 @@ class _Envelopes:
     def worst(self, rtype: str, points: frozenset[str], quantity: str,
               limit: float = math.inf) -> float | None:  # fmt: skip
         """The most ``quantity`` (``risk`` or ``energy_pct``) of a route the mask allows over
-        ``points``; None if a depot leg is missing. Where one route the mask allows, the
+        ``points``; None if a leg between two of them or to or from the depot is missing (the
+        mask offers every move between a share's points: ``envelope``'s module doc). Where one route the mask allows, the
         greedy one (the dearest move at every step), already costs more than ``limit``, that
         route's cost (a lower bound, over the limit) is returned without the full search."""
         key = (rtype, points, quantity)
@@ -142,6 +143,10 @@ class _Envelopes:
                 greedy = self._greedy(rtype, points, quantity)
                 if greedy is not None and greedy > limit:
                     return greedy
+                legs = self.table.legs
+                if any((rtype, a, b) not in legs for a in points for b in points if a != b):
+                    self._memo[key] = None  # a move the mask offers has no cost to bound it
+                    return None
                 try:
                     costs = RouteCosts(
                         self.table, self._robot[rtype], dict.fromkeys(points, self.table.visits),

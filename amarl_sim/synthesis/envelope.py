@@ -2,16 +2,20 @@
 
 Under AMARL (:mod:`amarl_sim.env`) a robot may make the visits of its allocation, point ``p`` at
 most ``visits[p]`` times, in any order. It goes back to the depot before its share is done only
-when it must: when no point of its share is open from where it is (each one either needs a leg
-the table lacks, or is the point it stands on, or may be reserved by another robot: a point
-another robot also has visits at). The dock does not charge a battery, so such a return only
+when it must: when no point of its share is open from where it is (each one either is the
+point it stands on, or may be reserved by another robot: a point another robot also has visits
+at). The dock does not charge a battery, so such a return only
 adds cost; the mask leaves the learner the order of its visits, which is what it learns.
 (Waiting in the dock costs nothing: it is shielded and the dock powers the robot.) The verified
 route is one of these routes; a learner that explores may take any other. :func:`envelope` is
 the maximum, over all of them, of the robot's expected risk and, separately, of its expected
 energy, from the abstraction table's leg and inspection costs: a dynamic programme over
-(location, visits left), exact for the table. A leg the table lacks is a move the robot cannot
-make (it goes through the depot instead). On a conservative table (every cost an upper bound,
+(location, visits left), exact for the table. The mask does not read the table: it offers
+every point of the share with visits left, so a leg between two of the robot's points that the
+table lacks (the team calibration drops a leg that never completed) is a move the learner may
+make with no cost to bound it by. :func:`envelope` then raises :class:`MissingLegError`, and
+selection treats the share as not fitting; the shield, which does read the table, refuses such a
+move (its cost is infinite in :class:`RouteCosts`). On a conservative table (every cost an upper bound,
 ``AbstractionTable.basis``) the envelope is the most any allowed route can cost in those bounds:
 when the team's risk envelope is within the map's bound and every robot's energy envelope within
 its battery, the statement holds whatever the learner does, not only on the verified route.
@@ -238,6 +242,10 @@ def _extreme(
     shared: Iterable[str],
 ) -> tuple[float, tuple[str, ...], bool]:  # fmt: skip
     share = {p: n for p, n in visits.items() if n > 0}
+    for a in share:  # every move between its points is one the mask may offer (module doc)
+        for b in share:
+            if a != b:
+                table.leg(robot_id, a, b)
     costs = RouteCosts(table, robot_id, share, quantity, pick, shared=shared)
     total, route = costs.best(DEPOT, costs.left_key(share))
     return total, ((DEPOT, *route) if costs.exact else ()), costs.exact
