@@ -175,3 +175,12 @@ def test_a_grid_summary_says_which_runs_left_its_allocation(tmp_path: Path) -> N
     (tmp_path / "runs" / "B__amarl__iql__seed1").mkdir()
     (line,) = [x for x in _resynthesis_lines(tmp_path) if x]
     assert "1 run(s)" in line and "B__amarl__iql__seed0 (2)" in line and "seed1" not in line
+
+
+def test_a_claim_written_before_its_joint_figures_gets_them_from_its_own_fields() -> None:
+    old = {**ALLOCATION, "claim": {"sentence": "With 95% confidence, ...", "confidence": 0.95}}
+    note = paper._joint_note(old)
+    assert "union bound over 2 factors and 3 statements): 90% confidence" in note
+    assert "probability at least 85%" in note and "assurance.md, section 3" in note
+    new = {**old, "claim": {**old["claim"], "joint": {"confidence_at_least": 0.9}}}
+    assert paper._joint_note(new) == "" and paper._joint_note(ALLOCATION) == ""

@@ -144,6 +144,16 @@ def test_noisy_shielded_episodes_on_map_c_stay_under_the_bound(tmp_path: Path, p
         assert float(o["travel_energy_pct"]) <= float(o["energy_pct"]) + 1e-9
     alloc = json.loads((out / "allocation.json").read_text())
     assert alloc["claim"]["confidence"] == 0.95 and "amarl-shield" in alloc["claim"]["holds_for"]
+    # Each statement on its own, and all at once by a union bound: Map C's risk factor and the
+    # Runners' energy factor; the team's risk and two batteries. Two Runners of one mission
+    # share its draws: the confidence were they alike is below the stated one.
+    claim = alloc["claim"]
+    assert "for each statement on its own" in claim["sentence"]
+    assert claim["joint"] == {"confidence_at_least": 0.9, "factors": 2,
+                              "per_episode_probability_at_least": 0.85, "statements": 3}  # fmt: skip
+    assert "with 90% confidence, every limit in an episode with probability at least 85%" in (
+        claim["sentence"])  # fmt: skip
+    assert 0.5 < claim["energy_factor_confidence_if_dependent"]["runner"] < 0.95
     assert alloc["table_basis"].startswith("mean x mission factor")
 
 

@@ -470,7 +470,26 @@ def _allocation_lines(alloc: Mapping[str, Any]) -> list[str]:
     shield = "the mask alone does not keep every limit (the shield is required)" if alloc.get(
         "requires_shield") else "the mask alone keeps every limit"  # fmt: skip
     return lines + ["", f"Team: verified risk {alloc['completed_team_risk']:.4f}; {shield}. "
-                    f"Claim: {claim or '-'}", ""]  # fmt: skip
+                    f"Claim: {claim or '-'}{_joint_note(alloc)}", ""]  # fmt: skip
+
+
+def _joint_note(alloc: Mapping[str, Any]) -> str:
+    """What a claim written before its sentence said so (``synth.claim_of``) holds all at once:
+    each of its statements was at its confidence on its own. From the allocation's own fields:
+    one risk factor and an energy factor per robot type; the team's risk and each robot's
+    battery."""
+    claim = alloc.get("claim") or {}
+    c = claim.get("confidence")
+    if not isinstance(c, int | float) or "joint" in claim:
+        return ""
+    robots = [r for r in alloc["robots"] if r.get("points")]
+    factors = 1 + len({r["robot_type"] for r in robots})
+    statements = 1 + len(robots)
+    return (f" [Each statement at {c:.0%} confidence on its own, provided no leg fails; all at "
+            f"once (a union bound over {factors} factors and {statements} statements): "
+            f"{max(0.0, 1 - factors * (1 - c)):.0%} confidence, every limit in an episode with "
+            f"probability at least {max(0.0, 1 - statements * (1 - c)):.0%}. The energy "
+            "factors count a mission's robots as independent: docs/assurance.md, section 3.]")
 
 
 def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -> list[str]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -82,13 +83,22 @@ def claim_of(allocation, report: dict) -> dict:
     c = prov["confidence"]
     methods = ["amarl-shield"] if allocation.requires_shield else ["amarl", "amarl-shield"]
     who = "AMARL with the shield" if allocation.requires_shield else "AMARL (with or without the shield)"
+    robots = [r for r in allocation.robots if r.points]
+    n_factors = 1 + len(factors["energy"])  # the team's risk, and one energy factor per type
+    n_statements = 1 + len(robots)  # the team's risk, and each robot's battery
+    joint_confidence = round(max(0.0, 1.0 - n_factors * (1.0 - c)), 9)
+    joint_probability = round(max(0.0, 1.0 - n_statements * (1.0 - c)), 9)
     sentence = (
-        f"With {c:.0%} confidence, each episode of {who} keeps the team's risk at or under "
-        f"{bound:g} with probability at least {c:.0%}, and each robot ends it at or above "
-        f"{minimum:g} % battery with probability at least {c:.0%}, as long as the plant's "
-        "disturbances and traffic are those of the team calibration "
-        f"({prov['coverage_missions']} + {prov['holdout_missions']} missions)."
+        f"With {c:.0%} confidence for each statement on its own, each episode of {who} keeps "
+        f"the team's risk at or under {bound:g} with probability at least {c:.0%}, and each "
+        f"robot ends it at or above {minimum:g} % battery with probability at least {c:.0%}, "
+        "provided none of its legs fails and the plant's disturbances and traffic are those of "
+        f"the team calibration ({prov['coverage_missions']} + {prov['holdout_missions']} "
+        f"missions). All of it at once (a union bound over its {n_factors} factors and "
+        f"{n_statements} statements): with {joint_confidence:.0%} confidence, every limit in an "
+        f"episode with probability at least {joint_probability:.0%}."
     )
+    dependent = _dependent_confidence(factors["energy"], allocation, c)
     worst_env = allocation.mask_team_risk
     energy = ", ".join(f"{t} x{f['rho']:.3f} (from {f['bound']['n']} robot-missions)"
                        for t, f in factors["energy"].items())  # fmt: skip
@@ -127,7 +137,17 @@ def claim_of(allocation, report: dict) -> dict:
             "event was checked on exploring-team routes, not on every policy.",
             "A leg that fails (stall, time limit) is outside the claim; its rate is the "
             "table's success probability.",
+            "The energy factors pool one ratio per robot-mission, as if independent; the "
+            "robots of one mission share its draws (source strengths, traffic). Were a "
+            "mission's robots of one type alike, a factor's confidence would be that of one "
+            "ratio per mission: "
+            + ", ".join(f"{t} {v:.0%}" for t, v in dependent.items())
+            + " (the risk factor is one ratio per mission already).",
         ],
+        "joint": {"confidence_at_least": joint_confidence,
+                  "per_episode_probability_at_least": joint_probability,
+                  "factors": n_factors, "statements": n_statements},
+        "energy_factor_confidence_if_dependent": dependent,
         "delta_split": (
             f"delta = {1 - c:.2g} for each statement: the risk statement rests on one factor "
             "(the team's risk), each robot's battery statement on its type's energy factor, "
@@ -135,6 +155,26 @@ def claim_of(allocation, report: dict) -> dict:
             "the table's values (the monitor's) are separate statements about one option."
         ),
     }
+
+
+def _dependent_confidence(energy: dict, allocation, confidence: float) -> dict[str, float]:
+    """Per robot type, the confidence of its energy factor were the ratios of a mission's robots
+    of that type all alike (the worst dependence): its rank-k order statistic of n ratios is
+    then the ceil(k / j)-th of about n / j missions, j the fleet's robots of the type."""
+    from scipy import stats
+
+    per_type: dict[str, int] = {}
+    for r in allocation.robots:
+        per_type[r.robot_type] = per_type.get(r.robot_type, 0) + 1
+    out = {}
+    for rtype, factor in energy.items():
+        bound, j = factor["bound"], per_type.get(rtype, 1)
+        if bound.get("rank") is None or j <= 1:
+            out[rtype] = confidence
+            continue
+        missions, rank = math.ceil(bound["n"] / j), math.ceil(bound["rank"] / j)
+        out[rtype] = float(stats.binom.cdf(rank - 1, missions, confidence))
+    return out
 
 
 def validate_allocation(plant, allocation, runs: int, out: str | Path | None = None) -> dict:
