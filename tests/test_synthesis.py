@@ -428,6 +428,26 @@ def test_a_share_too_large_for_the_exact_envelope_gets_a_bound_and_says_so(monke
             assert mine.mask_risk >= theirs.mask_risk and mine.mask_risk_route == ()
 
 
+def test_synthesis_says_when_the_shield_would_refuse_the_verified_route():
+    # One runner, V = 1: the way home from p1 is dear (60 %), p1 -> p2 -> depot cheap. The
+    # verified route depot, p1, p2, depot (17 %) fits the 40 % budget, but the shield reserves
+    # the way home straight from p1 and refuses it: shielded episodes would stop short.
+    costs = {"runner": {"legs": {(DEPOT, "p1"): (5, 0.01, 1), ("p1", DEPOT): (60, 0.01, 1),
+                                 (DEPOT, "p2"): (40, 0.01, 1), ("p2", DEPOT): (5, 0.01, 1),
+                                 ("p1", "p2"): (5, 0.01, 1), ("p2", "p1"): (5, 0.01, 1)},
+                        "dwell": {"p1": (1, 0), "p2": (1, 0)}}}  # fmt: skip
+    table = make_table(costs, robots=(("robot_0", "runner"),), visits=1, min_battery_pct=60.0)
+    alloc = synthesise(table, multi_objective=False).require_allocation()
+    assert alloc.robots[0].route == (DEPOT, "p1", "p2", DEPOT)
+    assert any("shield refuses the verified route of robot_0 at depot->p1" in n
+               for n in alloc.notes)  # fmt: skip
+    assert not any("shield refuses" in n for n in golden_allocation_notes())
+
+
+def golden_allocation_notes() -> tuple[str, ...]:
+    return synthesise(golden_table(), multi_objective=False).require_allocation().notes
+
+
 def test_shield_admits_only_what_fits_both_budgets_and_keeps_the_way_home():
     table = golden_table()
     both = {"p1": 1, "p2": 1}

@@ -41,6 +41,7 @@ from amarl_sim.synthesis.prism import (
 )
 from amarl_sim.synthesis.select import SELECTION_RULES, SelectionRule
 from amarl_sim.synthesis.select import select as select_point
+from amarl_sim.synthesis.shield import Shield, refused_step, split_budgets
 
 # Limits are checked with this much slack for floating-point noise in the verified values.
 _LIMIT_TOL = 1e-9
@@ -202,6 +203,15 @@ def _allocation(
             "them in another order (going home early only when no point of its share is open): "
             "mask_risk bounds every such route (synthesis.envelope)"
         )
+    refused = _shield_refusals(table, robots)
+    if refused:
+        notes.append(
+            "WARNING: the runtime shield refuses the verified route of "
+            + ", ".join(f"{rid} at {step}" for rid, step in refused)
+            + ": it reserves the way home straight from every point, which there costs more "
+            "than the rest of the route; shielded episodes of this allocation stop short of "
+            "completing it"
+        )
     if bounded:
         notes.append(
             f"the mask envelope of {', '.join(bounded)} is an upper bound, not the worst route "
@@ -273,6 +283,22 @@ def _allocation(
         selection=selection,
         table_basis=table.basis,
     )
+
+
+def _shield_refusals(
+    table: AbstractionTable, robots: list[RobotAllocation]
+) -> list[tuple[str, str]]:
+    """The robots whose verified route the runtime shield (``shield.refused_step``, budgets as
+    ``amarl train --method amarl-shield`` sets them) refuses a step of, with that step."""
+    verified = {r.robot_id: r.completed_risk for r in robots}
+    shield = Shield(table, {r.robot_id: dict(r.visits) for r in robots},
+                    split_budgets(verified, table.max_risk),
+                    dict.fromkeys(verified, table.battery_budget_pct))  # fmt: skip
+    out = []
+    for r in robots:
+        if r.points and (step := refused_step(shield, r.robot_id, r.route)) is not None:
+            out.append((r.robot_id, step))
+    return out
 
 
 def _fitting_choice(

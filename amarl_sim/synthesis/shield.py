@@ -32,8 +32,11 @@ is weaker.
 
 Neither guard is ever dropped for the other: an option is admissible only if both fit. Budgets:
 the map's bound split over the robots in proportion to their verified risks (so the budgets sum
-to the bound and each robot's verified route fits its own), and each robot's own battery down to
-the map's minimum.
+to the bound and each robot's verified route's total fits its own), and each robot's own battery
+down to the map's minimum. Reserving the way home can still refuse a step of the verified route:
+where going home straight from one of its points costs more than the rest of the route, that
+point is refused, and a shielded episode of the allocation stops short (:func:`refused_step`
+finds such a step; the synthesis notes it).
 
 Pure: no engine imports.
 """
@@ -203,3 +206,22 @@ class Shield:
             },
             "table_basis": self.table.basis,
         }
+
+
+def refused_step(shield: Shield, rid: str, route: Iterable[str]) -> str | None:
+    """The first step of ``route`` (depot to depot) the shield refuses ``rid`` when every option
+    costs its table value, as ``"a->b"``; None when it admits the whole route."""
+    places = list(route)
+    left = dict(shield.quotas[rid])
+    spent = dict.fromkeys(QUANTITIES, 0.0)
+    for a, b in zip(places, places[1:], strict=False):
+        if a == b:
+            continue
+        offered = [DEPOT, *(p for p, n in left.items() if n)]
+        if b not in shield.decide(rid, a, left, spent, offered).allowed:
+            return f"{a}->{b}"
+        bound = shield.option_bound(rid, a, b)
+        spent = {q: spent[q] + bound[q] for q in QUANTITIES}
+        if b != DEPOT:
+            left[b] = left.get(b, 0) - 1
+    return None
