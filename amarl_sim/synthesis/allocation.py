@@ -95,11 +95,11 @@ class RobotAllocation:
         completed_energy_pct: energy if no leg fails: the most any run of the policy spends.
         completed_risk: risk if no leg fails.
         battery_left_pct: battery at the end of a completed mission, ``100 - completed_energy_pct``.
-        mask_risk: the most expected risk of any route the AMARL mask allows it (these visits
+        mask_risk: the most risk of any route the AMARL mask allows it, every leg completed (these visits
             in any order, home early only when none is open; ``synthesis.envelope``);
             ``None`` when the table lacks a leg between its points.
         mask_risk_route: a route that reaches ``mask_risk``.
-        mask_energy_pct: the most expected energy of any route the mask allows.
+        mask_energy_pct: the most energy of any route the mask allows, every leg completed.
         mask_energy_route: a route that reaches it.
     """
 
@@ -177,7 +177,7 @@ class Allocation:
             the depot (the sortie bound's assumption), reported whatever the encoding.
         provenance: where it comes from.
         notes: warnings and explanations, one line each.
-        mask_team_risk: the sum of the robots' ``mask_risk``: the most expected team risk of any
+        mask_team_risk: the sum of the robots' ``mask_risk``: the most team risk (every leg completed) of any
             way the masked team may make its visits (``None`` if a robot's is unknown).
         requires_shield: the mask alone lets some route break a limit (its envelope does not
             fit): only AMARL with the runtime shield keeps the limits.

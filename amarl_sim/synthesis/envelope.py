@@ -8,8 +8,9 @@ at). The dock does not charge a battery, so such a return only
 adds cost; the mask leaves the learner the order of its visits, which is what it learns.
 (Waiting in the dock costs nothing: it is shielded and the dock powers the robot.) The verified
 route is one of these routes; a learner that explores may take any other. :func:`envelope` is
-the maximum, over all of them, of the robot's expected risk and, separately, of its expected
-energy, from the abstraction table's leg and inspection costs: a dynamic programme over
+the maximum, over all of them, of the robot's risk and, separately, of its energy, the
+abstraction table's leg and inspection costs summed along the route with every leg completed
+(not an expectation over failures: an upper bound where a leg may fail): a dynamic programme over
 (location, visits left), exact for the table. The mask does not read the table: it offers
 every point of the share with visits left, so a leg between two of the robot's points that the
 table lacks (the team calibration drops a leg that never completed) is a move the learner may
@@ -37,13 +38,13 @@ from amarl_sim.abstraction.table import DEPOT, AbstractionTable
 
 @dataclass(frozen=True)
 class Envelope:
-    """The worst expected costs of one robot's masked routes.
+    """The worst costs (table values, every leg completed) of one robot's masked routes.
 
     Args:
         robot_id: the robot.
-        risk: the largest expected risk of a route the mask allows.
+        risk: the largest risk of a route the mask allows (its legs and inspections summed).
         risk_route: a route that reaches it, depot to depot.
-        energy_pct: the largest expected energy (% of the battery) of a route the mask allows.
+        energy_pct: the largest energy (% of the battery) of a route the mask allows.
         energy_route: a route that reaches it.
         exact: whether both are the worst routes' values; False for a share too large for the
             exact programme (:data:`MAX_ROUTE_STATES`): then ``risk`` and ``energy_pct`` are
@@ -254,7 +255,7 @@ def _extreme(
 def envelope(
     table: AbstractionTable, robot_id: str, visits: Mapping[str, int], shared: Iterable[str] = ()
 ) -> Envelope:
-    """The worst expected risk and energy of the routes the mask allows ``robot_id``.
+    """The worst risk and energy (every leg completed) of the routes the mask allows ``robot_id``.
 
     Args:
         table: the abstraction table.
