@@ -61,7 +61,7 @@ class Envelope:
 
 #: The most (location, visits left) states a :class:`RouteCosts` solves exactly: (k + 1) times
 #: the product of (visits + 1) over its k points. Ten points at V = 3 are 11,534,336 states,
-#: solved in 1.2 s with 199 MB of arrays on the project's 2-core machine (589,824 at eight
+#: solved in 1.3 s with 199 MB of arrays on the project's 2-core machine (589,824 at eight
 #: points: 0.08 s); eleven are 50 million, over it. Above it the costs are bounded instead
 #: (:attr:`RouteCosts.exact`), and the bound can be far off: 0.616 against the exact 0.257 for
 #: the ten-point share (benchmarks/results/synthesis_scaling.md, "The route programme").
@@ -74,7 +74,7 @@ class RouteCosts:
 
     The programme is solved for every state at once, in numpy, layer by layer of the visits left
     (a state's value needs only states with one visit fewer, and the depot's of its own layer):
-    1.2 s for 11.5 million states, where the same recursion in Python took tens of seconds for
+    1.3 s for 11.5 million states, where the same recursion in Python took tens of seconds for
     a few million. Its
     arithmetic is the recursion's, in the same order, and ties between two routes of equal cost
     go as a comparison of ``(cost, route)`` tuples would (to the greater, or for ``min`` the
