@@ -137,6 +137,9 @@ def claim_of(allocation, report: dict) -> dict:
             "event was checked on exploring-team routes, not on every policy.",
             "A leg that fails (stall, time limit) is outside the claim; its rate is the "
             "table's success probability.",
+            "Learners act through the AMARL mask as PatrolEnv gives it by default "
+            "(invalid_action='raise'): with 'noop', a robot may stand still outside the dock, "
+            "a wait the table does not price.",
             "The energy factors pool one ratio per robot-mission, as if independent; the "
             "robots of one mission share its draws (source strengths, traffic). Were a "
             "mission's robots of one type alike, a factor's confidence would be that of one "
