@@ -544,6 +544,10 @@ class PatrolEnv(ParallelEnv):
         starts: dict[str, int] = {}
         waiting: list[str] = []
         invalid: list[str] = []
+        unknown = sorted(map(str, set(actions) - set(self.possible_agents)))
+        if unknown:  # a misspelt key, or one of another env: never silently dropped
+            raise ValueError(f"actions for agents not in this env: {unknown} (its agents: "
+                             f"{list(self.possible_agents)})")  # fmt: skip
         for rid in sorted(self.agents):
             deciding = rid in self.needs_action
             given = actions.get(rid)

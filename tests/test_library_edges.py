@@ -79,3 +79,14 @@ def test_an_allocation_that_cannot_complete_the_mission_is_said(plant_c, monkeyp
     for count in ("3", 2.7, True):
         with pytest.raises(ValueError, match="visits are whole numbers"):
             PatrolEnv(plant_c, allocation={"robot_0": {points[0]: count}})
+
+
+def test_an_action_for_an_agent_not_in_the_env_is_refused_by_name(plant_c) -> None:
+    env = PatrolEnv(plant_c)
+    try:
+        env.reset(seed=0)
+        for actions in ({"robot_0": 1, "robot_1": 2, "robot_9": 1}, {"robot_9": 1}):
+            with pytest.raises(ValueError, match=r"agents not in this env: \['robot_9'\]"):
+                env.step(actions)
+    finally:
+        env.close()

@@ -85,8 +85,12 @@ def test_scenarios_parse_and_change_the_live_mission(world_c) -> None:
     strength = {x.name: x.strength_gy_per_h_at_1m for x in ms.sources}
     assert strength == {"valve_north": 300.0, "valve_south": 150.0}
     assert all(r.dose.sources is ms.sources for r in robots.values())
-    parse_scenario("source-x4:valve_south@5", world_c, FLEET_C, episodes=20).apply(ms)
+    x4 = parse_scenario("source-x4:valve_south@5", world_c, FLEET_C, episodes=20)
+    x4.apply(ms)
     assert {x.name: x.strength_gy_per_h_at_1m for x in ms.sources}["valve_south"] == 600.0
+    # Its record says the factor it applied (runtime.json), not the doubling of source-x2.
+    assert x4.describe()["factor"] == 4.0 and "grows 4 times" in x4.describe()["changes"]
+    assert "factor" not in s.describe() and "doubles" in s.describe()["changes"]
     parse_scenario("leak:10,6,50@0", world_c, FLEET_C, 20).apply(ms)
     assert ms.sources[-1] == Source("leak", (10.0, 6.0), 50.0, 0.5)
     parse_scenario("battery:robot_1=80@3", world_c, FLEET_C, 20).apply(ms)

@@ -132,6 +132,10 @@ class Scenario:
     def describe(self) -> dict[str, Any]:
         data = {"scenario": self.text, "kind": self.kind.value, "episode": self.episode,
                 "changes": SCENARIOS[self.kind.value].changes}  # fmt: skip
+        if self.kind == ScenarioKind.SOURCE_X2 and self.factor != 2.0:  # source-x<k>
+            data["factor"] = self.factor
+            data["changes"] = (f"the source's strength grows {self.factor:g} times: every dose "
+                               f"rate it causes is {self.factor:g} times the calibrated one")  # fmt: skip
         if self.doorway is not None:
             data["door"] = self.doorway.label
         return data
