@@ -57,7 +57,7 @@ def test_script_runs_quick(name, tmp_path, capsys):
     out = tmp_path / name
     assert _script(name).main(["--quick", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert printed.startswith(f"# Map {world}: RL against AMARL")
+    assert printed.startswith(f"# Map {world}: RL, AMARL and AMARL + shield")
     runs = sorted(p.name for p in (out / "runs").iterdir())
     assert runs == sorted(f"{world}__{m}__iql__seed0" for m in ("rl", "amarl", "amarl-shield"))
     for run in runs:
@@ -150,3 +150,23 @@ def test_a_grid_of_a_robot_type_of_ones_own(tmp_path, capsys):
     assert cli.main(["reproduce", "C", "--fleet", "runner,sprinter", "--out",
                      str(tmp_path / "g")]) == 2  # fmt: skip
     assert "unknown robot type 'sprinter'" in capsys.readouterr().err
+
+
+def test_a_grid_summary_names_the_runs_its_monitor_stopped(tmp_path):
+    # A monitored run that found no safe allocation after a change stops early: the summary's
+    # rows are over fewer episodes, and it says which runs and why.
+    from amarl_sim.experiments.report import _methods_title, _resynthesis_lines
+
+    for name, outcome, episodes in (("C__amarl__iql__seed0", "no-safe-allocation", 4),
+                                    ("C__amarl__iql__seed1", "completed", 8)):  # fmt: skip
+        run = tmp_path / "runs" / name
+        run.mkdir(parents=True)
+        (run / "runtime.json").write_text(json.dumps({"outcome": outcome, "episodes_run": episodes}))
+    (tmp_path / "runs" / "C__amarl__iql__seed0" / "allocations.jsonl").write_text("{}\n")
+    text = "\n".join(_resynthesis_lines(tmp_path))
+    assert "re-synthesised mid-run in 1 run(s)" in text
+    assert ("**1 run(s) stopped before their last episode**: C__amarl__iql__seed0 "
+            "(no-safe-allocation after 4 episode(s))") in text  # fmt: skip
+    assert "seed1" not in text.split("stopped before")[1]
+    assert _methods_title(["amarl", "amarl-shield"]) == "AMARL against AMARL + shield"
+    assert _methods_title(["rl", "amarl", "amarl-shield"]) == "RL, AMARL and AMARL + shield"

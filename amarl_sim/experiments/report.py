@@ -318,7 +318,7 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
     # The tail the "last 50" figures are over: fewer where the runs are shorter.
     tail = min([50, *(len(r) for runs in data.values() for r in runs)])
     lines = [
-        f"# Map {world.name}: RL against AMARL",
+        f"# Map {world.name}: {_methods_title([m for m in methods if any(data.get((lr, m)) for lr in learners)])}",
         "",
         f"Risk bound {m.max_risk:g}, battery minimum {m.min_battery_pct:g} %. Means across seeds; "
         "episodes to first success count from 1 over the seeds that succeeded.",
@@ -345,19 +345,40 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
     return rows, [risk_png, battery_png]
 
 
+def _methods_title(methods: list[str]) -> str:
+    """``RL against AMARL``, or the methods a grid has: ``AMARL and AMARL + shield``."""
+    titles = [METHOD_TITLES.get(m, m) for m in methods]
+    if len(titles) == 2:
+        return " against ".join(titles)
+    return ", ".join(titles[:-1]) + (" and " if len(titles) > 1 else "") + titles[-1]
+
+
 def _resynthesis_lines(out: Path) -> list[str]:
-    """Which runs left the grid's allocation: those whose monitor re-synthesised mid-run."""
+    """Which runs left the grid's allocation: those whose monitor re-synthesised mid-run, and
+    those it stopped (no safe allocation after a change): their rows above are over the
+    episodes they ran, fewer than the grid's."""
     changed = []
     for log in sorted(out.glob("runs/*/allocations.jsonl")):
         entries = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
         if entries:
             changed.append((log.parent.name, len(entries)))
-    if not changed:
-        return []
-    runs = "; ".join(f"{name} ({n})" for name, n in changed)
-    return [f"The allocation above is the one the runs started from. The monitor re-synthesised "
-            f"mid-run in {len(changed)} run(s) (entries in allocations.jsonl): {runs}; each run's "
-            "`allocations.jsonl` holds its allocations and why.", ""]  # fmt: skip
+    stopped = []
+    for path in sorted(out.glob("runs/*/runtime.json")):
+        data = json.loads(path.read_text())
+        if data.get("outcome") not in (None, "completed", "re-synthesised"):
+            stopped.append((path.parent.name, data["outcome"], data.get("episodes_run")))
+    lines = []
+    if changed:
+        runs = "; ".join(f"{name} ({n})" for name, n in changed)
+        lines += [f"The allocation above is the one the runs started from. The monitor "
+                  f"re-synthesised mid-run in {len(changed)} run(s) (entries in "
+                  f"allocations.jsonl): {runs}; each run's `allocations.jsonl` holds its "
+                  "allocations and why.", ""]  # fmt: skip
+    if stopped:
+        runs = "; ".join(f"{name} ({outcome} after {n} episode(s))" for name, outcome, n in stopped)
+        lines += [f"**{len(stopped)} run(s) stopped before their last episode**: {runs}. Their "
+                  "rows above are over the episodes they ran (`runtime.json` says why).", ""]  # fmt: skip
+    return lines
 
 
 def _allocation_lines(path: Path) -> list[str]:
