@@ -255,9 +255,18 @@ def runtime_args(s: argparse.ArgumentParser) -> None:
     s.add_argument("--monitor", action="store_true",
                    help="the runtime monitor: alarms when the plant leaves its abstraction, "
                    "re-synthesis between episodes (AMARL)")  # fmt: skip
-    s.add_argument("--scenario", default=None,
+    s.add_argument("--scenario", default=None, type=_scenario_text,
                    help="a plant change mid-run, <name>:<parameters>@<episode> "
                    "(amarl scenarios lists them)")  # fmt: skip
+
+
+def _scenario_text(text: str) -> str:
+    """``--scenario``'s value: an empty one is a mistake (a shell variable that was not set),
+    not 'no scenario'."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("empty: give <name>:<parameters>@<episode> (amarl "
+                                         "scenarios lists them), or leave --scenario out")  # fmt: skip
+    return text
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:

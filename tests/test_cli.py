@@ -268,3 +268,12 @@ def test_a_settings_files_world_and_fleet_errors_name_the_file(tmp_path, capsys)
         cfg.write_text(text)
         assert main(["reproduce", "--config", str(cfg), "--out", str(tmp_path / "g")]) == 2
         assert f"amarl: error: {cfg}: {words}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["train", "reproduce"])
+def test_an_empty_scenario_is_refused_not_taken_for_none(command, capsys) -> None:
+    # `--scenario "$SCENARIO"` with the variable unset ran with no plant change at all.
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "C", "--scenario", " "])
+    assert exit_.value.code == 2
+    assert "argument --scenario: empty" in capsys.readouterr().err
