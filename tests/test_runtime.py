@@ -494,6 +494,10 @@ def test_door_blocked_shuts_the_nearest_door_and_refuses_one_that_cuts_a_point_o
     assert s.doorway.label == "walls[0].doors[0] at (3, 7.25)" and s.changes_the_world
     assert s.describe()["door"] == s.doorway.label
     assert [3, 7.25] in world_summary(plant_c.world)["doors"]  # what `amarl worlds --json` lists
+    # A point far from every door (a typo) would shut some door without a word: refused.
+    with pytest.raises(ConfigError, match=r"no interior door within 1.5 m of \(19, 1\): the "
+                                          r"nearest is walls\[1\]\.doors\[1\] at \(17, 4.75\)"):  # fmt: skip
+        parse_scenario("door-blocked:19,1@2", plant_c.world, plant_c.fleet, episodes=5)
     path = tmp_path / "tiny.yaml"  # two rooms, one door between them
     path.write_text(yaml.safe_dump(TINY))
     tiny = load_world(path)

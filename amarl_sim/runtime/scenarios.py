@@ -26,6 +26,9 @@ _FIELD = "--scenario"
 #: Near-field radius of a leak, m (as the bundled worlds' valves).
 LEAK_RADIUS_M = 0.5
 
+#: How far from a door's centre ``door-blocked:<x>,<y>`` may point, m.
+DOOR_REACH_M = 1.5
+
 
 class ScenarioKind(StrEnum):
     SOURCE_X2 = "source-x2"
@@ -81,8 +84,9 @@ SCENARIOS: dict[str, ScenarioSpec] = {
         ScenarioSpec(
             ScenarioKind.DOOR_BLOCKED,
             "door-blocked:<x>,<y>@<episode>",
-            "x, y: a point, m: the interior door nearest it shuts (amarl worlds --json lists "
-            "each world's doors); every patrol point must stay reachable",
+            "x, y: a point, m: the interior door nearest it shuts, within 1.5 m of its centre "
+            "(amarl worlds --json lists each world's doors); every patrol point must stay "
+            "reachable",
             "a solid wall fills the door's gap; the robots' navigation re-plans the option "
             "paths that went through it (or too close to it) with OMPL, in the world with the "
             "door shut; with --monitor the legs whose paths changed are re-calibrated in the "
@@ -300,6 +304,12 @@ def _doorway(params: str, world: Any, fleet: Any, text: str) -> Doorway:
         raise ConfigError(_FIELD, "door-blocked", f"map {world.name} has no interior doors",
                           "use another scenario, or a world with doors")  # fmt: skip
     door = min(doors, key=lambda d: (math.dist(d.centre, (x, y)), d.wall, d.door))
+    away = math.dist(door.centre, (x, y))
+    if away > DOOR_REACH_M:  # a typo in the point would shut some other door without a word
+        raise ConfigError(_FIELD, "door-blocked", f"no interior door within {DOOR_REACH_M:g} m of "
+                          f"({x:g}, {y:g}): the nearest is {door.label}, {away:.1f} m away",
+                          "give a point in or beside the door's gap (amarl worlds --json lists "
+                          "the doors)")  # fmt: skip
     closed = world.with_door_closed(door.wall, door.door)
     margin = PlannerSettings().margin_m
     for rtype in {t.name: t for t in fleet.types}.values():
