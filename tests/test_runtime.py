@@ -53,6 +53,8 @@ FLEET_C = SimpleNamespace(robot_ids=("robot_0", "robot_1"))
         ("leak:1,2@5", "leak"),
         ("leak:100,2,5@5", "leak.at"),
         ("leak:5,5,-1@5", "leak.strength"),
+        ("leak:5,5,nan@5", "leak.strength"),
+        ("door-blocked:19,1@5", "door-blocked"),
         ("source-x2:valve_north@50", "episode"),
         ("source-x2:valve_north@-1", "episode"),
         ("source-x2:valve_north@soon", "episode"),

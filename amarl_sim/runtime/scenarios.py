@@ -264,7 +264,8 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
         if len(parts) != 3:
             raise ConfigError(_FIELD, "leak", f"{params!r} is not <x>,<y>,<strength>",
                               "e.g. leak:10,6,50@40")  # fmt: skip
-        x, y, strength = (_number(p, f"leak.{w}", text) for p, w in zip(parts, "xys", strict=True))
+        x, y, strength = (_number(p, f"leak.{w}", text)
+                          for p, w in zip(parts, ("x", "y", "strength"), strict=True))  # fmt: skip
         xs, ys = [p[0] for p in world.outline], [p[1] for p in world.outline]
         if not (min(xs) < x < max(xs) and min(ys) < y < max(ys)):
             raise ConfigError(_FIELD, "leak.at", f"({x}, {y}) is outside map {world.name}",
