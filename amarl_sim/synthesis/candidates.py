@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable, MissingLegError
 from amarl_sim.synthesis.bounds import route_charges
-from amarl_sim.synthesis.envelope import RouteCosts
+from amarl_sim.synthesis.envelope import RouteCosts, missing_move
 
 # Limits are checked with this much slack for floating-point noise.
 _TOL = 1e-9
@@ -143,8 +143,7 @@ class _Envelopes:
                 greedy = self._greedy(rtype, points, quantity)
                 if greedy is not None and greedy > limit:
                     return greedy
-                legs = self.table.legs
-                if any((rtype, a, b) not in legs for a in points for b in points if a != b):
+                if missing_move(self.table, rtype, points) is not None:
                     self._memo[key] = None  # a move the mask offers has no cost to bound it
                     return None
                 try:

@@ -238,15 +238,27 @@ class RouteCosts:
         self._value, self._choice = value, choice
 
 
+def missing_move(
+    table: AbstractionTable, rtype: str, points: Iterable[str]
+) -> tuple[str, str] | None:
+    """A move between two of ``points`` that the table lacks for ``rtype``, or None. The mask
+    offers every such move (module doc), so a share with one has no envelope."""
+    points = sorted(points)
+    for a in points:
+        for b in points:
+            if a != b and (rtype, a, b) not in table.legs:
+                return a, b
+    return None
+
+
 def _extreme(
     table: AbstractionTable, robot_id: str, visits: Mapping[str, int], quantity: str, pick,
     shared: Iterable[str],
 ) -> tuple[float, tuple[str, ...], bool]:  # fmt: skip
     share = {p: n for p, n in visits.items() if n > 0}
-    for a in share:  # every move between its points is one the mask may offer (module doc)
-        for b in share:
-            if a != b:
-                table.leg(robot_id, a, b)
+    lacking = missing_move(table, table.robot_type(robot_id), share)
+    if lacking is not None:
+        table.leg(robot_id, *lacking)  # raises MissingLegError, naming it
     costs = RouteCosts(table, robot_id, share, quantity, pick, shared=shared)
     total, route = costs.best(DEPOT, costs.left_key(share))
     return total, ((DEPOT, *route) if costs.exact else ()), costs.exact
