@@ -482,14 +482,17 @@ def _joint_note(alloc: Mapping[str, Any]) -> str:
     c = claim.get("confidence")
     if not isinstance(c, int | float) or "joint" in claim:
         return ""
+    from amarl_sim.experiments.synth import joint_bounds
+
     robots = [r for r in alloc["robots"] if r.get("points")]
-    factors = 1 + len({r["robot_type"] for r in robots})
-    statements = 1 + len(robots)
+    factors, statements, confidence, probability = joint_bounds(
+        c, {r["robot_type"] for r in robots}, len(robots)
+    )
     return (f" [Each statement at {c:.0%} confidence on its own, provided no leg fails; all at "
             f"once (a union bound over {factors} factors and {statements} statements): "
-            f"{max(0.0, 1 - factors * (1 - c)):.0%} confidence, every limit in an episode with "
-            f"probability at least {max(0.0, 1 - statements * (1 - c)):.0%}. The energy "
-            "factors count a mission's robots as independent: docs/assurance.md, section 3.]")
+            f"{confidence:.0%} confidence, every limit in an episode with probability at least "
+            f"{probability:.0%}. The energy factors count a mission's robots as independent: "
+            "docs/assurance.md, section 3.]")
 
 
 def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -> list[str]:

@@ -62,6 +62,16 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
     return result
 
 
+def joint_bounds(c: float, types: set[str], robots: int) -> tuple[int, int, float, float]:
+    """What a claim's statements, each at ``c``, give all at once by a union bound: the number
+    of factors (the team's risk, one energy factor per robot type), of statements (the team's
+    risk, each robot's battery), the confidence that every factor holds and the probability
+    that an episode keeps every limit."""
+    factors, statements = 1 + len(types), 1 + robots
+    return (factors, statements, round(max(0.0, 1.0 - factors * (1.0 - c)), 9),
+            round(max(0.0, 1.0 - statements * (1.0 - c)), 9))  # fmt: skip
+
+
 def claim_of(allocation, report: dict) -> dict:
     """What the allocation guarantees in the plant, in one sentence and its parts.
 
@@ -84,10 +94,9 @@ def claim_of(allocation, report: dict) -> dict:
     methods = ["amarl-shield"] if allocation.requires_shield else ["amarl", "amarl-shield"]
     who = "AMARL with the shield" if allocation.requires_shield else "AMARL (with or without the shield)"
     robots = [r for r in allocation.robots if r.points]
-    n_factors = 1 + len(factors["energy"])  # the team's risk, and one energy factor per type
-    n_statements = 1 + len(robots)  # the team's risk, and each robot's battery
-    joint_confidence = round(max(0.0, 1.0 - n_factors * (1.0 - c)), 9)
-    joint_probability = round(max(0.0, 1.0 - n_statements * (1.0 - c)), 9)
+    n_factors, n_statements, joint_confidence, joint_probability = joint_bounds(
+        c, {r.robot_type for r in robots}, len(robots)
+    )
     sentence = (
         f"With {c:.0%} confidence for each statement on its own, each episode of {who} keeps "
         f"the team's risk at or under {bound:g} with probability at least {c:.0%}, and each "
