@@ -121,6 +121,17 @@ def check_folder_kind(folder: Path, kind: FolderKind, option: str = "--out") -> 
     )  # fmt: skip
 
 
+def _other_provenance(prov: dict[str, Any], world: World,
+                      fleet: Fleet) -> tuple[str, str, str] | None:  # fmt: skip
+    """``(key, recorded, this one's)`` for the first of the world's and fleet's content hashes
+    that an allocation's provenance records differently; None where they agree or are not
+    recorded."""
+    for key, mine in (("world_hash", world.hash), ("fleet_hash", fleet.hash)):
+        if prov.get(key) and prov[key] != mine:
+            return key, prov[key], mine
+    return None
+
+
 def check_synthesis_folder(folder: Path, world: World, fleet: Fleet) -> None:
     """Raise if ``folder`` holds another kind of output than a synthesis, or a synthesis of
     another world or fleet, which ``amarl synth`` would write over (a run given its
@@ -135,14 +146,15 @@ def check_synthesis_folder(folder: Path, world: World, fleet: Fleet) -> None:
         prov = {}
     if not isinstance(prov, dict):
         return
-    for key, mine in (("world_hash", world.hash), ("fleet_hash", fleet.hash)):
-        if prov.get(key) and prov[key] != mine:
-            raise ConfigError(
-                str(path), f"provenance.{key}",
-                f"this folder holds a synthesis for another {key.split('_')[0]} "
-                f"({prov[key]} != {mine}): writing this one would overwrite it",
-                f"use another --out, or delete {path} to write over it",
-            )  # fmt: skip
+    other = _other_provenance(prov, world, fleet)
+    if other is not None:
+        key, theirs, mine = other
+        raise ConfigError(
+            str(path), f"provenance.{key}",
+            f"this folder holds a synthesis for another {key.split('_')[0]} "
+            f"({theirs} != {mine}): writing this one would overwrite it",
+            f"use another --out, or delete {path} to write over it",
+        )  # fmt: skip
 
 
 def check_same_settings(
@@ -206,13 +218,14 @@ def check_allocation_file(path: str | Path, world: World, fleet: Fleet) -> dict[
     prov = data.get("provenance", {})
     if not isinstance(prov, dict):
         raise ConfigError(src, "provenance", "expected an object", fix)
-    for key, mine in (("world_hash", world.hash), ("fleet_hash", fleet.hash)):
-        if prov.get(key) and prov[key] != mine:
-            raise ConfigError(
-                src, f"provenance.{key}",
-                f"the allocation was made for another {key.split('_')[0]} ({prov[key]} != {mine})",
-                "synthesise an allocation for this world and fleet (amarl synth)",
-            )  # fmt: skip
+    other = _other_provenance(prov, world, fleet)
+    if other is not None:
+        key, theirs, mine = other
+        raise ConfigError(
+            src, f"provenance.{key}",
+            f"the allocation was made for another {key.split('_')[0]} ({theirs} != {mine})",
+            "synthesise an allocation for this world and fleet (amarl synth)",
+        )  # fmt: skip
     robots = data.get("robots")
     if not isinstance(robots, list):
         raise ConfigError(src, "robots", "expected a list of robots", fix)

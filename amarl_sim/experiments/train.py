@@ -174,14 +174,8 @@ def _load_allocation(
         require_feasible(result, plant.world)  # before any learning: exits 3, as synth does
         data = result.allocation.to_dict()
         path = out / "synthesis" / "allocation.json"
-    prov = data.get("provenance", {})
-    for key, mine in (("world_hash", plant.world.hash), ("fleet_hash", plant.fleet.hash)):
-        if prov.get(key) and prov[key] != mine:
-            raise ConfigError(
-                str(path), f"provenance.{key}",
-                f"the allocation was made for another {key.split('_')[0]} ({prov[key]} != {mine})",
-                "synthesise an allocation for this world and fleet (amarl synth)",
-            )  # fmt: skip
+    # A given file was checked against this world and fleet (check_allocation_file); a
+    # synthesised one is of them.
     robots = {
         r["robot_id"]: {p: int(r.get("visits", {}).get(p, plant.world.mission.visits_per_point))
                         for p in r["points"]}
