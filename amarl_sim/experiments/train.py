@@ -36,7 +36,7 @@ from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.learners import LEARNERS, make_learner
 from amarl_sim.outpaths import check_output_dir
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
-from amarl_sim.synthesis.shield import Shield, split_budgets
+from amarl_sim.synthesis.shield import Shield
 from amarl_sim.world import Mission
 
 
@@ -229,8 +229,7 @@ def shield_for(
                 "use an allocation written by amarl synth",
             )  # fmt: skip
         verified[r["robot_id"]] = float(r["completed_risk"])
-    energy = dict.fromkeys(quotas, 100.0 - mission.min_battery_pct)  # each robot its own battery
-    return Shield(table, quotas, split_budgets(verified, mission.max_risk), energy)
+    return Shield.of_allocation(table, quotas, verified, mission.max_risk, mission.min_battery_pct)
 
 
 def _resume_point(out: Path) -> tuple[int, dict | None]:

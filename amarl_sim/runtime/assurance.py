@@ -278,12 +278,12 @@ class RuntimeAssurance:
 def shield_for(mission: Any):
     """A shield builder for re-synthesised allocations: the bound split by verified risk, each
     robot's battery down to the map's minimum (as ``amarl train``'s first shield)."""
-    from amarl_sim.synthesis.shield import Shield, split_budgets
+    from amarl_sim.synthesis.shield import Shield
 
     def make(table: AbstractionTable, quotas: dict[str, dict[str, int]], alloc: dict) -> Shield:
         verified = {r["robot_id"]: float(r["completed_risk"]) for r in alloc["robots"]}
-        energy = dict.fromkeys(quotas, 100.0 - mission.min_battery_pct)
-        return Shield(table, quotas, split_budgets(verified, mission.max_risk), energy)
+        return Shield.of_allocation(table, quotas, verified, mission.max_risk,
+                                    mission.min_battery_pct)  # fmt: skip
 
     return make
 

@@ -41,7 +41,7 @@ from amarl_sim.synthesis.prism import (
 )
 from amarl_sim.synthesis.select import SELECTION_RULES, SelectionRule
 from amarl_sim.synthesis.select import select as select_point
-from amarl_sim.synthesis.shield import Shield, refused_step, split_budgets
+from amarl_sim.synthesis.shield import Shield, refused_step
 
 # Limits are checked with this much slack for floating-point noise in the verified values.
 _LIMIT_TOL = 1e-9
@@ -290,10 +290,9 @@ def _shield_refusals(
 ) -> list[tuple[str, str]]:
     """The robots whose verified route the runtime shield (``shield.refused_step``, budgets as
     ``amarl train --method amarl-shield`` sets them) refuses a step of, with that step."""
-    verified = {r.robot_id: r.completed_risk for r in robots}
-    shield = Shield(table, {r.robot_id: dict(r.visits) for r in robots},
-                    split_budgets(verified, table.max_risk),
-                    dict.fromkeys(verified, table.battery_budget_pct))  # fmt: skip
+    shield = Shield.of_allocation(table, {r.robot_id: dict(r.visits) for r in robots},
+                                  {r.robot_id: r.completed_risk for r in robots},
+                                  table.max_risk, table.min_battery_pct)  # fmt: skip
     out = []
     for r in robots:
         if r.points and (step := refused_step(shield, r.robot_id, r.route)) is not None:

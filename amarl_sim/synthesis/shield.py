@@ -111,6 +111,17 @@ class Shield:
                     self.table, rid, quota, quantity, min, shared=shared
                 )
 
+    @classmethod
+    def of_allocation(
+        cls, table: AbstractionTable, quotas: Mapping[str, Mapping[str, int]],
+        verified_risk: Mapping[str, float], max_risk: float, min_battery_pct: float,
+    ) -> Shield:  # fmt: skip
+        """The shield of an allocation as every run builds it: the bound split over the robots
+        by their verified risks (``split_budgets``), each robot's own battery down to the
+        map's minimum."""
+        return cls(table, quotas, split_budgets(verified_risk, max_risk),
+                   dict.fromkeys(quotas, 100.0 - min_battery_pct))  # fmt: skip
+
     def budget(self, rid: str, quantity: str) -> float:
         return self.budgets[rid] if quantity == "risk" else self.energy_budgets[rid]
 
