@@ -12,10 +12,19 @@ watches every brake, from the step it is applied until the robot drives again:
 - what a physics step cost, split by how many robots were driving and how many braked robots
   were awake.
 
+``--braked-sleep-threshold X`` measures a candidate plant change without making it: each brake
+also sets the body's sleep threshold to ``X`` (``changeDynamics(sleepThreshold=X)``; Bullet's
+default for a multibody is 0.05, in the sum of the squares of its base and joint speeds). A
+driving robot never sleeps (``set_wheels`` disables sleeping), so the threshold only acts while
+it is braked. The plant itself keeps Bullet's default until a rerun of everything published
+(docs/physics.md, "Standing robots brake and sleep").
+
 Results go to ``benchmarks/results/brake_sleep.md`` (and ``.json``).
 
     python benchmarks/brake_sleep.py               # Maps C and B, seeds 0-2
     python benchmarks/brake_sleep.py --maps C --seeds 1
+    python benchmarks/brake_sleep.py --braked-sleep-threshold 1.0 \
+        --out benchmarks/results/brake_sleep_threshold_1
 """
 
 from __future__ import annotations
@@ -61,7 +70,8 @@ ROUTES: dict[str, tuple[str, dict[str, list[str]]]] = {
 class _Watch:
     """Wraps ``PlantSim.hold``, ``set_wheels`` and ``step`` of one process to record brakes."""
 
-    def __init__(self) -> None:
+    def __init__(self, sleep_threshold: float | None = None) -> None:
+        self.sleep_threshold = sleep_threshold  # set on every brake (None: Bullet's default)
         self.events: list[dict] = []  # one per brake: asleep, slide_m, steps
         self.open: dict[tuple[int, str], dict] = {}
         self.step_s: dict[tuple[int, int], float] = defaultdict(float)
@@ -76,6 +86,10 @@ class _Watch:
             was = sim.robots[robot_id].brake
             hold(sim, robot_id, *a, **k)
             if was is None and sim.robots[robot_id].brake is not None:
+                if watch.sleep_threshold is not None:
+                    p.changeDynamics(sim.robots[robot_id].body, -1,
+                                     sleepThreshold=watch.sleep_threshold,
+                                     physicsClientId=sim.client)  # fmt: skip
                 pos = p.getBasePositionAndOrientation(
                     sim.robots[robot_id].body, physicsClientId=sim.client
                 )[0]
@@ -129,12 +143,12 @@ class _Watch:
                 ev["slide_m"] = max(ev["slide_m"], math.dist(pos[:2], ev["xy"]))
 
 
-def run(maps: list[str], seeds: int) -> dict:
+def run(maps: list[str], seeds: int, sleep_threshold: float | None = None) -> dict:
     out: dict = {}
     for name in maps:
         fleet, routes = ROUTES[name]
         plant = load_plant(name, fleet, progress=False)
-        watch = _Watch()
+        watch = _Watch(sleep_threshold)
         watch.install()
         try:
             for seed in range(seeds):
@@ -167,7 +181,7 @@ def run(maps: list[str], seeds: int) -> dict:
             "slide_mm_awake_max": max(slides, default=0.0),
             "slide_mm_asleep_max": max(still, default=0.0),
             "braked_steps": braked_steps, "braked_steps_awake": awake_steps,
-            "step_cost": cost,
+            "step_cost": cost, "braked_sleep_threshold": sleep_threshold,
         }  # fmt: skip
     return out
 
@@ -182,11 +196,18 @@ def _commit() -> str:
 
 
 def write(results: dict, out: Path, load: tuple[list[float], list[float]]) -> str:
+    first = next(iter(results.values()))
+    threshold = first["braked_sleep_threshold"]
+    candidate = (
+        "" if threshold is None else
+        f" --braked-sleep-threshold {threshold:g} --out {out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}"
+    )  # fmt: skip
     lines = [
-        "# Braked robots: do they stand still and sleep?",
+        "# Braked robots: do they stand still and sleep?"
+        + ("" if threshold is None else f" (a candidate: sleep threshold {threshold:g} while braked)"),
         "",
         f"`python benchmarks/brake_sleep.py --maps {','.join(results)} --seeds "
-        f"{next(iter(results.values()))['seeds']}`: patrol routes driven in the physics "
+        f"{first['seeds']}{candidate}`: patrol routes driven in the physics "
         "(`run_routes`, noise on, one seed per rollout), every brake of `PlantSim.hold` watched "
         f"until the robot drives again. Commit {_commit()}, Python {platform.python_version()}, "
         f"{platform.processor() or platform.machine()}, load average (1, 5, 15 min) "
@@ -194,7 +215,11 @@ def write(results: dict, out: Path, load: tuple[list[float], list[float]]) -> st
         f"{', '.join(f'{x:.2f}' for x in load[1])} at the end (the step costs are wall times: "
         "trust them only on a quiet machine; the counts do not depend on it). A brake *stayed asleep* when the body's "
         "base speed was exactly zero at every physics step after its first one (Bullet solves "
-        "the body once more in the step after the brake).",
+        "the body once more in the step after the brake)."
+        + ("" if threshold is None else
+           f" Every brake also set the body's sleep threshold to {threshold:g} (Bullet's default "
+           "for a multibody: 0.05): a candidate plant change, measured here and not made in "
+           "the plant."),  # fmt: skip
         "",
         "| map | fleet | brakes | awake after the brake (k / n, 95 % CP) | by type | slide while "
         "braked and awake, median / max mm | slide of a sleeping one, max mm | braked robot-steps "
@@ -226,13 +251,18 @@ def main() -> None:
     ap.add_argument("--maps", default="C,B", help="bundled maps, comma-separated")
     ap.add_argument("--seeds", type=int, default=3, help="rollouts per map (seeds 0..n-1)")
     ap.add_argument("--out", type=Path, default=RESULTS / "brake_sleep")
+    ap.add_argument("--braked-sleep-threshold", type=float, default=None,
+                    help="a candidate: set every braked body's sleep threshold to this "
+                    "(Bullet's default for a multibody: 0.05)")  # fmt: skip
     args = ap.parse_args()
+    if args.braked_sleep_threshold is not None and not args.braked_sleep_threshold > 0:
+        ap.error(f"--braked-sleep-threshold must be > 0, got {args.braked_sleep_threshold}")
     maps = [m.strip() for m in args.maps.split(",") if m.strip()]
     for m in maps:
         if m not in ROUTES:
             ap.error(f"--maps: no routes for map {m!r} (known: {', '.join(ROUTES)})")
     load_start = list(os.getloadavg())
-    results = run(maps, args.seeds)
+    results = run(maps, args.seeds, args.braked_sleep_threshold)
     print(write(results, args.out, (load_start, list(os.getloadavg()))))
 
 
