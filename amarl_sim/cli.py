@@ -232,9 +232,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     if cfg.monitor and runtime.exists():
         rt = json.loads(runtime.read_text())
         alarms = rt.get("alarms", [])
+        lost = sorted({f"{a['robot']} ({a['lost']})" for a in alarms if a.get("lost")})
         print(f"monitor: {len(alarms)} alarm(s) ({rt.get('false_alarms', 0)} before any plant "
               f"change), {rt.get('resyntheses', 0)} re-synthesis(es); legs flagged: "
-              f"{', '.join(rt.get('legs_flagged', [])) or 'none'} (runtime.json, "
+              f"{', '.join(rt.get('legs_flagged', [])) or 'none'}"
+              f"{'; robots lost: ' + ', '.join(lost) if lost else ''} (runtime.json, "
               "allocations.jsonl)")  # fmt: skip
     if res.outcome != "completed":
         print(f"stopped after {res.episodes} of {cfg.episodes} episodes: {res.outcome} (the team "

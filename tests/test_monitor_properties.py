@@ -99,3 +99,22 @@ def test_a_lasting_shift_of_three_spreads_alarms_by_the_second_episode(z: float,
     alarms = first or _energy_alarms(mon, 1, [z] * n)
     assert alarms
     assert alarms[0].since_option == 1  # the change point: the first episode's first option
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-3.0, 2.0), min_size=2, max_size=40), st.integers(0, 40),
+       st.sampled_from(["battery empty", "damaged by radiation"]))  # fmt: skip
+def test_a_robot_lost_to_its_battery_or_dose_alarms_at_that_option_and_only_there(
+    zs: list[float], at: int, why: str
+) -> None:
+    """Whatever came before: the option that ends the robot's mission by its own state is a
+    success alarm of that robot at that option, and no other option of the episode is."""
+    episode = _episode(zs)
+    options = episode["robots"]["robot_0"]["options"]
+    k = min(at, len(options) - 1)
+    lost = dict(options[k], success=0, reason=why)
+    episode["robots"]["robot_0"]["options"] = [*options[:k], lost]  # the robot's last option
+    alarms = Monitor(TABLE, None).observe_episode(0, episode)
+    success = [a for a in alarms if a.quantity == "success"]
+    assert [(a.robot, a.option, a.lost) for a in success] == [("robot_0", k + 1, why)]
+    assert success[0].flagged == [f"{lost['origin']}->{lost['target']}"]

@@ -286,12 +286,38 @@ def test_a_leg_that_never_failed_alarms_at_its_first_failure_one_that_stalls_at_
                                                        ("robot_1", "success")]  # fmt: skip
 
 
-def test_options_cut_short_by_an_empty_battery_are_no_evidence_about_the_leg() -> None:
+@pytest.mark.parametrize("why", ["battery empty", "damaged by radiation"])
+def test_a_robot_lost_to_its_battery_or_dose_alarms_at_that_option(tmp_path: Path, why: str
+                                                                   ) -> None:  # fmt: skip
+    # The stalled-leg test above needs a leg the calibration never saw fail; a loss does not.
+    table = dataclasses.replace(_table(), legs={k: dataclasses.replace(v, success_prob=0.5)
+                                                for k, v in _table().legs.items()})  # fmt: skip
+    rng = np.random.default_rng(1)
+    mon = Monitor(table, None, out=tmp_path / "monitor.csv")
+    for ep in range(3):
+        assert mon.observe_episode(ep, _episode(table, rng)) == []
+    alarms = mon.observe_episode(3, _episode(table, rng, fail={2}, why=why))
+    assert [(a.robot, a.quantity, a.lost) for a in alarms] == [
+        ("robot_0", "success", why), ("robot_1", "success", why)]  # fmt: skip
+    first = alarms[0]
+    assert first.flagged == ["p2->p1"] and first.since_option == first.option
+    assert first.describe()["lost"] == why
+    mon.close()
+    rows = [r for r in csv.DictReader((tmp_path / "monitor.csv").open()) if r["verdict"] == "lost"]
+    assert [(r["episode"], r["robot"], r["leg"]) for r in rows] == [("3", "robot_0", "p2->p1"),
+                                                                  ("3", "robot_1", "p2->p1")]
+    # A lost robot is taken out, and the adaptation says why.
+    change = adapt_table(table, alarms[:1])
+    assert change.removed_robots == ("robot_0",)
+    assert f"robot_0: {why} on p2->p1: taken out" in change.reason
+
+
+def test_a_reason_that_is_neither_the_leg_s_nor_the_robot_s_is_no_evidence() -> None:
     table = _table()
     rng = np.random.default_rng(1)
     mon = Monitor(table, None)
-    for ep in range(6):  # what one stall alarms on, an empty battery every episode does not
-        assert mon.observe_episode(ep, _episode(table, rng, fail={0}, why="battery empty")) == []
+    for ep in range(6):  # what one stall alarms on, an unexplained end every episode does not
+        assert mon.observe_episode(ep, _episode(table, rng, fail={0}, why="stopped")) == []
     alarms = mon.observe_episode(6, _episode(table, rng, fail={0}, why="option time limit"))
     assert {a.quantity for a in alarms} == {"success"}
 
@@ -418,6 +444,23 @@ def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(
         points = set(line["old_allocation"]["robots"]["robot_1"]["points"])
         assert points <= set(line["new_allocation"]["robots"]["robot_0"]["points"])
     assert not math.isnan(summary["monitor_overhead"])
+
+
+def test_a_robot_whose_battery_empties_on_map_c_alarms_at_once(tmp_path: Path, synth_c: Path
+                                                                ) -> None:  # fmt: skip
+    # A pack at 2 % cuts every option of robot_0 short: no cost residual ever reaches the
+    # monitor, but the first loss is an alarm, and the robot is taken out.
+    out, summary = _train(tmp_path, synth_c, "flat", episodes=5, seed=0,
+                          scenario="battery:robot_0=2@2")  # fmt: skip
+    alarm = summary["alarms"][0]
+    assert (alarm["robot"], alarm["quantity"], alarm["lost"]) == ("robot_0", "success",
+                                                                  "battery empty")
+    assert alarm["episode"] == 2 and summary["false_alarms"] == 0
+    line = json.loads((out / "allocations.jsonl").read_text().splitlines()[0])
+    assert line["robots_removed"] == ["robot_0"]
+    assert "robot_0: battery empty on" in line["reason"]
+    if line["outcome"] == NO_SAFE_ALLOCATION:  # one runner cannot patrol Map C alone
+        assert summary["outcome"] == NO_SAFE_ALLOCATION and summary["episodes_run"] == 3
 
 
 def test_the_command_line_checks_the_scenario_before_anything_runs(tmp_path: Path) -> None:

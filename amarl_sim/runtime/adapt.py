@@ -14,8 +14,9 @@ since its change point says the plant has moved, and nowhere else:
 * **energy**: a battery's energy percentages scale with its pack, so the robot gets a type of
   its own (``runner_robot_0``: a copy of its type's entries) whose every entry is scaled by the
   median measured / mean ratio of its options since the change point (at least 1).
-* **success**: a robot whose options keep failing is taken out of the table; its points go to
-  the others at the re-synthesis (or none is safe, and the run stops).
+* **success**: a robot whose options keep failing, or that was lost to an empty battery or the
+  damage dose, is taken out of the table; its points go to the others at the re-synthesis (or
+  none is safe, and the run stops).
 
 :func:`resynthesise` then runs Storm's synthesis on the new table (``synthesis.synthesise``); the
 result replaces the mask and the shield's budgets between episodes.
@@ -129,7 +130,9 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any =
         if alarm.quantity == "success":
             if rid not in removed:
                 removed.append(rid)
-                reasons.append(f"{rid}: options failing ({', '.join(alarm.flagged)}): taken out")
+                why = (f"{alarm.lost} on {', '.join(alarm.flagged)}" if alarm.lost
+                       else f"options failing ({', '.join(alarm.flagged)})")  # fmt: skip
+                reasons.append(f"{rid}: {why}: taken out")
         elif alarm.quantity == "risk":
             for entries in (table.legs, table.dwell):
                 for key in entries:

@@ -4,9 +4,21 @@ At every option's end it compares what the physics measured with the abstraction
 statistics for that leg (and inspection) and robot type: energy, risk and duration as
 standardised residuals ``z = (measured - mean) / sd`` (``sd`` the table's spread, floored, see
 :class:`MonitorConfig`), success against the leg's success probability (a leg fails when
-the robot stalls or runs out of the option's time; an option cut short by an empty battery or
-the damage dose says nothing about the leg and is recorded as ``cut short``, as the calibration
-leaves it out of the success probabilities).
+the robot stalls or runs out of the option's time).
+
+**A robot lost to its battery or its dose is an alarm at once.** An option cut short by an
+empty battery or the damage dose (:data:`ROBOT_LOSSES`) says nothing about its leg's cost (it
+did not finish, and the calibration leaves such options out of its success probabilities), so
+it feeds neither the cost nor the leg-failure statistic. It is evidence about the robot: the
+verified allocation keeps every robot at or above the map's battery minimum, and its risk far
+below the damage dose, with probability at least 95 % per episode, and the routes it lets a
+robot drive (its mask, with the shield where the allocation requires one) stay above the
+minimum on the table's bounds. A robot that empties its battery or takes the damage dose is
+outside what was verified for it, so the option raises a ``success`` alarm by itself (verdict ``lost``), and the
+adaptation takes the robot out of the table, as for a robot whose options keep failing. A change
+so large that it cuts every option of a robot short (a pack at a few per cent of its capacity, a
+leak of thousands of Gy/h on its path) is then caught at its first option, where the cost
+statistics, which only read options that finished, would never see it.
 
 **The test: a CUSUM of likelihood ratios per robot and quantity, with the episode's shared
 draw in its model.** The options of one episode share the mission's draws (each source's
@@ -93,6 +105,10 @@ MONITOR_FIELDS = [
 #: The quantities that raise alarms (duration is recorded only).
 ALARMING = ("energy_pct", "risk", "success")
 
+#: Option outcomes that end a robot's mission by its own state, not its leg's: each raises a
+#: ``success`` alarm at once (see the module docstring).
+ROBOT_LOSSES = ("battery empty", "damaged by radiation")
+
 
 @dataclass(frozen=True)
 class MonitorConfig:
@@ -154,11 +170,15 @@ class Alarm:
     since_option: int
     evidence: dict[str, list[float]]
     flagged: list[str] = field(default_factory=list)
+    lost: str = ""  # the robot was lost on that option: "battery empty", "damaged by radiation"
 
     def describe(self) -> dict[str, Any]:
-        return {"episode": self.episode, "option": self.option, "robot": self.robot,
-                "quantity": self.quantity, "since_option": self.since_option,
-                "flagged": list(self.flagged)}  # fmt: skip
+        out = {"episode": self.episode, "option": self.option, "robot": self.robot,
+               "quantity": self.quantity, "since_option": self.since_option,
+               "flagged": list(self.flagged)}  # fmt: skip
+        if self.lost:
+            out["lost"] = self.lost
+        return out
 
 
 @dataclass
@@ -308,12 +328,21 @@ class Monitor:
         leg = self.table.legs.get((rtype, o["origin"], o["target"]))
         p0 = max(cfg.min_failure_p, 1.0 - (leg.success_prob if leg is not None else 1.0))
         ok = bool(int(o["success"]))
+        leg_name = f"{o['origin']}->{o['target']}"
+        if not ok and o.get("reason") in ROBOT_LOSSES:
+            # The robot is lost to its own state: outside what was verified for it, whatever
+            # the leg (which says nothing about its cost or its failure rate).
+            s = self._stream(rid, "success")
+            self._row(episode, rid, rtype, leg_name, "success", 0, 1 - p0, None, None,
+                      s.statistic, cfg.h_success, "lost")  # fmt: skip
+            s.samples = {leg_name: [(self.option, 0.0, 0.0)]}
+            s.since = self.option - 1
+            return [self._raise(episode, rid, "success", s, lost=str(o["reason"]))]
         if not ok and o.get("reason") not in LEG_FAILURES:
-            # Cut short by the mission's state (an empty battery, the damage dose): no evidence
-            # about the leg, as in the calibration, whose success probabilities leave it out.
-            self._row(episode, rid, rtype, f"{o['origin']}->{o['target']}", "success", 0,
-                      1 - p0, None, None, self._stream(rid, "success").statistic,
-                      cfg.h_success, "cut short")  # fmt: skip
+            # Ended for a reason that is neither the leg's nor the robot's (none the plant
+            # gives today): no evidence either way.
+            self._row(episode, rid, rtype, leg_name, "success", 0, 1 - p0, None, None,
+                      self._stream(rid, "success").statistic, cfg.h_success, "cut short")  # fmt: skip
             return []
         llr = math.log((1 - cfg.p1) / (1 - p0)) if ok else math.log(cfg.p1 / p0)
         s = self._stream(rid, "success")
@@ -360,14 +389,14 @@ class Monitor:
                 raised.append(self._raise(episode, rid, q, s))
         return raised
 
-    def _raise(self, episode: int, rid: str, quantity: str, s: _Stream) -> Alarm:
+    def _raise(self, episode: int, rid: str, quantity: str, s: _Stream, lost: str = "") -> Alarm:
         evidence = {name: [r for _, _, r in rows] for name, rows in s.samples.items()}
         if quantity == "success":
             flagged = sorted(evidence)
         else:
             flagged = sorted(name for name, rows in s.samples.items()
                              if sum(z for _, z, _ in rows) / len(rows) > self.cfg.flag_z)  # fmt: skip
-        alarm = Alarm(episode, self.option, rid, quantity, s.since + 1, evidence, flagged)
+        alarm = Alarm(episode, self.option, rid, quantity, s.since + 1, evidence, flagged, lost)
         s.restart(self.option)  # the episode's remaining options start afresh
         return alarm
 
