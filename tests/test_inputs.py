@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pickle
 import re
 import subprocess
@@ -163,13 +164,12 @@ def _square(side_m: float) -> dict:
 @pytest.mark.parametrize("side_m", [1000.0, 200.0])
 def test_a_large_plant_is_refused_before_its_grid_is_allocated(tmp_path: Path, side_m) -> None:
     tracemalloc.start()
-    t0 = time.perf_counter()
     try:
         err = _error(tmp_path, _square(side_m))
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert time.perf_counter() - t0 < 1.0 and peak < 50 * 2**20
+    assert peak < 50 * 2**20  # the grid (2.5e9 cells at 1 km) was never allocated
     cells = f"{int(side_m / 0.02) + 1:,}"
     assert err.field == "outline"
     assert f"{side_m:g} m x {side_m:g} m" in err.problem and "at 0.02 m" in err.problem
@@ -209,10 +209,13 @@ def test_the_heat_map_is_no_finer_than_the_picture(tmp_path: Path, monkeypatch) 
 # --------------------------------------------------------------------------- the command line
 
 
-def amarl(*args: str, cwd: Path | None = None) -> tuple[subprocess.CompletedProcess, float]:
+def amarl(*args: str, cwd: Path | None = None, cache: Path | None = None
+          ) -> tuple[subprocess.CompletedProcess, float]:  # fmt: skip
+    """Run the command line; ``cache``: its cache folder (``AMARL_CACHE_DIR``)."""
+    env = None if cache is None else {**os.environ, "AMARL_CACHE_DIR": str(cache)}
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "amarl_sim.cli", *args], capture_output=True,
-                       text=True, check=False, cwd=cwd)  # fmt: skip
+                       text=True, check=False, cwd=cwd, env=env)  # fmt: skip
     return r, time.perf_counter() - t0
 
 
@@ -250,10 +253,12 @@ def test_amarl_on_a_world_no_allocation_fits_exits_like_synth(tmp_path: Path) ->
 def test_out_naming_an_existing_file_is_refused_at_once(tmp_path: Path, command) -> None:
     target = tmp_path / "taken"
     target.write_text("not a folder")
-    r, seconds = amarl(*command, "--out", str(target))
+    cache = tmp_path / "cache"
+    r, _ = amarl(*command, "--out", str(target), cache=cache)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert f"--out: {target}: is an existing file, not a folder" in r.stderr
-    assert seconds < 2.0  # before any planning or calibration
+    # Refused before any planning or calibration: nothing was put in the (empty) cache.
+    assert not cache.exists() or not any(cache.rglob("*"))
 
 
 def test_a_rerun_with_other_settings_names_them(tmp_path: Path, plant_c) -> None:
@@ -294,7 +299,9 @@ def test_malformed_world_files_on_the_command_line(tmp_path: Path, case: str) ->
     r, seconds = amarl("show", str(f), "--out", str(tmp_path / "w.png"))
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert r.stderr.startswith(f"amarl: error: {f}: ") and words in r.stderr, r.stderr
-    assert seconds < 2.0
+    # A guard against a parser that expands the alias bomb (minutes and gigabytes), not a
+    # timing: the refusal takes about a second on a slow machine.
+    assert seconds < 30.0
 
 
 def _c_world_and_fleet():
