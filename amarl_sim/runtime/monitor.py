@@ -14,11 +14,11 @@ verified allocation keeps every robot at or above the map's battery minimum, and
 below the damage dose, with probability at least 95 % per episode, and the routes it lets a
 robot drive (its mask, with the shield where the allocation requires one) stay above the
 minimum on the table's bounds. A robot that empties its battery or takes the damage dose is
-outside what was verified for it, so the option raises a ``success`` alarm by itself (verdict ``lost``), and the
-adaptation takes the robot out of the table, as for a robot whose options keep failing. A change
-so large that it cuts every option of a robot short (a pack at a few per cent of its capacity, a
-leak of thousands of Gy/h on its path) is then caught at its first option, where the cost
-statistics, which only read options that finished, would never see it.
+outside what was verified for it, so the option raises a ``success`` alarm by itself (verdict
+``lost``), and the adaptation takes the robot out of the table, as for a robot whose options
+keep failing. A change so large that it cuts every option of a robot short (a pack at a few per
+cent of its capacity, a leak of thousands of Gy/h on its path) is then caught at its first
+option, where the cost statistics, which only read options that finished, would never see it.
 
 **The test: a CUSUM of likelihood ratios per robot and quantity, with the episode's shared
 draw in its model.** The options of one episode share the mission's draws (each source's
