@@ -459,8 +459,10 @@ def test_a_robot_whose_battery_empties_on_map_c_alarms_at_once(tmp_path: Path, s
     line = json.loads((out / "allocations.jsonl").read_text().splitlines()[0])
     assert line["robots_removed"] == ["robot_0"]
     assert "robot_0: battery empty on" in line["reason"]
-    if line["outcome"] == NO_SAFE_ALLOCATION:  # one runner cannot patrol Map C alone
-        assert summary["outcome"] == NO_SAFE_ALLOCATION and summary["episodes_run"] == 3
+    # One runner cannot patrol Map C alone: the run stops after the change's episode
+    # (docs/runtime_assurance.md quotes this run).
+    assert line["outcome"] == NO_SAFE_ALLOCATION
+    assert summary["outcome"] == NO_SAFE_ALLOCATION and summary["episodes_run"] == 3
 
 
 def test_the_command_line_checks_the_scenario_before_anything_runs(tmp_path: Path) -> None:
