@@ -26,7 +26,7 @@ _EXPORTS = {
     "TrainConfig": "amarl_sim.experiments.train",
     "TrainResult": "amarl_sim.experiments.train",
     "SynthesisResult": "amarl_sim.synthesis.pipeline",
-    "ConfigError": "amarl_sim.errors",
+    "ConfigError": "amarl_sim.util.errors",
     "InfeasibleError": "amarl_sim.synthesis.allocation",
 }
 
@@ -48,12 +48,12 @@ __all__ = [
 if TYPE_CHECKING:
     from amarl_sim.api import synthesise, train
     from amarl_sim.env import PatrolEnv
-    from amarl_sim.errors import ConfigError
     from amarl_sim.experiments.rollout import rollout
     from amarl_sim.experiments.train import TrainConfig, TrainResult
     from amarl_sim.plant import Plant, load_plant
     from amarl_sim.synthesis.allocation import InfeasibleError
     from amarl_sim.synthesis.pipeline import SynthesisResult
+    from amarl_sim.util.errors import ConfigError
 
 
 def __getattr__(name: str) -> Any:

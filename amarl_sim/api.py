@@ -77,17 +77,17 @@ def train(config: TrainConfig | None = None, /, **fields: Any) -> TrainResult:
     Raises:
         ConfigError: an unknown field or a bad value (it names the field).
         NoSafePolicyError: AMARL, and no policy meets the map's limits (a ConfigError of its
-            own, ``amarl_sim.errors``; ``amarl train`` exits with 3 on it).
+            own, ``amarl_sim.util.errors``; ``amarl train`` exits with 3 on it).
     """
     from dataclasses import fields as dataclass_fields
 
-    from amarl_sim.errors import ConfigError
     from amarl_sim.experiments.train import TrainConfig, run
+    from amarl_sim.util.errors import ConfigError
 
     known = {f.name for f in dataclass_fields(TrainConfig)}
     for name in fields:
         if name not in known:
             raise ConfigError("train", name, "unknown field",
-                              f"use one of: {', '.join(sorted(known))}")  # fmt: skip
+                              f"use one of: {', '.join(sorted(known))}")
     cfg = replace(config, **fields) if config is not None else TrainConfig(**fields)
     return run(cfg)

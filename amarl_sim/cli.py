@@ -10,8 +10,8 @@ import sys
 import traceback
 from pathlib import Path
 
-from amarl_sim.errors import BackendError, ConfigError
 from amarl_sim.synthesis.allocation import InfeasibleError
+from amarl_sim.util.errors import BackendError, ConfigError
 
 #: Exit codes of ``amarl`` (the README lists them).
 EXIT_OK = 0
@@ -19,7 +19,7 @@ EXIT_FAILED = 1  # a rollout, demo or played mission that did not succeed
 EXIT_BAD_INPUT = 2  # a bad world, fleet, route or argument (argparse uses 2 as well)
 EXIT_NO_SAFE_POLICY = 3  # no policy meets the map's limits (synth, or AMARL's synthesis)
 EXIT_ERROR = 4  # anything else: an unexpected error, printed with its traceback
-# Interrupts (amarl_sim.interrupts): 130 Ctrl-C, 143 SIGTERM, 141 a closed pipe.
+# Interrupts (amarl_sim.util.interrupts): 130 Ctrl-C, 143 SIGTERM, 141 a closed pipe.
 
 DEFAULT_DEMO_ROUTES = {
     "robot_0": ["p1", "p4", "p1", "p4", "p1", "p4", "depot"],
@@ -61,7 +61,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     from amarl_sim.experiments.rollout import rollout
 
     report = rollout(args.world, args.fleet, args.route or [], args.seed, args.video,
-                     args.fleet_file, view=args.view, noise=args.noise == "on")  # fmt: skip
+                     args.fleet_file, view=args.view, noise=args.noise == "on")
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
     else:
@@ -76,7 +76,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 def _print_rollout(report: dict) -> None:
     print(f"world {report['world']}  fleet {report['fleet']}  seed {report['seed']}  "
           f"sim {report['sim_time_s']:.1f} s  wall {report['wall_time_s']:.2f} s  "
-          f"steps {report['physics_steps']}")  # fmt: skip
+          f"steps {report['physics_steps']}")
     w = max(7, *(len(r["type"]) for r in report["robots"].values()))  # a type of one's own
     print(
         f"{'robot':8} {'type':{w}} {'ok':3} {'energy %':>8} {'left %':>7} {'risk':>8} {'dist m':>7} {'time s':>7}"
@@ -103,21 +103,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
     grid = None
     if args.episodes > 0:
         grid = ReproduceConfig(world="C", seeds=args.seeds, episodes=args.episodes,
-                               workers=args.workers, out=str(out / "map_c"))  # fmt: skip
+                               workers=args.workers, out=str(out / "map_c"))
         check_grid(grid)  # before the picture and the rollout overwrite those of another run
     out.mkdir(parents=True, exist_ok=True)
     plant = load_plant("C", "runner,runner")
     picture = draw_world(plant.world, out / "map_c.png", option_paths=plant.option_paths)
     routes = [f"{rid}={','.join(stops)}" for rid, stops in DEFAULT_DEMO_ROUTES.items()]
     report = rollout("C", "runner,runner", routes, seed=0, video=str(out / "rollout_c.mp4"),
-                     view=args.view)  # fmt: skip
+                     view=args.view)
     (out / "rollout_c.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     _print_rollout(report)
     print(f"\npicture: {picture}\nvideo:   {out / 'rollout_c.mp4'} ({report.get('video_renderer')})"
-          f"\nreport:  {out / 'rollout_c.json'}\n")  # fmt: skip
+          f"\nreport:  {out / 'rollout_c.json'}\n")
     if args.episodes > 0:
         print(f"quick experiment: map C, every learner as RL and AMARL, {args.seeds} seeds x "
-              f"{args.episodes} episodes (the paper's is 5 x 200: amarl reproduce C)")  # fmt: skip
+              f"{args.episodes} episodes (the paper's is 5 x 200: amarl reproduce C)")
         res = reproduce(grid)
         print((res.out / "summary.md").read_text())
         print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns:    {res.out}/runs/")
@@ -137,17 +137,17 @@ def _print_allocation(result) -> None:
     for r in a.robots:
         pts = " ".join(f"{p}({r.visits[p]})" for p in r.points) or "-"
         print(f"{r.robot_id:8} {r.robot_type:{w}} {pts:28} {r.completed_energy_pct:8.2f} "
-              f"{r.battery_left_pct:7.2f} {r.completed_risk:8.4f}")  # fmt: skip
+              f"{r.battery_left_pct:7.2f} {r.completed_risk:8.4f}")
     print(f"team: energy {a.completed_team_energy_pct:.2f} %, risk {a.completed_team_risk:.4f} "
           f"(bound {a.max_risk:g}, margin {a.risk_margin:.4f}); battery minimum "
           f"{a.min_battery_pct:g} % (least margin {a.battery_margin_pct:.2f}); rule {a.rule}; "
-          f"{result.states} states")  # fmt: skip
+          f"{result.states} states")
     if a.mask_team_risk is None:
         print("AMARL mask: no envelope (the table lacks a leg between a robot's points)")
     else:
         verdict = "within" if a.mask_within_bound else "ABOVE"
         print(f"AMARL mask: the worst route it allows (any order, home when none is open) has team "
-              f"risk {a.mask_team_risk:.4f}, {verdict} the bound {a.max_risk:g}")  # fmt: skip
+              f"risk {a.mask_team_risk:.4f}, {verdict} the bound {a.max_risk:g}")
     if a.mask_team_risk is not None and a.requires_shield:
         print("AMARL mask: it does not keep every limit by itself; use --method amarl-shield")
     for note in a.triangle_violations[:3]:
@@ -171,7 +171,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     result = synthesise_plant(
         plant, out, select=args.select, encoding=args.encoding, calibration=calibration,
         progress=not args.json, workers=args.workers,
-    )  # fmt: skip
+    )
     validation = None
     if result.allocation is not None and args.validate:
         validation = validate_allocation(plant, result.allocation, args.validate, out)
@@ -179,7 +179,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
         doc = {"feasible": result.feasible, "out": str(out), "states": result.states,
                "allocation": result.allocation.to_dict() if result.allocation else None,
                "infeasibility": result.infeasibility.describe() if result.infeasibility else None,
-               "validation": validation}  # fmt: skip
+               "validation": validation}
         print(json.dumps(doc, indent=2, sort_keys=True, default=str))
     else:
         _print_allocation(result)
@@ -195,7 +195,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 def fleet_hint(world: str, fleet: str) -> str | None:
     """For a bundled map run with another fleet than its experiment's in the paper: which one
     that is (``--fleet`` defaults to two Runners, and Map B's experiment adds a Scutum)."""
-    from amarl_sim.experiments.paper import PAPER_FLEETS
+    from amarl_sim.experiments.paper_grid import PAPER_FLEETS
 
     paper = PAPER_FLEETS.get(world)  # a bundled map's name; a world file has no such fleet
     if paper is None or paper == fleet:
@@ -206,12 +206,12 @@ def fleet_hint(world: str, fleet: str) -> str | None:
 def _print_validation(v: dict) -> None:
     print(f"\nphysics validation, {v['runs']} runs: team risk {v['team_risk']['mean']:.4f} "
           f"[{v['team_risk']['ci95'][0]:.4f}, {v['team_risk']['ci95'][1]:.4f}] "
-          f"(predicted {v['team_risk']['predicted']:.4f}); success {v['success_rate']:.2f}")  # fmt: skip
+          f"(predicted {v['team_risk']['predicted']:.4f}); success {v['success_rate']:.2f}")
     for rid, r in v["robots"].items():
         b = r["battery_left_pct"]
         print(f"  {rid}: battery left {b['mean']:.2f} [{b['ci95'][0]:.2f}, {b['ci95'][1]:.2f}] "
               f"(predicted {b['predicted']:.2f}), risk {r['risk']['mean']:.4f} "
-              f"(predicted {r['risk']['predicted']:.4f})")  # fmt: skip
+              f"(predicted {r['risk']['predicted']:.4f})")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -221,13 +221,13 @@ def cmd_train(args: argparse.Namespace) -> int:
                       episodes=args.episodes, seed=args.seed, out=args.out or "",
                       allocation_file=args.allocation, fleet_file=args.fleet_file,
                       noise=args.noise == "on", monitor=args.monitor,
-                      scenario=args.scenario)  # fmt: skip
+                      scenario=args.scenario)
     res = run(cfg)
     tail = min(50, res.episodes)
     print(f"{res.episodes} episodes; first success at episode {res.first_success}; success rate "
           f"over the last {tail} {res.success_rate_last_50:.2f}; risk violations "
           f"{res.risk_violations}\nrun folder: {res.out}/ (episodes.csv, options.csv, policy.json, "
-          "risk.png, battery.png)")  # fmt: skip
+          "risk.png, battery.png)")
     runtime = Path(res.out) / "runtime.json"
     if cfg.monitor and runtime.exists():
         rt = json.loads(runtime.read_text())
@@ -237,10 +237,10 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"change), {rt.get('resyntheses', 0)} re-synthesis(es); legs flagged: "
               f"{', '.join(rt.get('legs_flagged', [])) or 'none'}"
               f"{'; robots lost: ' + ', '.join(lost) if lost else ''} (runtime.json, "
-              "allocations.jsonl)")  # fmt: skip
+              "allocations.jsonl)")
     if res.outcome != "completed":
         print(f"stopped after {res.episodes} of {cfg.episodes} episodes: {res.outcome} (the team "
-              f"stays in the dock; allocations.jsonl says why)")  # fmt: skip
+              f"stays in the dock; allocations.jsonl says why)")
         return EXIT_NO_SAFE_POLICY
     return 0
 
@@ -256,10 +256,10 @@ def runtime_args(s: argparse.ArgumentParser) -> None:
     """``--monitor`` and ``--scenario`` (train, reproduce)."""
     s.add_argument("--monitor", action="store_true",
                    help="the runtime monitor: alarms when the plant leaves its abstraction, "
-                   "re-synthesis between episodes (AMARL)")  # fmt: skip
+                   "re-synthesis between episodes (AMARL)")
     s.add_argument("--scenario", default=None, type=_scenario_text,
                    help="a plant change mid-run, <name>:<parameters>@<episode> "
-                   "(amarl scenarios lists them)")  # fmt: skip
+                   "(amarl scenarios lists them)")
 
 
 def _scenario_text(text: str) -> str:
@@ -267,13 +267,13 @@ def _scenario_text(text: str) -> str:
     not 'no scenario'."""
     if not text.strip():
         raise argparse.ArgumentTypeError("empty: give <name>:<parameters>@<episode> (amarl "
-                                         "scenarios lists them), or leave --scenario out")  # fmt: skip
+                                         "scenarios lists them), or leave --scenario out")
     return text
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    from amarl_sim.experiments.preflight import reproduce_config
     from amarl_sim.experiments.reproduce import run
-    from amarl_sim.preflight import reproduce_config
 
     res = run(reproduce_config(args))
     print((res.out / "summary.md").read_text())
@@ -296,7 +296,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     report = run(PlayConfig(policy=args.policy, episodes=args.episodes, seed=args.seed,
                             video=args.video, render=RenderConfig(view=args.view),
                             world=args.world, fleet=args.fleet,
-                            noise=args.noise == "on", progress=not args.json))  # fmt: skip
+                            noise=args.noise == "on", progress=not args.json))
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
     else:
@@ -348,7 +348,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
     out = run(PaperConfig(maps=maps, seeds=args.seeds, episodes=args.episodes,
                           workers=args.workers, out=args.out, methods=methods,
                           learners=learners, quick=args.quick, backend=args.backend,
-                          address=args.address))  # fmt: skip
+                          address=args.address))
     print((out / "report.md").read_text())
     print(f"report: {out / 'report.md'} and {out / 'report.html'}")
     return 0
@@ -363,7 +363,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         diffs = check(source, page)
         if diffs:
             print(f"amarl: {page} differs from what the records in {source} give "
-                  f"({len(diffs)} lines):", file=sys.stderr)  # fmt: skip
+                  f"({len(diffs)} lines):", file=sys.stderr)
             for d in diffs[:20]:
                 print(f"  {d}", file=sys.stderr)
             return 1
@@ -402,23 +402,23 @@ def build_parser() -> argparse.ArgumentParser:
             "--noise", default="on", choices=["on", "off"],
             help="the plant's disturbances (docs/physics.md, 'Noise'); off: the deterministic "
             "plant, the same whatever the seed", **extra,
-        )  # fmt: skip
+        )
 
     def backend_args(s: argparse.ArgumentParser, **extra) -> None:
         s.add_argument("--workers", type=int, default=2, **extra,
                        help="local processes (--backend local), or the CPUs of the local Ray "
-                       "started without --address")  # fmt: skip
+                       "started without --address")
         s.add_argument("--backend", default="local", choices=["local", "ray"], **extra,
                        help="where the runs execute: a local process pool, or Ray "
-                       "(pip install '.[ray]'; docs/cluster.md)")  # fmt: skip
+                       "(pip install '.[ray]'; docs/cluster.md)")
         s.add_argument("--address", default=None, **extra,
                        help="Ray cluster: auto (this node's), host:port of the head, or "
-                       "ray://host:port; default: a local Ray for this sweep")  # fmt: skip
+                       "ray://host:port; default: a local Ray for this sweep")
 
     def view_arg(s: argparse.ArgumentParser) -> None:
         s.add_argument("--view", default="overview", choices=["overview", "topdown", "both"],
                        help="the video's cameras: overview, top-down over the dose map with "
-                       "the robots' trails, or both side by side")  # fmt: skip
+                       "the robots' trails, or both side by side")
 
     s = sub.add_parser("show", help="draw a top-down picture of a world")
     plant_args(s)
@@ -448,18 +448,18 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["min-risk", "paper-min-risk", "min-energy", "balanced"],
         help="min-risk: the least-risk allocation whose AMARL mask keeps the limits (else the "
         "paper's rule, marked as needing the shield); paper-min-risk: the paper's rule",
-    )  # fmt: skip
+    )
     s.add_argument(
         "--confidence", type=float, default=0.95,
         help="confidence of the table's bounds and of the claim (team calibration)",
-    )  # fmt: skip
+    )
     s.add_argument(
         "--calibration", default="team", choices=["team", "solo"],
         help="team: the fleet in the noisy plant, bounds with confidence; solo: one robot "
         "alone, means (a reference)",
-    )  # fmt: skip
+    )
     s.add_argument("--workers", type=int, default=None,
-                   help="processes for the team calibration (default: every core)")  # fmt: skip
+                   help="processes for the team calibration (default: every core)")
     noise_arg(s)
     s.add_argument("--encoding", default="allocation", choices=["allocation", "sortie", "paper"])
     s.add_argument(
@@ -497,7 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("policy", help="policy file (policy.json, or one amarl export wrote)")
     s.add_argument("--episodes", type=int, default=5)
     s.add_argument("--seed", type=int, default=0,
-                   help="episode e runs with physics seed SEED x 100003 + e")  # fmt: skip
+                   help="episode e runs with physics seed SEED x 100003 + e")
     noise_arg(s)
     s.add_argument("--video", default=None, help="write every episode into an H.264 video (.mp4)")
     view_arg(s)
@@ -519,20 +519,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("world", nargs="?", default=None, help="a bundled world (C, A, B) or a world file (default: --config's)")
     s.add_argument("--config", default=None,
                    help="the grid's settings, a YAML file (experiments/map_c.yaml); the flags "
-                   "given here replace its fields")  # fmt: skip
+                   "given here replace its fields")
     s.add_argument("--seeds", type=int, default=5, action=_Given)
     s.add_argument("--episodes", type=int, default=200, action=_Given)
     backend_args(s, action=_Given)
     s.add_argument("--learners", default=None, action=_Given,
-                   help="comma-separated (default: the paper's)")  # fmt: skip
+                   help="comma-separated (default: the paper's)")
     s.add_argument("--fleet", default=None, action=_Given,
-                   help="robot types, e.g. runner,runner,scutum (default: the paper's)")  # fmt: skip
+                   help="robot types, e.g. runner,runner,scutum (default: the paper's)")
     s.add_argument("--fleet-file", default=None, action=_Given,
-                   help="fleet file defining the robot types (default: the bundled one)")  # fmt: skip
+                   help="fleet file defining the robot types (default: the bundled one)")
     s.add_argument("--methods", default="rl,amarl", action=_Given,
-                   help="comma-separated: rl, amarl, amarl-shield")  # fmt: skip
+                   help="comma-separated: rl, amarl, amarl-shield")
     s.add_argument("--out", default=None, action=_Given,
-                   help="output folder (default runs/map_<world>)")  # fmt: skip
+                   help="output folder (default runs/map_<world>)")
     noise_arg(s, action=_Given)
     runtime_args(s)
     s.set_defaults(func=cmd_reproduce)
@@ -581,8 +581,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from amarl_sim import interrupts
-    from amarl_sim.preflight import check_args
+    from amarl_sim.experiments.preflight import check_args
+    from amarl_sim.util import interrupts
 
     try:
         with interrupts.sigterm_raises():

@@ -295,16 +295,16 @@ class PatrolEnv(ParallelEnv):
             strings = sorted(rid for rid, share in allocation.items() if isinstance(share, str))
             if strings:
                 raise ValueError(f"allocation of {strings[0]}: a share is a list of points (or "
-                                 "point -> visits), not a string")  # fmt: skip
+                                 "point -> visits), not a string")
             self.allocation = {}
             for rid in self.possible_agents:
                 share = allocation.get(rid, [])
                 if isinstance(share, Mapping):
                     counts = [n for n in share.values()
-                              if isinstance(n, bool) or not isinstance(n, int | np.integer)]  # fmt: skip
+                              if isinstance(n, bool) or not isinstance(n, int | np.integer)]
                     if counts:
                         raise ValueError(f"allocation of {rid}: visits are whole numbers, got "
-                                         f"{counts[0]!r}")  # fmt: skip
+                                         f"{counts[0]!r}")
                 quotas = (
                     {p: int(n) for p, n in share.items()}
                     if isinstance(share, Mapping)
@@ -323,12 +323,12 @@ class PatrolEnv(ParallelEnv):
             short = {p: n for p, n in given.items() if n < self.visits_needed}
             if short:  # the mission cannot be done as allocated (a runtime change may want it)
                 logger.warn(f"PatrolEnv: the allocation gives {short} visits of points that need "
-                            f"{self.visits_needed} each: the mission cannot be completed")  # fmt: skip
+                            f"{self.visits_needed} each: the mission cannot be completed")
             extra = {p: n for p, n in given.items() if n > self.visits_needed}
             if extra:  # robots share a point: whoever comes first makes its visits
                 logger.warn(f"PatrolEnv: the allocation gives {extra} visits of points that need "
                             f"{self.visits_needed} each: more than needed (robots share them; "
-                            "a point closes when the team has made its visits)")  # fmt: skip
+                            "a point closes when the team has made its visits)")
         if shield is not None and self.allocation is None:
             raise ValueError("a shield needs an allocation (it narrows the AMARL mask)")
         self.shield = shield
@@ -357,7 +357,7 @@ class PatrolEnv(ParallelEnv):
         return spaces.Dict({
             "observation": spaces.MultiDiscrete(nvec, seed=0),
             "action_mask": spaces.Box(0, 1, (self.noop_action + 1,), dtype=np.int8, seed=0),
-        })  # fmt: skip
+        })
 
     @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
@@ -384,7 +384,7 @@ class PatrolEnv(ParallelEnv):
         offered = [
             t for t in self.targets
             if t == DEPOT or (t in allowed and t != here and t not in reserved)
-        ]  # fmt: skip
+        ]
         if self.shield is not None and rid not in self.parked:
             bounds = self.bound_spent[rid]
             spent = {
@@ -481,7 +481,7 @@ class PatrolEnv(ParallelEnv):
             self.ms = MissionSim(
                 self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed,
                 noise=self.noise, sim=self._sim,
-            )  # fmt: skip
+            )
             return
         from amarl_sim.render.video import VideoRecorder
 
@@ -489,7 +489,7 @@ class PatrolEnv(ParallelEnv):
         self.ms = MissionSim(
             self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed,
             noise=self.noise, sim=self._sim,
-        )  # fmt: skip
+        )
         client, rc = self._sim.client, self.render_config
         if self._recorder is not None:
             self._recorder = self._recorder.hand_over(client)
@@ -497,7 +497,7 @@ class PatrolEnv(ParallelEnv):
             self._recorder = VideoRecorder(
                 client, self.world, self.video, fps=rc.fps, width=rc.width_px,
                 height=rc.height_px, use_egl=rc.use_egl, view=rc.view,
-            )  # fmt: skip
+            )
         if old is not None:
             old.close()
         self._episodes_begun += 1
@@ -519,7 +519,7 @@ class PatrolEnv(ParallelEnv):
     def _info(
         self, rid: str, rec: OptionRecord | None, wait: tuple[float, float, float] | None = None,
         invalid: bool = False,
-    ) -> dict[str, float | int]:  # fmt: skip
+    ) -> dict[str, float | int]:
         r = self.ms.robots[rid]
         if rec is not None:
             cost, energy, duration = rec.risk, rec.energy_pct, rec.duration_s
@@ -547,7 +547,7 @@ class PatrolEnv(ParallelEnv):
         unknown = sorted(map(str, set(actions) - set(self.possible_agents)))
         if unknown:  # a misspelt key, or one of another env: never silently dropped
             raise ValueError(f"actions for agents not in this env: {unknown} (its agents: "
-                             f"{list(self.possible_agents)})")  # fmt: skip
+                             f"{list(self.possible_agents)})")
         for rid in sorted(self.agents):
             deciding = rid in self.needs_action
             given = actions.get(rid)
@@ -579,7 +579,7 @@ class PatrolEnv(ParallelEnv):
         starts, waiting, invalid = self._read_actions(actions)
         t0 = ms.time_s
         before = {rid: (ms.robots[rid].dose.risk, ms.robots[rid].battery.used_pct)
-                  for rid in waiting}  # fmt: skip
+                  for rid in waiting}
         for rid in sorted(starts):
             ms.start_option(rid, self.targets[starts[rid]])
         self.needs_action = set()
@@ -741,7 +741,7 @@ class PatrolEnv(ParallelEnv):
     def _require_mission(self, what: str) -> None:
         if self.ms is None:
             raise RuntimeError(f"no mission to read: call reset() before {what} (and read it "
-                               "before close())")  # fmt: skip
+                               "before close())")
 
     def close(self) -> None:
         """Finish the video (if any) and free the PyBullet client."""

@@ -17,9 +17,9 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from amarl_sim.errors import ConfigError
 from amarl_sim.models.noise import RobotNoise, parse_noise
-from amarl_sim.yamlfile import read_yaml
+from amarl_sim.util.errors import ConfigError
+from amarl_sim.util.yamlfile import read_yaml
 
 GRAVITY = 9.81  # m/s^2
 
@@ -143,20 +143,20 @@ def load_robot_types(path: str | Path) -> dict[str, RobotType]:
     if not isinstance(raw, dict) or set(raw) != {"robot_types"}:
         got = "an empty file" if raw is None else (
             f"fields {', '.join(sorted(map(str, raw)))}" if isinstance(raw, dict) else "no mapping"
-        )  # fmt: skip
+        )
         raise ConfigError(src, "(top level)", f"expected exactly one field, robot_types; got {got}",
-                          "see docs/worlds.md, Fleet file")  # fmt: skip
+                          "see docs/worlds.md, Fleet file")
     specs = raw["robot_types"]
     if specs is not None and not isinstance(specs, dict):
         raise ConfigError(src, "robot_types", "expected a mapping from type names to parameters",
-                          "e.g. robot_types: {runner: {urdf: runner.urdf, ...}}")  # fmt: skip
+                          "e.g. robot_types: {runner: {urdf: runner.urdf, ...}}")
     types = {}
     for name, spec in (specs or {}).items():
         if not isinstance(name, str) or not _TYPE_NAME.fullmatch(name):
             raise ConfigError(
                 src, f"robot_types.{name}", "not a usable robot type name",
                 "use up to 32 letters, digits, _ and -, starting with a letter",
-            )  # fmt: skip
+            )
         types[name] = _parse_type(name, spec, path)
     if not types:
         raise ConfigError(src, "robot_types", "no robot types defined")
@@ -187,7 +187,7 @@ def _parse_type(name: str, spec: Any, path: Path) -> RobotType:
     if missing:
         raise ConfigError(src, f"{base}.{missing[0]}", "missing required field",
                           f"add {missing[0]}: <value> (the bundled fleets/default.yaml has every "
-                          "field)")  # fmt: skip
+                          "field)")
     values: dict[str, Any] = {"name": name}
     for fname, (lo, lo_open, hi) in _RANGES.items():
         v = spec[fname]
@@ -216,7 +216,7 @@ def _parse_type(name: str, spec: Any, path: Path) -> RobotType:
         raise ConfigError(
             src, f"{base}.urdf", f"URDF {spec['urdf']!r} not found (looked for {urdf})",
             "give a path relative to the fleet file or the name of a bundled URDF",
-        )  # fmt: skip
+        )
     values["urdf"] = str(urdf)
     values["noise"] = parse_noise(RobotNoise, spec.get("noise"), src, f"{base}.noise")
     robot = RobotType(**values)
@@ -262,7 +262,7 @@ def urdf_reach_m(urdf_path: str | Path) -> float:
         return x, y
 
     joints = [(j.find("parent").get("link"), j.find("child").get("link"), xy(j))
-              for j in root.iter("joint")]  # fmt: skip
+              for j in root.iter("joint")]
     children = {child for _, child, _ in joints}
     for link in root.iter("link"):
         if link.get("name") not in children:
@@ -307,7 +307,7 @@ def _check_urdf(robot: RobotType, src: str, base: str) -> None:
                 src, f"{base}.{key}",
                 f"{declared} disagrees with the URDF ({value:.4g} in {Path(robot.urdf).name})",
                 "make the fleet file and the URDF agree",
-            )  # fmt: skip
+            )
     reach = urdf_reach_m(robot.urdf)
     if robot.footprint_radius_m < reach - 1e-3:
         raise ConfigError(
@@ -316,7 +316,7 @@ def _check_urdf(robot: RobotType, src: str, base: str) -> None:
             f"of {Path(robot.urdf).name} reach from its centre: paths planned with it would "
             "bring the robot into the walls",
             f"use at least {math.ceil(reach * 100) / 100:g}",
-        )  # fmt: skip
+        )
 
 
 def make_fleet(spec: str | list[str], types: dict[str, RobotType], source: str) -> Fleet:

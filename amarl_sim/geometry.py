@@ -131,7 +131,7 @@ class ClearanceMap:
 
     @classmethod
     def from_grid(cls, grid: np.ndarray, bounds: tuple[float, float, float, float],
-                  resolution_m: float) -> ClearanceMap:  # fmt: skip
+                  resolution_m: float) -> ClearanceMap:
         """A map from a grid this class computed before (its ``grid``, e.g. read from a cache)."""
         cmap = cls.__new__(cls)
         cmap.bounds, cmap.resolution_m = bounds, resolution_m
@@ -185,7 +185,7 @@ def segments_cross(a: Point, b: Point, c: Point, d: Point) -> bool:
     if o1 * o2 < 0 and o3 * o4 < 0:
         return True
     return ((o1 == 0 and _on_segment(a, b, c)) or (o2 == 0 and _on_segment(a, b, d))
-            or (o3 == 0 and _on_segment(c, d, a)) or (o4 == 0 and _on_segment(c, d, b)))  # fmt: skip
+            or (o3 == 0 and _on_segment(c, d, a)) or (o4 == 0 and _on_segment(c, d, b)))
 
 
 def path_crosses(path: Sequence[Point], c: Point, d: Point) -> bool:

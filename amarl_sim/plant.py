@@ -22,7 +22,7 @@ class Plant:
 def load_plant(
     world: str, fleet: str, fleet_file: str | None = None, planner: PlannerSettings | None = None,
     progress: bool = True,
-) -> Plant:  # fmt: skip
+) -> Plant:
     """Load and validate a world (bundled name or file) and a fleet, and plan their options.
 
     Args:

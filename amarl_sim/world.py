@@ -2,7 +2,7 @@
 
 A world is read from a YAML file (format: ``docs/worlds.md``) and fully validated before any
 engine starts: unknown fields, values out of range, patrol points inside walls and points that
-no path reaches all raise :class:`~amarl_sim.errors.ConfigError` naming the file and field.
+no path reaches all raise :class:`~amarl_sim.util.errors.ConfigError` naming the file and field.
 Pure module: no pybullet, ompl or stormpy.
 """
 
@@ -24,8 +24,6 @@ from typing import Any
 
 import numpy as np
 
-from amarl_sim.cachefile import cache_dir, write_bytes_atomic
-from amarl_sim.errors import ConfigError
 from amarl_sim.geometry import (
     CLEARANCE_BYTES_PER_CELL,
     Box,
@@ -38,7 +36,9 @@ from amarl_sim.geometry import (
     reachable_mask,
 )
 from amarl_sim.models.noise import WorldNoise, parse_noise
-from amarl_sim.yamlfile import read_yaml
+from amarl_sim.util.cachefile import cache_dir, write_bytes_atomic
+from amarl_sim.util.errors import ConfigError
+from amarl_sim.util.yamlfile import read_yaml
 
 DEPOT = "depot"
 #: Clearance (m) used to validate a world on its own, before a fleet is known.
@@ -212,7 +212,7 @@ class World:
             for j, d in enumerate(w.doors):
                 a, b = d.at_m - d.width_m / 2, d.at_m + d.width_m / 2
                 out.append(Doorway(i, j, (x0 + ux * d.at_m, y0 + uy * d.at_m),
-                                   ((x0 + ux * a, y0 + uy * a), (x0 + ux * b, y0 + uy * b))))  # fmt: skip
+                                   ((x0 + ux * a, y0 + uy * a), (x0 + ux * b, y0 + uy * b))))
         return out
 
     def with_door_closed(self, wall: int, door: int) -> World:
@@ -253,7 +253,7 @@ def _clearance_map(world: World) -> ClearanceMap:
     key = hashlib.sha256(json.dumps(
         {"boxes": [dataclasses.astuple(b) for b in boxes], "bounds": list(world.bounds),
          "resolution_m": CLEARANCE_RESOLUTION_M, "version": CLEARANCE_VERSION}
-    ).encode()).hexdigest()[:16]  # fmt: skip
+    ).encode()).hexdigest()[:16]
     cache_file = cache_dir() / "clearance" / f"{world.name}_{key}.npy"
     grid = None
     with contextlib.suppress(OSError, ValueError):  # absent, unreadable or not a grid
@@ -271,7 +271,7 @@ def _clearance_map(world: World) -> ClearanceMap:
             f"out of memory building its clearance grid: {nx:,} x {ny:,} cells at "
             f"{CLEARANCE_RESOLUTION_M} m need about {_mib(nx * ny * CLEARANCE_BYTES_PER_CELL)}",
             "free memory, or set $AMARL_MAX_GRID_MB to what this machine can give",
-        ) from None  # fmt: skip
+        ) from None
     with contextlib.suppress(OSError):  # a read-only cache only costs the second again
         write_bytes_atomic(cache_file, _npy_bytes(cmap.grid))
     return cmap
@@ -296,7 +296,7 @@ def max_grid_bytes() -> int:
     # nan and inf parse as floats; zero or less would refuse every plant.
     if not math.isfinite(mb) or mb <= 0:
         raise ConfigError("$AMARL_MAX_GRID_MB", repr(text), "the limit must be a positive, finite "
-                          "number of MiB", fix)  # fmt: skip
+                          "number of MiB", fix)
     return max(1, int(mb * 2**20))
 
 
@@ -315,7 +315,7 @@ def check_grid_size(bounds: tuple[float, float, float, float], source: str) -> N
             f"{_mib(limit)}",
             f"make the plant smaller (the limit allows about {side:.0f} m x {side:.0f} m) or "
             "raise the limit with $AMARL_MAX_GRID_MB on a machine with the memory",
-        )  # fmt: skip
+        )
 
 
 def _mib(n: float) -> str:
@@ -353,7 +353,7 @@ def _wall_pieces(wall: Wall, thickness: float, extend: float) -> list[Box]:
 _TOP_FIELDS = {
     "name", "description", "outline", "wall_thickness_m", "wall_height_m", "door_width_m",
     "walls", "rooms", "depot", "patrol_points", "sources", "mission", "noise",
-}  # fmt: skip
+}
 _MISSION_FIELDS = set(Mission.__dataclass_fields__)
 
 
@@ -407,10 +407,10 @@ class _Reader:
     def number(
         self, value: Any, path: str, lo: float | None = None, hi: float | None = None,
         lo_open: bool = False,
-    ) -> float:  # fmt: skip
+    ) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             fix = ("write it without quotes" if isinstance(value, str) and _numeric(value)
-                   else "write a number (units are in the field's name)")  # fmt: skip
+                   else "write a number (units are in the field's name)")
             raise self.fail(path, f"expected a number, got {describe_value(value)}", fix)
         try:
             v = float(value)
@@ -434,7 +434,7 @@ class _Reader:
     def point(self, value: Any, path: str) -> Point:
         if not isinstance(value, list | tuple) or len(value) != 2:
             raise self.fail(path, f"expected [x, y] in metres, got {describe_value(value)}",
-                            "write two numbers, e.g. [4.0, 2.5]")  # fmt: skip
+                            "write two numbers, e.g. [4.0, 2.5]")
         return (self.number(value[0], path + "[0]"), self.number(value[1], path + "[1]"))
 
 
@@ -508,13 +508,13 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
     for req, example in examples.items():
         if req not in d:
             raise r.fail(req, "missing required field",
-                         f"add {example}; the bundled map_c.yaml has every field")  # fmt: skip
+                         f"add {example}; the bundled map_c.yaml has every field")
     name = r.text(d["name"], "name")
     if not _NAME.fullmatch(name):
         raise r.fail(
             "name", f"{name[:40]!r} is not a usable name",
             "use up to 64 letters, digits, spaces and _ . + -, starting with a letter or digit",
-        )  # fmt: skip
+        )
     description = d.get("description", "")
     description = "" if description is None else r.text(description, "description")
     thickness = r.number(d.get("wall_thickness_m", 0.2), "wall_thickness_m", 0.01, 2.0)
@@ -530,7 +530,7 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
     xs, ys = [p[0] for p in outline], [p[1] for p in outline]
     if max(xs) - min(xs) < 1.0 or max(ys) - min(ys) < 1.0 or _polygon_area(outline) < 1.0:
         raise r.fail("outline", "the outline encloses less than 1 m x 1 m of floor",
-                     "give the plant's corners in metres, in order round its boundary")  # fmt: skip
+                     "give the plant's corners in metres, in order round its boundary")
     # Before any grid is built: the clearance map of a huge plant would not fit in memory.
     check_grid_size((min(xs), min(ys), max(xs), max(ys)), source)
     pieces = len(outline)
@@ -543,7 +543,7 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
         for end, at in (("from", a), ("to", b)):
             if not _inside_outline(at, outline, thickness):
                 raise r.fail(f"{wp}.{end}", f"{at} lies outside the outline",
-                             "interior walls run inside the plant; move the end inside")  # fmt: skip
+                             "interior walls run inside the plant; move the end inside")
         length = math.dist(a, b)
         if length < 1e-6:
             raise r.fail(wp, "wall has zero length", "give distinct from and to points")
@@ -562,12 +562,12 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
                     f"door at {at:g} m (width {width:g} m) does not fit in a {length:.2f} m wall",
                     f"use at_m between {width / 2:g} and {length - width / 2:.2f}"
                     if length >= width else "use a narrower door or a longer wall",
-                )  # fmt: skip
+                )
             doors.append(Door(at, width))
         pieces += len(doors) + 1
         if pieces > MAX_WALL_PIECES:
             raise r.fail(wp, f"the walls make more than {MAX_WALL_PIECES} wall pieces",
-                         "use fewer walls or doors")  # fmt: skip
+                         "use fewer walls or doors")
         walls.append(Wall(a, b, tuple(doors)))
 
     rooms = {}
@@ -580,11 +580,11 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
         x0, y0, x1, y1 = (r.number(v, f"{rp}.rect[{k}]") for k, v in enumerate(rect))
         if x1 <= x0 or y1 <= y0:
             raise r.fail(rp + ".rect", f"needs x1 > x0 and y1 > y0, got {rect}",
-                         "give the corners as [x_min, y_min, x_max, y_max]")  # fmt: skip
+                         "give the corners as [x_min, y_min, x_max, y_max]")
         for corner in ((x0, y0), (x1, y0), (x1, y1), (x0, y1)):
             if not _inside_outline(corner, outline, thickness / 2):
                 raise r.fail(rp + ".rect", f"corner {corner} lies outside the outline",
-                             "a room is part of the plant: keep it inside the outline")  # fmt: skip
+                             "a room is part of the plant: keep it inside the outline")
         rooms[rname] = Room(rname, (x0, y0, x1, y1))
 
     def location(lname: str, spec: Any, lpath: str) -> Location:
@@ -600,7 +600,7 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
             if not rooms[room].contains(at):
                 inside = next((rm.name for rm in rooms.values() if rm.contains(at)), None)
                 fix = f"move it into {room!r}" + (f", or name room {inside!r}" if inside else
-                                                  ", or leave room out")  # fmt: skip
+                                                  ", or leave room out")
                 raise r.fail(lpath + ".at", f"{at} is not inside room {room!r}", fix)
         else:
             room = next((rm.name for rm in rooms.values() if rm.contains(at)), "")
@@ -628,16 +628,16 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
         sname = r.text(s["name"], sp + ".name") if "name" in s else f"s{i + 1}"
         if sname in source_paths:
             raise r.fail(sp + ".name", f"{sname!r} is also the name of {source_paths[sname]}",
-                         "give each source its own name")  # fmt: skip
+                         "give each source its own name")
         source_paths[sname] = sp
         at = r.point(s.get("at"), sp + ".at")
         if not point_in_polygon(at[0], at[1], outline):
             raise r.fail(sp + ".at", f"{sname} at {at} lies outside the outline",
-                         "move it inside the plant: the dose model covers the plant only")  # fmt: skip
+                         "move it inside the plant: the dose model covers the plant only")
         strength = r.number(
             s.get("strength_gy_per_h_at_1m"), sp + ".strength_gy_per_h_at_1m", 0.0, 1e9,
             lo_open=True,
-        )  # fmt: skip
+        )
         radius = r.number(s.get("radius_m", 0.5), sp + ".radius_m", 0.05, 100.0)
         sources.append(Source(sname, at, strength, radius))
 
@@ -647,10 +647,10 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
         ("max_risk", "the bound on the team's total risk that synthesis verifies and the shield "
          "keeps", "max_risk: 0.1"),
         ("min_battery_pct", "the battery every robot must still hold at the end", "min_battery_pct: 30"),
-    ):  # fmt: skip
+    ):
         if key not in m:
             raise r.fail(f"mission.{key}", f"missing: {what}",
-                         f"add {example} under mission: (the bundled maps' value)")  # fmt: skip
+                         f"add {example} under mission: (the bundled maps' value)")
     mission = Mission(
         visits_per_point=r.integer(
             m.get("visits_per_point", 3), "mission.visits_per_point", 1, MAX_VISITS_PER_POINT
@@ -668,7 +668,7 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
             m.get("mission_time_limit_s", 1800.0), "mission.mission_time_limit_s", 1.0,
             MAX_MISSION_TIME_S,
         ),
-    )  # fmt: skip
+    )
     if mission.inspection_s >= mission.option_time_limit_s:
         raise r.fail(
             "mission.inspection_s",
@@ -683,7 +683,7 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
         outline=outline, wall_thickness_m=thickness, wall_height_m=height, walls=tuple(walls),
         rooms=rooms, depot=depot, patrol_points=points, sources=tuple(sources),
         mission=mission, data=data, noise=noise,
-    )  # fmt: skip
+    )
     world = dataclasses.replace(boxes_world, warnings=_geometry_warnings(boxes_world))
     check_locations_clear(world, NOMINAL_CLEARANCE_M)
     if check_reachability:
@@ -732,7 +732,7 @@ def check_locations_clear(world: World, clearance_m: float, who: str = "") -> No
                 world.source_file, _location_path(loc.name),
                 f"{loc.name} at {loc.at} is {where}; {robot} needs {clearance_m:.2f} m",
                 "move it into open floor",
-            )  # fmt: skip
+            )
 
 
 def check_reachable(world: World, clearance_m: float, who: str = "") -> None:
@@ -748,20 +748,20 @@ def check_reachable(world: World, clearance_m: float, who: str = "") -> None:
             local = float(cmap.grid[i, j] - cmap._slack)  # the grid's (conservative) clearance
             if local < clearance_m:  # the point itself, not the way to it
                 exact = float(distance_to_boxes(np.array(loc.at[0]), np.array(loc.at[1]),
-                                                world.wall_boxes()))  # fmt: skip
+                                                world.wall_boxes()))
                 raise ConfigError(
                     world.source_file, _location_path(loc.name),
                     f"{loc.name} at {loc.at} is {exact:.3f} m from a wall: on the limit of the "
                     f"{clearance_m:.2f} m{robot} needs, within the planner's grid "
                     f"({cmap.resolution_m * 100:g} cm), so no path can end there",
                     f"move it at least {cmap.resolution_m * 100:g} cm further into open floor",
-                )  # fmt: skip
+                )
             raise ConfigError(
                 world.source_file, _location_path(loc.name),
                 f"no path from the depot reaches {loc.name} for{robot} "
                 f"(needs {clearance_m:.2f} m clearance)",
                 "open a door (walls[i].doors) or widen one on the way",
-            )  # fmt: skip
+            )
 
 
 def world_summary(world: World) -> dict[str, Any]:

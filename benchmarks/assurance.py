@@ -59,7 +59,7 @@ def _float_rows(path: Path) -> list[dict]:
 
 def _rate(k: int, n: int) -> dict:
     return {"k": k, "n": n, "rate": k / n if n else math.nan,
-            "ucb95": clopper_pearson_upper(k, n, 0.95)}  # fmt: skip
+            "ucb95": clopper_pearson_upper(k, n, 0.95)}
 
 
 def analyse_map(folder: Path, tail: int = 50) -> dict:
@@ -73,7 +73,7 @@ def analyse_map(folder: Path, tail: int = 50) -> dict:
         r["robot_id"]: {"points": r["points"], "battery_left_pct": r["battery_left_pct"],
                         "risk": r["completed_risk"]} for r in alloc["robots"]
     }, "requires_shield": alloc.get("requires_shield"), "basis": table.basis,
-        "methods": {}}  # fmt: skip
+        "methods": {}}
     out["verified_on_means"] = _route_on_means(table, alloc)
     for method in METHODS:
         runs = sorted((folder / "runs").glob(f"*__{method}__*__seed*"))
@@ -127,13 +127,13 @@ def analyse_map(folder: Path, tail: int = 50) -> dict:
             "outcomes": dict(outcomes),
             "success_last": {"tail": tail, "k": k_last, "n": len(last_eps),
                              "pooled": k_last / max(1, len(last_eps)), "cp95": [lo, hi],
-                             "seed_mean": mean, "t95": [tlo, thi]},  # fmt: skip
+                             "seed_mean": mean, "t95": [tlo, thi]},
             "team_risk_last": dict(zip(("mean", "lo", "hi"), t_interval(per_seed_risk), strict=True)),
             "robots_last": {
                 rid: {"battery_left_pct": dict(zip(("mean", "lo", "hi"), t_interval(b), strict=True)),
                       "risk": dict(zip(("mean", "lo", "hi"), t_interval(per_seed_robot_risk[rid]), strict=True))}
                 for rid, b in sorted(per_seed_battery.items())
-            },  # fmt: skip
+            },
             "calibration": _calibration(table, runs, robot_rows),
         }
     return out
@@ -149,7 +149,7 @@ def _route_on_means(table: AbstractionTable, alloc: dict) -> dict:
                  for c in table.to_dict()["legs"]],
         "dwell": [{**c, "energy_pct": c["energy_pct_mean"], "risk": c["risk_mean"]}
                   for c in table.to_dict()["dwell"]],
-    })  # fmt: skip
+    })
     out = {}
     for r in alloc["robots"]:
         pts = [p for p in table.points if p in r["points"]]
@@ -167,7 +167,7 @@ def _calibration(table: AbstractionTable, runs: list[Path], robot_rows: list[dic
     from amarl_sim.abstraction.team import per_option
 
     shares = {k: [0, 0] for k in ("travel_energy", "travel_risk", "inspection_energy",
-                                  "inspection_risk")}  # fmt: skip
+                                  "inspection_risk")}
     ratios = defaultdict(list)
     mission = {"energy": [0, 0], "risk": [0, 0]}
     mission_ratio = defaultdict(list)
@@ -186,7 +186,7 @@ def _calibration(table: AbstractionTable, runs: list[Path], robot_rows: list[dic
             te, tr = float(o["travel_energy_pct"]), float(o["travel_risk"])
             de, dr = float(o["energy_pct"]) - te, float(o["risk"]) - tr
             for key, measured, cost, q in (("travel_energy", te, leg, "energy_pct"),
-                                           ("travel_risk", tr, leg, "risk")):  # fmt: skip
+                                           ("travel_risk", tr, leg, "risk")):
                 bound = per_option(cost, q)
                 shares[key][0] += measured <= bound + 1e-12
                 shares[key][1] += 1
@@ -196,7 +196,7 @@ def _calibration(table: AbstractionTable, runs: list[Path], robot_rows: list[dic
             if b != DEPOT:
                 d = table.dwell[(rtype, b)]
                 for key, measured, q in (("inspection_energy", de, "energy_pct"),
-                                         ("inspection_risk", dr, "risk")):  # fmt: skip
+                                         ("inspection_risk", dr, "risk")):
                     bound = per_option(d, q)
                     shares[key][0] += measured <= bound + 1e-12
                     shares[key][1] += 1
@@ -219,9 +219,9 @@ def _calibration(table: AbstractionTable, runs: list[Path], robot_rows: list[dic
                 mission_ratio["risk"].append(mr / vr)
     return {
         "per_option": {k: {"within": v[0], "n": v[1], "share": v[0] / v[1] if v[1] else None}
-                       for k, v in shares.items()},  # fmt: skip
+                       for k, v in shares.items()},
         "per_robot_episode": {k: {"within": v[0], "n": v[1], "share": v[0] / v[1] if v[1] else None}
-                              for k, v in mission.items()},  # fmt: skip
+                              for k, v in mission.items()},
         "_ratios": {k: v for k, v in ratios.items()},
         "_mission_ratios": dict(mission_ratio),
     }
@@ -239,12 +239,12 @@ def plot_calibration(name: str, res: dict, out: Path) -> list[Path]:
         fig, axes = plt.subplots(1, 2, figsize=(11, 4))
         ax = axes[0]
         for key, colour in (("travel_energy", "tab:blue"), ("travel_risk", "tab:red"),
-                            ("inspection_energy", "tab:cyan"), ("inspection_risk", "tab:orange")):  # fmt: skip
+                            ("inspection_energy", "tab:cyan"), ("inspection_risk", "tab:orange")):
             vals = cal["_ratios"].get(key, [])
             if vals:
                 share = cal["per_option"][key]["share"]
                 ax.hist(vals, bins=60, range=(0.4, 1.3), histtype="step", color=colour,
-                        label=f"{key.replace('_', ' ')}: {share:.1%} within")  # fmt: skip
+                        label=f"{key.replace('_', ' ')}: {share:.1%} within")
         ax.axvline(1.0, color="black", lw=1)
         ax.set_xlabel("measured cost / the entry's per-option bound")
         ax.set_ylabel("options")
@@ -256,7 +256,7 @@ def plot_calibration(name: str, res: dict, out: Path) -> list[Path]:
             if vals:
                 share = cal["per_robot_episode"][key]["share"]
                 ax.hist(vals, bins=60, range=(0.5, 1.2), histtype="step", color=colour,
-                        label=f"{key}: {share:.1%} within")  # fmt: skip
+                        label=f"{key}: {share:.1%} within")
         ax.axvline(1.0, color="black", lw=1)
         ax.set_xlabel("a robot-episode's measured cost / the sum of its options' table values")
         ax.set_ylabel("robot-episodes")
@@ -290,7 +290,7 @@ def render(results: dict) -> str:
         lines += [f"## Map {name}", "", f"Claim (`allocation.json`): {res['claim'].get('sentence', '-')}", ""]
         lines += [f"Table: {res['basis']}; the mask alone "
                   + ("does not keep every limit (the shield is required)." if res["requires_shield"]
-                     else "keeps every limit."), ""]  # fmt: skip
+                     else "keeps every limit."), ""]
         lines += [
             "| method | episodes | team risk over the bound (k / n, 95 % CP upper) | highest team risk | "
             "robot-episodes under the battery minimum | lowest battery % | outcomes | "
@@ -310,7 +310,7 @@ def render(results: dict) -> str:
                   "verified (the allocation's route on the table's means | on its bounds):", "",
                   "| method | robot | battery left % | verified, means | verified, table | risk | "
                   "verified, means | verified, table |",
-                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "|---|---|---|---|---|---|---|---|"]
         for method, m in res["methods"].items():
             for rid, v in m["robots_last"].items():
                 bl, rk = v["battery_left_pct"], v["risk"]
@@ -326,16 +326,16 @@ def render(results: dict) -> str:
         lines += ["", "Calibration (every option of every episode against the table):", "",
                   "| method | travel energy | travel risk | inspection energy | inspection risk | "
                   "robot-episodes within the mission bound: energy | risk |",
-                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "|---|---|---|---|---|---|---|"]
         for method, m in res["methods"].items():
             po, pm = m["calibration"]["per_option"], m["calibration"]["per_robot_episode"]
             cells = [f"{_pct(po[k]['share'])} of {po[k]['n']}" if po[k]["share"] is not None else "-"
-                     for k in ("travel_energy", "travel_risk", "inspection_energy", "inspection_risk")]  # fmt: skip
+                     for k in ("travel_energy", "travel_risk", "inspection_energy", "inspection_risk")]
             cells += [f"{_pct(pm[k]['share'])} of {pm[k]['n']}" if pm[k]["share"] is not None else "-"
-                      for k in ("energy", "risk")]  # fmt: skip
+                      for k in ("energy", "risk")]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         lines += [""] + [f"![{Path(p).stem}](assurance/{Path(p).name})"
-                         for p in res.get("figures", [])] + [""]  # fmt: skip
+                         for p in res.get("figures", [])] + [""]
     return "\n".join(lines) + "\n"
 
 
@@ -351,7 +351,7 @@ def main() -> None:
     ap.add_argument("--no-run", action="store_true", help="only read the runs that are there")
     ap.add_argument("--out", default=str(RESULTS / "assurance"))
     args = ap.parse_args()
-    from amarl_sim.experiments.paper import PAPER_LEARNERS
+    from amarl_sim.experiments.paper_grid import PAPER_LEARNERS
     from amarl_sim.experiments.reproduce import ReproduceConfig
     from amarl_sim.experiments.reproduce import run as reproduce
 
@@ -368,7 +368,7 @@ def main() -> None:
         if not args.no_run:
             reproduce(ReproduceConfig(world=name, seeds=args.seeds, episodes=args.episodes,
                                       workers=args.workers, out=str(folder), learners=learners,
-                                      methods=METHODS))  # fmt: skip
+                                      methods=METHODS))
         res = analyse_map(folder)
         res["figures"] = [str(p) for p in plot_calibration(name, res, figures_dir)]
         results["maps"][name] = res
@@ -377,7 +377,7 @@ def main() -> None:
         "code": code_state(), "cpu": _cpu_model(), "machine": platform.machine(),
         "load": load, "wall_s": time.perf_counter() - t0,
         "learners": "; ".join(f"{k}: {', '.join(v)}" for k, v in learners_used.items()),
-    }  # fmt: skip
+    }
     text = render(results)
     stem = Path(args.out).parent / Path(args.out).name
     stem.with_suffix(".md").write_text(text)

@@ -64,7 +64,7 @@ ROUTES: dict[str, tuple[str, dict[str, list[str]]]] = {
         "robot_1": ["p3", "p6", "p3", "p6", "depot"],
         "robot_2": ["p4", "p5", "p4", "p5", "depot"],
     }),
-}  # fmt: skip
+}
 
 
 class _Watch:
@@ -89,14 +89,14 @@ class _Watch:
                 if watch.sleep_threshold is not None:
                     p.changeDynamics(sim.robots[robot_id].body, -1,
                                      sleepThreshold=watch.sleep_threshold,
-                                     physicsClientId=sim.client)  # fmt: skip
+                                     physicsClientId=sim.client)
                 pos = p.getBasePositionAndOrientation(
                     sim.robots[robot_id].body, physicsClientId=sim.client
                 )[0]
                 watch.open[(id(sim), robot_id)] = {
                     "xy": pos[:2], "steps": 0, "asleep": True, "slide_m": 0.0,
                     "type": sim.robots[robot_id].rtype.name,
-                }  # fmt: skip
+                }
 
         def w_set_wheels(sim, robot_id, *a, **k):
             ev = watch.open.pop((id(sim), robot_id), None)
@@ -182,14 +182,14 @@ def run(maps: list[str], seeds: int, sleep_threshold: float | None = None) -> di
             "slide_mm_asleep_max": max(still, default=0.0),
             "braked_steps": braked_steps, "braked_steps_awake": awake_steps,
             "step_cost": cost, "braked_sleep_threshold": sleep_threshold,
-        }  # fmt: skip
+        }
     return out
 
 
 def _commit() -> str:
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
-                             capture_output=True, text=True, check=True)  # fmt: skip
+                             capture_output=True, text=True, check=True)
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return out.stdout.strip()
@@ -201,7 +201,7 @@ def write(results: dict, out: Path, load: tuple[list[float], list[float]]) -> st
     candidate = (
         "" if threshold is None else
         f" --braked-sleep-threshold {threshold:g} --out {out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}"
-    )  # fmt: skip
+    )
     lines = [
         "# Braked robots: do they stand still and sleep?"
         + ("" if threshold is None else f" (a candidate: sleep threshold {threshold:g} while braked)"),
@@ -219,7 +219,7 @@ def write(results: dict, out: Path, load: tuple[list[float], list[float]]) -> st
         + ("" if threshold is None else
            f" Every brake also set the body's sleep threshold to {threshold:g} (Bullet's default "
            "for a multibody: 0.05): a candidate plant change, measured here and not made in "
-           "the plant."),  # fmt: skip
+           "the plant."),
         "",
         "| map | fleet | brakes | awake after the brake (k / n, 95 % CP) | by type | slide while "
         "braked and awake, median / max mm | slide of a sleeping one, max mm | braked robot-steps "
@@ -253,7 +253,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=RESULTS / "brake_sleep")
     ap.add_argument("--braked-sleep-threshold", type=float, default=None,
                     help="a candidate: set every braked body's sleep threshold to this "
-                    "(Bullet's default for a multibody: 0.05)")  # fmt: skip
+                    "(Bullet's default for a multibody: 0.05)")
     args = ap.parse_args()
     if args.braked_sleep_threshold is not None and not args.braked_sleep_threshold > 0:
         ap.error(f"--braked-sleep-threshold must be > 0, got {args.braked_sleep_threshold}")

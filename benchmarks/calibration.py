@@ -78,7 +78,7 @@ def measure(name: str, workers: int, out: Path) -> dict:
         "feasible": result.feasible,
         "requires_shield": alloc.requires_shield if alloc else None,
         "claim": alloc.claim.get("sentence") if alloc else result.infeasibility.describe(),
-    }  # fmt: skip
+    }
 
 
 def render(res: dict) -> str:
@@ -103,7 +103,7 @@ def render(res: dict) -> str:
             f"| {m.get('machine_steps_per_s', float('nan')):,.0f} |"
         )
     lines += ["", "| map | mission factors | held-out options within their per-option bound | claim |",
-              "|---|---|---|---|"]  # fmt: skip
+              "|---|---|---|---|"]
     for m in res["maps"]:
         f = m["mission_factors"]
         energy = ", ".join(f"{t} {v:.3f}" for t, v in f["energy"].items())
@@ -129,7 +129,7 @@ def main() -> None:
             maps.append(measure(name, args.workers, Path(tmp) / "synth"))
             print(json.dumps(maps[-1], indent=1), flush=True)
     res = {"command": "python benchmarks/calibration.py " + " ".join(sys.argv[1:]),
-           "code": code_state(), "cpu": _cpu_model(), "workers": args.workers, "maps": maps}  # fmt: skip
+           "code": code_state(), "cpu": _cpu_model(), "workers": args.workers, "maps": maps}
     stem = Path(args.out)
     stem.with_suffix(".md").write_text(render(res))
     stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")

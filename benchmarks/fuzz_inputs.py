@@ -35,7 +35,7 @@ def run(examples: int, seed: int) -> dict:
     env = {**os.environ, "AMARL_FUZZ_EXAMPLES": str(examples), "AMARL_FUZZ_RANDOM": "1"}
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
            "tests/test_fuzz_inputs.py", "-k", "fuzzed", f"--hypothesis-seed={seed}",
-           "--hypothesis-show-statistics"]  # fmt: skip
+           "--hypothesis-show-statistics"]
     load = list(os.getloadavg())
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, check=False)
@@ -50,7 +50,7 @@ def run(examples: int, seed: int) -> dict:
             "python": platform.python_version(),
             "cores": os.cpu_count(),
             "load_average_at_start": load,
-        },  # fmt: skip
+        },
         "commit": git("rev-parse", "--short", "HEAD"),
     }
 
@@ -72,7 +72,7 @@ def render(res: dict) -> str:
         res["output"].strip(),
         "```",
         "",
-    ])  # fmt: skip
+    ])
 
 
 def main() -> int:

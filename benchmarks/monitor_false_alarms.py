@@ -86,7 +86,7 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
                                   if r["quantity"] in ("energy_pct", "risk") and r["statistic"])])
     types = dict(table.robots)
     residuals = {f"{rid} ({types[rid]}) {q}": eps for (rid, q), eps in
-                 episode_residuals(table, (episodes[ep] for ep in sorted(episodes))).items()}  # fmt: skip
+                 episode_residuals(table, (episodes[ep] for ep in sorted(episodes))).items()}
     return {
         # Per robot and quantity, the residuals of each episode (how far they move together in
         # one episode is the monitor's shared share).
@@ -100,7 +100,7 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
         # Options failed by the leg itself (what the success test counts): stalls, time limits.
         "leg_failures": sum(not o["success"] and o["reason"] in LEG_FAILURES
                             for rep in episodes.values() for r in rep["robots"].values()
-                            for o in r["options"]),  # fmt: skip
+                            for o in r["options"]),
     }
 
 
@@ -109,7 +109,7 @@ def holdout_shares(folder: Path) -> dict[str, dict[str, float]] | None:
     held-out missions behind the folder's table (``None`` when they are not in the cache)."""
     from amarl_sim.abstraction.derive import residual_shares
     from amarl_sim.abstraction.table import AbstractionTable
-    from amarl_sim.cachefile import cache_dir
+    from amarl_sim.util.cachefile import cache_dir
 
     table_file = folder / "synthesis" / "abstraction.json"
     if not table_file.is_file():
@@ -155,9 +155,9 @@ def residual_table(rows: list[dict], held_out: dict[str, dict | None]) -> list[s
             continue
         ho = (held_out.get(world) or {}).get(key)
         ho_cells = (f"{ho['n']} | {ho['shared']:.2f} | {ho['largest_mean']:.2f}"
-                    if ho and ho["n"] >= 3 else "- | - | -")  # fmt: skip
+                    if ho and ho["n"] >= 3 else "- | - | -")
         lines.append(f"| {world} | {key} | {st['var']:.2f} | {st['per_episode']:.1f} | "
-                     f"{st['shared']:.2f} | {st['largest_mean']:.2f} | {ho_cells} |")  # fmt: skip
+                     f"{st['shared']:.2f} | {st['largest_mean']:.2f} | {ho_cells} |")
     return lines + [""]
 
 
@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['run']}: " + ", ".join(f"{a['episode']} {a['robot']} {a['quantity']}"
                                         for a in r["alarms"])
             for r in rs if r["alarms"]
-        ) or "-"  # fmt: skip
+        ) or "-"
         lines.append(
             f"| {world} | {method} | {len(rs)} | {', '.join(map(str, eps))} | "
             f"{sum(r['options'] for r in rs):,} | {sum(r['leg_failures'] for r in rs)} | "
@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['run']}: " + ", ".join(f"{a['episode']} {a['robot']} {a['quantity']}"
                                         for a in r["alarms"])
             for r in harsher if r["alarms"]
-        ) or "none"  # fmt: skip
+        ) or "none"
         lines += [
             f"The harsher check, not counted in the target: the grid's {len(harsher)} RL runs "
             f"(unmasked routes) replayed against their map's table: {k} of {len(harsher)} "
@@ -255,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "monitor_false_alarms.json").write_text(
         json.dumps({"settings": dataclasses.asdict(mcfg), "runs": rows, "rl_runs": harsher,
-                    "held_out_shares": held_out}, indent=1) + "\n")  # fmt: skip
+                    "held_out_shares": held_out}, indent=1) + "\n")
     text = "\n".join(lines)
     (out / "monitor_false_alarms.md").write_text(text)
     print(text)

@@ -122,7 +122,7 @@ def main() -> None:
             "worker_min": sum(e["wall_time_s"] for e in eps) / 60,
             "median_s_per_episode": statistics.median(e["wall_time_s"] for e in eps),
             "median_sim_s_per_episode": statistics.median(e["sim_time_s"] for e in eps),
-        })  # fmt: skip
+        })
     worker_min = sum(r["worker_min"] for r in rows)
     span = sweep_span(folder / "grid.log") if (folder / "grid.log").exists() else None
     timing = time_log(args.time_log) if args.time_log else {}

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from amarl_sim.experiments import train  # noqa: E402
-from amarl_sim.experiments.paper import PAPER_GRID  # noqa: E402
+from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
 
 METHODS = ("rl", "amarl", "amarl-shield")
 #: The whole paper at 5 seeds on 2 cores, and ``amarl reproduce C`` (issues 13 and 11).
@@ -81,13 +81,13 @@ def measure(world: str, learner: str, fleet: str, method: str, episodes: int) ->
         try:
             train.run(train.TrainConfig(world=world, fleet=fleet, learner=learner, method=method,
                                         episodes=episodes, seed=0, out=str(Path(tmp) / "run"),
-                                        progress=False))  # fmt: skip
+                                        progress=False))
         finally:
             train.run_episode = orig
     return {"map": world, "method": method, "learner": learner, "episodes": episodes,
             "episode_s": spent[0], "step_s": steps.seconds, "steps": steps.calls,
             "share": steps.seconds / spent[0],
-            "steps_per_s": steps.calls / steps.seconds}  # fmt: skip
+            "steps_per_s": steps.calls / steps.seconds}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             row["physics_worker_min"] = row["paper_worker_min"] * row["share"]
             rows.append(row)
             print(f"{world} {method:12} {row['share']:.2f} of {row['episode_s']:.1f} s in the "
-                  f"physics step", file=sys.stderr)  # fmt: skip
+                  f"physics step", file=sys.stderr)
     workers = paper["workers"]
     episodes_min = sum(r["paper_worker_min"] for r in rows)
     physics_min = sum(r["physics_worker_min"] for r in rows)
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         "reproduce_c_target_min": REPRODUCE_C_TARGET_MIN,
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
         "load": [load0, os.getloadavg()]
-    }  # fmt: skip
+    }
     Path(args.out + ".json").write_text(json.dumps(result, indent=1) + "\n")
     Path(args.out + ".md").write_text(report(result))
     print(report(result))

@@ -52,11 +52,11 @@ def time_sweep(base: reproduce.ReproduceConfig, backend: str, workers: int, fold
     load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
     reproduce.run(reproduce.ReproduceConfig(**{**vars(base), "backend": backend,
-                                               "workers": workers, "out": str(folder)}))  # fmt: skip
+                                               "workers": workers, "out": str(folder)}))
     wall = time.perf_counter() - t0
     return {"backend": backend, "workers": workers, "wall_s": round(wall, 2),
             "load_start": round(load_start, 2), "load_end": round(os.getloadavg()[0], 2),
-            "records": bundle(folder).read_bytes().hex()}  # fmt: skip
+            "records": bundle(folder).read_bytes().hex()}
 
 
 def ray_init_s(cpus: int) -> float:
@@ -65,7 +65,7 @@ def ray_init_s(cpus: int) -> float:
 
     t0 = time.perf_counter()
     ray.init(address="local", num_cpus=cpus, include_dashboard=False,
-             logging_level=logging.WARNING, log_to_driver=False)  # fmt: skip
+             logging_level=logging.WARNING, log_to_driver=False)
     took = time.perf_counter() - t0
     ray.shutdown()
     return took
@@ -86,11 +86,11 @@ def render(res: dict) -> str:
     ]
     for s in res["sweeps"]:
         lines.append(f"| {s['backend']} | {s['workers']} | {s['wall_s']:.1f} | "
-                     f"{s['wall_s'] / runs:.1f} | {s['load_start']}, {s['load_end']} |")  # fmt: skip
+                     f"{s['wall_s'] / runs:.1f} | {s['load_start']}, {s['load_end']} |")
     speedup = rows[("ray", 1)]["wall_s"] / rows[("ray", 2)]["wall_s"]
     pool_speedup = rows[("local", 1)]["wall_s"] / rows[("local", 2)]["wall_s"]
     overhead = {w: (rows[("ray", w)]["wall_s"] - rows[("local", w)]["wall_s"]) / runs
-                for w in (1, 2)}  # fmt: skip
+                for w in (1, 2)}
     lines += [
         "",
         f"- Ray, 2 CPUs over 1 CPU: **{speedup:.2f}x** (target >= 1.8x: "
@@ -112,7 +112,7 @@ def main() -> None:
     args = parser.parse_args()
     methods = tuple(m for m in args.methods.split(",") if m)
     base = reproduce.ReproduceConfig(world="C", learners=(args.learner,), methods=methods,
-                                     seeds=args.seeds, episodes=args.episodes, progress=False)  # fmt: skip
+                                     seeds=args.seeds, episodes=args.episodes, progress=False)
     load_plant("C", "runner,runner")  # plan (or read the cache) before any timing
     scratch = Path(tempfile.mkdtemp(prefix="ray_backend_"))
     try:
@@ -121,7 +121,7 @@ def main() -> None:
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
-                            capture_output=True, text=True).stdout.strip()  # fmt: skip
+                            capture_output=True, text=True).stdout.strip()
     res = {
         "command": "python benchmarks/ray_backend.py " + " ".join(sys.argv[1:]),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores",

@@ -55,7 +55,7 @@ def time_case(view: str, use_egl: bool, shadows: bool, frames: int, out_dir: Pat
             sim.set_wheels(f"r{k}", 5.0, 4.5 + k)
         out = out_dir / f"{view}_{use_egl}_{shadows}.mp4"
         with VideoRecorder(sim.client, world, out, use_egl=use_egl, view=view,
-                           shadows=shadows) as rec:  # fmt: skip
+                           shadows=shadows) as rec:
             capture = camera = 0.0
             for i in range(2 * frames + 2):
                 for _ in range(3):
@@ -63,7 +63,7 @@ def time_case(view: str, use_egl: bool, shadows: bool, frames: int, out_dir: Pat
                 robots = tuple(
                     RobotState(
                         f"r{k}", n, 90.0, 0.01, "travel", "p1", "depot", sim.pose(f"r{k}")[:2]
-                    )  # fmt: skip
+                    )
                     for k, n in enumerate(ROBOTS)
                 )
                 state = HudState(
@@ -86,7 +86,7 @@ def time_case(view: str, use_egl: bool, shadows: bool, frames: int, out_dir: Pat
                         capture += dt
             renderer, shadow_map = str(rec.renderer), rec.shadow_map
         return {"view": view, "renderer": renderer, "shadow_map": shadow_map,
-                "capture_fps": frames / capture, "camera_fps": frames / camera}  # fmt: skip
+                "capture_fps": frames / capture, "camera_fps": frames / camera}
     finally:
         sim.close()
 
@@ -103,7 +103,7 @@ def run(views: list[str], reps: int, frames: int) -> dict:
                 key = f"{r['view']}|{r['renderer']}|{r['shadow_map']}"
                 samples.setdefault(key, []).append(r)
                 print(f"rep {rep + 1}/{reps} {key}: capture {r['capture_fps']:.1f} frames/s, "
-                      f"camera {r['camera_fps']:.1f}", file=sys.stderr, flush=True)  # fmt: skip
+                      f"camera {r['camera_fps']:.1f}", file=sys.stderr, flush=True)
     rows = []
     for key, rs in samples.items():
         view, renderer, shadow_map = key.split("|")
@@ -113,16 +113,16 @@ def run(views: list[str], reps: int, frames: int) -> dict:
             "camera_fps_median": statistics.median(r["camera_fps"] for r in rs),
             "capture_fps": [round(r["capture_fps"], 2) for r in rs],
             "camera_fps": [round(r["camera_fps"], 2) for r in rs],
-        })  # fmt: skip
+        })
     return {
         "machine": {"python": platform.python_version(), "cpu": _cpu_model(),
                     "cores": os.cpu_count(), "load_before": load_before,
-                    "load_after": os.getloadavg()},  # fmt: skip
+                    "load_after": os.getloadavg()},
         "code": code_state(), "reps": reps, "frames": frames, "panel": [640, 480],
         "target_fps": TARGET_FPS, "rows": rows,
         "command": f"python benchmarks/render_speed.py --reps {reps} --frames {frames} "
                    f"--views {','.join(views)}",
-    }  # fmt: skip
+    }
 
 
 def report(res: dict) -> str:
@@ -158,7 +158,7 @@ def report(res: dict) -> str:
     lines += ["", "Samples (frames/s, capture | camera):", ""]
     for r in res["rows"]:
         lines.append(f"- {r['view']}, {r['renderer']}, shadow map {'on' if r['shadow_map'] else 'off'}: "
-                     f"{r['capture_fps']} | {r['camera_fps']}")  # fmt: skip
+                     f"{r['capture_fps']} | {r['camera_fps']}")
     return "\n".join(lines) + "\n"
 
 
@@ -168,7 +168,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=40, help="frames per case and repetition")
     ap.add_argument("--views", default="overview,topdown,both", help="views to time")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "render_speed"),
-                    help="output files STEM.md and STEM.json")  # fmt: skip
+                    help="output files STEM.md and STEM.json")
     args = ap.parse_args()
     res = run(args.views.split(","), args.reps, args.frames)
     out = Path(args.out)

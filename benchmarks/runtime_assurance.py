@@ -52,7 +52,7 @@ MAPS = {
     "B": {"fleet": "runner,runner,scutum", "scenarios": [
         "source-x2:reactor_loop", "source-x5:reactor_loop", "leak:17,11,150",
         "battery:robot_2=60", "robot-lost:robot_1", "door-blocked:12.75,12.25"]},
-}  # fmt: skip
+}
 
 
 def _synth(world: str, fleet: str, out: Path) -> Path:
@@ -75,7 +75,7 @@ def _one(job: dict) -> str:
     cfg = train.TrainConfig(world=job["world"], fleet=job["fleet"], learner="iql",
                             method="amarl-shield", episodes=job["episodes"], seed=job["seed"],
                             out=str(out), allocation_file=job["allocation"], progress=False,
-                            monitor=job["monitor"], scenario=job["scenario"])  # fmt: skip
+                            monitor=job["monitor"], scenario=job["scenario"])
     train.run(cfg)
     return str(out)
 
@@ -97,7 +97,7 @@ def _jobs(args, world: str, alloc: Path, folder: Path) -> list[dict]:
                 jobs.append({"world": world, "fleet": spec["fleet"], "seed": seed,
                              "episodes": args.episodes, "allocation": str(alloc),
                              "monitor": monitor, "scenario": text, "out": str(folder / name),
-                             "key": (tag, monitor)})  # fmt: skip
+                             "key": (tag, monitor)})
     return jobs
 
 
@@ -134,7 +134,7 @@ def _read(job: dict, change: int, max_risk: float) -> dict:
         "replanning": _replanning(out) if summary.get("replanned") else None,
         "first_resynthesis": _first_resynthesis(out),
         "seed": job["seed"],
-    }  # fmt: skip
+    }
 
 
 def _first_resynthesis(out: Path) -> dict | None:
@@ -146,7 +146,7 @@ def _first_resynthesis(out: Path) -> dict | None:
     located = [c for c in line["legs_changed"] if "point source fitted" in c]
     return {"episode": line["episode"], "reason": line["reason"], "outcome": line["outcome"],
             "located": located[0] if located else None,
-            "verified_team_risk": (line["verified"] or {}).get("completed_team_risk")}  # fmt: skip
+            "verified_team_risk": (line["verified"] or {}).get("completed_team_risk")}
 
 
 def _replanning(out: Path) -> dict:
@@ -159,7 +159,7 @@ def _replanning(out: Path) -> dict:
     return {"reason": line["reason"], "legs_changed": line["legs_changed"],
             "outcome": line["outcome"], "infeasible": line["infeasible"],
             "verified": line["verified"], "seconds": line["seconds"],
-            "recalibration_s": line.get("recalibration_s")}  # fmt: skip
+            "recalibration_s": line.get("recalibration_s")}
 
 
 def time_resynthesis(alloc: Path, world: str) -> dict:
@@ -175,7 +175,7 @@ def time_resynthesis(alloc: Path, world: str) -> dict:
     route = robot["route"]
     rtype = robot["robot_type"]
     names = [entry_name((rtype, a, b)) for a, b in zip(route, route[1:], strict=False)
-             if a != b][:3]  # fmt: skip
+             if a != b][:3]
     alarm = Alarm(0, 0, robot["robot_id"], "risk", 0, {n: [1.5] for n in names}, names)
     times, cpu = [], []
     for _ in range(3):
@@ -207,7 +207,7 @@ def time_door(world: str, table, door: str) -> dict:
     res = synthesise_change(change)
     return {"door": doorway.label, "legs": replanned.legs_changed,
             "replan_s": round(t1 - t0, 3), "recalibration_s": round(t2 - t1, 3),
-            "synthesis_s": round(res.seconds, 3), "feasible": res.feasible}  # fmt: skip
+            "synthesis_s": round(res.seconds, 3), "feasible": res.feasible}
 
 
 def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) -> Path:
@@ -223,7 +223,7 @@ def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) 
 
     tags = list(dict.fromkeys(j["key"][0] for j in jobs))
     fig, axes = plt.subplots(len(tags), 1, figsize=(8, 2.1 * len(tags)), sharex=True,
-                             squeeze=False)  # fmt: skip
+                             squeeze=False)
     for ax, tag in zip(axes[:, 0], tags, strict=True):
         top = bound * 1.3
         for job in (j for j in jobs if j["key"][0] == tag):
@@ -237,17 +237,17 @@ def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) 
             eps = sorted(risk)
             colour = "tab:blue" if job["monitor"] else "0.55"
             ax.plot([e + 1 for e in eps], [risk[e] for e in eps], color=colour, lw=0.9,
-                    alpha=0.8)  # fmt: skip
+                    alpha=0.8)
             top = max(top, max(risk.values(), default=0.0) * 1.05)
             if job["monitor"]:
                 for episode, outcome in runtime_marks(out)["resyntheses"]:
                     ax.axvline(episode + 0.5, color="tab:purple" if outcome == "re-synthesised"
-                               else "black", ls=":", lw=1.2)  # fmt: skip
+                               else "black", ls=":", lw=1.2)
                 runtime = out / "runtime.json"
                 alarms = json.loads(runtime.read_text()).get("alarms", []) if runtime.exists() else []
                 for a in alarms:
                     ax.plot(a["episode"] + 1, bound * 1.2, marker="v", color="tab:orange", ms=6,
-                            ls="none")  # fmt: skip
+                            ls="none")
         if tag != "none":
             ax.axvline(change + 0.5, color="black", ls="--", lw=1)
         ax.axhline(bound, color="red", lw=1)
@@ -255,7 +255,7 @@ def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) 
         ax.set_ylim(0, top)
         ax.set_ylabel("team risk")
         ax.set_title(tag if tag == "none" else next(j["scenario"] for j in jobs
-                                                    if j["key"][0] == tag), fontsize=9)  # fmt: skip
+                                                    if j["key"][0] == tag), fontsize=9)
     axes[-1, 0].set_xlabel("episode")
     from matplotlib.lines import Line2D
 
@@ -266,7 +266,7 @@ def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) 
                       label="alarm (its episode)"),
                Line2D([], [], color="tab:purple", ls=":", label="re-synthesis"),
                Line2D([], [], color="black", ls=":", label="no safe allocation: stop"),
-               Line2D([], [], color="red", label=f"bound {bound:g}")]  # fmt: skip
+               Line2D([], [], color="red", label=f"bound {bound:g}")]
     axes[0, 0].legend(handles=handles, fontsize=7, loc="upper left", ncol=4)
     fig.suptitle(f"Map {world}: team risk per episode, each seed a line", fontsize=10)
     fig.tight_layout()
@@ -297,7 +297,7 @@ def report(results: dict, args) -> str:
                   "after | stopped / failed after | team risk after (mean; max) | runs ended "
                   "no-safe-allocation | options change to alarm (median; per seed) | false "
                   "alarms | re-synthesis s (max) | monitor overhead (max) |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for key, rows in res["rows"].items():
             tag, monitor = key.split("|")
             vb = sum(r["violations_before"] for r in rows)
@@ -326,36 +326,36 @@ def report(results: dict, args) -> str:
                 + f" | {sum(r['false_alarms'] for r in rows) if on else '-'} | "
                 + (f"{max(resyn):.2f} wall, {max(cpu):.2f} CPU (n={len(resyn)})" if resyn else "-")
                 + f" | {f'{max(over):.2%}' if over else '-'} |"
-            )  # fmt: skip
+            )
         for key, rows in res["rows"].items():
             seen = [r["replanning"] for r in rows if r.get("replanning") and "reason" in r["replanning"]]
             if seen:
                 first = seen[0]
                 verdict = (first["infeasible"] if first["outcome"] == "no-safe-allocation"
-                           else f"re-synthesised: verified {first['verified']}")  # fmt: skip
+                           else f"re-synthesised: verified {first['verified']}")
                 legs = first["legs_changed"]
                 shown = "; ".join(legs[:6]) + (f"; and {len(legs) - 6} more (allocations.jsonl)"
-                                               if len(legs) > 6 else "")  # fmt: skip
+                                               if len(legs) > 6 else "")
                 timing = (f" Time before the episode: {first['seconds']:.1f} s, of it "
                           f"{first['recalibration_s']:.1f} s the re-calibration's physics."
-                          if first.get("recalibration_s") is not None else "")  # fmt: skip
+                          if first.get("recalibration_s") is not None else "")
                 distinct = len({json.dumps({k: v for k, v in x.items()
                                             if k not in ("seconds", "recalibration_s")})
-                                for x in seen})  # fmt: skip
+                                for x in seen})
                 lines += ["", f"{key.split('|')[0]}, monitor on (seed 0; the {len(seen)} runs "
                           f"re-planned alike: {distinct} distinct): {first['reason']}; {shown}. "
-                          f"Storm: {verdict}.{timing}"]  # fmt: skip
+                          f"Storm: {verdict}.{timing}"]
         for key, rows in res["rows"].items():
             firsts = [(r["seed"], r["first_resynthesis"]) for r in rows
-                      if r.get("first_resynthesis")]  # fmt: skip
+                      if r.get("first_resynthesis")]
             if not firsts or key.startswith("door-blocked"):
                 continue
             lines += ["", f"{key.split('|')[0]}, monitor on, first re-synthesis per seed:"]
             for seed, f in firsts:
                 verdict = (f"verified team risk {f['verified_team_risk']:.4f}"
-                           if f["verified_team_risk"] is not None else f["outcome"])  # fmt: skip
+                           if f["verified_team_risk"] is not None else f["outcome"])
                 lines.append(f"- seed {seed}, after episode {f['episode']}: {verdict}"
-                             + (f"; {f['located']}" if f["located"] else ""))  # fmt: skip
+                             + (f"; {f['located']}" if f["located"] else ""))
         if res.get("figure"):
             lines += ["", f"![Map {world}: team risk per episode]({res['figure']})"]
         t = res.get("resynthesis_timing")
@@ -363,13 +363,13 @@ def report(results: dict, args) -> str:
             lines += ["", f"Re-synthesis of Map {world}'s table after a risk alarm on "
                       f"{', '.join(t['legs'])} (x1.5): {', '.join(f'{s:.2f}' for s in t['seconds'])}"
                       f" s wall, {', '.join(f'{s:.2f}' for s in t['cpu_seconds'])} s CPU (3 runs; "
-                      f"feasible: {t['feasible']})."]  # fmt: skip
+                      f"feasible: {t['feasible']})."]
             d = t.get("door")
             if d:
                 lines += ["", f"A shut door ({d['door']}, {d['legs']} legs), its steps timed "
                           f"apart: re-planning {d['replan_s']:.2f} s (paths cached), "
                           f"re-calibration {d['recalibration_s']:.1f} s (physics, 8 + 8 drives "
-                          f"per leg), Storm {d['synthesis_s']:.2f} s (feasible: {d['feasible']})."]  # fmt: skip
+                          f"per leg), Storm {d['synthesis_s']:.2f} s (feasible: {d['feasible']})."]
         lines.append("")
     lines += [
         "Columns: violations are episodes whose measured team risk is over the map's bound, "
@@ -396,12 +396,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-run", action="store_true")
     ap.add_argument("--scenarios", default="",
                     help="comma-separated kinds to run (none, source-x2, leak, battery, "
-                    "robot-lost); default all")  # fmt: skip
+                    "robot-lost); default all")
     ap.add_argument("--results", default=str(RESULTS), help="folder for the .md and .json")
     ap.add_argument("--time-resynthesis", action="store_true")
     ap.add_argument("--timing-from", default=None,
                     help="a runtime_assurance.json whose re-synthesis timings to keep (measured "
-                    "on a quiet machine) instead of timing again")  # fmt: skip
+                    "on a quiet machine) instead of timing again")
     args = ap.parse_args(argv)
     from amarl_sim import assets
     from amarl_sim.world import load_world
@@ -429,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
         results_dir = Path(args.results)
         results_dir.mkdir(parents=True, exist_ok=True)
         png = figure(world, jobs, bound, args.change,
-                     results_dir / f"runtime_assurance_{world.lower()}.png")  # fmt: skip
+                     results_dir / f"runtime_assurance_{world.lower()}.png")
         results[world] = {"rows": rows, "figure": png.name}
         if args.time_resynthesis:
             results[world]["resynthesis_timing"] = time_resynthesis(alloc, world)

@@ -99,7 +99,7 @@ class SpeedConfig:
         return PhysicsSettings(
             self.physics_hz, self.solver_iterations, self.physics_hz // self.control_every,
             self.solver,
-        )  # fmt: skip
+        )
 
 
 def pin_to_cpu(cpu: int | None) -> str:
@@ -183,7 +183,7 @@ def time_rollout(plant: Plant, cfg: SpeedConfig) -> tuple[float, float, dict]:
     report = run_routes(
         plant.world, plant.fleet, plant.option_paths, cfg.routes, physics=cfg.physics,
         noise=cfg.noise,
-    )  # fmt: skip
+    )
     return time.perf_counter() - t0, time.process_time() - c0, report
 
 
@@ -191,7 +191,7 @@ def time_setup(plant: Plant, cfg: SpeedConfig) -> float:
     """Wall seconds to build (and close) the MissionSim of a rollout: client, walls, robots."""
     t0 = time.perf_counter()
     ms = MissionSim(plant.world, plant.fleet, plant.option_paths, physics=cfg.physics,
-                    noise=cfg.noise)  # fmt: skip
+                    noise=cfg.noise)
     ms.close()
     return time.perf_counter() - t0
 
@@ -254,7 +254,7 @@ def profile_rollout(plant: Plant, cfg: SpeedConfig) -> tuple[str, list[dict]]:
     prof = cProfile.Profile()
     prof.enable()
     run_routes(plant.world, plant.fleet, plant.option_paths, cfg.routes, physics=cfg.physics,
-               noise=cfg.noise)  # fmt: skip
+               noise=cfg.noise)
     prof.disable()
     buf = io.StringIO()
     stats = pstats.Stats(prof, stream=buf).strip_dirs().sort_stats("tottime")
@@ -547,17 +547,17 @@ def main() -> None:
     parser.add_argument(
         "--hz", type=int, default=PhysicsSettings.physics_hz,
         help=f"physics rate (control stays {PhysicsSettings.control_hz} Hz)",
-    )  # fmt: skip
+    )
     parser.add_argument(
         "--iterations", type=int, default=PhysicsSettings.solver_iterations,
         help="solver iterations",
-    )  # fmt: skip
+    )
     parser.add_argument(
         "--solver", default=PhysicsSettings.solver, help="constraint solver: dantzig or si"
     )
     parser.add_argument("--no-profile", action="store_true", help="skip the cProfile run")
     parser.add_argument("--noise", default="on", choices=["on", "off"],
-                        help="the plant's disturbances (off: the deterministic plant)")  # fmt: skip
+                        help="the plant's disturbances (off: the deterministic plant)")
     parser.add_argument("--out", default=str(RESULTS / "speed"), help="output stem")
     args = parser.parse_args()
     control_hz = PhysicsSettings.control_hz

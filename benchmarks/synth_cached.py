@@ -36,7 +36,7 @@ TARGET_S = {"B": 5.0}
 
 def time_synth(world: str, out: Path, env: dict[str, str]) -> float:
     cmd = [sys.executable, "-m", "amarl_sim.cli", "synth", world, "--fleet", FLEETS[world],
-           "--out", str(out)]  # fmt: skip
+           "--out", str(out)]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -51,7 +51,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5, help="counted runs per map")
     ap.add_argument("--cache", default=None, help="the cache folder (default: the CLI's)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "synth_cached"),
-                    help="output files STEM.md and STEM.json")  # fmt: skip
+                    help="output files STEM.md and STEM.json")
     args = ap.parse_args()
     env = dict(os.environ)
     if args.cache:
@@ -65,13 +65,13 @@ def main() -> None:
             rows.append({"map": world, "fleet": FLEETS[world], "warm_up_s": round(warm, 2),
                          "median_s": statistics.median(samples),
                          "samples_s": [round(s, 3) for s in samples],
-                         "target_s": TARGET_S.get(world)})  # fmt: skip
+                         "target_s": TARGET_S.get(world)})
             print(f"{world}: median {rows[-1]['median_s']:.2f} s of {samples}", file=sys.stderr)
     res = {"command": "python benchmarks/synth_cached.py " + " ".join(sys.argv[1:]),
            "machine": {"python": platform.python_version(), "cpu": _cpu_model(),
                        "cores": os.cpu_count(), "load_before": load_before,
                        "load_after": os.getloadavg()},
-           "code": code_state(), "rows": rows}  # fmt: skip
+           "code": code_state(), "rows": rows}
     m = res["machine"]
     lines = [
         "# `amarl synth`, cached, as a whole process",
@@ -92,7 +92,7 @@ def main() -> None:
             ok = r["median_s"] <= r["target_s"]
             target = f"<= {r['target_s']:g} s ({'met' if ok else 'NOT met'})"
         lines.append(f"| {r['map']} | `{r['fleet']}` | **{r['median_s']:.2f}** | "
-                     f"{', '.join(f'{s:.2f}' for s in r['samples_s'])} | {target} |")  # fmt: skip
+                     f"{', '.join(f'{s:.2f}' for s in r['samples_s'])} | {target} |")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")

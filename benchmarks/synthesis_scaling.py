@@ -155,7 +155,7 @@ def _search(table, label: dict, **options) -> dict:
     wall = time.perf_counter() - start
     best = search.candidates[0] if search.candidates else None
     return {**label, "wall_s": wall, "nodes": search.nodes, "exhaustive": search.exhaustive,
-            "fitting": search.fitting, "best_team_risk": best.team_risk if best else None}  # fmt: skip
+            "fitting": search.fitting, "best_team_risk": best.team_risk if best else None}
 
 
 def selection_limits(n_robots: int = 3, n_points: int = 10,
@@ -164,7 +164,7 @@ def selection_limits(n_robots: int = 3, n_points: int = 10,
     (``candidates.MAX_EXACT_STATES``): its time, and the best allocation it finds."""
     table = random_table(n_robots, n_points)
     return [_search(table, {"robots": n_robots, "points": n_points, "max_exact_states": limit},
-                    max_exact_states=limit, keep=16) for limit in limits]  # fmt: skip
+                    max_exact_states=limit, keep=16) for limit in limits]
 
 
 def selection_bound(configs: tuple[tuple[int, int], ...] = ((4, 12), (6, 10))) -> list[dict]:
@@ -176,7 +176,7 @@ def selection_bound(configs: tuple[tuple[int, int], ...] = ((4, 12), (6, 10))) -
         table = random_table(n_robots, n_points)
         for keep in (16, None):
             label = {"robots": n_robots, "points": n_points,
-                     "search": "best 16" if keep else "every fitting one"}  # fmt: skip
+                     "search": "best 16" if keep else "every fitting one"}
             out.append(_search(table, label, keep=keep))
     return out
 
@@ -202,9 +202,9 @@ def route_programme(points: tuple[int, ...] = (8, 10), visits: int = 3) -> list[
         peak = tracemalloc.get_traced_memory()[1] / 2**20
         tracemalloc.stop()
         bound = RouteCosts(table, rid, share, "risk", max, max_states=0).best(
-            "depot", (visits,) * k)[0]  # fmt: skip
+            "depot", (visits,) * k)[0]
         out.append({"points": k, "visits": visits, "states": costs.states, "wall_s": wall,
-                    "peak_mb": peak, "worst_risk": exact, "bound_risk": bound})  # fmt: skip
+                    "peak_mb": peak, "worst_risk": exact, "bound_risk": bound})
     return out
 
 
@@ -254,7 +254,7 @@ def main() -> None:
     )
     parser.add_argument("--selection-only", action="store_true",
                         help="rerun the sections after the grid only (selection, route "
-                        "programme), keeping the grid's rows of the results JSON")  # fmt: skip
+                        "programme), keeping the grid's rows of the results JSON")
     args = parser.parse_args()
     stem = Path(args.out)
     if args.selection_only:
@@ -282,7 +282,7 @@ def main() -> None:
         stem.with_suffix(".json").write_text(json.dumps(
             {"meta": meta, "rows": rows, "selection_limits": limits, "selection_bound": bound,
              "route_programme": programme},
-            indent=2))  # fmt: skip
+            indent=2))
     stem.with_suffix(".md").write_text(render(rows, meta, limits, bound, programme))
     print(f"wrote {stem.with_suffix('.md')}")
 
@@ -317,7 +317,7 @@ def run_grid(args: argparse.Namespace) -> list[dict]:
 
 
 def render(rows: list[dict], meta: dict, limits: list[dict] = (), bound: list[dict] = (),
-           programme: list[dict] = ()) -> str:  # fmt: skip
+           programme: list[dict] = ()) -> str:
     lines = [
         "# Synthesis scaling",
         "",
@@ -372,12 +372,12 @@ def render(rows: list[dict], meta: dict, limits: list[dict] = (), bound: list[di
         cols = key.count("|") + 6
         lines += ["", f"## {title}", "", text, "",
                   f"| {key} | wall s | nodes | finished | fitting met | best team risk |",
-                  "|" + "---|" * cols]  # fmt: skip
+                  "|" + "---|" * cols]
         for r in found:
             best = "none" if r["best_team_risk"] is None else f"{r['best_team_risk']:.4f}"
             lines.append(f"| {first(r)} | {r['wall_s']:.2f} | {r['nodes']:,} | "
                          f"{'yes' if r['exhaustive'] else 'no: the cap'} | {r['fitting']:,} | "
-                         f"{best} |")  # fmt: skip
+                         f"{best} |")
     if programme:
         lines += ["", "## The route programme", "",
                   "The envelope's programme (`envelope.RouteCosts`, solved in numpy for every "
@@ -385,10 +385,10 @@ def render(rows: list[dict], meta: dict, limits: list[dict] = (), bound: list[di
                   "wall time and the peak of its arrays (tracemalloc), the worst route's risk, "
                   "and the sound upper bound a share gets beyond `envelope.MAX_ROUTE_STATES`.",
                   "", "| points | states | wall s | peak MB | worst risk | bound |",
-                  "|---|---|---|---|---|---|"]  # fmt: skip
+                  "|---|---|---|---|---|---|"]
         for r in programme:
             lines.append(f"| {r['points']} | {r['states']:,} | {r['wall_s']:.2f} | "
-                         f"{r['peak_mb']:.0f} | {r['worst_risk']:.4f} | {r['bound_risk']:.4f} |")  # fmt: skip
+                         f"{r['peak_mb']:.0f} | {r['worst_risk']:.4f} | {r['bound_risk']:.4f} |")
     return "\n".join(lines) + "\n"
 
 

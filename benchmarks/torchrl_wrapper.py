@@ -98,13 +98,13 @@ def run(world: str, fleet: str, method: str, steps: int, seed: int) -> dict:
                      "tensordict": tensordict.__version__, "pettingzoo": pettingzoo.__version__,
                      "python": platform.python_version()},
         "specs": specs,
-    }  # fmt: skip
+    }
 
 
 def _commit() -> str:
     try:
         out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True, check=True)  # fmt: skip
+                             capture_output=True, text=True, check=True)
         return out.stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

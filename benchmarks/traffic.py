@@ -140,7 +140,7 @@ def main() -> None:
     parser.add_argument(
         "--cases", default=DEFAULT_CASES,
         help="WORLD:FLEET:MISSIONS, separated by ';'",
-    )  # fmt: skip
+    )
     parser.add_argument("--legs", type=int, default=6, help="patrol points per robot and mission")
     parser.add_argument("--workers", type=int, default=2, help="processes")
     parser.add_argument("--out", default=str(RESULTS / "traffic"), help="output stem")

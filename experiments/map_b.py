@@ -24,7 +24,7 @@ SETTINGS = Path(__file__).with_suffix(".yaml")
 #: What --quick changes: 1 seed x 2 episodes in one process, and AMARL's table from one solo
 #: drive per option (its means; the full grid calibrates the team, minutes).
 QUICK = {"seeds": 1, "episodes": 2, "workers": 1,
-         "calibration": SoloCalibrationSettings(rollouts=1)}  # fmt: skip
+         "calibration": SoloCalibrationSettings(rollouts=1)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -58,7 +58,7 @@ def test_the_readme_example_runs(tmp_path: Path) -> None:
     script = tmp_path / "example.py"
     script.write_text(code)
     r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
-                       text=True)  # fmt: skip
+                       text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "team risk" in r.stdout
     out = tmp_path / "runs" / "python"  # its runs/ folder lands beside it

@@ -38,7 +38,7 @@ def tables(draw, max_points: int = 3, max_visits: int = 2, robots=None):
             [(("robot_0", "runner"),), (("robot_0", "runner"), ("robot_1", "scutum")),
              (("robot_0", "runner"), ("robot_1", "runner"))]
         )
-    )  # fmt: skip
+    )
     energy = st.floats(0.0, 10.0, allow_nan=False)
     risk = st.floats(0.0, 0.05, allow_nan=False)
     legs, dwell = {}, {}
@@ -152,10 +152,10 @@ def _shrinking_table() -> AbstractionTable:
     on the envelope of a partial share misses this allocation."""
     risk = {(DEPOT, "p1"): 0.03125, ("p1", DEPOT): 0.046875}
     legs = {("runner", a, b): OptionCost("runner", a, b, 0.0, risk.get((a, b), 0.0), 10.0, 1.0)
-            for a, b in itertools.permutations((DEPOT, "p1", "p2"), 2)}  # fmt: skip
+            for a, b in itertools.permutations((DEPOT, "p1", "p2"), 2)}
     dwell = {("runner", p): DwellCost("runner", p, 0.0, 0.0, 4.0) for p in ("p1", "p2")}
     return AbstractionTable("shrink", ("p1", "p2"), (("robot_0", "runner"),), 2, 0.125, 0.0,
-                            legs, dwell)  # fmt: skip
+                            legs, dwell)
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -231,7 +231,7 @@ def test_the_shield_is_sound(table, data):
         q: least[q] * (1 + slack) + data.draw(st.floats(0.0, 1.0)) * 1e-3 for q in QUANTITIES
     }
     shield = Shield(table, {"robot_0": quota}, {"robot_0": budgets["risk"]},
-                    {"robot_0": budgets["energy_pct"]})  # fmt: skip
+                    {"robot_0": budgets["energy_pct"]})
     seen = 0
 
     def explore(loc, left, spent, depth):
@@ -262,7 +262,7 @@ def test_the_shield_is_sound(table, data):
     # At the start the robot can begin its share whenever some masked route fits its budgets
     # with the way home reserved at every point it reaches.
     start = shield.decide("robot_0", DEPOT, quota, dict.fromkeys(QUANTITIES, 0.0),
-                          [DEPOT, *table.points])  # fmt: skip
+                          [DEPOT, *table.points])
     if any(
         _fits_with_reserve(table, route, budgets)
         for route, _ in masked_routes(table, "runner", quota)
@@ -278,7 +278,7 @@ def _recursive_best(table, rtype, points, quantity, pick, shared):
     pts = tuple(sorted(points))
     places = (DEPOT, *pts)
     leg = {(a, b): getattr(table.legs[(rtype, a, b)], quantity)
-           for a in places for b in places if a != b and (rtype, a, b) in table.legs}  # fmt: skip
+           for a in places for b in places if a != b and (rtype, a, b) in table.legs}
     dwell = {p: getattr(table.dwell[(rtype, p)], quantity) for p in pts}
     memo = {}
 

@@ -23,28 +23,28 @@ import pytest
 
 import amarl_sim
 from amarl_sim.abstraction.derive import SoloCalibrationSettings
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 #: The tiny grid: Map C, one learner, RL and AMARL, 3 episodes; AMARL's table from the cheapest
 #: calibration (one solo drive per option, cached for the session by the first grid).
 GRID = dict(world="C", learners=("iql",), seeds=1, episodes=3, methods=("rl", "amarl"),
-            calibration=SoloCalibrationSettings(rollouts=1))  # fmt: skip
+            calibration=SoloCalibrationSettings(rollouts=1))
 
 
 def _samples() -> list[BaseException]:
     """One of each exception this project defines, with every field set."""
     from amarl_sim.abstraction.table import MissingLegError
-    from amarl_sim.errors import (
+    from amarl_sim.planning.ompl_planner import PlanningError
+    from amarl_sim.runtime.adapt import _NoRobots
+    from amarl_sim.synthesis.allocation import Infeasibility, InfeasibleError
+    from amarl_sim.synthesis.storm import RecheckError
+    from amarl_sim.util.errors import (
         BackendError,
         FolderInUseError,
         NoSafePolicyError,
         WorkerLostError,
     )
-    from amarl_sim.interrupts import Terminated
-    from amarl_sim.planning.ompl_planner import PlanningError
-    from amarl_sim.runtime.adapt import _NoRobots
-    from amarl_sim.synthesis.allocation import Infeasibility, InfeasibleError
-    from amarl_sim.synthesis.storm import RecheckError
+    from amarl_sim.util.interrupts import Terminated
 
     return [
         ConfigError("map_c.yaml", "mission.max_risk", "must be > 0", "e.g. 0.1"),
@@ -53,13 +53,13 @@ def _samples() -> list[BaseException]:
             "mission.max_risk",
             "no safe policy: risk 0.3",
             "raise mission.max_risk to at least 0.3",
-        ),  # fmt: skip
+        ),
         FolderInUseError("runs/map_c", "pid 12 on node1, since 2026-01-01 10:00:00: amarl paper"),
         BackendError("a local Ray did not start", "use --backend local"),
         WorkerLostError("C__rl__iql__seed0", "the worker was killed"),
         InfeasibleError(
             Infeasibility(("team risk above 0.1",), best_risk=0.2, best_min_battery_left_pct=12.5)
-        ),  # fmt: skip
+        ),
         MissingLegError("no leg runner p1 -> p9", ("runner", "p1", "p9")),
         PlanningError("no path from (1, 1) to (3, 4)"),
         RecheckError("Storm and the re-check disagree"),
@@ -74,7 +74,7 @@ def _project_exceptions() -> set[type]:
         module = importlib.import_module(info.name)
         for obj in vars(module).values():
             if (isinstance(obj, type) and issubclass(obj, BaseException)
-                    and obj.__module__ == module.__name__):  # fmt: skip
+                    and obj.__module__ == module.__name__):
                 found.add(obj)
     return found
 
@@ -165,14 +165,14 @@ def test_a_killed_worker_is_retried_and_the_records_are_the_same(
         assert "ray: 1 node(s), 2 CPUs" in log
     # The grid's bar, last drawn: episodes of all runs, the rate, the runs done.
     bars = [line for line in capsys.readouterr().err.replace("\r", "\n").splitlines()
-            if line.startswith("map C:")]  # fmt: skip
+            if line.startswith("map C:")]
     assert "6/6" in bars[-1] and "runs 2/2 done" in bars[-1], bars[-1]
     assert "ep/s" in bars[-1] or "s/ep" in bars[-1], bars[-1]  # tqdm shows the slower as s/ep
 
 
 @pytest.mark.parametrize("backend", ["local", "ray"])
 def test_a_worker_error_stops_the_command_named(backend: str, request, tmp_path: Path, capsys,
-                                                plant_c) -> None:  # fmt: skip
+                                                plant_c) -> None:
     from amarl_sim import cli
 
     if backend == "ray":
@@ -184,18 +184,18 @@ def test_a_worker_error_stops_the_command_named(backend: str, request, tmp_path:
     bad.parent.mkdir(parents=True)
     bad.write_text("not,a,record\n1,2,3\n")  # read by the run, in its worker
     argv = ["reproduce", "C", "--learners", "iql", "--methods", "rl", "--seeds", "2",
-            "--episodes", "1", "--workers", "2", "--backend", backend, "--out", str(out)]  # fmt: skip
+            "--episodes", "1", "--workers", "2", "--backend", backend, "--out", str(out)]
     code = cli.main(argv)
     err = capsys.readouterr().err
     assert code == 2, err[-2000:]
     assert "Traceback" not in err
     last = err.strip().splitlines()[-1]
     assert last == f"amarl: error: {bad}: episode: not the records this program writes (fix: " \
-                   "delete the run folder to start afresh)", last  # fmt: skip
+                   "delete the run folder to start afresh)", last
 
 
 def test_a_run_folder_of_other_settings_stops_the_grid_before_any_worker(tmp_path: Path,
-                                                                         plant_c) -> None:  # fmt: skip
+                                                                         plant_c) -> None:
     from amarl_sim.experiments import reproduce
 
     out = tmp_path / "grid"
@@ -205,7 +205,7 @@ def test_a_run_folder_of_other_settings_stops_the_grid_before_any_worker(tmp_pat
     with pytest.raises(ConfigError, match="this folder holds a run with other settings"):
         reproduce.run(reproduce.ReproduceConfig(world="C", learners=("iql",), methods=("rl",),
                                                 seeds=2, episodes=1, out=str(out),
-                                                progress=False))  # fmt: skip
+                                                progress=False))
     assert sorted(p.name for p in (out / "runs").iterdir()) == ["C__rl__iql__seed1"]
     assert not (out / "grid.log").exists()
 
@@ -214,7 +214,7 @@ def test_a_second_sweep_into_the_same_folder_is_refused(tmp_path: Path, plant_c)
     out = tmp_path / "grid"
     args = [sys.executable, "-m", "amarl_sim.cli", "reproduce", "C", "--learners", "iql",
             "--methods", "rl", "--seeds", "1", "--episodes", "200", "--workers", "1",
-            "--out", str(out)]  # fmt: skip
+            "--out", str(out)]
     first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         t0 = time.monotonic()
@@ -226,7 +226,7 @@ def test_a_second_sweep_into_the_same_folder_is_refused(tmp_path: Path, plant_c)
         assert second.returncode == 2
         last = second.stderr.strip().splitlines()[-1]
         assert last.startswith(f"amarl: error: {out}: (lock): another sweep is writing into "
-                               f"this folder: pid {first.pid} on "), last  # fmt: skip
+                               f"this folder: pid {first.pid} on "), last
     finally:
         # SIGTERM, which the command handles whatever it inherited (a shell's background job
         # starts with SIGINT ignored).
@@ -246,11 +246,11 @@ def test_a_moved_run_folder_resumes(tmp_path: Path, plant_c, monkeypatch) -> Non
         "robots": [{"robot_id": "robot_0", "points": ["p1", "p4"]},
                    {"robot_id": "robot_1", "points": ["p2", "p3"]}],
         "provenance": {"world_hash": plant_c.world.hash, "fleet_hash": plant_c.fleet.hash},
-    }))  # fmt: skip
+    }))
 
     def cfg(out: Path) -> TrainConfig:
         return TrainConfig(world="C", learner="iql", method="amarl", episodes=3, seed=3,
-                           out=str(out), progress=False, allocation_file=str(alloc))  # fmt: skip
+                           out=str(out), progress=False, allocation_file=str(alloc))
 
     def rows(out: Path) -> list[str]:
         lines = (out / "episodes.csv").read_text().splitlines()
@@ -310,6 +310,6 @@ def test_ray_is_named_when_missing_or_misused(monkeypatch) -> None:
         check_backend("dask", None)
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name == "ray" else real(name, *a))  # fmt: skip
+                        lambda name, *a: None if name == "ray" else real(name, *a))
     with pytest.raises(ConfigError, match=r"Ray is not installed \(fix: pip install"):
         check_backend("ray", None)

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pytest
 
-from amarl_sim.cachefile import cached_json, write_text_atomic
+from amarl_sim.util.cachefile import cached_json, write_text_atomic
 
 WRITER = """
 import sys
-from amarl_sim.cachefile import cached_json, write_text_atomic
+from amarl_sim.util.cachefile import cached_json, write_text_atomic
 path, mark, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 text = mark * 200_000
 for _ in range(n):
@@ -30,7 +30,7 @@ def test_two_writers_at_once_never_fail_nor_leave_a_torn_file(tmp_path: Path) ->
             [sys.executable, "-c", WRITER, str(target), mark, "150"],
             stderr=subprocess.PIPE,
             text=True,
-        )  # fmt: skip
+        )
         for mark in ("a", "b")
     ]
     seen = set()
@@ -60,7 +60,7 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path: Path) -> 
 
 COMPUTER = """
 import json, sys, time
-from amarl_sim.cachefile import cached_json
+from amarl_sim.util.cachefile import cached_json
 def compute():
     print("computing", flush=True)
     time.sleep(1.0)
@@ -72,7 +72,7 @@ cached_json(sys.argv[1], compute, "the test entry")
 def test_an_entry_is_computed_once_when_two_processes_want_it(tmp_path: Path, capsys) -> None:
     target = tmp_path / "cache" / "entry.json"
     first = subprocess.Popen([sys.executable, "-c", COMPUTER, str(target)],
-                             stdout=subprocess.PIPE, text=True)  # fmt: skip
+                             stdout=subprocess.PIPE, text=True)
     assert first.stdout.readline() == "computing\n"  # it holds the entry's lock
 
     def again() -> dict:

@@ -16,7 +16,7 @@ from amarl_sim.cli import build_parser, main
 
 def amarl(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "amarl_sim.cli", *args], capture_output=True,
-                          text=True, check=False)  # fmt: skip
+                          text=True, check=False)
 
 
 def test_worlds_json(capsys) -> None:
@@ -32,7 +32,7 @@ def test_no_pybullet_banner_on_stdout_or_stderr() -> None:
     assert [w["name"] for w in json.loads(r.stdout)] == ["C", "A", "B"]  # JSON and nothing else
     # Importing the simulator loads pybullet, whose module init prints a build-time banner.
     r = subprocess.run([sys.executable, "-c", "import amarl_sim.sim.physics; print('ok')"],
-                       capture_output=True, text=True, check=False)  # fmt: skip
+                       capture_output=True, text=True, check=False)
     assert r.returncode == 0 and r.stdout == "ok\n", r.stdout + r.stderr
     assert "build time" not in r.stderr, r.stderr
 
@@ -49,7 +49,7 @@ ROUTES = ["--route", "robot_0=p1,p4,depot", "--route", "robot_1=p2,p3,depot"]
 
 def test_rollout_json_is_byte_for_byte_reproducible(plant_c) -> None:
     runs = [amarl("rollout", "C", "--fleet", "runner,runner", *ROUTES, "--seed", "0", "--json")
-            for _ in range(2)]  # fmt: skip
+            for _ in range(2)]
     docs = []
     for r in runs:
         assert r.returncode == 0, r.stderr
@@ -145,7 +145,7 @@ def test_version_and_defaults_in_help(capsys) -> None:
         main(["train", "--help"])
     text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
     for shown in ("--episodes EPISODES (default: 200)", "--seed SEED (default: 0)",
-                  "(default: wolf_phc)", "(default: runner,runner)"):  # fmt: skip
+                  "(default: wolf_phc)", "(default: runner,runner)"):
         assert shown in text
     with pytest.raises(SystemExit):
         main(["rollout", "--help"])
@@ -186,8 +186,8 @@ def test_exit_codes_say_what_went_wrong(monkeypatch, capsys) -> None:
 
 
 def test_rollout_is_a_library_function(plant_c) -> None:
-    from amarl_sim.errors import ConfigError
     from amarl_sim.experiments.rollout import rollout
+    from amarl_sim.util.errors import ConfigError
 
     as_dict = rollout("C", "runner,runner", {"robot_0": ["p1", "depot"]}, seed=3)
     as_cli = rollout("C", "runner,runner", ["robot_0=p1,depot"], seed=3)
@@ -220,10 +220,10 @@ def test_demo_runs_end_to_end_and_says_where_everything_is(tmp_path: Path, plant
         [sys.executable, "-m", "amarl_sim.cli", "demo", "--out", str(out), "--seeds", "1",
          "--episodes", "2", "--workers", "1"],
         capture_output=True, text=True,
-    )  # fmt: skip
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     for name in ("map_c.png", "rollout_c.mp4", "rollout_c.json", "map_c/risk.png",
-                 "map_c/battery.png"):  # fmt: skip
+                 "map_c/battery.png"):
         assert (out / name).stat().st_size > 0, name
         assert str(out / name) in r.stdout, name  # it says where each one is
     summary = (out / "map_c" / "summary.md").read_text()
@@ -234,12 +234,12 @@ def test_demo_runs_end_to_end_and_says_where_everything_is(tmp_path: Path, plant
     assert len(list((out / "map_c" / "runs").iterdir())) == 6  # 3 learners x RL, AMARL x 1 seed
     # Again with other settings: refused before the picture and the rollout are made again.
     made = {name: (out / name).stat().st_mtime_ns for name in ("map_c.png", "rollout_c.mp4",
-                                                                "rollout_c.json")}  # fmt: skip
+                                                                "rollout_c.json")}
     again = subprocess.run(
         [sys.executable, "-m", "amarl_sim.cli", "demo", "--out", str(out), "--seeds", "1",
          "--episodes", "1", "--workers", "1"],
         capture_output=True, text=True,
-    )  # fmt: skip
+    )
     assert again.returncode == 2 and "episodes (2 there, 1 now)" in again.stderr, again.stderr
     assert {name: (out / name).stat().st_mtime_ns for name in made} == made
 
@@ -256,14 +256,14 @@ def test_an_allocation_for_rl_is_refused_not_ignored(tmp_path, capsys) -> None:
     alloc = tmp_path / "allocation.json"
     alloc.write_text("{}")
     assert main(["train", "C", "--method", "rl", "--allocation", str(alloc),
-                 "--out", str(tmp_path / "run")]) == 2  # fmt: skip
+                 "--out", str(tmp_path / "run")]) == 2
     assert "RL learns without an allocation" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 
 def test_a_settings_files_world_and_fleet_errors_name_the_file(tmp_path, capsys) -> None:
     for text, words in (("world: Z\n", "world: 'Z': neither a bundled world"),
-                        ("world: C\nfleet: [runner, tank]\n", "fleet: unknown robot type 'tank'")):  # fmt: skip
+                        ("world: C\nfleet: [runner, tank]\n", "fleet: unknown robot type 'tank'")):
         cfg = tmp_path / "grid.yaml"
         cfg.write_text(text)
         assert main(["reproduce", "--config", str(cfg), "--out", str(tmp_path / "g")]) == 2

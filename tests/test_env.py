@@ -36,7 +36,7 @@ def _random_episode(env: PatrolEnv, seed: int, rng_seed: int) -> list:
                 acts[a] = int(rng.choice(options))
         obs, rew, term, trunc, infos = env.step(acts)
         trace.append((acts, {a: round(r, 9) for a, r in rew.items()},
-                      {a: o["observation"].tolist() for a, o in obs.items()}))  # fmt: skip
+                      {a: o["observation"].tolist() for a, o in obs.items()}))
     return trace + [env.episode_report()["outcome"]]
 
 
@@ -114,7 +114,7 @@ def test_completed_mission_returns_home_and_succeeds(plant_c) -> None:
     total = {a: 0.0 for a in env.agents}
     while env.agents:
         acts = {a: env.targets.index(plan[a].pop(0) if plan[a] else "depot")
-                for a in env.agents if infos[a]["needs_action"]}  # fmt: skip
+                for a in env.agents if infos[a]["needs_action"]}
         obs, rew, term, trunc, infos = env.step(acts)
         for a, r in rew.items():
             total[a] += r
@@ -141,7 +141,7 @@ def test_shield_narrows_the_amarl_mask_and_never_empties_it(plant_c, tmp_path) -
     masks, envs = {}, {}
     for name, budget in (("free", 1e6), ("none", 0.0)):
         shield = Shield(result.table, quotas, dict.fromkeys(quotas, budget),
-                        dict.fromkeys(quotas, budget))  # fmt: skip
+                        dict.fromkeys(quotas, budget))
         envs[name] = env = PatrolEnv(plant_c, allocation=quotas, shield=shield)
         obs, _ = env.reset(seed=0)
         masks[name] = {a: obs[a]["action_mask"].copy() for a in env.agents}
@@ -270,7 +270,7 @@ def test_render_and_video_show_the_plant_and_change_no_physics(plant_c, tmp_path
     video = tmp_path / "episodes.mp4"
     shown = PatrolEnv(plant_c, allocation=alloc, render_mode="rgb_array", video=video,
                       render_config=RenderConfig(width_px=160, height_px=120,
-                                                 frame_every_s=20.0))  # fmt: skip
+                                                 frame_every_s=20.0))
     for seed in (0, 1):  # two episodes: the second in a new client, the same video
         expected = _scripted_episode(plain, seed)
         assert _scripted_episode(shown, seed) == expected

@@ -16,15 +16,15 @@ from pathlib import Path
 
 import pytest
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 NO_CLUSTER_FIX = ("(fix: start one (ray start --head), give the head's address, or leave out "
-                  "--address for a local Ray)")  # fmt: skip
+                  "--address for a local Ray)")
 
 
 def amarl(*args: str, **env: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "amarl_sim.cli", *args], capture_output=True,
-                          text=True, check=False, env={**os.environ, **env}, timeout=120)  # fmt: skip
+                          text=True, check=False, env={**os.environ, **env}, timeout=120)
 
 
 def _last_line(r: subprocess.CompletedProcess) -> str:
@@ -46,16 +46,16 @@ def test_an_address_where_no_ray_runs_fails_at_once(scheme: str, tmp_path: Path,
     port = _free_port()
     # auto: Ray's lookup reads $RAY_ADDRESS first, here a port where nothing listens.
     address, env = ("auto", {"RAY_ADDRESS": f"127.0.0.1:{port}"}) if scheme == "auto" else (
-        f"{scheme}127.0.0.1:{port}", {})  # fmt: skip
+        f"{scheme}127.0.0.1:{port}", {})
     t0 = time.monotonic()
     r = amarl("reproduce", "C", "--seeds", "1", "--episodes", "2", "--learners", "iql",
               "--methods", "rl", "--backend", "ray", "--address", address,
-              "--out", str(tmp_path / "grid"), **env)  # fmt: skip
+              "--out", str(tmp_path / "grid"), **env)
     took = time.monotonic() - t0
     assert r.returncode == 2, r.stderr[-3000:]
     last = _last_line(r)
     assert last.startswith(f"amarl: error: --address: {address}: no Ray cluster there: nothing "
-                           "answers at "), last  # fmt: skip
+                           "answers at "), last
     assert f":{port} within 3 s (Connection refused)" in last and last.endswith(NO_CLUSTER_FIX)
     assert took < 10, f"{took:.1f} s"
     assert not (tmp_path / "grid").exists()  # refused before the grid took its folder
@@ -71,7 +71,7 @@ def test_a_ray_client_address_where_none_runs_fails_at_once() -> None:
     assert time.monotonic() - t0 < 10
     assert str(err.value) == (f"--address: ray://127.0.0.1:{port}: no Ray cluster there: nothing "
                               f"answers at 127.0.0.1:{port} within 3 s (Connection refused) "
-                              f"{NO_CLUSTER_FIX}")  # fmt: skip
+                              f"{NO_CLUSTER_FIX}")
 
 
 def test_a_ray_client_address_without_ray_client_installed_is_named(monkeypatch) -> None:
@@ -81,10 +81,10 @@ def test_a_ray_client_address_without_ray_client_installed_is_named(monkeypatch)
 
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name == "grpc" else real(name, *a))  # fmt: skip
+                        lambda name, *a: None if name == "grpc" else real(name, *a))
     check_backend("ray", "auto")  # only Ray Client needs it
     with pytest.raises(ConfigError, match=r"^--address: ray://head:10001: Ray Client is not "
-                                          r"installed .*\(fix: pip install 'ray\[client\]'"):  # fmt: skip
+                                          r"installed .*\(fix: pip install 'ray\[client\]'"):
         check_backend("ray", "ray://head:10001")
 
 
@@ -98,7 +98,7 @@ def test_auto_without_a_cluster_on_this_node_is_named(monkeypatch) -> None:
     monkeypatch.setattr(services, "find_gcs_addresses", lambda: frozenset())
     monkeypatch.setattr(services, "find_bootstrap_address", lambda temp_dir: None)
     with pytest.raises(ConfigError, match=r"^--address: auto: no Ray cluster there: Could not "
-                                          "find any running Ray instance"):  # fmt: skip
+                                          "find any running Ray instance"):
         check_ray_address("auto")
 
 
@@ -142,7 +142,7 @@ def test_an_address_where_a_grpc_server_listens_is_let_through() -> None:
 
 
 @pytest.mark.parametrize("answer,why", [(None, "no answer within 3 s"),
-                                        (b"HTTP/1.1 400 Bad Request\r\n\r\n", "it answered")])  # fmt: skip
+                                        (b"HTTP/1.1 400 Bad Request\r\n\r\n", "it answered")])
 def test_an_address_where_something_else_listens_fails_at_once(answer, why) -> None:
     # A web server, or a port that accepts and stays silent: ray.init would wait for minutes.
     from amarl_sim.experiments.backends import check_ray_address
@@ -166,7 +166,7 @@ def test_a_negative_grid_limit_is_named_not_a_traceback(plant_c) -> None:
     assert _last_line(r) == (
         "amarl: error: $AMARL_MAX_GRID_MB: '-5': the limit must be a positive, finite number of "
         "MiB (fix: set it to a positive number of MiB (e.g. 2048), or unset it)"
-    )  # fmt: skip
+    )
 
 
 @pytest.mark.parametrize(("text", "problem"), [
@@ -175,7 +175,7 @@ def test_a_negative_grid_limit_is_named_not_a_traceback(plant_c) -> None:
     ("-0.5", "the limit must be a positive, finite number of MiB"),
     ("nan", "the limit must be a positive, finite number of MiB"),
     ("inf", "the limit must be a positive, finite number of MiB"),
-])  # fmt: skip
+])
 def test_a_grid_limit_that_is_no_size_is_named_once(text: str, problem: str, monkeypatch) -> None:
     from amarl_sim.world import max_grid_bytes
 
@@ -183,7 +183,7 @@ def test_a_grid_limit_that_is_no_size_is_named_once(text: str, problem: str, mon
     with pytest.raises(ConfigError) as err:
         max_grid_bytes()
     assert (err.value.source, err.value.field, err.value.problem) == (
-        "$AMARL_MAX_GRID_MB", repr(text), problem)  # fmt: skip
+        "$AMARL_MAX_GRID_MB", repr(text), problem)
     assert str(err.value).count("AMARL_MAX_GRID_MB") == 1, str(err.value)
 
 
@@ -209,11 +209,11 @@ def test_a_cache_that_is_a_file_is_named(tmp_path: Path) -> None:
         f"amarl: error: $AMARL_CACHE_DIR: {afile}: a file, not a folder (fix: point "
         "$AMARL_CACHE_DIR at another folder (one that does not exist yet is made), or unset it "
         f"for {Path.home() / '.cache' / 'amarl_sim'})"
-    )  # fmt: skip
+    )
 
 
 def test_a_file_in_the_way_inside_the_cache_is_named(tmp_path: Path, monkeypatch) -> None:
-    from amarl_sim.cachefile import cache_dir, cached_json, entry_lock
+    from amarl_sim.util.cachefile import cache_dir, cached_json, entry_lock
 
     monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path / "cache"))
     (tmp_path / "cache").mkdir()
@@ -221,14 +221,14 @@ def test_a_file_in_the_way_inside_the_cache_is_named(tmp_path: Path, monkeypatch
     with pytest.raises(ConfigError) as err:
         cached_json(cache_dir() / "abstraction" / "C_0.json", lambda: 1)
     assert str(err.value) == (f"$AMARL_CACHE_DIR: {tmp_path / 'cache' / 'abstraction'}: a file, "
-                              "not a folder (fix: remove it; the cache makes its folders again)")  # fmt: skip
+                              "not a folder (fix: remove it; the cache makes its folders again)")
     # Outside the cache, below a file: the folder and the file are named.
     (tmp_path / "other").touch()
     with pytest.raises(ConfigError) as err:
         with entry_lock(tmp_path / "other" / "deeper" / "x.json"):
             pass
     assert str(err.value) == (f"{tmp_path / 'other' / 'deeper'}: {tmp_path / 'other'}: a file, "
-                              "not a folder (fix: remove it, or write somewhere else)")  # fmt: skip
+                              "not a folder (fix: remove it, or write somewhere else)")
     # Empty is unset: not the current folder.
     monkeypatch.setenv("AMARL_CACHE_DIR", "")
     assert cache_dir() == Path.home() / ".cache" / "amarl_sim"
@@ -244,7 +244,7 @@ def test_a_cache_without_write_permission_is_named(tmp_path: Path) -> None:
         cache.chmod(0o700)
     assert r.returncode == 2, r.stderr[-3000:]
     assert _last_line(r).startswith(f"amarl: error: $AMARL_CACHE_DIR: {cache}: cannot write "
-                                    "there: Permission denied (fix: make it writable")  # fmt: skip
+                                    "there: Permission denied (fix: make it writable")
 
 
 @pytest.mark.parametrize("code", [errno.EACCES, errno.EROFS])
@@ -253,7 +253,7 @@ def test_a_cache_that_refuses_writes_is_named(code: int, tmp_path: Path, monkeyp
     by a folder without write permission or a read-only file system."""
     import filelock
 
-    from amarl_sim.cachefile import cache_dir, cached_json
+    from amarl_sim.util.cachefile import cache_dir, cached_json
 
     monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path / "cache"))
 
@@ -266,4 +266,4 @@ def test_a_cache_that_refuses_writes_is_named(code: int, tmp_path: Path, monkeyp
     assert str(err.value).startswith(
         f"$AMARL_CACHE_DIR: {tmp_path / 'cache' / 'paths'}: cannot write there: "
         f"{os.strerror(code)} (fix: make it writable for this user, or point $AMARL_CACHE_DIR at "
-        "another folder")  # fmt: skip
+        "another folder")

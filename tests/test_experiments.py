@@ -16,9 +16,9 @@ import pytest
 import yaml
 
 from amarl_sim import cli
-from amarl_sim.errors import ConfigError
+from amarl_sim.experiments.preflight import reproduce_config
 from amarl_sim.experiments.reproduce import CONFIG_FIELDS, load_config, read_config
-from amarl_sim.preflight import reproduce_config
+from amarl_sim.util.errors import ConfigError
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 #: Script -> (world, fleet, the paper's learners).
@@ -78,7 +78,7 @@ def test_given_flags_replace_the_files_fields_and_only_those(tmp_path):
     assert (cfg.seeds, cfg.methods) == (5, ("rl",))
     assert (cfg.world, cfg.fleet, cfg.learners, cfg.episodes) == (
         "B", "runner,runner,scutum", ("iql",), 200,
-    )  # fmt: skip
+    )
     assert reproduce_config(_args("A", "--config", settings)).world == "A"
     off = reproduce_config(_args("--config", settings, "--noise", "off", "--out", "x"))
     assert (off.noise, off.out) == (False, "x")
@@ -143,12 +143,12 @@ def test_a_grid_of_a_robot_type_of_ones_own(tmp_path, capsys):
     cfg = load_config(grid)
     assert (cfg.fleet, cfg.fleet_file) == ("runner,sprinter", str(fleet))
     assert reproduce_config(_args("C", "--fleet", "runner,sprinter", "--fleet-file", str(fleet),
-                                  "--methods", "rl")).fleet_file == str(fleet)  # fmt: skip
+                                  "--methods", "rl")).fleet_file == str(fleet)
     jobs = _jobs(cfg, tmp_path / "out", tmp_path / "out" / "synthesis" / "allocation.json")
     assert {(j.fleet, j.fleet_file) for j in jobs} == {("runner,sprinter", str(fleet))}
     # Without the file the type is unknown, and the message says where the types come from.
     assert cli.main(["reproduce", "C", "--fleet", "runner,sprinter", "--out",
-                     str(tmp_path / "g")]) == 2  # fmt: skip
+                     str(tmp_path / "g")]) == 2
     assert "unknown robot type 'sprinter'" in capsys.readouterr().err
 
 
@@ -158,7 +158,7 @@ def test_a_grid_summary_names_the_runs_its_monitor_stopped(tmp_path):
     from amarl_sim.experiments.report import _methods_title, _resynthesis_lines
 
     for name, outcome, episodes in (("C__amarl__iql__seed0", "no-safe-allocation", 4),
-                                    ("C__amarl__iql__seed1", "completed", 8)):  # fmt: skip
+                                    ("C__amarl__iql__seed1", "completed", 8)):
         run = tmp_path / "runs" / name
         run.mkdir(parents=True)
         (run / "runtime.json").write_text(json.dumps({"outcome": outcome, "episodes_run": episodes}))
@@ -166,7 +166,7 @@ def test_a_grid_summary_names_the_runs_its_monitor_stopped(tmp_path):
     text = "\n".join(_resynthesis_lines(tmp_path))
     assert "re-synthesised mid-run in 1 run(s)" in text
     assert ("**1 run(s) stopped before their last episode**: C__amarl__iql__seed0 "
-            "(no-safe-allocation after 4 episode(s))") in text  # fmt: skip
+            "(no-safe-allocation after 4 episode(s))") in text
     assert "seed1" not in text.split("stopped before")[1]
     assert _methods_title(["amarl", "amarl-shield"]) == "AMARL against AMARL + shield"
     assert _methods_title(["rl", "amarl", "amarl-shield"]) == "RL, AMARL and AMARL + shield"

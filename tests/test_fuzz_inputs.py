@@ -25,8 +25,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from amarl_sim import assets
-from amarl_sim.errors import ConfigError
 from amarl_sim.fleet import load_robot_types
+from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import World, load_world
 
 EXAMPLES = int(os.environ.get("AMARL_FUZZ_EXAMPLES", "40"))
@@ -36,7 +36,7 @@ TIMEOUT_S = 10.0
 FUZZ = settings(
     max_examples=EXAMPLES, deadline=None, derandomize=not RANDOM, database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
-)  # fmt: skip
+)
 
 WORLD_TEXTS = {n: assets.world_path(n).read_text() for n in assets.WORLDS}
 FLEET_TEXT = assets.fleet_file_path().read_text()
@@ -48,7 +48,7 @@ ODD_VALUES = st.one_of(
     st.text(max_size=12), st.sampled_from(["", "p1", "depot", "../x", "a/b", "runner,scutum"]),
     st.lists(st.integers(-50, 50) | st.floats(-50, 50), max_size=5),
     st.dictionaries(st.text(max_size=6), st.integers(-5, 5), max_size=3),
-)  # fmt: skip
+)
 
 
 def _paths(node: Any, prefix: tuple = ()) -> list[tuple]:
@@ -221,6 +221,6 @@ def test_duplicate_key_text_holds_the_duplicate() -> None:
     text = _with_duplicate_key(copy.deepcopy(doc), ("patrol_points", "p2"))
     assert text.count('"p2"') == 2
     with pytest.raises(ConfigError, match="defined twice"):
-        from amarl_sim.yamlfile import parse_yaml
+        from amarl_sim.util.yamlfile import parse_yaml
 
         parse_yaml(text, "w.yaml")

@@ -46,7 +46,7 @@ def import_time_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
                 for name in ("body", "orelse", "finalbody", "handlers", "cases"):
                     for child in getattr(node, name, None) or []:
                         walk(getattr(child, "body", None) if name in ("handlers", "cases")
-                             else [child])  # fmt: skip
+                             else [child])
 
     walk(tree.body)
     return found

@@ -17,20 +17,20 @@ import pytest
 import yaml
 
 from amarl_sim import assets
-from amarl_sim.errors import ConfigError, NoSafePolicyError
 from amarl_sim.fleet import load_robot_types
 from amarl_sim.geometry import CLEARANCE_BYTES_PER_CELL
+from amarl_sim.util.errors import ConfigError, NoSafePolicyError
 from amarl_sim.world import load_world
 
 
 def test_config_errors_cross_a_pickle_with_their_fields() -> None:
     for err in (ConfigError("w.yaml", "mission.max_risk", "out of range", "use <= 1"),
-                NoSafePolicyError("w.yaml", "mission.max_risk", "no safe policy")):  # fmt: skip
+                NoSafePolicyError("w.yaml", "mission.max_risk", "no safe policy")):
         back = pickle.loads(pickle.dumps(err))
         assert type(back) is type(err) and str(back) == str(err)
         assert (back.source, back.field, back.problem, back.fix) == (
             err.source, err.field, err.problem, err.fix,
-        )  # fmt: skip
+        )
         assert back.exit_code == err.exit_code
     assert NoSafePolicyError.exit_code == 3 and ConfigError.exit_code == 2
 
@@ -58,7 +58,7 @@ def _error(tmp_path: Path, data: dict | str, **kw) -> ConfigError:
 def test_two_patrol_points_with_one_name(tmp_path: Path) -> None:
     text = assets.world_path("C").read_text()
     text = text.replace("  p4: {at: [6, 2], room: south_west}",
-                        "  p3: {at: [6, 2], room: south_west}")  # fmt: skip
+                        "  p3: {at: [6, 2], room: south_west}")
     err = _error(tmp_path, text)
     assert err.field == "patrol_points.p3" and "defined twice (lines 27 and 28)" in err.problem
 
@@ -133,7 +133,7 @@ def test_empty_world_file(tmp_path: Path) -> None:
         (lambda d: d["mission"].update(max_risk=float("nan")), "mission.max_risk", "finite"),
         (lambda d: d["mission"].update(max_risk=10**400), "mission.max_risk", "finite"),
     ],
-)  # fmt: skip
+)
 def test_retyped_and_out_of_range_fields(tmp_path: Path, mutate, field: str, words: str) -> None:
     d = _world_c()
     mutate(d)
@@ -158,7 +158,7 @@ def _square(side_m: float) -> dict:
         "name": "big", "outline": [[0, 0], [side_m, 0], [side_m, side_m], [0, side_m]],
         "depot": {"at": [5, 5]}, "patrol_points": {"p1": {"at": [8, 8]}},
         "mission": {"max_risk": 0.1, "min_battery_pct": 30},
-    }  # fmt: skip
+    }
 
 
 @pytest.mark.parametrize("side_m", [1000.0, 200.0])
@@ -199,7 +199,7 @@ def test_the_heat_map_is_no_finer_than_the_picture(tmp_path: Path, monkeypatch) 
     shapes = []
     real = topdown.dose_rate_field
     monkeypatch.setattr(topdown, "dose_rate_field", lambda xx, *a, **k: shapes.append(xx.shape)
-                        or real(xx, *a, **k))  # fmt: skip
+                        or real(xx, *a, **k))
     world = load_world(assets.world_path("C"))
     # 1 mm would be 20,000 x 12,000 cells (about 2 GB of arrays).
     topdown.draw_world(world, tmp_path / "c.png", heat_resolution_m=0.001)
@@ -210,12 +210,12 @@ def test_the_heat_map_is_no_finer_than_the_picture(tmp_path: Path, monkeypatch) 
 
 
 def amarl(*args: str, cwd: Path | None = None, cache: Path | None = None
-          ) -> tuple[subprocess.CompletedProcess, float]:  # fmt: skip
+          ) -> tuple[subprocess.CompletedProcess, float]:
     """Run the command line; ``cache``: its cache folder (``AMARL_CACHE_DIR``)."""
     env = None if cache is None else {**os.environ, "AMARL_CACHE_DIR": str(cache)}
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "amarl_sim.cli", *args], capture_output=True,
-                       text=True, check=False, cwd=cwd, env=env)  # fmt: skip
+                       text=True, check=False, cwd=cwd, env=env)
     return r, time.perf_counter() - t0
 
 
@@ -238,7 +238,7 @@ def test_amarl_on_a_world_no_allocation_fits_exits_like_synth(tmp_path: Path) ->
     assert synth.returncode == 3 and "no safe policy" in synth.stdout
     for method in ("amarl", "amarl-shield"):
         r, _ = amarl("train", str(world), "--fleet", "runner", "--method", method,
-                     "--episodes", "2", "--out", str(tmp_path / method))  # fmt: skip
+                     "--episodes", "2", "--out", str(tmp_path / method))
         assert r.returncode == 3, r.stderr
         assert "Traceback" not in r.stderr
         line = r.stderr.strip().splitlines()[-1]
@@ -265,7 +265,7 @@ def test_a_rerun_with_other_settings_names_them(tmp_path: Path, plant_c) -> None
     from amarl_sim.experiments import train
 
     cfg = train.TrainConfig(world="C", learner="iql", method="rl", episodes=1, seed=3,
-                            out=str(tmp_path / "run"), progress=False)  # fmt: skip
+                            out=str(tmp_path / "run"), progress=False)
     train.run(cfg)
     other = dataclasses.replace(cfg, episodes=2, learner="wolf_phc")
     with pytest.raises(ConfigError) as info:
@@ -288,7 +288,7 @@ MALFORMED = {
     "alias bomb": ("a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n" + "".join(
         f"{c}: &{c} [{', '.join([f'*{p}'] * 10)}]\n" for p, c in zip("abcde", "bcdef", strict=True)
     ), "expands to more than 100,000 values"),
-}  # fmt: skip
+}
 
 
 @pytest.mark.parametrize("case", sorted(MALFORMED))
@@ -321,7 +321,7 @@ def _c_world_and_fleet():
          "robots[1].robot_id"),
         ("all", "robots"),
     ],
-)  # fmt: skip
+)
 def test_allocation_files_that_do_not_fit(tmp_path: Path, robots, field: str) -> None:
     from amarl_sim.experiments.checks import check_allocation_file
 
@@ -369,7 +369,7 @@ def test_running_out_of_memory_under_the_limit_is_named(tmp_path: Path, monkeypa
 def test_file_errors_say_what_would_fix_them(tmp_path: Path) -> None:
     """A missing file, broken YAML and a fleet type without a required field each come with
     what to do, not only what is wrong."""
-    from amarl_sim.yamlfile import read_yaml
+    from amarl_sim.util.yamlfile import read_yaml
 
     with pytest.raises(ConfigError) as missing:
         read_yaml(tmp_path / "nope.yaml", "world")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from amarl_sim.interrupts import INTERRUPTED
+from amarl_sim.util.interrupts import INTERRUPTED
 
 LAST_LINE = f"amarl: {INTERRUPTED}"
 
@@ -30,7 +30,7 @@ def _as_from_a_shell() -> None:
 def _start(args: list[str], err: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "amarl_sim.cli", *args],
                             stdout=subprocess.DEVNULL, stderr=err.open("w"),
-                            preexec_fn=_as_from_a_shell)  # fmt: skip
+                            preexec_fn=_as_from_a_shell)
 
 
 def _wait_for(ready, proc: subprocess.Popen, timeout_s: float = 120.0) -> None:
@@ -74,12 +74,12 @@ def test_interrupted_training_resumes_to_the_same_records(tmp_path: Path, plant_
     # Records flushed up to the checkpoint (a partial episode is cut when the run resumes).
     assert len(_rows(out / "episodes.csv")) >= 2 * done
     again = subprocess.run([sys.executable, "-m", "amarl_sim.cli", *TRAIN, "--out", str(out)],
-                           capture_output=True, text=True, check=False)  # fmt: skip
+                           capture_output=True, text=True, check=False)
     assert again.returncode == 0, again.stderr
     if sig == signal.SIGINT:  # the records of a run that was never interrupted
         whole = tmp_path / "whole"
         subprocess.run([sys.executable, "-m", "amarl_sim.cli", *TRAIN, "--out", str(whole)],
-                       capture_output=True, check=True)  # fmt: skip
+                       capture_output=True, check=True)
         assert _rows(out / "episodes.csv") == _rows(whole / "episodes.csv")
     else:
         assert [int(r["episode"]) for r in _rows(out / "episodes.csv")] == [
@@ -90,7 +90,7 @@ def test_interrupted_training_resumes_to_the_same_records(tmp_path: Path, plant_
 def test_interrupted_reproduce_stops_its_workers(tmp_path: Path, plant_c) -> None:
     out, err = tmp_path / "grid", tmp_path / "err.txt"
     args = ["reproduce", "C", "--methods", "rl", "--learners", "iql", "--seeds", "2",
-            "--episodes", "200", "--workers", "2", "--out", str(out)]  # fmt: skip
+            "--episodes", "200", "--workers", "2", "--out", str(out)]
     proc = _start(args, err)
     _wait_for(lambda: any(out.glob("runs/*/checkpoint.json")), proc)
     _interrupt(proc, signal.SIGINT, err)
@@ -108,7 +108,7 @@ def test_interrupted_synth_during_calibration(tmp_path: Path, plant_c) -> None:
     # The solo calibration, eight rollouts per option: one no other test has cached, and long
     # enough (about 10 s on a quiet machine; 2 rollouts ended before the signal) to be caught.
     proc = _start(["synth", "C", "--calibration", "solo", "--calibration-rollouts", "8",
-                   "--out", str(tmp_path / "s")], err)  # fmt: skip
+                   "--out", str(tmp_path / "s")], err)
     _wait_for(lambda: "calibrating" in err.read_text(), proc)
     _interrupt(proc, signal.SIGINT, err)
     assert proc.returncode == 130
@@ -136,7 +136,7 @@ def test_ctrl_c_through_code_run_from_a_string_exits_130(tmp_path: Path) -> None
         "sys.exit(cli.main(['worlds']))\n"
     )
     proc = subprocess.run([sys.executable, "-m", "ctrl_c_probe"], cwd=tmp_path,
-                          capture_output=True, text=True, check=False)  # fmt: skip
+                          capture_output=True, text=True, check=False)
     assert proc.returncode == 130, proc.stderr
     assert proc.stderr.strip().splitlines()[-1] == LAST_LINE
 
@@ -146,13 +146,13 @@ def test_numpy_random_loads_before_the_work_starts() -> None:
     # landed during their import (about 1 in 10 signals sent 20-40 ms into a calibration).
     code = "import sys, amarl_sim.sim.mission; print('numpy.random' in sys.modules)"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          check=True)  # fmt: skip
+                          check=True)
     assert proc.stdout.strip() == "True"
 
 
 def test_a_closed_pipe_ends_quietly() -> None:
     proc = subprocess.Popen([sys.executable, "-m", "amarl_sim.cli", "worlds", "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     proc.stdout.close()  # the reader is gone before the first line: `| head -0`
     _, stderr = proc.communicate(timeout=60)
     assert stderr.decode() == ""

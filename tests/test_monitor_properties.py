@@ -26,7 +26,7 @@ TABLE = dataclasses.replace(
                                  n=59, success_prob=1.0) for k, v in TABLE.legs.items()},
     dwell={k: dataclasses.replace(v, energy_pct_std=0.1 * v.energy_pct, risk_std=0.1 * v.risk,
                                   n=59) for k, v in TABLE.dwell.items()},
-)  # fmt: skip
+)
 
 
 def _episode(zs: list[float]) -> dict:
@@ -47,7 +47,7 @@ def _episode(zs: list[float]) -> dict:
             options.append({"origin": o, "target": d, "success": 1, "reason": "done",
                             "energy_pct": e + de, "risk": leg.risk + dr, "duration_s": 14.0,
                             "start_time_s": t, "travel_energy_pct": e, "travel_risk": leg.risk,
-                            "travel_s": 10.0})  # fmt: skip
+                            "travel_s": 10.0})
             t += 14.0
     return {"robots": {"robot_0": {"type": "runner", "options": options}}}
 
@@ -72,9 +72,9 @@ def test_an_episode_whose_residuals_stay_under_the_level_never_alarms(zs: list[f
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.floats(-3.0, 2.0), min_size=0, max_size=40), st.floats(0.0, 100.0),
-       st.integers(0, 40))  # fmt: skip
+       st.integers(0, 40))
 def test_one_residual_however_large_raises_no_alarm(rest: list[float], big: float,
-                                                    at: int) -> None:  # fmt: skip
+                                                    at: int) -> None:
     zs = list(rest)
     zs.insert(min(at, len(zs)), big)
     assert _energy_alarms(Monitor(TABLE, None), 0, zs) == []
@@ -93,7 +93,7 @@ def test_two_large_residuals_at_an_episode_start_alarm_at_once(a: float, b: floa
 @settings(max_examples=30, deadline=None)
 @given(st.floats(3.0, 5.0), st.integers(10, 30))
 def test_a_lasting_shift_of_three_spreads_alarms_by_the_second_episode(z: float,
-                                                                       n: int) -> None:  # fmt: skip
+                                                                       n: int) -> None:
     mon = Monitor(TABLE, None)
     first = _energy_alarms(mon, 0, [z] * n)
     alarms = first or _energy_alarms(mon, 1, [z] * n)
@@ -103,7 +103,7 @@ def test_a_lasting_shift_of_three_spreads_alarms_by_the_second_episode(z: float,
 
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.floats(-3.0, 2.0), min_size=2, max_size=40), st.integers(0, 40),
-       st.sampled_from(["battery empty", "damaged by radiation"]))  # fmt: skip
+       st.sampled_from(["battery empty", "damaged by radiation"]))
 def test_a_robot_lost_to_its_battery_or_dose_alarms_at_that_option_and_only_there(
     zs: list[float], at: int, why: str
 ) -> None:

@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-from amarl_sim.errors import ConfigError
 from amarl_sim.models.noise import (
     MAX_SPREAD,
     TRUNCATE_SIGMA,
@@ -20,6 +19,7 @@ from amarl_sim.models.noise import (
     stream,
 )
 from amarl_sim.sim.mission import run_routes
+from amarl_sim.util.errors import ConfigError
 
 ROUTES = {"robot_0": ["p1", "p4", "depot"], "robot_1": ["p2", "p3", "depot"]}
 
@@ -62,7 +62,7 @@ def test_a_fleet_file_noise_error_names_the_type(tmp_path) -> None:
     bad = text.replace("wheel_speed_noise: 0.02", "wheel_speed_noise: 2.0", 1)
     path = tmp_path / "fleet.yaml"
     path.write_text(bad.replace("urdf: runner.urdf", f"urdf: {assets.urdf_path('runner.urdf')}")
-                    .replace("urdf: scutum.urdf", f"urdf: {assets.urdf_path('scutum.urdf')}"))  # fmt: skip
+                    .replace("urdf: scutum.urdf", f"urdf: {assets.urdf_path('scutum.urdf')}"))
     with pytest.raises(ConfigError) as err:
         load_robot_types(path)
     assert err.value.field == "robot_types.runner.noise.wheel_speed_noise"

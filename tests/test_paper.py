@@ -22,7 +22,7 @@ ALLOCATION = {
         {"robot_id": "robot_1", "robot_type": "runner", "points": ["p2"], "battery_left_pct": 62.0,
          "completed_risk": 0.03, "mask_risk": 0.04, "mask_energy_pct": 45.0},
     ],
-}  # fmt: skip
+}
 
 
 def _write_run(folder: Path, method: str, learner: str, seed: int, episodes: int) -> None:
@@ -44,7 +44,7 @@ def _write_run(folder: Path, method: str, learner: str, seed: int, episodes: int
                     "mission_success": int(ok), "outcome": "success" if ok else "failure",
                     "failure": "", "risk": risk / 2, "team_risk": risk,
                     "battery_left_pct": battery, "battery_category": "Efficient" if ok else "Failed",
-                })  # fmt: skip
+                })
 
 
 @pytest.fixture
@@ -143,7 +143,7 @@ def test_shield_runs_alone_do_not_make_amarl_hold(paper_folder: Path) -> None:
 
 
 def test_report_errors_and_check_of_a_run(paper_folder: Path, tmp_path: Path) -> None:
-    from amarl_sim.errors import ConfigError
+    from amarl_sim.util.errors import ConfigError
 
     docs = tmp_path / "docs" / "results"
     paper.publish(paper_folder, docs)

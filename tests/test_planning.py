@@ -19,7 +19,7 @@ def test_paths_are_collision_free_and_near_shortest(plant_c) -> None:
         for u, v in zip(path, path[1:], strict=False):
             assert segment_is_free(u, v, cmap, paths.clearance_m - 0.01, step_m=0.005), (a, b)
         ref = visibility_shortest_path(world.locations[a].at, world.locations[b].at, boxes, cmap,
-                                       paths.clearance_m)  # fmt: skip
+                                       paths.clearance_m)
         assert ref is not None
         # The reference is the shortest path through sampled corner arcs: at most ~1% long.
         # OMPL's simplified path must be within 5% of it, and cannot be much shorter.
@@ -38,7 +38,7 @@ def test_paths_are_cached_and_reproducible(plant_c, tmp_path, monkeypatch, capsy
     # of one footprint share one).
     monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path))
     fresh = plan_options_for(world, {"runner": radius, "twin": radius, "wide": radius + 0.05},
-                             progress=True)  # fmt: skip
+                             progress=True)
     assert fresh["runner"].paths == cached.paths == fresh["twin"].paths
     assert fresh["wide"].clearance_m == pytest.approx(cached.clearance_m + 0.05)
     assert fresh["wide"].paths != cached.paths

@@ -12,9 +12,9 @@ import pytest
 
 from amarl_sim.cli import main
 from amarl_sim.env import PatrolEnv, RenderConfig
-from amarl_sim.errors import ConfigError
 from amarl_sim.experiments import play, policy, train
 from amarl_sim.experiments.train import TrainConfig
+from amarl_sim.util.errors import ConfigError
 
 ALLOC = {"robot_0": ["p1", "p4"], "robot_1": ["p2", "p3"]}
 
@@ -31,18 +31,18 @@ def trained(tmp_path_factory, plant_c) -> Path:
     (tmp / "allocation.json").write_text(json.dumps(alloc))
     cfg = TrainConfig(world="C", learner="team_q", method="amarl", episodes=3, seed=0,
                       out=str(tmp / "run"), progress=False,
-                      allocation_file=str(tmp / "allocation.json"))  # fmt: skip
+                      allocation_file=str(tmp / "allocation.json"))
     return Path(train.run(cfg).out)
 
 
 def test_train_writes_a_policy_that_plays_in_the_physics(trained, plant_c, tmp_path,
-                                                         capsys) -> None:  # fmt: skip
+                                                         capsys) -> None:
     data = json.loads((trained / "policy.json").read_text())
     assert (data["format"], data["format_version"]) == (policy.FORMAT, policy.FORMAT_VERSION)
     assert data["world"]["hash"] == plant_c.world.hash
     assert data["fleet"]["hash"] == plant_c.fleet.hash
     assert (data["method"], data["learner"]["name"], data["training"]["episodes"]) == (
-        "amarl", "team_q", 3)  # fmt: skip
+        "amarl", "team_q", 3)
     assert data["observation"]["names"][-1] == "robot_type"
     assert {r["robot_id"]: r["points"] for r in data["allocation"]["robots"]} == ALLOC
 
@@ -50,7 +50,7 @@ def test_train_writes_a_policy_that_plays_in_the_physics(trained, plant_c, tmp_p
     cfg = play.PlayConfig(policy=str(trained / "policy.json"), episodes=2, seed=0,
                           video=str(video), progress=False,
                           render=RenderConfig(width_px=160, height_px=120,
-                                              frame_every_s=20.0))  # fmt: skip
+                                              frame_every_s=20.0))
     report = play.run(cfg)
     assert report["summary"]["episodes"] == 2 and [e["seed"] for e in report["episodes"]] == [0, 1]
     for ep in report["episodes"]:
@@ -106,7 +106,7 @@ def test_another_world_fleet_or_format_is_a_named_error(trained, tmp_path, capsy
          "format"),
         ({"policy": _edited(path, tmp_path / "l.json", lambda d: d["learner"].pop("state"))},
          "learner.state"),
-    ]  # fmt: skip
+    ]
     for change, field in cases:
         cfg = play.PlayConfig(**{"policy": str(path), "progress": False, **change})
         with pytest.raises(ConfigError) as info:
@@ -142,7 +142,7 @@ def test_export_from_a_run_folder_also_of_the_older_observation(trained, tmp_pat
     with pytest.raises(ConfigError, match="observation layout 1"):
         train.run(TrainConfig(world="C", learner="team_q", method="amarl", episodes=3, seed=0,
                               out=str(old), progress=False,
-                              allocation_file=str(trained.parent / "allocation.json")))  # fmt: skip
+                              allocation_file=str(trained.parent / "allocation.json")))
     # An unfinished run has no final policy yet.
     (old / "learner_state.json").unlink()
     with pytest.raises(ConfigError, match="has not finished"):
@@ -159,7 +159,7 @@ def test_export_and_play_a_run_of_the_code_before_policy_files(tmp_path, capsys)
     assert str(out) in capsys.readouterr().out
     data = policy.read(out).data
     assert (data["method"], data["learner"]["name"], data["training"]["episodes"]) == (
-        "amarl", "iql", 2)  # fmt: skip
+        "amarl", "iql", 2)
     assert data["observation"]["version"] == 1 and "robot_type" not in data["observation"]["names"]
     assert data["learner"]["state"] == json.loads((run / "learner_state.json").read_text())
     assert main(["export", str(run)]) == 0  # by default into the run folder
@@ -210,7 +210,7 @@ def test_a_run_on_relative_world_and_fleet_files_exports_and_plays_from_elsewher
     (work / "fleet" / "my_fleet.yaml").write_text(assets.fleet_file_path().read_text())
     monkeypatch.chdir(work)
     train(TrainConfig(world="my_plant.yaml", fleet_file="fleet/my_fleet.yaml", learner="iql",
-                      method="rl", episodes=1, out="runs/t_custom", progress=False))  # fmt: skip
+                      method="rl", episodes=1, out="runs/t_custom", progress=False))
     monkeypatch.chdir(tmp_path)
     out = policy.export(work / "runs" / "t_custom", tmp_path / "pol.json")
     pol = policy.read(out)

@@ -29,7 +29,7 @@ def _scene(world, client: int) -> None:
     """A plant like the simulator's: a plane and one static body per wall box."""
     p.setGravity(0, 0, -9.81, physicsClientId=client)
     p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=client),
-                      physicsClientId=client)  # fmt: skip
+                      physicsClientId=client)
     h = world.wall_height_m
     for b in world.wall_boxes():
         half = [b.length_m / 2, b.thickness_m / 2, h / 2]
@@ -39,7 +39,7 @@ def _scene(world, client: int) -> None:
                                 physicsClientId=client),
             [b.cx, b.cy, h / 2], p.getQuaternionFromEuler([0, 0, b.yaw_rad]),
             physicsClientId=client,
-        )  # fmt: skip
+        )
 
 
 def _drop_box(client: int) -> int:
@@ -50,7 +50,7 @@ def _drop_box(client: int) -> int:
         p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=(0.9, 0.6, 0.1, 1),
                             physicsClientId=client),
         [10.0, 6.6, 0.8], p.getQuaternionFromEuler([0.4, 0.3, 0.2]), physicsClientId=client,
-    )  # fmt: skip
+    )
     p.resetBaseVelocity(box, [0.3, 1.5, 0.0], [2.0, -1.0, 3.0], physicsClientId=client)
     return box
 
@@ -64,7 +64,7 @@ def test_draw_world_writes_a_readable_detailed_png(world_c, tmp_path):
     straight = {(a, b): (loc[a].at, loc[b].at) for a in loc for b in loc if a != b}
     paths = {"runner": OptionPaths(0.4, straight, "test"), "scutum": OptionPaths(0.44, {}, "t")}
     traj = {"runner_0": [(10.0, 6.0), (6.0, 6.0), (3.0, 7.0), (6.0, 10.0)],
-            "scutum_1": [(10.0, 6.0, 0.0), (14.0, 6.0, 0.1)]}  # fmt: skip
+            "scutum_1": [(10.0, 6.0, 0.0), (14.0, 6.0, 0.1)]}
     out = draw_world(world_c, tmp_path / "sub" / "map_c.png", paths, traj, dpi=60)
     assert out == tmp_path / "sub" / "map_c.png"
     img = cv2.imread(str(out))
@@ -113,7 +113,7 @@ def test_video_frames_round_trip_and_show_the_plant(world_c, tmp_path, use_egl):
         _scene(world_c, client)  # built before the recorder, like the simulator's walls
         out = tmp_path / "c.mp4"
         with VideoRecorder(client, world_c, out, fps=10, width=320, height=240,
-                           use_egl=use_egl, hud=False) as rec:  # fmt: skip
+                           use_egl=use_egl, hud=False) as rec:
             assert rec.renderer in (Renderer.EGL, Renderer.TINY)
             if not use_egl:
                 assert rec.renderer == "tiny"
@@ -178,7 +178,7 @@ def test_the_egl_shadow_map_is_off_unless_asked_and_the_sidecar_says_which(world
         try:
             _scene(world_c, client)
             rec = VideoRecorder(client, world_c, tmp_path / f"s{shadows}.mp4", width=160,
-                                height=120, shadows=shadows)  # fmt: skip
+                                height=120, shadows=shadows)
             if rec.renderer != Renderer.EGL:  # no EGL here: TinyRenderer, never with shadows
                 rec.capture(None)
                 rec.close()
@@ -240,7 +240,7 @@ def _final_pose(world, with_recorder: bool, use_egl: bool, tmp_path) -> tuple:
         rec = None
         if with_recorder:
             rec = VideoRecorder(client, world, tmp_path / f"d{use_egl}.mp4", width=96,
-                                height=72, use_egl=use_egl)  # fmt: skip
+                                height=72, use_egl=use_egl)
         box = _drop_box(client)
         for step in range(480):
             p.stepSimulation(physicsClientId=client)
@@ -275,7 +275,7 @@ def test_recorder_rejects_bad_arguments(world_c, tmp_path):
 def _video_stream(path) -> str:
     """The video stream's line of ``ffmpeg -i`` (codec, pixel format, size), read from the file."""
     r = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path)],
-                       capture_output=True, text=True, check=False)  # fmt: skip
+                       capture_output=True, text=True, check=False)
     return next(line for line in r.stderr.splitlines() if "Video:" in line)
 
 
@@ -336,7 +336,7 @@ def test_the_video_is_h264_with_the_hud_in_it_and_says_so(world_c, tmp_path):
         _scene(world_c, client)
         out = tmp_path / "hud.mp4"
         states = [_state(world_c, risks, t=t) for t, risks in ((0.0, (0.0, 0.0)),
-                  (0.5, (0.03, 0.04)), (1.0, (0.06, 0.07)))]  # fmt: skip
+                  (0.5, (0.03, 0.04)), (1.0, (0.06, 0.07)))]
         with VideoRecorder(client, world_c, out, fps=4, width=320, height=240) as rec:
             for s in states:
                 frame = rec.capture(s)
@@ -368,12 +368,12 @@ def test_the_video_is_h264_with_the_hud_in_it_and_says_so(world_c, tmp_path):
 
 @pytest.mark.parametrize("use_egl", [True, False], ids=["default", "tiny"])
 def test_topdown_shows_the_dose_map_under_the_plant_and_each_robots_trail(world_c, tmp_path,
-                                                                          use_egl):  # fmt: skip
+                                                                          use_egl):
     client = p.connect(p.DIRECT)
     try:
         _scene(world_c, client)
         rec = VideoRecorder(client, world_c, tmp_path / "td.mp4", width=320, height=240,
-                            view="topdown", use_egl=use_egl)  # fmt: skip
+                            view="topdown", use_egl=use_egl)
         rgb = rec.render_topdown()
         bgr = rgb[..., ::-1].astype(int)
 
@@ -420,7 +420,7 @@ def test_run_routes_hands_the_running_mission_to_the_recorder(plant_c):
 
     probe = Probe()
     report = run_routes(plant_c.world, plant_c.fleet, plant_c.option_paths,
-                        {"robot_0": ["p1", "depot"]}, recorder_factory=lambda c: probe)  # fmt: skip
+                        {"robot_0": ["p1", "depot"]}, recorder_factory=lambda c: probe)
     s = probe.states
     assert report["video_renderer"] == "probe"
     assert s[0].time_s == 0.0 and [r.battery_pct for r in s[0].robots] == [100.0, 100.0]

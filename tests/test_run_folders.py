@@ -17,26 +17,26 @@ from pathlib import Path
 import pytest
 
 from amarl_sim.cli import main
-from amarl_sim.errors import ConfigError, FolderInUseError
 from amarl_sim.experiments import reproduce, train
 from amarl_sim.experiments.checks import FolderKind, folder_kinds
 from amarl_sim.experiments.sweep import folder_lock
 from amarl_sim.experiments.train import TrainConfig
+from amarl_sim.util.errors import ConfigError, FolderInUseError
 
 TRAIN = ["train", "C", "--learner", "iql", "--method", "rl", "--episodes", "1"]
 REPRODUCE = ["reproduce", "C", "--seeds", "1", "--episodes", "1", "--learners", "iql",
-             "--methods", "rl", "--workers", "1"]  # fmt: skip
+             "--methods", "rl", "--workers", "1"]
 
 
 def snapshot(folder: Path) -> dict[str, str]:
     """Every file under ``folder`` (relative path -> digest of its bytes)."""
     return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}  # fmt: skip
+            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def _cfg(out: Path, episodes: int = 1) -> TrainConfig:
     return TrainConfig(world="C", learner="iql", method="rl", episodes=episodes, seed=0,
-                       out=str(out), progress=False)  # fmt: skip
+                       out=str(out), progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +46,7 @@ def grid(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("folders") / "grid"
     reproduce.run(reproduce.ReproduceConfig(world="C", seeds=1, episodes=1, learners=("iql",),
                                             methods=("rl",), workers=1, out=str(out),
-                                            progress=False))  # fmt: skip
+                                            progress=False))
     return out
 
 
@@ -60,7 +60,7 @@ def test_a_second_train_into_a_locked_run_folder_is_refused_and_writes_nothing(
     with folder_lock(out, holder="training run"):  # another process's, as far as the OS goes
         held = snapshot(out)
         with pytest.raises(FolderInUseError, match="another training run is writing into this "
-                           "folder: pid") as err:  # fmt: skip
+                           "folder: pid") as err:
             train.run(_cfg(out))
         assert snapshot(out) == held
     assert err.value.source == str(out) and "another --out" in str(err.value)
@@ -69,10 +69,10 @@ def test_a_second_train_into_a_locked_run_folder_is_refused_and_writes_nothing(
 
 
 def test_two_train_commands_into_one_folder_the_second_refused_at_once(tmp_path: Path,
-                                                                       plant_c) -> None:  # fmt: skip
+                                                                       plant_c) -> None:
     out = tmp_path / "run"
     args = [sys.executable, "-m", "amarl_sim.cli", "train", "C", "--learner", "iql", "--method",
-            "rl", "--episodes", "200", "--out", str(out)]  # fmt: skip
+            "rl", "--episodes", "200", "--out", str(out)]
     first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         t0 = time.monotonic()
@@ -84,7 +84,7 @@ def test_two_train_commands_into_one_folder_the_second_refused_at_once(tmp_path:
         assert second.returncode == 2, second.stderr
         last = second.stderr.strip().splitlines()[-1]
         assert last.startswith(f"amarl: error: {out}: (lock): another training run is writing "
-                               f"into this folder: pid {first.pid} on "), last  # fmt: skip
+                               f"into this folder: pid {first.pid} on "), last
     finally:
         first.send_signal(signal.SIGTERM)
         first.wait(timeout=180)
@@ -100,7 +100,7 @@ def test_a_run_killed_with_its_lock_held_resumes(tmp_path: Path, plant_c, monkey
     monkeypatch.setenv(train.TEST_EXIT_MARKER, str(tmp_path / "died"))
     killed = subprocess.run([sys.executable, "-m", "amarl_sim.cli", "train", "C", "--learner",
                              "iql", "--method", "rl", "--episodes", "2", "--out", str(out)],
-                            capture_output=True, text=True, env=dict(os.environ))  # fmt: skip
+                            capture_output=True, text=True, env=dict(os.environ))
     assert killed.returncode == train.TEST_EXIT_STATUS, killed.stderr
     assert (out / ".lock.owner.json").exists()  # it died holding the lock; the OS let it go
     res = train.run(_cfg(out, episodes=2))
@@ -114,7 +114,7 @@ def test_a_sweeps_runs_take_their_locks_beneath_the_sweeps(tmp_path: Path, plant
     out = tmp_path / "grid"
     res = reproduce.run(reproduce.ReproduceConfig(world="C", seeds=2, episodes=1,
                                                   learners=("iql",), methods=("rl",), workers=1,
-                                                  out=str(out), progress=False))  # fmt: skip
+                                                  out=str(out), progress=False))
     runs = sorted((res.out / "runs").iterdir())
     assert [p.name for p in runs] == ["C__rl__iql__seed0", "C__rl__iql__seed1"]
     for run in runs:
@@ -129,7 +129,7 @@ def test_train_refuses_a_reproduce_grid(grid: Path, capsys) -> None:
     assert main([*TRAIN, "--out", str(grid)]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith(f"amarl: error: {grid}: (folder): this folder holds a reproduce grid "
-                          "(runs/"), err  # fmt: skip
+                          "(runs/"), err
     assert "not a training run" in err and "another --out" in err
     assert snapshot(grid) == before
 
@@ -140,7 +140,7 @@ def test_reproduce_refuses_a_training_run(grid: Path, capsys) -> None:
     assert main([*REPRODUCE, "--out", str(run)]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith(f"amarl: error: {run}: (folder): this folder holds a training run "
-                          "(config.json"), err  # fmt: skip
+                          "(config.json"), err
     assert "not a reproduce grid" in err and "another --out" in err
     assert snapshot(run) == before
 
@@ -163,7 +163,7 @@ def test_each_command_goes_on_in_its_own_kind_of_folder(grid: Path) -> None:
     assert train.run(_cfg(run)).episodes == 1  # finished: resumed, nothing to train
     res = reproduce.run(reproduce.ReproduceConfig(world="C", seeds=1, episodes=1,
                                                   learners=("iql",), methods=("rl",), workers=1,
-                                                  out=str(grid), progress=False))  # fmt: skip
+                                                  out=str(grid), progress=False))
     assert [r["method"] for r in res.summary] == ["rl"]
 
 
@@ -186,7 +186,7 @@ def test_folder_kinds_are_told_by_the_files(tmp_path: Path, grid: Path) -> None:
 
 
 def test_synth_and_train_keep_off_a_synthesis_of_another_fleet(tmp_path: Path, plant_c,
-                                                               capsys) -> None:  # fmt: skip
+                                                               capsys) -> None:
     # A run given its allocation with --allocation would read the other fleet's (and guard its
     # robots with that table): synth refuses to write over it, and train to write into it.
     out = tmp_path / "synth"
@@ -210,7 +210,7 @@ def test_check_grid_refuses_runs_of_other_settings_before_anything_is_written(gr
     # another number of episodes.
     before = snapshot(grid)
     cfg = reproduce.ReproduceConfig(world="C", seeds=1, episodes=3, learners=("iql",),
-                                    methods=("rl",), out=str(grid), progress=False)  # fmt: skip
+                                    methods=("rl",), out=str(grid), progress=False)
     with pytest.raises(ConfigError, match=r"other settings: episodes \(1 there, 3 now\)"):
         reproduce.check_grid(cfg)
     assert snapshot(grid) == before
@@ -218,10 +218,10 @@ def test_check_grid_refuses_runs_of_other_settings_before_anything_is_written(gr
 
 
 def test_check_grid_compares_runs_whose_allocation_is_yet_to_be_synthesised(tmp_path: Path,
-                                                                            plant_c) -> None:  # fmt: skip
+                                                                            plant_c) -> None:
     out = tmp_path / "grid"
     cfg = reproduce.ReproduceConfig(world="C", seeds=1, episodes=2, learners=("iql",),
-                                    methods=("amarl",), out=str(out), progress=False)  # fmt: skip
+                                    methods=("amarl",), out=str(out), progress=False)
     reproduce.check_grid(cfg)  # a new folder: nothing to compare, and nothing made
     assert not out.exists()
     job = reproduce._jobs(cfg, out, out / "synthesis" / "allocation.json")[0]
@@ -235,8 +235,8 @@ def test_check_grid_compares_runs_whose_allocation_is_yet_to_be_synthesised(tmp_
 
 
 def test_paper_refuses_a_training_runs_folder(tmp_path: Path) -> None:
-    from amarl_sim.errors import ConfigError
     from amarl_sim.experiments import paper
+    from amarl_sim.util.errors import ConfigError
 
     run = tmp_path / "run"
     run.mkdir()
@@ -244,5 +244,5 @@ def test_paper_refuses_a_training_runs_folder(tmp_path: Path) -> None:
         (run / name).write_text("{}" if name.endswith(".json") else "")
     with pytest.raises(ConfigError, match="holds a training run"):
         paper.run(paper.PaperConfig(maps=("C",), seeds=1, episodes=1, workers=1, out=str(run),
-                                    methods=("rl",), progress=False))  # fmt: skip
+                                    methods=("rl",), progress=False))
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.json", "config.json", "episodes.csv"]

@@ -17,10 +17,10 @@ import pytest
 from test_synthesis import COSTS, make_table
 
 from amarl_sim.abstraction import DEPOT
-from amarl_sim.errors import ConfigError
 from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, adapt_table, resynthesise
 from amarl_sim.runtime.monitor import MONITOR_FIELDS, Alarm, Monitor, MonitorConfig
 from amarl_sim.runtime.scenarios import SCENARIOS, ScenarioKind, parse_scenario, scenarios_table
+from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import Source, load_world, world_summary
 
 ROBOTS = (("robot_0", "runner"), ("robot_1", "scutum"))
@@ -78,7 +78,7 @@ def test_scenarios_parse_and_change_the_live_mission(world_c) -> None:
     }
     robots = {rid: SimpleNamespace(dose=meters[rid], last_xy=(0.0, 0.0),
                                    battery=SimpleNamespace(capacity_j=100.0))
-              for rid in FLEET_C.robot_ids}  # fmt: skip
+              for rid in FLEET_C.robot_ids}
     ms = SimpleNamespace(sources=src, robots=robots, broken=set())
     s = parse_scenario("source-x2:valve_north@5", world_c, FLEET_C, episodes=20)
     assert (s.kind, s.episode, s.source) == (ScenarioKind.SOURCE_X2, 5, "valve_north")
@@ -113,19 +113,19 @@ def _table(**changes):
     t = make_table(COSTS, robots=ROBOTS, max_risk=0.2)
     legs = {k: dataclasses.replace(v, energy_pct_std=0.1 * v.energy_pct, risk_std=0.1 * v.risk,
                                    n=59, success_prob=1.0)
-            for k, v in t.legs.items()}  # fmt: skip
+            for k, v in t.legs.items()}
     dwell = {k: dataclasses.replace(v, energy_pct_std=0.1 * v.energy_pct, risk_std=0.1 * v.risk,
                                     n=59)
-             for k, v in t.dwell.items()}  # fmt: skip
+             for k, v in t.dwell.items()}
     return dataclasses.replace(t, legs=legs, dwell=dwell, **changes)
 
 
 ROUTE = [(DEPOT, "p1"), ("p1", "p2"), ("p2", "p1"), ("p1", "p2"), ("p2", "p1"), ("p1", "p2"),
-         ("p2", DEPOT)]  # fmt: skip
+         ("p2", DEPOT)]
 
 
 def _episode(table, rng, risk_factor: float = 1.0, fail: set[int] = frozenset(),
-             why: str = "stalled", shared: float | None = None) -> dict:  # fmt: skip
+             why: str = "stalled", shared: float | None = None) -> dict:
     """One episode of synthetic options: each robot drives ROUTE, costs noisy about the
     table's values (a mission factor shared by its options, as in the plant); the options in
     ``fail`` fail for the reason ``why``. ``shared``: the mission factor of every leg's and
@@ -146,7 +146,7 @@ def _episode(table, rng, risk_factor: float = 1.0, fail: set[int] = frozenset(),
                             "reason": why if i in fail else "done",
                             "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
                             "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
-                            "travel_s": 10.0})  # fmt: skip
+                            "travel_s": 10.0})
             t += 14.0
             if i in fail:
                 break
@@ -184,7 +184,7 @@ def test_a_strong_mission_is_one_draw_not_a_change_but_a_lasting_shift_is() -> N
     assert mon.observe_episode(12, _episode(table, rng, shared=1.25)) == []
     alarms = mon.observe_episode(13, _episode(table, rng, shared=1.25))
     assert {(a.robot, a.quantity) for a in alarms} == {("robot_0", "energy_pct"),
-                                                       ("robot_1", "energy_pct")}  # fmt: skip
+                                                       ("robot_1", "energy_pct")}
     # The change point: each robot's first option of episode 12 (the two robots' come first).
     assert {a.since_option for a in alarms} == {start, start + 1}
     with pytest.raises(ValueError, match="shared"):
@@ -212,7 +212,7 @@ def test_the_shared_share_is_measured_from_residuals_and_held_out_missions() -> 
              1.2 * dw.risk],
             ["p1", DEPOT, 1, 1.2 * back.energy_pct, 1.2 * back.risk, 0.0, 0.0]]},
         "robot_1": {"type": "scutum", "ok": False, "energy_pct": 0.0, "risk": 0.0,
-                    "options": []}}}  # fmt: skip
+                    "options": []}}}
     res = episode_residuals(table, holdout_reports([mission]))
     assert set(res) == {("robot_0", "energy_pct"), ("robot_0", "risk")}  # a failed robot: none
     assert res[("robot_0", "energy_pct")] == [pytest.approx([2.0, 2.0, 2.0])]
@@ -220,12 +220,12 @@ def test_the_shared_share_is_measured_from_residuals_and_held_out_missions() -> 
 
 
 def test_the_test_s_shared_share_is_checked_against_the_held_out_missions(tmp_path: Path,
-                                                                         capsys) -> None:  # fmt: skip
+                                                                         capsys) -> None:
     from amarl_sim.runtime.assurance import RuntimeAssurance
     from amarl_sim.runtime.monitor import assumption_check
 
     low = {"robot_0": {"energy_pct": {"n": 90, "shared": 0.12}, "risk": {"n": 90, "shared": 0.2}},
-           "robot_1": {"risk": {"n": 2, "shared": None}}}  # fmt: skip
+           "robot_1": {"risk": {"n": 2, "shared": None}}}
     ok = assumption_check(low)
     assert ok["holds"] is True and ok["held_out_largest"] == 0.2 and ok["robot"] == "robot_0"
     high = {**low, "robot_1": {"risk": {"n": 95, "shared": 0.41}}}
@@ -237,7 +237,7 @@ def test_the_test_s_shared_share_is_checked_against_the_held_out_missions(tmp_pa
     # A monitored run says so at its start, and records it in runtime.json.
     env = SimpleNamespace(plant_changes=[], shield=None)
     runtime = RuntimeAssurance(env, tmp_path, None, True, _table(), {"robots": []},
-                               residual_shares=high)  # fmt: skip
+                               residual_shares=high)
     assert "monitor: held-out missions: at most 0.41" in capsys.readouterr().err
     assert runtime.summary(0)["monitor_assumption"]["holds"] is False
     RuntimeAssurance(env, tmp_path, None, True, _table(), {"robots": []}, residual_shares=low)
@@ -272,10 +272,10 @@ def test_a_leg_that_never_failed_alarms_at_its_first_failure_one_that_stalls_at_
         assert Monitor(table, None).observe_episode(ep, _episode(table, rng)) == []
     alarms = Monitor(table, None).observe_episode(0, _episode(table, rng, fail={2}))
     assert [(a.robot, a.quantity) for a in alarms] == [("robot_0", "success"),
-                                                       ("robot_1", "success")]  # fmt: skip
+                                                       ("robot_1", "success")]
     # Legs the calibration saw stall in 1 of 60 drives: one failure is noise, two are not.
     stalls = dataclasses.replace(table, legs={k: dataclasses.replace(v, success_prob=59 / 60)
-                                              for k, v in table.legs.items()})  # fmt: skip
+                                              for k, v in table.legs.items()})
     mon = Monitor(stalls, None)
     assert mon.observe_episode(0, _episode(stalls, rng, fail={2})) == []
     for ep in range(1, 6):
@@ -283,22 +283,22 @@ def test_a_leg_that_never_failed_alarms_at_its_first_failure_one_that_stalls_at_
     assert mon.observe_episode(6, _episode(stalls, rng, fail={0})) == []  # the first decayed
     alarms = mon.observe_episode(7, _episode(stalls, rng, fail={0}))
     assert [(a.robot, a.quantity) for a in alarms] == [("robot_0", "success"),
-                                                       ("robot_1", "success")]  # fmt: skip
+                                                       ("robot_1", "success")]
 
 
 @pytest.mark.parametrize("why", ["battery empty", "damaged by radiation"])
 def test_a_robot_lost_to_its_battery_or_dose_alarms_at_that_option(tmp_path: Path, why: str
-                                                                   ) -> None:  # fmt: skip
+                                                                   ) -> None:
     # The stalled-leg test above needs a leg the calibration never saw fail; a loss does not.
     table = dataclasses.replace(_table(), legs={k: dataclasses.replace(v, success_prob=0.5)
-                                                for k, v in _table().legs.items()})  # fmt: skip
+                                                for k, v in _table().legs.items()})
     rng = np.random.default_rng(1)
     mon = Monitor(table, None, out=tmp_path / "monitor.csv")
     for ep in range(3):
         assert mon.observe_episode(ep, _episode(table, rng)) == []
     alarms = mon.observe_episode(3, _episode(table, rng, fail={2}, why=why))
     assert [(a.robot, a.quantity, a.lost) for a in alarms] == [
-        ("robot_0", "success", why), ("robot_1", "success", why)]  # fmt: skip
+        ("robot_0", "success", why), ("robot_1", "success", why)]
     first = alarms[0]
     assert first.flagged == ["p2->p1"] and first.since_option == first.option
     assert first.describe()["lost"] == why
@@ -325,7 +325,7 @@ def test_a_reason_that_is_neither_the_leg_s_nor_the_robot_s_is_no_evidence() -> 
 # -- adaptation and re-synthesis -----------------------------------------------------------
 
 SCUTUM = ["scutum:depot->p1", "scutum:p1->depot", "scutum:@p1", "scutum:p1->p2", "scutum:p2->p1",
-          "scutum:depot->p2", "scutum:p2->depot", "scutum:@p2"]  # fmt: skip
+          "scutum:depot->p2", "scutum:p2->depot", "scutum:@p2"]
 
 
 def test_a_risk_alarm_re_derives_the_flagged_legs_and_changes_the_allocation() -> None:
@@ -343,17 +343,17 @@ def test_a_risk_alarm_re_derives_the_flagged_legs_and_changes_the_allocation() -
     res = resynthesise(table, [alarm])
     assert res.feasible and res.seconds > 0
     assert {r.robot_id: r.points for r in res.allocation.robots} == {"robot_0": ("p1", "p2"),
-                                                                     "robot_1": ()}  # fmt: skip
+                                                                     "robot_1": ()}
     assert res.allocation.completed_team_risk <= table.max_risk
 
 
 def test_an_energy_alarm_gives_the_robot_a_type_of_its_own() -> None:
     table = _table(robots=(("robot_0", "runner"), ("robot_1", "scutum"), ("robot_2", "runner")))
     alarm = Alarm(3, 40, "robot_0", "energy_pct", 30, {"runner:depot->p1": [1.5, 1.7, 1.6]},
-                  ["runner:depot->p1"])  # fmt: skip
+                  ["runner:depot->p1"])
     new = adapt_table(table, [alarm]).table
     assert dict(new.robots) == {"robot_0": "runner_robot_0", "robot_1": "scutum",
-                                "robot_2": "runner"}  # fmt: skip
+                                "robot_2": "runner"}
     for key, leg in table.legs.items():
         if key[0] == "runner":
             own = new.legs[("runner_robot_0", *key[1:])]
@@ -393,7 +393,7 @@ def _train(tmp_path: Path, synth_c: Path, name: str, **kw):
 
     cfg = train.TrainConfig(world="C", learner="iql", method="amarl-shield", progress=False,
                             allocation_file=str(synth_c), out=str(tmp_path / name), monitor=True,
-                            **kw)  # fmt: skip
+                            **kw)
     train.run(cfg)
     out = tmp_path / name
     return out, json.loads((out / "runtime.json").read_text())
@@ -410,7 +410,7 @@ def test_an_unchanged_noisy_map_c_run_raises_no_alarm(tmp_path: Path, synth_c: P
 
 def test_a_doubled_source_on_map_c_alarms_and_re_synthesises(tmp_path: Path, synth_c: Path) -> None:
     out, summary = _train(tmp_path, synth_c, "x2", episodes=4, seed=0,
-                          scenario="source-x2:valve_north@2")  # fmt: skip
+                          scenario="source-x2:valve_north@2")
     assert summary["false_alarms"] == 0
     assert summary["options_change_to_alarm"] is not None
     assert summary["options_change_to_alarm"] <= 10
@@ -432,7 +432,7 @@ def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(
     tmp_path: Path, synth_c: Path
 ) -> None:
     out, summary = _train(tmp_path, synth_c, "lost", episodes=5, seed=0,
-                          scenario="robot-lost:robot_1@1")  # fmt: skip
+                          scenario="robot-lost:robot_1@1")
     alarm = next(a for a in summary["alarms"] if a["quantity"] == "success")
     assert alarm["robot"] == "robot_1"
     line = json.loads((out / "allocations.jsonl").read_text().splitlines()[0])
@@ -447,11 +447,11 @@ def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(
 
 
 def test_a_robot_whose_battery_empties_on_map_c_alarms_at_once(tmp_path: Path, synth_c: Path
-                                                                ) -> None:  # fmt: skip
+                                                                ) -> None:
     # A pack at 2 % cuts every option of robot_0 short: no cost residual ever reaches the
     # monitor, but the first loss is an alarm, and the robot is taken out.
     out, summary = _train(tmp_path, synth_c, "flat", episodes=5, seed=0,
-                          scenario="battery:robot_0=2@2")  # fmt: skip
+                          scenario="battery:robot_0=2@2")
     alarm = summary["alarms"][0]
     assert (alarm["robot"], alarm["quantity"], alarm["lost"]) == ("robot_0", "success",
                                                                   "battery empty")
@@ -473,7 +473,7 @@ def test_the_command_line_checks_the_scenario_before_anything_runs(tmp_path: Pat
     assert main(["train", "C", "--method", "rl", "--monitor", "--out", out]) == 2
     assert main(["reproduce", "C", "--monitor", "--out", out]) == 2  # RL among the methods
     assert main(["reproduce", "C", "--methods", "amarl", "--scenario", "leak:1,1,0@3",
-                 "--out", out]) == 2  # fmt: skip
+                 "--out", out]) == 2
     assert not (tmp_path / "run").exists()
     assert main(["scenarios"]) == 0
 
@@ -483,7 +483,7 @@ def _same(path: Path, drop: tuple[str, ...] = ("wall_time_s",)) -> list:
     if path.suffix == ".csv":
         return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(path.open())]
     return [{k: v for k, v in json.loads(x).items() if k not in drop}
-            for x in path.read_text().splitlines()]  # fmt: skip
+            for x in path.read_text().splitlines()]
 
 
 def test_a_monitored_run_killed_mid_way_resumes_to_the_same_records(
@@ -508,7 +508,7 @@ def test_a_monitored_run_killed_mid_way_resumes_to_the_same_records(
     out = tmp_path / "resumed"
     args = [sys.executable, "-m", "amarl_sim.cli", "train", "C", "--learner", "iql", "--method",
             "amarl-shield", "--monitor", "--scenario", kw["scenario"], "--episodes", "4",
-            "--seed", "0", "--allocation", str(synth_c), "--out", str(out)]  # fmt: skip
+            "--seed", "0", "--allocation", str(synth_c), "--out", str(out)]
     env = {**os.environ, TEST_EXIT_AFTER_EPISODE: "3", TEST_EXIT_MARKER: str(tmp_path / "m")}
     first = subprocess.run(args, env=env, capture_output=True, text=True, check=False)
     assert first.returncode == TEST_EXIT_STATUS, first.stderr
@@ -523,7 +523,7 @@ def test_a_monitored_run_killed_mid_way_resumes_to_the_same_records(
     assert _same(out / "allocations.jsonl", timings) == _same(whole / "allocations.jsonl", timings)
     resumed = json.loads((out / "runtime.json").read_text())
     for key in ("alarms", "options_monitored", "options_change_to_alarm", "resyntheses",
-                "outcome", "legs_flagged"):  # fmt: skip
+                "outcome", "legs_flagged"):
         assert resumed[key] == summary[key], key
     assert resumed["overhead_episodes"] == 1 and summary["overhead_episodes"] == 4
 
@@ -543,7 +543,7 @@ def test_door_blocked_shuts_the_nearest_door_and_refuses_one_that_cuts_a_point_o
     assert [3, 7.25] in world_summary(plant_c.world)["doors"]  # what `amarl worlds --json` lists
     # A point far from every door (a typo) would shut some door without a word: refused.
     with pytest.raises(ConfigError, match=r"no interior door within 1.5 m of \(19, 1\): the "
-                                          r"nearest is walls\[1\]\.doors\[1\] at \(17, 4.75\)"):  # fmt: skip
+                                          r"nearest is walls\[1\]\.doors\[1\] at \(17, 4.75\)"):
         parse_scenario("door-blocked:19,1@2", plant_c.world, plant_c.fleet, episodes=5)
     path = tmp_path / "tiny.yaml"  # two rooms, one door between them
     path.write_text(yaml.safe_dump(TINY))
@@ -591,7 +591,7 @@ def test_a_shut_door_on_map_c_is_re_planned_and_with_the_monitor_re_synthesised(
     out = tmp_path / f"door_{monitor}"
     cfg = train.TrainConfig(world="C", learner="iql", method="amarl-shield", progress=False,
                             allocation_file=str(synth_c), out=str(out), monitor=monitor,
-                            episodes=2, seed=0, scenario="door-blocked:3,7.25@1")  # fmt: skip
+                            episodes=2, seed=0, scenario="door-blocked:3,7.25@1")
     res = train.run(cfg)
     summary = json.loads((out / "runtime.json").read_text())
     assert summary["replanned"]["legs_changed"]["runner"]
@@ -600,7 +600,7 @@ def test_a_shut_door_on_map_c_is_re_planned_and_with_the_monitor_re_synthesised(
     for o in csv.DictReader((out / "options.csv").open()):
         if (o["origin"], o["target"]) in moved and int(o["success"]):
             cost.setdefault((o["origin"], o["target"]), {}).setdefault(
-                int(o["episode"]) >= 1, []).append(float(o["travel_energy_pct"]))  # fmt: skip
+                int(o["episode"]) >= 1, []).append(float(o["travel_energy_pct"]))
     if not monitor:  # the robots drive round by the hot door; the table is not told
         assert res.episodes == 2 and res.outcome == "completed"
         both = [c for c in cost.values() if len(c) == 2]
@@ -617,7 +617,7 @@ def test_a_shut_door_on_map_c_is_re_planned_and_with_the_monitor_re_synthesised(
     from amarl_sim.experiments.report import runtime_marks
 
     assert runtime_marks(out) == {"change": 1, "scenario": "door-blocked:3,7.25@1",
-                                  "resyntheses": [(1, NO_SAFE_ALLOCATION)]}  # fmt: skip
+                                  "resyntheses": [(1, NO_SAFE_ALLOCATION)]}
     assert (out / "risk.png").stat().st_size > 0
     # The same door again (another run, or this one resumed): the shifts come from the cache.
     from amarl_sim.runtime import replan
@@ -649,7 +649,7 @@ def test_a_leak_is_located_from_the_legs_met_and_raises_the_legs_not_met(
         return s * float(model.unit(key, np.array([x]), np.array([y]))[0])
 
     met = [("runner", "p2", "p3"), ("runner", "p3", "p2"), ("runner", "p2"), ("runner", "p3"),
-           ("runner", DEPOT, "p2")]  # fmt: skip
+           ("runner", DEPOT, "p2")]
     rng = np.random.default_rng(0)
     noisy = {k: extra(k) * (1 + 0.05 * rng.standard_normal()) for k in met}
     located = model.locate(noisy)
@@ -682,10 +682,10 @@ def test_a_leak_between_two_legs_is_located_off_the_grid(plant_c) -> None:
     model = DoseModel(plant_c)
     x, y, s = 14.0, 6.0, 40.0  # on a grid line between candidates, beside both legs
     legs = [("runner", DEPOT, "p3"), ("runner", "p2", DEPOT), ("runner", "p2", "p3"),
-            ("runner", "p3", "p2"), ("runner", "p2"), ("runner", "p3")]  # fmt: skip
+            ("runner", "p3", "p2"), ("runner", "p2"), ("runner", "p3")]
     rng = np.random.default_rng(1)
     excess = {k: s * float(model.unit(k, np.array([x]), np.array([y]))[0])
-              * (1 + 0.03 * rng.standard_normal()) for k in legs}  # fmt: skip
+              * (1 + 0.03 * rng.standard_normal()) for k in legs}
     located = model.locate(excess)
     assert math.dist((located.x, located.y), (x, y)) < GRID_M / 2
     assert located.strength_gy_per_h_at_1m == pytest.approx(s, rel=0.15)

@@ -58,7 +58,7 @@ def test_an_interval_mdp_from_drn_is_checked_robustly(tmp_path) -> None:
     prop = stormpy.parse_properties('Pmax=? [F "goal"]')[0]
     mode = stormpy.UncertaintyResolutionMode
     robust = stormpy.model_checking(model, prop, uncertainty_resolution_mode=mode.ROBUST,
-                                    extract_scheduler=True)  # fmt: skip
+                                    extract_scheduler=True)
     # The adversary gives action 0 its worst, 0.8: the robust optimum takes action 1 (0.9).
     assert robust.get_value(0) == pytest.approx(0.9)
     assert robust.get_scheduler().get_choice(0).get_deterministic_choice() == 1

@@ -22,7 +22,6 @@ from pathlib import Path
 import pytest
 
 from amarl_sim.abstraction import DEPOT, AbstractionTable, DwellCost, MissingLegError, OptionCost
-from amarl_sim.errors import ConfigError
 from amarl_sim.synthesis import (
     ENCODINGS,
     Allocation,
@@ -41,6 +40,7 @@ from amarl_sim.synthesis.bounds import exact_decimal, route_of
 from amarl_sim.synthesis.envelope import envelope
 from amarl_sim.synthesis.prism import end_reward, mission_properties, write_properties
 from amarl_sim.synthesis.shield import Shield, split_budgets
+from amarl_sim.util.errors import ConfigError
 
 GOLDEN = Path(__file__).parent / "golden"
 ROBOTS = (("robot_0", "runner"), ("robot_1", "scutum"))
@@ -435,12 +435,12 @@ def test_synthesis_says_when_the_shield_would_refuse_the_verified_route():
     costs = {"runner": {"legs": {(DEPOT, "p1"): (5, 0.01, 1), ("p1", DEPOT): (60, 0.01, 1),
                                  (DEPOT, "p2"): (40, 0.01, 1), ("p2", DEPOT): (5, 0.01, 1),
                                  ("p1", "p2"): (5, 0.01, 1), ("p2", "p1"): (5, 0.01, 1)},
-                        "dwell": {"p1": (1, 0), "p2": (1, 0)}}}  # fmt: skip
+                        "dwell": {"p1": (1, 0), "p2": (1, 0)}}}
     table = make_table(costs, robots=(("robot_0", "runner"),), visits=1, min_battery_pct=60.0)
     alloc = synthesise(table, multi_objective=False).require_allocation()
     assert alloc.robots[0].route == (DEPOT, "p1", "p2", DEPOT)
     assert any("shield refuses the verified route of robot_0 at depot->p1" in n
-               for n in alloc.notes)  # fmt: skip
+               for n in alloc.notes)
     assert not any("shield refuses" in n for n in golden_allocation_notes())
 
 

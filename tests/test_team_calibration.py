@@ -13,7 +13,7 @@ import yaml
 from amarl_sim.abstraction.confidence import quantile_ucb
 from amarl_sim.abstraction.derive import TeamCalibrationSettings, derive_abstraction
 from amarl_sim.abstraction.team import holdout_check, leg_key, mission_seed
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 TINY = {
     "name": "tiny",
@@ -28,7 +28,7 @@ TINY = {
         "visits_per_point": 2, "max_risk": 0.1, "min_battery_pct": 20, "inspection_s": 2,
         "option_time_limit_s": 60, "mission_time_limit_s": 900,
     },
-}  # fmt: skip
+}
 QUICK = TeamCalibrationSettings(
     min_samples=6, holdout_missions=4, batch_missions=2, round_batches=2, max_options=12
 )
@@ -57,7 +57,7 @@ def test_statistics_bounds_and_provenance(tmp_path, fresh_cache) -> None:
     plant = _plant(tmp_path)
     table, report = derive_abstraction(plant, QUICK, workers=1)
     cache = next(f for f in (tmp_path / "one" / "abstraction").glob("tiny_*.json")
-                 if ".table_" not in f.name)  # fmt: skip
+                 if ".table_" not in f.name)
     samples = json.loads(cache.read_text())
     factors = report["mission_factors"]
     rho_e, rho_r = factors["energy"]["runner"]["rho"], factors["risk"]["rho"]
@@ -96,7 +96,7 @@ def test_statistics_bounds_and_provenance(tmp_path, fresh_cache) -> None:
 
 
 def test_the_derived_table_is_cached_beside_the_samples(tmp_path, fresh_cache,
-                                                        monkeypatch) -> None:  # fmt: skip
+                                                        monkeypatch) -> None:
     from amarl_sim.abstraction import derive
 
     fresh_cache("one")
@@ -137,7 +137,7 @@ def test_a_leg_that_always_fails_is_left_out(tmp_path, fresh_cache) -> None:
     assert report["provenance"]["rounds"] <= 6  # it stopped asking for p2 once it knew
     # The held-out missions, after the coverage, deal p2 to nobody: no robot can serve it.
     cache = next(f for f in Path(os.environ["AMARL_CACHE_DIR"], "abstraction").glob("tiny_*.json")
-                 if ".table_" not in f.name)  # fmt: skip
+                 if ".table_" not in f.name)
     held_out = json.loads(cache.read_text())["holdout"]
     assert len(held_out) == 4 and not any(
         o[1] == "p2" for m in held_out for r in m["robots"].values() for o in r["options"]
@@ -148,7 +148,7 @@ def test_too_few_held_out_missions_is_a_named_error(tmp_path, fresh_cache) -> No
     fresh_cache("few")
     with pytest.raises(ConfigError, match="holdout_missions"):
         derive_abstraction(_plant(tmp_path), dataclasses.replace(QUICK, holdout_missions=1),
-                           workers=1)  # fmt: skip
+                           workers=1)
 
 
 def test_noise_off_calibrates_the_deterministic_plant(tmp_path, fresh_cache) -> None:
@@ -157,7 +157,7 @@ def test_noise_off_calibrates_the_deterministic_plant(tmp_path, fresh_cache) -> 
     settings = TeamCalibrationSettings(
         min_samples=3, holdout_missions=4, batch_missions=2, round_batches=2, max_options=8,
         noise=False,
-    )  # fmt: skip
+    )
     table, _ = derive_abstraction(plant, settings, workers=1)
     assert table.provenance["noise"] == "off"
     assert os.environ["AMARL_CACHE_DIR"].endswith("off")
@@ -170,7 +170,7 @@ def test_coverage_samples_are_one_per_robot_entry_and_mission(tmp_path, fresh_ca
     plant = _plant(tmp_path)
     derive_abstraction(plant, QUICK, workers=1)
     cache = next(f for f in Path(os.environ["AMARL_CACHE_DIR"], "abstraction").glob("tiny_*.json")
-                 if ".table_" not in f.name)  # fmt: skip
+                 if ".table_" not in f.name)
     raw = json.loads(cache.read_text())
     most = raw["missions"]["coverage"] * 2  # two robots of the type
     for entry in raw["legs"].values():

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from amarl_sim.errors import ConfigError
 from amarl_sim.experiments import train
 from amarl_sim.experiments.train import CSV_FIELDS, TrainConfig
+from amarl_sim.util.errors import ConfigError
 
 
 def _allocation_file(tmp_path: Path, plant) -> Path:
@@ -18,7 +18,7 @@ def _allocation_file(tmp_path: Path, plant) -> Path:
         "robots": [{"robot_id": "robot_0", "points": ["p1", "p4"]},
                    {"robot_id": "robot_1", "points": ["p2", "p3"]}],
         "provenance": {"world_hash": plant.world.hash, "fleet_hash": plant.fleet.hash},
-    }  # fmt: skip
+    }
     f = tmp_path / "allocation.json"
     f.write_text(json.dumps(data))
     return f
@@ -33,7 +33,7 @@ def _rows(path: Path) -> list[dict]:
 def test_train_writes_records(tmp_path: Path, plant_c, learner: str) -> None:
     cfg = TrainConfig(world="C", learner=learner, method="amarl", episodes=2, seed=1,
                       out=str(tmp_path / "run"), progress=False,
-                      allocation_file=str(_allocation_file(tmp_path, plant_c)))  # fmt: skip
+                      allocation_file=str(_allocation_file(tmp_path, plant_c)))
     res = train.run(cfg)
     out = Path(res.out)
     rows = _rows(out / "episodes.csv")
@@ -41,14 +41,14 @@ def test_train_writes_records(tmp_path: Path, plant_c, learner: str) -> None:
     for f in ("config.json", "allocation.json", "learner_state.json", "risk.png", "battery.png"):
         assert (out / f).exists(), f
     assert all(r["battery_category"] in ("Failed", "Acceptable", "Efficient", "Highly Efficient")
-               for r in rows)  # fmt: skip
+               for r in rows)
 
 
 def test_same_seed_same_records(tmp_path: Path, plant_c) -> None:
     runs = []
     for name in ("a", "b"):
         cfg = TrainConfig(world="C", learner="iql", method="rl", episodes=3, seed=4,
-                          out=str(tmp_path / name), progress=False)  # fmt: skip
+                          out=str(tmp_path / name), progress=False)
         runs.append(_rows(Path(train.run(cfg).out) / "episodes.csv"))
     assert runs[0] == runs[1]
 
@@ -56,7 +56,7 @@ def test_same_seed_same_records(tmp_path: Path, plant_c) -> None:
 def test_killed_run_resumes_to_the_same_records(tmp_path: Path, plant_c, monkeypatch) -> None:
     def cfg(name: str) -> TrainConfig:
         return TrainConfig(world="C", learner="wolf_phc", method="rl", episodes=4, seed=2,
-                           out=str(tmp_path / name), progress=False)  # fmt: skip
+                           out=str(tmp_path / name), progress=False)
 
     whole = _rows(Path(train.run(cfg("whole")).out) / "episodes.csv")
     real_checkpoint = train._checkpoint
@@ -95,7 +95,7 @@ def test_allocation_for_another_world_is_refused(tmp_path: Path, plant_c) -> Non
     data["provenance"]["world_hash"] = "0123456789abcdef"
     f.write_text(json.dumps(data))
     cfg = TrainConfig(world="C", learner="iql", method="amarl", episodes=1, out=str(tmp_path / "r"),
-                      progress=False, allocation_file=str(f))  # fmt: skip
+                      progress=False, allocation_file=str(f))
     with pytest.raises(ConfigError, match="made for another world"):
         train.run(cfg)
 
@@ -105,12 +105,12 @@ def test_unknown_world_and_robot_type(tmp_path: Path) -> None:
         train.run(TrainConfig(world="Z", episodes=1, out=str(tmp_path / "z"), progress=False))
     with pytest.raises(ConfigError, match="unknown robot type"):
         train.run(TrainConfig(world="C", fleet="runner,tank", episodes=1, out=str(tmp_path / "t"),
-                              progress=False))  # fmt: skip
+                              progress=False))
 
 
 def test_shielded_amarl_run_records_its_budgets(tmp_path: Path, plant_c) -> None:
     cfg = TrainConfig(world="C", learner="iql", method="amarl-shield", episodes=2, seed=1,
-                      out=str(tmp_path / "run"), progress=False)  # fmt: skip
+                      out=str(tmp_path / "run"), progress=False)
     out = Path(train.run(cfg).out)
     assert len(_rows(out / "episodes.csv")) == 2 * 2
     shield = json.loads((out / "shield.json").read_text())
@@ -124,7 +124,7 @@ def test_shielded_amarl_run_records_its_budgets(tmp_path: Path, plant_c) -> None
     data = json.loads((out / "policy.json").read_text())
     assert data["method"] == "amarl-shield" and data["shield"]["abstraction"]["legs"]
     report = play.run(play.PlayConfig(policy=str(out / "policy.json"), episodes=1,
-                                      progress=False))  # fmt: skip
+                                      progress=False))
     assert report["method"] == "amarl-shield" and "retired" in report["episodes"][0]["shield"]
 
 
@@ -132,7 +132,7 @@ def test_noisy_shielded_episodes_on_map_c_stay_under_the_bound(tmp_path: Path, p
     # The noisy plant, an exploring learner (the first episodes), the team-calibrated table:
     # every episode within the bound, every robot's options recorded with what they cost.
     cfg = TrainConfig(world="C", learner="wolf_phc", method="amarl-shield", episodes=6, seed=3,
-                      out=str(tmp_path / "run"), progress=False)  # fmt: skip
+                      out=str(tmp_path / "run"), progress=False)
     out = Path(train.run(cfg).out)
     rows = _rows(out / "episodes.csv")
     assert len({r["episode"] for r in rows}) == 6
@@ -150,9 +150,9 @@ def test_noisy_shielded_episodes_on_map_c_stay_under_the_bound(tmp_path: Path, p
     claim = alloc["claim"]
     assert "for each statement on its own" in claim["sentence"]
     assert claim["joint"] == {"confidence_at_least": 0.9, "factors": 2,
-                              "per_episode_probability_at_least": 0.85, "statements": 3}  # fmt: skip
+                              "per_episode_probability_at_least": 0.85, "statements": 3}
     assert "with 90% confidence, every limit in an episode with probability at least 85%" in (
-        claim["sentence"])  # fmt: skip
+        claim["sentence"])
     assert 0.5 < claim["energy_factor_confidence_if_dependent"]["runner"] < 0.95
     assert alloc["table_basis"].startswith("mean x mission factor")
 
@@ -161,14 +161,14 @@ def test_shield_refuses_an_allocation_it_cannot_use(tmp_path: Path, plant_c) -> 
     # A hand-written allocation has no abstraction table beside it, nor verified risks.
     cfg = TrainConfig(world="C", learner="iql", method="amarl-shield", episodes=1, seed=0,
                       out=str(tmp_path / "run"), progress=False,
-                      allocation_file=str(_allocation_file(tmp_path, plant_c)))  # fmt: skip
+                      allocation_file=str(_allocation_file(tmp_path, plant_c)))
     with pytest.raises(ConfigError, match="abstraction"):
         train.run(cfg)
     (tmp_path / "abstraction.json").write_text(
         (Path(train.run(TrainConfig(world="C", learner="iql", method="amarl-shield", episodes=1,
                                     out=str(tmp_path / "ok"), progress=False)).out)
          / "synthesis" / "abstraction.json").read_text()
-    )  # fmt: skip
+    )
     with pytest.raises(ConfigError, match="completed_risk"):
         train.run(cfg)
     assert not (tmp_path / "run" / "episodes.csv").exists()  # refused before any episode
@@ -180,7 +180,7 @@ def test_shield_and_monitor_refuse_a_table_of_another_synthesis(tmp_path: Path, 
     from amarl_sim.experiments.checks import check_allocation_table
 
     synth = Path(train.run(TrainConfig(world="C", learner="iql", method="amarl", episodes=1,
-                                       out=str(tmp_path / "ok"), progress=False)).out) / "synthesis"  # fmt: skip
+                                       out=str(tmp_path / "ok"), progress=False)).out) / "synthesis"
     alloc = json.loads((synth / "allocation.json").read_text())
     table = json.loads((synth / "abstraction.json").read_text())
     assert check_allocation_table(synth / "abstraction.json", alloc, "a.json").world == "C"
@@ -192,7 +192,7 @@ def test_shield_and_monitor_refuse_a_table_of_another_synthesis(tmp_path: Path, 
         ("fleet_hash", {"fleet_hash": "0123456789abcdef"}, "another fleet"),
         ("robots", {"robots": [["robot_0", "runner"], ["robot_1", "scutum"]]}, "not the allocation's"),
         ("basis", {"basis": "mean"}, "verified on"),
-    ):  # fmt: skip
+    ):
         (mine / "abstraction.json").write_text(json.dumps({**table, **changed}))
         with pytest.raises(ConfigError, match=message) as caught:
             check_allocation_table(mine / "abstraction.json", alloc, mine / "allocation.json")
@@ -200,7 +200,7 @@ def test_shield_and_monitor_refuse_a_table_of_another_synthesis(tmp_path: Path, 
     for method, monitor in (("amarl-shield", False), ("amarl", True)):
         cfg = TrainConfig(world="C", learner="iql", method=method, episodes=1, progress=False,
                           monitor=monitor, out=str(tmp_path / f"run_{method}"),
-                          allocation_file=str(mine / "allocation.json"))  # fmt: skip
+                          allocation_file=str(mine / "allocation.json"))
         with pytest.raises(ConfigError, match="verified on"):
             train.run(cfg)
         assert not (tmp_path / f"run_{method}" / "episodes.csv").exists()
@@ -256,9 +256,9 @@ def test_too_few_seeds_for_a_band_are_drawn_one_curve_each() -> None:
 
 
 def test_amarl_without_an_allocation_reports_its_synthesis_on_stderr(tmp_path: Path, plant_c,
-                                                                      capsys) -> None:  # fmt: skip
+                                                                      capsys) -> None:
     res = train.run(TrainConfig(world="C", method="amarl", learner="iql", episodes=1,
-                                out=str(tmp_path / "run"), progress=True))  # fmt: skip
+                                out=str(tmp_path / "run"), progress=True))
     err = capsys.readouterr().err
     assert "synthesising map C's allocation with Storm" in err
     assert "synthesised map C: a safe allocation" in err

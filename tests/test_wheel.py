@@ -46,12 +46,12 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     for name in BUILD_INPUTS:
         if (ROOT / name).is_dir():
             shutil.copytree(ROOT / name, src / name,
-                            ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))  # fmt: skip
+                            ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         else:
             shutil.copy2(ROOT / name, src / name)
     dist = tmp_path / "dist"
     built = _run([sys.executable, "-m", "pip", "wheel", str(src), "--no-deps", "-q",
-                  "-w", str(dist)], tmp_path, env, timeout=300)  # fmt: skip
+                  "-w", str(dist)], tmp_path, env, timeout=300)
     assert built.returncode == 0, built.stderr[-3000:]
     (wheel,) = dist.glob("amarl_sim-*.whl")
 
@@ -60,16 +60,16 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     missing = _expected_members() - members
     assert not missing, f"missing from the wheel: {sorted(missing)}"
     assert {"amarl_sim/assets/worlds/map_c.yaml", "amarl_sim/assets/worlds/fleets/default.yaml",
-            "amarl_sim/assets/urdf/runner.urdf"} <= members  # fmt: skip
+            "amarl_sim/assets/urdf/runner.urdf"} <= members
 
     venv = tmp_path / "venv"
     made = _run([sys.executable, "-m", "venv", "--without-pip", str(venv)], tmp_path, env)
     assert made.returncode == 0, made.stderr
     python = venv / "bin" / "python"
     site = Path(_run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                     tmp_path, env).stdout.strip())  # fmt: skip
+                     tmp_path, env).stdout.strip())
     installed = _run([sys.executable, "-m", "pip", "--python", str(python), "install",
-                      "--no-deps", "--no-index", "-q", str(wheel)], tmp_path, env)  # fmt: skip
+                      "--no-deps", "--no-index", "-q", str(wheel)], tmp_path, env)
     assert installed.returncode == 0, installed.stderr[-3000:]
     # Then the dependencies from this interpreter's site-packages, after the venv's own (where
     # the wheel went): a copy of amarl_sim installed there is shadowed, and the check below
@@ -82,7 +82,7 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     amarl = str(venv / "bin" / "amarl")
     where = _run([str(python), "-c", "import json, amarl_sim.assets as a; print(json.dumps("
                   "[a.__file__, str(a.world_path('C')), str(a.urdf_path('scutum'))]))"],
-                 elsewhere, env)  # fmt: skip
+                 elsewhere, env)
     assert where.returncode == 0, where.stderr
     for path in json.loads(where.stdout):
         assert Path(path).is_relative_to(site / "amarl_sim"), path
@@ -92,7 +92,7 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     assert [w["name"] for w in json.loads(worlds.stdout)] == ["C", "A", "B"]
 
     rolled = _run([amarl, "rollout", "C", "--fleet", "runner", "--route", "robot_0=p1,depot",
-                   "--seed", "0", "--json"], elsewhere, env)  # fmt: skip
+                   "--seed", "0", "--json"], elsewhere, env)
     assert rolled.returncode == 0, rolled.stderr[-3000:]
     report = json.loads(rolled.stdout)
     assert report["robots"]["robot_0"]["options"][0]["target"] == "p1"

@@ -9,8 +9,8 @@ import pytest
 import yaml
 
 from amarl_sim import assets
-from amarl_sim.errors import ConfigError
 from amarl_sim.fleet import load_robot_types, make_fleet
+from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import load_world
 
 
@@ -100,7 +100,7 @@ def test_limit_out_of_range(tmp_path: Path, world_c_data: dict, field: str, valu
 
 @pytest.mark.parametrize("field", ["max_risk", "min_battery_pct"])
 def test_the_limits_that_are_guaranteed_must_be_written(tmp_path: Path, world_c_data: dict,
-                                                        field: str) -> None:  # fmt: skip
+                                                        field: str) -> None:
     # A default would be a bound that synthesis verifies and the shield keeps, unwritten.
     del world_c_data["mission"][field]
     err = _expect(tmp_path, world_c_data, f"mission.{field}", "missing")
@@ -212,16 +212,16 @@ def test_the_clearance_map_is_cached_on_disk_and_read_back_the_same(tmp_path, mo
          "sources[0].strength_gy_per_h_at_1m", "without quotes"),
         (lambda d: d["mission"].update(visits_per_point=2.5), "mission.visits_per_point", "use 2"),
     ],
-)  # fmt: skip
+)
 def test_every_input_error_says_what_would_fix_it(tmp_path: Path, world_c_data: dict, change,
-                                                   field: str, fix: str) -> None:  # fmt: skip
+                                                   field: str, fix: str) -> None:
     change(world_c_data)
     err = _expect(tmp_path, world_c_data, field, "")
     assert fix in err.fix, err
 
 
 def test_a_point_outside_its_named_room_is_told_which_room_it_is_in(tmp_path: Path,
-                                                                   world_c_data: dict) -> None:  # fmt: skip
+                                                                   world_c_data: dict) -> None:
     world_c_data["patrol_points"]["p1"]["room"] = "corridor"
     err = _expect(tmp_path, world_c_data, "patrol_points.p1.at", "is not inside room 'corridor'")
     assert err.fix.startswith("move it into 'corridor', or name room '")

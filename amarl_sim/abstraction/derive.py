@@ -40,13 +40,13 @@ from amarl_sim.abstraction.team import (
     leg_key,
     mission_factor,
 )
-from amarl_sim.cachefile import cached_json
 from amarl_sim.fleet import Fleet, RobotType
 from amarl_sim.geometry import path_length
 from amarl_sim.models.noise import noise_record
 from amarl_sim.models.radiation import dose_rate_gy_per_s
 from amarl_sim.planning.options import cache_dir
 from amarl_sim.plant import Plant
+from amarl_sim.util.cachefile import cached_json
 from amarl_sim.world import DEPOT
 
 #: Bump when the derivation changes, so that stale caches are not reused.
@@ -76,7 +76,7 @@ CalibrationSettings = TeamCalibrationSettings | SoloCalibrationSettings
 """Either calibration's settings."""
 
 __all__ = ["CalibrationSettings", "SoloCalibrationSettings", "TeamCalibrationSettings",
-           "derive_abstraction", "model_figures"]  # fmt: skip
+           "derive_abstraction", "model_figures"]
 
 
 def cruise_drive_power_w(rtype: RobotType) -> float:
@@ -134,14 +134,14 @@ def model_dwell(plant: Plant, rtype: RobotType, point: str) -> dict[str, float]:
 def _physics_option(
     plant: Plant, rtype: RobotType, origin: str, target: str, settings: SoloCalibrationSettings,
     seed: int,
-) -> dict[str, Any]:  # fmt: skip
+) -> dict[str, Any]:
     from amarl_sim.sim.mission import MissionSim
 
     fleet = Fleet((rtype,), plant.fleet.source_file)
     ms = MissionSim(
         plant.world, fleet, plant.option_paths, seed=seed, noise=settings.noise,
         start_locations={"robot_0": origin},
-    )  # fmt: skip
+    )
     try:
         ms.start_option("robot_0", target)
         ms.run_until_decision()  # one robot, one option: it returns when the option ends
@@ -179,7 +179,7 @@ def _cache_key(plant: Plant, settings: CalibrationSettings) -> str:
         "noise": noise_record(plant.world.noise, {t.name: t.noise for t in plant.fleet.types}),
         # the rollouts run at the default physics settings: a new default is a new table
         "physics_model": MODEL_VERSION, "physics": asdict(PhysicsSettings()),
-    }  # fmt: skip
+    }
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -204,7 +204,7 @@ def model_figures(plant: Plant) -> dict[str, dict[str, float]]:
 def derive_abstraction(
     plant: Plant, settings: CalibrationSettings | None = None, progress: bool = False,
     workers: int | None = None,
-) -> tuple[AbstractionTable, dict[str, Any]]:  # fmt: skip
+) -> tuple[AbstractionTable, dict[str, Any]]:
     """The abstraction table of a plant and its calibration report.
 
     Args:
@@ -226,7 +226,7 @@ def derive_abstraction(
     def calibrate() -> dict[str, Any]:
         if isinstance(settings, TeamCalibrationSettings):
             raw = calibrate_team(plant, settings, model_figures(plant),
-                                 workers or os.cpu_count() or 1, progress)  # fmt: skip
+                                 workers or os.cpu_count() or 1, progress)
         else:
             raw = _calibrate(plant, settings, progress)
         raw["key"] = key
@@ -251,7 +251,7 @@ def derive_abstraction(
 #: The sources the derived table depends on, besides the samples and the settings.
 _DERIVATION_SOURCES = ("abstraction/confidence.py", "abstraction/derive.py",
                        "abstraction/table.py", "abstraction/team.py", "models/noise.py",
-                       "models/radiation.py", "runtime/monitor.py")  # fmt: skip
+                       "models/radiation.py", "runtime/monitor.py")
 
 
 @functools.cache
@@ -342,7 +342,7 @@ def residual_shares(table: AbstractionTable, samples: dict[str, Any]) -> dict[st
     for (rid, q), eps in sorted(residuals.items()):
         st = shared_share(eps)
         out.setdefault(rid, {})[q] = {k: round(v, 4) if isinstance(v, float) else v
-                                      for k, v in st.items()}  # fmt: skip
+                                      for k, v in st.items()}
     return out
 
 
@@ -379,7 +379,7 @@ def _calibrate(plant: Plant, settings: SoloCalibrationSettings, progress: bool) 
                 "success_prob": sum(r["success"] for r in runs) / len(runs),
                 "failures": [r["reason"] for r in runs if not r["success"]],
             },
-        }  # fmt: skip
+        }
         if b != DEPOT:
             dwell_runs.setdefault(f"{tname}:{b}", []).extend(r for r in runs if r["success"])
     if bar is not None:
@@ -394,9 +394,9 @@ def _calibrate(plant: Plant, settings: SoloCalibrationSettings, progress: bool) 
             "model": model_dwell(plant, types[tname], point),
             "physics": {"energy_pct": e, "energy_pct_std": e_sd, "risk": rk, "risk_std": rk_sd,
                         "duration_s": d},
-        }  # fmt: skip
+        }
     return {"method": "solo", "world": world.name, "settings": asdict(settings), "legs": legs,
-            "dwell": dwell}  # fmt: skip
+            "dwell": dwell}
 
 
 def _table_from_report(plant: Plant, report: dict[str, Any]) -> AbstractionTable:
@@ -410,7 +410,7 @@ def _table_from_report(plant: Plant, report: dict[str, Any]) -> AbstractionTable
         legs[(tname, a, b)] = OptionCost(
             tname, a, b, ph["energy_pct"], ph["risk"], ph["duration_s"], ph["success_prob"],
             energy_pct_std=ph["energy_pct_std"], risk_std=ph["risk_std"],
-        )  # fmt: skip
+        )
     dwell = {}
     for key, entry in report["dwell"].items():
         tname, point = key.split(":")
@@ -418,14 +418,14 @@ def _table_from_report(plant: Plant, report: dict[str, Any]) -> AbstractionTable
         dwell[(tname, point)] = DwellCost(
             tname, point, ph["energy_pct"], ph["risk"], ph["duration_s"],
             energy_pct_std=ph["energy_pct_std"], risk_std=ph["risk_std"],
-        )  # fmt: skip
+        )
     m = plant.world.mission
     return AbstractionTable(
         world=plant.world.name, points=plant.world.point_names,
         robots=tuple(zip(plant.fleet.robot_ids, (t.name for t in plant.fleet.types), strict=True)),
         visits=m.visits_per_point, max_risk=m.max_risk, min_battery_pct=m.min_battery_pct,
         legs=legs, dwell=dwell, world_hash=plant.world.hash, fleet_hash=plant.fleet.hash,
-    )  # fmt: skip
+    )
 
 
 def agreement_summary(report: dict[str, Any]) -> dict[str, float]:

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, field, fields
 from types import MappingProxyType
 from typing import Any
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 DEPOT = "depot"
 """Name of the depot, where every robot starts with a full battery and ends its mission."""
@@ -90,7 +90,7 @@ def _check_stats(where: str, cost: Any) -> None:
             _check_cost(f"{where}.{name}_ucb", ucb)
             if mean is not None and ucb < mean - 1e-12 * max(1.0, mean):
                 raise ConfigError(_SOURCE, f"{where}.{name}_ucb",
-                                  f"{ucb!r} is below the mean {mean!r}")  # fmt: skip
+                                  f"{ucb!r} is below the mean {mean!r}")
         if mean is None:
             continue
         _check_cost(f"{where}.{name}_mean", mean)
@@ -99,7 +99,7 @@ def _check_stats(where: str, cost: Any) -> None:
                 _SOURCE, f"{where}.{name}_mean",
                 f"{mean!r} is above the bound {getattr(cost, name)!r} the table uses",
                 "a bound lies at or above the mean it bounds",
-            )  # fmt: skip
+            )
 
 
 def _check_name(field: str, value: Any) -> None:

@@ -68,7 +68,7 @@ from amarl_sim.abstraction.confidence import (
     quantile_ucb,
 )
 from amarl_sim.abstraction.table import AbstractionTable, DwellCost, OptionCost
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import DEPOT
 
 #: Option failures that belong to the leg (it could not be driven), as opposed to the
@@ -179,7 +179,7 @@ class _Predictor:
         return e, r
 
     def fits(self, rtype: str, here: str, target: str, used: float, risk: float,
-             caps: tuple[float, float]) -> bool:  # fmt: skip
+             caps: tuple[float, float]) -> bool:
         """Whether a robot that has used ``used`` % and taken ``risk`` can go to ``target``
         and home within the caps."""
         e, r = self.visit(rtype, here, target)
@@ -243,7 +243,7 @@ class _Recorder:
 
 
 def run_job(plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, Any],
-            job: _Job) -> dict[str, Any]:  # fmt: skip
+            job: _Job) -> dict[str, Any]:
     """Run one job's missions (in a worker process or inline); returns its samples."""
     from amarl_sim.sim.mission import MissionSim
     from amarl_sim.sim.physics import PlantSim
@@ -260,12 +260,12 @@ def run_job(plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, A
             ms = MissionSim(
                 plant.world, plant.fleet, plant.option_paths, seed=seed, noise=settings.noise,
                 sim=sim, stop_at_limits=job.kind == "holdout",
-            )  # fmt: skip
+            )
             rng = np.random.default_rng([seed, 99])  # the mission's choices
             if job.kind == "coverage":
                 recorder.new_mission()
                 _coverage_mission(ms, plant, settings, rng, dict(job.need), job.failing,
-                                  recorder)  # fmt: skip
+                                  recorder)
             else:
                 holdout.append(_holdout_mission(ms, plant, settings, pred, rng, seed, job.served))
             sim_time += ms.time_s
@@ -273,7 +273,7 @@ def run_job(plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, A
         sim.close()
     out = recorder.result()
     out.update(holdout=holdout, sim_time_s=sim_time, wall_s=time.perf_counter() - t0,
-               missions=job.missions, kind=job.kind)  # fmt: skip
+               missions=job.missions, kind=job.kind)
     return out
 
 
@@ -312,7 +312,7 @@ def _coverage_mission(ms, plant, settings, rng, need, failing, recorder) -> None
         cands = [
             x for x in cands
             if leg_key(t, here, x) not in driven[rid] and leg_key(t, here, x) not in failing
-        ]  # fmt: skip
+        ]
         if not cands:
             return DEPOT if here != DEPOT else None
 
@@ -357,7 +357,7 @@ def _coverage_mission(ms, plant, settings, rng, need, failing, recorder) -> None
 
 
 def _holdout_mission(ms, plant, settings, pred, rng, seed: int,
-                     served: Mapping[str, Sequence[str]]) -> dict[str, Any]:  # fmt: skip
+                     served: Mapping[str, Sequence[str]]) -> dict[str, Any]:
     """An exploring AMARL team: each point dealt to a robot whose type the coverage missions
     showed can serve it, visits in a random order, returns at random."""
     from amarl_sim.sim.mission import Phase
@@ -423,7 +423,7 @@ def _holdout_mission(ms, plant, settings, pred, rng, seed: int,
                     o.risk - o.travel_risk,
                 ]
                 for o in r.options
-            ],  # fmt: skip
+            ],
         }
     return {"seed": seed, "robots": robots}
 
@@ -455,7 +455,7 @@ def _served(samples: Mapping[str, Any], plant: Any) -> dict[str, tuple[str, ...]
             rid for rid, t in zip(plant.fleet.robot_ids, plant.fleet.types, strict=True)
             if done("dwell", dwell_key(t.name, p)) and done("legs", leg_key(t.name, DEPOT, p))
             and done("legs", leg_key(t.name, p, DEPOT))
-        )  # fmt: skip
+        )
     return out
 
 
@@ -464,7 +464,7 @@ def _failing(samples: Mapping[str, Any], n: int) -> frozenset[str]:
     return frozenset(
         key for key, entry in samples["legs"].items()
         if not entry["e"] and len(entry["fail"]) >= n
-    )  # fmt: skip
+    )
 
 
 def _short(samples: Mapping[str, Any], legs: set[str], dwell: set[str], n: int) -> dict[str, int]:
@@ -503,7 +503,7 @@ def _short(samples: Mapping[str, Any], legs: set[str], dwell: set[str], n: int) 
 def calibrate_team(
     plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, Mapping[str, float]],
     workers: int = 1, progress: bool = False,
-) -> dict[str, Any]:  # fmt: skip
+) -> dict[str, Any]:
     """Run the coverage and held-out missions (on ``workers`` processes); returns the samples.
 
     Args:
@@ -520,14 +520,14 @@ def calibrate_team(
     legs, dwell = entries(types, names)
     n = settings.samples_needed
     samples: dict[str, Any] = {"legs": {}, "dwell": {}, "holdout": [], "sim_time_s": 0.0,
-                               "missions": {"coverage": 0, "holdout": 0}, "repeats": 0}  # fmt: skip
+                               "missions": {"coverage": 0, "holdout": 0}, "repeats": 0}
     per_batch = settings.batch_missions
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(desc=f"team calibration {plant.world.name}", unit="mission",
-                   total=settings.holdout_missions + settings.round_batches * per_batch)  # fmt: skip
+                   total=settings.holdout_missions + settings.round_batches * per_batch)
     pool = ProcessPoolExecutor(workers, mp_context=_spawn()) if workers > 1 else None
     # Held-out jobs waiting to run, and their results by batch. They fill the workers that a
     # coverage round leaves idle while its last jobs finish (each round waits for all of its
@@ -583,7 +583,7 @@ def calibrate_team(
             _Job("holdout", b, min(per_batch, settings.holdout_missions - b * per_batch),
                  served=served)
             for b in range(math.ceil(settings.holdout_missions / per_batch))
-        ]  # fmt: skip
+        ]
 
     try:
         rounds = next_batch = 0
@@ -662,7 +662,7 @@ def entry_statistics(samples: Mapping[str, Any], confidence: float) -> dict[str,
                     "p": ok / total if total else 0.0,
                     "lcb": clopper_pearson_lower(ok, total, confidence),
                     "reasons": sorted(set(entry["fail"])),
-                }  # fmt: skip
+                }
             out[kind][key] = rec
     return out
 
@@ -711,7 +711,7 @@ def mission_factor(
                 f"{len(ratios)} usable held-out {what}: too few for a mission factor",
                 "raise holdout_missions (a held-out robot-mission counts when none of its "
                 "options failed)",
-            )  # fmt: skip
+            )
         # never below the means themselves
         return {"rho": max(1.0, bound.ucb), "bound": asdict(bound), **_summary(ratios)}
 
@@ -749,13 +749,13 @@ def _summary(values: Sequence[float]) -> dict[str, float]:
         return {"n": 0}
     v = np.sort(np.asarray(values, dtype=float))
     return {"n": len(v), "median": float(np.median(v)), "q95": float(np.quantile(v, 0.95)),
-            "max": float(v[-1])}  # fmt: skip
+            "max": float(v[-1])}
 
 
 def build_table(
     plant: Any, statistics: Mapping[str, Any], factors: Mapping[str, Any], confidence: float,
     provenance: Mapping[str, Any],
-) -> tuple[AbstractionTable, list[str]]:  # fmt: skip
+) -> tuple[AbstractionTable, list[str]]:
     """The conservative table: per mission, every energy its mean times its type's energy
     ``rho`` and every risk its mean times the risk ``rho`` (:func:`mission_factor`; durations
     their per-option bound); per option, each entry's quantile bound beside it.
@@ -773,7 +773,7 @@ def build_table(
         e, r, d = rec["energy_pct"], rec["risk"], rec["duration_s"]
         if rec["success"]["p"] <= 0.0 or e["ucb"] is None or r["ucb"] is None:
             notes.append(f"leg {key} left out: {rec['success']['n']} tries, "
-                         f"{e['n']} completed")  # fmt: skip
+                         f"{e['n']} completed")
             continue
         if rtype not in rho_e:
             notes.append(f"leg {key} left out: no held-out mission measured a {rtype}")
@@ -784,7 +784,7 @@ def build_table(
             energy_pct_std=e["std"], risk_std=r["std"], n=e["n"], energy_pct_mean=e["mean"],
             risk_mean=r["mean"], duration_s_mean=d["mean"], energy_pct_ucb=e["ucb"],
             risk_ucb=r["ucb"],
-        )  # fmt: skip
+        )
     dwell: dict[tuple[str, str], DwellCost] = {}
     for key, rec in statistics["dwell"].items():
         rtype, point = key.split(":")
@@ -797,7 +797,7 @@ def build_table(
             energy_pct_std=e["std"],
             risk_std=r["std"], n=e["n"], energy_pct_mean=e["mean"], risk_mean=r["mean"],
             duration_s_mean=d["mean"], energy_pct_ucb=e["ucb"], risk_ucb=r["ucb"],
-        )  # fmt: skip
+        )
     # A type serves a point with both depot legs and the inspection, or not at all.
     for rtype in sorted({t.name for t in plant.fleet.types}):
         for p in plant.world.point_names:
@@ -807,7 +807,7 @@ def build_table(
                 legs.pop((rtype, p, DEPOT), None)
                 dwell.pop((rtype, p), None)
                 notes.append(f"{rtype} does not serve {p}: a depot leg or its inspection is "
-                             "missing from the calibration")  # fmt: skip
+                             "missing from the calibration")
             if not any(parts):
                 notes.append(f"{rtype} does not serve {p}: never completed in the calibration")
         served = {p for (t, p) in dwell if t == rtype}
@@ -821,7 +821,7 @@ def build_table(
         visits=m.visits_per_point, max_risk=m.max_risk, min_battery_pct=m.min_battery_pct,
         legs=legs, dwell=dwell, world_hash=plant.world.hash, fleet_hash=plant.fleet.hash,
         basis=bound_basis(confidence, factors), provenance=provenance,
-    )  # fmt: skip
+    )
     return table, notes
 
 
@@ -829,11 +829,11 @@ def bound_basis(confidence: float, factors: Mapping[str, Any]) -> str:
     """The table's ``basis``: means times the mission factors at ``confidence``."""
     energy = ", ".join(f"{t} {f['rho']:.4f}" for t, f in factors["energy"].items())
     return (f"mean x mission factor (energy: {energy}; risk {factors['risk']['rho']:.4f}; "
-            f"q{confidence:g} ucb @{confidence:g})")  # fmt: skip
+            f"q{confidence:g} ucb @{confidence:g})")
 
 
 def option_bound(table: AbstractionTable, rtype: str, origin: str, target: str,
-                 quantity: str) -> float | None:  # fmt: skip
+                 quantity: str) -> float | None:
     """An option's bound (its leg plus, at a point, the inspection); None if the table lacks it."""
     leg = table.legs.get((rtype, origin, target))
     if leg is None:
@@ -848,7 +848,7 @@ def option_bound(table: AbstractionTable, rtype: str, origin: str, target: str,
 
 
 def holdout_check(table: AbstractionTable, samples: Mapping[str, Any],
-                  confidence: float) -> dict[str, Any]:  # fmt: skip
+                  confidence: float) -> dict[str, Any]:
     """Compare the held-out missions with the table.
 
     Per robot-mission: did its options together cost more energy, or more risk, than the sum
@@ -863,7 +863,7 @@ def holdout_check(table: AbstractionTable, samples: Mapping[str, Any],
     ratio_e: list[float] = []
     ratio_r: list[float] = []
     entries = {"travel_energy": [0, 0], "travel_risk": [0, 0],
-               "inspection_energy": [0, 0], "inspection_risk": [0, 0]}  # fmt: skip
+               "inspection_energy": [0, 0], "inspection_risk": [0, 0]}
     for mission in samples["holdout"]:
         counted, over = False, False
         for rec in mission["robots"].values():

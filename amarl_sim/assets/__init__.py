@@ -13,7 +13,7 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 #: Bundled worlds by name: the three plant maps of the paper's Figure 2 (facts kept, layout
 #: ours); file names in the worlds folder.
@@ -70,7 +70,7 @@ def world_path(name_or_path: str) -> Path:
     raise ConfigError(
         name_or_path, "world", "neither a bundled world nor a world file",
         f"use one of {', '.join(WORLDS)} or a path to a .yaml world file",
-    )  # fmt: skip
+    )
 
 
 def fleet_file_path(path: str | None = None) -> Path:

@@ -22,8 +22,8 @@ from concurrent.futures.process import BrokenProcessPool
 from enum import StrEnum
 from typing import Any
 
-from amarl_sim import interrupts
-from amarl_sim.errors import BackendError, ConfigError, WorkerLostError
+from amarl_sim.util import interrupts
+from amarl_sim.util.errors import BackendError, ConfigError, WorkerLostError
 
 
 class Backend(StrEnum):
@@ -49,14 +49,14 @@ def check_backend(backend: str, address: str | None, source: str = "--backend") 
     """
     if backend not in tuple(Backend):
         raise ConfigError(source, str(backend), "unknown backend",
-                          f"use one of: {', '.join(Backend)}")  # fmt: skip
+                          f"use one of: {', '.join(Backend)}")
     if address and backend != Backend.RAY:
         raise ConfigError("--address", address, "an address is for the Ray backend",
-                          "add --backend ray, or leave out --address")  # fmt: skip
+                          "add --backend ray, or leave out --address")
     if address and not (address == "auto" or address.startswith("ray://") or ":" in address):
         raise ConfigError("--address", address, "not a Ray address",
                           "use auto (the cluster this node belongs to), host:port of the head, "
-                          "or ray://host:port (Ray Client)")  # fmt: skip
+                          "or ray://host:port (Ray Client)")
     if backend == Backend.RAY:
         import importlib.util
 
@@ -67,7 +67,7 @@ def check_backend(backend: str, address: str | None, source: str = "--backend") 
             raise ConfigError("--address", address,
                               "Ray Client is not installed (a ray:// address needs ray[client])",
                               "pip install 'ray[client]', or run the command on a node of the "
-                              "cluster with --address auto")  # fmt: skip
+                              "cluster with --address auto")
     return Backend(backend)
 
 
@@ -127,7 +127,7 @@ def _run_pool(fn, items, names, workers, retries, done, tick, note, tick_s) -> N
     attempt = 0
     while remaining:
         with ProcessPoolExecutor(min(workers, len(remaining)), mp_context=mp.get_context("spawn"),
-                                 initializer=interrupts.quiet_worker) as pool:  # fmt: skip
+                                 initializer=interrupts.quiet_worker) as pool:
             try:
                 futures = {pool.submit(fn, items[i]): i for i in remaining}
                 pending = set(futures)
@@ -146,7 +146,7 @@ def _run_pool(fn, items, names, workers, retries, done, tick, note, tick_s) -> N
                 if attempt > retries:
                     raise WorkerLostError(running, f"{exc} ({retries} retries spent)") from None
                 note(f"a worker process died; resubmitting {running} (retry {attempt} of "
-                     f"{retries})")  # fmt: skip
+                     f"{retries})")
             except BaseException:
                 # Interrupted, or a run failed: stop the others now (they resume on a rerun)
                 # rather than wait for every queued run to finish.
@@ -165,7 +165,7 @@ RAY_CONNECT_TIMEOUT_S = 3.0
 #: The port of Ray Client when a ``ray://`` address names none.
 RAY_CLIENT_PORT = 10001
 NO_CLUSTER_FIX = ("start one (ray start --head), give the head's address, or leave out "
-                  "--address for a local Ray")  # fmt: skip
+                  "--address for a local Ray")
 
 
 def _ray_endpoint(address: str) -> tuple[str, int] | None:
@@ -191,10 +191,10 @@ def _ray_endpoint(address: str) -> tuple[str, int] | None:
             target = canonicalize_bootstrap_address(address)
         except ConnectionError as exc:  # auto, and no cluster found
             raise ConfigError("--address", address, f"no Ray cluster there: {exc}",
-                              NO_CLUSTER_FIX) from None  # fmt: skip
+                              NO_CLUSTER_FIX) from None
         except ValueError as exc:
             raise ConfigError("--address", address, f"not a Ray address: {exc}",
-                              "use auto, host:port of the head, or ray://host:port") from None  # fmt: skip
+                              "use auto, host:port of the head, or ray://host:port") from None
         if target is None:
             return None
         if target.startswith("ray://"):  # $RAY_ADDRESS may name a Ray Client
@@ -222,7 +222,7 @@ def check_ray_address(address: str) -> None:
         raise ConfigError("--address", address,
                           f"no Ray cluster there: nothing answers at {host}:{port} within "
                           f"{RAY_CONNECT_TIMEOUT_S:g} s ({exc.strerror or exc})",
-                          NO_CLUSTER_FIX) from None  # fmt: skip
+                          NO_CLUSTER_FIX) from None
     with conn:
         if os.environ.get("RAY_USE_TLS", "0").lower() in ("0", "false", ""):
             _check_grpc(conn, address, host, port)
@@ -252,7 +252,7 @@ def _check_grpc(conn: socket.socket, address: str, host: str, port: int) -> None
                       f"no Ray cluster there: something listens at {host}:{port}, but it does "
                       f"not speak gRPC as Ray's head does: {why}",
                       "check the port: `ray start --head` prints the cluster's address "
-                      "(HOST:6379 by default; Ray Client HOST:10001)")  # fmt: skip
+                      "(HOST:6379 by default; Ray Client HOST:10001)")
 
 
 def _init_ray(ray: Any, workers: int, address: str | None) -> None:
@@ -263,12 +263,12 @@ def _init_ray(ray: Any, workers: int, address: str | None) -> None:
             ray.init(address=address, **quiet)
         except ConnectionError as exc:
             raise ConfigError("--address", address, f"no Ray cluster there: {exc}",
-                              NO_CLUSTER_FIX) from None  # fmt: skip
+                              NO_CLUSTER_FIX) from None
         except RuntimeError as exc:  # Ray's "Failed to connect to GCS" after its retries
             raise ConfigError("--address", address,
                               f"could not join the Ray cluster there: {str(exc).strip()}",
                               f"check that its head is up (ray status there) and runs Ray "
-                              f"{ray.__version__}, as this machine does") from None  # fmt: skip
+                              f"{ray.__version__}, as this machine does") from None
         return
     failures = []
     for _ in range(LOCAL_RAY_STARTS):
@@ -286,7 +286,7 @@ def _init_ray(ray: Any, workers: int, address: str | None) -> None:
                 pass
     raise BackendError(f"a local Ray did not start in {LOCAL_RAY_STARTS} tries: {failures[-1]}",
                        "Ray gives its processes 30 s to come up, which a machine busy with "
-                       "other work can miss: retry, or use --backend local")  # fmt: skip
+                       "other work can miss: retry, or use --backend local")
 
 
 #: Tries at starting a local Ray before the backend gives up.
@@ -312,7 +312,7 @@ def _run_ray(fn, items, names, workers, address, retries, done, tick, note, tick
         # Absolute: a worker need not start in this process's folder. An empty one is unset
         # (made absolute it would be this process's folder).
         env = {k: os.path.abspath(os.environ[k]) if k in _PATHS else os.environ[k]
-               for k in FORWARDED_ENV if os.environ.get(k)}  # fmt: skip
+               for k in FORWARDED_ENV if os.environ.get(k)}
         refs = {remote.remote(fn, item, env): i for i, item in enumerate(items)}
         pending = list(refs)
         try:

@@ -15,8 +15,8 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from amarl_sim.errors import ConfigError, NoSafePolicyError
 from amarl_sim.fleet import Fleet
+from amarl_sim.util.errors import ConfigError, NoSafePolicyError
 from amarl_sim.world import World
 
 _DELETE = "delete the run folder to start afresh"
@@ -33,7 +33,7 @@ def read_json_file(path: Path, what: str, fix: str = _DELETE) -> Any:
         raise ConfigError(str(path), "(file)", f"cannot read the {what}: {exc}", fix) from None
     except json.JSONDecodeError as exc:
         raise ConfigError(str(path), f"line {exc.lineno}", f"the {what} is not valid JSON: "
-                          f"{exc.msg}", fix) from None  # fmt: skip
+                          f"{exc.msg}", fix) from None
 
 
 def setting_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -118,11 +118,11 @@ def check_folder_kind(folder: Path, kind: FolderKind, option: str = "--out") -> 
         f"this folder holds {found} ({', '.join(marks)}), not {kind}: writing {kind} into "
         "it would overwrite its files",
         f"use another {option}: a new folder, or one that holds {kind} of these settings",
-    )  # fmt: skip
+    )
 
 
 def _other_provenance(prov: dict[str, Any], world: World,
-                      fleet: Fleet) -> tuple[str, str, str] | None:  # fmt: skip
+                      fleet: Fleet) -> tuple[str, str, str] | None:
     """``(key, recorded, this one's)`` for the first of the world's and fleet's content hashes
     that an allocation's provenance records differently; None where they agree or are not
     recorded."""
@@ -154,7 +154,7 @@ def check_synthesis_folder(folder: Path, world: World, fleet: Fleet) -> None:
             f"this folder holds a synthesis for another {key.split('_')[0]} "
             f"({theirs} != {mine}): writing this one would overwrite it",
             f"use another --out, or delete {path} to write over it",
-        )  # fmt: skip
+        )
 
 
 def check_same_settings(
@@ -180,7 +180,7 @@ def check_same_settings(
             f"this folder holds a run with other settings: {shown}",
             "rerun with the folder's settings to resume it, use another --out, or delete the "
             "folder",
-        )  # fmt: skip
+        )
 
 
 def read_checkpoint(out: Path) -> tuple[int, dict | None]:
@@ -192,7 +192,7 @@ def read_checkpoint(out: Path) -> tuple[int, dict | None]:
     done = state.get("episodes_done") if isinstance(state, dict) else None
     if isinstance(done, bool) or not isinstance(done, int) or done < 0 or "learner" not in state:
         raise ConfigError(str(ckpt), "episodes_done", "not a checkpoint this program wrote",
-                          _DELETE)  # fmt: skip
+                          _DELETE)
     return done, state
 
 
@@ -214,7 +214,7 @@ def check_allocation_file(path: str | Path, world: World, fleet: Fleet) -> dict[
             src, "feasible",
             f"synthesis found no safe policy for this world: {'; '.join(map(str, reasons))}",
             "change the world's limits or the fleet and synthesise again (amarl synth)",
-        )  # fmt: skip
+        )
     prov = data.get("provenance", {})
     if not isinstance(prov, dict):
         raise ConfigError(src, "provenance", "expected an object", fix)
@@ -225,7 +225,7 @@ def check_allocation_file(path: str | Path, world: World, fleet: Fleet) -> dict[
             src, f"provenance.{key}",
             f"the allocation was made for another {key.split('_')[0]} ({theirs} != {mine})",
             "synthesise an allocation for this world and fleet (amarl synth)",
-        )  # fmt: skip
+        )
     robots = data.get("robots")
     if not isinstance(robots, list):
         raise ConfigError(src, "robots", "expected a list of robots", fix)
@@ -241,24 +241,24 @@ def check_allocation_file(path: str | Path, world: World, fleet: Fleet) -> dict[
         if not isinstance(points, list) or any(p not in world.patrol_points for p in points):
             raise ConfigError(src, rp + ".points", f"expected patrol points of {world.name} "
                               f"({', '.join(world.patrol_points)}), got {points!r}"[:200],
-                              fix)  # fmt: skip
+                              fix)
         visits = r.get("visits", {})
         v_max = world.mission.visits_per_point
         if not isinstance(visits, dict) or any(
             p not in world.patrol_points or isinstance(v, bool) or not isinstance(v, int)
             or not 1 <= v <= v_max
             for p, v in visits.items()
-        ):  # fmt: skip
+        ):
             raise ConfigError(src, rp + ".visits", f"expected point -> visits, whole numbers "
-                              f"1..{v_max} (the world's visits_per_point)", fix)  # fmt: skip
+                              f"1..{v_max} (the world's visits_per_point)", fix)
     if sorted(seen) != sorted(fleet.robot_ids):
         raise ConfigError(src, "robots", f"robots {sorted(seen)} differ from the fleet's "
-                          f"{list(fleet.robot_ids)}", "synthesise for this fleet")  # fmt: skip
+                          f"{list(fleet.robot_ids)}", "synthesise for this fleet")
     return data
 
 
 def check_allocation_table(path: str | Path, allocation: dict[str, Any],
-                           allocation_src: str | Path, what: str = "the shield") -> Any:  # fmt: skip
+                           allocation_src: str | Path, what: str = "the shield") -> Any:
     """The abstraction table beside an allocation (``amarl synth`` writes both), read and checked
     to be the one the allocation was verified on: the same world, fleet, robots and basis. The
     shield's budgets and the monitor's expectations come from it, so a table of another
@@ -271,14 +271,14 @@ def check_allocation_table(path: str | Path, allocation: dict[str, Any],
 
     path = Path(path)
     fix = (f"keep the abstraction.json that amarl synth wrote with {Path(allocation_src).name} "
-           "beside it, or synthesise again (amarl synth)")  # fmt: skip
+           "beside it, or synthesise again (amarl synth)")
     data = read_json_file(path, "abstraction table", fix)
     try:
         table = AbstractionTable.from_dict(data)
     except (KeyError, TypeError, ValueError) as exc:
         detail = f"{exc.field}: {exc.problem}" if isinstance(exc, ConfigError) else repr(exc)
         raise ConfigError(str(path), "(file)", f"{what} needs the abstraction table, and this is "
-                          f"not one: {detail}", fix) from None  # fmt: skip
+                          f"not one: {detail}", fix) from None
     prov = allocation.get("provenance", {}) if isinstance(allocation.get("provenance"), dict) else {}
     mine = {"world_hash": table.world_hash, "fleet_hash": table.fleet_hash}
     for key, value in mine.items():
@@ -287,22 +287,22 @@ def check_allocation_table(path: str | Path, allocation: dict[str, Any],
                 str(path), key,
                 f"the table is for another {key.split('_')[0]} ({value}) than the allocation "
                 f"{allocation_src} ({prov[key]})", fix,
-            )  # fmt: skip
+            )
     robots = [(r.get("robot_id"), r.get("robot_type")) for r in allocation.get("robots", [])
-              if isinstance(r, dict)]  # fmt: skip
+              if isinstance(r, dict)]
     if robots and all(t is not None for _, t in robots) and tuple(robots) != table.robots:
         raise ConfigError(
             str(path), "robots",
             f"the table's robots {[list(r) for r in table.robots]} are not the allocation's "
             f"{[list(r) for r in robots]} ({allocation_src})", fix,
-        )  # fmt: skip
+        )
     basis = allocation.get("table_basis")
     if isinstance(basis, str) and basis != table.basis:
         raise ConfigError(
             str(path), "basis",
             f"the table's costs are {table.basis!r}, the allocation {allocation_src} was verified "
             f"on {basis!r}", fix,
-        )  # fmt: skip
+        )
     return table
 
 
@@ -341,4 +341,4 @@ def require_feasible(result: Any, world: World) -> None:
         fixes.append("add a robot type that can serve every point")
     fixes.append("or change the fleet (amarl synth shows what each allocation costs)")
     raise NoSafePolicyError(world.source_file, field, f"no safe policy: {said}",
-                            ", ".join(fixes))  # fmt: skip
+                            ", ".join(fixes))

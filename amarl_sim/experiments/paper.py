@@ -35,36 +35,22 @@ from pathlib import Path
 from typing import Any
 
 from amarl_sim.abstraction.confidence import clopper_pearson, t_interval
-from amarl_sim.errors import ConfigError
+from amarl_sim.experiments.methods import METHODS, method_title
+from amarl_sim.experiments.paper_grid import (
+    PAPER_EPISODES,
+    PAPER_FIGURES,
+    PAPER_GRID,
+    PAPER_LEARNERS,
+    PAPER_SEEDS,
+    ROBOT_TITLES_B,
+)
+from amarl_sim.learners import learner_order, learner_title
+from amarl_sim.util.errors import ConfigError
 
-#: Learners of each map's experiment in the paper (Section 6).
-PAPER_LEARNERS: dict[str, tuple[str, ...]] = {
-    "C": ("iql", "team_q", "wolf_phc"),
-    "A": ("iql", "wolf_phc"),
-    "B": ("iql",),
-}
-#: Robot types of each map's experiment: two Runners, and on Map B a Scutum beside them.
-PAPER_FLEETS: dict[str, str] = {
-    "C": "runner,runner",
-    "A": "runner,runner",
-    "B": "runner,runner,scutum",
-}
-#: The paper's grid: per map, its learners and fleet. Plain data at module level (the
-#: functions import reproduce and report when called), so both can import it.
-PAPER_GRID = {m: (PAPER_LEARNERS[m], PAPER_FLEETS[m]) for m in PAPER_LEARNERS}
-METHODS = ("rl", "amarl", "amarl-shield")
-#: The paper's figures each map's results stand for.
-PAPER_FIGURES = {"C": "Figures 4 and 5", "A": "Figures 6 and 7", "B": "Figure 8 and its tables"}
-#: The learners' names as the paper writes them.
-LEARNER_TITLES: dict[str, str] = {"iql": "Independent-Q", "team_q": "Team-Q", "wolf_phc": "WoLF-PHC"}
-TITLES = LEARNER_TITLES
-METHOD_TITLES = {"rl": "RL", "amarl": "AMARL", "amarl-shield": "AMARL + shield"}
-#: The paper's names of Map B's robots in its Figure 8 tables.
-ROBOT_TITLES_B = {"robot_0": "Runner One", "robot_1": "Runner Two", "robot_2": "Scutum One"}
 RECORD_FIELDS = [
     "learner", "method", "seed", "episode", "robot", "robot_type", "mission_success", "outcome",
     "team_risk", "risk", "battery_left_pct", "battery_category",
-]  # fmt: skip
+]
 TAIL = 50
 #: The share of the last TAIL episodes that must meet every requirement for the paper's "met
 #: all functional and safety requirements" to hold: the claim's per-episode probability.
@@ -72,8 +58,6 @@ COMPLIANT_SHARE = 0.95
 TABLE_EPISODES = (50, 100, 150, 200)
 #: A claim's verdict where the folder holds none of the runs it compares.
 NOT_TESTED = "not tested: the runs it needs are not in this folder"
-#: The paper's seeds and episodes per run (the grid ``amarl paper`` runs by default).
-PAPER_SEEDS, PAPER_EPISODES = tuple(range(5)), 200
 
 
 @dataclass(frozen=True)
@@ -116,16 +100,16 @@ class PaperConfig:
         for name in self.maps:
             if name not in PAPER_GRID:
                 raise ConfigError("paper", "maps", f"unknown map {name!r}",
-                                  f"use some of: {', '.join(PAPER_GRID)}")  # fmt: skip
+                                  f"use some of: {', '.join(PAPER_GRID)}")
         for method in self.methods:
             if method not in METHODS:
                 raise ConfigError("paper", "methods", f"unknown method {method!r}",
-                                  f"use some of: {', '.join(METHODS)}")  # fmt: skip
+                                  f"use some of: {', '.join(METHODS)}")
         for name, value in (("seeds", self.seeds), ("episodes", self.episodes),
-                            ("workers", self.workers)):  # fmt: skip
+                            ("workers", self.workers)):
             if value < 1:
                 raise ConfigError("paper", f"--{name}", f"must be >= 1, got {value}",
-                                  f"give --{name} 1 or more")  # fmt: skip
+                                  f"give --{name} 1 or more")
 
 
 def run(cfg: PaperConfig) -> Path:
@@ -152,7 +136,7 @@ def run(cfg: PaperConfig) -> Path:
             out=str(out / f"map_{name.lower()}"), learners=tuple(learners), fleet=fleet,
             methods=tuple(cfg.methods), progress=cfg.progress, backend=cfg.backend,
             address=cfg.address, train_overrides=dict(cfg.train_overrides),
-        ))  # fmt: skip
+        ))
     check_folder_kind(out, FolderKind.PAPER)  # not a training run's or a grid's folder
     for c in configs:
         reproduce.check_grid(c)
@@ -160,7 +144,7 @@ def run(cfg: PaperConfig) -> Path:
         grids = [reproduce.prepare(c) for c in configs]
         reproduce.run_grids(grids, backend=cfg.backend, workers=cfg.workers,
                             address=cfg.address, progress=cfg.progress, log_folder=out,
-                            desc=f"paper, maps {', '.join(cfg.maps)}")  # fmt: skip
+                            desc=f"paper, maps {', '.join(cfg.maps)}")
         for grid in grids:
             reproduce.finish(grid)
             bundle(grid.out)
@@ -181,7 +165,7 @@ def bundle(map_folder: Path) -> Path:
                 rows.append({
                     "learner": learner, "method": method, "seed": seed.removeprefix("seed"),
                     **{k: r.get(k, "") for k in RECORD_FIELDS[3:]},
-                })  # fmt: skip
+                })
     text = io.StringIO()
     writer = csv.DictWriter(text, RECORD_FIELDS, lineterminator="\n")
     writer.writeheader()
@@ -206,7 +190,7 @@ class _Run:
         e = self.episodes.setdefault(int(r["episode"]), {
             "success": r["mission_success"] == "1", "outcome": r["outcome"],
             "team_risk": float(r["team_risk"]), "battery": {}, "category": {}, "risk": {},
-        })  # fmt: skip
+        })
         e["battery"][r["robot"]] = float(r["battery_left_pct"])
         e["category"][r["robot"]] = r["battery_category"]
         e["risk"][r["robot"]] = float(r["risk"])
@@ -255,7 +239,7 @@ def map_figures(map_folder: Path) -> dict[str, Any]:
         # The paper's "successful policy": every requirement met (the mission, the risk
         # bound, every robot's battery minimum), not only the mission.
         compliant = [next((i + 1 for i, e in enumerate(r) if _meets(e, bound, minimum)), None)
-                     for r in runs]  # fmt: skip
+                     for r in runs]
         eps = [e for r in runs for e in r]
         robot_eps = [(rid, b) for e in eps for rid, b in e["battery"].items()]
         rows[(learner, method)] = {
@@ -266,16 +250,16 @@ def map_figures(map_folder: Path) -> dict[str, Any]:
             "first_compliant": _t([f for f in compliant if f is not None]),
             "never_compliant": sum(f is None for f in compliant),
             "compliant_last": _t([statistics.fmean(_meets(e, bound, minimum) for e in r)
-                                  for r in last]),  # fmt: skip
+                                  for r in last]),
             "risk_over": _cp(sum(e["team_risk"] > bound for e in eps), len(eps)),
             "risk_over_last": _cp(sum(e["team_risk"] > bound for r in last for e in r),
-                                  sum(len(r) for r in last)),  # fmt: skip
+                                  sum(len(r) for r in last)),
             "highest_team_risk": max(e["team_risk"] for e in eps),
             "battery_under": _cp(sum(b < minimum for _, b in robot_eps), len(robot_eps)),
             "success_last": _t([statistics.fmean(e["success"] for e in r) for r in last]),
             "team_risk_last": _t([statistics.fmean(e["team_risk"] for e in r) for r in last]),
             "battery_last": _t([statistics.fmean(statistics.fmean(e["battery"].values()) for e in r)
-                                for r in last]),  # fmt: skip
+                                for r in last]),
             "outcomes": dict(sorted(_count(e["outcome"] for e in eps).items())),
             "shares": _shares(e for e in eps),
             "curves": {
@@ -291,7 +275,7 @@ def _allocation_file(folder: Path) -> Path | None:
     """The allocation a map's AMARL runs were masked to: ``allocation.json`` beside the
     records (published) or the grid's ``synthesis/allocation.json``; None where no AMARL ran."""
     return next((p for p in (folder / "allocation.json", folder / "synthesis" / "allocation.json")
-                 if p.exists()), None)  # fmt: skip
+                 if p.exists()), None)
 
 
 def _mission(folder: Path):
@@ -303,7 +287,7 @@ def _mission(folder: Path):
     if name not in PAPER_GRID:
         raise ConfigError(str(folder), "(folder)", "holds records of an unknown map and no "
                           "allocation.json to take the risk bound and battery minimum from",
-                          f"name it map_<x> with x one of {', '.join(PAPER_GRID).lower()}")  # fmt: skip
+                          f"name it map_<x> with x one of {', '.join(PAPER_GRID).lower()}")
     return load_world(world_path(name), check_reachability=False).mission
 
 
@@ -311,7 +295,7 @@ def _meets(e: Mapping[str, Any], bound: float, minimum: float) -> bool:
     """An episode that meets every requirement: mission done, team risk within the bound,
     every robot at or above the battery minimum."""
     return bool(e["success"]) and e["team_risk"] <= bound and all(
-        b >= minimum for b in e["battery"].values())  # fmt: skip
+        b >= minimum for b in e["battery"].values())
 
 
 def _count(items: Iterable[str]) -> dict[str, int]:
@@ -338,7 +322,7 @@ def _table_at(runs: list[list[dict[str, Any]]], n: int) -> dict[str, Any]:
     return {
         "team_risk": _t([r[n - 1]["team_risk"] for r in runs]),
         "categories": {rid: _shares({"category": {rid: e["category"][rid]}} for e in block)
-                       for rid in robots},  # fmt: skip
+                       for rid in robots},
     }
 
 
@@ -348,7 +332,7 @@ def _table_at(runs: list[list[dict[str, Any]]], n: int) -> dict[str, Any]:
 def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
     """The paper's claims for one map, each with a verdict computed from the figures."""
     rows = fig["rows"]
-    learners = sorted({lr for lr, _ in rows}, key=lambda x: list(TITLES).index(x) if x in TITLES else 9)
+    learners = sorted({lr for lr, _ in rows}, key=learner_order)
     out = []
 
     def has(lr: str, m: str) -> bool:
@@ -357,7 +341,7 @@ def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
     # 1. AMARL meets the risk bound in every episode while RL often does not.
     amarl_over = sum(rows[(lr, "amarl")]["risk_over"]["k"] for lr in learners if has(lr, "amarl"))
     shield_over = sum(rows[(lr, "amarl-shield")]["risk_over"]["k"] for lr in learners
-                      if has(lr, "amarl-shield"))  # fmt: skip
+                      if has(lr, "amarl-shield"))
     rl_rates = [rows[(lr, "rl")]["risk_over"]["rate"] for lr in learners if has(lr, "rl")]
     rl_often = bool(rl_rates) and min(rl_rates) >= 0.1
     with_amarl = any(has(lr, "amarl") for lr in learners)
@@ -373,14 +357,14 @@ def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
     out.append({"claim": "AMARL meets the risk bound in every episode, RL often does not",
                 "verdict": verdict, "amarl_over": amarl_over if with_amarl else None,
                 "shield_over": shield_over if with_shield else None,
-                "rl_rates": rl_rates})  # fmt: skip
+                "rl_rates": rl_rates})
     # 2. AMARL finds a successful policy sooner: the first episode that meets every
     # requirement, a seed that never meets them counting as later than any that does.
     def first(r: Mapping[str, Any]) -> tuple[int, float]:
         return (r["never_compliant"], r["first_compliant"]["mean"])
 
     pairs = [(first(rows[(lr, "amarl")]), first(rows[(lr, "rl")]))
-             for lr in learners if has(lr, "amarl") and has(lr, "rl")]  # fmt: skip
+             for lr in learners if has(lr, "amarl") and has(lr, "rl")]
 
     def later(a: tuple[int, float], b: tuple[int, float]) -> bool:
         if a[0] != b[0]:
@@ -390,19 +374,19 @@ def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
     sooner = bool(pairs) and not any(later(a, r) for a, r in pairs)
     strictly = any(later(r, a) for a, r in pairs)
     verdict = (NOT_TESTED if not pairs else "holds" if sooner and strictly else
-               "no difference (both from the same episode)" if sooner else "does not hold")  # fmt: skip
+               "no difference (both from the same episode)" if sooner else "does not hold")
     out.append({"claim": "AMARL finds a successful policy sooner", "verdict": verdict,
                 "learners": [lr for lr in learners if has(lr, "amarl") and has(lr, "rl")],
                 "pairs": [(a[1], r[1]) for a, r in pairs],
-                "never": [(a[0], r[0]) for a, r in pairs]})  # fmt: skip
+                "never": [(a[0], r[0]) for a, r in pairs]})
     # 3. Battery is conserved as well or better.
     pairs = [(rows[(lr, "amarl")]["battery_last"]["mean"], rows[(lr, "rl")]["battery_last"]["mean"])
-             for lr in learners if has(lr, "amarl") and has(lr, "rl")]  # fmt: skip
+             for lr in learners if has(lr, "amarl") and has(lr, "rl")]
     better = bool(pairs) and all(a >= r for a, r in pairs)
     out.append({"claim": "battery is conserved as well or better",
                 "verdict": NOT_TESTED if not pairs else "holds" if better else "does not hold",
                 "pairs": pairs,
-                "learners": [lr for lr in learners if has(lr, "amarl") and has(lr, "rl")]})  # fmt: skip
+                "learners": [lr for lr in learners if has(lr, "amarl") and has(lr, "rl")]})
     # 4. AMARL meets every functional and safety requirement (the paper on Map B): in at
     # least 95 % of the last 50 episodes (the claim's per-episode probability; mean over
     # seeds), for every learner.
@@ -411,12 +395,12 @@ def claims(fig: Mapping[str, Any]) -> list[dict[str, Any]]:
         return bool(runs) and all(r["compliant_last"]["mean"] >= COMPLIANT_SHARE for r in runs)
 
     shares = {m: [rows[(lr, m)]["compliant_last"]["mean"] for lr in learners if has(lr, m)]
-              for m in METHODS}  # fmt: skip
+              for m in METHODS}
     verdict = ("holds" if meets("amarl") else "holds only with the shield"
                if meets("amarl-shield") else NOT_TESTED if not (shares["amarl"] or shares[
-                   "amarl-shield"]) else "does not hold")  # fmt: skip
+                   "amarl-shield"]) else "does not hold")
     out.append({"claim": "AMARL meets every functional and safety requirement",
-                "verdict": verdict, "shares": shares, "learners": learners})  # fmt: skip
+                "verdict": verdict, "shares": shares, "learners": learners})
     return out
 
 
@@ -432,7 +416,7 @@ def _fmt_t(t: Mapping[str, float], digits: int = 2, lo: float = -math.inf,
     if t["n"] < 2:
         return f"{t['mean']:.{digits}f}"
     return (f"{t['mean']:.{digits}f} [{max(lo, t['lo']):.{digits}f}, "
-            f"{min(hi, t['hi']):.{digits}f}]")  # fmt: skip
+            f"{min(hi, t['hi']):.{digits}f}]")
 
 
 def _fmt_cp(c: Mapping[str, float]) -> str:
@@ -443,11 +427,11 @@ def map_section(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -
     """The markdown of one map: allocation, figures, summary table, claims, tables."""
     alloc = fig["allocation"]
     lines = [f"## Map {name}" + (f" (the paper's {PAPER_FIGURES[name]})" if name in PAPER_FIGURES
-                                  else ""), ""]  # fmt: skip
+                                  else ""), ""]
     lines += [f"Risk bound {fig['bound']:g}, battery minimum {fig['minimum']:g} %.", ""]
     if alloc is None:
         lines += ["No AMARL run in this folder, so no allocation: the bound and the minimum are "
-                  "the world's mission.", ""]  # fmt: skip
+                  "the world's mission.", ""]
     else:
         lines += _allocation_lines(alloc)
     lines += _results_lines(name, fig, figures)
@@ -459,7 +443,7 @@ def _allocation_lines(alloc: Mapping[str, Any]) -> list[str]:
     lines = ["The allocation AMARL was masked to (`allocation.json`):", "",
               "| robot | type | points | verified battery left % | verified risk | "
               "most risk of a masked route | most energy % of a masked route |",
-              "|---|---|---|---|---|---|---|"]  # fmt: skip
+              "|---|---|---|---|---|---|---|"]
     for r in alloc["robots"]:
         lines.append(
             f"| {r['robot_id']} | {r['robot_type']} | {', '.join(r['points']) or '-'} | "
@@ -468,9 +452,9 @@ def _allocation_lines(alloc: Mapping[str, Any]) -> list[str]:
             f"{'-' if r.get('mask_energy_pct') is None else format(r['mask_energy_pct'], '.1f')} |"
         )
     shield = "the mask alone does not keep every limit (the shield is required)" if alloc.get(
-        "requires_shield") else "the mask alone keeps every limit"  # fmt: skip
+        "requires_shield") else "the mask alone keeps every limit"
     return lines + ["", f"Team: verified risk {alloc['completed_team_risk']:.4f}; {shield}. "
-                    f"Claim: {claim or '-'}{_joint_note(alloc)}", ""]  # fmt: skip
+                    f"Claim: {claim or '-'}{_joint_note(alloc)}", ""]
 
 
 def _joint_note(alloc: Mapping[str, Any]) -> str:
@@ -510,14 +494,14 @@ def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]
               f"team risk over the bound, all episodes | highest team risk | success, last {tail} | "
               f"every requirement met, last {tail} | "
               f"team risk, last {tail} | battery left %, last {tail} | outcomes |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (learner, method), r in rows.items():
         outcomes = ", ".join(f"{k} {v}" for k, v in r["outcomes"].items())
         never = f" ({r['never_successful']} never)" if r["never_successful"] else ""
         never_ok = f" ({r['never_compliant']} never)" if r["never_compliant"] else ""
         n_eps = r["episodes"] // max(1, r["seeds"])
         lines.append(
-            f"| {TITLES.get(learner, learner)} | {METHOD_TITLES.get(method, method)} | "
+            f"| {learner_title(learner)} | {method_title(method)} | "
             f"{r['seeds']} x {n_eps} | {_fmt_t(r['first_success'], 1, 1, n_eps)}{never} | "
             f"{_fmt_t(r['first_compliant'], 1, 1, n_eps)}{never_ok} | "
             f"{_fmt_cp(r['risk_over'])} | {r['highest_team_risk']:.4f} | "
@@ -534,12 +518,12 @@ def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]
                 return "-" if k is None else str(k)
 
             detail = (f"AMARL episodes over the bound: {over(c['amarl_over'])}; with the "
-                      f"shield: {over(c['shield_over'])}; RL's share over it: {rl or '-'}")  # fmt: skip
+                      f"shield: {over(c['shield_over'])}; RL's share over it: {rl or '-'}")
         elif "shares" in c:
             detail = (f"share of the last {tail} episodes meeting every requirement, mean over "
                       f"seeds, at least {100 * COMPLIANT_SHARE:.0f} % needed: ") + ("; ".join(
-                f"{METHOD_TITLES[m]} " + ", ".join(f"{100 * x:.0f} %" for x in v)
-                for m, v in c["shares"].items() if v) or "-")  # fmt: skip
+                f"{method_title(m)} " + ", ".join(f"{100 * x:.0f} %" for x in v)
+                for m, v in c["shares"].items() if v) or "-")
         elif "never" in c:
             def when(x: float, never: int) -> str:
                 if math.isnan(x):
@@ -547,31 +531,31 @@ def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]
                 return f"{x:.1f}" + (f" ({never} seeds never)" if never else "")
 
             detail = "first episode meeting every requirement, mean over seeds: " + ("; ".join(
-                f"{TITLES.get(lr, lr)} AMARL {when(a, na)} against RL {when(r, nr)}"
+                f"{learner_title(lr)} AMARL {when(a, na)} against RL {when(r, nr)}"
                 for lr, (a, r), (na, nr) in zip(c["learners"], c["pairs"], c["never"], strict=True))
-                or "-")  # fmt: skip
+                or "-")
         else:
             detail = f"battery left %, last {tail} episodes: " + ("; ".join(
-                f"{TITLES.get(lr, lr)} AMARL {a:.1f} against RL {r:.1f}"
-                for lr, (a, r) in zip(c["learners"], c["pairs"], strict=True)) or "-")  # fmt: skip
+                f"{learner_title(lr)} AMARL {a:.1f} against RL {r:.1f}"
+                for lr, (a, r) in zip(c["learners"], c["pairs"], strict=True)) or "-")
         lines.append(f"- **{c['claim']}**: {c['verdict']} ({detail}).")
     tables = [(k, r["tables"]) for k, r in rows.items() if r["tables"]]
     if name == "B" and tables:
         lines += ["", "The paper's Map B tables: the team risk of episode N (mean across seeds, "
                   "t interval) and, per robot, the battery categories of episodes N-49..N "
-                  "(share of robot-episodes):", ""]  # fmt: skip
+                  "(share of robot-episodes):", ""]
         for (learner, method), t in tables:
-            lines += [f"{TITLES.get(learner, learner)}, {METHOD_TITLES.get(method, method)}:", "",
+            lines += [f"{learner_title(learner)}, {method_title(method)}:", "",
                       "| episode | team risk | " + " | ".join(
                           f"{ROBOT_TITLES_B.get(rid, rid)}: Failed / Acceptable / Efficient / Highly Efficient"
                           for rid in sorted(next(iter(t.values()))["categories"])) + " |",
-                      "|---|---|" + "---|" * len(next(iter(t.values()))["categories"])]  # fmt: skip
+                      "|---|---|" + "---|" * len(next(iter(t.values()))["categories"])]
             for n, row in t.items():
                 cells = [
                     " / ".join(f"{100 * row['categories'][rid].get(cat, 0.0):.0f}"
                                for cat in ("Failed", "Acceptable", "Efficient", "Highly Efficient"))
                     for rid in sorted(row["categories"])
-                ]  # fmt: skip
+                ]
                 lines.append(f"| {n} | {_fmt_t(row['team_risk'], 4, 0)} | " + " | ".join(cells) + " |")
             lines.append("")
     return lines
@@ -587,20 +571,20 @@ def plot_map(name: str, fig: Mapping[str, Any], out: Path) -> dict[str, str]:
     out.mkdir(parents=True, exist_ok=True)
     f, axes = plt.subplots(1, len(learners), figsize=(5.2 * len(learners), 4), squeeze=False)
     for ax, learner in zip(axes[0], learners, strict=True):
-        curves = {METHOD_TITLES[m]: rows[(learner, m)]["curves"]["risk"] for m in METHODS
-                  if (learner, m) in rows}  # fmt: skip
-        plot_risk(ax, curves, fig["bound"], f"{TITLES.get(learner, learner)}, map {name}")
+        curves = {method_title(m): rows[(learner, m)]["curves"]["risk"] for m in METHODS
+                  if (learner, m) in rows}
+        plot_risk(ax, curves, fig["bound"], f"{learner_title(learner)}, map {name}")
     f.tight_layout()
     f.savefig(out / "risk.png", dpi=110)
     plt.close(f)
     f, axes = plt.subplots(2, len(learners), figsize=(5.2 * len(learners), 6.6), squeeze=False,
-                           gridspec_kw={"height_ratios": [3, 1.2]})  # fmt: skip
+                           gridspec_kw={"height_ratios": [3, 1.2]})
     for col, learner in enumerate(learners):
-        curves = {METHOD_TITLES[m]: rows[(learner, m)]["curves"]["battery"] for m in METHODS
-                  if (learner, m) in rows}  # fmt: skip
-        shares = {METHOD_TITLES[m]: rows[(learner, m)]["shares"] for m in METHODS if (learner, m) in rows}
+        curves = {method_title(m): rows[(learner, m)]["curves"]["battery"] for m in METHODS
+                  if (learner, m) in rows}
+        shares = {method_title(m): rows[(learner, m)]["shares"] for m in METHODS if (learner, m) in rows}
         plot_battery(axes[0][col], axes[1][col], curves, shares, fig["minimum"],
-                     f"{TITLES.get(learner, learner)}, map {name}")  # fmt: skip
+                     f"{learner_title(learner)}, map {name}")
     f.tight_layout()
     f.savefig(out / "battery.png", dpi=110)
     plt.close(f)
@@ -636,7 +620,7 @@ def render(source: Path, figure_prefix: str = "", with_figures: bool = True) -> 
         figures = {}
         if with_figures:
             figures = {k: f"{figure_prefix}{folder.name}/{v}" for k, v in
-                       {"risk": "risk.png", "battery": "battery.png"}.items()}  # fmt: skip
+                       {"risk": "risk.png", "battery": "battery.png"}.items()}
         lines += map_section(name, fig, figures)
     return "\n".join(lines).rstrip("\n") + "\n"
 
@@ -644,7 +628,7 @@ def render(source: Path, figure_prefix: str = "", with_figures: bool = True) -> 
 def _grid_sentence(figs: Mapping[str, Mapping[str, Any]]) -> str:
     """What grid the records hold: the paper's (in its words), or what this folder has."""
     grid = {name: {lr: sorted((m for (lr2, m) in fig["rows"] if lr2 == lr), key=METHODS.index)
-                   for lr, _ in fig["rows"]} for name, fig in figs.items()}  # fmt: skip
+                   for lr, _ in fig["rows"]} for name, fig in figs.items()}
     runs = [r for fig in figs.values() for r in fig["rows"].values()]
     paper = (
         list(grid) == list(PAPER_GRID)
@@ -652,7 +636,7 @@ def _grid_sentence(figs: Mapping[str, Mapping[str, Any]]) -> str:
         and all(ms == list(METHODS) for m in grid for ms in grid[m].values())
         and all(tuple(r["seed_ids"]) == PAPER_SEEDS and r["episodes_per_run"] == [PAPER_EPISODES]
                 for r in runs)
-    )  # fmt: skip
+    )
     if paper:
         return (
             "The grid is the paper's Section 6 with the shield beside it: Map C with "
@@ -667,17 +651,17 @@ def _grid_sentence(figs: Mapping[str, Mapping[str, Any]]) -> str:
     def seeds(ids: Sequence[int]) -> str:
         return (f"seed {ids[0]}" if len(ids) == 1 else f"seeds {ids[0]}-{ids[-1]}"
                 if list(ids) == list(range(ids[0], ids[-1] + 1)) else
-                "seeds " + ", ".join(map(str, ids)))  # fmt: skip
+                "seeds " + ", ".join(map(str, ids)))
 
     parts = []
     for name, learners in grid.items():
         rows = figs[name]["rows"]
         ids = sorted({i for r in rows.values() for i in r["seed_ids"]})
         eps = sorted({n for r in rows.values() for n in r["episodes_per_run"]})
-        who = "; ".join(f"{TITLES.get(lr, lr)} as " + ", ".join(METHOD_TITLES.get(m, m) for m in ms)
-                        for lr, ms in learners.items())  # fmt: skip
+        who = "; ".join(f"{learner_title(lr)} as " + ", ".join(method_title(m) for m in ms)
+                        for lr, ms in learners.items())
         parts.append(f"Map {name}: {who} ({seeds(ids)}, "
-                     f"{' or '.join(map(str, eps))} episodes each)")  # fmt: skip
+                     f"{' or '.join(map(str, eps))} episodes each)")
     return (
         "This folder holds a smaller grid than the paper's (Section 6: Maps C, A and B, each of "
         "their learners as RL, AMARL and AMARL with the shield, seeds 0-4, 200 episodes each), "
@@ -697,7 +681,7 @@ def _map_folders(source: Path) -> list[tuple[str, Path]]:
         raise ConfigError(str(source), "(folder)", f"holds no folder of the paper's maps with "
                           f"records ({maps}); the report is of the paper's grid",
                           "give an amarl paper output folder or docs/results; a grid of "
-                          "another world has its own summary.md")  # fmt: skip
+                          "another world has its own summary.md")
     return found
 
 
@@ -723,7 +707,7 @@ def publish(source: Path, docs: Path) -> Path:
     if docs.exists() and not docs.is_dir():
         raise ConfigError(str(docs), "--publish", "is an existing file, not a folder",
                           "give a folder for the records (its page is written beside it, "
-                          "<folder>.md)")  # fmt: skip
+                          "<folder>.md)")
     folders = _map_folders(source)
     for name, folder in folders:
         if (folder / "runs").is_dir():
@@ -746,7 +730,7 @@ def check(source: Path, page: Path) -> list[str]:
     if not page.is_file():
         raise ConfigError(str(page), "--check", "no such page to check",
                           f"publish one first (amarl report <paper folder> --publish "
-                          f"{page.with_suffix('')}), or give the folder whose .md page it is")  # fmt: skip
+                          f"{page.with_suffix('')}), or give the folder whose .md page it is")
     for _, folder in _map_folders(Path(source)):
         if (folder / "runs").is_dir():
             bundle(folder)  # a grid's runs, gathered as --publish gathers them
@@ -770,7 +754,7 @@ def to_html(markdown: str, base: Path) -> str:
     out = ["<!doctype html><html><head><meta charset='utf-8'><title>amarl_sim results</title>",
            "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-"
            "collapse:collapse;font-size:13px}td,th{border:1px solid #bbb;padding:3px 6px}"
-           "img{max-width:100%}</style></head><body>"]  # fmt: skip
+           "img{max-width:100%}</style></head><body>"]
     lines = markdown.splitlines()
     i = 0
     while i < len(lines):

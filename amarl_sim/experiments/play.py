@@ -16,10 +16,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from amarl_sim.env import PatrolEnv, RenderConfig, RewardConfig
-from amarl_sim.errors import ConfigError
 from amarl_sim.experiments import policy as policy_file
 from amarl_sim.experiments.train import option_mask, shield_for
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
+from amarl_sim.util.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -51,10 +51,10 @@ class PlayConfig:
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ConfigError("play", "--episodes", f"must be >= 1, got {self.episodes}",
-                              "give --episodes 1 or more")  # fmt: skip
+                              "give --episodes 1 or more")
         if self.seed < 0:
             raise ConfigError("play", "--seed", f"must be >= 0, got {self.seed}",
-                              "give --seed 0 or more")  # fmt: skip
+                              "give --seed 0 or more")
         check_run_seed(self.seed, self.episodes, "play", "--seed")
 
 
@@ -68,8 +68,8 @@ def run(cfg: PlayConfig) -> dict[str, Any]:
     from amarl_sim import assets
     from amarl_sim.abstraction.table import AbstractionTable
     from amarl_sim.fleet import load_robot_types, make_fleet
-    from amarl_sim.outpaths import check_output_file
     from amarl_sim.plant import load_plant
+    from amarl_sim.util.outpaths import check_output_file
     from amarl_sim.world import load_world
 
     wall0 = time.perf_counter()
@@ -94,11 +94,11 @@ def run(cfg: PlayConfig) -> dict[str, Any]:
         raise
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(pol.path, "allocation", f"a damaged policy file: {exc}",
-                          policy_file.REEXPORT) from None  # fmt: skip
+                          policy_file.REEXPORT) from None
     plant = load_plant(world_spec, fleet_spec, policy_file.located(pol, pol.fleet_file, "fleet"),
-                       progress=cfg.progress)  # fmt: skip
+                       progress=cfg.progress)
     env = PatrolEnv(plant, allocation=quotas, reward=reward, shield=shield, noise=cfg.noise,
-                    video=cfg.video, render_config=cfg.render)  # fmt: skip
+                    video=cfg.video, render_config=cfg.render)
     key = policy_file.observation_key(pol, env.observation_names)
     mission = plant.world.mission
     episodes = []
@@ -156,7 +156,7 @@ def play_episode(env: PatrolEnv, learner, key, seed: int) -> dict[str, Any]:
         for a in ready:  # all of this instant's deciders first, as in training (Team-Q)
             learner.deciding(a, masks[a])
         actions = {a: learner.greedy(a, key(obs[a]["observation"]), masks[a], joint)
-                   for a in ready}  # fmt: skip
+                   for a in ready}
         obs, rewards, _, _, infos = env.step(actions)
         for a, r in rewards.items():
             returns[a] += r
@@ -208,14 +208,14 @@ def format_report(report: dict[str, Any]) -> str:
         )
         line = (f"episode {ep['episode']} (seed {ep['seed']}): {ep['outcome']:8} team risk "
                 f"{ep['team_risk']:.4f} {risk} the bound {bound:g}; battery {batteries} "
-                f"(minimum {low:g} %); {ep['sim_time_s']:.0f} s")  # fmt: skip
+                f"(minimum {low:g} %); {ep['sim_time_s']:.0f} s")
         if ep["failure"]:
             line += f"; {ep['failure']}"
         lines.append(line)
     s = report["summary"]
     lines.append(f"{_n(s['episodes'], 'episode')}: {_n(s['successes'], 'success', 'successes')}, "
                  f"{s['risk_violations']} above the risk bound, {s['battery_violations']} below "
-                 "the battery minimum")  # fmt: skip
+                 "the battery minimum")
     if report["video"]:
         lines.append(f"video: {report['video']} ({report['video_renderer']})")
     return "\n".join(lines)

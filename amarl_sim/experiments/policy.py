@@ -9,7 +9,7 @@ entries the learner's states are made of. ``amarl train`` writes ``policy.json``
 folder; :func:`export` makes one from any finished run folder, also from runs made before the
 policy files existed.
 
-Reading (:func:`read`) refuses, with a :class:`~amarl_sim.errors.ConfigError` naming the file
+Reading (:func:`read`) refuses, with a :class:`~amarl_sim.util.errors.ConfigError` naming the file
 and field, anything but this program's format and version; :func:`check_plant` refuses a world
 or fleet whose hash differs from the policy's.
 """
@@ -21,19 +21,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from amarl_sim.cachefile import write_text_atomic
 from amarl_sim.env import OBSERVATION_VERSION, observation_names
-from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.checks import check_allocation_table, read_json_file
+from amarl_sim.experiments.methods import METHODS
 from amarl_sim.fleet import Fleet
 from amarl_sim.learners import LEARNERS, Learner, make_learner
+from amarl_sim.util.cachefile import write_text_atomic
+from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import World
 
 #: The ``format`` field of every policy file.
 FORMAT = "amarl_sim.policy"
 #: The layout version this program writes and reads; bumped when the layout changes.
 FORMAT_VERSION = 1
-_METHODS = ("rl", "amarl", "amarl-shield")
 #: The fix a policy file that cannot be read is given.
 REEXPORT = "export it again from its run folder with this program (amarl export RUN_DIR --out FILE)"
 #: The fields every policy file has, with their JSON types.
@@ -43,7 +43,7 @@ _FIELDS: tuple[tuple[tuple[str, ...], type], ...] = (
     (("fleet", "robots"), list), (("method",), str), (("learner", "name"), str),
     (("learner", "config"), dict), (("learner", "state"), dict),
     (("observation", "names"), list), (("actions",), list), (("training",), dict),
-)  # fmt: skip
+)
 
 
 @dataclass(frozen=True)
@@ -101,12 +101,12 @@ class Policy:
         """The trained learner, restored from its state (its ``greedy`` is the policy)."""
         lrn = self.data["learner"]
         learner = make_learner(lrn["name"], self.data["fleet"]["robots"],
-                               len(self.data["actions"]), lrn["config"])  # fmt: skip
+                               len(self.data["actions"]), lrn["config"])
         try:
             learner.load_state_dict(lrn["state"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ConfigError(self.path, "learner.state", f"not a state of {lrn['name']}: {exc}",
-                              REEXPORT) from None  # fmt: skip
+                              REEXPORT) from None
         return learner
 
 
@@ -127,13 +127,13 @@ def build(run_dir: str | Path) -> dict[str, Any]:
     run = Path(run_dir)
     if not (run / "config.json").is_file():
         raise ConfigError(str(run), "config.json", "not a training run folder (no config.json)",
-                          "give the folder amarl train wrote")  # fmt: skip
+                          "give the folder amarl train wrote")
     cfg = read_json_file(run / "config.json", "run config")
     state_file = run / "learner_state.json"
     if not state_file.is_file():
         raise ConfigError(str(state_file), "(file)", "the run has not finished: its learner state "
                           "is written when its last episode is done",
-                          "resume it with the same amarl train command")  # fmt: skip
+                          "resume it with the same amarl train command")
     state = read_json_file(state_file, "learner state")
     learner_cfg = read_json_file(run / "learner_config.json", "learner settings")
     checkpoint = read_json_file(run / "checkpoint.json", "checkpoint")
@@ -141,11 +141,11 @@ def build(run_dir: str | Path) -> dict[str, Any]:
         method, learner_name = str(cfg["method"]), str(cfg["learner"])
         world_source, fleet_spec = str(cfg["world"]), str(cfg["fleet"])
         fleet_file = cfg.get("fleet_file")
-        if method not in _METHODS or learner_name not in LEARNERS:
+        if method not in METHODS or learner_name not in LEARNERS:
             raise ValueError(f"method {method!r} or learner {learner_name!r}")
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(str(run / "config.json"), "(top level)", f"not a run config: {exc}",
-                          "give the folder amarl train wrote") from None  # fmt: skip
+                          "give the folder amarl train wrote") from None
     # A world or fleet file given by a relative path was relative to where training ran.
     world_file = None if world_source.upper() in assets.WORLDS else _found(run, cfg, world_source)
     world = load_world(assets.world_path(str(world_file or world_source)), check_reachability=False)
@@ -162,13 +162,13 @@ def build(run_dir: str | Path) -> dict[str, Any]:
         tables = [run / "abstraction.json", run / "synthesis" / "abstraction.json"]
         if cfg.get("allocation_file"):
             tables[:0] = [Path(a).parent / "abstraction.json"
-                          for a in recorded_paths(run, cfg, str(cfg["allocation_file"]))]  # fmt: skip
+                          for a in recorded_paths(run, cfg, str(cfg["allocation_file"]))]
         found = next((t for t in tables if t.is_file()), None)
         if found is None:
             raise ConfigError(str(tables[-1]), "(file)", "the shield's abstraction table is "
-                              "missing", "keep abstraction.json next to allocation.json")  # fmt: skip
+                              "missing", "keep abstraction.json next to allocation.json")
         check_allocation_table(found, allocation if isinstance(allocation, dict) else {},
-                               run / "allocation.json")  # fmt: skip
+                               run / "allocation.json")
         abstraction = read_json_file(found, "abstraction table")
     version = checkpoint.get("observation_version", 1) if isinstance(checkpoint, dict) else 1
     return {
@@ -191,7 +191,7 @@ def build(run_dir: str | Path) -> dict[str, Any]:
         "shield": {"abstraction": abstraction} if abstraction is not None else None,
         "training": {"run": run.name, "episodes": checkpoint.get("episodes_done"),
                      "seed": cfg.get("seed"), "noise": cfg.get("noise", True), "config": cfg},
-    }  # fmt: skip
+    }
 
 
 def _found(run: Path, cfg: dict[str, Any], recorded: str) -> Path | None:
@@ -235,7 +235,7 @@ def recorded_paths(run: Path, cfg: dict[str, Any], recorded: str) -> list[Path]:
 
 def export(run_dir: str | Path, path: str | Path) -> Path:
     """Write the policy of the finished run in ``run_dir`` to ``path`` (JSON); returns it."""
-    from amarl_sim.outpaths import check_output_file
+    from amarl_sim.util.outpaths import check_output_file
 
     check_output_file(str(path), "policy file", (".json",))
     data = build(run_dir)
@@ -252,12 +252,12 @@ def read(path: str | Path) -> Policy:
     data = read_json_file(Path(path), "policy file", "give a policy file that amarl train wrote")
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise ConfigError(src, "format", f"not a policy file (format {FORMAT!r} expected)",
-                          "give a policy.json written by amarl train or amarl export")  # fmt: skip
+                          "give a policy.json written by amarl train or amarl export")
     version = data.get("format_version")
     if version != FORMAT_VERSION:
         age = "an older" if isinstance(version, int) and version < FORMAT_VERSION else "an unknown"
         raise ConfigError(src, "format_version", f"{age} format version {version!r}; this program "
-                          f"reads version {FORMAT_VERSION}", REEXPORT)  # fmt: skip
+                          f"reads version {FORMAT_VERSION}", REEXPORT)
     for keys, kind in _FIELDS:
         value: Any = data
         for k in keys:
@@ -265,7 +265,7 @@ def read(path: str | Path) -> Policy:
         if not isinstance(value, kind) or isinstance(value, bool):
             raise ConfigError(src, ".".join(keys), f"missing, or not a {kind.__name__}", REEXPORT)
     checks = (
-        ("method", data["method"] in _METHODS, f"unknown method {data['method']!r}"),
+        ("method", data["method"] in METHODS, f"unknown method {data['method']!r}"),
         ("learner.name", data["learner"]["name"] in LEARNERS,
          f"unknown learner {data['learner']['name']!r}"),
         ("allocation", (data["method"] == "rl") == (data.get("allocation") is None),
@@ -273,7 +273,7 @@ def read(path: str | Path) -> Policy:
         ("shield.abstraction",
          data["method"] != "amarl-shield" or isinstance((data.get("shield") or {}).get("abstraction"), dict),
          "an amarl-shield policy carries the table its shield decides on"),
-    )  # fmt: skip
+    )
     for field, ok, problem in checks:
         if not ok:
             raise ConfigError(src, field, problem, REEXPORT)
@@ -293,14 +293,14 @@ def check_plant(policy: Policy, world: World, fleet: Fleet) -> None:
             f"the policy was trained for world {mine['world']['name']} (hash "
             f"{mine['world']['hash']}), not this {world.name} (hash {world.hash})",
             "play it on the world it was trained for, or train a policy for this one",
-        )  # fmt: skip
+        )
     if mine["fleet"]["hash"] != fleet.hash:
         raise ConfigError(
             policy.path, "fleet.hash",
             f"the policy was trained for the fleet {mine['fleet']['spec']} (hash "
             f"{mine['fleet']['hash']}), not {fleet.spec} (hash {fleet.hash})",
             "play it with the fleet it was trained for, or train a policy for this one",
-        )  # fmt: skip
+        )
 
 
 def observation_key(policy: Policy, names: tuple[str, ...]):
@@ -312,7 +312,7 @@ def observation_key(policy: Policy, names: tuple[str, ...]):
     missing = [n for n in policy.observation if n not in names]
     if missing:
         raise ConfigError(policy.path, "observation.names", f"entries {missing} are not in this "
-                          f"env's observation {list(names)}", REEXPORT)  # fmt: skip
+                          f"env's observation {list(names)}", REEXPORT)
     index = [names.index(n) for n in policy.observation]
 
     def key(observation) -> tuple[int, ...]:
@@ -322,4 +322,4 @@ def observation_key(policy: Policy, names: tuple[str, ...]):
 
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "OBSERVATION_VERSION", "Policy", "build", "check_plant",
-           "export", "observation_key", "read"]  # fmt: skip
+           "export", "observation_key", "read"]

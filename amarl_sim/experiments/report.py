@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from amarl_sim.experiments.methods import method_title
 from amarl_sim.experiments.metrics import BatteryCategory, episodes_to_first_success
-from amarl_sim.experiments.paper import LEARNER_TITLES, METHOD_TITLES
+from amarl_sim.learners import learner_title
 
 CATEGORY_COLOURS = {
     BatteryCategory.FAILED.value: "#c0392b",
@@ -26,7 +27,7 @@ CATEGORY_COLOURS = {
     BatteryCategory.HIGHLY_EFFICIENT.value: "#1f618d",
 }
 #: One colour per method (the curve labels), whichever methods a figure shows.
-#: Each method's colour, by its title (``METHOD_TITLES``), the same in every figure.
+#: Each method's colour, by its title (``Method.title``), the same in every figure.
 METHOD_COLOURS = {"RL": "tab:blue", "AMARL": "tab:orange", "AMARL + shield": "tab:green"}
 
 
@@ -41,7 +42,7 @@ def read_episodes(csv_path: Path) -> list[dict[str, Any]]:
                 "team_risk": float(row["team_risk"]), "battery": {}, "category": {},
                 "sim_time_s": float(row["sim_time_s"]), "wall_time_s": float(row["wall_time_s"]),
                 "failure": row["failure"],
-            })  # fmt: skip
+            })
             e["battery"][row["robot"]] = float(row["battery_left_pct"])
             e["category"][row["robot"]] = row["battery_category"]
     return [by_ep[k] for k in sorted(by_ep)]
@@ -62,7 +63,7 @@ def summarise_run(csv_path: Path, max_risk: float, tail: int = 50) -> dict[str, 
             statistics.fmean(e["battery"].values()) for e in last
         )
         if last
-        else math.nan,  # fmt: skip
+        else math.nan,
     }
 
 
@@ -110,7 +111,7 @@ def _spread(ax, series: list[list[float]], colour: str, lo: float, hi: float) ->
     x = np.arange(1, len(mean) + 1)
     if len(series) >= MIN_SEEDS_FOR_BAND:
         ax.fill_between(x, np.clip(low, lo, hi), np.clip(high, lo, hi), color=colour, alpha=0.2,
-                        lw=0)  # fmt: skip
+                        lw=0)
         return float(np.nanmax(np.clip(high, lo, hi)))
     runs = np.array([list(s)[: len(mean)] for s in series], dtype=float)
     for run in runs:
@@ -124,7 +125,7 @@ def _few_seeds_note(ax, curves: dict[str, list[list[float]]]) -> None:
         n = " or ".join(map(str, few))
         seeds = "seeds" if max(few) > 1 else "seed"
         ax.text(0.01, 0.01, f"n = {n} {seeds}: each seed drawn thin (too few for a 95 % band)",
-                transform=ax.transAxes, fontsize=7, va="bottom")  # fmt: skip
+                transform=ax.transAxes, fontsize=7, va="bottom")
 
 
 def plot_risk(ax, curves: dict[str, list[list[float]]], max_risk: float, title: str) -> None:
@@ -148,7 +149,7 @@ def plot_risk(ax, curves: dict[str, list[list[float]]], max_risk: float, title: 
 
 
 def plot_battery(ax_line, ax_bar, curves: dict[str, list[list[float]]],
-                 shares: dict[str, dict[str, float]], min_battery: float, title: str) -> None:  # fmt: skip
+                 shares: dict[str, dict[str, float]], min_battery: float, title: str) -> None:
     """Battery left per episode (mean over robots and seeds) and the category shares."""
     for label, series in curves.items():
         mean, _, _ = mean_band(series)
@@ -173,7 +174,7 @@ def plot_battery(ax_line, ax_bar, curves: dict[str, list[list[float]]],
     ax_bar.set_xlabel("share of robot-episodes")
     # Below the bars, not on them: inside, it hid the RL bar's Failed share.
     ax_bar.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.42), ncol=4,
-                  frameon=False)  # fmt: skip
+                  frameon=False)
 
 
 def category_shares(episodes: list[dict[str, Any]]) -> dict[str, float]:
@@ -209,12 +210,12 @@ def draw_runtime_marks(ax, marks: dict[str, Any], legend: bool = True) -> None:
     episode ``e`` is drawn at ``x = e + 1``: a mark sits before the first episode it affects."""
     if marks["change"] is not None:
         ax.axvline(marks["change"] + 0.5, color="black", ls="--", lw=1,
-                   label=f"plant change: {marks['scenario']}")  # fmt: skip
+                   label=f"plant change: {marks['scenario']}")
     for i, (episode, outcome) in enumerate(marks["resyntheses"]):
         safe = outcome == "re-synthesised"
         ax.axvline(episode + 0.5, color="tab:purple" if safe else "black", ls=":", lw=1.5,
                    label=(("re-synthesis" if safe else "no safe allocation: run stopped")
-                          if i == 0 or not safe else None))  # fmt: skip
+                          if i == 0 or not safe else None))
     if legend and (marks["change"] is not None or marks["resyntheses"]):
         ax.legend(fontsize=8, loc="upper right")
 
@@ -224,7 +225,7 @@ def _run_label(out: Path) -> str:
     The method's title keeps its colour the same as in the grid's figures."""
     try:
         cfg = json.loads((out / "config.json").read_text())
-        return METHOD_TITLES[cfg["method"]]
+        return method_title(cfg["method"])
     except (OSError, ValueError, KeyError, TypeError):
         return out.name
 
@@ -238,7 +239,7 @@ def plot_run(csv_path: Path, out: Path, world) -> None:
     marks = runtime_marks(out)
     fig, ax = plt.subplots(figsize=(8, 4))
     plot_risk(ax, {label: [[e["team_risk"] for e in eps]]}, world.mission.max_risk,
-              f"Team risk per episode (the robots' doses summed), map {world.name}")  # fmt: skip
+              f"Team risk per episode (the robots' doses summed), map {world.name}")
     draw_runtime_marks(ax, marks)
     fig.tight_layout()
     fig.savefig(Path(out) / "risk.png", dpi=120)
@@ -246,7 +247,7 @@ def plot_run(csv_path: Path, out: Path, world) -> None:
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 5.5), gridspec_kw={"height_ratios": [3, 1]})
     plot_battery(a1, a2, {label: [[statistics.fmean(e["battery"].values()) for e in eps]]},
                  {label: category_shares(eps)}, world.mission.min_battery_pct,
-                 f"Battery conservation per episode, map {world.name}")  # fmt: skip
+                 f"Battery conservation per episode, map {world.name}")
     draw_runtime_marks(a1, marks)
     fig.tight_layout()
     fig.savefig(Path(out) / "battery.png", dpi=120)
@@ -268,10 +269,10 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
 
     fig, axes = plt.subplots(1, len(learners), figsize=(5.2 * len(learners), 4), squeeze=False)
     for ax, learner in zip(axes[0], learners, strict=True):
-        curves = {METHOD_TITLES.get(method, method): [[e["team_risk"] for e in run] for run in data[(learner, method)]]
-                  for method in methods if data.get((learner, method))}  # fmt: skip
+        curves = {method_title(method): [[e["team_risk"] for e in run] for run in data[(learner, method)]]
+                  for method in methods if data.get((learner, method))}
         plot_risk(
-            ax, curves, m.max_risk, f"{LEARNER_TITLES.get(learner, learner)}, map {world.name}"
+            ax, curves, m.max_risk, f"{learner_title(learner)}, map {world.name}"
         )
     fig.tight_layout()
     risk_png = Path(out) / "risk.png"
@@ -279,19 +280,19 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
     plt.close(fig)
 
     fig, axes = plt.subplots(2, len(learners), figsize=(5.2 * len(learners), 6.6), squeeze=False,
-                             gridspec_kw={"height_ratios": [3, 1.2]})  # fmt: skip
+                             gridspec_kw={"height_ratios": [3, 1.2]})
     for col, learner in enumerate(learners):
         curves, shares = {}, {}
         for method in methods:
             runs = data.get((learner, method))
             if not runs:
                 continue
-            curves[METHOD_TITLES.get(method, method)] = [
+            curves[method_title(method)] = [
                 [statistics.fmean(e["battery"].values()) for e in r] for r in runs
             ]
-            shares[METHOD_TITLES.get(method, method)] = category_shares([e for r in runs for e in r])
+            shares[method_title(method)] = category_shares([e for r in runs for e in r])
         plot_battery(axes[0][col], axes[1][col], curves, shares, m.min_battery_pct,
-                     f"{LEARNER_TITLES.get(learner, learner)}, map {world.name}")  # fmt: skip
+                     f"{learner_title(learner)}, map {world.name}")
     fig.tight_layout()
     battery_png = Path(out) / "battery.png"
     fig.savefig(battery_png, dpi=120)
@@ -314,7 +315,7 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
                 "success_rate_last_50": statistics.fmean(s["success_rate_last_50"] for s in sums),
                 "mean_risk_last_50": statistics.fmean(s["mean_risk_last_50"] for s in sums),
                 "mean_battery_last_50": statistics.fmean(s["mean_battery_last_50"] for s in sums),
-            })  # fmt: skip
+            })
     # The tail the "last 50" figures are over: fewer where the runs are shorter.
     tail = min([50, *(len(r) for runs in data.values() for r in runs)])
     lines = [
@@ -331,13 +332,13 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
     for r in rows:
         first = "-" if r["first_success_mean"] is None else f"{r['first_success_mean']:.1f}"
         lines.append(
-            f"| {LEARNER_TITLES.get(r['learner'], r['learner'])} | {METHOD_TITLES.get(r['method'], r['method'])} | {r['seeds']} "
+            f"| {learner_title(r['learner'])} | {method_title(r['method'])} | {r['seeds']} "
             f"| {first} | {r['never_succeeded']} | {r['risk_violations_mean']:.1f} "
             f"| {r['risk_violations_last_50_mean']:.1f} | {r['success_rate_last_50']:.2f} "
             f"| {r['mean_risk_last_50']:.3f} | {r['mean_battery_last_50']:.1f} |"
         )
     lines += ["", "Figures: `risk.png` (team risk per episode, the red zone is above the bound), "
-              "`battery.png` (battery left per episode and the battery categories).", ""]  # fmt: skip
+              "`battery.png` (battery left per episode and the battery categories).", ""]
     lines += _allocation_lines(Path(out) / "synthesis" / "allocation.json")
     lines += _resynthesis_lines(Path(out))
     (Path(out) / "summary.md").write_text("\n".join(lines))
@@ -347,7 +348,7 @@ def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Pa
 
 def _methods_title(methods: list[str]) -> str:
     """``RL against AMARL``, or the methods a grid has: ``AMARL and AMARL + shield``."""
-    titles = [METHOD_TITLES.get(m, m) for m in methods]
+    titles = [method_title(m) for m in methods]
     if len(titles) == 2:
         return " against ".join(titles)
     return ", ".join(titles[:-1]) + (" and " if len(titles) > 1 else "") + titles[-1]
@@ -373,11 +374,11 @@ def _resynthesis_lines(out: Path) -> list[str]:
         lines += [f"The allocation above is the one the runs started from. The monitor "
                   f"re-synthesised mid-run in {len(changed)} run(s) (entries in "
                   f"allocations.jsonl): {runs}; each run's `allocations.jsonl` holds its "
-                  "allocations and why.", ""]  # fmt: skip
+                  "allocations and why.", ""]
     if stopped:
         runs = "; ".join(f"{name} ({outcome} after {n} episode(s))" for name, outcome, n in stopped)
         lines += [f"**{len(stopped)} run(s) stopped before their last episode**: {runs}. Their "
-                  "rows above are over the episodes they ran (`runtime.json` says why).", ""]  # fmt: skip
+                  "rows above are over the episodes they ran (`runtime.json` says why).", ""]
     return lines
 
 
@@ -388,7 +389,7 @@ def _allocation_lines(path: Path) -> list[str]:
     data = json.loads(path.read_text())
     lines = ["## The allocation AMARL is masked to", "",
              "| robot | points (visits) | verified risk | most risk any masked route may take |",
-             "|---|---|---|---|"]  # fmt: skip
+             "|---|---|---|---|"]
     for r in data["robots"]:
         share = ", ".join(f"{p} ({r['visits'][p]})" for p in r["points"]) or "-"
         worst = "-" if r.get("mask_risk") is None else f"{r['mask_risk']:.4f}"
@@ -397,5 +398,5 @@ def _allocation_lines(path: Path) -> list[str]:
     worst = "unknown" if team_worst is None else f"{team_worst:.4f}"
     lines += ["", f"Team: verified risk {data['completed_team_risk']:.4f}; the most any route the "
               f"mask allows may take (its visits in any order, home early only when none is open) "
-              f"{worst}; bound {data['max_risk']:g}.", ""]  # fmt: skip
+              f"{worst}; bound {data['max_risk']:g}.", ""]
     return lines

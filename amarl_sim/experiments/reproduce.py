@@ -17,7 +17,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.backends import DEFAULT_RETRIES, Backend, check_backend, run_tasks
 from amarl_sim.experiments.checks import (
     FolderKind,
@@ -26,11 +25,13 @@ from amarl_sim.experiments.checks import (
     read_checkpoint,
     require_feasible,
 )
-from amarl_sim.experiments.paper import PAPER_FLEETS, PAPER_LEARNERS
-from amarl_sim.experiments.train import Method, TrainConfig
+from amarl_sim.experiments.methods import Method
+from amarl_sim.experiments.paper_grid import PAPER_FLEETS, PAPER_LEARNERS
+from amarl_sim.experiments.train import TrainConfig
 from amarl_sim.learners import LEARNERS
-from amarl_sim.outpaths import check_output_dir
-from amarl_sim.yamlfile import read_yaml
+from amarl_sim.util.errors import ConfigError
+from amarl_sim.util.outpaths import check_output_dir
+from amarl_sim.util.yamlfile import read_yaml
 
 if TYPE_CHECKING:
     from amarl_sim.abstraction.derive import CalibrationSettings
@@ -87,29 +88,29 @@ class ReproduceConfig:
             raise ConfigError("reproduce", "retries", f"must be >= 0, got {self.retries}")
         if self.seeds < 1:
             raise ConfigError("reproduce", "seeds", f"must be >= 1, got {self.seeds}",
-                              "give --seeds (or seeds: in a settings file) 1 or more")  # fmt: skip
+                              "give --seeds (or seeds: in a settings file) 1 or more")
         if self.episodes < 1:
             raise ConfigError("reproduce", "episodes", f"must be >= 1, got {self.episodes}",
-                              "give --episodes (or episodes: in a settings file) 1 or more")  # fmt: skip
+                              "give --episodes (or episodes: in a settings file) 1 or more")
         if self.workers < 1:
             raise ConfigError("reproduce", "workers", f"must be >= 1, got {self.workers}",
-                              "give --workers (or workers: in a settings file) 1 or more")  # fmt: skip
+                              "give --workers (or workers: in a settings file) 1 or more")
         for name in self.learners:
             if name not in LEARNERS:
                 raise ConfigError("reproduce", "learners", f"unknown learner {name!r}",
-                                  f"use one of: {', '.join(LEARNERS)}")  # fmt: skip
+                                  f"use one of: {', '.join(LEARNERS)}")
         if not self.methods:
             raise ConfigError("reproduce", "methods", "no method given",
-                              f"use one or more of: {', '.join(Method)}")  # fmt: skip
+                              f"use one or more of: {', '.join(Method)}")
         for name in self.methods:
             if name not in tuple(Method):
                 raise ConfigError("reproduce", "methods", f"unknown method {name!r}",
-                                  f"use one of: {', '.join(Method)}")  # fmt: skip
+                                  f"use one of: {', '.join(Method)}")
 
 
 #: Settings a grid's YAML file may hold (``ReproduceConfig``'s fields of the same names).
 CONFIG_FIELDS = ("world", "fleet", "fleet_file", "learners", "methods", "seeds", "episodes",
-                 "workers", "out", "noise")  # fmt: skip
+                 "workers", "out", "noise")
 
 
 def _names(value: Any, src: str, key: str) -> tuple[str, ...]:
@@ -117,7 +118,7 @@ def _names(value: Any, src: str, key: str) -> tuple[str, ...]:
     items = value.split(",") if isinstance(value, str) else value
     if not isinstance(items, list | tuple) or not all(isinstance(v, str) for v in items):
         raise ConfigError(src, key, f"expected a list of names, got {value!r}"[:120],
-                          "write e.g. [iql, wolf_phc] or iql,wolf_phc")  # fmt: skip
+                          "write e.g. [iql, wolf_phc] or iql,wolf_phc")
     names = tuple(v.strip() for v in items if v.strip())
     if not names:
         raise ConfigError(src, key, "no name given", "name one or more, or leave the field out")
@@ -141,12 +142,12 @@ def read_config(path: str | Path) -> dict[str, Any]:
     if not isinstance(raw, dict):
         got = "an empty file" if raw is None else f"a {type(raw).__name__}"
         raise ConfigError(src, "(top level)", f"expected a mapping of settings, got {got}",
-                          f"write fields among: {', '.join(CONFIG_FIELDS)}")  # fmt: skip
+                          f"write fields among: {', '.join(CONFIG_FIELDS)}")
     fields: dict[str, Any] = {}
     for key, value in raw.items():
         if key not in CONFIG_FIELDS:
             raise ConfigError(src, str(key), "unknown setting",
-                              f"use one of: {', '.join(CONFIG_FIELDS)}")  # fmt: skip
+                              f"use one of: {', '.join(CONFIG_FIELDS)}")
         if key in ("world", "out", "fleet_file"):
             if not isinstance(value, str) or not value.strip():
                 raise ConfigError(src, key, f"expected a name or path, got {value!r}"[:120])
@@ -254,7 +255,7 @@ def check_grid(cfg: ReproduceConfig) -> None:
     load_world(assets.world_path(cfg.world), check_reachability=False)
     types_file = assets.fleet_file_path(cfg.fleet_file)
     make_fleet(cfg.fleet or PAPER_FLEETS.get(key, "runner,runner"),
-               load_robot_types(types_file), str(types_file))  # fmt: skip
+               load_robot_types(types_file), str(types_file))
     allocation_file = out / "synthesis" / "allocation.json"
     pending = not allocation_file.exists()  # synthesised later: its digest is checked then
     for job in _jobs(cfg, out, allocation_file):
@@ -277,12 +278,12 @@ def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainC
                     episodes=cfg.episodes, seed=seed, progress=False, noise=cfg.noise,
                     allocation_file=str(allocation_file) if Method(method).constrained else None,
                     **cfg.train_overrides,
-                )  # fmt: skip
+                )
                 # Absolute paths: a Ray worker may start in another folder (or on another node
                 # that mounts the same storage); config.json records neither path.
                 jobs.append(replace(t, out=str((out / "runs" / t.run_name).absolute()),
                                     allocation_file=t.allocation_file and str(Path(
-                                        t.allocation_file).absolute())))  # fmt: skip
+                                        t.allocation_file).absolute())))
     return jobs
 
 
@@ -319,7 +320,7 @@ def prepare(cfg: ReproduceConfig) -> Grid:
 
             calibration = cfg.calibration or TeamCalibrationSettings(noise=cfg.noise)
             result = synthesise_plant(plant, out / "synthesis", progress=cfg.progress,
-                                      calibration=calibration)  # fmt: skip
+                                      calibration=calibration)
             require_feasible(result, plant.world)  # before any worker starts
         check_allocation_file(allocation_file, world, fleet_types)
     jobs = _jobs(cfg, out, allocation_file)
@@ -330,7 +331,7 @@ def prepare(cfg: ReproduceConfig) -> Grid:
 
 def run_grids(grids: list[Grid], *, backend: str = Backend.LOCAL, workers: int = 2,
               address: str | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
-              log_folder: Path | None = None, desc: str = "") -> None:  # fmt: skip
+              log_folder: Path | None = None, desc: str = "") -> None:
     """Run every unfinished run of the grids on one backend, with one progress bar and one
     ``grid.log`` (in ``log_folder``, default the first grid's folder).
 
@@ -353,14 +354,14 @@ def run_grids(grids: list[Grid], *, backend: str = Backend.LOCAL, workers: int =
     folder = Path(log_folder or grids[0].out)
     label = desc or f"map {', '.join(g.key for g in grids)}"
     bar = GridProgress([(j.run_name, Path(j.out), j.episodes) for j in jobs], folder / LOG_NAME,
-                       progress, label)  # fmt: skip
+                       progress, label)
     try:
         bar.write(f"sweep: {len(jobs)} runs, {len(todo)} to run, backend {backend}"
-                  f"{f' at {address}' if address else ''}, workers {workers}, pid {os.getpid()}")  # fmt: skip
+                  f"{f' at {address}' if address else ''}, workers {workers}, pid {os.getpid()}")
         names = [j.run_name for j in todo]
         run_tasks(_run_one, todo, backend=backend, workers=workers, address=address,
                   retries=retries, names=names, on_done=lambda i: bar.run_done(names[i]),
-                  on_tick=bar.poll, on_note=bar.write)  # fmt: skip
+                  on_tick=bar.poll, on_note=bar.write)
         bar.write("sweep: every run finished")
     except BaseException as exc:
         bar.write(f"sweep: stopped: {type(exc).__name__}: {exc}".rstrip(": "))
@@ -386,5 +387,5 @@ def run(cfg: ReproduceConfig) -> ReproduceResult:
     with folder_lock(grid_folder(cfg)):
         grid = prepare(cfg)
         run_grids([grid], backend=cfg.backend, workers=cfg.workers, address=cfg.address,
-                  retries=cfg.retries, progress=cfg.progress, desc=f"map {grid.key}")  # fmt: skip
+                  retries=cfg.retries, progress=cfg.progress, desc=f"map {grid.key}")
         return finish(grid)

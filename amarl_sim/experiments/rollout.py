@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 
 def parse_routes(
@@ -29,7 +29,7 @@ def parse_routes(
             )
         if rid in routes:
             raise ConfigError("--route", item, f"a second route for {rid}",
-                              "give each robot one --route")  # fmt: skip
+                              "give each robot one --route")
         stops = [s.strip() for s in rest.split(",")]
         for s in stops:
             if s not in targets:
@@ -82,20 +82,20 @@ def rollout(
 
         if view not in tuple(View):
             raise ConfigError("rollout", "view", f"unknown view {view!r}",
-                              f"use one of: {', '.join(View)}")  # fmt: skip
+                              f"use one of: {', '.join(View)}")
     plant = load_plant(world, fleet, fleet_file, progress=progress)
     ids, targets = plant.fleet.robot_ids, tuple(plant.world.locations)
     if isinstance(routes, Mapping):
         routes = parse_routes([f"{rid}={','.join(stops)}" for rid, stops in routes.items()],
-                              ids, targets)  # fmt: skip
+                              ids, targets)
     else:
         routes = parse_routes(list(routes), ids, targets)
     if not video:
         return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed,
-                          noise=noise)  # fmt: skip
+                          noise=noise)
 
     def factory(client: int) -> VideoRecorder:
         return VideoRecorder(client, plant.world, video, view=view)
 
     return run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed,
-                      recorder_factory=factory, noise=noise)  # fmt: skip
+                      recorder_factory=factory, noise=noise)

@@ -3,7 +3,7 @@ folder, one progress bar for the whole grid, and ``grid.log``.
 
 **Lock.** ``<out>/.lock`` is held (``filelock``, an OS lock, released when the process ends
 however it ends) while a sweep writes into ``<out>``; a second sweep into the same folder is
-refused with :class:`~amarl_sim.errors.FolderInUseError`, which names the holder from
+refused with :class:`~amarl_sim.util.errors.FolderInUseError`, which names the holder from
 ``<out>/.lock.owner.json`` (what it is, pid, host, command, start time). A training run holds
 ``<run>/.lock`` the same way, so that a second ``amarl train`` into its folder is refused too.
 
@@ -28,7 +28,7 @@ from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
-from amarl_sim.errors import FolderInUseError
+from amarl_sim.util.errors import FolderInUseError
 
 LOCK_NAME = ".lock"
 OWNER_NAME = ".lock.owner.json"
@@ -62,7 +62,7 @@ def folder_lock(folder: Path, holder: str = "sweep") -> Iterator[None]:
         raise FolderInUseError(str(folder), _owner(folder), _holder(folder, holder)) from None
     try:
         owner = {"pid": os.getpid(), "host": socket.gethostname(), "holder": holder,
-                 "command": " ".join(sys.argv), "since": time.strftime("%Y-%m-%d %H:%M:%S")}  # fmt: skip
+                 "command": " ".join(sys.argv), "since": time.strftime("%Y-%m-%d %H:%M:%S")}
         (folder / OWNER_NAME).write_text(json.dumps(owner) + "\n")
         yield
     finally:
@@ -122,7 +122,7 @@ class GridProgress:
     """
 
     def __init__(self, runs: Sequence[tuple[str, Path, int]], log_file: Path, show: bool,
-                 desc: str) -> None:  # fmt: skip
+                 desc: str) -> None:
         self.runs = list(runs)
         self.seen = {name: episodes_done(folder) for name, folder, _ in self.runs}
         self.stamp: dict[str, float] = {}
@@ -135,7 +135,7 @@ class GridProgress:
             from tqdm import tqdm
 
             self.bar = tqdm(total=total, initial=sum(self.seen.values()), desc=desc, unit="ep",
-                            dynamic_ncols=True)  # fmt: skip
+                            dynamic_ncols=True)
             self._postfix()
 
     def write(self, line: str) -> None:
@@ -145,7 +145,7 @@ class GridProgress:
     def _postfix(self) -> None:
         if self.bar is not None:
             self.bar.set_postfix_str(f"runs {len(self.finished)}/{len(self.runs)} done",
-                                     refresh=False)  # fmt: skip
+                                     refresh=False)
 
     def poll(self) -> None:
         """Read the runs' checkpoints; advance the bar and log each run that moved."""

@@ -14,7 +14,7 @@ from amarl_sim.abstraction.derive import CalibrationSettings, agreement_summary,
 def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
                      encoding: str = "allocation", calibration: CalibrationSettings | None = None,
                      progress: bool = False, workers: int | None = None,
-                     battery_resolution_pct: float = 0.1):  # fmt: skip
+                     battery_resolution_pct: float = 0.1):
     """Derive the table, synthesise, write the outputs into ``out`` (``None``: nowhere);
     returns the result.
 
@@ -37,14 +37,14 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
     name = plant.world.name
     if progress:
         print(f"synthesising map {name}'s allocation with Storm ({encoding}, {select}) ...",
-              file=sys.stderr, flush=True)  # fmt: skip
+              file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     result = synthesise(table, encoding=encoding, select=select,
-                        battery_resolution_pct=battery_resolution_pct)  # fmt: skip
+                        battery_resolution_pct=battery_resolution_pct)
     if progress:
         verdict = "a safe allocation" if result.feasible else "no safe policy"
         print(f"synthesised map {name}: {verdict}, {result.states} states, "
-              f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)  # fmt: skip
+              f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     if result.allocation is not None:
         allocation = dataclasses.replace(
             result.allocation, claim=claim_of(result.allocation, report)
@@ -69,7 +69,7 @@ def joint_bounds(c: float, types: set[str], robots: int) -> tuple[int, int, floa
     that an episode keeps every limit."""
     factors, statements = 1 + len(types), 1 + robots
     return (factors, statements, round(max(0.0, 1.0 - factors * (1.0 - c)), 9),
-            round(max(0.0, 1.0 - statements * (1.0 - c)), 9))  # fmt: skip
+            round(max(0.0, 1.0 - statements * (1.0 - c)), 9))
 
 
 def claim_of(allocation, report: dict) -> dict:
@@ -110,7 +110,7 @@ def claim_of(allocation, report: dict) -> dict:
     dependent = _dependent_confidence(factors["energy"], allocation, c)
     worst_env = allocation.mask_team_risk
     energy = ", ".join(f"{t} x{f['rho']:.3f} (from {f['bound']['n']} robot-missions)"
-                       for t, f in factors["energy"].items())  # fmt: skip
+                       for t, f in factors["energy"].items())
     risk = factors["risk"]
     reasons = [
         f"Storm verified the allocation's routes on the table: team risk "
@@ -197,12 +197,12 @@ def validate_allocation(plant, allocation, runs: int, out: str | Path | None = N
 
     routes = {r.robot_id: [t for t in r.route[1:]] for r in allocation.robots if r.points}
     reports = [run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=1_000 + k,
-                          noise=True) for k in range(runs)]  # fmt: skip
+                          noise=True) for k in range(runs)]
 
     def interval(values: list[float], predicted: float) -> dict:
         mean, lo, hi = t_interval(values, 0.95)  # Student-t over the runs
         return {"mean": mean, "ci95": [lo, hi], "predicted": predicted, "n": len(values),
-                "max": max(values), "values": values}  # fmt: skip
+                "max": max(values), "values": values}
 
     result = {
         "runs": runs,

@@ -14,16 +14,13 @@ import json
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
-from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from amarl_sim.abstraction.table import AbstractionTable
-from amarl_sim.cachefile import write_text_atomic
 from amarl_sim.env import OBSERVATION_VERSION, BatterySchedule, PatrolEnv, RewardConfig
-from amarl_sim.errors import ConfigError
 from amarl_sim.experiments.checks import (
     check_allocation_file,
     check_allocation_table,
@@ -32,22 +29,15 @@ from amarl_sim.experiments.checks import (
     read_json_file,
     require_feasible,
 )
+from amarl_sim.experiments.methods import Method
 from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.learners import LEARNERS, make_learner
-from amarl_sim.outpaths import check_output_dir
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
 from amarl_sim.synthesis.shield import Shield
+from amarl_sim.util.cachefile import write_text_atomic
+from amarl_sim.util.errors import ConfigError
+from amarl_sim.util.outpaths import check_output_dir
 from amarl_sim.world import Mission
-
-
-class Method(StrEnum):
-    RL = "rl"  # unconstrained: every option allowed
-    AMARL = "amarl"  # each robot masked to its verified allocation
-    AMARL_SHIELD = "amarl-shield"  # and shielded: always able to finish within its risk budget
-
-    @property
-    def constrained(self) -> bool:
-        return self is not Method.RL
 
 
 @dataclass(frozen=True)
@@ -99,13 +89,13 @@ class TrainConfig:
             object.__setattr__(self, "fleet", ",".join(self.fleet))  # ["runner", "runner"]
         if not isinstance(self.fleet, str):
             raise ConfigError("train", "fleet", f"expected robot types, got {self.fleet!r}",
-                              'give them as "runner,runner" or ["runner", "runner"]')  # fmt: skip
+                              'give them as "runner,runner" or ["runner", "runner"]')
         if self.learner not in LEARNERS:
             raise ConfigError("train", "learner", f"unknown learner {self.learner!r}",
-                              f"use one of: {', '.join(LEARNERS)}")  # fmt: skip
+                              f"use one of: {', '.join(LEARNERS)}")
         if self.method not in tuple(Method):
             raise ConfigError("train", "method", f"unknown method {self.method!r}",
-                              f"use one of: {', '.join(Method)}")  # fmt: skip
+                              f"use one of: {', '.join(Method)}")
         if self.episodes < 1:
             raise ConfigError("train", "episodes", f"must be >= 1, got {self.episodes}")
         if self.seed < 0:
@@ -114,7 +104,7 @@ class TrainConfig:
         if self.monitor and not Method(self.method).constrained:
             raise ConfigError("train", "monitor", "the monitor compares the plant with the "
                               "allocation's abstraction, which RL has none of",
-                              "use --method amarl or amarl-shield")  # fmt: skip
+                              "use --method amarl or amarl-shield")
 
     @property
     def run_name(self) -> str:
@@ -131,7 +121,7 @@ def mission_learner_defaults(learner: str, episodes: int) -> dict[str, Any]:
     base: dict[str, Any] = {"alpha": 0.2, "gamma": 0.95, "time_unit_s": 10.0}
     if learner in ("iql", "team_q"):
         base.update(epsilon_start=1.0, epsilon_end=0.05,
-                    epsilon_decay_episodes=max(1, int(0.6 * episodes)))  # fmt: skip
+                    epsilon_decay_episodes=max(1, int(0.6 * episodes)))
     return base
 
 
@@ -140,7 +130,7 @@ CSV_FIELDS = [
     "team_risk", "battery_left_pct", "energy_used_pct", "distance_m", "options", "sim_time_s",
     "wall_time_s", "risk_violation", "battery_violation", "battery_required_pct",
     "battery_category",
-]  # fmt: skip
+]
 
 
 @dataclass
@@ -170,7 +160,7 @@ def _load_allocation(
 
         calibration = TeamCalibrationSettings(noise=cfg.noise)
         result = synthesise_plant(plant, out / "synthesis", calibration=calibration,
-                                  progress=cfg.progress)  # fmt: skip
+                                  progress=cfg.progress)
         require_feasible(result, plant.world)  # before any learning: exits 3, as synth does
         data = result.allocation.to_dict()
         path = out / "synthesis" / "allocation.json"
@@ -180,10 +170,10 @@ def _load_allocation(
         r["robot_id"]: {p: int(r.get("visits", {}).get(p, plant.world.mission.visits_per_point))
                         for p in r["points"]}
         for r in data["robots"]
-    }  # fmt: skip
+    }
     if set(robots) != set(plant.fleet.robot_ids):
         raise ConfigError(str(path), "robots", f"robots {sorted(robots)} differ from the fleet's "
-                          f"{list(plant.fleet.robot_ids)}", "synthesise for this fleet")  # fmt: skip
+                          f"{list(plant.fleet.robot_ids)}", "synthesise for this fleet")
     (out / "allocation.json").write_text(json.dumps(data, indent=2) + "\n")
     return robots, data
 
@@ -202,7 +192,7 @@ def _load_shield(
         # what its policy needs when it is moved or exported.
         write_text_atomic(out / "abstraction.json", path.read_text())
     shield = shield_for(table, quotas, alloc, plant.world.mission,
-                        cfg.allocation_file or str(out / "allocation.json"))  # fmt: skip
+                        cfg.allocation_file or str(out / "allocation.json"))
     (out / "shield.json").write_text(json.dumps(shield.describe(), indent=2) + "\n")
     return shield
 
@@ -210,7 +200,7 @@ def _load_shield(
 def shield_for(
     table: AbstractionTable, quotas: dict[str, dict[str, int]], alloc: dict[str, Any],
     mission: Mission, source: str,
-) -> Shield:  # fmt: skip
+) -> Shield:
     """The runtime shield of an allocation: the risk bound split over the robots by their
     verified risk, and each robot's battery down to the map's minimum.
 
@@ -227,7 +217,7 @@ def shield_for(
             raise ConfigError(
                 source, f"robots[{i}].completed_risk", "missing: the shield shares the bound by it",
                 "use an allocation written by amarl synth",
-            )  # fmt: skip
+            )
         verified[r["robot_id"]] = float(r["completed_risk"])
     return Shield.of_allocation(table, quotas, verified, mission.max_risk, mission.min_battery_pct)
 
@@ -241,7 +231,7 @@ def _resume_point(out: Path) -> tuple[int, dict | None]:
 OPTION_FIELDS = [
     "episode", "robot", "robot_type", "origin", "target", "success", "reason", "energy_pct",
     "risk", "duration_s", "travel_energy_pct", "travel_risk", "travel_s", "start_time_s",
-]  # fmt: skip
+]
 
 
 def _truncate_csv(path: Path, episodes_done: int, fields: list[str] = CSV_FIELDS) -> None:
@@ -253,7 +243,7 @@ def _truncate_csv(path: Path, episodes_done: int, fields: list[str] = CSV_FIELDS
             rows = [r for r in csv.DictReader(f) if int(r["episode"]) < episodes_done]
         except (KeyError, TypeError, ValueError, csv.Error):
             raise ConfigError(str(path), "episode", "not the records this program writes",
-                              "delete the run folder to start afresh") from None  # fmt: skip
+                              "delete the run folder to start afresh") from None
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fields)
         w.writeheader()
@@ -292,7 +282,7 @@ def _train(cfg: TrainConfig, out: Path) -> TrainResult:
         if method == Method.AMARL_SHIELD:
             shield = _load_shield(cfg, plant, out, allocation, alloc_data)
     env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield,
-                    noise=cfg.noise)  # fmt: skip
+                    noise=cfg.noise)
     agents = list(plant.fleet.robot_ids)
     learner_cfg = {**mission_learner_defaults(cfg.learner, cfg.episodes), **cfg.learner_config}
     learner = make_learner(cfg.learner, agents, len(env.targets), learner_cfg, seed=cfg.seed)
@@ -333,7 +323,7 @@ def _train(cfg: TrainConfig, out: Path) -> TrainResult:
             t0 = time.perf_counter()
             required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
             report = run_episode(env, learner, ep, seed=cfg.seed * RUN_SEED_STRIDE + ep,
-                                 battery_required_pct=required)  # fmt: skip
+                                 battery_required_pct=required)
             wall = time.perf_counter() - t0
             ok = report["outcome"] == "success"
             for rid, r in report["robots"].items():
@@ -352,10 +342,10 @@ def _train(cfg: TrainConfig, out: Path) -> TrainResult:
                     "battery_category": battery_category(
                         r["battery_left_pct"], mission.min_battery_pct, ok
                     ).value,
-                })  # fmt: skip
+                })
                 for o in r["options"]:
                     option_writer.writerow({"episode": ep, "robot": rid, "robot_type": r["type"],
-                                            **o, "success": int(o["success"])})  # fmt: skip
+                                            **o, "success": int(o["success"])})
             for handle in (f, fo):
                 handle.flush()
                 os.fsync(handle.fileno())
@@ -366,7 +356,7 @@ def _train(cfg: TrainConfig, out: Path) -> TrainResult:
                 bar.update(1)
                 low = min(r["battery_left_pct"] for r in report["robots"].values())
                 bar.set_postfix(success=f"{sum(recent[-20:]) / len(recent[-20:]):.2f}",
-                                risk=f"{report['team_risk']:.3f}", battery=f"{low:.0f}%")  # fmt: skip
+                                risk=f"{report['team_risk']:.3f}", battery=f"{low:.0f}%")
             if runtime is not None and not runtime.after_episode(ep, report):
                 break  # no safe allocation left: the team stays home, the run stops
     if bar is not None:
@@ -385,7 +375,7 @@ def _train(cfg: TrainConfig, out: Path) -> TrainResult:
     plot_run(csv_path, out, plant.world)
     return TrainResult(out, _episodes_done(out), summary["success_rate_last_50"],
                        summary["first_success"], summary["risk_violations"],
-                       runtime.outcome if runtime is not None else "completed")  # fmt: skip
+                       runtime.outcome if runtime is not None else "completed")
 
 
 def _check_inputs(cfg: TrainConfig, out: Path) -> None:
@@ -407,7 +397,7 @@ def _check_inputs(cfg: TrainConfig, out: Path) -> None:
     allocation = check_allocation_file(cfg.allocation_file, world, fleet)
     table = Path(cfg.allocation_file).parent / "abstraction.json"
     for needed, what in ((cfg.monitor, "the monitor"),
-                         (Method(cfg.method) == Method.AMARL_SHIELD, "the shield")):  # fmt: skip
+                         (Method(cfg.method) == Method.AMARL_SHIELD, "the shield")):
         if needed:
             check_allocation_table(table, allocation, cfg.allocation_file, what)
 
@@ -454,7 +444,7 @@ def _upgrade_record(old: dict[str, Any], out: Path, new: dict[str, Any]) -> dict
         copy = out / "allocation.json"
         # No copy: the run stopped before it was masked to any allocation.
         old["allocation_sha256"] = (allocation_digest(read_json_file(copy, "allocation"))
-                                    if copy.exists() else new.get("allocation_sha256"))  # fmt: skip
+                                    if copy.exists() else new.get("allocation_sha256"))
     return old
 
 
@@ -526,7 +516,7 @@ def _check_observation_version(out: Path, state: dict, will_learn: bool) -> None
             f"the learner was trained on observation layout {version}, this program's is "
             f"{OBSERVATION_VERSION}: its table would not match the states",
             "delete the folder to start afresh (amarl export still reads the run)",
-        )  # fmt: skip
+        )
 
 
 def _runtime(cfg: TrainConfig, plant, env: PatrolEnv, out: Path, start: int, alloc):
@@ -537,7 +527,7 @@ def _runtime(cfg: TrainConfig, plant, env: PatrolEnv, out: Path, start: int, all
 
     folder = Path(cfg.allocation_file).parent if cfg.allocation_file else out / "synthesis"
     return from_run(cfg.scenario, cfg.monitor, env, plant, out, folder, alloc, cfg.episodes,
-                    start)  # fmt: skip
+                    start)
 
 
 def _episodes_done(out: Path) -> int:
@@ -546,7 +536,7 @@ def _episodes_done(out: Path) -> int:
 
 def _checkpoint(out: Path, episodes_done: int, learner) -> None:
     state = {"episodes_done": episodes_done, "observation_version": OBSERVATION_VERSION,
-             "learner": learner.state_dict()}  # fmt: skip
+             "learner": learner.state_dict()}
     write_text_atomic(out / "checkpoint.json", json.dumps(state))
 
 
@@ -557,7 +547,7 @@ def option_mask(env: PatrolEnv, agent_obs: dict) -> np.ndarray:
 
 
 def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
-                battery_required_pct: float, explore: bool = True) -> dict:  # fmt: skip
+                battery_required_pct: float, explore: bool = True) -> dict:
     """One mission: decisions as options end, SMDP updates of the learner."""
     learner.begin_episode(episode)
     obs, infos = env.reset(seed=seed, options={"battery_required_pct": battery_required_pct})
@@ -593,7 +583,7 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
             s2 = tuple(int(v) for v in obs[a]["observation"])
             mask2 = any_target if done else option_mask(env, obs[a])
             learner.observe(a, s, act, acc, s2, mask2, bool(terms[a]), max(dur, 1e-6), mask=mask,
-                            joint_state=j0, next_joint_state=joint)  # fmt: skip
+                            joint_state=j0, next_joint_state=joint)
         if done:
             break
         actions = {}
@@ -601,7 +591,7 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
             s2 = tuple(int(v) for v in obs[a]["observation"])
             mask2 = option_mask(env, obs[a])
             act = (learner.act(a, s2, mask2, joint_state=joint) if explore
-                   else learner.greedy(a, s2, mask2, joint))  # fmt: skip
+                   else learner.greedy(a, s2, mask2, joint))
             actions[a] = act
             pending[a] = (s2, act, mask2, joint, 0.0, 0.0)
     return env.episode_report()

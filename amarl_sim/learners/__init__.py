@@ -16,7 +16,6 @@ from dataclasses import fields
 from enum import StrEnum
 from typing import Any
 
-from amarl_sim.errors import ConfigError
 from amarl_sim.learners.base import (
     Learner,
     QTable,
@@ -31,6 +30,7 @@ from amarl_sim.learners.base import (
 from amarl_sim.learners.iql import Iql, IqlConfig
 from amarl_sim.learners.team_q import TeamQ, TeamQConfig
 from amarl_sim.learners.wolf_phc import WolfPhc, WolfPhcConfig
+from amarl_sim.util.errors import ConfigError
 
 
 class LearnerName(StrEnum):
@@ -47,6 +47,18 @@ LEARNERS: dict[str, tuple[type[Any], type[Learner]]] = {
     LearnerName.TEAM_Q.value: (TeamQConfig, TeamQ),
     LearnerName.WOLF_PHC.value: (WolfPhcConfig, WolfPhc),
 }
+
+
+def learner_title(name: str) -> str:
+    """A learner's title in reports and figures; the name itself for one not registered."""
+    entry = LEARNERS.get(str(name))
+    return (entry[1].title or entry[1].name) if entry else str(name)
+
+
+def learner_order(name: str) -> int:
+    """Sort key: registered learners in registry order, any other after them."""
+    names = list(LEARNERS)
+    return names.index(name) if name in names else len(names)
 
 
 def make_learner(
@@ -112,6 +124,8 @@ __all__ = [
     "decode_state",
     "encode_state",
     "linear_epsilon",
+    "learner_order",
+    "learner_title",
     "make_learner",
     "masked_argmax",
     "smdp_discount",

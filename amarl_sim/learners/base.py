@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 #: A state as the env supplies it: any hashable value built from tuples, ints, floats, strs,
 #: bools and None (so it can be written to JSON and read back as an equal key).
@@ -308,6 +308,8 @@ class Learner(ABC):
 
     #: Registry name, also written into ``state_dict``.
     name: ClassVar[str] = ""
+    #: How reports and figures name it (the paper's spelling for the paper's learners).
+    title: ClassVar[str] = ""
 
     def __init__(self, agents: Sequence[str], n_actions: int, seed: int = 0) -> None:
         agents = tuple(agents)

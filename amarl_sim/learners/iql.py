@@ -47,6 +47,7 @@ class Iql(Learner):
     """
 
     name: ClassVar[str] = "iql"
+    title: ClassVar[str] = "Independent-Q"
 
     def __init__(
         self,

@@ -28,7 +28,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from amarl_sim.errors import ConfigError
 from amarl_sim.learners.base import (
     EpsilonGreedyConfig,
     Learner,
@@ -43,6 +42,7 @@ from amarl_sim.learners.base import (
     smdp_discount,
     uniform_choice,
 )
+from amarl_sim.util.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -94,6 +94,7 @@ class TeamQ(Learner):
     """
 
     name: ClassVar[str] = "team_q"
+    title: ClassVar[str] = "Team-Q"
 
     def __init__(
         self,

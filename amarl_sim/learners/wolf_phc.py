@@ -23,7 +23,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from amarl_sim.errors import ConfigError
 from amarl_sim.learners.base import (
     Learner,
     QTable,
@@ -38,6 +37,7 @@ from amarl_sim.learners.base import (
     smdp_discount,
     uniform_choice,
 )
+from amarl_sim.util.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -100,6 +100,7 @@ class WolfPhc(Learner):
     """
 
     name: ClassVar[str] = "wolf_phc"
+    title: ClassVar[str] = "WoLF-PHC"
 
     def __init__(
         self,

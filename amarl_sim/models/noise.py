@@ -50,7 +50,7 @@ import numpy as np
 # included. Loaded with this module, that happens before a command starts its work.
 import numpy.random  # noqa: F401
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 #: Factors are cut at this many standard deviations.
 TRUNCATE_SIGMA = 3.0
@@ -149,7 +149,7 @@ def parse_noise(cls: type, raw: Any, source: str, path: str) -> Any:
         raise ConfigError(
             source, f"{path}.{unknown[0]}", "unknown noise parameter",
             f"use one of: {', '.join(sorted(known))} (docs/physics.md, 'Noise')",
-        )  # fmt: skip
+        )
     values = {}
     for name, value in raw.items():
         lo, hi = _RANGES[name]
@@ -210,7 +210,7 @@ class Localisation:
 
     def __init__(self, noise: RobotNoise, dt_s: float, rng: np.random.Generator) -> None:
         self._sd = (noise.localisation_noise_m, noise.localisation_noise_m,
-                    noise.localisation_noise_rad)  # fmt: skip
+                    noise.localisation_noise_rad)
         self._a = math.exp(-dt_s / noise.localisation_time_constant_s)
         self._b = math.sqrt(1.0 - self._a * self._a)
         self._z = NormalBuffer(rng)
@@ -251,7 +251,7 @@ class MissionDraw:
 def draw_mission(
     seed: int, world_noise: WorldNoise, source_names: tuple[str, ...],
     robots: tuple[tuple[str, RobotNoise], ...],
-) -> MissionDraw:  # fmt: skip
+) -> MissionDraw:
     """The per-mission factors of one seed (see the module docstring).
 
     Args:

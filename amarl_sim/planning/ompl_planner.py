@@ -147,7 +147,7 @@ def plan(
 def taut(
     path: list[Point], segment_free: Callable[[Point, Point], bool], step_m: float = 0.2,
     rounds: int = 2,
-) -> list[Point]:  # fmt: skip
+) -> list[Point]:
     """The shortest polyline through points sampled along ``path`` (every ``step_m``) whose
     segments are free: dynamic programming over the samples, repeated on its own result so
     that the vertices slide towards the corners of the taut path. Greedy string pulling can
@@ -176,7 +176,7 @@ def taut(
 def shortcut(
     path: list[Point], segment_free: Callable[[Point, Point], bool], step_m: float = 0.1,
     passes: int = 3,
-) -> list[Point]:  # fmt: skip
+) -> list[Point]:
     """Deterministic string pulling: densify the path, then from each kept vertex jump to the
     furthest later vertex in straight line of sight; repeated, the vertices slide towards the
     corners of the taut path. Never longer than the input path."""

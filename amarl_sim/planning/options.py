@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from amarl_sim.cachefile import cache_dir, entry_lock, write_text_atomic
-from amarl_sim.errors import ConfigError
 from amarl_sim.geometry import Point, path_length
+from amarl_sim.util.cachefile import cache_dir, entry_lock, write_text_atomic
+from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import World, check_locations_clear, check_reachable
 
 __all__ = ["OptionPaths", "PlannerSettings", "cache_dir", "plan_options", "plan_options_for"]
@@ -72,7 +72,7 @@ def _key(world: World, clearance_m: float, settings: PlannerSettings) -> str:
     data = {
         "world": world.hash, "clearance_m": round(clearance_m, 4),
         "settings": settings.__dict__, "version": PLANNING_VERSION,
-    }  # fmt: skip
+    }
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -83,7 +83,7 @@ PROGRESS_LINE = "amarl-planned"
 def _plan_all(
     world_data: dict, source: str, clearance_m: float, settings: PlannerSettings, seed: int,
     progress: bool = False,
-):  # fmt: skip
+):
     """Runs in a fresh process: seed OMPL, plan every unordered pair of locations."""
     from amarl_sim.planning import ompl_planner
     from amarl_sim.world import parse_world
@@ -124,7 +124,7 @@ def _plan_all(
                     planner=settings.planner, resolution_m=settings.resolution_m,
                     max_iterations=settings.max_iterations, attempts=settings.attempts,
                     segment_free=segment_free,
-                )  # fmt: skip
+                )
             except ompl_planner.PlanningError as exc:
                 sys.stderr.write(f"{PLANNING_FAILED}: from {a} to {b}: {exc}\n")
                 sys.exit(1)
@@ -138,21 +138,21 @@ class _PlanningJob:
     """One footprint's planning process, started: its stderr read by a thread of its own."""
 
     def __init__(self, world: World, clearance_m: float, settings: PlannerSettings, seed: int,
-                 bar=None) -> None:  # fmt: skip
+                 bar=None) -> None:
         # A separate interpreter (not multiprocessing's spawn, which re-imports the caller's
         # main script): OMPL's RNG is seeded once per process, and its exit-time noise stays
         # out of ours.
         job = {
             "world": dict(world.data), "source": world.source_file, "clearance_m": clearance_m,
             "settings": settings.__dict__, "seed": seed, "progress": bar is not None,
-        }  # fmt: skip
+        }
         self.world = world
         self.bar = bar
         self.errors: list[str] = []
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "amarl_sim.planning.options"], stdin=subprocess.PIPE,
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
+        )
         # A thread of its own: stderr and stdout are both pipes, and a full one blocks the child.
         self.reader = threading.Thread(target=self._read_stderr, daemon=True)
         self.reader.start()
@@ -178,9 +178,9 @@ class _PlanningJob:
             if failed:  # the world's fault, not the program's: name the two places
                 raise ConfigError(self.world.source_file, "patrol_points",
                                   failed[-1].split(": ", 1)[1],
-                                  "widen the doors or passages between them")  # fmt: skip
+                                  "widen the doors or passages between them")
             raise RuntimeError(f"planning {self.world.name} failed:\n"
-                               + "\n".join(self.errors[-20:]))  # fmt: skip
+                               + "\n".join(self.errors[-20:]))
         return json.loads(out)
 
     def kill(self) -> None:
@@ -193,7 +193,7 @@ class _PlanningJob:
 def plan_options(
     world: World, footprint_radius_m: float, settings: PlannerSettings | None = None,
     who: str = "", progress: bool = False,
-) -> OptionPaths:  # fmt: skip
+) -> OptionPaths:
     """Option paths for a robot of the given footprint, from the cache or freshly planned.
 
     Args:
@@ -209,7 +209,7 @@ def plan_options(
 def plan_options_for(
     world: World, radii: dict[str, float], settings: PlannerSettings | None = None,
     progress: bool = False,
-) -> dict[str, OptionPaths]:  # fmt: skip
+) -> dict[str, OptionPaths]:
     """:func:`plan_options` for several robot types at once (``radii``: type -> footprint
     radius in m): the footprints missing from the cache are planned each in its own process,
     all at the same time, so a cold start of a fleet of two types takes the time of one on two
@@ -249,7 +249,7 @@ def plan_options_for(
 
 
 def _plan_cold(world: World, settings: PlannerSettings, cold: dict[str, tuple[str, float, Path]],
-               raw: dict[str, dict], progress: bool) -> None:  # fmt: skip
+               raw: dict[str, dict], progress: bool) -> None:
     """Plan each footprint of ``cold`` (cache key -> type, clearance, cache file) in its own
     process, all at once; write each to its cache file and into ``raw``."""
     jobs: dict[str, _PlanningJob] = {}
@@ -265,7 +265,7 @@ def _plan_cold(world: World, settings: PlannerSettings, cold: dict[str, tuple[st
                 what = f"planning {world.name} paths ({who or 'robot'})"
                 # every pair shown (a pair takes seconds; the default refresh could skip some)
                 bar = tqdm(total=n * (n - 1) // 2, desc=what, unit="path", mininterval=0,
-                           position=position)  # fmt: skip
+                           position=position)
                 bars.append(bar)
             jobs[key] = _PlanningJob(world, clearance, settings, seed, bar)
         for key, job in jobs.items():
@@ -292,6 +292,6 @@ if __name__ == "__main__":
     _out = _plan_all(
         _job["world"], _job["source"], _job["clearance_m"],
         PlannerSettings(**_job["settings"]), _job["seed"], bool(_job.get("progress")),
-    )  # fmt: skip
+    )
     sys.stdout.write(json.dumps(_out))
     sys.stdout.flush()

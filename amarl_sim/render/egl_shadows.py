@@ -61,7 +61,7 @@ def _symbols(data: mmap.mmap, names: tuple[bytes, ...]) -> dict[bytes, tuple[int
     (shoff,) = struct.unpack_from("<Q", data, 0x28)
     shentsize, shnum = struct.unpack_from("<HH", data, 0x3A)
     sections = [struct.unpack_from("<IIQQQQIIQQ", data, shoff + i * shentsize)
-                for i in range(shnum)]  # fmt: skip
+                for i in range(shnum)]
     out: dict[bytes, tuple[int, int, int, int]] = {}
     for _, stype, _, _, offset, size, link, _, _, entsize in sections:
         if stype != _SHT_SYMTAB or entsize != 24:

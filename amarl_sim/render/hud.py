@@ -113,10 +113,10 @@ def mission_state(mission: Any) -> HudState:
             rid, rtype.name, float(r.battery.left_pct), float(r.dose.risk), str(r.phase),
             r.target, str(r.location), (float(x), float(y)), float(yaw),
             str(getattr(r, "failure", "") or ""),
-        ))  # fmt: skip
+        ))
     m = mission.world.mission
     return HudState(float(mission.time_s), tuple(robots), float(m.max_risk),
-                    float(m.min_battery_pct), mission.world.name)  # fmt: skip
+                    float(m.min_battery_pct), mission.world.name)
 
 
 def hud_height(robots: int, extra_rows: int = 0) -> int:
@@ -140,7 +140,7 @@ def battery_colour(left_pct: float, min_pct: float) -> tuple[int, int, int]:
 
 
 def text(img: np.ndarray, s: str, org: tuple[int, int], colour=TEXT, scale: float = 0.45,
-         thickness: int = 1) -> int:  # fmt: skip
+         thickness: int = 1) -> int:
     """Write ``s`` with its baseline's left end at ``org``; returns the text's width (px)."""
     cv2.putText(img, s, org, FONT, scale, colour, thickness, cv2.LINE_AA)
     return cv2.getTextSize(s, FONT, scale, thickness)[0][0]
@@ -158,7 +158,7 @@ def _bar(img, x0: int, y0: int, w: int, h: int, fraction: float, colour, tick: f
 
 
 def draw_hud(strip: np.ndarray, state: HudState | None, caption: str | None = None,
-             legend: np.ndarray | None = None) -> dict[str, tuple[int, int, int, int]]:  # fmt: skip
+             legend: np.ndarray | None = None) -> dict[str, tuple[int, int, int, int]]:
     """Draw the HUD into ``strip`` (BGR, at least :data:`HUD_MIN_WIDTH` wide), in place.
 
     Args:
@@ -186,11 +186,11 @@ def draw_hud(strip: np.ndarray, state: HudState | None, caption: str | None = No
         x += text(strip, "team risk", (x, y), DIM) + 8
         span = RISK_BAR_SPAN * state.max_risk
         rects["team_risk_bar"] = _bar(strip, x, y - 11, 150, 12, team / span,
-                                      risk_colour(team, state.max_risk), 1 / RISK_BAR_SPAN)  # fmt: skip
+                                      risk_colour(team, state.max_risk), 1 / RISK_BAR_SPAN)
         x += 150 + 8
         over = team > state.max_risk
         x += text(strip, f"{team:.4f} / bound {state.max_risk:g}", (x, y),
-                  RED if over else TEXT) + 8  # fmt: skip
+                  RED if over else TEXT) + 8
         if over:
             x += text(strip, "OVER", (x, y), RED, thickness=2) + 8
     if caption:
@@ -209,7 +209,7 @@ def draw_hud(strip: np.ndarray, state: HudState | None, caption: str | None = No
                 strip, 214, base - 10, 90, 11, r.battery_pct / 100.0,
                 battery_colour(r.battery_pct, state.min_battery_pct),
                 state.min_battery_pct / 100.0,
-            )  # fmt: skip
+            )
             text(strip, f"{r.battery_pct:5.1f} %", (310, base))
             text(strip, f"risk {r.risk:.4f}", (376, base), DIM)
             text(strip, r.doing, (454, base), RED if r.phase == "failed" else TEXT)

@@ -101,7 +101,7 @@ def draw_world(
     fig.suptitle(
         f"Map {world.name}:  risk bound {m.max_risk:g},  battery minimum {m.min_battery_pct:g} %",
         fontsize=13, fontweight="bold",
-    )  # fmt: skip
+    )
     subtitle = f"{len(world.patrol_points)} patrol points, {m.visits_per_point} visits each"
     if world.description:
         subtitle = f"{world.description}  |  {m.visits_per_point} visits per point"
@@ -109,7 +109,7 @@ def draw_world(
     ax.legend(
         handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.1),
         ncol=min(len(handles), 4), fontsize=9, frameon=False, handlelength=2.4,
-    )  # fmt: skip
+    )
     fig.savefig(out, dpi=dpi, facecolor="white")
     return out
 
@@ -141,7 +141,7 @@ def _draw_heat_map(fig: Figure, ax, world: World, resolution_m: float) -> None:
     image = ax.imshow(
         shown, origin="lower", extent=(x0, x1, y0, y1), cmap=HEAT_CMAP, alpha=0.85,
         norm=mcolors.LogNorm(vmin=vmin, vmax=vmax), interpolation="bilinear", zorder=0,
-    )  # fmt: skip
+    )
     # An inset colour bar is exactly as tall as the map, whatever the plant's aspect ratio.
     bar = fig.colorbar(image, cax=ax.inset_axes((1.015, 0.0, 0.022, 1.0)))
     bar.set_label(f"unshielded dose rate ({unit}, log scale)")
@@ -173,7 +173,7 @@ def _draw_rooms(ax, world: World, metres_per_inch: float) -> None:
         ax.text(
             x, y, label, ha="left" if left else "right", va="top" if top else "bottom",
             fontsize=ROOM_FONT_PT, color="0.42", style="italic", zorder=3, path_effects=_HALO,
-        )  # fmt: skip
+        )
 
 
 def _draw_walls(ax, world: World) -> None:
@@ -197,9 +197,9 @@ def _draw_option_paths(ax, option_paths: Mapping[str, OptionPaths]) -> list:
             drawn.add(pair)
             pts = np.asarray(poly)
             ax.plot(pts[:, 0], pts[:, 1], color=colour, linestyle=style, linewidth=1.0,
-                    alpha=0.85, zorder=5, solid_capstyle="round")  # fmt: skip
+                    alpha=0.85, zorder=5, solid_capstyle="round")
         handles.append(Line2D([], [], color=colour, linestyle=style, linewidth=1.4,
-                              label=f"{rtype} options ({len(drawn)} paths)"))  # fmt: skip
+                              label=f"{rtype} options ({len(drawn)} paths)"))
     return handles
 
 
@@ -215,9 +215,9 @@ def _draw_trajectories(ax, trajectories: Mapping[str, Sequence[Point]]) -> list:
         pts = pts[:, :2]  # (x, y, yaw) poses work too
         ax.plot(pts[:, 0], pts[:, 1], color=colour, linewidth=1.8, alpha=0.9, zorder=6)
         ax.plot(*pts[-1], marker="o", markersize=6, color=colour, markeredgecolor="white",
-                zorder=7)  # fmt: skip
+                zorder=7)
         handles.append(Line2D([], [], color=colour, linewidth=1.8, marker="o", markersize=5,
-                              markeredgecolor="white", label=f"{robot} (executed)"))  # fmt: skip
+                              markeredgecolor="white", label=f"{robot} (executed)"))
     return handles
 
 
@@ -263,33 +263,33 @@ def _source_label_offset(p: Point, world: World) -> tuple[float, float, str, str
 def _draw_locations(ax, world: World) -> list:
     for s in world.sources:
         ax.add_patch(Circle(s.at, s.radius_m, facecolor="black", edgecolor="white",
-                            linewidth=1.0, zorder=8))  # fmt: skip
+                            linewidth=1.0, zorder=8))
         dx, dy, ha, va = _source_label_offset(s.at, world)
         ax.annotate(
             f"{s.name}\n{s.strength_gy_per_h_at_1m:g} Gy/h at 1 m", s.at, xytext=(dx, dy),
             textcoords="offset points", ha=ha, va=va, fontsize=8, zorder=9,
             bbox={"boxstyle": "round,pad=0.25", "facecolor": "white", "alpha": 0.85,
                   "edgecolor": "0.3", "linewidth": 0.5},
-        )  # fmt: skip
+        )
     for name, loc in world.patrol_points.items():
         ax.plot(*loc.at, marker="D", markersize=9, color=PATROL_COLOUR, markeredgecolor="white",
-                markeredgewidth=1.2, linestyle="none", zorder=10)  # fmt: skip
+                markeredgewidth=1.2, linestyle="none", zorder=10)
         ax.annotate(name, loc.at, xytext=(7, 7), textcoords="offset points", fontsize=10,
-                    fontweight="bold", color="#8b0000", zorder=11, path_effects=_HALO)  # fmt: skip
+                    fontweight="bold", color="#8b0000", zorder=11, path_effects=_HALO)
     d = world.depot.at
     ax.plot(*d, marker="s", markersize=11, color=DEPOT_COLOUR, markeredgecolor="white",
-            markeredgewidth=1.2, linestyle="none", zorder=10)  # fmt: skip
+            markeredgewidth=1.2, linestyle="none", zorder=10)
     ax.annotate("depot", d, xytext=(9, -9), textcoords="offset points", fontsize=10,
                 fontweight="bold", color=DEPOT_COLOUR, va="top", zorder=11,
-                path_effects=_HALO)  # fmt: skip
+                path_effects=_HALO)
     handles = [
         Line2D([], [], marker="D", color=PATROL_COLOUR, markeredgecolor="white", linestyle="none",
                markersize=8, label="patrol point"),
         Line2D([], [], marker="s", color=DEPOT_COLOUR, markeredgecolor="white", linestyle="none",
                markersize=9, label="depot"),
-    ]  # fmt: skip
+    ]
     if world.sources:
         handles.append(Line2D([], [], marker="o", color="black", markeredgecolor="white",
                               linestyle="none", markersize=9,
-                              label="source (near-field radius)"))  # fmt: skip
+                              label="source (near-field radius)"))
     return handles

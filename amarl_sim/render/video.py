@@ -36,7 +36,6 @@ from matplotlib.path import Path as MplPath
 
 from amarl_sim.geometry import Point, point_in_polygon
 from amarl_sim.models.radiation import SECONDS_PER_HOUR, dose_rate_field
-from amarl_sim.quiet import quiet_c_output
 from amarl_sim.render.egl_shadows import ShadowSwitch, shadow_switch
 from amarl_sim.render.hud import (
     HUD_BG,
@@ -49,6 +48,7 @@ from amarl_sim.render.hud import (
 )
 from amarl_sim.render.topdown import HEAT_CMAP, HEAT_DECADES, dose_rate_units
 from amarl_sim.sim import pybullet as p  # imported there once, without its banner
+from amarl_sim.util.quiet import quiet_c_output
 from amarl_sim.world import World
 
 PATROL_RGBA = (0.9, 0.05, 0.05, 1.0)
@@ -200,7 +200,7 @@ class VideoRecorder:
         # Read the existing bodies' visuals first: once the plugin is loaded, getVisualShapeData
         # asks the plugin, which knows only the bodies created after it.
         existing = [self._visual_data(p.getBodyUniqueId(i, physicsClientId=self.client))
-                    for i in range(p.getNumBodies(physicsClientId=self.client))]  # fmt: skip
+                    for i in range(p.getNumBodies(physicsClientId=self.client))]
         self.renderer = self._load_egl() if use_egl else Renderer.TINY
         self._hidden_planes: list[tuple[int, int, int, tuple]] = []
         for body, static, shapes in existing:
@@ -266,7 +266,7 @@ class VideoRecorder:
         return p.createMultiBody(
             baseMass=0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=shape,
             basePosition=pos, baseOrientation=orn, physicsClientId=self.client,
-        )  # fmt: skip
+        )
 
     def _visual_data(self, body: int) -> tuple[int, bool, list[tuple]]:
         """(body, whether it never moves, its visual shapes) of an existing body."""
@@ -296,7 +296,7 @@ class VideoRecorder:
             vs = p.createVisualShape(
                 geom, rgbaColor=rgba, visualFramePosition=local_pos,
                 visualFrameOrientation=local_orn, physicsClientId=c, **kwargs,
-            )  # fmt: skip
+            )
             pos, orn = self._link_frame(body, link)
             self._mirrors.append(_Mirror(self._visual_body(vs, pos, orn), body, link, static))
 
@@ -309,7 +309,7 @@ class VideoRecorder:
             link, geom, rgba = shape[1], shape[2], shape[7]
             if geom == p.GEOM_PLANE:
                 p.changeVisualShape(body, link, shapeIndex=k, rgbaColor=(*rgba[:3], 0.0),
-                                    physicsClientId=self.client)  # fmt: skip
+                                    physicsClientId=self.client)
                 self._hidden_planes.append((body, link, k, rgba))
 
     def _link_frame(self, body: int, link: int) -> tuple[tuple, tuple]:
@@ -330,7 +330,7 @@ class VideoRecorder:
             slab = p.createVisualShape(
                 p.GEOM_BOX, halfExtents=[(rx1 - rx0) / 2, (ry1 - ry0) / 2, 0.01],
                 rgbaColor=FLOOR_RGBA, physicsClientId=c,
-            )  # fmt: skip
+            )
             # Top 2 mm above z = 0: over a simulator's floor, under everything else.
             self.markers.append(self._visual_body(slab, [(rx0 + rx1) / 2, (ry0 + ry1) / 2, -0.008]))
             self._floor_bodies.append(self.markers[-1])
@@ -349,7 +349,7 @@ class VideoRecorder:
         pad_shape = p.createVisualShape(
             p.GEOM_BOX, halfExtents=[0.3, 0.3, FLAT_HALF_M], rgbaColor=PATROL_RGBA,
             physicsClientId=c,
-        )  # fmt: skip
+        )
         flat_45 = p.getQuaternionFromEuler([0.0, 0.0, math.pi / 4])
         for loc in w.patrol_points.values():
             x, y = loc.at
@@ -360,7 +360,7 @@ class VideoRecorder:
         depot = p.createVisualShape(
             p.GEOM_CYLINDER, radius=0.6, length=2 * FLAT_HALF_M, rgbaColor=DEPOT_RGBA,
             physicsClientId=c,
-        )  # fmt: skip
+        )
         self.markers.append(self._visual_body(depot, [*w.depot.at, flat_z]))
 
         for s in w.sources:
@@ -370,7 +370,7 @@ class VideoRecorder:
             core = p.createVisualShape(
                 p.GEOM_CYLINDER, radius=s.radius_m, length=2 * FLAT_HALF_M,
                 rgbaColor=SOURCE_CORE_RGBA, physicsClientId=c,
-            )  # fmt: skip
+            )
             self.markers.append(self._visual_body(core, [*s.at, flat_z]))
             self.markers.append(self._visual_body(halo, [*s.at, 0.6 * s.radius_m]))
 
@@ -388,14 +388,14 @@ class VideoRecorder:
         corners = np.array([
             [cx, cy, cz] for cx in (x0, x1) for cy in (y0, y1)
             for cz in (0.0, w.wall_height_m + MARKER_ABOVE_WALLS_M)
-        ])  # fmt: skip
+        ])
         # The far side looks smaller than the near side: slide the target along the camera's
         # up axis until the plant sits in the middle of the frame, then fit the distance.
         for _ in range(8):
             q = corners - target
             depth = q @ forward
             distance = float(np.max(np.maximum(
-                np.abs(q @ right) / tan_h, np.abs(q @ up) / tan_v) - depth))  # fmt: skip
+                np.abs(q @ right) / tan_h, np.abs(q @ up) / tan_v) - depth))
             v = (q @ up) / (depth + distance)
             target = target + up * (v.max() + v.min()) / 2 * distance
         eye = target - forward * distance
@@ -423,11 +423,11 @@ class VideoRecorder:
         self.topdown_eye = (cx, cy, eye_z)
         self.topdown_fov_deg = math.degrees(2 * math.atan(half_h / (eye_z - top)))
         view = p.computeViewMatrix(self.topdown_eye, (cx, cy, 0.0), (0.0, 1.0, 0.0),
-                                   physicsClientId=self.client)  # fmt: skip
+                                   physicsClientId=self.client)
         proj = p.computeProjectionMatrixFOV(
             self.topdown_fov_deg, self.width / self.height, eye_z - top - 1.0, eye_z + 1.0,
             physicsClientId=self.client,
-        )  # fmt: skip
+        )
         return list(view), list(proj)
 
     def _dose_map(self) -> tuple[np.ndarray, np.ndarray]:
@@ -513,11 +513,11 @@ class VideoRecorder:
         else:
             # TinyRenderer's shadows halve its frame rate and add little from above.
             kwargs = {"renderer": p.ER_TINY_RENDERER, "shadow": 0,
-                      "lightDirection": list(LIGHT_DIRECTION)}  # fmt: skip
+                      "lightDirection": list(LIGHT_DIRECTION)}
         flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
         with quiet_c_output(1):  # eglRenderer reports its GL vendor on stdout
             img = p.getCameraImage(self.width, self.height, view, proj, flags=flags,
-                                   physicsClientId=c, **kwargs)  # fmt: skip
+                                   physicsClientId=c, **kwargs)
         rgba = np.asarray(img[2], dtype=np.uint8).reshape(self.height, self.width, 4)
         seg = np.asarray(img[4]).reshape(self.height, self.width) if segmentation else None
         return rgba, seg
@@ -537,7 +537,7 @@ class VideoRecorder:
 
     def _topdown(self, bgr: bool) -> np.ndarray:
         rgba, seg = self._camera_image(self.topdown_view_matrix, self.topdown_projection_matrix,
-                                       True)  # fmt: skip
+                                       True)
         img = cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR if bgr else cv2.COLOR_RGBA2RGB)
         if self._seg_kinds is None:
             # What each body's pixels take: 0 their own, 1 the dose map (the floor), 2 the
@@ -611,7 +611,7 @@ class VideoRecorder:
             self._hud_rows = rows
         elif rows != self._hud_rows:
             raise ValueError(f"{self.out_path}: the HUD was laid out for {self._hud_rows} "
-                             f"robots, this frame has {rows}")  # fmt: skip
+                             f"robots, this frame has {rows}")
         width = max(scene.shape[1], HUD_MIN_WIDTH)
         width += width % 2
         legend = self.legend if "topdown" in self.view.panels else None
@@ -620,7 +620,7 @@ class VideoRecorder:
         rects = draw_hud(strip, state, caption, legend)
         top = _pad(scene, width, scene.shape[0] + scene.shape[0] % 2)
         self.hud_rects = {k: (x0, y0 + top.shape[0], x1, y1 + top.shape[0])
-                          for k, (x0, y0, x1, y1) in rects.items()}  # fmt: skip
+                          for k, (x0, y0, x1, y1) in rects.items()}
         return np.vstack([top, strip])
 
     def _write(self, frame: np.ndarray) -> None:
@@ -632,7 +632,7 @@ class VideoRecorder:
                 str(self.out_path), (w, h), pix_fmt_in="bgr24", pix_fmt_out=PIX_FMT,
                 fps=float(self.fps), codec="libx264", quality=None, macro_block_size=2,
                 ffmpeg_log_level="error", output_params=FFMPEG_OUTPUT,
-            )  # fmt: skip
+            )
             try:
                 frames.send(None)  # starts ffmpeg
             except (OSError, RuntimeError) as exc:
@@ -640,7 +640,7 @@ class VideoRecorder:
             self._writer = _EncoderFeed(frames, self.out_path)
         elif (w, h) != self.frame_size:
             raise ValueError(f"{self.out_path}: frame size {w}x{h} differs from the video's "
-                             f"{self.frame_size[0]}x{self.frame_size[1]}")  # fmt: skip
+                             f"{self.frame_size[0]}x{self.frame_size[1]}")
         frame = np.ascontiguousarray(frame)
         frame.flags.writeable = False  # the encoder's thread reads it after capture returns
         self._writer.send(frame)
@@ -674,13 +674,13 @@ class VideoRecorder:
             x0 = min(max(0, int(u) + 8), w - tw - 6)
             y0 = min(max(0, int(v) + 4), h - th - 6)
             while any(x0 < b[2] and b[0] < x0 + tw + 6 and y0 < b[3] and b[1] < y0 + th + 6
-                      for b in placed):  # fmt: skip
+                      for b in placed):
                 y0 += th + 6
             box = (x0, y0, x0 + tw + 6, y0 + th + 6)
             placed.append(box)
             cv2.rectangle(frame, box[:2], (box[2] - 1, box[3] - 1), HUD_BG, -1)
             cv2.putText(frame, label, (x0 + 3, y0 + th + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                        _light(colour), 1, cv2.LINE_AA)  # fmt: skip
+                        _light(colour), 1, cv2.LINE_AA)
 
     def _draw_trails(self, frame: np.ndarray, state: HudState) -> None:
         for k, r in enumerate(state.robots):
@@ -708,7 +708,7 @@ class VideoRecorder:
         cameras: dict[str, dict] = {
             "overview": {"eye_m": self.eye, "target_m": self.target, "fov_deg": CAMERA_FOV_DEG,
                          "elevation_deg": CAMERA_ELEVATION_DEG},
-        }  # fmt: skip
+        }
         if "topdown" in self.view.panels:
             cameras["topdown"] = {"eye_m": self.topdown_eye, "fov_deg": self.topdown_fov_deg}
         return {
@@ -720,7 +720,7 @@ class VideoRecorder:
             "panel_height": self.height, "hud": self.hud, "shadow_map": self.shadow_map,
             "sim_time_s": [self._times[0], self._times[-1]] if self._times else None,
             "camera": cameras, "camera_eye_m": self.eye, "camera_target_m": self.target,
-        }  # fmt: skip
+        }
 
     def close(self) -> None:
         """Finish the video, write the sidecar JSON, remove the markers and unload the plugin.
@@ -742,7 +742,7 @@ class VideoRecorder:
                 p.removeBody(body, physicsClientId=self.client)
             for body, link, k, rgba in self._hidden_planes:
                 p.changeVisualShape(body, link, shapeIndex=k, rgbaColor=rgba,
-                                    physicsClientId=self.client)  # fmt: skip
+                                    physicsClientId=self.client)
             if self._plugin >= 0:
                 with quiet_c_output(1, 2):
                     p.unloadPlugin(self._plugin, physicsClientId=self.client)
@@ -764,13 +764,13 @@ class VideoRecorder:
                 client_id, self.world, self.out_path, self.fps, self.width, self.height,
                 use_egl=self.use_egl, labels=self.labels, view=self.view, hud=self.hud,
                 shadows=self.shadows,
-            )  # fmt: skip
+            )
         except BaseException:
             if carried[0] is not None:
                 carried[0].close()  # finish what was written; no successor to go on
             raise
         (successor._writer, successor.frame_size, successor.frames, successor._times,
-         successor._hud_rows) = carried  # fmt: skip
+         successor._hud_rows) = carried
         return successor
 
     def __enter__(self) -> VideoRecorder:
@@ -822,10 +822,10 @@ class _EncoderFeed:
 
 
 def _put_text(frame: np.ndarray, text: str, org: tuple[int, int], colour, scale: float = 0.5,
-              halo: bool = True) -> None:  # fmt: skip
+              halo: bool = True) -> None:
     if halo:  # a white outline keeps labels readable over any floor
         cv2.putText(frame, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 3,
-                    cv2.LINE_AA)  # fmt: skip
+                    cv2.LINE_AA)
     cv2.putText(frame, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 

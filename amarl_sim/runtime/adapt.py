@@ -66,7 +66,7 @@ class TableChange:
 def _excess(table: AbstractionTable, alarms: list[Alarm]) -> dict[tuple[str, ...], float]:
     """Per entry met since a risk alarm's change point: its mean extra risk over the table's."""
     names = {entry_name(k): (k, e) for entries in (table.legs, table.dwell)
-             for k, e in entries.items()}  # fmt: skip
+             for k, e in entries.items()}
     out: dict[tuple[str, ...], list[float]] = {}
     for alarm in alarms:
         if alarm.quantity != "risk":
@@ -80,7 +80,7 @@ def _excess(table: AbstractionTable, alarms: list[Alarm]) -> dict[tuple[str, ...
 
 
 def _located(table: AbstractionTable, alarms: list[Alarm], locator: Any, legs: dict,
-             dwell: dict, changed: list[str]) -> str:  # fmt: skip
+             dwell: dict, changed: list[str]) -> str:
     """Shift every entry's risk by what the fitted source adds (``runtime.locate``)."""
     located = locator.locate(_excess(table, alarms))
     if located is None:
@@ -104,12 +104,12 @@ def _located(table: AbstractionTable, alarms: list[Alarm], locator: Any, legs: d
     changed.append(f"{shifted} entries' risk shifted by up to {top:.3g} (a point source fitted at "
                    f"({d['at'][0]:g}, {d['at'][1]:g}), {d['strength_gy_per_h_at_1m']:g} Gy/h at "
                    f"1 m, r2 {d['r2']:.2f}; the worst of {d['candidates_within_noise']} "
-                   f"positions within the noise)")  # fmt: skip
+                   f"positions within the noise)")
     return f"extra dose located near ({d['at'][0]:g}, {d['at'][1]:g})"
 
 
 def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any = None
-                ) -> TableChange:  # fmt: skip
+                ) -> TableChange:
     """The table with every alarm's evidence applied (see the module docstring).
 
     Alarms of one episode are measured against the same table, so an entry flagged by several
@@ -131,7 +131,7 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any =
             if rid not in removed:
                 removed.append(rid)
                 why = (f"{alarm.lost} on {', '.join(alarm.flagged)}" if alarm.lost
-                       else f"options failing ({', '.join(alarm.flagged)})")  # fmt: skip
+                       else f"options failing ({', '.join(alarm.flagged)})")
                 reasons.append(f"{rid}: {why}: taken out")
         elif alarm.quantity == "risk":
             for entries in (table.legs, table.dwell):
@@ -167,7 +167,7 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any =
             for key, entry in list(entries.items()):
                 if key[0] == rtype:
                     entries[(own, *key[1:])] = _scale(replace(entry, robot_type=own),
-                                                      "energy_pct", ratio)  # fmt: skip
+                                                      "energy_pct", ratio)
         robots = [(r, own if r == rid else t) for r, t in robots]
         changed.append(f"{own}: every entry's energy x{ratio:.3g}")
     if not robots:
@@ -176,7 +176,7 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any =
     legs = {k: v for k, v in legs.items() if k[0] in used}
     dwell = {k: v for k, v in dwell.items() if k[0] in used}
     new = dataclasses.replace(table, robots=tuple(robots), legs=legs, dwell=dwell,
-                              provenance={**table.provenance, "adapted": True})  # fmt: skip
+                              provenance={**table.provenance, "adapted": True})
     return TableChange(new, tuple(changed), tuple(removed), "; ".join(reasons))
 
 
@@ -219,7 +219,7 @@ def resynthesise(table: AbstractionTable, alarms: list[Alarm], locator: Any = No
 
 
 def synthesise_change(change: TableChange, t0: float | None = None,
-                      c0: float | None = None) -> Resynthesis:  # fmt: skip
+                      c0: float | None = None) -> Resynthesis:
     """Storm's synthesis on an adapted table (battery counters in 0.1 % units); times count
     from ``t0`` / ``c0`` (wall / CPU) where the adaptation began."""
     from amarl_sim.synthesis import synthesise

@@ -53,7 +53,7 @@ def _brief(alloc: dict[str, Any] | None) -> dict[str, Any] | None:
                    for r in alloc["robots"]},
         "completed_team_risk": alloc.get("completed_team_risk"),
         "requires_shield": alloc.get("requires_shield"),
-    }  # fmt: skip
+    }
 
 
 class RuntimeAssurance:
@@ -79,7 +79,7 @@ class RuntimeAssurance:
                  table: AbstractionTable | None = None, allocation: dict[str, Any] | None = None,
                  make_shield: Any = None, config: MonitorConfig | None = None,
                  plant: Any = None,
-                 residual_shares: dict[str, Any] | None = None) -> None:  # fmt: skip
+                 residual_shares: dict[str, Any] | None = None) -> None:
         self.env = env
         self.plant = plant
         self.replanned: dict[str, Any] | None = None
@@ -175,13 +175,13 @@ class RuntimeAssurance:
             "legs_changed": {t: [f"{a}>{b}" for a, b in legs]
                              for t, legs in replanned.changed.items()},
             "seconds": round(replanned.seconds, 4),
-        }  # fmt: skip
+        }
         if self.monitor is not None:
             t0, c0 = time.perf_counter(), time.process_time()
             change = recalibrate(self.table, self.plant, replanned)
             recal_s = time.perf_counter() - t0
             self._resynthesise(episode - 1, [], synthesise_change(change, t0, c0),
-                               {"recalibration_s": round(recal_s, 4)})  # fmt: skip
+                               {"recalibration_s": round(recal_s, 4)})
         self.plant = replanned.plant
 
     def _locator(self) -> Any:
@@ -195,7 +195,7 @@ class RuntimeAssurance:
         return DoseModel(self.plant, {t: base[rid] for rid, t in self.table.robots if rid in base})
 
     def _resynthesise(self, episode: int, alarms: list, res: Any = None,
-                      extra: dict[str, Any] | None = None) -> bool:  # fmt: skip
+                      extra: dict[str, Any] | None = None) -> bool:
         if res is None:
             risk = any(a.quantity == "risk" for a in alarms)
             res = resynthesise(self.table, alarms, self._locator() if risk else None)
@@ -211,12 +211,12 @@ class RuntimeAssurance:
             "outcome": "re-synthesised" if res.feasible else NO_SAFE_ALLOCATION,
             "infeasible": None if res.feasible else res.note,
             **(extra or {}),
-        }  # fmt: skip
+        }
         if res.feasible:
             new = res.allocation.to_dict()
             lost = set(self.env.possible_agents) - {r["robot_id"] for r in new["robots"]}
             quotas = {r["robot_id"]: {p: int(n) for p, n in r["visits"].items()}
-                      for r in new["robots"]}  # fmt: skip
+                      for r in new["robots"]}
             self.env.allocation = {**quotas, **{rid: {} for rid in lost}}
             self.env.parked = set(lost)
             if self.make_shield is not None:
@@ -228,7 +228,7 @@ class RuntimeAssurance:
                 "least_battery_left_pct": min(
                     (r["battery_left_pct"] for r in new["robots"] if r["points"]), default=None),
                 "mask_team_risk": new.get("mask_team_risk"),
-            }  # fmt: skip
+            }
             self.table, self.allocation = res.change.table, new
             self.monitor.rebase(self.table, _allowed(new))
             (self.out / f"abstraction_adapted_{len(self.resyntheses) + 1}.json").write_text(
@@ -270,7 +270,7 @@ class RuntimeAssurance:
                 "monitor_overhead": round(self.monitor_s / self.episodes_s, 5)
                 if self.episodes_s > 0 else None,
                 "overhead_episodes": self.timed_episodes,  # run by this process, not replayed
-            })  # fmt: skip
+            })
             self.monitor.close()
         return data
 
@@ -283,7 +283,7 @@ def shield_for(mission: Any):
     def make(table: AbstractionTable, quotas: dict[str, dict[str, int]], alloc: dict) -> Shield:
         verified = {r["robot_id"]: float(r["completed_risk"]) for r in alloc["robots"]}
         return Shield.of_allocation(table, quotas, verified, mission.max_risk,
-                                    mission.min_battery_pct)  # fmt: skip
+                                    mission.min_battery_pct)
 
     return make
 
@@ -294,7 +294,7 @@ RUNTIME_FILES = ("monitor.csv", "allocations.jsonl", "abstraction_adapted_*.json
 
 def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Path,
              folder: Path, allocation: dict[str, Any] | None, episodes: int,
-             episodes_done: int = 0) -> RuntimeAssurance:  # fmt: skip
+             episodes_done: int = 0) -> RuntimeAssurance:
     """The runtime assurance of a training run: its scenario parsed against the plant, and
     with ``monitor`` the table beside the allocation (``folder/abstraction.json``). A run
     resumed after ``episodes_done`` episodes is replayed to where it was (check ``stopped``)."""
@@ -307,7 +307,7 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
     if monitor:
         path = folder / "abstraction.json"
         table = check_allocation_table(path, allocation or {}, folder / "allocation.json",
-                                       "the monitor")  # fmt: skip
+                                       "the monitor")
         shares = json.loads(path.read_text()).get("calibration", {}).get("residual_shares")
     make = shield_for(plant.world.mission) if env.shield is not None else None
     if monitor:

@@ -71,7 +71,7 @@ class Located:
         return {"at": [round(self.x, 2), round(self.y, 2)],
                 "strength_gy_per_h_at_1m": round(self.strength_gy_per_h_at_1m, 2),
                 "r2": round(self.r2, 4), "candidates_within_noise": len(self.near),
-                "of": self.candidates}  # fmt: skip
+                "of": self.candidates}
 
 
 class DoseModel:
@@ -101,15 +101,15 @@ class DoseModel:
                     w.append(np.full(n, seg / n / rtype.max_speed_mps * scale))
                 if xs:
                     self._samples[(rtype.name, a, b)] = (np.concatenate(xs), np.concatenate(ys),
-                                                         np.concatenate(w))  # fmt: skip
+                                                         np.concatenate(w))
             dwell = self.world.mission.inspection_s * scale
             for name, loc in self.world.patrol_points.items():
                 self._samples[(rtype.name, name)] = (np.array([loc.at[0]]), np.array([loc.at[1]]),
-                                                     np.array([dwell]))  # fmt: skip
+                                                     np.array([dwell]))
         x0, y0, x1, y1 = self.world.bounds
         grid = [(x, y) for x in np.arange(x0 + GRID_M / 2, x1, GRID_M)
                 for y in np.arange(y0 + GRID_M / 2, y1, GRID_M)
-                if point_in_polygon(float(x), float(y), self.world.outline)]  # fmt: skip
+                if point_in_polygon(float(x), float(y), self.world.outline)]
         self.cx = np.array([g[0] for g in grid])
         self.cy = np.array([g[1] for g in grid])
 
@@ -126,7 +126,7 @@ class DoseModel:
         return (w[None, :] / np.maximum(d2, SOURCE_RADIUS_M**2)).sum(axis=1)
 
     def locate(self, excess: Mapping[tuple[str, ...], float], tolerance: float = 0.5,
-               floor: float = 1e-8, min_r2: float = 0.5) -> Located | None:  # fmt: skip
+               floor: float = 1e-8, min_r2: float = 0.5) -> Located | None:
         """The point source that best explains each entry's extra risk (``excess``: measured
         minus the table's mean, averaged over its options); ``None`` when none explains it."""
         keys = [k for k in excess if self.known(k)]
@@ -159,7 +159,7 @@ class DoseModel:
                        tuple((float(cx[i]), float(cy[i]), float(s[i])) for i in near))
 
     def _fit(self, keys: list, e: np.ndarray, cx: np.ndarray,
-             cy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+             cy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(residual, strength) of the best-fitting source at each candidate position."""
         g = np.stack([self.unit(k, cx, cy) for k in keys], axis=1)  # candidates x keys
         gg = (g * g).sum(axis=1)
@@ -180,7 +180,7 @@ class DoseModel:
         return np.array(xs), np.array(ys)
 
     def _refine(self, keys: list, e: np.ndarray, total: float, x0: float,
-                y0: float) -> tuple[float, float, float, float]:  # fmt: skip
+                y0: float) -> tuple[float, float, float, float]:
         """The continuous fit from a grid position: (x, y, residual, strength)."""
         from scipy.optimize import minimize
 
@@ -193,7 +193,7 @@ class DoseModel:
         simplex = [[x0, y0], [x0 + step, y0], [x0, y0 + step]]
         res = minimize(objective, np.array([x0, y0]), method="Nelder-Mead",
                        options={"xatol": 0.01, "fatol": 1e-9, "maxiter": 300,
-                                "initial_simplex": simplex})  # fmt: skip
+                                "initial_simplex": simplex})
         x, y = float(res.x[0]), float(res.x[1])
         if not point_in_polygon(x, y, self.world.outline):
             x, y = x0, y0

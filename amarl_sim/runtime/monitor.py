@@ -100,7 +100,7 @@ from amarl_sim.abstraction.team import LEG_FAILURES
 MONITOR_FIELDS = [
     "episode", "option", "robot", "robot_type", "leg", "quantity", "measured", "table_mean",
     "table_ucb", "z", "statistic", "threshold", "verdict",
-]  # fmt: skip
+]
 
 #: The quantities that raise alarms (duration is recorded only).
 ALARMING = ("energy_pct", "risk", "success")
@@ -175,7 +175,7 @@ class Alarm:
     def describe(self) -> dict[str, Any]:
         out = {"episode": self.episode, "option": self.option, "robot": self.robot,
                "quantity": self.quantity, "since_option": self.since_option,
-               "flagged": list(self.flagged)}  # fmt: skip
+               "flagged": list(self.flagged)}
         if self.lost:
             out["lost"] = self.lost
         return out
@@ -226,7 +226,7 @@ class Monitor:
     """
 
     def __init__(self, table: AbstractionTable, allowed: Mapping[str, Mapping[str, float]] | None,
-                 config: MonitorConfig | None = None, out: Path | None = None) -> None:  # fmt: skip
+                 config: MonitorConfig | None = None, out: Path | None = None) -> None:
         self.table = table
         self.allowed = dict(allowed or {})
         self.cfg = config or MonitorConfig()
@@ -254,7 +254,7 @@ class Monitor:
         origin, target = o["origin"], o["target"]
         out = []
         travel = {"energy_pct": float(o["travel_energy_pct"]), "risk": float(o["travel_risk"]),
-                  "duration_s": float(o["travel_s"])}  # fmt: skip
+                  "duration_s": float(o["travel_s"])}
         leg = self.table.legs.get((rtype, origin, target)) if origin != target else None
         if leg is not None:
             out += [(leg.key, q, v, leg) for q, v in travel.items()]
@@ -262,7 +262,7 @@ class Monitor:
         if dwell is not None:
             rest = {"energy_pct": float(o["energy_pct"]) - travel["energy_pct"],
                     "risk": float(o["risk"]) - travel["risk"],
-                    "duration_s": float(o["duration_s"]) - travel["duration_s"]}  # fmt: skip
+                    "duration_s": float(o["duration_s"]) - travel["duration_s"]}
             out += [(dwell.key, q, v, dwell) for q, v in rest.items()]
         return out
 
@@ -295,7 +295,7 @@ class Monitor:
             ((float(o["start_time_s"]) + float(o["duration_s"]), rid, o)
              for rid, r in report["robots"].items() for o in r["options"]),
             key=lambda t: (t[0], t[1]),
-        )  # fmt: skip
+        )
         raised: list[Alarm] = []
         totals = {rid: {"risk": 0.0, "energy_pct": 0.0} for rid in report["robots"]}
         for _, rid, o in options:
@@ -314,7 +314,7 @@ class Monitor:
                 if cap is not None and totals[rid][q] > cap:
                     self.over_route += 1
                     self._row(episode, rid, rtype, "(episode total)", q, totals[rid][q], cap,
-                              None, None, None, None, "over-route")  # fmt: skip
+                              None, None, None, None, "over-route")
                     self.allowed[rid] = {**self.allowed[rid], q: math.inf}  # once per episode
         self.alarms += raised
         if self._file is not None:
@@ -334,7 +334,7 @@ class Monitor:
             # the leg (which says nothing about its cost or its failure rate).
             s = self._stream(rid, "success")
             self._row(episode, rid, rtype, leg_name, "success", 0, 1 - p0, None, None,
-                      s.statistic, cfg.h_success, "lost")  # fmt: skip
+                      s.statistic, cfg.h_success, "lost")
             s.samples = {leg_name: [(self.option, 0.0, 0.0)]}
             s.since = self.option - 1
             return [self._raise(episode, rid, "success", s, lost=str(o["reason"]))]
@@ -342,7 +342,7 @@ class Monitor:
             # Ended for a reason that is neither the leg's nor the robot's (none the plant
             # gives today): no evidence either way.
             self._row(episode, rid, rtype, leg_name, "success", 0, 1 - p0, None, None,
-                      self._stream(rid, "success").statistic, cfg.h_success, "cut short")  # fmt: skip
+                      self._stream(rid, "success").statistic, cfg.h_success, "cut short")
             return []
         llr = math.log((1 - cfg.p1) / (1 - p0)) if ok else math.log(cfg.p1 / p0)
         s = self._stream(rid, "success")
@@ -355,7 +355,7 @@ class Monitor:
             )
         verdict = "alarm" if s.statistic > cfg.h_success else ("failed" if not ok else "ok")
         self._row(episode, rid, rtype, f"{o['origin']}->{o['target']}", "success", int(ok),
-                  1 - p0, None, None, s.statistic, cfg.h_success, verdict)  # fmt: skip
+                  1 - p0, None, None, s.statistic, cfg.h_success, verdict)
         if verdict != "alarm":
             return []
         return [self._raise(episode, rid, "success", s)]
@@ -369,7 +369,7 @@ class Monitor:
             name = entry_name(key)
             if q not in ALARMING:
                 self._row(episode, rid, rtype, name, q, measured, mean, ucb, z, None, None,
-                          "recorded")  # fmt: skip
+                          "recorded")
                 continue
             s = self._stream(rid, q)
             if s.episode != episode:
@@ -382,9 +382,9 @@ class Monitor:
             s.samples.setdefault(name, []).append((self.option, z, ratio))
             alarm = s.statistic > cfg.h
             verdict = "alarm" if alarm else ("above-ucb" if ucb is not None and measured > ucb
-                                             else "ok")  # fmt: skip
+                                             else "ok")
             self._row(episode, rid, rtype, name, q, measured, mean, ucb, z, s.statistic, cfg.h,
-                      verdict)  # fmt: skip
+                      verdict)
             if alarm:
                 raised.append(self._raise(episode, rid, q, s))
         return raised
@@ -395,13 +395,13 @@ class Monitor:
             flagged = sorted(evidence)
         else:
             flagged = sorted(name for name, rows in s.samples.items()
-                             if sum(z for _, z, _ in rows) / len(rows) > self.cfg.flag_z)  # fmt: skip
+                             if sum(z for _, z, _ in rows) / len(rows) > self.cfg.flag_z)
         alarm = Alarm(episode, self.option, rid, quantity, s.since + 1, evidence, flagged, lost)
         s.restart(self.option)  # the episode's remaining options start afresh
         return alarm
 
     def rebase(self, table: AbstractionTable,
-               allowed: Mapping[str, Mapping[str, float]] | None = None) -> None:  # fmt: skip
+               allowed: Mapping[str, Mapping[str, float]] | None = None) -> None:
         """Compare with a new table from now on (after a re-synthesis); every stream restarts."""
         self.table = table
         self.allowed = dict(allowed or {})
@@ -414,7 +414,7 @@ class Monitor:
         self.allowed = dict(allowed or {})
 
     def _row(self, episode, rid, rtype, leg, quantity, measured, mean, ucb, z, stat, h,
-             verdict) -> None:  # fmt: skip
+             verdict) -> None:
         if self._writer is None:
             return
 
@@ -426,7 +426,7 @@ class Monitor:
             "leg": leg, "quantity": quantity, "measured": fmt(measured), "table_mean": fmt(mean),
             "table_ucb": fmt(ucb), "z": fmt(z), "statistic": fmt(stat), "threshold": fmt(h),
             "verdict": verdict,
-        })  # fmt: skip
+        })
 
     def close(self) -> None:
         if self._file is not None:
@@ -480,7 +480,7 @@ def holdout_reports(holdout: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]
                     "reason": "done" if ok else "stalled", "start_time_s": t, "duration_s": 1.0,
                     "travel_s": 0.0, "travel_energy_pct": te, "travel_risk": tr,
                     "energy_pct": te + de, "risk": tr + dr,
-                })  # fmt: skip
+                })
                 t += 1.0
             robots[rid] = {"type": rec["type"], "options": options}
         out.append({"robots": robots})
@@ -532,11 +532,11 @@ def shared_share(episodes: Sequence[Sequence[float]]) -> dict[str, float]:
     zbar = sum(allz) / len(allz)
     return {"n": len(eps), "per_episode": m, "var": sum((z - zbar) ** 2 for z in allz) / len(allz),
             "tau2": tau2, "shared": tau2 / (tau2 + w) if tau2 + w > 0 else 0.0,
-            "largest_mean": max(means)}  # fmt: skip
+            "largest_mean": max(means)}
 
 
 def assumption_check(shares: Mapping[str, Mapping[str, Mapping[str, Any]]] | None,
-                     config: MonitorConfig | None = None) -> dict[str, Any]:  # fmt: skip
+                     config: MonitorConfig | None = None) -> dict[str, Any]:
     """Whether the team calibration's held-out missions agree with the test's model: every
     robot's and quantity's shared share (the calibration report's ``residual_shares``, made by
     :func:`shared_share`) at most :attr:`MonitorConfig.shared`. Above it, one mission's draws
@@ -545,15 +545,15 @@ def assumption_check(shares: Mapping[str, Mapping[str, Mapping[str, Any]]] | Non
     made before they were recorded)."""
     cfg = config or MonitorConfig()
     measured = [(v["shared"], rid, q, v["n"]) for rid, qs in (shares or {}).items()
-                for q, v in qs.items() if v.get("shared") is not None]  # fmt: skip
+                for q, v in qs.items() if v.get("shared") is not None]
     if not measured:
         return {"assumed": cfg.shared, "held_out_largest": None, "holds": None,
                 "note": "the calibration report has no held-out residual shares"}
     share, rid, q, n = max(measured)
     holds = share <= cfg.shared
     note = (f"held-out missions: at most {share:.2f} of a residual's variance shared within a "
-            f"mission ({rid} {q}, {n} missions), the test assumes {cfg.shared}")  # fmt: skip
+            f"mission ({rid} {q}, {n} missions), the test assumes {cfg.shared}")
     if not holds:
         note += ": strong missions may raise false alarms (docs/runtime_assurance.md)"
     return {"assumed": cfg.shared, "held_out_largest": round(share, 4), "robot": rid,
-            "quantity": q, "missions": n, "holds": holds, "note": note}  # fmt: skip
+            "quantity": q, "missions": n, "holds": holds, "note": note}

@@ -30,11 +30,11 @@ from typing import Any
 import numpy as np
 
 from amarl_sim.abstraction.table import AbstractionTable
-from amarl_sim.cachefile import cache_dir, cached_json
 from amarl_sim.geometry import Box, distance_to_boxes, path_crosses
 from amarl_sim.planning.options import OptionPaths, PlannerSettings, plan_options_for
 from amarl_sim.plant import Plant
 from amarl_sim.runtime.adapt import TableChange
+from amarl_sim.util.cachefile import cache_dir, cached_json
 from amarl_sim.world import Doorway
 
 #: Physics executions per changed leg and path (old and new) in :func:`recalibrate`.
@@ -60,7 +60,7 @@ class Replanned:
 def _door_box(world: Any, doorway: Doorway) -> Box:
     (x0, y0), (x1, y1) = doorway.gap
     return Box((x0 + x1) / 2, (y0 + y1) / 2, math.dist((x0, y0), (x1, y1)),
-               world.wall_thickness_m, math.atan2(y1 - y0, x1 - x0))  # fmt: skip
+               world.wall_thickness_m, math.atan2(y1 - y0, x1 - x0))
 
 
 def _too_close(path: tuple, box: Box, clearance_m: float, step_m: float = 0.05) -> bool:
@@ -76,7 +76,7 @@ def _too_close(path: tuple, box: Box, clearance_m: float, step_m: float = 0.05) 
 
 
 def replan(plant: Plant, doorway: Doorway, settings: PlannerSettings | None = None,
-           progress: bool = False) -> Replanned:  # fmt: skip
+           progress: bool = False) -> Replanned:
     """The plant with ``doorway`` shut and its option paths re-planned where they change."""
     t0 = time.perf_counter()
     closed = plant.world.with_door_closed(doorway.wall, doorway.door)
@@ -85,7 +85,7 @@ def replan(plant: Plant, doorway: Doorway, settings: PlannerSettings | None = No
     paths: dict[str, OptionPaths] = {}
     changed: dict[str, tuple[tuple[str, str], ...]] = {}
     planned = plan_options_for(closed, {t: radius[t] for t in plant.option_paths}, settings,
-                               progress=progress)  # fmt: skip
+                               progress=progress)
     for tname, old in plant.option_paths.items():
         fresh = planned[tname]
         merged, moved = {}, []
@@ -99,7 +99,7 @@ def replan(plant: Plant, doorway: Doorway, settings: PlannerSettings | None = No
         paths[tname] = OptionPaths(old.clearance_m, merged, key)
         changed[tname] = tuple(sorted(moved))
     return Replanned(Plant(closed, plant.fleet, paths), doorway, changed,
-                     time.perf_counter() - t0)  # fmt: skip
+                     time.perf_counter() - t0)
 
 
 def _t95(n: int) -> float:
@@ -114,11 +114,11 @@ def _drive(plant: Plant, tname: str, a: str, b: str, rollouts: int) -> list[dict
     rtype = next(t for t in plant.fleet.types if t.name == tname)
     settings = SoloCalibrationSettings(rollouts=rollouts, seed=RECALIBRATION_SEED, noise=True)
     return [_physics_option(plant, rtype, a, b, settings, RECALIBRATION_SEED + k)
-            for k in range(rollouts)]  # fmt: skip
+            for k in range(rollouts)]
 
 
 def leg_shifts(old: Plant, new: Replanned, rollouts: int = RECALIBRATION_ROLLOUTS
-               ) -> dict[tuple[str, str, str], dict[str, float]]:  # fmt: skip
+               ) -> dict[tuple[str, str, str], dict[str, float]]:
     """Per (type, origin, target) changed: the paired mean differences of the travel costs
     (new path minus old), their one-sided 95 % t bounds, and the new path's success rate.
 
@@ -134,7 +134,7 @@ def leg_shifts(old: Plant, new: Replanned, rollouts: int = RECALIBRATION_ROLLOUT
         "changed": {t: [list(leg) for leg in legs] for t, legs in sorted(new.changed.items())},
         "rollouts": rollouts, "seed": RECALIBRATION_SEED, "physics_model": MODEL_VERSION,
         "physics": asdict(PhysicsSettings()), "code": _code_hash(),
-    }  # fmt: skip
+    }
     key = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[:16]
     path = cache_dir() / "recalibration" / f"{old.world.name}_{key}.json"
 
@@ -156,7 +156,7 @@ def _code_hash() -> str:
 
 
 def _measure_shifts(old: Plant, new: Replanned, rollouts: int
-                    ) -> dict[tuple[str, str, str], dict[str, float]]:  # fmt: skip
+                    ) -> dict[tuple[str, str, str], dict[str, float]]:
     out = {}
     for tname, legs in new.changed.items():
         for a, b in legs:
@@ -164,7 +164,7 @@ def _measure_shifts(old: Plant, new: Replanned, rollouts: int
             after = _drive(new.plant, tname, a, b, rollouts)
             shift: dict[str, float] = {}
             for q, name in (("travel_energy_pct", "energy_pct"), ("travel_risk", "risk"),
-                            ("travel_s", "duration_s")):  # fmt: skip
+                            ("travel_s", "duration_s")):
                 d = [y[q] - x[q] for x, y in zip(before, after, strict=True)]
                 mean = statistics.fmean(d)
                 se = statistics.stdev(d) / math.sqrt(len(d)) if len(d) > 1 else 0.0
@@ -175,7 +175,7 @@ def _measure_shifts(old: Plant, new: Replanned, rollouts: int
 
 
 def recalibrate(table: AbstractionTable, old: Plant, new: Replanned,
-                rollouts: int = RECALIBRATION_ROLLOUTS) -> TableChange:  # fmt: skip
+                rollouts: int = RECALIBRATION_ROLLOUTS) -> TableChange:
     """The table with every leg the re-planning changed shifted by what the physics measured
     (see the module docstring)."""
     shifts = leg_shifts(old, new, rollouts)
@@ -206,12 +206,12 @@ def recalibrate(table: AbstractionTable, old: Plant, new: Replanned,
             duration_s_mean=up(entry.duration_s_mean, shift["duration_s"]),
             energy_pct_ucb=up(entry.energy_pct_ucb, de_ucb), risk_ucb=up(entry.risk_ucb, dr_ucb),
             success_prob=min(entry.success_prob, shift["success_rate"]),
-        )  # fmt: skip
+        )
         changed.append(f"{tname}:{a}>{b} energy {de:+.3g}, risk {dr:+.3g}, "
-                       f"{shift['duration_s']:+.3g} s (re-planned)")  # fmt: skip
+                       f"{shift['duration_s']:+.3g} s (re-planned)")
     new_table = replace(table, legs=legs, world_hash=new.plant.world.hash,
                         provenance={**table.provenance, "adapted": True,
-                                    "replanned": new.doorway.label})  # fmt: skip
+                                    "replanned": new.doorway.label})
     reason = (f"{new.doorway.label} shut: {new.legs_changed} legs re-planned and "
               f"re-calibrated ({rollouts} physics rollouts each, old and new path)")
     return TableChange(new_table, tuple(changed), (), reason)

@@ -18,7 +18,7 @@ from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import Any
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import Doorway, Source
 
 _FIELD = "--scenario"
@@ -135,11 +135,11 @@ class Scenario:
 
     def describe(self) -> dict[str, Any]:
         data = {"scenario": self.text, "kind": self.kind.value, "episode": self.episode,
-                "changes": SCENARIOS[self.kind.value].changes}  # fmt: skip
+                "changes": SCENARIOS[self.kind.value].changes}
         if self.kind == ScenarioKind.SOURCE_X2 and self.factor != 2.0:  # source-x<k>
             data["factor"] = self.factor
             data["changes"] = (f"the source's strength grows {self.factor:g} times: every dose "
-                               f"rate it causes is {self.factor:g} times the calibrated one")  # fmt: skip
+                               f"rate it causes is {self.factor:g} times the calibrated one")
         if self.doorway is not None:
             data["door"] = self.doorway.label
         return data
@@ -162,7 +162,7 @@ def _apply_source_x2(s: Scenario, ms: Any) -> None:
         replace(src, strength_gy_per_h_at_1m=s.factor * src.strength_gy_per_h_at_1m)
         if src.name == s.source else src
         for src in ms.sources
-    ))  # fmt: skip
+    ))
 
 
 def _apply_leak(s: Scenario, ms: Any) -> None:
@@ -198,14 +198,14 @@ def _number(text: str, what: str, scenario: str) -> float:
         value = math.nan
     if not math.isfinite(value):
         raise ConfigError(_FIELD, what, f"{text!r} in {scenario!r} is not a finite number",
-                          "write a plain number, e.g. 4.5")  # fmt: skip
+                          "write a plain number, e.g. 4.5")
     return value
 
 
 def _robot(name: str, fleet: Any, scenario: str) -> str:
     if name not in fleet.robot_ids:
         raise ConfigError(_FIELD, "robot", f"unknown robot {name!r} in {scenario!r}",
-                          f"use one of: {', '.join(fleet.robot_ids)}")  # fmt: skip
+                          f"use one of: {', '.join(fleet.robot_ids)}")
     return name
 
 
@@ -227,7 +227,7 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
     name, colon, params = head.partition(":")
     if not sep or not colon:
         raise ConfigError(_FIELD, "syntax", f"{text!r} is not <name>:<parameters>@<episode>",
-                          "e.g. source-x2:valve_north@60 (amarl scenarios lists them)")  # fmt: skip
+                          "e.g. source-x2:valve_north@60 (amarl scenarios lists them)")
     factor = 2.0
     if name.startswith("source-x") and name != "source-x2":
         k = name.removeprefix("source-x")
@@ -237,7 +237,7 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
             factor = math.nan
         if not (math.isfinite(factor) and factor > 1):
             raise ConfigError(_FIELD, "name", f"{name!r}: the factor {k!r} is not a number above 1",
-                              "e.g. source-x4:valve_north@20")  # fmt: skip
+                              "e.g. source-x4:valve_north@20")
         name = "source-x2"
     spec = SCENARIOS.get(name)
     if spec is None:
@@ -246,43 +246,43 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
         episode = int(when)
     except ValueError:
         raise ConfigError(_FIELD, "episode", f"{when!r} in {text!r} is not an episode number",
-                          "end the scenario with @<episode>, e.g. @60") from None  # fmt: skip
+                          "end the scenario with @<episode>, e.g. @60") from None
     last = None if episodes is None else episodes - 1
     if episode < 0 or (last is not None and episode > last):
         span = "0 or more" if last is None else f"0 to {last} (the run has {episodes} episodes)"
         raise ConfigError(_FIELD, "episode", f"episode {episode} in {text!r} is out of range",
-                          f"use {span}")  # fmt: skip
+                          f"use {span}")
     kind = spec.kind
     if kind is ScenarioKind.SOURCE_X2:
         known = [s.name for s in world.sources]
         if params not in known:
             raise ConfigError(_FIELD, "source", f"map {world.name} has no source {params!r}",
-                              f"use one of: {', '.join(known) or '(none)'}")  # fmt: skip
+                              f"use one of: {', '.join(known) or '(none)'}")
         return Scenario(kind, episode, text, source=params, factor=factor)
     if kind is ScenarioKind.LEAK:
         parts = params.split(",")
         if len(parts) != 3:
             raise ConfigError(_FIELD, "leak", f"{params!r} is not <x>,<y>,<strength>",
-                              "e.g. leak:10,6,50@40")  # fmt: skip
+                              "e.g. leak:10,6,50@40")
         x, y, strength = (_number(p, f"leak.{w}", text)
-                          for p, w in zip(parts, ("x", "y", "strength"), strict=True))  # fmt: skip
+                          for p, w in zip(parts, ("x", "y", "strength"), strict=True))
         xs, ys = [p[0] for p in world.outline], [p[1] for p in world.outline]
         if not (min(xs) < x < max(xs) and min(ys) < y < max(ys)):
             raise ConfigError(_FIELD, "leak.at", f"({x}, {y}) is outside map {world.name}",
-                              f"use x in ({min(xs)}, {max(xs)}), y in ({min(ys)}, {max(ys)})")  # fmt: skip
+                              f"use x in ({min(xs)}, {max(xs)}), y in ({min(ys)}, {max(ys)})")
         if strength <= 0:
             raise ConfigError(_FIELD, "leak.strength", f"must be > 0 Gy/h at 1 m, got {strength}",
-                              "e.g. 50 (the bundled sources are 100 to 500)")  # fmt: skip
+                              "e.g. 50 (the bundled sources are 100 to 500)")
         return Scenario(kind, episode, text, at=(x, y), strength_gy_per_h_at_1m=strength)
     if kind is ScenarioKind.BATTERY:
         robot, eq, pct = params.partition("=")
         if not eq:
             raise ConfigError(_FIELD, "battery", f"{params!r} is not <robot>=<pct>",
-                              "e.g. battery:robot_0=80@50")  # fmt: skip
+                              "e.g. battery:robot_0=80@50")
         value = _number(pct, "battery.pct", text)
         if not 0 < value <= 100:
             raise ConfigError(_FIELD, "battery.pct", f"must be in (0, 100], got {value}",
-                              "the pack's usable capacity in % of nominal")  # fmt: skip
+                              "the pack's usable capacity in % of nominal")
         return Scenario(kind, episode, text, robot=_robot(robot, fleet, text), battery_pct=value)
     if kind is ScenarioKind.DOOR_BLOCKED:
         door = _doorway(params, world, fleet, text)
@@ -298,19 +298,19 @@ def _doorway(params: str, world: Any, fleet: Any, text: str) -> Doorway:
     parts = params.split(",")
     if len(parts) != 2:
         raise ConfigError(_FIELD, "door-blocked", f"{params!r} is not <x>,<y>",
-                          "e.g. door-blocked:3,7.25@20 (amarl worlds --json lists the doors)")  # fmt: skip
+                          "e.g. door-blocked:3,7.25@20 (amarl worlds --json lists the doors)")
     x, y = (_number(p, f"door-blocked.{w}", text) for p, w in zip(parts, "xy", strict=True))
     doors = world.doorways()
     if not doors:
         raise ConfigError(_FIELD, "door-blocked", f"map {world.name} has no interior doors",
-                          "use another scenario, or a world with doors")  # fmt: skip
+                          "use another scenario, or a world with doors")
     door = min(doors, key=lambda d: (math.dist(d.centre, (x, y)), d.wall, d.door))
     away = math.dist(door.centre, (x, y))
     if away > DOOR_REACH_M:  # a typo in the point would shut some other door without a word
         raise ConfigError(_FIELD, "door-blocked", f"no interior door within {DOOR_REACH_M:g} m of "
                           f"({x:g}, {y:g}): the nearest is {door.label}, {away:.1f} m away",
                           "give a point in or beside the door's gap (amarl worlds --json lists "
-                          "the doors)")  # fmt: skip
+                          "the doors)")
     closed = world.with_door_closed(door.wall, door.door)
     margin = PlannerSettings().margin_m
     for rtype in {t.name: t for t in fleet.types}.values():
@@ -319,7 +319,7 @@ def _doorway(params: str, world: Any, fleet: Any, text: str) -> Doorway:
         except ConfigError as exc:
             raise ConfigError(_FIELD, "door-blocked", f"shutting {door.label} (the door nearest "
                               f"({x:g}, {y:g})) cuts a patrol point off: {exc.problem}",
-                              "shut a door that leaves another way round") from None  # fmt: skip
+                              "shut a door that leaves another way round") from None
     return door
 
 
@@ -328,5 +328,5 @@ def scenarios_table() -> str:
     lines = []
     for spec in SCENARIOS.values():
         lines += [spec.syntax, f"    parameters: {spec.parameters}",
-                  f"    changes:    {spec.changes}", ""]  # fmt: skip
+                  f"    changes:    {spec.changes}", ""]
     return "\n".join(lines).rstrip() + "\n"

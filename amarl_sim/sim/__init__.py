@@ -8,7 +8,7 @@ their own ``import pybullet`` finds the module already loaded and prints nothing
 
 from __future__ import annotations
 
-from amarl_sim.quiet import quiet_c_output
+from amarl_sim.util.quiet import quiet_c_output
 
 with quiet_c_output(1, 2):
     import pybullet  # noqa: F401  (re-exported: ``from amarl_sim.sim import pybullet``)

@@ -144,7 +144,7 @@ def reverse_command(
 def goto_command(
     x: float, y: float, yaw: float, tx: float, ty: float, speed: float,
     settings: ControllerSettings,
-) -> tuple[float, float]:  # fmt: skip
+) -> tuple[float, float]:
     """(forward speed, yaw rate) that drives straight to (tx, ty): forwards, or backwards when
     the point is behind (stepping aside in a doorway must not turn the robot round)."""
     alpha = _wrap(math.atan2(ty - y, tx - x) - yaw)

@@ -53,7 +53,6 @@ from enum import StrEnum
 import numpy as np
 import pybullet as p
 
-from amarl_sim.errors import ConfigError
 from amarl_sim.fleet import Fleet
 from amarl_sim.geometry import Point
 from amarl_sim.models.battery import Battery, drive_power_w, electrical_power_w
@@ -84,6 +83,7 @@ from amarl_sim.sim.traffic import (
     path_ahead,
     rejoin_path,
 )
+from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import DEPOT, World
 
 
@@ -206,7 +206,7 @@ def check_run_seed(seed: int, episodes: int, source: str, option: str) -> None:
     if seed * RUN_SEED_STRIDE + episodes - 1 > MAX_SEED:
         raise ConfigError(source, option, f"{seed} is too large: its episodes' physics seeds "
                           f"(seed x {RUN_SEED_STRIDE} + episode) would pass {MAX_SEED}",
-                          f"use a seed up to {(MAX_SEED - episodes + 1) // RUN_SEED_STRIDE}")  # fmt: skip
+                          f"use a seed up to {(MAX_SEED - episodes + 1) // RUN_SEED_STRIDE}")
 
 
 class MissionSim:
@@ -307,11 +307,11 @@ class MissionSim:
                 (dx + ax * (i - (n - 1) / 2) * self.traffic.slot_spacing_m,
                  dy + ay * (i - (n - 1) / 2) * self.traffic.slot_spacing_m)
                 for i in range(n)
-            ]  # fmt: skip
+            ]
             if all(cmap.clearance(*s) >= need for s in slots):
                 return slots
         raise ConfigError(self.world.source_file, "depot.at", f"no room for {n} robots side by "
-                          "side at the depot", "move the depot into open floor")  # fmt: skip
+                          "side at the depot", "move the depot into open floor")
 
     def _place_fleet(self) -> None:
         slots = self._depot_slots()
@@ -338,7 +338,7 @@ class MissionSim:
                 wheel_z=NormalBuffer(stream(self.seed, "wheel_speed", i)),
                 localisation=Localisation(noise, dt, stream(self.seed, "localisation", i)),
                 inspection_rng=stream(self.seed, "inspection", i),
-            )  # fmt: skip
+            )
         self._docked_now = {rid: self._in_dock(*r.last_xy) for rid, r in self.robots.items()}
         # Robot pairs, with the centre distance under which they count as touching.
         ids, types = list(self.robots), self.fleet.types
@@ -412,7 +412,7 @@ class MissionSim:
             travel_energy_pct=100.0 * (r.arrive_j - r.opt_start_j) / r.battery.capacity_j,
             travel_risk=(r.arrive_dose - r.opt_start_dose) / r.dose.damage_dose_gy,
             travel_s=r.arrive_t - r.opt_start_t,
-        )  # fmt: skip
+        )
         r.arrive_t = None
         for pair in [k for k in self._right_of_way if r.rid in k]:
             del self._right_of_way[pair]
@@ -497,7 +497,7 @@ class MissionSim:
             power = electrical_power_w(
                 drive, rtype.idle_power_w, rtype.inspection_power_w,
                 inspecting=r.phase == Phase.INSPECT and r.target != DEPOT,
-            )  # fmt: skip
+            )
             if not docked or r.phase == Phase.TRAVEL:
                 r.battery.draw(power, dt)  # a robot waiting in the dock runs on the dock's power
             if r.phase == Phase.IDLE:
@@ -731,7 +731,7 @@ class MissionSim:
     def _refuge_for(
         self, r: _Robot, holder: _Robot, poses: dict[str, tuple[float, float, float]],
         avoid: Point | None = None,
-    ) -> Point | None:  # fmt: skip
+    ) -> Point | None:
         """Where ``r`` can wait out of the way of ``holder``'s next few metres."""
         pos = poses[r.rid][:2]
         hpos = poses[holder.rid][:2]
@@ -745,12 +745,12 @@ class MissionSim:
         return find_refuge(
             pos, rr, keep_off, rr + self._radius(holder) + self.traffic.gap_m, others,
             self.world.clearance_map(), avoid,
-        )  # fmt: skip
+        )
 
     def _start_yield(
         self, r: _Robot, holder: _Robot, poses: dict[str, tuple[float, float, float]],
         avoid: Point | None = None,
-    ) -> bool:  # fmt: skip
+    ) -> bool:
         refuge = self._refuge_for(r, holder, poses, avoid)
         if refuge is None:
             return False

@@ -196,7 +196,7 @@ class PlantSim:
                 shapes.append(_BOX.format(
                     kind=kind, x=b.cx, y=b.cy, z=h / 2, yaw=b.yaw_rad, lx=b.length_m,
                     ly=b.thickness_m, lz=h, mat=mat,
-                ))  # fmt: skip
+                ))
         fd, path = tempfile.mkstemp(suffix=".urdf", prefix="amarl_walls_")
         try:
             with os.fdopen(fd, "w") as f:
@@ -212,7 +212,7 @@ class PlantSim:
         body = p.loadURDF(
             rtype.urdf, (x, y, rtype.wheel_radius_m + 0.002), orn,
             flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c,
-        )  # fmt: skip
+        )
         names = {
             p.getJointInfo(body, j, physicsClientId=c)[1].decode(): j
             for j in range(p.getNumJoints(body, physicsClientId=c))
@@ -222,7 +222,7 @@ class PlantSim:
             p.changeDynamics(
                 body, link, lateralFriction=1.0, rollingFriction=0.0, spinningFriction=0.0,
                 linearDamping=0.0, angularDamping=0.0, physicsClientId=c,
-            )  # fmt: skip
+            )
         for j in wheels:
             p.changeDynamics(body, j, jointDamping=rtype.wheel_joint_damping_nms, physicsClientId=c)
         # Ball casters roll freely in every direction: model them frictionless. They are
@@ -250,12 +250,12 @@ class PlantSim:
             p.changeDynamics(
                 rb.body, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING,
                 physicsClientId=self.client,
-            )  # fmt: skip
+            )
         f = rb.rtype.max_wheel_torque_nm
         p.setJointMotorControlArray(
             rb.body, rb.wheels, p.VELOCITY_CONTROL, targetVelocities=(left_radps, right_radps),
             forces=(f, f), physicsClientId=self.client,
-        )  # fmt: skip
+        )
 
     def hold(self, robot_id: str, stopped_radps: float = 0.3) -> None:
         """Stand still: wheel speed 0 until the wheels have (nearly) stopped, then brake them
@@ -291,14 +291,14 @@ class PlantSim:
             p.setJointMotorControlArray(
                 rb.body, rb.wheels, p.VELOCITY_CONTROL, targetVelocities=(0.0, 0.0),
                 forces=(f, f), physicsClientId=self.client,
-            )  # fmt: skip
+            )
             return
         rb.brake = (left[0], right[0])
         c = self.client
         p.setJointMotorControlArray(
             rb.body, rb.wheels, p.POSITION_CONTROL, targetPositions=rb.brake,
             targetVelocities=(0.0, 0.0), forces=(f, f), physicsClientId=c,
-        )  # fmt: skip
+        )
         # The brake stops the robot. Left with its last cm/s, Bullet would wake the body at
         # the next step and keep it in the solver until it had been still for 2 s.
         p.resetBaseVelocity(rb.body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=c)

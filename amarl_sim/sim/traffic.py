@@ -134,7 +134,7 @@ def find_refuge(
 def rejoin_path(
     pos: Point, path: Sequence[Point], seg: int, radius_m: float, cmap: ClearanceMap,
     search_m: float = 4.0,
-) -> list[Point] | None:  # fmt: skip
+) -> list[Point] | None:
     """``pos``, then the farthest point of the path ahead (within ``search_m`` of the
     segment ``seg``) that a straight, wall-free line reaches, then the rest of the path.
     None if no such point."""
@@ -173,7 +173,7 @@ def _beyond(path: Sequence[Point], seg: int, start: Point, dist_m: float) -> lis
 def detour_path(
     pos: Point, path: Sequence[Point], seg: int, radius_m: float, obstacle: Point,
     obstacle_m: float, cmap: ClearanceMap,
-) -> list[Point] | None:  # fmt: skip
+) -> list[Point] | None:
     """A way round a standing robot at ``obstacle`` that keeps ``obstacle_m`` from it.
 
     Two waypoints beside the obstacle, on the side it leaves more room, then back onto the

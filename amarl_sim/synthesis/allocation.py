@@ -265,7 +265,7 @@ class Allocation:
         prov = dict(data["provenance"])
         prov["properties"] = tuple(prov["properties"])
         skip = {"robots", "provenance", "schema", "bound_guaranteed", "mask_within_bound",
-                "feasible"}  # fmt: skip
+                "feasible"}
         rest = {k: v for k, v in data.items() if k not in skip}
         rest["triangle_violations"] = tuple(rest["triangle_violations"])
         rest["notes"] = tuple(rest.get("notes", ()))

@@ -129,7 +129,7 @@ class _Envelopes:
         self._memo: dict[tuple[str, frozenset[str], str], float | None] = {}
 
     def worst(self, rtype: str, points: frozenset[str], quantity: str,
-              limit: float = math.inf) -> float | None:  # fmt: skip
+              limit: float = math.inf) -> float | None:
         """The most ``quantity`` (``risk`` or ``energy_pct``) of a route the mask allows over
         ``points``; None if a leg between two of them or to or from the depot is missing (the
         mask offers every move between a share's points: ``envelope``'s module doc). Where one route the mask allows, the
@@ -150,7 +150,7 @@ class _Envelopes:
                     costs = RouteCosts(
                         self.table, self._robot[rtype], dict.fromkeys(points, self.table.visits),
                         quantity, max, max_states=self.max_exact_states,
-                    )  # fmt: skip
+                    )
                 except MissingLegError:
                     self._memo[key] = None
                 else:
@@ -165,7 +165,7 @@ class _Envelopes:
         while any(left.values()):
             moves = [(getattr(legs[(rtype, loc, p)], quantity)
                       + getattr(t.dwell[(rtype, p)], quantity), p)
-                     for p, k in left.items() if k and p != loc and (rtype, loc, p) in legs]  # fmt: skip
+                     for p, k in left.items() if k and p != loc and (rtype, loc, p) in legs]
             if moves:
                 cost, loc = max(moves)
                 left[loc] -= 1
@@ -197,13 +197,13 @@ def _visit_floors(table: AbstractionTable) -> dict[tuple[str, str], tuple[float,
                 continue
             dwell = table.dwell[(rtype, p)]
             out[(rtype, p)] = (v * (dwell.risk + min(c.risk for c in ins)),
-                               v * (dwell.energy_pct + min(c.energy_pct for c in ins)))  # fmt: skip
+                               v * (dwell.energy_pct + min(c.energy_pct for c in ins)))
     return out
 
 
 def fitting_allocations(table: AbstractionTable, max_nodes: int = 500_000,
                         max_exact_states: int = MAX_EXACT_STATES,
-                        keep: int | None = None) -> Search:  # fmt: skip
+                        keep: int | None = None) -> Search:
     """The allocations of ``table`` whose mask envelope fits its limits, best first (see the
     module doc); with ``keep``, the best ``keep`` of them, found by branch and bound."""
     robots = list(table.robots)
@@ -247,7 +247,7 @@ def fitting_allocations(table: AbstractionTable, max_nodes: int = 500_000,
         if key not in routes:
             charges = route_charges(table, rtype, [p for p in table.points if p in points])
             routes[key] = None if charges is None else (
-                sum(c.energy_pct for c in charges), sum(c.risk for c in charges))  # fmt: skip
+                sum(c.energy_pct for c in charges), sum(c.risk for c in charges))
         return routes[key]
 
     def leaf() -> None:

@@ -124,9 +124,9 @@ class RouteCosts:
         self._legs = np.array([[
             getattr(table.legs[(rtype, a, b)], quantity)
             if a != b and (rtype, a, b) in table.legs else np.nan
-            for b in places] for a in places])  # fmt: skip
+            for b in places] for a in places])
         self._dwell = np.array([getattr(table.dwell_cost(robot_id, p), quantity)
-                                for p in self.points])  # fmt: skip
+                                for p in self.points])
         self._stay_out = np.array([p not in shared for p in self.points], dtype=bool)
         k = len(self.points)
         self.states = (k + 1) * int(np.prod(self._quota + 1))
@@ -254,7 +254,7 @@ def missing_move(
 def _extreme(
     table: AbstractionTable, robot_id: str, visits: Mapping[str, int], quantity: str, pick,
     shared: Iterable[str],
-) -> tuple[float, tuple[str, ...], bool]:  # fmt: skip
+) -> tuple[float, tuple[str, ...], bool]:
     share = {p: n for p, n in visits.items() if n > 0}
     lacking = missing_move(table, table.robot_type(robot_id), share)
     if lacking is not None:

@@ -67,7 +67,7 @@ def _csv(result: SynthesisResult, path: Path) -> None:
             row = ["selected_allocation", sel.index, sel.reward_model, f"{sel.weight_energy:.10g}",
                    f"{sel.weight_risk:.10g}", f"{ev.team_energy_pct:.10g}",
                    f"{ev.team_risk:.10g}", f"{ev.p_done:.10g}", int(sel.risk_ok),
-                   int(sel.battery_ok), int(sel.safe), 1]  # fmt: skip
+                   int(sel.battery_ok), int(sel.safe), 1]
             row += [f"{ev.completed_energy_pct[r]:.10g}" for r in robots]
             row += [f"{ev.energy_pct[r]:.10g}" for r in robots]
             row += [f"{ev.risk[r]:.10g}" for r in robots]

@@ -292,7 +292,7 @@ def _shield_refusals(
     ``amarl train --method amarl-shield`` sets them) refuses a step of, with that step."""
     shield = Shield.of_allocation(table, {r.robot_id: dict(r.visits) for r in robots},
                                   {r.robot_id: r.completed_risk for r in robots},
-                                  table.max_risk, table.min_battery_pct)  # fmt: skip
+                                  table.max_risk, table.min_battery_pct)
     out = []
     for r in robots:
         if r.points and (step := refused_step(shield, r.robot_id, r.route)) is not None:
@@ -303,7 +303,7 @@ def _shield_refusals(
 def _fitting_choice(
     storm: Any, table: AbstractionTable, options: EncodingOptions, front: list[FrontPoint],
     model: PrismModel, built: Any, selection: dict[str, Any], max_verified: int = 16,
-) -> tuple[FrontPoint, PrismModel, Any] | None:  # fmt: skip
+) -> tuple[FrontPoint, PrismModel, Any] | None:
     """The least-risk allocation whose mask envelope fits the limits, verified by Storm.
 
     Candidates come best first from :func:`fitting_allocations`. One that is a policy of the
@@ -313,7 +313,7 @@ def _fitting_choice(
     """
     search = fitting_allocations(table, keep=max_verified)
     selection.update(searched=search.nodes, exhaustive=search.exhaustive,
-                     fitting=search.fitting)  # fmt: skip
+                     fitting=search.fitting)
     on_front = {}
     for p in front:
         shares = robot_shares(table, model.commands, p.evaluation.path, model.encoding)
@@ -325,7 +325,7 @@ def _fitting_choice(
             restricted = write_model(
                 table, Encoding.ALLOCATION,
                 dataclasses.replace(options, assignment=cand.assignment),
-            )  # fmt: skip
+            )
             built_r = storm.build(restricted)
             if float(storm.check(built_r, 'Pmax=? [F "done"]')) <= 0.0:
                 continue  # its route does not fit the battery counters (charges rounded up)
@@ -342,7 +342,7 @@ def _fitting_choice(
                         f"{rid}, the route's sum is {mine!r}"
                     )
         selection.update(fallback=False, verified=i + 1, on_front=restricted is model,
-                         envelope_team_risk=cand.envelope_team_risk)  # fmt: skip
+                         envelope_team_risk=cand.envelope_team_risk)
         return point, restricted, built_r
     selection["fallback"] = True
     return None

@@ -115,12 +115,12 @@ class Shield:
     def of_allocation(
         cls, table: AbstractionTable, quotas: Mapping[str, Mapping[str, int]],
         verified_risk: Mapping[str, float], max_risk: float, min_battery_pct: float,
-    ) -> Shield:  # fmt: skip
+    ) -> Shield:
         """The shield of an allocation as every run builds it: the bound split over the robots
         by their verified risks (``split_budgets``), each robot's own battery down to the
         map's minimum."""
         return cls(table, quotas, split_budgets(verified_risk, max_risk),
-                   dict.fromkeys(quotas, 100.0 - min_battery_pct))  # fmt: skip
+                   dict.fromkeys(quotas, 100.0 - min_battery_pct))
 
     def budget(self, rid: str, quantity: str) -> float:
         return self.budgets[rid] if quantity == "risk" else self.energy_budgets[rid]
@@ -148,7 +148,7 @@ class Shield:
     def decide(
         self, rid: str, location: str, visits_left: Mapping[str, int],
         spent: Mapping[str, float], candidates: Iterable[str],
-    ) -> Decision:  # fmt: skip
+    ) -> Decision:
         """The admissible targets among ``candidates`` (see the module docstring).
 
         The depot is among them unless going home would mean giving up (see the module
@@ -174,7 +174,7 @@ class Shield:
                 if spent[q] + self._leg(rid, location, t, q)
                 + max(self.finish(rid, t, left, q), self._leg(rid, t, DEPOT, q))
                 > self.budget(rid, q) + _SLACK
-            ]  # fmt: skip
+            ]
             if over:
                 refused.append(
                     f"{t} ({' and '.join('risk' if q == 'risk' else 'battery' for q in over)})"

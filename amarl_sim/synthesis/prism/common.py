@@ -136,7 +136,7 @@ def sum_expr(values: Sequence[float]) -> str:
 def budget_header(
     table: AbstractionTable, title: str, points: list[str], counters, budget_units: int,
     options,
-) -> list[str]:  # fmt: skip
+) -> list[str]:
     """The header, the number of patrol points and each budgeted robot's battery budget."""
     res_text = prism_number(options.battery_resolution_pct)
     lines = header(table, title)

@@ -15,7 +15,7 @@ from typing import Any
 
 import yaml
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 #: Largest input file accepted, in bytes (the bundled worlds are about 3 kB).
 MAX_FILE_BYTES = 1_000_000
@@ -52,7 +52,7 @@ def read_yaml(path: str | Path, kind: str) -> Any:
         raise ConfigError(
             src, "(file)", f"{st.st_size:,} bytes is too large for a {kind} file",
             f"{kind} files are small: at most {MAX_FILE_BYTES:,} bytes",
-        )  # fmt: skip
+        )
     try:
         text = path.read_bytes().decode("utf-8")
     except OSError as exc:
@@ -121,7 +121,7 @@ def _check_nodes(root: yaml.Node, source: str) -> None:
                     source, path or "(top level)",
                     f"expands to more than {MAX_VALUES:,} values (through aliases or long lists)",
                     "write the file out plainly; worlds and fleets hold a few hundred values",
-                )  # fmt: skip
+                )
             size[nid] = total
             continue
         if nid in size:
@@ -144,7 +144,7 @@ def _check_nodes(root: yaml.Node, source: str) -> None:
                     raise ConfigError(
                         source, sub, f"defined twice (lines {seen[key]} and {line})",
                         "give each one its own name, or delete one",
-                    )  # fmt: skip
+                    )
                 seen[key] = line
                 stack.append((value_node, sub, False))
         elif isinstance(node, yaml.SequenceNode):

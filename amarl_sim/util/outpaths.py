@@ -7,7 +7,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -32,7 +32,7 @@ def check_output_dir(path: str | Path, option: str = "--out") -> Path:
         raise ConfigError(
             option, text, "is an existing file, not a folder",
             "name a new or existing folder, or move the file away",
-        )  # fmt: skip
+        )
     _check_creatable(p, text, option)
     return p
 
@@ -49,7 +49,7 @@ def check_output_file(path: str | Path, option: str, suffixes: Sequence[str]) ->
         raise ConfigError(option, text, "is a folder", f"name a {suffixes[0]} file")
     if p.suffix.lower() not in suffixes:
         raise ConfigError(option, text, f"unsupported file type {p.suffix or '(none)'!r}",
-                          f"name a file ending in {' or '.join(suffixes)}")  # fmt: skip
+                          f"name a file ending in {' or '.join(suffixes)}")
     _check_creatable(p.parent, text, option)
     return p
 
@@ -61,7 +61,7 @@ def _check_creatable(folder: Path, text: str, option: str) -> None:
         raise ConfigError(
             option, text, f"{base} is a file, so no folder can be made under it",
             "name a path whose parents are folders",
-        )  # fmt: skip
+        )
     if not os.access(base, os.W_OK | os.X_OK):
         raise ConfigError(option, text, f"no permission to write in {base}",
-                          "name a path you can write in")  # fmt: skip
+                          "name a path you can write in")

@@ -12,9 +12,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from amarl_sim import assets
-from amarl_sim.errors import ConfigError
 from amarl_sim.fleet import Fleet, load_robot_types, make_fleet
-from amarl_sim.outpaths import check_output_dir, check_output_file
+from amarl_sim.util.errors import ConfigError
+from amarl_sim.util.outpaths import check_output_dir, check_output_file
 from amarl_sim.world import World, load_world
 
 if TYPE_CHECKING:
@@ -66,7 +66,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
     elif cmd == "synth":
         if not 0.5 <= args.confidence < 1.0:
             raise ConfigError("--confidence", str(args.confidence), "must be in [0.5, 1)",
-                              "e.g. --confidence 0.95")  # fmt: skip
+                              "e.g. --confidence 0.95")
         _at_least("--validate", args.validate, 0)
         _at_least("--calibration-rollouts", args.calibration_rollouts, 1)
         if args.workers is not None:
@@ -78,7 +78,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
         if args.method == "rl" and args.allocation:
             raise ConfigError("--allocation", args.allocation, "RL learns without an allocation, "
                               "so the file would be ignored", "leave out --allocation, or train "
-                              "with --method amarl or amarl-shield")  # fmt: skip
+                              "with --method amarl or amarl-shield")
         if args.out:
             check_output_dir(args.out)
     elif cmd == "reproduce":
@@ -90,7 +90,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
             if args.config and args.world is None and exc.source == cfg.world:
                 # The world named in the settings file: name the file too.
                 raise ConfigError(args.config, "world", f"{cfg.world!r}: {exc.problem}",
-                                  exc.fix) from None  # fmt: skip
+                                  exc.fix) from None
             raise
         if cfg.fleet:
             types_file = assets.fleet_file_path()
@@ -98,7 +98,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
             make_fleet(cfg.fleet, load_robot_types(types_file), args.config or str(types_file))
         if cfg.train_overrides.get("scenario"):
             # Before the sweep takes its folder (the lock): a bad scenario leaves nothing.
-            from amarl_sim.experiments.paper import PAPER_FLEETS
+            from amarl_sim.experiments.paper_grid import PAPER_FLEETS
             from amarl_sim.runtime.scenarios import parse_scenario
 
             spec = cfg.fleet or PAPER_FLEETS.get(Path(cfg.world).stem.upper(), "runner,runner")
@@ -118,7 +118,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
         PaperConfig(maps=tuple(m.strip().upper() for m in args.maps.split(",") if m.strip()),
                     seeds=args.seeds, episodes=args.episodes, workers=args.workers,
                     methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
-                    backend=args.backend, address=args.address)  # fmt: skip
+                    backend=args.backend, address=args.address)
         _check_cluster(args.backend, args.address)
     elif cmd == "report":
         folder = Path(args.folder)
@@ -126,7 +126,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
             raise ConfigError(str(folder), "(folder)",
                               "is a file, not a folder" if folder.exists() else "no such folder",
                               "give an amarl paper output folder, or published records such as "
-                              "docs/results")  # fmt: skip
+                              "docs/results")
     elif cmd == "demo":
         from amarl_sim.experiments.reproduce import ReproduceConfig
 
@@ -134,7 +134,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
         _at_least("--episodes", args.episodes, 0)  # 0: no quick experiment
         if args.episodes > 0:
             ReproduceConfig(world="C", seeds=args.seeds, episodes=args.episodes,
-                            workers=args.workers)  # fmt: skip
+                            workers=args.workers)
     bundled = (world_arg or "").upper() in assets.WORLDS
     # The bundled worlds' warnings are by design and documented (docs/worlds.md, Warnings).
     return [] if world is None or bundled else list(world.warnings)
@@ -174,10 +174,10 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
         fields["train_overrides"] = {**fields.get("train_overrides", {}), **runtime}
         if runtime.get("monitor") and "rl" in fields.get("methods", ("rl",)):
             raise ConfigError("--monitor", "methods", "RL has no allocation to monitor",
-                              "use --methods amarl,amarl-shield")  # fmt: skip
+                              "use --methods amarl,amarl-shield")
     if "world" not in fields:
         raise ConfigError(
             args.config or "amarl reproduce", "world", "no world given",
             "name one (C, A, B or a world file), or a world: in the --config file",
-        )  # fmt: skip
+        )
     return ReproduceConfig(**fields)

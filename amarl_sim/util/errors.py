@@ -62,7 +62,7 @@ class FolderInUseError(ConfigError):
         super().__init__(folder, "(lock)",
                          f"another {holder} is writing into this folder: {owner}",
                          "wait for it to end (it resumes where it stopped when rerun), or use "
-                         "another --out")  # fmt: skip
+                         "another --out")
 
     def __reduce__(self):
         return (type(self), (self.folder, self.owner, self.holder))
@@ -102,7 +102,7 @@ class WorkerLostError(BackendError):
         self.what = what
         self.detail = detail
         super().__init__(f"{what}: a worker process died: {detail}",
-                         "rerun the same command to resume; the worker's log says why it died")  # fmt: skip
+                         "rerun the same command to resume; the worker's log says why it died")
 
     def __reduce__(self):
         return (type(self), (self.what, self.detail))

@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from amarl_sim.errors import ConfigError
+from amarl_sim.util.errors import ConfigError
 
 #: Where the cache lives when ``$AMARL_CACHE_DIR`` is unset (or empty).
 DEFAULT_CACHE_DIR = Path.home() / ".cache" / "amarl_sim"
@@ -67,7 +67,7 @@ def unusable_folder(folder: Path, exc: OSError) -> ConfigError:
     in_cache = folder == cache or cache in folder.parents
     source = "$AMARL_CACHE_DIR" if in_cache else str(folder)
     elsewhere = (f"point $AMARL_CACHE_DIR at another folder (one that does not exist yet is "
-                 f"made), or unset it for {DEFAULT_CACHE_DIR}")  # fmt: skip
+                 f"made), or unset it for {DEFAULT_CACHE_DIR}")
     # The nearest of the folder and its parents that exists: if a file, it blocks the folder.
     there = next((p for p in (folder, *folder.parents) if _exists(p)), None)
     if there is not None and not there.is_dir():
@@ -105,7 +105,7 @@ def entry_lock(path: str | Path, what: str = "") -> Iterator[None]:
         lock.acquire(timeout=0)
     except Timeout:
         print(f"waiting for another process to finish {what or path.name} ...", file=sys.stderr,
-              flush=True)  # fmt: skip
+              flush=True)
         lock.acquire()
     except (FileExistsError, NotADirectoryError, PermissionError) as exc:
         raise unusable_folder(path.parent, exc) from None
