@@ -1,8 +1,10 @@
-"""The package's module-level imports form no circle (STYLE: the data flows one way).
+"""The package's imports flow one way (STYLE: the data flows one way): no circles, and no
+module imports a layer above its own (:data:`LAYERS`), counting the imports inside functions too.
 
-Read with ``ast``, not by importing: an import inside a function runs only when called (the
-lazy loads of pybullet, Storm and the later stages) and does not count, nor does a
-``TYPE_CHECKING`` block; everything else a module runs on import does, class bodies included.
+Read with ``ast``, not by importing. A ``TYPE_CHECKING`` block never counts (it is for the type
+checker only). An import inside a function runs only when called: it is fine for a lazy load
+(pybullet, Storm, matplotlib), but it must not dodge a circle or reach up a layer, so the layer
+and whole-graph checks count it; the module-level check is the stricter one Python itself needs.
 """
 
 from __future__ import annotations
@@ -30,8 +32,11 @@ def _is_type_checking(test: ast.expr) -> bool:
     )
 
 
-def import_time_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
-    """The import statements a module runs when it is imported."""
+def import_time_imports(
+    tree: ast.Module, inside_functions: bool = False
+) -> list[ast.Import | ast.ImportFrom]:
+    """The import statements a module runs when it is imported (and, with
+    ``inside_functions``, those its functions run when called)."""
     found: list[ast.Import | ast.ImportFrom] = []
 
     def walk(body: list[ast.stmt]) -> None:
@@ -39,7 +44,8 @@ def import_time_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
             if isinstance(node, ast.Import | ast.ImportFrom):
                 found.append(node)
             elif isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
-                continue  # runs when called, not on import
+                if inside_functions:
+                    walk(node.body)
             elif isinstance(node, ast.If) and _is_type_checking(node.test):
                 walk(node.orelse)
             else:
@@ -52,16 +58,18 @@ def import_time_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
     return found
 
 
-def import_graph(package: Path) -> dict[str, set[str]]:
+def import_graph(package: Path, inside_functions: bool = False) -> dict[str, set[str]]:
     """Module -> the package's modules it imports on import (``from a import b`` counts as
-    ``a.b`` where that is a module, else as ``a``)."""
+    ``a.b`` where that is a module, else as ``a``); with ``inside_functions``, also those its
+    functions import."""
     modules = module_names(package)
     graph: dict[str, set[str]] = {}
     for name, path in modules.items():
         is_package = path.name == "__init__.py"
         here = name if is_package else name.rpartition(".")[0]
         edges: set[str] = set()
-        for node in import_time_imports(ast.parse(path.read_text(), str(path))):
+        tree = ast.parse(path.read_text(), str(path))
+        for node in import_time_imports(tree, inside_functions):
             if isinstance(node, ast.Import):
                 edges |= {a.name for a in node.names if a.name in modules}
                 continue
@@ -140,3 +148,65 @@ def test_the_check_finds_a_circle(tmp_path):
         "def f():\n    from pkg import c\n    return c\n"
     )
     assert cycles(import_graph(pkg)) == [["pkg.a", "pkg.sub.b"]]
+
+
+#: The package's layers, lowest first: a module may import its own layer and those below it,
+#: never one above (the longest matching prefix names a module's layer). The line of the data:
+#: world file -> world model -> option paths -> physics -> abstraction -> Storm -> allocation ->
+#: env and learners -> runs and reports -> command line.
+LAYERS: list[tuple[str, ...]] = [
+    ("amarl_sim.util", "amarl_sim.assets"),  # errors, files, YAML, output folders, interrupts
+    ("amarl_sim.models", "amarl_sim.geometry"),  # pure models: battery, dose, noise; shapes
+    ("amarl_sim.world", "amarl_sim.fleet"),  # the plant files and robot types
+    ("amarl_sim.planning", "amarl_sim.plant"),  # option paths (OMPL); world + fleet + paths
+    ("amarl_sim.sim", "amarl_sim.render"),  # the physics (PyBullet) and its pictures
+    ("amarl_sim.abstraction",),  # the measured table Storm verifies
+    ("amarl_sim.synthesis",),  # PRISM, Storm, the allocation and its shield
+    ("amarl_sim.env", "amarl_sim.runtime", "amarl_sim.learners"),  # learning and monitoring
+    ("amarl_sim.experiments", "amarl_sim.api"),  # runs, grids, reports, the Python API
+    ("amarl_sim.cli", "amarl_sim"),  # the command line and the package's lazy public names
+]
+
+
+def layer_of(module: str) -> int:
+    best, rank = "", -1
+    for i, prefixes in enumerate(LAYERS):
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(prefix + ".")) and len(prefix) > len(best):
+                best, rank = prefix, i
+    return rank
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """``importer -> imported`` for each import of a layer above the importer's."""
+    return [f"{a} -> {b}" for a in sorted(graph) for b in sorted(graph[a])
+            if layer_of(b) > layer_of(a)]
+
+
+def test_every_module_has_a_layer():
+    graph = import_graph(PACKAGE)
+    assert [m for m in graph if layer_of(m) < 0] == []
+
+
+def test_imports_flow_one_way():
+    found = upward_imports(import_graph(PACKAGE, inside_functions=True))
+    assert not found, "imports up the layers (tests/test_imports.py LAYERS): " + "; ".join(found)
+
+
+def test_no_circle_even_through_functions():
+    found = cycles(import_graph(PACKAGE, inside_functions=True))
+    assert not found, "import circles through functions: " + "; ".join(" <-> ".join(c) for c in found)
+
+
+def test_the_layer_check_finds_an_import_up(tmp_path):
+    # An import inside a function still counts for the layers.
+    graph = {"amarl_sim.models.x": {"amarl_sim.world"}, "amarl_sim.world": {"amarl_sim.models.x"},
+             "amarl_sim.cli": {"amarl_sim.util.errors"}}
+    assert upward_imports(graph) == ["amarl_sim.models.x -> amarl_sim.world"]
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "low.py").write_text("def f():\n    from pkg import high\n    return high\n")
+    (pkg / "high.py").write_text("from pkg import low\n")
+    assert cycles(import_graph(pkg)) == []
+    assert cycles(import_graph(pkg, inside_functions=True)) == [["pkg.high", "pkg.low"]]
