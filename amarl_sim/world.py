@@ -36,6 +36,7 @@ from amarl_sim.geometry import (
     reachable_mask,
 )
 from amarl_sim.models.noise import WorldNoise, parse_noise
+from amarl_sim.models.radiation import Source
 from amarl_sim.util.cachefile import cache_dir, write_bytes_atomic
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.util.yamlfile import read_yaml
@@ -107,23 +108,6 @@ class Location:
     name: str
     at: Point
     room: str
-
-
-@dataclass(frozen=True)
-class Source:
-    """A radiation source.
-
-    Args:
-        name: identifier used in messages and pictures.
-        at: position (m).
-        strength_gy_per_h_at_1m: unshielded dose rate at 1 m, in gray per hour.
-        radius_m: near-field radius; the inverse-square law is capped inside it.
-    """
-
-    name: str
-    at: Point
-    strength_gy_per_h_at_1m: float
-    radius_m: float
 
 
 @dataclass(frozen=True)

@@ -7,8 +7,7 @@ import math
 import pytest
 
 from amarl_sim.models.battery import Battery, drive_power_w, electrical_power_w
-from amarl_sim.models.radiation import DoseMeter, dose_rate_gy_per_s
-from amarl_sim.world import Source
+from amarl_sim.models.radiation import DoseMeter, Source, dose_rate_gy_per_s
 
 S = Source("s", (0.0, 0.0), strength_gy_per_h_at_1m=360.0, radius_m=0.5)
 
@@ -150,3 +149,22 @@ def test_a_control_period_steps_the_same_in_one_call_or_several() -> None:
                     sim.step(every)
             poses.append((sim.pose("r"), sim.wheel_power_terms("r")))
     assert poses[0] == poses[1]
+
+
+def test_the_models_stand_on_their_own() -> None:
+    # The pure models sit below the world: they import nothing of the package but each other
+    # and the utilities (STYLE: the data flows one way).
+    import ast
+    from pathlib import Path
+
+    models = Path(__file__).resolve().parents[1] / "amarl_sim" / "models"
+    allowed = ("amarl_sim.models", "amarl_sim.util")
+    for path in sorted(models.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = (
+                [node.module or ""] if isinstance(node, ast.ImportFrom)
+                else [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            )
+            for name in names:
+                if name.startswith("amarl_sim"):
+                    assert name.startswith(allowed), f"{path.name} imports {name}"

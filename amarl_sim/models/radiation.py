@@ -11,9 +11,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from amarl_sim.world import Source
-
 SECONDS_PER_HOUR = 3600.0
+
+
+@dataclass(frozen=True)
+class Source:
+    """A radiation source (a world file's ``sources`` entry, :mod:`amarl_sim.world`).
+
+    Args:
+        name: identifier used in messages and pictures.
+        at: position (m).
+        strength_gy_per_h_at_1m: unshielded dose rate at 1 m, in gray per hour.
+        radius_m: near-field radius; the inverse-square law is capped inside it.
+    """
+
+    name: str
+    at: tuple[float, float]
+    strength_gy_per_h_at_1m: float
+    radius_m: float
 
 
 def dose_rate_gy_per_s(
