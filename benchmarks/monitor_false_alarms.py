@@ -64,10 +64,11 @@ def _table_of(run: Path) -> Path:
 def replay(run: Path, table_file: Path | None = None) -> dict:
     """The monitor over one finished run's options: its alarms, options seen, the largest
     energy and risk statistic reached, and per robot and quantity each episode's residuals."""
+    from amarl_sim.abstraction.residuals import episode_residuals
     from amarl_sim.abstraction.table import AbstractionTable
     from amarl_sim.abstraction.team import LEG_FAILURES
     from amarl_sim.runtime.assurance import _allowed
-    from amarl_sim.runtime.monitor import Monitor, episode_reports, episode_residuals
+    from amarl_sim.runtime.monitor import Monitor, episode_reports
 
     table = AbstractionTable.from_json((table_file or _table_of(run)).read_text())
     allowed = None
@@ -128,7 +129,8 @@ def holdout_shares(folder: Path) -> dict[str, dict[str, float]] | None:
 def residual_table(rows: list[dict], held_out: dict[str, dict | None]) -> list[str]:
     """Per map, robot and quantity: how much of the residuals' spread one episode shares, in
     the learners' unchanged runs and in the calibration's held-out missions."""
-    from amarl_sim.runtime.monitor import MonitorConfig, shared_share
+    from amarl_sim.abstraction.residuals import shared_share
+    from amarl_sim.runtime.monitor import MonitorConfig
 
     cfg = MonitorConfig()
     pooled: dict[tuple[str, str], list[list[float]]] = defaultdict(list)

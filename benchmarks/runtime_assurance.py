@@ -165,9 +165,10 @@ def _replanning(out: Path) -> dict:
 def time_resynthesis(alloc: Path, world: str) -> dict:
     """A re-synthesis of the map's own table after a risk alarm on its three most used legs
     (each scaled by 1.5), timed end to end (adaptation, PRISM, Storm, selection)."""
+    from amarl_sim.abstraction.residuals import entry_name
     from amarl_sim.abstraction.table import AbstractionTable
     from amarl_sim.runtime.adapt import resynthesise
-    from amarl_sim.runtime.monitor import Alarm, entry_name
+    from amarl_sim.runtime.monitor import Alarm
 
     data = json.loads(alloc.read_text())
     table = AbstractionTable.from_json((alloc.parent / "abstraction.json").read_text())

@@ -192,7 +192,7 @@ def test_a_strong_mission_is_one_draw_not_a_change_but_a_lasting_shift_is() -> N
 
 
 def test_the_shared_share_is_measured_from_residuals_and_held_out_missions() -> None:
-    from amarl_sim.runtime.monitor import episode_residuals, holdout_reports, shared_share
+    from amarl_sim.abstraction.residuals import episode_residuals, holdout_reports, shared_share
 
     rng = np.random.default_rng(0)
     eps = [rng.normal(rng.normal(0, 0.3**0.5), 0.7**0.5, size=13) for _ in range(3000)]
@@ -638,9 +638,9 @@ def test_a_shut_door_on_map_c_is_re_planned_and_with_the_monitor_re_synthesised(
 def test_a_leak_is_located_from_the_legs_met_and_raises_the_legs_not_met(
     plant_c, synth_c: Path
 ) -> None:
+    from amarl_sim.abstraction.residuals import entry_name
     from amarl_sim.abstraction.table import AbstractionTable
     from amarl_sim.runtime.locate import DoseModel
-    from amarl_sim.runtime.monitor import entry_name
 
     model = DoseModel(plant_c)
     x, y, s = 14.0, 6.0, 40.0  # the runtime benchmark's leak, in the corridor east of the dock

@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from amarl_sim.abstraction.residuals import episode_residuals, holdout_reports, shared_share
 from amarl_sim.abstraction.table import AbstractionTable, DwellCost, OptionCost
 from amarl_sim.abstraction.team import (
     TeamCalibrationSettings,
@@ -332,11 +333,10 @@ def _team_table(
 
 def residual_shares(table: AbstractionTable, samples: dict[str, Any]) -> dict[str, Any]:
     """Per robot and quantity, how much of the held-out missions' residual variance one
-    mission's options share, the residuals being the runtime monitor's (``runtime.monitor``;
-    its test assumes at most ``MonitorConfig.shared`` and checks this record at a run's
-    start: ``runtime.monitor.assumption_check``)."""
-    from amarl_sim.runtime.monitor import episode_residuals, holdout_reports, shared_share
-
+    mission's options share, the residuals being the runtime monitor's
+    (:mod:`amarl_sim.abstraction.residuals`; the monitor's test assumes at most
+    ``MonitorConfig.shared`` and checks this record at a run's start:
+    ``runtime.monitor.assumption_check``)."""
     out: dict[str, Any] = {}
     residuals = episode_residuals(table, holdout_reports(samples["holdout"]))
     for (rid, q), eps in sorted(residuals.items()):

@@ -32,8 +32,9 @@ from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from typing import Any
 
+from amarl_sim.abstraction.residuals import entry_name
 from amarl_sim.abstraction.table import AbstractionTable
-from amarl_sim.runtime.monitor import Alarm, entry_name
+from amarl_sim.runtime.monitor import Alarm
 
 #: The outcome of a run that no safe allocation is left for: the team went home.
 NO_SAFE_ALLOCATION = "no-safe-allocation"

@@ -89,12 +89,19 @@ from __future__ import annotations
 import csv
 import math
 from collections import defaultdict
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from amarl_sim.abstraction.table import DEPOT, AbstractionTable
+from amarl_sim.abstraction.residuals import (
+    ABS_SD_FLOOR,
+    REL_SD_FLOOR,
+    Residual,
+    entry_name,
+    option_residuals,
+)
+from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.abstraction.team import LEG_FAILURES
 
 MONITOR_FIELDS = [
@@ -133,10 +140,8 @@ class MonitorConfig:
     shared: float = 0.3
     h: float = 14.0
     z_clip: float = 5.0
-    rel_sd_floor: float = 0.05
-    abs_sd_floor: Mapping[str, float] = field(
-        default_factory=lambda: {"energy_pct": 0.01, "risk": 1e-5, "duration_s": 0.1}
-    )
+    rel_sd_floor: float = REL_SD_FLOOR
+    abs_sd_floor: Mapping[str, float] = field(default_factory=lambda: dict(ABS_SD_FLOOR))
     p1: float = 0.5
     h_success: float = 6.0
     min_failure_p: float = 1e-3
@@ -209,11 +214,6 @@ class _Stream:
         self.carry, self.n, self.total = carry, 0, 0.0
 
 
-def entry_name(key: tuple[str, ...]) -> str:
-    """``runner:depot->p1`` for a leg, ``runner:@p1`` for an inspection."""
-    return f"{key[0]}:{key[1]}->{key[2]}" if len(key) == 3 else f"{key[0]}:@{key[1]}"
-
-
 class Monitor:
     """Per robot and quantity CUSUM over the options of a run (see the module docstring).
 
@@ -244,41 +244,12 @@ class Monitor:
 
     # -- residuals ---------------------------------------------------------------------------
 
-    def _sd(self, quantity: str, mean: float, std: float) -> float:
-        return max(std, self.cfg.rel_sd_floor * abs(mean), self.cfg.abs_sd_floor[quantity])
-
-    def _entries(
-        self, rtype: str, o: Mapping[str, Any]
-    ) -> list[tuple[tuple[str, ...], str, float, Any]]:
-        """(entry key, quantity, measured, table entry) for one successful option."""
-        origin, target = o["origin"], o["target"]
-        out = []
-        travel = {"energy_pct": float(o["travel_energy_pct"]), "risk": float(o["travel_risk"]),
-                  "duration_s": float(o["travel_s"])}
-        leg = self.table.legs.get((rtype, origin, target)) if origin != target else None
-        if leg is not None:
-            out += [(leg.key, q, v, leg) for q, v in travel.items()]
-        dwell = self.table.dwell.get((rtype, target)) if target != DEPOT else None
-        if dwell is not None:
-            rest = {"energy_pct": float(o["energy_pct"]) - travel["energy_pct"],
-                    "risk": float(o["risk"]) - travel["risk"],
-                    "duration_s": float(o["duration_s"]) - travel["duration_s"]}
-            out += [(dwell.key, q, v, dwell) for q, v in rest.items()]
-        return out
-
-    def residuals(
-        self, rtype: str, o: Mapping[str, Any]
-    ) -> list[tuple[tuple[str, ...], str, float, float, float | None, float]]:
+    def residuals(self, rtype: str, o: Mapping[str, Any]) -> list[Residual]:
         """(entry key, quantity, measured, table mean, per-option bound, z) of each part of one
-        successful option (its leg, its inspection) and quantity."""
-        out = []
-        for key, q, measured, entry in self._entries(rtype, o):
-            mean = getattr(entry, f"{q}_mean")
-            mean = getattr(entry, q) if mean is None else mean
-            std = {"energy_pct": entry.energy_pct_std, "risk": entry.risk_std}.get(q, 0.0)
-            z = (measured - mean) / self._sd(q, mean, std)
-            out.append((key, q, measured, mean, getattr(entry, f"{q}_ucb", None), z))
-        return out
+        successful option (its leg, its inspection) and quantity, with this test's floors
+        (:func:`amarl_sim.abstraction.residuals.option_residuals`)."""
+        return option_residuals(self.table, rtype, o, self.cfg.rel_sd_floor,
+                                self.cfg.abs_sd_floor)
 
     def _stream(self, robot: str, quantity: str) -> _Stream:
         key = (robot, quantity)
@@ -462,84 +433,11 @@ def episode_reports(options_csv: Path, before: int | None = None) -> dict[int, d
     return episodes
 
 
-def holdout_reports(holdout: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """The team calibration's held-out missions (``abstraction/team.py``'s records) as the
-    episode reports :meth:`Monitor.observe_episode` and :func:`episode_residuals` read: the
-    options of each robot that completed its mission (durations are not kept there: each
-    option is given 1 s, which only orders them)."""
-    out = []
-    for mission in holdout:
-        robots = {}
-        for rid, rec in mission["robots"].items():
-            if not rec["ok"]:
-                continue
-            t, options = 0.0, []
-            for origin, target, ok, te, tr, de, dr in rec["options"]:
-                options.append({
-                    "origin": origin, "target": target, "success": int(ok),
-                    "reason": "done" if ok else "stalled", "start_time_s": t, "duration_s": 1.0,
-                    "travel_s": 0.0, "travel_energy_pct": te, "travel_risk": tr,
-                    "energy_pct": te + de, "risk": tr + dr,
-                })
-                t += 1.0
-            robots[rid] = {"type": rec["type"], "options": options}
-        out.append({"robots": robots})
-    return out
-
-
-def episode_residuals(
-    table: AbstractionTable, reports: Iterable[Mapping[str, Any]]
-) -> dict[tuple[str, str], list[list[float]]]:
-    """(robot, quantity) -> per episode, its energy or risk residuals ``z`` against ``table``
-    (what the monitor's statistic is made of, before the clip)."""
-    mon = Monitor(table, None)
-    out: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
-    for rep in reports:
-        mine: dict[tuple[str, str], list[float]] = defaultdict(list)
-        for rid, r in rep["robots"].items():
-            if rid not in table.robot_ids:
-                continue
-            rtype = table.robot_type(rid)
-            for o in r["options"]:
-                if not int(o["success"]) or o["origin"] == o["target"]:
-                    continue
-                for _, q, _, _, _, z in mon.residuals(rtype, o):
-                    if q in ("energy_pct", "risk"):
-                        mine[(rid, q)].append(z)
-        for k, zs in mine.items():
-            out[k].append(zs)
-    return dict(out)
-
-
-def shared_share(episodes: Sequence[Sequence[float]]) -> dict[str, float]:
-    """How much of the residuals' variance one episode's options share (the monitor's
-    ``rho``), by one-way analysis of variance: the within-episode variance ``w`` (pooled), the
-    between-episode variance of their means less ``w / m`` (``m`` the mean number per episode)
-    as the shared part ``tau2``, and ``tau2 / (tau2 + w)``. Episodes with fewer than two
-    residuals are left out. Returns n (episodes), per_episode, var, tau2, shared, largest_mean
-    (only n, and ``shared`` ``None``, below three episodes)."""
-    eps = [list(e) for e in episodes if len(e) >= 2]
-    if len(eps) < 3:
-        return {"n": len(eps), "shared": None}
-    means = [sum(e) / len(e) for e in eps]
-    total = sum(len(e) for e in eps)
-    w = sum((z - mu) ** 2 for e, mu in zip(eps, means, strict=True) for z in e) / (total - len(eps))
-    m = total / len(eps)
-    grand = sum(means) / len(means)
-    between = sum((mu - grand) ** 2 for mu in means) / (len(means) - 1)
-    tau2 = max(0.0, between - w / m)
-    allz = [z for e in eps for z in e]
-    zbar = sum(allz) / len(allz)
-    return {"n": len(eps), "per_episode": m, "var": sum((z - zbar) ** 2 for z in allz) / len(allz),
-            "tau2": tau2, "shared": tau2 / (tau2 + w) if tau2 + w > 0 else 0.0,
-            "largest_mean": max(means)}
-
-
 def assumption_check(shares: Mapping[str, Mapping[str, Mapping[str, Any]]] | None,
                      config: MonitorConfig | None = None) -> dict[str, Any]:
     """Whether the team calibration's held-out missions agree with the test's model: every
     robot's and quantity's shared share (the calibration report's ``residual_shares``, made by
-    :func:`shared_share`) at most :attr:`MonitorConfig.shared`. Above it, one mission's draws
+    :func:`amarl_sim.abstraction.residuals.shared_share`) at most :attr:`MonitorConfig.shared`. Above it, one mission's draws
     move a robot's residuals more than the test allows for, and strong missions raise false
     alarms. ``holds`` is ``None`` where the report has no shares (a solo calibration, or one
     made before they were recorded)."""
