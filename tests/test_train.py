@@ -177,7 +177,7 @@ def test_shield_refuses_an_allocation_it_cannot_use(tmp_path: Path, plant_c) -> 
 def test_shield_and_monitor_refuse_a_table_of_another_synthesis(tmp_path: Path, plant_c) -> None:
     # The table beside an allocation sets the shield's budgets and the monitor's expectations:
     # one of another world, fleet or calibration is refused before any episode, naming it.
-    from amarl_sim.experiments.checks import check_allocation_table
+    from amarl_sim.synthesis.checks import check_allocation_table
 
     synth = Path(train.run(TrainConfig(world="C", learner="iql", method="amarl", episodes=1,
                                        out=str(tmp_path / "ok"), progress=False)).out) / "synthesis"

@@ -3,7 +3,8 @@
 The output folder, a folder that already holds a run (same settings, or which differ) or
 another kind of output (a training run, a reproduce grid, a paper folder: :func:`folder_kinds`),
 the run's own files when it resumes, an allocation file given by ``--allocation``, and, when
-AMARL synthesises its own allocation, that synthesis found one.
+AMARL synthesises its own allocation, that synthesis found one. (The table beside an
+allocation is checked by :func:`amarl_sim.synthesis.checks.check_allocation_table`.)
 """
 
 from __future__ import annotations
@@ -17,23 +18,16 @@ from typing import Any
 
 from amarl_sim.fleet import Fleet
 from amarl_sim.util.errors import ConfigError, NoSafePolicyError
+from amarl_sim.util.jsonfile import read_json
 from amarl_sim.world import World
 
 _DELETE = "delete the run folder to start afresh"
 
 
 def read_json_file(path: Path, what: str, fix: str = _DELETE) -> Any:
-    """The JSON content of a file the run wrote or was given, or a ConfigError naming it."""
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(str(path), "(file)", f"no such {what}",
-                          "check the path (relative paths are from the current folder)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(str(path), "(file)", f"cannot read the {what}: {exc}", fix) from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(str(path), f"line {exc.lineno}", f"the {what} is not valid JSON: "
-                          f"{exc.msg}", fix) from None
+    """The JSON content of a file the run wrote or was given, or a ConfigError naming it (by
+    default, the fix is to delete the run folder)."""
+    return read_json(path, what, fix)
 
 
 def setting_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -255,55 +249,6 @@ def check_allocation_file(path: str | Path, world: World, fleet: Fleet) -> dict[
         raise ConfigError(src, "robots", f"robots {sorted(seen)} differ from the fleet's "
                           f"{list(fleet.robot_ids)}", "synthesise for this fleet")
     return data
-
-
-def check_allocation_table(path: str | Path, allocation: dict[str, Any],
-                           allocation_src: str | Path, what: str = "the shield") -> Any:
-    """The abstraction table beside an allocation (``amarl synth`` writes both), read and checked
-    to be the one the allocation was verified on: the same world, fleet, robots and basis. The
-    shield's budgets and the monitor's expectations come from it, so a table of another
-    synthesis would guard the robots with another plant's costs.
-
-    Raises:
-        ConfigError: naming the table, the field that does not match, and the allocation.
-    """
-    from amarl_sim.abstraction.table import AbstractionTable
-
-    path = Path(path)
-    fix = (f"keep the abstraction.json that amarl synth wrote with {Path(allocation_src).name} "
-           "beside it, or synthesise again (amarl synth)")
-    data = read_json_file(path, "abstraction table", fix)
-    try:
-        table = AbstractionTable.from_dict(data)
-    except (KeyError, TypeError, ValueError) as exc:
-        detail = f"{exc.field}: {exc.problem}" if isinstance(exc, ConfigError) else repr(exc)
-        raise ConfigError(str(path), "(file)", f"{what} needs the abstraction table, and this is "
-                          f"not one: {detail}", fix) from None
-    prov = allocation.get("provenance", {}) if isinstance(allocation.get("provenance"), dict) else {}
-    mine = {"world_hash": table.world_hash, "fleet_hash": table.fleet_hash}
-    for key, value in mine.items():
-        if prov.get(key) and value and prov[key] != value:
-            raise ConfigError(
-                str(path), key,
-                f"the table is for another {key.split('_')[0]} ({value}) than the allocation "
-                f"{allocation_src} ({prov[key]})", fix,
-            )
-    robots = [(r.get("robot_id"), r.get("robot_type")) for r in allocation.get("robots", [])
-              if isinstance(r, dict)]
-    if robots and all(t is not None for _, t in robots) and tuple(robots) != table.robots:
-        raise ConfigError(
-            str(path), "robots",
-            f"the table's robots {[list(r) for r in table.robots]} are not the allocation's "
-            f"{[list(r) for r in robots]} ({allocation_src})", fix,
-        )
-    basis = allocation.get("table_basis")
-    if isinstance(basis, str) and basis != table.basis:
-        raise ConfigError(
-            str(path), "basis",
-            f"the table's costs are {table.basis!r}, the allocation {allocation_src} was verified "
-            f"on {basis!r}", fix,
-        )
-    return table
 
 
 def _round_up(x: float, digits: int = 3) -> float:

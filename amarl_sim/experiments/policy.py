@@ -22,10 +22,11 @@ from pathlib import Path
 from typing import Any
 
 from amarl_sim.env import OBSERVATION_VERSION, observation_names
-from amarl_sim.experiments.checks import check_allocation_table, read_json_file
+from amarl_sim.experiments.checks import read_json_file
 from amarl_sim.experiments.methods import METHODS
 from amarl_sim.fleet import Fleet
 from amarl_sim.learners import LEARNERS, Learner, make_learner
+from amarl_sim.synthesis.checks import check_allocation_table
 from amarl_sim.util.cachefile import write_text_atomic
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import World

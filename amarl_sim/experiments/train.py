@@ -23,7 +23,6 @@ from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.env import OBSERVATION_VERSION, BatterySchedule, PatrolEnv, RewardConfig
 from amarl_sim.experiments.checks import (
     check_allocation_file,
-    check_allocation_table,
     check_same_settings,
     read_checkpoint,
     read_json_file,
@@ -33,6 +32,7 @@ from amarl_sim.experiments.methods import Method
 from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.learners import LEARNERS, make_learner
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
+from amarl_sim.synthesis.checks import check_allocation_table
 from amarl_sim.synthesis.shield import Shield
 from amarl_sim.util.cachefile import write_text_atomic
 from amarl_sim.util.errors import ConfigError

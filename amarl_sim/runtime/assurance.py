@@ -298,9 +298,9 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
     """The runtime assurance of a training run: its scenario parsed against the plant, and
     with ``monitor`` the table beside the allocation (``folder/abstraction.json``). A run
     resumed after ``episodes_done`` episodes is replayed to where it was (check ``stopped``)."""
-    from amarl_sim.experiments.checks import check_allocation_table
     from amarl_sim.runtime.monitor import episode_reports
     from amarl_sim.runtime.scenarios import parse_scenario
+    from amarl_sim.synthesis.checks import check_allocation_table
 
     parsed = parse_scenario(scenario, plant.world, plant.fleet, episodes) if scenario else None
     table, shares = None, None
