@@ -8,7 +8,7 @@ worker-minutes spent in episodes and the median seconds per episode; the sweep's
 how well it kept the workers busy; the preparation before it (path planning, the team
 calibrations, the synthesis); and the whole command against the 30-minute target. With
 ``--against docs/results`` it also says whether the run made the published records again: each
-map's runs bundled as ``amarl report --publish`` bundles them (``experiments.paper.bundle``,
+map's runs bundled as ``amarl report --publish`` bundles them (``experiments.records.bundle``,
 deterministic bytes) and compared with the published ``episodes.csv.gz``.
 
     /usr/bin/time -v amarl paper --seeds 5 --workers 2 --out runs/paper 2> time.log
@@ -27,7 +27,7 @@ from collections import defaultdict
 from datetime import datetime
 from pathlib import Path
 
-from amarl_sim.experiments.paper import bundle, read_bundle
+from amarl_sim.experiments.records import bundle, read_bundle
 from amarl_sim.experiments.report import read_episodes
 
 #: The issue's target for the whole paper at 5 seeds on the 2-core machine.

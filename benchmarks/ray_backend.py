@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from amarl_sim.experiments import reproduce  # noqa: E402
-from amarl_sim.experiments.paper import bundle  # noqa: E402
+from amarl_sim.experiments.records import bundle  # noqa: E402
 from amarl_sim.plant import load_plant  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"

@@ -125,7 +125,7 @@ def test_a_worker_error_arrives_as_the_error_it_was(backend: str, request) -> No
 
 
 def _bundle(folder: Path) -> bytes:
-    from amarl_sim.experiments.paper import bundle
+    from amarl_sim.experiments.records import bundle
 
     return bundle(folder).read_bytes()
 

@@ -6,11 +6,13 @@ import csv
 import json
 import subprocess
 import sys
+from html.parser import HTMLParser
 from pathlib import Path
 
 import pytest
 
-from amarl_sim.experiments import paper
+from amarl_sim.experiments import claims, paper, paper_page, records
+from amarl_sim.experiments.html_page import to_html
 from amarl_sim.experiments.train import CSV_FIELDS
 
 ALLOCATION = {
@@ -59,9 +61,9 @@ def paper_folder(tmp_path: Path) -> Path:
 
 
 def test_figures_and_claims_come_from_the_records(paper_folder: Path) -> None:
-    first = paper.bundle(paper_folder / "map_c").read_bytes()
-    assert paper.bundle(paper_folder / "map_c").read_bytes() == first  # deterministic bytes
-    fig = paper.map_figures(paper_folder / "map_c")
+    first = records.bundle(paper_folder / "map_c").read_bytes()
+    assert records.bundle(paper_folder / "map_c").read_bytes() == first  # deterministic bytes
+    fig = claims.map_figures(paper_folder / "map_c")
     rl, amarl = fig["rows"][("iql", "rl")], fig["rows"][("iql", "amarl")]
     assert rl["risk_over"]["k"] == 60 and rl["risk_over"]["n"] == 120  # every other episode
     assert amarl["risk_over"]["k"] == 0 and amarl["highest_team_risk"] == 0.05
@@ -72,7 +74,7 @@ def test_figures_and_claims_come_from_the_records(paper_folder: Path) -> None:
     # A mean over two seeds (61 and 60 % for AMARL): the t interval's half-width is 12.71 x SE.
     assert amarl["battery_last"]["mean"] == pytest.approx(60.5)
     assert amarl["battery_last"]["hi"] - 60.5 == pytest.approx(12.706 * 0.5, rel=1e-3)
-    verdicts = {c["claim"]: c["verdict"] for c in paper.claims(fig)}
+    verdicts = {c["claim"]: c["verdict"] for c in claims.claims(fig)}
     assert verdicts == {
         "AMARL meets the risk bound in every episode, RL often does not": "holds",
         "AMARL finds a successful policy sooner": "holds",
@@ -106,6 +108,65 @@ def test_report_html_stands_alone(paper_folder: Path) -> None:
     assert md.exists() and "data:image/png;base64," in html and "<table>" in html
 
 
+class _Page(HTMLParser):
+    """The parts of an HTML page a reader sees as code, tables and figures."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.open: list[str] = []
+        self.code_blocks: list[str] = []  # the text of each <pre><code>
+        self.header_cells: list[str] = []
+        self.cells: list[str] = []
+        self.images: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        self.open.append(tag)
+        if self.open[-2:] == ["pre", "code"]:
+            self.code_blocks.append("")
+        elif tag in ("th", "td"):
+            (self.header_cells if tag == "th" else self.cells).append("")
+        elif tag == "img":
+            self.images.append(dict(attrs).get("src") or "")
+            self.open.pop()  # a void element: no end tag
+
+    def handle_endtag(self, tag: str) -> None:
+        while self.open and self.open.pop() != tag:
+            pass
+
+    def handle_data(self, data: str) -> None:
+        if self.open[-2:] == ["pre", "code"]:
+            self.code_blocks[-1] += data
+        elif "th" in self.open:
+            self.header_cells[-1] += data
+        elif "td" in self.open:
+            self.cells[-1] += data
+
+
+def test_report_html_renders_code_tables_and_figures(paper_folder: Path) -> None:
+    """The page's fenced block of commands is one <pre><code> (not a backtick and loose
+    paragraphs), its tables are tables with header cells, its figures are embedded."""
+    paper.write_report(paper_folder)
+    text = (paper_folder / "report.html").read_text()
+    page = _Page()
+    page.feed(text)
+    assert page.code_blocks == [
+        "amarl paper --seeds 5 --workers 2 --out runs/paper\n"
+        "amarl report runs/paper --publish docs/results      # this page and its records\n"
+        "amarl report docs/results --check docs/results      # every number recomputed\n"
+    ]
+    assert "```" not in text
+    assert "robot" in page.header_cells and "learner" in page.header_cells
+    assert "Independent-Q" in page.cells and "robot_0" in page.cells
+    assert len(page.images) == 2 and all(
+        s.startswith("data:image/png;base64,iVBORw0KGgo") for s in page.images)  # PNG bytes
+    assert "<em>meets every requirement</em>" in text and "<code>allocation.json</code>" in text
+
+
+def test_report_html_escapes_text_and_keeps_a_missing_figure_named(tmp_path: Path) -> None:
+    text = to_html("# A <b> title\n\n![risk](map_x/risk.png)\n", tmp_path)
+    assert "<h1>A &lt;b&gt; title</h1>" in text and 'src="map_x/risk.png"' in text
+
+
 def test_the_published_results_agree_with_their_records() -> None:
     docs = Path(__file__).resolve().parents[1] / "docs" / "results"
     if not (docs / "map_c" / "episodes.csv.gz").exists():
@@ -123,8 +184,8 @@ def test_a_grid_without_amarl_has_a_report(tmp_path: Path) -> None:
     assert "smaller grid than the paper's" in md and "Independent-Q as RL (seed 0, 4 episodes" in md
     assert "seeds 0-4, 200 episodes each, learning included" not in md
     assert "success, last 4 |" in md and "last 50" not in md  # the tail these runs have
-    verdicts = [c["verdict"] for c in paper.claims(paper.map_figures(folder))]
-    assert verdicts == [paper.NOT_TESTED] * 4
+    verdicts = [c["verdict"] for c in claims.claims(claims.map_figures(folder))]
+    assert verdicts == [claims.NOT_TESTED] * 4
     assert (tmp_path / "paper" / "map_c" / "risk.png").exists()
 
 
@@ -135,11 +196,11 @@ def test_shield_runs_alone_do_not_make_amarl_hold(paper_folder: Path) -> None:
     for seed in (0, 1):
         run = paper_folder / "map_c" / "runs" / f"C__amarl__iql__seed{seed}"
         shutil.move(run, run.with_name(f"C__amarl-shield__iql__seed{seed}"))
-    paper.bundle(paper_folder / "map_c")
-    verdicts = {c["claim"]: c["verdict"] for c in paper.claims(paper.map_figures(paper_folder / "map_c"))}
+    records.bundle(paper_folder / "map_c")
+    verdicts = {c["claim"]: c["verdict"] for c in claims.claims(claims.map_figures(paper_folder / "map_c"))}
     assert verdicts["AMARL meets the risk bound in every episode, RL often does not"] == (
         "holds only with the shield")
-    assert verdicts["AMARL finds a successful policy sooner"] == paper.NOT_TESTED
+    assert verdicts["AMARL finds a successful policy sooner"] == claims.NOT_TESTED
 
 
 def test_report_errors_and_check_of_a_run(paper_folder: Path, tmp_path: Path) -> None:
@@ -179,8 +240,8 @@ def test_a_grid_summary_says_which_runs_left_its_allocation(tmp_path: Path) -> N
 
 def test_a_claim_written_before_its_joint_figures_gets_them_from_its_own_fields() -> None:
     old = {**ALLOCATION, "claim": {"sentence": "With 95% confidence, ...", "confidence": 0.95}}
-    note = paper._joint_note(old)
+    note = paper_page._joint_note(old)
     assert "union bound over 2 factors and 3 statements): 90% confidence" in note
     assert "probability at least 85%" in note and "assurance.md, section 3" in note
     new = {**old, "claim": {**old["claim"], "joint": {"confidence_at_least": 0.9}}}
-    assert paper._joint_note(new) == "" and paper._joint_note(ALLOCATION) == ""
+    assert paper_page._joint_note(new) == "" and paper_page._joint_note(ALLOCATION) == ""

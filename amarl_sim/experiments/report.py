@@ -67,7 +67,9 @@ def summarise_run(csv_path: Path, max_risk: float, tail: int = 50) -> dict[str, 
     }
 
 
-def _plt():
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (files only, no display), loaded when a figure
+    is drawn: matplotlib takes a while to import and a summary needs none of it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -233,7 +235,7 @@ def _run_label(out: Path) -> str:
 def plot_run(csv_path: Path, out: Path, world) -> None:
     """``risk.png`` and ``battery.png`` of one run, with its plant change and re-syntheses
     marked (``runtime.json``, ``allocations.jsonl``) where it had them."""
-    plt = _plt()
+    plt = pyplot()
     eps = read_episodes(csv_path)
     label = _run_label(Path(out))
     marks = runtime_marks(out)
@@ -257,7 +259,7 @@ def plot_run(csv_path: Path, out: Path, world) -> None:
 def write_grid_report(out: Path, jobs: list, world) -> tuple[list[dict], list[Path]]:
     """``risk.png``, ``battery.png`` and ``summary.md`` of a grid of runs (mean and 95% band
     across seeds, per learner, RL beside AMARL)."""
-    plt = _plt()
+    plt = pyplot()
 
     groups: dict[tuple[str, str], list[Path]] = defaultdict(list)
     for j in jobs:
