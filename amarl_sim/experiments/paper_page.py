@@ -31,6 +31,7 @@ from amarl_sim.learners import learner_title
 #: Each map's figures, as :func:`plot_map` names them in the map's folder.
 FIGURES = {"risk": "risk.png", "battery": "battery.png"}
 
+
 def _fmt_t(t: Mapping[str, float], digits: int = 2, lo: float = -math.inf,
            hi: float = math.inf) -> str:
     """A mean and its t interval, the interval clipped to the quantity's range [lo, hi] (a
@@ -44,6 +45,7 @@ def _fmt_t(t: Mapping[str, float], digits: int = 2, lo: float = -math.inf,
 
 
 def _fmt_cp(c: Mapping[str, float]) -> str:
+    """A count over episodes, its rate and its Clopper-Pearson interval, in %."""
     return f"{c['k']} / {c['n']} ({100 * c['rate']:.1f} %, CP [{100 * c['lo']:.1f}, {100 * c['hi']:.1f}] %)"
 
 
@@ -212,8 +214,15 @@ def plot_map(name: str, fig: Mapping[str, Any], out: Path) -> dict[str, str]:
 
 
 def render(source: Path, figure_prefix: str = "", with_figures: bool = True) -> str:
-    """The whole report (markdown) of a folder holding ``map_<x>/`` bundles (a paper run) or
-    ``<x>/`` ones (published records)."""
+    """The whole report (Markdown) of a folder holding ``map_<x>/`` records: a paper run's
+    (``runs/paper``) or published ones (``docs/results``).
+
+    Args:
+        source: the folder.
+        figure_prefix: put before each figure's ``map_<x>/<name>.png`` (the published page
+            sits beside its folder: ``results/``).
+        with_figures: link each map's figures.
+    """
     maps = map_folders(source)
     figs = {name: map_figures(folder) for name, folder in maps}
     lines = [
