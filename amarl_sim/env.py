@@ -45,7 +45,8 @@ charged as an option's would be), and decides again at the next step; when no op
 all, the physics runs :data:`NOOP_WAIT_S` for the wait, so that the mission time limit still
 ends an episode in which no robot ever acts.
 
-Reward (the same for RL and AMARL; only the mask differs), per option of a robot:
+Reward (:class:`Reward`; the same for RL and AMARL, only the mask differs), per option of a
+robot:
 ``+visit_reward`` when it inspects a point that still needs visits, ``- energy_cost x energy %``,
 ``- risk_cost x risk``; when the mission ends, every robot gets ``+completion_bonus`` on success
 or ``- failure_penalty`` on failure. When every point has its V visits the robots drive home by
@@ -101,6 +102,32 @@ class RewardConfig:
     risk_cost: float = 100.0
     completion_bonus: float = 100.0
     failure_penalty: float = 100.0
+
+
+class Reward:
+    """A robot's reward, made of :class:`RewardConfig`'s terms (see the module docstring).
+
+    Args:
+        config: the reward terms.
+    """
+
+    def __init__(self, config: RewardConfig) -> None:
+        self.config = config
+
+    def cost(self, energy_pct: float, risk: float) -> float:
+        """What an option's (or a wait's) energy, in % of the pack, and risk cost the robot."""
+        return self.config.energy_cost * energy_pct + self.config.risk_cost * risk
+
+    def option(self, energy_pct: float, risk: float, new_visit: bool = False) -> float:
+        """The reward of one option: ``visit_reward`` when it made a visit the point still
+        needed, less its cost."""
+        return (self.config.visit_reward if new_visit else 0.0) - self.cost(energy_pct, risk)
+
+    def end(self, outcome: str) -> float:
+        """What every robot gets when the mission ends: the bonus on ``success``, else minus
+        the penalty."""
+        cfg = self.config
+        return cfg.completion_bonus if outcome == "success" else -cfg.failure_penalty
 
 
 @dataclass(frozen=True)
@@ -182,6 +209,93 @@ class RenderConfig:
             )
 
 
+def _check_settings(invalid_action: str, invalid_action_penalty: float,
+                    render_mode: str | None, render_modes: Sequence[str]) -> None:
+    """Raise ``ValueError`` for an env setting out of its range (see :class:`PatrolEnv`)."""
+    if invalid_action not in tuple(InvalidAction):
+        raise ValueError(
+            f"invalid_action must be one of {', '.join(InvalidAction)}, got {invalid_action!r}"
+        )
+    if not (math.isfinite(invalid_action_penalty) and invalid_action_penalty >= 0):
+        raise ValueError(
+            f"invalid_action_penalty must be a finite number >= 0, got {invalid_action_penalty!r}"
+        )
+    if render_mode not in (None, *render_modes):
+        raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+
+
+def allocation_quotas(
+    allocation: Mapping[str, Sequence[str] | Mapping[str, int]] | None,
+    robots: Sequence[str],
+    points: Sequence[str],
+    visits_needed: int,
+) -> dict[str, dict[str, int]] | None:
+    """AMARL's share of the visits as robot -> point -> visits, every robot of the fleet listed
+    (``None`` for RL, without an allocation).
+
+    Args:
+        allocation: per robot id, point -> visits, or a list of points (each with all
+            ``visits_needed`` visits); a robot left out has no share.
+        robots: the fleet's robot ids.
+        points: the world's patrol points.
+        visits_needed: the visits every point needs (the world's ``visits_per_point``).
+
+    Raises:
+        ValueError: a robot not in the fleet, a share that is a string, an unknown point, or
+            visits that are no whole number in 1..``visits_needed``.
+    """
+    if allocation is None:
+        return None
+    unknown = set(allocation) - set(robots)
+    if unknown:
+        raise ValueError(f"allocation names robots not in the fleet: {sorted(unknown)}")
+    strings = sorted(rid for rid, share in allocation.items() if isinstance(share, str))
+    if strings:
+        raise ValueError(f"allocation of {strings[0]}: a share is a list of points (or "
+                         "point -> visits), not a string")
+    out: dict[str, dict[str, int]] = {}
+    for rid in robots:
+        share = allocation.get(rid, [])
+        if isinstance(share, Mapping):
+            counts = [n for n in share.values()
+                      if isinstance(n, bool) or not isinstance(n, int | np.integer)]
+            if counts:
+                raise ValueError(f"allocation of {rid}: visits are whole numbers, got "
+                                 f"{counts[0]!r}")
+        quotas = (
+            {p: int(n) for p, n in share.items()}
+            if isinstance(share, Mapping)
+            else dict.fromkeys(share, visits_needed)
+        )
+        bad = set(quotas) - set(points)
+        if bad:
+            raise ValueError(f"allocation of {rid} names unknown points {sorted(bad)}")
+        if any(n < 1 or n > visits_needed for n in quotas.values()):
+            raise ValueError(
+                f"allocation of {rid}: visits per point must be 1..{visits_needed}, "
+                f"got {quotas}"
+            )
+        out[rid] = quotas
+    return out
+
+
+def warn_if_uneven(quotas: Mapping[str, Mapping[str, int]], points: Sequence[str],
+                   visits_needed: int) -> None:
+    """Warn (Gymnasium's logger) where an allocation gives a point fewer visits than it needs
+    (the mission cannot be completed: a runtime change may want it) or more (robots share it:
+    whoever comes first makes its visits)."""
+    given = {p: sum(q.get(p, 0) for q in quotas.values()) for p in points}
+    short = {p: n for p, n in given.items() if n < visits_needed}
+    if short:
+        logger.warn(f"PatrolEnv: the allocation gives {short} visits of points that need "
+                    f"{visits_needed} each: the mission cannot be completed")
+    extra = {p: n for p, n in given.items() if n > visits_needed}
+    if extra:
+        logger.warn(f"PatrolEnv: the allocation gives {extra} visits of points that need "
+                    f"{visits_needed} each: more than needed (robots share them; "
+                    "a point closes when the team has made its visits)")
+
+
 def _action_index(action: Any) -> int | None:
     """``action`` as an int, or ``None`` where it is none, or not one integer (a float, a bool,
     an array of several)."""
@@ -242,16 +356,8 @@ class PatrolEnv(ParallelEnv):
         video: str | Path | None = None,
         render_config: RenderConfig | None = None,
     ) -> None:
-        if invalid_action not in tuple(InvalidAction):
-            raise ValueError(
-                f"invalid_action must be one of {', '.join(InvalidAction)}, got {invalid_action!r}"
-            )
-        if not (math.isfinite(invalid_action_penalty) and invalid_action_penalty >= 0):
-            raise ValueError(
-                f"invalid_action_penalty must be a finite number >= 0, got {invalid_action_penalty!r}"
-            )
-        if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        _check_settings(invalid_action, invalid_action_penalty, render_mode,
+                        self.metadata["render_modes"])
         self.invalid_action = InvalidAction(invalid_action)
         self.invalid_action_penalty = float(invalid_action_penalty)
         self.render_mode = render_mode
@@ -261,6 +367,7 @@ class PatrolEnv(ParallelEnv):
         self.noise = bool(noise)
         self.world = plant.world
         self.reward_cfg = reward or RewardConfig()
+        self.reward = Reward(self.reward_cfg)
         self.possible_agents = list(plant.fleet.robot_ids)
         self.agents: list[str] = []
         self.targets = list(self.world.locations)  # depot, p1..pK
@@ -287,48 +394,10 @@ class PatrolEnv(ParallelEnv):
             if battery_required_pct is None
             else battery_required_pct
         )
-        self.allocation: dict[str, dict[str, int]] | None = None
-        if allocation is not None:
-            unknown = set(allocation) - set(self.possible_agents)
-            if unknown:
-                raise ValueError(f"allocation names robots not in the fleet: {sorted(unknown)}")
-            strings = sorted(rid for rid, share in allocation.items() if isinstance(share, str))
-            if strings:
-                raise ValueError(f"allocation of {strings[0]}: a share is a list of points (or "
-                                 "point -> visits), not a string")
-            self.allocation = {}
-            for rid in self.possible_agents:
-                share = allocation.get(rid, [])
-                if isinstance(share, Mapping):
-                    counts = [n for n in share.values()
-                              if isinstance(n, bool) or not isinstance(n, int | np.integer)]
-                    if counts:
-                        raise ValueError(f"allocation of {rid}: visits are whole numbers, got "
-                                         f"{counts[0]!r}")
-                quotas = (
-                    {p: int(n) for p, n in share.items()}
-                    if isinstance(share, Mapping)
-                    else dict.fromkeys(share, self.visits_needed)
-                )
-                bad = set(quotas) - set(self.points)
-                if bad:
-                    raise ValueError(f"allocation of {rid} names unknown points {sorted(bad)}")
-                if any(n < 1 or n > self.visits_needed for n in quotas.values()):
-                    raise ValueError(
-                        f"allocation of {rid}: visits per point must be 1..{self.visits_needed}, "
-                        f"got {quotas}"
-                    )
-                self.allocation[rid] = quotas
-            given = {p: sum(q.get(p, 0) for q in self.allocation.values()) for p in self.points}
-            short = {p: n for p, n in given.items() if n < self.visits_needed}
-            if short:  # the mission cannot be done as allocated (a runtime change may want it)
-                logger.warn(f"PatrolEnv: the allocation gives {short} visits of points that need "
-                            f"{self.visits_needed} each: the mission cannot be completed")
-            extra = {p: n for p, n in given.items() if n > self.visits_needed}
-            if extra:  # robots share a point: whoever comes first makes its visits
-                logger.warn(f"PatrolEnv: the allocation gives {extra} visits of points that need "
-                            f"{self.visits_needed} each: more than needed (robots share them; "
-                            "a point closes when the team has made its visits)")
+        self.allocation = allocation_quotas(allocation, self.possible_agents, self.points,
+                                            self.visits_needed)
+        if self.allocation is not None:
+            warn_if_uneven(self.allocation, self.points, self.visits_needed)
         if shield is not None and self.allocation is None:
             raise ValueError("a shield needs an allocation (it narrows the AMARL mask)")
         self.shield = shield
@@ -573,18 +642,38 @@ class PatrolEnv(ParallelEnv):
         return starts, waiting, invalid
 
     def step(self, actions: Mapping[str, Any]):
+        """Start the deciding robots' options and run the physics until the next option ends
+        (see the module docstring); PettingZoo's ``(obs, rewards, terminations, truncations,
+        infos)``."""
         if self.ms is None or not self.agents:
             raise RuntimeError("no episode is running: call reset() first")
-        ms = self.ms
         starts, waiting, invalid = self._read_actions(actions)
+        ended, waits, time_up = self._run_options(starts, waiting)
+        records, new_visits = self._count(ended, invalid)
+        rewards = self._rewards(ended, new_visits, waits, invalid)
+        terminated, truncated = self._end_of_step(records, rewards, ended, waiting, time_up)
+        self.last_options = records
+        obs = {a: self._obs(a) for a in self.agents}
+        infos = {a: self._info(a, records.get(a), waits.get(a), a in invalid) for a in self.agents}
+        terms = {a: terminated for a in self.agents}
+        truncs = {a: truncated for a in self.agents}
+        if terminated or truncated:
+            self.agents = []
+        return obs, rewards, terms, truncs, infos
+
+    def _run_options(
+        self, starts: Mapping[str, int], waiting: Sequence[str]
+    ) -> tuple[list[OptionRecord], dict[str, tuple[float, float, float]], bool]:
+        """Start the options and run the physics until one ends. Returns the options that
+        ended, each waiting robot's wait as ``(risk, energy %, s)``, and whether the mission
+        time limit was reached."""
+        ms = self.ms
         t0 = ms.time_s
         before = {rid: (ms.robots[rid].dose.risk, ms.robots[rid].battery.used_pct)
                   for rid in waiting}
         for rid in sorted(starts):
             ms.start_option(rid, self.targets[starts[rid]])
         self.needs_action = set()
-        rewards = {a: 0.0 for a in self.agents}
-        records: dict[str, OptionRecord] = {}
         if waiting and not any(
             r.phase in (Phase.TRAVEL, Phase.INSPECT) for r in ms.robots.values()
         ):
@@ -595,31 +684,62 @@ class PatrolEnv(ParallelEnv):
         else:
             ended = self._advance()
             time_up = not ended  # the physics stops without an ended option at the time limit
-        cfg = self.reward_cfg
+        waits: dict[str, tuple[float, float, float]] = {}
+        for rid in waiting:  # a wait costs what an option of its energy and risk would
+            risk0, used0 = before[rid]
+            r = ms.robots[rid]
+            waits[rid] = (r.dose.risk - risk0, r.battery.used_pct - used0, ms.time_s - t0)
+        return ended, waits, time_up
+
+    def _count(
+        self, ended: Sequence[OptionRecord], invalid: Sequence[str]
+    ) -> tuple[dict[str, OptionRecord], set[str]]:
+        """Book the ended options (visits, the shield's spent bounds, a failure) and the invalid
+        actions. Returns the records by robot and the robots whose option made a visit its
+        point still needed."""
+        records: dict[str, OptionRecord] = {}
+        new_visits: set[str] = set()
         for rec in ended:
             records[rec.robot] = rec
-            r = rewards
-            if rec.success and rec.target != DEPOT and self.visits[rec.target] < self.visits_needed:
-                r[rec.robot] += cfg.visit_reward
             if rec.success and rec.target != DEPOT:
+                if self.visits[rec.target] < self.visits_needed:
+                    new_visits.add(rec.robot)
                 self.visits[rec.target] += 1
                 self.robot_visits[rec.robot][rec.target] += 1
             if self.shield is not None and rec.success:
                 spent = self.bound_spent[rec.robot]
                 for q, v in self.shield.option_bound(rec.robot, rec.origin, rec.target).items():
                     spent[q] += v
-            r[rec.robot] -= cfg.energy_cost * rec.energy_pct + cfg.risk_cost * rec.risk
             if not rec.success:
                 self.failure = f"{rec.robot}: {rec.reason}"
-        waits: dict[str, tuple[float, float, float]] = {}
-        for rid in waiting:  # a wait costs what an option of its energy and risk would
-            risk0, used0 = before[rid]
-            r = ms.robots[rid]
-            waits[rid] = (r.dose.risk - risk0, r.battery.used_pct - used0, ms.time_s - t0)
-            rewards[rid] -= cfg.energy_cost * waits[rid][1] + cfg.risk_cost * waits[rid][0]
+        for rid in invalid:
+            self.invalid_actions[rid] += 1
+        return records, new_visits
+
+    def _rewards(
+        self, ended: Sequence[OptionRecord], new_visits: set[str],
+        waits: Mapping[str, tuple[float, float, float]], invalid: Sequence[str],
+    ) -> dict[str, float]:
+        """Every robot's reward of this step before the mission's end: its ended option's or
+        its wait's, less the penalty of an invalid action."""
+        rewards = {a: 0.0 for a in self.agents}
+        for rec in ended:
+            rewards[rec.robot] += self.reward.option(rec.energy_pct, rec.risk,
+                                                     rec.robot in new_visits)
+        for rid, (risk, energy_pct, _) in waits.items():
+            rewards[rid] += self.reward.option(energy_pct, risk)
         for rid in invalid:
             rewards[rid] -= self.invalid_action_penalty
-            self.invalid_actions[rid] += 1
+        return rewards
+
+    def _end_of_step(
+        self, records: dict[str, OptionRecord], rewards: dict[str, float],
+        ended: Sequence[OptionRecord], waiting: Sequence[str], time_up: bool,
+    ) -> tuple[bool, bool]:
+        """Whether the mission ends here (terminated, truncated), with its outcome and every
+        robot's end reward; otherwise who decides next. A mission whose visits are all made
+        ends with the team driven home (the return's costs go into ``rewards``)."""
+        ms = self.ms
         terminated = truncated = False
         if self.failure:
             terminated = True
@@ -644,17 +764,10 @@ class PatrolEnv(ParallelEnv):
             self.needs_action = set()  # nobody decides any more: every mask is the no-op's
             if self.outcome is None:
                 self.outcome = "failure" if self.failure else "success"
-            bonus = cfg.completion_bonus if self.outcome == "success" else -cfg.failure_penalty
+            end = self.reward.end(self.outcome)
             for a in rewards:
-                rewards[a] += bonus
-        self.last_options = records
-        obs = {a: self._obs(a) for a in self.agents}
-        infos = {a: self._info(a, records.get(a), waits.get(a), a in invalid) for a in self.agents}
-        terms = {a: terminated for a in self.agents}
-        truncs = {a: truncated for a in self.agents}
-        if terminated or truncated:
-            self.agents = []
-        return obs, rewards, terms, truncs, infos
+                rewards[a] += end
+        return terminated, truncated
 
     def _stop_if_stuck(self, records: dict[str, OptionRecord], rewards: dict[str, float]) -> bool:
         """Retire the robots the shield finds stuck; end the episode (``stopped``) when every
@@ -689,7 +802,6 @@ class PatrolEnv(ParallelEnv):
     def _return_home(self, records: dict[str, OptionRecord], rewards: dict[str, float]) -> None:
         """Drive every robot back to the depot; its costs are charged to its last reward."""
         ms = self.ms
-        cfg = self.reward_cfg
         while True:
             for rid, r in ms.robots.items():
                 if r.phase == Phase.IDLE and r.location != DEPOT:
@@ -701,7 +813,7 @@ class PatrolEnv(ParallelEnv):
                 self.failure = "mission time limit"
                 return
             for rec in ended:
-                rewards[rec.robot] -= cfg.energy_cost * rec.energy_pct + cfg.risk_cost * rec.risk
+                rewards[rec.robot] -= self.reward.cost(rec.energy_pct, rec.risk)
                 if not rec.success:
                     self.failure = f"{rec.robot}: {rec.reason}"
                     return
