@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from amarl_sim.env import NOOP_WAIT_S, BatterySchedule, PatrolEnv, RenderConfig
+from amarl_sim.env import (
+    NOOP_WAIT_S,
+    BatterySchedule,
+    PatrolEnv,
+    RenderConfig,
+    Reward,
+    RewardConfig,
+    allocation_quotas,
+)
 from amarl_sim.world import DEPOT
 
 
@@ -283,3 +291,26 @@ def test_render_and_video_show_the_plant_and_change_no_physics(plant_c, tmp_path
     sim_s = expected["sim_time_s"]
     assert meta["codec"] == "h264" and meta["renderer"] in ("egl", "tiny")
     assert meta["frames"] >= 2 * (1 + sim_s // 20) - 2 and video.stat().st_size > 1000
+
+
+def test_the_reward_is_made_of_its_config_s_terms() -> None:
+    reward = Reward(RewardConfig(visit_reward=10.0, energy_cost=0.5, risk_cost=100.0,
+                                 completion_bonus=7.0, failure_penalty=3.0))
+    assert reward.cost(2.0, 0.01) == 2.0  # 0.5 x 2 % + 100 x 0.01
+    assert reward.option(2.0, 0.01, new_visit=True) == 8.0
+    assert reward.option(2.0, 0.01) == -2.0  # a visit the point no longer needed earns nothing
+    assert (reward.end("success"), reward.end("failure"), reward.end("stopped")) == (7.0, -3.0,
+                                                                                      -3.0)
+
+
+def test_an_allocation_s_quotas_list_every_robot_and_refuse_what_is_not_a_share() -> None:
+    robots, points = ["robot_0", "robot_1", "robot_2"], ["p1", "p2", "p3"]
+    quotas = allocation_quotas({"robot_0": ["p1", "p3"], "robot_1": {"p2": 2}}, robots, points, 3)
+    assert quotas == {"robot_0": {"p1": 3, "p3": 3}, "robot_1": {"p2": 2}, "robot_2": {}}
+    assert allocation_quotas(None, robots, points, 3) is None  # RL: no allocation
+    for bad, says in (({"robot_9": []}, "not in the fleet"), ({"robot_0": "p1"}, "not a string"),
+                      ({"robot_0": {"p1": 1.0}}, "whole numbers"),
+                      ({"robot_0": ["p7"]}, "unknown points"),
+                      ({"robot_0": {"p1": 4}}, r"must be 1\.\.3")):
+        with pytest.raises(ValueError, match=says):
+            allocation_quotas(bad, robots, points, 3)
