@@ -2,10 +2,13 @@
 
 A scenario is written ``<name>:<parameters>@<episode>`` (``source-x2:valve_north@60``): from
 that episode on, the plant the team acts in is no longer the calibrated one. Each entry of
-:data:`SCENARIOS` says what it changes; :func:`parse_scenario` checks the text against the
-world and the fleet (unknown names, sources, robots or episodes are ``ConfigError`` s that name
-the field), and :meth:`Scenario.apply` changes one episode's live mission (its sources, a
-robot's battery, a robot's drive) right after the episode is set up.
+:data:`SCENARIOS` (a :class:`ScenarioSpec`) says what it changes and carries its two functions:
+one that reads its parameters, checked against the world and the fleet, and one that changes
+one episode's live mission (its sources, a robot's battery, a robot's drive) right after the
+episode is set up. :func:`parse_scenario` does what every scenario shares (the name, the
+episode; unknown ones are ``ConfigError`` s that name the field) and :meth:`Scenario.apply`
+calls the entry's. A scenario of one's own is its two functions and
+:func:`register_scenario`; ``--scenario`` and ``amarl scenarios`` read the registry.
 
 Pure of engines: the mission it changes is handed in.
 """
@@ -38,19 +41,66 @@ class ScenarioKind(StrEnum):
     DOOR_BLOCKED = "door-blocked"
 
 
+#: A scenario's parameters -> the :class:`Scenario` fields they set: ``(parameters, text,
+#: world, fleet)``, with ``text`` the whole scenario as written (for messages); raises a
+#: ConfigError naming ``--scenario`` and the parameter.
+ParseParameters = Callable[[str, str, Any, Any], dict[str, Any]]
+#: Changes one episode's live mission (``amarl_sim.sim.mission.MissionSim``): ``(scenario,
+#: mission)``.
+ApplyChange = Callable[["Scenario", Any], None]
+
+
 @dataclass(frozen=True)
 class ScenarioSpec:
-    """One entry of the registry: its syntax, its parameters and what it changes in the plant."""
+    """One entry of the registry: its syntax, its parameters, what it changes in the plant,
+    and the functions that read its parameters and make the change.
 
-    kind: ScenarioKind
+    Args:
+        kind: its name (``--scenario <kind>:...``); a :class:`ScenarioKind` for this package's.
+        syntax: how it is written, e.g. ``source-x2:<source>@<episode>``.
+        parameters: what each parameter is.
+        changes: what it changes in the plant (``amarl scenarios``, ``runtime.json``).
+        parse: reads and checks its parameters (:data:`ParseParameters`).
+        apply: changes an episode's mission (:data:`ApplyChange`).
+        changes_the_world: the change is to the world itself (walls): the plant is rebuilt and
+            paths re-planned (``amarl_sim.runtime.replan``), ``apply`` aside.
+    """
+
+    kind: str
     syntax: str
     parameters: str
     changes: str
+    parse: ParseParameters
+    apply: ApplyChange
+    changes_the_world: bool = False
 
 
-SCENARIOS: dict[str, ScenarioSpec] = {
-    s.kind.value: s
-    for s in (
+#: Scenario name -> its entry, in the order ``amarl scenarios`` lists them (filled below, and
+#: by :func:`register_scenario`).
+SCENARIOS: dict[str, ScenarioSpec] = {}
+
+
+def register_scenario(spec: ScenarioSpec) -> ScenarioSpec:
+    """Add a scenario to :data:`SCENARIOS` under ``spec.kind``; returns it.
+
+    Raises:
+        ValueError: a name taken by another entry, or one ``--scenario`` could not spell
+            (empty, or with ``:`` or ``@``).
+    """
+    name = str(spec.kind)
+    if not name or any(c in name for c in ":@ "):
+        raise ValueError(f"a scenario's name is written before ':' in --scenario; {name!r} "
+                         "cannot be (give a name without ':', '@' or spaces)")
+    known = SCENARIOS.get(name)
+    if known is not None and known != spec:
+        raise ValueError(f"scenario {name!r} is registered already; give yours another name")
+    SCENARIOS[name] = spec
+    return spec
+
+
+def _builtin_specs() -> tuple[ScenarioSpec, ...]:
+    """This package's scenarios (their functions are defined below)."""
+    return (
         ScenarioSpec(
             ScenarioKind.SOURCE_X2,
             "source-x2:<source>@<episode>",
@@ -58,6 +108,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "source-x4) multiplies it by k instead",
             "the source's strength doubles (a valve that leaks more than the world file says): "
             "every dose rate it causes is twice the calibrated one",
+            _parse_source_x2, _apply_source_x2,
         ),
         ScenarioSpec(
             ScenarioKind.LEAK,
@@ -65,6 +116,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "x, y: position in m inside the outline; strength: Gy/h at 1 m (> 0)",
             f"a new point source (near-field radius {LEAK_RADIUS_M} m) appears where no world "
             "file put one",
+            _parse_leak, _apply_leak,
         ),
         ScenarioSpec(
             ScenarioKind.BATTERY,
@@ -73,6 +125,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "(0 < pct <= 100)",
             "the robot's battery holds pct % of what it held (a worn or cold pack): every "
             "option costs it 100/pct times the percentage it used to",
+            _parse_battery, _apply_battery,
         ),
         ScenarioSpec(
             ScenarioKind.ROBOT_LOST,
@@ -80,6 +133,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "robot: a robot id",
             "the robot's drive fails: it stays where it is (in the dock) and every option it "
             "starts stalls until the option's time limit",
+            _parse_robot_lost, _apply_robot_lost,
         ),
         ScenarioSpec(
             ScenarioKind.DOOR_BLOCKED,
@@ -91,9 +145,9 @@ SCENARIOS: dict[str, ScenarioSpec] = {
             "paths that went through it (or too close to it) with OMPL, in the world with the "
             "door shut; with --monitor the legs whose paths changed are re-calibrated in the "
             "physics and Storm re-synthesises before the episode",
+            _parse_door_blocked, _apply_door_blocked, changes_the_world=True,
         ),
     )
-}
 
 
 @dataclass(frozen=True)
@@ -101,7 +155,7 @@ class Scenario:
     """A parsed, checked plant change (see the registry for each kind's meaning).
 
     Args:
-        kind: the registry entry.
+        kind: the registry entry's name (a :class:`ScenarioKind` for this package's).
         episode: the first episode it applies to (0-based).
         text: the scenario as written.
         source: ``source-x2``: the source that doubles (or grows ``factor`` times).
@@ -111,9 +165,10 @@ class Scenario:
         robot: ``battery`` and ``robot-lost``: the robot.
         battery_pct: ``battery``: the usable capacity left, % of nominal.
         doorway: ``door-blocked``: the door that shuts.
+        parameters: the parameters as written (for a scenario of one's own to read again).
     """
 
-    kind: ScenarioKind
+    kind: str
     episode: int
     text: str
     source: str | None = None
@@ -123,19 +178,20 @@ class Scenario:
     battery_pct: float | None = None
     doorway: Doorway | None = None
     factor: float = 2.0
+    parameters: str = ""
 
     @property
     def changes_the_world(self) -> bool:
         """The change is to the world itself (walls): the plant is rebuilt, paths re-planned
         (``amarl_sim.runtime.replan``), rather than one episode's mission changed."""
-        return self.kind is ScenarioKind.DOOR_BLOCKED
+        return SCENARIOS[str(self.kind)].changes_the_world
 
     def active(self, episode: int) -> bool:
         return episode >= self.episode
 
     def describe(self) -> dict[str, Any]:
-        data = {"scenario": self.text, "kind": self.kind.value, "episode": self.episode,
-                "changes": SCENARIOS[self.kind.value].changes}
+        data = {"scenario": self.text, "kind": str(self.kind), "episode": self.episode,
+                "changes": SCENARIOS[str(self.kind)].changes}
         if self.kind == ScenarioKind.SOURCE_X2 and self.factor != 2.0:  # source-x<k>
             data["factor"] = self.factor
             data["changes"] = (f"the source's strength grows {self.factor:g} times: every dose "
@@ -147,7 +203,7 @@ class Scenario:
     def apply(self, ms: Any) -> None:
         """Change one episode's live mission (``amarl_sim.sim.mission.MissionSim``), right after
         it was set up: its sources (and every dose meter's), a battery, a drive."""
-        _APPLY[self.kind](self, ms)
+        SCENARIOS[str(self.kind)].apply(self, ms)
 
 
 def _set_sources(ms: Any, sources: tuple[Source, ...]) -> None:
@@ -180,15 +236,6 @@ def _apply_robot_lost(s: Scenario, ms: Any) -> None:
 
 def _apply_door_blocked(s: Scenario, ms: Any) -> None:
     """Nothing to change in the mission: the plant it was built from has the door shut."""
-
-
-_APPLY: dict[ScenarioKind, Callable[[Scenario, Any], None]] = {
-    ScenarioKind.SOURCE_X2: _apply_source_x2,
-    ScenarioKind.LEAK: _apply_leak,
-    ScenarioKind.BATTERY: _apply_battery,
-    ScenarioKind.ROBOT_LOST: _apply_robot_lost,
-    ScenarioKind.DOOR_BLOCKED: _apply_door_blocked,
-}
 
 
 def _number(text: str, what: str, scenario: str) -> float:
@@ -252,42 +299,56 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
         span = "0 or more" if last is None else f"0 to {last} (the run has {episodes} episodes)"
         raise ConfigError(_FIELD, "episode", f"episode {episode} in {text!r} is out of range",
                           f"use {span}")
-    kind = spec.kind
-    if kind is ScenarioKind.SOURCE_X2:
-        known = [s.name for s in world.sources]
-        if params not in known:
-            raise ConfigError(_FIELD, "source", f"map {world.name} has no source {params!r}",
-                              f"use one of: {', '.join(known) or '(none)'}")
-        return Scenario(kind, episode, text, source=params, factor=factor)
-    if kind is ScenarioKind.LEAK:
-        parts = params.split(",")
-        if len(parts) != 3:
-            raise ConfigError(_FIELD, "leak", f"{params!r} is not <x>,<y>,<strength>",
-                              "e.g. leak:10,6,50@40")
-        x, y, strength = (_number(p, f"leak.{w}", text)
-                          for p, w in zip(parts, ("x", "y", "strength"), strict=True))
-        xs, ys = [p[0] for p in world.outline], [p[1] for p in world.outline]
-        if not (min(xs) < x < max(xs) and min(ys) < y < max(ys)):
-            raise ConfigError(_FIELD, "leak.at", f"({x}, {y}) is outside map {world.name}",
-                              f"use x in ({min(xs)}, {max(xs)}), y in ({min(ys)}, {max(ys)})")
-        if strength <= 0:
-            raise ConfigError(_FIELD, "leak.strength", f"must be > 0 Gy/h at 1 m, got {strength}",
-                              "e.g. 50 (the bundled sources are 100 to 500)")
-        return Scenario(kind, episode, text, at=(x, y), strength_gy_per_h_at_1m=strength)
-    if kind is ScenarioKind.BATTERY:
-        robot, eq, pct = params.partition("=")
-        if not eq:
-            raise ConfigError(_FIELD, "battery", f"{params!r} is not <robot>=<pct>",
-                              "e.g. battery:robot_0=80@50")
-        value = _number(pct, "battery.pct", text)
-        if not 0 < value <= 100:
-            raise ConfigError(_FIELD, "battery.pct", f"must be in (0, 100], got {value}",
-                              "the pack's usable capacity in % of nominal")
-        return Scenario(kind, episode, text, robot=_robot(robot, fleet, text), battery_pct=value)
-    if kind is ScenarioKind.DOOR_BLOCKED:
-        door = _doorway(params, world, fleet, text)
-        return Scenario(kind, episode, text, at=door.centre, doorway=door)
-    return Scenario(kind, episode, text, robot=_robot(params, fleet, text))
+    fields = spec.parse(params, text, world, fleet)
+    if factor != 2.0:  # source-x<k>
+        fields["factor"] = factor
+    return Scenario(spec.kind, episode, text, parameters=params, **fields)
+
+
+def _parse_source_x2(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
+    known = [s.name for s in world.sources]
+    if params not in known:
+        raise ConfigError(_FIELD, "source", f"map {world.name} has no source {params!r}",
+                          f"use one of: {', '.join(known) or '(none)'}")
+    return {"source": params}
+
+
+def _parse_leak(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
+    parts = params.split(",")
+    if len(parts) != 3:
+        raise ConfigError(_FIELD, "leak", f"{params!r} is not <x>,<y>,<strength>",
+                          "e.g. leak:10,6,50@40")
+    x, y, strength = (_number(p, f"leak.{w}", text)
+                      for p, w in zip(parts, ("x", "y", "strength"), strict=True))
+    xs, ys = [p[0] for p in world.outline], [p[1] for p in world.outline]
+    if not (min(xs) < x < max(xs) and min(ys) < y < max(ys)):
+        raise ConfigError(_FIELD, "leak.at", f"({x}, {y}) is outside map {world.name}",
+                          f"use x in ({min(xs)}, {max(xs)}), y in ({min(ys)}, {max(ys)})")
+    if strength <= 0:
+        raise ConfigError(_FIELD, "leak.strength", f"must be > 0 Gy/h at 1 m, got {strength}",
+                          "e.g. 50 (the bundled sources are 100 to 500)")
+    return {"at": (x, y), "strength_gy_per_h_at_1m": strength}
+
+
+def _parse_battery(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
+    robot, eq, pct = params.partition("=")
+    if not eq:
+        raise ConfigError(_FIELD, "battery", f"{params!r} is not <robot>=<pct>",
+                          "e.g. battery:robot_0=80@50")
+    value = _number(pct, "battery.pct", text)
+    if not 0 < value <= 100:
+        raise ConfigError(_FIELD, "battery.pct", f"must be in (0, 100], got {value}",
+                          "the pack's usable capacity in % of nominal")
+    return {"robot": _robot(robot, fleet, text), "battery_pct": value}
+
+
+def _parse_robot_lost(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
+    return {"robot": _robot(params, fleet, text)}
+
+
+def _parse_door_blocked(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
+    door = _doorway(params, world, fleet, text)
+    return {"at": door.centre, "doorway": door}
 
 
 def _doorway(params: str, world: Any, fleet: Any, text: str) -> Doorway:
@@ -330,3 +391,7 @@ def scenarios_table() -> str:
         lines += [spec.syntax, f"    parameters: {spec.parameters}",
                   f"    changes:    {spec.changes}", ""]
     return "\n".join(lines).rstrip() + "\n"
+
+
+for _spec in _builtin_specs():
+    register_scenario(_spec)
