@@ -8,10 +8,15 @@ import os
 import signal
 import sys
 import traceback
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from amarl_sim.synthesis.allocation import InfeasibleError
 from amarl_sim.util.errors import BackendError, ConfigError
+
+if TYPE_CHECKING:
+    from amarl_sim.plant import PlantFiles
 
 #: Exit codes of ``amarl`` (the README lists them).
 EXIT_OK = 0
@@ -47,21 +52,29 @@ def cmd_worlds(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_show(args: argparse.Namespace) -> int:
+def _plant_files(args: argparse.Namespace, files: PlantFiles | None) -> PlantFiles:
+    """The world and fleet preflight read (``files``), or, for a caller that gives none, those
+    of ``args`` read now."""
+    from amarl_sim.plant import read_plant_files
+
+    return files or read_plant_files(args.world, args.fleet, args.fleet_file)
+
+
+def cmd_show(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
     from amarl_sim.plant import load_plant
     from amarl_sim.render.topdown import draw_world
 
-    plant = load_plant(args.world, args.fleet, args.fleet_file)
+    plant = load_plant(_plant_files(args, files))
     out = draw_world(plant.world, args.out, option_paths=plant.option_paths)
     print(f"wrote {out}")
     return 0
 
 
-def cmd_rollout(args: argparse.Namespace) -> int:
+def cmd_rollout(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
     from amarl_sim.experiments.rollout import rollout
 
-    report = rollout(args.world, args.fleet, args.route or [], args.seed, args.video,
-                     args.fleet_file, view=args.view, noise=args.noise == "on")
+    report = rollout(_plant_files(args, files), None, args.route or [], args.seed, args.video,
+                     view=args.view, noise=args.noise)
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
     else:
@@ -96,20 +109,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from amarl_sim.experiments.reproduce import ReproduceConfig, check_grid
     from amarl_sim.experiments.reproduce import run as reproduce
     from amarl_sim.experiments.rollout import rollout
-    from amarl_sim.plant import load_plant
+    from amarl_sim.plant import load_plant, read_plant_files
     from amarl_sim.render.topdown import draw_world
 
     out = Path(args.out)
     grid = None
+    files = read_plant_files("C", "runner,runner")  # the grid's too: Map C's paper fleet
     if args.episodes > 0:
         grid = ReproduceConfig(world="C", seeds=args.seeds, episodes=args.episodes,
                                workers=args.workers, out=str(out / "map_c"))
-        check_grid(grid)  # before the picture and the rollout overwrite those of another run
+        check_grid(grid, files)  # before the picture and the rollout overwrite another run's
     out.mkdir(parents=True, exist_ok=True)
-    plant = load_plant("C", "runner,runner")
+    plant = load_plant(files)
     picture = draw_world(plant.world, out / "map_c.png", option_paths=plant.option_paths)
     routes = [f"{rid}={','.join(stops)}" for rid, stops in DEFAULT_DEMO_ROUTES.items()]
-    report = rollout("C", "runner,runner", routes, seed=0, video=str(out / "rollout_c.mp4"),
+    report = rollout(files, None, routes, seed=0, video=str(out / "rollout_c.mp4"),
                      view=args.view)
     (out / "rollout_c.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     _print_rollout(report)
@@ -118,7 +132,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.episodes > 0:
         print(f"quick experiment: map C, every learner as RL and AMARL, {args.seeds} seeds x "
               f"{args.episodes} episodes (the paper's is 5 x 200: amarl reproduce C)")
-        res = reproduce(grid)
+        res = reproduce(grid, files)
         print((res.out / "summary.md").read_text())
         print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns:    {res.out}/runs/")
     return EXIT_OK if report["success"] else EXIT_FAILED
@@ -156,14 +170,14 @@ def _print_allocation(result) -> None:
         print(f"\nclaim: {a.claim['sentence']}")
 
 
-def cmd_synth(args: argparse.Namespace) -> int:
+def cmd_synth(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
     from amarl_sim.abstraction.derive import SoloCalibrationSettings, TeamCalibrationSettings
     from amarl_sim.experiments.synth import synthesise_plant, validate_allocation
     from amarl_sim.plant import load_plant
 
-    plant = load_plant(args.world, args.fleet, args.fleet_file)
+    plant = load_plant(_plant_files(args, files))
     out = Path(args.out or f"runs/synth_{plant.world.name.lower()}")
-    noise = args.noise == "on"
+    noise = args.noise
     if args.calibration == "solo":
         calibration = SoloCalibrationSettings(rollouts=args.calibration_rollouts, noise=noise)
     else:
@@ -214,15 +228,15 @@ def _print_validation(v: dict) -> None:
               f"(predicted {r['risk']['predicted']:.4f})")
 
 
-def cmd_train(args: argparse.Namespace) -> int:
+def cmd_train(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
     from amarl_sim.experiments.train import TrainConfig, run
 
     cfg = TrainConfig(world=args.world, fleet=args.fleet, learner=args.learner, method=args.method,
                       episodes=args.episodes, seed=args.seed, out=args.out or "",
                       allocation_file=args.allocation, fleet_file=args.fleet_file,
-                      noise=args.noise == "on", monitor=args.monitor,
+                      noise=args.noise, monitor=args.monitor,
                       scenario=args.scenario)
-    res = run(cfg)
+    res = run(cfg, files)
     tail = min(50, res.episodes)
     print(f"{res.episodes} episodes; first success at episode {res.first_success}; success rate "
           f"over the last {tail} {res.success_rate_last_50:.2f}; risk violations "
@@ -252,14 +266,94 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def _either(names: Iterable[str]) -> str:
+    """``a, b or c``."""
+    names = list(names)
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
+
+
+def _registered(what: str, names: Callable[[], Iterable[str]], make: Callable[[str], Any] = str):
+    """An argparse ``type`` for one name of a registry, made ``make(name)``; the registry is
+    read as the argument is parsed (a learner registered from outside counts), and a name it
+    lacks is refused with the ones it has."""
+
+    def parse(text: str) -> Any:
+        known = list(names())
+        if text not in known:
+            raise argparse.ArgumentTypeError(f"unknown {what} {text!r}; use one of: "
+                                             f"{', '.join(known)}")
+        return make(text)
+
+    return parse
+
+
+def _registered_list(what: str, names: Callable[[], Iterable[str]],
+                     make: Callable[[str], Any] = str):
+    """As :func:`_registered`, for comma-separated names (a tuple; empty for an empty text)."""
+    one = _registered(what, names, make)
+
+    def parse(text: str) -> tuple[Any, ...]:
+        return tuple(one(t.strip()) for t in text.split(",") if t.strip())
+
+    return parse
+
+
+def _on_off(text: str) -> bool:
+    """``--noise``: ``on`` or ``off``, made a bool here, once."""
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from 'on', 'off')")
+    return text == "on"
+
+
+def _learners() -> list[str]:
+    from amarl_sim.learners import LEARNERS
+
+    return list(LEARNERS)
+
+
+def _methods() -> list[str]:
+    from amarl_sim.experiments.methods import METHODS
+
+    return list(METHODS)
+
+
+def _method(text: str) -> Any:
+    from amarl_sim.experiments.methods import Method
+
+    return Method(text)
+
+
+def learner_arg(s: argparse.ArgumentParser, flag: str = "--learner", **kwargs: Any) -> None:
+    """``--learner`` (one name) or ``--learners`` (comma-separated): the registered learners."""
+    many = flag.endswith("s")
+    kwargs.setdefault("help", f"comma-separated, of: {', '.join(_learners())}" if many
+                      else _either(_learners()))
+    kind = _registered_list if many else _registered
+    s.add_argument(flag, type=kind("learner", _learners), metavar="{" + ",".join(_learners())
+                   + "}" + (",..." if many else ""), **kwargs)
+
+
+def method_arg(s: argparse.ArgumentParser, flag: str = "--method", **kwargs: Any) -> None:
+    """``--method`` (one, a Method) or ``--methods`` (comma-separated): every method."""
+    many = flag.endswith("s")
+    kwargs.setdefault("help", (f"comma-separated, of: {', '.join(_methods())}" if many
+                               else _either(_methods())) + " (amarl-shield: AMARL with the "
+                      "runtime shield)")
+    kind = _registered_list if many else _registered
+    s.add_argument(flag, type=kind("method", _methods, _method), metavar="{" + ",".join(_methods())
+                   + "}" + (",..." if many else ""), **kwargs)
+
+
 def runtime_args(s: argparse.ArgumentParser) -> None:
     """``--monitor`` and ``--scenario`` (train, reproduce)."""
+    from amarl_sim.runtime.scenarios import SCENARIOS
+
     s.add_argument("--monitor", action="store_true",
                    help="the runtime monitor: alarms when the plant leaves its abstraction, "
                    "re-synthesis between episodes (AMARL)")
     s.add_argument("--scenario", default=None, type=_scenario_text,
-                   help="a plant change mid-run, <name>:<parameters>@<episode> "
-                   "(amarl scenarios lists them)")
+                   help="a plant change mid-run, <name>:<parameters>@<episode>, the name one of "
+                   f"{', '.join(SCENARIOS)} (amarl scenarios lists them)")
 
 
 def _scenario_text(text: str) -> str:
@@ -271,11 +365,11 @@ def _scenario_text(text: str) -> str:
     return text
 
 
-def cmd_reproduce(args: argparse.Namespace) -> int:
+def cmd_reproduce(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
     from amarl_sim.experiments.preflight import reproduce_config
     from amarl_sim.experiments.reproduce import run
 
-    res = run(reproduce_config(args))
+    res = run(reproduce_config(args), files)
     print((res.out / "summary.md").read_text())
     print(f"figures: {', '.join(str(f) for f in res.figures)}\nruns: {res.out}/runs/")
     return 0
@@ -296,7 +390,7 @@ def cmd_play(args: argparse.Namespace) -> int:
     report = run(PlayConfig(policy=args.policy, episodes=args.episodes, seed=args.seed,
                             video=args.video, render=RenderConfig(view=args.view),
                             world=args.world, fleet=args.fleet,
-                            noise=args.noise == "on", progress=not args.json))
+                            noise=args.noise, progress=not args.json))
     if args.json:
         print(json.dumps(report, indent=2, sort_keys=True))
     else:
@@ -343,11 +437,9 @@ def cmd_paper(args: argparse.Namespace) -> int:
     from amarl_sim.experiments.paper import PaperConfig, run
 
     maps = tuple(m.strip().upper() for m in args.maps.split(",") if m.strip())
-    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
-    learners = tuple(m.strip() for m in args.learners.split(",") if m.strip()) if args.learners else ()
     out = run(PaperConfig(maps=maps, seeds=args.seeds, episodes=args.episodes,
-                          workers=args.workers, out=args.out, methods=methods,
-                          learners=learners, quick=args.quick, backend=args.backend,
+                          workers=args.workers, out=args.out, methods=args.methods,
+                          learners=args.learners or (), quick=args.quick, backend=args.backend,
                           address=args.address))
     print((out / "report.md").read_text())
     print(f"report: {out / 'report.md'} and {out / 'report.html'}")
@@ -380,6 +472,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from amarl_sim import __version__
+    from amarl_sim.synthesis.prism import ENCODINGS
+    from amarl_sim.synthesis.select import SELECTION_RULES
 
     ap = _Parser(prog="amarl", description=__doc__)
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}",
@@ -399,7 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def noise_arg(s: argparse.ArgumentParser, **extra) -> None:
         s.add_argument(
-            "--noise", default="on", choices=["on", "off"],
+            "--noise", default="on", type=_on_off, metavar="{on,off}",
             help="the plant's disturbances (docs/physics.md, 'Noise'); off: the deterministic "
             "plant, the same whatever the seed", **extra,
         )
@@ -444,8 +538,7 @@ def build_parser() -> argparse.ArgumentParser:
     plant_args(s)
     s.add_argument("--out", default=None, help="output folder (default runs/synth_<world>)")
     s.add_argument(
-        "--select", default="min-risk",
-        choices=["min-risk", "paper-min-risk", "min-energy", "balanced"],
+        "--select", default="min-risk", choices=list(SELECTION_RULES),
         help="min-risk: the least-risk allocation whose AMARL mask keeps the limits (else the "
         "paper's rule, marked as needing the shield); paper-min-risk: the paper's rule",
     )
@@ -461,7 +554,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None,
                    help="processes for the team calibration (default: every core)")
     noise_arg(s)
-    s.add_argument("--encoding", default="allocation", choices=["allocation", "sortie", "paper"])
+    s.add_argument("--encoding", default="allocation", choices=list(ENCODINGS),
+                   help="the abstract MDP's encoding (synthesis/prism)")
     s.add_argument(
         "--validate",
         type=int,
@@ -481,8 +575,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("train", help="learn in the physics, as RL or AMARL")
     plant_args(s)
-    s.add_argument("--learner", default="wolf_phc", help="iql, team_q or wolf_phc")
-    s.add_argument("--method", default="amarl", help="rl, amarl or amarl-shield")
+    learner_arg(s, default="wolf_phc")
+    method_arg(s, default="amarl")
     s.add_argument("--episodes", type=int, default=200)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", default=None, help="run folder (default runs/<world>__<method>__...)")
@@ -523,14 +617,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seeds", type=int, default=5, action=_Given)
     s.add_argument("--episodes", type=int, default=200, action=_Given)
     backend_args(s, action=_Given)
-    s.add_argument("--learners", default=None, action=_Given,
-                   help="comma-separated (default: the paper's)")
+    learner_arg(s, "--learners", default=None, action=_Given,
+                help=f"comma-separated, of: {', '.join(_learners())} (default: the paper's)")
     s.add_argument("--fleet", default=None, action=_Given,
                    help="robot types, e.g. runner,runner,scutum (default: the paper's)")
     s.add_argument("--fleet-file", default=None, action=_Given,
                    help="fleet file defining the robot types (default: the bundled one)")
-    s.add_argument("--methods", default="rl,amarl", action=_Given,
-                   help="comma-separated: rl, amarl, amarl-shield")
+    method_arg(s, "--methods", default="rl,amarl", action=_Given)
     s.add_argument("--out", default=None, action=_Given,
                    help="output folder (default runs/map_<world>)")
     noise_arg(s, action=_Given)
@@ -545,8 +638,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seeds", type=int, default=5)
     s.add_argument("--episodes", type=int, default=200)
     backend_args(s)
-    s.add_argument("--methods", default="rl,amarl,amarl-shield", help="comma-separated methods")
-    s.add_argument("--learners", default=None, help="comma-separated (default: each map's paper learners)")
+    method_arg(s, "--methods", default="rl,amarl,amarl-shield")
+    learner_arg(s, "--learners", default=None,
+                help=f"comma-separated, of: {', '.join(_learners())} (default: each map's paper "
+                "learners)")
     s.add_argument("--quick", action="store_true",
                    help="a few minutes: 1 seed x 3 episodes, one learner per map")
     s.add_argument("--out", default="runs/paper", help="output folder")
@@ -587,9 +682,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with interrupts.sigterm_raises():
             args = build_parser().parse_args(argv)
-            for warning in check_args(args):
+            checked = check_args(args)  # reads the world and fleet, once
+            for warning in checked.warnings:
                 print(f"amarl: warning: {warning}", file=sys.stderr)
-            code = args.func(args)
+            # The world and fleet go to the commands that have them; the others take args.
+            code = args.func(args, checked.files) if checked.files else args.func(args)
             sys.stdout.flush()  # a closed pipe shows here, not at exit
             return code
     except ConfigError as exc:

@@ -167,22 +167,24 @@ def test_exit_codes_say_what_went_wrong(monkeypatch, capsys) -> None:
     from amarl_sim.experiments import train
     from amarl_sim.synthesis.allocation import Infeasibility, InfeasibleError
 
-    def no_safe_policy(cfg):
+    def no_safe_policy(cfg, files=None):
         raise InfeasibleError(Infeasibility(("team risk above the bound",), best_risk=0.31))
 
     monkeypatch.setattr(train, "run", no_safe_policy)
     assert main(["train", "C"]) == 3
     assert "no safe policy: team risk above the bound" in capsys.readouterr().err
 
-    def crash(cfg):
+    def crash(cfg, files=None):
         raise ZeroDivisionError("a bug")
 
     monkeypatch.setattr(train, "run", crash)
     assert main(["train", "C"]) == 4  # not 1, which means a failed mission
     err = capsys.readouterr().err
     assert "Traceback" in err and "ZeroDivisionError: a bug" in err
-    assert main(["train", "C", "--learner", "sarsa"]) == 2
-    assert "unknown learner 'sarsa'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exited:  # argparse's own exit: the shell sees 2
+        main(["train", "C", "--learner", "sarsa"])
+    assert exited.value.code == 2
+    assert "unknown learner 'sarsa'; use one of: iql, team_q, wolf_phc" in capsys.readouterr().err
 
 
 def test_rollout_is_a_library_function(plant_c) -> None:

@@ -405,10 +405,12 @@ def test_unknown_learner_name_lists_valid_names() -> None:
 
 def test_registry_pairs_configs_with_learners() -> None:
     assert set(LEARNERS) == {name.value for name in LearnerName}
-    for name, (config_class, learner_class) in LEARNERS.items():
-        learner = make_learner(LearnerName(name), ["a", "b"], 3, config=config_class(), seed=1)
-        assert isinstance(learner, learner_class)
-        assert learner.name == name
+    for name, entry in LEARNERS.items():
+        learner = make_learner(LearnerName(name), ["a", "b"], 3, config=entry.config_class(),
+                               seed=1)
+        assert isinstance(learner, entry.learner_class)
+        assert learner.name == entry.name == name
+        assert entry.title == entry.learner_class.title
     learner = make_learner("iql", ["a"], 3, config={"alpha": 0.3})
     assert isinstance(learner, Iql) and learner.config.alpha == 0.3
     with pytest.raises(ValueError, match="alhpa"):

@@ -246,3 +246,22 @@ def test_paper_refuses_a_training_runs_folder(tmp_path: Path) -> None:
         paper.run(paper.PaperConfig(maps=("C",), seeds=1, episodes=1, workers=1, out=str(run),
                                     methods=("rl",), progress=False))
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.json", "config.json", "episodes.csv"]
+
+
+def test_a_resumed_grid_says_which_runs_resume(tmp_path: Path, monkeypatch, capsys) -> None:
+    out = tmp_path / "grid"
+    argv = ["reproduce", "C", "--seeds", "1", "--episodes", "2", "--learners", "iql",
+            "--methods", "rl", "--workers", "1", "--out", str(out)]
+
+    def interrupted(episodes_done: int) -> None:
+        if episodes_done == 1:
+            raise KeyboardInterrupt
+
+    with monkeypatch.context() as mp:
+        mp.setattr(train, "_exit_if_asked", interrupted)
+        assert main(argv) == 130  # Ctrl-C after the run's first episode
+    assert "resuming" not in capsys.readouterr().err
+    assert main(argv) == 0
+    line = "C__rl__iql__seed0: resuming at episode 1 of 2"
+    assert line in capsys.readouterr().err  # beside the grid's progress bar
+    assert line in (out / "grid.log").read_text()

@@ -65,12 +65,10 @@ def run(cfg: PlayConfig) -> dict[str, Any]:
         ConfigError: a bad or damaged policy file, another format version, a world or fleet
             whose hash differs from the policy's, or a bad argument.
     """
-    from amarl_sim import assets
     from amarl_sim.abstraction.table import AbstractionTable
-    from amarl_sim.fleet import load_robot_types, make_fleet
-    from amarl_sim.plant import load_plant
+    from amarl_sim.experiments.methods import Method
+    from amarl_sim.plant import load_plant, read_plant_files
     from amarl_sim.util.outpaths import check_output_file
-    from amarl_sim.world import load_world
 
     wall0 = time.perf_counter()
     pol = policy_file.read(cfg.policy)
@@ -78,15 +76,15 @@ def run(cfg: PlayConfig) -> dict[str, Any]:
         check_output_file(cfg.video, "--video", (".mp4",))
     world_spec = cfg.world or policy_file.located(pol, pol.world, "world")
     fleet_spec = cfg.fleet or pol.fleet
-    world = load_world(assets.world_path(world_spec), check_reachability=False)
-    types_file = assets.fleet_file_path(policy_file.located(pol, pol.fleet_file, "fleet"))
-    fleet = make_fleet(fleet_spec, load_robot_types(types_file), str(types_file))
+    files = read_plant_files(world_spec, fleet_spec,
+                             policy_file.located(pol, pol.fleet_file, "fleet"))
+    world, fleet = files.world, files.fleet
     policy_file.check_plant(pol, world, fleet)  # before any planning
     learner = pol.learner()
     try:
         quotas = pol.quotas()
         shield = None
-        if pol.method == "amarl-shield":
+        if pol.method is Method.AMARL_SHIELD:
             table = AbstractionTable.from_dict(pol.abstraction)
             shield = shield_for(table, quotas, pol.allocation, world.mission, pol.path)
         reward = RewardConfig(**pol.data["training"]["config"].get("reward", {}))
@@ -95,8 +93,7 @@ def run(cfg: PlayConfig) -> dict[str, Any]:
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(pol.path, "allocation", f"a damaged policy file: {exc}",
                           policy_file.REEXPORT) from None
-    plant = load_plant(world_spec, fleet_spec, policy_file.located(pol, pol.fleet_file, "fleet"),
-                       progress=cfg.progress)
+    plant = load_plant(files, progress=cfg.progress)
     env = PatrolEnv(plant, allocation=quotas, reward=reward, shield=shield, noise=cfg.noise,
                     video=cfg.video, render_config=cfg.render)
     key = policy_file.observation_key(pol, env.observation_names)

@@ -19,17 +19,20 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from amarl_sim.env import OBSERVATION_VERSION, observation_names
 from amarl_sim.experiments.checks import read_json_file
-from amarl_sim.experiments.methods import METHODS
+from amarl_sim.experiments.methods import METHODS, Method
 from amarl_sim.fleet import Fleet
 from amarl_sim.learners import LEARNERS, Learner, make_learner
 from amarl_sim.synthesis.checks import check_allocation_table
 from amarl_sim.util.cachefile import write_text_atomic
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import World
+
+if TYPE_CHECKING:
+    from amarl_sim.plant import PlantFiles
 
 #: The ``format`` field of every policy file.
 FORMAT = "amarl_sim.policy"
@@ -68,8 +71,8 @@ class Policy:
         return self.data["fleet"].get("fleet_file")
 
     @property
-    def method(self) -> str:
-        return self.data["method"]
+    def method(self) -> Method:
+        return Method(self.data["method"])
 
     @property
     def learner_name(self) -> str:
@@ -111,12 +114,17 @@ class Policy:
         return learner
 
 
-def build(run_dir: str | Path) -> dict[str, Any]:
+def build(run_dir: str | Path, files: PlantFiles | None = None) -> dict[str, Any]:
     """The policy of a finished run folder (``amarl train``'s), as a JSON-ready dict.
 
     The world and fleet hashes are the allocation's provenance where the run has one (the
     plant it was trained on); an RL run records none, so they are those of the world and
     fleet files as they are now.
+
+    Args:
+        run_dir: the run folder.
+        files: the run's world and fleet as the run read them (``amarl train`` exporting the
+            run it just made); ``None``: read from where the run's config names them.
 
     Raises:
         ConfigError: a folder that is not a finished run, or whose files are damaged.
@@ -149,10 +157,14 @@ def build(run_dir: str | Path) -> dict[str, Any]:
                           "give the folder amarl train wrote") from None
     # A world or fleet file given by a relative path was relative to where training ran.
     world_file = None if world_source.upper() in assets.WORLDS else _found(run, cfg, world_source)
-    world = load_world(assets.world_path(str(world_file or world_source)), check_reachability=False)
     fleet_found = _found(run, cfg, fleet_file) if fleet_file else None
-    types_file = assets.fleet_file_path(str(fleet_found or fleet_file) if fleet_file else None)
-    fleet = make_fleet(fleet_spec, load_robot_types(types_file), str(types_file))
+    if files is not None:
+        world, fleet = files.world, files.fleet
+    else:
+        world = load_world(assets.world_path(str(world_file or world_source)),
+                           check_reachability=False)
+        types_file = assets.fleet_file_path(str(fleet_found or fleet_file) if fleet_file else None)
+        fleet = make_fleet(fleet_spec, load_robot_types(types_file), str(types_file))
     allocation = abstraction = None
     hashes = {"world_hash": world.hash, "fleet_hash": fleet.hash}
     if method != "rl":
@@ -234,12 +246,13 @@ def recorded_paths(run: Path, cfg: dict[str, Any], recorded: str) -> list[Path]:
     return found
 
 
-def export(run_dir: str | Path, path: str | Path) -> Path:
-    """Write the policy of the finished run in ``run_dir`` to ``path`` (JSON); returns it."""
+def export(run_dir: str | Path, path: str | Path, files: PlantFiles | None = None) -> Path:
+    """Write the policy of the finished run in ``run_dir`` to ``path`` (JSON); returns it
+    (``files``: as :func:`build` takes them)."""
     from amarl_sim.util.outpaths import check_output_file
 
     check_output_file(str(path), "policy file", (".json",))
-    data = build(run_dir)
+    data = build(run_dir, files)
     return write_text_atomic(path, json.dumps(data, separators=(",", ":")) + "\n")
 
 
@@ -265,10 +278,12 @@ def read(path: str | Path) -> Policy:
             value = value.get(k) if isinstance(value, dict) else None
         if not isinstance(value, kind) or isinstance(value, bool):
             raise ConfigError(src, ".".join(keys), f"missing, or not a {kind.__name__}", REEXPORT)
+    name = data["learner"]["name"]
+    # A learner unknown here may be one registered by code outside this package.
+    unregistered = f"unknown learner {name!r}; this program has {', '.join(LEARNERS)}"
     checks = (
         ("method", data["method"] in METHODS, f"unknown method {data['method']!r}"),
-        ("learner.name", data["learner"]["name"] in LEARNERS,
-         f"unknown learner {data['learner']['name']!r}"),
+        ("learner.name", name in LEARNERS, unregistered),
         ("allocation", (data["method"] == "rl") == (data.get("allocation") is None),
          "an allocation goes with an AMARL policy, and only with one"),
         ("shield.abstraction",
@@ -277,7 +292,10 @@ def read(path: str | Path) -> Policy:
     )
     for field, ok, problem in checks:
         if not ok:
-            raise ConfigError(src, field, problem, REEXPORT)
+            fix = REEXPORT if field != "learner.name" else (
+                "register it first (amarl_sim.learners.register_learner, in the process that "
+                "plays the policy)")
+            raise ConfigError(src, field, problem, fix)
     return Policy(src, data)
 
 

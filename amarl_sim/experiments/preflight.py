@@ -2,20 +2,23 @@
 
 Each command's inputs (world, fleet, routes, numbers, output paths) are validated here in
 milliseconds, before any planning, calibration, rendering or worker process starts; the
-runs check their own folders and allocation files (``experiments.checks``) as early.
+runs check their own folders and allocation files (``experiments.checks``) as early. The world
+and fleet are read here once (:class:`~amarl_sim.plant.PlantFiles`) and handed to the command.
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from amarl_sim import assets
-from amarl_sim.fleet import Fleet, load_robot_types, make_fleet
+from amarl_sim.fleet import load_robot_types, make_fleet
+from amarl_sim.plant import PlantFiles, read_plant_files
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.util.outpaths import check_output_dir, check_output_file
-from amarl_sim.world import World, load_world
+from amarl_sim.world import load_world
 
 if TYPE_CHECKING:
     from amarl_sim.experiments.reproduce import ReproduceConfig
@@ -24,10 +27,14 @@ if TYPE_CHECKING:
 PICTURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
 
 
-def _plant(args: argparse.Namespace) -> tuple[World, Fleet]:
-    world = load_world(assets.world_path(args.world), check_reachability=False)
-    types_file = assets.fleet_file_path(args.fleet_file)
-    return world, make_fleet(args.fleet, load_robot_types(types_file), str(types_file))
+@dataclass(frozen=True)
+class Checked:
+    """What :func:`check_args` found: the warnings of a world file it names, and the world and
+    fleet it read (for the command to use, not to read again; ``None`` for a command that
+    has none)."""
+
+    warnings: list[str] = field(default_factory=list)
+    files: PlantFiles | None = None
 
 
 def _check_cluster(backend: str, address: str | None) -> None:
@@ -43,17 +50,19 @@ def _at_least(option: str, value: int, lo: int) -> None:
         raise ConfigError(option, str(value), f"must be >= {lo}", f"give {option} {lo} or more")
 
 
-def check_args(args: argparse.Namespace) -> list[str]:
-    """Validate a parsed command line; returns the warnings of a world file it names.
+def check_args(args: argparse.Namespace) -> Checked:
+    """Validate a parsed command line; returns the warnings of a world file it names and the
+    world and fleet it read.
 
     Raises:
         ConfigError: the first input at fault, named.
     """
     cmd = args.command
-    world = None
+    world = files = None
     world_arg = getattr(args, "world", None)
     if cmd in ("show", "rollout", "synth", "train"):
-        world, fleet = _plant(args)
+        files = read_plant_files(args.world, args.fleet, args.fleet_file)
+        world, fleet = files.world, files.fleet
     if cmd == "show":
         check_output_file(args.out, "--out", PICTURE_SUFFIXES)
     elif cmd == "rollout":
@@ -75,7 +84,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
     elif cmd == "train":
         _at_least("--seed", args.seed, 0)
         _at_least("--episodes", args.episodes, 1)
-        if args.method == "rl" and args.allocation:
+        if not args.method.constrained and args.allocation:
             raise ConfigError("--allocation", args.allocation, "RL learns without an allocation, "
                               "so the file would be ignored", "leave out --allocation, or train "
                               "with --method amarl or amarl-shield")
@@ -92,19 +101,18 @@ def check_args(args: argparse.Namespace) -> list[str]:
                 raise ConfigError(args.config, "world", f"{cfg.world!r}: {exc.problem}",
                                   exc.fix) from None
             raise
-        if cfg.fleet:
-            types_file = assets.fleet_file_path()
-            # A settings file's fleet: the file that names it is the one to fix.
-            make_fleet(cfg.fleet, load_robot_types(types_file), args.config or str(types_file))
+        from amarl_sim.experiments.reproduce import grid_fleet
+
+        types_file = assets.fleet_file_path(cfg.fleet_file)
+        # A settings file's fleet: the file that names it is the one to fix.
+        named_by = args.config if cfg.fleet and args.config else str(types_file)
+        files = PlantFiles(world, make_fleet(grid_fleet(cfg), load_robot_types(types_file),
+                                             named_by))
         if cfg.train_overrides.get("scenario"):
             # Before the sweep takes its folder (the lock): a bad scenario leaves nothing.
-            from amarl_sim.experiments.paper_grid import PAPER_FLEETS
             from amarl_sim.runtime.scenarios import parse_scenario
 
-            spec = cfg.fleet or PAPER_FLEETS.get(Path(cfg.world).stem.upper(), "runner,runner")
-            types_file = assets.fleet_file_path()
-            fleet = make_fleet(spec, load_robot_types(types_file), str(types_file))
-            parse_scenario(cfg.train_overrides["scenario"], world, fleet, cfg.episodes)
+            parse_scenario(cfg.train_overrides["scenario"], world, files.fleet, cfg.episodes)
         if cfg.out:
             given = not args.config or "out" in getattr(args, "given", ())
             check_output_dir(cfg.out, "--out" if given else f"{args.config}: out")
@@ -117,8 +125,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
         check_backend(args.backend, args.address)
         PaperConfig(maps=tuple(m.strip().upper() for m in args.maps.split(",") if m.strip()),
                     seeds=args.seeds, episodes=args.episodes, workers=args.workers,
-                    methods=tuple(m.strip() for m in args.methods.split(",") if m.strip()),
-                    backend=args.backend, address=args.address)
+                    methods=args.methods, backend=args.backend, address=args.address)
         _check_cluster(args.backend, args.address)
     elif cmd == "report":
         folder = Path(args.folder)
@@ -137,7 +144,7 @@ def check_args(args: argparse.Namespace) -> list[str]:
                             workers=args.workers)
     bundled = (world_arg or "").upper() in assets.WORLDS
     # The bundled worlds' warnings are by design and documented (docs/worlds.md, Warnings).
-    return [] if world is None or bundled else list(world.warnings)
+    return Checked([] if world is None or bundled else list(world.warnings), files)
 
 
 def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
@@ -148,6 +155,7 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
     Raises:
         ConfigError: a bad settings file or flag, or no world named anywhere.
     """
+    from amarl_sim.experiments.methods import Method
     from amarl_sim.experiments.reproduce import ReproduceConfig, read_config
 
     fields = read_config(args.config) if args.config else {}
@@ -156,12 +164,12 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
         "seeds": args.seeds,
         "episodes": args.episodes,
         "workers": args.workers,
-        "learners": tuple(n.strip() for n in (args.learners or "").split(",") if n.strip()),
-        "methods": tuple(m.strip() for m in args.methods.split(",") if m.strip()),
+        "learners": args.learners or (),
+        "methods": args.methods,
         "out": args.out or "",
         "fleet": args.fleet or "",
         "fleet_file": args.fleet_file,
-        "noise": args.noise == "on",
+        "noise": args.noise,
         # Where the runs execute, never a setting of the grid's file: the records are the same.
         "backend": args.backend,
         "address": args.address,
@@ -172,7 +180,7 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
     runtime = {k: v for k in ("monitor", "scenario") if (v := getattr(args, k, None))}
     if runtime:  # the runtime monitor and the plant change go to every run
         fields["train_overrides"] = {**fields.get("train_overrides", {}), **runtime}
-        if runtime.get("monitor") and "rl" in fields.get("methods", ("rl",)):
+        if runtime.get("monitor") and Method.RL in fields.get("methods", ("rl",)):
             raise ConfigError("--monitor", "methods", "RL has no allocation to monitor",
                               "use --methods amarl,amarl-shield")
     if "world" not in fields:

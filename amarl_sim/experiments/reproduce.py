@@ -13,6 +13,7 @@ from the runs' ``episodes.csv`` files. A grid's settings can be a YAML file (``l
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -28,7 +29,8 @@ from amarl_sim.experiments.checks import (
 from amarl_sim.experiments.methods import Method
 from amarl_sim.experiments.paper_grid import PAPER_FLEETS, PAPER_LEARNERS
 from amarl_sim.experiments.train import TrainConfig
-from amarl_sim.learners import LEARNERS
+from amarl_sim.learners import LEARNERS, LearnerEntry, learner_entry, register_learner
+from amarl_sim.plant import PlantFiles, read_plant_files
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.util.outpaths import check_output_dir
 from amarl_sim.util.yamlfile import read_yaml
@@ -50,7 +52,7 @@ class ReproduceConfig:
         learners: learners to run (default: the paper's for this map).
         fleet: robot types (default: the paper's for this map).
         fleet_file: the fleet file defining the robot types (default: the bundled one).
-        methods: any of ``rl``, ``amarl`` and ``amarl-shield``.
+        methods: any of ``rl``, ``amarl`` and ``amarl-shield`` (made :class:`Method` s here).
         noise: the noisy plant (the default) or the deterministic one, for calibration and
             training alike.
         progress: show progress.
@@ -73,7 +75,7 @@ class ReproduceConfig:
     learners: tuple[str, ...] = ()
     fleet: str = ""
     fleet_file: str | None = None
-    methods: tuple[str, ...] = ("rl", "amarl")
+    methods: tuple[Method, ...] = (Method.RL, Method.AMARL)
     noise: bool = True
     progress: bool = True
     backend: str = Backend.LOCAL
@@ -106,6 +108,7 @@ class ReproduceConfig:
             if name not in tuple(Method):
                 raise ConfigError("reproduce", "methods", f"unknown method {name!r}",
                                   f"use one of: {', '.join(Method)}")
+        object.__setattr__(self, "methods", tuple(Method(m) for m in self.methods))
 
 
 #: Settings a grid's YAML file may hold (``ReproduceConfig``'s fields of the same names).
@@ -213,13 +216,35 @@ class Grid:
     out: Path
     world: Any
     jobs: list[TrainConfig]
+    #: The world and fleet as read, handed to every run.
+    files: PlantFiles | None = None
 
 
-def _run_one(cfg: TrainConfig) -> str:
+@dataclass(frozen=True)
+class RunTask:
+    """One run of a grid as a worker takes it: its settings, the world and fleet the grid read
+    (a worker reads no file of them again), and its learner's registry entry (a fresh worker
+    process has only the package's own learners: one registered from outside is registered
+    there again)."""
+
+    cfg: TrainConfig
+    files: PlantFiles
+    learner: LearnerEntry
+
+
+def _run_one(task: RunTask) -> str:
     from amarl_sim.experiments.train import run
 
-    run(cfg)
-    return cfg.run_name
+    if task.learner.name not in LEARNERS:
+        register_learner(task.learner.config_class, task.learner.learner_class,
+                         title=task.learner.title, mission_defaults=task.learner.mission_defaults)
+    run(task.cfg, task.files)
+    return task.cfg.run_name
+
+
+def grid_files_of(job: TrainConfig) -> PlantFiles:
+    """A run's world and fleet, read (a grid made without them: ``Grid.files`` is None)."""
+    return read_plant_files(job.world, job.fleet, job.fleet_file)
 
 
 def _finished(cfg: TrainConfig) -> bool:
@@ -228,38 +253,50 @@ def _finished(cfg: TrainConfig) -> bool:
     return read_checkpoint(Path(cfg.out))[0] >= cfg.episodes
 
 
+def grid_fleet(cfg: ReproduceConfig) -> str:
+    """The grid's robot types: ``cfg.fleet``, else the paper's for its map (two Runners for a
+    world of one's own)."""
+    return cfg.fleet or PAPER_FLEETS.get(Path(cfg.world).stem.upper(), "runner,runner")
+
+
+def grid_files(cfg: ReproduceConfig) -> PlantFiles:
+    """The grid's world and fleet, read and checked (``plant.read_plant_files``)."""
+    return read_plant_files(cfg.world, grid_fleet(cfg), cfg.fleet_file)
+
+
 def grid_folder(cfg: ReproduceConfig) -> Path:
     """Where the grid of ``cfg`` lands (``runs/map_<world>`` unless ``out`` says)."""
     return Path(cfg.out or Path("runs") / f"map_{Path(cfg.world).stem.lower()}")
 
 
-def check_grid(cfg: ReproduceConfig) -> None:
+def check_grid(cfg: ReproduceConfig, files: PlantFiles | None = None) -> PlantFiles:
     """What the grid reads and writes, checked before its folder is made or locked, and before
     anything is planned or written: the folder (a reproduce grid's or a new one), world and
     fleet (the learners and methods were checked by the config itself), and the runs already
     in the folder (the settings of each the same as now). A command that writes other outputs
     before it runs a grid (``amarl demo``) is to call it first.
 
+    Args:
+        cfg: the grid.
+        files: its world and fleet, read already (:func:`grid_files`); ``None``: read here.
+
+    Returns:
+        The world and fleet, for :func:`prepare`.
+
     Raises:
         ConfigError: naming the folder, file or field at fault.
     """
-    from amarl_sim import assets
     from amarl_sim.experiments.train import check_resumable
-    from amarl_sim.fleet import load_robot_types, make_fleet
-    from amarl_sim.world import load_world
 
     out = grid_folder(cfg)
     check_output_dir(out)
     check_folder_kind(out, FolderKind.REPRODUCE_GRID)
-    key = Path(cfg.world).stem.upper()
-    load_world(assets.world_path(cfg.world), check_reachability=False)
-    types_file = assets.fleet_file_path(cfg.fleet_file)
-    make_fleet(cfg.fleet or PAPER_FLEETS.get(key, "runner,runner"),
-               load_robot_types(types_file), str(types_file))
+    files = files or grid_files(cfg)
     allocation_file = out / "synthesis" / "allocation.json"
     pending = not allocation_file.exists()  # synthesised later: its digest is checked then
     for job in _jobs(cfg, out, allocation_file):
         check_resumable(job, allocation_pending=pending)
+    return files
 
 
 def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainConfig]:
@@ -267,7 +304,7 @@ def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainC
     to ``allocation_file``."""
     key = Path(cfg.world).stem.upper()
     learners = cfg.learners or PAPER_LEARNERS.get(key, tuple(LEARNERS))
-    fleet = cfg.fleet or PAPER_FLEETS.get(key, "runner,runner")
+    fleet = grid_fleet(cfg)
     jobs = []
     for learner in learners:
         for method in cfg.methods:
@@ -276,7 +313,7 @@ def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainC
                     world=cfg.world, fleet=fleet, fleet_file=cfg.fleet_file, learner=learner,
                     method=method,
                     episodes=cfg.episodes, seed=seed, progress=False, noise=cfg.noise,
-                    allocation_file=str(allocation_file) if Method(method).constrained else None,
+                    allocation_file=str(allocation_file) if method.constrained else None,
                     **cfg.train_overrides,
                 )
                 # Absolute paths: a Ray worker may start in another folder (or on another node
@@ -287,34 +324,30 @@ def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainC
     return jobs
 
 
-def prepare(cfg: ReproduceConfig) -> Grid:
+def prepare(cfg: ReproduceConfig, files: PlantFiles | None = None) -> Grid:
     """Plan the paths, synthesise the allocation, and list the grid's runs, each checked
-    against its folder; no worker has started yet."""
-    from amarl_sim import assets
+    against its folder; no worker has started yet (``files``: as :func:`check_grid` takes
+    them)."""
     from amarl_sim.experiments.synth import synthesise_plant
     from amarl_sim.experiments.train import check_resumable
-    from amarl_sim.fleet import load_robot_types, make_fleet
     from amarl_sim.plant import load_plant
-    from amarl_sim.world import load_world
 
     key = Path(cfg.world).stem.upper()
-    fleet = cfg.fleet or PAPER_FLEETS.get(key, "runner,runner")
     out = grid_folder(cfg)
     check_output_dir(out)
     check_folder_kind(out, FolderKind.REPRODUCE_GRID)
     # World and fleet before any planning; the allocation before any worker starts.
-    world = load_world(assets.world_path(cfg.world), check_reachability=False)
-    types_file = assets.fleet_file_path(cfg.fleet_file)
-    fleet_types = make_fleet(fleet, load_robot_types(types_file), str(types_file))
+    files = files or grid_files(cfg)
+    world, fleet_types = files.world, files.fleet
     if cfg.train_overrides.get("scenario"):
         from amarl_sim.runtime.scenarios import parse_scenario
 
         parse_scenario(cfg.train_overrides["scenario"], world, fleet_types, cfg.episodes)
     out.mkdir(parents=True, exist_ok=True)
     # Plan here, once, before the workers start: each would otherwise plan a cold cache itself.
-    plant = load_plant(cfg.world, fleet, cfg.fleet_file, progress=cfg.progress)
+    plant = load_plant(files, progress=cfg.progress)
     allocation_file = out / "synthesis" / "allocation.json"
-    if any(Method(m).constrained for m in cfg.methods):
+    if any(m.constrained for m in cfg.methods):
         if not allocation_file.exists():
             from amarl_sim.abstraction.team import TeamCalibrationSettings
 
@@ -326,7 +359,7 @@ def prepare(cfg: ReproduceConfig) -> Grid:
     jobs = _jobs(cfg, out, allocation_file)
     for job in jobs:
         check_resumable(job)  # a folder of other settings stops the grid here
-    return Grid(key, out, plant.world, jobs)
+    return Grid(key, out, plant.world, jobs, files)
 
 
 def run_grids(grids: list[Grid], *, backend: str = Backend.LOCAL, workers: int = 2,
@@ -345,12 +378,13 @@ def run_grids(grids: list[Grid], *, backend: str = Backend.LOCAL, workers: int =
         log_folder: where ``grid.log`` goes.
         desc: the bar's label.
     """
-    from amarl_sim.experiments.sweep import LOG_NAME, GridProgress
+    from amarl_sim.experiments.sweep import LOG_NAME, GridProgress, episodes_done
 
     jobs = [j for g in grids for j in g.jobs]
+    files = {id(j): g.files for g in grids for j in g.jobs}
     # Longest first, so that no worker is left with a long run at the end: unconstrained runs
     # explore the whole map and take longer per episode (benchmarks/results/training_speed.md).
-    todo = sorted((j for j in jobs if not _finished(j)), key=lambda j: Method(j.method).constrained)
+    todo = sorted((j for j in jobs if not _finished(j)), key=lambda j: j.method.constrained)
     folder = Path(log_folder or grids[0].out)
     label = desc or f"map {', '.join(g.key for g in grids)}"
     bar = GridProgress([(j.run_name, Path(j.out), j.episodes) for j in jobs], folder / LOG_NAME,
@@ -358,8 +392,19 @@ def run_grids(grids: list[Grid], *, backend: str = Backend.LOCAL, workers: int =
     try:
         bar.write(f"sweep: {len(jobs)} runs, {len(todo)} to run, backend {backend}"
                   f"{f' at {address}' if address else ''}, workers {workers}, pid {os.getpid()}")
+        for job in todo:
+            done = episodes_done(Path(job.out))
+            if done:  # a killed run: it goes on from its checkpoint, its records kept
+                line = f"{job.run_name}: resuming at episode {done} of {job.episodes}"
+                bar.write(line)
+                if progress:
+                    from tqdm import tqdm
+
+                    tqdm.write(line, file=sys.stderr)
         names = [j.run_name for j in todo]
-        run_tasks(_run_one, todo, backend=backend, workers=workers, address=address,
+        tasks = [RunTask(j, files[id(j)] or grid_files_of(j), learner_entry(j.learner))
+                 for j in todo]
+        run_tasks(_run_one, tasks, backend=backend, workers=workers, address=address,
                   retries=retries, names=names, on_done=lambda i: bar.run_done(names[i]),
                   on_tick=bar.poll, on_note=bar.write)
         bar.write("sweep: every run finished")
@@ -378,14 +423,20 @@ def finish(grid: Grid) -> ReproduceResult:
     return ReproduceResult(grid.out, summary, figures)
 
 
-def run(cfg: ReproduceConfig) -> ReproduceResult:
+def run(cfg: ReproduceConfig, files: PlantFiles | None = None) -> ReproduceResult:
     """Run (or resume) the grid and write its figures and summary. A second sweep into the
-    same folder while this one runs is refused (FolderInUseError)."""
+    same folder while this one runs is refused (FolderInUseError).
+
+    Args:
+        cfg: the grid.
+        files: its world and fleet, read already (:func:`grid_files`: the command line reads
+            them before it calls this); ``None``: read here, once.
+    """
     from amarl_sim.experiments.sweep import folder_lock
 
-    check_grid(cfg)
+    files = check_grid(cfg, files)
     with folder_lock(grid_folder(cfg)):
-        grid = prepare(cfg)
+        grid = prepare(cfg, files)
         run_grids([grid], backend=cfg.backend, workers=cfg.workers, address=cfg.address,
                   retries=cfg.retries, progress=cfg.progress, desc=f"map {grid.key}")
         return finish(grid)

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 from amarl_sim.util.errors import ConfigError
+
+if TYPE_CHECKING:
+    from amarl_sim.plant import PlantFiles
 
 
 def parse_routes(
@@ -41,8 +45,8 @@ def parse_routes(
 
 
 def rollout(
-    world: str,
-    fleet: str,
+    world: str | PlantFiles,
+    fleet: str | None,
     routes: Mapping[str, Sequence[str]] | Sequence[str],
     seed: int = 0,
     video: str | None = None,
@@ -55,7 +59,8 @@ def rollout(
     """Drive each robot along its route in the physics; returns the rollout report.
 
     Args:
-        world: ``C``, ``A``, ``B`` or a world file.
+        world: ``C``, ``A``, ``B`` or a world file; or the world and fleet as
+            ``plant.read_plant_files`` read them (then ``fleet`` is None).
         fleet: robot types in order, e.g. ``runner,runner``.
         routes: targets per robot id (``{"robot_0": ["p1", "depot"]}``) or the CLI's
             ``["robot_0=p1,depot", ...]``.

@@ -12,6 +12,7 @@ import csv
 import hashlib
 import json
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -30,7 +31,8 @@ from amarl_sim.experiments.checks import (
 )
 from amarl_sim.experiments.methods import Method
 from amarl_sim.experiments.metrics import battery_category
-from amarl_sim.learners import LEARNERS, make_learner
+from amarl_sim.learners import LEARNERS, learner_entry, make_learner
+from amarl_sim.plant import PlantFiles, read_plant_files
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
 from amarl_sim.synthesis.checks import check_allocation_table
 from amarl_sim.synthesis.shield import Shield
@@ -48,13 +50,14 @@ class TrainConfig:
         world: bundled world name or world file.
         fleet: robot types, e.g. ``runner,runner`` (or a list of their names).
         learner: a key of ``LEARNERS``.
-        method: ``rl``, ``amarl`` or ``amarl-shield`` (AMARL with the runtime shield).
+        method: ``rl``, ``amarl`` or ``amarl-shield`` (AMARL with the runtime shield); its
+            text is made a :class:`Method` here, once.
         episodes: episodes to train.
         seed: seeds the physics of every episode and the learner.
         out: run folder.
         allocation_file: AMARL's allocation (``allocation.json``); synthesised when absent.
-        learner_config: fields of the learner's config dataclass, over
-            :func:`mission_learner_defaults` (the resolved settings are written to
+        learner_config: fields of the learner's config dataclass, over its registry entry's
+            ``mission_defaults`` (the resolved settings are written to
             ``learner_config.json``).
         reward: reward terms.
         battery: the lenient-then-strict battery schedule.
@@ -70,7 +73,7 @@ class TrainConfig:
     world: str = "C"
     fleet: str = "runner,runner"
     learner: str = "wolf_phc"
-    method: str = "amarl"
+    method: Method = Method.AMARL
     episodes: int = 200
     seed: int = 0
     out: str = ""
@@ -96,12 +99,13 @@ class TrainConfig:
         if self.method not in tuple(Method):
             raise ConfigError("train", "method", f"unknown method {self.method!r}",
                               f"use one of: {', '.join(Method)}")
+        object.__setattr__(self, "method", Method(self.method))  # the text of a CLI or YAML
         if self.episodes < 1:
             raise ConfigError("train", "episodes", f"must be >= 1, got {self.episodes}")
         if self.seed < 0:
             raise ConfigError("train", "seed", f"must be >= 0, got {self.seed}")
         check_run_seed(self.seed, self.episodes, "train", "seed")
-        if self.monitor and not Method(self.method).constrained:
+        if self.monitor and not self.method.constrained:
             raise ConfigError("train", "monitor", "the monitor compares the plant with the "
                               "allocation's abstraction, which RL has none of",
                               "use --method amarl or amarl-shield")
@@ -109,20 +113,6 @@ class TrainConfig:
     @property
     def run_name(self) -> str:
         return f"{Path(self.world).stem}__{self.method}__{self.learner}__seed{self.seed}"
-
-
-def mission_learner_defaults(learner: str, episodes: int) -> dict[str, Any]:
-    """Learner settings scaled to the patrol mission and the run's length.
-
-    Options last about ten seconds, so the discount is per 10 s (0.95 per option, about 0.5
-    over a whole mission, so that the completion bonus still counts at the first decision);
-    exploration decays over the first 60 % of the episodes, whatever their number.
-    """
-    base: dict[str, Any] = {"alpha": 0.2, "gamma": 0.95, "time_unit_s": 10.0}
-    if learner in ("iql", "team_q"):
-        base.update(epsilon_start=1.0, epsilon_end=0.05,
-                    epsilon_decay_episodes=max(1, int(0.6 * episodes)))
-    return base
 
 
 CSV_FIELDS = [
@@ -250,23 +240,31 @@ def _truncate_csv(path: Path, episodes_done: int, fields: list[str] = CSV_FIELDS
         w.writerows(rows)
 
 
-def run(cfg: TrainConfig) -> TrainResult:
+def run(cfg: TrainConfig, files: PlantFiles | None = None) -> TrainResult:
     """Train one run (see the module docstring); resumes a killed run in the same folder.
 
     The run holds ``<out>/.lock`` while it writes (``sweep.folder_lock``): a second process
     training into the same folder is refused at once (FolderInUseError) and writes nothing.
     A sweep's lock is on its own folder, above the runs', so its workers take theirs freely.
+
+    Args:
+        cfg: the run.
+        files: its world and fleet, read already (``plant.read_plant_files`` of ``cfg.world``,
+            ``cfg.fleet`` and ``cfg.fleet_file``: the command line reads them before it calls
+            this); ``None``: read here, once.
     """
     from amarl_sim.experiments.sweep import folder_lock
 
     out = Path(cfg.out or Path("runs") / cfg.run_name)
-    _check_inputs(cfg, out)
+    check_output_dir(out)
+    files = files or read_plant_files(cfg.world, cfg.fleet, cfg.fleet_file)
+    _check_inputs(cfg, files)
     check_resumable(cfg, out)  # before the lock: a folder this run cannot use gets no lock file
     with folder_lock(out, holder="training run"):
-        return _train(cfg, out)
+        return _train(cfg, out, files)
 
 
-def _train(cfg: TrainConfig, out: Path) -> TrainResult:
+def _train(cfg: TrainConfig, out: Path, files: PlantFiles) -> TrainResult:
     """``run`` in its locked folder."""
     from amarl_sim.plant import load_plant
 
@@ -274,17 +272,18 @@ def _train(cfg: TrainConfig, out: Path) -> TrainResult:
     cfg_record = check_resumable(cfg, out)
     write_text_atomic(out / "config.json", json.dumps(cfg_record, indent=2) + "\n")
 
-    plant = load_plant(cfg.world, cfg.fleet, cfg.fleet_file, progress=cfg.progress)
-    method = Method(cfg.method)
+    plant = load_plant(files, progress=cfg.progress)
+    method = cfg.method
     allocation = shield = None
     if method.constrained:
         allocation, alloc_data = _load_allocation(cfg, plant, out)
-        if method == Method.AMARL_SHIELD:
+        if method.shielded:
             shield = _load_shield(cfg, plant, out, allocation, alloc_data)
     env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield,
                     noise=cfg.noise)
     agents = list(plant.fleet.robot_ids)
-    learner_cfg = {**mission_learner_defaults(cfg.learner, cfg.episodes), **cfg.learner_config}
+    learner_cfg = {**learner_entry(cfg.learner).mission_defaults(cfg.episodes),
+                   **cfg.learner_config}
     learner = make_learner(cfg.learner, agents, len(env.targets), learner_cfg, seed=cfg.seed)
     (out / "learner_config.json").write_text(json.dumps(learner_cfg, indent=2) + "\n")
 
@@ -292,6 +291,10 @@ def _train(cfg: TrainConfig, out: Path) -> TrainResult:
     if state is not None:
         _check_observation_version(out, state, start < cfg.episodes)
         learner.load_state_dict(state["learner"])
+    if cfg.progress and 0 < start < cfg.episodes:
+        # Beside the progress bar (stderr): the records of the run so far are kept.
+        print(f"{cfg.run_name}: resuming at episode {start} of {cfg.episodes} ({out}/ holds "
+              f"the first {start})", file=sys.stderr, flush=True)
     runtime = _runtime(cfg, plant, env, out, start, alloc_data if method.constrained else None)
     csv_path = out / "episodes.csv"
     _truncate_csv(csv_path, start)
@@ -368,7 +371,7 @@ def _train(cfg: TrainConfig, out: Path) -> TrainResult:
     (out / "learner_state.json").write_text(json.dumps(learner.state_dict()) + "\n")
     from amarl_sim.experiments.policy import export
 
-    export(out, out / "policy.json")  # the final greedy policy, for amarl play
+    export(out, out / "policy.json", files)  # the final greedy policy, for amarl play
     from amarl_sim.experiments.report import plot_run, summarise_run
 
     summary = summarise_run(csv_path, mission.max_risk)
@@ -378,26 +381,19 @@ def _train(cfg: TrainConfig, out: Path) -> TrainResult:
                        runtime.outcome if runtime is not None else "completed")
 
 
-def _check_inputs(cfg: TrainConfig, out: Path) -> None:
-    """What the run reads, checked before any planning: folder, world, fleet, allocation."""
-    from amarl_sim import assets
-    from amarl_sim.fleet import load_robot_types, make_fleet
-    from amarl_sim.world import load_world
-
-    check_output_dir(out)
-    world = load_world(assets.world_path(cfg.world), check_reachability=False)
-    types_file = assets.fleet_file_path(cfg.fleet_file)
-    fleet = make_fleet(cfg.fleet, load_robot_types(types_file), str(types_file))
+def _check_inputs(cfg: TrainConfig, files: PlantFiles) -> None:
+    """What the run reads besides its world and fleet (read already), checked against them
+    before any planning: the scenario and the allocation."""
+    world, fleet = files.world, files.fleet
     if cfg.scenario:
         from amarl_sim.runtime.scenarios import parse_scenario
 
         parse_scenario(cfg.scenario, world, fleet, cfg.episodes)
-    if not Method(cfg.method).constrained or not cfg.allocation_file:
+    if not cfg.method.constrained or not cfg.allocation_file:
         return
     allocation = check_allocation_file(cfg.allocation_file, world, fleet)
     table = Path(cfg.allocation_file).parent / "abstraction.json"
-    for needed, what in ((cfg.monitor, "the monitor"),
-                         (Method(cfg.method) == Method.AMARL_SHIELD, "the shield")):
+    for needed, what in ((cfg.monitor, "the monitor"), (cfg.method.shielded, "the shield")):
         if needed:
             check_allocation_table(table, allocation, cfg.allocation_file, what)
 

@@ -1,6 +1,10 @@
 """Tabular multi-agent learners over options, found by name in :data:`LEARNERS`.
 
-Each entry pairs a frozen config dataclass with the learner it configures::
+Each entry (:class:`LearnerEntry`) pairs a frozen config dataclass with the learner it
+configures, and carries what the rest of the package reads of it: its title in reports and its
+settings for the patrol mission. Nothing else names a learner: the command line's choices, the
+runs, the policy files and the reports read this registry. A learner of one's own is one module
+and one call of :func:`register_learner` (its config, its ``Learner`` subclass)::
 
     learner = make_learner("iql", agents=["r0", "r1"], n_actions=6, seed=3)
     action = learner.act("r0", state, mask)
@@ -11,8 +15,8 @@ The update rules and how asynchronous option decisions are handled: ``docs/learn
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from dataclasses import fields
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, fields
 from enum import StrEnum
 from typing import Any
 
@@ -34,25 +38,109 @@ from amarl_sim.util.errors import ConfigError
 
 
 class LearnerName(StrEnum):
-    """Names of the registered learners (parsed straight from the CLI or YAML)."""
+    """Names of the learners this package brings (``register_learner`` adds others)."""
 
     IQL = "iql"
     TEAM_Q = "team_q"
     WOLF_PHC = "wolf_phc"
 
 
-#: Learner name -> (config class, learner class).
-LEARNERS: dict[str, tuple[type[Any], type[Learner]]] = {
-    LearnerName.IQL.value: (IqlConfig, Iql),
-    LearnerName.TEAM_Q.value: (TeamQConfig, TeamQ),
-    LearnerName.WOLF_PHC.value: (WolfPhcConfig, WolfPhc),
-}
+@dataclass(frozen=True)
+class LearnerEntry:
+    """One learner of the registry: what it is called, how it is configured and made, how
+    reports name it, and its settings for the patrol mission.
+
+    Args:
+        name: the registry key, the ``--learner`` choice and the runs' ``learner`` field; the
+            learner class's ``name`` (its ``state_dict`` carries it).
+        config_class: its frozen config dataclass.
+        learner_class: the :class:`Learner` subclass it configures.
+        title: how reports and figures name it.
+        mission_defaults: the run's episodes -> config fields for the patrol mission
+            (``amarl train`` lays the run's ``learner_config`` over them).
+    """
+
+    name: str
+    config_class: type[Any]
+    learner_class: type[Learner]
+    title: str
+    mission_defaults: Callable[[int], dict[str, Any]]
+
+
+#: Learner name -> its entry, in the order reports list them.
+LEARNERS: dict[str, LearnerEntry] = {}
+
+
+def register_learner(
+    config_class: type[Any],
+    learner_class: type[Learner],
+    *,
+    title: str | None = None,
+    mission_defaults: Callable[[int], dict[str, Any]] | None = None,
+) -> LearnerEntry:
+    """Add a learner to :data:`LEARNERS` under its class's ``name``; returns its entry.
+
+    After this call ``amarl train --learner NAME``, ``reproduce``'s ``learners``, the policy
+    files and the reports take it. A grid on a process pool (``--workers`` above 1) runs in
+    fresh processes: there the learner is registered again from its entry (its classes are
+    pickled by reference, so their module must be importable in the workers).
+
+    Args:
+        config_class: a frozen dataclass whose defaults make a valid config.
+        learner_class: the :class:`Learner` subclass; its ``name`` is the registry key and its
+            ``title`` (else the name) the title.
+        title: in place of the class's title.
+        mission_defaults: in place of the class's ``mission_defaults`` (a classmethod of the
+            run's episodes).
+
+    Raises:
+        ValueError: no name, a name registered already for another class, or a config class
+            that is not a dataclass.
+    """
+    name = learner_class.name
+    if not isinstance(name, str) or not name.strip() or "," in name or "__" in name:
+        raise ValueError(
+            f"{learner_class.__name__}.name must be a name without commas or '__' (run folders "
+            f"are named <world>__<method>__<learner>__seed<k>), got {name!r}"
+        )
+    known = LEARNERS.get(name)
+    if known is not None and known.learner_class is not learner_class:
+        raise ValueError(
+            f"learner {name!r} is registered already ({known.learner_class.__qualname__}); "
+            "give yours another name"
+        )
+    if not hasattr(config_class, "__dataclass_fields__"):
+        raise ValueError(f"{config_class.__name__} must be a dataclass (its fields are the "
+                         "learner's settings)")
+    entry = LearnerEntry(name, config_class, learner_class,
+                         title or learner_class.title or name,
+                         mission_defaults or learner_class.mission_defaults)
+    LEARNERS[name] = entry
+    return entry
+
+
+register_learner(IqlConfig, Iql)
+register_learner(TeamQConfig, TeamQ)
+register_learner(WolfPhcConfig, WolfPhc)
+
+
+def learner_entry(name: str) -> LearnerEntry:
+    """The registry entry of ``name``.
+
+    Raises:
+        ValueError: unknown name (the message lists the valid ones).
+    """
+    entry = LEARNERS.get(str(name))
+    if entry is None:
+        raise ValueError(f"unknown learner {str(name)!r}; valid learners are: "
+                         f"{', '.join(sorted(LEARNERS))}")
+    return entry
 
 
 def learner_title(name: str) -> str:
     """A learner's title in reports and figures; the name itself for one not registered."""
     entry = LEARNERS.get(str(name))
-    return (entry[1].title or entry[1].name) if entry else str(name)
+    return entry.title if entry else str(name)
 
 
 def learner_order(name: str) -> int:
@@ -83,11 +171,8 @@ def make_learner(
             class, or unknown/invalid config fields.
     """
     key = str(name)
-    if key not in LEARNERS:
-        raise ValueError(
-            f"unknown learner {key!r}; valid learners are: {', '.join(sorted(LEARNERS))}"
-        )
-    config_class, learner_class = LEARNERS[key]
+    entry = learner_entry(key)
+    config_class, learner_class = entry.config_class, entry.learner_class
     if config is None:
         config = config_class()
     elif isinstance(config, Mapping):
@@ -113,6 +198,7 @@ __all__ = [
     "Iql",
     "IqlConfig",
     "Learner",
+    "LearnerEntry",
     "LearnerName",
     "QTable",
     "State",
@@ -124,9 +210,11 @@ __all__ = [
     "decode_state",
     "encode_state",
     "linear_epsilon",
+    "learner_entry",
     "learner_order",
     "learner_title",
     "make_learner",
     "masked_argmax",
+    "register_learner",
     "smdp_discount",
 ]

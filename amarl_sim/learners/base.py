@@ -125,6 +125,23 @@ class EpsilonGreedyConfig:
         check_q_learning_fields(self)
 
 
+def mission_discount_settings() -> dict[str, Any]:
+    """The patrol mission's learning rate and discount (``Learner.mission_defaults``).
+
+    Options last about ten seconds, so the discount is per 10 s (0.95 per option, about 0.5
+    over a whole mission, so that the completion bonus still counts at the first decision).
+    """
+    return {"alpha": 0.2, "gamma": 0.95, "time_unit_s": 10.0}
+
+
+def mission_epsilon_settings(episodes: int) -> dict[str, Any]:
+    """The epsilon-greedy learners' patrol settings: :func:`mission_discount_settings`, and
+    exploration that decays over the first 60 % of the run's ``episodes``, whatever their
+    number."""
+    return {**mission_discount_settings(), "epsilon_start": 1.0, "epsilon_end": 0.05,
+            "epsilon_decay_episodes": max(1, int(0.6 * episodes))}
+
+
 def linear_epsilon(episode: int, start: float, end: float, decay_episodes: int) -> float:
     """Exploration rate of a linear schedule: ``start`` at episode 0, ``end`` from
     ``decay_episodes`` on (``end`` at once when ``decay_episodes`` is 0)."""
@@ -310,6 +327,13 @@ class Learner(ABC):
     name: ClassVar[str] = ""
     #: How reports and figures name it (the paper's spelling for the paper's learners).
     title: ClassVar[str] = ""
+
+    @classmethod
+    def mission_defaults(cls, episodes: int) -> dict[str, Any]:
+        """Config fields scaled to the patrol mission and a run of ``episodes`` episodes
+        (``amarl train`` lays the run's own ``learner_config`` over them); none by default:
+        the config class's defaults."""
+        return {}
 
     def __init__(self, agents: Sequence[str], n_actions: int, seed: int = 0) -> None:
         agents = tuple(agents)

@@ -26,6 +26,7 @@ from amarl_sim.learners.base import (
     linear_epsilon,
     masked_argmax,
     masked_max,
+    mission_epsilon_settings,
     smdp_discount,
     uniform_choice,
 )
@@ -48,6 +49,11 @@ class Iql(Learner):
 
     name: ClassVar[str] = "iql"
     title: ClassVar[str] = "Independent-Q"
+
+    @classmethod
+    def mission_defaults(cls, episodes: int) -> dict[str, Any]:
+        """The patrol mission's settings (``base.mission_epsilon_settings``)."""
+        return mission_epsilon_settings(episodes)
 
     def __init__(
         self,

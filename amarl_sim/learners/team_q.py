@@ -39,6 +39,7 @@ from amarl_sim.learners.base import (
     encode_state,
     linear_epsilon,
     masked_argmax,
+    mission_epsilon_settings,
     smdp_discount,
     uniform_choice,
 )
@@ -95,6 +96,11 @@ class TeamQ(Learner):
 
     name: ClassVar[str] = "team_q"
     title: ClassVar[str] = "Team-Q"
+
+    @classmethod
+    def mission_defaults(cls, episodes: int) -> dict[str, Any]:
+        """The patrol mission's settings (``base.mission_epsilon_settings``)."""
+        return mission_epsilon_settings(episodes)
 
     def __init__(
         self,

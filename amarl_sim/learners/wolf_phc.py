@@ -34,6 +34,7 @@ from amarl_sim.learners.base import (
     encode_state,
     masked_argmax,
     masked_max,
+    mission_discount_settings,
     smdp_discount,
     uniform_choice,
 )
@@ -101,6 +102,11 @@ class WolfPhc(Learner):
 
     name: ClassVar[str] = "wolf_phc"
     title: ClassVar[str] = "WoLF-PHC"
+
+    @classmethod
+    def mission_defaults(cls, episodes: int) -> dict[str, Any]:
+        """The patrol mission's settings (``base.mission_discount_settings``)."""
+        return mission_discount_settings()
 
     def __init__(
         self,
