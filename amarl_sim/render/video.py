@@ -12,6 +12,9 @@ The eglRenderer plugin draws only the bodies created after it loads. Bodies that
 when the recorder starts (a simulator's walls and robots) are therefore mirrored by visual-only
 copies, which ``capture`` moves to their originals' poses before each frame. Use one recorder
 per client at a time.
+
+The recorder renders and records; what is drawn over the camera images and how a frame is laid
+out (panels above the HUD strip) is :mod:`amarl_sim.render.panels`.
 """
 
 from __future__ import annotations
@@ -30,26 +33,16 @@ from typing import Any
 import cv2
 import imageio_ffmpeg
 import numpy as np
-from matplotlib import colormaps
-from matplotlib import colors as mcolors
-from matplotlib.path import Path as MplPath
 
 from amarl_sim.geometry import Point, point_in_polygon
-from amarl_sim.models.radiation import SECONDS_PER_HOUR, dose_rate_field
 from amarl_sim.render.egl_shadows import ShadowSwitch, shadow_switch
-from amarl_sim.render.hud import (
-    HUD_BG,
-    HUD_MIN_WIDTH,
-    ROBOT_BGR,
-    HudState,
-    draw_hud,
-    hud_height,
-    mission_state,
-)
-from amarl_sim.render.topdown import HEAT_CMAP, HEAT_DECADES, dose_rate_units
-from amarl_sim.sim import pybullet as p  # imported there once, without its banner
+from amarl_sim.render.hud import HudState, mission_state
+from amarl_sim.render.panels import FrameLayout, PanelCamera, PanelPainter, dose_map
 from amarl_sim.util.quiet import quiet_c_output
 from amarl_sim.world import World
+
+with quiet_c_output(1, 2):  # pybullet's import prints a build-time banner to the C-level output
+    import pybullet as p
 
 PATROL_RGBA = (0.9, 0.05, 0.05, 1.0)
 DEPOT_RGBA = (0.1, 0.25, 0.65, 1.0)
@@ -76,8 +69,6 @@ TOPDOWN_HEIGHT_M = 200.0
 #: Margin around the plant in the top-down panel, as a fraction of its size.
 TOPDOWN_MARGIN = 0.04
 TOPDOWN_BG_BGR = (238, 238, 238)
-#: Opacity of the dose-rate colours over the floor colour in the top-down panel.
-HEAT_ALPHA = 0.85
 #: The video's codec and encoder settings: H.264 in yuv420p (what browsers decode) with the
 #: index at the front of the file (``+faststart``), so that a browser starts playing at once;
 #: CRF 20 keeps the HUD's small text sharp.
@@ -184,10 +175,7 @@ class VideoRecorder:
         self._shadow_switch: ShadowSwitch | None = None
         self.frames = 0
         self.frame_size: tuple[int, int] | None = None  # (width, height) once the file starts
-        self.hud_rects: dict[str, tuple[int, int, int, int]] = {}
-        self._hud_rows: int | None = None
         self._times: list[float] = []
-        self._trails: dict[str, list[tuple[int, int]]] = {}
         self._plugin = -1
         self._mirrors: list[_Mirror] = []
         self.markers: list[int] = []
@@ -210,13 +198,21 @@ class VideoRecorder:
                 self._hide_planes(body, shapes)
         self._add_markers()
         self.view_matrix, self.projection_matrix = self._overview_camera()
+        cameras = {"overview": PanelCamera(self.view_matrix, self.projection_matrix, width, height)}
+        legend = None
         if "topdown" in self.view.panels:
             self.topdown_view_matrix, self.topdown_projection_matrix = self._topdown_camera()
-            heat_bgr, self.legend = self._dose_map()
+            cameras["topdown"] = PanelCamera(
+                self.topdown_view_matrix, self.topdown_projection_matrix, width, height
+            )
+            heat_bgr, self.legend = dose_map(world, cameras["topdown"], FLOOR_RGBA)
+            legend = self.legend
             self._heat_floor = np.ascontiguousarray(heat_bgr[..., ::-1])  # RGB, as rendered
             self._heat_floor_bgr = np.ascontiguousarray(heat_bgr)
             self._topdown_bg_bgr = np.empty_like(heat_bgr)
             self._topdown_bg_bgr[:] = TOPDOWN_BG_BGR
+        self.painter = PanelPainter(world, cameras, world.wall_height_m + MARKER_ABOVE_WALLS_M)
+        self.layout = FrameLayout(hud, legend, self.out_path)
         if self.out_path is not None:
             self.out_path.parent.mkdir(parents=True, exist_ok=True)
 
@@ -430,57 +426,6 @@ class VideoRecorder:
         )
         return list(view), list(proj)
 
-    def _dose_map(self) -> tuple[np.ndarray, np.ndarray]:
-        """The top-down panel's floor colours (BGR): the unshielded dose rate on the log scale
-        of ``amarl show``; and the colour scale's legend for the HUD."""
-        w = self.world
-        floor = np.empty((self.height, self.width, 3), np.uint8)
-        floor[:] = [round(255 * c) for c in FLOOR_RGBA[2::-1]]
-        legend = np.empty((26, 250, 3), np.uint8)
-        legend[:] = HUD_BG
-        if not w.sources:
-            _put_text(legend, "no sources", (4, 17), (150, 150, 150), halo=False)
-            return floor, legend
-        xs, ys = self._floor_points_topdown()
-        rate = dose_rate_field(xs, ys, w.sources, shielding=1.0) * SECONDS_PER_HOUR
-        inside = MplPath(w.outline).contains_points(np.column_stack([xs.ravel(), ys.ravel()]))
-        vmax = float(rate.ravel()[inside].max()) if inside.any() else float(rate.max())
-        vmin = max(float(rate.min()), vmax * 10.0**-HEAT_DECADES)
-        norm = mcolors.LogNorm(vmin=vmin, vmax=vmax, clip=True)
-        cmap = colormaps[HEAT_CMAP]
-        heat = cmap(norm(rate))[..., 2::-1] * 255.0  # RGBA floats -> BGR
-        floor[:] = np.rint(HEAT_ALPHA * heat + (1 - HEAT_ALPHA) * floor).astype(np.uint8)
-        # The legend: the scale from vmin to vmax, left to right, with its end values.
-        unit, factor = dose_rate_units(vmax)
-        ramp = cmap(np.linspace(0.0, 1.0, 120))[:, 2::-1] * 255.0
-        legend[4:12, 8:128] = np.rint(ramp).astype(np.uint8)[None, :, :]
-        _put_text(legend, _number(vmin * factor), (8, 24), (200, 200, 200), 0.35, halo=False)
-        hi = _number(vmax * factor)
-        hi_w = cv2.getTextSize(hi, cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1)[0][0]
-        _put_text(legend, hi, (128 - hi_w, 24), (200, 200, 200), 0.35, halo=False)
-        _put_text(legend, f"dose rate {unit}", (134, 12), (200, 200, 200), 0.35, halo=False)
-        _put_text(legend, "(log scale)", (134, 24), (150, 150, 150), 0.35, halo=False)
-        return floor, legend
-
-    def _floor_points_topdown(self) -> tuple[np.ndarray, np.ndarray]:
-        """World (x, y) in m where each top-down pixel's centre meets the floor (z = 0)."""
-        view = np.asarray(self.topdown_view_matrix).reshape(4, 4).T
-        proj = np.asarray(self.topdown_projection_matrix).reshape(4, 4).T
-        inv = np.linalg.inv(proj @ view)
-        u = (np.arange(self.width) + 0.5) / self.width * 2 - 1
-        v = 1 - (np.arange(self.height) + 0.5) / self.height * 2
-        uu, vv = np.meshgrid(u, v)
-        ends = []
-        for depth in (-1.0, 1.0):  # the pixel's ray, from the near to the far plane
-            clip = np.stack([uu, vv, np.full_like(uu, depth), np.ones_like(uu)], axis=-1)
-            world = clip @ inv.T
-            ends.append(world[..., :3] / world[..., 3:4])
-        near, far = ends
-        t = near[..., 2] / (near[..., 2] - far[..., 2])
-        return near[..., 0] + t * (far[..., 0] - near[..., 0]), near[..., 1] + t * (
-            far[..., 1] - near[..., 1]
-        )
-
     # -- use ----------------------------------------------------------------------------------
 
     def project(
@@ -488,15 +433,12 @@ class VideoRecorder:
     ) -> tuple[float, float]:
         """Pixel (column, row) of ``panel`` (``overview`` or ``topdown``) where its camera sees
         the world point (x, y, z) in m, in that panel's own pixels."""
-        if panel == "topdown":
-            view_m, proj_m = self.topdown_view_matrix, self.topdown_projection_matrix
-        else:
-            view_m, proj_m = self.view_matrix, self.projection_matrix
-        view = np.asarray(view_m).reshape(4, 4).T  # pybullet matrices are column-major
-        proj = np.asarray(proj_m).reshape(4, 4).T
-        clip = proj @ view @ np.array([x, y, z, 1.0])
-        ndc = clip[:3] / clip[3]
-        return (ndc[0] + 1) / 2 * self.width, (1 - ndc[1]) / 2 * self.height
+        return self.painter.project(x, y, z, panel)
+
+    @property
+    def hud_rects(self) -> dict[str, tuple[int, int, int, int]]:
+        """The HUD's areas in the last frame (name -> x0, y0, x1, y1 in the frame's pixels)."""
+        return self.layout.rects
 
     def _camera_image(self, view: list[float], proj: list[float], segmentation: bool) -> tuple:
         c = self.client
@@ -586,42 +528,17 @@ class VideoRecorder:
                 rgba = self._camera_image(self.view_matrix, self.projection_matrix, False)[0]
                 panel = cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR)
                 if self.labels:
-                    self._draw_labels(panel)
+                    self.painter.labels(panel)
             else:
                 panel = self._topdown(bgr=True)
                 if state is not None:
-                    self._draw_trails(panel, state)
+                    self.painter.trails(panel, state)
                 if self.labels:
-                    self._draw_labels(panel, "topdown")
+                    self.painter.labels(panel, "topdown")
             if state is not None and self.labels:
-                self._draw_robot_labels(panel, state, name)
+                self.painter.robot_labels(panel, state, name)
             panels.append(panel)
-        return self._compose(panels, state, caption)
-
-    def _compose(self, panels: list[np.ndarray], state: HudState | None, caption: str | None):
-        scene = np.hstack(panels)
-        if not self.hud:
-            if caption:
-                _put_text(scene, caption, (8, 20), (20, 20, 20), scale=0.55)
-            return _pad(
-                scene, scene.shape[1] + scene.shape[1] % 2, scene.shape[0] + scene.shape[0] % 2
-            )
-        rows = len(state.robots) if state is not None else 0
-        if self._hud_rows is None:
-            self._hud_rows = rows
-        elif rows != self._hud_rows:
-            raise ValueError(f"{self.out_path}: the HUD was laid out for {self._hud_rows} "
-                             f"robots, this frame has {rows}")
-        width = max(scene.shape[1], HUD_MIN_WIDTH)
-        width += width % 2
-        legend = self.legend if "topdown" in self.view.panels else None
-        extra = 1 if legend is not None and width < 1000 else 0  # no room in the header
-        strip = np.empty((hud_height(self._hud_rows, extra), width, 3), np.uint8)
-        rects = draw_hud(strip, state, caption, legend)
-        top = _pad(scene, width, scene.shape[0] + scene.shape[0] % 2)
-        self.hud_rects = {k: (x0, y0 + top.shape[0], x1, y1 + top.shape[0])
-                          for k, (x0, y0, x1, y1) in rects.items()}
-        return np.vstack([top, strip])
+        return self.layout.compose(panels, state, caption)
 
     def _write(self, frame: np.ndarray) -> None:
         """Hand the frame to the encoder (its feed writes it into ffmpeg's pipe)."""
@@ -645,54 +562,6 @@ class VideoRecorder:
         frame.flags.writeable = False  # the encoder's thread reads it after capture returns
         self._writer.send(frame)
         self.frames += 1
-
-    def _draw_labels(self, frame: np.ndarray, panel: str = "overview") -> None:
-        top = self.world.wall_height_m + MARKER_ABOVE_WALLS_M
-        for name, loc in self.world.patrol_points.items():
-            u, v = self.project(*loc.at, top, panel)
-            _put_text(frame, name, (int(u) + 9, int(v) - 4), (0, 0, 150))
-        u, v = self.project(*self.world.depot.at, 0.0, panel)
-        # Left of the disc: robots leave the depot in every direction, labels stay readable;
-        # right of it where the depot is at the frame's left edge.
-        (text_w, _), _ = cv2.getTextSize("depot", cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
-        x = int(u) - 16 - text_w if int(u) - 16 - text_w >= 2 else int(u) + 16
-        _put_text(frame, "depot", (x, int(v) + 5), (140, 50, 20))
-
-    def _draw_robot_labels(self, frame: np.ndarray, state: HudState, panel: str) -> None:
-        """Each robot's name beside it in its HUD colour on a dark tag (tags of robots side by
-        side, as in the depot, are stacked, not overlapped); a ring round it from above."""
-        placed: list[tuple[int, int, int, int]] = []
-        h, w = frame.shape[:2]
-        for k, r in enumerate(state.robots):
-            colour = ROBOT_BGR[k % len(ROBOT_BGR)]
-            u, v = self.project(*r.xy, 0.3, panel)
-            if panel == "topdown":
-                cv2.circle(frame, (int(u), int(v)), 9, (255, 255, 255), 4, cv2.LINE_AA)
-                cv2.circle(frame, (int(u), int(v)), 9, colour, 2, cv2.LINE_AA)
-            label = r.robot_id.removeprefix("robot_") if panel == "topdown" else r.robot_id
-            (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
-            x0 = min(max(0, int(u) + 8), w - tw - 6)
-            y0 = min(max(0, int(v) + 4), h - th - 6)
-            while any(x0 < b[2] and b[0] < x0 + tw + 6 and y0 < b[3] and b[1] < y0 + th + 6
-                      for b in placed):
-                y0 += th + 6
-            box = (x0, y0, x0 + tw + 6, y0 + th + 6)
-            placed.append(box)
-            cv2.rectangle(frame, box[:2], (box[2] - 1, box[3] - 1), HUD_BG, -1)
-            cv2.putText(frame, label, (x0 + 3, y0 + th + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                        _light(colour), 1, cv2.LINE_AA)
-
-    def _draw_trails(self, frame: np.ndarray, state: HudState) -> None:
-        for k, r in enumerate(state.robots):
-            u, v = self.project(*r.xy, 0.0, "topdown")
-            trail = self._trails.setdefault(r.robot_id, [])
-            pixel = (int(round(u * 8)), int(round(v * 8)))  # 3 fractional bits: smooth lines
-            if not trail or trail[-1] != pixel:
-                trail.append(pixel)
-            if len(trail) > 1:
-                pts = np.asarray(trail, np.int32).reshape(-1, 1, 2)
-                colour = ROBOT_BGR[k % len(ROBOT_BGR)]
-                cv2.polylines(frame, [pts], False, colour, 2, cv2.LINE_AA, shift=3)
 
     @property
     def shadow_map(self) -> bool:
@@ -756,7 +625,7 @@ class VideoRecorder:
 
         The new recorder has this one's settings; the HUD keeps the first frame's layout.
         """
-        carried = (self._writer, self.frame_size, self.frames, self._times, self._hud_rows)
+        carried = (self._writer, self.frame_size, self.frames, self._times, self.layout.rows)
         self._writer, self._open = None, False  # the file goes on: no finish, no sidecar here
         self.close()
         try:
@@ -770,7 +639,7 @@ class VideoRecorder:
                 carried[0].close()  # finish what was written; no successor to go on
             raise
         (successor._writer, successor.frame_size, successor.frames, successor._times,
-         successor._hud_rows) = carried
+         successor.layout.rows) = carried
         return successor
 
     def __enter__(self) -> VideoRecorder:
@@ -819,40 +688,6 @@ class _EncoderFeed:
         self._thread.join()
         self._frames.close()
         self._check()
-
-
-def _put_text(frame: np.ndarray, text: str, org: tuple[int, int], colour, scale: float = 0.5,
-              halo: bool = True) -> None:
-    if halo:  # a white outline keeps labels readable over any floor
-        cv2.putText(frame, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 3,
-                    cv2.LINE_AA)
-    cv2.putText(frame, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
-
-
-def _number(value: float) -> str:
-    """A dose rate for the legend: two significant digits, no exponent below a million."""
-    return f"{value:,.0f}" if value >= 100 else f"{value:.2g}"
-
-
-def _light(bgr: tuple[int, int, int]) -> tuple[int, int, int]:
-    """A colour lifted towards white until it reads on the HUD's dark background."""
-    lum = 0.114 * bgr[0] + 0.587 * bgr[1] + 0.299 * bgr[2]
-    if lum >= 120:
-        return bgr
-    k = (120 - lum) / (255 - lum)
-    return tuple(int(round(c + k * (255 - c))) for c in bgr)
-
-
-def _pad(img: np.ndarray, width: int, height: int) -> np.ndarray:
-    """``img`` centred on a HUD-coloured canvas of ``width`` x ``height`` (at least its size)."""
-    h, w = img.shape[:2]
-    if (w, h) == (width, height):
-        return img
-    out = np.empty((height, width, 3), np.uint8)
-    out[:] = HUD_BG
-    x0 = (width - w) // 2
-    out[:h, x0 : x0 + w] = img
-    return out
 
 
 def _floor_rects(outline: Sequence[Point]) -> list[tuple[float, float, float, float]]:
