@@ -1,14 +1,8 @@
 """The physics simulator: PyBullet plant, path-following control, multi-robot option execution.
 
-pybullet is imported here, once, for the whole package: its module init prints a build-time
-banner straight to the C-level output, which would land in ``amarl ... --json`` output and in
-every user's terminal. Every module under ``amarl_sim.sim`` is imported after this file, so
-their own ``import pybullet`` finds the module already loaded and prints nothing.
+- :mod:`~amarl_sim.sim.physics`: the plant in PyBullet (the only module here that imports it);
+- :mod:`~amarl_sim.sim.controller`: pure pursuit and the wheel commands;
+- :mod:`~amarl_sim.sim.state`: the mission's record of each robot and option;
+- :mod:`~amarl_sim.sim.traffic`: the robot-robot traffic rules and their geometry;
+- :mod:`~amarl_sim.sim.mission`: options executed for a fleet at once, routes driven to the end.
 """
-
-from __future__ import annotations
-
-from amarl_sim.util.quiet import quiet_c_output
-
-with quiet_c_output(1, 2):
-    import pybullet  # noqa: F401  (re-exported: ``from amarl_sim.sim import pybullet``)

@@ -1,5 +1,8 @@
 """The PyBullet plant: one explicit DIRECT client per object, walls as one static body.
 
+The simulator's adapter to the engine: the only module of :mod:`amarl_sim.sim` that imports
+pybullet; the mission reaches the physics through :class:`PlantSim` alone.
+
 Robots are URDF multibodies driven by wheel velocity motors: real dynamics, never teleported.
 Every pybullet call passes ``physicsClientId``; nothing here is module-global, so simulators can
 live side by side in one process and one per process in a pool.
@@ -15,10 +18,15 @@ import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-import pybullet as p
-
 from amarl_sim.fleet import GRAVITY, RobotType
+from amarl_sim.util.quiet import quiet_c_output
 from amarl_sim.world import World
+
+# The one import of pybullet in the simulator. Its module init prints a build-time banner
+# straight to the C-level output, which would land in ``amarl ... --json`` output and in every
+# user's terminal.
+with quiet_c_output(1, 2):
+    import pybullet as p
 
 #: Bump when the plant's physics model changes (bodies, shapes, contacts, solver), so that
 #: results derived from rollouts of the old model (cached calibrations) are not reused.
@@ -307,6 +315,14 @@ class PlantSim:
         rb.read_step = -1  # the states read above are gone
         for state in (p.ACTIVATION_STATE_ENABLE_SLEEPING, p.ACTIVATION_STATE_SLEEP):
             p.changeDynamics(rb.body, -1, activationState=state, physicsClientId=c)
+
+    def set_robot_collisions(self, a: str, b: str, collide: bool) -> None:
+        """Switch collisions between robots ``a`` and ``b`` (every pair of their links) on or
+        off; the robots' contacts with the walls and the floor stay as they are."""
+        ba, bb, c = self.robots[a].body, self.robots[b].body, self.client
+        for la in range(-1, p.getNumJoints(ba, physicsClientId=c)):
+            for lb in range(-1, p.getNumJoints(bb, physicsClientId=c)):
+                p.setCollisionFilterPair(ba, bb, la, lb, int(collide), physicsClientId=c)
 
     def braked(self, robot_id: str) -> bool:
         """Whether the robot stands braked (see :meth:`hold`)."""

@@ -1,7 +1,37 @@
-"""Geometry of robot-robot traffic: who is in whose way, where to step aside, how to go round.
+"""Robot-robot traffic: the rules (:class:`TrafficRules`) and their geometry.
 
-Pure functions of points, polylines and the world's clearance map (no pybullet), used by
-:class:`amarl_sim.sim.mission.MissionSim` at the control rate:
+:class:`amarl_sim.sim.mission.MissionSim` asks the rules, at the control rate, what each
+travelling robot does about the others (``TrafficSettings`` holds their distances and times):
+
+- A travelling robot looks along its own path, ``horizon_m`` beyond its footprint, for robots
+  whose footprints (plus ``gap_m``) overlap that stretch. None: it drives on.
+- The robot in the way drives on and this robot is not in its way: follow it (wait). If it
+  does not drive on either for ``deadlock_s`` (a waiting cycle), treat it as head-on.
+- Both in each other's way (head-on, or crossing): one has right of way. Leaving a patrol
+  point goes before arriving at it, else the lower index goes first; but if the robot that
+  should step aside has nowhere to go and the other has, they swap. Right of way holds until
+  the two part (or until the robot holding it has waited ``2 * deadlock_s`` in vain: then it
+  steps aside itself). The other robot steps aside to a *refuge*: the nearest spot, in a straight
+  wall-free line, off the next 6 m of the first robot's path and clear of every robot. It
+  drives there (backwards if the spot is behind it), waits until the first robot has passed,
+  then rejoins its own path in a straight, wall-free line. No refuge: it backs along its
+  path. A refuge it cannot reach is swapped for another. A robot that has stepped aside for
+  ``hold_max_s`` (refuges swapped or not) gives up and takes the right of way: the first
+  robot did not come past in all that time (it may be waiting for it), so it steps aside.
+- Three or more robots each waiting for the next (a junction reached from three sides), all
+  for ``deadlock_s``: the lowest-index robot of the cycle holds the knot, and the robot in its
+  way steps aside for it as above; pairwise rules alone let such a knot re-form.
+- A robot standing in the way (inspecting, waiting at a refuge, failed) is passed by a detour:
+  two waypoints beside it, on the side with room, then back onto the path. Where there is no
+  room, wait; a waiting robot whose refuge turned out to be in the way looks for another.
+- A robot standing at this robot's target is waited for.
+- Inside the depot's docking zone robot-robot collisions are off (the depot stands for
+  parallel charging bays) and robots leave it one at a time, in index order.
+
+Contacts (two footprints closer than 0.8 of their radii together) are counted here. The rules
+keep no physics: the mission switches the dock's collisions in the plant as they say.
+
+The geometry, pure functions of points, polylines and the world's clearance map:
 
 - :func:`path_ahead` samples the stretch of a robot's path it is about to drive;
 - :func:`find_refuge` picks a nearby spot, reachable in a straight line, clear of the walls, of
@@ -15,9 +45,14 @@ Pure functions of points, polylines and the world's clearance map (no pybullet),
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 
+from amarl_sim.fleet import Fleet
 from amarl_sim.geometry import ClearanceMap, Point, segment_is_free
+from amarl_sim.sim.controller import ControllerSettings, PurePursuit, goto_command
+from amarl_sim.sim.state import MissionRobot, Phase
+from amarl_sim.world import DEPOT, World
 
 #: Distances of the refuge candidates from the yielding robot (m), nearest first.
 _REFUGE_RADII_M = (0.5, 0.8, 1.1, 1.5, 2.0, 2.5, 3.0, 3.5)
@@ -212,3 +247,379 @@ def detour_path(
         ):
             return [pos, *beside, *rest]
     return None
+
+
+@dataclass(frozen=True)
+class TrafficSettings:
+    """Robot-robot coordination (the rules are in the module docstring).
+
+    Args:
+        horizon_m: how far beyond the two footprints a robot looks along its path for robots
+            in its way.
+        gap_m: the gap kept between two footprints when robots pass or wait.
+        hold_max_s: a robot that stepped aside gives up waiting after this long.
+        deadlock_s: a robot that has waited this long behind a robot that waits too treats
+            the two as meeting head-on; a cycle of three or more robots that have all waited
+            this long is untied by its lowest-index robot.
+        dock_radius_m: robot-robot collisions are off within this distance of the depot.
+        slot_spacing_m: spacing of the robots' start slots at the depot.
+        stall_s: a robot that makes no progress for this long while driving is stalled.
+        recover_s: a stalled robot backs off for this long, then drives back onto its path.
+    """
+
+    horizon_m: float = 1.0
+    gap_m: float = 0.12
+    hold_max_s: float = 30.0
+    deadlock_s: float = 6.0
+    dock_radius_m: float = 1.6
+    slot_spacing_m: float = 0.9
+    stall_s: float = 4.0
+    recover_s: float = 1.5
+
+
+Poses = Mapping[str, tuple[float, float, float]]
+
+
+class TrafficRules:
+    """The traffic rules of one mission (module docstring): who waits, who steps aside and
+    where, which robot pairs the dock lets overlap, and the contacts between robots.
+
+    The mission calls :meth:`observe` once per control tick, :meth:`decide` for each
+    travelling robot that follows its path, :meth:`release` and :meth:`yield_command` for one
+    that is stepping aside, and :meth:`docking_changes` and :meth:`count_contacts` at the end
+    of the tick. The rules read and steer the robots' :class:`MissionRobot` (mode, refuge,
+    controller) and keep the right of way between pairs; they touch no physics.
+
+    Args:
+        world: the world (its clearance map, locations and depot).
+        fleet: the robots' types, in the order of ``robots``.
+        robots: the mission's robots by id, in index order (the same objects it updates).
+        settings: the rules' distances and times.
+        controller: pure-pursuit settings of the paths the rules hand out.
+        clock: the mission's simulated time (s).
+    """
+
+    def __init__(
+        self,
+        world: World,
+        fleet: Fleet,
+        robots: Mapping[str, MissionRobot],
+        settings: TrafficSettings,
+        controller: ControllerSettings,
+        clock: Callable[[], float],
+    ) -> None:
+        self.world = world
+        self.robots = robots
+        self.settings = settings
+        self.ctrl_settings = controller
+        self._clock = clock
+        self._radii = {
+            rid: t.footprint_radius_m for rid, t in zip(fleet.robot_ids, fleet.types, strict=True)
+        }
+        #: Robot-robot contacts so far (two footprints closer than 0.8 of their radii together).
+        self.contacts = 0
+        self._in_contact: set[tuple[str, str]] = set()
+        self._docked_pairs: set[tuple[str, str]] = set()
+        self._right_of_way: dict[tuple[str, str], str] = {}
+        self._blocked_by: dict[str, str] = {}  # robot -> the robot on its path it waits for
+        self._docked_now: dict[str, bool] = {}  # whether each robot is in the dock, this tick
+        # Robot pairs, with the centre distance under which they count as touching.
+        ids, types = list(robots), fleet.types
+        self._pairs = [
+            (ids[i], ids[j], 0.8 * (types[i].footprint_radius_m + types[j].footprint_radius_m))
+            for i in range(len(ids))
+            for j in range(i + 1, len(ids))
+        ]
+
+    # -- the mission's calls ----------------------------------------------------------------
+
+    def observe(self, positions: Mapping[str, Sequence[float]]) -> None:
+        """Note which robots stand in the dock this tick (``positions``: x, y first, m)."""
+        self._docked_now = {rid: self.in_dock(q[0], q[1]) for rid, q in positions.items()}
+
+    def in_dock(self, x: float, y: float) -> bool:
+        """Whether (x, y) lies in the depot's docking zone."""
+        dx, dy = self.world.depot.at
+        return math.hypot(x - dx, y - dy) < self.settings.dock_radius_m
+
+    def forget(self, rid: str) -> None:
+        """Drop what the rules hold about ``rid``'s option (it has ended)."""
+        for pair in [k for k in self._right_of_way if rid in k]:
+            del self._right_of_way[pair]
+        self._blocked_by.pop(rid, None)
+
+    def decide(self, r: MissionRobot, poses: Poses) -> str:
+        """What robot ``r`` does about the others: "go", "wait", "yield" (it has just been
+        given a refuge), "back" (it must yield but has no refuge) or "replanned" (it now
+        follows a detour round a standing robot)."""
+        x, y, _ = poses[r.rid]
+        pos = (x, y)
+        docked = self._docked_now
+        self._blocked_by.pop(r.rid, None)
+        if docked[r.rid]:
+            # Leave the dock one at a time, in index order (collisions are off in here).
+            for o in self.robots.values():
+                if o.index < r.index and o.phase == Phase.TRAVEL and o.mode == "go":
+                    ox, oy, _ = poses[o.rid]
+                    if docked[o.rid] and math.hypot(ox - x, oy - y) < 2.5:
+                        return "wait"
+            return "go"
+        rr = self._radii[r.rid]
+        reach = rr + self.settings.horizon_m
+        near = []
+        for o in self.robots.values():
+            if o.rid == r.rid or docked[o.rid]:
+                continue
+            ox, oy, _ = poses[o.rid]
+            need = rr + self._radii[o.rid] + self.settings.gap_m
+            d = math.hypot(ox - x, oy - y)
+            if d > reach + need + 1.0:
+                self._right_of_way.pop(_pair(r.rid, o.rid), None)
+            elif d <= reach + need:
+                near.append((d, o, need))
+        if not near:
+            return "go"
+        ahead = path_ahead(r.ctrl.path, r.ctrl.seg, pos, reach)
+        blocker: tuple[float, MissionRobot, float] | None = None
+        for d, o, need in near:
+            if dist_to_polyline(poses[o.rid][:2], ahead) < need and (
+                blocker is None or d < blocker[0]
+            ):
+                blocker = (d, o, need)
+        if blocker is None:
+            return "go"
+        _, o, need = blocker
+        opos = poses[o.rid][:2]
+        self._blocked_by[r.rid] = o.rid
+        if self._holds_knot(r) and o.mode == "go" and self._start_yield(o, r, poses):
+            self._right_of_way[_pair(r.rid, o.rid)] = r.rid
+            return "wait"  # the robot in its way steps aside first
+        if o.phase == Phase.TRAVEL and o.mode == "go":
+            o_ahead = path_ahead(
+                o.ctrl.path, o.ctrl.seg, opos, self._radii[o.rid] + self.settings.horizon_m
+            )
+            waiting_long = self._waited(r, self.settings.deadlock_s)
+            if dist_to_polyline(pos, o_ahead) >= need and not (o.v_cmd == 0.0 and waiting_long):
+                return "wait"  # it drives on, out of the way: follow it
+            # Head-on (or crossing): one of the two steps aside.
+            if self._holder(r, o, poses) == r.rid:
+                stuck = self._waited(r, 2 * self.settings.deadlock_s)
+                if not stuck:
+                    return "wait"
+                if not self._start_yield(r, o, poses):
+                    return "back"  # no refuge either: make room along the way it came
+                # Right of way that has not moved the other robot for this long is given up.
+                self._right_of_way[_pair(r.rid, o.rid)] = o.rid
+                return "yield"
+            if self._start_yield(r, o, poses):
+                return "yield"
+            if self._start_yield(o, r, poses):
+                # No room here, but the other robot has room: it steps aside instead.
+                self._right_of_way[_pair(r.rid, o.rid)] = r.rid
+                return "wait"
+            return "back"
+        if o.mode == "yield" and o.yield_to == r.rid:
+            return "wait"  # it is making room for us
+        if r.target != DEPOT and math.dist(opos, self.world.locations[r.target].at) < need:
+            return "wait"  # it stands where we are going: wait for it to leave
+        if o.phase != Phase.TRAVEL or o.mode == "hold":
+            detour = detour_path(
+                pos, r.ctrl.path, r.ctrl.seg, rr, opos, need, self.world.clearance_map()
+            )
+            if detour is not None:
+                r.ctrl = PurePursuit(detour, self.ctrl_settings)
+                return "replanned"
+            if o.mode == "hold" and o.yield_to == r.rid:
+                # Its refuge turned out to be in our way after all: it looks for another.
+                self._start_yield(o, r, poses)
+        return "wait"
+
+    def release(self, r: MissionRobot, poses: Poses) -> None:
+        """Send a robot that is stepping aside back onto its path once it need not stay out
+        of the way any more; after ``hold_max_s`` in vain the right of way becomes its own."""
+        if r.mode == "go" or self._still_yielding(r, poses):
+            return
+        if self._clock() - r.hold_since > self.settings.hold_max_s:
+            # Stepped aside in vain (a wedged robot can swap refuges for ever while the other
+            # waits for it): the right of way is now this robot's.
+            self._right_of_way[_pair(r.rid, r.yield_to)] = r.rid
+        self.back_on_path(r, poses[r.rid][:2])
+
+    def yield_command(
+        self, r: MissionRobot, poses: Poses, max_speed: float
+    ) -> tuple[float, float]:
+        """Drive to the refuge (forwards or backwards, whichever faces it), then hold; the
+        twist (m/s, rad/s)."""
+        x, y, yaw = poses[r.rid]
+        if r.mode == "hold":
+            return 0.0, 0.0
+        now = self._clock()
+        tx, ty = r.refuge
+        d = math.hypot(tx - x, ty - y)
+        stuck = now - r.stall_t > self.settings.stall_s
+        if math.dist(r.last_xy, r.stall_ref) > 0.1:
+            r.stall_ref, r.stall_t = r.last_xy, now
+        if stuck and self._start_yield(r, self.robots[r.yield_to], poses, avoid=r.refuge):
+            tx, ty = r.refuge  # the refuge could not be reached: try another
+            d = math.hypot(tx - x, ty - y)
+        elif d < 0.12 or stuck:
+            r.mode = "hold"
+            return 0.0, 0.0
+        return goto_command(x, y, yaw, tx, ty, 0.5 * max_speed, self.ctrl_settings)
+
+    def back_on_path(self, r: MissionRobot, pos: Point) -> None:
+        """Leave yielding and steer back onto the path in a wall-free straight line."""
+        r.mode, r.yield_to, r.refuge, r.rejoin = "go", None, None, False
+        path = rejoin_path(
+            pos, r.ctrl.path, max(0, r.ctrl.seg - 1), self._radii[r.rid],
+            self.world.clearance_map(),
+        )
+        if path is not None:
+            r.ctrl = PurePursuit(path, self.ctrl_settings)
+        r.stall_ref, r.stall_t = pos, self._clock()
+
+    def docking_changes(self) -> list[tuple[str, str, bool]]:
+        """The robot pairs whose collisions must switch now, ``(a, b, collide)``: off while
+        either robot is in the dock, on again once both are out and apart."""
+        changes = []
+        for a, b, _ in self._pairs:
+            ra, rb = self.robots[a], self.robots[b]
+            docked = self._docked_now[a] or self._docked_now[b]
+            pair = (a, b)
+            if not docked and pair in self._docked_pairs:
+                # Collisions come back only once the two are apart: switched on while they
+                # overlap, the solver would fling them apart.
+                apart = self._radii[a] + self._radii[b] + 0.05
+                docked = math.dist(ra.last_xy, rb.last_xy) < apart
+            if docked != (pair in self._docked_pairs):
+                changes.append((a, b, not docked))
+                if docked:
+                    self._docked_pairs.add(pair)
+                else:
+                    self._docked_pairs.discard(pair)
+        return changes
+
+    def count_contacts(self, poses: Poses) -> None:
+        """Count each new touch of two robots outside the dock in :attr:`contacts`."""
+        for a, b, touch_m in self._pairs:
+            if (a, b) in self._docked_pairs:
+                continue
+            (xa, ya, _), (xb, yb, _) = poses[a], poses[b]
+            touching = (xa - xb) ** 2 + (ya - yb) ** 2 < touch_m * touch_m
+            if touching and (a, b) not in self._in_contact:
+                self.contacts += 1
+                self._in_contact.add((a, b))
+            elif not touching:
+                self._in_contact.discard((a, b))
+
+    # -- the rules ----------------------------------------------------------------------------
+
+    def _waited(self, r: MissionRobot, seconds: float) -> bool:
+        """Whether ``r`` has been waiting for another robot for more than ``seconds``."""
+        return r.wait_since is not None and self._clock() - r.wait_since > seconds
+
+    def _holds_knot(self, r: MissionRobot) -> bool:
+        """Whether ``r`` has right of way in a waiting cycle of three or more robots.
+
+        Head-on pairs are resolved pair by pair (:meth:`_holder`); three robots meeting at a
+        junction from three sides each wait for the next, and pairwise yields (a step back
+        each) let the knot re-form. When every robot of such a cycle has stood for
+        ``deadlock_s``, its lowest-index member holds the knot: the robot in its way steps
+        aside for it, and the others follow in turn.
+        """
+        if not self._waited(r, self.settings.deadlock_s):
+            return False
+        cycle = [r]
+        nxt = self._blocked_by.get(r.rid)
+        while nxt is not None and nxt != r.rid:
+            o = self.robots[nxt]
+            if o in cycle or o.phase != Phase.TRAVEL or o.mode != "go":
+                return False
+            if not self._waited(o, self.settings.deadlock_s):
+                return False
+            cycle.append(o)
+            nxt = self._blocked_by.get(nxt)
+        return nxt == r.rid and len(cycle) >= 3 and r.index == min(c.index for c in cycle)
+
+    def _holder(self, a: MissionRobot, b: MissionRobot, poses: Poses) -> str:
+        """The robot with right of way in a head-on meeting of ``a`` and ``b``.
+
+        Leaving a point goes before arriving at it; otherwise the lower index goes first;
+        but if the robot that should step aside has no room to and the other has, they swap.
+        Once given, right of way holds until the two part.
+        """
+        pair = _pair(a.rid, b.rid)
+        if pair in self._right_of_way:
+            return self._right_of_way[pair]
+        ax, ay, _ = poses[a.rid]
+        bx, by, _ = poses[b.rid]
+        if self._near_point(a, ax, ay, b.target):
+            holder, other = a, b
+        elif self._near_point(b, bx, by, a.target):
+            holder, other = b, a
+        else:
+            holder, other = (a, b) if a.index < b.index else (b, a)
+        if (
+            self._refuge_for(other, holder, poses) is None
+            and self._refuge_for(holder, other, poses) is not None
+        ):
+            holder = other
+        self._right_of_way[pair] = holder.rid
+        return holder.rid
+
+    def _refuge_for(
+        self, r: MissionRobot, holder: MissionRobot, poses: Poses, avoid: Point | None = None
+    ) -> Point | None:
+        """Where ``r`` can wait out of the way of ``holder``'s next few metres."""
+        pos = poses[r.rid][:2]
+        hpos = poses[holder.rid][:2]
+        rr = self._radii[r.rid]
+        keep_off = path_ahead(holder.ctrl.path, holder.ctrl.seg, hpos, 6.0)
+        others = [
+            (poses[o.rid][:2], rr + self._radii[o.rid] + self.settings.gap_m)
+            for o in self.robots.values()
+            if o.rid != r.rid and not self._docked_now[o.rid]
+        ]
+        return find_refuge(
+            pos, rr, keep_off, rr + self._radii[holder.rid] + self.settings.gap_m, others,
+            self.world.clearance_map(), avoid,
+        )
+
+    def _start_yield(
+        self, r: MissionRobot, holder: MissionRobot, poses: Poses, avoid: Point | None = None
+    ) -> bool:
+        refuge = self._refuge_for(r, holder, poses, avoid)
+        if refuge is None:
+            return False
+        now = self._clock()
+        # Stepping aside for the same robot again (another refuge) keeps the clock running.
+        if r.mode == "go" or r.yield_to != holder.rid:
+            r.hold_since = now
+        r.mode, r.yield_to, r.refuge = "yield", holder.rid, refuge
+        r.stall_ref, r.stall_t = r.last_xy, now
+        return True
+
+    def _still_yielding(self, r: MissionRobot, poses: Poses) -> bool:
+        """Whether ``r`` must stay out of the way: the robot it yields to is still coming."""
+        h = self.robots[r.yield_to]
+        if h.phase != Phase.TRAVEL or h.mode != "go" or h.ctrl is None:
+            return False
+        if self._clock() - r.hold_since > self.settings.hold_max_s:
+            return False
+        pos, hpos = poses[r.rid][:2], poses[h.rid][:2]
+        need = self._radii[r.rid] + self._radii[h.rid] + self.settings.gap_m
+        if math.dist(pos, hpos) < need + 0.3:
+            return True
+        return dist_to_polyline(pos, path_ahead(h.ctrl.path, h.ctrl.seg, hpos, 6.0)) < need
+
+    def _near_point(self, r: MissionRobot, x: float, y: float, point: str | None) -> bool:
+        """Whether robot ``r`` (at x, y) is at or within 2 m of ``point``, a patrol point."""
+        if point is None or point == DEPOT or r.location != point:
+            return False
+        px, py = self.world.locations[point].at
+        return math.hypot(x - px, y - py) < 2.0
+
+
+def _pair(a: str, b: str) -> tuple[str, str]:
+    """The key of a robot pair, whichever robot asks."""
+    return (a, b) if a < b else (b, a)
