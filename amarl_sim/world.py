@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from amarl_sim import assets
 from amarl_sim.geometry import (
     CLEARANCE_BYTES_PER_CELL,
     Box,
@@ -171,8 +172,7 @@ class World:
     @property
     def hash(self) -> str:
         """Content hash of the parsed world (not of the file's formatting)."""
-        text = json.dumps(self.data, sort_keys=True, default=str)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return _content_hash(self.data)
 
     def wall_boxes(self) -> list[Box]:
         """Every wall as a box: the outline's edges and the interior walls, doors cut out."""
@@ -685,12 +685,34 @@ def _polygon_area(polygon: tuple[Point, ...]) -> float:
     return abs(twice) / 2
 
 
+def _content_hash(data: Any) -> str:
+    """:attr:`World.hash` of a world file's parsed content (JSON types)."""
+    text = json.dumps(data, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@lru_cache(maxsize=1)
+def _bundled_world_hashes() -> frozenset[str]:
+    """The content hashes of the bundled worlds (``assets.WORLDS``)."""
+    return frozenset(
+        _content_hash(json.loads(json.dumps(read_yaml(assets.worlds_dir() / f, "world"),
+                                            default=str)))
+        for f in assets.WORLDS.values()
+    )
+
+
 def _geometry_warnings(world: World) -> tuple[str, ...]:
-    """What loads but may not be meant: sources inside walls (docs/worlds.md, "Warnings")."""
+    """What loads but may not be meant: sources inside walls (docs/worlds.md, "Warnings").
+
+    The bundled maps set their valves in walls by design: a world with a bundled map's content
+    (the map itself, or a copy of its file by any name) gets no warning for them.
+    """
     out = []
     boxes = world.wall_boxes()
     for i, s in enumerate(world.sources):
         if float(distance_to_boxes(np.array(s.at[0]), np.array(s.at[1]), boxes)) == 0.0:
+            if world.hash in _bundled_world_hashes():
+                continue
             out.append(
                 f"{world.source_file}: sources[{i}].at: {s.name} at {s.at} lies inside a wall; "
                 "walls do not attenuate radiation, so it irradiates both sides of the wall as "

@@ -31,6 +31,25 @@ def test_bundled_limits_match_the_paper() -> None:
     assert sizes == [4, 6, 8]
 
 
+@pytest.mark.parametrize("name", list(assets.WORLDS))
+def test_a_copy_of_a_bundled_world_warns_as_the_bundled_world_does(tmp_path: Path,
+                                                                    name: str) -> None:
+    # The bundled valves sit in walls by design: neither the map nor a byte-identical copy of
+    # its file (which once warned, read by path) says so; a changed copy does.
+    bundled = load_world(assets.world_path(name), check_reachability=False)
+    copy_path = tmp_path / "my_world.yaml"
+    copy_path.write_bytes(assets.world_path(name).read_bytes())
+    same = load_world(copy_path, check_reachability=False)
+    assert same.hash == bundled.hash
+    assert bundled.warnings == same.warnings == ()
+    data = yaml.safe_load(assets.world_path(name).read_text())
+    data["mission"]["max_risk"] = 0.5  # another world, with the same sources in walls
+    changed = load_world(_write(tmp_path, data), check_reachability=False)
+    in_walls = {"C": 2, "A": 2, "B": 1}[name]  # Map B's reactor_loop, pump_leak: open floor
+    assert len(changed.warnings) == in_walls
+    assert all("lies inside a wall" in w for w in changed.warnings)
+
+
 def _write(tmp_path: Path, data: dict) -> Path:
     f = tmp_path / "bad_world.yaml"
     f.write_text(yaml.safe_dump(data))
