@@ -36,9 +36,10 @@ def synthesise(
         plant: from :func:`amarl_sim.load_plant`.
         out: a folder for the run files (PRISM model and properties, ``abstraction.json``,
             ``allocation.json``, the front); ``None`` writes nothing.
-        select: ``min-risk`` (envelope-aware), ``paper-min-risk``, ``min-energy`` or
-            ``balanced``.
-        encoding: ``allocation``, ``sortie`` or ``paper`` (small maps only).
+        select: a rule of ``synthesis.select.SELECTION_RULES``: ``min-risk`` (envelope-aware),
+            ``paper-min-risk``, ``min-energy`` or ``balanced``.
+        encoding: a writer of ``synthesis.prism.ENCODINGS``: ``allocation``, ``sortie`` or
+            ``paper`` (small maps only).
         confidence: the level of the table's bounds and of the claim.
         noise: calibrate in the noisy plant (the default) or the deterministic one.
         progress: a progress bar for the calibration and a line before and after Storm, on
@@ -68,7 +69,8 @@ def train(config: TrainConfig | None = None, /, **fields: Any) -> TrainResult:
     Args:
         config: the run's settings.
         **fields: fields of :class:`~amarl_sim.experiments.train.TrainConfig` (``world``,
-            ``fleet``, ``learner``, ``method``, ``episodes``, ``seed``, ``out``, ...).
+            ``fleet``, ``learner``: a name of ``learners.LEARNERS``, also one registered with
+            ``learners.register_learner``; ``method``, ``episodes``, ``seed``, ``out``, ...).
 
     Returns:
         The run folder and its headline figures (``success_rate_last_50``,

@@ -26,6 +26,13 @@ EXIT_NO_SAFE_POLICY = 3  # no policy meets the map's limits (synth, or AMARL's s
 EXIT_ERROR = 4  # anything else: an unexpected error, printed with its traceback
 # Interrupts (amarl_sim.util.interrupts): 130 Ctrl-C, 143 SIGTERM, 141 a closed pipe.
 
+#: The entry-point group of plugins: each entry names a function (or a module) that registers
+#: learners (``learners.register_learner``), scenarios (``runtime.scenarios.register_scenario``),
+#: selection rules or encodings; ``amarl`` loads them before it reads its arguments, so that
+#: ``--learner`` and the rest offer what they add. In a plugin's ``pyproject.toml``:
+#: ``[project.entry-points."amarl_sim.plugins"] my_learner = "my_package.amarl:register"``.
+PLUGIN_GROUP = "amarl_sim.plugins"
+
 DEFAULT_DEMO_ROUTES = {
     "robot_0": ["p1", "p4", "p1", "p4", "p1", "p4", "depot"],
     "robot_1": ["p2", "p3", "p2", "p3", "p2", "p3", "depot"],
@@ -675,12 +682,36 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def load_plugins() -> list[str]:
+    """Load every plugin of :data:`PLUGIN_GROUP` (calling it where it is a function); returns
+    their names.
+
+    Raises:
+        ConfigError: a plugin that fails to load, named with the package entry that declares it.
+    """
+    from importlib.metadata import entry_points
+
+    names = []
+    for entry in entry_points(group=PLUGIN_GROUP):
+        try:
+            loaded = entry.load()
+            if callable(loaded):
+                loaded()
+        except Exception as exc:
+            raise ConfigError(f"plugin {entry.name} ({entry.value})", PLUGIN_GROUP,
+                              f"failed to load: {type(exc).__name__}: {exc}",
+                              "fix the plugin, or uninstall the package that declares it") from exc
+        names.append(entry.name)
+    return names
+
+
 def main(argv: list[str] | None = None) -> int:
     from amarl_sim.experiments.preflight import check_args
     from amarl_sim.util import interrupts
 
     try:
         with interrupts.sigterm_raises():
+            load_plugins()  # before the parser: its choices list what they register
             args = build_parser().parse_args(argv)
             checked = check_args(args)  # reads the world and fleet, once
             for warning in checked.warnings:

@@ -303,3 +303,34 @@ def _choices_help(command: str, flag: str) -> str:
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     return next(a for a in sub.choices[command]._actions if flag in a.option_strings).help
+
+
+def test_a_plugins_learner_is_a_choice_of_the_command_line(monkeypatch, capsys) -> None:
+    import importlib.metadata
+
+    class Entry:
+        name, value = "first", "tests.test_registries:register"
+
+        def __init__(self, load):
+            self.load = load
+
+    def register():
+        register_learner(FirstAllowedConfig, FirstAllowed)
+
+    def broken():
+        raise ImportError("no module named my_package")
+
+    monkeypatch.setattr(importlib.metadata, "entry_points",
+                        lambda group: [Entry(lambda: register)] if group == cli.PLUGIN_GROUP
+                        else [])
+    try:
+        with pytest.raises(SystemExit) as exited:
+            cli.main(["train", "--help"])
+        assert exited.value.code == 0
+        assert "{iql,team_q,wolf_phc,first_allowed}" in capsys.readouterr().out
+    finally:
+        LEARNERS.pop("first_allowed", None)
+    monkeypatch.setattr(importlib.metadata, "entry_points", lambda group: [Entry(lambda: broken)])
+    assert cli.main(["worlds"]) == 2
+    assert ("plugin first (tests.test_registries:register): amarl_sim.plugins: failed to load: "
+            "ImportError: no module named my_package") in capsys.readouterr().err
