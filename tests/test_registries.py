@@ -240,6 +240,8 @@ def test_a_learner_from_outside_trains_reproduces_reports_and_plays(
         err = capsys.readouterr().err
         assert "learner.name: unknown learner 'first_allowed'" in err
         assert "register it first (amarl_sim.learners.register_learner" in err
+        assert cli.main(["export", str(run), "--out", str(tmp_path / "p.json")]) == 2
+        assert "config.json: learner: unknown learner 'first_allowed'" in capsys.readouterr().err
     finally:
         register_learner(FirstAllowedConfig, FirstAllowed)
 

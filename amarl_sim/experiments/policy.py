@@ -40,6 +40,9 @@ FORMAT = "amarl_sim.policy"
 FORMAT_VERSION = 1
 #: The fix a policy file that cannot be read is given.
 REEXPORT = "export it again from its run folder with this program (amarl export RUN_DIR --out FILE)"
+#: The fix of a learner this process has not registered (one from outside the package).
+_REGISTER = ("register it first (amarl_sim.learners.register_learner, in the process that "
+             "reads it; for amarl, a plugin: docs/learners.md)")
 #: The fields every policy file has, with their JSON types.
 _FIELDS: tuple[tuple[tuple[str, ...], type], ...] = (
     (("world", "name"), str), (("world", "source"), str), (("world", "hash"), str),
@@ -150,11 +153,16 @@ def build(run_dir: str | Path, files: PlantFiles | None = None) -> dict[str, Any
         method, learner_name = str(cfg["method"]), str(cfg["learner"])
         world_source, fleet_spec = str(cfg["world"]), str(cfg["fleet"])
         fleet_file = cfg.get("fleet_file")
-        if method not in METHODS or learner_name not in LEARNERS:
-            raise ValueError(f"method {method!r} or learner {learner_name!r}")
+        if method not in METHODS:
+            raise ValueError(f"method {method!r}")
+        method = Method(method)
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(str(run / "config.json"), "(top level)", f"not a run config: {exc}",
                           "give the folder amarl train wrote") from None
+    if learner_name not in LEARNERS:  # one registered from outside, not in this process
+        raise ConfigError(str(run / "config.json"), "learner", f"unknown learner "
+                          f"{learner_name!r}; this program has {', '.join(LEARNERS)}",
+                          _REGISTER)
     # A world or fleet file given by a relative path was relative to where training ran.
     world_file = None if world_source.upper() in assets.WORLDS else _found(run, cfg, world_source)
     fleet_found = _found(run, cfg, fleet_file) if fleet_file else None
@@ -167,11 +175,11 @@ def build(run_dir: str | Path, files: PlantFiles | None = None) -> dict[str, Any
         fleet = make_fleet(fleet_spec, load_robot_types(types_file), str(types_file))
     allocation = abstraction = None
     hashes = {"world_hash": world.hash, "fleet_hash": fleet.hash}
-    if method != "rl":
+    if method.constrained:
         allocation = read_json_file(run / "allocation.json", "allocation")
         prov = allocation.get("provenance", {}) if isinstance(allocation, dict) else {}
         hashes.update({k: prov[k] for k in hashes if isinstance(prov.get(k), str)})
-    if method == "amarl-shield":
+    if method.shielded:
         tables = [run / "abstraction.json", run / "synthesis" / "abstraction.json"]
         if cfg.get("allocation_file"):
             tables[:0] = [Path(a).parent / "abstraction.json"
@@ -292,10 +300,8 @@ def read(path: str | Path) -> Policy:
     )
     for field, ok, problem in checks:
         if not ok:
-            fix = REEXPORT if field != "learner.name" else (
-                "register it first (amarl_sim.learners.register_learner, in the process that "
-                "plays the policy)")
-            raise ConfigError(src, field, problem, fix)
+            raise ConfigError(src, field, problem,
+                              _REGISTER if field == "learner.name" else REEXPORT)
     return Policy(src, data)
 
 
