@@ -336,3 +336,13 @@ def test_a_plugins_learner_is_a_choice_of_the_command_line(monkeypatch, capsys) 
     assert cli.main(["worlds"]) == 2
     assert ("plugin first (tests.test_registries:register): amarl_sim.plugins: failed to load: "
             "ImportError: no module named my_package") in capsys.readouterr().err
+
+
+def test_show_and_reproduce_read_their_world_and_fleet_once(tmp_path, monkeypatch) -> None:
+    reads = _Reads(monkeypatch)
+    assert cli.main(["show", "C", "--out", str(tmp_path / "c.png")]) == 0
+    assert sorted(reads.files) == ["fleet", "world"]
+    reads.files.clear()
+    assert cli.main(["reproduce", "C", "--seeds", "2", "--episodes", "1", "--learners", "iql",
+                     "--methods", "rl", "--workers", "1", "--out", str(tmp_path / "grid")]) == 0
+    assert sorted(reads.files) == ["fleet", "world"]  # preflight, the grid, its two runs
