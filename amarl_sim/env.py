@@ -87,7 +87,7 @@ from gymnasium import logger, spaces
 from pettingzoo import ParallelEnv
 
 from amarl_sim.plant import Plant
-from amarl_sim.sim.mission import MissionSim, OptionRecord, Phase, run_with_frames
+from amarl_sim.sim.mission import MissionSim, OptionRecord, Phase, check_seed, run_with_frames
 from amarl_sim.sim.physics import PlantSim
 from amarl_sim.synthesis.shield import Shield
 from amarl_sim.world import DEPOT
@@ -500,8 +500,6 @@ class PatrolEnv(ParallelEnv):
         ``reset()`` calls meets new disturbances, as Gymnasium's convention has it, and stays
         reproducible). ``options``: ``battery_required_pct``, the battery minimum the episode is
         rewarded against (it holds for later resets too)."""
-        from amarl_sim.sim.mission import check_seed
-
         if seed is not None:
             self._seed = check_seed(seed)
         elif self._reset_before:

@@ -35,6 +35,7 @@ from typing import Any
 from amarl_sim.abstraction.residuals import entry_name
 from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.runtime.monitor import Alarm
+from amarl_sim.synthesis import synthesise
 
 #: The outcome of a run that no safe allocation is left for: the team went home.
 NO_SAFE_ALLOCATION = "no-safe-allocation"
@@ -223,8 +224,6 @@ def synthesise_change(change: TableChange, t0: float | None = None,
                       c0: float | None = None) -> Resynthesis:
     """Storm's synthesis on an adapted table (battery counters in 0.1 % units); times count
     from ``t0`` / ``c0`` (wall / CPU) where the adaptation began."""
-    from amarl_sim.synthesis import synthesise
-
     t0 = time.perf_counter() if t0 is None else t0
     c0 = time.process_time() if c0 is None else c0
     result = synthesise(change.table, battery_resolution_pct=0.1)

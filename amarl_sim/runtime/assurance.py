@@ -28,8 +28,12 @@ from typing import Any
 
 from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, resynthesise, synthesise_change
-from amarl_sim.runtime.monitor import Monitor, MonitorConfig, assumption_check
-from amarl_sim.runtime.scenarios import Scenario
+from amarl_sim.runtime.locate import DoseModel
+from amarl_sim.runtime.monitor import Monitor, MonitorConfig, assumption_check, episode_reports
+from amarl_sim.runtime.replan import recalibrate, replan
+from amarl_sim.runtime.scenarios import Scenario, parse_scenario
+from amarl_sim.synthesis.checks import check_allocation_table
+from amarl_sim.synthesis.shield import Shield
 
 COMPLETED = "completed"
 
@@ -164,8 +168,6 @@ class RuntimeAssurance:
         """The door shuts before ``episode``: the robots' paths re-planned around it (the
         environment's plant replaced); with the monitor, the changed legs re-calibrated and
         Storm run again before the episode (``self.stopped`` if nothing is safe)."""
-        from amarl_sim.runtime.replan import recalibrate, replan
-
         if self.plant is None:
             raise ValueError("a scenario that changes the world needs the run's plant")
         replanned = replan(self.plant, self.scenario.doorway)
@@ -188,8 +190,6 @@ class RuntimeAssurance:
         """The plant's dose model for locating extra dose (``runtime.locate``), or None."""
         if self.plant is None:
             return None
-        from amarl_sim.runtime.locate import DoseModel
-
         fleet = self.plant.fleet
         base = dict(zip(fleet.robot_ids, (t.name for t in fleet.types), strict=True))
         return DoseModel(self.plant, {t: base[rid] for rid, t in self.table.robots if rid in base})
@@ -278,8 +278,6 @@ class RuntimeAssurance:
 def shield_for(mission: Any):
     """A shield builder for re-synthesised allocations: the bound split by verified risk, each
     robot's battery down to the map's minimum (as ``amarl train``'s first shield)."""
-    from amarl_sim.synthesis.shield import Shield
-
     def make(table: AbstractionTable, quotas: dict[str, dict[str, int]], alloc: dict) -> Shield:
         verified = {r["robot_id"]: float(r["completed_risk"]) for r in alloc["robots"]}
         return Shield.of_allocation(table, quotas, verified, mission.max_risk,
@@ -298,10 +296,6 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
     """The runtime assurance of a training run: its scenario parsed against the plant, and
     with ``monitor`` the table beside the allocation (``folder/abstraction.json``). A run
     resumed after ``episodes_done`` episodes is replayed to where it was (check ``stopped``)."""
-    from amarl_sim.runtime.monitor import episode_reports
-    from amarl_sim.runtime.scenarios import parse_scenario
-    from amarl_sim.synthesis.checks import check_allocation_table
-
     parsed = parse_scenario(scenario, plant.world, plant.fleet, episodes) if scenario else None
     table, shares = None, None
     if monitor:
