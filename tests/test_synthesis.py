@@ -271,6 +271,20 @@ def test_golden_sortie_counts_values_and_front():
     assert result.exact["selected.energy"] == "54" and result.exact["selected.p_done"] == "1"
 
 
+def test_an_encoding_is_its_writer_alone(monkeypatch):
+    # A writer registered under a name of its own: the routes of its scheduler are read the
+    # way its models say (PrismModel.read_routes), with no edit of the synthesis. The sortie
+    # writer's labels mean "serve this point with V sorties", not one move.
+    from amarl_sim.synthesis.prism import ENCODINGS, write_sortie_model
+
+    monkeypatch.setitem(ENCODINGS, "sortie-again", write_sortie_model)
+    mine = synthesise(golden_table(), "sortie-again", select="min-risk").require_allocation()
+    theirs = synthesise(golden_table(), "sortie", select="min-risk").require_allocation()
+    assert [(r.points, r.visits, r.route) for r in mine.robots] == [
+        (r.points, r.visits, r.route) for r in theirs.robots]
+    assert mine.robot("robot_1").route.count(DEPOT) == 7  # six sorties, from the depot and back
+
+
 def test_golden_sortie_min_risk_and_min_energy_allocations():
     by_risk = synthesise(golden_table(), "sortie", select="min-risk").require_allocation()
     scutum = by_risk.robot("robot_1")

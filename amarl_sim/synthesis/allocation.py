@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable
-from amarl_sim.synthesis.bounds import route_of
+from amarl_sim.synthesis.prism.common import PrismModel
 
 SCHEMA = "amarl_sim.allocation/1"
 
@@ -277,43 +277,20 @@ class Allocation:
 
 
 def robot_shares(
-    table: AbstractionTable, commands: Mapping[str, Any], path: Sequence[str], encoding: str
+    table: AbstractionTable, model: PrismModel, path: Sequence[str]
 ) -> dict[str, tuple[tuple[str, ...], dict[str, int], tuple[str, ...]]]:
-    """Per robot ``(points, visits, route)`` from the policy's path of command labels.
+    """Per robot ``(points, visits, route)`` from the policy's path of command labels, read the
+    way the model's encoding means them (``PrismModel.read_routes``).
 
     Args:
         table: the mission (robot ids, V).
-        commands: label -> ``prism.Command`` of the written model.
+        model: the written model whose scheduler made the path.
         path: choice labels along the run in which every leg succeeds.
-        encoding: ``allocation`` (a label adds a point to a robot's route, maybe its last),
-            ``sortie`` (a label means: serve a point with V sorties) or ``paper`` (a label is
-            one move).
 
     Raises:
-        ValueError: a route is given a point after it closed, or never closes (a bug).
+        ValueError: the path does not make routes (a bug of the encoding).
     """
-    routes: dict[str, list[str]] = {rid: [DEPOT] for rid in table.robot_ids}
-    served: dict[str, list[str]] = {rid: [] for rid in table.robot_ids}
-    closed: set[str] = set()
-    for label in path:
-        if label not in commands:
-            continue  # the final self-loop
-        cmd = commands[label]
-        if encoding == "allocation":
-            if cmd.robot_id in closed:
-                raise ValueError(f"{label}: {cmd.robot_id}'s route is already closed")
-            served[cmd.robot_id].append(cmd.target)
-            if cmd.closes_route:
-                closed.add(cmd.robot_id)
-        elif encoding == "sortie":
-            routes[cmd.robot_id] += [cmd.target, DEPOT] * table.visits
-        else:
-            routes[cmd.robot_id].append(cmd.target)
-    if encoding == "allocation":
-        unclosed = sorted(rid for rid, mine in served.items() if mine and rid not in closed)
-        if unclosed:
-            raise ValueError(f"the routes of {', '.join(unclosed)} are never closed")
-        routes = {rid: list(route_of(served[rid], table.visits)) for rid in table.robot_ids}
+    routes = model.read_routes(model.commands, table.robot_ids, table.visits, path)
     shares = {}
     for rid, route in routes.items():
         stops = [p for p in route if p != DEPOT]

@@ -154,7 +154,7 @@ def _allocation(
     selection: Mapping[str, Any] | None = None,
 ) -> Allocation:
     ev = point.evaluation
-    shares = robot_shares(table, model.commands, ev.path, model.encoding)
+    shares = robot_shares(table, model, ev.path)
     robots = []
     missing = []
     bounded = []  # robots whose share is too large for the exact envelope programme
@@ -316,7 +316,7 @@ def _fitting_choice(
                      fitting=search.fitting)
     on_front = {}
     for p in front:
-        shares = robot_shares(table, model.commands, p.evaluation.path, model.encoding)
+        shares = robot_shares(table, model, p.evaluation.path)
         on_front[frozenset((pt, rid) for rid, (pts, _, _) in shares.items() for pt in pts)] = p
     for i, cand in enumerate(search.candidates):
         point = on_front.get(frozenset(cand.assignment.items()))

@@ -8,14 +8,14 @@ re-exports the public ones.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from decimal import Decimal
 from enum import StrEnum
 from fractions import Fraction
 from math import ceil
 
-from amarl_sim.abstraction.table import AbstractionTable
+from amarl_sim.abstraction.table import DEPOT, AbstractionTable
 
 
 class Encoding(StrEnum):
@@ -71,6 +71,24 @@ class Command:
     closes_route: bool = False
 
 
+#: How a run of a model's scheduler becomes each robot's route: ``(commands, robot_ids, visits,
+#: path of choice labels) -> robot_id -> route`` (from the depot back to it). Each encoding's
+#: module defines its own, so that an encoding is its module and one ``ENCODINGS`` entry.
+RoutesReader = Callable[[Mapping[str, Command], Sequence[str], int, Sequence[str]],
+                        dict[str, list[str]]]
+
+
+def routes_of_moves(
+    commands: Mapping[str, Command], robot_ids: Sequence[str], visits: int, path: Sequence[str]
+) -> dict[str, list[str]]:
+    """Routes where each label is one move of its robot to its target (the paper encoding)."""
+    routes: dict[str, list[str]] = {rid: [DEPOT] for rid in robot_ids}
+    for label in path:
+        if label in commands:  # else the final self-loop
+            routes[commands[label].robot_id].append(commands[label].target)
+    return routes
+
+
 @dataclass(frozen=True)
 class PrismModel:
     """A written model and the facts about it that the synthesiser needs.
@@ -85,6 +103,7 @@ class PrismModel:
         battery_resolution_pct: counter unit in percent, or None without counters.
         can_block: whether some state has no way to finish (a point no robot can serve within
             its battery); such schedulers never reach ``end``.
+        read_routes: how a path of the model's choice labels becomes each robot's route.
     """
 
     encoding: str
@@ -94,6 +113,7 @@ class PrismModel:
     battery_counters: Mapping[str, int] = field(default_factory=dict)
     battery_resolution_pct: float | None = None
     can_block: bool = False
+    read_routes: RoutesReader = routes_of_moves
 
     @property
     def reward_names(self) -> tuple[str, ...]:

@@ -18,6 +18,7 @@ from amarl_sim.synthesis.bounds import (
     exact_decimal,
     first_charge,
     next_charge,
+    route_of,
     times_text,
 )
 from amarl_sim.synthesis.prism.common import (
@@ -449,4 +450,31 @@ def write_route_model(table: AbstractionTable, options: EncodingOptions) -> Pris
         ),
         battery_resolution_pct=options.battery_resolution_pct if counters else None,
         can_block=can_block,
+        read_routes=routes_of_points,
     )
+
+
+def routes_of_points(
+    commands: Mapping[str, Command], robot_ids: Sequence[str], visits: int, path: Sequence[str]
+) -> dict[str, list[str]]:
+    """Routes where a label adds a point to its robot's route, maybe its last: each robot then
+    serves its points in that order, V rounds (``bounds.route_of``).
+
+    Raises:
+        ValueError: a route is given a point after it closed, or never closes (a bug).
+    """
+    served: dict[str, list[str]] = {rid: [] for rid in robot_ids}
+    closed: set[str] = set()
+    for label in path:
+        if label not in commands:
+            continue  # the final self-loop
+        cmd = commands[label]
+        if cmd.robot_id in closed:
+            raise ValueError(f"{label}: {cmd.robot_id}'s route is already closed")
+        served[cmd.robot_id].append(cmd.target)
+        if cmd.closes_route:
+            closed.add(cmd.robot_id)
+    unclosed = sorted(rid for rid, mine in served.items() if mine and rid not in closed)
+    if unclosed:
+        raise ValueError(f"the routes of {', '.join(unclosed)} are never closed")
+    return {rid: list(route_of(served[rid], visits)) for rid in robot_ids}

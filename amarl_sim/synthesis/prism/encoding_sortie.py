@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from math import floor
 from types import MappingProxyType
@@ -231,4 +231,16 @@ def write_sortie_model(table: AbstractionTable, options: EncodingOptions) -> Pri
         battery_counters=MappingProxyType({rid: c.budget for rid, c in counters.items()}),
         battery_resolution_pct=options.battery_resolution_pct if counters else None,
         can_block=can_block,
+        read_routes=routes_of_sorties,
     )
+
+
+def routes_of_sorties(
+    commands: Mapping[str, Command], robot_ids: Sequence[str], visits: int, path: Sequence[str]
+) -> dict[str, list[str]]:
+    """Routes where a label means: its robot serves its point with V sorties from the depot."""
+    routes: dict[str, list[str]] = {rid: [DEPOT] for rid in robot_ids}
+    for label in path:
+        if label in commands:  # else the final self-loop
+            routes[commands[label].robot_id] += [commands[label].target, DEPOT] * visits
+    return routes
