@@ -346,3 +346,10 @@ def test_show_and_reproduce_read_their_world_and_fleet_once(tmp_path, monkeypatc
     assert cli.main(["reproduce", "C", "--seeds", "2", "--episodes", "1", "--learners", "iql",
                      "--methods", "rl", "--workers", "1", "--out", str(tmp_path / "grid")]) == 0
     assert sorted(reads.files) == ["fleet", "world"]  # preflight, the grid, its two runs
+
+
+def test_paper_reads_each_maps_world_and_fleet_once(tmp_path, monkeypatch) -> None:
+    reads = _Reads(monkeypatch)
+    assert cli.main(["paper", "--maps", "C", "--quick", "--methods", "rl", "--workers", "1",
+                     "--out", str(tmp_path / "paper")]) == 0
+    assert sorted(reads.files) == ["fleet", "world"]  # the checks, the grid, its run, the report

@@ -25,6 +25,7 @@ from amarl_sim.experiments.records import (
     runs_by_group,
 )
 from amarl_sim.learners import learner_order
+from amarl_sim.world import Mission
 
 #: The "last 50 episodes" of the figures (fewer where the runs are shorter).
 TAIL = 50
@@ -49,14 +50,16 @@ def _cp(k: int, n: int) -> dict[str, float]:
     return {"k": k, "n": n, "rate": k / n if n else math.nan, "lo": lo, "hi": hi}
 
 
-def map_figures(map_folder: Path) -> dict[str, Any]:
-    """Every number the report gives for one map, from its bundle and allocation alone."""
+def map_figures(map_folder: Path, mission: Mission | None = None) -> dict[str, Any]:
+    """Every number the report gives for one map, from its bundle and allocation alone (RL
+    alone has no allocation: the limits are then the world's ``mission``, read from the map's
+    world file unless given)."""
     folder = Path(map_folder)
     alloc = read_allocation(folder)
     if alloc is not None:
         bound, minimum = alloc["max_risk"], alloc["min_battery_pct"]
     else:  # RL alone: no synthesis ran, the limits are the world's mission
-        mission = map_mission(folder)
+        mission = mission or map_mission(folder)
         bound, minimum = mission.max_risk, mission.min_battery_pct
     groups = runs_by_group(read_bundle(folder / BUNDLE_NAME))
     rows = {}

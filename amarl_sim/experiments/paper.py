@@ -44,6 +44,7 @@ from amarl_sim.experiments.records import (
 )
 from amarl_sim.experiments.sweep import folder_locks
 from amarl_sim.util.errors import ConfigError
+from amarl_sim.world import Mission
 
 
 @dataclass(frozen=True)
@@ -122,29 +123,33 @@ def run(cfg: PaperConfig) -> Path:
             address=cfg.address, train_overrides=dict(cfg.train_overrides),
         ))
     check_folder_kind(out, FolderKind.PAPER)  # not a training run's or a grid's folder
-    for c in configs:
-        reproduce.check_grid(c)
+    files = [reproduce.check_grid(c) for c in configs]  # every map's inputs before any work
     with folder_locks([out, *(reproduce.grid_folder(c) for c in configs)]):
-        grids = [reproduce.prepare(c) for c in configs]
+        grids = [reproduce.prepare(c, f) for c, f in zip(configs, files, strict=True)]
         reproduce.run_grids(grids, backend=cfg.backend, workers=cfg.workers,
                             address=cfg.address, progress=cfg.progress, log_folder=out,
                             desc=f"paper, maps {', '.join(cfg.maps)}")
         for grid in grids:
             reproduce.finish(grid)
             bundle(grid.out)
-        write_report(out)
+        write_report(out, missions={c.world: f.world.mission for c, f in zip(configs, files,
+                                                                             strict=True)})
     return out
 
 
-def write_report(source: Path, out: Path | None = None) -> Path:
+def write_report(source: Path, out: Path | None = None,
+                 missions: Mapping[str, Mission] | None = None) -> Path:
     """``report.md`` and a self-contained ``report.html`` (figures embedded) of a paper folder;
-    bundles the records first where a map holds only runs."""
+    bundles the records first where a map holds only runs (``missions``: map name -> its
+    world's mission, where the caller has read the worlds already)."""
     source = Path(source)
     out = Path(out or source)
+    figs = {}
     for name, folder in map_folders(source):
         bundle_runs(folder)
-        plot_map(name, map_figures(folder), folder)
-    text = render(source)
+        figs[name] = map_figures(folder, (missions or {}).get(name))
+        plot_map(name, figs[name], folder)
+    text = render(source, figs=figs)
     (out / "report.md").write_text(text)
     (out / "report.html").write_text(to_html(text, source))
     return out / "report.md"
@@ -158,6 +163,7 @@ def publish(source: Path, docs: Path) -> Path:
         raise ConfigError(str(docs), "--publish", "is an existing file, not a folder",
                           "give a folder for the records (its page is written beside it, "
                           "<folder>.md)")
+    figs = {}
     for name, folder in map_folders(source):
         bundle_runs(folder)
         dest = docs / folder.name
@@ -166,9 +172,10 @@ def publish(source: Path, docs: Path) -> Path:
         alloc = allocation_file(folder)
         if alloc is not None:
             (dest / "allocation.json").write_text(alloc.read_text())  # byte for byte
-        plot_map(name, map_figures(dest), dest)
+        figs[name] = map_figures(dest)
+        plot_map(name, figs[name], dest)
     page = docs.with_suffix(".md")
-    page.write_text(render(docs, figure_prefix=f"{docs.name}/"))
+    page.write_text(render(docs, figure_prefix=f"{docs.name}/", figs=figs))
     return page
 
 

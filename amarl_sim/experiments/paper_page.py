@@ -213,7 +213,8 @@ def plot_map(name: str, fig: Mapping[str, Any], out: Path) -> dict[str, str]:
     return dict(FIGURES)
 
 
-def render(source: Path, figure_prefix: str = "", with_figures: bool = True) -> str:
+def render(source: Path, figure_prefix: str = "",
+           figs: Mapping[str, Mapping[str, Any]] | None = None) -> str:
     """The whole report (Markdown) of a folder holding ``map_<x>/`` records: a paper run's
     (``runs/paper``) or published ones (``docs/results``).
 
@@ -221,10 +222,12 @@ def render(source: Path, figure_prefix: str = "", with_figures: bool = True) -> 
         source: the folder.
         figure_prefix: put before each figure's ``map_<x>/<name>.png`` (the published page
             sits beside its folder: ``results/``).
-        with_figures: link each map's figures.
+        figs: each map's :func:`~amarl_sim.experiments.claims.map_figures`, where the caller
+            has them already (they are computed from the records otherwise).
     """
     maps = map_folders(source)
-    figs = {name: map_figures(folder) for name, folder in maps}
+    if figs is None:
+        figs = {name: map_figures(folder) for name, folder in maps}
     lines = [
         "# Results: the paper's experiments on the noisy plant",
         "",
@@ -245,11 +248,8 @@ def render(source: Path, figure_prefix: str = "", with_figures: bool = True) -> 
         "",
     ]
     for name, folder in maps:
-        fig = figs[name]
-        figures = {}
-        if with_figures:
-            figures = {k: f"{figure_prefix}{folder.name}/{v}" for k, v in FIGURES.items()}
-        lines += map_section(name, fig, figures)
+        figures = {k: f"{figure_prefix}{folder.name}/{v}" for k, v in FIGURES.items()}
+        lines += map_section(name, figs[name], figures)
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
