@@ -141,7 +141,7 @@ def residual_table(rows: list[dict], held_out: dict[str, dict | None]) -> list[s
         "Residuals of unchanged runs, per robot and quantity (all runs of the map pooled): "
         "their variance, the mean number per episode, the shared share (one-way analysis of "
         "variance: the part of the variance that an episode's options share, "
-        "`amarl_sim.runtime.monitor.shared_share`) and the largest episode mean; beside them "
+        "`amarl_sim.abstraction.residuals.shared_share`) and the largest episode mean; beside them "
         "the same from the team calibration's held-out missions (n of them). The monitor "
         f"assumes a shared share of {cfg.shared}; with delta = {cfg.shift} and h = {cfg.h:g} an "
         f"episode whose residuals average below {cfg.shift / 2 + cfg.h * cfg.shared / cfg.shift:.2f} "

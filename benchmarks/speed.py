@@ -119,6 +119,8 @@ def pin_to_cpu(cpu: int | None) -> str:
 SIM_SOURCES = (
     "amarl_sim/sim/physics.py",
     "amarl_sim/sim/mission.py",
+    "amarl_sim/sim/traffic.py",
+    "amarl_sim/sim/state.py",
     "amarl_sim/sim/controller.py",
     "amarl_sim/planning/options.py",
     "amarl_sim/planning/ompl_planner.py",

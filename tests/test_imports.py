@@ -210,3 +210,17 @@ def test_the_layer_check_finds_an_import_up(tmp_path):
     (pkg / "high.py").write_text("from pkg import low\n")
     assert cycles(import_graph(pkg)) == []
     assert cycles(import_graph(pkg, inside_functions=True)) == [["pkg.high", "pkg.low"]]
+
+
+def test_the_readme_layout_names_every_module_folder():
+    readme = (PACKAGE.parent / "README.md").read_text()
+    layout = readme[readme.index("## Layout"):]
+    layout = layout[: layout.index("\n## ", 1)]
+    folders = sorted(p.parent.name for p in PACKAGE.glob("*/__init__.py"))
+    assert len(folders) >= 10
+    assert [f for f in folders if f"  {f}/" not in layout] == []
+    # ... and the layers of LAYERS are the ones docs/layout.md describes.
+    doc = (PACKAGE.parent / "docs" / "layout.md").read_text()
+    named = {p.removeprefix("amarl_sim.") for layer in LAYERS for p in layer} - {"amarl_sim"}
+    missing = [n for n in sorted(named) if f"`{n}/`" not in doc and f"`{n}.py`" not in doc]
+    assert missing == []

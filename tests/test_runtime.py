@@ -17,11 +17,12 @@ import pytest
 from test_synthesis import COSTS, make_table
 
 from amarl_sim.abstraction import DEPOT
+from amarl_sim.models.radiation import Source
 from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, adapt_table, resynthesise
 from amarl_sim.runtime.monitor import MONITOR_FIELDS, Alarm, Monitor, MonitorConfig
 from amarl_sim.runtime.scenarios import SCENARIOS, ScenarioKind, parse_scenario, scenarios_table
 from amarl_sim.util.errors import ConfigError
-from amarl_sim.world import Source, load_world, world_summary
+from amarl_sim.world import load_world, world_summary
 
 ROBOTS = (("robot_0", "runner"), ("robot_1", "scutum"))
 

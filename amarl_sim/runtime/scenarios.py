@@ -21,8 +21,9 @@ from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import Any
 
+from amarl_sim.models.radiation import Source
 from amarl_sim.util.errors import ConfigError
-from amarl_sim.world import Doorway, Source
+from amarl_sim.world import Doorway
 
 _FIELD = "--scenario"
 
