@@ -198,6 +198,22 @@ class NormalBuffer:
         self._i += 1
         return value
 
+    def next2(self) -> tuple[float, float]:
+        """The next two numbers, as two calls of :meth:`next` return them."""
+        i, values = self._i, self._values
+        if i + 2 <= len(values):
+            self._i = i + 2
+            return values[i], values[i + 1]
+        return self.next(), self.next()
+
+    def next3(self) -> tuple[float, float, float]:
+        """The next three numbers, as three calls of :meth:`next` return them."""
+        i, values = self._i, self._values
+        if i + 3 <= len(values):
+            self._i = i + 3
+            return values[i], values[i + 1], values[i + 2]
+        return self.next(), self.next(), self.next()
+
 
 class Localisation:
     """The controller's pose error of one robot: a first-order Gauss-Markov process per axis.
@@ -220,10 +236,13 @@ class Localisation:
 
     def seen(self, x: float, y: float, yaw: float) -> tuple[float, float, float]:
         """Advance one control period and return the pose the controller sees."""
-        a, b, z, e = self._a, self._b, self._z, self._e
-        for k, sd in enumerate(self._sd):
-            e[k] = a * e[k] + b * sd * z.next()
-        return x + e[0], y + e[1], yaw + e[2]
+        a, b, e = self._a, self._b, self._e
+        sx, sy, syaw = self._sd
+        zx, zy, zyaw = self._z.next3()
+        ex = e[0] = a * e[0] + b * sx * zx
+        ey = e[1] = a * e[1] + b * sy * zy
+        eyaw = e[2] = a * e[2] + b * syaw * zyaw
+        return x + ex, y + ey, yaw + eyaw
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ fraction of the robot's damage dose (1.0 = damaged). Walls are not modelled as a
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -39,12 +39,25 @@ def dose_rate_gy_per_s(
     Each source contributes ``S / max(d, radius)^2``: the inverse-square law, capped inside the
     source's near-field radius so that the rate stays finite at the source.
     """
+    return _rate(x, y, rate_terms(sources), shielding)
+
+
+def rate_terms(sources: Sequence[Source]) -> tuple[tuple[float, float, float, float], ...]:
+    """Each source as (x m, y m, Gy/h at 1 m, near-field radius squared m^2): what
+    :func:`dose_rate_gy_per_s` reads of it, taken out once for a meter's many samples."""
+    return tuple(
+        (s.at[0], s.at[1], s.strength_gy_per_h_at_1m, s.radius_m * s.radius_m) for s in sources
+    )
+
+
+def _rate(
+    x: float, y: float, terms: tuple[tuple[float, float, float, float], ...], shielding: float
+) -> float:
     total = 0.0
-    for s in sources:
-        dx, dy = x - s.at[0], y - s.at[1]
+    for sx, sy, strength, r2 in terms:
+        dx, dy = x - sx, y - sy
         d2 = dx * dx + dy * dy
-        r2 = s.radius_m * s.radius_m
-        total += s.strength_gy_per_h_at_1m / (d2 if d2 > r2 else r2)
+        total += strength / (d2 if d2 > r2 else r2)
     return shielding * total / SECONDS_PER_HOUR
 
 
@@ -74,14 +87,23 @@ class DoseMeter:
     damage_dose_gy: float
     dose_gy: float = 0.0
     _last_rate: float | None = None
+    _terms_of: Sequence[Source] | None = field(default=None, repr=False, compare=False)
+    _terms_cache: tuple = field(default=(), repr=False, compare=False)
+
+    def _terms(self) -> tuple[tuple[float, float, float, float], ...]:
+        """The sources' :func:`rate_terms`, read again only when ``sources`` is replaced (a
+        runtime scenario does that): the meter samples them at every control tick."""
+        if self._terms_of is not self.sources:
+            self._terms_cache, self._terms_of = rate_terms(self.sources), self.sources
+        return self._terms_cache
 
     def start(self, x: float, y: float) -> None:
         """Set the first sample of the trajectory."""
-        self._last_rate = dose_rate_gy_per_s(x, y, self.sources, self.shielding)
+        self._last_rate = _rate(x, y, self._terms(), self.shielding)
 
     def advance(self, x: float, y: float, dt_s: float) -> float:
         """Move to (x, y) after ``dt_s`` seconds; returns the dose added (Gy)."""
-        rate = dose_rate_gy_per_s(x, y, self.sources, self.shielding)
+        rate = _rate(x, y, self._terms(), self.shielding)
         last = rate if self._last_rate is None else self._last_rate
         added = 0.5 * (last + rate) * dt_s
         self.dose_gy += added

@@ -303,15 +303,19 @@ class MissionSim:
         """
         limit = self.world.mission.mission_time_limit_s if max_time_s is None else max_time_s
         ended: list[OptionRecord] = []
-        every = self.physics.control_every
+        every, dt, sim = self.physics.control_every, self.dt_ctrl, self.sim
+        busy, robots = (Phase.TRAVEL, Phase.INSPECT), self.robots.values()
         while not ended:
-            if not any(r.phase in (Phase.TRAVEL, Phase.INSPECT) for r in self.robots.values()):
-                return ended
+            for r in robots:
+                if r.phase in busy:
+                    break
+            else:
+                return ended  # no robot is busy
             if self.time_s >= limit:
                 return ended
             ended = self._control_tick()
-            self.sim.step(every)
-            self.time_s += self.dt_ctrl
+            sim.step(every)
+            self.time_s += dt
         return ended
 
     def idle_for(self, seconds: float) -> None:
@@ -327,10 +331,18 @@ class MissionSim:
             self.time_s += self.dt_ctrl
 
     def _control_tick(self) -> list[OptionRecord]:
+        # The phases, the sim and the models' functions are bound to locals once per tick:
+        # this loop runs for every robot at the control rate, where each attribute lookup of
+        # an enum member costs about 0.1 us (docs/physics.md, "Speed").
         ended = []
         dt = self.dt_ctrl
-        mission = self.world.mission
-        poses = {rid: self.sim.pose(rid) for rid in self.robots}
+        sim = self.sim
+        travel, inspect, idle, failed = Phase.TRAVEL, Phase.INSPECT, Phase.IDLE, Phase.FAILED
+        option_limit_s = self.world.mission.option_time_limit_s
+        types = self.fleet.types
+        stop_at_limits = self.stop_at_limits
+        hypot = math.hypot
+        poses = sim.poses()
         self.rules.observe(poses)
         # What the controllers see: each robot's localised pose (dose and energy follow the
         # true motion).
@@ -339,46 +351,49 @@ class MissionSim:
             for rid, r in self.robots.items()
         }
         for rid, r in self.robots.items():
-            if r.phase != Phase.TRAVEL:
-                self.sim.hold(rid)  # idle, inspecting or failed: stand still
-            if r.phase == Phase.FAILED:
-                continue
+            phase = r.phase
+            if phase != travel:
+                sim.hold(rid)  # idle, inspecting or failed: stand still
+                if phase == failed:
+                    continue
             x, y, yaw = poses[rid]
-            r.distance_m += math.hypot(x - r.last_xy[0], y - r.last_xy[1])
+            lx, ly = r.last_xy
+            r.distance_m += hypot(x - lx, y - ly)
             r.last_xy, r.yaw = (x, y), yaw
-            docked = r.location == DEPOT and (r.phase == Phase.IDLE or r.target == DEPOT)
-            if docked and r.phase != Phase.TRAVEL:
+            docked = r.location == DEPOT and (phase == idle or r.target == DEPOT)
+            if docked and phase != travel:
                 r.dose.start(x, y)  # the dock is the plant's shielded robot bay
             else:
                 r.dose.advance(x, y, dt)
-            rtype = self.fleet.types[r.index]
-            if self.sim.braked(rid):
+            rtype = types[r.index]
+            terms = sim.drive_terms(rid)
+            if terms is None:
                 drive = 0.0  # wheels held still: no mechanical work
             else:
-                wl, wr, tl, tr = self.sim.wheel_power_terms(rid)
+                wl, wr, tl, tr = terms
                 drive = drive_power_w((tl, tr), (wl, wr), rtype.motor_efficiency)
             power = electrical_power_w(
                 drive, rtype.idle_power_w, rtype.inspection_power_w,
-                inspecting=r.phase == Phase.INSPECT and r.target != DEPOT,
+                inspecting=phase == inspect and r.target != DEPOT,
             )
-            if not docked or r.phase == Phase.TRAVEL:
+            if not docked or phase == travel:
                 r.battery.draw(power, dt)  # a robot waiting in the dock runs on the dock's power
-            if r.phase == Phase.IDLE:
+            if phase == idle:
                 continue
-            if r.battery.empty and self.stop_at_limits:
+            if stop_at_limits and r.battery.empty:
                 ended.append(self._finish(r, False, "battery empty"))
-            elif r.dose.damaged and self.stop_at_limits:
+            elif stop_at_limits and r.dose.damaged:
                 ended.append(self._finish(r, False, "damaged by radiation"))
-            elif self.time_s - r.opt_start_t > mission.option_time_limit_s:
+            elif self.time_s - r.opt_start_t > option_limit_s:
                 why = "stalled" if r.stalls else "option time limit"
                 ended.append(self._finish(r, False, why))
-            elif r.phase == Phase.INSPECT:
+            elif phase == inspect:
                 r.inspect_left_s -= dt
                 if r.inspect_left_s <= 1e-9:
                     ended.append(self._finish(r, True, "done"))
             else:
                 self._drive(r, seen)
-                if r.phase == Phase.INSPECT and r.inspect_left_s <= 0.0:
+                if r.phase == inspect and r.inspect_left_s <= 0.0:
                     ended.append(self._finish(r, True, "done"))
         self._switch_dock_collisions()
         self.rules.count_contacts(poses)
@@ -440,9 +455,12 @@ class MissionSim:
             v, omega, rtype.wheel_radius_m, rtype.wheel_separation_m, rtype.max_wheel_speed_radps
         )
         if r.wheel_noise > 0.0:  # the motors' velocity loops track their commands imperfectly
-            z = r.wheel_z
-            wl *= 1.0 + r.wheel_noise * max(-TRUNCATE_SIGMA, min(TRUNCATE_SIGMA, z.next()))
-            wr *= 1.0 + r.wheel_noise * max(-TRUNCATE_SIGMA, min(TRUNCATE_SIGMA, z.next()))
+            zl, zr = r.wheel_z.next2()
+            cut = TRUNCATE_SIGMA
+            zl = cut if zl > cut else (-cut if zl < -cut else zl)
+            zr = cut if zr > cut else (-cut if zr < -cut else zr)
+            wl *= 1.0 + r.wheel_noise * zl
+            wr *= 1.0 + r.wheel_noise * zr
         self.sim.set_wheels(r.rid, wl, wr)
 
     def _radius(self, r: MissionRobot) -> float:

@@ -337,6 +337,28 @@ class PlantSim:
         yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         return pos[0], pos[1], yaw
 
+    def poses(self) -> dict[str, tuple[float, float, float]]:
+        """(x, y, yaw) of every robot's base, by robot id in the order they were added: one
+        read per robot, as :meth:`pose` makes, for the whole control tick."""
+        read, client, atan2 = p.getBasePositionAndOrientation, self.client, math.atan2
+        out = {}
+        for rid, rb in self.robots.items():
+            pos, (x, y, z, w) = read(rb.body, physicsClientId=client)
+            out[rid] = (pos[0], pos[1], atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+        return out
+
+    def drive_terms(self, robot_id: str) -> tuple[float, float, float, float] | None:
+        """:meth:`wheel_power_terms`, or ``None`` while the robot stands braked (its wheels
+        held still: no mechanical work)."""
+        rb = self.robots[robot_id]
+        if rb.brake is not None:
+            return None
+        if rb.read_step != self.steps:
+            rb.wheel_states = p.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
+            rb.read_step = self.steps
+        left, right = rb.wheel_states
+        return left[1], right[1], left[3], right[3]
+
     def wheel_power_terms(self, robot_id: str) -> tuple[float, float, float, float]:
         """(left speed, right speed, left torque, right torque) in rad/s and N m."""
         left, right = self._wheel_states(self.robots[robot_id])
@@ -382,13 +404,14 @@ class PlantSim:
         their torque and the drive energy.
         """
         client, setjm, torque = self.client, p.setJointMotorControlArray, p.TORQUE_CONTROL
+        step = p.stepSimulation
         every = self.settings.control_every
         for _ in range(n):
             if self.steps % every == 0:
                 self._resist = self._rolling_torques()
             for body, wheels, forces in self._resist:
                 setjm(body, wheels, torque, forces=forces, physicsClientId=client)
-            p.stepSimulation(physicsClientId=client)
+            step(physicsClientId=client)
             self.steps += 1
 
     def _rolling_torques(self) -> list[tuple[int, tuple[int, int], tuple[float, float]]]:

@@ -1,0 +1,153 @@
+"""The control loop's fast paths against the plain loop they replace, on a short noisy rollout.
+
+The fast paths (one pose read of all robots per tick, the drive terms read with the brake
+check, noise drawn two and three at a time, the tick's locals) must leave every float of a
+rollout as the plain per-robot loop makes it: here the plain loop is patched back in and both
+runs are compared at full precision, tick by tick.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict
+
+import pytest
+
+from amarl_sim.models import noise as noise_mod
+from amarl_sim.models.battery import drive_power_w, electrical_power_w
+from amarl_sim.sim import mission as mission_mod
+from amarl_sim.sim.mission import MissionSim, Phase
+from amarl_sim.sim.physics import PlantSim
+from amarl_sim.world import DEPOT
+
+ROUTES = {"robot_0": ["p1", "p8", "depot"], "robot_1": ["p3", "depot"], "robot_2": ["p4", "depot"]}
+
+
+def _plain_poses(self: PlantSim) -> dict:
+    return {rid: self.pose(rid) for rid in self.robots}
+
+
+def _plain_drive_terms(self: PlantSim, rid: str):
+    return None if self.braked(rid) else self.wheel_power_terms(rid)
+
+
+def _plain_next2(self: noise_mod.NormalBuffer) -> tuple[float, float]:
+    return self.next(), self.next()
+
+
+def _plain_next3(self: noise_mod.NormalBuffer) -> tuple[float, float, float]:
+    return self.next(), self.next(), self.next()
+
+
+def _plain_seen(self: noise_mod.Localisation, x: float, y: float, yaw: float):
+    a, b, z, e = self._a, self._b, self._z, self._e
+    for k, sd in enumerate(self._sd):
+        e[k] = a * e[k] + b * sd * z.next()
+    return x + e[0], y + e[1], yaw + e[2]
+
+
+def _plain_tick(self: MissionSim) -> list:
+    """The control tick as a plain per-robot loop, every lookup where it is used."""
+    ended = []
+    dt = self.dt_ctrl
+    mission = self.world.mission
+    poses = {rid: self.sim.pose(rid) for rid in self.robots}
+    self.rules.observe(poses)
+    seen = {
+        rid: (r.localisation.seen(*poses[rid]) if r.localisation.active else poses[rid])
+        for rid, r in self.robots.items()
+    }
+    for rid, r in self.robots.items():
+        if r.phase != Phase.TRAVEL:
+            self.sim.hold(rid)
+        if r.phase == Phase.FAILED:
+            continue
+        x, y, yaw = poses[rid]
+        r.distance_m += math.hypot(x - r.last_xy[0], y - r.last_xy[1])
+        r.last_xy, r.yaw = (x, y), yaw
+        docked = r.location == DEPOT and (r.phase == Phase.IDLE or r.target == DEPOT)
+        if docked and r.phase != Phase.TRAVEL:
+            r.dose.start(x, y)
+        else:
+            r.dose.advance(x, y, dt)
+        rtype = self.fleet.types[r.index]
+        if self.sim.braked(rid):
+            drive = 0.0
+        else:
+            wl, wr, tl, tr = self.sim.wheel_power_terms(rid)
+            drive = drive_power_w((tl, tr), (wl, wr), rtype.motor_efficiency)
+        power = electrical_power_w(
+            drive, rtype.idle_power_w, rtype.inspection_power_w,
+            inspecting=r.phase == Phase.INSPECT and r.target != DEPOT,
+        )
+        if not docked or r.phase == Phase.TRAVEL:
+            r.battery.draw(power, dt)
+        if r.phase == Phase.IDLE:
+            continue
+        if r.battery.empty and self.stop_at_limits:
+            ended.append(self._finish(r, False, "battery empty"))
+        elif r.dose.damaged and self.stop_at_limits:
+            ended.append(self._finish(r, False, "damaged by radiation"))
+        elif self.time_s - r.opt_start_t > mission.option_time_limit_s:
+            ended.append(self._finish(r, False, "stalled" if r.stalls else "option time limit"))
+        elif r.phase == Phase.INSPECT:
+            r.inspect_left_s -= dt
+            if r.inspect_left_s <= 1e-9:
+                ended.append(self._finish(r, True, "done"))
+        else:
+            self._drive(r, seen)
+            if r.phase == Phase.INSPECT and r.inspect_left_s <= 0.0:
+                ended.append(self._finish(r, True, "done"))
+    self._switch_dock_collisions()
+    self.rules.count_contacts(poses)
+    return ended
+
+
+def _trace(plant, seed: int, max_ticks: int = 900) -> list:
+    """Every robot's full-precision state after each control tick of a short noisy rollout."""
+    ms = MissionSim(plant.world, plant.fleet, plant.option_paths, seed=seed)
+    queues = {rid: list(stops) for rid, stops in ROUTES.items()}
+    out = []
+    try:
+        for _ in range(max_ticks):
+            for rid, r in ms.robots.items():
+                if r.phase == Phase.IDLE and queues[rid]:
+                    ms.start_option(rid, queues[rid].pop(0))
+            ended = ms.run_until_decision(max_time_s=ms.time_s + ms.dt_ctrl)
+            out.append((
+                ms.sim.steps, ms.time_s, ms.contacts, [asdict(o) for o in ended],
+                [(r.phase, r.battery.drawn_j, r.dose.dose_gy, r.distance_m, r.last_xy, r.yaw,
+                  r.v_cmd, r.stalls) for r in ms.robots.values()],
+                [ms.sim.pose(rid) for rid in ms.robots],
+            ))
+    finally:
+        ms.close()
+    return out
+
+
+@pytest.mark.parametrize("seed", [4])
+def test_fast_paths_match_the_plain_loop(plant_b, seed: int, monkeypatch) -> None:
+    fast = _trace(plant_b, seed)
+    assert any(rec[3] for rec in fast)  # options ended on the way: the loop went somewhere
+    with monkeypatch.context() as m:
+        m.setattr(PlantSim, "poses", _plain_poses)
+        m.setattr(PlantSim, "drive_terms", _plain_drive_terms)
+        m.setattr(noise_mod.NormalBuffer, "next2", _plain_next2)
+        m.setattr(noise_mod.NormalBuffer, "next3", _plain_next3)
+        m.setattr(noise_mod.Localisation, "seen", _plain_seen)
+        m.setattr(mission_mod.MissionSim, "_control_tick", _plain_tick)
+        plain = _trace(plant_b, seed)
+    assert len(fast) == len(plain)
+    for k, (a, b) in enumerate(zip(fast, plain, strict=True)):
+        assert a == b, f"tick {k}: the fast loop and the plain one part"
+
+
+def test_normal_buffer_pairs_and_triples_cross_blocks() -> None:
+    """next2 and next3 return what next would, also across a block's end."""
+    a = noise_mod.NormalBuffer(noise_mod.stream(9, "wheel_speed", 0), block=7)
+    b = noise_mod.NormalBuffer(noise_mod.stream(9, "wheel_speed", 0), block=7)
+    got, want = [], []
+    for k in range(40):
+        got.extend(a.next2() if k % 2 else a.next3())
+        want.extend(b.next() for _ in range(2 if k % 2 else 3))
+    assert got == want
