@@ -16,8 +16,9 @@ watches every brake, from the step it is applied until the robot drives again:
 also sets the body's sleep threshold to ``X`` (``changeDynamics(sleepThreshold=X)``; Bullet's
 default for a multibody is 0.05, in the sum of the squares of its base and joint speeds). A
 driving robot never sleeps (``set_wheels`` disables sleeping), so the threshold only acts while
-it is braked. The plant itself keeps Bullet's default until a rerun of everything published
-(docs/physics.md, "Standing robots brake and sleep").
+it is braked. Since plant model 7 the plant itself sets ``physics.BRAKED_SLEEP_THRESHOLD`` (1.0)
+on every brake, so the option now only tries other values (docs/physics.md, "Standing robots
+brake and sleep").
 
 Results go to ``benchmarks/results/brake_sleep.md`` (and ``.json``).
 

@@ -127,6 +127,48 @@ def test_a_robot_braked_from_driving_sleeps_at_once() -> None:
         assert p.getBasePositionAndOrientation(body, physicsClientId=c) == before
 
 
+def _stays_asleep_after_a_pivot(threshold: float, monkeypatch) -> bool:
+    """A Runner pivots on its right wheel for 40 physics steps (it pitches onto a caster), then
+    brakes: is its base speed exactly zero at every one of the next 200 steps after the first?"""
+    import pybullet as p
+
+    from amarl_sim import assets
+    from amarl_sim.fleet import load_robot_types
+    from amarl_sim.sim import physics
+    from amarl_sim.world import load_world
+
+    monkeypatch.setattr(physics, "BRAKED_SLEEP_THRESHOLD", threshold)
+    world = load_world(assets.world_path("C"), check_reachability=False)
+    rtype = load_robot_types(assets.fleet_file_path())["runner"]
+    with physics.PlantSim(world) as sim:
+        sim.add_robot("r", rtype, 6.0, 6.0, 0.0)
+        for _ in range(40):
+            sim.set_wheels("r", rtype.max_wheel_speed_radps, 0.0)
+            sim.step()
+        while not sim.braked("r"):
+            sim.hold("r")
+            sim.step()
+        body, c = sim.robots["r"].body, sim.client
+        sim.step()  # Bullet solves the body once more in the step after the brake
+        for _ in range(200):
+            sim.step()
+            v, w = p.getBaseVelocity(body, physicsClientId=c)
+            if any(x != 0.0 for x in (*v, *w)):
+                return False
+    return True
+
+
+def test_a_braked_robot_that_had_pitched_stays_asleep(monkeypatch) -> None:
+    # Plant model 7: the brake raises the body's sleep threshold, so a robot that comes out of
+    # the step after its brake still rocking on a caster is not woken (until model 6, at Bullet's
+    # default threshold 0.05, it was, and slid on its locked wheels: brake_sleep.md).
+    from amarl_sim.sim import physics
+
+    assert physics.MODEL_VERSION >= 7 and physics.BRAKED_SLEEP_THRESHOLD == 1.0
+    assert _stays_asleep_after_a_pivot(physics.BRAKED_SLEEP_THRESHOLD, monkeypatch)
+    assert not _stays_asleep_after_a_pivot(0.05, monkeypatch)  # the case is one that woke
+
+
 def test_three_robots_meeting_at_a_junction_untangle(plant_b) -> None:
     # Three robots reach a Map B junction from three sides at about 76 s, each with another on
     # its path: a waiting cycle that pairwise yields (a short step back each) let re-form

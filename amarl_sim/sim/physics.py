@@ -30,7 +30,7 @@ with quiet_c_output(1, 2):
 
 #: Bump when the plant's physics model changes (bodies, shapes, contacts, solver), so that
 #: results derived from rollouts of the old model (cached calibrations) are not reused.
-MODEL_VERSION = 6
+MODEL_VERSION = 7
 
 #: Bullet's contact breaking threshold (m): contact points are made, kept and solved while the
 #: shapes are at most this far apart. Bullet's default, 0.02 m, keeps up to four stale points
@@ -109,6 +109,14 @@ _ROLLING_SMOOTH_RADPS = 0.1
 
 #: Physics steps a newly placed robot gets to settle on the floor before it may brake and sleep.
 _SETTLE_STEPS = 30
+
+#: Bullet's sleep threshold of a braked body (the sum of the squares of its base and joint
+#: speeds, in SI units; Bullet's default for a multibody is 0.05). At the default, a braked robot
+#: that had pitched onto a caster comes out of the step after the brake moving above it and is
+#: woken: 12 of Map C's 33 brakes, 7 of Map B's 83 (benchmarks/results/brake_sleep.md). At 1 none
+#: is (0 of 33 and 0 of 81: brake_sleep_threshold_1.md). A driving robot never sleeps
+#: (:meth:`PlantSim.set_wheels` disables sleeping), so the threshold acts only while braked.
+BRAKED_SLEEP_THRESHOLD = 1.0
 
 
 @dataclass
@@ -279,15 +287,13 @@ class PlantSim:
         step with one robot driving and two asleep costs 48 us, against 79 us with all three
         driving (brake_sleep.md).
 
-        Not every brake sleeps: Bullet still solves the body in the step after the brake, and
-        a robot that had pitched onto a caster comes out of it moving above Bullet's sleep
-        threshold and is woken; it then slides on its locked wheels (by up to 3 cm) and costs a
-        step nearly what a driving robot does (on Map C, 49 against 59 us: brake_sleep.md),
-        until it drives again. On the patrols of
-        ``benchmarks/brake_sleep.py``: 12 of Map C's 33 brakes (Runners), 7 of Map B's 21
-        brakes of the Scutum (none of its Runners' 62). The fix (a higher sleep threshold while
-        braked) changes the plant, so it waits for the next rerun of the published grid
-        (docs/physics.md, "Standing robots brake and sleep").
+        Bullet still solves the body in the step after the brake, and a robot that had pitched
+        onto a caster comes out of it still moving: at Bullet's default sleep threshold it was
+        woken (until plant model 6: 12 of Map C's 33 brakes on the patrols of
+        ``benchmarks/brake_sleep.py``, 7 of Map B's 83), slid on its locked wheels by up to
+        3 cm and cost a step nearly what a driving robot does. So the brake also raises the
+        body's sleep threshold to :data:`BRAKED_SLEEP_THRESHOLD` (model 7; docs/physics.md,
+        "Standing robots brake and sleep").
         """
         rb = self.robots[robot_id]
         if rb.brake is not None:
@@ -313,6 +319,7 @@ class PlantSim:
         for joint, angle in zip(rb.wheels, rb.brake, strict=True):
             p.resetJointState(rb.body, joint, angle, 0.0, physicsClientId=c)
         rb.read_step = -1  # the states read above are gone
+        p.changeDynamics(rb.body, -1, sleepThreshold=BRAKED_SLEEP_THRESHOLD, physicsClientId=c)
         for state in (p.ACTIVATION_STATE_ENABLE_SLEEPING, p.ACTIVATION_STATE_SLEEP):
             p.changeDynamics(rb.body, -1, activationState=state, physicsClientId=c)
 
