@@ -245,3 +245,7 @@ def test_a_claim_written_before_its_joint_figures_gets_them_from_its_own_fields(
     assert "probability at least 85%" in note and "assurance.md, section 3" in note
     new = {**old, "claim": {**old["claim"], "joint": {"confidence_at_least": 0.9}}}
     assert paper_page._joint_note(new) == "" and paper_page._joint_note(ALLOCATION) == ""
+    # A claim of one ratio per mission and robot type (plant model 7 on) has no caveat to add.
+    per_mission = {**old, "claim": {**old["claim"], "energy_factor_samples": "one per mission"}}
+    assert "union bound over 2 factors" in paper_page._joint_note(per_mission)
+    assert "independent" not in paper_page._joint_note(per_mission)

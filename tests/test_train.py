@@ -146,14 +146,25 @@ def test_noisy_shielded_episodes_on_map_c_stay_under_the_bound(tmp_path: Path, p
     assert alloc["claim"]["confidence"] == 0.95 and "amarl-shield" in alloc["claim"]["holds_for"]
     # Each statement on its own, and all at once by a union bound: Map C's risk factor and the
     # Runners' energy factor; the team's risk and two batteries. Two Runners of one mission
-    # share its draws: the confidence were they alike is below the stated one.
+    # share its draws: the energy factor counts one ratio per mission (the worse Runner), so
+    # the stated confidence needs no independence between them.
     claim = alloc["claim"]
     assert "for each statement on its own" in claim["sentence"]
     assert claim["joint"] == {"confidence_at_least": 0.9, "factors": 2,
                               "per_episode_probability_at_least": 0.85, "statements": 3}
     assert "with 90% confidence, every limit in an episode with probability at least 85%" in (
         claim["sentence"])
-    assert 0.5 < claim["energy_factor_confidence_if_dependent"]["runner"] < 0.95
+    assert "energy_factor_confidence_if_dependent" not in claim
+    assert claim["energy_factor_samples"].startswith("one ratio per held-out mission and robot type")
+    assert len(claim["assumptions"]) == 4 and not any(
+        "robot-mission" in a or "share its draws" in a for a in claim["assumptions"])
+    factors = json.loads((out / "synthesis" / "abstraction.json").read_text()
+                         )["calibration"]["mission_factors"]
+    runner = factors["energy"]["runner"]
+    assert runner["per"] == "mission" and runner["bound"]["n"] <= factors["risk"]["bound"]["n"]
+    assert runner["robot_missions"] > runner["bound"]["n"]  # two Runners a mission, one ratio
+    assert f"runner x{runner['rho']:.3f} (from {runner['bound']['n']} missions" in " ".join(
+        claim["why"])
     assert alloc["table_basis"].startswith("mean x mission factor")
 
 

@@ -32,14 +32,17 @@ Two bounds come out of it (:func:`build_table`):
   ``confidence``-quantile (an order statistic of its coverage samples, distribution-free). What
   one option may cost: the runtime monitor's yardstick, and the calibration plot's.
 * **Per mission** (the table's ``energy_pct`` and ``risk``, what Storm verifies and the shield
-  budgets): each entry's mean times one factor ``rho``. For each held-out mission, ``R`` is the
-  larger of (the most any robot's measured energy exceeds the sum of its options' means, as a
-  ratio) and (the team's measured risk over the sum of its options' means); ``rho`` is the
-  order-statistic upper confidence bound on the ``confidence``-quantile of ``R``
-  (:func:`mission_factor`). So a mission like the held-out ones stays within ``rho`` times its
-  options' means, for every robot's energy and the team's risk at once, with probability at
-  least ``confidence``, at confidence ``confidence`` (the scenario approach: the held-out
-  missions are the scenarios). Summing per-option bounds instead would bound the same event,
+  budgets): each entry's mean times a factor ``rho``. For each held-out mission and robot type,
+  the worst of that type's robots (its measured energy over the sum of its options' means);
+  for each held-out mission, the team's measured risk over the sum of its options' means.
+  Each ``rho`` (one per robot type for energy, one for risk) is the order-statistic upper
+  confidence bound on the ``confidence``-quantile of its ratios (:func:`mission_factor`), one
+  ratio per mission: the held-out missions are exchangeable with a new one, the robots of one
+  mission are not independent of each other (they share its draws and its traffic). So in a
+  mission like the held-out ones every robot of a type stays within its type's ``rho`` times
+  its options' means, and the team's risk within the risk ``rho`` times theirs, each with
+  probability at least ``confidence``, at confidence ``confidence`` (the scenario approach:
+  the held-out missions are the scenarios). Summing per-option bounds instead would bound the same event,
   but a route of twenty options would then be charged twenty 95 % quantiles: about 25 % more
   energy than it ever costs on Map B (``docs/assurance.md``).
 
@@ -672,11 +675,16 @@ def mission_factor(
 ) -> dict[str, Any]:
     """The mission factors from the held-out missions (see the module docstring): per robot
     type, ``rho`` of a robot's energy (its measured energy over the sum of its options'
-    means, one ratio per robot-mission), and ``rho`` of the team's risk (one per mission).
+    means), and ``rho`` of the team's risk.
 
-    A robot-mission counts when the robot completed its options and the table has every
-    entry it used; a robot without options adds nothing; a mission's risk counts when all of
-    its robots count.
+    One ratio per mission and factor: for a type's energy, the worst (largest) ratio of that
+    type's robots in the mission, since the robots of one mission share its draws (source
+    strengths, traffic) and are not the independent samples the order statistic counts; for the
+    risk, the team's. A robot-mission counts when the robot completed its options and the table
+    has every entry it used; a robot without options adds nothing; a mission adds a type's
+    ratio when at least one of that type's robots counts, and its risk when all of its robots
+    count. (Until plant model 6 the energy factors pooled one ratio per robot-mission:
+    ``docs/assurance.md``, section 3.)
     """
 
     def mean(kind: str, key: str, quantity: str) -> float | None:
@@ -686,8 +694,10 @@ def mission_factor(
     energy: dict[str, list[float]] = {}
     risk: list[float] = []
     excluded = 0
+    robot_missions: dict[str, int] = {}
     for mission in samples["holdout"]:
         team_measured, team_mean, whole = 0.0, 0.0, True
+        worst: dict[str, float] = {}  # per type, the largest energy ratio of its robots
         for rec in mission["robots"].values():
             if not rec["options"]:
                 continue
@@ -698,8 +708,12 @@ def mission_factor(
                 continue
             measured_e, measured_r, mean_e, mean_r = sums
             if mean_e > 0:
-                energy.setdefault(rec["type"], []).append(measured_e / mean_e)
+                rtype = rec["type"]
+                worst[rtype] = max(worst.get(rtype, 0.0), measured_e / mean_e)
+                robot_missions[rtype] = robot_missions.get(rtype, 0) + 1
             team_measured, team_mean = team_measured + measured_r, team_mean + mean_r
+        for rtype, ratio in worst.items():
+            energy.setdefault(rtype, []).append(ratio)
         if whole and team_mean > 0:
             risk.append(team_measured / team_mean)
 
@@ -716,7 +730,11 @@ def mission_factor(
         return {"rho": max(1.0, bound.ucb), "bound": asdict(bound), **_summary(ratios)}
 
     return {
-        "energy": {t: factor(v, f"robot-missions of the {t}") for t, v in sorted(energy.items())},
+        "energy": {
+            t: {**factor(v, f"missions of the {t}"), "per": "mission",
+                "robot_missions": robot_missions[t]}
+            for t, v in sorted(energy.items())
+        },
         "risk": factor(risk, "missions"),
         "robot_missions_excluded": excluded,
     }

@@ -84,14 +84,18 @@ def _allocation_lines(alloc: Mapping[str, Any]) -> list[str]:
 
 
 def _joint_note(alloc: Mapping[str, Any]) -> str:
-    """What a claim written before its sentence said so (``synth.claim_of``) holds all at once:
-    each of its statements was at its confidence on its own. From the allocation's own fields:
-    one risk factor and an energy factor per robot type; the team's risk and each robot's
-    battery."""
+    """What a claim written before its sentence said so (``synth.claim_of``) holds all at once,
+    and, for a claim whose energy factors pooled one ratio per robot-mission (plant model 6 and
+    before: no ``energy_factor_samples``), that they count a mission's robots as independent.
+    From the allocation's own fields: one risk factor and an energy factor per robot type; the
+    team's risk and each robot's battery. A claim of today's synthesis gets no note."""
     claim = alloc.get("claim") or {}
     c = claim.get("confidence")
+    # A claim with its joint figures says them itself (and, pooled, its caveat in assumptions).
     if not isinstance(c, int | float) or "joint" in claim:
         return ""
+    caveat = ("" if "energy_factor_samples" in claim else " The energy factors count a "
+              "mission's robots as independent: docs/assurance.md, section 3.")
     robots = [r for r in alloc["robots"] if r.get("points")]
     factors, statements, confidence, probability = joint_bounds(
         c, {r["robot_type"] for r in robots}, len(robots)
@@ -99,8 +103,7 @@ def _joint_note(alloc: Mapping[str, Any]) -> str:
     return (f" [Each statement at {c:.0%} confidence on its own, provided no leg fails; all at "
             f"once (a union bound over {factors} factors and {statements} statements): "
             f"{confidence:.0%} confidence, every limit in an episode with probability at least "
-            f"{probability:.0%}. The energy factors count a mission's robots as independent: "
-            "docs/assurance.md, section 3.]")
+            f"{probability:.0%}.{caveat}]")
 
 
 def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -> list[str]:

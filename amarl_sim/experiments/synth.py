@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -72,6 +71,12 @@ def joint_bounds(c: float, types: set[str], robots: int) -> tuple[int, int, floa
             round(max(0.0, 1.0 - statements * (1.0 - c)), 9))
 
 
+#: How a claim's energy factors sample the held-out missions (``team.mission_factor``): one ratio
+#: per mission and robot type, so each order-statistic bound counts exchangeable missions only.
+#: Claims without this field pooled one ratio per robot-mission (plant model 6 and before).
+ENERGY_FACTOR_SAMPLES = "one ratio per held-out mission and robot type (the worst of its robots)"
+
+
 def claim_of(allocation, report: dict) -> dict:
     """What the allocation guarantees in the plant, in one sentence and its parts.
 
@@ -107,10 +112,9 @@ def claim_of(allocation, report: dict) -> dict:
         f"{n_statements} statements): with {joint_confidence:.0%} confidence, every limit in an "
         f"episode with probability at least {joint_probability:.0%}."
     )
-    dependent = _dependent_confidence(factors["energy"], allocation, c)
     worst_env = allocation.mask_team_risk
-    energy = ", ".join(f"{t} x{f['rho']:.3f} (from {f['bound']['n']} robot-missions)"
-                       for t, f in factors["energy"].items())
+    energy = ", ".join(f"{t} x{f['rho']:.3f} (from {f['bound']['n']} missions, the worst of "
+                       f"its robots in each)" for t, f in factors["energy"].items())
     risk = factors["risk"]
     reasons = [
         f"Storm verified the allocation's routes on the table: team risk "
@@ -149,17 +153,12 @@ def claim_of(allocation, report: dict) -> dict:
             "Learners act through the AMARL mask as PatrolEnv gives it by default "
             "(invalid_action='raise'): with 'noop', a robot may stand still outside the dock, "
             "a wait the table does not price.",
-            "The energy factors pool one ratio per robot-mission, as if independent; the "
-            "robots of one mission share its draws (source strengths, traffic). Were a "
-            "mission's robots of one type alike, a factor's confidence would be that of one "
-            "ratio per mission: "
-            + ", ".join(f"{t} {v:.0%}" for t, v in dependent.items())
-            + " (the risk factor is one ratio per mission already).",
         ],
         "joint": {"confidence_at_least": joint_confidence,
                   "per_episode_probability_at_least": joint_probability,
                   "factors": n_factors, "statements": n_statements},
-        "energy_factor_confidence_if_dependent": dependent,
+        # What the order statistics count: exchangeable missions, not a mission's robots.
+        "energy_factor_samples": ENERGY_FACTOR_SAMPLES,
         "delta_split": (
             f"delta = {1 - c:.2g} for each statement: the risk statement rests on one factor "
             "(the team's risk), each robot's battery statement on its type's energy factor, "
@@ -167,26 +166,6 @@ def claim_of(allocation, report: dict) -> dict:
             "the table's values (the monitor's) are separate statements about one option."
         ),
     }
-
-
-def _dependent_confidence(energy: dict, allocation, confidence: float) -> dict[str, float]:
-    """Per robot type, the confidence of its energy factor were the ratios of a mission's robots
-    of that type all alike (the worst dependence): its rank-k order statistic of n ratios is
-    then the ceil(k / j)-th of about n / j missions, j the fleet's robots of the type."""
-    from scipy import stats
-
-    per_type: dict[str, int] = {}
-    for r in allocation.robots:
-        per_type[r.robot_type] = per_type.get(r.robot_type, 0) + 1
-    out = {}
-    for rtype, factor in energy.items():
-        bound, j = factor["bound"], per_type.get(rtype, 1)
-        if bound.get("rank") is None or j <= 1:
-            out[rtype] = confidence
-            continue
-        missions, rank = math.ceil(bound["n"] / j), math.ceil(bound["rank"] / j)
-        out[rtype] = float(stats.binom.cdf(rank - 1, missions, confidence))
-    return out
 
 
 def validate_allocation(plant, allocation, runs: int, out: str | Path | None = None) -> dict:
