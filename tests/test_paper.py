@@ -102,6 +102,22 @@ def test_publish_then_check(paper_folder: Path, tmp_path: Path) -> None:
     assert subprocess.run(cmd, capture_output=True, text=True).returncode == 0
 
 
+def test_a_published_page_names_the_plant_model_and_commit_of_its_records(
+    paper_folder: Path, tmp_path: Path
+) -> None:
+    docs = tmp_path / "docs" / "results"
+    (paper_folder / "provenance.json").write_text(json.dumps(
+        {"plant_model": 7, "commit": "abc1234", "code_version": "0123456789ab"}))
+    page = paper.publish(paper_folder, docs)
+    assert ("The records come from plant model 7, made from commit abc1234 (code version "
+            "0123456789ab of the sources they depend on") in page.read_text()
+    assert paper.check(docs, page) == []
+    # Records published without one (before it, or by hand) leave no sentence of others.
+    (paper_folder / "provenance.json").unlink()
+    assert "plant model" not in paper.publish(paper_folder, docs).read_text()
+    assert not (docs / "provenance.json").exists()
+
+
 def test_report_html_stands_alone(paper_folder: Path) -> None:
     md = paper.write_report(paper_folder)
     html = (paper_folder / "report.html").read_text()

@@ -34,7 +34,7 @@ from amarl_sim.experiments.claims import map_figures
 from amarl_sim.experiments.html_page import to_html
 from amarl_sim.experiments.methods import METHODS
 from amarl_sim.experiments.paper_grid import PAPER_GRID
-from amarl_sim.experiments.paper_page import plot_map, render
+from amarl_sim.experiments.paper_page import PROVENANCE_FILE, plot_map, render
 from amarl_sim.experiments.records import (
     BUNDLE_NAME,
     allocation_file,
@@ -174,6 +174,10 @@ def publish(source: Path, docs: Path) -> Path:
             (dest / "allocation.json").write_text(alloc.read_text())  # byte for byte
         figs[name] = map_figures(dest)
         plot_map(name, figs[name], dest)
+    if (source / PROVENANCE_FILE).is_file():
+        (docs / PROVENANCE_FILE).write_bytes((source / PROVENANCE_FILE).read_bytes())
+    elif source != docs:  # records without one: no sentence of older records stays beside them
+        (docs / PROVENANCE_FILE).unlink(missing_ok=True)
     page = docs.with_suffix(".md")
     page.write_text(render(docs, figure_prefix=f"{docs.name}/", figs=figs))
     return page

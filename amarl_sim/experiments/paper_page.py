@@ -8,6 +8,7 @@ published ``docs/results.md``, so ``amarl report --check`` compares its lines wi
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -27,6 +28,7 @@ from amarl_sim.experiments.records import map_folders
 from amarl_sim.experiments.report import plot_battery, plot_risk, pyplot
 from amarl_sim.experiments.synth import joint_bounds
 from amarl_sim.learners import learner_title
+from amarl_sim.util.errors import ConfigError
 
 #: Each map's figures, as :func:`plot_map` names them in the map's folder.
 FIGURES = {"risk": "risk.png", "battery": "battery.png"}
@@ -243,6 +245,7 @@ def render(source: Path, figure_prefix: str = "",
         "",
         _grid_sentence(figs),
         "",
+        *_provenance_lines(source),
         "```",
         "amarl paper --seeds 5 --workers 2 --out runs/paper",
         "amarl report runs/paper --publish docs/results      # this page and its records",
@@ -254,6 +257,29 @@ def render(source: Path, figure_prefix: str = "",
         figures = {k: f"{figure_prefix}{folder.name}/{v}" for k, v in FIGURES.items()}
         lines += map_section(name, figs[name], figures)
     return "\n".join(lines).rstrip("\n") + "\n"
+
+
+#: Beside a folder's map records: the plant model and code its records come from (written by
+#: ``benchmarks/publish_all.py``; a folder without it says nothing of them).
+PROVENANCE_FILE = "provenance.json"
+
+
+def _provenance_lines(source: Path) -> list[str]:
+    """The sentence naming the plant model and commit of the records, from ``provenance.json``
+    in ``source`` (none where the file is absent, as in folders published before it)."""
+    path = Path(source) / PROVENANCE_FILE
+    if not path.is_file():
+        return []
+    try:
+        p = json.loads(path.read_text())
+        line = (f"The records come from plant model {int(p['plant_model'])}, made from commit "
+                f"{p['commit']} (code version {p['code_version']} of the sources they depend on"
+                f"; `benchmarks/publish_all.py`).")
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(str(path), "plant_model, commit, code_version",
+                          f"unreadable: {type(exc).__name__}: {exc}",
+                          "write it again (benchmarks/publish_all.py), or remove it") from exc
+    return [line, ""]
 
 
 def _grid_sentence(figs: Mapping[str, Mapping[str, Any]]) -> str:
