@@ -99,6 +99,8 @@ class Context:
     workers: int = 2
     commit_parts: bool = False
     log: Callable[[str], None] = field(default=lambda s: print(s, flush=True))
+    #: ``module:function`` that gives the parts in a worker process (default: :func:`all_parts`).
+    factory: str = ""
 
     def __post_init__(self) -> None:
         if self.model_version is None:
@@ -279,10 +281,15 @@ def _make_one(ctx: Context, part: Part) -> float:
     return time.perf_counter() - t0
 
 
-def _worker(root: str, model_version: int, name: str) -> float:
-    """A grid run in a worker process: the parts are rebuilt there by name."""
-    ctx = Context(root=Path(root), model_version=model_version, workers=1, log=lambda s: None)
-    part = {p.name: p for p in all_parts(ctx)}[name]
+def _worker(root: str, model_version: int, factory: str, name: str) -> float:
+    """A part in a worker process (a grid run): the parts are rebuilt there, and it by name."""
+    import importlib
+
+    ctx = Context(root=Path(root), model_version=model_version, workers=1, log=lambda s: None,
+                  factory=factory)
+    module, _, function = factory.partition(":")
+    parts_of = getattr(importlib.import_module(module), function) if factory else all_parts
+    part = {p.name: p for p in parts_of(ctx)}[name]
     return _make_one(ctx, part)
 
 
@@ -322,25 +329,42 @@ def run(ctx: Context, parts: Sequence[Part], only: str | None = None) -> list[st
 
 
 def _run_parallel(ctx: Context, batch: list[Part]) -> list[str]:
+    """Make ``batch`` in ``ctx.workers`` processes; each part is staged as it finishes. After a
+    failure no new part starts; those running finish (and are staged), then it is raised."""
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    made = []
+    made: list[str] = []
+    failure: BaseException | None = None
     for part in batch:
         _begin(ctx, part)
-    with ProcessPoolExecutor(ctx.workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(_worker, str(ctx.root), ctx.model_version, p.name): p
-                   for p in batch}
+    pool = ProcessPoolExecutor(ctx.workers, mp_context=mp.get_context("spawn"))
+    try:
+        futures = {pool.submit(_worker, str(ctx.root), ctx.model_version, ctx.factory,
+                               p.name): p for p in batch}
         ctx.log(f"making {len(batch)} parts, {ctx.workers} at a time ...")
         pending = set(futures)
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
+                if fut.cancelled():
+                    continue
                 part = futures[fut]
-                wall = fut.result()  # a failure stops here; the pool finishes what runs
+                try:
+                    wall = fut.result()
+                except Exception as exc:  # the others running finish; none starts
+                    ctx.log(f"failed: {part.name}: {type(exc).__name__}: {exc}")
+                    failure = failure or exc
+                    for other in pending:
+                        other.cancel()
+                    continue
                 _finish(ctx, part, ctx.staging / part.name, wall)
                 ctx.log(f"made {part.name} in {wall:.0f} s")
                 made.append(part.name)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    if failure is not None:
+        raise failure
     return made
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import csv
 import gzip
-import importlib.util
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -15,13 +15,10 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 def _load(name: str):
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+    """A module of benchmarks/, by its name (also in worker processes, which get this path)."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    return importlib.import_module(name)
 
 
 pa = _load("publish_all")
@@ -131,6 +128,50 @@ def test_an_interrupted_part_resumes_where_it_stopped(repo: Path) -> None:
     assert pa.run(ctx, parts) == ["long"] and made_a == ["a"]
     assert steps_made == [0, 1, 2, 3, 4]  # steps 0 and 1 were not made twice
     assert json.loads((repo / pa.STAGING_DIR / "long" / "out.json").read_text()) == [0, 1, 2, 3, 4]
+
+
+def _sleeper(ctx, part, folder: Path) -> None:
+    """A part of its own process: it writes its pid; ``fail`` fails after a while."""
+    import os
+    import time
+
+    time.sleep(0.3)
+    if part.name == "fail":
+        raise RuntimeError("a run that fails")
+    (folder / "pid.txt").write_text(str(os.getpid()))
+
+
+def parallel_parts(ctx) -> list:
+    """Three runs side by side, then one that reads them (rebuilt in each worker by name)."""
+    names = getattr(ctx, "names", None) or ("r0", "r1", "r2")
+    runs = [pa.Part(n, _sleeper, sources=("src/a.py",), parallel=True) for n in names]
+    return [*runs, pa.Part("after", _sleeper, sources=("src/b.py",), after=tuple(names))]
+
+
+def test_parallel_parts_run_in_worker_processes_and_a_failure_keeps_the_others(
+    repo: Path
+) -> None:
+    import os
+
+    ctx = pa.Context(root=repo, model_version=7, workers=2, log=lambda s: None,
+                     factory="test_publish_all:parallel_parts")
+    parts = parallel_parts(ctx)
+    assert sorted(pa.run(ctx, parts)) == ["after", "r0", "r1", "r2"]
+    pids = {(repo / pa.STAGING_DIR / n / "pid.txt").read_text() for n in ("r0", "r1", "r2")}
+    assert str(os.getpid()) not in pids and len(pids) <= 2  # two workers
+    assert all(pa.state(ctx, p).status == "done" for p in parts)
+    # A failing run: the run beside it is staged, the rerun stops, nothing after it is made.
+    ctx.factory = "test_publish_all:failing_parts"
+    parts = failing_parts(ctx)
+    with pytest.raises(RuntimeError, match="a run that fails"):
+        pa.run(ctx, parts)
+    assert pa.state(ctx, parts[0]).status == "done" and pa.read_meta(ctx, "fail") is None
+
+
+def failing_parts(ctx) -> list:
+    return [pa.Part("ok", _sleeper, sources=("src/a.py",), parallel=True),
+            pa.Part("fail", _sleeper, sources=("src/a.py",), parallel=True),
+            pa.Part("later", _sleeper, sources=("src/a.py",), after=("fail",))]
 
 
 def test_the_dry_run_lists_done_stale_and_left_with_an_estimate(repo: Path) -> None:
