@@ -545,11 +545,13 @@ def compact_records(run: Path) -> bytes:
 
 def restore_runs(ctx: Context, parts: Sequence[Part]) -> Path:
     """The staged runs as a paper folder in ``runs/publish/paper`` (for the benchmarks that read
-    runs): each run's staged files where the folder lacks them."""
+    runs): each run's staged files where the folder lacks them, and each map's synthesis."""
+    maps = set()
     for part in parts:
         bits = part.name.split("/")
         if bits[0] != "grid" or bits[2] == "synthesis":
             continue
+        maps.add(bits[1])
         staged = ctx.staging / part.name / "run"
         run = ctx.work / "paper" / f"map_{bits[1].lower()}" / "runs" / bits[2]
         run.mkdir(parents=True, exist_ok=True)
@@ -558,7 +560,9 @@ def restore_runs(ctx: Context, parts: Sequence[Part]) -> Path:
             if not (run / name).is_file():
                 data = src.read_bytes()
                 (run / name).write_bytes(gzip.decompress(data) if src.suffix == ".gz" else data)
-        restore_synthesis(ctx, bits[1])
+    for world in sorted(maps):
+        if (ctx.staging / "grid" / world / "synthesis" / META).is_file():
+            restore_synthesis(ctx, world)
     return ctx.work / "paper"
 
 

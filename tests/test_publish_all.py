@@ -221,6 +221,35 @@ def test_the_staged_records_assemble_to_amarl_papers_bundle_byte_for_byte(tmp_pa
         "plant_model": 7, "commit": "abc1234", "code_version": "c0de"}
     rows = list(csv.DictReader(gzip.open(out / "map_c" / "episodes.csv.gz", "rt")))
     assert len(rows) == 18 and rows[0]["method"] == "amarl"
+    # The swap's grid step: the assembled records published, the page naming model and commit.
+    synthesis = tmp_path / pa.STAGING_DIR / "grid" / "C" / "synthesis"
+    synthesis.mkdir()
+    from test_paper import ALLOCATION
+
+    (synthesis / "allocation.json").write_text(json.dumps(ALLOCATION))
+    (synthesis / "abstraction.json").write_text(json.dumps(
+        {"world": "C", "provenance": {"cache_key": "publish_all_test"}}))
+    (synthesis / "samples.json.gz").write_bytes(gzip.compress(b'{"holdout": []}', mtime=0))
+    (synthesis / pa.META).write_text(json.dumps({"commit": "def5678", "code_version": "c0de"}))
+    pa.publish_grid(ctx, [*parts, pa.Part("grid/C/synthesis", make=None)])
+    page = (tmp_path / "docs" / "results.md").read_text()
+    assert ("The records come from plant model 7, made from commit abc1234, def5678 (code "
+            "version c0de of the sources") in page
+    published = tmp_path / "docs" / "results" / "map_c"
+    assert (published / "episodes.csv.gz").read_bytes() == paper.bundle(grid).read_bytes()
+    assert paper.check(tmp_path / "docs" / "results", tmp_path / "docs" / "results.md") == []
+    # A run's files for the benchmarks, put back where a run folder lacks them.
+    staged_run = tmp_path / pa.STAGING_DIR / "grid" / "C" / "C__rl__iql__seed0" / "run"
+    staged_run.mkdir()
+    (staged_run / "options.csv.gz").write_bytes(gzip.compress(b"a,b\n1,2\n", mtime=0))
+    (staged_run / "config.json").write_text("{}")
+    pa.restore_runs(ctx, [pa.Part("grid/C/C__rl__iql__seed0", make=None)])
+    back = tmp_path / pa.WORK_DIR / "paper" / "map_c" / "runs" / "C__rl__iql__seed0"
+    assert (back / "options.csv").read_bytes() == b"a,b\n1,2\n"
+    assert (back / "config.json").read_text() == "{}"
+    restored = tmp_path / pa.WORK_DIR / "paper" / "map_c" / "synthesis"
+    assert json.loads((restored / "allocation.json").read_text()) == ALLOCATION
+    assert pa._samples_file(restored / "abstraction.json").read_text() == '{"holdout": []}'
 
 
 def test_the_rerun_holds_every_grid_run_and_benchmark() -> None:
