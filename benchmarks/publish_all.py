@@ -31,10 +31,8 @@ that names the plant model and commit it comes from.
 from __future__ import annotations
 
 import argparse
-import csv
 import gzip
 import hashlib
-import io
 import json
 import os
 import shutil
@@ -528,19 +526,10 @@ def make_run(ctx: Context, part: Part, folder: Path) -> None:
 
 
 def compact_records(run: Path) -> bytes:
-    """A run's episodes as docs/results holds them (``paper.RECORD_FIELDS``), gzipped."""
-    from amarl_sim.experiments.paper import RECORD_FIELDS
+    """A run's episodes as docs/results holds them (``records.run_rows``), gzipped."""
+    from amarl_sim.experiments.records import compress_rows, run_rows
 
-    _, method, learner, seed = run.name.split("__")
-    text = io.StringIO()
-    writer = csv.DictWriter(text, RECORD_FIELDS, lineterminator="\n")
-    writer.writeheader()
-    with (run / "episodes.csv").open(newline="") as f:
-        for r in csv.DictReader(f):
-            writer.writerow({"learner": learner, "method": method,
-                             "seed": seed.removeprefix("seed"),
-                             **{k: r.get(k, "") for k in RECORD_FIELDS[3:]}})
-    return gzip.compress(text.getvalue().encode(), mtime=0)
+    return compress_rows(run_rows(run))
 
 
 def restore_runs(ctx: Context, parts: Sequence[Part]) -> Path:

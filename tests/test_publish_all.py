@@ -192,7 +192,7 @@ def test_the_dry_run_lists_done_stale_and_left_with_an_estimate(repo: Path) -> N
 
 
 def test_the_staged_records_assemble_to_amarl_papers_bundle_byte_for_byte(tmp_path: Path) -> None:
-    from amarl_sim.experiments import paper
+    from amarl_sim.experiments import paper, records
     from amarl_sim.experiments.train import CSV_FIELDS
 
     grid = tmp_path / "paper" / "map_c"
@@ -216,7 +216,7 @@ def test_the_staged_records_assemble_to_amarl_papers_bundle_byte_for_byte(tmp_pa
         (staged / pa.META).write_text(json.dumps({"commit": "abc1234", "code_version": "c0de"}))
         parts.append(pa.Part(f"grid/C/{name}", make=None))
     out = pa.assemble(ctx, parts, tmp_path / "assembled")
-    assert (out / "map_c" / "episodes.csv.gz").read_bytes() == paper.bundle(grid).read_bytes()
+    assert (out / "map_c" / "episodes.csv.gz").read_bytes() == records.bundle(grid).read_bytes()
     assert json.loads((out / "provenance.json").read_text()) == {
         "plant_model": 7, "commit": "abc1234", "code_version": "c0de"}
     rows = list(csv.DictReader(gzip.open(out / "map_c" / "episodes.csv.gz", "rt")))
@@ -236,7 +236,7 @@ def test_the_staged_records_assemble_to_amarl_papers_bundle_byte_for_byte(tmp_pa
     assert ("The records come from plant model 7, made from commit abc1234, def5678 (code "
             "version c0de of the sources") in page
     published = tmp_path / "docs" / "results" / "map_c"
-    assert (published / "episodes.csv.gz").read_bytes() == paper.bundle(grid).read_bytes()
+    assert (published / "episodes.csv.gz").read_bytes() == records.bundle(grid).read_bytes()
     assert paper.check(tmp_path / "docs" / "results", tmp_path / "docs" / "results.md") == []
     # A run's files for the benchmarks, put back where a run folder lacks them.
     staged_run = tmp_path / pa.STAGING_DIR / "grid" / "C" / "C__rl__iql__seed0" / "run"

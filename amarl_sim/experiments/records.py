@@ -34,23 +34,30 @@ RECORD_FIELDS = [
 BUNDLE_NAME = "episodes.csv.gz"
 
 
-def bundle(map_folder: Path) -> Path:
-    """Gather a reproduce folder's runs into ``episodes.csv.gz`` (deterministic bytes)."""
-    rows = []
-    for csv_path in sorted(Path(map_folder, "runs").glob("*/episodes.csv")):
-        _, method, learner, seed = csv_path.parent.name.split("__")
-        with csv_path.open(newline="") as f:
-            for r in csv.DictReader(f):
-                rows.append({
-                    "learner": learner, "method": method, "seed": seed.removeprefix("seed"),
-                    **{k: r.get(k, "") for k in RECORD_FIELDS[3:]},
-                })
+def run_rows(run: Path) -> list[dict[str, str]]:
+    """A run folder's episodes as the records hold them (:data:`RECORD_FIELDS`; the learner,
+    method and seed from the folder's name ``<world>__<method>__<learner>__seed<k>``)."""
+    _, method, learner, seed = Path(run).name.split("__")
+    with (Path(run) / "episodes.csv").open(newline="") as f:
+        return [{"learner": learner, "method": method, "seed": seed.removeprefix("seed"),
+                 **{k: r.get(k, "") for k in RECORD_FIELDS[3:]}} for r in csv.DictReader(f)]
+
+
+def compress_rows(rows: list[dict[str, str]]) -> bytes:
+    """Rows as the bytes of an ``episodes.csv.gz`` (deterministic: no time in the gzip)."""
     text = io.StringIO()
     writer = csv.DictWriter(text, RECORD_FIELDS, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
+    return gzip.compress(text.getvalue().encode(), mtime=0)
+
+
+def bundle(map_folder: Path) -> Path:
+    """Gather a reproduce folder's runs into ``episodes.csv.gz`` (deterministic bytes)."""
+    rows = [row for csv_path in sorted(Path(map_folder, "runs").glob("*/episodes.csv"))
+            for row in run_rows(csv_path.parent)]
     path = Path(map_folder) / BUNDLE_NAME
-    path.write_bytes(gzip.compress(text.getvalue().encode(), mtime=0))
+    path.write_bytes(compress_rows(rows))
     return path
 
 
