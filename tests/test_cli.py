@@ -132,7 +132,9 @@ def test_synth_prints_the_allocation_and_the_mask_envelope(tmp_path: Path, capsy
     assert "AMARL mask: the worst route it allows" in out and "within the bound 0.1" in out
     alloc = json.loads((tmp_path / "allocation.json").read_text())
     assert alloc["mask_within_bound"] and alloc["mask_team_risk"] <= 0.1
-    assert all(r["mask_risk"] >= r["completed_risk"] for r in alloc["robots"])
+    # The worst route the mask allows is at least the verified one (equal where the verified
+    # route is the worst; the two sums are made in other orders, so to rounding).
+    assert all(r["mask_risk"] >= r["completed_risk"] * (1 - 1e-12) for r in alloc["robots"])
 
 
 def test_version_and_defaults_in_help(capsys) -> None:
