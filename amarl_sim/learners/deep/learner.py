@@ -1,0 +1,337 @@
+"""BenchMARL's MAPPO, IPPO and QMIX, driven one patrol episode at a time.
+
+BenchMARL's algorithm classes build the networks, the masked policies and the losses
+(``Mappo``/``Ippo``: a ``ProbabilisticActor`` over a ``MaskedCategorical`` and ``ClipPPOLoss``
+with GAE; ``Qmix``: per-agent Q-networks, ``QValueModule``'s masked argmax, an
+``EGreedyModule`` that explores within the mask, ``QMixer`` and ``QMixerLoss``). BenchMARL's
+``Experiment`` is not used: it collects a fixed number of frames per batch across episode
+boundaries, checkpoints by frames and seeds its envs once, while a run here must record each
+episode as the tabular runs do (its own physics seed, its battery minimum), checkpoint at
+episode boundaries and resume to the same records. So :class:`DeepLearner` gives each
+algorithm what it reads off an experiment (:class:`_Host`) and runs the experiment's training
+step itself (``process_batch``, minibatches, one Adam per loss, gradient clipping, the target
+update), on whole episodes.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from benchmarl.algorithms import IppoConfig, MappoConfig, QmixConfig
+from benchmarl.experiment import ExperimentConfig
+from benchmarl.models.mlp import MlpConfig
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import (
+    Categorical,
+    Composite,
+    LazyTensorStorage,
+    MultiOneHot,
+    RandomSampler,
+    TensorDictReplayBuffer,
+    Unbounded,
+)
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.modules import EGreedyModule
+
+from amarl_sim.learners.base import linear_epsilon
+from amarl_sim.learners.deep import DeepPpoConfig, DeepQmixConfig
+from amarl_sim.learners.deep.task import GROUP, PatrolTorchEnv
+
+#: TorchRL's losses call a loss function with arguments torch deprecates; said once per loss.
+_DEPRECATED = "size_average and reduce args will be deprecated"
+
+
+def configure_torch(seed: int) -> None:
+    """One thread (the cores are shared), deterministic algorithms, the global generator
+    seeded: the same seed gives the same weights and draws."""
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    torch.manual_seed(seed)
+
+
+def patrol_specs(nvec: Sequence[int], n_targets: int, n_agents: int,
+                 state_dim: int) -> dict[str, Composite]:
+    """The specs BenchMARL's algorithms read, as :class:`~amarl_sim.learners.deep.task.PatrolTask`
+    gives them for a plant of this size (tested equal), so that a saved actor is rebuilt
+    without an env.
+
+    Args:
+        nvec: the observation's ``MultiDiscrete`` sizes.
+        n_targets: the depot and the points (the action space adds the no-op).
+        n_agents: robots.
+        state_dim: the team state's length.
+    """
+    n, actions = n_agents, n_targets + 1
+    one_hot = MultiOneHot(nvec=list(nvec), shape=(n, int(sum(nvec))), dtype=torch.float32)
+    return {
+        "observation": Composite({GROUP: Composite(
+            {"observation": Composite({"observation": one_hot}, shape=(n,))}, shape=(n,))}),
+        "action": Composite({GROUP: Composite(
+            {"action": Categorical(n=actions, shape=(n,), dtype=torch.int64)}, shape=(n,))}),
+        "action_mask": Composite({GROUP: Composite(
+            {"action_mask": Categorical(n=2, shape=(n, actions), dtype=torch.bool)},
+            shape=(n,))}),
+        "state": Composite({"state": Unbounded(shape=(state_dim,), dtype=torch.float32)}),
+    }
+
+
+class _Host:
+    """What BenchMARL's ``Algorithm`` reads off its ``Experiment``: the settings, the models,
+    the group and the specs (with the action mask's)."""
+
+    def __init__(self, name: str, settings: Any, specs: dict[str, Composite],
+                 agents: Sequence[str]) -> None:
+        config = ExperimentConfig.get_from_yaml()
+        config.train_device = config.sampling_device = config.buffer_device = "cpu"
+        config.share_policy_params = True
+        config.prefer_continuous_actions = False
+        config.gamma = settings.gamma
+        config.lr = settings.lr
+        config.clip_grad_norm = True
+        config.clip_grad_val = settings.clip_grad_norm
+        config.soft_target_update = True
+        config.polyak_tau = getattr(settings, "polyak_tau", config.polyak_tau)
+        config.loggers = []
+        self.config = config
+        self.model_config = MlpConfig(num_cells=list(settings.hidden_sizes),
+                                      layer_class=torch.nn.Linear,
+                                      activation_class=torch.nn.Tanh)
+        self.critic_model_config = copy.deepcopy(self.model_config)
+        self.critic_model_config.is_critic = True
+        if isinstance(settings, DeepPpoConfig):
+            config_class = MappoConfig if name == "mappo" else IppoConfig
+            self.algorithm_config = config_class(
+                share_param_critic=True, clip_epsilon=settings.clip_epsilon,
+                entropy_coef=settings.entropy_coef, critic_coef=settings.critic_coef,
+                loss_critic_type="l2", lmbda=settings.lmbda, scale_mapping="biased_softplus_1.0",
+                use_tanh_normal=True, minibatch_advantage=False)
+        else:
+            self.algorithm_config = QmixConfig(mixing_embed_dim=settings.mixing_embed_dim,
+                                               delay_value=True, loss_function="l2")
+        self.on_policy = self.algorithm_config.on_policy()
+        self.group_map = {GROUP: list(agents)}
+        self.observation_spec = specs["observation"]
+        self.action_spec = specs["action"]
+        self.action_mask_spec = specs["action_mask"]
+        self.state_spec = specs["state"]
+        self.folder_name = None
+
+
+def _masked_action_check(td: TensorDictBase, who: str) -> None:
+    """Every robot's action is one its mask allows (raises otherwise)."""
+    action = td.get((GROUP, "action"))
+    mask = td.get((GROUP, "action_mask"))
+    allowed = mask.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    if not bool(allowed.all()):
+        raise RuntimeError(f"{who} chose masked actions {action.tolist()} under masks "
+                           f"{mask.int().tolist()}")
+
+
+class DeepLearner:
+    """One deep learner being trained: BenchMARL's algorithm, its optimisers and what it has
+    collected (the on-policy episodes since the last update, or QMIX's replay memory).
+
+    Args:
+        name: ``mappo``, ``ippo`` or ``qmix``.
+        settings: its config (:class:`DeepPpoConfig` or :class:`DeepQmixConfig`).
+        specs: :func:`patrol_specs` of the plant.
+        agents: the robot ids.
+        episodes: the run's length (QMIX's exploration decays over a fraction of it).
+    """
+
+    def __init__(self, name: str, settings: Any, specs: dict[str, Composite],
+                 agents: Sequence[str], episodes: int) -> None:
+        self.name = name
+        self.settings = settings
+        self.episodes = episodes
+        host = _Host(name, settings, specs, agents)
+        self.algorithm = host.algorithm_config.get_algorithm(experiment=host)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=_DEPRECATED)
+            self.loss, self.target_updater = self.algorithm.get_loss_and_updater(GROUP)
+        self.on_policy = host.on_policy
+        self.policy = self.algorithm.get_policy_for_collection()
+        self.actor = self.algorithm.get_policy_for_loss(GROUP)
+        #: QMIX's epsilon-greedy layer (a random allowed action), None for MAPPO and IPPO.
+        self._explore = next((m for m in self.policy.modules() if isinstance(m, EGreedyModule)),
+                             None)
+        self.optimizers = {
+            key: torch.optim.Adam(params, lr=settings.lr, eps=1e-6)
+            for key, params in self.algorithm.get_parameters(GROUP).items()
+        }
+        self.pending: list[TensorDictBase] = []
+        self.buffer = None
+        if not self.on_policy:
+            self.buffer = TensorDictReplayBuffer(
+                storage=LazyTensorStorage(settings.buffer_frames), sampler=RandomSampler(),
+                batch_size=settings.batch_size)
+        self.updates = 0
+
+    # -- acting -----------------------------------------------------------------------------
+
+    def begin_episode(self, episode: int) -> None:
+        """QMIX's exploration for this episode (linear decay over episodes, as the tabular
+        Q-learners')."""
+        if isinstance(self.settings, DeepQmixConfig):
+            s = self.settings
+            eps = linear_epsilon(episode, s.epsilon_start, s.epsilon_end,
+                                    max(1, int(s.epsilon_decay_fraction * self.episodes)))
+            self._explore.eps.fill_(eps)
+
+    def collect(self, env: PatrolTorchEnv, seed: int, battery_required_pct: float,
+                explore: bool = True) -> TensorDictBase:
+        """One episode in ``env`` (reset with ``seed``), every robot acting at every step
+        (busy ones take the no-op, the only action their mask allows); returns its steps,
+        stacked (time first)."""
+        td = env.reset(seed=seed, options={"battery_required_pct": battery_required_pct})
+        kind = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
+        steps = []
+        with torch.no_grad(), set_exploration_type(kind):
+            while True:
+                td = self.policy(td)
+                _masked_action_check(td, self.name)
+                td = env.step(td)
+                steps.append(td)
+                if bool(td.get(("next", "done")).all()):
+                    break
+                td = step_mdp(td, reward_keys=env.reward_keys, done_keys=env.done_keys,
+                              action_keys=env.action_keys)
+        return torch.stack(steps)
+
+    # -- learning ---------------------------------------------------------------------------
+
+    def _processed(self, episode: TensorDictBase) -> TensorDictBase:
+        keep = episode.exclude("info", (GROUP, "info"), ("next", GROUP, "info"))
+        return self.algorithm.process_batch(GROUP, keep)
+
+    def _gradient_step(self, batch: TensorDictBase) -> None:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=_DEPRECATED)
+            losses = self.algorithm.process_loss_vals(GROUP, self.loss(batch))
+        for key, value in losses.items():
+            optimizer = self.optimizers.get(key)
+            if optimizer is None:
+                continue
+            value.backward()
+            params = [p for g in optimizer.param_groups for p in g["params"]]
+            torch.nn.utils.clip_grad_norm_(params, self.settings.clip_grad_norm)
+            optimizer.step()
+            optimizer.zero_grad()
+        if self.target_updater is not None:
+            self.target_updater.step()
+        self.updates += 1
+
+    def end_episode(self, episode: TensorDictBase) -> None:
+        """Learn from the finished episode: MAPPO/IPPO once ``episodes_per_batch`` episodes
+        are in (advantages per episode, then ``epochs`` passes of shuffled minibatches), QMIX
+        ``updates_per_episode`` sampled minibatches from its replay memory."""
+        s = self.settings
+        if self.on_policy:
+            self.pending.append(episode)
+            if len(self.pending) < s.episodes_per_batch:
+                return
+            data = torch.cat([self._processed(e) for e in self.pending]).reshape(-1)
+            self.pending = []
+            for _ in range(s.epochs):
+                for idx in torch.randperm(data.shape[0]).split(s.minibatch_size):
+                    self._gradient_step(data[idx])
+            return
+        self.buffer.extend(self._processed(episode).reshape(-1))
+        if len(self.buffer) < s.batch_size:
+            return
+        for _ in range(s.updates_per_episode):
+            self._gradient_step(self.buffer.sample())
+
+    # -- state ------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs to go on as if never stopped (for ``torch.save``)."""
+        return {
+            "loss": self.loss.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "pending": list(self.pending),
+            "buffer": self.buffer.state_dict() if self.buffer is not None else None,
+            "updates": self.updates,
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        for k, o in self.optimizers.items():
+            o.load_state_dict(state["optimizers"][k])
+        self.pending = list(state["pending"])
+        if self.buffer is not None:
+            self.buffer.load_state_dict(state["buffer"])
+        self.updates = int(state["updates"])
+        torch.set_rng_state(state["torch_rng"])
+
+    def policy_state(self, nvec: Sequence[int], state_dim: int) -> dict[str, Any]:
+        """The actor's weights as JSON (``learner_state.json``, a policy file's
+        ``learner.state``), with the input layout it was built for."""
+        return {
+            "format": "torch.state_dict",
+            "nvec": [int(v) for v in nvec],
+            "state_dim": int(state_dim),
+            "updates": self.updates,
+            "weights": {k: {"shape": list(v.shape), "values": v.flatten().tolist()}
+                        for k, v in self.actor.state_dict().items()
+                        if isinstance(v, torch.Tensor)},
+        }
+
+
+class GreedyActor:
+    """A trained actor rebuilt from :meth:`DeepLearner.policy_state`: the allowed option of
+    highest logit or Q-value."""
+
+    def __init__(self, actor: Any, agents: Sequence[str], nvec: Sequence[int],
+                 n_targets: int) -> None:
+        self.actor = actor
+        self.agents = list(agents)
+        self.nvec = [int(v) for v in nvec]
+        self.n_targets = n_targets
+        self._encode = MultiOneHot(nvec=self.nvec, shape=(sum(self.nvec),), dtype=torch.float32)
+
+    @classmethod
+    def from_state(cls, name: str, settings: Any, agents: Sequence[str], n_targets: int,
+                   state: dict[str, Any]) -> GreedyActor:
+        torch.set_num_threads(1)
+        try:
+            nvec, state_dim = state["nvec"], int(state["state_dim"])
+            specs = patrol_specs(nvec, n_targets, len(agents), state_dim)
+            learner = DeepLearner(name, settings, specs, agents, episodes=1)
+            weights = learner.actor.state_dict()  # its layout, the trained values put in
+            tensors = [k for k, v in weights.items() if isinstance(v, torch.Tensor)]
+            if sorted(tensors) != sorted(state["weights"]):
+                raise ValueError(f"tensors {sorted(state['weights'])}, expected {sorted(tensors)}")
+            for k in tensors:
+                saved = state["weights"][k]
+                weights[k] = torch.tensor(saved["values"], dtype=torch.float32).reshape(
+                    saved["shape"])
+            learner.actor.load_state_dict(weights)
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"not the weights of a {name} actor: {exc}") from None
+        return cls(learner.actor, agents, nvec, n_targets)
+
+    def greedy(self, agent: str, state: Sequence[int], mask: np.ndarray) -> int:
+        n, k = len(self.agents), self.n_targets
+        obs = torch.zeros(n, sum(self.nvec))
+        obs[self.agents.index(agent)] = self._encode.encode(np.asarray(state, dtype=np.int64))
+        full = torch.zeros(n, k + 1, dtype=torch.bool)
+        full[:, k] = True  # the others: the no-op alone
+        row = self.agents.index(agent)
+        full[row, :k] = torch.as_tensor(mask[:k], dtype=torch.bool)
+        full[row, k] = False
+        td = TensorDict({GROUP: TensorDict({"observation": TensorDict(
+            {"observation": obs}, batch_size=(n,)), "action_mask": full}, batch_size=(n,))},
+            batch_size=())
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = self.actor(td)
+        action = int(out.get((GROUP, "action"))[row])
+        if not mask[action]:
+            raise RuntimeError(f"{agent}: the actor chose masked option {action}")
+        return action

@@ -1,0 +1,276 @@
+"""Deep MARL under AMARL (the ``[marl]`` extra): BenchMARL's MAPPO, IPPO and QMIX on the patrol
+task, behind the mask and the shield; the same records, resume and policy files as a table."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from amarl_sim.env import PatrolEnv
+from amarl_sim.experiments import play, train
+from amarl_sim.experiments.train import CSV_FIELDS, OPTION_FIELDS, TrainConfig
+from amarl_sim.learners.deep import DEEP_LEARNERS, deep_config
+from amarl_sim.learners.deep import loop as deep_loop
+from amarl_sim.learners.deep.learner import DeepLearner, GreedyActor, patrol_specs
+from amarl_sim.learners.deep.task import (
+    GROUP,
+    PatrolEnvFactory,
+    PatrolTask,
+    PatrolTorchEnv,
+    state_size,
+)
+
+ALLOCATION_C = {"robot_0": ["p1", "p4"], "robot_1": ["p2", "p3"]}
+DEEP = sorted(DEEP_LEARNERS)
+
+
+def _allocation_file(tmp_path: Path, plant) -> Path:
+    data = {
+        "robots": [{"robot_id": rid, "points": pts} for rid, pts in ALLOCATION_C.items()],
+        "provenance": {"world_hash": plant.world.hash, "fleet_hash": plant.fleet.hash},
+    }
+    f = tmp_path / "allocation.json"
+    f.write_text(json.dumps(data))
+    return f
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open(newline="") as f:
+        return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in csv.DictReader(f)]
+
+
+def _specs(env: PatrolEnv) -> dict:
+    nvec = env.observation_space(env.possible_agents[0])["observation"].nvec
+    return patrol_specs(nvec, len(env.targets), len(env.possible_agents), state_size(env))
+
+
+@pytest.fixture(scope="module")
+def wrapped(plant_c):
+    penv = PatrolEnv(plant_c, allocation=ALLOCATION_C)
+    env = PatrolTorchEnv(penv)
+    yield penv, env
+    env.close()
+
+
+def test_the_task_exposes_the_mask_to_benchmarl(wrapped) -> None:
+    penv, env = wrapped
+    task = PatrolTask("C", {"make_env": None})
+    mask_spec = task.action_mask_spec(env)
+    assert mask_spec is not None
+    assert list(mask_spec.keys(True, True)) == [(GROUP, "action_mask")]
+    assert mask_spec[GROUP, "action_mask"].shape == (2, penv.noop_action + 1)
+    assert mask_spec[GROUP, "action_mask"].dtype == torch.bool
+    assert list(task.observation_spec(env).keys(True, True)) == [(GROUP, "observation",
+                                                                   "observation")]
+    assert task.action_spec(env)[GROUP, "action"].space.n == penv.noop_action + 1
+    # The specs a saved actor is rebuilt from are the task's.
+    specs = _specs(penv)
+    assert specs["observation"] == task.observation_spec(env)
+    assert specs["action_mask"] == mask_spec
+    assert specs["action"] == task.action_spec(env)
+    assert specs["state"] == task.state_spec(env)
+    # Each algorithm reads the mask: a masked categorical, or a masked argmax and exploration.
+    for name in DEEP:
+        lrn = DeepLearner(name, deep_config(name), specs, penv.possible_agents, 10)
+        assert (GROUP, "action_mask") in lrn.policy.in_keys, name
+        masked = [getattr(m, "distribution_class", None) for m in lrn.policy.modules()]
+        keys = [getattr(m, "action_mask_key", None) for m in lrn.policy.modules()]
+        assert (any(c is not None and c.__name__ == "MaskedCategorical" for c in masked)
+                or (GROUP, "action_mask") in keys), name
+
+
+def test_the_task_runs_in_benchmarls_own_experiment(plant_c, tmp_path: Path) -> None:
+    from benchmarl.algorithms import MappoConfig
+    from benchmarl.experiment import Experiment, ExperimentConfig
+    from benchmarl.models.mlp import MlpConfig
+
+    # The env raises on any masked action: BenchMARL's collector acts within the mask.
+    task = PatrolTask("C", {"make_env": PatrolEnvFactory(plant_c, ALLOCATION_C)})
+    cfg = ExperimentConfig.get_from_yaml()
+    cfg.loggers, cfg.evaluation, cfg.render, cfg.create_json = [], False, False, False
+    cfg.sampling_device = cfg.train_device = cfg.buffer_device = "cpu"
+    cfg.prefer_continuous_actions, cfg.checkpoint_at_end = False, False
+    cfg.on_policy_collected_frames_per_batch, cfg.on_policy_n_envs_per_worker = 24, 1
+    cfg.on_policy_minibatch_size, cfg.on_policy_n_minibatch_iters = 12, 1
+    cfg.max_n_frames, cfg.save_folder = 48, str(tmp_path)
+    torch.manual_seed(0)
+    exp = Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(),
+                     model_config=MlpConfig.get_from_yaml(), seed=0, config=cfg)
+    assert exp.action_mask_spec is not None
+    exp.run()
+    assert exp.total_frames == 48
+
+
+def test_every_robot_stays_in_the_env_until_the_episode_ends(wrapped) -> None:
+    # torchrl 0.11's wrapper fills the masks of agents that left with ones (fixed in 0.13):
+    # no robot leaves before the end, and the end's masks are the env's, the no-op alone.
+    penv, env = wrapped
+    torch.manual_seed(1)
+    td = env.reset(seed=3)
+    noop = penv.noop_action
+    for _ in range(200):
+        assert bool(td[GROUP, "mask"].all())
+        for k, rid in enumerate(penv.possible_agents):
+            assert td[GROUP, "action_mask"][k].int().tolist() == penv._offered[rid].tolist()
+        td = env.step(env.rand_action(td))
+        if bool(td["next", "done"].all()):
+            break
+        assert penv.agents == penv.possible_agents
+        td = td["next"]
+    else:
+        pytest.fail("the episode did not end in 200 steps")
+    final = td["next", GROUP, "action_mask"]
+    assert penv.agents == []
+    assert final.int().tolist() == [[int(a == noop) for a in range(noop + 1)]] * 2
+
+
+@pytest.fixture(scope="module")
+def learners(wrapped):
+    penv, _ = wrapped
+    specs = _specs(penv)
+    return {name: DeepLearner(name, deep_config(name), specs, penv.possible_agents, 10)
+            for name in DEEP}
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), data=st.data())
+def test_a_masked_action_is_never_taken(learners, seed: int, data) -> None:
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    name = data.draw(st.sampled_from(DEEP))
+    lrn = learners[name]
+    n_actions, width = 6, 26  # Map C: the depot, p1..p4, the no-op; a 26-entry one-hot
+    masks = np.array(data.draw(st.lists(
+        st.lists(st.booleans(), min_size=n_actions, max_size=n_actions).filter(any),
+        min_size=2, max_size=2)))
+    gen = torch.Generator().manual_seed(seed)
+    obs = (torch.rand(2, width, generator=gen) < 0.3).float()
+    torch.manual_seed(seed)
+    if lrn._explore is not None:
+        lrn._explore.eps.fill_(data.draw(st.sampled_from([0.0, 0.5, 1.0])))
+    td = TensorDict({GROUP: TensorDict({
+        "observation": TensorDict({"observation": obs}, batch_size=(2,)),
+        "action_mask": torch.as_tensor(masks)}, batch_size=(2,))}, batch_size=())
+    for kind in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
+        with torch.no_grad(), set_exploration_type(kind):
+            out = lrn.policy(td.clone())
+        actions = out[GROUP, "action"].tolist()
+        assert all(masks[k, a] for k, a in enumerate(actions)), (name, kind, actions, masks)
+
+
+def test_a_greedy_actor_picks_the_best_allowed_option(learners, wrapped) -> None:
+    penv, _ = wrapped
+    nvec = penv.observation_space("robot_0")["observation"].nvec
+    lrn = learners["mappo"]
+    actor = GreedyActor.from_state("mappo", deep_config("mappo"), penv.possible_agents,
+                                   len(penv.targets), lrn.policy_state(nvec, state_size(penv)))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        state = [int(rng.integers(0, n)) for n in nvec]
+        mask = rng.random(len(penv.targets)) < 0.5
+        if not mask.any():
+            mask[0] = True
+        assert mask[actor.greedy("robot_1", state, mask)]
+
+
+@pytest.fixture(scope="module")
+def shielded_runs(tmp_path_factory, plant_c):
+    out = tmp_path_factory.mktemp("deep_shield")
+    runs = {}
+    for name in DEEP:
+        cfg = TrainConfig(world="C", learner=name, method="amarl-shield", episodes=6, seed=0,
+                          out=str(out / name), progress=False,
+                          learner_config=({"episodes_per_batch": 2} if name != "qmix" else
+                                          {"batch_size": 16}))
+        runs[name] = Path(train.run(cfg).out)
+    return runs
+
+
+@pytest.mark.parametrize("name", DEEP)
+def test_a_short_shielded_run_on_map_c_stays_under_the_bound(shielded_runs, name) -> None:
+    out = shielded_runs[name]
+    with (out / "episodes.csv").open(newline="") as f:
+        assert next(csv.reader(f)) == CSV_FIELDS
+    with (out / "options.csv").open(newline="") as f:
+        assert next(csv.reader(f)) == OPTION_FIELDS
+    rows = _rows(out / "episodes.csv")
+    assert len(rows) == 6 * 2
+    assert all(float(r["team_risk"]) <= 0.1 for r in rows)
+    assert all(r["risk_violation"] == "0" for r in rows)
+    assert {r["outcome"] for r in rows} <= {"success", "failure", "stopped"}
+    assert _rows(out / "options.csv")
+    resolved = deep_config(name, json.loads((out / "learner_config.json").read_text()))
+    assert resolved == deep_config(name, {"episodes_per_batch": 2} if name != "qmix" else
+                                   {"batch_size": 16})
+
+
+@pytest.mark.parametrize("name", DEEP)
+def test_a_saved_deep_policy_plays(shielded_runs, name) -> None:
+    out = shielded_runs[name]
+    data = json.loads((out / "policy.json").read_text())
+    assert data["learner"]["name"] == name and data["method"] == "amarl-shield"
+    assert data["learner"]["state"]["weights"] and data["learner"]["config"]
+    alloc = json.loads((out / "allocation.json").read_text())
+    assert data["world"]["hash"] == alloc["provenance"]["world_hash"]
+    report = play.run(play.PlayConfig(policy=str(out / "policy.json"), episodes=1,
+                                      progress=False))
+    assert report["learner"] == name
+    assert report["summary"]["risk_violations"] == 0
+    assert report["episodes"][0]["outcome"] in ("success", "failure", "stopped")
+
+
+@pytest.mark.parametrize("name", DEEP)
+def test_same_seed_same_records_and_a_killed_run_resumes_to_them(tmp_path: Path, plant_c,
+                                                                 monkeypatch, name) -> None:
+    allocation = str(_allocation_file(tmp_path, plant_c))
+    # Updates before the kill, and (on-policy) an episode collected but not learned from yet.
+    settings = {"episodes_per_batch": 2} if name != "qmix" else {"batch_size": 8}
+
+    def cfg(folder: str) -> TrainConfig:
+        return TrainConfig(world="C", learner=name, method="amarl", episodes=5, seed=2,
+                           out=str(tmp_path / folder), progress=False,
+                           allocation_file=allocation, learner_config=settings)
+
+    whole = [Path(train.run(cfg(f)).out) for f in ("a", "b")]
+    real = deep_loop._save_checkpoint
+
+    def dying(out, episodes_done, state):
+        real(out, episodes_done, state)
+        if episodes_done == 3:
+            raise KeyboardInterrupt  # killed after the third episode
+
+    monkeypatch.setattr(deep_loop, "_save_checkpoint", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train.run(cfg("killed"))
+    monkeypatch.setattr(deep_loop, "_save_checkpoint", real)
+    assert len(_rows(tmp_path / "killed" / "episodes.csv")) == 3 * 2
+    resumed = Path(train.run(cfg("killed")).out)
+    for f in ("episodes.csv", "options.csv"):
+        assert _rows(whole[0] / f) == _rows(whole[1] / f) == _rows(resumed / f), f
+    weights = [json.loads((d / "learner_state.json").read_text()) for d in (*whole, resumed)]
+    assert weights[0] == weights[1] == weights[2]
+    assert weights[0]["updates"] > 0
+
+
+def test_the_default_install_imports_no_torch_and_the_deep_learners_no_torchvision() -> None:
+    code = (
+        "import sys\n"
+        "import amarl_sim.cli, amarl_sim.experiments.train, amarl_sim.experiments.play\n"
+        "import amarl_sim.learners.deep\n"
+        "assert 'torch' not in sys.modules, 'torch imported without a deep learner'\n"
+        "import amarl_sim.learners.deep.loop, amarl_sim.learners.deep.learner\n"
+        "assert 'torch' in sys.modules\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'torchvision')\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
