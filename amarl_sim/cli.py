@@ -314,8 +314,9 @@ def _on_off(text: str) -> bool:
 
 def _learners() -> list[str]:
     from amarl_sim.learners import LEARNERS
+    from amarl_sim.learners.deep import DEEP_LEARNERS
 
-    return list(LEARNERS)
+    return [*LEARNERS, *DEEP_LEARNERS]
 
 
 def _methods() -> list[str]:

@@ -27,6 +27,7 @@ from amarl_sim.experiments.methods import METHODS, Method
 from amarl_sim.fleet import Fleet
 from amarl_sim.learners import LEARNERS, Learner, make_learner
 from amarl_sim.synthesis.checks import check_allocation_table
+from amarl_sim.learners.deep import DEEP_LEARNERS, make_deep_learner
 from amarl_sim.util.cachefile import write_text_atomic
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import World
@@ -107,8 +108,9 @@ class Policy:
     def learner(self) -> Learner:
         """The trained learner, restored from its state (its ``greedy`` is the policy)."""
         lrn = self.data["learner"]
-        learner = make_learner(lrn["name"], self.data["fleet"]["robots"],
-                               len(self.data["actions"]), lrn["config"])
+        make = make_deep_learner if lrn["name"] in DEEP_LEARNERS else make_learner
+        learner = make(lrn["name"], self.data["fleet"]["robots"], len(self.data["actions"]),
+                       lrn["config"])
         try:
             learner.load_state_dict(lrn["state"])
         except (KeyError, TypeError, ValueError) as exc:
@@ -159,7 +161,7 @@ def build(run_dir: str | Path, files: PlantFiles | None = None) -> dict[str, Any
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(str(run / "config.json"), "(top level)", f"not a run config: {exc}",
                           "give the folder amarl train wrote") from None
-    if learner_name not in LEARNERS:  # one registered from outside, not in this process
+    if learner_name not in (*LEARNERS, *DEEP_LEARNERS):  # one registered from outside
         raise ConfigError(str(run / "config.json"), "learner", f"unknown learner "
                           f"{learner_name!r}; this program has {', '.join(LEARNERS)}",
                           _REGISTER)
@@ -291,7 +293,7 @@ def read(path: str | Path) -> Policy:
     unregistered = f"unknown learner {name!r}; this program has {', '.join(LEARNERS)}"
     checks = (
         ("method", data["method"] in METHODS, f"unknown method {data['method']!r}"),
-        ("learner.name", name in LEARNERS, unregistered),
+        ("learner.name", name in (*LEARNERS, *DEEP_LEARNERS), unregistered),
         ("allocation", (data["method"] == "rl") == (data.get("allocation") is None),
          "an allocation goes with an AMARL policy, and only with one"),
         ("shield.abstraction",

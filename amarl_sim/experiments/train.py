@@ -33,6 +33,7 @@ from amarl_sim.experiments.methods import Method
 from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.learners import LEARNERS, learner_entry, make_learner
 from amarl_sim.plant import PlantFiles, read_plant_files
+from amarl_sim.learners.deep import DEEP_LEARNERS, is_deep
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
 from amarl_sim.synthesis.checks import check_allocation_table
 from amarl_sim.synthesis.shield import Shield
@@ -93,9 +94,9 @@ class TrainConfig:
         if not isinstance(self.fleet, str):
             raise ConfigError("train", "fleet", f"expected robot types, got {self.fleet!r}",
                               'give them as "runner,runner" or ["runner", "runner"]')
-        if self.learner not in LEARNERS:
+        if self.learner not in LEARNERS and not is_deep(self.learner):
             raise ConfigError("train", "learner", f"unknown learner {self.learner!r}",
-                              f"use one of: {', '.join(LEARNERS)}")
+                              f"use one of: {', '.join([*LEARNERS, *DEEP_LEARNERS])}")
         if self.method not in tuple(Method):
             raise ConfigError("train", "method", f"unknown method {self.method!r}",
                               f"use one of: {', '.join(Method)}")
@@ -281,6 +282,10 @@ def _train(cfg: TrainConfig, out: Path, files: PlantFiles) -> TrainResult:
             shield = _load_shield(cfg, plant, out, allocation, alloc_data)
     env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield,
                     noise=cfg.noise)
+    if is_deep(cfg.learner):  # a network: its own loop, the same records (docs/deep_marl.md)
+        from amarl_sim.learners.deep.loop import train_deep
+
+        return train_deep(cfg, out, plant, env)
     agents = list(plant.fleet.robot_ids)
     learner_cfg = {**learner_entry(cfg.learner).mission_defaults(cfg.episodes),
                    **cfg.learner_config}
