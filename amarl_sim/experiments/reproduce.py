@@ -31,6 +31,7 @@ from amarl_sim.experiments.paper_grid import PAPER_FLEETS, PAPER_LEARNERS
 from amarl_sim.experiments.train import TrainConfig
 from amarl_sim.learners import LEARNERS, LearnerEntry, learner_entry, register_learner
 from amarl_sim.plant import PlantFiles, read_plant_files
+from amarl_sim.learners.deep import DEEP_LEARNERS, is_deep
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.util.outpaths import check_output_dir
 from amarl_sim.util.yamlfile import read_yaml
@@ -98,9 +99,9 @@ class ReproduceConfig:
             raise ConfigError("reproduce", "workers", f"must be >= 1, got {self.workers}",
                               "give --workers (or workers: in a settings file) 1 or more")
         for name in self.learners:
-            if name not in LEARNERS:
+            if name not in LEARNERS and not is_deep(name):
                 raise ConfigError("reproduce", "learners", f"unknown learner {name!r}",
-                                  f"use one of: {', '.join(LEARNERS)}")
+                                  f"use one of: {', '.join([*LEARNERS, *DEEP_LEARNERS])}")
         if not self.methods:
             raise ConfigError("reproduce", "methods", "no method given",
                               f"use one or more of: {', '.join(Method)}")
@@ -229,13 +230,13 @@ class RunTask:
 
     cfg: TrainConfig
     files: PlantFiles
-    learner: LearnerEntry
+    learner: LearnerEntry | None  # None: a deep learner (amarl_sim.learners.deep)
 
 
 def _run_one(task: RunTask) -> str:
     from amarl_sim.experiments.train import run
 
-    if task.learner.name not in LEARNERS:
+    if task.learner is not None and task.learner.name not in LEARNERS:
         register_learner(task.learner.config_class, task.learner.learner_class,
                          title=task.learner.title, mission_defaults=task.learner.mission_defaults)
     run(task.cfg, task.files)
@@ -402,7 +403,7 @@ def run_grids(grids: list[Grid], *, backend: str = Backend.LOCAL, workers: int =
 
                     tqdm.write(line, file=sys.stderr)
         names = [j.run_name for j in todo]
-        tasks = [RunTask(j, files[id(j)] or grid_files_of(j), learner_entry(j.learner))
+        tasks = [RunTask(j, files[id(j)] or grid_files_of(j), LEARNERS.get(j.learner))
                  for j in todo]
         run_tasks(_run_one, tasks, backend=backend, workers=workers, address=address,
                   retries=retries, names=names, on_done=lambda i: bar.run_done(names[i]),
