@@ -6,7 +6,8 @@ deep learners (and, with ``--tabular``, tabular learners beside them) into
 run's records and writes, per map, learner and method: episodes, success in the last 50,
 episodes to the first success, episodes over the risk bound and robot-episodes under the
 battery minimum over all episodes (exploration included) with 95 % Clopper-Pearson intervals,
-wall time, and episodes and options per second. Results: ``benchmarks/results/deep_marl.md``
+wall time, and episodes and options per second; then frames per second of the env alone
+beside each learner collecting and learning (``--speed-episodes``). Results: ``benchmarks/results/deep_marl.md``
 and ``.json``.
 
     .venv/bin/python benchmarks/deep_marl.py --maps C,A,B --seeds 3 --episodes 400 --workers 2
@@ -97,6 +98,61 @@ def run_map(world: str, seeds: int, episodes: int, workers: int, learners: tuple
     return figures
 
 
+def speed(world: str, episodes: int, out: Path) -> dict:
+    """Frames (env steps) per second on ``world`` under AMARL, side by side in one process:
+    TorchRL's random masked policy (the env alone) and each deep learner collecting and
+    learning, the same episodes' seeds for each."""
+    import time
+
+    import torch
+    from torchrl.envs.utils import step_mdp
+
+    from amarl_sim.env import PatrolEnv
+    from amarl_sim.experiments.paper_grid import PAPER_FLEETS
+    from amarl_sim.learners.deep import deep_config
+    from amarl_sim.learners.deep.learner import DeepLearner, configure_torch, patrol_specs
+    from amarl_sim.learners.deep.task import PatrolTorchEnv, state_size
+    from amarl_sim.plant import load_plant
+
+    fleet = PAPER_FLEETS[world]
+    plant = load_plant(world, fleet, progress=False)
+    alloc_file = out / f"map_{world.lower()}" / "synthesis" / "allocation.json"
+    if not alloc_file.exists():
+        raise SystemExit(f"{alloc_file}: no allocation; run the map's grid with amarl first")
+    visits = plant.world.mission.visits_per_point
+    quotas = {r["robot_id"]: {p: int(r.get("visits", {}).get(p, visits)) for p in r["points"]}
+              for r in json.loads(alloc_file.read_text())["robots"]}
+    penv = PatrolEnv(plant, allocation=quotas)
+    env = PatrolTorchEnv(penv)
+    configure_torch(0)
+    result = {}
+    t0, frames = time.perf_counter(), 0
+    for e in range(episodes):
+        td = env.reset(seed=e)
+        while True:
+            td = env.step(env.rand_action(td))
+            frames += 1
+            if bool(td["next", "done"].all()):
+                break
+            td = step_mdp(td, reward_keys=env.reward_keys, done_keys=env.done_keys,
+                          action_keys=env.action_keys)
+    result["env alone"] = round(frames / (time.perf_counter() - t0), 2)
+    nvec = penv.observation_space(penv.possible_agents[0])["observation"].nvec
+    specs = patrol_specs(nvec, len(penv.targets), len(penv.possible_agents), state_size(penv))
+    for name in DEEP:
+        torch.manual_seed(0)
+        lrn = DeepLearner(name, deep_config(name), specs, penv.possible_agents, episodes)
+        t0, frames = time.perf_counter(), 0
+        for e in range(episodes):
+            lrn.begin_episode(e)
+            traj = lrn.collect(env, seed=e, battery_required_pct=0.0)
+            lrn.end_episode(traj)
+            frames += traj.shape[0]
+        result[name] = round(frames / (time.perf_counter() - t0), 2)
+    env.close()
+    return result
+
+
 def _commit() -> str:
     try:
         out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
@@ -138,6 +194,16 @@ def write_results(res: dict, stem: Path) -> None:
                 f"{f['battery_violations']} / {f['robot_episodes']} ({blo:.3f}-{bhi:.3f}) | "
                 f"{f['wall_s']} |")
         lines.append("")
+    if res.get("speed"):
+        lines += ["## Frames per second, with and without learning", "",
+                  f"Map {a['speed_map']} under AMARL, {a['speed_episodes']} episodes each, one "
+                  "process, one torch thread: TorchRL's random masked policy (the env alone) "
+                  "and each learner collecting and learning.", "",
+                  "| | frames/s | of the env alone |", "|---|---|---|"]
+        alone = res["speed"]["env alone"]
+        for k, v in res["speed"].items():
+            lines.append(f"| {k} | {v} | {v / alone:.2f} |")
+        lines.append("")
     stem.with_suffix(".md").write_text("\n".join(lines))
 
 
@@ -152,6 +218,9 @@ def main() -> None:
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--out", default="runs/deep_marl", help="the grids' folder")
     ap.add_argument("--results", default=str(RESULTS / "deep_marl"), help="output stem")
+    ap.add_argument("--speed-map", default="C", help="the map of the frames/s comparison")
+    ap.add_argument("--speed-episodes", type=int, default=20,
+                    help="episodes per side of the frames/s comparison (0: none)")
     args = ap.parse_args()
     import benchmarl
     import torch
@@ -167,6 +236,8 @@ def main() -> None:
         "maps": {m: run_map(m, args.seeds, args.episodes, args.workers, learners, methods,
                             Path(args.out)) for m in maps},
     }
+    if args.speed_episodes > 0:
+        res["speed"] = speed(args.speed_map.upper(), args.speed_episodes, Path(args.out))
     write_results(res, Path(args.results))
     print(Path(args.results).with_suffix(".md").read_text())
 
