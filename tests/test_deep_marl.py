@@ -183,15 +183,22 @@ def test_a_greedy_actor_picks_the_best_allowed_option(learners, wrapped) -> None
         assert mask[actor.greedy("robot_1", state, mask)]
 
 
+#: The shielded runs' settings: updates within their six episodes.
+SHORT = {"mappo": {}, "ippo": {"episodes_per_batch": 2}, "qmix": {"batch_size": 16}}
+
+
 @pytest.fixture(scope="module")
 def shielded_runs(tmp_path_factory, plant_c):
+    from amarl_sim.cli import main
+
     out = tmp_path_factory.mktemp("deep_shield")
-    runs = {}
-    for name in DEEP:
+    # MAPPO as a user runs it, on the command line (its defaults: an update after 4 episodes).
+    assert main(["train", "C", "--learner", "mappo", "--method", "amarl-shield", "--episodes",
+                 "6", "--seed", "0", "--out", str(out / "mappo")]) == 0
+    runs = {"mappo": out / "mappo"}
+    for name in ("ippo", "qmix"):
         cfg = TrainConfig(world="C", learner=name, method="amarl-shield", episodes=6, seed=0,
-                          out=str(out / name), progress=False,
-                          learner_config=({"episodes_per_batch": 2} if name != "qmix" else
-                                          {"batch_size": 16}))
+                          out=str(out / name), progress=False, learner_config=SHORT[name])
         runs[name] = Path(train.run(cfg).out)
     return runs
 
@@ -210,8 +217,8 @@ def test_a_short_shielded_run_on_map_c_stays_under_the_bound(shielded_runs, name
     assert {r["outcome"] for r in rows} <= {"success", "failure", "stopped"}
     assert _rows(out / "options.csv")
     resolved = deep_config(name, json.loads((out / "learner_config.json").read_text()))
-    assert resolved == deep_config(name, {"episodes_per_batch": 2} if name != "qmix" else
-                                   {"batch_size": 16})
+    assert resolved == deep_config(name, SHORT[name])
+    assert json.loads((out / "learner_state.json").read_text())["updates"] > 0
 
 
 @pytest.mark.parametrize("name", DEEP)
@@ -274,3 +281,31 @@ def test_the_default_install_imports_no_torch_and_the_deep_learners_no_torchvisi
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_a_kill_between_the_two_checkpoint_writes_leaves_the_named_state(tmp_path: Path) -> None:
+    deep_loop._save_checkpoint(tmp_path, 3, {"episode": 3})
+    named = json.loads((tmp_path / "checkpoint.json").read_text())
+    # The next episode's torch state is written, then the process dies before the JSON.
+    other = tmp_path / deep_loop.STATE_FILES[4 % 2]
+    torch.save({"episode": 4}, other)
+    assert other.name != named["learner"]["file"]
+    assert deep_loop._torch_state(tmp_path, named) == {"episode": 3}
+    (tmp_path / named["learner"]["file"]).write_bytes(b"damaged")
+    with pytest.raises(ValueError, match="sha256"):
+        deep_loop._torch_state(tmp_path, named)
+
+
+def test_steps_discount_by_their_simulated_seconds(learners, wrapped) -> None:
+    penv, env = wrapped
+    lrn = learners["mappo"]
+    episode = lrn.collect(env, seed=5, battery_required_pct=0.0)
+    units = episode["steps_to_next_obs"].flatten()
+    unit_s = lrn.settings.time_unit_s
+    assert float(units.sum()) * unit_s == pytest.approx(penv.episode_report()["sim_time_s"])
+    assert torch.equal(episode[GROUP, "steps_to_next_obs"][:, 0, 0], units)
+    # GAE raises gamma to them: with every step one unit long the advantages differ.
+    one_unit = episode.clone()
+    one_unit[GROUP, "steps_to_next_obs"].fill_(1.0)
+    smdp = lrn._processed(episode.clone())[GROUP, "advantage"]
+    assert not torch.allclose(smdp, lrn._processed(one_unit)[GROUP, "advantage"])

@@ -39,7 +39,9 @@ class DeepPpoConfig:
     Args:
         hidden_sizes: the MLP's hidden layers (actor and critic alike).
         lr: Adam's learning rate.
-        gamma: discount per step (a step ends at least one robot's option).
+        gamma: discount per ``time_unit_s`` of simulated time (SMDP: a step that takes
+            ``t`` seconds discounts by ``gamma ** (t / time_unit_s)``, as the tables do).
+        time_unit_s: the discount's unit of simulated time (s).
         lmbda: GAE's lambda.
         clip_epsilon: PPO's ratio clip.
         entropy_coef: weight of the policy's entropy bonus.
@@ -52,7 +54,8 @@ class DeepPpoConfig:
 
     hidden_sizes: tuple[int, ...] = (64, 64)
     lr: float = 3e-4
-    gamma: float = 0.99
+    gamma: float = 0.95
+    time_unit_s: float = 10.0
     lmbda: float = 0.9
     clip_epsilon: float = 0.2
     entropy_coef: float = 0.01
@@ -64,8 +67,8 @@ class DeepPpoConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
-        for name in ("lr", "clip_epsilon", "clip_grad_norm", "episodes_per_batch", "epochs",
-                     "minibatch_size"):
+        for name in ("lr", "time_unit_s", "clip_epsilon", "clip_grad_norm",
+                     "episodes_per_batch", "epochs", "minibatch_size"):
             _positive(f"{type(self).__name__}.{name}", getattr(self, name))
         for name in ("gamma", "lmbda"):
             _fraction(f"{type(self).__name__}.{name}", getattr(self, name))
@@ -78,7 +81,8 @@ class DeepQmixConfig:
     Args:
         hidden_sizes: the agent network's hidden layers.
         lr: Adam's learning rate.
-        gamma: discount per step.
+        gamma: discount per ``time_unit_s`` of simulated time (SMDP, as MAPPO's).
+        time_unit_s: the discount's unit of simulated time (s).
         mixing_embed_dim: the mixer's embedding size.
         buffer_frames: replay memory, in env steps.
         batch_size: frames per gradient step.
@@ -92,7 +96,8 @@ class DeepQmixConfig:
 
     hidden_sizes: tuple[int, ...] = (64, 64)
     lr: float = 5e-4
-    gamma: float = 0.99
+    gamma: float = 0.95
+    time_unit_s: float = 10.0
     mixing_embed_dim: int = 32
     buffer_frames: int = 20_000
     batch_size: int = 64
@@ -105,7 +110,7 @@ class DeepQmixConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
-        for name in ("lr", "mixing_embed_dim", "buffer_frames", "batch_size",
+        for name in ("lr", "time_unit_s", "mixing_embed_dim", "buffer_frames", "batch_size",
                      "updates_per_episode", "clip_grad_norm"):
             _positive(f"DeepQmixConfig.{name}", getattr(self, name))
         for name in ("gamma", "polyak_tau", "epsilon_start", "epsilon_end",

@@ -160,6 +160,8 @@ class DeepLearner:
         #: QMIX's epsilon-greedy layer (a random allowed action), None for MAPPO and IPPO.
         self._explore = next((m for m in self.policy.modules() if isinstance(m, EGreedyModule)),
                              None)
+        if self.on_policy:  # GAE reads the per-agent step lengths, QMIX's TD(0) the team's
+            self.loss.value_estimator.set_keys(steps_to_next_obs=(GROUP, "steps_to_next_obs"))
         self.optimizers = {
             key: torch.optim.Adam(params, lr=settings.lr, eps=1e-6)
             for key, params in self.algorithm.get_parameters(GROUP).items()
@@ -190,18 +192,26 @@ class DeepLearner:
         stacked (time first)."""
         td = env.reset(seed=seed, options={"battery_required_pct": battery_required_pct})
         kind = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
-        steps = []
+        steps, seconds = [], []
         with torch.no_grad(), set_exploration_type(kind):
             while True:
                 td = self.policy(td)
                 _masked_action_check(td, self.name)
+                t0 = env.patrol.ms.time_s
                 td = env.step(td)
                 steps.append(td)
+                seconds.append(env.patrol.ms.time_s - t0)
                 if bool(td.get(("next", "done")).all()):
                     break
                 td = step_mdp(td, reward_keys=env.reward_keys, done_keys=env.done_keys,
                               action_keys=env.action_keys)
-        return torch.stack(steps)
+        episode = torch.stack(steps)
+        # SMDP: each step discounts by gamma ** (its simulated seconds / time_unit_s).
+        units = torch.tensor(seconds, dtype=torch.float32) / self.settings.time_unit_s
+        n = episode.get(GROUP).shape[-1]
+        episode.set("steps_to_next_obs", units.unsqueeze(-1))
+        episode.set((GROUP, "steps_to_next_obs"), units.view(-1, 1, 1).expand(-1, n, 1).clone())
+        return episode
 
     # -- learning ---------------------------------------------------------------------------
 

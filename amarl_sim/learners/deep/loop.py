@@ -147,9 +147,11 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> Any:
             recent.append(report["outcome"] == "success")
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(success=f"{sum(recent[-20:]) / len(recent[-20:]):.2f}",
-                                risk=f"{report['team_risk']:.3f}",
-                                fps=f"{frames / (time.perf_counter() - t_start):.1f}")
+                bar.set_postfix({
+                    "success": f"{sum(recent[-20:]) / len(recent[-20:]):.2f}",
+                    "risk": f"{report['team_risk']:.3f}",
+                    "frames/s": f"{frames / (time.perf_counter() - t_start):.1f}",
+                })
     if bar is not None:
         bar.close()
     env.close()
