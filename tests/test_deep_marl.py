@@ -309,3 +309,12 @@ def test_steps_discount_by_their_simulated_seconds(learners, wrapped) -> None:
     one_unit[GROUP, "steps_to_next_obs"].fill_(1.0)
     smdp = lrn._processed(episode.clone())[GROUP, "advantage"]
     assert not torch.allclose(smdp, lrn._processed(one_unit)[GROUP, "advantage"])
+
+
+def test_a_deep_learner_with_the_monitor_is_refused_before_any_planning() -> None:
+    from amarl_sim.util.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="not wired to the deep learners"):
+        TrainConfig(world="C", learner="qmix", method="amarl", monitor=True)
+    with pytest.raises(ConfigError, match="mappo, ippo, qmix"):
+        TrainConfig(world="C", learner="vdn")

@@ -106,6 +106,10 @@ class TrainConfig:
         if self.seed < 0:
             raise ConfigError("train", "seed", f"must be >= 0, got {self.seed}")
         check_run_seed(self.seed, self.episodes, "train", "seed")
+        if is_deep(self.learner) and (self.monitor or self.scenario):
+            raise ConfigError("train", "monitor", f"the runtime monitor and scenarios are not "
+                              f"wired to the deep learners yet ({self.learner})",
+                              "train a tabular learner (iql, team_q, wolf_phc) with them")
         if self.monitor and not self.method.constrained:
             raise ConfigError("train", "monitor", "the monitor compares the plant with the "
                               "allocation's abstraction, which RL has none of",

@@ -85,10 +85,6 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> Any:
     """
     from amarl_sim.experiments import train as tabular
 
-    if cfg.monitor or cfg.scenario:
-        raise ConfigError("train", "monitor", f"the runtime monitor and scenarios are not wired "
-                          f"to the deep learners yet ({cfg.learner})",
-                          "train a tabular learner (iql, team_q, wolf_phc) with --monitor")
     try:
         from amarl_sim.learners.deep.learner import DeepLearner, configure_torch, patrol_specs
         from amarl_sim.learners.deep.task import PatrolTorchEnv, state_size
