@@ -318,3 +318,29 @@ def test_a_deep_learner_with_the_monitor_is_refused_before_any_planning() -> Non
         TrainConfig(world="C", learner="qmix", method="amarl", monitor=True)
     with pytest.raises(ConfigError, match="mappo, ippo, qmix"):
         TrainConfig(world="C", learner="vdn")
+
+
+def test_a_process_that_dies_mid_run_resumes_to_the_same_records(tmp_path: Path,
+                                                                 plant_c) -> None:
+    # QMIX, whose replay memory must come back too; the process exits hard after episode 3
+    # (os._exit, no cleanup: what SIGKILL leaves).
+    import os
+
+    allocation = str(_allocation_file(tmp_path, plant_c))
+    args = ["train", "C", "--learner", "qmix", "--method", "amarl", "--episodes", "5",
+            "--seed", "4", "--allocation", allocation]
+    env = {**os.environ, train.TEST_EXIT_AFTER_EPISODE: "3",
+           train.TEST_EXIT_MARKER: str(tmp_path / "died")}
+    code = f"from amarl_sim.cli import main; raise SystemExit(main({args + ['--out', str(tmp_path / 'killed')]!r}))"
+    died = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True)
+    assert died.returncode == train.TEST_EXIT_STATUS, died.stderr.decode()[-2000:]
+    assert len(_rows(tmp_path / "killed" / "episodes.csv")) == 3 * 2
+    from amarl_sim.cli import main
+
+    assert main([*args, "--out", str(tmp_path / "killed")]) == 0
+    assert main([*args, "--out", str(tmp_path / "whole")]) == 0
+    for f in ("episodes.csv", "options.csv", "learner_state.json"):
+        if f.endswith(".csv"):
+            assert _rows(tmp_path / "killed" / f) == _rows(tmp_path / "whole" / f), f
+        else:
+            assert (tmp_path / "killed" / f).read_text() == (tmp_path / "whole" / f).read_text()
