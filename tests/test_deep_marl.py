@@ -344,3 +344,16 @@ def test_a_process_that_dies_mid_run_resumes_to_the_same_records(tmp_path: Path,
             assert _rows(tmp_path / "killed" / f) == _rows(tmp_path / "whole" / f), f
         else:
             assert (tmp_path / "killed" / f).read_text() == (tmp_path / "whole" / f).read_text()
+
+
+def test_without_the_marl_extra_a_deep_learner_is_a_named_error(monkeypatch, shielded_runs) -> None:
+    import amarl_sim.learners.deep as deep
+    from amarl_sim.util.errors import ConfigError
+
+    monkeypatch.setattr(train, "missing_marl_modules", lambda: ["torch", "benchmarl"])
+    monkeypatch.setattr(deep, "missing_marl_modules", lambda: ["torch", "benchmarl"])
+    with pytest.raises(ConfigError, match=r"needs the \[marl\] extra \(not installed: torch"):
+        TrainConfig(world="C", learner="ippo")
+    with pytest.raises(ConfigError, match=r"MAPPO policy needs the \[marl\] extra"):
+        play.run(play.PlayConfig(policy=str(shielded_runs["mappo"] / "policy.json"),
+                                 episodes=1, progress=False))

@@ -32,8 +32,8 @@ from amarl_sim.experiments.checks import (
 from amarl_sim.experiments.methods import Method
 from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.learners import LEARNERS, learner_entry, make_learner
+from amarl_sim.learners.deep import DEEP_LEARNERS, is_deep, missing_marl_modules
 from amarl_sim.plant import PlantFiles, read_plant_files
-from amarl_sim.learners.deep import DEEP_LEARNERS, is_deep
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
 from amarl_sim.synthesis.checks import check_allocation_table
 from amarl_sim.synthesis.shield import Shield
@@ -106,6 +106,10 @@ class TrainConfig:
         if self.seed < 0:
             raise ConfigError("train", "seed", f"must be >= 0, got {self.seed}")
         check_run_seed(self.seed, self.episodes, "train", "seed")
+        if is_deep(self.learner) and missing_marl_modules():
+            raise ConfigError("train", "learner", f"{self.learner} needs the [marl] extra (not "
+                              f"installed: {', '.join(missing_marl_modules())})",
+                              "pip install '.[marl]' (docs/deep_marl.md)")
         if is_deep(self.learner) and (self.monitor or self.scenario):
             raise ConfigError("train", "monitor", f"the runtime monitor and scenarios are not "
                               f"wired to the deep learners yet ({self.learner})",

@@ -177,6 +177,17 @@ def is_deep(name: str) -> bool:
     return str(name) in DEEP_LEARNERS
 
 
+#: What a deep learner needs beyond the default install (the ``[marl]`` extra).
+MARL_MODULES = ("torch", "torchrl", "tensordict", "benchmarl")
+
+
+def missing_marl_modules() -> list[str]:
+    """The ``[marl]`` extra's modules that are not installed (none imported to find out)."""
+    from importlib.util import find_spec
+
+    return [m for m in MARL_MODULES if find_spec(m) is None]
+
+
 def deep_config(name: str, settings: dict[str, Any] | None = None) -> Any:
     """``name``'s config from a mapping of its fields (e.g. ``learner_config.json``).
 
@@ -198,11 +209,20 @@ def deep_config(name: str, settings: dict[str, Any] | None = None) -> Any:
 def make_deep_learner(name: str, agents: Sequence[str], n_actions: int, config: Any = None,
                       seed: int = 0) -> DeepPolicy:
     """The empty player of ``name`` (the signature of ``make_learner``; ``seed`` is unused:
-    a greedy player draws nothing)."""
+    a greedy player draws nothing).
+
+    Raises:
+        ConfigError: the ``[marl]`` extra is not installed (before any plant is loaded).
+    """
+    missing = missing_marl_modules()
+    if missing:
+        raise ConfigError("learner", name, f"a {DEEP_TITLES[name]} policy needs the [marl] extra "
+                          f"(not installed: {', '.join(missing)})",
+                          "pip install '.[marl]' (docs/deep_marl.md)")
     if not isinstance(config, DEEP_LEARNERS[name][0]):
         config = deep_config(name, config)
     return DeepPolicy(name, agents, n_actions, config)
 
 
-__all__ = ["DEEP_LEARNERS", "DEEP_TITLES", "DeepPolicy", "DeepPpoConfig", "DeepQmixConfig",
-           "deep_config", "is_deep", "make_deep_learner"]
+__all__ = ["DEEP_LEARNERS", "DEEP_TITLES", "MARL_MODULES", "DeepPolicy", "DeepPpoConfig",
+           "DeepQmixConfig", "deep_config", "is_deep", "make_deep_learner", "missing_marl_modules"]
