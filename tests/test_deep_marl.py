@@ -17,9 +17,9 @@ from hypothesis import strategies as st
 
 from amarl_sim.env import PatrolEnv
 from amarl_sim.experiments import play, train
+from amarl_sim.experiments import train_deep as deep_loop
 from amarl_sim.experiments.train import CSV_FIELDS, OPTION_FIELDS, TrainConfig
 from amarl_sim.learners.deep import DEEP_LEARNERS, deep_config
-from amarl_sim.learners.deep import loop as deep_loop
 from amarl_sim.learners.deep.learner import DeepLearner, GreedyActor, patrol_specs
 from amarl_sim.learners.deep.task import (
     GROUP,
@@ -275,7 +275,7 @@ def test_the_default_install_imports_no_torch_and_the_deep_learners_no_torchvisi
         "import amarl_sim.cli, amarl_sim.experiments.train, amarl_sim.experiments.play\n"
         "import amarl_sim.learners.deep\n"
         "assert 'torch' not in sys.modules, 'torch imported without a deep learner'\n"
-        "import amarl_sim.learners.deep.loop, amarl_sim.learners.deep.learner\n"
+        "import amarl_sim.experiments.train_deep, amarl_sim.learners.deep.learner\n"
         "assert 'torch' in sys.modules\n"
         "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'torchvision')\n"
         "assert not bad, bad\n"

@@ -50,7 +50,7 @@ class TrainConfig:
     Args:
         world: bundled world name or world file.
         fleet: robot types, e.g. ``runner,runner`` (or a list of their names).
-        learner: a key of ``LEARNERS``.
+        learner: a key of ``LEARNERS`` or of ``DEEP_LEARNERS`` (mappo, ippo, qmix).
         method: ``rl``, ``amarl`` or ``amarl-shield`` (AMARL with the runtime shield); its
             text is made a :class:`Method` here, once.
         episodes: episodes to train.
@@ -291,7 +291,7 @@ def _train(cfg: TrainConfig, out: Path, files: PlantFiles) -> TrainResult:
     env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield,
                     noise=cfg.noise)
     if is_deep(cfg.learner):  # a network: its own loop, the same records (docs/deep_marl.md)
-        from amarl_sim.learners.deep.loop import train_deep
+        from amarl_sim.experiments.train_deep import train_deep
 
         return train_deep(cfg, out, plant, env)
     agents = list(plant.fleet.robot_ids)

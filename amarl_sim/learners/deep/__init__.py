@@ -4,7 +4,7 @@ Found by name in :data:`DEEP_LEARNERS` beside the tabular :data:`amarl_sim.learn
 each a pair of a frozen config dataclass and :class:`DeepPolicy`, the trained greedy player
 that ``amarl play`` drives as it drives a table. Nothing here imports torch: the ``[marl]``
 extra (torch's CPU build, torchrl, tensordict, BenchMARL) is needed only when a deep learner
-trains (:mod:`amarl_sim.learners.deep.loop`) or plays (:meth:`DeepPolicy.load_state_dict`).
+trains (:mod:`amarl_sim.experiments.train_deep`) or plays (:meth:`DeepPolicy.load_state_dict`).
 
 How they learn, what they observe and what the mask does to them: ``docs/deep_marl.md``.
 """
@@ -124,7 +124,7 @@ class DeepPolicy:
 
     Built empty by :func:`make_deep_learner` (as ``make_learner`` builds a table) and filled by
     :meth:`load_state_dict` from a policy file's ``learner.state`` (torch is imported then).
-    It learns nothing: training is :mod:`amarl_sim.learners.deep.loop`'s.
+    It learns nothing: training is :mod:`amarl_sim.experiments.train_deep`'s.
     """
 
     deep: ClassVar[bool] = True
@@ -173,7 +173,7 @@ DEEP_TITLES = {"mappo": "MAPPO", "ippo": "IPPO", "qmix": "QMIX"}
 
 
 def is_deep(name: str) -> bool:
-    """Whether ``name`` is a deep learner's (trained by :mod:`amarl_sim.learners.deep.loop`)."""
+    """Whether ``name`` is a deep learner's (trained by :mod:`amarl_sim.experiments.train_deep`)."""
     return str(name) in DEEP_LEARNERS
 
 
