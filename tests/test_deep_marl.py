@@ -168,12 +168,23 @@ def test_a_masked_action_is_never_taken(learners, seed: int, data) -> None:
         assert all(masks[k, a] for k, a in enumerate(actions)), (name, kind, actions, masks)
 
 
-def test_a_greedy_actor_picks_the_best_allowed_option(learners, wrapped) -> None:
-    penv, _ = wrapped
+@pytest.mark.parametrize("name", DEEP)
+def test_the_saved_actor_decides_as_the_trained_one(learners, wrapped, name) -> None:
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    penv, env = wrapped
     nvec = penv.observation_space("robot_0")["observation"].nvec
-    lrn = learners["mappo"]
-    actor = GreedyActor.from_state("mappo", deep_config("mappo"), penv.possible_agents,
+    lrn = learners[name]
+    actor = GreedyActor.from_state(name, deep_config(name), penv.possible_agents,
                                    len(penv.targets), lrn.policy_state(nvec, state_size(penv)))
+    for seed in range(3):  # the first decisions of three missions: every robot decides
+        td = env.reset(seed=seed)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            team = lrn.actor(td.clone())[GROUP, "action"].tolist()
+        for k, rid in enumerate(penv.possible_agents):
+            obs = penv._obs(rid)
+            mask = obs["action_mask"][: penv.noop_action].astype(bool)
+            assert actor.greedy(rid, obs["observation"].tolist(), mask) == team[k]
     rng = np.random.default_rng(0)
     for _ in range(20):
         state = [int(rng.integers(0, n)) for n in nvec]
