@@ -24,7 +24,6 @@ import io
 import json
 import os
 import time
-import warnings
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -94,9 +93,7 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> Any:
     settings = deep_config(cfg.learner, cfg.learner_config)
     write_text_atomic(out / "learner_config.json", json.dumps(asdict(settings), indent=2) + "\n")
     configure_torch(cfg.seed)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
-        tenv = PatrolTorchEnv(env)
+    tenv = PatrolTorchEnv(env)
     agents = list(plant.fleet.robot_ids)
     nvec = [int(v) for v in env.observation_space(agents[0])["observation"].nvec]
     specs = patrol_specs(nvec, len(env.targets), len(agents), state_size(env))

@@ -42,7 +42,8 @@ from amarl_sim.learners.base import linear_epsilon
 from amarl_sim.learners.deep import DeepPpoConfig, DeepQmixConfig
 from amarl_sim.learners.deep.task import GROUP, PatrolTorchEnv
 
-#: TorchRL's losses call a loss function with arguments torch deprecates; said once per loss.
+#: A warning TorchRL's losses raise (a torch loss function called with arguments torch
+#: deprecates), silenced where the losses are built and called.
 _DEPRECATED = "size_average and reduce args will be deprecated"
 
 

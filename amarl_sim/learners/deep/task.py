@@ -28,6 +28,7 @@ is taken (tests/test_deep_marl.py checks both).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -79,8 +80,10 @@ class PatrolTorchEnv(PettingZooWrapper):
     """
 
     def __init__(self, env: PatrolEnv, **kwargs: Any) -> None:
-        super().__init__(env, use_mask=True, return_state=True, categorical_actions=True,
-                         **kwargs)
+        with warnings.catch_warnings():  # TorchRL names the PettingZoo it was tested with
+            warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
+            super().__init__(env, use_mask=True, return_state=True, categorical_actions=True,
+                             **kwargs)
 
     @property
     def patrol(self) -> PatrolEnv:
