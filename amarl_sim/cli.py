@@ -314,9 +314,21 @@ def _on_off(text: str) -> bool:
 
 def _learners() -> list[str]:
     from amarl_sim.learners import LEARNERS
-    from amarl_sim.learners.deep import DEEP_LEARNERS
 
-    return [*LEARNERS, *DEEP_LEARNERS]
+    return list(LEARNERS)
+
+
+def _learner_extras() -> str:
+    """What the registered learners that need an extra need, for ``--learner``'s help:
+    ``; mappo, ippo, qmix: the [marl] extra``, or nothing."""
+    from amarl_sim.learners import LEARNERS
+
+    extras: dict[str, list[str]] = {}
+    for name, entry in LEARNERS.items():
+        if entry.extra:
+            extras.setdefault(entry.extra, []).append(name)
+    return "".join(f"; {', '.join(names)}: the [{extra}] extra"
+                   for extra, names in extras.items())
 
 
 def _methods() -> list[str]:
@@ -334,8 +346,8 @@ def _method(text: str) -> Any:
 def learner_arg(s: argparse.ArgumentParser, flag: str = "--learner", **kwargs: Any) -> None:
     """``--learner`` (one name) or ``--learners`` (comma-separated): the registered learners."""
     many = flag.endswith("s")
-    kwargs.setdefault("help", f"comma-separated, of: {', '.join(_learners())}" if many
-                      else _either(_learners()))
+    kwargs.setdefault("help", (f"comma-separated, of: {', '.join(_learners())}" if many
+                               else _either(_learners())) + _learner_extras())
     kind = _registered_list if many else _registered
     s.add_argument(flag, type=kind("learner", _learners), metavar="{" + ",".join(_learners())
                    + "}" + (",..." if many else ""), **kwargs)

@@ -109,7 +109,7 @@ def speed(world: str, episodes: int, out: Path) -> dict:
 
     from amarl_sim.env import PatrolEnv
     from amarl_sim.experiments.paper_grid import PAPER_FLEETS
-    from amarl_sim.learners.deep import deep_config
+    from amarl_sim.learners import learner_config
     from amarl_sim.learners.deep.learner import DeepLearner, configure_torch, patrol_specs
     from amarl_sim.learners.deep.task import PatrolTorchEnv, state_size
     from amarl_sim.plant import load_plant
@@ -141,7 +141,7 @@ def speed(world: str, episodes: int, out: Path) -> dict:
     specs = patrol_specs(nvec, len(penv.targets), len(penv.possible_agents), state_size(penv))
     for name in DEEP:
         torch.manual_seed(0)
-        lrn = DeepLearner(name, deep_config(name), specs, penv.possible_agents, episodes)
+        lrn = DeepLearner(name, learner_config(name), specs, penv.possible_agents, episodes)
         t0, frames = time.perf_counter(), 0
         for e in range(episodes):
             lrn.begin_episode(e)

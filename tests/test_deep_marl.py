@@ -3,6 +3,7 @@ task, behind the mask and the shield; the same records, resume and policy files 
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import subprocess
@@ -19,7 +20,7 @@ from amarl_sim.env import PatrolEnv
 from amarl_sim.experiments import play, train
 from amarl_sim.experiments import train_deep as deep_loop
 from amarl_sim.experiments.train import CSV_FIELDS, OPTION_FIELDS, TrainConfig
-from amarl_sim.learners.deep import DEEP_LEARNERS, deep_config
+from amarl_sim.learners import LEARNERS, LearnerEntry, learner_config
 from amarl_sim.learners.deep.learner import DeepLearner, GreedyActor, patrol_specs
 from amarl_sim.learners.deep.task import (
     GROUP,
@@ -30,7 +31,7 @@ from amarl_sim.learners.deep.task import (
 )
 
 ALLOCATION_C = {"robot_0": ["p1", "p4"], "robot_1": ["p2", "p3"]}
-DEEP = sorted(DEEP_LEARNERS)
+DEEP = sorted(name for name, entry in LEARNERS.items() if entry.deep)
 
 
 def _allocation_file(tmp_path: Path, plant) -> Path:
@@ -80,7 +81,7 @@ def test_the_task_exposes_the_mask_to_benchmarl(wrapped) -> None:
     assert specs["state"] == task.state_spec(env)
     # Each algorithm reads the mask: a masked categorical, or a masked argmax and exploration.
     for name in DEEP:
-        lrn = DeepLearner(name, deep_config(name), specs, penv.possible_agents, 10)
+        lrn = DeepLearner(name, learner_config(name), specs, penv.possible_agents, 10)
         assert (GROUP, "action_mask") in lrn.policy.in_keys, name
         masked = [getattr(m, "distribution_class", None) for m in lrn.policy.modules()]
         keys = [getattr(m, "action_mask_key", None) for m in lrn.policy.modules()]
@@ -137,7 +138,7 @@ def test_every_robot_stays_in_the_env_until_the_episode_ends(wrapped) -> None:
 def learners(wrapped):
     penv, _ = wrapped
     specs = _specs(penv)
-    return {name: DeepLearner(name, deep_config(name), specs, penv.possible_agents, 10)
+    return {name: DeepLearner(name, learner_config(name), specs, penv.possible_agents, 10)
             for name in DEEP}
 
 
@@ -175,7 +176,7 @@ def test_the_saved_actor_decides_as_the_trained_one(learners, wrapped, name) -> 
     penv, env = wrapped
     nvec = penv.observation_space("robot_0")["observation"].nvec
     lrn = learners[name]
-    actor = GreedyActor.from_state(name, deep_config(name), penv.possible_agents,
+    actor = GreedyActor.from_state(name, learner_config(name), penv.possible_agents,
                                    len(penv.targets), lrn.policy_state(nvec, state_size(penv)))
     for seed in range(3):  # the first decisions of three missions: every robot decides
         td = env.reset(seed=seed)
@@ -227,8 +228,8 @@ def test_a_short_shielded_run_on_map_c_stays_under_the_bound(shielded_runs, name
     assert all(r["risk_violation"] == "0" for r in rows)
     assert {r["outcome"] for r in rows} <= {"success", "failure", "stopped"}
     assert _rows(out / "options.csv")
-    resolved = deep_config(name, json.loads((out / "learner_config.json").read_text()))
-    assert resolved == deep_config(name, SHORT[name])
+    resolved = learner_config(name, json.loads((out / "learner_config.json").read_text()))
+    assert resolved == learner_config(name, SHORT[name])
     assert json.loads((out / "learner_state.json").read_text())["updates"] > 0
 
 
@@ -285,6 +286,8 @@ def test_the_default_install_imports_no_torch_and_the_deep_learners_no_torchvisi
         "import sys\n"
         "import amarl_sim.cli, amarl_sim.experiments.train, amarl_sim.experiments.play\n"
         "import amarl_sim.learners.deep\n"
+        "from amarl_sim.learners import LEARNERS\n"
+        "assert [n for n, e in LEARNERS.items() if e.deep] == ['mappo', 'ippo', 'qmix']\n"
         "assert 'torch' not in sys.modules, 'torch imported without a deep learner'\n"
         "import amarl_sim.experiments.train_deep, amarl_sim.learners.deep.learner\n"
         "assert 'torch' in sys.modules\n"
@@ -320,6 +323,22 @@ def test_steps_discount_by_their_simulated_seconds(learners, wrapped) -> None:
     one_unit[GROUP, "steps_to_next_obs"].fill_(1.0)
     smdp = lrn._processed(episode.clone())[GROUP, "advantage"]
     assert not torch.allclose(smdp, lrn._processed(one_unit)[GROUP, "advantage"])
+
+
+def test_the_deep_learners_are_entries_of_the_one_registry() -> None:
+    from amarl_sim.cli import build_parser
+    from amarl_sim.learners import learner_title, make_learner
+
+    for name, title in (("mappo", "MAPPO"), ("ippo", "IPPO"), ("qmix", "QMIX")):
+        entry = LEARNERS[name]
+        assert entry.deep and entry.extra == "marl" and entry.learner_class.name == name
+        assert learner_title(name) == title  # reports and figures
+        player = make_learner(name, ["robot_0", "robot_1"], 5, {"lr": 1e-3})
+        assert isinstance(player, entry.learner_class) and player.config.lr == 1e-3
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    action = next(a for a in sub.choices["train"]._actions if "--learner" in a.option_strings)
+    assert action.metavar == "{iql,team_q,wolf_phc,mappo,ippo,qmix}"  # the command line's
+    assert action.help.endswith("; mappo, ippo, qmix: the [marl] extra")
 
 
 def test_a_deep_learner_with_the_monitor_is_refused_before_any_planning() -> None:
@@ -358,13 +377,17 @@ def test_a_process_that_dies_mid_run_resumes_to_the_same_records(tmp_path: Path,
 
 
 def test_without_the_marl_extra_a_deep_learner_is_a_named_error(monkeypatch, shielded_runs) -> None:
-    import amarl_sim.learners.deep as deep
     from amarl_sim.util.errors import ConfigError
 
-    monkeypatch.setattr(train, "missing_marl_modules", lambda: ["torch", "benchmarl"])
-    monkeypatch.setattr(deep, "missing_marl_modules", lambda: ["torch", "benchmarl"])
-    with pytest.raises(ConfigError, match=r"needs the \[marl\] extra \(not installed: torch"):
+    def missing(entry: LearnerEntry) -> list[str]:
+        return ["torch", "benchmarl"] if entry.requires else []
+
+    monkeypatch.setattr(LearnerEntry, "missing_modules", missing)
+    with pytest.raises(ConfigError, match=r"ippo \(IPPO\) needs the \[marl\] extra \(not "
+                       r"installed: torch, benchmarl\)"):
         TrainConfig(world="C", learner="ippo")
-    with pytest.raises(ConfigError, match=r"MAPPO policy needs the \[marl\] extra"):
-        play.run(play.PlayConfig(policy=str(shielded_runs["mappo"] / "policy.json"),
-                                 episodes=1, progress=False))
+    TrainConfig(world="C", learner="iql")  # a table needs nothing of it
+    policy = shielded_runs["mappo"] / "policy.json"
+    with pytest.raises(ConfigError, match=r"policy.json: learner: mappo \(MAPPO\) needs the "
+                       r"\[marl\] extra"):
+        play.run(play.PlayConfig(policy=str(policy), episodes=1, progress=False))

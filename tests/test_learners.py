@@ -26,6 +26,9 @@ from amarl_sim.learners import (
     smdp_discount,
 )
 
+#: The tables (the deep learners of the registry are tested in tests/test_deep_marl.py).
+TABULAR = sorted(name for name, entry in LEARNERS.items() if not entry.deep)
+
 ALL2 = np.ones(2, dtype=bool)
 ALL3 = np.ones(3, dtype=bool)
 
@@ -245,7 +248,7 @@ def test_smdp_discount_rejects_negative_duration() -> None:
 # -- masks -------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", sorted(LEARNERS))
+@pytest.mark.parametrize("name", TABULAR)
 def test_no_learner_ever_picks_a_masked_out_action(name: str) -> None:
     learner = make_learner(name, ["r0", "r1"], 7, seed=11)
     drive(learner, 1500)  # asserts every act() respects its mask
@@ -318,7 +321,7 @@ def test_as_mask_rejects_bad_masks() -> None:
 # -- determinism and persistence ---------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", sorted(LEARNERS))
+@pytest.mark.parametrize("name", TABULAR)
 def test_same_seed_gives_identical_actions(name: str) -> None:
     first = drive(make_learner(name, ["r0", "r1"], 5, seed=42), 800)
     second = drive(make_learner(name, ["r0", "r1"], 5, seed=42), 800)
@@ -327,7 +330,7 @@ def test_same_seed_gives_identical_actions(name: str) -> None:
     assert first != other
 
 
-@pytest.mark.parametrize("name", sorted(LEARNERS))
+@pytest.mark.parametrize("name", TABULAR)
 def test_state_dict_json_round_trip_resumes_exactly(name: str) -> None:
     learner = make_learner(name, ["r0", "r1"], 5, seed=9)
     drive(learner, 601, env_seed=1)  # ends mid-episode: Team-Q has waiting transitions
@@ -397,9 +400,9 @@ def test_team_q_rejects_too_many_joint_actions() -> None:
 
 
 def test_unknown_learner_name_lists_valid_names() -> None:
-    with pytest.raises(ValueError, match="qmix") as error:
-        make_learner("qmix", ["a"], 3)
-    for name in ("iql", "team_q", "wolf_phc"):
+    with pytest.raises(ValueError, match="vdn") as error:
+        make_learner("vdn", ["a"], 3)
+    for name in ("iql", "team_q", "wolf_phc", "mappo", "ippo", "qmix"):
         assert name in str(error.value)
 
 
@@ -411,6 +414,12 @@ def test_registry_pairs_configs_with_learners() -> None:
         assert isinstance(learner, entry.learner_class)
         assert learner.name == entry.name == name
         assert entry.title == entry.learner_class.title
+    # The tables need nothing beyond the default install; the deep learners the [marl] extra.
+    assert TABULAR == ["iql", "team_q", "wolf_phc"]
+    assert all(LEARNERS[n].extra is None and not LEARNERS[n].requires for n in TABULAR)
+    deep = [n for n, e in LEARNERS.items() if e.deep]
+    assert deep == ["mappo", "ippo", "qmix"]
+    assert all(LEARNERS[n].extra == "marl" and "torch" in LEARNERS[n].requires for n in deep)
     learner = make_learner("iql", ["a"], 3, config={"alpha": 0.3})
     assert isinstance(learner, Iql) and learner.config.alpha == 0.3
     with pytest.raises(ValueError, match="alhpa"):

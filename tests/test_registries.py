@@ -189,7 +189,7 @@ def test_one_train_command_reads_its_world_and_fleet_once(tmp_path, monkeypatch,
             raise KeyboardInterrupt
 
     with monkeypatch.context() as mp:
-        mp.setattr(train, "_exit_if_asked", interrupted)
+        mp.setattr(train, "exit_if_asked", interrupted)
         assert cli.main(argv) == 130  # Ctrl-C after episode 1
     assert sorted(reads.files) == ["fleet", "world"]  # preflight, the run's checks, the plant
     assert "resuming" not in capsys.readouterr().err
@@ -329,7 +329,8 @@ def test_a_plugins_learner_is_a_choice_of_the_command_line(monkeypatch, capsys) 
         with pytest.raises(SystemExit) as exited:
             cli.main(["train", "--help"])
         assert exited.value.code == 0
-        assert "{iql,team_q,wolf_phc,first_allowed}" in capsys.readouterr().out
+        usage = capsys.readouterr().out
+        assert "{" + ",".join(LEARNERS) + "}" in usage and ",first_allowed}" in usage
     finally:
         LEARNERS.pop("first_allowed", None)
     monkeypatch.setattr(importlib.metadata, "entry_points", lambda group: [Entry(lambda: broken)])

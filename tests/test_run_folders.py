@@ -258,7 +258,7 @@ def test_a_resumed_grid_says_which_runs_resume(tmp_path: Path, monkeypatch, caps
             raise KeyboardInterrupt
 
     with monkeypatch.context() as mp:
-        mp.setattr(train, "_exit_if_asked", interrupted)
+        mp.setattr(train, "exit_if_asked", interrupted)
         assert main(argv) == 130  # Ctrl-C after the run's first episode
     assert "resuming" not in capsys.readouterr().err
     assert main(argv) == 0

@@ -25,9 +25,8 @@ from amarl_sim.env import OBSERVATION_VERSION, observation_names
 from amarl_sim.experiments.checks import read_json_file
 from amarl_sim.experiments.methods import METHODS, Method
 from amarl_sim.fleet import Fleet
-from amarl_sim.learners import LEARNERS, Learner, make_learner
+from amarl_sim.learners import LEARNERS, DeepPolicy, Learner, make_learner
 from amarl_sim.synthesis.checks import check_allocation_table
-from amarl_sim.learners.deep import DEEP_LEARNERS, make_deep_learner
 from amarl_sim.util.cachefile import write_text_atomic
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import World
@@ -105,12 +104,13 @@ class Policy:
             for r in self.allocation["robots"]
         }
 
-    def learner(self) -> Learner:
-        """The trained learner, restored from its state (its ``greedy`` is the policy)."""
+    def learner(self) -> Learner | DeepPolicy:
+        """The trained learner, restored from its state (its ``greedy`` is the policy); a
+        learner whose extra is not installed (a deep one's, ``[marl]``) is refused by name."""
         lrn = self.data["learner"]
-        make = make_deep_learner if lrn["name"] in DEEP_LEARNERS else make_learner
-        learner = make(lrn["name"], self.data["fleet"]["robots"], len(self.data["actions"]),
-                       lrn["config"])
+        LEARNERS[lrn["name"]].require_installed(self.path)
+        learner = make_learner(lrn["name"], self.data["fleet"]["robots"],
+                               len(self.data["actions"]), lrn["config"])
         try:
             learner.load_state_dict(lrn["state"])
         except (KeyError, TypeError, ValueError) as exc:
@@ -161,7 +161,7 @@ def build(run_dir: str | Path, files: PlantFiles | None = None) -> dict[str, Any
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(str(run / "config.json"), "(top level)", f"not a run config: {exc}",
                           "give the folder amarl train wrote") from None
-    if learner_name not in (*LEARNERS, *DEEP_LEARNERS):  # one registered from outside
+    if learner_name not in LEARNERS:  # one registered from outside, not in this process
         raise ConfigError(str(run / "config.json"), "learner", f"unknown learner "
                           f"{learner_name!r}; this program has {', '.join(LEARNERS)}",
                           _REGISTER)
@@ -293,7 +293,7 @@ def read(path: str | Path) -> Policy:
     unregistered = f"unknown learner {name!r}; this program has {', '.join(LEARNERS)}"
     checks = (
         ("method", data["method"] in METHODS, f"unknown method {data['method']!r}"),
-        ("learner.name", name in (*LEARNERS, *DEEP_LEARNERS), unregistered),
+        ("learner.name", name in LEARNERS, unregistered),
         ("allocation", (data["method"] == "rl") == (data.get("allocation") is None),
          "an allocation goes with an AMARL policy, and only with one"),
         ("shield.abstraction",

@@ -31,7 +31,6 @@ from amarl_sim.experiments.paper_grid import PAPER_FLEETS, PAPER_LEARNERS
 from amarl_sim.experiments.train import TrainConfig
 from amarl_sim.learners import LEARNERS, LearnerEntry, learner_entry, register_learner
 from amarl_sim.plant import PlantFiles, read_plant_files
-from amarl_sim.learners.deep import DEEP_LEARNERS, is_deep
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.util.outpaths import check_output_dir
 from amarl_sim.util.yamlfile import read_yaml
@@ -99,9 +98,9 @@ class ReproduceConfig:
             raise ConfigError("reproduce", "workers", f"must be >= 1, got {self.workers}",
                               "give --workers (or workers: in a settings file) 1 or more")
         for name in self.learners:
-            if name not in LEARNERS and not is_deep(name):
+            if name not in LEARNERS:
                 raise ConfigError("reproduce", "learners", f"unknown learner {name!r}",
-                                  f"use one of: {', '.join([*LEARNERS, *DEEP_LEARNERS])}")
+                                  f"use one of: {', '.join(LEARNERS)}")
         if not self.methods:
             raise ConfigError("reproduce", "methods", "no method given",
                               f"use one or more of: {', '.join(Method)}")
@@ -230,15 +229,17 @@ class RunTask:
 
     cfg: TrainConfig
     files: PlantFiles
-    learner: LearnerEntry | None  # None: a deep learner (amarl_sim.learners.deep)
+    learner: LearnerEntry
 
 
 def _run_one(task: RunTask) -> str:
     from amarl_sim.experiments.train import run
 
-    if task.learner is not None and task.learner.name not in LEARNERS:
-        register_learner(task.learner.config_class, task.learner.learner_class,
-                         title=task.learner.title, mission_defaults=task.learner.mission_defaults)
+    if task.learner.name not in LEARNERS:
+        e = task.learner
+        register_learner(e.config_class, e.learner_class, title=e.title,
+                         mission_defaults=e.mission_defaults, deep=e.deep, extra=e.extra,
+                         requires=e.requires)
     run(task.cfg, task.files)
     return task.cfg.run_name
 
@@ -304,7 +305,9 @@ def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainC
     """The grid's runs, each in its folder under ``<out>/runs``, the constrained ones masked
     to ``allocation_file``."""
     key = Path(cfg.world).stem.upper()
-    learners = cfg.learners or PAPER_LEARNERS.get(key, tuple(LEARNERS))
+    # Another world: every learner the default install trains (none that needs an extra).
+    learners = cfg.learners or PAPER_LEARNERS.get(
+        key, tuple(name for name, e in LEARNERS.items() if not e.extra))
     fleet = grid_fleet(cfg)
     jobs = []
     for learner in learners:
@@ -403,7 +406,7 @@ def run_grids(grids: list[Grid], *, backend: str = Backend.LOCAL, workers: int =
 
                     tqdm.write(line, file=sys.stderr)
         names = [j.run_name for j in todo]
-        tasks = [RunTask(j, files[id(j)] or grid_files_of(j), LEARNERS.get(j.learner))
+        tasks = [RunTask(j, files[id(j)] or grid_files_of(j), learner_entry(j.learner))
                  for j in todo]
         run_tasks(_run_one, tasks, backend=backend, workers=workers, address=address,
                   retries=retries, names=names, on_done=lambda i: bar.run_done(names[i]),

@@ -4,15 +4,17 @@ A run is an independent, resumable unit (world, fleet, method, learner, seed): i
 its own folder, appends one row per episode and robot to ``episodes.csv`` (flushed as written)
 and checkpoints the learner after every episode, so that the same command after a kill resumes
 and ends with the same records as a run that was never killed.
+
+A tabular learner learns here, option by option (``run_episode``); a deep one (its registry
+entry's ``deep``) in ``train_deep.py``, on whole episodes. Both write their records through
+``run_records.py``, and the run's folder, plant, allocation, shield, policy file, summary and
+figures are made here for both.
 """
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
-import os
-import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -30,9 +32,18 @@ from amarl_sim.experiments.checks import (
     require_feasible,
 )
 from amarl_sim.experiments.methods import Method
-from amarl_sim.experiments.metrics import battery_category
+from amarl_sim.experiments.run_records import (  # noqa: F401 (TEST_EXIT_*: the tests' hooks)
+    CSV_FIELDS,
+    OPTION_FIELDS,
+    TEST_EXIT_AFTER_EPISODE,
+    TEST_EXIT_MARKER,
+    TEST_EXIT_STATUS,
+    EpisodeRecords,
+    check_observation_version,
+    exit_if_asked,
+    say_resuming,
+)
 from amarl_sim.learners import LEARNERS, learner_entry, make_learner
-from amarl_sim.learners.deep import DEEP_LEARNERS, is_deep, missing_marl_modules
 from amarl_sim.plant import PlantFiles, read_plant_files
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
 from amarl_sim.synthesis.checks import check_allocation_table
@@ -50,7 +61,7 @@ class TrainConfig:
     Args:
         world: bundled world name or world file.
         fleet: robot types, e.g. ``runner,runner`` (or a list of their names).
-        learner: a key of ``LEARNERS`` or of ``DEEP_LEARNERS`` (mappo, ippo, qmix).
+        learner: a key of ``LEARNERS`` (a deep one, e.g. ``mappo``, needs the ``[marl]`` extra).
         method: ``rl``, ``amarl`` or ``amarl-shield`` (AMARL with the runtime shield); its
             text is made a :class:`Method` here, once.
         episodes: episodes to train.
@@ -94,9 +105,9 @@ class TrainConfig:
         if not isinstance(self.fleet, str):
             raise ConfigError("train", "fleet", f"expected robot types, got {self.fleet!r}",
                               'give them as "runner,runner" or ["runner", "runner"]')
-        if self.learner not in LEARNERS and not is_deep(self.learner):
+        if self.learner not in LEARNERS:
             raise ConfigError("train", "learner", f"unknown learner {self.learner!r}",
-                              f"use one of: {', '.join([*LEARNERS, *DEEP_LEARNERS])}")
+                              f"use one of: {', '.join(LEARNERS)}")
         if self.method not in tuple(Method):
             raise ConfigError("train", "method", f"unknown method {self.method!r}",
                               f"use one of: {', '.join(Method)}")
@@ -106,14 +117,13 @@ class TrainConfig:
         if self.seed < 0:
             raise ConfigError("train", "seed", f"must be >= 0, got {self.seed}")
         check_run_seed(self.seed, self.episodes, "train", "seed")
-        if is_deep(self.learner) and missing_marl_modules():
-            raise ConfigError("train", "learner", f"{self.learner} needs the [marl] extra (not "
-                              f"installed: {', '.join(missing_marl_modules())})",
-                              "pip install '.[marl]' (docs/deep_marl.md)")
-        if is_deep(self.learner) and (self.monitor or self.scenario):
-            raise ConfigError("train", "monitor", f"the runtime monitor and scenarios are not "
+        entry = LEARNERS[self.learner]
+        entry.require_installed("train")
+        if entry.deep and (self.monitor or self.scenario):
+            tables = ", ".join(name for name, e in LEARNERS.items() if not e.deep)
+            raise ConfigError("train", "monitor", "the runtime monitor and scenarios are not "
                               f"wired to the deep learners yet ({self.learner})",
-                              "train a tabular learner (iql, team_q, wolf_phc) with them")
+                              f"train a tabular learner ({tables}) with them")
         if self.monitor and not self.method.constrained:
             raise ConfigError("train", "monitor", "the monitor compares the plant with the "
                               "allocation's abstraction, which RL has none of",
@@ -122,14 +132,6 @@ class TrainConfig:
     @property
     def run_name(self) -> str:
         return f"{Path(self.world).stem}__{self.method}__{self.learner}__seed{self.seed}"
-
-
-CSV_FIELDS = [
-    "episode", "robot", "robot_type", "success", "mission_success", "outcome", "failure", "risk",
-    "team_risk", "battery_left_pct", "energy_used_pct", "distance_m", "options", "sim_time_s",
-    "wall_time_s", "risk_violation", "battery_violation", "battery_required_pct",
-    "battery_category",
-]
 
 
 @dataclass
@@ -225,30 +227,6 @@ def _resume_point(out: Path) -> tuple[int, dict | None]:
     return read_checkpoint(out)
 
 
-#: One row per executed option (``options.csv``): what each option cost, for the comparison
-#: with the abstraction table (benchmarks/assurance.py) and the runtime monitor.
-OPTION_FIELDS = [
-    "episode", "robot", "robot_type", "origin", "target", "success", "reason", "energy_pct",
-    "risk", "duration_s", "travel_energy_pct", "travel_risk", "travel_s", "start_time_s",
-]
-
-
-def _truncate_csv(path: Path, episodes_done: int, fields: list[str] = CSV_FIELDS) -> None:
-    """Keep the rows of finished episodes only (a kill may have left a partial episode)."""
-    if not path.exists():
-        return
-    with path.open(newline="") as f:
-        try:
-            rows = [r for r in csv.DictReader(f) if int(r["episode"]) < episodes_done]
-        except (KeyError, TypeError, ValueError, csv.Error):
-            raise ConfigError(str(path), "episode", "not the records this program writes",
-                              "delete the run folder to start afresh") from None
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fields)
-        w.writeheader()
-        w.writerows(rows)
-
-
 def run(cfg: TrainConfig, files: PlantFiles | None = None) -> TrainResult:
     """Train one run (see the module docstring); resumes a killed run in the same folder.
 
@@ -290,10 +268,33 @@ def _train(cfg: TrainConfig, out: Path, files: PlantFiles) -> TrainResult:
             shield = _load_shield(cfg, plant, out, allocation, alloc_data)
     env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield,
                     noise=cfg.noise)
-    if is_deep(cfg.learner):  # a network: its own loop, the same records (docs/deep_marl.md)
+    if learner_entry(cfg.learner).deep:
+        # A network: its own loop on whole episodes, the same records (docs/deep_marl.md).
         from amarl_sim.experiments.train_deep import train_deep
 
-        return train_deep(cfg, out, plant, env)
+        train_deep(cfg, out, plant, env)
+        runtime = None
+    else:
+        runtime = _train_options(cfg, out, plant, env,
+                                 alloc_data if method.constrained else None)
+    from amarl_sim.experiments.policy import export
+
+    export(out, out / "policy.json", files)  # the final greedy policy, for amarl play
+    from amarl_sim.experiments.report import plot_run, summarise_run
+
+    csv_path = out / "episodes.csv"
+    summary = summarise_run(csv_path, plant.world.mission.max_risk)
+    plot_run(csv_path, out, plant.world)
+    return TrainResult(out, _episodes_done(out), summary["success_rate_last_50"],
+                       summary["first_success"], summary["risk_violations"],
+                       runtime.outcome if runtime is not None else "completed")
+
+
+def _train_options(cfg: TrainConfig, out: Path, plant, env: PatrolEnv,
+                   alloc: dict[str, Any] | None):
+    """A tabular learner's episodes, option by option (:func:`run_episode`), from the run's
+    checkpoint on: the records, a checkpoint after each episode, ``learner_state.json``;
+    returns the run's monitor and scenario (``_runtime``), or None."""
     agents = list(plant.fleet.robot_ids)
     learner_cfg = {**learner_entry(cfg.learner).mission_defaults(cfg.episodes),
                    **cfg.learner_config}
@@ -302,32 +303,19 @@ def _train(cfg: TrainConfig, out: Path, files: PlantFiles) -> TrainResult:
 
     start, state = _resume_point(out)
     if state is not None:
-        _check_observation_version(out, state, start < cfg.episodes)
+        check_observation_version(out, state, start < cfg.episodes)
         learner.load_state_dict(state["learner"])
     if cfg.progress and 0 < start < cfg.episodes:
-        # Beside the progress bar (stderr): the records of the run so far are kept.
-        print(f"{cfg.run_name}: resuming at episode {start} of {cfg.episodes} ({out}/ holds "
-              f"the first {start})", file=sys.stderr, flush=True)
-    runtime = _runtime(cfg, plant, env, out, start, alloc_data if method.constrained else None)
-    csv_path = out / "episodes.csv"
-    _truncate_csv(csv_path, start)
-    new_file = not csv_path.exists()
-    options_path = out / "options.csv"
-    _truncate_csv(options_path, start, OPTION_FIELDS)
-    new_options = not options_path.exists()
+        say_resuming(cfg.run_name, out, start, cfg.episodes)
+    runtime = _runtime(cfg, plant, env, out, start, alloc)
+    mission = plant.world.mission
+    records = EpisodeRecords(out, start, mission)
     bar = None
     if cfg.progress:
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.episodes, initial=start, desc=cfg.run_name, unit="ep")
-    mission = plant.world.mission
-    with csv_path.open("a", newline="") as f, options_path.open("a", newline="") as fo:
-        writer = csv.DictWriter(f, CSV_FIELDS)
-        if new_file:
-            writer.writeheader()
-        option_writer = csv.DictWriter(fo, OPTION_FIELDS, extrasaction="ignore")
-        if new_options:
-            option_writer.writeheader()
+    with records:
         recent: list[bool] = []  # successes since this call started, for the progress bar
         for ep in range(start, cfg.episodes):
             if runtime is not None and runtime.stopped:
@@ -340,34 +328,10 @@ def _train(cfg: TrainConfig, out: Path, files: PlantFiles) -> TrainResult:
             required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
             report = run_episode(env, learner, ep, seed=cfg.seed * RUN_SEED_STRIDE + ep,
                                  battery_required_pct=required)
-            wall = time.perf_counter() - t0
-            ok = report["outcome"] == "success"
-            for rid, r in report["robots"].items():
-                writer.writerow({
-                    "episode": ep, "robot": rid, "robot_type": r["type"],
-                    "success": int(ok and r["success"]), "mission_success": int(ok),
-                    "outcome": report["outcome"], "failure": report["failure"], "risk": round(r["risk"], 8),
-                    "team_risk": round(report["team_risk"], 8),
-                    "battery_left_pct": round(r["battery_left_pct"], 6),
-                    "energy_used_pct": round(r["energy_used_pct"], 6),
-                    "distance_m": round(r["distance_m"], 4), "options": len(r["options"]),
-                    "sim_time_s": round(report["sim_time_s"], 4), "wall_time_s": round(wall, 4),
-                    "risk_violation": int(report["team_risk"] > mission.max_risk),
-                    "battery_violation": int(r["battery_left_pct"] < mission.min_battery_pct),
-                    "battery_required_pct": round(required, 4),
-                    "battery_category": battery_category(
-                        r["battery_left_pct"], mission.min_battery_pct, ok
-                    ).value,
-                })
-                for o in r["options"]:
-                    option_writer.writerow({"episode": ep, "robot": rid, "robot_type": r["type"],
-                                            **o, "success": int(o["success"])})
-            for handle in (f, fo):
-                handle.flush()
-                os.fsync(handle.fileno())
+            records.write(ep, report, time.perf_counter() - t0, required)
             _checkpoint(out, ep + 1, learner)
-            _exit_if_asked(ep + 1)
-            recent.append(ok)
+            exit_if_asked(ep + 1)
+            recent.append(report["outcome"] == "success")
             if bar is not None:
                 bar.update(1)
                 low = min(r["battery_left_pct"] for r in report["robots"].values())
@@ -382,16 +346,7 @@ def _train(cfg: TrainConfig, out: Path, files: PlantFiles) -> TrainResult:
         done = _episodes_done(out)
         (out / "runtime.json").write_text(json.dumps(runtime.summary(done), indent=2) + "\n")
     (out / "learner_state.json").write_text(json.dumps(learner.state_dict()) + "\n")
-    from amarl_sim.experiments.policy import export
-
-    export(out, out / "policy.json", files)  # the final greedy policy, for amarl play
-    from amarl_sim.experiments.report import plot_run, summarise_run
-
-    summary = summarise_run(csv_path, mission.max_risk)
-    plot_run(csv_path, out, plant.world)
-    return TrainResult(out, _episodes_done(out), summary["success_rate_last_50"],
-                       summary["first_success"], summary["risk_violations"],
-                       runtime.outcome if runtime is not None else "completed")
+    return runtime
 
 
 def _check_inputs(cfg: TrainConfig, files: PlantFiles) -> None:
@@ -492,40 +447,6 @@ def check_resumable(
     check_same_settings(out / "config.json", record, upgrade=upgrade)
     read_checkpoint(out)
     return record
-
-
-#: Test-only: a run's process exits hard (``os._exit``) after this many episodes, once: the
-#: first run to get there creates the marker file (``AMARL_TEST_EXIT_MARKER``) and dies; no
-#: run dies again while it exists. Tests kill a worker mid-run with it (tests/test_backends.py).
-TEST_EXIT_AFTER_EPISODE = "AMARL_TEST_EXIT_AFTER_EPISODE"
-TEST_EXIT_MARKER = "AMARL_TEST_EXIT_MARKER"
-#: The exit status of that exit (EX_TEMPFAIL).
-TEST_EXIT_STATUS = 75
-
-
-def _exit_if_asked(episodes_done: int) -> None:
-    at = os.environ.get(TEST_EXIT_AFTER_EPISODE)
-    marker = os.environ.get(TEST_EXIT_MARKER)
-    if not at or not marker or episodes_done != int(at):
-        return
-    try:
-        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
-    except FileExistsError:
-        return
-    os._exit(TEST_EXIT_STATUS)
-
-
-def _check_observation_version(out: Path, state: dict, will_learn: bool) -> None:
-    """A learner's states are observations: one of another layout (a checkpoint from before
-    the robot type joined the observation is version 1) cannot go on learning here."""
-    version = state.get("observation_version", 1)
-    if will_learn and version != OBSERVATION_VERSION:
-        raise ConfigError(
-            str(out / "checkpoint.json"), "observation_version",
-            f"the learner was trained on observation layout {version}, this program's is "
-            f"{OBSERVATION_VERSION}: its table would not match the states",
-            "delete the folder to start afresh (amarl export still reads the run)",
-        )
 
 
 def _runtime(cfg: TrainConfig, plant, env: PatrolEnv, out: Path, start: int, alloc):

@@ -2,12 +2,14 @@
 
 ``amarl_sim.experiments.train`` makes the run as for a tabular learner (its folder and lock,
 ``config.json``, the plant, the allocation and the shield, the :class:`PatrolEnv`) and hands
-it here. The run then writes what a tabular run writes, with the same columns and the same
-rules: one row per episode and robot in ``episodes.csv`` and one per option in ``options.csv``
-(flushed as written), a checkpoint after every episode, from which the same command after a
-kill resumes to the same records, ``learner_state.json`` (the actor's weights), ``policy.json``
-(``amarl play`` replays it) and the figures. Episode ``e`` of seed ``s`` runs with physics seed
-``s x 100003 + e``; torch's generator is seeded with ``s`` and saved with each checkpoint.
+it here for the learner whose registry entry is ``deep``. This loop writes what the tabular
+loop writes, through the same :mod:`~amarl_sim.experiments.run_records`: one row per episode
+and robot in ``episodes.csv`` and one per option in ``options.csv`` (flushed as written), a
+checkpoint after every episode, from which the same command after a kill resumes to the same
+records, and ``learner_state.json`` (the actor's weights); ``train`` then writes
+``policy.json`` (``amarl play`` replays it), the summary and the figures, as for a table.
+Episode ``e`` of seed ``s`` runs with physics seed ``s x 100003 + e``; torch's generator is
+seeded with ``s`` and saved with each checkpoint.
 
 The checkpoint is ``checkpoint.json`` (episodes done, the observation's layout, and the name
 and SHA-256 of the torch state it goes with) and that torch state (weights, optimisers, the
@@ -18,11 +20,9 @@ names intact.
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import io
 import json
-import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -30,8 +30,13 @@ from typing import Any
 
 from amarl_sim.env import OBSERVATION_VERSION, PatrolEnv
 from amarl_sim.experiments.checks import read_checkpoint
-from amarl_sim.experiments.metrics import battery_category
-from amarl_sim.learners.deep import deep_config
+from amarl_sim.experiments.run_records import (
+    EpisodeRecords,
+    check_observation_version,
+    exit_if_asked,
+    say_resuming,
+)
+from amarl_sim.learners import learner_config, learner_entry
 from amarl_sim.sim.mission import RUN_SEED_STRIDE
 from amarl_sim.util.cachefile import write_bytes_atomic, write_text_atomic
 from amarl_sim.util.errors import ConfigError
@@ -70,27 +75,25 @@ def _save_checkpoint(out: Path, episodes_done: int, state: dict[str, Any]) -> No
     write_text_atomic(out / "checkpoint.json", json.dumps(record))
 
 
-def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> Any:
-    """Train ``cfg.learner`` (a deep learner) in ``env``; the run's records as a tabular run's.
+def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> None:
+    """Train ``cfg.learner`` (a deep learner) in ``env`` from the run's checkpoint on: the
+    records, a checkpoint after every episode and ``learner_state.json``, as the tabular loop
+    writes them.
 
     Args:
         cfg: the run (``TrainConfig``).
         out: its folder, locked, with ``config.json`` written.
         plant: the plant ``env`` runs.
-        env: the patrol env, with the run's allocation and shield.
-
-    Returns:
-        The ``TrainResult`` of ``amarl_sim.experiments.train``.
+        env: the patrol env, with the run's allocation and shield (closed here at the end).
     """
-    from amarl_sim.experiments import train as tabular
-
     try:
         from amarl_sim.learners.deep.learner import DeepLearner, configure_torch, patrol_specs
         from amarl_sim.learners.deep.task import PatrolTorchEnv, state_size
     except ImportError as exc:
         raise ConfigError("train", "learner", f"{cfg.learner} needs torch, torchrl and BenchMARL "
                           f"({exc})", "pip install '.[marl]' (docs/deep_marl.md)") from None
-    settings = deep_config(cfg.learner, cfg.learner_config)
+    settings = learner_config(cfg.learner, {**learner_entry(cfg.learner).mission_defaults(
+        cfg.episodes), **cfg.learner_config})
     write_text_atomic(out / "learner_config.json", json.dumps(asdict(settings), indent=2) + "\n")
     configure_torch(cfg.seed)
     tenv = PatrolTorchEnv(env)
@@ -101,26 +104,19 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> Any:
 
     start, ckpt = read_checkpoint(out)
     if ckpt is not None:
-        tabular._check_observation_version(out, ckpt, start < cfg.episodes)
+        check_observation_version(out, ckpt, start < cfg.episodes)
         learner.load_state_dict(_torch_state(out, ckpt))
-    csv_path, options_path = out / "episodes.csv", out / "options.csv"
-    tabular._truncate_csv(csv_path, start)
-    tabular._truncate_csv(options_path, start, tabular.OPTION_FIELDS)
-    new_file, new_options = not csv_path.exists(), not options_path.exists()
+    if cfg.progress and 0 < start < cfg.episodes:
+        say_resuming(cfg.run_name, out, start, cfg.episodes)
+    mission = plant.world.mission
+    records = EpisodeRecords(out, start, mission)
     bar = None
     if cfg.progress:
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.episodes, initial=start, desc=cfg.run_name, unit="ep")
-    mission = plant.world.mission
     frames, t_start, recent = 0, time.perf_counter(), []
-    with csv_path.open("a", newline="") as f, options_path.open("a", newline="") as fo:
-        writer = csv.DictWriter(f, tabular.CSV_FIELDS)
-        if new_file:
-            writer.writeheader()
-        option_writer = csv.DictWriter(fo, tabular.OPTION_FIELDS, extrasaction="ignore")
-        if new_options:
-            option_writer.writeheader()
+    with records:
         for ep in range(start, cfg.episodes):
             t0 = time.perf_counter()
             required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
@@ -129,14 +125,10 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> Any:
                                          battery_required_pct=required)
             report = env.episode_report()
             learner.end_episode(trajectory)
-            wall = time.perf_counter() - t0
             frames += trajectory.shape[0]
-            write_episode(writer, option_writer, ep, report, wall, required, mission)
-            for handle in (f, fo):
-                handle.flush()
-                os.fsync(handle.fileno())
+            records.write(ep, report, time.perf_counter() - t0, required)
             _save_checkpoint(out, ep + 1, learner.state_dict())
-            tabular._exit_if_asked(ep + 1)
+            exit_if_asked(ep + 1)
             recent.append(report["outcome"] == "success")
             if bar is not None:
                 bar.update(1)
@@ -150,37 +142,3 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> Any:
     env.close()
     state = learner.policy_state(nvec, state_size(env))
     write_text_atomic(out / "learner_state.json", json.dumps(state) + "\n")
-    from amarl_sim.experiments.policy import export
-    from amarl_sim.experiments.report import plot_run, summarise_run
-
-    export(out, out / "policy.json")
-    summary = summarise_run(csv_path, mission.max_risk)
-    plot_run(csv_path, out, plant.world)
-    return tabular.TrainResult(out, tabular._episodes_done(out), summary["success_rate_last_50"],
-                               summary["first_success"], summary["risk_violations"])
-
-
-def write_episode(writer: csv.DictWriter, option_writer: csv.DictWriter, ep: int,
-                  report: dict[str, Any], wall: float, required: float, mission: Any) -> None:
-    """An episode's rows in ``episodes.csv`` and ``options.csv``, as a tabular run writes
-    them (the same columns, the same rounding)."""
-    ok = report["outcome"] == "success"
-    for rid, r in report["robots"].items():
-        writer.writerow({
-            "episode": ep, "robot": rid, "robot_type": r["type"],
-            "success": int(ok and r["success"]), "mission_success": int(ok),
-            "outcome": report["outcome"], "failure": report["failure"],
-            "risk": round(r["risk"], 8), "team_risk": round(report["team_risk"], 8),
-            "battery_left_pct": round(r["battery_left_pct"], 6),
-            "energy_used_pct": round(r["energy_used_pct"], 6),
-            "distance_m": round(r["distance_m"], 4), "options": len(r["options"]),
-            "sim_time_s": round(report["sim_time_s"], 4), "wall_time_s": round(wall, 4),
-            "risk_violation": int(report["team_risk"] > mission.max_risk),
-            "battery_violation": int(r["battery_left_pct"] < mission.min_battery_pct),
-            "battery_required_pct": round(required, 4),
-            "battery_category": battery_category(
-                r["battery_left_pct"], mission.min_battery_pct, ok).value,
-        })
-        for o in r["options"]:
-            option_writer.writerow({"episode": ep, "robot": rid, "robot_type": r["type"], **o,
-                                    "success": int(o["success"])})

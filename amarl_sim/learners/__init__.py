@@ -1,10 +1,13 @@
-"""Tabular multi-agent learners over options, found by name in :data:`LEARNERS`.
+"""Multi-agent learners over options, found by name in :data:`LEARNERS`: the tabular ones
+(IQL, Team-Q, WoLF-PHC) and the deep ones (BenchMARL's MAPPO, IPPO and QMIX, the ``[marl]``
+extra: :mod:`amarl_sim.learners.deep`).
 
 Each entry (:class:`LearnerEntry`) pairs a frozen config dataclass with the learner it
-configures, and carries what the rest of the package reads of it: its title in reports and its
-settings for the patrol mission. Nothing else names a learner: the command line's choices, the
-runs, the policy files and the reports read this registry. A learner of one's own is one module
-and one call of :func:`register_learner` (its config, its ``Learner`` subclass)::
+configures, and carries what the rest of the package reads of it: its title in reports, its
+settings for the patrol mission, whether it is a network trained by the deep loop, and the
+optional modules it needs. Nothing else names a learner: the command line's choices, the runs,
+the policy files and the reports read this registry. A learner of one's own is one module and
+one call of :func:`register_learner` (its config, its ``Learner`` subclass)::
 
     learner = make_learner("iql", agents=["r0", "r1"], n_actions=6, seed=3)
     action = learner.act("r0", state, mask)
@@ -18,6 +21,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from enum import StrEnum
+from importlib.util import find_spec
 from typing import Any
 
 from amarl_sim.learners.base import (
@@ -31,6 +35,8 @@ from amarl_sim.learners.base import (
     masked_argmax,
     smdp_discount,
 )
+from amarl_sim.learners.deep.config import MARL_EXTRA, MARL_MODULES
+from amarl_sim.learners.deep.player import DEEP_PLAYERS, DeepPolicy
 from amarl_sim.learners.iql import Iql, IqlConfig
 from amarl_sim.learners.team_q import TeamQ, TeamQConfig
 from amarl_sim.learners.wolf_phc import WolfPhc, WolfPhcConfig
@@ -43,28 +49,59 @@ class LearnerName(StrEnum):
     IQL = "iql"
     TEAM_Q = "team_q"
     WOLF_PHC = "wolf_phc"
+    MAPPO = "mappo"
+    IPPO = "ippo"
+    QMIX = "qmix"
 
 
 @dataclass(frozen=True)
 class LearnerEntry:
     """One learner of the registry: what it is called, how it is configured and made, how
-    reports name it, and its settings for the patrol mission.
+    reports name it, its settings for the patrol mission, how it trains and what it needs.
 
     Args:
         name: the registry key, the ``--learner`` choice and the runs' ``learner`` field; the
             learner class's ``name`` (its ``state_dict`` carries it).
         config_class: its frozen config dataclass.
-        learner_class: the :class:`Learner` subclass it configures.
+        learner_class: the :class:`Learner` subclass it configures; for a deep entry the
+            :class:`~amarl_sim.learners.deep.DeepPolicy` that plays its saved actor.
         title: how reports and figures name it.
         mission_defaults: the run's episodes -> config fields for the patrol mission
             (``amarl train`` lays the run's ``learner_config`` over them).
+        deep: a network, trained on whole episodes by ``amarl_sim.experiments.train_deep``
+            (TorchRL and BenchMARL) instead of option by option through ``act``/``observe``.
+        extra: the optional dependencies it needs, as the package's extra (``marl``), or None.
+        requires: the modules of that extra; without them it is refused by name
+            (:meth:`require_installed`) before any work.
     """
 
     name: str
     config_class: type[Any]
-    learner_class: type[Learner]
+    learner_class: type[Learner] | type[DeepPolicy]
     title: str
     mission_defaults: Callable[[int], dict[str, Any]]
+    deep: bool = False
+    extra: str | None = None
+    requires: tuple[str, ...] = ()
+
+    def missing_modules(self) -> list[str]:
+        """The modules of :attr:`requires` not installed (found without importing them)."""
+        return [m for m in self.requires if find_spec(m) is None]
+
+    def require_installed(self, source: str) -> None:
+        """Refuse, naming the extra, a learner whose optional modules are not installed.
+
+        Args:
+            source: where the learner was asked for (``train``, a policy file), for the error.
+
+        Raises:
+            ConfigError: some module of :attr:`requires` is missing.
+        """
+        missing = self.missing_modules()
+        if missing:
+            raise ConfigError(source, "learner", f"{self.name} ({self.title}) needs the "
+                              f"[{self.extra}] extra (not installed: {', '.join(missing)})",
+                              f"pip install '.[{self.extra}]' (README: Deep MARL)")
 
 
 #: Learner name -> its entry, in the order reports list them.
@@ -77,6 +114,9 @@ def register_learner(
     *,
     title: str | None = None,
     mission_defaults: Callable[[int], dict[str, Any]] | None = None,
+    deep: bool = False,
+    extra: str | None = None,
+    requires: Sequence[str] = (),
 ) -> LearnerEntry:
     """Add a learner to :data:`LEARNERS` under its class's ``name``; returns its entry.
 
@@ -92,10 +132,13 @@ def register_learner(
         title: in place of the class's title.
         mission_defaults: in place of the class's ``mission_defaults`` (a classmethod of the
             run's episodes).
+        deep: trained by ``amarl_sim.experiments.train_deep`` (see :class:`LearnerEntry`).
+        extra: the package's extra that brings its optional modules.
+        requires: those modules (checked by name, never imported here).
 
     Raises:
-        ValueError: no name, a name registered already for another class, or a config class
-            that is not a dataclass.
+        ValueError: no name, a name registered already for another class, a config class
+            that is not a dataclass, or required modules with no extra to name.
     """
     name = learner_class.name
     if not isinstance(name, str) or not name.strip() or "," in name or "__" in name:
@@ -112,9 +155,13 @@ def register_learner(
     if not hasattr(config_class, "__dataclass_fields__"):
         raise ValueError(f"{config_class.__name__} must be a dataclass (its fields are the "
                          "learner's settings)")
+    if requires and not extra:
+        raise ValueError(f"{learner_class.__name__}: name the extra that brings "
+                         f"{', '.join(requires)} (extra=...)")
     entry = LearnerEntry(name, config_class, learner_class,
                          title or learner_class.title or name,
-                         mission_defaults or learner_class.mission_defaults)
+                         mission_defaults or learner_class.mission_defaults,
+                         deep=deep, extra=extra, requires=tuple(requires))
     LEARNERS[name] = entry
     return entry
 
@@ -122,6 +169,8 @@ def register_learner(
 register_learner(IqlConfig, Iql)
 register_learner(TeamQConfig, TeamQ)
 register_learner(WolfPhcConfig, WolfPhc)
+for _config, _player in DEEP_PLAYERS:  # no torch imported: it comes when one trains or plays
+    register_learner(_config, _player, deep=True, extra=MARL_EXTRA, requires=MARL_MODULES)
 
 
 def learner_entry(name: str) -> LearnerEntry:
@@ -133,7 +182,7 @@ def learner_entry(name: str) -> LearnerEntry:
     entry = LEARNERS.get(str(name))
     if entry is None:
         raise ValueError(f"unknown learner {str(name)!r}; valid learners are: "
-                         f"{', '.join(sorted(LEARNERS))}")
+                         f"{', '.join(LEARNERS)}")
     return entry
 
 
@@ -155,8 +204,9 @@ def make_learner(
     n_actions: int,
     config: Any = None,
     seed: int = 0,
-) -> Learner:
-    """Build the learner registered as ``name``.
+) -> Learner | DeepPolicy:
+    """Build the learner registered as ``name`` (a deep one's: its greedy player, empty until
+    its ``load_state_dict``; the deep loop trains its own networks).
 
     Args:
         name: a key of :data:`LEARNERS` (or a :class:`LearnerName`).
@@ -169,13 +219,26 @@ def make_learner(
     Raises:
         ValueError: unknown name (the message lists the valid ones), a config of the wrong
             class, or unknown/invalid config fields.
+        ConfigError: the learner's extra is not installed (:meth:`LearnerEntry.require_installed`).
     """
-    key = str(name)
-    entry = learner_entry(key)
-    config_class, learner_class = entry.config_class, entry.learner_class
+    entry = learner_entry(str(name))
+    entry.require_installed("learner")
+    config = learner_config(entry.name, config)
+    return entry.learner_class(agents, n_actions, config=config, seed=seed)
+
+
+def learner_config(name: str, config: Any = None) -> Any:
+    """The config instance of the learner ``name``: ``config`` itself, one made of a mapping
+    of its fields (from YAML or ``learner_config.json``), or the defaults for ``None``.
+
+    Raises:
+        ValueError: unknown name, a config of the wrong class, or unknown/invalid fields
+            (a :class:`ConfigError` naming the config class and the fields it knows).
+    """
+    config_class = learner_entry(str(name)).config_class
     if config is None:
-        config = config_class()
-    elif isinstance(config, Mapping):
+        return config_class()
+    if isinstance(config, Mapping):
         known = {f.name for f in fields(config_class)}
         unknown = sorted(set(config) - known)
         if unknown:
@@ -185,16 +248,17 @@ def make_learner(
                 "unknown field(s)",
                 f"use only {', '.join(sorted(known))}",
             )
-        config = config_class(**config)
-    elif not isinstance(config, config_class):
+        return config_class(**config)
+    if not isinstance(config, config_class):
         raise ValueError(
-            f"learner {key!r} takes a {config_class.__name__}, got {type(config).__name__}"
+            f"learner {str(name)!r} takes a {config_class.__name__}, got {type(config).__name__}"
         )
-    return learner_class(agents, n_actions, config=config, seed=seed)
+    return config
 
 
 __all__ = [
     "LEARNERS",
+    "DeepPolicy",
     "Iql",
     "IqlConfig",
     "Learner",
@@ -210,6 +274,7 @@ __all__ = [
     "decode_state",
     "encode_state",
     "linear_epsilon",
+    "learner_config",
     "learner_entry",
     "learner_order",
     "learner_title",

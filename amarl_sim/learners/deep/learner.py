@@ -39,7 +39,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.modules import EGreedyModule
 
 from amarl_sim.learners.base import linear_epsilon
-from amarl_sim.learners.deep import DeepPpoConfig, DeepQmixConfig
+from amarl_sim.learners.deep.config import DeepPpoConfig, DeepQmixConfig
 from amarl_sim.learners.deep.task import GROUP, PatrolTorchEnv
 
 #: A warning TorchRL's losses raise (a torch loss function called with arguments torch

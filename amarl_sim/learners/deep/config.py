@@ -1,0 +1,109 @@
+"""The deep learners' settings: MAPPO's and IPPO's, and QMIX's (frozen dataclasses, as the
+tabular learners' configs), and the modules the ``[marl]`` extra brings. Nothing here imports
+torch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: The ``[marl]`` extra, and the modules a deep learner needs of it (torch's CPU build,
+#: torchrl, tensordict, BenchMARL).
+MARL_EXTRA = "marl"
+MARL_MODULES = ("torch", "torchrl", "tensordict", "benchmarl")
+
+
+def _positive(name: str, value: float) -> None:
+    if not value > 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def _fraction(name: str, value: float) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+
+
+@dataclass(frozen=True)
+class DeepPpoConfig:
+    """MAPPO's and IPPO's settings (BenchMARL's ``MappoConfig``/``IppoConfig`` and the
+    experiment's training settings), per decision step of the env.
+
+    Args:
+        hidden_sizes: the MLP's hidden layers (actor and critic alike).
+        lr: Adam's learning rate.
+        gamma: discount per ``time_unit_s`` of simulated time (SMDP: a step that takes
+            ``t`` seconds discounts by ``gamma ** (t / time_unit_s)``, as the tables do).
+        time_unit_s: the discount's unit of simulated time (s).
+        lmbda: GAE's lambda.
+        clip_epsilon: PPO's ratio clip.
+        entropy_coef: weight of the policy's entropy bonus.
+        critic_coef: weight of the critic's loss.
+        episodes_per_batch: episodes collected per update (one batch, then it is dropped).
+        epochs: passes over each batch.
+        minibatch_size: frames per gradient step.
+        clip_grad_norm: gradient norm clip.
+    """
+
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    lr: float = 3e-4
+    gamma: float = 0.95
+    time_unit_s: float = 10.0
+    lmbda: float = 0.9
+    clip_epsilon: float = 0.2
+    entropy_coef: float = 0.01
+    critic_coef: float = 1.0
+    episodes_per_batch: int = 4
+    epochs: int = 4
+    minibatch_size: int = 64
+    clip_grad_norm: float = 5.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        for name in ("lr", "time_unit_s", "clip_epsilon", "clip_grad_norm",
+                     "episodes_per_batch", "epochs", "minibatch_size"):
+            _positive(f"{type(self).__name__}.{name}", getattr(self, name))
+        for name in ("gamma", "lmbda"):
+            _fraction(f"{type(self).__name__}.{name}", getattr(self, name))
+
+
+@dataclass(frozen=True)
+class DeepQmixConfig:
+    """QMIX's settings (BenchMARL's ``QmixConfig`` and the experiment's off-policy settings).
+
+    Args:
+        hidden_sizes: the agent network's hidden layers.
+        lr: Adam's learning rate.
+        gamma: discount per ``time_unit_s`` of simulated time (SMDP, as MAPPO's).
+        time_unit_s: the discount's unit of simulated time (s).
+        mixing_embed_dim: the mixer's embedding size.
+        buffer_frames: replay memory, in env steps.
+        batch_size: frames per gradient step.
+        updates_per_episode: gradient steps after each episode.
+        polyak_tau: soft target update rate.
+        epsilon_start: exploration at the first episode (a random allowed action).
+        epsilon_end: exploration once decayed.
+        epsilon_decay_fraction: fraction of the run's episodes over which it decays linearly.
+        clip_grad_norm: gradient norm clip.
+    """
+
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    lr: float = 5e-4
+    gamma: float = 0.95
+    time_unit_s: float = 10.0
+    mixing_embed_dim: int = 32
+    buffer_frames: int = 20_000
+    batch_size: int = 64
+    updates_per_episode: int = 4
+    polyak_tau: float = 0.01
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.05
+    epsilon_decay_fraction: float = 0.6
+    clip_grad_norm: float = 5.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        for name in ("lr", "time_unit_s", "mixing_embed_dim", "buffer_frames", "batch_size",
+                     "updates_per_episode", "clip_grad_norm"):
+            _positive(f"DeepQmixConfig.{name}", getattr(self, name))
+        for name in ("gamma", "polyak_tau", "epsilon_start", "epsilon_end",
+                     "epsilon_decay_fraction"):
+            _fraction(f"DeepQmixConfig.{name}", getattr(self, name))
