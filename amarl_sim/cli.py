@@ -574,8 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None,
                    help="processes for the team calibration (default: every core)")
     noise_arg(s)
-    s.add_argument("--encoding", default="allocation", choices=list(ENCODINGS),
-                   help="the abstract MDP's encoding (synthesis/prism)")
+    s.add_argument("--encoding", default="allocation", choices=[*ENCODINGS, "compositional"],
+                   help="the abstract MDP's encoding (synthesis/prism), or compositional: each "
+                        "robot's share verified on its own model (synthesis/compositional.py)")
     s.add_argument(
         "--validate",
         type=int,

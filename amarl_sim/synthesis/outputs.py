@@ -185,4 +185,8 @@ def write_outputs(result: SynthesisResult, out_dir: str | Path) -> dict[str, Pat
             "min_battery_pct": result.table.min_battery_pct,
         }
     paths["allocation.json"].write_text(json.dumps(data, indent=2))
+    for name, text in getattr(result, "extra_files", {}).items():  # compositional: per robot
+        paths[name] = out / name
+        paths[name].parent.mkdir(parents=True, exist_ok=True)
+        paths[name].write_text(text)
     return paths

@@ -380,7 +380,9 @@ def synthesise(
     Args:
         table: the abstraction table.
         encoding: ``allocation`` (routes in table order; scalable), ``sortie`` (the any-order
-            bound of round trips from the depot) or ``paper`` (small maps only).
+            bound of round trips from the depot), ``paper`` (small maps only) or
+            ``compositional`` (the allocation encoding's routes, each robot verified on its own
+            model: ``synthesis.compositional``).
         select: selection rule, ``min-risk``, ``min-energy`` or ``balanced`` (see
             ``amarl_sim.synthesis.select``).
         battery_resolution_pct: unit of the battery counters of the allocation and sortie
@@ -398,6 +400,11 @@ def synthesise(
         InfeasibleError: only with ``strict=True``, when no policy meets the limits.
         RecheckError: the independent re-checks of a policy's values disagree.
     """
+    if str(encoding) == "compositional":  # per-robot models and a search, not one MDP
+        from amarl_sim.synthesis.compositional import synthesise_compositional
+
+        return synthesise_compositional(table, select, exact_check=exact_check, strict=strict,
+                                        battery_resolution_pct=battery_resolution_pct)
     select_rule = str(select)
     if str(select_rule) not in SELECTION_RULES:
         raise ValueError(
