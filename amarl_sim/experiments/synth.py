@@ -28,7 +28,8 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
     import dataclasses
 
     from amarl_sim.experiments.checks import check_synthesis_folder
-    from amarl_sim.synthesis import synthesise, write_outputs
+    from amarl_sim.synthesis import write_outputs
+    from amarl_sim.synthesis.stage_limits import synthesise_isolated
 
     if out is not None:  # before the calibration: what the folder holds is not written over
         check_synthesis_folder(Path(out), plant.world, plant.fleet)
@@ -38,8 +39,9 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
         print(f"synthesising map {name}'s allocation with Storm ({encoding}, {select}) ...",
               file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    result = synthesise(table, encoding=encoding, select=select,
-                        battery_resolution_pct=battery_resolution_pct)
+    # Storm in a child process: a signal stops it at once; a model too large is refused first
+    result = synthesise_isolated(table, encoding=encoding, select=select,
+                                 battery_resolution_pct=battery_resolution_pct)
     if progress:
         verdict = "a safe allocation" if result.feasible else "no safe policy"
         print(f"synthesised map {name}: {verdict}, {result.states} states, "
