@@ -14,6 +14,7 @@ from amarl_sim.abstraction.table import DEPOT, AbstractionTable, DwellCost, Opti
 from amarl_sim.synthesis import synthesise, write_outputs
 from amarl_sim.synthesis.compositional import (
     composed_values,
+    milp_allocations,
     robot_model,
     search_allocations,
     synthesise_compositional,
@@ -162,3 +163,21 @@ def test_a_stopped_search_states_its_gap():
 def test_rules_it_does_not_implement_are_refused_by_name():
     with pytest.raises(ValueError, match="min-energy.*--encoding allocation"):
         synthesise(_bench_table(2, 3), "compositional", "min-energy")
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(table=missions())
+def test_the_mixed_integer_programme_finds_the_branch_and_bounds_optimum(table):
+    exact = search_allocations(table, "fitting")
+    by_milp = milp_allocations(table, "fitting", max_solves=400)
+    assert exact.exhaustive and by_milp.exhaustive
+    assert (exact.objective is None) == (by_milp.objective is None)
+    if exact.objective is not None:
+        assert by_milp.objective[0] == pytest.approx(exact.objective[0], rel=1e-7, abs=1e-12)
+    # expected: the programme's allocation is within its stated bound of the optimum
+    best = search_allocations(table, "expected")
+    approx = milp_allocations(table, "expected")
+    assert (best.objective is None) == (approx.objective is None)
+    if best.objective is not None:
+        assert approx.lower_bound <= best.objective[0] + 1e-12
+        assert approx.objective[0] >= best.objective[0] - 1e-9

@@ -60,12 +60,15 @@ front's least-risk vertex breaks the bound (the test over random tables finds no
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Any
+
+import numpy as np
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable
 from amarl_sim.synthesis.allocation import Infeasibility, InfeasibleError, Provenance
@@ -97,7 +100,7 @@ COMPOSITIONAL = "compositional"
 
 #: Nodes each branch and bound visits before it stops and states its gap: at 6 robots x 24
 #: points about 15,000 to 25,000 nodes a second in CPython (benchmarks/synthesis_compositional.py).
-DEFAULT_MAX_NODES = 250_000
+DEFAULT_MAX_NODES = 50_000
 
 # Limits are checked with this much slack for floating-point noise (as in pipeline).
 _TOL = 1e-9
@@ -186,71 +189,88 @@ class _Charges:
                         best = (min(best[0], c.risk), min(best[1], c.units))
                     row[j] = best
                 self.close_from[(t, f)] = row
-        # cont[(t, l, f)][j]: the fewest units an open route (first f, last l) needs to take
-        # one more point of index >= j and close there: it must take one.
+        # cont[(t, l, f)][j]: the fewest units an open route (first f, last l) needs to finish:
+        # it must take at least one more point, of index >= j, and close at some later one.
+        inf = 1 << 60
         self.cont: dict[tuple[str, str, str], list[int]] = {}
         for t, mine in self.served.items():
             for a, f in enumerate(mine):
-                for end in mine[a:]:
-                    row = [1 << 60] * (k + 1)
+                finish: dict[str, int] = {}  # from q, just taken: close there or go on
+                for end in reversed(mine[a:]):
+                    row = [inf] * (k + 1)
                     for j in range(k - 1, -1, -1):
                         q = table.points[j]
-                        step, shut = self.next.get((t, end, q)), self.close.get((t, f, q))
-                        here = step.units + shut.units if step and shut else 1 << 60
+                        step = self.next.get((t, end, q))
+                        here = step.units + finish[q] if step and q in finish else inf
                         row[j] = min(row[j + 1], here)
                     self.cont[(t, end, f)] = row
+                    shut = self.close.get((t, f, end))
+                    finish[end] = min(shut.units if shut else inf,
+                                      row[self.index[end] + 1])
 
 
-def _point_floors(table: AbstractionTable) -> dict[tuple[str, str], tuple[float, float]]:
-    """(risk, energy) a type's route pays at least for a point it serves: its V inspections
-    and, as the route's first point, the way out, or else V times its cheapest way in."""
+def _matching_floor(table: AbstractionTable, lam: Mapping[str, float], start: int) -> float:
+    """A floor on what the points from index ``start`` on add: a route in table order enters
+    each point once, from the depot (a robot's first point, at most one per robot) or from an
+    earlier point, and leaves each point at most once onward; so the ways in form a matching of
+    the points to distinct predecessors. Its least cost, each way in at its cheapest type of
+    ``risk + lambda_t * energy`` (the way in and the V inspections), is the floor
+    (``scipy.optimize.linear_sum_assignment``)."""
+    from scipy.optimize import linear_sum_assignment
+
     v = table.visits
-    out = {}
-    for t in table.robot_types:
-        for j, p in enumerate(table.points):
+    pts = table.points
+    rows = pts[start:]
+    if not rows:
+        return 0.0
+    n_robots = len(table.robots)
+    big = 1e9
+    cost = np.full((len(rows), len(pts) + n_robots), big)
+    for a, p in enumerate(rows):
+        j = start + a
+        for t in table.robot_types:
             if not table.serves(t, p):
                 continue
-            # a route in table order enters p from the depot (its first point) or from a
-            # point before it
-            ins = [table.legs[(t, a, p)] for a in table.points[:j] if (t, a, p) in table.legs]
-            out_leg, dwell = table.legs[(t, DEPOT, p)], table.dwell[(t, p)]
-            out[(t, p)] = tuple(
-                v * getattr(dwell, q)
-                + min([getattr(out_leg, q)] + [v * getattr(c, q) for c in ins])
-                for q in ("risk", "energy_pct"))
-    return out
+            w = lam.get(t, 0.0)
+            dwell = table.dwell[(t, p)]
+            base = v * (dwell.risk + w * dwell.energy_pct)
+            out = table.legs[(t, DEPOT, p)]
+            first = base + out.risk + w * out.energy_pct
+            cost[a, len(pts):] = np.minimum(cost[a, len(pts):], first)
+            for i in range(j):
+                leg = table.legs.get((t, pts[i], p))
+                if leg is not None:
+                    cost[a, i] = min(cost[a, i], base + v * (leg.risk + w * leg.energy_pct))
+    r, c = linear_sum_assignment(cost)
+    return float(cost[r, c].sum())
 
 
-def _lagrangian(table: AbstractionTable, point_floors: Mapping[tuple[str, str], tuple[float, float]],
-                capacity: Mapping[str, float]) -> tuple[dict[str, float], list[float]]:
-    """Multipliers on the types' battery capacity and, per stage j, the sum over the points
-    from j on of ``min_t (risk_t + lambda_t * energy_t)``.
+def _lagrangian(table: AbstractionTable, capacity: Mapping[str, float]
+                ) -> tuple[dict[str, float], list[float], list[float]]:
+    """Multipliers on the types' battery capacity, and per stage j the matching floor of the
+    points from j on without them (:func:`_matching_floor`) and with them.
 
-    For any multipliers ``lambda >= 0``, that sum minus ``sum_t lambda_t * capacity_t`` bounds
-    from below the risk of serving those points within capacity (a Lagrangian relaxation of the
-    robots' batteries, on the floors): the search uses it beside the plain floor. The
+    For any multipliers ``lambda >= 0``, the floor with them minus ``sum_t lambda_t *
+    capacity_t`` bounds from below the risk of serving those points within the batteries (a
+    Lagrangian relaxation of the budgets): the search takes the larger of the two bounds. The
     multipliers are chosen at the root by coordinate ascent on a grid.
     """
     types = [t for t in table.robot_types if t in capacity]
-    pts = table.points
-
-    def suffix(lam: Mapping[str, float]) -> list[float]:
-        out = [0.0] * (len(pts) + 1)
-        for j in range(len(pts) - 1, -1, -1):
-            vals = [point_floors[(t, pts[j])][0] + lam[t] * point_floors[(t, pts[j])][1]
-                    for t in types if (t, pts[j]) in point_floors]
-            out[j] = out[j + 1] + min(vals, default=0.0)
-        return out
+    zero = dict.fromkeys(types, 0.0)
 
     def value(lam: Mapping[str, float]) -> float:
-        return suffix(lam)[0] - sum(lam[t] * capacity[t] for t in types)
+        return _matching_floor(table, lam, 0) - sum(lam[t] * capacity[t] for t in types)
 
-    lam = dict.fromkeys(types, 0.0)
-    grid = [0.0] + [10.0 ** (e / 4) for e in range(-36, 1)]  # 1e-9 .. 1 risk per % energy
-    for _ in range(3):
+    lam = dict(zero)
+    grid = [0.0] + [10.0 ** (e / 2) for e in range(-18, 1)]  # 1e-9 .. 1 risk per % energy
+    for _ in range(2):
         for t in types:
             lam[t] = max(grid, key=lambda x: (value({**lam, t: x}), -x))
-    return lam, suffix(lam)
+    n = len(table.points)
+    plain = [_matching_floor(table, zero, j) for j in range(n)] + [0.0]
+    lagged = ([_matching_floor(table, lam, j) for j in range(n)] + [0.0]
+              if any(lam.values()) else plain)
+    return lam, plain, lagged
 
 
 def _floors(table: AbstractionTable, charges: _Charges) -> tuple[list[float], list[float]]:
@@ -316,11 +336,11 @@ def search_allocations(
     budget, bound = table.battery_budget_pct, table.max_risk
     charges = _Charges(table, resolution)
     rest, prob_rest = _floors(table, charges)
-    point_floors = _point_floors(table)
     capacity: dict[str, float] = {}
     for _, t in table.robots:
         capacity[t] = capacity.get(t, 0.0) + budget
-    lam, lag_rest = _lagrangian(table, point_floors, capacity)
+    lam, matched, lag_rest = _lagrangian(table, capacity)
+    rest = [max(a, b) for a, b in zip(rest, matched, strict=True)]
     env = _Envelopes(table, max_exact_states) if not expected else None
     floors = _visit_floors(table)
     points = table.points
@@ -531,6 +551,168 @@ def search_allocations(
     return AllocationSearch(found, objective, nodes, not stopped, lower, mode)
 
 
+#: Most MILP solves of the fitting search (each a cut of shares whose envelope does not fit).
+MAX_MILP_SOLVES = 20
+
+
+def milp_allocations(
+    table: AbstractionTable,
+    mode: str = "fitting",
+    *,
+    battery_resolution_pct: float = 1.0,
+    max_solves: int = MAX_MILP_SOLVES,
+    time_limit_s: float = 10.0,
+    max_exact_states: int = MAX_EXACT_STATES,
+) -> AllocationSearch:
+    """The allocation of least completed team risk (ties: energy, by a weight of 1e-9 per %)
+    within the batteries, as a mixed-integer programme (scipy's HiGHS), for tables too large
+    for the branch and bound.
+
+    Each robot's route is a path through its points in table order: a binary per next step
+    ``i -> j`` and per (first, last) pair (the way out and the closing legs), flow kept at
+    every point, every point entered once, one route per robot, the battery guard in counter
+    units, robots of one type starting in fleet order. ``fitting``: a solution whose mask
+    envelope does not fit is cut off (the share that breaks a battery envelope, for every robot
+    of its type, or the whole allocation) and the programme solved again, at most
+    ``max_solves`` times and within ``time_limit_s`` in all (HiGHS' time limit, so where it
+    binds the outcome depends on the machine); the first that fits is the best fitting one.
+    ``expected``: one solve,
+    the completed team risk within the bound; its ``objective`` is then its expected values, and
+    ``lower_bound`` a bound on the least expected team risk of any allocation: the least
+    completed risk times the least probability that every decision succeeds (the expected risk
+    of an allocation is at least its completed risk times its P(done)).
+    """
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    from scipy.sparse import lil_matrix
+
+    if mode not in ("fitting", "expected"):
+        raise ValueError(f"unknown search mode {mode!r}; choose 'fitting' or 'expected'")
+    resolution = exact_decimal(battery_resolution_pct)
+    budget_units = math.floor(exact_decimal(table.battery_budget_pct) / resolution)
+    charges = _Charges(table, resolution)
+    points, robots = table.points, list(table.robots)
+    n_points, n_robots = len(points), len(robots)
+    index = {p: i for i, p in enumerate(points)}
+    cols: list[tuple[str, int, str, str, float, float, int]] = []
+    for r, (_, t) in enumerate(robots):
+        for (u, a, b), c in charges.next.items():
+            if u == t:
+                cols.append(("next", r, a, b, c.risk, c.energy, c.units))
+        for (u, f, last), c in charges.close.items():
+            if u == t:
+                out = charges.first[(t, f)]
+                cols.append(("route", r, f, last, out.risk + c.risk, out.energy + c.energy,
+                             out.units + c.units))
+    n = len(cols)
+    same_type = [(r, q) for r in range(n_robots) for q in range(r + 1, n_robots)
+                 if robots[r][1] == robots[q][1]
+                 and all(robots[m][1] != robots[r][1] for m in range(r + 1, q))]
+    base_rows = n_points + n_robots * n_points + 2 * n_robots + 2 * len(same_type) + 1
+    rows: list[tuple[dict[int, float], float, float]] = []
+
+    def served(r: int, j: str) -> dict[int, float]:
+        return {v: 1.0 for v, c in enumerate(cols) if c[1] == r and
+                ((c[0] == "next" and c[3] == j) or (c[0] == "route" and c[2] == j))}
+
+    matrix = lil_matrix((base_rows, n))
+    lo, hi = np.zeros(base_rows), np.zeros(base_rows)
+    for v, (kind, r, a, b, _, _, units) in enumerate(cols):
+        into, out = (b, a) if kind == "next" else (a, b)
+        matrix[index[into], v] += 1  # the point entered
+        matrix[n_points + r * n_points + index[into], v] += 1  # flow: in
+        matrix[n_points + r * n_points + index[out], v] -= 1  # flow: out (or the route's end)
+        if kind == "route":
+            matrix[n_points + n_robots * n_points + r, v] += 1  # one route per robot
+        matrix[n_points + n_robots * n_points + n_robots + r, v] += units
+    lo[:n_points] = hi[:n_points] = 1
+    at = n_points + n_robots * n_points
+    hi[at:at + n_robots] = 1
+    hi[at + n_robots:at + 2 * n_robots] = budget_units
+    at += 2 * n_robots
+    for r, q in same_type:  # q starts only after r, at a later first point
+        for v, c in enumerate(cols):
+            if c[0] == "route" and c[1] in (r, q):
+                sign = 1.0 if c[1] == r else -1.0
+                matrix[at, v] += sign  # used_r - used_q >= 0
+                matrix[at + 1, v] += -sign * (index[c[2]] + 1) + (0.0 if c[1] == r else
+                                                                   -(n_points + 1))
+        lo[at], hi[at] = 0.0, np.inf
+        # F_q - F_r - (K+1) used_q >= 1 - (K+1)
+        lo[at + 1], hi[at + 1] = 1 - (n_points + 1), np.inf
+        at += 2
+    risk = np.array([c[4] for c in cols])
+    matrix[at, :] = risk  # within the bound (fitting: the envelope is at least the route)
+    lo[at], hi[at] = 0.0, table.max_risk + _TOL
+    weights = risk + 1e-9 * np.array([c[5] for c in cols])
+    env = _Envelopes(table, max_exact_states) if mode == "fitting" else None
+    solves = 0
+    budget = table.battery_budget_pct
+    deadline = time.perf_counter() + time_limit_s
+    while True:
+        extra = lil_matrix((len(rows), n))
+        elo, ehi = np.zeros(len(rows)), np.zeros(len(rows))
+        for i, (coef, low, high) in enumerate(rows):
+            for v, w in coef.items():
+                extra[i, v] = w
+            elo[i], ehi[i] = low, high
+        from scipy.sparse import vstack
+
+        full = vstack([matrix.tocsr(), extra.tocsr()]) if rows else matrix.tocsr()
+        out = milp(weights, constraints=LinearConstraint(full, np.concatenate([lo, elo]),
+                                                         np.concatenate([hi, ehi])),
+                   integrality=np.ones(n), bounds=Bounds(0, 1),
+                   options={"time_limit": max(1.0, deadline - time.perf_counter()),
+                            "mip_rel_gap": 1e-7})
+        solves += 1
+        if out.x is None:
+            proven = out.status == 2  # infeasible: no allocation is left
+            return AllocationSearch(None, None, solves, proven,
+                                    math.inf if proven else 0.0, mode)
+        chosen = [cols[v] for v in range(n) if out.x[v] > 0.5]
+        shares = {r: sorted({c[3] if c[0] == "next" else c[2] for c in chosen if c[1] == r},
+                            key=index.get) for r in range(n_robots)}
+        found = {robots[r][0]: tuple(shares[r]) for r in range(n_robots)}
+        completed = (sum(c[4] for c in chosen), sum(c[5] for c in chosen))
+        optimal = out.status == 0
+        if mode == "expected":
+            composed = composed_values(table, found)
+            objective = (sum(composed["risk"].values()), sum(composed["energy_pct"].values()))
+            q = _floors(table, charges)[1][0]
+            return AllocationSearch(found, objective, solves, False,
+                                    q * completed[0] if optimal else 0.0, mode)
+        cuts = []
+        total = 0.0
+        for r, (_, t) in enumerate(robots):
+            share = frozenset(shares[r])
+            worst = env.worst(t, share, "energy_pct", budget + _TOL)
+            if worst is None or worst > budget + _TOL:
+                cuts.append((t, share))
+                continue
+            worst = env.worst(t, share, "risk")
+            if worst is None or worst > table.max_risk + _TOL:
+                cuts.append((t, share))
+            else:
+                total += worst
+        if not cuts and total <= table.max_risk + _TOL:
+            return AllocationSearch(found, completed, solves, optimal, completed[0], mode)
+        if solves >= max_solves or time.perf_counter() >= deadline:
+            return AllocationSearch(None, None, solves, False, completed[0], mode)
+        for t, share in cuts:  # this share breaks the limits whoever of the type holds it
+            for r, (_, u) in enumerate(robots):
+                if u == t:
+                    coef: dict[int, float] = {}
+                    for j in table.points:
+                        for v in served(r, j):
+                            coef[v] = 1.0 if j in share else -1.0
+                    rows.append((coef, -np.inf, len(share) - 1))
+        if not cuts:  # the team's envelope: this allocation, exactly
+            coef = {}
+            for r in range(n_robots):
+                for j in shares[r]:
+                    coef.update(served(r, j))
+            rows.append((coef, -np.inf, n_points - 1))
+
+
 def robot_table(table: AbstractionTable, robot_id: str, points: Sequence[str]) -> AbstractionTable:
     """The mission of one robot alone: its points (table order), its type's legs among them and
     the depot, the same limits. Its allocation-encoding model is the robot's own route MDP."""
@@ -719,12 +901,20 @@ def synthesise_compositional(
     selection: dict[str, Any] = {"rule": rule, "method": COMPOSITIONAL}
     common = dict(battery_resolution_pct=battery_resolution_pct, max_nodes=max_nodes)
     found: AllocationSearch | None = None
+    milp_options = dict(battery_resolution_pct=battery_resolution_pct)
     if rule == SelectionRule.MIN_RISK:
         t0 = time.perf_counter()
         fit = search_allocations(table, "fitting", **common)
+        selection.update(searched=fit.nodes, exhaustive=fit.exhaustive, engine="branch and bound")
+        if not fit.exhaustive:  # too large to finish: the mixed-integer programme
+            by_milp = milp_allocations(table, "fitting", **milp_options)
+            selection.update(milp_solves=by_milp.nodes, exhaustive=by_milp.exhaustive,
+                             engine="milp")
+            if by_milp.points is not None and (fit.objective is None
+                                               or by_milp.objective <= fit.objective):
+                fit = by_milp
         timings["search_fitting"] = time.perf_counter() - t0
-        selection.update(searched=fit.nodes, exhaustive=fit.exhaustive,
-                         gap=fit.gap if fit.points else None)
+        selection["gap"] = 0.0 if selection["exhaustive"] else fit.gap
         if fit.points is not None:
             found = fit
             selection.update(fallback=False, verified=1, on_front=False)
@@ -733,11 +923,25 @@ def synthesise_compositional(
     t0 = time.perf_counter()
     if found is None:
         exp = search_allocations(table, "expected", **common)
-        timings["search_expected"] = time.perf_counter() - t0
         selection.update(expected_searched=exp.nodes, expected_exhaustive=exp.exhaustive,
-                         expected_gap=exp.gap)
+                         expected_engine="branch and bound")
+        lower = exp.lower_bound
+        if not exp.exhaustive:
+            by_milp = milp_allocations(table, "expected", **milp_options)
+            selection.update(expected_engine="branch and bound and milp")
+            lower = max(lower, by_milp.lower_bound)
+            if by_milp.points is not None and (exp.objective is None
+                                               or by_milp.objective < exp.objective):
+                exp = by_milp
+            if by_milp.points is None and by_milp.exhaustive:
+                lower = math.inf  # the programme proved there is none
+        timings["search_expected"] = time.perf_counter() - t0
         if exp.points is not None:
             found = exp
+            gap = 0.0 if selection["expected_exhaustive"] else max(0.0, exp.objective[0] - lower)
+            selection["expected_gap"] = gap
+            found = dataclasses.replace(exp, lower_bound=exp.objective[0] - gap,
+                                        exhaustive=selection["expected_exhaustive"])
     infeasibility = None
     if found is None:
         infeasibility = _why_infeasible(table, battery_resolution_pct, max_nodes)
@@ -826,18 +1030,16 @@ def synthesise_compositional(
 
 
 def _with_note(allocation: Any, note: str) -> Any:
-    import dataclasses
-
     return dataclasses.replace(allocation, notes=(*allocation.notes, note))
 
 
 def _composition_note(robots: Sequence[ShareCheck], found: AllocationSearch) -> str:
     states = ", ".join(f"{c.robot_id} {c.states}" for c in robots)
     how = ("exhaustive: optimal" if found.exhaustive else
-           f"stopped at {found.nodes:,} nodes: within {found.gap:.4g} of the optimum")
+           f"stopped: within {found.gap:.4g} of the least expected team risk")
     return (f"compositional: each robot's share verified on its own model (states: {states}); "
             f"the team's completed values are their sums, its P(done) their product; "
-            f"branch and bound over {found.nodes:,} nodes ({how})")
+            f"the search {how}")
 
 
 def _why_infeasible(table: AbstractionTable, resolution: float, max_nodes: int) -> Infeasibility:

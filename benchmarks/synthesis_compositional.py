@@ -1,0 +1,172 @@
+"""The compositional synthesis against the monolithic allocation encoding, and alone up to
+8 robots x 32 points, on the seeded random tables of ``synthesis_scaling.py``.
+
+Every run is ``synthesise(table, encoding)`` in its own subprocess under a time cap (peak RSS
+from the child). Where both finish, the allocations are compared (points per robot, completed
+and expected team risk).
+
+    python benchmarks/synthesis_compositional.py             # the grid below
+    python benchmarks/synthesis_compositional.py --quick     # 2 x 6, 3 x 8, 6 x 12 only
+
+Results go to ``benchmarks/results/synthesis_compositional.md`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+RESULTS = ROOT / "benchmarks" / "results"
+BOTH = ((2, 6), (3, 8), (4, 10), (4, 12), (5, 12), (6, 10))
+ALONE = ((6, 12), (6, 16), (6, 24), (8, 24), (8, 32))
+
+
+def run_one(n_robots: int, n_points: int, encoding: str) -> dict:
+    import resource
+
+    from amarl_sim.synthesis import synthesise
+    from benchmarks.synthesis_scaling import random_table
+
+    table = random_table(n_robots, n_points)
+    start = time.perf_counter()
+    result = synthesise(table, encoding, multi_objective=False, exact_check=False)
+    wall = time.perf_counter() - start
+    a = result.allocation
+    sel = dict(a.selection) if a else dict(getattr(result, "search", {}))
+    return {
+        "total_s": wall,
+        "states": result.states,
+        "feasible": result.feasible,
+        "points": {r.robot_id: list(r.points) for r in a.robots} if a else None,
+        "completed_team_risk": a.completed_team_risk if a else None,
+        "team_risk": a.team_risk if a else None,
+        "requires_shield": a.requires_shield if a else None,
+        "fallback": bool(sel.get("fallback")),
+        "selection": sel,
+        "timings": dict(result.timings),
+        "robot_states": [c.states for c in getattr(result, "robots", ())],
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def run_capped(n_robots: int, n_points: int, encoding: str, cap_s: float) -> dict:
+    code = (f"import json, sys; sys.path.insert(0, {str(ROOT)!r});"
+            "from benchmarks.synthesis_compositional import run_one;"
+            f"print('RESULT', json.dumps(run_one({n_robots}, {n_points}, {encoding!r})))")
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              timeout=cap_s, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        return {"status": f"> {cap_s:g} s"}
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return {"status": "ok", **json.loads(line[7:])}
+    tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+    return {"status": "failed: " + tail[:160]}
+
+
+def cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    except OSError:
+        return platform.processor() or "unknown"
+    for line in out.splitlines():
+        if line.startswith("Model name:"):
+            return line.split(":", 1)[1].strip()
+    return "unknown"
+
+
+def _search_text(row: dict) -> str:
+    sel = row.get("selection") or {}
+    parts = []
+    if "searched" in sel:
+        parts.append(f"fitting {sel['searched']:,}" + ("" if sel.get("exhaustive") else
+                                                        " (stopped)"))
+    if "expected_searched" in sel:
+        gap = sel.get("expected_gap")
+        parts.append(f"expected {sel['expected_searched']:,}"
+                     + ("" if sel.get("expected_exhaustive") else
+                        f" (stopped, gap {gap:.4f})" if gap is not None else " (stopped)"))
+    return "; ".join(parts)
+
+
+def render(rows: list[dict], meta: dict) -> str:
+    lines = [
+        "# Compositional synthesis",
+        "",
+        f"`python benchmarks/synthesis_compositional.py` on {meta['cpu']} ({meta['cpus']} CPUs, "
+        f"shared with other work, runs niced), Python {meta['python']}; the seeded random tables "
+        f"of `synthesis_scaling.py` (V = 3, budgets and the risk bound binding); cap "
+        f"{meta['cap_s']:g} s per run; `min-risk` selection, multi-objective queries off, no "
+        "exact re-check. Compositional: the branch and bound (fitting allocations first, then "
+        "the fallback's least expected risk; nodes each, 'stopped' = at its node limit, with the "
+        "gap it states on the team risk), then each robot's own model and the team model "
+        "restricted to the allocation built and checked by Storm.",
+        "",
+        "| robots × points | encoding | total s | search s | nodes | team risk (completed) | "
+        "fallback | robots' model states | peak MB | same as monolithic |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        key = f"{row['robots']} × {row['points']}"
+        if row["status"] != "ok":
+            lines.append(f"| {key} | {row['encoding']} | {row['status']} | | | | | | | |")
+            continue
+        t = row["timings"]
+        search = sum(v for k, v in t.items() if k.startswith("search") or k == "envelope_search")
+        risk = "infeasible" if not row["feasible"] else f"{row['completed_team_risk']:.4f}"
+        lines.append(
+            f"| {key} | {row['encoding']} | {row['total_s']:.2f} | {search:.2f} | "
+            f"{_search_text(row) if row['encoding'] == 'compositional' else row['states']:} | "
+            f"{risk} | {'yes' if row['fallback'] else 'no'} | "
+            f"{', '.join(map(str, row['robot_states'])) or '-'} | {row['peak_rss_mb']:.0f} | "
+            f"{row.get('same', '')} |")
+    lines += ["", "Monolithic rows: the nodes column holds the model's states.", ""]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--cap", type=float, default=300.0, help="seconds per run")
+    parser.add_argument("--out", default=str(RESULTS / "synthesis_compositional"))
+    args = parser.parse_args()
+    both = ((2, 6), (3, 8)) if args.quick else BOTH
+    alone = ((6, 12),) if args.quick else ALONE
+    rows = []
+    for r, k in both:
+        mono = {"robots": r, "points": k, "encoding": "allocation",
+                **run_capped(r, k, "allocation", min(args.cap, 120.0))}
+        comp = {"robots": r, "points": k, "encoding": "compositional",
+                **run_capped(r, k, "compositional", args.cap)}
+        if mono["status"] == "ok" and comp["status"] == "ok":
+            same = (mono["points"] == comp["points"]
+                    and abs((mono["completed_team_risk"] or 0) - (comp["completed_team_risk"] or 0))
+                    < 1e-9)
+            comp["same"] = "yes" if same else "NO"
+        rows += [mono, comp]
+        print(json.dumps(mono), json.dumps(comp), sep="\n", flush=True)
+    for r, k in alone:
+        comp = {"robots": r, "points": k, "encoding": "compositional",
+                **run_capped(r, k, "compositional", args.cap)}
+        rows.append(comp)
+        print(json.dumps(comp), flush=True)
+    meta = {"cpu": cpu_model(), "cpus": __import__("os").cpu_count(),
+            "python": platform.python_version(), "cap_s": args.cap}
+    stem = Path(args.out)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    stem.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    stem.with_suffix(".md").write_text(render(rows, meta))
+    print(f"wrote {stem.with_suffix('.md')}")
+
+
+if __name__ == "__main__":
+    main()
