@@ -503,6 +503,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("worlds", help="list the bundled worlds")
     s.add_argument("--json", action="store_true", help="print JSON instead of a table")
     s.set_defaults(func=cmd_worlds)
+    from amarl_sim.world_generator import add_generate_args
+
+    add_generate_args(s.add_subparsers(dest="worlds_action").add_parser(
+        "generate", help="write a generated world file (scaling studies)"))
 
     def plant_args(s: argparse.ArgumentParser, fleet_default: str = "runner,runner") -> None:
         s.add_argument("world", help="bundled world (C, A, B) or a world file")

@@ -1,0 +1,71 @@
+"""Generated worlds (``amarl_sim.world_generator``): valid world files, reproducible, and they
+plan."""
+
+from __future__ import annotations
+
+import pytest
+
+from amarl_sim.cli import main
+from amarl_sim.world import load_world
+from amarl_sim.world_generator import GeneratorSettings, generate_world, world_text, write_world
+
+
+@pytest.mark.parametrize("settings", [
+    GeneratorSettings(rooms=1, points=1, sources=0),
+    GeneratorSettings(seed=1, rooms=3, points=12, sources=2, internal_doors=2),
+    GeneratorSettings(seed=2, rooms=8, points=8, sources=3),
+    GeneratorSettings(seed=3, rooms=14, points=24, sources=5, corridors=2, internal_doors=3),
+    GeneratorSettings(seed=4, rooms=16, points=32, sources=7, hot_sources=3, corridors=3),
+], ids=lambda s: f"{s.rooms}r{s.points}p{s.corridors}c")
+def test_generated_worlds_validate(tmp_path, settings):
+    world = load_world(write_world(tmp_path / "w.yaml", settings))
+    assert len(world.patrol_points) == settings.points
+    assert len(world.sources) == settings.sources
+    rooms = {r for r in world.rooms if r.startswith("room_")}
+    assert len(rooms) == settings.rooms
+    # every point is in a room of its own kind, and the strong sources are the first ones
+    assert all(p.room.startswith("room_") for p in world.patrol_points.values())
+    strengths = [s.strength_gy_per_h_at_1m for s in world.sources]
+    assert strengths[: settings.hot_sources] == [500] * min(settings.hot_sources,
+                                                            settings.sources)
+
+
+def test_the_same_settings_give_the_same_file_and_another_seed_another():
+    a = GeneratorSettings(seed=7, rooms=6, points=9, sources=3, internal_doors=2)
+    assert world_text(a) == world_text(GeneratorSettings(seed=7, rooms=6, points=9, sources=3,
+                                                         internal_doors=2))
+    other = generate_world(GeneratorSettings(seed=8, rooms=6, points=9, sources=3,
+                                             internal_doors=2))
+    assert other["patrol_points"] != generate_world(a)["patrol_points"]
+
+
+def test_a_generated_world_plans(tmp_path, monkeypatch):
+    from amarl_sim.geometry import segment_is_free
+    from amarl_sim.plant import load_plant
+
+    monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path / "cache"))
+    path = write_world(tmp_path / "small.yaml",
+                       GeneratorSettings(seed=5, rooms=2, points=2, sources=1, corridors=1))
+    plant = load_plant(str(path), "runner", progress=False)
+    paths = plant.option_paths["runner"]
+    n = len(plant.world.locations)
+    assert len(paths.paths) == n * (n - 1)
+    cmap = plant.world.clearance_map()
+    for (a, b), route in paths.paths.items():
+        # the planner's state space returns the ends to within rounding
+        assert route[0] == pytest.approx(plant.world.locations[a].at, abs=1e-9)
+        assert route[-1] == pytest.approx(plant.world.locations[b].at, abs=1e-9)
+        for u, v in zip(route, route[1:], strict=False):
+            assert segment_is_free(u, v, cmap, paths.clearance_m - 0.01, step_m=0.005), (a, b)
+
+
+def test_the_command_writes_a_valid_world_and_refuses_bad_sizes(tmp_path, capsys):
+    out = tmp_path / "gen.yaml"
+    assert main(["worlds", "generate", "--out", str(out), "--seed", "3", "--rooms", "4",
+                 "--points", "6", "--sources", "2", "--corridors", "2"]) == 0
+    assert "it validates" in capsys.readouterr().out
+    assert len(load_world(out).patrol_points) == 6
+    assert main(["worlds", "generate", "--out", str(tmp_path / "bad.yaml"), "--rooms", "1",
+                 "--points", "9"]) == 2
+    assert "four per room" in capsys.readouterr().err
+    assert main(["worlds", "--json"]) == 0  # the listing is unchanged
