@@ -7,9 +7,10 @@ east-west corridors (2.5 m wide), each room with a door onto its corridor; a nor
 depot. With two or more corridors, rooms of one band back onto those of the next (a wall
 without doors), so robots from different corridors meet in the spine. ``internal_doors`` adds
 doors between neighbouring rooms of a row. Patrol points go into the rooms round-robin (a
-seeded order), up to four per room, 2 m off its centre. Sources stand in open floor 1.2 m from
-a room's inner corners; the first ``hot_sources`` are strong (500 Gy/h at 1 m, like Map B's
-leaks: a Runner inspecting there takes much of a team's risk bound), the rest mild (80-150).
+seeded order), up to four per room, 2 m off its centre. Sources stand in open floor: the first
+``hot_sources`` are strong (500 Gy/h at 1 m, like Map B's leaks), each 1.56 m from the first
+point of a room (a Runner inspecting there takes much of a team's risk bound), the rest mild
+(80-150 Gy/h) in a room's inner corner, 1.2 m from both walls.
 
     from amarl_sim.world_generator import GeneratorSettings, generate_world, write_world
     write_world("plant_6x24.yaml", GeneratorSettings(seed=3, rooms=14, points=24, sources=5,
@@ -154,11 +155,16 @@ def generate_world(settings: GeneratorSettings) -> dict[str, Any]:
         x0, y0, x1, y1 = rooms[key]
         c = corner_used.get(key, 0)
         corner_used[key] = c + 1
-        # the inner corners: away from the room's corridor door (1.2 m in from both walls)
-        cx = x1 - 1.2 if c % 2 == 0 else x0 + 1.2
         north = key[0] % 2 == 1
-        cy = (y1 - 1.2) if north else (y0 + 1.2)
         hot = i < s.hot_sources
+        if hot and c == 0 and key in held:
+            # 1.56 m from the room's first point, on its side away from the door: a Runner
+            # inspecting there takes a large dose (Map B's leaks stand 1.4 m from theirs)
+            fx, fy = (x0 + x1) / 2 + _SLOTS[0][0], (y0 + y1) / 2 + _SLOTS[0][1]
+            cx, cy = fx + 1.1, fy + (1.1 if north else -1.1)
+        else:  # an inner corner, away from the room's corridor door (1.2 m in from both walls)
+            cx = x1 - 1.2 if c % 2 == 0 else x0 + 1.2
+            cy = (y1 - 1.2) if north else (y0 + 1.2)
         sources.append({
             "name": f"{'leak' if hot else 'valve'}_{i + 1}",
             "at": [_r(cx), _r(cy)],

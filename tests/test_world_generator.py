@@ -69,3 +69,19 @@ def test_the_command_writes_a_valid_world_and_refuses_bad_sizes(tmp_path, capsys
                  "--points", "9"]) == 2
     assert "four per room" in capsys.readouterr().err
     assert main(["worlds", "--json"]) == 0  # the listing is unchanged
+
+
+def test_map_e_is_a_facility_scale_plant():
+    import math
+    from pathlib import Path
+
+    world = load_world(Path(__file__).resolve().parents[1] / "worlds" / "map_e.yaml")
+    assert world.name == "E" and len(world.patrol_points) == 24
+    rooms = [r for r in world.rooms if r.startswith("room_")]
+    corridors = [r for r in world.rooms if r.startswith("corridor_")]
+    assert len(rooms) >= 14 and len(corridors) >= 2 and len(world.sources) >= 5
+    # three strong sources, each within 2 m of a patrol point (rooms for a shielded robot)
+    strong = [s for s in world.sources if s.strength_gy_per_h_at_1m >= 500]
+    assert len(strong) == 3
+    for source in strong:
+        assert min(math.dist(source.at, p.at) for p in world.patrol_points.values()) < 2.0
