@@ -45,7 +45,7 @@ def run_one(n_robots: int, n_points: int, encoding: str) -> dict:
         "total_s": wall,
         "states": result.states,
         "feasible": result.feasible,
-        "points": {r.robot_id: list(r.points) for r in a.robots} if a else None,
+        "allocation": {r.robot_id: list(r.points) for r in a.robots} if a else None,
         "completed_team_risk": a.completed_team_risk if a else None,
         "team_risk": a.team_risk if a else None,
         "requires_shield": a.requires_shield if a else None,
@@ -88,11 +88,13 @@ def _search_text(row: dict) -> str:
     sel = row.get("selection") or {}
     parts = []
     if "searched" in sel:
-        parts.append(f"fitting {sel['searched']:,}" + ("" if sel.get("exhaustive") else
-                                                        " (stopped)"))
+        milp = f", milp {sel['milp_solves']} solves" if "milp_solves" in sel else ""
+        parts.append(f"fitting {sel['searched']:,}{milp}"
+                     + (" (optimal)" if sel.get("exhaustive") else " (stopped)"))
     if "expected_searched" in sel:
         gap = sel.get("expected_gap")
-        parts.append(f"expected {sel['expected_searched']:,}"
+        engine = ", milp" if "milp" in sel.get("expected_engine", "") else ""
+        parts.append(f"expected {sel['expected_searched']:,}{engine}"
                      + ("" if sel.get("expected_exhaustive") else
                         f" (stopped, gap {gap:.4f})" if gap is not None else " (stopped)"))
     return "; ".join(parts)
@@ -136,10 +138,12 @@ def render(rows: list[dict], meta: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--alone-only", action="store_true",
+                        help="only the compositional rows beyond the monolithic encoding")
     parser.add_argument("--cap", type=float, default=300.0, help="seconds per run")
     parser.add_argument("--out", default=str(RESULTS / "synthesis_compositional"))
     args = parser.parse_args()
-    both = ((2, 6), (3, 8)) if args.quick else BOTH
+    both = () if args.alone_only else ((2, 6), (3, 8)) if args.quick else BOTH
     alone = ((6, 12),) if args.quick else ALONE
     rows = []
     for r, k in both:
@@ -148,7 +152,7 @@ def main() -> None:
         comp = {"robots": r, "points": k, "encoding": "compositional",
                 **run_capped(r, k, "compositional", args.cap)}
         if mono["status"] == "ok" and comp["status"] == "ok":
-            same = (mono["points"] == comp["points"]
+            same = (mono["allocation"] == comp["allocation"]
                     and abs((mono["completed_team_risk"] or 0) - (comp["completed_team_risk"] or 0))
                     < 1e-9)
             comp["same"] = "yes" if same else "NO"

@@ -1,5 +1,6 @@
 """Compositional synthesis: each robot's share verified on its own model, the team's values
-composed, the allocation found by branch and bound. Pure apart from Storm, loaded lazily.
+composed, the allocation found by branch and bound or a mixed-integer programme. Pure apart
+from Storm and scipy, both loaded when first needed.
 
 The monolithic ``allocation`` encoding keeps every robot's first and last point (and battery
 counter) in one state, so its states grow exponentially in the robots (144,200 at 4 robots x 12
@@ -12,9 +13,11 @@ inspections. So this method splits the work:
    that robot's last point; robots of one type start in fleet order), with the encoding's
    battery guard (each charge rounded up to counter units, the budget down) checked on every
    branch. Its bound on the team risk is exact for the charges made and a floor for the rest
-   (each point still to come at its cheapest serving type and way in, each open route's
-   cheapest closing). It is exact when it finishes; stopped at ``max_nodes`` it says so and
-   states its optimality gap (best found minus the least bound of any branch left open).
+   (the points still to come matched to distinct predecessors, plain and with Lagrangian
+   multipliers on the batteries left, and each open route's cheapest closing). It is exact when it finishes. Where it stops at ``max_nodes``, a
+   mixed-integer programme takes over (:func:`milp_allocations`, scipy's HiGHS), exact for the
+   fitting allocation when it finds one within its budget, and for the fallback exact on the
+   completed team risk with a stated gap on the expected one.
 2. **Per-robot verification** (Storm): each robot's share is written as its own PRISM model,
    the allocation encoding of a one-robot table holding only its points, with its battery
    counter (:func:`robot_model`), built and checked; its completed risk and energy must equal
@@ -98,9 +101,9 @@ from amarl_sim.synthesis.select import SelectionRule
 COMPOSITIONAL = "compositional"
 """The method's name, as ``synthesise(encoding=...)`` and ``amarl synth --encoding`` take it."""
 
-#: Nodes each branch and bound visits before it stops and states its gap: at 6 robots x 24
-#: points about 15,000 to 25,000 nodes a second in CPython (benchmarks/synthesis_compositional.py).
-DEFAULT_MAX_NODES = 50_000
+#: Nodes each branch and bound visits before it stops and the mixed-integer programme takes
+#: over: at 6 robots x 24 points about 5,000 nodes a second here (docs/scale.md).
+DEFAULT_MAX_NODES = 25_000
 
 # Limits are checked with this much slack for floating-point noise (as in pipeline).
 _TOL = 1e-9
@@ -551,8 +554,13 @@ def search_allocations(
     return AllocationSearch(found, objective, nodes, not stopped, lower, mode)
 
 
-#: Most MILP solves of the fitting search (each a cut of shares whose envelope does not fit).
+#: Most MILP solves of the fitting search (each a cut of shares whose envelope does not fit),
+#: and the seconds they may take in all (HiGHS' time limit: where it binds, the outcome
+#: depends on the machine's speed; the search then says it stopped).
 MAX_MILP_SOLVES = 20
+MILP_FITTING_S = 6.0
+#: Seconds of the fallback's single solve (8 robots x 32 points: under 10 s, 2-core machine).
+MILP_EXPECTED_S = 120.0
 
 
 def milp_allocations(
@@ -561,7 +569,7 @@ def milp_allocations(
     *,
     battery_resolution_pct: float = 1.0,
     max_solves: int = MAX_MILP_SOLVES,
-    time_limit_s: float = 10.0,
+    time_limit_s: float = MILP_FITTING_S,
     max_exact_states: int = MAX_EXACT_STATES,
 ) -> AllocationSearch:
     """The allocation of least completed team risk (ties: energy, by a weight of 1e-9 per %)
@@ -926,8 +934,9 @@ def synthesise_compositional(
         selection.update(expected_searched=exp.nodes, expected_exhaustive=exp.exhaustive,
                          expected_engine="branch and bound")
         lower = exp.lower_bound
-        if not exp.exhaustive:
-            by_milp = milp_allocations(table, "expected", **milp_options)
+        if not exp.exhaustive:  # one solve: the time of a large one, not the loop's
+            by_milp = milp_allocations(table, "expected", time_limit_s=MILP_EXPECTED_S,
+                                       **milp_options)
             selection.update(expected_engine="branch and bound and milp")
             lower = max(lower, by_milp.lower_bound)
             if by_milp.points is not None and (exp.objective is None

@@ -21,7 +21,8 @@ point each at least), the open routes are at most the points to come, a robot is
 while points remain, and a type's open robots have their firsts in fleet order (a dynamic
 programme over the positions, polynomial in the points). It ignores the battery counters (which
 add states) and the order between a type's open and closed robots (which removes some);
-on the benchmark's tables it is within a factor of three of Storm's count (docs/scale.md).
+on the benchmark's random tables it is 0.6 to 3.3 times Storm's count, from 3 x 12 to 6 x 12
+(docs/scale.md), enough to tell a model of thousands of states from one of billions.
 """
 
 from __future__ import annotations
