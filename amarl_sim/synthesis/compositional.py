@@ -558,7 +558,7 @@ def search_allocations(
 #: and the seconds they may take in all (HiGHS' time limit: where it binds, the outcome
 #: depends on the machine's speed; the search then says it stopped).
 MAX_MILP_SOLVES = 20
-MILP_FITTING_S = 6.0
+MILP_FITTING_S = 12.0
 #: Seconds of the fallback's single solve (8 robots x 32 points: under 10 s, 2-core machine).
 MILP_EXPECTED_S = 120.0
 
@@ -930,6 +930,8 @@ def synthesise_compositional(
             selection["fallback"] = True
     t0 = time.perf_counter()
     if found is None:
+        if selection.get("exhaustive") is False:  # a large table: the programme will decide
+            common["max_nodes"] = max_nodes // 5
         exp = search_allocations(table, "expected", **common)
         selection.update(expected_searched=exp.nodes, expected_exhaustive=exp.exhaustive,
                          expected_engine="branch and bound")
