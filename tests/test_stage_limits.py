@@ -84,6 +84,15 @@ def _raise_config():
     raise StageTooLarge("here", "field", "a problem", "a fix")
 
 
+def test_a_child_over_its_memory_cap_ends_in_a_named_error():
+    from amarl_sim.synthesis.stage_limits import _proc_kb, child_memory_cap_bytes
+
+    mapped = _proc_kb("/proc/self/status", "VmSize:")
+    assert child_memory_cap_bytes() > mapped
+    with pytest.raises(StageTooLarge, match="memory: Storm ran out of"):
+        run_isolated(lambda: bytearray(2**31), memory_limit_bytes=mapped + 2**28)
+
+
 def test_errors_in_the_child_arrive_as_themselves():
     with pytest.raises(StageTooLarge, match="here: field: a problem"):
         run_isolated(_raise_config)

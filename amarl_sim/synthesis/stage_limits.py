@@ -196,30 +196,43 @@ def run_isolated(fn: Callable[..., Any], *args: Any, memory_limit_bytes: int | N
     raise value
 
 
-def available_memory_bytes() -> int | None:
-    """MemAvailable of /proc/meminfo, or None where there is none."""
+def _proc_kb(path: str, key: str) -> int | None:
     try:
-        with open("/proc/meminfo") as fh:
+        with open(path) as fh:
             for line in fh:
-                if line.startswith("MemAvailable:"):
+                if line.startswith(key):
                     return int(line.split()[1]) * 1024
     except OSError:
         return None
     return None
 
 
+def available_memory_bytes() -> int | None:
+    """MemAvailable of /proc/meminfo, or None where there is none."""
+    return _proc_kb("/proc/meminfo", "MemAvailable:")
+
+
+def child_memory_cap_bytes() -> int | None:
+    """The child's address-space cap: what this process maps now (the child starts with it:
+    libraries, and torch's where loaded) plus 90 % of the memory available; None where the
+    system does not say."""
+    free, mapped = available_memory_bytes(), _proc_kb("/proc/self/status", "VmSize:")
+    if free is None or mapped is None:
+        return None
+    return mapped + int(0.9 * free)
+
+
 def synthesise_isolated(table: AbstractionTable, encoding: str = "allocation",
                         select: str = "min-risk", *, max_states: int | None = None,
                         **kwargs: Any) -> Any:
     """``synthesise(table, encoding, select, **kwargs)``, checked against the state limit
-    first, then run in a child process capped at 90 % of the memory available now (module doc).
-    """
+    first, then run in a child process that may grow by 90 % of the memory available now
+    (module doc)."""
     from amarl_sim.synthesis.pipeline import synthesise
 
     check_fits(table, str(encoding), max_states)
-    free = available_memory_bytes()
-    cap = int(0.9 * free) if free else None
-    return run_isolated(synthesise, table, encoding, select, memory_limit_bytes=cap,
+    return run_isolated(synthesise, table, encoding, select,
+                        memory_limit_bytes=child_memory_cap_bytes(),
                         what=f"synthesis of {table.world}", **kwargs)
 
 
