@@ -25,7 +25,7 @@ _EXPORTS = {
     "train": "amarl_sim.api",
     "TrainConfig": "amarl_sim.experiments.train",
     "TrainResult": "amarl_sim.experiments.train",
-    "SynthesisResult": "amarl_sim.synthesis.pipeline",
+    "SynthesisResult": "amarl_sim.synthesis.result",
     "ConfigError": "amarl_sim.util.errors",
     "InfeasibleError": "amarl_sim.synthesis.allocation",
 }
@@ -52,7 +52,7 @@ if TYPE_CHECKING:
     from amarl_sim.experiments.train import TrainConfig, TrainResult
     from amarl_sim.plant import Plant, load_plant
     from amarl_sim.synthesis.allocation import InfeasibleError
-    from amarl_sim.synthesis.pipeline import SynthesisResult
+    from amarl_sim.synthesis.result import SynthesisResult
     from amarl_sim.util.errors import ConfigError
 
 

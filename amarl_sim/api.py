@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from amarl_sim.experiments.train import TrainConfig, TrainResult
     from amarl_sim.plant import Plant
-    from amarl_sim.synthesis.pipeline import SynthesisResult
+    from amarl_sim.synthesis.result import SynthesisResult
 
 
 def synthesise(

@@ -129,7 +129,7 @@ def test_cli_choices_come_from_the_registries(first_allowed) -> None:
     assert _choices("reproduce", "--learners").startswith("{" + ",".join(LEARNERS) + "}")
     assert _choices("paper", "--methods").startswith("{" + ",".join(METHODS) + "}")
     assert _choices("synth", "--select") == "{" + ",".join(SELECTION_RULES) + "}"
-    assert _choices("synth", "--encoding") == "{" + ",".join(ENCODINGS) + "}"
+    assert _choices("synth", "--encoding") == "{" + ",".join([*ENCODINGS, "compositional"]) + "}"
     help_text = cli.build_parser()._subparsers._group_actions[0].choices["train"].format_help()
     assert all(name in " ".join(help_text.split()) for name in SCENARIOS)
     # Parsed once, at the edge, into the types the library takes.

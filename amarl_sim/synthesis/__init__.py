@@ -28,7 +28,7 @@ from amarl_sim.synthesis.bounds import (
 )
 from amarl_sim.synthesis.outputs import OUTPUT_FILES, write_outputs
 from amarl_sim.synthesis.pareto import FrontPoint, PolicyEvaluation, supported_front
-from amarl_sim.synthesis.pipeline import SynthesisResult, synthesise
+from amarl_sim.synthesis.pipeline import synthesise
 from amarl_sim.synthesis.prism import (
     ENCODINGS,
     Encoding,
@@ -39,6 +39,7 @@ from amarl_sim.synthesis.prism import (
     write_model,
     write_properties,
 )
+from amarl_sim.synthesis.result import SynthesisResult
 from amarl_sim.synthesis.select import SELECTION_RULES, SelectionRule, select
 
 __all__ = [

@@ -81,7 +81,6 @@ from amarl_sim.synthesis.allocation_search import (
     search_allocations,
 )
 from amarl_sim.synthesis.bounds import triangle_violations
-from amarl_sim.synthesis.pipeline import SynthesisResult, _allocation, _front_point, _policy_notes
 from amarl_sim.synthesis.prism import (
     Encoding,
     EncodingOptions,
@@ -92,6 +91,7 @@ from amarl_sim.synthesis.prism import (
     write_model,
     write_properties,
 )
+from amarl_sim.synthesis.result import SynthesisResult, _allocation, _front_point, _policy_notes
 from amarl_sim.synthesis.select import SelectionRule
 
 __all__ = [

@@ -6,7 +6,7 @@ import csv
 import json
 from pathlib import Path
 
-from amarl_sim.synthesis.pipeline import SynthesisResult
+from amarl_sim.synthesis.result import SynthesisResult
 
 OUTPUT_FILES = (
     "model.prism",
