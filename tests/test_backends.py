@@ -37,6 +37,7 @@ def _samples() -> list[BaseException]:
     from amarl_sim.planning.ompl_planner import PlanningError
     from amarl_sim.runtime.adapt import _NoRobots
     from amarl_sim.synthesis.allocation import Infeasibility, InfeasibleError
+    from amarl_sim.synthesis.stage_limits import StageTooLarge
     from amarl_sim.synthesis.storm import RecheckError
     from amarl_sim.util.errors import (
         BackendError,
@@ -63,6 +64,8 @@ def _samples() -> list[BaseException]:
         MissingLegError("no leg runner p1 -> p9", ("runner", "p1", "p9")),
         PlanningError("no path from (1, 1) to (3, 4)"),
         RecheckError("Storm and the re-check disagree"),
+        StageTooLarge("synthesis of C", "encoding", "about 3,000,000 states (estimate)",
+                      "use --encoding compositional"),
         _NoRobots(["robot_0", "robot_1"]),
         Terminated(),  # last: the tests of errors inside runs leave it out
     ]
