@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from test_synthesis import COSTS, make_table
 
 from amarl_sim.abstraction import DEPOT
+from amarl_sim.abstraction.residuals import entry_name
 from amarl_sim.runtime.monitor import Monitor, MonitorConfig
 
 #: The golden table with spreads of 10 % (the monitor's ``sd`` is then the table's).
@@ -118,3 +121,110 @@ def test_a_robot_lost_to_its_battery_or_dose_alarms_at_that_option_and_only_ther
     success = [a for a in alarms if a.quantity == "success"]
     assert [(a.robot, a.option, a.lost) for a in success] == [("robot_0", k + 1, why)]
     assert success[0].flagged == [f"{lost['origin']}->{lost['target']}"]
+
+
+# -- the per-leg test ----------------------------------------------------------------------
+
+#: robot_0's route in every episode of the leg tests: each of the runner's legs at least once,
+#: each inspection three or more times.
+LEG_ROUTE = [(DEPOT, "p1"), ("p1", "p2"), ("p2", "p1"), ("p1", "p2"), ("p2", DEPOT),
+             (DEPOT, "p2"), ("p2", "p1"), ("p1", DEPOT)]
+
+
+def _random_table(rng: np.random.Generator):
+    """TABLE with the runner's means and spreads drawn afresh (spreads 5 to 30 % of the mean,
+    so the monitor's ``sd`` is the table's)."""
+    def draw(v):
+        e, r = float(rng.uniform(0.5, 10.0)), float(rng.uniform(1e-3, 0.05))
+        return dataclasses.replace(v, energy_pct=e, energy_pct_mean=e, risk=r, risk_mean=r,
+                                   energy_pct_std=float(rng.uniform(0.05, 0.3)) * e,
+                                   risk_std=float(rng.uniform(0.05, 0.3)) * r)
+
+    return dataclasses.replace(
+        TABLE,
+        legs={k: draw(v) if k[0] == "runner" else v for k, v in TABLE.legs.items()},
+        dwell={k: draw(v) if k[0] == "runner" else v for k, v in TABLE.dwell.items()},
+    )
+
+
+def _leg_episode(table, rng: np.random.Generator, changed: tuple = (), size: float = 0.0,
+                 shared: float = 0.2) -> dict:
+    """robot_0 drives LEG_ROUTE; every residual is ``u + e`` (``u`` the episode's shared part,
+    variance ``shared``, ``e`` the option's, the rest of a unit variance), and the entry and
+    quantity ``changed`` (entry key, quantity) is ``size`` spreads higher."""
+    u = float(rng.normal(0.0, shared ** 0.5))
+
+    def cost(entry, q: str) -> float:
+        mean, sd = getattr(entry, f"{q}_mean"), getattr(entry, f"{q}_std")
+        z = u + float(rng.normal(0.0, (1.0 - shared) ** 0.5))
+        return mean + sd * (z + (size if changed == (entry.key, q) else 0.0))
+
+    options, t = [], 0.0
+    for o, d in LEG_ROUTE:
+        leg = table.legs[("runner", o, d)]
+        e, r = cost(leg, "energy_pct"), cost(leg, "risk")
+        de = dr = 0.0
+        if d != DEPOT:
+            dw = table.dwell[("runner", d)]
+            de, dr = cost(dw, "energy_pct"), cost(dw, "risk")
+        options.append({"origin": o, "target": d, "success": 1, "reason": "done",
+                        "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
+                        "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
+                        "travel_s": 10.0})
+        t += 14.0
+    return {"robots": {"robot_0": {"type": "runner", "options": options}}}
+
+
+def test_the_leg_threshold_follows_from_the_stated_rate() -> None:
+    """h_leg = ln(K E / alpha): K = 2 robots x 8 entries (6 legs, 2 inspections) x 2 quantities x 2 sides."""
+    import math
+
+    mon = Monitor(TABLE, None)
+    assert mon.leg_stream_count() == 2 * 8 * 2 * 2
+    assert mon.leg_h == pytest.approx(math.log(64 * 200 / 0.05))
+    stricter = Monitor(TABLE, None, MonitorConfig(leg_alpha=0.005))
+    assert stricter.leg_h == pytest.approx(mon.leg_h + math.log(10))
+    # The held-out missions' variance of a residual raises v where it is above 1.
+    shares = {"robot_0": {"risk": {"var": 1.4}, "energy_pct": {"var": 0.7}}}
+    held = Monitor(TABLE, None, residual_shares=shares)
+    assert (held.leg_variance("robot_0", "risk"), held.leg_variance("robot_0", "energy_pct"),
+            held.leg_variance("robot_1", "risk")) == (1.4, 1.0, 1.0)
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(list(range(8))),
+       st.sampled_from(["energy_pct", "risk"]), st.floats(3.0, 40.0), st.integers(2, 8))
+def test_a_change_on_one_leg_alarms_on_that_leg_and_no_other(seed: int, which: int, q: str,
+                                                             size: float, at: int) -> None:
+    """A random table; from episode ``at`` one entry's cost (a leg or an inspection, energy or
+    risk) is ``size`` >= 3 calibration spreads higher, the rest unchanged: the leg's test
+    alarms on that entry, rising, within ten episodes, and no leg's test alarms elsewhere."""
+    rng = np.random.default_rng(seed)
+    table = _random_table(rng)
+    entries = sorted(k for k in (*table.legs, *table.dwell) if k[0] == "runner")
+    key = entries[which % len(entries)]
+    mon = Monitor(table, None)
+    found = []
+    for ep in range(at + 10):
+        change = (key, q) if ep >= at else ()
+        alarms = mon.observe_episode(ep, _leg_episode(table, rng, change, size))
+        legs = [a for a in alarms if a.leg]
+        assert all((a.leg, a.quantity, a.direction) == (entry_name(key), q, "above")
+                   for a in legs), (ep, [a.describe() for a in legs])
+        found += legs
+        if found:
+            break
+    assert found and found[0].episode >= at
+    assert found[0].flagged == [entry_name(key)]
+
+
+def test_unchanged_noisy_legs_raise_no_alarm_over_a_fixed_seed_set() -> None:
+    """Ten random tables, 200 unchanged episodes each (a run of the stated rate's horizon):
+    neither the robot's test nor any leg's, rising or falling, alarms."""
+    for seed in range(10):
+        rng = np.random.default_rng(1000 + seed)
+        table = _random_table(rng)
+        mon = Monitor(table, None)
+        for ep in range(200):
+            assert mon.observe_episode(ep, _leg_episode(table, rng)) == [], (seed, ep)
+        assert 0 < mon.leg_largest < mon.leg_h

@@ -14,6 +14,10 @@ since its change point says the plant has moved, and nowhere else:
 * **energy**: a battery's energy percentages scale with its pack, so the robot gets a type of
   its own (``runner_robot_0``: a copy of its type's entries) whose every entry is scaled by the
   median measured / mean ratio of its options since the change point (at least 1).
+* **a leg's energy** (an alarm of a leg's test, ``Alarm.leg``): that entry of the robot's type
+  is scaled by the largest ratio observed on it since the change point, as a risk entry is (a
+  patch of floor, a ramp: the same for every robot of the type that drives it).
+* **a fall** (``Alarm.direction`` ``below``): nothing; the table is conservative there.
 * **success**: a robot whose options keep failing, or that was lost to an empty battery or the
   damage dose, is taken out of the table; its points go to the others at the re-synthesis (or
   none is safe, and the run stops).
@@ -125,9 +129,10 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any =
     reasons: list[str] = []
     risk_ratio: dict[tuple[str, ...], float] = {}
     energy_ratio: dict[str, float] = {}
+    energy_leg: dict[tuple[str, ...], float] = {}
     for alarm in alarms:
         rid = alarm.robot
-        if rid not in types:
+        if rid not in types or alarm.direction == "below":
             continue
         if alarm.quantity == "success":
             if rid not in removed:
@@ -144,6 +149,12 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any =
             reasons.append(
                 f"{rid}: risk above the table on {', '.join(alarm.flagged) or 'its legs'}"
             )
+        elif alarm.leg:
+            key = _key_of(table, alarm.leg)
+            ratios = [r for r in alarm.evidence.get(alarm.leg, []) if math.isfinite(r)]
+            if key is not None and ratios:
+                energy_leg[key] = max(energy_leg.get(key, 1.0), *ratios)
+                reasons.append(f"{rid}: energy above the table on {alarm.leg}")
         else:
             ratios = [r for rows in alarm.evidence.values() for r in rows]
             if ratios:
@@ -155,6 +166,10 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any =
         entries = legs if len(key) == 3 else dwell
         entries[key] = _scale(entries[key], "risk", ratio)
         changed.append(f"{entry_name(key)} risk x{ratio:.3g}")
+    for key, ratio in sorted(energy_leg.items()):
+        entries = legs if len(key) == 3 else dwell
+        entries[key] = _scale(entries[key], "energy_pct", ratio)
+        changed.append(f"{entry_name(key)} energy x{ratio:.3g}")
     if locator is not None and risk_ratio:
         where = _located(table, alarms, locator, legs, dwell, changed)
         if where:
@@ -180,6 +195,20 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any =
     new = dataclasses.replace(table, robots=tuple(robots), legs=legs, dwell=dwell,
                               provenance={**table.provenance, "adapted": True})
     return TableChange(new, tuple(changed), tuple(removed), "; ".join(reasons))
+
+
+def _key_of(table: AbstractionTable, name: str) -> tuple[str, ...] | None:
+    """The table key of an entry written as :func:`entry_name` writes it."""
+    for entries in (table.legs, table.dwell):
+        for key in entries:
+            if entry_name(key) == name:
+                return key
+    return None
+
+
+def adapts(alarms: Iterable[Alarm]) -> bool:
+    """Whether any of the alarms changes the table (a fall adapts nothing)."""
+    return any(a.direction != "below" for a in alarms)
 
 
 class _NoRobots(ValueError):

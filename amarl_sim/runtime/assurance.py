@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from amarl_sim.abstraction.table import AbstractionTable
-from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, resynthesise, synthesise_change
+from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, adapts, resynthesise, synthesise_change
 from amarl_sim.runtime.locate import DoseModel
 from amarl_sim.runtime.monitor import Monitor, MonitorConfig, assumption_check, episode_reports
 from amarl_sim.runtime.replan import recalibrate, replan
@@ -93,7 +93,8 @@ class RuntimeAssurance:
         self.allocation = allocation
         self.make_shield = make_shield
         self.monitor = (
-            Monitor(table, _allowed(allocation), config, out / "monitor.csv") if monitor else None
+            Monitor(table, _allowed(allocation), config, out / "monitor.csv",
+                    residual_shares=residual_shares) if monitor else None
         )
         self.assumption = assumption_check(residual_shares, config) if monitor else None
         if self.assumption is not None and self.assumption["holds"] is False:
@@ -162,6 +163,8 @@ class RuntimeAssurance:
             if self.change_option is not None and a.option > self.change_option:
                 entry["options_since_change"] = a.option - self.change_option
             self.alarms.append(entry)
+        if not adapts(alarms):
+            return True  # only falls: the table is conservative where they are
         return self._resynthesise(episode, alarms)
 
     def _replan(self, episode: int) -> None:

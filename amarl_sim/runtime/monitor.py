@@ -77,6 +77,57 @@ because leg failures are that rare in the learners' plant: none in 497,903 optio
 paper's unchanged grid (Maps C, A, B, AMARL and AMARL-shield), so the single-failure alarm adds
 no false alarm there, and a robot whose drive fails is noticed at its first option.
 
+**Beside it, a two-sided CUSUM per leg, under a family-wise false-alarm rate.** Pooling a
+robot's legs hides a change on a few of them: a source moved toward one patrol point raises
+the legs beside it by 10 to 60 spreads while the rest fall a little, and the robot's mean
+hardly moves. So every entry (leg or inspection), robot and quantity (energy, risk) has its own
+statistic, one per side (a rise, a fall), updated once per episode with the mean ``Y`` of that
+entry's residuals in the episode (clipped at ``+z_clip`` for the rise, ``-z_clip`` for the fall):
+
+    S+_e = max(0, S+_{e-1} + delta (Y - delta / 2) / v),   S-_e likewise with -Y,
+
+``v`` the variance an episode's mean residual of one leg may have when nothing changed. The
+options of an episode that meet one leg share its draw (a source's strength, the floor) far
+more than a robot's options share, so no share below 1 is assumed: an episode's mean is one
+observation, whose variance is at most a residual's, 1 by the table's calibration, or the
+held-out missions' variance of a residual where that is larger
+(:attr:`MonitorConfig.leg_variance`, raised by the calibration's ``residual_shares``' ``var``).
+Under that bound ``exp`` of each increment has mean at most 1 (its true variance ``<= v``), so
+``exp(S)`` from any start is a non-negative supermartingale and by Ville's inequality passes
+``e^h`` with probability at most ``e^{-h}``; a CUSUM restarts once per episode, so a stream
+raises a false alarm within ``E`` episodes with probability at most ``E e^{-h}``. The
+threshold follows from the stated rate: **Bonferroni** over the ``K`` streams of the table
+(robots x their type's entries x 2 quantities x 2 sides),
+
+    h_leg = ln(K E / alpha),
+
+``alpha`` the family-wise false-alarm rate per run of ``E`` episodes
+(:attr:`MonitorConfig.leg_alpha`, :attr:`MonitorConfig.leg_horizon`: 0.05 per run of 200,
+the target's 1 in 20). Bonferroni rather than a max-statistic threshold: the max over ``K``
+streams needs their joint distribution when nothing changed, which a hundred held-out missions
+cannot give at a rate of 1 in 20 runs, while Bonferroni holds whatever the legs share (they do:
+a source, the floor), and costs little, the threshold growing with ``ln K`` (13.9 for 280
+streams, 15.6 for 1,440). A change of ``c`` spreads on one leg adds ``delta (c - delta / 2)``
+per episode that meets it (4.5 for 3 spreads, at most 10.5 clipped): an alarm within four
+episodes that meet it, two for a large one, however the robot's other legs move. A rise alarms
+like the robot's test (``Alarm.leg`` names the entry, which is the one flagged); a fall
+(``Alarm.direction`` ``"below"``) is recorded, and adapts nothing, the table being then
+conservative there.
+
+**A change that shows in several robots is the fleet's.** A floor, every pack, a source: such a
+change moves every robot that drives there, but the robots' tests pass their thresholds at
+different options (or one never does before the table is adapted, and a robot left on the old
+table is verified on numbers it no longer meets). So at every rise alarm (the robot's test or
+a leg's) each other robot's residuals of that quantity since the alarm's change point (on the
+same leg, for a leg's alarm) are asked whether they rose too: a one-sided z-test of their mean
+(the mean of its episodes' means, whose variance when nothing changed is at most
+``v (rho + (1 - rho) / n_e)`` summed over the window's episodes over their number squared,
+the robot's test's equicorrelated model) at level :attr:`MonitorConfig.share_alpha`, Bonferroni
+over the other robots. A robot that passes gets an alarm of its own at the same option, with
+its evidence since the change point (``Alarm.shared_from`` names the robot that raised it, and
+the first alarm's ``shared_with`` every robot it showed in), so the adaptation changes every
+affected robot's entries in the same re-synthesis; a change in one robot stays that robot's.
+
 Alongside, each robot's running totals in an episode are compared with what its verified mask
 allows (``mask_risk``, ``mask_energy_pct``): a total beyond it is recorded (``over-route``) but is
 the shield's business, not an alarm.
@@ -92,6 +143,7 @@ from collections import defaultdict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any
 
 from amarl_sim.abstraction.residuals import (
@@ -134,6 +186,13 @@ class MonitorConfig:
         h_success: its threshold.
         min_failure_p: least failure probability assumed for a leg (p0).
         flag_z: least mean residual since the change point for a leg to be adapted.
+        leg_tests: whether the per-leg two-sided CUSUMs run beside the robot's test.
+        leg_alpha: their family-wise false-alarm rate per run of ``leg_horizon`` episodes.
+        leg_horizon: the episodes of a run that rate holds over.
+        leg_variance: least variance of one episode's mean residual of a leg when nothing
+            changed (``v``; raised per robot and quantity by the held-out missions' ``var``).
+        share_alpha: level of the test that a rise alarm's change shows in another robot.
+        history_episodes: how many past episodes of each robot's residuals that test reads.
     """
 
     shift: float = 3.0
@@ -146,12 +205,26 @@ class MonitorConfig:
     h_success: float = 6.0
     min_failure_p: float = 1e-3
     flag_z: float = 2.0
+    leg_tests: bool = True
+    leg_alpha: float = 0.05
+    leg_horizon: int = 200
+    leg_variance: float = 1.0
+    share_alpha: float = 0.01
+    history_episodes: int = 20
 
     def __post_init__(self) -> None:
         if self.shift <= 0 or self.h <= 0 or self.z_clip <= 0:
             raise ValueError("MonitorConfig: shift, h and z_clip must be > 0")
         if not 0.0 <= self.shared < 1.0:
             raise ValueError(f"MonitorConfig: shared must be in [0, 1), not {self.shared}")
+        if not 0.0 < self.leg_alpha < 1.0:
+            raise ValueError(f"MonitorConfig: leg_alpha must be in (0, 1), not {self.leg_alpha}")
+        if self.leg_horizon < 1 or self.leg_variance <= 0:
+            raise ValueError("MonitorConfig: leg_horizon must be >= 1 and leg_variance > 0")
+
+    def leg_threshold(self, streams: int) -> float:
+        """``h_leg = ln(K E / alpha)`` for ``K`` = ``streams`` (see the module docstring)."""
+        return math.log(max(1, streams) * self.leg_horizon / self.leg_alpha)
 
 
 @dataclass
@@ -176,6 +249,10 @@ class Alarm:
     evidence: dict[str, list[float]]
     flagged: list[str] = field(default_factory=list)
     lost: str = ""  # the robot was lost on that option: "battery empty", "damaged by radiation"
+    leg: str = ""  # a leg's test raised it: the entry (``runner:p1->p2``), else the robot's
+    direction: str = "above"  # ``below``: a leg's cost fell (recorded, adapts nothing)
+    shared_with: list[str] = field(default_factory=list)  # robots the change shows in as well
+    shared_from: str = ""  # raised because the change of this robot's alarm shows here too
 
     def describe(self) -> dict[str, Any]:
         out = {"episode": self.episode, "option": self.option, "robot": self.robot,
@@ -183,6 +260,14 @@ class Alarm:
                "flagged": list(self.flagged)}
         if self.lost:
             out["lost"] = self.lost
+        if self.leg:
+            out["leg"] = self.leg
+        if self.direction != "above":
+            out["direction"] = self.direction
+        if self.shared_with:
+            out["shared_with"] = list(self.shared_with)
+        if self.shared_from:
+            out["shared_from"] = self.shared_from
         return out
 
 
@@ -214,8 +299,18 @@ class _Stream:
         self.carry, self.n, self.total = carry, 0, 0.0
 
 
+@dataclass
+class _Side:
+    """One side (a rise or a fall) of a leg's CUSUM."""
+
+    statistic: float = 0.0
+    since: int = 0  # option after which the statistic was last 0
+    samples: list[tuple[int, float, float]] = field(default_factory=list)  # (option, z, ratio)
+
+
 class Monitor:
-    """Per robot and quantity CUSUM over the options of a run (see the module docstring).
+    """Per robot and quantity CUSUM over the options of a run, and per leg a two-sided one
+    (see the module docstring).
 
     Args:
         table: the abstraction table in use (replaced by :meth:`rebase` after re-synthesis).
@@ -223,14 +318,29 @@ class Monitor:
             episode (``None``: not checked).
         config: the test's settings.
         out: ``monitor.csv`` to append to (``None``: keep nothing).
+        residual_shares: the calibration report's held-out ``residual_shares`` (robot ->
+            quantity -> {"var": ..}): a leg's ``v`` is at least their ``var`` (``None``: the
+            config's ``leg_variance`` alone).
     """
 
     def __init__(self, table: AbstractionTable, allowed: Mapping[str, Mapping[str, float]] | None,
-                 config: MonitorConfig | None = None, out: Path | None = None) -> None:
+                 config: MonitorConfig | None = None, out: Path | None = None,
+                 residual_shares: Mapping[str, Mapping[str, Mapping[str, Any]]] | None = None
+                 ) -> None:
         self.table = table
         self.allowed = dict(allowed or {})
         self.cfg = config or MonitorConfig()
         self.streams: dict[tuple[str, str], _Stream] = {}
+        #: (robot, quantity, entry) -> its rise and its fall.
+        self.leg_streams: dict[tuple[str, str, str], tuple[_Side, _Side]] = {}
+        self._variance = {(rid, q): float(v["var"]) for rid, qs in (residual_shares or {}).items()
+                          for q, v in qs.items() if v.get("var") is not None}
+        self.leg_h = self.cfg.leg_threshold(self.leg_stream_count())
+        self.leg_largest = 0.0  # the largest leg statistic reached (either side)
+        self._parts: dict[tuple[str, str, str], list[tuple[int, float, float]]] = {}
+        #: (robot, quantity) -> its residuals of the last episodes: (episode, option, entry,
+        #: z, ratio), what the fleet's test reads.
+        self.history: dict[tuple[str, str], list[tuple[int, int, str, float, float]]] = {}
         self.option = 0
         self.alarms: list[Alarm] = []
         self.over_route = 0
@@ -251,6 +361,17 @@ class Monitor:
         return option_residuals(self.table, rtype, o, self.cfg.rel_sd_floor,
                                 self.cfg.abs_sd_floor)
 
+    def leg_stream_count(self) -> int:
+        """``K``: the table's robots x their type's entries x 2 quantities x 2 sides."""
+        per_type = defaultdict(int)
+        for key in (*self.table.legs, *self.table.dwell):
+            per_type[key[0]] += 1
+        return sum(4 * per_type[t] for _, t in self.table.robots)
+
+    def leg_variance(self, robot: str, quantity: str) -> float:
+        """``v`` of the robot's and quantity's leg tests (see the module docstring)."""
+        return max(self.cfg.leg_variance, self._variance.get((robot, quantity), 0.0))
+
     def _stream(self, robot: str, quantity: str) -> _Stream:
         key = (robot, quantity)
         if key not in self.streams:
@@ -268,6 +389,10 @@ class Monitor:
             key=lambda t: (t[0], t[1]),
         )
         raised: list[Alarm] = []
+        self._parts = {}
+        keep = episode - self.cfg.history_episodes
+        for k, rows in self.history.items():
+            self.history[k] = [r for r in rows if r[0] > keep]
         totals = {rid: {"risk": 0.0, "energy_pct": 0.0} for rid in report["robots"]}
         for _, rid, o in options:
             o = o if isinstance(o, Mapping) else vars(o)
@@ -287,6 +412,9 @@ class Monitor:
                     self._row(episode, rid, rtype, "(episode total)", q, totals[rid][q], cap,
                               None, None, None, None, "over-route")
                     self.allowed[rid] = {**self.allowed[rid], q: math.inf}  # once per episode
+        if self.cfg.leg_tests:
+            raised += self._observe_legs(episode)
+        raised += self._shared(episode, raised)
         self.alarms += raised
         if self._file is not None:
             self._file.flush()
@@ -351,6 +479,8 @@ class Monitor:
             s.statistic = s.carry + d * (s.total - s.n * d / 2) / (1 - rho + s.n * rho)
             ratio = measured / mean if mean > 0 else math.inf
             s.samples.setdefault(name, []).append((self.option, z, ratio))
+            self._parts.setdefault((rid, q, name), []).append((self.option, z, ratio))
+            self.history.setdefault((rid, q), []).append((episode, self.option, name, z, ratio))
             alarm = s.statistic > cfg.h
             verdict = "alarm" if alarm else ("above-ucb" if ucb is not None and measured > ucb
                                              else "ok")
@@ -359,6 +489,84 @@ class Monitor:
             if alarm:
                 raised.append(self._raise(episode, rid, q, s))
         return raised
+
+    def _observe_legs(self, episode: int) -> list[Alarm]:
+        """Each entry met in the episode: its two sides updated with the episode's mean."""
+        cfg, d = self.cfg, self.cfg.shift
+        raised = []
+        for (rid, q, name), rows in self._parts.items():
+            if rid not in self.table.robot_ids:
+                continue  # taken out of the table by an alarm of this episode's
+            first, last = rows[0][0], rows[-1][0]
+            sides = self.leg_streams.setdefault((rid, q, name), (_Side(since=first - 1),
+                                                                 _Side(since=first - 1)))
+            v = self.leg_variance(rid, q)
+            for sign, side, direction in ((1.0, sides[0], "above"), (-1.0, sides[1], "below")):
+                y = sum(min(sign * z, cfg.z_clip) for _, z, _ in rows) / len(rows)
+                if side.statistic == 0.0:
+                    side.since, side.samples = first - 1, []
+                side.statistic = max(0.0, side.statistic + d * (y - d / 2) / v)
+                if side.statistic == 0.0:
+                    side.since, side.samples = last, []
+                    continue
+                side.samples += rows
+                self.leg_largest = max(self.leg_largest, side.statistic)
+                if side.statistic <= self.leg_h:
+                    continue
+                rtype = self.table.robot_type(rid)
+                self._row(episode, rid, rtype, name, q, None, None, None, sign * y,
+                          side.statistic, self.leg_h, f"leg-{direction}")
+                raised.append(Alarm(
+                    episode, last, rid, q, side.since + 1,
+                    {name: [r for _, _, r in side.samples]}, [name], leg=name,
+                    direction=direction))
+                side.statistic, side.since, side.samples = 0.0, last, []
+        self._parts = {}
+        return raised
+
+    def _shared(self, episode: int, raised: list[Alarm]) -> list[Alarm]:
+        """Each other robot that a rise alarm's change shows in: an alarm of its own (see the
+        module docstring, "A change that shows in several robots")."""
+        cfg = self.cfg
+        others = [rid for rid in self.table.robot_ids]
+        if len(others) < 2:
+            return []
+        bound = NormalDist().inv_cdf(1.0 - cfg.share_alpha / (len(others) - 1))
+        have = {(a.robot, a.quantity, a.leg.partition(":")[2]) for a in raised}
+        out: list[Alarm] = []
+        for alarm in [a for a in raised if a.quantity in ("energy_pct", "risk")
+                      and a.direction == "above"]:
+            leg = alarm.leg.partition(":")[2]
+            for rid in others:
+                if rid == alarm.robot or (rid, alarm.quantity, leg) in have:
+                    continue
+                rows = [r for r in self.history.get((rid, alarm.quantity), [])
+                        if r[1] >= alarm.since_option
+                        and (not leg or r[2].partition(":")[2] == leg)]
+                by_episode: dict[int, list[float]] = defaultdict(list)
+                for ep, _, _, z, _ in rows:
+                    by_episode[ep].append(min(z, cfg.z_clip))
+                if not by_episode:
+                    continue
+                m = len(by_episode)
+                mean = sum(sum(zs) / len(zs) for zs in by_episode.values()) / m
+                var = self.leg_variance(rid, alarm.quantity) * sum(
+                    cfg.shared + (1 - cfg.shared) / len(zs) for zs in by_episode.values()) / m**2
+                if mean <= bound * math.sqrt(var):
+                    continue
+                names: dict[str, list[tuple[float, float]]] = defaultdict(list)
+                for _, _, name, z, ratio in rows:
+                    names[name].append((z, ratio))
+                flagged = sorted(n for n, zr in names.items()
+                                 if sum(z for z, _ in zr) / len(zr) > cfg.flag_z)
+                mine = leg and next(iter(names))
+                out.append(Alarm(episode, alarm.option, rid, alarm.quantity, alarm.since_option,
+                                 {n: [r for _, r in zr] for n, zr in names.items()},
+                                 [mine] if leg else flagged, leg=mine or "",
+                                 shared_from=alarm.robot))
+                alarm.shared_with.append(rid)
+                have.add((rid, alarm.quantity, leg))
+        return out
 
     def _raise(self, episode: int, rid: str, quantity: str, s: _Stream, lost: str = "") -> Alarm:
         evidence = {name: [r for _, _, r in rows] for name, rows in s.samples.items()}
@@ -379,6 +587,8 @@ class Monitor:
         for s in self.streams.values():
             s.restart(self.option)
             s.episode = None
+        self.leg_streams, self.history = {}, {}
+        self.leg_h = self.cfg.leg_threshold(self.leg_stream_count())
 
     def new_episode(self, allowed: Mapping[str, Mapping[str, float]] | None) -> None:
         """Reset the per-episode totals' caps (an over-route is recorded once per episode)."""
