@@ -131,7 +131,8 @@ def test_cli_choices_come_from_the_registries(first_allowed) -> None:
     assert _choices("synth", "--select") == "{" + ",".join(SELECTION_RULES) + "}"
     assert _choices("synth", "--encoding") == "{" + ",".join([*ENCODINGS, "compositional"]) + "}"
     help_text = cli.build_parser()._subparsers._group_actions[0].choices["train"].format_help()
-    assert all(name in " ".join(help_text.split()) for name in SCENARIOS)
+    # (argparse wraps help at hyphens too: "motor-" ends a line, "loss" begins the next)
+    assert all(name in "".join(help_text.split()) for name in SCENARIOS)
     # Parsed once, at the edge, into the types the library takes.
     args = cli.build_parser().parse_args(["train", "C", "--method", "amarl-shield",
                                           "--noise", "off", "--learner", "first_allowed"])

@@ -63,6 +63,25 @@ FLEET_C = SimpleNamespace(robot_ids=("robot_0", "robot_1"))
         ("flood:valve_north@5", "name"),
         ("door-blocked:3@5", "door-blocked"),
         ("door-blocked:3,x@5", "door-blocked.y"),
+        ("source-x0:valve_north@5", "name"),
+        ("source-x-2:valve_north@5", "name"),
+        ("source-moved:valve_north@5", "source-moved"),
+        ("source-moved:valve_west=1,0@5", "source"),
+        ("source-moved:valve_north=1@5", "source-moved"),
+        ("source-moved:valve_north=1,y@5", "source-moved.dy"),
+        ("source-moved:valve_north=100,0@5", "source-moved.at"),
+        ("floor:0@5", "floor.factor"),
+        ("floor:fast@5", "floor.factor"),
+        ("wheel-wear:robot_0@5", "wheel-wear"),
+        ("wheel-wear:robot_5=1.5@5", "robot"),
+        ("wheel-wear:robot_0=-1@5", "wheel-wear.factor"),
+        ("motor-loss:robot_0=0@5", "motor-loss.pct"),
+        ("motor-loss:robot_0=120@5", "motor-loss.pct"),
+        ("motor-loss:robot_0@5", "motor-loss"),
+        ("drift:robot_0=0.2@5", "drift"),
+        ("drift:robot_0=3,0@5", "drift"),
+        ("drift:robot_0=0.1,inf@5", "drift.dy"),
+        ("drift:robot_3=0.1,0@5", "robot"),
     ],
 )
 def test_scenario_errors_name_the_field(world_c, text: str, field: str) -> None:
@@ -104,6 +123,57 @@ def test_scenarios_parse_and_change_the_live_mission(world_c) -> None:
     table = scenarios_table()
     for spec in SCENARIOS.values():
         assert spec.syntax in table and spec.changes in table
+
+
+def test_the_families_beside_today_s_scenarios_change_the_live_mission(world_c) -> None:
+    """A source moved, weaker, the floor, one robot's wheels, its motors, its localisation."""
+    from amarl_sim.fleet import Fleet
+
+    src = world_c.sources
+    rolling: dict[str, float] = {}
+    loc = SimpleNamespace(active=False)
+    robots = {rid: SimpleNamespace(dose=SimpleNamespace(sources=src, start=lambda x, y: None),
+                                   last_xy=(0.0, 0.0), localisation=loc)
+              for rid in FLEET_C.robot_ids}
+    runner = dataclasses.make_dataclass("Type", [("motor_efficiency", float)], frozen=True)(0.8)
+    fleet = Fleet((runner, runner), "fleet.json")
+    ms = SimpleNamespace(
+        sources=src, robots=robots, fleet=fleet,
+        sim=SimpleNamespace(scale_rolling_resistance=rolling.__setitem__),
+        draw=SimpleNamespace(rolling_factors={"robot_0": 1.1, "robot_1": 0.9}),
+    )
+    north = next(x for x in src if x.name == "valve_north")
+    moved = parse_scenario("source-moved:valve_north=1.5,-0.5@5", world_c, FLEET_C, 20)
+    assert moved.describe()["offset_m"] == [1.5, -0.5]
+    moved.apply(ms)
+    now = next(x for x in ms.sources if x.name == "valve_north")
+    assert now.at == pytest.approx((north.at[0] + 1.5, north.at[1] - 0.5))
+    assert now.strength_gy_per_h_at_1m == north.strength_gy_per_h_at_1m
+    assert all(r.dose.sources is ms.sources for r in robots.values())
+    half = parse_scenario("source-x0.5:valve_south@5", world_c, FLEET_C, 20)
+    half.apply(ms)
+    assert {x.name: x.strength_gy_per_h_at_1m for x in ms.sources}["valve_south"] == 75.0
+    assert "falls to 0.5 times" in half.describe()["changes"]
+    parse_scenario("source-x1.5:valve_south@5", world_c, FLEET_C, 20)  # any factor but 1
+    floor = parse_scenario("floor:1.5@5", world_c, FLEET_C, 20)
+    floor.apply(ms)  # every robot, on top of its mission's draw
+    assert rolling == pytest.approx({"robot_0": 1.65, "robot_1": 1.35})
+    assert floor.describe()["factor"] == 1.5
+    rolling.clear()
+    parse_scenario("wheel-wear:robot_1=2@5", world_c, FLEET_C, 20).apply(ms)
+    assert rolling == pytest.approx({"robot_1": 1.8})
+    parse_scenario("motor-loss:robot_1=75@5", world_c, FLEET_C, 20).apply(ms)
+    assert [t.motor_efficiency for t in ms.fleet.types] == pytest.approx([0.8, 0.6])
+    assert fleet.types[1].motor_efficiency == 0.8  # the run's fleet is left as it was
+    drift = parse_scenario("drift:robot_0=0.3,-0.1@5", world_c, FLEET_C, 20)
+    drift.apply(ms)
+    assert robots["robot_0"].localisation.active and robots["robot_1"].localisation is loc
+    assert robots["robot_0"].localisation.seen(1.0, 2.0, 0.5) == pytest.approx((1.3, 1.9, 0.5))
+    for text in ("floor:1.5@5", "wheel-wear:robot_1=2@5", "motor-loss:robot_1=75@5",
+                 "drift:robot_0=0.3,-0.1@5", "source-moved:valve_north=1.5,-0.5@5"):
+        spec = SCENARIOS[text.partition(":")[0]]
+        assert spec.syntax.partition(":")[0] == text.partition(":")[0]
+        assert spec.syntax in scenarios_table()
 
 
 # -- the monitor on synthetic options -------------------------------------------------------
@@ -362,6 +432,77 @@ def test_an_energy_alarm_gives_the_robot_a_type_of_its_own() -> None:
             assert new.legs[key] == leg  # robot_2 keeps the type's figures
 
 
+def _scaled(report: dict, energy: dict[str, float]) -> dict:
+    """The episode with each robot's energy (every leg's and inspection's) multiplied."""
+    for rid, r in report["robots"].items():
+        k = energy.get(rid, 1.0)
+        for o in r["options"]:
+            o["energy_pct"] *= k
+            o["travel_energy_pct"] *= k
+    return report
+
+
+def _energy_run(energy: dict[str, float], seed: int = 0) -> tuple[list[Alarm], int]:
+    """Five unchanged episodes, then each robot's energy multiplied by ``energy``'s factor
+    until an alarm: the alarms and their episode."""
+    table = _table()
+    rng = np.random.default_rng(seed)
+    mon = Monitor(table, None)
+    for ep in range(5):
+        assert mon.observe_episode(ep, _episode(table, rng)) == []
+    for ep in range(5, 25):
+        alarms = mon.observe_episode(ep, _scaled(_episode(table, rng), energy))
+        if alarms:
+            return alarms, ep
+    raise AssertionError("no alarm")
+
+
+def test_a_fleet_wide_change_adapts_every_robot_in_the_same_re_synthesis() -> None:
+    """The floor's rolling resistance up for the whole fleet: robot_0's energy up 40 %,
+    robot_1's 25 % (about 2.5 of its spreads: its own test would take a few episodes). At
+    robot_0's alarm robot_1's residuals since the change point have risen too, so it gets an
+    alarm of its own, and both robots' entries are adapted in one re-synthesis. (At 20 %, 2
+    spreads, one episode shows it in 17 of 20 seeds; the others' robot_1 is found later.)"""
+    for seed in range(5):
+        alarms, ep = _energy_run({"robot_0": 1.4, "robot_1": 1.25}, seed)
+        assert ep == 5
+        assert any(a.shared_with == ["robot_1"] for a in alarms if a.robot == "robot_0")
+        assert {a.robot for a in alarms} == {"robot_0", "robot_1"}
+        assert any(a.shared_from == "robot_0" and a.robot == "robot_1" for a in alarms)
+        res = resynthesise(_table(), alarms)
+        assert res.feasible
+        assert dict(res.change.table.robots) == {"robot_0": "runner_robot_0",
+                                                 "robot_1": "scutum_robot_1"}
+        r1 = res.change.table.legs[("scutum_robot_1", DEPOT, "p1")]
+        assert 1.1 < r1.energy_pct / _table().legs[("scutum", DEPOT, "p1")].energy_pct < 1.35
+
+
+def test_a_change_in_one_robot_stays_that_robot_s() -> None:
+    """robot_0's pack worn (its energy up 40 %), robot_1 unchanged: robot_0 alone adapted."""
+    for seed in range(5):
+        alarms, ep = _energy_run({"robot_0": 1.4}, seed)
+        assert ep == 5 and {a.robot for a in alarms} == {"robot_0"}
+        assert all(not a.shared_with for a in alarms)
+        assert dict(adapt_table(_table(), alarms).table.robots) == {"robot_0": "runner_robot_0",
+                                                                   "robot_1": "scutum"}
+
+
+def test_a_leg_whose_cost_falls_alarms_below_and_adapts_nothing() -> None:
+    table = _table()
+    fall = Alarm(3, 40, "robot_0", "risk", 30, {"runner:p1->p2": [0.2, 0.3]},
+                 ["runner:p1->p2"], leg="runner:p1->p2", direction="below")
+    assert fall.describe()["direction"] == "below" and fall.describe()["leg"] == "runner:p1->p2"
+    change = adapt_table(table, [fall])
+    assert change.changed == () and change.table.legs == table.legs
+    rise = dataclasses.replace(fall, quantity="energy_pct", direction="above",
+                               evidence={"runner:p1->p2": [1.3, 1.5]})
+    change = adapt_table(table, [rise])  # a leg's energy: that entry, for the robot's type
+    assert change.changed == ("runner:p1->p2 energy x1.5",)
+    assert change.table.legs[("runner", "p1", "p2")].energy_pct == pytest.approx(
+        1.5 * table.legs[("runner", "p1", "p2")].energy_pct)
+    assert dict(change.table.robots) == dict(table.robots)
+
+
 def test_a_lost_robots_points_go_to_the_others_or_the_run_stops() -> None:
     table = _table()
     lost = Alarm(3, 40, "robot_1", "success", 30, {"depot->p1": [0.0, 0.0]}, ["depot->p1"])
@@ -445,6 +586,22 @@ def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(
         points = set(line["old_allocation"]["robots"]["robot_1"]["points"])
         assert points <= set(line["new_allocation"]["robots"]["robot_0"]["points"])
     assert not math.isnan(summary["monitor_overhead"])
+
+
+def test_the_floor_changed_for_the_whole_fleet_on_map_c_adapts_both_robots_at_once(
+        tmp_path: Path, synth_c: Path) -> None:
+    """Rolling resistance x1.5 for every robot from episode 3 (each robot's energy about
+    11 % up): the first alarm is one leg's; it widens to its robot (its other legs rose too)
+    and shows in the other robot, so the one re-synthesis gives both a type of their own."""
+    out, summary = _train(tmp_path, synth_c, "floor", episodes=6, seed=0,
+                          scenario="floor:1.5@3")
+    assert summary["false_alarms"] == 0 and summary["outcome"] == "completed"
+    first = json.loads((out / "allocations.jsonl").read_text().splitlines()[0])
+    assert {a["robot"] for a in first["alarms"]} == {"robot_0", "robot_1"}
+    assert any(a.get("shared_with") for a in first["alarms"])
+    assert any(c.startswith("runner_robot_0:") for c in first["legs_changed"])
+    assert any(c.startswith("runner_robot_1:") for c in first["legs_changed"])
+    assert first["outcome"] == "re-synthesised"
 
 
 def test_a_robot_whose_battery_empties_on_map_c_alarms_at_once(tmp_path: Path, synth_c: Path

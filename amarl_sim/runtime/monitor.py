@@ -106,8 +106,8 @@ threshold follows from the stated rate: **Bonferroni** over the ``K`` streams of
 the target's 1 in 20). Bonferroni rather than a max-statistic threshold: the max over ``K``
 streams needs their joint distribution when nothing changed, which a hundred held-out missions
 cannot give at a rate of 1 in 20 runs, while Bonferroni holds whatever the legs share (they do:
-a source, the floor), and costs little, the threshold growing with ``ln K`` (13.9 for 280
-streams, 15.6 for 1,440). A change of ``c`` spreads on one leg adds ``delta (c - delta / 2)``
+a source, the floor), and costs little, the threshold growing with ``ln K`` (13.6 for Map C's
+192 streams, 15.2 for Map B's 960). A change of ``c`` spreads on one leg adds ``delta (c - delta / 2)``
 per episode that meets it (4.5 for 3 spreads, at most 10.5 clipped): an alarm within four
 episodes that meet it, two for a large one, however the robot's other legs move. A rise alarms
 like the robot's test (``Alarm.leg`` names the entry, which is the one flagged); a fall
@@ -127,6 +127,10 @@ over the other robots. A robot that passes gets an alarm of its own at the same 
 its evidence since the change point (``Alarm.shared_from`` names the robot that raised it, and
 the first alarm's ``shared_with`` every robot it showed in), so the adaptation changes every
 affected robot's entries in the same re-synthesis; a change in one robot stays that robot's.
+Before that, a leg's alarm is widened to its robot where the same test (at level
+``share_alpha``) finds the robot's other entries rose too: a floor or a pack moves every leg a
+little, and its first alarm is often one leg's; the robot's alarm then adapts all of them (its
+energy: a type of its own), and the other robots are asked about all their legs.
 
 Alongside, each robot's running totals in an episode are compared with what its verified mask
 allows (``mask_risk``, ``mask_energy_pct``): a total beyond it is recorded (``over-route``) but is
@@ -524,46 +528,68 @@ class Monitor:
         self._parts = {}
         return raised
 
-    def _shared(self, episode: int, raised: list[Alarm]) -> list[Alarm]:
-        """Each other robot that a rise alarm's change shows in: an alarm of its own (see the
-        module docstring, "A change that shows in several robots")."""
+    def _rose(self, rid: str, q: str, since: int, leg: str, bound: float,
+              skip: str = "") -> list[tuple[int, int, str, float, float]] | None:
+        """The robot's residuals of ``q`` from option ``since`` on (on ``leg`` only, written
+        without its type, or every entry but ``skip``), where their mean passes the one-sided
+        z-test at ``bound`` (module docstring, "A change that shows in several robots");
+        ``None`` where it does not."""
         cfg = self.cfg
-        others = [rid for rid in self.table.robot_ids]
-        if len(others) < 2:
-            return []
-        bound = NormalDist().inv_cdf(1.0 - cfg.share_alpha / (len(others) - 1))
+        rows = [r for r in self.history.get((rid, q), []) if r[1] >= since and r[2] != skip
+                and (not leg or r[2].partition(":")[2] == leg)]
+        by_episode: dict[int, list[float]] = defaultdict(list)
+        for ep, _, _, z, _ in rows:
+            by_episode[ep].append(min(z, cfg.z_clip))
+        if not by_episode:
+            return None
+        m = len(by_episode)
+        mean = sum(sum(zs) / len(zs) for zs in by_episode.values()) / m
+        var = self.leg_variance(rid, q) * sum(
+            cfg.shared + (1 - cfg.shared) / len(zs) for zs in by_episode.values()) / m**2
+        return rows if mean > bound * math.sqrt(var) else None
+
+    def _alarm_of(self, episode: int, alarm: Alarm, rid: str, leg: str,
+                  rows: list[tuple[int, int, str, float, float]]) -> Alarm:
+        """An alarm of ``rid`` with its evidence ``rows`` (a leg's, or every entry's)."""
+        names: dict[str, list[tuple[float, float]]] = defaultdict(list)
+        for _, _, name, z, ratio in rows:
+            names[name].append((z, ratio))
+        flagged = sorted(n for n, zr in names.items()
+                         if sum(z for z, _ in zr) / len(zr) > self.cfg.flag_z)
+        mine = next(iter(names)) if leg else ""
+        return Alarm(episode, alarm.option, rid, alarm.quantity, alarm.since_option,
+                     {n: [r for _, r in zr] for n, zr in names.items()},
+                     [mine] if leg else flagged, leg=mine, shared_from=alarm.robot)
+
+    def _shared(self, episode: int, raised: list[Alarm]) -> list[Alarm]:
+        """Where a rise alarm's change shows beyond it: over the robot's other legs (a leg's
+        alarm widened to the robot), and in each other robot (module docstring, "A change
+        that shows in several robots")."""
+        cfg = self.cfg
+        robots = list(self.table.robot_ids)
+        others = max(1, len(robots) - 1)
+        bound = NormalDist().inv_cdf(1.0 - cfg.share_alpha / others)
         have = {(a.robot, a.quantity, a.leg.partition(":")[2]) for a in raised}
         out: list[Alarm] = []
         for alarm in [a for a in raised if a.quantity in ("energy_pct", "risk")
-                      and a.direction == "above"]:
+                      and a.direction == "above" and a.robot in robots]:
             leg = alarm.leg.partition(":")[2]
-            for rid in others:
+            if leg and (alarm.robot, alarm.quantity, "") not in have:
+                rows = self._rose(alarm.robot, alarm.quantity, alarm.since_option, "",
+                                  NormalDist().inv_cdf(1.0 - cfg.share_alpha), skip=alarm.leg)
+                if rows is not None:  # the robot's other legs rose too: the robot's change
+                    mine = self.history[(alarm.robot, alarm.quantity)]
+                    out.append(self._alarm_of(episode, alarm, alarm.robot, "",
+                                              [r for r in mine if r[1] >= alarm.since_option]))
+                    have.add((alarm.robot, alarm.quantity, ""))
+                    leg = ""
+            for rid in robots:
                 if rid == alarm.robot or (rid, alarm.quantity, leg) in have:
                     continue
-                rows = [r for r in self.history.get((rid, alarm.quantity), [])
-                        if r[1] >= alarm.since_option
-                        and (not leg or r[2].partition(":")[2] == leg)]
-                by_episode: dict[int, list[float]] = defaultdict(list)
-                for ep, _, _, z, _ in rows:
-                    by_episode[ep].append(min(z, cfg.z_clip))
-                if not by_episode:
+                rows = self._rose(rid, alarm.quantity, alarm.since_option, leg, bound)
+                if rows is None:
                     continue
-                m = len(by_episode)
-                mean = sum(sum(zs) / len(zs) for zs in by_episode.values()) / m
-                var = self.leg_variance(rid, alarm.quantity) * sum(
-                    cfg.shared + (1 - cfg.shared) / len(zs) for zs in by_episode.values()) / m**2
-                if mean <= bound * math.sqrt(var):
-                    continue
-                names: dict[str, list[tuple[float, float]]] = defaultdict(list)
-                for _, _, name, z, ratio in rows:
-                    names[name].append((z, ratio))
-                flagged = sorted(n for n, zr in names.items()
-                                 if sum(z for z, _ in zr) / len(zr) > cfg.flag_z)
-                mine = leg and next(iter(names))
-                out.append(Alarm(episode, alarm.option, rid, alarm.quantity, alarm.since_option,
-                                 {n: [r for _, r in zr] for n, zr in names.items()},
-                                 [mine] if leg else flagged, leg=mine or "",
-                                 shared_from=alarm.robot))
+                out.append(self._alarm_of(episode, alarm, rid, leg, rows))
                 alarm.shared_with.append(rid)
                 have.add((rid, alarm.quantity, leg))
         return out

@@ -33,6 +33,10 @@ LEAK_RADIUS_M = 0.5
 #: How far from a door's centre ``door-blocked:<x>,<y>`` may point, m.
 DOOR_REACH_M = 1.5
 
+#: Largest localisation drift ``drift:<robot>=<dx>,<dy>`` may give, m (beyond it a robot's
+#: seen pose is off by more than a corridor is wide).
+DRIFT_MAX_M = 1.0
+
 
 class ScenarioKind(StrEnum):
     SOURCE_X2 = "source-x2"
@@ -40,6 +44,11 @@ class ScenarioKind(StrEnum):
     BATTERY = "battery"
     ROBOT_LOST = "robot-lost"
     DOOR_BLOCKED = "door-blocked"
+    SOURCE_MOVED = "source-moved"
+    FLOOR = "floor"
+    WHEEL_WEAR = "wheel-wear"
+    MOTOR_LOSS = "motor-loss"
+    DRIFT = "drift"
 
 
 #: A scenario's parameters -> the :class:`Scenario` fields they set: ``(parameters, text,
@@ -105,8 +114,8 @@ def _builtin_specs() -> tuple[ScenarioSpec, ...]:
         ScenarioSpec(
             ScenarioKind.SOURCE_X2,
             "source-x2:<source>@<episode>",
-            "source: a source of the world file (e.g. valve_north); source-x<k> (k > 1, e.g. "
-            "source-x4) multiplies it by k instead",
+            "source: a source of the world file (e.g. valve_north); source-x<k> (any k > 0 "
+            "but 1, e.g. source-x4, source-x1.5, source-x0.5) multiplies it by k instead",
             "the source's strength doubles (a valve that leaks more than the world file says): "
             "every dose rate it causes is twice the calibrated one",
             _parse_source_x2, _apply_source_x2,
@@ -148,6 +157,54 @@ def _builtin_specs() -> tuple[ScenarioSpec, ...]:
             "physics and Storm re-synthesises before the episode",
             _parse_door_blocked, _apply_door_blocked, changes_the_world=True,
         ),
+        ScenarioSpec(
+            ScenarioKind.SOURCE_MOVED,
+            "source-moved:<source>=<dx>,<dy>@<episode>",
+            "source: a source of the world file; dx, dy: how far it moves, m (it must stay "
+            "inside the outline)",
+            "the source sits dx, dy from where the world file puts it, its strength unchanged "
+            "(a valve refitted elsewhere, a spill that spread): the dose rates near its old "
+            "place fall, near its new place rise",
+            _parse_source_moved, _apply_source_moved,
+        ),
+        ScenarioSpec(
+            ScenarioKind.FLOOR,
+            "floor:<factor>@<episode>",
+            "factor: the rolling resistance of every robot's wheels, times the calibrated one "
+            "(> 0, e.g. 1.5)",
+            "the floor changes for the whole fleet (dust, a wet or resurfaced floor): every "
+            "robot's rolling resistance is factor times what it drew for the mission, so every "
+            "leg's drive energy moves",
+            _parse_floor, _apply_floor,
+        ),
+        ScenarioSpec(
+            ScenarioKind.WHEEL_WEAR,
+            "wheel-wear:<robot>=<factor>@<episode>",
+            "robot: a robot id; factor: its wheels' rolling resistance, times the calibrated "
+            "one (> 0, e.g. 1.8)",
+            "one robot's tyres wear or lose pressure: its rolling resistance alone is factor "
+            "times what it drew for the mission",
+            _parse_wheel_wear, _apply_wheel_wear,
+        ),
+        ScenarioSpec(
+            ScenarioKind.MOTOR_LOSS,
+            "motor-loss:<robot>=<pct>@<episode>",
+            "robot: a robot id; pct: its motors' efficiency, % of its type's (0 < pct <= 100)",
+            "one robot's drive motors lose efficiency (a worn gearbox, a hot winding): the "
+            "electrical power its drive draws for the same wheel work is 100/pct times the "
+            "calibrated one",
+            _parse_motor_loss, _apply_motor_loss,
+        ),
+        ScenarioSpec(
+            ScenarioKind.DRIFT,
+            "drift:<robot>=<dx>,<dy>@<episode>",
+            f"robot: a robot id; dx, dy: the offset of its localisation, m (at most "
+            f"{DRIFT_MAX_M:g} m in all)",
+            "one robot's localisation drifts: the pose its controller sees is off by dx, dy "
+            "besides its noise, so it drives its paths that far off (closer to walls, sources "
+            "or other robots)",
+            _parse_drift, _apply_drift,
+        ),
     )
 
 
@@ -160,10 +217,14 @@ class Scenario:
         episode: the first episode it applies to (0-based).
         text: the scenario as written.
         source: ``source-x2``: the source that doubles (or grows ``factor`` times).
-        factor: ``source-x<k>``: ``k`` (2 for ``source-x2``).
+        factor: ``source-x<k>``: ``k`` (2 for ``source-x2``); ``floor`` and ``wheel-wear``:
+            the rolling resistance's factor; ``motor-loss``: the efficiency left, %.
+        offset: ``source-moved``: how far the source moves; ``drift``: the localisation's
+            offset; m.
         at: ``leak``: where the new source sits, m.
         strength_gy_per_h_at_1m: ``leak``: its strength.
-        robot: ``battery`` and ``robot-lost``: the robot.
+        robot: ``battery``, ``robot-lost``, ``wheel-wear``, ``motor-loss``, ``drift``: the
+            robot.
         battery_pct: ``battery``: the usable capacity left, % of nominal.
         doorway: ``door-blocked``: the door that shuts.
         parameters: the parameters as written (for a scenario of one's own to read again).
@@ -180,6 +241,7 @@ class Scenario:
     doorway: Doorway | None = None
     factor: float = 2.0
     parameters: str = ""
+    offset: tuple[float, float] = (0.0, 0.0)
 
     @property
     def changes_the_world(self) -> bool:
@@ -195,8 +257,15 @@ class Scenario:
                 "changes": SCENARIOS[str(self.kind)].changes}
         if self.kind == ScenarioKind.SOURCE_X2 and self.factor != 2.0:  # source-x<k>
             data["factor"] = self.factor
-            data["changes"] = (f"the source's strength grows {self.factor:g} times: every dose "
+            how = "grows" if self.factor > 1 else "falls to"
+            data["changes"] = (f"the source's strength {how} {self.factor:g} times: every dose "
                                f"rate it causes is {self.factor:g} times the calibrated one")
+        if self.kind in (ScenarioKind.FLOOR, ScenarioKind.WHEEL_WEAR):
+            data["factor"] = self.factor
+        if self.kind == ScenarioKind.MOTOR_LOSS:
+            data["efficiency_pct"] = self.factor
+        if self.kind in (ScenarioKind.SOURCE_MOVED, ScenarioKind.DRIFT):
+            data["offset_m"] = list(self.offset)
         if self.doorway is not None:
             data["door"] = self.doorway.label
         return data
@@ -237,6 +306,49 @@ def _apply_robot_lost(s: Scenario, ms: Any) -> None:
 
 def _apply_door_blocked(s: Scenario, ms: Any) -> None:
     """Nothing to change in the mission: the plant it was built from has the door shut."""
+
+
+def _apply_source_moved(s: Scenario, ms: Any) -> None:
+    dx, dy = s.offset
+    _set_sources(ms, tuple(
+        replace(src, at=(src.at[0] + dx, src.at[1] + dy)) if src.name == s.source else src
+        for src in ms.sources
+    ))
+
+
+def _apply_floor(s: Scenario, ms: Any) -> None:
+    for rid in ms.robots:  # on top of what each robot drew for the mission
+        ms.sim.scale_rolling_resistance(rid, ms.draw.rolling_factors[rid] * s.factor)
+
+
+def _apply_wheel_wear(s: Scenario, ms: Any) -> None:
+    ms.sim.scale_rolling_resistance(s.robot, ms.draw.rolling_factors[s.robot] * s.factor)
+
+
+def _apply_motor_loss(s: Scenario, ms: Any) -> None:
+    i = ms.fleet.robot_ids.index(s.robot)
+    types = list(ms.fleet.types)
+    types[i] = replace(types[i], motor_efficiency=types[i].motor_efficiency * s.factor / 100.0)
+    ms.fleet = replace(ms.fleet, types=tuple(types))  # this mission's fleet only
+
+
+class _Drifted:
+    """A robot's localisation with a fixed offset on top of its noise (``drift``)."""
+
+    active = True
+
+    def __init__(self, inner: Any, dx: float, dy: float) -> None:
+        self.inner, self.dx, self.dy = inner, dx, dy
+
+    def seen(self, x: float, y: float, yaw: float) -> tuple[float, float, float]:
+        if self.inner.active:  # its noise stream advances as it would have
+            x, y, yaw = self.inner.seen(x, y, yaw)
+        return x + self.dx, y + self.dy, yaw
+
+
+def _apply_drift(s: Scenario, ms: Any) -> None:
+    r = ms.robots[s.robot]
+    r.localisation = _Drifted(r.localisation, *s.offset)
 
 
 def _number(text: str, what: str, scenario: str) -> float:
@@ -283,9 +395,10 @@ def parse_scenario(text: str, world: Any, fleet: Any, episodes: int | None = Non
             factor = float(k)
         except ValueError:
             factor = math.nan
-        if not (math.isfinite(factor) and factor > 1):
-            raise ConfigError(_FIELD, "name", f"{name!r}: the factor {k!r} is not a number above 1",
-                              "e.g. source-x4:valve_north@20")
+        if not (math.isfinite(factor) and factor > 0 and factor != 1):
+            raise ConfigError(_FIELD, "name", f"{name!r}: the factor {k!r} is not a number above "
+                              "0 other than 1", "e.g. source-x4:valve_north@20, or source-x0.5 "
+                              "for a weaker source")
         name = "source-x2"
     spec = SCENARIOS.get(name)
     if spec is None:
@@ -341,6 +454,76 @@ def _parse_battery(params: str, text: str, world: Any, fleet: Any) -> dict[str, 
         raise ConfigError(_FIELD, "battery.pct", f"must be in (0, 100], got {value}",
                           "the pack's usable capacity in % of nominal")
     return {"robot": _robot(robot, fleet, text), "battery_pct": value}
+
+
+def _offset(params: str, what: str, text: str, example: str) -> tuple[float, float]:
+    parts = params.split(",")
+    if len(parts) != 2:
+        raise ConfigError(_FIELD, what, f"{params!r} is not <dx>,<dy>", f"e.g. {example}")
+    dx, dy = (_number(p, f"{what}.{w}", text) for p, w in zip(parts, ("dx", "dy"), strict=True))
+    return dx, dy
+
+
+def _parse_source_moved(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
+    name, eq, move = params.partition("=")
+    if not eq:
+        raise ConfigError(_FIELD, "source-moved", f"{params!r} is not <source>=<dx>,<dy>",
+                          "e.g. source-moved:valve_north=1.5,0@20")
+    known = {s.name: s for s in world.sources}
+    if name not in known:
+        raise ConfigError(_FIELD, "source", f"map {world.name} has no source {name!r}",
+                          f"use one of: {', '.join(known) or '(none)'}")
+    dx, dy = _offset(move, "source-moved", text, "source-moved:valve_north=1.5,0@20")
+    x, y = known[name].at[0] + dx, known[name].at[1] + dy
+    xs, ys = [p[0] for p in world.outline], [p[1] for p in world.outline]
+    if not (min(xs) < x < max(xs) and min(ys) < y < max(ys)):
+        raise ConfigError(_FIELD, "source-moved.at", f"{name} moved by ({dx:g}, {dy:g}) is at "
+                          f"({x:g}, {y:g}), outside map {world.name}",
+                          f"keep it in x ({min(xs)}, {max(xs)}), y ({min(ys)}, {max(ys)})")
+    return {"source": name, "offset": (dx, dy)}
+
+
+def _factor(text_value: str, what: str, text: str, example: str) -> float:
+    value = _number(text_value, what, text)
+    if value <= 0:
+        raise ConfigError(_FIELD, what, f"must be > 0, got {value:g}", f"e.g. {example}")
+    return value
+
+
+def _robot_and(params: str, kind: str, text: str, fleet: Any, example: str) -> tuple[str, str]:
+    robot, eq, value = params.partition("=")
+    if not eq:
+        raise ConfigError(_FIELD, kind, f"{params!r} is not <robot>=<value>", f"e.g. {example}")
+    return _robot(robot, fleet, text), value
+
+
+def _parse_floor(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
+    return {"factor": _factor(params, "floor.factor", text, "floor:1.5@20")}
+
+
+def _parse_wheel_wear(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
+    example = "wheel-wear:robot_0=1.8@20"
+    robot, value = _robot_and(params, "wheel-wear", text, fleet, example)
+    return {"robot": robot, "factor": _factor(value, "wheel-wear.factor", text, example)}
+
+
+def _parse_motor_loss(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
+    robot, value = _robot_and(params, "motor-loss", text, fleet, "motor-loss:robot_0=70@20")
+    pct = _number(value, "motor-loss.pct", text)
+    if not 0 < pct <= 100:
+        raise ConfigError(_FIELD, "motor-loss.pct", f"must be in (0, 100], got {pct:g}",
+                          "the motors' efficiency left, % of the type's, e.g. 70")
+    return {"robot": robot, "factor": pct}
+
+
+def _parse_drift(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
+    example = "drift:robot_0=0.2,0@20"
+    robot, value = _robot_and(params, "drift", text, fleet, example)
+    dx, dy = _offset(value, "drift", text, example)
+    if math.hypot(dx, dy) > DRIFT_MAX_M:
+        raise ConfigError(_FIELD, "drift", f"an offset of {math.hypot(dx, dy):.2f} m is above "
+                          f"{DRIFT_MAX_M:g} m", "give a drift of a few tenths of a metre")
+    return {"robot": robot, "offset": (dx, dy)}
 
 
 def _parse_robot_lost(params: str, text: str, world: Any, fleet: Any) -> dict[str, Any]:
