@@ -70,13 +70,16 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
     from amarl_sim.runtime.assurance import _allowed
     from amarl_sim.runtime.monitor import Monitor, episode_reports
 
-    table = AbstractionTable.from_json((table_file or _table_of(run)).read_text())
+    table_text = (table_file or _table_of(run)).read_text()
+    table = AbstractionTable.from_json(table_text)
+    # The held-out missions' residual variances bound the leg tests' v, as under --monitor.
+    shares = json.loads(table_text).get("calibration", {}).get("residual_shares")
     allowed = None
     if (run / "allocation.json").is_file() and table_file is None:
         allowed = _allowed(json.loads((run / "allocation.json").read_text()))
     with tempfile.TemporaryDirectory(prefix="amarl_monitor_") as tmp:
         trace = Path(tmp) / "monitor.csv"  # its statistics: the largest one reached
-        monitor = Monitor(table, allowed, out=trace)
+        monitor = Monitor(table, allowed, out=trace, residual_shares=shares)
         episodes = episode_reports(run / "options.csv")
         for ep in sorted(episodes):
             monitor.new_episode(allowed)
@@ -97,6 +100,9 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
         "options": monitor.option,
         "alarms": [a.describe() for a in monitor.alarms],
         "largest_statistic": largest,
+        # The per-leg tests' (either side) and their threshold h_leg = ln(K E / alpha).
+        "largest_leg_statistic": monitor.leg_largest,
+        "leg_threshold": monitor.leg_h,
         "over_route": monitor.over_route,
         # Options failed by the leg itself (what the success test counts): stalls, time limits.
         "leg_failures": sum(not o["success"] and o["reason"] in LEG_FAILURES
@@ -209,14 +215,16 @@ def main(argv: list[str] | None = None) -> int:
         "whose plant never changed, with the table and allocation each run was masked to.",
         "",
         "| map | method | runs | episodes per run | options | leg failures | runs with an alarm | "
-        "95 % upper bound, per run | largest statistic (h) | alarms (episode, robot, quantity) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "95 % upper bound, per run | largest statistic (h) | largest leg statistic (h_leg) | "
+        "alarms (episode, robot, quantity) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (world, method), rs in sorted(groups.items()):
         k = sum(bool(r["alarms"]) for r in rs)
         eps = sorted({r["episodes"] for r in rs})
         listed = "; ".join(
             f"{r['run']}: " + ", ".join(f"{a['episode']} {a['robot']} {a['quantity']}"
+                                        + (f" {a['leg']}" if a.get("leg") else "")
                                         for a in r["alarms"])
             for r in rs if r["alarms"]
         ) or "-"
@@ -225,7 +233,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{sum(r['options'] for r in rs):,} | {sum(r['leg_failures'] for r in rs)} | "
             f"{k} / {len(rs)} | "
             f"{clopper_pearson_upper(k, len(rs)):.1%} | "
-            f"{max(r['largest_statistic'] for r in rs):.1f} ({mcfg.h:g}) | {listed} |"
+            f"{max(r['largest_statistic'] for r in rs):.1f} ({mcfg.h:g}) | "
+            f"{max(r['largest_leg_statistic'] for r in rs):.1f} "
+            f"({min(r['leg_threshold'] for r in rs):.1f}) | {listed} |"
         )
     lines += [
         "",

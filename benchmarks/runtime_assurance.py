@@ -45,13 +45,21 @@ RESULTS = ROOT / "benchmarks" / "results"
 #: so each map also has one strong enough to exceed its bound: x4 on C, x5 on B. The doors:
 #: on C the corridor door of p1's room (p1 is then reached through the hot internal door), on
 #: B the corridor door of p2's room (likewise, through the hot door from p1's room).
+#: Beside them, one of each further family a plant changes in: a source a little stronger, one
+#: moved toward a patrol point (C: valve_north 1.5 m toward p2; B: valve_north 1.8 m toward
+#: p2), the floor for the whole fleet, one robot's wheels, one robot's motors, one robot's
+#: localisation.
 MAPS = {
     "C": {"fleet": "runner,runner", "scenarios": [
         "source-x2:valve_north", "source-x4:valve_north", "leak:14,6,40", "battery:robot_0=60",
-        "robot-lost:robot_1", "door-blocked:3,7.25"]},
+        "robot-lost:robot_1", "door-blocked:3,7.25",
+        "source-x1.5:valve_north", "source-moved:valve_north=1.5,0", "floor:1.5",
+        "wheel-wear:robot_0=2", "motor-loss:robot_1=70", "drift:robot_0=0.3,0"]},
     "B": {"fleet": "runner,runner,scutum", "scenarios": [
         "source-x2:reactor_loop", "source-x5:reactor_loop", "leak:17,11,150",
-        "battery:robot_2=60", "robot-lost:robot_1", "door-blocked:12.75,12.25"]},
+        "battery:robot_2=60", "robot-lost:robot_1", "door-blocked:12.75,12.25",
+        "source-x1.5:reactor_loop", "source-moved:valve_north=1.5,-1", "floor:1.5",
+        "wheel-wear:robot_2=2", "motor-loss:robot_0=70", "drift:robot_1=0.3,0"]},
 }
 
 
@@ -396,8 +404,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", default="runs/runtime_assurance")
     ap.add_argument("--no-run", action="store_true")
     ap.add_argument("--scenarios", default="",
-                    help="comma-separated kinds to run (none, source-x2, leak, battery, "
-                    "robot-lost); default all")
+                    help="comma-separated kinds to run (none, source-x2, source-x1.5, leak, "
+                    "battery, robot-lost, door-blocked, source-moved, floor, wheel-wear, "
+                    "motor-loss, drift); default all")
     ap.add_argument("--results", default=str(RESULTS), help="folder for the .md and .json")
     ap.add_argument("--time-resynthesis", action="store_true")
     ap.add_argument("--timing-from", default=None,
