@@ -198,14 +198,16 @@ def test_a_change_on_one_leg_alarms_on_that_leg_and_no_other(seed: int, which: i
                                                              size: float, at: int) -> None:
     """A random table; from episode ``at`` one entry's cost (a leg or an inspection, energy or
     risk) is ``size`` >= 3 calibration spreads higher, the rest unchanged: the leg's test
-    alarms on that entry, rising, within ten episodes, and no leg's test alarms elsewhere."""
+    alarms on that entry, rising, within thirty episodes (a 3-spread change adds 1.5 an
+    episode beyond the tolerance of 1, a 4-spread one 4.5), and no leg's test alarms
+    elsewhere."""
     rng = np.random.default_rng(seed)
     table = _random_table(rng)
     entries = sorted(k for k in (*table.legs, *table.dwell) if k[0] == "runner")
     key = entries[which % len(entries)]
     mon = Monitor(table, None)
     found = []
-    for ep in range(at + 10):
+    for ep in range(at + 30):
         change = (key, q) if ep >= at else ()
         alarms = mon.observe_episode(ep, _leg_episode(table, rng, change, size))
         legs = [a for a in alarms if a.leg]

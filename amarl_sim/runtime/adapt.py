@@ -121,7 +121,10 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any =
     Alarms of one episode are measured against the same table, so an entry flagged by several
     (two robots of a type, or one robot twice) is scaled once, by the largest ratio. With a
     ``locator`` (``runtime.locate.DoseModel``), risk alarms also shift every entry by what a
-    point source fitted to their evidence adds, where one explains it.
+    point source fitted to their evidence adds, where one explains it: the alarms of a robot's
+    test (or widened to it) only, whose evidence is every entry met since the change point; a
+    leg's alarm has one entry's, which a point source of any strength fits somewhere (on Map C
+    996 positions were within the noise), and the worst of them raised every entry.
     """
     alarms = list(alarms)
     types = dict(table.robots)
@@ -170,8 +173,9 @@ def adapt_table(table: AbstractionTable, alarms: Iterable[Alarm], locator: Any =
         entries = legs if len(key) == 3 else dwell
         entries[key] = _scale(entries[key], "energy_pct", ratio)
         changed.append(f"{entry_name(key)} energy x{ratio:.3g}")
-    if locator is not None and risk_ratio:
-        where = _located(table, alarms, locator, legs, dwell, changed)
+    pooled = [a for a in alarms if not a.leg]  # one leg's evidence cannot place a source
+    if locator is not None and risk_ratio and any(a.quantity == "risk" for a in pooled):
+        where = _located(table, pooled, locator, legs, dwell, changed)
         if where:
             reasons.append(where)
     robots = [(r, t) for r, t in table.robots if r not in removed]

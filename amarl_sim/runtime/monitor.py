@@ -84,15 +84,22 @@ hardly moves. So every entry (leg or inspection), robot and quantity (energy, ri
 statistic, one per side (a rise, a fall), updated once per episode with the mean ``Y`` of that
 entry's residuals in the episode (clipped at ``+z_clip`` for the rise, ``-z_clip`` for the fall):
 
-    S+_e = max(0, S+_{e-1} + delta (Y - delta / 2) / v),   S-_e likewise with -Y,
+    S+_e = max(0, S+_{e-1} + delta (Y - b - delta / 2) / v),   S-_e likewise with -Y,
 
-``v`` the variance an episode's mean residual of one leg may have when nothing changed. The
+``v`` the variance an episode's mean residual of one leg may have when nothing changed, and
+``b`` a tolerance (:attr:`MonitorConfig.leg_tolerance`, 1 spread): what "nothing changed" means
+for one leg is that its mean is within ``b`` spreads of the table's, not exactly the table's.
+The learners' routes meet traffic where the calibration's random routes did not: in Map C's
+unchanged runs one robot's risk on depot->p2 averaged 1.6 to 1.9 spreads over the table's in
+every seed (the largest of 1,124 entries; 4 % were above 1), and with ``b = 0`` that bias alone
+raised an alarm after 20 episodes of an unchanged run (the rest of a robot's legs, pooled,
+never notice it). With ``b = 1`` such a leg drifts down, ``delta (1.9 - 2.5)`` an episode. The
 options of an episode that meet one leg share its draw (a source's strength, the floor) far
 more than a robot's options share, so no share below 1 is assumed: an episode's mean is one
 observation, whose variance is at most a residual's, 1 by the table's calibration, or the
 held-out missions' variance of a residual where that is larger
 (:attr:`MonitorConfig.leg_variance`, raised by the calibration's ``residual_shares``' ``var``).
-Under that bound ``exp`` of each increment has mean at most 1 (its true variance ``<= v``), so
+Under that bound, and a mean within ``b``, ``exp`` of each increment has mean at most 1, so
 ``exp(S)`` from any start is a non-negative supermartingale and by Ville's inequality passes
 ``e^h`` with probability at most ``e^{-h}``; a CUSUM restarts once per episode, so a stream
 raises a false alarm within ``E`` episodes with probability at most ``E e^{-h}``. The
@@ -107,9 +114,10 @@ the target's 1 in 20). Bonferroni rather than a max-statistic threshold: the max
 streams needs their joint distribution when nothing changed, which a hundred held-out missions
 cannot give at a rate of 1 in 20 runs, while Bonferroni holds whatever the legs share (they do:
 a source, the floor), and costs little, the threshold growing with ``ln K`` (13.6 for Map C's
-192 streams, 15.2 for Map B's 960). A change of ``c`` spreads on one leg adds ``delta (c - delta / 2)``
-per episode that meets it (4.5 for 3 spreads, at most 10.5 clipped): an alarm within four
-episodes that meet it, two for a large one, however the robot's other legs move. A rise alarms
+192 streams, 15.2 for Map B's 960). A change of ``c`` spreads on one leg adds ``delta (c - b - delta / 2)``
+per episode that meets it (1.5 for 3 spreads, 4.5 for 4, at most 7.5 clipped): an alarm within
+about nine episodes that meet it for 3 spreads, three for 4, two for a large one, however the
+robot's other legs move. A rise alarms
 like the robot's test (``Alarm.leg`` names the entry, which is the one flagged); a fall
 (``Alarm.direction`` ``"below"``) is recorded, and adapts nothing, the table being then
 conservative there.
@@ -191,6 +199,8 @@ class MonitorConfig:
         min_failure_p: least failure probability assumed for a leg (p0).
         flag_z: least mean residual since the change point for a leg to be adapted.
         leg_tests: whether the per-leg two-sided CUSUMs run beside the robot's test.
+        leg_tolerance: how far a leg's mean may sit from the table's, in spreads, and still be
+            "unchanged" (``b``).
         leg_alpha: their family-wise false-alarm rate per run of ``leg_horizon`` episodes.
         leg_horizon: the episodes of a run that rate holds over.
         leg_variance: least variance of one episode's mean residual of a leg when nothing
@@ -210,6 +220,7 @@ class MonitorConfig:
     min_failure_p: float = 1e-3
     flag_z: float = 2.0
     leg_tests: bool = True
+    leg_tolerance: float = 1.0
     leg_alpha: float = 0.05
     leg_horizon: int = 200
     leg_variance: float = 1.0
@@ -509,7 +520,8 @@ class Monitor:
                 y = sum(min(sign * z, cfg.z_clip) for _, z, _ in rows) / len(rows)
                 if side.statistic == 0.0:
                     side.since, side.samples = first - 1, []
-                side.statistic = max(0.0, side.statistic + d * (y - d / 2) / v)
+                side.statistic = max(0.0, side.statistic
+                                     + d * (y - cfg.leg_tolerance - d / 2) / v)
                 if side.statistic == 0.0:
                     side.since, side.samples = last, []
                     continue
