@@ -591,9 +591,10 @@ def test_a_lost_robot_on_map_c_is_re_allocated_or_the_run_stops(
 def test_the_floor_changed_for_the_whole_fleet_on_map_c_adapts_both_robots_at_once(
         tmp_path: Path, synth_c: Path) -> None:
     """Rolling resistance x1.5 for every robot from episode 3 (each robot's energy about
-    11 % up): the first alarm is one leg's; it widens to its robot (its other legs rose too)
-    and shows in the other robot, so the one re-synthesis gives both a type of their own."""
-    out, summary = _train(tmp_path, synth_c, "floor", episodes=6, seed=0,
+    11 % up): the first alarm is one leg's (episode 6); it widens to its robot (its other
+    legs rose too) and shows in the other robot, so the one re-synthesis gives both a type of
+    their own."""
+    out, summary = _train(tmp_path, synth_c, "floor", episodes=8, seed=0,
                           scenario="floor:1.5@3")
     assert summary["false_alarms"] == 0 and summary["outcome"] == "completed"
     first = json.loads((out / "allocations.jsonl").read_text().splitlines()[0])
