@@ -45,9 +45,9 @@ So a plant that changed between episodes (every scenario here does: the change h
 episode on) is found within that episode when it is large, and over several when it is small.
 Why CUSUM: the change comes at an unknown episode of a long run, and the CUSUM is the SPRT
 restarted at every change point (Lorden: the least worst-case delay for a given false-alarm
-rate). Why per robot and not per leg: a source or a worn pack changes many legs a little each,
-and a leg is met only a few times per episode; pooling a robot's legs lets two or three options
-detect a change. The legs to adapt are found after the alarm: those of the robot whose
+rate). Why per robot (beside the per-leg test below): a source or a worn pack changes many
+legs a little each, and a leg is met only a few times per episode; pooling a robot's legs lets
+two or three options detect a change. The legs to adapt are found after the alarm: those of the robot whose
 residuals since the change point (the first option of the episode after which ``S`` was last
 0, CUSUM's estimate of it) average above ``flag_z``.
 
