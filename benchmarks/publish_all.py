@@ -584,12 +584,31 @@ def assemble(ctx: Context, parts: Sequence[Part], out: Path) -> Path:
             shutil.copyfile(ctx.staging / "grid" / world / "synthesis" / "allocation.json",
                             folder / "allocation.json")
             metas.append(read_meta(ctx, f"grid/{world}/synthesis"))
-    commits = sorted({m["commit"] for m in metas})
     codes = sorted({m["code_version"] for m in metas})
     (out / "provenance.json").write_text(json.dumps({
-        "plant_model": ctx.model_version, "commit": ", ".join(commits),
+        "plant_model": ctx.model_version,
+        "commit": commit_span(ctx.root, {m["commit"] for m in metas}),
         "code_version": ", ".join(codes)}, indent=1) + "\n")
     return out
+
+
+def commit_span(root: Path, commits: set[str]) -> str:
+    """The commits the parts were made at, as a reader takes them in: one commit, or (each
+    part committed as it finished, so each at a commit of its own) the first and the last in
+    the history with how many: ``e5ab54f to 3de1db3 (93 commits, one per part)``."""
+    if len(commits) <= 1:
+        return next(iter(commits), "unknown")
+    try:
+        proc = subprocess.run(["git", "rev-list", "--topo-order", "--reverse",
+                               "--abbrev-commit", "HEAD"], cwd=root, capture_output=True,
+                              text=True, check=True)
+        order = {c: i for i, c in enumerate(proc.stdout.split())}
+    except (OSError, subprocess.CalledProcessError):
+        order = {}
+    ranked = sorted(commits, key=lambda c: (next((i for k, i in order.items()
+                                                  if k.startswith(c) or c.startswith(k)),
+                                                 len(order)), c))
+    return f"{ranked[0]} to {ranked[-1]} ({len(commits)} commits, one per part)"
 
 
 def publish_grid(ctx: Context, parts: Sequence[Part]) -> None:

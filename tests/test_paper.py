@@ -109,7 +109,7 @@ def test_a_published_page_names_the_plant_model_and_commit_of_its_records(
     (paper_folder / "provenance.json").write_text(json.dumps(
         {"plant_model": 7, "commit": "abc1234", "code_version": "0123456789ab"}))
     page = paper.publish(paper_folder, docs)
-    assert ("The records come from plant model 7, made from commit abc1234 (code version "
+    assert ("The records come from plant model 7, made at commit abc1234 (code version "
             "0123456789ab of the sources they depend on") in page.read_text()
     assert paper.check(docs, page) == []
     # Records published without one (before it, or by hand) leave no sentence of others.

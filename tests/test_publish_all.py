@@ -233,8 +233,8 @@ def test_the_staged_records_assemble_to_amarl_papers_bundle_byte_for_byte(tmp_pa
     (synthesis / pa.META).write_text(json.dumps({"commit": "def5678", "code_version": "c0de"}))
     pa.publish_grid(ctx, [*parts, pa.Part("grid/C/synthesis", make=None)])
     page = (tmp_path / "docs" / "results.md").read_text()
-    assert ("The records come from plant model 7, made from commit abc1234, def5678 (code "
-            "version c0de of the sources") in page
+    assert ("The records come from plant model 7, made at commits abc1234 to def5678 (2 "
+            "commits, one per part) (code version c0de of the sources") in page
     published = tmp_path / "docs" / "results" / "map_c"
     assert (published / "episodes.csv.gz").read_bytes() == records.bundle(grid).read_bytes()
     assert paper.check(tmp_path / "docs" / "results", tmp_path / "docs" / "results.md") == []
@@ -285,7 +285,10 @@ def test_the_readme_blocks_come_from_the_published_records(tmp_path: Path) -> No
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert readme_mod.render(text, docs) == text  # the README's table is the records'
     readme = tmp_path / "README.md"
-    readme.write_text(text.replace("| C | 97.7-98.2 % |", "| C | 50 % |"))
+    row = next(line for line in text.splitlines() if line.startswith("| C | "))
+    wrong = "| C | 50 % |" + row.split("|", 3)[3]
+    assert wrong != row
+    readme.write_text(text.replace(row, wrong))
     assert readme_mod.update_readme(readme, docs) and readme.read_text() == text
     # A claim with its joint figures (written since) replaces the hand-written sentence.
     for m in ("a", "b", "c"):

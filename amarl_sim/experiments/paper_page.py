@@ -272,7 +272,8 @@ def _provenance_lines(source: Path) -> list[str]:
         return []
     try:
         p = json.loads(path.read_text())
-        line = (f"The records come from plant model {int(p['plant_model'])}, made from commit "
+        commits = "commits" if " " in str(p["commit"]) else "commit"
+        line = (f"The records come from plant model {int(p['plant_model'])}, made at {commits} "
                 f"{p['commit']} (code version {p['code_version']} of the sources they depend on"
                 f"; `benchmarks/publish_all.py`).")
     except (ValueError, KeyError, TypeError) as exc:
