@@ -61,7 +61,10 @@ strict later: see :class:`BatterySchedule`).
 style: ``needs_action`` (0 or 1), the ended option's ``cost`` (its risk), ``energy_pct`` and
 ``duration_s`` (s), the robot's ``battery_pct`` and cumulative ``risk``, and ``invalid_action``
 (0 or 1). The option records themselves are in :attr:`PatrolEnv.last_options` (those that ended
-at the last step) and in :meth:`PatrolEnv.episode_report` (all of them).
+at the last step) and in :meth:`PatrolEnv.episode_report` (all of them), beside each robot's
+decisions, the options its masks allowed and the shield's interventions
+(:data:`DECISION_FIELDS`): a mask's permissiveness is ``allowed_actions / (decisions x (K +
+1))``.
 
 ``state()`` (:attr:`PatrolEnv.state_space`): the visit counts, and every robot's location and
 battery band. ``render()`` with ``render_mode="rgb_array"``: the overview camera of the plant
@@ -161,6 +164,10 @@ NOOP_WAIT_S = 1.0
 #: location, battery band; 2: and the robot's type). A learner's states are observations, so a
 #: learner of one layout cannot go on in another.
 OBSERVATION_VERSION = 2
+#: What the episode report counts per robot (``decisions``): the decisions it made, the
+#: options their masks allowed (the no-op aside) and the decisions at which the shield took
+#: out an option the AMARL mask alone would have offered (a shield intervention).
+DECISION_FIELDS = ("decisions", "allowed_actions", "shield_interventions")
 
 
 def observation_names(points: Sequence[str], version: int = OBSERVATION_VERSION) -> tuple[str, ...]:
@@ -454,6 +461,7 @@ class PatrolEnv(ParallelEnv):
             t for t in self.targets
             if t == DEPOT or (t in allowed and t != here and t not in reserved)
         ]
+        unshielded = offered
         if self.shield is not None and rid not in self.parked:
             bounds = self.bound_spent[rid]
             spent = {
@@ -463,10 +471,15 @@ class PatrolEnv(ParallelEnv):
             decision = self.shield.decide(rid, here, left, spent, offered)
             self._decisions[rid] = decision
             offered = [t for t in offered if t in decision.allowed]
-        if self.allocation is not None and any(t != DEPOT for t in offered):
-            # AMARL: home (or a wait in the dock) only when no point of the share is open.
-            offered = [t for t in offered if t != DEPOT]
+        offered, unshielded = self._points_first(offered), self._points_first(unshielded)
+        self._narrowed[rid] = offered != unshielded
         return np.array([int(t in offered) for t in self.targets], dtype=np.int8)
+
+    def _points_first(self, offered: list[str]) -> list[str]:
+        """AMARL: home (or a wait in the dock) only when no point of the share is open."""
+        if self.allocation is not None and any(t != DEPOT for t in offered):
+            return [t for t in offered if t != DEPOT]
+        return offered
 
     def _battery_band(self, rid: str) -> int:
         left = self.ms.robots[rid].battery.left_pct
@@ -479,6 +492,10 @@ class PatrolEnv(ParallelEnv):
         if rid in self.needs_action:
             mask = np.zeros(self.noop_action + 1, dtype=np.int8)
             mask[: self.noop_action] = self._mask(rid)
+            stats = self.decision_stats[rid]
+            stats["decisions"] += 1
+            stats["allowed_actions"] += int(mask.sum())
+            stats["shield_interventions"] += int(self._narrowed[rid])
         else:  # busy, retired or done: the no-op alone
             mask = self._noop_mask.copy()
         self._offered[rid] = mask
@@ -519,6 +536,9 @@ class PatrolEnv(ParallelEnv):
         # Shield bookkeeping: the bounds of the options each robot has made, its decisions.
         self.bound_spent = {a: {"risk": 0.0, "energy_pct": 0.0} for a in self.agents}
         self._decisions: dict[str, Any] = {}
+        # Per robot: its decisions, the options they allowed, those the shield narrowed.
+        self._narrowed: dict[str, bool] = {}
+        self.decision_stats = {a: dict.fromkeys(DECISION_FIELDS, 0) for a in self.agents}
         self.retired: set[str] = set()
         self.forced_home = 0
         self.invalid_actions = dict.fromkeys(self.agents, 0)
@@ -829,6 +849,7 @@ class PatrolEnv(ParallelEnv):
             "robots": {rid: ms.robot_report(rid) for rid in ms.robots},
             "visits": dict(self.visits),
             "shield": {"retired": sorted(self.retired), "forced_home": self.forced_home},
+            "decisions": {rid: dict(v) for rid, v in self.decision_stats.items()},
             "invalid_actions": dict(self.invalid_actions),
         }
 

@@ -314,3 +314,52 @@ def test_an_allocation_s_quotas_list_every_robot_and_refuse_what_is_not_a_share(
                       ({"robot_0": {"p1": 4}}, r"must be 1\.\.3")):
         with pytest.raises(ValueError, match=says):
             allocation_quotas(bad, robots, points, 3)
+
+
+def test_decision_counts_and_shield_interventions_match_a_twin_without_the_shield(
+    plant_c, tmp_path
+) -> None:
+    # A shielded env and its twin without the shield, given the same actions and the same
+    # seed, run the same physics while the shield allows what the twin does; at every decision
+    # the shield intervened exactly where the two masks differ. (Where it refuses every point
+    # left it offers the way home, which the AMARL mask alone does not: the runs part there.)
+    from amarl_sim.env import DECISION_FIELDS
+    from amarl_sim.experiments.synth import synthesise_plant
+    from amarl_sim.synthesis.shield import Shield
+
+    result = synthesise_plant(plant_c, tmp_path)
+    quotas = {r.robot_id: dict(r.visits) for r in result.allocation.robots}
+    # robot_0's risk budget just under what its share may cost: the shield refuses some of
+    # its routes, not all.
+    tight = Shield(result.table, quotas, {"robot_0": 0.028, "robot_1": 1.0},
+                   dict.fromkeys(quotas, 1e6))
+    shielded = PatrolEnv(plant_c, allocation=quotas, shield=tight)
+    twin = PatrolEnv(plant_c, allocation=quotas)
+    rng = np.random.default_rng(5)
+    expected = {a: dict.fromkeys(DECISION_FIELDS, 0) for a in shielded.possible_agents}
+    obs, _ = shielded.reset(seed=11)
+    obs2, _ = twin.reset(seed=11)
+    while shielded.agents and twin.agents:
+        acts, parted = {}, False
+        for a in shielded.agents:
+            m, m2 = obs[a]["action_mask"], obs2[a]["action_mask"]
+            assert not (m[1:] & ~m2[1:]).any(), "the shield only narrows the points"
+            if not m[shielded.noop_action]:  # a decision
+                e = expected[a]
+                e["decisions"] += 1
+                e["allowed_actions"] += int(m.sum())
+                e["shield_interventions"] += int((m != m2).any())
+            acts[a] = int(rng.choice(np.flatnonzero(m)))
+            parted |= not m2[acts[a]]
+        if parted:
+            break
+        obs, _, terms, _, _ = shielded.step(acts)
+        if shielded.retired:
+            break  # a retired robot's twin goes on deciding: the runs part here
+        obs2, _, _, _, _ = twin.step(acts)
+    got = shielded.episode_report()["decisions"]
+    assert got == expected
+    assert sum(e["decisions"] for e in got.values()) >= 4
+    assert sum(e["shield_interventions"] for e in got.values()) >= 1, "pick a tighter budget"
+    # A twin with no shield never counts an intervention.
+    assert all(v["shield_interventions"] == 0 for v in twin.episode_report()["decisions"].values())

@@ -16,7 +16,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from amarl_sim.env import OBSERVATION_VERSION
+from amarl_sim.env import DECISION_FIELDS, OBSERVATION_VERSION
 from amarl_sim.experiments.metrics import battery_category
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import Mission
@@ -26,7 +26,7 @@ CSV_FIELDS = [
     "episode", "robot", "robot_type", "success", "mission_success", "outcome", "failure", "risk",
     "team_risk", "battery_left_pct", "energy_used_pct", "distance_m", "options", "sim_time_s",
     "wall_time_s", "risk_violation", "battery_violation", "battery_required_pct",
-    "battery_category",
+    "battery_category", *DECISION_FIELDS,
 ]
 
 #: One row per executed option (``options.csv``): what each option cost, for the comparison
@@ -115,6 +115,7 @@ class EpisodeRecords:
                 "battery_category": battery_category(
                     r["battery_left_pct"], mission.min_battery_pct, ok
                 ).value,
+                **report.get("decisions", {}).get(rid, {}),
             })
             for o in r["options"]:
                 self._options.writerow({"episode": ep, "robot": rid, "robot_type": r["type"],
