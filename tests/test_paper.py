@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from amarl_sim.experiments import claims, paper, paper_page, records
+from amarl_sim.experiments import claims, paper, records
 from amarl_sim.experiments.html_page import to_html
 from amarl_sim.experiments.train import CSV_FIELDS
 
@@ -254,14 +254,3 @@ def test_a_grid_summary_says_which_runs_left_its_allocation(tmp_path: Path) -> N
     assert "1 run(s)" in line and "B__amarl__iql__seed0 (2)" in line and "seed1" not in line
 
 
-def test_a_claim_written_before_its_joint_figures_gets_them_from_its_own_fields() -> None:
-    old = {**ALLOCATION, "claim": {"sentence": "With 95% confidence, ...", "confidence": 0.95}}
-    note = paper_page._joint_note(old)
-    assert "union bound over 2 factors and 3 statements): 90% confidence" in note
-    assert "probability at least 85%" in note and "assurance.md, section 3" in note
-    new = {**old, "claim": {**old["claim"], "joint": {"confidence_at_least": 0.9}}}
-    assert paper_page._joint_note(new) == "" and paper_page._joint_note(ALLOCATION) == ""
-    # A claim of one ratio per mission and robot type (plant model 7 on) has no caveat to add.
-    per_mission = {**old, "claim": {**old["claim"], "energy_factor_samples": "one per mission"}}
-    assert "union bound over 2 factors" in paper_page._joint_note(per_mission)
-    assert "independent" not in paper_page._joint_note(per_mission)

@@ -26,7 +26,6 @@ from amarl_sim.experiments.paper_grid import (
 )
 from amarl_sim.experiments.records import map_folders
 from amarl_sim.experiments.report import plot_battery, plot_risk, pyplot
-from amarl_sim.experiments.synth import joint_bounds
 from amarl_sim.learners import learner_title
 from amarl_sim.util.errors import ConfigError
 
@@ -82,30 +81,7 @@ def _allocation_lines(alloc: Mapping[str, Any]) -> list[str]:
     shield = "the mask alone does not keep every limit (the shield is required)" if alloc.get(
         "requires_shield") else "the mask alone keeps every limit"
     return lines + ["", f"Team: verified risk {alloc['completed_team_risk']:.4f}; {shield}. "
-                    f"Claim: {claim or '-'}{_joint_note(alloc)}", ""]
-
-
-def _joint_note(alloc: Mapping[str, Any]) -> str:
-    """What a claim written before its sentence said so (``synth.claim_of``) holds all at once,
-    and, for a claim whose energy factors pooled one ratio per robot-mission (plant model 6 and
-    before: no ``energy_factor_samples``), that they count a mission's robots as independent.
-    From the allocation's own fields: one risk factor and an energy factor per robot type; the
-    team's risk and each robot's battery. A claim of today's synthesis gets no note."""
-    claim = alloc.get("claim") or {}
-    c = claim.get("confidence")
-    # A claim with its joint figures says them itself (and, pooled, its caveat in assumptions).
-    if not isinstance(c, int | float) or "joint" in claim:
-        return ""
-    caveat = ("" if "energy_factor_samples" in claim else " The energy factors count a "
-              "mission's robots as independent: docs/assurance.md, section 3.")
-    robots = [r for r in alloc["robots"] if r.get("points")]
-    factors, statements, confidence, probability = joint_bounds(
-        c, {r["robot_type"] for r in robots}, len(robots)
-    )
-    return (f" [Each statement at {c:.0%} confidence on its own, provided no leg fails; all at "
-            f"once (a union bound over {factors} factors and {statements} statements): "
-            f"{confidence:.0%} confidence, every limit in an episode with probability at least "
-            f"{probability:.0%}.{caveat}]")
+                    f"Claim: {claim or '-'}", ""]
 
 
 def _results_lines(name: str, fig: Mapping[str, Any], figures: Mapping[str, str]) -> list[str]:
