@@ -643,7 +643,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--episodes", type=int, default=200, action=_Given)
     backend_args(s, action=_Given)
     learner_arg(s, "--learners", default=None, action=_Given,
-                help=f"comma-separated, of: {', '.join(_learners())} (default: the paper's)")
+                help=f"comma-separated, of: {', '.join(_learners())} (default: the paper's)"
+                + _learner_extras())
     s.add_argument("--fleet", default=None, action=_Given,
                    help="robot types, e.g. runner,runner,scutum (default: the paper's)")
     s.add_argument("--fleet-file", default=None, action=_Given,
@@ -666,7 +667,7 @@ def build_parser() -> argparse.ArgumentParser:
     method_arg(s, "--methods", default="rl,amarl,amarl-shield")
     learner_arg(s, "--learners", default=None,
                 help=f"comma-separated, of: {', '.join(_learners())} (default: each map's paper "
-                "learners)")
+                "learners)" + _learner_extras())
     s.add_argument("--quick", action="store_true",
                    help="a few minutes: 1 seed x 3 episodes, one learner per map")
     s.add_argument("--out", default="runs/paper", help="output folder")

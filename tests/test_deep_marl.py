@@ -339,6 +339,9 @@ def test_the_deep_learners_are_entries_of_the_one_registry() -> None:
     action = next(a for a in sub.choices["train"]._actions if "--learner" in a.option_strings)
     assert action.metavar == "{iql,team_q,wolf_phc,mappo,ippo,qmix}"  # the command line's
     assert action.help.endswith("; mappo, ippo, qmix: the [marl] extra")
+    for command in ("reproduce", "paper"):  # and the grids' --learners
+        many = next(a for a in sub.choices[command]._actions if "--learners" in a.option_strings)
+        assert many.help.endswith("; mappo, ippo, qmix: the [marl] extra")
 
 
 def test_a_deep_learner_with_the_monitor_is_refused_before_any_planning() -> None:
