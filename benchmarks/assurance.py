@@ -46,7 +46,8 @@ from amarl_sim.abstraction.confidence import (  # noqa: E402
     t_interval,
 )
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable  # noqa: E402
-from benchmarks.speed import _cpu_model, code_state  # noqa: E402
+from benchmarks._common import cpu_model  # noqa: E402
+from benchmarks.speed import code_state  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 METHODS = ("amarl", "amarl-shield")
@@ -374,7 +375,7 @@ def main() -> None:
         results["maps"][name] = res
     results["meta"] = {
         "command": "python benchmarks/assurance.py " + " ".join(sys.argv[1:]),
-        "code": code_state(), "cpu": _cpu_model(), "machine": platform.machine(),
+        "code": code_state(), "cpu": cpu_model(), "machine": platform.machine(),
         "load": load, "wall_s": time.perf_counter() - t0,
         "learners": "; ".join(f"{k}: {', '.join(v)}" for k, v in learners_used.items()),
     }

@@ -36,7 +36,6 @@ import math
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections import Counter, defaultdict
@@ -44,8 +43,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import pybullet as p  # noqa: E402
+from _common import git_commit  # noqa: E402
 
 from amarl_sim.abstraction.confidence import clopper_pearson  # noqa: E402
 from amarl_sim.plant import load_plant  # noqa: E402
@@ -187,15 +188,6 @@ def run(maps: list[str], seeds: int, sleep_threshold: float | None = None) -> di
     return out
 
 
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
-                             capture_output=True, text=True, check=True)
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return out.stdout.strip()
-
-
 def write(results: dict, out: Path, load: tuple[list[float], list[float]]) -> str:
     first = next(iter(results.values()))
     threshold = first["braked_sleep_threshold"]
@@ -210,7 +202,7 @@ def write(results: dict, out: Path, load: tuple[list[float], list[float]]) -> st
         f"`python benchmarks/brake_sleep.py --maps {','.join(results)} --seeds "
         f"{first['seeds']}{candidate}`: patrol routes driven in the physics "
         "(`run_routes`, noise on, one seed per rollout), every brake of `PlantSim.hold` watched "
-        f"until the robot drives again. Commit {_commit()}, Python {platform.python_version()}, "
+        f"until the robot drives again. Commit {git_commit()}, Python {platform.python_version()}, "
         f"{platform.processor() or platform.machine()}, load average (1, 5, 15 min) "
         f"{', '.join(f'{x:.2f}' for x in load[0])} at the start and "
         f"{', '.join(f'{x:.2f}' for x in load[1])} at the end (the step costs are wall times: "

@@ -26,7 +26,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.speed import _cpu_model, code_state  # noqa: E402
+from benchmarks._common import cpu_model  # noqa: E402
+from benchmarks.speed import code_state  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum"}
@@ -129,7 +130,7 @@ def main() -> None:
             maps.append(measure(name, args.workers, Path(tmp) / "synth"))
             print(json.dumps(maps[-1], indent=1), flush=True)
     res = {"command": "python benchmarks/calibration.py " + " ".join(sys.argv[1:]),
-           "code": code_state(), "cpu": _cpu_model(), "workers": args.workers, "maps": maps}
+           "code": code_state(), "cpu": cpu_model(), "workers": args.workers, "maps": maps}
     stem = Path(args.out)
     stem.with_suffix(".md").write_text(render(res))
     stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")

@@ -44,8 +44,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for _p in (ROOT, ROOT / "benchmarks"):
+    if str(_p) not in sys.path:
+        sys.path.insert(0, str(_p))
+
+from _common import git_commit  # noqa: E402
 
 #: The file beside a finished part's files that says what it was made from.
 META = "part.json"
@@ -139,16 +142,6 @@ def code_version(root: Path, patterns: Iterable[str]) -> str:
     for rel in source_files(root, patterns):
         h.update(rel.encode() + b"\0" + (root / rel).read_bytes() + b"\0")
     return h.hexdigest()[:12]
-
-
-def git_commit(root: Path) -> str:
-    """The short commit of ``root``'s checkout (``unknown`` outside git)."""
-    try:
-        proc = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root,
-                              capture_output=True, text=True)
-    except OSError:
-        return "unknown"
-    return proc.stdout.strip() if proc.returncode == 0 else "unknown"
 
 
 def _modified(root: Path, files: Sequence[str]) -> bool:
@@ -505,17 +498,24 @@ def make_run(ctx: Context, part: Part, folder: Path) -> None:
     """One grid run (``train.run``, as amarl paper runs it; resumes from its checkpoint), staged
     as its compact records (``records.csv.gz``: docs/results' rows) and ``run/`` (gzipped CSVs
     and its JSON, for the benchmarks that read runs)."""
+    _, world, run_name = part.name.split("/")
+    stage_run(ctx, world, next(j for j in _grid_jobs(ctx, world) if j.run_name == run_name),
+              folder)
+
+
+def stage_run(ctx: Context, world: str, job, folder: Path,
+              files: Sequence[str] = RUN_FILES) -> None:
+    """Train ``job`` (masked to the staged synthesis of ``world`` where it is constrained) and
+    stage its compact records and ``files`` of its folder in ``folder``."""
     from amarl_sim.experiments.train import run as train
 
-    _, world, run_name = part.name.split("/")
-    job = next(j for j in _grid_jobs(ctx, world) if j.run_name == run_name)
     if job.allocation_file:
         restore_synthesis(ctx, world)
     train(job)
     out = Path(job.out)
     (folder / "records.csv.gz").write_bytes(compact_records(out))
     (folder / "run").mkdir()
-    for name in RUN_FILES:
+    for name in files:
         src = out / name
         if not src.is_file():
             continue

@@ -38,7 +38,8 @@ from amarl_sim.sim.physics import PlantSim  # noqa: E402
 from amarl_sim.world import load_world  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from speed import _cpu_model, code_state  # noqa: E402
+from _common import cpu_model  # noqa: E402
+from speed import code_state  # noqa: E402
 
 TARGET_FPS = 30.0
 ROBOTS = ("runner", "runner", "scutum")
@@ -115,7 +116,7 @@ def run(views: list[str], reps: int, frames: int) -> dict:
             "camera_fps": [round(r["camera_fps"], 2) for r in rs],
         })
     return {
-        "machine": {"python": platform.python_version(), "cpu": _cpu_model(),
+        "machine": {"python": platform.python_version(), "cpu": cpu_model(),
                     "cores": os.cpu_count(), "load_before": load_before,
                     "load_after": os.getloadavg()},
         "code": code_state(), "reps": reps, "frames": frames, "panel": [640, 480],

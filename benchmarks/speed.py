@@ -38,8 +38,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import pybullet as p  # noqa: E402
+from _common import cpu_model  # noqa: E402
 
 from amarl_sim.plant import Plant, load_plant  # noqa: E402
 from amarl_sim.sim.mission import MissionSim, run_routes  # noqa: E402
@@ -322,7 +324,7 @@ def run(cfg: SpeedConfig) -> dict:
         "machine": {
             "python": platform.python_version(),
             "machine": platform.machine(),
-            "processor": _cpu_model(),
+            "processor": cpu_model(),
             "cores": os.cpu_count(),
             "affinity": pinned,
             "load_average_at_start": load_start,
@@ -405,14 +407,6 @@ def run(cfg: SpeedConfig) -> dict:
     if cfg.profile:
         out["profile_text"], out["profile_top"] = profile_rollout(plant, cfg)
     return out
-
-
-def _cpu_model() -> str:
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
 
 
 def _met(ok: bool) -> str:

@@ -28,7 +28,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from speed import _cpu_model, code_state  # noqa: E402
+from _common import cpu_model  # noqa: E402
+from speed import code_state  # noqa: E402
 
 FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum"}
 TARGET_S = {"B": 5.0}
@@ -68,7 +69,7 @@ def main() -> None:
                          "target_s": TARGET_S.get(world)})
             print(f"{world}: median {rows[-1]['median_s']:.2f} s of {samples}", file=sys.stderr)
     res = {"command": "python benchmarks/synth_cached.py " + " ".join(sys.argv[1:]),
-           "machine": {"python": platform.python_version(), "cpu": _cpu_model(),
+           "machine": {"python": platform.python_version(), "cpu": cpu_model(),
                        "cores": os.cpu_count(), "load_before": load_before,
                        "load_after": os.getloadavg()},
            "code": code_state(), "rows": rows}

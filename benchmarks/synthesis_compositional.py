@@ -23,6 +23,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _common import cpu_model  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 BOTH = ((2, 6), (3, 8), (4, 10), (4, 12), (5, 12), (6, 10))
@@ -71,17 +74,6 @@ def run_capped(n_robots: int, n_points: int, encoding: str, cap_s: float) -> dic
             return {"status": "ok", **json.loads(line[7:])}
     tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
     return {"status": "failed: " + tail[:160]}
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-    except OSError:
-        return platform.processor() or "unknown"
-    for line in out.splitlines():
-        if line.startswith("Model name:"):
-            return line.split(":", 1)[1].strip()
-    return "unknown"
 
 
 def _search_text(row: dict) -> str:

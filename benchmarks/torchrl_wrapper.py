@@ -21,13 +21,15 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _common import git_commit  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 ALLOCATION_C = {"robot_0": ["p1", "p4"], "robot_1": ["p2", "p3"]}  # Map C's cold allocation
@@ -101,17 +103,8 @@ def run(world: str, fleet: str, method: str, steps: int, seed: int) -> dict:
     }
 
 
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True, check=True)
-        return out.stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def write_results(res: dict, stem: Path) -> None:
-    res = {**res, "commit": _commit(), "machine": platform.platform()}
+    res = {**res, "commit": git_commit(), "machine": platform.platform()}
     stem.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
     v = res["versions"]
     lines = [

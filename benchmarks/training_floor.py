@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import speed  # noqa: E402
+from _common import cpu_model  # noqa: E402
 
 from amarl_sim.experiments import train  # noqa: E402
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
@@ -44,22 +45,6 @@ METHODS = ("rl", "amarl", "amarl-shield")
 #: Issue 30's targets: training within 1.35 x its stepSimulation time, a rollout within 1.3 x
 #: raw stepping.
 TARGET_TRAINING, TARGET_ROLLOUT = 1.35, 1.3
-
-
-def cpu_model() -> str:
-    """The CPU's model name with its family and model numbers (``/proc/cpuinfo``: under a
-    hypervisor the name alone can be as short as "AMD EPYC"), or the platform's processor."""
-    fields: dict[str, str] = {}
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            fields.setdefault(key.strip(), value.strip())
-    except OSError:
-        pass
-    if "model name" not in fields:
-        return platform.processor() or platform.machine()
-    return (f"{fields['model name']} (family {fields.get('cpu family', '?')}, "
-            f"model {fields.get('model', '?')})")
 
 
 class StepTimer:
