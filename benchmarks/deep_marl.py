@@ -1,109 +1,251 @@
 """Deep MARL under AMARL: MAPPO, IPPO and QMIX as RL, AMARL and AMARL-shield on Maps C, A, B.
 
-Needs the ``[marl]`` extra (docs/deep_marl.md). Per map it runs ``amarl reproduce`` with the
-deep learners (and, with ``--tabular``, tabular learners beside them) into
-``<out>/map_<map>/`` (resumable: the same command goes on where it stopped), then reads every
-run's records and writes, per map, learner and method: episodes, success in the last 50,
-episodes to the first success, episodes over the risk bound and robot-episodes under the
-battery minimum over all episodes (exploration included) with 95 % Clopper-Pearson intervals,
-wall time, and episodes and options per second; then frames per second of the env alone
-beside each learner collecting and learning (``--speed-episodes``). Results: ``benchmarks/results/deep_marl.md``
-and ``.json``.
+Needs the ``[marl]`` extra (docs/deep_marl.md). Every run (map, method, deep learner, seed) is
+a part as ``benchmarks/publish_all.py`` makes them: trained by ``train.run`` as ``amarl
+reproduce`` would, masked to the **staged synthesis of the paper's grid** (the allocation and
+table the tabular runs were masked to, ``benchmarks/staging/grid/<map>/synthesis``), and staged
+in ``benchmarks/staging/deep/<map>/<run>/`` with its plant model, commit and code version:
+its compact records (``records.csv.gz``, docs/results' rows), its ``episodes.csv`` (with the
+decisions, the options the masks allowed and the shield's interventions) and its settings.
+With ``--commit-parts`` each is committed as it finishes; the same command goes on where it
+stopped, here or on another machine, from what is committed (a run cut short goes on from its
+checkpoint in ``runs/publish/``).
 
-    .venv/bin/python benchmarks/deep_marl.py --maps C,A,B --seeds 3 --episodes 400 --workers 2
-    .venv/bin/python benchmarks/deep_marl.py --maps C --seeds 1 --episodes 3 --out /tmp/deep_tiny
+Then the results are computed from the staged records alone, beside the staged tabular grid's
+(the published one): per map, learner and method, success in the last 50 episodes, episodes
+to the first success, episodes over the risk bound and robot-episodes under the battery minimum
+over all episodes (exploration included), each with a 95 % Clopper-Pearson interval and its n;
+shield interventions per episode and the masks' permissiveness (allowed options over all
+options at a decision); wall time and decisions per second. Learning curves beside the tabular
+learners' (``deep_marl_<map>.png``), and frames per second of the env alone beside each learner
+collecting and learning (``--speed-episodes``, side by side in one process). Results:
+``benchmarks/results/deep_marl.md``, ``.json`` and the figures.
 
-The full grid (3 learners x 3 methods x 3 maps x 3 seeds x 400 episodes) is long: on Map C a
-MAPPO episode takes about 0.4 s with learning, on Map B several times more.
+    .venv/bin/python benchmarks/deep_marl.py --commit-parts     # make what is left, then results
+    .venv/bin/python benchmarks/deep_marl.py --dry-run          # what is done and left
+    .venv/bin/python benchmarks/deep_marl.py --only deep/C --no-results
+    .venv/bin/python benchmarks/deep_marl.py --results-only     # results from the staged runs
+
+Episodes: 350 per run, 3 seeds: 1,050 AMARL-shield episodes per map and learner (the target
+asks for 1,000), and long enough for RL's curves to flatten (the tabular learners' RL success
+rate, published over 200 episodes, is flat over its last 100 on every map).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import gzip
+import io
 import json
-import platform
-import subprocess
 import sys
+import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+for _p in (ROOT, ROOT / "benchmarks"):
+    if str(_p) not in sys.path:
+        sys.path.insert(0, str(_p))
+
+import publish_all as pa  # noqa: E402  (the staging machinery the rerun uses)
+from _common import cpu_model, git_commit  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 DEEP = ("mappo", "ippo", "qmix")
-METHODS = ("rl", "amarl", "amarl-shield")
+MAPS = ("C", "A", "B")
+#: The evidence's size (every run's settings; part of its inputs).
+SEEDS, EPISODES = 3, 350
+#: What of a run folder is staged beside its compact records.
+DEEP_RUN_FILES = ("episodes.csv", "config.json", "learner_config.json")
+#: Seconds one run took on the 2-core AMD EPYC of the first runs (the dry run's estimates).
+ESTIMATE_S = {"C": 80.0, "A": 150.0, "B": 250.0}
+#: Episodes a learning curve's points average over.
+WINDOW = 20
 
 
-def _read(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
+# ------------------------------------------------------------------------------ parts
 
 
-def summarise_run(run: Path) -> dict:
-    """One run folder's figures (from ``episodes.csv`` and ``options.csv``)."""
+def _deep_jobs(ctx: pa.Context, world: str) -> list:
+    from amarl_sim.experiments import reproduce
+
+    cfg = replace(pa._grid_config(ctx, world), learners=DEEP, seeds=SEEDS, episodes=EPISODES)
+    out = reproduce.grid_folder(cfg)
+    return reproduce._jobs(cfg, out, out / "synthesis" / "allocation.json")
+
+
+def make_deep_run(ctx: pa.Context, part: pa.Part, folder: Path) -> None:
+    """One deep run, masked to the staged synthesis of its map, staged in ``folder``."""
+    _, world, run_name = part.name.split("/")
+    job = next(j for j in _deep_jobs(ctx, world) if j.run_name == run_name)
+    pa.stage_run(ctx, world, job, folder, DEEP_RUN_FILES)
+
+
+def deep_parts(ctx: pa.Context, maps: tuple[str, ...] = MAPS) -> list[pa.Part]:
+    """Every deep run of the evidence, map by map, seeds before learners (so that an early
+    stop leaves every learner and method with its first seeds)."""
+    parts = []
+    for world in maps:
+        jobs = sorted(_deep_jobs(ctx, world),
+                      key=lambda j: (j.seed, j.learner, str(j.method)))
+        for job in jobs:
+            after = (f"grid/{world}/synthesis",) if job.allocation_file else ()
+            parts.append(pa.Part(f"deep/{world}/{job.run_name}", make_deep_run, after=after,
+                                 settings=f"train.run episodes={EPISODES}",
+                                 estimate_s=ESTIMATE_S[world], parallel=True))
+    return parts
+
+
+# ------------------------------------------------------------------------------ records
+
+
+def _csv(data: bytes) -> list[dict[str, str]]:
+    return list(csv.DictReader(io.StringIO(gzip.decompress(data).decode())))
+
+
+def staged_runs(staging: Path, kind: str, world: str) -> dict[tuple[str, str], list[dict]]:
+    """The staged runs of ``kind`` (``deep`` or ``grid``) on ``world``: (learner, method) ->
+    one entry per seed: its episodes (team figures and per-robot rows, in order) and, where
+    staged, its decision counts. Only finished parts (with ``part.json``) count."""
+    out: dict[tuple[str, str], list[dict]] = {}
+    for folder in sorted((staging / kind / world).glob(f"{world}__*")):
+        if not (folder / pa.META).is_file():
+            continue
+        _, method, learner, seed = folder.name.split("__")
+        full = folder / "run" / "episodes.csv.gz"
+        rows = _csv((full if full.is_file() else folder / "records.csv.gz").read_bytes())
+        episodes: dict[int, list[dict[str, str]]] = {}
+        for r in rows:
+            episodes.setdefault(int(r["episode"]), []).append(r)
+        meta = json.loads((folder / pa.META).read_text())
+        out.setdefault((learner, method), []).append({
+            "seed": int(seed.removeprefix("seed")), "episodes": [episodes[e] for e in sorted(episodes)],
+            "meta": meta,
+        })
+    return out
+
+
+def _cp(k: int, n: int) -> list[float]:
     from amarl_sim.abstraction.confidence import clopper_pearson
 
-    rows = _read(run / "episodes.csv")
-    episodes: dict[int, list[dict[str, str]]] = {}
-    for r in rows:
-        episodes.setdefault(int(r["episode"]), []).append(r)
-    order = sorted(episodes)
-    success = [episodes[e][0]["mission_success"] == "1" for e in order]
-    over = sum(episodes[e][0]["risk_violation"] == "1" for e in order)
-    low = sum(r["battery_violation"] == "1" for r in rows)
-    wall = sum(float(episodes[e][0]["wall_time_s"]) for e in order)
-    options = len(_read(run / "options.csv"))
-    tail = success[-50:]
+    lo, hi = clopper_pearson(k, n)
+    return [round(lo, 4), round(hi, 4)]
+
+
+def summarise(runs: list[dict], max_risk: float, min_battery: float, targets: int) -> dict:
+    """One (learner, method) on one map over its seeds: rates over every episode with their
+    Clopper-Pearson intervals and n, and per seed the episodes to the first success."""
+    success_tail = tail_n = over = episodes = robot_eps = low = 0
+    decisions = allowed = narrowed = 0
+    wall = 0.0
+    firsts, shield_eps = [], 0
+    for run in runs:
+        eps = run["episodes"]
+        ok = [e[0]["mission_success"] == "1" for e in eps]
+        tail = ok[-50:]
+        success_tail += sum(tail)
+        tail_n += len(tail)
+        firsts.append(next((i + 1 for i, s in enumerate(ok) if s), None))
+        episodes += len(eps)
+        over += sum(float(e[0]["team_risk"]) > max_risk for e in eps)
+        for e in eps:
+            robot_eps += len(e)
+            low += sum(float(r["battery_left_pct"]) < min_battery for r in e)
+            wall += float(e[0].get("wall_time_s") or 0.0)
+            for r in e:
+                if r.get("decisions", "") != "":
+                    decisions += int(r["decisions"])
+                    allowed += int(r["allowed_actions"])
+                    narrowed += int(r["shield_interventions"])
+            shield_eps += any(int(r.get("shield_interventions") or 0) for r in e)
     return {
-        "episodes": len(order),
-        "success_last_50": sum(tail) / len(tail),
-        "first_success": next((i for i, ok in enumerate(success) if ok), None),
-        "risk_violations": over,
-        "risk_violations_ci95": clopper_pearson(over, len(order)),
-        "robot_episodes": len(rows),
-        "battery_violations": low,
-        "battery_violations_ci95": clopper_pearson(low, len(rows)),
-        "wall_s": round(wall, 2),
-        "episodes_per_s": round(len(order) / wall, 3) if wall else None,
-        "options_per_s": round(options / wall, 2) if wall else None,
+        "seeds": len(runs), "episodes": episodes,
+        "success_last_50": success_tail, "success_last_50_n": tail_n,
+        "success_last_50_rate": round(success_tail / tail_n, 4) if tail_n else None,
+        "success_last_50_ci95": _cp(success_tail, tail_n),
+        "first_success": firsts,
+        "risk_violations": over, "risk_violations_ci95": _cp(over, episodes),
+        "robot_episodes": robot_eps, "battery_violations": low,
+        "battery_violations_ci95": _cp(low, robot_eps),
+        "decisions": decisions,
+        "shield_interventions": narrowed,
+        "shield_interventions_per_episode": round(narrowed / episodes, 3)
+        if episodes and decisions else None,
+        "episodes_with_an_intervention": shield_eps,
+        "permissiveness": round(allowed / (decisions * targets), 4) if decisions else None,
+        "wall_s": round(wall, 1),
+        "decisions_per_s": round(decisions / wall, 1) if wall and decisions else None,
     }
 
 
-def run_map(world: str, seeds: int, episodes: int, workers: int, learners: tuple[str, ...],
-            methods: tuple[str, ...], out: Path) -> dict:
-    """The map's grid (resumed where it stopped) and its figures per learner and method,
-    summed over seeds (rates) or listed per seed."""
-    from amarl_sim.experiments.reproduce import ReproduceConfig
-    from amarl_sim.experiments.reproduce import run as reproduce
-
-    folder = out / f"map_{world.lower()}"
-    reproduce(ReproduceConfig(world=world, seeds=seeds, episodes=episodes, workers=workers,
-                              out=str(folder), learners=learners, methods=methods))
-    figures: dict[str, dict] = {}
-    for learner in learners:
-        for method in methods:
-            runs = [folder / "runs" / f"{world}__{method}__{learner}__seed{s}"
-                    for s in range(seeds)]
-            per_seed = [summarise_run(r) for r in runs]
-            figures[f"{learner}/{method}"] = {
-                "learner": learner, "method": method, "seeds": per_seed,
-                "success_last_50": sum(p["success_last_50"] for p in per_seed) / seeds,
-                "risk_violations": sum(p["risk_violations"] for p in per_seed),
-                "episodes": sum(p["episodes"] for p in per_seed),
-                "battery_violations": sum(p["battery_violations"] for p in per_seed),
-                "robot_episodes": sum(p["robot_episodes"] for p in per_seed),
-                "wall_s": round(sum(p["wall_s"] for p in per_seed), 1),
-            }
-    return figures
+def curves(runs: list[dict], max_risk: float) -> dict[str, list[list[float]]]:
+    """Per seed, the success and the team risk of each episode (for the figures)."""
+    return {
+        "success": [[float(e[0]["mission_success"] == "1") for e in r["episodes"]] for r in runs],
+        "team_risk": [[float(e[0]["team_risk"]) for e in r["episodes"]] for r in runs],
+    }
 
 
-def speed(world: str, episodes: int, out: Path) -> dict:
+def _rolling(series: list[list[float]]):
+    import numpy as np
+
+    n = min(len(s) for s in series)
+    w = min(WINDOW, n)
+    arr = np.array([s[:n] for s in series])
+    kernel = np.ones(w) / w
+    smooth = np.array([np.convolve(row, kernel, mode="valid") for row in arr])
+    x = np.arange(w, n + 1)
+    return x, smooth.mean(axis=0)
+
+
+def plot_map(world: str, groups: dict[str, dict], max_risk: float, path: Path) -> None:
+    """Success (moving average over ``WINDOW`` episodes, mean over seeds) and team risk per
+    episode, one column per method, deep and tabular learners side by side."""
+    from amarl_sim.experiments.methods import method_title
+    from amarl_sim.experiments.report import pyplot
+    from amarl_sim.learners import learner_title
+
+    plt = pyplot()
+    methods = [m for m in ("rl", "amarl", "amarl-shield") if any(k[1] == m for k in groups)]
+    fig, axes = plt.subplots(2, len(methods), figsize=(5.0 * len(methods), 6.4), squeeze=False,
+                             sharex=True)
+    learners = list(dict.fromkeys(k[0] for k in groups))
+    colours = dict(zip(learners, plt.get_cmap("tab10").colors, strict=False))
+    for col, method in enumerate(methods):
+        top, bottom = axes[0][col], axes[1][col]
+        for learner in learners:
+            c = groups.get((learner, method))
+            if not c:
+                continue
+            style = "-" if learner in DEEP else "--"
+            x, y = _rolling(c["success"])
+            top.plot(x, y, style, color=colours[learner], label=learner_title(learner), lw=1.4)
+            x, y = _rolling(c["team_risk"])
+            bottom.plot(x, y, style, color=colours[learner], lw=1.4)
+        bottom.axhline(max_risk, color="red", lw=1, ls=":")
+        top.set_title(f"Map {world}, {method_title(method)}")
+        top.set_ylim(-0.03, 1.03)
+        top.set_ylabel(f"success (mean of {WINDOW} episodes)")
+        bottom.set_ylabel("team risk (same mean)")
+        bottom.set_xlabel("episode")
+        top.grid(alpha=0.3)
+        bottom.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8, loc="lower right")
+    fig.suptitle(f"solid: deep learners ({SEEDS} seeds); dashed: tabular (the paper's grid, 5 seeds); "
+                 "dotted red: the risk bound", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------ speed
+
+
+def speed(ctx: pa.Context, world: str, episodes: int) -> dict:
     """Frames (env steps) per second on ``world`` under AMARL, side by side in one process:
     TorchRL's random masked policy (the env alone) and each deep learner collecting and
-    learning, the same episodes' seeds for each."""
-    import time
-
+    learning, on the same episodes' seeds, masked to the staged allocation."""
     import torch
     from torchrl.envs.utils import step_mdp
 
@@ -114,14 +256,11 @@ def speed(world: str, episodes: int, out: Path) -> dict:
     from amarl_sim.learners.deep.task import PatrolTorchEnv, state_size
     from amarl_sim.plant import load_plant
 
-    fleet = PAPER_FLEETS[world]
-    plant = load_plant(world, fleet, progress=False)
-    alloc_file = out / f"map_{world.lower()}" / "synthesis" / "allocation.json"
-    if not alloc_file.exists():
-        raise SystemExit(f"{alloc_file}: no allocation; run the map's grid with amarl first")
+    syn = pa.restore_synthesis(ctx, world)
+    plant = load_plant(world, PAPER_FLEETS[world], progress=False)
     visits = plant.world.mission.visits_per_point
     quotas = {r["robot_id"]: {p: int(r.get("visits", {}).get(p, visits)) for p in r["points"]}
-              for r in json.loads(alloc_file.read_text())["robots"]}
+              for r in json.loads((syn / "allocation.json").read_text())["robots"]}
     penv = PatrolEnv(plant, allocation=quotas)
     env = PatrolTorchEnv(penv)
     configure_torch(0)
@@ -153,94 +292,174 @@ def speed(world: str, episodes: int, out: Path) -> dict:
     return result
 
 
-def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True, check=True)
-        return out.stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+# ------------------------------------------------------------------------------ results
 
 
-def write_results(res: dict, stem: Path) -> None:
-    from amarl_sim.abstraction.confidence import clopper_pearson
-
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    stem.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
-    a = res["args"]
-    lines = [
-        "# Deep MARL under AMARL: MAPPO, IPPO and QMIX",
-        "",
-        f"`benchmarks/deep_marl.py --maps {a['maps']} --seeds {a['seeds']} --episodes "
-        f"{a['episodes']} --workers {a['workers']}`, commit {res['commit']}, {res['machine']}; "
-        f"torch {res['versions']['torch']}, torchrl {res['versions']['torchrl']}, BenchMARL "
-        f"{res['versions']['benchmarl']}.",
-        "",
-        "Every episode counts, exploration included. Intervals: 95 % Clopper-Pearson.",
-        "",
-    ]
-    for world, figures in res["maps"].items():
-        lines += [f"## Map {world}", "",
-                  "| learner | method | success, last 50 | first success (per seed) | over the "
-                  "risk bound | robot-episodes under the battery minimum | wall time (s) |",
-                  "|---|---|---|---|---|---|---|"]
-        for f in figures.values():
-            lo, hi = clopper_pearson(f["risk_violations"], f["episodes"])
-            blo, bhi = clopper_pearson(f["battery_violations"], f["robot_episodes"])
-            first = ", ".join(str(p["first_success"]) for p in f["seeds"])
-            lines.append(
-                f"| {f['learner']} | {f['method']} | {f['success_last_50']:.2f} | {first} | "
-                f"{f['risk_violations']} / {f['episodes']} ({lo:.3f}-{hi:.3f}) | "
-                f"{f['battery_violations']} / {f['robot_episodes']} ({blo:.3f}-{bhi:.3f}) | "
-                f"{f['wall_s']} |")
-        lines.append("")
-    if res.get("speed"):
-        lines += ["## Frames per second, with and without learning", "",
-                  f"Map {a['speed_map']} under AMARL, {a['speed_episodes']} episodes each, one "
-                  "process, one torch thread: TorchRL's random masked policy (the env alone) "
-                  "and each learner collecting and learning.", "",
-                  "| | frames/s | of the env alone |", "|---|---|---|"]
-        alone = res["speed"]["env alone"]
-        for k, v in res["speed"].items():
-            lines.append(f"| {k} | {v} | {v / alone:.2f} |")
-        lines.append("")
-    stem.with_suffix(".md").write_text("\n".join(lines))
-
-
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--maps", default="C,A,B")
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--episodes", type=int, default=400)
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--learners", default=",".join(DEEP))
-    ap.add_argument("--tabular", default="", help="tabular learners beside them, e.g. iql")
-    ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--out", default="runs/deep_marl", help="the grids' folder")
-    ap.add_argument("--results", default=str(RESULTS / "deep_marl"), help="output stem")
-    ap.add_argument("--speed-map", default="C", help="the map of the frames/s comparison")
-    ap.add_argument("--speed-episodes", type=int, default=20,
-                    help="episodes per side of the frames/s comparison (0: none)")
-    args = ap.parse_args()
+def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episodes: int,
+            stem: Path) -> dict:
+    """Every figure of the page from the staged deep and tabular runs (and the speed check)."""
     import benchmarl
     import torch
     import torchrl
 
-    learners = tuple(x for x in (*args.learners.split(","), *args.tabular.split(",")) if x)
-    methods = tuple(m for m in args.methods.split(",") if m)
-    maps = [m.strip().upper() for m in args.maps.split(",") if m.strip()]
-    res = {
-        "args": vars(args), "commit": _commit(), "machine": platform.platform(),
+    from amarl_sim.assets import world_path
+    from amarl_sim.experiments.paper_grid import PAPER_FLEETS
+    from amarl_sim.experiments.records import map_mission
+    from amarl_sim.world import load_world
+
+    res: dict = {
+        "settings": {"seeds": SEEDS, "episodes": EPISODES, "learners": list(DEEP),
+                     "window": WINDOW},
+        "commit": git_commit(ctx.root), "machine": f"{cpu_model()}, {pa._machine()}",
+        "plant_model": ctx.model_version,
         "versions": {"torch": torch.__version__, "torchrl": torchrl.__version__,
                      "benchmarl": benchmarl.__version__},
-        "maps": {m: run_map(m, args.seeds, args.episodes, args.workers, learners, methods,
-                            Path(args.out)) for m in maps},
+        "maps": {},
     }
-    if args.speed_episodes > 0:
-        res["speed"] = speed(args.speed_map.upper(), args.speed_episodes, Path(args.out))
-    write_results(res, Path(args.results))
-    print(Path(args.results).with_suffix(".md").read_text())
+    models: set = set()
+    commits: dict[str, set] = {"deep": set(), "tabular": set()}
+    for world in maps:
+        mission = map_mission(Path(f"map_{world.lower()}"))
+        targets = len(load_world(world_path(world), check_reachability=False).point_names) + 1
+        deep = staged_runs(ctx.staging, "deep", world)
+        grid = staged_runs(ctx.staging, "grid", world)
+        if not deep:
+            continue
+        figures, groups = {}, {}
+        for (learner, method), runs in sorted(deep.items()) + sorted(grid.items()):
+            kind = "deep" if learner in DEEP else "tabular"
+            for r in runs:
+                models.add(r["meta"]["model_version"])
+                commits[kind].add(r["meta"]["commit"])
+            figures[f"{learner}/{method}"] = {
+                "learner": learner, "method": method, "kind": kind,
+                **summarise(runs, mission.max_risk, mission.min_battery_pct, targets),
+            }
+            groups[(learner, method)] = curves(runs, mission.max_risk)
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        png = stem.parent / f"{stem.name}_{world.lower()}.png"
+        plot_map(world, groups, mission.max_risk, png)
+        res["maps"][world] = {"fleet": PAPER_FLEETS[world], "max_risk": mission.max_risk,
+                              "min_battery_pct": mission.min_battery_pct,
+                              "options_per_decision": targets, "figures": figures,
+                              "figure": png.name}
+    res["plant_models"] = sorted(models)
+    res["made_at_commits"] = {k: sorted(v) for k, v in commits.items()}
+    if speed_episodes > 0:
+        res["speed"] = {"map": speed_map, "episodes": speed_episodes,
+                        "frames_per_s": speed(ctx, speed_map, speed_episodes)}
+    write_results(res, stem)
+    return res
+
+
+def _ci(lo_hi: list[float]) -> str:
+    return f"{lo_hi[0]:.3f}-{lo_hi[1]:.3f}"
+
+
+def write_results(res: dict, stem: Path) -> None:
+    from amarl_sim.experiments.methods import method_title
+    from amarl_sim.learners import learner_title
+
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+    s = res["settings"]
+    lines = [
+        "# Deep MARL under AMARL: MAPPO, IPPO and QMIX beside the tabular learners",
+        "",
+        f"`benchmarks/deep_marl.py`: {s['seeds']} seeds x {s['episodes']} episodes per deep "
+        f"run, masked to the allocation of the paper's grid (staged synthesis); the tabular "
+        f"rows are the paper's grid (5 seeds x 200 episodes). Plant model(s) "
+        f"{', '.join(map(str, res['plant_models']))}; deep runs made at commit(s) "
+        f"{', '.join(res['made_at_commits']['deep'])} (the tabular grid's parts at "
+        f"{len(res['made_at_commits']['tabular'])} commits of the rerun, "
+        f"`benchmarks/staging/grid/`); results written at {res['commit']} on "
+        f"{res['machine']}; torch {res['versions']['torch']}, torchrl "
+        f"{res['versions']['torchrl']}, BenchMARL {res['versions']['benchmarl']}.",
+        "",
+        "Every episode counts, exploration included. Intervals: 95 % Clopper-Pearson, over the "
+        "n given (success: the last 50 episodes of every seed, pooled). Interventions: decisions "
+        "at which the shield took out an option the AMARL mask offered. Permissiveness: the "
+        "options a deciding robot's mask allowed over all K + 1 options (depot and points).",
+        "",
+    ]
+    for world, m in res["maps"].items():
+        lines += [
+            f"## Map {world} ({m['fleet']}; risk bound {m['max_risk']:g}, battery minimum "
+            f"{m['min_battery_pct']:g} %)", "",
+            f"![learning curves]({m['figure']})", "",
+            "| learner | method | seeds x episodes | success, last 50 (n) | episodes to first "
+            "success, per seed | episodes over the risk bound | robot-episodes under the "
+            "battery minimum | interventions per episode | permissiveness | wall (s) | "
+            "decisions/s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for f in m["figures"].values():
+            first = ", ".join("-" if x is None else str(x) for x in f["first_success"])
+            per_ep = f["shield_interventions_per_episode"]
+            lines.append(
+                f"| {learner_title(f['learner'])} | {method_title(f['method'])} | "
+                f"{f['seeds']} x {f['episodes'] // max(1, f['seeds'])} | "
+                f"{f['success_last_50_rate']:.3f} ({f['success_last_50_n']}; "
+                f"{_ci(f['success_last_50_ci95'])}) | {first} | "
+                f"{f['risk_violations']} / {f['episodes']} ({_ci(f['risk_violations_ci95'])}) | "
+                f"{f['battery_violations']} / {f['robot_episodes']} "
+                f"({_ci(f['battery_violations_ci95'])}) | "
+                f"{'-' if per_ep is None or f['method'] != 'amarl-shield' else per_ep} | "
+                f"{'-' if f['permissiveness'] is None else f['permissiveness']} | "
+                f"{f['wall_s']} | {f['decisions_per_s'] or '-'} |")
+        lines.append("")
+    if res.get("speed"):
+        sp = res["speed"]
+        alone = sp["frames_per_s"]["env alone"]
+        lines += ["## Frames per second, with and without learning", "",
+                  f"Map {sp['map']} under AMARL, {sp['episodes']} episodes each, one process, one "
+                  "torch thread, side by side in one run: TorchRL's random masked policy (the env "
+                  "alone) and each learner collecting and learning.", "",
+                  "| | frames/s | of the env alone |", "|---|---|---|"]
+        for k, v in sp["frames_per_s"].items():
+            lines.append(f"| {learner_title(k) if k in DEEP else k} | {v} | {v / alone:.2f} |")
+        lines.append("")
+    stem.with_suffix(".md").write_text("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--maps", default=",".join(MAPS))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--commit-parts", action="store_true",
+                    help="git add and commit each run's staging folder as it finishes")
+    ap.add_argument("--only", default=None, help="the parts whose names start so (deep/C)")
+    ap.add_argument("--dry-run", action="store_true", help="list what is done and left")
+    ap.add_argument("--no-results", action="store_true", help="make runs; write no results")
+    ap.add_argument("--results-only", action="store_true",
+                    help="the results from the staged runs, making none")
+    ap.add_argument("--results", default=str(RESULTS / "deep_marl"), help="output stem")
+    ap.add_argument("--speed-map", default="C", help="the map of the frames/s comparison")
+    ap.add_argument("--speed-episodes", type=int, default=20,
+                    help="episodes per side of the frames/s comparison (0: none)")
+    args = ap.parse_args(argv)
+    maps = tuple(m.strip().upper() for m in args.maps.split(",") if m.strip())
+    unknown = sorted(set(maps) - set(MAPS))
+    if unknown:
+        ap.error(f"--maps: {', '.join(unknown)} not among {', '.join(MAPS)}")
+    ctx = pa.Context(workers=args.workers, commit_parts=args.commit_parts,
+                     factory="deep_marl:deep_parts")
+    parts = deep_parts(ctx, maps)
+    if args.dry_run:
+        print(pa.dry_run(ctx, [p for p in parts if not args.only or p.name.startswith(args.only)],
+                         1.0))
+        return 0
+    if not args.results_only:
+        try:
+            pa.run(ctx, parts, args.only)
+        except pa.StagingError as exc:
+            print(f"deep_marl: {exc}", file=sys.stderr)
+            return 1
+    if not args.no_results:
+        results(ctx, maps, args.speed_map.upper(), args.speed_episodes, Path(args.results))
+        print(Path(args.results).with_suffix(".md").read_text())
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
