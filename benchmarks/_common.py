@@ -33,3 +33,29 @@ def cpu_model() -> str:
         return platform.processor() or platform.machine() or "unknown"
     return (f"{fields['model name']} (family {fields.get('cpu family', '?')}, "
             f"model {fields.get('model', '?')})")
+
+
+def run_capped_call(module: str, function: str, args: str, cap_s: float,
+                    mem_gb: float | None = None, tail_chars: int = 160) -> dict:
+    """``module.function(args)`` in a child Python (``args``: the call's arguments as source
+    text), killed after ``cap_s`` seconds and, with ``mem_gb``, limited to that much address
+    space. The function returns a JSON-able dict; here it comes back as ``{"status": "ok",
+    **that}``, or ``{"status": "> cap s"}``, or ``{"status": "failed: <last stderr line>"}``."""
+    import json
+    import sys
+
+    limit = (f"import resource; resource.setrlimit(resource.RLIMIT_AS, ({int(mem_gb * 2**30)}, "
+             f"{int(mem_gb * 2**30)}));" if mem_gb else "")
+    code = (f"import json, sys; sys.path.insert(0, {str(ROOT)!r}); {limit}"
+            f"from {module} import {function};"
+            f"print('RESULT', json.dumps({function}({args})))")
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              timeout=cap_s, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        return {"status": f"> {cap_s:g} s"}
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return {"status": "ok", **json.loads(line[7:])}
+    tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+    return {"status": "failed: " + tail[:tail_chars]}

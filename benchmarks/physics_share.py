@@ -12,8 +12,8 @@ same for ``amarl reproduce C`` (RL and AMARL, the paper's three learners) agains
     python benchmarks/physics_share.py --episodes 20
 
 The share is a ratio of two times measured in the same run, so other jobs on the machine move
-it less than they move either time. The timer adds two ``perf_counter`` calls per step (well
-under 1 % of a 40 us step).
+it less than they move either time. The run is ``training_floor.measure_training``'s: its
+timer's own cost per step is measured and taken out of the episodes' time.
 """
 
 from __future__ import annotations
@@ -23,16 +23,14 @@ import json
 import os
 import platform
 import sys
-import tempfile
-import time
 from pathlib import Path
-
-import pybullet
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from amarl_sim.experiments import train  # noqa: E402
+from training_floor import measure_training  # noqa: E402
+
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
 
 METHODS = ("rl", "amarl", "amarl-shield")
@@ -40,54 +38,12 @@ METHODS = ("rl", "amarl", "amarl-shield")
 PAPER_TARGET_MIN, REPRODUCE_C_TARGET_MIN = 30.0, 15.0
 
 
-class StepTimer:
-    """Wraps ``pybullet.stepSimulation`` (looked up at each call by the plant) with a timer."""
-
-    def __init__(self) -> None:
-        self.seconds, self.calls = 0.0, 0
-        self._orig = pybullet.stepSimulation
-
-    def __enter__(self) -> StepTimer:
-        orig, clock = self._orig, time.perf_counter
-
-        def timed(*args, **kwargs):
-            t = clock()
-            out = orig(*args, **kwargs)
-            self.seconds += clock() - t
-            self.calls += 1
-            return out
-
-        pybullet.stepSimulation = timed
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        pybullet.stepSimulation = self._orig
-
-
 def measure(world: str, learner: str, fleet: str, method: str, episodes: int) -> dict:
-    """One run's episodes timed whole and in the physics step."""
-    spent = [0.0]
-    orig = train.run_episode
-
-    def run_episode(*args, **kwargs):
-        t = time.perf_counter()
-        try:
-            return orig(*args, **kwargs)
-        finally:
-            spent[0] += time.perf_counter() - t
-
-    with tempfile.TemporaryDirectory() as tmp, StepTimer() as steps:
-        train.run_episode = run_episode
-        try:
-            train.run(train.TrainConfig(world=world, fleet=fleet, learner=learner, method=method,
-                                        episodes=episodes, seed=0, out=str(Path(tmp) / "run"),
-                                        progress=False))
-        finally:
-            train.run_episode = orig
-    return {"map": world, "method": method, "learner": learner, "episodes": episodes,
-            "episode_s": spent[0], "step_s": steps.seconds, "steps": steps.calls,
-            "share": steps.seconds / spent[0],
-            "steps_per_s": steps.calls / steps.seconds}
+    """One run's episodes timed whole and in the physics step (``training_floor``'s timed
+    training run, the timer's own cost taken out)."""
+    row = measure_training(world, learner, fleet, method, episodes)
+    return {**row, "share": row["step_s"] / row["episode_s"],
+            "steps_per_s": row["steps"] / row["step_s"]}
 
 
 def main(argv: list[str] | None = None) -> int:

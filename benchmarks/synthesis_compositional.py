@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -25,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from _common import cpu_model  # noqa: E402
+from _common import cpu_model, run_capped_call  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 BOTH = ((2, 6), (3, 8), (4, 10), (4, 12), (5, 12), (6, 10))
@@ -61,19 +60,8 @@ def run_one(n_robots: int, n_points: int, encoding: str) -> dict:
 
 
 def run_capped(n_robots: int, n_points: int, encoding: str, cap_s: float) -> dict:
-    code = (f"import json, sys; sys.path.insert(0, {str(ROOT)!r});"
-            "from benchmarks.synthesis_compositional import run_one;"
-            f"print('RESULT', json.dumps(run_one({n_robots}, {n_points}, {encoding!r})))")
-    try:
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                              timeout=cap_s, cwd=ROOT)
-    except subprocess.TimeoutExpired:
-        return {"status": f"> {cap_s:g} s"}
-    for line in proc.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return {"status": "ok", **json.loads(line[7:])}
-    tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-    return {"status": "failed: " + tail[:160]}
+    return run_capped_call("benchmarks.synthesis_compositional", "run_one",
+                           f"{n_robots}, {n_points}, {encoding!r}", cap_s)
 
 
 def _search_text(row: dict) -> str:

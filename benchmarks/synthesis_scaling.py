@@ -28,13 +28,15 @@ import os
 import platform
 import random
 import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _common import run_capped_call  # noqa: E402
 
 from amarl_sim.abstraction import DEPOT, AbstractionTable, DwellCost, OptionCost  # noqa: E402
 
@@ -217,25 +219,9 @@ def run_capped(
     cap_s: float,
     mem_gb: float,
 ) -> dict:
-    limit = int(mem_gb * 2**30)
-    args = f"{n_robots}, {n_points}, {encoding!r}, {resolution!r}, {multi!r}"
-    code = (
-        f"import json, resource, sys; sys.path.insert(0, {str(ROOT)!r});"
-        f"resource.setrlimit(resource.RLIMIT_AS, ({limit}, {limit}));"
-        "from benchmarks.synthesis_scaling import run_one;"
-        f"print('RESULT', json.dumps(run_one({args})))"
-    )
-    try:
-        proc = subprocess.run(
-            [sys.executable, "-c", code], capture_output=True, text=True, timeout=cap_s, cwd=ROOT
-        )
-    except subprocess.TimeoutExpired:
-        return {"status": f"> {cap_s:g} s"}
-    for line in proc.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return {"status": "ok", **json.loads(line[7:])}
-    tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-    return {"status": "failed: " + tail[:120]}
+    return run_capped_call("benchmarks.synthesis_scaling", "run_one",
+                           f"{n_robots}, {n_points}, {encoding!r}, {resolution!r}, {multi!r}",
+                           cap_s, mem_gb=mem_gb, tail_chars=120)
 
 
 def main() -> None:
