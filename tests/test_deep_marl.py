@@ -341,13 +341,65 @@ def test_the_deep_learners_are_entries_of_the_one_registry() -> None:
     assert action.help.endswith("; mappo, ippo, qmix: the [marl] extra")
 
 
-def test_a_deep_learner_with_the_monitor_is_refused_before_any_planning() -> None:
+def test_an_unknown_learner_is_a_named_error() -> None:
     from amarl_sim.util.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="not wired to the deep learners"):
-        TrainConfig(world="C", learner="qmix", method="amarl", monitor=True)
     with pytest.raises(ConfigError, match="mappo, ippo, qmix"):
         TrainConfig(world="C", learner="vdn")
+
+
+@pytest.fixture(scope="module")
+def synth_c(tmp_path_factory, plant_c) -> Path:
+    """Map C's team-calibrated table and allocation (what the monitor compares against)."""
+    from amarl_sim.experiments.synth import synthesise_plant
+
+    out = tmp_path_factory.mktemp("synth_c")
+    synthesise_plant(plant_c, out, battery_resolution_pct=0.1)
+    return out / "allocation.json"
+
+
+def _lines(path: Path, drop: tuple[str, ...] = ("seconds", "cpu_seconds")) -> list[dict]:
+    return [{k: v for k, v in json.loads(x).items() if k not in drop}
+            for x in path.read_text().splitlines()]
+
+
+def test_a_deep_learner_with_the_monitor_alarms_re_synthesises_and_resumes(
+    tmp_path: Path, synth_c: Path
+) -> None:
+    # QMIX under AMARL-shield, the north valve doubled from episode 1: the monitor alarms
+    # between episodes as it does for a table, and the re-synthesis changes the masks the
+    # network is given. Killed after episode 3 was written and before the monitor saw it, the
+    # same command replays the monitor and resumes to the records of a run never killed.
+    import os
+
+    from amarl_sim.cli import main
+
+    args = ["train", "C", "--learner", "qmix", "--method", "amarl-shield", "--monitor",
+            "--scenario", "source-x2:valve_north@1", "--episodes", "4", "--seed", "0",
+            "--allocation", str(synth_c)]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert main([*args, "--out", str(whole)]) == 0
+    summary = json.loads((whole / "runtime.json").read_text())
+    assert summary["alarms"] and summary["false_alarms"] == 0 and summary["resyntheses"] >= 1
+    first = _lines(whole / "allocations.jsonl")[0]
+    assert 1 <= first["episode"] < 3 and first["legs_changed"]
+    monitor = list(csv.DictReader((whole / "monitor.csv").open()))
+    assert any(r["verdict"] == "alarm" and int(r["episode"]) == first["episode"]
+               for r in monitor)
+    env = {**os.environ, train.TEST_EXIT_AFTER_EPISODE: "3",
+           train.TEST_EXIT_MARKER: str(tmp_path / "died")}
+    code = ("from amarl_sim.cli import main; "
+            f"raise SystemExit(main({[*args, '--out', str(killed)]!r}))")
+    died = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True)
+    assert died.returncode == train.TEST_EXIT_STATUS, died.stderr.decode()[-2000:]
+    assert main([*args, "--out", str(killed)]) == 0
+    for name in ("episodes.csv", "options.csv", "monitor.csv"):
+        assert _rows(killed / name) == _rows(whole / name), name
+    assert _lines(killed / "allocations.jsonl") == _lines(whole / "allocations.jsonl")
+    assert (killed / "learner_state.json").read_text() == (whole / "learner_state.json").read_text()
+    resumed = json.loads((killed / "runtime.json").read_text())
+    for key in ("alarms", "resyntheses", "outcome", "legs_flagged"):
+        assert resumed[key] == summary[key], key
 
 
 def test_a_process_that_dies_mid_run_resumes_to_the_same_records(tmp_path: Path,

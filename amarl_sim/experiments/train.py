@@ -117,13 +117,7 @@ class TrainConfig:
         if self.seed < 0:
             raise ConfigError("train", "seed", f"must be >= 0, got {self.seed}")
         check_run_seed(self.seed, self.episodes, "train", "seed")
-        entry = LEARNERS[self.learner]
-        entry.require_installed("train")
-        if entry.deep and (self.monitor or self.scenario):
-            tables = ", ".join(name for name, e in LEARNERS.items() if not e.deep)
-            raise ConfigError("train", "monitor", "the runtime monitor and scenarios are not "
-                              f"wired to the deep learners yet ({self.learner})",
-                              f"train a tabular learner ({tables}) with them")
+        LEARNERS[self.learner].require_installed("train")
         if self.monitor and not self.method.constrained:
             raise ConfigError("train", "monitor", "the monitor compares the plant with the "
                               "allocation's abstraction, which RL has none of",
@@ -268,15 +262,16 @@ def _train(cfg: TrainConfig, out: Path, files: PlantFiles) -> TrainResult:
             shield = _load_shield(cfg, plant, out, allocation, alloc_data)
     env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield,
                     noise=cfg.noise)
+    alloc = alloc_data if method.constrained else None
     if learner_entry(cfg.learner).deep:
-        # A network: its own loop on whole episodes, the same records (docs/deep_marl.md).
+        # A network: its own loop on whole episodes, the same records and the same monitor
+        # and scenario between episodes (docs/deep_marl.md).
         from amarl_sim.experiments.train_deep import train_deep
 
-        train_deep(cfg, out, plant, env)
-        runtime = None
+        runtime = train_deep(cfg, out, plant, env,
+                             lambda start: _runtime(cfg, plant, env, out, start, alloc))
     else:
-        runtime = _train_options(cfg, out, plant, env,
-                                 alloc_data if method.constrained else None)
+        runtime = _train_options(cfg, out, plant, env, alloc)
     from amarl_sim.experiments.policy import export
 
     export(out, out / "policy.json", files)  # the final greedy policy, for amarl play

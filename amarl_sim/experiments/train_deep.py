@@ -24,6 +24,7 @@ import hashlib
 import io
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -75,16 +76,24 @@ def _save_checkpoint(out: Path, episodes_done: int, state: dict[str, Any]) -> No
     write_text_atomic(out / "checkpoint.json", json.dumps(record))
 
 
-def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> None:
+def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
+               runtime_from: Callable[[int], Any] | None = None) -> Any:
     """Train ``cfg.learner`` (a deep learner) in ``env`` from the run's checkpoint on: the
     records, a checkpoint after every episode and ``learner_state.json``, as the tabular loop
-    writes them.
+    writes them, with the run's scenario and monitor between episodes as the tabular loop
+    runs them (a re-synthesis changes the env's allocation and shield, so the masks the
+    network is given; the network itself is not reset).
 
     Args:
         cfg: the run (``TrainConfig``).
         out: its folder, locked, with ``config.json`` written.
         plant: the plant ``env`` runs.
         env: the patrol env, with the run's allocation and shield (closed here at the end).
+        runtime_from: the run's scenario and monitor resumed at an episode
+            (``train._runtime``; it gives None where the run has neither).
+
+    Returns:
+        The run's runtime (``amarl_sim.runtime.assurance``), or None.
     """
     try:
         from amarl_sim.learners.deep.learner import DeepLearner, configure_torch, patrol_specs
@@ -108,6 +117,7 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> None:
         learner.load_state_dict(_torch_state(out, ckpt))
     if cfg.progress and 0 < start < cfg.episodes:
         say_resuming(cfg.run_name, out, start, cfg.episodes)
+    runtime = runtime_from(start) if runtime_from is not None else None
     mission = plant.world.mission
     records = EpisodeRecords(out, start, mission)
     bar = None
@@ -118,6 +128,12 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> None:
     frames, t_start, recent = 0, time.perf_counter(), []
     with records:
         for ep in range(start, cfg.episodes):
+            if runtime is not None and runtime.stopped:
+                break  # resumed after the run had stopped: no safe allocation left
+            if runtime is not None:
+                runtime.before_episode(ep)
+                if runtime.stopped:
+                    break  # re-planned after a door shut, and nothing is safe: stay home
             t0 = time.perf_counter()
             required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
             learner.begin_episode(ep)
@@ -137,8 +153,14 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> None:
                     "risk": f"{report['team_risk']:.3f}",
                     "frames/s": f"{frames / (time.perf_counter() - t_start):.1f}",
                 })
+            if runtime is not None and not runtime.after_episode(ep, report):
+                break  # no safe allocation left: the team stays home, the run stops
     if bar is not None:
         bar.close()
     env.close()
+    if runtime is not None:
+        done = read_checkpoint(out)[0]
+        (out / "runtime.json").write_text(json.dumps(runtime.summary(done), indent=2) + "\n")
     state = learner.policy_state(nvec, state_size(env))
     write_text_atomic(out / "learner_state.json", json.dumps(state) + "\n")
+    return runtime
