@@ -247,6 +247,80 @@ def test_a_learner_from_outside_trains_reproduces_reports_and_plays(
         register_learner(FirstAllowedConfig, FirstAllowed)
 
 
+class OwnLoopPlayer:
+    """A deep learner from outside the package, as its entry holds it: the player of what its
+    own loop trained (here: the last or first allowed option, as the loop's state says)."""
+
+    name: ClassVar[str] = "own_loop"
+    title: ClassVar[str] = "Own-Loop"
+
+    @classmethod
+    def mission_defaults(cls, episodes: int) -> dict[str, Any]:
+        return {}
+
+    def __init__(self, agents: Sequence[str], n_actions: int, config: Any = None,
+                 seed: int = 0) -> None:
+        self.agents, self.n_actions, self.config = list(agents), n_actions, config
+        self.last = None
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.last = bool(state["last"])
+
+    def deciding(self, agent: str, mask: np.ndarray) -> None:
+        pass
+
+    def greedy(self, agent: str, state: Any, mask: np.ndarray, joint_state: Any = None) -> int:
+        allowed = np.flatnonzero(mask)
+        return int(allowed[-1] if self.last else allowed[0])
+
+
+def own_loop(cfg, out, plant, env, runtime_from):
+    """The plugin's training loop, in place of BenchMARL's: the records, a checkpoint after
+    each episode, the settings and the state its player loads, the runtime returned."""
+    from amarl_sim.env import OBSERVATION_VERSION
+    from amarl_sim.experiments.checks import read_checkpoint
+    from amarl_sim.experiments.run_records import EpisodeRecords
+    from amarl_sim.sim.mission import RUN_SEED_STRIDE
+
+    start, _ = read_checkpoint(out)
+    runtime = runtime_from(start)
+    (out / "learner_config.json").write_text(json.dumps({"last": True}))
+    with EpisodeRecords(out, start, plant.world.mission) as records:
+        for ep in range(start, cfg.episodes):
+            obs, _ = env.reset(seed=cfg.seed * RUN_SEED_STRIDE + ep)
+            while env.agents:
+                obs, *_ = env.step({a: int(np.flatnonzero(obs[a]["action_mask"])[-1])
+                                    for a in env.agents})
+            records.write(ep, env.episode_report(), 0.0, 0.0)
+            (out / "checkpoint.json").write_text(json.dumps(
+                {"episodes_done": ep + 1, "observation_version": OBSERVATION_VERSION,
+                 "learner": {"last": True}}))
+    env.close()
+    (out / "learner_state.json").write_text(json.dumps({"last": True}))
+    return runtime
+
+
+def test_a_plugins_deep_learner_brings_its_own_training_loop(tmp_path, capsys) -> None:
+    with pytest.raises(ValueError, match="a trainer replaces a deep learner's loop"):
+        register_learner(FirstAllowedConfig, FirstAllowed, trainer=own_loop)
+    entry = register_learner(FirstAllowedConfig, OwnLoopPlayer, deep=True, trainer=own_loop)
+    try:
+        assert entry.trainer is own_loop
+        run = tmp_path / "run"
+        assert cli.main(["train", "C", "--learner", "own_loop", "--method", "rl",
+                         "--episodes", "2", "--out", str(run)]) == 0
+        rows = (run / "episodes.csv").read_text().splitlines()
+        assert len(rows) == 1 + 2 * 2 and rows[0].startswith("episode,robot,")
+        policy = json.loads((run / "policy.json").read_text())
+        assert policy["learner"]["name"] == "own_loop" and policy["learner"]["state"] == {
+            "last": True}
+        capsys.readouterr()
+        assert cli.main(["play", str(run / "policy.json"), "--episodes", "1", "--json"]) in (0, 1)
+        assert json.loads(capsys.readouterr().out)["learner"] == "own_loop"
+    finally:
+        LEARNERS.pop("own_loop")
+
+
 def test_a_learner_from_outside_runs_in_a_process_pool(first_allowed, tmp_path) -> None:
     # Fresh (spawned) workers have only the package's learners: the run's task brings its
     # entry, and the worker registers it again.

@@ -239,7 +239,7 @@ def _run_one(task: RunTask) -> str:
         e = task.learner
         register_learner(e.config_class, e.learner_class, title=e.title,
                          mission_defaults=e.mission_defaults, deep=e.deep, extra=e.extra,
-                         requires=e.requires)
+                         requires=e.requires, trainer=e.trainer)
     run(task.cfg, task.files)
     return task.cfg.run_name
 

@@ -263,13 +263,16 @@ def _train(cfg: TrainConfig, out: Path, files: PlantFiles) -> TrainResult:
     env = PatrolEnv(plant, allocation=allocation, reward=cfg.reward, shield=shield,
                     noise=cfg.noise)
     alloc = alloc_data if method.constrained else None
-    if learner_entry(cfg.learner).deep:
-        # A network: its own loop on whole episodes, the same records and the same monitor
-        # and scenario between episodes (docs/deep_marl.md).
+    entry = learner_entry(cfg.learner)
+    if entry.deep:
+        # A network: its own loop on whole episodes (BenchMARL's, or the one its entry
+        # brings), the same records and the same monitor and scenario between episodes
+        # (docs/deep_marl.md).
         from amarl_sim.experiments.train_deep import train_deep
 
-        runtime = train_deep(cfg, out, plant, env,
-                             lambda start: _runtime(cfg, plant, env, out, start, alloc))
+        trainer = entry.trainer or train_deep
+        runtime = trainer(cfg, out, plant, env,
+                          lambda start: _runtime(cfg, plant, env, out, start, alloc))
     else:
         runtime = _train_options(cfg, out, plant, env, alloc)
     from amarl_sim.experiments.policy import export

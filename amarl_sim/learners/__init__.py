@@ -73,6 +73,14 @@ class LearnerEntry:
         extra: the optional dependencies it needs, as the package's extra (``marl``), or None.
         requires: the modules of that extra; without them it is refused by name
             (:meth:`require_installed`) before any work.
+        trainer: for a deep entry, what trains a run in place of BenchMARL's loop
+            (``amarl_sim.experiments.train_deep.train_deep``), for a learner that brings its
+            own network or library: ``trainer(cfg, out, plant, env, runtime_from)``, with the
+            arguments and duties of ``train_deep`` (``learner_config.json``; the records
+            through ``run_records.EpisodeRecords``; ``checkpoint.json`` after each episode,
+            with ``episodes_done``, ``observation_version`` and the loop's own ``learner``
+            entry; ``learner_state.json``, which :attr:`learner_class` loads to play; the
+            runtime returned); None: BenchMARL's.
     """
 
     name: str
@@ -83,6 +91,7 @@ class LearnerEntry:
     deep: bool = False
     extra: str | None = None
     requires: tuple[str, ...] = ()
+    trainer: Callable[..., Any] | None = None
 
     def missing_modules(self) -> list[str]:
         """The modules of :attr:`requires` not installed (found without importing them)."""
@@ -117,6 +126,7 @@ def register_learner(
     deep: bool = False,
     extra: str | None = None,
     requires: Sequence[str] = (),
+    trainer: Callable[..., Any] | None = None,
 ) -> LearnerEntry:
     """Add a learner to :data:`LEARNERS` under its class's ``name``; returns its entry.
 
@@ -135,10 +145,13 @@ def register_learner(
         deep: trained by ``amarl_sim.experiments.train_deep`` (see :class:`LearnerEntry`).
         extra: the package's extra that brings its optional modules.
         requires: those modules (checked by name, never imported here).
+        trainer: a deep learner's own training loop (see :class:`LearnerEntry`); a
+            module-level function, so that a pool's workers can pickle it by reference.
 
     Raises:
         ValueError: no name, a name registered already for another class, a config class
-            that is not a dataclass, or required modules with no extra to name.
+            that is not a dataclass, required modules with no extra to name, or a trainer for
+            a learner that is not deep.
     """
     name = learner_class.name
     if not isinstance(name, str) or not name.strip() or "," in name or "__" in name:
@@ -158,10 +171,13 @@ def register_learner(
     if requires and not extra:
         raise ValueError(f"{learner_class.__name__}: name the extra that brings "
                          f"{', '.join(requires)} (extra=...)")
+    if trainer is not None and not deep:
+        raise ValueError(f"{learner_class.__name__}: a trainer replaces a deep learner's loop; "
+                         "a table learns through act and observe (deep=True, or no trainer)")
     entry = LearnerEntry(name, config_class, learner_class,
                          title or learner_class.title or name,
                          mission_defaults or learner_class.mission_defaults,
-                         deep=deep, extra=extra, requires=tuple(requires))
+                         deep=deep, extra=extra, requires=tuple(requires), trainer=trainer)
     LEARNERS[name] = entry
     return entry
 
