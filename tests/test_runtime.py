@@ -818,6 +818,10 @@ def test_a_leak_is_located_from_the_legs_met_and_raises_the_legs_not_met(
     unmet = ("runner", DEPOT, "p3")
     assert model.extra_risk(located, [unmet])[unmet] >= 0.9 * extra(unmet)
     assert model.locate({k: 0.0 for k in met}) is None  # nothing extra: nothing located
+    # Two entries fit a whole curve of sources: no fit, the ratios alone adapt the table.
+    two = dict(list(noisy.items())[:2])
+    assert model.locate(two) is None
+    assert model.locate(dict(list(noisy.items())[:3])) is not None
     # Through the adaptation: a risk alarm with those excesses on Map C's own table.
     table = AbstractionTable.from_json((synth_c.parent / "abstraction.json").read_text())
 

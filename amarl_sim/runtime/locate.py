@@ -53,6 +53,11 @@ REFINE_STARTS = 12
 PATH_STARTS = 3
 #: Sample spacing along a path, m.
 STEP_M = 0.1
+#: Entries of evidence a fit needs: a point source has three parameters (x, y, strength), so
+#: two entries fit a curve of sources exactly, and the worst of them within the noise makes
+#: every entry near that curve dire (Map B's moved source: the run stopped, no safe
+#: allocation). With fewer, adaptation keeps to the ratios of the entries met.
+MIN_ENTRIES = 3
 
 
 @dataclass(frozen=True)
@@ -128,9 +133,10 @@ class DoseModel:
     def locate(self, excess: Mapping[tuple[str, ...], float], tolerance: float = 0.5,
                floor: float = 1e-8, min_r2: float = 0.5) -> Located | None:
         """The point source that best explains each entry's extra risk (``excess``: measured
-        minus the table's mean, averaged over its options); ``None`` when none explains it."""
+        minus the table's mean, averaged over its options); ``None`` when none explains it,
+        or when fewer than :data:`MIN_ENTRIES` entries are known to the model."""
         keys = [k for k in excess if self.known(k)]
-        if not keys:
+        if len(keys) < MIN_ENTRIES:
             return None
         e = np.array([excess[k] for k in keys])
         total = float(e @ e)
