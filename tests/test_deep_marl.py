@@ -443,3 +443,15 @@ def test_without_the_marl_extra_a_deep_learner_is_a_named_error(monkeypatch, shi
     with pytest.raises(ConfigError, match=r"policy.json: learner: mappo \(MAPPO\) needs the "
                        r"\[marl\] extra"):
         play.run(play.PlayConfig(policy=str(policy), episodes=1, progress=False))
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: learner_config("mappo", {"lr": 0}), "DeepPpoConfig.lr must be > 0, got 0"),
+    (lambda: learner_config("ippo", {"lmbda": 1.5}), r"DeepPpoConfig.lmbda must be in \[0, 1\]"),
+    (lambda: learner_config("qmix", {"buffer_frames": -1}), "DeepQmixConfig.buffer_frames must"),
+    (lambda: learner_config("qmix", {"epsilon_end": 2}), "DeepQmixConfig.epsilon_end must be in"),
+])
+def test_a_deep_learner_s_bad_setting_is_named(make, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        make()
+    assert learner_config("qmix", {"hidden_sizes": [32.0, 16]}).hidden_sizes == (32, 16)

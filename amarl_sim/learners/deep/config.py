@@ -12,14 +12,19 @@ MARL_EXTRA = "marl"
 MARL_MODULES = ("torch", "torchrl", "tensordict", "benchmarl")
 
 
-def _positive(name: str, value: float) -> None:
-    if not value > 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-
-
-def _fraction(name: str, value: float) -> None:
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+def _settle(cfg: object, positive: tuple[str, ...], fractions: tuple[str, ...]) -> None:
+    """A config's ``hidden_sizes`` as a tuple of ints, and its fields checked: each of
+    ``positive`` > 0 and each of ``fractions`` in [0, 1] (a ValueError naming the field)."""
+    object.__setattr__(cfg, "hidden_sizes", tuple(int(h) for h in cfg.hidden_sizes))
+    kind = type(cfg).__name__
+    for name in positive:
+        value = getattr(cfg, name)
+        if not value > 0:
+            raise ValueError(f"{kind}.{name} must be > 0, got {value!r}")
+    for name in fractions:
+        value = getattr(cfg, name)
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"{kind}.{name} must be in [0, 1], got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -57,12 +62,8 @@ class DeepPpoConfig:
     clip_grad_norm: float = 5.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
-        for name in ("lr", "time_unit_s", "clip_epsilon", "clip_grad_norm",
-                     "episodes_per_batch", "epochs", "minibatch_size"):
-            _positive(f"{type(self).__name__}.{name}", getattr(self, name))
-        for name in ("gamma", "lmbda"):
-            _fraction(f"{type(self).__name__}.{name}", getattr(self, name))
+        _settle(self, ("lr", "time_unit_s", "clip_epsilon", "clip_grad_norm",
+                       "episodes_per_batch", "epochs", "minibatch_size"), ("gamma", "lmbda"))
 
 
 @dataclass(frozen=True)
@@ -100,10 +101,6 @@ class DeepQmixConfig:
     clip_grad_norm: float = 5.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
-        for name in ("lr", "time_unit_s", "mixing_embed_dim", "buffer_frames", "batch_size",
-                     "updates_per_episode", "clip_grad_norm"):
-            _positive(f"DeepQmixConfig.{name}", getattr(self, name))
-        for name in ("gamma", "polyak_tau", "epsilon_start", "epsilon_end",
-                     "epsilon_decay_fraction"):
-            _fraction(f"DeepQmixConfig.{name}", getattr(self, name))
+        _settle(self, ("lr", "time_unit_s", "mixing_embed_dim", "buffer_frames", "batch_size",
+                       "updates_per_episode", "clip_grad_norm"),
+                ("gamma", "polyak_tau", "epsilon_start", "epsilon_end", "epsilon_decay_fraction"))
