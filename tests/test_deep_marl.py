@@ -279,6 +279,13 @@ def test_same_seed_same_records_and_a_killed_run_resumes_to_them(tmp_path: Path,
     weights = [json.loads((d / "learner_state.json").read_text()) for d in (*whole, resumed)]
     assert weights[0] == weights[1] == weights[2]
     assert weights[0]["updates"] > 0
+    if name == "qmix":
+        # The replay memory is kept beside the state, one file per episode written once: the
+        # state stays small, where holding the memory it was its whole storage (16.8 MB for
+        # 20,000 frames) at every episode.
+        memory = sorted(p.name for p in (resumed / deep_loop.MEMORY_DIR).iterdir())
+        assert memory == [f"{e:06d}.pt" for e in range(5)]
+        assert all((resumed / f).stat().st_size < 1_000_000 for f in deep_loop.STATE_FILES)
 
 
 def test_the_default_install_imports_no_torch_and_the_deep_learners_no_torchvision() -> None:
@@ -308,6 +315,22 @@ def test_a_kill_between_the_two_checkpoint_writes_leaves_the_named_state(tmp_pat
     (tmp_path / named["learner"]["file"]).write_bytes(b"damaged")
     with pytest.raises(ValueError, match="sha256"):
         deep_loop._torch_state(tmp_path, named)
+
+
+def test_a_qmix_state_that_held_its_whole_memory_still_loads(learners, wrapped) -> None:
+    # A checkpoint written before the memory was kept beside it: the run goes on from it, and
+    # keeps writing the whole memory into its state to its end (so that it resumes alike).
+    penv, env = wrapped
+    lrn = learners["qmix"]
+    lrn.end_episode(lrn.collect(env, seed=3, battery_required_pct=0.0))
+    old = {**lrn.state_dict(), "buffer": lrn.buffer.state_dict(), "memory_episodes": 0}
+    fresh = DeepLearner("qmix", lrn.settings, _specs(penv), penv.possible_agents, 10)
+    fresh.load_state_dict(old)
+    assert len(fresh.buffer) == len(lrn.buffer) and not fresh.memory_apart
+    assert fresh.state_dict()["buffer"] is not None
+    with pytest.raises(ValueError, match="goes with 1 episodes of replay memory, 0 given"):
+        DeepLearner("qmix", lrn.settings, _specs(penv), penv.possible_agents, 10
+                    ).load_state_dict(lrn.state_dict())
 
 
 def test_steps_discount_by_their_simulated_seconds(learners, wrapped) -> None:

@@ -13,9 +13,15 @@ seeded with ``s`` and saved with each checkpoint.
 
 The checkpoint is ``checkpoint.json`` (episodes done, the observation's layout, and the name
 and SHA-256 of the torch state it goes with) and that torch state (weights, optimisers, the
-on-policy episodes not yet learned from or QMIX's replay memory, the generator), written to
-one of two files in turn, so that a kill between the two writes leaves the state the JSON
-names intact.
+on-policy episodes not yet learned from, the generator), written to one of two files in turn,
+so that a kill between the two writes leaves the state the JSON names intact. QMIX's replay
+memory is kept beside it, each episode's frames in a file of their own under
+``replay_memory/`` written once before the state that names them (with their SHA-256), and
+rebuilt from them on resume: the state stays small, where holding the memory it was the whole
+storage at every episode.
+
+The run's scenario and runtime monitor (``--scenario``, ``--monitor``) run between episodes as
+in the tabular loop (``amarl_sim.runtime.assurance``).
 """
 
 from __future__ import annotations
@@ -44,6 +50,40 @@ from amarl_sim.util.errors import ConfigError
 
 #: The two files the torch state is written to in turn.
 STATE_FILES = ("deep_state_a.pt", "deep_state_b.pt")
+#: QMIX's replay memory, one file per episode's frames (written once).
+MEMORY_DIR = "replay_memory"
+
+
+def _memory_file(out: Path, episode: int) -> Path:
+    return out / MEMORY_DIR / f"{episode:06d}.pt"
+
+
+def _save_memory(out: Path, episode: int, frames: Any) -> str:
+    """Episode ``episode``'s frames in the replay memory, to their file; its SHA-256."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(frames, buf)
+    data = buf.getvalue()
+    path = _memory_file(out, episode)
+    path.parent.mkdir(exist_ok=True)
+    write_bytes_atomic(path, data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def _load_memory(out: Path, digests: list[str]) -> list[Any]:
+    """The replay memory's episodes a checkpoint names, each checked against its digest."""
+    import torch
+
+    frames = []
+    for episode, digest in enumerate(digests):
+        path = _memory_file(out, episode)
+        data = path.read_bytes() if path.is_file() else b""
+        if hashlib.sha256(data).hexdigest() != digest:
+            raise ConfigError(str(path), "(file)", "missing, or not the replay memory the "
+                              "checkpoint names", "delete the run folder to start afresh")
+        frames.append(torch.load(io.BytesIO(data), weights_only=False))
+    return frames
 
 
 def _torch_state(out: Path, ckpt: dict[str, Any]) -> dict[str, Any]:
@@ -112,9 +152,12 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
     learner = DeepLearner(cfg.learner, settings, specs, agents, cfg.episodes)
 
     start, ckpt = read_checkpoint(out)
+    memory_digests: list[str] = []
     if ckpt is not None:
         check_observation_version(out, ckpt, start < cfg.episodes)
-        learner.load_state_dict(_torch_state(out, ckpt))
+        state = _torch_state(out, ckpt)
+        learner.load_state_dict(state, _load_memory(out, state.get("memory_sha256", [])))
+        memory_digests = list(state.get("memory_sha256", []))
     if cfg.progress and 0 < start < cfg.episodes:
         say_resuming(cfg.run_name, out, start, cfg.episodes)
     runtime = runtime_from(start) if runtime_from is not None else None
@@ -143,7 +186,12 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
             learner.end_episode(trajectory)
             frames += trajectory.shape[0]
             records.write(ep, report, time.perf_counter() - t0, required)
-            _save_checkpoint(out, ep + 1, learner.state_dict())
+            if learner.memory_apart:
+                # The episode's frames, once, before the state that names them.
+                i = len(memory_digests)
+                memory_digests.append(_save_memory(out, i, learner.memory[i]))
+            _save_checkpoint(out, ep + 1, {**learner.state_dict(),
+                                           "memory_sha256": list(memory_digests)})
             exit_if_asked(ep + 1)
             recent.append(report["outcome"] == "success")
             if bar is not None:

@@ -173,6 +173,11 @@ class DeepLearner:
             self.buffer = TensorDictReplayBuffer(
                 storage=LazyTensorStorage(settings.buffer_frames), sampler=RandomSampler(),
                 batch_size=settings.batch_size)
+        #: QMIX: the processed frames of each episode put into the replay memory, in order
+        #: (what rebuilds it; a checkpoint keeps them out of the learner's own state).
+        self.memory: list[TensorDictBase] = []
+        #: Resumed from a checkpoint that held the whole memory: it goes on so to its end.
+        self._whole_buffer = False
         self.updates = 0
 
     # -- acting -----------------------------------------------------------------------------
@@ -252,7 +257,9 @@ class DeepLearner:
                 for idx in torch.randperm(data.shape[0]).split(s.minibatch_size):
                     self._gradient_step(data[idx])
             return
-        self.buffer.extend(self._processed(episode).reshape(-1))
+        frames = self._processed(episode).reshape(-1)
+        self.memory.append(frames)
+        self.buffer.extend(frames)
         if len(self.buffer) < s.batch_size:
             return
         for _ in range(s.updates_per_episode):
@@ -260,24 +267,46 @@ class DeepLearner:
 
     # -- state ------------------------------------------------------------------------------
 
+    @property
+    def memory_apart(self) -> bool:
+        """QMIX whose checkpoints keep the replay memory beside the state (:attr:`memory`):
+        all but a run resumed from a checkpoint that held the memory inside it."""
+        return self.buffer is not None and not self._whole_buffer
+
     def state_dict(self) -> dict[str, Any]:
-        """Everything a resumed run needs to go on as if never stopped (for ``torch.save``)."""
+        """Everything a resumed run needs to go on as if never stopped (for ``torch.save``),
+        but QMIX's replay memory: that is :attr:`memory`, kept episode by episode beside it
+        (a state with the whole memory in it would grow to the memory's size, written after
+        every episode), and ``memory_episodes`` says how many of them it goes with."""
         return {
             "loss": self.loss.state_dict(),
             "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
             "pending": list(self.pending),
-            "buffer": self.buffer.state_dict() if self.buffer is not None else None,
+            "buffer": self.buffer.state_dict() if self._whole_buffer else None,
+            "memory_episodes": 0 if self._whole_buffer else len(self.memory),
             "updates": self.updates,
             "torch_rng": torch.get_rng_state(),
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: dict[str, Any],
+                        memory: Sequence[TensorDictBase] = ()) -> None:
+        """A :meth:`state_dict`, with QMIX's replay memory rebuilt from ``memory`` (the
+        episodes' frames in the order they went in: the same storage, the same samples)."""
         self.loss.load_state_dict(state["loss"])
         for k, o in self.optimizers.items():
             o.load_state_dict(state["optimizers"][k])
         self.pending = list(state["pending"])
         if self.buffer is not None:
-            self.buffer.load_state_dict(state["buffer"])
+            if state.get("buffer") is not None:  # a checkpoint with the memory inside it
+                self.buffer.load_state_dict(state["buffer"])
+                self._whole_buffer = True
+            else:
+                if len(memory) != int(state.get("memory_episodes", 0)):
+                    raise ValueError(f"the state goes with {state.get('memory_episodes')} "
+                                     f"episodes of replay memory, {len(memory)} given")
+                self.memory = list(memory)
+                for frames in self.memory:
+                    self.buffer.extend(frames)
         self.updates = int(state["updates"])
         torch.set_rng_state(state["torch_rng"])
 
