@@ -279,6 +279,13 @@ def test_same_seed_same_records_and_a_killed_run_resumes_to_them(tmp_path: Path,
     weights = [json.loads((d / "learner_state.json").read_text()) for d in (*whole, resumed)]
     assert weights[0] == weights[1] == weights[2]
     assert weights[0]["updates"] > 0
+    if name == "qmix":
+        # The replay memory is kept beside the state, one file per episode written once: the
+        # state stays small, where holding the memory it was its whole storage (16.8 MB for
+        # 20,000 frames) at every episode.
+        memory = sorted(p.name for p in (resumed / deep_loop.MEMORY_DIR).iterdir())
+        assert memory == [f"{e:06d}.pt" for e in range(5)]
+        assert all((resumed / f).stat().st_size < 1_000_000 for f in deep_loop.STATE_FILES)
 
 
 def test_the_default_install_imports_no_torch_and_the_deep_learners_no_torchvision() -> None:
@@ -308,6 +315,22 @@ def test_a_kill_between_the_two_checkpoint_writes_leaves_the_named_state(tmp_pat
     (tmp_path / named["learner"]["file"]).write_bytes(b"damaged")
     with pytest.raises(ValueError, match="sha256"):
         deep_loop._torch_state(tmp_path, named)
+
+
+def test_a_qmix_state_that_held_its_whole_memory_still_loads(learners, wrapped) -> None:
+    # A checkpoint written before the memory was kept beside it: the run goes on from it, and
+    # keeps writing the whole memory into its state to its end (so that it resumes alike).
+    penv, env = wrapped
+    lrn = learners["qmix"]
+    lrn.end_episode(lrn.collect(env, seed=3, battery_required_pct=0.0))
+    old = {**lrn.state_dict(), "buffer": lrn.buffer.state_dict(), "memory_episodes": 0}
+    fresh = DeepLearner("qmix", lrn.settings, _specs(penv), penv.possible_agents, 10)
+    fresh.load_state_dict(old)
+    assert len(fresh.buffer) == len(lrn.buffer) and not fresh.memory_apart
+    assert fresh.state_dict()["buffer"] is not None
+    with pytest.raises(ValueError, match="goes with 1 episodes of replay memory, 0 given"):
+        DeepLearner("qmix", lrn.settings, _specs(penv), penv.possible_agents, 10
+                    ).load_state_dict(lrn.state_dict())
 
 
 def test_steps_discount_by_their_simulated_seconds(learners, wrapped) -> None:
@@ -344,13 +367,65 @@ def test_the_deep_learners_are_entries_of_the_one_registry() -> None:
         assert many.help.endswith("; mappo, ippo, qmix: the [marl] extra")
 
 
-def test_a_deep_learner_with_the_monitor_is_refused_before_any_planning() -> None:
+def test_an_unknown_learner_is_a_named_error() -> None:
     from amarl_sim.util.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="not wired to the deep learners"):
-        TrainConfig(world="C", learner="qmix", method="amarl", monitor=True)
     with pytest.raises(ConfigError, match="mappo, ippo, qmix"):
         TrainConfig(world="C", learner="vdn")
+
+
+@pytest.fixture(scope="module")
+def synth_c(tmp_path_factory, plant_c) -> Path:
+    """Map C's team-calibrated table and allocation (what the monitor compares against)."""
+    from amarl_sim.experiments.synth import synthesise_plant
+
+    out = tmp_path_factory.mktemp("synth_c")
+    synthesise_plant(plant_c, out, battery_resolution_pct=0.1)
+    return out / "allocation.json"
+
+
+def _lines(path: Path, drop: tuple[str, ...] = ("seconds", "cpu_seconds")) -> list[dict]:
+    return [{k: v for k, v in json.loads(x).items() if k not in drop}
+            for x in path.read_text().splitlines()]
+
+
+def test_a_deep_learner_with_the_monitor_alarms_re_synthesises_and_resumes(
+    tmp_path: Path, synth_c: Path
+) -> None:
+    # QMIX under AMARL-shield, the north valve doubled from episode 1: the monitor alarms
+    # between episodes as it does for a table, and the re-synthesis changes the masks the
+    # network is given. Killed after episode 3 was written and before the monitor saw it, the
+    # same command replays the monitor and resumes to the records of a run never killed.
+    import os
+
+    from amarl_sim.cli import main
+
+    args = ["train", "C", "--learner", "qmix", "--method", "amarl-shield", "--monitor",
+            "--scenario", "source-x2:valve_north@1", "--episodes", "4", "--seed", "0",
+            "--allocation", str(synth_c)]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert main([*args, "--out", str(whole)]) == 0
+    summary = json.loads((whole / "runtime.json").read_text())
+    assert summary["alarms"] and summary["false_alarms"] == 0 and summary["resyntheses"] >= 1
+    first = _lines(whole / "allocations.jsonl")[0]
+    assert 1 <= first["episode"] < 3 and first["legs_changed"]
+    monitor = list(csv.DictReader((whole / "monitor.csv").open()))
+    assert any(r["verdict"] == "alarm" and int(r["episode"]) == first["episode"]
+               for r in monitor)
+    env = {**os.environ, train.TEST_EXIT_AFTER_EPISODE: "3",
+           train.TEST_EXIT_MARKER: str(tmp_path / "died")}
+    code = ("from amarl_sim.cli import main; "
+            f"raise SystemExit(main({[*args, '--out', str(killed)]!r}))")
+    died = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True)
+    assert died.returncode == train.TEST_EXIT_STATUS, died.stderr.decode()[-2000:]
+    assert main([*args, "--out", str(killed)]) == 0
+    for name in ("episodes.csv", "options.csv", "monitor.csv"):
+        assert _rows(killed / name) == _rows(whole / name), name
+    assert _lines(killed / "allocations.jsonl") == _lines(whole / "allocations.jsonl")
+    assert (killed / "learner_state.json").read_text() == (whole / "learner_state.json").read_text()
+    resumed = json.loads((killed / "runtime.json").read_text())
+    for key in ("alarms", "resyntheses", "outcome", "legs_flagged"):
+        assert resumed[key] == summary[key], key
 
 
 def test_a_process_that_dies_mid_run_resumes_to_the_same_records(tmp_path: Path,
@@ -394,3 +469,15 @@ def test_without_the_marl_extra_a_deep_learner_is_a_named_error(monkeypatch, shi
     with pytest.raises(ConfigError, match=r"policy.json: learner: mappo \(MAPPO\) needs the "
                        r"\[marl\] extra"):
         play.run(play.PlayConfig(policy=str(policy), episodes=1, progress=False))
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: learner_config("mappo", {"lr": 0}), "DeepPpoConfig.lr must be > 0, got 0"),
+    (lambda: learner_config("ippo", {"lmbda": 1.5}), r"DeepPpoConfig.lmbda must be in \[0, 1\]"),
+    (lambda: learner_config("qmix", {"buffer_frames": -1}), "DeepQmixConfig.buffer_frames must"),
+    (lambda: learner_config("qmix", {"epsilon_end": 2}), "DeepQmixConfig.epsilon_end must be in"),
+])
+def test_a_deep_learner_s_bad_setting_is_named(make, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        make()
+    assert learner_config("qmix", {"hidden_sizes": [32.0, 16]}).hidden_sizes == (32, 16)
