@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable, DwellCost, OptionCost
-from amarl_sim.synthesis import synthesise, write_outputs
+from amarl_sim.synthesis import InfeasibleError, synthesise, write_outputs
+from amarl_sim.synthesis.bounds import stranded_point
 from amarl_sim.synthesis.compositional import (
     composed_values,
     milp_allocations,
@@ -19,7 +20,6 @@ from amarl_sim.synthesis.compositional import (
     search_allocations,
     synthesise_compositional,
 )
-from amarl_sim.synthesis.storm import RecheckError
 
 FLEETS = [
     (("robot_0", "runner"), ("robot_1", "runner")),
@@ -75,16 +75,13 @@ def _close(a, b, rel=1e-6):
 def test_same_allocation_and_claim_as_the_monolithic_encoding(table, rule):
     comp = synthesise(table, "compositional", rule, exact_check=False)
     assert all(v for k, v in comp.search.items() if k.endswith("exhaustive"))
-    try:
-        mono = synthesise(table, "allocation", rule, multi_objective=False, exact_check=False)
-    except RecheckError as err:
-        # The monolithic report of an infeasible table evaluates its least-risk policy without
-        # the battery guards, which fails where a missing leg strands a point: no allocation.
-        assert "do not all reach" in str(err)
-        assert not comp.feasible
-        return
+    mono = synthesise(table, "allocation", rule, multi_objective=False, exact_check=False)
     assert mono.feasible == comp.feasible, (mono.infeasibility, comp.infeasibility)
     if not mono.feasible:
+        # a point the table's legs strand is named alike by both, battery aside
+        stranded = any(r.startswith("unreachable") for r in mono.infeasibility.reasons)
+        assert stranded == any(r.startswith("unreachable") for r in comp.infeasibility.reasons)
+        assert (stranded_point(table) is not None) == stranded
         return
     assert _summary(comp) == _summary(mono)
     m, c = mono.allocation, comp.allocation
@@ -97,6 +94,39 @@ def test_same_allocation_and_claim_as_the_monolithic_encoding(table, rule):
         for name in ("completed_risk", "completed_energy_pct", "risk", "energy_pct",
                      "mask_risk", "mask_energy_pct"):
             assert _close(getattr(rm, name), getattr(rc, name)), (rm.robot_id, name)
+
+
+def _stranding_table(visits: int) -> AbstractionTable:
+    """Two Runners, three points, no leg between points: a third route would be needed."""
+    points = ("p1", "p2", "p3")
+    legs, dwell = {}, {}
+    for p in points:
+        for a, b in ((DEPOT, p), (p, DEPOT)):
+            legs[("runner", a, b)] = OptionCost("runner", a, b, 1.0, 0.001, 10.0, 1.0)
+        dwell[("runner", p)] = DwellCost("runner", p, 1.0, 0.001, 4.0)
+    legs[("runner", "p1", "p2")] = OptionCost("runner", "p1", "p2", 1.0, 0.001, 10.0, 0.99)
+    return AbstractionTable("strand", points, FLEETS[0], visits, 0.4, 0.0, legs, dwell)
+
+
+@pytest.mark.parametrize("visits", [1, 2])
+def test_a_point_that_missing_legs_strand_is_named_by_both_methods(visits):
+    table = _stranding_table(visits)
+    # p1 -> p2 holds two points on one route when the rounds need not wrap back (V = 1)
+    expected = None if visits == 1 else "p3"
+    assert stranded_point(table) == expected
+    for encoding in ("allocation", "compositional"):
+        result = synthesise(table, encoding, exact_check=False)
+        if expected is None:
+            assert result.feasible, (encoding, result.infeasibility)
+            assert {r.points for r in result.allocation.robots} == {("p1", "p2"), ("p3",)}
+            continue
+        assert not result.feasible
+        (reason,) = result.infeasibility.reasons
+        assert reason.startswith("unreachable point p3: no allocation of the fleet's 2 robots "
+                                 "serves p1, p2, p3"), (encoding, reason)
+        assert "runner p2->p1" in reason and "runner p1->p2" not in reason  # the wrap is missing
+        with pytest.raises(InfeasibleError, match="unreachable point p3"):
+            synthesise(table, encoding, exact_check=False, strict=True)
 
 
 def _bench_table(n_robots: int, n_points: int, seed: int = 0) -> AbstractionTable:

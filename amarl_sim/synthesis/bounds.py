@@ -263,3 +263,81 @@ def route_charges(
     if any(c is None for c in charges):
         return None
     return tuple(c for c in charges if c is not None)
+
+
+#: Most partial allocations ``stranded_point`` keeps per point before it gives up (None).
+STRANDED_MAX_STATES = 200_000
+
+
+def stranded_point(
+    table: AbstractionTable, max_states: int = STRANDED_MAX_STATES
+) -> str | None:
+    """The first point (table order) that no allocation can serve on routes in table order.
+
+    Battery and risk aside: each robot's route must have every leg it needs in the table
+    (``route_charges``), and the fleet has its robots, no more. The points are decided in table
+    order, as the allocation encoding decides them, keeping every partial allocation (per type,
+    the open routes' first and last points and how many robots are used); the first point at
+    which none is left is the one the table's missing legs strand.
+
+    Returns:
+        That point; None when some allocation serves every point, or when more than
+        ``max_states`` partial allocations would have to be kept (then nothing is known).
+    """
+    types = sorted({t for _, t in table.robots})
+    fleet = {t: sum(1 for _, u in table.robots if u == t) for t in types}
+    # a state: per type (in ``types`` order), (robots used, sorted open routes (first, last))
+    start = tuple((0, ()) for _ in types)
+    states: set[tuple[tuple[int, tuple[tuple[str, str], ...]], ...]] = {start}
+    n_points = len(table.points)
+    for i, point in enumerate(table.points):
+        to_come = n_points - i - 1
+        following: set[tuple[tuple[int, tuple[tuple[str, str], ...]], ...]] = set()
+        for state in states:
+            open_routes = sum(len(routes) for _, routes in state)
+            for k, t in enumerate(types):
+                if not table.serves(t, point):
+                    continue
+                used, routes = state[k]
+                grown: list[tuple[int, tuple[tuple[str, str], ...], str]] = []
+                if used < fleet[t]:  # a new route starts at the point
+                    grown.append((used + 1, routes, point))
+                for j, (first, last) in enumerate(routes):
+                    if next_charge(table, t, last, point) is not None:
+                        grown.append((used, routes[:j] + routes[j + 1:], first))
+                for n_used, others, first in grown:
+                    # every route left open must take one of the points to come
+                    still_open = open_routes - (len(routes) - len(others))
+                    if (close_charge(table, t, first, point) is not None  # its last point
+                            and still_open <= to_come):
+                        following.add(state[:k] + ((n_used, others),) + state[k + 1:])
+                    if still_open + 1 <= to_come:  # its route stays open
+                        kept = tuple(sorted((*others, (first, point))))
+                        following.add(state[:k] + ((n_used, kept),) + state[k + 1:])
+            if len(following) > max_states:
+                return None
+        if not following:
+            return point
+        states = following
+    return None
+
+
+def stranded_reason(table: AbstractionTable, point: str) -> str:
+    """The verdict on a point ``stranded_point`` found: the legs missing up to it, named."""
+    upto = table.points[: table.points.index(point) + 1]
+    # routes go forward in table order; with V > 1 their rounds wrap from last to first
+    missing = [
+        f"{t} {a}->{b}"
+        for t in sorted({t for _, t in table.robots})
+        for i, a in enumerate(upto)
+        for j, b in enumerate(upto)
+        if (i < j or (i > j and table.visits > 1))
+        and table.serves(t, a) and table.serves(t, b) and not table.has_leg(t, a, b)
+    ]
+    shown = ", ".join(missing[:8]) + (f" and {len(missing) - 8} more" if len(missing) > 8 else "")
+    return (
+        f"unreachable point {point}: no allocation of the fleet's {len(table.robots)} robots "
+        f"serves {', '.join(upto)} on routes in table order with the table's legs, battery "
+        f"and risk aside (missing legs: {shown or 'none'}; fix: add one of those legs, or a "
+        "robot)"
+    )

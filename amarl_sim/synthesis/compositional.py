@@ -80,7 +80,7 @@ from amarl_sim.synthesis.allocation_search import (
     composed_values,
     search_allocations,
 )
-from amarl_sim.synthesis.bounds import triangle_violations
+from amarl_sim.synthesis.bounds import stranded_point, stranded_reason, triangle_violations
 from amarl_sim.synthesis.prism import (
     Encoding,
     EncodingOptions,
@@ -420,6 +420,9 @@ def _why_infeasible(table: AbstractionTable, resolution: float, max_nodes: int) 
         relaxed = search_allocations(table, "expected", battery_resolution_pct=resolution,
                                      within_bound=False, enforce_battery=False,
                                      max_nodes=max_nodes)
+        stranded = stranded_point(table) if relaxed.points is None else None
+        if stranded is not None:  # not the battery: the table's legs strand a point
+            return Infeasibility((stranded_reason(table, stranded),))
         reasons = [f"no allocation keeps every robot's battery at or above "
                    f"{prism_number(table.min_battery_pct)} % (routes, counters in units of "
                    f"{prism_number(resolution)} %)"

@@ -18,10 +18,11 @@ from amarl_sim.synthesis.allocation import (
     Provenance,
     robot_shares,
 )
-from amarl_sim.synthesis.bounds import triangle_violations
+from amarl_sim.synthesis.bounds import stranded_point, stranded_reason, triangle_violations
 from amarl_sim.synthesis.candidates import fitting_allocations
 from amarl_sim.synthesis.pareto import FrontPoint, supported_front
 from amarl_sim.synthesis.prism import (
+    LABEL_END,
     TEAM_ENERGY,
     TEAM_RISK,
     Encoding,
@@ -96,11 +97,17 @@ def _fitting_choice(
 
 def _relaxed_best(
     storm: Any, table: AbstractionTable, encoding: str, options: EncodingOptions
-) -> dict[str, float]:
-    """Best team risk and energy, and the battery they need, without the battery guards."""
+) -> dict[str, float] | None:
+    """Best team risk and energy, and the battery they need, without the battery guards.
+
+    None when no policy finishes even without them: the table's legs strand a point
+    (``_stranded``), and a least-risk policy would never reach "end" to be evaluated.
+    """
     relaxed = storm.build(
         write_model(table, encoding, dataclasses.replace(options, enforce_battery=False))
     )
+    if float(storm.check(relaxed, f'Pmax=? [F "{LABEL_END}"]')) < 1.0 - 1e-12:
+        return None
     out: dict[str, float] = {}
     for key, reward in (("risk", TEAM_RISK), ("energy", TEAM_ENERGY)):
         value, scheduler = storm.solve(relaxed, end_reward(reward))
@@ -108,6 +115,15 @@ def _relaxed_best(
         ev = storm.evaluate_policy(relaxed, scheduler)
         out[f"{key}_battery_left"] = 100.0 - max(ev.completed_energy_pct.values())
     return out
+
+
+def _stranded(table: AbstractionTable, encoding: str) -> str:
+    """The verdict on a table no policy can finish, battery aside: the point it strands."""
+    point = stranded_point(table) if encoding == Encoding.ALLOCATION else None
+    if point is not None:
+        return stranded_reason(table, point)
+    return ("no policy serves every point even without the battery limit: the table's legs "
+            "leave some point unreachable (fix: add the missing legs, or a robot)")
 
 
 def synthesise(
@@ -206,8 +222,10 @@ def synthesise(
         if unserved:
             reasons.append(f"no robot type of the fleet serves {', '.join(unserved)}")
             infeasibility = Infeasibility(tuple(reasons))
+        elif (relaxed := _relaxed_best(storm, table, model.encoding, options)) is None:
+            reasons.append(_stranded(table, model.encoding))
+            infeasibility = Infeasibility(tuple(reasons))
         else:
-            relaxed = _relaxed_best(storm, table, model.encoding, options)
             charged = "sortie bounds" if model.encoding == Encoding.SORTIE else "routes"
             reasons.append(
                 f"no allocation keeps every robot's battery at or above "
