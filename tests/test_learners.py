@@ -379,6 +379,8 @@ def test_numpy_scalars_in_states_decode_to_equal_keys() -> None:
         (TeamQConfig, {"alpha": 0.0}, "alpha"),
         (TeamQConfig, {"gamma": 1.01}, "gamma"),
         (TeamQConfig, {"max_joint_actions": 0}, "max_joint_actions"),
+        (TeamQConfig, {"max_joint_state_kib": 0.0}, "max_joint_state_kib"),
+        (TeamQConfig, {"max_joint_state_kib": float("nan")}, "max_joint_state_kib"),
         (WolfPhcConfig, {"alpha": 0.0}, "alpha"),
         (WolfPhcConfig, {"gamma": 2.0}, "gamma"),
         (WolfPhcConfig, {"delta_win": 0.05, "delta_lose": 0.05}, "delta_win"),
@@ -397,6 +399,15 @@ def test_bad_config_value_raises_value_error_naming_the_field(
 def test_team_q_rejects_too_many_joint_actions() -> None:
     with pytest.raises(ValueError, match="max_joint_actions"):
         TeamQ(["a", "b", "c"], 10, TeamQConfig(max_joint_actions=999))
+
+
+def test_team_q_refuses_a_joint_state_over_its_memory_limit() -> None:
+    # 16^4 = 65,536 values of 8 bytes: 512 KiB a joint state, over the default 256 KiB
+    assert TeamQ.size_problem(4, 13, TeamQConfig()) is None  # 28,561 values: 223 KiB
+    assert TeamQ.size_problem(4, 14, TeamQConfig())[0] == "max_joint_state_kib"  # 300 KiB
+    with pytest.raises(ValueError, match=r"16\^4 = 65,536 Q values per joint state \(512 KiB"):
+        TeamQ(["a", "b", "c", "d"], 16, TeamQConfig(max_joint_actions=10**6))
+    TeamQ(["a", "b", "c", "d"], 16, TeamQConfig(max_joint_state_kib=512))  # at the limit: fits
 
 
 def test_unknown_learner_name_lists_valid_names() -> None:

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from amarl_sim.experiments import train
 from amarl_sim.experiments.train import CSV_FIELDS, TrainConfig
+from amarl_sim.plant import read_plant_files
 from amarl_sim.util.errors import ConfigError
 
 
@@ -280,3 +282,71 @@ def test_a_fleet_given_as_a_list_is_the_fleet_given_as_text() -> None:
     assert TrainConfig(fleet=["runner", "scutum"]) == TrainConfig(fleet="runner,scutum")
     with pytest.raises(ConfigError, match="expected robot types"):
         TrainConfig(fleet=2)
+
+
+MAP_E = str(Path(__file__).parent.parent / "worlds" / "map_e.yaml")
+
+
+def _no_planning(monkeypatch) -> None:
+    """Fail the test if anything is planned (the world's paths or a synthesis)."""
+    import amarl_sim.plant
+
+    def planned(*args, **kwargs):
+        raise AssertionError("planning started")
+
+    monkeypatch.setattr(amarl_sim.plant, "load_plant", planned)
+    monkeypatch.setattr(amarl_sim.plant, "plan_options_for", planned)
+
+
+def test_team_q_on_a_facility_plant_is_refused_before_planning(tmp_path: Path,
+                                                               monkeypatch) -> None:
+    _no_planning(monkeypatch)
+    fleet = "runner,runner,runner,runner,scutum,scutum"
+    out = tmp_path / "run"
+    cfg = TrainConfig(world=MAP_E, fleet=fleet, learner="team_q", method="amarl", episodes=2,
+                      out=str(out), progress=False)
+    with pytest.raises(ConfigError) as err:
+        train.run(cfg)
+    text = str(err.value)
+    assert text.startswith(f"train: learner: Team-Q on world E with the fleet {fleet} (6 robots, "
+                           "24 points and the depot): its joint table holds 25^6 = 244,140,625 "
+                           "Q values per joint state (1.82 GiB at 8 bytes each), over the "
+                           "limit of 256 KiB per joint state"), text
+    assert "fix: fewer robots, or a learner whose tables grow linearly in the robots (iql, " \
+           "wolf_phc" in text and "raise max_joint_state_kib" in text
+    assert not out.exists()  # nothing written either
+    # the factored learners pass the same check, and so does a raised limit
+    for learner in ("iql", "wolf_phc"):
+        train.check_learner_fits(replace(cfg, learner=learner), read_plant_files(MAP_E, fleet))
+    big = replace(cfg, learner_config={"max_joint_state_kib": 2.0**21, "max_joint_actions": 10**9})
+    train.check_learner_fits(big, read_plant_files(MAP_E, fleet))
+
+
+def test_team_q_grids_on_a_generated_plant_stop_before_planning(tmp_path: Path,
+                                                                monkeypatch) -> None:
+    from amarl_sim.experiments.reproduce import ReproduceConfig
+    from amarl_sim.experiments.reproduce import run as reproduce
+    from amarl_sim.world_generator import GeneratorSettings, write_world
+
+    world = str(write_world(tmp_path / "plant.yaml", GeneratorSettings(rooms=4, points=12)))
+    _no_planning(monkeypatch)
+    # 13 options: 13^4 = 28,561 values (223 KiB) fit, 13^5 (2.83 MiB) do not
+    train.check_learner_fits(TrainConfig(world=world, fleet="runner,runner,scutum,scutum",
+                                         learner="team_q"),
+                             read_plant_files(world, "runner,runner,scutum,scutum"))
+    grid = ReproduceConfig(world=world, fleet="runner,runner,runner,scutum,scutum",
+                           learners=("iql", "team_q"), methods=("rl",), seeds=1, episodes=2,
+                           out=str(tmp_path / "grid"), progress=False)
+    with pytest.raises(ConfigError, match=r"Team-Q on world gen_4r_12p_s0 .*13\^5 = 371,293 Q "
+                                          r"values per joint state \(2.83 MiB"):
+        reproduce(grid)
+    assert not (tmp_path / "grid").exists()
+
+
+@pytest.mark.parametrize("world,fleet", [
+    ("C", "runner,runner"), ("A", "runner,runner"), ("B", "runner,runner,scutum"),
+    ("B", "runner,runner,scutum,scutum"),  # the issue's four robots on Map B: 9^4, 51 KiB
+])
+def test_team_q_fits_the_bundled_plants(world: str, fleet: str) -> None:
+    cfg = TrainConfig(world=world, fleet=fleet, learner="team_q")
+    train.check_learner_fits(cfg, read_plant_files(world, fleet))

@@ -288,7 +288,7 @@ def check_grid(cfg: ReproduceConfig, files: PlantFiles | None = None) -> PlantFi
     Raises:
         ConfigError: naming the folder, file or field at fault.
     """
-    from amarl_sim.experiments.train import check_resumable
+    from amarl_sim.experiments.train import check_learner_fits, check_resumable
 
     out = grid_folder(cfg)
     check_output_dir(out)
@@ -297,6 +297,7 @@ def check_grid(cfg: ReproduceConfig, files: PlantFiles | None = None) -> PlantFi
     allocation_file = out / "synthesis" / "allocation.json"
     pending = not allocation_file.exists()  # synthesised later: its digest is checked then
     for job in _jobs(cfg, out, allocation_file):
+        check_learner_fits(job, files)
         check_resumable(job, allocation_pending=pending)
     return files
 
@@ -333,7 +334,7 @@ def prepare(cfg: ReproduceConfig, files: PlantFiles | None = None) -> Grid:
     against its folder; no worker has started yet (``files``: as :func:`check_grid` takes
     them)."""
     from amarl_sim.experiments.synth import synthesise_plant
-    from amarl_sim.experiments.train import check_resumable
+    from amarl_sim.experiments.train import check_learner_fits, check_resumable
     from amarl_sim.plant import load_plant
 
     key = Path(cfg.world).stem.upper()
@@ -343,6 +344,8 @@ def prepare(cfg: ReproduceConfig, files: PlantFiles | None = None) -> Grid:
     # World and fleet before any planning; the allocation before any worker starts.
     files = files or grid_files(cfg)
     world, fleet_types = files.world, files.fleet
+    for job in _jobs(cfg, out, out / "synthesis" / "allocation.json"):
+        check_learner_fits(job, files)  # a table that would not fit stops the grid here
     if cfg.train_overrides.get("scenario"):
         from amarl_sim.runtime.scenarios import parse_scenario
 

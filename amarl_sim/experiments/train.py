@@ -43,7 +43,7 @@ from amarl_sim.experiments.run_records import (  # noqa: F401 (TEST_EXIT_*: the 
     exit_if_asked,
     say_resuming,
 )
-from amarl_sim.learners import LEARNERS, learner_entry, make_learner
+from amarl_sim.learners import LEARNERS, learner_config, learner_entry, make_learner
 from amarl_sim.plant import PlantFiles, read_plant_files
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
 from amarl_sim.synthesis.checks import check_allocation_table
@@ -349,10 +349,46 @@ def _train_options(cfg: TrainConfig, out: Path, plant, env: PatrolEnv,
     return runtime
 
 
+def check_learner_fits(cfg: TrainConfig, files: PlantFiles) -> None:
+    """The learner's tables for this world and fleet within its config's limits, checked before
+    anything is planned (``Learner.size_problem``: Team-Q's joint table grows as
+    ``(points + 1) ** robots``).
+
+    Raises:
+        ConfigError: naming the world, the fleet, the table's size and the learners that fit.
+    """
+    entry = learner_entry(cfg.learner)
+    if entry.deep:
+        return
+    n_robots, n_actions = len(files.fleet.robot_ids), len(files.world.locations)
+
+    def problem_of(name: str) -> tuple[str, str] | None:
+        e = learner_entry(name)
+        settings = {**e.mission_defaults(cfg.episodes),
+                    **(cfg.learner_config if name == cfg.learner else {})}
+        return e.learner_class.size_problem(n_robots, n_actions,
+                                            learner_config(name, settings))
+
+    problem = problem_of(cfg.learner)
+    if problem is None:
+        return
+    field_name, text = problem
+    fitting = [name for name, e in LEARNERS.items()
+               if name != cfg.learner and (e.deep or problem_of(name) is None)]
+    raise ConfigError(
+        "train", "learner",
+        f"{entry.title} on world {files.world.name} with the fleet {files.fleet.spec} "
+        f"({n_robots} robots, {n_actions - 1} points and the depot): {text}",
+        f"fewer robots, or a learner whose tables grow linearly in the robots "
+        f"({', '.join(fitting)}); or raise {field_name} in the learner's settings",
+    )
+
+
 def _check_inputs(cfg: TrainConfig, files: PlantFiles) -> None:
     """What the run reads besides its world and fleet (read already), checked against them
-    before any planning: the scenario and the allocation."""
+    before any planning: the learner's tables, the scenario and the allocation."""
     world, fleet = files.world, files.fleet
+    check_learner_fits(cfg, files)
     if cfg.scenario:
         from amarl_sim.runtime.scenarios import parse_scenario
 

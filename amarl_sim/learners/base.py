@@ -335,6 +335,14 @@ class Learner(ABC):
         the config class's defaults."""
         return {}
 
+    @classmethod
+    def size_problem(cls, n_agents: int, n_actions: int, config: Any) -> tuple[str, str] | None:
+        """Why this learner's tables for ``n_agents`` agents of ``n_actions`` options each
+        would not fit ``config``'s limits, as (the config field, the problem); None when they
+        fit. ``amarl train`` asks before it plans anything. None by default: a learner whose
+        tables grow linearly in the agents."""
+        return None
+
     def __init__(self, agents: Sequence[str], n_actions: int, seed: int = 0) -> None:
         agents = tuple(agents)
         if not agents:

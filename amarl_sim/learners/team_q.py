@@ -21,6 +21,7 @@ Details and the edge cases are in ``docs/learners.md``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import reduce
@@ -35,6 +36,7 @@ from amarl_sim.learners.base import (
     State,
     as_mask,
     check_count,
+    check_range,
     decode_state,
     encode_state,
     linear_epsilon,
@@ -45,18 +47,43 @@ from amarl_sim.learners.base import (
 )
 from amarl_sim.util.errors import ConfigError
 
+#: Bytes of one Q value of the joint table (float64).
+Q_VALUE_BYTES = 8
+
 
 @dataclass(frozen=True)
 class TeamQConfig(EpsilonGreedyConfig):
-    """Team-Q settings: the common epsilon-greedy fields and a joint-action size limit."""
+    """Team-Q settings: the common epsilon-greedy fields and two limits on the joint table."""
 
     #: Largest joint action count (``n_actions ** n_agents``) accepted; each visited state
     #: stores that many floats.
     max_joint_actions: int = 1_000_000
+    #: Most memory of one joint state's row of Q values (KiB): ``n_actions ** n_agents``
+    #: values of ``Q_VALUE_BYTES`` each, one row per joint state the team visits. A run visits
+    #: thousands (Map C's two Runners: 500 in 60 episodes, 0.4 per option) and its checkpoint
+    #: after every episode writes them all, so 256 KiB (32,768 values) keeps 10,000 visited
+    #: states within 2.5 GiB, what one of a sweep's two workers may take on a 24 GiB machine.
+    #: Every bundled plant fits (Map B's three robots: 729 values, 5.7 KiB; four: 51 KiB).
+    max_joint_state_kib: float = 256.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check_count(type(self).__name__, "max_joint_actions", self.max_joint_actions, 1)
+        check_range(type(self).__name__, "max_joint_state_kib", self.max_joint_state_kib,
+                    0.0, math.inf, low_open=True)
+
+
+def joint_state_bytes(n_agents: int, n_actions: int) -> int:
+    """Memory of one joint state's row of the Team-Q table: ``n_actions ** n_agents`` values."""
+    return n_actions**n_agents * Q_VALUE_BYTES
+
+
+def _size_text(n_bytes: float) -> str:
+    """``5.7 KiB``, ``1.82 GiB``: binary units, three significant figures."""
+    for unit, scale in (("GiB", 1 << 30), ("MiB", 1 << 20), ("KiB", 1 << 10)):
+        if n_bytes >= scale:
+            return f"{n_bytes / scale:.3g} {unit}"
+    return f"{n_bytes:.0f} B"
 
 
 @dataclass
@@ -102,6 +129,25 @@ class TeamQ(Learner):
         """The patrol mission's settings (``base.mission_epsilon_settings``)."""
         return mission_epsilon_settings(episodes)
 
+    @classmethod
+    def size_problem(
+        cls, n_agents: int, n_actions: int, config: TeamQConfig
+    ) -> tuple[str, str] | None:
+        """The limit the joint table of ``n_agents`` x ``n_actions`` options breaks, if any:
+        ``max_joint_state_kib`` (a joint state's memory), then ``max_joint_actions``."""
+        joint_actions = n_actions**n_agents
+        row = joint_state_bytes(n_agents, n_actions)
+        if row > config.max_joint_state_kib * 1024:
+            return ("max_joint_state_kib",
+                    f"its joint table holds {n_actions}^{n_agents} = {joint_actions:,} Q values "
+                    f"per joint state ({_size_text(row)} at {Q_VALUE_BYTES} bytes each), over "
+                    f"the limit of {config.max_joint_state_kib:g} KiB per joint state")
+        if joint_actions > config.max_joint_actions:
+            return ("max_joint_actions",
+                    f"{n_actions} options for {n_agents} agents make {joint_actions} joint "
+                    f"actions, above the limit {config.max_joint_actions}")
+        return None
+
     def __init__(
         self,
         agents: Sequence[str],
@@ -111,15 +157,11 @@ class TeamQ(Learner):
     ) -> None:
         super().__init__(agents, n_actions, seed)
         self.config = config if config is not None else TeamQConfig()
-        joint_actions = n_actions ** len(self.agents)
-        if joint_actions > self.config.max_joint_actions:
-            raise ConfigError(
-                "TeamQConfig",
-                "max_joint_actions",
-                f"{n_actions} options for {len(self.agents)} agents make {joint_actions} joint "
-                f"actions, above the limit {self.config.max_joint_actions}",
-                "raise max_joint_actions or use a factored learner such as iql",
-            )
+        problem = self.size_problem(len(self.agents), n_actions, self.config)
+        if problem is not None:
+            field, text = problem
+            raise ConfigError("TeamQConfig", field, text,
+                              f"raise {field} or use a factored learner such as iql")
         self._index = {agent: i for i, agent in enumerate(self.agents)}
         self.q = QTable((n_actions,) * len(self.agents), self.config.q_init)
         self._reset_async()
