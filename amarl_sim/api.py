@@ -38,8 +38,9 @@ def synthesise(
             ``allocation.json``, the front); ``None`` writes nothing.
         select: a rule of ``synthesis.select.SELECTION_RULES``: ``min-risk`` (envelope-aware),
             ``paper-min-risk``, ``min-energy`` or ``balanced``.
-        encoding: a writer of ``synthesis.prism.ENCODINGS``: ``allocation``, ``sortie`` or
-            ``paper`` (small maps only).
+        encoding: a method of ``synthesis.SYNTHESIS_ENCODINGS``: a writer of
+            ``synthesis.prism.ENCODINGS`` (``allocation``, ``sortie`` or ``paper``, small maps
+            only) or ``compositional`` (each robot's share verified on its own model).
         confidence: the level of the table's bounds and of the claim.
         noise: calibrate in the noisy plant (the default) or the deterministic one.
         progress: a progress bar for the calibration and a line before and after Storm, on
@@ -70,7 +71,8 @@ def train(config: TrainConfig | None = None, /, **fields: Any) -> TrainResult:
         config: the run's settings.
         **fields: fields of :class:`~amarl_sim.experiments.train.TrainConfig` (``world``,
             ``fleet``, ``learner``: a name of ``learners.LEARNERS``, also one registered with
-            ``learners.register_learner``; ``method``, ``episodes``, ``seed``, ``out``, ...).
+            ``learners.register_learner``; ``method``, ``episodes``, ``seed``, ``out``,
+            ``encoding``: how AMARL's allocation is synthesised, ...).
 
     Returns:
         The run folder and its headline figures (``success_rate_last_50``,

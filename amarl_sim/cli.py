@@ -242,7 +242,7 @@ def cmd_train(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
                       episodes=args.episodes, seed=args.seed, out=args.out or "",
                       allocation_file=args.allocation, fleet_file=args.fleet_file,
                       noise=args.noise, monitor=args.monitor,
-                      scenario=args.scenario)
+                      scenario=args.scenario, encoding=args.encoding)
     res = run(cfg, files)
     tail = min(50, res.episodes)
     print(f"{res.episodes} episodes; first success at episode {res.first_success}; success rate "
@@ -492,7 +492,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from amarl_sim import __version__
-    from amarl_sim.synthesis.prism import ENCODINGS
+    from amarl_sim.synthesis import DEFAULT_ENCODING, SYNTHESIS_ENCODINGS
     from amarl_sim.synthesis.select import SELECTION_RULES
 
     ap = _Parser(prog="amarl", description=__doc__)
@@ -532,6 +532,12 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--address", default=None, **extra,
                        help="Ray cluster: auto (this node's), host:port of the head, or "
                        "ray://host:port; default: a local Ray for this sweep")
+
+    def encoding_arg(s: argparse.ArgumentParser, **extra) -> None:
+        s.add_argument("--encoding", default=DEFAULT_ENCODING, choices=list(SYNTHESIS_ENCODINGS),
+                       help="the abstract MDP's encoding (synthesis/prism), or compositional: each "
+                            "robot's share verified on its own model (synthesis/compositional.py)",
+                       **extra)
 
     def view_arg(s: argparse.ArgumentParser) -> None:
         s.add_argument("--view", default="overview", choices=["overview", "topdown", "both"],
@@ -578,9 +584,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None,
                    help="processes for the team calibration (default: every core)")
     noise_arg(s)
-    s.add_argument("--encoding", default="allocation", choices=[*ENCODINGS, "compositional"],
-                   help="the abstract MDP's encoding (synthesis/prism), or compositional: each "
-                        "robot's share verified on its own model (synthesis/compositional.py)")
+    encoding_arg(s)
     s.add_argument(
         "--validate",
         type=int,
@@ -609,6 +613,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--allocation", default=None, help="allocation.json for AMARL (else synthesised)"
     )
     noise_arg(s)
+    encoding_arg(s)
     runtime_args(s)
     s.set_defaults(func=cmd_train)
 
@@ -652,6 +657,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, action=_Given,
                    help="output folder (default runs/map_<world>)")
     noise_arg(s, action=_Given)
+    encoding_arg(s, action=_Given)
     runtime_args(s)
     s.set_defaults(func=cmd_reproduce)
 

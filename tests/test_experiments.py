@@ -97,6 +97,9 @@ def test_given_flags_replace_the_files_fields_and_only_those(tmp_path):
         ("world: C\nmethods: [rl, ppo]\n", "methods", "unknown method 'ppo'"),
         ("world: C\nlearners: []\n", "learners", "no name given"),
         ("world: C\nnoise: 1\n", "noise", "expected true or false"),
+        ("world: C\nencoding: fast\n", "encoding", "unknown synthesis encoding 'fast'"),
+        ("world: C\nencoding: [compositional]\n", "encoding", "use one of: allocation, "
+         "sortie, paper, compositional"),
         ("- C\n", "(top level)", "expected a mapping of settings"),
         ("world: C\nworld: A\n", "world", "twice"),
     ],
@@ -108,6 +111,25 @@ def test_bad_settings_are_named_errors(tmp_path, text, field, words):
         read_config(f)
     assert (info.value.source, info.value.field) == (str(f), field)
     assert words in str(info.value)
+
+
+def test_the_synthesis_encoding_comes_from_the_file_or_the_flag_to_the_amarl_runs(tmp_path):
+    from amarl_sim.experiments.reproduce import _jobs
+
+    f = tmp_path / "grid.yaml"
+    f.write_text("world: C\nmethods: [rl, amarl]\nencoding: compositional\n")
+    assert read_config(f)["encoding"] == "compositional"
+    cfg = reproduce_config(_args("--config", str(f)))
+    assert cfg.encoding == "compositional"
+    # the flag given replaces the file's; the default is the allocation encoding
+    assert reproduce_config(_args("--config", str(f), "--encoding", "allocation")).encoding \
+        == "allocation"
+    assert reproduce_config(_args("C")).encoding == "allocation"
+    jobs = _jobs(cfg, tmp_path / "grid", tmp_path / "grid" / "synthesis" / "allocation.json")
+    assert {(j.method, j.encoding) for j in jobs} == {("rl", "allocation"),
+                                                       ("amarl", "compositional")}
+    with pytest.raises(SystemExit):  # argparse refuses what is not a choice
+        _args("C", "--encoding", "fast")
 
 
 def test_reproduce_config_errors_stop_the_command_before_any_work(tmp_path, capsys):

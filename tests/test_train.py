@@ -284,6 +284,88 @@ def test_a_fleet_given_as_a_list_is_the_fleet_given_as_text() -> None:
         TrainConfig(fleet=2)
 
 
+def test_amarl_with_the_compositional_synthesis_on_map_c(tmp_path: Path, plant_c,
+                                                         monkeypatch) -> None:
+    from amarl_sim.abstraction.team import TeamCalibrationSettings
+    from amarl_sim.experiments.reproduce import ReproduceConfig
+    from amarl_sim.experiments.reproduce import run as reproduce
+    from amarl_sim.experiments.synth import synthesise_plant
+
+    cfg = TrainConfig(world="C", learner="iql", method="amarl", episodes=1, seed=0,
+                      out=str(tmp_path / "run"), progress=False, encoding="compositional")
+    out = Path(train.run(cfg).out)
+    assert json.loads((out / "config.json").read_text())["encoding"] == "compositional"
+    alloc = json.loads((out / "allocation.json").read_text())
+    assert alloc["provenance"]["encoding"] == "compositional"
+    assert (out / "synthesis" / "robots" / "robot_0.prism").exists()  # each robot's model
+    # the same allocation as the default encoding's (the methods agree where both finish)
+    default = synthesise_plant(plant_c, None, calibration=TeamCalibrationSettings(noise=True))
+    assert [(r["robot_id"], r["points"], r["route"]) for r in alloc["robots"]] == [
+        (r.robot_id, list(r.points), list(r.route)) for r in default.allocation.robots]
+    assert alloc["completed_team_risk"] == pytest.approx(default.allocation.completed_team_risk,
+                                                         rel=1e-9)
+    # resumed with another encoding: refused, as any changed setting is
+    with pytest.raises(ConfigError, match=r"encoding \('compositional' there, not now\)"):
+        train.run(replace(cfg, encoding="allocation"))
+    # a grid whose allocation another method made is refused before anything is planned
+    grid = tmp_path / "grid"
+    (grid / "synthesis").mkdir(parents=True)
+    for name in ("allocation.json", "abstraction.json"):
+        (grid / "synthesis" / name).write_text((out / "synthesis" / name).read_text())
+    _no_planning(monkeypatch)
+    with pytest.raises(ConfigError, match="synthesised with 'compositional', this grid's "
+                                          "encoding is 'allocation'"):
+        reproduce(ReproduceConfig(world="C", methods=("amarl",), learners=("iql",), seeds=1,
+                                  episodes=1, out=str(grid), progress=False))
+    assert not (grid / "runs").exists()
+
+
+def test_the_default_encoding_leaves_the_run_record_as_it_was() -> None:
+    record = train.settings_record(TrainConfig(world="C", learner="iql"))
+    assert "encoding" not in record  # records made before the setting keep their bytes
+    assert train.settings_record(TrainConfig(world="C", learner="iql", method="amarl",
+                                             encoding="compositional"))["encoding"] \
+        == "compositional"
+
+
+@pytest.mark.parametrize("kwargs,words", [
+    ({"encoding": "fast"}, "train: encoding: unknown synthesis encoding 'fast' (fix: use one "
+                           "of: allocation, sortie, paper, compositional)"),
+    ({"encoding": "compositional", "method": "rl"}, "RL synthesises no allocation"),
+    ({"encoding": "compositional", "monitor": True}, "re-synthesises with the allocation"),
+])
+def test_a_bad_encoding_is_refused_by_name(kwargs: dict, words: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        TrainConfig(**{"world": "C", "method": "amarl", **kwargs})
+    assert err.value.field == "encoding" and words in str(err.value)
+
+
+def test_train_and_reproduce_take_synths_encodings() -> None:
+    from amarl_sim import cli
+
+    parser = cli.build_parser()
+    actions = {name: next(a for a in parser._subparsers._group_actions[0].choices[name]._actions
+                          if a.dest == "encoding")
+               for name in ("synth", "train", "reproduce")}
+    for name in ("train", "reproduce"):
+        assert (actions[name].choices, actions[name].help, actions[name].default) == (
+            actions["synth"].choices, actions["synth"].help, "allocation"), name
+    assert "compositional" in actions["synth"].choices
+    assert parser.parse_args(["train", "C", "--encoding", "compositional"]).encoding \
+        == "compositional"
+
+
+def test_a_given_allocation_of_another_encoding_is_refused(tmp_path: Path, plant_c) -> None:
+    f = _allocation_file(tmp_path, plant_c)  # no provenance encoding: not compositional's
+    cfg = TrainConfig(world="C", learner="iql", method="amarl", episodes=1, progress=False,
+                      out=str(tmp_path / "run"), allocation_file=str(f),
+                      encoding="compositional")
+    with pytest.raises(ConfigError, match=r"provenance.encoding: the allocation is of no "
+                                          r"recorded encoding, the run's encoding is "
+                                          r"'compositional'"):
+        train.run(cfg)
+
+
 MAP_E = str(Path(__file__).parent.parent / "worlds" / "map_e.yaml")
 
 

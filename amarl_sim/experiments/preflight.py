@@ -170,6 +170,7 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
         "fleet": args.fleet or "",
         "fleet_file": args.fleet_file,
         "noise": args.noise,
+        "encoding": args.encoding,
         # Where the runs execute, never a setting of the grid's file: the records are the same.
         "backend": args.backend,
         "address": args.address,

@@ -28,9 +28,10 @@ from amarl_sim.experiments.checks import (
 )
 from amarl_sim.experiments.methods import Method
 from amarl_sim.experiments.paper_grid import PAPER_FLEETS, PAPER_LEARNERS
-from amarl_sim.experiments.train import TrainConfig
+from amarl_sim.experiments.train import TrainConfig, check_encoding
 from amarl_sim.learners import LEARNERS, LearnerEntry, learner_entry, register_learner
 from amarl_sim.plant import PlantFiles, read_plant_files
+from amarl_sim.synthesis import DEFAULT_ENCODING
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.util.outpaths import check_output_dir
 from amarl_sim.util.yamlfile import read_yaml
@@ -65,6 +66,8 @@ class ReproduceConfig:
             calibration in the plant ``noise`` says (the conservative table). A smoke run may
             take ``SoloCalibrationSettings(rollouts=1)``: the means of one solo drive per
             option, minutes cheaper, and no statement about the plant.
+        encoding: how the grid's allocation is synthesised (``synthesis.SYNTHESIS_ENCODINGS``:
+            ``allocation``, the default, or ``compositional``); its AMARL runs record it.
     """
 
     world: str = "C"
@@ -83,6 +86,7 @@ class ReproduceConfig:
     retries: int = DEFAULT_RETRIES
     train_overrides: dict = field(default_factory=dict)
     calibration: CalibrationSettings | None = None
+    encoding: str = DEFAULT_ENCODING
 
     def __post_init__(self) -> None:
         check_backend(self.backend, self.address, "reproduce: backend")
@@ -109,11 +113,12 @@ class ReproduceConfig:
                 raise ConfigError("reproduce", "methods", f"unknown method {name!r}",
                                   f"use one of: {', '.join(Method)}")
         object.__setattr__(self, "methods", tuple(Method(m) for m in self.methods))
+        check_encoding(self.encoding, "reproduce")
 
 
 #: Settings a grid's YAML file may hold (``ReproduceConfig``'s fields of the same names).
 CONFIG_FIELDS = ("world", "fleet", "fleet_file", "learners", "methods", "seeds", "episodes",
-                 "workers", "out", "noise")
+                 "workers", "out", "noise", "encoding")
 
 
 def _names(value: Any, src: str, key: str) -> tuple[str, ...]:
@@ -134,7 +139,8 @@ def read_config(path: str | Path) -> dict[str, Any]:
     Fields (all optional): ``world`` (a bundled name or a world file), ``fleet`` (robot types,
     a list or ``runner,runner``), ``fleet_file`` (the file defining them), ``learners`` and ``methods`` (lists, or comma-separated),
     ``seeds``, ``episodes``, ``workers`` (whole numbers), ``out`` (a folder; relative paths,
-    like the command line's, from the current folder) and ``noise`` (true or false).
+    like the command line's, from the current folder), ``noise`` (true or false) and
+    ``encoding`` (the synthesis method: ``allocation``, the default, or ``compositional``).
 
     Raises:
         ConfigError: naming the file and the field: an unknown field, a value of the wrong
@@ -159,6 +165,9 @@ def read_config(path: str | Path) -> dict[str, Any]:
             fields[key] = ",".join(_names(value, src, key))
         elif key in ("learners", "methods"):
             fields[key] = _names(value, src, key)
+        elif key == "encoding":
+            check_encoding(value, src, key)
+            fields[key] = value
         elif key in ("seeds", "episodes", "workers"):
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ConfigError(src, key, f"expected a whole number, got {value!r}"[:120])
@@ -296,10 +305,26 @@ def check_grid(cfg: ReproduceConfig, files: PlantFiles | None = None) -> PlantFi
     files = files or grid_files(cfg)
     allocation_file = out / "synthesis" / "allocation.json"
     pending = not allocation_file.exists()  # synthesised later: its digest is checked then
+    _check_grid_encoding(cfg, allocation_file, files)
     for job in _jobs(cfg, out, allocation_file):
         check_learner_fits(job, files)
         check_resumable(job, allocation_pending=pending)
     return files
+
+
+def _check_grid_encoding(cfg: ReproduceConfig, allocation_file: Path, files: PlantFiles) -> None:
+    """The grid's allocation, where there is one, made by the grid's synthesis method (a grid
+    synthesised before by another method is refused, not run on the other's allocation)."""
+    if not allocation_file.exists() or not any(m.constrained for m in cfg.methods):
+        return
+    made = check_allocation_file(allocation_file, files.world, files.fleet)
+    made_by = (made.get("provenance") or {}).get("encoding", DEFAULT_ENCODING)
+    if made_by != cfg.encoding:
+        raise ConfigError(str(allocation_file), "provenance.encoding",
+                          f"the grid's allocation was synthesised with {made_by!r}, this "
+                          f"grid's encoding is {cfg.encoding!r}",
+                          f"rerun with --encoding {made_by}, use another --out, or delete the "
+                          "folder")
 
 
 def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainConfig]:
@@ -319,6 +344,7 @@ def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainC
                     method=method,
                     episodes=cfg.episodes, seed=seed, progress=False, noise=cfg.noise,
                     allocation_file=str(allocation_file) if method.constrained else None,
+                    encoding=cfg.encoding if method.constrained else DEFAULT_ENCODING,
                     **cfg.train_overrides,
                 )
                 # Absolute paths: a Ray worker may start in another folder (or on another node
@@ -360,9 +386,10 @@ def prepare(cfg: ReproduceConfig, files: PlantFiles | None = None) -> Grid:
 
             calibration = cfg.calibration or TeamCalibrationSettings(noise=cfg.noise)
             result = synthesise_plant(plant, out / "synthesis", progress=cfg.progress,
-                                      calibration=calibration)
+                                      encoding=cfg.encoding, calibration=calibration)
             require_feasible(result, plant.world)  # before any worker starts
         check_allocation_file(allocation_file, world, fleet_types)
+        _check_grid_encoding(cfg, allocation_file, files)
     jobs = _jobs(cfg, out, allocation_file)
     for job in jobs:
         check_resumable(job)  # a folder of other settings stops the grid here

@@ -46,6 +46,7 @@ from amarl_sim.experiments.run_records import (  # noqa: F401 (TEST_EXIT_*: the 
 from amarl_sim.learners import LEARNERS, learner_config, learner_entry, make_learner
 from amarl_sim.plant import PlantFiles, read_plant_files
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
+from amarl_sim.synthesis import DEFAULT_ENCODING, SYNTHESIS_ENCODINGS
 from amarl_sim.synthesis.checks import check_allocation_table
 from amarl_sim.synthesis.shield import Shield
 from amarl_sim.util.cachefile import write_text_atomic
@@ -80,6 +81,10 @@ class TrainConfig:
             abstraction, and re-synthesis between episodes (``amarl_sim.runtime``).
         scenario: a plant change injected mid-run, ``<name>:<parameters>@<episode>``
             (``amarl scenarios`` lists them).
+        encoding: how AMARL's allocation is synthesised when no ``allocation_file`` is given
+            (``synthesis.SYNTHESIS_ENCODINGS``: ``allocation``, the default, or
+            ``compositional`` for plants whose team model would not fit); with one given, the
+            method it was synthesised with (its provenance must say so).
     """
 
     world: str = "C"
@@ -98,6 +103,7 @@ class TrainConfig:
     progress: bool = True
     monitor: bool = False
     scenario: str | None = None
+    encoding: str = DEFAULT_ENCODING
 
     def __post_init__(self) -> None:
         if isinstance(self.fleet, list | tuple) and all(isinstance(t, str) for t in self.fleet):
@@ -128,10 +134,28 @@ class TrainConfig:
             raise ConfigError("train", "monitor", "the monitor compares the plant with the "
                               "allocation's abstraction, which RL has none of",
                               "use --method amarl or amarl-shield")
+        check_encoding(self.encoding, "train")
+        if self.encoding != DEFAULT_ENCODING and not self.method.constrained:
+            raise ConfigError("train", "encoding", f"RL synthesises no allocation to make "
+                              f"{self.encoding}", "use --method amarl or amarl-shield, or leave "
+                              "--encoding out")
+        if self.encoding != DEFAULT_ENCODING and self.monitor:
+            # the monitor's re-synthesis between episodes uses the allocation encoding
+            raise ConfigError("train", "encoding", f"the runtime monitor re-synthesises with the "
+                              f"allocation encoding, not {self.encoding}",
+                              "leave --encoding out with --monitor")
 
     @property
     def run_name(self) -> str:
         return f"{Path(self.world).stem}__{self.method}__{self.learner}__seed{self.seed}"
+
+
+def check_encoding(encoding: Any, source: str, field_name: str = "encoding") -> None:
+    """Raise a ConfigError naming ``source`` and ``field_name`` unless ``encoding`` is a
+    synthesis method (``synthesis.SYNTHESIS_ENCODINGS``)."""
+    if encoding not in SYNTHESIS_ENCODINGS:
+        raise ConfigError(source, field_name, f"unknown synthesis encoding {encoding!r}"[:120],
+                          f"use one of: {', '.join(SYNTHESIS_ENCODINGS)}")
 
 
 @dataclass
@@ -160,8 +184,8 @@ def _load_allocation(
         from amarl_sim.experiments.synth import synthesise_plant
 
         calibration = TeamCalibrationSettings(noise=cfg.noise)
-        result = synthesise_plant(plant, out / "synthesis", calibration=calibration,
-                                  progress=cfg.progress)
+        result = synthesise_plant(plant, out / "synthesis", encoding=cfg.encoding,
+                                  calibration=calibration, progress=cfg.progress)
         require_feasible(result, plant.world)  # before any learning: exits 3, as synth does
         data = result.allocation.to_dict()
         path = out / "synthesis" / "allocation.json"
@@ -396,6 +420,13 @@ def _check_inputs(cfg: TrainConfig, files: PlantFiles) -> None:
     if not cfg.method.constrained or not cfg.allocation_file:
         return
     allocation = check_allocation_file(cfg.allocation_file, world, fleet)
+    made_by = (allocation.get("provenance") or {}).get("encoding")
+    if cfg.encoding != DEFAULT_ENCODING and made_by != cfg.encoding:
+        made = f"synthesised with {made_by!r}" if made_by else "of no recorded encoding"
+        raise ConfigError(cfg.allocation_file, "provenance.encoding",
+                          f"the allocation is {made}, the run's encoding is {cfg.encoding!r}",
+                          "give the encoding it was made with, or leave --allocation out to "
+                          "synthesise one")
     table = Path(cfg.allocation_file).parent / "abstraction.json"
     for needed, what in ((cfg.monitor, "the monitor"), (cfg.method.shielded, "the shield")):
         if needed:
@@ -414,6 +445,9 @@ def settings_record(cfg: TrainConfig) -> dict[str, Any]:
     record = asdict(cfg)
     for key in ("progress", "out"):
         record.pop(key)
+    if record["encoding"] == DEFAULT_ENCODING:
+        # recorded only when another: a record made before the setting stays as it was
+        record.pop("encoding")
     if cfg.allocation_file:
         data = read_json_file(Path(cfg.allocation_file), "allocation")
         record["allocation_file"] = "allocation.json"

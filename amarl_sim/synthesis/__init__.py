@@ -26,6 +26,7 @@ from amarl_sim.synthesis.bounds import (
     sortie_cost,
     triangle_violations,
 )
+from amarl_sim.synthesis.compositional import COMPOSITIONAL
 from amarl_sim.synthesis.outputs import OUTPUT_FILES, write_outputs
 from amarl_sim.synthesis.pareto import FrontPoint, PolicyEvaluation, supported_front
 from amarl_sim.synthesis.pipeline import synthesise
@@ -42,10 +43,19 @@ from amarl_sim.synthesis.prism import (
 from amarl_sim.synthesis.result import SynthesisResult
 from amarl_sim.synthesis.select import SELECTION_RULES, SelectionRule, select
 
+#: The synthesis methods ``synthesise(encoding=...)`` takes, as ``amarl synth``, ``amarl train``
+#: and ``amarl reproduce`` take them (``--encoding``, a settings file's ``encoding``): the PRISM
+#: encodings of ``prism.ENCODINGS`` and the compositional method.
+SYNTHESIS_ENCODINGS: tuple[str, ...] = (*ENCODINGS, COMPOSITIONAL)
+#: The method every command uses unless told otherwise (records made without the setting).
+DEFAULT_ENCODING = "allocation"
+
 __all__ = [
+    "DEFAULT_ENCODING",
     "ENCODINGS",
     "OUTPUT_FILES",
     "SELECTION_RULES",
+    "SYNTHESIS_ENCODINGS",
     "Allocation",
     "Encoding",
     "EncodingOptions",
