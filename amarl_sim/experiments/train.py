@@ -136,9 +136,9 @@ class TrainConfig:
                               "use --method amarl or amarl-shield")
         check_encoding(self.encoding, "train")
         if self.encoding != DEFAULT_ENCODING and not self.method.constrained:
-            raise ConfigError("train", "encoding", f"RL synthesises no allocation to make "
-                              f"{self.encoding}", "use --method amarl or amarl-shield, or leave "
-                              "--encoding out")
+            raise ConfigError("train", "encoding", f"RL synthesises no allocation: encoding "
+                              f"{self.encoding!r} has nothing to do",
+                              "use --method amarl or amarl-shield, or leave --encoding out")
         if self.encoding != DEFAULT_ENCODING and self.monitor:
             # the monitor's re-synthesis between episodes uses the allocation encoding
             raise ConfigError("train", "encoding", f"the runtime monitor re-synthesises with the "
