@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from amarl_sim.experiments import train
 from amarl_sim.experiments.train import CSV_FIELDS, TrainConfig
+from amarl_sim.plant import read_plant_files
 from amarl_sim.util.errors import ConfigError
 
 
@@ -280,3 +282,153 @@ def test_a_fleet_given_as_a_list_is_the_fleet_given_as_text() -> None:
     assert TrainConfig(fleet=["runner", "scutum"]) == TrainConfig(fleet="runner,scutum")
     with pytest.raises(ConfigError, match="expected robot types"):
         TrainConfig(fleet=2)
+
+
+def test_amarl_with_the_compositional_synthesis_on_map_c(tmp_path: Path, plant_c,
+                                                         monkeypatch) -> None:
+    from amarl_sim.abstraction.team import TeamCalibrationSettings
+    from amarl_sim.experiments.reproduce import ReproduceConfig
+    from amarl_sim.experiments.reproduce import run as reproduce
+    from amarl_sim.experiments.synth import synthesise_plant
+
+    cfg = TrainConfig(world="C", learner="iql", method="amarl", episodes=1, seed=0,
+                      out=str(tmp_path / "run"), progress=False, encoding="compositional")
+    out = Path(train.run(cfg).out)
+    assert json.loads((out / "config.json").read_text())["encoding"] == "compositional"
+    alloc = json.loads((out / "allocation.json").read_text())
+    assert alloc["provenance"]["encoding"] == "compositional"
+    assert (out / "synthesis" / "robots" / "robot_0.prism").exists()  # each robot's model
+    # the same allocation as the default encoding's (the methods agree where both finish)
+    default = synthesise_plant(plant_c, None, calibration=TeamCalibrationSettings(noise=True))
+    assert [(r["robot_id"], r["points"], r["route"]) for r in alloc["robots"]] == [
+        (r.robot_id, list(r.points), list(r.route)) for r in default.allocation.robots]
+    assert alloc["completed_team_risk"] == pytest.approx(default.allocation.completed_team_risk,
+                                                         rel=1e-9)
+    # resumed with another encoding: refused, as any changed setting is
+    with pytest.raises(ConfigError, match=r"encoding \('compositional' there, not now\)"):
+        train.run(replace(cfg, encoding="allocation"))
+    # a grid whose allocation another method made is refused before anything is planned
+    grid = tmp_path / "grid"
+    (grid / "synthesis").mkdir(parents=True)
+    for name in ("allocation.json", "abstraction.json"):
+        (grid / "synthesis" / name).write_text((out / "synthesis" / name).read_text())
+    _no_planning(monkeypatch)
+    with pytest.raises(ConfigError, match="synthesised with 'compositional', this grid's "
+                                          "encoding is 'allocation'"):
+        reproduce(ReproduceConfig(world="C", methods=("amarl",), learners=("iql",), seeds=1,
+                                  episodes=1, out=str(grid), progress=False))
+    assert not (grid / "runs").exists()
+
+
+def test_the_default_encoding_leaves_the_run_record_as_it_was() -> None:
+    record = train.settings_record(TrainConfig(world="C", learner="iql"))
+    assert "encoding" not in record  # records made before the setting keep their bytes
+    assert train.settings_record(TrainConfig(world="C", learner="iql", method="amarl",
+                                             encoding="compositional"))["encoding"] \
+        == "compositional"
+
+
+@pytest.mark.parametrize("kwargs,words", [
+    ({"encoding": "fast"}, "train: encoding: unknown synthesis encoding 'fast' (fix: use one "
+                           "of: allocation, sortie, paper, compositional)"),
+    ({"encoding": "compositional", "method": "rl"}, "RL synthesises no allocation"),
+    ({"encoding": "compositional", "monitor": True}, "re-synthesises with the allocation"),
+])
+def test_a_bad_encoding_is_refused_by_name(kwargs: dict, words: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        TrainConfig(**{"world": "C", "method": "amarl", **kwargs})
+    assert err.value.field == "encoding" and words in str(err.value)
+
+
+def test_train_and_reproduce_take_synths_encodings() -> None:
+    from amarl_sim import cli
+
+    parser = cli.build_parser()
+    actions = {name: next(a for a in parser._subparsers._group_actions[0].choices[name]._actions
+                          if a.dest == "encoding")
+               for name in ("synth", "train", "reproduce")}
+    for name in ("train", "reproduce"):
+        assert (actions[name].choices, actions[name].help, actions[name].default) == (
+            actions["synth"].choices, actions["synth"].help, "allocation"), name
+    assert "compositional" in actions["synth"].choices
+    assert parser.parse_args(["train", "C", "--encoding", "compositional"]).encoding \
+        == "compositional"
+
+
+def test_a_given_allocation_of_another_encoding_is_refused(tmp_path: Path, plant_c) -> None:
+    f = _allocation_file(tmp_path, plant_c)  # no provenance encoding: not compositional's
+    cfg = TrainConfig(world="C", learner="iql", method="amarl", episodes=1, progress=False,
+                      out=str(tmp_path / "run"), allocation_file=str(f),
+                      encoding="compositional")
+    with pytest.raises(ConfigError, match=r"provenance.encoding: the allocation is of no "
+                                          r"recorded encoding, the run's encoding is "
+                                          r"'compositional'"):
+        train.run(cfg)
+
+
+MAP_E = str(Path(__file__).parent.parent / "worlds" / "map_e.yaml")
+
+
+def _no_planning(monkeypatch) -> None:
+    """Fail the test if anything is planned (the world's paths or a synthesis)."""
+    import amarl_sim.plant
+
+    def planned(*args, **kwargs):
+        raise AssertionError("planning started")
+
+    monkeypatch.setattr(amarl_sim.plant, "load_plant", planned)
+    monkeypatch.setattr(amarl_sim.plant, "plan_options_for", planned)
+
+
+def test_team_q_on_a_facility_plant_is_refused_before_planning(tmp_path: Path,
+                                                               monkeypatch) -> None:
+    _no_planning(monkeypatch)
+    fleet = "runner,runner,runner,runner,scutum,scutum"
+    out = tmp_path / "run"
+    cfg = TrainConfig(world=MAP_E, fleet=fleet, learner="team_q", method="amarl", episodes=2,
+                      out=str(out), progress=False)
+    with pytest.raises(ConfigError) as err:
+        train.run(cfg)
+    text = str(err.value)
+    assert text.startswith(f"train: learner: Team-Q on world E with the fleet {fleet} (6 robots, "
+                           "24 points and the depot): its joint table holds 25^6 = 244,140,625 "
+                           "Q values per joint state (1.82 GiB at 8 bytes each), over the "
+                           "limit of 256 KiB per joint state"), text
+    assert "fix: fewer robots, or a learner whose tables grow linearly in the robots (iql, " \
+           "wolf_phc" in text and "raise max_joint_state_kib" in text
+    assert not out.exists()  # nothing written either
+    # the factored learners pass the same check, and so does a raised limit
+    for learner in ("iql", "wolf_phc"):
+        train.check_learner_fits(replace(cfg, learner=learner), read_plant_files(MAP_E, fleet))
+    big = replace(cfg, learner_config={"max_joint_state_kib": 2.0**21, "max_joint_actions": 10**9})
+    train.check_learner_fits(big, read_plant_files(MAP_E, fleet))
+
+
+def test_team_q_grids_on_a_generated_plant_stop_before_planning(tmp_path: Path,
+                                                                monkeypatch) -> None:
+    from amarl_sim.experiments.reproduce import ReproduceConfig
+    from amarl_sim.experiments.reproduce import run as reproduce
+    from amarl_sim.world_generator import GeneratorSettings, write_world
+
+    world = str(write_world(tmp_path / "plant.yaml", GeneratorSettings(rooms=4, points=12)))
+    _no_planning(monkeypatch)
+    # 13 options: 13^4 = 28,561 values (223 KiB) fit, 13^5 (2.83 MiB) do not
+    train.check_learner_fits(TrainConfig(world=world, fleet="runner,runner,scutum,scutum",
+                                         learner="team_q"),
+                             read_plant_files(world, "runner,runner,scutum,scutum"))
+    grid = ReproduceConfig(world=world, fleet="runner,runner,runner,scutum,scutum",
+                           learners=("iql", "team_q"), methods=("rl",), seeds=1, episodes=2,
+                           out=str(tmp_path / "grid"), progress=False)
+    with pytest.raises(ConfigError, match=r"Team-Q on world gen_4r_12p_s0 .*13\^5 = 371,293 Q "
+                                          r"values per joint state \(2.83 MiB"):
+        reproduce(grid)
+    assert not (tmp_path / "grid").exists()
+
+
+@pytest.mark.parametrize("world,fleet", [
+    ("C", "runner,runner"), ("A", "runner,runner"), ("B", "runner,runner,scutum"),
+    ("B", "runner,runner,scutum,scutum"),  # the issue's four robots on Map B: 9^4, 51 KiB
+])
+def test_team_q_fits_the_bundled_plants(world: str, fleet: str) -> None:
+    cfg = TrainConfig(world=world, fleet=fleet, learner="team_q")
+    train.check_learner_fits(cfg, read_plant_files(world, fleet))

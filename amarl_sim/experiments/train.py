@@ -43,9 +43,10 @@ from amarl_sim.experiments.run_records import (  # noqa: F401 (TEST_EXIT_*: the 
     exit_if_asked,
     say_resuming,
 )
-from amarl_sim.learners import LEARNERS, learner_entry, make_learner
+from amarl_sim.learners import LEARNERS, learner_config, learner_entry, make_learner
 from amarl_sim.plant import PlantFiles, read_plant_files
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
+from amarl_sim.synthesis import DEFAULT_ENCODING, SYNTHESIS_ENCODINGS
 from amarl_sim.synthesis.checks import check_allocation_table
 from amarl_sim.synthesis.shield import Shield
 from amarl_sim.util.cachefile import write_text_atomic
@@ -80,6 +81,10 @@ class TrainConfig:
             abstraction, and re-synthesis between episodes (``amarl_sim.runtime``).
         scenario: a plant change injected mid-run, ``<name>:<parameters>@<episode>``
             (``amarl scenarios`` lists them).
+        encoding: how AMARL's allocation is synthesised when no ``allocation_file`` is given
+            (``synthesis.SYNTHESIS_ENCODINGS``: ``allocation``, the default, or
+            ``compositional`` for plants whose team model would not fit); with one given, the
+            method it was synthesised with (its provenance must say so).
     """
 
     world: str = "C"
@@ -98,6 +103,7 @@ class TrainConfig:
     progress: bool = True
     monitor: bool = False
     scenario: str | None = None
+    encoding: str = DEFAULT_ENCODING
 
     def __post_init__(self) -> None:
         if isinstance(self.fleet, list | tuple) and all(isinstance(t, str) for t in self.fleet):
@@ -122,10 +128,28 @@ class TrainConfig:
             raise ConfigError("train", "monitor", "the monitor compares the plant with the "
                               "allocation's abstraction, which RL has none of",
                               "use --method amarl or amarl-shield")
+        check_encoding(self.encoding, "train")
+        if self.encoding != DEFAULT_ENCODING and not self.method.constrained:
+            raise ConfigError("train", "encoding", f"RL synthesises no allocation: encoding "
+                              f"{self.encoding!r} has nothing to do",
+                              "use --method amarl or amarl-shield, or leave --encoding out")
+        if self.encoding != DEFAULT_ENCODING and self.monitor:
+            # the monitor's re-synthesis between episodes uses the allocation encoding
+            raise ConfigError("train", "encoding", f"the runtime monitor re-synthesises with the "
+                              f"allocation encoding, not {self.encoding}",
+                              "leave --encoding out with --monitor")
 
     @property
     def run_name(self) -> str:
         return f"{Path(self.world).stem}__{self.method}__{self.learner}__seed{self.seed}"
+
+
+def check_encoding(encoding: Any, source: str, field_name: str = "encoding") -> None:
+    """Raise a ConfigError naming ``source`` and ``field_name`` unless ``encoding`` is a
+    synthesis method (``synthesis.SYNTHESIS_ENCODINGS``)."""
+    if encoding not in SYNTHESIS_ENCODINGS:
+        raise ConfigError(source, field_name, f"unknown synthesis encoding {encoding!r}"[:120],
+                          f"use one of: {', '.join(SYNTHESIS_ENCODINGS)}")
 
 
 @dataclass
@@ -154,8 +178,8 @@ def _load_allocation(
         from amarl_sim.experiments.synth import synthesise_plant
 
         calibration = TeamCalibrationSettings(noise=cfg.noise)
-        result = synthesise_plant(plant, out / "synthesis", calibration=calibration,
-                                  progress=cfg.progress)
+        result = synthesise_plant(plant, out / "synthesis", encoding=cfg.encoding,
+                                  calibration=calibration, progress=cfg.progress)
         require_feasible(result, plant.world)  # before any learning: exits 3, as synth does
         data = result.allocation.to_dict()
         path = out / "synthesis" / "allocation.json"
@@ -347,10 +371,46 @@ def _train_options(cfg: TrainConfig, out: Path, plant, env: PatrolEnv,
     return runtime
 
 
+def check_learner_fits(cfg: TrainConfig, files: PlantFiles) -> None:
+    """The learner's tables for this world and fleet within its config's limits, checked before
+    anything is planned (``Learner.size_problem``: Team-Q's joint table grows as
+    ``(points + 1) ** robots``).
+
+    Raises:
+        ConfigError: naming the world, the fleet, the table's size and the learners that fit.
+    """
+    entry = learner_entry(cfg.learner)
+    if entry.deep:
+        return
+    n_robots, n_actions = len(files.fleet.robot_ids), len(files.world.locations)
+
+    def problem_of(name: str) -> tuple[str, str] | None:
+        e = learner_entry(name)
+        settings = {**e.mission_defaults(cfg.episodes),
+                    **(cfg.learner_config if name == cfg.learner else {})}
+        return e.learner_class.size_problem(n_robots, n_actions,
+                                            learner_config(name, settings))
+
+    problem = problem_of(cfg.learner)
+    if problem is None:
+        return
+    field_name, text = problem
+    fitting = [name for name, e in LEARNERS.items()
+               if name != cfg.learner and (e.deep or problem_of(name) is None)]
+    raise ConfigError(
+        "train", "learner",
+        f"{entry.title} on world {files.world.name} with the fleet {files.fleet.spec} "
+        f"({n_robots} robots, {n_actions - 1} points and the depot): {text}",
+        f"fewer robots, or a learner whose tables grow linearly in the robots "
+        f"({', '.join(fitting)}); or raise {field_name} in the learner's settings",
+    )
+
+
 def _check_inputs(cfg: TrainConfig, files: PlantFiles) -> None:
     """What the run reads besides its world and fleet (read already), checked against them
-    before any planning: the scenario and the allocation."""
+    before any planning: the learner's tables, the scenario and the allocation."""
     world, fleet = files.world, files.fleet
+    check_learner_fits(cfg, files)
     if cfg.scenario:
         from amarl_sim.runtime.scenarios import parse_scenario
 
@@ -358,6 +418,13 @@ def _check_inputs(cfg: TrainConfig, files: PlantFiles) -> None:
     if not cfg.method.constrained or not cfg.allocation_file:
         return
     allocation = check_allocation_file(cfg.allocation_file, world, fleet)
+    made_by = (allocation.get("provenance") or {}).get("encoding")
+    if cfg.encoding != DEFAULT_ENCODING and made_by != cfg.encoding:
+        made = f"synthesised with {made_by!r}" if made_by else "of no recorded encoding"
+        raise ConfigError(cfg.allocation_file, "provenance.encoding",
+                          f"the allocation is {made}, the run's encoding is {cfg.encoding!r}",
+                          "give the encoding it was made with, or leave --allocation out to "
+                          "synthesise one")
     table = Path(cfg.allocation_file).parent / "abstraction.json"
     for needed, what in ((cfg.monitor, "the monitor"), (cfg.method.shielded, "the shield")):
         if needed:
@@ -376,6 +443,9 @@ def settings_record(cfg: TrainConfig) -> dict[str, Any]:
     record = asdict(cfg)
     for key in ("progress", "out"):
         record.pop(key)
+    if record["encoding"] == DEFAULT_ENCODING:
+        # recorded only when another: a record made before the setting stays as it was
+        record.pop("encoding")
     if cfg.allocation_file:
         data = read_json_file(Path(cfg.allocation_file), "allocation")
         record["allocation_file"] = "allocation.json"
