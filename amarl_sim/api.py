@@ -38,7 +38,7 @@ def synthesise(
             ``allocation.json``, the front); ``None`` writes nothing.
         select: a rule of ``synthesis.select.SELECTION_RULES``: ``min-risk`` (envelope-aware),
             ``paper-min-risk``, ``min-energy`` or ``balanced``.
-        encoding: a method of ``synthesis.SYNTHESIS_ENCODINGS``: a writer of
+        encoding: a method of ``synthesis.synthesis_encodings()``: a writer of
             ``synthesis.prism.ENCODINGS`` (``allocation``, ``sortie`` or ``paper``, small maps
             only) or ``compositional`` (each robot's share verified on its own model).
         confidence: the level of the table's bounds and of the claim.

@@ -492,7 +492,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from amarl_sim import __version__
-    from amarl_sim.synthesis import DEFAULT_ENCODING, SYNTHESIS_ENCODINGS
+    from amarl_sim.synthesis import DEFAULT_ENCODING, synthesis_encodings
     from amarl_sim.synthesis.select import SELECTION_RULES
 
     ap = _Parser(prog="amarl", description=__doc__)
@@ -534,7 +534,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "ray://host:port; default: a local Ray for this sweep")
 
     def encoding_arg(s: argparse.ArgumentParser, **extra) -> None:
-        s.add_argument("--encoding", default=DEFAULT_ENCODING, choices=list(SYNTHESIS_ENCODINGS),
+        s.add_argument("--encoding", default=DEFAULT_ENCODING, choices=list(synthesis_encodings()),
                        help="the abstract MDP's encoding (synthesis/prism), or compositional: each "
                             "robot's share verified on its own model (synthesis/compositional.py)",
                        **extra)

@@ -66,7 +66,7 @@ class ReproduceConfig:
             calibration in the plant ``noise`` says (the conservative table). A smoke run may
             take ``SoloCalibrationSettings(rollouts=1)``: the means of one solo drive per
             option, minutes cheaper, and no statement about the plant.
-        encoding: how the grid's allocation is synthesised (``synthesis.SYNTHESIS_ENCODINGS``:
+        encoding: how the grid's allocation is synthesised (``synthesis.synthesis_encodings()``:
             ``allocation``, the default, or ``compositional``); its AMARL runs record it.
     """
 

@@ -46,7 +46,7 @@ from amarl_sim.experiments.run_records import (  # noqa: F401 (TEST_EXIT_*: the 
 from amarl_sim.learners import LEARNERS, learner_config, learner_entry, make_learner
 from amarl_sim.plant import PlantFiles, read_plant_files
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
-from amarl_sim.synthesis import DEFAULT_ENCODING, SYNTHESIS_ENCODINGS
+from amarl_sim.synthesis import DEFAULT_ENCODING, synthesis_encodings
 from amarl_sim.synthesis.checks import check_allocation_table
 from amarl_sim.synthesis.shield import Shield
 from amarl_sim.util.cachefile import write_text_atomic
@@ -82,7 +82,7 @@ class TrainConfig:
         scenario: a plant change injected mid-run, ``<name>:<parameters>@<episode>``
             (``amarl scenarios`` lists them).
         encoding: how AMARL's allocation is synthesised when no ``allocation_file`` is given
-            (``synthesis.SYNTHESIS_ENCODINGS``: ``allocation``, the default, or
+            (``synthesis.synthesis_encodings()``: ``allocation``, the default, or
             ``compositional`` for plants whose team model would not fit); with one given, the
             method it was synthesised with (its provenance must say so).
     """
@@ -146,10 +146,10 @@ class TrainConfig:
 
 def check_encoding(encoding: Any, source: str, field_name: str = "encoding") -> None:
     """Raise a ConfigError naming ``source`` and ``field_name`` unless ``encoding`` is a
-    synthesis method (``synthesis.SYNTHESIS_ENCODINGS``)."""
-    if encoding not in SYNTHESIS_ENCODINGS:
+    synthesis method (``synthesis.synthesis_encodings()``)."""
+    if encoding not in synthesis_encodings():
         raise ConfigError(source, field_name, f"unknown synthesis encoding {encoding!r}"[:120],
-                          f"use one of: {', '.join(SYNTHESIS_ENCODINGS)}")
+                          f"use one of: {', '.join(synthesis_encodings())}")
 
 
 @dataclass

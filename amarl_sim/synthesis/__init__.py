@@ -43,10 +43,15 @@ from amarl_sim.synthesis.prism import (
 from amarl_sim.synthesis.result import SynthesisResult
 from amarl_sim.synthesis.select import SELECTION_RULES, SelectionRule, select
 
-#: The synthesis methods ``synthesise(encoding=...)`` takes, as ``amarl synth``, ``amarl train``
-#: and ``amarl reproduce`` take them (``--encoding``, a settings file's ``encoding``): the PRISM
-#: encodings of ``prism.ENCODINGS`` and the compositional method.
-SYNTHESIS_ENCODINGS: tuple[str, ...] = (*ENCODINGS, COMPOSITIONAL)
+
+def synthesis_encodings() -> tuple[str, ...]:
+    """The synthesis methods ``synthesise(encoding=...)`` takes, as ``amarl synth``, ``amarl
+    train`` and ``amarl reproduce`` take them (``--encoding``, a settings file's ``encoding``):
+    the PRISM encodings registered in ``prism.ENCODINGS`` now (a plugin may add one) and the
+    compositional method."""
+    return (*ENCODINGS, COMPOSITIONAL)
+
+
 #: The method every command uses unless told otherwise (records made without the setting).
 DEFAULT_ENCODING = "allocation"
 
@@ -55,7 +60,7 @@ __all__ = [
     "ENCODINGS",
     "OUTPUT_FILES",
     "SELECTION_RULES",
-    "SYNTHESIS_ENCODINGS",
+    "synthesis_encodings",
     "Allocation",
     "Encoding",
     "EncodingOptions",
