@@ -13,9 +13,15 @@ seeded with ``s`` and saved with each checkpoint.
 
 The checkpoint is ``checkpoint.json`` (episodes done, the observation's layout, and the name
 and SHA-256 of the torch state it goes with) and that torch state (weights, optimisers, the
-on-policy episodes not yet learned from or QMIX's replay memory, the generator), written to
-one of two files in turn, so that a kill between the two writes leaves the state the JSON
-names intact.
+on-policy episodes not yet learned from, the generator), written to one of two files in turn,
+so that a kill between the two writes leaves the state the JSON names intact. QMIX's replay
+memory is kept beside it, each episode's frames in a file of their own under
+``replay_memory/`` written once before the state that names them (with their SHA-256), and
+rebuilt from them on resume: the state stays small, where holding the memory it was the whole
+storage at every episode.
+
+The run's scenario and runtime monitor (``--scenario``, ``--monitor``) run between episodes as
+in the tabular loop (``amarl_sim.runtime.assurance``).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import hashlib
 import io
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -43,6 +50,40 @@ from amarl_sim.util.errors import ConfigError
 
 #: The two files the torch state is written to in turn.
 STATE_FILES = ("deep_state_a.pt", "deep_state_b.pt")
+#: QMIX's replay memory, one file per episode's frames (written once).
+MEMORY_DIR = "replay_memory"
+
+
+def _memory_file(out: Path, episode: int) -> Path:
+    return out / MEMORY_DIR / f"{episode:06d}.pt"
+
+
+def _save_memory(out: Path, episode: int, frames: Any) -> str:
+    """Episode ``episode``'s frames in the replay memory, to their file; its SHA-256."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(frames, buf)
+    data = buf.getvalue()
+    path = _memory_file(out, episode)
+    path.parent.mkdir(exist_ok=True)
+    write_bytes_atomic(path, data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def _load_memory(out: Path, digests: list[str]) -> list[Any]:
+    """The replay memory's episodes a checkpoint names, each checked against its digest."""
+    import torch
+
+    frames = []
+    for episode, digest in enumerate(digests):
+        path = _memory_file(out, episode)
+        data = path.read_bytes() if path.is_file() else b""
+        if hashlib.sha256(data).hexdigest() != digest:
+            raise ConfigError(str(path), "(file)", "missing, or not the replay memory the "
+                              "checkpoint names", "delete the run folder to start afresh")
+        frames.append(torch.load(io.BytesIO(data), weights_only=False))
+    return frames
 
 
 def _torch_state(out: Path, ckpt: dict[str, Any]) -> dict[str, Any]:
@@ -75,16 +116,24 @@ def _save_checkpoint(out: Path, episodes_done: int, state: dict[str, Any]) -> No
     write_text_atomic(out / "checkpoint.json", json.dumps(record))
 
 
-def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> None:
+def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
+               runtime_from: Callable[[int], Any] | None = None) -> Any:
     """Train ``cfg.learner`` (a deep learner) in ``env`` from the run's checkpoint on: the
     records, a checkpoint after every episode and ``learner_state.json``, as the tabular loop
-    writes them.
+    writes them, with the run's scenario and monitor between episodes as the tabular loop
+    runs them (a re-synthesis changes the env's allocation and shield, so the masks the
+    network is given; the network itself is not reset).
 
     Args:
         cfg: the run (``TrainConfig``).
         out: its folder, locked, with ``config.json`` written.
         plant: the plant ``env`` runs.
         env: the patrol env, with the run's allocation and shield (closed here at the end).
+        runtime_from: the run's scenario and monitor resumed at an episode
+            (``train._runtime``; it gives None where the run has neither).
+
+    Returns:
+        The run's runtime (``amarl_sim.runtime.assurance``), or None.
     """
     try:
         from amarl_sim.learners.deep.learner import DeepLearner, configure_torch, patrol_specs
@@ -103,11 +152,15 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> None:
     learner = DeepLearner(cfg.learner, settings, specs, agents, cfg.episodes)
 
     start, ckpt = read_checkpoint(out)
+    memory_digests: list[str] = []
     if ckpt is not None:
         check_observation_version(out, ckpt, start < cfg.episodes)
-        learner.load_state_dict(_torch_state(out, ckpt))
+        state = _torch_state(out, ckpt)
+        learner.load_state_dict(state, _load_memory(out, state.get("memory_sha256", [])))
+        memory_digests = list(state.get("memory_sha256", []))
     if cfg.progress and 0 < start < cfg.episodes:
         say_resuming(cfg.run_name, out, start, cfg.episodes)
+    runtime = runtime_from(start) if runtime_from is not None else None
     mission = plant.world.mission
     records = EpisodeRecords(out, start, mission)
     bar = None
@@ -118,6 +171,12 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> None:
     frames, t_start, recent = 0, time.perf_counter(), []
     with records:
         for ep in range(start, cfg.episodes):
+            if runtime is not None and runtime.stopped:
+                break  # resumed after the run had stopped: no safe allocation left
+            if runtime is not None:
+                runtime.before_episode(ep)
+                if runtime.stopped:
+                    break  # re-planned after a door shut, and nothing is safe: stay home
             t0 = time.perf_counter()
             required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
             learner.begin_episode(ep)
@@ -127,7 +186,12 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> None:
             learner.end_episode(trajectory)
             frames += trajectory.shape[0]
             records.write(ep, report, time.perf_counter() - t0, required)
-            _save_checkpoint(out, ep + 1, learner.state_dict())
+            if learner.memory_apart:
+                # The episode's frames, once, before the state that names them.
+                i = len(memory_digests)
+                memory_digests.append(_save_memory(out, i, learner.memory[i]))
+            _save_checkpoint(out, ep + 1, {**learner.state_dict(),
+                                           "memory_sha256": list(memory_digests)})
             exit_if_asked(ep + 1)
             recent.append(report["outcome"] == "success")
             if bar is not None:
@@ -137,8 +201,14 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv) -> None:
                     "risk": f"{report['team_risk']:.3f}",
                     "frames/s": f"{frames / (time.perf_counter() - t_start):.1f}",
                 })
+            if runtime is not None and not runtime.after_episode(ep, report):
+                break  # no safe allocation left: the team stays home, the run stops
     if bar is not None:
         bar.close()
     env.close()
+    if runtime is not None:
+        done = read_checkpoint(out)[0]
+        (out / "runtime.json").write_text(json.dumps(runtime.summary(done), indent=2) + "\n")
     state = learner.policy_state(nvec, state_size(env))
     write_text_atomic(out / "learner_state.json", json.dumps(state) + "\n")
+    return runtime
