@@ -82,18 +82,23 @@ def make_deep_run(ctx: pa.Context, part: pa.Part, folder: Path) -> None:
     pa.stage_run(ctx, world, job, folder, DEEP_RUN_FILES)
 
 
+#: The order the runs are made in: seed by seed, every map at each seed, the shielded runs
+#: first (so that a rerun stopped early leaves every map, learner and method with its first
+#: seeds, and the claim's runs before the others).
+METHOD_ORDER = ("amarl-shield", "amarl", "rl")
+
+
 def deep_parts(ctx: pa.Context, maps: tuple[str, ...] = MAPS) -> list[pa.Part]:
-    """Every deep run of the evidence, map by map, seeds before learners (so that an early
-    stop leaves every learner and method with its first seeds)."""
+    """Every deep run of the evidence (:data:`METHOD_ORDER`)."""
+    jobs = [(world, job) for world in maps for job in _deep_jobs(ctx, world)]
+    jobs.sort(key=lambda wj: (wj[1].seed, maps.index(wj[0]), METHOD_ORDER.index(str(wj[1].method)),
+                              DEEP.index(wj[1].learner)))
     parts = []
-    for world in maps:
-        jobs = sorted(_deep_jobs(ctx, world),
-                      key=lambda j: (j.seed, j.learner, str(j.method)))
-        for job in jobs:
-            after = (f"grid/{world}/synthesis",) if job.allocation_file else ()
-            parts.append(pa.Part(f"deep/{world}/{job.run_name}", make_deep_run, after=after,
-                                 settings=f"train.run episodes={EPISODES}",
-                                 estimate_s=ESTIMATE_S[world], parallel=True))
+    for world, job in jobs:
+        after = (f"grid/{world}/synthesis",) if job.allocation_file else ()
+        parts.append(pa.Part(f"deep/{world}/{job.run_name}", make_deep_run, after=after,
+                             settings=f"train.run episodes={EPISODES}",
+                             estimate_s=ESTIMATE_S[world], parallel=True))
     return parts
 
 
