@@ -250,7 +250,8 @@ def plot_map(world: str, groups: dict[str, dict], max_risk: float, path: Path) -
 def speed(ctx: pa.Context, world: str, episodes: int) -> dict:
     """Frames (env steps) per second on ``world`` under AMARL, side by side in one process:
     TorchRL's random masked policy (the env alone) and each deep learner collecting and
-    learning, on the same episodes' seeds, masked to the staged allocation."""
+    learning, interleaved episode by episode (episode ``e`` of each side in turn, the same
+    seeds), so that the machine's load moves every side alike."""
     import torch
     from torchrl.envs.utils import step_mdp
 
@@ -269,32 +270,40 @@ def speed(ctx: pa.Context, world: str, episodes: int) -> dict:
     penv = PatrolEnv(plant, allocation=quotas)
     env = PatrolTorchEnv(penv)
     configure_torch(0)
-    result = {}
-    t0, frames = time.perf_counter(), 0
-    for e in range(episodes):
-        td = env.reset(seed=e)
-        while True:
-            td = env.step(env.rand_action(td))
-            frames += 1
-            if bool(td["next", "done"].all()):
-                break
-            td = step_mdp(td, reward_keys=env.reward_keys, done_keys=env.done_keys,
-                          action_keys=env.action_keys)
-    result["env alone"] = round(frames / (time.perf_counter() - t0), 2)
     nvec = penv.observation_space(penv.possible_agents[0])["observation"].nvec
     specs = patrol_specs(nvec, len(penv.targets), len(penv.possible_agents), state_size(penv))
+    learners = {}
     for name in DEEP:
         torch.manual_seed(0)
-        lrn = DeepLearner(name, learner_config(name), specs, penv.possible_agents, episodes)
-        t0, frames = time.perf_counter(), 0
-        for e in range(episodes):
-            lrn.begin_episode(e)
-            traj = lrn.collect(env, seed=e, battery_required_pct=0.0)
-            lrn.end_episode(traj)
-            frames += traj.shape[0]
-        result[name] = round(frames / (time.perf_counter() - t0), 2)
+        learners[name] = DeepLearner(name, learner_config(name), specs, penv.possible_agents,
+                                     episodes)
+    frames = dict.fromkeys(("env alone", *DEEP), 0)
+    seconds = dict.fromkeys(frames, 0.0)
+
+    def alone(e: int) -> int:
+        td, n = env.reset(seed=e), 0
+        while True:
+            td = env.step(env.rand_action(td))
+            n += 1
+            if bool(td["next", "done"].all()):
+                return n
+            td = step_mdp(td, reward_keys=env.reward_keys, done_keys=env.done_keys,
+                          action_keys=env.action_keys)
+
+    def learning(name: str, e: int) -> int:
+        lrn = learners[name]
+        lrn.begin_episode(e)
+        traj = lrn.collect(env, seed=e, battery_required_pct=0.0)
+        lrn.end_episode(traj)
+        return traj.shape[0]
+
+    for e in range(episodes):
+        for side in frames:
+            t0 = time.perf_counter()
+            frames[side] += alone(e) if side == "env alone" else learning(side, e)
+            seconds[side] += time.perf_counter() - t0
     env.close()
-    return result
+    return {side: round(frames[side] / seconds[side], 2) for side in frames}
 
 
 # ------------------------------------------------------------------------------ results
@@ -418,8 +427,9 @@ def write_results(res: dict, stem: Path) -> None:
         alone = sp["frames_per_s"]["env alone"]
         lines += ["## Frames per second, with and without learning", "",
                   f"Map {sp['map']} under AMARL, {sp['episodes']} episodes each, one process, one "
-                  "torch thread, side by side in one run: TorchRL's random masked policy (the env "
-                  "alone) and each learner collecting and learning.", "",
+                  "torch thread, interleaved episode by episode in one run: TorchRL's random "
+                  "masked policy (the env alone) and each learner collecting and learning "
+                  f"(target: at least 0.77 of the env alone). {res['machine']}.", "",
                   "| | frames/s | of the env alone |", "|---|---|---|"]
         for k, v in sp["frames_per_s"].items():
             lines.append(f"| {learner_title(k) if k in DEEP else k} | {v} | {v / alone:.2f} |")
