@@ -214,12 +214,19 @@ def cmd_synth(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
 
 
 def fleet_hint(world: str, fleet: str) -> str | None:
-    """For a bundled map run with another fleet than its experiment's in the paper: which one
-    that is (``--fleet`` defaults to two Runners, and Map B's experiment adds a Scutum)."""
+    """For a bundled map run with another fleet than its experiment's in the paper (or, for a
+    map beyond the paper, than the one it is laid out for): which one that is (``--fleet``
+    defaults to two Runners; Map B's experiment adds a Scutum, Map E is for six robots)."""
+    from amarl_sim import assets
     from amarl_sim.experiments.paper_grid import PAPER_FLEETS
 
     paper = PAPER_FLEETS.get(world)  # a bundled map's name; a world file has no such fleet
-    if paper is None or paper == fleet:
+    if paper is None:
+        own = assets.WORLD_FLEETS.get(world)
+        if own is None or own == fleet:
+            return None
+        return f"map {world} is laid out for the fleet {own}: --fleet {own}"
+    if paper == fleet:
         return None
     return f"map {world}'s experiment in the paper has the fleet {paper}: --fleet {paper}"
 
@@ -509,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
         "generate", help="write a generated world file (scaling studies)"))
 
     def plant_args(s: argparse.ArgumentParser, fleet_default: str = "runner,runner") -> None:
-        s.add_argument("world", help="bundled world (C, A, B) or a world file")
+        s.add_argument("world", help="bundled world (C, A, B, E) or a world file")
         s.add_argument(
             "--fleet", default=fleet_default, help="robot types, e.g. runner,runner,scutum"
         )
@@ -635,7 +642,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser(
         "reproduce", help="the paper's experiment on one map: every learner, RL and AMARL"
     )
-    s.add_argument("world", nargs="?", default=None, help="a bundled world (C, A, B) or a world file (default: --config's)")
+    s.add_argument("world", nargs="?", default=None, help="a bundled world (C, A, B, E) or a world file (default: --config's)")
     s.add_argument("--config", default=None,
                    help="the grid's settings, a YAML file (experiments/map_c.yaml); the flags "
                    "given here replace its fields")

@@ -22,14 +22,14 @@ def amarl(*args: str) -> subprocess.CompletedProcess:
 def test_worlds_json(capsys) -> None:
     assert main(["worlds", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    assert [r["name"] for r in rows] == ["C", "A", "B"]
-    assert [r["patrol_points"] for r in rows] == [4, 6, 8]
+    assert [r["name"] for r in rows] == ["C", "A", "B", "E"]
+    assert [r["patrol_points"] for r in rows] == [4, 6, 8, 24]
 
 
 def test_no_pybullet_banner_on_stdout_or_stderr() -> None:
     r = amarl("worlds", "--json")
     assert r.returncode == 0, r.stderr
-    assert [w["name"] for w in json.loads(r.stdout)] == ["C", "A", "B"]  # JSON and nothing else
+    assert [w["name"] for w in json.loads(r.stdout)] == ["C", "A", "B", "E"]  # JSON and nothing else
     # Importing the simulator loads pybullet, whose module init prints a build-time banner.
     r = subprocess.run([sys.executable, "-c", "import amarl_sim.sim.physics; print('ok')"],
                        capture_output=True, text=True, check=False)

@@ -89,7 +89,7 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
 
     worlds = _run([amarl, "worlds", "--json"], elsewhere, env)
     assert worlds.returncode == 0, worlds.stderr
-    assert [w["name"] for w in json.loads(worlds.stdout)] == ["C", "A", "B"]
+    assert [w["name"] for w in json.loads(worlds.stdout)] == ["C", "A", "B", "E"]
 
     rolled = _run([amarl, "rollout", "C", "--fleet", "runner", "--route", "robot_0=p1,depot",
                    "--seed", "0", "--json"], elsewhere, env)

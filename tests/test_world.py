@@ -44,15 +44,17 @@ def test_a_copy_of_a_bundled_world_warns_as_the_bundled_world_does(tmp_path: Pat
     assert bundled.warnings == same.warnings == ()
     data = yaml.safe_load(assets.world_path(name).read_text())
     data["mission"]["max_risk"] = 0.5  # another world, with the same sources in walls
-    changed = load_world(_write(tmp_path, data), check_reachability=False)
-    in_walls = {"C": 2, "A": 2, "B": 1}[name]  # Map B's reactor_loop, pump_leak: open floor
+    # In the file's order: Map E's p10 sorted before p2 would be a misnamed point.
+    changed = load_world(_write(tmp_path, data, sort_keys=False), check_reachability=False)
+    # Map B's reactor_loop, pump_leak and all of Map E's sources stand in open floor.
+    in_walls = {"C": 2, "A": 2, "B": 1, "E": 0}[name]
     assert len(changed.warnings) == in_walls
     assert all("lies inside a wall" in w for w in changed.warnings)
 
 
-def _write(tmp_path: Path, data: dict) -> Path:
+def _write(tmp_path: Path, data: dict, sort_keys: bool = True) -> Path:
     f = tmp_path / "bad_world.yaml"
-    f.write_text(yaml.safe_dump(data))
+    f.write_text(yaml.safe_dump(data, sort_keys=sort_keys))
     return f
 
 

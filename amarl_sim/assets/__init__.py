@@ -16,11 +16,17 @@ from pathlib import Path
 from amarl_sim.util.errors import ConfigError
 
 #: Bundled worlds by name: the three plant maps of the paper's Figure 2 (facts kept, layout
-#: ours); file names in the worlds folder.
+#: ours), and a facility-scale plant beyond the paper; file names in the worlds folder.
 WORLDS: dict[str, str] = {
     "C": "map_c.yaml",  # smallest: 4 patrol points, risk bound 0.1, battery minimum 30
     "A": "map_a.yaml",  # slightly larger: 6 points, risk bound 0.2, battery minimum 20
     "B": "map_b.yaml",  # largest: 8 points, hot rooms only a Scutum can serve; 0.25, 25
+    "E": "map_e.yaml",  # facility scale: 24 points in 14 rooms, 3 leaking rooms (docs/scale.md)
+}
+#: The fleet each bundled world is laid out for, where it is not the paper's
+#: (``paper_grid.PAPER_FLEETS``): ``amarl reproduce``'s default and the hint of ``amarl synth``.
+WORLD_FLEETS: dict[str, str] = {
+    "E": "runner,runner,runner,runner,scutum,scutum",
 }
 #: The bundled fleet file, in the worlds folder: robot types ``runner`` and ``scutum``.
 DEFAULT_FLEET_FILE = "fleets/default.yaml"

@@ -186,6 +186,6 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
     if "world" not in fields:
         raise ConfigError(
             args.config or "amarl reproduce", "world", "no world given",
-            "name one (C, A, B or a world file), or a world: in the --config file",
+            f"name one ({', '.join(assets.WORLDS)} or a world file), or a world: in the --config file",
         )
     return ReproduceConfig(**fields)

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from amarl_sim import assets
 from amarl_sim.experiments.backends import DEFAULT_RETRIES, Backend, check_backend, run_tasks
 from amarl_sim.experiments.checks import (
     FolderKind,
@@ -256,9 +257,10 @@ def _finished(cfg: TrainConfig) -> bool:
 
 
 def grid_fleet(cfg: ReproduceConfig) -> str:
-    """The grid's robot types: ``cfg.fleet``, else the paper's for its map (two Runners for a
-    world of one's own)."""
-    return cfg.fleet or PAPER_FLEETS.get(Path(cfg.world).stem.upper(), "runner,runner")
+    """The grid's robot types: ``cfg.fleet``, else the paper's for its map, or the one a
+    bundled map beyond the paper is laid out for (two Runners for a world of one's own)."""
+    name = Path(cfg.world).stem.upper()
+    return cfg.fleet or PAPER_FLEETS.get(name) or assets.WORLD_FLEETS.get(name, "runner,runner")
 
 
 def grid_files(cfg: ReproduceConfig) -> PlantFiles:
