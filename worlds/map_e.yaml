@@ -5,8 +5,8 @@
 # 1_2) and p3 (room 4_1): like Map B's two leaking rooms, points meant for a Scutum (shielding
 # 0.1); three mild valves (80-150 Gy/h) stand 2 m from p18, p19 and p20. Laid out by
 # amarl_sim.world_generator (seed 11, 14 rooms, 24 points, 6 sources, 3 of them strong, 2
-# corridors, 4 internal doors), then named and described by hand. Not yet in the bundled index
-# (amarl_sim.assets.WORLDS): its cold planning and calibration have not been run (docs/scale.md).
+# corridors, 4 internal doors), then named and described by hand. Bundled as E (its facts and
+# figures: docs/worlds.md and docs/scale.md).
 name: E
 description: Fourteen rooms off two corridors and a spine, 24 patrol points, 3 leaking rooms
   only a Scutum should serve, 4 Runners and 2 Scutums
