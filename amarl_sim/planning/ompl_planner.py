@@ -23,6 +23,13 @@ PLANNERS: dict[str, Callable] = {
     "prm": og.PRM,
 }
 
+#: Where no attempt finds a path within ``max_iterations``, the attempts are made again with
+#: the budget times each of these, in turn (long legs through several doors in series, on a
+#: plant of Map E's size, miss in about half the attempts at the first budget: a miss is a
+#: tenth of a second). A world every leg of which is found at the first budget never reaches
+#: them, so its paths are those planned before they were added, draw for draw.
+BUDGET_ESCALATION = (4, 16)
+
 _seeded = False
 
 
@@ -67,7 +74,8 @@ def plan(
             callbacks dominate the planning time.
 
     Raises:
-        PlanningError: when no attempt finds an exact solution.
+        PlanningError: when no attempt finds an exact solution, at the budget or at any of
+            :data:`BUDGET_ESCALATION`'s larger ones.
     """
     if planner not in PLANNERS:
         raise ValueError(f"unknown planner {planner!r}; use one of {', '.join(PLANNERS)}")
@@ -91,10 +99,13 @@ def plan(
     ss.setup()
     best: list[Point] | None = None
     best_len = math.inf
-    for _ in range(attempts):
+    budgets = [max_iterations * k for k in (1, *BUDGET_ESCALATION)]
+    for attempt in range(attempts * len(budgets)):
+        if attempt % attempts == 0 and best is not None:
+            break  # a round of attempts found a path: no larger budget
         ss.getPlanner().clear()
         ss.getProblemDefinition().clearSolutionPaths()
-        budget = [max_iterations]
+        budget = [budgets[attempt // attempts]]
 
         def out_of_budget(budget: list[int] = budget) -> bool:
             budget[0] -= 1
@@ -138,7 +149,8 @@ def plan(
             best, best_len = pts, length
     if best is None:
         raise PlanningError(
-            f"no path from {start} to {goal} in {attempts} x {max_iterations} iterations"
+            f"no path from {start} to {goal} in {attempts} attempts each of "
+            f"{', '.join(str(b) for b in budgets)} iterations"
         )
     # The attempts pick the way round (which doors); pulling the winner taut finishes it.
     return taut(best, segment_free) if segment_free is not None else best
