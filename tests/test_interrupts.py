@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -157,3 +158,61 @@ def test_a_closed_pipe_ends_quietly() -> None:
     _, stderr = proc.communicate(timeout=60)
     assert stderr.decode() == ""
     assert proc.returncode == 128 + signal.SIGPIPE
+
+
+def _start_in(cache: Path, args: list[str], err: Path) -> subprocess.Popen:
+    """:func:`_start` with a cache of its own (a cold start)."""
+    return subprocess.Popen([sys.executable, "-m", "amarl_sim.cli", *args],
+                            stdout=subprocess.DEVNULL, stderr=err.open("w"),
+                            preexec_fn=_as_from_a_shell,
+                            env={**os.environ, "AMARL_CACHE_DIR": str(cache)})
+
+
+def _lines(files: list[Path]) -> list[str]:
+    return files[0].read_text().splitlines() if files else []
+
+
+def test_terminated_planning_stops_at_once_and_the_rerun_keeps_its_paths(tmp_path: Path) -> None:
+    cache, err = tmp_path / "cache", tmp_path / "err.txt"
+    show = ["show", "B", "--fleet", "runner", "--out", str(tmp_path / "b.png")]
+    proc = _start_in(cache, show, err)  # Map B: 36 pairs, seconds each
+    _wait_for(lambda: len(_lines(list(cache.glob("paths/B_*.partial.jsonl")))) >= 3, proc)
+    t0 = time.monotonic()
+    _interrupt(proc, signal.SIGTERM, err)
+    assert proc.returncode == 143 and time.monotonic() - t0 < 5.0
+    (partial,) = cache.glob("paths/B_*.partial.jsonl")
+    kept = partial.read_text()
+    time.sleep(1.0)
+    assert partial.read_text() == kept  # no planning process outlived the command
+    assert not list(cache.glob("paths/B_*[0-9a-f].json"))
+    # The rerun goes on from the kept paths: a kept path is used as it is (marked here by
+    # repeating its first vertex), the pairs after it are planned.
+    first = json.loads(kept.splitlines()[0])
+    first["path"].insert(0, first["path"][0])
+    partial.write_text("\n".join([json.dumps(first), *kept.splitlines()[1:]]) + "\n")
+    again = subprocess.run([sys.executable, "-m", "amarl_sim.cli", *show], capture_output=True,
+                           text=True, env={**os.environ, "AMARL_CACHE_DIR": str(cache)},
+                           check=False)
+    assert again.returncode == 0, again.stderr[-2000:]
+    (entry,) = cache.glob("paths/B_*[0-9a-f].json")
+    paths = json.loads(entry.read_text())
+    assert paths[first["pair"]] == first["path"] and len(paths) == 36
+    assert not partial.exists()
+
+
+def test_terminated_team_calibration_stops_its_workers_at_once(tmp_path: Path, plant_c) -> None:
+    cache, err = tmp_path / "cache", tmp_path / "err.txt"
+    # Map C's paths from the session's cache; a team calibration no other test has made
+    # (the noiseless plant, at another confidence), on two worker processes.
+    for f in (Path(os.environ["AMARL_CACHE_DIR"]) / "paths").glob("C_*.json"):
+        (cache / "paths").mkdir(parents=True, exist_ok=True)
+        (cache / "paths" / f.name).write_bytes(f.read_bytes())
+    proc = _start_in(cache, ["synth", "C", "--noise", "off", "--confidence", "0.9",
+                             "--workers", "2", "--out", str(tmp_path / "s")], err)
+    # In its first round: eight jobs queued for the two workers, a minute of missions that
+    # the command does not wait for (what was done is kept: test_team_calibration.py).
+    _wait_for(lambda: "team calibration C" in err.read_text(), proc, timeout_s=300)
+    time.sleep(2.0)
+    t0 = time.monotonic()
+    _interrupt(proc, signal.SIGTERM, err)
+    assert proc.returncode == 143 and time.monotonic() - t0 < 5.0

@@ -70,3 +70,34 @@ def test_every_bundled_world_plans(world: str) -> None:
             for u, v in zip(path, path[1:], strict=False):
                 ok = segment_is_free(u, v, cmap, paths.clearance_m - 0.01, step_m=0.005)
                 assert ok, f"{world}/{name}: {a}->{b} segment {u}->{v} is not free"
+
+
+def test_a_stopped_plan_goes_on_to_the_paths_of_one_never_stopped(plant_c, tmp_path,
+                                                                   monkeypatch) -> None:
+    import json
+
+    from amarl_sim.planning.options import partial_file
+    from amarl_sim.util.cachefile import cache_dir
+
+    world = plant_c.world
+    radius = plant_c.fleet.types[0].footprint_radius_m
+    whole = plan_options(world, radius, who="runner")  # the session's, never stopped
+    entry = cache_dir() / "paths" / f"C_{whole.key}.json"
+    planned = json.loads(entry.read_text())
+    # What a planning process stopped after four of its ten pairs keeps, the fifth line cut
+    # short by the stop.
+    monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path))
+    fresh_entry = tmp_path / "paths" / entry.name
+    fresh_entry.parent.mkdir(parents=True)
+    lines = [json.dumps({"pair": p, "path": pts}) for p, pts in list(planned.items())[:5]]
+    partial_file(fresh_entry).write_text("\n".join(lines[:4]) + "\n" + lines[4][:30])
+    again = plan_options(world, radius, who="runner")
+    # The four kept pairs replayed, the rest planned: the file of a plan never stopped.
+    assert fresh_entry.read_bytes() == entry.read_bytes()
+    assert again.paths == whole.paths
+    assert not partial_file(fresh_entry).exists()
+    # Kept paths that are not this plan's own (another order) are planned again, not trusted.
+    fresh_entry.unlink()
+    partial_file(fresh_entry).write_text(lines[1] + "\n" + lines[0] + "\n")
+    plan_options(world, radius, who="runner")
+    assert fresh_entry.read_bytes() == entry.read_bytes()

@@ -178,3 +178,61 @@ def test_coverage_samples_are_one_per_robot_entry_and_mission(tmp_path, fresh_ca
     for entry in raw["dwell"].values():
         assert len(entry["e"]) <= most
     assert min(len(entry["e"]) for entry in raw["legs"].values()) >= QUICK.min_samples
+
+
+def _samples(cache: Path) -> dict:
+    """The calibration's samples in ``cache``, less its wall times."""
+    (f,) = [f for f in (cache / "abstraction").glob("tiny_*.json") if ".table_" not in f.name]
+    data = json.loads(f.read_text())
+    data.pop("wall_s")
+    for rec in data["holdout"]:
+        rec.pop("wall_s", None)
+    return data
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_stopped_calibration_goes_on_to_the_same_samples(tmp_path, fresh_cache, monkeypatch,
+                                                           workers) -> None:
+    from amarl_sim.abstraction import team
+
+    plant = _plant(tmp_path)
+    fresh_cache("whole")
+    whole = derive_abstraction(plant, QUICK, workers=1)
+    run_job, jobs = team.run_job, []
+
+    def counted(*args):
+        jobs.append(args[-1])
+        return run_job(*args)
+
+    monkeypatch.setattr(team, "run_job", counted)
+    fresh_cache("counted")
+    derive_abstraction(plant, QUICK, workers=1)
+    kinds = [j.kind for j in jobs]
+    assert "coverage" in kinds and kinds[-1] == "holdout"
+    # Stopped in the first coverage round, after it, and before the last held-out job.
+    for stop_at in (1, kinds.index("holdout"), len(jobs) - 1):
+        fresh_cache(f"stopped_{stop_at}_{workers}")
+        calls = []
+
+        def stopping(*args, stop_at=stop_at, calls=calls):
+            calls.append(args[-1])
+            if len(calls) > stop_at:
+                raise KeyboardInterrupt
+            return run_job(*args)
+
+        monkeypatch.setattr(team, "run_job", stopping)
+        with pytest.raises(KeyboardInterrupt):
+            derive_abstraction(plant, QUICK, workers=1)
+        kept = list((tmp_path / f"stopped_{stop_at}_{workers}" / "abstraction").glob(
+            "*.partial.json"))
+        # Kept from the end of the first round on (a round is merged when all of it is done).
+        assert len(kept) == (stop_at >= kinds.index("holdout"))
+        # Gone on from on worker processes too (they run the module's own run_job).
+        monkeypatch.setattr(team, "run_job", counted if workers == 1 else run_job)
+        jobs.clear()
+        again = derive_abstraction(plant, QUICK, workers=workers)
+        assert again[0].to_json() == whole[0].to_json()
+        assert _samples(tmp_path / f"stopped_{stop_at}_{workers}") == _samples(tmp_path / "whole")
+        assert not any(f.exists() for f in kept)
+        if workers == 1 and kept:  # the jobs done before the stop are not run again
+            assert len(jobs) < len(kinds)

@@ -224,16 +224,20 @@ def derive_abstraction(
     key = _cache_key(plant, settings)
     cache_file = cache_dir() / "abstraction" / f"{plant.world.name}_{key}.json"
 
+    # What an interrupted team calibration has done, beside the entry it makes (same key).
+    progress_file = cache_file.with_name(f"{cache_file.stem}.partial.json")
+
     def calibrate() -> dict[str, Any]:
         if isinstance(settings, TeamCalibrationSettings):
             raw = calibrate_team(plant, settings, model_figures(plant),
-                                 workers or os.cpu_count() or 1, progress)
+                                 workers or os.cpu_count() or 1, progress, progress_file)
         else:
             raw = _calibrate(plant, settings, progress)
         raw["key"] = key
         return raw
 
     raw = cached_json(cache_file, calibrate, f"map {plant.world.name}'s calibration")
+    progress_file.unlink(missing_ok=True)  # the entry is whole: nothing to go on from
     if isinstance(settings, SoloCalibrationSettings):
         return _table_from_report(plant, raw), raw
 

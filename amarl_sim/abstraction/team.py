@@ -55,11 +55,13 @@ from the path model with a margin: a held-out robot skips the visits it could no
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -71,6 +73,7 @@ from amarl_sim.abstraction.confidence import (
     quantile_ucb,
 )
 from amarl_sim.abstraction.table import AbstractionTable, DwellCost, OptionCost
+from amarl_sim.util.cachefile import write_text_atomic
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import DEPOT
 
@@ -503,9 +506,22 @@ def _short(samples: Mapping[str, Any], legs: set[str], dwell: set[str], n: int) 
     return need
 
 
+#: Bump when what :func:`calibrate_team` keeps of an interrupted calibration changes.
+PROGRESS_VERSION = 1
+
+
+def _read_progress(path: Path | None) -> dict[str, Any] | None:
+    """What an interrupted calibration kept at ``path`` (written atomically, so whole or
+    absent); ``None`` when there is none of this version."""
+    if path is None or not path.exists():
+        return None
+    state = json.loads(path.read_text())
+    return state if state.get("version") == PROGRESS_VERSION else None
+
+
 def calibrate_team(
     plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, Mapping[str, float]],
-    workers: int = 1, progress: bool = False,
+    workers: int = 1, progress: bool = False, progress_file: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run the coverage and held-out missions (on ``workers`` processes); returns the samples.
 
@@ -516,6 +532,11 @@ def calibrate_team(
             ``risk``), for the caps.
         workers: worker processes (1: run here).
         progress: show a progress bar of missions.
+        progress_file: where to keep what is done (after each coverage round and each
+            held-out job), so that a calibration stopped by a signal or a kill goes on from
+            there when called again with the same file; the caller names it after the
+            calibration's inputs. Every mission is seeded from its kind and index and the
+            rounds merge in a fixed order, so the samples are the same either way.
     """
     t0 = time.perf_counter()
     names = list(plant.world.locations)
@@ -524,6 +545,8 @@ def calibrate_team(
     n = settings.samples_needed
     samples: dict[str, Any] = {"legs": {}, "dwell": {}, "holdout": [], "sim_time_s": 0.0,
                                "missions": {"coverage": 0, "holdout": 0}, "repeats": 0}
+    progress_path = Path(progress_file) if progress_file is not None else None
+    kept = _read_progress(progress_path)
     per_batch = settings.batch_missions
     bar = None
     if progress:
@@ -538,12 +561,26 @@ def calibrate_team(
     holdout_todo: list[_Job] = []
     holdout_running: dict[Any, int] = {}
     holdout_done: dict[int, dict[str, Any]] = {}
+    rounds = next_batch = 0
+    started = False
+    served_for_holdout: dict[str, tuple[str, ...]] = {}
+
+    def keep() -> None:
+        """Write what is done so far to the progress file (coverage merged, held-out kept)."""
+        if progress_path is None:
+            return
+        write_text_atomic(progress_path, json.dumps({
+            "version": PROGRESS_VERSION, "samples": samples, "rounds": rounds,
+            "next_batch": next_batch, "started": started, "served": served_for_holdout,
+            "holdout_done": {str(b): r for b, r in holdout_done.items()},
+        }))
 
     def collect(fut: Any) -> None:
         batch = holdout_running.pop(fut)
         holdout_done[batch] = fut.result()
         if bar is not None:
             bar.update(holdout_done[batch]["missions"])
+        keep()
 
     def run(jobs: list[_Job]) -> list[dict[str, Any]]:
         if pool is None:
@@ -582,15 +619,26 @@ def calibrate_team(
         return min(settings.round_batches, want)
 
     def holdout_jobs(served: Mapping[str, tuple[str, ...]]) -> list[_Job]:
+        nonlocal served_for_holdout
+        served_for_holdout = {p: tuple(ids) for p, ids in served.items()}
         return [
             _Job("holdout", b, min(per_batch, settings.holdout_missions - b * per_batch),
-                 served=served)
+                 served=served_for_holdout)
             for b in range(math.ceil(settings.holdout_missions / per_batch))
+            if b not in holdout_done  # kept by an interrupted calibration
         ]
 
+    if kept is not None:  # an interrupted calibration of the same inputs: go on from it
+        samples, rounds, next_batch = kept["samples"], kept["rounds"], kept["next_batch"]
+        holdout_done = {int(b): r for b, r in kept["holdout_done"].items()}
+        started = kept["started"]
+        if started:
+            holdout_todo = holdout_jobs(kept["served"])
+        if bar is not None:
+            bar.update(samples["missions"]["coverage"]
+                       + sum(r["missions"] for r in holdout_done.values()))
+    stopped = True
     try:
-        rounds = next_batch = 0
-        started = False
         need = _short(samples, legs, dwell, n)
         while need and rounds < settings.max_rounds:
             # Job indices count on, so each mission keeps its own seed.
@@ -599,9 +647,9 @@ def calibrate_team(
             jobs = [
                 _Job("coverage", next_batch + b, per_batch, need, failing) for b in range(jobs_now)
             ]
-            next_batch += jobs_now
             for res in run(jobs):
                 _merge(samples, res)
+            next_batch += jobs_now
             if not started:
                 # Each point is dealt only to robots whose type served it (completed its
                 # inspection and both depot legs twice). That only grows with samples, so once
@@ -611,23 +659,44 @@ def calibrate_team(
                 if all(len(ids) == len(plant.fleet.robot_ids) for ids in served.values()):
                     holdout_todo, started = holdout_jobs(served), True
             rounds += 1
+            keep()
             need = _short(samples, legs, dwell, n)
             if bar is not None and need:
                 bar.total += jobs_for(need) * per_batch
                 bar.set_postfix(short=len(need), samples_short=sum(need.values()))
         if not started:  # some point is not served by every robot: as the coverage left it
-            holdout_todo = holdout_jobs(_served(samples, plant))
-        # The held-out jobs not yet run, then all of them merged in batch order.
+            holdout_todo, started = holdout_jobs(_served(samples, plant)), True
+            keep()
+        # The held-out jobs not yet run, each kept as it ends; then all of them merged in
+        # batch order.
         rest, holdout_todo = holdout_todo, []
-        for job, res in zip(rest, run(rest), strict=True):
-            holdout_done[job.batch] = res
-        for fut in list(holdout_running):
-            collect(fut)
+        if pool is None:
+            for job in rest:
+                holdout_done[job.batch] = run_job(plant, settings, model, job)
+                if bar is not None:
+                    bar.update(job.missions)
+                keep()
+        else:
+            for job in rest:
+                holdout_running[pool.submit(run_job, plant, settings, model, job)] = job.batch
+        while holdout_running:
+            done, _ = wait(set(holdout_running), return_when=FIRST_COMPLETED)
+            for fut in done:
+                collect(fut)
         for batch in sorted(holdout_done):
             _merge(samples, holdout_done[batch])
+        stopped = False
     finally:
         if pool is not None:
-            pool.shutdown()
+            # Stopped (a signal, an error): the workers are killed, not waited for (a job is
+            # minutes of missions); what was done is in the progress file.
+            workers_now = list((getattr(pool, "_processes", None) or {}).values())
+            pool.shutdown(wait=not stopped, cancel_futures=stopped)
+            if stopped:
+                for proc in workers_now:
+                    proc.terminate()
+                for proc in workers_now:
+                    proc.join(10)
         if bar is not None:
             bar.close()
     samples.update(

@@ -57,6 +57,7 @@ def plan(
     max_iterations: int = 20000,
     attempts: int = 4,
     segment_free: Callable[[Point, Point], bool] | None = None,
+    replay: bool = False,
 ) -> list[Point]:
     """Plan a simplified collision-free polyline from ``start`` to ``goal``.
 
@@ -72,6 +73,12 @@ def plan(
         segment_free: a fast whole-segment validity test; when given, paths are simplified
             by :func:`shortcut` with it instead of OMPL's simplifier, whose per-state Python
             callbacks dominate the planning time.
+        replay: draw from OMPL's random stream what planning this pair draws, and no more:
+            its solves and each found path's simplifier (whose shortcuts use a generator of
+            its own, seeded from the stream when it is made); return ``[]``. The string
+            pulling and shortcuts, nine tenths of the time, draw nothing from the stream, so
+            a process that replays the pairs planned before it was stopped and plans the
+            rest gets the paths an unstopped one gets. Needs ``segment_free``.
 
     Raises:
         PlanningError: when no attempt finds an exact solution, at the budget or at any of
@@ -97,11 +104,14 @@ def plan(
     ss.setStartAndGoalStates(s0, s1)
     ss.setPlanner(PLANNERS[planner](ss.getSpaceInformation()))
     ss.setup()
+    if replay and segment_free is None:
+        raise ValueError("a replay needs segment_free (it skips what that path draws)")
     best: list[Point] | None = None
     best_len = math.inf
+    replayed = False
     budgets = [max_iterations * k for k in (1, *BUDGET_ESCALATION)]
     for attempt in range(attempts * len(budgets)):
-        if attempt % attempts == 0 and best is not None:
+        if attempt % attempts == 0 and (best is not None or replayed):
             break  # a round of attempts found a path: no larger budget
         ss.getPlanner().clear()
         ss.getProblemDefinition().clearSolutionPaths()
@@ -117,6 +127,10 @@ def plan(
         )
         ss.solve(ptc)
         if not ss.haveExactSolutionPath():
+            continue
+        if replay:
+            og.PathSimplifier(ss.getSpaceInformation())  # its generator's seed, drawn
+            replayed = True
             continue
         path = ss.getSolutionPath()
         pulled: list[Point] | None = None
@@ -147,6 +161,8 @@ def plan(
         length = sum(math.dist(pts[i], pts[i + 1]) for i in range(len(pts) - 1))
         if length < best_len:
             best, best_len = pts, length
+    if replay and replayed:
+        return []
     if best is None:
         raise PlanningError(
             f"no path from {start} to {goal} in {attempts} attempts each of "

@@ -3,6 +3,11 @@
 Paths are planned once per world and robot footprint with OMPL, in a fresh process seeded from
 the inputs' hash (so the result never depends on what the calling process planned before), and
 cached on disk keyed by that hash. Reversed paths serve the opposite direction.
+
+A planning process keeps each path as it is planned (``<cache entry>.partial.jsonl``); one
+stopped (a signal, a kill) is gone on from by the next with the same inputs, which replays the
+kept pairs' draws from OMPL's random stream (:func:`ompl_planner.plan`'s ``replay``: a tenth
+of planning them) and plans the rest: the paths of a plan never stopped, byte for byte.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import math
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,11 +86,31 @@ def _key(world: World, clearance_m: float, settings: PlannerSettings) -> str:
 PROGRESS_LINE = "amarl-planned"
 
 
+def _kept_pairs(partial: Path, pairs: list[str]) -> list[list]:
+    """The paths a stopped planning process kept in ``partial``, as far as they are whole and
+    in planning order; the file is cut to them, so that the next lines follow on."""
+    kept: list[list] = []
+    if not partial.exists():
+        return kept
+    for line, pair in zip(partial.read_text().splitlines(), pairs, strict=False):
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            break  # a line the stop cut short
+        if not isinstance(rec, dict) or rec.get("pair") != pair:
+            break
+        kept.append(rec["path"])
+    partial.write_text("".join(json.dumps({"pair": p, "path": pts}) + "\n"
+                               for p, pts in zip(pairs, kept, strict=False)))
+    return kept
+
+
 def _plan_all(
     world_data: dict, source: str, clearance_m: float, settings: PlannerSettings, seed: int,
-    progress: bool = False,
+    progress: bool = False, partial: str | None = None,
 ):
-    """Runs in a fresh process: seed OMPL, plan every unordered pair of locations."""
+    """Runs in a fresh process: seed OMPL, plan every unordered pair of locations (``partial``:
+    the file that keeps each path as it is planned; the pairs already there are replayed)."""
     from amarl_sim.planning import ompl_planner
     from amarl_sim.world import parse_world
 
@@ -115,36 +141,48 @@ def _plan_all(
         return bool(grid[i, j].all())
 
     names = list(world.locations)
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+    kept = _kept_pairs(Path(partial), [f"{a}>{b}" for a, b in pairs]) if partial else []
+    keep = open(partial, "a") if partial else None  # noqa: SIM115 (closed below)
     out = {}
-    for i, a in enumerate(names):
-        for b in names[i + 1 :]:
+    try:
+        for n, (a, b) in enumerate(pairs):
             try:
                 pts = ompl_planner.plan(
                     world.locations[a].at, world.locations[b].at, is_valid, world.bounds,
                     planner=settings.planner, resolution_m=settings.resolution_m,
                     max_iterations=settings.max_iterations, attempts=settings.attempts,
-                    segment_free=segment_free,
+                    segment_free=segment_free, replay=n < len(kept),
                 )
             except ompl_planner.PlanningError as exc:
                 sys.stderr.write(f"{PLANNING_FAILED}: from {a} to {b}: {exc}\n")
                 sys.exit(1)
+            if n < len(kept):
+                pts = kept[n]
+            elif keep is not None:
+                keep.write(json.dumps({"pair": f"{a}>{b}", "path": pts}) + "\n")
+                keep.flush()
             out[f"{a}>{b}"] = pts
             if progress:
                 print(PROGRESS_LINE, file=sys.stderr, flush=True)
+    finally:
+        if keep is not None:
+            keep.close()
     return out
 
 
 class _PlanningJob:
-    """One footprint's planning process, started: its stderr read by a thread of its own."""
+    """One footprint's planning process, started: its stderr and stdout read by threads."""
 
     def __init__(self, world: World, clearance_m: float, settings: PlannerSettings, seed: int,
-                 bar=None) -> None:
+                 bar=None, partial: Path | None = None) -> None:
         # A separate interpreter (not multiprocessing's spawn, which re-imports the caller's
         # main script): OMPL's RNG is seeded once per process, and its exit-time noise stays
         # out of ours.
         job = {
             "world": dict(world.data), "source": world.source_file, "clearance_m": clearance_m,
             "settings": settings.__dict__, "seed": seed, "progress": bar is not None,
+            "partial": str(partial) if partial is not None else None,
         }
         self.world = world
         self.bar = bar
@@ -153,9 +191,13 @@ class _PlanningJob:
             [sys.executable, "-m", "amarl_sim.planning.options"], stdin=subprocess.PIPE,
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
-        # A thread of its own: stderr and stdout are both pipes, and a full one blocks the child.
+        # A thread for each: stderr and stdout are both pipes, and a full one blocks the child.
         self.reader = threading.Thread(target=self._read_stderr, daemon=True)
         self.reader.start()
+        self.out: list[str] = []
+        self.out_reader = threading.Thread(target=lambda: self.out.append(self.proc.stdout.read()),
+                                           daemon=True)
+        self.out_reader.start()
         self.proc.stdin.write(json.dumps(job))
         self.proc.stdin.close()
 
@@ -167,12 +209,17 @@ class _PlanningJob:
             elif not line.startswith("nanobind"):
                 self.errors.append(line.rstrip("\n"))
 
+    def done(self) -> bool:
+        """Whether the process has ended and its output is read."""
+        return self.proc.poll() is not None and not self.out_reader.is_alive()
+
     def result(self) -> dict:
         """Wait for the process; its paths, or the named error of a world that cannot be
         planned."""
-        out = self.proc.stdout.read()
         self.proc.wait()
+        self.out_reader.join()
         self.reader.join()
+        out = self.out[0] if self.out else ""
         if self.proc.returncode != 0:
             failed = [ln for ln in self.errors if ln.startswith(PLANNING_FAILED)]
             if failed:  # the world's fault, not the program's: name the two places
@@ -187,6 +234,7 @@ class _PlanningJob:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait()
+        self.out_reader.join(5)  # the pipe ends with the process
         self.proc.stdout.close()
 
 
@@ -248,6 +296,11 @@ def plan_options_for(
     return out
 
 
+def partial_file(cache_file: Path) -> Path:
+    """Where a planning process keeps the paths of ``cache_file``'s entry as it plans them."""
+    return cache_file.with_name(f"{cache_file.stem}.partial.jsonl")
+
+
 def _plan_cold(world: World, settings: PlannerSettings, cold: dict[str, tuple[str, float, Path]],
                raw: dict[str, dict], progress: bool) -> None:
     """Plan each footprint of ``cold`` (cache key -> type, clearance, cache file) in its own
@@ -267,10 +320,17 @@ def _plan_cold(world: World, settings: PlannerSettings, cold: dict[str, tuple[st
                 bar = tqdm(total=n * (n - 1) // 2, desc=what, unit="path", mininterval=0,
                            position=position)
                 bars.append(bar)
-            jobs[key] = _PlanningJob(world, clearance, settings, seed, bar)
-        for key, job in jobs.items():
-            raw[key] = job.result()
-            write_text_atomic(cold[key][2], json.dumps(raw[key]))
+            jobs[key] = _PlanningJob(world, clearance, settings, seed, bar,
+                                     partial_file(cold[key][2]))
+        # Each footprint is cached as soon as its process ends, so that a stop keeps it.
+        waiting = dict(jobs)
+        while waiting:
+            for key in [k for k, job in waiting.items() if job.done()]:
+                raw[key] = waiting.pop(key).result()
+                write_text_atomic(cold[key][2], json.dumps(raw[key]))
+                partial_file(cold[key][2]).unlink(missing_ok=True)
+            if waiting:
+                time.sleep(0.1)
     finally:
         for job in jobs.values():  # an error or an interrupt: no planner outlives the call
             job.kill()
@@ -292,6 +352,7 @@ if __name__ == "__main__":
     _out = _plan_all(
         _job["world"], _job["source"], _job["clearance_m"],
         PlannerSettings(**_job["settings"]), _job["seed"], bool(_job.get("progress")),
+        _job.get("partial"),
     )
     sys.stdout.write(json.dumps(_out))
     sys.stdout.flush()
