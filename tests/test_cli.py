@@ -215,6 +215,10 @@ def test_a_bundled_map_without_its_papers_fleet_is_told_which_that_is() -> None:
     assert fleet_hint("B", "runner,runner,scutum") is None
     assert fleet_hint("C", "runner,runner") is None
     assert fleet_hint("worlds/map_b.yaml", "runner,runner") is None  # a file: no paper fleet
+    # Map E, beyond the paper: the six robots it is laid out for.
+    six = "runner,runner,runner,runner,scutum,scutum"
+    assert fleet_hint("E", "runner,runner") == f"map E is laid out for the fleet {six}: --fleet {six}"
+    assert fleet_hint("E", six) is None
 
 
 def test_demo_runs_end_to_end_and_says_where_everything_is(tmp_path: Path, plant_c) -> None:

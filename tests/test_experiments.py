@@ -170,3 +170,18 @@ def test_a_grid_summary_names_the_runs_its_monitor_stopped(tmp_path):
     assert "seed1" not in text.split("stopped before")[1]
     assert _methods_title(["amarl", "amarl-shield"]) == "AMARL against AMARL + shield"
     assert _methods_title(["rl", "amarl", "amarl-shield"]) == "RL, AMARL and AMARL + shield"
+
+
+def test_map_e_settings_file_holds_its_fleet_and_both_learners():
+    from amarl_sim.experiments.reproduce import ReproduceConfig, grid_fleet
+
+    six = "runner,runner,runner,runner,scutum,scutum"
+    cfg = load_config(EXPERIMENTS / "map_e.yaml")
+    assert (cfg.world, cfg.fleet, cfg.learners) == ("E", six, ("iql", "wolf_phc"))
+    assert cfg.methods == ("rl", "amarl", "amarl-shield") and cfg.out == "runs/map_e"
+    assert reproduce_config(_args("--config", str(EXPERIMENTS / "map_e.yaml"))) == cfg
+    # Without a fleet, a grid on Map E takes the six robots it is laid out for; the paper's
+    # maps keep their own.
+    assert grid_fleet(ReproduceConfig(world="E")) == six
+    assert grid_fleet(ReproduceConfig(world="B")) == "runner,runner,scutum"
+    assert grid_fleet(ReproduceConfig(world="worlds/map_e.yaml")) == "runner,runner"
