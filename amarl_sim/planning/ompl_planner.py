@@ -23,6 +23,13 @@ PLANNERS: dict[str, Callable] = {
     "prm": og.PRM,
 }
 
+#: Where no attempt finds a path within ``max_iterations``, the attempts are made again with
+#: the budget times each of these, in turn (long legs through several doors in series, on a
+#: plant of Map E's size, miss in about half the attempts at the first budget: a miss is a
+#: tenth of a second). A world every leg of which is found at the first budget never reaches
+#: them, so its paths are those planned before they were added, draw for draw.
+BUDGET_ESCALATION = (4, 16)
+
 _seeded = False
 
 
@@ -50,6 +57,7 @@ def plan(
     max_iterations: int = 20000,
     attempts: int = 4,
     segment_free: Callable[[Point, Point], bool] | None = None,
+    replay: bool = False,
 ) -> list[Point]:
     """Plan a simplified collision-free polyline from ``start`` to ``goal``.
 
@@ -65,9 +73,16 @@ def plan(
         segment_free: a fast whole-segment validity test; when given, paths are simplified
             by :func:`shortcut` with it instead of OMPL's simplifier, whose per-state Python
             callbacks dominate the planning time.
+        replay: draw from OMPL's random stream what planning this pair draws, and no more:
+            its solves and each found path's simplifier (whose shortcuts use a generator of
+            its own, seeded from the stream when it is made); return ``[]``. The string
+            pulling and shortcuts, nine tenths of the time, draw nothing from the stream, so
+            a process that replays the pairs planned before it was stopped and plans the
+            rest gets the paths an unstopped one gets. Needs ``segment_free``.
 
     Raises:
-        PlanningError: when no attempt finds an exact solution.
+        PlanningError: when no attempt finds an exact solution, at the budget or at any of
+            :data:`BUDGET_ESCALATION`'s larger ones.
     """
     if planner not in PLANNERS:
         raise ValueError(f"unknown planner {planner!r}; use one of {', '.join(PLANNERS)}")
@@ -89,12 +104,18 @@ def plan(
     ss.setStartAndGoalStates(s0, s1)
     ss.setPlanner(PLANNERS[planner](ss.getSpaceInformation()))
     ss.setup()
+    if replay and segment_free is None:
+        raise ValueError("a replay needs segment_free (it skips what that path draws)")
     best: list[Point] | None = None
     best_len = math.inf
-    for _ in range(attempts):
+    replayed = False
+    budgets = [max_iterations * k for k in (1, *BUDGET_ESCALATION)]
+    for attempt in range(attempts * len(budgets)):
+        if attempt % attempts == 0 and (best is not None or replayed):
+            break  # a round of attempts found a path: no larger budget
         ss.getPlanner().clear()
         ss.getProblemDefinition().clearSolutionPaths()
-        budget = [max_iterations]
+        budget = [budgets[attempt // attempts]]
 
         def out_of_budget(budget: list[int] = budget) -> bool:
             budget[0] -= 1
@@ -106,6 +127,10 @@ def plan(
         )
         ss.solve(ptc)
         if not ss.haveExactSolutionPath():
+            continue
+        if replay:
+            og.PathSimplifier(ss.getSpaceInformation())  # its generator's seed, drawn
+            replayed = True
             continue
         path = ss.getSolutionPath()
         pulled: list[Point] | None = None
@@ -136,9 +161,12 @@ def plan(
         length = sum(math.dist(pts[i], pts[i + 1]) for i in range(len(pts) - 1))
         if length < best_len:
             best, best_len = pts, length
+    if replay and replayed:
+        return []
     if best is None:
         raise PlanningError(
-            f"no path from {start} to {goal} in {attempts} x {max_iterations} iterations"
+            f"no path from {start} to {goal} in {attempts} attempts each of "
+            f"{', '.join(str(b) for b in budgets)} iterations"
         )
     # The attempts pick the way round (which doors); pulling the winner taut finishes it.
     return taut(best, segment_free) if segment_free is not None else best
