@@ -2,15 +2,15 @@
 # Scutums; Independent-Q and WoLF-PHC as RL, as AMARL and as AMARL with the runtime shield.
 # Read by `amarl reproduce --config experiments/map_e.yaml` (flags given there replace these
 # fields). Its allocation needs the compositional synthesis (the default encoding of 6 robots x
-# 24 points is refused before it starts, docs/scale.md), which reproduce does not choose yet:
-# synthesise it into the grid's folder first, where the grid reads it,
-#   amarl synth E --fleet runner,runner,runner,runner,scutum,scutum --encoding compositional \
-#       --workers 2 --out runs/map_e/synthesis
-# Cold, planning and calibration take about an hour on 2 busy cores (docs/scale.md, Map E).
+# 24 points is refused before it starts, docs/scale.md). Cold, planning and calibration take
+# about an hour on 2 busy cores (docs/scale.md, Map E); on today's calibration Map E has no
+# safe allocation (six robots' traffic: docs/scale.md), so the grid stops with exit 3 after
+# the synthesis, naming why.
 world: E
 fleet: [runner, runner, runner, runner, scutum, scutum]
 learners: [iql, wolf_phc]
 methods: [rl, amarl, amarl-shield]
+encoding: compositional
 seeds: 5
 episodes: 200
 workers: 2

@@ -201,6 +201,7 @@ def test_map_e_settings_file_holds_its_fleet_and_both_learners():
     cfg = load_config(EXPERIMENTS / "map_e.yaml")
     assert (cfg.world, cfg.fleet, cfg.learners) == ("E", six, ("iql", "wolf_phc"))
     assert cfg.methods == ("rl", "amarl", "amarl-shield") and cfg.out == "runs/map_e"
+    assert cfg.encoding == "compositional"  # the default encoding is refused at its size
     assert reproduce_config(_args("--config", str(EXPERIMENTS / "map_e.yaml"))) == cfg
     # Without a fleet, a grid on Map E takes the six robots it is laid out for; the paper's
     # maps keep their own.
