@@ -237,8 +237,11 @@ def plot_map(world: str, groups: dict[str, dict], max_risk: float, path: Path) -
         top.grid(alpha=0.3)
         bottom.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8, loc="lower right")
-    fig.suptitle(f"solid: deep learners ({SEEDS} seeds); dashed: tabular (the paper's grid, 5 seeds); "
-                 "dotted red: the risk bound", fontsize=9)
+    deep_seeds = sorted({len(c["success"]) for k, c in groups.items() if k[0] in DEEP})
+    seeds = "-".join(map(str, (deep_seeds[0], deep_seeds[-1]) if len(deep_seeds) > 1
+                         else deep_seeds)) or "0"
+    fig.suptitle(f"solid: deep learners ({seeds} seed(s) each, mean); dashed: tabular (the "
+                 "paper's grid, 5 seeds, mean); dotted red: the risk bound", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
