@@ -165,3 +165,16 @@ def exit_if_asked(episodes_done: int) -> None:
     except FileExistsError:
         return
     os._exit(TEST_EXIT_STATUS)
+
+
+def episode_may_start(runtime: Any, episode: int) -> bool:
+    """Whether a training loop runs ``episode``, given the run's runtime assurance
+    (``amarl_sim.runtime.assurance``, or None): not once the run has stopped for want of a
+    safe allocation (a resumed run that had stopped, too); else the runtime's scenario and
+    monitor act before it, and a door shut and re-planned with nothing safe stops it there."""
+    if runtime is None:
+        return True
+    if runtime.stopped:
+        return False
+    runtime.before_episode(episode)
+    return not runtime.stopped

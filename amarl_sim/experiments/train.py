@@ -40,6 +40,7 @@ from amarl_sim.experiments.run_records import (  # noqa: F401 (TEST_EXIT_*: the 
     TEST_EXIT_STATUS,
     EpisodeRecords,
     check_observation_version,
+    episode_may_start,
     exit_if_asked,
     say_resuming,
 )
@@ -340,12 +341,8 @@ def _train_options(cfg: TrainConfig, out: Path, plant, env: PatrolEnv,
     with records:
         recent: list[bool] = []  # successes since this call started, for the progress bar
         for ep in range(start, cfg.episodes):
-            if runtime is not None and runtime.stopped:
-                break  # resumed after the run had stopped: no safe allocation left
-            if runtime is not None:
-                runtime.before_episode(ep)
-                if runtime.stopped:
-                    break  # re-planned after a door shut, and nothing is safe: stay home
+            if not episode_may_start(runtime, ep):
+                break  # no safe allocation left: the team stays home
             t0 = time.perf_counter()
             required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
             report = run_episode(env, learner, ep, seed=cfg.seed * RUN_SEED_STRIDE + ep,

@@ -40,6 +40,7 @@ from amarl_sim.experiments.checks import read_checkpoint
 from amarl_sim.experiments.run_records import (
     EpisodeRecords,
     check_observation_version,
+    episode_may_start,
     exit_if_asked,
     say_resuming,
 )
@@ -171,12 +172,8 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
     frames, t_start, recent = 0, time.perf_counter(), []
     with records:
         for ep in range(start, cfg.episodes):
-            if runtime is not None and runtime.stopped:
-                break  # resumed after the run had stopped: no safe allocation left
-            if runtime is not None:
-                runtime.before_episode(ep)
-                if runtime.stopped:
-                    break  # re-planned after a door shut, and nothing is safe: stay home
+            if not episode_may_start(runtime, ep):
+                break  # no safe allocation left: the team stays home
             t0 = time.perf_counter()
             required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
             learner.begin_episode(ep)
