@@ -335,6 +335,7 @@ def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episod
     }
     models: set = set()
     commits: dict[str, set] = {"deep": set(), "tabular": set()}
+    codes: dict[str, set] = {"deep": set(), "tabular": set()}
     for world in maps:
         mission = map_mission(Path(f"map_{world.lower()}"))
         targets = len(load_world(world_path(world), check_reachability=False).point_names) + 1
@@ -348,6 +349,7 @@ def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episod
             for r in runs:
                 models.add(r["meta"]["model_version"])
                 commits[kind].add(r["meta"]["commit"])
+                codes[kind].add(r["meta"]["code_version"])
             figures[f"{learner}/{method}"] = {
                 "learner": learner, "method": method, "kind": kind,
                 **summarise(runs, mission.max_risk, mission.min_battery_pct, targets),
@@ -362,6 +364,7 @@ def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episod
                               "figure": png.name}
     res["plant_models"] = sorted(models)
     res["made_at_commits"] = {k: sorted(v) for k, v in commits.items()}
+    res["code_versions"] = {k: sorted(v) for k, v in codes.items()}
     if speed_episodes > 0:
         res["speed"] = {"map": speed_map, "episodes": speed_episodes,
                         "frames_per_s": speed(ctx, speed_map, speed_episodes)}
@@ -387,7 +390,8 @@ def write_results(res: dict, stem: Path) -> None:
         f"run, masked to the allocation of the paper's grid (staged synthesis); the tabular "
         f"rows are the paper's grid (5 seeds x 200 episodes). Plant model(s) "
         f"{', '.join(map(str, res['plant_models']))}; deep runs made at commit(s) "
-        f"{', '.join(res['made_at_commits']['deep'])} (the tabular grid's parts at "
+        f"{', '.join(res['made_at_commits']['deep'])}, code version(s) "
+        f"{', '.join(res.get('code_versions', {}).get('deep', []))} (the tabular grid's parts at "
         f"{len(res['made_at_commits']['tabular'])} commits of the rerun, "
         f"`benchmarks/staging/grid/`); results written at {res['commit']} on "
         f"{res['machine']}; torch {res['versions']['torch']}, torchrl "
@@ -448,6 +452,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="git add and commit each run's staging folder as it finishes")
     ap.add_argument("--only", default=None, help="the parts whose names start so (deep/C)")
     ap.add_argument("--dry-run", action="store_true", help="list what is done and left")
+    ap.add_argument("--keep-code-stale", action="store_true",
+                    help="keep the runs whose only difference from now is the code version "
+                         "(their plant model, settings and synthesis unchanged); the results "
+                         "name every code version")
     ap.add_argument("--no-results", action="store_true", help="make runs; write no results")
     ap.add_argument("--results-only", action="store_true",
                     help="the results from the staged runs, making none")
@@ -461,7 +469,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         ap.error(f"--maps: {', '.join(unknown)} not among {', '.join(MAPS)}")
     ctx = pa.Context(workers=args.workers, commit_parts=args.commit_parts,
-                     factory="deep_marl:deep_parts")
+                     factory="deep_marl:deep_parts", keep_code_stale=args.keep_code_stale)
     parts = deep_parts(ctx, maps)
     if args.dry_run:
         print(pa.dry_run(ctx, [p for p in parts if not args.only or p.name.startswith(args.only)],

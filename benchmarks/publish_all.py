@@ -102,6 +102,10 @@ class Context:
     log: Callable[[str], None] = field(default=lambda s: print(s, flush=True))
     #: ``module:function`` that gives the parts in a worker process (default: :func:`all_parts`).
     factory: str = ""
+    #: Keep as done a part whose only difference from now is the code version (its plant
+    #: model, settings, upstream parts and files unchanged): for a long rerun that goes on
+    #: after code changes its records do not depend on. The results name every code version.
+    keep_code_stale: bool = False
 
     def __post_init__(self) -> None:
         if self.model_version is None:
@@ -201,21 +205,26 @@ def state(ctx: Context, part: Part) -> State:
     reasons = []
     if meta.get("model_version") != now["model_version"]:
         reasons.append(f"plant model {meta.get('model_version')}, now {now['model_version']}")
+    code_only = ""
     if meta.get("code_version") != now["code_version"]:
-        reasons.append(f"code {meta.get('code_version')}, now {now['code_version']}")
+        code_only = f"code {meta.get('code_version')}, now {now['code_version']}"
+        if not ctx.keep_code_stale:
+            reasons.append(code_only)
     if meta.get("settings") != now["settings"]:
         reasons.append("other settings")
     for name in part.after:
         if meta.get("after", {}).get(name) != now["after"][name]:
             reasons.append(f"{name} changed")
-    if not reasons and meta.get("input_key") != input_key(now):
+    if not reasons and not code_only and meta.get("input_key") != input_key(now):
         reasons.append("other inputs")
     for rel, digest in meta.get("files", {}).items():
         path = folder / rel
         if not path.is_file() or _sha(path.read_bytes()) != digest:
             reasons.append(f"{rel} missing or changed")
             break
-    return State("stale", "; ".join(reasons)) if reasons else State("done")
+    if reasons:
+        return State("stale", "; ".join(reasons))
+    return State("done", f"kept: {code_only}" if code_only else "")
 
 
 # ---------------------------------------------------------------------------------- make

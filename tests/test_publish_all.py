@@ -76,6 +76,24 @@ def test_a_stale_part_is_made_again_and_a_docs_change_makes_nothing(repo: Path) 
     assert pa.state(ctx, parts[1]) == pa.State("stale", "b.md missing or changed")
 
 
+def test_keep_code_stale_keeps_a_part_changed_only_in_code(repo: Path) -> None:
+    (make_a, made_a), (make_b, _) = _writer("alpha"), _writer("beta")
+    parts = _parts(make_a, make_b)
+    pa.run(_ctx(repo), parts)
+    (repo / "src" / "a.py").write_text("A = 2\n")
+    ctx = _ctx(repo)
+    ctx.keep_code_stale = True
+    st = pa.state(ctx, parts[0])
+    assert st.status == "done" and st.why.startswith("kept: code ")
+    assert pa.run(ctx, parts) == [] and made_a == ["a"]
+    # Anything else than the code still makes it again: an edited file, another model.
+    (repo / pa.STAGING_DIR / "a" / "a.md").write_text("edited\n")
+    assert pa.state(ctx, parts[0]) == pa.State("stale", "a.md missing or changed")
+    ctx6 = _ctx(repo, model=6)
+    ctx6.keep_code_stale = True
+    assert pa.state(ctx6, parts[1]).why.startswith("plant model 7, now 6")
+
+
 def test_a_part_of_another_model_version_blocks_the_swap(repo: Path) -> None:
     (make_a, _), (make_b, made_b) = _writer("alpha"), _writer("beta")
     parts = _parts(make_a, make_b)
