@@ -8,6 +8,8 @@ and runs the physics with seed ``k``: the same arguments give the same missions.
 
     python benchmarks/traffic.py                      # C (2 runners), A (runner, scutum), B (3 robots): 40 each
     python benchmarks/traffic.py --cases C:runner,runner:10 --workers 2 --out /tmp/t
+    python benchmarks/traffic.py --cases E:runner,runner,runner,runner,scutum,scutum:120:3 \
+        --out benchmarks/results/traffic_e          # Map E's whole fleet, 3 points per robot
 
 Reported per case: missions that succeeded, failed options by reason, robot-robot contacts
 and stalls, and the failed missions' routes, so that each one can be replayed with
@@ -76,7 +78,13 @@ def run_mission(world: str, fleet: str, legs: int, seed: int) -> dict:
 
 
 def run_case(spec: str, legs: int, workers: int) -> dict:
-    world, fleet, n = spec.split(":")
+    """One ``WORLD:FLEET:MISSIONS[:LEGS]`` case (``LEGS`` overrides ``legs``: a large plant's
+    random routes of six points run a battery empty before any traffic matters)."""
+    fields = spec.split(":")
+    if len(fields) not in (3, 4):
+        raise SystemExit(f"--cases: {spec!r} is not WORLD:FLEET:MISSIONS[:LEGS]")
+    world, fleet, n = fields[:3]
+    legs = int(fields[3]) if len(fields) == 4 else legs
     load_plant(world, fleet)  # plan (or read) the paths once, before the pool starts
     args = [(world, fleet, legs, k) for k in range(int(n))]
     if workers > 1:
@@ -88,6 +96,7 @@ def run_case(spec: str, legs: int, workers: int) -> dict:
     return {
         "world": world,
         "fleet": fleet,
+        "legs": legs,
         "missions": len(missions),
         "succeeded": sum(m["success"] for m in missions),
         "failed_options_by_reason": dict(sorted(reasons.items())),
@@ -113,8 +122,10 @@ def render(res: dict) -> str:
     ]
     for c in res["cases"]:
         why = ", ".join(f"{k}: {v}" for k, v in c["failed_options_by_reason"].items()) or "none"
+        world = c["world"] if c.get("legs", res["legs"]) == res["legs"] else (
+            f"{c['world']} ({c['legs']} points per robot)")
         lines.append(
-            f"| {c['world']} | {c['fleet']} | {c['missions']} | **{c['succeeded']}** | {why} | "
+            f"| {world} | {c['fleet']} | {c['missions']} | **{c['succeeded']}** | {why} | "
             f"{c['contacts']} | {c['stalls']} ({c['missions_with_stalls']}) | {c['sim_time_s']} |"
         )
     for c in res["cases"]:
@@ -139,7 +150,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
         "--cases", default=DEFAULT_CASES,
-        help="WORLD:FLEET:MISSIONS, separated by ';'",
+        help="WORLD:FLEET:MISSIONS[:LEGS], separated by ';' (LEGS: this case's --legs)",
     )
     parser.add_argument("--legs", type=int, default=6, help="patrol points per robot and mission")
     parser.add_argument("--workers", type=int, default=2, help="processes")

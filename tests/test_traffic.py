@@ -203,3 +203,47 @@ def _assert_every_robot_finishes(plant, routes: dict[str, list[str]], seed: int)
     for rid, r in report["robots"].items():
         assert r["success"], (rid, r["failure"])
         assert [o["target"] for o in r["options"]] == routes[rid]
+
+
+class _StraightPaths:
+    """Option paths without planning: the depot, the spine's door to corridor 1, the target."""
+
+    def __init__(self, world) -> None:
+        self.world = world
+
+    def path(self, a: str, b: str) -> list:
+        # As planned on Map E: from the depot straight east through the door at (3, 11).
+        return [self.world.locations[a].at, (23.1, 10.5), self.world.locations[b].at]
+
+
+def test_a_robot_far_from_the_depot_joins_its_path_without_crossing_a_wall() -> None:
+    """Six robots line up along Map E's 3 m spine, their outer slots 2.25 m from the depot:
+    the path's second vertex lies beyond the spine's wall from there. The robot drives to
+    where a straight, wall-free line joins the path (it used to head straight for that vertex
+    and push against the wall until its option timed out)."""
+    from amarl_sim.plant import read_plant_files
+    from amarl_sim.sim.mission import MissionSim
+
+    files = read_plant_files("E", "runner,runner,runner,runner,scutum,scutum")
+    world, fleet = files.world, files.fleet
+    paths = {t.name: _StraightPaths(world) for t in fleet.types}
+    ms = MissionSim(world, fleet, paths, seed=0)
+    try:
+        cmap = world.clearance_map()
+        far = max(ms.robots.values(), key=lambda r: math.dist(r.slot, world.depot.at))
+        assert math.dist(far.slot, world.depot.at) > 2.0
+        ms.start_option(far.rid, "p23")
+        path = far.ctrl.path
+        radius = fleet.type_of(far.rid).footprint_radius_m
+        join = path[: path.index((23.1, 10.5)) + 1]  # up to the vertex in the corridor
+        assert len(join) >= 3  # not straight for it: first to a point it sees
+        for a, b in zip(join, join[1:], strict=False):
+            assert segment_is_free(a, b, cmap, radius), (a, b)
+        # Every robot of the fleet, wherever its slot, gets a wall-free way out.
+        for r in ms.robots.values():
+            if r.rid != far.rid:
+                ms.start_option(r.rid, "p23")
+                rad = fleet.type_of(r.rid).footprint_radius_m
+                assert segment_is_free(r.ctrl.path[0], r.ctrl.path[1], cmap, rad)
+    finally:
+        ms.close()
