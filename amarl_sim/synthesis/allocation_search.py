@@ -353,6 +353,28 @@ def search_allocations(
             best[0] = obj
             best[1] = {rid: tuple(shares[r]) for r, (rid, _) in enumerate(robots)}
 
+    def assign(r: int, k: int, p: str, closes: bool, cost: tuple) -> tuple:
+        """Give stage ``k``'s point ``p`` to robot ``r`` (closing its route or not) at
+        ``cost`` (risk, energy, success, battery units); what it was before, for
+        :func:`restore`."""
+        old = (first[r], last[r], closed[r], units[r], c_risk[r], c_energy[r],
+               f_risk[r], f_energy[r])
+        if first[r] < 0:
+            first[r] = k
+        last[r] = k
+        closed[r] = closes
+        units[r] += cost[3]
+        c_risk[r] += cost[0]
+        c_energy[r] += cost[1]
+        floor = floors[(types[r], p)]
+        f_risk[r] += floor[0]
+        f_energy[r] += floor[1]
+        return old
+
+    def restore(r: int, old: tuple) -> None:
+        (first[r], last[r], closed[r], units[r], c_risk[r], c_energy[r],
+         f_risk[r], f_energy[r]) = old
+
     def visit(k: int, prob: float, e_risk: float, e_energy: float, lb: float) -> None:
         nonlocal nodes, stopped, open_bound
         if stopped:
@@ -419,23 +441,11 @@ def search_allocations(
                 children.append((r, closes, cost))
         scored = []
         for r, closes, cost in children:
-            old = (first[r], last[r], closed[r], units[r], c_risk[r], c_energy[r],
-                   f_risk[r], f_energy[r])
-            if first[r] < 0:
-                first[r] = k
-            last[r] = k
-            closed[r] = closes
-            units[r] += cost[3]
-            c_risk[r] += cost[0]
-            c_energy[r] += cost[1]
-            floor = floors[(types[r], p)]
-            f_risk[r] += floor[0]
-            f_energy[r] += floor[1]
+            old = assign(r, k, p, closes, cost)
             done = sum(c_risk)
             rest_lb = future(k) if not (closes and to_come == 0) else 0.0
             if rest_lb == math.inf:
-                (first[r], last[r], closed[r], units[r], c_risk[r], c_energy[r],
-                 f_risk[r], f_energy[r]) = old
+                restore(r, old)
                 continue
             if expected:
                 child_lb = e_risk + prob * cost[0] + prob * cost[2] * prob_rest[k + 1] * rest_lb
@@ -443,8 +453,7 @@ def search_allocations(
             else:
                 child_lb = done + rest_lb
                 ok = child_lb <= bound + _TOL  # the envelope is at least the route
-            (first[r], last[r], closed[r], units[r], c_risk[r], c_energy[r],
-             f_risk[r], f_energy[r]) = old
+            restore(r, old)
             if ok:
                 scored.append((child_lb, r, closes, cost))
         scored.sort(key=lambda s: s[0])
@@ -454,24 +463,12 @@ def search_allocations(
             if stopped:
                 open_bound = min(open_bound, child_lb)
                 continue
-            old = (first[r], last[r], closed[r], units[r], c_risk[r], c_energy[r],
-                   f_risk[r], f_energy[r])
-            if first[r] < 0:
-                first[r] = k
-            last[r] = k
-            closed[r] = closes
-            units[r] += cost[3]
-            c_risk[r] += cost[0]
-            c_energy[r] += cost[1]
-            floor = floors[(types[r], p)]
-            f_risk[r] += floor[0]
-            f_energy[r] += floor[1]
+            old = assign(r, k, p, closes, cost)
             shares[r].append(p)
             visit(k + 1, prob * cost[2], e_risk + prob * cost[0], e_energy + prob * cost[1],
                   child_lb)
             shares[r].pop()
-            (first[r], last[r], closed[r], units[r], c_risk[r], c_energy[r],
-             f_risk[r], f_energy[r]) = old
+            restore(r, old)
 
     visit(0, 1.0, 0.0, 0.0, 0.0)
     objective, found = best
