@@ -108,12 +108,18 @@ def run_case(spec: str, legs: int, workers: int) -> dict:
     }
 
 
+def _legs(res: dict) -> int | str:
+    """The points per robot of every case, where they agree; else "a case's number of"."""
+    legs = {c.get("legs", res["legs"]) for c in res["cases"]}
+    return legs.pop() if len(legs) == 1 else "a case's number of"
+
+
 def render(res: dict) -> str:
     lines = [
         "# Traffic: random free-roaming missions",
         "",
         f"`{res['command']}` — Python {platform.python_version()}, {res['machine']}; "
-        f"{res['elapsed_s']:.0f} s in all. Each robot: {res['legs']} random patrol points "
+        f"{res['elapsed_s']:.0f} s in all. Each robot: {_legs(res)} random patrol points "
         "(never the same twice in a row), then the depot; all robots start together.",
         "",
         "| world | fleet | missions | succeeded | failed options (reason: count) | contacts | "
@@ -122,8 +128,8 @@ def render(res: dict) -> str:
     ]
     for c in res["cases"]:
         why = ", ".join(f"{k}: {v}" for k, v in c["failed_options_by_reason"].items()) or "none"
-        world = c["world"] if c.get("legs", res["legs"]) == res["legs"] else (
-            f"{c['world']} ({c['legs']} points per robot)")
+        world = c["world"] if len({k.get("legs", res["legs"]) for k in res["cases"]}) == 1 else (
+            f"{c['world']} ({c.get('legs', res['legs'])} points per robot)")
         lines.append(
             f"| {world} | {c['fleet']} | {c['missions']} | **{c['succeeded']}** | {why} | "
             f"{c['contacts']} | {c['stalls']} ({c['missions_with_stalls']}) | {c['sim_time_s']} |"

@@ -7,6 +7,7 @@ import math
 import pytest
 
 from amarl_sim.geometry import segment_is_free
+from amarl_sim.sim.state import MissionRobot
 from amarl_sim.sim.traffic import (
     detour_path,
     dist_to_polyline,
@@ -217,10 +218,10 @@ class _StraightPaths:
 
 
 def test_a_robot_far_from_the_depot_joins_its_path_without_crossing_a_wall() -> None:
-    """Six robots line up along Map E's 3 m spine, their outer slots 2.25 m from the depot:
-    the path's second vertex lies beyond the spine's wall from there. The robot drives to
-    where a straight, wall-free line joins the path (it used to head straight for that vertex
-    and push against the wall until its option timed out)."""
+    """A robot 2.25 m north of Map E's depot in its 3 m spine (where the outer slot of six
+    robots in a row used to be): the path's second vertex lies beyond the spine's wall from
+    there. The robot drives to where a straight, wall-free line joins the path (it used to
+    head straight for that vertex and push against the wall until its option timed out)."""
     from amarl_sim.plant import read_plant_files
     from amarl_sim.sim.mission import MissionSim
 
@@ -230,8 +231,8 @@ def test_a_robot_far_from_the_depot_joins_its_path_without_crossing_a_wall() -> 
     ms = MissionSim(world, fleet, paths, seed=0)
     try:
         cmap = world.clearance_map()
-        far = max(ms.robots.values(), key=lambda r: math.dist(r.slot, world.depot.at))
-        assert math.dist(far.slot, world.depot.at) > 2.0
+        far = ms.robots["robot_5"]
+        far.last_xy = (world.depot.at[0], world.depot.at[1] + 2.25)
         ms.start_option(far.rid, "p23")
         path = far.ctrl.path
         radius = fleet.type_of(far.rid).footprint_radius_m
@@ -247,3 +248,64 @@ def test_a_robot_far_from_the_depot_joins_its_path_without_crossing_a_wall() -> 
                 assert segment_is_free(r.ctrl.path[0], r.ctrl.path[1], cmap, rad)
     finally:
         ms.close()
+
+
+def _slots(world_name: str, fleet_spec: str) -> tuple:
+    from amarl_sim.plant import read_plant_files
+    from amarl_sim.sim.mission import MissionSim
+
+    files = read_plant_files(world_name, fleet_spec)
+    paths = {t.name: _StraightPaths(files.world) for t in files.fleet.types}
+    ms = MissionSim(files.world, files.fleet, paths, seed=0)
+    try:
+        return files, [r.slot for r in ms.robots.values()], ms.traffic.dock_radius_m
+    finally:
+        ms.close()
+
+
+def test_every_robot_waits_at_the_depot_inside_the_docking_zone() -> None:
+    """The published fleets keep their row (their records depend on it); six robots in Map E's
+    3 m spine stand in a grid inside the dock, not in a 4.5 m row out of it in the others' way."""
+    _, c_slots, _ = _slots("C", "runner,runner")
+    assert c_slots == [(9.55, 6.0), (10.45, 6.0)]
+    _, b_slots, _ = _slots("B", "runner,runner,scutum")
+    assert b_slots == [(2.1, 11.0), (3.0, 11.0), (3.9, 11.0)]
+    files, e_slots, dock = _slots("E", "runner,runner,runner,runner,scutum,scutum")
+    depot, cmap = files.world.depot.at, files.world.clearance_map()
+    need = max(t.footprint_radius_m for t in files.fleet.types)
+    assert len(set(e_slots)) == 6
+    for s in e_slots:
+        assert math.dist(s, depot) + need <= dock
+        assert cmap.clearance(*s) >= need
+    for a in e_slots:
+        assert min(math.dist(a, b) for b in e_slots if b != a) >= 0.9 - 1e-9
+
+
+def test_a_knot_of_robots_that_keep_stepping_aside_is_untied_by_its_progress() -> None:
+    """Three robots each blocked by the next. Each stepped aside a moment ago (its wait just
+    restarted) but none came closer to its target for 10 s: the progress clock gives the knot
+    to the lowest index; the wait clock (fleets of three or fewer) does not."""
+    from amarl_sim.plant import read_plant_files
+    from amarl_sim.sim.controller import ControllerSettings
+    from amarl_sim.sim.state import Phase
+    from amarl_sim.sim.traffic import TrafficRules, TrafficSettings
+
+    now = [100.0]
+    for spec, clock, held in (("runner,runner,runner,runner", "auto", True),
+                              ("runner,runner,runner", "auto", False),
+                              ("runner,runner,runner", "progress", True)):
+        files = read_plant_files("E", spec)
+        robots = {}
+        for i, rid in enumerate(files.fleet.robot_ids):
+            r = MissionRobot(rid, i, files.fleet.types[i].name, None, None, (0.0, 0.0))
+            r.phase, r.mode = Phase.TRAVEL, "go"
+            r.wait_since, r.progress_t = now[0] - 1.0, now[0] - 10.0
+            robots[rid] = r
+        rules = TrafficRules(files.world, files.fleet, robots, TrafficSettings(knot_clock=clock),
+                             ControllerSettings(), lambda: now[0])
+        rules._blocked_by.update({"robot_0": "robot_1", "robot_1": "robot_2",
+                                  "robot_2": "robot_0"})
+        assert rules._holds_knot(robots["robot_0"]) is held, (spec, clock)
+        assert not rules._holds_knot(robots["robot_1"])  # not the lowest index
+    with pytest.raises(ValueError, match="knot_clock 'always'"):
+        TrafficSettings(knot_clock="always")

@@ -172,17 +172,42 @@ class MissionSim:
     # -- set-up -----------------------------------------------------------------------------
 
     def _depot_slots(self) -> list[Point]:
+        """The robots' places at the depot: a row (east-west, else north-south) where it lies
+        within the docking zone; else the most compact grid that does (a fleet of six in a
+        3 m spine: two columns of three), so that no robot waits at the depot outside it, in
+        the other robots' way with collisions on; else a row, wherever it fits."""
         n = len(self.fleet.types)
         cmap = self.world.clearance_map()
         dx, dy = self.world.depot.at
         need = max(t.footprint_radius_m for t in self.fleet.types)
+        gap = self.traffic.slot_spacing_m
+
+        def free(slots: list[Point]) -> bool:
+            return all(cmap.clearance(*s) >= need for s in slots)
+
+        def reach(slots: list[Point]) -> float:
+            return max(math.hypot(x - dx, y - dy) for x, y in slots) + need
+
+        rows = []
         for ax, ay in ((1.0, 0.0), (0.0, 1.0)):
-            slots = [
-                (dx + ax * (i - (n - 1) / 2) * self.traffic.slot_spacing_m,
-                 dy + ay * (i - (n - 1) / 2) * self.traffic.slot_spacing_m)
-                for i in range(n)
-            ]
-            if all(cmap.clearance(*s) >= need for s in slots):
+            rows.append([(dx + ax * (i - (n - 1) / 2) * gap, dy + ay * (i - (n - 1) / 2) * gap)
+                         for i in range(n)])
+        dock = self.traffic.dock_radius_m
+        for slots in rows:
+            if free(slots) and reach(slots) <= dock:
+                return slots
+        grids = []
+        for cols in range(2, n):
+            lines = -(-n // cols)
+            for across, along in ((cols, lines), (lines, cols)):
+                slots = [(dx + (i % across - (across - 1) / 2) * gap,
+                          dy + (i // across - (along - 1) / 2) * gap) for i in range(n)]
+                if free(slots) and reach(slots) <= dock:
+                    grids.append((reach(slots), cols, slots))
+        if grids:
+            return min(grids, key=lambda g: g[:2])[2]
+        for slots in rows:
+            if free(slots):
                 return slots
         raise ConfigError(self.world.source_file, "depot.at", f"no room for {n} robots side by "
                           "side at the depot", "move the depot into open floor")
@@ -236,6 +261,7 @@ class MissionSim:
         r.stall_ref, r.stall_t = r.last_xy, self.time_s
         r.mode, r.yield_to, r.refuge, r.rejoin = "go", None, None, False
         r.wait_since = None
+        r.best_left_m, r.progress_t = math.inf, self.time_s
         if target == r.location:
             # Staying put: an inspection at a patrol point, a short wait at the depot.
             self._arrive(r)
@@ -424,6 +450,11 @@ class MissionSim:
             r.phase = Phase.INSPECT
             r.inspect_left_s = self._dwell_s(r, r.target) if r.target != DEPOT else 0.0
             return
+        if self.rules.progress_clock:
+            tx, ty = self.world.locations[r.target].at
+            left = math.hypot(tx - x, ty - y)
+            if left < r.best_left_m - 0.5:
+                r.best_left_m, r.progress_t = left, self.time_s
         action = "go" if recovering else rules.decide(r, poses)
         if action not in ("wait", "back"):
             r.wait_since = None

@@ -85,6 +85,8 @@ class MissionRobot:
     refuge: Point | None = None
     hold_since: float = 0.0
     wait_since: float | None = None  # since when the robot has been waiting for another
+    best_left_m: float = float("inf")  # the least straight distance to its target so far
+    progress_t: float = 0.0  # when it last came 0.5 m closer to its target
     failure: str = ""
     options: list[OptionRecord] = field(default_factory=list)
     wheel_noise: float = 0.0  # relative spread of the wheel speeds about their command

@@ -20,13 +20,16 @@ travelling robot does about the others (``TrafficSettings`` holds their distance
   robot did not come past in all that time (it may be waiting for it), so it steps aside.
 - Three or more robots each waiting for the next (a junction reached from three sides), all
   for ``deadlock_s``: the lowest-index robot of the cycle holds the knot, and the robot in its
-  way steps aside for it as above; pairwise rules alone let such a knot re-form.
+  way steps aside for it as above; pairwise rules alone let such a knot re-form. In a fleet
+  of more than three, "for ``deadlock_s``" means come no closer to its target in that time,
+  whatever it did meanwhile (``TrafficSettings.knot_clock``).
 - A robot standing in the way (inspecting, waiting at a refuge, failed) is passed by a detour:
   two waypoints beside it, on the side with room, then back onto the path. Where there is no
   room, wait; a waiting robot whose refuge turned out to be in the way looks for another.
 - A robot standing at this robot's target is waited for.
 - Inside the depot's docking zone robot-robot collisions are off (the depot stands for
-  parallel charging bays) and robots leave it one at a time, in index order.
+  parallel charging bays) and robots leave it one at a time, in index order. The robots'
+  places at the depot lie inside it (a row, or for a large fleet a grid).
 
 Contacts (two footprints closer than 0.8 of their radii together) are counted here. The rules
 keep no physics: the mission switches the dock's collisions in the plant as they say.
@@ -265,6 +268,19 @@ class TrafficSettings:
         slot_spacing_m: spacing of the robots' start slots at the depot.
         stall_s: a robot that makes no progress for this long while driving is stalled.
         recover_s: a stalled robot backs off for this long, then drives back onto its path.
+        knot_clock: what a waiting cycle's members must all have done for ``deadlock_s``
+            before its lowest-index robot holds the knot: ``"wait"``, waited without a break;
+            ``"progress"``, come no closer to their targets, whatever they did meanwhile;
+            ``"auto"`` (the default), ``"progress"`` for a fleet of more than three robots
+            and ``"wait"`` for smaller ones. In a cycle of three or more, the pairwise rule
+            makes one member step aside every ``deadlock_s``, back onto its path a moment
+            later (the robot it made room for is held by another): each step aside restarts
+            its wait, so with ``"wait"`` the whole cycle had rarely waited that long at once,
+            and six robots at one door of Map E stayed knotted until their options timed
+            out. ``"wait"`` stays for the fleets of the published records (two and three
+            robots; plant model 7), whose runs it made: 3-cycles form there too (45 control
+            ticks in the 40 random missions of Map B's traffic benchmark) and another clock
+            could untie one sooner.
     """
 
     horizon_m: float = 1.0
@@ -275,6 +291,17 @@ class TrafficSettings:
     slot_spacing_m: float = 0.9
     stall_s: float = 4.0
     recover_s: float = 1.5
+    knot_clock: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.knot_clock not in ("auto", "wait", "progress"):
+            raise ValueError(f"knot_clock {self.knot_clock!r}: use 'auto', 'wait' or 'progress'")
+
+    def clock_for(self, robots: int) -> str:
+        """The knot clock a fleet of ``robots`` runs with (``"auto"`` resolved)."""
+        if self.knot_clock != "auto":
+            return self.knot_clock
+        return "progress" if robots > 3 else "wait"
 
 
 Poses = Mapping[str, tuple[float, float, float]]
@@ -311,6 +338,7 @@ class TrafficRules:
         self.world = world
         self.robots = robots
         self.settings = settings
+        self.progress_clock = settings.clock_for(len(robots)) == "progress"
         self.ctrl_settings = controller
         self._clock = clock
         self._radii = {
@@ -518,6 +546,10 @@ class TrafficRules:
         """Whether ``r`` has been waiting for another robot for more than ``seconds``."""
         return r.wait_since is not None and self._clock() - r.wait_since > seconds
 
+    def _no_progress(self, r: MissionRobot, seconds: float) -> bool:
+        """Whether ``r`` has come no closer to its target for more than ``seconds``."""
+        return self._clock() - r.progress_t > seconds
+
     def _holds_knot(self, r: MissionRobot) -> bool:
         """Whether ``r`` has right of way in a waiting cycle of three or more robots.
 
@@ -527,7 +559,8 @@ class TrafficRules:
         ``deadlock_s``, its lowest-index member holds the knot: the robot in its way steps
         aside for it, and the others follow in turn.
         """
-        if not self._waited(r, self.settings.deadlock_s):
+        held = self._no_progress if self.progress_clock else self._waited
+        if not held(r, self.settings.deadlock_s):
             return False
         cycle = [r]
         nxt = self._blocked_by.get(r.rid)
@@ -535,7 +568,7 @@ class TrafficRules:
             o = self.robots[nxt]
             if o in cycle or o.phase != Phase.TRAVEL or o.mode != "go":
                 return False
-            if not self._waited(o, self.settings.deadlock_s):
+            if not held(o, self.settings.deadlock_s):
                 return False
             cycle.append(o)
             nxt = self._blocked_by.get(nxt)
