@@ -85,3 +85,27 @@ def test_map_e_is_a_facility_scale_plant():
     assert len(strong) == 3
     for source in strong:
         assert min(math.dist(source.at, p.at) for p in world.patrol_points.values()) < 2.0
+
+
+def test_the_scaling_benchmarks_plants_validate_and_its_fit_recovers_exponents(tmp_path) -> None:
+    """benchmarks/scaling.py's sizes, 2 x 4 to 8 x 32, give valid worlds and fleets of the
+    size asked; its fit of c R^a K^b finds the exponents of rows made from them."""
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    if str(bench) not in sys.path:
+        sys.path.insert(0, str(bench))
+    import scaling
+
+    for robots, points in ((2, 4), (4, 12), (6, 24), (8, 32)):
+        gen, fleet = scaling.plant_settings(robots, points)
+        world = load_world(write_world(tmp_path / f"{gen.name}.yaml", gen),
+                           check_reachability=False)
+        assert len(world.point_names) == points and len(fleet.split(",")) == robots
+    rows = [{"robots": r, "points": k, "plan": {"cpu_s": 0.5 * r ** 1.0 * k ** 2.0}}
+            for r, k in ((2, 4), (2, 8), (3, 8), (4, 12), (6, 24))]
+    got = scaling.fit(rows, "plan", "cpu_s")
+    assert got["robots_exponent"] == pytest.approx(1.0, abs=0.01)
+    assert got["points_exponent"] == pytest.approx(2.0, abs=0.01)
+    assert scaling.fit(rows[:2], "plan", "cpu_s") is None  # one robot count: no fit
