@@ -418,6 +418,19 @@ def test_a_risk_alarm_re_derives_the_flagged_legs_and_changes_the_allocation() -
     assert res.allocation.completed_team_risk <= table.max_risk
 
 
+def test_a_re_synthesis_is_made_by_the_runs_encoding() -> None:
+    """A run synthesised compositionally re-synthesises compositionally: the same routes and
+    verified risk as the allocation encoding on the adapted table, its provenance saying so."""
+    table = _table()
+    alarm = Alarm(3, 40, "robot_1", "risk", 30, {n: [4.0, 5.0] for n in SCUTUM}, SCUTUM)
+    mono = resynthesise(table, [alarm]).allocation
+    comp = resynthesise(table, [alarm], encoding="compositional").allocation
+    assert comp.provenance.encoding == "compositional" != mono.provenance.encoding
+    assert {r.robot_id: r.points for r in comp.robots} == {r.robot_id: r.points
+                                                           for r in mono.robots}
+    assert comp.completed_team_risk == pytest.approx(mono.completed_team_risk, rel=1e-9)
+
+
 def test_an_energy_alarm_gives_the_robot_a_type_of_its_own() -> None:
     table = _table(robots=(("robot_0", "runner"), ("robot_1", "scutum"), ("robot_2", "runner")))
     alarm = Alarm(3, 40, "robot_0", "energy_pct", 30, {"runner:depot->p1": [1.5, 1.7, 1.6]},

@@ -332,9 +332,10 @@ def test_the_default_encoding_leaves_the_run_record_as_it_was() -> None:
     ({"encoding": "fast"}, "train: encoding: unknown synthesis encoding 'fast' (fix: use one "
                            "of: allocation, sortie, paper, compositional)"),
     ({"encoding": "compositional", "method": "rl"}, "RL synthesises no allocation"),
-    ({"encoding": "compositional", "monitor": True}, "re-synthesises with the allocation"),
 ])
 def test_a_bad_encoding_is_refused_by_name(kwargs: dict, words: str) -> None:
+    # the monitor's re-synthesis takes the run's encoding: with --monitor it is accepted
+    TrainConfig(world="C", method="amarl", encoding="compositional", monitor=True)
     with pytest.raises(ConfigError) as err:
         TrainConfig(**{"world": "C", "method": "amarl", **kwargs})
     assert err.value.field == "encoding" and words in str(err.value)

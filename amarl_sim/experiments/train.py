@@ -134,11 +134,6 @@ class TrainConfig:
             raise ConfigError("train", "encoding", f"RL synthesises no allocation: encoding "
                               f"{self.encoding!r} has nothing to do",
                               "use --method amarl or amarl-shield, or leave --encoding out")
-        if self.encoding != DEFAULT_ENCODING and self.monitor:
-            # the monitor's re-synthesis between episodes uses the allocation encoding
-            raise ConfigError("train", "encoding", f"the runtime monitor re-synthesises with the "
-                              f"allocation encoding, not {self.encoding}",
-                              "leave --encoding out with --monitor")
 
     @property
     def run_name(self) -> str:
@@ -522,7 +517,7 @@ def _runtime(cfg: TrainConfig, plant, env: PatrolEnv, out: Path, start: int, all
 
     folder = Path(cfg.allocation_file).parent if cfg.allocation_file else out / "synthesis"
     return from_run(cfg.scenario, cfg.monitor, env, plant, out, folder, alloc, cfg.episodes,
-                    start)
+                    start, cfg.encoding)
 
 
 def _episodes_done(out: Path) -> int:

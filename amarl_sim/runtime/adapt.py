@@ -241,25 +241,27 @@ class Resynthesis:
         return self.allocation is not None
 
 
-def resynthesise(table: AbstractionTable, alarms: list[Alarm], locator: Any = None) -> Resynthesis:
+def resynthesise(table: AbstractionTable, alarms: list[Alarm], locator: Any = None,
+                 encoding: str = "allocation") -> Resynthesis:
     """Adapt the table to the alarms (``locator``: see :func:`adapt_table`) and synthesise on
-    it (battery counters in 0.1 % units, as the plant synthesis)."""
+    it (battery counters in 0.1 % units, as the plant synthesis) by ``encoding``, the run's
+    own (``synthesis.synthesis_encodings()``)."""
 
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         change = adapt_table(table, alarms, locator)
     except _NoRobots as exc:
         return Resynthesis(None, None, time.perf_counter() - t0, str(exc))
-    return synthesise_change(change, t0, c0)
+    return synthesise_change(change, t0, c0, encoding)
 
 
 def synthesise_change(change: TableChange, t0: float | None = None,
-                      c0: float | None = None) -> Resynthesis:
-    """Storm's synthesis on an adapted table (battery counters in 0.1 % units); times count
-    from ``t0`` / ``c0`` (wall / CPU) where the adaptation began."""
+                      c0: float | None = None, encoding: str = "allocation") -> Resynthesis:
+    """Storm's synthesis on an adapted table (battery counters in 0.1 % units) by
+    ``encoding``; times count from ``t0`` / ``c0`` (wall / CPU) where the adaptation began."""
     t0 = time.perf_counter() if t0 is None else t0
     c0 = time.process_time() if c0 is None else c0
-    result = synthesise(change.table, battery_resolution_pct=0.1)
+    result = synthesise(change.table, encoding=encoding, battery_resolution_pct=0.1)
     note = "" if result.feasible else "; ".join(getattr(result.infeasibility, "reasons", ()) or ())
     alloc = result.allocation if result.feasible else None
     return Resynthesis(change, alloc, time.perf_counter() - t0, note, time.process_time() - c0)

@@ -77,14 +77,18 @@ class RuntimeAssurance:
         residual_shares: the table's calibration report's held-out residual shares, checked
             against the test's model (``monitor.assumption_check``; a warning on stderr where
             they are above it).
+        encoding: the synthesis method of the re-syntheses, the run's own
+            (``synthesis.synthesis_encodings()``).
     """
 
     def __init__(self, env: Any, out: Path, scenario: Scenario | None, monitor: bool,
                  table: AbstractionTable | None = None, allocation: dict[str, Any] | None = None,
                  make_shield: Any = None, config: MonitorConfig | None = None,
                  plant: Any = None,
-                 residual_shares: dict[str, Any] | None = None) -> None:
+                 residual_shares: dict[str, Any] | None = None,
+                 encoding: str = "allocation") -> None:
         self.env = env
+        self.encoding = encoding
         self.plant = plant
         self.replanned: dict[str, Any] | None = None
         self.out = out
@@ -185,7 +189,8 @@ class RuntimeAssurance:
             t0, c0 = time.perf_counter(), time.process_time()
             change = recalibrate(self.table, self.plant, replanned)
             recal_s = time.perf_counter() - t0
-            self._resynthesise(episode - 1, [], synthesise_change(change, t0, c0),
+            self._resynthesise(episode - 1, [],
+                               synthesise_change(change, t0, c0, self.encoding),
                                {"recalibration_s": round(recal_s, 4)})
         self.plant = replanned.plant
 
@@ -201,7 +206,8 @@ class RuntimeAssurance:
                       extra: dict[str, Any] | None = None) -> bool:
         if res is None:
             risk = any(a.quantity == "risk" for a in alarms)
-            res = resynthesise(self.table, alarms, self._locator() if risk else None)
+            res = resynthesise(self.table, alarms, self._locator() if risk else None,
+                               self.encoding)
         record = {
             "episode": episode, "next_episode": episode + 1,
             "reason": res.change.reason if res.change else res.note,
@@ -295,7 +301,7 @@ RUNTIME_FILES = ("monitor.csv", "allocations.jsonl", "abstraction_adapted_*.json
 
 def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Path,
              folder: Path, allocation: dict[str, Any] | None, episodes: int,
-             episodes_done: int = 0) -> RuntimeAssurance:
+             episodes_done: int = 0, encoding: str = "allocation") -> RuntimeAssurance:
     """The runtime assurance of a training run: its scenario parsed against the plant, and
     with ``monitor`` the table beside the allocation (``folder/abstraction.json``). A run
     resumed after ``episodes_done`` episodes is replayed to where it was (check ``stopped``)."""
@@ -312,7 +318,7 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
             for path in out.glob(pattern):
                 path.unlink()
     runtime = RuntimeAssurance(env, out, parsed, monitor, table, allocation, make, plant=plant,
-                               residual_shares=shares)
+                               residual_shares=shares, encoding=encoding)
     if episodes_done and monitor:
         options = out / "options.csv"
         reports = episode_reports(options, episodes_done) if options.is_file() else {}
