@@ -230,3 +230,118 @@ def test_unchanged_noisy_legs_raise_no_alarm_over_a_fixed_seed_set() -> None:
         for ep in range(200):
             assert mon.observe_episode(ep, _leg_episode(table, rng)) == [], (seed, ep)
         assert 0 < mon.leg_largest < mon.leg_h
+
+
+# -- the drive legs' tests (each robot's, the fleet's energy) -----------------------------
+
+
+def _drive_episode(table, rng: np.random.Generator, shift: dict | None = None) -> dict:
+    """Both robots drive LEG_ROUTE (robot_1 as a scutum) with residuals as the learners' runs
+    have them (docs: the drive legs share most of their variance within an episode, the
+    inspections hardly any): a drive leg's ``z = u + e`` (``u`` the robot's episode draw,
+    variance 0.5, ``e`` its own, variance 0.1), an inspection's independent, variance 0.5; risk
+    likewise with its own draw. ``shift``: robot -> how many spreads higher each of its drive
+    legs' energy is (a floor, a motor)."""
+    shift = shift or {}
+    robots = {}
+    for rid, rtype in table.robots:
+        u = {q: float(rng.normal(0.0, 0.5 ** 0.5)) for q in ("energy_pct", "risk")}
+
+        def cost(entry, q: str, leg: bool, rid=rid, u=u) -> float:
+            mean = getattr(entry, f"{q}_mean") or getattr(entry, q)
+            sd = getattr(entry, f"{q}_std")
+            z = (u[q] + float(rng.normal(0.0, 0.1 ** 0.5)) if leg
+                 else float(rng.normal(0.0, 0.5 ** 0.5)))
+            return mean + sd * (z + (shift.get(rid, 0.0) if leg and q == "energy_pct" else 0.0))
+
+        options, t = [], 0.0
+        for o, d in LEG_ROUTE:
+            leg = table.legs[(rtype, o, d)]
+            e, r = cost(leg, "energy_pct", True), cost(leg, "risk", True)
+            de = dr = 0.0
+            if d != DEPOT:
+                dw = table.dwell[(rtype, d)]
+                de, dr = cost(dw, "energy_pct", False), cost(dw, "risk", False)
+            options.append({"origin": o, "target": d, "success": 1, "reason": "done",
+                            "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
+                            "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
+                            "travel_s": 10.0})
+            t += 14.0
+        robots[rid] = {"type": rtype, "options": options}
+    return {"robots": robots}
+
+
+def _first_energy_alarms(config: MonitorConfig, seed: int, shift: dict, at: int = 3,
+                         episodes: int = 4) -> tuple[int | None, list]:
+    """The episode (counted from the change at ``at``) of the first energy alarm, and its
+    alarms; ``None`` where none came within ``episodes`` of the change."""
+    rng = np.random.default_rng(seed)
+    mon = Monitor(TABLE, None, config)
+    for ep in range(at + episodes):
+        alarms = [a for a in mon.observe_episode(ep, _drive_episode(
+            TABLE, rng, shift if ep >= at else None)) if a.quantity == "energy_pct"]
+        if alarms:
+            return ep - at, alarms
+    return None, []
+
+
+def test_the_drive_leg_threshold_follows_from_the_stated_rate() -> None:
+    """h_g = ln(K_g E / alpha_g): K_g = 2 robots x 2 quantities + the fleet's energy."""
+    import math
+
+    mon = Monitor(TABLE, None)
+    assert mon.group_stream_count() == 5
+    assert mon.group_h == pytest.approx(math.log(5 * 200 / 0.01))
+    solo = dataclasses.replace(TABLE, robots=TABLE.robots[:1])
+    assert Monitor(solo, None).group_stream_count() == 2  # one robot: no fleet stream
+    with pytest.raises(ValueError, match="group_shared"):
+        MonitorConfig(group_shared=1.0)
+    with pytest.raises(ValueError, match="group_alpha"):
+        MonitorConfig(group_alpha=0.0)
+
+
+def test_a_robots_drive_legs_rising_three_and_a_half_spreads_alarm_within_three_episodes() -> None:
+    """A motor or a drift: one robot's drive legs' energy 3.5 spreads higher, its inspections
+    unchanged. Pooled with them in the robot's test the rise averages under 2.9, and each
+    leg's test gains 3 an episode: without the drive legs' test some seeds need four episodes
+    or more; with it every seed alarms within three, on that robot only, its legs flagged."""
+    legs = {entry_name(k) for k in TABLE.legs if k[0] == "runner"}
+    for seed in range(20):
+        when, alarms = _first_energy_alarms(MonitorConfig(), 2000 + seed, {"robot_0": 3.5},
+                                            episodes=3)
+        assert when is not None, seed
+        assert {a.robot for a in alarms} == {"robot_0"}, seed
+        assert not alarms[0].leg and alarms[0].flagged and set(alarms[0].flagged) <= legs, seed
+    without = [_first_energy_alarms(MonitorConfig(group_tests=False), 2000 + seed,
+                                    {"robot_0": 3.5}, episodes=3)[0] for seed in range(20)]
+    assert None in without
+
+
+def test_a_fleet_wide_rise_alarms_for_every_robot_in_one_episode() -> None:
+    """A floor: every robot's drive legs 3.5 spreads higher. In every seed the first energy
+    alarms name both robots, in one episode (one re-synthesis adapts both); the fleet's test
+    adds both robots' evidence, so in half the seeds or more that is the episode of the
+    change, which without the drive legs' tests no seed's is."""
+    floor = {"robot_0": 3.5, "robot_1": 3.5}
+    at_once = 0
+    for seed in range(20):
+        when, alarms = _first_energy_alarms(MonitorConfig(), 3000 + seed, floor)
+        assert when is not None, seed
+        assert {a.robot for a in alarms} == {"robot_0", "robot_1"}, seed
+        assert {a.episode for a in alarms} == {when + 3}, seed
+        at_once += when == 0
+    assert at_once >= 10
+    assert all(_first_energy_alarms(MonitorConfig(group_tests=False), 3000 + seed, floor)[0]
+               != 0 for seed in range(20))
+
+
+def test_unchanged_drive_legs_sharing_their_draw_raise_no_alarm_over_a_fixed_seed_set() -> None:
+    """Ten runs of 200 unchanged episodes whose drive legs share 0.83 of their variance within
+    an episode (the learners' runs' figure on Map B): no test alarms, and the drive legs'
+    statistics stay under h_g."""
+    for seed in range(10):
+        rng = np.random.default_rng(4000 + seed)
+        mon = Monitor(TABLE, None)
+        for ep in range(200):
+            assert mon.observe_episode(ep, _drive_episode(TABLE, rng)) == [], (seed, ep)
+        assert 0 < mon.group_largest < mon.group_h

@@ -460,15 +460,17 @@ def _energy_run(energy: dict[str, float], seed: int = 0) -> tuple[list[Alarm], i
 def test_a_fleet_wide_change_adapts_every_robot_in_the_same_re_synthesis() -> None:
     """The floor's rolling resistance up for the whole fleet: robot_0's energy up 40 %,
     robot_1's 25 % (about 2.5 of its spreads: its own test would take a few episodes). At
-    robot_0's alarm robot_1's residuals since the change point have risen too, so it gets an
+    the first alarm (robot_0's, or the fleet's drive legs' test's, which may name either robot
+    first) the other robot's residuals since the change point have risen too, so it gets an
     alarm of its own, and both robots' entries are adapted in one re-synthesis. (At 20 %, 2
     spreads, one episode shows it in 17 of 20 seeds; the others' robot_1 is found later.)"""
     for seed in range(5):
         alarms, ep = _energy_run({"robot_0": 1.4, "robot_1": 1.25}, seed)
         assert ep == 5
-        assert any(a.shared_with == ["robot_1"] for a in alarms if a.robot == "robot_0")
         assert {a.robot for a in alarms} == {"robot_0", "robot_1"}
-        assert any(a.shared_from == "robot_0" and a.robot == "robot_1" for a in alarms)
+        shared = {(b.robot, a.robot) for a in alarms for b in alarms
+                  if a.shared_from == b.robot and a.robot in b.shared_with}
+        assert shared & {("robot_0", "robot_1"), ("robot_1", "robot_0")}
         res = resynthesise(_table(), alarms)
         assert res.feasible
         assert dict(res.change.table.robots) == {"robot_0": "runner_robot_0",

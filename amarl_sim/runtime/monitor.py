@@ -122,6 +122,50 @@ like the robot's test (``Alarm.leg`` names the entry, which is the one flagged);
 (``Alarm.direction`` ``"below"``) is recorded, and adapts nothing, the table being then
 conservative there.
 
+**Beside them, the drive legs: each robot's, and the fleet's energy.** What a mission draws
+moves a robot's drive legs together and its inspections hardly at all. In the paper's unchanged
+Map B and C runs one robot's drive-leg energy residuals share 0.43 to 0.88 of their variance
+within an episode (its rolling resistance and its pack are drawn once per mission), their risk
+0.09 to 0.83 (the sources' strengths), its inspections 0.00 to 0.15 (benchmarks/results/
+monitor_replay.md); pooled, 0.12 to 0.28, what the robot's test's ``rho`` bounds. So a change of the floor, a motor or a localisation that makes a robot
+drive further raises its drive legs and none of its inspections, and neither test above sees
+it soon: in the robot's test the inspections are half of the residuals, a 3-spread rise of the
+legs averages about 1.3 there and lowers the statistic (below ``delta / 2``); each leg's test,
+met once or twice an episode, gains ``delta (c - b - delta / 2)`` = 1.5 to 3 an episode from a
+3.5- to 4-spread rise, against ``h_leg`` = 15.2 on Map B (options on the changed legs to the
+alarm, Map B's floor 48 and motor loss 58, benchmarks/results/runtime_affected.md). So each robot
+and quantity has a third CUSUM, over its drive legs alone: the robot's equicorrelated
+likelihood ratio with the drive legs' share ``rho_g`` (:attr:`MonitorConfig.group_shared`, 0.9:
+above every share measured) and the leg tests' ``v``,
+
+    L_n = delta (T - n delta / 2) / (v (1 - rho_g + n rho_g)),
+
+which levels off at ``delta (mean - delta / 2) / (v rho_g)`` an episode: an episode of a
+robot's drive legs is one observation of its draw more than it is ``n`` of the plant. And the
+fleet's energy: the robots draw their rolling resistance and pack independently, so the
+log-likelihood ratio of the same shift in every robot's drive-leg energy is the sum of theirs
+(its ``exp`` a product of independent martingales under the model), and a floor that raises
+every robot's legs adds every robot's evidence in each episode. (Risk is not pooled across
+robots: the sources' strengths are drawn once for the fleet.) The thresholds, as for the legs:
+under the model each stream passes ``h_g`` within ``E`` episodes with probability at most
+``E e^{-h_g}``, so Bonferroni over its ``K_g = 2 R + 1`` streams (``R`` robots; no fleet stream
+for one) gives ``h_g = ln(K_g E / alpha_g)`` with ``alpha_g`` =
+:attr:`MonitorConfig.group_alpha` = 0.01 per run of ``E`` = 200 episodes (11.5 on Map C, 11.9 on
+Map B); the monitor's family-wise rate under the model is then at most the sum of its
+families', 0.05 + 0.01 and the robot's tests' (about 1e-3). A robot's drive-leg alarm is that
+robot's (``Alarm.leg`` empty: its energy adapts as a type of its own, its risk scales the
+flagged legs); a fleet's is the robot's with the most evidence since the change point, and at
+the episode's end each other robot whose drive legs since the change point rose (the one-sided
+z-test of the mean of its episodes' means, variance ``v (rho_g + (1 - rho_g) / n_e)`` per
+episode, at ``share_alpha`` Bonferroni over them) gets one shared from it. Both take as evidence
+every drive leg of the robot from the change point to the episode's end (the re-synthesis
+comes after it; the few legs before the alarm share one draw and say little of the change's
+size). After an alarm the group, the fleet's and its robots' are quiet for the rest of the
+episode: its options share the draw the alarm was raised on. Replayed over the runtime
+benchmark's unmonitored runs (benchmarks/results/monitor_replay.md), the median options on the
+changed legs to the alarm: Map B floor 48 to 9, drift 14 to 8, motor loss 58 to 36; Map C floor
+20 to 7, wheel wear 9 to 6; no other family slower, and no alarm in the unchanged records.
+
 **A change that shows in several robots is the fleet's.** A floor, every pack, a source: such a
 change moves every robot that drives there, but the robots' tests pass their thresholds at
 different options (or one never does before the table is adapted, and a robot left on the old
@@ -152,7 +196,7 @@ from __future__ import annotations
 import csv
 import math
 from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from statistics import NormalDist
@@ -207,6 +251,11 @@ class MonitorConfig:
             changed (``v``; raised per robot and quantity by the held-out missions' ``var``).
         share_alpha: level of the test that a rise alarm's change shows in another robot.
         history_episodes: how many past episodes of each robot's residuals that test reads.
+        group_tests: whether the drive legs' tests (each robot's, and the fleet's energy) run
+            beside the others.
+        group_shared: the share of a drive-leg residual's variance that one episode's drive
+            legs of a robot share (``rho_g``).
+        group_alpha: their family-wise false-alarm rate per run of ``leg_horizon`` episodes.
     """
 
     shift: float = 3.0
@@ -226,6 +275,9 @@ class MonitorConfig:
     leg_variance: float = 1.0
     share_alpha: float = 0.01
     history_episodes: int = 20
+    group_tests: bool = True
+    group_shared: float = 0.9
+    group_alpha: float = 0.01
 
     def __post_init__(self) -> None:
         if self.shift <= 0 or self.h <= 0 or self.z_clip <= 0:
@@ -236,10 +288,20 @@ class MonitorConfig:
             raise ValueError(f"MonitorConfig: leg_alpha must be in (0, 1), not {self.leg_alpha}")
         if self.leg_horizon < 1 or self.leg_variance <= 0:
             raise ValueError("MonitorConfig: leg_horizon must be >= 1 and leg_variance > 0")
+        if not 0.0 <= self.group_shared < 1.0:
+            raise ValueError(
+                f"MonitorConfig: group_shared must be in [0, 1), not {self.group_shared}")
+        if not 0.0 < self.group_alpha < 1.0:
+            raise ValueError(
+                f"MonitorConfig: group_alpha must be in (0, 1), not {self.group_alpha}")
 
     def leg_threshold(self, streams: int) -> float:
         """``h_leg = ln(K E / alpha)`` for ``K`` = ``streams`` (see the module docstring)."""
         return math.log(max(1, streams) * self.leg_horizon / self.leg_alpha)
+
+    def group_threshold(self, streams: int) -> float:
+        """``h_g = ln(K_g E / alpha_g)`` for ``K_g`` = ``streams`` (see the module docstring)."""
+        return math.log(max(1, streams) * self.leg_horizon / self.group_alpha)
 
 
 @dataclass
@@ -323,9 +385,51 @@ class _Side:
     samples: list[tuple[int, float, float]] = field(default_factory=list)  # (option, z, ratio)
 
 
+@dataclass
+class _Member:
+    """One robot's part of a drive-leg group: this episode's drive legs and their clipped
+    residuals' sum, and its log-likelihood ratio carried from earlier episodes since the
+    group's change point."""
+
+    n: int = 0
+    total: float = 0.0
+    carry: float = 0.0
+
+
+@dataclass
+class _Group:
+    """The equicorrelated CUSUM of the drive legs of one robot, or of every robot at once (the
+    fleet's): the robots' log-likelihood ratios added (their draws are independent)."""
+
+    statistic: float = 0.0
+    carry: float = 0.0
+    since: int = 0  # option after which the statistic was last 0
+    episode: int | None = None
+    members: dict[str, _Member] = field(default_factory=dict)
+    quiet: int | None = None  # the episode of its last alarm: its draw is not looked at again
+
+    def restart(self, option: int) -> None:
+        self.statistic = self.carry = 0.0
+        self.since, self.members = option, {}
+
+    def begin_episode(self, episode: int, option: int,
+                      llr: Callable[[str, _Member], float]) -> None:
+        """A new episode (its first option ``option + 1``): each member's evidence of the last
+        one is carried, or all of it dropped where the sum is none."""
+        self.episode = episode
+        carry = max(0.0, self.statistic)
+        if carry == 0.0:
+            self.restart(option)
+            return
+        self.carry = carry
+        for rid, m in self.members.items():
+            m.carry += llr(rid, m)
+            m.n, m.total = 0, 0.0
+
+
 class Monitor:
-    """Per robot and quantity CUSUM over the options of a run, and per leg a two-sided one
-    (see the module docstring).
+    """Per robot and quantity CUSUM over the options of a run, per leg a two-sided one, and
+    over each robot's drive legs and the fleet's (see the module docstring).
 
     Args:
         table: the abstraction table in use (replaced by :meth:`rebase` after re-synthesis).
@@ -352,6 +456,13 @@ class Monitor:
                           for q, v in qs.items() if v.get("var") is not None}
         self.leg_h = self.cfg.leg_threshold(self.leg_stream_count())
         self.leg_largest = 0.0  # the largest leg statistic reached (either side)
+        #: (robot, quantity) or ("fleet", "energy_pct") -> its drive legs' CUSUM.
+        self.groups: dict[tuple[str, str], _Group] = {}
+        #: This episode's drive-leg alarms, and the robots to ask at its end whether the
+        #: change shows in them too (a fleet's alarm).
+        self._group_alarms: list[tuple[Alarm, list[str]]] = []
+        self.group_h = self.cfg.group_threshold(self.group_stream_count())
+        self.group_largest = 0.0  # the largest drive-leg statistic reached
         self._parts: dict[tuple[str, str, str], list[tuple[int, float, float]]] = {}
         #: (robot, quantity) -> its residuals of the last episodes: (episode, option, entry,
         #: z, ratio), what the fleet's test reads.
@@ -382,6 +493,12 @@ class Monitor:
         for key in (*self.table.legs, *self.table.dwell):
             per_type[key[0]] += 1
         return sum(4 * per_type[t] for _, t in self.table.robots)
+
+    def group_stream_count(self) -> int:
+        """``K_g``: the table's robots x 2 quantities, and the fleet's energy with two robots
+        or more."""
+        robots = len(self.table.robots)
+        return 2 * robots + (1 if robots > 1 else 0)
 
     def leg_variance(self, robot: str, quantity: str) -> float:
         """``v`` of the robot's and quantity's leg tests (see the module docstring)."""
@@ -429,6 +546,7 @@ class Monitor:
                     self.allowed[rid] = {**self.allowed[rid], q: math.inf}  # once per episode
         if self.cfg.leg_tests:
             raised += self._observe_legs(episode)
+        raised += self._complete_groups(episode)
         raised += self._shared(episode, raised)
         self.alarms += raised
         if self._file is not None:
@@ -503,7 +621,104 @@ class Monitor:
                       verdict)
             if alarm:
                 raised.append(self._raise(episode, rid, q, s))
+            if cfg.group_tests and len(key) == 3:
+                raised += self._observe_group(episode, rid, q, z)
         return raised
+
+    def _group_llr(self, rid: str, q: str, m: _Member) -> float:
+        """A member's log-likelihood ratio of this episode's drive legs so far (``L_n`` with
+        ``rho_g`` and the leg tests' ``v``; module docstring, "Drive legs")."""
+        d, rho = self.cfg.shift, self.cfg.group_shared
+        return d * (m.total - m.n * d / 2) / (self.leg_variance(rid, q) * (1 - rho + m.n * rho))
+
+    def _observe_group(self, episode: int, rid: str, q: str, z: float) -> list[Alarm]:
+        """One drive-leg residual into its robot's group, and (energy) into the fleet's."""
+        raised: list[Alarm] = []
+        keys = [(rid, q)] + ([("fleet", q)] if q == "energy_pct" and len(self.table.robots) > 1
+                             else [])
+        for key in keys:
+            g = self.groups.setdefault(key, _Group(since=self.option - 1))
+            if g.quiet == episode:
+                continue
+            if g.episode != episode:
+                g.begin_episode(episode, self.option - 1,
+                                lambda r, mm, q=q: self._group_llr(r, q, mm))
+            m = g.members.setdefault(rid, _Member())
+            m.n += 1
+            m.total += min(z, self.cfg.z_clip)
+            g.statistic = g.carry + sum(self._group_llr(r, q, mm) for r, mm in g.members.items())
+            self.group_largest = max(self.group_largest, g.statistic)
+            if g.statistic > self.group_h:
+                raised += self._raise_group(episode, key, g)
+        return raised
+
+    def _raise_group(self, episode: int, key: tuple[str, str], g: _Group) -> list[Alarm]:
+        """A drive-leg group's alarm: its robot's, or (the fleet's) that of the robot with the
+        most evidence since the group's change point; which other robots' drive legs rose too
+        is asked at the episode's end (:meth:`_complete_groups`)."""
+        q = key[1]
+        _, rid = max((m.carry + self._group_llr(r, q, m), r) for r, m in g.members.items())
+        alarm = Alarm(episode, self.option, rid, q, g.since + 1, {}, [])
+        others = [r for r in g.members if r != rid] if key[0] == "fleet" else []
+        self._group_alarms.append((alarm, others))
+        rtype = "" if key[0] == "fleet" else self.table.robot_type(key[0])
+        self._row(episode, key[0], rtype, "(drive legs)", q, None, None, None, None,
+                  g.statistic, self.group_h, "group-alarm")
+        g.restart(self.option)
+        # The rest of the episode shares the draw it alarmed on; and the fleet's test, or its
+        # robots', would alarm again on the same evidence before the re-synthesis.
+        for k in [key, ("fleet", q), *((r, q) for r in g.members)]:
+            if k in self.groups:
+                self.groups[k].quiet = episode
+        return [alarm]
+
+    def _drive_rows(self, rid: str, q: str, since: int) -> list[tuple[int, int, str, float, float]]:
+        """The robot's drive-leg residuals of ``q`` from option ``since`` on."""
+        return [r for r in self.history.get((rid, q), []) if r[1] >= since and "->" in r[2]]
+
+    def _complete_groups(self, episode: int) -> list[Alarm]:
+        """At an episode's end (the re-synthesis comes after it), each drive-leg alarm's
+        evidence is every drive leg of its robot from the change point to there (one
+        episode's drive legs share its draw, so the few before the alarm say little more of the
+        change's size than its first), and a fleet's alarm is given to each other robot whose
+        drive legs since the change point rose: the one-sided z-test of the mean of its
+        episodes' means under the drive legs' model, at ``share_alpha``, Bonferroni over
+        them. Returns the alarms given."""
+        cfg = self.cfg
+        out: list[Alarm] = []
+        for alarm, others in self._group_alarms:
+            self._set_evidence(alarm, self._drive_rows(alarm.robot, alarm.quantity,
+                                                       alarm.since_option))
+            bound = NormalDist().inv_cdf(1.0 - cfg.share_alpha / max(1, len(others)))
+            for rid in others:
+                rows = self._drive_rows(rid, alarm.quantity, alarm.since_option)
+                by_episode: dict[int, list[float]] = defaultdict(list)
+                for ep, _, _, z, _ in rows:
+                    by_episode[ep].append(min(z, cfg.z_clip))
+                if rid not in self.table.robot_ids or not by_episode:
+                    continue
+                m, rho = len(by_episode), cfg.group_shared
+                mean = sum(sum(zs) / len(zs) for zs in by_episode.values()) / m
+                var = self.leg_variance(rid, alarm.quantity) * sum(
+                    rho + (1 - rho) / len(zs) for zs in by_episode.values()) / m**2
+                if mean <= bound * math.sqrt(var):
+                    continue
+                shared = Alarm(episode, alarm.option, rid, alarm.quantity, alarm.since_option,
+                               {}, [], shared_from=alarm.robot)
+                self._set_evidence(shared, rows)
+                alarm.shared_with.append(rid)
+                out.append(shared)
+        self._group_alarms = []
+        return out
+
+    def _set_evidence(self, alarm: Alarm, rows: list[tuple[int, int, str, float, float]]) -> None:
+        """An alarm's evidence (entry -> ratios) and flagged entries from residual rows."""
+        names: dict[str, list[tuple[float, float]]] = defaultdict(list)
+        for _, _, name, z, ratio in rows:
+            names[name].append((z, ratio))
+        alarm.evidence = {n: [r for _, r in zr] for n, zr in names.items()}
+        alarm.flagged = sorted(n for n, zr in names.items()
+                               if sum(z for z, _ in zr) / len(zr) > self.cfg.flag_z)
 
     def _observe_legs(self, episode: int) -> list[Alarm]:
         """Each entry met in the episode: its two sides updated with the episode's mean."""
@@ -625,8 +840,9 @@ class Monitor:
         for s in self.streams.values():
             s.restart(self.option)
             s.episode = None
-        self.leg_streams, self.history = {}, {}
+        self.leg_streams, self.history, self.groups = {}, {}, {}
         self.leg_h = self.cfg.leg_threshold(self.leg_stream_count())
+        self.group_h = self.cfg.group_threshold(self.group_stream_count())
 
     def new_episode(self, allowed: Mapping[str, Mapping[str, float]] | None) -> None:
         """Reset the per-episode totals' caps (an over-route is recorded once per episode)."""
