@@ -124,17 +124,18 @@ conservative there.
 
 **Beside them, the drive legs: each robot's, and the fleet's energy.** What a mission draws
 moves a robot's drive legs together and its inspections hardly at all. In the paper's unchanged
-Map B and C runs one robot's drive-leg energy residuals share 0.43 to 0.88 of their variance
+runs (Maps C, A, B) one robot's drive-leg energy residuals share 0.43 to 0.88 of their variance
 within an episode (its rolling resistance and its pack are drawn once per mission), their risk
-0.09 to 0.83 (the sources' strengths), its inspections 0.00 to 0.15 (benchmarks/results/
-monitor_replay.md); pooled, 0.12 to 0.28, what the robot's test's ``rho`` bounds. So a change of the floor, a motor or a localisation that makes a robot
-drive further raises its drive legs and none of its inspections, and neither test above sees
-it soon: in the robot's test the inspections are half of the residuals, a 3-spread rise of the
-legs averages about 1.3 there and lowers the statistic (below ``delta / 2``); each leg's test,
-met once or twice an episode, gains ``delta (c - b - delta / 2)`` = 1.5 to 3 an episode from a
-3.5- to 4-spread rise, against ``h_leg`` = 15.2 on Map B (options on the changed legs to the
-alarm, Map B's floor 48 and motor loss 58, benchmarks/results/runtime_affected.md). So each robot
-and quantity has a third CUSUM, over its drive legs alone: the robot's equicorrelated
+0.08 to 0.83 (the sources' strengths), its inspections 0.00 to 0.15 (benchmarks/results/
+monitor_replay.md); pooled, 0.12 to 0.28, what the robot's test's ``rho`` bounds. So a
+change of the floor, a motor or a localisation that makes a robot drive further raises its
+drive legs and none of its inspections, and neither test above sees it soon: in the robot's
+test the inspections are half of the residuals, a 3-spread rise of the legs averages about
+1.3 there and lowers the statistic (below ``delta / 2``); each leg's test, met once or twice
+an episode, gains ``delta (c - b - delta / 2)`` = 1.5 to 3 an episode from a 3.5- to
+4-spread rise, against ``h_leg`` = 15.2 on Map B (options on the changed legs to the alarm,
+Map B's floor 48 and motor loss 58, benchmarks/results/runtime_affected.md). So each robot and
+quantity has a third CUSUM, over its drive legs alone: the robot's equicorrelated
 likelihood ratio with the drive legs' share ``rho_g`` (:attr:`MonitorConfig.group_shared`, 0.9:
 above every share measured) and the leg tests' ``v``,
 
@@ -165,6 +166,9 @@ episode: its options share the draw the alarm was raised on. Replayed over the r
 benchmark's unmonitored runs (benchmarks/results/monitor_replay.md), the median options on the
 changed legs to the alarm: Map B floor 48 to 9, drift 14 to 8, motor loss 58 to 36; Map C floor
 20 to 7, wheel wear 9 to 6; no other family slower, and no alarm in the unchanged records.
+Map C's floor adapts both robots at the first alarm in every seed, Map B's all three in 2 of
+5 and two in the others: one episode of a robot whose drive legs rose 2.5 spreads is not told
+from its draw at ``share_alpha`` under this model, and that robot is left to its own tests.
 
 **A change that shows in several robots is the fleet's.** A floor, every pack, a source: such a
 change moves every robot that drives there, but the robots' tests pass their thresholds at

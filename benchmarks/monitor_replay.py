@@ -1,0 +1,323 @@
+"""The runtime monitor replayed offline over the runtime benchmark's unmonitored runs: how many
+options on the affected legs a detector needs, before and after a change to it, and its false
+alarms on unchanged records.
+
+A monitored run and the unmonitored run of the same seed (``benchmarks/runtime_assurance.py``'s
+``<scenario>__monitor__seed<k>`` and ``__off__``) are the same run up to the monitor's first
+alarm: the monitor only reads option records, and nothing changes before it alarms. So the
+first alarm of any monitor configuration can be found without a simulator, by replaying it over
+the ``off`` run's ``options.csv`` (``runtime.monitor.episode_reports``) with the table and
+allocation the run was verified on; the options it needed on the affected legs are counted as
+``benchmarks/runtime_affected.py`` counts them live (affected: an entry whose energy or risk
+residuals' mean rose by ``--sd`` calibration standard deviations in the ``off`` run). Where
+the replay of today's configuration (``--before``) does not give the live run's first alarm,
+the row says so (a scenario that re-plans at the change, a shut door, is not replayable: its
+``off`` run never re-plans).
+
+False alarms, over records whose plant never changed: the episodes before the change of every
+``off`` run above, and the 200-episode AMARL and AMARL-shield runs of the paper's grid
+(``--grid``: ``amarl paper`` map folders; ``benchmarks/monitor_false_alarms.py`` replays the
+same runs with the default configuration).
+
+    python benchmarks/monitor_replay.py --runs runs/publish/results/runtime_assurance/runs \\
+        --grid runs/publish/paper/map_c runs/publish/paper/map_b
+
+Writes ``benchmarks/results/monitor_replay.md`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import statistics
+import sys
+import tempfile
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+for _p in (ROOT, ROOT / "benchmarks"):
+    if str(_p) not in sys.path:
+        sys.path.insert(0, str(_p))
+
+from _common import git_commit  # noqa: E402
+from monitor_false_alarms import _table_of  # noqa: E402
+from runtime_affected import entry_shifts  # noqa: E402
+
+from amarl_sim.abstraction.table import AbstractionTable  # noqa: E402
+from amarl_sim.runtime.assurance import _allowed  # noqa: E402
+from amarl_sim.runtime.monitor import Monitor, MonitorConfig, episode_reports  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+
+#: The configurations compared: today's monitor without the drive-leg tests, and with them.
+CONFIGS = {"before": MonitorConfig(group_tests=False), "after": MonitorConfig()}
+
+
+def replay(run: Path, config: MonitorConfig, before: int | None = None,
+           stop: bool = True) -> dict[str, Any]:
+    """The monitor over a finished run's options (episodes before ``before`` only), up to the
+    end of its first alarming episode (``stop``) or the end: the first alarm's option and
+    episode, every alarm, the options in order (option, robot, entries met) and the largest
+    statistics reached."""
+    table_text = _table_of(run).read_text()
+    table = AbstractionTable.from_json(table_text)
+    shares = json.loads(table_text).get("calibration", {}).get("residual_shares")
+    allowed = None
+    if (run / "allocation.json").is_file():
+        allowed = _allowed(json.loads((run / "allocation.json").read_text()))
+    episodes = episode_reports(run / "options.csv", before=before)
+    first: tuple[int, int] | None = None
+    with tempfile.TemporaryDirectory(prefix="amarl_replay_") as tmp:
+        trace = Path(tmp) / "monitor.csv"
+        monitor = Monitor(table, allowed, config, out=trace, residual_shares=shares)
+        for ep in sorted(episodes):
+            monitor.new_episode(allowed)
+            raised = monitor.observe_episode(ep, episodes[ep])
+            if raised and first is None:
+                first = (min(a.option for a in raised), ep)
+                if stop:
+                    break
+        monitor.close()
+        seen: dict[int, tuple[str, set[str]]] = {}
+        with trace.open(newline="") as f:
+            for r in csv.DictReader(f):
+                seen.setdefault(int(r["option"]), (r["robot"], set()))[1].add(r["leg"])
+    return {"first_option": None if first is None else first[0],
+            "first_episode": None if first is None else first[1],
+            "alarms": [a.describe() for a in monitor.alarms], "options": seen,
+            "largest_group": monitor.group_largest, "group_h": monitor.group_h,
+            "largest_leg": monitor.leg_largest, "leg_h": monitor.leg_h}
+
+
+def options_on(seen: dict[int, tuple[str, set[str]]], start: int, first: int | None,
+               affected: set[tuple[str, str]]) -> tuple[int | None, int | None]:
+    """Options after ``start`` up to ``first``: all of them, and those that drove an affected
+    (robot, entry) (``runtime_affected.options_to_alarm``'s count)."""
+    if first is None:
+        return None, None
+    span = [(i, rid, names) for i, (rid, names) in seen.items() if start < i <= first]
+    return len(span), sum(any((rid, n) in affected for n in names) for _, rid, names in span)
+
+
+def delays(runs: Path, change: int, sd: float, min_options: int) -> dict[str, Any]:
+    """Per map and scenario, per seed and configuration: the options to the first alarm, and
+    whether the replay of ``before`` met the live run's first alarm."""
+    out: dict[str, Any] = {}
+    for world_dir in sorted(p for p in runs.iterdir() if p.is_dir()):
+        world = world_dir.name.removeprefix("map_").upper()
+        by_scenario: dict[str, list[dict]] = defaultdict(list)
+        for off in sorted(world_dir.glob("*__off__seed*")):
+            scenario, _, seed = off.name.split("__")
+            on = world_dir / f"{scenario}__monitor__{seed}"
+            if not (on / "runtime.json").is_file():
+                continue
+            live = json.loads((on / "runtime.json").read_text())
+            start = live.get("change_at_option")
+            live_first = min((a["option"] for a in live.get("alarms", [])), default=None)
+            shifts = entry_shifts(off, change)
+            affected = {(rid, name) for (rid, name, _), s in shifts.items()
+                        if s["shift"] >= sd and s["n_after"] >= min_options}
+            row: dict[str, Any] = {"seed": int(seed.removeprefix("seed")),
+                                   "affected": len(affected),
+                                   "replanned": live.get("replanned") is not None,
+                                   "live_first": live_first}
+            for name, cfg in CONFIGS.items():
+                r = replay(off, cfg)
+                n_all, n_aff = options_on(r["options"], start, r["first_option"], affected)
+                early = r["first_option"] is not None and r["first_option"] <= start
+                row[name] = {"first": r["first_option"], "episode": r["first_episode"],
+                             "options_all": None if early else n_all,
+                             "options_affected": None if early else n_aff,
+                             "before_change": early,
+                             "alarms": [a for a in r["alarms"] if a["option"] == r["first_option"]]}
+            row["replay_matches_live"] = row["before"]["first"] == live_first
+            by_scenario[scenario].append(row)
+        out[world] = dict(by_scenario)
+    return out
+
+
+def false_alarms(folders: list[Path], change: int, runs: Path | None) -> dict[str, Any]:
+    """Per configuration, the alarms in unchanged records: the paper grid's AMARL and
+    AMARL-shield runs (every episode), and the episodes before the change of the benchmark's
+    ``off`` runs."""
+    sets: dict[str, list[tuple[Path, int | None]]] = defaultdict(list)
+    for folder in folders:
+        world = folder.name.removeprefix("map_").upper()
+        for run in sorted((folder / "runs").glob("*__amarl*__seed*")):
+            sets[f"grid {world}"].append((run, None))
+    if runs is not None:
+        for world_dir in sorted(p for p in runs.iterdir() if p.is_dir()):
+            world = world_dir.name.removeprefix("map_").upper()
+            for off in sorted(world_dir.glob("*__off__seed*")):
+                sets[f"before the change {world}"].append((off, change))
+    out: dict[str, Any] = {}
+    for label, items in sets.items():
+        for name, cfg in CONFIGS.items():
+            alarmed, largest_g, largest_l = [], 0.0, 0.0
+            for run, before in items:
+                r = replay(run, cfg, before=before, stop=False)
+                if r["alarms"]:
+                    alarmed.append(f"{run.name}: " + ", ".join(
+                        f"{a['episode']} {a['robot']} {a['quantity']}" for a in r["alarms"]))
+                largest_g = max(largest_g, r["largest_group"])
+                largest_l = max(largest_l, r["largest_leg"])
+            out.setdefault(label, {})[name] = {
+                "runs": len(items), "episodes_per_run": before if before else 200,
+                "runs_alarmed": len(alarmed), "alarms": alarmed,
+                "largest_group_statistic": round(largest_g, 2), "group_h": round(r["group_h"], 2),
+                "largest_leg_statistic": round(largest_l, 2), "leg_h": round(r["leg_h"], 2)}
+    return out
+
+
+def drive_leg_shares(folders: list[Path]) -> dict[str, Any]:
+    """Per map, robot, quantity and kind of entry (drive legs, inspections), the shared share
+    of the residuals of each unchanged grid run (``abstraction.residuals.shared_share``, each
+    residual clipped at the monitor's ``z_clip``): what ``MonitorConfig.group_shared`` and
+    ``shared`` bound."""
+    from amarl_sim.abstraction.residuals import entry_name, option_residuals, shared_share
+
+    clip = MonitorConfig().z_clip
+    out: dict[str, Any] = {}
+    for folder in folders:
+        world = folder.name.removeprefix("map_").upper()
+        per: dict[str, list[float]] = defaultdict(list)
+        for run in sorted((folder / "runs").glob("*__amarl*__seed*")):
+            table = AbstractionTable.from_json(_table_of(run).read_text())
+            eps: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+            with (run / "options.csv").open(newline="") as f:
+                for o in csv.DictReader(f):
+                    if not int(o["success"]):
+                        continue
+                    for key, q, _, _, _, z in option_residuals(table, o["robot_type"], o):
+                        if q in ("energy_pct", "risk"):
+                            kind = "drive legs" if "->" in entry_name(key) else "inspections"
+                            eps[f"{o['robot']} {q} {kind}"][int(o["episode"])].append(
+                                min(z, clip))
+            for k, by_ep in eps.items():
+                share = shared_share(list(by_ep.values())).get("shared")
+                if share is not None:
+                    per[k].append(share)
+        out[world] = {k: {"runs": len(v), "least": round(min(v), 3), "largest": round(max(v), 3)}
+                      for k, v in sorted(per.items())}
+    return out
+
+
+def _median(values: list) -> float | None:
+    vals = [v for v in values if v is not None]
+    return statistics.median(vals) if vals else None
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:g}"
+
+
+def report(res: dict) -> str:
+    a = res["args"]
+    after = res["configs"]["after"]
+    lines = [
+        "# The monitor replayed over the runtime benchmark's unmonitored runs: before and after",
+        "",
+        f"`python benchmarks/monitor_replay.py --runs {a['runs']} --grid {' '.join(a['grid'])}`"
+        f" at commit {res['commit']}. An offline replay, not a live rerun: each configuration "
+        "of `amarl_sim.runtime.monitor` over the option records of every `__off__` run (no "
+        "monitor, the same seed as the `__monitor__` run, which it equals up to the first "
+        "alarm), with the run's table and allocation. *before*: the monitor without the "
+        "drive-leg tests (`MonitorConfig(group_tests=False)`, the configuration of the live "
+        "runs); *after*: with them (the default: `group_shared` = "
+        f"{after['group_shared']}, `group_alpha` = {after['group_alpha']} per run of "
+        f"{after['leg_horizon']} episodes). Options on the affected legs as in "
+        f"`benchmarks/results/runtime_affected.md` (an entry whose energy or risk rose by "
+        f"{a['sd']:g} calibration standard deviations or more); the target: median within 10.",
+        "",
+        "*replay = live*: the replay of *before* gave the live monitored run's first alarm "
+        "(a door shut at the change is re-planned live, and the table told, so its `off` run "
+        "is not the monitored one after the change).",
+        "",
+    ]
+    for world, scenarios in res["maps"].items():
+        lines += [f"## Map {world}", "",
+                  "| scenario | seeds | replay = live | before: options on affected legs, "
+                  "median (per seed) | after: median (per seed) | after: all options, median | "
+                  "after: first alarm (seed 0) |",
+                  "|---|---|---|---|---|---|---|"]
+        for scenario, seeds in scenarios.items():
+            with_aff = [s for s in seeds if s["affected"]]
+            cells = []
+            for name in ("before", "after"):
+                per = ", ".join(_fmt(s[name]["options_affected"]) for s in with_aff) or "-"
+                med = _median([s[name]["options_affected"] for s in with_aff])
+                cells.append(f"{_fmt(med)} ({per})")
+            med_all = _median([s["after"]["options_all"] for s in seeds])
+            first = seeds[0]["after"]["alarms"]
+            what = "; ".join(
+                f"{x['robot']} {x['quantity']}"
+                + (f" {x['leg']}" if x.get("leg") else "")
+                + (f" from {x['shared_from']}" if x.get("shared_from") else "")
+                for x in first) or "-"
+            lines.append(
+                f"| {scenario} | {len(with_aff)} / {len(seeds)} affected | "
+                f"{sum(s['replay_matches_live'] for s in seeds)} / {len(seeds)} | {cells[0]} | "
+                f"{cells[1]} | {_fmt(med_all)} | {what} |")
+        lines.append("")
+    lines += ["## What the drive legs share within an episode, in unchanged runs", "",
+              "Per robot, quantity and kind of entry, the shared share of its residuals "
+              "(one-way analysis of variance, `abstraction.residuals.shared_share`, residuals "
+              "clipped at 5) in each AMARL and AMARL-shield run of the `--grid` folders: least "
+              "and largest over the runs. `MonitorConfig.group_shared` (the drive legs) is "
+              f"{after['group_shared']}, `shared` (all of a robot's entries) {after['shared']}.",
+              "", "| map | robot, quantity, entries | runs | shared share: least | largest |",
+              "|---|---|---|---|---|"]
+    for world, per in res["shares"].items():
+        for k, v in per.items():
+            lines.append(f"| {world} | {k} | {v['runs']} | {v['least']:.2f} | "
+                         f"{v['largest']:.2f} |")
+    lines.append("")
+    lines += ["## False alarms in unchanged records", "",
+              "| records | runs | episodes per run | before: runs with an alarm | after: runs "
+              "with an alarm | after: largest drive-leg statistic (h_g) | after: alarms |",
+              "|---|---|---|---|---|---|---|"]
+    for label, per in res["false_alarms"].items():
+        b, f = per["before"], per["after"]
+        lines.append(
+            f"| {label} | {f['runs']} | {f['episodes_per_run']} | {b['runs_alarmed']} | "
+            f"{f['runs_alarmed']} | {f['largest_group_statistic']} ({f['group_h']}) | "
+            f"{'; '.join(f['alarms']) or '-'} |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", required=True, help="runtime_assurance.py's runs folder")
+    ap.add_argument("--grid", nargs="*", default=[],
+                    help="amarl paper map folders (their runs/ hold the unchanged runs)")
+    ap.add_argument("--change", type=int, default=15, help="the change's episode")
+    ap.add_argument("--sd", type=float, default=3.0, help="the shift that makes an entry affected")
+    ap.add_argument("--min-options", type=int, default=3)
+    ap.add_argument("--out", default=str(RESULTS / "monitor_replay"), help="output stem")
+    args = ap.parse_args(argv)
+    runs = Path(args.runs)
+    if not runs.is_dir():
+        ap.error(f"--runs {runs}: no such folder (run benchmarks/runtime_assurance.py first)")
+    for g in args.grid:
+        if not (Path(g) / "runs").is_dir():
+            ap.error(f"--grid {g}: no runs/ folder in it (an `amarl paper` map folder)")
+    res = {"args": vars(args), "commit": git_commit(),
+           "configs": {k: dataclasses.asdict(v) for k, v in CONFIGS.items()},
+           "maps": delays(runs, args.change, args.sd, args.min_options),
+           "false_alarms": false_alarms([Path(g) for g in args.grid], args.change, runs),
+           "shares": drive_leg_shares([Path(g) for g in args.grid])}
+    stem = Path(args.out)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    stem.with_suffix(".json").write_text(json.dumps(res, indent=1, default=str) + "\n")
+    stem.with_suffix(".md").write_text(report(res))
+    print(report(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
