@@ -345,3 +345,22 @@ def test_unchanged_drive_legs_sharing_their_draw_raise_no_alarm_over_a_fixed_see
         for ep in range(200):
             assert mon.observe_episode(ep, _drive_episode(TABLE, rng)) == [], (seed, ep)
         assert 0 < mon.group_largest < mon.group_h
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1), st.floats(5.0, 100.0), st.floats(5.0, 100.0))
+def test_one_residual_per_robot_however_large_raises_no_drive_leg_alarm(seed: int, a: float,
+                                                                         b: float) -> None:
+    """Each robot's first drive leg of an episode far over the table (traffic), the rest
+    unchanged: one residual per robot is not the fleet's change, as one is not a robot's."""
+    rng = np.random.default_rng(seed)
+    episode = _drive_episode(TABLE, rng)
+    for (rid, rtype), big in zip(TABLE.robots, (a, b), strict=True):
+        o = episode["robots"][rid]["options"][0]
+        leg = TABLE.legs[(rtype, o["origin"], o["target"])]
+        extra = leg.energy_pct_std * big
+        o["travel_energy_pct"] += extra
+        o["energy_pct"] += extra
+    mon = Monitor(TABLE, None)
+    assert [a.describe() for a in mon.observe_episode(0, episode)
+            if a.quantity == "energy_pct"] == []

@@ -147,7 +147,11 @@ fleet's energy: the robots draw their rolling resistance and pack independently,
 log-likelihood ratio of the same shift in every robot's drive-leg energy is the sum of theirs
 (its ``exp`` a product of independent martingales under the model), and a floor that raises
 every robot's legs adds every robot's evidence in each episode. (Risk is not pooled across
-robots: the sources' strengths are drawn once for the fleet.) The thresholds, as for the legs:
+robots: the sources' strengths are drawn once for the fleet.) A robot's drive legs count in the
+fleet's sum from its second of the episode on (the product martingale with each robot's first
+observation revealed with its second), so one residual per robot, however large (traffic),
+does not raise it, as one residual never raises a robot's drive-leg test: its ``L_1`` is at
+most ``delta (z_clip - delta / 2)`` = 10.5, below ``h_g`` for any fleet (10.6 for one robot). The thresholds, as for the legs:
 under the model each stream passes ``h_g`` within ``E`` episodes with probability at most
 ``E e^{-h_g}``, so Bonferroni over its ``K_g = 2 R + 1`` streams (``R`` robots; no fleet stream
 for one) gives ``h_g = ln(K_g E / alpha_g)`` with ``alpha_g`` =
@@ -635,6 +639,14 @@ class Monitor:
         d, rho = self.cfg.shift, self.cfg.group_shared
         return d * (m.total - m.n * d / 2) / (self.leg_variance(rid, q) * (1 - rho + m.n * rho))
 
+    def _member_llr(self, key: tuple[str, str], rid: str, m: _Member) -> float:
+        """A robot's part of a group's statistic. In the fleet's a robot's drive legs count
+        from its second of the episode on: its first alone is one residual, and one per robot
+        must not raise the fleet's test, as one never raises a robot's."""
+        if key[0] == "fleet" and m.n < 2:
+            return 0.0
+        return self._group_llr(rid, key[1], m)
+
     def _observe_group(self, episode: int, rid: str, q: str, z: float) -> list[Alarm]:
         """One drive-leg residual into its robot's group, and (energy) into the fleet's."""
         raised: list[Alarm] = []
@@ -646,11 +658,12 @@ class Monitor:
                 continue
             if g.episode != episode:
                 g.begin_episode(episode, self.option - 1,
-                                lambda r, mm, q=q: self._group_llr(r, q, mm))
+                                lambda r, mm, key=key: self._member_llr(key, r, mm))
             m = g.members.setdefault(rid, _Member())
             m.n += 1
             m.total += min(z, self.cfg.z_clip)
-            g.statistic = g.carry + sum(self._group_llr(r, q, mm) for r, mm in g.members.items())
+            g.statistic = g.carry + sum(self._member_llr(key, r, mm)
+                                        for r, mm in g.members.items())
             self.group_largest = max(self.group_largest, g.statistic)
             if g.statistic > self.group_h:
                 raised += self._raise_group(episode, key, g)
