@@ -67,19 +67,21 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
     from amarl_sim.abstraction.residuals import episode_residuals
     from amarl_sim.abstraction.table import AbstractionTable
     from amarl_sim.abstraction.team import LEG_FAILURES
-    from amarl_sim.runtime.assurance import _allowed
+    from amarl_sim.runtime.assurance import _allowed, _routes
     from amarl_sim.runtime.monitor import Monitor, episode_reports
 
     table_text = (table_file or _table_of(run)).read_text()
     table = AbstractionTable.from_json(table_text)
     # The held-out missions' residual variances bound the leg tests' v, as under --monitor.
     shares = json.loads(table_text).get("calibration", {}).get("residual_shares")
-    allowed = None
+    allowed = routes = None
     if (run / "allocation.json").is_file() and table_file is None:
-        allowed = _allowed(json.loads((run / "allocation.json").read_text()))
+        alloc = json.loads((run / "allocation.json").read_text())
+        # What --monitor is given: the masks' caps and the routes the legs' thresholds weigh.
+        allowed, routes = _allowed(alloc), _routes(alloc)
     with tempfile.TemporaryDirectory(prefix="amarl_monitor_") as tmp:
         trace = Path(tmp) / "monitor.csv"  # its statistics: the largest one reached
-        monitor = Monitor(table, allowed, out=trace, residual_shares=shares)
+        monitor = Monitor(table, allowed, out=trace, residual_shares=shares, routes=routes)
         episodes = episode_reports(run / "options.csv")
         for ep in sorted(episodes):
             monitor.new_episode(allowed)

@@ -48,32 +48,40 @@ from monitor_false_alarms import _table_of  # noqa: E402
 from runtime_affected import entry_shifts  # noqa: E402
 
 from amarl_sim.abstraction.table import AbstractionTable  # noqa: E402
-from amarl_sim.runtime.assurance import _allowed  # noqa: E402
+from amarl_sim.runtime.assurance import _allowed, _routes  # noqa: E402
 from amarl_sim.runtime.monitor import Monitor, MonitorConfig, episode_reports  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
-#: The configurations compared: today's monitor without the drive-leg tests, and with them.
-CONFIGS = {"before": MonitorConfig(group_tests=False), "after": MonitorConfig()}
+#: The configurations compared, each with whether the monitor is told the verified routes:
+#: the monitor of the live runs (no drive-leg tests, one leg threshold over every entry), with
+#: the drive legs' tests, and with the legs' thresholds weighted to the routes too (what
+#: ``--monitor`` runs now).
+CONFIGS = {"before": (MonitorConfig(group_tests=False), False),
+           "drive legs": (MonitorConfig(), False),
+           "after": (MonitorConfig(), True)}
 
 
 def replay(run: Path, config: MonitorConfig, before: int | None = None,
-           stop: bool = True) -> dict[str, Any]:
+           stop: bool = True, routes: bool = True) -> dict[str, Any]:
     """The monitor over a finished run's options (episodes before ``before`` only), up to the
-    end of its first alarming episode (``stop``) or the end: the first alarm's option and
-    episode, every alarm, the options in order (option, robot, entries met) and the largest
-    statistics reached."""
+    end of its first alarming episode (``stop``) or the end, told the allocation's routes
+    (``routes``) or not: the first alarm's option and episode, every alarm, the options in
+    order (option, robot, entries met) and the largest statistics reached."""
     table_text = _table_of(run).read_text()
     table = AbstractionTable.from_json(table_text)
     shares = json.loads(table_text).get("calibration", {}).get("residual_shares")
-    allowed = None
+    allowed = paths = None
     if (run / "allocation.json").is_file():
-        allowed = _allowed(json.loads((run / "allocation.json").read_text()))
+        alloc = json.loads((run / "allocation.json").read_text())
+        allowed = _allowed(alloc)
+        paths = _routes(alloc) if routes else None
     episodes = episode_reports(run / "options.csv", before=before)
     first: tuple[int, int] | None = None
     with tempfile.TemporaryDirectory(prefix="amarl_replay_") as tmp:
         trace = Path(tmp) / "monitor.csv"
-        monitor = Monitor(table, allowed, config, out=trace, residual_shares=shares)
+        monitor = Monitor(table, allowed, config, out=trace, residual_shares=shares,
+                          routes=paths)
         for ep in sorted(episodes):
             monitor.new_episode(allowed)
             raised = monitor.observe_episode(ep, episodes[ep])
@@ -90,7 +98,8 @@ def replay(run: Path, config: MonitorConfig, before: int | None = None,
             "first_episode": None if first is None else first[1],
             "alarms": [a.describe() for a in monitor.alarms], "options": seen,
             "largest_group": monitor.group_largest, "group_h": monitor.group_h,
-            "largest_leg": monitor.leg_largest, "leg_h": monitor.leg_h}
+            "largest_leg": monitor.leg_largest, "leg_h": monitor.leg_h,
+            "leg_h_off": monitor.leg_h_off}
 
 
 def options_on(seen: dict[int, tuple[str, set[str]]], start: int, first: int | None,
@@ -125,8 +134,8 @@ def delays(runs: Path, change: int, sd: float, min_options: int) -> dict[str, An
                                    "affected": len(affected),
                                    "replanned": live.get("replanned") is not None,
                                    "live_first": live_first}
-            for name, cfg in CONFIGS.items():
-                r = replay(off, cfg)
+            for name, (cfg, routes) in CONFIGS.items():
+                r = replay(off, cfg, routes=routes)
                 n_all, n_aff = options_on(r["options"], start, r["first_option"], affected)
                 early = r["first_option"] is not None and r["first_option"] <= start
                 row[name] = {"first": r["first_option"], "episode": r["first_episode"],
@@ -156,10 +165,10 @@ def false_alarms(folders: list[Path], change: int, runs: Path | None) -> dict[st
                 sets[f"before the change {world}"].append((off, change))
     out: dict[str, Any] = {}
     for label, items in sets.items():
-        for name, cfg in CONFIGS.items():
+        for name, (cfg, routes) in CONFIGS.items():
             alarmed, largest_g, largest_l = [], 0.0, 0.0
             for run, before in items:
-                r = replay(run, cfg, before=before, stop=False)
+                r = replay(run, cfg, before=before, stop=False, routes=routes)
                 if r["alarms"]:
                     alarmed.append(f"{run.name}: " + ", ".join(
                         f"{a['episode']} {a['robot']} {a['quantity']}" for a in r["alarms"]))
@@ -169,7 +178,8 @@ def false_alarms(folders: list[Path], change: int, runs: Path | None) -> dict[st
                 "runs": len(items), "episodes_per_run": before if before else 200,
                 "runs_alarmed": len(alarmed), "alarms": alarmed,
                 "largest_group_statistic": round(largest_g, 2), "group_h": round(r["group_h"], 2),
-                "largest_leg_statistic": round(largest_l, 2), "leg_h": round(r["leg_h"], 2)}
+                "largest_leg_statistic": round(largest_l, 2), "leg_h": round(r["leg_h"], 2),
+                "leg_h_off": round(r["leg_h_off"], 2)}
     return out
 
 
@@ -218,6 +228,7 @@ def _fmt(v: float | None) -> str:
 def report(res: dict) -> str:
     a = res["args"]
     after = res["configs"]["after"]
+    names = list(res["configs"])
     lines = [
         "# The monitor replayed over the runtime benchmark's unmonitored runs: before and after",
         "",
@@ -225,29 +236,33 @@ def report(res: dict) -> str:
         f" at commit {res['commit']}. An offline replay, not a live rerun: each configuration "
         "of `amarl_sim.runtime.monitor` over the option records of every `__off__` run (no "
         "monitor, the same seed as the `__monitor__` run, which it equals up to the first "
-        "alarm), with the run's table and allocation. *before*: the monitor without the "
-        "drive-leg tests (`MonitorConfig(group_tests=False)`, the configuration of the live "
-        "runs); *after*: with them (the default: `group_shared` = "
-        f"{after['group_shared']}, `group_alpha` = {after['group_alpha']} per run of "
-        f"{after['leg_horizon']} episodes). Options on the affected legs as in "
-        f"`benchmarks/results/runtime_affected.md` (an entry whose energy or risk rose by "
+        "alarm), with the run's table and allocation; 5 seeds per map and family. *before*: "
+        "the monitor of the live runs (`MonitorConfig(group_tests=False)`, not told the "
+        "routes: one leg threshold over every entry of the table); *drive legs*: with the "
+        f"drive legs' tests (`group_shared` = {after['group_shared']}, `group_alpha` = "
+        f"{after['group_alpha']} per run of {after['leg_horizon']} episodes); *after*: told "
+        "the allocation's routes as well (`Monitor(routes=...)`, as `--monitor` is now: the "
+        f"legs' rate split {after['route_share']:g} to the entries on the robots' routes, the "
+        "rest to the others). Options on the affected legs to the first alarm as in "
+        "`benchmarks/results/runtime_affected.md` (an entry whose energy or risk rose by "
         f"{a['sd']:g} calibration standard deviations or more); the target: median within 10.",
         "",
         "*replay = live*: the replay of *before* gave the live monitored run's first alarm "
         "(a door shut at the change is re-planned live, and the table told, so its `off` run "
-        "is not the monitored one after the change).",
+        "is not the monitored one after the change: its rows are no evidence).",
         "",
     ]
     for world, scenarios in res["maps"].items():
         lines += [f"## Map {world}", "",
-                  "| scenario | seeds | replay = live | before: options on affected legs, "
-                  "median (per seed) | after: median (per seed) | after: all options, median | "
-                  "after: first alarm (seed 0) |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| scenario | seeds | replay = live | "
+                  + " | ".join(f"{n}: options on affected legs, median (per seed)"
+                               for n in names)
+                  + " | after: all options, median | after: first alarm (seed 0) |",
+                  "|---|---|---|" + "---|" * len(names) + "---|---|"]
         for scenario, seeds in scenarios.items():
             with_aff = [s for s in seeds if s["affected"]]
             cells = []
-            for name in ("before", "after"):
+            for name in names:
                 per = ", ".join(_fmt(s[name]["options_affected"]) for s in with_aff) or "-"
                 med = _median([s[name]["options_affected"] for s in with_aff])
                 cells.append(f"{_fmt(med)} ({per})")
@@ -260,8 +275,8 @@ def report(res: dict) -> str:
                 for x in first) or "-"
             lines.append(
                 f"| {scenario} | {len(with_aff)} / {len(seeds)} affected | "
-                f"{sum(s['replay_matches_live'] for s in seeds)} / {len(seeds)} | {cells[0]} | "
-                f"{cells[1]} | {_fmt(med_all)} | {what} |")
+                f"{sum(s['replay_matches_live'] for s in seeds)} / {len(seeds)} | "
+                + " | ".join(cells) + f" | {_fmt(med_all)} | {what} |")
         lines.append("")
     lines += ["## What the drive legs share within an episode, in unchanged runs", "",
               "Per robot, quantity and kind of entry, the shared share of its residuals "
@@ -277,14 +292,18 @@ def report(res: dict) -> str:
                          f"{v['largest']:.2f} |")
     lines.append("")
     lines += ["## False alarms in unchanged records", "",
-              "| records | runs | episodes per run | before: runs with an alarm | after: runs "
-              "with an alarm | after: largest drive-leg statistic (h_g) | after: alarms |",
-              "|---|---|---|---|---|---|---|"]
+              "| records | runs | episodes per run | "
+              + " | ".join(f"{n}: runs with an alarm" for n in names)
+              + " | after: largest drive-leg statistic (h_g) | after: largest leg statistic "
+              "(h_leg on the routes, elsewhere) | after: alarms |",
+              "|---|---|---|" + "---|" * len(names) + "---|---|---|"]
     for label, per in res["false_alarms"].items():
-        b, f = per["before"], per["after"]
+        f = per["after"]
         lines.append(
-            f"| {label} | {f['runs']} | {f['episodes_per_run']} | {b['runs_alarmed']} | "
-            f"{f['runs_alarmed']} | {f['largest_group_statistic']} ({f['group_h']}) | "
+            f"| {label} | {f['runs']} | {f['episodes_per_run']} | "
+            + " | ".join(str(per[n]["runs_alarmed"]) for n in names)
+            + f" | {f['largest_group_statistic']} ({f['group_h']}) | "
+            f"{f['largest_leg_statistic']} ({f['leg_h']}, {f['leg_h_off']}) | "
             f"{'; '.join(f['alarms']) or '-'} |")
     lines.append("")
     return "\n".join(lines)
@@ -307,7 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         if not (Path(g) / "runs").is_dir():
             ap.error(f"--grid {g}: no runs/ folder in it (an `amarl paper` map folder)")
     res = {"args": vars(args), "commit": git_commit(),
-           "configs": {k: dataclasses.asdict(v) for k, v in CONFIGS.items()},
+           "configs": {k: {**dataclasses.asdict(c), "routes": r}
+                       for k, (c, r) in CONFIGS.items()},
            "maps": delays(runs, args.change, args.sd, args.min_options),
            "false_alarms": false_alarms([Path(g) for g in args.grid], args.change, runs),
            "shares": drive_leg_shares([Path(g) for g in args.grid])}

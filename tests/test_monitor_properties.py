@@ -191,6 +191,30 @@ def test_the_leg_threshold_follows_from_the_stated_rate() -> None:
             held.leg_variance("robot_1", "risk")) == (1.4, 1.0, 1.0)
 
 
+def test_told_the_routes_the_leg_thresholds_weigh_the_entries_on_them() -> None:
+    """Weighted Bonferroni: 0.9 of alpha over the entries on the robots' verified routes (a
+    leg between two of its points or the depot, an inspection of one), 0.1 over the table's."""
+    import math
+
+    routes = {"robot_0": ["p1"], "robot_1": ["p1", "p2"]}
+    mon = Monitor(TABLE, None, routes=routes)
+    # robot_0: depot->p1, p1->depot, @p1; robot_1: every entry of its type (6 legs, 2 points).
+    assert mon.route_stream_count() == 4 * (3 + 8)
+    assert mon.leg_h == pytest.approx(math.log(44 * 200 / (0.9 * 0.05)))
+    assert mon.leg_h_off == pytest.approx(math.log(64 * 200 / (0.1 * 0.05)))
+    assert mon.leg_h < Monitor(TABLE, None).leg_h < mon.leg_h_off
+    assert [mon.on_route("robot_0", e) for e in
+            ("runner:depot->p1", "runner:@p1", "runner:p1->p2", "runner:@p2")] == [
+        True, True, False, False]
+    assert mon.on_route("robot_1", "scutum:p2->p1")
+    mon.rebase(TABLE, None)  # a re-synthesis that names no routes: one threshold again
+    assert mon.leg_h == mon.leg_h_off == pytest.approx(math.log(64 * 200 / 0.05))
+    mon.rebase(TABLE, None, {"robot_0": ["p1", "p2"]})  # robot_1 sent nowhere
+    assert mon.route_stream_count() == 4 * 8 and not mon.on_route("robot_1", "scutum:@p1")
+    with pytest.raises(ValueError, match="route_share"):
+        MonitorConfig(route_share=1.0)
+
+
 @settings(max_examples=40, deadline=None, derandomize=True)
 @given(st.integers(0, 2**32 - 1), st.sampled_from(list(range(8))),
        st.sampled_from(["energy_pct", "risk"]), st.floats(3.0, 40.0), st.integers(2, 8))
@@ -364,3 +388,31 @@ def test_one_residual_per_robot_however_large_raises_no_drive_leg_alarm(seed: in
     mon = Monitor(TABLE, None)
     assert [a.describe() for a in mon.observe_episode(0, episode)
             if a.quantity == "energy_pct"] == []
+
+
+def test_told_the_routes_a_large_change_on_a_leg_met_once_an_episode_alarms_at_its_second() -> None:
+    """A table about as large as Map B's (976 leg streams: h_leg 15.2) and a leg met once an
+    episode 20 spreads up: each meeting adds at most 7.5 (the clip), so over every entry alike
+    it takes three meetings; told that robot_0's route is p1 and p2 (32 streams: h_leg 11.9),
+    two."""
+    rng = np.random.default_rng(7)
+    table = _random_table(rng)
+    more = [f"x{i}" for i in range(38)]  # points no robot is sent to: each a leg there and back
+    dwell = {(t, x): dataclasses.replace(table.dwell[(t, "p1")], point=x)
+             for t in ("runner", "scutum") for x in more}
+    legs = {(t, a, b): dataclasses.replace(table.legs[(t, DEPOT, "p1")], origin=a, target=b)
+            for t in ("runner", "scutum") for x in more for a, b in ((DEPOT, x), (x, DEPOT))}
+    big = dataclasses.replace(table, points=(*table.points, *more),
+                              legs={**table.legs, **legs}, dwell={**table.dwell, **dwell})
+    key = ("runner", DEPOT, "p1")  # once in LEG_ROUTE
+    found = {}
+    for routes in (None, {"robot_0": ["p1", "p2"], "robot_1": []}):
+        mon = Monitor(big, None, routes=routes)
+        assert mon.leg_stream_count() == 976
+        for ep in range(6):
+            legs = [a for a in mon.observe_episode(ep, _leg_episode(
+                table, rng, (key, "energy_pct") if ep >= 2 else (), 20.0)) if a.leg]
+            if legs:
+                found[routes is None] = (ep - 2, [a.leg for a in legs])
+                break
+    assert found == {True: (2, ["runner:depot->p1"]), False: (1, ["runner:depot->p1"])}

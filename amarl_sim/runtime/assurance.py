@@ -46,6 +46,11 @@ def _allowed(alloc: dict[str, Any]) -> dict[str, dict[str, float]]:
     }
 
 
+def _routes(alloc: dict[str, Any]) -> dict[str, list[str]]:
+    """robot -> the points its verified allocation sends it to (the monitor's routes)."""
+    return {r["robot_id"]: list(r.get("points", [])) for r in alloc["robots"]}
+
+
 def _brief(alloc: dict[str, Any] | None) -> dict[str, Any] | None:
     if alloc is None:
         return None
@@ -94,7 +99,8 @@ class RuntimeAssurance:
         self.make_shield = make_shield
         self.monitor = (
             Monitor(table, _allowed(allocation), config, out / "monitor.csv",
-                    residual_shares=residual_shares) if monitor else None
+                    residual_shares=residual_shares, routes=_routes(allocation))
+            if monitor else None
         )
         self.assumption = assumption_check(residual_shares, config) if monitor else None
         if self.assumption is not None and self.assumption["holds"] is False:
@@ -233,7 +239,7 @@ class RuntimeAssurance:
                 "mask_team_risk": new.get("mask_team_risk"),
             }
             self.table, self.allocation = res.change.table, new
-            self.monitor.rebase(self.table, _allowed(new))
+            self.monitor.rebase(self.table, _allowed(new), _routes(new))
             (self.out / f"abstraction_adapted_{len(self.resyntheses) + 1}.json").write_text(
                 self.table.to_json(indent=1) + "\n"
             )

@@ -122,6 +122,21 @@ like the robot's test (``Alarm.leg`` names the entry, which is the one flagged);
 (``Alarm.direction`` ``"below"``) is recorded, and adapts nothing, the table being then
 conservative there.
 
+*The legs' thresholds, weighted by the verified routes.* A robot masked to its allocation
+drives only the legs between its points and the depot, and inspects only its points (no robot
+drove any other entry in the 180 masked runs that benchmarks/monitor_replay.py replays), so
+most of the table's streams are never updated, yet each took its share of ``alpha``. Told the
+routes (``Monitor(routes=...)``: each robot's ``points`` in the allocation, renewed at every
+re-synthesis), the rate is split before any data: :attr:`MonitorConfig.route_share` (0.9) of
+``alpha`` over the ``K_r`` streams on the routes, the rest over all ``K`` (weighted Bonferroni,
+which holds whichever streams the robots do update): ``h_leg = ln(K_r E / (0.9 alpha))`` on a
+route (:attr:`Monitor.leg_h`), ``ln(K E / (0.1 alpha))`` off it (``leg_h_off``). On Map B's
+allocation that is 13.5 (160 streams) and 17.5, on Map C's 12.6 and 15.9: two clipped meetings
+of a leg (15.0) alarm where Map B needed three, one (7.5) never does. Map B's moved source,
+whose first alarm is a leg's, then alarms after 9 options on the changed legs instead of 18
+(replayed, benchmarks/results/monitor_replay.md). Without routes (the RL runs) every entry
+has ``ln(K E / alpha)`` as before.
+
 **Beside them, the drive legs: each robot's, and the fleet's energy.** What a mission draws
 moves a robot's drive legs together and its inspections hardly at all. In the paper's unchanged
 runs (Maps C, A, B) one robot's drive-leg energy residuals share 0.43 to 0.88 of their variance
@@ -204,12 +219,13 @@ from __future__ import annotations
 import csv
 import math
 from collections import defaultdict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from statistics import NormalDist
 from typing import Any
 
+from amarl_sim.abstraction import DEPOT
 from amarl_sim.abstraction.residuals import (
     ABS_SD_FLOOR,
     REL_SD_FLOOR,
@@ -254,6 +270,8 @@ class MonitorConfig:
         leg_tolerance: how far a leg's mean may sit from the table's, in spreads, and still be
             "unchanged" (``b``).
         leg_alpha: their family-wise false-alarm rate per run of ``leg_horizon`` episodes.
+        route_share: the share of ``leg_alpha`` given to the entries of the robots' verified
+            routes, where the monitor is told them (the rest to every other entry).
         leg_horizon: the episodes of a run that rate holds over.
         leg_variance: least variance of one episode's mean residual of a leg when nothing
             changed (``v``; raised per robot and quantity by the held-out missions' ``var``).
@@ -279,6 +297,7 @@ class MonitorConfig:
     leg_tests: bool = True
     leg_tolerance: float = 1.0
     leg_alpha: float = 0.05
+    route_share: float = 0.9
     leg_horizon: int = 200
     leg_variance: float = 1.0
     share_alpha: float = 0.01
@@ -294,6 +313,9 @@ class MonitorConfig:
             raise ValueError(f"MonitorConfig: shared must be in [0, 1), not {self.shared}")
         if not 0.0 < self.leg_alpha < 1.0:
             raise ValueError(f"MonitorConfig: leg_alpha must be in (0, 1), not {self.leg_alpha}")
+        if not 0.0 < self.route_share < 1.0:
+            raise ValueError(
+                f"MonitorConfig: route_share must be in (0, 1), not {self.route_share}")
         if self.leg_horizon < 1 or self.leg_variance <= 0:
             raise ValueError("MonitorConfig: leg_horizon must be >= 1 and leg_variance > 0")
         if not 0.0 <= self.group_shared < 1.0:
@@ -303,9 +325,9 @@ class MonitorConfig:
             raise ValueError(
                 f"MonitorConfig: group_alpha must be in (0, 1), not {self.group_alpha}")
 
-    def leg_threshold(self, streams: int) -> float:
-        """``h_leg = ln(K E / alpha)`` for ``K`` = ``streams`` (see the module docstring)."""
-        return math.log(max(1, streams) * self.leg_horizon / self.leg_alpha)
+    def leg_threshold(self, streams: int, share: float = 1.0) -> float:
+        """``h_leg = ln(K E / (share alpha))`` for ``K`` = ``streams`` (module docstring)."""
+        return math.log(max(1, streams) * self.leg_horizon / (share * self.leg_alpha))
 
     def group_threshold(self, streams: int) -> float:
         """``h_g = ln(K_g E / alpha_g)`` for ``K_g`` = ``streams`` (see the module docstring)."""
@@ -448,13 +470,17 @@ class Monitor:
         residual_shares: the calibration report's held-out ``residual_shares`` (robot ->
             quantity -> {"var": ..}): a leg's ``v`` is at least their ``var`` (``None``: the
             config's ``leg_variance`` alone).
+        routes: robot -> the points its verified allocation sends it to (``allocation.json``'s
+            ``points``): the legs' thresholds weigh the entries among them and the depot
+            (``None``: every entry alike; module docstring, "the verified routes").
     """
 
     def __init__(self, table: AbstractionTable, allowed: Mapping[str, Mapping[str, float]] | None,
                  config: MonitorConfig | None = None, out: Path | None = None,
-                 residual_shares: Mapping[str, Mapping[str, Mapping[str, Any]]] | None = None
-                 ) -> None:
+                 residual_shares: Mapping[str, Mapping[str, Mapping[str, Any]]] | None = None,
+                 routes: Mapping[str, Iterable[str]] | None = None) -> None:
         self.table = table
+        self.routes = _route_nodes(routes)
         self.allowed = dict(allowed or {})
         self.cfg = config or MonitorConfig()
         self.streams: dict[tuple[str, str], _Stream] = {}
@@ -462,7 +488,7 @@ class Monitor:
         self.leg_streams: dict[tuple[str, str, str], tuple[_Side, _Side]] = {}
         self._variance = {(rid, q): float(v["var"]) for rid, qs in (residual_shares or {}).items()
                           for q, v in qs.items() if v.get("var") is not None}
-        self.leg_h = self.cfg.leg_threshold(self.leg_stream_count())
+        self._set_leg_thresholds()
         self.leg_largest = 0.0  # the largest leg statistic reached (either side)
         #: (robot, quantity) or ("fleet", "energy_pct") -> its drive legs' CUSUM.
         self.groups: dict[tuple[str, str], _Group] = {}
@@ -501,6 +527,37 @@ class Monitor:
         for key in (*self.table.legs, *self.table.dwell):
             per_type[key[0]] += 1
         return sum(4 * per_type[t] for _, t in self.table.robots)
+
+    def on_route(self, robot: str, entry: str) -> bool:
+        """Whether an entry (``runner:p1->p2``, ``runner:@p1``) is on the robot's verified
+        route: a leg between two of its points or the depot, an inspection of one of them
+        (every entry, where the monitor was told no routes)."""
+        if self.routes is None:
+            return True
+        nodes = self.routes.get(robot, frozenset())
+        where = entry.partition(":")[2]
+        if where.startswith("@"):
+            return where[1:] in nodes
+        origin, _, target = where.partition("->")
+        return origin in nodes and target in nodes
+
+    def route_stream_count(self) -> int:
+        """``K_r``: the streams of the entries on the robots' verified routes (x 2 quantities
+        x 2 sides)."""
+        return sum(4 for rid, t in self.table.robots for key in (*self.table.legs,
+                                                                 *self.table.dwell)
+                   if key[0] == t and self.on_route(rid, entry_name(key)))
+
+    def _set_leg_thresholds(self) -> None:
+        """``leg_h`` on the verified routes, ``leg_h_off`` elsewhere: Bonferroni weighted by
+        ``route_share`` (one threshold over every entry where no routes are known)."""
+        k = self.leg_stream_count()
+        if self.routes is None:
+            self.leg_h = self.leg_h_off = self.cfg.leg_threshold(k)
+            return
+        share = self.cfg.route_share
+        self.leg_h = self.cfg.leg_threshold(self.route_stream_count(), share)
+        self.leg_h_off = self.cfg.leg_threshold(k, 1.0 - share)
 
     def group_stream_count(self) -> int:
         """``K_g``: the table's robots x 2 quantities, and the fleet's energy with two robots
@@ -759,11 +816,12 @@ class Monitor:
                     continue
                 side.samples += rows
                 self.leg_largest = max(self.leg_largest, side.statistic)
-                if side.statistic <= self.leg_h:
+                h = self.leg_h if self.on_route(rid, name) else self.leg_h_off
+                if side.statistic <= h:
                     continue
                 rtype = self.table.robot_type(rid)
                 self._row(episode, rid, rtype, name, q, None, None, None, sign * y,
-                          side.statistic, self.leg_h, f"leg-{direction}")
+                          side.statistic, h, f"leg-{direction}")
                 raised.append(Alarm(
                     episode, last, rid, q, side.since + 1,
                     {name: [r for _, _, r in side.samples]}, [name], leg=name,
@@ -850,15 +908,18 @@ class Monitor:
         return alarm
 
     def rebase(self, table: AbstractionTable,
-               allowed: Mapping[str, Mapping[str, float]] | None = None) -> None:
-        """Compare with a new table from now on (after a re-synthesis); every stream restarts."""
+               allowed: Mapping[str, Mapping[str, float]] | None = None,
+               routes: Mapping[str, Iterable[str]] | None = None) -> None:
+        """Compare with a new table (and allocation: its masks' caps, its routes) from now on,
+        after a re-synthesis; every stream restarts."""
         self.table = table
         self.allowed = dict(allowed or {})
+        self.routes = _route_nodes(routes)
         for s in self.streams.values():
             s.restart(self.option)
             s.episode = None
         self.leg_streams, self.history, self.groups = {}, {}, {}
-        self.leg_h = self.cfg.leg_threshold(self.leg_stream_count())
+        self._set_leg_thresholds()
         self.group_h = self.cfg.group_threshold(self.group_stream_count())
 
     def new_episode(self, allowed: Mapping[str, Mapping[str, float]] | None) -> None:
@@ -884,6 +945,13 @@ class Monitor:
         if self._file is not None:
             self._file.close()
             self._file = None
+
+
+def _route_nodes(routes: Mapping[str, Iterable[str]] | None) -> dict[str, frozenset[str]] | None:
+    """robot -> its points and the depot (``None`` stays ``None``)."""
+    if routes is None:
+        return None
+    return {rid: frozenset(points) | {DEPOT} for rid, points in routes.items()}
 
 
 def episode_reports(options_csv: Path, before: int | None = None) -> dict[int, dict[str, Any]]:
