@@ -217,19 +217,21 @@ def test_told_the_routes_the_leg_thresholds_weigh_the_entries_on_them() -> None:
 
 @settings(max_examples=40, deadline=None, derandomize=True)
 @given(st.integers(0, 2**32 - 1), st.sampled_from(list(range(8))),
-       st.sampled_from(["energy_pct", "risk"]), st.floats(3.0, 40.0), st.integers(2, 8))
+       st.sampled_from(["energy_pct", "risk"]), st.floats(3.0, 40.0), st.integers(2, 8),
+       st.booleans())
 def test_a_change_on_one_leg_alarms_on_that_leg_and_no_other(seed: int, which: int, q: str,
-                                                             size: float, at: int) -> None:
+                                                             size: float, at: int,
+                                                             told: bool) -> None:
     """A random table; from episode ``at`` one entry's cost (a leg or an inspection, energy or
     risk) is ``size`` >= 3 calibration spreads higher, the rest unchanged: the leg's test
     alarms on that entry, rising, within thirty episodes (a 3-spread change adds 1.5 an
     episode beyond the tolerance of 1, a 4-spread one 4.5), and no leg's test alarms
-    elsewhere."""
+    elsewhere; with robot_0's route told (``told``) as without."""
     rng = np.random.default_rng(seed)
     table = _random_table(rng)
     entries = sorted(k for k in (*table.legs, *table.dwell) if k[0] == "runner")
     key = entries[which % len(entries)]
-    mon = Monitor(table, None)
+    mon = Monitor(table, None, routes={"robot_0": ["p1", "p2"], "robot_1": []} if told else None)
     found = []
     for ep in range(at + 30):
         change = (key, q) if ep >= at else ()
@@ -244,13 +246,15 @@ def test_a_change_on_one_leg_alarms_on_that_leg_and_no_other(seed: int, which: i
     assert found[0].flagged == [entry_name(key)]
 
 
-def test_unchanged_noisy_legs_raise_no_alarm_over_a_fixed_seed_set() -> None:
+@pytest.mark.parametrize("routes", [None, {"robot_0": ["p1", "p2"], "robot_1": []}])
+def test_unchanged_noisy_legs_raise_no_alarm_over_a_fixed_seed_set(routes) -> None:
     """Ten random tables, 200 unchanged episodes each (a run of the stated rate's horizon):
-    neither the robot's test nor any leg's, rising or falling, alarms."""
+    neither the robot's test nor any leg's, rising or falling, alarms; told robot_0's route
+    (its legs' threshold then lower) neither."""
     for seed in range(10):
         rng = np.random.default_rng(1000 + seed)
         table = _random_table(rng)
-        mon = Monitor(table, None)
+        mon = Monitor(table, None, routes=routes)
         for ep in range(200):
             assert mon.observe_episode(ep, _leg_episode(table, rng)) == [], (seed, ep)
         assert 0 < mon.leg_largest < mon.leg_h
