@@ -148,8 +148,8 @@ drive legs and none of its inspections, and neither test above sees it soon: in 
 test the inspections are half of the residuals, a 3-spread rise of the legs averages about
 1.3 there and lowers the statistic (below ``delta / 2``); each leg's test, met once or twice
 an episode, gains ``delta (c - b - delta / 2)`` = 1.5 to 3 an episode from a 3.5- to
-4-spread rise, against ``h_leg`` = 15.2 on Map B (options on the changed legs to the alarm,
-Map B's floor 48 and motor loss 58, benchmarks/results/runtime_affected.md). So each robot and
+4-spread rise, against ``h_leg`` = 15.2 on Map B, 13.5 on its routes (options on the changed
+legs to the alarm, Map B's floor 48 and motor loss 58, benchmarks/results/runtime_affected.md). So each robot and
 quantity has a third CUSUM, over its drive legs alone: the robot's equicorrelated
 likelihood ratio with the drive legs' share ``rho_g`` (:attr:`MonitorConfig.group_shared`, 0.9:
 above every share measured) and the leg tests' ``v``,
@@ -166,9 +166,9 @@ robots: the sources' strengths are drawn once for the fleet.) A robot's drive le
 fleet's sum from its second of the episode on (the product martingale with each robot's first
 observation revealed with its second), so one residual per robot, however large (traffic),
 does not raise it, as one residual never raises a robot's drive-leg test: its ``L_1`` is at
-most ``delta (z_clip - delta / 2)`` = 10.5, below ``h_g`` for any fleet (10.6 for one robot). The thresholds, as for the legs:
-under the model each stream passes ``h_g`` within ``E`` episodes with probability at most
-``E e^{-h_g}``, so Bonferroni over its ``K_g = 2 R + 1`` streams (``R`` robots; no fleet stream
+most ``delta (z_clip - delta / 2)`` = 10.5 (``v`` >= 1), below ``h_g`` for any fleet (10.6 for
+one robot). The thresholds, as for the legs: under the model each stream passes ``h_g``
+within ``E`` episodes with probability at most ``E e^{-h_g}``, so Bonferroni over its ``K_g = 2 R + 1`` streams (``R`` robots; no fleet stream
 for one) gives ``h_g = ln(K_g E / alpha_g)`` with ``alpha_g`` =
 :attr:`MonitorConfig.group_alpha` = 0.01 per run of ``E`` = 200 episodes (11.5 on Map C, 11.9 on
 Map B); the monitor's family-wise rate under the model is then at most the sum of its
