@@ -300,14 +300,14 @@ def _drive_episode(table, rng: np.random.Generator, shift: dict | None = None) -
 
 
 def _first_energy_alarms(config: MonitorConfig, seed: int, shift: dict, at: int = 3,
-                         episodes: int = 4) -> tuple[int | None, list]:
+                         episodes: int = 4, table=TABLE) -> tuple[int | None, list]:
     """The episode (counted from the change at ``at``) of the first energy alarm, and its
     alarms; ``None`` where none came within ``episodes`` of the change."""
     rng = np.random.default_rng(seed)
-    mon = Monitor(TABLE, None, config)
+    mon = Monitor(table, None, config)
     for ep in range(at + episodes):
         alarms = [a for a in mon.observe_episode(ep, _drive_episode(
-            TABLE, rng, shift if ep >= at else None)) if a.quantity == "energy_pct"]
+            table, rng, shift if ep >= at else None)) if a.quantity == "energy_pct"]
         if alarms:
             return ep - at, alarms
     return None, []
@@ -343,6 +343,21 @@ def test_a_robots_drive_legs_rising_three_and_a_half_spreads_alarm_within_three_
     without = [_first_energy_alarms(MonitorConfig(group_tests=False), 2000 + seed,
                                     {"robot_0": 3.5}, episodes=3)[0] for seed in range(20)]
     assert None in without
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1), st.floats(3.5, 30.0), st.integers(1, 6))
+def test_a_rise_of_one_robots_drive_legs_alarms_on_that_robot(seed: int, size: float,
+                                                              at: int) -> None:
+    """Random tables and sizes: robot_0's drive legs' energy ``size`` spreads up from episode
+    ``at``: an energy alarm within three episodes, none before, and of the robot's and
+    drive legs' tests robot_0's alone (a leg's alarm may be shared to robot_1's same leg at
+    ``share_alpha``, where that leg's residuals since the change point happen to be high)."""
+    table = _random_table(np.random.default_rng(seed))
+    when, alarms = _first_energy_alarms(MonitorConfig(), seed, {"robot_0": size}, at=at,
+                                        episodes=3, table=table)
+    assert when is not None and when >= 0
+    assert {a.robot for a in alarms if not a.leg} == {"robot_0"}
 
 
 def test_a_fleet_wide_rise_alarms_for_every_robot_in_one_episode() -> None:

@@ -197,7 +197,9 @@ a leg's) each other robot's residuals of that quantity since the alarm's change 
 same leg, for a leg's alarm) are asked whether they rose too: a one-sided z-test of their mean
 (the mean of its episodes' means, whose variance when nothing changed is at most
 ``v (rho + (1 - rho) / n_e)`` summed over the window's episodes over their number squared,
-the robot's test's equicorrelated model) at level :attr:`MonitorConfig.share_alpha`, Bonferroni
+the robot's test's equicorrelated model; on one leg ``rho = 1``, as in the leg's own test:
+in the learners' unchanged runs of Maps B and C, a leg met twice or more an episode shares a
+median of 0.63 to 0.98 of its variance there, per robot and quantity) at level :attr:`MonitorConfig.share_alpha`, Bonferroni
 over the other robots. A robot that passes gets an alarm of its own at the same option, with
 its evidence since the change point (``Alarm.shared_from`` names the robot that raised it, and
 the first alarm's ``shared_with`` every robot it showed in), so the adaptation changes every
@@ -846,8 +848,11 @@ class Monitor:
             return None
         m = len(by_episode)
         mean = sum(sum(zs) / len(zs) for zs in by_episode.values()) / m
+        # One leg's options of an episode share its draw: its mean is one observation, as in
+        # the leg's own test (module docstring, "A change that shows in several robots").
+        rho = 1.0 if leg else cfg.shared
         var = self.leg_variance(rid, q) * sum(
-            cfg.shared + (1 - cfg.shared) / len(zs) for zs in by_episode.values()) / m**2
+            rho + (1 - rho) / len(zs) for zs in by_episode.values()) / m**2
         return rows if mean > bound * math.sqrt(var) else None
 
     def _alarm_of(self, episode: int, alarm: Alarm, rid: str, leg: str,
