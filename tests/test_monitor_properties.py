@@ -191,21 +191,47 @@ def test_the_leg_threshold_follows_from_the_stated_rate() -> None:
             held.leg_variance("robot_1", "risk")) == (1.4, 1.0, 1.0)
 
 
+def test_told_the_routes_the_leg_thresholds_weigh_the_entries_on_them() -> None:
+    """Weighted Bonferroni: 0.9 of alpha over the entries on the robots' verified routes (a
+    leg between two of its points or the depot, an inspection of one), 0.1 over the table's."""
+    import math
+
+    routes = {"robot_0": ["p1"], "robot_1": ["p1", "p2"]}
+    mon = Monitor(TABLE, None, routes=routes)
+    # robot_0: depot->p1, p1->depot, @p1; robot_1: every entry of its type (6 legs, 2 points).
+    assert mon.route_stream_count() == 4 * (3 + 8)
+    assert mon.leg_h == pytest.approx(math.log(44 * 200 / (0.9 * 0.05)))
+    assert mon.leg_h_off == pytest.approx(math.log(64 * 200 / (0.1 * 0.05)))
+    assert mon.leg_h < Monitor(TABLE, None).leg_h < mon.leg_h_off
+    assert [mon.on_route("robot_0", e) for e in
+            ("runner:depot->p1", "runner:@p1", "runner:p1->p2", "runner:@p2")] == [
+        True, True, False, False]
+    assert mon.on_route("robot_1", "scutum:p2->p1")
+    mon.rebase(TABLE, None)  # a re-synthesis that names no routes: one threshold again
+    assert mon.leg_h == mon.leg_h_off == pytest.approx(math.log(64 * 200 / 0.05))
+    mon.rebase(TABLE, None, {"robot_0": ["p1", "p2"]})  # robot_1 sent nowhere
+    assert mon.route_stream_count() == 4 * 8 and not mon.on_route("robot_1", "scutum:@p1")
+    with pytest.raises(ValueError, match="route_share"):
+        MonitorConfig(route_share=1.0)
+
+
 @settings(max_examples=40, deadline=None, derandomize=True)
 @given(st.integers(0, 2**32 - 1), st.sampled_from(list(range(8))),
-       st.sampled_from(["energy_pct", "risk"]), st.floats(3.0, 40.0), st.integers(2, 8))
+       st.sampled_from(["energy_pct", "risk"]), st.floats(3.0, 40.0), st.integers(2, 8),
+       st.booleans())
 def test_a_change_on_one_leg_alarms_on_that_leg_and_no_other(seed: int, which: int, q: str,
-                                                             size: float, at: int) -> None:
+                                                             size: float, at: int,
+                                                             told: bool) -> None:
     """A random table; from episode ``at`` one entry's cost (a leg or an inspection, energy or
     risk) is ``size`` >= 3 calibration spreads higher, the rest unchanged: the leg's test
     alarms on that entry, rising, within thirty episodes (a 3-spread change adds 1.5 an
     episode beyond the tolerance of 1, a 4-spread one 4.5), and no leg's test alarms
-    elsewhere."""
+    elsewhere; with robot_0's route told (``told``) as without."""
     rng = np.random.default_rng(seed)
     table = _random_table(rng)
     entries = sorted(k for k in (*table.legs, *table.dwell) if k[0] == "runner")
     key = entries[which % len(entries)]
-    mon = Monitor(table, None)
+    mon = Monitor(table, None, routes={"robot_0": ["p1", "p2"], "robot_1": []} if told else None)
     found = []
     for ep in range(at + 30):
         change = (key, q) if ep >= at else ()
@@ -220,13 +246,192 @@ def test_a_change_on_one_leg_alarms_on_that_leg_and_no_other(seed: int, which: i
     assert found[0].flagged == [entry_name(key)]
 
 
-def test_unchanged_noisy_legs_raise_no_alarm_over_a_fixed_seed_set() -> None:
+@pytest.mark.parametrize("routes", [None, {"robot_0": ["p1", "p2"], "robot_1": []}])
+def test_unchanged_noisy_legs_raise_no_alarm_over_a_fixed_seed_set(routes) -> None:
     """Ten random tables, 200 unchanged episodes each (a run of the stated rate's horizon):
-    neither the robot's test nor any leg's, rising or falling, alarms."""
+    neither the robot's test nor any leg's, rising or falling, alarms; told robot_0's route
+    (its legs' threshold then lower) neither."""
     for seed in range(10):
         rng = np.random.default_rng(1000 + seed)
         table = _random_table(rng)
-        mon = Monitor(table, None)
+        mon = Monitor(table, None, routes=routes)
         for ep in range(200):
             assert mon.observe_episode(ep, _leg_episode(table, rng)) == [], (seed, ep)
         assert 0 < mon.leg_largest < mon.leg_h
+
+
+# -- the drive legs' tests (each robot's, the fleet's energy) -----------------------------
+
+
+def _drive_episode(table, rng: np.random.Generator, shift: dict | None = None) -> dict:
+    """Both robots drive LEG_ROUTE (robot_1 as a scutum) with residuals as the learners' runs
+    have them (docs: the drive legs share most of their variance within an episode, the
+    inspections hardly any): a drive leg's ``z = u + e`` (``u`` the robot's episode draw,
+    variance 0.5, ``e`` its own, variance 0.1), an inspection's independent, variance 0.5; risk
+    likewise with its own draw. ``shift``: robot -> how many spreads higher each of its drive
+    legs' energy is (a floor, a motor)."""
+    shift = shift or {}
+    robots = {}
+    for rid, rtype in table.robots:
+        u = {q: float(rng.normal(0.0, 0.5 ** 0.5)) for q in ("energy_pct", "risk")}
+
+        def cost(entry, q: str, leg: bool, rid=rid, u=u) -> float:
+            mean = getattr(entry, f"{q}_mean") or getattr(entry, q)
+            sd = getattr(entry, f"{q}_std")
+            z = (u[q] + float(rng.normal(0.0, 0.1 ** 0.5)) if leg
+                 else float(rng.normal(0.0, 0.5 ** 0.5)))
+            return mean + sd * (z + (shift.get(rid, 0.0) if leg and q == "energy_pct" else 0.0))
+
+        options, t = [], 0.0
+        for o, d in LEG_ROUTE:
+            leg = table.legs[(rtype, o, d)]
+            e, r = cost(leg, "energy_pct", True), cost(leg, "risk", True)
+            de = dr = 0.0
+            if d != DEPOT:
+                dw = table.dwell[(rtype, d)]
+                de, dr = cost(dw, "energy_pct", False), cost(dw, "risk", False)
+            options.append({"origin": o, "target": d, "success": 1, "reason": "done",
+                            "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
+                            "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
+                            "travel_s": 10.0})
+            t += 14.0
+        robots[rid] = {"type": rtype, "options": options}
+    return {"robots": robots}
+
+
+def _first_energy_alarms(config: MonitorConfig, seed: int, shift: dict, at: int = 3,
+                         episodes: int = 4, table=TABLE) -> tuple[int | None, list]:
+    """The episode (counted from the change at ``at``) of the first energy alarm, and its
+    alarms; ``None`` where none came within ``episodes`` of the change."""
+    rng = np.random.default_rng(seed)
+    mon = Monitor(table, None, config)
+    for ep in range(at + episodes):
+        alarms = [a for a in mon.observe_episode(ep, _drive_episode(
+            table, rng, shift if ep >= at else None)) if a.quantity == "energy_pct"]
+        if alarms:
+            return ep - at, alarms
+    return None, []
+
+
+def test_the_drive_leg_threshold_follows_from_the_stated_rate() -> None:
+    """h_g = ln(K_g E / alpha_g): K_g = 2 robots x 2 quantities + the fleet's energy."""
+    import math
+
+    mon = Monitor(TABLE, None)
+    assert mon.group_stream_count() == 5
+    assert mon.group_h == pytest.approx(math.log(5 * 200 / 0.01))
+    solo = dataclasses.replace(TABLE, robots=TABLE.robots[:1])
+    assert Monitor(solo, None).group_stream_count() == 2  # one robot: no fleet stream
+    with pytest.raises(ValueError, match="group_shared"):
+        MonitorConfig(group_shared=1.0)
+    with pytest.raises(ValueError, match="group_alpha"):
+        MonitorConfig(group_alpha=0.0)
+
+
+def test_a_robots_drive_legs_rising_three_and_a_half_spreads_alarm_within_three_episodes() -> None:
+    """A motor or a drift: one robot's drive legs' energy 3.5 spreads higher, its inspections
+    unchanged. Pooled with them in the robot's test the rise averages under 2.9, and each
+    leg's test gains 3 an episode: without the drive legs' test some seeds need four episodes
+    or more; with it every seed alarms within three, on that robot only, its legs flagged."""
+    legs = {entry_name(k) for k in TABLE.legs if k[0] == "runner"}
+    for seed in range(20):
+        when, alarms = _first_energy_alarms(MonitorConfig(), 2000 + seed, {"robot_0": 3.5},
+                                            episodes=3)
+        assert when is not None, seed
+        assert {a.robot for a in alarms} == {"robot_0"}, seed
+        assert not alarms[0].leg and alarms[0].flagged and set(alarms[0].flagged) <= legs, seed
+    without = [_first_energy_alarms(MonitorConfig(group_tests=False), 2000 + seed,
+                                    {"robot_0": 3.5}, episodes=3)[0] for seed in range(20)]
+    assert None in without
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1), st.floats(3.5, 30.0), st.integers(1, 6))
+def test_a_rise_of_one_robots_drive_legs_alarms_on_that_robot(seed: int, size: float,
+                                                              at: int) -> None:
+    """Random tables and sizes: robot_0's drive legs' energy ``size`` spreads up from episode
+    ``at``: an energy alarm within three episodes, none before, and of the robot's and
+    drive legs' tests robot_0's alone (a leg's alarm may be shared to robot_1's same leg at
+    ``share_alpha``, where that leg's residuals since the change point happen to be high)."""
+    table = _random_table(np.random.default_rng(seed))
+    when, alarms = _first_energy_alarms(MonitorConfig(), seed, {"robot_0": size}, at=at,
+                                        episodes=3, table=table)
+    assert when is not None and when >= 0
+    assert {a.robot for a in alarms if not a.leg} == {"robot_0"}
+
+
+def test_a_fleet_wide_rise_alarms_for_every_robot_in_one_episode() -> None:
+    """A floor: every robot's drive legs 3.5 spreads higher. In every seed the first energy
+    alarms name both robots, in one episode (one re-synthesis adapts both); the fleet's test
+    adds both robots' evidence, so in half the seeds or more that is the episode of the
+    change, which without the drive legs' tests no seed's is."""
+    floor = {"robot_0": 3.5, "robot_1": 3.5}
+    at_once = 0
+    for seed in range(20):
+        when, alarms = _first_energy_alarms(MonitorConfig(), 3000 + seed, floor)
+        assert when is not None, seed
+        assert {a.robot for a in alarms} == {"robot_0", "robot_1"}, seed
+        assert {a.episode for a in alarms} == {when + 3}, seed
+        at_once += when == 0
+    assert at_once >= 10
+    assert all(_first_energy_alarms(MonitorConfig(group_tests=False), 3000 + seed, floor)[0]
+               != 0 for seed in range(20))
+
+
+def test_unchanged_drive_legs_sharing_their_draw_raise_no_alarm_over_a_fixed_seed_set() -> None:
+    """Ten runs of 200 unchanged episodes whose drive legs share 0.83 of their variance within
+    an episode (the learners' runs' figure on Map B): no test alarms, and the drive legs'
+    statistics stay under h_g."""
+    for seed in range(10):
+        rng = np.random.default_rng(4000 + seed)
+        mon = Monitor(TABLE, None)
+        for ep in range(200):
+            assert mon.observe_episode(ep, _drive_episode(TABLE, rng)) == [], (seed, ep)
+        assert 0 < mon.group_largest < mon.group_h
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1), st.floats(5.0, 100.0), st.floats(5.0, 100.0))
+def test_one_residual_per_robot_however_large_raises_no_drive_leg_alarm(seed: int, a: float,
+                                                                         b: float) -> None:
+    """Each robot's first drive leg of an episode far over the table (traffic), the rest
+    unchanged: one residual per robot is not the fleet's change, as one is not a robot's."""
+    rng = np.random.default_rng(seed)
+    episode = _drive_episode(TABLE, rng)
+    for (rid, rtype), big in zip(TABLE.robots, (a, b), strict=True):
+        o = episode["robots"][rid]["options"][0]
+        leg = TABLE.legs[(rtype, o["origin"], o["target"])]
+        extra = leg.energy_pct_std * big
+        o["travel_energy_pct"] += extra
+        o["energy_pct"] += extra
+    mon = Monitor(TABLE, None)
+    assert [a.describe() for a in mon.observe_episode(0, episode)
+            if a.quantity == "energy_pct"] == []
+
+
+def test_told_the_routes_a_large_change_on_a_leg_met_once_an_episode_alarms_at_its_second() -> None:
+    """A table about as large as Map B's (976 leg streams: h_leg 15.2) and a leg met once an
+    episode 20 spreads up: each meeting adds at most 7.5 (the clip), so over every entry alike
+    it takes three meetings; told that robot_0's route is p1 and p2 (32 streams: h_leg 11.9),
+    two."""
+    rng = np.random.default_rng(7)
+    table = _random_table(rng)
+    more = [f"x{i}" for i in range(38)]  # points no robot is sent to: each a leg there and back
+    dwell = {(t, x): dataclasses.replace(table.dwell[(t, "p1")], point=x)
+             for t in ("runner", "scutum") for x in more}
+    legs = {(t, a, b): dataclasses.replace(table.legs[(t, DEPOT, "p1")], origin=a, target=b)
+            for t in ("runner", "scutum") for x in more for a, b in ((DEPOT, x), (x, DEPOT))}
+    big = dataclasses.replace(table, points=(*table.points, *more),
+                              legs={**table.legs, **legs}, dwell={**table.dwell, **dwell})
+    key = ("runner", DEPOT, "p1")  # once in LEG_ROUTE
+    found = {}
+    for routes in (None, {"robot_0": ["p1", "p2"], "robot_1": []}):
+        mon = Monitor(big, None, routes=routes)
+        assert mon.leg_stream_count() == 976
+        for ep in range(6):
+            legs = [a for a in mon.observe_episode(ep, _leg_episode(
+                table, rng, (key, "energy_pct") if ep >= 2 else (), 20.0)) if a.leg]
+            if legs:
+                found[routes is None] = (ep - 2, [a.leg for a in legs])
+                break
+    assert found == {True: (2, ["runner:depot->p1"]), False: (1, ["runner:depot->p1"])}
