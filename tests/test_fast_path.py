@@ -1,7 +1,8 @@
 """The control loop's fast paths against the plain loop they replace, on a short noisy rollout.
 
 The fast paths (one pose read of all robots per tick, the drive terms read with the brake
-check, noise drawn two and three at a time, the tick's locals) must leave every float of a
+check, noise drawn two and three at a time, the tick's locals, pybullet's motor and read calls
+with positional arguments) must leave every float of a
 rollout as the plain per-robot loop makes it: here the plain loop is patched back in and both
 runs are compared at full precision, tick by tick.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict
 
+import pybullet
 import pytest
 
 from amarl_sim.models import noise as noise_mod
@@ -29,6 +31,40 @@ def _plain_poses(self: PlantSim) -> dict:
 
 def _plain_drive_terms(self: PlantSim, rid: str):
     return None if self.braked(rid) else self.wheel_power_terms(rid)
+
+
+def _plain_wheel_states(self: PlantSim, rb) -> tuple:
+    if rb.read_step != self.steps:
+        rb.wheel_states = pybullet.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
+        rb.read_step = self.steps
+    return rb.wheel_states
+
+
+def _plain_set_wheels(self: PlantSim, robot_id: str, left_radps: float, right_radps: float):
+    """set_wheels with pybullet's keyword arguments and its default gains."""
+    rb = self.robots[robot_id]
+    if rb.brake is not None:
+        rb.brake = None
+        for state in (pybullet.ACTIVATION_STATE_WAKE_UP, pybullet.ACTIVATION_STATE_DISABLE_SLEEPING):
+            pybullet.changeDynamics(rb.body, -1, activationState=state, physicsClientId=self.client)
+    f = rb.rtype.max_wheel_torque_nm
+    pybullet.setJointMotorControlArray(
+        rb.body, rb.wheels, pybullet.VELOCITY_CONTROL, targetVelocities=(left_radps, right_radps),
+        forces=(f, f), physicsClientId=self.client,
+    )
+
+
+def _plain_step(self: PlantSim, n: int = 1) -> None:
+    """step with the rolling-resistance torques set by keyword, one robot at a time."""
+    for _ in range(n):
+        if self.steps % self.settings.control_every == 0:
+            self._resist = self._rolling_torques()
+        for body, wheels, forces in self._resist:
+            pybullet.setJointMotorControlArray(
+                body, wheels, pybullet.TORQUE_CONTROL, forces=forces, physicsClientId=self.client
+            )
+        pybullet.stepSimulation(physicsClientId=self.client)
+        self.steps += 1
 
 
 def _plain_next2(self: noise_mod.NormalBuffer) -> tuple[float, float]:
@@ -132,6 +168,9 @@ def test_fast_paths_match_the_plain_loop(plant_b, seed: int, monkeypatch) -> Non
     with monkeypatch.context() as m:
         m.setattr(PlantSim, "poses", _plain_poses)
         m.setattr(PlantSim, "drive_terms", _plain_drive_terms)
+        m.setattr(PlantSim, "_wheel_states", _plain_wheel_states)
+        m.setattr(PlantSim, "set_wheels", _plain_set_wheels)
+        m.setattr(PlantSim, "step", _plain_step)
         m.setattr(noise_mod.NormalBuffer, "next2", _plain_next2)
         m.setattr(noise_mod.NormalBuffer, "next3", _plain_next3)
         m.setattr(noise_mod.Localisation, "seen", _plain_seen)

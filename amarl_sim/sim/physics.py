@@ -107,6 +107,13 @@ _BOX = (
 #: friction without the chatter of a sign function at rest (0.1 rad/s is 1 cm/s on the floor).
 _ROLLING_SMOOTH_RADPS = 0.1
 
+#: The gains pybullet's ``setJointMotorControlArray`` takes by default (0.1 and 1.0), passed
+#: positionally by :meth:`PlantSim.set_wheels` and :meth:`PlantSim.step`: keyword arguments cost
+#: pybullet about 0.4 us a call to parse, and these calls run for every robot at every control
+#: tick or physics step. Velocity control reads the velocity gain (its default, 1.0, as before);
+#: torque control reads the forces alone (the other sequences are checked for length only).
+_DEFAULT_GAINS = ((0.1, 0.1), (1.0, 1.0))
+
 #: Physics steps a newly placed robot gets to settle on the floor before it may brake and sleep.
 _SETTLE_STEPS = 30
 
@@ -268,9 +275,12 @@ class PlantSim:
                 physicsClientId=self.client,
             )
         f = rb.rtype.max_wheel_torque_nm
+        speeds = (left_radps, right_radps)
+        # Positional: targetPositions (unread by velocity control), targetVelocities, forces,
+        # positionGains (unread), velocityGains (pybullet's default) and the client.
+        kp, kd = _DEFAULT_GAINS
         p.setJointMotorControlArray(
-            rb.body, rb.wheels, p.VELOCITY_CONTROL, targetVelocities=(left_radps, right_radps),
-            forces=(f, f), physicsClientId=self.client,
+            rb.body, rb.wheels, p.VELOCITY_CONTROL, speeds, speeds, (f, f), kp, kd, self.client
         )
 
     def hold(self, robot_id: str, stopped_radps: float = 0.3) -> None:
@@ -350,7 +360,7 @@ class PlantSim:
         read, client, atan2 = p.getBasePositionAndOrientation, self.client, math.atan2
         out = {}
         for rid, rb in self.robots.items():
-            pos, (x, y, z, w) = read(rb.body, physicsClientId=client)
+            pos, (x, y, z, w) = read(rb.body, client)  # positional: cheaper for pybullet
             out[rid] = (pos[0], pos[1], atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
         return out
 
@@ -361,7 +371,7 @@ class PlantSim:
         if rb.brake is not None:
             return None
         if rb.read_step != self.steps:
-            rb.wheel_states = p.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
+            rb.wheel_states = p.getJointStates(rb.body, rb.wheels, self.client)
             rb.read_step = self.steps
         left, right = rb.wheel_states
         return left[1], right[1], left[3], right[3]
@@ -374,7 +384,7 @@ class PlantSim:
     def _wheel_states(self, rb: RobotBody) -> tuple:
         """The wheels' joint states now, read from Bullet once per step."""
         if rb.read_step != self.steps:
-            rb.wheel_states = p.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
+            rb.wheel_states = p.getJointStates(rb.body, rb.wheels, self.client)
             rb.read_step = self.steps
         return rb.wheel_states
 
@@ -416,9 +426,11 @@ class PlantSim:
         for _ in range(n):
             if self.steps % every == 0:
                 self._resist = self._rolling_torques()
+            # Positional (see _DEFAULT_GAINS): torque control reads the forces alone, and the
+            # four sequences around them are checked for their length only.
             for body, wheels, forces in self._resist:
-                setjm(body, wheels, torque, forces=forces, physicsClientId=client)
-            step(physicsClientId=client)
+                setjm(body, wheels, torque, forces, forces, forces, forces, forces, client)
+            step(client)
             self.steps += 1
 
     def _rolling_torques(self) -> list[tuple[int, tuple[int, int], tuple[float, float]]]:
