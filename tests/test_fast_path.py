@@ -10,16 +10,24 @@ runs are compared at full precision, tick by tick.
 from __future__ import annotations
 
 import math
+import random
 from dataclasses import asdict
 
 import pybullet
 import pytest
 
 from amarl_sim.models import noise as noise_mod
-from amarl_sim.models.battery import drive_power_w, electrical_power_w
+from amarl_sim.models.battery import (
+    drive_power_w,
+    electrical_power_w,
+    two_wheel_drive_power_w,
+)
+from amarl_sim.sim import controller as controller_mod
 from amarl_sim.sim import mission as mission_mod
+from amarl_sim.sim import traffic as traffic_mod
 from amarl_sim.sim.mission import MissionSim, Phase
 from amarl_sim.sim.physics import PlantSim
+from amarl_sim.sim.traffic import TrafficRules
 from amarl_sim.world import DEPOT
 
 ROUTES = {"robot_0": ["p1", "p8", "depot"], "robot_1": ["p3", "depot"], "robot_2": ["p4", "depot"]}
@@ -65,6 +73,90 @@ def _plain_step(self: PlantSim, n: int = 1) -> None:
             )
         pybullet.stepSimulation(physicsClientId=self.client)
         self.steps += 1
+
+
+def _plain_project(self: controller_mod.PurePursuit, x: float, y: float) -> None:
+    """PurePursuit._project without the segments taken out in advance."""
+    path, dist = self.path, controller_mod._dist_to_segment
+    while self.seg < len(path) - 2:
+        if dist(x, y, path[self.seg + 1], path[self.seg + 2]) <= dist(
+            x, y, path[self.seg], path[self.seg + 1]
+        ):
+            self.seg += 1
+        else:
+            break
+
+
+def _plain_lookahead_point(self: controller_mod.PurePursuit, x: float, y: float):
+    """PurePursuit.lookahead_point measuring every segment where it is walked."""
+    self._project(x, y)
+    path = self.path
+    last = len(path) - 1
+    ax, ay = path[self.seg]
+    bx, by = path[self.seg + 1 if self.seg < last else last]
+    sx, sy = bx - ax, by - ay
+    seg_len = math.hypot(sx, sy)
+    if seg_len < 1e-9:
+        px, py = ax, ay
+    else:
+        t = ((x - ax) * sx + (y - ay) * sy) / seg_len
+        t = 0.0 if t < 0.0 else (seg_len if t > seg_len else t)
+        px, py = ax + sx * t / seg_len, ay + sy * t / seg_len
+    remaining = self.s.lookahead_m
+    i = self.seg
+    while True:
+        nx, ny = path[i + 1 if i < last else last]
+        d = math.hypot(nx - px, ny - py)
+        if d >= remaining or i + 1 >= last:
+            if d < 1e-9:
+                return (nx, ny)
+            f = remaining / d if remaining < d else 1.0
+            return (px + (nx - px) * f, py + (ny - py) * f)
+        remaining -= d
+        px, py = nx, ny
+        i += 1
+
+
+def _plain_observe(self: TrafficRules, positions) -> None:
+    self._docked_now = {rid: self.in_dock(q[0], q[1]) for rid, q in positions.items()}
+
+
+def _plain_near(self: TrafficRules, r, x: float, y: float, poses) -> list:
+    """TrafficRules._near summing the radii, gaps and horizon for every pair at every call."""
+    rr = self._radii[r.rid]
+    reach = rr + self.settings.horizon_m
+    near = []
+    for o in self.robots.values():
+        if o.rid == r.rid or self._docked_now[o.rid]:
+            continue
+        ox, oy, _ = poses[o.rid]
+        need = rr + self._radii[o.rid] + self.settings.gap_m
+        d = math.hypot(ox - x, oy - y)
+        if d > reach + need + 1.0:
+            self._right_of_way.pop(traffic_mod._pair(r.rid, o.rid), None)
+        elif d <= reach + need:
+            near.append((d, o, need))
+    return near
+
+
+def _plain_set_twist(self: MissionSim, r, v: float, omega: float) -> None:
+    """MissionSim._set_twist reading the wheel geometry off the robot's type at every call."""
+    rtype = self.fleet.types[r.index]
+    r.v_cmd = v
+    if (v == 0.0 and omega == 0.0) or r.rid in self.broken:
+        self.sim.hold(r.rid)
+        return
+    wl, wr = controller_mod.wheel_speeds(
+        v, omega, rtype.wheel_radius_m, rtype.wheel_separation_m, rtype.max_wheel_speed_radps
+    )
+    if r.wheel_noise > 0.0:
+        zl, zr = r.wheel_z.next2()
+        cut = noise_mod.TRUNCATE_SIGMA
+        zl = cut if zl > cut else (-cut if zl < -cut else zl)
+        zr = cut if zr > cut else (-cut if zr < -cut else zr)
+        wl *= 1.0 + r.wheel_noise * zl
+        wr *= 1.0 + r.wheel_noise * zr
+    self.sim.set_wheels(r.rid, wl, wr)
 
 
 def _plain_next2(self: noise_mod.NormalBuffer) -> tuple[float, float]:
@@ -175,6 +267,11 @@ def test_fast_paths_match_the_plain_loop(plant_b, seed: int, monkeypatch) -> Non
         m.setattr(noise_mod.NormalBuffer, "next3", _plain_next3)
         m.setattr(noise_mod.Localisation, "seen", _plain_seen)
         m.setattr(mission_mod.MissionSim, "_control_tick", _plain_tick)
+        m.setattr(mission_mod.MissionSim, "_set_twist", _plain_set_twist)
+        m.setattr(controller_mod.PurePursuit, "_project", _plain_project)
+        m.setattr(controller_mod.PurePursuit, "lookahead_point", _plain_lookahead_point)
+        m.setattr(TrafficRules, "observe", _plain_observe)
+        m.setattr(TrafficRules, "_near", _plain_near)
         plain = _trace(plant_b, seed)
     assert len(fast) == len(plain)
     for k, (a, b) in enumerate(zip(fast, plain, strict=True)):
@@ -190,3 +287,55 @@ def test_normal_buffer_pairs_and_triples_cross_blocks() -> None:
         got.extend(a.next2() if k % 2 else a.next3())
         want.extend(b.next() for _ in range(2 if k % 2 else 3))
     assert got == want
+
+
+def test_two_wheel_drive_power_is_drive_power() -> None:
+    rng = random.Random(3)
+    values = [0.0, -0.0, 1e-300, -2.5, 3.0, 0.7]
+    for _ in range(2000):
+        tl, tr, wl, wr = (rng.choice(values) if rng.random() < 0.3 else rng.uniform(-9, 9)
+                          for _ in range(4))
+        eff = rng.uniform(0.3, 1.0)
+        assert two_wheel_drive_power_w(tl, tr, wl, wr, eff) == drive_power_w((tl, tr), (wl, wr), eff)
+
+
+def _pursue(pursuit: controller_mod.PurePursuit, rng: random.Random) -> list:
+    """Commands, lookahead points and segments of a pursuit along a noisy walk of its path."""
+    out = []
+    x, y = pursuit.path[0][0] + rng.gauss(0, 0.3), pursuit.path[0][1] + rng.gauss(0, 0.3)
+    yaw = rng.uniform(-3, 3)
+    for _ in range(40):
+        out.append((pursuit.command(x, y, yaw, 1.0),
+                    controller_mod.reverse_command(pursuit, x, y, yaw, 0.4),
+                    pursuit.lookahead_point(x, y), pursuit.seg))
+        tx, ty = pursuit.path[min(len(pursuit.path) - 1, pursuit.seg + 1)]
+        x += 0.3 * (tx - x) + rng.gauss(0, 0.1)
+        y += 0.3 * (ty - y) + rng.gauss(0, 0.1)
+        yaw += rng.gauss(0, 0.3)
+    return out
+
+
+def test_pursuit_segments_match_the_plain_pursuit(monkeypatch) -> None:
+    """Random paths (one point, repeated points, nearly repeated ones, short and long
+    lookaheads): the pursuit with its segments taken out in advance against the plain one."""
+    rng = random.Random(11)
+    cases = []
+    for _ in range(400):
+        path = [(rng.uniform(-5, 5), rng.uniform(-5, 5)) for _ in range(rng.choice([1, 2, 3, 4, 8]))]
+        if len(path) > 2 and rng.random() < 0.3:
+            path[1] = path[0]
+        if len(path) > 3 and rng.random() < 0.3:
+            path[2] = (path[1][0] + 1e-7, path[1][1])
+        cases.append((path, rng.choice([0.2, 0.6, 3.0]), rng.random()))
+    settings = controller_mod.ControllerSettings
+
+    def run() -> list:
+        return [_pursue(controller_mod.PurePursuit(path, settings(lookahead_m=look)),
+                        random.Random(seed)) for path, look, seed in cases]
+
+    fast = run()
+    with monkeypatch.context() as m:
+        m.setattr(controller_mod.PurePursuit, "_project", _plain_project)
+        m.setattr(controller_mod.PurePursuit, "lookahead_point", _plain_lookahead_point)
+        plain = run()
+    assert fast == plain

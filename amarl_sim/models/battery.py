@@ -22,6 +22,21 @@ def drive_power_w(
     return mech / efficiency
 
 
+def two_wheel_drive_power_w(
+    left_nm: float, right_nm: float, left_radps: float, right_radps: float, efficiency: float
+) -> float:
+    """:func:`drive_power_w` of a robot's two wheels (the same float), without building the
+    sequences: the mission calls it for every robot at every control tick."""
+    mech = 0.0
+    p = left_nm * left_radps
+    if p > 0.0:
+        mech += p
+    p = right_nm * right_radps
+    if p > 0.0:
+        mech += p
+    return mech / efficiency
+
+
 def electrical_power_w(
     drive_w: float, idle_w: float, inspection_w: float, inspecting: bool
 ) -> float:

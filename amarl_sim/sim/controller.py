@@ -38,21 +38,32 @@ class PurePursuit:
         self.path = list(path)
         self.s = settings
         self.seg = 0  # index of the segment the robot is on
+        # Each segment's start, direction, squared length and length, as _dist_to_segment and
+        # lookahead_point compute them: the path never changes, and these run at every tick.
+        self._segs = [
+            (ax, ay, bx - ax, by - ay, (bx - ax) * (bx - ax) + (by - ay) * (by - ay),
+             math.hypot(bx - ax, by - ay))
+            for (ax, ay), (bx, by) in zip(self.path[:-1], self.path[1:], strict=True)
+        ]
 
     @property
     def goal(self) -> Point:
         return self.path[-1]
 
     def _project(self, x: float, y: float) -> None:
-        # Advance the segment index while the next segment is at least as close.
-        path = self.path
-        while self.seg < len(path) - 2:
-            if _dist_to_segment(x, y, path[self.seg + 1], path[self.seg + 2]) <= _dist_to_segment(
-                x, y, path[self.seg], path[self.seg + 1]
-            ):
-                self.seg += 1
-            else:
+        # Advance the segment index while the next segment is at least as close: the distance
+        # to the current one is the one to the next of the step before.
+        segs, seg = self._segs, self.seg
+        last = len(segs) - 1
+        if seg >= last:
+            return
+        here = _dist_to_seg(x, y, segs[seg])
+        while seg < last:
+            ahead = _dist_to_seg(x, y, segs[seg + 1])
+            if not ahead <= here:
                 break
+            seg, here = seg + 1, ahead
+        self.seg = seg
 
     def lookahead_point(self, x: float, y: float) -> Point:
         """The point ``lookahead_m`` ahead along the path from the robot's projection."""
@@ -60,11 +71,12 @@ class PurePursuit:
         self._project(x, y)
         path = self.path
         last = len(path) - 1
-        ax, ay = path[self.seg]
-        bx, by = path[self.seg + 1 if self.seg < last else last]
+        if last == 0:  # a path of one point
+            nx, ny = path[0]
+            return (nx, ny)
         # Projection of the robot on the current segment, as a distance from its start.
-        sx, sy = bx - ax, by - ay
-        seg_len = math.hypot(sx, sy)
+        segs = self._segs
+        ax, ay, sx, sy, _, seg_len = segs[self.seg]
         if seg_len < 1e-9:
             px, py = ax, ay
         else:
@@ -73,17 +85,19 @@ class PurePursuit:
             px, py = ax + sx * t / seg_len, ay + sy * t / seg_len
         remaining = self.s.lookahead_m
         i = self.seg
-        while True:
-            nx, ny = path[i + 1 if i < last else last]
-            d = math.hypot(nx - px, ny - py)
-            if d >= remaining or i + 1 >= last:
-                if d < 1e-9:
-                    return (nx, ny)
-                f = remaining / d if remaining < d else 1.0
-                return (px + (nx - px) * f, py + (ny - py) * f)
+        nx, ny = path[i + 1]
+        d = math.hypot(nx - px, ny - py)
+        while not d >= remaining and i + 1 < last:
+            # On to the next vertex, and from there along a whole segment: its length.
             remaining -= d
             px, py = nx, ny
             i += 1
+            nx, ny = path[i + 1]
+            d = segs[i][5]
+        if d < 1e-9:
+            return (nx, ny)
+        f = remaining / d if remaining < d else 1.0
+        return (px + (nx - px) * f, py + (ny - py) * f)
 
     def command(
         self, x: float, y: float, yaw: float, max_speed: float
@@ -174,6 +188,16 @@ def wheel_speeds(
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _dist_to_seg(x: float, y: float, seg: tuple[float, float, float, float, float, float]) -> float:
+    """:func:`_dist_to_segment` of a segment as ``PurePursuit._segs`` holds it (the same floats)."""
+    ax, ay, sx, sy, L2, _ = seg
+    if L2 < 1e-12:
+        return math.hypot(x - ax, y - ay)
+    t = ((x - ax) * sx + (y - ay) * sy) / L2
+    t = (t if t > 0.0 else 0.0) if t < 1.0 else 1.0  # max(0.0, min(1.0, t)), signed zeros too
+    return math.hypot(x - ax - t * sx, y - ay - t * sy)
 
 
 def _dist_to_segment(x: float, y: float, a: Point, b: Point) -> float:

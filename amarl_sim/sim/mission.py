@@ -29,7 +29,7 @@ import numpy as np
 
 from amarl_sim.fleet import Fleet
 from amarl_sim.geometry import Point
-from amarl_sim.models.battery import Battery, drive_power_w, electrical_power_w
+from amarl_sim.models.battery import Battery, electrical_power_w, two_wheel_drive_power_w
 from amarl_sim.models.noise import (
     TRUNCATE_SIGMA,
     Localisation,
@@ -154,6 +154,8 @@ class MissionSim:
             self.sim, self._owns_sim = sim, False
         self.time_s = 0.0
         self.dt_ctrl = self.physics.dt_s * self.physics.control_every
+        self._geometry_of: Fleet | None = None  # the fleet _wheel_geometry was read from
+        self._wheel_geometry: tuple[tuple[float, float, float], ...] = ()
         self.robots: dict[str, MissionRobot] = {}
         #: Robots whose drive has failed (a runtime scenario): their wheels stay held.
         self.broken: set[str] = set()
@@ -371,7 +373,7 @@ class MissionSim:
                 drive = 0.0  # wheels held still: no mechanical work
             else:
                 wl, wr, tl, tr = terms
-                drive = drive_power_w((tl, tr), (wl, wr), rtype.motor_efficiency)
+                drive = two_wheel_drive_power_w(tl, tr, wl, wr, rtype.motor_efficiency)
             power = electrical_power_w(
                 drive, rtype.idle_power_w, rtype.inspection_power_w,
                 inspecting=phase == inspect and r.target != DEPOT,
@@ -446,14 +448,19 @@ class MissionSim:
             r.stall_ref, r.stall_t = r.last_xy, self.time_s
 
     def _set_twist(self, r: MissionRobot, v: float, omega: float) -> None:
-        rtype = self.fleet.types[r.index]
         r.v_cmd = v
         if (v == 0.0 and omega == 0.0) or r.rid in self.broken:
             self.sim.hold(r.rid)
             return
-        wl, wr = wheel_speeds(
-            v, omega, rtype.wheel_radius_m, rtype.wheel_separation_m, rtype.max_wheel_speed_radps
-        )
+        if self._geometry_of is not self.fleet:  # a runtime scenario may replace the fleet
+            # Each robot's wheel radius, separation and top wheel speed, as wheel_speeds()
+            # takes them (the last is a property of the type: read once, not at every tick).
+            self._wheel_geometry = tuple(
+                (t.wheel_radius_m, t.wheel_separation_m, t.max_wheel_speed_radps)
+                for t in self.fleet.types
+            )
+            self._geometry_of = self.fleet
+        wl, wr = wheel_speeds(v, omega, *self._wheel_geometry[r.index])
         if r.wheel_noise > 0.0:  # the motors' velocity loops track their commands imperfectly
             zl, zr = r.wheel_z.next2()
             cut = TRUNCATE_SIGMA

@@ -330,12 +330,28 @@ class TrafficRules:
             for i in range(len(ids))
             for j in range(i + 1, len(ids))
         ]
+        # What decide() weighs of every other robot, per robot: it, the gap their footprints
+        # need, the distance within which it may be in the way and the one beyond which their
+        # right of way is forgotten (constants of the mission, summed as decide() once did).
+        gap, horizon = settings.gap_m, settings.horizon_m
+        self._others = {
+            rid: [
+                (o, rr + self._radii[o.rid] + gap, rr + horizon + (rr + self._radii[o.rid] + gap),
+                 rr + horizon + (rr + self._radii[o.rid] + gap) + 1.0)
+                for o in robots.values() if o.rid != rid
+            ]
+            for rid, rr in self._radii.items()
+        }
 
     # -- the mission's calls ----------------------------------------------------------------
 
     def observe(self, positions: Mapping[str, Sequence[float]]) -> None:
         """Note which robots stand in the dock this tick (``positions``: x, y first, m)."""
-        self._docked_now = {rid: self.in_dock(q[0], q[1]) for rid, q in positions.items()}
+        (dx, dy), radius, hypot = self.world.depot.at, self.settings.dock_radius_m, math.hypot
+        # in_dock() of each robot, its constants read once for the tick.
+        self._docked_now = {
+            rid: hypot(q[0] - dx, q[1] - dy) < radius for rid, q in positions.items()
+        }
 
     def in_dock(self, x: float, y: float) -> bool:
         """Whether (x, y) lies in the depot's docking zone."""
@@ -366,17 +382,7 @@ class TrafficRules:
             return "go"
         rr = self._radii[r.rid]
         reach = rr + self.settings.horizon_m
-        near = []
-        for o in self.robots.values():
-            if o.rid == r.rid or docked[o.rid]:
-                continue
-            ox, oy, _ = poses[o.rid]
-            need = rr + self._radii[o.rid] + self.settings.gap_m
-            d = math.hypot(ox - x, oy - y)
-            if d > reach + need + 1.0:
-                self._right_of_way.pop(_pair(r.rid, o.rid), None)
-            elif d <= reach + need:
-                near.append((d, o, need))
+        near = self._near(r, x, y, poses)
         if not near:
             return "go"
         ahead = path_ahead(r.ctrl.path, r.ctrl.seg, pos, reach)
@@ -433,6 +439,25 @@ class TrafficRules:
                 # Its refuge turned out to be in our way after all: it looks for another.
                 self._start_yield(o, r, poses)
         return "wait"
+
+    def _near(
+        self, r: MissionRobot, x: float, y: float, poses: Poses
+    ) -> list[tuple[float, MissionRobot, float]]:
+        """The robots outside the dock that may be in the way of ``r`` at (x, y): (centre
+        distance m, robot, the gap their footprints need m); the right of way with one far
+        off is forgotten."""
+        near = []
+        hypot, docked = math.hypot, self._docked_now
+        for o, need, close, far in self._others[r.rid]:
+            if docked[o.rid]:
+                continue
+            ox, oy, _ = poses[o.rid]
+            d = hypot(ox - x, oy - y)
+            if d > far:
+                self._right_of_way.pop(_pair(r.rid, o.rid), None)
+            elif d <= close:
+                near.append((d, o, need))
+        return near
 
     def release(self, r: MissionRobot, poses: Poses) -> None:
         """Send a robot that is stepping aside back onto its path once it need not stay out
