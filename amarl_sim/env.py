@@ -564,7 +564,8 @@ class PatrolEnv(ParallelEnv):
         """This episode's mission: the plant emptied, or with a renderer a new client."""
         if self.render_mode is None and self.video is None:
             if self._sim is None:
-                self._sim = PlantSim(self.world)  # one client for every episode, reset each time
+                # One client for every episode, reset each time; nothing renders it.
+                self._sim = PlantSim(self.world, visual_shapes=False)
             self.ms = MissionSim(
                 self.world, self.plant.fleet, self.plant.option_paths, seed=self._seed,
                 noise=self.noise, sim=self._sim,

@@ -2,9 +2,9 @@
 
 The fast paths (one pose read of all robots per tick, the drive terms read with the brake
 check, noise drawn two and three at a time, the tick's locals, pybullet's motor and read calls
-with positional arguments) must leave every float of a
-rollout as the plain per-robot loop makes it: here the plain loop is patched back in and both
-runs are compared at full precision, tick by tick.
+with positional arguments, what is constant for a path or a mission worked out once) must
+leave every float of a rollout as the plain per-robot loop makes it: here the plain loop is
+patched back in and both runs are compared at full precision, tick by tick.
 """
 
 from __future__ import annotations
@@ -48,17 +48,12 @@ def _plain_wheel_states(self: PlantSim, rb) -> tuple:
     return rb.wheel_states
 
 
-def _plain_set_wheels(self: PlantSim, robot_id: str, left_radps: float, right_radps: float):
-    """set_wheels with pybullet's keyword arguments and its default gains."""
-    rb = self.robots[robot_id]
-    if rb.brake is not None:
-        rb.brake = None
-        for state in (pybullet.ACTIVATION_STATE_WAKE_UP, pybullet.ACTIVATION_STATE_DISABLE_SLEEPING):
-            pybullet.changeDynamics(rb.body, -1, activationState=state, physicsClientId=self.client)
+def _plain_velocity_motors(self: PlantSim, rb, speeds: tuple[float, float]) -> None:
+    """The wheels' velocity motors by pybullet's keyword arguments and its default gains."""
     f = rb.rtype.max_wheel_torque_nm
     pybullet.setJointMotorControlArray(
-        rb.body, rb.wheels, pybullet.VELOCITY_CONTROL, targetVelocities=(left_radps, right_radps),
-        forces=(f, f), physicsClientId=self.client,
+        rb.body, rb.wheels, pybullet.VELOCITY_CONTROL, targetVelocities=speeds, forces=(f, f),
+        physicsClientId=self.client,
     )
 
 
@@ -231,9 +226,10 @@ def _plain_tick(self: MissionSim) -> list:
     return ended
 
 
-def _trace(plant, seed: int, max_ticks: int = 900) -> list:
-    """Every robot's full-precision state after each control tick of a short noisy rollout."""
-    ms = MissionSim(plant.world, plant.fleet, plant.option_paths, seed=seed)
+def _trace(plant, seed: int, max_ticks: int = 900, sim: PlantSim | None = None) -> list:
+    """Every robot's full-precision state after each control tick of a short noisy rollout
+    (in ``sim``, reset first, where one is given)."""
+    ms = MissionSim(plant.world, plant.fleet, plant.option_paths, seed=seed, sim=sim)
     queues = {rid: list(stops) for rid, stops in ROUTES.items()}
     out = []
     try:
@@ -261,7 +257,7 @@ def test_fast_paths_match_the_plain_loop(plant_b, seed: int, monkeypatch) -> Non
         m.setattr(PlantSim, "poses", _plain_poses)
         m.setattr(PlantSim, "drive_terms", _plain_drive_terms)
         m.setattr(PlantSim, "_wheel_states", _plain_wheel_states)
-        m.setattr(PlantSim, "set_wheels", _plain_set_wheels)
+        m.setattr(PlantSim, "_velocity_motors", _plain_velocity_motors)
         m.setattr(PlantSim, "step", _plain_step)
         m.setattr(noise_mod.NormalBuffer, "next2", _plain_next2)
         m.setattr(noise_mod.NormalBuffer, "next3", _plain_next3)
@@ -276,6 +272,19 @@ def test_fast_paths_match_the_plain_loop(plant_b, seed: int, monkeypatch) -> Non
     assert len(fast) == len(plain)
     for k, (a, b) in enumerate(zip(fast, plain, strict=True)):
         assert a == b, f"tick {k}: the fast loop and the plain one part"
+
+
+def test_a_plant_without_visual_shapes_steps_the_same(plant_b) -> None:
+    """The env's plant loads no visual shapes (nothing renders it): the same rollout, float
+    for float, twice in the same reset client (as the env's episodes run)."""
+    with PlantSim(plant_b.world) as seen, PlantSim(plant_b.world, visual_shapes=False) as bare:
+        def visuals(sim: PlantSim) -> tuple:
+            return pybullet.getVisualShapeData(sim.walls, physicsClientId=sim.client)
+
+        assert visuals(bare) != visuals(seen)  # the walls' material is not loaded
+        want = _trace(plant_b, 4, 300, sim=seen)
+        assert _trace(plant_b, 4, 300, sim=bare) == want
+        assert _trace(plant_b, 4, 300, sim=bare) == want
 
 
 def test_normal_buffer_pairs_and_triples_cross_blocks() -> None:
