@@ -415,6 +415,9 @@ class PatrolEnv(ParallelEnv):
         self._seed = 0
         self._reset_before = False  # an unseeded reset after the first moves on a seed
         self._offered: dict[str, np.ndarray] = {}  # the masks last observed, checked in step
+        # The targets part of the masks _stop_if_stuck worked out this step, for _obs to
+        # offer them (the same inputs, the same shield decision) instead of deciding again.
+        self._masks_now: dict[str, np.ndarray] = {}
         #: The options that ended at the last step, by robot (every option of the episode is
         #: in :meth:`episode_report`).
         self.last_options: dict[str, OptionRecord] = {}
@@ -491,7 +494,8 @@ class PatrolEnv(ParallelEnv):
         vec += [loc, self._battery_band(rid), self._type_index[rid]]
         if rid in self.needs_action:
             mask = np.zeros(self.noop_action + 1, dtype=np.int8)
-            mask[: self.noop_action] = self._mask(rid)
+            now = self._masks_now.pop(rid, None)
+            mask[: self.noop_action] = self._mask(rid) if now is None else now
             stats = self.decision_stats[rid]
             stats["decisions"] += 1
             stats["allowed_actions"] += int(mask.sum())
@@ -536,6 +540,7 @@ class PatrolEnv(ParallelEnv):
         # Shield bookkeeping: the bounds of the options each robot has made, its decisions.
         self.bound_spent = {a: {"risk": 0.0, "energy_pct": 0.0} for a in self.agents}
         self._decisions: dict[str, Any] = {}
+        self._masks_now = {}
         # Per robot: its decisions, the options they allowed, those the shield narrowed.
         self._narrowed: dict[str, bool] = {}
         self.decision_stats = {a: dict.fromkeys(DECISION_FIELDS, 0) for a in self.agents}
@@ -666,6 +671,7 @@ class PatrolEnv(ParallelEnv):
         infos)``."""
         if self.ms is None or not self.agents:
             raise RuntimeError("no episode is running: call reset() first")
+        self._masks_now = {}
         starts, waiting, invalid = self._read_actions(actions)
         ended, waits, time_up = self._run_options(starts, waiting)
         records, new_visits = self._count(ended, invalid)
@@ -791,8 +797,9 @@ class PatrolEnv(ParallelEnv):
     def _stop_if_stuck(self, records: dict[str, OptionRecord], rewards: dict[str, float]) -> bool:
         """Retire the robots the shield finds stuck; end the episode (``stopped``) when every
         robot with visits left is retired. Returns whether it ended."""
+        masks = {}
         for rid in sorted(self.needs_action):
-            self._mask(rid)  # the shield's decision for this robot now
+            masks[rid] = self._mask(rid)  # the shield's decision for this robot now
             decision = self._decisions.get(rid)
             if decision is not None and decision.forced:
                 self.forced_home += 1
@@ -806,6 +813,8 @@ class PatrolEnv(ParallelEnv):
             if self.robot_visits[rid][p] < n and self.visits[p] < self.visits_needed
         }
         if not owners_left or not owners_left <= self.retired:
+            # Nothing moves before this step's observations: they offer these masks.
+            self._masks_now = {rid: m for rid, m in masks.items() if rid in self.needs_action}
             return False
         self._return_home(records, rewards)
         if self.failure:  # something failed on the way home

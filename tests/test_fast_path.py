@@ -9,6 +9,7 @@ patched back in and both runs are compared at full precision, tick by tick.
 
 from __future__ import annotations
 
+import json
 import math
 import random
 from dataclasses import asdict
@@ -244,9 +245,34 @@ def _trace(plant, seed: int, max_ticks: int = 900, sim: PlantSim | None = None) 
                   r.v_cmd, r.stalls) for r in ms.robots.values()],
                 [ms.sim.pose(rid) for rid in ms.robots],
             ))
+        # The robots' reports as the records write them (key order included).
+        out.append([json.dumps(ms.robot_report(rid)) for rid in ms.robots])
     finally:
         ms.close()
     return out
+
+
+def _plain_robot_report(self: MissionSim, rid: str) -> dict:
+    """MissionSim.robot_report with each option record through dataclasses.asdict."""
+    r = self.robots[rid]
+    return {
+        "type": r.rtype_name,
+        "success": r.phase != Phase.FAILED,
+        "failure": r.failure,
+        "energy_used_pct": round(r.battery.used_pct, 6),
+        "battery_left_pct": round(r.battery.left_pct, 6),
+        "risk": round(r.dose.risk, 8),
+        "distance_m": round(r.distance_m, 6),
+        "sim_time_s": round(
+            max((o.start_time_s + o.duration_s for o in r.options), default=0.0), 6
+        ),
+        "stalls": r.stalls,
+        "options": [
+            {k: (round(v, 6) if isinstance(v, float) else v)
+             for k, v in asdict(o).items() if k != "robot"}
+            for o in r.options
+        ],
+    }
 
 
 @pytest.mark.parametrize("seed", [4])
@@ -264,6 +290,7 @@ def test_fast_paths_match_the_plain_loop(plant_b, seed: int, monkeypatch) -> Non
         m.setattr(noise_mod.Localisation, "seen", _plain_seen)
         m.setattr(mission_mod.MissionSim, "_control_tick", _plain_tick)
         m.setattr(mission_mod.MissionSim, "_set_twist", _plain_set_twist)
+        m.setattr(mission_mod.MissionSim, "robot_report", _plain_robot_report)
         m.setattr(controller_mod.PurePursuit, "_project", _plain_project)
         m.setattr(controller_mod.PurePursuit, "lookahead_point", _plain_lookahead_point)
         m.setattr(TrafficRules, "observe", _plain_observe)

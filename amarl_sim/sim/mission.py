@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, replace
+from dataclasses import fields, replace
 
 import numpy as np
 
@@ -59,6 +59,8 @@ from amarl_sim.world import DEPOT, World
 MAX_SEED = 2**32 - 1
 #: Episode ``e`` of a training or play run with seed ``s`` has physics seed ``s x 100003 + e``.
 RUN_SEED_STRIDE = 100_003
+#: The fields of an option record a robot's report gives, in the record's order.
+_REPORTED_OPTION_FIELDS = tuple(f.name for f in fields(OptionRecord) if f.name != "robot")
 
 
 def check_seed(seed: object, what: str = "seed") -> int:
@@ -498,11 +500,12 @@ class MissionSim:
                 max((o.start_time_s + o.duration_s for o in r.options), default=0.0), 6
             ),
             "stalls": r.stalls,
+            # Each record's fields read off it in their order (asdict() deep-copies each of
+            # these strings, floats and flags, a tenth of an episode's bookkeeping on Map B).
             "options": [
                 {
                     k: (round(v, 6) if isinstance(v, float) else v)
-                    for k, v in asdict(o).items()
-                    if k != "robot"
+                    for k, v in ((k, getattr(o, k)) for k in _REPORTED_OPTION_FIELDS)
                 }
                 for o in r.options
             ],
