@@ -25,6 +25,7 @@ from amarl_sim.models.battery import (
 )
 from amarl_sim.sim import controller as controller_mod
 from amarl_sim.sim import mission as mission_mod
+from amarl_sim.sim import physics as physics_mod
 from amarl_sim.sim import traffic as traffic_mod
 from amarl_sim.sim.mission import MissionSim, Phase
 from amarl_sim.sim.physics import PlantSim
@@ -56,6 +57,18 @@ def _plain_velocity_motors(self: PlantSim, rb, speeds: tuple[float, float]) -> N
         rb.body, rb.wheels, pybullet.VELOCITY_CONTROL, targetVelocities=speeds, forces=(f, f),
         physicsClientId=self.client,
     )
+
+
+def _plain_rolling_torques(self: PlantSim) -> list:
+    out = []
+    for rb in self.robots.values():
+        if rb.brake is None:
+            left, right = self._wheel_states(rb)
+            cap, k = rb.rolling_nm, rb.rolling_nm / physics_mod._ROLLING_SMOOTH_RADPS
+            tl = -max(-cap, min(cap, k * left[1]))
+            tr = -max(-cap, min(cap, k * right[1]))
+            out.append((rb.body, rb.wheels, (tl, tr)))
+    return out
 
 
 def _plain_step(self: PlantSim, n: int = 1) -> None:
@@ -285,6 +298,7 @@ def test_fast_paths_match_the_plain_loop(plant_b, seed: int, monkeypatch) -> Non
         m.setattr(PlantSim, "_wheel_states", _plain_wheel_states)
         m.setattr(PlantSim, "_velocity_motors", _plain_velocity_motors)
         m.setattr(PlantSim, "step", _plain_step)
+        m.setattr(PlantSim, "_rolling_torques", _plain_rolling_torques)
         m.setattr(noise_mod.NormalBuffer, "next2", _plain_next2)
         m.setattr(noise_mod.NormalBuffer, "next3", _plain_next3)
         m.setattr(noise_mod.Localisation, "seen", _plain_seen)

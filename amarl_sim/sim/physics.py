@@ -450,8 +450,13 @@ class PlantSim:
             if rb.brake is None:
                 left, right = self._wheel_states(rb)
                 cap, k = rb.rolling_nm, rb.rolling_nm / _ROLLING_SMOOTH_RADPS
-                tl = -max(-cap, min(cap, k * left[1]))
-                tr = -max(-cap, min(cap, k * right[1]))
+                # -max(-cap, min(cap, k * speed)) as conditionals (the same floats, signed
+                # zeros and NaN too), without four builtin calls per robot and tick.
+                tl, tr = k * left[1], k * right[1]
+                tl = tl if tl < cap else cap
+                tr = tr if tr < cap else cap
+                tl = -(tl if tl > -cap else -cap)
+                tr = -(tr if tr > -cap else -cap)
                 out.append((rb.body, rb.wheels, (tl, tr)))
         return out
 
