@@ -51,8 +51,8 @@ class PurePursuit:
         return self.path[-1]
 
     def _project(self, x: float, y: float) -> None:
-        # Advance the segment index while the next segment is at least as close: the distance
-        # to the current one is the one to the next of the step before.
+        # Advance the segment index while the next segment is at least as close. Each distance
+        # is computed once: the next segment's becomes the current one's as the index advances.
         segs, seg = self._segs, self.seg
         last = len(segs) - 1
         if seg >= last:

@@ -108,10 +108,11 @@ _BOX = (
 _ROLLING_SMOOTH_RADPS = 0.1
 
 #: The gains pybullet's ``setJointMotorControlArray`` takes by default (0.1 and 1.0), passed
-#: positionally by :meth:`PlantSim.set_wheels` and :meth:`PlantSim.step`: keyword arguments cost
-#: pybullet about 0.4 us a call to parse, and these calls run for every robot at every control
-#: tick or physics step. Velocity control reads the velocity gain (its default, 1.0, as before);
-#: torque control reads the forces alone (the other sequences are checked for length only).
+#: positionally by :meth:`PlantSim._velocity_motors`: keyword arguments cost pybullet about
+#: 0.4 us a call to parse, and the wheel commands (and, in :meth:`PlantSim.step`, the
+#: rolling-resistance torques) run for every robot at every control tick or physics step.
+#: Velocity control reads the velocity gain (its default, 1.0, as before); torque control
+#: reads the forces alone (the other sequences are checked for their length only).
 _DEFAULT_GAINS = ((0.1, 0.1), (1.0, 1.0))
 
 #: Physics steps a newly placed robot gets to settle on the floor before it may brake and sleep.
