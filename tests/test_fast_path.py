@@ -2,9 +2,10 @@
 
 The fast paths (one pose read of all robots per tick, the drive terms read with the brake
 check, noise drawn two and three at a time, the tick's locals, pybullet's motor and read calls
-with positional arguments, what is constant for a path or a mission worked out once) must
-leave every float of a rollout as the plain per-robot loop makes it: here the plain loop is
-patched back in and both runs are compared at full precision, tick by tick.
+with positional arguments, what is constant for a path or a mission worked out once, the
+report's records read without asdict) must leave every float of a rollout as the plain
+per-robot loop makes it: here the plain loop is patched back in and both runs are compared at
+full precision, tick by tick. A plant loaded without visual shapes (the env's) steps the same.
 """
 
 from __future__ import annotations
