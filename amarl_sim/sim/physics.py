@@ -107,6 +107,14 @@ _BOX = (
 #: friction without the chatter of a sign function at rest (0.1 rad/s is 1 cm/s on the floor).
 _ROLLING_SMOOTH_RADPS = 0.1
 
+#: The gains pybullet's ``setJointMotorControlArray`` takes by default (0.1 and 1.0), passed
+#: positionally by :meth:`PlantSim._velocity_motors`: keyword arguments cost pybullet about
+#: 0.4 us a call to parse, and the wheel commands (and, in :meth:`PlantSim.step`, the
+#: rolling-resistance torques) run for every robot at every control tick or physics step.
+#: Velocity control reads the velocity gain (its default, 1.0, as before); torque control
+#: reads the forces alone (the other sequences are checked for their length only).
+_DEFAULT_GAINS = ((0.1, 0.1), (1.0, 1.0))
+
 #: Physics steps a newly placed robot gets to settle on the floor before it may brake and sleep.
 _SETTLE_STEPS = 30
 
@@ -161,11 +169,19 @@ class PlantSim:
     Args:
         world: the validated world.
         settings: physics rate and solver settings.
+        visual_shapes: load the walls' and robots' visual shapes (what a video renders).
+            ``False`` for a plant nobody renders: a robot's URDF then loads in about half
+            the time (1.0 against 2.3 ms here), and the physics is the same (visual shapes
+            take no part in it).
     """
 
-    def __init__(self, world: World, settings: PhysicsSettings | None = None) -> None:
+    def __init__(
+        self, world: World, settings: PhysicsSettings | None = None, visual_shapes: bool = True
+    ) -> None:
         self.world = world
         self.settings = settings or PhysicsSettings()
+        self.visual_shapes = visual_shapes
+        self._urdf_flags = 0 if visual_shapes else p.URDF_IGNORE_VISUAL_SHAPES
         self.client = p.connect(p.DIRECT)
         self._build()
 
@@ -217,7 +233,9 @@ class PlantSim:
         try:
             with os.fdopen(fd, "w") as f:
                 f.write(_WALLS_URDF.format(shapes="\n".join(shapes)))
-            return p.loadURDF(path, useFixedBase=True, physicsClientId=self.client)
+            return p.loadURDF(
+                path, useFixedBase=True, flags=self._urdf_flags, physicsClientId=self.client
+            )
         finally:
             os.unlink(path)
 
@@ -227,7 +245,7 @@ class PlantSim:
         orn = p.getQuaternionFromEuler((0, 0, yaw))
         body = p.loadURDF(
             rtype.urdf, (x, y, rtype.wheel_radius_m + 0.002), orn,
-            flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c,
+            flags=p.URDF_USE_INERTIA_FROM_FILE | self._urdf_flags, physicsClientId=c,
         )
         names = {
             p.getJointInfo(body, j, physicsClientId=c)[1].decode(): j
@@ -267,10 +285,16 @@ class PlantSim:
                 rb.body, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING,
                 physicsClientId=self.client,
             )
+        self._velocity_motors(rb, (left_radps, right_radps))
+
+    def _velocity_motors(self, rb: RobotBody, speeds: tuple[float, float]) -> None:
+        """The wheels' velocity motors at ``speeds`` (rad/s), at the type's torque limit."""
         f = rb.rtype.max_wheel_torque_nm
+        # Positional: targetPositions (unread by velocity control), targetVelocities, forces,
+        # positionGains (unread), velocityGains (pybullet's default) and the client.
+        kp, kd = _DEFAULT_GAINS
         p.setJointMotorControlArray(
-            rb.body, rb.wheels, p.VELOCITY_CONTROL, targetVelocities=(left_radps, right_radps),
-            forces=(f, f), physicsClientId=self.client,
+            rb.body, rb.wheels, p.VELOCITY_CONTROL, speeds, speeds, (f, f), kp, kd, self.client
         )
 
     def hold(self, robot_id: str, stopped_radps: float = 0.3) -> None:
@@ -299,14 +323,11 @@ class PlantSim:
         if rb.brake is not None:
             return
         left, right = self._wheel_states(rb)
-        f = rb.rtype.max_wheel_torque_nm
         settling = self.steps - rb.placed_step < _SETTLE_STEPS  # just dropped onto the floor
         if settling or max(abs(left[1]), abs(right[1])) > stopped_radps:
-            p.setJointMotorControlArray(
-                rb.body, rb.wheels, p.VELOCITY_CONTROL, targetVelocities=(0.0, 0.0),
-                forces=(f, f), physicsClientId=self.client,
-            )
+            self._velocity_motors(rb, (0.0, 0.0))
             return
+        f = rb.rtype.max_wheel_torque_nm
         rb.brake = (left[0], right[0])
         c = self.client
         p.setJointMotorControlArray(
@@ -350,7 +371,7 @@ class PlantSim:
         read, client, atan2 = p.getBasePositionAndOrientation, self.client, math.atan2
         out = {}
         for rid, rb in self.robots.items():
-            pos, (x, y, z, w) = read(rb.body, physicsClientId=client)
+            pos, (x, y, z, w) = read(rb.body, client)  # positional: cheaper for pybullet
             out[rid] = (pos[0], pos[1], atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
         return out
 
@@ -361,7 +382,7 @@ class PlantSim:
         if rb.brake is not None:
             return None
         if rb.read_step != self.steps:
-            rb.wheel_states = p.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
+            rb.wheel_states = p.getJointStates(rb.body, rb.wheels, self.client)
             rb.read_step = self.steps
         left, right = rb.wheel_states
         return left[1], right[1], left[3], right[3]
@@ -374,7 +395,7 @@ class PlantSim:
     def _wheel_states(self, rb: RobotBody) -> tuple:
         """The wheels' joint states now, read from Bullet once per step."""
         if rb.read_step != self.steps:
-            rb.wheel_states = p.getJointStates(rb.body, rb.wheels, physicsClientId=self.client)
+            rb.wheel_states = p.getJointStates(rb.body, rb.wheels, self.client)
             rb.read_step = self.steps
         return rb.wheel_states
 
@@ -416,9 +437,11 @@ class PlantSim:
         for _ in range(n):
             if self.steps % every == 0:
                 self._resist = self._rolling_torques()
+            # Positional (see _DEFAULT_GAINS): torque control reads the forces alone, and the
+            # four sequences around them are checked for their length only.
             for body, wheels, forces in self._resist:
-                setjm(body, wheels, torque, forces=forces, physicsClientId=client)
-            step(physicsClientId=client)
+                setjm(body, wheels, torque, forces, forces, forces, forces, forces, client)
+            step(client)
             self.steps += 1
 
     def _rolling_torques(self) -> list[tuple[int, tuple[int, int], tuple[float, float]]]:
@@ -428,8 +451,13 @@ class PlantSim:
             if rb.brake is None:
                 left, right = self._wheel_states(rb)
                 cap, k = rb.rolling_nm, rb.rolling_nm / _ROLLING_SMOOTH_RADPS
-                tl = -max(-cap, min(cap, k * left[1]))
-                tr = -max(-cap, min(cap, k * right[1]))
+                # -max(-cap, min(cap, k * speed)) as conditionals (the same floats, signed
+                # zeros and NaN too), without four builtin calls per robot and tick.
+                tl, tr = k * left[1], k * right[1]
+                tl = tl if tl < cap else cap
+                tr = tr if tr < cap else cap
+                tl = -(tl if tl > -cap else -cap)
+                tr = -(tr if tr > -cap else -cap)
                 out.append((rb.body, rb.wheels, (tl, tr)))
         return out
 
