@@ -7,10 +7,11 @@
 # amarl_sim.world_generator (seed 11, 14 rooms, 24 points, 6 sources, 3 of them strong, 2
 # corridors, 4 internal doors), then named and described by hand. Bundled as E (its facts and
 # figures: docs/worlds.md and docs/scale.md). Its limits (risk bound 0.75, battery minimum 10 %)
-# were set from its planned paths' model table (benchmarks/allocation_cost.py): the Scutums'
-# batteries cannot reach all three leaking rooms, so some Runner inspects one, and the least
-# team risk within a 20 % minimum was 0.54 (none within 30 %), while the least-energy
-# allocation's was 0.90.
+# were set from its planned paths' model table (benchmarks/allocation_cost.py). Each point is
+# inspected twice per mission (V = 2): with the paper's three rounds, six batteries could not
+# cover 24 points on the team-calibrated table at any minimum (at 10 %, proved infeasible);
+# with two, the least-energy allocation within the batteries breaks the risk bound (team risk
+# 0.82) and the least-risk one keeps both limits (0.35, the Scutums on the three leaks).
 name: E
 description: Fourteen rooms off two corridors and a spine, 24 patrol points, 3 leaking rooms
   only a Scutum should serve, 4 Runners and 2 Scutums
@@ -204,6 +205,6 @@ sources:
   at: [10.3, 20.8]
   strength_gy_per_h_at_1m: 100
   radius_m: 0.5
-mission: {visits_per_point: 3, max_risk: 0.75, min_battery_pct: 10, inspection_s: 4, option_time_limit_s: 240,
+mission: {visits_per_point: 2, max_risk: 0.75, min_battery_pct: 10, inspection_s: 4, option_time_limit_s: 240,
   mission_time_limit_s: 7200}
 noise: {source_strength_spread: 0.05, inspection_time_spread: 0.1}
