@@ -19,7 +19,8 @@ def test_bundled_worlds_load(name: str) -> None:
     w = load_world(assets.world_path(name))
     assert w.name == name
     assert list(w.patrol_points) == [f"p{k}" for k in range(1, len(w.patrol_points) + 1)]
-    assert w.mission.visits_per_point == 3
+    # the paper's V = 3 on its maps; Map E's six batteries cover its 24 points twice (V = 2)
+    assert w.mission.visits_per_point == (2 if name == "E" else 3)
 
 
 def test_bundled_limits_match_the_paper() -> None:
