@@ -19,6 +19,7 @@ against the bound and each battery against the minimum, all from the table's com
 values (``allocation_search.composed_values``).
 
     python benchmarks/allocation_cost.py runs/synth_e/abstraction.json [--out results.md]
+    python benchmarks/allocation_cost.py benchmarks/results/map_e_v3_abstraction.json.gz --visits 2
     python benchmarks/allocation_cost.py --model E --fleet runner,runner,runner,runner,scutum,scutum
 
 ``--model``: the table of the planned paths' model instead (``derive.model_leg`` and
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gzip
 import json
 import platform
 import time
@@ -150,7 +152,7 @@ def markdown(res: dict[str, Any]) -> str:
              "`python benchmarks/allocation_cost.py` on "
              + ("the path model's table (no calibration)" if res.get("table") == "path model"
                 else "the table `amarl synth` verified") + "; "
-             f"{cpu_model()}.", ""]
+             f"{cpu_model()}; V = {res.get('visits', '?')} inspections per point.", ""]
     for name, case in res["cases"].items():
         lines.append(f"## {name}")
         lines.append("")
@@ -182,17 +184,27 @@ def main(argv: list[str] | None = None) -> int:
                     help="the path model's table of this world instead")
     ap.add_argument("--fleet", default="runner,runner", help="the fleet of --model")
     ap.add_argument("--out", default=None, help="write the results here (.md, and .json beside)")
+    ap.add_argument("--visits", type=int, default=None, metavar="V",
+                    help="each point inspected V times a mission instead of the table's (what "
+                         "a mission of other length would cost on the same calibration)")
     args = ap.parse_args(argv)
     if args.model:
         table = model_table(args.model, args.fleet)
     elif args.abstraction:
-        data = json.loads(Path(args.abstraction).read_text())
+        path = Path(args.abstraction)
+        raw = path.read_bytes()
+        data = json.loads(gzip.decompress(raw) if path.suffix == ".gz" else raw)
         data.pop("calibration", None)  # the statistics amarl synth writes beside the table
         table = AbstractionTable.from_dict(data)
     else:
         ap.error("give an abstraction.json or --model WORLD")
+    if args.visits is not None:
+        if args.visits < 1:
+            ap.error(f"--visits: {args.visits} is not a whole number of at least 1")
+        table = dataclasses.replace(table, visits=args.visits)
     res = run(table)
     res["table"] = table.provenance.get("method", "")
+    res["visits"] = table.visits
     text = markdown(res)
     print(text)
     if args.out:
