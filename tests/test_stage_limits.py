@@ -127,8 +127,13 @@ def test_a_signal_during_storms_build_stops_the_command_within_seconds(tmp_path,
     pid_file = tmp_path / "child.pid"
     script = tmp_path / "driver.py"
     script.write_text(DRIVER.format(root=str(ROOT), tests=str(ROOT / "tests")))
+    from test_interrupts import _as_from_a_shell
+
+    # the command's signals as a shell gives them: a test run before this one in the same
+    # worker may have left SIGINT blocked or ignored, and the driver would inherit that
     proc = subprocess.Popen([sys.executable, str(script), str(pid_file)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_from_a_shell)
     deadline = time.time() + 60
     while not pid_file.exists() or not pid_file.read_text():
         assert time.time() < deadline and proc.poll() is None, proc.communicate()
