@@ -276,9 +276,10 @@ class MissionSim:
         planned = self.option_paths[r.rtype_name].path(r.location, target)
         # The robot is near, not at, the path's start (a depot slot, where the last option
         # left it): join the path at its farthest point a straight, wall-free line reaches.
-        # A slot farther than 2 m from the depot (a fleet of six lines up along the spine)
-        # looks as far as it stands off, and failing that drives to the path's start first:
-        # the path's second vertex may lie beyond a wall from there.
+        # A robot farther than 2 m from the path's start (six robots in a row along Map E's
+        # spine stood 2.25 m off before their places became a grid) looks as far as it stands
+        # off, and failing that drives to the path's start first: the path's second vertex
+        # may lie beyond a wall from there.
         cmap, radius = self.world.clearance_map(), self._radius(r)
         off_m = math.dist(r.last_xy, planned[0])
         path = rejoin_path(r.last_xy, planned, 0, radius, cmap, search_m=2.0) or (
