@@ -16,21 +16,36 @@ noisy plant, then reads every run's records and reports, per map and method:
   no more in all than their table values (the mission bound Storm verifies); figures of both.
 
     python benchmarks/assurance.py [--maps C,A,B] [--seeds 5] [--episodes 200] [--workers 2]
-        [--learners paper|iql,...] [--runs runs] [--no-run]
+        [--learners paper|iql,...] [--runs runs] [--no-run] [--stage DIR] [--out STEM]
 
 The runs land in ``<runs>/map_<x>`` (``amarl reproduce``'s folder, so its RL runs, if any, sit
 beside them); ``--no-run`` only reads what is there. Writes ``benchmarks/results/assurance.md``,
-``assurance.json`` and ``assurance/<map>_*.png``.
+``assurance.json`` and ``assurance/<map>_*.png`` (``--out`` names another stem).
+
+A map beyond the paper's (Map E) runs the grid of its settings file,
+``experiments/map_<x>.yaml`` (its fleet, encoding and learners; ``--seeds``, ``--episodes``
+and ``--learners`` replace the file's). ``--stage DIR`` copies what the report reads (each
+run's episodes and options gzipped, its allocation, settings and shield; the grid's allocation
+and table) into ``DIR/map_<x>``, to be committed: ``--runs DIR --no-run`` makes the same
+report again from there. Map E's claim:
+
+    python benchmarks/assurance.py --maps E --seeds 3 --episodes 200 \
+        --runs runs/assurance --stage benchmarks/results/assurance_e --out benchmarks/results/assurance_e
+    python benchmarks/assurance.py --maps E --runs benchmarks/results/assurance_e --no-run \
+        --out benchmarks/results/assurance_e                          # from the committed records
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import gzip
+import io
 import json
 import math
 import os
 import platform
+import shutil
 import statistics
 import sys
 import time
@@ -53,9 +68,25 @@ RESULTS = ROOT / "benchmarks" / "results"
 METHODS = ("amarl", "amarl-shield")
 
 
+def _found(path: Path) -> Path | None:
+    """``path``, or its gzipped copy (``<path>.gz``, as ``--stage`` keeps it); None if neither."""
+    if path.exists():
+        return path
+    gz = path.with_name(path.name + ".gz")
+    return gz if gz.exists() else None
+
+
+def _text(path: Path) -> str:
+    found = _found(path)
+    if found is None:
+        raise FileNotFoundError(f"{path}: not found (nor {path.name}.gz beside it)")
+    if found.suffix == ".gz":
+        return gzip.decompress(found.read_bytes()).decode()
+    return found.read_text()
+
+
 def _float_rows(path: Path) -> list[dict]:
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
+    return list(csv.DictReader(io.StringIO(_text(path), newline="")))
 
 
 def _rate(k: int, n: int) -> dict:
@@ -66,8 +97,8 @@ def _rate(k: int, n: int) -> dict:
 def analyse_map(folder: Path, tail: int = 50) -> dict:
     """Everything the report says about one map's grid folder."""
     syn = folder / "synthesis"
-    alloc = json.loads((syn / "allocation.json").read_text())
-    abstraction = json.loads((syn / "abstraction.json").read_text())
+    alloc = json.loads(_text(syn / "allocation.json"))
+    abstraction = json.loads(_text(syn / "abstraction.json"))
     table = AbstractionTable.from_dict(abstraction)
     bound, minimum = alloc["max_risk"], alloc["min_battery_pct"]
     out: dict = {"claim": alloc.get("claim", {}), "allocation": {
@@ -78,7 +109,7 @@ def analyse_map(folder: Path, tail: int = 50) -> dict:
     out["verified_on_means"] = _route_on_means(table, alloc)
     for method in METHODS:
         runs = sorted((folder / "runs").glob(f"*__{method}__*__seed*"))
-        runs = [r for r in runs if (r / "episodes.csv").exists()]
+        runs = [r for r in runs if _found(r / "episodes.csv")]
         if not runs:
             continue
         episodes: dict[tuple[str, int], dict] = {}
@@ -174,7 +205,7 @@ def _calibration(table: AbstractionTable, runs: list[Path], robot_rows: list[dic
     mission_ratio = defaultdict(list)
     for run in runs:
         path = run / "options.csv"
-        if not path.exists():
+        if not _found(path):
             continue
         sums: dict[tuple[str, str], list[float]] = defaultdict(lambda: [0.0, 0.0, 0.0, 0.0])
         for o in _float_rows(path):
@@ -282,8 +313,8 @@ def render(results: dict) -> str:
         "",
         f"`benchmarks/assurance.py` ({meta['command']}), commit {meta['code']['commit']}, "
         f"{meta['cpu']}, load average {meta['load'][0]:.2f} at the start; "
-        f"{meta['wall_s'] / 60:.1f} minutes. Noisy plant, the maps' paper learners "
-        f"({meta['learners']}), 5 seeds x 200 episodes unless said otherwise; learning "
+        f"{meta['wall_s'] / 60:.1f} minutes. Noisy plant, the maps' learners "
+        f"({meta['learners']}), {_runs_said(results)}; learning "
         "included (every episode counts, exploration too).",
         "",
     ]
@@ -335,9 +366,52 @@ def render(results: dict) -> str:
             cells += [f"{_pct(pm[k]['share'])} of {pm[k]['n']}" if pm[k]["share"] is not None else "-"
                       for k in ("energy", "risk")]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
-        lines += [""] + [f"![{Path(p).stem}](assurance/{Path(p).name})"
+        lines += [""] + [f"![{Path(p).stem}]({Path(p).parent.name}/{Path(p).name})"
                          for p in res.get("figures", [])] + [""]
     return "\n".join(lines) + "\n"
+
+
+def _runs_said(results: dict) -> str:
+    """How many runs of how many episodes each map's methods hold, as counted."""
+    said = []
+    for name, res in results["maps"].items():
+        sizes = sorted({(m["runs"], m["episodes"] // max(1, m["runs"]))
+                        for m in res["methods"].values()})
+        said.append(f"Map {name}: " + " or ".join(f"{r} runs x {e} episodes" for r, e in sizes))
+    return (", ".join(said) + " a method") if said else "no runs"
+
+
+#: What ``--stage`` keeps of a run folder (each ``.csv`` gzipped) and of the grid's synthesis.
+STAGED_RUN_FILES = ("episodes.csv", "options.csv", "allocation.json", "config.json", "shield.json")
+STAGED_SYNTHESIS_FILES = ("allocation.json", "abstraction.json")
+
+
+def stage(folder: Path, dest: Path, methods: tuple[str, ...] = METHODS) -> list[Path]:
+    """Copy what :func:`analyse_map` reads of the grid ``folder`` into ``dest`` (the ``.csv``
+    files and the table gzipped, byte for byte on unpacking); the written files."""
+    written: list[Path] = []
+    if dest.resolve() == folder.resolve():
+        return written  # read from the staged copy itself
+
+    def put(src: Path, to: Path) -> None:
+        to.parent.mkdir(parents=True, exist_ok=True)
+        if src.suffix == ".csv" or src.name == "abstraction.json":
+            to = to.with_name(to.name + ".gz")
+            to.write_bytes(gzip.compress(src.read_bytes(), mtime=0))
+        else:
+            shutil.copyfile(src, to)
+        written.append(to)
+
+    for name in STAGED_SYNTHESIS_FILES:
+        put(folder / "synthesis" / name, dest / "synthesis" / name)
+    for method in methods:
+        for run in sorted((folder / "runs").glob(f"*__{method}__*__seed*")):
+            if not (run / "episodes.csv").exists():
+                continue
+            for name in STAGED_RUN_FILES:
+                if (run / name).exists():
+                    put(run / name, dest / "runs" / run.name / name)
+    return written
 
 
 def main() -> None:
@@ -350,10 +424,12 @@ def main() -> None:
                     help="'paper' (each map's paper learners) or a comma-separated list")
     ap.add_argument("--runs", default="runs", help="where the grids are (runs/map_<x>)")
     ap.add_argument("--no-run", action="store_true", help="only read the runs that are there")
-    ap.add_argument("--out", default=str(RESULTS / "assurance"))
+    ap.add_argument("--stage", help="copy what the report reads into DIR/map_<x> (to commit)")
+    ap.add_argument("--out", default=str(RESULTS / "assurance"),
+                    help="the results' stem: <out>.md, <out>.json and the figures in <out>/")
     args = ap.parse_args()
     from amarl_sim.experiments.paper_grid import PAPER_LEARNERS
-    from amarl_sim.experiments.reproduce import ReproduceConfig
+    from amarl_sim.experiments.reproduce import ReproduceConfig, load_config
     from amarl_sim.experiments.reproduce import run as reproduce
 
     t0 = time.perf_counter()
@@ -363,13 +439,25 @@ def main() -> None:
     results = {"maps": {}}
     learners_used = {}
     for name in args.maps.split(","):
-        learners = PAPER_LEARNERS[name] if args.learners == "paper" else tuple(args.learners.split(","))
-        learners_used[name] = learners
         folder = Path(args.runs) / f"map_{name.lower()}"
+        common = dict(seeds=args.seeds, episodes=args.episodes, workers=args.workers,
+                      out=str(folder), methods=METHODS)
+        if args.learners != "paper":
+            common["learners"] = tuple(args.learners.split(","))
+        if name in PAPER_LEARNERS:
+            cfg = ReproduceConfig(world=name, **({"learners": PAPER_LEARNERS[name]} | common))
+        else:  # beyond the paper: the grid of the map's settings file
+            settings = ROOT / "experiments" / f"map_{name.lower()}.yaml"
+            if not settings.exists():
+                sys.exit(f"assurance.py: --maps {name}: not a paper map (C, A, B) and no "
+                         f"settings file {settings.relative_to(ROOT)}: write one "
+                         "(experiments/map_e.yaml is an example)")
+            cfg = load_config(settings, **common)
+        learners_used[name] = cfg.learners
         if not args.no_run:
-            reproduce(ReproduceConfig(world=name, seeds=args.seeds, episodes=args.episodes,
-                                      workers=args.workers, out=str(folder), learners=learners,
-                                      methods=METHODS))
+            reproduce(cfg)
+        if args.stage:
+            stage(folder, Path(args.stage) / folder.name)
         res = analyse_map(folder)
         res["figures"] = [str(p) for p in plot_calibration(name, res, figures_dir)]
         results["maps"][name] = res
