@@ -386,9 +386,13 @@ STAGED_RUN_FILES = ("episodes.csv", "options.csv", "allocation.json", "config.js
 STAGED_SYNTHESIS_FILES = ("allocation.json", "abstraction.json")
 
 
-def stage(folder: Path, dest: Path, methods: tuple[str, ...] = METHODS) -> list[Path]:
+def stage(folder: Path, dest: Path, methods: tuple[str, ...] = METHODS,
+          files: tuple[str, ...] = STAGED_RUN_FILES, synthesis: bool = True,
+          only: set[str] | None = None) -> list[Path]:
     """Copy what :func:`analyse_map` reads of the grid ``folder`` into ``dest`` (the ``.csv``
-    files and the table gzipped, byte for byte on unpacking); the written files."""
+    files and the table gzipped, byte for byte on unpacking): of every finished run of
+    ``methods`` (of those named in ``only``, if given), its ``files``, and with ``synthesis``
+    the grid's allocation and table. The written files."""
     written: list[Path] = []
     if dest.resolve() == folder.resolve():
         return written  # read from the staged copy itself
@@ -402,13 +406,13 @@ def stage(folder: Path, dest: Path, methods: tuple[str, ...] = METHODS) -> list[
             shutil.copyfile(src, to)
         written.append(to)
 
-    for name in STAGED_SYNTHESIS_FILES:
+    for name in STAGED_SYNTHESIS_FILES if synthesis else ():
         put(folder / "synthesis" / name, dest / "synthesis" / name)
     for method in methods:
         for run in sorted((folder / "runs").glob(f"*__{method}__*__seed*")):
-            if not (run / "episodes.csv").exists():
+            if not (run / "episodes.csv").exists() or (only is not None and run.name not in only):
                 continue
-            for name in STAGED_RUN_FILES:
+            for name in files:
                 if (run / name).exists():
                     put(run / name, dest / "runs" / run.name / name)
     return written

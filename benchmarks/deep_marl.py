@@ -204,9 +204,11 @@ def _rolling(series: list[list[float]]):
     return x, smooth.mean(axis=0)
 
 
-def plot_map(world: str, groups: dict[str, dict], max_risk: float, path: Path) -> None:
+def plot_map(world: str, groups: dict[str, dict], max_risk: float, path: Path,
+             tabular: str = "the paper's grid, 5 seeds") -> None:
     """Success (moving average over ``WINDOW`` episodes, mean over seeds) and team risk per
-    episode, one column per method, deep and tabular learners side by side."""
+    episode, one column per method, deep and tabular learners side by side (``tabular``: what
+    the tabular curves are, for the title)."""
     from amarl_sim.experiments.methods import method_title
     from amarl_sim.experiments.report import pyplot
     from amarl_sim.learners import learner_title
@@ -240,8 +242,8 @@ def plot_map(world: str, groups: dict[str, dict], max_risk: float, path: Path) -
     deep_seeds = sorted({len(c["success"]) for k, c in groups.items() if k[0] in DEEP})
     seeds = "-".join(map(str, (deep_seeds[0], deep_seeds[-1]) if len(deep_seeds) > 1
                          else deep_seeds)) or "0"
-    fig.suptitle(f"solid: deep learners ({seeds} seed(s) each, mean); dashed: tabular (the "
-                 "paper's grid, 5 seeds, mean); dotted red: the risk bound", fontsize=9)
+    fig.suptitle(f"solid: deep learners ({seeds} seed(s) each, mean); dashed: tabular "
+                 f"({tabular}, mean); dotted red: the risk bound", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -376,8 +378,36 @@ def _ci(lo_hi: list[float]) -> str:
     return f"{lo_hi[0]:.3f}-{lo_hi[1]:.3f}"
 
 
-def write_results(res: dict, stem: Path) -> None:
+def figures_table(figures) -> list[str]:
+    """The Markdown table of :func:`summarise`'s figures, one row per (learner, method)."""
     from amarl_sim.experiments.methods import method_title
+    from amarl_sim.learners import learner_title
+
+    lines = [
+        "| learner | method | seeds x episodes | success, last 50 (n) | episodes to first "
+        "success, per seed | episodes over the risk bound | robot-episodes under the "
+        "battery minimum | interventions per episode | permissiveness | wall (s) | "
+        "decisions/s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for f in figures:
+        first = ", ".join("-" if x is None else str(x) for x in f["first_success"])
+        per_ep = f["shield_interventions_per_episode"]
+        lines.append(
+            f"| {learner_title(f['learner'])} | {method_title(f['method'])} | "
+            f"{f['seeds']} x {f['episodes'] // max(1, f['seeds'])} | "
+            f"{f['success_last_50_rate']:.3f} ({f['success_last_50_n']}; "
+            f"{_ci(f['success_last_50_ci95'])}) | {first} | "
+            f"{f['risk_violations']} / {f['episodes']} ({_ci(f['risk_violations_ci95'])}) | "
+            f"{f['battery_violations']} / {f['robot_episodes']} "
+            f"({_ci(f['battery_violations_ci95'])}) | "
+            f"{'-' if per_ep is None or f['method'] != 'amarl-shield' else per_ep} | "
+            f"{'-' if f['permissiveness'] is None else f['permissiveness']} | "
+            f"{f['wall_s']} | {f['decisions_per_s'] or '-'} |")
+    return lines
+
+
+def write_results(res: dict, stem: Path) -> None:
     from amarl_sim.learners import learner_title
 
     stem.parent.mkdir(parents=True, exist_ok=True)
@@ -408,27 +438,8 @@ def write_results(res: dict, stem: Path) -> None:
             f"## Map {world} ({m['fleet']}; risk bound {m['max_risk']:g}, battery minimum "
             f"{m['min_battery_pct']:g} %)", "",
             f"![learning curves]({m['figure']})", "",
-            "| learner | method | seeds x episodes | success, last 50 (n) | episodes to first "
-            "success, per seed | episodes over the risk bound | robot-episodes under the "
-            "battery minimum | interventions per episode | permissiveness | wall (s) | "
-            "decisions/s |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            *figures_table(m["figures"].values()), "",
         ]
-        for f in m["figures"].values():
-            first = ", ".join("-" if x is None else str(x) for x in f["first_success"])
-            per_ep = f["shield_interventions_per_episode"]
-            lines.append(
-                f"| {learner_title(f['learner'])} | {method_title(f['method'])} | "
-                f"{f['seeds']} x {f['episodes'] // max(1, f['seeds'])} | "
-                f"{f['success_last_50_rate']:.3f} ({f['success_last_50_n']}; "
-                f"{_ci(f['success_last_50_ci95'])}) | {first} | "
-                f"{f['risk_violations']} / {f['episodes']} ({_ci(f['risk_violations_ci95'])}) | "
-                f"{f['battery_violations']} / {f['robot_episodes']} "
-                f"({_ci(f['battery_violations_ci95'])}) | "
-                f"{'-' if per_ep is None or f['method'] != 'amarl-shield' else per_ep} | "
-                f"{'-' if f['permissiveness'] is None else f['permissiveness']} | "
-                f"{f['wall_s']} | {f['decisions_per_s'] or '-'} |")
-        lines.append("")
     if res.get("speed"):
         sp = res["speed"]
         alone = sp["frames_per_s"]["env alone"]
