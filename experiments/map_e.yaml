@@ -3,9 +3,9 @@
 # Read by `amarl reproduce --config experiments/map_e.yaml` (flags given there replace these
 # fields). Its allocation needs the compositional synthesis (the default encoding of 6 robots x
 # 24 points is refused before it starts, docs/scale.md). Cold, planning and calibration take
-# about an hour on 2 busy cores (docs/scale.md, Map E); on today's calibration Map E has no
-# safe allocation (six robots' traffic: docs/scale.md), so the grid stops with exit 3 after
-# the synthesis, naming why.
+# about 50 minutes on 2 busy cores (docs/scale.md, Map E); the allocation verified on that
+# table needs the shield to keep every battery (AMARL without it is the mask alone). The
+# claim's benchmark on it: benchmarks/assurance.py --maps E (benchmarks/results/assurance_e.md).
 world: E
 fleet: [runner, runner, runner, runner, scutum, scutum]
 learners: [iql, wolf_phc]

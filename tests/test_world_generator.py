@@ -109,3 +109,63 @@ def test_the_scaling_benchmarks_plants_validate_and_its_fit_recovers_exponents(t
     assert got["robots_exponent"] == pytest.approx(1.0, abs=0.01)
     assert got["points_exponent"] == pytest.approx(2.0, abs=0.01)
     assert scaling.fit(rows[:2], "plan", "cpu_s") is None  # one robot count: no fit
+
+
+#: Map E's fleet (experiments/map_e.yaml).
+MAP_E_FLEET = "runner,runner,runner,runner,scutum,scutum"
+
+
+def test_a_short_map_e_amarl_shield_run_keeps_its_limits(tmp_path, monkeypatch) -> None:
+    """Three shielded IQL episodes of the facility plant in the physics, masked to its committed
+    allocation (``benchmarks/results/map_e_allocation.json``, verified on the table beside it):
+    no episode over the risk bound, no robot under the battery minimum, every mission whole.
+    Map E's option paths come from ``tests/golden/map_e_paths`` (its cold planning is about
+    20 minutes, beyond the suite's budget), under the keys today's planner gives them."""
+    import csv
+    import gzip
+    import shutil
+    from pathlib import Path
+
+    from amarl_sim.experiments.train import TrainConfig
+    from amarl_sim.experiments.train import run as train
+    from amarl_sim.planning.options import PlannerSettings, _key
+    from amarl_sim.plant import read_plant_files
+
+    root = Path(__file__).resolve().parents[1]
+    files = read_plant_files("E", MAP_E_FLEET, None)
+    cache = tmp_path / "cache"
+    (cache / "paths").mkdir(parents=True)
+    settings = PlannerSettings()
+    keys = set()
+    for rtype in {t.name: t for t in files.fleet.types}.values():
+        key = _key(files.world, rtype.footprint_radius_m + settings.margin_m, settings)
+        keys.add(key)
+        golden = root / "tests" / "golden" / "map_e_paths" / f"E_{key}.json.gz"
+        assert golden.is_file(), (
+            f"{golden.name}: Map E's {rtype.name} paths are not in tests/golden/map_e_paths under "
+            "the key today's world file and planner give them: plan them (`amarl synth E --fleet "
+            f"{MAP_E_FLEET} --encoding compositional --workers 2`) and copy "
+            f"$AMARL_CACHE_DIR/paths/E_{key}.json there gzipped, with the allocation and table "
+            "of benchmarks/results/map_e_allocation.json made again")
+        (cache / "paths" / golden.name.removesuffix(".gz")).write_bytes(
+            gzip.decompress(golden.read_bytes()))
+    monkeypatch.setenv("AMARL_CACHE_DIR", str(cache))
+    synthesis = tmp_path / "synthesis"
+    synthesis.mkdir()
+    shutil.copyfile(root / "benchmarks" / "results" / "map_e_allocation.json",
+                    synthesis / "allocation.json")
+    (synthesis / "abstraction.json").write_bytes(gzip.decompress(
+        (root / "benchmarks" / "results" / "map_e_abstraction.json.gz").read_bytes()))
+    out = tmp_path / "run"
+    train(TrainConfig(world="E", fleet=MAP_E_FLEET, learner="iql", method="amarl-shield",
+                      episodes=3, seed=0, out=str(out),
+                      allocation_file=str(synthesis / "allocation.json")))
+    rows = list(csv.DictReader((out / "episodes.csv").open()))
+    mission = files.world.mission
+    assert len(rows) == 3 * 6  # a row per robot and episode
+    assert {r["episode"] for r in rows} == {"0", "1", "2"}
+    assert all(float(r["team_risk"]) <= mission.max_risk for r in rows)
+    assert all(float(r["battery_left_pct"]) >= mission.min_battery_pct for r in rows)
+    assert all(r["mission_success"] == "1" for r in rows)
+    planned = {f.name for f in (cache / "paths").iterdir() if not f.name.endswith(".lock")}
+    assert planned == {f"E_{k}.json" for k in keys}, "the golden paths alone, nothing planned"

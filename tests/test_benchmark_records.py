@@ -1,0 +1,101 @@
+"""The claim's and the facility's benchmarks read back the records they stage for committing:
+``benchmarks/assurance.py --stage`` and ``benchmarks/facility_learning.py``, on a few of the
+published grid's staged runs of Map C."""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import io
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGED_C = ROOT / "benchmarks" / "staging" / "grid" / "C"
+RUNS = ("C__amarl-shield__iql__seed0", "C__amarl-shield__wolf_phc__seed1",
+        "C__amarl__iql__seed0", "C__rl__iql__seed2")
+
+
+@pytest.fixture(scope="module")
+def bench():
+    for p in (ROOT, ROOT / "benchmarks"):
+        if str(p) not in sys.path:
+            sys.path.insert(0, str(p))
+    import assurance
+    import facility_learning
+
+    return assurance, facility_learning
+
+
+@pytest.fixture()
+def grid(tmp_path) -> Path:
+    """A grid folder as ``amarl reproduce`` leaves it (plain ``.csv``), from staged C runs."""
+    folder = tmp_path / "map_c"
+    (folder / "synthesis").mkdir(parents=True)
+    for name in ("allocation.json", "abstraction.json"):
+        shutil.copyfile(STAGED_C / "synthesis" / name, folder / "synthesis" / name)
+    for run in RUNS:
+        dest = folder / "runs" / run
+        dest.mkdir(parents=True)
+        for src in (STAGED_C / run / "run").iterdir():
+            if src.suffix == ".gz":
+                (dest / src.stem).write_bytes(gzip.decompress(src.read_bytes()))
+            else:
+                shutil.copyfile(src, dest / src.name)
+    return folder
+
+
+def test_the_staged_copy_gives_the_same_report_and_bytes(bench, grid, tmp_path) -> None:
+    assurance, _ = bench
+    before = assurance.analyse_map(grid)
+    dest = tmp_path / "staged" / "map_c"
+    written = assurance.stage(grid, dest)
+    assert all(p.suffix == ".gz" for p in written if p.name.startswith(("episodes", "options",
+                                                                         "abstraction")))
+    # RL's run is not the claim's: not staged
+    assert not (dest / "runs" / "C__rl__iql__seed2").exists()
+    for run in RUNS[:3]:
+        for name in ("episodes.csv", "options.csv"):
+            assert gzip.decompress((dest / "runs" / run / f"{name}.gz").read_bytes()) == \
+                (grid / "runs" / run / name).read_bytes()
+    after = assurance.analyse_map(dest)
+    assert after == before
+    assert before["methods"]["amarl-shield"]["episodes"] == 400
+    assert before["methods"]["amarl"]["runs"] == 1
+    assert assurance.stage(dest, dest) == []  # reading from the staged copy itself
+
+
+def test_a_map_without_paper_settings_or_a_settings_file_is_refused(bench, monkeypatch,
+                                                                    capsys) -> None:
+    assurance, _ = bench
+    monkeypatch.setattr(sys, "argv", ["assurance.py", "--maps", "Q", "--no-run"])
+    with pytest.raises(SystemExit) as exc:
+        assurance.main()
+    assert "experiments/map_q.yaml" in str(exc.value) and "--maps Q" in str(exc.value)
+
+
+def test_the_facility_results_count_the_staged_episodes(bench, grid, tmp_path) -> None:
+    assurance, facility = bench
+    staged = tmp_path / "facility"
+    # Map C's runs under Map E's names: the counting is what is checked, not the plant
+    for run in RUNS:
+        dest = staged / "runs" / run.replace("C__", "E__")
+        dest.mkdir(parents=True)
+        (dest / "episodes.csv.gz").write_bytes(
+            gzip.compress((grid / "runs" / run / "episodes.csv").read_bytes()))
+    res = facility.results(staged, tmp_path / "out" / "facility_learning")
+    rows = list(csv.DictReader(io.StringIO((grid / "runs" / RUNS[3] / "episodes.csv").read_text())))
+    episodes = {r["episode"] for r in rows}
+    over = {r["episode"] for r in rows if float(r["team_risk"]) > res["max_risk"]}
+    rl = res["figures"]["iql/rl"]
+    assert rl["episodes"] == len(episodes) and rl["risk_violations"] == len(over)
+    last = sorted(episodes, key=int)[-50:]
+    assert rl["success_last_50"] == sum(
+        next(r for r in rows if r["episode"] == e)["mission_success"] == "1" for e in last)
+    assert res["figures"]["wolf_phc/amarl-shield"]["seeds"] == 1
+    text = (tmp_path / "out" / "facility_learning.md").read_text()
+    assert "| Independent-Q | RL | 1 x 200 |" in text
+    assert (tmp_path / "out" / "facility_learning_e.png").stat().st_size > 10_000
