@@ -369,7 +369,16 @@ def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episod
     res["code_versions"] = {k: sorted(v) for k, v in codes.items()}
     if speed_episodes > 0:
         res["speed"] = {"map": speed_map, "episodes": speed_episodes,
-                        "frames_per_s": speed(ctx, speed_map, speed_episodes)}
+                        "frames_per_s": speed(ctx, speed_map, speed_episodes),
+                        "commit": res["commit"], "machine": res["machine"]}
+    else:  # the last measured figures kept, with where and when they were taken
+        try:
+            last = json.loads(stem.with_suffix(".json").read_text())
+        except (OSError, ValueError):
+            last = {}
+        if last.get("speed"):
+            res["speed"] = {"commit": last.get("commit"), "machine": last.get("machine"),
+                            **last["speed"]}
     write_results(res, stem)
     return res
 
@@ -447,7 +456,8 @@ def write_results(res: dict, stem: Path) -> None:
                   f"Map {sp['map']} under AMARL, {sp['episodes']} episodes each, one process, one "
                   "torch thread, interleaved episode by episode in one run: TorchRL's random "
                   "masked policy (the env alone) and each learner collecting and learning "
-                  f"(target: at least 0.77 of the env alone). {res['machine']}.", "",
+                  f"(target: at least 0.77 of the env alone). {sp.get('machine') or res['machine']}"
+                  + (f", taken at {sp['commit']}" if sp.get("commit") else "") + ".", "",
                   "| | frames/s | of the env alone |", "|---|---|---|"]
         for k, v in sp["frames_per_s"].items():
             lines.append(f"| {learner_title(k) if k in DEEP else k} | {v} | {v / alone:.2f} |")
@@ -473,7 +483,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--results", default=str(RESULTS / "deep_marl"), help="output stem")
     ap.add_argument("--speed-map", default="C", help="the map of the frames/s comparison")
     ap.add_argument("--speed-episodes", type=int, default=20,
-                    help="episodes per side of the frames/s comparison (0: none)")
+                    help="episodes per side of the frames/s comparison (0: the last "
+                         "measured figures kept, their commit named)")
     args = ap.parse_args(argv)
     maps = tuple(m.strip().upper() for m in args.maps.split(",") if m.strip())
     unknown = sorted(set(maps) - set(MAPS))
