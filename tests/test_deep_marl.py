@@ -481,3 +481,127 @@ def test_a_deep_learner_s_bad_setting_is_named(make, message) -> None:
     with pytest.raises(ValueError, match=message):
         make()
     assert learner_config("qmix", {"hidden_sizes": [32.0, 16]}).hidden_sizes == (32, 16)
+
+
+# -- several plants feeding one on-policy learner -------------------------------------------
+
+#: MAPPO with an update every 2 episodes: over 5 episodes, two updates and an episode left.
+PLANTS_RUN = {"episodes_per_batch": 2}
+
+
+def _plants_cfg(tmp: Path, allocation: str, folder: str, **settings) -> TrainConfig:
+    return TrainConfig(world="C", learner="mappo", method="amarl", episodes=5, seed=1,
+                       out=str(tmp / folder), progress=False, allocation_file=allocation,
+                       learner_config={**PLANTS_RUN, **settings})
+
+
+@pytest.fixture(scope="module")
+def plant_runs(tmp_path_factory, plant_c) -> dict[str, Path]:
+    """The same MAPPO run collected by one plant (its episodes' own streams) and by two."""
+    tmp = tmp_path_factory.mktemp("plants")
+    allocation = str(_allocation_file(tmp, plant_c))
+    runs = {"one": _plants_cfg(tmp, allocation, "one", episode_streams=True),
+            "two": _plants_cfg(tmp, allocation, "two", plants=2)}
+    return {"allocation": Path(allocation),
+            **{k: Path(train.run(cfg).out) for k, cfg in runs.items()}}
+
+
+def _policy_weights(run: Path) -> dict:
+    return json.loads((run / "policy.json").read_text())["learner"]["state"]
+
+
+def test_two_plants_give_the_records_checkpoints_and_policy_of_one(plant_runs) -> None:
+    one, two = plant_runs["one"], plant_runs["two"]
+    for f in ("episodes.csv", "options.csv"):
+        assert _rows(one / f) == _rows(two / f), f
+    assert len(_rows(two / "episodes.csv")) == 5 * 2
+    # The learning state byte for byte: the last checkpoint (an episode pending, two updates).
+    assert (one / "checkpoint.json").read_bytes() == (two / "checkpoint.json").read_bytes()
+    for f in deep_loop.STATE_FILES:
+        assert (one / f).read_bytes() == (two / f).read_bytes(), f
+    state = torch.load(two / deep_loop.STATE_FILES[5 % 2], weights_only=False)
+    assert state["updates"] > 0 and len(state["pending"]) == 1
+    assert (one / "learner_state.json").read_bytes() == (two / "learner_state.json").read_bytes()
+    assert _policy_weights(one) == _policy_weights(two)
+    assert json.loads((two / "learner_config.json").read_text())["plants"] == 2
+
+
+def test_episode_streams_do_not_change_the_default_run(tmp_path: Path, plant_runs) -> None:
+    from amarl_sim.learners.deep.config import DeepPpoConfig, settings_record
+
+    # A run of the defaults writes the learner_config.json of runs made before plants existed.
+    assert "plants" not in settings_record(DeepPpoConfig())
+    assert "episode_streams" not in settings_record(DeepPpoConfig())
+    assert settings_record(DeepPpoConfig(plants=2))["episode_streams"] is True
+    # The streams seed each episode apart and put torch's own stream back as it was.
+    from amarl_sim.learners.deep.plants import episode_stream
+
+    torch.manual_seed(7)
+    before = torch.get_rng_state()
+    with episode_stream(100003):
+        first = torch.rand(3)
+    assert torch.equal(torch.get_rng_state(), before)
+    with episode_stream(100003):
+        assert torch.equal(torch.rand(3), first)
+
+
+def test_a_two_plant_run_killed_mid_batch_resumes_to_the_same_records(tmp_path: Path,
+                                                                        plant_runs) -> None:
+    # The process exits hard after its third episode (os._exit: what SIGKILL leaves), with
+    # episode 2 learned from by no update yet and episode 3 collected by the other plant but
+    # not written; the same run then resumes inside the local backend's process pool (the
+    # one `amarl reproduce` runs its runs in), which starts the plants' processes too.
+    import os
+
+    from amarl_sim.experiments.backends import run_tasks
+
+    cfg = _plants_cfg(tmp_path, str(plant_runs["allocation"]), "killed", plants=2)
+    env = {**os.environ, train.TEST_EXIT_AFTER_EPISODE: "3",
+           train.TEST_EXIT_MARKER: str(tmp_path / "died")}
+    code = ("from amarl_sim.experiments import train\n"
+            "from amarl_sim.experiments.train import TrainConfig\n"
+            f"train.run(TrainConfig(world='C', learner='mappo', method='amarl', episodes=5, "
+            f"seed=1, out={cfg.out!r}, progress=False, allocation_file={cfg.allocation_file!r}, "
+            f"learner_config={cfg.learner_config!r}))\n")
+    died = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True)
+    assert died.returncode == train.TEST_EXIT_STATUS, died.stderr.decode()[-2000:]
+    killed = Path(cfg.out)
+    assert len(_rows(killed / "episodes.csv")) == 3 * 2
+    assert len(torch.load(killed / deep_loop.STATE_FILES[3 % 2], weights_only=False)["pending"]) == 1
+    run_tasks(train.run, [cfg], workers=2)
+    whole = plant_runs["two"]
+    for f in ("episodes.csv", "options.csv"):
+        assert _rows(killed / f) == _rows(whole / f), f
+    assert (killed / "learner_state.json").read_bytes() == (whole / "learner_state.json").read_bytes()
+    assert (killed / "checkpoint.json").read_bytes() == (whole / "checkpoint.json").read_bytes()
+
+
+@pytest.mark.parametrize("name, settings, message", [
+    ("mappo", {"plants": 0}, r"DeepPpoConfig: plants: must be a whole number from 1 to "
+                             r"episodes_per_batch \(4\), got 0"),
+    ("ippo", {"plants": 5}, r"plants: must be a whole number from 1 to episodes_per_batch \(4\), "
+                            r"got 5"),
+    ("mappo", {"plants": 1.5}, r"plants: must be a whole number .* got 1.5"),
+    ("mappo", {"plants": True}, r"plants: must be a whole number .* got True"),
+    ("mappo", {"plants": 2, "episode_streams": False}, r"episode_streams: false with plants 2"),
+    ("mappo", {"episode_streams": "yes"}, r"episode_streams: must be true or false"),
+    ("qmix", {"plants": 2}, r"DeepQmixConfig: plants: must be 1 for QMIX, got 2: QMIX updates "
+                            r"after every episode"),
+])
+def test_a_bad_plants_setting_is_named(name, settings, message) -> None:
+    from amarl_sim.util.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=message):
+        learner_config(name, settings)
+
+
+def test_plants_with_the_monitor_or_a_scenario_is_refused_before_planning(tmp_path) -> None:
+    from amarl_sim.util.errors import ConfigError
+
+    for extra in ({"monitor": True}, {"scenario": "source-x2:valve_north@1"}):
+        cfg = TrainConfig(world="C", learner="ippo", method="amarl-shield", episodes=4,
+                          out=str(tmp_path / "x"), progress=False,
+                          learner_config={"plants": 2}, **extra)
+        with pytest.raises(ConfigError, match=r"train: learner_config.plants: 2 plants with "):
+            train.run(cfg)
+        assert not (tmp_path / "x" / "config.json").exists()

@@ -403,6 +403,11 @@ def _check_inputs(cfg: TrainConfig, files: PlantFiles) -> None:
     before any planning: the learner's tables, the scenario and the allocation."""
     world, fleet = files.world, files.fleet
     check_learner_fits(cfg, files)
+    entry = learner_entry(cfg.learner)
+    if entry.deep and entry.trainer is None:
+        from amarl_sim.experiments.train_deep import deep_settings
+
+        deep_settings(cfg)  # its settings (plants among them) named before anything is planned
     if cfg.scenario:
         from amarl_sim.runtime.scenarios import parse_scenario
 

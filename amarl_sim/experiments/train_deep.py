@@ -22,16 +22,24 @@ storage at every episode.
 
 The run's scenario and runtime monitor (``--scenario``, ``--monitor``) run between episodes as
 in the tabular loop (``amarl_sim.runtime.assurance``).
+
+With MAPPO's or IPPO's ``plants`` > 1 (``learner_config``), a batch's episodes are collected
+by that many worker processes at once (``amarl_sim.learners.deep.plants``), each episode's
+draws from its own stream (``episode_streams``), and come back here to be written in episode
+order and learned from as with one plant: the records, checkpoints and final policy are those
+of ``plants`` 1 with ``episode_streams`` on, byte for byte. A run killed mid-batch collects the
+batch's episodes not yet written again, under the same weights and streams. The monitor and
+scenarios act on the one plant between episodes, so they take ``plants`` 1.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -117,6 +125,27 @@ def _save_checkpoint(out: Path, episodes_done: int, state: dict[str, Any]) -> No
     write_text_atomic(out / "checkpoint.json", json.dumps(record))
 
 
+def deep_settings(cfg: Any) -> Any:
+    """The run's deep learner settings (its registry entry's mission defaults under the run's
+    ``learner_config``), checked against the rest of the run: ``plants`` > 1 takes neither the
+    monitor nor a scenario (they act on the one plant between episodes, while the plants run
+    a batch's episodes at once).
+
+    Raises:
+        ConfigError: naming the setting and why.
+    """
+    settings = learner_config(cfg.learner, {**learner_entry(cfg.learner).mission_defaults(
+        cfg.episodes), **cfg.learner_config})
+    plants = getattr(settings, "plants", 1)
+    if plants > 1 and (cfg.monitor or cfg.scenario):
+        what = "the monitor" if cfg.monitor else "a scenario"
+        raise ConfigError("train", "learner_config.plants", f"{plants} plants with {what}: "
+                          "the monitor and scenarios change the one plant between episodes, "
+                          "while several plants run a batch's episodes at once",
+                          "plants 1 with --monitor or --scenario")
+    return settings
+
+
 def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
                runtime_from: Callable[[int], Any] | None = None) -> Any:
     """Train ``cfg.learner`` (a deep learner) in ``env`` from the run's checkpoint on: the
@@ -138,13 +167,16 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
     """
     try:
         from amarl_sim.learners.deep.learner import DeepLearner, configure_torch, patrol_specs
+        from amarl_sim.learners.deep.plants import as_carried, episode_stream
         from amarl_sim.learners.deep.task import PatrolTorchEnv, state_size
     except ImportError as exc:
         raise ConfigError("train", "learner", f"{cfg.learner} needs torch, torchrl and BenchMARL "
                           f"({exc})", "pip install '.[marl]' (docs/deep_marl.md)") from None
-    settings = learner_config(cfg.learner, {**learner_entry(cfg.learner).mission_defaults(
-        cfg.episodes), **cfg.learner_config})
-    write_text_atomic(out / "learner_config.json", json.dumps(asdict(settings), indent=2) + "\n")
+    from amarl_sim.learners.deep.config import settings_record
+
+    settings = deep_settings(cfg)
+    write_text_atomic(out / "learner_config.json",
+                      json.dumps(settings_record(settings), indent=2) + "\n")
     configure_torch(cfg.seed)
     tenv = PatrolTorchEnv(env)
     agents = list(plant.fleet.robot_ids)
@@ -169,17 +201,41 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.episodes, initial=start, desc=cfg.run_name, unit="ep")
+    plants = getattr(settings, "plants", 1)
+    streams = bool(getattr(settings, "episode_streams", False))
+    batch = settings.episodes_per_batch if learner.on_policy else 1
+
+    def required_pct(ep: int) -> float:
+        return cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
+
+    # frames: env steps of every plant, so frames/s is the whole loop's, all plants together.
     frames, t_start, recent = 0, time.perf_counter(), []
-    with records:
+    with records, _plant_pool(cfg, env, settings, plants) as pool:
+        arriving = None
         for ep in range(start, cfg.episodes):
             if not episode_may_start(runtime, ep):
                 break  # no safe allocation left: the team stays home
             t0 = time.perf_counter()
-            required = cfg.battery.required_pct(mission.min_battery_pct, ep, cfg.episodes)
+            required = required_pct(ep)
+            seed = cfg.seed * RUN_SEED_STRIDE + ep
             learner.begin_episode(ep)
-            trajectory = learner.collect(tenv, seed=cfg.seed * RUN_SEED_STRIDE + ep,
-                                         battery_required_pct=required)
-            report = env.episode_report()
+            if pool is not None:
+                if arriving is None or ep % batch == 0:
+                    # The rest of this batch, all under the weights of the last update.
+                    pool.set_weights(learner.policy.state_dict())
+                    end = min((ep // batch + 1) * batch, cfg.episodes)
+                    arriving = pool.collect([(e, cfg.seed * RUN_SEED_STRIDE + e,
+                                              required_pct(e)) for e in range(ep, end)])
+                got, (trajectory, report, plant_s) = next(arriving)
+                if got != ep:
+                    raise RuntimeError(f"episode {got} came back where {ep} was due")
+                t0 = time.perf_counter() - plant_s  # its time in its plant, then here
+            else:
+                with episode_stream(seed) if streams else contextlib.nullcontext():
+                    trajectory = learner.collect(tenv, seed=seed, battery_required_pct=required)
+                if streams:  # as a plant's worker returns it: the same checkpoint bytes
+                    trajectory = as_carried(trajectory)
+                report = env.episode_report()
             learner.end_episode(trajectory)
             frames += trajectory.shape[0]
             records.write(ep, report, time.perf_counter() - t0, required)
@@ -209,3 +265,20 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
     state = learner.policy_state(nvec, state_size(env))
     write_text_atomic(out / "learner_state.json", json.dumps(state) + "\n")
     return runtime
+
+
+@contextlib.contextmanager
+def _plant_pool(cfg: Any, env: PatrolEnv, settings: Any, plants: int):
+    """The run's plants' worker processes (``plants`` > 1), each building the plant and env
+    of ``cfg`` with ``env``'s allocation, shield, reward and noise; None for one plant."""
+    if plants <= 1:
+        yield None
+        return
+    from amarl_sim.learners.deep.plants import PlantPool, PlantSpec
+
+    spec = PlantSpec(world=cfg.world, fleet=cfg.fleet, fleet_file=cfg.fleet_file,
+                     allocation=env.allocation, shield=env.shield, reward=env.reward_cfg,
+                     noise=env.noise, learner=cfg.learner, settings=settings,
+                     episodes=cfg.episodes)
+    with PlantPool(spec, plants) as pool:
+        yield pool

@@ -4,7 +4,10 @@ torch."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from amarl_sim.util.errors import ConfigError
 
 #: The ``[marl]`` extra, and the modules a deep learner needs of it (torch's CPU build,
 #: torchrl, tensordict, BenchMARL).
@@ -46,6 +49,15 @@ class DeepPpoConfig:
         epochs: passes over each batch.
         minibatch_size: frames per gradient step.
         clip_grad_norm: gradient norm clip.
+        plants: plants collecting each batch at once, each in a worker process of its own
+            (``amarl_sim.learners.deep.plants``); a whole number from 1 to
+            ``episodes_per_batch``. 1: the run's own env, one episode after another.
+        episode_streams: each episode's exploration draws from a generator seeded with the
+            episode's physics seed (``run seed x 100003 + episode``) instead of torch's one
+            stream of the run, so that the records do not depend on ``plants`` (1, 2 or 3
+            give the same bytes). Unset: on when ``plants`` > 1, off at 1 (today's stream,
+            the records of runs made before it existed); true with ``plants`` 1 gives the
+            records of any ``plants`` in one process.
     """
 
     hidden_sizes: tuple[int, ...] = (64, 64)
@@ -60,10 +72,30 @@ class DeepPpoConfig:
     epochs: int = 4
     minibatch_size: int = 64
     clip_grad_norm: float = 5.0
+    plants: int = 1
+    episode_streams: bool | None = None
 
     def __post_init__(self) -> None:
         _settle(self, ("lr", "time_unit_s", "clip_epsilon", "clip_grad_norm",
                        "episodes_per_batch", "epochs", "minibatch_size"), ("gamma", "lmbda"))
+        kind = type(self).__name__
+        plants = self.plants
+        if (isinstance(plants, bool) or not isinstance(plants, int)
+                or not 1 <= plants <= self.episodes_per_batch):
+            raise ConfigError(kind, "plants", f"must be a whole number from 1 to "
+                              f"episodes_per_batch ({self.episodes_per_batch}), got {plants!r}",
+                              "plants collect one batch's episodes at once: at most one "
+                              "plant per episode of the batch")
+        streams = self.episode_streams
+        if streams is None:
+            object.__setattr__(self, "episode_streams", plants > 1)
+        elif not isinstance(streams, bool):
+            raise ConfigError(kind, "episode_streams", f"must be true or false, got {streams!r}")
+        elif plants > 1 and not streams:
+            raise ConfigError(kind, "episode_streams", f"false with plants {plants}: the "
+                              "episodes of a batch run at once, so one stream of draws "
+                              "cannot pass from one to the next in order",
+                              "leave episode_streams out (plants > 1 sets it), or plants 1")
 
 
 @dataclass(frozen=True)
@@ -84,6 +116,9 @@ class DeepQmixConfig:
         epsilon_end: exploration once decayed.
         epsilon_decay_fraction: fraction of the run's episodes over which it decays linearly.
         clip_grad_norm: gradient norm clip.
+        plants: 1 only: QMIX learns after every episode, so the next episode is collected
+            under the policy that update made; plants collecting several episodes at once
+            would change that (a ConfigError says so).
     """
 
     hidden_sizes: tuple[int, ...] = (64, 64)
@@ -99,8 +134,32 @@ class DeepQmixConfig:
     epsilon_end: float = 0.05
     epsilon_decay_fraction: float = 0.6
     clip_grad_norm: float = 5.0
+    plants: int = 1
 
     def __post_init__(self) -> None:
+        if self.plants != 1 or isinstance(self.plants, bool):
+            raise ConfigError(type(self).__name__, "plants", f"must be 1 for QMIX, got "
+                              f"{self.plants!r}: QMIX updates after every episode, and its "
+                              "next episode is collected under the policy that update made; "
+                              "several plants would collect episodes under an older one",
+                              "plants 1 (several plants are for MAPPO and IPPO, which update "
+                              "once per batch of episodes)")
         _settle(self, ("lr", "time_unit_s", "mixing_embed_dim", "buffer_frames", "batch_size",
                        "updates_per_episode", "clip_grad_norm"),
                 ("gamma", "polyak_tau", "epsilon_start", "epsilon_end", "epsilon_decay_fraction"))
+
+
+#: The settings a run's ``learner_config.json`` shows only when they differ from these
+#: values: the file of a run of the defaults is that of runs made before they existed.
+_SHOWN_WHEN_SET = {"plants": 1, "episode_streams": False}
+
+
+def settings_record(settings: Any) -> dict[str, Any]:
+    """A deep learner's resolved settings as ``learner_config.json`` keeps them: every field,
+    but ``plants`` and ``episode_streams`` at 1 and off (so that a run of the defaults writes
+    the bytes it wrote before they existed; reading the file back gives the same config)."""
+    record = asdict(settings)
+    for name, default in _SHOWN_WHEN_SET.items():
+        if name in record and record[name] == default:
+            del record[name]
+    return record
