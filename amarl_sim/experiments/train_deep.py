@@ -226,7 +226,7 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
                     end = min((ep // batch + 1) * batch, cfg.episodes)
                     arriving = pool.collect([(e, cfg.seed * RUN_SEED_STRIDE + e,
                                               required_pct(e)) for e in range(ep, end)])
-                got, (trajectory, report, plant_s) = next(arriving)
+                got, (trajectory, report, plant_s, _) = next(arriving)
                 if got != ep:
                     raise RuntimeError(f"episode {got} came back where {ep} was due")
                 t0 = time.perf_counter() - plant_s  # its time in its plant, then here

@@ -24,7 +24,8 @@ episode per request, rather than TorchRL's ``ParallelEnv``:
   run in a ``ProcessPoolExecutor`` worker, whose processes are not daemonic (Python >= 3.9),
   so they may start children (checked: a run with ``plants`` 2 inside that pool gives the
   records of one outside it). A daemonic parent cannot start them: that is a ConfigError
-  naming the setting. Ray's workers are not daemonic either.
+  naming the setting. Ray starts its workers as processes of their own, not as daemonic
+  children (not tested here).
 
 The workers ignore Ctrl-C (the learner's process stops them) and end when their pipe closes,
 so a learner's process killed hard leaves none behind once they finish the episode they run.
@@ -140,12 +141,12 @@ def _serve(conn: Any, spec: PlantSpec) -> None:
             try:
                 if weights is not None:
                     learner.policy.load_state_dict(_from_bytes(weights))
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 with episode_stream(seed):
                     trajectory = learner.collect(tenv, seed=seed, battery_required_pct=required)
                 report = env.episode_report()
-                seconds = time.perf_counter() - t0
-                reply = ("episode", episode, _to_bytes((trajectory, report, seconds)))
+                seconds, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+                reply = ("episode", episode, _to_bytes((trajectory, report, seconds, cpu_s)))
             except Exception as exc:
                 reply = ("error", _picklable(exc))
             if not _send(conn, reply):
@@ -207,7 +208,8 @@ class PlantPool:
             raise
         self._version = 0  # of the weights
         self._sent = [-1] * plants  # the weights' version each worker holds
-        self._weights = b""
+        self._weights: bytes | None = None  # none given: the workers keep their own
+        self._owed: list[int] = []  # workers whose reply an abandoned call left in their pipe
 
     def __enter__(self) -> PlantPool:
         return self
@@ -231,8 +233,12 @@ class PlantPool:
 
     def collect(self, requests: list[tuple[int, int, float]]) -> Iterator[tuple[int, Any]]:
         """Collect ``(episode, seed, battery_required_pct)`` each, on the next free plant;
-        yields ``(episode, (trajectory, report, seconds))`` in episode order, each as soon
-        as it and every one before it are in."""
+        yields ``(episode, (trajectory, report, seconds, cpu_seconds))`` in episode order,
+        each as soon as it and every one before it are in (seconds: the episode's wall time in
+        its plant; cpu_seconds: the CPU time its worker spent on it)."""
+        for w in self._owed:
+            self._reply(self._conns[w])
+        self._owed = []
         todo = list(requests)
         order = [r[0] for r in requests]
         done: dict[int, Any] = {}
@@ -262,11 +268,9 @@ class PlantPool:
                             give(w)
                 yield episode, done.pop(episode)
         finally:
-            # Left before the end (an error, an interrupt): the episodes still running are
-            # waited for and dropped, so that no reply is left in a pipe for the next call.
-            for w in list(busy):
-                with contextlib.suppress(Exception):
-                    self._reply(self._conns[w])
+            # Left before the end (an error, an interrupt): the replies of the episodes still
+            # running are owed, and dropped by the next call (close does not wait for them).
+            self._owed = list(busy)
 
     def close(self) -> None:
         """End the workers (asked first, then terminated if they do not end)."""
