@@ -605,3 +605,16 @@ def test_plants_with_the_monitor_or_a_scenario_is_refused_before_planning(tmp_pa
         with pytest.raises(ConfigError, match=r"train: learner_config.plants: 2 plants with "):
             train.run(cfg)
         assert not (tmp_path / "x" / "config.json").exists()
+
+
+def test_a_daemonic_process_cannot_start_plants_and_says_so(monkeypatch) -> None:
+    import multiprocessing
+
+    from amarl_sim.learners.deep.plants import PlantPool
+    from amarl_sim.util.errors import ConfigError
+
+    me = multiprocessing.current_process()
+    monkeypatch.setattr(me, "_config", {**me._config, "daemon": True})
+    with pytest.raises(ConfigError, match=r"learner_config: plants: 2 plants need worker "
+                       r"processes, which a daemonic process cannot start"):
+        PlantPool(None, 2)

@@ -210,7 +210,8 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
 
     # frames: env steps of every plant, so frames/s is the whole loop's, all plants together.
     frames, t_start, recent = 0, time.perf_counter(), []
-    with records, _plant_pool(cfg, env, settings, plants) as pool:
+    workers = plants if start < cfg.episodes else 1  # none started for a finished run
+    with records, _plant_pool(cfg, env, settings, workers) as pool:
         arriving = None
         for ep in range(start, cfg.episodes):
             if not episode_may_start(runtime, ep):

@@ -21,7 +21,7 @@ episode per request, rather than TorchRL's ``ParallelEnv``:
 - ``spawn``, not ``fork``: the learner's process has torch's threads and a PyBullet client
   running; a forked copy of them is unsafe. A spawned worker imports the package afresh.
 - It works under the run's own process pool: ``amarl reproduce``'s local backend runs each
-  run in a ``ProcessPoolExecutor`` worker, whose processes are not daemonic (Python >= 3.9),
+  run in a ``ProcessPoolExecutor`` worker, whose processes are not daemonic (Python 3.11's),
   so they may start children (checked: a run with ``plants`` 2 inside that pool gives the
   records of one outside it). A daemonic parent cannot start them: that is a ConfigError
   naming the setting. Ray starts its workers as processes of their own, not as daemonic
