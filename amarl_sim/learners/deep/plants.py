@@ -25,7 +25,7 @@ episode per request, rather than TorchRL's ``ParallelEnv``:
   so they may start children (checked: a run with ``plants`` 2 inside that pool gives the
   records of one outside it). A daemonic parent cannot start them: that is a ConfigError
   naming the setting. Ray starts its workers as processes of their own, not as daemonic
-  children (not tested here).
+  children (checked by hand once, a local Ray: the records of the run outside it; not a test).
 
 The workers ignore Ctrl-C (the learner's process stops them) and end when their pipe closes,
 so a learner's process killed hard leaves none behind once they finish the episode they run.
