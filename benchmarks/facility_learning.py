@@ -1,9 +1,9 @@
 """Learning on the facility plant: MAPPO, IPPO and QMIX beside IQL and WoLF-PHC on Map E.
 
 Map E (24 points, 4 Runners and 2 Scutums, docs/scale.md) under AMARL-shield and as RL with no
-mask, every learner on the same plant, seed and episodes: the grid of
-``experiments/map_e.yaml`` (its fleet and compositional synthesis) with ``--learners`` and
-``--methods`` in place of the file's, made by ``amarl reproduce``'s machinery (resumable: the
+mask, every learner on the same plant, seed and episodes: the grids of
+``experiments/map_e.yaml`` (its fleet and compositional synthesis) with ``--learners`` under
+AMARL-shield and ``--rl-learners`` as RL in place of the file's, made by ``amarl reproduce``'s machinery (resumable: the
 same command goes on where it stopped). Its runs folder may be the claim's
 (``benchmarks/assurance.py --maps E --runs runs/assurance``): the runs of the same settings
 found there (IQL's and WoLF-PHC's shielded runs of seed 0) are used as they are; a run of
@@ -45,30 +45,40 @@ RESULTS = ROOT / "benchmarks" / "results"
 SETTINGS = ROOT / "experiments" / "map_e.yaml"
 LEARNERS = (*DEEP, "iql", "wolf_phc")
 METHODS = ("amarl-shield", "rl")
+#: RL on Map E (no mask) runs about twice as long an episode as AMARL-shield: the deep
+#: learners and Independent-Q by default (WoLF-PHC's RL with ``--rl-learners``).
+RL_LEARNERS = (*DEEP, "iql")
 #: What is staged of a run: its episodes (gzipped) and the settings it ran with.
 STAGED = ("episodes.csv", "config.json", "learner_config.json")
 
 
-def grid_config(args: argparse.Namespace):
+def grid_configs(args: argparse.Namespace) -> list:
+    """The grids: ``--learners`` under AMARL-shield, ``--rl-learners`` as RL (one folder)."""
     from amarl_sim.experiments.reproduce import load_config
 
-    return load_config(SETTINGS, seeds=args.seeds, episodes=args.episodes, workers=args.workers,
-                       learners=tuple(args.learners.split(",")),
-                       methods=tuple(args.methods.split(",")),
-                       out=str(Path(args.runs) / "map_e"))
+    grids = []
+    for learners, method in ((args.learners, "amarl-shield"), (args.rl_learners, "rl")):
+        if learners:
+            grids.append(load_config(
+                SETTINGS, seeds=args.seeds, episodes=args.episodes, workers=args.workers,
+                learners=tuple(learners.split(",")), methods=(method,),
+                out=str(Path(args.runs) / "map_e")))
+    return grids
 
 
 def make_runs(args: argparse.Namespace) -> list[Path]:
-    """The grid, made or resumed, and its runs staged; the staged files."""
+    """The grids, made or resumed, and their runs staged; the staged files."""
     from amarl_sim.experiments.reproduce import _jobs, grid_folder
     from amarl_sim.experiments.reproduce import run as reproduce
 
-    cfg = grid_config(args)
-    reproduce(cfg)
-    folder = grid_folder(cfg)
-    names = {j.run_name for j in _jobs(cfg, folder, folder / "synthesis" / "allocation.json")}
-    return stage(folder, Path(args.stage), methods=cfg.methods, files=STAGED, synthesis=False,
-                 only=names)
+    written = []
+    for cfg in grid_configs(args):
+        reproduce(cfg)
+        folder = grid_folder(cfg)
+        names = {j.run_name for j in _jobs(cfg, folder, folder / "synthesis" / "allocation.json")}
+        written += stage(folder, Path(args.stage), methods=cfg.methods, files=STAGED,
+                         synthesis=False, only=names)
+    return written
 
 
 def staged(folder: Path) -> dict[tuple[str, str], list[dict]]:
@@ -144,8 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--learners", default=",".join(LEARNERS))
-    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--learners", default=",".join(LEARNERS),
+                    help="the learners under AMARL-shield")
+    ap.add_argument("--rl-learners", default=",".join(RL_LEARNERS),
+                    help="the learners as RL, with no mask ('' for none)")
     ap.add_argument("--stage", default=str(RESULTS / "facility_learning"),
                     help="where the runs' records are staged (to commit)")
     ap.add_argument("--results-only", action="store_true",
