@@ -249,7 +249,8 @@ def cmd_train(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
                       episodes=args.episodes, seed=args.seed, out=args.out or "",
                       allocation_file=args.allocation, fleet_file=args.fleet_file,
                       noise=args.noise, monitor=args.monitor,
-                      scenario=args.scenario, encoding=args.encoding)
+                      scenario=args.scenario, encoding=args.encoding,
+                      learner_config=learner_settings(args.learner_set or ()))
     res = run(cfg, files)
     tail = min(50, res.episodes)
     print(f"{res.episodes} episodes; first success at episode {res.first_success}; success rate "
@@ -358,6 +359,32 @@ def learner_arg(s: argparse.ArgumentParser, flag: str = "--learner", **kwargs: A
     kind = _registered_list if many else _registered
     s.add_argument(flag, type=kind("learner", _learners), metavar="{" + ",".join(_learners())
                    + "}" + (",..." if many else ""), **kwargs)
+
+
+def learner_settings(pairs: Iterable[str]) -> dict[str, Any]:
+    """``--learner-set FIELD=VALUE`` pairs as a learner's settings (each value read as a YAML
+    scalar: ``2``, ``0.5``, ``true``); the learner's config checks the fields themselves.
+
+    Raises:
+        ConfigError: a pair without ``=``, an empty field, or a field given twice.
+    """
+    import yaml
+
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        field, eq, value = pair.partition("=")
+        field = field.strip()
+        if not eq or not field:
+            raise ConfigError("train", "--learner-set", f"expected FIELD=VALUE, got {pair!r}",
+                              "for example --learner-set plants=2")
+        if field in out:
+            raise ConfigError("train", "--learner-set", f"{field} given twice",
+                              "give each field once")
+        try:
+            out[field] = yaml.safe_load(value) if value.strip() else value
+        except yaml.YAMLError:
+            out[field] = value
+    return out
 
 
 def method_arg(s: argparse.ArgumentParser, flag: str = "--method", **kwargs: Any) -> None:
@@ -619,6 +646,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--allocation", default=None, help="allocation.json for AMARL (else synthesised)"
     )
+    s.add_argument("--learner-set", action="append", metavar="FIELD=VALUE",
+                   help="a field of the learner's settings (repeatable), e.g. plants=2 for "
+                        "MAPPO's batches collected by two plants (docs/deep_marl.md); the run "
+                        "keeps them in learner_config.json")
     noise_arg(s)
     encoding_arg(s)
     runtime_args(s)

@@ -285,3 +285,23 @@ def test_an_empty_scenario_is_refused_not_taken_for_none(command, capsys) -> Non
         main([command, "C", "--scenario", " "])
     assert exit_.value.code == 2
     assert "argument --scenario: empty" in capsys.readouterr().err
+
+
+def test_learner_settings_from_the_command_line(tmp_path: Path, capsys) -> None:
+    """``amarl train --learner-set FIELD=VALUE``: YAML scalars, each field once, checked by the
+    learner's config before anything is planned or written."""
+    from amarl_sim.cli import learner_settings
+    from amarl_sim.util.errors import ConfigError
+
+    assert learner_settings(["plants=2", "lr=0.001", "episode_streams=true", "x="]) == {
+        "plants": 2, "lr": 0.001, "episode_streams": True, "x": ""}
+    for bad in (["plants"], ["=2"], ["plants=2", "plants=3"]):
+        with pytest.raises(ConfigError, match="--learner-set"):
+            learner_settings(bad)
+    out = tmp_path / "run"
+    for learner, pair, said in (("qmix", "plants=2", "must be 1 for QMIX"),
+                                ("mappo", "plantz=2", "plantz: unknown field")):
+        code = main(["train", "C", "--learner", learner, "--episodes", "1", "--out", str(out),
+                     "--learner-set", pair])
+        assert code == 2 and said in capsys.readouterr().err
+        assert not out.exists()
