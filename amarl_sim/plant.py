@@ -6,7 +6,12 @@ from dataclasses import dataclass
 
 from amarl_sim import assets
 from amarl_sim.fleet import Fleet, load_robot_types, make_fleet
-from amarl_sim.planning.options import OptionPaths, PlannerSettings, plan_options_for
+from amarl_sim.planning.options import (
+    OptionPaths,
+    PlannerSettings,
+    plan_options_for,
+    world_planner_settings,
+)
 from amarl_sim.world import NOMINAL_CLEARANCE_M, World, check_reachable, load_world
 
 
@@ -35,6 +40,7 @@ def read_plant_files(world: str, fleet: str, fleet_file: str | None = None) -> P
         ConfigError: naming the file, field or point at fault.
     """
     w = load_world(assets.world_path(world), check_reachability=False)
+    world_planner_settings(w)  # a planner of no known name is refused now, not at planning
     types_file = assets.fleet_file_path(fleet_file)
     return PlantFiles(w, make_fleet(fleet, load_robot_types(types_file), str(types_file)))
 
@@ -60,7 +66,8 @@ def load_plant(
             given, and the files are not read again).
         fleet: robot types in order, e.g. ``runner,runner,scutum``.
         fleet_file: the fleet file defining the types (default: the bundled one).
-        planner: planning settings.
+        planner: planning settings (default: those the world file names with ``planner:``,
+            else OMPL's RRT-Connect; docs/worlds.md).
         progress: a progress bar on stderr while paths are planned; planned paths are cached
             (see ``planning.options.cache_dir``), so it shows only on a cold start (Map B's
             two types, planned at the same time: about a minute on 2 cores).

@@ -153,6 +153,9 @@ class World:
     noise: WorldNoise = field(default_factory=WorldNoise)
     #: Things in the file that load but may not be meant (docs/worlds.md, "Warnings").
     warnings: tuple[str, ...] = field(repr=False, compare=False, default=())
+    #: The option-path planner the file names (``planner:``), or ``None`` for the default; the
+    #: planning layer checks the name (``planning.options.world_planner_settings``).
+    planner: str | None = None
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
@@ -336,7 +339,7 @@ def _wall_pieces(wall: Wall, thickness: float, extend: float) -> list[Box]:
 
 _TOP_FIELDS = {
     "name", "description", "outline", "wall_thickness_m", "wall_height_m", "door_width_m",
-    "walls", "rooms", "depot", "patrol_points", "sources", "mission", "noise",
+    "walls", "rooms", "depot", "patrol_points", "sources", "mission", "noise", "planner",
 }
 _MISSION_FIELDS = set(Mission.__dataclass_fields__)
 
@@ -661,12 +664,13 @@ def parse_world(raw: Any, source: str, check_reachability: bool = True) -> World
             "make inspection_s shorter than option_time_limit_s",
         )
     noise = parse_noise(WorldNoise, d.get("noise"), source, "noise")
+    planner = None if d.get("planner") is None else r.text(d["planner"], "planner")
     data = json.loads(json.dumps(d, default=str))
     boxes_world = World(
         name=name, description=description, source_file=source,
         outline=outline, wall_thickness_m=thickness, wall_height_m=height, walls=tuple(walls),
         rooms=rooms, depot=depot, patrol_points=points, sources=tuple(sources),
-        mission=mission, data=data, noise=noise,
+        mission=mission, data=data, noise=noise, planner=planner,
     )
     world = dataclasses.replace(boxes_world, warnings=_geometry_warnings(boxes_world))
     check_locations_clear(world, NOMINAL_CLEARANCE_M)

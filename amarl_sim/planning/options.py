@@ -4,6 +4,11 @@ Paths are planned once per world and robot footprint with OMPL, in a fresh proce
 the inputs' hash (so the result never depends on what the calling process planned before), and
 cached on disk keyed by that hash. Reversed paths serve the opposite direction.
 
+``PlannerSettings.planner = "visibility"`` (or a world file's ``planner: visibility``) plans them
+instead from one visibility roadmap per footprint, in this process and with no random numbers
+(:mod:`amarl_sim.planning.visibility`), cached in the same folder and format under a key of the
+world's geometry alone, so that an edit of its limits or description plans nothing again.
+
 A planning process keeps each path as it is planned (``<cache entry>.partial.jsonl``); one
 stopped (a signal, a kill) is gone on from by the next with the same inputs, which replays the
 kept pairs' draws from OMPL's random stream (:func:`ompl_planner.plan`'s ``replay``: a tenth
@@ -20,17 +25,20 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from amarl_sim.geometry import Point, path_length
+from amarl_sim.planning import visibility
 from amarl_sim.util.cachefile import cache_dir, entry_lock, write_text_atomic
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import World, check_locations_clear, check_reachable
 
-__all__ = ["OptionPaths", "PlannerSettings", "cache_dir", "plan_options", "plan_options_for"]
+__all__ = ["OptionPaths", "PlannerSettings", "cache_dir", "plan_options", "plan_options_for",
+           "planner_names", "world_planner_settings"]
 
 #: Bump when the planning method changes, so that stale caches are not reused.
 PLANNING_VERSION = 7
@@ -43,7 +51,9 @@ class PlannerSettings:
     """How option paths are planned.
 
     Args:
-        planner: a key of ``ompl_planner.PLANNERS``.
+        planner: a key of ``ompl_planner.PLANNERS`` (planned with OMPL, leg by leg) or of
+            :data:`ROADMAP_PLANNERS` (``"visibility"``: one roadmap for every leg; it reads
+            ``margin_m`` alone of the other fields).
         resolution_m: motion-check resolution: well below the wall thickness (0.2 m), so a
             segment can clip at most 1 cm into the margin kept around the footprint.
         max_iterations: termination budget per attempt.
@@ -74,12 +84,62 @@ class OptionPaths:
         return path_length(self.paths[(origin, target)])
 
 
+@dataclass(frozen=True)
+class RoadmapPlanner:
+    """A planner of every leg of a footprint at once, in this process.
+
+    Args:
+        plan: ``(world, clearance_m) -> paths``, in the path cache's format (``"a>b"`` ->
+            ``[[x, y], ...]`` for each unordered pair of locations).
+        key: ``(world, clearance_m) -> cache key``: of what the paths depend on, and no more.
+    """
+
+    plan: Callable[[World, float], dict[str, list[list[float]]]]
+    key: Callable[[World, float], str]
+
+
+#: The OMPL planners by name: the keys of ``ompl_planner.PLANNERS``, which imports ompl, named
+#: here so that choosing one in a world file imports nothing (the tests check the two agree).
+OMPL_PLANNERS = ("rrtconnect", "rrt", "prm")
+#: The planners of every leg at once, by name.
+ROADMAP_PLANNERS: dict[str, RoadmapPlanner] = {
+    "visibility": RoadmapPlanner(visibility.plan_roadmap_paths, visibility.roadmap_key),
+}
+
+
+def planner_names() -> tuple[str, ...]:
+    """Every planner a world file's ``planner:`` or ``PlannerSettings.planner`` may name."""
+    return (*OMPL_PLANNERS, *ROADMAP_PLANNERS)
+
+
+def world_planner_settings(world: World) -> PlannerSettings:
+    """The planner settings a world file asks for (its ``planner:``), else the defaults.
+
+    Raises:
+        ConfigError: naming the file and field, for a planner of no known name.
+    """
+    if world.planner is None:
+        return PlannerSettings()
+    if world.planner not in planner_names():
+        raise ConfigError(world.source_file, "planner", f"unknown planner {world.planner!r}",
+                          f"use one of: {', '.join(planner_names())}, or leave the field out "
+                          f"({PlannerSettings().planner})")
+    return PlannerSettings(planner=world.planner)
+
+
 def _key(world: World, clearance_m: float, settings: PlannerSettings) -> str:
     data = {
         "world": world.hash, "clearance_m": round(clearance_m, 4),
         "settings": settings.__dict__, "version": PLANNING_VERSION,
     }
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def path_key(world: World, clearance_m: float, settings: PlannerSettings) -> str:
+    """The cache key of a footprint's paths: a roadmap planner's own (of the geometry alone),
+    else OMPL's (:func:`_key`, of the whole world file and every setting)."""
+    roadmap = ROADMAP_PLANNERS.get(settings.planner)
+    return roadmap.key(world, clearance_m) if roadmap else _key(world, clearance_m, settings)
 
 
 #: The line the planning process writes to its stderr after each planned pair.
@@ -261,15 +321,17 @@ def plan_options_for(
     """:func:`plan_options` for several robot types at once (``radii``: type -> footprint
     radius in m): the footprints missing from the cache are planned each in its own process,
     all at the same time, so a cold start of a fleet of two types takes the time of one on two
-    cores. Each type's paths are those :func:`plan_options` plans for it alone."""
-    settings = settings or PlannerSettings()
+    cores. Each type's paths are those :func:`plan_options` plans for it alone. Without
+    ``settings``, those the world file asks for (:func:`world_planner_settings`); a roadmap
+    planner plans each footprint in this process, in seconds."""
+    settings = settings or world_planner_settings(world)
     keys: dict[str, str] = {}
     raw: dict[str, dict] = {}  # by cache key: two types of one footprint share their paths
     cold: dict[str, tuple[str, float, Path]] = {}
     for who, radius in radii.items():
         clearance = radius + settings.margin_m
         check_locations_clear(world, clearance, who)
-        key = keys[who] = _key(world, clearance, settings)
+        key = keys[who] = path_key(world, clearance, settings)
         cache_file = cache_dir() / "paths" / f"{world.name}_{key}.json"
         if key in raw or key in cold:
             continue
@@ -283,7 +345,13 @@ def plan_options_for(
             locks.enter_context(entry_lock(cold[key][2], f"planning {world.name} paths"))
             if cold[key][2].exists():  # planned while this process waited
                 raw[key] = json.loads(cold.pop(key)[2].read_text())
-        _plan_cold(world, settings, cold, raw, progress)
+        roadmap = ROADMAP_PLANNERS.get(settings.planner)
+        if roadmap is None:
+            _plan_cold(world, settings, cold, raw, progress)
+        else:
+            for key, (_, clearance, cache_file) in cold.items():
+                raw[key] = roadmap.plan(world, clearance)
+                write_text_atomic(cache_file, json.dumps(raw[key]))
     out = {}
     for who, radius in radii.items():
         paths: dict[tuple[str, str], tuple[Point, ...]] = {}
