@@ -212,3 +212,21 @@ def test_the_cached_paths_read_as_ompl_paths_do(tmp_path, monkeypatch) -> None:
     names = list(world.locations)
     assert list(raw) == [f"{a}>{b}" for i, a in enumerate(names) for b in names[i + 1 :]]
     assert paths.path("p2", "depot") == paths.path("depot", "p2")[::-1]
+
+
+def test_the_grid_check_is_segment_is_free_both_ways() -> None:
+    world = load_world(assets.world_path("C"), check_reachability=False)
+    cmap = world.clearance_map()
+    rng = np.random.default_rng(1)
+    x0, y0, x1, y1 = world.bounds
+    ends = rng.uniform((x0 - 0.5, y0 - 0.5), (x1 + 0.5, y1 + 0.5), (600, 2))
+    short = ends[:300] + rng.normal(0.0, 0.6, (300, 2))  # many near a wall, some through it
+    verdicts = []
+    for a, b in zip(ends, np.concatenate([short, ends[300:][::-1]]), strict=True):
+        a, b = (float(a[0]), float(a[1])), (float(b[0]), float(b[1]))
+        for clearance in (0.3, 0.54):
+            want = (segment_is_free(a, b, cmap, clearance, step_m=visibility.CHECK_STEP_M)
+                    and segment_is_free(b, a, cmap, clearance, step_m=visibility.CHECK_STEP_M))
+            assert visibility.grid_free(a, b, cmap, clearance) == want, (a, b, clearance)
+            verdicts.append(want)
+    assert 0.2 < sum(verdicts) / len(verdicts) < 0.8  # both verdicts, often

@@ -16,8 +16,8 @@ leg's shortest path off it:
   exactly (segment-to-box distance, vectorised), and only pairs that leave each corner sample
   along the grown box's tangent (a shortest path bends round a corner, never into it); the
   segments the paths use are then checked on the clearance map the rest of the package reads
-  (:func:`~amarl_sim.geometry.segment_is_free`), and any it refuses are dropped and the paths
-  found again, so nothing the controller or the checks use disagrees with a path;
+  (the verdict of :func:`~amarl_sim.geometry.segment_is_free` both ways, :func:`grid_free`),
+  and any it refuses are dropped and the paths found again, so nothing the controller or the checks use disagrees with a path;
 - **paths**: Dijkstra from every location (``scipy.sparse.csgraph``).
 
 No random numbers: vertex coordinates are rounded to :data:`COORD_DECIMALS` decimals before any
@@ -35,7 +35,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from amarl_sim.geometry import Box, ClearanceMap, Point, point_in_polygon, segment_is_free
+from amarl_sim.geometry import Box, ClearanceMap, Point, point_in_polygon
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import CLEARANCE_RESOLUTION_M, World
 
@@ -241,11 +241,23 @@ def _lengths(points: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])  # IEEE: the same on every machine
 
 
-def _grid_free(a: Point, b: Point, cmap: ClearanceMap, clearance_m: float) -> bool:
-    """The clearance map's verdict on a segment, in both directions (each direction samples
-    its own points)."""
-    return (segment_is_free(a, b, cmap, clearance_m, step_m=CHECK_STEP_M)
-            and segment_is_free(b, a, cmap, clearance_m, step_m=CHECK_STEP_M))
+def grid_free(a: Point, b: Point, cmap: ClearanceMap, clearance_m: float) -> bool:
+    """The clearance map's verdict on segment ``a``-``b`` in both directions (each samples its
+    own points): ``segment_is_free(a, b, ...) and segment_is_free(b, a, ...)`` at
+    :data:`CHECK_STEP_M`, computed with numpy: the same points (the same IEEE operations), the
+    same cells (``np.rint`` rounds half to even, as ``round`` does), the same verdict, at a
+    fraction of the time (``tests/test_visibility_planner.py`` holds them equal)."""
+    n = max(1, int(math.ceil(math.dist(a, b) / CHECK_STEP_M)))
+    t = np.arange(n + 1) / n
+    xmin, ymin = cmap.bounds[0], cmap.bounds[1]
+    for p, q in ((a, b), (b, a)):
+        i = np.rint((p[0] + t * (q[0] - p[0]) - xmin) / cmap.resolution_m).astype(np.int64)
+        j = np.rint((p[1] + t * (q[1] - p[1]) - ymin) / cmap.resolution_m).astype(np.int64)
+        if i.min() < 0 or j.min() < 0 or i.max() >= cmap.nx or j.max() >= cmap.ny:
+            return False  # off the grid: -inf
+        if np.any(cmap.grid[i, j] - cmap._slack < clearance_m):
+            return False
+    return True
 
 
 def plan_roadmap_paths(world: World, clearance_m: float) -> dict[str, list[list[float]]]:
@@ -291,7 +303,7 @@ def plan_roadmap_paths(world: World, clearance_m: float) -> dict[str, list[list[
                 used.update(index[(min(u, v), max(u, v))] for u, v in zip(chain, chain[1:],
                                                                           strict=False))
         refused = [k for k in sorted(used - checked)
-                   if not _grid_free(tuple(points[roadmap.edges[k, 0]]),
+                   if not grid_free(tuple(points[roadmap.edges[k, 0]]),
                                      tuple(points[roadmap.edges[k, 1]]), cmap, clearance_m)]
         checked |= used
         if not refused:
