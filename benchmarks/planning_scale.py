@@ -62,11 +62,14 @@ def cold_plan(world_name: str, planner: str) -> dict:
         os.environ["AMARL_CACHE_DIR"] = cache
         cpu0, wall0 = _cpu_s(), time.perf_counter()
         world = load_world(assets.world_path(world_name), check_reachability=False)
+        world.clearance_map()  # what both planners read first: timed on its own as well
+        grid_s = time.perf_counter() - wall0
         planned = plan_options_for(world, radii, PlannerSettings(planner=planner))
         wall, cpu = time.perf_counter() - wall0, _cpu_s() - cpu0
     n = len(world.locations)
     return {
         "map": world_name, "planner": planner, "wall_s": round(wall, 2), "cpu_s": round(cpu, 2),
+        "grid_wall_s": round(grid_s, 2),
         "legs": n * (n - 1) // 2 * len(radii),
         "keys": {who: p.key for who, p in planned.items()},
         "paths": {who: {f"{a}>{b}": [list(q) for q in pts] for (a, b), pts in p.paths.items()}
@@ -144,12 +147,13 @@ def render(res: dict) -> str:
         "per type, on 2 cores; visibility: in this process, one after the other). Visibility "
         f"times are the median of {res['repeats']} cold runs.",
         "",
-        "| map | planner | legs (both types) | wall s | CPU s |",
-        "|---|---|---|---|---|",
+        "| map | planner | legs (both types) | wall s | CPU s | of the wall s: loading the world "
+        "and its clearance grid |",
+        "|---|---|---|---|---|---|",
     ]
     for r in res["timings"]:
         lines.append(f"| {r['map']} | {r['planner']} | {r['legs']} | {r['wall_s']} | "
-                     f"{r['cpu_s']} |")
+                     f"{r['cpu_s']} | {r['grid_wall_s']} |")
     ratios = []
     if ("E", "visibility") in t and ("B", "rrtconnect") in t:
         e, b = t[("E", "visibility")], t[("B", "rrtconnect")]
@@ -214,6 +218,7 @@ def main() -> None:
         assert all(r["paths"] == runs[0]["paths"] for r in runs), f"{name}: runs differ"
         best = dict(runs[0], wall_s=statistics.median(r["wall_s"] for r in runs),
                     cpu_s=statistics.median(r["cpu_s"] for r in runs),
+                    grid_wall_s=statistics.median(r["grid_wall_s"] for r in runs),
                     runs_wall_s=[r["wall_s"] for r in runs])
         vis[name] = best
         timings.append(best)
