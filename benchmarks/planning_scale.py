@@ -6,8 +6,8 @@ planner on Maps C, A, B and E for both robot types (runner, scutum) at once, as 
 plans them, and of OMPL's on Map B (``--ompl-maps`` adds more), so that "Map E visibility / Map
 B OMPL" and "Map E visibility / Map B visibility" are measured side by side. Then, per map and
 type, every visibility leg's length against the OMPL leg of the same pair: OMPL's paths from
-this run where it planned them, else the default cache (``~/.cache/amarl_sim/paths``), else
-``tests/golden/map_e_paths``, else planned here (in the temporary cache). Last, a physics check
+this run where it planned them, else ``tests/golden/map_e_paths``, else the default cache
+(``~/.cache/amarl_sim/paths``), else planned here (in the temporary cache). Last, a physics check
 that the new paths drive: ``--missions`` random missions of ``benchmarks/traffic.py`` on a copy
 of Map B's file with ``planner: visibility`` added.
 
@@ -92,10 +92,10 @@ def ompl_paths(world_name: str, who: str, fresh: dict[str, dict]) -> tuple[dict,
     key = _key(world, radius + settings.margin_m, settings)
     cached = DEFAULT_CACHE / "paths" / f"{world.name}_{key}.json"
     golden = ROOT / "tests" / "golden" / "map_e_paths" / f"{world.name}_{key}.json.gz"
-    if cached.is_file():
-        raw, where = json.loads(cached.read_text()), "the default cache"
-    elif golden.is_file():
+    if golden.is_file():  # committed: the figures can be made again anywhere
         raw, where = json.loads(gzip.decompress(golden.read_bytes())), "tests/golden/map_e_paths"
+    elif cached.is_file():
+        raw, where = json.loads(cached.read_text()), "the default cache"
     else:
         fresh[world_name] = cold_plan(world_name, "rrtconnect")
         return fresh[world_name]["paths"][who], "planned in this run (not cached)"
