@@ -5,13 +5,15 @@ per measurement, the world loaded afresh, its clearance grid built again) of the
 planner on Maps C, A, B and E for both robot types (runner, scutum) at once, as ``load_plant``
 plans them, and of OMPL's on Map B (``--ompl-maps`` adds more), so that "Map E visibility / Map
 B OMPL" and "Map E visibility / Map B visibility" are measured side by side. Then, per map and
-type, every visibility leg's length against the OMPL leg of the same pair: OMPL's paths from
-this run where it planned them, else ``tests/golden/map_e_paths``, else the default cache
-(``~/.cache/amarl_sim/paths``), else planned here (in the temporary cache). Last, a physics check
-that the new paths drive: ``--missions`` random missions of ``benchmarks/traffic.py`` on a copy
-of Map B's file with ``planner: visibility`` added.
+type, every visibility leg's length against the one-query reference
+(``geometry.visibility_shortest_path``; every k-th leg past ``--reference-legs``) and against the
+OMPL leg of the same pair: OMPL's paths from this run where it planned them, else
+``tests/golden/map_e_paths``, else the default cache (``~/.cache/amarl_sim/paths``), else
+planned here (in the temporary cache). Last, a physics check that the new paths drive:
+``--missions`` random missions of ``benchmarks/traffic.py`` on a copy of Map B's file with
+``planner: visibility`` added.
 
-    python benchmarks/planning_scale.py                       # about 3 minutes on 2 busy cores
+    python benchmarks/planning_scale.py                       # about 6 minutes on 2 busy cores
     python benchmarks/planning_scale.py --ompl-maps B,A --missions 0 --out /tmp/ps
 
 Results go to ``benchmarks/results/planning_scale.md`` (and ``.json``), with the CPU model.
@@ -36,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks._common import cpu_model, git_commit  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
-TYPES = {"runner": "runner", "scutum": "scutum"}
+TYPES = ("runner", "scutum")
 #: The cache the project's other runs share (read only here: nothing is written to it).
 DEFAULT_CACHE = Path(os.environ.get("AMARL_CACHE_DIR") or Path.home() / ".cache" / "amarl_sim")
 
@@ -48,16 +50,22 @@ def _cpu_s() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+def radius_m(who: str) -> float:
+    """The bundled fleet file's footprint radius of robot type ``who`` (m)."""
+    from amarl_sim import assets
+    from amarl_sim.fleet import load_robot_types
+
+    return load_robot_types(assets.fleet_file_path(None))[who].footprint_radius_m
+
+
 def cold_plan(world_name: str, planner: str) -> dict:
     """Plan both robot types of ``world_name`` with ``planner`` in a fresh cache; the time and
     the paths (``"a>b"`` -> points, per type)."""
     from amarl_sim import assets
-    from amarl_sim.fleet import load_robot_types
     from amarl_sim.planning.options import PlannerSettings, plan_options_for
     from amarl_sim.world import load_world
 
-    types = load_robot_types(assets.fleet_file_path(None))
-    radii = {t: types[t].footprint_radius_m for t in TYPES}
+    radii = {t: radius_m(t) for t in TYPES}
     with tempfile.TemporaryDirectory(prefix="amarl_planning_scale_") as cache:
         os.environ["AMARL_CACHE_DIR"] = cache
         cpu0, wall0 = _cpu_s(), time.perf_counter()
@@ -80,14 +88,13 @@ def cold_plan(world_name: str, planner: str) -> dict:
 def ompl_paths(world_name: str, who: str, fresh: dict[str, dict]) -> tuple[dict, str]:
     """OMPL's paths of one map and type, and where they came from."""
     from amarl_sim import assets
-    from amarl_sim.fleet import load_robot_types
     from amarl_sim.planning.options import PlannerSettings, _key
     from amarl_sim.world import load_world
 
     if world_name in fresh:
         return fresh[world_name]["paths"][who], "planned in this run"
     world = load_world(assets.world_path(world_name), check_reachability=False)
-    radius = load_robot_types(assets.fleet_file_path(None))[who].footprint_radius_m
+    radius = radius_m(who)
     settings = PlannerSettings()
     key = _key(world, radius + settings.margin_m, settings)
     cached = DEFAULT_CACHE / "paths" / f"{world.name}_{key}.json"
@@ -118,6 +125,29 @@ def compare(vis: dict, ompl: dict) -> dict:
         "over_10pct": sum(r > 1.10 for r in ratios),
         "vis_longer_by_over_1pct": sum(r < 0.99 for r in ratios),
     }
+
+
+def against_reference(world_name: str, clearance_m: float, vis: dict, most: int) -> dict:
+    """Visibility leg / the one-query reference (``geometry.visibility_shortest_path``: the
+    shortest path through 16-gons round every box corner, itself within about 1 % of the
+    shortest), on every unordered pair, or on every k-th of them where there are more than
+    ``most`` (about a second each)."""
+    from amarl_sim import assets
+    from amarl_sim.geometry import path_length, visibility_shortest_path
+    from amarl_sim.world import load_world
+
+    world = load_world(assets.world_path(world_name), check_reachability=False)
+    cmap, boxes = world.clearance_map(), world.wall_boxes()
+    names = list(world.locations)
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+    step = -(-len(pairs) // most)
+    ratios = []
+    for a, b in pairs[::step]:
+        ref = visibility_shortest_path(world.locations[a].at, world.locations[b].at, boxes, cmap,
+                                       clearance_m)
+        ratios.append(path_length(vis[f"{a}>{b}"]) / path_length(ref))
+    return {"ref_legs": len(ratios), "ref_median": round(statistics.median(ratios), 4),
+            "ref_worst": round(max(ratios), 4), "ref_over_1pct": sum(r > 1.01 for r in ratios)}
 
 
 def drive_check(missions: int, legs: int) -> dict:
@@ -183,6 +213,20 @@ def render(res: dict) -> str:
         lines.append(f"| {c['map']} | {c['type']} | {c['legs']} | {c['median']} | {c['worst']} | "
                      f"{c['least']} | {c['over_10pct']} | {c['vis_longer_by_over_1pct']} | "
                      f"{c['ompl_from']} |")
+    lines += [
+        "",
+        "## Path length: the visibility leg / the one-query reference",
+        "",
+        "`geometry.visibility_shortest_path` (the reference `tests/test_planning.py` holds OMPL's "
+        "paths to: the shortest path through 16-gons of radius clearance + 6 cm round every box "
+        f"corner) on every leg, or on every k-th where a map has more than {res['ref_most']}.",
+        "",
+        "| map | type | legs compared | median | worst | over 1 % longer |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in res["lengths"]:
+        lines.append(f"| {c['map']} | {c['type']} | {c['ref_legs']} | {c['ref_median']} | "
+                     f"{c['ref_worst']} | {c['ref_over_1pct']} |")
     d = res.get("drive")
     if d:
         why = ", ".join(f"{k}: {v}" for k, v in d["failed_options_by_reason"].items()) or "none"
@@ -205,6 +249,8 @@ def main() -> None:
     parser.add_argument("--maps", default="C,A,B,E", help="maps the visibility planner plans")
     parser.add_argument("--ompl-maps", default="B", help="maps OMPL plans cold (Map B's always)")
     parser.add_argument("--repeats", type=int, default=3, help="cold visibility runs per map")
+    parser.add_argument("--reference-legs", type=int, default=40,
+                        help="most legs per map and type compared with the reference")
     parser.add_argument("--missions", type=int, default=8, help="physics missions (0: none)")
     parser.add_argument("--legs", type=int, default=4, help="patrol points per robot and mission")
     parser.add_argument("--out", default=str(RESULTS / "planning_scale"), help="output stem")
@@ -228,17 +274,23 @@ def main() -> None:
         fresh[name] = cold_plan(name, "rrtconnect")
         timings.append(fresh[name])
         print(f"OMPL {name}: {fresh[name]['wall_s']:.1f} s wall", flush=True)
+    from amarl_sim.planning.options import PlannerSettings
+
     lengths = []
     for name in maps:
         for who in TYPES:
             ompl, where = ompl_paths(name, who, fresh)
+            clearance = radius_m(who) + PlannerSettings().margin_m
             lengths.append({"map": name, "type": who, "ompl_from": where,
-                            **compare(vis[name]["paths"][who], ompl)})
+                            **compare(vis[name]["paths"][who], ompl),
+                            **against_reference(name, clearance, vis[name]["paths"][who],
+                                                args.reference_legs)})
+            print(f"lengths {name} {who}: done", flush=True)
     drive = drive_check(args.missions, args.legs) if args.missions else None
     res = {
         "command": "python benchmarks/planning_scale.py " + " ".join(sys.argv[1:]),
         "commit": git_commit(), "cpu": cpu_model(), "cores": os.cpu_count(),
-        "repeats": args.repeats, "elapsed_s": time.perf_counter() - t0,
+        "repeats": args.repeats, "ref_most": args.reference_legs, "elapsed_s": time.perf_counter() - t0,
         "timings": [{k: v for k, v in r.items() if k != "paths"} for r in timings],
         "lengths": lengths, "drive": drive,
     }
