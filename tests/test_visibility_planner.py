@@ -230,3 +230,26 @@ def test_the_grid_check_is_segment_is_free_both_ways() -> None:
             assert visibility.grid_free(a, b, cmap, clearance) == want, (a, b, clearance)
             verdicts.append(want)
     assert 0.2 < sum(verdicts) / len(verdicts) < 0.8  # both verdicts, often
+
+
+def test_a_shut_door_is_planned_round_with_the_world_files_planner(tmp_path, monkeypatch) -> None:
+    from amarl_sim.geometry import path_crosses
+    from amarl_sim.plant import load_plant
+    from amarl_sim.runtime.replan import replan
+
+    monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path / "cache"))
+    path = tmp_path / "map_c_planned.yaml"
+    path.write_text(assets.world_path("C").read_text() + "\nplanner: visibility\n")
+    plant = load_plant(str(path), "runner", progress=False)
+    door = next(d for d in plant.world.doorways() if d.centre == (3.0, 7.25))
+    rp = replan(plant, door)
+    clearance = RADII["runner"] + PlannerSettings().margin_m
+    closed = rp.plant.world
+    assert closed.planner == "visibility"
+    key = visibility.roadmap_key(closed, clearance)
+    assert key != plant.option_paths["runner"].key
+    assert (tmp_path / "cache" / "paths" / f"C_{key}.json").is_file()
+    moved = set(rp.changed["runner"])
+    assert ("depot", "p1") in moved
+    for pair, poly in rp.plant.option_paths["runner"].paths.items():
+        assert not path_crosses(poly, *door.gap), pair

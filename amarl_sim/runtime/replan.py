@@ -2,7 +2,8 @@
 
 :func:`replan` is the robots' navigation meeting the new map: the world with the door shut
 (``World.with_door_closed``), its option paths planned with OMPL (``plan_options``, cached on
-the closed world's hash), and each robot type's paths taken from it where the old path went
+the closed world's hash), or with the planner its world file names (``planner: visibility``:
+cached on its geometry), and each robot type's paths taken from it where the old path went
 through the door's gap or within the type's clearance of the new wall; every other path stays
 as it was, so only the legs the door changes change.
 
