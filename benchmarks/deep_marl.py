@@ -238,7 +238,11 @@ def plot_map(world: str, groups: dict[str, dict], max_risk: float, path: Path,
         bottom.set_xlabel("episode")
         top.grid(alpha=0.3)
         bottom.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8, loc="lower right")
+    shown: dict = {}  # every learner once, whichever columns it is drawn in
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            shown.setdefault(label, handle)
+    axes[0][0].legend(list(shown.values()), list(shown), fontsize=8, loc="lower right")
     deep_seeds = sorted({len(c["success"]) for k, c in groups.items() if k[0] in DEEP})
     seeds = "-".join(map(str, (deep_seeds[0], deep_seeds[-1]) if len(deep_seeds) > 1
                          else deep_seeds)) or "0"
