@@ -1,7 +1,9 @@
-"""What several benchmarks write beside their figures: the commit and the CPU they ran on."""
+"""What several benchmarks write beside their figures: the commit and the CPU they ran on, and
+the results themselves (a JSON file and a Markdown page of one stem)."""
 
 from __future__ import annotations
 
+import json
 import platform
 import subprocess
 from pathlib import Path
@@ -59,3 +61,13 @@ def run_capped_call(module: str, function: str, args: str, cap_s: float,
             return {"status": "ok", **json.loads(line[7:])}
     tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
     return {"status": "failed: " + tail[:tail_chars]}
+
+
+def write_results(stem: str | Path, res: dict, text: str, indent: int = 1) -> None:
+    """``res`` as ``<stem>.json`` and ``text`` as ``<stem>.md`` (folders made), then ``text``
+    printed: how a benchmark leaves its figures."""
+    out = Path(stem)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=indent) + "\n")
+    out.with_suffix(".md").write_text(text)
+    print(text)

@@ -35,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import cpu_model, git_commit  # noqa: E402
+from benchmarks._common import cpu_model, git_commit, write_results  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 TYPES = ("runner", "scutum")
@@ -294,11 +294,7 @@ def main() -> None:
         "timings": [{k: v for k, v in r.items() if k != "paths"} for r in timings],
         "lengths": lengths, "drive": drive,
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(render(res))
-    print(render(res))
+    write_results(args.out, res, render(res))
 
 
 if __name__ == "__main__":

@@ -24,7 +24,6 @@ the end of each sweep is recorded beside it.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import platform
@@ -41,6 +40,7 @@ sys.path.insert(0, str(ROOT))
 from amarl_sim.experiments import reproduce  # noqa: E402
 from amarl_sim.experiments.records import bundle  # noqa: E402
 from amarl_sim.plant import load_plant  # noqa: E402
+from benchmarks._common import write_results  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 #: (backend, workers) of each sweep, in the order they run.
@@ -133,11 +133,7 @@ def main() -> None:
         "same_records": len({s.pop("records") for s in sweeps}) == 1,
         "sweeps": sweeps,
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(render(res))
-    print(render(res))
+    write_results(args.out, res, render(res))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ Results go to ``benchmarks/results/render_speed.md`` (and ``.json``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -38,7 +37,7 @@ from amarl_sim.sim.physics import PlantSim  # noqa: E402
 from amarl_sim.world import load_world  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from _common import cpu_model  # noqa: E402
+from _common import cpu_model, write_results  # noqa: E402
 from speed import code_state  # noqa: E402
 
 TARGET_FPS = 30.0
@@ -172,11 +171,7 @@ def main() -> None:
                     help="output files STEM.md and STEM.json")
     args = ap.parse_args()
     res = run(args.views.split(","), args.reps, args.frames)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
-    out.with_suffix(".md").write_text(report(res))
-    print(report(res))
+    write_results(args.out, res, report(res), indent=2)
 
 
 if __name__ == "__main__":

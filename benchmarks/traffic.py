@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import os
 import platform
 import sys
@@ -35,6 +34,7 @@ import numpy as np  # noqa: E402
 
 from amarl_sim.plant import load_plant  # noqa: E402
 from amarl_sim.sim.mission import run_routes  # noqa: E402
+from benchmarks._common import write_results  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 DEFAULT_CASES = "C:runner,runner:40;A:runner,scutum:40;B:runner,runner,scutum:40"
@@ -171,11 +171,7 @@ def main() -> None:
         "elapsed_s": time.perf_counter() - t0,
         "cases": cases,
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(render(res))
-    print(render(res))
+    write_results(args.out, res, render(res))
 
 
 if __name__ == "__main__":
