@@ -128,17 +128,17 @@ def test_a_short_map_e_amarl_shield_run_keeps_its_limits(tmp_path, monkeypatch) 
 
     from amarl_sim.experiments.train import TrainConfig
     from amarl_sim.experiments.train import run as train
-    from amarl_sim.planning.options import PlannerSettings, _key
+    from amarl_sim.planning.options import path_key, world_planner_settings
     from amarl_sim.plant import read_plant_files
 
     root = Path(__file__).resolve().parents[1]
     files = read_plant_files("E", MAP_E_FLEET, None)
     cache = tmp_path / "cache"
     (cache / "paths").mkdir(parents=True)
-    settings = PlannerSettings()
+    settings = world_planner_settings(files.world)  # OMPL's today, or the file's planner
     keys = set()
     for rtype in {t.name: t for t in files.fleet.types}.values():
-        key = _key(files.world, rtype.footprint_radius_m + settings.margin_m, settings)
+        key = path_key(files.world, rtype.footprint_radius_m + settings.margin_m, settings)
         keys.add(key)
         golden = root / "tests" / "golden" / "map_e_paths" / f"E_{key}.json.gz"
         assert golden.is_file(), (
