@@ -42,8 +42,9 @@ from amarl_sim.learners.base import linear_epsilon
 from amarl_sim.learners.deep.config import DeepPpoConfig, DeepQmixConfig
 from amarl_sim.learners.deep.task import GROUP, PatrolTorchEnv
 
-#: A warning TorchRL's losses raise (a torch loss function called with arguments torch
-#: deprecates), silenced where the losses are built and called.
+#: A warning TorchRL's losses and its masked categorical raise (a torch loss function called
+#: with arguments torch deprecates), silenced where the losses are built and called and where
+#: the policy samples.
 _DEPRECATED = "size_average and reduce args will be deprecated"
 
 
@@ -199,7 +200,9 @@ class DeepLearner:
         td = env.reset(seed=seed, options={"battery_required_pct": battery_required_pct})
         kind = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
         steps, seconds = [], []
-        with torch.no_grad(), set_exploration_type(kind):
+        with torch.no_grad(), set_exploration_type(kind), warnings.catch_warnings():
+            # TorchRL's masked categorical's log_prob calls torch's cross_entropy so too
+            warnings.filterwarnings("ignore", message=_DEPRECATED)
             while True:
                 td = self.policy(td)
                 _masked_action_check(td, self.name)
