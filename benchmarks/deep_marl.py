@@ -105,7 +105,7 @@ def deep_parts(ctx: pa.Context, maps: tuple[str, ...] = MAPS) -> list[pa.Part]:
 # ------------------------------------------------------------------------------ records
 
 
-def _csv(data: bytes) -> list[dict[str, str]]:
+def gzipped_rows(data: bytes) -> list[dict[str, str]]:
     return list(csv.DictReader(io.StringIO(gzip.decompress(data).decode())))
 
 
@@ -119,16 +119,20 @@ def staged_runs(staging: Path, kind: str, world: str) -> dict[tuple[str, str], l
             continue
         _, method, learner, seed = folder.name.split("__")
         full = folder / "run" / "episodes.csv.gz"
-        rows = _csv((full if full.is_file() else folder / "records.csv.gz").read_bytes())
-        episodes: dict[int, list[dict[str, str]]] = {}
-        for r in rows:
-            episodes.setdefault(int(r["episode"]), []).append(r)
+        rows = gzipped_rows((full if full.is_file() else folder / "records.csv.gz").read_bytes())
         meta = json.loads((folder / pa.META).read_text())
         out.setdefault((learner, method), []).append({
-            "seed": int(seed.removeprefix("seed")), "episodes": [episodes[e] for e in sorted(episodes)],
-            "meta": meta,
+            "seed": int(seed.removeprefix("seed")), "episodes": episodes_of(rows), "meta": meta,
         })
     return out
+
+
+def episodes_of(rows: list[dict[str, str]]) -> list[list[dict[str, str]]]:
+    """A run's per-robot rows grouped by episode, in episode order."""
+    episodes: dict[int, list[dict[str, str]]] = {}
+    for r in rows:
+        episodes.setdefault(int(r["episode"]), []).append(r)
+    return [episodes[e] for e in sorted(episodes)]
 
 
 def _cp(k: int, n: int) -> list[float]:

@@ -24,9 +24,6 @@ shield's interventions, and the learning curves side by side. Results:
 from __future__ import annotations
 
 import argparse
-import csv
-import gzip
-import io
 import json
 import sys
 import time
@@ -39,7 +36,7 @@ for _p in (ROOT, ROOT / "benchmarks"):
 
 from _common import cpu_model, git_commit  # noqa: E402
 from assurance import stage  # noqa: E402
-from deep_marl import DEEP, curves, figures_table, plot_map, summarise  # noqa: E402
+from deep_marl import DEEP, curves, episodes_of, figures_table, gzipped_rows, plot_map, summarise  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 SETTINGS = ROOT / "experiments" / "map_e.yaml"
@@ -89,13 +86,9 @@ def staged(folder: Path) -> dict[tuple[str, str], list[dict]]:
         if not path.is_file():
             continue
         _, method, learner, seed = run.name.split("__")
-        rows = list(csv.DictReader(io.StringIO(gzip.decompress(path.read_bytes()).decode())))
-        episodes: dict[int, list[dict]] = {}
-        for r in rows:
-            episodes.setdefault(int(r["episode"]), []).append(r)
         out.setdefault((learner, method), []).append(
             {"seed": int(seed.removeprefix("seed")),
-             "episodes": [episodes[e] for e in sorted(episodes)]})
+             "episodes": episodes_of(gzipped_rows(path.read_bytes()))})
     return out
 
 
