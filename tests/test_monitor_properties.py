@@ -435,3 +435,171 @@ def test_told_the_routes_a_large_change_on_a_leg_met_once_an_episode_alarms_at_i
                 found[routes is None] = (ep - 2, [a.leg for a in legs])
                 break
     assert found == {True: (2, ["runner:depot->p1"]), False: (1, ["runner:depot->p1"])}
+
+
+# -- the drive legs' energy with the calibration's mission spreads --------------------------
+
+#: The calibration's mission spread of both types in these tests: a robot's energy over a
+#: mission varies by 4 % of the table's means (Map B's held-out missions: 3.9 % for the
+#: Runners, 5.5 % for the Scutum).
+SPREADS = {"runner": 0.04, "scutum": 0.04}
+
+
+def _mission_episode(table, rng: np.random.Generator, shift: dict | None = None,
+                     spread: float = 0.04) -> dict:
+    """Both robots drive LEG_ROUTE, as the plant draws a mission: each robot's drive legs'
+    energy is ``mean (1 + u)`` with ``u`` its mission draw (spread ``spread``), plus each
+    option's own noise, so that a leg's spread is the table's; its inspections and risk
+    independent of it. ``shift``: robot -> how many of their spreads its drive legs' energy is
+    higher (a motor, a floor)."""
+    shift = shift or {}
+    robots = {}
+    for rid, rtype in table.robots:
+        u = float(rng.normal(0.0, spread))
+
+        def cost(entry, q: str, leg: bool, rid=rid, u=u) -> float:
+            mean, sd = getattr(entry, f"{q}_mean") or getattr(entry, q), getattr(entry, f"{q}_std")
+            if not (leg and q == "energy_pct"):
+                return mean + sd * float(rng.normal())
+            own = max(0.0, sd * sd - (spread * mean) ** 2) ** 0.5
+            return mean * (1 + u) + own * float(rng.normal()) + sd * shift.get(rid, 0.0)
+
+        options, t = [], 0.0
+        for o, d in LEG_ROUTE:
+            leg = table.legs[(rtype, o, d)]
+            e, r = cost(leg, "energy_pct", True), cost(leg, "risk", True)
+            de = dr = 0.0
+            if d != DEPOT:
+                dw = table.dwell[(rtype, d)]
+                de, dr = cost(dw, "energy_pct", False), cost(dw, "risk", False)
+            options.append({"origin": o, "target": d, "success": 1, "reason": "done",
+                            "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
+                            "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
+                            "travel_s": 10.0})
+            t += 14.0
+        robots[rid] = {"type": rtype, "options": options}
+    return {"robots": robots}
+
+
+def _mission_alarms(table, seed: int, shift: dict, at: int = 3, episodes: int = 4,
+                    spreads: dict | None = SPREADS) -> tuple[int | None, int | None, list]:
+    """The episode (from the change at ``at``) of the first energy alarm, robot_0's drive legs
+    driven from the change to it (its option included), and its alarms."""
+    rng = np.random.default_rng(seed)
+    mon = Monitor(table, None, mission_spreads=spreads)
+    driven = 0
+    for ep in range(at + episodes):
+        episode = _mission_episode(table, rng, shift if ep >= at else None)
+        alarms = [a for a in mon.observe_episode(ep, episode) if a.quantity == "energy_pct"]
+        if alarms:
+            first = min(a.option for a in alarms)
+            start = mon.option - sum(len(r["options"]) for r in episode["robots"].values())
+            # The team's options in the order the monitor took them (both robots' start at
+            # the same times: robot_0 first), up to the first alarm's.
+            order = sorted(((o["start_time_s"] + o["duration_s"], rid) for rid, r in
+                            episode["robots"].items() for o in r["options"]))
+            driven += sum(rid == "robot_0" for _, rid in order[:first - start])
+            return ep - at, driven if ep >= at else None, alarms
+        if ep >= at:
+            driven += len(LEG_ROUTE)
+    return None, None, []
+
+
+def test_the_drive_legs_variance_comes_from_the_mission_spread_and_each_legs_loading() -> None:
+    """``V = (sum a / n)^2 + sum (v - a^2) / n^2`` with ``a = s m / sd`` (at most ``sqrt v``):
+    TABLE's spreads are 10 % of the means, so a 4 % mission spread loads every leg 0.4; risk,
+    and a monitor not given the spreads, keep ``v (rho_g + (1 - rho_g) / n)``."""
+    mon = Monitor(TABLE, None, mission_spreads=SPREADS)
+    key = ("runner", DEPOT, "p1")
+    a = mon._loading("robot_0", "energy_pct", key, TABLE.legs[key].energy_pct)
+    assert a == pytest.approx(0.4)
+    assert mon._group_variance("robot_0", "energy_pct", 4, 4 * a, 4 * (1 - a * a)) == \
+        pytest.approx(a * a + (1 - a * a) / 4)
+    assert mon._loading("robot_0", "risk", key, TABLE.legs[key].risk) is None
+    assert mon._group_variance("robot_0", "risk", 4, 0.0, 0.0) == pytest.approx(0.9 + 0.1 / 4)
+    plain = Monitor(TABLE, None)
+    assert plain._loading("robot_0", "energy_pct", key, 1.0) is None
+    off = Monitor(TABLE, None, MonitorConfig(mission_loadings=False), mission_spreads=SPREADS)
+    assert off._loading("robot_0", "energy_pct", key, 1.0) is None
+    # A loading is capped where the spread says a leg shares more than its variance.
+    wide = Monitor(TABLE, None, mission_spreads={"runner": 0.5})
+    assert wide._loading("robot_0", "energy_pct", key, TABLE.legs[key].energy_pct) == 1.0
+
+
+def test_mission_spreads_are_read_from_the_calibration_report() -> None:
+    from amarl_sim.runtime.monitor import mission_spreads
+
+    report = {"mission_factors": {"energy": {
+        "runner": {"rho": 1.13, "bound": {"n": 100, "mean": 1.016, "std": 0.0392}},
+        "scutum": {"rho": 1.09, "bound": {"n": 97, "mean": 0.996, "std": 0.0555}}}}}
+    assert mission_spreads(report) == {"runner": 0.0392, "scutum": 0.0555}
+    assert mission_spreads({}) is None and mission_spreads(None) is None
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1), st.floats(3.0, 30.0), st.integers(1, 6))
+def test_a_three_spread_rise_of_one_robots_drive_legs_alarms_within_two_episodes(
+        seed: int, size: float, at: int) -> None:
+    """Random tables (spreads 5 to 30 % of the means, so each leg loads 0.13 to 0.8 on a 4 %
+    mission spread) and sizes of 3 spreads or more: from episode ``at`` robot_0's drive legs'
+    energy is ``size`` spreads higher (a motor). Its first energy alarm comes within the
+    change's first two episodes (16 of its drive legs; under ``group_shared`` a 3-spread rise
+    needs three or more), none before, raised by robot_0."""
+    table = _random_table(np.random.default_rng(seed))
+    when, driven, alarms = _mission_alarms(table, seed, {"robot_0": size}, at=at, episodes=2)
+    assert when is not None and when >= 0
+    assert driven <= 2 * len(LEG_ROUTE)
+    assert {a.robot for a in alarms if not a.shared_from} == {"robot_0"}
+
+
+def test_a_rise_of_one_robots_drive_legs_by_three_spreads_is_found_in_ten_of_its_options() -> None:
+    """TABLE (loadings 0.4), robot_0's drive legs' energy 3 spreads higher: median over 20
+    seeds of robot_0's options from the change to the alarm within 10 (the target: 4 here),
+    and in no seed more than with ``group_shared`` bounding the draw (median 11 there); the
+    alarm is robot_0's, and robot_1, unchanged, is given it in no seed."""
+    found, bounded = [], []
+    for seed in range(20):
+        when, driven, alarms = _mission_alarms(TABLE, 5000 + seed, {"robot_0": 3.0})
+        assert when is not None, seed
+        assert {a.robot for a in alarms} == {"robot_0"}, seed
+        found.append(driven)
+        when, driven, _ = _mission_alarms(TABLE, 5000 + seed, {"robot_0": 3.0}, spreads=None)
+        bounded.append(driven if when is not None else 99)
+    assert sorted(found)[9] <= 10, found
+    assert all(f <= b for f, b in zip(found, bounded, strict=True)), (found, bounded)
+    assert sorted(bounded)[9] > sorted(found)[9] + 4, bounded
+
+
+#: Three robots, as Map B's fleet: two Runners and a Scutum.
+TABLE3 = dataclasses.replace(TABLE, robots=(("robot_0", "runner"), ("robot_1", "scutum"),
+                                            ("robot_2", "runner")))
+
+
+def test_a_fleet_wide_rise_adapts_every_robot_at_the_first_alarm_even_one_it_barely_moved() -> None:
+    """A floor that raises robot_0's and robot_1's drive legs 3.5 spreads and robot_2's 1.5
+    (its draw of the mission low): robot_2's rise alone is not told from its draw at
+    ``share_alpha`` in one episode, but the change shows in two robots, so it is the fleet's
+    and the first energy alarms name all three in one episode in every seed; a change of
+    robot_0's alone stays robot_0's in every seed."""
+    floor = {"robot_0": 3.5, "robot_1": 3.5, "robot_2": 1.5}
+    for seed in range(20):
+        when, _, alarms = _mission_alarms(TABLE3, 6000 + seed, floor)
+        assert when is not None, seed
+        assert {a.robot for a in alarms} == {"robot_0", "robot_1", "robot_2"}, (seed, [
+            a.describe() for a in alarms])
+        assert len({a.episode for a in alarms}) == 1, seed
+        when, _, alarms = _mission_alarms(TABLE3, 6000 + seed, {"robot_0": 3.5})
+        assert when is not None and {a.robot for a in alarms} == {"robot_0"}, seed
+
+
+def test_unchanged_missions_with_the_mission_spread_raise_no_alarm_over_a_fixed_seed_set() -> None:
+    """Ten runs of 200 unchanged episodes drawn with the calibration's mission spread, on
+    random tables (loadings 0.13 to 0.8): no test alarms, and the drive legs' statistics stay
+    under h_g."""
+    for seed in range(10):
+        rng = np.random.default_rng(7000 + seed)
+        table = _random_table(rng)
+        mon = Monitor(table, None, mission_spreads=SPREADS)
+        for ep in range(200):
+            assert mon.observe_episode(ep, _mission_episode(table, rng)) == [], (seed, ep)
+        assert 0 < mon.group_largest < mon.group_h

@@ -29,7 +29,13 @@ from typing import Any
 from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, adapts, resynthesise, synthesise_change
 from amarl_sim.runtime.locate import DoseModel
-from amarl_sim.runtime.monitor import Monitor, MonitorConfig, assumption_check, episode_reports
+from amarl_sim.runtime.monitor import (
+    Monitor,
+    MonitorConfig,
+    assumption_check,
+    episode_reports,
+    mission_spreads,
+)
 from amarl_sim.runtime.replan import recalibrate, replan
 from amarl_sim.runtime.scenarios import Scenario, parse_scenario
 from amarl_sim.synthesis.checks import check_allocation_table
@@ -84,6 +90,8 @@ class RuntimeAssurance:
             they are above it).
         encoding: the synthesis method of the re-syntheses, the run's own
             (``synthesis.synthesis_encodings()``).
+        mission_spreads: the calibration report's mission spreads per robot type
+            (``monitor.mission_spreads``), the drive legs' energy model's shared draw.
     """
 
     def __init__(self, env: Any, out: Path, scenario: Scenario | None, monitor: bool,
@@ -91,7 +99,8 @@ class RuntimeAssurance:
                  make_shield: Any = None, config: MonitorConfig | None = None,
                  plant: Any = None,
                  residual_shares: dict[str, Any] | None = None,
-                 encoding: str = "allocation") -> None:
+                 encoding: str = "allocation",
+                 mission_spreads: dict[str, float] | None = None) -> None:
         self.env = env
         self.encoding = encoding
         self.plant = plant
@@ -103,7 +112,8 @@ class RuntimeAssurance:
         self.make_shield = make_shield
         self.monitor = (
             Monitor(table, _allowed(allocation), config, out / "monitor.csv",
-                    residual_shares=residual_shares, routes=_routes(allocation))
+                    residual_shares=residual_shares, routes=_routes(allocation),
+                    mission_spreads=mission_spreads)
             if monitor else None
         )
         self.assumption = assumption_check(residual_shares, config) if monitor else None
@@ -312,19 +322,21 @@ def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Pat
     with ``monitor`` the table beside the allocation (``folder/abstraction.json``). A run
     resumed after ``episodes_done`` episodes is replayed to where it was (check ``stopped``)."""
     parsed = parse_scenario(scenario, plant.world, plant.fleet, episodes) if scenario else None
-    table, shares = None, None
+    table, shares, spreads = None, None, None
     if monitor:
         path = folder / "abstraction.json"
         table = check_allocation_table(path, allocation or {}, folder / "allocation.json",
                                        "the monitor")
-        shares = json.loads(path.read_text()).get("calibration", {}).get("residual_shares")
+        calibration = json.loads(path.read_text()).get("calibration", {})
+        shares, spreads = calibration.get("residual_shares"), mission_spreads(calibration)
     make = shield_for(plant.world.mission) if env.shield is not None else None
     if monitor:
         for pattern in RUNTIME_FILES:
             for path in out.glob(pattern):
                 path.unlink()
     runtime = RuntimeAssurance(env, out, parsed, monitor, table, allocation, make, plant=plant,
-                               residual_shares=shares, encoding=encoding)
+                               residual_shares=shares, encoding=encoding,
+                               mission_spreads=spreads)
     if episodes_done and monitor:
         options = out / "options.csv"
         reports = episode_reports(options, episodes_done) if options.is_file() else {}

@@ -189,6 +189,37 @@ Map C's floor adapts both robots at the first alarm in every seed, Map B's all t
 5 and two in the others: one episode of a robot whose drive legs rose 2.5 spreads is not told
 from its draw at ``share_alpha`` under this model, and that robot is left to its own tests.
 
+**The drive legs' energy, with the calibration's mission factors.** ``rho_g`` bounds every
+robot's draw by the most the table's spreads let a residual have, and that bound is what
+limits the drive legs' test: Map B's Runners' drive-leg energy shares a variance of 0.29 to
+0.40 an episode in the learners' unchanged runs, the Scutum's 0.60 to 0.87, and a motor that
+raises one Runner's legs about 3 spreads gains at most ``delta (3 - delta / 2) / 0.9 = 5`` an
+episode against ``h_g`` = 11.9 (three episodes, 36 options on the changed legs). What differs
+between the two types is not in the residuals but in the plant: a robot's drive energy over a
+mission is its legs' means times one draw (its rolling resistance, its pack), and the team
+calibration measures that draw's size, per type, in its held-out missions: the spread ``s`` of
+a robot's measured energy over the sum of its options' means (the report's
+``mission_factors``: 3.9 % for Map B's Runners, 5.5 % for its Scutum; :func:`mission_spreads`).
+A relative draw ``u`` of spread ``s`` moves a leg of mean ``m`` and (floored) spread ``sd`` by
+``u m / sd`` of its spreads, so the leg *loads* ``a = min(sqrt v, s m / sd)`` on it, and two
+legs of one episode share ``a_1 a_2``; a leg's own part is at most ``v - a^2``. The mean of an
+episode's ``n`` drive-leg residuals then has, when nothing changed, the variance
+
+    V = (sum a / n)^2 + sum (v - a^2) / n^2,
+
+and the drive legs' test of energy is the likelihood ratio of a shift ``delta`` in that mean,
+``L_n = delta (T / n - delta / 2) / V`` (``V`` from the legs met so far; with one leg ``V = v``,
+so one residual still adds at most 10.5), in each robot's and the fleet's stream, at the same
+``h_g``. A Scutum's legs, whose means are large against their spreads, load near 1 (``V`` about
+0.8); a Runner's about 0.5 (``V`` about 0.4): the variance each robot's draw has, from the
+calibration, not a bound for every robot. Measured in the paper's unchanged runs (Maps C, A,
+B, 60 runs of 200 episodes), the episode means over ``sqrt V`` have a spread of 0.78 to 1.00
+per robot and run, a mean of -0.44 to 0.27, and reach at most 3.3
+(benchmarks/results/monitor_replay.md).
+``MonitorConfig(mission_loadings=False)``, a monitor given no spreads (a solo calibration's
+table), and risk (the sources' strengths, drawn once for the fleet, are not one draw per
+robot) keep ``v (rho_g + (1 - rho_g) / n)``.
+
 **A change that shows in several robots is the fleet's.** A floor, every pack, a source: such a
 change moves every robot that drives there, but the robots' tests pass their thresholds at
 different options (or one never does before the table is adapted, and a robot left on the old
@@ -208,6 +239,19 @@ Before that, a leg's alarm is widened to its robot where the same test (at level
 ``share_alpha``) finds the robot's other entries rose too: a floor or a pack moves every leg a
 little, and its first alarm is often one leg's; the robot's alarm then adapts all of them (its
 energy: a type of its own), and the other robots are asked about all their legs.
+
+A drive-leg alarm of energy under the loaded model (a robot's as well as the fleet's) asks
+the other robots' drive legs, under the same model, at the episode's end: a floor raises every
+robot's drive legs and none of its inspections, which the question above averages in (on Map
+B a Scutum whose legs rose 2.5 spreads was not told from its draw that way). And where the
+change shows in one other robot or more (that robot passes the test, or its own test alarmed
+in the episode), it is the fleet's: every other robot that drove since the change point is
+given the alarm too, with its own evidence, in the same re-synthesis. A robot the change
+barely reached in that episode (its mission's draw low) is then adapted with the others rather
+than left verified on figures it may no longer meet until its own test alarms; one it did not
+reach loses little, since an energy alarm scales a robot's entries by its own median ratio
+since the change point, at least 1. A change in one robot stays that robot's: nothing shows
+elsewhere.
 
 Alongside, each robot's running totals in an episode are compared with what its verified mask
 allows (``mask_risk``, ``mask_energy_pct``): a total beyond it is recorded (``over-route``) but is
@@ -284,6 +328,11 @@ class MonitorConfig:
         group_shared: the share of a drive-leg residual's variance that one episode's drive
             legs of a robot share (``rho_g``).
         group_alpha: their family-wise false-alarm rate per run of ``leg_horizon`` episodes.
+        mission_loadings: whether the drive legs' energy model takes the size of a robot's
+            shared draw from the calibration's mission factors, each leg loading on it by its
+            mean over its spread, where the monitor is given them (``Monitor(mission_spreads=
+            ...)``; module docstring, "The drive legs' energy, with the calibration's mission
+            factors"); else (and for risk) ``group_shared`` bounds it.
     """
 
     shift: float = 3.0
@@ -307,6 +356,7 @@ class MonitorConfig:
     group_tests: bool = True
     group_shared: float = 0.9
     group_alpha: float = 0.01
+    mission_loadings: bool = True
 
     def __post_init__(self) -> None:
         if self.shift <= 0 or self.h <= 0 or self.z_clip <= 0:
@@ -420,12 +470,15 @@ class _Side:
 @dataclass
 class _Member:
     """One robot's part of a drive-leg group: this episode's drive legs and their clipped
-    residuals' sum, and its log-likelihood ratio carried from earlier episodes since the
+    residuals' sum, their loadings' sum and their own variances' sum (``Monitor.
+    _group_variance``), and its log-likelihood ratio carried from earlier episodes since the
     group's change point."""
 
     n: int = 0
     total: float = 0.0
     carry: float = 0.0
+    load: float = 0.0
+    own: float = 0.0
 
 
 @dataclass
@@ -456,7 +509,7 @@ class _Group:
         self.carry = carry
         for rid, m in self.members.items():
             m.carry += llr(rid, m)
-            m.n, m.total = 0, 0.0
+            m.n, m.total, m.load, m.own = 0, 0.0, 0.0, 0.0
 
 
 class Monitor:
@@ -475,13 +528,25 @@ class Monitor:
         routes: robot -> the points its verified allocation sends it to (``allocation.json``'s
             ``points``): the legs' thresholds weigh the entries among them and the depot
             (``None``: every entry alike; module docstring, "the verified routes").
+        mission_spreads: robot type -> the spread (standard deviation) of a robot's measured
+            energy over the sum of its options' means in the calibration's held-out missions
+            (:func:`mission_spreads` of the calibration report): the size of the shared draw
+            in the drive legs' energy model (``None``: ``group_shared`` bounds it; module
+            docstring, "The drive legs' energy, with the calibration's mission factors").
     """
 
     def __init__(self, table: AbstractionTable, allowed: Mapping[str, Mapping[str, float]] | None,
                  config: MonitorConfig | None = None, out: Path | None = None,
                  residual_shares: Mapping[str, Mapping[str, Mapping[str, Any]]] | None = None,
-                 routes: Mapping[str, Iterable[str]] | None = None) -> None:
+                 routes: Mapping[str, Iterable[str]] | None = None,
+                 mission_spreads: Mapping[str, float] | None = None) -> None:
         self.table = table
+        #: robot -> its type's mission spread, kept by robot: an adapted table gives a robot
+        #: a type of its own, whose draw is the robot's as before.
+        self.spreads = {rid: float(mission_spreads[t]) for rid, t in table.robots
+                        if mission_spreads and t in mission_spreads}
+        #: (robot, entry) -> its drive leg's loading on the shared draw, as last met.
+        self._loads: dict[tuple[str, str], float] = {}
         self.routes = _route_nodes(routes)
         self.allowed = dict(allowed or {})
         self.cfg = config or MonitorConfig()
@@ -689,14 +754,46 @@ class Monitor:
             if alarm:
                 raised.append(self._raise(episode, rid, q, s))
             if cfg.group_tests and len(key) == 3:
-                raised += self._observe_group(episode, rid, q, z)
+                load = self._loading(rid, q, key, mean)
+                if load is not None:
+                    self._loads[(rid, name)] = load
+                raised += self._observe_group(episode, rid, q, z, load)
         return raised
 
+    def _loaded(self, rid: str, q: str) -> bool:
+        """Whether the robot's drive legs of ``q`` are modelled with the mission spread."""
+        return q == "energy_pct" and self.cfg.mission_loadings and rid in self.spreads
+
+    def _loading(self, rid: str, q: str, key: tuple, mean: float) -> float | None:
+        """A drive leg's loading on its robot's shared draw: ``min(1, s m / sd)``, ``s`` the
+        mission spread, ``m`` and ``sd`` the leg's mean and (floored) spread (``None`` where
+        the robot's drive legs of ``q`` are not so modelled)."""
+        if not self._loaded(rid, q):
+            return None
+        entry = self.table.legs.get(key)
+        std = entry.energy_pct_std if entry is not None else 0.0
+        sd = max(std, self.cfg.rel_sd_floor * abs(mean), self.cfg.abs_sd_floor["energy_pct"])
+        return min(math.sqrt(self.leg_variance(rid, q)), self.spreads[rid] * abs(mean) / sd)
+
+    def _group_variance(self, rid: str, q: str, n: int, load: float, own: float) -> float:
+        """The variance, when nothing changed, of the mean of ``n`` clipped drive-leg residuals
+        of one episode: ``v ((sum a / n)^2 + sum (1 - a^2) / n^2)`` with the legs' loadings
+        ``a`` (``load`` their sum, ``own`` the sum of ``1 - a^2``), or
+        ``v (rho_g + (1 - rho_g) / n)`` where the robot's are not loaded (module docstring)."""
+        v = self.leg_variance(rid, q)
+        if self._loaded(rid, q):
+            return (load / n) ** 2 + own / n**2
+        rho = self.cfg.group_shared
+        return v * (rho + (1 - rho) / n)
+
     def _group_llr(self, rid: str, q: str, m: _Member) -> float:
-        """A member's log-likelihood ratio of this episode's drive legs so far (``L_n`` with
-        ``rho_g`` and the leg tests' ``v``; module docstring, "Drive legs")."""
-        d, rho = self.cfg.shift, self.cfg.group_shared
-        return d * (m.total - m.n * d / 2) / (self.leg_variance(rid, q) * (1 - rho + m.n * rho))
+        """A member's log-likelihood ratio of this episode's drive legs so far: a shift
+        ``delta`` of their mean, whose variance is :meth:`_group_variance` (module docstring,
+        "Drive legs")."""
+        if m.n == 0:
+            return 0.0
+        d = self.cfg.shift
+        return d * (m.total / m.n - d / 2) / self._group_variance(rid, q, m.n, m.load, m.own)
 
     def _member_llr(self, key: tuple[str, str], rid: str, m: _Member) -> float:
         """A robot's part of a group's statistic. In the fleet's a robot's drive legs count
@@ -706,8 +803,10 @@ class Monitor:
             return 0.0
         return self._group_llr(rid, key[1], m)
 
-    def _observe_group(self, episode: int, rid: str, q: str, z: float) -> list[Alarm]:
-        """One drive-leg residual into its robot's group, and (energy) into the fleet's."""
+    def _observe_group(self, episode: int, rid: str, q: str, z: float,
+                       load: float | None = None) -> list[Alarm]:
+        """One drive-leg residual (its loading ``load``, where loaded) into its robot's group,
+        and (energy) into the fleet's."""
         raised: list[Alarm] = []
         keys = [(rid, q)] + ([("fleet", q)] if q == "energy_pct" and len(self.table.robots) > 1
                              else [])
@@ -721,6 +820,9 @@ class Monitor:
             m = g.members.setdefault(rid, _Member())
             m.n += 1
             m.total += min(z, self.cfg.z_clip)
+            if load is not None:
+                m.load += load
+                m.own += self.leg_variance(rid, q) - load * load
             g.statistic = g.carry + sum(self._member_llr(key, r, mm)
                                         for r, mm in g.members.items())
             self.group_largest = max(self.group_largest, g.statistic)
@@ -735,7 +837,15 @@ class Monitor:
         q = key[1]
         _, rid = max((m.carry + self._group_llr(r, q, m), r) for r, m in g.members.items())
         alarm = Alarm(episode, self.option, rid, q, g.since + 1, {}, [])
-        others = [r for r in g.members if r != rid] if key[0] == "fleet" else []
+        # A fleet's alarm, and a robot's of energy where the loaded model runs, ask every
+        # other robot's drive legs whether they rose too (a floor moves every robot's legs
+        # and none of its inspections, which the robot's test's question would average in).
+        if key[0] == "fleet":
+            others = [r for r in g.members if r != rid]
+        elif self._loaded(rid, q):
+            others = [r for r, _ in self.table.robots if r != rid]
+        else:
+            others = []
         self._group_alarms.append((alarm, others))
         rtype = "" if key[0] == "fleet" else self.table.robot_type(key[0])
         self._row(episode, key[0], rtype, "(drive legs)", q, None, None, None, None,
@@ -756,36 +866,56 @@ class Monitor:
         """At an episode's end (the re-synthesis comes after it), each drive-leg alarm's
         evidence is every drive leg of its robot from the change point to there (one
         episode's drive legs share its draw, so the few before the alarm say little more of the
-        change's size than its first), and a fleet's alarm is given to each other robot whose
-        drive legs since the change point rose: the one-sided z-test of the mean of its
-        episodes' means under the drive legs' model, at ``share_alpha``, Bonferroni over
-        them. Returns the alarms given."""
+        change's size than its first), and a fleet's alarm (or a robot's of energy, under the
+        loaded model) is given to each other robot whose drive legs since the change point
+        rose: the one-sided z-test of the mean of its episodes' means under the drive legs'
+        model, at ``share_alpha``, Bonferroni over them. Where it shows in one other robot or
+        more, the change is the fleet's, and every other robot that drove since the change
+        point is given it too (module docstring, "A change that shows in several robots").
+        A robot with a drive-leg alarm of its own in the episode is given none. Returns the
+        alarms given."""
         cfg = self.cfg
         out: list[Alarm] = []
+        own = {(a.robot, a.quantity) for a, _ in self._group_alarms}
+        given: set[tuple[str, str]] = set()
         for alarm, others in self._group_alarms:
-            self._set_evidence(alarm, self._drive_rows(alarm.robot, alarm.quantity,
-                                                       alarm.since_option))
+            q = alarm.quantity
+            self._set_evidence(alarm, self._drive_rows(alarm.robot, q, alarm.since_option))
             bound = NormalDist().inv_cdf(1.0 - cfg.share_alpha / max(1, len(others)))
+            rose, rest = [], []
+            shows = any((rid, q) in own for rid in others)  # its own test alarmed there
             for rid in others:
-                rows = self._drive_rows(rid, alarm.quantity, alarm.since_option)
-                by_episode: dict[int, list[float]] = defaultdict(list)
-                for ep, _, _, z, _ in rows:
-                    by_episode[ep].append(min(z, cfg.z_clip))
-                if rid not in self.table.robot_ids or not by_episode:
+                rows = self._drive_rows(rid, q, alarm.since_option)
+                if (rid not in self.table.robot_ids or not rows or (rid, q) in own
+                        or (rid, q) in given):
                     continue
-                m, rho = len(by_episode), cfg.group_shared
-                mean = sum(sum(zs) / len(zs) for zs in by_episode.values()) / m
-                var = self.leg_variance(rid, alarm.quantity) * sum(
-                    rho + (1 - rho) / len(zs) for zs in by_episode.values()) / m**2
-                if mean <= bound * math.sqrt(var):
-                    continue
-                shared = Alarm(episode, alarm.option, rid, alarm.quantity, alarm.since_option,
+                (rose if self._drive_rose(rid, q, rows, bound) else rest).append((rid, rows))
+            if (rose or shows) and self._loaded(alarm.robot, q):
+                rose += rest  # the fleet's: each robot adapted by its own evidence (>= 1)
+            for rid, rows in rose:
+                shared = Alarm(episode, alarm.option, rid, q, alarm.since_option,
                                {}, [], shared_from=alarm.robot)
                 self._set_evidence(shared, rows)
                 alarm.shared_with.append(rid)
+                given.add((rid, q))
                 out.append(shared)
         self._group_alarms = []
         return out
+
+    def _drive_rose(self, rid: str, q: str, rows: list[tuple[int, int, str, float, float]],
+                    bound: float) -> bool:
+        """Whether a robot's drive legs' residuals ``rows`` rose: the mean of its episodes'
+        means over ``bound`` times its standard deviation under the drive legs' model."""
+        v = self.leg_variance(rid, q)
+        by_episode: dict[int, list[tuple[float, float]]] = defaultdict(list)
+        for ep, _, name, z, _ in rows:
+            by_episode[ep].append((min(z, self.cfg.z_clip), self._loads.get((rid, name), 0.0)))
+        m = len(by_episode)
+        mean = sum(sum(z for z, _ in za) / len(za) for za in by_episode.values()) / m
+        var = sum(self._group_variance(rid, q, len(za), sum(a for _, a in za),
+                                       sum(v - a * a for _, a in za))
+                  for za in by_episode.values()) / m**2
+        return mean > bound * math.sqrt(var)
 
     def _set_evidence(self, alarm: Alarm, rows: list[tuple[int, int, str, float, float]]) -> None:
         """An alarm's evidence (entry -> ratios) and flagged entries from residual rows."""
@@ -923,7 +1053,7 @@ class Monitor:
         for s in self.streams.values():
             s.restart(self.option)
             s.episode = None
-        self.leg_streams, self.history, self.groups = {}, {}, {}
+        self.leg_streams, self.history, self.groups, self._loads = {}, {}, {}, {}
         self._set_leg_thresholds()
         self.group_h = self.cfg.group_threshold(self.group_stream_count())
 
@@ -985,6 +1115,17 @@ def episode_reports(options_csv: Path, before: int | None = None) -> dict[int, d
             clock[(ep, rid)] = float(option["start_time_s"]) + float(row["duration_s"])
             robot["options"].append(option)
     return episodes
+
+
+def mission_spreads(calibration: Mapping[str, Any] | None) -> dict[str, float] | None:
+    """Robot type -> the spread of a robot's energy over a mission in the team calibration's
+    held-out missions (the report's ``mission_factors``: per type, the measured energy over the
+    sum of the options' means, its standard deviation): what :class:`Monitor`'s
+    ``mission_spreads`` reads. ``None`` where the report has none (a solo calibration)."""
+    factors = ((calibration or {}).get("mission_factors") or {}).get("energy") or {}
+    out = {t: float(f["bound"]["std"]) for t, f in factors.items()
+           if (f.get("bound") or {}).get("std")}
+    return out or None
 
 
 def assumption_check(shares: Mapping[str, Mapping[str, Mapping[str, Any]]] | None,
