@@ -68,12 +68,14 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
     from amarl_sim.abstraction.table import AbstractionTable
     from amarl_sim.abstraction.team import LEG_FAILURES
     from amarl_sim.runtime.assurance import _allowed, _routes
-    from amarl_sim.runtime.monitor import Monitor, episode_reports
+    from amarl_sim.runtime.monitor import Monitor, episode_reports, mission_spreads
 
     table_text = (table_file or _table_of(run)).read_text()
     table = AbstractionTable.from_json(table_text)
     # The held-out missions' residual variances bound the leg tests' v, as under --monitor.
-    shares = json.loads(table_text).get("calibration", {}).get("residual_shares")
+    # and its mission spreads the drive legs' energy model, as under --monitor.
+    calibration = json.loads(table_text).get("calibration", {})
+    shares, spreads = calibration.get("residual_shares"), mission_spreads(calibration)
     allowed = routes = None
     if (run / "allocation.json").is_file() and table_file is None:
         alloc = json.loads((run / "allocation.json").read_text())
@@ -81,7 +83,8 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
         allowed, routes = _allowed(alloc), _routes(alloc)
     with tempfile.TemporaryDirectory(prefix="amarl_monitor_") as tmp:
         trace = Path(tmp) / "monitor.csv"  # its statistics: the largest one reached
-        monitor = Monitor(table, allowed, out=trace, residual_shares=shares, routes=routes)
+        monitor = Monitor(table, allowed, out=trace, residual_shares=shares, routes=routes,
+                          mission_spreads=spreads)
         episodes = episode_reports(run / "options.csv")
         for ep in sorted(episodes):
             monitor.new_episode(allowed)

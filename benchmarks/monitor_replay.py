@@ -10,8 +10,8 @@ the ``off`` run's ``options.csv`` (``runtime.monitor.episode_reports``) with the
 allocation the run was verified on; the options it needed on the affected legs are counted as
 ``benchmarks/runtime_affected.py`` counts them live (affected: an entry whose energy or risk
 residuals' mean rose by ``--sd`` calibration standard deviations in the ``off`` run). Where
-the replay of today's configuration (``--before``) does not give the live run's first alarm,
-the row says so (a scenario that re-plans at the change, a shut door, is not replayable: its
+the replay of the configuration the runs were made with (``earlier``) does not give the live
+run's first alarm, the row says so (a scenario that re-plans at the change, a shut door, is not replayable: its
 ``off`` run never re-plans).
 
 False alarms, over records whose plant never changed: the episodes before the change of every
@@ -49,16 +49,24 @@ from runtime_affected import entry_shifts  # noqa: E402
 
 from amarl_sim.abstraction.table import AbstractionTable  # noqa: E402
 from amarl_sim.runtime.assurance import _allowed, _routes  # noqa: E402
-from amarl_sim.runtime.monitor import Monitor, MonitorConfig, episode_reports  # noqa: E402
+from amarl_sim.runtime.monitor import (  # noqa: E402
+    Monitor,
+    MonitorConfig,
+    episode_reports,
+    mission_spreads,
+)
 
 RESULTS = ROOT / "benchmarks" / "results"
 
 #: The configurations compared, each with whether the monitor is told the verified routes:
-#: the monitor of the live runs (no drive-leg tests, one leg threshold over every entry), with
-#: the drive legs' tests, and with the legs' thresholds weighted to the routes too (what
-#: ``--monitor`` runs now).
-CONFIGS = {"before": (MonitorConfig(group_tests=False), False),
-           "drive legs": (MonitorConfig(), False),
+#: the monitor of the benchmark's first live runs (no drive-leg tests, one leg threshold over
+#: every entry: the replay of it is checked against their first alarms), the monitor of the
+#: live rerun (the drive legs' tests with their share ``group_shared``
+#: bounding every robot's draw, the legs' thresholds weighted to the routes), and with the
+#: drive legs' energy modelled by the calibration's mission spreads (what ``--monitor`` runs
+#: now).
+CONFIGS = {"earlier": (MonitorConfig(group_tests=False), False),
+           "before": (MonitorConfig(mission_loadings=False), True),
            "after": (MonitorConfig(), True)}
 
 
@@ -70,7 +78,8 @@ def replay(run: Path, config: MonitorConfig, before: int | None = None,
     order (option, robot, entries met) and the largest statistics reached."""
     table_text = _table_of(run).read_text()
     table = AbstractionTable.from_json(table_text)
-    shares = json.loads(table_text).get("calibration", {}).get("residual_shares")
+    calibration = json.loads(table_text).get("calibration", {})
+    shares, spreads = calibration.get("residual_shares"), mission_spreads(calibration)
     allowed = paths = None
     if (run / "allocation.json").is_file():
         alloc = json.loads((run / "allocation.json").read_text())
@@ -81,7 +90,7 @@ def replay(run: Path, config: MonitorConfig, before: int | None = None,
     with tempfile.TemporaryDirectory(prefix="amarl_replay_") as tmp:
         trace = Path(tmp) / "monitor.csv"
         monitor = Monitor(table, allowed, config, out=trace, residual_shares=shares,
-                          routes=paths)
+                          routes=paths, mission_spreads=spreads)
         for ep in sorted(episodes):
             monitor.new_episode(allowed)
             raised = monitor.observe_episode(ep, episodes[ep])
@@ -142,8 +151,14 @@ def delays(runs: Path, change: int, sd: float, min_options: int) -> dict[str, An
                              "options_all": None if early else n_all,
                              "options_affected": None if early else n_aff,
                              "before_change": early,
-                             "alarms": [a for a in r["alarms"] if a["option"] == r["first_option"]]}
-            row["replay_matches_live"] = row["before"]["first"] == live_first
+                             "alarms": [a for a in r["alarms"] if a["option"] == r["first_option"]],
+                             # The robots the first re-synthesis adapts: every rise alarm of
+                             # the first alarming episode (the replay stops at its end).
+                             "robots_adapted": sorted({
+                                 a["robot"] for a in r["alarms"]
+                                 if a["episode"] == r["first_episode"]
+                                 and a.get("direction", "above") == "above"})}
+            row["replay_matches_live"] = row["earlier"]["first"] == live_first
             by_scenario[scenario].append(row)
         out[world] = dict(by_scenario)
     return out
@@ -216,6 +231,56 @@ def drive_leg_shares(folders: list[Path]) -> dict[str, Any]:
     return out
 
 
+def loaded_episode_means(folders: list[Path]) -> dict[str, Any]:
+    """Per map and robot, over each unchanged grid run: the spread and the mean of its
+    episodes' drive-leg energy means (residuals clipped at ``z_clip``) over ``sqrt V``, ``V``
+    their variance under the loaded model (``Monitor._group_variance``, the calibration's
+    mission spreads): what the drive legs' energy test takes as a unit normal when nothing
+    changed."""
+    from amarl_sim.abstraction.residuals import option_residuals
+
+    clip = MonitorConfig().z_clip
+    out: dict[str, Any] = {}
+    for folder in folders:
+        world = folder.name.removeprefix("map_").upper()
+        per: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+        for run in sorted((folder / "runs").glob("*__amarl*__seed*")):
+            text = _table_of(run).read_text()
+            table = AbstractionTable.from_json(text)
+            calibration = json.loads(text).get("calibration", {})
+            mon = Monitor(table, None, residual_shares=calibration.get("residual_shares"),
+                          mission_spreads=mission_spreads(calibration))
+            sums: dict[tuple[str, int], list[float]] = defaultdict(lambda: [0.0, 0, 0.0, 0.0])
+            with (run / "options.csv").open(newline="") as f:
+                for o in csv.DictReader(f):
+                    if not int(o["success"]):
+                        continue
+                    rid = o["robot"]
+                    for key, q, _, mean, _, z in option_residuals(table, o["robot_type"], o):
+                        a = mon._loading(rid, q, key, mean) if len(key) == 3 else None
+                        if a is None:
+                            continue
+                        acc = sums[(rid, int(o["episode"]))]
+                        acc[0] += min(z, clip)
+                        acc[1] += 1
+                        acc[2] += a
+                        acc[3] += mon.leg_variance(rid, q) - a * a
+            by_robot: dict[str, list[float]] = defaultdict(list)
+            for (rid, _), (t, n, load, own) in sums.items():
+                v = mon._group_variance(rid, "energy_pct", n, load, own)
+                by_robot[rid].append(t / n / v ** 0.5)
+            for rid, ws in by_robot.items():
+                per[rid]["sd"].append(statistics.pstdev(ws))
+                per[rid]["mean"].append(statistics.fmean(ws))
+                per[rid]["largest"].append(max(ws))
+        out[world] = {rid: {"runs": len(v["sd"]),
+                            "sd": [round(min(v["sd"]), 2), round(max(v["sd"]), 2)],
+                            "mean": [round(min(v["mean"]), 2), round(max(v["mean"]), 2)],
+                            "largest": round(max(v["largest"]), 2)}
+                      for rid, v in sorted(per.items())}
+    return out
+
+
 def _median(values: list) -> float | None:
     vals = [v for v in values if v is not None]
     return statistics.median(vals) if vals else None
@@ -236,20 +301,26 @@ def report(res: dict) -> str:
         f" at commit {res['commit']}. An offline replay, not a live rerun: each configuration "
         "of `amarl_sim.runtime.monitor` over the option records of every `__off__` run (no "
         "monitor, the same seed as the `__monitor__` run, which it equals up to the first "
-        "alarm), with the run's table and allocation; 5 seeds per map and family. *before*: "
-        "the monitor of the live runs (`MonitorConfig(group_tests=False)`, not told the "
-        "routes: one leg threshold over every entry of the table); *drive legs*: with the "
-        f"drive legs' tests (`group_shared` = {after['group_shared']}, `group_alpha` = "
-        f"{after['group_alpha']} per run of {after['leg_horizon']} episodes); *after*: told "
-        "the allocation's routes as well (`Monitor(routes=...)`, as `--monitor` is now: the "
-        f"legs' rate split {after['route_share']:g} to the entries on the robots' routes, the "
-        "rest to the others). Options on the affected legs to the first alarm as in "
+        "alarm), with the run's table and allocation; 5 seeds per map and family. *earlier*: "
+        "the monitor of the live runs in these folders (`MonitorConfig(group_tests=False)`, "
+        "not told the routes); *before*: "
+        "the monitor of the live rerun (`MonitorConfig(mission_loadings=False)`, told the "
+        "routes: the drive legs' tests with every robot's shared draw bounded by "
+        f"`group_shared` = {after['group_shared']} of the leg tests' variance); *after*: the "
+        "drive legs' energy modelled with the calibration's mission spreads (each robot "
+        "type's spread of its energy over the table's means in the held-out missions, each "
+        "drive leg loading on it by its mean over its spread), and a drive-leg energy "
+        "alarm's change given to every robot once it shows in two (what `--monitor` runs "
+        f"now; `group_alpha` = {after['group_alpha']} per run of {after['leg_horizon']} "
+        "episodes as before). Options on the affected legs to the first alarm as in "
         "`benchmarks/results/runtime_affected.md` (an entry whose energy or risk rose by "
         f"{a['sd']:g} calibration standard deviations or more); the target: median within 10.",
         "",
-        "*replay = live*: the replay of *before* gave the live monitored run's first alarm "
+        "*replay = live*: the replay of *earlier* gave the live monitored run's first alarm "
         "(a door shut at the change is re-planned live, and the table told, so its `off` run "
-        "is not the monitored one after the change: its rows are no evidence).",
+        "is not the monitored one after the change: its rows are no evidence). *Robots "
+        "adapted*: per seed, the robots (by number: 0 is `robot_0`) with a rise alarm in the "
+        "first alarming episode, whose entries the re-synthesis after it adapts.",
         "",
     ]
     for world, scenarios in res["maps"].items():
@@ -257,8 +328,10 @@ def report(res: dict) -> str:
                   "| scenario | seeds | replay = live | "
                   + " | ".join(f"{n}: options on affected legs, median (per seed)"
                                for n in names)
-                  + " | after: all options, median | after: first alarm (seed 0) |",
-                  "|---|---|---|" + "---|" * len(names) + "---|---|"]
+                  + " | after: all options, median | after: first alarm (seed 0) | "
+                  + " | ".join(f"{n}: robots adapted at the first alarm (per seed)"
+                               for n in names[-2:]) + " |",
+                  "|---|---|---|" + "---|" * len(names) + "---|---|" + "---|" * 2]
         for scenario, seeds in scenarios.items():
             with_aff = [s for s in seeds if s["affected"]]
             cells = []
@@ -276,7 +349,10 @@ def report(res: dict) -> str:
             lines.append(
                 f"| {scenario} | {len(with_aff)} / {len(seeds)} affected | "
                 f"{sum(s['replay_matches_live'] for s in seeds)} / {len(seeds)} | "
-                + " | ".join(cells) + f" | {_fmt(med_all)} | {what} |")
+                + " | ".join(cells) + f" | {_fmt(med_all)} | {what} | "
+                + " | ".join("; ".join(",".join(r.removeprefix("robot_") for r in
+                                                 s[n]["robots_adapted"]) or "-"
+                                        for s in seeds) for n in names[-2:]) + " |")
         lines.append("")
     lines += ["## What the drive legs share within an episode, in unchanged runs", "",
               "Per robot, quantity and kind of entry, the shared share of its residuals "
@@ -289,6 +365,22 @@ def report(res: dict) -> str:
     for world, per in res["shares"].items():
         for k, v in per.items():
             lines.append(f"| {world} | {k} | {v['runs']} | {v['least']:.2f} | "
+                         f"{v['largest']:.2f} |")
+    lines.append("")
+    lines += ["## The drive legs' energy under the loaded model, in unchanged runs", "",
+              "Per robot, over each AMARL and AMARL-shield run of the `--grid` folders: each "
+              "episode's mean drive-leg energy residual (clipped at 5) over `sqrt V`, its "
+              "standard deviation under the loaded model (the calibration's mission spread of "
+              "the robot's type, each leg loading on it by its mean over its spread; "
+              "`Monitor._group_variance`). The drive legs' energy test takes it as unit normal "
+              "with mean 0 when nothing changed: the spread and the mean per run, least and "
+              "largest over the runs, and the largest episode.", "",
+              "| map | robot | runs | spread: least | largest | mean: least | largest | "
+              "largest episode |", "|---|---|---|---|---|---|---|---|"]
+    for world, per in res.get("loaded", {}).items():
+        for rid, v in per.items():
+            lines.append(f"| {world} | {rid} | {v['runs']} | {v['sd'][0]:.2f} | "
+                         f"{v['sd'][1]:.2f} | {v['mean'][0]:.2f} | {v['mean'][1]:.2f} | "
                          f"{v['largest']:.2f} |")
     lines.append("")
     lines += ["## False alarms in unchanged records", "",
@@ -330,7 +422,8 @@ def main(argv: list[str] | None = None) -> int:
                        for k, (c, r) in CONFIGS.items()},
            "maps": delays(runs, args.change, args.sd, args.min_options),
            "false_alarms": false_alarms([Path(g) for g in args.grid], args.change, runs),
-           "shares": drive_leg_shares([Path(g) for g in args.grid])}
+           "shares": drive_leg_shares([Path(g) for g in args.grid]),
+           "loaded": loaded_episode_means([Path(g) for g in args.grid])}
     stem = Path(args.out)
     stem.parent.mkdir(parents=True, exist_ok=True)
     stem.with_suffix(".json").write_text(json.dumps(res, indent=1, default=str) + "\n")
