@@ -544,7 +544,7 @@ def test_a_three_spread_rise_of_one_robots_drive_legs_alarms_within_two_episodes
     mission spread) and sizes of 3 spreads or more: from episode ``at`` robot_0's drive legs'
     energy is ``size`` spreads higher (a motor). Its first energy alarm comes within the
     change's first two episodes (16 of its drive legs; under ``group_shared`` a 3-spread rise
-    needs three or more), none before, raised by robot_0."""
+    needs three episodes or more), none before, raised by robot_0."""
     table = _random_table(np.random.default_rng(seed))
     when, driven, alarms = _mission_alarms(table, seed, {"robot_0": size}, at=at, episodes=2)
     assert when is not None and when >= 0
