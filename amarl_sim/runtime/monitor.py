@@ -191,8 +191,9 @@ from its draw at ``share_alpha`` under this model, and that robot is left to its
 
 **The drive legs' energy, with the calibration's mission factors.** ``rho_g`` bounds every
 robot's draw by the most the table's spreads let a residual have, and that bound is what
-limits the drive legs' test: Map B's Runners' drive-leg energy shares a variance of 0.29 to
-0.40 an episode in the learners' unchanged runs, the Scutum's 0.60 to 0.87, and a motor that
+limits the drive legs' test: in the learners' unchanged runs of Map B an episode's mean
+drive-leg energy residual has a variance of 0.29 to 0.40 for a Runner (per robot and run),
+0.60 to 0.87 for the Scutum, and a motor that
 raises one Runner's legs about 3 spreads gains at most ``delta (3 - delta / 2) / 0.9 = 5`` an
 episode against ``h_g`` = 11.9 (three episodes, 36 options on the changed legs). What differs
 between the two types is not in the residuals but in the plant: a robot's drive energy over a
