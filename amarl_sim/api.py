@@ -27,6 +27,7 @@ def synthesise(
     confidence: float = 0.95,
     noise: bool = True,
     progress: bool = True,
+    calibration: str = "full",
 ) -> SynthesisResult:
     """Stages two and three on a plant: derive its abstraction (the team calibrated in the
     noisy plant, bounds at ``confidence``, cached), let Storm synthesise, select a safe policy
@@ -45,6 +46,11 @@ def synthesise(
         noise: calibrate in the noisy plant (the default) or the deterministic one.
         progress: a progress bar for the calibration and a line before and after Storm, on
             stderr.
+        calibration: the team calibration's mode (``TeamCalibrationSettings.mode``):
+            ``full`` (every leg and inspection to the full samples) or ``targeted`` (a first
+            pass over all, then only the entries of the allocation it chooses, by this
+            ``encoding`` and ``select``, to the full samples; the rest stay provisional and
+            no claim rests on them). ``amarl synth --calibration targeted``.
 
     Returns:
         The result: ``result.allocation`` (``None`` when no policy meets the map's limits:
@@ -54,9 +60,13 @@ def synthesise(
     from amarl_sim.abstraction.derive import TeamCalibrationSettings
     from amarl_sim.experiments.synth import synthesise_plant
 
-    calibration = TeamCalibrationSettings(confidence=confidence, noise=noise)
+    if calibration == "targeted":
+        settings = TeamCalibrationSettings(confidence=confidence, noise=noise, mode="targeted",
+                                           target_encoding=encoding, target_select=select)
+    else:
+        settings = TeamCalibrationSettings(confidence=confidence, noise=noise, mode=calibration)
     return synthesise_plant(
-        plant, out, select=select, encoding=encoding, calibration=calibration, progress=progress
+        plant, out, select=select, encoding=encoding, calibration=settings, progress=progress
     )
 
 

@@ -187,6 +187,11 @@ def cmd_synth(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
     noise = args.noise
     if args.calibration == "solo":
         calibration = SoloCalibrationSettings(rollouts=args.calibration_rollouts, noise=noise)
+    elif args.calibration == "targeted":
+        calibration = TeamCalibrationSettings(
+            confidence=args.confidence, noise=noise, mode="targeted",
+            target_encoding=args.encoding, target_select=args.select,
+        )
     else:
         calibration = TeamCalibrationSettings(confidence=args.confidence, noise=noise)
     result = synthesise_plant(
@@ -611,9 +616,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="confidence of the table's bounds and of the claim (team calibration)",
     )
     s.add_argument(
-        "--calibration", default="team", choices=["team", "solo"],
-        help="team: the fleet in the noisy plant, bounds with confidence; solo: one robot "
-        "alone, means (a reference)",
+        "--calibration", default="team", choices=["team", "targeted", "solo"],
+        help="team: the fleet in the noisy plant, bounds with confidence; targeted: the same, "
+        "every leg and inspection sampled a little first and only those the chosen "
+        "allocation can use to the full samples (the others provisional: no claim rests on "
+        "them); solo: one robot alone, means (a reference)",
     )
     s.add_argument("--workers", type=int, default=None,
                    help="processes for the team calibration (default: every core)")

@@ -174,7 +174,7 @@ def _cache_key(plant: Plant, settings: CalibrationSettings) -> str:
     data = {
         "world": plant.world.hash, "fleet": plant.fleet.hash,
         "paths": {k: v.key for k, v in plant.option_paths.items()},
-        "method": _method(settings), "settings": asdict(settings),
+        "method": _method(settings), "settings": _settings_record(settings),
         "version": DERIVATION_VERSION,
         # the plant's noise as resolved (defaults included), not only as the files spell it
         "noise": noise_record(plant.world.noise, {t.name: t.noise for t in plant.fleet.types}),
@@ -182,6 +182,14 @@ def _cache_key(plant: Plant, settings: CalibrationSettings) -> str:
         "physics_model": MODEL_VERSION, "physics": asdict(PhysicsSettings()),
     }
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _settings_record(settings: CalibrationSettings) -> dict[str, Any]:
+    """The settings as their cache key and report hold them (the team calibration's full
+    mode as before its targeted mode existed: ``TeamCalibrationSettings.record``)."""
+    if isinstance(settings, TeamCalibrationSettings):
+        return settings.record()
+    return asdict(settings)
 
 
 def _method(settings: CalibrationSettings) -> str:
@@ -229,8 +237,10 @@ def derive_abstraction(
 
     def calibrate() -> dict[str, Any]:
         if isinstance(settings, TeamCalibrationSettings):
+            choose = _chooser(plant, settings) if settings.mode == "targeted" else None
             raw = calibrate_team(plant, settings, model_figures(plant),
-                                 workers or os.cpu_count() or 1, progress, progress_file)
+                                 workers or os.cpu_count() or 1, progress, progress_file,
+                                 choose=choose)
         else:
             raw = _calibrate(plant, settings, progress)
         raw["key"] = key
@@ -251,6 +261,28 @@ def derive_abstraction(
     derived_file = cache_file.with_name(f"{cache_file.stem}.table_{_code_hash()}.json")
     data = cached_json(derived_file, derive, f"map {plant.world.name}'s table")
     return AbstractionTable.from_dict(data["table"]), data["report"]
+
+
+def _chooser(plant: Plant, settings: TeamCalibrationSettings):
+    """The targeted calibration's choice: the allocation that the synthesis (the settings'
+    ``target_encoding`` and ``target_select``, battery counters in 0.1 % units as
+    ``amarl synth``'s) gives on the table of the samples so far (their means times the
+    mission factors of the held-out missions, provisional entries included), per robot
+    ``(type, points)``; ``None`` where that table has no safe allocation."""
+
+    def choose(samples: dict[str, Any]) -> dict[str, tuple[str, tuple[str, ...]]] | None:
+        from amarl_sim.synthesis.stage_limits import synthesise_isolated
+
+        c = settings.confidence
+        stats = entry_statistics(samples, c)
+        table, _ = build_table(plant, stats, mission_factor(samples, stats, c), c, {})
+        result = synthesise_isolated(table, encoding=settings.target_encoding,
+                                     select=settings.target_select, battery_resolution_pct=0.1)
+        if result.allocation is None:
+            return None
+        return {r.robot_id: (r.robot_type, tuple(r.points)) for r in result.allocation.robots}
+
+    return choose
 
 
 #: The sources the derived table depends on, besides the samples and the settings.
@@ -296,6 +328,8 @@ def _team_table(
         "simulated_s": round(samples["sim_time_s"], 1),
         "cache_key": samples.get("key", ""),
     }
+    if "targeted" in samples:  # which entries are calibrated, which provisional
+        provenance["targeted"] = samples["targeted"]
     factors = mission_factor(samples, stats, c)
     provenance["mission_factors"] = {
         "energy": {t: f["rho"] for t, f in factors["energy"].items()},
@@ -314,6 +348,15 @@ def _team_table(
         for q in ("energy_pct", "risk")
     ]
     short = samples.get("short", {})
+    if "targeted" in samples:
+        rec = samples["targeted"]
+        prov = rec["provisional"]
+        notes.append(
+            f"targeted calibration: {len(prov['legs'])} legs and {len(prov['dwell'])} "
+            f"inspections provisional (the first pass gave each {rec['first_samples']} "
+            f"samples, fewer than {rec['full_samples']}): no allocation may use them for a "
+            "claim"
+        )
     if short:
         notes.append(
             f"{len(short)} entries have fewer than {samples['min_samples']} samples after "
@@ -321,7 +364,7 @@ def _team_table(
         )
     report = {
         "method": "team",
-        "settings": asdict(settings),
+        "settings": settings.record(),
         "provenance": provenance,
         "statistics": stats,
         "holdout": check,

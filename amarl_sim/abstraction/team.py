@@ -58,7 +58,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -112,6 +112,17 @@ class TeamCalibrationSettings:
         seed: seeds every mission.
         noise: calibrate in the noisy plant (the plant the team meets); ``False``: the
             deterministic plant.
+        mode: ``"full"`` (every leg and inspection of every type gets ``min_samples``) or
+            ``"targeted"``: every entry gets ``first_samples`` first, the held-out missions
+            run, and then only the entries the allocation synthesised on the table so far can
+            use (each robot's legs among its points and the dock, its points' inspections) are
+            topped up to ``min_samples``, synthesising again until the allocation's entries
+            all have them (:func:`calibrate_team`); the others stay provisional, and the table
+            says which (``provenance["targeted"]``).
+        first_samples: samples of every entry in the targeted mode's first pass.
+        target_encoding: the synthesis encoding the targeted mode chooses allocations with
+            (the run's own: ``amarl synth --encoding``).
+        target_select: the selection rule it chooses them with (``amarl synth --select``).
     """
 
     confidence: float = 0.95
@@ -127,6 +138,10 @@ class TeamCalibrationSettings:
     model_margin: float = 1.3
     seed: int = 0
     noise: bool = True
+    mode: str = "full"
+    first_samples: int = 10
+    target_encoding: str = "allocation"
+    target_select: str = "min-risk"
 
     def __post_init__(self) -> None:
         if not 0.5 <= self.confidence < 1.0:
@@ -135,10 +150,38 @@ class TeamCalibrationSettings:
             raise ValueError("min_samples and holdout_missions must be >= 0")
         if self.batch_missions < 1 or self.round_batches < 1 or self.max_rounds < 1:
             raise ValueError("batch_missions, round_batches and max_rounds must be >= 1")
+        if self.mode not in CALIBRATION_MODES:
+            raise ValueError(f"mode must be one of {', '.join(CALIBRATION_MODES)}, got "
+                             f"{self.mode!r}")
+        if self.first_samples < 2:
+            raise ValueError(f"first_samples must be >= 2 (a mean and a spread), got "
+                             f"{self.first_samples!r}")
 
     @property
     def samples_needed(self) -> int:
         return self.min_samples or min_samples(self.confidence, self.confidence)
+
+    @property
+    def first_pass_samples(self) -> int:
+        """Samples every entry gets before the allocation is chosen (all of them when full)."""
+        if self.mode == "full":
+            return self.samples_needed
+        return min(self.first_samples, self.samples_needed)
+
+    def record(self) -> dict[str, Any]:
+        """The settings as plain data, for cache keys and reports. The full mode's record is
+        that of the settings before the targeted mode existed (the same keys, the same cached
+        entries); the targeted mode's adds its four fields."""
+        data = asdict(self)
+        if self.mode == "full":
+            for name in _TARGETED_FIELDS:
+                del data[name]
+        return data
+
+
+#: The team calibration's modes (:class:`TeamCalibrationSettings`'s ``mode``).
+CALIBRATION_MODES = ("full", "targeted")
+_TARGETED_FIELDS = ("mode", "first_samples", "target_encoding", "target_select")
 
 
 @dataclass(frozen=True)
@@ -522,8 +565,17 @@ def _read_progress(path: Path | None) -> dict[str, Any] | None:
 def calibrate_team(
     plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, Mapping[str, float]],
     workers: int = 1, progress: bool = False, progress_file: str | Path | None = None,
+    choose: Callable[[Mapping[str, Any]], Any] | None = None,
 ) -> dict[str, Any]:
     """Run the coverage and held-out missions (on ``workers`` processes); returns the samples.
+
+    The full mode (``settings.mode``): coverage rounds until every entry has
+    ``min_samples``, then the held-out missions. The targeted mode: coverage rounds until
+    every entry has ``first_samples``, the held-out missions (the same as the full mode's:
+    the same seeds and, once every robot serves every point, the same dealing), then
+    :func:`_top_up`: ``choose`` (the synthesis on the table of the samples so far) names an
+    allocation, the entries it and its AMARL mask envelope can use are topped up to
+    ``min_samples``, and again, until the allocation it names has all of its entries.
 
     Args:
         plant: world, fleet and option paths.
@@ -537,6 +589,10 @@ def calibrate_team(
             there when called again with the same file; the caller names it after the
             calibration's inputs. Every mission is seeded from its kind and index and the
             rounds merge in a fixed order, so the samples are the same either way.
+        choose: the targeted mode's synthesis: samples -> the allocation's entries
+            (:func:`allocation_entries`), or ``None`` where the table so far has no safe
+            allocation (then every entry is topped up). Deterministic in the samples, so a
+            resumed calibration chooses as an unstopped one.
     """
     t0 = time.perf_counter()
     names = list(plant.world.locations)
@@ -564,6 +620,12 @@ def calibrate_team(
     rounds = next_batch = 0
     started = False
     served_for_holdout: dict[str, tuple[str, ...]] = {}
+    # The targeted mode's state: its held-out missions merged, and each allocation it chose
+    # with the entries it topped up for it.
+    targeted: dict[str, Any] = {"holdout_merged": False, "iterations": [], "converged": False}
+    if settings.mode == "targeted" and choose is None:
+        raise ValueError("the targeted team calibration needs choose (what allocation a table "
+                         "gives): derive_abstraction passes it")
 
     def keep() -> None:
         """Write what is done so far to the progress file (coverage merged, held-out kept)."""
@@ -573,6 +635,7 @@ def calibrate_team(
             "version": PROGRESS_VERSION, "samples": samples, "rounds": rounds,
             "next_batch": next_batch, "started": started, "served": served_for_holdout,
             "holdout_done": {str(b): r for b, r in holdout_done.items()},
+            **({"targeted": targeted} if settings.mode == "targeted" else {}),
         }))
 
     def collect(fut: Any) -> None:
@@ -632,59 +695,79 @@ def calibrate_team(
         samples, rounds, next_batch = kept["samples"], kept["rounds"], kept["next_batch"]
         holdout_done = {int(b): r for b, r in kept["holdout_done"].items()}
         started = kept["started"]
-        if started:
+        targeted = kept.get("targeted", targeted)
+        if started and not targeted.get("holdout_merged"):
             holdout_todo = holdout_jobs(kept["served"])
         if bar is not None:
             bar.update(samples["missions"]["coverage"]
                        + sum(r["missions"] for r in holdout_done.values()))
     stopped = True
     try:
-        need = _short(samples, legs, dwell, n)
-        while need and rounds < settings.max_rounds:
-            # Job indices count on, so each mission keeps its own seed.
-            jobs_now = jobs_for(need)
-            failing = _failing(samples, n)
-            jobs = [
-                _Job("coverage", next_batch + b, per_batch, need, failing) for b in range(jobs_now)
-            ]
-            for res in run(jobs):
-                _merge(samples, res)
-            next_batch += jobs_now
-            if not started:
-                # Each point is dealt only to robots whose type served it (completed its
-                # inspection and both depot legs twice). That only grows with samples, so once
-                # every robot serves every point it is what the coverage's end would give: the
-                # held-out jobs can start, in the gaps of the rounds still to come.
-                served = _served(samples, plant)
-                if all(len(ids) == len(plant.fleet.robot_ids) for ids in served.values()):
-                    holdout_todo, started = holdout_jobs(served), True
-            rounds += 1
-            keep()
-            need = _short(samples, legs, dwell, n)
-            if bar is not None and need:
-                bar.total += jobs_for(need) * per_batch
-                bar.set_postfix(short=len(need), samples_short=sum(need.values()))
-        if not started:  # some point is not served by every robot: as the coverage left it
-            holdout_todo, started = holdout_jobs(_served(samples, plant)), True
-            keep()
-        # The held-out jobs not yet run, each kept as it ends; then all of them merged in
-        # batch order.
-        rest, holdout_todo = holdout_todo, []
-        if pool is None:
-            for job in rest:
-                holdout_done[job.batch] = run_job(plant, settings, model, job)
-                if bar is not None:
-                    bar.update(job.missions)
+        first = settings.first_pass_samples  # n, unless targeted
+
+        def cover(want_legs: set[str], want_dwell: set[str], k: int,
+                  each_round: Callable[[], None] | None = None) -> dict[str, int]:
+            """Coverage rounds until the entries asked for have ``k`` tries (or the rounds
+            run out); returns what they still lack."""
+            nonlocal next_batch, rounds, holdout_todo, started
+            need = _short(samples, want_legs, want_dwell, k)
+            while need and rounds < settings.max_rounds:
+                # Job indices count on, so each mission keeps its own seed.
+                jobs_now = jobs_for(need)
+                failing = _failing(samples, k)
+                jobs = [
+                    _Job("coverage", next_batch + b, per_batch, need, failing)
+                    for b in range(jobs_now)
+                ]
+                for res in run(jobs):
+                    _merge(samples, res)
+                next_batch += jobs_now
+                if not started:
+                    # Each point is dealt only to robots whose type served it (completed its
+                    # inspection and both depot legs twice). That only grows with samples, so
+                    # once every robot serves every point it is what the coverage's end would
+                    # give: the held-out jobs can start, in the gaps of the rounds to come.
+                    served = _served(samples, plant)
+                    if all(len(ids) == len(plant.fleet.robot_ids) for ids in served.values()):
+                        holdout_todo, started = holdout_jobs(served), True
+                rounds += 1
+                if each_round is not None:
+                    each_round()
                 keep()
-        else:
-            for job in rest:
-                holdout_running[pool.submit(run_job, plant, settings, model, job)] = job.batch
-        while holdout_running:
-            done, _ = wait(set(holdout_running), return_when=FIRST_COMPLETED)
-            for fut in done:
-                collect(fut)
-        for batch in sorted(holdout_done):
-            _merge(samples, holdout_done[batch])
+                need = _short(samples, want_legs, want_dwell, k)
+                if bar is not None and need:
+                    bar.total += jobs_for(need) * per_batch
+                    bar.set_postfix(short=len(need), samples_short=sum(need.values()))
+            return need
+
+        if not targeted.get("holdout_merged"):
+            need = cover(legs, dwell, first)
+            if not started:  # some point is not served by every robot: as the coverage left it
+                holdout_todo, started = holdout_jobs(_served(samples, plant)), True
+                keep()
+            # The held-out jobs not yet run, each kept as it ends; then all of them merged in
+            # batch order.
+            rest, holdout_todo = holdout_todo, []
+            if pool is None:
+                for job in rest:
+                    holdout_done[job.batch] = run_job(plant, settings, model, job)
+                    if bar is not None:
+                        bar.update(job.missions)
+                    keep()
+            else:
+                for job in rest:
+                    holdout_running[pool.submit(run_job, plant, settings, model, job)] = job.batch
+            while holdout_running:
+                done, _ = wait(set(holdout_running), return_when=FIRST_COMPLETED)
+                for fut in done:
+                    collect(fut)
+            for batch in sorted(holdout_done):
+                _merge(samples, holdout_done[batch])
+            if settings.mode == "targeted":
+                targeted["holdout_merged"] = True
+                keep()
+        if settings.mode == "targeted":
+            need = _top_up(samples, targeted, choose, legs, dwell, n, cover, keep)
         stopped = False
     finally:
         if pool is not None:
@@ -705,7 +788,94 @@ def calibrate_team(
         min_samples=n,
         wall_s=time.perf_counter() - t0,
     )
+    if settings.mode == "targeted":
+        samples["targeted"] = _targeted_record(samples, targeted, legs, dwell, n, first)
     return samples
+
+
+def allocation_entries(
+    robots: Iterable[tuple[str, Sequence[str]]],
+) -> tuple[set[str], set[str]]:
+    """The entries an allocation and its AMARL mask envelope can use, by key: per robot
+    ``(type, points)``, every leg among its points and the dock (either way) and its points'
+    inspections, for its type."""
+    legs: set[str] = set()
+    dwell: set[str] = set()
+    for rtype, points in robots:
+        places = [DEPOT, *points]
+        legs |= {leg_key(rtype, a, b) for a in places for b in places if a != b}
+        dwell |= {dwell_key(rtype, p) for p in points}
+    return legs, dwell
+
+
+def _top_up(samples: dict[str, Any], state: dict[str, Any], choose: Callable[..., Any],
+            legs: set[str], dwell: set[str], n: int, cover: Callable[..., dict[str, int]],
+            keep: Callable[[], None]) -> dict[str, int]:
+    """The targeted mode's loop: ``choose`` an allocation on the samples so far, top up the
+    entries it can use to ``n`` tries, and again, until the allocation chosen has them all
+    (it ends: every pass but the last adds samples to an entry short of ``n``, and entries
+    only gain samples) or the rounds run out. ``state`` (kept in the progress file) holds
+    each allocation chosen, its entries and the rounds spent on them; returns what the last
+    one's entries still lack (nothing, unless the rounds ran out)."""
+    its = state["iterations"]
+    while not state["converged"] and not state.get("out_of_rounds"):
+        if not its or its[-1]["done"]:
+            robots = choose(samples)  # robot id -> (type, points), or None: no safe one
+            if robots is None:
+                want_legs, want_dwell, label = set(legs), set(dwell), None
+            else:
+                want_legs, want_dwell = allocation_entries(robots.values())
+                label = {rid: {"type": t, "points": list(pts)} for rid, (t, pts) in
+                         sorted(robots.items())}
+            short = _short(samples, want_legs, want_dwell, n)
+            its.append({"allocation": label, "legs": sorted(want_legs),
+                        "dwell": sorted(want_dwell), "short": len(short), "rounds": 0,
+                        "done": not short})
+            if not short:
+                state["converged"] = True
+                keep()
+                break
+            keep()
+        it = its[-1]
+
+        def counted(it: dict[str, Any] = it) -> None:
+            it["rounds"] += 1
+
+        need = cover(set(it["legs"]), set(it["dwell"]), n, counted)
+        it["done"] = True
+        if need:
+            state["out_of_rounds"] = True
+        keep()
+    it = its[-1]
+    return _short(samples, set(it["legs"]), set(it["dwell"]), n)
+
+
+def _targeted_record(samples: Mapping[str, Any], state: Mapping[str, Any], legs: set[str],
+                     dwell: set[str], n: int, first: int) -> dict[str, Any]:
+    """What the targeted mode did, and which entries it left provisional: those no
+    allocation it chose could use, with fewer than ``n`` tries (an entry another robot's
+    traffic drove to ``n`` is full whatever chose it)."""
+    targets_legs = {k for it in state["iterations"] for k in it["legs"]}
+    targets_dwell = {k for it in state["iterations"] for k in it["dwell"]}
+
+    def tries(kind: str, key: str) -> int:
+        entry = samples[kind].get(key, {})
+        return len(entry.get("e", [])) + len(entry.get("fail", []))
+
+    its = state["iterations"]
+    return {
+        "first_samples": first, "full_samples": n,
+        "converged": bool(state["converged"]),
+        "allocation": its[-1]["allocation"] if its else None,
+        "iterations": [{k: v for k, v in it.items() if k not in ("legs", "dwell")}
+                       | {"entries": len(it["legs"]) + len(it["dwell"])} for it in its],
+        "full": {"legs": sorted(targets_legs), "dwell": sorted(targets_dwell)},
+        "provisional": {
+            "legs": sorted(k for k in legs if k not in targets_legs and tries("legs", k) < n),
+            "dwell": sorted(k for k in dwell
+                            if k not in targets_dwell and tries("dwell", k) < n),
+        },
+    }
 
 
 def _spawn():
@@ -910,6 +1080,75 @@ def build_table(
         basis=bound_basis(confidence, factors), provenance=provenance,
     )
     return table, notes
+
+
+def provisional_entries(table: AbstractionTable) -> tuple[set[tuple[str, str, str]],
+                                                         set[tuple[str, str]]]:
+    """The table's provisional entries (legs, inspections): those a targeted team calibration
+    left with its first pass's samples only (``provenance["targeted"]["provisional"]``); none
+    for any other table. Their means price allocations while one is chosen, never a claim."""
+    rec = (table.provenance or {}).get("targeted") or {}
+    prov = rec.get("provisional") or {}
+    legs = set()
+    for key in prov.get("legs", ()):
+        rtype, pair = key.split(":")
+        a, b = pair.split(">")
+        legs.add((rtype, a, b))
+    dwell = {tuple(key.split(":")) for key in prov.get("dwell", ())}
+    return legs & set(table.legs), dwell & set(table.dwell)
+
+
+def require_calibrated(table: AbstractionTable, robots: Iterable[tuple[str, Sequence[str]]],
+                       source: str, what: str = "a claim") -> None:
+    """Refuse an allocation (per robot ``(type, points)``) whose routes or AMARL mask
+    envelope would use a provisional entry of ``table`` (:func:`provisional_entries`).
+
+    Raises:
+        ConfigError: naming ``source``, the entries, and the fix.
+    """
+    prov_legs, prov_dwell = provisional_entries(table)
+    if not prov_legs and not prov_dwell:
+        return
+    want_legs, want_dwell = allocation_entries(robots)
+    bad = sorted({leg_key(*k) for k in prov_legs} & want_legs) + sorted(
+        {dwell_key(*k) for k in prov_dwell} & want_dwell)
+    if bad:
+        full = table.provenance["targeted"]["full_samples"]
+        shown = ", ".join(bad[:6]) + (f" and {len(bad) - 6} more" if len(bad) > 6 else "")
+        raise ConfigError(
+            source, "allocation",
+            f"the allocation's routes and AMARL mask can use {len(bad)} entries that the "
+            f"targeted team calibration left provisional (its first pass's samples, fewer "
+            f"than {full}): {shown}; {what} needs every entry it rests on calibrated",
+            "synthesise with amarl synth --calibration targeted (it tops up the entries of the "
+            "allocation it chooses) or --calibration team (every entry calibrated)",
+        )
+
+
+def calibrated_part(table: AbstractionTable) -> AbstractionTable:
+    """The table without its provisional entries (:func:`provisional_entries`), and without
+    what a type then no longer serves (a point's depot legs and inspection go together, as
+    :func:`build_table` keeps them): what a synthesis may choose from when its allocation is
+    used at once, with no top-up (the runtime monitor's). Any other table: itself."""
+    import dataclasses
+
+    prov_legs, prov_dwell = provisional_entries(table)
+    if not prov_legs and not prov_dwell:
+        return table
+    legs = {k: v for k, v in table.legs.items() if k not in prov_legs}
+    dwell = {k: v for k, v in table.dwell.items() if k not in prov_dwell}
+    for rtype in sorted({t for _, t in table.robots}):
+        for p in table.points:
+            if not ((rtype, DEPOT, p) in legs and (rtype, p) in dwell
+                    and (rtype, p, DEPOT) in legs):
+                legs.pop((rtype, DEPOT, p), None)
+                legs.pop((rtype, p, DEPOT), None)
+                dwell.pop((rtype, p), None)
+        served = {p for (t, p) in dwell if t == rtype}
+        for t, a, b in list(legs):
+            if t == rtype and DEPOT not in (a, b) and not (a in served and b in served):
+                del legs[(t, a, b)]
+    return dataclasses.replace(table, legs=legs, dwell=dwell)
 
 
 def bound_basis(confidence: float, factors: Mapping[str, Any]) -> str:

@@ -27,6 +27,7 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
     """
     import dataclasses
 
+    from amarl_sim.abstraction.team import require_calibrated
     from amarl_sim.experiments.checks import check_synthesis_folder
     from amarl_sim.synthesis import write_outputs
     from amarl_sim.synthesis.stage_limits import synthesise_isolated
@@ -47,6 +48,13 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
         print(f"synthesised map {name}: {verdict}, {result.states} states, "
               f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     if result.allocation is not None:
+        # A targeted calibration's table: the synthesis on it is the one its last pass made,
+        # whose entries it topped up, so this holds by construction, unless the synthesis
+        # here is not that one (another encoding or rule than the calibration's).
+        require_calibrated(
+            table, ((r.robot_type, r.points) for r in result.allocation.robots),
+            f"map {name}'s synthesis ({encoding}, {select})",
+        )
         allocation = dataclasses.replace(
             result.allocation, claim=claim_of(result.allocation, report)
         )
@@ -133,7 +141,8 @@ def claim_of(allocation, report: dict) -> dict:
             "mask alone does not."
         ),
         f"The table's energy and risk are the team-calibrated means (at least "
-        f"{prov['min_samples']} samples per leg and inspection, the fleet in the plant at once) "
+        f"{prov['min_samples']} samples per leg and inspection{_targeted_note(prov)}, the fleet "
+        "in the plant at once) "
         f"times mission factors: energy {energy}; risk x{risk['rho']:.3f} (from "
         f"{risk['bound']['n']} missions). Each factor is a distribution-free {c:.0%}-confidence "
         f"upper bound on the {c:.0%} quantile of held-out missions' measured cost over the sum "
@@ -168,6 +177,17 @@ def claim_of(allocation, report: dict) -> dict:
             "the table's values (the monitor's) are separate statements about one option."
         ),
     }
+
+
+def _targeted_note(prov: dict) -> str:
+    """For a targeted calibration's table: which of its entries the claim rests on."""
+    rec = prov.get("targeted")
+    if not rec:
+        return ""
+    n = len(rec["provisional"]["legs"]) + len(rec["provisional"]["dwell"])
+    return (f" that the allocation and its AMARL mask can use; the table's {n} other entries "
+            f"are provisional, from the first pass's {rec['first_samples']} samples, and "
+            "price no route of the allocation")
 
 
 def validate_allocation(plant, allocation, runs: int, out: str | Path | None = None) -> dict:

@@ -259,8 +259,14 @@ def synthesise_change(change: TableChange, t0: float | None = None,
                       c0: float | None = None, encoding: str = "allocation") -> Resynthesis:
     """Storm's synthesis on an adapted table (battery counters in 0.1 % units) by
     ``encoding``; times count from ``t0`` / ``c0`` (wall / CPU) where the adaptation began."""
+    from amarl_sim.abstraction.team import calibrated_part
+
     t0 = time.perf_counter() if t0 is None else t0
     c0 = time.process_time() if c0 is None else c0
+    # A targeted team calibration's provisional entries are no basis for an allocation used
+    # at once (no top-up at runtime): the new one is chosen among the calibrated entries, and
+    # the shield is made of them (the change's table is the one synthesised on).
+    change = replace(change, table=calibrated_part(change.table))
     result = synthesise(change.table, encoding=encoding, battery_resolution_pct=0.1)
     note = "" if result.feasible else "; ".join(getattr(result.infeasibility, "reasons", ()) or ())
     alloc = result.allocation if result.feasible else None

@@ -67,4 +67,14 @@ def check_allocation_table(path: str | Path, allocation: dict[str, Any],
             f"the table's costs are {table.basis!r}, the allocation {allocation_src} was verified "
             f"on {basis!r}", fix,
         )
+    # A targeted team calibration's table: the allocation may use its calibrated entries only.
+    from amarl_sim.abstraction.team import require_calibrated
+
+    types = dict(table.robots)
+    require_calibrated(
+        table,
+        ((types.get(r.get("robot_id"), r.get("robot_type")), tuple(r.get("points", ())))
+         for r in allocation.get("robots", []) if isinstance(r, dict)),
+        str(allocation_src), what,
+    )
     return table

@@ -1,0 +1,220 @@
+"""The targeted team calibration: a first pass over every entry, then the entries of the
+allocation it chooses topped up; the rest provisional, and refused wherever a claim would rest
+on them. The full mode stays what it was (its keys, its records)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+from test_team_calibration import TINY
+
+from amarl_sim.abstraction import derive, team
+from amarl_sim.abstraction.derive import TeamCalibrationSettings, derive_abstraction, model_figures
+from amarl_sim.abstraction.team import (
+    allocation_entries,
+    calibrate_team,
+    calibrated_part,
+    provisional_entries,
+    require_calibrated,
+)
+from amarl_sim.util.errors import ConfigError
+from amarl_sim.world import DEPOT
+
+# One robot of each type on the tiny world, a round of one mission (a robot adds at most one
+# sample to an entry per mission), 2 samples first and 8 in full: the Scutum takes both points,
+# and the Runner's entries it does not drive on its way stay provisional.
+TARGETED = TeamCalibrationSettings(
+    min_samples=8, holdout_missions=4, batch_missions=1, round_batches=1, max_options=6,
+    mode="targeted", first_samples=2,
+)
+
+
+def _plant(tmp_path: Path):
+    from amarl_sim.plant import load_plant
+
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(TINY))
+    return load_plant(str(path), "runner,scutum", progress=False)
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    def use(name: str) -> Path:
+        monkeypatch.setenv("AMARL_CACHE_DIR", str(tmp_path / name))
+        return tmp_path / name
+
+    return use
+
+
+def _samples(folder: Path) -> dict:
+    (raw,) = [f for f in (folder / "abstraction").glob("tiny_*.json")
+              if ".table_" not in f.name and ".partial" not in f.name]
+    data = json.loads(raw.read_text())
+    data.pop("wall_s")
+    return data
+
+
+def _tries(samples: dict, key: str) -> int:
+    kind = "legs" if ">" in key else "dwell"
+    entry = samples[kind].get(key, {})
+    return len(entry.get("e", [])) + len(entry.get("fail", []))
+
+
+def test_the_full_mode_keeps_its_settings_record_and_cache_keys(plant_c) -> None:
+    full = TeamCalibrationSettings()
+    assert full.record() == {
+        "confidence": 0.95, "min_samples": 30, "holdout_missions": 100, "return_prob": 0.25,
+        "batch_missions": 2, "round_batches": 8, "max_rounds": 30, "max_options": 40,
+        "energy_cap_pct": 90.0, "risk_cap": 0.8,
+        "model_margin": 1.3, "seed": 0, "noise": True,
+    }
+    # Map C's calibration entry as cached before the targeted mode existed.
+    assert derive._cache_key(plant_c, full) == "0b199c83dbcee959"
+    targeted = dataclasses.replace(full, mode="targeted")
+    assert targeted.record()["mode"] == "targeted"
+    assert derive._cache_key(plant_c, targeted) != derive._cache_key(plant_c, full)
+    # What chooses the allocation is part of the key too.
+    other = dataclasses.replace(targeted, target_encoding="compositional")
+    assert derive._cache_key(plant_c, other) != derive._cache_key(plant_c, targeted)
+    with pytest.raises(ValueError, match="mode must be one of full, targeted"):
+        TeamCalibrationSettings(mode="some")
+
+
+def test_targeted_tops_up_the_allocations_entries_and_leaves_the_rest_provisional(
+        tmp_path, cache) -> None:
+    from amarl_sim.experiments.synth import synthesise_plant
+
+    folder = cache("targeted")
+    plant = _plant(tmp_path)
+    result = synthesise_plant(plant, tmp_path / "out", calibration=TARGETED, workers=1)
+    table, report = derive_abstraction(plant, TARGETED, workers=1)  # from the cache
+    samples = _samples(folder)
+    rec = samples["targeted"]
+    assert rec == table.provenance["targeted"] and rec["converged"]
+    assert rec["first_samples"] == 2 and rec["full_samples"] == 8
+    # The allocation synth gives on the final table is the one the calibration chose last.
+    chosen = {rid: (r["type"], tuple(r["points"])) for rid, r in rec["allocation"].items()}
+    assert chosen == {r.robot_id: (r.robot_type, tuple(r.points))
+                      for r in result.allocation.robots}
+    want_legs, want_dwell = allocation_entries(chosen.values())
+    assert want_legs and want_dwell
+    for key in want_legs | want_dwell:  # every entry the allocation and its mask can use
+        assert _tries(samples, key) >= 8, key
+    provisional = rec["provisional"]["legs"] + rec["provisional"]["dwell"]
+    assert provisional  # the test means something: some entries were spared
+    every_legs, every_dwell = team.entries(["runner", "scutum"], list(plant.world.locations))
+    for key in every_legs | every_dwell:
+        assert (key in provisional) == (key not in want_legs | want_dwell
+                                        and _tries(samples, key) < 8), key
+    for key in provisional:
+        assert _tries(samples, key) >= 2, key  # the first pass's samples
+    assert any("provisional" in note for note in report["notes"])
+    claim = result.allocation.claim
+    assert f"the table's {len(provisional)} other entries are provisional" in " ".join(
+        claim["why"])
+    written = json.loads((tmp_path / "out" / "abstraction.json").read_text())
+    assert written["provenance"]["targeted"]["provisional"] == rec["provisional"]
+
+
+def test_a_provisional_entry_is_refused_where_a_claim_would_rest_on_it(tmp_path, cache) -> None:
+    from amarl_sim.synthesis.checks import check_allocation_table
+
+    cache("refused")
+    plant = _plant(tmp_path)
+    table, _ = derive_abstraction(plant, TARGETED, workers=1)
+    prov_legs, prov_dwell = provisional_entries(table)
+    rtype, point = sorted(prov_dwell)[0]  # an inspection no chosen allocation used
+    robots = [("runner", ()), ("scutum", ())]
+    robots[[t for t, _ in robots].index(rtype)] = (rtype, (point,))
+    with pytest.raises(ConfigError, match=f"provisional.*{rtype}:{point}") as err:
+        require_calibrated(table, robots, "allocation.json")
+    assert "--calibration targeted" in err.value.fix
+    require_calibrated(table, [(t, ()) for t, _ in robots], "allocation.json")  # no entries
+    # A run given such an allocation (--allocation) is refused before the shield is made.
+    (tmp_path / "abstraction.json").write_text(table.to_json())
+    alloc = {"robots": [{"robot_id": rid, "robot_type": t, "points": list(pts)}
+                        for (rid, _), (t, pts) in zip(table.robots, robots, strict=True)]}
+    with pytest.raises(ConfigError, match="provisional"):
+        check_allocation_table(tmp_path / "abstraction.json", alloc, "allocation.json")
+    # What a synthesis at runtime may choose from: the calibrated entries only, a type serving
+    # a point with both depot legs and the inspection or not at all.
+    part = calibrated_part(table)
+    assert not provisional_entries(part)[0] and not provisional_entries(part)[1]
+    assert not (set(part.legs) & prov_legs) and not (set(part.dwell) & prov_dwell)
+    assert (rtype, point) not in part.dwell and (rtype, DEPOT, point) not in part.legs
+    assert set(part.dwell) == set(table.dwell) - prov_dwell
+    plain = dataclasses.replace(table, provenance={})  # any other table: itself
+    assert calibrated_part(plain) is plain and provisional_entries(plain) == (set(), set())
+
+
+def test_the_loop_goes_on_until_the_allocation_it_chooses_is_calibrated(tmp_path) -> None:
+    plant = _plant(tmp_path)
+    first = {"robot_0": ("runner", ("p1",)), "robot_1": ("scutum", ("p2",))}
+    then = {"robot_0": ("runner", ("p2",)), "robot_1": ("scutum", ("p1",))}
+    calls = []
+
+    def choose(samples):
+        calls.append(json.dumps(samples["legs"], sort_keys=True))
+        return first if len(calls) == 1 else then
+
+    samples = calibrate_team(plant, TARGETED, model_figures(plant), choose=choose)
+    rec = samples["targeted"]
+    assert [it["allocation"]["robot_0"]["points"] for it in rec["iterations"]] == [
+        ["p1"], ["p2"], ["p2"]]
+    assert rec["converged"] and len(calls) == 3
+    assert [it["rounds"] > 0 for it in rec["iterations"]] == [True, True, False]
+    assert len(set(calls)) == 3  # each choice saw more samples than the one before
+    for alloc in (first, then):  # both allocations' entries topped up
+        legs, dwell = allocation_entries(alloc.values())
+        assert all(_tries(samples, k) >= 8 for k in legs | dwell)
+    assert samples["short"] == {}
+    # No safe allocation on the table so far: every entry is topped up.
+    samples = calibrate_team(plant, TARGETED, model_figures(plant), choose=lambda s: None)
+    assert samples["targeted"]["provisional"] == {"legs": [], "dwell": []}
+    assert samples["targeted"]["allocation"] is None and samples["targeted"]["converged"]
+    with pytest.raises(ValueError, match="needs choose"):
+        calibrate_team(plant, TARGETED, model_figures(plant))
+
+
+def test_a_stopped_targeted_calibration_goes_on_to_the_same_samples(tmp_path, cache,
+                                                                    monkeypatch) -> None:
+    plant = _plant(tmp_path)
+    cache("whole")
+    whole = derive_abstraction(plant, TARGETED, workers=1)
+    run_job, jobs = team.run_job, []
+
+    def counted(*args):
+        jobs.append(args[-1])
+        return run_job(*args)
+
+    monkeypatch.setattr(team, "run_job", counted)
+    cache("counted")
+    derive_abstraction(plant, TARGETED, workers=1)
+    kinds = [j.kind for j in jobs]
+    top_up = max(i for i, k in enumerate(kinds) if k == "holdout") + 1  # the first after them
+    assert kinds[top_up] == "coverage"
+    # Stopped in the top-up, after the held-out missions were merged.
+    folder = cache("stopped")
+    calls = []
+
+    def stopping(*args):
+        calls.append(args[-1])
+        if len(calls) > top_up:
+            raise KeyboardInterrupt
+        return run_job(*args)
+
+    monkeypatch.setattr(team, "run_job", stopping)
+    with pytest.raises(KeyboardInterrupt):
+        derive_abstraction(plant, TARGETED, workers=1)
+    (kept,) = (folder / "abstraction").glob("*.partial.json")
+    assert json.loads(kept.read_text())["targeted"]["holdout_merged"]
+    monkeypatch.setattr(team, "run_job", counted)
+    jobs.clear()
+    again = derive_abstraction(plant, TARGETED, workers=1)
+    assert again[0].to_json() == whole[0].to_json()
+    assert _samples(folder) == _samples(tmp_path / "whole")
+    assert len(jobs) == len(kinds) - top_up  # only what was left was run
