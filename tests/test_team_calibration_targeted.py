@@ -218,3 +218,31 @@ def test_a_stopped_targeted_calibration_goes_on_to_the_same_samples(tmp_path, ca
     assert again[0].to_json() == whole[0].to_json()
     assert _samples(folder) == _samples(tmp_path / "whole")
     assert len(jobs) == len(kinds) - top_up  # only what was left was run
+
+
+def test_synth_and_the_api_ask_for_the_targeted_mode_with_their_encoding_and_rule(
+        plant_c, monkeypatch) -> None:
+    import amarl_sim.experiments.synth as synth_module
+    from amarl_sim import api, cli
+
+    seen = []
+
+    def stub(plant, out, select="min-risk", encoding="allocation", calibration=None, **_):
+        seen.append(calibration)
+        raise KeyboardInterrupt  # the settings are what is looked at
+
+    monkeypatch.setattr(synth_module, "synthesise_plant", stub)
+    monkeypatch.setattr("amarl_sim.plant.load_plant", lambda *a, **k: plant_c)
+    for argv in (["synth", "C", "--calibration", "targeted", "--encoding", "compositional",
+                  "--select", "min-energy"], ["synth", "C"]):
+        args = cli.build_parser().parse_args(argv)
+        with pytest.raises(KeyboardInterrupt):
+            cli.cmd_synth(args)
+    assert seen[0] == TeamCalibrationSettings(mode="targeted", target_encoding="compositional",
+                                              target_select="min-energy")
+    assert seen[1] == TeamCalibrationSettings()  # the default: the full mode, as before
+    with pytest.raises(KeyboardInterrupt):
+        api.synthesise(plant_c, calibration="targeted", encoding="compositional")
+    assert seen[2] == TeamCalibrationSettings(mode="targeted", target_encoding="compositional")
+    with pytest.raises(ValueError, match="mode must be one of"):
+        api.synthesise(plant_c, calibration="some")
