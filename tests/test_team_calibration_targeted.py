@@ -149,6 +149,12 @@ def test_a_provisional_entry_is_refused_where_a_claim_would_rest_on_it(tmp_path,
     assert set(part.dwell) == set(table.dwell) - prov_dwell
     plain = dataclasses.replace(table, provenance={})  # any other table: itself
     assert calibrated_part(plain) is plain and provisional_entries(plain) == (set(), set())
+    # The monitor's re-synthesis synthesises on that part, and its shield is made of it.
+    from amarl_sim.runtime.adapt import TableChange, synthesise_change
+
+    res = synthesise_change(TableChange(table, (), (), "a test"))
+    assert res.change.table == part and res.feasible
+    require_calibrated(table, ((r.robot_type, r.points) for r in res.allocation.robots), "re")
 
 
 def test_the_loop_goes_on_until_the_allocation_it_chooses_is_calibrated(tmp_path) -> None:
