@@ -252,3 +252,29 @@ def test_synth_and_the_api_ask_for_the_targeted_mode_with_their_encoding_and_rul
     assert seen[2] == TeamCalibrationSettings(mode="targeted", target_encoding="compositional")
     with pytest.raises(ValueError, match="mode must be one of"):
         api.synthesise(plant_c, calibration="some")
+
+
+def test_targeted_on_map_c_calibrates_the_chosen_allocations_entries(plant_c, cache) -> None:
+    folder = cache("map_c")
+    settings = TeamCalibrationSettings(
+        min_samples=8, first_samples=3, holdout_missions=6, batch_missions=1, round_batches=2,
+        max_options=20, mode="targeted",
+    )
+    table, _ = derive_abstraction(plant_c, settings, workers=1)
+    (raw,) = [f for f in (folder / "abstraction").glob("C_*.json")
+              if ".table_" not in f.name and ".partial" not in f.name]
+    samples = json.loads(raw.read_text())
+    rec = table.provenance["targeted"]
+    chosen = {rid: (r["type"], r["points"]) for rid, r in rec["allocation"].items()}
+    assert sorted(p for _, pts in chosen.values() for p in pts) == list(plant_c.world.point_names)
+    want_legs, want_dwell = allocation_entries(chosen.values())
+    every_legs, every_dwell = team.entries(["runner"], list(plant_c.world.locations))
+    assert len(want_legs | want_dwell) < len(every_legs | every_dwell)  # not every entry
+    provisional = set(rec["provisional"]["legs"] + rec["provisional"]["dwell"])
+    for key in every_legs | every_dwell:
+        if key in want_legs | want_dwell:
+            assert _tries(samples, key) >= 8, key
+        else:  # provisional exactly where the traffic left an entry short
+            assert (key in provisional) == (_tries(samples, key) < 8), key
+            assert _tries(samples, key) >= 3, key
+    require_calibrated(table, chosen.values(), "map C")
