@@ -46,6 +46,14 @@ Two bounds come out of it (:func:`build_table`):
   but a route of twenty options would then be charged twenty 95 % quantiles: about 25 % more
   energy than it ever costs on Map B (``docs/assurance.md``).
 
+The **targeted mode** (``TeamCalibrationSettings.mode``, opt-in) spends the coverage where the
+allocation needs it: every entry gets ``first_samples`` first, the held-out missions run as
+above, and then the synthesis on the table so far chooses an allocation whose entries (its
+routes' and its AMARL mask's) are topped up to ``min_samples``, until the allocation it
+chooses has them all (:func:`calibrate_team`). The other entries stay provisional
+(:func:`provisional_entries`): no allocation that would use one gets a claim
+(:func:`require_calibrated`, :func:`calibrated_part`; ``docs/assurance.md``, section 2).
+
 In coverage missions an empty battery or the damage dose does not stop a robot
 (``MissionSim(stop_at_limits=False)``): neither changes how it drives, so its options cost
 what they would cost a fresh robot, and one mission samples many options. Held-out robots are
