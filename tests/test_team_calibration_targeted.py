@@ -278,3 +278,13 @@ def test_targeted_on_map_c_calibrates_the_chosen_allocations_entries(plant_c, ca
             assert (key in provisional) == (_tries(samples, key) < 8), key
             assert _tries(samples, key) >= 3, key
     require_calibrated(table, chosen.values(), "map C")
+
+
+def test_the_targeted_samples_do_not_depend_on_the_worker_count(tmp_path, cache) -> None:
+    plant = _plant(tmp_path)
+    tables = []
+    for name, workers in (("w1", 1), ("w2", 2)):
+        folder = cache(name)
+        tables.append((derive_abstraction(plant, TARGETED, workers=workers)[0], _samples(folder)))
+    assert tables[0][0].to_json() == tables[1][0].to_json()
+    assert tables[0][1] == tables[1][1]
