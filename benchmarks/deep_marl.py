@@ -97,9 +97,21 @@ def deep_parts(ctx: pa.Context, maps: tuple[str, ...] = MAPS) -> list[pa.Part]:
     for world, job in jobs:
         after = (f"grid/{world}/synthesis",) if job.allocation_file else ()
         parts.append(pa.Part(f"deep/{world}/{job.run_name}", make_deep_run, after=after,
-                             settings=f"train.run episodes={EPISODES}",
+                             settings=part_settings(job.learner),
                              estimate_s=ESTIMATE_S[world], parallel=True))
     return parts
+
+
+def part_settings(learner: str) -> str:
+    """A deep run's settings as its part records them: the episodes, and from revision 2 of
+    its learner's defaults on the revision (``DEFAULTS_REVISION``), so that a run made with
+    older defaults is stale and made again, and the runs of learners whose defaults did not
+    change are kept."""
+    from amarl_sim.learners import learner_entry
+
+    revision = learner_entry(learner).config_class.DEFAULTS_REVISION
+    settings = f"train.run episodes={EPISODES}"
+    return settings if revision == 1 else f"{settings}; {learner} defaults r{revision}"
 
 
 # ------------------------------------------------------------------------------ records

@@ -99,3 +99,26 @@ def test_the_facility_results_count_the_staged_episodes(bench, grid, tmp_path) -
     text = (tmp_path / "out" / "facility_learning.md").read_text()
     assert "| Independent-Q | RL | 1 x 200 |" in text
     assert (tmp_path / "out" / "facility_learning_e.png").stat().st_size > 10_000
+
+
+def test_a_staged_deep_run_of_the_current_defaults_recorded_them(bench) -> None:
+    """Every staged deep run whose part names its learner's current defaults revision ran with
+    those defaults: a default changed without ``DEFAULTS_REVISION`` raised would leave older
+    evidence passing for new, and this fails."""
+    import json
+
+    import deep_marl
+
+    from amarl_sim.learners import learner_config
+    from amarl_sim.learners.deep.config import settings_record
+
+    checked = 0
+    for meta_path in sorted((ROOT / "benchmarks" / "staging" / "deep").glob("*/*/part.json")):
+        learner = meta_path.parent.name.split("__")[2]
+        if json.loads(meta_path.read_text())["settings"] != deep_marl.part_settings(learner):
+            continue  # stale: made again before it counts
+        recorded = json.loads((meta_path.parent / "run" / "learner_config.json").read_text())
+        expected = json.loads(json.dumps(settings_record(learner_config(learner))))
+        assert recorded == expected, meta_path.parent.name
+        checked += 1
+    assert checked >= 54  # MAPPO's and IPPO's 54 at least

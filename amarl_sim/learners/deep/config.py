@@ -5,7 +5,7 @@ torch."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from amarl_sim.util.errors import ConfigError
 
@@ -75,6 +75,11 @@ class DeepPpoConfig:
     plants: int = 1
     episode_streams: bool | None = None
 
+    #: The revision of these defaults: raised whenever a default changes what a run of the
+    #: defaults records, so that evidence made with older defaults is known as such
+    #: (``benchmarks/deep_marl.py`` names it in its parts' settings from revision 2 on).
+    DEFAULTS_REVISION: ClassVar[int] = 1
+
     def __post_init__(self) -> None:
         _settle(self, ("lr", "time_unit_s", "clip_epsilon", "clip_grad_norm",
                        "episodes_per_batch", "epochs", "minibatch_size"), ("gamma", "lmbda"))
@@ -110,7 +115,10 @@ class DeepQmixConfig:
         mixing_embed_dim: the mixer's embedding size.
         buffer_frames: replay memory, in env steps.
         batch_size: frames per gradient step.
-        updates_per_episode: gradient steps after each episode.
+        updates_per_episode: gradient steps after each episode (16: about four sampled
+            frames per frame collected, a Map B episode being some 230 frames; with 4, about
+            one, QMIX under the mask alone on Map B completed 135 of its last 150 missions
+            against MAPPO's and IPPO's 150: docs/deep_marl.md, "QMIX's replay ratio").
         polyak_tau: soft target update rate.
         epsilon_start: exploration at the first episode (a random allowed action).
         epsilon_end: exploration once decayed.
@@ -128,13 +136,17 @@ class DeepQmixConfig:
     mixing_embed_dim: int = 32
     buffer_frames: int = 20_000
     batch_size: int = 64
-    updates_per_episode: int = 4
+    updates_per_episode: int = 16
     polyak_tau: float = 0.01
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
     epsilon_decay_fraction: float = 0.6
     clip_grad_norm: float = 5.0
     plants: int = 1
+
+    #: The revision of these defaults (:attr:`DeepPpoConfig.DEFAULTS_REVISION`); 2:
+    #: ``updates_per_episode`` 16, was 4.
+    DEFAULTS_REVISION: ClassVar[int] = 2
 
     def __post_init__(self) -> None:
         if self.plants != 1 or isinstance(self.plants, bool):
