@@ -5,7 +5,8 @@ check, noise drawn two and three at a time, the tick's locals, pybullet's motor 
 with positional arguments, what is constant for a path or a mission worked out once, the
 report's records read without asdict) must leave every float of a rollout as the plain
 per-robot loop makes it: here the plain loop is patched back in and both runs are compared at
-full precision, tick by tick. A plant loaded without visual shapes (the env's) steps the same.
+full precision, tick by tick. A plant loaded without visual shapes (the env's) steps the same,
+and so does a plant reset with its robots' bodies kept (no URDF loaded again).
 """
 
 from __future__ import annotations
@@ -390,3 +391,52 @@ def test_pursuit_segments_match_the_plain_pursuit(monkeypatch) -> None:
         m.setattr(controller_mod.PurePursuit, "lookahead_point", _plain_lookahead_point)
         plain = run()
     assert fast == plain
+
+
+def test_kept_bodies_step_as_newly_loaded_ones(plant_b) -> None:
+    """A plant reset with its robots' types keeps their bodies (no URDF loaded again): each
+    episode after the first, whichever way the last one ended (mid-drive after 300 ticks,
+    braked in the dock after 900), steps float for float as in a newly built plant."""
+    runs = [(2, 900), (4, 300), (7, 900), (4, 900)]
+    with PlantSim(plant_b.world, visual_shapes=False) as sim:
+        kept = []
+        for k, (seed, ticks) in enumerate(runs):
+            kept.append(_trace(plant_b, seed, ticks, sim=sim))
+            assert sim._reused == (k > 0)  # the first episode loads the bodies, the rest keep them
+    for (seed, ticks), got in zip(runs, kept, strict=True):
+        with PlantSim(plant_b.world, visual_shapes=False) as new:
+            assert got == _trace(plant_b, seed, ticks, sim=new), f"seed {seed}"
+
+
+def test_a_kept_body_is_placed_as_a_loaded_one(plant_b) -> None:
+    """A body put at a pose the way a kept one is (centre of mass lifted, the orientation
+    through _through_matrix) stands exactly as one loaded there: its base and its wheels'
+    frames bit for bit, at yaws all round (both branches of Bullet's matrix-to-quaternion
+    conversion), for every type of the fleet."""
+    rng = random.Random(5)
+    yaws = [k * math.pi / 36 for k in range(-36, 37)] + [2.0943951, -2.0943951, 3.1415926]
+    yaws += [rng.uniform(-math.pi, math.pi) for _ in range(60)]
+    client = pybullet.connect(pybullet.DIRECT)
+
+    def stands(body: int) -> tuple:
+        return (pybullet.getBasePositionAndOrientation(body, physicsClientId=client),
+                [pybullet.getLinkState(body, link, computeForwardKinematics=1,
+                                       physicsClientId=client)[:6] for link in (0, 1)])
+
+    try:
+        for urdf in sorted({t.urdf for t in plant_b.fleet.types}):
+            flags = pybullet.URDF_USE_INERTIA_FROM_FILE | pybullet.URDF_IGNORE_VISUAL_SHAPES
+            kept = pybullet.loadURDF(urdf, (5.0, 5.0, 0.1), flags=flags, physicsClientId=client)
+            lift = pybullet.getDynamicsInfo(kept, -1, physicsClientId=client)[3][2]
+            for yaw in yaws:
+                x, y, z = rng.uniform(-9, 9), rng.uniform(-9, 9), 0.102
+                orn = pybullet.getQuaternionFromEuler((0, 0, yaw))
+                body = pybullet.loadURDF(urdf, (x, y, z), orn, flags=flags,
+                                         physicsClientId=client)
+                pybullet.resetBasePositionAndOrientation(
+                    kept, (x, y, z + lift), physics_mod._through_matrix(orn), client
+                )
+                assert stands(kept) == stands(body), (urdf, yaw)
+                pybullet.removeBody(body, physicsClientId=client)
+    finally:
+        pybullet.disconnect(client)

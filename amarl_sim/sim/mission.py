@@ -98,7 +98,9 @@ class MissionSim:
             whatever the seed.
         start_locations: where robots start (robot id -> location); the depot by default.
         sim: a plant of ``world`` with these physics settings to reuse instead of a new one:
-            it is reset first, and stays open on :meth:`close` (its owner closes it).
+            it is reset first (keeping its robots' bodies where the fleet's types are those it
+            last loaded: :meth:`PlantSim.reset`), and stays open on :meth:`close` (its owner
+            closes it).
         stop_at_limits: an empty battery or the damage dose ends a robot's mission (the plant
             as it is). ``False`` for calibration only: neither changes how a robot drives, so
             its options cost the same, and the calibration can drive a robot further.
@@ -152,7 +154,7 @@ class MissionSim:
         elif sim.world is not world or sim.settings != self.physics:
             raise ValueError("sim: a plant of another world or with other physics settings")
         else:
-            sim.reset()
+            sim.reset(fleet.types)
             self.sim, self._owns_sim = sim, False
         self.time_s = 0.0
         self.dt_ctrl = self.physics.dt_s * self.physics.control_every

@@ -15,7 +15,7 @@ import math
 import os
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 from amarl_sim.fleet import GRAVITY, RobotType
@@ -126,6 +126,65 @@ _SETTLE_STEPS = 30
 #: (:meth:`PlantSim.set_wheels` disables sleeping), so the threshold acts only while braked.
 BRAKED_SLEEP_THRESHOLD = 1.0
 
+#: Bullet's sleep threshold of a newly loaded multibody (``INITIAL_SLEEP_EPSILON`` of
+#: btMultiBody.cpp): what a kept body gets back when it is placed for a new episode.
+_INITIAL_SLEEP_THRESHOLD = 0.05
+
+#: What ``getJointStates`` reports for a wheel of a newly loaded body before its first step:
+#: angle, speed, reaction forces and motor torque all zero.
+_FRESH_WHEEL_STATE = (0.0, 0.0, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), 0.0)
+
+
+def _through_matrix(q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+    """The quaternion ``q`` (x, y, z, w) as Bullet keeps a base orientation it was loaded with:
+    made into a rotation matrix and back (btMatrix3x3's setRotation and getRotation, their
+    double-precision arithmetic in their order). ``loadURDF`` passes the base orientation
+    through a transform; ``resetBasePositionAndOrientation`` stores it as given, so a kept body
+    is placed at this quaternion to stand exactly where a newly loaded one would (the last bit
+    of the yaw differs otherwise)."""
+    x, y, z, w = q
+    s = 2.0 / (x * x + y * y + z * z + w * w)
+    xs, ys, zs = x * s, y * s, z * s
+    wx, wy, wz = w * xs, w * ys, w * zs
+    xx, xy, xz = x * xs, x * ys, x * zs
+    yy, yz, zz = y * ys, y * zs, z * zs
+    m = ((1.0 - (yy + zz), xy - wz, xz + wy),
+         (xy + wz, 1.0 - (xx + zz), yz - wx),
+         (xz - wy, yz + wx, 1.0 - (xx + yy)))
+    trace = m[0][0] + m[1][1] + m[2][2]
+    out = [0.0, 0.0, 0.0, 0.0]
+    if trace > 0.0:
+        r = math.sqrt(trace + 1.0)
+        out[3] = r * 0.5
+        r = 0.5 / r
+        out[0] = (m[2][1] - m[1][2]) * r
+        out[1] = (m[0][2] - m[2][0]) * r
+        out[2] = (m[1][0] - m[0][1]) * r
+    else:
+        i = (2 if m[1][1] < m[2][2] else 1) if m[0][0] < m[1][1] else (
+            2 if m[0][0] < m[2][2] else 0)
+        j, k = (i + 1) % 3, (i + 2) % 3
+        r = math.sqrt(m[i][i] - m[j][j] - m[k][k] + 1.0)
+        out[i] = r * 0.5
+        r = 0.5 / r
+        out[3] = (m[k][j] - m[j][k]) * r
+        out[j] = (m[j][i] + m[i][j]) * r
+        out[k] = (m[k][i] + m[i][k]) * r
+    return out[0], out[1], out[2], out[3]
+
+
+@dataclass(frozen=True)
+class _KeptBodies:
+    """The robots' bodies of a plant's last full build, kept for the next episodes: the
+    client's state saved before their first step (``saveState``), their types in the order
+    they were added, their handles and how far each one's centre of mass sits above its base
+    link frame (m)."""
+
+    state: int
+    types: tuple[RobotType, ...]
+    bodies: tuple[tuple[int, tuple[int, int]], ...]
+    lift_m: tuple[float, ...]
+
 
 @dataclass
 class RobotBody:
@@ -183,16 +242,88 @@ class PlantSim:
         self.visual_shapes = visual_shapes
         self._urdf_flags = 0 if visual_shapes else p.URDF_IGNORE_VISUAL_SHAPES
         self.client = p.connect(p.DIRECT)
+        self._kept: _KeptBodies | None = None
         self._build()
 
-    def reset(self) -> None:
+    def reset(self, types: Sequence[RobotType] | None = None) -> None:
         """Empty the client and build the plant again, as a new :class:`PlantSim` would.
 
         A new DIRECT client costs about 10 ms; emptying this one (``resetSimulation``) 1 ms. The
         rebuilt plant steps exactly as a new one does (``tests/test_rollout.py``).
+
+        Args:
+            types: the types of the robots about to be added, in order. Where they are those
+                of the last full build, whose robots have stepped since, the robots' bodies
+                are kept instead of loaded again (a robot's URDF takes about 1 ms to load):
+                the client goes back to its state before their first step, and
+                :meth:`add_robot` must then add robots of these types in this order; it puts
+                each kept body where a newly loaded one would stand, and the plant steps
+                exactly as a rebuilt one (``tests/test_fast_path.py``).
         """
+        kept = self._kept
+        if kept is not None and types is not None and tuple(types) == kept.types:
+            self._restore(kept)
+            return
+        if kept is not None:
+            p.removeState(kept.state, physicsClientId=self.client)
+            self._kept = None
         p.resetSimulation(physicsClientId=self.client)
         self._build()
+
+    def _keep_bodies(self) -> None:
+        """Save the client's state before the robots' first step, to keep their bodies for
+        the next episodes (:meth:`reset`): only where every robot was newly loaded and its
+        centre of mass lies straight above its base link frame (what :meth:`add_robot` uses to
+        place a kept body exactly)."""
+        self._keep_due = False
+        c = self.client
+        lifts = []
+        for rb in self.robots.values():
+            info = p.getDynamicsInfo(rb.body, -1, physicsClientId=c)
+            (ox, oy, oz), orn = info[3], info[4]
+            if ox != 0.0 or oy != 0.0 or tuple(orn) != (0.0, 0.0, 0.0, 1.0):
+                return
+            lifts.append(oz)
+        self._kept = _KeptBodies(
+            p.saveState(physicsClientId=c),
+            tuple(rb.rtype for rb in self.robots.values()),
+            tuple((rb.body, rb.wheels) for rb in self.robots.values()),
+            tuple(lifts),
+        )
+
+    def _restore(self, kept: _KeptBodies) -> None:
+        """The client as it was before the kept robots' first step, for :meth:`add_robot` to
+        place them again.
+
+        ``restoreState`` brings back poses and speeds, not a body's sleep: a robot braked and
+        asleep at the end of the last episode would sit out the first step of the next one (a
+        body woken with ``changeDynamics`` rejoins the solver only at the end of a step). So
+        the kept bodies are woken, with sleeping off, for one step before the state is
+        restored, which also zeroes their sleep timers, and sleeping is on again, as on a
+        newly loaded body."""
+        c = self.client
+        change = p.changeDynamics
+        for body, _ in kept.bodies:
+            change(body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=c)
+            change(body, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING,
+                   physicsClientId=c)
+        p.stepSimulation(c)
+        for body, _ in kept.bodies:
+            change(body, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING,
+                   physicsClientId=c)
+        p.restoreState(kept.state, physicsClientId=c)
+        # Collisions between every pair of robots on again (the dock switches them off).
+        handles = [body for body, _ in kept.bodies]
+        for i, a in enumerate(handles):
+            for b in handles[i + 1:]:
+                for la in range(-1, p.getNumJoints(a, physicsClientId=c)):
+                    for lb in range(-1, p.getNumJoints(b, physicsClientId=c)):
+                        p.setCollisionFilterPair(a, b, la, lb, 1, physicsClientId=c)
+        self.robots = {}
+        self.steps = 0
+        self._resist = []
+        self._to_place = list(range(len(kept.bodies)))
+        self._reused = True
 
     def _build(self) -> None:
         c = self.client
@@ -219,6 +350,9 @@ class PlantSim:
         self.robots: dict[str, RobotBody] = {}
         self.steps = 0
         self._resist: list = []  # this control period's rolling-resistance torques
+        self._to_place: list[int] = []  # kept bodies (their index in _kept) still to place
+        self._keep_due = True  # save the state at the first step (see _keep_bodies)
+        self._reused = False  # the robots are kept bodies (reset() with their types)
 
     def _load_walls(self) -> int:
         h = self.world.wall_height_m
@@ -240,9 +374,16 @@ class PlantSim:
             os.unlink(path)
 
     def add_robot(self, robot_id: str, rtype: RobotType, x: float, y: float, yaw: float) -> None:
-        """Load a robot on the floor at (x, y) facing ``yaw`` (rad)."""
+        """Load a robot on the floor at (x, y) facing ``yaw`` (rad), or after a
+        :meth:`reset` that kept the bodies, put the next kept one there."""
         c = self.client
         orn = p.getQuaternionFromEuler((0, 0, yaw))
+        if self._to_place:
+            self._place_kept(self._to_place.pop(0), robot_id, rtype, x, y, orn)
+            return
+        if self._reused:
+            raise RuntimeError("add_robot: the plant kept its robots' bodies at reset() and "
+                               "all are placed; add only the robots of the types given to it")
         body = p.loadURDF(
             rtype.urdf, (x, y, rtype.wheel_radius_m + 0.002), orn,
             flags=p.URDF_USE_INERTIA_FROM_FILE | self._urdf_flags, physicsClientId=c,
@@ -271,6 +412,32 @@ class PlantSim:
             body, wheels, rtype, rtype.wheel_rolling_torque_nm, placed_step=self.steps
         )
         self.set_wheels(robot_id, 0.0, 0.0)
+
+    def _place_kept(
+        self, index: int, robot_id: str, rtype: RobotType, x: float, y: float,
+        orn: tuple[float, float, float, float],
+    ) -> None:
+        """Put kept body ``index`` at (x, y) facing ``orn``, at rest, as :meth:`add_robot`
+        loads a new one: its centre of mass where ``loadURDF`` puts it, the orientation as
+        Bullet keeps a loaded one (:func:`_through_matrix`), wheels at angle 0, Bullet's
+        initial sleep threshold, and the wheels' states a new body reports before its first
+        step (a kept body's motors still report the torque of its last step)."""
+        kept = self._kept
+        if kept is None or kept.types[index] != rtype:
+            raise RuntimeError(f"add_robot: {robot_id} is not of the type reset() was given "
+                               "at its place; add the robots of those types, in order")
+        c = self.client
+        body, wheels = kept.bodies[index]
+        z = rtype.wheel_radius_m + 0.002 + kept.lift_m[index]
+        p.resetBasePositionAndOrientation(body, (x, y, z), _through_matrix(orn), c)
+        p.resetBaseVelocity(body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=c)
+        for joint in wheels:
+            p.resetJointState(body, joint, 0.0, 0.0, physicsClientId=c)
+        p.changeDynamics(body, -1, sleepThreshold=_INITIAL_SLEEP_THRESHOLD, physicsClientId=c)
+        rb = RobotBody(body, wheels, rtype, rtype.wheel_rolling_torque_nm, placed_step=self.steps)
+        self.robots[robot_id] = rb
+        self.set_wheels(robot_id, 0.0, 0.0)
+        rb.wheel_states, rb.read_step = (_FRESH_WHEEL_STATE, _FRESH_WHEEL_STATE), self.steps
 
     def set_wheels(self, robot_id: str, left_radps: float, right_radps: float) -> None:
         """Drive the wheels at these speeds (velocity motors, torque-limited); releases the
@@ -436,6 +603,8 @@ class PlantSim:
         every = self.settings.control_every
         for _ in range(n):
             if self.steps % every == 0:
+                if self.steps == 0:
+                    self._first_step()
                 self._resist = self._rolling_torques()
             # Positional (see _DEFAULT_GAINS): torque control reads the forces alone, and the
             # four sequences around them are checked for their length only.
@@ -443,6 +612,15 @@ class PlantSim:
                 setjm(body, wheels, torque, forces, forces, forces, forces, forces, client)
             step(client)
             self.steps += 1
+
+    def _first_step(self) -> None:
+        """Before a build's first step: every kept body placed, and the state saved for the
+        next episodes where the robots were newly loaded."""
+        if self._to_place:
+            raise RuntimeError(f"step: {len(self._to_place)} kept robot bodies were not placed "
+                               "(add_robot) after reset()")
+        if self._keep_due and self.robots:
+            self._keep_bodies()
 
     def _rolling_torques(self) -> list[tuple[int, tuple[int, int], tuple[float, float]]]:
         """(body, wheels, torques) of every robot that is not braked, from its wheel speeds."""
