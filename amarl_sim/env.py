@@ -77,6 +77,7 @@ emptied one; both step alike.
 
 from __future__ import annotations
 
+import bisect
 import functools
 import math
 from collections.abc import Mapping, Sequence
@@ -485,12 +486,20 @@ class PatrolEnv(ParallelEnv):
         return offered
 
     def _battery_band(self, rid: str) -> int:
-        left = self.ms.robots[rid].battery.left_pct
-        return sum(left >= b for b in BATTERY_BANDS)
+        """How many of :data:`BATTERY_BANDS` the robot's battery level has reached."""
+        # The count of bands b with left >= b, as a search of the sorted bands (left_pct is
+        # never NaN: it is max(0, ...)).
+        return bisect.bisect_right(BATTERY_BANDS, self.ms.robots[rid].battery.left_pct)
+
+    def _visit_counts(self) -> list[int]:
+        """Every point's visits so far, capped at the visits it needs (the observation's and
+        the state's first entries)."""
+        need, visits = self.visits_needed, self.visits
+        return [v if v < need else need for v in map(visits.__getitem__, self.points)]
 
     def _obs(self, rid: str) -> dict[str, np.ndarray]:
         loc = self.targets.index(self.ms.robots[rid].location)
-        vec = [min(self.visits[p], self.visits_needed) for p in self.points]
+        vec = self._visit_counts()
         vec += [loc, self._battery_band(rid), self._type_index[rid]]
         if rid in self.needs_action:
             mask = np.zeros(self.noop_action + 1, dtype=np.int8)
@@ -508,9 +517,10 @@ class PatrolEnv(ParallelEnv):
     def state(self) -> np.ndarray:
         """The team's state: visit counts, every robot's location and battery band."""
         self._require_mission("state()")
-        vec = [min(self.visits[p], self.visits_needed) for p in self.points]
+        vec = self._visit_counts()
+        robots, index, band = self.ms.robots, self.targets.index, self._battery_band
         for rid in self.possible_agents:
-            vec += [self.targets.index(self.ms.robots[rid].location), self._battery_band(rid)]
+            vec += [index(robots[rid].location), band(rid)]
         return np.array(vec, dtype=np.int64)
 
     # -- episode ----------------------------------------------------------------------------

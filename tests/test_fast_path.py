@@ -16,9 +16,11 @@ import math
 import random
 from dataclasses import asdict
 
+import numpy as np
 import pybullet
 import pytest
 
+from amarl_sim import env as env_mod
 from amarl_sim.models import noise as noise_mod
 from amarl_sim.models.battery import (
     drive_power_w,
@@ -148,6 +150,38 @@ def _plain_near(self: TrafficRules, r, x: float, y: float, poses) -> list:
         elif d <= reach + need:
             near.append((d, o, need))
     return near
+
+
+def _plain_docking_changes(self: TrafficRules) -> list:
+    """TrafficRules.docking_changes reading every attribute where it is used."""
+    changes = []
+    for a, b, _ in self._pairs:
+        ra, rb = self.robots[a], self.robots[b]
+        docked = self._docked_now[a] or self._docked_now[b]
+        pair = (a, b)
+        if not docked and pair in self._docked_pairs:
+            apart = self._radii[a] + self._radii[b] + 0.05
+            docked = math.dist(ra.last_xy, rb.last_xy) < apart
+        if docked != (pair in self._docked_pairs):
+            changes.append((a, b, not docked))
+            if docked:
+                self._docked_pairs.add(pair)
+            else:
+                self._docked_pairs.discard(pair)
+    return changes
+
+
+def _plain_count_contacts(self: TrafficRules, poses) -> None:
+    for a, b, touch_m in self._pairs:
+        if (a, b) in self._docked_pairs:
+            continue
+        (xa, ya, _), (xb, yb, _) = poses[a], poses[b]
+        touching = (xa - xb) ** 2 + (ya - yb) ** 2 < touch_m * touch_m
+        if touching and (a, b) not in self._in_contact:
+            self.contacts += 1
+            self._in_contact.add((a, b))
+        elif not touching:
+            self._in_contact.discard((a, b))
 
 
 def _plain_set_twist(self: MissionSim, r, v: float, omega: float) -> None:
@@ -311,6 +345,8 @@ def test_fast_paths_match_the_plain_loop(plant_b, seed: int, monkeypatch) -> Non
         m.setattr(controller_mod.PurePursuit, "lookahead_point", _plain_lookahead_point)
         m.setattr(TrafficRules, "observe", _plain_observe)
         m.setattr(TrafficRules, "_near", _plain_near)
+        m.setattr(TrafficRules, "docking_changes", _plain_docking_changes)
+        m.setattr(TrafficRules, "count_contacts", _plain_count_contacts)
         plain = _trace(plant_b, seed)
     assert len(fast) == len(plain)
     for k, (a, b) in enumerate(zip(fast, plain, strict=True)):
@@ -440,3 +476,60 @@ def test_a_kept_body_is_placed_as_a_loaded_one(plant_b) -> None:
                 pybullet.removeBody(body, physicsClientId=client)
     finally:
         pybullet.disconnect(client)
+
+
+def _plain_battery_band(self: env_mod.PatrolEnv, rid: str) -> int:
+    left = self.ms.robots[rid].battery.left_pct
+    return sum(left >= b for b in env_mod.BATTERY_BANDS)
+
+
+def _plain_visit_counts(self: env_mod.PatrolEnv) -> list[int]:
+    return [min(self.visits[p], self.visits_needed) for p in self.points]
+
+
+def _plain_state(self: env_mod.PatrolEnv):
+    self._require_mission("state()")
+    vec = [min(self.visits[p], self.visits_needed) for p in self.points]
+    for rid in self.possible_agents:
+        vec += [self.targets.index(self.ms.robots[rid].location), self._battery_band(rid)]
+    return np.array(vec, dtype=np.int64)
+
+
+def _env_trace(plant, seed: int, steps: int) -> list:
+    """Observations, states, rewards and infos of an env's noisy episode (random allowed
+    actions), with the states as run_episode makes them; and a plain int() of each entry."""
+    env = env_mod.PatrolEnv(plant)
+    rng = random.Random(seed)
+    out = []
+    try:
+        obs, infos = env.reset(seed=seed)
+        for _ in range(steps):
+            state = env.state()
+            assert tuple(state.tolist()) == tuple(int(v) for v in state)
+            assert all(type(v) is int for v in state.tolist())
+            out.append(([(a, o["observation"].tolist(), o["action_mask"].tolist())
+                         for a, o in sorted(obs.items())], state.tolist(), infos))
+            if not env.agents:
+                break
+            actions = {a: rng.choice(np.flatnonzero(obs[a]["action_mask"]).tolist())
+                       for a in env.agents}
+            obs, rewards, terms, truncs, infos = env.step(actions)
+            out.append((rewards, terms, truncs))
+        out.append(json.dumps(env.episode_report()))
+    finally:
+        env.close()
+    return out
+
+
+def test_env_observations_match_the_plain_ones(plant_b, monkeypatch) -> None:
+    """The observation's and the state's visit counts and battery bands, worked out with
+    fewer calls, against the plain ones over a noisy episode of random allowed actions."""
+    fast = _env_trace(plant_b, 3, 60)
+    with monkeypatch.context() as m:
+        m.setattr(env_mod.PatrolEnv, "_battery_band", _plain_battery_band)
+        m.setattr(env_mod.PatrolEnv, "_visit_counts", _plain_visit_counts)
+        m.setattr(env_mod.PatrolEnv, "state", _plain_state)
+        plain = _env_trace(plant_b, 3, 60)
+    bands = {o[1][-2] for step in fast[::2] if isinstance(step, tuple) for o in step[0]}
+    assert len(bands) > 1  # the batteries crossed a band on the way
+    assert fast == plain

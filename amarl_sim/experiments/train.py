@@ -546,14 +546,15 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
     """One mission: decisions as options end, SMDP updates of the learner."""
     learner.begin_episode(episode)
     obs, infos = env.reset(seed=seed, options={"battery_required_pct": battery_required_pct})
-    joint = tuple(int(v) for v in env.state())
+    # States as tuples of Python ints: tolist() makes the ints int() of each entry would.
+    joint = tuple(env.state().tolist())
     pending: dict[str, tuple] = {}  # agent -> (state, action, mask, joint state, reward so far)
     actions = {}
     # At the end every mask is the no-op's alone; a terminal transition bootstraps from
     # nothing, and the learners only check that its mask allows some target.
     any_target = np.ones(env.noop_action, dtype=bool)
     for a in sorted(env.agents):
-        s = tuple(int(v) for v in obs[a]["observation"])
+        s = tuple(obs[a]["observation"].tolist())
         mask = option_mask(env, obs[a])
         act = (
             learner.act(a, s, mask, joint_state=joint)
@@ -565,7 +566,7 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
     while env.agents:
         obs, rewards, terms, truncs, infos = env.step(actions)
         done = any(terms.values()) or any(truncs.values())
-        joint = tuple(int(v) for v in env.state())
+        joint = tuple(env.state().tolist())
         for a, r in rewards.items():
             s, act, mask, j0, acc, dur = pending[a]
             pending[a] = (s, act, mask, j0, acc + r, dur + infos[a]["duration_s"])
@@ -575,7 +576,7 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
         # All transitions of this instant first, then the new decisions (Team-Q needs it).
         for a in ready:
             s, act, mask, j0, acc, dur = pending[a]
-            s2 = tuple(int(v) for v in obs[a]["observation"])
+            s2 = tuple(obs[a]["observation"].tolist())
             mask2 = any_target if done else option_mask(env, obs[a])
             learner.observe(a, s, act, acc, s2, mask2, bool(terms[a]), max(dur, 1e-6), mask=mask,
                             joint_state=j0, next_joint_state=joint)
@@ -583,7 +584,7 @@ def run_episode(env: PatrolEnv, learner, episode: int, seed: int,
             break
         actions = {}
         for a in ready:
-            s2 = tuple(int(v) for v in obs[a]["observation"])
+            s2 = tuple(obs[a]["observation"].tolist())
             mask2 = option_mask(env, obs[a])
             act = (learner.act(a, s2, mask2, joint_state=joint) if explore
                    else learner.greedy(a, s2, mask2, joint))

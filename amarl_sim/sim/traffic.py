@@ -408,11 +408,11 @@ class TrafficRules:
                     if docked[o.rid] and math.hypot(ox - x, oy - y) < 2.5:
                         return "wait"
             return "go"
-        rr = self._radii[r.rid]
-        reach = rr + self.settings.horizon_m
         near = self._near(r, x, y, poses)
         if not near:
             return "go"
+        rr = self._radii[r.rid]
+        reach = rr + self.settings.horizon_m
         ahead = path_ahead(r.ctrl.path, r.ctrl.seg, pos, reach)
         blocker: tuple[float, MissionRobot, float] | None = None
         for d, o, need in near:
@@ -475,14 +475,15 @@ class TrafficRules:
         distance m, robot, the gap their footprints need m); the right of way with one far
         off is forgotten."""
         near = []
-        hypot, docked = math.hypot, self._docked_now
+        hypot, docked, right_of_way = math.hypot, self._docked_now, self._right_of_way
         for o, need, close, far in self._others[r.rid]:
             if docked[o.rid]:
                 continue
             ox, oy, _ = poses[o.rid]
             d = hypot(ox - x, oy - y)
             if d > far:
-                self._right_of_way.pop(_pair(r.rid, o.rid), None)
+                if right_of_way:  # mostly empty: no pair to make and look up
+                    right_of_way.pop(_pair(r.rid, o.rid), None)
             elif d <= close:
                 near.append((d, o, need))
         return near
@@ -535,35 +536,38 @@ class TrafficRules:
         """The robot pairs whose collisions must switch now, ``(a, b, collide)``: off while
         either robot is in the dock, on again once both are out and apart."""
         changes = []
+        docked_now, docked_pairs = self._docked_now, self._docked_pairs  # bound once a tick
         for a, b, _ in self._pairs:
-            ra, rb = self.robots[a], self.robots[b]
-            docked = self._docked_now[a] or self._docked_now[b]
+            docked = docked_now[a] or docked_now[b]
             pair = (a, b)
-            if not docked and pair in self._docked_pairs:
+            was = pair in docked_pairs
+            if not docked and was:
                 # Collisions come back only once the two are apart: switched on while they
                 # overlap, the solver would fling them apart.
                 apart = self._radii[a] + self._radii[b] + 0.05
-                docked = math.dist(ra.last_xy, rb.last_xy) < apart
-            if docked != (pair in self._docked_pairs):
+                docked = math.dist(self.robots[a].last_xy, self.robots[b].last_xy) < apart
+            if docked != was:
                 changes.append((a, b, not docked))
                 if docked:
-                    self._docked_pairs.add(pair)
+                    docked_pairs.add(pair)
                 else:
-                    self._docked_pairs.discard(pair)
+                    docked_pairs.discard(pair)
         return changes
 
     def count_contacts(self, poses: Poses) -> None:
         """Count each new touch of two robots outside the dock in :attr:`contacts`."""
+        docked_pairs, in_contact = self._docked_pairs, self._in_contact  # bound once a tick
         for a, b, touch_m in self._pairs:
-            if (a, b) in self._docked_pairs:
+            pair = (a, b)
+            if pair in docked_pairs:
                 continue
             (xa, ya, _), (xb, yb, _) = poses[a], poses[b]
             touching = (xa - xb) ** 2 + (ya - yb) ** 2 < touch_m * touch_m
-            if touching and (a, b) not in self._in_contact:
+            if touching and pair not in in_contact:
                 self.contacts += 1
-                self._in_contact.add((a, b))
+                in_contact.add(pair)
             elif not touching:
-                self._in_contact.discard((a, b))
+                in_contact.discard(pair)
 
     # -- the rules ----------------------------------------------------------------------------
 
