@@ -281,6 +281,23 @@ def test_every_robot_waits_at_the_depot_inside_the_docking_zone() -> None:
         assert min(math.dist(a, b) for b in e_slots if b != a) >= 0.9 - 1e-9
 
 
+def test_eight_robots_wait_inside_the_dock_closer_together() -> None:
+    """Eight robots fit no grid 0.9 m apart inside Map E's dock (their row stood 3.15 m off the
+    depot, and a robot home first blocked the one whose place lay beyond it until its option
+    timed out): their places come closer together, never so close that footprints overlap."""
+    for spec in ("runner,runner,runner,runner,runner,runner,scutum,scutum",
+                 "runner,runner,runner,runner,runner,scutum,scutum,scutum"):
+        files, slots, dock = _slots("E", spec)
+        depot, cmap = files.world.depot.at, files.world.clearance_map()
+        need = max(t.footprint_radius_m for t in files.fleet.types)
+        assert len(set(slots)) == 8
+        for s in slots:
+            assert math.dist(s, depot) + need <= dock
+            assert cmap.clearance(*s) >= need
+        spacing = min(math.dist(a, b) for a in slots for b in slots if a != b)
+        assert 2 * need <= spacing < 0.9
+
+
 def test_a_knot_of_robots_that_keep_stepping_aside_is_untied_by_its_progress() -> None:
     """Three robots each blocked by the next. Each stepped aside a moment ago (its wait just
     restarted) but none came closer to its target for 10 s: the progress clock gives the knot

@@ -179,12 +179,15 @@ class MissionSim:
         """The robots' places at the depot: a row (east-west, else north-south) where it lies
         within the docking zone; else the most compact grid that does (a fleet of six in a
         3 m spine: two columns of three), so that no robot waits at the depot outside it, in
-        the other robots' way with collisions on; else a row, wherever it fits."""
+        the other robots' way with collisions on; else the same, the places closer together,
+        5 cm at a time down to footprints that touch (eight robots in Map E's spine: a grid of
+        three by three 0.85 m apart; collisions are off in the dock); else a row, wherever it
+        fits."""
         n = len(self.fleet.types)
         cmap = self.world.clearance_map()
         dx, dy = self.world.depot.at
         need = max(t.footprint_radius_m for t in self.fleet.types)
-        gap = self.traffic.slot_spacing_m
+        dock = self.traffic.dock_radius_m
 
         def free(slots: list[Point]) -> bool:
             return all(cmap.clearance(*s) >= need for s in slots)
@@ -192,25 +195,33 @@ class MissionSim:
         def reach(slots: list[Point]) -> float:
             return max(math.hypot(x - dx, y - dy) for x, y in slots) + need
 
-        rows = []
-        for ax, ay in ((1.0, 0.0), (0.0, 1.0)):
-            rows.append([(dx + ax * (i - (n - 1) / 2) * gap, dy + ay * (i - (n - 1) / 2) * gap)
-                         for i in range(n)])
-        dock = self.traffic.dock_radius_m
-        for slots in rows:
-            if free(slots) and reach(slots) <= dock:
-                return slots
-        grids = []
-        for cols in range(2, n):
-            lines = -(-n // cols)
-            for across, along in ((cols, lines), (lines, cols)):
-                slots = [(dx + (i % across - (across - 1) / 2) * gap,
-                          dy + (i // across - (along - 1) / 2) * gap) for i in range(n)]
+        def rows(gap: float) -> list[list[Point]]:
+            return [[(dx + ax * (i - (n - 1) / 2) * gap, dy + ay * (i - (n - 1) / 2) * gap)
+                     for i in range(n)] for ax, ay in ((1.0, 0.0), (0.0, 1.0))]
+
+        def in_dock(gap: float) -> list[Point] | None:
+            for slots in rows(gap):
                 if free(slots) and reach(slots) <= dock:
-                    grids.append((reach(slots), cols, slots))
-        if grids:
-            return min(grids, key=lambda g: g[:2])[2]
-        for slots in rows:
+                    return slots
+            grids = []
+            for cols in range(2, n):
+                lines = -(-n // cols)
+                for across, along in ((cols, lines), (lines, cols)):
+                    slots = [(dx + (i % across - (across - 1) / 2) * gap,
+                              dy + (i // across - (along - 1) / 2) * gap) for i in range(n)]
+                    if free(slots) and reach(slots) <= dock:
+                        grids.append((reach(slots), cols, slots))
+            return min(grids, key=lambda g: g[:2])[2] if grids else None
+
+        spacing = self.traffic.slot_spacing_m
+        gaps = [spacing]
+        while gaps[-1] - 0.05 >= 2 * need - 1e-9:
+            gaps.append(round(gaps[-1] - 0.05, 6))
+        for gap in gaps:
+            slots = in_dock(gap)
+            if slots is not None:
+                return slots
+        for slots in rows(spacing):
             if free(slots):
                 return slots
         raise ConfigError(self.world.source_file, "depot.at", f"no room for {n} robots side by "
