@@ -326,3 +326,61 @@ def test_a_knot_of_robots_that_keep_stepping_aside_is_untied_by_its_progress() -
         assert not rules._holds_knot(robots["robot_1"])  # not the lowest index
     with pytest.raises(ValueError, match="knot_clock 'always'"):
         TrafficSettings(knot_clock="always")
+
+
+def test_a_robot_caught_on_a_jamb_rejoins_by_way_of_a_free_spot() -> None:
+    """A Scutum against the west jamb of Map E's door at x = 7.25 in corridor 2's south wall,
+    its path running west along the corridor (eight robots, seed 95, right of way by index):
+    no straight line reaches the path, from near or far, so pure pursuit drove it into the
+    jamb again, 18 times; by way of a spot a straight line reaches, every leg keeps off the
+    walls."""
+    from amarl_sim import assets
+    from amarl_sim.sim.traffic import rejoin_via, segment_is_free_from
+    from amarl_sim.world import load_world
+
+    world = load_world(assets.world_path("E"), check_reachability=False)
+    cmap, radius = world.clearance_map(), 0.38
+    path = [(6.843, 32.306), (6.581, 32.363), (3.265, 32.89), (3.069, 32.891), (2.873, 32.893),
+            (2.687, 32.888), (2.437, 32.747)]
+    pos, far = (6.953, 32.114), 4.221  # as far as it stood off its path, plus 4 m
+    assert rejoin_path(pos, path, 0, radius, cmap) is None
+    assert rejoin_path(pos, path, 0, radius, cmap, search_m=far) is None
+    via = rejoin_via(pos, path, 0, radius, cmap, search_m=far)
+    assert via is not None and via[0] == pos and via[-1] == path[-1]
+    assert 0.3 - 1e-9 <= math.dist(pos, via[1]) <= 1.0 + 1e-9
+    assert segment_is_free_from(pos, via[1], cmap, radius + 0.1)
+    assert segment_is_free_from(via[1], via[2], cmap, radius + 0.1)
+
+
+def test_right_of_way_goes_by_the_options_age_in_a_fleet_of_more_than_three() -> None:
+    """Two robots head-on, neither leaving a point: in a fleet of four the one whose option
+    started first goes first (the highest index stepped aside for everyone it met before), in
+    the published fleets of three or fewer the lower index; the settings name their choices."""
+    from amarl_sim.plant import read_plant_files
+    from amarl_sim.sim.controller import ControllerSettings, PurePursuit
+    from amarl_sim.sim.state import Phase
+    from amarl_sim.sim.traffic import TrafficRules, TrafficSettings
+
+    for spec, setting, first in (("runner,runner,runner,runner", "auto", "robot_1"),
+                                 ("runner,runner,runner", "auto", "robot_0"),
+                                 ("runner,runner,runner,runner", "index", "robot_0"),
+                                 ("runner,runner,runner", "age", "robot_1")):
+        files = read_plant_files("E", spec)
+        robots, poses = {}, {}
+        for i, rid in enumerate(files.fleet.robot_ids):
+            r = MissionRobot(rid, i, files.fleet.types[i].name, None, None, (0.0, 0.0))
+            r.phase, r.mode, r.location, r.target = Phase.TRAVEL, "go", "depot", "p1"
+            r.opt_start_t = 50.0 if i == 1 else 80.0  # robot_1 has been on its way longest
+            x = 10.0 + 1.5 * i  # in corridor 1 (y 9.75 to 12.25), facing each other
+            r.ctrl = PurePursuit([(x, 11.0), (x + (5.0 if i % 2 else -5.0), 11.0)],
+                                 ControllerSettings())
+            robots[rid], poses[rid] = r, (x, 11.0, 0.0)
+        rules = TrafficRules(files.world, files.fleet, robots,
+                             TrafficSettings(right_of_way=setting), ControllerSettings(),
+                             lambda: 100.0)
+        rules.observe(poses)
+        assert rules._holder(robots["robot_0"], robots["robot_1"], poses) == first, spec
+    with pytest.raises(ValueError, match="right_of_way 'oldest'"):
+        TrafficSettings(right_of_way="oldest")
+    with pytest.raises(ValueError, match="rejoin_reach 'anywhere'"):
+        TrafficSettings(rejoin_reach="anywhere")

@@ -8,16 +8,19 @@ travelling robot does about the others (``TrafficSettings`` holds their distance
 - The robot in the way drives on and this robot is not in its way: follow it (wait). If it
   does not drive on either for ``deadlock_s`` (a waiting cycle), treat it as head-on.
 - Both in each other's way (head-on, or crossing): one has right of way. Leaving a patrol
-  point goes before arriving at it, else the lower index goes first; but if the robot that
-  should step aside has nowhere to go and the other has, they swap. Right of way holds until
-  the two part (or until the robot holding it has waited ``2 * deadlock_s`` in vain: then it
-  steps aside itself). The other robot steps aside to a *refuge*: the nearest spot, in a straight
-  wall-free line, off the next 6 m of the first robot's path and clear of every robot. It
-  drives there (backwards if the spot is behind it), waits until the first robot has passed,
-  then rejoins its own path in a straight, wall-free line. No refuge: it backs along its
-  path. A refuge it cannot reach is swapped for another. A robot that has stepped aside for
-  ``hold_max_s`` (refuges swapped or not) gives up and takes the right of way: the first
-  robot did not come past in all that time (it may be waiting for it), so it steps aside.
+  point goes before arriving at it, else the lower index goes first (in a fleet of more than
+  three, the robot whose option started first: ``TrafficSettings.right_of_way``); but if the
+  robot that should step aside has nowhere to go and the other has, they swap. Right of way
+  holds until the two part (or until the robot holding it has waited ``2 * deadlock_s`` in
+  vain: then it steps aside itself). The other robot steps aside to a *refuge*: the nearest
+  spot, in a straight wall-free line, off the next 6 m of the first robot's path and clear of
+  every robot. It drives there (backwards if the spot is behind it), waits until the first
+  robot has passed, then rejoins its own path in a straight, wall-free line (in a fleet of
+  more than three, from farther off too, and by way of a nearby spot where no straight line
+  reaches it: ``TrafficSettings.rejoin_reach``). No refuge: it backs along its path. A refuge
+  it cannot reach is swapped for another. A robot that has stepped aside for ``hold_max_s``
+  (refuges swapped or not) gives up and takes the right of way: the first robot did not come
+  past in all that time (it may be waiting for it), so it steps aside.
 - Three or more robots each waiting for the next (a junction reached from three sides), all
   for ``deadlock_s``: the lowest-index robot of the cycle holds the knot, and the robot in its
   way steps aside for it as above; pairwise rules alone let such a knot re-form. In a fleet
@@ -193,6 +196,30 @@ def rejoin_path(
     return None
 
 
+def rejoin_via(
+    pos: Point, path: Sequence[Point], seg: int, radius_m: float, cmap: ClearanceMap,
+    search_m: float = 4.0,
+) -> list[Point] | None:
+    """``pos``, a spot 0.3 to 1 m off that a straight, wall-free line reaches, then the way
+    :func:`rejoin_path` finds from there; for a robot from where no straight line reaches its
+    path (caught on a door's jamb, say). At each distance, nearest first, the spot with the
+    most clearance that leads back wins; None if none does."""
+    wall_m = radius_m + 0.1
+    for r in (0.3, 0.6, 1.0):
+        spots = []
+        for k in range(12):
+            a = 2.0 * math.pi * k / 12
+            c = (pos[0] + r * math.cos(a), pos[1] + r * math.sin(a))
+            clear = cmap.clearance(*c)
+            if clear >= wall_m and segment_is_free_from(pos, c, cmap, wall_m):
+                spots.append((-clear, k, c))
+        for _, _, c in sorted(spots):
+            rest = rejoin_path(c, path, seg, radius_m, cmap, search_m)
+            if rest is not None:
+                return [pos, *rest]
+    return None
+
+
 def _beyond(path: Sequence[Point], seg: int, start: Point, dist_m: float) -> list[Point]:
     """The rest of ``path`` from ``dist_m`` past ``start`` (a point on segment ``seg``)."""
     left = dist_m
@@ -281,6 +308,24 @@ class TrafficSettings:
             robots; plant model 7), whose runs it made: 3-cycles form there too (45 control
             ticks in the 40 random missions of Map B's traffic benchmark) and another clock
             could untie one sooner.
+        rejoin_reach: how far a robot going back onto its path (after stepping aside, after
+            a stall) looks for it: ``"near"``, within 4 m, else it drives on by pure pursuit
+            from where it stands; ``"far"``, within 4 m, else as far as it stands off its
+            path plus 4 m, else by way of a spot 0.3 to 1 m off (:func:`rejoin_via`);
+            ``"auto"`` (the default), ``"far"`` for a fleet of more than three robots and
+            ``"near"`` for smaller ones. Eight robots on Map E pushed a Scutum 4.2 m from its
+            path by refuge after refuge, and another to a door's jamb, from where no straight
+            line led back: with ``"near"`` pure pursuit steered each into the jamb, and it
+            stalled there until its option timed out. ``"near"`` stays for the fleets of the
+            published records, whose runs it made.
+        right_of_way: who goes first in a head-on meeting where neither robot is leaving a
+            patrol point the other is bound for: ``"index"``, the lower index; ``"age"``, the
+            robot whose option started first (the lower index if they started together);
+            ``"auto"`` (the default), ``"age"`` for a fleet of more than three robots and
+            ``"index"`` for smaller ones. With eight robots on Map E the highest index stepped
+            aside for every robot it met in the spine, refuge after refuge, until its option
+            timed out; by age, a robot that has waited long goes first. ``"index"`` stays for
+            the fleets of the published records, whose runs it made.
     """
 
     horizon_m: float = 1.0
@@ -292,16 +337,39 @@ class TrafficSettings:
     stall_s: float = 4.0
     recover_s: float = 1.5
     knot_clock: str = "auto"
+    rejoin_reach: str = "auto"
+    right_of_way: str = "auto"
 
     def __post_init__(self) -> None:
         if self.knot_clock not in ("auto", "wait", "progress"):
             raise ValueError(f"knot_clock {self.knot_clock!r}: use 'auto', 'wait' or 'progress'")
+        if self.rejoin_reach not in ("auto", "near", "far"):
+            raise ValueError(
+                f"rejoin_reach {self.rejoin_reach!r}: use 'auto', 'near' or 'far'"
+            )
+        if self.right_of_way not in ("auto", "index", "age"):
+            raise ValueError(
+                f"right_of_way {self.right_of_way!r}: use 'auto', 'index' or 'age'"
+            )
 
     def clock_for(self, robots: int) -> str:
         """The knot clock a fleet of ``robots`` runs with (``"auto"`` resolved)."""
         if self.knot_clock != "auto":
             return self.knot_clock
         return "progress" if robots > 3 else "wait"
+
+    def reach_for(self, robots: int) -> str:
+        """How far a fleet of ``robots`` looks for its paths when rejoining (``"auto"``
+        resolved)."""
+        if self.rejoin_reach != "auto":
+            return self.rejoin_reach
+        return "far" if robots > 3 else "near"
+
+    def priority_for(self, robots: int) -> str:
+        """Who goes first in a fleet of ``robots`` (``"auto"`` resolved)."""
+        if self.right_of_way != "auto":
+            return self.right_of_way
+        return "age" if robots > 3 else "index"
 
 
 Poses = Mapping[str, tuple[float, float, float]]
@@ -339,6 +407,8 @@ class TrafficRules:
         self.robots = robots
         self.settings = settings
         self.progress_clock = settings.clock_for(len(robots)) == "progress"
+        self.far_rejoin = settings.reach_for(len(robots)) == "far"
+        self.age_priority = settings.priority_for(len(robots)) == "age"
         self.ctrl_settings = controller
         self._clock = clock
         self._radii = {
@@ -523,10 +593,15 @@ class TrafficRules:
     def back_on_path(self, r: MissionRobot, pos: Point) -> None:
         """Leave yielding and steer back onto the path in a wall-free straight line."""
         r.mode, r.yield_to, r.refuge, r.rejoin = "go", None, None, False
-        path = rejoin_path(
-            pos, r.ctrl.path, max(0, r.ctrl.seg - 1), self._radii[r.rid],
-            self.world.clearance_map(),
-        )
+        seg, radius, cmap = max(0, r.ctrl.seg - 1), self._radii[r.rid], self.world.clearance_map()
+        path = rejoin_path(pos, r.ctrl.path, seg, radius, cmap)
+        if path is None and self.far_rejoin:
+            # Pushed farther off by refuge after refuge: look as far as it stands off; from
+            # against a wall or a door's jamb, by way of a spot a straight line reaches.
+            off_m = dist_to_polyline(pos, r.ctrl.path[seg:])
+            path = rejoin_path(
+                pos, r.ctrl.path, seg, radius, cmap, search_m=off_m + 4.0
+            ) or rejoin_via(pos, r.ctrl.path, seg, radius, cmap, search_m=off_m + 4.0)
         if path is not None:
             r.ctrl = PurePursuit(path, self.ctrl_settings)
         r.stall_ref, r.stall_t = pos, self._clock()
@@ -602,7 +677,8 @@ class TrafficRules:
     def _holder(self, a: MissionRobot, b: MissionRobot, poses: Poses) -> str:
         """The robot with right of way in a head-on meeting of ``a`` and ``b``.
 
-        Leaving a point goes before arriving at it; otherwise the lower index goes first;
+        Leaving a point goes before arriving at it; otherwise the lower index goes first (with
+        :attr:`age_priority`, the robot whose option started first, then the lower index);
         but if the robot that should step aside has no room to and the other has, they swap.
         Once given, right of way holds until the two part.
         """
@@ -615,6 +691,8 @@ class TrafficRules:
             holder, other = a, b
         elif self._near_point(b, bx, by, a.target):
             holder, other = b, a
+        elif self.age_priority and a.opt_start_t != b.opt_start_t:
+            holder, other = (a, b) if a.opt_start_t < b.opt_start_t else (b, a)
         else:
             holder, other = (a, b) if a.index < b.index else (b, a)
         if (
