@@ -46,6 +46,8 @@ The geometry, pure functions of points, polylines and the world's clearance map:
 - :func:`detour_path` plans a way round a robot that stands on one's path;
 - :func:`rejoin_path` leads a robot that is off its path (after stepping aside, after a stall)
   back onto it in a straight, wall-free line.
+- :func:`rejoin_via` does it by way of a nearby spot, for a robot from where no straight line
+  reaches its path (against a door's jamb).
 """
 
 from __future__ import annotations
