@@ -7,6 +7,7 @@ and expected team risk).
 
     python benchmarks/synthesis_compositional.py             # the grid below
     python benchmarks/synthesis_compositional.py --quick     # 2 x 6, 3 x 8, 6 x 12 only
+    python benchmarks/synthesis_compositional.py --repeat 3  # each compositional row 3 times
 
 Results go to ``benchmarks/results/synthesis_compositional.md`` and ``.json``.
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -38,13 +40,14 @@ def run_one(n_robots: int, n_points: int, encoding: str) -> dict:
     from benchmarks.synthesis_scaling import random_table
 
     table = random_table(n_robots, n_points)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     result = synthesise(table, encoding, multi_objective=False, exact_check=False)
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     a = result.allocation
     sel = dict(a.selection) if a else dict(getattr(result, "search", {}))
     return {
         "total_s": wall,
+        "cpu_s": cpu,
         "states": result.states,
         "feasible": result.feasible,
         "allocation": {r.robot_id: list(r.points) for r in a.robots} if a else None,
@@ -62,6 +65,27 @@ def run_one(n_robots: int, n_points: int, encoding: str) -> dict:
 def run_capped(n_robots: int, n_points: int, encoding: str, cap_s: float) -> dict:
     return run_capped_call("benchmarks.synthesis_compositional", "run_one",
                            f"{n_robots}, {n_points}, {encoding!r}", cap_s)
+
+
+def run_repeated(n_robots: int, n_points: int, cap_s: float, repeat: int) -> dict:
+    """The compositional run ``repeat`` times: the row of the run of median wall time, with
+    the median wall and CPU times and every run's; ``same_runs`` says whether every run chose
+    the same allocation with the same search fields (a time budget that binds may not)."""
+    runs = [run_capped(n_robots, n_points, "compositional", cap_s) for _ in range(repeat)]
+    failed = [x for x in runs if x["status"] != "ok"]
+    if failed:
+        return failed[0]
+    order = sorted(range(len(runs)), key=lambda i: runs[i]["total_s"])
+    row = dict(runs[order[len(runs) // 2]])
+    if repeat > 1:
+        row.update(
+            total_s=statistics.median(x["total_s"] for x in runs),
+            cpu_s=statistics.median(x["cpu_s"] for x in runs),
+            total_s_runs=[x["total_s"] for x in runs], cpu_s_runs=[x["cpu_s"] for x in runs],
+            same_runs=all((x["allocation"], x["selection"]) == (runs[0]["allocation"],
+                                                                runs[0]["selection"])
+                          for x in runs))
+    return row
 
 
 def _search_text(row: dict) -> str:
@@ -93,25 +117,34 @@ def render(rows: list[dict], meta: dict) -> str:
         "gap it states on the team risk), then each robot's own model and the team model "
         "restricted to the allocation built and checked by Storm.",
         "",
-        "| robots × points | encoding | total s | search s | nodes | team risk (completed) | "
-        "fallback | robots' model states | peak MB | same as monolithic |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| robots × points | encoding | total s | CPU s | search s | nodes | "
+        "team risk (completed) | fallback | robots' model states | peak MB | "
+        "same as monolithic |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         key = f"{row['robots']} × {row['points']}"
         if row["status"] != "ok":
-            lines.append(f"| {key} | {row['encoding']} | {row['status']} | | | | | | | |")
+            lines.append(f"| {key} | {row['encoding']} | {row['status']} | | | | | | | | |")
             continue
         t = row["timings"]
         search = sum(v for k, v in t.items() if k.startswith("search") or k == "envelope_search")
         risk = "infeasible" if not row["feasible"] else f"{row['completed_team_risk']:.4f}"
+        runs = row.get("total_s_runs")
+        total = f"{row['total_s']:.2f}" + (
+            f" (median of {len(runs)}: {', '.join(f'{x:.1f}' for x in runs)}"
+            + ("" if row.get("same_runs", True) else "; the runs chose differently") + ")"
+            if runs else "")
+        cpu = f"{row['cpu_s']:.2f}" if "cpu_s" in row else ""
         lines.append(
-            f"| {key} | {row['encoding']} | {row['total_s']:.2f} | {search:.2f} | "
+            f"| {key} | {row['encoding']} | {total} | {cpu} | {search:.2f} | "
             f"{_search_text(row) if row['encoding'] == 'compositional' else row['states']:} | "
             f"{risk} | {'yes' if row['fallback'] else 'no'} | "
             f"{', '.join(map(str, row['robot_states'])) or '-'} | {row['peak_rss_mb']:.0f} | "
             f"{row.get('same', '')} |")
-    lines += ["", "Monolithic rows: the nodes column holds the model's states.", ""]
+    lines += ["", "Monolithic rows: the nodes column holds the model's states. Total s: wall "
+              "time of `synthesise`; CPU s: its process time (Storm and HiGHS run in the "
+              "process), the fairer figure on a shared machine.", ""]
     return "\n".join(lines)
 
 
@@ -121,6 +154,8 @@ def main() -> None:
     parser.add_argument("--alone-only", action="store_true",
                         help="only the compositional rows beyond the monolithic encoding")
     parser.add_argument("--cap", type=float, default=300.0, help="seconds per run")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs of each compositional row (the median time is reported)")
     parser.add_argument("--out", default=str(RESULTS / "synthesis_compositional"))
     args = parser.parse_args()
     both = () if args.alone_only else ((2, 6), (3, 8)) if args.quick else BOTH
@@ -130,7 +165,7 @@ def main() -> None:
         mono = {"robots": r, "points": k, "encoding": "allocation",
                 **run_capped(r, k, "allocation", min(args.cap, 120.0))}
         comp = {"robots": r, "points": k, "encoding": "compositional",
-                **run_capped(r, k, "compositional", args.cap)}
+                **run_repeated(r, k, args.cap, args.repeat)}
         if mono["status"] == "ok" and comp["status"] == "ok":
             same = (mono["allocation"] == comp["allocation"]
                     and abs((mono["completed_team_risk"] or 0) - (comp["completed_team_risk"] or 0))
@@ -140,11 +175,11 @@ def main() -> None:
         print(json.dumps(mono), json.dumps(comp), sep="\n", flush=True)
     for r, k in alone:
         comp = {"robots": r, "points": k, "encoding": "compositional",
-                **run_capped(r, k, "compositional", args.cap)}
+                **run_repeated(r, k, args.cap, args.repeat)}
         rows.append(comp)
         print(json.dumps(comp), flush=True)
     meta = {"cpu": cpu_model(), "cpus": __import__("os").cpu_count(),
-            "python": platform.python_version(), "cap_s": args.cap}
+            "python": platform.python_version(), "cap_s": args.cap, "repeat": args.repeat}
     stem = Path(args.out)
     stem.parent.mkdir(parents=True, exist_ok=True)
     stem.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
