@@ -97,6 +97,16 @@ def _property(built: BuiltModel, formula: str) -> Any:
     return stormpy.parse_properties(formula, built.program)[0]
 
 
+def _properties(built: BuiltModel, formulas: list[str]) -> list[Any]:
+    """``formulas`` parsed against ``built``'s program in one call: each call costs about what
+    the program's size does (0.1 s at a 2 MB program), whatever it parses."""
+    props = stormpy.parse_properties(";".join(formulas), built.program)
+    if len(props) != len(formulas):
+        raise RecheckError(f"{len(formulas)} formulas parsed as {len(props)} properties: "
+                           f"{formulas}")
+    return props
+
+
 def _number(value: Any) -> float | Fraction:
     if isinstance(value, int | float):
         return value
@@ -110,9 +120,16 @@ def check(built: BuiltModel, formula: str) -> float | Fraction | bool | list[tup
     achievability (and infeasible constrained) queries, or the vertices of Storm's
     under-approximation of the Pareto front.
     """
-    result = stormpy.model_checking(
-        built.model, _property(built, formula), only_initial_states=True
-    )
+    return _value_of(built, _property(built, formula))
+
+
+def check_all(built: BuiltModel, formulas: list[str]) -> list[Any]:
+    """:func:`check` of each of ``formulas``, their parsing done in one call."""
+    return [_value_of(built, prop) for prop in _properties(built, formulas)]
+
+
+def _value_of(built: BuiltModel, prop: Any) -> float | Fraction | bool | list[tuple[float, float]]:
+    result = stormpy.model_checking(built.model, prop, only_initial_states=True)
     name = type(result).__name__
     if "Pareto" in name:
         vertices = result.get_under_approximation().vertices
@@ -246,12 +263,14 @@ def evaluate_policy(built: BuiltModel, scheduler: Any) -> PolicyEvaluation:
     chain = model.apply_scheduler(scheduler)
     init = chain.initial_states[0]
 
-    def on_chain(formula: str) -> float:
-        prop = stormpy.parse_properties(formula, built.program)[0]
+    props = _properties(built, [f'R{{"{r}"}}=? [F "{LABEL_END}"]' for r in rewards]
+                        + [f'P=? [F "{LABEL_DONE}"]'])
+
+    def on_chain(prop: Any) -> float:
         return float(stormpy.model_checking(chain, prop).get_value(init))
 
-    expected = {r: on_chain(f'R{{"{r}"}}=? [F "{LABEL_END}"]') for r in rewards}
-    p_done = on_chain(f'P=? [F "{LABEL_DONE}"]')
+    expected = {r: on_chain(prop) for r, prop in zip(rewards, props, strict=False)}
+    p_done = on_chain(props[-1])
     forward = _forward_values(built, scheduler, rewards)
     for name, value in [*expected.items(), ("__p_done__", p_done)]:
         if not _close(value, forward[name]):
