@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable, DwellCost, OptionCost
 from amarl_sim.synthesis import InfeasibleError, synthesise, write_outputs
+from amarl_sim.synthesis.allocation_milp import AllocationProgramme
 from amarl_sim.synthesis.bounds import stranded_point
 from amarl_sim.synthesis.compositional import (
     composed_values,
@@ -211,3 +212,26 @@ def test_the_mixed_integer_programme_finds_the_branch_and_bounds_optimum(table):
     if best.objective is not None:
         assert approx.lower_bound <= best.objective[0] + 1e-12
         assert approx.objective[0] >= best.objective[0] - 1e-9
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(table=missions(), fitting_first=st.booleans())
+def test_a_kept_uncut_solve_gives_what_a_fresh_solve_gives(table, fitting_first):
+    """The expected search reads the fitting search's first solve (the same programme before
+    any cut), and the fitting search the expected one's: each as a solve of its own gives."""
+    programme = AllocationProgramme(table)
+    first, second = ("fitting", "expected") if fitting_first else ("expected", "fitting")
+    programme.search(first, max_solves=400)
+    assert programme._uncut is not None  # small tables: the first solve runs to its end
+    kept = programme.search(second, max_solves=400)
+    fresh = milp_allocations(table, second, max_solves=400)
+    assert kept == fresh
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(table=missions())
+def test_the_programme_decides_alike_with_and_without_presolve(table):
+    for mode in ("fitting", "expected"):
+        plain = AllocationProgramme(table).search(mode, max_solves=400)
+        presolved = AllocationProgramme(table, presolve=True).search(mode, max_solves=400)
+        assert plain == presolved, mode

@@ -73,7 +73,11 @@ from typing import Any
 
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable
 from amarl_sim.synthesis.allocation import Infeasibility, InfeasibleError, Provenance
-from amarl_sim.synthesis.allocation_milp import MILP_EXPECTED_S, milp_allocations
+from amarl_sim.synthesis.allocation_milp import (
+    MILP_EXPECTED_S,
+    AllocationProgramme,
+    milp_allocations,
+)
 from amarl_sim.synthesis.allocation_search import (
     DEFAULT_MAX_NODES,
     AllocationSearch,
@@ -204,8 +208,9 @@ def _check_share(storm: Any, table: AbstractionTable, rid: str, points: tuple[st
     model = robot_model(table, rid, points, resolution)
     built = storm.build(model)
     specs = mission_properties(sub, model, multi_objective=False)
-    results = {s.name: storm.check(built, s.formula) for s in specs if s.name in
-               ("C1", "end", "C2", "C3")}
+    asked = [s for s in specs if s.name in ("C1", "end", "C2", "C3")]
+    results = dict(zip([s.name for s in asked], storm.check_all(built, [s.formula for s in asked]),
+                       strict=True))
     if float(results["C1"]) <= 0.0:
         raise storm.RecheckError(
             f"{rid}'s own model admits no run of its route {', '.join(points)}: its battery "
@@ -265,13 +270,22 @@ def synthesise_compositional(
     selection: dict[str, Any] = {"rule": rule, "method": COMPOSITIONAL}
     common = dict(battery_resolution_pct=battery_resolution_pct, max_nodes=max_nodes)
     found: AllocationSearch | None = None
-    milp_options = dict(battery_resolution_pct=battery_resolution_pct)
+    programmes: list[AllocationProgramme] = []  # built when a search first needs it
+
+    def by_programme(mode: str, **options: Any) -> AllocationSearch:
+        """The mixed-integer programme's search; one programme for both searches, so that the
+        fallback reads the fitting search's uncut solve instead of solving it again."""
+        if not programmes:
+            programmes.append(AllocationProgramme(
+                table, battery_resolution_pct=battery_resolution_pct))
+        return milp_allocations(table, mode, battery_resolution_pct=battery_resolution_pct,
+                                programme=programmes[0], **options)
     if rule == SelectionRule.MIN_RISK:
         t0 = time.perf_counter()
         fit = search_allocations(table, "fitting", **common)
         selection.update(searched=fit.nodes, exhaustive=fit.exhaustive, engine="branch and bound")
         if not fit.exhaustive:  # too large to finish: the mixed-integer programme
-            by_milp = milp_allocations(table, "fitting", **milp_options)
+            by_milp = by_programme("fitting")
             selection.update(milp_solves=by_milp.nodes, exhaustive=by_milp.exhaustive,
                              engine="milp")
             if by_milp.points is not None and (fit.objective is None
@@ -293,8 +307,7 @@ def synthesise_compositional(
                          expected_engine="branch and bound")
         lower = exp.lower_bound
         if not exp.exhaustive:  # one solve: the time of a large one, not the loop's
-            by_milp = milp_allocations(table, "expected", time_limit_s=MILP_EXPECTED_S,
-                                       **milp_options)
+            by_milp = by_programme("expected", time_limit_s=MILP_EXPECTED_S)
             selection.update(expected_engine="branch and bound and milp")
             lower = max(lower, by_milp.lower_bound)
             if by_milp.points is not None and (exp.objective is None
@@ -334,9 +347,9 @@ def synthesise_compositional(
         built = storm.build(model)
         built_nr = (built.nr_states, built.nr_transitions, built.nr_choices)
         specs = mission_properties(table, model, multi_objective=False)
-        for s in specs:
-            if s.name in ("C1", "end", "C2", "C3"):
-                checks[s.name] = storm.check(built, s.formula)
+        asked = [s for s in specs if s.name in ("C1", "end", "C2", "C3")]
+        checks.update(zip([s.name for s in asked],
+                          storm.check_all(built, [s.formula for s in asked]), strict=True))
         if float(checks["C1"]) <= 0.0:
             raise storm.RecheckError(
                 f"the team model restricted to {found.assignment} admits no run; its robots' "
