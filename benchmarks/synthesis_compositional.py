@@ -70,7 +70,9 @@ def run_capped(n_robots: int, n_points: int, encoding: str, cap_s: float) -> dic
 def run_repeated(n_robots: int, n_points: int, cap_s: float, repeat: int) -> dict:
     """The compositional run ``repeat`` times: the row of the run of median wall time, with
     the median wall and CPU times and every run's; ``same_runs`` says whether every run chose
-    the same allocation with the same search fields (a time budget that binds may not)."""
+    the same allocation with the same search fields (a time budget that binds may not),
+    ``same_allocation_runs`` whether every run chose the same allocation, and
+    ``milp_solves_runs`` each run's fitting solves."""
     runs = [run_capped(n_robots, n_points, "compositional", cap_s) for _ in range(repeat)]
     failed = [x for x in runs if x["status"] != "ok"]
     if failed:
@@ -84,7 +86,9 @@ def run_repeated(n_robots: int, n_points: int, cap_s: float, repeat: int) -> dic
             total_s_runs=[x["total_s"] for x in runs], cpu_s_runs=[x["cpu_s"] for x in runs],
             same_runs=all((x["allocation"], x["selection"]) == (runs[0]["allocation"],
                                                                 runs[0]["selection"])
-                          for x in runs))
+                          for x in runs),
+            same_allocation_runs=all(x["allocation"] == runs[0]["allocation"] for x in runs),
+            milp_solves_runs=[x["selection"].get("milp_solves") for x in runs])
     return row
 
 
@@ -133,7 +137,11 @@ def render(rows: list[dict], meta: dict) -> str:
         runs = row.get("total_s_runs")
         total = f"{row['total_s']:.2f}" + (
             f" (median of {len(runs)}: {', '.join(f'{x:.1f}' for x in runs)}"
-            + ("" if row.get("same_runs", True) else "; the runs chose differently") + ")"
+            + ("" if row.get("same_runs", True) else
+               "; another allocation in some run" if not row.get("same_allocation_runs", True)
+               else "; the same allocation, MILP solves " + ", ".join(
+                   str(x) for x in row.get("milp_solves_runs", ())))
+            + ")"
             if runs else "")
         cpu = f"{row['cpu_s']:.2f}" if "cpu_s" in row else ""
         lines.append(
