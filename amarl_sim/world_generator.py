@@ -52,6 +52,8 @@ class GeneratorSettings:
         max_risk: the mission's bound on team risk, in (0, 1].
         min_battery_pct: each robot's minimum battery at the end, in [0, 99].
         name: the world's name (default ``gen_<rooms>r_<points>p_s<seed>``).
+        planner: the file's ``planner:`` (``"visibility"``: one roadmap for every leg, planned
+            in seconds at any size, docs/worlds.md); ``None`` writes none (OMPL, leg by leg).
     """
 
     seed: int = 0
@@ -64,6 +66,7 @@ class GeneratorSettings:
     max_risk: float = 0.25
     min_battery_pct: float = 25.0
     name: str | None = None
+    planner: str | None = None
 
     def __post_init__(self) -> None:
         for field, low in (("rooms", 1), ("points", 1), ("corridors", 1), ("sources", 0),
@@ -81,6 +84,12 @@ class GeneratorSettings:
         if not 0 <= self.min_battery_pct <= 99:
             raise ValueError("GeneratorSettings.min_battery_pct must be in [0, 99], got "
                              f"{self.min_battery_pct}")
+        if self.planner is not None:
+            from amarl_sim.planning.options import planner_names
+
+            if self.planner not in planner_names():
+                raise ValueError(f"GeneratorSettings.planner must be one of "
+                                 f"{', '.join(planner_names())} (or unset), got {self.planner!r}")
 
 
 def _r(x: float) -> float:
@@ -194,6 +203,7 @@ def generate_world(settings: GeneratorSettings) -> dict[str, Any]:
                     "min_battery_pct": s.min_battery_pct, "inspection_s": 4,
                     "option_time_limit_s": 240, "mission_time_limit_s": 7200},
         "noise": {"source_strength_spread": 0.05, "inspection_time_spread": 0.1},
+        **({"planner": s.planner} if s.planner is not None else {}),
     }
 
 
@@ -240,6 +250,9 @@ def add_generate_args(parser: Any) -> None:
     parser.add_argument("--max-risk", type=float, default=defaults.max_risk)
     parser.add_argument("--min-battery-pct", type=float, default=defaults.min_battery_pct)
     parser.add_argument("--name", default=None, help="world name (default from the sizes)")
+    parser.add_argument("--planner", default=None,
+                        help="the file's planner: (visibility: one roadmap for every leg, "
+                             "seconds at any size; default: none written, OMPL leg by leg)")
     parser.set_defaults(func=cmd_generate)
 
 
@@ -248,7 +261,7 @@ def cmd_generate(args: Any) -> int:
     from amarl_sim.util.errors import ConfigError
 
     fields = ("seed", "rooms", "points", "sources", "hot_sources", "corridors",
-              "internal_doors", "max_risk", "min_battery_pct", "name")
+              "internal_doors", "max_risk", "min_battery_pct", "name", "planner")
     try:
         settings = GeneratorSettings(**{f: getattr(args, f) for f in fields})
     except ValueError as exc:

@@ -19,9 +19,13 @@ and the figure use CPU time: on a shared machine a stage's wall time is mostly o
     python benchmarks/scaling.py                               # the default sizes
     python benchmarks/scaling.py --sizes 2x4,2x8,3x8 --stages plan,sim
     python benchmarks/scaling.py --results-only                # refit and redraw
+    python benchmarks/scaling.py --calibration targeted        # the targeted team calibration
 
-A size finished is kept in the results' JSON as it finishes; the same command goes on with the
-sizes left (``--fresh`` measures them all again). Results: ``benchmarks/results/scaling.md``,
+The generated worlds plan with the visibility roadmap (``--planner visibility``, the default;
+``--planner ompl`` writes no ``planner:``, OMPL leg by leg). A size finished is kept in the
+results' JSON as it finishes, with the planner and calibration mode it was measured with; the
+same command goes on with the sizes left, and a size measured with another planner or mode is
+measured again (``--fresh`` measures them all again). Results: ``benchmarks/results/scaling.md``,
 ``.json`` and ``scaling.png``.
 """
 
@@ -51,9 +55,11 @@ DEFAULT_SIZES = "2x4,2x8,3x8,3x12,4x12,4x16,6x16,6x24"
 ROOMS_PER_POINT = 14 / 24
 
 
-def plant_settings(robots: int, points: int, seed: int = 0):
+def plant_settings(robots: int, points: int, seed: int = 0, planner: str | None = "visibility"):
     """The generated world and the fleet of a size: Map E's proportions of rooms, sources and
-    doors, its limits (risk 0.75, battery 10 %), one Scutum in three robots."""
+    doors, its limits (risk 0.75, battery 10 %), one Scutum in three robots; ``planner`` the
+    file's ``planner:`` (the visibility roadmap by default: seconds at any size, where OMPL
+    plans leg by leg; ``None`` writes none, OMPL)."""
     from amarl_sim.world_generator import GeneratorSettings
 
     rooms = max(2, math.ceil(points * ROOMS_PER_POINT))
@@ -61,7 +67,7 @@ def plant_settings(robots: int, points: int, seed: int = 0):
     gen = GeneratorSettings(
         seed=seed, rooms=rooms, points=points, sources=sources, hot_sources=max(1, sources // 2),
         corridors=1 if points <= 12 else 2, internal_doors=rooms // 4, max_risk=0.75,
-        min_battery_pct=10.0, name=f"scale_{robots}x{points}",
+        min_battery_pct=10.0, name=f"scale_{robots}x{points}", planner=planner,
     )
     scutums = robots // 3
     fleet = ",".join(["runner"] * (robots - scutums) + ["scutum"] * scutums)
@@ -84,8 +90,10 @@ def _cpu_s() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def run_stage(stage: str, world_file: str, fleet: str, workers: int, missions: int) -> dict:
-    """One stage on one plant, in this (fresh) process; its figures."""
+def run_stage(stage: str, world_file: str, fleet: str, workers: int, missions: int,
+              calibration: str = "full") -> dict:
+    """One stage on one plant, in this (fresh) process; its figures. ``calibration``: the
+    team calibration's mode (``full`` or ``targeted``, ``TeamCalibrationSettings.mode``)."""
     from amarl_sim.plant import load_plant
 
     t0, c0 = time.perf_counter(), _cpu_s()
@@ -96,7 +104,9 @@ def run_stage(stage: str, world_file: str, fleet: str, workers: int, missions: i
     elif stage in ("calibrate", "synth"):
         from amarl_sim.abstraction.derive import TeamCalibrationSettings, derive_abstraction
 
-        table, _ = derive_abstraction(plant, TeamCalibrationSettings(), workers=workers)
+        settings = (TeamCalibrationSettings() if calibration == "full" else  # today's key
+                    TeamCalibrationSettings(mode=calibration, target_encoding="compositional"))
+        table, _ = derive_abstraction(plant, settings, workers=workers)
         if stage == "calibrate":
             out["entries"] = len(table.legs) + len(table.dwell)
         else:
@@ -133,10 +143,10 @@ def run_stage(stage: str, world_file: str, fleet: str, workers: int, missions: i
 
 
 def _child(stage: str, world_file: Path, fleet: str, cache: Path, workers: int,
-           missions: int) -> dict:
+           missions: int, calibration: str = "full") -> dict:
     env = dict(os.environ, AMARL_CACHE_DIR=str(cache))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", stage, str(world_file),
-           fleet, str(workers), str(missions)]
+           fleet, str(workers), str(missions), calibration]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
@@ -251,8 +261,9 @@ def render(res: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--child"]:
-        stage, world_file, fleet, workers, missions = argv[1:6]
-        print(json.dumps(run_stage(stage, world_file, fleet, int(workers), int(missions))))
+        stage, world_file, fleet, workers, missions, calibration = argv[1:7]
+        print(json.dumps(run_stage(stage, world_file, fleet, int(workers), int(missions),
+                                   calibration)))
         return 0
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default=DEFAULT_SIZES, help="RxK, separated by commas")
@@ -262,6 +273,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", default=str(ROOT / "runs" / "scaling"),
                     help="world files and their caches")
     ap.add_argument("--out", default=str(RESULTS / "scaling"), help="output stem")
+    ap.add_argument("--planner", default="visibility",
+                    help="the generated worlds' planner: (visibility, or ompl for none written)")
+    ap.add_argument("--calibration", default="full", choices=("full", "targeted"),
+                    help="the team calibration's mode")
     ap.add_argument("--fresh", action="store_true", help="measure every size again")
     ap.add_argument("--results-only", action="store_true", help="refit and redraw")
     args = ap.parse_args(argv)
@@ -285,15 +300,22 @@ def main(argv: list[str] | None = None) -> int:
 
         for robots, points in sizes:
             row = rows.setdefault((robots, points), {"robots": robots, "points": points})
-            gen, fleet = plant_settings(robots, points)
+            planner = None if args.planner == "ompl" else args.planner
+            gen, fleet = plant_settings(robots, points, planner=planner)
             world_file = write_world(work / f"{gen.name}.yaml", gen)
             cache = work / f"cache_{gen.name}"
             row["fleet"] = fleet
+            how = {"planner": args.planner, "calibration": args.calibration}
+            if {k: row.get(k, "ompl" if k == "planner" else "full") for k in how} != how:
+                for stage in STAGES:  # measured with another planner or calibration
+                    row.pop(stage, None)
+            row.update(how)
             for stage in stages:
                 if isinstance(row.get(stage), dict) and "error" not in row[stage]:
                     continue  # measured before
                 print(f"{robots} x {points}: {stage} ...", flush=True)
-                row[stage] = _child(stage, world_file, fleet, cache, args.workers, args.missions)
+                row[stage] = _child(stage, world_file, fleet, cache, args.workers, args.missions,
+                                    args.calibration)
                 print(f"  {row[stage]}", flush=True)
                 res.update(rows=sorted(rows.values(), key=lambda r: (r["robots"], r["points"])))
                 out.parent.mkdir(parents=True, exist_ok=True)

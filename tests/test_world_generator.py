@@ -87,6 +87,19 @@ def test_map_e_is_a_facility_scale_plant():
         assert min(math.dist(source.at, p.at) for p in world.patrol_points.values()) < 2.0
 
 
+def test_a_generated_world_names_its_planner_only_when_asked(tmp_path) -> None:
+    """``planner`` writes the file's ``planner:``; unset, the file has none (OMPL, and the
+    bytes of files generated before the field existed); an unknown name is refused."""
+    plain = GeneratorSettings(seed=1, rooms=2, points=3)
+    text = world_text(plain)
+    assert "planner" not in text
+    world = load_world(write_world(tmp_path / "v.yaml", GeneratorSettings(
+        seed=1, rooms=2, points=3, planner="visibility")), check_reachability=False)
+    assert world.planner == "visibility"
+    with pytest.raises(ValueError, match="GeneratorSettings.planner must be one of"):
+        GeneratorSettings(planner="astar")
+
+
 def test_the_scaling_benchmarks_plants_validate_and_its_fit_recovers_exponents(tmp_path) -> None:
     """benchmarks/scaling.py's sizes, 2 x 4 to 8 x 32, give valid worlds and fleets of the
     size asked; its fit of c R^a K^b finds the exponents of rows made from them."""
@@ -103,6 +116,7 @@ def test_the_scaling_benchmarks_plants_validate_and_its_fit_recovers_exponents(t
         world = load_world(write_world(tmp_path / f"{gen.name}.yaml", gen),
                            check_reachability=False)
         assert len(world.point_names) == points and len(fleet.split(",")) == robots
+        assert world.planner == "visibility"  # the roadmap: planning costs seconds at any size
     rows = [{"robots": r, "points": k, "plan": {"cpu_s": 0.5 * r ** 1.0 * k ** 2.0}}
             for r, k in ((2, 4), (2, 8), (3, 8), (4, 12), (6, 24))]
     got = scaling.fit(rows, "plan", "cpu_s")
