@@ -56,12 +56,13 @@ def measure(name: str, mode: str, workers: int, cache: Path) -> dict:
     from amarl_sim.abstraction.derive import TeamCalibrationSettings, derive_abstraction
     from amarl_sim.experiments.synth import synthesise_plant
     from amarl_sim.plant import load_plant
+    from amarl_sim.synthesis.targeted import allocation_chooser
 
     plant = load_plant(name, FLEETS[name], progress=False)
     settings = TeamCalibrationSettings(mode=mode)
     load = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), cpu_s()
-    table, report = derive_abstraction(plant, settings, workers=workers)
+    table, report = derive_abstraction(plant, settings, workers=workers, chooser=allocation_chooser)
     wall, cpu = time.perf_counter() - t0, cpu_s() - c0
     t0 = time.perf_counter()
     result = synthesise_plant(plant, None, calibration=settings, workers=workers)

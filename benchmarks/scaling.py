@@ -103,10 +103,12 @@ def run_stage(stage: str, world_file: str, fleet: str, workers: int, missions: i
         out["legs"] = sum(len(p.paths) for p in plant.option_paths.values())
     elif stage in ("calibrate", "synth"):
         from amarl_sim.abstraction.derive import TeamCalibrationSettings, derive_abstraction
+        from amarl_sim.synthesis.targeted import allocation_chooser
 
         settings = (TeamCalibrationSettings() if calibration == "full" else  # today's key
                     TeamCalibrationSettings(mode=calibration, target_encoding="compositional"))
-        table, _ = derive_abstraction(plant, settings, workers=workers)
+        table, _ = derive_abstraction(plant, settings, workers=workers,
+                                      chooser=allocation_chooser)
         if stage == "calibrate":
             out["entries"] = len(table.legs) + len(table.dwell)
         else:

@@ -21,6 +21,7 @@ from amarl_sim.abstraction.team import (
     provisional_entries,
     require_calibrated,
 )
+from amarl_sim.synthesis.targeted import allocation_chooser
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import DEPOT
 
@@ -91,7 +92,8 @@ def test_targeted_tops_up_the_allocations_entries_and_leaves_the_rest_provisiona
     folder = cache("targeted")
     plant = _plant(tmp_path)
     result = synthesise_plant(plant, tmp_path / "out", calibration=TARGETED, workers=1)
-    table, report = derive_abstraction(plant, TARGETED, workers=1)  # from the cache
+    # from the cache
+    table, report = derive_abstraction(plant, TARGETED, workers=1, chooser=allocation_chooser)
     samples = _samples(folder)
     rec = samples["targeted"]
     assert rec == table.provenance["targeted"] and rec["converged"]
@@ -125,7 +127,7 @@ def test_a_provisional_entry_is_refused_where_a_claim_would_rest_on_it(tmp_path,
 
     cache("refused")
     plant = _plant(tmp_path)
-    table, _ = derive_abstraction(plant, TARGETED, workers=1)
+    table, _ = derive_abstraction(plant, TARGETED, workers=1, chooser=allocation_chooser)
     prov_legs, prov_dwell = provisional_entries(table)
     rtype, point = sorted(prov_dwell)[0]  # an inspection no chosen allocation used
     robots = [("runner", ()), ("scutum", ())]
@@ -190,7 +192,7 @@ def test_a_stopped_targeted_calibration_goes_on_to_the_same_samples(tmp_path, ca
                                                                     monkeypatch) -> None:
     plant = _plant(tmp_path)
     cache("whole")
-    whole = derive_abstraction(plant, TARGETED, workers=1)
+    whole = derive_abstraction(plant, TARGETED, workers=1, chooser=allocation_chooser)
     run_job, jobs = team.run_job, []
 
     def counted(*args):
@@ -199,7 +201,7 @@ def test_a_stopped_targeted_calibration_goes_on_to_the_same_samples(tmp_path, ca
 
     monkeypatch.setattr(team, "run_job", counted)
     cache("counted")
-    derive_abstraction(plant, TARGETED, workers=1)
+    derive_abstraction(plant, TARGETED, workers=1, chooser=allocation_chooser)
     kinds = [j.kind for j in jobs]
     top_up = max(i for i, k in enumerate(kinds) if k == "holdout") + 1  # the first after them
     assert kinds[top_up] == "coverage"
@@ -215,12 +217,12 @@ def test_a_stopped_targeted_calibration_goes_on_to_the_same_samples(tmp_path, ca
 
     monkeypatch.setattr(team, "run_job", stopping)
     with pytest.raises(KeyboardInterrupt):
-        derive_abstraction(plant, TARGETED, workers=1)
+        derive_abstraction(plant, TARGETED, workers=1, chooser=allocation_chooser)
     (kept,) = (folder / "abstraction").glob("*.partial.json")
     assert json.loads(kept.read_text())["targeted"]["holdout_merged"]
     monkeypatch.setattr(team, "run_job", counted)
     jobs.clear()
-    again = derive_abstraction(plant, TARGETED, workers=1)
+    again = derive_abstraction(plant, TARGETED, workers=1, chooser=allocation_chooser)
     assert again[0].to_json() == whole[0].to_json()
     assert _samples(folder) == _samples(tmp_path / "whole")
     assert len(jobs) == len(kinds) - top_up  # only what was left was run
@@ -260,7 +262,7 @@ def test_targeted_on_map_c_calibrates_the_chosen_allocations_entries(plant_c, ca
         min_samples=8, first_samples=3, holdout_missions=6, batch_missions=1, round_batches=2,
         max_options=20, mode="targeted",
     )
-    table, _ = derive_abstraction(plant_c, settings, workers=1)
+    table, _ = derive_abstraction(plant_c, settings, workers=1, chooser=allocation_chooser)
     (raw,) = [f for f in (folder / "abstraction").glob("C_*.json")
               if ".table_" not in f.name and ".partial" not in f.name]
     samples = json.loads(raw.read_text())
@@ -285,6 +287,15 @@ def test_the_targeted_samples_do_not_depend_on_the_worker_count(tmp_path, cache)
     tables = []
     for name, workers in (("w1", 1), ("w2", 2)):
         folder = cache(name)
-        tables.append((derive_abstraction(plant, TARGETED, workers=workers)[0], _samples(folder)))
+        table = derive_abstraction(plant, TARGETED, workers=workers, chooser=allocation_chooser)[0]
+        tables.append((table, _samples(folder)))
     assert tables[0][0].to_json() == tables[1][0].to_json()
     assert tables[0][1] == tables[1][1]
+
+
+def test_a_targeted_calibration_without_the_synthesis_choice_is_refused(tmp_path, cache) -> None:
+    """The calibration is a layer below the synthesis: it is handed the choice, and one that
+    is not handed it says what to pass before it drives anything."""
+    cache("no_chooser")
+    with pytest.raises(ValueError, match="pass chooser=amarl_sim.synthesis.targeted"):
+        derive_abstraction(_plant(tmp_path), TARGETED, workers=1)

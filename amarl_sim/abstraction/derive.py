@@ -25,6 +25,7 @@ import json
 import math
 import os
 import statistics
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -212,7 +213,7 @@ def model_figures(plant: Plant) -> dict[str, dict[str, float]]:
 
 def derive_abstraction(
     plant: Plant, settings: CalibrationSettings | None = None, progress: bool = False,
-    workers: int | None = None,
+    workers: int | None = None, chooser: Callable[..., Any] | None = None,
 ) -> tuple[AbstractionTable, dict[str, Any]]:
     """The abstraction table of a plant and its calibration report.
 
@@ -221,6 +222,9 @@ def derive_abstraction(
         settings: ``TeamCalibrationSettings`` (default) or ``SoloCalibrationSettings``.
         progress: show a progress bar while calibrating.
         workers: processes for the team calibration (default: every core).
+        chooser: the targeted mode's choice of allocation,
+            ``amarl_sim.synthesis.targeted.allocation_chooser`` (the synthesis is a layer
+            above: it is given, not imported); needed only when a targeted calibration runs.
 
     Returns:
         ``(table, report)``. Team: the conservative table (bounds, means beside them) and a
@@ -237,7 +241,14 @@ def derive_abstraction(
 
     def calibrate() -> dict[str, Any]:
         if isinstance(settings, TeamCalibrationSettings):
-            choose = _chooser(plant, settings) if settings.mode == "targeted" else None
+            choose = None
+            if settings.mode == "targeted":
+                if chooser is None:
+                    raise ValueError(
+                        "the targeted team calibration chooses allocations with the synthesis: "
+                        "pass chooser=amarl_sim.synthesis.targeted.allocation_chooser (amarl "
+                        "synth --calibration targeted does)")
+                choose = chooser(plant, settings)
             raw = calibrate_team(plant, settings, model_figures(plant),
                                  workers or os.cpu_count() or 1, progress, progress_file,
                                  choose=choose)
@@ -261,28 +272,6 @@ def derive_abstraction(
     derived_file = cache_file.with_name(f"{cache_file.stem}.table_{_code_hash()}.json")
     data = cached_json(derived_file, derive, f"map {plant.world.name}'s table")
     return AbstractionTable.from_dict(data["table"]), data["report"]
-
-
-def _chooser(plant: Plant, settings: TeamCalibrationSettings):
-    """The targeted calibration's choice: the allocation that the synthesis (the settings'
-    ``target_encoding`` and ``target_select``, battery counters in 0.1 % units as
-    ``amarl synth``'s) gives on the table of the samples so far (their means times the
-    mission factors of the held-out missions, provisional entries included), per robot
-    ``(type, points)``; ``None`` where that table has no safe allocation."""
-
-    def choose(samples: dict[str, Any]) -> dict[str, tuple[str, tuple[str, ...]]] | None:
-        from amarl_sim.synthesis.stage_limits import synthesise_isolated
-
-        c = settings.confidence
-        stats = entry_statistics(samples, c)
-        table, _ = build_table(plant, stats, mission_factor(samples, stats, c), c, {})
-        result = synthesise_isolated(table, encoding=settings.target_encoding,
-                                     select=settings.target_select, battery_resolution_pct=0.1)
-        if result.allocation is None:
-            return None
-        return {r.robot_id: (r.robot_type, tuple(r.points)) for r in result.allocation.robots}
-
-    return choose
 
 
 #: The sources the derived table depends on, besides the samples and the settings.

@@ -31,10 +31,12 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
     from amarl_sim.experiments.checks import check_synthesis_folder
     from amarl_sim.synthesis import write_outputs
     from amarl_sim.synthesis.stage_limits import synthesise_isolated
+    from amarl_sim.synthesis.targeted import allocation_chooser
 
     if out is not None:  # before the calibration: what the folder holds is not written over
         check_synthesis_folder(Path(out), plant.world, plant.fleet)
-    table, report = derive_abstraction(plant, calibration, progress=progress, workers=workers)
+    table, report = derive_abstraction(plant, calibration, progress=progress, workers=workers,
+                                       chooser=allocation_chooser)
     name = plant.world.name
     if progress:
         print(f"synthesising map {name}'s allocation with Storm ({encoding}, {select}) ...",
