@@ -356,6 +356,7 @@ def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episod
         "maps": {},
     }
     models: set = set()
+    older: list[str] = []  # deep runs of a learner's older defaults (stale parts)
     commits: dict[str, set] = {"deep": set(), "tabular": set()}
     codes: dict[str, set] = {"deep": set(), "tabular": set()}
     for world in maps:
@@ -369,6 +370,8 @@ def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episod
         for (learner, method), runs in sorted(deep.items()) + sorted(grid.items()):
             kind = "deep" if learner in DEEP else "tabular"
             for r in runs:
+                if kind == "deep" and r["meta"].get("settings") != part_settings(learner):
+                    older.append(f"{world} {method} {learner} seed {r['seed']}")
                 models.add(r["meta"]["model_version"])
                 commits[kind].add(r["meta"]["commit"])
                 codes[kind].add(r["meta"]["code_version"])
@@ -385,6 +388,7 @@ def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episod
                               "options_per_decision": targets, "figures": figures,
                               "figure": png.name}
     res["plant_models"] = sorted(models)
+    res["older_defaults"] = older
     res["made_at_commits"] = {k: sorted(v) for k, v in commits.items()}
     res["code_versions"] = {k: sorted(v) for k, v in codes.items()}
     if speed_episodes > 0:
@@ -462,6 +466,11 @@ def write_results(res: dict, stem: Path) -> None:
         "options a deciding robot's mask allowed over all K + 1 options (depot and points).",
         "",
     ]
+    if res.get("older_defaults"):
+        runs = res["older_defaults"]
+        lines += [f"Made with an older revision of their learner's defaults (their parts are "
+                  f"stale, to be made again; `deep_marl.py --dry-run` lists them), counted here "
+                  f"as staged: {len(runs)} runs ({'; '.join(runs)}).", ""]
     for world, m in res["maps"].items():
         lines += [
             f"## Map {world} ({m['fleet']}; risk bound {m['max_risk']:g}, battery minimum "
