@@ -16,6 +16,7 @@ update), on whole episodes.
 from __future__ import annotations
 
 import copy
+import math
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -248,7 +249,8 @@ class DeepLearner:
     def end_episode(self, episode: TensorDictBase) -> None:
         """Learn from the finished episode: MAPPO/IPPO once ``episodes_per_batch`` episodes
         are in (advantages per episode, then ``epochs`` passes of shuffled minibatches), QMIX
-        ``updates_per_episode`` sampled minibatches from its replay memory."""
+        a sampled minibatch from its replay memory per ``frames_per_update`` frames of the
+        episode (or ``updates_per_episode`` of them)."""
         s = self.settings
         if self.on_policy:
             self.pending.append(episode)
@@ -265,7 +267,8 @@ class DeepLearner:
         self.buffer.extend(frames)
         if len(self.buffer) < s.batch_size:
             return
-        for _ in range(s.updates_per_episode):
+        steps = s.updates_per_episode or math.ceil(frames.shape[0] / s.frames_per_update)
+        for _ in range(steps):
             self._gradient_step(self.buffer.sample())
 
     # -- state ------------------------------------------------------------------------------
