@@ -643,3 +643,25 @@ def test_a_daemonic_process_cannot_start_plants_and_says_so(monkeypatch) -> None
     with pytest.raises(ConfigError, match=r"learner_config: plants: 2 plants need worker "
                        r"processes, which a daemonic process cannot start"):
         PlantPool(None, 2)
+
+
+def test_a_run_whose_learner_defaults_changed_is_not_resumed_or_called_done(
+        tmp_path: Path) -> None:
+    """``config.json`` holds the settings given, not the defaults they fill in: a finished QMIX
+    run whose ``learner_config.json`` was made with other defaults (here one step per 4
+    frames, as a revision of the defaults before would have written) is refused by name, not
+    taken as done under today's."""
+    from amarl_sim.util.errors import ConfigError
+
+    out = tmp_path / "run"
+    cfg = TrainConfig(world="C", learner="qmix", method="amarl", episodes=2, seed=0,
+                      out=str(out), progress=False, learner_config={"batch_size": 16})
+    train.run(cfg)
+    path = out / "learner_config.json"
+    older = json.loads(path.read_text())
+    older["frames_per_update"] = 4
+    path.write_text(json.dumps(older, indent=2) + "\n")
+    before = (out / "episodes.csv").read_bytes()
+    with pytest.raises(ConfigError, match=r"learner_config.json.*frames_per_update \(4 there, 8 now\)"):
+        train.run(cfg)
+    assert (out / "episodes.csv").read_bytes() == before  # nothing written over

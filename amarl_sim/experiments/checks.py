@@ -177,6 +177,28 @@ def check_same_settings(
         )
 
 
+def check_same_learner_settings(out: Path, record: dict[str, Any]) -> None:
+    """Raise if a run folder with a checkpoint holds a ``learner_config.json`` other than
+    ``record``, the learner settings this run resolves to now (its config's fields over the
+    learner's defaults). ``config.json`` holds the settings given, not the defaults they fill:
+    a learner's defaults changed since the run began would else go on from the checkpoint
+    with other settings, or call a finished run of the old ones done."""
+    path = out / "learner_config.json"
+    if not (out / "checkpoint.json").exists() or not path.exists():
+        return
+    old = read_json_file(path, "learner settings")
+    diffs = setting_differences(old, json.loads(json.dumps(record)))
+    if diffs:
+        shown = "; ".join(diffs[:6]) + ("; ..." if len(diffs) > 6 else "")
+        raise ConfigError(
+            str(path), diffs[0].split(" (")[0],
+            f"this folder holds a run of other learner settings (the learner's defaults "
+            f"changed since it began?): {shown}",
+            "give the folder's settings (--learner-set) to resume it, use another --out, or "
+            "delete the folder",
+        )
+
+
 def read_checkpoint(out: Path) -> tuple[int, dict | None]:
     """Episodes done and the learner state of a run folder (``0, None`` without a checkpoint)."""
     ckpt = out / "checkpoint.json"

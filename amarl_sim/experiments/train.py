@@ -26,6 +26,7 @@ from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.env import OBSERVATION_VERSION, BatterySchedule, PatrolEnv, RewardConfig
 from amarl_sim.experiments.checks import (
     check_allocation_file,
+    check_same_learner_settings,
     check_same_settings,
     read_checkpoint,
     read_json_file,
@@ -317,6 +318,7 @@ def _train_options(cfg: TrainConfig, out: Path, plant, env: PatrolEnv,
     learner_cfg = {**learner_entry(cfg.learner).mission_defaults(cfg.episodes),
                    **cfg.learner_config}
     learner = make_learner(cfg.learner, agents, len(env.targets), learner_cfg, seed=cfg.seed)
+    check_same_learner_settings(out, learner_cfg)
     (out / "learner_config.json").write_text(json.dumps(learner_cfg, indent=2) + "\n")
 
     start, state = _resume_point(out)

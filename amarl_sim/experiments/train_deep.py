@@ -172,9 +172,11 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
     except ImportError as exc:
         raise ConfigError("train", "learner", f"{cfg.learner} needs torch, torchrl and BenchMARL "
                           f"({exc})", "pip install '.[marl]' (docs/deep_marl.md)") from None
+    from amarl_sim.experiments.checks import check_same_learner_settings
     from amarl_sim.learners.deep.config import settings_record
 
     settings = deep_settings(cfg)
+    check_same_learner_settings(out, settings_record(settings))
     write_text_atomic(out / "learner_config.json",
                       json.dumps(settings_record(settings), indent=2) + "\n")
     configure_torch(cfg.seed)
