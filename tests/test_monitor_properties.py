@@ -147,6 +147,25 @@ def _random_table(rng: np.random.Generator):
     )
 
 
+def _route_options(table, rtype: str, cost) -> list[dict]:
+    """LEG_ROUTE's option records for a robot of ``rtype``, each leg's and inspection's energy
+    and risk drawn by ``cost(entry, quantity, leg)`` (``leg``: a drive, not an inspection)."""
+    options, t = [], 0.0
+    for o, d in LEG_ROUTE:
+        leg = table.legs[(rtype, o, d)]
+        e, r = cost(leg, "energy_pct", True), cost(leg, "risk", True)
+        de = dr = 0.0
+        if d != DEPOT:
+            dw = table.dwell[(rtype, d)]
+            de, dr = cost(dw, "energy_pct", False), cost(dw, "risk", False)
+        options.append({"origin": o, "target": d, "success": 1, "reason": "done",
+                        "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
+                        "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
+                        "travel_s": 10.0})
+        t += 14.0
+    return options
+
+
 def _leg_episode(table, rng: np.random.Generator, changed: tuple = (), size: float = 0.0,
                  shared: float = 0.2) -> dict:
     """robot_0 drives LEG_ROUTE; every residual is ``u + e`` (``u`` the episode's shared part,
@@ -159,19 +178,7 @@ def _leg_episode(table, rng: np.random.Generator, changed: tuple = (), size: flo
         z = u + float(rng.normal(0.0, (1.0 - shared) ** 0.5))
         return mean + sd * (z + (size if changed == (entry.key, q) else 0.0))
 
-    options, t = [], 0.0
-    for o, d in LEG_ROUTE:
-        leg = table.legs[("runner", o, d)]
-        e, r = cost(leg, "energy_pct"), cost(leg, "risk")
-        de = dr = 0.0
-        if d != DEPOT:
-            dw = table.dwell[("runner", d)]
-            de, dr = cost(dw, "energy_pct"), cost(dw, "risk")
-        options.append({"origin": o, "target": d, "success": 1, "reason": "done",
-                        "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
-                        "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
-                        "travel_s": 10.0})
-        t += 14.0
+    options = _route_options(table, "runner", lambda entry, q, leg: cost(entry, q))
     return {"robots": {"robot_0": {"type": "runner", "options": options}}}
 
 
@@ -282,20 +289,7 @@ def _drive_episode(table, rng: np.random.Generator, shift: dict | None = None) -
                  else float(rng.normal(0.0, 0.5 ** 0.5)))
             return mean + sd * (z + (shift.get(rid, 0.0) if leg and q == "energy_pct" else 0.0))
 
-        options, t = [], 0.0
-        for o, d in LEG_ROUTE:
-            leg = table.legs[(rtype, o, d)]
-            e, r = cost(leg, "energy_pct", True), cost(leg, "risk", True)
-            de = dr = 0.0
-            if d != DEPOT:
-                dw = table.dwell[(rtype, d)]
-                de, dr = cost(dw, "energy_pct", False), cost(dw, "risk", False)
-            options.append({"origin": o, "target": d, "success": 1, "reason": "done",
-                            "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
-                            "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
-                            "travel_s": 10.0})
-            t += 14.0
-        robots[rid] = {"type": rtype, "options": options}
+        robots[rid] = {"type": rtype, "options": _route_options(table, rtype, cost)}
     return {"robots": robots}
 
 
@@ -464,20 +458,7 @@ def _mission_episode(table, rng: np.random.Generator, shift: dict | None = None,
             own = max(0.0, sd * sd - (spread * mean) ** 2) ** 0.5
             return mean * (1 + u) + own * float(rng.normal()) + sd * shift.get(rid, 0.0)
 
-        options, t = [], 0.0
-        for o, d in LEG_ROUTE:
-            leg = table.legs[(rtype, o, d)]
-            e, r = cost(leg, "energy_pct", True), cost(leg, "risk", True)
-            de = dr = 0.0
-            if d != DEPOT:
-                dw = table.dwell[(rtype, d)]
-                de, dr = cost(dw, "energy_pct", False), cost(dw, "risk", False)
-            options.append({"origin": o, "target": d, "success": 1, "reason": "done",
-                            "energy_pct": e + de, "risk": r + dr, "duration_s": 14.0,
-                            "start_time_s": t, "travel_energy_pct": e, "travel_risk": r,
-                            "travel_s": 10.0})
-            t += 14.0
-        robots[rid] = {"type": rtype, "options": options}
+        robots[rid] = {"type": rtype, "options": _route_options(table, rtype, cost)}
     return {"robots": robots}
 
 
