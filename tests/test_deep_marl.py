@@ -233,27 +233,6 @@ def test_a_short_shielded_run_on_map_c_stays_under_the_bound(shielded_runs, name
     assert json.loads((out / "learner_state.json").read_text())["updates"] > 0
 
 
-def test_qmix_takes_one_step_per_frames_per_update_frames_of_each_episode(shielded_runs) -> None:
-    """After each episode QMIX learns ``ceil(frames / frames_per_update)`` minibatches (once its
-    memory holds a batch): a replay ratio per frame collected, the same on every map."""
-    import math
-
-    import torch
-
-    out = shielded_runs["qmix"]
-    cfg = learner_config("qmix", SHORT["qmix"])
-    assert cfg.updates_per_episode is None and cfg.frames_per_update == 8
-    sizes = [torch.load(f, weights_only=False).shape[0]
-             for f in sorted((out / "replay_memory").glob("*.pt"))]
-    assert len(sizes) == 6
-    held, expected = 0, 0
-    for frames in sizes:
-        held += frames
-        if held >= cfg.batch_size:
-            expected += math.ceil(frames / cfg.frames_per_update)
-    assert json.loads((out / "learner_state.json").read_text())["updates"] == expected
-
-
 @pytest.mark.parametrize("name", DEEP)
 def test_a_saved_deep_policy_plays(shielded_runs, name) -> None:
     out = shielded_runs[name]
@@ -497,10 +476,6 @@ def test_without_the_marl_extra_a_deep_learner_is_a_named_error(monkeypatch, shi
     (lambda: learner_config("ippo", {"lmbda": 1.5}), r"DeepPpoConfig.lmbda must be in \[0, 1\]"),
     (lambda: learner_config("qmix", {"buffer_frames": -1}), "DeepQmixConfig.buffer_frames must"),
     (lambda: learner_config("qmix", {"epsilon_end": 2}), "DeepQmixConfig.epsilon_end must be in"),
-    (lambda: learner_config("qmix", {"frames_per_update": 0}),
-     "DeepQmixConfig.frames_per_update must be > 0"),
-    (lambda: learner_config("qmix", {"updates_per_episode": 0}),
-     r"DeepQmixConfig.updates_per_episode must be a whole number >= 1 or unset"),
 ])
 def test_a_deep_learner_s_bad_setting_is_named(make, message) -> None:
     with pytest.raises(ValueError, match=message):

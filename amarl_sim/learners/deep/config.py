@@ -115,14 +115,10 @@ class DeepQmixConfig:
         mixing_embed_dim: the mixer's embedding size.
         buffer_frames: replay memory, in env steps.
         batch_size: frames per gradient step.
-        frames_per_update: after each episode, one gradient step per this many of its
-            frames, rounded up (8: a minibatch of 64 for every 8 frames collected, eight
-            sampled frames per frame, on every map alike; with 4 steps an episode whatever its
-            length, QMIX under the mask alone on Map B completed 135 of its last 150 missions
+        updates_per_episode: gradient steps after each episode (16: about four sampled
+            frames per frame collected, a Map B episode being some 230 frames; with 4, about
+            one, QMIX under the mask alone on Map B completed 135 of its last 150 missions
             against MAPPO's and IPPO's 150: docs/deep_marl.md, "QMIX's replay ratio").
-        updates_per_episode: a fixed number of gradient steps after each episode instead
-            (unset: from ``frames_per_update``). The first defaults had 4, their second
-            revision 16.
         polyak_tau: soft target update rate.
         epsilon_start: exploration at the first episode (a random allowed action).
         epsilon_end: exploration once decayed.
@@ -140,8 +136,7 @@ class DeepQmixConfig:
     mixing_embed_dim: int = 32
     buffer_frames: int = 20_000
     batch_size: int = 64
-    frames_per_update: int = 8
-    updates_per_episode: int | None = None
+    updates_per_episode: int = 16
     polyak_tau: float = 0.01
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
@@ -150,8 +145,8 @@ class DeepQmixConfig:
     plants: int = 1
 
     #: The revision of these defaults (:attr:`DeepPpoConfig.DEFAULTS_REVISION`); 2:
-    #: ``updates_per_episode`` 16, was 4; 3: one step per ``frames_per_update`` (8) frames.
-    DEFAULTS_REVISION: ClassVar[int] = 3
+    #: ``updates_per_episode`` 16, was 4.
+    DEFAULTS_REVISION: ClassVar[int] = 2
 
     def __post_init__(self) -> None:
         if self.plants != 1 or isinstance(self.plants, bool):
@@ -162,12 +157,8 @@ class DeepQmixConfig:
                               "plants 1 (several plants are for MAPPO and IPPO, which update "
                               "once per batch of episodes)")
         _settle(self, ("lr", "time_unit_s", "mixing_embed_dim", "buffer_frames", "batch_size",
-                       "frames_per_update", "clip_grad_norm"),
+                       "updates_per_episode", "clip_grad_norm"),
                 ("gamma", "polyak_tau", "epsilon_start", "epsilon_end", "epsilon_decay_fraction"))
-        n = self.updates_per_episode
-        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
-            raise ValueError(f"{type(self).__name__}.updates_per_episode must be a whole number "
-                             f">= 1 or unset (from frames_per_update), got {n!r}")
 
 
 #: The settings a run's ``learner_config.json`` shows only when they differ from these

@@ -16,7 +16,6 @@ update), on whole episodes.
 from __future__ import annotations
 
 import copy
-import math
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -249,8 +248,7 @@ class DeepLearner:
     def end_episode(self, episode: TensorDictBase) -> None:
         """Learn from the finished episode: MAPPO/IPPO once ``episodes_per_batch`` episodes
         are in (advantages per episode, then ``epochs`` passes of shuffled minibatches), QMIX
-        a sampled minibatch from its replay memory per ``frames_per_update`` frames of the
-        episode (or ``updates_per_episode`` of them)."""
+        ``updates_per_episode`` sampled minibatches from its replay memory."""
         s = self.settings
         if self.on_policy:
             self.pending.append(episode)
@@ -267,8 +265,7 @@ class DeepLearner:
         self.buffer.extend(frames)
         if len(self.buffer) < s.batch_size:
             return
-        steps = s.updates_per_episode or math.ceil(frames.shape[0] / s.frames_per_update)
-        for _ in range(steps):
+        for _ in range(s.updates_per_episode):
             self._gradient_step(self.buffer.sample())
 
     # -- state ------------------------------------------------------------------------------
