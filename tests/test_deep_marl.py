@@ -623,8 +623,8 @@ def test_a_daemonic_process_cannot_start_plants_and_says_so(monkeypatch) -> None
 def test_a_run_whose_learner_defaults_changed_is_not_resumed_or_called_done(
         tmp_path: Path) -> None:
     """``config.json`` holds the settings given, not the defaults they fill in: a finished QMIX
-    run whose ``learner_config.json`` was made with other defaults (here one step per 4
-    frames, as a revision of the defaults before would have written) is refused by name, not
+    run whose ``learner_config.json`` was made with other defaults (here 4 steps an episode,
+    as the first revision of QMIX's defaults wrote) is refused by name, not
     taken as done under today's."""
     from amarl_sim.util.errors import ConfigError
 
@@ -634,9 +634,9 @@ def test_a_run_whose_learner_defaults_changed_is_not_resumed_or_called_done(
     train.run(cfg)
     path = out / "learner_config.json"
     older = json.loads(path.read_text())
-    older["frames_per_update"] = 4
+    older["updates_per_episode"] = 4
     path.write_text(json.dumps(older, indent=2) + "\n")
     before = (out / "episodes.csv").read_bytes()
-    with pytest.raises(ConfigError, match=r"learner_config.json.*frames_per_update \(4 there, 8 now\)"):
+    with pytest.raises(ConfigError, match=r"learner_config.json.*updates_per_episode \(4 there, 16 now\)"):
         train.run(cfg)
     assert (out / "episodes.csv").read_bytes() == before  # nothing written over
