@@ -34,14 +34,15 @@ QUICK = TeamCalibrationSettings(
 )
 
 
-def _plant(tmp_path: Path, **mission):
+def plant_of(tmp_path: Path, fleet: str = "runner,runner", **mission):
+    """The TINY world (its mission's fields replaced by ``mission``) with ``fleet``."""
     from amarl_sim.plant import load_plant
 
     data = json.loads(json.dumps(TINY))
     data["mission"].update(mission)
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(data))
-    return load_plant(str(path), "runner,runner", progress=False)
+    return load_plant(str(path), fleet, progress=False)
 
 
 @pytest.fixture
@@ -54,7 +55,7 @@ def fresh_cache(tmp_path, monkeypatch):
 
 def test_statistics_bounds_and_provenance(tmp_path, fresh_cache) -> None:
     fresh_cache("one")
-    plant = _plant(tmp_path)
+    plant = plant_of(tmp_path)
     table, report = derive_abstraction(plant, QUICK, workers=1)
     cache = next(f for f in (tmp_path / "one" / "abstraction").glob("tiny_*.json")
                  if ".table_" not in f.name)
@@ -100,7 +101,7 @@ def test_the_derived_table_is_cached_beside_the_samples(tmp_path, fresh_cache,
     from amarl_sim.abstraction import derive
 
     fresh_cache("one")
-    plant = _plant(tmp_path)
+    plant = plant_of(tmp_path)
     table, report = derive_abstraction(plant, QUICK, workers=1)
     (derived,) = (tmp_path / "one" / "abstraction").glob("tiny_*.table_*.json")
     assert derive_abstraction(plant, QUICK, workers=1) == (table, report)
@@ -115,7 +116,7 @@ def test_the_derived_table_is_cached_beside_the_samples(tmp_path, fresh_cache,
 
 
 def test_the_samples_do_not_depend_on_the_worker_count(tmp_path, fresh_cache) -> None:
-    plant = _plant(tmp_path)
+    plant = plant_of(tmp_path)
     tables = []
     for name, workers in (("w1", 1), ("w2", 2)):
         fresh_cache(name)
@@ -127,7 +128,7 @@ def test_a_leg_that_always_fails_is_left_out(tmp_path, fresh_cache) -> None:
     # p2 is a 10 m drive from the dock and an 8 m one from p1, and a 2 s inspection: in a
     # 10.5 s option budget it never completes (p1, 3.3 m away, does).
     fresh_cache("fail")
-    plant = _plant(tmp_path, option_time_limit_s=10.5)
+    plant = plant_of(tmp_path, option_time_limit_s=10.5)
     table, report = derive_abstraction(plant, QUICK, workers=1)
     stats = report["statistics"]["legs"][leg_key("runner", "depot", "p2")]["success"]
     assert stats["failures"] >= 6 and stats["p"] == 0.0
@@ -147,13 +148,13 @@ def test_a_leg_that_always_fails_is_left_out(tmp_path, fresh_cache) -> None:
 def test_too_few_held_out_missions_is_a_named_error(tmp_path, fresh_cache) -> None:
     fresh_cache("few")
     with pytest.raises(ConfigError, match="holdout_missions"):
-        derive_abstraction(_plant(tmp_path), dataclasses.replace(QUICK, holdout_missions=1),
+        derive_abstraction(plant_of(tmp_path), dataclasses.replace(QUICK, holdout_missions=1),
                            workers=1)
 
 
 def test_noise_off_calibrates_the_deterministic_plant(tmp_path, fresh_cache) -> None:
     fresh_cache("off")
-    plant = _plant(tmp_path)
+    plant = plant_of(tmp_path)
     settings = TeamCalibrationSettings(
         min_samples=3, holdout_missions=4, batch_missions=2, round_batches=2, max_options=8,
         noise=False,
@@ -167,7 +168,7 @@ def test_coverage_samples_are_one_per_robot_entry_and_mission(tmp_path, fresh_ca
     # Two samples of one leg from one robot's mission share the mission's draws (rolling
     # resistance, battery capacity, source strengths): the bounds assume independent samples.
     fresh_cache("once")
-    plant = _plant(tmp_path)
+    plant = plant_of(tmp_path)
     derive_abstraction(plant, QUICK, workers=1)
     cache = next(f for f in Path(os.environ["AMARL_CACHE_DIR"], "abstraction").glob("tiny_*.json")
                  if ".table_" not in f.name)
@@ -195,7 +196,7 @@ def test_a_stopped_calibration_goes_on_to_the_same_samples(tmp_path, fresh_cache
                                                            workers) -> None:
     from amarl_sim.abstraction import team
 
-    plant = _plant(tmp_path)
+    plant = plant_of(tmp_path)
     fresh_cache("whole")
     whole = derive_abstraction(plant, QUICK, workers=1)
     run_job, jobs = team.run_job, []

@@ -9,8 +9,7 @@ import json
 from pathlib import Path
 
 import pytest
-import yaml
-from test_team_calibration import TINY
+from test_team_calibration import plant_of
 
 from amarl_sim.abstraction import derive, team
 from amarl_sim.abstraction.derive import TeamCalibrationSettings, derive_abstraction, model_figures
@@ -35,11 +34,7 @@ TARGETED = TeamCalibrationSettings(
 
 
 def _plant(tmp_path: Path):
-    from amarl_sim.plant import load_plant
-
-    path = tmp_path / "tiny.yaml"
-    path.write_text(yaml.safe_dump(TINY))
-    return load_plant(str(path), "runner,scutum", progress=False)
+    return plant_of(tmp_path, "runner,scutum")
 
 
 @pytest.fixture
