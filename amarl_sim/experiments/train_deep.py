@@ -176,9 +176,9 @@ def train_deep(cfg: Any, out: Path, plant: Any, env: PatrolEnv,
     from amarl_sim.learners.deep.config import settings_record
 
     settings = deep_settings(cfg)
-    check_same_learner_settings(out, settings_record(settings))
-    write_text_atomic(out / "learner_config.json",
-                      json.dumps(settings_record(settings), indent=2) + "\n")
+    record = settings_record(settings)
+    check_same_learner_settings(out, record)
+    write_text_atomic(out / "learner_config.json", json.dumps(record, indent=2) + "\n")
     configure_torch(cfg.seed)
     tenv = PatrolTorchEnv(env)
     agents = list(plant.fleet.robot_ids)

@@ -115,9 +115,9 @@ class DeepQmixConfig:
         mixing_embed_dim: the mixer's embedding size.
         buffer_frames: replay memory, in env steps.
         batch_size: frames per gradient step.
-        updates_per_episode: gradient steps after each episode (16: about four sampled
-            frames per frame collected, a Map B episode being some 230 frames; with 4, about
-            one, QMIX under the mask alone on Map B completed 135 of its last 150 missions
+        updates_per_episode: gradient steps after each episode (16: 4 to 8 sampled frames
+            per frame collected, a Map B episode being some 125 to 235 frames; with 4, one to
+            two, QMIX under the mask alone on Map B completed 135 of its last 150 missions
             against MAPPO's and IPPO's 150: docs/deep_marl.md, "QMIX's replay ratio").
         polyak_tau: soft target update rate.
         epsilon_start: exploration at the first episode (a random allowed action).
