@@ -333,6 +333,47 @@ def test_a_qmix_state_that_held_its_whole_memory_still_loads(learners, wrapped) 
                     ).load_state_dict(lrn.state_dict())
 
 
+def test_the_fast_qmix_step_is_torchrls_loss_and_target_update_bit_for_bit(wrapped) -> None:
+    # The step the runs take (no tensordicts between the tensor operations) against TorchRL's
+    # QMixerLoss, TD(0) and SoftUpdate on the same replay memory and the same draws: every
+    # loss, weight, target weight and Adam moment equal, episode after episode (a terminal
+    # frame, masks, SMDP discounts and the minibatch draw all in it).
+    import dataclasses
+
+    penv, env = wrapped
+    settings = dataclasses.replace(learner_config("qmix"), batch_size=16, updates_per_episode=5)
+    pair = []
+    for fast in (True, False):
+        torch.manual_seed(11)
+        lrn = DeepLearner("qmix", settings, _specs(penv), penv.possible_agents, 10)
+        lrn.fast_qmix = fast
+        pair.append(lrn)
+    fast, slow = pair
+    for episode in range(4):
+        fast.begin_episode(episode)
+        frames = fast.collect(env, seed=episode, battery_required_pct=0.0)
+        assert bool(frames["next", "terminated"].any())
+        for lrn in pair:
+            torch.manual_seed(100 + episode)
+            lrn.end_episode(frames.clone())
+        assert fast.updates == slow.updates
+        for (key, a), b in zip(fast.loss.state_dict().items(), slow.loss.state_dict().values(),
+                               strict=True):
+            assert (torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b), key
+        moments = [(fast.optimizers["loss"].state[p], slow.optimizers["loss"].state[q])
+                   for p, q in zip(fast.loss.parameters(), slow.loss.parameters(), strict=True)]
+        assert all(a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+                   for a, b in moments)
+    assert fast.updates >= 10
+    # and it learned: the weights moved from where both began
+    torch.manual_seed(11)
+    begun = DeepLearner("qmix", settings, _specs(penv), penv.possible_agents, 10)
+    assert not torch.equal(begun.loss.state_dict()["local_value_network_params.module.0.mlp."
+                                                   "params.0.weight"],
+                           fast.loss.state_dict()["local_value_network_params.module.0.mlp."
+                                                  "params.0.weight"])
+
+
 def test_steps_discount_by_their_simulated_seconds(learners, wrapped) -> None:
     penv, env = wrapped
     lrn = learners["mappo"]

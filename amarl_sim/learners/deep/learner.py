@@ -134,6 +134,127 @@ def _masked_action_check(td: TensorDictBase, who: str) -> None:
                            f"{mask.int().tolist()}")
 
 
+class _QmixStep:
+    """QMIX's gradient step computed as TorchRL's ``QMixerLoss`` (its TD(0) target from the
+    target networks, the masked max, ``QMixer``'s mixing, the L2 loss) and ``SoftUpdate``
+    compute it, on the same parameter tensors and with the same tensor operations in the same
+    order, but without the tensordicts between them (the copies, the parameter swaps into
+    each module, the nested look-ups): the loss, the gradients and the weights are those of
+    TorchRL's path bit for bit (tests/test_deep_marl.py steps both side by side), at about a
+    third of its time. The minibatch is drawn as the replay memory's ``RandomSampler`` draws
+    it (one ``torch.randint`` over the frames stored) and read from its storage's tensors.
+
+    Args:
+        loss: BenchMARL's ``QMixerLoss`` (its parameters, target parameters and mixer).
+        eps: ``SoftUpdate``'s decay (the target moves by ``1 - eps`` a step).
+    """
+
+    #: The replay memory's fields the step reads (the storage's keys).
+    FIELDS = {
+        "obs": (GROUP, "observation", "observation"),
+        "action": (GROUP, "action"),
+        "state": ("state",),
+        "next_obs": ("next", GROUP, "observation", "observation"),
+        "next_mask": ("next", GROUP, "action_mask"),
+        "next_state": ("next", "state"),
+        "reward": ("next", "reward"),
+        "terminated": ("next", "terminated"),
+        "steps": ("steps_to_next_obs",),
+    }
+
+    def __init__(self, loss: Any, eps: float) -> None:
+        self.weight = 1 - eps
+        net = loss.local_value_network[0].mlp._empty_net
+        kinds = [type(m) for m in net]
+        expected = [torch.nn.Linear, torch.nn.Tanh] * (len(net) // 2) + [torch.nn.Linear]
+        if kinds != expected:
+            raise TypeError(f"QMIX's agent network is {kinds}, the fast step knows "
+                            f"{expected} only")
+        self.layers = [str(i) for i in range(0, len(net), 2)]
+        mixer = loss.mixer_network.module
+        self.n_agents, self.embed_dim, self.state_dim = (mixer.n_agents, mixer.embed_dim,
+                                                         mixer.state_dim)
+        self.gamma = loss.value_estimator.gamma
+        if loss.value_estimator.average_rewards:
+            raise ValueError("the fast QMIX step does not standardise rewards")
+        self.online = self._weights(loss.local_value_network_params,
+                                    loss.mixer_network_params)
+        self.target = self._weights(loss.target_local_value_network_params,
+                                    loss.target_mixer_network_params)
+        self.pairs = [(t, o) for t, o in zip(self._leaves(self.target), self._leaves(self.online),
+                                             strict=True)]
+
+    def _weights(self, agent: TensorDictBase, mixer: TensorDictBase) -> dict[str, Any]:
+        mlp = agent["module", "0", "mlp", "params"]
+        mix = mixer["module"]
+        return {
+            "mlp": [(mlp[i, "weight"], mlp[i, "bias"]) for i in self.layers],
+            **{name: (mix[name, "weight"], mix[name, "bias"])
+               for name in ("hyper_w_1", "hyper_w_final", "hyper_b_1")},
+            "V": [(mix["V", i, "weight"], mix["V", i, "bias"]) for i in ("0", "2")],
+        }
+
+    @staticmethod
+    def _leaves(weights: dict[str, Any]) -> list[torch.Tensor]:
+        out: list[torch.Tensor] = []
+        for value in weights.values():
+            for pair in (value if isinstance(value, list) else [value]):
+                out.extend(pair)
+        return out
+
+    @staticmethod
+    def _mlp(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """TorchRL's ``MLP`` (``Linear``, ``Tanh``, ..., ``Linear``), shared by the agents."""
+        for k, (w, b) in enumerate(layers):
+            x = torch.nn.functional.linear(x, w, b)
+            if k < len(layers) - 1:
+                x = torch.tanh(x)
+        return x
+
+    def _mix(self, chosen: torch.Tensor, state: torch.Tensor,
+             weights: dict[str, Any]) -> torch.Tensor:
+        """``QMixer.mix``: [B, agents, 1] local values and [B, state] to [B, 1]."""
+        linear = torch.nn.functional.linear
+        bs = chosen.shape[:-2]
+        state = state.view(-1, self.state_dim)
+        chosen = chosen.view(-1, 1, self.n_agents)
+        w1 = torch.abs(linear(state, *weights["hyper_w_1"]))
+        b1 = linear(state, *weights["hyper_b_1"])
+        w1 = w1.view(-1, self.n_agents, self.embed_dim)
+        b1 = b1.view(-1, 1, self.embed_dim)
+        hidden = torch.nn.functional.elu(torch.bmm(chosen, w1) + b1)
+        w_final = torch.abs(linear(state, *weights["hyper_w_final"]))
+        w_final = w_final.view(-1, self.embed_dim, 1)
+        (v0w, v0b), (v2w, v2b) = weights["V"]
+        v = linear(torch.nn.functional.relu(linear(state, v0w, v0b)), v2w, v2b).view(-1, 1, 1)
+        return (torch.bmm(hidden, w_final) + v).view(*bs, 1)
+
+    def loss(self, storage: TensorDictBase, batch_size: int) -> torch.Tensor:
+        """One minibatch's loss (with its graph), drawn from the first ``len(storage)`` frames
+        of the replay memory's storage."""
+        index = torch.randint(0, len(storage), (batch_size,))
+        data = storage._storage
+        f = {name: data.get(key)[index] for name, key in self.FIELDS.items()}
+        q = self._mlp(f["obs"], self.online["mlp"])
+        local = torch.gather(q, -1, index=f["action"].unsqueeze(-1))
+        predicted = self._mix(local, f["state"], self.online).squeeze(-1)
+        with torch.no_grad():
+            q_next = self._mlp(f["next_obs"], self.target["mlp"])
+            q_next = torch.where(f["next_mask"], q_next, torch.finfo(q_next.dtype).min)
+            chosen = q_next.gather(-1, torch.argmax(q_next, dim=-1).unsqueeze(-1))
+            next_value = self._mix(chosen, f["next_state"], self.target)
+            reward = f["reward"]
+            gamma = self.gamma ** f["steps"].view_as(reward)
+            not_terminated = (~f["terminated"]).int()
+            target = (reward + gamma * not_terminated * next_value).squeeze(-1)
+        return torch.nn.functional.mse_loss(predicted, target, reduction="none").mean()
+
+    def update_target(self) -> None:
+        """``SoftUpdate.step``: every target weight moves ``1 - eps`` of the way to its own."""
+        for target, online in self.pairs:
+            target.data.lerp_(online.data, self.weight)
+
+
 class DeepLearner:
     """One deep learner being trained: BenchMARL's algorithm, its optimisers and what it has
     collected (the on-policy episodes since the last update, or QMIX's replay memory).
@@ -180,6 +301,10 @@ class DeepLearner:
         #: Resumed from a checkpoint that held the whole memory: it goes on so to its end.
         self._whole_buffer = False
         self.updates = 0
+        #: QMIX's gradient step without TorchRL's tensordict overhead (:class:`_QmixStep`,
+        #: the same numbers); False: TorchRL's ``QMixerLoss`` and ``SoftUpdate`` themselves.
+        self.fast_qmix = True
+        self._qmix: _QmixStep | None = None
 
     # -- acting -----------------------------------------------------------------------------
 
@@ -228,10 +353,17 @@ class DeepLearner:
         keep = episode.exclude("info", (GROUP, "info"), ("next", GROUP, "info"))
         return self.algorithm.process_batch(GROUP, keep)
 
-    def _gradient_step(self, batch: TensorDictBase) -> None:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=_DEPRECATED)
-            losses = self.algorithm.process_loss_vals(GROUP, self.loss(batch))
+    def _gradient_step(self, batch: TensorDictBase | None) -> None:
+        """One step of every optimiser on ``batch``'s losses; None: QMIX's minibatch drawn
+        from the replay memory and its loss computed by :class:`_QmixStep`."""
+        if batch is None:
+            if self._qmix is None:
+                self._qmix = _QmixStep(self.loss, self.target_updater.eps)
+            losses = {"loss": self._qmix.loss(self.buffer.storage, self.settings.batch_size)}
+        else:
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=_DEPRECATED)
+                losses = self.algorithm.process_loss_vals(GROUP, self.loss(batch))
         for key, value in losses.items():
             optimizer = self.optimizers.get(key)
             if optimizer is None:
@@ -241,7 +373,9 @@ class DeepLearner:
             torch.nn.utils.clip_grad_norm_(params, self.settings.clip_grad_norm)
             optimizer.step()
             optimizer.zero_grad()
-        if self.target_updater is not None:
+        if batch is None:
+            self._qmix.update_target()
+        elif self.target_updater is not None:
             self.target_updater.step()
         self.updates += 1
 
@@ -266,7 +400,7 @@ class DeepLearner:
         if len(self.buffer) < s.batch_size:
             return
         for _ in range(s.updates_per_episode):
-            self._gradient_step(self.buffer.sample())
+            self._gradient_step(None if self.fast_qmix else self.buffer.sample())
 
     # -- state ------------------------------------------------------------------------------
 
@@ -296,6 +430,7 @@ class DeepLearner:
         """A :meth:`state_dict`, with QMIX's replay memory rebuilt from ``memory`` (the
         episodes' frames in the order they went in: the same storage, the same samples)."""
         self.loss.load_state_dict(state["loss"])
+        self._qmix = None  # built again on the loaded tensors
         for k, o in self.optimizers.items():
             o.load_state_dict(state["optimizers"][k])
         self.pending = list(state["pending"])
