@@ -28,6 +28,7 @@ def synthesise(
     noise: bool = True,
     progress: bool = True,
     calibration: str = "full",
+    near_legs: int = 0,
 ) -> SynthesisResult:
     """Stages two and three on a plant: derive its abstraction (the team calibrated in the
     noisy plant, bounds at ``confidence``, cached), let Storm synthesise, select a safe policy
@@ -51,6 +52,10 @@ def synthesise(
             pass over all, then only the entries of the allocation it chooses, by this
             ``encoding`` and ``select``, to the full samples; the rest stay provisional and
             no claim rests on them). ``amarl synth --calibration targeted``.
+        near_legs: the targeted calibration's first pass drives only the legs between each
+            place and its ``near_legs`` nearest places, and the dock's; the others are priced
+            from the path model and driven only if an allocation chosen uses them (0: every
+            leg; ``TeamCalibrationSettings.near_legs``, ``amarl synth --near-legs``).
 
     Returns:
         The result: ``result.allocation`` (``None`` when no policy meets the map's limits:
@@ -62,9 +67,11 @@ def synthesise(
 
     if calibration == "targeted":
         settings = TeamCalibrationSettings(confidence=confidence, noise=noise, mode="targeted",
-                                           target_encoding=encoding, target_select=select)
+                                           target_encoding=encoding, target_select=select,
+                                           near_legs=near_legs)
     else:
-        settings = TeamCalibrationSettings(confidence=confidence, noise=noise, mode=calibration)
+        settings = TeamCalibrationSettings(confidence=confidence, noise=noise, mode=calibration,
+                                           near_legs=near_legs)
     return synthesise_plant(
         plant, out, select=select, encoding=encoding, calibration=settings, progress=progress
     )

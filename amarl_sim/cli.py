@@ -182,6 +182,11 @@ def cmd_synth(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
     from amarl_sim.experiments.synth import synthesise_plant, validate_allocation
     from amarl_sim.plant import load_plant
 
+    if args.near_legs and args.calibration != "targeted":  # before any planning
+        raise ConfigError("amarl synth", "--near-legs", f"{args.near_legs} given with "
+                          f"--calibration {args.calibration}: only the targeted calibration "
+                          "drives a first pass of near legs", "add --calibration targeted, or "
+                          "drop --near-legs")
     plant = load_plant(_plant_files(args, files))
     out = Path(args.out or f"runs/synth_{plant.world.name.lower()}")
     noise = args.noise
@@ -190,7 +195,7 @@ def cmd_synth(args: argparse.Namespace, files: PlantFiles | None = None) -> int:
     elif args.calibration == "targeted":
         calibration = TeamCalibrationSettings(
             confidence=args.confidence, noise=noise, mode="targeted",
-            target_encoding=args.encoding, target_select=args.select,
+            target_encoding=args.encoding, target_select=args.select, near_legs=args.near_legs,
         )
     else:
         calibration = TeamCalibrationSettings(confidence=args.confidence, noise=noise)
@@ -621,6 +626,12 @@ def build_parser() -> argparse.ArgumentParser:
         "every leg and inspection sampled a little first and only those the chosen "
         "allocation can use to the full samples (the others provisional: no claim rests on "
         "them); solo: one robot alone, means (a reference)",
+    )
+    s.add_argument(
+        "--near-legs", type=int, default=0, metavar="K",
+        help="with --calibration targeted: its first pass drives only the legs between each "
+        "place and its K nearest places, and the dock's; the others are priced from the path "
+        "model and driven only if an allocation chosen uses them (0: every leg)",
     )
     s.add_argument("--workers", type=int, default=None,
                    help="processes for the team calibration (default: every core)")

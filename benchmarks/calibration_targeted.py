@@ -1,19 +1,24 @@
-"""The team calibration's two modes side by side: full (every leg and inspection to the full
-samples) and targeted (a first pass over all, then the chosen allocation's entries to the full
-samples), cold, one map after the other in one sitting.
+"""The team calibration's modes side by side: full (every leg and inspection to the full
+samples), targeted (a first pass over all, then the chosen allocation's entries to the full
+samples) and near (the targeted mode whose first pass drives only each place's legs to its
+``--near-legs`` nearest places and the dock's; the others priced from the path model until an
+allocation chosen uses them), cold, one map after the other in one sitting.
 
 For each map: the option paths come from ``--paths-from`` (a cache folder whose ``paths`` and
 ``clearance`` are copied into a scratch cache, so that only the calibration is cold) or are
 planned first; then each mode's calibration runs cold on ``--workers`` processes and
-``amarl synth``'s library call reads its table and synthesises. CPU time counts this process
-and every child it waited for (the calibration's workers, Storm's child processes): the
-targeted mode's syntheses during its calibration are in its figure.
+``amarl synth``'s library call reads its table and synthesises (Map E's by the compositional
+method). CPU time counts this process and every child it waited for (the calibration's
+workers, Storm's child processes): the targeted modes' syntheses during their calibration are
+in their figure.
 
-    python benchmarks/calibration_targeted.py [--maps C,B] [--workers 2] [--paths-from DIR]
+    python benchmarks/calibration_targeted.py [--maps C,B] [--modes full,targeted]
+        [--near-legs 3] [--workers 2] [--paths-from DIR] [--out STEM]
 
-Writes ``benchmarks/results/calibration_targeted.md`` and ``.json``. Target (issue 31): Map E's
-cold team calibration within 4 times Map B's; here, what the targeted mode saves on Maps C and
-B and an estimate for Map E from its entry counts.
+Writes ``benchmarks/results/calibration_targeted.md`` and ``.json`` (``--out``). Target
+(issue 31): Map E's cold team calibration within 4 times Map B's, both made in the run
+(``--maps B,E --modes full,near`` runs Map B's full and Map E's near calibration; Map E's
+full one is an hour of CPU) and an estimate for Map E from its entry counts.
 """
 
 from __future__ import annotations
@@ -35,8 +40,16 @@ from benchmarks._common import cpu_model  # noqa: E402
 from benchmarks.speed import code_state  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
-FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum"}
-MODES = ("full", "targeted")
+FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum",
+          "E": "runner,runner,runner,runner,scutum,scutum"}
+#: The synthesis each map's calibration chooses with and its allocation is made by (Map E's
+#: six robots and 24 points need the compositional one: docs/scale.md).
+ENCODINGS = {"E": "compositional"}
+#: full: every entry to the full samples; targeted: a first pass over every entry, then the
+#: chosen allocation's to the full samples; near: the targeted mode whose first pass drives
+#: only each place's legs to its ``--near-legs`` nearest places and the dock's, the others
+#: priced from the path model until an allocation chosen uses them.
+MODES = ("full", "targeted", "near")
 
 
 def cpu_s() -> float:
@@ -52,20 +65,24 @@ def tries(samples: dict) -> int:
     return legs + sum(len(e["e"]) for e in samples["dwell"].values())
 
 
-def measure(name: str, mode: str, workers: int, cache: Path) -> dict:
+def measure(name: str, mode: str, workers: int, cache: Path, near_legs: int) -> dict:
     from amarl_sim.abstraction.derive import TeamCalibrationSettings, derive_abstraction
     from amarl_sim.experiments.synth import synthesise_plant
     from amarl_sim.plant import load_plant
     from amarl_sim.synthesis.targeted import allocation_chooser
 
     plant = load_plant(name, FLEETS[name], progress=False)
-    settings = TeamCalibrationSettings(mode=mode)
+    encoding = ENCODINGS.get(name, "allocation")
+    settings = (TeamCalibrationSettings() if mode == "full" else
+                TeamCalibrationSettings(mode="targeted", target_encoding=encoding,
+                                        near_legs=near_legs if mode == "near" else 0))
     load = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), cpu_s()
     table, report = derive_abstraction(plant, settings, workers=workers, chooser=allocation_chooser)
     wall, cpu = time.perf_counter() - t0, cpu_s() - c0
     t0 = time.perf_counter()
-    result = synthesise_plant(plant, None, calibration=settings, workers=workers)
+    result = synthesise_plant(plant, None, calibration=settings, workers=workers,
+                              encoding=encoding)
     synth_s = time.perf_counter() - t0
     (raw,) = [f for f in (cache / "abstraction").glob(f"{name}_*.json")
               if ".table_" not in f.name and ".partial" not in f.name
@@ -91,7 +108,7 @@ def measure(name: str, mode: str, workers: int, cache: Path) -> dict:
         "requires_shield": alloc.requires_shield if alloc else None,
         "claim": alloc.claim.get("sentence") if alloc else result.infeasibility.describe(),
     }
-    if mode == "targeted":
+    if mode != "full":
         rec = prov["targeted"]
         out["targeted"] = {
             "iterations": len(rec["iterations"]),
@@ -102,6 +119,9 @@ def measure(name: str, mode: str, workers: int, cache: Path) -> dict:
             "full_entries": len(rec["full"]["legs"]) + len(rec["full"]["dwell"]),
             "provisional_entries": len(rec["provisional"]["legs"])
             + len(rec["provisional"]["dwell"]),
+            "near_legs": rec.get("near_legs", 0),
+            "first_pass_legs": rec.get("first_pass_legs"),
+            "never_driven": rec.get("never_driven", 0),
         }
     return out
 
@@ -160,13 +180,25 @@ def render(res: dict) -> str:
         risk = f"{m['team_risk']:.4f}" if m["team_risk"] is not None else "-"
         lines.append(f"| {m['map']} | {m['mode']} | {alloc} | {risk} | {left} | {energy}; "
                      f"{f['risk']:.3f} | {m['claim']} |")
-    lines += ["", "| map | targeted / full CPU | same allocation | team risk, targeted - full |",
-              "|---|---|---|---|"]
+    lines += ["", "| map | mode | CPU / the full mode's | same allocation | team risk, "
+              "mode - full |", "|---|---|---|---|---|"]
     for c in res["compare"]:
         d = c["team_risk_difference"]
         same = "yes" if c["same_allocation"] else "no"
         diff = f"{d:+.4f}" if d is not None else "-"
-        lines.append(f"| {c['map']} | {c['cpu_ratio']:.2f} | {same} | {diff} |")
+        lines.append(f"| {c['map']} | {c.get('mode', 'targeted')} | {c['cpu_ratio']:.2f} | "
+                     f"{same} | {diff} |")
+    near = [m for m in res["runs"] if (m.get("targeted") or {}).get("near_legs")]
+    for m in near:
+        t = m["targeted"]
+        lines += ["", f"Map {m['map']}, near mode ({t['near_legs']} nearest places): the first "
+                  f"pass drove {t['first_pass_legs']} legs of the table's types; "
+                  f"{t['never_driven']} legs were never driven (priced from the path model "
+                  "while choosing, absent from the table)."]
+    if res.get("against_map_b_full"):
+        lines += ["", "Against Map B's full calibration in this run (issue 31: Map E's within 4 "
+                  "times): " + ", ".join(f"{a['map']} {a['mode']} {a['ratio']:.2f}"
+                                         for a in res["against_map_b_full"]) + "."]
     e = res["map_e_estimate"]
     lines += [
         "",
@@ -182,6 +214,10 @@ def render(res: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", default="C,B")
+    ap.add_argument("--modes", default="full,targeted",
+                    help=f"which of {', '.join(MODES)} to run on each map, in order")
+    ap.add_argument("--near-legs", type=int, default=3,
+                    help="the near mode's nearest places per place (near_legs)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=str(RESULTS / "calibration_targeted"))
     ap.add_argument("--paths-from", default=None,
@@ -194,32 +230,45 @@ def main() -> None:
     if args.render:
         stem.with_suffix(".md").write_text(render(json.loads(stem.with_suffix(".json").read_text())))
         return
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    unknown = sorted(set(modes) - set(MODES))
+    if unknown:
+        ap.error(f"--modes: {', '.join(unknown)} not among {', '.join(MODES)}")
     runs = []
     with tempfile.TemporaryDirectory(prefix="amarl_cal_targeted_") as tmp:
         for name in args.maps.split(","):
-            for mode in MODES:
+            for mode in modes:
                 cache = Path(tmp) / f"{name}_{mode}"
                 if args.paths_from:
                     for part in ("paths", "clearance"):
                         if (Path(args.paths_from) / part).is_dir():
                             shutil.copytree(Path(args.paths_from) / part, cache / part)
                 os.environ["AMARL_CACHE_DIR"] = str(cache)
-                runs.append(measure(name, mode, args.workers, cache))
+                runs.append(measure(name, mode, args.workers, cache, args.near_legs))
                 print(json.dumps(runs[-1], indent=1), flush=True)
     compare = []
-    for name in args.maps.split(","):
-        full, tgt = (next(r for r in runs if r["map"] == name and r["mode"] == m) for m in MODES)
+    for tgt in runs:
+        full = next((r for r in runs if r["map"] == tgt["map"] and r["mode"] == "full"), None)
+        if tgt["mode"] == "full" or full is None:
+            continue
         compare.append({
-            "map": name, "cpu_ratio": tgt["calibration_cpu_s"] / full["calibration_cpu_s"],
+            "map": tgt["map"], "mode": tgt["mode"],
+            "cpu_ratio": tgt["calibration_cpu_s"] / full["calibration_cpu_s"],
             "same_allocation": tgt["allocation"] == full["allocation"],
             "team_risk_difference": (tgt["team_risk"] - full["team_risk"]
                                      if tgt["team_risk"] is not None
                                      and full["team_risk"] is not None else None),
             "same_claim": tgt["claim"] == full["claim"],
         })
+    # Issue 31's target: each calibration's CPU against Map B's full one, made in this run.
+    b_full = next((r for r in runs if r["map"] == "B" and r["mode"] == "full"), None)
+    against_b = [{"map": r["map"], "mode": r["mode"],
+                  "ratio": r["calibration_cpu_s"] / b_full["calibration_cpu_s"]}
+                 for r in runs if b_full is not None and r is not b_full]
     res = {"command": "python benchmarks/calibration_targeted.py " + " ".join(sys.argv[1:]),
            "code": code_state(), "cpu": cpu_model(), "workers": args.workers, "runs": runs,
-           "compare": compare, "map_e_estimate": map_e_estimate()}
+           "compare": compare, "against_map_b_full": against_b,
+           "map_e_estimate": map_e_estimate()}
     stem.with_suffix(".md").write_text(render(res))
     stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
     print(render(res))

@@ -294,3 +294,129 @@ def test_a_targeted_calibration_without_the_synthesis_choice_is_refused(tmp_path
     cache("no_chooser")
     with pytest.raises(ValueError, match="pass chooser=amarl_sim.synthesis.targeted"):
         derive_abstraction(_plant(tmp_path), TARGETED, workers=1)
+
+
+# -- a first pass of near legs (near_legs) ----------------------------------------------------
+
+
+def test_the_first_pass_of_near_legs_is_the_dock_s_and_each_place_s_nearest(plant_c) -> None:
+    model = model_figures(plant_c)
+    names = list(plant_c.world.locations)
+    every = team.entries(["runner"], names)[0]
+    assert team.first_pass_legs(["runner"], names, model, 0) == every
+    near = team.first_pass_legs(["runner"], names, model, 1)
+    assert near < every
+    for p in plant_c.world.point_names:  # every dock leg, both ways
+        assert {team.leg_key("runner", DEPOT, p), team.leg_key("runner", p, DEPOT)} <= near
+    for a in names:  # each place's nearest other place, both ways
+        nearest = min((x for x in names if x != a),
+                      key=lambda x: (model[team.leg_key("runner", a, x)]["length_m"], x))
+        assert {team.leg_key("runner", a, nearest), team.leg_key("runner", nearest, a)} <= near
+    # anything else only as the nearest of its other end
+    for key in near - {team.leg_key("runner", a, b) for a in names for b in names
+                       if DEPOT in (a, b) and a != b}:
+        a, b = key.split(":")[1].split(">")
+        firsts = {min((x for x in names if x != y),
+                      key=lambda x, y=y: (model[team.leg_key("runner", y, x)]["length_m"], x))
+                  for y in (a, b)}
+        assert a in firsts or b in firsts, key
+
+
+def test_a_leg_not_driven_is_priced_from_the_path_model_at_the_worst_driven_ratio() -> None:
+    def stat(mean, n=10, ucb=True, failures=0):
+        q = {"n": n, "mean": mean, "std": 0.1, "ucb": mean * 1.2 if ucb else None}
+        return {"energy_pct": q, "risk": dict(q), "duration_s": dict(q),
+                "success": {"n": n + failures, "failures": failures, "cut_short": 0,
+                            "p": n / (n + failures) if n + failures else 0.0, "lcb": 0.5,
+                            "reasons": []}}
+
+    model = {k: {"energy_pct": 2.0, "risk": 0.01, "duration_s": 20.0} for k in
+             ("runner:a>b", "runner:b>a", "runner:a>c", "runner:c>a", "runner:b>c")}
+    stats = {"legs": {"runner:a>b": stat(3.0), "runner:b>a": stat(2.4),
+                      "runner:a>c": stat(1.0, n=1, ucb=False),  # too few for a bound
+                      "runner:c>a": stat(1.0, n=0, ucb=False, failures=3)},  # failed there
+             "dwell": {}}
+    priced, record = team.priced_statistics(stats, model, model)
+    assert priced["legs"]["runner:a>b"] is stats["legs"]["runner:a>b"]  # measured: as it is
+    assert priced["legs"]["runner:c>a"] is stats["legs"]["runner:c>a"]  # failed: as it is
+    for key in ("runner:a>c", "runner:b>c"):  # none, or no bound: the model x 3.0 / 2.0
+        e = priced["legs"][key]["energy_pct"]
+        assert e["mean"] == pytest.approx(3.0) and e["ucb"] == e["mean"] and e["n"] == 0
+        assert priced["legs"][key]["success"]["p"] == 1.0
+    assert record["runner"]["legs"] == ["runner:a>c", "runner:b>c"]
+    assert record["runner"]["ratios"]["energy_pct"] == pytest.approx(1.5)
+    assert "runner:b>c" not in stats["legs"]  # the statistics given are not changed
+
+
+NEAR = TeamCalibrationSettings(
+    min_samples=8, first_samples=3, holdout_missions=6, batch_missions=1, round_batches=2,
+    max_options=20, mode="targeted", near_legs=1,
+)
+
+
+def test_a_near_first_pass_calibrates_the_chosen_allocation_on_map_c(plant_c, cache) -> None:
+    folder = cache("near")
+    table, _ = derive_abstraction(plant_c, NEAR, workers=1, chooser=allocation_chooser)
+    (raw,) = [f for f in (folder / "abstraction").glob("C_*.json")
+              if ".table_" not in f.name and ".partial" not in f.name]
+    samples = json.loads(raw.read_text())
+    rec = table.provenance["targeted"]
+    names = list(plant_c.world.locations)
+    first = team.first_pass_legs(["runner"], names, model_figures(plant_c), 1)
+    assert rec["near_legs"] == 1 and rec["first_pass_legs"] == len(first) < 20
+    for key in first:  # the first pass drove its legs
+        assert _tries(samples, key) >= 3, key
+    for mission in samples["holdout"]:  # the held-out robots kept to the first pass's legs
+        for robot in mission["robots"].values():
+            for origin, target, *_ in robot["options"]:
+                if origin != target:
+                    assert team.leg_key(robot["type"], origin, target) in first
+    chosen = {rid: (r["type"], r["points"]) for rid, r in rec["allocation"].items()}
+    want_legs, want_dwell = allocation_entries(chosen.values())
+    for key in want_legs | want_dwell:  # the allocation's entries all to the full samples
+        assert _tries(samples, key) >= 8, key
+    require_calibrated(table, chosen.values(), "map C")
+    # A leg outside the first pass and the allocations chosen is in the table only as far as
+    # the traffic drove it, and provisional unless it reached the full samples.
+    provisional = set(rec["provisional"]["legs"])
+    for key in team.entries(["runner"], names)[0] - first - want_legs:
+        assert (key in provisional) == (_tries(samples, key) < 8), key
+
+
+def test_near_legs_is_the_targeted_mode_s_and_part_of_its_key(plant_c) -> None:
+    targeted = TeamCalibrationSettings(mode="targeted")
+    near = dataclasses.replace(targeted, near_legs=3)
+    assert "near_legs" not in targeted.record()  # the targeted mode's keys as before
+    assert near.record()["near_legs"] == 3
+    assert derive._cache_key(plant_c, near) != derive._cache_key(plant_c, targeted)
+    with pytest.raises(ValueError, match="near_legs 3 needs mode 'targeted'"):
+        TeamCalibrationSettings(near_legs=3)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="near_legs must be a whole number"):
+            TeamCalibrationSettings(mode="targeted", near_legs=bad)
+
+
+def test_synth_takes_near_legs_with_the_targeted_calibration_only(plant_c, monkeypatch) -> None:
+    import amarl_sim.experiments.synth as synth_module
+    from amarl_sim import api, cli
+
+    seen = []
+
+    def stub(plant, out, calibration=None, **_):
+        seen.append(calibration)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(synth_module, "synthesise_plant", stub)
+    monkeypatch.setattr("amarl_sim.plant.load_plant", lambda *a, **k: plant_c)
+    args = cli.build_parser().parse_args(["synth", "C", "--calibration", "targeted",
+                                          "--near-legs", "4"])
+    with pytest.raises(KeyboardInterrupt):
+        cli.cmd_synth(args)
+    assert seen[-1] == TeamCalibrationSettings(mode="targeted", near_legs=4)
+    args = cli.build_parser().parse_args(["synth", "C", "--near-legs", "4"])
+    with pytest.raises(ConfigError, match="--near-legs") as err:
+        cli.cmd_synth(args)
+    assert "--calibration targeted" in err.value.fix
+    with pytest.raises(KeyboardInterrupt):
+        api.synthesise(plant_c, calibration="targeted", near_legs=2)
+    assert seen[-1] == TeamCalibrationSettings(mode="targeted", near_legs=2)

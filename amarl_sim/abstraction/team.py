@@ -131,6 +131,12 @@ class TeamCalibrationSettings:
         target_encoding: the synthesis encoding the targeted mode chooses allocations with
             (the run's own: ``amarl synth --encoding``).
         target_select: the selection rule it chooses them with (``amarl synth --select``).
+        near_legs: the targeted mode's first pass drives, per robot type, only the legs
+            between each place and its ``near_legs`` nearest places (by the path model's
+            length, both ways) and every dock leg; the other legs are priced for the choice
+            from the path model (:func:`priced_statistics`) and driven only when an
+            allocation chosen can use them, and the held-out missions keep to the legs the
+            first pass drives. 0: every leg in the first pass.
     """
 
     confidence: float = 0.95
@@ -150,6 +156,7 @@ class TeamCalibrationSettings:
     first_samples: int = 10
     target_encoding: str = "allocation"
     target_select: str = "min-risk"
+    near_legs: int = 0
 
     def __post_init__(self) -> None:
         if not 0.5 <= self.confidence < 1.0:
@@ -164,6 +171,14 @@ class TeamCalibrationSettings:
         if self.first_samples < 2:
             raise ValueError(f"first_samples must be >= 2 (a mean and a spread), got "
                              f"{self.first_samples!r}")
+        if isinstance(self.near_legs, bool) or not isinstance(self.near_legs, int) \
+                or self.near_legs < 0:
+            raise ValueError(f"near_legs must be a whole number >= 0 (0: every leg in the "
+                             f"first pass), got {self.near_legs!r}")
+        if self.near_legs and self.mode != "targeted":
+            raise ValueError(f"near_legs {self.near_legs} needs mode 'targeted' (the full "
+                             "mode drives every leg to the full samples): drop near_legs, or "
+                             "calibrate with mode 'targeted'")
 
     @property
     def samples_needed(self) -> int:
@@ -179,17 +194,19 @@ class TeamCalibrationSettings:
     def record(self) -> dict[str, Any]:
         """The settings as plain data, for cache keys and reports. The full mode's record is
         that of the settings before the targeted mode existed (the same keys, the same cached
-        entries); the targeted mode's adds its four fields."""
+        entries); the targeted mode's adds its four fields, and ``near_legs`` where set."""
         data = asdict(self)
         if self.mode == "full":
             for name in _TARGETED_FIELDS:
                 del data[name]
+        elif not self.near_legs:
+            del data["near_legs"]
         return data
 
 
 #: The team calibration's modes (:class:`TeamCalibrationSettings`'s ``mode``).
 CALIBRATION_MODES = ("full", "targeted")
-_TARGETED_FIELDS = ("mode", "first_samples", "target_encoding", "target_select")
+_TARGETED_FIELDS = ("mode", "first_samples", "target_encoding", "target_select", "near_legs")
 
 
 @dataclass(frozen=True)
@@ -200,6 +217,10 @@ class _Job:
     need: Mapping[str, int] = field(default_factory=dict)  # entry key -> samples still short
     failing: frozenset[str] = frozenset()  # legs tried enough that never completed
     served: Mapping[str, tuple[str, ...]] = field(default_factory=dict)  # point -> robot ids
+    #: The legs a held-out robot may drive (empty: any): the first pass's, where it drove only
+    #: the near legs (``near_legs``), so that every option of a held-out mission is priced by
+    #: an entry with samples.
+    allowed: frozenset[str] = frozenset()
 
 
 def leg_key(rtype: str, origin: str, target: str) -> str:
@@ -244,6 +265,27 @@ class _Predictor:
             home_e, home_r = self.visit(rtype, target, DEPOT)
             e, r = e + home_e, r + home_r
         return used + self.margin * e <= caps[0] and risk + self.margin * r <= caps[1]
+
+
+def first_pass_legs(types: Iterable[str], names: Sequence[str],
+                    model: Mapping[str, Mapping[str, float]], near: int) -> set[str]:
+    """The legs a targeted first pass of ``near`` nearest places drives: per type, every dock
+    leg (both ways) and the legs between each place and its ``near`` nearest others by the
+    path model's length (both ways; ties by name); ``near`` 0: every leg."""
+    legs = entries(types, names)[0]
+    if not near:
+        return legs
+    out: set[str] = set()
+    for t in types:
+        for a in names:
+            if a != DEPOT:
+                out |= {leg_key(t, DEPOT, a), leg_key(t, a, DEPOT)}
+            others = sorted((x for x in names if x != a),
+                            key=lambda x: (model.get(leg_key(t, a, x), {}).get("length_m",
+                                                                                 math.inf), x))
+            for b in others[:near]:
+                out |= {leg_key(t, a, b), leg_key(t, b, a)}
+    return out & legs
 
 
 def entries(types: Iterable[str], names: Sequence[str]) -> tuple[set[str], set[str]]:
@@ -324,7 +366,8 @@ def run_job(plant: Any, settings: TeamCalibrationSettings, model: Mapping[str, A
                 _coverage_mission(ms, plant, settings, rng, dict(job.need), job.failing,
                                   recorder)
             else:
-                holdout.append(_holdout_mission(ms, plant, settings, pred, rng, seed, job.served))
+                holdout.append(_holdout_mission(ms, plant, settings, pred, rng, seed, job.served,
+                                                job.allowed))
             sim_time += ms.time_s
     finally:
         sim.close()
@@ -414,9 +457,12 @@ def _coverage_mission(ms, plant, settings, rng, need, failing, recorder) -> None
 
 
 def _holdout_mission(ms, plant, settings, pred, rng, seed: int,
-                     served: Mapping[str, Sequence[str]]) -> dict[str, Any]:
+                     served: Mapping[str, Sequence[str]],
+                     allowed: frozenset[str] = frozenset()) -> dict[str, Any]:
     """An exploring AMARL team: each point dealt to a robot whose type the coverage missions
-    showed can serve it, visits in a random order, returns at random."""
+    showed can serve it, visits in a random order, returns at random; with ``allowed``, a
+    robot goes on only to the first of its visits left that an allowed leg leads to, and home
+    when none does (every dock leg is allowed)."""
     from amarl_sim.sim.mission import Phase
 
     ids = list(plant.fleet.robot_ids)
@@ -443,6 +489,8 @@ def _holdout_mission(ms, plant, settings, pred, rng, seed: int,
         if here != DEPOT and rng.random() < settings.return_prob:
             return DEPOT
         order = [p for p in queue[rid] if p != here]
+        if allowed and here != DEPOT:
+            order = [p for p in order if leg_key(t, here, p) in allowed]
         if not order:
             return DEPOT
         nxt = order[0]
@@ -606,6 +654,10 @@ def calibrate_team(
     names = list(plant.world.locations)
     types = sorted({t.name for t in plant.fleet.types})
     legs, dwell = entries(types, names)
+    # The first pass's legs: all, or with near_legs the near ones and the dock's.
+    near = settings.near_legs if settings.mode == "targeted" else 0
+    first_legs = first_pass_legs(types, names, model, near)
+    allowed = frozenset(first_legs) if near else frozenset()
     n = settings.samples_needed
     samples: dict[str, Any] = {"legs": {}, "dwell": {}, "holdout": [], "sim_time_s": 0.0,
                                "missions": {"coverage": 0, "holdout": 0}, "repeats": 0}
@@ -694,7 +746,7 @@ def calibrate_team(
         served_for_holdout = {p: tuple(ids) for p, ids in served.items()}
         return [
             _Job("holdout", b, min(per_batch, settings.holdout_missions - b * per_batch),
-                 served=served_for_holdout)
+                 served=served_for_holdout, allowed=allowed)
             for b in range(math.ceil(settings.holdout_missions / per_batch))
             if b not in holdout_done  # kept by an interrupted calibration
         ]
@@ -749,7 +801,7 @@ def calibrate_team(
             return need
 
         if not targeted.get("holdout_merged"):
-            need = cover(legs, dwell, first)
+            need = cover(first_legs, dwell, first)
             if not started:  # some point is not served by every robot: as the coverage left it
                 holdout_todo, started = holdout_jobs(_served(samples, plant)), True
                 keep()
@@ -798,6 +850,10 @@ def calibrate_team(
     )
     if settings.mode == "targeted":
         samples["targeted"] = _targeted_record(samples, targeted, legs, dwell, n, first)
+        if near:
+            samples["targeted"].update(near_legs=near, first_pass_legs=len(first_legs),
+                                       never_driven=sum(1 for k in legs
+                                                        if k not in samples["legs"]))
     return samples
 
 
@@ -915,6 +971,48 @@ def entry_statistics(samples: Mapping[str, Any], confidence: float) -> dict[str,
                 }
             out[kind][key] = rec
     return out
+
+
+def priced_statistics(statistics: Mapping[str, Any], model: Mapping[str, Mapping[str, float]],
+                      legs: Iterable[str]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``statistics`` with every leg of ``legs`` that it lacks, or has too few samples to
+    bound (and never failed), priced from the path model, for choosing an allocation (never
+    for a claim): each quantity the model's prediction times the largest ratio of measured
+    mean to prediction over the type's legs with a bound (so that a leg not driven costs at
+    least what the model's worst-predicted driven leg would suggest), success 1. Returns the
+    statistics and, per type, the ratios used and the legs priced."""
+    out = {"legs": dict(statistics["legs"]), "dwell": dict(statistics["dwell"])}
+    quantities = ("energy_pct", "risk", "duration_s")
+    ratios: dict[str, dict[str, float]] = {}
+    for key, rec in statistics["legs"].items():
+        pred = model.get(key)
+        if pred is None or rec["energy_pct"]["ucb"] is None:
+            continue
+        mine = ratios.setdefault(key.split(":")[0], dict.fromkeys(quantities, 1.0))
+        for q in quantities:
+            if pred[q] > 1e-12 and rec[q]["n"]:
+                mine[q] = max(mine[q], rec[q]["mean"] / pred[q])
+    priced: dict[str, list[str]] = {}
+    for key in sorted(legs):
+        rec = out["legs"].get(key)
+        if rec is not None and (rec["energy_pct"]["ucb"] is not None
+                                or rec["success"]["failures"]):
+            continue  # measured, or failed where it was tried: as the samples say
+        rtype = key.split(":")[0]
+        pred = model.get(key)
+        if pred is None:
+            continue
+        ratio = ratios.get(rtype, dict.fromkeys(quantities, 1.0))
+        entry = {}
+        for q in quantities:
+            v = pred[q] * ratio[q]
+            entry[q] = {"n": 0, "mean": v, "std": 0.0, "ucb": v, "method": "priced"}
+        entry["success"] = {"n": 0, "failures": 0, "cut_short": 0, "p": 1.0, "lcb": 0.0,
+                            "reasons": []}
+        out["legs"][key] = entry
+        priced.setdefault(rtype, []).append(key)
+    return out, {t: {"ratios": ratios.get(t, dict.fromkeys(quantities, 1.0)), "legs": ks}
+                 for t, ks in sorted(priced.items())}
 
 
 def mission_factor(

@@ -13,8 +13,10 @@ from typing import Any
 from amarl_sim.abstraction.team import (
     TeamCalibrationSettings,
     build_table,
+    entries,
     entry_statistics,
     mission_factor,
+    priced_statistics,
 )
 
 #: What the targeted calibration asks after each pass: per robot ``(type, points)`` of the
@@ -26,15 +28,26 @@ def allocation_chooser(plant: Any, settings: TeamCalibrationSettings) -> Choice:
     """The targeted calibration's choice: the allocation that the synthesis (the settings'
     ``target_encoding`` and ``target_select``, battery counters in 0.1 % units as
     ``amarl synth``'s) gives on the table of the samples so far (their means times the
-    mission factors of the held-out missions, provisional entries included), per robot
-    ``(type, points)``; ``None`` where that table has no safe allocation."""
+    mission factors of the held-out missions, provisional entries included; with
+    ``near_legs``, the legs not driven yet priced from the path model, :func:`priced_statistics`),
+    per robot ``(type, points)``; ``None`` where that table has no safe allocation."""
+    model = legs = None
+    if settings.near_legs:
+        from amarl_sim.abstraction.derive import model_figures
+
+        model = model_figures(plant)
+        types = sorted({t.name for t in plant.fleet.types})
+        legs = entries(types, list(plant.world.locations))[0]
 
     def choose(samples: dict[str, Any]) -> dict[str, tuple[str, tuple[str, ...]]] | None:
         from amarl_sim.synthesis.stage_limits import synthesise_isolated
 
         c = settings.confidence
         stats = entry_statistics(samples, c)
-        table, _ = build_table(plant, stats, mission_factor(samples, stats, c), c, {})
+        factors = mission_factor(samples, stats, c)
+        if model is not None:
+            stats, _ = priced_statistics(stats, model, legs)
+        table, _ = build_table(plant, stats, factors, c, {})
         result = synthesise_isolated(table, encoding=settings.target_encoding,
                                      select=settings.target_select, battery_resolution_pct=0.1)
         if result.allocation is None:
