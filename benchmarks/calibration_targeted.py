@@ -13,12 +13,12 @@ workers, Storm's child processes): the targeted modes' syntheses during their ca
 in their figure.
 
     python benchmarks/calibration_targeted.py [--maps C,B] [--modes full,targeted]
-        [--near-legs 3] [--workers 2] [--paths-from DIR] [--out STEM]
+        [--runs B:full,B:near,E:near] [--near-legs 3] [--workers 2] [--paths-from DIR]
+        [--out STEM]
 
 Writes ``benchmarks/results/calibration_targeted.md`` and ``.json`` (``--out``). Target
 (issue 31): Map E's cold team calibration within 4 times Map B's, both made in the run
-(``--maps B,E --modes full,near`` runs Map B's full and Map E's near calibration; Map E's
-full one is an hour of CPU) and an estimate for Map E from its entry counts.
+(``--runs B:full,B:near,E:near``: Map E's full one is an hour of CPU) and an estimate for Map E from its entry counts.
 """
 
 from __future__ import annotations
@@ -216,6 +216,9 @@ def main() -> None:
     ap.add_argument("--maps", default="C,B")
     ap.add_argument("--modes", default="full,targeted",
                     help=f"which of {', '.join(MODES)} to run on each map, in order")
+    ap.add_argument("--runs", default=None,
+                    help="MAP:MODE pairs in order (B:full,B:near,E:near), instead of every "
+                    "mode on every map")
     ap.add_argument("--near-legs", type=int, default=3,
                     help="the near mode's nearest places per place (near_legs)")
     ap.add_argument("--workers", type=int, default=2)
@@ -231,21 +234,30 @@ def main() -> None:
         stem.with_suffix(".md").write_text(render(json.loads(stem.with_suffix(".json").read_text())))
         return
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    unknown = sorted(set(modes) - set(MODES))
+    if args.runs:
+        pairs = [tuple(r.strip().upper().split(":", 1)) for r in args.runs.split(",") if r.strip()]
+        if any(len(p) != 2 for p in pairs):
+            ap.error(f"--runs: expected MAP:MODE pairs, got {args.runs!r}")
+        pairs = [(m, mode.lower()) for m, mode in pairs]
+    else:
+        pairs = [(m.strip(), mode) for m in args.maps.split(",") for mode in modes]
+    unknown = sorted({mode for _, mode in pairs} - set(MODES))
     if unknown:
         ap.error(f"--modes: {', '.join(unknown)} not among {', '.join(MODES)}")
+    bad = sorted({m for m, _ in pairs} - set(FLEETS))
+    if bad:
+        ap.error(f"--maps: {', '.join(bad)} not among {', '.join(FLEETS)}")
     runs = []
     with tempfile.TemporaryDirectory(prefix="amarl_cal_targeted_") as tmp:
-        for name in args.maps.split(","):
-            for mode in modes:
-                cache = Path(tmp) / f"{name}_{mode}"
-                if args.paths_from:
-                    for part in ("paths", "clearance"):
-                        if (Path(args.paths_from) / part).is_dir():
-                            shutil.copytree(Path(args.paths_from) / part, cache / part)
-                os.environ["AMARL_CACHE_DIR"] = str(cache)
-                runs.append(measure(name, mode, args.workers, cache, args.near_legs))
-                print(json.dumps(runs[-1], indent=1), flush=True)
+        for name, mode in pairs:
+            cache = Path(tmp) / f"{name}_{mode}"
+            if args.paths_from:
+                for part in ("paths", "clearance"):
+                    if (Path(args.paths_from) / part).is_dir():
+                        shutil.copytree(Path(args.paths_from) / part, cache / part)
+            os.environ["AMARL_CACHE_DIR"] = str(cache)
+            runs.append(measure(name, mode, args.workers, cache, args.near_legs))
+            print(json.dumps(runs[-1], indent=1), flush=True)
     compare = []
     for tgt in runs:
         full = next((r for r in runs if r["map"] == tgt["map"] and r["mode"] == "full"), None)
