@@ -23,14 +23,15 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
     point per charge; the table's bounds already hold the margin). With ``progress``, a bar
     while the abstraction is
     calibrated in the physics (a cache hit skips it) and a line on stderr before and after
-    Storm's synthesis.
+    Storm's synthesis. The synthesis of a table, method and rule made before comes from the
+    cache (:mod:`amarl_sim.synthesis.cache`).
     """
     import dataclasses
 
     from amarl_sim.abstraction.team import require_calibrated
     from amarl_sim.experiments.checks import check_synthesis_folder
     from amarl_sim.synthesis import write_outputs
-    from amarl_sim.synthesis.stage_limits import synthesise_isolated
+    from amarl_sim.synthesis.cache import synthesise_cached
     from amarl_sim.synthesis.targeted import allocation_chooser
 
     if out is not None:  # before the calibration: what the folder holds is not written over
@@ -42,13 +43,15 @@ def synthesise_plant(plant, out: str | Path | None, select: str = "min-risk",
         print(f"synthesising map {name}'s allocation with Storm ({encoding}, {select}) ...",
               file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    # Storm in a child process: a signal stops it at once; a model too large is refused first
-    result = synthesise_isolated(table, encoding=encoding, select=select,
-                                 battery_resolution_pct=battery_resolution_pct)
+    # Storm in a child process: a signal stops it at once; a model too large is refused
+    # first. The same table, method and rule synthesised before: its result, from the cache.
+    result, cached = synthesise_cached(table, encoding=encoding, select=select,
+                                       battery_resolution_pct=battery_resolution_pct)
     if progress:
         verdict = "a safe allocation" if result.feasible else "no safe policy"
-        print(f"synthesised map {name}: {verdict}, {result.states} states, "
-              f"{time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+        source = "from the cache" if cached else f"{time.perf_counter() - t0:.1f} s"
+        print(f"synthesised map {name}: {verdict}, {result.states} states, {source}",
+              file=sys.stderr, flush=True)
     if result.allocation is not None:
         # A targeted calibration's table: the synthesis on it is the one its last pass made,
         # whose entries it topped up, so this holds by construction, unless the synthesis
