@@ -1,16 +1,19 @@
 """How long ``amarl synth`` takes as a user runs it, with its option paths and table cached.
 
 For each map, ``amarl synth <map> --fleet <its fleet> --out <tmp>`` runs as a whole process
-(interpreter start, imports, planning and calibration read from the cache, Storm, selection,
-outputs and the figure): once to warm the cache (cold on a fresh cache: minutes, not counted),
+(interpreter start, imports, planning, calibration and the synthesis read from the cache,
+selection, outputs and the figure; Map E's by the compositional method): once to warm the
+cache (cold on a fresh cache: minutes, not counted),
 then ``--reps`` counted runs; medians and every sample reported. ``--cache DIR`` uses that
 cache (default: ``$AMARL_CACHE_DIR`` or ``~/.cache/amarl_sim``, as the CLI does).
 
     python benchmarks/synth_cached.py                 # Maps C, A, B, 5 runs each
     python benchmarks/synth_cached.py --maps B --reps 9
+    python benchmarks/synth_cached.py --maps B,E --out benchmarks/results/synth_cached_e
 
-Results go to ``benchmarks/results/synth_cached.md`` (and ``.json``). The target (issue "The
-guarantee reaches the physics"): ``amarl synth B`` cached <= 5 s.
+Results go to ``benchmarks/results/synth_cached.md`` (and ``.json``). The targets: ``amarl
+synth B`` cached <= 5 s (issue "The guarantee reaches the physics"), ``amarl synth E`` cached
+<= 10 s (the facility-scale issue).
 """
 
 from __future__ import annotations
@@ -31,13 +34,20 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import cpu_model  # noqa: E402
 from speed import code_state  # noqa: E402
 
-FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum"}
-TARGET_S = {"B": 5.0}
+FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum",
+          "E": "runner,runner,runner,runner,scutum,scutum"}
+#: Map E's six robots and 24 points need the compositional synthesis (docs/scale.md).
+ENCODINGS = {"E": "compositional"}
+#: Targets: Map B's (issue "The guarantee reaches the physics"), Map E's (the facility-scale
+#: issue: cached within 10 s).
+TARGET_S = {"B": 5.0, "E": 10.0}
 
 
 def time_synth(world: str, out: Path, env: dict[str, str]) -> float:
     cmd = [sys.executable, "-m", "amarl_sim.cli", "synth", world, "--fleet", FLEETS[world],
            "--out", str(out)]
+    if world in ENCODINGS:
+        cmd += ["--encoding", ENCODINGS[world]]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -81,8 +91,9 @@ def main() -> None:
         f"{m['cpu']}, {m['cores']} cores; load average (1, 5, 15 min) "
         f"{', '.join(f'{x:.2f}' for x in m['load_before'])} at the start and "
         f"{', '.join(f'{x:.2f}' for x in m['load_after'])} at the end. Each run is "
-        "`amarl synth <map> --fleet <fleet> --out <tmp>` in a new interpreter, after one "
-        "warm-up run; the option paths, the team calibration and its table come from the cache.",
+        "`amarl synth <map> --fleet <fleet> --out <tmp>` (Map E's with `--encoding "
+        "compositional`) in a new interpreter, after one warm-up run; the option paths, the "
+        "team calibration, its table and the synthesis made on it come from the cache.",
         "",
         "| map | fleet | median s | samples s | target |",
         "|---|---|---|---|---|",
