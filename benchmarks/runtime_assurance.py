@@ -19,6 +19,11 @@ scenario, seed by seed, the change and the re-syntheses marked.
 
     python benchmarks/runtime_assurance.py [--maps C,B] [--seeds 5] [--episodes 40]
         [--change 15] [--workers 2] [--runs runs/runtime_assurance] [--no-run]
+    python benchmarks/runtime_assurance.py --maps E --results benchmarks/results/runtime_e
+
+(Map E, the facility plant: its allocation and the monitor's re-syntheses compositional; a
+three-episode trial of source-x2 alarmed 31 team options after the change and re-synthesised
+in 62 s on a loaded 2-core machine.)
 
 Writes ``benchmarks/results/runtime_assurance.md`` and ``runtime_assurance.json``.
 """
@@ -60,17 +65,25 @@ MAPS = {
         "battery:robot_2=60", "robot-lost:robot_1", "door-blocked:12.75,12.25",
         "source-x1.5:reactor_loop", "source-moved:valve_north=1.5,-1", "floor:1.5",
         "wheel-wear:robot_2=2", "motor-loss:robot_0=70", "drift:robot_1=0.3,0"]},
+    # The facility plant (4 Runners, 2 Scutums, 24 points; its allocation and the monitor's
+    # re-syntheses by the compositional method). valve_4 (150 Gy/h at 1 m) stands among the
+    # north rooms' points: doubled, made 1.5 times stronger and moved 1.5 m east.
+    "E": {"fleet": "runner,runner,runner,runner,scutum,scutum", "encoding": "compositional",
+          "scenarios": [
+              "source-x2:valve_4", "battery:robot_2=60", "robot-lost:robot_3",
+              "source-x1.5:valve_4", "source-moved:valve_4=1.5,0", "floor:1.5",
+              "wheel-wear:robot_0=2", "motor-loss:robot_4=70", "drift:robot_1=0.3,0"]},
 }
 
 
-def _synth(world: str, fleet: str, out: Path) -> Path:
+def _synth(world: str, fleet: str, out: Path, encoding: str = "allocation") -> Path:
     from amarl_sim.experiments.synth import synthesise_plant
     from amarl_sim.plant import load_plant
 
     alloc = out / "synthesis" / "allocation.json"
     if not alloc.exists():
         plant = load_plant(world, fleet, progress=False)
-        synthesise_plant(plant, out / "synthesis", battery_resolution_pct=0.1)
+        synthesise_plant(plant, out / "synthesis", battery_resolution_pct=0.1, encoding=encoding)
     return alloc
 
 
@@ -83,7 +96,8 @@ def _one(job: dict) -> str:
     cfg = train.TrainConfig(world=job["world"], fleet=job["fleet"], learner="iql",
                             method="amarl-shield", episodes=job["episodes"], seed=job["seed"],
                             out=str(out), allocation_file=job["allocation"], progress=False,
-                            monitor=job["monitor"], scenario=job["scenario"])
+                            monitor=job["monitor"], scenario=job["scenario"],
+                            encoding=job.get("encoding", "allocation"))
     train.run(cfg)
     return str(out)
 
@@ -103,6 +117,7 @@ def _jobs(args, world: str, alloc: Path, folder: Path) -> list[dict]:
                 tag = (scenario or "none").split(":")[0]
                 name = f"{tag}__{'monitor' if monitor else 'off'}__seed{seed}"
                 jobs.append({"world": world, "fleet": spec["fleet"], "seed": seed,
+                             "encoding": spec.get("encoding", "allocation"),
                              "episodes": args.episodes, "allocation": str(alloc),
                              "monitor": monitor, "scenario": text, "out": str(folder / name),
                              "key": (tag, monitor)})
@@ -419,7 +434,8 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for world in [m.strip().upper() for m in args.maps.split(",") if m.strip()]:
         folder = Path(args.runs) / f"map_{world.lower()}"
-        alloc = _synth(world, MAPS[world]["fleet"], folder)
+        alloc = _synth(world, MAPS[world]["fleet"], folder,
+                       MAPS[world].get("encoding", "allocation"))
         jobs = _jobs(args, world, alloc, folder)
         if not args.no_run:
             t0 = time.perf_counter()
