@@ -26,6 +26,8 @@ that names the plant model and commit it comes from.
     python benchmarks/publish_all.py --commit-parts     # make what is left, commit each part
     python benchmarks/publish_all.py --only grid/C      # the parts whose names start so
     python benchmarks/publish_all.py --no-swap          # make parts, do not publish yet
+    python benchmarks/publish_all.py --only results/monitor_false_alarms --keep-code-stale
+                                                        # one part, its upstream kept as made
 """
 
 from __future__ import annotations
@@ -809,10 +811,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="grid runs side by side")
     ap.add_argument("--no-swap", action="store_true", help="make parts; do not publish")
     ap.add_argument("--no-probe", action="store_true", help="dry run: do not time this machine")
+    ap.add_argument("--keep-code-stale", action="store_true",
+                    help="keep as done the parts whose only difference from now is the code "
+                         "version (their plant model, settings, upstream parts and files "
+                         "unchanged); each page's provenance line names its own")
     args = ap.parse_args(argv)
     if args.workers < 1:
         ap.error(f"--workers must be >= 1, got {args.workers}")
-    ctx = Context(workers=args.workers, commit_parts=args.commit_parts)
+    ctx = Context(workers=args.workers, commit_parts=args.commit_parts,
+                  keep_code_stale=args.keep_code_stale)
     parts = all_parts(ctx)
     if args.only and not any(p.name.startswith(args.only) for p in parts):
         ap.error(f"--only {args.only}: no part's name starts so (see --dry-run)")

@@ -321,3 +321,12 @@ def test_the_readme_blocks_come_from_the_published_records(tmp_path: Path) -> No
     new = readme_mod.render(text, tmp_path / "docs")
     assert "for example on Map B: *with 95% confidence, a new claim.* ([docs/assurance.md]" in new
     assert "independence the energy factors assume" not in new
+
+
+def test_the_command_line_keeps_code_stale_parts_when_asked(monkeypatch, tmp_path: Path) -> None:
+    seen = []
+    monkeypatch.setattr(pa, "all_parts", lambda ctx: [pa.Part("a", _writer("x")[0])])
+    monkeypatch.setattr(pa, "run", lambda ctx, parts, only: seen.append(ctx.keep_code_stale))
+    assert pa.main(["--only", "a"]) == 0
+    assert pa.main(["--only", "a", "--keep-code-stale"]) == 0
+    assert seen == [False, True]
