@@ -53,6 +53,10 @@ routes' and its AMARL mask's) are topped up to ``min_samples``, until the alloca
 chooses has them all (:func:`calibrate_team`). The other entries stay provisional
 (:func:`provisional_entries`): no allocation that would use one gets a claim
 (:func:`require_calibrated`, :func:`calibrated_part`; ``docs/assurance.md``, section 2).
+With ``near_legs`` its first pass drives only each place's legs to its nearest places and the
+dock's (:func:`first_pass_legs`), the held-out robots keep to those, and a leg not driven is
+priced from the path model while an allocation is chosen (:func:`priced_statistics`) and is
+absent from the table unless an allocation chosen needs it (``docs/scale.md``).
 
 In coverage missions an empty battery or the damage dose does not stop a robot
 (``MissionSim(stop_at_limits=False)``): neither changes how it drives, so its options cost
