@@ -70,3 +70,11 @@ def test_an_entry_that_does_not_load_is_made_again(tmp_path, counted) -> None:
     result, hit = cache.synthesise_cached(table, "allocation", "min-risk")
     assert not hit and result.feasible and len(counted) == 2
     assert cache.synthesise_cached(table, "allocation", "min-risk")[1]  # whole again
+
+
+def test_the_key_covers_every_source_of_the_synthesis() -> None:
+    root = Path(cache.__file__).resolve().parents[1]
+    sources = {p.relative_to(root).as_posix() for p in cache.code_sources()}
+    every = {p.relative_to(root).as_posix() for p in (root / "synthesis").rglob("*.py")}
+    assert every <= sources and "abstraction/table.py" in sources
+    assert any(s.startswith("synthesis/prism/") for s in sources)  # the model writers

@@ -4,9 +4,11 @@ A synthesis is a pure function of its table, its encoding, its selection rule, i
 resolution, this package's synthesis code and Storm's version, so ``amarl synth`` keeps its
 result in the cache (``<cache>/synthesis/<world>_<key>.pickle``) beside the table it was made
 on: a second ``amarl synth`` of an unchanged plant reads it instead of running Storm again
-(Map E's compositional synthesis is some 20 s of its cached run; docs/scale.md). The key holds
-all of those inputs (the table by its JSON text, the code by the hash of every source of
-``amarl_sim/synthesis`` and of the table module), so an edit of any of them synthesises again.
+(before it, Map E's compositional synthesis was all but some 7 s of a cached ``amarl synth E``,
+47 to 58 s at load 7; docs/scale.md). The key holds all of those inputs (the table by its JSON
+text, the code by the hash of :func:`code_sources`: every source of ``amarl_sim/synthesis``,
+its PRISM writers included, and the table module), so an edit of any of them synthesises
+again.
 The entry is the result as the child process that ran Storm handed it back (a pickle of the
 same object, Storm's schedulers left out); ``timings`` are those of the run that made it. The
 runtime monitor's re-syntheses and the synthesis benchmarks do not use it.
@@ -29,12 +31,19 @@ from amarl_sim.util.cachefile import cache_dir, entry_lock, write_bytes_atomic
 CACHE_VERSION = 1
 
 
+def code_sources() -> list[Path]:
+    """Every source the synthesis runs: ``amarl_sim/synthesis`` with its subpackages (the
+    PRISM writers) and the table module."""
+    root = Path(__file__).resolve().parents[1]
+    return sorted((root / "synthesis").rglob("*.py")) + [root / "abstraction" / "table.py"]
+
+
 @functools.cache
 def _code_hash() -> str:
-    """A hash of every source the synthesis runs: ``amarl_sim/synthesis`` and the table."""
+    """A hash of :func:`code_sources`."""
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
-    for path in sorted((root / "synthesis").glob("*.py")) + [root / "abstraction" / "table.py"]:
+    for path in code_sources():
         h.update(path.relative_to(root).as_posix().encode())
         h.update(path.read_bytes())
     return h.hexdigest()[:16]
