@@ -181,8 +181,7 @@ class _QmixStep:
                                     loss.mixer_network_params)
         self.target = self._weights(loss.target_local_value_network_params,
                                     loss.target_mixer_network_params)
-        self.pairs = [(t, o) for t, o in zip(self._leaves(self.target), self._leaves(self.online),
-                                             strict=True)]
+        self.pairs = list(zip(self._leaves(self.target), self._leaves(self.online), strict=True))
 
     def _weights(self, agent: TensorDictBase, mixer: TensorDictBase) -> dict[str, Any]:
         mlp = agent["module", "0", "mlp", "params"]
