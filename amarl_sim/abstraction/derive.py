@@ -224,7 +224,8 @@ def derive_abstraction(
         workers: processes for the team calibration (default: every core).
         chooser: the targeted mode's choice of allocation,
             ``amarl_sim.synthesis.targeted.allocation_chooser`` (the synthesis is a layer
-            above: it is given, not imported); needed only when a targeted calibration runs.
+            above: it is given, not imported); needed only when a targeted calibration runs;
+            called as ``chooser(plant, settings, model=...)`` with the path model's figures.
 
     Returns:
         ``(table, report)``. Team: the conservative table (bounds, means beside them) and a
@@ -241,15 +242,15 @@ def derive_abstraction(
 
     def calibrate() -> dict[str, Any]:
         if isinstance(settings, TeamCalibrationSettings):
-            choose = None
-            if settings.mode == "targeted":
-                if chooser is None:
-                    raise ValueError(
-                        "the targeted team calibration chooses allocations with the synthesis: "
-                        "pass chooser=amarl_sim.synthesis.targeted.allocation_chooser (amarl "
-                        "synth --calibration targeted does)")
-                choose = chooser(plant, settings)
-            raw = calibrate_team(plant, settings, model_figures(plant),
+            targeted = settings.mode == "targeted"
+            if targeted and chooser is None:
+                raise ValueError(
+                    "the targeted team calibration chooses allocations with the synthesis: "
+                    "pass chooser=amarl_sim.synthesis.targeted.allocation_chooser (amarl "
+                    "synth --calibration targeted does)")
+            model = model_figures(plant)
+            choose = chooser(plant, settings, model=model) if targeted else None
+            raw = calibrate_team(plant, settings, model,
                                  workers or os.cpu_count() or 1, progress, progress_file,
                                  choose=choose)
         else:

@@ -24,18 +24,23 @@ from amarl_sim.abstraction.team import (
 Choice = Callable[[dict[str, Any]], "dict[str, tuple[str, tuple[str, ...]]] | None"]
 
 
-def allocation_chooser(plant: Any, settings: TeamCalibrationSettings) -> Choice:
+def allocation_chooser(plant: Any, settings: TeamCalibrationSettings,
+                       model: dict[str, dict[str, float]] | None = None) -> Choice:
     """The targeted calibration's choice: the allocation that the synthesis (the settings'
     ``target_encoding`` and ``target_select``, battery counters in 0.1 % units as
     ``amarl synth``'s) gives on the table of the samples so far (their means times the
     mission factors of the held-out missions, provisional entries included; with
     ``near_legs``, the legs not driven yet priced from the path model, :func:`priced_statistics`),
-    per robot ``(type, points)``; ``None`` where that table has no safe allocation."""
-    model = legs = None
-    if settings.near_legs:
-        from amarl_sim.abstraction.derive import model_figures
+    per robot ``(type, points)``; ``None`` where that table has no safe allocation.
+    ``model``: the path model's figures (``derive.model_figures``) where the caller has them."""
+    legs = None
+    if not settings.near_legs:
+        model = None
+    else:
+        if model is None:
+            from amarl_sim.abstraction.derive import model_figures
 
-        model = model_figures(plant)
+            model = model_figures(plant)
         types = sorted({t.name for t in plant.fleet.types})
         legs = entries(types, list(plant.world.locations))[0]
 
