@@ -658,8 +658,8 @@ def calibrate_team(
     names = list(plant.world.locations)
     types = sorted({t.name for t in plant.fleet.types})
     legs, dwell = entries(types, names)
-    # The first pass's legs: all, or with near_legs the near ones and the dock's.
-    near = settings.near_legs if settings.mode == "targeted" else 0
+    # The first pass's legs: all, or with near_legs (targeted only) the near ones and the dock's.
+    near = settings.near_legs
     first_legs = first_pass_legs(types, names, model, near)
     allowed = frozenset(first_legs) if near else frozenset()
     n = settings.samples_needed
