@@ -62,6 +62,15 @@ DEEP_RUN_FILES = ("episodes.csv", "config.json", "learner_config.json")
 ESTIMATE_S = {"C": 80.0, "A": 150.0, "B": 250.0}
 #: Episodes a learning curve's points average over.
 WINDOW = 20
+#: The plateau check: the deep learners' RL runs made longer where 350 episodes left their
+#: success still moving (docs/deep_marl.md, "The evidence"), with the same seeds, staged as
+#: ``deep-long/<map>/<run>`` parts. MAPPO's and IPPO's schedules do not depend on the run's
+#: length (their first 350 episodes are the 350-episode run's); QMIX's exploration decays over
+#: a fraction of it (``epsilon_decay_fraction``), so its longer run explores longer.
+LONG_KIND, LONG_EPISODES = "deep-long", 700
+LONG_RL = {"A": ("mappo", "ippo", "qmix"), "C": ("qmix",)}
+#: Episodes per window of the plateau check (missions completed over the seeds, per window).
+PLATEAU_WINDOW = 75
 
 
 # ------------------------------------------------------------------------------ parts
@@ -75,10 +84,27 @@ def _deep_jobs(ctx: pa.Context, world: str) -> list:
     return reproduce._jobs(cfg, out, out / "synthesis" / "allocation.json")
 
 
+def _long_jobs(ctx: pa.Context, world: str) -> list:
+    """The plateau check's runs on ``world`` (:data:`LONG_RL`): RL only, no synthesis read, in
+    a folder of their own (``runs/publish/deep-long``), beside the 350-episode runs'."""
+    from amarl_sim.experiments import reproduce
+
+    learners = LONG_RL.get(world, ())
+    if not learners:
+        return []
+    cfg = replace(pa._grid_config(ctx, world), learners=learners, seeds=SEEDS,
+                  episodes=LONG_EPISODES, methods=("rl",),
+                  out=str(ctx.work / "deep-long" / f"map_{world.lower()}"))
+    out = reproduce.grid_folder(cfg)
+    return reproduce._jobs(cfg, out, out / "synthesis" / "allocation.json")
+
+
 def make_deep_run(ctx: pa.Context, part: pa.Part, folder: Path) -> None:
-    """One deep run, masked to the staged synthesis of its map, staged in ``folder``."""
-    _, world, run_name = part.name.split("/")
-    job = next(j for j in _deep_jobs(ctx, world) if j.run_name == run_name)
+    """One deep run (``deep/`` or ``deep-long/``), masked to the staged synthesis of its map
+    where its method is constrained, staged in ``folder``."""
+    kind, world, run_name = part.name.split("/")
+    jobs = _long_jobs(ctx, world) if kind == LONG_KIND else _deep_jobs(ctx, world)
+    job = next(j for j in jobs if j.run_name == run_name)
     pa.stage_run(ctx, world, job, folder, DEEP_RUN_FILES)
 
 
@@ -99,10 +125,20 @@ def deep_parts(ctx: pa.Context, maps: tuple[str, ...] = MAPS) -> list[pa.Part]:
         parts.append(pa.Part(f"deep/{world}/{job.run_name}", make_deep_run, after=after,
                              settings=part_settings(job.learner),
                              estimate_s=ESTIMATE_S[world], parallel=True))
+    # The plateau check's longer RL runs after every run of the evidence, seed by seed, the
+    # policy-gradient learners' (a third of QMIX's time each) first.
+    long = [(world, job) for world in maps for job in _long_jobs(ctx, world)]
+    long.sort(key=lambda wj: (wj[1].learner == "qmix", wj[1].seed, maps.index(wj[0]),
+                              DEEP.index(wj[1].learner)))
+    for world, job in long:
+        parts.append(pa.Part(f"{LONG_KIND}/{world}/{job.run_name}", make_deep_run,
+                             settings=part_settings(job.learner, LONG_EPISODES),
+                             estimate_s=ESTIMATE_S[world] * LONG_EPISODES / EPISODES,
+                             parallel=True))
     return parts
 
 
-def part_settings(learner: str) -> str:
+def part_settings(learner: str, episodes: int = EPISODES) -> str:
     """A deep run's settings as its part records them: the episodes, and from revision 2 of
     its learner's defaults on the revision (``DEFAULTS_REVISION``), so that a run made with
     older defaults is stale and made again, and the runs of learners whose defaults did not
@@ -110,7 +146,7 @@ def part_settings(learner: str) -> str:
     from amarl_sim.learners import learner_entry
 
     revision = learner_entry(learner).config_class.DEFAULTS_REVISION
-    settings = f"train.run episodes={EPISODES}"
+    settings = f"train.run episodes={episodes}"
     return settings if revision == 1 else f"{settings}; {learner} defaults r{revision}"
 
 
