@@ -3,6 +3,7 @@ the results themselves (a JSON file and a Markdown page of one stem)."""
 
 from __future__ import annotations
 
+import gzip
 import json
 import platform
 import subprocess
@@ -71,3 +72,34 @@ def write_results(stem: str | Path, res: dict, text: str, indent: int = 1) -> No
     out.with_suffix(".json").write_text(json.dumps(res, indent=indent) + "\n")
     out.with_suffix(".md").write_text(text)
     print(text)
+
+
+def staged_path(path: Path) -> Path | None:
+    """``path``, or its gzipped copy (``<path>.gz``, as a benchmark's ``--stage`` keeps it for
+    the repository); None if neither exists."""
+    if path.exists():
+        return path
+    gz = path.with_name(path.name + ".gz")
+    return gz if gz.exists() else None
+
+
+def staged_text(path: Path) -> str:
+    """The text of ``path`` or of its gzipped copy (:func:`staged_path`)."""
+    found = staged_path(path)
+    if found is None:
+        raise FileNotFoundError(f"{path}: not found (nor {path.name}.gz beside it)")
+    if found.suffix == ".gz":
+        return gzip.decompress(found.read_bytes()).decode()
+    return found.read_text()
+
+
+def stage_file(src: Path, dest: Path) -> Path:
+    """Copy ``src`` to ``dest``, a ``.csv`` or a table (``abstraction.json``) gzipped beside
+    its name (byte for byte on unpacking, no time in the gzip): the file written."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if src.suffix == ".csv" or src.name.startswith("abstraction"):
+        dest = dest.with_name(dest.name + ".gz")
+        dest.write_bytes(gzip.compress(src.read_bytes(), mtime=0))
+    else:
+        dest.write_bytes(src.read_bytes())
+    return dest

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import statistics
 import sys
@@ -39,7 +40,7 @@ for _p in (ROOT, ROOT / "benchmarks"):
     if str(_p) not in sys.path:
         sys.path.insert(0, str(_p))
 
-from _common import git_commit  # noqa: E402
+from _common import git_commit, staged_path, staged_text  # noqa: E402
 
 from amarl_sim.abstraction.residuals import entry_name, option_residuals  # noqa: E402
 from amarl_sim.abstraction.table import AbstractionTable  # noqa: E402
@@ -51,17 +52,18 @@ QUANTITIES = ("energy_pct", "risk")
 def entry_shifts(run: Path, change: int) -> dict[tuple[str, str, str], dict]:
     """(robot, entry name, quantity) -> the mean z before and after episode ``change`` of a
     run's options against its table, their counts and the shift (after - before)."""
-    table = AbstractionTable.from_json((run / "abstraction.json").read_text())
+    own = run / "abstraction.json"  # a staged run keeps its own only where it is not the map's
+    table = AbstractionTable.from_json(staged_text(
+        own if staged_path(own) else run.parent / "synthesis" / "abstraction.json"))
     zs: dict[tuple[str, str, str], tuple[list[float], list[float]]] = defaultdict(
         lambda: ([], []))
-    with (run / "options.csv").open(newline="") as f:
-        for o in csv.DictReader(f):
-            if not int(o["success"]) or o["origin"] == o["target"]:
-                continue
-            late = int(o["episode"]) >= change
-            for key, q, _, _, _, z in option_residuals(table, o["robot_type"], o):
-                if q in QUANTITIES:
-                    zs[(o["robot"], entry_name(key), q)][late].append(z)
+    for o in csv.DictReader(io.StringIO(staged_text(run / "options.csv"), newline="")):
+        if not int(o["success"]) or o["origin"] == o["target"]:
+            continue
+        late = int(o["episode"]) >= change
+        for key, q, _, _, _, z in option_residuals(table, o["robot_type"], o):
+            if q in QUANTITIES:
+                zs[(o["robot"], entry_name(key), q)][late].append(z)
     out = {}
     for k, (before, after) in zs.items():
         if before and after:
@@ -82,14 +84,13 @@ def options_to_alarm(run: Path, affected: set[tuple[str, str]]) -> dict:
         return {"options_all": None, "options_affected": None, "alarm": False, "flagged": [],
                 "replanned": False}
     seen_all, seen_affected = set(), set()
-    with (run / "monitor.csv").open(newline="") as f:
-        for r in csv.DictReader(f):
-            i = int(r["option"])
-            if i <= start or (first is not None and i > first):
-                continue
-            seen_all.add(i)
-            if (r["robot"], r["leg"]) in affected:
-                seen_affected.add(i)
+    for r in csv.DictReader(io.StringIO(staged_text(run / "monitor.csv"), newline="")):
+        i = int(r["option"])
+        if i <= start or (first is not None and i > first):
+            continue
+        seen_all.add(i)
+        if (r["robot"], r["leg"]) in affected:
+            seen_affected.add(i)
     return {"options_all": len(seen_all) if first is not None else None,
             "options_affected": len(seen_affected) if first is not None else None,
             "alarm": first is not None, "replanned": summary.get("replanned") is not None,
@@ -105,7 +106,7 @@ def measure(runs: Path, change: int, sd: float, min_options: int) -> dict:
         for off in sorted(world_dir.glob("*__off__seed*")):
             scenario, _, seed = off.name.split("__")
             on = world_dir / f"{scenario}__monitor__{seed}"
-            if not (on / "runtime.json").is_file() or not (off / "options.csv").is_file():
+            if not (on / "runtime.json").is_file() or staged_path(off / "options.csv") is None:
                 continue
             shifts = entry_shifts(off, change)
             affected = {(rid, name) for (rid, name, q), s in shifts.items()

@@ -26,12 +26,21 @@ three-episode trial of source-x2 alarmed 31 team options after the change and re
 in 62 s on a loaded 2-core machine.)
 
 Writes ``benchmarks/results/runtime_assurance.md`` and ``runtime_assurance.json``.
+
+``--stage DIR`` copies what the report and ``runtime_affected.py`` read of every finished run
+(its episodes, options and monitor rows gzipped, its runtime summary, re-syntheses and
+settings) and the map's synthesis (allocation, table) into ``DIR/map_<x>``, to be committed;
+``--runs DIR --no-run`` then makes the page again from that copy alone:
+
+    python benchmarks/runtime_assurance.py --maps E --runs benchmarks/results/runtime_e/runs \
+        --no-run --results benchmarks/results/runtime_e
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import multiprocessing as mp
 import platform
@@ -43,7 +52,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._common import stage_file, staged_path, staged_text  # noqa: E402
+
 RESULTS = ROOT / "benchmarks" / "results"
+#: What ``--stage`` keeps of a run folder (each ``.csv`` gzipped) and of the map's synthesis;
+#: a run's own table is kept only where it is not the synthesis's.
+STAGED_RUN_FILES = ("episodes.csv", "options.csv", "monitor.csv", "runtime.json",
+                    "allocations.jsonl", "config.json")
+STAGED_SYNTHESIS_FILES = ("allocation.json", "abstraction.json")
 
 #: Per map: the fleet and the scenarios (written without their ``@<episode>``). A doubled
 #: source stays within both maps' margins (C's team risk about 0.08 of 0.1, B's 0.15 of 0.25),
@@ -87,6 +103,32 @@ def _synth(world: str, fleet: str, out: Path, encoding: str = "allocation") -> P
     return alloc
 
 
+def finished(out: Path) -> bool:
+    """Whether the run folder ``out`` holds a finished run (as trained, or as staged)."""
+    return ((out / "runtime.json").exists() or (out / "learner_state.json").exists()) and \
+        staged_path(out / "episodes.csv") is not None
+
+
+def stage(folder: Path, dest: Path) -> list[Path]:
+    """Copy what the report and ``runtime_affected.py`` read of the map's run ``folder`` into
+    ``dest`` (:data:`STAGED_RUN_FILES` of every finished run, the synthesis's
+    :data:`STAGED_SYNTHESIS_FILES`, and a run's own table where it is not the synthesis's):
+    the files written."""
+    if dest.resolve() == folder.resolve():
+        return []
+    written = [stage_file(folder / "synthesis" / n, dest / "synthesis" / n)
+               for n in STAGED_SYNTHESIS_FILES]
+    table = (folder / "synthesis" / "abstraction.json").read_bytes()
+    for run in sorted(p for p in folder.iterdir() if "__seed" in p.name and finished(p)):
+        for name in STAGED_RUN_FILES:
+            if (run / name).exists():
+                written.append(stage_file(run / name, dest / run.name / name))
+        own = run / "abstraction.json"
+        if own.exists() and own.read_bytes() != table:
+            written.append(stage_file(own, dest / run.name / own.name))
+    return written
+
+
 def _one(job: dict) -> str:
     from amarl_sim.experiments import train
 
@@ -126,8 +168,7 @@ def _jobs(args, world: str, alloc: Path, folder: Path) -> list[dict]:
 
 def _read(job: dict, change: int, max_risk: float) -> dict:
     out = Path(job["out"])
-    with (out / "episodes.csv").open(newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = list(csv.DictReader(io.StringIO(staged_text(out / "episodes.csv"), newline="")))
     episodes: dict[int, dict] = {}
     for r in rows:
         episodes[int(r["episode"])] = r
@@ -194,7 +235,7 @@ def time_resynthesis(alloc: Path, world: str) -> dict:
     from amarl_sim.runtime.monitor import Alarm
 
     data = json.loads(alloc.read_text())
-    table = AbstractionTable.from_json((alloc.parent / "abstraction.json").read_text())
+    table = AbstractionTable.from_json(staged_text(alloc.parent / "abstraction.json"))
     robot = next(r for r in data["robots"] if r["points"])
     route = robot["route"]
     rtype = robot["robot_type"]
@@ -252,12 +293,11 @@ def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) 
         top = bound * 1.3
         for job in (j for j in jobs if j["key"][0] == tag):
             out = Path(job["out"])
-            if not (out / "episodes.csv").exists():
+            if staged_path(out / "episodes.csv") is None:
                 continue
             risk: dict[int, float] = {}
-            with (out / "episodes.csv").open(newline="") as f:
-                for r in csv.DictReader(f):
-                    risk[int(r["episode"])] = float(r["team_risk"])
+            for r in csv.DictReader(io.StringIO(staged_text(out / "episodes.csv"), newline="")):
+                risk[int(r["episode"])] = float(r["team_risk"])
             eps = sorted(risk)
             colour = "tab:blue" if job["monitor"] else "0.55"
             ax.plot([e + 1 for e in eps], [risk[e] for e in eps], color=colour, lw=0.9,
@@ -291,9 +331,10 @@ def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) 
                Line2D([], [], color="tab:purple", ls=":", label="re-synthesis"),
                Line2D([], [], color="black", ls=":", label="no safe allocation: stop"),
                Line2D([], [], color="red", label=f"bound {bound:g}")]
-    axes[0, 0].legend(handles=handles, fontsize=7, loc="upper left", ncol=4)
+    # Below the panels, so that it covers neither a panel's lines nor the titles.
+    fig.legend(handles=handles, fontsize=7, loc="lower center", ncol=4, frameon=False)
     fig.suptitle(f"Map {world}: team risk per episode, each seed a line", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.9 / (2.1 * len(tags)), 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -418,6 +459,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--runs", default="runs/runtime_assurance")
     ap.add_argument("--no-run", action="store_true")
+    ap.add_argument("--stage", default=None,
+                    help="copy what the report reads into DIR/map_<x> (to commit)")
     ap.add_argument("--scenarios", default="",
                     help="comma-separated kinds to run (none, source-x2, source-x1.5, leak, "
                     "battery, robot-lost, door-blocked, source-moved, floor, wheel-wear, "
@@ -446,12 +489,15 @@ def main(argv: list[str] | None = None) -> int:
         rows: dict[str, list] = {}
         for job in jobs:
             done = Path(job["out"])
-            if not ((done / "runtime.json").exists() or (done / "learner_state.json").exists()):
+            if not finished(done):
                 continue  # not run, or not finished
             tag, monitor = job["key"]
             rows.setdefault(f"{tag}|{'on' if monitor else 'off'}", []).append(
                 _read(job, args.change, bound)
             )
+        if args.stage:
+            written = stage(folder, Path(args.stage) / folder.name)
+            print(f"staged {len(written)} files in {Path(args.stage) / folder.name}")
         results_dir = Path(args.results)
         results_dir.mkdir(parents=True, exist_ok=True)
         png = figure(world, jobs, bound, args.change,
