@@ -244,6 +244,35 @@ def curves(runs: list[dict], max_risk: float) -> dict[str, list[list[float]]]:
     }
 
 
+def windows(runs: list[dict], count: int = 3, size: int = PLATEAU_WINDOW) -> list[dict]:
+    """Missions completed over the seeds in each of the last ``count`` windows of ``size``
+    episodes (the runs cut to their shortest), each with its n and Clopper-Pearson interval."""
+    length = min(len(r["episodes"]) for r in runs)
+    out = []
+    for i in range(count, 0, -1):
+        lo, hi = length - i * size, length - (i - 1) * size
+        if lo < 0:
+            continue
+        k = sum(e[0]["mission_success"] == "1" for r in runs for e in r["episodes"][lo:hi])
+        n = size * len(runs)
+        out.append({"episodes": [lo, hi - 1], "successes": k, "n": n,
+                    "rate": round(k / n, 4), "ci95": _cp(k, n)})
+    return out
+
+
+def change_p(ws: list[dict]) -> float | None:
+    """The plateau check's test: Fisher's exact two-sided p-value that the last two windows
+    complete missions at the same rate (``None`` with fewer than two windows). Flat: p of at
+    least 0.05 (no change the windows can tell; a rate at its ceiling is flat)."""
+    from scipy.stats import fisher_exact
+
+    if len(ws) < 2:
+        return None
+    a, b = ws[-2], ws[-1]
+    table = [[a["successes"], a["n"] - a["successes"]], [b["successes"], b["n"] - b["successes"]]]
+    return round(float(fisher_exact(table).pvalue), 4)
+
+
 def _rolling(series: list[list[float]]):
     import numpy as np
 
@@ -300,6 +329,41 @@ def plot_map(world: str, groups: dict[str, dict], max_risk: float, path: Path,
                          else deep_seeds)) or "0"
     fig.suptitle(f"solid: deep learners ({seeds} seed(s) each, mean); dashed: tabular "
                  f"({tabular}, mean); dotted red: the risk bound", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_long(plateau: dict[str, dict], short: dict[str, dict], path: Path) -> None:
+    """The plateau check's success curves (moving average over ``WINDOW`` episodes, mean over
+    seeds), one panel per map: the long runs solid, the 350-episode runs of the same seeds
+    dotted, the plateau windows shaded."""
+    from amarl_sim.experiments.report import pyplot
+    from amarl_sim.learners import learner_title
+
+    plt = pyplot()
+    worlds = list(plateau)
+    fig, axes = plt.subplots(1, len(worlds), figsize=(5.6 * len(worlds), 3.8), squeeze=False)
+    colours = dict(zip(DEEP, plt.get_cmap("tab10").colors, strict=False))
+    for ax, world in zip(axes[0], worlds, strict=True):
+        for learner, entry in plateau[world].items():
+            x, y = _rolling(entry["success"])
+            ax.plot(x, y, "-", color=colours[learner], lw=1.4,
+                    label=f"{learner_title(learner)}, {LONG_EPISODES} episodes")
+            if learner in short.get(world, {}):
+                x, y = _rolling(short[world][learner])
+                ax.plot(x, y, ":", color=colours[learner], lw=1.4,
+                        label=f"{learner_title(learner)}, {EPISODES} episodes")
+            for w in entry["windows"]:
+                ax.axvspan(w["episodes"][0], w["episodes"][1] + 1, color="grey", alpha=0.06)
+        ax.set_title(f"Map {world}, RL: the plateau check")
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_xlabel("episode")
+        ax.set_ylabel(f"success (mean of {WINDOW} episodes)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"mean over {SEEDS} seeds; shaded: the last three windows of "
+                 f"{PLATEAU_WINDOW} episodes", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -395,6 +459,8 @@ def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episod
     older: list[str] = []  # deep runs of a learner's older defaults (stale parts)
     commits: dict[str, set] = {"deep": set(), "tabular": set()}
     codes: dict[str, set] = {"deep": set(), "tabular": set()}
+    plateau: dict[str, dict] = {}  # map -> learner -> the long RL runs' figures
+    short: dict[str, dict] = {}  # map -> learner -> the 350-episode RL runs' success curves
     for world in maps:
         mission = map_mission(Path(f"map_{world.lower()}"))
         targets = len(load_world(world_path(world), check_reachability=False).point_names) + 1
@@ -423,6 +489,33 @@ def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episod
                               "min_battery_pct": mission.min_battery_pct,
                               "options_per_decision": targets, "figures": figures,
                               "figure": png.name}
+        # The plateau check: the longer RL runs, beside the 350-episode runs of their seeds.
+        for (learner, method), runs in sorted(staged_runs(ctx.staging, LONG_KIND, world).items()):
+            for r in runs:
+                if r["meta"].get("settings") != part_settings(learner, LONG_EPISODES):
+                    older.append(f"{world} {method} {learner} seed {r['seed']} "
+                                 f"({LONG_EPISODES} episodes)")
+                models.add(r["meta"]["model_version"])
+                commits["deep"].add(r["meta"]["commit"])
+                codes["deep"].add(r["meta"]["code_version"])
+            ws = windows(runs)
+            same = deep.get((learner, method), [])
+            plateau.setdefault(world, {})[learner] = {
+                **summarise(runs, mission.max_risk, mission.min_battery_pct, targets),
+                "windows": ws, "change_p": change_p(ws),
+                "windows_at_350": windows(same, count=2) if same else [],
+                "success": curves(runs, mission.max_risk)["success"]}
+            if same:
+                short.setdefault(world, {})[learner] = curves(same, mission.max_risk)["success"]
+    if plateau:
+        png = stem.parent / f"{stem.name}_rl_long.png"
+        plot_long(plateau, short, png)
+        res["plateau"] = {
+            "episodes": LONG_EPISODES, "window": PLATEAU_WINDOW, "figure": png.name,
+            "rule": "flat: Fisher's exact two-sided test of the last two windows' rates "
+                    "gives p of at least 0.05",
+            "maps": {w: {k: {key: v for key, v in e.items() if key != "success"}
+                         for k, e in g.items()} for w, g in plateau.items()}}
     res["plant_models"] = sorted(models)
     res["older_defaults"] = older
     res["made_at_commits"] = {k: sorted(v) for k, v in commits.items()}
@@ -476,6 +569,42 @@ def figures_table(figures) -> list[str]:
     return lines
 
 
+def _window(w: dict) -> str:
+    return (f"{w['successes']} / {w['n']} ({_ci(w['ci95'])})")
+
+
+def plateau_section(pl: dict) -> list[str]:
+    """The page's plateau check: missions completed per window of the long RL runs."""
+    from amarl_sim.learners import learner_title
+
+    lines = [f"## RL at {pl['episodes']} episodes: the plateau check", "",
+             f"![the plateau check]({pl['figure']})", "",
+             f"RL runs made longer where {EPISODES} episodes left the deep learners' success "
+             f"moving, the same seeds. Missions completed over the seeds in each of the last "
+             f"three windows of {pl['window']} episodes (95 % Clopper-Pearson), beside the "
+             f"last two windows of the {EPISODES}-episode runs; {pl['rule']}.", "",
+             "| map | learner | seeds x episodes | window 1 | window 2 | window 3 | flat | "
+             f"success, last 50 (n) | the {EPISODES}-episode runs' last two windows |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for world, group in pl["maps"].items():
+        for learner, f in group.items():
+            ws = [f"episodes {w['episodes'][0]}-{w['episodes'][1]}: {_window(w)}"
+                  for w in f["windows"]]
+            ws += ["-"] * (3 - len(ws))
+            before = "; ".join(f"{w['episodes'][0]}-{w['episodes'][1]}: {_window(w)}"
+                               for w in f["windows_at_350"]) or "-"
+            p = f["change_p"]
+            verdict = "-" if p is None else (
+                f"yes (p {p:.2f})" if p >= 0.05 else
+                f"no: {'rising' if f['windows'][-1]['rate'] > f['windows'][-2]['rate'] else 'falling'} (p {p:.3f})")
+            lines.append(
+                f"| {world} | {learner_title(learner)} | {f['seeds']} x "
+                f"{f['episodes'] // max(1, f['seeds'])} | {' | '.join(ws)} | {verdict} | "
+                f"{f['success_last_50_rate']:.3f} ({f['success_last_50_n']}; "
+                f"{_ci(f['success_last_50_ci95'])}) | {before} |")
+    return lines + [""]
+
+
 def write_results(res: dict, stem: Path) -> None:
     from amarl_sim.learners import learner_title
 
@@ -514,6 +643,8 @@ def write_results(res: dict, stem: Path) -> None:
             f"![learning curves]({m['figure']})", "",
             *figures_table(m["figures"].values()), "",
         ]
+    if res.get("plateau"):
+        lines += plateau_section(res["plateau"])
     if res.get("speed"):
         sp = res["speed"]
         alone = sp["frames_per_s"]["env alone"]

@@ -334,7 +334,8 @@ def figure(world: str, jobs: list[dict], bound: float, change: int, path: Path) 
     # Below the panels, so that it covers neither a panel's lines nor the titles.
     fig.legend(handles=handles, fontsize=7, loc="lower center", ncol=4, frameon=False)
     fig.suptitle(f"Map {world}: team risk per episode, each seed a line", fontsize=10)
-    fig.tight_layout(rect=(0, 0.9 / (2.1 * len(tags)), 1, 1))
+    height = 2.1 * len(tags)  # inches: room for the legend below and the title above
+    fig.tight_layout(rect=(0, 0.45 / height, 1, 1 - 0.3 / height))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

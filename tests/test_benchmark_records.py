@@ -122,3 +122,51 @@ def test_a_staged_deep_run_of_the_current_defaults_recorded_them(bench) -> None:
         assert recorded == expected, meta_path.parent.name
         checked += 1
     assert checked >= 54  # MAPPO's and IPPO's 54 at least
+
+
+STAGED_E = ROOT / "benchmarks" / "results" / "runtime_e" / "runs" / "map_e"
+RUNTIME_RUNS = ("source-x2__monitor__seed0", "source-x2__off__seed0")
+
+
+def test_the_runtime_benchmark_reads_its_staged_copy_as_the_runs(tmp_path) -> None:
+    """``runtime_assurance.py --stage`` keeps what its report and ``runtime_affected.py`` read:
+    a monitored run and its unmonitored pair of the committed Map E records, unpacked as
+    training leaves them, staged again, read alike from both."""
+    for p in (ROOT, ROOT / "benchmarks"):
+        if str(p) not in sys.path:
+            sys.path.insert(0, str(p))
+    import runtime_affected
+    import runtime_assurance
+
+    plain = tmp_path / "runs" / "map_e"
+    for src in [STAGED_E / "synthesis", *(STAGED_E / r for r in RUNTIME_RUNS)]:
+        dest = plain / src.name
+        dest.mkdir(parents=True)
+        for f in src.iterdir():
+            if f.suffix == ".gz":
+                (dest / f.stem).write_bytes(gzip.decompress(f.read_bytes()))
+            else:
+                shutil.copyfile(f, dest / f.name)
+    for run in RUNTIME_RUNS:  # as trained: each run holds the table it started from
+        shutil.copyfile(plain / "synthesis" / "abstraction.json", plain / run / "abstraction.json")
+    staged = tmp_path / "staged" / "map_e"
+    written = runtime_assurance.stage(plain, staged)
+    assert {p.name for p in written} >= {"episodes.csv.gz", "options.csv.gz", "monitor.csv.gz",
+                                         "runtime.json", "allocations.jsonl", "config.json",
+                                         "abstraction.json.gz", "allocation.json"}
+    assert not any(p.parent.name in RUNTIME_RUNS and p.name.startswith("abstraction")
+                   for p in written)  # a run's own table only where it is not the map's
+    for run in RUNTIME_RUNS:
+        for name in ("episodes.csv", "options.csv"):
+            assert gzip.decompress((staged / run / f"{name}.gz").read_bytes()) == \
+                (plain / run / name).read_bytes()
+    job = {"out": str(plain / RUNTIME_RUNS[0]), "episodes": 40, "seed": 0,
+           "scenario": "source-x2:valve_4@15"}
+    assert runtime_assurance._read(job, 15, 0.75) == runtime_assurance._read(
+        {**job, "out": str(staged / RUNTIME_RUNS[0])}, 15, 0.75)
+    assert runtime_assurance.finished(staged / RUNTIME_RUNS[0])
+    shifts = runtime_affected.measure(plain.parent, 15, 3.0, 3)
+    assert shifts == runtime_affected.measure(staged.parent, 15, 3.0, 3)
+    entry = shifts["E"]["source-x2"][0]
+    assert entry["affected_entries"] and entry["alarm"]  # the doubled valve: found and alarmed
+    assert runtime_assurance.stage(staged, staged) == []
