@@ -180,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--results", default=str(RESULTS), help="folder for the .md and .json")
     args = ap.parse_args(argv)
     from amarl_sim.abstraction.confidence import clopper_pearson_upper
+    from amarl_sim.experiments.paper_grid import PAPER_LEARNERS
     from amarl_sim.runtime.monitor import MonitorConfig
     from benchmarks.speed import code_state
 
@@ -191,6 +192,13 @@ def main(argv: list[str] | None = None) -> int:
             cfg = json.loads((run / "config.json").read_text())
             if not (run / "learner_state.json").is_file():
                 continue  # not finished
+            grid = PAPER_LEARNERS.get(Path(str(cfg["world"])).stem.upper())
+            if grid is not None and cfg["learner"] not in grid:
+                # A run of another learner left in a paper grid's folder (a deep run, an
+                # experiment): not the grid's, so not counted among its unchanged runs.
+                print(f"{run}: skipped, learner {cfg['learner']} is not the paper grid's "
+                      f"({', '.join(grid)})", flush=True)
+                continue
             held_out.setdefault(cfg["world"], holdout_shares(folder))
             if cfg.get("method") in ("amarl", "amarl-shield"):
                 rec = replay(run)

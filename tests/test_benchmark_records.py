@@ -113,9 +113,14 @@ def test_a_staged_deep_run_of_the_current_defaults_recorded_them(bench) -> None:
     from amarl_sim.learners.deep.config import settings_record
 
     checked = 0
-    for meta_path in sorted((ROOT / "benchmarks" / "staging" / "deep").glob("*/*/part.json")):
+    staging = ROOT / "benchmarks" / "staging"
+    for meta_path in sorted([*(staging / "deep").glob("*/*/part.json"),
+                             *(staging / deep_marl.LONG_KIND).glob("*/*/part.json")]):
         learner = meta_path.parent.name.split("__")[2]
-        if json.loads(meta_path.read_text())["settings"] != deep_marl.part_settings(learner):
+        episodes = (deep_marl.LONG_EPISODES if meta_path.parts[-4] == deep_marl.LONG_KIND
+                    else deep_marl.EPISODES)
+        if json.loads(meta_path.read_text())["settings"] != deep_marl.part_settings(learner,
+                                                                                    episodes):
             continue  # stale: made again before it counts
         recorded = json.loads((meta_path.parent / "run" / "learner_config.json").read_text())
         expected = json.loads(json.dumps(settings_record(learner_config(learner))))
@@ -170,3 +175,23 @@ def test_the_runtime_benchmark_reads_its_staged_copy_as_the_runs(tmp_path) -> No
     entry = shifts["E"]["source-x2"][0]
     assert entry["affected_entries"] and entry["alarm"]  # the doubled valve: found and alarmed
     assert runtime_assurance.stage(staged, staged) == []
+
+
+def test_the_plateau_check_counts_windows_and_tells_a_rise_from_a_ceiling(bench) -> None:
+    """deep_marl's plateau check: missions completed per window over the seeds, and Fisher's
+    test of the last two windows (a rate at its ceiling is flat, a clear rise is not)."""
+    import deep_marl
+
+    def run(successes: list[int]) -> dict:
+        return {"episodes": [[{"mission_success": str(s)}] for s in successes]}
+
+    ceiling = [run([1] * 300), run([1] * 299 + [0])]
+    ws = deep_marl.windows(ceiling)
+    assert [w["episodes"] for w in ws] == [[75, 149], [150, 224], [225, 299]]
+    assert [w["successes"] for w in ws] == [150, 150, 149] and ws[-1]["n"] == 150
+    assert deep_marl.change_p(ws) >= 0.05
+    rising = [run([0] * 225 + [1] * 75)] * 2
+    ws = deep_marl.windows(rising)
+    assert [w["successes"] for w in ws] == [0, 0, 150]
+    assert deep_marl.change_p(ws) < 1e-6
+    assert deep_marl.change_p(deep_marl.windows([run([1] * 100)])) is None  # one window
