@@ -64,9 +64,10 @@ ESTIMATE_S = {"C": 80.0, "A": 150.0, "B": 250.0}
 WINDOW = 20
 #: The plateau check: the deep learners' RL runs made longer where 350 episodes left their
 #: success still moving (docs/deep_marl.md, "The evidence"), with the same seeds, staged as
-#: ``deep-long/<map>/<run>`` parts. MAPPO's and IPPO's schedules do not depend on the run's
-#: length (their first 350 episodes are the 350-episode run's); QMIX's exploration decays over
-#: a fraction of it (``epsilon_decay_fraction``), so its longer run explores longer.
+#: ``deep-long/<map>/<run>`` parts. A run's battery schedule (the minimum rises to the map's
+#: over its first 40 %, ``env.BatterySchedule``) and QMIX's exploration (``epsilon_decay_fraction``)
+#: span its length, so a long run's first 350 episodes are not the 350-episode run's; every
+#: window of the check lies after the minimum is full (episode 280 of 700).
 LONG_KIND, LONG_EPISODES = "deep-long", 700
 LONG_RL = {"A": ("mappo", "ippo", "qmix"), "C": ("qmix",)}
 #: Episodes per window of the plateau check (missions completed over the seeds, per window).
