@@ -195,3 +195,23 @@ def test_the_plateau_check_counts_windows_and_tells_a_rise_from_a_ceiling(bench)
     assert [w["successes"] for w in ws] == [0, 0, 150]
     assert deep_marl.change_p(ws) < 1e-6
     assert deep_marl.change_p(deep_marl.windows([run([1] * 100)])) is None  # one window
+
+
+def test_the_false_alarm_replay_counts_the_grid_s_learners_only(bench, grid, tmp_path) -> None:
+    """``monitor_false_alarms.py`` replays every finished AMARL run of a paper grid's folder
+    but one of a learner the grid does not have (a deep run left beside it): that one is named
+    and not counted among the grid's unchanged runs."""
+    import json
+
+    import monitor_false_alarms
+
+    for run in (grid / "runs").iterdir():
+        (run / "learner_state.json").write_text("{}")  # finished, as training leaves it
+    stray = grid / "runs" / "C__amarl-shield__qmix__seed0"
+    shutil.copytree(grid / "runs" / RUNS[0], stray)
+    cfg = json.loads((stray / "config.json").read_text())
+    (stray / "config.json").write_text(json.dumps({**cfg, "learner": "qmix"}))
+    out = tmp_path / "out"
+    assert monitor_false_alarms.main([str(grid), "--results", str(out)]) == 0
+    runs = json.loads((out / "monitor_false_alarms.json").read_text())["runs"]
+    assert sorted(r["learner"] for r in runs) == ["iql", "iql", "wolf_phc"]
