@@ -39,13 +39,11 @@ from __future__ import annotations
 
 import argparse
 import csv
-import gzip
 import io
 import json
 import math
 import os
 import platform
-import shutil
 import statistics
 import sys
 import time
@@ -61,32 +59,15 @@ from amarl_sim.abstraction.confidence import (  # noqa: E402
     t_interval,
 )
 from amarl_sim.abstraction.table import DEPOT, AbstractionTable  # noqa: E402
-from benchmarks._common import cpu_model  # noqa: E402
+from benchmarks._common import cpu_model, stage_file, staged_path, staged_text  # noqa: E402
 from benchmarks.speed import code_state  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 METHODS = ("amarl", "amarl-shield")
 
 
-def _found(path: Path) -> Path | None:
-    """``path``, or its gzipped copy (``<path>.gz``, as ``--stage`` keeps it); None if neither."""
-    if path.exists():
-        return path
-    gz = path.with_name(path.name + ".gz")
-    return gz if gz.exists() else None
-
-
-def _text(path: Path) -> str:
-    found = _found(path)
-    if found is None:
-        raise FileNotFoundError(f"{path}: not found (nor {path.name}.gz beside it)")
-    if found.suffix == ".gz":
-        return gzip.decompress(found.read_bytes()).decode()
-    return found.read_text()
-
-
 def _float_rows(path: Path) -> list[dict]:
-    return list(csv.DictReader(io.StringIO(_text(path), newline="")))
+    return list(csv.DictReader(io.StringIO(staged_text(path), newline="")))
 
 
 def _rate(k: int, n: int) -> dict:
@@ -97,8 +78,8 @@ def _rate(k: int, n: int) -> dict:
 def analyse_map(folder: Path, tail: int = 50) -> dict:
     """Everything the report says about one map's grid folder."""
     syn = folder / "synthesis"
-    alloc = json.loads(_text(syn / "allocation.json"))
-    abstraction = json.loads(_text(syn / "abstraction.json"))
+    alloc = json.loads(staged_text(syn / "allocation.json"))
+    abstraction = json.loads(staged_text(syn / "abstraction.json"))
     table = AbstractionTable.from_dict(abstraction)
     bound, minimum = alloc["max_risk"], alloc["min_battery_pct"]
     out: dict = {"claim": alloc.get("claim", {}), "allocation": {
@@ -109,7 +90,7 @@ def analyse_map(folder: Path, tail: int = 50) -> dict:
     out["verified_on_means"] = _route_on_means(table, alloc)
     for method in METHODS:
         runs = sorted((folder / "runs").glob(f"*__{method}__*__seed*"))
-        runs = [r for r in runs if _found(r / "episodes.csv")]
+        runs = [r for r in runs if staged_path(r / "episodes.csv")]
         if not runs:
             continue
         episodes: dict[tuple[str, int], dict] = {}
@@ -205,7 +186,7 @@ def _calibration(table: AbstractionTable, runs: list[Path], robot_rows: list[dic
     mission_ratio = defaultdict(list)
     for run in runs:
         path = run / "options.csv"
-        if not _found(path):
+        if not staged_path(path):
             continue
         sums: dict[tuple[str, str], list[float]] = defaultdict(lambda: [0.0, 0.0, 0.0, 0.0])
         for o in _float_rows(path):
@@ -398,13 +379,7 @@ def stage(folder: Path, dest: Path, methods: tuple[str, ...] = METHODS,
         return written  # read from the staged copy itself
 
     def put(src: Path, to: Path) -> None:
-        to.parent.mkdir(parents=True, exist_ok=True)
-        if src.suffix == ".csv" or src.name == "abstraction.json":
-            to = to.with_name(to.name + ".gz")
-            to.write_bytes(gzip.compress(src.read_bytes(), mtime=0))
-        else:
-            shutil.copyfile(src, to)
-        written.append(to)
+        written.append(stage_file(src, to))
 
     for name in STAGED_SYNTHESIS_FILES if synthesis else ():
         put(folder / "synthesis" / name, dest / "synthesis" / name)
