@@ -172,6 +172,7 @@ def _read(job: dict, change: int, max_risk: float) -> dict:
     episodes: dict[int, dict] = {}
     for r in rows:
         episodes[int(r["episode"])] = r
+    robots_after = [r for r in rows if int(r["episode"]) >= change]  # one row per robot
     before = [e for k, e in episodes.items() if k < change]
     after = [e for k, e in episodes.items() if k >= change]
     runtime = out / "runtime.json"
@@ -197,29 +198,51 @@ def _read(job: dict, change: int, max_risk: float) -> dict:
         "replanned": summary.get("replanned") is not None,
         "replanning": _replanning(out) if summary.get("replanned") else None,
         "first_resynthesis": _first_resynthesis(out),
+        "resyntheses": len(_resyntheses(out)),
+        "robot_episodes_after": len(robots_after),
+        "battery_violations_after": sum(int(r["battery_violation"]) for r in robots_after),
+        "least_battery_after": min((float(r["battery_left_pct"]) for r in robots_after),
+                                   default=None),
         "seed": job["seed"],
     }
 
 
-def _first_resynthesis(out: Path) -> dict | None:
-    """A monitored run's first re-synthesis: when, why, where the extra dose was put."""
+def _resyntheses(out: Path) -> list[dict]:
+    """A monitored run's re-syntheses (``allocations.jsonl``), in order; none without it."""
     path = out / "allocations.jsonl"
-    if not path.exists():
+    return [json.loads(t) for t in path.read_text().splitlines()] if path.exists() else []
+
+
+def _alarmed_robots(line: dict) -> list[str]:
+    """The robots whose alarms a re-synthesis answered (those whose entries it adapted)."""
+    import ast
+
+    alarms = line.get("alarms") or []
+    if isinstance(alarms, str):  # written as the alarms' repr
+        alarms = ast.literal_eval(alarms)
+    return sorted({a["robot"] for a in alarms})
+
+
+def _first_resynthesis(out: Path) -> dict | None:
+    """A monitored run's first re-synthesis: when, why, where the extra dose was put, and the
+    robots whose alarms it answered."""
+    lines = _resyntheses(out)
+    if not lines:
         return None
-    line = json.loads(path.read_text().splitlines()[0])
+    line = lines[0]
     located = [c for c in line["legs_changed"] if "point source fitted" in c]
     return {"episode": line["episode"], "reason": line["reason"], "outcome": line["outcome"],
-            "located": located[0] if located else None,
+            "located": located[0] if located else None, "robots": _alarmed_robots(line),
             "verified_team_risk": (line["verified"] or {}).get("completed_team_risk")}
 
 
 def _replanning(out: Path) -> dict:
     """A re-planned run's first re-synthesis: the legs shifted and what Storm found."""
-    path = out / "allocations.jsonl"
-    if not path.exists():
+    lines = _resyntheses(out)
+    if not lines:
         return {"legs_changed": json.loads((out / "runtime.json").read_text())["replanned"][
             "legs_changed"]}  # the monitor was off: re-planned, the table not told
-    line = json.loads(path.read_text().splitlines()[0])
+    line = lines[0]
     return {"reason": line["reason"], "legs_changed": line["legs_changed"],
             "outcome": line["outcome"], "infeasible": line["infeasible"],
             "verified": line["verified"], "seconds": line["seconds"],
@@ -393,6 +416,18 @@ def report(results: dict, args) -> str:
                 + (f"{max(resyn):.2f} wall, {max(cpu):.2f} CPU (n={len(resyn)})" if resyn else "-")
                 + f" | {f'{max(over):.2%}' if over else '-'} |"
             )
+        lines += ["", "| scenario | monitor | robot-episodes under the battery minimum after "
+                  "(least left, %) | re-syntheses per run (per seed) |", "|---|---|---|---|"]
+        for key, rows in res["rows"].items():
+            tag, monitor = key.split("|")
+            low = sum(r.get("battery_violations_after", 0) for r in rows)
+            n = sum(r.get("robot_episodes_after", 0) for r in rows)
+            least = [r["least_battery_after"] for r in rows
+                     if r.get("least_battery_after") is not None]
+            counts = [r.get("resyntheses", 0) for r in rows]
+            lines.append(f"| {tag} | {monitor} | {low} / {n} "
+                         f"({f'{min(least):.1f}' if least else '-'}) | "
+                         + (f"{', '.join(map(str, counts))}" if monitor == "on" else "-") + " |")
         for key, rows in res["rows"].items():
             seen = [r["replanning"] for r in rows if r.get("replanning") and "reason" in r["replanning"]]
             if seen:
@@ -420,7 +455,8 @@ def report(results: dict, args) -> str:
             for seed, f in firsts:
                 verdict = (f"verified team risk {f['verified_team_risk']:.4f}"
                            if f["verified_team_risk"] is not None else f["outcome"])
-                lines.append(f"- seed {seed}, after episode {f['episode']}: {verdict}"
+                robots = f" (alarms of {', '.join(f['robots'])})" if f.get("robots") else ""
+                lines.append(f"- seed {seed}, after episode {f['episode']}{robots}: {verdict}"
                              + (f"; {f['located']}" if f["located"] else ""))
         if res.get("figure"):
             lines += ["", f"![Map {world}: team risk per episode]({res['figure']})"]
