@@ -261,6 +261,33 @@ def windows(runs: list[dict], count: int = 3, size: int = PLATEAU_WINDOW) -> lis
     return out
 
 
+def failure_causes(runs: list[dict], size: int = PLATEAU_WINDOW) -> dict[str, int]:
+    """How the episodes of the last window of ``size`` failed, over the seeds: a battery run
+    empty, a battery under the mission's minimum, or anything else."""
+    length = min(len(r["episodes"]) for r in runs)
+    out = {"battery empty": 0, "battery under the minimum": 0, "other": 0}
+    for r in runs:
+        for e in r["episodes"][length - size:length]:
+            why = e[0]["failure"]
+            if e[0]["mission_success"] == "1" or not why:
+                continue
+            key = ("battery empty" if "battery empty" in why else
+                   "battery under the minimum" if "battery below" in why else "other")
+            out[key] += 1
+    return out
+
+
+def _verdict(f: dict) -> str:
+    """The plateau check's verdict on one group, as the page writes it."""
+    p = f["change_p"]
+    if p is None:
+        return "-"
+    if p >= 0.05:
+        return f"yes (p {p:.2f})"
+    way = "rising" if f["windows"][-1]["rate"] > f["windows"][-2]["rate"] else "falling"
+    return f"no: {way} (p {p:.3f})"
+
+
 def change_p(ws: list[dict]) -> float | None:
     """The plateau check's test: Fisher's exact two-sided p-value that the last two windows
     complete missions at the same rate (``None`` with fewer than two windows). Flat: p of at
@@ -504,6 +531,7 @@ def results(ctx: pa.Context, maps: tuple[str, ...], speed_map: str, speed_episod
             plateau.setdefault(world, {})[learner] = {
                 **summarise(runs, mission.max_risk, mission.min_battery_pct, targets),
                 "windows": ws, "change_p": change_p(ws),
+                "last_window_failures": failure_causes(runs),
                 "windows_at_350": windows(same, count=2) if same else [],
                 "success": curves(runs, mission.max_risk)["success"]}
             if same:
@@ -571,7 +599,7 @@ def figures_table(figures) -> list[str]:
 
 
 def _window(w: dict) -> str:
-    return (f"{w['successes']} / {w['n']} ({_ci(w['ci95'])})")
+    return f"{w['successes']} / {w['n']} ({_ci(w['ci95'])})"
 
 
 def plateau_section(pl: dict) -> list[str]:
@@ -585,8 +613,9 @@ def plateau_section(pl: dict) -> list[str]:
              f"three windows of {pl['window']} episodes (95 % Clopper-Pearson), beside the "
              f"last two windows of the {EPISODES}-episode runs; {pl['rule']}.", "",
              "| map | learner | seeds x episodes | window 1 | window 2 | window 3 | flat | "
-             f"success, last 50 (n) | the {EPISODES}-episode runs' last two windows |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"success, last 50 (n) | window 3's failures by cause | the {EPISODES}-episode "
+             "runs' last two windows |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for world, group in pl["maps"].items():
         for learner, f in group.items():
             ws = [f"episodes {w['episodes'][0]}-{w['episodes'][1]}: {_window(w)}"
@@ -594,15 +623,12 @@ def plateau_section(pl: dict) -> list[str]:
             ws += ["-"] * (3 - len(ws))
             before = "; ".join(f"{w['episodes'][0]}-{w['episodes'][1]}: {_window(w)}"
                                for w in f["windows_at_350"]) or "-"
-            p = f["change_p"]
-            verdict = "-" if p is None else (
-                f"yes (p {p:.2f})" if p >= 0.05 else
-                f"no: {'rising' if f['windows'][-1]['rate'] > f['windows'][-2]['rate'] else 'falling'} (p {p:.3f})")
+            causes = "; ".join(f"{k} {v}" for k, v in f["last_window_failures"].items() if v)
             lines.append(
                 f"| {world} | {learner_title(learner)} | {f['seeds']} x "
-                f"{f['episodes'] // max(1, f['seeds'])} | {' | '.join(ws)} | {verdict} | "
+                f"{f['episodes'] // max(1, f['seeds'])} | {' | '.join(ws)} | {_verdict(f)} | "
                 f"{f['success_last_50_rate']:.3f} ({f['success_last_50_n']}; "
-                f"{_ci(f['success_last_50_ci95'])}) | {before} |")
+                f"{_ci(f['success_last_50_ci95'])}) | {causes or '-'} | {before} |")
     return lines + [""]
 
 

@@ -195,6 +195,12 @@ def test_the_plateau_check_counts_windows_and_tells_a_rise_from_a_ceiling(bench)
     assert [w["successes"] for w in ws] == [0, 0, 150]
     assert deep_marl.change_p(ws) < 1e-6
     assert deep_marl.change_p(deep_marl.windows([run([1] * 100)])) is None  # one window
+    failed = {"episodes": [[{"mission_success": "0", "failure": why}] for why in
+                           ["robot_0: battery empty"] * 70 + ["robot_1: battery below 20 %"] * 4
+                           + ["robot_0: option out of time"]] + [[{"mission_success": "1",
+                                                                   "failure": ""}]] * 5}
+    assert deep_marl.failure_causes([failed]) == {
+        "battery empty": 70 - 5, "battery under the minimum": 4, "other": 1}
 
 
 def test_the_false_alarm_replay_counts_the_grid_s_learners_only(bench, grid, tmp_path) -> None:
