@@ -42,6 +42,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._common import staged_path, staged_text  # noqa: E402
+
 RESULTS = ROOT / "benchmarks" / "results"
 
 
@@ -55,8 +57,9 @@ def _table_of(run: Path) -> Path:
     candidates = [alloc.parent, run.parent.parent / "synthesis"]
     if not alloc.is_absolute():
         candidates.insert(0, run / alloc.parent)
-    for folder in candidates:
-        if (folder / "abstraction.json").is_file():
+    for folder in candidates:  # as trained, or gzipped as a benchmark's --stage keeps it
+        found = staged_path(folder / "abstraction.json")
+        if found is not None:
             return folder / "abstraction.json"
     raise FileNotFoundError(f"{run}: no abstraction.json beside its allocation")
 
@@ -70,7 +73,7 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
     from amarl_sim.runtime.assurance import _allowed, _routes
     from amarl_sim.runtime.monitor import Monitor, episode_reports, mission_spreads
 
-    table_text = (table_file or _table_of(run)).read_text()
+    table_text = staged_text(table_file or _table_of(run))
     table = AbstractionTable.from_json(table_text)
     # The held-out missions' residual variances bound the leg tests' v, as under --monitor.
     # and its mission spreads the drive legs' energy model, as under --monitor.
@@ -85,7 +88,11 @@ def replay(run: Path, table_file: Path | None = None) -> dict:
         trace = Path(tmp) / "monitor.csv"  # its statistics: the largest one reached
         monitor = Monitor(table, allowed, out=trace, residual_shares=shares, routes=routes,
                           mission_spreads=spreads)
-        episodes = episode_reports(run / "options.csv")
+        options = staged_path(run / "options.csv")
+        if options.suffix == ".gz":  # a staged run: its options unpacked beside the trace
+            (Path(tmp) / "options.csv").write_text(staged_text(options))
+            options = Path(tmp) / "options.csv"
+        episodes = episode_reports(options)
         for ep in sorted(episodes):
             monitor.new_episode(allowed)
             monitor.observe_episode(ep, episodes[ep])
@@ -124,14 +131,15 @@ def holdout_shares(folder: Path) -> dict[str, dict[str, float]] | None:
     from amarl_sim.util.cachefile import cache_dir
 
     table_file = folder / "synthesis" / "abstraction.json"
-    if not table_file.is_file():
+    if staged_path(table_file) is None:
         return None
-    data = json.loads(table_file.read_text())
+    text = staged_text(table_file)
+    data = json.loads(text)
     key = data.get("provenance", {}).get("cache_key")
     samples = cache_dir() / "abstraction" / f"{data['world']}_{key}.json"
     if not key or not samples.is_file():
         return None
-    table = AbstractionTable.from_json(table_file.read_text())
+    table = AbstractionTable.from_json(text)
     types = dict(table.robots)
     shares = residual_shares(table, json.loads(samples.read_text()))
     return {f"{rid} ({types[rid]}) {q}": st for rid, qs in shares.items() for q, st in qs.items()}
@@ -187,10 +195,11 @@ def main(argv: list[str] | None = None) -> int:
     mcfg = MonitorConfig()
     rows, harsher, held_out = [], [], {}
     for folder in map(Path, args.folders):
-        runs = sorted(p.parent for p in folder.glob("runs/*/options.csv"))
+        runs = sorted({p.parent for p in folder.glob("runs/*/options.csv*")})
         for run in runs:
             cfg = json.loads((run / "config.json").read_text())
-            if not (run / "learner_state.json").is_file():
+            staged = (run / "options.csv.gz").is_file()  # kept by a benchmark's --stage
+            if not (staged or (run / "learner_state.json").is_file()):
                 continue  # not finished
             grid = PAPER_LEARNERS.get(Path(str(cfg["world"])).stem.upper())
             if grid is not None and cfg["learner"] not in grid:
@@ -203,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
             if cfg.get("method") in ("amarl", "amarl-shield"):
                 rec = replay(run)
                 rows.append(rec)
-            elif (folder / "synthesis" / "abstraction.json").is_file():
+            elif staged_path(folder / "synthesis" / "abstraction.json") is not None:
                 rec = replay(run, folder / "synthesis" / "abstraction.json")
                 del rec["residuals"]
                 harsher.append(rec)
