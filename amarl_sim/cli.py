@@ -715,6 +715,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output folder (default runs/map_<world>)")
     noise_arg(s, action=_Given)
     encoding_arg(s, action=_Given)
+    s.add_argument(
+        "--calibration", dest="calibration_mode", default="team", choices=["team", "targeted"],
+        action=_Given,
+        help="the grid's team calibration: team (every leg and inspection to its full samples) "
+        "or targeted (those the chosen allocations can use; amarl synth --calibration targeted)",
+    )
+    s.add_argument("--near-legs", type=int, default=0, metavar="K", action=_Given,
+                   help="with --calibration targeted: its first pass drives only the legs between "
+                   "each place and its K nearest places, and the dock's (0: every leg)")
     runtime_args(s)
     s.set_defaults(func=cmd_reproduce)
 

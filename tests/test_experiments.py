@@ -102,6 +102,11 @@ def test_given_flags_replace_the_files_fields_and_only_those(tmp_path):
          "sortie, paper, compositional"),
         ("- C\n", "(top level)", "expected a mapping of settings"),
         ("world: C\nworld: A\n", "world", "twice"),
+        ("world: C\ncalibration: solo\n", "calibration", "use one of: team, targeted"),
+        ("world: C\nnear_legs: 3\n", "near_legs", "add --calibration targeted"),
+        ("world: C\ncalibration: targeted\nnear_legs: -1\n", "near_legs", "0 or more"),
+        ("world: C\ncalibration: targeted\nnear_legs: two\n", "near_legs",
+         "expected a whole number"),
     ],
 )
 def test_bad_settings_are_named_errors(tmp_path, text, field, words):
@@ -130,6 +135,42 @@ def test_the_synthesis_encoding_comes_from_the_file_or_the_flag_to_the_amarl_run
                                                        ("amarl", "compositional")}
     with pytest.raises(SystemExit):  # argparse refuses what is not a choice
         _args("C", "--encoding", "fast")
+
+
+def test_the_calibration_mode_comes_from_the_file_or_the_flag_to_the_grids_synthesis(tmp_path):
+    from amarl_sim.experiments.reproduce import _check_grid_encoding
+    from amarl_sim.plant import read_plant_files
+
+    f = tmp_path / "grid.yaml"
+    f.write_text("world: C\nmethods: [amarl]\nencoding: compositional\n"
+                 "calibration: targeted\nnear_legs: 3\n")
+    cfg = reproduce_config(_args("--config", str(f)))
+    settings = cfg.team_calibration()
+    assert (settings.mode, settings.near_legs, settings.target_encoding) == (
+        "targeted", 3, "compositional")
+    assert settings.noise is True
+    # the flags given replace the file's; without either, every entry to its full samples
+    full = reproduce_config(_args("--config", str(f), "--calibration", "team", "--near-legs", "0"))
+    assert full.team_calibration().mode == "full"
+    plain = reproduce_config(_args("C", "--noise", "off"))
+    assert (plain.calibration_mode, plain.team_calibration().mode) == ("team", "full")
+    assert plain.team_calibration().noise is False
+    with pytest.raises(ConfigError, match="only the targeted calibration"):
+        reproduce_config(_args("C", "--near-legs", "3"))
+    # a grid folder whose table was calibrated in the other mode is refused, not resumed on it
+    files = read_plant_files("C", "runner,runner", None)
+    syn = tmp_path / "grid" / "synthesis"
+    syn.mkdir(parents=True)
+    allocation = (Path(__file__).resolve().parents[1] / "benchmarks" / "staging" / "grid" / "C"
+                  / "C__amarl__iql__seed0" / "run" / "allocation.json")  # the paper grid's
+    (syn / "allocation.json").write_text(allocation.read_text())
+    (syn / "abstraction.json").write_text(json.dumps({"provenance": {"method": "team"}}))
+    made = json.loads(allocation.read_text()).get("provenance", {}).get("encoding", "allocation")
+    grid = reproduce_config(_args("C", "--methods", "amarl", "--encoding", made,
+                                  "--calibration", "targeted"))
+    with pytest.raises(ConfigError, match="calibrated in the 'team' mode") as info:
+        _check_grid_encoding(grid, syn / "allocation.json", files)
+    assert info.value.fix.startswith("rerun with --calibration team")
 
 
 def test_reproduce_config_errors_stop_the_command_before_any_work(tmp_path, capsys):

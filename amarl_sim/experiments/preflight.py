@@ -171,6 +171,8 @@ def reproduce_config(args: argparse.Namespace) -> ReproduceConfig:
         "fleet_file": args.fleet_file,
         "noise": args.noise,
         "encoding": args.encoding,
+        "calibration_mode": getattr(args, "calibration_mode", "team"),
+        "near_legs": getattr(args, "near_legs", 0),
         # Where the runs execute, never a setting of the grid's file: the records are the same.
         "backend": args.backend,
         "address": args.address,

@@ -12,6 +12,7 @@ from the runs' ``episodes.csv`` files. A grid's settings can be a YAML file (``l
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from dataclasses import dataclass, field, replace
@@ -69,6 +70,11 @@ class ReproduceConfig:
             option, minutes cheaper, and no statement about the plant.
         encoding: how the grid's allocation is synthesised (``synthesis.synthesis_encodings()``:
             ``allocation``, the default, or ``compositional``); its AMARL runs record it.
+        calibration_mode: the team calibration's mode where ``calibration`` is ``None``:
+            ``team`` (every leg and inspection to its full samples) or ``targeted`` (those the
+            chosen allocations can use; ``amarl synth --calibration targeted``).
+        near_legs: with ``targeted``: its first pass drives only the legs between each place
+            and its ``near_legs`` nearest places, and the dock's (0: every leg).
     """
 
     world: str = "C"
@@ -88,6 +94,8 @@ class ReproduceConfig:
     train_overrides: dict = field(default_factory=dict)
     calibration: CalibrationSettings | None = None
     encoding: str = DEFAULT_ENCODING
+    calibration_mode: str = "team"
+    near_legs: int = 0
 
     def __post_init__(self) -> None:
         check_backend(self.backend, self.address, "reproduce: backend")
@@ -115,11 +123,41 @@ class ReproduceConfig:
                                   f"use one of: {', '.join(Method)}")
         object.__setattr__(self, "methods", tuple(Method(m) for m in self.methods))
         check_encoding(self.encoding, "reproduce")
+        if self.calibration_mode not in CALIBRATION_MODES:
+            raise ConfigError("reproduce", "calibration", f"unknown mode {self.calibration_mode!r}",
+                              f"use one of: {', '.join(CALIBRATION_MODES)}")
+        if isinstance(self.near_legs, bool) or not isinstance(self.near_legs, int) \
+                or self.near_legs < 0:
+            raise ConfigError("reproduce", "near_legs",
+                              f"must be a whole number >= 0, got {self.near_legs!r}",
+                              "give --near-legs (or near_legs: in a settings file) 0 or more")
+        if self.near_legs and self.calibration_mode != "targeted":
+            raise ConfigError("reproduce", "near_legs",
+                              f"{self.near_legs} given with calibration {self.calibration_mode!r}: "
+                              "only the targeted calibration drives a first pass of near legs",
+                              "add --calibration targeted (calibration: targeted), or drop "
+                              "near_legs")
+
+    def team_calibration(self) -> CalibrationSettings:
+        """The calibration the grid's synthesis runs: ``calibration`` where given, else the
+        team calibration of ``calibration_mode`` in the plant ``noise`` says."""
+        from amarl_sim.abstraction.team import TeamCalibrationSettings
+
+        if self.calibration is not None:
+            return self.calibration
+        if self.calibration_mode == "targeted":
+            return TeamCalibrationSettings(noise=self.noise, mode="targeted",
+                                           target_encoding=self.encoding,
+                                           near_legs=self.near_legs)
+        return TeamCalibrationSettings(noise=self.noise)
 
 
 #: Settings a grid's YAML file may hold (``ReproduceConfig``'s fields of the same names).
 CONFIG_FIELDS = ("world", "fleet", "fleet_file", "learners", "methods", "seeds", "episodes",
-                 "workers", "out", "noise", "encoding")
+                 "workers", "out", "noise", "encoding", "calibration", "near_legs")
+
+#: The team calibration's modes a grid may name (``calibration:``, ``--calibration``).
+CALIBRATION_MODES = ("team", "targeted")
 
 
 def _names(value: Any, src: str, key: str) -> tuple[str, ...]:
@@ -140,8 +178,10 @@ def read_config(path: str | Path) -> dict[str, Any]:
     Fields (all optional): ``world`` (a bundled name or a world file), ``fleet`` (robot types,
     a list or ``runner,runner``), ``fleet_file`` (the file defining them), ``learners`` and ``methods`` (lists, or comma-separated),
     ``seeds``, ``episodes``, ``workers`` (whole numbers), ``out`` (a folder; relative paths,
-    like the command line's, from the current folder), ``noise`` (true or false) and
-    ``encoding`` (the synthesis method: ``allocation``, the default, or ``compositional``).
+    like the command line's, from the current folder), ``noise`` (true or false),
+    ``encoding`` (the synthesis method: ``allocation``, the default, or ``compositional``),
+    ``calibration`` (the team calibration's mode: ``team``, the default, or ``targeted``) and
+    ``near_legs`` (with ``targeted``: the first pass's nearest places, a whole number).
 
     Raises:
         ConfigError: naming the file and the field: an unknown field, a value of the wrong
@@ -169,7 +209,12 @@ def read_config(path: str | Path) -> dict[str, Any]:
         elif key == "encoding":
             check_encoding(value, src, key)
             fields[key] = value
-        elif key in ("seeds", "episodes", "workers"):
+        elif key == "calibration":
+            if value not in CALIBRATION_MODES:
+                raise ConfigError(src, key, f"unknown mode {value!r}"[:120],
+                                  f"use one of: {', '.join(CALIBRATION_MODES)}")
+            fields["calibration_mode"] = value
+        elif key in ("seeds", "episodes", "workers", "near_legs"):
             if isinstance(value, bool) or not isinstance(value, int):
                 raise ConfigError(src, key, f"expected a whole number, got {value!r}"[:120])
             fields[key] = value
@@ -327,6 +372,16 @@ def _check_grid_encoding(cfg: ReproduceConfig, allocation_file: Path, files: Pla
                           f"grid's encoding is {cfg.encoding!r}",
                           f"rerun with --encoding {made_by}, use another --out, or delete the "
                           "folder")
+    table_file = allocation_file.parent / "abstraction.json"
+    if cfg.calibration is None and table_file.exists():
+        provenance = json.loads(table_file.read_text()).get("provenance") or {}
+        mode = "targeted" if "targeted" in provenance else "team"
+        if mode != cfg.calibration_mode:
+            raise ConfigError(str(table_file), "provenance",
+                              f"the grid's table was calibrated in the {mode!r} mode, this "
+                              f"grid's calibration is {cfg.calibration_mode!r}",
+                              f"rerun with --calibration {mode}, use another --out, or delete "
+                              "the folder")
 
 
 def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainConfig]:
@@ -384,11 +439,8 @@ def prepare(cfg: ReproduceConfig, files: PlantFiles | None = None) -> Grid:
     allocation_file = out / "synthesis" / "allocation.json"
     if any(m.constrained for m in cfg.methods):
         if not allocation_file.exists():
-            from amarl_sim.abstraction.team import TeamCalibrationSettings
-
-            calibration = cfg.calibration or TeamCalibrationSettings(noise=cfg.noise)
             result = synthesise_plant(plant, out / "synthesis", progress=cfg.progress,
-                                      encoding=cfg.encoding, calibration=calibration)
+                                      encoding=cfg.encoding, calibration=cfg.team_calibration())
             require_feasible(result, plant.world)  # before any worker starts
         check_allocation_file(allocation_file, world, fleet_types)
         _check_grid_encoding(cfg, allocation_file, files)
