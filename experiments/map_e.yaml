@@ -11,6 +11,11 @@ fleet: [runner, runner, runner, runner, scutum, scutum]
 learners: [iql, wolf_phc]
 methods: [rl, amarl, amarl-shield]
 encoding: compositional
+# The targeted team calibration, its first pass on the legs between each place and its three
+# nearest (docs/scale.md, "A first pass of near legs"): the claim rests on the entries the chosen
+# allocation uses, each to the full samples.
+calibration: targeted
+near_legs: 3
 seeds: 5
 episodes: 200
 workers: 2

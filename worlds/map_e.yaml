@@ -16,6 +16,10 @@
 name: E
 description: Fourteen rooms off two corridors and a spine, 24 patrol points, 3 leaking rooms
   only a Scutum should serve, 4 Runners and 2 Scutums
+# One visibility roadmap per footprint plans every leg (docs/worlds.md, "The planner"): 3.5 s
+# cold where OMPL's legs took 16 to 20 minutes, each path within about 1 % of the shortest at
+# the robot's clearance (docs/scale.md).
+planner: visibility
 outline:
 - [0, 0]
 - [37.0, 0]
