@@ -6,7 +6,8 @@ them is acted on only when they return, minutes later on a large model. So
 short polls, during which the signal handlers run: SIGTERM and Ctrl-C stop the command within a
 poll (0.1 s) plus the child's kill, and the command line exits 143 or 130 as usual
 (``util.interrupts``). The child ignores SIGINT (the terminal sends it to the whole group; the
-parent decides) and is killed when the parent stops waiting.
+parent decides) and is killed when the parent stops waiting, or when the parent dies without
+a word (a pool worker that SIGTERM ends at once, a kill: on Linux, ``PR_SET_PDEATHSIG``).
 
 Before it starts, :func:`check_fits` estimates the states of the encoding's MDP
 (:func:`estimate_states`) and refuses with :class:`StageTooLarge` (exit 2, naming the estimate,
@@ -28,12 +29,15 @@ on the benchmark's random tables it is 0.6 to 3.3 times Storm's count, from 3 x 
 from __future__ import annotations
 
 import copyreg
+import ctypes
 import dataclasses
 import itertools
 import math
 import multiprocessing
+import os
 import resource
 import signal
+import sys
 import types
 from collections.abc import Callable
 from typing import Any
@@ -140,10 +144,28 @@ def _strip(result: Any) -> Any:
     return dataclasses.replace(result, front=front, selected=selected)
 
 
+#: ``prctl``'s option that sends the caller a signal when its parent dies (linux/prctl.h).
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent: int) -> None:
+    """Have the kernel kill this process when ``parent`` dies (Linux; elsewhere nothing): a
+    parent killed outright cannot kill its child, which would build on for minutes."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it died before the request was made
+        os._exit(1)
+
+
 def _child(conn: Any, fn: Callable[..., Any], args: tuple, kwargs: dict,
-           memory_limit_bytes: int | None) -> None:
+           memory_limit_bytes: int | None, parent: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides on Ctrl-C
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _die_with_parent(parent)
     if memory_limit_bytes:
         resource.setrlimit(resource.RLIMIT_AS, (memory_limit_bytes, memory_limit_bytes))
     try:
@@ -172,8 +194,12 @@ def run_isolated(fn: Callable[..., Any], *args: Any, memory_limit_bytes: int | N
     """
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
-    child = ctx.Process(target=_child, args=(send, fn, args, kwargs, memory_limit_bytes),
+    child = ctx.Process(target=_child,
+                        args=(send, fn, args, kwargs, memory_limit_bytes, os.getpid()),
                         daemon=True)
+    for stream in (sys.stdout, sys.stderr):  # the child flushes its copy of them on exit
+        if stream is not None:
+            stream.flush()
     child.start()
     send.close()
     try:
