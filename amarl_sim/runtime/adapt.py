@@ -23,13 +23,18 @@ since its change point says the plant has moved, and nowhere else:
   none is safe, and the run stops).
 
 :func:`resynthesise` then runs Storm's synthesis on the new table (``synthesis.synthesise``); the
-result replaces the mask and the shield's budgets between episodes.
+result replaces the mask and the shield's budgets between episodes. Storm runs in a child
+process the run waits on (``synthesis.stage_limits.synthesise_isolated``), so that SIGTERM and
+Ctrl-C stop the run within a poll while Storm builds (on Map E a re-synthesis took up to
+169 s), and a table whose model would exceed the state limit is refused before Storm starts:
+that re-synthesis finds no allocation, its reason named, as one that Storm finds infeasible.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import resource
 import statistics
 import time
 from collections.abc import Iterable
@@ -39,7 +44,7 @@ from typing import Any
 from amarl_sim.abstraction.residuals import entry_name
 from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.runtime.monitor import Alarm
-from amarl_sim.synthesis import synthesise
+from amarl_sim.synthesis.stage_limits import StageTooLarge, synthesise_isolated
 
 #: The outcome of a run that no safe allocation is left for: the team went home.
 NO_SAFE_ALLOCATION = "no-safe-allocation"
@@ -234,11 +239,18 @@ class Resynthesis:
     allocation: Any
     seconds: float
     note: str = ""
-    cpu_seconds: float = 0.0  # this process's CPU time (Storm runs in it): load-independent
+    cpu_seconds: float = 0.0  # this process's and Storm's child's CPU time: load-independent
 
     @property
     def feasible(self) -> bool:
         return self.allocation is not None
+
+
+def cpu_clock() -> float:
+    """CPU seconds of this process and of its children waited on (Storm's child process of a
+    re-synthesis is waited on before it returns): the clock of ``Resynthesis.cpu_seconds``."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
 
 
 def resynthesise(table: AbstractionTable, alarms: list[Alarm], locator: Any = None,
@@ -247,7 +259,7 @@ def resynthesise(table: AbstractionTable, alarms: list[Alarm], locator: Any = No
     it (battery counters in 0.1 % units, as the plant synthesis) by ``encoding``, the run's
     own (``synthesis.synthesis_encodings()``)."""
 
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0 = time.perf_counter(), cpu_clock()
     try:
         change = adapt_table(table, alarms, locator)
     except _NoRobots as exc:
@@ -258,16 +270,22 @@ def resynthesise(table: AbstractionTable, alarms: list[Alarm], locator: Any = No
 def synthesise_change(change: TableChange, t0: float | None = None,
                       c0: float | None = None, encoding: str = "allocation") -> Resynthesis:
     """Storm's synthesis on an adapted table (battery counters in 0.1 % units) by
-    ``encoding``; times count from ``t0`` / ``c0`` (wall / CPU) where the adaptation began."""
+    ``encoding``, in a child process (module doc); times count from ``t0`` / ``c0`` (wall,
+    ``time.perf_counter``; CPU, :func:`cpu_clock`) where the adaptation began. A model over the
+    state limit, or a child over its memory cap, gives no allocation, ``note`` naming why."""
     from amarl_sim.abstraction.team import calibrated_part
 
     t0 = time.perf_counter() if t0 is None else t0
-    c0 = time.process_time() if c0 is None else c0
+    c0 = cpu_clock() if c0 is None else c0
     # A targeted team calibration's provisional entries are no basis for an allocation used
     # at once (no top-up at runtime): the new one is chosen among the calibrated entries, and
     # the shield is made of them (the change's table is the one synthesised on).
     change = replace(change, table=calibrated_part(change.table))
-    result = synthesise(change.table, encoding=encoding, battery_resolution_pct=0.1)
+    try:
+        result = synthesise_isolated(change.table, encoding=encoding, battery_resolution_pct=0.1)
+    except StageTooLarge as exc:
+        return Resynthesis(change, None, time.perf_counter() - t0,
+                           f"the re-synthesis did not fit: {exc}", cpu_clock() - c0)
     note = "" if result.feasible else "; ".join(getattr(result.infeasibility, "reasons", ()) or ())
     alloc = result.allocation if result.feasible else None
-    return Resynthesis(change, alloc, time.perf_counter() - t0, note, time.process_time() - c0)
+    return Resynthesis(change, alloc, time.perf_counter() - t0, note, cpu_clock() - c0)

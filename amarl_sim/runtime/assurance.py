@@ -27,7 +27,13 @@ from pathlib import Path
 from typing import Any
 
 from amarl_sim.abstraction.table import AbstractionTable
-from amarl_sim.runtime.adapt import NO_SAFE_ALLOCATION, adapts, resynthesise, synthesise_change
+from amarl_sim.runtime.adapt import (
+    NO_SAFE_ALLOCATION,
+    adapts,
+    cpu_clock,
+    resynthesise,
+    synthesise_change,
+)
 from amarl_sim.runtime.locate import DoseModel
 from amarl_sim.runtime.monitor import (
     Monitor,
@@ -202,7 +208,7 @@ class RuntimeAssurance:
             "seconds": round(replanned.seconds, 4),
         }
         if self.monitor is not None:
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0 = time.perf_counter(), cpu_clock()
             change = recalibrate(self.table, self.plant, replanned)
             recal_s = time.perf_counter() - t0
             self._resynthesise(episode - 1, [],
