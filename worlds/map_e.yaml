@@ -10,9 +10,9 @@
 # were set from its planned paths' model table (benchmarks/allocation_cost.py). Each point is
 # inspected twice per mission (V = 2): with the paper's three rounds, six batteries could not
 # cover 24 points on the team-calibrated table at any minimum (at 10 %, proved infeasible);
-# with two, on its own calibrated table, the least-energy allocation breaks the risk bound
-# (team risk 0.83), the least-energy one within the batteries just keeps it (0.73), and the
-# synthesis verifies team risk 0.375 (the Scutums on the three leaks, the shield required).
+# with two, on its own calibrated table (targeted, on the visibility paths), the least-energy
+# allocation within the batteries breaks the risk bound (team risk 0.807), and the synthesis
+# verifies team risk 0.3515 (the Scutums on the three leaks, the shield required).
 name: E
 description: Fourteen rooms off two corridors and a spine, 24 patrol points, 3 leaking rooms
   only a Scutum should serve, 4 Runners and 2 Scutums
