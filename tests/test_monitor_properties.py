@@ -355,21 +355,30 @@ def test_a_rise_of_one_robots_drive_legs_alarms_on_that_robot(seed: int, size: f
 
 
 def test_a_fleet_wide_rise_alarms_for_every_robot_in_one_episode() -> None:
-    """A floor: every robot's drive legs 3.5 spreads higher. In every seed the first energy
-    alarms name both robots, in one episode (one re-synthesis adapts both); the fleet's test
-    adds both robots' evidence, so in half the seeds or more that is the episode of the
-    change, which without the drive legs' tests no seed's is."""
+    """A floor: every robot's drive legs 3.5 spreads higher. In every seed the drive legs'
+    tests' first energy alarms name both robots, in one episode (one re-synthesis adapts
+    both); the fleet's test adds both robots' evidence, so in half the seeds or more that is
+    the episode of the change, which without the drive legs' tests no seed's is. The tail
+    count (on by default) may alarm first, in the change's episode, on the robot whose drive
+    legs passed its level more often, and on a table without mission spreads the other robot
+    is then given the alarm only where its drive legs rose at ``share_alpha``: in 19 of these
+    20 seeds they did (in seed 18 robot_1's draw of the episode was low, its legs 1.8 spreads
+    up)."""
     floor = {"robot_0": 3.5, "robot_1": 3.5}
-    at_once = 0
+    at_once = both = 0
     for seed in range(20):
-        when, alarms = _first_energy_alarms(MonitorConfig(), 3000 + seed, floor)
+        when, alarms = _first_energy_alarms(MonitorConfig(tail_test=False), 3000 + seed, floor)
         assert when is not None, seed
         assert {a.robot for a in alarms} == {"robot_0", "robot_1"}, seed
         assert {a.episode for a in alarms} == {when + 3}, seed
         at_once += when == 0
+        first, alarms = _first_energy_alarms(MonitorConfig(), 3000 + seed, floor)
+        assert first is not None and first <= when, seed
+        both += {a.robot for a in alarms} == {"robot_0", "robot_1"}
     assert at_once >= 10
-    assert all(_first_energy_alarms(MonitorConfig(group_tests=False), 3000 + seed, floor)[0]
-               != 0 for seed in range(20))
+    assert both >= 19
+    assert all(_first_energy_alarms(MonitorConfig(group_tests=False, tail_test=False),
+                                    3000 + seed, floor)[0] != 0 for seed in range(20))
 
 
 def test_unchanged_drive_legs_sharing_their_draw_raise_no_alarm_over_a_fixed_seed_set() -> None:

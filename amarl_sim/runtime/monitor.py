@@ -172,7 +172,8 @@ within ``E`` episodes with probability at most ``E e^{-h_g}``, so Bonferroni ove
 for one) gives ``h_g = ln(K_g E / alpha_g)`` with ``alpha_g`` =
 :attr:`MonitorConfig.group_alpha` = 0.01 per run of ``E`` = 200 episodes (11.5 on Map C, 11.9 on
 Map B); the monitor's family-wise rate under the model is then at most the sum of its
-families', 0.05 + 0.01 and the robot's tests' (about 1e-3). A robot's drive-leg alarm is that
+families', 0.05 + 0.01, the drive legs' tails' 0.01 (below) and the robot's tests' (about
+1e-3). A robot's drive-leg alarm is that
 robot's (``Alarm.leg`` empty: its energy adapts as a type of its own, its risk scales the
 flagged legs); a fleet's is the robot's with the most evidence since the change point, and at
 the episode's end each other robot whose drive legs since the change point rose (the one-sided
@@ -220,6 +221,80 @@ per robot and run, a mean of -0.44 to 0.27, and reach at most 3.3
 ``MonitorConfig(mission_loadings=False)``, a monitor given no spreads (a solo calibration's
 table), and risk (the sources' strengths, drawn once for the fleet, are not one draw per
 robot) keep ``v (rho_g + (1 - rho_g) / n)``.
+
+**Beside them, the drive legs' tails: a count of residuals far out.** Some changes raise a
+robot's drive legs in bursts rather than on average. A localisation drift of 0.3 m makes some
+passages through a door a detour (z of 5 to 13) and leaves the next pass of the same leg as the
+table says (z about 0); a Scutum whose motors lost torque pays on some legs far more than on
+others. Every test above then climbs and falls back: the leg's, whose meetings are clipped at
+``z_clip``, loses on the quiet pass what it gained on the detour; the drive legs', which pools
+all of a robot's drive legs, is diluted by the legs the change does not touch (on Map E, the
+facility plant, the drift's median was 16 options on the affected legs to the alarm and the
+Scutum's motor loss 11, against the target's 10; docs/runtime_assurance.md). What does not fall
+back is how *often* the residuals lie far out: in the committed Map E records after the change
+20 to 26 % of the drifted Runner's drive legs have an energy residual above 4, 27 to 42 % of
+the Scutum's, against about 1 in 1,000 when nothing changed. So each robot has a tail count of
+its drive legs' energy (:mod:`amarl_sim.runtime.tails`): a Bernoulli CUSUM of the indicator
+``x = [z > c]``, ``c`` = :attr:`MonitorConfig.tail_level`, the log-likelihood ratio of a tail
+frequency ``p1`` against ``p0``,
+
+    llr(x) = x ln(p1 / p0) + (1 - x) ln((1 - p1) / (1 - p0)),
+
+summed from an episode's start and carried across episodes like the drive legs' test
+(``S_e = max(0, S_{e-1} + the episode's sum)``; an alarm when the running sum passes ``h_t``).
+Where every drive leg's chance of passing ``c`` is at most ``p0`` given the run so far, ``exp``
+of each increment has mean at most 1 (``p p1 / p0 + (1 - p) (1 - p1) / (1 - p0)`` rises with
+``p`` and is 1 at ``p0``), so from any episode's start ``exp(S)`` is a non-negative
+supermartingale, passes ``e^{h_t}`` with probability at most ``e^{-h_t}`` (Ville), and a stream,
+restarted at most once per episode, raises a false alarm within ``E`` episodes with probability
+at most ``E e^{-h_t}``. Bonferroni over the ``K_t = R`` streams (one per robot: energy only,
+below) gives ``h_t = ln(K_t E / alpha_t)``, ``alpha_t`` = :attr:`MonitorConfig.tail_alpha` =
+0.01 per run of ``E`` = 200 episodes, its own share of the monitor's rate: 10.6 on Map C (2
+robots), 11.0 on Map B (3), 11.7 on Map E (6).
+
+*The settings*, each chosen once for every map. ``c = 4``: above it an unchanged plant's
+drive-leg energy residuals are rare and come alone, while the target's smallest change (3
+spreads on a leg) puts 16 % of that leg's residuals above it (of unit spread), 4 spreads half,
+and a detour's z of 5 to 13 all. Measured in the
+learners' unchanged records, residuals above 4: Map C 6 of 84,000 drive legs, A 0 of 84,038,
+B 9 of 54,688 (its Scutum 0 of 14,000), Map E's 200-episode claim runs 22 of 131,515 (a
+Scutum's 2.7e-4, 95 % upper bound 4.3e-4), Map E's runtime runs while unchanged (its 5
+unchanged runs, and each seed's 15 episodes before the change, which the families share) 9 of
+14,977 drive legs (a Scutum's 9.1e-4, the largest rate of any map and type), and never more
+than two in one robot's episode; above 3 they are several times more frequent (Map E's
+Scutums' ten times) and come in clusters of up to five in one robot's episode, one mission's
+draw (a Scutum's rolling
+resistance) moving its legs together, which the count's model does not allow for. ``p0`` =
+0.01 (:data:`TAIL_P0`), a stated floor rather than a calibrated bound: the team calibration's
+report carries its held-out missions' residual variances and shares
+(``residual_shares``, :func:`mission_spreads`) but no tail counts, and the held-out missions'
+own tails, on random routes that meet traffic the verified routes do not, are heavier than the
+learners' (above 4: 0.29 % of a Runner's drive legs on Map C, 0.47 to 0.85 % on A, B and E, a
+Scutum's 0.97 % on B and 1.25 % on E, upper bounds up to 2.0 %). 0.01 is eight times the
+largest rate in the learners' records and at or above every Runner's held-out rate; with ``p0``
+at the held-out Scutums' upper bound, 0.02, the count is too slow for the drift (a median of
+13 options, replayed) and the design would not meet the target. Were the true rate 0.0125 (the
+Scutums' held-out rate) the count would raise a false alarm in about 0.3 % of the streams' runs
+(simulated, ten drive legs an episode). ``p1`` = 0.2: the tail frequency of the target's
+smallest change, 3 spreads on every leg (16 %), and below what the bursts give (above).
+So a residual above 4 adds ``ln(20)`` = 3.0 and one at or below it takes 0.21 away: four
+alarm with at most six quiet drive legs among them on Map C, at most one on Map E, five within
+fifteen on Map E; an unchanged plant, whose residuals pass 4 about once per thousand drive legs
+and no more than twice in one episode, stays far below (benchmarks/results/
+monitor_replay_tail.md has the largest statistic). Risk has no tail count: counted over the
+same records (``p0`` = 0.002), the risk residuals found the drift after 17 to 62 of the
+Runner's drive legs and the motor loss never, the energy's after 6 to 13, so it would add
+streams (and raise ``h_t``) for nothing; a source's change moves a robot's risk on every leg
+near it, which the tests above see. An alarm of the count is its robot's drive-leg alarm, built
+as the drive legs' test builds one (``Alarm.leg`` empty, the evidence every drive leg since the
+change point, at the episode's end; every other robot asked whether its drive legs rose too,
+as the fleet's alarm asks, the fleet's test being quiet after it), so adaptation and the fleet's sharing read it unchanged; after it the
+robot's drive-leg tests and the fleet's are quiet for the rest of the episode, and its count
+after theirs. Replayed over Map E's unmonitored runs (benchmarks/results/
+monitor_replay_tail.md), the median options on the affected legs to the alarm: the drift 16 to
+6, the Scutum's motor loss 11 to 7, the wheel wear 6 to 6, no family slower, and no alarm in the
+unchanged records. ``MonitorConfig(tail_test=False)`` is the monitor without it, record for
+record.
 
 **A change that shows in several robots is the fleet's.** A floor, every pack, a source: such a
 change moves every robot that drives there, but the robots' tests pass their thresholds at
@@ -282,6 +357,7 @@ from amarl_sim.abstraction.residuals import (
 )
 from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.abstraction.team import LEG_FAILURES
+from amarl_sim.runtime.tails import TailStream, tail_increments, tail_threshold
 
 MONITOR_FIELDS = [
     "episode", "option", "robot", "robot_type", "leg", "quantity", "measured", "table_mean",
@@ -294,6 +370,13 @@ ALARMING = ("energy_pct", "risk", "success")
 #: Option outcomes that end a robot's mission by its own state, not its leg's: each raises a
 #: ``success`` alarm at once (see the module docstring).
 ROBOT_LOSSES = ("battery empty", "damaged by radiation")
+
+#: The quantities the drive legs' tail count runs on (module docstring, "the drive legs' tails").
+TAIL_QUANTITIES = ("energy_pct",)
+
+#: ``p0`` of the tail count: a floor on the frequency of drive-leg energy residuals above
+#: ``tail_level`` when nothing changed (module docstring, "the drive legs' tails").
+TAIL_P0 = 0.01
 
 
 @dataclass(frozen=True)
@@ -334,6 +417,12 @@ class MonitorConfig:
             mean over its spread, where the monitor is given them (``Monitor(mission_spreads=
             ...)``; module docstring, "The drive legs' energy, with the calibration's mission
             factors"); else (and for risk) ``group_shared`` bounds it.
+        tail_test: whether each robot's drive legs' energy has a tail count beside the other
+            tests (module docstring, "Beside them, the drive legs' tails").
+        tail_level: the residual ``z`` above which a drive leg counts as in the tail (``c``).
+        tail_p0: the tail frequency assumed at most when nothing changed (``p0``).
+        tail_p1: the tail frequency the test looks for (``p1``).
+        tail_alpha: its family-wise false-alarm rate per run of ``leg_horizon`` episodes.
     """
 
     shift: float = 3.0
@@ -358,6 +447,11 @@ class MonitorConfig:
     group_shared: float = 0.9
     group_alpha: float = 0.01
     mission_loadings: bool = True
+    tail_test: bool = True
+    tail_level: float = 4.0
+    tail_p0: float = TAIL_P0
+    tail_p1: float = 0.2
+    tail_alpha: float = 0.01
 
     def __post_init__(self) -> None:
         if self.shift <= 0 or self.h <= 0 or self.z_clip <= 0:
@@ -377,6 +471,12 @@ class MonitorConfig:
         if not 0.0 < self.group_alpha < 1.0:
             raise ValueError(
                 f"MonitorConfig: group_alpha must be in (0, 1), not {self.group_alpha}")
+        if not 0.0 < self.tail_p0 < self.tail_p1 < 1.0:
+            raise ValueError(f"MonitorConfig: need 0 < tail_p0 < tail_p1 < 1, not tail_p0 = "
+                             f"{self.tail_p0}, tail_p1 = {self.tail_p1}")
+        if not 0.0 < self.tail_alpha < 1.0:
+            raise ValueError(
+                f"MonitorConfig: tail_alpha must be in (0, 1), not {self.tail_alpha}")
 
     def leg_threshold(self, streams: int, share: float = 1.0) -> float:
         """``h_leg = ln(K E / (share alpha))`` for ``K`` = ``streams`` (module docstring)."""
@@ -385,6 +485,10 @@ class MonitorConfig:
     def group_threshold(self, streams: int) -> float:
         """``h_g = ln(K_g E / alpha_g)`` for ``K_g`` = ``streams`` (see the module docstring)."""
         return math.log(max(1, streams) * self.leg_horizon / self.group_alpha)
+
+    def tail_threshold(self, streams: int) -> float:
+        """``h_t = ln(K_t E / alpha_t)`` for ``K_t`` = ``streams`` (see the module docstring)."""
+        return tail_threshold(streams, self.leg_horizon, self.tail_alpha)
 
 
 @dataclass
@@ -514,8 +618,9 @@ class _Group:
 
 
 class Monitor:
-    """Per robot and quantity CUSUM over the options of a run, per leg a two-sided one, and
-    over each robot's drive legs and the fleet's (see the module docstring).
+    """Per robot and quantity CUSUM over the options of a run, per leg a two-sided one, over
+    each robot's drive legs and the fleet's, and a count of each robot's drive legs far out in
+    the tail (see the module docstring).
 
     Args:
         table: the abstraction table in use (replaced by :meth:`rebase` after re-synthesis).
@@ -565,6 +670,10 @@ class Monitor:
         self._group_alarms: list[tuple[Alarm, list[str]]] = []
         self.group_h = self.cfg.group_threshold(self.group_stream_count())
         self.group_largest = 0.0  # the largest drive-leg statistic reached
+        #: (robot, quantity) -> its drive legs' tail count.
+        self.tails: dict[tuple[str, str], TailStream] = {}
+        self.tail_h = self.cfg.tail_threshold(self.tail_stream_count())
+        self.tail_largest = 0.0  # the largest tail statistic reached
         self._parts: dict[tuple[str, str, str], list[tuple[int, float, float]]] = {}
         #: (robot, quantity) -> its residuals of the last episodes: (episode, option, entry,
         #: z, ratio), what the fleet's test reads.
@@ -632,6 +741,10 @@ class Monitor:
         or more."""
         robots = len(self.table.robots)
         return 2 * robots + (1 if robots > 1 else 0)
+
+    def tail_stream_count(self) -> int:
+        """``K_t``: the table's robots x the quantities the tail count runs on."""
+        return len(self.table.robots) * len(TAIL_QUANTITIES)
 
     def leg_variance(self, robot: str, quantity: str) -> float:
         """``v`` of the robot's and quantity's leg tests (see the module docstring)."""
@@ -759,6 +872,8 @@ class Monitor:
                 if load is not None:
                     self._loads[(rid, name)] = load
                 raised += self._observe_group(episode, rid, q, z, load)
+            if cfg.tail_test and len(key) == 3 and q in TAIL_QUANTITIES:
+                raised += self._observe_tail(episode, rid, q, z)
         return raised
 
     def _loaded(self, rid: str, q: str) -> bool:
@@ -855,6 +970,34 @@ class Monitor:
         # The rest of the episode shares the draw it alarmed on; and the fleet's test, or its
         # robots', would alarm again on the same evidence before the re-synthesis.
         for k in [key, ("fleet", q), *((r, q) for r in g.members)]:
+            if k in self.groups:
+                self.groups[k].quiet = episode
+            if k in self.tails:
+                self.tails[k].quiet = episode
+        return [alarm]
+
+    def _observe_tail(self, episode: int, rid: str, q: str, z: float) -> list[Alarm]:
+        """One drive-leg residual into its robot's tail count; past ``h_t``, the robot's
+        drive-leg alarm (module docstring, "the drive legs' tails")."""
+        cfg = self.cfg
+        t = self.tails.setdefault((rid, q), TailStream(since=self.option - 1))
+        mine = self.groups.get((rid, q))
+        if t.quiet == episode or (mine is not None and mine.quiet == episode):
+            return []  # a drive-leg alarm of this robot's in this episode: its draw is spent
+        stat = t.observe(episode, self.option, z > cfg.tail_level,
+                         tail_increments(cfg.tail_p0, cfg.tail_p1))
+        self.tail_largest = max(self.tail_largest, stat)
+        if stat <= self.tail_h:
+            return []
+        alarm = Alarm(episode, self.option, rid, q, t.since + 1, {}, [])
+        # Every other robot is asked whether its drive legs rose too, as the fleet's alarm
+        # asks: the fleet's test, quiet for the rest of the episode, would have.
+        self._group_alarms.append((alarm, [r for r, _ in self.table.robots if r != rid]))
+        self._row(episode, rid, self.table.robot_type(rid), "(drive legs)", q, None, None, None,
+                  z, stat, self.tail_h, "tail-alarm")
+        t.restart(self.option)
+        t.quiet = episode
+        for k in ((rid, q), ("fleet", q)):
             if k in self.groups:
                 self.groups[k].quiet = episode
         return [alarm]
@@ -1057,6 +1200,8 @@ class Monitor:
         self.leg_streams, self.history, self.groups, self._loads = {}, {}, {}, {}
         self._set_leg_thresholds()
         self.group_h = self.cfg.group_threshold(self.group_stream_count())
+        self.tails = {}
+        self.tail_h = self.cfg.tail_threshold(self.tail_stream_count())
 
     def new_episode(self, allowed: Mapping[str, Mapping[str, float]] | None) -> None:
         """Reset the per-episode totals' caps (an over-route is recorded once per episode)."""
