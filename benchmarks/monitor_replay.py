@@ -17,12 +17,23 @@ run's first alarm, the row says so (a scenario that re-plans at the change, a sh
 False alarms, over records whose plant never changed: the episodes before the change of every
 ``off`` run above, and the 200-episode AMARL and AMARL-shield runs of the paper's grid
 (``--grid``: ``amarl paper`` map folders; ``benchmarks/monitor_false_alarms.py`` replays the
-same runs with the default configuration).
+same runs with the default configuration). Runs staged by a benchmark's ``--stage`` (options and
+table gzipped) are read as they are.
+
+Which configurations are compared is ``--set``'s choice (:data:`SETS`): ``loadings`` (the
+default) the monitor of the benchmark's first live runs, of its live rerun and with the drive
+legs' energy modelled by the calibration's mission spreads; ``tail`` the monitor without the
+drive legs' tail count (``MonitorConfig(tail_test=False)``: what made the live runs of Map E)
+and with it.
 
     python benchmarks/monitor_replay.py --runs runs/publish/results/runtime_assurance/runs \\
         --grid runs/publish/paper/map_c runs/publish/paper/map_b
 
-Writes ``benchmarks/results/monitor_replay.md`` and ``.json``.
+    python benchmarks/monitor_replay.py --set tail --runs benchmarks/results/runtime_e/runs \\
+        --grid runs/publish/paper/map_c runs/publish/paper/map_a runs/publish/paper/map_b \\
+        benchmarks/results/assurance_e/map_e --out benchmarks/results/monitor_replay_tail
+
+Writes ``benchmarks/results/monitor_replay.md`` and ``.json`` (``--out``: another stem).
 """
 
 from __future__ import annotations
@@ -30,6 +41,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import io
 import json
 import statistics
 import sys
@@ -43,7 +55,7 @@ for _p in (ROOT, ROOT / "benchmarks"):
     if str(_p) not in sys.path:
         sys.path.insert(0, str(_p))
 
-from _common import git_commit  # noqa: E402
+from _common import git_commit, staged_path, staged_text  # noqa: E402
 from monitor_false_alarms import _table_of  # noqa: E402
 from runtime_affected import entry_shifts  # noqa: E402
 
@@ -65,9 +77,45 @@ RESULTS = ROOT / "benchmarks" / "results"
 #: bounding every robot's draw, the legs' thresholds weighted to the routes), and with the
 #: drive legs' energy modelled by the calibration's mission spreads (what ``--monitor`` runs
 #: now).
-CONFIGS = {"earlier": (MonitorConfig(group_tests=False), False),
-           "before": (MonitorConfig(mission_loadings=False), True),
-           "after": (MonitorConfig(), True)}
+#: (The drive legs' tail count, which came later, is off in all three.)
+CONFIGS = {"earlier": (MonitorConfig(group_tests=False, tail_test=False), False),
+           "before": (MonitorConfig(mission_loadings=False, tail_test=False), True),
+           "after": (MonitorConfig(tail_test=False), True)}
+
+#: The drive legs' tail count: the monitor of Map E's live runs (without it), and with it (what
+#: ``--monitor`` runs now), both told the routes.
+TAIL_CONFIGS = {"earlier": (MonitorConfig(tail_test=False), True),
+                "after": (MonitorConfig(), True)}
+
+#: ``--set``: the configurations compared.
+SETS = {"loadings": CONFIGS, "tail": TAIL_CONFIGS}
+
+
+def _options_csv(run: Path, folder: Path) -> Path:
+    """The run's ``options.csv``, unpacked into ``folder`` where the run is staged (gzipped)."""
+    found = staged_path(run / "options.csv")
+    if found is None:
+        raise FileNotFoundError(f"{run}: no options.csv (nor options.csv.gz)")
+    if found.suffix != ".gz":
+        return found
+    out = folder / "options.csv"
+    out.write_text(staged_text(found))
+    return out
+
+
+def _staged_run_file(run: Path, name: str) -> Path | None:
+    """The run's own ``name`` (``abstraction.json``, ``allocation.json``), or, in a run staged
+    by a benchmark's ``--stage``, the map's beside it (``../synthesis/``), which a staged run
+    shares; ``None`` where neither is there."""
+    for path in (run / name, run.parent / "synthesis" / name):
+        if staged_path(path) is not None:
+            return path
+    return None
+
+
+def _option_rows(run: Path) -> list[dict[str, str]]:
+    """The run's option records (staged or not)."""
+    return list(csv.DictReader(io.StringIO(staged_text(run / "options.csv"), newline="")))
 
 
 def replay(run: Path, config: MonitorConfig, before: int | None = None,
@@ -76,18 +124,19 @@ def replay(run: Path, config: MonitorConfig, before: int | None = None,
     end of its first alarming episode (``stop``) or the end, told the allocation's routes
     (``routes``) or not: the first alarm's option and episode, every alarm, the options in
     order (option, robot, entries met) and the largest statistics reached."""
-    table_text = _table_of(run).read_text()
+    table_text = staged_text(_staged_run_file(run, "abstraction.json") or _table_of(run))
     table = AbstractionTable.from_json(table_text)
     calibration = json.loads(table_text).get("calibration", {})
     shares, spreads = calibration.get("residual_shares"), mission_spreads(calibration)
     allowed = paths = None
-    if (run / "allocation.json").is_file():
-        alloc = json.loads((run / "allocation.json").read_text())
+    allocation = _staged_run_file(run, "allocation.json")
+    if allocation is not None:
+        alloc = json.loads(allocation.read_text())
         allowed = _allowed(alloc)
         paths = _routes(alloc) if routes else None
-    episodes = episode_reports(run / "options.csv", before=before)
     first: tuple[int, int] | None = None
     with tempfile.TemporaryDirectory(prefix="amarl_replay_") as tmp:
+        episodes = episode_reports(_options_csv(run, Path(tmp)), before=before)
         trace = Path(tmp) / "monitor.csv"
         monitor = Monitor(table, allowed, config, out=trace, residual_shares=shares,
                           routes=paths, mission_spreads=spreads)
@@ -108,7 +157,8 @@ def replay(run: Path, config: MonitorConfig, before: int | None = None,
             "alarms": [a.describe() for a in monitor.alarms], "options": seen,
             "largest_group": monitor.group_largest, "group_h": monitor.group_h,
             "largest_leg": monitor.leg_largest, "leg_h": monitor.leg_h,
-            "leg_h_off": monitor.leg_h_off}
+            "leg_h_off": monitor.leg_h_off, "largest_tail": monitor.tail_largest,
+            "tail_h": monitor.tail_h}
 
 
 def options_on(seen: dict[int, tuple[str, set[str]]], start: int, first: int | None,
@@ -121,7 +171,8 @@ def options_on(seen: dict[int, tuple[str, set[str]]], start: int, first: int | N
     return len(span), sum(any((rid, n) in affected for n in names) for _, rid, names in span)
 
 
-def delays(runs: Path, change: int, sd: float, min_options: int) -> dict[str, Any]:
+def delays(runs: Path, change: int, sd: float, min_options: int,
+           configs: dict[str, tuple[MonitorConfig, bool]] = CONFIGS) -> dict[str, Any]:
     """Per map and scenario, per seed and configuration: the options to the first alarm, and
     whether the replay of ``before`` met the live run's first alarm."""
     out: dict[str, Any] = {}
@@ -143,7 +194,7 @@ def delays(runs: Path, change: int, sd: float, min_options: int) -> dict[str, An
                                    "affected": len(affected),
                                    "replanned": live.get("replanned") is not None,
                                    "live_first": live_first}
-            for name, (cfg, routes) in CONFIGS.items():
+            for name, (cfg, routes) in configs.items():
                 r = replay(off, cfg, routes=routes)
                 n_all, n_aff = options_on(r["options"], start, r["first_option"], affected)
                 early = r["first_option"] is not None and r["first_option"] <= start
@@ -164,7 +215,8 @@ def delays(runs: Path, change: int, sd: float, min_options: int) -> dict[str, An
     return out
 
 
-def false_alarms(folders: list[Path], change: int, runs: Path | None) -> dict[str, Any]:
+def false_alarms(folders: list[Path], change: int, runs: Path | None,
+                 configs: dict[str, tuple[MonitorConfig, bool]] = CONFIGS) -> dict[str, Any]:
     """Per configuration, the alarms in unchanged records: the paper grid's AMARL and
     AMARL-shield runs (every episode), and the episodes before the change of the benchmark's
     ``off`` runs."""
@@ -180,8 +232,8 @@ def false_alarms(folders: list[Path], change: int, runs: Path | None) -> dict[st
                 sets[f"before the change {world}"].append((off, change))
     out: dict[str, Any] = {}
     for label, items in sets.items():
-        for name, (cfg, routes) in CONFIGS.items():
-            alarmed, largest_g, largest_l = [], 0.0, 0.0
+        for name, (cfg, routes) in configs.items():
+            alarmed, largest_g, largest_l, largest_t = [], 0.0, 0.0, 0.0
             for run, before in items:
                 r = replay(run, cfg, before=before, stop=False, routes=routes)
                 if r["alarms"]:
@@ -189,12 +241,14 @@ def false_alarms(folders: list[Path], change: int, runs: Path | None) -> dict[st
                         f"{a['episode']} {a['robot']} {a['quantity']}" for a in r["alarms"]))
                 largest_g = max(largest_g, r["largest_group"])
                 largest_l = max(largest_l, r["largest_leg"])
+                largest_t = max(largest_t, r["largest_tail"])
             out.setdefault(label, {})[name] = {
                 "runs": len(items), "episodes_per_run": before if before else 200,
                 "runs_alarmed": len(alarmed), "alarms": alarmed,
                 "largest_group_statistic": round(largest_g, 2), "group_h": round(r["group_h"], 2),
                 "largest_leg_statistic": round(largest_l, 2), "leg_h": round(r["leg_h"], 2),
-                "leg_h_off": round(r["leg_h_off"], 2)}
+                "leg_h_off": round(r["leg_h_off"], 2),
+                "largest_tail_statistic": round(largest_t, 2), "tail_h": round(r["tail_h"], 2)}
     return out
 
 
@@ -211,17 +265,16 @@ def drive_leg_shares(folders: list[Path]) -> dict[str, Any]:
         world = folder.name.removeprefix("map_").upper()
         per: dict[str, list[float]] = defaultdict(list)
         for run in sorted((folder / "runs").glob("*__amarl*__seed*")):
-            table = AbstractionTable.from_json(_table_of(run).read_text())
+            table = AbstractionTable.from_json(staged_text(_table_of(run)))
             eps: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
-            with (run / "options.csv").open(newline="") as f:
-                for o in csv.DictReader(f):
-                    if not int(o["success"]):
-                        continue
-                    for key, q, _, _, _, z in option_residuals(table, o["robot_type"], o):
-                        if q in ("energy_pct", "risk"):
-                            kind = "drive legs" if "->" in entry_name(key) else "inspections"
-                            eps[f"{o['robot']} {q} {kind}"][int(o["episode"])].append(
-                                min(z, clip))
+            for o in _option_rows(run):
+                if not int(o["success"]):
+                    continue
+                for key, q, _, _, _, z in option_residuals(table, o["robot_type"], o):
+                    if q in ("energy_pct", "risk"):
+                        kind = "drive legs" if "->" in entry_name(key) else "inspections"
+                        eps[f"{o['robot']} {q} {kind}"][int(o["episode"])].append(
+                            min(z, clip))
             for k, by_ep in eps.items():
                 share = shared_share(list(by_ep.values())).get("shared")
                 if share is not None:
@@ -245,26 +298,25 @@ def loaded_episode_means(folders: list[Path]) -> dict[str, Any]:
         world = folder.name.removeprefix("map_").upper()
         per: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
         for run in sorted((folder / "runs").glob("*__amarl*__seed*")):
-            text = _table_of(run).read_text()
+            text = staged_text(_table_of(run))
             table = AbstractionTable.from_json(text)
             calibration = json.loads(text).get("calibration", {})
             mon = Monitor(table, None, residual_shares=calibration.get("residual_shares"),
                           mission_spreads=mission_spreads(calibration))
             sums: dict[tuple[str, int], list[float]] = defaultdict(lambda: [0.0, 0, 0.0, 0.0])
-            with (run / "options.csv").open(newline="") as f:
-                for o in csv.DictReader(f):
-                    if not int(o["success"]):
+            for o in _option_rows(run):
+                if not int(o["success"]):
+                    continue
+                rid = o["robot"]
+                for key, q, _, mean, _, z in option_residuals(table, o["robot_type"], o):
+                    a = mon._loading(rid, q, key, mean) if len(key) == 3 else None
+                    if a is None:
                         continue
-                    rid = o["robot"]
-                    for key, q, _, mean, _, z in option_residuals(table, o["robot_type"], o):
-                        a = mon._loading(rid, q, key, mean) if len(key) == 3 else None
-                        if a is None:
-                            continue
-                        acc = sums[(rid, int(o["episode"]))]
-                        acc[0] += min(z, clip)
-                        acc[1] += 1
-                        acc[2] += a
-                        acc[3] += mon.leg_variance(rid, q) - a * a
+                    acc = sums[(rid, int(o["episode"]))]
+                    acc[0] += min(z, clip)
+                    acc[1] += 1
+                    acc[2] += a
+                    acc[3] += mon.leg_variance(rid, q) - a * a
             by_robot: dict[str, list[float]] = defaultdict(list)
             for (rid, _), (t, n, load, own) in sums.items():
                 v = mon._group_variance(rid, "energy_pct", n, load, own)
@@ -290,18 +342,20 @@ def _fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:g}"
 
 
-def report(res: dict) -> str:
-    a = res["args"]
+def _configs_text(res: dict) -> str:
+    """What the report says of the configurations compared (``--set``)."""
     after = res["configs"]["after"]
-    names = list(res["configs"])
-    lines = [
-        "# The monitor replayed over the runtime benchmark's unmonitored runs: before and after",
-        "",
-        f"`python benchmarks/monitor_replay.py --runs {a['runs']} --grid {' '.join(a['grid'])}`"
-        f" at commit {res['commit']}. An offline replay, not a live rerun: each configuration "
-        "of `amarl_sim.runtime.monitor` over the option records of every `__off__` run (no "
-        "monitor, the same seed as the `__monitor__` run, which it equals up to the first "
-        "alarm), with the run's table and allocation; 5 seeds per map and family. *earlier*: "
+    if res["args"].get("set") == "tail":
+        return (
+            "*earlier*: the monitor of the live runs in these folders "
+            "(`MonitorConfig(tail_test=False)`, told the routes); *after*: with the drive legs' "
+            "tail count (what `--monitor` runs now: per robot, a Bernoulli CUSUM of the "
+            f"indicator \"drive-leg energy residual z above {after['tail_level']:g}\", tail "
+            f"frequency p0 = {after['tail_p0']:g} against p1 = {after['tail_p1']:g}, threshold "
+            f"ln(K_t E / alpha_t) with alpha_t = {after['tail_alpha']} per run of "
+            f"{after['leg_horizon']} episodes; an alarm of it is the robot's drive-leg alarm). ")
+    return (
+        "*earlier*: "
         "the monitor of the live runs in these folders (`MonitorConfig(group_tests=False)`, "
         "not told the routes); *before*: "
         "the monitor of the live rerun (`MonitorConfig(mission_loadings=False)`, told the "
@@ -311,8 +365,26 @@ def report(res: dict) -> str:
         "type's spread of its energy over the table's means in the held-out missions, each "
         "drive leg loading on it by its mean over its spread), and a drive-leg energy "
         "alarm's change given to every robot once it shows in two (what `--monitor` runs "
-        f"now; `group_alpha` = {after['group_alpha']} per run of {after['leg_horizon']} "
-        "episodes as before). Options on the affected legs to the first alarm as in "
+        f"then; `group_alpha` = {after['group_alpha']} per run of {after['leg_horizon']} "
+        "episodes as before; the drive legs' tail count, which came later, off in all "
+        "three). ")
+
+
+def report(res: dict) -> str:
+    a = res["args"]
+    after = res["configs"]["after"]
+    names = list(res["configs"])
+    tails = a.get("set") == "tail"
+    lines = [
+        "# The monitor replayed over the runtime benchmark's unmonitored runs: before and after",
+        "",
+        f"`python benchmarks/monitor_replay.py{' --set tail' if tails else ''} --runs "
+        f"{a['runs']} --grid {' '.join(a['grid'])}`"
+        f" at commit {res['commit']}. An offline replay, not a live rerun: each configuration "
+        "of `amarl_sim.runtime.monitor` over the option records of every `__off__` run (no "
+        "monitor, the same seed as the `__monitor__` run, which it equals up to the first "
+        "alarm), with the run's table and allocation; 5 seeds per map and family. "
+        + _configs_text(res) + "Options on the affected legs to the first alarm as in "
         "`benchmarks/results/runtime_affected.md` (an entry whose energy or risk rose by "
         f"{a['sd']:g} calibration standard deviations or more); the target: median within 10.",
         "",
@@ -354,7 +426,31 @@ def report(res: dict) -> str:
                                                  s[n]["robots_adapted"]) or "-"
                                         for s in seeds) for n in names[-2:]) + " |")
         lines.append("")
-    lines += ["## What the drive legs share within an episode, in unchanged runs", "",
+    if "shares" in res:
+        lines += _shares_lines(res, after)
+    lines += ["## False alarms in unchanged records", "",
+              "| records | runs | episodes per run | "
+              + " | ".join(f"{n}: runs with an alarm" for n in names)
+              + " | after: largest drive-leg statistic (h_g) | after: largest leg statistic "
+              "(h_leg on the routes, elsewhere) | "
+              + ("after: largest tail statistic (h_t) | " if tails else "") + "after: alarms |",
+              "|---|---|---|" + "---|" * len(names) + "---|---|" + "---|" * tails + "---|"]
+    for label, per in res["false_alarms"].items():
+        f = per["after"]
+        lines.append(
+            f"| {label} | {f['runs']} | {f['episodes_per_run']} | "
+            + " | ".join(str(per[n]["runs_alarmed"]) for n in names)
+            + f" | {f['largest_group_statistic']} ({f['group_h']}) | "
+            f"{f['largest_leg_statistic']} ({f['leg_h']}, {f['leg_h_off']}) | "
+            + (f"{f['largest_tail_statistic']} ({f['tail_h']}) | " if tails else "")
+            + f"{'; '.join(f['alarms']) or '-'} |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _shares_lines(res: dict, after: dict) -> list[str]:
+    """The drive legs' shared shares and loaded episode means in the unchanged runs."""
+    lines = ["## What the drive legs share within an episode, in unchanged runs", "",
               "Per robot, quantity and kind of entry, the shared share of its residuals "
               "(one-way analysis of variance, `abstraction.residuals.shared_share`, residuals "
               "clipped at 5) in each AMARL and AMARL-shield run of the `--grid` folders: least "
@@ -383,22 +479,7 @@ def report(res: dict) -> str:
                          f"{v['sd'][1]:.2f} | {v['mean'][0]:.2f} | {v['mean'][1]:.2f} | "
                          f"{v['largest']:.2f} |")
     lines.append("")
-    lines += ["## False alarms in unchanged records", "",
-              "| records | runs | episodes per run | "
-              + " | ".join(f"{n}: runs with an alarm" for n in names)
-              + " | after: largest drive-leg statistic (h_g) | after: largest leg statistic "
-              "(h_leg on the routes, elsewhere) | after: alarms |",
-              "|---|---|---|" + "---|" * len(names) + "---|---|---|"]
-    for label, per in res["false_alarms"].items():
-        f = per["after"]
-        lines.append(
-            f"| {label} | {f['runs']} | {f['episodes_per_run']} | "
-            + " | ".join(str(per[n]["runs_alarmed"]) for n in names)
-            + f" | {f['largest_group_statistic']} ({f['group_h']}) | "
-            f"{f['largest_leg_statistic']} ({f['leg_h']}, {f['leg_h_off']}) | "
-            f"{'; '.join(f['alarms']) or '-'} |")
-    lines.append("")
-    return "\n".join(lines)
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -409,21 +490,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--change", type=int, default=15, help="the change's episode")
     ap.add_argument("--sd", type=float, default=3.0, help="the shift that makes an entry affected")
     ap.add_argument("--min-options", type=int, default=3)
+    ap.add_argument("--set", choices=sorted(SETS), default="loadings",
+                    help="the configurations compared (module docstring)")
     ap.add_argument("--out", default=str(RESULTS / "monitor_replay"), help="output stem")
     args = ap.parse_args(argv)
+    configs = SETS[args.set]
     runs = Path(args.runs)
     if not runs.is_dir():
         ap.error(f"--runs {runs}: no such folder (run benchmarks/runtime_assurance.py first)")
     for g in args.grid:
         if not (Path(g) / "runs").is_dir():
             ap.error(f"--grid {g}: no runs/ folder in it (an `amarl paper` map folder)")
+    grid = [Path(g) for g in args.grid]
     res = {"args": vars(args), "commit": git_commit(),
            "configs": {k: {**dataclasses.asdict(c), "routes": r}
-                       for k, (c, r) in CONFIGS.items()},
-           "maps": delays(runs, args.change, args.sd, args.min_options),
-           "false_alarms": false_alarms([Path(g) for g in args.grid], args.change, runs),
-           "shares": drive_leg_shares([Path(g) for g in args.grid]),
-           "loaded": loaded_episode_means([Path(g) for g in args.grid])}
+                       for k, (c, r) in configs.items()},
+           "maps": delays(runs, args.change, args.sd, args.min_options, configs),
+           "false_alarms": false_alarms(grid, args.change, runs, configs)}
+    if args.set == "loadings":  # what the drive legs' tests assume, measured
+        res.update(shares=drive_leg_shares(grid), loaded=loaded_episode_means(grid))
     stem = Path(args.out)
     stem.parent.mkdir(parents=True, exist_ok=True)
     stem.with_suffix(".json").write_text(json.dumps(res, indent=1, default=str) + "\n")

@@ -281,20 +281,23 @@ So a residual above 4 adds ``ln(20)`` = 3.0 and one at or below it takes 0.21 aw
 alarm with at most six quiet drive legs among them on Map C, at most one on Map E, five within
 fifteen on Map E; an unchanged plant, whose residuals pass 4 about once per thousand drive legs
 and no more than twice in one episode, stays far below (benchmarks/results/
-monitor_replay_tail.md has the largest statistic). Risk has no tail count: counted over the
-same records (``p0`` = 0.002), the risk residuals found the drift after 17 to 62 of the
-Runner's drive legs and the motor loss never, the energy's after 6 to 13, so it would add
-streams (and raise ``h_t``) for nothing; a source's change moves a robot's risk on every leg
-near it, which the tests above see. An alarm of the count is its robot's drive-leg alarm, built
+monitor_replay_tail.md has the largest statistic). Risk has no tail count: counted the same
+way over the same records, the risk residuals found the drift after 65 to 88 of the Runner's
+drive legs and the motor loss never, the energy's after 14 to 17 and 7 to 25, so a risk count
+would add streams (and raise ``h_t``) for nothing; a source's change moves a robot's risk on
+every leg near it, which the tests above see. An alarm of the count is its robot's drive-leg alarm, built
 as the drive legs' test builds one (``Alarm.leg`` empty, the evidence every drive leg since the
 change point, at the episode's end; every other robot asked whether its drive legs rose too,
 as the fleet's alarm asks, the fleet's test being quiet after it), so adaptation and the fleet's sharing read it unchanged; after it the
 robot's drive-leg tests and the fleet's are quiet for the rest of the episode, and its count
 after theirs. Replayed over Map E's unmonitored runs (benchmarks/results/
 monitor_replay_tail.md), the median options on the affected legs to the alarm: the drift 16 to
-6, the Scutum's motor loss 11 to 7, the wheel wear 6 to 6, no family slower, and no alarm in the
-unchanged records. ``MonitorConfig(tail_test=False)`` is the monitor without it, record for
-record.
+6 (per seed 6, 7, 5, 5, 8), the Scutum's motor loss 11 to 7 (11, 5, 6, 7, 12), the wheel wear
+6 to 6 (4, 4, 6, 6, 8, from 6, 6, 6, 6, 8), every other family as before, and the same robots
+adapted at the first alarm; no new alarm in the unchanged records (the paper grid's 60 runs,
+Map E's 12 claim runs, the 45 runs' episodes before their change), whose largest tail
+statistic was 5.1 against ``h_t`` = 11.7. ``MonitorConfig(tail_test=False)`` is the monitor
+without it, record for record.
 
 **A change that shows in several robots is the fleet's.** A floor, every pack, a source: such a
 change moves every robot that drives there, but the robots' tests pass their thresholds at
