@@ -429,6 +429,9 @@ def report(res: dict) -> str:
     if "shares" in res:
         lines += _shares_lines(res, after)
     lines += ["## False alarms in unchanged records", "",
+              "*grid X*: the AMARL and AMARL-shield runs of Map X's `--grid` folder "
+              f"({', '.join(f'`{g}`' for g in a['grid']) or 'none'}), every episode; *before "
+              "the change X*: the `off` runs of `--runs`, their episodes before the change.", "",
               "| records | runs | episodes per run | "
               + " | ".join(f"{n}: runs with an alarm" for n in names)
               + " | after: largest drive-leg statistic (h_g) | after: largest leg statistic "
