@@ -255,48 +255,53 @@ robots), 11.0 on Map B (3), 11.7 on Map E (6).
 *The settings*, each chosen once for every map. ``c = 4``: above it an unchanged plant's
 drive-leg energy residuals are rare and come alone, while the target's smallest change (3
 spreads on a leg) puts 16 % of that leg's residuals above it (of unit spread), 4 spreads half,
-and a detour's z of 5 to 13 all. Measured in the
-learners' unchanged records, residuals above 4: Map C 6 of 84,000 drive legs, A 0 of 84,038,
-B 9 of 54,688 (its Scutum 0 of 14,000), Map E's 200-episode claim runs 22 of 131,515 (a
-Scutum's 2.7e-4, 95 % upper bound 4.3e-4), Map E's runtime runs while unchanged (its 5
-unchanged runs, and each seed's 15 episodes before the change, which the families share) 9 of
-14,977 drive legs (a Scutum's 9.1e-4, the largest rate of any map and type), and never more
-than two in one robot's episode; above 3 they are several times more frequent (Map E's
-Scutums' ten times) and come in clusters of up to five in one robot's episode, one mission's
-draw (a Scutum's rolling
-resistance) moving its legs together, which the count's model does not allow for. ``p0`` =
-0.01 (:data:`TAIL_P0`), a stated floor rather than a calibrated bound: the team calibration's
-report carries its held-out missions' residual variances and shares
-(``residual_shares``, :func:`mission_spreads`) but no tail counts, and the held-out missions'
-own tails, on random routes that meet traffic the verified routes do not, are heavier than the
-learners' (above 4: 0.29 % of a Runner's drive legs on Map C, 0.47 to 0.85 % on A, B and E, a
-Scutum's 0.97 % on B and 1.25 % on E, upper bounds up to 2.0 %). 0.01 is eight times the
-largest rate in the learners' records and at or above every Runner's held-out rate; with ``p0``
-at the held-out Scutums' upper bound, 0.02, the count is too slow for the drift (a median of
-13 options, replayed) and the design would not meet the target. Were the true rate 0.0125 (the
-Scutums' held-out rate) the count would raise a false alarm in about 0.3 % of the streams' runs
+and a detour's z of 5 to 13 all. Measured in the learners' unchanged records, residuals above 4:
+Map C 6 of 84,000 drive legs, A 0 of 84,038, B 9 of 54,688 (its Scutum 0 of 14,000), Map E's
+200-episode claim runs 22 of 131,515 (a Scutum's 2.7e-4, 95 % upper bound 4.3e-4), Map E's
+runtime runs while unchanged (its 5 unchanged runs, and each seed's 15 episodes before the
+change, which the families share) 9 of 14,977 drive legs (a Scutum's 9.1e-4, the largest rate of
+any map and type), and never more than two in one robot's episode. Above 3 they are several
+times more frequent (Map E's Scutums' ten times) and come in clusters of up to five in one
+robot's episode, one mission's draw (a Scutum's rolling resistance) moving its legs together,
+which the count's model does not allow for. ``p0`` = 0.01 (:data:`TAIL_P0`), a stated floor
+rather than a calibrated bound: the team calibration's report carries its held-out missions'
+residual variances and shares (``residual_shares``, :func:`mission_spreads`) but no tail counts,
+and the held-out missions' own tails, on random routes that meet traffic the verified routes do
+not, are heavier than the learners' (above 4: 0.29 % of a Runner's drive legs on Map C, 0.47 to
+0.85 % on A, B and E, a Scutum's 0.97 % on B and 1.25 % on E; 95 % upper bounds up to 2.0 %).
+0.01 is eight times the largest rate in the learners' records and at or above every Runner's
+held-out rate. With ``p0`` at the held-out Scutums' upper bound, 0.02, the count is too slow for
+the drift (a median of 13 options on its affected legs, replayed), so a bound from the
+calibration's missions would not meet the target; were the true rate 0.0125 (the Scutums'
+held-out rate), ``p0`` = 0.01 would raise a false alarm in about 0.3 % of a stream's runs
 (simulated, ten drive legs an episode). ``p1`` = 0.2: the tail frequency of the target's
-smallest change, 3 spreads on every leg (16 %), and below what the bursts give (above).
-So a residual above 4 adds ``ln(20)`` = 3.0 and one at or below it takes 0.21 away: four
-alarm with at most six quiet drive legs among them on Map C, at most one on Map E, five within
-fifteen on Map E; an unchanged plant, whose residuals pass 4 about once per thousand drive legs
-and no more than twice in one episode, stays far below (benchmarks/results/
-monitor_replay_tail.md has the largest statistic). Risk has no tail count: counted the same
-way over the same records, the risk residuals found the drift after 65 to 88 of the Runner's
-drive legs and the motor loss never, the energy's after 14 to 17 and 7 to 25, so a risk count
-would add streams (and raise ``h_t``) for nothing; a source's change moves a robot's risk on
-every leg near it, which the tests above see. An alarm of the count is its robot's drive-leg alarm, built
-as the drive legs' test builds one (``Alarm.leg`` empty, the evidence every drive leg since the
-change point, at the episode's end; every other robot asked whether its drive legs rose too,
-as the fleet's alarm asks, the fleet's test being quiet after it), so adaptation and the fleet's sharing read it unchanged; after it the
-robot's drive-leg tests and the fleet's are quiet for the rest of the episode, and its count
-after theirs. Replayed over Map E's unmonitored runs (benchmarks/results/
-monitor_replay_tail.md), the median options on the affected legs to the alarm: the drift 16 to
-6 (per seed 6, 7, 5, 5, 8), the Scutum's motor loss 11 to 7 (11, 5, 6, 7, 12), the wheel wear
-6 to 6 (4, 4, 6, 6, 8, from 6, 6, 6, 6, 8), every other family as before, and the same robots
-adapted at the first alarm; no new alarm in the unchanged records (the paper grid's 60 runs,
-Map E's 12 claim runs, the 45 runs' episodes before their change), whose largest tail
-statistic was 5.1 against ``h_t`` = 11.7. ``MonitorConfig(tail_test=False)`` is the monitor
+smallest change, 3 spreads on every leg (16 %), and below what the bursts give (above). So a
+residual above 4 adds ``ln(20)`` = 3.0 and one at or below it takes 0.21 away: four alarm with
+at most six quiet drive legs among them on Map C, at most one on Map E, five within fifteen on
+Map E; an unchanged plant, whose residuals pass 4 about once per thousand drive legs and no more
+than twice in one episode, stays far below (benchmarks/results/monitor_replay_tail.md has the
+largest statistic). Risk has no tail count: counted the same way over the same records, the risk
+residuals found the drift after 65 to 88 of the Runner's drive legs and the motor loss never
+(the energy residuals: after 14 to 17 and 7 to 25), so a risk count would add streams, and raise
+``h_t``, for nothing; a source's change moves a robot's risk on every leg near it, which the
+tests above see.
+
+An alarm of the count is its robot's drive-leg alarm, built as the drive legs' test builds one
+(``Alarm.leg`` empty, the evidence every drive leg of the robot since the change point, at the
+episode's end), so the adaptation reads it unchanged; every other robot is asked whether its
+drive legs rose too, as the fleet's alarm asks, since the fleet's test is then quiet for the
+rest of the episode, as are the robot's drive-leg tests (and its count after theirs). The count
+may alarm before the drive legs' tests do, on the robot whose drive legs passed the level first:
+on a table without mission spreads, a fleet-wide change's other robots are then adapted with it
+only where their drive legs rose at ``share_alpha`` (19 of 20 seeds of the synthetic floor in
+tests/test_monitor_properties.py; the one left, its draw of the episode low, alarms an episode
+later). Replayed over Map E's unmonitored runs
+(benchmarks/results/monitor_replay_tail.md), the median options on the affected legs to the
+alarm: the drift 16 to 6 (per seed 6, 7, 5, 5, 8), the Scutum's motor loss 11 to 7 (11, 5, 6, 7,
+12), the wheel wear 6 to 6 (4, 4, 6, 6, 8, from 6, 6, 6, 6, 8), every other family as before,
+and the same robots adapted at the first alarm; no new alarm in the unchanged records (the paper
+grid's 60 runs, Map E's 12 claim runs, the 45 runs' episodes before their change), whose largest
+tail statistic was 5.1 against ``h_t`` = 11.7. ``MonitorConfig(tail_test=False)`` is the monitor
 without it, record for record.
 
 **A change that shows in several robots is the fleet's.** A floor, every pack, a source: such a
