@@ -171,3 +171,23 @@ def test_without_the_tail_count_the_monitor_is_the_one_before_it() -> None:
     assert alarms  # the stream reaches the other tests' alarms too
     with_tails, _ = _reference_run(MonitorConfig())
     assert with_tails != digest
+
+
+def test_a_tail_stream_carries_evidence_across_episodes_and_restarts_where_it_has_none() -> None:
+    """The episode's sum on top of what earlier ones left (at least 0): a new episode keeps a
+    positive statistic and its change point, and restarts at its first option where the last
+    episode ended with none."""
+    from amarl_sim.runtime.tails import TailStream, tail_increments
+
+    inc = tail_increments(0.01, 0.2)
+    t = TailStream()
+    assert t.observe(0, 1, True, inc) == pytest.approx(inc[0])
+    assert t.since == 0  # the change point: option 1, the first of episode 0
+    t.observe(0, 2, False, inc)
+    assert t.observe(1, 3, False, inc) == pytest.approx(inc[0] + 2 * inc[1])  # carried
+    assert t.since == 0
+    for option in range(4, 40):
+        t.observe(1, option, False, inc)
+    assert t.statistic < 0  # within an episode the sum may fall below 0 ...
+    t.observe(2, 40, True, inc)  # ... and the next episode starts afresh at its first option
+    assert (t.statistic, t.since) == (pytest.approx(inc[0]), 39)
