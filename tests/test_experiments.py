@@ -168,7 +168,7 @@ def test_the_calibration_mode_comes_from_the_file_or_the_flag_to_the_grids_synth
     made = json.loads(allocation.read_text()).get("provenance", {}).get("encoding", "allocation")
     grid = reproduce_config(_args("C", "--methods", "amarl", "--encoding", made,
                                   "--calibration", "targeted"))
-    with pytest.raises(ConfigError, match="calibrated in the 'team' mode") as info:
+    with pytest.raises(ConfigError, match="calibrated in the mode .team.") as info:
         _check_grid_encoding(grid, syn / "allocation.json", files)
     assert info.value.fix.startswith("rerun with --calibration team")
 

@@ -360,28 +360,30 @@ def check_grid(cfg: ReproduceConfig, files: PlantFiles | None = None) -> PlantFi
 
 
 def _check_grid_encoding(cfg: ReproduceConfig, allocation_file: Path, files: PlantFiles) -> None:
-    """The grid's allocation, where there is one, made by the grid's synthesis method (a grid
-    synthesised before by another method is refused, not run on the other's allocation)."""
+    """The grid's allocation, where there is one, made by the grid's synthesis method and its
+    table by the grid's calibration mode (a grid made before by another is refused, not run on
+    the other's allocation)."""
     if not allocation_file.exists() or not any(m.constrained for m in cfg.methods):
         return
     made = check_allocation_file(allocation_file, files.world, files.fleet)
     made_by = (made.get("provenance") or {}).get("encoding", DEFAULT_ENCODING)
-    if made_by != cfg.encoding:
-        raise ConfigError(str(allocation_file), "provenance.encoding",
-                          f"the grid's allocation was synthesised with {made_by!r}, this "
-                          f"grid's encoding is {cfg.encoding!r}",
-                          f"rerun with --encoding {made_by}, use another --out, or delete the "
-                          "folder")
+    _refuse_other(allocation_file, "provenance.encoding", "allocation was synthesised with",
+                  made_by, cfg.encoding, "encoding")
     table_file = allocation_file.parent / "abstraction.json"
     if cfg.calibration is None and table_file.exists():
         provenance = json.loads(table_file.read_text()).get("provenance") or {}
         mode = "targeted" if "targeted" in provenance else "team"
-        if mode != cfg.calibration_mode:
-            raise ConfigError(str(table_file), "provenance",
-                              f"the grid's table was calibrated in the {mode!r} mode, this "
-                              f"grid's calibration is {cfg.calibration_mode!r}",
-                              f"rerun with --calibration {mode}, use another --out, or delete "
-                              "the folder")
+        _refuse_other(table_file, "provenance", "table was calibrated in the mode", mode,
+                      cfg.calibration_mode, "calibration")
+
+
+def _refuse_other(path: Path, field: str, what: str, made: str, wanted: str, flag: str) -> None:
+    """A ``ConfigError`` naming ``path`` where the grid folder was made by ``made`` and this
+    grid asks ``wanted`` (its ``--flag``)."""
+    if made != wanted:
+        raise ConfigError(str(path), field,
+                          f"the grid's {what} {made!r}, this grid's {flag} is {wanted!r}",
+                          f"rerun with --{flag} {made}, use another --out, or delete the folder")
 
 
 def _jobs(cfg: ReproduceConfig, out: Path, allocation_file: Path) -> list[TrainConfig]:
