@@ -81,6 +81,9 @@ class Part:
         estimate_s: seconds it took on the machine of the committed results (see ``probe``).
         parallel: may run beside others of its kind in worker processes (the grid's runs).
         results: its files are published to benchmarks/results/ (the benchmarks).
+        records: folders of its staging folder that hold the records its pages are made from
+            (a benchmark's ``--stage`` copy): committed with the part, read from there, and
+            not copied into benchmarks/results/ with its pages, so they are kept once.
     """
 
     name: str
@@ -91,6 +94,7 @@ class Part:
     estimate_s: float = 60.0
     parallel: bool = False
     results: bool = False
+    records: tuple[str, ...] = ()
 
 
 @dataclass
@@ -398,11 +402,13 @@ def provenance_line(meta: dict, model_version: int) -> str:
 
 def publish_results(ctx: Context, part: Part) -> list[Path]:
     """Copy a benchmark part's files to benchmarks/results/, each .md with its provenance line
-    after its title."""
+    after its title; its ``records`` stay in the staging folder alone."""
     folder, meta = ctx.staging / part.name, read_meta(ctx, part.name)
     results = ctx.root / "benchmarks" / "results"
     written = []
     for rel in meta["files"]:
+        if any(rel == r or rel.startswith(f"{r}/") for r in part.records):
+            continue
         src, dst = folder / rel, results / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         if src.suffix == ".md":
@@ -644,10 +650,11 @@ def readme_tables(ctx: Context, parts: Sequence[Part]) -> None:
 
 def benchmark(script: str, args: str, sources: Sequence[str] = PLANT_SOURCES,
               after: Sequence[str] = (), estimate_s: float = 60.0,
-              prepare: Callable[[Context], dict[str, str]] | None = None) -> Part:
+              prepare: Callable[[Context], dict[str, str]] | None = None,
+              records: Sequence[str] = ()) -> Part:
     """A benchmark part: ``python benchmarks/<script>.py <args>`` with ``{out}`` the part's
     staging folder and ``{work}`` its scratch folder (both relative to the repository), and
-    any other ``{key}`` from ``prepare(ctx)``."""
+    any other ``{key}`` from ``prepare(ctx)``; ``records``: see :class:`Part`."""
     name = f"results/{script}"
 
     def make(ctx: Context, part: Part, folder: Path) -> None:
@@ -661,7 +668,8 @@ def benchmark(script: str, args: str, sources: Sequence[str] = PLANT_SOURCES,
         subprocess.run(cmd, cwd=ctx.root, check=True)
 
     return Part(name=name, make=make, sources=(*sources, f"benchmarks/{script}.py"),
-                after=tuple(after), settings=args, estimate_s=estimate_s, results=True)
+                after=tuple(after), settings=args, estimate_s=estimate_s, results=True,
+                records=tuple(records))
 
 
 def _fresh_cache(ctx: Context) -> dict[str, str]:
@@ -733,9 +741,11 @@ def all_parts(ctx: Context) -> list[Part]:
                   prepare=_grid_folders(grid_parts)),
         benchmark("monitor_false_alarms", "{maps} --results {out}", after=constrained,
                   estimate_s=90.0, prepare=_grid_folders(grid_parts)),
-        # About 100 runs of 40 episodes on Maps C and B (README: "long").
+        # About 100 runs of 40 episodes on Maps C and B (README: "long"); the records its pages
+        # and runtime_affected.py read are staged in the part's runs/ and committed there.
         benchmark("runtime_assurance", "--maps C,B --seeds 5 --episodes 40 --change 15 "
-                  "--runs {work}/runs --results {out}", estimate_s=2400.0),
+                  "--runs {work}/runs --stage {out}/runs --results {out}", estimate_s=2400.0,
+                  records=("runs",)),
         benchmark("fidelity", "--out {out}/fidelity", estimate_s=fidelity),
         benchmark("brake_sleep", "--maps C,B --seeds 3 --out {out}/brake_sleep", estimate_s=15.0),
         benchmark("physics_share", "--episodes 20 --out {out}/physics_share",

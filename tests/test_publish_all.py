@@ -76,6 +76,26 @@ def test_a_stale_part_is_made_again_and_a_docs_change_makes_nothing(repo: Path) 
     assert pa.state(ctx, parts[1]) == pa.State("stale", "b.md missing or changed")
 
 
+def test_a_parts_records_stay_staged_and_its_pages_are_published(repo: Path) -> None:
+    def make(ctx, part, folder: Path) -> None:
+        (folder / "page.md").write_text("# page\n\nfrom the records\n")
+        (folder / "runs" / "map_c").mkdir(parents=True)
+        (folder / "runs" / "map_c" / "episodes.csv.gz").write_bytes(gzip.compress(b"e\n1\n"))
+        (folder / "runs.md").write_text("# not a record\n")  # a name that only starts so
+
+    part = pa.Part("bench", make, sources=("src/a.py",), results=True, records=("runs",))
+    ctx = _ctx(repo)
+    assert pa.run(ctx, [part]) == ["bench"]
+    staged = repo / pa.STAGING_DIR / "bench"
+    assert "runs/map_c/episodes.csv.gz" in pa.read_meta(ctx, "bench")["files"]
+    pa.swap(ctx, [part], steps=())
+    results = repo / "benchmarks" / "results"
+    assert sorted(p.relative_to(results).as_posix() for p in results.rglob("*") if p.is_file()) \
+        == ["page.md", "runs.md"]
+    assert (staged / "runs" / "map_c" / "episodes.csv.gz").is_file()  # kept once, staged
+    assert pa.state(ctx, part).status == "done"
+
+
 def test_keep_code_stale_keeps_a_part_changed_only_in_code(repo: Path) -> None:
     (make_a, made_a), (make_b, _) = _writer("alpha"), _writer("beta")
     parts = _parts(make_a, make_b)
@@ -290,6 +310,9 @@ def test_the_rerun_holds_every_grid_run_and_benchmark() -> None:
                   "fidelity", "brake_sleep", "physics_share", "speed", "traffic",
                   "synthesis_scaling"):
         assert by_name[f"results/{bench}"].results
+    # The runtime benchmark's records (what its pages and runtime_affected.py read) are staged.
+    runtime = by_name["results/runtime_assurance"]
+    assert runtime.records == ("runs",) and "--stage {out}/runs" in runtime.settings
     # Every part comes after the parts it reads.
     for i, p in enumerate(parts):
         assert all(names.index(d) < i for d in p.after)
