@@ -38,6 +38,9 @@ FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum
           "E": "runner,runner,runner,runner,scutum,scutum"}
 #: Map E's six robots and 24 points need the compositional synthesis (docs/scale.md).
 ENCODINGS = {"E": "compositional"}
+#: Map E's grid calibrates its table in the targeted mode with three near legs
+#: (experiments/map_e.yaml): the same command a user's cache holds the table of.
+CALIBRATIONS = {"E": ["--calibration", "targeted", "--near-legs", "3"]}
 #: Targets: Map B's (issue "The guarantee reaches the physics"), Map E's (the facility-scale
 #: issue: cached within 10 s).
 TARGET_S = {"B": 5.0, "E": 10.0}
@@ -48,6 +51,7 @@ def time_synth(world: str, out: Path, env: dict[str, str]) -> float:
            "--out", str(out)]
     if world in ENCODINGS:
         cmd += ["--encoding", ENCODINGS[world]]
+    cmd += CALIBRATIONS.get(world, [])
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -92,7 +96,8 @@ def main() -> None:
         f"{', '.join(f'{x:.2f}' for x in m['load_before'])} at the start and "
         f"{', '.join(f'{x:.2f}' for x in m['load_after'])} at the end. Each run is "
         "`amarl synth <map> --fleet <fleet> --out <tmp>` (Map E's with `--encoding "
-        "compositional`) in a new interpreter, after one warm-up run; the option paths, the "
+        "compositional --calibration targeted --near-legs 3`) in a new interpreter, after one "
+        "warm-up run; the option paths, the "
         "team calibration, its table and the synthesis made on it come from the cache.",
         "",
         "| map | fleet | median s | samples s | target |",
