@@ -147,7 +147,8 @@ def render(res: dict) -> str:
         "# Team calibration: full and targeted",
         "",
         f"`{res['command']}`, commit {res['code']['commit']}, {res['cpu']}, "
-        f"{res['workers']} worker processes, `nice -n 10`, on a machine shared with other long "
+        f"{res['workers']} worker processes, `nice -n {res.get('nice', 10)}`, on a machine "
+        "shared with other long "
         "runs; the option paths copied into a scratch cache, each calibration cold. CPU s: "
         "this process and every child it waited for (workers, Storm).",
         "",
@@ -278,7 +279,8 @@ def main() -> None:
                   "ratio": r["calibration_cpu_s"] / b_full["calibration_cpu_s"]}
                  for r in runs if b_full is not None and r is not b_full]
     res = {"command": "python benchmarks/calibration_targeted.py " + " ".join(sys.argv[1:]),
-           "code": code_state(), "cpu": cpu_model(), "workers": args.workers, "runs": runs,
+           "code": code_state(), "cpu": cpu_model(), "workers": args.workers,
+           "nice": os.nice(0), "runs": runs,
            "compare": compare, "against_map_b_full": against_b,
            "map_e_estimate": map_e_estimate()}
     stem.with_suffix(".md").write_text(render(res))
