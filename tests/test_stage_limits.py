@@ -84,6 +84,27 @@ def _raise_config():
     raise StageTooLarge("here", "field", "a problem", "a fix")
 
 
+def _synthesis_in_a_pool_worker(n_points: int) -> tuple[dict, bool]:
+    import multiprocessing
+
+    result = synthesise_isolated(ring(2, n_points), "allocation")
+    return result.allocation.to_dict(), multiprocessing.current_process().daemon
+
+
+def test_a_pool_worker_which_may_not_have_children_synthesises_in_itself():
+    """A ``multiprocessing.Pool`` worker is daemonic and may start no process: the runtime
+    benchmark's monitored runs re-synthesise in such workers, so the stage runs in the worker
+    (its pool's parent stops it) and gives the isolated result."""
+    import multiprocessing
+
+    from amarl_sim.synthesis import synthesise
+
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        allocation, daemonic = pool.apply(_synthesis_in_a_pool_worker, (4,))
+    assert daemonic
+    assert allocation == synthesise(ring(2, 4), "allocation").allocation.to_dict()
+
+
 def test_a_child_over_its_memory_cap_ends_in_a_named_error():
     from amarl_sim.synthesis.stage_limits import _proc_kb, child_memory_cap_bytes
 

@@ -8,6 +8,8 @@ poll (0.1 s) plus the child's kill, and the command line exits 143 or 130 as usu
 (``util.interrupts``). The child ignores SIGINT (the terminal sends it to the whole group; the
 parent decides) and is killed when the parent stops waiting, or when the parent dies without
 a word (a pool worker that SIGTERM ends at once, a kill: on Linux, ``PR_SET_PDEATHSIG``).
+A daemonic process (a ``multiprocessing.Pool`` worker) may not start children: there the stage
+runs in the worker itself, without the memory cap, and the pool's parent is what stops it.
 
 Before it starts, :func:`check_fits` estimates the states of the encoding's MDP
 (:func:`estimate_states`) and refuses with :class:`StageTooLarge` (exit 2, naming the estimate,
@@ -192,6 +194,10 @@ def run_isolated(fn: Callable[..., Any], *args: Any, memory_limit_bytes: int | N
         StageTooLarge: the child ran out of its address space (``memory_limit_bytes``).
         RuntimeError: the child died without an answer (killed from outside).
     """
+    if multiprocessing.current_process().daemon:
+        # A daemonic process (a ``multiprocessing.Pool`` worker: the runtime benchmark's runs)
+        # may not start children, so the stage runs here; the pool's parent is what stops it.
+        return fn(*args, **kwargs)
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
     child = ctx.Process(target=_child,
