@@ -84,9 +84,9 @@ MAPS = {
     # The facility plant (4 Runners, 2 Scutums, 24 points; its allocation and the monitor's
     # re-syntheses by the compositional method). valve_4 (150 Gy/h at 1 m) stands among the
     # north rooms' points: doubled, made 1.5 times stronger and moved 1.5 m east.
-    # Its table by the grid's calibration (experiments/map_e.yaml: targeted, three near legs).
+    # Its table by its grid's calibration (``settings``: targeted, three near legs).
     "E": {"fleet": "runner,runner,runner,runner,scutum,scutum", "encoding": "compositional",
-          "near_legs": 3,
+          "settings": "experiments/map_e.yaml",
           "scenarios": [
               "source-x2:valve_4", "battery:robot_2=60", "robot-lost:robot_3",
               "source-x1.5:valve_4", "source-moved:valve_4=1.5,0", "floor:1.5",
@@ -95,19 +95,18 @@ MAPS = {
 
 
 def _synth(world: str, fleet: str, out: Path, encoding: str = "allocation",
-           near_legs: int = 0) -> Path:
+           settings: str | None = None) -> Path:
     """The map's allocation in ``out/synthesis``, synthesised there if it is not: on the team
-    calibration's table, targeted with a first pass of ``near_legs`` nearest places where given
-    (Map E's grid's settings), else every entry to its full samples."""
-    from amarl_sim.abstraction.team import TeamCalibrationSettings
+    calibration its grid's settings file asks for (``settings``, relative to the repository:
+    ``ReproduceConfig.team_calibration``), else every entry to its full samples."""
+    from amarl_sim.experiments.reproduce import load_config
     from amarl_sim.experiments.synth import synthesise_plant
     from amarl_sim.plant import load_plant
 
     alloc = out / "synthesis" / "allocation.json"
     if not alloc.exists():
         plant = load_plant(world, fleet, progress=False)
-        calibration = (TeamCalibrationSettings(mode="targeted", target_encoding=encoding,
-                                               near_legs=near_legs) if near_legs else None)
+        calibration = load_config(ROOT / settings).team_calibration() if settings else None
         synthesise_plant(plant, out / "synthesis", battery_resolution_pct=0.1, encoding=encoding,
                          calibration=calibration)
     return alloc
@@ -525,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
     for world in [m.strip().upper() for m in args.maps.split(",") if m.strip()]:
         folder = Path(args.runs) / f"map_{world.lower()}"
         alloc = _synth(world, MAPS[world]["fleet"], folder,
-                       MAPS[world].get("encoding", "allocation"), MAPS[world].get("near_legs", 0))
+                       MAPS[world].get("encoding", "allocation"), MAPS[world].get("settings"))
         jobs = _jobs(args, world, alloc, folder)
         if not args.no_run:
             t0 = time.perf_counter()

@@ -177,6 +177,24 @@ def test_the_runtime_benchmark_reads_its_staged_copy_as_the_runs(tmp_path) -> No
     assert runtime_assurance.stage(staged, staged) == []
 
 
+def test_the_runtime_benchmark_runs_map_e_as_its_grid_does() -> None:
+    """Map E's runtime runs synthesise on the table of its grid's settings file (the targeted
+    calibration of three near legs), with the file's fleet and synthesis method."""
+    for p in (ROOT, ROOT / "benchmarks"):
+        if str(p) not in sys.path:
+            sys.path.insert(0, str(p))
+    import runtime_assurance
+
+    from amarl_sim.experiments.reproduce import load_config
+
+    spec = runtime_assurance.MAPS["E"]
+    grid = load_config(ROOT / spec["settings"])
+    assert (spec["fleet"], spec["encoding"]) == (grid.fleet, grid.encoding)
+    settings = grid.team_calibration()
+    assert (settings.mode, settings.near_legs, settings.target_encoding) == (
+        "targeted", 3, "compositional")
+
+
 def test_the_plateau_check_counts_windows_and_tells_a_rise_from_a_ceiling(bench) -> None:
     """deep_marl's plateau check: missions completed per window over the seeds, and Fisher's
     test of the last two windows (a rate at its ceiling is flat, a clear rise is not)."""
