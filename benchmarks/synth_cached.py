@@ -36,11 +36,24 @@ from speed import code_state  # noqa: E402
 
 FLEETS = {"C": "runner,runner", "A": "runner,runner", "B": "runner,runner,scutum",
           "E": "runner,runner,runner,runner,scutum,scutum"}
-#: Map E's six robots and 24 points need the compositional synthesis (docs/scale.md).
-ENCODINGS = {"E": "compositional"}
-#: Map E's grid calibrates its table in the targeted mode with three near legs
-#: (experiments/map_e.yaml): the same command a user's cache holds the table of.
-CALIBRATIONS = {"E": ["--calibration", "targeted", "--near-legs", "3"]}
+#: Map E's grid settings (experiments/map_e.yaml): the compositional synthesis, which its six
+#: robots and 24 points need (docs/scale.md), on the targeted calibration's table: the command
+#: whose table a user's cache holds.
+SETTINGS = {"E": "experiments/map_e.yaml"}
+
+
+def grid_flags(world: str) -> list[str]:
+    """``amarl synth``'s flags for the synthesis method and calibration of ``world``'s grid
+    settings file (none for a map without one)."""
+    if world not in SETTINGS:
+        return []
+    from amarl_sim.experiments.reproduce import load_config
+
+    grid = load_config(ROOT / SETTINGS[world])
+    flags = ["--encoding", grid.encoding]
+    if grid.calibration_mode == "targeted":
+        flags += ["--calibration", "targeted", "--near-legs", str(grid.near_legs)]
+    return flags
 #: Targets: Map B's (issue "The guarantee reaches the physics"), Map E's (the facility-scale
 #: issue: cached within 10 s).
 TARGET_S = {"B": 5.0, "E": 10.0}
@@ -49,9 +62,7 @@ TARGET_S = {"B": 5.0, "E": 10.0}
 def time_synth(world: str, out: Path, env: dict[str, str]) -> float:
     cmd = [sys.executable, "-m", "amarl_sim.cli", "synth", world, "--fleet", FLEETS[world],
            "--out", str(out)]
-    if world in ENCODINGS:
-        cmd += ["--encoding", ENCODINGS[world]]
-    cmd += CALIBRATIONS.get(world, [])
+    cmd += grid_flags(world)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
