@@ -11,7 +11,7 @@
 # inspected twice per mission (V = 2): with the paper's three rounds, six batteries could not
 # cover 24 points on the team-calibrated table at any minimum (at 10 %, proved infeasible);
 # with two, on its own calibrated table (targeted, on the visibility paths), the least-energy
-# allocation within the batteries breaks the risk bound (team risk 0.807), and the synthesis
+# allocation within the batteries breaks the risk bound (team risk 0.8065), and the synthesis
 # verifies team risk 0.3515 (the Scutums on the three leaks, the shield required).
 name: E
 description: Fourteen rooms off two corridors and a spine, 24 patrol points, 3 leaking rooms
