@@ -133,8 +133,9 @@ def test_a_short_map_e_amarl_shield_run_keeps_its_limits(tmp_path, monkeypatch) 
     """Three shielded IQL episodes of the facility plant in the physics, masked to its committed
     allocation (``benchmarks/results/map_e_allocation.json``, verified on the table beside it):
     no episode over the risk bound, no robot under the battery minimum, every mission whole.
-    Map E's option paths come from ``tests/golden/map_e_paths`` (its cold planning is about
-    20 minutes, beyond the suite's budget), under the keys today's planner gives them."""
+    Map E's option paths come from ``tests/golden/map_e_paths`` (its visibility roadmap's,
+    planned with the allocation), under the keys today's planner gives them: a change of the
+    planner's paths fails here until the allocation is made again on them."""
     import csv
     import gzip
     import shutil
@@ -158,7 +159,8 @@ def test_a_short_map_e_amarl_shield_run_keeps_its_limits(tmp_path, monkeypatch) 
         assert golden.is_file(), (
             f"{golden.name}: Map E's {rtype.name} paths are not in tests/golden/map_e_paths under "
             "the key today's world file and planner give them: plan them (`amarl synth E --fleet "
-            f"{MAP_E_FLEET} --encoding compositional --workers 2`) and copy "
+            f"{MAP_E_FLEET} --encoding compositional --calibration targeted --near-legs 3 "
+            "--workers 2`, experiments/map_e.yaml's settings) and copy "
             f"$AMARL_CACHE_DIR/paths/E_{key}.json there gzipped, with the allocation and table "
             "of benchmarks/results/map_e_allocation.json made again")
         (cache / "paths" / golden.name.removesuffix(".gz")).write_bytes(
