@@ -20,12 +20,13 @@ and the figure use CPU time: on a shared machine a stage's wall time is mostly o
     python benchmarks/scaling.py --sizes 2x4,2x8,3x8 --stages plan,sim
     python benchmarks/scaling.py --results-only                # refit and redraw
     python benchmarks/scaling.py --calibration targeted        # the targeted team calibration
+    python benchmarks/scaling.py --calibration targeted --near-legs 3   # Map E's near mode
 
 The generated worlds plan with the visibility roadmap (``--planner visibility``, the default;
 ``--planner ompl`` writes no ``planner:``, OMPL leg by leg). A size finished is kept in the
-results' JSON as it finishes, with the planner and calibration mode it was measured with; the
-same command goes on with the sizes left, and a size measured with another planner or mode is
-measured again (``--fresh`` measures them all again). Results: ``benchmarks/results/scaling.md``,
+results' JSON as it finishes, with the planner, calibration mode and near legs it was
+measured with; the same command goes on with the sizes left, and a size measured with another
+planner, mode or near legs is measured again (``--fresh`` measures them all again). Results: ``benchmarks/results/scaling.md``,
 ``.json`` and ``scaling.png``.
 """
 
@@ -50,7 +51,7 @@ from _common import cpu_model, git_commit  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 STAGES = ("plan", "calibrate", "synth", "sim")
-DEFAULT_SIZES = "2x4,2x8,3x8,3x12,4x12,4x16,6x16,6x24"
+DEFAULT_SIZES = "2x4,2x8,3x8,3x12,4x12,4x16,6x16,6x24,8x32"
 #: Map E's proportions: 14 rooms for 24 points, two corridors from 16 points on.
 ROOMS_PER_POINT = 14 / 24
 
@@ -91,9 +92,10 @@ def _cpu_s() -> float:
 
 
 def run_stage(stage: str, world_file: str, fleet: str, workers: int, missions: int,
-              calibration: str = "full") -> dict:
+              calibration: str = "full", near_legs: int = 0) -> dict:
     """One stage on one plant, in this (fresh) process; its figures. ``calibration``: the
-    team calibration's mode (``full`` or ``targeted``, ``TeamCalibrationSettings.mode``)."""
+    team calibration's mode (``full`` or ``targeted``, ``TeamCalibrationSettings.mode``);
+    ``near_legs``: with ``targeted``, the first pass's nearest places (0: every leg)."""
     from amarl_sim.plant import load_plant
 
     t0, c0 = time.perf_counter(), _cpu_s()
@@ -106,7 +108,8 @@ def run_stage(stage: str, world_file: str, fleet: str, workers: int, missions: i
         from amarl_sim.synthesis.targeted import allocation_chooser
 
         settings = (TeamCalibrationSettings() if calibration == "full" else  # today's key
-                    TeamCalibrationSettings(mode=calibration, target_encoding="compositional"))
+                    TeamCalibrationSettings(mode=calibration, target_encoding="compositional",
+                                            near_legs=near_legs))
         table, _ = derive_abstraction(plant, settings, workers=workers,
                                       chooser=allocation_chooser)
         if stage == "calibrate":
@@ -145,10 +148,10 @@ def run_stage(stage: str, world_file: str, fleet: str, workers: int, missions: i
 
 
 def _child(stage: str, world_file: Path, fleet: str, cache: Path, workers: int,
-           missions: int, calibration: str = "full") -> dict:
+           missions: int, calibration: str = "full", near_legs: int = 0) -> dict:
     env = dict(os.environ, AMARL_CACHE_DIR=str(cache))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", stage, str(world_file),
-           fleet, str(workers), str(missions), calibration]
+           fleet, str(workers), str(missions), calibration, str(near_legs)]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
@@ -203,12 +206,20 @@ def plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def _calibration_words(res: dict) -> str:
+    mode = res.get("calibration", "full")
+    if mode == "targeted" and res.get("near_legs"):
+        return f"targeted, near mode ({res['near_legs']} nearest places)"
+    return mode
+
+
 def render(res: dict) -> str:
     lines = [
         "# How each stage grows: generated plants of R robots and K points",
         "",
         f"`python benchmarks/scaling.py {res['argv']}` at commit {res['commit']} on "
-        f"{res['machine']}; team calibration on {res['workers']} worker(s); simulation: "
+        f"{res['machine']}; paths by the {res.get('planner', 'ompl')} planner; team "
+        f"calibration {_calibration_words(res)} on {res['workers']} worker(s); simulation: "
         f"{res['missions']} random missions per plant (3 points per robot). Each stage cold, in a "
         "fresh process (peak memory: the largest resident set of it or of a child).",
         "",
@@ -263,9 +274,9 @@ def render(res: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--child"]:
-        stage, world_file, fleet, workers, missions, calibration = argv[1:7]
+        stage, world_file, fleet, workers, missions, calibration, near = argv[1:8]
         print(json.dumps(run_stage(stage, world_file, fleet, int(workers), int(missions),
-                                   calibration)))
+                                   calibration, int(near))))
         return 0
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default=DEFAULT_SIZES, help="RxK, separated by commas")
@@ -279,6 +290,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="the generated worlds' planner: (visibility, or ompl for none written)")
     ap.add_argument("--calibration", default="full", choices=("full", "targeted"),
                     help="the team calibration's mode")
+    ap.add_argument("--near-legs", type=int, default=0,
+                    help="with --calibration targeted: the first pass drives only the legs "
+                         "between each place and its N nearest places (0: every leg)")
     ap.add_argument("--fresh", action="store_true", help="measure every size again")
     ap.add_argument("--results-only", action="store_true", help="refit and redraw")
     args = ap.parse_args(argv)
@@ -307,8 +321,10 @@ def main(argv: list[str] | None = None) -> int:
             world_file = write_world(work / f"{gen.name}.yaml", gen)
             cache = work / f"cache_{gen.name}"
             row["fleet"] = fleet
-            how = {"planner": args.planner, "calibration": args.calibration}
-            if {k: row.get(k, "ompl" if k == "planner" else "full") for k in how} != how:
+            how = {"planner": args.planner, "calibration": args.calibration,
+                   "near_legs": args.near_legs}
+            before = {"planner": "ompl", "calibration": "full", "near_legs": 0}
+            if {k: row.get(k, before[k]) for k in how} != how:
                 for stage in STAGES:  # measured with another planner or calibration
                     row.pop(stage, None)
             row.update(how)
@@ -317,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
                     continue  # measured before
                 print(f"{robots} x {points}: {stage} ...", flush=True)
                 row[stage] = _child(stage, world_file, fleet, cache, args.workers, args.missions,
-                                    args.calibration)
+                                    args.calibration, args.near_legs)
                 print(f"  {row[stage]}", flush=True)
                 res.update(rows=sorted(rows.values(), key=lambda r: (r["robots"], r["points"])))
                 out.parent.mkdir(parents=True, exist_ok=True)
@@ -326,7 +342,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.results_only or "argv" not in res:  # a refit keeps what measured the sizes
         res.update(argv=" ".join(argv), commit=git_commit(ROOT),
                    machine=f"{cpu_model()}, {os.cpu_count()} cores", workers=args.workers,
-                   missions=args.missions)
+                   missions=args.missions, planner=args.planner,
+                   calibration=args.calibration, near_legs=args.near_legs)
     res["fits"] = {s: fit(res["rows"], s, "cpu_us_per_robot_s" if s == "sim" else "cpu_s")
                    for s in STAGES}
     out.parent.mkdir(parents=True, exist_ok=True)
