@@ -219,6 +219,39 @@ def test_shield_and_monitor_refuse_a_table_of_another_synthesis(tmp_path: Path, 
         assert not (tmp_path / f"run_{method}" / "episodes.csv").exists()
 
 
+def test_a_results_pair_of_allocation_and_gzipped_table_guards_a_run(tmp_path: Path,
+                                                                     plant_c) -> None:
+    # The results keep an allocation and its table as map_e_allocation.json and
+    # map_e_abstraction.json.gz: given the allocation, the shield and the monitor read that
+    # table (gunzipped), and the run keeps its copy as abstraction.json.
+    import gzip
+
+    from amarl_sim.synthesis.checks import table_beside
+
+    synth = Path(train.run(TrainConfig(world="C", learner="iql", method="amarl", episodes=1,
+                                       out=str(tmp_path / "ok"), progress=False)).out) / "synthesis"
+    pair = tmp_path / "results"
+    pair.mkdir()
+    alloc = pair / "map_c_allocation.json"
+    alloc.write_bytes((synth / "allocation.json").read_bytes())
+    text = (synth / "abstraction.json").read_text()
+    assert table_beside(alloc) == pair / "abstraction.json"  # none there: the name to report
+    with gzip.open(pair / "map_c_abstraction.json.gz", "wt") as fh:
+        fh.write(text)
+    assert table_beside(alloc) == pair / "map_c_abstraction.json.gz"
+    (pair / "map_c_abstraction.json").write_text(text)
+    assert table_beside(alloc) == pair / "map_c_abstraction.json"  # the plain file first
+    (pair / "map_c_abstraction.json").unlink()
+    cfg = TrainConfig(world="C", learner="iql", method="amarl-shield", episodes=1,
+                      progress=False, monitor=True, out=str(tmp_path / "run"),
+                      allocation_file=str(alloc))
+    out = Path(train.run(cfg).out)
+    assert (out / "abstraction.json").read_text() == text
+    assert (out / "episodes.csv").exists() and (out / "shield.json").exists()
+    (pair / "abstraction.json").write_text("{}")  # amarl synth's name beside it comes first
+    assert table_beside(alloc) == pair / "abstraction.json"
+
+
 def test_a_method_keeps_its_colour_whichever_methods_a_figure_shows() -> None:
     import matplotlib
 

@@ -26,7 +26,7 @@ from amarl_sim.experiments.checks import read_json_file
 from amarl_sim.experiments.methods import METHODS, Method
 from amarl_sim.fleet import Fleet
 from amarl_sim.learners import LEARNERS, DeepPolicy, Learner, make_learner
-from amarl_sim.synthesis.checks import check_allocation_table
+from amarl_sim.synthesis.checks import check_allocation_table, table_beside
 from amarl_sim.util.cachefile import write_text_atomic
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.world import World
@@ -184,7 +184,7 @@ def build(run_dir: str | Path, files: PlantFiles | None = None) -> dict[str, Any
     if method.shielded:
         tables = [run / "abstraction.json", run / "synthesis" / "abstraction.json"]
         if cfg.get("allocation_file"):
-            tables[:0] = [Path(a).parent / "abstraction.json"
+            tables[:0] = [table_beside(a)
                           for a in recorded_paths(run, cfg, str(cfg["allocation_file"]))]
         found = next((t for t in tables if t.is_file()), None)
         if found is None:

@@ -49,10 +49,11 @@ from amarl_sim.learners import LEARNERS, learner_config, learner_entry, make_lea
 from amarl_sim.plant import PlantFiles, read_plant_files
 from amarl_sim.sim.mission import RUN_SEED_STRIDE, check_run_seed
 from amarl_sim.synthesis import DEFAULT_ENCODING, synthesis_encodings
-from amarl_sim.synthesis.checks import check_allocation_table
+from amarl_sim.synthesis.checks import check_allocation_table, table_beside
 from amarl_sim.synthesis.shield import Shield
 from amarl_sim.util.cachefile import write_text_atomic
 from amarl_sim.util.errors import ConfigError
+from amarl_sim.util.jsonfile import read_text
 from amarl_sim.util.outpaths import check_output_dir
 from amarl_sim.world import Mission
 
@@ -194,19 +195,27 @@ def _load_allocation(
     return robots, data
 
 
+def _table_file(cfg: TrainConfig, out: Path) -> Path:
+    """The abstraction table of the run's allocation: the one belonging to the given
+    allocation file (:func:`table_beside`), or the run's own synthesis's."""
+    if cfg.allocation_file:
+        return table_beside(cfg.allocation_file)
+    return out / "synthesis" / "abstraction.json"
+
+
 def _load_shield(
     cfg: TrainConfig, plant, out: Path, quotas: dict[str, dict[str, int]], alloc: dict[str, Any]
 ) -> Shield:
     """The runtime shield: the abstraction table the allocation was verified on (next to the
     allocation file), the risk bound split over the robots by their verified risk, and each
     robot's battery down to the map's minimum."""
-    folder = Path(cfg.allocation_file).parent if cfg.allocation_file else out / "synthesis"
-    path = folder / "abstraction.json"
-    table = check_allocation_table(path, alloc, cfg.allocation_file or folder / "allocation.json")
+    path = _table_file(cfg, out)
+    table = check_allocation_table(path, alloc, cfg.allocation_file or path.with_name(
+        "allocation.json"))
     if cfg.allocation_file:
         # The run keeps its copy beside its allocation's (allocation.json): the folder holds
         # what its policy needs when it is moved or exported.
-        write_text_atomic(out / "abstraction.json", path.read_text())
+        write_text_atomic(out / "abstraction.json", read_text(path))
     shield = shield_for(table, quotas, alloc, plant.world.mission,
                         cfg.allocation_file or str(out / "allocation.json"))
     (out / "shield.json").write_text(json.dumps(shield.describe(), indent=2) + "\n")
@@ -424,7 +433,7 @@ def _check_inputs(cfg: TrainConfig, files: PlantFiles) -> None:
                           f"the allocation is {made}, the run's encoding is {cfg.encoding!r}",
                           "give the encoding it was made with, or leave --allocation out to "
                           "synthesise one")
-    table = Path(cfg.allocation_file).parent / "abstraction.json"
+    table = table_beside(cfg.allocation_file)
     for needed, what in ((cfg.monitor, "the monitor"), (cfg.method.shielded, "the shield")):
         if needed:
             check_allocation_table(table, allocation, cfg.allocation_file, what)
@@ -522,9 +531,8 @@ def _runtime(cfg: TrainConfig, plant, env: PatrolEnv, out: Path, start: int, all
         return None
     from amarl_sim.runtime.assurance import from_run
 
-    folder = Path(cfg.allocation_file).parent if cfg.allocation_file else out / "synthesis"
-    return from_run(cfg.scenario, cfg.monitor, env, plant, out, folder, alloc, cfg.episodes,
-                    start, cfg.encoding)
+    return from_run(cfg.scenario, cfg.monitor, env, plant, out, _table_file(cfg, out), alloc,
+                    cfg.episodes, start, cfg.encoding)
 
 
 def _episodes_done(out: Path) -> int:

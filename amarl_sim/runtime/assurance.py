@@ -46,6 +46,7 @@ from amarl_sim.runtime.replan import recalibrate, replan
 from amarl_sim.runtime.scenarios import Scenario, parse_scenario
 from amarl_sim.synthesis.checks import check_allocation_table
 from amarl_sim.synthesis.shield import Shield
+from amarl_sim.util.jsonfile import read_text
 
 COMPLETED = "completed"
 
@@ -322,18 +323,19 @@ RUNTIME_FILES = ("monitor.csv", "allocations.jsonl", "abstraction_adapted_*.json
 
 
 def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Path,
-             folder: Path, allocation: dict[str, Any] | None, episodes: int,
+             table_file: Path, allocation: dict[str, Any] | None, episodes: int,
              episodes_done: int = 0, encoding: str = "allocation") -> RuntimeAssurance:
     """The runtime assurance of a training run: its scenario parsed against the plant, and
-    with ``monitor`` the table beside the allocation (``folder/abstraction.json``). A run
-    resumed after ``episodes_done`` episodes is replayed to where it was (check ``stopped``)."""
+    with ``monitor`` the allocation's table (``table_file``, the ``abstraction.json`` beside
+    it). A run resumed after ``episodes_done`` episodes is replayed to where it was (check
+    ``stopped``)."""
     parsed = parse_scenario(scenario, plant.world, plant.fleet, episodes) if scenario else None
     table, shares, spreads = None, None, None
     if monitor:
-        path = folder / "abstraction.json"
-        table = check_allocation_table(path, allocation or {}, folder / "allocation.json",
+        path = Path(table_file)
+        table = check_allocation_table(path, allocation or {}, path.with_name("allocation.json"),
                                        "the monitor")
-        calibration = json.loads(path.read_text()).get("calibration", {})
+        calibration = json.loads(read_text(path)).get("calibration", {})
         shares, spreads = calibration.get("residual_shares"), mission_spreads(calibration)
     make = shield_for(plant.world.mission) if env.shield is not None else None
     if monitor:

@@ -15,6 +15,26 @@ from amarl_sim.abstraction.table import AbstractionTable
 from amarl_sim.util.errors import ConfigError
 from amarl_sim.util.jsonfile import read_json
 
+#: The table ``amarl synth`` writes beside its ``allocation.json``.
+TABLE_NAME = "abstraction.json"
+
+
+def table_beside(allocation_file: str | Path) -> Path:
+    """The abstraction table that belongs to ``allocation_file``: ``abstraction.json`` beside
+    it (what ``amarl synth`` writes), else the file of the allocation's name with
+    ``allocation`` read as ``abstraction``, plain or gzipped (how the results keep a pair:
+    ``map_e_allocation.json`` and ``map_e_abstraction.json.gz``). The first that exists; when
+    none does, ``abstraction.json`` beside it, for the message that names what is missing."""
+    allocation_file = Path(allocation_file)
+    plain = allocation_file.parent / TABLE_NAME
+    if plain.is_file() or "allocation" not in allocation_file.name:
+        return plain
+    named = allocation_file.parent / allocation_file.name.replace("allocation", "abstraction")
+    for candidate in (named, named.with_name(named.name + ".gz")):
+        if candidate.is_file():
+            return candidate
+    return plain
+
 
 def check_allocation_table(path: str | Path, allocation: dict[str, Any],
                            allocation_src: str | Path,
