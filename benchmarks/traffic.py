@@ -11,8 +11,8 @@ and runs the physics with seed ``k``: the same arguments give the same missions.
     python benchmarks/traffic.py --cases E:runner,runner,runner,runner,scutum,scutum:120:3 \
         --out benchmarks/results/traffic_e          # Map E's whole fleet, 3 points per robot
 
-Reported per case: missions that succeeded, failed options by reason, robot-robot contacts
-and stalls, and the failed missions' routes, so that each one can be replayed with
+Reported per case: missions that succeeded, failed options by reason, robot-robot contacts,
+stalls and jam tokens taken (``TrafficSettings.jam_token``), and the failed missions' routes, so that each one can be replayed with
 ``amarl rollout``. Results go to ``benchmarks/results/traffic.md`` (and ``.json``).
 """
 
@@ -71,6 +71,7 @@ def run_mission(world: str, fleet: str, legs: int, seed: int) -> dict:
         "success": rep["success"],
         "failures": failures,
         "contacts": rep["robot_contacts"],
+        "jam_tokens": rep["jam_tokens"],
         "stalls": sum(r["stalls"] for r in rep["robots"].values()),
         "sim_time_s": rep["sim_time_s"],
         "wall_s": round(time.perf_counter() - t0, 3),
@@ -103,6 +104,8 @@ def run_case(spec: str, legs: int, workers: int) -> dict:
         "contacts": sum(m["contacts"] for m in missions),
         "stalls": sum(m["stalls"] for m in missions),
         "missions_with_stalls": sum(m["stalls"] > 0 for m in missions),
+        "jam_tokens": sum(m["jam_tokens"] for m in missions),
+        "missions_with_tokens": sum(m["jam_tokens"] > 0 for m in missions),
         "sim_time_s": round(sum(m["sim_time_s"] for m in missions), 1),
         "records": missions,
     }
@@ -123,8 +126,8 @@ def render(res: dict) -> str:
         "(never the same twice in a row), then the depot; all robots start together.",
         "",
         "| world | fleet | missions | succeeded | failed options (reason: count) | contacts | "
-        "stalls (missions with any) | simulated s |",
-        "|---|---|---|---|---|---|---|---|",
+        "stalls (missions with any) | jam tokens (missions with any) | simulated s |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for c in res["cases"]:
         why = ", ".join(f"{k}: {v}" for k, v in c["failed_options_by_reason"].items()) or "none"
@@ -132,7 +135,9 @@ def render(res: dict) -> str:
             f"{c['world']} ({c.get('legs', res['legs'])} points per robot)")
         lines.append(
             f"| {world} | {c['fleet']} | {c['missions']} | **{c['succeeded']}** | {why} | "
-            f"{c['contacts']} | {c['stalls']} ({c['missions_with_stalls']}) | {c['sim_time_s']} |"
+            f"{c['contacts']} | {c['stalls']} ({c['missions_with_stalls']}) | "
+            f"{c.get('jam_tokens', '-')} ({c.get('missions_with_tokens', '-')}) | "
+            f"{c['sim_time_s']} |"
         )
     for c in res["cases"]:
         failed = [m for m in c["records"] if not m["success"]]

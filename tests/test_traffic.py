@@ -384,3 +384,109 @@ def test_right_of_way_goes_by_the_options_age_in_a_fleet_of_more_than_three() ->
         TrafficSettings(right_of_way="oldest")
     with pytest.raises(ValueError, match="rejoin_reach 'anywhere'"):
         TrafficSettings(rejoin_reach="anywhere")
+
+
+def _corridor_pair(spec: str, settings, now: float) -> tuple:
+    """Robots of ``spec`` on Map E: robot_0 and robot_1 head-on in the spine (3 m wide, room
+    to step aside), robot_1's option the older, robot_0 stuck (no closer to its target) for
+    130 s, the others far off."""
+    from amarl_sim.plant import read_plant_files
+    from amarl_sim.sim.controller import ControllerSettings, PurePursuit
+    from amarl_sim.sim.state import Phase
+    from amarl_sim.sim.traffic import TrafficRules
+
+    files = read_plant_files("E", spec)
+    robots, poses = {}, {}
+    for i, rid in enumerate(files.fleet.robot_ids):
+        r = MissionRobot(rid, i, files.fleet.types[i].name, None, None, (0.0, 0.0))
+        r.phase, r.mode, r.location, r.target = Phase.TRAVEL, "go", "depot", "p1"
+        r.opt_start_t = 50.0 if i == 1 else now - 140.0
+        r.progress_t, r.best_left_m = (now - 130.0 if i == 0 else now - 1.0), 20.0
+        x, y = (1.5, 20.0 + 1.5 * i) if i < 2 else (30.0, 2.0 + 3.0 * i)
+        r.ctrl = PurePursuit([(x, y), (x, y + (-5.0 if i % 2 else 5.0))], ControllerSettings())
+        robots[rid], poses[rid] = r, (x, y, 0.0)
+    rules = TrafficRules(files.world, files.fleet, robots, settings, ControllerSettings(),
+                         lambda: now)
+    return rules, robots, poses
+
+
+def test_the_jam_token_gives_the_robot_stuck_longest_the_way() -> None:
+    """A robot that has come no closer to its target for jam_s takes the fleet's token: the
+    robot in its way steps aside for it, though by age (robot_1's option is older) it would
+    have had to step aside itself; it keeps the token until it has come jam_clear_m closer,
+    then the next stuck robot may take it. The published fleets of three or fewer have none,
+    and neither has a fleet of more after less than jam_s."""
+    from amarl_sim.sim.traffic import TrafficSettings
+
+    now = 500.0
+    rules, robots, poses = _corridor_pair("runner,runner,runner,runner", TrafficSettings(), now)
+    rules.observe(poses)
+    assert rules._token == "robot_0" and rules.tokens_taken == 1
+    assert rules._holder(robots["robot_0"], robots["robot_1"], poses) == "robot_0"
+    assert rules.decide(robots["robot_0"], poses) == "wait"
+    assert robots["robot_1"].mode == "yield" and robots["robot_1"].yield_to == "robot_0"
+    holder = robots["robot_0"]
+    holder.mode, holder.yield_to, holder.refuge = "yield", "robot_1", (10.0, 10.3)
+    rules.release(holder, poses)  # the holder steps aside for none
+    assert holder.mode == "go"
+    holder.best_left_m, holder.progress_t = holder.best_left_m - 1.0, now  # not clear yet
+    rules.observe(poses)
+    assert rules._token == "robot_0"
+    holder.best_left_m -= 1.5  # 2.5 m closer: handed back, and nobody else is stuck
+    rules.observe(poses)
+    assert rules._token is None and rules.tokens_taken == 1
+    for spec, settings in (("runner,runner,runner", TrafficSettings()),
+                           ("runner,runner,runner,runner", TrafficSettings(jam_token="off")),
+                           ("runner,runner,runner,runner", TrafficSettings(jam_s=200.0))):
+        rules, robots, poses = _corridor_pair(spec, settings, now)
+        rules.observe(poses)
+        assert rules._token is None, spec
+        assert rules._holder(robots["robot_0"], robots["robot_1"], poses) == (
+            "robot_1" if len(robots) > 3 else "robot_0")  # by age, or by index
+    with pytest.raises(ValueError, match="jam_token 'always'"):
+        TrafficSettings(jam_token="always")
+
+
+def test_a_holder_of_the_jam_token_in_vain_hands_it_to_the_next() -> None:
+    """Held hold_max_s without coming jam_clear_m closer, the token goes to the next robot
+    stuck longest; the first takes it again only once every stuck robot has had its turn."""
+    from amarl_sim.sim.traffic import TrafficSettings
+
+    clock = [500.0]
+    rules, robots, poses = _corridor_pair("runner,runner,runner,runner", TrafficSettings(),
+                                          clock[0])
+    rules._clock = lambda: clock[0]
+    robots["robot_2"].progress_t = clock[0] - 125.0  # stuck too, not as long as robot_0
+    rules.observe(poses)
+    assert rules._token == "robot_0"
+    clock[0] += rules.settings.hold_max_s + 1.0
+    rules.observe(poses)
+    assert rules._token == "robot_2" and rules.tokens_taken == 2
+    clock[0] += rules.settings.hold_max_s + 1.0
+    rules.observe(poses)  # both had their turn: a new round, the one stuck longest first
+    assert rules._token == "robot_0" and rules.tokens_taken == 3
+    rules.forget("robot_0")  # its option ended
+    assert rules._token is None
+
+
+def test_eight_robots_knotted_at_a_door_are_untied_by_the_jam_token() -> None:
+    """Map E's visibility paths, eight robots, the random missions of traffic.py's seed 34:
+    with pairwise and cycle rules alone seven robots ran out of option time in a knot at a
+    room's door; with the jam's token every robot finishes its route."""
+    from amarl_sim.plant import load_plant
+    from amarl_sim.sim.mission import run_routes
+    from amarl_sim.sim.traffic import TrafficSettings
+
+    plant = load_plant("E", "runner,runner,runner,runner,runner,runner,scutum,scutum",
+                       progress=False)
+    routes = {"robot_0": ["p2", "p1", "p4", "depot"], "robot_1": ["p21", "p3", "p7", "depot"],
+              "robot_2": ["p1", "p16", "p3", "depot"], "robot_3": ["p12", "p6", "p20", "depot"],
+              "robot_4": ["p3", "p22", "p9", "depot"], "robot_5": ["p22", "p12", "p13", "depot"],
+              "robot_6": ["p16", "p24", "p4", "depot"], "robot_7": ["p22", "p17", "p16", "depot"]}
+    got = {}
+    for token in ("off", "auto"):
+        rep = run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=34,
+                         traffic=TrafficSettings(jam_token=token))
+        got[token] = (rep["success"], rep["jam_tokens"])
+    assert got["off"] == (False, 0)
+    assert got["auto"][0] and got["auto"][1] >= 1

@@ -620,6 +620,7 @@ def run_routes(
             "noise_draw": ms.draw.to_dict(),
             "sim_time_s": round(ms.time_s, 6),
             "robot_contacts": ms.contacts,
+            "jam_tokens": ms.rules.tokens_taken,
             "success": all(
                 r.phase != Phase.FAILED and not queues[rid] for rid, r in ms.robots.items()
             ),

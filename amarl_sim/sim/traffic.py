@@ -26,6 +26,13 @@ travelling robot does about the others (``TrafficSettings`` holds their distance
   way steps aside for it as above; pairwise rules alone let such a knot re-form. In a fleet
   of more than three, "for ``deadlock_s``" means come no closer to its target in that time,
   whatever it did meanwhile (``TrafficSettings.knot_clock``).
+- The last resort of a jam (in a fleet of more than three: ``TrafficSettings.jam_token``): a
+  travelling robot that has come no closer to its target for ``jam_s`` (120 s) takes the
+  fleet's one token, the robot stuck longest first. Every robot in its way steps aside for
+  it, and it steps aside for none, until it has come ``jam_clear_m`` closer to its target (or
+  held the token ``hold_max_s`` in vain: then the next stuck robot takes it). Knots of five or
+  more robots at a door, some inside bound out and some outside bound in, are no single cycle
+  and re-form pair by pair without it.
 - A robot standing in the way (inspecting, waiting at a refuge, failed) is passed by a detour:
   two waypoints beside it, on the side with room, then back onto the path. Where there is no
   room, wait; a waiting robot whose refuge turned out to be in the way looks for another.
@@ -328,6 +335,23 @@ class TrafficSettings:
             aside for every robot it met in the spine, refuge after refuge, until its option
             timed out; by age, a robot that has waited long goes first. ``"index"`` stays for
             the fleets of the published records, whose runs it made.
+        jam_token: the last resort of a jam: ``"on"``, a travelling robot that has come no
+            closer to its target for ``jam_s`` may take the fleet's one token, the robot stuck
+            longest first (the lower index if two were stuck as long); each robot in the
+            holder's way steps aside for it (a refuge off its next 6 m) and the holder steps
+            aside for none, until it has come ``jam_clear_m`` closer to its target, its option
+            has ended, or it has held the token ``hold_max_s`` in vain (then the next stuck
+            robot takes it; one that held it in vain waits until the others have had their
+            turn). ``"off"``: no token. ``"auto"`` (the default): ``"on"`` for a fleet of more
+            than three robots, ``"off"`` for smaller ones. Eight robots on Map E's visibility
+            paths knotted at a room's door, three inside bound out and two outside, stepping
+            aside pair by pair for minutes, until every option ran out of time (3 of 120
+            random missions); the pairwise and cycle rules above see no single cycle there.
+        jam_s: how long a robot comes no closer to its target before it is in a jam. 120 s
+            is longer than any option's travel in Map E's published records (112.5 s at
+            most, over the claim's 1.5 million options), so the token never acts in them.
+        jam_clear_m: how much closer to its target the token's holder must come to hand it
+            back.
     """
 
     horizon_m: float = 1.0
@@ -341,6 +365,9 @@ class TrafficSettings:
     knot_clock: str = "auto"
     rejoin_reach: str = "auto"
     right_of_way: str = "auto"
+    jam_token: str = "auto"
+    jam_s: float = 120.0
+    jam_clear_m: float = 2.0
 
     def __post_init__(self) -> None:
         if self.knot_clock not in ("auto", "wait", "progress"):
@@ -353,6 +380,8 @@ class TrafficSettings:
             raise ValueError(
                 f"right_of_way {self.right_of_way!r}: use 'auto', 'index' or 'age'"
             )
+        if self.jam_token not in ("auto", "on", "off"):
+            raise ValueError(f"jam_token {self.jam_token!r}: use 'auto', 'on' or 'off'")
 
     def clock_for(self, robots: int) -> str:
         """The knot clock a fleet of ``robots`` runs with (``"auto"`` resolved)."""
@@ -372,6 +401,12 @@ class TrafficSettings:
         if self.right_of_way != "auto":
             return self.right_of_way
         return "age" if robots > 3 else "index"
+
+    def token_for(self, robots: int) -> bool:
+        """Whether a fleet of ``robots`` has the jam's token (``"auto"`` resolved)."""
+        if self.jam_token != "auto":
+            return self.jam_token == "on"
+        return robots > 3
 
 
 Poses = Mapping[str, tuple[float, float, float]]
@@ -411,6 +446,14 @@ class TrafficRules:
         self.progress_clock = settings.clock_for(len(robots)) == "progress"
         self.far_rejoin = settings.reach_for(len(robots)) == "far"
         self.age_priority = settings.priority_for(len(robots)) == "age"
+        # The jam's token (TrafficSettings.jam_token): it needs the progress clock's times.
+        self.jam_token = settings.token_for(len(robots)) and self.progress_clock
+        self._token: str | None = None  # the robot holding it
+        self._token_at = 0.0  # when it took it
+        self._token_left = math.inf  # its least distance to its target then (m)
+        self._token_tried: set[str] = set()  # robots that held it in vain this option
+        #: How many times a robot took the jam's token in this mission.
+        self.tokens_taken = 0
         self.ctrl_settings = controller
         self._clock = clock
         self._radii = {
@@ -452,6 +495,8 @@ class TrafficRules:
         self._docked_now = {
             rid: hypot(q[0] - dx, q[1] - dy) < radius for rid, q in positions.items()
         }
+        if self.jam_token:
+            self._pass_token()
 
     def in_dock(self, x: float, y: float) -> bool:
         """Whether (x, y) lies in the depot's docking zone."""
@@ -463,6 +508,9 @@ class TrafficRules:
         for pair in [k for k in self._right_of_way if rid in k]:
             del self._right_of_way[pair]
         self._blocked_by.pop(rid, None)
+        self._token_tried.discard(rid)
+        if self._token == rid:
+            self._token = None
 
     def decide(self, r: MissionRobot, poses: Poses) -> str:
         """What robot ``r`` does about the others: "go", "wait", "yield" (it has just been
@@ -497,6 +545,11 @@ class TrafficRules:
         _, o, need = blocker
         opos = poses[o.rid][:2]
         self._blocked_by[r.rid] = o.rid
+        if self._token == r.rid and o.phase == Phase.TRAVEL and not (
+            o.mode == "yield" and o.yield_to == r.rid
+        ) and self._start_yield(o, r, poses):
+            # The jam's token: whatever it was doing, the robot in its way steps aside for it.
+            return "wait"
         if self._holds_knot(r) and o.mode == "go" and self._start_yield(o, r, poses):
             self._right_of_way[_pair(r.rid, o.rid)] = r.rid
             return "wait"  # the robot in its way steps aside first
@@ -563,8 +616,8 @@ class TrafficRules:
     def release(self, r: MissionRobot, poses: Poses) -> None:
         """Send a robot that is stepping aside back onto its path once it need not stay out
         of the way any more; after ``hold_max_s`` in vain the right of way becomes its own."""
-        if r.mode == "go" or self._still_yielding(r, poses):
-            return
+        if r.mode == "go" or (self._token != r.rid and self._still_yielding(r, poses)):
+            return  # the jam token's holder steps aside for none
         if self._clock() - r.hold_since > self.settings.hold_max_s:
             # Stepped aside in vain (a wedged robot can swap refuges for ever while the other
             # waits for it): the right of way is now this robot's.
@@ -680,6 +733,34 @@ class TrafficRules:
             nxt = self._blocked_by.get(nxt)
         return nxt == r.rid and len(cycle) >= 3 and r.index == min(c.index for c in cycle)
 
+    def _pass_token(self) -> None:
+        """Hand the jam's token back once its holder has come ``jam_clear_m`` closer to its
+        target, or has held it ``hold_max_s`` in vain; then give it to the robot stuck
+        longest (no closer to its target for ``jam_s``), outside the dock."""
+        now, s = self._clock(), self.settings
+        holder = self.robots.get(self._token) if self._token else None
+        if holder is not None:
+            if holder.phase != Phase.TRAVEL or holder.best_left_m < self._token_left - \
+                    s.jam_clear_m:
+                self._token = None
+            elif now - self._token_at > s.hold_max_s:
+                self._token_tried.add(holder.rid)
+                self._token = None
+            else:
+                return
+        stuck = [r for r in self.robots.values()
+                 if r.phase == Phase.TRAVEL and not self._docked_now[r.rid]
+                 and self._no_progress(r, s.jam_s)]
+        if not stuck:
+            return
+        fresh = [r for r in stuck if r.rid not in self._token_tried]
+        if not fresh:  # every stuck robot has had its turn: a new round
+            self._token_tried.difference_update(r.rid for r in stuck)
+            fresh = stuck
+        holder = min(fresh, key=lambda r: (r.progress_t, r.index))
+        self._token, self._token_at, self._token_left = holder.rid, now, holder.best_left_m
+        self.tokens_taken += 1
+
     def _holder(self, a: MissionRobot, b: MissionRobot, poses: Poses) -> str:
         """The robot with right of way in a head-on meeting of ``a`` and ``b``.
 
@@ -688,6 +769,8 @@ class TrafficRules:
         but if the robot that should step aside has no room to and the other has, they swap.
         Once given, right of way holds until the two part.
         """
+        if self._token in (a.rid, b.rid):
+            return self._token  # not kept: it holds only while the token does
         pair = _pair(a.rid, b.rid)
         if pair in self._right_of_way:
             return self._right_of_way[pair]
