@@ -344,9 +344,10 @@ class TrafficSettings:
             robot takes it; one that held it in vain waits until the others have had their
             turn). ``"off"``: no token. ``"auto"`` (the default): ``"on"`` for a fleet of more
             than three robots, ``"off"`` for smaller ones. Eight robots on Map E's visibility
-            paths knotted at a room's door, three inside bound out and two outside, stepping
-            aside pair by pair for minutes, until every option ran out of time (3 of 120
-            random missions); the pairwise and cycle rules above see no single cycle there.
+            paths knotted at a room's door (three inside bound out, one outside bound in, one
+            passing by), stepping aside pair by pair for minutes until every option ran out of
+            time; the pairwise and cycle rules see no single cycle there. Three such jams in
+            120 random missions; with the token one (benchmarks/results/traffic_e8_vis.md).
         jam_s: how long a robot comes no closer to its target before it is in a jam. 120 s
             is longer than any option's travel in Map E's published records (112.5 s at
             most, over the claim's 1.5 million options), so the token never acts in them.
