@@ -386,7 +386,7 @@ def test_right_of_way_goes_by_the_options_age_in_a_fleet_of_more_than_three() ->
         TrafficSettings(rejoin_reach="anywhere")
 
 
-def _corridor_pair(spec: str, settings, now: float) -> tuple:
+def _corridor_pair(spec: str, settings, now: float, stopped=frozenset()) -> tuple:
     """Robots of ``spec`` on Map E: robot_0 and robot_1 head-on in the spine (3 m wide, room
     to step aside), robot_1's option the older, robot_0 stuck (no closer to its target) for
     130 s, the others far off."""
@@ -406,7 +406,7 @@ def _corridor_pair(spec: str, settings, now: float) -> tuple:
         r.ctrl = PurePursuit([(x, y), (x, y + (-5.0 if i % 2 else 5.0))], ControllerSettings())
         robots[rid], poses[rid] = r, (x, y, 0.0)
     rules = TrafficRules(files.world, files.fleet, robots, settings, ControllerSettings(),
-                         lambda: now)
+                         lambda: now, stopped=stopped)
     return rules, robots, poses
 
 
@@ -490,3 +490,20 @@ def test_eight_robots_knotted_at_a_door_are_untied_by_the_jam_token() -> None:
         got[token] = (rep["success"], rep["jam_tokens"])
     assert got["off"] == (False, 0)
     assert got["auto"][0] and got["auto"][1] >= 1
+
+
+def test_a_robot_whose_drive_failed_neither_takes_the_jam_token_nor_steps_aside() -> None:
+    """A lost robot (a runtime scenario's ``broken`` robot) stuck longest does not take the
+    token, and the holder does not send it aside (it cannot move): the other rules pass it."""
+    from amarl_sim.sim.traffic import TrafficSettings
+
+    now, stopped = 500.0, {"robot_0"}
+    rules, robots, poses = _corridor_pair("runner,runner,runner,runner", TrafficSettings(), now,
+                                          stopped)
+    rules.observe(poses)
+    assert rules._token is None  # robot_0, the only robot stuck, cannot drive
+    robots["robot_1"].progress_t = now - 200.0  # robot_1 stuck too, and it can drive
+    rules.observe(poses)
+    assert rules._token == "robot_1"
+    rules.decide(robots["robot_1"], poses)
+    assert robots["robot_0"].mode == "go"  # not sent aside

@@ -165,7 +165,8 @@ class MissionSim:
         self.broken: set[str] = set()
         self._place_fleet()
         self.rules = TrafficRules(
-            world, fleet, self.robots, self.traffic, self.ctrl_settings, lambda: self.time_s
+            world, fleet, self.robots, self.traffic, self.ctrl_settings, lambda: self.time_s,
+            stopped=self.broken,
         )
         self.rules.observe({rid: r.last_xy for rid, r in self.robots.items()})
         self._switch_dock_collisions()

@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 
 from amarl_sim.fleet import Fleet
@@ -338,7 +339,8 @@ class TrafficSettings:
         jam_token: the last resort of a jam: ``"on"``, a travelling robot that has come no
             closer to its target for ``jam_s`` may take the fleet's one token, the robot stuck
             longest first (the lower index if two were stuck as long); each robot in the
-            holder's way steps aside for it (a refuge off its next 6 m) and the holder steps
+            holder's way steps aside for it (a refuge off its next 6 m; a robot whose drive
+            has failed neither takes the token nor is sent aside) and the holder steps
             aside for none, until it has come ``jam_clear_m`` closer to its target, its option
             has ended, or it has held the token ``hold_max_s`` in vain (then the next stuck
             robot takes it; one that held it in vain waits until the others have had their
@@ -430,6 +432,8 @@ class TrafficRules:
         settings: the rules' distances and times.
         controller: pure-pursuit settings of the paths the rules hand out.
         clock: the mission's simulated time (s).
+        stopped: the robots whose drive has failed (the mission's set, read as it changes):
+            none of them takes the jam's token, since it cannot use it.
     """
 
     def __init__(
@@ -440,8 +444,10 @@ class TrafficRules:
         settings: TrafficSettings,
         controller: ControllerSettings,
         clock: Callable[[], float],
+        stopped: AbstractSet[str] = frozenset(),
     ) -> None:
         self.world = world
+        self._stopped = stopped
         self.robots = robots
         self.settings = settings
         self.progress_clock = settings.clock_for(len(robots)) == "progress"
@@ -546,9 +552,9 @@ class TrafficRules:
         _, o, need = blocker
         opos = poses[o.rid][:2]
         self._blocked_by[r.rid] = o.rid
-        if self._token == r.rid and o.phase == Phase.TRAVEL and not (
-            o.mode == "yield" and o.yield_to == r.rid
-        ) and self._start_yield(o, r, poses):
+        if self._token == r.rid and o.phase == Phase.TRAVEL and o.rid not in self._stopped \
+                and not (o.mode == "yield" and o.yield_to == r.rid) \
+                and self._start_yield(o, r, poses):
             # The jam's token: whatever it was doing, the robot in its way steps aside for it.
             return "wait"
         if self._holds_knot(r) and o.mode == "go" and self._start_yield(o, r, poses):
@@ -751,7 +757,7 @@ class TrafficRules:
                 return
         stuck = [r for r in self.robots.values()
                  if r.phase == Phase.TRAVEL and not self._docked_now[r.rid]
-                 and self._no_progress(r, s.jam_s)]
+                 and r.rid not in self._stopped and self._no_progress(r, s.jam_s)]
         if not stuck:
             return
         fresh = [r for r in stuck if r.rid not in self._token_tried]
