@@ -51,6 +51,8 @@ class GeneratorSettings:
         internal_doors: extra doors between neighbouring rooms of a row.
         max_risk: the mission's bound on team risk, in (0, 1].
         min_battery_pct: each robot's minimum battery at the end, in [0, 99].
+        visits_per_point: inspections of each point per mission (the paper's 3; Map E's 2,
+            at which six batteries cover 24 points).
         name: the world's name (default ``gen_<rooms>r_<points>p_s<seed>``).
         planner: the file's ``planner:`` (``"visibility"``: one roadmap for every leg, planned
             in seconds at any size, docs/worlds.md); ``None`` writes none (OMPL, leg by leg).
@@ -65,12 +67,13 @@ class GeneratorSettings:
     internal_doors: int = 1
     max_risk: float = 0.25
     min_battery_pct: float = 25.0
+    visits_per_point: int = 3
     name: str | None = None
     planner: str | None = None
 
     def __post_init__(self) -> None:
         for field, low in (("rooms", 1), ("points", 1), ("corridors", 1), ("sources", 0),
-                           ("hot_sources", 0), ("internal_doors", 0)):
+                           ("hot_sources", 0), ("internal_doors", 0), ("visits_per_point", 1)):
             value = getattr(self, field)
             if not isinstance(value, int) or value < low:
                 raise ValueError(f"GeneratorSettings.{field} must be a whole number >= {low}, "
@@ -199,7 +202,7 @@ def generate_world(settings: GeneratorSettings) -> dict[str, Any]:
         "depot": {"at": [SPINE_M / 2, _r(ROOM_D_M + CORRIDOR_M / 2)], "room": "spine"},
         "patrol_points": points,
         "sources": sources,
-        "mission": {"visits_per_point": 3, "max_risk": s.max_risk,
+        "mission": {"visits_per_point": s.visits_per_point, "max_risk": s.max_risk,
                     "min_battery_pct": s.min_battery_pct, "inspection_s": 4,
                     "option_time_limit_s": 240, "mission_time_limit_s": 7200},
         "noise": {"source_strength_spread": 0.05, "inspection_time_spread": 0.1},
@@ -244,6 +247,7 @@ def add_generate_args(parser: Any) -> None:
         ("hot_sources", "how many sources are strong (500 Gy/h at 1 m)"),
         ("corridors", "east-west corridors off the west spine"),
         ("internal_doors", "doors between neighbouring rooms"),
+        ("visits_per_point", "inspections of each point per mission"),
     ):
         parser.add_argument(f"--{field.replace('_', '-')}", type=int,
                             default=getattr(defaults, field), help=help_text)
@@ -261,7 +265,8 @@ def cmd_generate(args: Any) -> int:
     from amarl_sim.util.errors import ConfigError
 
     fields = ("seed", "rooms", "points", "sources", "hot_sources", "corridors",
-              "internal_doors", "max_risk", "min_battery_pct", "name", "planner")
+              "internal_doors", "max_risk", "min_battery_pct", "visits_per_point", "name",
+              "planner")
     try:
         settings = GeneratorSettings(**{f: getattr(args, f) for f in fields})
     except ValueError as exc:

@@ -25,14 +25,16 @@ and the figure use CPU time: on a shared machine a stage's wall time is mostly o
 The generated worlds plan with the visibility roadmap (``--planner visibility``, the default;
 ``--planner ompl`` writes no ``planner:``, OMPL leg by leg). A size finished is kept in the
 results' JSON as it finishes, with the planner, calibration mode and near legs it was
-measured with; the same command goes on with the sizes left, and a size measured with another
-planner, mode or near legs is measured again (``--fresh`` measures them all again). Results: ``benchmarks/results/scaling.md``,
-``.json`` and ``scaling.png``.
+measured with and its world file's hash; the same command goes on with the sizes left, and a
+size measured on another world file or with another planner, mode or near legs is measured
+again (``--fresh`` measures them all again; a size measured otherwise and not asked for now is
+left out). Results: ``benchmarks/results/scaling.md``, ``.json`` and ``scaling.png``.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -54,11 +56,16 @@ STAGES = ("plan", "calibrate", "synth", "sim")
 DEFAULT_SIZES = "2x4,2x8,3x8,3x12,4x12,4x16,6x16,6x24,8x32"
 #: Map E's proportions: 14 rooms for 24 points, two corridors from 16 points on.
 ROOMS_PER_POINT = 14 / 24
+#: What a size's row was measured with where it does not say (rows before these fields).
+BEFORE = {"planner": "ompl", "calibration": "full", "near_legs": 0}
 
 
 def plant_settings(robots: int, points: int, seed: int = 0, planner: str | None = "visibility"):
     """The generated world and the fleet of a size: Map E's proportions of rooms, sources and
-    doors, its limits (risk 0.75, battery 10 %), one Scutum in three robots; ``planner`` the
+    doors, its limits (risk 0.75, battery 10 %) and its two inspections of each point (with the
+    paper's three, four points a robot are more than a battery covers: the synthesis finds no
+    allocation, and the targeted calibration, with no candidate to aim at, drives every
+    entry: 1,619 CPU s at 4 x 16, against 439 at 4 x 12), one Scutum in three robots; ``planner`` the
     file's ``planner:`` (the visibility roadmap by default: seconds at any size, where OMPL
     plans leg by leg; ``None`` writes none, OMPL)."""
     from amarl_sim.world_generator import GeneratorSettings
@@ -68,7 +75,8 @@ def plant_settings(robots: int, points: int, seed: int = 0, planner: str | None 
     gen = GeneratorSettings(
         seed=seed, rooms=rooms, points=points, sources=sources, hot_sources=max(1, sources // 2),
         corridors=1 if points <= 12 else 2, internal_doors=rooms // 4, max_risk=0.75,
-        min_battery_pct=10.0, name=f"scale_{robots}x{points}", planner=planner,
+        min_battery_pct=10.0, visits_per_point=2, name=f"scale_{robots}x{points}",
+        planner=planner,
     )
     scutums = robots // 3
     fleet = ",".join(["runner"] * (robots - scutums) + ["scutum"] * scutums)
@@ -311,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     res_file = out.with_suffix(".json")
     res = json.loads(res_file.read_text()) if res_file.is_file() and not args.fresh else {}
     rows = {(r["robots"], r["points"]): r for r in res.get("rows", [])}
+    how = {"planner": args.planner, "calibration": args.calibration, "near_legs": args.near_legs}
     if not args.results_only:
         from amarl_sim.world_generator import write_world
 
@@ -321,13 +330,11 @@ def main(argv: list[str] | None = None) -> int:
             world_file = write_world(work / f"{gen.name}.yaml", gen)
             cache = work / f"cache_{gen.name}"
             row["fleet"] = fleet
-            how = {"planner": args.planner, "calibration": args.calibration,
-                   "near_legs": args.near_legs}
-            before = {"planner": "ompl", "calibration": "full", "near_legs": 0}
-            if {k: row.get(k, before[k]) for k in how} != how:
-                for stage in STAGES:  # measured with another planner or calibration
+            world = hashlib.sha256(world_file.read_bytes()).hexdigest()[:12]
+            if {k: row.get(k, BEFORE.get(k)) for k in how} != how or row.get("world") != world:
+                for stage in STAGES:  # measured on another world, planner or calibration
                     row.pop(stage, None)
-            row.update(how)
+            row.update(how, world=world)
             for stage in stages:
                 if isinstance(row.get(stage), dict) and "error" not in row[stage]:
                     continue  # measured before
@@ -338,6 +345,9 @@ def main(argv: list[str] | None = None) -> int:
                 res.update(rows=sorted(rows.values(), key=lambda r: (r["robots"], r["points"])))
                 out.parent.mkdir(parents=True, exist_ok=True)
                 res_file.write_text(json.dumps(res, indent=1) + "\n")
+    if not args.results_only:  # a size measured otherwise before, and not now, is left out
+        rows = {k: r for k, r in rows.items()
+                if {h: r.get(h, BEFORE.get(h)) for h in how} == how}
     res["rows"] = sorted(rows.values(), key=lambda r: (r["robots"], r["points"]))
     if not args.results_only or "argv" not in res:  # a refit keeps what measured the sizes
         res.update(argv=" ".join(argv), commit=git_commit(ROOT),

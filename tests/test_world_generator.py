@@ -98,6 +98,8 @@ def test_a_generated_world_names_its_planner_only_when_asked(tmp_path) -> None:
     assert world.planner == "visibility"
     with pytest.raises(ValueError, match="GeneratorSettings.planner must be one of"):
         GeneratorSettings(planner="astar")
+    with pytest.raises(ValueError, match="GeneratorSettings.visits_per_point must be a whole"):
+        GeneratorSettings(visits_per_point=0)
 
 
 def test_the_scaling_benchmarks_plants_validate_and_its_fit_recovers_exponents(tmp_path) -> None:
@@ -117,6 +119,7 @@ def test_the_scaling_benchmarks_plants_validate_and_its_fit_recovers_exponents(t
                            check_reachability=False)
         assert len(world.point_names) == points and len(fleet.split(",")) == robots
         assert world.planner == "visibility"  # the roadmap: planning costs seconds at any size
+        assert world.mission.visits_per_point == 2  # Map E's: four points a robot fit a battery
     rows = [{"robots": r, "points": k, "plan": {"cpu_s": 0.5 * r ** 1.0 * k ** 2.0}}
             for r, k in ((2, 4), (2, 8), (3, 8), (4, 12), (6, 24))]
     got = scaling.fit(rows, "plan", "cpu_s")
