@@ -194,20 +194,29 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 4, figsize=(16, 4))
-    for ax, stage in zip(axes, STAGES, strict=True):
-        field = "cpu_us_per_robot_s" if stage == "sim" else "cpu_s"
-        for robots in sorted({r["robots"] for r in rows}):
-            pts = sorted((r["points"], r[stage][field]) for r in rows if r["robots"] == robots
-                         and isinstance(r.get(stage), dict) and r[stage].get(field))
-            if pts:
-                ax.plot(*zip(*pts, strict=True), "o-", label=f"{robots} robots")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("patrol points")
-        ax.set_ylabel("CPU us per simulated robot-second" if stage == "sim" else "CPU s")
-        ax.set_title(stage)
-        ax.grid(True, which="both", alpha=0.3)
+    fig, grid = plt.subplots(2, 4, figsize=(16, 7.5), sharex=True)
+    for row_axes, what in zip(grid, ("time", "memory"), strict=True):
+        for ax, stage in zip(row_axes, STAGES, strict=True):
+            if what == "memory":
+                field, label = "peak_mb", "peak memory, MB"
+            elif stage == "sim":
+                field, label = "cpu_us_per_robot_s", "CPU us per simulated robot-second"
+            else:
+                field, label = "cpu_s", "CPU s"
+            for robots in sorted({r["robots"] for r in rows}):
+                pts = sorted((r["points"], r[stage][field]) for r in rows
+                             if r["robots"] == robots and isinstance(r.get(stage), dict)
+                             and r[stage].get(field))
+                if pts:
+                    ax.plot(*zip(*pts, strict=True), "o-", label=f"{robots} robots")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            if what == "memory":
+                ax.set_xlabel("patrol points")
+            ax.set_ylabel(label)
+            ax.set_title(f"{stage}: {'CPU time' if what == 'time' else 'peak memory'}")
+            ax.grid(True, which="both", alpha=0.3)
+    axes = grid[0]
     axes[0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
