@@ -443,6 +443,13 @@ def test_the_jam_token_gives_the_robot_stuck_longest_the_way() -> None:
         assert rules._token is None, spec
         assert rules._holder(robots["robot_0"], robots["robot_1"], poses) == (
             "robot_1" if len(robots) > 3 else "robot_0")  # by age, or by index
+    # Asked for in a fleet of three, the token has the robots' progress kept for it, though
+    # the knot's clock there is the wait's.
+    rules, robots, poses = _corridor_pair("runner,runner,runner", TrafficSettings(jam_token="on"),
+                                          now)
+    assert rules.tracks_progress and not rules.progress_clock
+    rules.observe(poses)
+    assert rules._token == "robot_0"
     with pytest.raises(ValueError, match="jam_token 'always'"):
         TrafficSettings(jam_token="always")
 
@@ -507,3 +514,6 @@ def test_a_robot_whose_drive_failed_neither_takes_the_jam_token_nor_steps_aside(
     assert rules._token == "robot_1"
     rules.decide(robots["robot_1"], poses)
     assert robots["robot_0"].mode == "go"  # not sent aside
+    stopped.add("robot_1")  # its drive fails while it holds the token: it hands it back
+    rules.observe(poses)
+    assert rules._token is None

@@ -469,7 +469,7 @@ class MissionSim:
             r.phase = Phase.INSPECT
             r.inspect_left_s = self._dwell_s(r, r.target) if r.target != DEPOT else 0.0
             return
-        if self.rules.progress_clock:
+        if self.rules.tracks_progress:
             tx, ty = self.world.locations[r.target].at
             left = math.hypot(tx - x, ty - y)
             if left < r.best_left_m - 0.5:

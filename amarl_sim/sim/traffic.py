@@ -453,8 +453,11 @@ class TrafficRules:
         self.progress_clock = settings.clock_for(len(robots)) == "progress"
         self.far_rejoin = settings.reach_for(len(robots)) == "far"
         self.age_priority = settings.priority_for(len(robots)) == "age"
-        # The jam's token (TrafficSettings.jam_token): it needs the progress clock's times.
-        self.jam_token = settings.token_for(len(robots)) and self.progress_clock
+        # The jam's token (TrafficSettings.jam_token), which reads the robots' progress as the
+        # progress clock does: the mission keeps it where either needs it.
+        self.jam_token = settings.token_for(len(robots))
+        #: Whether the mission keeps each robot's progress to its target (``progress_t``).
+        self.tracks_progress = self.progress_clock or self.jam_token
         self._token: str | None = None  # the robot holding it
         self._token_at = 0.0  # when it took it
         self._token_left = math.inf  # its least distance to its target then (m)
@@ -747,8 +750,8 @@ class TrafficRules:
         now, s = self._clock(), self.settings
         holder = self.robots.get(self._token) if self._token else None
         if holder is not None:
-            if holder.phase != Phase.TRAVEL or holder.best_left_m < self._token_left - \
-                    s.jam_clear_m:
+            if holder.phase != Phase.TRAVEL or holder.rid in self._stopped or \
+                    holder.best_left_m < self._token_left - s.jam_clear_m:
                 self._token = None
             elif now - self._token_at > s.hold_max_s:
                 self._token_tried.add(holder.rid)
