@@ -248,6 +248,17 @@ def test_a_results_pair_of_allocation_and_gzipped_table_guards_a_run(tmp_path: P
     out = Path(train.run(cfg).out)
     assert (out / "abstraction.json").read_text() == text
     assert (out / "episodes.csv").exists() and (out / "shield.json").exists()
+    # A table of another world in the pair: the monitor refuses it naming the gzipped table and
+    # the allocation file given, not an allocation.json that is not there.
+    with gzip.open(pair / "map_c_abstraction.json.gz", "wt") as fh:
+        fh.write(json.dumps({**json.loads(text), "world_hash": "0123456789abcdef"}))
+    cfg = replace(cfg, method="amarl", out=str(tmp_path / "run_monitor"))
+    with pytest.raises(ConfigError, match="another world") as caught:
+        train.run(cfg)
+    assert caught.value.source.endswith("map_c_abstraction.json.gz")
+    assert str(alloc) in str(caught.value) and str(pair / "allocation.json") not in str(
+        caught.value)
+    assert not (tmp_path / "run_monitor" / "episodes.csv").exists()
     (pair / "abstraction.json").write_text("{}")  # amarl synth's name beside it comes first
     assert table_beside(alloc) == pair / "abstraction.json"
 

@@ -532,7 +532,8 @@ def _runtime(cfg: TrainConfig, plant, env: PatrolEnv, out: Path, start: int, all
     from amarl_sim.runtime.assurance import from_run
 
     return from_run(cfg.scenario, cfg.monitor, env, plant, out, _table_file(cfg, out), alloc,
-                    cfg.episodes, start, cfg.encoding)
+                    cfg.episodes, start, cfg.encoding,
+                    Path(cfg.allocation_file) if cfg.allocation_file else None)
 
 
 def _episodes_done(out: Path) -> int:

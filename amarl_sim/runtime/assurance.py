@@ -324,16 +324,19 @@ RUNTIME_FILES = ("monitor.csv", "allocations.jsonl", "abstraction_adapted_*.json
 
 def from_run(scenario: str | None, monitor: bool, env: Any, plant: Any, out: Path,
              table_file: Path, allocation: dict[str, Any] | None, episodes: int,
-             episodes_done: int = 0, encoding: str = "allocation") -> RuntimeAssurance:
+             episodes_done: int = 0, encoding: str = "allocation",
+             allocation_file: Path | None = None) -> RuntimeAssurance:
     """The runtime assurance of a training run: its scenario parsed against the plant, and
     with ``monitor`` the allocation's table (``table_file``, the ``abstraction.json`` beside
-    it). A run resumed after ``episodes_done`` episodes is replayed to where it was (check
-    ``stopped``)."""
+    it). ``allocation_file`` is the file the allocation came from, named where the table does
+    not match it (by default ``allocation.json`` beside the table). A run resumed after
+    ``episodes_done`` episodes is replayed to where it was (check ``stopped``)."""
     parsed = parse_scenario(scenario, plant.world, plant.fleet, episodes) if scenario else None
     table, shares, spreads = None, None, None
     if monitor:
         path = Path(table_file)
-        table = check_allocation_table(path, allocation or {}, path.with_name("allocation.json"),
+        table = check_allocation_table(path, allocation or {},
+                                       allocation_file or path.with_name("allocation.json"),
                                        "the monitor")
         calibration = json.loads(read_text(path)).get("calibration", {})
         shares, spreads = calibration.get("residual_shares"), mission_spreads(calibration)

@@ -54,7 +54,7 @@ def check_allocation_table(path: str | Path, allocation: dict[str, Any],
         ConfigError: naming the table, the field that does not match, and the allocation.
     """
     path = Path(path)
-    fix = (f"keep the abstraction.json that amarl synth wrote with {Path(allocation_src).name} "
+    fix = (f"keep the {path.name} that amarl synth wrote with {Path(allocation_src).name} "
            "beside it, or synthesise again (amarl synth)")
     data = read_json(path, "abstraction table", fix)
     try:
