@@ -57,10 +57,11 @@ DEFAULT_SIZES = "2x4,2x8,3x8,3x12,4x12,4x16,6x16,6x24,8x32"
 #: Map E's proportions: 14 rooms for 24 points, two corridors from 16 points on.
 ROOMS_PER_POINT = 14 / 24
 #: What a size's row was measured with where it does not say (rows before these fields).
-BEFORE = {"planner": "ompl", "calibration": "full", "near_legs": 0}
+BEFORE = {"planner": "ompl", "calibration": "full", "near_legs": 0, "visits_per_point": 2}
 
 
-def plant_settings(robots: int, points: int, seed: int = 0, planner: str | None = "visibility"):
+def plant_settings(robots: int, points: int, seed: int = 0, planner: str | None = "visibility",
+                   visits_per_point: int = 2):
     """The generated world and the fleet of a size: Map E's proportions of rooms, sources and
     doors, its limits (risk 0.75, battery 10 %) and its two inspections of each point (with the
     paper's three, four points a robot are more than a battery covers: the synthesis finds no
@@ -75,7 +76,8 @@ def plant_settings(robots: int, points: int, seed: int = 0, planner: str | None 
     gen = GeneratorSettings(
         seed=seed, rooms=rooms, points=points, sources=sources, hot_sources=max(1, sources // 2),
         corridors=1 if points <= 12 else 2, internal_doors=rooms // 4, max_risk=0.75,
-        min_battery_pct=10.0, visits_per_point=2, name=f"scale_{robots}x{points}",
+        min_battery_pct=10.0, visits_per_point=visits_per_point,
+        name=f"scale_{robots}x{points}" + ("" if visits_per_point == 2 else f"_v{visits_per_point}"),
         planner=planner,
     )
     scutums = robots // 3
@@ -237,7 +239,8 @@ def render(res: dict) -> str:
         f"`python benchmarks/scaling.py {res['argv']}` at commit {res['commit']} on "
         f"{res['machine']}; paths by the {res.get('planner', 'ompl')} planner; team "
         f"calibration {_calibration_words(res)} on {res['workers']} worker(s); simulation: "
-        f"{res['missions']} random missions per plant (3 points per robot). Each stage cold, in a "
+        f"{res['missions']} random missions per plant (3 points per robot); "
+        f"{res.get('visits_per_point', 2)} inspections of each point. Each stage cold, in a "
         "fresh process (peak memory: the largest resident set of it or of a child).",
         "",
         "| robots x points | legs planned | plan: wall s (CPU s, peak MB) | calibrate: wall s "
@@ -310,6 +313,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--near-legs", type=int, default=0,
                     help="with --calibration targeted: the first pass drives only the legs "
                          "between each place and its N nearest places (0: every leg)")
+    ap.add_argument("--visits-per-point", type=int, default=2,
+                    help="inspections of each point (Map E's 2; a world of another count is "
+                         "another world: its rows are measured again)")
     ap.add_argument("--fresh", action="store_true", help="measure every size again")
     ap.add_argument("--results-only", action="store_true", help="refit and redraw")
     args = ap.parse_args(argv)
@@ -328,14 +334,16 @@ def main(argv: list[str] | None = None) -> int:
     res_file = out.with_suffix(".json")
     res = json.loads(res_file.read_text()) if res_file.is_file() and not args.fresh else {}
     rows = {(r["robots"], r["points"]): r for r in res.get("rows", [])}
-    how = {"planner": args.planner, "calibration": args.calibration, "near_legs": args.near_legs}
+    how = {"planner": args.planner, "calibration": args.calibration, "near_legs": args.near_legs,
+           "visits_per_point": args.visits_per_point}
     if not args.results_only:
         from amarl_sim.world_generator import write_world
 
         for robots, points in sizes:
             row = rows.setdefault((robots, points), {"robots": robots, "points": points})
             planner = None if args.planner == "ompl" else args.planner
-            gen, fleet = plant_settings(robots, points, planner=planner)
+            gen, fleet = plant_settings(robots, points, planner=planner,
+                                        visits_per_point=args.visits_per_point)
             world_file = write_world(work / f"{gen.name}.yaml", gen)
             cache = work / f"cache_{gen.name}"
             row["fleet"] = fleet
@@ -362,7 +370,8 @@ def main(argv: list[str] | None = None) -> int:
         res.update(argv=" ".join(argv), commit=git_commit(ROOT),
                    machine=f"{cpu_model()}, {os.cpu_count()} cores", workers=args.workers,
                    missions=args.missions, planner=args.planner,
-                   calibration=args.calibration, near_legs=args.near_legs)
+                   calibration=args.calibration, near_legs=args.near_legs,
+                   visits_per_point=args.visits_per_point)
     res["fits"] = {s: fit(res["rows"], s, "cpu_us_per_robot_s" if s == "sim" else "cpu_s")
                    for s in STAGES}
     out.parent.mkdir(parents=True, exist_ok=True)

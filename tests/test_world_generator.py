@@ -120,6 +120,10 @@ def test_the_scaling_benchmarks_plants_validate_and_its_fit_recovers_exponents(t
         assert len(world.point_names) == points and len(fleet.split(",")) == robots
         assert world.planner == "visibility"  # the roadmap: planning costs seconds at any size
         assert world.mission.visits_per_point == 2  # Map E's: four points a robot fit a battery
+    # Another count of inspections is another world (its own name, so its own rows and cache).
+    gen, _ = scaling.plant_settings(8, 32, visits_per_point=1)
+    world = load_world(write_world(tmp_path / f"{gen.name}.yaml", gen), check_reachability=False)
+    assert world.mission.visits_per_point == 1 and gen.name == "scale_8x32_v1"
     rows = [{"robots": r, "points": k, "plan": {"cpu_s": 0.5 * r ** 1.0 * k ** 2.0}}
             for r, k in ((2, 4), (2, 8), (3, 8), (4, 12), (6, 24))]
     got = scaling.fit(rows, "plan", "cpu_s")
