@@ -232,7 +232,11 @@ def _calibration_words(res: dict) -> str:
     return mode
 
 
-def render(res: dict) -> str:
+def _inspections(n: int) -> str:
+    return f"{n} inspection" + ("" if n == 1 else "s")
+
+
+def render(res: dict, figure: str = "scaling.png") -> str:
     lines = [
         "# How each stage grows: generated plants of R robots and K points",
         "",
@@ -240,7 +244,7 @@ def render(res: dict) -> str:
         f"{res['machine']}; paths by the {res.get('planner', 'ompl')} planner; team "
         f"calibration {_calibration_words(res)} on {res['workers']} worker(s); simulation: "
         f"{res['missions']} random missions per plant (3 points per robot); "
-        f"{res.get('visits_per_point', 2)} inspections of each point. Each stage cold, in a "
+        f"{_inspections(res.get('visits_per_point', 2))} of each point. Each stage cold, in a "
         "fresh process (peak memory: the largest resident set of it or of a child).",
         "",
         "| robots x points | legs planned | plan: wall s (CPU s, peak MB) | calibrate: wall s "
@@ -284,7 +288,7 @@ def render(res: dict) -> str:
                   "times the CPU "
                   f"it costs at {lo} (the largest plant of each; target at 8 robots "
                   "against 2: at most 1.2)."]
-    lines += ["", "![stage times](scaling.png)", ""]
+    lines += ["", f"![stage times]({figure})", ""]
     return "\n".join(lines)
 
 
@@ -377,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     res_file.write_text(json.dumps(res, indent=1) + "\n")
     plot(res["rows"], out.parent / f"{out.name}.png")
-    out.with_suffix(".md").write_text(render(res))
+    out.with_suffix(".md").write_text(render(res, f"{out.name}.png"))
     print(out.with_suffix(".md").read_text())
     return 0
 
