@@ -139,12 +139,18 @@ def run_stage(stage: str, world_file: str, fleet: str, workers: int, missions: i
 
         t0, c0 = time.perf_counter(), _cpu_s()  # the plant came from the cache
         sim_s = ok = 0
+        failed = []  # each failed mission named: its seed, and each failed robot's reason
         for k in range(missions):
             routes = random_routes(list(plant.world.patrol_points), list(plant.fleet.robot_ids),
                                    3, k)
             rep = run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=k)
             sim_s += rep["sim_time_s"]
             ok += bool(rep["success"])
+            if not rep["success"]:
+                failed.append({"seed": k, "robots": {
+                    rid: f"{d.get('failure')} (route {', '.join(routes.get(rid, []))})"
+                    for rid, d in rep["robots"].items() if not d.get("success")}})
+        out["failed"] = failed
         robots = len(plant.fleet.robot_ids)
         wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
         out.update(missions=missions, succeeded=ok, sim_s=round(sim_s, 1),
@@ -288,6 +294,13 @@ def render(res: dict, figure: str = "scaling.png") -> str:
                   "times the CPU "
                   f"it costs at {lo} (the largest plant of each; target at 8 robots "
                   "against 2: at most 1.2)."]
+    named = [(r, f) for r in res["rows"] if isinstance(r.get("sim"), dict)
+             for f in r["sim"].get("failed", ())]
+    if named:
+        lines += ["", "Failed simulation missions:", ""]
+        lines += [f"- {r['robots']} x {r['points']}, seed {f['seed']}: "
+                  + "; ".join(f"{rid} {why}" for rid, why in sorted(f["robots"].items()))
+                  for r, f in named]
     lines += ["", f"![stage times]({figure})", ""]
     return "\n".join(lines)
 

@@ -130,6 +130,15 @@ def test_the_scaling_benchmarks_plants_validate_and_its_fit_recovers_exponents(t
     assert got["robots_exponent"] == pytest.approx(1.0, abs=0.01)
     assert got["points_exponent"] == pytest.approx(2.0, abs=0.01)
     assert scaling.fit(rows[:2], "plan", "cpu_s") is None  # one robot count: no fit
+    # The page names each failed simulation mission: its seed, each failed robot's reason.
+    sim = {"cpu_us_per_robot_s": 630.4, "wall_us_per_robot_s": 630.6, "succeeded": 9,
+           "missions": 10, "failed": [{"seed": 9, "robots": {
+               "robot_5": "battery empty (route p30, p1, p2, depot)"}}]}
+    res = {"argv": "", "commit": "x", "machine": "m", "workers": 2, "missions": 10,
+           "rows": [{"robots": 8, "points": 32, "sim": sim}], "fits": {}}
+    page = scaling.render(res, "scaling_one_visit.png")
+    assert "- 8 x 32, seed 9: robot_5 battery empty (route p30, p1, p2, depot)" in page
+    assert "![stage times](scaling_one_visit.png)" in page
 
 
 #: Map E's fleet (experiments/map_e.yaml).
