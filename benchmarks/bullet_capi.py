@@ -1,0 +1,222 @@
+"""Bullet's C API on a pybullet client, called from compiled (numba) code: the calls a control
+loop makes, without pybullet's Python wrapper around each.
+
+pybullet's extension module exports the C API it is built on (``b3InitStepSimulationCommand``,
+``b3SubmitClientCommandAndWaitStatus``, ...), so ``ctypes`` can bind it and numba can call it
+from a jitted loop. What it does not export is the handle of a client that ``pybullet.connect``
+made: the module keeps its clients' handles in a static table, slot ``k`` for client ``k``.
+:func:`client_handle` finds that table once per process: it connects a client of its own
+through the C API, reads its object's first word (the client class's virtual-table address),
+and looks in the module's writable data for words that point to objects with that first word;
+the table is where such a word sits at slot ``k`` for a connected client ``k``. The handle is
+then checked against pybullet itself (a body's pose read both ways must be the same floats) and
+refused with a clear error where it is not.
+
+This is a measuring instrument for ``benchmarks/compiled_floor.py`` (issue 30: what a control
+loop compiled against Bullet's C API would still cost), not a part of the package: it reads a
+private table of one pybullet build (3.2.7, the pinned one) and needs numba, which the package
+does not depend on.
+
+    pip install numba   # 0.68 installs here as a wheel; no system compiler needed
+"""
+
+from __future__ import annotations
+
+import ctypes
+from importlib import metadata
+
+import numpy as np
+import pybullet as p
+
+try:
+    import llvmlite.binding as llvm
+    from numba import carray, njit, types
+    from numba.core import cgutils
+    from numba.extending import intrinsic
+except ImportError as exc:  # pragma: no cover - a benchmark's optional dependency
+    raise SystemExit(
+        "benchmarks/bullet_capi.py needs numba: pip install numba (a wheel; no compiler needed)"
+    ) from exc
+
+#: The pybullet build whose client table :func:`client_handle` knows how to find.
+PYBULLET_VERSION = "3.2.7"
+
+# The C API is bound twice: by ctypes for the few calls made from Python (the table search),
+# and by name for numba (``ExternalFunction``: resolved when the jitted code is loaded, so that
+# numba can cache it, which it cannot do for a function that holds a ctypes pointer).
+_LIB = ctypes.CDLL(p.__file__)
+llvm.load_library_permanently(p.__file__)
+_LIB.b3ConnectPhysicsDirect.restype = ctypes.c_uint64
+_LIB.b3DisconnectSharedMemory.argtypes = [ctypes.c_uint64]
+_LIB.b3DisconnectSharedMemory.restype = None
+
+
+def _extern(name: str, restype, *argtypes):
+    return types.ExternalFunction(name, restype(*argtypes))
+
+
+# Handles (client, command, status) and out-pointers are passed as 64-bit integers: on x86-64
+# and aarch64 an integer and a pointer argument travel in the same register.
+_H, _I, _D = types.uint64, types.int32, types.float64
+step_command = _extern("b3InitStepSimulationCommand", _H, _H)
+submit = _extern("b3SubmitClientCommandAndWaitStatus", _H, _H, _H)
+status_type = _extern("b3GetStatusType", _I, _H)
+joint_control = _extern("b3JointControlCommandInit2", _H, _H, _I, _I)
+set_velocity = _extern("b3JointControlSetDesiredVelocity", _I, _H, _I, _D)
+set_kd = _extern("b3JointControlSetKd", _I, _H, _I, _D)
+set_max_force = _extern("b3JointControlSetMaximumForce", _I, _H, _I, _D)
+set_torque = _extern("b3JointControlSetDesiredForceTorque", _I, _H, _I, _D)
+state_request = _extern("b3RequestActualStateCommandInit", _H, _H, _I)
+# (status, bodyUniqueId*, numQ*, numU*, rootLocalInertialFrame**, actualStateQ**,
+#  actualStateQdot**, jointReactionForces**): the base pose is actualStateQ[0:7].
+actual_state = _extern("b3GetStatusActualState", _I, _H, _H, _H, _H, _H, _H, _H, _H)
+# (client, status, jointIndex, b3JointSensorState*): position, velocity, 6 reaction terms and
+# the motor torque, 9 doubles.
+joint_state = _extern("b3GetJointState", _I, _H, _H, _I, _H)
+
+VELOCITY, TORQUE = p.VELOCITY_CONTROL, p.TORQUE_CONTROL
+#: The velocity gain pybullet's setJointMotorControlArray passes by default.
+KD = 1.0
+#: Doubles in a b3JointSensorState.
+JOINT_STATE_DOUBLES = 9
+
+_table: int | None = None
+
+
+def _maps() -> list[tuple[int, int, str, str]]:
+    out = []
+    with open("/proc/self/maps") as f:
+        for line in f:
+            fields = line.split()
+            lo, hi = (int(x, 16) for x in fields[0].split("-"))
+            out.append((lo, hi, fields[1], fields[5] if len(fields) > 5 else ""))
+    return out
+
+
+def _find_table(client: int) -> int:
+    """The address of pybullet's table of client handles, found with connected ``client``."""
+    own = _LIB.b3ConnectPhysicsDirect()
+    try:
+        vtable = ctypes.c_uint64.from_address(own).value
+        maps = _maps()
+        writable = [(lo, hi) for lo, hi, perm, _ in maps if perm.startswith("rw")]
+        segments = []
+        for i, (lo, hi, perm, path) in enumerate(maps):
+            if path == p.__file__ and "w" in perm:
+                segments.append((lo, hi))
+                nxt = maps[i + 1] if i + 1 < len(maps) else None
+                if nxt and nxt[3] == "" and nxt[0] == hi and nxt[2].startswith("rw"):
+                    segments.append((nxt[0], nxt[1]))  # the module's .bss
+        found = []
+        for lo, hi in segments:
+            words = np.frombuffer(
+                (ctypes.c_uint64 * ((hi - lo) // 8)).from_address(lo), dtype=np.uint64
+            )
+            for i in np.nonzero((words > 4096) & (words % 8 == 0))[0]:
+                w = int(words[i])
+                if any(a <= w < b - 8 for a, b in writable) and \
+                        ctypes.c_uint64.from_address(w).value == vtable:
+                    found.append(lo + 8 * int(i))
+    finally:
+        _LIB.b3DisconnectSharedMemory(own)
+    tables = [a - 8 * client for a in found]
+    if not tables:
+        raise RuntimeError(
+            f"bullet_capi: pybullet's client table not found (pybullet "
+            f"{metadata.version('pybullet')}; this probe knows {PYBULLET_VERSION})"
+        )
+    return tables[0]
+
+
+def client_handle(client: int, body: int) -> int:
+    """The C API handle of pybullet client ``client``, checked on ``body``: its pose read
+    through the handle must be the floats pybullet reads."""
+    global _table
+    if metadata.version("pybullet") != PYBULLET_VERSION:
+        raise RuntimeError(
+            f"bullet_capi: pybullet {metadata.version('pybullet')} installed; its client table "
+            f"is known for {PYBULLET_VERSION} only (pyproject.toml pins it)"
+        )
+    if _table is None:
+        _table = _find_table(client)
+    handle = ctypes.c_uint64.from_address(_table + 8 * client).value
+    pose = np.zeros(7)
+    read_pose(handle, body, pose)
+    pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=client)
+    if tuple(pose) != tuple(pos) + tuple(orn):
+        raise RuntimeError(
+            f"bullet_capi: the handle found for client {client} reads body {body} at "
+            f"{tuple(pose)}, pybullet at {pos + orn}: not the same client"
+        )
+    return handle
+
+
+@intrinsic
+def _as_pointer(typingctx, address):
+    """An integer address as a ``void*`` (for :func:`numba.carray`)."""
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], cgutils.voidptr_t)
+    return types.voidptr(address), codegen
+
+
+@njit(cache=True)
+def read_pose(handle, body, out):
+    """``out[0:7]`` = the base position and orientation (x, y, z, qx, qy, qz, qw)."""
+    slot = np.zeros(1, np.uint64)
+    status = submit(handle, state_request(handle, body))
+    actual_state(status, 0, 0, 0, 0, slot.ctypes.data, 0, 0)
+    q = carray(_as_pointer(slot[0]), (7,), np.float64)
+    for i in range(7):
+        out[i] = q[i]
+
+
+@njit(cache=True)
+def raw_steps(handle, steps):
+    """``steps`` bare physics steps; returns the sum of their status types (a check)."""
+    total = 0
+    for _ in range(steps):
+        total += status_type(submit(handle, step_command(handle)))
+    return total
+
+
+@njit(cache=True)
+def control_loop(handle, bodies, joints, dofs, speeds, forces, resist, steps, every,
+                 one_read, torques, poses, wheels):
+    """The calls a control loop makes, as ``speed.time_bindings`` makes them through pybullet:
+    every ``every`` steps, per robot, its pose, its wheels' joint states (into ``poses`` and
+    ``wheels``) and a velocity command (``speeds``, ``forces``: one row a robot); at every step,
+    per robot, the rolling-resistance torques ``resist``, then the step.
+
+    ``bodies``: body ids; ``joints``: the wheels' joint indices; ``dofs``: their velocity
+    (``u``) indices, as pybullet's setJointMotorControlArray looks them up. ``one_read``: the
+    pose and the joint states from one state request per robot (pybullet makes two);
+    ``torques``: whether to apply the per-step torques."""
+    n = bodies.shape[0]
+    slot = np.zeros(1, np.uint64)
+    total = 0
+    for k in range(steps):
+        if k % every == 0:
+            for r in range(n):
+                status = submit(handle, state_request(handle, bodies[r]))
+                actual_state(status, 0, 0, 0, 0, slot.ctypes.data, 0, 0)
+                q = carray(_as_pointer(slot[0]), (7,), np.float64)
+                for i in range(7):
+                    poses[r, i] = q[i]
+                if not one_read:
+                    status = submit(handle, state_request(handle, bodies[r]))
+                joint_state(handle, status, joints[r, 0], wheels[r, 0].ctypes.data)
+                joint_state(handle, status, joints[r, 1], wheels[r, 1].ctypes.data)
+                command = joint_control(handle, bodies[r], VELOCITY)
+                for w in range(2):
+                    set_velocity(command, dofs[r, w], speeds[r, w])
+                    set_kd(command, dofs[r, w], KD)
+                    set_max_force(command, dofs[r, w], forces[r, w])
+                submit(handle, command)
+        if torques:
+            for r in range(n):
+                command = joint_control(handle, bodies[r], TORQUE)
+                set_torque(command, dofs[r, 0], resist[r, 0])
+                set_torque(command, dofs[r, 1], resist[r, 1])
+                submit(handle, command)
+        total += status_type(submit(handle, step_command(handle)))
+    return total

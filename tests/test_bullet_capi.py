@@ -1,0 +1,87 @@
+"""benchmarks/bullet_capi.py: Bullet's C API called from numba on a pybullet client drives the
+plant float for float as pybullet's own calls do, and a handle is refused where it is not the
+client's.
+
+The compiled loop is what benchmarks/compiled_floor.py times against pybullet's Python API
+(issue 30's floor); a loop that stepped a different plant, or the same plant differently, would
+make its figures meaningless.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+import pytest
+
+pytest.importorskip("numba")
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import bullet_capi as capi  # noqa: E402
+import compiled_floor  # noqa: E402
+import speed  # noqa: E402
+
+from amarl_sim.plant import load_plant  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return load_plant("C", "runner,runner")
+
+
+def _cfg() -> speed.SpeedConfig:
+    return speed.SpeedConfig(world="C", fleet="runner,runner", profile=False, cpu=None)
+
+
+def test_compiled_loop_steps_the_plant_as_pybullet_calls_do(plant):
+    steps = 240
+    ref = compiled_floor.Loop(plant, _cfg())
+    try:
+        ref.pybullet_calls(steps)
+        want = ref.state()
+    finally:
+        ref.close()
+    for one_read in (False, True):
+        loop = compiled_floor.Loop(plant, _cfg())
+        try:
+            before = loop.state()
+            loop.compiled_calls(steps, one_read=one_read)
+            got = loop.state()
+        finally:
+            loop.close()
+        assert got != before  # the robots moved
+        assert got == want  # every pose, speed and wheel state, float for float
+
+
+def test_compiled_reads_are_pybullet_reads(plant):
+    loop = compiled_floor.Loop(plant, _cfg())
+    try:
+        loop.raw(30)
+        pose = np.zeros(7)
+        for body, *_ in loop.rows:
+            capi.read_pose(loop.handle, body, pose)
+            pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=loop.client)
+            assert tuple(pose) == pos + orn
+    finally:
+        loop.close()
+
+
+def test_a_handle_is_checked_against_the_client(plant, monkeypatch):
+    a = compiled_floor.Loop(plant, _cfg())
+    b = compiled_floor.Loop(plant, _cfg(), turning=True)
+    try:
+        b.raw(60)  # b's robots have turned; a's stand where they were placed
+        body = a.rows[0][0]
+        assert b.rows[0][0] == body  # both plants load their bodies in the same order
+        # A table one slot off gives client a the handle of client b: its read of the same
+        # body id is b's turned robot, not the pose pybullet reads in a.
+        monkeypatch.setattr(capi, "_table", capi._table + 8 * (b.client - a.client))
+        with pytest.raises(RuntimeError, match="not the same client"):
+            capi.client_handle(a.client, body)
+    finally:
+        a.close()
+        b.close()
