@@ -593,3 +593,34 @@ def test_unchanged_missions_with_the_mission_spread_raise_no_alarm_over_a_fixed_
         for ep in range(200):
             assert mon.observe_episode(ep, _mission_episode(table, rng)) == [], (seed, ep)
         assert 0 < mon.group_largest < mon.group_h
+
+
+def test_a_fleet_wide_rise_adapts_a_robot_that_had_not_yet_driven_when_the_fleet_alarmed() -> None:
+    """Map B's floor in seed 0 of the live benchmark: the fleet's drive-leg test alarmed at
+    the change's fifth option, before the Scutum had ended an option of that episode, so the
+    Scutum was no member of the fleet's stream then and was not asked whether its drive legs
+    rose; the robot that raised it alarmed again on its own stream in the same episode (the
+    streams the fleet's alarm should have quieted were not), when the change had already been
+    given to the second Runner, and the Scutum, asked alone, was not told from its draw. Here
+    robot_0's and robot_1's drive legs rise 2.5 spreads and robot_2's 1.0, and robot_2 starts
+    its route 60 s after the others (in 6 of these 20 seeds the fleet's test alarmed first and
+    robot_2 was left out): a fleet's alarm asks every robot that drove since its change point,
+    and a change already shown in another robot is the fleet's, so all three are adapted in
+    the same re-synthesis in every seed, and no robot alarms twice in the episode."""
+    floor = {"robot_0": 2.5, "robot_1": 2.5, "robot_2": 1.0}
+    for seed in range(20):
+        rng = np.random.default_rng(8000 + seed)
+        mon = Monitor(TABLE3, None, mission_spreads=SPREADS)
+        first = None
+        for ep in range(7):
+            episode = _mission_episode(TABLE3, rng, floor if ep >= 3 else None)
+            for o in episode["robots"]["robot_2"]["options"]:
+                o["start_time_s"] += 60.0
+            alarms = [a for a in mon.observe_episode(ep, episode) if a.quantity == "energy_pct"]
+            if alarms:
+                first = (ep, alarms)
+                break
+        assert first is not None and first[0] >= 3, seed
+        assert {a.robot for a in first[1]} == {"robot_0", "robot_1", "robot_2"}, (seed, [
+            a.describe() for a in first[1]])
+        assert len([a.robot for a in first[1]]) == 3, seed  # one alarm per robot

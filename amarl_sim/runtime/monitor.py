@@ -964,9 +964,10 @@ class Monitor:
         # A fleet's alarm, and a robot's of energy where the loaded model runs, ask every
         # other robot's drive legs whether they rose too (a floor moves every robot's legs
         # and none of its inspections, which the robot's test's question would average in).
-        if key[0] == "fleet":
-            others = [r for r in g.members if r != rid]
-        elif self._loaded(rid, q):
+        # Every robot that drove since the change point is asked (:meth:`_complete_groups`
+        # skips one that did not), not only the fleet stream's members: a robot whose first
+        # option of the episode ends after the alarm is no member yet.
+        if key[0] == "fleet" or self._loaded(rid, q):
             others = [r for r, _ in self.table.robots if r != rid]
         else:
             others = []
@@ -974,10 +975,11 @@ class Monitor:
         rtype = "" if key[0] == "fleet" else self.table.robot_type(key[0])
         self._row(episode, key[0], rtype, "(drive legs)", q, None, None, None, None,
                   g.statistic, self.group_h, "group-alarm")
+        members = list(g.members)
         g.restart(self.option)
         # The rest of the episode shares the draw it alarmed on; and the fleet's test, or its
         # robots', would alarm again on the same evidence before the re-synthesis.
-        for k in [key, ("fleet", q), *((r, q) for r in g.members)]:
+        for k in [key, ("fleet", q), *((r, q) for r in members)]:
             if k in self.groups:
                 self.groups[k].quiet = episode
             if k in self.tails:
@@ -1035,7 +1037,8 @@ class Monitor:
             self._set_evidence(alarm, self._drive_rows(alarm.robot, q, alarm.since_option))
             bound = NormalDist().inv_cdf(1.0 - cfg.share_alpha / max(1, len(others)))
             rose, rest = [], []
-            shows = any((rid, q) in own for rid in others)  # its own test alarmed there
+            # Its own test alarmed there, or an earlier alarm of the episode gave it the change.
+            shows = any((rid, q) in own or (rid, q) in given for rid in others)
             for rid in others:
                 rows = self._drive_rows(rid, q, alarm.since_option)
                 if (rid not in self.table.robot_ids or not rows or (rid, q) in own
