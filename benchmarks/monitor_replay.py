@@ -107,7 +107,8 @@ def _staged_run_file(run: Path, name: str) -> Path | None:
     """The run's own ``name`` (``abstraction.json``, ``allocation.json``), or, in a run staged
     by a benchmark's ``--stage``, the map's beside it (``../synthesis/``), which a staged run
     shares; ``None`` where neither is there."""
-    for path in (run / name, run.parent / "synthesis" / name):
+    for path in (run / name, run.parent / "synthesis" / name,
+                 run.parent.parent / "synthesis" / name):  # a staged grid run: <map>/<run>/run
         if staged_path(path) is not None:
             return path
     return None
@@ -215,6 +216,15 @@ def delays(runs: Path, change: int, sd: float, min_options: int,
     return out
 
 
+def grid_runs(folder: Path) -> list[Path]:
+    """The AMARL and AMARL-shield run folders of a grid map folder: an ``amarl paper`` map
+    folder (``runs/<run>``), or a publish_all grid part's staged one, as committed
+    (``benchmarks/staging/grid/<map>/<run>/run``, the map's ``synthesis/`` beside them)."""
+    if (folder / "runs").is_dir():
+        return sorted((folder / "runs").glob("*__amarl*__seed*"))
+    return sorted(p / "run" for p in folder.glob("*__amarl*__seed*") if (p / "run").is_dir())
+
+
 def false_alarms(folders: list[Path], change: int, runs: Path | None,
                  configs: dict[str, tuple[MonitorConfig, bool]] = CONFIGS) -> dict[str, Any]:
     """Per configuration, the alarms in unchanged records: the paper grid's AMARL and
@@ -223,7 +233,7 @@ def false_alarms(folders: list[Path], change: int, runs: Path | None,
     sets: dict[str, list[tuple[Path, int | None]]] = defaultdict(list)
     for folder in folders:
         world = folder.name.removeprefix("map_").upper()
-        for run in sorted((folder / "runs").glob("*__amarl*__seed*")):
+        for run in grid_runs(folder):
             sets[f"grid {world}"].append((run, None))
     if runs is not None:
         for world_dir in sorted(p for p in runs.iterdir() if p.is_dir()):
@@ -237,7 +247,8 @@ def false_alarms(folders: list[Path], change: int, runs: Path | None,
             for run, before in items:
                 r = replay(run, cfg, before=before, stop=False, routes=routes)
                 if r["alarms"]:
-                    alarmed.append(f"{run.name}: " + ", ".join(
+                    name = run.parent.name if run.name == "run" else run.name
+                    alarmed.append(f"{name}: " + ", ".join(
                         f"{a['episode']} {a['robot']} {a['quantity']}" for a in r["alarms"]))
                 largest_g = max(largest_g, r["largest_group"])
                 largest_l = max(largest_l, r["largest_leg"])
@@ -264,7 +275,7 @@ def drive_leg_shares(folders: list[Path]) -> dict[str, Any]:
     for folder in folders:
         world = folder.name.removeprefix("map_").upper()
         per: dict[str, list[float]] = defaultdict(list)
-        for run in sorted((folder / "runs").glob("*__amarl*__seed*")):
+        for run in grid_runs(folder):
             table = AbstractionTable.from_json(staged_text(_table_of(run)))
             eps: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
             for o in _option_rows(run):
@@ -297,7 +308,7 @@ def loaded_episode_means(folders: list[Path]) -> dict[str, Any]:
     for folder in folders:
         world = folder.name.removeprefix("map_").upper()
         per: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-        for run in sorted((folder / "runs").glob("*__amarl*__seed*")):
+        for run in grid_runs(folder):
             text = staged_text(_table_of(run))
             table = AbstractionTable.from_json(text)
             calibration = json.loads(text).get("calibration", {})
@@ -502,8 +513,9 @@ def main(argv: list[str] | None = None) -> int:
     if not runs.is_dir():
         ap.error(f"--runs {runs}: no such folder (run benchmarks/runtime_assurance.py first)")
     for g in args.grid:
-        if not (Path(g) / "runs").is_dir():
-            ap.error(f"--grid {g}: no runs/ folder in it (an `amarl paper` map folder)")
+        if not grid_runs(Path(g)):
+            ap.error(f"--grid {g}: no AMARL runs in it (an `amarl paper` map folder, or a "
+                     "publish_all grid part's staged folder such as benchmarks/staging/grid/C)")
     grid = [Path(g) for g in args.grid]
     res = {"args": vars(args), "commit": git_commit(),
            "configs": {k: {**dataclasses.asdict(c), "routes": r}
