@@ -220,3 +220,20 @@ def control_loop(handle, bodies, joints, dofs, speeds, forces, resist, steps, ev
                 submit(handle, command)
         total += status_type(submit(handle, step_command(handle)))
     return total
+
+
+@njit(cache=True)
+def torque_steps(handle, bodies, dofs, torques, active, steps):
+    """``steps`` physics steps, each after the rolling-resistance torques of every robot ``r``
+    with ``active[r]`` (``torques[r]`` on its wheels' velocity indices ``dofs[r]``), as
+    ``PlantSim.step`` makes them through pybullet; returns the sum of the steps' status types."""
+    total = 0
+    for _ in range(steps):
+        for r in range(bodies.shape[0]):
+            if active[r]:
+                command = joint_control(handle, bodies[r], TORQUE)
+                set_torque(command, dofs[r, 0], torques[r, 0])
+                set_torque(command, dofs[r, 1], torques[r, 1])
+                submit(handle, command)
+        total += status_type(submit(handle, step_command(handle)))
+    return total

@@ -1,0 +1,278 @@
+"""One lever of issue 30 measured inside training: ``PlantSim.step``'s loop (the
+rolling-resistance torques of each robot and the physics step, at every step of a control
+period) as one compiled call into Bullet's C API (``benchmarks/bullet_capi.py``), the rest of
+the control loop as it is.
+
+Both loops make the same calls, so one training run can use both: control period by control
+period in turn, each period's ``PlantSim.step`` timed by thread CPU time, so that what other
+jobs on the machine take falls on both alike (whole runs one after another varied by 20 % and
+more here). Per (map, method) group, ``--episodes`` IQL episodes at seed 0: the CPU time per
+physics step of each loop, the difference, and the episodes' CPU time per physics step, of
+which the difference is the share the lever would save. Beside it, one run with the plain loop
+and one with the compiled loop alone, whose records must be the same (every file of the run
+folder but the episodes' wall times).
+
+    pip install numba
+    python benchmarks/compiled_step.py --episodes 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import gzip
+import io
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import bullet_capi as capi  # noqa: E402
+import speed  # noqa: E402
+from _common import cpu_model, git_commit, write_results  # noqa: E402
+
+from amarl_sim.experiments import train  # noqa: E402
+from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
+from amarl_sim.sim import physics  # noqa: E402
+
+GROUPS = (("C", "amarl"), ("B", "amarl-shield"), ("B", "rl"))
+
+
+class _Compiled:
+    """A plant's arrays for :func:`bullet_capi.torque_steps`, in the order of its robots."""
+
+    def __init__(self, sim: physics.PlantSim) -> None:
+        rbs = list(sim.robots.values())
+        self.handle = capi.client_handle(sim.client, rbs[0].body)
+        self.index = {rb.body: i for i, rb in enumerate(rbs)}
+        self.bodies = np.array([rb.body for rb in rbs], np.int32)
+        self.dofs = np.array([[p.getJointInfo(rb.body, j, physicsClientId=sim.client)[4]
+                               for j in rb.wheels] for rb in rbs], np.int32)
+        self.torques = np.zeros((len(rbs), 2))
+        self.active = np.zeros(len(rbs), np.bool_)
+
+
+def compiled_step(self: physics.PlantSim, n: int = 1) -> None:
+    """``PlantSim.step`` with its loop compiled: the same torques, set from the same wheel
+    speeds at the start of each control period, and the same steps."""
+    every = self.settings.control_every
+    done = 0
+    while done < n:
+        if self.steps % every == 0:
+            if self.steps == 0:
+                self._first_step()
+            self._resist = self._rolling_torques()
+            key = (self.client, tuple(rb.body for rb in self.robots.values()))
+            arrays = self.__dict__.get("_compiled")
+            if arrays is None or arrays.key != key:  # a new plant, or its robots loaded anew
+                arrays = self.__dict__["_compiled"] = _Compiled(self)
+                arrays.key = key
+            arrays.active[:] = False
+            for body, _, (tl, tr) in self._resist:
+                i = arrays.index[body]
+                arrays.active[i] = True
+                arrays.torques[i, 0] = tl
+                arrays.torques[i, 1] = tr
+        m = min(n - done, every - self.steps % every)
+        arrays = self.__dict__["_compiled"]
+        capi.torque_steps(arrays.handle, arrays.bodies, arrays.dofs, arrays.torques,
+                          arrays.active, m)
+        self.steps += m
+        done += m
+
+
+class Alternating:
+    """``PlantSim.step`` with the plain and the compiled loop in turn, control period by
+    control period, each period's time (thread CPU) and steps counted by loop."""
+
+    def __init__(self) -> None:
+        self.cpu = {"plain": 0.0, "compiled": 0.0}
+        self.steps = {"plain": 0, "compiled": 0}
+
+    def step(self, sim: physics.PlantSim, n: int = 1) -> None:
+        every = sim.settings.control_every
+        done = 0
+        while done < n:
+            m = min(n - done, every - sim.steps % every)
+            which = "compiled" if (sim.steps // every) % 2 else "plain"
+            c = time.thread_time()
+            if which == "compiled":
+                compiled_step(sim, m)
+            else:
+                _plain_step(sim, m)
+            self.cpu[which] += time.thread_time() - c
+            self.steps[which] += m
+            done += m
+
+
+_plain_step = physics.PlantSim.step
+
+
+@contextlib.contextmanager
+def lever(on: bool):
+    plain = physics.PlantSim.step
+    if on:
+        physics.PlantSim.step = compiled_step
+    try:
+        yield
+    finally:
+        physics.PlantSim.step = plain
+
+
+def _records(folder: Path) -> dict[str, bytes]:
+    """Every file of a run folder, the episodes' wall times taken out."""
+    out = {}
+    for f in sorted(folder.rglob("*")):
+        if not f.is_file():
+            continue
+        data = f.read_bytes()
+        if f.suffix == ".gz":
+            data = gzip.decompress(data)
+        text = data.decode(errors="replace")
+        name = f.name.removesuffix(".gz")
+        if name.endswith(".csv"):
+            rows = list(csv.reader(io.StringIO(text, newline="")))
+            if rows and "wall_time_s" in rows[0]:
+                k = rows[0].index("wall_time_s")
+                rows = [r[:k] + r[k + 1:] for r in rows]
+            text = "\n".join(",".join(r) for r in rows)
+        elif name.endswith(".json"):
+            obj = json.loads(text)
+            if isinstance(obj, dict):
+                for key in [k for k in obj if "wall" in k]:
+                    obj.pop(key)
+            text = json.dumps(obj, sort_keys=True)
+        out[str(f.relative_to(folder))] = text.encode()
+    return out
+
+
+def train_once(world: str, method: str, episodes: int, on: bool) -> tuple[float, dict]:
+    """Process CPU seconds of one training run's episodes, and its records."""
+    learners, fleet = PAPER_GRID[world]
+    learner = learners[0]
+    cpu = [0.0]
+    orig = train.run_episode
+
+    def run_episode(*args, **kwargs):
+        c = time.process_time()
+        try:
+            return orig(*args, **kwargs)
+        finally:
+            cpu[0] += time.process_time() - c
+
+    with tempfile.TemporaryDirectory() as tmp, lever(on):
+        train.run_episode = run_episode
+        try:
+            train.run(train.TrainConfig(world=world, fleet=fleet, learner=learner, method=method,
+                                        episodes=episodes, seed=0, out=str(Path(tmp) / "run"),
+                                        progress=False))
+        finally:
+            train.run_episode = orig
+        return cpu[0], _records(Path(tmp) / "run")
+
+
+def alternate(world: str, method: str, episodes: int) -> dict:
+    """One training run with the loops in turn (:class:`Alternating`): each loop's CPU us per
+    physics step, and the episodes' CPU us per physics step."""
+    learners, fleet = PAPER_GRID[world]
+    alt, cpu = Alternating(), [0.0]
+    orig = train.run_episode
+
+    def run_episode(*args, **kwargs):
+        c = time.process_time()
+        try:
+            return orig(*args, **kwargs)
+        finally:
+            cpu[0] += time.process_time() - c
+
+    plain = physics.PlantSim.step
+    physics.PlantSim.step = lambda sim, n=1: alt.step(sim, n)
+    train.run_episode = run_episode
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            train.run(train.TrainConfig(world=world, fleet=fleet, learner=learners[0],
+                                        method=method, episodes=episodes, seed=0,
+                                        out=str(Path(tmp) / "run"), progress=False))
+    finally:
+        physics.PlantSim.step = plain
+        train.run_episode = orig
+    steps = sum(alt.steps.values())
+    per = {k: 1e6 * alt.cpu[k] / alt.steps[k] for k in alt.cpu}
+    return {"map": world, "method": method, "learner": learners[0], "steps": steps,
+            "step_us": per, "saving_us": per["plain"] - per["compiled"],
+            "episode_us": 1e6 * cpu[0] / steps,
+            "share": (per["plain"] - per["compiled"]) / (1e6 * cpu[0] / steps)}
+
+
+def run(episodes: int, cpu: int | None) -> dict:
+    pinned = speed.pin_to_cpu(cpu)
+    load_start = os.getloadavg()
+    rows = []
+    for world, method in GROUPS:
+        _, plain = train_once(world, method, episodes, False)
+        _, fast = train_once(world, method, episodes, True)  # also compiles before timing
+        row = alternate(world, method, episodes)
+        row["same_records"] = plain == fast
+        rows.append(row)
+        print(f"  {world} {method}: {row['share']:.1%}", file=sys.stderr)
+    return {"command": f"python benchmarks/compiled_step.py --episodes {episodes}",
+            "commit": git_commit(), "cpu_model": cpu_model(), "cores": os.cpu_count(),
+            "pinned": pinned, "python": platform.python_version(), "load_start": load_start,
+            "load_end": os.getloadavg(), "episodes": episodes, "rows": rows}
+
+
+def render(res: dict) -> str:
+    la, lb = res["load_start"], res["load_end"]
+    lines = [
+        "# A lever measured inside training: the step loop compiled",
+        "",
+        f"`{res['command']}`; {res['cpu_model']}, {res['cores']} cores, {res['pinned']}, "
+        f"Python {res['python']}; load average {la[0]:.2f}, {la[1]:.2f}, {la[2]:.2f} at the "
+        f"start, {lb[0]:.2f}, {lb[1]:.2f}, {lb[2]:.2f} at the end; commit {res['commit']}.",
+        "",
+        "`PlantSim.step`'s loop (each robot's rolling-resistance torques and the physics step, "
+        "at every step of a control period) as one numba call into Bullet's C API "
+        "(`benchmarks/bullet_capi.py`), the rest of the loop as it is. Per group, "
+        f"{res['episodes']} IQL episodes at seed 0 with the two loops in turn, control period "
+        "by control period, each period timed by thread CPU time; *same records*: a run with "
+        "the plain loop alone and one with the compiled loop alone, every file of the run "
+        "folder but the episodes' wall times.",
+        "",
+        "| map | method | physics steps | `PlantSim.step`, plain: CPU us a step | compiled | "
+        "saved | episodes: CPU us a step | share of the episodes saved | same records |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in res["rows"]:
+        lines.append(
+            f"| {r['map']} | {r['method']} | {r['steps']:,} | {r['step_us']['plain']:.1f} | "
+            f"{r['step_us']['compiled']:.1f} | {r['saving_us']:.1f} | {r['episode_us']:.1f} | "
+            f"**{r['share']:.1%}** | "
+            + ("yes, every file" if r["same_records"] else "**NO**") + " |"
+        )
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "compiled_step"))
+    args = ap.parse_args()
+    res = run(args.episodes, None if args.cpu < 0 else args.cpu)
+    write_results(args.out, res, render(res))
+
+
+if __name__ == "__main__":
+    main()
