@@ -237,3 +237,24 @@ def torque_steps(handle, bodies, dofs, torques, active, steps):
                 submit(handle, command)
         total += status_type(submit(handle, step_command(handle)))
     return total
+
+
+#: Doubles per robot that :func:`read_states` writes: the base pose (7), then each wheel's
+#: joint state (9 each), as pybullet's getBasePositionAndOrientation and getJointStates give
+#: them.
+STATE_DOUBLES = 7 + 2 * JOINT_STATE_DOUBLES
+
+
+@njit(cache=True)
+def read_states(handle, bodies, joints, out):
+    """Every robot's base pose and its wheels' joint states from one state request each, into
+    ``out[r]`` (:data:`STATE_DOUBLES` a row)."""
+    slot = np.zeros(1, np.uint64)
+    for r in range(bodies.shape[0]):
+        status = submit(handle, state_request(handle, bodies[r]))
+        actual_state(status, 0, 0, 0, 0, slot.ctypes.data, 0, 0)
+        q = carray(_as_pointer(slot[0]), (7,), np.float64)
+        for i in range(7):
+            out[r, i] = q[i]
+        joint_state(handle, status, joints[r, 0], out[r, 7:].ctypes.data)
+        joint_state(handle, status, joints[r, 1], out[r, 7 + JOINT_STATE_DOUBLES:].ctypes.data)
