@@ -1,6 +1,7 @@
 """benchmarks/bullet_capi.py: Bullet's C API called from numba on a pybullet client drives the
-plant float for float as pybullet's own calls do, and a handle is refused where it is not the
-client's.
+plant float for float as pybullet's own calls do, reads what pybullet reads, and a handle is
+refused where it is not the client's; the levers of benchmarks/compiled_step.py and
+compiled_reads.py leave a rollout as the plain loop makes it.
 
 The compiled loop is what benchmarks/compiled_floor.py times against pybullet's Python API
 (issue 30's floor); a loop that stepped a different plant, or the same plant differently, would
@@ -85,3 +86,47 @@ def test_a_handle_is_checked_against_the_client(plant, monkeypatch):
     finally:
         a.close()
         b.close()
+
+
+def test_one_compiled_read_gives_the_pose_and_wheel_states_pybullet_reads(plant):
+    loop = compiled_floor.Loop(plant, _cfg(), turning=True)
+    try:
+        loop.raw(45)
+        out = np.zeros((len(loop.rows), capi.STATE_DOUBLES))
+        capi.read_states(loop.handle, loop.bodies, loop.joints, out)
+        for row, (body, wheels, *_) in zip(out.tolist(), loop.rows, strict=True):
+            pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=loop.client)
+            assert tuple(row[:7]) == pos + orn
+            for k, st in enumerate(p.getJointStates(body, wheels, physicsClientId=loop.client)):
+                mine = row[7 + 9 * k: 16 + 9 * k]
+                assert (mine[0], mine[1], tuple(mine[2:8]), mine[8]) == st
+    finally:
+        loop.close()
+
+
+def test_the_compiled_step_loop_and_reads_leave_a_rollout_as_the_plain_ones(plant):
+    """benchmarks/compiled_step.py's and compiled_reads.py's levers patched in: a short
+    noisy rollout on Map C ends with every robot's record the same, float for float."""
+    import compiled_reads
+    import compiled_step
+
+    from amarl_sim.sim import physics
+    from amarl_sim.sim.mission import run_routes
+
+    routes = {"robot_0": ["p1", "depot"], "robot_1": ["p2", "depot"]}
+
+    def rollout():
+        return run_routes(plant.world, plant.fleet, plant.option_paths, routes, noise=True,
+                          seed=3)
+
+    want = rollout()
+    plain_step = physics.PlantSim.step
+    try:
+        physics.PlantSim.step = compiled_step.compiled_step
+        with compiled_reads.patched(poses=compiled_reads.compiled_poses):
+            got = rollout()
+    finally:
+        physics.PlantSim.step = plain_step
+    want.pop("wall_time_s", None)
+    got.pop("wall_time_s", None)
+    assert got == want
