@@ -5,10 +5,10 @@ pybullet's extension module exports the C API it is built on (``b3InitStepSimula
 ``b3SubmitClientCommandAndWaitStatus``, ...), so ``ctypes`` can bind it and numba can call it
 from a jitted loop. What it does not export is the handle of a client that ``pybullet.connect``
 made: the module keeps its clients' handles in a static table, slot ``k`` for client ``k``.
-:func:`client_handle` finds that table once per process: it connects a client of its own
-through the C API, reads its object's first word (the client class's virtual-table address),
-and looks in the module's writable data for words that point to objects with that first word;
-the table is where such a word sits at slot ``k`` for a connected client ``k``. The handle is
+:func:`client_handle` finds that table once per process: a client of its own through the C
+API gives the client class's virtual-table address; the module's writable data is searched
+for words that point to objects with that first word, before and after ``pybullet.connect``
+makes a probe client ``k``; the one slot that changed is slot ``k`` of the table. The handle is
 then checked against pybullet itself (a body's pose read both ways must be the same floats) and
 refused with a clear error where it is not.
 
@@ -93,39 +93,51 @@ def _maps() -> list[tuple[int, int, str, str]]:
     return out
 
 
-def _find_table(client: int) -> int:
-    """The address of pybullet's table of client handles, found with connected ``client``."""
+def _client_slots(vtable: int) -> dict[int, int]:
+    """Address -> value of every word in pybullet's writable data that points to an object
+    whose first word is ``vtable`` (a client of the C API's direct kind)."""
+    maps = _maps()
+    writable = [(lo, hi) for lo, hi, perm, _ in maps if perm.startswith("rw")]
+    segments = []
+    for i, (lo, hi, perm, path) in enumerate(maps):
+        if path == p.__file__ and "w" in perm:
+            segments.append((lo, hi))
+            nxt = maps[i + 1] if i + 1 < len(maps) else None
+            if nxt and nxt[3] == "" and nxt[0] == hi and nxt[2].startswith("rw"):
+                segments.append((nxt[0], nxt[1]))  # the module's .bss
+    found = {}
+    for lo, hi in segments:
+        words = np.frombuffer((ctypes.c_uint64 * ((hi - lo) // 8)).from_address(lo),
+                              dtype=np.uint64)
+        for i in np.nonzero((words > 4096) & (words % 8 == 0))[0]:
+            w = int(words[i])
+            if any(a <= w < b - 8 for a, b in writable) and \
+                    ctypes.c_uint64.from_address(w).value == vtable:
+                found[lo + 8 * int(i)] = w
+    return found
+
+
+def _find_table() -> int:
+    """The address of pybullet's table of client handles: the slot that a client connected
+    here (pybullet gives it id ``k``) fills, less ``8 k``. Other clients of the process may be
+    connected, and their slots are there before and after; only the new one's is new."""
     own = _LIB.b3ConnectPhysicsDirect()
     try:
         vtable = ctypes.c_uint64.from_address(own).value
-        maps = _maps()
-        writable = [(lo, hi) for lo, hi, perm, _ in maps if perm.startswith("rw")]
-        segments = []
-        for i, (lo, hi, perm, path) in enumerate(maps):
-            if path == p.__file__ and "w" in perm:
-                segments.append((lo, hi))
-                nxt = maps[i + 1] if i + 1 < len(maps) else None
-                if nxt and nxt[3] == "" and nxt[0] == hi and nxt[2].startswith("rw"):
-                    segments.append((nxt[0], nxt[1]))  # the module's .bss
-        found = []
-        for lo, hi in segments:
-            words = np.frombuffer(
-                (ctypes.c_uint64 * ((hi - lo) // 8)).from_address(lo), dtype=np.uint64
-            )
-            for i in np.nonzero((words > 4096) & (words % 8 == 0))[0]:
-                w = int(words[i])
-                if any(a <= w < b - 8 for a, b in writable) and \
-                        ctypes.c_uint64.from_address(w).value == vtable:
-                    found.append(lo + 8 * int(i))
     finally:
         _LIB.b3DisconnectSharedMemory(own)
-    tables = [a - 8 * client for a in found]
-    if not tables:
+    before = _client_slots(vtable)
+    probe = p.connect(p.DIRECT)
+    try:
+        new = [a for a, w in _client_slots(vtable).items() if before.get(a) != w]
+    finally:
+        p.disconnect(probe)
+    if len(new) != 1:
         raise RuntimeError(
-            f"bullet_capi: pybullet's client table not found (pybullet "
-            f"{metadata.version('pybullet')}; this probe knows {PYBULLET_VERSION})"
+            f"bullet_capi: pybullet's client table not found ({len(new)} candidate slots; "
+            f"pybullet {metadata.version('pybullet')}, this probe knows {PYBULLET_VERSION})"
         )
-    return tables[0]
+    return new[0] - 8 * probe
 
 
 def client_handle(client: int, body: int) -> int:
@@ -138,7 +150,7 @@ def client_handle(client: int, body: int) -> int:
             f"is known for {PYBULLET_VERSION} only (pyproject.toml pins it)"
         )
     if _table is None:
-        _table = _find_table(client)
+        _table = _find_table()
     handle = ctypes.c_uint64.from_address(_table + 8 * client).value
     pose = np.zeros(7)
     read_pose(handle, body, pose)

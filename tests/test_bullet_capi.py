@@ -130,3 +130,31 @@ def test_the_compiled_step_loop_and_reads_leave_a_rollout_as_the_plain_ones(plan
     want.pop("wall_time_s", None)
     got.pop("wall_time_s", None)
     assert got == want
+
+
+def test_the_client_table_is_found_with_other_clients_connected(plant, monkeypatch):
+    """The table is searched afresh with three other clients connected, two of them then
+    gone: each plant's handle is its own client's (the full suite's worker processes hold
+    clients of other tests)."""
+    extra = [p.connect(p.DIRECT) for _ in range(3)]
+    try:
+        monkeypatch.setattr(capi, "_table", None)
+        loops = [compiled_floor.Loop(plant, _cfg())]
+        p.disconnect(extra.pop(0))
+        p.disconnect(extra.pop(0))
+        loops.append(compiled_floor.Loop(plant, _cfg(), turning=True))
+        try:
+            loops[1].raw(30)
+            for loop in loops:
+                pose = np.zeros(7)
+                capi.read_pose(loop.handle, loop.rows[0][0], pose)
+                pos, orn = p.getBasePositionAndOrientation(loop.rows[0][0],
+                                                           physicsClientId=loop.client)
+                assert tuple(pose) == pos + orn
+            assert loops[0].handle != loops[1].handle
+        finally:
+            for loop in loops:
+                loop.close()
+    finally:
+        for c in extra:
+            p.disconnect(c)
