@@ -3,6 +3,7 @@ encoding on random small tables, its per-robot models re-checked by Storm, its s
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -231,7 +232,15 @@ def test_a_kept_uncut_solve_gives_what_a_fresh_solve_gives(table, fitting_first)
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(table=missions())
 def test_the_programme_decides_alike_with_and_without_presolve(table):
+    """The same objective, solves, bound and verdict; the allocation itself may differ only
+    where two have the same objective to the last bit (hypothesis found such a tie: robot_0
+    and robot_2 serving p1 and p2 either way round at equal risk and energy, HiGHS returning
+    one with presolve and the other without)."""
     for mode in ("fitting", "expected"):
         plain = AllocationProgramme(table).search(mode, max_solves=400)
         presolved = AllocationProgramme(table, presolve=True).search(mode, max_solves=400)
-        assert plain == presolved, mode
+        assert dataclasses.replace(plain, points=None) == \
+            dataclasses.replace(presolved, points=None), mode
+        assert (plain.points is None) == (presolved.points is None), mode
+        if plain.points != presolved.points:
+            assert plain.objective is not None and plain.objective == presolved.objective
