@@ -17,13 +17,11 @@ wall times).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import math
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -36,9 +34,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import bullet_capi as capi  # noqa: E402
 import compiled_step  # noqa: E402
 import speed  # noqa: E402
-from _common import cpu_model, git_commit, write_results  # noqa: E402
+from _common import cpu_model, git_commit  # noqa: E402
 
-from amarl_sim.experiments import train  # noqa: E402
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
 from amarl_sim.sim import mission, physics  # noqa: E402
 
@@ -113,38 +110,16 @@ def patched(poses=None, tick=None):
         mission.MissionSim._control_tick = _plain_tick
 
 
-def _train(world: str, method: str, episodes: int, ctx) -> tuple[float, dict]:
-    learners, fleet = PAPER_GRID[world]
-    cpu, orig = [0.0], train.run_episode
-
-    def run_episode(*args, **kwargs):
-        c = time.process_time()
-        try:
-            return orig(*args, **kwargs)
-        finally:
-            cpu[0] += time.process_time() - c
-
-    with tempfile.TemporaryDirectory() as tmp, ctx:
-        train.run_episode = run_episode
-        try:
-            train.run(train.TrainConfig(world=world, fleet=fleet, learner=learners[0],
-                                        method=method, episodes=episodes, seed=0,
-                                        out=str(Path(tmp) / "run"), progress=False))
-        finally:
-            train.run_episode = orig
-        return cpu[0], compiled_step._records(Path(tmp) / "run")
-
-
 def run(episodes: int, cpu: int | None) -> dict:
     pinned = speed.pin_to_cpu(cpu)
     load_start = os.getloadavg()
     rows = []
     for world, method in GROUPS:
-        _, plain = _train(world, method, episodes, patched())
-        _, fast = _train(world, method, episodes, patched(poses=compiled_poses))
+        _, plain = compiled_step.train_in(world, method, episodes, patched())
+        _, fast = compiled_step.train_in(world, method, episodes, patched(poses=compiled_poses))
         alt = Alternating()
-        episodes_cpu, _ = _train(world, method, episodes,
-                                 patched(tick=lambda ms, alt=alt: alt.tick(ms)))
+        episodes_cpu, _ = compiled_step.train_in(
+            world, method, episodes, patched(tick=lambda ms, alt=alt: alt.tick(ms)))
         per = {k: 1e6 * alt.cpu[k] / alt.ticks[k] for k in alt.cpu}
         ticks = sum(alt.ticks.values())
         saving = per["plain"] - per["compiled"]
@@ -192,15 +167,5 @@ def render(res: dict) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=8)
-    ap.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "compiled_reads"))
-    args = ap.parse_args()
-    res = run(args.episodes, None if args.cpu < 0 else args.cpu)
-    write_results(args.out, res, render(res))
-
-
 if __name__ == "__main__":
-    main()
+    compiled_step.command_line(__doc__, "compiled_reads", run, render)

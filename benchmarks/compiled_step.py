@@ -157,12 +157,11 @@ def _records(folder: Path) -> dict[str, bytes]:
     return out
 
 
-def train_once(world: str, method: str, episodes: int, on: bool) -> tuple[float, dict]:
-    """Process CPU seconds of one training run's episodes, and its records."""
+def train_in(world: str, method: str, episodes: int, ctx) -> tuple[float, dict]:
+    """One training run of the map's first learner at seed 0 inside context ``ctx`` (a lever
+    patched in): the process CPU seconds of its episodes, and its records (:func:`_records`)."""
     learners, fleet = PAPER_GRID[world]
-    learner = learners[0]
-    cpu = [0.0]
-    orig = train.run_episode
+    cpu, orig = [0.0], train.run_episode
 
     def run_episode(*args, **kwargs):
         c = time.process_time()
@@ -171,48 +170,44 @@ def train_once(world: str, method: str, episodes: int, on: bool) -> tuple[float,
         finally:
             cpu[0] += time.process_time() - c
 
-    with tempfile.TemporaryDirectory() as tmp, lever(on):
+    with tempfile.TemporaryDirectory() as tmp, ctx:
         train.run_episode = run_episode
         try:
-            train.run(train.TrainConfig(world=world, fleet=fleet, learner=learner, method=method,
-                                        episodes=episodes, seed=0, out=str(Path(tmp) / "run"),
-                                        progress=False))
+            train.run(train.TrainConfig(world=world, fleet=fleet, learner=learners[0],
+                                        method=method, episodes=episodes, seed=0,
+                                        out=str(Path(tmp) / "run"), progress=False))
         finally:
             train.run_episode = orig
         return cpu[0], _records(Path(tmp) / "run")
 
 
+def train_once(world: str, method: str, episodes: int, on: bool) -> tuple[float, dict]:
+    """Process CPU seconds of one training run's episodes with the plain or the compiled loop
+    alone, and its records."""
+    return train_in(world, method, episodes, lever(on))
+
+
+@contextlib.contextmanager
+def _alternating(alt: Alternating):
+    plain = physics.PlantSim.step
+    physics.PlantSim.step = lambda sim, n=1: alt.step(sim, n)
+    try:
+        yield
+    finally:
+        physics.PlantSim.step = plain
+
+
 def alternate(world: str, method: str, episodes: int) -> dict:
     """One training run with the loops in turn (:class:`Alternating`): each loop's CPU us per
     physics step, and the episodes' CPU us per physics step."""
-    learners, fleet = PAPER_GRID[world]
-    alt, cpu = Alternating(), [0.0]
-    orig = train.run_episode
-
-    def run_episode(*args, **kwargs):
-        c = time.process_time()
-        try:
-            return orig(*args, **kwargs)
-        finally:
-            cpu[0] += time.process_time() - c
-
-    plain = physics.PlantSim.step
-    physics.PlantSim.step = lambda sim, n=1: alt.step(sim, n)
-    train.run_episode = run_episode
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            train.run(train.TrainConfig(world=world, fleet=fleet, learner=learners[0],
-                                        method=method, episodes=episodes, seed=0,
-                                        out=str(Path(tmp) / "run"), progress=False))
-    finally:
-        physics.PlantSim.step = plain
-        train.run_episode = orig
+    alt = Alternating()
+    episodes_cpu, _ = train_in(world, method, episodes, _alternating(alt))
     steps = sum(alt.steps.values())
     per = {k: 1e6 * alt.cpu[k] / alt.steps[k] for k in alt.cpu}
-    return {"map": world, "method": method, "learner": learners[0], "steps": steps,
+    return {"map": world, "method": method, "learner": PAPER_GRID[world][0][0], "steps": steps,
             "step_us": per, "saving_us": per["plain"] - per["compiled"],
-            "episode_us": 1e6 * cpu[0] / steps,
-            "share": (per["plain"] - per["compiled"]) / (1e6 * cpu[0] / steps)}
+            "episode_us": 1e6 * episodes_cpu / steps,
+            "share": (per["plain"] - per["compiled"]) / (1e6 * episodes_cpu / steps)}
 
 
 def run(episodes: int, cpu: int | None) -> dict:
@@ -264,15 +259,19 @@ def render(res: dict) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def command_line(doc: str, stem: str, run_fn, render_fn) -> None:
+    """The command line of this benchmark and of ``compiled_reads.py``: ``--episodes``,
+    ``--cpu``, ``--out`` (default ``benchmarks/results/<stem>``)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "compiled_step"))
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / stem))
     args = ap.parse_args()
-    res = run(args.episodes, None if args.cpu < 0 else args.cpu)
-    write_results(args.out, res, render(res))
+    if args.episodes < 1:
+        ap.error(f"--episodes {args.episodes}: give at least 1")
+    res = run_fn(args.episodes, None if args.cpu < 0 else args.cpu)
+    write_results(args.out, res, render_fn(res))
 
 
 if __name__ == "__main__":
-    main()
+    command_line(__doc__, "compiled_step", run, render)
