@@ -144,12 +144,12 @@ def client_handle(client: int, body: int) -> int:
     """The C API handle of pybullet client ``client``, checked on ``body``: its pose read
     through the handle must be the floats pybullet reads."""
     global _table
-    if metadata.version("pybullet") != PYBULLET_VERSION:
-        raise RuntimeError(
-            f"bullet_capi: pybullet {metadata.version('pybullet')} installed; its client table "
-            f"is known for {PYBULLET_VERSION} only (pyproject.toml pins it)"
-        )
-    if _table is None:
+    if _table is None:  # once per process: the version read is slow (about a millisecond)
+        if metadata.version("pybullet") != PYBULLET_VERSION:
+            raise RuntimeError(
+                f"bullet_capi: pybullet {metadata.version('pybullet')} installed; its client "
+                f"table is known for {PYBULLET_VERSION} only (pyproject.toml pins it)"
+            )
         _table = _find_table()
     handle = ctypes.c_uint64.from_address(_table + 8 * client).value
     pose = np.zeros(7)
@@ -172,14 +172,32 @@ def _as_pointer(typingctx, address):
 
 
 @njit(cache=True)
-def read_pose(handle, body, out):
-    """``out[0:7]`` = the base position and orientation (x, y, z, qx, qy, qz, qw)."""
-    slot = np.zeros(1, np.uint64)
+def _request_pose(handle, body, slot, out):
+    """One state request of ``body``: ``out[0:7]`` = its base position and orientation (x, y,
+    z, qx, qy, qz, qw); ``slot`` (one uint64) receives the state's address. Returns the
+    status, from which the body's joint states can be read too."""
     status = submit(handle, state_request(handle, body))
     actual_state(status, 0, 0, 0, 0, slot.ctypes.data, 0, 0)
     q = carray(_as_pointer(slot[0]), (7,), np.float64)
     for i in range(7):
         out[i] = q[i]
+    return status
+
+
+@njit(cache=True)
+def read_pose(handle, body, out):
+    """``out[0:7]`` = the base position and orientation (x, y, z, qx, qy, qz, qw)."""
+    _request_pose(handle, body, np.zeros(1, np.uint64), out)
+
+
+@njit(cache=True)
+def _torque_command(handle, body, dofs, torques):
+    """The rolling-resistance torques ``torques`` on a robot's wheels (velocity indices
+    ``dofs``), as one torque-control command."""
+    command = joint_control(handle, body, TORQUE)
+    set_torque(command, dofs[0], torques[0])
+    set_torque(command, dofs[1], torques[1])
+    submit(handle, command)
 
 
 @njit(cache=True)
@@ -209,11 +227,7 @@ def control_loop(handle, bodies, joints, dofs, speeds, forces, resist, steps, ev
     for k in range(steps):
         if k % every == 0:
             for r in range(n):
-                status = submit(handle, state_request(handle, bodies[r]))
-                actual_state(status, 0, 0, 0, 0, slot.ctypes.data, 0, 0)
-                q = carray(_as_pointer(slot[0]), (7,), np.float64)
-                for i in range(7):
-                    poses[r, i] = q[i]
+                status = _request_pose(handle, bodies[r], slot, poses[r])
                 if not one_read:
                     status = submit(handle, state_request(handle, bodies[r]))
                 joint_state(handle, status, joints[r, 0], wheels[r, 0].ctypes.data)
@@ -226,10 +240,7 @@ def control_loop(handle, bodies, joints, dofs, speeds, forces, resist, steps, ev
                 submit(handle, command)
         if torques:
             for r in range(n):
-                command = joint_control(handle, bodies[r], TORQUE)
-                set_torque(command, dofs[r, 0], resist[r, 0])
-                set_torque(command, dofs[r, 1], resist[r, 1])
-                submit(handle, command)
+                _torque_command(handle, bodies[r], dofs[r], resist[r])
         total += status_type(submit(handle, step_command(handle)))
     return total
 
@@ -243,10 +254,7 @@ def torque_steps(handle, bodies, dofs, torques, active, steps):
     for _ in range(steps):
         for r in range(bodies.shape[0]):
             if active[r]:
-                command = joint_control(handle, bodies[r], TORQUE)
-                set_torque(command, dofs[r, 0], torques[r, 0])
-                set_torque(command, dofs[r, 1], torques[r, 1])
-                submit(handle, command)
+                _torque_command(handle, bodies[r], dofs[r], torques[r])
         total += status_type(submit(handle, step_command(handle)))
     return total
 
@@ -263,10 +271,6 @@ def read_states(handle, bodies, joints, out):
     ``out[r]`` (:data:`STATE_DOUBLES` a row)."""
     slot = np.zeros(1, np.uint64)
     for r in range(bodies.shape[0]):
-        status = submit(handle, state_request(handle, bodies[r]))
-        actual_state(status, 0, 0, 0, 0, slot.ctypes.data, 0, 0)
-        q = carray(_as_pointer(slot[0]), (7,), np.float64)
-        for i in range(7):
-            out[r, i] = q[i]
+        status = _request_pose(handle, bodies[r], slot, out[r])
         joint_state(handle, status, joints[r, 0], out[r, 7:].ctypes.data)
         joint_state(handle, status, joints[r, 1], out[r, 7 + JOINT_STATE_DOUBLES:].ctypes.data)

@@ -25,8 +25,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -44,29 +42,14 @@ _plain_poses = physics.PlantSim.poses
 _plain_tick = mission.MissionSim._control_tick
 
 
-class _Reads:
-    """A plant's arrays for :func:`bullet_capi.read_states`, in the order of its robots."""
-
-    def __init__(self, sim: physics.PlantSim, key: tuple) -> None:
-        rbs = list(sim.robots.values())
-        self.key = key
-        self.handle = capi.client_handle(sim.client, rbs[0].body)
-        self.bodies = np.array([rb.body for rb in rbs], np.int32)
-        self.joints = np.array([rb.wheels for rb in rbs], np.int32)
-        self.out = np.zeros((len(rbs), capi.STATE_DOUBLES))
-
-
 def compiled_poses(self: physics.PlantSim) -> dict[str, tuple[float, float, float]]:
     """``PlantSim.poses`` from one compiled read of every robot, which also leaves each
     robot's wheel states for this step where they were not read yet (as ``_wheel_states``
     would read them later in the tick: nothing between changes them)."""
-    key = (self.client, tuple(rb.body for rb in self.robots.values()))
-    reads = self.__dict__.get("_reads")
-    if reads is None or reads.key != key:
-        reads = self.__dict__["_reads"] = _Reads(self, key)
-    capi.read_states(reads.handle, reads.bodies, reads.joints, reads.out)
+    arrays = compiled_step.plant_arrays(self)
+    capi.read_states(arrays.handle, arrays.bodies, arrays.joints, arrays.states)
     atan2, steps, out = math.atan2, self.steps, {}
-    for (rid, rb), row in zip(self.robots.items(), reads.out.tolist(), strict=True):
+    for (rid, rb), row in zip(self.robots.items(), arrays.states.tolist(), strict=True):
         x, y, z, w = row[3:7]
         out[rid] = (row[0], row[1], atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
         if rb.read_step != steps:

@@ -49,18 +49,33 @@ from amarl_sim.sim import physics  # noqa: E402
 GROUPS = (("C", "amarl"), ("B", "amarl-shield"), ("B", "rl"))
 
 
-class _Compiled:
-    """A plant's arrays for :func:`bullet_capi.torque_steps`, in the order of its robots."""
+class PlantArrays:
+    """A plant's robots as arrays for the compiled calls, in the order of its robots: their
+    bodies, wheel joints and the joints' velocity indices, the period's torques, and a row of
+    :data:`bullet_capi.STATE_DOUBLES` a robot for :func:`bullet_capi.read_states`."""
 
     def __init__(self, sim: physics.PlantSim) -> None:
         rbs = list(sim.robots.values())
+        self.of, self.n = sim.robots, len(rbs)
         self.handle = capi.client_handle(sim.client, rbs[0].body)
         self.index = {rb.body: i for i, rb in enumerate(rbs)}
         self.bodies = np.array([rb.body for rb in rbs], np.int32)
+        self.joints = np.array([rb.wheels for rb in rbs], np.int32)
         self.dofs = np.array([[p.getJointInfo(rb.body, j, physicsClientId=sim.client)[4]
                                for j in rb.wheels] for rb in rbs], np.int32)
         self.torques = np.zeros((len(rbs), 2))
         self.active = np.zeros(len(rbs), np.bool_)
+        self.states = np.zeros((len(rbs), capi.STATE_DOUBLES))
+
+
+def plant_arrays(sim: physics.PlantSim) -> PlantArrays:
+    """The plant's :class:`PlantArrays`, made again where its robots were: a build and a
+    reset give the plant a new robots dict, and robots are added to it before the first
+    step (a check of identity and length, not a tuple of bodies at every call)."""
+    arrays = sim.__dict__.get("_capi_arrays")
+    if arrays is None or arrays.of is not sim.robots or arrays.n != len(sim.robots):
+        arrays = sim.__dict__["_capi_arrays"] = PlantArrays(sim)
+    return arrays
 
 
 def compiled_step(self: physics.PlantSim, n: int = 1) -> None:
@@ -69,15 +84,11 @@ def compiled_step(self: physics.PlantSim, n: int = 1) -> None:
     every = self.settings.control_every
     done = 0
     while done < n:
+        arrays = plant_arrays(self)
         if self.steps % every == 0:
             if self.steps == 0:
                 self._first_step()
             self._resist = self._rolling_torques()
-            key = (self.client, tuple(rb.body for rb in self.robots.values()))
-            arrays = self.__dict__.get("_compiled")
-            if arrays is None or arrays.key != key:  # a new plant, or its robots loaded anew
-                arrays = self.__dict__["_compiled"] = _Compiled(self)
-                arrays.key = key
             arrays.active[:] = False
             for body, _, (tl, tr) in self._resist:
                 i = arrays.index[body]
@@ -85,7 +96,6 @@ def compiled_step(self: physics.PlantSim, n: int = 1) -> None:
                 arrays.torques[i, 0] = tl
                 arrays.torques[i, 1] = tr
         m = min(n - done, every - self.steps % every)
-        arrays = self.__dict__["_compiled"]
         capi.torque_steps(arrays.handle, arrays.bodies, arrays.dofs, arrays.torques,
                           arrays.active, m)
         self.steps += m
