@@ -5,11 +5,20 @@ from __future__ import annotations
 
 import gzip
 import json
+import os
 import platform
 import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def python_loop_only() -> None:
+    """Run every mission of this process (and of the workers it starts) by the Python control
+    loop: for a benchmark that times, counts or patches that loop's calls (``stepSimulation``,
+    ``PlantSim.step``, the tick), which the compiled loop (amarl_sim/sim/compiled.py) makes
+    from compiled code instead. The records are the same either way."""
+    os.environ["AMARL_PLAIN_LOOP"] = "1"
 
 
 def git_commit(root: Path = ROOT) -> str:

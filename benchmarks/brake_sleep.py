@@ -46,12 +46,14 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import pybullet as p  # noqa: E402
-from _common import git_commit  # noqa: E402
+from _common import git_commit, python_loop_only  # noqa: E402
 
 from amarl_sim.abstraction.confidence import clopper_pearson  # noqa: E402
 from amarl_sim.plant import load_plant  # noqa: E402
 from amarl_sim.sim import physics  # noqa: E402
 from amarl_sim.sim.mission import run_routes  # noqa: E402
+
+python_loop_only()  # this benchmark times the Python loop's calls
 
 RESULTS = ROOT / "benchmarks" / "results"
 

@@ -10,7 +10,7 @@ physics steps in six ways, alternating ``--reps`` times, each on a newly built p
   package makes them (positional): per tick and robot its pose, its wheels' joint states and a
   wheel command; per step and robot the rolling-resistance torques;
 - **compiled raw** and **compiled calls**: the same two through Bullet's C API from a numba
-  loop on the same pybullet client (``benchmarks/bullet_capi.py``), without pybullet's Python
+  loop on the same pybullet client (``amarl_sim/sim/bullet.py``), without pybullet's Python
   wrapper. Before timing, the compiled calls are checked to drive the plant exactly as the
   pybullet calls do (every robot's pose, speeds and wheel states, float for float);
 - **compiled, one read**: the pose and the wheel states from one state request per robot and
@@ -44,13 +44,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import bullet_capi as capi  # noqa: E402
 import speed  # noqa: E402
-from _common import cpu_model, git_commit, write_results  # noqa: E402
+from _common import cpu_model, git_commit, python_loop_only, write_results  # noqa: E402
 
 from amarl_sim.plant import Plant, load_plant  # noqa: E402
+from amarl_sim.sim import bullet as capi  # noqa: E402
 from amarl_sim.sim.mission import MissionSim  # noqa: E402
 from amarl_sim.sim.physics import _DEFAULT_GAINS  # noqa: E402
+
+python_loop_only()  # this benchmark times the Python loop's calls
 
 #: Issue 30's targets: a rollout within 1.3 x raw stepping, training within 1.35 x its physics.
 TARGET_ROLLOUT, TARGET_TRAINING = 1.3, 1.35
@@ -343,7 +345,7 @@ def render(res: dict) -> str:
         f"{res['blocks']} blocks of whole control periods; the rollout (which builds its own "
         "plant) runs whole, against raw stepping of a whole plant just after it. A ratio is "
         "each repetition's, then their median (range beside). The compiled loops call Bullet's "
-        "C API from numba on the same pybullet client (`benchmarks/bullet_capi.py`), checked "
+        "C API from numba on the same pybullet client (`amarl_sim/sim/bullet.py`), checked "
         "first to drive the plant float for float as pybullet's calls do: "
         + ", ".join(f"{k} {'same' if v else 'NOT the same'}"
                     for k, v in res["same_as_pybullet"].items()) + ".",

@@ -1,6 +1,6 @@
 """One lever of issue 30 measured inside training: the control tick's reads (every robot's
 pose, and its wheels' joint states for the energy, the brake and the rolling resistance) as
-one compiled call into Bullet's C API per tick (``benchmarks/bullet_capi.py``), one state
+one compiled call into Bullet's C API per tick (``amarl_sim/sim/bullet.py``), one state
 request per robot, the values handed to the tick's Python as floats; the rest as it is.
 
 The reads change nothing in the plant, so one training run can use both ways: tick by tick in
@@ -29,13 +29,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import bullet_capi as capi  # noqa: E402
 import compiled_step  # noqa: E402
 import speed  # noqa: E402
-from _common import cpu_model, git_commit  # noqa: E402
+from _common import cpu_model, git_commit, python_loop_only  # noqa: E402
 
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
+from amarl_sim.sim import bullet as capi  # noqa: E402
 from amarl_sim.sim import mission, physics  # noqa: E402
+
+python_loop_only()  # this benchmark times the Python loop's calls
 
 GROUPS = compiled_step.GROUPS
 _plain_poses = physics.PlantSim.poses
@@ -128,7 +130,7 @@ def render(res: dict) -> str:
         f"start, {lb[0]:.2f}, {lb[1]:.2f}, {lb[2]:.2f} at the end; commit {res['commit']}.",
         "",
         "Every robot's pose and wheel states read by one numba call into Bullet's C API per "
-        "control tick (`benchmarks/bullet_capi.py`, one state request per robot), handed to "
+        "control tick (`amarl_sim/sim/bullet.py`, one state request per robot), handed to "
         "the tick's Python as floats; the rest of the loop as it is. Per group, "
         f"{res['episodes']} IQL episodes at seed 0 with the two ways in turn, tick by tick, "
         "each tick timed by thread CPU time; *same records*: a run with the plain reads alone "

@@ -1,6 +1,6 @@
 """One lever of issue 30 measured inside training: ``PlantSim.step``'s loop (the
 rolling-resistance torques of each robot and the physics step, at every step of a control
-period) as one compiled call into Bullet's C API (``benchmarks/bullet_capi.py``), the rest of
+period) as one compiled call into Bullet's C API (``amarl_sim/sim/bullet.py``), the rest of
 the control loop as it is.
 
 Both loops make the same calls, so one training run can use both: control period by control
@@ -38,13 +38,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import bullet_capi as capi  # noqa: E402
 import speed  # noqa: E402
-from _common import cpu_model, git_commit, write_results  # noqa: E402
+from _common import cpu_model, git_commit, python_loop_only, write_results  # noqa: E402
 
 from amarl_sim.experiments import train  # noqa: E402
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
+from amarl_sim.sim import bullet as capi  # noqa: E402
 from amarl_sim.sim import physics  # noqa: E402
+
+python_loop_only()  # this benchmark times the Python loop's calls
 
 GROUPS = (("C", "amarl"), ("B", "amarl-shield"), ("B", "rl"))
 
@@ -52,7 +54,7 @@ GROUPS = (("C", "amarl"), ("B", "amarl-shield"), ("B", "rl"))
 class PlantArrays:
     """A plant's robots as arrays for the compiled calls, in the order of its robots: their
     bodies, wheel joints and the joints' velocity indices, the period's torques, and a row of
-    :data:`bullet_capi.STATE_DOUBLES` a robot for :func:`bullet_capi.read_states`."""
+    :data:`bullet.STATE_DOUBLES` a robot for :func:`bullet.read_states`."""
 
     def __init__(self, sim: physics.PlantSim) -> None:
         rbs = list(sim.robots.values())
@@ -248,7 +250,7 @@ def render(res: dict) -> str:
         "",
         "`PlantSim.step`'s loop (each robot's rolling-resistance torques and the physics step, "
         "at every step of a control period) as one numba call into Bullet's C API "
-        "(`benchmarks/bullet_capi.py`), the rest of the loop as it is. Per group, "
+        "(`amarl_sim/sim/bullet.py`), the rest of the loop as it is. Per group, "
         f"{res['episodes']} IQL episodes at seed 0 with the two loops in turn, control period "
         "by control period, each period timed by thread CPU time; *same records*: a run with "
         "the plain loop alone and one with the compiled loop alone, every file of the run "

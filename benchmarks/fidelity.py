@@ -55,6 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import pybullet as p  # noqa: E402
+from _common import python_loop_only  # noqa: E402
 
 from amarl_sim.fleet import Fleet, RobotType  # noqa: E402
 from amarl_sim.geometry import Point  # noqa: E402
@@ -64,6 +65,8 @@ from amarl_sim.sim.mission import MissionSim, Phase, run_routes  # noqa: E402
 from amarl_sim.sim.physics import PhysicsSettings  # noqa: E402
 from amarl_sim.world import DEPOT  # noqa: E402
 from benchmarks.speed import DEFAULT_ROUTES, code_state, pin_to_cpu  # noqa: E402
+
+python_loop_only()  # this benchmark times the Python loop's calls
 
 RESULTS = ROOT / "benchmarks" / "results"
 CONTROL_HZ = PhysicsSettings.control_hz

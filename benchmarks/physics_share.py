@@ -29,9 +29,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from _common import python_loop_only  # noqa: E402
 from training_floor import measure_training  # noqa: E402
 
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
+
+python_loop_only()  # this benchmark times the Python loop's calls
 
 METHODS = ("rl", "amarl", "amarl-shield")
 #: The whole paper at 5 seeds on 2 cores, and ``amarl reproduce C`` (issues 13 and 11).
@@ -42,6 +45,7 @@ def measure(world: str, learner: str, fleet: str, method: str, episodes: int) ->
     """One run's episodes timed whole and in the physics step (``training_floor``'s timed
     training run, the timer's own cost taken out)."""
     row = measure_training(world, learner, fleet, method, episodes)
+    row.pop("records")
     return {**row, "share": row["step_s"] / row["episode_s"],
             "steps_per_s": row["steps"] / row["step_s"]}
 

@@ -44,13 +44,15 @@ for _p in (ROOT, ROOT / "benchmarks"):
     if str(_p) not in sys.path:
         sys.path.insert(0, str(_p))
 
-from _common import cpu_model, git_commit, write_results  # noqa: E402
+from _common import cpu_model, git_commit, python_loop_only, write_results  # noqa: E402
 from traffic import random_routes  # noqa: E402
 from training_floor import StepTimer  # noqa: E402
 
 import amarl_sim.sim.traffic as traffic_rules  # noqa: E402
 from amarl_sim.plant import load_plant  # noqa: E402
 from amarl_sim.sim.mission import run_routes  # noqa: E402
+
+python_loop_only()  # this benchmark times the Python loop's calls
 
 RESULTS = ROOT / "benchmarks" / "results"
 #: The traffic rules' calls the mission makes (``--rules-timing``), and the parts reported.

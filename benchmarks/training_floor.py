@@ -3,15 +3,19 @@
 Two ratios, each of two times measured side by side in this process, so that they hold from
 machine to machine (absolute times differ three to four times between the project's machines):
 
-- **Training over its own physics.** Per (map, method) group of the paper's grid, one training
-  run of ``--episodes`` episodes (the map's first learner, seed 0, noise on), with
-  ``pybullet.stepSimulation`` timed call by call: the episodes' time over the time spent in
-  that call. 1.0 would be a control loop, learner and records that cost nothing.
+- **Training over its own physics.** Per (map, method) group of the paper's grid, training
+  runs of ``--episodes`` episodes (the map's first learner, seed 0, noise on), by the Python
+  control loop and by the compiled one (amarl_sim/sim/compiled.py) in turn, ``--turns`` times,
+  with every physics step timed: ``pybullet.stepSimulation`` call by call where the Python
+  makes it, and in the compiled loop each step of Bullet's C API by this thread's CPU clock
+  (``CompiledLoop.step_timer``). The episodes' time over the time spent in those steps; 1.0
+  would be a control loop, learner and records that cost nothing. The two loops' records are
+  compared file by file (the episodes' wall times aside).
 - **A rollout over raw stepping.** ``benchmarks/speed.py``'s three-robot Map B patrol against
   bare ``stepSimulation`` of the same plant for the same number of steps, robots turning on
   the spot, alternating ``--reps`` times; medians, by wall and by process CPU time.
 
-    python benchmarks/training_floor.py --episodes 10 --reps 5
+    python benchmarks/training_floor.py --episodes 10 --reps 5 --turns 2
 
 The header names the CPU: absolute times hold for one machine only.
 """
@@ -19,6 +23,10 @@ The header names the CPU: absolute times hold for one machine only.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import csv
+import functools
+import gzip
 import json
 import os
 import platform
@@ -28,6 +36,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pybullet
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,8 +49,10 @@ from _common import cpu_model  # noqa: E402
 from amarl_sim.experiments import train  # noqa: E402
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
 from amarl_sim.plant import load_plant  # noqa: E402
+from amarl_sim.sim import compiled  # noqa: E402
 
 METHODS = ("rl", "amarl", "amarl-shield")
+LOOPS = ("python", "compiled")
 #: Issue 30's targets: training within 1.35 x its stepSimulation time, a rollout within 1.3 x
 #: raw stepping.
 TARGET_TRAINING, TARGET_ROLLOUT = 1.35, 1.3
@@ -101,8 +112,79 @@ class StepTimer:
         pybullet.stepSimulation = self._orig
 
 
-def measure_training(world: str, learner: str, fleet: str, method: str, episodes: int) -> dict:
-    """One run's episodes timed whole (wall and process CPU) and in the physics step."""
+@contextlib.contextmanager
+def control_loop(loop: str):
+    """Missions of this process by the ``"python"`` or the ``"compiled"`` loop."""
+    saved = os.environ.get(compiled.PLAIN_LOOP_ENV)
+    if loop == "python":
+        os.environ[compiled.PLAIN_LOOP_ENV] = "1"
+    else:
+        if compiled.UNAVAILABLE:
+            raise SystemExit(f"the compiled loop: {compiled.UNAVAILABLE}")
+        os.environ.pop(compiled.PLAIN_LOOP_ENV, None)
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop(compiled.PLAIN_LOOP_ENV, None)
+        else:
+            os.environ[compiled.PLAIN_LOOP_ENV] = saved
+
+
+def compiled_clock_overhead_s(calls: int = 20000, repeats: int = 7) -> float:
+    """CPU seconds the compiled loop's step timer adds to one step, outside what it times
+    (its two clock readings, around nothing here): the least of ``repeats``."""
+    pairs = _clock_pairs()
+    pairs(10, np.zeros(2, np.int64))  # compiled before it is timed
+    best = float("inf")
+    for _ in range(repeats):
+        c = time.thread_time()
+        inside = pairs(calls, np.zeros(2, np.int64))
+        best = min(best, (time.thread_time() - c - inside) / calls)
+    return max(0.0, best)
+
+
+@functools.cache
+def _clock_pairs():
+    """A jitted loop of the compiled loop's clock readings around nothing."""
+    from numba import njit
+
+    from amarl_sim.sim import bullet
+
+    @njit
+    def pairs(calls, timespec):
+        inside = 0.0
+        for _ in range(calls):
+            c0 = bullet.thread_cpu_s(timespec)
+            inside += bullet.thread_cpu_s(timespec) - c0
+        return inside
+
+    return pairs
+
+
+def _records(folder: Path) -> dict[str, bytes]:
+    """Every file of a run folder, the episodes' wall times blanked."""
+    out = {}
+    for f in sorted(folder.rglob("*")):
+        if not f.is_file() or f.name == ".lock":
+            continue
+        data = f.read_bytes()
+        if f.name.startswith("episodes.csv"):
+            text = (gzip.decompress(data) if f.suffix == ".gz" else data).decode()
+            rows = list(csv.reader(text.splitlines()))
+            if rows and "wall_time_s" in rows[0]:
+                k = rows[0].index("wall_time_s")
+                for row in rows[1:]:
+                    row[k] = ""
+            data = "\n".join(",".join(r) for r in rows).encode()
+        out[str(f.relative_to(folder))] = data
+    return out
+
+
+def measure_training(world: str, learner: str, fleet: str, method: str, episodes: int,
+                     loop: str = "python") -> dict:
+    """One run's episodes timed whole (wall and process CPU) and in the physics steps, by the
+    ``loop`` given; ``records``: the run's files (:func:`_records`)."""
     wall, cpu = [0.0], [0.0]
     orig = train.run_episode
 
@@ -114,71 +196,120 @@ def measure_training(world: str, learner: str, fleet: str, method: str, episodes
             wall[0] += time.perf_counter() - t
             cpu[0] += time.process_time() - c
 
-    with tempfile.TemporaryDirectory() as tmp, StepTimer() as steps:
-        train.run_episode = run_episode
-        try:
-            train.run(train.TrainConfig(world=world, fleet=fleet, learner=learner, method=method,
-                                        episodes=episodes, seed=0, out=str(Path(tmp) / "run"),
-                                        progress=False))
-        finally:
-            train.run_episode = orig
+    timer = np.zeros(2)
+    compiled.CompiledLoop.step_timer = timer if loop == "compiled" else None
+    try:
+        with tempfile.TemporaryDirectory() as tmp, StepTimer() as steps, control_loop(loop):
+            train.run_episode = run_episode
+            try:
+                train.run(train.TrainConfig(world=world, fleet=fleet, learner=learner,
+                                            method=method, episodes=episodes, seed=0,
+                                            out=str(Path(tmp) / "run"), progress=False))
+            finally:
+                train.run_episode = orig
+            records = _records(Path(tmp) / "run")
+    finally:
+        compiled.CompiledLoop.step_timer = None
     over_wall, over_cpu = StepTimer.overhead_s()
-    episode_s = wall[0] - over_wall * steps.calls
-    episode_cpu_s = cpu[0] - over_cpu * steps.calls
+    kernel_cpu_s, kernel_steps = float(timer[0]), int(timer[1])
+    over_kernel = compiled_clock_overhead_s() if kernel_steps else 0.0
+    # Wall time is not read inside the compiled loop: its steps' wall time is taken as their
+    # CPU time (the thread runs them; other jobs' share shows in the wall ratio of the rest).
+    step_s = steps.seconds + kernel_cpu_s
+    step_cpu_s = steps.cpu_seconds + kernel_cpu_s
+    calls = steps.calls + kernel_steps
+    episode_s = wall[0] - over_wall * steps.calls - over_kernel * kernel_steps
+    episode_cpu_s = cpu[0] - over_cpu * steps.calls - over_kernel * kernel_steps
     return {"map": world, "method": method, "learner": learner, "episodes": episodes,
-            "episode_s": episode_s, "episode_cpu_s": episode_cpu_s, "step_s": steps.seconds,
-            "step_cpu_s": steps.cpu_seconds, "steps": steps.calls,
-            "timer_us": [1e6 * over_wall, 1e6 * over_cpu],
-            "ratio": episode_s / steps.seconds, "ratio_cpu": episode_cpu_s / steps.cpu_seconds,
-            "us_per_step_outside": 1e6 * (episode_cpu_s - steps.cpu_seconds) / steps.calls}
+            "loop": loop, "episode_s": episode_s, "episode_cpu_s": episode_cpu_s,
+            "step_s": step_s, "step_cpu_s": step_cpu_s, "steps": calls,
+            "compiled_steps": kernel_steps,
+            "timer_us": [1e6 * over_wall, 1e6 * over_cpu, 1e6 * over_kernel],
+            "ratio": episode_s / step_s, "ratio_cpu": episode_cpu_s / step_cpu_s,
+            "us_per_step_outside": 1e6 * (episode_cpu_s - step_cpu_s) / calls,
+            "records": records}
 
 
 def measure_rollout(reps: int) -> dict:
-    """speed.py's Map B patrol against raw stepping of the same plant and steps, alternating."""
+    """speed.py's Map B patrol, by the Python loop and by the compiled one, against raw
+    stepping of the same plant and steps: the three in turn ``reps`` times."""
     cfg = speed.SpeedConfig(repetitions=reps, cpu=None, profile=False)
     plant = load_plant(cfg.world, cfg.fleet, progress=False)
-    _, _, report = speed.time_rollout(plant, cfg)  # warm-up
-    steps = report["physics_steps"]
-    raw, raw_cpu, roll, roll_cpu = [], [], [], []
+    reports = {}
+    for loop in LOOPS:  # warm-up (and the compiled loop's code loaded)
+        with control_loop(loop):
+            reports[loop] = speed.time_rollout(plant, cfg)[2]
+    steps = reports["python"]["physics_steps"]
+    same = _without_wall(reports["python"]) == _without_wall(reports["compiled"])
+    times = {k: ([], []) for k in ("raw", *LOOPS)}
     for _ in range(reps):
         w, c = speed.time_raw_stepping(plant, cfg, steps)
-        raw.append(w)
-        raw_cpu.append(c)
-        w, c, _ = speed.time_rollout(plant, cfg)
-        roll.append(w)
-        roll_cpu.append(c)
+        times["raw"][0].append(w)
+        times["raw"][1].append(c)
+        for loop in LOOPS:
+            with control_loop(loop):
+                w, c, _ = speed.time_rollout(plant, cfg)
+            times[loop][0].append(w)
+            times[loop][1].append(c)
     med = statistics.median
-    return {"steps": steps, "sim_time_s": report["sim_time_s"], "raw_s": raw,
-            "raw_cpu_s": raw_cpu, "rollout_s": roll, "rollout_cpu_s": roll_cpu,
-            "ratio": med(roll) / med(raw), "ratio_cpu": med(roll_cpu) / med(raw_cpu),
-            "ratio_pairs": sorted(r / b for r, b in zip(roll, raw, strict=True))}
+    out = {"steps": steps, "sim_time_s": reports["python"]["sim_time_s"], "same_report": same,
+           "raw_s": times["raw"][0], "raw_cpu_s": times["raw"][1]}
+    for loop in LOOPS:
+        wall, cpu = times[loop]
+        out[loop] = {"rollout_s": wall, "rollout_cpu_s": cpu,
+                     "ratio": med(wall) / med(times["raw"][0]),
+                     "ratio_cpu": med(cpu) / med(times["raw"][1]),
+                     "ratio_pairs": sorted(r / b for r, b in zip(wall, times["raw"][0],
+                                                                 strict=True))}
+    return out
+
+
+def _without_wall(report: dict) -> dict:
+    return {k: v for k, v in report.items() if k != "wall_time_s"}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=10, help="episodes per group (default 10)")
-    ap.add_argument("--reps", type=int, default=5, help="rollout/raw pairs (default 5)")
+    ap.add_argument("--reps", type=int, default=5, help="rollout/raw turns (default 5)")
+    ap.add_argument("--turns", type=int, default=1,
+                    help="training runs per group and loop, the loops in turn (default 1)")
     ap.add_argument("--maps", default=",".join(PAPER_GRID), help="maps (default: the grid's)")
     ap.add_argument("--methods", default=",".join(METHODS), help="methods (default: all three)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/training_floor"),
                     help="output stem (.md and .json); '' writes nothing")
     ap.add_argument("--cpu", type=int, default=0, help="pin to this core (-1: leave it)")
     args = ap.parse_args(argv)
+    if args.episodes < 1 or args.turns < 1 or args.reps < 0:
+        ap.error("--episodes and --turns must be at least 1, --reps at least 0")
     pinned = speed.pin_to_cpu(None if args.cpu < 0 else args.cpu)
     load0 = os.getloadavg()
-    rows = []
+    groups = []
     for world in args.maps.split(","):
         learners, fleet = PAPER_GRID[world]
         for method in args.methods.split(","):
-            row = measure_training(world, learners[0], fleet, method, args.episodes)
-            rows.append(row)
-            print(f"{world} {method:12} {row['ratio_cpu']:.2f} x its stepSimulation CPU time "
-                  f"({row['episode_cpu_s']:.1f} CPU s)", file=sys.stderr)
+            runs = {loop: [] for loop in LOOPS}
+            same = True
+            for _ in range(args.turns):
+                got = {loop: measure_training(world, learners[0], fleet, method,
+                                              args.episodes, loop) for loop in LOOPS}
+                same &= got["python"].pop("records") == got["compiled"].pop("records")
+                for loop in LOOPS:
+                    runs[loop].append(got[loop])
+            med = statistics.median
+            group = {"map": world, "method": method, "learner": learners[0],
+                     "same_records": same, "runs": runs,
+                     **{f"ratio_cpu_{loop}": med(x["ratio_cpu"] for x in runs[loop])
+                        for loop in LOOPS}}
+            groups.append(group)
+            print(f"{world} {method:12} by CPU time x its physics: Python loop "
+                  f"{group['ratio_cpu_python']:.2f}, compiled {group['ratio_cpu_compiled']:.2f}"
+                  f"; records {'the same' if same else 'DIFFER'}", file=sys.stderr)
     rollout = measure_rollout(args.reps) if args.reps > 0 else None
     result = {
-        "rows": rows, "rollout": rollout, "episodes": args.episodes, "reps": args.reps,
-        "cpu_model": cpu_model(), "cores": os.cpu_count(), "pinned": pinned,
-        "python": platform.python_version(), "code": speed.code_state(),
+        "groups": groups, "rollout": rollout, "episodes": args.episodes, "reps": args.reps,
+        "turns": args.turns, "cpu_model": cpu_model(), "cores": os.cpu_count(),
+        "pinned": pinned, "python": platform.python_version(), "code": speed.code_state(),
         "load": [load0, os.getloadavg()],
     }
     text = report(result)
@@ -186,56 +317,68 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.out + ".json").write_text(json.dumps(result, indent=1) + "\n")
         Path(args.out + ".md").write_text(text)
     print(text)
-    return 0
+    same = all(g["same_records"] for g in groups) and (rollout is None or rollout["same_report"])
+    return 0 if same else 1
 
 
 def report(r: dict) -> str:
+    med = statistics.median
     lines = [
         "# Training and a rollout against their physics floor",
         "",
-        f"`python benchmarks/training_floor.py --episodes {r['episodes']} --reps {r['reps']}`; "
-        f"{r['cpu_model']}, {r['cores']} cores, {r['pinned']}, Python {r['python']}; load "
-        f"average {', '.join(f'{x:.2f}' for x in r['load'][0])} at the start, "
-        f"{', '.join(f'{x:.2f}' for x in r['load'][1])} at the end; commit "
+        f"`python benchmarks/training_floor.py --episodes {r['episodes']} --reps {r['reps']} "
+        f"--turns {r['turns']}`; {r['cpu_model']}, {r['cores']} cores, {r['pinned']}, Python "
+        f"{r['python']}; load average {', '.join(f'{x:.2f}' for x in r['load'][0])} at the "
+        f"start, {', '.join(f'{x:.2f}' for x in r['load'][1])} at the end; commit "
         f"{r['code']['commit']}{' (modified)' if r['code']['modified_since_commit'] else ''}.",
         "",
-        f"Training: per (map, method) group one run (the map's first learner, seed 0, noise on, "
-        f"{r['episodes']} episodes); the episodes' time over the time spent in "
-        f"`stepSimulation`, timed call by call in the same run, by wall time and by CPU time (the "
-        f"one other jobs on the machine move least; target <= {TARGET_TRAINING}). The timer's "
-        "own cost per call (measured around a call that does nothing) is taken out of the "
-        "episodes' times.",
+        f"Training: per (map, method) group, runs of the map's first learner (seed 0, noise on, "
+        f"{r['episodes']} episodes) by the Python control loop and by the compiled one "
+        f"(amarl_sim/sim/compiled.py) in turn, {r['turns']} of each; the episodes' CPU time "
+        "over the CPU time of their physics steps (`stepSimulation` timed call by call where "
+        "the Python makes it, each step of the compiled loop by the thread's CPU clock; each "
+        "timer's own cost per step, measured around nothing, taken out of the episodes' time), "
+        f"medians over the turns; target <= {TARGET_TRAINING}. *Records*: every file of the "
+        "two loops' run folders the same, the episodes' wall times aside.",
         "",
-        "| map | method | learner | episodes: wall s | CPU s | stepSimulation: wall s | CPU s | "
-        "steps | episodes / stepSimulation, wall | by CPU time | CPU us per step outside it |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| map | method | learner | physics steps | steps by the compiled loop | Python loop: "
+        "episodes / physics | **compiled** | CPU us per step outside the physics, Python | "
+        "compiled | records |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for x in r["rows"]:
+    for g in r["groups"]:
+        py, co = g["runs"]["python"], g["runs"]["compiled"]
         lines.append(
-            f"| {x['map']} | {x['method']} | {x['learner']} | {x['episode_s']:.2f} | "
-            f"{x['episode_cpu_s']:.2f} | {x['step_s']:.2f} | {x['step_cpu_s']:.2f} | "
-            f"{x['steps']:,} | {x['ratio']:.2f} | **{x['ratio_cpu']:.2f}** | "
-            f"{x['us_per_step_outside']:.1f} |"
+            f"| {g['map']} | {g['method']} | {g['learner']} | {py[0]['steps']:,} | "
+            f"{co[0]['compiled_steps'] / co[0]['steps']:.0%} | {g['ratio_cpu_python']:.2f} | "
+            f"**{g['ratio_cpu_compiled']:.2f}** | "
+            f"{med(x['us_per_step_outside'] for x in py):.1f} | "
+            f"{med(x['us_per_step_outside'] for x in co):.1f} | "
+            f"{'the same' if g['same_records'] else '**differ**'} |"
         )
     ro = r["rollout"]
     if ro is not None:
-        med = statistics.median
-        pairs = ro["ratio_pairs"]
         lines += [
             "",
             f"Rollout: benchmarks/speed.py's Map B patrol (3 robots, {ro['sim_time_s']:.1f} s "
-            f"simulated, {ro['steps']:,} physics steps, set-up included) against bare "
-            f"`stepSimulation` of the same plant for as many steps, robots turning; "
-            f"{r['reps']} alternating pairs, medians (target <= {TARGET_ROLLOUT}).",
+            f"simulated, {ro['steps']:,} physics steps, set-up included) by each loop, against "
+            f"bare `stepSimulation` of the same plant for as many steps, robots turning; the "
+            f"three in turn {r['reps']} times, medians (target <= {TARGET_ROLLOUT}). The two "
+            f"loops' reports: {'the same' if ro['same_report'] else '**they differ**'} "
+            "(wall time aside).",
             "",
-            "| figure | value |",
-            "|---|---|",
-            f"| rollout, median wall s | {med(ro['rollout_s']):.3f} |",
-            f"| raw stepping, median wall s | {med(ro['raw_s']):.3f} |",
-            f"| **rollout / raw stepping**, wall | **{ro['ratio']:.2f}** "
-            f"(pair by pair {pairs[0]:.2f}-{pairs[-1]:.2f}) |",
-            f"| rollout / raw stepping, process CPU time | {ro['ratio_cpu']:.2f} |",
+            "| loop | rollout, median wall s | / raw stepping, wall | pair by pair | "
+            "by process CPU time |",
+            "|---|---|---|---|---|",
         ]
+        for loop in LOOPS:
+            x = ro[loop]
+            pairs = x["ratio_pairs"]
+            lines.append(
+                f"| {loop} | {med(x['rollout_s']):.3f} | **{x['ratio']:.2f}** | "
+                f"{pairs[0]:.2f}-{pairs[-1]:.2f} | {x['ratio_cpu']:.2f} |"
+            )
+        lines.append(f"| raw stepping | {med(ro['raw_s']):.3f} | 1 | | 1 |")
     lines.append("")
     return "\n".join(lines)
 

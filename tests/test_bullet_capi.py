@@ -1,4 +1,4 @@
-"""benchmarks/bullet_capi.py: Bullet's C API called from numba on a pybullet client drives the
+"""amarl_sim/sim/bullet.py: Bullet's C API called from numba on a pybullet client drives the
 plant float for float as pybullet's own calls do, reads what pybullet reads, and a handle is
 refused where it is not the client's; the levers of benchmarks/compiled_step.py and
 compiled_reads.py leave a rollout as the plain loop makes it.
@@ -22,11 +22,11 @@ pytest.importorskip("numba")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-import bullet_capi as capi  # noqa: E402
 import compiled_floor  # noqa: E402
 import speed  # noqa: E402
 
 from amarl_sim.plant import load_plant  # noqa: E402
+from amarl_sim.sim import bullet as capi  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +117,7 @@ def test_the_compiled_step_loop_and_reads_leave_a_rollout_as_the_plain_ones(plan
 
     def rollout():
         return run_routes(plant.world, plant.fleet, plant.option_paths, routes, noise=True,
-                          seed=3)
+                          seed=3, compiled=False)  # the levers patch the Python loop
 
     want = rollout()
     plain_step = physics.PlantSim.step

@@ -37,6 +37,8 @@ from amarl_sim.sim.traffic import TrafficRules
 from amarl_sim.world import DEPOT
 
 ROUTES = {"robot_0": ["p1", "p8", "depot"], "robot_1": ["p3", "depot"], "robot_2": ["p4", "depot"]}
+#: Map C's patrol points are p1-p4.
+ROUTES_C = {"robot_0": ["p1", "p3", "depot"], "robot_1": ["p2", "p4", "depot"]}
 
 
 def _plain_poses(self: PlantSim) -> dict:
@@ -276,11 +278,14 @@ def _plain_tick(self: MissionSim) -> list:
     return ended
 
 
-def _trace(plant, seed: int, max_ticks: int = 900, sim: PlantSim | None = None) -> list:
+def _trace(plant, seed: int, max_ticks: int = 900, sim: PlantSim | None = None,
+           compiled: bool = False, stats: dict | None = None) -> list:
     """Every robot's full-precision state after each control tick of a short noisy rollout
-    (in ``sim``, reset first, where one is given)."""
-    ms = MissionSim(plant.world, plant.fleet, plant.option_paths, seed=seed, sim=sim)
-    queues = {rid: list(stops) for rid, stops in ROUTES.items()}
+    (in ``sim``, reset first, where one is given), by the Python loop or the compiled one."""
+    ms = MissionSim(plant.world, plant.fleet, plant.option_paths, seed=seed, sim=sim,
+                    compiled=compiled)
+    routes = ROUTES_C if plant.world.name == "C" else ROUTES
+    queues = {rid: list(routes.get(rid, ())) for rid in ms.robots}
     out = []
     try:
         for _ in range(max_ticks):
@@ -296,6 +301,8 @@ def _trace(plant, seed: int, max_ticks: int = 900, sim: PlantSim | None = None) 
             ))
         # The robots' reports as the records write them (key order included).
         out.append([json.dumps(ms.robot_report(rid)) for rid in ms.robots])
+        if stats is not None and ms.compiled is not None:
+            stats.update(ticks=ms.compiled.ticks, stops=dict(ms.compiled.stops))
     finally:
         ms.close()
     return out
@@ -533,3 +540,105 @@ def test_env_observations_match_the_plain_ones(plant_b, monkeypatch) -> None:
     bands = {o[1][-2] for step in fast[::2] if isinstance(step, tuple) for o in step[0]}
     assert len(bands) > 1  # the batteries crossed a band on the way
     assert fast == plain
+
+
+# -- the compiled loop (amarl_sim/sim/compiled.py) against the Python loop ----------------------
+
+compiled_mod = pytest.importorskip("amarl_sim.sim.compiled")
+needs_numba = pytest.mark.skipif(compiled_mod.UNAVAILABLE is not None,
+                                 reason=str(compiled_mod.UNAVAILABLE))
+
+
+@needs_numba
+def test_pyhypot_is_cpythons_hypot() -> None:
+    """Random pairs over many scales and ratios, signed zeros, subnormals, infinities and
+    NaN: the compiled hypot gives CPython's float (libm's hypot does not, in about 0.6 %)."""
+    rng = np.random.default_rng(7)
+    xs, ys = [], []
+    for scale in (1e-300, 1e-6, 0.01, 1.0, 3.0, 100.0, 1e200):
+        x = rng.standard_normal(20_000) * scale
+        xs += x.tolist()
+        ys += (x * rng.choice([1e-12, 1e-3, 0.5, 1.0, 7.0, 1e9], x.size)).tolist()
+    special = [0.0, -0.0, 5e-324, -1e-310, 1.0, math.inf, -math.inf, math.nan, 1e308]
+    xs += [a for a in special for _ in special]
+    ys += [b for _ in special for b in special]
+    got = [compiled_mod.pyhypot(x, y) for x, y in zip(xs, ys, strict=True)]
+    want = [math.hypot(x, y) for x, y in zip(xs, ys, strict=True)]
+    assert [g for g in got if g == g] == [w for w in want if w == w]
+    assert [g != g for g in got] == [w != w for w in want]
+
+
+@needs_numba
+@pytest.mark.parametrize("which, seed", [("c", 0), ("c", 5), ("b", 4), ("b", 9)])
+def test_the_compiled_loop_makes_the_python_loops_ticks(which: str, seed: int, request) -> None:
+    """Tick by tick at full precision: every robot's state, the options ended and the reports
+    of a noisy rollout, the compiled loop making most of the ticks."""
+    plant = request.getfixturevalue(f"plant_{which}")
+    stats: dict = {}
+    fast = _trace(plant, seed, compiled=True, stats=stats)
+    assert stats["ticks"] > 0.5 * len(fast), stats
+    plain = _trace(plant, seed)
+    assert len(fast) == len(plain)
+    for k, (a, b) in enumerate(zip(fast, plain, strict=True)):
+        assert a == b, f"tick {k}: the compiled loop and the Python one part"
+
+
+@needs_numba
+def test_whole_missions_compiled_report_as_the_python_loop(plant_b) -> None:
+    """run_routes to the end (the compiled loop runs many ticks a call): the same report."""
+    routes = {"robot_0": ["p1", "p2", "depot", "p3"], "robot_1": ["p3", "depot", "p4"],
+              "robot_2": ["p4", "depot"]}
+    for seed in (0, 2):
+        got = mission_mod.run_routes(plant_b.world, plant_b.fleet, plant_b.option_paths,
+                                     routes, seed=seed, compiled=True)
+        want = mission_mod.run_routes(plant_b.world, plant_b.fleet, plant_b.option_paths,
+                                      routes, seed=seed, compiled=False)
+        got.pop("wall_time_s"), want.pop("wall_time_s")
+        assert got == want
+
+
+@needs_numba
+def test_kept_bodies_step_alike_compiled(plant_b) -> None:
+    """Episodes in one kept plant, the compiled loop against the Python one."""
+    runs = [(2, 900), (4, 300), (7, 600)]
+    got, want = [], []
+    for compiled, out in ((True, got), (False, want)):
+        with PlantSim(plant_b.world, visual_shapes=False) as sim:
+            for seed, ticks in runs:
+                out.append(_trace(plant_b, seed, ticks, sim=sim, compiled=compiled))
+    assert got == want
+
+
+@needs_numba
+def test_env_episodes_compiled_and_plain_alike(plant_b, monkeypatch) -> None:
+    """The env's episodes (compiled by default) against the Python loop asked for by the
+    environment variable."""
+    fast = _env_trace(plant_b, 5, 60)
+    monkeypatch.setenv(compiled_mod.PLAIN_LOOP_ENV, "1")
+    env = env_mod.PatrolEnv(plant_b)
+    try:
+        env.reset(seed=0)
+        assert env.ms.compiled is None
+    finally:
+        env.close()
+    assert _env_trace(plant_b, 5, 60) == fast
+
+
+@needs_numba
+def test_a_client_out_of_reach_leaves_the_ticks_to_python(plant_c, monkeypatch) -> None:
+    """Where the C API's handle cannot be found, a mission runs its Python loop (the same
+    ticks) and says why; one that asked for the compiled loop gets the error."""
+    def refuse(client: int, body: int) -> int:
+        raise RuntimeError("no handle for this client")
+
+    monkeypatch.setattr(compiled_mod.bullet, "client_handle", refuse)
+    stats: dict = {}
+    assert _trace(plant_c, 1, 300, compiled=None, stats=stats) == _trace(plant_c, 1, 300)
+    assert stats["ticks"] == 0
+    ms = MissionSim(plant_c.world, plant_c.fleet, plant_c.option_paths, compiled=True)
+    try:
+        ms.start_option("robot_0", "p1")
+        with pytest.raises(RuntimeError, match="no handle"):
+            ms.run_until_decision()
+    finally:
+        ms.close()

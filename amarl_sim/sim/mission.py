@@ -104,6 +104,10 @@ class MissionSim:
         stop_at_limits: an empty battery or the damage dose ends a robot's mission (the plant
             as it is). ``False`` for calibration only: neither changes how a robot drives, so
             its options cost the same, and the calibration can drive a robot further.
+        compiled: run the plain control ticks compiled (:mod:`amarl_sim.sim.compiled`: the
+            same floats, several times faster). ``None``: where numba is installed and the
+            environment does not set ``AMARL_PLAIN_LOOP``; ``True``: or a RuntimeError saying
+            why not; ``False``: the Python loop only.
     """
 
     def __init__(
@@ -119,6 +123,7 @@ class MissionSim:
         start_locations: dict[str, str] | None = None,
         sim: PlantSim | None = None,
         stop_at_limits: bool = True,
+        compiled: bool | None = None,
     ) -> None:
         self.stop_at_limits = stop_at_limits
         self.world = world
@@ -170,6 +175,19 @@ class MissionSim:
         )
         self.rules.observe({rid: r.last_xy for rid, r in self.robots.items()})
         self._switch_dock_collisions()
+        #: The compiled loop of the plain ticks (None: the Python loop makes every tick).
+        self.compiled = self._compiled_loop(compiled)
+
+    def _compiled_loop(self, wanted: bool | None):
+        if wanted is False:
+            return None
+        from amarl_sim.sim import compiled as compiled_mod  # numba loads on first use
+
+        if wanted is None and (compiled_mod.UNAVAILABLE or compiled_mod.plain_loop_asked()):
+            return None
+        if compiled_mod.UNAVAILABLE:
+            raise RuntimeError(f"compiled=True: {compiled_mod.UNAVAILABLE}")
+        return compiled_mod.CompiledLoop(self, strict=bool(wanted))
 
     @property
     def contacts(self) -> int:
@@ -364,6 +382,8 @@ class MissionSim:
                 return ended  # no robot is busy
             if self.time_s >= limit:
                 return ended
+            if self.compiled is not None and self.compiled.run(limit):
+                continue  # plain ticks ran compiled, up to one that is not (or the limit)
             ended = self._control_tick()
             sim.step(every)
             self.time_s += dt

@@ -12,12 +12,11 @@ makes a probe client ``k``; the one slot that changed is slot ``k`` of the table
 then checked against pybullet itself (a body's pose read both ways must be the same floats) and
 refused with a clear error where it is not.
 
-This is a measuring instrument for ``benchmarks/compiled_floor.py`` (issue 30: what a control
-loop compiled against Bullet's C API would still cost), not a part of the package: it reads a
-private table of one pybullet build (3.2.7, the pinned one) and needs numba, which the package
-does not depend on.
-
-    pip install numba   # 0.68 installs here as a wheel; no system compiler needed
+It reads a private table of one pybullet build (3.2.7, the one pyproject.toml pins) and needs
+numba (a wheel; no system compiler), so it is imported only where both are there: without
+them the compiled control loop (:mod:`amarl_sim.sim.compiled`) is not used, and the plain one
+makes the same records. ``benchmarks/compiled_floor.py`` measures
+what the calls cost this way (issue 30).
 """
 
 from __future__ import annotations
@@ -25,18 +24,13 @@ from __future__ import annotations
 import ctypes
 from importlib import metadata
 
+import llvmlite.binding as llvm
 import numpy as np
-import pybullet as p
+from numba import carray, njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
-try:
-    import llvmlite.binding as llvm
-    from numba import carray, njit, types
-    from numba.core import cgutils
-    from numba.extending import intrinsic
-except ImportError as exc:  # pragma: no cover - a benchmark's optional dependency
-    raise SystemExit(
-        "benchmarks/bullet_capi.py needs numba: pip install numba (a wheel; no compiler needed)"
-    ) from exc
+from amarl_sim.sim.physics import p  # pybullet, imported once, its banner silenced
 
 #: The pybullet build whose client table :func:`client_handle` knows how to find.
 PYBULLET_VERSION = "3.2.7"
@@ -73,6 +67,11 @@ actual_state = _extern("b3GetStatusActualState", _I, _H, _H, _H, _H, _H, _H, _H,
 # (client, status, jointIndex, b3JointSensorState*): position, velocity, 6 reaction terms and
 # the motor torque, 9 doubles.
 joint_state = _extern("b3GetJointState", _I, _H, _H, _I, _H)
+
+# (clock id, timespec*): libc's clock, for a benchmark that times the steps a compiled loop
+# makes (CLOCK_THREAD_CPUTIME_ID: this thread's CPU time, which other jobs move least).
+clock_gettime = _extern("clock_gettime", _I, _I, _H)
+THREAD_CPU_CLOCK = 3
 
 VELOCITY, TORQUE = p.VELOCITY_CONTROL, p.TORQUE_CONTROL
 #: The velocity gain pybullet's setJointMotorControlArray passes by default.
@@ -134,7 +133,7 @@ def _find_table() -> int:
         p.disconnect(probe)
     if len(new) != 1:
         raise RuntimeError(
-            f"bullet_capi: pybullet's client table not found ({len(new)} candidate slots; "
+            f"amarl_sim.sim.bullet: pybullet's client table not found ({len(new)} candidate slots; "
             f"pybullet {metadata.version('pybullet')}, this probe knows {PYBULLET_VERSION})"
         )
     return new[0] - 8 * probe
@@ -147,7 +146,7 @@ def client_handle(client: int, body: int) -> int:
     if _table is None:  # once per process: the version read is slow (about a millisecond)
         if metadata.version("pybullet") != PYBULLET_VERSION:
             raise RuntimeError(
-                f"bullet_capi: pybullet {metadata.version('pybullet')} installed; its client "
+                f"amarl_sim.sim.bullet: pybullet {metadata.version('pybullet')} installed; its client "
                 f"table is known for {PYBULLET_VERSION} only (pyproject.toml pins it)"
             )
         _table = _find_table()
@@ -157,7 +156,7 @@ def client_handle(client: int, body: int) -> int:
     pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=client)
     if tuple(pose) != tuple(pos) + tuple(orn):
         raise RuntimeError(
-            f"bullet_capi: the handle found for client {client} reads body {body} at "
+            f"amarl_sim.sim.bullet: the handle found for client {client} reads body {body} at "
             f"{tuple(pose)}, pybullet at {pos + orn}: not the same client"
         )
     return handle
@@ -198,6 +197,54 @@ def _torque_command(handle, body, dofs, torques):
     set_torque(command, dofs[0], torques[0])
     set_torque(command, dofs[1], torques[1])
     submit(handle, command)
+
+
+@njit(cache=True)
+def velocity_command(handle, body, dof_left, dof_right, left, right, force):
+    """A robot's wheels' velocity motors at ``left`` and ``right`` (rad/s), each at ``force``
+    (N m), as pybullet's ``setJointMotorControlArray`` sets them in velocity control (its
+    default velocity gain :data:`KD`)."""
+    command = joint_control(handle, body, VELOCITY)
+    set_velocity(command, dof_left, left)
+    set_kd(command, dof_left, KD)
+    set_max_force(command, dof_left, force)
+    set_velocity(command, dof_right, right)
+    set_kd(command, dof_right, KD)
+    set_max_force(command, dof_right, force)
+    submit(handle, command)
+
+
+@njit(cache=True)
+def torque_command(handle, body, dof_left, dof_right, left, right):
+    """Torques ``left`` and ``right`` (N m) on a robot's wheels, as pybullet's
+    ``setJointMotorControlArray`` sets them in torque control."""
+    command = joint_control(handle, body, TORQUE)
+    set_torque(command, dof_left, left)
+    set_torque(command, dof_right, right)
+    submit(handle, command)
+
+
+@njit(cache=True)
+def step(handle):
+    """One physics step; returns its status type."""
+    return status_type(submit(handle, step_command(handle)))
+
+
+@njit(cache=True)
+def thread_cpu_s(timespec):
+    """This thread's CPU time (s); ``timespec``: two int64 of scratch."""
+    clock_gettime(THREAD_CPU_CLOCK, timespec.ctypes.data)
+    return timespec[0] + 1e-9 * timespec[1]
+
+
+@njit(cache=True)
+def read_state(handle, body, joint_left, joint_right, slot, out):
+    """A robot's base pose and its wheels' joint states from one state request, into ``out``
+    (:data:`STATE_DOUBLES`): x, y, z, qx, qy, qz, qw, then each wheel's position, velocity,
+    six reaction terms and motor torque. ``slot``: one uint64 of scratch."""
+    status = _request_pose(handle, body, slot, out)
+    joint_state(handle, status, joint_left, out[7:].ctypes.data)
+    joint_state(handle, status, joint_right, out[7 + JOINT_STATE_DOUBLES:].ctypes.data)
 
 
 @njit(cache=True)
