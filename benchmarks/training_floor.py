@@ -283,6 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1 or args.turns < 1 or args.reps < 0:
         ap.error("--episodes and --turns must be at least 1, --reps at least 0")
     pinned = speed.pin_to_cpu(None if args.cpu < 0 else args.cpu)
+    compiled.warm_up()  # its code loaded (or compiled) before anything is timed
     load0 = os.getloadavg()
     groups = []
     for world in args.maps.split(","):

@@ -198,6 +198,14 @@ class NormalBuffer:
         self._i += 1
         return value
 
+    def top_up(self, least: int) -> None:
+        """Draw the next block now where fewer than ``least`` numbers are left (after the
+        ones left): the numbers to come are the same, drawn earlier (the compiled loop,
+        amarl_sim/sim/compiled.py, reads the block but cannot draw)."""
+        if len(self._values) - self._i < least:
+            self._values = self._values[self._i:] + self._rng.standard_normal(self._block).tolist()
+            self._i = 0
+
     def next2(self) -> tuple[float, float]:
         """The next two numbers, as two calls of :meth:`next` return them."""
         i, values = self._i, self._values

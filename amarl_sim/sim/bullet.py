@@ -104,14 +104,21 @@ def _client_slots(vtable: int) -> dict[int, int]:
             nxt = maps[i + 1] if i + 1 < len(maps) else None
             if nxt and nxt[3] == "" and nxt[0] == hi and nxt[2].startswith("rw"):
                 segments.append((nxt[0], nxt[1]))  # the module's .bss
+    # The writable ranges sorted, to test every word at once (a word is a candidate where it
+    # points at least 8 bytes inside one of them).
+    writable.sort()
+    los = np.array([lo for lo, _ in writable], dtype=np.uint64)
+    his = np.array([hi for _, hi in writable], dtype=np.uint64)
     found = {}
     for lo, hi in segments:
         words = np.frombuffer((ctypes.c_uint64 * ((hi - lo) // 8)).from_address(lo),
                               dtype=np.uint64)
-        for i in np.nonzero((words > 4096) & (words % 8 == 0))[0]:
+        k = np.searchsorted(los, words, side="right").astype(np.int64) - 1
+        inside = (k >= 0) & (words % 8 == 0)
+        inside[inside] &= words[inside] + np.uint64(8) < his[k[inside]]
+        for i in np.nonzero(inside)[0]:
             w = int(words[i])
-            if any(a <= w < b - 8 for a, b in writable) and \
-                    ctypes.c_uint64.from_address(w).value == vtable:
+            if ctypes.c_uint64.from_address(w).value == vtable:
                 found[lo + 8 * int(i)] = w
     return found
 
@@ -139,18 +146,24 @@ def _find_table() -> int:
     return new[0] - 8 * probe
 
 
+def client_table() -> int:
+    """The address of pybullet's table of client handles, found once per process (about 50
+    ms); a RuntimeError where this pybullet is not the build it is known for."""
+    global _table
+    if _table is None:  # the version read is slow too (about a millisecond)
+        if metadata.version("pybullet") != PYBULLET_VERSION:
+            raise RuntimeError(
+                f"amarl_sim.sim.bullet: pybullet {metadata.version('pybullet')} installed; its "
+                f"client table is known for {PYBULLET_VERSION} only (pyproject.toml pins it)"
+            )
+        _table = _find_table()
+    return _table
+
+
 def client_handle(client: int, body: int) -> int:
     """The C API handle of pybullet client ``client``, checked on ``body``: its pose read
     through the handle must be the floats pybullet reads."""
-    global _table
-    if _table is None:  # once per process: the version read is slow (about a millisecond)
-        if metadata.version("pybullet") != PYBULLET_VERSION:
-            raise RuntimeError(
-                f"amarl_sim.sim.bullet: pybullet {metadata.version('pybullet')} installed; its client "
-                f"table is known for {PYBULLET_VERSION} only (pyproject.toml pins it)"
-            )
-        _table = _find_table()
-    handle = ctypes.c_uint64.from_address(_table + 8 * client).value
+    handle = ctypes.c_uint64.from_address(client_table() + 8 * client).value
     pose = np.zeros(7)
     read_pose(handle, body, pose)
     pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=client)

@@ -14,17 +14,21 @@ waiting, inspecting and counting:
 - a travelling robot follows its path by pure pursuit (:class:`PurePursuit`'s arithmetic),
   keeps its progress to the target and its stall clock, and the traffic rules find nobody near
   it (outside the dock; leaving the dock it waits for a robot of lower index ahead of it);
+- a robot arriving at a patrol point begins its inspection (the inspection's time drawn from
+  its stream ahead, ``MissionRobot.next_dwell_factor``, the same draw the Python makes);
 - an idle, inspecting or failed robot holds still, its wheels' velocity motors at 0 while they
   turn, and an inspection counts down;
 - then the period's rolling-resistance torques and physics steps, as :meth:`PlantSim.step`.
 
-Anything else stops the loop before the tick, with nothing of it done: an option's end (an
-arrival, an inspection done, an empty battery, the damage dose, the option time limit), a
-brake applied or released, a robot near another, a right of way to forget, a stall, a robot
-stepping aside or recovering, a noise block used up, the dock's collision switches, a contact
-begun or ended, the jam's token. The compiled tick works on copies of the robots' state and
-commits them, its commands and its steps only when the whole tick was plain, so the mission's
-Python then makes that tick from the state as it was.
+A tick that brakes a robot's wheels or releases them is made too, but for those calls and its
+physics steps: the run stops after it, and the Python makes them (``PlantSim.hold``,
+``set_wheels``, ``step``). Anything else stops the loop before the tick, with nothing of it
+done: an option's end (an inspection done, an arrival at the depot, an empty battery, the
+damage dose, the option time limit), a robot near another, a right of way to forget, a stall,
+a robot stepping aside or recovering, a noise block used up, the dock's collision switches, a
+contact begun or ended, the jam's token. The compiled tick works on copies of the robots'
+state and commits them, its commands and its steps only when the whole tick was plain, so the
+mission's Python then makes that tick from the state as it was.
 
 The arithmetic is the plain loop's, operation for operation: numba gives CPython's floats for
 ``+ - * /``, ``%``, ``atan2``, ``sin``, ``cos`` and ``sqrt``, and :func:`pyhypot` is CPython's
@@ -62,14 +66,15 @@ PLAIN_LOOP_ENV = "AMARL_PLAIN_LOOP"
 # -- the arrays' columns ----------------------------------------------------------------------
 # Robot ints (one row a robot, in the mission's order).
 (PHASE, BODY, J_LEFT, J_RIGHT, D_LEFT, D_RIGHT, BRAKED, PLACED, AT_DEPOT, TO_DEPOT, HAS_CTRL,
- SEG, P0, PN, WZ, WZ_N, LZ, LZ_N, LOC_ON) = range(19)
-N_INTS = 19
+ SEG, P0, PN, WZ, WZ_N, LZ, LZ_N, LOC_ON, ARRIVED) = range(20)
+N_INTS = 20
 # Robot floats.
 (LX, LY, YAW, DIST, DOSE, RATE, DRAWN, CAPACITY, DAMAGE, SHIELD, INSPECT_LEFT, OPT_T, SRX,
  SRY, STALL_T, BEST_LEFT, PROGRESS_T, WAIT_SINCE, V_CMD, WHEEL_NOISE, MAX_SPEED, WHEEL_R,
  WHEEL_SEP, WHEEL_MAX, EFFICIENCY, IDLE_W, INSPECT_W, TX, TY, LOC_A, LOC_B, SD_X, SD_Y, SD_YAW,
- E_X, E_Y, E_YAW, ROLLING, TORQUE_MAX, RECOVER_UNTIL) = range(40)
-N_FLOATS = 40
+ E_X, E_Y, E_YAW, ROLLING, TORQUE_MAX, RECOVER_UNTIL, DWELL, ARRIVE_T, ARRIVE_J,
+ ARRIVE_DOSE) = range(44)
+N_FLOATS = 44
 # Mission constants.
 (DT, OPTION_LIMIT, DEPOT_X, DEPOT_Y, DOCK_R, STALL_S, LOOKAHEAD, ARRIVE_R, SLOW_R, TURN_R,
  MIN_FRACTION, JAM_S, CUT, STOP_AT_LIMITS, TRACKS_PROGRESS, JAM_TOKEN) = range(16)
@@ -80,6 +85,9 @@ PAIR_TOUCH_M, PAIR_APART_M = range(2)
 # Phases.
 IDLE, TRAVEL, INSPECT, FAILED = range(4)
 PHASE_CODE = {Phase.IDLE: IDLE, Phase.TRAVEL: TRAVEL, Phase.INSPECT: INSPECT, Phase.FAILED: FAILED}
+#: The noise draws a robot's blocks hold at least when a run begins (MissionRobot.wheel_z and
+#: its localisation's: 2 and 3 a tick), drawn ahead where fewer are left.
+NOISE_AHEAD = 300
 #: Doubles a robot's state read holds (pose 7, two wheels of 9).
 STATE = 25
 #: Where a wheel's speed and motor torque sit in that read.
@@ -91,12 +99,18 @@ SETTLE_STEPS, STOPPED_RADPS, ROLLING_SMOOTH_RADPS = 30, 0.3, 0.1
 # -- why a run stopped -------------------------------------------------------------------------
 #: The run's codes: it ran its ticks, nobody is busy, the time limit; then the ticks it left to
 #: the mission's Python, by the first reason found.
+#: "brakes": a tick that brakes or releases a robot's wheels, made but for those calls and its
+#: steps, which the Python then makes (PlantSim.hold, set_wheels and step).
 STOPS = (
-    "ticks", "idle", "time limit", "brake", "release", "option end", "near", "right of way",
-    "stall", "noise block", "dock switch", "contact", "jam token", "not plain",
+    "ticks", "idle", "time limit", "brakes", "option end", "near", "right of way", "stall",
+    "noise block", "dock switch", "contact", "jam token", "not plain",
 )
-(RAN, NOBODY_BUSY, TIME_LIMIT, BRAKE, RELEASE, OPTION_END, NEAR, RIGHT_OF_WAY, STALL,
- NOISE_BLOCK, DOCK_SWITCH, CONTACT, JAM, NOT_PLAIN) = range(len(STOPS))
+(RAN, NOBODY_BUSY, TIME_LIMIT, BRAKES, OPTION_END, NEAR, RIGHT_OF_WAY, STALL, NOISE_BLOCK,
+ DOCK_SWITCH, CONTACT, JAM, NOT_PLAIN) = range(len(STOPS))
+#: A robot's command of the tick (``cmd[i, 0]``): none, its wheels' velocity motors at
+#: ``cmd[i, 1:3]``, its brake (PlantSim.hold), its brake released and the motors at
+#: ``cmd[i, 1:3]`` (PlantSim.set_wheels). The last two are the Python's.
+NO_COMMAND, VELOCITY, BRAKE, RELEASE = 0.0, 1.0, 2.0, 3.0
 PLAIN = -1
 
 _DBL_MIN = 2.2250738585072014e-308
@@ -248,15 +262,18 @@ if UNAVAILABLE is None:
 
     @njit(cache=True)
     def _hold(ti, st, i, steps, cmd):
-        """:meth:`PlantSim.hold` where it brakes nothing: ``PLAIN``, or ``BRAKE``."""
+        """:meth:`PlantSim.hold`: nothing where braked, the velocity motors at 0 while the
+        wheels turn, else the brake (the Python's call: the robot braked from here on)."""
         if ti[i, BRAKED]:
             return PLAIN
         wl, wr = abs(st[i, L_SPEED]), abs(st[i, R_SPEED])
         settling = steps - ti[i, PLACED] < SETTLE_STEPS
         if settling or (wl if wl >= wr else wr) > STOPPED_RADPS:
-            cmd[i, 0], cmd[i, 1], cmd[i, 2] = 1.0, 0.0, 0.0
-            return PLAIN
-        return BRAKE
+            cmd[i, 0], cmd[i, 1], cmd[i, 2] = VELOCITY, 0.0, 0.0
+        else:
+            cmd[i, 0] = BRAKE
+            ti[i, BRAKED] = 1
+        return PLAIN
 
     @njit(cache=True)
     def _decide(ti, tf, i, seen, docked, others, row):
@@ -288,7 +305,17 @@ if UNAVAILABLE is None:
         x, y, yaw = seen[i, 0], seen[i, 1], seen[i, 2]
         v, omega, arrived = _pursue(ti, tf, i, x, y, yaw, pts, segs, pf)
         if arrived:
-            return OPTION_END
+            # At a patrol point the inspection begins (its time drawn ahead, DWELL); at the
+            # depot the option ends at once: the Python's.
+            if ti[i, TO_DEPOT] or not tf[i, DWELL] > 0.0:
+                return OPTION_END
+            cmd[i, 0] = RELEASE if ti[i, BRAKED] else VELOCITY
+            cmd[i, 1], cmd[i, 2] = 0.0, 0.0
+            ti[i, BRAKED] = 0
+            tf[i, ARRIVE_T], tf[i, ARRIVE_J], tf[i, ARRIVE_DOSE] = t, tf[i, DRAWN], tf[i, DOSE]
+            ti[i, PHASE], ti[i, ARRIVED] = INSPECT, 1
+            tf[i, INSPECT_LEFT] = tf[i, DWELL]
+            return PLAIN
         if pf[TRACKS_PROGRESS] != 0.0:
             left = pyhypot(tf[i, TX] - x, tf[i, TY] - y)
             if left < tf[i, BEST_LEFT] - 0.5:
@@ -309,8 +336,6 @@ if UNAVAILABLE is None:
             if why != PLAIN:
                 return why
         else:
-            if ti[i, BRAKED]:
-                return RELEASE
             half = omega * tf[i, WHEEL_SEP] / 2.0
             wl = (v - half) / tf[i, WHEEL_R]
             wr = (v + half) / tf[i, WHEEL_R]
@@ -330,7 +355,9 @@ if UNAVAILABLE is None:
                 zr = cut if zr > cut else (-cut if zr < -cut else zr)
                 wl *= 1.0 + noise * zl
                 wr *= 1.0 + noise * zr
-            cmd[i, 0], cmd[i, 1], cmd[i, 2] = 1.0, wl, wr
+            cmd[i, 0] = RELEASE if ti[i, BRAKED] else VELOCITY
+            cmd[i, 1], cmd[i, 2] = wl, wr
+            ti[i, BRAKED] = 0
         # The stall clock.
         if pyhypot(tf[i, LX] - tf[i, SRX], tf[i, LY] - tf[i, SRY]) > 0.1 or action == 1:
             tf[i, SRX], tf[i, SRY], tf[i, STALL_T] = tf[i, LX], tf[i, LY], t
@@ -349,7 +376,7 @@ if UNAVAILABLE is None:
             row_i = st[i]
             bullet.read_state(handle, np.int32(ti[i, BODY]), np.int32(ti[i, J_LEFT]),
                               np.int32(ti[i, J_RIGHT]), slot, row_i)
-            cmd[i, 0] = 0.0
+            cmd[i, 0] = NO_COMMAND
         # TrafficRules.observe: who stands in the dock (true poses), the jam's token.
         for i in range(n):
             docked[i] = pyhypot(st[i, 0] - pf[DEPOT_X], st[i, 1] - pf[DEPOT_Y]) < pf[DOCK_R]
@@ -453,10 +480,12 @@ if UNAVAILABLE is None:
 
     @njit(cache=True)
     def run_ticks(handle, max_ticks, t, limit, steps, every, ri, rf, pf, pts, segs, wz, lz,
-                  terms, others, row, pi, pp, docked_out, timer):
+                  terms, others, row, pi, pp, docked_out, cmd, timer):
         """Plain control ticks, each with its ``every`` physics steps, from time ``t`` and
         step ``steps``, until ``max_ticks`` ran, nobody is busy, ``t`` reaches ``limit`` or
-        the next tick is not plain. Returns (ticks run, time, steps, why it stopped).
+        the next tick is not plain. Returns (ticks run, time, steps, why it stopped); where
+        it stopped for ``BRAKES``, its last tick is made but for the brakes and releases
+        ``cmd`` holds and its physics steps, which are the caller's.
 
         ``timer``: empty, or two floats to which each step's thread CPU time (s) and the
         steps are added (a benchmark's floor: CompiledLoop.step_timer)."""
@@ -465,7 +494,6 @@ if UNAVAILABLE is None:
         st = np.zeros((n, STATE))
         seen = np.zeros((n, 3))
         docked = np.zeros(n, np.bool_)
-        cmd = np.zeros((n, 3))
         slot = np.zeros(1, np.uint64)
         ticks, why = 0, RAN
         dt = pf[DT]
@@ -492,27 +520,34 @@ if UNAVAILABLE is None:
             ri[:] = ti
             rf[:] = tf
             docked_out[:] = docked
+            handover = False
             for i in range(n):
-                if cmd[i, 0] != 0.0:
+                if cmd[i, 0] == VELOCITY:
                     bullet.velocity_command(
                         handle, np.int32(ri[i, BODY]), np.int32(ri[i, D_LEFT]),
                         np.int32(ri[i, D_RIGHT]), cmd[i, 1], cmd[i, 2], rf[i, TORQUE_MAX])
+                elif cmd[i, 0] != NO_COMMAND:
+                    handover = True
+            if handover:
+                ticks += 1
+                why = BRAKES
+                break
             # PlantSim.step: the period's rolling resistance, from the wheel speeds read.
             for i in range(n):
                 if ri[i, BRAKED]:
-                    cmd[i, 0] = 0.0
+                    cmd[i, 0] = NO_COMMAND
                     continue
                 cap = rf[i, ROLLING]
                 k = cap / ROLLING_SMOOTH_RADPS
                 tl, tr = k * st[i, L_SPEED], k * st[i, R_SPEED]
                 tl = tl if tl < cap else cap
                 tr = tr if tr < cap else cap
-                cmd[i, 0] = 1.0
+                cmd[i, 0] = VELOCITY  # here: its rolling-resistance torques
                 cmd[i, 1] = -(tl if tl > -cap else -cap)
                 cmd[i, 2] = -(tr if tr > -cap else -cap)
             for _ in range(every):
                 for i in range(n):
-                    if cmd[i, 0] != 0.0:
+                    if cmd[i, 0] != NO_COMMAND:
                         bullet.torque_command(
                             handle, np.int32(ri[i, BODY]), np.int32(ri[i, D_LEFT]),
                             np.int32(ri[i, D_RIGHT]), cmd[i, 1], cmd[i, 2])
@@ -527,6 +562,27 @@ if UNAVAILABLE is None:
             t += dt
             ticks += 1
         return ticks, t, steps, why
+
+
+_warm: list[bool] = []  # whether this process has loaded the compiled code (warm_up)
+
+
+def warm_up() -> None:
+    """Load the compiled loop's code (numba's cache; compiled where there is none, once per
+    machine, some seconds) and find pybullet's client table, once per process: done by the
+    first :class:`CompiledLoop`, or beforehand by a benchmark that times what comes after."""
+    if _warm or UNAVAILABLE is not None:
+        return
+    run_ticks(0, 1, 0.0, 0.0, 0, 1, np.zeros((0, N_INTS), np.int64), np.zeros((0, N_FLOATS)),
+              np.zeros(N_PARAMS), np.zeros((1, 2)), np.zeros((1, 6)), np.zeros((0, 1)),
+              np.zeros((0, 1)), np.zeros((0, 1, 4)), np.zeros((0, 0, 3)),
+              np.zeros((0, 0), np.int8), np.zeros((0, 4), np.int64), np.zeros((0, 2)),
+              np.zeros(0, np.bool_), np.zeros((0, 3)), np.zeros(0))
+    try:
+        bullet.client_table()
+    except RuntimeError:
+        pass  # said again where a mission asks for a handle
+    _warm.append(True)
 
 
 def plain_loop_asked() -> bool:
@@ -555,6 +611,7 @@ class CompiledLoop:
     def __init__(self, ms, strict: bool = False) -> None:
         if UNAVAILABLE is not None:
             raise RuntimeError(UNAVAILABLE)
+        warm_up()
         self.ms = ms
         self.strict = strict
         #: Why the compiled loop is off for this mission (None: it is on).
@@ -574,6 +631,7 @@ class CompiledLoop:
         self.ri = np.zeros((n, N_INTS), np.int64)
         self.rf = np.zeros((n, N_FLOATS))
         self.docked = np.zeros(n, np.bool_)
+        self.cmd = np.zeros((n, 3))  # the last tick's commands (the column's kinds: VELOCITY..)
         self.wz = np.zeros((n, 1))
         self.lz = np.zeros((n, 1))
         self.pts = np.zeros((1, 2))
@@ -582,6 +640,14 @@ class CompiledLoop:
         ids = list(ms.robots)
         at = {rid: k for k, rid in enumerate(ids)}
         self._ids = ids
+        self._at = at
+        self.row = np.zeros((n, n), np.int8)  # the pairs with a right of way (rows and columns)
+        self._row_set = False
+        self.terms = np.zeros((n, 0, 4))
+        self._static_i: list[list[int]] = []
+        self._static_f: list[list[float]] = []
+        self._terms_of: list = [None] * n
+        self._p0pn = [(0, 0)] * n  # where each robot's path starts in pts, and its points
         self.others = np.zeros((n, n, 3))
         for rid, row in rules._others.items():
             for o, need, close, far in row:
@@ -623,9 +689,10 @@ class CompiledLoop:
             self.disabled = str(exc)
             return 0
         ticks, t, steps, why = run_ticks(
-            self._handle, 1 << 30, ms.time_s, limit, sim.steps, sim.settings.control_every,
+            self._handle, 1 << 30, ms.time_s, float(limit), sim.steps,
+            sim.settings.control_every,
             self.ri, self.rf, self.pf, self.pts, self.segs, self.wz, self.lz, self.terms,
-            self.others, self.row, self.pi, self.pp, self.docked,
+            self.others, self.row, self.pi, self.pp, self.docked, self.cmd,
             self._UNTIMED if self.step_timer is None else self.step_timer,
         )
         self.stops[STOPS[why]] += 1
@@ -637,21 +704,34 @@ class CompiledLoop:
         self.ticks += ticks
         ms.time_s, sim.steps = t, steps
         self._store()
+        if why == BRAKES:  # the last tick's brakes and releases, then its steps
+            for rid, (kind, left, right) in zip(self._ids, self.cmd.tolist(), strict=True):
+                if kind == BRAKE:
+                    sim.hold(rid)
+                elif kind == RELEASE:
+                    sim.set_wheels(rid, left, right)
+            sim.step(sim.settings.control_every)
+            ms.time_s += ms.dt_ctrl
         return ticks
 
     def _plain_state(self) -> bool:
         """What the Python alone handles, checked before the arrays are filled: the plant's
         first step or kept bodies to place, a period begun, a broken drive, the jam's token
-        held, a robot blocked, stepping aside or to rejoin its path."""
+        held, a robot blocked, stepping aside or to rejoin its path; and what would stop the
+        run at its first tick, so that the arrays are not filled in vain: an inspection that
+        ends at this tick."""
         ms, sim = self.ms, self.ms.sim
         rules = ms.rules
         if sim.steps == 0 or sim._to_place or sim.steps % sim.settings.control_every:
             return False
         if ms.broken or rules._token is not None or rules._blocked_by:
             return False
-        travel = Phase.TRAVEL
+        travel, inspect, dt = Phase.TRAVEL, Phase.INSPECT, ms.dt_ctrl
         for r in ms.robots.values():
-            if r.phase == travel and (r.mode != "go" or r.rejoin or r.ctrl is None):
+            phase = r.phase
+            if phase == travel and (r.mode != "go" or r.rejoin or r.ctrl is None):
+                return False
+            if phase == inspect and r.inspect_left_s - dt <= 1e-9:
                 return False
             if r.dose._last_rate is None or type(r.localisation) is not Localisation:
                 return False  # not started, or a runtime scenario's drift
@@ -664,106 +744,138 @@ class CompiledLoop:
         ms, sim = self.ms, self.ms.sim
         from amarl_sim.sim.physics import p
 
-        ri, rf = self.ri, self.rf
-        for i, (rid, r) in enumerate(ms.robots.items()):
+        self._static_i, self._static_f = [], []
+        for rid, r in ms.robots.items():
             rb = sim.robots[rid]
             rtype = ms.fleet.types[r.index]
-            ri[i, BODY] = rb.body
-            ri[i, J_LEFT], ri[i, J_RIGHT] = rb.wheels
-            ri[i, D_LEFT], ri[i, D_RIGHT] = (
+            ri, rf = [0] * N_INTS, [0.0] * N_FLOATS
+            ri[BODY] = rb.body
+            ri[J_LEFT], ri[J_RIGHT] = rb.wheels
+            ri[D_LEFT], ri[D_RIGHT] = (
                 p.getJointInfo(rb.body, j, physicsClientId=sim.client)[4] for j in rb.wheels
             )
             loc = r.localisation
-            ri[i, LOC_ON] = int(loc.active)
-            rf[i, MAX_SPEED] = rtype.max_speed_mps
-            rf[i, WHEEL_R], rf[i, WHEEL_SEP] = rtype.wheel_radius_m, rtype.wheel_separation_m
-            rf[i, WHEEL_MAX] = rtype.max_wheel_speed_radps
-            rf[i, EFFICIENCY] = rtype.motor_efficiency
-            rf[i, IDLE_W], rf[i, INSPECT_W] = rtype.idle_power_w, rtype.inspection_power_w
-            rf[i, LOC_A], rf[i, LOC_B] = loc._a, loc._b
-            rf[i, SD_X], rf[i, SD_Y], rf[i, SD_YAW] = loc._sd
-            rf[i, TORQUE_MAX] = rtype.max_wheel_torque_nm
+            ri[LOC_ON] = int(loc.active)
+            rf[MAX_SPEED] = rtype.max_speed_mps
+            rf[WHEEL_R], rf[WHEEL_SEP] = rtype.wheel_radius_m, rtype.wheel_separation_m
+            rf[WHEEL_MAX] = rtype.max_wheel_speed_radps
+            rf[EFFICIENCY] = rtype.motor_efficiency
+            rf[IDLE_W], rf[INSPECT_W] = rtype.idle_power_w, rtype.inspection_power_w
+            rf[LOC_A], rf[LOC_B] = loc._a, loc._b
+            rf[SD_X], rf[SD_Y], rf[SD_YAW] = loc._sd
+            rf[TORQUE_MAX] = rtype.max_wheel_torque_nm
+            self._static_i.append(ri)
+            self._static_f.append(rf)
         key = (sim.client, id(sim.robots))
         if self._handle_of != key:
             from amarl_sim.sim import bullet as capi
 
-            self._handle = capi.client_handle(sim.client, int(ri[0, BODY]))
+            self._handle = capi.client_handle(sim.client, self._static_i[0][BODY])
             self._handle_of = key
         self._robots_of = (sim.robots, ms.fleet)
         self._paths_of = [None] * len(ms.robots)
         self._blocks_of = [(None, None)] * len(ms.robots)
+        self._terms_of: list = [None] * len(ms.robots)
 
     def _load(self) -> None:
-        """The robots' state now into the arrays."""
+        """The robots' state now into the arrays: each robot's row made as a list (its type's
+        columns kept from :meth:`_static`), the arrays made from them at once."""
         ms, sim = self.ms, self.ms.sim
         held = self._robots_of
         if held is None or held[0] is not sim.robots or held[1] is not ms.fleet:
             self._static()
-        ri, rf = self.ri, self.rf
-        locations, rules = ms.world.locations, ms.rules
-        paths_new = False
-        terms = []
+        locations, rules, bodies = ms.world.locations, ms.rules, sim.robots
+        codes, depot, travel = PHASE_CODE, DEPOT, Phase.TRAVEL
+        inspection_s = ms.world.mission.inspection_s
+        rows_i, rows_f = [], []
+        paths_new = terms_new = False
         for i, r in enumerate(ms.robots.values()):
-            rb = sim.robots[r.rid]
-            ri[i, PHASE] = PHASE_CODE[r.phase]
-            ri[i, BRAKED] = rb.brake is not None
-            ri[i, PLACED] = rb.placed_step
-            ri[i, AT_DEPOT] = r.location == DEPOT
-            ri[i, TO_DEPOT] = r.target == DEPOT
+            rb = bodies[r.rid]
+            ri, rf = self._static_i[i][:], self._static_f[i][:]
+            phase = r.phase
+            ri[PHASE] = codes[phase]
+            ri[BRAKED] = rb.brake is not None
+            ri[PLACED] = rb.placed_step
+            ri[AT_DEPOT] = r.location == depot
+            target = r.target
+            ri[TO_DEPOT] = target == depot
             ctrl = r.ctrl
-            ri[i, HAS_CTRL] = ctrl is not None
             if ctrl is not None:
-                ri[i, SEG] = ctrl.seg
+                ri[HAS_CTRL], ri[SEG] = 1, ctrl.seg
             if ctrl is not self._paths_of[i]:
                 paths_new = True
-            lx, ly = r.last_xy
-            tx, ty = locations[r.target].at if r.target is not None else (0.0, 0.0)
-            rf[i, LX:V_CMD + 1] = (
-                lx, ly, r.yaw, r.distance_m, r.dose.dose_gy, r.dose._last_rate,
-                r.battery.drawn_j, r.battery.capacity_j, r.dose.damage_dose_gy,
-                r.dose.shielding,
-                r.inspect_left_s, r.opt_start_t, r.stall_ref[0], r.stall_ref[1], r.stall_t,
-                r.best_left_m, r.progress_t,
-                math.nan if r.wait_since is None else r.wait_since, r.v_cmd,
-            )
-            rf[i, TX], rf[i, TY] = tx, ty
-            rf[i, E_X:E_YAW + 1] = r.localisation._e
-            rf[i, ROLLING] = rb.rolling_nm
-            rf[i, WHEEL_NOISE] = r.wheel_noise
-            rf[i, RECOVER_UNTIL] = r.recover_until
-            terms.append(r.dose._terms())
-            self._load_blocks(i, r)
+            ri[P0], ri[PN] = self._p0pn[i]
+            wheel, loc = r.wheel_z, r.localisation
+            wheel.top_up(NOISE_AHEAD)
+            loc._z.top_up(NOISE_AHEAD)
+            ri[WZ], ri[WZ_N] = wheel._i, len(wheel._values)
+            ri[LZ], ri[LZ_N] = loc._z._i, len(loc._z._values)
+            rows_i.append(ri)
+            dose, battery = r.dose, r.battery
+            rf[LX], rf[LY] = r.last_xy
+            rf[YAW], rf[DIST], rf[DOSE], rf[RATE] = r.yaw, r.distance_m, dose.dose_gy, \
+                dose._last_rate
+            rf[DRAWN], rf[CAPACITY] = battery.drawn_j, battery.capacity_j
+            rf[DAMAGE], rf[SHIELD] = dose.damage_dose_gy, dose.shielding
+            rf[INSPECT_LEFT], rf[OPT_T] = r.inspect_left_s, r.opt_start_t
+            rf[SRX], rf[SRY] = r.stall_ref
+            rf[STALL_T], rf[BEST_LEFT], rf[PROGRESS_T] = r.stall_t, r.best_left_m, r.progress_t
+            rf[WAIT_SINCE] = math.nan if r.wait_since is None else r.wait_since
+            rf[V_CMD], rf[WHEEL_NOISE] = r.v_cmd, r.wheel_noise
+            if target is not None:
+                rf[TX], rf[TY] = locations[target].at
+            rf[E_X], rf[E_Y], rf[E_YAW] = loc._e
+            rf[ROLLING], rf[RECOVER_UNTIL] = rb.rolling_nm, r.recover_until
+            if phase == travel and target != depot:
+                rf[DWELL] = inspection_s * ms.dwell_factor(r)  # as MissionSim._dwell_s
+            rows_f.append(rf)
+            terms = dose._terms()
+            if terms is not self._terms_of[i]:
+                terms_new = True
+            if wheel._values is not self._blocks_of[i][0] or \
+                    loc._z._values is not self._blocks_of[i][1]:
+                self._load_blocks(i, r)
+        self.ri = np.array(rows_i, dtype=np.int64)
+        self.rf = np.array(rows_f)
         if paths_new:
             self._load_paths()
-        s = max(len(x) for x in terms)
-        self.terms = np.zeros((len(terms), s, 4))
+        if terms_new:
+            self._load_terms()
+        if rules._right_of_way or self._row_set:
+            self.row[:] = 0
+            self._row_set = bool(rules._right_of_way)
+            at = self._at
+            for a, b in rules._right_of_way:
+                self.row[at[a], at[b]] = self.row[at[b], at[a]] = 1
+        pi, docked_pairs, in_contact = self.pi, rules._docked_pairs, rules._in_contact
+        for k, (_, _, pair) in enumerate(self._pairs):
+            pi[k, PAIR_DOCKED] = pair in docked_pairs
+            pi[k, PAIR_TOUCHING] = pair in in_contact
+
+    def _load_terms(self) -> None:
+        """Every robot's dose-rate terms (the sources as its meter reads them)."""
+        terms = [r.dose._terms() for r in self.ms.robots.values()]
+        self._terms_of = terms
+        width = max(len(x) for x in terms)
+        self.terms = np.zeros((len(terms), width, 4))
         for i, x in enumerate(terms):
             if x:
                 self.terms[i, :len(x)] = x
-        n = len(self._ids)
-        self.row = np.zeros((n, n), np.int8)
-        if rules._right_of_way:
-            at = {rid: k for k, rid in enumerate(self._ids)}
-            for a, b in rules._right_of_way:
-                self.row[at[a], at[b]] = self.row[at[b], at[a]] = 1
-        for k, (_, _, pair) in enumerate(self._pairs):
-            self.pi[k, PAIR_DOCKED] = pair in rules._docked_pairs
-            self.pi[k, PAIR_TOUCHING] = pair in rules._in_contact
 
     def _load_blocks(self, i: int, r) -> None:
-        """Robot ``i``'s noise blocks (its streams' draws) and how far each is used."""
+        """Robot ``i``'s noise blocks (its streams' draws), copied where they are new."""
         wheel, loc = r.wheel_z, r.localisation._z
         held_w, held_l = self._blocks_of[i]
         if wheel._values is not held_w or loc._values is not held_l:
             width = max(len(wheel._values), len(loc._values), self.wz.shape[1])
-            if width > self.wz.shape[1]:
-                self.wz = np.resize(self.wz, (len(self._ids), width))
-                self.lz = np.resize(self.lz, (len(self._ids), width))
+            if width > self.wz.shape[1]:  # wider rows, the other robots' blocks kept
+                old = self.wz.shape[1]
+                self.wz, wz = np.zeros((len(self._ids), width)), self.wz
+                self.lz, lz = np.zeros((len(self._ids), width)), self.lz
+                self.wz[:, :old], self.lz[:, :old] = wz, lz
             self.wz[i, :len(wheel._values)] = wheel._values
             self.lz[i, :len(loc._values)] = loc._values
             self._blocks_of[i] = (wheel._values, loc._values)
-        self.ri[i, WZ], self.ri[i, WZ_N] = wheel._i, len(wheel._values)
-        self.ri[i, LZ], self.ri[i, LZ_N] = loc._i, len(loc._values)
 
     def _load_paths(self) -> None:
         """Every robot's path (its points, and its segments as PurePursuit holds them)."""
@@ -771,11 +883,10 @@ class CompiledLoop:
         for i, r in enumerate(self.ms.robots.values()):
             ctrl = r.ctrl
             self._paths_of[i] = ctrl
-            self.ri[i, P0] = len(pts)
+            self._p0pn[i] = (len(pts), 0 if ctrl is None else len(ctrl.path))
+            self.ri[i, P0], self.ri[i, PN] = self._p0pn[i]
             if ctrl is None:
-                self.ri[i, PN] = 0
                 continue
-            self.ri[i, PN] = len(ctrl.path)
             pts.extend(ctrl.path)
             segs.extend(ctrl._segs)
             segs.append((0.0,) * 6)  # a path of n points has n - 1 segments
@@ -798,6 +909,9 @@ class CompiledLoop:
             r.v_cmd = f[V_CMD]
             if r.ctrl is not None:
                 r.ctrl.seg = k[SEG]
+            if k[ARRIVED]:  # MissionSim._arrive, and the inspection begun
+                r.arrive_t, r.arrive_j, r.arrive_dose = f[ARRIVE_T], f[ARRIVE_J], f[ARRIVE_DOSE]
+                r.phase, r.next_dwell_factor = Phase.INSPECT, None
             r.wheel_z._i = k[WZ]
             loc = r.localisation
             loc._z._i = k[LZ]

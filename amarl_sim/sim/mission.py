@@ -330,8 +330,16 @@ class MissionSim:
         """An inspection's duration (its noise drawn), or a short wait at the depot."""
         if target == DEPOT:
             return 1.0
-        spread = self._world_noise.inspection_time_spread
-        return self.world.mission.inspection_s * factor(r.inspection_rng, spread)
+        f = self.dwell_factor(r)
+        r.next_dwell_factor = None  # used: the next inspection draws its own
+        return self.world.mission.inspection_s * f
+
+    def dwell_factor(self, r: MissionRobot) -> float:
+        """The factor of ``r``'s next inspection time: drawn from its stream where it has not
+        been yet, and kept until an inspection uses it."""
+        if r.next_dwell_factor is None:
+            r.next_dwell_factor = factor(r.inspection_rng, self._world_noise.inspection_time_spread)
+        return r.next_dwell_factor
 
     def _finish(self, r: MissionRobot, success: bool, reason: str) -> OptionRecord:
         if r.arrive_t is None:  # never arrived: the whole option was travel

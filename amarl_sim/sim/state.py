@@ -93,3 +93,7 @@ class MissionRobot:
     wheel_z: NormalBuffer | None = None
     localisation: Localisation | None = None  # the controller's pose error
     inspection_rng: np.random.Generator | None = None
+    #: The factor of the robot's next inspection time, drawn ahead of its arrival by the
+    #: compiled loop (amarl_sim/sim/compiled.py), which cannot draw: the same k-th draw of
+    #: ``inspection_rng`` for the k-th inspection. None: not drawn yet.
+    next_dwell_factor: float | None = None
