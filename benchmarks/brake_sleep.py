@@ -53,8 +53,6 @@ from amarl_sim.plant import load_plant  # noqa: E402
 from amarl_sim.sim import physics  # noqa: E402
 from amarl_sim.sim.mission import run_routes  # noqa: E402
 
-python_loop_only()  # this benchmark times the Python loop's calls
-
 RESULTS = ROOT / "benchmarks" / "results"
 
 #: Per map: the fleet and each robot's patrol route (every point twice, then home).
@@ -242,6 +240,7 @@ def write(results: dict, out: Path, load: tuple[list[float], list[float]]) -> st
 
 
 def main() -> None:
+    python_loop_only()  # this benchmark times the Python loop's own calls
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", default="C,B", help="bundled maps, comma-separated")
     ap.add_argument("--seeds", type=int, default=3, help="rollouts per map (seeds 0..n-1)")

@@ -52,8 +52,6 @@ from amarl_sim.sim import bullet as capi  # noqa: E402
 from amarl_sim.sim.mission import MissionSim  # noqa: E402
 from amarl_sim.sim.physics import _DEFAULT_GAINS  # noqa: E402
 
-python_loop_only()  # this benchmark times the Python loop's calls
-
 #: Issue 30's targets: a rollout within 1.3 x raw stepping, training within 1.35 x its physics.
 TARGET_ROLLOUT, TARGET_TRAINING = 1.3, 1.35
 #: The variants, in the order each repetition runs them.
@@ -391,6 +389,7 @@ def render(res: dict) -> str:
 
 
 def main() -> None:
+    python_loop_only()  # this benchmark times the Python loop's own calls
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=5, help="alternating repetitions")
     parser.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")

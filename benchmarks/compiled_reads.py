@@ -31,13 +31,11 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import compiled_step  # noqa: E402
 import speed  # noqa: E402
-from _common import cpu_model, git_commit, python_loop_only  # noqa: E402
+from _common import cpu_model, git_commit  # noqa: E402
 
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
 from amarl_sim.sim import bullet as capi  # noqa: E402
 from amarl_sim.sim import mission, physics  # noqa: E402
-
-python_loop_only()  # this benchmark times the Python loop's calls
 
 GROUPS = compiled_step.GROUPS
 _plain_poses = physics.PlantSim.poses

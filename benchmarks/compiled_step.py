@@ -46,8 +46,6 @@ from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
 from amarl_sim.sim import bullet as capi  # noqa: E402
 from amarl_sim.sim import physics  # noqa: E402
 
-python_loop_only()  # this benchmark times the Python loop's calls
-
 GROUPS = (("C", "amarl"), ("B", "amarl-shield"), ("B", "rl"))
 
 
@@ -274,6 +272,7 @@ def render(res: dict) -> str:
 def command_line(doc: str, stem: str, run_fn, render_fn) -> None:
     """The command line of this benchmark and of ``compiled_reads.py``: ``--episodes``,
     ``--cpu``, ``--out`` (default ``benchmarks/results/<stem>``)."""
+    python_loop_only()  # this benchmark times the Python loop's own calls
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")

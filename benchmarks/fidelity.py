@@ -66,8 +66,6 @@ from amarl_sim.sim.physics import PhysicsSettings  # noqa: E402
 from amarl_sim.world import DEPOT  # noqa: E402
 from benchmarks.speed import DEFAULT_ROUTES, code_state, pin_to_cpu  # noqa: E402
 
-python_loop_only()  # this benchmark times the Python loop's calls
-
 RESULTS = ROOT / "benchmarks" / "results"
 CONTROL_HZ = PhysicsSettings.control_hz
 
@@ -852,6 +850,7 @@ def render(res: dict) -> str:
 
 
 def main() -> None:
+    python_loop_only()  # this benchmark times the Python loop's own calls
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: do not pin)")
     parser.add_argument("--rates", default="30,60,120", help="physics rates of the grid, Hz")

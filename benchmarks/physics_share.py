@@ -34,8 +34,6 @@ from training_floor import measure_training  # noqa: E402
 
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
 
-python_loop_only()  # this benchmark times the Python loop's calls
-
 METHODS = ("rl", "amarl", "amarl-shield")
 #: The whole paper at 5 seeds on 2 cores, and ``amarl reproduce C`` (issues 13 and 11).
 PAPER_TARGET_MIN, REPRODUCE_C_TARGET_MIN = 30.0, 15.0
@@ -51,6 +49,7 @@ def measure(world: str, learner: str, fleet: str, method: str, episodes: int) ->
 
 
 def main(argv: list[str] | None = None) -> int:
+    python_loop_only()  # this benchmark times the Python loop's own calls
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=20, help="episodes per group (default 20)")
     ap.add_argument("--paper-speed", default=str(ROOT / "benchmarks/results/paper_speed.json"),

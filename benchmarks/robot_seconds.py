@@ -52,8 +52,6 @@ import amarl_sim.sim.traffic as traffic_rules  # noqa: E402
 from amarl_sim.plant import load_plant  # noqa: E402
 from amarl_sim.sim.mission import run_routes  # noqa: E402
 
-python_loop_only()  # this benchmark times the Python loop's calls
-
 RESULTS = ROOT / "benchmarks" / "results"
 #: The traffic rules' calls the mission makes (``--rules-timing``), and the parts reported.
 #: (``back_on_path`` is timed within ``release``, which calls it; not where the mission calls it
@@ -248,6 +246,7 @@ def render(res: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    python_loop_only()  # this benchmark times the Python loop's own calls
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--world", default="E", help="the plant (default E)")
     ap.add_argument("--sizes", default="2,4,6,8", help="fleet sizes, comma-separated")

@@ -276,6 +276,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="training runs per group and loop, the loops in turn (default 1)")
     ap.add_argument("--maps", default=",".join(PAPER_GRID), help="maps (default: the grid's)")
     ap.add_argument("--methods", default=",".join(METHODS), help="methods (default: all three)")
+    ap.add_argument("--learner", default="",
+                    help="the learner of every group (default: each map's first, as the grid "
+                         "has it); a deep one (mappo, ippo, qmix) needs the [marl] extra")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/training_floor"),
                     help="output stem (.md and .json); '' writes nothing")
     ap.add_argument("--cpu", type=int, default=0, help="pin to this core (-1: leave it)")
@@ -288,17 +291,18 @@ def main(argv: list[str] | None = None) -> int:
     groups = []
     for world in args.maps.split(","):
         learners, fleet = PAPER_GRID[world]
+        learner = args.learner or learners[0]
         for method in args.methods.split(","):
             runs = {loop: [] for loop in LOOPS}
             same = True
             for _ in range(args.turns):
-                got = {loop: measure_training(world, learners[0], fleet, method,
-                                              args.episodes, loop) for loop in LOOPS}
+                got = {loop: measure_training(world, learner, fleet, method, args.episodes,
+                                              loop) for loop in LOOPS}
                 same &= got["python"].pop("records") == got["compiled"].pop("records")
                 for loop in LOOPS:
                     runs[loop].append(got[loop])
             med = statistics.median
-            group = {"map": world, "method": method, "learner": learners[0],
+            group = {"map": world, "method": method, "learner": learner,
                      "same_records": same, "runs": runs,
                      **{f"ratio_cpu_{loop}": med(x["ratio_cpu"] for x in runs[loop])
                         for loop in LOOPS}}
@@ -309,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     rollout = measure_rollout(args.reps) if args.reps > 0 else None
     result = {
         "groups": groups, "rollout": rollout, "episodes": args.episodes, "reps": args.reps,
-        "turns": args.turns, "cpu_model": cpu_model(), "cores": os.cpu_count(),
+        "turns": args.turns, "learner": args.learner, "cpu_model": cpu_model(), "cores": os.cpu_count(),
         "pinned": pinned, "python": platform.python_version(), "code": speed.code_state(),
         "load": [load0, os.getloadavg()],
     }
@@ -328,12 +332,13 @@ def report(r: dict) -> str:
         "# Training and a rollout against their physics floor",
         "",
         f"`python benchmarks/training_floor.py --episodes {r['episodes']} --reps {r['reps']} "
-        f"--turns {r['turns']}`; {r['cpu_model']}, {r['cores']} cores, {r['pinned']}, Python "
+        f"--turns {r['turns']}{' --learner ' + r['learner'] if r.get('learner') else ''}`; {r['cpu_model']}, {r['cores']} cores, {r['pinned']}, Python "
         f"{r['python']}; load average {', '.join(f'{x:.2f}' for x in r['load'][0])} at the "
         f"start, {', '.join(f'{x:.2f}' for x in r['load'][1])} at the end; commit "
         f"{r['code']['commit']}{' (modified)' if r['code']['modified_since_commit'] else ''}.",
         "",
-        f"Training: per (map, method) group, runs of the map's first learner (seed 0, noise on, "
+        f"Training: per (map, method) group, runs of the learner named (the map's first where "
+        f"none is; seed 0, noise on, "
         f"{r['episodes']} episodes) by the Python control loop and by the compiled one "
         f"(amarl_sim/sim/compiled.py) in turn, {r['turns']} of each; the episodes' CPU time "
         "over the CPU time of their physics steps (`stepSimulation` timed call by call where "

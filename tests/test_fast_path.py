@@ -279,11 +279,11 @@ def _plain_tick(self: MissionSim) -> list:
 
 
 def _trace(plant, seed: int, max_ticks: int = 900, sim: PlantSim | None = None,
-           compiled: bool = False, stats: dict | None = None) -> list:
+           compiled: bool = False, stats: dict | None = None, keep_bodies: bool = False) -> list:
     """Every robot's full-precision state after each control tick of a short noisy rollout
     (in ``sim``, reset first, where one is given), by the Python loop or the compiled one."""
     ms = MissionSim(plant.world, plant.fleet, plant.option_paths, seed=seed, sim=sim,
-                    compiled=compiled)
+                    compiled=compiled, keep_bodies=keep_bodies)
     routes = ROUTES_C if plant.world.name == "C" else ROUTES
     queues = {rid: list(routes.get(rid, ())) for rid in ms.robots}
     out = []
@@ -384,6 +384,19 @@ def test_normal_buffer_pairs_and_triples_cross_blocks() -> None:
     assert got == want
 
 
+def test_a_topped_up_buffer_gives_the_same_numbers() -> None:
+    """NormalBuffer.top_up draws the next block early: the numbers to come are the same."""
+    a = noise_mod.NormalBuffer(noise_mod.stream(4, "localisation", 1), block=11)
+    b = noise_mod.NormalBuffer(noise_mod.stream(4, "localisation", 1), block=11)
+    got = []
+    for k in range(60):
+        if k % 4 == 0:
+            a.top_up(5 + k % 7)
+        got.extend(a.next3() if k % 3 else a.next2())
+    want = [b.next() for _ in range(len(got))]
+    assert got == want
+
+
 def test_two_wheel_drive_power_is_drive_power() -> None:
     rng = random.Random(3)
     values = [0.0, -0.0, 1e-300, -2.5, 3.0, 0.7]
@@ -437,18 +450,29 @@ def test_pursuit_segments_match_the_plain_pursuit(monkeypatch) -> None:
 
 
 def test_kept_bodies_step_as_newly_loaded_ones(plant_b) -> None:
-    """A plant reset with its robots' types keeps their bodies (no URDF loaded again): each
-    episode after the first, whichever way the last one ended (mid-drive after 300 ticks,
-    braked in the dock after 900), steps float for float as in a newly built plant."""
+    """A plant reset with its robots' types keeps their bodies (no URDF loaded again): in
+    these four chained episodes, whichever way the last one ended (mid-drive after 300 ticks,
+    braked in the dock after 900), each steps float for float as in a newly built plant. Not
+    over many episodes (MissionSim's keep_bodies says why), so missions do not keep them."""
     runs = [(2, 900), (4, 300), (7, 900), (4, 900)]
     with PlantSim(plant_b.world, visual_shapes=False) as sim:
         kept = []
         for k, (seed, ticks) in enumerate(runs):
-            kept.append(_trace(plant_b, seed, ticks, sim=sim))
+            kept.append(_trace(plant_b, seed, ticks, sim=sim, keep_bodies=True))
             assert sim._reused == (k > 0)  # the first episode loads the bodies, the rest keep them
     for (seed, ticks), got in zip(runs, kept, strict=True):
         with PlantSim(plant_b.world, visual_shapes=False) as new:
             assert got == _trace(plant_b, seed, ticks, sim=new), f"seed {seed}"
+
+
+def test_missions_rebuild_a_reused_plant(plant_b) -> None:
+    """A mission in a reused plant (the env's) empties and rebuilds it: kept bodies parted from
+    the published records at a contact of Map B RL's episode 15 (seed 0), so they are not the
+    default."""
+    with PlantSim(plant_b.world, visual_shapes=False) as sim:
+        for _ in range(2):
+            MissionSim(plant_b.world, plant_b.fleet, plant_b.option_paths, sim=sim).close()
+            assert not sim._reused
 
 
 def test_a_kept_body_is_placed_as_a_loaded_one(plant_b) -> None:

@@ -65,9 +65,9 @@ PLAIN_LOOP_ENV = "AMARL_PLAIN_LOOP"
 
 # -- the arrays' columns ----------------------------------------------------------------------
 # Robot ints (one row a robot, in the mission's order).
-(PHASE, BODY, J_LEFT, J_RIGHT, D_LEFT, D_RIGHT, BRAKED, PLACED, AT_DEPOT, TO_DEPOT, HAS_CTRL,
- SEG, P0, PN, WZ, WZ_N, LZ, LZ_N, LOC_ON, ARRIVED) = range(20)
-N_INTS = 20
+(PHASE, BODY, J_LEFT, J_RIGHT, D_LEFT, D_RIGHT, BRAKED, PLACED, AT_DEPOT, TO_DEPOT, SEG, P0,
+ PN, WZ, WZ_N, LZ, LZ_N, LOC_ON, ARRIVED) = range(19)
+N_INTS = 19
 # Robot floats.
 (LX, LY, YAW, DIST, DOSE, RATE, DRAWN, CAPACITY, DAMAGE, SHIELD, INSPECT_LEFT, OPT_T, SRX,
  SRY, STALL_T, BEST_LEFT, PROGRESS_T, WAIT_SINCE, V_CMD, WHEEL_NOISE, MAX_SPEED, WHEEL_R,
@@ -97,10 +97,10 @@ L_SPEED, L_TORQUE, R_SPEED, R_TORQUE = 8, 15, 17, 24
 SETTLE_STEPS, STOPPED_RADPS, ROLLING_SMOOTH_RADPS = 30, 0.3, 0.1
 
 # -- why a run stopped -------------------------------------------------------------------------
-#: The run's codes: it ran its ticks, nobody is busy, the time limit; then the ticks it left to
-#: the mission's Python, by the first reason found.
-#: "brakes": a tick that brakes or releases a robot's wheels, made but for those calls and its
-#: steps, which the Python then makes (PlantSim.hold, set_wheels and step).
+#: The run's codes: it ran its ticks, nobody is busy, the time limit; "brakes", a tick that
+#: brakes or releases a robot's wheels made but for those calls and its steps, which the Python
+#: then makes (PlantSim.hold, set_wheels and step); then the ticks it left to the mission's
+#: Python whole, by the first reason found.
 STOPS = (
     "ticks", "idle", "time limit", "brakes", "option end", "near", "right of way", "stall",
     "noise block", "dock switch", "contact", "jam token", "not plain",
@@ -616,7 +616,6 @@ class CompiledLoop:
         self.strict = strict
         #: Why the compiled loop is off for this mission (None: it is on).
         self.disabled: str | None = None
-        sim = ms.sim
         self._handle_of: tuple | None = None
         self._handle = 0
         self._robots_of = None  # (the plant's robots, the fleet) the static columns hold
@@ -668,7 +667,6 @@ class CompiledLoop:
             ctrl.turn_in_place_rad, ctrl.min_speed_fraction, traffic.jam_s, TRUNCATE_SIGMA,
             float(ms.stop_at_limits), float(rules.tracks_progress), float(rules.jam_token),
         ])
-        self._sim = sim
 
     # -- the run ----------------------------------------------------------------------------
 
@@ -801,7 +799,7 @@ class CompiledLoop:
             ri[TO_DEPOT] = target == depot
             ctrl = r.ctrl
             if ctrl is not None:
-                ri[HAS_CTRL], ri[SEG] = 1, ctrl.seg
+                ri[SEG] = ctrl.seg
             if ctrl is not self._paths_of[i]:
                 paths_new = True
             ri[P0], ri[PN] = self._p0pn[i]

@@ -98,9 +98,8 @@ class MissionSim:
             whatever the seed.
         start_locations: where robots start (robot id -> location); the depot by default.
         sim: a plant of ``world`` with these physics settings to reuse instead of a new one:
-            it is reset first (keeping its robots' bodies where the fleet's types are those it
-            last loaded: :meth:`PlantSim.reset`), and stays open on :meth:`close` (its owner
-            closes it).
+            it is emptied and built again first (:meth:`PlantSim.reset`), and stays open on
+            :meth:`close` (its owner closes it).
         stop_at_limits: an empty battery or the damage dose ends a robot's mission (the plant
             as it is). ``False`` for calibration only: neither changes how a robot drives, so
             its options cost the same, and the calibration can drive a robot further.
@@ -108,6 +107,12 @@ class MissionSim:
             same floats, several times faster). ``None``: where numba is installed and the
             environment does not set ``AMARL_PLAIN_LOOP``; ``True``: or a RuntimeError saying
             why not; ``False``: the Python loop only.
+        keep_bodies: reset ``sim`` keeping its robots' bodies where the fleet's types are those
+            it last loaded (no URDF loaded again). Not exact over many episodes, so off: Bullet
+            keeps its contact manifolds across ``restoreState``, in an order their history
+            made, and the solver's order of contacts parts a kept plant's floats from a rebuilt
+            one's at a contact-rich moment (Map B, RL, seed 0: episode 15; docs/physics.md,
+            "The third pass").
     """
 
     def __init__(
@@ -124,6 +129,7 @@ class MissionSim:
         sim: PlantSim | None = None,
         stop_at_limits: bool = True,
         compiled: bool | None = None,
+        keep_bodies: bool = False,
     ) -> None:
         self.stop_at_limits = stop_at_limits
         self.world = world
@@ -159,7 +165,7 @@ class MissionSim:
         elif sim.world is not world or sim.settings != self.physics:
             raise ValueError("sim: a plant of another world or with other physics settings")
         else:
-            sim.reset(fleet.types)
+            sim.reset(fleet.types if keep_bodies else None)
             self.sim, self._owns_sim = sim, False
         self.time_s = 0.0
         self.dt_ctrl = self.physics.dt_s * self.physics.control_every
