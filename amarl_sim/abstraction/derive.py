@@ -52,7 +52,11 @@ from amarl_sim.util.cachefile import cached_json
 from amarl_sim.world import DEPOT
 
 #: Bump when the derivation changes, so that stale caches are not reused.
-DERIVATION_VERSION = 3  # 3: coverage samples one per robot, entry and mission
+#: 3: coverage samples one per robot, entry and mission. 4: the calibration's missions in a
+#: rebuilt plant again (from commit 541b60d a calibration's plant kept its robots' bodies
+#: between missions, which is not exact: MissionSim's keep_bodies; tables cached since then
+#: are not the published ones).
+DERIVATION_VERSION = 4
 
 
 @dataclass(frozen=True)

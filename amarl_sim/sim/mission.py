@@ -108,11 +108,11 @@ class MissionSim:
             environment does not set ``AMARL_PLAIN_LOOP``; ``True``: or a RuntimeError saying
             why not; ``False``: the Python loop only.
         keep_bodies: reset ``sim`` keeping its robots' bodies where the fleet's types are those
-            it last loaded (no URDF loaded again). Not exact over many episodes, so off: Bullet
-            keeps its contact manifolds across ``restoreState``, in an order their history
-            made, and the solver's order of contacts parts a kept plant's floats from a rebuilt
-            one's at a contact-rich moment (Map B, RL, seed 0: episode 15; docs/physics.md,
-            "The third pass").
+            it last loaded (no URDF loaded again). Not exact over many episodes, so off: a
+            kept plant's floats part from a rebuilt one's at a contact of Map B RL's episode
+            15 (seed 0), probably because Bullet keeps the bodies' contact manifolds across
+            ``restoreState`` in the order their history made, and solves contacts in that
+            order (docs/physics.md, "The third pass").
     """
 
     def __init__(
