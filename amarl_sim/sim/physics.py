@@ -257,8 +257,11 @@ class PlantSim:
                 are kept instead of loaded again (a robot's URDF takes about 1 ms to load):
                 the client goes back to its state before their first step, and
                 :meth:`add_robot` must then add robots of these types in this order; it puts
-                each kept body where a newly loaded one would stand, and the plant steps
-                exactly as a rebuilt one (``tests/test_fast_path.py``).
+                each kept body where a newly loaded one would stand. The plant then steps as a
+                rebuilt one over ``tests/test_fast_path.py``'s four episodes, but not over a
+                training run's (:class:`~amarl_sim.sim.mission.MissionSim`'s ``keep_bodies``):
+                missions do not keep bodies. Given, a rebuild also saves the state before the
+                robots' first step for the next reset to restore.
         """
         kept = self._kept
         if kept is not None and types is not None and tuple(types) == kept.types:
@@ -269,6 +272,7 @@ class PlantSim:
             self._kept = None
         p.resetSimulation(physicsClientId=self.client)
         self._build()
+        self._keep_due = types is not None
 
     def _keep_bodies(self) -> None:
         """Save the client's state before the robots' first step, to keep their bodies for
@@ -351,7 +355,9 @@ class PlantSim:
         self.steps = 0
         self._resist: list = []  # this control period's rolling-resistance torques
         self._to_place: list[int] = []  # kept bodies (their index in _kept) still to place
-        self._keep_due = True  # save the state at the first step (see _keep_bodies)
+        # Save the state at the first step, for the next reset to keep the bodies: only where a
+        # reset asked for it (reset(types)); a saved state costs about a millisecond a build.
+        self._keep_due = False
         self._reused = False  # the robots are kept bodies (reset() with their types)
 
     def _load_walls(self) -> int:
