@@ -66,8 +66,8 @@ PLAIN_LOOP_ENV = "AMARL_PLAIN_LOOP"
 # -- the arrays' columns ----------------------------------------------------------------------
 # Robot ints (one row a robot, in the mission's order).
 (PHASE, BODY, J_LEFT, J_RIGHT, D_LEFT, D_RIGHT, BRAKED, PLACED, AT_DEPOT, TO_DEPOT, SEG, P0,
- PN, WZ, WZ_N, LZ, LZ_N, LOC_ON, ARRIVED) = range(19)
-N_INTS = 19
+ PN, WZ, WZ_N, LZ, LZ_N, LOC_ON, ARRIVED, FINISHED) = range(20)
+N_INTS = 20
 # Robot floats.
 (LX, LY, YAW, DIST, DOSE, RATE, DRAWN, CAPACITY, DAMAGE, SHIELD, INSPECT_LEFT, OPT_T, SRX,
  SRY, STALL_T, BEST_LEFT, PROGRESS_T, WAIT_SINCE, V_CMD, WHEEL_NOISE, MAX_SPEED, WHEEL_R,
@@ -98,9 +98,10 @@ SETTLE_STEPS, STOPPED_RADPS, ROLLING_SMOOTH_RADPS = 30, 0.3, 0.1
 
 # -- why a run stopped -------------------------------------------------------------------------
 #: The run's codes: it ran its ticks, nobody is busy, the time limit; "brakes", a tick that
-#: brakes or releases a robot's wheels made but for those calls and its steps, which the Python
-#: then makes (PlantSim.hold, set_wheels and step); then the ticks it left to the mission's
-#: Python whole, by the first reason found.
+#: brakes or releases a robot's wheels, or ends an option done, made but for those calls, the
+#: options' records and its steps, which the Python then makes (PlantSim.hold, set_wheels,
+#: MissionSim._finish and PlantSim.step); then the ticks it left to the mission's Python
+#: whole, by the first reason found.
 STOPS = (
     "ticks", "idle", "time limit", "brakes", "option end", "near", "right of way", "stall",
     "noise block", "dock switch", "contact", "jam token", "not plain",
@@ -306,15 +307,19 @@ if UNAVAILABLE is None:
         v, omega, arrived = _pursue(ti, tf, i, x, y, yaw, pts, segs, pf)
         if arrived:
             # At a patrol point the inspection begins (its time drawn ahead, DWELL); at the
-            # depot the option ends at once: the Python's.
-            if ti[i, TO_DEPOT] or not tf[i, DWELL] > 0.0:
+            # depot the option ends at once (its record the Python's: FINISHED).
+            if not ti[i, TO_DEPOT] and not tf[i, DWELL] > 0.0:
                 return OPTION_END
             cmd[i, 0] = RELEASE if ti[i, BRAKED] else VELOCITY
             cmd[i, 1], cmd[i, 2] = 0.0, 0.0
             ti[i, BRAKED] = 0
             tf[i, ARRIVE_T], tf[i, ARRIVE_J], tf[i, ARRIVE_DOSE] = t, tf[i, DRAWN], tf[i, DOSE]
             ti[i, PHASE], ti[i, ARRIVED] = INSPECT, 1
-            tf[i, INSPECT_LEFT] = tf[i, DWELL]
+            if ti[i, TO_DEPOT]:
+                tf[i, INSPECT_LEFT] = 0.0
+                ti[i, FINISHED] = 1
+            else:
+                tf[i, INSPECT_LEFT] = tf[i, DWELL]
             return PLAIN
         if pf[TRACKS_PROGRESS] != 0.0:
             left = pyhypot(tf[i, TX] - x, tf[i, TY] - y)
@@ -451,7 +456,7 @@ if UNAVAILABLE is None:
             if phase == INSPECT:
                 tf[i, INSPECT_LEFT] -= dt
                 if tf[i, INSPECT_LEFT] <= 1e-9:
-                    return OPTION_END
+                    ti[i, FINISHED] = 1  # the option is done: its record the Python's
             else:
                 why = _drive(ti, tf, i, t, steps, seen, docked, st, cmd, pts, segs, wz,
                              others, row, pf)
@@ -522,6 +527,8 @@ if UNAVAILABLE is None:
             docked_out[:] = docked
             handover = False
             for i in range(n):
+                if ri[i, FINISHED]:
+                    handover = True
                 if cmd[i, 0] == VELOCITY:
                     bullet.velocity_command(
                         handle, np.int32(ri[i, BODY]), np.int32(ri[i, D_LEFT]),
@@ -670,9 +677,10 @@ class CompiledLoop:
 
     # -- the run ----------------------------------------------------------------------------
 
-    def run(self, limit: float) -> int:
+    def run(self, limit: float, ended: list) -> int:
         """Plain ticks from now until one is not, or until ``limit`` (s); returns how many
-        ran (0: the mission's Python makes the next tick)."""
+        ran (0: the mission's Python makes the next tick). The options that ended in the
+        last of them are appended to ``ended``."""
         if self._skip > 0:
             self._skip -= 1
             return 0
@@ -702,12 +710,16 @@ class CompiledLoop:
         self.ticks += ticks
         ms.time_s, sim.steps = t, steps
         self._store()
-        if why == BRAKES:  # the last tick's brakes and releases, then its steps
-            for rid, (kind, left, right) in zip(self._ids, self.cmd.tolist(), strict=True):
+        if why == BRAKES:  # the last tick's brakes, releases and options done, then its steps
+            finished = self.ri[:, FINISHED].tolist()
+            for rid, (kind, left, right), done in zip(self._ids, self.cmd.tolist(), finished,
+                                                      strict=True):
                 if kind == BRAKE:
                     sim.hold(rid)
                 elif kind == RELEASE:
                     sim.set_wheels(rid, left, right)
+                if done:
+                    ended.append(ms._finish(ms.robots[rid], True, "done"))
             sim.step(sim.settings.control_every)
             ms.time_s += ms.dt_ctrl
         return ticks
@@ -715,21 +727,17 @@ class CompiledLoop:
     def _plain_state(self) -> bool:
         """What the Python alone handles, checked before the arrays are filled: the plant's
         first step or kept bodies to place, a period begun, a broken drive, the jam's token
-        held, a robot blocked, stepping aside or to rejoin its path; and what would stop the
-        run at its first tick, so that the arrays are not filled in vain: an inspection that
-        ends at this tick."""
+        held, a robot blocked, stepping aside or to rejoin its path."""
         ms, sim = self.ms, self.ms.sim
         rules = ms.rules
         if sim.steps == 0 or sim._to_place or sim.steps % sim.settings.control_every:
             return False
         if ms.broken or rules._token is not None or rules._blocked_by:
             return False
-        travel, inspect, dt = Phase.TRAVEL, Phase.INSPECT, ms.dt_ctrl
+        travel = Phase.TRAVEL
         for r in ms.robots.values():
             phase = r.phase
             if phase == travel and (r.mode != "go" or r.rejoin or r.ctrl is None):
-                return False
-            if phase == inspect and r.inspect_left_s - dt <= 1e-9:
                 return False
             if r.dose._last_rate is None or type(r.localisation) is not Localisation:
                 return False  # not started, or a runtime scenario's drift

@@ -396,7 +396,7 @@ class MissionSim:
                 return ended  # no robot is busy
             if self.time_s >= limit:
                 return ended
-            if self.compiled is not None and self.compiled.run(limit):
+            if self.compiled is not None and self.compiled.run(limit, ended):
                 continue  # plain ticks ran compiled, up to one that is not (or the limit)
             ended = self._control_tick()
             sim.step(every)
