@@ -60,7 +60,7 @@ def _tries(samples: dict, key: str) -> int:
     return len(entry.get("e", [])) + len(entry.get("fail", []))
 
 
-def test_the_full_mode_keeps_its_settings_record_and_cache_keys(plant_c) -> None:
+def test_the_full_mode_keeps_its_settings_record_and_cache_keys(plant_c, monkeypatch) -> None:
     full = TeamCalibrationSettings()
     assert full.record() == {
         "confidence": 0.95, "min_samples": 30, "holdout_missions": 100, "return_prob": 0.25,
@@ -68,8 +68,12 @@ def test_the_full_mode_keeps_its_settings_record_and_cache_keys(plant_c) -> None
         "energy_cap_pct": 90.0, "risk_cap": 0.8,
         "model_margin": 1.3, "seed": 0, "noise": True,
     }
-    # Map C's calibration entry as cached before the targeted mode existed.
-    assert derive._cache_key(plant_c, full) == "0b199c83dbcee959"
+    # Map C's calibration entry as cached before the targeted mode existed (the key it had
+    # then, 0b199c83dbcee959, with derive.DERIVATION_VERSION 4 in place of 3).
+    assert derive._cache_key(plant_c, full) == "798e3dfb954745f1"
+    with monkeypatch.context() as m:
+        m.setattr(derive, "DERIVATION_VERSION", 3)
+        assert derive._cache_key(plant_c, full) == "0b199c83dbcee959"
     targeted = dataclasses.replace(full, mode="targeted")
     assert targeted.record()["mode"] == "targeted"
     assert derive._cache_key(plant_c, targeted) != derive._cache_key(plant_c, full)
