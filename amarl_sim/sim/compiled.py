@@ -20,11 +20,12 @@ waiting, inspecting and counting:
   turn, and an inspection counts down;
 - then the period's rolling-resistance torques and physics steps, as :meth:`PlantSim.step`.
 
-A tick that brakes a robot's wheels or releases them is made too, but for those calls and its
+A tick that brakes a robot's wheels or releases them, or ends an option done (an inspection
+done, an arrival at the depot), is made too, but for those calls, the options' records and its
 physics steps: the run stops after it, and the Python makes them (``PlantSim.hold``,
-``set_wheels``, ``step``). Anything else stops the loop before the tick, with nothing of it
-done: an option's end (an inspection done, an arrival at the depot, an empty battery, the
-damage dose, the option time limit), a robot near another, a right of way to forget, a stall,
+``set_wheels``, ``MissionSim._finish``, ``PlantSim.step``). Anything else stops the loop before
+the tick, with nothing of it done: an option failed (an empty battery, the damage dose, the
+option time limit, a patrol point's inspection of no time), a robot near another, a right of way to forget, a stall,
 a robot stepping aside or recovering, a noise block used up, the dock's collision switches, a
 contact begun or ended, the jam's token. The compiled tick works on copies of the robots'
 state and commits them, its commands and its steps only when the whole tick was plain, so the
