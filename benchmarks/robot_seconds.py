@@ -6,7 +6,7 @@ types share them, so nothing is planned) the random missions of ``benchmarks/tra
 seeded by ``k``). The fleets take turns, mission by mission (2, 4, 6, 8, then 8, 6, 4, 2, ...),
 so that a change in the machine's load falls on every fleet alike. Each mission is timed whole
 (wall time and this process's CPU time, the plant's set-up in the dock included) and inside
-``pybullet.stepSimulation`` (call by call, ``training_floor.StepTimer``; its own cost per call
+``pybullet.stepSimulation`` (call by call, ``amarl_sim.sim.physics_clock``; its own cost per call
 is measured and taken out of the outside part). A mission's robot-seconds are its simulated
 time times its robots (a robot done with its route waits in the dock and still counts, as in
 ``benchmarks/scaling.py``'s ``sim`` stage); the cost per robot-second *in options* (driving or
@@ -46,11 +46,11 @@ for _p in (ROOT, ROOT / "benchmarks"):
 
 from _common import cpu_model, git_commit, python_loop_only, write_results  # noqa: E402
 from traffic import random_routes  # noqa: E402
-from training_floor import StepTimer  # noqa: E402
 
 import amarl_sim.sim.traffic as traffic_rules  # noqa: E402
 from amarl_sim.plant import load_plant  # noqa: E402
 from amarl_sim.sim.mission import run_routes  # noqa: E402
+from amarl_sim.sim.physics_clock import PhysicsClock, python_overhead_s  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 #: The traffic rules' calls the mission makes (``--rules-timing``), and the parts reported.
@@ -112,13 +112,13 @@ def run_mission(plant, legs: int, seed: int, timer_us: tuple[float, float],
         if rules_timing:
             stack.enter_context(timed_calls(traffic_rules.TrafficRules, RULES_CALLS, rules))
             stack.enter_context(timed_calls(traffic_rules, ("find_refuge",), rules))
-        steps = stack.enter_context(StepTimer())
+        steps = stack.enter_context(PhysicsClock())
         t, c = time.perf_counter(), time.process_time()
         rep = run_routes(plant.world, plant.fleet, plant.option_paths, routes, seed=seed)
         wall, cpu = time.perf_counter() - t, time.process_time() - c
     # The timer's own cost belongs to neither part: taken out of the whole.
-    wall -= 1e-6 * timer_us[0] * steps.calls
-    cpu -= 1e-6 * timer_us[1] * steps.calls
+    wall -= 1e-6 * timer_us[0] * steps.python_steps
+    cpu -= 1e-6 * timer_us[1] * steps.python_steps
     robot_s = rep["sim_time_s"] * len(robots)
     # The robot-seconds of options (driving, inspecting): not those waiting in the dock.
     busy_s = sum(o["duration_s"] for r in rep["robots"].values() for o in r["options"])
@@ -134,12 +134,12 @@ def run_mission(plant, legs: int, seed: int, timer_us: tuple[float, float],
         **extra,
         "robots": len(robots), "seed": seed, "success": rep["success"],
         "sim_s": rep["sim_time_s"], "robot_s": robot_s, "busy_robot_s": busy_s,
-        "steps": steps.calls,
+        "steps": steps.python_steps,
         "contacts": rep["robot_contacts"],
-        "wall_s": wall, "cpu_s": cpu, "step_wall_s": steps.seconds, "step_cpu_s": steps.cpu_seconds,
+        "wall_s": wall, "cpu_s": cpu, "step_wall_s": steps.python_s, "step_cpu_s": steps.python_cpu_s,
         "cpu_us": 1e6 * cpu / robot_s, "wall_us": 1e6 * wall / robot_s,
-        "step_cpu_us": 1e6 * steps.cpu_seconds / robot_s,
-        "outside_cpu_us": 1e6 * (cpu - steps.cpu_seconds) / robot_s,
+        "step_cpu_us": 1e6 * steps.python_cpu_s / robot_s,
+        "outside_cpu_us": 1e6 * (cpu - steps.python_cpu_s) / robot_s,
         "cpu_us_busy": 1e6 * cpu / busy_s,
     }
 
@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--sizes: two fleet sizes or more, each at least 1; --missions: >= 1")
     t0 = time.perf_counter()
     plants = {n: load_plant(args.world, fleet_of(n), progress=False) for n in sizes}
-    timer_us = tuple(1e6 * x for x in StepTimer.overhead_s())
+    timer_us = tuple(1e6 * x for x in python_overhead_s())
     records = []
     for k in range(args.missions):
         for n in sizes if k % 2 == 0 else sizes[::-1]:

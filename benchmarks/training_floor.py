@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import functools
 import gzip
 import json
 import os
@@ -35,9 +34,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-
-import numpy as np
-import pybullet
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -50,66 +46,17 @@ from amarl_sim.experiments import train  # noqa: E402
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
 from amarl_sim.plant import load_plant  # noqa: E402
 from amarl_sim.sim import compiled  # noqa: E402
+from amarl_sim.sim.physics_clock import (  # noqa: E402
+    PhysicsClock,
+    compiled_overhead_s,
+    python_overhead_s,
+)
 
 METHODS = ("rl", "amarl", "amarl-shield")
 LOOPS = ("python", "compiled")
 #: Issue 30's targets: training within 1.35 x its stepSimulation time, a rollout within 1.3 x
 #: raw stepping.
 TARGET_TRAINING, TARGET_ROLLOUT = 1.35, 1.3
-
-
-class StepTimer:
-    """Wraps ``pybullet.stepSimulation`` (looked up at each call by the plant) with a timer of
-    wall time (``perf_counter``) and of this thread's CPU time (``thread_time``, which other
-    jobs on a shared core do not move). :meth:`overhead_s` is what the wrapper itself costs per
-    call, measured around a call that does nothing: it is taken out of the episodes' times."""
-
-    def __init__(self) -> None:
-        self.seconds, self.cpu_seconds, self.calls = 0.0, 0.0, 0
-        self._orig = pybullet.stepSimulation
-
-    def _wrap(self, orig):
-        clock, cpu_clock = time.perf_counter, time.thread_time
-
-        def timed(*args, **kwargs):
-            c, t = cpu_clock(), clock()
-            out = orig(*args, **kwargs)
-            self.seconds += clock() - t
-            self.cpu_seconds += cpu_clock() - c
-            self.calls += 1
-            return out
-
-        return timed
-
-    @staticmethod
-    def overhead_s(calls: int = 4000, repeats: int = 7) -> tuple[float, float]:
-        """(wall, CPU) seconds the wrapper adds to one call, outside what it times: the least
-        of ``repeats`` measurements, as other jobs on the machine only ever add to one."""
-        def nothing(*args, **kwargs):
-            return None
-
-        best_wall = best_cpu = float("inf")
-        for _ in range(repeats):
-            probe = StepTimer()
-            timed = probe._wrap(nothing)
-            t, c = time.perf_counter(), time.process_time()
-            for _ in range(calls):
-                timed(physicsClientId=0)
-            wall, cpu = time.perf_counter() - t, time.process_time() - c
-            t, c = time.perf_counter(), time.process_time()
-            for _ in range(calls):
-                nothing(physicsClientId=0)
-            wall0, cpu0 = time.perf_counter() - t, time.process_time() - c
-            best_wall = min(best_wall, (wall - wall0 - probe.seconds) / calls)
-            best_cpu = min(best_cpu, (cpu - cpu0 - probe.cpu_seconds) / calls)
-        return max(0.0, best_wall), max(0.0, best_cpu)
-
-    def __enter__(self) -> StepTimer:
-        pybullet.stepSimulation = self._wrap(self._orig)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        pybullet.stepSimulation = self._orig
 
 
 @contextlib.contextmanager
@@ -129,37 +76,6 @@ def control_loop(loop: str):
             os.environ.pop(compiled.PLAIN_LOOP_ENV, None)
         else:
             os.environ[compiled.PLAIN_LOOP_ENV] = saved
-
-
-def compiled_clock_overhead_s(calls: int = 20000, repeats: int = 7) -> float:
-    """CPU seconds the compiled loop's step timer adds to one step, outside what it times
-    (its two clock readings, around nothing here): the least of ``repeats``."""
-    pairs = _clock_pairs()
-    pairs(10, np.zeros(2, np.int64))  # compiled before it is timed
-    best = float("inf")
-    for _ in range(repeats):
-        c = time.thread_time()
-        inside = pairs(calls, np.zeros(2, np.int64))
-        best = min(best, (time.thread_time() - c - inside) / calls)
-    return max(0.0, best)
-
-
-@functools.cache
-def _clock_pairs():
-    """A jitted loop of the compiled loop's clock readings around nothing."""
-    from numba import njit
-
-    from amarl_sim.sim import bullet
-
-    @njit
-    def pairs(calls, timespec):
-        inside = 0.0
-        for _ in range(calls):
-            c0 = bullet.thread_cpu_s(timespec)
-            inside += bullet.thread_cpu_s(timespec) - c0
-        return inside
-
-    return pairs
 
 
 def _records(folder: Path) -> dict[str, bytes]:
@@ -196,30 +112,22 @@ def measure_training(world: str, learner: str, fleet: str, method: str, episodes
             wall[0] += time.perf_counter() - t
             cpu[0] += time.process_time() - c
 
-    timer = np.zeros(2)
-    compiled.CompiledLoop.step_timer = timer if loop == "compiled" else None
-    try:
-        with tempfile.TemporaryDirectory() as tmp, StepTimer() as steps, control_loop(loop):
-            train.run_episode = run_episode
-            try:
-                train.run(train.TrainConfig(world=world, fleet=fleet, learner=learner,
-                                            method=method, episodes=episodes, seed=0,
-                                            out=str(Path(tmp) / "run"), progress=False))
-            finally:
-                train.run_episode = orig
-            records = _records(Path(tmp) / "run")
-    finally:
-        compiled.CompiledLoop.step_timer = None
-    over_wall, over_cpu = StepTimer.overhead_s()
-    kernel_cpu_s, kernel_steps = float(timer[0]), int(timer[1])
-    over_kernel = compiled_clock_overhead_s() if kernel_steps else 0.0
-    # Wall time is not read inside the compiled loop: its steps' wall time is taken as their
-    # CPU time (the thread runs them; other jobs' share shows in the wall ratio of the rest).
-    step_s = steps.seconds + kernel_cpu_s
-    step_cpu_s = steps.cpu_seconds + kernel_cpu_s
-    calls = steps.calls + kernel_steps
-    episode_s = wall[0] - over_wall * steps.calls - over_kernel * kernel_steps
-    episode_cpu_s = cpu[0] - over_cpu * steps.calls - over_kernel * kernel_steps
+    with tempfile.TemporaryDirectory() as tmp, PhysicsClock() as steps, control_loop(loop):
+        train.run_episode = run_episode
+        try:
+            train.run(train.TrainConfig(world=world, fleet=fleet, learner=learner,
+                                        method=method, episodes=episodes, seed=0,
+                                        out=str(Path(tmp) / "run"), progress=False))
+        finally:
+            train.run_episode = orig
+        records = _records(Path(tmp) / "run")
+    over_wall, over_cpu = python_overhead_s()
+    kernel_steps = steps.compiled_steps
+    over_kernel = compiled_overhead_s() if kernel_steps else 0.0
+    calls = steps.steps
+    episode_s = wall[0] - over_wall * steps.python_steps - over_kernel * kernel_steps
+    episode_cpu_s = cpu[0] - over_cpu * steps.python_steps - over_kernel * kernel_steps
+    step_s, step_cpu_s = steps.wall_s, steps.cpu_s
     return {"map": world, "method": method, "learner": learner, "episodes": episodes,
             "loop": loop, "episode_s": episode_s, "episode_cpu_s": episode_cpu_s,
             "step_s": step_s, "step_cpu_s": step_cpu_s, "steps": calls,

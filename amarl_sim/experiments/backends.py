@@ -35,9 +35,11 @@ class Backend(StrEnum):
 #: restarts and resubmits the unfinished calls).
 DEFAULT_RETRIES = 3
 #: Environment variables a Ray worker takes from the driver, whatever the node it starts on:
-#: the cache (shared storage on a cluster) and the test-only exit of train.py.
-FORWARDED_ENV = ("AMARL_CACHE_DIR", "AMARL_TEST_EXIT_AFTER_EPISODE", "AMARL_TEST_EXIT_MARKER")
-_PATHS = ("AMARL_CACHE_DIR", "AMARL_TEST_EXIT_MARKER")
+#: the cache (shared storage on a cluster), the folder of the runs' physics clocks
+#: (amarl_sim/sim/physics_clock.py) and the test-only exit of train.py.
+FORWARDED_ENV = ("AMARL_CACHE_DIR", "AMARL_PHYSICS_CLOCK", "AMARL_TEST_EXIT_AFTER_EPISODE",
+                 "AMARL_TEST_EXIT_MARKER")
+_PATHS = ("AMARL_CACHE_DIR", "AMARL_PHYSICS_CLOCK", "AMARL_TEST_EXIT_MARKER")
 RAY_FIX = "pip install 'amarl_sim[ray]' (or pip install ray), or use --backend local"
 
 

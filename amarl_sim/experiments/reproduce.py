@@ -289,13 +289,17 @@ class RunTask:
 
 def _run_one(task: RunTask) -> str:
     from amarl_sim.experiments.train import run
+    from amarl_sim.sim.physics_clock import timed_run
 
     if task.learner.name not in LEARNERS:
         e = task.learner
         register_learner(e.config_class, e.learner_class, title=e.title,
                          mission_defaults=e.mission_defaults, deep=e.deep, extra=e.extra,
                          requires=e.requires, trainer=e.trainer)
-    run(task.cfg, task.files)
+    # Where $AMARL_PHYSICS_CLOCK names a folder, the run's physics is timed there
+    # (benchmarks/paper_floor.py); else nothing is.
+    with timed_run(task.cfg.run_name):
+        run(task.cfg, task.files)
     return task.cfg.run_name
 
 
