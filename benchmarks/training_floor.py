@@ -44,6 +44,7 @@ from _common import cpu_model  # noqa: E402
 
 from amarl_sim.experiments import train  # noqa: E402
 from amarl_sim.experiments.paper_grid import PAPER_GRID  # noqa: E402
+from amarl_sim.learners import learner_entry  # noqa: E402
 from amarl_sim.plant import load_plant  # noqa: E402
 from amarl_sim.sim import compiled  # noqa: E402
 from amarl_sim.sim.physics_clock import (  # noqa: E402
@@ -97,37 +98,72 @@ def _records(folder: Path) -> dict[str, bytes]:
     return out
 
 
+@contextlib.contextmanager
+def episode_timer(learner: str, clock: PhysicsClock):
+    """A run's episodes, summed while the block runs: wall s, CPU s, and ``clock``'s physics
+    wall s, CPU s, Python steps and compiled steps in them; the episodes: a tabular learner's
+    ``train.run_episode`` calls (the env's reset, its steps and the learner's updates); a
+    deep one's from ``DeepLearner.begin_episode`` to the return of ``end_episode`` (the
+    episode collected and the learner's update after it), as alike as the two loops allow
+    (neither holds the records' writes and the checkpoint)."""
+    got = [0.0] * 6
+    if learner_entry(learner).deep:
+        from amarl_sim.learners.deep.learner import DeepLearner as owner
+
+        names = ("begin_episode", "end_episode")
+    else:
+        owner, names = train, ("run_episode", "run_episode")
+    saved = {n: getattr(owner, n) for n in names}
+    begun = [0.0] * 6
+
+    def now() -> list[float]:
+        return [time.perf_counter(), time.process_time(), clock.wall_s, clock.cpu_s,
+                clock.python_steps, clock.compiled_steps]
+
+    def begin(f):
+        def wrapped(*args, **kwargs):
+            begun[:] = now()
+            return f(*args, **kwargs)
+        return wrapped
+
+    def end(f):
+        def wrapped(*args, **kwargs):
+            try:
+                return f(*args, **kwargs)
+            finally:
+                for k, x in enumerate(now()):
+                    got[k] += x - begun[k]
+        return wrapped
+
+    if names[0] == names[1]:
+        setattr(owner, names[0], begin(end(saved[names[0]])))
+    else:
+        setattr(owner, names[0], begin(saved[names[0]]))
+        setattr(owner, names[1], end(saved[names[1]]))
+    try:
+        yield got
+    finally:
+        for n, f in saved.items():
+            setattr(owner, n, f)
+
+
 def measure_training(world: str, learner: str, fleet: str, method: str, episodes: int,
                      loop: str = "python") -> dict:
-    """One run's episodes timed whole (wall and process CPU) and in the physics steps, by the
-    ``loop`` given; ``records``: the run's files (:func:`_records`)."""
-    wall, cpu = [0.0], [0.0]
-    orig = train.run_episode
-
-    def run_episode(*args, **kwargs):
-        t, c = time.perf_counter(), time.process_time()
-        try:
-            return orig(*args, **kwargs)
-        finally:
-            wall[0] += time.perf_counter() - t
-            cpu[0] += time.process_time() - c
-
-    with tempfile.TemporaryDirectory() as tmp, PhysicsClock() as steps, control_loop(loop):
-        train.run_episode = run_episode
-        try:
-            train.run(train.TrainConfig(world=world, fleet=fleet, learner=learner,
-                                        method=method, episodes=episodes, seed=0,
-                                        out=str(Path(tmp) / "run"), progress=False))
-        finally:
-            train.run_episode = orig
+    """One run's episodes timed whole (wall and process CPU, :func:`episode_timer`) and in the
+    physics steps, by the ``loop`` given; ``records``: the run's files (:func:`_records`)."""
+    with tempfile.TemporaryDirectory() as tmp, PhysicsClock() as steps, control_loop(loop), \
+            episode_timer(learner, steps) as spent:
+        train.run(train.TrainConfig(world=world, fleet=fleet, learner=learner,
+                                    method=method, episodes=episodes, seed=0,
+                                    out=str(Path(tmp) / "run"), progress=False))
         records = _records(Path(tmp) / "run")
+    wall, cpu, step_s, step_cpu_s, python_steps, kernel_steps = spent
+    python_steps, kernel_steps = int(python_steps), int(kernel_steps)
     over_wall, over_cpu = python_overhead_s()
-    kernel_steps = steps.compiled_steps
     over_kernel = compiled_overhead_s() if kernel_steps else 0.0
-    calls = steps.steps
-    episode_s = wall[0] - over_wall * steps.python_steps - over_kernel * kernel_steps
-    episode_cpu_s = cpu[0] - over_cpu * steps.python_steps - over_kernel * kernel_steps
-    step_s, step_cpu_s = steps.wall_s, steps.cpu_s
+    calls = python_steps + kernel_steps
+    episode_s = wall - over_wall * python_steps - over_kernel * kernel_steps
+    episode_cpu_s = cpu - over_cpu * python_steps - over_kernel * kernel_steps
     return {"map": world, "method": method, "learner": learner, "episodes": episodes,
             "loop": loop, "episode_s": episode_s, "episode_cpu_s": episode_cpu_s,
             "step_s": step_s, "step_cpu_s": step_cpu_s, "steps": calls,

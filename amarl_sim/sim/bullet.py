@@ -68,14 +68,30 @@ actual_state = _extern("b3GetStatusActualState", _I, _H, _H, _H, _H, _H, _H, _H,
 # the motor torque, 9 doubles.
 joint_state = _extern("b3GetJointState", _I, _H, _H, _I, _H)
 
+# A brake's calls (PlantSim.hold): a position motor, the base's speed and the wheels' angles
+# reset, the sleep threshold and activation states; a release's (set_wheels): the states.
+set_position = _extern("b3JointControlSetDesiredPosition", _I, _H, _I, _D)
+set_kp = _extern("b3JointControlSetKp", _I, _H, _I, _D)
+pose_command = _extern("b3CreatePoseCommandInit", _H, _H, _I)
+pose_linear_velocity = _extern("b3CreatePoseCommandSetBaseLinearVelocity", _I, _H, _H)
+pose_angular_velocity = _extern("b3CreatePoseCommandSetBaseAngularVelocity", _I, _H, _H)
+pose_joint_position = _extern("b3CreatePoseCommandSetJointPosition", _I, _H, _H, _I, _D)
+pose_joint_velocity = _extern("b3CreatePoseCommandSetJointVelocity", _I, _H, _H, _I, _D)
+dynamics_command = _extern("b3InitChangeDynamicsInfo", _H, _H)
+set_sleep_threshold = _extern("b3ChangeDynamicsInfoSetSleepThreshold", _I, _H, _I, _D)
+set_activation = _extern("b3ChangeDynamicsInfoSetActivationState", _I, _H, _I, _I)
+
 # (clock id, timespec*): libc's clock, for a benchmark that times the steps a compiled loop
 # makes (CLOCK_THREAD_CPUTIME_ID: this thread's CPU time, which other jobs move least).
 clock_gettime = _extern("clock_gettime", _I, _I, _H)
 THREAD_CPU_CLOCK = 3
 
-VELOCITY, TORQUE = p.VELOCITY_CONTROL, p.TORQUE_CONTROL
-#: The velocity gain pybullet's setJointMotorControlArray passes by default.
-KD = 1.0
+VELOCITY, TORQUE, POSITION = p.VELOCITY_CONTROL, p.TORQUE_CONTROL, p.POSITION_CONTROL
+#: The velocity gain pybullet's setJointMotorControlArray passes by default, and its position
+#: gain.
+KD, KP = 1.0, 0.1
+WAKE_UP, DISABLE_SLEEPING = p.ACTIVATION_STATE_WAKE_UP, p.ACTIVATION_STATE_DISABLE_SLEEPING
+ENABLE_SLEEPING, SLEEP = p.ACTIVATION_STATE_ENABLE_SLEEPING, p.ACTIVATION_STATE_SLEEP
 #: Doubles in a b3JointSensorState.
 JOINT_STATE_DOUBLES = 9
 
@@ -334,3 +350,59 @@ def read_states(handle, bodies, joints, out):
         status = _request_pose(handle, bodies[r], slot, out[r])
         joint_state(handle, status, joints[r, 0], out[r, 7:].ctypes.data)
         joint_state(handle, status, joints[r, 1], out[r, 7 + JOINT_STATE_DOUBLES:].ctypes.data)
+
+
+@njit(cache=True)
+def _activation(handle, body, state):
+    """``changeDynamics(body, -1, activationState=state)`` as pybullet makes it."""
+    command = dynamics_command(handle)
+    set_activation(command, body, state)
+    submit(handle, command)
+
+
+@njit(cache=True)
+def brake(handle, body, joint_left, joint_right, q_left, q_right, dof_left, dof_right, left,
+          right, force, sleep_threshold, zeros):
+    """:meth:`PlantSim.hold`'s brake of a robot, call for call as pybullet makes them: the
+    wheels' position motors at the angles ``left`` and ``right`` (targets at the joints'
+    position indices ``q_*``, the rest at their velocity indices ``dof_*``; pybullet's default
+    gains, speed 0, ``force``), the base's speeds zeroed, each wheel (joint ``joint_*``) reset
+    to its angle at rest, the body's sleep threshold, then sleeping allowed and the body
+    asleep. ``zeros``: three zeros (a speed)."""
+    command = joint_control(handle, body, POSITION)
+    set_position(command, q_left, left)
+    set_kp(command, dof_left, KP)
+    set_velocity(command, dof_left, 0.0)
+    set_kd(command, dof_left, KD)
+    set_max_force(command, dof_left, force)
+    set_position(command, q_right, right)
+    set_kp(command, dof_right, KP)
+    set_velocity(command, dof_right, 0.0)
+    set_kd(command, dof_right, KD)
+    set_max_force(command, dof_right, force)
+    submit(handle, command)
+    command = pose_command(handle, body)
+    pose_linear_velocity(command, zeros.ctypes.data)
+    pose_angular_velocity(command, zeros.ctypes.data)
+    submit(handle, command)
+    command = pose_command(handle, body)
+    pose_joint_position(handle, command, joint_left, left)
+    pose_joint_velocity(handle, command, joint_left, 0.0)
+    submit(handle, command)
+    command = pose_command(handle, body)
+    pose_joint_position(handle, command, joint_right, right)
+    pose_joint_velocity(handle, command, joint_right, 0.0)
+    submit(handle, command)
+    command = dynamics_command(handle)
+    set_sleep_threshold(command, body, sleep_threshold)
+    submit(handle, command)
+    _activation(handle, body, ENABLE_SLEEPING)
+    _activation(handle, body, SLEEP)
+
+
+@njit(cache=True)
+def release(handle, body):
+    """:meth:`PlantSim.set_wheels`' release of a braked robot before its motors: the body
+    woken, and kept awake."""
+    _activation(handle, body, WAKE_UP)
+    _activation(handle, body, DISABLE_SLEEPING)

@@ -20,13 +20,16 @@ waiting, inspecting and counting:
   turn, and an inspection counts down;
 - then the period's rolling-resistance torques and physics steps, as :meth:`PlantSim.step`.
 
-A tick that brakes a robot's wheels or releases them, or ends an option done (an inspection
-done, an arrival at the depot), is made too, but for those calls, the options' records and its
-physics steps: the run stops after it, and the Python makes them (``PlantSim.hold``,
-``set_wheels``, ``MissionSim._finish``, ``PlantSim.step``). Anything else stops the loop before
-the tick, with nothing of it done: an option failed (an empty battery, the damage dose, the
-option time limit, a patrol point's inspection of no time), a robot near another, a right of way to forget, a stall,
-a robot stepping aside or recovering, a noise block used up, the dock's collision switches, a
+A robot that stands still is braked (``PlantSim.hold``'s calls, :func:`bullet.brake`) and one
+that drives off again released (``set_wheels``', :func:`bullet.release`) in the compiled tick,
+the robots' body records (``RobotBody.brake``) set to match when the run ends. A tick that
+ends an option done (an inspection done, an arrival at the depot) is made too, but for its
+brakes and releases, the options' records and its physics steps: the run stops after it, and
+the Python makes them (``PlantSim.hold``, ``set_wheels``, ``MissionSim._finish``,
+``PlantSim.step``). Anything else stops the loop before the tick, with nothing of it done: an
+option failed (an empty battery, the damage dose, the option time limit, a patrol point's
+inspection of no time), a robot near another, a right of way to forget, a stall, a robot
+stepping aside or recovering, a noise block used up, the dock's collision switches, a
 contact begun or ended, the jam's token. The compiled tick works on copies of the robots'
 state and commits them, its commands and its steps only when the whole tick was plain, so the
 mission's Python then makes that tick from the state as it was.
@@ -67,15 +70,15 @@ PLAIN_LOOP_ENV = "AMARL_PLAIN_LOOP"
 # -- the arrays' columns ----------------------------------------------------------------------
 # Robot ints (one row a robot, in the mission's order).
 (PHASE, BODY, J_LEFT, J_RIGHT, D_LEFT, D_RIGHT, BRAKED, PLACED, AT_DEPOT, TO_DEPOT, SEG, P0,
- PN, WZ, WZ_N, LZ, LZ_N, LOC_ON, ARRIVED, FINISHED) = range(20)
-N_INTS = 20
+ PN, WZ, WZ_N, LZ, LZ_N, LOC_ON, ARRIVED, FINISHED, Q_LEFT, Q_RIGHT) = range(22)
+N_INTS = 22
 # Robot floats.
 (LX, LY, YAW, DIST, DOSE, RATE, DRAWN, CAPACITY, DAMAGE, SHIELD, INSPECT_LEFT, OPT_T, SRX,
  SRY, STALL_T, BEST_LEFT, PROGRESS_T, WAIT_SINCE, V_CMD, WHEEL_NOISE, MAX_SPEED, WHEEL_R,
  WHEEL_SEP, WHEEL_MAX, EFFICIENCY, IDLE_W, INSPECT_W, TX, TY, LOC_A, LOC_B, SD_X, SD_Y, SD_YAW,
  E_X, E_Y, E_YAW, ROLLING, TORQUE_MAX, RECOVER_UNTIL, DWELL, ARRIVE_T, ARRIVE_J,
- ARRIVE_DOSE) = range(44)
-N_FLOATS = 44
+ ARRIVE_DOSE, BRAKE_L, BRAKE_R) = range(46)
+N_FLOATS = 46
 # Mission constants.
 (DT, OPTION_LIMIT, DEPOT_X, DEPOT_Y, DOCK_R, STALL_S, LOOKAHEAD, ARRIVE_R, SLOW_R, TURN_R,
  MIN_FRACTION, JAM_S, CUT, STOP_AT_LIMITS, TRACKS_PROGRESS, JAM_TOKEN) = range(16)
@@ -91,27 +94,28 @@ PHASE_CODE = {Phase.IDLE: IDLE, Phase.TRAVEL: TRAVEL, Phase.INSPECT: INSPECT, Ph
 NOISE_AHEAD = 300
 #: Doubles a robot's state read holds (pose 7, two wheels of 9).
 STATE = 25
-#: Where a wheel's speed and motor torque sit in that read.
-L_SPEED, L_TORQUE, R_SPEED, R_TORQUE = 8, 15, 17, 24
+#: Where a wheel's angle, speed and motor torque sit in that read.
+L_ANGLE, L_SPEED, L_TORQUE, R_ANGLE, R_SPEED, R_TORQUE = 7, 8, 15, 16, 17, 24
 #: PlantSim's constants (physics.py): the settling steps, the speed below which a holding
-#: robot brakes, the rolling resistance's smoothing speed.
-SETTLE_STEPS, STOPPED_RADPS, ROLLING_SMOOTH_RADPS = 30, 0.3, 0.1
+#: robot brakes, the rolling resistance's smoothing speed, a braked body's sleep threshold.
+SETTLE_STEPS, STOPPED_RADPS, ROLLING_SMOOTH_RADPS, BRAKED_SLEEP = 30, 0.3, 0.1, 1.0
 
 # -- why a run stopped -------------------------------------------------------------------------
-#: The run's codes: it ran its ticks, nobody is busy, the time limit; "brakes", a tick that
-#: brakes or releases a robot's wheels, or ends an option done, made but for those calls, the
-#: options' records and its steps, which the Python then makes (PlantSim.hold, set_wheels,
-#: MissionSim._finish and PlantSim.step); then the ticks it left to the mission's Python
-#: whole, by the first reason found.
+#: The run's codes: it ran its ticks, nobody is busy, the time limit; "option done", a tick
+#: that ends an option done, made but for its brakes and releases, the options' records and
+#: its steps, which the Python then makes (PlantSim.hold, set_wheels, MissionSim._finish and
+#: PlantSim.step); then the ticks it left to the mission's Python whole, by the first reason
+#: found.
 STOPS = (
-    "ticks", "idle", "time limit", "brakes", "option end", "near", "right of way", "stall",
+    "ticks", "idle", "time limit", "option done", "option end", "near", "right of way", "stall",
     "noise block", "dock switch", "contact", "jam token", "not plain",
 )
-(RAN, NOBODY_BUSY, TIME_LIMIT, BRAKES, OPTION_END, NEAR, RIGHT_OF_WAY, STALL, NOISE_BLOCK,
+(RAN, NOBODY_BUSY, TIME_LIMIT, DONE, OPTION_END, NEAR, RIGHT_OF_WAY, STALL, NOISE_BLOCK,
  DOCK_SWITCH, CONTACT, JAM, NOT_PLAIN) = range(len(STOPS))
 #: A robot's command of the tick (``cmd[i, 0]``): none, its wheels' velocity motors at
 #: ``cmd[i, 1:3]``, its brake (PlantSim.hold), its brake released and the motors at
-#: ``cmd[i, 1:3]`` (PlantSim.set_wheels). The last two are the Python's.
+#: ``cmd[i, 1:3]`` (PlantSim.set_wheels): made by the compiled loop (bullet.brake, release),
+#: but in a tick that ends an option done, where the Python makes them.
 NO_COMMAND, VELOCITY, BRAKE, RELEASE = 0.0, 1.0, 2.0, 3.0
 PLAIN = -1
 
@@ -263,7 +267,7 @@ if UNAVAILABLE is None:
         return v, omega, False
 
     @njit(cache=True)
-    def _hold(ti, st, i, steps, cmd):
+    def _hold(ti, tf, st, i, steps, cmd):
         """:meth:`PlantSim.hold`: nothing where braked, the velocity motors at 0 while the
         wheels turn, else the brake (the Python's call: the robot braked from here on)."""
         if ti[i, BRAKED]:
@@ -275,6 +279,7 @@ if UNAVAILABLE is None:
         else:
             cmd[i, 0] = BRAKE
             ti[i, BRAKED] = 1
+            tf[i, BRAKE_L], tf[i, BRAKE_R] = st[i, L_ANGLE], st[i, R_ANGLE]
         return PLAIN
 
     @njit(cache=True)
@@ -338,7 +343,7 @@ if UNAVAILABLE is None:
         # MissionSim._set_twist
         tf[i, V_CMD] = v
         if v == 0.0 and omega == 0.0:
-            why = _hold(ti, st, i, steps, cmd)
+            why = _hold(ti, tf, st, i, steps, cmd)
             if why != PLAIN:
                 return why
         else:
@@ -411,7 +416,7 @@ if UNAVAILABLE is None:
         for i in range(n):
             phase = ti[i, PHASE]
             if phase != TRAVEL:
-                why = _hold(ti, st, i, steps, cmd)
+                why = _hold(ti, tf, st, i, steps, cmd)
                 if why != PLAIN:
                     return why
                 if phase == FAILED:
@@ -490,8 +495,8 @@ if UNAVAILABLE is None:
         """Plain control ticks, each with its ``every`` physics steps, from time ``t`` and
         step ``steps``, until ``max_ticks`` ran, nobody is busy, ``t`` reaches ``limit`` or
         the next tick is not plain. Returns (ticks run, time, steps, why it stopped); where
-        it stopped for ``BRAKES``, its last tick is made but for the brakes and releases
-        ``cmd`` holds and its physics steps, which are the caller's.
+        it stopped for ``DONE``, its last tick is made but for the brakes and releases
+        ``cmd`` holds, the options' records and its physics steps, which are the caller's.
 
         ``timer``: empty, or two floats to which each step's thread CPU time (s) and the
         steps are added (a benchmark's floor: CompiledLoop.step_timer)."""
@@ -505,6 +510,7 @@ if UNAVAILABLE is None:
         dt = pf[DT]
         timed = timer.shape[0] > 0
         timespec = np.zeros(2, np.int64)
+        zeros = np.zeros(3)
         while ticks < max_ticks:
             busy = False
             for i in range(n):
@@ -534,12 +540,26 @@ if UNAVAILABLE is None:
                     bullet.velocity_command(
                         handle, np.int32(ri[i, BODY]), np.int32(ri[i, D_LEFT]),
                         np.int32(ri[i, D_RIGHT]), cmd[i, 1], cmd[i, 2], rf[i, TORQUE_MAX])
-                elif cmd[i, 0] != NO_COMMAND:
-                    handover = True
             if handover:
                 ticks += 1
-                why = BRAKES
+                why = DONE
                 break
+            # The brakes (PlantSim.hold) and releases (set_wheels), robot by robot after the
+            # velocity motors, as the Python makes them.
+            for i in range(n):
+                kind = cmd[i, 0]
+                if kind == BRAKE:
+                    bullet.brake(
+                        handle, np.int32(ri[i, BODY]), np.int32(ri[i, J_LEFT]),
+                        np.int32(ri[i, J_RIGHT]), np.int32(ri[i, Q_LEFT]),
+                        np.int32(ri[i, Q_RIGHT]), np.int32(ri[i, D_LEFT]),
+                        np.int32(ri[i, D_RIGHT]), rf[i, BRAKE_L], rf[i, BRAKE_R],
+                        rf[i, TORQUE_MAX], BRAKED_SLEEP, zeros)
+                elif kind == RELEASE:
+                    bullet.release(handle, np.int32(ri[i, BODY]))
+                    bullet.velocity_command(
+                        handle, np.int32(ri[i, BODY]), np.int32(ri[i, D_LEFT]),
+                        np.int32(ri[i, D_RIGHT]), cmd[i, 1], cmd[i, 2], rf[i, TORQUE_MAX])
             # PlantSim.step: the period's rolling resistance, from the wheel speeds read.
             for i in range(n):
                 if ri[i, BRAKED]:
@@ -710,10 +730,12 @@ class CompiledLoop:
         self._backoff = 0
         self.ticks += ticks
         ms.time_s, sim.steps = t, steps
-        self._store()
-        if why == BRAKES:  # the last tick's brakes, releases and options done, then its steps
+        done_tick = why == DONE
+        commands = self.cmd.tolist() if done_tick else None
+        self._store(commands)
+        if done_tick:  # the last tick's brakes, releases and options done, then its steps
             finished = self.ri[:, FINISHED].tolist()
-            for rid, (kind, left, right), done in zip(self._ids, self.cmd.tolist(), finished,
+            for rid, (kind, left, right), done in zip(self._ids, commands, finished,
                                                       strict=True):
                 if kind == BRAKE:
                     sim.hold(rid)
@@ -758,8 +780,8 @@ class CompiledLoop:
             ri, rf = [0] * N_INTS, [0.0] * N_FLOATS
             ri[BODY] = rb.body
             ri[J_LEFT], ri[J_RIGHT] = rb.wheels
-            ri[D_LEFT], ri[D_RIGHT] = (
-                p.getJointInfo(rb.body, j, physicsClientId=sim.client)[4] for j in rb.wheels
+            (ri[Q_LEFT], ri[D_LEFT]), (ri[Q_RIGHT], ri[D_RIGHT]) = (
+                p.getJointInfo(rb.body, j, physicsClientId=sim.client)[3:5] for j in rb.wheels
             )
             loc = r.localisation
             ri[LOC_ON] = int(loc.active)
@@ -900,11 +922,23 @@ class CompiledLoop:
         self.pts = np.array(pts or [(0.0, 0.0)], dtype=float)
         self.segs = np.array(segs or [(0.0,) * 6], dtype=float)
 
-    def _store(self) -> None:
-        """The arrays back into the robots (what a plain tick changes)."""
-        ms = self.ms
+    def _store(self, commands: list | None = None) -> None:
+        """The arrays back into the robots (what a plain tick changes), and the brakes and
+        releases the compiled loop made into their bodies' records; ``commands``: the last
+        tick's where it ended an option done (its brakes and releases the Python's, after)."""
+        ms, bodies = self.ms, self.ms.sim.robots
         rows, ints = self.rf.tolist(), self.ri.tolist()
-        for (r, f, k) in zip(ms.robots.values(), rows, ints, strict=True):
+        for i, (r, f, k) in enumerate(zip(ms.robots.values(), rows, ints, strict=True)):
+            # Braked at the end of the run; in a tick that ends an option done, braked before
+            # it where it releases (the Python's release follows), not where it brakes.
+            kind = commands[i][0] if commands is not None else NO_COMMAND
+            braked = k[BRAKED] if kind not in (BRAKE, RELEASE) else kind == RELEASE
+            rb = bodies[r.rid]
+            if braked:
+                if rb.brake is None:  # PlantSim.hold's records of a brake
+                    rb.brake, rb.read_step = (f[BRAKE_L], f[BRAKE_R]), -1
+            elif rb.brake is not None:
+                rb.brake = None
             r.last_xy, r.yaw, r.distance_m = (f[LX], f[LY]), f[YAW], f[DIST]
             r.dose.dose_gy, r.dose._last_rate = f[DOSE], f[RATE]
             r.battery.drawn_j = f[DRAWN]

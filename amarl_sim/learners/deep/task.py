@@ -107,6 +107,13 @@ class PatrolTorchEnv(PettingZooWrapper):
         self.cached_step_output_zero.update(self.output_spec["full_reward_spec"].zero())
         self.cached_step_output_zero.update(self.output_spec["full_done_spec"].zero())
 
+    @property
+    def agents(self) -> list[str]:
+        """The env's agents, read as the wrapper reads them at every step and reset: without
+        this, the look-up falls to ``EnvBase.__getattr__``, which lists the wrapper's
+        attributes twice (``__dir__``) to find it missing, about 0.3 ms a call."""
+        return self._env.agents
+
     def state(self) -> torch.Tensor:
         return team_state(self._env)
 
