@@ -270,13 +270,21 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if same else 1
 
 
+def _selection(r: dict) -> str:
+    """The ``--maps`` and ``--methods`` of a run, where they are not the defaults."""
+    maps = list(dict.fromkeys(g["map"] for g in r["groups"]))
+    methods = list(dict.fromkeys(g["method"] for g in r["groups"]))
+    out = "" if maps == list(PAPER_GRID) else f" --maps {','.join(maps)}"
+    return out + ("" if methods == list(METHODS) else f" --methods {','.join(methods)}")
+
+
 def report(r: dict) -> str:
     med = statistics.median
     lines = [
         "# Training and a rollout against their physics floor",
         "",
         f"`python benchmarks/training_floor.py --episodes {r['episodes']} --reps {r['reps']} "
-        f"--turns {r['turns']}{' --learner ' + r['learner'] if r.get('learner') else ''}`; {r['cpu_model']}, {r['cores']} cores, {r['pinned']}, Python "
+        f"--turns {r['turns']}{_selection(r)}{' --learner ' + r['learner'] if r.get('learner') else ''}`; {r['cpu_model']}, {r['cores']} cores, {r['pinned']}, Python "
         f"{r['python']}; load average {', '.join(f'{x:.2f}' for x in r['load'][0])} at the "
         f"start, {', '.join(f'{x:.2f}' for x in r['load'][1])} at the end; commit "
         f"{r['code']['commit']}{' (modified)' if r['code']['modified_since_commit'] else ''}.",
@@ -288,8 +296,11 @@ def report(r: dict) -> str:
         "over the CPU time of their physics steps (`stepSimulation` timed call by call where "
         "the Python makes it, each step of the compiled loop by the thread's CPU clock; each "
         "timer's own cost per step, measured around nothing, taken out of the episodes' time), "
-        f"medians over the turns; target <= {TARGET_TRAINING}. *Records*: every file of the "
-        "two loops' run folders the same, the episodes' wall times aside.",
+        f"medians over the turns; target <= {TARGET_TRAINING}. A tabular learner's episodes "
+        "are its `train.run_episode` calls, a deep one's from `begin_episode` to the return of "
+        "`end_episode` (the episode collected, and the update after it where one is due); the "
+        "physics is that within them. *Records*: every file of the two loops' run folders the "
+        "same, the episodes' wall times aside.",
         "",
         "| map | method | learner | physics steps | steps by the compiled loop | Python loop: "
         "episodes / physics | **compiled** | CPU us per step outside the physics, Python | "

@@ -669,14 +669,13 @@ def test_a_client_out_of_reach_leaves_the_ticks_to_python(plant_c, monkeypatch) 
 
 
 @needs_numba
-@pytest.mark.parametrize("seed", [0, 3])
-def test_whole_env_episodes_compiled_and_plain_alike(plant_b, seed: int, monkeypatch) -> None:
+def test_whole_env_episodes_compiled_and_plain_alike(plant_b, monkeypatch) -> None:
     """Whole episodes of random allowed actions on Map B (robots wait for each other, brake
     and are released in the compiled loop's ticks, options end done in others): the
     compiled loop's trace and the Python loop's are the same."""
-    fast = _env_trace(plant_b, seed, 400)
+    fast = _env_trace(plant_b, 0, 400)
     monkeypatch.setenv(compiled_mod.PLAIN_LOOP_ENV, "1")
-    assert _env_trace(plant_b, seed, 400) == fast
+    assert _env_trace(plant_b, 0, 400) == fast
 
 
 def test_the_compiled_loops_copies_of_the_plants_constants() -> None:

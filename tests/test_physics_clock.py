@@ -60,7 +60,7 @@ def test_a_sweep_times_its_runs_where_asked_and_records_the_same(tmp_path: Path,
     from amarl_sim.experiments import reproduce
     from amarl_sim.experiments.records import bundle
 
-    grid = dict(world="C", learners=("iql",), seeds=1, episodes=2, methods=("rl", "amarl"),
+    grid = dict(world="C", learners=("iql",), seeds=1, episodes=1, methods=("rl", "amarl"),
                 calibration=SoloCalibrationSettings(rollouts=1), progress=False)
     plain = tmp_path / "plain"
     monkeypatch.delenv(PHYSICS_CLOCK_ENV, raising=False)

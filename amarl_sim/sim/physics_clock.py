@@ -30,8 +30,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-import pybullet
 
+from amarl_sim.sim.physics import p as pybullet  # the one module of sim/ importing it
 from amarl_sim.util.cachefile import write_text_atomic
 
 #: A folder there: every run of a sweep's workers writes its physics clock's figures to it.
