@@ -526,9 +526,10 @@ def _plain_state(self: env_mod.PatrolEnv):
     return np.array(vec, dtype=np.int64)
 
 
-def _env_trace(plant, seed: int, steps: int) -> list:
+def _env_trace(plant, seed: int, steps: int, brakes: bool = False) -> list:
     """Observations, states, rewards and infos of an env's noisy episode (random allowed
-    actions), with the states as run_episode makes them; and a plain int() of each entry."""
+    actions), with the states as run_episode makes them; and a plain int() of each entry;
+    with ``brakes``, the robots' brake records (``RobotBody.brake``) after each step."""
     env = env_mod.PatrolEnv(plant)
     rng = random.Random(seed)
     out = []
@@ -546,6 +547,8 @@ def _env_trace(plant, seed: int, steps: int) -> list:
                        for a in env.agents}
             obs, rewards, terms, truncs, infos = env.step(actions)
             out.append((rewards, terms, truncs))
+            if brakes:
+                out.append([(rid, rb.brake) for rid, rb in env.ms.sim.robots.items()])
         out.append(json.dumps(env.episode_report()))
     finally:
         env.close()
@@ -673,9 +676,9 @@ def test_whole_env_episodes_compiled_and_plain_alike(plant_b, monkeypatch) -> No
     """Whole episodes of random allowed actions on Map B (robots wait for each other, brake
     and are released in the compiled loop's ticks, options end done in others): the
     compiled loop's trace and the Python loop's are the same."""
-    fast = _env_trace(plant_b, 0, 400)
+    fast = _env_trace(plant_b, 0, 400, brakes=True)
     monkeypatch.setenv(compiled_mod.PLAIN_LOOP_ENV, "1")
-    assert _env_trace(plant_b, 0, 400) == fast
+    assert _env_trace(plant_b, 0, 400, brakes=True) == fast
 
 
 def test_the_compiled_loops_copies_of_the_plants_constants() -> None:

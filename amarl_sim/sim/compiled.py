@@ -855,6 +855,8 @@ class CompiledLoop:
                 rf[TX], rf[TY] = locations[target].at
             rf[E_X], rf[E_Y], rf[E_YAW] = loc._e
             rf[ROLLING], rf[RECOVER_UNTIL] = rb.rolling_nm, r.recover_until
+            if rb.brake is not None:
+                rf[BRAKE_L], rf[BRAKE_R] = rb.brake
             if phase == travel and target != depot:
                 rf[DWELL] = inspection_s * ms.dwell_factor(r)  # as MissionSim._dwell_s
             rows_f.append(rf)
@@ -935,8 +937,9 @@ class CompiledLoop:
             braked = k[BRAKED] if kind not in (BRAKE, RELEASE) else kind == RELEASE
             rb = bodies[r.rid]
             if braked:
-                if rb.brake is None:  # PlantSim.hold's records of a brake
-                    rb.brake, rb.read_step = (f[BRAKE_L], f[BRAKE_R]), -1
+                held = (f[BRAKE_L], f[BRAKE_R])
+                if rb.brake != held:  # braked in the run: PlantSim.hold's records of it
+                    rb.brake, rb.read_step = held, -1
             elif rb.brake is not None:
                 rb.brake = None
             r.last_xy, r.yaw, r.distance_m = (f[LX], f[LY]), f[YAW], f[DIST]
