@@ -557,7 +557,15 @@ def _train(tmp_path: Path, synth_c: Path, name: str, **kw):
 
 
 @pytest.mark.parametrize("seed", [11, 12])
-def test_an_unchanged_noisy_map_c_run_raises_no_alarm(tmp_path: Path, synth_c: Path, seed) -> None:
+def test_an_unchanged_noisy_map_c_run_raises_no_alarm(tmp_path: Path, synth_c: Path, seed,
+                                                     monkeypatch) -> None:
+    import time
+
+    from amarl_sim.runtime import assurance
+
+    # The overhead by this thread's CPU time: a preemption on the shared machine during the
+    # monitor's call once made it 31 % by the wall clock.
+    monkeypatch.setattr(assurance, "_overhead_clock", time.thread_time)
     out, summary = _train(tmp_path, synth_c, "calm", episodes=10, seed=seed)
     assert summary["alarms"] == [] and summary["outcome"] == "completed"
     assert summary["options_monitored"] > 10 * 2 * 6

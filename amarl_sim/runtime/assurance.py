@@ -78,6 +78,12 @@ def _brief(alloc: dict[str, Any] | None) -> dict[str, Any] | None:
     }
 
 
+#: The clock of the monitor's overhead (its own time over the episodes'): wall time, which a
+#: run with several plants needs (its episodes run in other processes). A test on a shared
+#: machine times it by this thread's CPU clock instead, which other jobs do not move.
+_overhead_clock = time.perf_counter
+
+
 class RuntimeAssurance:
     """The scenario, the monitor and the adaptation of one run.
 
@@ -169,20 +175,20 @@ class RuntimeAssurance:
                 self.env.plant_changes.append(self.scenario.apply)
         if self.monitor is not None and self.allocation is not None:
             self.monitor.new_episode(_allowed(self.allocation))
-        self._t0 = time.perf_counter()
+        self._t0 = _overhead_clock()
 
     def after_episode(self, episode: int, report: dict[str, Any]) -> bool:
         """Monitor the episode's options; on an alarm re-synthesise and swap the mask and the
         shield. Returns ``False`` when the run must stop (no safe allocation left)."""
         if self._timed:
-            self.episodes_s += time.perf_counter() - self._t0
+            self.episodes_s += _overhead_clock() - self._t0
             self.timed_episodes += 1
         if self.monitor is None:
             return True
-        t0 = time.perf_counter()
+        t0 = _overhead_clock()
         alarms = self.monitor.observe_episode(episode, report)
         if self._timed:
-            self.monitor_s += time.perf_counter() - t0
+            self.monitor_s += _overhead_clock() - t0
         if not alarms:
             return True
         for a in alarms:
