@@ -23,8 +23,8 @@ ROUTES_C = {"robot_0": ["p1", "p3", "depot"], "robot_1": ["p2", "p4", "depot"]}
 
 @pytest.mark.parametrize("compiled", [True, False])
 def test_every_step_of_a_mission_is_timed(plant_c, compiled: bool) -> None:
-    if compiled and compiled_mod.UNAVAILABLE is not None:
-        pytest.skip(str(compiled_mod.UNAVAILABLE))
+    # numba is a dependency: the compiled loop is there wherever the package installed.
+    assert compiled_mod.UNAVAILABLE is None
     step = pybullet.stepSimulation
     with PhysicsClock() as clock:
         rep = mission_mod.run_routes(plant_c.world, plant_c.fleet, plant_c.option_paths,

@@ -172,6 +172,13 @@ def _clock_pairs():
     return pairs
 
 
+@functools.cache
+def _timer_costs() -> tuple[float, float, float]:
+    """The timers' own costs per step, measured once per process (a sweep's worker runs many
+    runs)."""
+    return (*python_overhead_s(), compiled_overhead_s())
+
+
 @contextlib.contextmanager
 def timed_run(name: str, folder: str | Path | None = None) -> Iterator[PhysicsClock | None]:
     """Time the block's physics where ``folder`` (default ``$AMARL_PHYSICS_CLOCK``) is given:
@@ -186,12 +193,11 @@ def timed_run(name: str, folder: str | Path | None = None) -> Iterator[PhysicsCl
         t, c = time.perf_counter(), time.process_time()
         yield clock
         wall, cpu = time.perf_counter() - t, time.process_time() - c
-    over_wall, over_cpu = python_overhead_s()
+    over_wall, over_cpu, over_compiled = _timer_costs()
     figures = {"name": name, "pid": os.getpid(), "wall_s": wall, "cpu_s": cpu,
                **clock.figures(),
                "timer_us": {"python_wall": 1e6 * over_wall, "python_cpu": 1e6 * over_cpu,
-                            "compiled_cpu": 1e6 * compiled_overhead_s()
-                            if clock.compiled_steps else 0.0}}
+                            "compiled_cpu": 1e6 * over_compiled}}
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
